@@ -1,0 +1,103 @@
+"""SO(3) helpers used by both control layers and the airframe physics.
+
+Conventions (../shared/paper/NOTES.md): ``hat(x) @ y == cross(x, y)``; every function accepts
+a leading batch shape ``(...)`` so the whole platoon is processed in one call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def hat(x: np.ndarray) -> np.ndarray:
+    """Skew matrix of x, shape (..., 3) -> (..., 3, 3), with hat(x) @ y = x x y."""
+    x = np.asarray(x, dtype=float)
+    out = np.zeros(x.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -x[..., 2]
+    out[..., 0, 2] = x[..., 1]
+    out[..., 1, 0] = x[..., 2]
+    out[..., 1, 2] = -x[..., 0]
+    out[..., 2, 0] = -x[..., 1]
+    out[..., 2, 1] = x[..., 0]
+    return out
+
+
+def vee(S: np.ndarray) -> np.ndarray:
+    """Inverse of hat for a skew matrix, shape (..., 3, 3) -> (..., 3)."""
+    return np.stack([S[..., 2, 1], S[..., 0, 2], S[..., 1, 0]], axis=-1)
+
+
+def exp(phi: np.ndarray) -> np.ndarray:
+    """Exponential map so(3) -> SO(3) by Rodrigues' formula, shape (..., 3) -> (..., 3, 3).
+
+    Uses the Taylor series of sin(t)/t and (1 - cos t)/t^2 below |phi| = 1e-4 so it is exact to
+    round-off near the identity.
+    """
+    phi = np.asarray(phi, dtype=float)
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    t = np.sqrt(t2)
+    small = t < 1e-4
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
+    K = hat(phi)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def log(R: np.ndarray) -> np.ndarray:
+    """Logarithm SO(3) -> so(3) as a vector with |phi| <= pi, shape (..., 3, 3) -> (..., 3)."""
+    R = np.asarray(R, dtype=float)
+    cos_t = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    t = np.arccos(cos_t)
+    w = vee(R - np.swapaxes(R, -1, -2)) / 2.0  # sin(t) * axis
+    small = t < 1e-6
+    sin_t = np.sin(t)
+    scale = np.where(small, 1.0 + t * t / 6.0, t / np.where(small, 1.0, sin_t))
+    phi = scale[..., None] * w
+    # Near pi, sin(t) ~ 0 and the skew part vanishes: recover the axis from R + I.
+    near_pi = t > np.pi - 1e-3
+    if np.any(near_pi):
+        B = (R[near_pi] + np.eye(3)) / 2.0
+        cols = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
+        axis = B[np.arange(len(cols)), :, cols]
+        axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+        # Choose the sign consistent with the (small) skew part.
+        sgn = np.where(np.einsum("...i,...i->...", axis, w[near_pi]) < 0, -1.0, 1.0)
+        phi[near_pi] = (sgn * t[near_pi])[..., None] * axis
+    return phi
+
+
+def project(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (polar decomposition by SVD), shape (..., 3, 3).
+
+    The Lie-Euler step below stays on SO(3) up to round-off; this re-projection is kept as its own
+    named step so a long run can remove the accumulated drift.
+    """
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def lie_euler(R: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
+    """Explicit Euler on SO(3) (NOTES.md): R <- R expm(dt hat(omega)), omega in the body frame."""
+    return R @ exp(dt * np.asarray(omega))
+
+
+def rot_x(a: float) -> np.ndarray:
+    """Rotation by angle a (rad) about e1."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    """Rotation by angle a (rad) about e2."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    """Rotation by angle a (rad) about e3."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
