@@ -1,0 +1,150 @@
+"""Local control layer: UAV j tracks its VNF N_j (Sec. III of Lee & Lee).
+
+Pure and batched over n UAVs. Symbols (NED inertial {O}, body {B}; common/states.py):
+    e       p_B - p_N, position tracking error in {O} [m]
+    a_des   p_N_ddot - b_a e_dot - k_a e, desired acceleration [m/s^2]               (Sec. III-A)
+    nu_a    a_des - p_B_ddot, acceleration error from the under-actuation [m/s^2]. Not an
+            integrated state: the body acceleration is measured (Sec. IV), and (23) is imposed
+            through the jerk law (24) (NOTES.md, "Readings").
+    u_nua   nu_a_dot = -k nu_a + gamma (e_dot + eps e)                                 (23)
+    v       R_B^T (p_B_dot - v_w), relative wind in {B} [m/s]
+    f       measured total body force m R_B^T (p_B_ddot - g e3) [N] (NOTES.md)
+    J       d f_v / d v with the *estimated* coefficients (erratum E4: a Jacobian, not f_v / v)
+    r, s    (R_B - R_N) e2 and (R_B - R_N) e1, symmetric-plane and heading errors   (25), (26)
+
+Control input u_B = (f_t_dot; omega_B) from the null-space hierarchy (27):
+    G1 u = d1  position tracking (24)   G1 = [e1, J v^ - f^]
+                                        d1 = -J R_B^T (p_B_ddot - v_w_dot) + m R_B^T (a_des_dot - u_nua)
+    G2 u = d2  heading hold (25)        G2 = [0, -e2^], d2 = R_B^T R_N w_N^ e2 - k_r (I - R_B^T R_N) e2
+    G3 u = d3  heading vector (26)      G3 = [0, -e1^], d3 = R_B^T R_N w_N^ e1 - k_s (I - R_B^T R_N) e1
+                                        (erratum E3: k_s, not k_r)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.vnf import FrameKinematics
+from common.airframe import AeroCoefficients, Airframe, aero_jacobian
+from common.gains import LocalGains
+from common.so3 import cross, hat, rotate, rotate_T
+from common.states import AirframeCommand, AirframeMeasurement
+
+# Absolute singular-value floor of the pseudo-inverses of (27) (NOTES.md): singular values below
+# max(PINV_RTOL * s_max, PINV_ATOL) count as zero. A purely relative cutoff inverts the round-off
+# of G3 P2 when rank([G1; G2]) = 4 and the roll rate explodes.
+PINV_RTOL = 1e-9
+PINV_ATOL = 1e-9
+
+E1 = np.array([1.0, 0.0, 0.0])
+E2 = np.array([0.0, 1.0, 0.0])
+E3 = np.array([0.0, 0.0, 1.0])
+_G2_OMEGA = -hat(E2)  # the omega block of G2 (25)
+_G3_OMEGA = -hat(E1)  # the omega block of G3 (26)
+
+
+def pinv(A: np.ndarray) -> np.ndarray:
+    """Moore-Penrose pseudo-inverse of a batch (n, r, c) with the absolute cutoff above."""
+    U, S, Vt = np.linalg.svd(A, full_matrices=False)
+    cutoff = np.maximum(PINV_RTOL * S[..., :1], PINV_ATOL)
+    S_inv = np.where(S > cutoff, 1.0 / np.where(S > cutoff, S, 1.0), 0.0)
+    return np.swapaxes(Vt, -1, -2) @ (S_inv[..., :, None] * np.swapaxes(U, -1, -2))
+
+
+def solve_hierarchy(
+    G1: np.ndarray, d1: np.ndarray, G2: np.ndarray, d2: np.ndarray, G3: np.ndarray, d3: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Null-space hierarchical control (27), batched: G_i (n, 3, 4), d_i (n, 3).
+
+        u1 = G1^+ d1
+        u2 = u1 + P1 (G2 P1)^+ (d2 - G2 u1),    P1 = I - G1^+ G1
+        u  = u2 + P2 (G3 P2)^+ (d3 - G3 u2),    P2 = P1 - (G2 P1)^+ G2 P1
+    Returns (u, u1, u2), each (n, 4).
+    """
+    G1p = pinv(G1)
+    u1 = (G1p @ d1[..., None])[..., 0]
+    P1 = np.eye(4) - G1p @ G1
+    G2P1 = G2 @ P1
+    G2P1p = pinv(G2P1)
+    u2 = u1 + (P1 @ (G2P1p @ (d2 - (G2 @ u1[..., None])[..., 0])[..., None]))[..., 0]
+    P2 = P1 - G2P1p @ G2P1
+    G3P2p = pinv(G3 @ P2)
+    u = u2 + (P2 @ (G3P2p @ (d3 - (G3 @ u2[..., None])[..., 0])[..., None]))[..., 0]
+    return u, u1, u2
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Objectives:
+    """The three prioritised objectives G_i u = d_i of (24)-(26), and the tracking diagnostics."""
+
+    G1: np.ndarray  # (n, 3, 4)
+    d1: np.ndarray  # (n, 3)
+    G2: np.ndarray
+    d2: np.ndarray
+    G3: np.ndarray
+    d3: np.ndarray
+    e: np.ndarray  # (n, 3) p_B - p_N [m]
+    e_dot: np.ndarray  # (n, 3) [m/s]
+    nu_a: np.ndarray  # (n, 3) [m/s^2]
+    jerk_target: np.ndarray  # (n, 3) a_des_dot - u_nua: the p_B_dddot that (24) imposes [m/s^3]
+
+
+def objectives(
+    vnf: FrameKinematics,
+    R_N: np.ndarray,
+    w_N: np.ndarray,
+    meas: AirframeMeasurement,
+    gains: LocalGains,
+    airframe: Airframe,
+    aero_estimate: AeroCoefficients,
+) -> Objectives:
+    """Build (24), (25), (26) for n UAVs from their VNFs' kinematics and their measurements."""
+    m = airframe.mass
+    e = meas.p - vnf.p
+    e_dot = meas.p_dot - vnf.p_dot
+    e_ddot = meas.p_ddot - vnf.p_ddot
+    a_des = vnf.p_ddot - gains.b_a * e_dot - gains.k_a * e
+    nu_a = a_des - meas.p_ddot
+    a_des_dot = vnf.p_dddot - gains.b_a * e_ddot - gains.k_a * e_dot
+    u_nua = -gains.k * nu_a + gains.gamma * (e_dot + gains.eps * e)  # (23)
+
+    R_B = meas.R
+    v = rotate_T(R_B, meas.p_dot - meas.v_w)
+    f = m * rotate_T(R_B, meas.p_ddot - airframe.g * E3)
+    J = aero_jacobian(v, aero_estimate, airframe)
+    n = len(v)
+    G1 = np.empty((n, 3, 4))
+    G1[:, :, 0] = E1
+    G1[:, :, 1:] = J @ hat(v) - hat(f)  # (24)
+    d1 = -(J @ rotate_T(R_B, meas.p_ddot - meas.v_w_dot)[..., None])[..., 0] + m * rotate_T(
+        R_B, a_des_dot - u_nua
+    )  # (24)
+
+    R_BN = np.swapaxes(R_B, -1, -2) @ R_N  # R_B^T R_N
+    G2 = np.zeros((n, 3, 4))
+    G2[:, :, 1:] = _G2_OMEGA
+    G3 = np.zeros((n, 3, 4))
+    G3[:, :, 1:] = _G3_OMEGA
+    d2 = rotate(R_BN, cross(w_N, np.broadcast_to(E2, (n, 3)))) - gains.k_r * (E2 - R_BN[:, :, 1])
+    d3 = rotate(R_BN, cross(w_N, np.broadcast_to(E1, (n, 3)))) - gains.k_s * (E1 - R_BN[:, :, 0])
+    return Objectives(
+        G1=G1, d1=d1, G2=G2, d2=d2, G3=G3, d3=d3, e=e, e_dot=e_dot, nu_a=nu_a,
+        jerk_target=a_des_dot - u_nua,
+    )
+
+
+def local_control(
+    vnf: FrameKinematics,
+    R_N: np.ndarray,
+    w_N: np.ndarray,
+    meas: AirframeMeasurement,
+    gains: LocalGains,
+    airframe: Airframe,
+    aero_estimate: AeroCoefficients,
+) -> AirframeCommand:
+    """The local control layer (21)-(27): the airframe command (f_t_dot, omega_B) of n UAVs."""
+    o = objectives(vnf, R_N, w_N, meas, gains, airframe, aero_estimate)
+    u, _, _ = solve_hierarchy(o.G1, o.d1, o.G2, o.d2, o.G3, o.d3)  # (27)
+    return AirframeCommand(f_t_dot=u[:, 0], omega_B=u[:, 1:])

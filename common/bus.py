@@ -1,0 +1,492 @@
+"""The transport seam: a ``Bus`` protocol, a queue-based subscription and an in-memory bus.
+
+Roles talk only through a :class:`Bus`. Two implementations:
+
+* :class:`InMemoryBus` (here): buses sharing one :class:`InMemoryHub` in one process; a put is
+  delivered synchronously, in order, to every matching subscription (of every bus on the hub,
+  the publishing one included, as Zenoh does). Thread-safe. Used by most tests to run the whole
+  platoon in one process.
+* ``common.zenoh_bus.ZenohBus``: the same over a real Zenoh session (client of a router).
+
+Key expressions follow Zenoh's rules (``/``-separated non-empty chunks; ``*`` is exactly one
+chunk, ``**`` zero or more; ``#``, ``?`` and ``$`` refused; canonical form only, so ``**/**`` and
+``**/*`` are refused as Zenoh does). Publishers and liveliness tokens need concrete keys (no
+wildcard); subscriptions and :meth:`Bus.alive` take key expressions.
+
+A subscription is a queue: the transport pushes :class:`Sample` objects, the role pulls them with
+``recv(timeout)``, ``try_recv()`` or ``drain()``. No sample is dropped silently: the queue is
+unbounded unless a ``capacity`` is given, and then each overflow drops the oldest sample and is
+counted in ``overflowed``.
+
+Every bus records, in declaration order, ``declared_publications``, ``declared_subscriptions``
+and ``declared_tokens`` (key strings), so a test can show a role declares exactly the keys it
+should.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol, Self, runtime_checkable
+
+PUT = "put"
+DELETE = "delete"
+
+
+class BusError(RuntimeError):
+    """A transport failure: cannot connect, or use of a closed bus."""
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One received sample: the concrete key it was put on and its payload.
+
+    For liveliness subscriptions ``kind`` is PUT when the token appears and DELETE when it
+    goes away (payload empty); for data it is always PUT.
+    """
+
+    key: str
+    payload: bytes
+    kind: str = PUT
+
+
+# ---------------------------------------------------------------------------------------------
+# Key expressions
+
+
+def check_key_expr(expr: str) -> str:
+    """expr itself if it is a canonical Zenoh key expression we support, else ValueError."""
+    if not isinstance(expr, str) or not expr:
+        raise ValueError(f"key expression must be a non-empty str, got {expr!r}")
+    chunks = expr.split("/")
+    for i, c in enumerate(chunks):
+        if not c:
+            raise ValueError(f"empty chunk or leading/trailing '/' in {expr!r}")
+        if "#" in c or "?" in c or "$" in c:
+            raise ValueError(f"'#', '?' and '$' are not allowed in {expr!r}")
+        if "*" in c and c not in ("*", "**"):
+            raise ValueError(f"'*' must be a whole chunk ('*' or '**') in {expr!r}")
+        if c == "**" and i + 1 < len(chunks) and chunks[i + 1] in ("*", "**"):
+            raise ValueError(f"non-canonical {expr!r}: write '**' for '**/**', '*/**' for '**/*'")
+    return expr
+
+
+def check_key(key: str) -> str:
+    """key itself if it is a concrete key (a key expression without wildcards), else ValueError."""
+    check_key_expr(key)
+    if "*" in key:
+        raise ValueError(f"a concrete key is needed here, got the wildcard expression {key!r}")
+    return key
+
+
+def includes(expr: str, key: str) -> bool:
+    """True if the key expression ``expr`` matches the concrete key ``key`` (both pre-checked).
+
+    ``*`` matches exactly one chunk, ``**`` zero or more chunks.
+    """
+    return _match(expr.split("/"), key.split("/"))
+
+
+def _match(pat: list[str], key: list[str]) -> bool:
+    n = len(pat)
+
+    def closure(states: set[int]) -> set[int]:
+        out = set(states)
+        for s in states:
+            while s < n and pat[s] == "**":
+                s += 1
+                out.add(s)
+        return out
+
+    states = closure({0})
+    for chunk in key:
+        nxt: set[int] = set()
+        for s in states:
+            if s < n:
+                p = pat[s]
+                if p == "**":
+                    nxt.add(s)
+                elif p == "*" or p == chunk:
+                    nxt.add(s + 1)
+        if not nxt:
+            return False
+        states = closure(nxt)
+    return n in states
+
+
+# ---------------------------------------------------------------------------------------------
+# Protocols
+
+
+@runtime_checkable
+class Publisher(Protocol):
+    """Puts payloads on one concrete key."""
+
+    key: str
+
+    def put(self, payload: bytes) -> None: ...
+
+    def has_subscribers(self) -> bool:
+        """True if some subscription currently matches the key (as far as the bus knows)."""
+        ...
+
+
+@runtime_checkable
+class Subscription(Protocol):
+    """A queue of samples received on a key expression."""
+
+    key_expr: str
+
+    def recv(self, timeout: float | None = None) -> Sample | None:
+        """The next sample, waiting up to timeout seconds (None: forever); None on timeout or
+        once the subscription is closed and empty."""
+        ...
+
+    def try_recv(self) -> Sample | None:
+        """The next sample if one is queued, else None (never waits)."""
+        ...
+
+    def drain(self) -> list[Sample]:
+        """Every queued sample, oldest first (never waits)."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Token(Protocol):
+    """A liveliness token: alive until undeclared or its bus (process) goes away."""
+
+    key: str
+
+    def undeclare(self) -> None: ...
+
+
+@runtime_checkable
+class Bus(Protocol):
+    """The one seam for transport. Use as a context manager; close() is idempotent."""
+
+    declared_publications: list[str]
+    declared_subscriptions: list[str]
+    declared_tokens: list[str]
+
+    def publisher(self, key: str) -> Publisher: ...
+
+    def subscribe(self, key_expr: str, *, capacity: int | None = None) -> Subscription: ...
+
+    def liveliness_token(self, key: str) -> Token: ...
+
+    def alive(self, key_expr: str) -> set[str]:
+        """The keys of the liveliness tokens currently alive that match key_expr."""
+        ...
+
+    def subscribe_alive(self, key_expr: str, *, history: bool = True) -> Subscription:
+        """Liveliness changes matching key_expr: PUT when a token appears, DELETE when it goes.
+        With history, the tokens alive now are reported first as PUTs."""
+        ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
+
+# ---------------------------------------------------------------------------------------------
+# The queue behind every subscription
+
+
+class QueueSubscription:
+    """Thread-safe FIFO of samples; the transport calls :meth:`push`, the role pulls.
+
+    ``capacity`` None: unbounded. Otherwise a push onto a full queue drops the oldest sample and
+    counts it in ``overflowed``. ``received`` counts every push.
+    """
+
+    def __init__(
+        self,
+        key_expr: str,
+        *,
+        capacity: int | None = None,
+        on_close: Callable[[QueueSubscription], None] | None = None,
+    ) -> None:
+        if capacity is not None and capacity < 1:
+            raise ValueError(f"capacity must be >= 1 or None, got {capacity}")
+        self.key_expr = key_expr
+        self.capacity = capacity
+        self.received = 0
+        self.overflowed = 0
+        self._items: deque[Sample] = deque()
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        self._on_close = on_close
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def push(self, sample: Sample) -> None:
+        """Enqueue a sample (ignored once closed)."""
+        with self._cond:
+            if self._closed:
+                return
+            if self.capacity is not None and len(self._items) >= self.capacity:
+                self._items.popleft()
+                self.overflowed += 1
+            self._items.append(sample)
+            self.received += 1
+            self._cond.notify()
+
+    def recv(self, timeout: float | None = None) -> Sample | None:
+        with self._cond:
+            if timeout is None:
+                while not self._items and not self._closed:
+                    self._cond.wait()
+            else:
+                deadline = time.monotonic() + timeout
+                while not self._items and not self._closed:
+                    left = deadline - time.monotonic()
+                    if left <= 0.0:
+                        break
+                    self._cond.wait(left)
+            return self._items.popleft() if self._items else None
+
+    def try_recv(self) -> Sample | None:
+        with self._cond:
+            return self._items.popleft() if self._items else None
+
+    def drain(self) -> list[Sample]:
+        with self._cond:
+            out = list(self._items)
+            self._items.clear()
+            return out
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+    def close(self) -> None:
+        """Stop receiving; samples already queued can still be pulled. Idempotent."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        if self._on_close is not None:
+            self._on_close(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# In-memory implementation
+
+
+class InMemoryHub:
+    """The shared 'network' of several :class:`InMemoryBus` instances in one process."""
+
+    def __init__(self) -> None:
+        self._lock = threading.RLock()
+        self._subs: list[QueueSubscription] = []
+        self._live_subs: list[QueueSubscription] = []
+        self._tokens: dict[str, int] = {}  # key -> number of live tokens on it
+        self._route_cache: dict[str, list[QueueSubscription]] = {}
+
+    def bus(self, name: str = "") -> InMemoryBus:
+        """A new bus on this hub; name is for diagnostics (e.g. "agent/3")."""
+        return InMemoryBus(self, name)
+
+    # --- data
+    def _add_sub(self, sub: QueueSubscription) -> None:
+        with self._lock:
+            self._subs.append(sub)
+            self._route_cache.clear()
+
+    def _remove_sub(self, sub: QueueSubscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+                self._route_cache.clear()
+
+    def _routes(self, key: str) -> list[QueueSubscription]:
+        route = self._route_cache.get(key)
+        if route is None:
+            route = [s for s in self._subs if includes(s.key_expr, key)]
+            self._route_cache[key] = route
+        return route
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        """Push one sample to every matching subscription, in subscription order."""
+        with self._lock:
+            routes = self._routes(key)
+            if routes:
+                sample = Sample(key, payload)
+                for sub in routes:
+                    sub.push(sample)
+
+    def has_subscribers(self, key: str) -> bool:
+        with self._lock:
+            return bool(self._routes(key))
+
+    # --- liveliness
+    def _add_token(self, key: str) -> None:
+        with self._lock:
+            n = self._tokens.get(key, 0)
+            self._tokens[key] = n + 1
+            if n == 0:
+                self._live_event(key, PUT)
+
+    def _remove_token(self, key: str) -> None:
+        with self._lock:
+            n = self._tokens.get(key, 0)
+            if n <= 1:
+                self._tokens.pop(key, None)
+                if n == 1:
+                    self._live_event(key, DELETE)
+            else:
+                self._tokens[key] = n - 1
+
+    def _live_event(self, key: str, kind: str) -> None:
+        sample = Sample(key, b"", kind)
+        for sub in self._live_subs:
+            if includes(sub.key_expr, key):
+                sub.push(sample)
+
+    def _add_live_sub(self, sub: QueueSubscription, history: bool) -> None:
+        with self._lock:
+            if history:
+                for key in sorted(self._tokens):
+                    if includes(sub.key_expr, key):
+                        sub.push(Sample(key, b"", PUT))
+            self._live_subs.append(sub)
+
+    def _remove_live_sub(self, sub: QueueSubscription) -> None:
+        with self._lock:
+            if sub in self._live_subs:
+                self._live_subs.remove(sub)
+
+    def alive(self, key_expr: str) -> set[str]:
+        with self._lock:
+            return {k for k in self._tokens if includes(key_expr, k)}
+
+
+class InMemoryPublisher:
+    """Publisher of an :class:`InMemoryBus`."""
+
+    def __init__(self, bus: InMemoryBus, key: str) -> None:
+        self.key = key
+        self._bus = bus
+
+    def put(self, payload: bytes) -> None:
+        self._bus._check_open()
+        self._bus.hub.deliver(self.key, bytes(payload))
+
+    def has_subscribers(self) -> bool:
+        return self._bus.hub.has_subscribers(self.key)
+
+
+class InMemoryToken:
+    """Liveliness token of an :class:`InMemoryBus`."""
+
+    def __init__(self, bus: InMemoryBus, key: str) -> None:
+        self.key = key
+        self._bus = bus
+        self._alive = True
+        bus.hub._add_token(key)
+
+    def undeclare(self) -> None:
+        """Withdraw the token. Idempotent."""
+        with self._bus.hub._lock:
+            if self._alive:
+                self._alive = False
+                self._bus.hub._remove_token(self.key)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.undeclare()
+
+
+class InMemoryBus:
+    """A :class:`Bus` on an :class:`InMemoryHub`. ``close()`` withdraws its tokens and closes
+    its subscriptions, like a process leaving the network."""
+
+    def __init__(self, hub: InMemoryHub, name: str = "") -> None:
+        self.hub = hub
+        self.name = name
+        self.declared_publications: list[str] = []
+        self.declared_subscriptions: list[str] = []
+        self.declared_tokens: list[str] = []
+        self._subs: list[QueueSubscription] = []
+        self._tokens: list[InMemoryToken] = []
+        self._closed = False
+        self._lock = threading.Lock()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError(f"bus {self.name!r} is closed")
+
+    def publisher(self, key: str) -> InMemoryPublisher:
+        check_key(key)
+        with self._lock:
+            self._check_open()
+            self.declared_publications.append(key)
+            return InMemoryPublisher(self, key)
+
+    def subscribe(self, key_expr: str, *, capacity: int | None = None) -> QueueSubscription:
+        check_key_expr(key_expr)
+        with self._lock:
+            self._check_open()
+            sub = QueueSubscription(key_expr, capacity=capacity, on_close=self.hub._remove_sub)
+            self.declared_subscriptions.append(key_expr)
+            self._subs.append(sub)
+            self.hub._add_sub(sub)
+            return sub
+
+    def subscribe_alive(self, key_expr: str, *, history: bool = True) -> QueueSubscription:
+        check_key_expr(key_expr)
+        with self._lock:
+            self._check_open()
+            sub = QueueSubscription(key_expr, on_close=self.hub._remove_live_sub)
+            self._subs.append(sub)
+            self.hub._add_live_sub(sub, history)
+            return sub
+
+    def liveliness_token(self, key: str) -> InMemoryToken:
+        check_key(key)
+        with self._lock:
+            self._check_open()
+            token = InMemoryToken(self, key)
+            self.declared_tokens.append(key)
+            self._tokens.append(token)
+            return token
+
+    def alive(self, key_expr: str) -> set[str]:
+        check_key_expr(key_expr)
+        self._check_open()
+        return self.hub.alive(key_expr)
+
+    def close(self) -> None:
+        """Withdraw this bus's tokens, close its subscriptions. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            tokens, subs = self._tokens, self._subs
+            self._tokens, self._subs = [], []
+        for token in tokens:
+            token.undeclare()
+        for sub in subs:
+            sub.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

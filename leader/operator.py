@@ -1,0 +1,196 @@
+"""The operator command u_user(t) of the forefront VNF {N1} and its exact time derivative (Sec. IV).
+
+u_user = (u1, u2, u3) is the 3-DOF operator input: in the paper, the Cartesian position of a
+haptic device. The leader VNF maps it (Sec. IV; NOTES.md "Readings") to
+
+    e1^T v_ref_dot = eta1 u1,   e3^T w_ref = -eta2 u2,   e2^T w_ref = -eta3 u3,
+
+so u1 is a forward acceleration, u2 a yaw rate (u2 > 0 turns left in NED) and u3 a pitch rate
+(u3 > 0 lowers the nose). The scales eta live in OperatorConfig.scale and are applied by the VNF,
+not here. The VNF's update law differentiates w_ref, so it needs u_user_dot, and both must be
+smooth; two sources are provided:
+
+- ScriptedOperator: a sum of smooth trapezoids (common.scenario.Segment). Each is zero before
+  `start`, rises over `ramp` seconds with the quintic smoothstep S(x) = 10x^3 - 15x^4 + 6x^5
+  (C^2: S, S', S'' are 0/1, 0, 0 at both ends), holds `u`, and falls over the last `ramp`
+  seconds to zero at `end`. Its time integral is u (end - start - ramp).
+- TraceOperator: a recorded command (CSV "t,u1,u2,u3") interpolated by a clamped cubic spline
+  (u_dot = 0 at both ends), holding the first/last sample outside the recorded interval.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from common.scenario import OperatorConfig, Segment
+
+TRACE_HEADER = ("t", "u1", "u2", "u3")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ScriptedOperator:
+    """u_user(t) as a sum of smooth trapezoids."""
+
+    segments: tuple[Segment, ...]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class TraceOperator:
+    """u_user(t) interpolated from samples u[i] at strictly increasing times t[i]."""
+
+    t: np.ndarray  # (T,) [s], T >= 2
+    u: np.ndarray  # (T, 3)
+    spline: CubicSpline = field(init=False, repr=False)  # clamped: u_dot(t[0]) = u_dot(t[-1]) = 0
+
+    def __post_init__(self) -> None:
+        t = np.array(self.t, dtype=float)
+        u = np.array(self.u, dtype=float)
+        if t.ndim != 1 or t.size < 2:
+            raise ValueError(f"trace: need at least 2 samples of t, got shape {t.shape}")
+        if u.shape != (t.size, 3):
+            raise ValueError(f"trace: u must have shape ({t.size}, 3), got {u.shape}")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(u))):
+            raise ValueError("trace: t and u must be finite")
+        if not np.all(np.diff(t) > 0.0):
+            raise ValueError("trace: t must be strictly increasing")
+        t.setflags(write=False)
+        u.setflags(write=False)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "u", u)
+        object.__setattr__(self, "spline", CubicSpline(t, u, axis=0, bc_type="clamped"))
+
+
+Operator = ScriptedOperator | TraceOperator
+
+
+def operator_from_config(cfg: OperatorConfig) -> ScriptedOperator | TraceOperator:
+    """The operator a scenario asks for (cfg.file is already resolved and checked to exist)."""
+    if cfg.kind == "script":
+        return ScriptedOperator(segments=cfg.segments)
+    if cfg.kind == "trace":
+        if cfg.file is None:
+            raise ValueError('operator.file: required with operator.kind = "trace"')
+        return load_trace(cfg.file)
+    raise ValueError(f"operator.kind: unknown kind {cfg.kind!r}")
+
+
+def smoothstep(x: float) -> tuple[float, float]:
+    """Quintic smoothstep S(x) = 10x^3 - 15x^4 + 6x^5 on [0, 1] (clamped outside) and S'(x)."""
+    if x <= 0.0:
+        return 0.0, 0.0
+    if x >= 1.0:
+        return 1.0, 0.0
+    x2 = x * x
+    return x2 * x * (10.0 + x * (-15.0 + 6.0 * x)), 30.0 * x2 * (1.0 - x) ** 2
+
+
+def segment_profile(seg: Segment, t: float) -> tuple[float, float]:
+    """Shape of one trapezoid at time t: (p, dp/dt) with p in [0, 1]; u_user = sum p u."""
+    if t <= seg.start or t >= seg.end:
+        return 0.0, 0.0
+    if t < seg.start + seg.ramp:
+        s, ds = smoothstep((t - seg.start) / seg.ramp)
+        return s, ds / seg.ramp
+    if t > seg.end - seg.ramp:
+        s, ds = smoothstep((seg.end - t) / seg.ramp)
+        return s, -ds / seg.ramp
+    return 1.0, 0.0
+
+
+def command(op: ScriptedOperator | TraceOperator, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """(u_user (3,), u_user_dot (3,)) at time t [s]; the derivative is exact (analytic)."""
+    t = float(t)
+    if not math.isfinite(t):
+        raise ValueError(f"command: t must be finite (got {t})")
+    if isinstance(op, ScriptedOperator):
+        u = np.zeros(3)
+        u_dot = np.zeros(3)
+        for seg in op.segments:
+            p, dp = segment_profile(seg, t)
+            if p != 0.0 or dp != 0.0:
+                a = np.asarray(seg.u, dtype=float)
+                u += p * a
+                u_dot += dp * a
+        return u, u_dot
+    if isinstance(op, TraceOperator):
+        if t <= op.t[0]:
+            return op.u[0].copy(), np.zeros(3)
+        if t >= op.t[-1]:
+            return op.u[-1].copy(), np.zeros(3)
+        return np.asarray(op.spline(t), dtype=float), np.asarray(op.spline(t, 1), dtype=float)
+    raise TypeError(f"command: not an operator: {type(op).__name__}")
+
+
+def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
+    """Read a CSV trace with header "t,u1,u2,u3"; ValueError naming the file and line if bad."""
+    name = os.fspath(path)
+    ts: list[float] = []
+    us: list[list[float]] = []
+    with open(name, newline="", encoding="utf-8") as fh:
+        rows = csv.reader(fh)
+        header_seen = False
+        for row in rows:
+            line = rows.line_num
+            if not row or all(not c.strip() for c in row):
+                continue  # blank line
+            cells = [c.strip() for c in row]
+            if not header_seen:
+                if tuple(cells) != TRACE_HEADER:
+                    raise ValueError(
+                        f"{name}:{line}: expected the header {','.join(TRACE_HEADER)!r}, "
+                        f"got {','.join(cells)!r}"
+                    )
+                header_seen = True
+                continue
+            if len(cells) != len(TRACE_HEADER):
+                raise ValueError(
+                    f"{name}:{line}: expected {len(TRACE_HEADER)} columns "
+                    f"({','.join(TRACE_HEADER)}), got {len(cells)}"
+                )
+            try:
+                values = [float(c) for c in cells]
+            except ValueError:
+                raise ValueError(f"{name}:{line}: not a number in {','.join(cells)!r}") from None
+            if not all(math.isfinite(v) for v in values):
+                raise ValueError(f"{name}:{line}: NaN or infinite value in {','.join(cells)!r}")
+            if ts and not values[0] > ts[-1]:
+                raise ValueError(
+                    f"{name}:{line}: t must be strictly increasing (t = {values[0]!r} after "
+                    f"{ts[-1]!r})"
+                )
+            ts.append(values[0])
+            us.append(values[1:])
+        last_line = rows.line_num
+    if not header_seen:
+        raise ValueError(f"{name}:1: empty file, expected the header {','.join(TRACE_HEADER)!r}")
+    if len(ts) < 2:
+        raise ValueError(f"{name}:{last_line}: need at least 2 samples, got {len(ts)}")
+    return TraceOperator(t=np.array(ts), u=np.array(us))
+
+
+def save_trace(path: str | os.PathLike[str], t: np.ndarray, u: np.ndarray) -> None:
+    """Write a trace CSV that load_trace reads back bit for bit (shortest round-trip floats)."""
+    trace = TraceOperator(t=t, u=u)  # validates shapes, finiteness and monotonicity
+    with open(os.fspath(path), "w", newline="", encoding="utf-8") as fh:
+        fh.write(",".join(TRACE_HEADER) + "\n")
+        for ti, ui in zip(trace.t, trace.u, strict=True):
+            fh.write(",".join(repr(float(x)) for x in (ti, *ui)) + "\n")
+
+
+__all__ = [
+    "Operator",
+    "ScriptedOperator",
+    "TraceOperator",
+    "command",
+    "load_trace",
+    "operator_from_config",
+    "save_trace",
+    "segment_profile",
+    "smoothstep",
+]

@@ -1,0 +1,484 @@
+"""Wire messages: bit-identical round trips, every refusal reason, fuzzing, LinkGuard."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common import wire
+from common.wire import (
+    MAX_PAYLOAD,
+    REASONS,
+    DecodeError,
+    EncodeError,
+    EventMsg,
+    LeaderCmdMsg,
+    LinkGuard,
+    UavCmdMsg,
+    UavStateMsg,
+    VnfMsg,
+    decode,
+    encode,
+    messages_equal,
+)
+
+# ---------------------------------------------------------------------------------------------
+# Sample messages
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_from_quat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def sample_messages() -> list:
+    return [
+        VnfMsg(
+            j=3,
+            tick=12345,
+            t=123.45,
+            p=np.array([100.0, -20.5, -0.0]),
+            R=rot_z(0.3),
+            s=15.0,
+            s_dot=1e-300,
+            w=np.array([0.01, -0.02, 0.3]),
+            w_dot=np.array([1e-3, 5e-324, -3e-3]),
+            s_ddot=-0.5,
+            u_LI=0.1 + 0.2,
+            theta=-1.0 / 3.0,
+        ),
+        UavStateMsg(
+            j=25,
+            tick=0,
+            t=0.0,
+            p=np.array([1.0, 2.0, -100.0]),
+            R=rot_from_quat(np.array([0.9, 0.1, -0.2, 0.3])),
+            p_dot=np.array([15.0, 0.1, -0.2]),
+            p_ddot=np.array([0.0, 9.81, 1e308]),
+            f_t=12.5,
+            v_w=np.array([math.pi, -math.e, 0.0]),
+            v_w_dot=np.zeros(3),
+        ),
+        UavCmdMsg(j=1, tick=2**40, f_t_dot=-3.25, omega_B=np.array([0.1, -0.2, 1 / 7])),
+        LeaderCmdMsg(tick=7, t=0.07, u=np.array([0.0, 0.5, -0.5]), u_dot=np.array([1.0, 0, 0])),
+        EventMsg(tick=9, t=0.09, source="agent/7", kind="deadline-miss", detail="späť 2 ticks"),
+    ]
+
+
+def as_wire_dict(msg) -> dict:
+    return msgpack.unpackb(encode(msg), raw=False)
+
+
+def pack(d) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def reason_of(data, expected=None) -> str:
+    with pytest.raises(DecodeError) as info:
+        decode(data, expected)
+    assert info.value.reason in REASONS
+    return info.value.reason
+
+
+# ---------------------------------------------------------------------------------------------
+# Round trips
+
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
+def test_round_trip_is_bit_identical(msg):
+    data = encode(msg)
+    back = decode(data, type(msg))
+    assert type(back) is type(msg)
+    assert messages_equal(back, msg)
+    assert encode(back) == data  # bytes identical too
+    for name in back.__slots__:
+        a, b = getattr(msg, name), getattr(back, name)
+        if isinstance(a, np.ndarray):
+            assert b.dtype == np.float64 and b.shape == a.shape
+            assert a.tobytes() == b.tobytes()
+            assert not b.flags.writeable
+        elif isinstance(a, float):
+            assert struct.pack("<d", a) == struct.pack("<d", b)
+        else:
+            assert a == b and type(a) is type(b)
+
+
+def test_negative_zero_survives():
+    msg = sample_messages()[0]
+    back = decode(encode(msg))
+    assert math.copysign(1.0, back.p[2]) == -1.0
+
+
+def test_messages_equal_sees_one_bit():
+    a = sample_messages()[0]
+    d = as_wire_dict(a)
+    d["theta"] = np.nextafter(d["theta"], 1.0)
+    b = decode(pack(d))
+    assert not messages_equal(a, b)
+    assert messages_equal(a, decode(encode(a)))
+    assert not messages_equal(a, sample_messages()[1])
+
+
+def test_decode_accepts_bytearray_and_memoryview():
+    data = encode(sample_messages()[2])
+    assert messages_equal(decode(bytearray(data)), decode(memoryview(data)))
+
+
+def test_ints_are_accepted_for_floats_and_bools_are_not():
+    d = as_wire_dict(sample_messages()[2])
+    d["f_t_dot"] = 3
+    d["omega_B"] = [1, 2, 3.5]
+    msg = decode(pack(d))
+    assert msg.f_t_dot == 3.0 and type(msg.f_t_dot) is float
+    assert msg.omega_B.dtype == np.float64 and msg.omega_B.tolist() == [1.0, 2.0, 3.5]
+    d["f_t_dot"] = True
+    assert reason_of(pack(d)) == "bad-type"
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+vec3 = st.lists(finite, min_size=3, max_size=3).map(np.array)
+quat = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(
+    lambda q: sum(x * x for x in q) > 1e-3
+)
+rot = quat.map(lambda q: rot_from_quat(np.array(q)))
+tick = st.integers(0, 2**63 - 1)
+index = st.integers(1, 10_000)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    j=index, tk=tick, t=finite, p=vec3, R=rot, s=finite, w=vec3, w_dot=vec3, x=finite, y=finite
+)
+def test_vnf_round_trip_property(j, tk, t, p, R, s, w, w_dot, x, y):
+    msg = VnfMsg(
+        j=j, tick=tk, t=t, p=p, R=R, s=s, s_dot=x, w=w, w_dot=w_dot, s_ddot=y, u_LI=-x, theta=s
+    )
+    assert messages_equal(decode(encode(msg), VnfMsg), msg)
+
+
+@settings(max_examples=100, deadline=None)
+@given(source=st.text(max_size=50), kind=st.text(max_size=50), detail=st.text(max_size=500))
+def test_event_round_trip_property(source, kind, detail):
+    msg = EventMsg(tick=1, t=0.0, source=source, kind=kind, detail=detail)
+    assert messages_equal(decode(encode(msg), EventMsg), msg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Every refusal reason
+
+
+def test_malformed():
+    assert reason_of(b"") == "malformed"
+    assert reason_of(b"\xc1") == "malformed"  # never-used msgpack byte
+    assert reason_of(encode(sample_messages()[2]) + b"\x00") == "malformed"  # trailing bytes
+    assert reason_of(pack([1, 2, 3])) == "malformed"  # not a map
+    assert reason_of(pack(5)) == "malformed"
+    assert reason_of("not bytes") == "malformed"
+    assert reason_of(None) == "malformed"
+
+
+def test_too_large():
+    assert reason_of(b"\x00" * (MAX_PAYLOAD + 1)) == "too-large"
+    d = as_wire_dict(sample_messages()[4])
+    d["detail"] = "x" * (wire.MAX_LONG_TEXT + 1)
+    assert reason_of(pack(d)) == "too-large"
+
+
+def test_version_and_type():
+    d = as_wire_dict(sample_messages()[0])
+    for bad in (2, 0, "1", True, 1.0, None):
+        assert reason_of(pack(d | {"schema": bad})) == "unknown-version", bad
+    for bad in ("nope", 3, None, b"vnf"):
+        assert reason_of(pack(d | {"type": bad})) == "unknown-type", bad
+    assert reason_of(pack(d), UavCmdMsg) == "unexpected-type"
+    del d["schema"]
+    assert reason_of(pack(d)) == "missing-field"
+    d = as_wire_dict(sample_messages()[0])
+    del d["type"]
+    assert reason_of(pack(d)) == "missing-field"
+
+
+def test_bad_expected_argument_is_a_programming_error():
+    with pytest.raises(TypeError):
+        decode(encode(sample_messages()[0]), dict)
+
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
+def test_field_set(msg):
+    d = as_wire_dict(msg)
+    for name in msg.__slots__:
+        missing = {k: v for k, v in d.items() if k != name}
+        with pytest.raises(DecodeError) as info:
+            decode(pack(missing))
+        assert info.value.reason == "missing-field" and name in info.value.detail
+    assert reason_of(pack(d | {"extra": 1.0})) == "extra-field"
+    assert reason_of(pack({**d, b"j": 1})) == "extra-field"  # bytes key is not a field name
+
+
+def test_bad_types():
+    d = as_wire_dict(sample_messages()[0])
+    cases = {
+        "j": [1.0, True, "3", None, [3]],
+        "tick": [1.5, False, "7", None],
+        "t": [True, "0.1", None, [0.1], b"\x00"],
+        "p": [1.0, "abc", {"a": 1}, None, (1.0, 2.0, True), [1.0, 2.0, "3"]],
+        "R": [None, "eye"],
+    }
+    for name, bads in cases.items():
+        for bad in bads:
+            assert reason_of(pack(d | {name: bad})) == "bad-type", (name, bad)
+    e = as_wire_dict(sample_messages()[4])
+    for name in ("source", "kind", "detail"):
+        for bad in (1, None, b"bytes", ["a"]):
+            assert reason_of(pack(e | {name: bad})) == "bad-type", (name, bad)
+
+
+def test_bad_shapes():
+    d = as_wire_dict(sample_messages()[0])
+    for name, n in (("p", 3), ("w", 3), ("w_dot", 3), ("R", 9)):
+        for m in (0, n - 1, n + 1):
+            assert reason_of(pack(d | {name: [0.0] * m})) == "bad-shape", (name, m)
+    assert reason_of(pack(d | {"R": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]})) == "bad-shape"
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite(bad):
+    for msg in sample_messages():
+        d = as_wire_dict(msg)
+        for name, v in d.items():
+            if type(v) is float:
+                assert reason_of(pack(d | {name: bad})) == "non-finite", name
+            elif type(v) is list:
+                v2 = list(v)
+                v2[-1] = bad
+                assert reason_of(pack(d | {name: v2})) == "non-finite", name
+
+
+def test_out_of_range():
+    d = as_wire_dict(sample_messages()[0])
+    assert reason_of(pack(d | {"tick": -1})) == "out-of-range"
+    assert reason_of(pack(d | {"j": 0})) == "out-of-range"
+    assert reason_of(pack(d | {"j": -3})) == "out-of-range"
+    assert decode(pack(d | {"tick": 0})).tick == 0
+
+
+def test_not_rotation():
+    d = as_wire_dict(sample_messages()[0])
+    R = rot_z(0.3)
+    bad = {
+        "scaled": 1.001 * R,
+        "sheared": R + np.array([[0, 1e-5, 0], [0, 0, 0], [0, 0, 0]]),
+        "reflection": R @ np.diag([1.0, 1.0, -1.0]),
+        "zero": np.zeros((3, 3)),
+    }
+    for label, M in bad.items():
+        assert reason_of(pack(d | {"R": M.ravel().tolist()})) == "not-rotation", label
+    # within the tolerance is accepted
+    ok = R + np.array([[0, 1e-7, 0], [0, 0, 0], [0, 0, 0]])
+    assert decode(pack(d | {"R": ok.ravel().tolist()})).R[0, 1] == ok[0, 1]
+
+
+def test_every_reason_is_reachable():
+    """The tests above cover each reason; this guards the list against unused entries."""
+    d = as_wire_dict(sample_messages()[0])
+    seen = {
+        reason_of(b"\xc1"),
+        reason_of(b"\x00" * (MAX_PAYLOAD + 1)),
+        reason_of(pack(d | {"schema": 9})),
+        reason_of(pack(d | {"type": "x"})),
+        reason_of(pack(d), EventMsg),
+        reason_of(pack({k: v for k, v in d.items() if k != "t"})),
+        reason_of(pack(d | {"zz": 0})),
+        reason_of(pack(d | {"t": "x"})),
+        reason_of(pack(d | {"p": [0.0]})),
+        reason_of(pack(d | {"t": math.nan})),
+        reason_of(pack(d | {"tick": -5})),
+        reason_of(pack(d | {"R": [2.0] * 9})),
+    }
+    assert seen == REASONS
+
+
+# ---------------------------------------------------------------------------------------------
+# Encode refuses what decode would refuse
+
+
+def test_encode_refusals():
+    good = sample_messages()[0]
+    fields = {name: getattr(good, name) for name in good.__slots__}
+    cases = [
+        ({"p": np.array([1.0, math.nan, 0.0])}, "non-finite"),
+        ({"s": math.inf}, "non-finite"),
+        ({"p": np.zeros(4)}, "bad-shape"),
+        ({"R": np.eye(3) * 2}, "not-rotation"),
+        ({"R": np.zeros(9)}, "bad-shape"),
+        ({"j": 0}, "out-of-range"),
+        ({"tick": -1}, "out-of-range"),
+        ({"tick": 1.5}, "bad-type"),
+        ({"j": True}, "bad-type"),
+        ({"s": "15"}, "bad-type"),
+        ({"s": None}, "bad-type"),
+        ({"p": ["a", "b", "c"]}, "bad-type"),
+    ]
+    for change, reason in cases:
+        with pytest.raises(EncodeError) as info:
+            encode(VnfMsg(**(fields | change)))
+        assert info.value.reason == reason, change
+    with pytest.raises(EncodeError) as info:
+        encode(EventMsg(tick=0, t=0.0, source="x" * 300, kind="k", detail=""))
+    assert info.value.reason == "too-large"
+    with pytest.raises(TypeError):
+        encode({"j": 1})
+    # numpy scalars are fine
+    msg = VnfMsg(**(fields | {"j": np.int64(4), "s": np.float32(0.5)}))
+    assert decode(encode(msg)).j == 4
+
+
+# ---------------------------------------------------------------------------------------------
+# Fuzz: nothing but DecodeError, whatever the bytes
+
+msgpack_leaf = (
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=20)
+    | st.binary(max_size=20)
+)
+msgpack_value = st.recursive(
+    msgpack_leaf,
+    lambda inner: st.lists(inner, max_size=5)
+    | st.dictionaries(st.text(max_size=8) | st.binary(max_size=4), inner, max_size=5),
+    max_leaves=20,
+)
+FIELD_NAMES = sorted({n for m in sample_messages() for n in m.__slots__} | {"schema", "type"})
+
+
+def check_decode_total(data: bytes) -> None:
+    try:
+        msg = decode(data)
+    except DecodeError as exc:
+        assert exc.reason in REASONS
+    else:
+        assert type(msg) in wire.MESSAGE_TYPES
+
+
+fuzz = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@fuzz
+@given(st.binary(max_size=600))
+def test_fuzz_random_bytes(data):
+    check_decode_total(data)
+
+
+@fuzz
+@given(st.dictionaries(st.sampled_from(FIELD_NAMES) | st.text(max_size=6), msgpack_value))
+def test_fuzz_random_maps(d):
+    check_decode_total(pack(d))
+
+
+@fuzz
+@given(msgpack_value)
+def test_fuzz_random_structures(v):
+    check_decode_total(pack(v))
+
+
+@fuzz
+@given(
+    which=st.integers(0, len(sample_messages()) - 1),
+    data=st.data(),
+)
+def test_fuzz_mutated_valid_messages(which, data):
+    d = as_wire_dict(sample_messages()[which])
+    keys = sorted(d)
+    for _ in range(data.draw(st.integers(1, 3))):
+        op = data.draw(st.sampled_from(["replace", "delete", "add", "perturb"]))
+        key = data.draw(st.sampled_from(keys))
+        if op == "replace":
+            d[key] = data.draw(msgpack_value)
+        elif op == "delete":
+            d.pop(key, None)
+        elif op == "add":
+            d[data.draw(st.text(max_size=6))] = data.draw(msgpack_value)
+        elif isinstance(d.get(key), list) and d[key]:
+            i = data.draw(st.integers(0, len(d[key]) - 1))
+            d[key][i] = data.draw(msgpack_leaf)
+    check_decode_total(pack(d))
+
+
+@fuzz
+@given(data=st.binary(min_size=1, max_size=40), cut=st.integers(0, 400))
+def test_fuzz_truncated_and_spliced(data, cut):
+    good = encode(sample_messages()[cut % 5])
+    check_decode_total(good[: cut % len(good)])
+    check_decode_total(good[: cut % len(good)] + data)
+
+
+def test_deep_nesting_is_malformed_not_a_crash():
+    data = b"\x91" * 100_000 + b"\x00"  # fixarray of fixarray of ... (too deep)
+    assert reason_of(data[:MAX_PAYLOAD]) == "malformed"
+
+
+# ---------------------------------------------------------------------------------------------
+# LinkGuard
+
+
+def vnf_from(j: int, tick: int) -> VnfMsg:
+    base = sample_messages()[0]
+    fields = {name: getattr(base, name) for name in base.__slots__}
+    return VnfMsg(**(fields | {"j": j, "tick": tick}))
+
+
+def test_link_guard_accepts_in_order():
+    g = LinkGuard(sender=2, max_age_ticks=5)
+    for k in range(10):
+        assert g.accept(vnf_from(2, k), now_tick=k) is None
+    assert g.accepted == 10 and g.refused == {} and g.last_tick == 9
+    assert g.age(12) == 3
+
+
+def test_link_guard_refusals():
+    g = LinkGuard(sender=2, max_age_ticks=5)
+    assert g.age(0) is None
+    assert g.accept(vnf_from(3, 0), now_tick=0) == "wrong-sender"
+    assert g.accept(vnf_from(2, 10), now_tick=10) is None
+    assert g.accept(vnf_from(2, 10), now_tick=10) == "duplicate"
+    assert g.accept(vnf_from(2, 9), now_tick=11) == "out-of-order"
+    assert g.accept(vnf_from(2, 11), now_tick=17) == "stale"  # 6 ticks old > 5
+    assert g.accept(vnf_from(2, 12), now_tick=17) is None  # 5 ticks old is fine
+    assert g.accept(vnf_from(2, 11), now_tick=17) == "out-of-order"
+    assert g.refused == {"wrong-sender": 1, "duplicate": 1, "out-of-order": 2, "stale": 1}
+    assert g.accepted == 2 and g.last_tick == 12
+
+
+def test_link_guard_check_does_not_change_state():
+    g = LinkGuard(sender=1, max_age_ticks=0)
+    assert g.check(vnf_from(1, 4), now_tick=4) is None
+    assert g.last_tick is None and g.accepted == 0
+    assert g.check(vnf_from(1, 3), now_tick=4) == "stale"
+    assert g.refused == {}
+
+
+def test_link_guard_without_sender():
+    g = LinkGuard(sender=None, max_age_ticks=2)
+    cmd = LeaderCmdMsg(tick=1, t=0.01, u=np.zeros(3), u_dot=np.zeros(3))
+    assert g.accept(cmd, now_tick=1) is None
+    assert g.accept(vnf_from(1, 2), now_tick=2) == "wrong-sender"  # carries a sender
+    assert g.accept(cmd, now_tick=2) == "duplicate"

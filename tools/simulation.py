@@ -1,0 +1,422 @@
+"""The in-process platoon simulation: every VNF, controller and airframe of a scenario in one
+process, vectorised across UAVs. It is the reference that the distributed runtime must reproduce.
+
+One tick k (dt seconds), all derivatives at the tick-k state, then explicit Euler (Sec. IV):
+    1. the operator command u_user(t_k) and its derivative; the leader VNF's rates;
+    2. the followers' rates in the chosen information pattern (below);
+    3. each VNF's acceleration and jerk; the world's measurement of each airframe; the local
+       controllers' commands;
+    4. Euler steps of the VNFs, the leader's reference speed, the airframes and the wind.
+
+Information patterns (``scenario.information``; NOTES.md "The information pattern"):
+    chain          follower j+1 uses its predecessor's same-tick outputs. Stage A of every follower
+                   runs in parallel; the predecessors' jerk then enters the speed law (18)
+                   affinely, s_ddot_j+1 = c_j+1 + b_j+1 s_ddot_j, resolved by a scan down the chain.
+    previous-tick  follower j+1 uses its predecessor's message of tick k-1 (what a distributed
+                   agent has without waiting), optionally propagated by its age with the
+                   predecessor's own kinematics and rates (``predictor``).
+    link_delay_ticks adds that many ticks of age to every link, in either pattern. At start-up a
+    link carries the tick-0 message until an older-enough one exists (tick 0 is always a chain).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.local_control import local_control
+from agent.vnf import (
+    FrameKinematics,
+    chain_coefficient,
+    follower_update,
+    formation_error,
+    jerk,
+    kinematics,
+    speed_rate,
+    twist_rate,
+    velocity_and_acceleration,
+)
+from agent.vnf import step as vnf_step
+from common.airframe import angle_of_attack, sideslip
+from common.scenario import Scenario
+from common.so3 import rotate_T
+from common.states import AirframeState, VnfRates, VnfState
+from leader.forefront import leader_update
+from leader.operator import command as operator_command
+from leader.operator import operator_from_config
+from tools.recording import RecordingBuilder, TickStatsBuilder
+from world.airframe import measure, trim_thrust_x_balance
+from world.airframe import step as airframe_step
+from world.wind import WindModel, WindState, wind_initial, wind_step, wind_velocity
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class VnfMessage:
+    """What every VNF publishes at a tick: its state and its rates (the wire's VnfMsg)."""
+
+    tick: int
+    state: VnfState  # (N)
+    rates: VnfRates  # (N)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SimState:
+    """Everything that evolves in a simulation, at the start of tick ``tick``."""
+
+    tick: int
+    vnf: VnfState  # (N), row 0 is the leader N_1
+    s_ref: np.ndarray  # (1,) the leader's reference forward speed [m/s]
+    uav: AirframeState  # (N)
+    wind: WindState
+    history: tuple[VnfMessage, ...]  # the messages followers may still read (previous-tick)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TickOutput:
+    """What one tick computed, for recording (all at tick k, before the Euler step)."""
+
+    rates: VnfRates
+    f_t_dot: np.ndarray
+    omega_B: np.ndarray
+    h: np.ndarray  # (N-1, 3) true formation errors
+    e: np.ndarray  # (N, 3)
+    v_body: np.ndarray  # (N, 3) R_B^T p_B_dot
+    v_air: np.ndarray  # (N, 3) relative wind in {B}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Context:
+    """Scenario-derived constants of a run."""
+
+    scenario: Scenario
+    offsets: np.ndarray  # (N-1, 3) l_j
+    lag: int  # ticks of age of every link message (0 = chain within the tick)
+    wind: WindModel
+    operator: object
+
+
+def make_context(scenario: Scenario) -> Context:
+    info = scenario.information
+    lag = (1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks
+    w = scenario.wind
+    wind = WindModel(
+        constant=np.asarray(w.constant, dtype=float),
+        sigma=w.turbulence_sigma,
+        length=w.turbulence_length,
+        airspeed=scenario.initial.speed,
+        dt=scenario.dt,
+        seed=scenario.seed if w.seed is None else w.seed,
+    )
+    offsets = np.asarray(scenario.offsets, dtype=float).reshape(-1, 3)
+    return Context(
+        scenario=scenario,
+        offsets=offsets,
+        lag=lag,
+        wind=wind,
+        operator=operator_from_config(scenario.operator),
+    )
+
+
+INITIAL_STATE_KEYS = {
+    "vnf_p": (3,),
+    "vnf_R": (3, 3),
+    "vnf_s": (),
+    "vnf_s_dot": (),
+    "vnf_w": (3,),
+    "vnf_u_LI": (),
+    "vnf_theta": (),
+    "uav_p": (3,),
+    "uav_R": (3, 3),
+    "uav_p_dot": (3,),
+    "uav_f_t": (),
+}
+
+
+def random_initial_state(scenario: Scenario, ctx: Context) -> tuple[VnfState, np.ndarray, AirframeState]:
+    """Sec. IV initial conditions: identical level attitudes, speed along north, random initial
+    formation errors h_j,j+1(0) and tracking errors e_j(0) of the configured magnitudes, drawn
+    from the scenario seed."""
+    n = scenario.n_uavs
+    init = scenario.initial
+    rng = np.random.default_rng(scenario.seed)
+
+    def unit(k: int) -> np.ndarray:
+        d = rng.normal(size=(k, 3))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    h0 = init.formation_error * unit(max(n - 1, 0))
+    e0 = init.tracking_error * unit(n)
+    R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    p = np.zeros((n, 3))
+    p[0] = (0.0, 0.0, -init.altitude)
+    for j in range(1, n):  # h = p_j - p_j+1 - R_j+1 l_j  =>  p_j+1 = p_j - R l - h
+        p[j] = p[j - 1] - R[j] @ ctx.offsets[j - 1] - h0[j - 1]
+    vnf = VnfState(
+        p=p,
+        R=R,
+        s=np.full(n, init.speed),
+        s_dot=np.zeros(n),
+        w=np.zeros((n, 3)),
+        u_LI=np.zeros(n),
+        theta=np.zeros(n),
+    )
+    v0 = np.array([init.speed, 0.0, 0.0])
+    f_t0 = (
+        trim_thrust_x_balance(v0 - ctx.wind.constant, scenario.airframe, scenario.true_aero)
+        if init.thrust is None
+        else init.thrust
+    )
+    uav = AirframeState(
+        p=p + e0,
+        R=R.copy(),
+        p_dot=np.broadcast_to(v0, (n, 3)).copy(),
+        f_t=np.full(n, float(f_t0)),
+    )
+    return vnf, np.array([init.speed]), uav
+
+
+def load_initial_state(path: str | Path, n: int) -> tuple[VnfState, np.ndarray, AirframeState]:
+    """Read an initial-state file (.npz with the arrays of INITIAL_STATE_KEYS and ``s_ref``)."""
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"initial.file: cannot read {path}: {err}") from err
+    with data:
+        arrays = {}
+        for key, shape in {**INITIAL_STATE_KEYS, "s_ref": ()}.items():
+            if key not in data:
+                raise ValueError(f"initial.file: {path} has no array {key!r}")
+            a = np.asarray(data[key], dtype=float)
+            want = (1,) if key == "s_ref" else (n, *shape)
+            if a.shape != want:
+                raise ValueError(f"initial.file: {key} has shape {a.shape}, expected {want}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"initial.file: {key} has non-finite values")
+            arrays[key] = a
+    vnf = VnfState(**{k[4:]: arrays[k] for k in INITIAL_STATE_KEYS if k.startswith("vnf_")})
+    uav = AirframeState(**{k[4:]: arrays[k] for k in INITIAL_STATE_KEYS if k.startswith("uav_")})
+    return vnf, arrays["s_ref"], uav
+
+
+def save_initial_state(path: str | Path, state: SimState) -> None:
+    """Write a state in the initial-state format, so a run can be restarted from it."""
+    arrays = {f"vnf_{f}": getattr(state.vnf, f) for f in VnfState.__slots__}
+    arrays |= {f"uav_{f}": getattr(state.uav, f) for f in AirframeState.__slots__}
+    np.savez(path, s_ref=state.s_ref, **arrays)
+
+
+def initial_state(scenario: Scenario, ctx: Context | None = None) -> SimState:
+    ctx = ctx or make_context(scenario)
+    if scenario.initial.file:
+        vnf, s_ref, uav = load_initial_state(scenario.initial.file, scenario.n_uavs)
+    else:
+        vnf, s_ref, uav = random_initial_state(scenario, ctx)
+    return SimState(
+        tick=0, vnf=vnf, s_ref=s_ref, uav=uav, wind=wind_initial(ctx.wind, scenario.n_uavs), history=()
+    )
+
+
+def propagate(state: VnfState, rates: VnfRates, ticks: int, dt: float) -> VnfState:
+    """The predictor: a stale VNF message carried forward by its age, replaying the sender's own
+    Euler kinematics with its rates held. One tick reproduces the sender's next state exactly."""
+    for _ in range(ticks):
+        state = vnf_step(state, rates, dt)
+    return state
+
+
+def _concat_rates(a: VnfRates, b: VnfRates) -> VnfRates:
+    return VnfRates(
+        **{f: np.concatenate((getattr(a, f), getattr(b, f))) for f in VnfRates.__slots__}
+    )
+
+
+def vnf_rates(state: SimState, ctx: Context) -> VnfRates:
+    """The rates of every VNF at this tick, in the scenario's information pattern."""
+    sc = ctx.scenario
+    k = state.tick
+    x = state.vnf
+    gains, g = sc.vnf_gains, sc.airframe.g
+    u, u_dot = operator_command(ctx.operator, k * sc.dt)
+    lead_rates, _ = leader_update(
+        x.take(slice(0, 1)), state.s_ref, u, u_dot, sc.operator.scale, gains, g
+    )
+    if sc.n_uavs == 1:
+        return lead_rates
+    fol = x.take(slice(1, None))
+    l = ctx.offsets
+    if ctx.lag == 0 or k == 0:
+        # chain: stage A in parallel, then the affine scan of the speed law down the string
+        p_dot, p_ddot = velocity_and_acceleration(x)
+        a = twist_rate(x.p[:-1], p_dot[:-1], p_ddot[:-1], fol, l, gains, g)
+        w_dot = np.concatenate((lead_rates.w_dot, a.w_dot))
+        jerk0 = jerk(x.take(slice(0, -1)), w_dot[:-1], np.zeros(sc.n_uavs - 1))
+        c = speed_rate(a, p_ddot[:-1], jerk0, fol, l, gains)
+        b = chain_coefficient(x.R[:-1], fol, l)
+        s_ddot = np.empty(sc.n_uavs)
+        s_ddot[0] = lead_rates.s_ddot[0]
+        for j in range(1, sc.n_uavs):
+            s_ddot[j] = c[j - 1] + b[j - 1] * s_ddot[j - 1]
+        follower_rates = VnfRates(
+            w_dot=a.w_dot, s_ddot=s_ddot[1:], u_LI_dot=a.u_LI_dot, theta_dot=a.theta_dot
+        )
+    else:
+        msg = state.history[0]
+        age = k - msg.tick
+        pred_state = msg.state.take(slice(0, -1))
+        pred_rates = VnfRates(**{f: getattr(msg.rates, f)[:-1] for f in VnfRates.__slots__})
+        if sc.information.predictor:
+            pred_state = propagate(pred_state, pred_rates, age, sc.dt)
+        follower_rates, _ = follower_update(
+            kinematics(pred_state, pred_rates), fol, l, gains, g
+        )
+    return _concat_rates(lead_rates, follower_rates)
+
+
+def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
+    """One tick of the whole platoon."""
+    sc = ctx.scenario
+    x = state.vnf
+    rates = vnf_rates(state, ctx)
+    u, _ = operator_command(ctx.operator, state.tick * sc.dt)
+    s_ref_dot = sc.operator.scale.eta1 * np.asarray(u, dtype=float)[:1]
+
+    p_dot, p_ddot = velocity_and_acceleration(x)
+    own = FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=jerk(x, rates.w_dot, rates.s_ddot))
+    v_w, v_w_dot = wind_velocity(ctx.wind, state.wind)
+    meas = measure(state.uav, v_w, v_w_dot, sc.airframe, sc.true_aero)
+    cmd = local_control(own, x.R, x.w, meas, sc.local_gains, sc.airframe, sc.estimated_aero)
+
+    message = VnfMessage(tick=state.tick, state=x, rates=rates)
+    history = state.history + (message,)
+    keep_from = state.tick + 1 - ctx.lag
+    history = tuple(m for m in history if m.tick >= keep_from) or (history[0],)
+    if ctx.lag == 0:
+        history = ()
+
+    nxt = SimState(
+        tick=state.tick + 1,
+        vnf=vnf_step(x, rates, sc.dt),
+        s_ref=state.s_ref + sc.dt * s_ref_dot,
+        uav=airframe_step(state.uav, cmd, v_w, sc.dt, sc.airframe, sc.true_aero),
+        wind=wind_step(ctx.wind, state.wind),
+        history=history,
+    )
+    h = formation_error(x.p[:-1], x.take(slice(1, None)), ctx.offsets) if sc.n_uavs > 1 else np.zeros((0, 3))
+    out = TickOutput(
+        rates=rates,
+        f_t_dot=cmd.f_t_dot,
+        omega_B=cmd.omega_B,
+        h=h,
+        e=meas.p - x.p,
+        v_body=rotate_T(meas.R, meas.p_dot),
+        v_air=rotate_T(meas.R, meas.p_dot - meas.v_w),
+    )
+    return nxt, out
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SimResult:
+    stats: object  # tools.recording.TickStats
+    recording: object | None  # tools.recording.Recording
+    initial: SimState
+    final: SimState
+    wall_s: float
+
+
+def run(
+    scenario: Scenario,
+    *,
+    record: bool = True,
+    progress: Callable[[int], None] | None = None,
+    stop_on_divergence: bool = True,
+) -> SimResult:
+    """Run a scenario to its end (or until it diverges). ``progress(k)`` is called every tick."""
+    ctx = make_context(scenario)
+    state0 = initial_state(scenario, ctx)
+    n_ticks = scenario.n_ticks
+    every = scenario.output.record_every
+    stats = TickStatsBuilder(n_ticks + 1)
+    rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
+    state = state0
+    t0 = time.perf_counter()
+    for k in range(n_ticks + 1):
+        if k < n_ticks:
+            nxt, out = step(state, ctx)
+        else:  # the last tick is measured, not stepped
+            _, out = step(state, ctx)
+            nxt = state
+        finite = _record_tick(stats, rec, k, state, out, scenario, every)
+        if progress is not None:
+            progress(k)
+        if not finite and stop_on_divergence:
+            break
+        state = nxt
+    wall = time.perf_counter() - t0
+    return SimResult(
+        stats=stats.build(),
+        recording=rec.build() if rec is not None else None,
+        initial=state0,
+        final=state,
+        wall_s=wall,
+    )
+
+
+def _record_tick(stats, rec, k, state: SimState, out: TickOutput, sc: Scenario, every: int) -> bool:
+    h_sq = np.einsum("ni,ni->n", out.h, out.h)
+    e_sq = np.einsum("ni,ni->n", out.e, out.e)
+    airspeed = np.linalg.norm(out.v_air, axis=1)
+    alpha = angle_of_attack(out.v_air)
+    x, uav = state.vnf, state.uav
+    finite = bool(
+        np.isfinite(x.p).all()
+        and np.isfinite(x.R).all()
+        and np.isfinite(uav.p).all()
+        and np.isfinite(uav.R).all()
+        and np.isfinite(uav.p_dot).all()
+        and np.isfinite(out.omega_B).all()
+        and np.isfinite(out.f_t_dot).all()
+    )
+    stats.set(
+        k,
+        t=k * sc.dt,
+        h_max=float(np.sqrt(h_sq.max())) if len(h_sq) else 0.0,
+        h_ms=float(h_sq.mean()) if len(h_sq) else 0.0,
+        e_max=float(np.sqrt(e_sq.max())),
+        e_ms=float(e_sq.mean()),
+        v_side_max=float(np.abs(out.v_body[:, 1]).max()),
+        thrust_min=float(uav.f_t.min()),
+        thrust_max=float(uav.f_t.max()),
+        alpha_max=float(np.abs(alpha).max()),
+        body_rate_max=float(np.linalg.norm(out.omega_B, axis=1).max()),
+        finite=finite,
+    )
+    if rec is not None and k % every == 0:
+        rec.set(
+            k // every,
+            tick=k,
+            t=k * sc.dt,
+            vnf_p=x.p,
+            vnf_R=x.R,
+            vnf_s=x.s,
+            vnf_s_dot=x.s_dot,
+            vnf_w=x.w,
+            vnf_u_LI=x.u_LI,
+            vnf_theta=x.theta,
+            uav_p=uav.p,
+            uav_R=uav.R,
+            uav_p_dot=uav.p_dot,
+            uav_f_t=uav.f_t,
+            f_t_dot=out.f_t_dot,
+            omega_B=out.omega_B,
+            h=out.h,
+            e=out.e,
+            v_side=out.v_body[:, 1],
+            alpha=alpha,
+            beta=sideslip(out.v_air),
+            airspeed=airspeed,
+        )
+    return finite
