@@ -13,11 +13,12 @@ Pure and batched over n UAVs. Symbols (NED inertial {O}, body {B}; common/states
     r, s    (R_B - R_N) e2 and (R_B - R_N) e1, symmetric-plane and heading errors   (25), (26)
 
 Control input u_B = (f_t_dot; omega_B) from the null-space hierarchy (27):
-    G1 u = d1  position tracking (24)   G1 = [e1, J v^ - f^]
-                                        d1 = -J R_B^T (p_B_ddot - v_w_dot) + m R_B^T (a_des_dot - u_nua)
-    G2 u = d2  heading hold (25)        G2 = [0, -e2^], d2 = R_B^T R_N w_N^ e2 - k_r (I - R_B^T R_N) e2
-    G3 u = d3  heading vector (26)      G3 = [0, -e1^], d3 = R_B^T R_N w_N^ e1 - k_s (I - R_B^T R_N) e1
-                                        (erratum E3: k_s, not k_r)
+    G1 u = d1  position tracking (24)
+        G1 = [e1, J v^ - f^],  d1 = -J R_B^T (p_B_ddot - v_w_dot) + m R_B^T (a_des_dot - u_nua)
+    G2 u = d2  heading hold (25)
+        G2 = [0, -e2^],  d2 = R_B^T R_N w_N^ e2 - k_r (I - R_B^T R_N) e2
+    G3 u = d3  heading vector (26)
+        G3 = [0, -e1^],  d3 = R_B^T R_N w_N^ e1 - k_s (I - R_B^T R_N) e1  (erratum E3: k_s, not k_r)
 """
 
 from __future__ import annotations
@@ -62,7 +63,25 @@ def solve_hierarchy(
         u2 = u1 + P1 (G2 P1)^+ (d2 - G2 u1),    P1 = I - G1^+ G1
         u  = u2 + P2 (G3 P2)^+ (d3 - G3 u2),    P2 = P1 - (G2 P1)^+ G2 P1
     Returns (u, u1, u2), each (n, 4).
+
+    Rows where G1 is well conditioned (the normal case) take ``_hierarchy_rank3``, the same
+    formulas specialised to rank(G1) = 3; the others take the literal SVD form.
     """
+    nv = _null_vector(G1)
+    fast = _well_conditioned(G1, nv)
+    if fast.all():
+        return _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv)
+    out = _hierarchy_svd(G1, d1, G2, d2, G3, d3)
+    if fast.any():
+        f = fast
+        quick = _hierarchy_rank3(G1[f], d1[f], G2[f], d2[f], G3[f], d3[f], nv[f])
+        for full, part in zip(out, quick, strict=True):
+            full[fast] = part
+    return out
+
+
+def _hierarchy_svd(G1, d1, G2, d2, G3, d3):
+    """(27) literally, with the absolute-cutoff pseudo-inverse."""
     G1p = pinv(G1)
     u1 = (G1p @ d1[..., None])[..., 0]
     P1 = np.eye(4) - G1p @ G1
@@ -72,6 +91,57 @@ def solve_hierarchy(
     P2 = P1 - G2P1p @ G2P1
     G3P2p = pinv(G3 @ P2)
     u = u2 + (P2 @ (G3P2p @ (d3 - (G3 @ u2[..., None])[..., 0])[..., None]))[..., 0]
+    return u, u1, u2
+
+
+# G1 counts as well conditioned when lambda_min(M) >= RANK3_MIN * tr(M) with M = G1 G1^T, which
+# bounds its condition number by 1/sqrt(RANK3_MIN) = 1000, so the normal equations below lose at
+# most ~1e-10 relative accuracy. lambda_min is bounded below without an eigen-solver by
+# det(M) / e2(M), e2 = (tr(M)^2 - |M|_F^2) / 2 = sum of the pairwise eigenvalue products
+# >= lambda_max lambda_mid. (In the paper scenario cond(G1) is about 150-200.)
+RANK3_MIN = 1e-6
+
+
+def _null_vector(G: np.ndarray) -> np.ndarray:
+    """n with G n = 0 for G (n, 3, 4): n_i = (-1)^i det(G without column i); |n|^2 = det(G G^T)."""
+    c0, c1, c2, c3 = G[..., 0], G[..., 1], G[..., 2], G[..., 3]
+    x23 = cross(c2, c3)
+    dot = lambda a, b: np.einsum("ni,ni->n", a, b)  # noqa: E731
+    return np.stack(
+        (dot(c1, x23), -dot(c0, x23), dot(c0, cross(c1, c3)), -dot(c0, cross(c1, c2))), axis=-1
+    )
+
+
+def _well_conditioned(G1: np.ndarray, nv: np.ndarray) -> np.ndarray:
+    """Rows of G1 (n, 3, 4) with the null vector nv = _null_vector(G1) that pass RANK3_MIN."""
+    det = np.einsum("ni,ni->n", nv, nv)  # Cauchy-Binet: det(G1 G1^T)
+    M = G1 @ np.swapaxes(G1, -1, -2)
+    tr = np.trace(M, axis1=-2, axis2=-1)
+    e2 = 0.5 * (tr * tr - np.einsum("nij,nij->n", M, M))
+    return det > RANK3_MIN * tr * e2
+
+
+def _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv=None):
+    """(27) when rank(G1) = 3. Then P1 = n n^T with n the unit null vector of G1, and
+    G2 P1 = a n^T (a = G2 n) has the pseudo-inverse n a^T / |a|^2 (zero if |a| is below the
+    absolute cutoff), so u2 = u1 + n a^T (d2 - G2 u1) / |a|^2 and P2 = 0 unless a = 0, in which
+    case P2 = P1 and the third level is the same with b = G3 n. Exactly (27), without SVDs."""
+    M = G1 @ np.swapaxes(G1, -1, -2)
+    u1 = (np.linalg.solve(M, d1[..., None])[..., 0][..., None, :] @ G1)[..., 0, :]  # G1^T M^-1 d1
+    nv = _null_vector(G1) if nv is None else nv
+    nv = nv / np.sqrt(np.einsum("ni,ni->n", nv, nv))[:, None]
+    mv = lambda G, v: (G @ v[..., None])[..., 0]  # noqa: E731
+
+    def level(G, d, u_prev):
+        a = mv(G, nv)
+        a2 = np.einsum("ni,ni->n", a, a)
+        active = a2 > PINV_ATOL**2
+        gain = np.einsum("ni,ni->n", a, d - mv(G, u_prev)) / np.where(active, a2, 1.0)
+        return u_prev + nv * np.where(active, gain, 0.0)[:, None], active
+
+    u2, second_active = level(G2, d2, u1)
+    u3, _ = level(G3, d3, u1)
+    u = np.where(second_active[:, None], u2, u3)
     return u, u1, u2
 
 
@@ -130,7 +200,15 @@ def objectives(
     d2 = rotate(R_BN, cross(w_N, np.broadcast_to(E2, (n, 3)))) - gains.k_r * (E2 - R_BN[:, :, 1])
     d3 = rotate(R_BN, cross(w_N, np.broadcast_to(E1, (n, 3)))) - gains.k_s * (E1 - R_BN[:, :, 0])
     return Objectives(
-        G1=G1, d1=d1, G2=G2, d2=d2, G3=G3, d3=d3, e=e, e_dot=e_dot, nu_a=nu_a,
+        G1=G1,
+        d1=d1,
+        G2=G2,
+        d2=d2,
+        G3=G3,
+        d3=d3,
+        e=e,
+        e_dot=e_dot,
+        nu_a=nu_a,
         jerk_target=a_des_dot - u_nua,
     )
 

@@ -77,7 +77,9 @@ def jerk(x: VnfState, w_dot: np.ndarray, s_ddot: np.ndarray) -> np.ndarray:
 def kinematics(x: VnfState, rates: VnfRates) -> FrameKinematics:
     """All the frame kinematics a follower or the local layer needs, from a state and its rates."""
     p_dot, p_ddot = velocity_and_acceleration(x)
-    return FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=jerk(x, rates.w_dot, rates.s_ddot))
+    return FrameKinematics(
+        p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=jerk(x, rates.w_dot, rates.s_ddot)
+    )
 
 
 def formation_error(p_pred: np.ndarray, x: VnfState, l: np.ndarray) -> np.ndarray:

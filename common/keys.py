@@ -10,6 +10,7 @@ router never see each other's traffic::
     platoon/<run>/events           EventMsg      anyone  -> monitor (faults, misses, restarts)
     platoon/<run>/alive/<role>     liveliness token of a process; <role> is ``agent/<j>``,
                                    ``world``, ``leader``, ``monitor``, ``supervisor``, ...
+    platoon/<run>/alive/agent/*    every agent's token (``alive/**``: every token)
     platoon/<run>/**               everything of the run (monitor, recorder)
 
 ``j`` is the UAV / VNF index, 1-based (1 is the platoon's head). A run id is one key chunk of
@@ -52,8 +53,10 @@ def check_j(j: int) -> int:
 
 def check_role(role: str) -> str:
     """A role is one or more ``/``-separated chunks of ``[A-Za-z0-9_-]+`` (``agent/7``)."""
-    if not isinstance(role, str) or not role or not all(
-        _CHUNK.fullmatch(c) for c in role.split("/")
+    if (
+        not isinstance(role, str)
+        or not role
+        or not all(_CHUNK.fullmatch(c) for c in role.split("/"))
     ):
         raise ValueError(f"role must be chunks of [A-Za-z0-9_-]+ joined by '/', got {role!r}")
     return role
@@ -122,6 +125,11 @@ def alive(run: str, role: str) -> str:
 def all_alive(run: str) -> str:
     """``platoon/<run>/alive/**``: every liveliness token of the run."""
     return f"{run_prefix(run)}/alive/**"
+
+
+def all_agents_alive(run: str) -> str:
+    """``platoon/<run>/alive/agent/*``: the liveliness tokens of every agent."""
+    return f"{run_prefix(run)}/alive/agent/*"
 
 
 def _parse_j(text: str, key: str) -> int:

@@ -24,7 +24,7 @@ from typing import Any, Self
 
 import zenoh
 
-from common.zenoh_bus import DEFAULT_LEASE_MS, make_config
+from common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
 
 log = logging.getLogger("platoon.router")
 
@@ -61,6 +61,7 @@ class Router:
         self.listen = listen
         self._closed = False
         self._lock = threading.Lock()
+        at_thread_exit(self.close)  # never hang at exit with a forgotten router
 
     @property
     def closed(self) -> bool:

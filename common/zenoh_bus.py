@@ -11,7 +11,8 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
   (unbounded unless a capacity is given; overflow is counted, never silent).
 * Liveliness: :meth:`ZenohBus.liveliness_token` declares a token; :meth:`ZenohBus.alive` asks
   the network (a liveliness ``get``, bounded by ``alive_timeout``); :meth:`subscribe_alive`
-  streams PUT / DELETE changes.
+  streams PUT / DELETE changes (de-duplicated: Zenoh sometimes repeats a PUT). The bus holds
+  every token it declared: Zenoh undeclares a token whose Python object is dropped.
 * The link lease (``transport/link/tx/lease``, default here 1000 ms instead of Zenoh's 10 s)
   bounds how long a frozen peer or a partition goes unnoticed; a killed process is noticed at
   once (its socket closes).
@@ -22,11 +23,12 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 
 from __future__ import annotations
 
+import atexit
 import json
 import threading
 import time
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Self
 
 import zenoh
@@ -113,7 +115,10 @@ class ZenohToken:
     def undeclare(self) -> None:
         """Withdraw the token. Idempotent; a no-op once the bus is closed."""
         token, self._token = self._token, None
-        if token is not None and not self._bus.closed:
+        if token is None:
+            return
+        self._bus._forget(self)
+        if not self._bus.closed:
             try:
                 token.undeclare()
             except zenoh.ZError:
@@ -136,11 +141,21 @@ def _data_callback(sub: QueueSubscription):
 
 
 def _live_callback(sub: QueueSubscription):
+    """Pushes liveliness changes, only on a change: Zenoh can report a token's PUT twice (seen
+    with history=True: the history reply and the live declaration both arrive)."""
     push = sub.push
     delete = zenoh.SampleKind.DELETE
+    last: dict[str, str] = {}
+    lock = threading.Lock()
 
     def on_sample(s: Any) -> None:
-        push(Sample(str(s.key_expr), b"", DELETE if s.kind == delete else PUT))
+        key = str(s.key_expr)
+        kind = DELETE if s.kind == delete else PUT
+        with lock:
+            if last.get(key) == kind:
+                return
+            last[key] = kind
+            push(Sample(key, b"", kind))
 
     return on_sample
 
@@ -191,13 +206,20 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._closed = False
         self._subs: list[QueueSubscription] = []
+        # Zenoh undeclares a token when its Python object is dropped: the bus holds every token
+        # until it is undeclared or the bus closes (as InMemoryBus does).
+        self._tokens: list[ZenohToken] = []
         conf = make_config(
             mode, connect=endpoints, listen=listen, lease_ms=lease_ms, extra=extra_config
         )
         self._session = _open(conf, endpoints, open_timeout)
         self._liveliness = self._session.liveliness()
-        # Safety net: close a forgotten session at exit instead of hanging there.
+        # Safety net for a forgotten close(): the session is closed when the bus is garbage
+        # collected, and at interpreter exit *before* threading waits for its threads (a
+        # callback subscriber leaves a zenoh-created Python thread that threading._shutdown
+        # would join forever, before plain atexit handlers ever run).
         self._finalizer = weakref.finalize(self, _close_session, self._session)
+        at_thread_exit(self._finalizer)
 
     @property
     def closed(self) -> bool:
@@ -260,9 +282,15 @@ class ZenohBus:
         check_key(key)
         with self._lock:
             self._check_open()
-            token = self._liveliness.declare_token(key)
+            token = ZenohToken(self, key, self._liveliness.declare_token(key))
             self.declared_tokens.append(key)
-            return ZenohToken(self, key, token)
+            self._tokens.append(token)
+            return token
+
+    def _forget(self, token: ZenohToken) -> None:
+        with self._lock:
+            if token in self._tokens:
+                self._tokens.remove(token)
 
     def alive(self, key_expr: str, timeout: float | None = None) -> set[str]:
         """Keys of the live tokens matching key_expr, asked of the network (bounded wait)."""
@@ -284,6 +312,7 @@ class ZenohBus:
                 return
             self._closed = True
             subs, self._subs = self._subs, []
+            self._tokens = []
         for sub in subs:
             sub.close()
         self._finalizer()  # closes the session, once
@@ -293,6 +322,19 @@ class ZenohBus:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def at_thread_exit(fn: Callable[[], Any]) -> None:
+    """Call fn at interpreter exit before non-daemon threads are joined (what
+    concurrent.futures does); falls back to atexit where that hook does not exist."""
+    register = getattr(threading, "_register_atexit", None)
+    try:
+        if register is not None:
+            register(fn)
+        else:
+            atexit.register(fn)
+    except RuntimeError:  # interpreter already shutting down
+        pass
 
 
 def _close_session(session: zenoh.Session) -> None:

@@ -52,6 +52,8 @@ def leader_update(
     w_dot = w_ref_dot - gains.k1 * (x.w - w_ref)
     e_v = x.s - s_ref
     e_v_dot = x.s_dot - s_ref_dot
-    s_ddot = s_ref_ddot - (gains.k1 + gains.k2) * e_v_dot - (gains.k1 * gains.k2 + gains.gamma2) * e_v
+    s_ddot = (
+        s_ref_ddot - (gains.k1 + gains.k2) * e_v_dot - (gains.k1 * gains.k2 + gains.gamma2) * e_v
+    )
     rates = VnfRates(w_dot=w_dot, s_ddot=s_ddot, u_LI_dot=u_LI_dot, theta_dot=theta_dot)
     return rates, s_ref_dot

@@ -35,12 +35,20 @@ def random_uav(rng, n):
 
 def random_vnf(rng, n):
     x = VnfState(
-        p=rng.normal(size=(n, 3)), R=exp(rng.normal(size=(n, 3)) * 0.2),
-        s=15 + rng.normal(size=n), s_dot=rng.normal(size=n) * 0.3,
-        w=rng.normal(size=(n, 3)) * 0.3, u_LI=np.zeros(n), theta=np.zeros(n),
+        p=rng.normal(size=(n, 3)),
+        R=exp(rng.normal(size=(n, 3)) * 0.2),
+        s=15 + rng.normal(size=n),
+        s_dot=rng.normal(size=n) * 0.3,
+        w=rng.normal(size=(n, 3)) * 0.3,
+        u_LI=np.zeros(n),
+        theta=np.zeros(n),
     )
-    r = VnfRates(w_dot=rng.normal(size=(n, 3)) * 0.3, s_ddot=rng.normal(size=n) * 0.3,
-                 u_LI_dot=np.zeros(n), theta_dot=np.zeros(n))
+    r = VnfRates(
+        w_dot=rng.normal(size=(n, 3)) * 0.3,
+        s_ddot=rng.normal(size=n) * 0.3,
+        u_LI_dot=np.zeros(n),
+        theta_dot=np.zeros(n),
+    )
     return x, r
 
 
@@ -67,7 +75,9 @@ def test_jerk_law_24_is_met_by_the_true_physics_with_exact_aerodynamics():
 
     d = 1e-5
     fd = (p_ddot(d) - p_ddot(-d)) / (2 * d)
-    np.testing.assert_allclose(fd, o.jerk_target, rtol=1e-6, atol=1e-6 * np.abs(o.jerk_target).max())
+    np.testing.assert_allclose(
+        fd, o.jerk_target, rtol=1e-6, atol=1e-6 * np.abs(o.jerk_target).max()
+    )
 
 
 def test_pinv_matches_numpy_when_well_conditioned():
@@ -125,12 +135,25 @@ def track(aero_estimate, seconds=8.0, dt=1e-3, e0=1.0):
     """One UAV tracking a VNF that turns and climbs; returns W2 of (22), |e| and |omega_B|."""
     rng = np.random.default_rng(11)
     alpha, f_t = level_trim(15.0, AIRFRAME, TRUE_AERO)
-    x = VnfState(p=np.zeros((1, 3)), R=np.eye(3)[None], s=np.array([15.0]), s_dot=np.zeros(1),
-                 w=np.array([[0.1, -0.05, 0.2]]), u_LI=np.zeros(1), theta=np.zeros(1))
-    r = VnfRates(w_dot=np.zeros((1, 3)), s_ddot=np.zeros(1), u_LI_dot=np.zeros(1), theta_dot=np.zeros(1))
+    x = VnfState(
+        p=np.zeros((1, 3)),
+        R=np.eye(3)[None],
+        s=np.array([15.0]),
+        s_dot=np.zeros(1),
+        w=np.array([[0.1, -0.05, 0.2]]),
+        u_LI=np.zeros(1),
+        theta=np.zeros(1),
+    )
+    r = VnfRates(
+        w_dot=np.zeros((1, 3)), s_ddot=np.zeros(1), u_LI_dot=np.zeros(1), theta_dot=np.zeros(1)
+    )
     d = rng.normal(size=3)
-    uav = AirframeState(p=x.p + e0 * d / np.linalg.norm(d), R=np.eye(3)[None],
-                        p_dot=np.array([[15.0, 0, 0]]), f_t=np.array([f_t]))
+    uav = AirframeState(
+        p=x.p + e0 * d / np.linalg.norm(d),
+        R=np.eye(3)[None],
+        p_dot=np.array([[15.0, 0, 0]]),
+        f_t=np.array([f_t]),
+    )
     g = GAINS
     P = np.kron(np.array([[1, g.eps], [g.eps, g.k_a + g.eps * g.b_a]]), np.eye(3))
     W2, e_norm, rate = [], [], []
@@ -178,3 +201,34 @@ def test_local_control_shapes(n):
     cmd = local_control(kinematics(x, r), x.R, x.w, meas, GAINS, AIRFRAME, ESTIMATED_AERO)
     assert isinstance(cmd, AirframeCommand)
     assert cmd.f_t_dot.shape == (n,) and cmd.omega_B.shape == (n, 3)
+
+
+def test_rank3_form_of_27_equals_the_literal_svd_form():
+    """The fast path is exactly (27): compare with the literal SVD form on random states and on
+    hand-made cases where the second objective is inactive."""
+    from agent.local_control import _hierarchy_rank3, _hierarchy_svd, _null_vector
+
+    rng = np.random.default_rng(9)
+    n = 200
+    uav = random_uav(rng, n)
+    x, r = random_vnf(rng, n)
+    meas = measure(uav, np.zeros(3), np.zeros(3), AIRFRAME, TRUE_AERO)
+    o = objectives(kinematics(x, r), x.R, x.w, meas, GAINS, AIRFRAME, ESTIMATED_AERO)
+    args = (o.G1, o.d1, o.G2, o.d2, o.G3, o.d3)
+    for fast, slow in zip(_hierarchy_rank3(*args), _hierarchy_svd(*args), strict=True):
+        np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-9 * np.abs(slow).max())
+    nv = _null_vector(o.G1)
+    np.testing.assert_allclose((o.G1 @ nv[..., None])[..., 0], 0, atol=1e-9 * np.abs(nv).max())
+    # second objective blind to the null direction: the third must act, in both forms
+    G1 = np.zeros((1, 3, 4))
+    G1[0, :, :3] = np.eye(3)  # null vector e4: only the yaw rate is free
+    G2 = np.zeros((1, 3, 4))
+    G2[0, 0, 1] = 1.0  # sees only the roll rate
+    G3 = np.zeros((1, 3, 4))
+    G3[0, 2, 3] = 2.0
+    d = np.array([[1.0, 2.0, 3.0]])
+    for fast, slow in zip(
+        _hierarchy_rank3(G1, d, G2, d, G3, d), _hierarchy_svd(G1, d, G2, d, G3, d), strict=True
+    ):
+        np.testing.assert_allclose(fast, slow, atol=1e-12)
+    assert _hierarchy_rank3(G1, d, G2, d, G3, d)[0][0, 3] == pytest.approx(1.5)

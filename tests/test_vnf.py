@@ -197,14 +197,17 @@ def test_lyapunov_identity_of_prop_1(pair):
 
 
 def test_lyapunov_identity_fails_with_the_printed_sign_of_18(pair):
-    """The printed (18), with - gamma1 D(1,0,0)(...), violates the identity: the test above can fail."""
+    """The printed (18), with - gamma1 D(1,0,0)(...), violates the identity (the test above can
+    fail)."""
     pred, x, l = pair
     gains = VnfGains(gamma1=0.7)
     rates, a = follower_update(pred, x, l, gains, G)
     y = rotate_T(x.R, a.h)
     y_dot = -np.cross(x.w, y) + rotate_T(x.R, a.h_dot)
     printed = rates.s_ddot - 2 * gains.gamma1 * (y_dot[:, 0] + gains.k2 * y[:, 0])
-    wrong = VnfRates(w_dot=rates.w_dot, s_ddot=printed, u_LI_dot=rates.u_LI_dot, theta_dot=rates.theta_dot)
+    wrong = VnfRates(
+        w_dot=rates.w_dot, s_ddot=printed, u_LI_dot=rates.u_LI_dot, theta_dot=rates.theta_dot
+    )
     _, identity = lyapunov_terms(pred, x, l, gains)
     fd = central(lambda d: lyapunov_terms(pred_flow(pred, d), flow(x, wrong, d), l, gains)[0])
     assert np.abs(fd - identity).max() > 1e-3 * np.abs(identity).max()
@@ -215,26 +218,47 @@ def simulate_pair_on_reference(gains: VnfGains, seconds: float, dt: float = 1e-3
     and accelerates; returns |h| and V3 at every step."""
     l = np.array([[3.0, 1.0, -0.5]])
     pred = VnfState(
-        p=np.zeros((1, 3)), R=np.eye(3)[None], s=np.array([15.0]), s_dot=np.zeros(1),
-        w=np.array([[0.0, 0.1, 0.3]]), u_LI=np.zeros(1), theta=np.zeros(1),
+        p=np.zeros((1, 3)),
+        R=np.eye(3)[None],
+        s=np.array([15.0]),
+        s_dot=np.zeros(1),
+        w=np.array([[0.0, 0.1, 0.3]]),
+        u_LI=np.zeros(1),
+        theta=np.zeros(1),
     )
     pred_rates = VnfRates(
-        w_dot=np.array([[0.05, 0.0, -0.02]]), s_ddot=np.array([0.1]),
-        u_LI_dot=np.zeros(1), theta_dot=np.zeros(1),
+        w_dot=np.array([[0.05, 0.0, -0.02]]),
+        s_ddot=np.array([0.1]),
+        u_LI_dot=np.zeros(1),
+        theta_dot=np.zeros(1),
     )
     h0 = np.array([0.6, -0.5, 0.3])
     R_f = exp(np.array([[0.0, 0.05, -0.1]]))
     p_f = pred.p - (R_f @ l[..., None])[..., 0] - h0
-    x = VnfState(p=p_f, R=R_f, s=np.array([15.0]), s_dot=np.zeros(1), w=np.zeros((1, 3)),
-                 u_LI=np.zeros(1), theta=np.zeros(1))
+    x = VnfState(
+        p=p_f,
+        R=R_f,
+        s=np.array([15.0]),
+        s_dot=np.zeros(1),
+        w=np.zeros((1, 3)),
+        u_LI=np.zeros(1),
+        theta=np.zeros(1),
+    )
     pk = kinematics(pred, pred_rates)
     a = twist_rate(pk.p, pk.p_dot, pk.p_ddot, x, l, gains, G)
     # s_ref and w_ref depend on the pose only; s_ref_dot also on s and w: set those first
     x = VnfState(p=x.p, R=x.R, s=a.s_ref, s_dot=x.s_dot, w=a.w_ref, u_LI=x.u_LI, theta=x.theta)
     a = twist_rate(pk.p, pk.p_dot, pk.p_ddot, x, l, gains, G)
     y = rotate_T(x.R, a.h)
-    x = VnfState(p=x.p, R=x.R, s=x.s, s_dot=a.s_ref_dot + gains.gamma1 * y[:, 0], w=x.w,
-                 u_LI=x.u_LI, theta=x.theta)
+    x = VnfState(
+        p=x.p,
+        R=x.R,
+        s=x.s,
+        s_dot=a.s_ref_dot + gains.gamma1 * y[:, 0],
+        w=x.w,
+        u_LI=x.u_LI,
+        theta=x.theta,
+    )
     h_norm, V3 = [], []
     for _ in range(int(round(seconds / dt)) + 1):
         pk = kinematics(pred, pred_rates)

@@ -163,9 +163,7 @@ index = st.integers(1, 10_000)
 
 
 @settings(max_examples=200, deadline=None)
-@given(
-    j=index, tk=tick, t=finite, p=vec3, R=rot, s=finite, w=vec3, w_dot=vec3, x=finite, y=finite
-)
+@given(j=index, tk=tick, t=finite, p=vec3, R=rot, s=finite, w=vec3, w_dot=vec3, x=finite, y=finite)
 def test_vnf_round_trip_property(j, tk, t, p, R, s, w, w_dot, x, y):
     msg = VnfMsg(
         j=j, tick=tk, t=t, p=p, R=R, s=s, s_dot=x, w=w, w_dot=w_dot, s_ddot=y, u_LI=-x, theta=s
@@ -363,8 +361,10 @@ msgpack_leaf = (
 )
 msgpack_value = st.recursive(
     msgpack_leaf,
-    lambda inner: st.lists(inner, max_size=5)
-    | st.dictionaries(st.text(max_size=8) | st.binary(max_size=4), inner, max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=5)
+        | st.dictionaries(st.text(max_size=8) | st.binary(max_size=4), inner, max_size=5)
+    ),
     max_leaves=20,
 )
 FIELD_NAMES = sorted({n for m in sample_messages() for n in m.__slots__} | {"schema", "type"})

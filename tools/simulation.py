@@ -136,7 +136,9 @@ INITIAL_STATE_KEYS = {
 }
 
 
-def random_initial_state(scenario: Scenario, ctx: Context) -> tuple[VnfState, np.ndarray, AirframeState]:
+def random_initial_state(
+    scenario: Scenario, ctx: Context
+) -> tuple[VnfState, np.ndarray, AirframeState]:
     """Sec. IV initial conditions: identical level attitudes, speed along north, random initial
     formation errors h_j,j+1(0) and tracking errors e_j(0) of the configured magnitudes, drawn
     from the scenario seed."""
@@ -216,7 +218,12 @@ def initial_state(scenario: Scenario, ctx: Context | None = None) -> SimState:
     else:
         vnf, s_ref, uav = random_initial_state(scenario, ctx)
     return SimState(
-        tick=0, vnf=vnf, s_ref=s_ref, uav=uav, wind=wind_initial(ctx.wind, scenario.n_uavs), history=()
+        tick=0,
+        vnf=vnf,
+        s_ref=s_ref,
+        uav=uav,
+        wind=wind_initial(ctx.wind, scenario.n_uavs),
+        history=(),
     )
 
 
@@ -234,13 +241,13 @@ def _concat_rates(a: VnfRates, b: VnfRates) -> VnfRates:
     )
 
 
-def vnf_rates(state: SimState, ctx: Context) -> VnfRates:
-    """The rates of every VNF at this tick, in the scenario's information pattern."""
+def vnf_rates(state: SimState, ctx: Context, u: np.ndarray, u_dot: np.ndarray) -> VnfRates:
+    """The rates of every VNF at this tick, in the scenario's information pattern, for the
+    operator command u_user = u and its derivative u_dot."""
     sc = ctx.scenario
     k = state.tick
     x = state.vnf
     gains, g = sc.vnf_gains, sc.airframe.g
-    u, u_dot = operator_command(ctx.operator, k * sc.dt)
     lead_rates, _ = leader_update(
         x.take(slice(0, 1)), state.s_ref, u, u_dot, sc.operator.scale, gains, g
     )
@@ -270,9 +277,7 @@ def vnf_rates(state: SimState, ctx: Context) -> VnfRates:
         pred_rates = VnfRates(**{f: getattr(msg.rates, f)[:-1] for f in VnfRates.__slots__})
         if sc.information.predictor:
             pred_state = propagate(pred_state, pred_rates, age, sc.dt)
-        follower_rates, _ = follower_update(
-            kinematics(pred_state, pred_rates), fol, l, gains, g
-        )
+        follower_rates, _ = follower_update(kinematics(pred_state, pred_rates), fol, l, gains, g)
     return _concat_rates(lead_rates, follower_rates)
 
 
@@ -280,12 +285,14 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     """One tick of the whole platoon."""
     sc = ctx.scenario
     x = state.vnf
-    rates = vnf_rates(state, ctx)
-    u, _ = operator_command(ctx.operator, state.tick * sc.dt)
+    u, u_dot = operator_command(ctx.operator, state.tick * sc.dt)
+    rates = vnf_rates(state, ctx, u, u_dot)
     s_ref_dot = sc.operator.scale.eta1 * np.asarray(u, dtype=float)[:1]
 
     p_dot, p_ddot = velocity_and_acceleration(x)
-    own = FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=jerk(x, rates.w_dot, rates.s_ddot))
+    own = FrameKinematics(
+        p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=jerk(x, rates.w_dot, rates.s_ddot)
+    )
     v_w, v_w_dot = wind_velocity(ctx.wind, state.wind)
     meas = measure(state.uav, v_w, v_w_dot, sc.airframe, sc.true_aero)
     cmd = local_control(own, x.R, x.w, meas, sc.local_gains, sc.airframe, sc.estimated_aero)
@@ -305,7 +312,11 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         wind=wind_step(ctx.wind, state.wind),
         history=history,
     )
-    h = formation_error(x.p[:-1], x.take(slice(1, None)), ctx.offsets) if sc.n_uavs > 1 else np.zeros((0, 3))
+    h = (
+        formation_error(x.p[:-1], x.take(slice(1, None)), ctx.offsets)
+        if sc.n_uavs > 1
+        else np.zeros((0, 3))
+    )
     out = TickOutput(
         rates=rates,
         f_t_dot=cmd.f_t_dot,
@@ -371,15 +382,17 @@ def _record_tick(stats, rec, k, state: SimState, out: TickOutput, sc: Scenario, 
     airspeed = np.linalg.norm(out.v_air, axis=1)
     alpha = angle_of_attack(out.v_air)
     x, uav = state.vnf, state.uav
-    finite = bool(
-        np.isfinite(x.p).all()
-        and np.isfinite(x.R).all()
-        and np.isfinite(uav.p).all()
-        and np.isfinite(uav.R).all()
-        and np.isfinite(uav.p_dot).all()
-        and np.isfinite(out.omega_B).all()
-        and np.isfinite(out.f_t_dot).all()
+    # a sum is finite iff every term is (an overflow to inf counts as divergence too)
+    total = (
+        x.p.sum()
+        + x.R.sum()
+        + uav.p.sum()
+        + uav.R.sum()
+        + uav.p_dot.sum()
+        + out.omega_B.sum()
+        + out.f_t_dot.sum()
     )
+    finite = bool(np.isfinite(total))
     stats.set(
         k,
         t=k * sc.dt,

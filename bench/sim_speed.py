@@ -1,0 +1,47 @@
+"""Benchmark of the in-process simulation: real-time factor and cost per UAV-step.
+
+    python bench/sim_speed.py [--n 25 100 1000] [--seconds 80] [--repeat 3]
+
+Runs the paper scenario (chain pattern, no recording: the numbers are the control law, the
+physics and the per-tick statistics) for each N and prints the median over the repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from common.scenario import load_scenario
+from tools.simulation import run
+
+
+def measure(n: int, seconds: float, pattern: str) -> float:
+    sc = load_scenario(
+        "paper", [f"n_uavs={n}", f"duration={seconds}", f'information.pattern="{pattern}"']
+    )
+    t0 = time.perf_counter()
+    run(sc, record=False)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--n", type=int, nargs="+", default=[25, 100, 1000])
+    p.add_argument("--seconds", type=float, default=80.0, help="simulated seconds per run")
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--pattern", default="chain", choices=["chain", "previous-tick"])
+    args = p.parse_args()
+    print(f"{'N':>6} {'sim s':>6} {'wall s (median)':>16} {'real-time x':>12} {'us/UAV-step':>12}")
+    for n in args.n:
+        seconds = args.seconds if n <= 100 else min(args.seconds, 10.0)
+        walls = [measure(n, seconds, args.pattern) for _ in range(args.repeat)]
+        wall = statistics.median(walls)
+        steps = n * (round(seconds / 0.01) + 1)
+        print(
+            f"{n:6d} {seconds:6.0f} {wall:16.2f} {seconds / wall:12.1f} {wall / steps * 1e6:12.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()

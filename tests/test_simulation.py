@@ -1,0 +1,147 @@
+"""The in-process simulation against the paper (Sec. IV, NOTES.md "What the paper's own scenario
+looks like"), the information patterns, reproducibility, and the ``platoon sim`` command."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from common.scenario import load_scenario
+from tools.cli import main as cli_main
+from tools.metrics import compute_metrics
+from tools.simulation import run, save_initial_state
+
+
+def metrics_of(scenario, result):
+    return compute_metrics(result.stats, duration=scenario.duration, wall_s=result.wall_s)
+
+
+@pytest.fixture(scope="module")
+def paper_chain():
+    sc = load_scenario("paper")
+    result = run(sc, record=False)
+    return sc, result, metrics_of(sc, result)
+
+
+def test_paper_scenario_chain_reproduces_the_paper(paper_chain):
+    _, _, m = paper_chain
+    assert not m["diverged"]
+    assert m["manoeuvres"]["h_max"] < 0.03
+    assert m["manoeuvres"]["e_max"] < 0.02
+    assert m["final"]["h_max"] < 1e-3
+    assert m["final"]["e_max"] < 1e-3
+    assert m["final"]["v_side_max"] < 0.05
+    # NOTES.md: |h| decays at k_h = 0.5 1/s, about 0.14 m left at t = 5 s
+    assert m["transient"]["h_max"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_paper_scenario_h_at_5s_matches_designed_decay(paper_chain):
+    sc, result, _ = paper_chain
+    k5 = int(round(5.0 / sc.dt))
+    assert 0.10 < result.stats.h_max[k5] < 0.18
+    assert result.stats.e_max[k5] < 0.01
+
+
+def test_leader_turning_east_stays_converged():
+    """Erratum E1: with the printed (14) a platoon heading east diverges (|h| ~ e^{0.5 t})."""
+    sc = load_scenario("east")
+    result = run(sc, record=False)
+    m = metrics_of(sc, result)
+    heading = result.final.vnf.R[0][:, 0]
+    assert heading[1] > 0.9  # the leader flies east
+    assert not m["diverged"]
+    assert m["final"]["h_max"] < 1e-3 and m["final"]["e_max"] < 1e-3
+
+
+LEVEL = ["operator.segments=[]", "duration=20", "n_uavs=10"]
+
+
+def test_previous_tick_without_predictor_shows_the_V_tau_bias():
+    sc = load_scenario("paper", [*LEVEL, "information.pattern=previous-tick"])
+    result = run(sc)
+    h = np.linalg.norm(result.recording.h[-1], axis=1)
+    bias = sc.initial.speed * sc.dt  # V tau = 0.15 m per link
+    np.testing.assert_allclose(h, bias, rtol=0.02)
+
+
+def test_previous_tick_with_predictor_removes_the_bias():
+    sc = load_scenario("paper", ["information.pattern=previous-tick", "information.predictor=true"])
+    m = metrics_of(sc, run(sc, record=False))
+    assert not m["diverged"]
+    assert m["final"]["h_max"] < 5e-3
+
+
+def test_link_delay_ticks_scale_the_bias():
+    sc = load_scenario("paper", [*LEVEL, "information.link_delay_ticks=2"])
+    h = np.linalg.norm(run(sc).recording.h[-1], axis=1)
+    np.testing.assert_allclose(h, 2 * sc.initial.speed * sc.dt, rtol=0.02)
+
+
+def test_same_seed_same_run_other_seed_other_run():
+    a = run(load_scenario("paper", ["duration=1", "n_uavs=4"]), record=False).stats
+    b = run(load_scenario("paper", ["duration=1", "n_uavs=4"]), record=False).stats
+    c = run(load_scenario("paper", ["duration=1", "n_uavs=4", "seed=2"]), record=False).stats
+    np.testing.assert_array_equal(a.h_max, b.h_max)
+    assert not np.array_equal(a.h_max, c.h_max)
+
+
+def test_initial_state_file_reproduces_a_run(tmp_path):
+    sc = load_scenario("paper", ["duration=1", "n_uavs=4"])
+    first = run(sc)
+    path = tmp_path / "init.npz"
+    save_initial_state(path, first.initial)
+    again = run(load_scenario("paper", ["duration=1", "n_uavs=4", f'initial.file="{path}"']))
+    np.testing.assert_array_equal(first.recording.uav_p, again.recording.uav_p)
+
+
+def test_single_uav_flies():
+    sc = load_scenario("paper", ["n_uavs=1", "duration=8", "operator.segments=[]"])
+    result = run(sc, record=False)
+    assert not metrics_of(sc, result)["diverged"]
+    assert result.stats.e_max[-1] < 1e-4 and result.stats.h_max.max() == 0.0
+
+
+def test_cli_sim_writes_the_run_folder(tmp_path):
+    out = tmp_path / "run"
+    code = cli_main(
+        ["sim", "paper", "--out", str(out), "-q", "--set", "n_uavs=3", "--set", "duration=6"]
+    )
+    assert code == 0
+    for name in [
+        "config.toml",
+        "initial_state.npz",
+        "timeseries.parquet",
+        "metrics.json",
+        "h.png",
+        "e.png",
+        "v_side.png",
+    ]:
+        assert (out / name).stat().st_size > 0, name
+    m = json.loads((out / "metrics.json").read_text())
+    for window in ["transient", "manoeuvres", "final"]:
+        assert set(m[window]) >= {"h_max", "h_rms", "e_max", "e_rms", "v_side_max"}
+    assert {
+        "diverged",
+        "thrust_min",
+        "thrust_max",
+        "alpha_max_deg",
+        "body_rate_max",
+        "wall_s",
+        "sim_s",
+        "real_time_factor",
+    } <= set(m)
+    # the resolved config reproduces the run
+    again = tmp_path / "again"
+    assert cli_main(["sim", str(out / "config.toml"), "--out", str(again), "-q", "--no-plots"]) == 0
+    assert json.loads((again / "metrics.json").read_text())["final"] == m["final"]
+
+
+def test_cli_refuses_bad_settings(capsys):
+    assert cli_main(["sim", "paper", "-q", "--set", "formation.offset=[-1.0, 0.0, 0.0]"]) == 2
+    assert "formation.offset" in capsys.readouterr().err
+    assert cli_main(["sim", "paper", "-q", "--set", "dt=0.05"]) == 2
+    assert "dt" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main(["sim"])

@@ -1,0 +1,392 @@
+"""ZenohBus and the embedded router over real Zenoh, between real processes (loopback only).
+
+Processes: the router (``python -m common.router``) and the peers run as subprocesses; the test
+process holds one ZenohBus. Every wait is bounded and every subprocess is killed in a finally.
+The key-expression cross-check against zenoh.KeyExpr needs no process and is not marked.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import keys, wire
+from common.bus import DELETE, PUT, BusError, check_key_expr, includes
+from common.router import check_loopback_endpoint, free_port, start_router
+from common.zenoh_bus import ZenohBus
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = "zt"
+
+# ---------------------------------------------------------------------------------------------
+# Subprocess helpers
+
+
+class Proc:
+    """A Python subprocess whose merged stdout/stderr lines are collected by a reader thread."""
+
+    def __init__(self, *args: str, stdin: bool = False) -> None:
+        env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+        self.popen = subprocess.Popen(
+            [sys.executable, *args],
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.lines: list[str] = []
+        self._q: queue.Queue[str] = queue.Queue()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.popen.stdout is not None
+        for line in self.popen.stdout:
+            self.lines.append(line.rstrip("\n"))
+            self._q.put(line.rstrip("\n"))
+
+    def wait_for(self, prefix: str, timeout: float) -> str:
+        """The first new output line starting with prefix; fails after timeout seconds."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                line = self._q.get(timeout=min(left, 0.1))
+            except queue.Empty:
+                if self.popen.poll() is not None and self._q.empty():
+                    self._reader.join(1.0)
+                    if self._q.empty():
+                        break
+                continue
+            if line.startswith(prefix):
+                return line
+        pytest.fail(f"no {prefix!r} line within {timeout} s; output:\n" + "\n".join(self.lines))
+
+    def close_stdin(self) -> None:
+        if self.popen.stdin is not None and not self.popen.stdin.closed:
+            self.popen.stdin.close()
+
+    def kill(self) -> None:
+        """SIGKILL if still running, reap, close pipes. Safe to call twice."""
+        if self.popen.poll() is None:
+            self.popen.kill()
+        try:
+            self.popen.wait(5.0)
+        finally:
+            self.close_stdin()
+            self._reader.join(2.0)
+            if self.popen.stdout is not None:
+                self.popen.stdout.close()
+
+
+def start_router_proc(endpoint: str) -> Proc:
+    proc = Proc("-m", "common.router", "--listen", endpoint, "--log-level", "INFO")
+    try:
+        proc.wait_for("READY", timeout=15.0)
+    except BaseException:
+        proc.kill()
+        raise
+    return proc
+
+
+PUBLISHER = textwrap.dedent(
+    """
+    import sys, time
+    import numpy as np
+    from common import keys, wire
+    from common.zenoh_bus import ZenohBus
+    endpoint, run, n, size = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+    with ZenohBus(endpoint) as bus:
+        pub = bus.publisher(keys.uav_cmd(run, 1) if size == "small" else keys.events(run))
+        if not pub.wait_matched(10.0):
+            print("NOMATCH", flush=True)
+            sys.exit(3)
+        omega = np.array([0.1, -0.2, 0.3])
+        pad = "x" * wire.MAX_LONG_TEXT
+        t0 = time.perf_counter()
+        for k in range(n):
+            if size == "small":
+                msg = wire.UavCmdMsg(j=1, tick=k, f_t_dot=0.5, omega_B=omega)
+            else:
+                msg = wire.EventMsg(tick=k, t=0.0, source="pub", kind="load", detail=pad)
+            pub.put(wire.encode(msg))
+        print(f"SENT {n} {time.perf_counter() - t0:.4f}", flush=True)
+        sys.stdin.read()  # keep the session until the test has everything (or kills us)
+    """
+)
+
+TOKEN_HOLDER = textwrap.dedent(
+    """
+    import sys, time
+    from common import keys
+    from common.zenoh_bus import ZenohBus
+    endpoint, run, role = sys.argv[1], sys.argv[2], sys.argv[3]
+    with ZenohBus(endpoint) as bus:
+        bus.liveliness_token(keys.alive(run, role))
+        print("TOKEN", flush=True)
+        time.sleep(30.0)
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def router_endpoint():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_router_proc(endpoint)
+    try:
+        yield endpoint
+    finally:
+        proc.kill()
+
+
+def wait_until(pred, timeout: float, step: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(step)
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# Integration tests
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("size", ["small", "large"])
+def test_5000_messages_back_to_back_arrive_in_order(router_endpoint, size):
+    """small: UavCmdMsg (~90 B); large: EventMsg (~4 KB), which the default DROP congestion
+    control loses by the thousand here (measured: 2517 of 5000 arrived), so this catches a
+    publisher that is not BLOCK."""
+    n = 5000
+    key, cls = (
+        (keys.uav_cmd(RUN, 1), wire.UavCmdMsg)
+        if size == "small"
+        else (keys.events(RUN), wire.EventMsg)
+    )
+    with ZenohBus(router_endpoint) as bus:
+        sub = bus.subscribe(key)
+        pub = Proc("-c", PUBLISHER, router_endpoint, RUN, str(n), size, stdin=True)
+        try:
+            ticks: list[int] = []
+            deadline = time.monotonic() + 20.0
+            while len(ticks) < n and time.monotonic() < deadline:
+                s = sub.recv(timeout=0.2)
+                if s is None:
+                    continue
+                assert s.key == key
+                ticks.append(wire.decode(s.payload, cls).tick)
+            sent = pub.wait_for("SENT", timeout=5.0)
+            assert len(ticks) == n, f"got {len(ticks)} of {n}; publisher: {pub.lines}"
+            assert ticks == list(range(n))
+            assert sub.overflowed == 0
+            print(f"\n5000 {size} puts took {float(sent.split()[2]) * 1e3:.1f} ms")
+        finally:
+            pub.kill()
+        assert sub.recv(timeout=0.2) is None  # and nothing more
+
+
+@pytest.mark.integration
+def test_liveliness_token_appears_and_goes_on_kill_9(router_endpoint):
+    role = "agent/1"
+    key = keys.alive(RUN, role)
+    with ZenohBus(router_endpoint) as bus:
+        watch = bus.subscribe_alive(keys.all_alive(RUN))
+        holder = Proc("-c", TOKEN_HOLDER, router_endpoint, RUN, role)
+        try:
+            holder.wait_for("TOKEN", timeout=15.0)
+            assert wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0)
+            assert bus.alive(keys.all_agents_alive(RUN)) == {key}
+            first = watch.recv(timeout=2.0)
+            assert first is not None and (first.key, first.kind) == (key, PUT)
+            holder.popen.send_signal(signal.SIGKILL)
+            t0 = time.monotonic()
+            gone = watch.recv(timeout=2.0)
+            elapsed = time.monotonic() - t0
+            assert gone is not None and (gone.key, gone.kind) == (key, DELETE)
+            assert elapsed < 2.0
+            assert key not in bus.alive(keys.all_alive(RUN))
+            print(f"\nkill -9 noticed after {elapsed * 1e3:.1f} ms")
+        finally:
+            holder.kill()
+
+
+@pytest.mark.integration
+def test_frozen_process_token_goes_after_the_lease(router_endpoint):
+    """SIGSTOP keeps the socket open: only the 1 s lease can notice it."""
+    role = "world"
+    key = keys.alive(RUN, role)
+    with ZenohBus(router_endpoint) as bus:
+        holder = Proc("-c", TOKEN_HOLDER, router_endpoint, RUN, role)
+        try:
+            holder.wait_for("TOKEN", timeout=15.0)
+            assert wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0)
+            watch = bus.subscribe_alive(key, history=False)
+            holder.popen.send_signal(signal.SIGSTOP)
+            t0 = time.monotonic()
+            gone = watch.recv(timeout=5.0)
+            elapsed = time.monotonic() - t0
+            assert gone is not None and gone.kind == DELETE, "frozen peer never noticed"
+            assert 0.3 < elapsed < 3.5, elapsed  # lease 1000 ms, not the 10 s default
+            print(f"\nfrozen peer noticed after {elapsed * 1e3:.0f} ms")
+        finally:
+            holder.popen.send_signal(signal.SIGCONT)
+            holder.kill()
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_router_process_stops_on_signal(sig):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_router_proc(endpoint)
+    try:
+        with ZenohBus(endpoint, open_timeout=5.0) as bus:  # a live client does not hold it up
+            bus.liveliness_token(keys.alive(RUN, "monitor"))
+            t0 = time.monotonic()
+            proc.popen.send_signal(sig)
+            rc = proc.popen.wait(timeout=2.0)
+            elapsed = time.monotonic() - t0
+        assert rc == 0, proc.lines
+        assert elapsed < 2.0
+        assert any("router stopped" in line for line in proc.lines), proc.lines
+    finally:
+        proc.kill()
+
+
+FORGETFUL = textwrap.dedent(
+    """
+    from common.router import free_port, start_router
+    from common.zenoh_bus import ZenohBus
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_router(endpoint)
+    bus = ZenohBus(endpoint)
+    bus.subscribe("a/**")
+    bus.subscribe_alive("a/**")
+    bus.liveliness_token("a/b")
+    print("LEAVING", flush=True)  # neither bus nor router closed
+    """
+)
+
+
+@pytest.mark.integration
+def test_forgotten_close_does_not_hang_at_exit():
+    """A callback subscriber on an unclosed session hangs Python at exit (PLATFORM.md); the
+    bus and router close themselves before threading joins its threads."""
+    proc = Proc("-c", FORGETFUL)
+    try:
+        proc.wait_for("LEAVING", timeout=15.0)
+        assert proc.popen.wait(timeout=5.0) == 0, proc.lines
+    finally:
+        proc.kill()
+
+
+@pytest.mark.integration
+def test_router_help_exits_zero():
+    out = subprocess.run(
+        [sys.executable, "-m", "common.router", "--help"],
+        cwd=ROOT,
+        env=os.environ | {"PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=20.0,
+    )
+    assert out.returncode == 0 and "--listen" in out.stdout
+
+
+@pytest.mark.integration
+def test_in_process_router_and_two_buses():
+    """start_router() in-process; two clients; declarations, local delivery, alive()."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_router(endpoint) as router:
+        assert not router.closed
+        with ZenohBus(endpoint) as a, ZenohBus(endpoint) as b:
+            sub_b = b.subscribe(keys.vnf(RUN, 1))
+            sub_a = a.subscribe(keys.vnf(RUN, 1))  # own publications come back too
+            pub = a.publisher(keys.vnf(RUN, 1))
+            assert pub._pub.congestion_control == zenoh.CongestionControl.BLOCK
+            assert pub.wait_matched(5.0)
+            assert a.declared_publications == [keys.vnf(RUN, 1)]
+            assert a.declared_subscriptions == [keys.vnf(RUN, 1)]
+            pub.put(b"hello")
+            for sub in (sub_a, sub_b):
+                s = sub.recv(timeout=5.0)
+                assert s is not None and s.payload == b"hello" and s.key == keys.vnf(RUN, 1)
+            tok = b.liveliness_token(keys.alive(RUN, "leader"))
+            assert b.declared_tokens == [keys.alive(RUN, "leader")]
+            assert wait_until(lambda: a.alive(keys.all_alive(RUN)) == {tok.key}, 5.0)
+            tok.undeclare()
+            assert wait_until(lambda: a.alive(keys.all_alive(RUN)) == set(), 5.0)
+            sub_b.close()
+            pub.put(b"after close")
+            assert sub_b.recv(timeout=0.3) is None
+        assert a.closed and b.closed
+        a.close()  # idempotent
+        with pytest.raises(BusError):
+            pub.put(b"closed")
+        with pytest.raises(BusError):
+            a.publisher(keys.vnf(RUN, 2))
+    assert router.closed
+    router.close()
+
+
+@pytest.mark.integration
+def test_client_without_router_fails_to_open_within_its_timeout():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(BusError, match="cannot open"):
+        ZenohBus(endpoint, open_timeout=0.3)
+    assert time.monotonic() - t0 < 3.0
+
+
+def test_router_refuses_non_loopback_endpoints():
+    for bad in ("tcp/0.0.0.0:7447", "tcp/10.0.0.1:7447", "tcp/[::]:7447", "tcp/localhost:1"):
+        with pytest.raises(ValueError):
+            start_router(bad)
+    assert check_loopback_endpoint("tcp/127.0.0.2:7447") == "tcp/127.0.0.2:7447"
+    with pytest.raises(ValueError):
+        check_loopback_endpoint("127.0.0.1:7447")
+
+
+def test_free_port_is_bindable():
+    import socket
+
+    port = free_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+
+
+# ---------------------------------------------------------------------------------------------
+# Our key-expression rules and matching agree with Zenoh's
+
+chunk = st.sampled_from(["a", "b", "*", "**"])
+expr_text = st.lists(chunk, min_size=1, max_size=5).map("/".join)
+key_text = st.lists(st.sampled_from(["a", "b"]), min_size=1, max_size=6).map("/".join)
+
+
+@settings(max_examples=400, deadline=None)
+@given(expr=expr_text, key=key_text)
+def test_key_expr_rules_and_matching_agree_with_zenoh(expr, key):
+    try:
+        zexpr = zenoh.KeyExpr(expr)
+    except zenoh.ZError:
+        with pytest.raises(ValueError):
+            check_key_expr(expr)
+        return
+    check_key_expr(expr)
+    assert includes(expr, key) == zexpr.intersects(zenoh.KeyExpr(key)), (expr, key)
