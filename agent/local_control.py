@@ -30,7 +30,7 @@ import numpy as np
 from agent.vnf import FrameKinematics
 from common.airframe import AeroCoefficients, Airframe, aero_jacobian
 from common.gains import LocalGains
-from common.so3 import cross, hat, rotate, rotate_T
+from common.so3 import hat, rotate
 from common.states import AirframeCommand, AirframeMeasurement
 
 # Absolute singular-value floor of the pseudo-inverses of (27) (NOTES.md): singular values below
@@ -42,8 +42,10 @@ PINV_ATOL = 1e-9
 E1 = np.array([1.0, 0.0, 0.0])
 E2 = np.array([0.0, 1.0, 0.0])
 E3 = np.array([0.0, 0.0, 1.0])
-_G2_OMEGA = -hat(E2)  # the omega block of G2 (25)
-_G3_OMEGA = -hat(E1)  # the omega block of G3 (26)
+_G2 = np.zeros((3, 4))
+_G2[:, 1:] = -hat(E2)  # G2 = [0, -e2^] (25)
+_G3 = np.zeros((3, 4))
+_G3[:, 1:] = -hat(E1)  # G3 = [0, -e1^] (26)
 
 
 def pinv(A: np.ndarray) -> np.ndarray:
@@ -102,14 +104,14 @@ def _hierarchy_svd(G1, d1, G2, d2, G3, d3):
 RANK3_MIN = 1e-6
 
 
+_MINOR_COLUMNS = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+_MINOR_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])
+
+
 def _null_vector(G: np.ndarray) -> np.ndarray:
     """n with G n = 0 for G (n, 3, 4): n_i = (-1)^i det(G without column i); |n|^2 = det(G G^T)."""
-    c0, c1, c2, c3 = G[..., 0], G[..., 1], G[..., 2], G[..., 3]
-    x23 = cross(c2, c3)
-    dot = lambda a, b: np.einsum("ni,ni->n", a, b)  # noqa: E731
-    return np.stack(
-        (dot(c1, x23), -dot(c0, x23), dot(c0, cross(c1, c3)), -dot(c0, cross(c1, c2))), axis=-1
-    )
+    minors = np.swapaxes(G[:, :, _MINOR_COLUMNS], 1, 2)  # (n, 4, 3, 3)
+    return np.linalg.det(minors) * _MINOR_SIGNS
 
 
 def _well_conditioned(G1: np.ndarray, nv: np.ndarray) -> np.ndarray:
@@ -181,24 +183,33 @@ def objectives(
     u_nua = -gains.k * nu_a + gains.gamma * (e_dot + gains.eps * e)  # (23)
 
     R_B = meas.R
-    v = rotate_T(R_B, meas.p_dot - meas.v_w)
-    f = m * rotate_T(R_B, meas.p_ddot - airframe.g * E3)
+    # the four {O} vectors the objectives need in {B}, rotated in one batched product
+    body = np.swapaxes(R_B, -1, -2) @ np.stack(
+        (
+            meas.p_dot - meas.v_w,
+            meas.p_ddot - airframe.g * E3,
+            meas.p_ddot - meas.v_w_dot,
+            a_des_dot - u_nua,
+        ),
+        axis=-1,
+    )
+    v, f = body[:, :, 0], m * body[:, :, 1]  # relative wind; measured body force
     J = aero_jacobian(v, aero_estimate, airframe)
     n = len(v)
     G1 = np.empty((n, 3, 4))
     G1[:, :, 0] = E1
     G1[:, :, 1:] = J @ hat(v) - hat(f)  # (24)
-    d1 = -(J @ rotate_T(R_B, meas.p_ddot - meas.v_w_dot)[..., None])[..., 0] + m * rotate_T(
-        R_B, a_des_dot - u_nua
-    )  # (24)
+    d1 = -(J @ body[:, :, 2:3])[..., 0] + m * body[:, :, 3]  # (24)
 
     R_BN = np.swapaxes(R_B, -1, -2) @ R_N  # R_B^T R_N
-    G2 = np.zeros((n, 3, 4))
-    G2[:, :, 1:] = _G2_OMEGA
-    G3 = np.zeros((n, 3, 4))
-    G3[:, :, 1:] = _G3_OMEGA
-    d2 = rotate(R_BN, cross(w_N, np.broadcast_to(E2, (n, 3)))) - gains.k_r * (E2 - R_BN[:, :, 1])
-    d3 = rotate(R_BN, cross(w_N, np.broadcast_to(E1, (n, 3)))) - gains.k_s * (E1 - R_BN[:, :, 0])
+    w1, w2, w3 = w_N[:, 0], w_N[:, 1], w_N[:, 2]
+    zero = np.zeros(n)
+    w_x_e2 = np.stack((-w3, zero, w1), axis=-1)  # w_N x e2
+    w_x_e1 = np.stack((zero, w3, -w2), axis=-1)  # w_N x e1
+    G2 = np.broadcast_to(_G2, (n, 3, 4))
+    G3 = np.broadcast_to(_G3, (n, 3, 4))
+    d2 = rotate(R_BN, w_x_e2) - gains.k_r * (E2 - R_BN[:, :, 1])  # (25)
+    d3 = rotate(R_BN, w_x_e1) - gains.k_s * (E1 - R_BN[:, :, 0])  # (26), erratum E3
     return Objectives(
         G1=G1,
         d1=d1,

@@ -53,24 +53,30 @@ class FrameKinematics:
 
 
 def velocity_and_acceleration(x: VnfState) -> tuple[np.ndarray, np.ndarray]:
-    """p_dot = R s e1 (1)-(2) and p_ddot = R (v_dot + w x v) with v = s e1 (after (18))."""
-    n = len(x.s)
-    v = np.zeros((n, 3))
-    v[:, 0] = x.s
-    v_dot_plus = cross(x.w, v)
-    v_dot_plus[:, 0] += x.s_dot
-    return rotate(x.R, v), rotate(x.R, v_dot_plus)
+    """p_dot = R s e1 (1)-(2) and p_ddot = R (v_dot + w x v) with v = s e1 (after (18)).
+
+    With w x e1 = (0, w3, -w2): p_ddot = R_col1 s_dot + s (w3 R_col2 - w2 R_col3).
+    """
+    R, s = x.R, x.s[:, None]
+    p_dot = R[:, :, 0] * s
+    p_ddot = R[:, :, 0] * x.s_dot[:, None] + s * (
+        R[:, :, 1] * x.w[:, 2:3] - R[:, :, 2] * x.w[:, 1:2]
+    )
+    return p_dot, p_ddot
 
 
 def jerk(x: VnfState, w_dot: np.ndarray, s_ddot: np.ndarray) -> np.ndarray:
-    """p_dddot = R (v_ddot + 2 w x v_dot + w_dot x v + w x (w x v)) (after (18)), shape (n, 3)."""
-    n = len(x.s)
-    v = np.zeros((n, 3))
-    v[:, 0] = x.s
-    v_dot = np.zeros((n, 3))
-    v_dot[:, 0] = x.s_dot
-    body = 2.0 * cross(x.w, v_dot) + cross(w_dot, v) + cross(x.w, cross(x.w, v))
-    body[:, 0] += s_ddot
+    """p_dddot = R (v_ddot + 2 w x v_dot + w_dot x v + w x (w x v)) (after (18)), shape (n, 3).
+
+    With v = s e1: 2 w x v_dot + w_dot x v = t x e1 for t = 2 s_dot w + s w_dot, t x e1 =
+    (0, t3, -t2); and w x (w x e1) = w1 w - |w|^2 e1.
+    """
+    w, s = x.w, x.s
+    t = 2.0 * x.s_dot[:, None] * w + s[:, None] * w_dot
+    body = (s * w[:, 0])[:, None] * w
+    body[:, 0] += s_ddot - s * np.einsum("ni,ni->n", w, w)
+    body[:, 1] += t[:, 2]
+    body[:, 2] -= t[:, 1]
     return rotate(x.R, body)
 
 
@@ -119,7 +125,9 @@ class TwistStage:
     h_dot: np.ndarray  # (n, 3)
     q: np.ndarray  # (n, 3) R^T (p_j_dot + k_h h), in {N_j+1}
     q_dot: np.ndarray  # (n, 3) its time derivative (of the coordinates)
-    r_dot: np.ndarray  # (n, 3) d/dt (p_j_dot + k_h h), in {O}
+    RT_r_dot: np.ndarray  # (n, 3) R^T d/dt (p_j_dot + k_h h)
+    y: np.ndarray  # (n, 3) R_Nj+1^T h
+    y_dot: np.ndarray  # (n, 3) d/dt (R_Nj+1^T h) = -w x y + R^T h_dot
     s_ref: np.ndarray  # (n,) reference speed (10)
     s_ref_dot: np.ndarray  # (n,)
     w_ref: np.ndarray  # (n, 3) reference body rate (10)
@@ -147,7 +155,7 @@ def twist_rate(
         h_dot  = p_j_dot - R (v + w x l),  v = s e1
         q      = R^T (p_j_dot + k_h h),    q_dot = -w x q + R^T (p_j_ddot + k_h h_dot)
         w_ref  = (e1 x q)/l1 + (l/l1) u_LI,    w_ref_dot = (e1 x q_dot)/l1 + (l/l1) u_LI_dot
-        w_dot  = w_ref_dot - k1 (w - w_ref) + gamma1 l x (R^T h)                  (16)
+        w_dot  = w_ref_dot - k1 (w - w_ref) + gamma1 l x y,   y = R^T h            (16)
     """
     k_h = gains.k_h
     l1 = l[:, 0]
@@ -156,9 +164,11 @@ def twist_rate(
     v[:, 0] = x.s
     h = formation_error(p, x, l)  # (5)
     h_dot = p_dot - rotate(x.R, v + cross(x.w, l))
-    q = rotate_T(x.R, p_dot + k_h * h)
     r_dot = p_ddot + k_h * h_dot
-    q_dot = -cross(x.w, q) + rotate_T(x.R, r_dot)
+    # the four vectors stage A and B need in {N_j+1}, rotated in one batched product
+    body = np.swapaxes(x.R, -1, -2) @ np.stack((p_dot + k_h * h, r_dot, h, h_dot), axis=-1)
+    q, RT_r_dot, y, RT_h_dot = body[:, :, 0], body[:, :, 1], body[:, :, 2], body[:, :, 3]
+    q_dot = -cross(x.w, q) + RT_r_dot
 
     s_ref = np.einsum("ni,ni->n", l, q) / l1  # (10), first row
     s_ref_dot = np.einsum("ni,ni->n", l, q_dot) / l1
@@ -169,14 +179,15 @@ def twist_rate(
     w_ref = w_bar + l * (x.u_LI / l1)[:, None]  # (10), second row
     w_ref_dot = w_bar_dot + l * (u_LI_dot / l1)[:, None]
 
-    y = rotate_T(x.R, h)  # R_Nj+1^T h
     w_dot = w_ref_dot - gains.k1 * (x.w - w_ref) + gains.gamma1 * cross(l, y)  # (16)
     return TwistStage(
         h=h,
         h_dot=h_dot,
         q=q,
         q_dot=q_dot,
-        r_dot=r_dot,
+        RT_r_dot=RT_r_dot,
+        y=y,
+        y_dot=-cross(x.w, y) + RT_h_dot,
         s_ref=s_ref,
         s_ref_dot=s_ref_dot,
         w_ref=w_ref,
@@ -201,7 +212,7 @@ def reference_speed_ddot(
     q_ddot = (
         -cross(a.w_dot, a.q)
         - cross(x.w, a.q_dot)
-        - cross(x.w, rotate_T(x.R, a.r_dot))
+        - cross(x.w, a.RT_r_dot)
         + rotate_T(x.R, p_dddot + k_h * h_ddot)
     )
     return np.einsum("ni,ni->n", l, q_ddot) / l[:, 0]
@@ -219,17 +230,15 @@ def speed_rate(
 
         s_ddot = s_ref_ddot - (k1 + k2)(s_dot - s_ref_dot) - (k1 k2 + gamma2)(s - s_ref)
                  + gamma1 e1^T (d/dt(R^T h) + k2 R^T h)                                (18)
-    with d/dt(R^T h) = -w x (R^T h) + R^T h_dot.
+    with y = R^T h and its derivative y_dot from stage A.
     """
     k1, k2 = gains.k1, gains.k2
-    y = rotate_T(x.R, a.h)
-    y_dot = -cross(x.w, y) + rotate_T(x.R, a.h_dot)
     s_ref_ddot = reference_speed_ddot(a, p_ddot, p_dddot, x, l, gains.k_h)
     return (
         s_ref_ddot
         - (k1 + k2) * (x.s_dot - a.s_ref_dot)
         - (k1 * k2 + gains.gamma2) * (x.s - a.s_ref)
-        + gains.gamma1 * (y_dot[:, 0] + k2 * y[:, 0])
+        + gains.gamma1 * (a.y_dot[:, 0] + k2 * a.y[:, 0])
     )  # (18), erratum E2
 
 

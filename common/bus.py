@@ -203,7 +203,8 @@ class QueueSubscription:
     """Thread-safe FIFO of samples; the transport calls :meth:`push`, the role pulls.
 
     ``capacity`` None: unbounded. Otherwise a push onto a full queue drops the oldest sample and
-    counts it in ``overflowed``. ``received`` counts every push.
+    counts it in ``overflowed``. ``received`` counts every push; ``duplicates`` counts what a
+    transport suppressed before pushing (repeated liveliness reports).
     """
 
     def __init__(
@@ -219,6 +220,7 @@ class QueueSubscription:
         self.capacity = capacity
         self.received = 0
         self.overflowed = 0
+        self.duplicates = 0
         self._items: deque[Sample] = deque()
         self._cond = threading.Condition(threading.Lock())
         self._closed = False

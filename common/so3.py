@@ -8,18 +8,19 @@ from __future__ import annotations
 
 import numpy as np
 
+# Levi-Civita symbol flattened so that (a x b) = (a outer b).reshape(9) @ _EPS: one multiply and
+# one small matmul, 2x faster than np.cross on small batches and exact (the other terms are 0).
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+_EPS = _EPS.reshape(9, 3)
+_HAT = -_EPS.T.copy()  # (3, 9): hat(x).reshape(9) = x @ _HAT
+
 
 def hat(x: np.ndarray) -> np.ndarray:
     """Skew matrix of x, shape (..., 3) -> (..., 3, 3), with hat(x) @ y = x x y."""
     x = np.asarray(x, dtype=float)
-    out = np.zeros(x.shape[:-1] + (3, 3))
-    out[..., 0, 1] = -x[..., 2]
-    out[..., 0, 2] = x[..., 1]
-    out[..., 1, 0] = x[..., 2]
-    out[..., 1, 2] = -x[..., 0]
-    out[..., 2, 0] = -x[..., 1]
-    out[..., 2, 1] = x[..., 0]
-    return out
+    return (x @ _HAT).reshape(x.shape[:-1] + (3, 3))
 
 
 def vee(S: np.ndarray) -> np.ndarray:
@@ -28,20 +29,23 @@ def vee(S: np.ndarray) -> np.ndarray:
 
 
 def exp(phi: np.ndarray) -> np.ndarray:
-    """Exponential map so(3) -> SO(3) by Rodrigues' formula, shape (..., 3) -> (..., 3, 3).
+    """Exponential map so(3) -> SO(3) by Rodrigues' formula, shape (..., 3) -> (..., 3, 3):
 
-    Uses the Taylor series of sin(t)/t and (1 - cos t)/t^2 below |phi| = 1e-4 so it is exact to
-    round-off near the identity.
+        exp(hat(phi)) = cos(t) I + (sin t / t) hat(phi) + ((1 - cos t) / t^2) phi phi^T,  t = |phi|
+
+    with the Taylor series of sin(t)/t and (1 - cos t)/t^2 below |phi| = 1e-4, exact to round-off
+    near the identity.
     """
     phi = np.asarray(phi, dtype=float)
     t2 = np.einsum("...i,...i->...", phi, phi)
-    t = np.sqrt(t2)
-    small = t < 1e-4
-    ts = np.where(small, 1.0, t)
+    small = t2 < 1e-8
+    ts = np.sqrt(np.where(small, 1.0, t2))
     a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
     b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
-    K = hat(phi)
-    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    R = (phi[..., :, None] * phi[..., None, :]) * b[..., None, None]
+    R += hat(phi) * a[..., None, None]
+    R += np.eye(3) * (1.0 - b * t2)[..., None, None]  # 1 - b t^2 = cos t
+    return R
 
 
 def log(R: np.ndarray) -> np.ndarray:
@@ -101,14 +105,6 @@ def rot_z(a: float) -> np.ndarray:
     """Rotation by angle a (rad) about e3."""
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-# Levi-Civita symbol flattened so that (a x b) = (a outer b).reshape(9) @ _EPS: one multiply and
-# one small matmul, 2x faster than np.cross on small batches and exact (the other terms are 0).
-_EPS = np.zeros((3, 3, 3))
-_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
-_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
-_EPS = _EPS.reshape(9, 3)
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -11,14 +11,15 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
   (unbounded unless a capacity is given; overflow is counted, never silent).
 * Liveliness: :meth:`ZenohBus.liveliness_token` declares a token; :meth:`ZenohBus.alive` asks
   the network (a liveliness ``get``, bounded by ``alive_timeout``); :meth:`subscribe_alive`
-  streams PUT / DELETE changes (de-duplicated: Zenoh sometimes repeats a PUT). The bus holds
+  streams PUT / DELETE changes, de-duplicated (Zenoh 1.10 repeats a token's PUT to a
+  history=True liveliness subscriber when its session runs liveliness gets). The bus holds
   every token it declared: Zenoh undeclares a token whose Python object is dropped.
 * The link lease (``transport/link/tx/lease``, default here 1000 ms instead of Zenoh's 10 s)
   bounds how long a frozen peer or a partition goes unnoticed; a killed process is noticed at
   once (its socket closes).
 * The session is always closed: ``close()`` is idempotent, the bus is a context manager, and a
-  finaliser closes a forgotten bus at interpreter exit (an unclosed session with a callback
-  subscriber hangs the process at exit).
+  finaliser closes a forgotten bus when it is collected or at interpreter exit, before Python
+  joins its threads (an unclosed session with a callback subscriber hangs the process at exit).
 """
 
 from __future__ import annotations
@@ -153,6 +154,7 @@ def _live_callback(sub: QueueSubscription):
         kind = DELETE if s.kind == delete else PUT
         with lock:
             if last.get(key) == kind:
+                sub.duplicates += 1
                 return
             last[key] = kind
             push(Sample(key, b"", kind))

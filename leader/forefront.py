@@ -35,19 +35,20 @@ def leader_update(
     u, u_dot: operator input u_user and its time derivative, (3,) or (n, 3).
     Returns (rates, s_ref_dot).
     """
-    u = np.broadcast_to(np.asarray(u, dtype=float), (len(x.s), 3))
-    u_dot = np.broadcast_to(np.asarray(u_dot, dtype=float), (len(x.s), 3))
     n = len(x.s)
+    u = np.asarray(u, dtype=float).reshape(-1, 3)
+    u_dot = np.asarray(u_dot, dtype=float).reshape(-1, 3)
     s_ref_dot = scale.eta1 * u[:, 0]
     s_ref_ddot = scale.eta1 * u_dot[:, 0]
-    w_bar = np.stack((np.zeros(n), -scale.eta3 * u[:, 2], -scale.eta2 * u[:, 1]), axis=-1)
-    w_bar_dot = np.stack(
-        (np.zeros(n), -scale.eta3 * u_dot[:, 2], -scale.eta2 * u_dot[:, 1]), axis=-1
-    )
-    u_LI_dot, theta_dot = roll_law(w_bar, s_ref, x, gains, g)  # (11)-(12)
-    w_ref = w_bar.copy()
+    w_ref = np.empty((n, 3))  # (u_LI, -eta3 u3, -eta2 u2)
+    w_ref[:, 1] = -scale.eta3 * u[:, 2]
+    w_ref[:, 2] = -scale.eta2 * u[:, 1]
+    w_ref_dot = np.empty((n, 3))
+    w_ref_dot[:, 1] = -scale.eta3 * u_dot[:, 2]
+    w_ref_dot[:, 2] = -scale.eta2 * u_dot[:, 1]
+    w_ref[:, 0] = 0.0  # w_bar: the roll-independent part, for the roll law
+    u_LI_dot, theta_dot = roll_law(w_ref, s_ref, x, gains, g)  # (11)-(12)
     w_ref[:, 0] = x.u_LI
-    w_ref_dot = w_bar_dot.copy()
     w_ref_dot[:, 0] = u_LI_dot
     w_dot = w_ref_dot - gains.k1 * (x.w - w_ref)
     e_v = x.s - s_ref

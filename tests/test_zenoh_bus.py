@@ -23,7 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common import keys, wire
-from common.bus import DELETE, PUT, BusError, check_key_expr, includes
+from common.bus import DELETE, PUT, Bus, BusError, check_key_expr, includes
 from common.router import check_loopback_endpoint, free_port, start_router
 from common.zenoh_bus import ZenohBus
 
@@ -316,6 +316,7 @@ def test_in_process_router_and_two_buses():
     with start_router(endpoint) as router:
         assert not router.closed
         with ZenohBus(endpoint) as a, ZenohBus(endpoint) as b:
+            assert isinstance(a, Bus)
             sub_b = b.subscribe(keys.vnf(RUN, 1))
             sub_a = a.subscribe(keys.vnf(RUN, 1))  # own publications come back too
             pub = a.publisher(keys.vnf(RUN, 1))
@@ -343,6 +344,41 @@ def test_in_process_router_and_two_buses():
             a.publisher(keys.vnf(RUN, 2))
     assert router.closed
     router.close()
+
+
+@pytest.mark.integration
+def test_liveliness_changes_are_reported_once_while_alive_is_polled():
+    """Zenoh 1.10 repeats a token's PUT to a history=True liveliness subscriber when the same
+    session runs liveliness gets meanwhile (measured: 11 of 30 trials); the bus reports each
+    change once and counts the suppressed repeats."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_router(endpoint), ZenohBus(endpoint) as holder:
+        suppressed = 0
+        for trial in range(20):
+            with ZenohBus(endpoint) as bus:
+                watch = bus.subscribe_alive("poll/**", history=True)
+                stop = threading.Event()
+
+                def poll(bus=bus, stop=stop) -> None:
+                    while not stop.is_set():
+                        bus.alive("poll/**")
+
+                poller = threading.Thread(target=poll)
+                poller.start()
+                try:
+                    time.sleep(0.01 * (trial % 4))
+                    token = holder.liveliness_token("poll/x")
+                    assert wait_until(lambda w=watch: len(w) >= 1, 2.0)
+                    time.sleep(0.05)
+                    token.undeclare()
+                    assert wait_until(lambda w=watch: len(w) >= 2, 2.0)
+                    time.sleep(0.05)
+                finally:
+                    stop.set()
+                    poller.join(5.0)
+                assert [s.kind for s in watch.drain()] == [PUT, DELETE], trial
+                suppressed += watch.duplicates
+        print(f"\n{suppressed} repeated liveliness PUTs suppressed in 20 trials")
 
 
 @pytest.mark.integration

@@ -21,6 +21,7 @@ Information patterns (``scenario.information``; NOTES.md "The information patter
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -241,9 +242,17 @@ def _concat_rates(a: VnfRates, b: VnfRates) -> VnfRates:
     )
 
 
-def vnf_rates(state: SimState, ctx: Context, u: np.ndarray, u_dot: np.ndarray) -> VnfRates:
+def vnf_rates(
+    state: SimState,
+    ctx: Context,
+    u: np.ndarray,
+    u_dot: np.ndarray,
+    p_dot: np.ndarray,
+    p_ddot: np.ndarray,
+) -> tuple[VnfRates, np.ndarray]:
     """The rates of every VNF at this tick, in the scenario's information pattern, for the
-    operator command u_user = u and its derivative u_dot."""
+    operator command u_user = u and its derivative u_dot; and every VNF's jerk p_dddot (N, 3).
+    p_dot, p_ddot: every VNF's velocity and acceleration (``velocity_and_acceleration``)."""
     sc = ctx.scenario
     k = state.tick
     x = state.vnf
@@ -252,24 +261,27 @@ def vnf_rates(state: SimState, ctx: Context, u: np.ndarray, u_dot: np.ndarray) -
         x.take(slice(0, 1)), state.s_ref, u, u_dot, sc.operator.scale, gains, g
     )
     if sc.n_uavs == 1:
-        return lead_rates
+        return lead_rates, jerk(x, lead_rates.w_dot, lead_rates.s_ddot)
     fol = x.take(slice(1, None))
     l = ctx.offsets
     if ctx.lag == 0 or k == 0:
         # chain: stage A in parallel, then the affine scan of the speed law down the string
-        p_dot, p_ddot = velocity_and_acceleration(x)
         a = twist_rate(x.p[:-1], p_dot[:-1], p_ddot[:-1], fol, l, gains, g)
         w_dot = np.concatenate((lead_rates.w_dot, a.w_dot))
-        jerk0 = jerk(x.take(slice(0, -1)), w_dot[:-1], np.zeros(sc.n_uavs - 1))
-        c = speed_rate(a, p_ddot[:-1], jerk0, fol, l, gains)
+        jerk0 = jerk(x, w_dot, np.zeros(sc.n_uavs))  # every jerk but the s_ddot term
+        c = speed_rate(a, p_ddot[:-1], jerk0[:-1], fol, l, gains)
         b = chain_coefficient(x.R[:-1], fol, l)
-        s_ddot = np.empty(sc.n_uavs)
-        s_ddot[0] = lead_rates.s_ddot[0]
-        for j in range(1, sc.n_uavs):
-            s_ddot[j] = c[j - 1] + b[j - 1] * s_ddot[j - 1]
-        follower_rates = VnfRates(
-            w_dot=a.w_dot, s_ddot=s_ddot[1:], u_LI_dot=a.u_LI_dot, theta_dot=a.theta_dot
+        chain = [float(lead_rates.s_ddot[0])]
+        for c_j, b_j in zip(c.tolist(), b.tolist(), strict=True):
+            chain.append(c_j + b_j * chain[-1])  # s_ddot_j+1 = c_j+1 + b_j+1 s_ddot_j
+        s_ddot = np.array(chain)
+        rates = VnfRates(
+            w_dot=w_dot,
+            s_ddot=s_ddot,
+            u_LI_dot=np.concatenate((lead_rates.u_LI_dot, a.u_LI_dot)),
+            theta_dot=np.concatenate((lead_rates.theta_dot, a.theta_dot)),
         )
+        return rates, jerk0 + x.R[:, :, 0] * s_ddot[:, None]  # p_dddot: + R e1 s_ddot
     else:
         msg = state.history[0]
         age = k - msg.tick
@@ -278,7 +290,8 @@ def vnf_rates(state: SimState, ctx: Context, u: np.ndarray, u_dot: np.ndarray) -
         if sc.information.predictor:
             pred_state = propagate(pred_state, pred_rates, age, sc.dt)
         follower_rates, _ = follower_update(kinematics(pred_state, pred_rates), fol, l, gains, g)
-    return _concat_rates(lead_rates, follower_rates)
+        rates = _concat_rates(lead_rates, follower_rates)
+        return rates, jerk(x, rates.w_dot, rates.s_ddot)
 
 
 def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
@@ -286,13 +299,10 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     sc = ctx.scenario
     x = state.vnf
     u, u_dot = operator_command(ctx.operator, state.tick * sc.dt)
-    rates = vnf_rates(state, ctx, u, u_dot)
-    s_ref_dot = sc.operator.scale.eta1 * np.asarray(u, dtype=float)[:1]
-
     p_dot, p_ddot = velocity_and_acceleration(x)
-    own = FrameKinematics(
-        p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=jerk(x, rates.w_dot, rates.s_ddot)
-    )
+    rates, p_dddot = vnf_rates(state, ctx, u, u_dot, p_dot, p_ddot)
+    s_ref_dot = sc.operator.scale.eta1 * np.asarray(u, dtype=float)[:1]
+    own = FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=p_dddot)
     v_w, v_w_dot = wind_velocity(ctx.wind, state.wind)
     meas = measure(state.uav, v_w, v_w_dot, sc.airframe, sc.true_aero)
     cmd = local_control(own, x.R, x.w, meas, sc.local_gains, sc.airframe, sc.estimated_aero)
@@ -308,7 +318,9 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         tick=state.tick + 1,
         vnf=vnf_step(x, rates, sc.dt),
         s_ref=state.s_ref + sc.dt * s_ref_dot,
-        uav=airframe_step(state.uav, cmd, v_w, sc.dt, sc.airframe, sc.true_aero),
+        uav=airframe_step(
+            state.uav, cmd, v_w, sc.dt, sc.airframe, sc.true_aero, p_ddot=meas.p_ddot
+        ),
         wind=wind_step(ctx.wind, state.wind),
         history=history,
     )
@@ -353,6 +365,9 @@ def run(
     stats = TickStatsBuilder(n_ticks + 1)
     rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
     state = state0
+    # The loop makes many short-lived containers and no reference cycles: collect rarely.
+    gc_thresholds = gc.get_threshold()
+    gc.set_threshold(100_000, 50, 50)
     t0 = time.perf_counter()
     for k in range(n_ticks + 1):
         if k < n_ticks:
@@ -367,6 +382,7 @@ def run(
             break
         state = nxt
     wall = time.perf_counter() - t0
+    gc.set_threshold(*gc_thresholds)
     return SimResult(
         stats=stats.build(),
         recording=rec.build() if rec is not None else None,
@@ -379,8 +395,7 @@ def run(
 def _record_tick(stats, rec, k, state: SimState, out: TickOutput, sc: Scenario, every: int) -> bool:
     h_sq = np.einsum("ni,ni->n", out.h, out.h)
     e_sq = np.einsum("ni,ni->n", out.e, out.e)
-    airspeed = np.linalg.norm(out.v_air, axis=1)
-    alpha = angle_of_attack(out.v_air)
+    air_sq = np.einsum("ni,ni->n", out.v_air, out.v_air)
     x, uav = state.vnf, state.uav
     # a sum is finite iff every term is (an overflow to inf counts as divergence too)
     total = (
@@ -403,8 +418,9 @@ def _record_tick(stats, rec, k, state: SimState, out: TickOutput, sc: Scenario, 
         v_side_max=float(np.abs(out.v_body[:, 1]).max()),
         thrust_min=float(uav.f_t.min()),
         thrust_max=float(uav.f_t.max()),
-        alpha_max=float(np.abs(alpha).max()),
-        body_rate_max=float(np.linalg.norm(out.omega_B, axis=1).max()),
+        # |alpha| = asin(|v3| / |v|) is monotonic in |v3|^2 / |v|^2
+        alpha_max=float(np.arcsin(min(1.0, np.sqrt((out.v_air[:, 2] ** 2 / air_sq).max())))),
+        body_rate_max=float(np.sqrt(np.einsum("ni,ni->n", out.omega_B, out.omega_B).max())),
         finite=finite,
     )
     if rec is not None and k % every == 0:
@@ -428,8 +444,8 @@ def _record_tick(stats, rec, k, state: SimState, out: TickOutput, sc: Scenario, 
             h=out.h,
             e=out.e,
             v_side=out.v_body[:, 1],
-            alpha=alpha,
+            alpha=angle_of_attack(out.v_air),
             beta=sideslip(out.v_air),
-            airspeed=airspeed,
+            airspeed=np.sqrt(air_sq),
         )
     return finite

@@ -98,6 +98,7 @@ def step(
     dt: float,
     airframe: Airframe,
     aero: AeroCoefficients,
+    p_ddot: np.ndarray | None = None,
 ) -> AirframeState:
     """One explicit-Euler step of (19)-(20) over dt [s], all right-hand sides at the tick's start.
 
@@ -107,9 +108,11 @@ def step(
         R_B     <- R_B expm(dt hat(omega_B))          (20), Lie-Euler: stays on SO(3)
 
     ``cmd.f_t_dot`` [N/s] (n,), ``cmd.omega_B`` [rad/s] (n, 3) in {B}; ``v_w`` [m/s] in {O} is the
-    wind held over the tick.
+    wind held over the tick. ``p_ddot``: the acceleration (19) at this state if the caller has
+    already computed it (the measurement's), else it is computed here.
     """
-    p_ddot = acceleration(state, v_w, airframe, aero)
+    if p_ddot is None:
+        p_ddot = acceleration(state, v_w, airframe, aero)
     return AirframeState(
         p=state.p + dt * state.p_dot,
         R=lie_euler(state.R, cmd.omega_B, dt),  # (20)
