@@ -70,13 +70,14 @@ def solve_hierarchy(
     formulas specialised to rank(G1) = 3; the others take the literal SVD form.
     """
     nv = _null_vector(G1)
-    fast = _well_conditioned(G1, nv)
+    M = G1 @ np.swapaxes(G1, -1, -2)
+    fast = _well_conditioned(M, np.einsum("ni,ni->n", nv, nv))  # Cauchy-Binet: |n|^2 = det M
     if fast.all():
-        return _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv)
+        return _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv, M)
     out = _hierarchy_svd(G1, d1, G2, d2, G3, d3)
     if fast.any():
         f = fast
-        quick = _hierarchy_rank3(G1[f], d1[f], G2[f], d2[f], G3[f], d3[f], nv[f])
+        quick = _hierarchy_rank3(G1[f], d1[f], G2[f], d2[f], G3[f], d3[f], nv[f], M[f])
         for full, part in zip(out, quick, strict=True):
             full[fast] = part
     return out
@@ -114,36 +115,35 @@ def _null_vector(G: np.ndarray) -> np.ndarray:
     return np.linalg.det(minors) * _MINOR_SIGNS
 
 
-def _well_conditioned(G1: np.ndarray, nv: np.ndarray) -> np.ndarray:
-    """Rows of G1 (n, 3, 4) with the null vector nv = _null_vector(G1) that pass RANK3_MIN."""
-    det = np.einsum("ni,ni->n", nv, nv)  # Cauchy-Binet: det(G1 G1^T)
-    M = G1 @ np.swapaxes(G1, -1, -2)
+def _well_conditioned(M: np.ndarray, det: np.ndarray) -> np.ndarray:
+    """Rows with M = G1 G1^T and det = det(M) that pass RANK3_MIN."""
     tr = np.trace(M, axis1=-2, axis2=-1)
     e2 = 0.5 * (tr * tr - np.einsum("nij,nij->n", M, M))
     return det > RANK3_MIN * tr * e2
 
 
-def _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv=None):
+def _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv=None, M=None):
     """(27) when rank(G1) = 3. Then P1 = n n^T with n the unit null vector of G1, and
     G2 P1 = a n^T (a = G2 n) has the pseudo-inverse n a^T / |a|^2 (zero if |a| is below the
     absolute cutoff), so u2 = u1 + n a^T (d2 - G2 u1) / |a|^2 and P2 = 0 unless a = 0, in which
     case P2 = P1 and the third level is the same with b = G3 n. Exactly (27), without SVDs."""
-    M = G1 @ np.swapaxes(G1, -1, -2)
+    if M is None:
+        M = G1 @ np.swapaxes(G1, -1, -2)
+    if nv is None:
+        nv = _null_vector(G1)
     u1 = (np.linalg.solve(M, d1[..., None])[..., 0][..., None, :] @ G1)[..., 0, :]  # G1^T M^-1 d1
-    nv = _null_vector(G1) if nv is None else nv
     nv = nv / np.sqrt(np.einsum("ni,ni->n", nv, nv))[:, None]
-    mv = lambda G, v: (G @ v[..., None])[..., 0]  # noqa: E731
-
-    def level(G, d, u_prev):
-        a = mv(G, nv)
-        a2 = np.einsum("ni,ni->n", a, a)
-        active = a2 > PINV_ATOL**2
-        gain = np.einsum("ni,ni->n", a, d - mv(G, u_prev)) / np.where(active, a2, 1.0)
-        return u_prev + nv * np.where(active, gain, 0.0)[:, None], active
-
-    u2, second_active = level(G2, d2, u1)
-    u3, _ = level(G3, d3, u1)
-    u = np.where(second_active[:, None], u2, u3)
+    # both lower levels at once: a = G2 n, b = G3 n and their residuals at u1
+    G23 = np.concatenate((G2, G3), axis=-2)  # (n, 6, 4)
+    ab = (G23 @ np.stack((nv, u1), axis=-1)).reshape(-1, 2, 3, 2)  # [level, row, (n, u1)]
+    a, res = ab[..., 0], np.stack((d2, d3), axis=1) - ab[..., 1]
+    a2 = np.einsum("nli,nli->nl", a, a)
+    active = a2 > PINV_ATOL**2
+    gain = np.where(active, np.einsum("nli,nli->nl", a, res) / np.where(active, a2, 1.0), 0.0)
+    # level 2 acts if it can; otherwise level 3 acts on the same null direction
+    g = np.where(active[:, 0], gain[:, 0], gain[:, 1])
+    u = u1 + nv * g[:, None]
+    u2 = u1 + nv * gain[:, :1]
     return u, u1, u2
 
 
