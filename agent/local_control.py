@@ -30,7 +30,7 @@ import numpy as np
 from agent.vnf import FrameKinematics
 from common.airframe import AeroCoefficients, Airframe, aero_jacobian
 from common.gains import LocalGains
-from common.so3 import hat, rotate
+from common.so3 import hat
 from common.states import AirframeCommand, AirframeMeasurement
 
 # Absolute singular-value floor of the pseudo-inverses of (27) (NOTES.md): singular values below
@@ -202,14 +202,11 @@ def objectives(
     d1 = -(J @ body[:, :, 2:3])[..., 0] + m * body[:, :, 3]  # (24)
 
     R_BN = np.swapaxes(R_B, -1, -2) @ R_N  # R_B^T R_N
-    w1, w2, w3 = w_N[:, 0], w_N[:, 1], w_N[:, 2]
-    zero = np.zeros(n)
-    w_x_e2 = np.stack((-w3, zero, w1), axis=-1)  # w_N x e2
-    w_x_e1 = np.stack((zero, w3, -w2), axis=-1)  # w_N x e1
+    RwN = R_BN @ hat(w_N)  # columns: R_B^T R_N w_N^ e1, R_B^T R_N w_N^ e2, ...
     G2 = np.broadcast_to(_G2, (n, 3, 4))
     G3 = np.broadcast_to(_G3, (n, 3, 4))
-    d2 = rotate(R_BN, w_x_e2) - gains.k_r * (E2 - R_BN[:, :, 1])  # (25)
-    d3 = rotate(R_BN, w_x_e1) - gains.k_s * (E1 - R_BN[:, :, 0])  # (26), erratum E3
+    d2 = RwN[:, :, 1] - gains.k_r * (E2 - R_BN[:, :, 1])  # (25)
+    d3 = RwN[:, :, 0] - gains.k_s * (E1 - R_BN[:, :, 0])  # (26), erratum E3
     return Objectives(
         G1=G1,
         d1=d1,
