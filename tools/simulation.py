@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.local_control import local_control
+from agent.safe_flight import safe_flight_update
 from agent.vnf import (
     FrameKinematics,
     chain_coefficient,
@@ -43,13 +44,21 @@ from agent.vnf import (
 )
 from agent.vnf import step as vnf_step
 from common.airframe import angle_of_attack, sideslip
-from common.scenario import Scenario
+from common.faults import NO_FAULTS, Faults
+from common.scenario import Scenario, ScenarioError
 from common.so3 import rotate_T
-from common.states import AirframeState, VnfRates, VnfState
+from common.states import (
+    AirframeCommand,
+    AirframeMeasurement,
+    AirframeState,
+    VnfRates,
+    VnfState,
+)
 from leader.forefront import leader_update
 from leader.operator import command as operator_command
 from leader.operator import operator_from_config
 from tools.recording import RecordingBuilder, TickStatsBuilder
+from tools.sim_links import Links, advance, make_links, oldest_needed
 from world.airframe import measure, trim_thrust_x_balance
 from world.airframe import step as airframe_step
 from world.wind import WindModel, WindState, wind_initial, wind_step, wind_velocity
@@ -73,7 +82,14 @@ class SimState:
     s_ref: np.ndarray  # (1,) the leader's reference forward speed [m/s]
     uav: AirframeState  # (N)
     wind: WindState
-    history: tuple[VnfMessage, ...]  # the messages followers may still read (previous-tick)
+    history: tuple[VnfMessage, ...]  # the VNF messages followers may still read, oldest first
+    vnf_links: Links  # vnf/j -> follower j+1
+    leader_link: Links  # leader/cmd -> agent 1
+    state_links: Links  # uav/j/state: world -> agent j
+    cmd_links: Links  # uav/j/cmd: agent j -> world
+    meas_history: tuple[tuple[int, AirframeMeasurement], ...]  # only with faulty state links
+    cmd_history: tuple[tuple[int, AirframeCommand], ...]  # only with faulty command links
+    counters: FaultCounters
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -98,11 +114,40 @@ class Context:
     lag: int  # ticks of age of every link message (0 = chain within the tick)
     wind: WindModel
     operator: object
+    faults: Faults
+    propagate: bool  # receiver policy: propagate stale messages by their age (else hold)
+    staleness_ticks: int  # older predecessor data than this: safe flight
 
 
-def make_context(scenario: Scenario) -> Context:
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FaultCounters:
+    """What the faults did so far (all zero without faults)."""
+
+    refused: tuple[tuple[str, int], ...] = ()  # (reason, count)
+    safe_flight_ticks: int = 0  # follower-ticks flown in safe flight
+    max_age_ticks: int = 0  # oldest predecessor data any follower used
+
+    def add(self, refusals, safe: int, age: int) -> FaultCounters:
+        counts = dict(self.refused)
+        for _, reason, _ in refusals:
+            counts[reason] = counts.get(reason, 0) + 1
+        return FaultCounters(
+            refused=tuple(sorted(counts.items())),
+            safe_flight_ticks=self.safe_flight_ticks + safe,
+            max_age_ticks=max(self.max_age_ticks, age),
+        )
+
+
+def make_context(scenario: Scenario, faults: Faults = NO_FAULTS) -> Context:
+    """The constants of a run of ``scenario`` with ``faults`` (common/faults.py)."""
     info = scenario.information
     lag = (1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks
+    if lag == 0 and any(faults.for_link(f"vnf/{j}") for j in range(1, scenario.n_uavs)):
+        raise ScenarioError(
+            "information.pattern: faults on VNF links need a stale-tolerant pattern "
+            "('previous-tick' or link_delay_ticks >= 1): a zero-delay chain cannot lose a message"
+        )
+    receiver = faults.receiver
     w = scenario.wind
     wind = WindModel(
         constant=np.asarray(w.constant, dtype=float),
@@ -119,6 +164,9 @@ def make_context(scenario: Scenario) -> Context:
         lag=lag,
         wind=wind,
         operator=operator_from_config(scenario.operator),
+        faults=faults,
+        propagate=info.predictor if receiver is None else receiver.policy == "propagate",
+        staleness_ticks=10**9 if receiver is None else receiver.staleness_ticks,
     )
 
 
@@ -218,13 +266,22 @@ def initial_state(scenario: Scenario, ctx: Context | None = None) -> SimState:
         vnf, s_ref, uav = load_initial_state(scenario.initial.file, scenario.n_uavs)
     else:
         vnf, s_ref, uav = random_initial_state(scenario, ctx)
+    n = scenario.n_uavs
+    f = ctx.faults
     return SimState(
         tick=0,
         vnf=vnf,
         s_ref=s_ref,
         uav=uav,
-        wind=wind_initial(ctx.wind, scenario.n_uavs),
+        wind=wind_initial(ctx.wind, n),
         history=(),
+        vnf_links=make_links(tuple(f"vnf/{j}" for j in range(1, n)), ctx.lag, f),
+        leader_link=make_links(("leader/cmd",), 0, f),
+        state_links=make_links(tuple(f"uav/{j}/state" for j in range(1, n + 1)), 0, f),
+        cmd_links=make_links(tuple(f"uav/{j}/cmd" for j in range(1, n + 1)), 0, f),
+        meas_history=(),
+        cmd_history=(),
+        counters=FaultCounters(),
     )
 
 
@@ -234,6 +291,27 @@ def propagate(state: VnfState, rates: VnfRates, ticks: int, dt: float) -> VnfSta
     for _ in range(ticks):
         state = vnf_step(state, rates, dt)
     return state
+
+
+def propagate_by_age(state: VnfState, rates: VnfRates, ages: np.ndarray, dt: float) -> VnfState:
+    """``propagate`` for n messages of different ages (n,): row i is stepped ages[i] times."""
+    ages = np.asarray(ages)
+    if np.all(ages == ages[0]):
+        return propagate(state, rates, int(ages[0]), dt)
+    for a in range(1, int(ages.max()) + 1):
+        moved = vnf_step(state, rates, dt)
+        keep = ages < a
+        state = VnfState(
+            **{
+                f: np.where(_bcast(keep, getattr(moved, f)), getattr(state, f), getattr(moved, f))
+                for f in VnfState.__slots__
+            }
+        )
+    return state
+
+
+def _bcast(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+    return mask.reshape(mask.shape + (1,) * (like.ndim - 1))
 
 
 def _concat_rates(a: VnfRates, b: VnfRates) -> VnfRates:
@@ -249,10 +327,12 @@ def vnf_rates(
     u_dot: np.ndarray,
     p_dot: np.ndarray,
     p_ddot: np.ndarray,
+    vnf_links: Links | None = None,
 ) -> tuple[VnfRates, np.ndarray]:
     """The rates of every VNF at this tick, in the scenario's information pattern, for the
     operator command u_user = u and its derivative u_dot; and every VNF's jerk p_dddot (N, 3).
-    p_dot, p_ddot: every VNF's velocity and acceleration (``velocity_and_acceleration``)."""
+    p_dot, p_ddot: every VNF's velocity and acceleration (``velocity_and_acceleration``);
+    vnf_links: the followers' links after this tick's deliveries (stale-tolerant patterns)."""
     sc = ctx.scenario
     k = state.tick
     x = state.vnf
@@ -282,48 +362,140 @@ def vnf_rates(
             theta_dot=np.concatenate((lead_rates.theta_dot, a.theta_dot)),
         )
         return rates, jerk0 + x.R[:, :, 0] * s_ddot[:, None]  # p_dddot: + R e1 s_ddot
-    else:
-        msg = state.history[0]
-        age = k - msg.tick
-        pred_state = msg.state.take(slice(0, -1))
-        pred_rates = VnfRates(**{f: getattr(msg.rates, f)[:-1] for f in VnfRates.__slots__})
-        if sc.information.predictor:
-            pred_state = propagate(pred_state, pred_rates, age, sc.dt)
-        follower_rates, _ = follower_update(kinematics(pred_state, pred_rates), fol, l, gains, g)
-        rates = _concat_rates(lead_rates, follower_rates)
-        return rates, jerk(x, rates.w_dot, rates.s_ddot)
+    # stale-tolerant: each follower reads the newest message its link delivered
+    latest = vnf_links.latest
+    pred_state, pred_rates = _gather(state.history, latest, sc.n_uavs - 1)
+    ages = k - np.asarray(latest)
+    if ctx.propagate:
+        pred_state = propagate_by_age(pred_state, pred_rates, ages, sc.dt)
+    follower_rates, _ = follower_update(kinematics(pred_state, pred_rates), fol, l, gains, g)
+    safe = ages > ctx.staleness_ticks
+    if safe.any():
+        fallback = safe_flight_update(fol.take(safe), gains, g)
+        follower_rates = VnfRates(
+            **{
+                f: _where_rows(safe, getattr(fallback, f), getattr(follower_rates, f))
+                for f in VnfRates.__slots__
+            }
+        )
+    rates = _concat_rates(lead_rates, follower_rates)
+    return rates, jerk(x, rates.w_dot, rates.s_ddot)
+
+
+def _trim(history: tuple, oldest: int) -> tuple:
+    return tuple(item for item in history if item[0] >= oldest)
+
+
+def _rows(history: tuple, latest: tuple[int, ...], cls):
+    """A ``cls`` whose row i comes from the stored item of tick latest[i]."""
+    by_tick = dict(history)
+    if len(set(latest)) == 1:
+        return by_tick[latest[0]]
+    src = np.asarray(latest)
+    fields = {}
+    for f in cls.__slots__:
+        out = np.array(getattr(by_tick[latest[0]], f), copy=True)
+        for t in set(latest):
+            sel = src == t
+            out[sel] = getattr(by_tick[t], f)[sel]
+        fields[f] = out
+    return cls(**fields)
+
+
+def _where_rows(mask: np.ndarray, subset: np.ndarray, full: np.ndarray) -> np.ndarray:
+    out = full.copy()
+    out[mask] = subset
+    return out
+
+
+def _gather(
+    history: tuple[VnfMessage, ...], latest: tuple[int, ...], n: int
+) -> tuple[VnfState, VnfRates]:
+    """Row i of the message of tick latest[i] (sender i), for each follower i < n."""
+    by_tick = {m.tick: m for m in history}
+    ticks = set(latest)
+    if len(ticks) == 1:  # the usual case: every link delivered the same tick
+        m = by_tick[latest[0]]
+        rates = VnfRates(**{f: getattr(m.rates, f)[:n] for f in VnfRates.__slots__})
+        return m.state.take(slice(0, n)), rates
+    rows = np.arange(n)
+    src = np.asarray(latest)
+    state = {f: np.empty_like(getattr(history[0].state, f)[:n]) for f in VnfState.__slots__}
+    rates = {f: np.empty_like(getattr(history[0].rates, f)[:n]) for f in VnfRates.__slots__}
+    for t in ticks:
+        sel = rows[src == t]
+        m = by_tick[t]
+        for f in state:
+            state[f][sel] = getattr(m.state, f)[sel]
+        for f in rates:
+            rates[f][sel] = getattr(m.rates, f)[sel]
+    return VnfState(**state), VnfRates(**rates)
 
 
 def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     """One tick of the whole platoon."""
     sc = ctx.scenario
+    k, dt = state.tick, sc.dt
     x = state.vnf
-    u, u_dot = operator_command(ctx.operator, state.tick * sc.dt)
+    # every link delivers what is due at tick k (common/faults.py; ideal links are arithmetic)
+    vnf_links, r_vnf = advance(state.vnf_links, k, dt)
+    leader_link, r_lead = advance(state.leader_link, k, dt)
+    state_links, r_state = advance(state.state_links, k, dt)
+    cmd_links, r_cmd = advance(state.cmd_links, k, dt)
+
+    u, u_dot = operator_command(ctx.operator, leader_link.latest[0] * dt)  # agent 1 holds
     p_dot, p_ddot = velocity_and_acceleration(x)
-    rates, p_dddot = vnf_rates(state, ctx, u, u_dot, p_dot, p_ddot)
+    rates, p_dddot = vnf_rates(state, ctx, u, u_dot, p_dot, p_ddot, vnf_links)
     s_ref_dot = sc.operator.scale.eta1 * np.asarray(u, dtype=float)[:1]
     own = FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=p_dddot)
     v_w, v_w_dot = wind_velocity(ctx.wind, state.wind)
     meas = measure(state.uav, v_w, v_w_dot, sc.airframe, sc.true_aero)
-    cmd = local_control(own, x.R, x.w, meas, sc.local_gains, sc.airframe, sc.estimated_aero)
+    meas_history = state.meas_history
+    seen = meas
+    if state_links.faulty:  # each agent controls with the newest measurement it received
+        meas_history = _trim(meas_history + ((k, meas),), min(state_links.latest))
+        seen = _rows(meas_history, state_links.latest, AirframeMeasurement)
+    cmd = local_control(own, x.R, x.w, seen, sc.local_gains, sc.airframe, sc.estimated_aero)
+    cmd_history = state.cmd_history
+    applied = cmd
+    if cmd_links.faulty:  # the world applies the newest command it received from each agent
+        cmd_history = _trim(cmd_history + ((k, cmd),), min(cmd_links.latest))
+        applied = _rows(cmd_history, cmd_links.latest, AirframeCommand)
 
-    message = VnfMessage(tick=state.tick, state=x, rates=rates)
-    history = state.history + (message,)
-    keep_from = state.tick + 1 - ctx.lag
-    history = tuple(m for m in history if m.tick >= keep_from) or (history[0],)
-    if ctx.lag == 0:
-        history = ()
+    history = ()
+    if ctx.lag > 0:
+        keep_from = min(k + 1 - ctx.lag, oldest_needed(vnf_links))
+        history = tuple(m for m in state.history if m.tick >= keep_from)
+        history += (VnfMessage(tick=k, state=x, rates=rates),)
+
+    safe = 0
+    age = 0
+    if sc.n_uavs > 1 and ctx.lag > 0 and k > 0:
+        ages = k - np.asarray(vnf_links.latest)
+        safe, age = int((ages > ctx.staleness_ticks).sum()), int(ages.max())
+    refusals = r_vnf + r_lead + r_state + r_cmd
+    counters = state.counters
+    if refusals or safe or age > counters.max_age_ticks:
+        counters = counters.add(refusals, safe, age)
 
     nxt = SimState(
-        tick=state.tick + 1,
-        vnf=vnf_step(x, rates, sc.dt),
-        s_ref=state.s_ref + sc.dt * s_ref_dot,
+        tick=k + 1,
+        vnf=vnf_step(x, rates, dt),
+        s_ref=state.s_ref + dt * s_ref_dot,
         uav=airframe_step(
-            state.uav, cmd, v_w, sc.dt, sc.airframe, sc.true_aero, p_ddot=meas.p_ddot
+            state.uav, applied, v_w, dt, sc.airframe, sc.true_aero, p_ddot=meas.p_ddot
         ),
         wind=wind_step(ctx.wind, state.wind),
         history=history,
+        vnf_links=vnf_links,
+        leader_link=leader_link,
+        state_links=state_links,
+        cmd_links=cmd_links,
+        meas_history=meas_history,
+        cmd_history=cmd_history,
+        counters=counters,
     )
+    cmd = applied
     h = (
         formation_error(x.p[:-1], x.take(slice(1, None)), ctx.offsets)
         if sc.n_uavs > 1
@@ -356,9 +528,11 @@ def run(
     record: bool = True,
     progress: Callable[[int], None] | None = None,
     stop_on_divergence: bool = True,
+    faults: Faults = NO_FAULTS,
 ) -> SimResult:
-    """Run a scenario to its end (or until it diverges). ``progress(k)`` is called every tick."""
-    ctx = make_context(scenario)
+    """Run a scenario (with ``faults``) to its end or until it diverges; ``progress(k)`` is
+    called every tick."""
+    ctx = make_context(scenario, faults)
     state0 = initial_state(scenario, ctx)
     n_ticks = scenario.n_ticks
     every = scenario.output.record_every

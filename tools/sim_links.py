@@ -1,0 +1,69 @@
+"""The links of the in-process simulation: one receiving end per receiver, in lockstep.
+
+Each family of links (the VNF links ``vnf/j``, the commands ``uav/j/cmd``, the measurements
+``uav/j/state``, the leader's ``leader/cmd``) has one receiving end per receiver. A link without
+fault rules is ideal: at tick k its receiver holds the message of tick max(k - base_delay, 0).
+A link with rules runs the seeded transform of common/faults.py, exactly as the distributed
+runtime's transport shell does, so a faulty run is the same in both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from common.faults import Faults, LinkReceiver
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Links:
+    """Receiving ends of one family of links; ``latest[i]`` is the source tick receiver i holds."""
+
+    names: tuple[str, ...]
+    base_delay: int
+    receivers: tuple[LinkReceiver | None, ...]  # None: an ideal link
+    latest: tuple[int, ...]
+
+    @property
+    def faulty(self) -> bool:
+        return any(r is not None for r in self.receivers)
+
+
+def make_links(names: tuple[str, ...], base_delay: int, faults: Faults) -> Links:
+    receivers = []
+    for name in names:
+        rules = faults.for_link(name)
+        receivers.append(
+            LinkReceiver(link=name, rules=rules, seed=faults.seed, base_delay=base_delay)
+            if rules
+            else None
+        )
+    return Links(
+        names=names, base_delay=base_delay, receivers=tuple(receivers), latest=(0,) * len(names)
+    )
+
+
+def advance(links: Links, tick: int, dt: float) -> tuple[Links, list[tuple[str, str, int]]]:
+    """Every sender published its message of ``tick``; deliver what is due at ``tick``.
+
+    Returns the links and the refusals (link, reason, source tick) of this tick."""
+    ideal = max(tick - links.base_delay, 0)
+    if not links.faulty:
+        return replace(links, latest=(ideal,) * len(links.names)), []
+    receivers, latest, refusals = [], [], []
+    for rx in links.receivers:
+        if rx is None:
+            receivers.append(None)
+            latest.append(ideal)
+            continue
+        rx, _, refused = rx.send(tick, dt).release(tick)
+        receivers.append(rx)
+        latest.append(rx.holding)
+        refusals.extend((rx.link, reason, src) for reason, src in refused)
+    return replace(links, receivers=tuple(receivers), latest=tuple(latest)), refusals
+
+
+def oldest_needed(links: Links) -> int:
+    """The oldest source tick any receiver of the family may still need."""
+    ticks = list(links.latest)
+    ticks += [rx.oldest_needed() for rx in links.receivers if rx is not None]
+    return min(ticks) if ticks else 0
