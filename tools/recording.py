@@ -239,6 +239,25 @@ class _Builder:
             self._filled[name][i] = True
         self._n_set = max(self._n_set, i + 1)
 
+    def set_rows(self, start: int, **arrays) -> None:
+        """Write rows start .. start + m - 1 of the named fields from (m, *trailing) arrays."""
+        if self._built:
+            raise RuntimeError("set_rows() after build()")
+        for name, value in arrays.items():
+            spec = self._specs.get(name)
+            if spec is None:
+                raise KeyError(f"unknown field {name!r} of {self._cls.__name__}")
+            value = np.asarray(value)
+            m = len(value)
+            if value.shape[1:] != spec[0] or not 0 <= start <= start + m <= self._capacity:
+                raise ValueError(
+                    f"{self._cls.__name__}.{name}: rows {start}..{start + m - 1} of shape "
+                    f"{spec[0]} do not fit (got {value.shape})"
+                )
+            self._arrays[name][start : start + m] = value
+            self._filled[name][start : start + m] = True
+            self._n_set = max(self._n_set, start + m)
+
     def build(self):
         if self._built:
             raise RuntimeError("build() called twice")

@@ -538,6 +538,7 @@ def run(
     every = scenario.output.record_every
     stats = TickStatsBuilder(n_ticks + 1)
     rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
+    buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt)
     state = state0
     # The loop makes many short-lived containers and no reference cycles: collect rarely.
     gc_thresholds = gc.get_threshold()
@@ -549,12 +550,14 @@ def run(
         else:  # the last tick is measured, not stepped
             _, out = step(state, ctx)
             nxt = state
-        finite = _record_tick(stats, rec, k, state, out, scenario, every)
+        finite = buffer.add(k, state, out)
+        _record_state(rec, k, state, out, every, scenario.dt)
         if progress is not None:
             progress(k)
         if not finite and stop_on_divergence:
             break
         state = nxt
+    buffer.flush()
     wall = time.perf_counter() - t0
     gc.set_threshold(*gc_thresholds)
     return SimResult(
@@ -566,60 +569,93 @@ def run(
     )
 
 
-def _record_tick(stats, rec, k, state: SimState, out: TickOutput, sc: Scenario, every: int) -> bool:
-    h_sq = np.einsum("ni,ni->n", out.h, out.h)
-    e_sq = np.einsum("ni,ni->n", out.e, out.e)
-    air_sq = np.einsum("ni,ni->n", out.v_air, out.v_air)
+class _StatsBuffer:
+    """Per-tick raw values buffered for a chunk of ticks, reduced to TickStats rows in one
+    vectorised pass per chunk (cheaper than reducing every tick)."""
+
+    CHUNK = 256
+
+    def __init__(self, stats: TickStatsBuilder, n: int, dt: float) -> None:
+        c = self.CHUNK
+        self.stats, self.dt, self.start, self.i = stats, dt, 0, 0
+        self.h = np.zeros((c, max(n - 1, 0), 3))
+        self.e = np.zeros((c, n, 3))
+        self.v_side = np.zeros((c, n))
+        self.v_air = np.zeros((c, n, 3))
+        self.f_t = np.zeros((c, n))
+        self.omega = np.zeros((c, n, 3))
+        self.total = np.zeros(c)
+
+    def add(self, k: int, state: SimState, out: TickOutput) -> bool:
+        x, uav, i = state.vnf, state.uav, self.i
+        if i == 0:
+            self.start = k
+        self.h[i], self.e[i], self.v_air[i], self.omega[i] = out.h, out.e, out.v_air, out.omega_B
+        self.v_side[i], self.f_t[i] = out.v_body[:, 1], uav.f_t
+        # a sum is finite iff every term is (an overflow to inf counts as divergence too)
+        self.total[i] = total = (
+            x.p.sum() + x.R.sum() + uav.p.sum() + uav.R.sum() + uav.p_dot.sum()
+            + out.omega_B.sum() + out.f_t_dot.sum()
+        )  # fmt: skip
+        self.i += 1
+        finite = bool(np.isfinite(total))
+        if self.i == self.CHUNK or not finite:
+            self.flush()
+        return finite
+
+    def flush(self) -> None:
+        m = self.i
+        if m == 0:
+            return
+        h_sq = np.einsum("tni,tni->tn", self.h[:m], self.h[:m])
+        e_sq = np.einsum("tni,tni->tn", self.e[:m], self.e[:m])
+        air = self.v_air[:m]
+        air_sq = np.einsum("tni,tni->tn", air, air)
+        has_links = h_sq.shape[1] > 0
+        rate_sq = np.einsum("tni,tni->tn", self.omega[:m], self.omega[:m])
+        self.stats.set_rows(
+            self.start,
+            t=(self.start + np.arange(m)) * self.dt,
+            h_max=np.sqrt(h_sq.max(axis=1)) if has_links else np.zeros(m),
+            h_ms=h_sq.mean(axis=1) if has_links else np.zeros(m),
+            e_max=np.sqrt(e_sq.max(axis=1)),
+            e_ms=e_sq.mean(axis=1),
+            v_side_max=np.abs(self.v_side[:m]).max(axis=1),
+            thrust_min=self.f_t[:m].min(axis=1),
+            thrust_max=self.f_t[:m].max(axis=1),
+            # |alpha| = asin(|v3| / |v|) is monotonic in |v3|^2 / |v|^2
+            alpha_max=np.arcsin(np.minimum(1.0, np.sqrt((air[:, :, 2] ** 2 / air_sq).max(axis=1)))),
+            body_rate_max=np.sqrt(rate_sq.max(axis=1)),
+            finite=np.isfinite(self.total[:m]),
+        )  # fmt: skip
+        self.i = 0
+
+
+def _record_state(rec, k: int, state: SimState, out: TickOutput, every: int, dt: float) -> None:
+    if rec is None or k % every:
+        return
     x, uav = state.vnf, state.uav
-    # a sum is finite iff every term is (an overflow to inf counts as divergence too)
-    total = (
-        x.p.sum()
-        + x.R.sum()
-        + uav.p.sum()
-        + uav.R.sum()
-        + uav.p_dot.sum()
-        + out.omega_B.sum()
-        + out.f_t_dot.sum()
+    rec.set(
+        k // every,
+        tick=k,
+        t=k * dt,
+        vnf_p=x.p,
+        vnf_R=x.R,
+        vnf_s=x.s,
+        vnf_s_dot=x.s_dot,
+        vnf_w=x.w,
+        vnf_u_LI=x.u_LI,
+        vnf_theta=x.theta,
+        uav_p=uav.p,
+        uav_R=uav.R,
+        uav_p_dot=uav.p_dot,
+        uav_f_t=uav.f_t,
+        f_t_dot=out.f_t_dot,
+        omega_B=out.omega_B,
+        h=out.h,
+        e=out.e,
+        v_side=out.v_body[:, 1],
+        alpha=angle_of_attack(out.v_air),
+        beta=sideslip(out.v_air),
+        airspeed=np.linalg.norm(out.v_air, axis=1),
     )
-    finite = bool(np.isfinite(total))
-    stats.set(
-        k,
-        t=k * sc.dt,
-        h_max=float(np.sqrt(h_sq.max())) if len(h_sq) else 0.0,
-        h_ms=float(h_sq.mean()) if len(h_sq) else 0.0,
-        e_max=float(np.sqrt(e_sq.max())),
-        e_ms=float(e_sq.mean()),
-        v_side_max=float(np.abs(out.v_body[:, 1]).max()),
-        thrust_min=float(uav.f_t.min()),
-        thrust_max=float(uav.f_t.max()),
-        # |alpha| = asin(|v3| / |v|) is monotonic in |v3|^2 / |v|^2
-        alpha_max=float(np.arcsin(min(1.0, np.sqrt((out.v_air[:, 2] ** 2 / air_sq).max())))),
-        body_rate_max=float(np.sqrt(np.einsum("ni,ni->n", out.omega_B, out.omega_B).max())),
-        finite=finite,
-    )
-    if rec is not None and k % every == 0:
-        rec.set(
-            k // every,
-            tick=k,
-            t=k * sc.dt,
-            vnf_p=x.p,
-            vnf_R=x.R,
-            vnf_s=x.s,
-            vnf_s_dot=x.s_dot,
-            vnf_w=x.w,
-            vnf_u_LI=x.u_LI,
-            vnf_theta=x.theta,
-            uav_p=uav.p,
-            uav_R=uav.R,
-            uav_p_dot=uav.p_dot,
-            uav_f_t=uav.f_t,
-            f_t_dot=out.f_t_dot,
-            omega_B=out.omega_B,
-            h=out.h,
-            e=out.e,
-            v_side=out.v_body[:, 1],
-            alpha=angle_of_attack(out.v_air),
-            beta=sideslip(out.v_air),
-            airspeed=np.sqrt(air_sq),
-        )
-    return finite
