@@ -31,20 +31,28 @@ def vee(S: np.ndarray) -> np.ndarray:
 def exp(phi: np.ndarray) -> np.ndarray:
     """Exponential map so(3) -> SO(3) by Rodrigues' formula, shape (..., 3) -> (..., 3, 3):
 
-        exp(hat(phi)) = cos(t) I + (sin t / t) hat(phi) + ((1 - cos t) / t^2) phi phi^T,  t = |phi|
+        exp(hat(phi)) = cos(t) I + A hat(phi) + B phi phi^T,  t = |phi|,
+        A = sin(t) / t,  B = (1 - cos t) / t^2,  cos t = 1 - B t^2.
 
-    with the Taylor series of sin(t)/t and (1 - cos t)/t^2 below |phi| = 1e-4, exact to round-off
-    near the identity.
+    For t < 0.1 rad (nearly every step of a simulation: dt |omega| is a few hundredths) A, B come
+    from their even Taylor series to t^10, exact to round-off (next term < 1e-16); otherwise from
+    sin and cos, with the series below t = 1e-4.
     """
     phi = np.asarray(phi, dtype=float)
     t2 = np.einsum("...i,...i->...", phi, phi)
-    small = t2 < 1e-8
-    ts = np.sqrt(np.where(small, 1.0, t2))
-    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
-    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
-    R = (phi[..., :, None] * phi[..., None, :]) * b[..., None, None]
-    R += hat(phi) * a[..., None, None]
-    R += np.eye(3) * (1.0 - b * t2)[..., None, None]  # 1 - b t^2 = cos t
+    if t2.size and t2.max() < 0.01:
+        A = 1.0 - t2 / 6.0 * (
+            1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0)))
+        )
+        B = 0.5 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))))
+    else:
+        small = t2 < 1e-8
+        ts = np.sqrt(np.where(small, 1.0, t2))
+        A = np.where(small, 1.0 - t2 / 6.0, np.sin(ts) / ts)
+        B = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    R = (phi[..., :, None] * phi[..., None, :]) * B[..., None, None]
+    R += hat(phi) * A[..., None, None]
+    R += np.eye(3) * (1.0 - B * t2)[..., None, None]
     return R
 
 
