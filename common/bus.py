@@ -18,6 +18,12 @@ A subscription is a queue: the transport pushes :class:`Sample` objects, the rol
 unbounded unless a ``capacity`` is given, and then each overflow drops the oldest sample and is
 counted in ``overflowed``.
 
+One-shot queries: :meth:`Bus.queryable` answers :meth:`Bus.get` with the replies of a handler
+(``handler(query_key_expr) -> [(key, payload), ...]``; a reply must match both the query and
+the queryable's key expression, else it is dropped). :class:`LastValueCache` is such a queryable
+holding the latest payload of every key under a key expression (the supervisor runs one, so an
+agent that rejoins can fetch its own last message).
+
 Every bus records, in declaration order, ``declared_publications``, ``declared_subscriptions``
 and ``declared_tokens`` (key strings), so a test can show a role declares exactly the keys it
 should.
@@ -28,7 +34,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Protocol, Self, runtime_checkable
 
@@ -165,6 +171,19 @@ class Token(Protocol):
     def undeclare(self) -> None: ...
 
 
+QueryHandler = Callable[[str], Iterable[tuple[str, bytes]]]
+"""Answers a query on a key expression with (concrete key, payload) replies."""
+
+
+@runtime_checkable
+class Queryable(Protocol):
+    """Answers :meth:`Bus.get` queries on a key expression until undeclared (or its bus closes)."""
+
+    key_expr: str
+
+    def undeclare(self) -> None: ...
+
+
 @runtime_checkable
 class Bus(Protocol):
     """The one seam for transport. Use as a context manager; close() is idempotent."""
@@ -186,6 +205,15 @@ class Bus(Protocol):
     def subscribe_alive(self, key_expr: str, *, history: bool = True) -> Subscription:
         """Liveliness changes matching key_expr: PUT when a token appears, DELETE when it goes.
         With history, the tokens alive now are reported first as PUTs."""
+        ...
+
+    def get(self, key_expr: str, timeout: float = 1.0) -> list[Sample]:
+        """One-shot query: the replies of every queryable matching key_expr, waiting at most
+        timeout seconds; an empty list if there is none."""
+        ...
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> Queryable:
+        """Answer queries intersecting key_expr with handler(query_key_expr)."""
         ...
 
     def close(self) -> None: ...
@@ -294,6 +322,7 @@ class InMemoryHub:
         self._live_subs: list[QueueSubscription] = []
         self._tokens: dict[str, int] = {}  # key -> number of live tokens on it
         self._route_cache: dict[str, list[QueueSubscription]] = {}
+        self._queryables: list[InMemoryQueryable] = []
 
     def bus(self, name: str = "") -> InMemoryBus:
         """A new bus on this hub; name is for diagnostics (e.g. "agent/3")."""
@@ -371,6 +400,53 @@ class InMemoryHub:
     def alive(self, key_expr: str) -> set[str]:
         with self._lock:
             return {k for k in self._tokens if includes(key_expr, k)}
+
+    # --- queries
+    def _add_queryable(self, q: InMemoryQueryable) -> None:
+        with self._lock:
+            self._queryables.append(q)
+
+    def _remove_queryable(self, q: InMemoryQueryable) -> None:
+        with self._lock:
+            if q in self._queryables:
+                self._queryables.remove(q)
+
+    def query(self, key_expr: str) -> list[Sample]:
+        """Every reply of every live queryable to a query on key_expr (the handlers run in the
+        caller's thread, outside the hub's lock). Replies that do not match both the query and
+        the queryable's key expression are dropped, as Zenoh refuses them."""
+        with self._lock:
+            live = [q for q in self._queryables if q.live]
+        out: list[Sample] = []
+        for q in live:
+            for key, payload in q.handler(key_expr):
+                try:
+                    check_key(key)
+                except ValueError:
+                    continue
+                if includes(key_expr, key) and includes(q.key_expr, key):
+                    out.append(Sample(key, bytes(payload)))
+        return out
+
+
+class InMemoryQueryable:
+    """Queryable of an :class:`InMemoryBus`; dead once undeclared or its bus is closed."""
+
+    def __init__(self, bus: InMemoryBus, key_expr: str, handler: QueryHandler) -> None:
+        self.key_expr = key_expr
+        self.handler = handler
+        self._bus = bus
+        self._declared = True
+        bus.hub._add_queryable(self)
+
+    @property
+    def live(self) -> bool:
+        return self._declared and not self._bus.closed
+
+    def undeclare(self) -> None:
+        """Stop answering. Idempotent."""
+        self._declared = False
+        self._bus.hub._remove_queryable(self)
 
 
 class InMemoryPublisher:
@@ -470,6 +546,19 @@ class InMemoryBus:
         self._check_open()
         return self.hub.alive(key_expr)
 
+    def get(self, key_expr: str, timeout: float = 1.0) -> list[Sample]:
+        """The replies of every queryable on the hub to key_expr (answered synchronously, so
+        timeout is not needed here)."""
+        check_key_expr(key_expr)
+        self._check_open()
+        return self.hub.query(key_expr)
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> InMemoryQueryable:
+        check_key_expr(key_expr)
+        with self._lock:
+            self._check_open()
+            return InMemoryQueryable(self, key_expr, handler)
+
     def close(self) -> None:
         """Withdraw this bus's tokens, close its subscriptions. Idempotent."""
         with self._lock:
@@ -486,6 +575,83 @@ class InMemoryBus:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# A last-value cache
+
+
+class LastValueCache:
+    """Holds the latest payload of every key under ``key_expr`` and answers :meth:`Bus.get`.
+
+    It subscribes to key_expr and declares a queryable on it; a daemon thread moves received
+    samples into a dict (key -> latest payload). A query on a key expression is answered with
+    the latest payload of every cached key it matches. Use as a context manager or call
+    :meth:`close`; closing the bus also stops it. Any bus works (in memory or Zenoh).
+
+    Keys listed in ``exclude`` (key expressions) are not cached (e.g. high-rate keys nobody
+    needs to recover).
+    """
+
+    def __init__(self, bus: Bus, key_expr: str, *, exclude: Iterable[str] = ()) -> None:
+        check_key_expr(key_expr)
+        self.key_expr = key_expr
+        self.exclude = tuple(check_key_expr(e) for e in exclude)
+        self._latest: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._sub = bus.subscribe(key_expr)
+        self._queryable = bus.queryable(key_expr, self._answer)
+        self._thread = threading.Thread(target=self._pump, name="last-value-cache", daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        while not self._stop.is_set():
+            sample = self._sub.recv(timeout=0.1)
+            if sample is None:
+                if getattr(self._sub, "closed", False):
+                    return
+                continue
+            self._store(sample)
+            for more in self._sub.drain():
+                self._store(more)
+
+    def _store(self, sample: Sample) -> None:
+        if sample.kind != PUT or any(includes(e, sample.key) for e in self.exclude):
+            return
+        with self._lock:
+            self._latest[sample.key] = sample.payload
+
+    def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
+        # Only the pump thread pops samples (two poppers could store an older payload last), so
+        # a sample put a moment ago may not be cached yet.
+        with self._lock:
+            return [(k, v) for k, v in self._latest.items() if includes(query_key_expr, k)]
+
+    def latest(self, key: str) -> bytes | None:
+        """The latest payload cached for a concrete key, or None."""
+        with self._lock:
+            return self._latest.get(key)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._latest)
+
+    def close(self) -> None:
+        """Stop caching and answering. Idempotent."""
+        self._stop.set()
+        try:
+            self._queryable.undeclare()
+        finally:
+            self._sub.close()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(1.0)
 
     def __enter__(self) -> Self:
         return self

@@ -13,6 +13,7 @@ Symbols (NED inertial frame {O}, see docs/SYMBOLS.md and common/states.py):
     UavCmdMsg     agent j -> world: the control inputs of UAV j (f_t_dot, omega_B)
     LeaderCmdMsg  leader -> agent 1: the operator input u_user and its derivative
     EventMsg      faults, deadline misses, restarts, refused messages (for the monitor)
+    TickMsg       world -> leader (and anyone): tick k has started, its states are out
 
 Validation on decode raises :class:`DecodeError` and nothing else, whatever the bytes; its
 ``reason`` is one of :data:`REASONS`:
@@ -204,8 +205,25 @@ class EventMsg:
     detail: str = _text(MAX_LONG_TEXT)  # free text
 
 
-Message = VnfMsg | UavStateMsg | UavCmdMsg | LeaderCmdMsg | EventMsg
-MESSAGE_TYPES: tuple[type, ...] = (VnfMsg, UavStateMsg, UavCmdMsg, LeaderCmdMsg, EventMsg)
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class TickMsg:
+    """World -> leader (and monitors): the announcement that tick k has started (its UAV states
+    are published alongside). Key: ``platoon/<run>/world/tick`` (common.roles.world_tick_key)."""
+
+    TAG: ClassVar[str] = "tick"
+    tick: int = _tick()
+    t: float = _float()  # simulation time k dt [s]
+
+
+Message = VnfMsg | UavStateMsg | UavCmdMsg | LeaderCmdMsg | EventMsg | TickMsg
+MESSAGE_TYPES: tuple[type, ...] = (
+    VnfMsg,
+    UavStateMsg,
+    UavCmdMsg,
+    LeaderCmdMsg,
+    EventMsg,
+    TickMsg,
+)
 
 # per class: tuple of (name, kind, max_len); per tag: the class
 _SCHEMAS: dict[type, tuple[tuple[str, str, int], ...]] = {

@@ -14,6 +14,10 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
   streams PUT / DELETE changes, de-duplicated (Zenoh 1.10 repeats a token's PUT to a
   history=True liveliness subscriber when its session runs liveliness gets). The bus holds
   every token it declared: Zenoh undeclares a token whose Python object is dropped.
+* Queries: :meth:`ZenohBus.queryable` declares a Zenoh queryable whose callback replies with a
+  :data:`common.bus.QueryHandler`'s (key, payload) pairs (a reply that does not intersect the
+  query is dropped: Zenoh would refuse it); :meth:`ZenohBus.get` collects the replies of a
+  one-shot ``get``, bounded by its timeout.
 * The link lease (``transport/link/tx/lease``, default here 1000 ms instead of Zenoh's 10 s)
   bounds how long a frozen peer or a partition goes unnoticed; a killed process is noticed at
   once (its socket closes).
@@ -26,6 +30,7 @@ from __future__ import annotations
 
 import atexit
 import json
+import logging
 import threading
 import time
 import weakref
@@ -38,6 +43,7 @@ from common.bus import (
     DELETE,
     PUT,
     BusError,
+    QueryHandler,
     QueueSubscription,
     Sample,
     check_key,
@@ -132,6 +138,42 @@ class ZenohToken:
         self.undeclare()
 
 
+class ZenohQueryable:
+    """A Zenoh queryable answering with a QueryHandler."""
+
+    def __init__(self, bus: ZenohBus, key_expr: str, handle: Any) -> None:
+        self.key_expr = key_expr
+        self._bus = bus
+        self._handle: Any = handle
+
+    def undeclare(self) -> None:
+        """Stop answering. Idempotent; a no-op once the bus is closed."""
+        handle, self._handle = self._handle, None
+        if handle is not None and not self._bus.closed:
+            try:
+                handle.undeclare()
+            except zenoh.ZError:
+                pass
+
+
+def _query_callback(handler: QueryHandler):
+    def on_query(query: Any) -> None:
+        query_ke = query.key_expr
+        try:
+            replies = list(handler(str(query_ke)))
+        except Exception:  # a handler bug must not kill Zenoh's callback thread
+            logging.getLogger("platoon.zenoh_bus").exception("queryable handler failed")
+            return
+        for key, payload in replies:
+            try:
+                if query_ke.intersects(zenoh.KeyExpr(key)):
+                    query.reply(key, bytes(payload))
+            except (zenoh.ZError, ValueError, TypeError):
+                continue
+
+    return on_query
+
+
 def _data_callback(sub: QueueSubscription):
     push = sub.push
 
@@ -211,6 +253,7 @@ class ZenohBus:
         # Zenoh undeclares a token when its Python object is dropped: the bus holds every token
         # until it is undeclared or the bus closes (as InMemoryBus does).
         self._tokens: list[ZenohToken] = []
+        self._queryables: list[ZenohQueryable] = []
         conf = make_config(
             mode, connect=endpoints, listen=listen, lease_ms=lease_ms, extra=extra_config
         )
@@ -305,6 +348,30 @@ class ZenohBus:
         for reply in replies:
             if reply.ok is not None:
                 out.add(str(reply.ok.key_expr))
+        return out
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> ZenohQueryable:
+        """Answer queries intersecting key_expr with handler(query_key_expr)."""
+        check_key_expr(key_expr)
+        with self._lock:
+            self._check_open()
+            handle = self._session.declare_queryable(key_expr, _query_callback(handler))
+            q = ZenohQueryable(self, key_expr, handle)
+            self._queryables.append(q)  # a dropped handle would undeclare it
+            return q
+
+    def get(self, key_expr: str, timeout: float = 1.0) -> list[Sample]:
+        """A one-shot Zenoh get: every ok reply (key, payload), waiting at most timeout s."""
+        check_key_expr(key_expr)
+        self._check_open()
+        try:
+            replies = self._session.get(key_expr, timeout=timeout)
+            out = []
+            for reply in replies:
+                if reply.ok is not None:
+                    out.append(Sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        except zenoh.ZError as exc:
+            raise BusError(f"get on {key_expr} failed: {exc}") from None
         return out
 
     def close(self) -> None:

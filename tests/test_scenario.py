@@ -114,7 +114,7 @@ def test_east_turns_ninety_degrees_right():
 def test_v_and_echelon_offsets():
     v = load_scenario("v")
     assert v.n_uavs == 9 and v.duration == 40.0
-    assert [l_j[1] for l_j in v.offsets] == [2.0, -2.0] * 4
+    assert [l_j[1] for l_j in v.offsets] == [(-1) ** j * 2.0 * (j + 1) for j in range(8)]
     e = load_scenario("echelon")
     assert e.n_uavs == 10 and e.duration == 40.0
     assert e.offsets == ((3.0, 2.0, 0.0),) * 9

@@ -1,0 +1,80 @@
+"""``python -m agent``: the agent role's command line (agent/main.py has the behaviour)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from agent.main import AgentConfig, main
+from common.roles import add_common_arguments, run_role, scenario_from_args
+
+
+def _index(text: str) -> int:
+    try:
+        j = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if j < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {j}")
+    return j
+
+
+def _seconds(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 <= x < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return x
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m agent",
+        description="Agent J: VNF N_J and UAV J's local controller. Reads only its airframe's "
+        "state and its predecessor's VNF (agent 1: the leader's command); writes only its VNF "
+        "and its airframe command. Prints READY once its bus is open.",
+    )
+    add_common_arguments(parser)
+    parser.add_argument("--id", type=_index, required=True, metavar="J", help="UAV index, 1 = head")
+    parser.add_argument(
+        "--rejoin",
+        action="store_true",
+        help="restart after a crash: start from the current tick, continuing the VNF from its "
+        "last message in the run's last-value cache (else from the UAV's measured state)",
+    )
+    parser.add_argument(
+        "--rejoin-max-age",
+        type=_seconds,
+        default=5.0,
+        metavar="S",
+        help="oldest cached VnfMsg a rejoin continues from, in simulated seconds (default 5)",
+    )
+    return parser
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    scenario = scenario_from_args(parser, args)
+    if args.id > scenario.n_uavs:
+        parser.error(f"--id: {args.id} is not a UAV of this scenario (n_uavs = {scenario.n_uavs})")
+    config = AgentConfig(
+        scenario=scenario,
+        run=args.run,
+        j=args.id,
+        rejoin=args.rejoin,
+        rejoin_max_age_s=args.rejoin_max_age,
+    )
+
+    def body(bus, ready, stop) -> int:
+        result = main(config, bus, ready=ready, stop=stop)
+        return 0 if result.completed or stop.is_set() else 1
+
+    return run_role(f"agent/{args.id}", args.log_level, args.connect, body)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

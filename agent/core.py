@@ -1,0 +1,502 @@
+"""Agent j's per-tick mathematics: VNF N_j (Sec. II; agent 1: the forefront VNF N_1 of Sec. IV)
+and UAV j's local controller (Sec. III), as pure functions of explicit state.
+
+The numbers are those of the in-process reference, tools/simulation.py, computed for one row:
+the same functions (``leader_update``, ``twist_rate`` / ``speed_rate`` / ``chain_coefficient``,
+``follower_update``, ``jerk``, ``local_control``, ``agent.vnf.step``) in the same order and the
+same arithmetic form, so an agent reproduces the simulation's VNF and the command of its UAV.
+Not always to the last bit: numpy's batched linear algebra in ``local_control`` (N rows in the
+simulation, one here) can differ by an ulp, which the closed loop carries to about 1e-11 after
+a few hundred ticks (tests/test_roles.py checks 1e-9).
+
+Information pattern (``scenario.information``; NOTES.md "The information pattern";
+tools/simulation.py docstring). ``lag = (1 if previous-tick else 0) + link_delay_ticks``. At tick
+k follower j uses its predecessor's VnfMsg of tick ``needed = max(k - lag, 0)``:
+
+    age 0 (chain, and tick 0 of every pattern)
+        the simulation's chain: stage A (twist_rate) with the predecessor's same-tick p, p_dot,
+        p_ddot, stage B as c + b s_ddot_pred with c from speed_rate on the predecessor's jerk
+        without its s_ddot term and b = chain_coefficient; own jerk = jerk(w_dot, 0) + R e1 s_ddot.
+    age >= 1
+        follower_update on the predecessor's kinematics, propagated by its age with its own rates
+        (tools.simulation.propagate) if ``predictor``; own jerk = jerk(w_dot, s_ddot).
+
+Agent 1 uses the leader's LeaderCmdMsg of the same tick (the operator command is never stale);
+its own jerk takes the chain form when the simulation's does (lag 0 or tick 0, n_uavs > 1).
+
+Predecessor messages that arrive before they are needed wait in ``AgentState.inbox`` (ascending
+tick, nothing older than the current ``needed`` tick). The input of tick k is the oldest inbox
+message with ``needed <= tick <= k`` (exactly the ``needed`` one whenever it was delivered, since
+a link delivers in order); if the oldest buffered message is already newer than k, the needed
+ones can no longer arrive and the agent jumps ahead (:func:`jump`).
+
+A VnfMsg carries the sender's w_dot and s_ddot but not u_LI_dot, theta_dot: the follower never
+needs the predecessor's roll-law states (only p, R, s, s_dot, w and their rates), so they are
+propagated with zero rates, which leaves every quantity the follower uses exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from agent.local_control import local_control
+from agent.vnf import (
+    FrameKinematics,
+    chain_coefficient,
+    follower_update,
+    jerk,
+    kinematics,
+    speed_rate,
+    twist_rate,
+    velocity_and_acceleration,
+)
+from agent.vnf import step as vnf_step
+from common.airframe import AeroCoefficients, Airframe
+from common.gains import LocalGains, OperatorScale, VnfGains
+from common.scenario import Scenario
+from common.states import AirframeMeasurement, VnfRates, VnfState
+from common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg
+from leader.forefront import leader_update
+from tools.simulation import SimState, initial_state, make_context, propagate
+
+INBOX_CAPACITY = 1024  # predecessor messages held at most; beyond, the oldest is dropped
+HOLD_TICKS = 10  # over a gap, a VNF's rates are held this long, then its twist (coast)
+
+PredecessorMsg = VnfMsg | LeaderCmdMsg
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentParams:
+    """The scenario-derived constants of agent j."""
+
+    j: int  # UAV / VNF index, 1 = head
+    n_uavs: int
+    n_ticks: int  # the run's last tick
+    dt: float  # [s]
+    lag: int  # age in ticks of the predecessor message a follower uses (0: same tick)
+    predictor: bool  # propagate a stale predecessor message by its age
+    l: np.ndarray  # (1, 3) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
+    vnf_gains: VnfGains
+    local_gains: LocalGains
+    airframe: Airframe
+    estimated_aero: AeroCoefficients
+    scale: OperatorScale  # eta1..eta3 (agent 1)
+
+    @property
+    def is_head(self) -> bool:
+        return self.j == 1
+
+
+def agent_params(scenario: Scenario, j: int) -> AgentParams:
+    """The constants of agent j (1 <= j <= n_uavs, else ValueError)."""
+    if isinstance(j, bool) or not isinstance(j, int) or not 1 <= j <= scenario.n_uavs:
+        raise ValueError(f"agent index must be in 1..{scenario.n_uavs}, got {j!r}")
+    info = scenario.information
+    offsets = np.asarray(scenario.offsets, dtype=float).reshape(-1, 3)
+    return AgentParams(
+        j=j,
+        n_uavs=scenario.n_uavs,
+        n_ticks=scenario.n_ticks,
+        dt=scenario.dt,
+        lag=(1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks,
+        predictor=info.predictor,
+        l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
+        vnf_gains=scenario.vnf_gains,
+        local_gains=scenario.local_gains,
+        airframe=scenario.airframe,
+        estimated_aero=scenario.estimated_aero,
+        scale=scenario.operator.scale,
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentState:
+    """Everything agent j carries from one tick to the next, at the start of tick ``tick``."""
+
+    tick: int
+    vnf: VnfState  # (1) N_j
+    s_ref: np.ndarray | None  # (1,) the leader's reference forward speed [m/s]; agent 1 only
+    inbox: tuple[PredecessorMsg, ...]  # accepted predecessor messages not yet used, by tick
+    rates: VnfRates | None  # (1) rates of the last computed tick (propagation over a gap)
+
+
+def initial_agent_state(params: AgentParams, platoon: SimState) -> AgentState:
+    """Agent j's rows of the platoon's initial state (tools.simulation.initial_state)."""
+    i = params.j - 1
+    return AgentState(
+        tick=platoon.tick,
+        vnf=platoon.vnf.take(slice(i, i + 1)),
+        s_ref=platoon.s_ref.copy() if params.is_head else None,
+        inbox=(),
+        rates=None,
+    )
+
+
+def initial_agent_state_of(scenario: Scenario, j: int) -> AgentState:
+    """:func:`initial_agent_state` straight from a scenario."""
+    return initial_agent_state(
+        agent_params(scenario, j), initial_state(scenario, make_context(scenario))
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Wire <-> state
+
+
+def vnf_state_of(msg: VnfMsg) -> VnfState:
+    """The (1)-row VnfState a VnfMsg carries."""
+    return VnfState(
+        p=np.asarray(msg.p, dtype=float).reshape(1, 3),
+        R=np.asarray(msg.R, dtype=float).reshape(1, 3, 3),
+        s=np.array([msg.s]),
+        s_dot=np.array([msg.s_dot]),
+        w=np.asarray(msg.w, dtype=float).reshape(1, 3),
+        u_LI=np.array([msg.u_LI]),
+        theta=np.array([msg.theta]),
+    )
+
+
+def vnf_rates_of(msg: VnfMsg) -> VnfRates:
+    """The rates a VnfMsg carries; u_LI_dot and theta_dot are not on the wire (zero here)."""
+    return VnfRates(
+        w_dot=np.asarray(msg.w_dot, dtype=float).reshape(1, 3),
+        s_ddot=np.array([msg.s_ddot]),
+        u_LI_dot=np.zeros(1),
+        theta_dot=np.zeros(1),
+    )
+
+
+def measurement_of(msg: UavStateMsg) -> AirframeMeasurement:
+    """The (1)-row AirframeMeasurement a UavStateMsg carries."""
+    return AirframeMeasurement(
+        p=np.asarray(msg.p, dtype=float).reshape(1, 3),
+        R=np.asarray(msg.R, dtype=float).reshape(1, 3, 3),
+        p_dot=np.asarray(msg.p_dot, dtype=float).reshape(1, 3),
+        p_ddot=np.asarray(msg.p_ddot, dtype=float).reshape(1, 3),
+        f_t=np.array([msg.f_t]),
+        v_w=np.asarray(msg.v_w, dtype=float).reshape(1, 3),
+        v_w_dot=np.asarray(msg.v_w_dot, dtype=float).reshape(1, 3),
+    )
+
+
+def vnf_message(j: int, tick: int, dt: float, x: VnfState, rates: VnfRates) -> VnfMsg:
+    """VnfMsg of VNF j at a tick: its state and its rates."""
+    return VnfMsg(
+        j=j,
+        tick=tick,
+        t=tick * dt,
+        p=x.p[0],
+        R=x.R[0],
+        s=float(x.s[0]),
+        s_dot=float(x.s_dot[0]),
+        w=x.w[0],
+        w_dot=rates.w_dot[0],
+        s_ddot=float(rates.s_ddot[0]),
+        u_LI=float(x.u_LI[0]),
+        theta=float(x.theta[0]),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# The inbox of predecessor messages
+
+
+def needed_tick(params: AgentParams, k: int) -> int:
+    """Tick of the predecessor message agent j uses at tick k: k for agent 1 (the operator),
+    max(k - lag, 0) for a follower."""
+    return k if params.is_head else max(k - params.lag, 0)
+
+
+def buffer_input(state: AgentState, msg: PredecessorMsg) -> tuple[AgentState, int]:
+    """The state with an accepted predecessor message appended to the inbox (the caller's
+    LinkGuard has checked sender and order), and how many old messages the capacity dropped."""
+    inbox = state.inbox + (msg,)
+    dropped = max(len(inbox) - INBOX_CAPACITY, 0)
+    return replace(state, inbox=inbox[dropped:]), dropped
+
+
+def select_input(state: AgentState, params: AgentParams) -> PredecessorMsg | None:
+    """The predecessor message tick ``state.tick`` uses: the oldest inbox message with
+    needed <= tick <= state.tick, or None if it has not arrived yet."""
+    lo, k = needed_tick(params, state.tick), state.tick
+    for msg in state.inbox:
+        if lo <= msg.tick <= k:
+            return msg
+        if msg.tick > k:
+            break
+    return None
+
+
+def input_lost(state: AgentState, params: AgentParams) -> int | None:
+    """If the inbox holds only messages newer than the current tick, the ones this tick needs
+    can no longer arrive (a link delivers in order): the tick to jump to, else None."""
+    if select_input(state, params) is None and state.inbox and state.inbox[0].tick > state.tick:
+        return state.inbox[0].tick
+    return None
+
+
+def _prune(inbox: tuple[PredecessorMsg, ...], keep_from: int) -> tuple[PredecessorMsg, ...]:
+    return tuple(m for m in inbox if m.tick >= keep_from)
+
+
+# ---------------------------------------------------------------------------------------------
+# One tick
+
+
+def _follower_rates(
+    x: VnfState, pred: VnfMsg, k: int, params: AgentParams
+) -> tuple[VnfRates, np.ndarray]:
+    """Rates of follower N_j and its jerk p_dddot (1, 3) from its predecessor's message."""
+    gains, g = params.vnf_gains, params.airframe.g
+    l = params.l
+    pred_x = vnf_state_of(pred)
+    age = k - pred.tick
+    if age == 0:
+        # the simulation's chain: stage A, then s_ddot = c + b s_ddot_pred
+        pp_dot, pp_ddot = velocity_and_acceleration(pred_x)
+        a = twist_rate(pred_x.p, pp_dot, pp_ddot, x, l, gains, g)
+        pred_jerk0 = jerk(pred_x, np.asarray(pred.w_dot, dtype=float).reshape(1, 3), np.zeros(1))
+        c = speed_rate(a, pp_ddot, pred_jerk0, x, l, gains)
+        b = chain_coefficient(pred_x.R, x, l)
+        s_ddot = np.array([float(c[0]) + float(b[0]) * pred.s_ddot])
+        rates = VnfRates(w_dot=a.w_dot, s_ddot=s_ddot, u_LI_dot=a.u_LI_dot, theta_dot=a.theta_dot)
+        return rates, jerk(x, a.w_dot, np.zeros(1)) + x.R[:, :, 0] * s_ddot[:, None]
+    pred_rates = vnf_rates_of(pred)
+    if params.predictor:
+        pred_x = propagate(pred_x, pred_rates, age, params.dt)
+    rates, _ = follower_update(kinematics(pred_x, pred_rates), x, l, gains, g)
+    return rates, jerk(x, rates.w_dot, rates.s_ddot)
+
+
+def _head_rates(
+    x: VnfState, s_ref: np.ndarray, cmd: LeaderCmdMsg, k: int, params: AgentParams
+) -> tuple[VnfRates, np.ndarray, np.ndarray]:
+    """Rates of the forefront VNF N_1, its jerk (1, 3) and its reference speed's rate (1,)."""
+    rates, _ = leader_update(
+        x, s_ref, cmd.u, cmd.u_dot, params.scale, params.vnf_gains, params.airframe.g
+    )
+    s_ref_dot = params.scale.eta1 * np.asarray(cmd.u, dtype=float)[:1]
+    if params.n_uavs > 1 and (params.lag == 0 or k == 0):  # the simulation's chain form
+        p_dddot = jerk(x, rates.w_dot, np.zeros(1)) + x.R[:, :, 0] * rates.s_ddot[:, None]
+    else:
+        p_dddot = jerk(x, rates.w_dot, rates.s_ddot)
+    return rates, p_dddot, s_ref_dot
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class VnfUpdate:
+    """What the VNF layer computes at tick k; the local layer and the Euler step use it."""
+
+    msg: VnfMsg  # the VnfMsg of tick k (state and rates)
+    rates: VnfRates  # (1)
+    p_dot: np.ndarray  # (1, 3) the VNF's velocity
+    p_ddot: np.ndarray  # (1, 3) its acceleration
+    p_dddot: np.ndarray  # (1, 3) its jerk
+    s_ref_next: np.ndarray | None  # (1,) agent 1's reference speed at tick k + 1
+
+
+def vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
+    """The VNF layer of tick ``state.tick``: the rates of N_j (Sec. II; agent 1: Sec. IV) from
+    the predecessor input :func:`select_input` chose (agent 1: the leader's command of this
+    tick), and its kinematics. Needs no measurement, so an agent publishes its VnfMsg (what its
+    follower waits for) before it runs the local layer."""
+    k = state.tick
+    if not needed_tick(params, k) <= pred.tick <= k:
+        raise ValueError(f"agent {params.j} at tick {k} cannot use a predecessor tick {pred.tick}")
+    x = state.vnf
+    s_ref = state.s_ref
+    if params.is_head:
+        if not isinstance(pred, LeaderCmdMsg) or s_ref is None:
+            raise TypeError("agent 1 needs the leader's LeaderCmdMsg and its s_ref")
+        rates, p_dddot, s_ref_dot = _head_rates(x, s_ref, pred, k, params)
+        s_ref = s_ref + params.dt * s_ref_dot
+    else:
+        if not isinstance(pred, VnfMsg):
+            raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
+        rates, p_dddot = _follower_rates(x, pred, k, params)
+    p_dot, p_ddot = velocity_and_acceleration(x)
+    return VnfUpdate(
+        msg=vnf_message(params.j, k, params.dt, x, rates),
+        rates=rates,
+        p_dot=p_dot,
+        p_ddot=p_ddot,
+        p_dddot=p_dddot,
+        s_ref_next=s_ref,
+    )
+
+
+def local_command(
+    state: AgentState, update: VnfUpdate, meas_msg: UavStateMsg, params: AgentParams
+) -> UavCmdMsg:
+    """The local control layer (21)-(27) of UAV j at tick ``state.tick``: its command from its
+    measurement and its VNF's kinematics."""
+    k = state.tick
+    if meas_msg.j != params.j or meas_msg.tick != k:
+        raise ValueError(
+            f"agent {params.j} at tick {k} got the state of {meas_msg.j}@{meas_msg.tick}"
+        )
+    x = state.vnf
+    own = FrameKinematics(p=x.p, p_dot=update.p_dot, p_ddot=update.p_ddot, p_dddot=update.p_dddot)
+    cmd = local_control(
+        own,
+        x.R,
+        x.w,
+        measurement_of(meas_msg),
+        params.local_gains,
+        params.airframe,
+        params.estimated_aero,
+    )
+    return UavCmdMsg(j=params.j, tick=k, f_t_dot=float(cmd.f_t_dot[0]), omega_B=cmd.omega_B[0])
+
+
+def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentState:
+    """The Euler step of the VNF (agent.vnf.step) and of s_ref: the state of tick k + 1."""
+    k = state.tick
+    return AgentState(
+        tick=k + 1,
+        vnf=vnf_step(state.vnf, update.rates, params.dt),
+        s_ref=update.s_ref_next,
+        inbox=_prune(state.inbox, needed_tick(params, k + 1)),
+        rates=update.rates,
+    )
+
+
+def agent_step(
+    state: AgentState, meas_msg: UavStateMsg, pred: PredecessorMsg, params: AgentParams
+) -> tuple[VnfMsg, UavCmdMsg, AgentState]:
+    """Tick ``state.tick`` of agent j: :func:`vnf_update`, :func:`local_command`,
+    :func:`advance`. Returns (VnfMsg, UavCmdMsg, next state)."""
+    update = vnf_update(state, pred, params)
+    cmd = local_command(state, update, meas_msg, params)
+    return update.msg, cmd, advance(state, update, params)
+
+
+def warm_up(params: AgentParams, state: AgentState) -> None:
+    """Throw-away ticks on made-up inputs (both forms of the update), so that first-call costs
+    are paid before tick 0 instead of in it. Pure: nothing is kept."""
+    x = state.vnf
+    meas = UavStateMsg(
+        j=params.j,
+        tick=0,
+        t=0.0,
+        p=x.p[0],
+        R=x.R[0],
+        p_dot=x.R[0][:, 0] * x.s[0],
+        p_ddot=np.zeros(3),
+        f_t=0.0,
+        v_w=np.zeros(3),
+        v_w_dot=np.zeros(3),
+    )
+    if params.is_head:
+        cmd = LeaderCmdMsg(tick=0, t=0.0, u=np.zeros(3), u_dot=np.zeros(3))
+        agent_step(replace(state, tick=0, s_ref=x.s[:1].copy()), meas, cmd, params)
+        return
+    pred = vnf_message(params.j - 1, 0, params.dt, x, _zero_rates())
+    agent_step(replace(state, tick=0), meas, pred, params)  # age 0: the chain form
+    one = replace(meas, tick=1)
+    agent_step(replace(state, tick=1), one, pred, replace(params, lag=1))  # age 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Gaps and rejoining
+
+
+def _zero_rates() -> VnfRates:
+    return VnfRates(
+        w_dot=np.zeros((1, 3)), s_ddot=np.zeros(1), u_LI_dot=np.zeros(1), theta_dot=np.zeros(1)
+    )
+
+
+def coast(x: VnfState, rates: VnfRates | None, ticks: int, dt: float) -> VnfState:
+    """A VNF carried over a gap of ``ticks`` ticks without inputs: Euler steps with its own
+    ``rates`` held for the first HOLD_TICKS ticks (tools.simulation.propagate, the short-delay
+    predictor: its first tick is exactly the step the VNF would have taken), then with zero
+    rates, holding its twist (w, s_dot) instead. Held rates are the better guess for a few
+    ticks, but over a long gap they let w drift by w_dot per second; coasting keeps the frames
+    of a stalled string together (agent/main.py, "Rejoin"). No rates: coast from the start."""
+    held = min(ticks, HOLD_TICKS) if rates is not None else 0
+    if held > 0:
+        x = propagate(x, rates, held, dt)
+    return propagate(x, _zero_rates(), max(ticks - held, 0), dt)
+
+
+def jump(state: AgentState, tick: int, params: AgentParams) -> AgentState:
+    """Skip ahead to ``tick`` (> state.tick) when the inputs of the ticks in between can no longer
+    arrive (the agent's own airframe state or its predecessor's messages skipped them): the VNF
+    is carried forward by :func:`coast` with the last rates it computed (none: coasting), s_ref
+    is held, and inbox messages too old for ``tick`` are dropped."""
+    if tick <= state.tick:
+        raise ValueError(f"jump to {tick} from tick {state.tick}: not ahead")
+    return AgentState(
+        tick=tick,
+        vnf=coast(state.vnf, state.rates, tick - state.tick, params.dt),
+        s_ref=state.s_ref,
+        inbox=_prune(state.inbox, needed_tick(params, tick)),
+        rates=state.rates,
+    )
+
+
+def vnf_from_measurement(meas_msg: UavStateMsg) -> VnfState:
+    """A VNF placed on its UAV: p_N = p_B, speed s = |p_B_dot|, R_N with e1 along p_B_dot and e2
+    the UAV's right wing made orthogonal to it (so e = 0 and e_dot = 0 at once; constraint (2)
+    holds), no rates, roll-law states zero."""
+    v = np.asarray(meas_msg.p_dot, dtype=float)
+    speed = float(np.linalg.norm(v))
+    R_B = np.asarray(meas_msg.R, dtype=float)
+    if speed < 1e-6:
+        R = R_B.copy()
+    else:
+        e1 = v / speed
+        e2 = R_B[:, 1] - (R_B[:, 1] @ e1) * e1
+        n2 = float(np.linalg.norm(e2))
+        if n2 < 1e-6:  # flying along the wing: any e2 orthogonal to e1
+            e2 = np.cross(e1, R_B[:, 2])
+            n2 = float(np.linalg.norm(e2))
+        e2 = e2 / n2
+        R = np.stack((e1, e2, np.cross(e1, e2)), axis=1)
+    return VnfState(
+        p=np.asarray(meas_msg.p, dtype=float).reshape(1, 3).copy(),
+        R=R.reshape(1, 3, 3),
+        s=np.array([speed]),
+        s_dot=np.zeros(1),
+        w=np.zeros((1, 3)),
+        u_LI=np.zeros(1),
+        theta=np.zeros(1),
+    )
+
+
+def rejoin_state(
+    params: AgentParams,
+    meas_msg: UavStateMsg,
+    last: VnfMsg | None,
+    max_age_ticks: int,
+) -> tuple[AgentState, str]:
+    """The state of an agent restarting at the tick of its first airframe state ``meas_msg``.
+
+    ``last``: the agent's own last VnfMsg before it went down (from the last-value cache), if
+    any. If it is older than the current tick by at most ``max_age_ticks``, the VNF continues
+    from it, carried to the current tick by its age (:func:`coast`: its own rates for up to
+    HOLD_TICKS ticks, the first exactly the step it would have taken, then its twist held), so
+    the followers see a continuous predecessor. Otherwise the VNF starts on the UAV
+    (:func:`vnf_from_measurement`).
+    Agent 1's s_ref starts at the VNF's speed (s_ref is not on the wire). Returns (state, how).
+    """
+    k = meas_msg.tick
+    if last is not None and last.j == params.j and 0 <= k - last.tick <= max_age_ticks:
+        rates = vnf_rates_of(last)
+        vnf = coast(vnf_state_of(last), rates, k - last.tick, params.dt)
+        how = f"continued from its VnfMsg of tick {last.tick} ({k - last.tick} ticks old)"
+    else:
+        vnf, rates = vnf_from_measurement(meas_msg), None
+        why = "none cached" if last is None else f"the cached one is of tick {last.tick}"
+        how = f"placed on its UAV ({why})"
+    state = AgentState(
+        tick=k,
+        vnf=vnf,
+        s_ref=vnf.s[:1].copy() if params.is_head else None,
+        inbox=(),
+        rates=rates,
+    )
+    return state, how

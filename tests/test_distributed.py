@@ -1,0 +1,259 @@
+"""The real thing: a router, the world, the leader and N = 4 agents as OS processes
+(``python -m ...``) over real Zenoh, reproducing the in-process simulation within 1e-9 in both
+information patterns, and stopping on SIGINT within 5 s. The test process only observes, with a
+ZenohBus subscribed to ``platoon/<run>/**``. Every wait is bounded and every process is killed
+in a ``finally``."""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_roles import SEGMENT, assert_reproduces, decode_run, reference
+
+from common import keys, wire
+from common.bus import LastValueCache
+from common.router import free_port
+from common.scenario import load_scenario
+from common.zenoh_bus import ZenohBus
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[1]
+N = 4
+
+
+class Proc:
+    """A ``python -m`` subprocess; a reader thread collects its merged stdout/stderr lines."""
+
+    def __init__(self, *args: str) -> None:
+        env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+        self.args = args
+        self.popen = subprocess.Popen(
+            [sys.executable, "-m", *args],
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.lines: list[str] = []
+        self._q: queue.Queue[str] = queue.Queue()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.popen.stdout is not None
+        for line in self.popen.stdout:
+            self.lines.append(line.rstrip("\n"))
+            self._q.put(line.rstrip("\n"))
+
+    def wait_for(self, prefix: str, deadline: float) -> str:
+        while time.monotonic() < deadline:
+            try:
+                line = self._q.get(timeout=0.05)
+            except queue.Empty:
+                if self.popen.poll() is not None and self._q.empty():
+                    self._reader.join(0.5)
+                    if self._q.empty():
+                        break
+                continue
+            if line.startswith(prefix):
+                return line
+        pytest.fail(f"{self.args[0]}: no {prefix!r} line; output:\n" + "\n".join(self.lines))
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def kill(self) -> None:
+        """Kill it if it still runs, reap it, close its pipe."""
+        if self.popen.poll() is None:
+            self.popen.kill()
+        try:
+            self.popen.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+        self._reader.join(2.0)
+        if self.popen.stdout is not None:
+            self.popen.stdout.close()
+
+
+@pytest.fixture(scope="module")
+def router():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = Proc("common.router", "--listen", endpoint)
+    try:
+        proc.wait_for("READY", time.monotonic() + 15)
+        yield endpoint
+    finally:
+        if proc.popen.poll() is None:
+            proc.popen.send_signal(signal.SIGINT)
+            try:
+                proc.popen.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        proc.kill()
+
+
+def start_roles(
+    endpoint: str, run: str, overrides: list[str], pace: str = "max", world: tuple[str, ...] = ()
+) -> list[Proc]:
+    """Agents 1..N, the leader and the world (last), with extra world arguments."""
+    common = ["--scenario", "paper", "--run", run, "--connect", endpoint, "--log-level", "INFO"]
+    for o in overrides:
+        common += ["--set", o]
+    procs = [Proc("agent", *common, "--id", str(j)) for j in range(1, N + 1)]
+    procs.append(Proc("leader", *common))
+    procs.append(Proc("world", *common, "--pace", pace, "--start-timeout", "30", *world))
+    return procs
+
+
+def overrides_of(pattern: str) -> list[str]:
+    """2.5 s of the paper scenario with N UAVs, an early manoeuvre and turbulence."""
+    base = [f"n_uavs={N}", "duration=2.5", SEGMENT, "wind.turbulence_sigma=0.5"]
+    return base + ([] if pattern == "chain" else [f"information.pattern={pattern}"])
+
+
+@pytest.mark.parametrize("pattern", ["chain", "previous-tick"])
+def test_real_processes_reproduce_the_simulation(router, pattern):
+    run = f"dist-{pattern}"
+    overrides = overrides_of(pattern)
+    sc = load_scenario("paper", overrides)
+    with ZenohBus(router) as observer:
+        sub = observer.subscribe(keys.everything(run))
+        procs: list[Proc] = []
+        try:
+            procs = start_roles(router, run, overrides)
+            deadline = time.monotonic() + 60
+            for p in procs:
+                p.wait_for("READY", deadline)
+            for p in procs:
+                left = max(deadline - time.monotonic(), 0.1)
+                assert p.popen.wait(left) == 0, p.output()
+            world = procs[-1].output()
+        finally:
+            for p in procs:
+                p.kill()
+        time.sleep(0.2)  # the last messages in flight
+        samples = sub.drain()
+    m = re.search(r"finished after (\d+) ticks in ([\d.]+) s \((\d+) ticks/s", world)
+    assert m is not None, world
+    print(f"\n{pattern}: {m.group(1)} ticks in {m.group(2)} s = {m.group(3)} ticks/s")
+    worst = assert_reproduces(sc, samples)
+    print(f"{pattern}: largest deviation from the simulation {worst:.3g}")
+
+
+def test_a_rejoining_agent_gets_its_last_vnf_over_zenoh(router):
+    """The supervisor's last-value cache answers the rejoin's get across processes."""
+    run = "dist-cache"
+    with ZenohBus(router) as cache_bus, ZenohBus(router) as other:
+        with LastValueCache(cache_bus, keys.everything(run)):
+            time.sleep(0.3)  # the cache's subscription reaches the router
+            pub = other.publisher(keys.vnf(run, 2))
+            for i in range(3):
+                pub.put(bytes([i]))
+            deadline = time.monotonic() + 5
+            while True:
+                got = other.get(keys.vnf(run, 2), timeout=1.0)
+                if got and got[0].payload == bytes([2]) or time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
+            assert [(s.key, s.payload) for s in got] == [(keys.vnf(run, 2), bytes([2]))]
+            assert other.get(keys.vnf(run, 3), timeout=1.0) == []
+
+
+def test_a_killed_agent_rejoins_over_zenoh(router):
+    """kill -9 of agent 2 mid-run, restarted with --rejoin: it continues its VNF from the
+    last-value cache, its followers skip the gap, the world finishes, and the platoon stays
+    within centimetres of the undisturbed simulation."""
+    run = "dist-rejoin"
+    overrides = overrides_of("previous-tick") + ["information.predictor=true"]
+    sc = load_scenario("paper", overrides)
+    with ZenohBus(router) as observer, ZenohBus(router) as cache_bus:
+        cache = LastValueCache(cache_bus, keys.everything(run))
+        sub = observer.subscribe(keys.everything(run))
+        watch = observer.subscribe(keys.vnf(run, 2))
+        procs: list[Proc] = []
+        try:
+            procs = start_roles(router, run, overrides, world=("--deadline-ms", "100"))
+            deadline = time.monotonic() + 60
+            for p in procs:
+                p.wait_for("READY", deadline)
+            while time.monotonic() < deadline:
+                s = watch.recv(timeout=0.5)
+                if s is not None and wire.decode(s.payload, wire.VnfMsg).tick >= 50:
+                    break
+            procs[1].popen.kill()  # agent 2
+            procs[1].popen.wait(5)
+            common = procs[1].args[1:]
+            procs.append(Proc("agent", *common, "--rejoin"))
+            procs[-1].wait_for("READY", deadline)
+            for p in procs[:1] + procs[2:]:
+                assert p.popen.wait(max(deadline - time.monotonic(), 0.1)) == 0, p.output()
+        finally:
+            for p in procs:
+                p.kill()
+            cache.close()
+        time.sleep(0.2)
+        samples = sub.drain()
+    rejoined = procs[-1].output()
+    assert "rejoins at tick" in rejoined and "continued from its VnfMsg" in rejoined, rejoined
+    world = procs[-2].output()  # before the rejoined agent
+    assert "finished after" in world and "misses {}" not in world, world
+    ref = reference(sc)
+    worst = 0.0
+    for (kind, j, k), msgs in decode_run(samples).items():
+        if kind != keys.UAV_CMD:
+            st = ref.states[k]
+            p = st.vnf.p if kind == keys.VNF else st.uav.p
+            worst = max(worst, float(np.linalg.norm(np.asarray(msgs[-1].p) - p[j - 1])))
+    print(f"\nrejoin over Zenoh: largest position deviation from the simulation {worst:.3g} m")
+    assert worst < 0.2
+
+
+def test_sigint_stops_every_role_within_5_s(router):
+    """A platoon flying in real time; SIGINT (SIGTERM for two agents) ends every role with
+    status 0 within 5 s."""
+    run = "dist-sigint"
+    overrides = [f"n_uavs={N}", "duration=600"]
+    with ZenohBus(router) as observer:
+        sub = observer.subscribe(keys.all_vnfs(run))
+        procs: list[Proc] = []
+        try:
+            procs = start_roles(router, run, overrides, pace="realtime")
+            deadline = time.monotonic() + 60
+            for p in procs:
+                p.wait_for("READY", deadline)
+            while time.monotonic() < deadline:  # the platoon is flying
+                s = sub.recv(timeout=0.5)
+                if s is not None and s.key == keys.vnf(run, N):
+                    break
+            else:
+                pytest.fail("no VnfMsg from the last agent")
+            t0 = time.monotonic()
+            for i, p in enumerate(procs):  # agents 2 and 4 get SIGTERM, the others SIGINT
+                p.popen.send_signal(signal.SIGTERM if i in (1, 3) else signal.SIGINT)
+            codes = []
+            for p in procs:
+                left = max(t0 + 5.0 - time.monotonic(), 0.01)
+                try:
+                    codes.append(p.popen.wait(left))
+                except subprocess.TimeoutExpired:
+                    pytest.fail(f"{p.args[0]} still running 5 s after SIGINT:\n{p.output()}")
+            elapsed = time.monotonic() - t0
+            print(f"\nall {len(procs)} roles stopped {elapsed:.2f} s after SIGINT")
+            assert codes == [0] * len(procs), [p.output() for p in procs]
+            assert elapsed < 5.0
+        finally:
+            for p in procs:
+                p.kill()

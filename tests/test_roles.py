@@ -1,0 +1,728 @@
+"""The process roles (world, leader, agents) as threads on one in-memory bus: the distributed
+platoon reproduces the in-process simulation, every agent reads only its neighbours, garbage on
+the links is refused without changing the control, a silent or dead agent never stalls the
+world, and a crashed agent rejoins. Also the pure cores and the command lines."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent import core as agent_core
+from agent.__main__ import cli as agent_cli
+from agent.main import AgentConfig
+from agent.main import main as agent_main
+from common import keys, wire
+from common.bus import Bus, InMemoryHub, LastValueCache, Sample
+from common.roles import world_tick_key
+from common.scenario import Scenario, load_scenario
+from leader.__main__ import cli as leader_cli
+from leader.main import LeaderConfig
+from leader.main import main as leader_main
+from tools.simulation import initial_state, make_context, step
+from world.__main__ import cli as world_cli
+from world.core import CommandHold, assemble_commands, zero_hold
+from world.main import WorldConfig, parse_pace
+from world.main import main as world_main
+
+RUN = "roles"
+TOL = 1e-9
+SEGMENT = "operator.segments=[{start=0.2, end=1.8, ramp=0.4, u=[0.3, 0.5, -0.3]}]"
+
+
+def scenario(*overrides: str, n: int = 5, duration: float = 2.0) -> Scenario:
+    """A short paper scenario with an early manoeuvre and turbulence."""
+    return load_scenario(
+        "paper",
+        [f"n_uavs={n}", f"duration={duration}", SEGMENT, "wind.turbulence_sigma=0.5", *overrides],
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# The reference and the comparison (also used by tests/test_distributed.py)
+
+
+@dataclass
+class Reference:
+    """tools.simulation.step at every tick: the state at the start of the tick and its outputs."""
+
+    states: list
+    outputs: list
+
+
+def reference(sc: Scenario) -> Reference:
+    ctx = make_context(sc)
+    st = initial_state(sc, ctx)
+    states, outputs = [], []
+    for _ in range(sc.n_ticks + 1):
+        nxt, out = step(st, ctx)
+        states.append(st)
+        outputs.append(out)
+        st = nxt
+    return Reference(states, outputs)
+
+
+def _dev(a, b) -> float:
+    return float(np.max(np.abs(np.asarray(a, dtype=float) - np.asarray(b, dtype=float))))
+
+
+def deviation(msg, ref: Reference) -> float:
+    """Largest |distributed - simulation| over every field of a VnfMsg, UavStateMsg, UavCmdMsg."""
+    st, out = ref.states[msg.tick], ref.outputs[msg.tick]
+    i = msg.j - 1
+    if isinstance(msg, wire.VnfMsg):
+        x = st.vnf
+        return max(
+            _dev(msg.p, x.p[i]),
+            _dev(msg.R, x.R[i]),
+            _dev(msg.s, x.s[i]),
+            _dev(msg.s_dot, x.s_dot[i]),
+            _dev(msg.w, x.w[i]),
+            _dev(msg.u_LI, x.u_LI[i]),
+            _dev(msg.theta, x.theta[i]),
+            _dev(msg.w_dot, out.rates.w_dot[i]),
+            _dev(msg.s_ddot, out.rates.s_ddot[i]),
+        )
+    if isinstance(msg, wire.UavStateMsg):
+        u = st.uav
+        return max(
+            _dev(msg.p, u.p[i]),
+            _dev(msg.R, u.R[i]),
+            _dev(msg.p_dot, u.p_dot[i]),
+            _dev(msg.f_t, u.f_t[i]),
+        )
+    if isinstance(msg, wire.UavCmdMsg):
+        return max(_dev(msg.f_t_dot, out.f_t_dot[i]), _dev(msg.omega_B, out.omega_B[i]))
+    raise TypeError(type(msg))
+
+
+CLASSES = {keys.VNF: wire.VnfMsg, keys.UAV_STATE: wire.UavStateMsg, keys.UAV_CMD: wire.UavCmdMsg}
+
+
+def decode_run(samples: list[Sample]) -> dict[tuple[str, int, int], list]:
+    """(kind, j, tick) -> the messages seen on the run's state, command and VNF keys."""
+    seen: dict[tuple[str, int, int], list] = {}
+    for s in samples:
+        try:
+            kind, j = keys.parse(s.key)
+        except ValueError:  # platoon/<run>/world/tick
+            continue
+        if kind in CLASSES:
+            msg = wire.decode(s.payload, CLASSES[kind])
+            seen.setdefault((kind, j, msg.tick), []).append(msg)
+    return seen
+
+
+def assert_reproduces(sc: Scenario, samples: list[Sample], ref: Reference | None = None) -> float:
+    """Every VnfMsg, UavStateMsg and UavCmdMsg of every UAV at every tick was seen exactly once
+    and equals the simulation's within TOL; returns the largest deviation."""
+    ref = ref or reference(sc)
+    seen = decode_run(samples)
+    want = {
+        (kind, j, k)
+        for kind in CLASSES
+        for j in range(1, sc.n_uavs + 1)
+        for k in range(sc.n_ticks + 1)
+    }
+    assert set(seen) == want, (sorted(want - set(seen))[:5], sorted(set(seen) - want)[:5])
+    assert all(len(v) == 1 for v in seen.values())
+    worst = max(deviation(v[0], ref) for v in seen.values())
+    assert worst <= TOL, worst
+    return worst
+
+
+# ---------------------------------------------------------------------------------------------
+# Running the roles as threads
+
+
+@dataclass
+class Platoon:
+    """Roles running as threads on one hub; ``results`` by role name once they return."""
+
+    hub: InMemoryHub
+    observed: object  # the observer's subscription on platoon/<run>/**
+    buses: dict[str, Bus] = field(default_factory=dict)
+    stops: dict[str, threading.Event] = field(default_factory=dict)
+    threads: dict[str, threading.Thread] = field(default_factory=dict)
+    results: dict[str, object] = field(default_factory=dict)
+    errors: dict[str, BaseException] = field(default_factory=dict)
+
+    def start(self, name: str, fn: Callable, config) -> None:
+        bus = self.hub.bus(name)
+        stop = threading.Event()
+
+        def body() -> None:
+            try:
+                with bus:
+                    self.results[name] = fn(config, bus, stop=stop)
+            except BaseException as exc:  # reported by join()
+                self.errors[name] = exc
+
+        self.buses[name], self.stops[name] = bus, stop
+        self.threads[name] = threading.Thread(target=body, name=name, daemon=True)
+        self.threads[name].start()
+
+    def join(self, name: str, timeout: float) -> object:
+        self.threads[name].join(timeout)
+        assert not self.threads[name].is_alive(), f"{name} still running after {timeout} s"
+        if name in self.errors:
+            raise self.errors[name]
+        return self.results[name]
+
+    def stop_all(self) -> None:
+        for stop in self.stops.values():
+            stop.set()
+        for t in self.threads.values():
+            t.join(2.0)
+
+
+def start_platoon(
+    sc: Scenario,
+    *,
+    agents: list[int] | None = None,
+    world: WorldConfig | None = None,
+    hub: InMemoryHub | None = None,
+) -> Platoon:
+    hub = hub or InMemoryHub()
+    observer = hub.bus("observer")
+    p = Platoon(hub=hub, observed=observer.subscribe(keys.everything(RUN)))
+    for j in agents if agents is not None else range(1, sc.n_uavs + 1):
+        p.start(f"agent/{j}", agent_main, AgentConfig(scenario=sc, run=RUN, j=j))
+    p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
+    p.start("world", world_main, world or WorldConfig(scenario=sc, run=RUN, start_timeout_s=10))
+    return p
+
+
+def run_platoon(sc: Scenario, timeout: float = 30.0, **kw) -> Platoon:
+    p = start_platoon(sc, **kw)
+    try:
+        p.join("world", timeout)
+        for name in list(p.threads):
+            p.join(name, 5.0)
+    finally:
+        p.stop_all()
+    return p
+
+
+PATTERNS = {
+    "chain": (),
+    "previous-tick": ("information.pattern=previous-tick",),
+    "previous-tick+predictor": ("information.pattern=previous-tick", "information.predictor=true"),
+    "previous-tick+predictor+delay2": (
+        "information.pattern=previous-tick",
+        "information.predictor=true",
+        "information.link_delay_ticks=2",
+    ),
+    "chain+delay2": ("information.link_delay_ticks=2",),
+}
+
+
+@pytest.mark.parametrize("pattern", list(PATTERNS))
+def test_the_platoon_reproduces_the_simulation(pattern):
+    sc = scenario(*PATTERNS[pattern])
+    p = run_platoon(sc)
+    world = p.results["world"]
+    assert world.completed and world.ticks == sc.n_ticks + 1
+    assert world.misses == {} and world.refused == {}
+    for j in range(1, sc.n_uavs + 1):
+        r = p.results[f"agent/{j}"]
+        assert r.completed and r.ticks == sc.n_ticks + 1 and r.jumps == [] and r.refused == {}
+    assert p.results["leader"].completed
+    assert_reproduces(sc, p.observed.drain())
+
+
+def test_the_comparison_sees_a_wrong_number():
+    """The equality check can fail: one bit of one VNF changes it."""
+    sc = scenario(duration=0.05)
+    p = run_platoon(sc)
+    samples = p.observed.drain()
+    assert_reproduces(sc, samples)
+    forged = []
+    for s in samples:
+        if s.key == keys.vnf(RUN, 3):
+            msg = wire.decode(s.payload, wire.VnfMsg)
+            if msg.tick == 2:
+                s = Sample(s.key, wire.encode(_replace_field(msg, "s", msg.s + 1e-8)))
+        forged.append(s)
+    with pytest.raises(AssertionError):
+        assert_reproduces(sc, forged)
+
+
+def _replace_field(msg, name, value):
+    fields = {f: getattr(msg, f) for f in msg.__slots__}
+    return type(msg)(**(fields | {name: value}))
+
+
+# ---------------------------------------------------------------------------------------------
+# Neighbour-only
+
+
+def test_each_agent_declares_only_its_neighbours_keys():
+    sc = scenario(duration=0.05)
+    p = run_platoon(sc)
+    for j in range(1, sc.n_uavs + 1):
+        bus = p.buses[f"agent/{j}"]
+        pred = keys.leader_cmd(RUN) if j == 1 else keys.vnf(RUN, j - 1)
+        assert sorted(bus.declared_subscriptions) == sorted([keys.uav_state(RUN, j), pred])
+        assert sorted(bus.declared_publications) == sorted([keys.vnf(RUN, j), keys.uav_cmd(RUN, j)])
+        assert bus.declared_tokens == [keys.alive(RUN, f"agent/{j}")]
+    leader = p.buses["leader"]
+    assert leader.declared_subscriptions == [world_tick_key(RUN)]
+    assert keys.leader_cmd(RUN) in leader.declared_publications
+
+
+# ---------------------------------------------------------------------------------------------
+# Garbage on the links
+
+
+def _nan_vnf(msg: wire.VnfMsg) -> bytes:
+    d = msgpack.unpackb(wire.encode(msg), raw=False)
+    d["s"] = float("nan")
+    return msgpack.packb(d, use_bin_type=True)
+
+
+class Injector:
+    """Echoes every real message on agent 3's inputs, agent 1's leader link and the world's
+    command link of UAV 3 with garbage: a duplicate, an older message again, malformed bytes, a
+    message of the wrong type, a NaN, a wrong sender; and a future-tick command to the world.
+    ``injected`` counts every (key, payload) it put, to tell the real traffic apart."""
+
+    KEYS = (keys.vnf(RUN, 2), keys.uav_state(RUN, 3), keys.leader_cmd(RUN), keys.uav_cmd(RUN, 3))
+
+    def __init__(self, hub: InMemoryHub) -> None:
+        self.bus = hub.bus("injector")
+        self.taps = [self.bus.subscribe(key) for key in self.KEYS]
+        self.pubs = {key: self.bus.publisher(key) for key in self.KEYS}
+        self.injected: dict[tuple[str, bytes], int] = {}
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="injector", daemon=True)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        self.injected[(key, payload)] = self.injected.get((key, payload), 0) + 1
+        self.pubs[key].put(payload)
+
+    def _garbage(self, key: str, payload: bytes, older: bytes | None) -> None:
+        self._put(key, payload)  # a duplicate
+        if older is not None:
+            self._put(key, older)  # out of order
+        self._put(key, b"\xc1 not msgpack")
+        self._put(key, wire.encode(wire.EventMsg(tick=0, t=0.0, source="x", kind="y", detail="")))
+        msg = wire.decode(payload)
+        if isinstance(msg, wire.VnfMsg):
+            self._put(key, _nan_vnf(msg))
+            self._put(key, wire.encode(_replace_field(msg, "j", 4)))
+        elif isinstance(msg, wire.UavStateMsg):
+            self._put(key, wire.encode(_replace_field(msg, "j", 2)))
+        elif isinstance(msg, wire.UavCmdMsg):
+            self._put(key, wire.encode(_replace_field(msg, "tick", msg.tick + 5)))
+            self._put(key, wire.encode(_replace_field(msg, "j", 2)))
+
+    def _run(self) -> None:
+        older: dict[str, bytes] = {}
+        with self.bus:
+            while not self.stop.is_set():
+                idle = True
+                for sub in self.taps:
+                    s = sub.try_recv()
+                    if s is None:
+                        continue
+                    idle = False
+                    if (s.key, s.payload) in self.injected:  # one of ours coming back
+                        continue
+                    self._garbage(s.key, s.payload, older.get(s.key))
+                    older[s.key] = s.payload
+                if idle:
+                    time.sleep(0.0002)
+
+    def real(self, samples: list[Sample]) -> list[Sample]:
+        """samples without what the injector put (each of its puts removes one occurrence)."""
+        left = dict(self.injected)
+        out = []
+        for s in samples:
+            n = left.get((s.key, s.payload), 0)
+            if n:
+                left[(s.key, s.payload)] = n - 1
+            else:
+                out.append(s)
+        return out
+
+
+@pytest.mark.parametrize("pattern", ["chain", "previous-tick"])
+def test_garbage_is_refused_counted_and_changes_nothing(pattern):
+    sc = scenario(*PATTERNS[pattern], duration=0.5)
+    hub = InMemoryHub()
+    injector = Injector(hub)
+    injector.thread.start()
+    try:
+        p = run_platoon(sc, hub=hub)
+    finally:
+        injector.stop.set()
+        injector.thread.join(2.0)
+    assert_reproduces(sc, injector.real(p.observed.drain()))
+    a3 = p.results["agent/3"].refused
+    for reason in (
+        "duplicate",
+        "out-of-order",
+        "malformed",
+        "unexpected-type",
+        "non-finite",
+        "wrong-sender",
+    ):
+        assert a3.get(reason, 0) > 0, (reason, a3)
+    assert p.results["agent/1"].refused.get("duplicate", 0) > 0
+    w = p.results["world"].refused
+    for reason in ("duplicate", "malformed", "future", "wrong-sender"):
+        assert w.get(reason, 0) > 0, (reason, w)
+    assert p.results["world"].misses == {}
+    for j in range(1, sc.n_uavs + 1):
+        assert p.results[f"agent/{j}"].jumps == []
+
+
+# ---------------------------------------------------------------------------------------------
+# A silent or dead agent
+
+
+def _zombie(hub: InMemoryHub, j: int, answer_until: int, leave_at: int | None, cmd):
+    """Holds agent j's token and answers its UAV's states with ``cmd`` for ticks < answer_until,
+    then stays silent; with leave_at it closes its bus (withdrawing the token) at that tick.
+    Returns (thread, bus); closing the bus ends the thread."""
+    bus = hub.bus(f"zombie/{j}")
+    sub = bus.subscribe(keys.uav_state(RUN, j))
+    pub = bus.publisher(keys.uav_cmd(RUN, j))
+    bus.liveliness_token(keys.alive(RUN, keys.agent_role(j)))
+
+    def body() -> None:
+        with bus:
+            while (s := sub.recv(timeout=10.0)) is not None:
+                k = wire.decode(s.payload, wire.UavStateMsg).tick
+                if k < answer_until:
+                    msg = wire.UavCmdMsg(j=j, tick=k, f_t_dot=cmd[0], omega_B=cmd[1])
+                    pub.put(wire.encode(msg))
+                if leave_at is not None and k >= leave_at:
+                    return
+
+    thread = threading.Thread(target=body, daemon=True)
+    thread.start()
+    return thread, bus
+
+
+def test_a_silent_agent_is_held_counted_and_the_world_finishes():
+    sc = scenario(duration=0.3)
+    n = sc.n_uavs
+    hub = InMemoryHub()
+    cmd = (0.5, np.array([0.0, 0.0, 0.01]))
+    zombie, zombie_bus = _zombie(hub, n, answer_until=10, leave_at=None, cmd=cmd)
+    events = hub.bus("events").subscribe(keys.events(RUN))
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.04, start_timeout_s=10)
+    try:
+        p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
+    finally:
+        zombie_bus.close()
+        zombie.join(2.0)
+    result = p.results["world"]
+    n_missed = sc.n_ticks + 1 - 10
+    assert result.completed and result.misses == {n: n_missed}
+    kinds = [wire.decode(s.payload, wire.EventMsg).kind for s in events.drain()]
+    assert kinds.count("deadline-miss") == n_missed and kinds[-1] == "end"
+    # UAV n flew the zombie's last command, held: f_t grows by dt f_t_dot every tick
+    seen = decode_run(p.observed.drain())
+    states = [seen[(keys.UAV_STATE, n, k)][0] for k in range(sc.n_ticks + 1)]
+    f_t = states[0].f_t
+    for m in states:
+        assert m.f_t == f_t
+        f_t = f_t + sc.dt * cmd[0]
+    # the others were not disturbed
+    ref = reference(sc)
+    for j in range(1, n):
+        assert max(deviation(seen[(keys.VNF, j, k)][0], ref) for k in range(sc.n_ticks + 1)) <= TOL
+
+
+def test_a_dead_agent_is_not_waited_for():
+    """An agent whose token is gone costs no deadline: a 5 s deadline, 31 ticks, well under 5 s."""
+    sc = scenario(duration=0.3)
+    n = sc.n_uavs
+    hub = InMemoryHub()
+    zombie, _ = _zombie(hub, n, answer_until=5, leave_at=5, cmd=(0.0, np.zeros(3)))
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=5.0, start_timeout_s=10)
+    t0 = time.monotonic()
+    p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
+    assert time.monotonic() - t0 < 4.0
+    result = p.results["world"]
+    assert result.completed and result.misses == {n: sc.n_ticks + 1 - 5}
+    zombie.join(2.0)
+
+
+def test_the_world_gives_up_without_its_agents():
+    sc = scenario(duration=0.1)
+    world = WorldConfig(scenario=sc, run=RUN, start_timeout_s=0.3)
+    p = start_platoon(sc, agents=[1, 2], world=world)
+    try:
+        result = p.join("world", 5.0)
+    finally:
+        p.stop_all()
+    assert not result.started and not result.completed and result.ticks == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Rejoin
+
+
+@pytest.mark.parametrize("pattern", ["chain", "previous-tick+predictor"])
+def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
+    sc = scenario(*PATTERNS[pattern], duration=2.0)
+    hub = InMemoryHub()
+    cache = LastValueCache(hub.bus("cache"), keys.everything(RUN))
+    watch = hub.bus("watch").subscribe(keys.vnf(RUN, 3))
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.1, start_timeout_s=10)
+    p = start_platoon(sc, world=world, hub=hub)
+    try:
+        while True:  # crash agent 3 once it has published tick 60
+            s = watch.recv(timeout=10.0)
+            assert s is not None
+            if wire.decode(s.payload, wire.VnfMsg).tick >= 60:
+                break
+        p.stops["agent/3"].set()
+        p.join("agent/3", 2.0)
+        crashed_at = p.results["agent/3"].ticks - 1
+        time.sleep(0.1)
+        cfg = AgentConfig(scenario=sc, run=RUN, j=3, rejoin=True)
+        p.start("agent/3+", agent_main, cfg)
+        p.join("world", 30.0)
+        for name in list(p.threads):
+            p.join(name, 5.0)
+    finally:
+        p.stop_all()
+        cache.close()
+    again = p.results["agent/3+"]
+    assert again.completed and again.first_tick > crashed_at
+    assert again.rejoined.startswith("continued from its VnfMsg of tick")
+    assert p.results["world"].completed and p.results["world"].misses
+    # the platoon stays near the undisturbed simulation, VNFs and UAVs alike
+    ref = reference(sc)
+    seen = decode_run(p.observed.drain())
+    worst = {}
+    for (kind, _j, _k), msgs in seen.items():
+        for m in msgs:
+            if kind != keys.UAV_CMD:
+                dev = _position_deviation(m, ref)
+                worst[kind] = max(worst.get(kind, 0.0), dev)
+    assert worst[keys.VNF] < 0.05 and worst[keys.UAV_STATE] < 0.05, worst
+    # ... and the run had to get through the gap: followers skipped the ticks they waited for
+    if pattern == "chain":
+        assert p.results["agent/4"].jumps and p.results["agent/5"].jumps
+
+
+def _position_deviation(msg, ref: Reference) -> float:
+    st = ref.states[msg.tick]
+    p = st.vnf.p if isinstance(msg, wire.VnfMsg) else st.uav.p
+    return float(np.linalg.norm(np.asarray(msg.p) - p[msg.j - 1]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Stopping
+
+
+def test_every_role_stops_within_a_second():
+    sc = scenario(duration=60.0)
+    p = start_platoon(sc, world=WorldConfig(scenario=sc, run=RUN, pace=1.0, start_timeout_s=10))
+    try:
+        deadline = time.monotonic() + 10
+        while not any(s.key.endswith("/vnf/5") for s in p.observed.drain()):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        t0 = time.monotonic()
+        for stop in p.stops.values():
+            stop.set()
+        for name in p.threads:
+            p.join(name, 1.0)
+        assert time.monotonic() - t0 < 1.0
+        assert not p.results["world"].completed
+    finally:
+        p.stop_all()
+
+
+# ---------------------------------------------------------------------------------------------
+# The cores
+
+
+def _vnf_msg(j: int, tick: int) -> wire.VnfMsg:
+    return wire.VnfMsg(
+        j=j,
+        tick=tick,
+        t=0.01 * tick,
+        p=np.zeros(3),
+        R=np.eye(3),
+        s=15.0,
+        s_dot=0.0,
+        w=np.zeros(3),
+        w_dot=np.zeros(3),
+        s_ddot=0.0,
+        u_LI=0.0,
+        theta=0.0,
+    )
+
+
+def test_the_inbox_serves_the_tick_the_pattern_needs():
+    sc = scenario("information.pattern=previous-tick", "information.link_delay_ticks=1")
+    params = agent_core.agent_params(sc, 3)
+    assert params.lag == 2 and params.l.shape == (1, 3)
+    assert [agent_core.needed_tick(params, k) for k in range(5)] == [0, 0, 0, 1, 2]
+    head = agent_core.agent_params(sc, 1)
+    assert agent_core.needed_tick(head, 7) == 7
+    st = agent_core.initial_agent_state_of(sc, 3)
+    st = agent_core.AgentState(tick=5, vnf=st.vnf, s_ref=None, inbox=(), rates=None)
+    assert agent_core.select_input(st, params) is None and agent_core.input_lost(st, params) is None
+    for k in (3, 4, 5):
+        st, dropped = agent_core.buffer_input(st, _vnf_msg(2, k))
+        assert dropped == 0
+    assert agent_core.select_input(st, params).tick == 3  # exactly k - lag
+    gap = agent_core.AgentState(tick=5, vnf=st.vnf, s_ref=None, inbox=(_vnf_msg(2, 8),), rates=None)
+    assert agent_core.input_lost(gap, params) == 8
+    jumped = agent_core.jump(gap, 8, params)
+    assert jumped.tick == 8 and agent_core.select_input(jumped, params).tick == 8
+    np.testing.assert_allclose(
+        jumped.vnf.p[0], st.vnf.p[0] + 3 * sc.dt * st.vnf.s[0] * st.vnf.R[0][:, 0]
+    )
+    with pytest.raises(ValueError):
+        agent_core.jump(gap, 5, params)
+    with pytest.raises(ValueError):
+        agent_core.agent_params(sc, sc.n_uavs + 1)
+
+
+def test_the_inbox_is_bounded():
+    sc = scenario()
+    st = agent_core.initial_agent_state_of(sc, 2)
+    for k in range(agent_core.INBOX_CAPACITY):
+        st, dropped = agent_core.buffer_input(st, _vnf_msg(1, k))
+    st, dropped = agent_core.buffer_input(st, _vnf_msg(1, agent_core.INBOX_CAPACITY))
+    assert dropped == 1 and st.inbox[0].tick == 1 and len(st.inbox) == agent_core.INBOX_CAPACITY
+
+
+def test_a_vnf_placed_on_its_uav_has_no_tracking_error():
+    c, s = np.cos(0.4), np.sin(0.4)
+    R_B = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # pitched up
+    v = np.array([14.0, 2.0, -1.0])
+    meas = wire.UavStateMsg(
+        j=2,
+        tick=9,
+        t=0.09,
+        p=np.array([1.0, 2.0, -50.0]),
+        R=R_B,
+        p_dot=v,
+        p_ddot=np.zeros(3),
+        f_t=2.0,
+        v_w=np.zeros(3),
+        v_w_dot=np.zeros(3),
+    )
+    x = agent_core.vnf_from_measurement(meas)
+    R = x.R[0]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(R[:, 0] * x.s[0], v, atol=1e-12)  # e_dot = 0, constraint (2)
+    np.testing.assert_array_equal(x.p[0], meas.p)
+    params = agent_core.agent_params(scenario(), 2)
+    st, how = agent_core.rejoin_state(params, meas, None, 100)
+    assert st.tick == 9 and how.startswith("placed on its UAV")
+    old = _vnf_msg(2, 3)
+    st, how = agent_core.rejoin_state(params, meas, old, 100)
+    assert how.startswith("continued") and st.vnf.p[0, 0] == pytest.approx(6 * 0.01 * 15.0)
+    st, how = agent_core.rejoin_state(params, meas, old, 5)  # too old
+    assert how.startswith("placed on its UAV")
+
+
+def test_the_world_holds_missing_commands():
+    hold = zero_hold(3)
+    c1 = wire.UavCmdMsg(j=1, tick=0, f_t_dot=1.0, omega_B=np.array([0.1, 0.2, 0.3]))
+    c3 = wire.UavCmdMsg(j=3, tick=0, f_t_dot=3.0, omega_B=np.array([0.3, 0.2, 0.1]))
+    cmd, missed, hold = assemble_commands(hold, {1: c1, 3: c3})
+    assert missed == (2,) and cmd.f_t_dot.tolist() == [1.0, 0.0, 3.0]
+    cmd, missed, hold = assemble_commands(hold, {2: c3})
+    assert missed == (1, 3) and cmd.f_t_dot.tolist() == [1.0, 3.0, 3.0]
+    np.testing.assert_array_equal(cmd.omega_B[0], c1.omega_B)
+    assert isinstance(hold, CommandHold)
+
+
+def test_parse_pace():
+    assert parse_pace("max") is None and parse_pace("realtime") == 1.0 and parse_pace("2.5x") == 2.5
+    for bad in ("0x", "-1x", "fast", "x", "infx", "nanx", "2"):
+        with pytest.raises(ValueError):
+            parse_pace(bad)
+
+
+def test_last_value_cache_answers_gets():
+    hub = InMemoryHub()
+    a, b = hub.bus("a"), hub.bus("b")
+    cache = LastValueCache(a, keys.everything(RUN), exclude=[keys.all_uav_states(RUN)])
+    pub = b.publisher(keys.vnf(RUN, 2))
+    for i in range(3):
+        pub.put(bytes([i]))
+    b.publisher(keys.uav_state(RUN, 2)).put(b"s")
+    deadline = time.monotonic() + 2
+    while len(cache) < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.05)
+    assert b.get(keys.vnf(RUN, 2)) == [Sample(keys.vnf(RUN, 2), bytes([2]))]
+    assert b.get(keys.all_vnfs(RUN)) == [Sample(keys.vnf(RUN, 2), bytes([2]))]
+    assert b.get(keys.vnf(RUN, 3)) == [] and b.get(keys.uav_state(RUN, 2)) == []
+    cache.close()
+    assert b.get(keys.vnf(RUN, 2)) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# Command lines
+
+
+@pytest.mark.parametrize("cli", [world_cli, leader_cli, agent_cli])
+def test_help_and_bad_arguments(cli, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli(["--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "--scenario" in out and "--connect" in out and "--run" in out
+    base = ["--scenario", "paper", "--run", "r", "--connect", "tcp/127.0.0.1:1"]
+    if cli is agent_cli:
+        base += ["--id", "2"]
+    for bad in (
+        [],  # required arguments missing
+        [*base, "--set", "n_uavs=0"],  # a bad scenario
+        [*base[:3], "r/*", *base[4:]],  # a run id that would widen a key
+        [*base, "--log-level", "LOUD"],
+    ):
+        with pytest.raises(SystemExit) as info:
+            cli(bad)
+        assert info.value.code == 2, bad
+    capsys.readouterr()
+
+
+def test_cli_specific_bad_arguments(capsys):
+    base = ["--scenario", "paper", "--run", "r", "--connect", "tcp/127.0.0.1:1"]
+    for cli, extra in (
+        (agent_cli, ["--id", "26"]),
+        (agent_cli, ["--id", "0"]),
+        (world_cli, ["--pace", "slow"]),
+        (world_cli, ["--deadline-ms", "-5"]),
+    ):
+        with pytest.raises(SystemExit) as info:
+            cli([*base, *extra])
+        assert info.value.code == 2, extra
+    capsys.readouterr()
+
+
+def test_tick_message_round_trip_and_refusals():
+    msg = wire.TickMsg(tick=42, t=0.42)
+    back = wire.decode(wire.encode(msg), wire.TickMsg)
+    assert wire.messages_equal(back, msg)
+    with pytest.raises(wire.EncodeError):
+        wire.encode(wire.TickMsg(tick=-1, t=0.0))
+    with pytest.raises(wire.DecodeError) as info:
+        wire.decode(wire.encode(msg), wire.LeaderCmdMsg)
+    assert info.value.reason == "unexpected-type"
+    assert world_tick_key("r1") == "platoon/r1/world/tick"
+    with pytest.raises(ValueError):
+        world_tick_key("r/*")

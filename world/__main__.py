@@ -1,0 +1,82 @@
+"""``python -m world``: the world role's command line (world/main.py has the behaviour)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from common.roles import add_common_arguments, run_role, scenario_from_args
+from world.main import WorldConfig, main, parse_pace
+
+
+def _pace(text: str) -> float | None:
+    try:
+        return parse_pace(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < x < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return x
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m world",
+        description="The world: integrates every airframe and the wind in lockstep with the "
+        "agents (publishes the tick-k states, waits for the tick-k commands, steps). Prints "
+        "READY once its bus is open, then waits for every agent and the leader.",
+    )
+    add_common_arguments(parser)
+    parser.add_argument(
+        "--pace",
+        type=_pace,
+        default=None,
+        metavar="max|realtime|Nx",
+        help="max (as fast as possible, the default), realtime, or a factor of it such as 2x",
+    )
+    parser.add_argument(
+        "--deadline-ms",
+        type=_positive,
+        default=None,
+        metavar="MS",
+        help="per-tick command deadline (default 2000 at pace max, dt/factor otherwise); a late "
+        "command is replaced by the UAV's last one",
+    )
+    parser.add_argument(
+        "--start-timeout",
+        type=_positive,
+        default=30.0,
+        metavar="S",
+        help="seconds to wait for every agent's and the leader's liveliness token (default 30)",
+    )
+    return parser
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    config = WorldConfig(
+        scenario=scenario_from_args(parser, args),
+        run=args.run,
+        pace=args.pace,
+        deadline_s=None if args.deadline_ms is None else args.deadline_ms / 1e3,
+        start_timeout_s=args.start_timeout,
+    )
+
+    def body(bus, ready, stop) -> int:
+        result = main(config, bus, ready=ready, stop=stop)
+        return 0 if result.completed or stop.is_set() else 1
+
+    return run_role("world", args.log_level, args.connect, body)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
