@@ -1,0 +1,174 @@
+"""``python -m monitor``: the monitor role's command line (see monitor/main.py).
+
+    python -m monitor --run RUN --connect ENDPOINT --out DIR [--web] [--viewer]
+                      [--scenario NAME_OR_PATH] [--set KEY=VALUE ...] [--log-level LEVEL]
+
+The scenario (N, dt, the offsets l_j) comes from --scenario/--set, as the other roles get it from
+the supervisor, or else from DIR/config.toml (waited for up to --config-timeout s). Prints
+``READY`` on stdout once subscribed (what the supervisor waits for); with --web first a line
+``WEB <url>``. Without --web or --viewer it saves DIR/monitor.rrd and says how to open it.
+
+--web      serves the web viewer on 127.0.0.1 (``rerun --serve-web --bind 127.0.0.1``); after
+           the run's end it keeps serving until SIGINT/SIGTERM (the recording is complete).
+--viewer   spawns the native viewer where a display exists; without one it only saves.
+Exit status: 0 (end of run or a signal), 1 (bus or viewer failure), 2 (bad arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from common import keys
+
+log = logging.getLogger("platoon.monitor")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m monitor",
+        description="Observe a run on the bus and stream it to a Rerun dashboard; always saves "
+        "OUT/monitor.rrd and OUT/monitor.json.",
+    )
+    p.add_argument("--run", required=True, help="run id: the key prefix platoon/<run>")
+    p.add_argument(
+        "--connect", required=True, metavar="ENDPOINT", help="Zenoh router, e.g. tcp/127.0.0.1:7447"
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="the run folder")
+    p.add_argument(
+        "--scenario", metavar="NAME_OR_PATH", help="the run's scenario (default: OUT/config.toml)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario override (repeatable)",
+    )
+    p.add_argument(
+        "--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL"
+    )
+    p.add_argument(
+        "--viewer", action="store_true", help="spawn the native viewer (needs a display)"
+    )
+    p.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        help="address the viewer servers listen on (default 127.0.0.1)",
+    )
+    p.add_argument(
+        "--web-port", type=int, default=None, help="web viewer HTTP port (default: a free one)"
+    )
+    p.add_argument(
+        "--grpc-port", type=int, default=None, help="viewer gRPC port (default: a free one)"
+    )
+    p.add_argument(
+        "--flush-s", type=float, default=0.1, help="wall seconds between batches to Rerun"
+    )
+    p.add_argument("--pose-every", type=int, default=5, help="ticks between 3D poses (default 5)")
+    p.add_argument(
+        "--config-timeout", type=float, default=30.0, help="wait this long for OUT/config.toml"
+    )
+    p.add_argument(
+        "--no-exit-on-end", action="store_true", help="keep observing after the world's end event"
+    )
+    p.add_argument(
+        "--log-level", default="INFO", type=str.upper, choices=["DEBUG", "INFO", "WARNING", "ERROR"]
+    )
+    return p
+
+
+def _scenario(args: argparse.Namespace, parser: argparse.ArgumentParser):
+    from common.scenario import ScenarioError, load_scenario
+
+    source = args.scenario
+    if source is None:
+        path = Path(args.out) / "config.toml"
+        deadline = time.monotonic() + args.config_timeout
+        while not path.exists():
+            if time.monotonic() > deadline:
+                parser.error(f"no --scenario and no {path} after {args.config_timeout:g} s")
+            time.sleep(0.1)
+        source = str(path)
+    try:
+        return load_scenario(source, args.set)
+    except ScenarioError as exc:
+        parser.error(str(exc))
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        keys.check_run(args.run)
+    except ValueError as exc:
+        parser.error(str(exc))
+    from common.roles import run_role
+
+    scenario = _scenario(args, parser)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def body(bus, ready, stop) -> None:
+        from monitor.main import RRD_NAME, config_from_scenario
+        from monitor.main import main as monitor_main
+        from monitor.viewer import NativeViewer, WebViewer, has_display
+
+        viewer = None
+        grpc_url = None
+        try:
+            if args.web:
+                viewer = WebViewer(
+                    bind=args.bind,
+                    grpc_port=args.grpc_port,
+                    web_port=args.web_port,
+                    log_path=out / "monitor-web.log",
+                )
+                grpc_url = viewer.grpc_url
+                print(f"WEB {viewer.url}", flush=True)
+                log.info("web viewer: %s", viewer.url)
+            elif args.viewer:
+                if has_display():
+                    viewer = NativeViewer(bind=args.bind, grpc_port=args.grpc_port)
+                    grpc_url = viewer.grpc_url
+                else:
+                    log.warning("--viewer: no display here (DISPLAY unset); saving only")
+            config = config_from_scenario(
+                scenario,
+                run=args.run,
+                out=out,
+                grpc_url=grpc_url,
+                flush_s=args.flush_s,
+                pose_every=args.pose_every,
+                exit_on_end=not args.no_exit_on_end,
+            )
+            rrd = out / RRD_NAME
+            summary = monitor_main(config, bus, ready=ready, stop=stop)
+            lag = summary.lag_s
+            print(
+                f"monitor: {summary.ticks_logged} ticks, lag p50 {_ms(lag['p50'])} ms, "
+                f"p99 {_ms(lag['p99'])} ms, {sum(summary.refused.values())} refused",
+                flush=True,
+            )
+            print(f"recording: {rrd}  (open it with: rerun {rrd})", flush=True)
+            if isinstance(viewer, WebViewer) and not stop.is_set():
+                print(f"serving {viewer.url} until stopped (Ctrl-C)", flush=True)
+                while not stop.wait(0.2):
+                    pass
+        finally:
+            if viewer is not None:
+                viewer.close()
+
+    return run_role("monitor", args.log_level, args.connect, body)
+
+
+def _ms(x) -> str:
+    return "n/a" if x is None else f"{1e3 * x:.1f}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,693 @@
+"""The monitor role: every message of a run in, a Rerun recording (and live dashboard) out.
+
+    main(config, bus, *, ready=None, stop=None) -> MonitorSummary
+
+It subscribes to ``platoon/<run>/**`` and to the run's liveliness tokens, and publishes nothing
+but its own token ``platoon/<run>/alive/monitor``: it never feeds back into control, and a monitor
+that starts late, restarts or dies does not disturb the platoon.
+
+Per message: decode with common.wire (the type the key asks for); a payload the wire refuses, a
+key outside the scheme, a sender that does not match its key, an index beyond N or a tick beyond
+the scenario's end is *refused*:
+counted by (key kind, reason), logged (the first few of each, then every 1000th) and written
+to the recording's event log; the monitor goes on.
+
+Per tick (monitor/ticks.py assembles the VNF, state and command of every UAV): the figures of
+monitor/quantities.py, thrust, body rates, the link message age (ticks since the newest VnfMsg
+j-1 at tick k) and drops (VnfMsg never received), the deadline misses and restarts that the
+events report per agent, the world's real-time factor (simulated over wall time of the ticks'
+first arrivals, over about a second), and the monitor's own lag: the wall time from a tick's
+first message arriving to the tick being handed to Rerun. The ticks go to the dashboard in
+batches (``flush_s``), the 3D poses every ``pose_every`` ticks.
+
+Outputs in ``config.out``: ``monitor.rrd`` (restarted: the earlier file's recording is carried
+over into the new one; compacted at the end by ``rerun rrd optimize``) and ``monitor.json``
+(ticks, lag percentiles, cost per tick, refusals).
+The run ends on the world's ``end`` event (then every pending tick is handed on) or on ``stop``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import queue
+import re
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common import keys, wire
+from common.bus import DELETE, Bus
+from monitor.dashboard import Poses, TickSeries, concat_series
+from monitor.quantities import tick_figures
+from monitor.ticks import STATE, VNF, TickAssembler, TickFrame
+
+log = logging.getLogger("platoon.monitor")
+
+RRD_NAME = "monitor.rrd"
+SUMMARY_NAME = "monitor.json"
+END_EVENT = "end"
+DEADLINE_MISS_EVENTS = ("deadline-miss", "deadline_miss", "miss")
+RESTART_EVENTS = ("restart",)
+WARN_EVENTS = ("refused", "fault", "kill", "freeze", "slow", "crash", "stale", "drop")
+ERROR_EVENTS = ("diverged", "start-timeout")
+BAD_KEY = "bad-key"  # as common.roles.BAD_KEY
+BEYOND_END = "beyond-end"  # a tick after the scenario's last (as the recorder says)
+LOG_FIRST = 5  # refusals / events of one kind written in full before thinning
+LOG_EVERY = 1000
+_AGENT = re.compile(r"\b(?:agent/|uav )(\d+)\b")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MonitorConfig:
+    """What the monitor needs of the run (from its scenario) and how it logs.
+
+    offsets: l_j (N-1, 3) of the formation [m]. out: the run folder. grpc_url: a viewer to
+    stream to besides the file (``rerun+http://127.0.0.1:PORT/proxy``). flush_s: wall time
+    between batches to Rerun (|h|, |e|, v_B(2), poses, health); slow_flush_s: the same for the
+    other flight series (every tick of them, sent less often). pose_every: ticks between 3D
+    poses. h_scale: |h| [m] at which a link turns yellow (red at twice). exit_on_end: return
+    after the world's end event.
+    """
+
+    run: str
+    name: str
+    n_uavs: int
+    dt: float
+    offsets: tuple[tuple[float, float, float], ...]
+    out: Path
+    n_ticks: int | None = None
+    altitude: float = 100.0  # the leader's initial height [m] (where the camera looks first)
+    grpc_url: str | None = None
+    flush_s: float = 0.1
+    slow_flush_s: float = 0.5  # alpha, beta, airspeed, thrust, body rates, link ages
+    pose_every: int = 5
+    max_wait_ticks: int = 25
+    absent_after_ticks: int = 50
+    end_grace_s: float = 2.0
+    h_scale: float = 1.0
+    trail_s: float = 3.0
+    exit_on_end: bool = True
+    carry_over: bool = True  # a restarted monitor re-sends the earlier monitor.rrd
+    optimize: bool = True  # compact monitor.rrd at the end (rerun rrd optimize)
+
+    def __post_init__(self) -> None:
+        keys.check_run(self.run)
+        if self.n_uavs < 1:
+            raise ValueError(f"n_uavs must be >= 1, got {self.n_uavs}")
+        if len(self.offsets) != self.n_uavs - 1:
+            raise ValueError(f"need {self.n_uavs - 1} offsets l_j, got {len(self.offsets)}")
+        if not self.dt > 0:
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+        if self.pose_every < 1:
+            raise ValueError(f"pose_every must be >= 1, got {self.pose_every}")
+
+
+def config_from_scenario(scenario, *, run: str, out: str | Path, **options) -> MonitorConfig:
+    """The monitor config of a run of ``scenario`` (common.scenario.Scenario)."""
+    offsets = np.asarray(scenario.offsets, dtype=float).reshape(-1, 3)
+    return MonitorConfig(
+        run=run,
+        name=scenario.name,
+        n_uavs=scenario.n_uavs,
+        dt=scenario.dt,
+        offsets=tuple(tuple(float(v) for v in row) for row in offsets),
+        n_ticks=scenario.n_ticks,
+        altitude=scenario.initial.altitude,
+        out=Path(out),
+        **options,
+    )
+
+
+@dataclass(slots=True, kw_only=True)
+class MonitorSummary:
+    """What the monitor did (written as monitor.json)."""
+
+    run: str
+    rrd: str
+    ticks_logged: int = 0
+    first_tick: int | None = None
+    last_tick: int | None = None
+    messages: int = 0
+    refused: dict[str, int] = field(default_factory=dict)
+    late: int = 0
+    discarded: int = 0
+    link_drops: int = 0
+    deadline_misses: int = 0
+    restarts: int = 0
+    events: int = 0
+    lag_s: dict[str, float | None] = field(default_factory=dict)
+    cost_ms_per_tick: float | None = None
+    real_time_factor: float | None = None
+    ended: bool = False
+    wall_s: float = 0.0
+    carried_over: bool = False
+    optimized: bool = False
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p95": None, "p99": None, "max": None}
+    a = np.asarray(values)
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p95": float(np.percentile(a, 95)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
+
+
+def agent_of(event: wire.EventMsg) -> int | None:
+    """The agent an event is about: its source ``agent/<j>``, else the first ``agent/<j>`` or
+    ``uav <j>`` in its detail (the supervisor's restart events and the world's deadline misses
+    name the agent there)."""
+    for text in (event.source, event.detail):
+        m = _AGENT.search(text)
+        if m:
+            return int(m.group(1))
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Receiving: a thread stamps the samples as they arrive, so the lag includes queueing
+
+
+class _Receiver:
+    """Moves samples from a subscription into a queue of (arrival stamp, samples) batches."""
+
+    def __init__(self, sub, poll_s: float = 0.001) -> None:
+        self.sub = sub
+        self.batches: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._poll_s = poll_s
+        self._thread = threading.Thread(target=self._run, name="monitor-receiver", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        sub, put, clock = self.sub, self.batches.put, time.perf_counter
+        while not self._stop.is_set():
+            s = sub.recv(timeout=0.05)
+            if s is None:
+                if getattr(sub, "closed", False):
+                    return
+                continue
+            stamp = clock()
+            put((stamp, [s, *sub.drain()]))
+            time.sleep(self._poll_s)  # batch the next arrivals (1 ms resolution of the stamps)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The monitor
+
+
+class Monitor:
+    """The processing of one run: ``handle`` every sample, ``poll`` hands ready ticks to the
+    dashboard. Built and driven by :func:`main`; usable directly in tests."""
+
+    def __init__(
+        self, config: MonitorConfig, dashboard, *, clock: Callable[[], float] = time.perf_counter
+    ) -> None:
+        self.cfg = config
+        self.dash = dashboard
+        self.clock = clock
+        n = config.n_uavs
+        self.n = n
+        self.offsets = np.asarray(config.offsets, dtype=float).reshape(-1, 3)
+        self.asm = TickAssembler(
+            n,
+            config.dt,
+            max_wait_ticks=config.max_wait_ticks,
+            absent_after_ticks=config.absent_after_ticks,
+        )
+        self._tick_key = f"{keys.run_prefix(config.run)}/world/tick"
+        self._tick_msg = getattr(wire, "TickMsg", None)
+        self.frames: list[TickFrame] = []  # ready, not yet flushed
+        self.leader_rows: list[tuple[int, float, np.ndarray]] = []
+        self.refusals: dict[tuple[str, str], int] = {}
+        self.event_counts: dict[tuple[str, str], int] = {}
+        self.deadline_misses = np.zeros(n, dtype=np.int64)
+        self.restarts = np.zeros(n, dtype=np.int64)
+        self._logged_drops = np.zeros(max(n - 1, 0), dtype=np.int64)
+        self._last_vnf_tick = np.full(n, -1, dtype=np.int64)
+        self._arrivals: deque[tuple[float, float]] = deque()  # (first arrival, t) of ticks
+        self.lags: list[float] = []
+        self.cost_s = 0.0
+        self.cost_ticks = 0
+        self.messages = 0
+        self.events = 0
+        self.ended = False
+        self.end_stamp: float | None = None
+        self.alive: dict[str, bool] = {}
+        self.rtf: float | None = None
+        self._last_flush = clock()
+        self._last_slow = self._last_flush
+        self._slow: list[TickSeries] = []
+        # counter values at the events that changed them, sent at the next flush
+        self._counter_rows: dict[str, list[tuple[int, float, np.ndarray]]] = {
+            "deadline_misses": [],
+            "restarts": [],
+        }
+        self.summary = MonitorSummary(run=config.run, rrd=RRD_NAME)
+
+    # --- time of "now" for things that have no tick of their own
+    def _now_tick(self) -> tuple[int, float]:
+        k = max(self.asm.newest, 0)
+        return k, k * self.cfg.dt
+
+    # --- refusals
+    def refuse(self, link: str, reason: str, detail: str) -> None:
+        n = self.refusals.get((link, reason), 0) + 1
+        self.refusals[(link, reason)] = n
+        if n <= LOG_FIRST or n % LOG_EVERY == 0:
+            log.warning("refused on %s (%s, #%d): %s", link, reason, n, detail)
+            k, t = self._now_tick()
+            self.dash.log_event(
+                k, t, "warn", f"monitor refused a message on {link} ({reason}, #{n}): {detail}"
+            )
+
+    @property
+    def refused_total(self) -> int:
+        return sum(self.refusals.values())
+
+    # --- input
+    def handle(self, key: str, payload: bytes, stamp: float) -> None:
+        """One sample of the run's key space."""
+        self.messages += 1
+        try:
+            _, kind, j = keys.split(key)
+        except ValueError:
+            if key == self._tick_key and self._tick_msg is not None:
+                self._decode(key, payload, self._tick_msg, "world_tick")
+                return
+            self.refuse(key, BAD_KEY, "not a key of the scheme")
+            return
+        if kind == keys.VNF:
+            msg = self._decode(key, payload, wire.VnfMsg, kind)
+            if msg is not None and self._sender_ok(key, kind, msg, j):
+                self.asm.add_vnf(msg.j, msg.tick, msg.t, msg.p, msg.R, stamp)
+        elif kind == keys.UAV_STATE:
+            msg = self._decode(key, payload, wire.UavStateMsg, kind)
+            if msg is not None and self._sender_ok(key, kind, msg, j):
+                self.asm.add_state(
+                    msg.j, msg.tick, msg.t, msg.p, msg.R, msg.p_dot, msg.v_w, msg.f_t, stamp
+                )
+        elif kind == keys.UAV_CMD:
+            msg = self._decode(key, payload, wire.UavCmdMsg, kind)
+            if msg is not None and self._sender_ok(key, kind, msg, j):
+                self.asm.add_cmd(msg.j, msg.tick, msg.omega_B, stamp)
+        elif kind == keys.LEADER_CMD:
+            msg = self._decode(key, payload, wire.LeaderCmdMsg, kind)
+            if msg is not None:
+                self.leader_rows.append((msg.tick, msg.t, np.asarray(msg.u)))
+        elif kind == keys.EVENTS:
+            msg = self._decode(key, payload, wire.EventMsg, kind)
+            if msg is not None:
+                self.on_event(msg)
+        else:  # an alive/ key carries liveliness tokens, never data
+            self.refuse(key, BAD_KEY, f"data on a {kind} key")
+
+    def _decode(self, key: str, payload: bytes, cls, kind: str):
+        try:
+            return wire.decode(payload, cls)
+        except wire.DecodeError as exc:
+            self.refuse(kind, exc.reason, f"{key}: {exc}")
+            return None
+
+    def _sender_ok(self, key: str, kind: str, msg, key_j: int | None) -> bool:
+        """The message's sender is its key's, within the platoon, at a tick of the run."""
+        if msg.j != key_j:
+            self.refuse(kind, wire.WRONG_SENDER, f"{key}: message of j={msg.j}")
+            return False
+        if msg.j > self.n:
+            self.refuse(kind, "out-of-range", f"{key}: j={msg.j} > N={self.n}")
+            return False
+        if self.cfg.n_ticks is not None and msg.tick > self.cfg.n_ticks:
+            self.refuse(kind, BEYOND_END, f"{key}: tick {msg.tick} > {self.cfg.n_ticks}")
+            return False
+        return True
+
+    def on_event(self, ev: wire.EventMsg) -> None:
+        """An EventMsg: counted per agent where it is a deadline miss or a restart, written to
+        the event log at its time (the first few of each source and kind, then every 1000th)."""
+        self.events += 1
+        j = agent_of(ev)
+        kind = ev.kind
+        if j is not None and 1 <= j <= self.n:
+            if kind in DEADLINE_MISS_EVENTS:
+                self.deadline_misses[j - 1] += 1
+                self._counter_rows["deadline_misses"].append(
+                    (ev.tick, ev.t, self.deadline_misses.copy())
+                )
+            elif kind in RESTART_EVENTS:
+                self.restarts[j - 1] += 1
+                self._counter_rows["restarts"].append((ev.tick, ev.t, self.restarts.copy()))
+        if kind == END_EVENT:
+            self.ended = True
+            self.end_stamp = self.clock()
+        n = self.event_counts.get((ev.source, kind), 0) + 1
+        self.event_counts[(ev.source, kind)] = n
+        if n <= LOG_FIRST or n % LOG_EVERY == 0 or kind in RESTART_EVENTS or kind == END_EVENT:
+            level = "info"
+            if kind in RESTART_EVENTS or kind in DEADLINE_MISS_EVENTS or kind in WARN_EVENTS:
+                level = "warn"
+            elif kind in ERROR_EVENTS:
+                level = "error"
+            more = f" (#{n})" if n > 1 else ""
+            self.dash.log_event(ev.tick, ev.t, level, f"{ev.source} {kind}{more}: {ev.detail}")
+
+    def on_liveliness(self, key: str, kind: str) -> None:
+        """A process's token appeared or went away (a crash, a kill or a normal exit)."""
+        try:
+            role = keys.role_of(key)
+        except ValueError:
+            return
+        if role == "monitor":  # itself, or another monitor: not part of the platoon
+            return
+        k, t = self._now_tick()
+        if kind == DELETE:
+            self.alive[role] = False
+            if self.ended:
+                self.dash.log_event(k, t, "info", f"{role} left")
+            else:
+                self.dash.log_event(
+                    k, t, "error", f"{role} left the run before its end (crash or kill?)"
+                )
+        else:
+            was = self.alive.get(role)
+            self.alive[role] = True
+            if was is False:
+                self.dash.log_event(k, t, "warn", f"{role} is back (restarted)")
+            elif was is None and self.asm.newest >= 0:
+                self.dash.log_event(k, t, "info", f"{role} joined")
+
+    # --- output
+    def poll(self, *, force: bool = False) -> int:
+        """Collect the ready ticks; flush them to the dashboard when flush_s has passed (or
+        force). Returns the number of ticks flushed."""
+        self.frames.extend(self.asm.ready())
+        now = self.clock()
+        if not force and now - self._last_flush < self.cfg.flush_s:
+            return 0
+        return self.flush()
+
+    def finish(self) -> int:
+        """Hand on every pending tick (the run has ended) and flush."""
+        self.frames.extend(self.asm.ready())
+        self.frames.extend(self.asm.flush_all())
+        return self.flush(final=True)
+
+    def _flush_slow(self) -> None:
+        if self._slow:
+            parts, self._slow = self._slow, []
+            self.dash.log_series(concat_series(parts), fast=False)
+        self._last_slow = self._last_flush
+
+    def flush(self, *, final: bool = False) -> int:
+        """Send the ready ticks to the dashboard (the slow series only every slow_flush_s, or
+        if final)."""
+        c0 = time.thread_time()
+        frames, self.frames = self.frames, []
+        self._last_flush = self.clock()
+        for name, rows in self._counter_rows.items():
+            if rows:
+                self.dash.log_counters(
+                    np.array([r[0] for r in rows]),
+                    np.array([r[1] for r in rows]),
+                    name,
+                    np.stack([r[2] for r in rows]),
+                    1,
+                )
+                rows.clear()
+        if self.leader_rows:
+            rows, self.leader_rows = self.leader_rows, []
+            self.dash.log_scalars(
+                np.array([r[0] for r in rows]),
+                np.array([r[1] for r in rows]),
+                {"leader/u": np.stack([r[2] for r in rows])},
+            )
+        if not frames:
+            if final:
+                self._flush_slow()
+            return 0
+        T, n = len(frames), self.n
+        tick = np.array([f.tick for f in frames], dtype=np.int64)
+        t = np.array([f.t for f in frames])
+        if self.summary.first_tick is None:  # the health counters start at 0, at the first tick
+            k0, t0 = tick[:1], t[:1]
+            for name in ("deadline_misses", "restarts"):
+                if not self.summary.ticks_logged and not np.any(getattr(self, name)):
+                    self.dash.log_counters(k0, t0, name, np.zeros((1, n)), 1)
+            if n > 1 and not self.asm.drops.any():
+                self.dash.log_counters(k0, t0, "link_drops", np.zeros((1, n - 1)), 2)
+        vnf_p = np.stack([f.vnf_p for f in frames])
+        vnf_R = np.stack([f.vnf_R for f in frames])
+        uav_p = np.stack([f.uav_p for f in frames])
+        uav_R = np.stack([f.uav_R for f in frames])
+        figures = tick_figures(
+            vnf_p=vnf_p,
+            vnf_R=vnf_R,
+            uav_p=uav_p,
+            uav_R=uav_R,
+            uav_p_dot=np.stack([f.uav_p_dot for f in frames]),
+            v_w=np.stack([f.v_w for f in frames]),
+            offsets=self.offsets,
+        )
+        # link age: ticks since the newest VnfMsg j-1 the monitor holds, at tick k
+        link_age = np.full((T, max(n - 1, 0)), np.nan)
+        for r, f in enumerate(frames):
+            have = f.have[VNF]
+            self._last_vnf_tick[have] = f.tick
+            known = self._last_vnf_tick[:-1] >= 0
+            link_age[r, known] = f.tick - self._last_vnf_tick[:-1][known]
+        now = self.clock()
+        lag = np.array([now - f.first_arrival for f in frames])
+        self.lags.extend(lag.tolist())
+        series = TickSeries(
+            tick=tick,
+            t=t,
+            figures=figures,
+            thrust=np.stack([f.f_t for f in frames]),
+            omega_B=np.stack([f.omega_B for f in frames]),
+            link_age=link_age,
+            lag=lag,
+        )
+        self.dash.log_series(series, slow=False)
+        self._slow.append(series)
+        if final or self._last_flush - self._last_slow >= self.cfg.slow_flush_s:
+            self._flush_slow()
+        rows = [r for r, f in enumerate(frames) if f.tick % self.cfg.pose_every == 0]
+        if rows:
+            self.dash.log_poses(
+                Poses(
+                    tick=tick[rows],
+                    t=t[rows],
+                    uav_p=uav_p[rows],
+                    uav_R=uav_R[rows],
+                    vnf_p=vnf_p[rows],
+                    vnf_R=vnf_R[rows],
+                    h_norm=figures.h_norm[rows],
+                )
+            )
+        if n > 1 and np.any(self.asm.drops != self._logged_drops):
+            self._logged_drops = self.asm.drops.copy()
+            self.dash.log_counters(int(tick[-1]), float(t[-1]), "link_drops", self._logged_drops, 2)
+        for f in frames:
+            if f.have[STATE].any():
+                self._arrivals.append((f.first_arrival, f.t))
+        while len(self._arrivals) > 2 and self._arrivals[-1][0] - self._arrivals[0][0] > 1.0:
+            self._arrivals.popleft()
+        monitor_series = {
+            "monitor/backlog": np.array([float(self.asm.pending)]),
+            "monitor/refused": np.array([float(self.refused_total)]),
+            "monitor/late": np.array([float(self.asm.late)]),
+        }
+        if len(self._arrivals) >= 2:
+            (a0, t0), (a1, t1) = self._arrivals[0], self._arrivals[-1]
+            if a1 > a0:
+                self.rtf = (t1 - t0) / (a1 - a0)
+                monitor_series["world/rtf"] = np.array([self.rtf])
+        cost = time.thread_time() - c0
+        self.cost_s += cost
+        self.cost_ticks += T
+        monitor_series["monitor/cost_ms"] = np.array([1e3 * cost / T])
+        self.dash.log_scalars(tick[-1:], t[-1:], monitor_series)
+        s = self.summary
+        s.ticks_logged += T
+        s.first_tick = int(tick[0]) if s.first_tick is None else s.first_tick
+        s.last_tick = int(tick[-1])
+        return T
+
+    def add_cost(self, seconds: float) -> None:
+        """CPU time of the main thread spent outside flush (decoding), for the cost per tick
+        (the receiver thread and the transport's threads are not in it: see bench/monitor.py
+        for the whole process)."""
+        self.cost_s += seconds
+
+    def final_summary(self, wall_s: float) -> MonitorSummary:
+        s = self.summary
+        s.messages = self.messages
+        by_reason: dict[str, int] = {}
+        for (_, reason), k in self.refusals.items():
+            by_reason[reason] = by_reason.get(reason, 0) + k
+        s.refused = by_reason
+        s.late = self.asm.late
+        s.discarded = self.asm.discarded
+        s.link_drops = int(self.asm.drops.sum())
+        s.deadline_misses = int(self.deadline_misses.sum())
+        s.restarts = int(self.restarts.sum())
+        s.events = self.events
+        s.lag_s = _percentiles(self.lags)
+        s.cost_ms_per_tick = 1e3 * self.cost_s / self.cost_ticks if self.cost_ticks else None
+        s.real_time_factor = self.rtf
+        s.ended = self.ended
+        s.wall_s = wall_s
+        return s
+
+
+# ---------------------------------------------------------------------------------------------
+# The role
+
+
+def _open_dashboard(config: MonitorConfig):
+    """The dashboard on out/monitor.rrd; an earlier monitor.rrd (a restart) is carried over."""
+    from monitor.dashboard import Dashboard, camera, recording_id
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / RRD_NAME
+    previous = None
+    if path.exists() and config.carry_over:
+        previous = out / f"monitor.previous-{time.strftime('%Y%m%d-%H%M%S')}.rrd"
+        path.rename(previous)
+    dash = Dashboard(
+        n_uavs=config.n_uavs,
+        path=path,
+        grpc_url=config.grpc_url,
+        rec_id=recording_id("run", config.run),
+        name=f"run {config.run} ({config.name})",
+        h_scale=config.h_scale,
+        trail_points=max(2, int(round(config.trail_s / (config.dt * config.pose_every)))),
+        eye=camera(np.asarray(config.offsets).reshape(-1, 3), config.altitude),
+    )
+    carried = False
+    if previous is not None:
+        carried = dash.append_file(previous)
+        if carried:
+            previous.unlink()
+            log.info("carried the earlier recording over into %s", path)
+        else:
+            log.warning("could not read the earlier recording %s; kept it", previous)
+    dash.setup()
+    return dash, carried
+
+
+def write_summary(out: Path, summary: MonitorSummary) -> Path:
+    path = Path(out) / SUMMARY_NAME
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(asdict(summary), indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def main(
+    config: MonitorConfig,
+    bus: Bus,
+    *,
+    ready: Callable[[], None] | None = None,
+    stop: threading.Event | None = None,
+    dashboard=None,
+) -> MonitorSummary:
+    """Observe the run until its end event (with ``exit_on_end``) or ``stop``; write
+    monitor.rrd and monitor.json into ``config.out``. ``dashboard``: an already open Dashboard
+    (tests); by default one on ``config.out/monitor.rrd`` (and ``config.grpc_url``)."""
+    stop = stop or threading.Event()
+    wall0 = time.perf_counter()
+    carried = False
+    if dashboard is None:
+        dash, carried = _open_dashboard(config)
+    else:
+        dash = dashboard
+        dash.setup()
+    mon = Monitor(config, dash)
+    mon.summary.carried_over = carried
+    run = config.run
+    data = bus.subscribe(keys.everything(run))
+    live = bus.subscribe_alive(keys.all_alive(run))
+    bus.liveliness_token(keys.alive(run, "monitor"))
+    receiver = _Receiver(data)
+    k0, t0 = mon._now_tick()
+    dash.log_event(k0, t0, "info", f"monitor subscribed to {keys.everything(run)}")
+    if ready is not None:
+        ready()
+    try:
+        while not stop.is_set():
+            try:
+                batch = receiver.batches.get(timeout=0.02)
+            except queue.Empty:
+                batch = None
+            c0 = time.thread_time()
+            while batch is not None:
+                stamp, samples = batch
+                for s in samples:
+                    mon.handle(s.key, s.payload, stamp)
+                try:
+                    batch = receiver.batches.get_nowait()
+                except queue.Empty:
+                    batch = None
+            for s in live.drain():
+                mon.on_liveliness(s.key, s.kind)
+            mon.add_cost(time.thread_time() - c0)
+            mon.poll()
+            if mon.ended and config.exit_on_end:
+                nxt = mon.asm.next_tick
+                done = config.n_ticks is not None and nxt is not None and nxt > config.n_ticks
+                if done or mon.clock() - mon.end_stamp > config.end_grace_s:
+                    break
+    finally:
+        receiver.close()
+        data.close()
+        live.close()
+        mon.finish()
+        summary = mon.final_summary(time.perf_counter() - wall0)
+        lag = summary.lag_s
+        k, t = mon._now_tick()
+        dash.log_event(
+            k,
+            t,
+            "info",
+            f"monitor done: {summary.ticks_logged} ticks, lag p50 {_ms(lag.get('p50'))} "
+            f"p99 {_ms(lag.get('p99'))} ms, {sum(summary.refused.values())} refused",
+        )
+        if dashboard is None:
+            dash.close()
+            if config.optimize:
+                from monitor.viewer import optimize_rrd
+
+                summary.optimized = optimize_rrd(Path(config.out) / RRD_NAME)
+        write_summary(config.out, summary)
+    return summary
+
+
+def _ms(x: float | None) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{1e3 * x:.1f}"
+
+
+__all__ = [
+    "MonitorConfig",
+    "MonitorSummary",
+    "Monitor",
+    "agent_of",
+    "config_from_scenario",
+    "main",
+    "write_summary",
+]

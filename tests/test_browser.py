@@ -1,0 +1,167 @@
+"""A real browser on the monitor's web viewer: a short distributed run (router, ``python -m
+monitor --web``, ``platoon run``), then headless Chromium (Debian's ``chromium``) driven over the
+DevTools protocol opens the URL the monitor printed, and a screenshot must show the recording's
+plots: pixels of the worst-case series colour and of the UAVs' colours, which neither a blank
+page nor the viewer's loading screen has. The screenshot is kept in the run folder
+(``browser.png``). The monitor's servers must listen on 127.0.0.1 only.
+
+The viewer renders in software here (WebGL2 through SwiftShader; /work/shared/PLATFORM.md);
+``chromium --screenshot`` would catch only the loading screen. Every wait is bounded, every
+process is stopped in a ``finally``."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import shutil
+import subprocess
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_monitor import children_of, distributed_run, listening_sockets
+
+from monitor import dashboard
+
+pytestmark = pytest.mark.integration
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+WINDOW = (1600, 1000)
+RENDER_TIMEOUT_S = 150.0
+
+
+class DevTools:
+    """A headless Chromium and one page, driven over the DevTools protocol (a websocket)."""
+
+    def __init__(self, profile: Path) -> None:
+        import websocket  # websocket-client (the test extra)
+
+        from monitor.viewer import free_port
+
+        self.port = free_port()
+        self.proc = subprocess.Popen(
+            [
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                f"--user-data-dir={profile}",
+                f"--remote-debugging-port={self.port}",
+                "--remote-debugging-address=127.0.0.1",
+                f"--window-size={WINDOW[0]},{WINDOW[1]}",
+                "about:blank",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        deadline = time.monotonic() + 30
+        targets = None
+        while targets is None:
+            try:
+                with urllib.request.urlopen(
+                    f"http://127.0.0.1:{self.port}/json/list", timeout=1
+                ) as r:
+                    targets = [t for t in json.load(r) if t["type"] == "page"]
+            except OSError:
+                if time.monotonic() > deadline or self.proc.poll() is not None:
+                    self.close()
+                    raise AssertionError("chromium's DevTools endpoint did not come up") from None
+                time.sleep(0.2)
+        self.ws = websocket.create_connection(
+            targets[0]["webSocketDebuggerUrl"], timeout=60, suppress_origin=True
+        )
+        self._id = 0
+        self.call("Page.enable")
+
+    def call(self, method: str, **params) -> dict:
+        self._id += 1
+        self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self.ws.recv())
+            if msg.get("id") == self._id:
+                if "error" in msg:
+                    raise AssertionError(f"{method}: {msg['error']}")
+                return msg["result"]
+
+    def screenshot(self) -> bytes:
+        return base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+
+    def close(self) -> None:
+        ws = getattr(self, "ws", None)
+        if ws is not None:
+            ws.close()
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+def pixels_near(png: bytes, color, tol: int = 40) -> int:
+    from PIL import Image
+
+    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    return int((np.abs(a - np.array(color)).sum(axis=-1) <= tol).sum())
+
+
+def n_colors(png: bytes) -> int:
+    from PIL import Image
+
+    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    return len(np.unique(a.reshape(-1, 3), axis=0))
+
+
+def rendered(png: bytes, n_uavs: int) -> tuple[bool, dict]:
+    """The page shows the recording's plots: many pixels of the worst-case series' colour and of
+    at least two UAV colours, and a page that is not blank."""
+    worst = pixels_near(png, dashboard.WORST_COLOR)
+    uavs = [pixels_near(png, dashboard.uav_color(j, n_uavs)) for j in range(2, n_uavs + 1)]
+    colors = n_colors(png)
+    ok = worst >= 400 and sum(u >= 100 for u in uavs) >= 2 and colors >= 200
+    return ok, {"worst": worst, "uavs": uavs, "colors": colors}
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium here: apt-get install -y chromium")
+def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
+    pytest.importorskip("websocket", reason="websocket-client (the test extra) is not installed")
+    pytest.importorskip("PIL", reason="pillow is not installed")
+    n = 3
+    out, mon, url, procs = distributed_run(tmp_path, web=True, n=n, duration=2.0)
+    browser = None
+    try:
+        assert url.startswith("http://127.0.0.1:")
+        # every server of the monitor (the rerun web viewer and its gRPC proxy) is on loopback
+        pids = {mon.popen.pid} | children_of(mon.popen.pid)
+        socks = listening_sockets(pids)
+        assert len(socks) >= 2, socks
+        assert all(addr == "127.0.0.1" for addr, _ in socks), socks
+
+        browser = DevTools(tmp_path / "chromium-profile")
+        blank = browser.screenshot()
+        assert not rendered(blank, n)[0]  # the check fails on a page without the recording
+        browser.call("Page.navigate", url=url)
+        deadline = time.monotonic() + RENDER_TIMEOUT_S
+        while True:
+            time.sleep(3.0)
+            png = browser.screenshot()
+            ok, figures = rendered(png, n)
+            if ok or time.monotonic() > deadline:
+                break
+        (out / "browser.png").write_bytes(png)
+        assert ok, f"the viewer did not render the plots in {RENDER_TIMEOUT_S:g} s: {figures}"
+    finally:
+        if browser is not None:
+            browser.close()
+        for p in reversed(procs):
+            p.stop()
+    assert (out / "monitor.rrd").exists()

@@ -1,0 +1,831 @@
+"""The monitor and its Rerun recording (monitor/). Every check reads the saved monitor.rrd back
+with Rerun's own reader (rr.chunk.RrdReader) and compares it with the run's own time series:
+tools.simulation's Recording for the in-memory runs (the simulation's messages replayed, or the
+real roles in threads), the recorder's timeseries.parquet for the real distributed run.
+
+Every wait is bounded; every thread and process is stopped in a ``finally``."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import rerun as rr
+
+from common import keys, wire
+from common.bus import InMemoryHub
+from common.scenario import load_scenario
+from monitor import dashboard
+from monitor.main import MonitorConfig, agent_of, config_from_scenario
+from monitor.main import main as monitor_main
+from monitor.replay import sim_messages
+from monitor.ticks import TickAssembler
+from monitor.viewer import WebViewer
+from tools.simulation import run as sim_run
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = "mon-test"
+TOL = 1e-9
+SEGMENT = "operator.segments=[{start=0.2, end=1.8, ramp=0.4, u=[0.3, 0.5, -0.3]}]"
+
+
+def scenario(n: int = 4, duration: float = 1.5, *more: str):
+    return load_scenario(
+        "paper",
+        [f"n_uavs={n}", f"duration={duration}", SEGMENT, "wind.turbulence_sigma=0.5", *more],
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a recording back
+
+
+@dataclass
+class Rrd:
+    """What a .rrd holds: per entity the (tick -> values) of its Scalars, the components logged
+    on it, its static and (tick -> value) temporal components, the text log entries, and the
+    number of blueprint stores."""
+
+    scalars: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    components: dict[str, set[str]] = field(default_factory=dict)
+    texts: list[tuple[int | None, str, str]] = field(default_factory=list)
+    static: dict[str, dict[str, object]] = field(default_factory=dict)
+    temporal: dict[str, dict[str, dict[int, object]]] = field(default_factory=dict)
+    n_blueprints: int = 0
+
+    def series(self, entity: str) -> dict[int, np.ndarray]:
+        return self.scalars.get("/" + entity, {})
+
+
+def read_rrd(path: Path) -> Rrd:
+    reader = rr.chunk.RrdReader(path)
+    out = Rrd(n_blueprints=len(reader.blueprints()))
+    for chunk in reader.stream().collect().stream():
+        ent = chunk.entity_path
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        out.components.setdefault(ent, set()).update(n for n in names if ":" in n)
+        ticks = rb.column("tick").to_pylist() if "tick" in names else None
+        if ticks is None:
+            for n in names:
+                if ":" in n:
+                    out.static.setdefault(ent, {})[n] = rb.column(n).to_pylist()[-1]
+        if ticks is not None:
+            for n in names:
+                if ":" not in n or n.startswith("TextLog"):
+                    continue
+                vals = rb.column(n).to_pylist()
+                if n == "Scalars:scalars":
+                    d = out.scalars.setdefault(ent, {})
+                    for k, v in zip(ticks, vals, strict=True):
+                        d[k] = np.array(v, dtype=float)
+                else:
+                    d = out.temporal.setdefault(ent, {}).setdefault(n, {})
+                    for k, v in zip(ticks, vals, strict=True):
+                        d[k] = v
+        if "TextLog:text" in names:
+            levels = rb.column("TextLog:level").to_pylist() if "TextLog:level" in names else None
+            for r, text in enumerate(rb.column("TextLog:text").to_pylist()):
+                lvl = levels[r][0] if levels and levels[r] else ""
+                out.texts.append((ticks[r] if ticks else None, lvl, text[0]))
+    return out
+
+
+def norms(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...i,...i->...", a, a))
+
+
+def assert_matches_recording(rrd: Rrd, rec, ticks: range) -> None:
+    """|h|, |e|, v_B(2) (and alpha, beta, airspeed, thrust) of every UAV at every tick equal the
+    simulation's Recording (record_every = 1, so row k is tick k) within TOL."""
+    n = rec.n_uavs
+    h, e = norms(rec.h), norms(rec.e)
+    checks = [("e", e, 1.0), ("v_side", rec.v_side, 1.0), ("airspeed", rec.airspeed, 1.0)]
+    checks += [("alpha", rec.alpha, 180 / np.pi), ("beta", rec.beta, 180 / np.pi)]
+    checks += [("thrust", rec.uav_f_t, 1.0)]
+    for j in range(1, n + 1):
+        for name, ref, scale in checks:
+            got = rrd.series(dashboard.uav_path(j, name))
+            assert set(ticks) <= set(got), (j, name, sorted(set(ticks) - set(got))[:5])
+            want = np.array([ref[k, j - 1] * scale for k in ticks])
+            have = np.array([got[k][0] for k in ticks])
+            np.testing.assert_allclose(have, want, rtol=0, atol=TOL, err_msg=f"{name} UAV {j}")
+        if j >= 2:
+            got = rrd.series(dashboard.uav_path(j, "h"))
+            have = np.array([got[k][0] for k in ticks])
+            np.testing.assert_allclose(have, h[list(ticks), j - 2], rtol=0, atol=TOL)
+        rates = rrd.series(dashboard.uav_path(j, "body_rate"))
+        np.testing.assert_allclose(
+            np.stack([rates[k] for k in ticks]), rec.omega_B[list(ticks), j - 1], atol=TOL
+        )
+    worst = rrd.series(dashboard.worst_path("e"))
+    np.testing.assert_allclose([worst[k][0] for k in ticks], e[list(ticks)].max(axis=1), atol=TOL)
+    if n > 1:
+        worst = rrd.series(dashboard.worst_path("h"))
+        np.testing.assert_allclose(
+            [worst[k][0] for k in ticks], h[list(ticks)].max(axis=1), atol=TOL
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Driving a monitor on an in-memory hub
+
+
+class Runner:
+    """The monitor's main() in a thread on a hub; ``result()`` joins it (bounded)."""
+
+    def __init__(self, hub: InMemoryHub, config: MonitorConfig) -> None:
+        self.bus = hub.bus("monitor")
+        self.stop = threading.Event()
+        self.ready = threading.Event()
+        self.summary = None
+        self.error: BaseException | None = None
+
+        def body() -> None:
+            try:
+                with self.bus:
+                    self.summary = monitor_main(
+                        config, self.bus, ready=self.ready.set, stop=self.stop
+                    )
+            except BaseException as exc:
+                self.error = exc
+
+        self.thread = threading.Thread(target=body, name="monitor", daemon=True)
+        self.thread.start()
+        assert self.ready.wait(20), "the monitor did not get ready"
+
+    def result(self, timeout: float = 60.0):
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            self.stop.set()
+            self.thread.join(10)
+            raise AssertionError(f"the monitor did not finish within {timeout} s")
+        if self.error is not None:
+            raise self.error
+        return self.summary
+
+
+def publish(hub: InMemoryHub, messages, *, skip=lambda tick, key: False, extra=None, pace_s=0.0):
+    """Put every (key, payload) of the replayed ticks on the hub (skip returns True to leave one
+    out; extra(tick) returns more (key, payload) to put after that tick's)."""
+    bus = hub.bus("platoon")
+    pubs: dict[str, object] = {}
+    with bus:
+        for tm in messages:
+            batch = list(tm.messages) + (list(extra(tm.tick)) if extra else [])
+            for key, data in batch:
+                if skip(tm.tick, key):
+                    continue
+                pub = pubs.get(key)
+                if pub is None:
+                    pub = pubs[key] = bus.publisher(key)
+                pub.put(data)
+            if pace_s:
+                time.sleep(pace_s)
+
+
+def monitor_config(sc, out: Path, **kw) -> MonitorConfig:
+    return config_from_scenario(sc, run=RUN, out=out, **kw)
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory):
+    """One replayed run of 4 UAVs, 1.5 s: the simulation's messages through the monitor."""
+    sc = scenario()
+    out = tmp_path_factory.mktemp("replayed")
+    hub = InMemoryHub()
+    mon = Runner(hub, monitor_config(sc, out))
+    publish(hub, sim_messages(sc, RUN), pace_s=0.001)
+    summary = mon.result()
+    return sc, out, summary, read_rrd(out / "monitor.rrd"), sim_run(sc).recording, mon.bus
+
+
+def test_the_recording_matches_the_simulation_at_every_tick(replayed):
+    sc, out, summary, rrd, rec, bus = replayed
+    # it only observes: no publisher, one token (its own liveliness)
+    assert bus.declared_publications == []
+    assert bus.declared_tokens == [keys.alive(RUN, "monitor")]
+    assert bus.declared_subscriptions == [keys.everything(RUN)]
+    assert rec.n_rows == sc.n_ticks + 1
+    assert summary.ticks_logged == sc.n_ticks + 1
+    assert summary.first_tick == 0 and summary.last_tick == sc.n_ticks
+    assert summary.refused == {} and summary.late == 0 and summary.link_drops == 0
+    assert summary.ended
+    assert_matches_recording(rrd, rec, range(sc.n_ticks + 1))
+
+
+def test_a_wrong_value_is_caught(replayed):
+    """The comparison above can fail: one wrong |e| at one tick is seen."""
+    sc, out, summary, rrd, rec, bus = replayed
+    e = rrd.series(dashboard.uav_path(3, "e"))
+    e[17] = e[17] + 1e-6
+    with pytest.raises(AssertionError):
+        assert_matches_recording(rrd, rec, range(sc.n_ticks + 1))
+    e[17] = e[17] - 1e-6
+
+
+def test_the_entities_and_the_blueprint_are_there(replayed):
+    sc, out, summary, rrd, rec, bus = replayed
+    n = sc.n_uavs
+    ents = set(rrd.components)
+    want = {"/platoon", "/platoon/ground", "/platoon/links", "/platoon/trails", "/platoon/events"}
+    want |= {"/platoon/uav/1/body", "/platoon/uav/1/body/shape", "/platoon/followers"}
+    want |= {"/platoon/vnfs", "/platoon/labels"}
+    for j in range(1, n + 1):
+        want |= {f"/platoon/uav/{j}/{s}" for s in ("e", "v_side", "alpha", "beta", "airspeed")}
+        want |= {f"/platoon/uav/{j}/{s}" for s in ("thrust", "body_rate")}
+        want |= {f"/platoon/uav/{j}/health/deadline_misses", f"/platoon/uav/{j}/health/restarts"}
+        if j >= 2:
+            want |= {f"/platoon/uav/{j}/h", f"/platoon/uav/{j}/health/link_age"}
+    want |= {"/platoon/worst/h", "/platoon/worst/e", "/platoon/worst/v_side"}
+    want |= {"/platoon/world/rtf", "/platoon/monitor/lag", "/platoon/leader/u"}
+    assert want <= ents, sorted(want - ents)
+    assert rrd.n_blueprints == 1
+    # the leader is highlighted: its own colour, larger
+    leader = rrd.static["/platoon/uav/1/body/shape"]
+    other = rrd.static["/platoon/followers"]
+    assert leader["Mesh3D:albedo_factor"] != other["Mesh3D:albedo_factor"]
+    span = lambda s: np.ptp(np.array(s["Mesh3D:vertex_positions"])[:, 1])  # noqa: E731
+    assert span(leader) > 1.4 * span(other)
+    # the monitor measured its own lag, tick by tick
+    lag = rrd.series("platoon/monitor/lag")
+    assert len(lag) == sc.n_ticks + 1 and all(0 <= v[0] < 5 for v in lag.values())
+    assert summary.lag_s["max"] is not None and (out / "monitor.json").exists()
+    assert summary.optimized  # compacted by rerun rrd optimize, still readable (above)
+
+
+def test_the_3d_scene_follows_the_run(replayed):
+    """At every pose tick: the leader's transform and the followers' instance poses are p_B and
+    R_B, the VNF arrows start at p_N along the columns of R_N, the links join p_Nj, p_Nj+1 in
+    the colour of |h_j,j+1| (float32 in the recording: 1e-4 relative)."""
+    sc, out, summary, rrd, rec, bus = replayed
+    n, every = sc.n_uavs, 5
+    lead = rrd.temporal["/platoon/uav/1/body"]
+    fol = rrd.temporal["/platoon/followers"]
+    vnfs = rrd.temporal["/platoon/vnfs"]
+    links = rrd.temporal["/platoon/links"]
+    pose_ticks = sorted(fol["InstancePoses3D:translations"])
+    assert pose_ticks == list(range(0, sc.n_ticks + 1, every))
+
+    def close(a, b):
+        np.testing.assert_allclose(np.asarray(a, dtype=float), b, rtol=1e-4, atol=1e-4)
+
+    h = norms(rec.h)
+    for k in pose_ticks:
+        close(lead["Transform3D:translation"][k][0], rec.uav_p[k, 0])
+        # Rerun stores a 3x3 matrix column-major
+        close(np.reshape(lead["Transform3D:mat3x3"][k][0], (3, 3)).T, rec.uav_R[k, 0])
+        close(fol["InstancePoses3D:translations"][k], rec.uav_p[k, 1:])
+        mats = np.reshape(fol["InstancePoses3D:mat3x3"][k], (n - 1, 3, 3)).transpose(0, 2, 1)
+        close(mats, rec.uav_R[k, 1:])
+        origins = np.reshape(vnfs["Arrows3D:origins"][k], (n, 3, 3))
+        vectors = np.reshape(vnfs["Arrows3D:vectors"][k], (n, 3, 3))
+        close(origins, np.repeat(rec.vnf_p[k][:, None, :], 3, axis=1))
+        close(vectors.transpose(0, 2, 1), rec.vnf_R[k])  # arrow i is R_N e_i
+        segs = np.array(links["LineStrips3D:strips"][k])
+        close(segs[:, 0], rec.vnf_p[k, :-1])
+        close(segs[:, 1], rec.vnf_p[k, 1:])
+        want = [
+            int.from_bytes(bytes([*c, 255]), "big")
+            for c in dashboard.link_colors(h[k], 1.0).tolist()
+        ]
+        assert links["LineStrips3D:colors"][k] == want
+
+
+def test_ned_down_is_down(replayed):
+    """The space is FRD = north, east, down; the ground grid lies at p3 = 0 and the platoon
+    flies at p3 = -altitude < 0, so the viewer shows altitude -p3 up."""
+    sc, out, summary, rrd, rec, bus = replayed
+    coords = rrd.static["/platoon"]["ViewCoordinates:xyz"][0]
+    frd = rr.ViewCoordinates.FRD.as_arrow_array().to_pylist()[0]
+    assert coords == frd == [5, 3, 2]  # ViewDir: x Forward (5), y Right (3), z Down (2)
+    grid = np.array(
+        [p for strip in rrd.static["/platoon/ground"]["LineStrips3D:strips"] for p in strip]
+    )
+    assert np.all(grid[:, 2] == 0.0)
+    assert np.all(rec.uav_p[:, :, 2] < -50.0)
+
+
+def test_link_colour_follows_h():
+    c = dashboard.link_colors(np.array([0.0, 1.0, 2.0, 5.0, np.nan]), h_scale=1.0)
+    assert tuple(c[0]) == (40, 180, 90) and tuple(c[1]) == (240, 200, 0)
+    assert tuple(c[2]) == (220, 30, 30) and tuple(c[3]) == (220, 30, 30)
+    assert tuple(c[4]) == (128, 128, 128)
+    colors = {dashboard.uav_color(j, 25) for j in range(1, 26)}
+    assert len(colors) == 25
+    for col in colors:  # no UAV looks like the worst-case series
+        assert np.abs(np.array(col) - dashboard.WORST_COLOR).sum() > 120
+
+
+# ---------------------------------------------------------------------------------------------
+# The real roles (agent, leader, world) in threads on the in-memory bus
+
+
+def test_the_roles_in_threads_match_the_simulation(tmp_path):
+    agent_main = pytest.importorskip("agent.main")
+    leader_main = pytest.importorskip("leader.main")
+    world_main = pytest.importorskip("world.main")
+    sc = scenario(n=3, duration=1.0)
+    hub = InMemoryHub()
+    mon = Runner(hub, monitor_config(sc, tmp_path))
+    threads, stops, errors = [], [], []
+
+    def start(name, fn, config):
+        bus, stop = hub.bus(name), threading.Event()
+
+        def body():
+            try:
+                with bus:
+                    fn(config, bus, stop=stop)
+            except BaseException as exc:
+                errors.append((name, exc))
+
+        th = threading.Thread(target=body, name=name, daemon=True)
+        th.start()
+        threads.append(th)
+        stops.append(stop)
+
+    try:
+        for j in range(1, sc.n_uavs + 1):
+            start(f"agent/{j}", agent_main.main, agent_main.AgentConfig(scenario=sc, run=RUN, j=j))
+        start("leader", leader_main.main, leader_main.LeaderConfig(scenario=sc, run=RUN))
+        start(
+            "world",
+            world_main.main,
+            world_main.WorldConfig(scenario=sc, run=RUN, start_timeout_s=10),
+        )
+        summary = mon.result(60)
+    finally:
+        for s in stops:
+            s.set()
+        for th in threads:
+            th.join(5)
+    assert not errors, errors
+    assert summary.ticks_logged == sc.n_ticks + 1 and summary.refused == {}
+    assert_matches_recording(
+        read_rrd(tmp_path / "monitor.rrd"), sim_run(sc).recording, range(sc.n_ticks + 1)
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Garbage, late starts, restarts, dead agents, events
+
+
+_strip = getattr(wire, "strip_checksum", lambda b: b)  # the wire may frame with a CRC32
+_frame = getattr(wire, "add_checksum", lambda b: b)
+
+
+def _payload_of(sc, key: str, **change) -> bytes:
+    """Tick 0's message on key, with fields changed (no validation: it may be garbage)."""
+    base = [m for k, m in next(iter(sim_messages(sc, RUN))).messages if k == key][0]
+    d = msgpack.unpackb(_strip(base))
+    d.update(change)
+    return _frame(msgpack.packb(d))
+
+
+def _codec_reason(payload: bytes, cls) -> str:
+    """What common.wire says of a payload it refuses."""
+    with pytest.raises(wire.DecodeError) as info:
+        wire.decode(payload, cls)
+    return info.value.reason
+
+
+def test_malformed_messages_are_counted_logged_and_the_monitor_goes_on(tmp_path):
+    sc = scenario(n=3, duration=0.5)
+    hub = InMemoryHub()
+    mon = Runner(hub, monitor_config(sc, tmp_path))
+    run = RUN
+    cmd9 = wire.UavCmdMsg(j=9, tick=0, f_t_dot=0.0, omega_B=np.zeros(3))
+    not_msgpack = b"\xc1 not msgpack"
+    a_cmd = _payload_of(sc, keys.uav_cmd(run, 1), tick=5)
+    nan_vnf = _payload_of(sc, keys.vnf(run, 1), tick=5, s=float("nan"))
+    too_large = b"x" * (wire.MAX_PAYLOAD + 1)
+    # (key, payload, the reason the monitor must give)
+    cases = [
+        (keys.vnf(run, 2), not_msgpack, _codec_reason(not_msgpack, wire.VnfMsg)),
+        (keys.uav_state(run, 1), a_cmd, "unexpected-type"),  # a command on a state key
+        (keys.vnf(run, 1), nan_vnf, "non-finite"),
+        (keys.uav_state(run, 3), _payload_of(sc, keys.uav_state(run, 1)), "wrong-sender"),
+        (f"{keys.run_prefix(run)}/nonsense", b"\x80", "bad-key"),  # outside the scheme
+        (keys.events(run), too_large, "too-large"),
+        (keys.uav_cmd(run, 9), wire.encode(cmd9), "out-of-range"),  # no UAV 9 of 3
+        (keys.vnf(run, 3), _payload_of(sc, keys.vnf(run, 3), tick=10**9), "beyond-end"),
+    ]
+    assert _codec_reason(a_cmd, wire.UavStateMsg) == "unexpected-type"
+    assert _codec_reason(nan_vnf, wire.VnfMsg) == "non-finite"
+
+    def garbage(tick):
+        return [(k, p) for k, p, _ in cases] if tick % 10 == 5 else []
+
+    publish(hub, sim_messages(sc, run), extra=garbage)
+    summary = mon.result()
+    n_bursts = len([k for k in range(sc.n_ticks + 1) if k % 10 == 5])
+    want: dict[str, int] = {}
+    for _, _, reason in cases:
+        want[reason] = want.get(reason, 0) + n_bursts
+    assert summary.refused == want
+    assert summary.ticks_logged == sc.n_ticks + 1  # it went on
+    rrd = read_rrd(tmp_path / "monitor.rrd")
+    assert_matches_recording(rrd, sim_run(sc).recording, range(sc.n_ticks + 1))
+    refused = [t for t in rrd.texts if t[2].startswith("monitor refused")]
+    assert len(refused) >= len(cases) and all(lvl == "WARN" for _, lvl, _ in refused)
+    total = rrd.series("platoon/monitor/refused")
+    assert max(v[0] for v in total.values()) == len(cases) * n_bursts
+
+
+def test_a_late_monitor_picks_up_the_running_platoon(tmp_path):
+    sc = scenario(n=3, duration=1.0)
+    hub = InMemoryHub()
+    ticks = list(sim_messages(sc, RUN))
+    start = 40  # the first 40 ticks fly before the monitor exists, the 41st half
+    publish(hub, ticks[:start])
+    half = ticks[start].messages[: len(ticks[start].messages) // 2]
+    publish(hub, [type(ticks[start])(tick=start, t=ticks[start].t, messages=half)])
+    mon = Runner(hub, monitor_config(sc, tmp_path))
+    publish(
+        hub,
+        [
+            type(ticks[start])(
+                tick=start, t=ticks[start].t, messages=ticks[start].messages[len(half) :]
+            )
+        ],
+    )
+    publish(hub, ticks[start + 1 :])
+    summary = mon.result()
+    assert summary.first_tick == start + 1  # the partial tick 40 is discarded, not a drop
+    assert summary.link_drops == 0 and summary.discarded == 1
+    rrd = read_rrd(tmp_path / "monitor.rrd")
+    assert_matches_recording(rrd, sim_run(sc).recording, range(start + 1, sc.n_ticks + 1))
+    assert not rrd.series(dashboard.uav_path(1, "e")).keys() & set(range(start + 1))
+
+
+def test_a_restarted_monitor_keeps_the_earlier_recording(tmp_path):
+    sc = scenario(n=3, duration=1.0)
+    ticks = list(sim_messages(sc, RUN))
+    hub = InMemoryHub()
+    cut = 50
+    first = Runner(hub, monitor_config(sc, tmp_path))
+    publish(hub, ticks[:cut])
+    time.sleep(0.3)
+    first.stop.set()
+    s1 = first.result()
+    assert s1.last_tick == cut - 1 and not s1.ended
+    second = Runner(hub, monitor_config(sc, tmp_path))
+    publish(hub, ticks[cut:])
+    s2 = second.result()
+    assert s2.carried_over and s2.first_tick == cut
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["monitor.rrd"]
+    rrd = read_rrd(tmp_path / "monitor.rrd")
+    assert_matches_recording(rrd, sim_run(sc).recording, range(sc.n_ticks + 1))
+
+
+def test_a_dead_agent_does_not_stall_the_dashboard(tmp_path):
+    """UAV 2 goes silent at tick 30: the ticks go on (NaN for UAV 2), the link 2 -> 3 counts a
+    drop per tick and its message age grows, and no tick waits longer than the assembler's
+    window once UAV 2 is known to be absent."""
+    sc = scenario(n=3, duration=1.0)
+    hub = InMemoryHub()
+    mon = Runner(hub, monitor_config(sc, tmp_path, max_wait_ticks=10, absent_after_ticks=20))
+    dead = {keys.vnf(RUN, 2), keys.uav_state(RUN, 2), keys.uav_cmd(RUN, 2)}
+    publish(hub, sim_messages(sc, RUN), skip=lambda k, key: k >= 30 and key in dead)
+    summary = mon.result()
+    assert summary.ticks_logged == sc.n_ticks + 1
+    assert summary.link_drops == sc.n_ticks + 1 - 30
+    rrd = read_rrd(tmp_path / "monitor.rrd")
+    e2 = rrd.series(dashboard.uav_path(2, "e"))
+    assert np.isfinite(e2[29][0]) and np.isnan(e2[30][0]) and np.isnan(e2[sc.n_ticks][0])
+    age = rrd.series(dashboard.health_path(3, "link_age"))
+    assert age[29][0] == 0 and age[35][0] == 6
+    drops = rrd.series(dashboard.health_path(3, "link_drops"))
+    assert max(v[0] for v in drops.values()) == sc.n_ticks + 1 - 30
+    e3 = rrd.series(dashboard.uav_path(3, "e"))
+    assert np.isfinite(e3[sc.n_ticks][0])
+
+
+def test_events_are_counted_per_agent_and_logged_at_their_time(tmp_path):
+    sc = scenario(n=3, duration=0.5)
+    hub = InMemoryHub()
+    mon = Runner(hub, monitor_config(sc, tmp_path))
+
+    def ev(tick, **kw):
+        return keys.events(RUN), wire.encode(wire.EventMsg(tick=tick, t=tick * sc.dt, **kw))
+
+    def extra(tick):
+        if tick == 10:
+            return [
+                ev(10, source="world", kind="deadline-miss", detail="uav 3: no command for tick 10")
+            ]
+        if tick == 20:
+            return [
+                ev(
+                    20, source="world", kind="deadline-miss", detail="uav 3: no command for tick 20"
+                ),
+                ev(
+                    20,
+                    source="supervisor",
+                    kind="restart",
+                    detail="agent/2 exited -9; restart 1 of at most 3",
+                ),
+            ]
+        return []
+
+    publish(hub, sim_messages(sc, RUN), extra=extra)
+    summary = mon.result()
+    assert summary.deadline_misses == 2 and summary.restarts == 1
+    rrd = read_rrd(tmp_path / "monitor.rrd")
+    misses = rrd.series(dashboard.health_path(3, "deadline_misses"))
+    assert misses[10][0] == 1 and misses[20][0] == 2
+    assert rrd.series(dashboard.health_path(2, "restarts"))[20][0] == 1
+    texts = {(k, lvl, txt.split(":")[0]) for k, lvl, txt in rrd.texts}
+    assert (10, "WARN", "world deadline-miss") in texts
+    assert (20, "WARN", "supervisor restart") in texts
+    assert any(txt.startswith("world end") for _, _, txt in rrd.texts)
+
+
+def test_agent_of():
+    e = lambda s, d: wire.EventMsg(tick=0, t=0.0, source=s, kind="k", detail=d)  # noqa: E731
+    assert agent_of(e("agent/7", "")) == 7
+    assert agent_of(e("world", "uav 12: no command")) == 12
+    assert agent_of(e("supervisor", "agent/3 exited 1")) == 3
+    assert agent_of(e("world", "all fine")) is None
+
+
+def test_the_assembler_waits_in_order_and_gives_up_on_the_absent():
+    a = TickAssembler(2, 0.01, max_wait_ticks=5, absent_after_ticks=8)
+    z, eye = np.zeros(3), np.eye(3)
+
+    def full(k, uavs=(1, 2)):
+        for j in uavs:
+            a.add_vnf(j, k, k * 0.01, z, eye, 0.0)
+            a.add_state(j, k, k * 0.01, z, eye, z, z, 1.0, 0.0)
+            a.add_cmd(j, k, z, 0.0)
+
+    full(1)
+    full(0, uavs=(1,))  # tick 0 incomplete, tick 1 complete: 0 is discarded (not started)
+    assert [f.tick for f in a.ready()] == [1] and a.discarded == 1
+    full(3)
+    assert a.ready() == []  # tick 2 is missing entirely: wait
+    full(2)
+    assert [f.tick for f in a.ready()] == [2, 3]
+    for k in range(4, 20):  # UAV 1 silent from tick 4: the link 1 -> 2 loses its VnfMsg
+        full(k, uavs=(2,))
+    got = [f.tick for f in a.ready()]
+    assert got[0] == 4 and got[-1] == 19  # handed on without waiting once UAV 1 is absent
+    assert a.drops[0] == 16
+    assert not a.add_vnf(1, 3, 0.03, z, eye, 0.0) and a.late == 1
+    t0 = time.perf_counter()
+    full(10**9, uavs=(2,))  # a tick far ahead (no scenario end known): no tick-by-tick walk
+    assert a.ready() == [] and time.perf_counter() - t0 < 1.0  # the last 5 ticks may come
+    assert a.next_tick == 10**9 - 4 and [f.tick for f in a.flush_all()] == [10**9]
+
+
+# ---------------------------------------------------------------------------------------------
+# Servers on 127.0.0.1 only
+
+
+def listening_sockets(pids: set[int]) -> list[tuple[str, int]]:
+    """(address, port) of every TCP socket in LISTEN state owned by one of pids (/proc)."""
+    inodes: set[str] = set()
+    for pid in pids:
+        fd_dir = Path(f"/proc/{pid}/fd")
+        for fd in fd_dir.iterdir():
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    out = []
+    for table, v6 in (("/proc/net/tcp", False), ("/proc/net/tcp6", True)):
+        if not Path(table).exists():
+            continue
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] != "0A" or f[9] not in inodes:  # 0A = LISTEN
+                continue
+            addr_hex, port_hex = f[1].split(":")
+            if v6:
+                addr = "::" if set(addr_hex) == {"0"} else addr_hex
+            else:
+                addr = ".".join(str(int(addr_hex[i : i + 2], 16)) for i in (6, 4, 2, 0))
+            out.append((addr, int(port_hex, 16)))
+    return out
+
+
+def children_of(pid: int) -> set[int]:
+    out = set()
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                ppid = int((p / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid == pid:
+                out.add(int(p.name))
+    return out
+
+
+def test_the_web_viewer_listens_on_loopback_only(tmp_path):
+    with WebViewer(log_path=tmp_path / "web.log") as web:
+        socks = listening_sockets({web.pid})
+        assert {port for _, port in socks} >= {web.grpc_port, web.web_port}
+        assert all(addr == "127.0.0.1" for addr, _ in socks), socks
+        assert web.url.startswith(
+            f"http://127.0.0.1:{web.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1"
+        )
+    assert web.proc.poll() is not None
+
+
+# ---------------------------------------------------------------------------------------------
+# The real thing: a router, `python -m monitor --web`, and `platoon run` over real Zenoh
+
+
+class Proc:
+    """A subprocess in its own process group; a thread collects its merged output lines."""
+
+    def __init__(self, *argv: str, cwd: Path = ROOT, drop_env: tuple[str, ...] = ()) -> None:
+        env = {k: v for k, v in os.environ.items() if k not in drop_env}
+        env["PYTHONUNBUFFERED"] = "1"
+        self.popen = subprocess.Popen(
+            argv,
+            cwd=cwd,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for line in self.popen.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, prefix: str, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                if line.startswith(prefix):
+                    return line
+            if self.popen.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(
+            f"no {prefix!r} line from {self.popen.args}:\n" + "\n".join(self.lines[-40:])
+        )
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGINT)
+                self.popen.wait(timeout)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                try:
+                    os.killpg(self.popen.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                self.popen.wait(5)
+        self._t.join(5)
+        self.popen.stdout.close()
+        return self.popen.returncode
+
+
+def distributed_run(
+    tmp_path: Path, *, web: bool, n: int = 3, duration: float = 1.0, viewer: bool = False
+):
+    """A router, the monitor (with --web or not) and ``platoon run`` joining that router; returns
+    (run folder, monitor Proc still running if web, web url or None)."""
+    pytest.importorskip("tools.supervisor")
+    from common.router import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run = f"mon-{os.getpid()}-{int(time.time() * 1e3) % 100000}"
+    out = tmp_path / "run"
+    sets = [f"n_uavs={n}", f"duration={duration}", SEGMENT]
+    set_args = [a for s in sets for a in ("--set", s)]
+    procs: list[Proc] = []
+    router = Proc(
+        sys.executable, "-m", "common.router", "--listen", endpoint, "--log-level", "WARNING"
+    )
+    procs.append(router)
+    try:
+        router.wait_for("READY", 20)
+        mon = Proc(
+            sys.executable, "-m", "monitor", "--run", run, "--connect", endpoint, "--out", str(out),
+            "--scenario", "paper", *set_args, *(["--web"] if web else []),
+            *(["--viewer"] if viewer else []), drop_env=("DISPLAY", "WAYLAND_DISPLAY"),
+        )  # fmt: skip
+        procs.append(mon)
+        url = mon.wait_for("WEB ", 60).split(" ", 1)[1] if web else None
+        mon.wait_for("READY", 60)
+        sup = Proc(
+            sys.executable, "-m", "tools", "run", "paper", "--connect", endpoint, "--run-id", run,
+            "--out", str(out), "-q", "--no-plots", *set_args,
+        )  # fmt: skip
+        procs.append(sup)
+        assert sup.popen.wait(240) == 0, "\n".join(sup.lines[-40:])
+        if web:
+            mon.wait_for("serving ", 60)
+        else:
+            assert mon.popen.wait(60) == 0, "\n".join(mon.lines[-40:])
+        return out, mon, url, procs
+    except BaseException:
+        for p in reversed(procs):
+            p.stop()
+        raise
+
+
+@pytest.mark.integration
+def test_a_real_distributed_run_is_recorded_tick_by_tick(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    out, mon, _, procs = distributed_run(tmp_path, web=False, viewer=True)
+    for p in reversed(procs):
+        p.stop()
+    text = "\n".join(mon.lines)
+    assert "--viewer: no display here" in text  # no display: it saves only, and says so
+    assert f"recording: {out / 'monitor.rrd'}  (open it with: rerun {out / 'monitor.rrd'})" in text
+    assert (out / "monitor.rrd").exists() and (out / "timeseries.parquet").exists()
+    ts = pq.read_table(out / "timeseries.parquet").to_pydict()
+    rrd = read_rrd(out / "monitor.rrd")
+    n_rows = len(ts["tick"])
+    assert n_rows > 0
+    for r in range(n_rows):
+        k, j = ts["tick"][r], ts["uav"][r]
+        assert abs(rrd.series(dashboard.uav_path(j, "e"))[k][0] - ts["e_norm"][r]) <= TOL
+        assert abs(rrd.series(dashboard.uav_path(j, "v_side"))[k][0] - ts["v_side"][r]) <= TOL
+        if j >= 2:
+            assert abs(rrd.series(dashboard.uav_path(j, "h"))[k][0] - ts["h_norm"][r]) <= TOL
+    ticks = sorted(set(ts["tick"]))
+    assert ticks == list(range(ticks[-1] + 1))
+    assert "monitor.json" in os.listdir(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# platoon sim's recording (tools/rrd_export.py): the same entities, comparable in one viewer
+
+
+def test_the_sim_recording_has_the_monitors_entities_and_values(tmp_path, replayed):
+    from tools.rrd_export import write_rrd
+
+    sc, _, _, run_rrd, _, _ = replayed
+    result = sim_run(sc)
+    path = write_rrd(tmp_path / "sim.rrd", result.recording, result.stats)
+    rrd = read_rrd(path)
+    assert_matches_recording(rrd, result.recording, range(sc.n_ticks + 1))
+    per_uav = {e for e in run_rrd.components if e.startswith("/platoon/uav/")}
+    per_uav -= {e for e in per_uav if "/health/" in e}  # no transport in process
+    assert per_uav <= set(rrd.components), sorted(per_uav - set(rrd.components))
+    assert rrd.n_blueprints == 1
+
+
+def test_the_sim_recording_keeps_full_rate_worst_cases(tmp_path):
+    from tools.rrd_export import write_rrd
+
+    sc = scenario(3, 0.5, "output.record_every=4")
+    result = sim_run(sc)
+    rrd = read_rrd(write_rrd(tmp_path / "sim.rrd", result.recording, result.stats))
+    assert sorted(rrd.series(dashboard.uav_path(2, "e"))) == list(range(0, sc.n_ticks + 1, 4))
+    worst = rrd.series(dashboard.worst_path("e"))
+    assert sorted(worst) == list(range(sc.n_ticks + 1))
+    np.testing.assert_allclose([worst[k][0] for k in sorted(worst)], result.stats.e_max, atol=TOL)
+
+
+def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path):
+    """A killed monitor leaves a monitor.rrd without its footer; the next one carries over what
+    can be read of it (and the ticks after) into one complete file."""
+    sc = scenario(n=3, duration=1.0)
+    ticks = list(sim_messages(sc, RUN))
+    hub = InMemoryHub()
+    cut = 50
+    first = Runner(hub, monitor_config(sc, tmp_path / "first", optimize=False))
+    publish(hub, ticks[:cut])
+    time.sleep(0.5)  # flushed to the file by now
+    (tmp_path / "run").mkdir()
+    torn = (tmp_path / "first" / "monitor.rrd").read_bytes()  # as a kill -9 would leave it
+    (tmp_path / "run" / "monitor.rrd").write_bytes(torn)
+    first.stop.set()
+    first.result()
+    second = Runner(hub, monitor_config(sc, tmp_path / "run"))
+    publish(hub, ticks[cut:])
+    s2 = second.result()
+    assert s2.carried_over
+    rrd = read_rrd(tmp_path / "run" / "monitor.rrd")
+    e = rrd.series(dashboard.uav_path(2, "e"))
+    assert set(range(cut, sc.n_ticks + 1)) <= set(e)
+    early = sorted(set(range(cut)) & set(e))
+    assert len(early) >= cut // 2  # most of what the dead one had written (|e| goes out first)
+    rec = sim_run(sc).recording
+    np.testing.assert_allclose([e[k][0] for k in early], norms(rec.e[early, 1]), atol=TOL)
+    assert_matches_recording(rrd, rec, range(cut, sc.n_ticks + 1))
