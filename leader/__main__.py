@@ -3,34 +3,188 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from common.roles import add_common_arguments, run_role, scenario_from_args
-from leader.main import LeaderConfig, main
+from leader.assists import ASSIST_NAMES, Assists, load_assists, with_overrides
+from leader.main import GAMEPAD, KEYBOARD, LIVE, SCRIPT, LeaderConfig, main
+from leader.stick import StickFilter
+
+
+def operator_arg(text: str) -> tuple[str, str | None]:
+    """``keyboard``, ``gamepad``, ``script`` or ``trace:FILE`` -> (kind, FILE or None)."""
+    if text in (KEYBOARD, GAMEPAD, SCRIPT):
+        return text, None
+    if text.startswith("trace:") and len(text) > len("trace:"):
+        return "trace", text[len("trace:") :]
+    raise argparse.ArgumentTypeError(
+        f"expected keyboard, gamepad, script or trace:FILE, got {text!r}"
+    )
+
+
+def trace_overrides(path: str) -> list[str]:
+    """The scenario overrides that replace its operator by the trace at ``path``."""
+    return ["operator.kind=trace", f"operator.file={path}", "operator.segments=[]"]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m leader",
-        description="The operator station: answers every world tick with the scenario's "
-        "operator command (scripted mission or recorded trace). Prints READY once its bus is "
-        "open.",
+        description="The operator station: answers every world tick with the operator's "
+        "command on platoon/<run>/leader/cmd: the scenario's scripted mission or recorded trace, "
+        "or a person at the keyboard or a gamepad (with assists, a status line, and the session "
+        "recorded as a trace). Prints READY once its bus is open.",
     )
     add_common_arguments(parser)
+    parser.add_argument(
+        "--operator",
+        type=operator_arg,
+        default=(SCRIPT, None),
+        metavar="KIND",
+        help="script (the scenario's operator, default), trace:FILE (replay a recorded trace), "
+        "keyboard (this terminal), gamepad (SDL via pygame)",
+    )
+    parser.add_argument(
+        "--record",
+        metavar="FILE",
+        help="write the published commands as a trace CSV t,u1,u2,u3 (keyboard and gamepad: "
+        "always; default runs/operator-<run>-<time>.csv)",
+    )
+    parser.add_argument(
+        "--tty", default="/dev/tty", metavar="PATH", help="the keyboard station's terminal"
+    )
+    parser.add_argument("--assists", metavar="FILE", help="assist settings (leader/assists.toml)")
+    parser.add_argument("--assist-floor", type=float, metavar="M", help="ground floor [m]")
+    parser.add_argument("--assist-min-speed", type=float, metavar="V", help="speed floor [m/s]")
+    parser.add_argument(
+        "--no-assist",
+        action="append",
+        default=[],
+        choices=ASSIST_NAMES,
+        help="switch an assist off (repeatable)",
+    )
+    parser.add_argument(
+        "--stick-omega",
+        type=float,
+        default=StickFilter().omega,
+        metavar="W",
+        help="natural frequency of the stick filter [rad/s] (default %(default)s)",
+    )
+    parser.add_argument(
+        "--key-hold",
+        type=float,
+        default=None,
+        metavar="S",
+        help="a key's axis centres this long after its last press [s] (default 0.6)",
+    )
+    parser.add_argument(
+        "--gamepad-index", type=int, default=0, metavar="I", help="which joystick (default 0)"
+    )
+    parser.add_argument(
+        "--no-watch",
+        action="store_true",
+        help="do not watch vnf/* and uav/*/state (no |h|, |e| on the status line)",
+    )
     return parser
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    config = LeaderConfig(scenario=scenario_from_args(parser, args), run=args.run)
+    kind, trace = args.operator
+    if trace is not None:
+        args.set = [*args.set, *trace_overrides(trace)]
+    scenario = scenario_from_args(parser, args)
+    operator = SCRIPT if kind == "trace" else kind
+    try:
+        assists = load_assists(args.assists) if args.assists else Assists()
+        assists = with_overrides(
+            assists,
+            floor=args.assist_floor,
+            min_speed=args.assist_min_speed,
+            disabled=tuple(args.no_assist),
+        )
+        stick = StickFilter(omega=args.stick_omega)
+    except ValueError as exc:
+        parser.error(str(exc))
+    record = Path(args.record) if args.record else None
+    if record is None and operator in LIVE:
+        record = Path("runs") / f"operator-{args.run}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
+    config = LeaderConfig(
+        scenario=scenario,
+        run=args.run,
+        operator=operator,
+        record=record,
+        assists=assists,
+        stick=stick,
+        watch=not args.no_watch,
+    )
+    if operator == KEYBOARD:
+        return _keyboard(config, args)
+    if operator == GAMEPAD:
+        return _gamepad(config, args)
 
     def body(bus, ready, stop) -> int:
         result = main(config, bus, ready=ready, stop=stop)
         return 0 if result.completed or stop.is_set() else 1
 
     return run_role("leader", args.log_level, args.connect, body)
+
+
+def _finish(result, stop) -> int:
+    if result.record:
+        print(f"operator trace: {result.record} ({result.commands} commands)", file=sys.stderr)
+    return 0 if result.completed or result.quit or stop.is_set() else 1
+
+
+def _keyboard(config: LeaderConfig, args) -> int:
+    from leader.keyboard import HELP, KeyboardInput, KeyMap, TerminalError, TerminalKeys
+
+    try:
+        keymap = KeyMap() if args.key_hold is None else KeyMap(hold_s=args.key_hold)
+    except ValueError as exc:
+        print(f"python -m leader: --key-hold: {exc}", file=sys.stderr)
+        return 2
+    with contextlib.ExitStack() as stack:
+        try:  # the terminal first: without one, fail before opening the bus
+            term = stack.enter_context(TerminalKeys(args.tty))
+        except TerminalError as exc:
+            print(f"python -m leader: {exc}", file=sys.stderr)
+            return 2
+        term.write(HELP + "\r\n")
+        source = KeyboardInput(term, keymap)
+
+        def body(bus, ready, stop) -> int:
+            return _finish(main(config, bus, ready=ready, stop=stop, source=source), stop)
+
+        return run_role("leader", args.log_level, args.connect, body)
+
+
+def _gamepad(config: LeaderConfig, args) -> int:
+    from leader.gamepad import GamepadInput, GamepadUnavailable, open_gamepad
+    from leader.keyboard import TerminalError, TerminalKeys
+
+    with contextlib.ExitStack() as stack:
+        try:
+            pad = stack.enter_context(open_gamepad(args.gamepad_index))
+        except GamepadUnavailable as exc:
+            print(f"python -m leader: {exc}", file=sys.stderr)
+            return 2
+        try:
+            term = stack.enter_context(TerminalKeys(args.tty))
+            term.write(f"gamepad {pad.name}: sticks fly, A levels, Start or q quits\r\n")
+        except TerminalError:
+            term = None  # no terminal: no status line, the pad alone
+        source = GamepadInput(pad, term=term)
+
+        def body(bus, ready, stop) -> int:
+            return _finish(main(config, bus, ready=ready, stop=stop, source=source), stop)
+
+        return run_role("leader", args.log_level, args.connect, body)
 
 
 if __name__ == "__main__":

@@ -183,8 +183,43 @@ def save_trace(path: str | os.PathLike[str], t: np.ndarray, u: np.ndarray) -> No
             fh.write(",".join(repr(float(x)) for x in (ti, *ui)) + "\n")
 
 
+class TraceWriter:
+    """Writes a trace CSV row by row as a session goes (the format of save_trace, so load_trace
+    reads it back bit for bit); line-buffered, so a killed writer leaves whole rows. Times must
+    strictly increase. Use as a context manager."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+        self.rows = 0
+        self.last_t: float | None = None
+        self._fh = open(self.path, "w", newline="", encoding="utf-8", buffering=1)
+        self._fh.write(",".join(TRACE_HEADER) + "\n")
+
+    def write(self, t: float, u: np.ndarray) -> None:
+        """Append the sample u_user(t) = u (3,)."""
+        values = [float(t), *(float(x) for x in np.asarray(u, dtype=float).reshape(3))]
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"trace: non-finite sample {values}")
+        if self.last_t is not None and not values[0] > self.last_t:
+            raise ValueError(f"trace: t must increase (t = {values[0]!r} after {self.last_t!r})")
+        self._fh.write(",".join(repr(v) for v in values) + "\n")
+        self.last_t = values[0]
+        self.rows += 1
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self) -> TraceWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 __all__ = [
     "Operator",
+    "TraceWriter",
     "ScriptedOperator",
     "TraceOperator",
     "command",

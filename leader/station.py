@@ -1,0 +1,165 @@
+"""The pure core of the live operator station (keyboard, gamepad): one tick of command shaping
+and smoothing, the platoon's worst errors from the latest messages, and the status line.
+leader/main.py is the shell that reads the inputs and the bus and publishes.
+
+One tick k of the station (lockstep with the world's TickMsg(k)):
+    the operator's stick target r (keys or pad) and the leader VNF's latest state (its VnfMsg of
+    tick k-1, the newest there is: agent 1 computes tick k only from this tick's command) ->
+    the assists shape r (leader/assists.py) -> the stick filter moves from tick k-1 to k under
+    the shaped target (leader/stick.py) -> LeaderCmdMsg(k, k dt, u, u_dot) with the filter's u
+    and its exact derivative. The first command of a session is the stick at rest.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.gains import OperatorScale
+from leader.assists import ASSIST_NAMES, Assists, LeaderView, shape
+from leader.stick import StickFilter, StickState, stick_step
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StationParams:
+    """Constants of a live session."""
+
+    dt: float  # the scenario's tick [s]
+    scale: OperatorScale  # eta1..eta3 (the assists convert between u_user and rates)
+    assists: Assists = Assists()
+    filt: StickFilter = StickFilter()
+
+
+def live_step(
+    stick: StickState,
+    target: np.ndarray,
+    view: LeaderView | None,
+    params: StationParams,
+    ticks: int = 1,
+) -> tuple[StickState, np.ndarray, tuple[str, ...]]:
+    """The stick ``ticks`` ticks later under the operator's target shaped by the assists (for
+    the leader state ``view``, None: no assist); returns (stick, shaped target, active assists)."""
+    shaped, active = shape(target, view, params.assists, params.scale)
+    return stick_step(stick, shaped, ticks * params.dt, params.filt), shaped, active
+
+
+def reported_assists(last_acted: Mapping[str, int], tick: int, hold_ticks: int) -> tuple[str, ...]:
+    """The assists to show as active at ``tick``: those that acted within the last hold_ticks
+    ticks (last_acted: name -> last tick it acted), so the status line and the events do not
+    flicker when an assist hovers at its threshold. Ordered as leader.assists.ASSIST_NAMES."""
+    return tuple(n for n in ASSIST_NAMES if n in last_acted and tick - last_acted[n] <= hold_ticks)
+
+
+def platoon_errors(
+    vnfs: Mapping[int, object], states: Mapping[int, object], offsets: np.ndarray
+) -> tuple[float | None, float | None]:
+    """(max_j |h_j,j+1|, max_j |e_j|) [m] from the latest VnfMsg of each VNF j and UavStateMsg of
+    each UAV j, using only pairs of the same tick (None if there is none):
+    h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j (5),  e_j = p_Bj - p_Nj."""
+    h_max = e_max = None
+    for j, a in vnfs.items():
+        b = vnfs.get(j + 1)
+        if b is not None and b.tick == a.tick and j - 1 < len(offsets):
+            h = np.linalg.norm(a.p - b.p - b.R @ offsets[j - 1])
+            h_max = h if h_max is None else max(h_max, h)
+        st = states.get(j)
+        if st is not None and st.tick == a.tick:
+            e = np.linalg.norm(st.p - a.p)
+            e_max = e if e_max is None else max(e_max, e)
+    return (None if h_max is None else float(h_max)), (None if e_max is None else float(e_max))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LinkHealth:
+    """What the station sees of the links it depends on."""
+
+    ticks_skipped: int = 0  # world ticks that never reached the station
+    vnf1_age: int | None = None  # ticks between the newest TickMsg and the newest vnf/1 (1 = ok)
+    agents_alive: int = 0
+    n_agents: int = 0
+    world_alive: bool = False
+    refused: int = 0  # messages the station refused
+
+    @property
+    def ok(self) -> bool:
+        return (
+            self.ticks_skipped == 0
+            and self.vnf1_age is not None
+            and self.vnf1_age <= 2
+            and self.agents_alive == self.n_agents
+            and self.world_alive
+            and self.refused == 0
+        )
+
+    def text(self) -> str:
+        parts = [f"{self.agents_alive}/{self.n_agents} agents"]
+        if not self.world_alive:
+            parts.append("no world")
+        if self.vnf1_age is None:
+            parts.append("no vnf/1")
+        elif self.vnf1_age > 2:
+            parts.append(f"vnf/1 {self.vnf1_age} ticks old")
+        if self.ticks_skipped:
+            parts.append(f"{self.ticks_skipped} ticks skipped")
+        if self.refused:
+            parts.append(f"{self.refused} refused")
+        return ("ok " if self.ok else "BAD ") + ", ".join(parts)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Status:
+    """Everything the status line shows; None: not known (yet)."""
+
+    tick: int | None
+    t: float | None  # sim time [s]
+    view: LeaderView | None
+    h_max: float | None
+    e_max: float | None
+    rtf: float | None  # real-time factor: sim seconds per wall second
+    link: LinkHealth
+    active: tuple[str, ...]
+    enabled: tuple[str, ...]
+    u: np.ndarray  # (3,) the last command published
+
+
+def _num(x: float | None, fmt: str) -> str:
+    return "-" if x is None or not math.isfinite(x) else format(x, fmt)
+
+
+def format_status(st: Status) -> str:
+    """The status line, e.g.
+    ``t 12.34 s | V 15.0 m/s alt 100.0 m gam -1.2 deg | |h| 0.012 |e| 0.008 m | 1.00x |
+    link ok 5/5 agents | assist: level | u +0.00 +0.30 +0.00``."""
+    v = st.view
+    lead = (
+        f"V {_num(v.speed, '.1f')} m/s alt {_num(v.altitude, '.1f')} m "
+        f"gam {_num(math.degrees(v.gamma), '+.1f')} deg"
+        if v is not None
+        else "leader -"
+    )
+    if st.active:
+        assists = "ASSIST " + " ".join(st.active)
+    elif st.enabled:
+        assists = "assists idle"
+    else:
+        assists = "assists off"
+    u = st.u
+    return (
+        f"t {_num(st.t, '7.2f')} s | {lead} | |h| {_num(st.h_max, '.3f')} |e| "
+        f"{_num(st.e_max, '.3f')} m | {_num(st.rtf, '.2f')}x | link {st.link.text()} | "
+        f"{assists} | u {u[0]:+.2f} {u[1]:+.2f} {u[2]:+.2f}"
+    )
+
+
+__all__ = [
+    "LinkHealth",
+    "StationParams",
+    "Status",
+    "format_status",
+    "live_step",
+    "platoon_errors",
+    "reported_assists",
+]

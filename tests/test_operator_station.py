@@ -1,0 +1,907 @@
+"""The live operator station (issue 6): the stick filter's exact derivative and bounds, the key
+and pad mappings, the assists in closed loop with the forefront law, the station role on an
+in-memory bus with a fake world and agent 1 (its recorded trace replays to the same leader
+trajectory in tools.simulation.run), and the keyboard station driven under tmux against the real
+roles over real Zenoh."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.vnf import step as vnf_step
+from common import keys, wire
+from common.bus import InMemoryHub
+from common.gains import OperatorScale, VnfGains
+from common.roles import world_tick_key
+from common.scenario import load_scenario
+from common.states import VnfState
+from leader.__main__ import build_parser, operator_arg, trace_overrides
+from leader.assists import (
+    ASSIST_NAMES,
+    GROUND_FLOOR,
+    LEVEL,
+    NO_ASSISTS,
+    SPEED_FLOOR,
+    Assists,
+    GroundFloor,
+    Level,
+    SpeedFloor,
+    assist_changes,
+    assists_from_dict,
+    gamma_rate,
+    leader_view,
+    load_assists,
+    pitch_for,
+    shape,
+    with_overrides,
+)
+from leader.forefront import leader_update
+from leader.gamepad import (
+    GamepadInput,
+    GamepadMap,
+    GamepadUnavailable,
+    axes_targets,
+    deadzone,
+    open_gamepad,
+)
+from leader.keyboard import (
+    DOWN,
+    FASTER,
+    LEFT,
+    QUIT,
+    RIGHT,
+    SLOWER,
+    UP,
+    KeyboardInput,
+    KeyMap,
+    KeyState,
+    key_targets,
+    parse_keys,
+    press,
+)
+from leader.keyboard import LEVEL as LEVEL_KEY
+from leader.main import KEYBOARD, LeaderConfig
+from leader.main import main as leader_main
+from leader.operator import ScriptedOperator, command, load_trace
+from leader.station import (
+    LinkHealth,
+    StationParams,
+    Status,
+    format_status,
+    live_step,
+    platoon_errors,
+    reported_assists,
+)
+from leader.stick import StickFilter, StickState, stick_bounds, stick_rest, stick_step
+from tools.simulation import initial_state, make_context
+from tools.simulation import run as simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+G = 9.81
+GAINS = VnfGains()
+SCALE = OperatorScale()
+RUN = "station"
+
+
+# ---------------------------------------------------------------------------------------------
+# The stick filter
+
+
+def random_state(rng) -> StickState:
+    return StickState(u=rng.normal(size=3), u_dot=rng.normal(size=3))
+
+
+def test_stick_step_is_exact_for_any_step():
+    """The closed form is the filter's flow: 64 steps of dt/64 equal one step of dt (an Euler or
+    any approximate discretisation fails this by orders of magnitude)."""
+    rng = np.random.default_rng(1)
+    filt = StickFilter(omega=5.0)
+    for _ in range(20):
+        x, r, dt = random_state(rng), rng.normal(size=3), rng.uniform(0.001, 0.5)
+        one = stick_step(x, r, dt, filt)
+        many = x
+        for _ in range(64):
+            many = stick_step(many, r, dt / 64, filt)
+        np.testing.assert_allclose(many.u, one.u, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(many.u_dot, one.u_dot, rtol=0, atol=1e-12)
+    x = random_state(rng)
+    same = stick_step(x, np.zeros(3), 0.0, filt)
+    np.testing.assert_array_equal(same.u, x.u)
+    np.testing.assert_array_equal(same.u_dot, x.u_dot)
+
+
+def test_stick_filter_solves_its_ode_and_u_dot_is_the_derivative_of_u():
+    """Central differences along the flow: du/dt = u_dot and
+    d(u_dot)/dt = omega^2 (r - u) - 2 omega u_dot."""
+    rng = np.random.default_rng(2)
+    filt = StickFilter(omega=4.0)
+    h = 1e-5
+    for _ in range(20):
+        x, r = random_state(rng), rng.normal(size=3)
+        fwd, back = stick_step(x, r, h, filt), None
+        # the flow backwards in time is the same closed form with -h
+        a = filt.omega
+        e0, c = x.u - r, x.u_dot + a * x.u - a * r
+        back_u = r + (e0 - c * h) * math.exp(a * h)
+        back_v = (x.u_dot + a * h * c) * math.exp(a * h)
+        back = StickState(u=back_u, u_dot=back_v)
+        np.testing.assert_allclose((fwd.u - back.u) / (2 * h), x.u_dot, rtol=0, atol=1e-8)
+        u_ddot = a * a * (r - x.u) - 2 * a * x.u_dot
+        np.testing.assert_allclose((fwd.u_dot - back.u_dot) / (2 * h), u_ddot, rtol=0, atol=1e-7)
+
+
+def key_session_targets(n: int, dt: float, rng) -> np.ndarray:
+    """Targets of a random key session: every axis jumps between -A, 0 and +A at random."""
+    full = KeyMap().full
+    out = np.zeros((n, 3))
+    level = np.zeros(3)
+    for k in range(n):
+        flip = rng.random(3) < 2 * dt  # about two key events per second and axis
+        level = np.where(flip, rng.integers(-1, 2, size=3), level)
+        out[k] = level * full
+    return out
+
+
+def test_stick_output_is_smooth_bounded_and_consistent_under_key_steps():
+    """From rest under step targets |r| <= A: |u| <= A, |u_dot| <= 2 omega A (continuous: its
+    change per tick is at most 4 omega^2 A dt), and the published u_dot integrates to u: the
+    trapezoid rule of u_dot over a tick equals the change of u within max|u_ddot| dt^2 / 4."""
+    rng = np.random.default_rng(3)
+    dt, n = 0.01, 3000
+    filt = StickFilter()
+    targets = key_session_targets(n, dt, rng)
+    A = KeyMap().full
+    v_max, a_max = stick_bounds(1.0, filt)
+    x = stick_rest()
+    us, vs = [x.u], [x.u_dot]
+    for k in range(n):
+        x = stick_step(x, targets[k], dt, filt)
+        us.append(x.u)
+        vs.append(x.u_dot)
+    u, v = np.array(us), np.array(vs)
+    assert np.all(np.abs(u) <= A * (1 + 1e-12))
+    assert np.all(np.abs(v) <= v_max * A)
+    assert np.all(np.abs(np.diff(v, axis=0)) <= a_max * A * dt)
+    trapezoid = 0.5 * (v[1:] + v[:-1])
+    assert np.all(np.abs(np.diff(u, axis=0) / dt - trapezoid) <= a_max * A * dt / 4)
+    # the session did move the stick: the bounds are not vacuous
+    assert np.all(np.abs(v).max(axis=0) > 0.3 * v_max * A)
+
+
+# ---------------------------------------------------------------------------------------------
+# Keys and the pad
+
+
+def test_parse_keys_maps_arrows_wasd_and_commands():
+    text = "\x1b[A\x1b[B\x1b[C\x1b[D\x1bOA\x1bODwasdWASD+=-_ qQ\x03x\x1b[15~Z"
+    got, rest = parse_keys(text)
+    assert rest == ""
+    assert got == [
+        UP, DOWN, RIGHT, LEFT, UP, LEFT,
+        UP, LEFT, DOWN, RIGHT, UP, LEFT, DOWN, RIGHT,
+        FASTER, FASTER, SLOWER, SLOWER, LEVEL_KEY, QUIT, QUIT, QUIT,
+    ]  # fmt: skip
+    # an escape sequence split across two reads is completed by the next one
+    got, rest = parse_keys("a\x1b[")
+    assert got == [LEFT] and rest == "\x1b["
+    got, rest = parse_keys(rest + "D")
+    assert got == [LEFT] and rest == ""
+
+
+def test_key_targets_signs_and_spring_back():
+    km = KeyMap(hold_s=0.5)
+    st = KeyState()
+    np.testing.assert_array_equal(key_targets(st, 0.0, km), 0.0)
+    st = press(st, LEFT, 1.0)  # u2 > 0 turns left
+    np.testing.assert_array_equal(key_targets(st, 1.2, km), [0.0, km.yaw_rate, 0.0])
+    st = press(st, RIGHT, 1.3)  # the opposite key replaces it at once
+    np.testing.assert_array_equal(key_targets(st, 1.3, km), [0.0, -km.yaw_rate, 0.0])
+    st = press(st, UP, 1.4)  # nose up: u3 < 0
+    st = press(st, FASTER, 1.4)
+    np.testing.assert_array_equal(
+        key_targets(st, 1.5, km), [km.accel, -km.yaw_rate, -km.pitch_rate]
+    )
+    # 0.5 s after the last press an axis centres; the others still held
+    np.testing.assert_array_equal(key_targets(st, 1.85, km), [km.accel, 0.0, -km.pitch_rate])
+    np.testing.assert_array_equal(key_targets(st, 1.95, km), 0.0)
+    st = press(press(st, DOWN, 2.0), SLOWER, 2.0)
+    np.testing.assert_array_equal(key_targets(st, 2.1, km), [-km.accel, 0.0, km.pitch_rate])
+    st = press(st, LEVEL_KEY, 2.2)  # space: everything centred at once
+    np.testing.assert_array_equal(key_targets(st, 2.2, km), 0.0)
+    assert not st.quit and press(st, QUIT, 2.3).quit
+
+
+class FakeTerminal:
+    def __init__(self) -> None:
+        self.pending = ""
+        self.lines: list[str] = []
+
+    def read(self) -> str:
+        out, self.pending = self.pending, ""
+        return out
+
+    def status(self, line: str) -> None:
+        self.lines.append(line)
+
+
+def test_keyboard_input_reads_keys_from_its_terminal():
+    term, clock = FakeTerminal(), [10.0]
+    kb = KeyboardInput(term, KeyMap(hold_s=0.5), clock=lambda: clock[0])
+    np.testing.assert_array_equal(kb.poll(0, 0.0)[0], 0.0)
+    term.pending = "\x1b[D\x1b"  # left, and half an escape sequence
+    target, quit_ = kb.poll(1, 0.01)
+    assert target[1] > 0 and not quit_
+    term.pending = "[A"
+    target, _ = kb.poll(2, 0.02)
+    assert target[2] < 0 and target[1] > 0
+    clock[0] = 10.6
+    np.testing.assert_array_equal(kb.poll(3, 0.03)[0], 0.0)
+    term.pending = "q"
+    assert kb.poll(4, 0.04)[1]
+    kb.show("status")
+    assert term.lines == ["status"]
+
+
+def test_gamepad_axes_to_targets():
+    gm = GamepadMap(deadzone=0.1)
+    assert deadzone(0.05, 0.1) == 0.0 and deadzone(1.0, 0.1) == 1.0 and deadzone(-1.0, 0.1) == -1
+    assert abs(deadzone(0.1 + 1e-9, 0.1)) < 1e-8  # continuous at the edge of the dead zone
+    centred, quit_ = axes_targets([0.05, -0.02, 0.0, 0.08], [False] * 8, gm)
+    assert np.all(centred == 0.0) and not np.signbit(centred).any() and not quit_
+    # left stick left and forward, right stick forward: turn left, nose down, accelerate
+    t, _ = axes_targets([-1.0, -1.0, 0.0, -1.0], [False] * 8, gm)
+    np.testing.assert_allclose(t, [gm.accel, gm.yaw_rate, gm.pitch_rate])
+    level = [False] * 8
+    level[gm.level_button] = True
+    assert np.all(axes_targets([-1.0, -1.0, 0.0, -1.0], level, gm)[0] == 0.0)
+    quit_buttons = [False] * 8
+    quit_buttons[gm.quit_button] = True
+    assert axes_targets([0.0, 0.0], quit_buttons, gm)[1]  # missing axes read as centred
+
+
+class FakePad:
+    def __init__(self) -> None:
+        self.axes, self.buttons = [0.0] * 4, [False] * 8
+
+    def read(self):
+        return self.axes, self.buttons
+
+
+def test_gamepad_input_with_the_terminal_keys():
+    pad, term = FakePad(), FakeTerminal()
+    gp = GamepadInput(pad, GamepadMap(), term=term)
+    pad.axes = [1.0, 0.0, 0.0, 0.0]  # full right
+    target, quit_ = gp.poll(0, 0.0)
+    assert target[1] == -GamepadMap().yaw_rate and not quit_
+    term.pending = " "  # space levels
+    assert np.all(gp.poll(1, 0.01)[0] == 0.0)
+    term.pending = "q"
+    assert gp.poll(2, 0.02)[1]
+
+
+def test_gamepad_without_pygame_or_joystick_says_so():
+    try:
+        import pygame  # noqa: F401
+    except ImportError:
+        with pytest.raises(GamepadUnavailable, match="pip install"):
+            open_gamepad()
+        return
+    with pytest.raises(GamepadUnavailable, match="no joystick"):
+        open_gamepad(index=99)
+
+
+# ---------------------------------------------------------------------------------------------
+# The assists in closed loop with the forefront law
+
+
+def level_leader(altitude: float = 100.0, speed: float = 15.0) -> tuple[VnfState, np.ndarray]:
+    x = VnfState(
+        p=np.array([[0.0, 0.0, -altitude]]),
+        R=np.eye(3)[None],
+        s=np.array([speed]),
+        s_dot=np.zeros(1),
+        w=np.zeros((1, 3)),
+        u_LI=np.zeros(1),
+        theta=np.zeros(1),
+    )
+    return x, np.array([speed])
+
+
+def fly(target_of, assists: Assists, duration: float, altitude: float = 100.0, dt: float = 0.01):
+    """The station (leader/station.live_step) flying the leader VNF (leader_update + vnf.step)
+    in the same lockstep as the distributed roles: the command of tick k is the stick moved from
+    k-1 under the target shaped with the leader's state of tick k-1. Returns rows of
+    (t, altitude, speed, gamma, u1, u2, u3) per tick and the set of assists that acted."""
+    x, s_ref = level_leader(altitude)
+    params = StationParams(dt=dt, scale=SCALE, assists=assists)
+    stick, rows, acted = stick_rest(), [], set()
+    for k in range(int(round(duration / dt)) + 1):
+        if k > 0:
+            view = leader_view(k - 1, x.p[0], x.R[0], x.s[0])
+            stick, _, active = live_step(stick, target_of((k - 1) * dt), view, params)
+            acted |= set(active)
+        rates, s_ref_dot = leader_update(x, s_ref, stick.u, stick.u_dot, SCALE, GAINS, G)
+        rows.append((k * dt, -x.p[0, 2], x.s[0], math.asin(-x.R[0, 2, 0]), *stick.u))
+        x, s_ref = vnf_step(x, rates, dt), s_ref + dt * s_ref_dot
+    return np.array(rows), acted
+
+
+def test_ground_floor_stops_a_commanded_dive_above_the_floor():
+    """Nose-down held for 40 s from 100 m: without the assist the leader dives through the
+    floor (and on, into the ground); with it the dive is stopped and the leader flies level just
+    above the floor."""
+    floor = 60.0
+    dive = lambda t: np.array([0.0, 0.0, KeyMap().pitch_rate])  # noqa: E731
+    free, acted = fly(dive, NO_ASSISTS, 40.0)
+    assert free[:, 1].min() < 0.0 and not acted  # the test can fail: the dive is real
+    on = Assists(ground_floor=GroundFloor(floor=floor), level=Level(enabled=False))
+    rows, acted = fly(dive, on, 40.0)
+    assert acted == {GROUND_FLOOR}
+    assert rows[:, 1].min() >= floor - 0.01
+    assert rows[-1, 1] < floor + 1.0  # it did dive, down to the floor
+    assert abs(math.degrees(rows[-1, 3])) < 0.5  # and levels off there
+    # a steeper dive (full assist pitch rate) from higher up is stopped too
+    steep, _ = fly(lambda t: np.array([0.0, 0.0, 0.5]), on, 40.0, altitude=200.0)
+    assert math.degrees(steep[:, 3].min()) < -80.0
+    assert steep[:, 1].min() >= floor - 0.1
+
+
+def test_releasing_the_stick_levels_the_flight_path():
+    """Nose up for 2 s, then the stick released: with the level assist the flight path returns
+    to level (and the assist says so); without it the climb angle is held."""
+    climb = lambda t: np.array([0.0, 0.0, -KeyMap().pitch_rate if t < 2.0 else 0.0])  # noqa: E731
+    free, _ = fly(climb, NO_ASSISTS, 20.0)
+    assert math.degrees(free[-1, 3]) > 10.0  # the test can fail
+    rows, acted = fly(climb, Assists(), 20.0)
+    assert LEVEL in acted
+    after = rows[rows[:, 0] >= 2.5]
+    assert math.degrees(after[0, 3]) > 10.0  # it had climbed
+    assert abs(math.degrees(rows[-1, 3])) < 0.1
+    # monotone return: no overshoot through level of more than 0.5 deg
+    assert math.degrees(after[:, 3].min()) > -0.5
+    # and in a turn: yaw held, pitch released, the flight path still levels
+    turn = lambda t: np.array([0.0, KeyMap().yaw_rate, -0.15 if t < 2.0 else 0.0])  # noqa: E731
+    rows, _ = fly(turn, Assists(), 20.0)
+    assert abs(math.degrees(rows[-1, 3])) < 0.5
+
+
+def test_speed_floor_holds():
+    """Full deceleration held: without the assist the speed falls through the minimum; with it
+    the speed settles on the minimum and never goes below it."""
+    slow = lambda t: np.array([-KeyMap().accel, 0.0, 0.0])  # noqa: E731
+    free, _ = fly(slow, NO_ASSISTS, 8.0)
+    assert free[:, 2].min() < 8.0
+    rows, acted = fly(slow, Assists(speed_floor=SpeedFloor(min_speed=10.0)), 30.0)
+    assert SPEED_FLOOR in acted
+    assert rows[:, 2].min() >= 10.0 - 1e-3
+    assert abs(rows[-1, 2] - 10.0) < 0.05
+
+
+def test_shaping_only_acts_when_it_must():
+    x, _ = level_leader()
+    view = leader_view(0, x.p[0], x.R[0], x.s[0])
+    target = np.array([0.5, 0.2, -0.1])
+    u, active = shape(target, view, Assists(), SCALE)  # climbing, fast, high: nothing to do
+    np.testing.assert_array_equal(u, target)
+    assert active == ()
+    assert shape(target, None, Assists(), SCALE) == (pytest.approx(target), ())
+    # the pitch the assists solve for gives the wanted flight-path rate
+    rng = np.random.default_rng(5)
+    from common.so3 import exp
+
+    for _ in range(20):
+        R = exp(rng.normal(size=3) * 0.5)
+        v = leader_view(0, np.zeros(3), R, 15.0)
+        u2, gd = rng.normal() * 0.3, rng.normal() * 0.3
+        u3 = pitch_for(v, u2, gd, SCALE)
+        if u3 is not None:
+            assert gamma_rate(v, np.array([0.0, u2, u3]), SCALE) == pytest.approx(gd, abs=1e-12)
+    assert assist_changes((LEVEL,), (GROUND_FLOOR,)) == [(GROUND_FLOOR, True), (LEVEL, False)]
+    # reported from the first tick an assist acts until hold_ticks after the last
+    last = {SPEED_FLOOR: 100, LEVEL: 140}
+    assert reported_assists(last, 150, 50) == (LEVEL, SPEED_FLOOR)
+    assert reported_assists(last, 151, 50) == (LEVEL,)
+    assert reported_assists(last, 191, 50) == ()
+
+
+def test_assist_settings_file_and_command_line():
+    shipped = load_assists(ROOT / "leader" / "assists.toml")
+    assert shipped == Assists()  # the file documents the defaults, and stays in step
+    a = assists_from_dict({"ground_floor": {"floor": 50}, "level": {"enabled": False}})
+    assert a.ground_floor.floor == 50.0 and not a.level.enabled and a.speed_floor.enabled
+    with pytest.raises(ValueError, match="ground_floor.flor: unknown key"):
+        assists_from_dict({"ground_floor": {"flor": 50}})
+    with pytest.raises(ValueError, match="k_alt: must be > 0"):
+        assists_from_dict({"ground_floor": {"k_alt": 0}})
+    with pytest.raises(ValueError, match="expected true or false"):
+        assists_from_dict({"level": {"enabled": 1}})
+    b = with_overrides(Assists(), floor=12.0, min_speed=8.0, disabled=(LEVEL,))
+    assert (b.ground_floor.floor, b.speed_floor.min_speed, b.enabled) == (
+        12.0,
+        8.0,
+        (GROUND_FLOOR, SPEED_FLOOR),
+    )
+    assert NO_ASSISTS.enabled == () and Assists().enabled == ASSIST_NAMES
+    args = build_parser().parse_args(
+        ["--scenario", "paper", "--run", "r", "--connect", "tcp/x:1", "--operator", "trace:a.csv"]
+    )
+    assert args.operator == ("trace", "a.csv")
+    assert operator_arg("keyboard") == ("keyboard", None)
+    with pytest.raises(Exception, match="trace:FILE"):
+        operator_arg("joystick")
+
+
+def test_status_line_and_platoon_errors():
+    st = Status(
+        tick=1234,
+        t=12.34,
+        view=leader_view(0, np.array([0.0, 0.0, -101.25]), np.eye(3), 15.04),
+        h_max=0.0123,
+        e_max=None,
+        rtf=0.998,
+        link=LinkHealth(vnf1_age=1, agents_alive=5, n_agents=5, world_alive=True),
+        active=(GROUND_FLOOR,),
+        enabled=ASSIST_NAMES,
+        u=np.array([0.0, 0.3, -0.15]),
+    )
+    line = format_status(st)
+    for part in ("t   12.34 s", "V 15.0 m/s", "alt 101.2 m", "|h| 0.012", "|e| - m", "1.00x",
+                 "link ok 5/5 agents", "ASSIST ground-floor", "u +0.00 +0.30 -0.15"):  # fmt: skip
+        assert part in line, (part, line)
+    bad = LinkHealth(vnf1_age=40, agents_alive=4, n_agents=5, world_alive=True, refused=2)
+    assert bad.text() == "BAD 4/5 agents, vnf/1 40 ticks old, 2 refused"
+    # |h| and |e| from messages of the same tick only
+    l = np.array([[3.0, 0.0, 0.0]])
+
+    def vnf(j, tick, p):
+        return wire.VnfMsg(
+            j=j, tick=tick, t=0.0, p=np.array(p, float), R=np.eye(3), s=15.0, s_dot=0.0,
+            w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0, theta=0.0,
+        )  # fmt: skip
+
+    class S:
+        def __init__(self, tick, p):
+            self.tick, self.p = tick, np.array(p, float)
+
+    h, e = platoon_errors({1: vnf(1, 5, [3.5, 0, 0]), 2: vnf(2, 5, [0, 0, 0])},
+                          {1: S(5, [3.5, 0, 0.2]), 2: S(4, [9, 9, 9])}, l)  # fmt: skip
+    assert h == pytest.approx(0.5) and e == pytest.approx(0.2)
+    assert platoon_errors({1: vnf(1, 5, [0, 0, 0]), 2: vnf(2, 6, [0, 0, 0])}, {}, l) == (None, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# The station role on an in-memory bus: fake world and agent 1, recording, replay
+
+
+class ScriptedKeys:
+    """Key presses at given ticks (a scripted session), as the station's input source; the
+    spring-back clock is the simulation time."""
+
+    name = "scripted-keys"
+
+    def __init__(self, presses: dict[int, list[str]], keymap: KeyMap) -> None:
+        self.presses, self.keymap, self.state = presses, keymap, KeyState()
+        self.lines: list[str] = []
+
+    def poll(self, tick: int, t: float):
+        for key in self.presses.get(tick, []):
+            self.state = press(self.state, key, t)
+        return key_targets(self.state, t, self.keymap), self.state.quit
+
+    def show(self, line: str) -> None:
+        self.lines.append(line)
+
+
+def held(key: str, start: float, end: float, dt: float, every: float = 0.05) -> dict[int, list]:
+    """A key held from start to end [s]: pressed every ``every`` s (a terminal's auto-repeat)."""
+    ticks = np.arange(round(start / dt), round(end / dt), max(1, round(every / dt)))
+    return {int(k): [key] for k in ticks}
+
+
+def session_presses(dt: float) -> dict[int, list[str]]:
+    """15 s of flying: a left turn, a dive onto the floor, a climb released (level), a
+    deceleration onto the speed floor, a right turn, accelerate, and quiet flight at the end."""
+    presses: dict[int, list[str]] = {}
+    for part in (
+        held(LEFT, 0.5, 3.0, dt),
+        held(DOWN, 3.0, 7.0, dt),
+        held(UP, 7.5, 8.5, dt),
+        held(SLOWER, 8.0, 11.0, dt),
+        held(RIGHT, 9.0, 10.5, dt),
+        held(FASTER, 11.5, 12.0, dt),
+    ):
+        for k, ks in part.items():
+            presses.setdefault(k, []).extend(ks)
+    return presses
+
+
+SESSION_ASSISTS = Assists(
+    ground_floor=GroundFloor(floor=92.0), speed_floor=SpeedFloor(min_speed=13.5)
+)
+
+
+def station_scenario(duration: float, *extra: str):
+    return load_scenario("paper", ["n_uavs=3", f"duration={duration}", "operator.segments=[]",
+                                   *extra])  # fmt: skip
+
+
+def run_station_with_fake_agent(sc, presses, assists, record: Path):
+    """The station role (leader.main.main, keyboard kind, scripted keys) against a fake world
+    (TickMsg k) and a fake agent 1 (the forefront law on the LeaderCmdMsg of tick k, then its
+    VnfMsg of tick k), in lockstep as the real roles. Returns the commands, the leader VNF state
+    of every tick, the events and the station's result."""
+    hub = InMemoryHub()
+    source = ScriptedKeys(presses, KeyMap())
+    config = LeaderConfig(scenario=sc, run=RUN, operator=KEYBOARD, record=record, assists=assists,
+                          status_period_s=0.0)  # fmt: skip
+    out: dict = {}
+    stop = threading.Event()
+
+    def station() -> None:
+        with hub.bus("leader") as bus:
+            out["result"] = leader_main(config, bus, stop=stop, source=source)
+
+    me = hub.bus("world+agent1")
+    cmds = me.subscribe(keys.leader_cmd(RUN))
+    events = me.subscribe(keys.events(RUN))
+    alive = me.subscribe_alive(keys.alive(RUN, "leader"))
+    me.liveliness_token(keys.alive(RUN, "world"))
+    for j in range(1, sc.n_uavs + 1):
+        me.liveliness_token(keys.alive(RUN, keys.agent_role(j)))
+    tick_pub = me.publisher(world_tick_key(RUN))
+    vnf_pub = me.publisher(keys.vnf(RUN, 1))
+    thread = threading.Thread(target=station, daemon=True)
+    thread.start()
+    try:
+        assert alive.recv(timeout=10.0) is not None, "the station did not come up"
+        st0 = initial_state(sc, make_context(sc))
+        x, s_ref = st0.vnf.take(slice(0, 1)), st0.s_ref
+        states, got = [], []
+        for k in range(sc.n_ticks + 1):
+            tick_pub.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
+            sample = cmds.recv(timeout=10.0)
+            assert sample is not None, f"no command for tick {k}"
+            cmd = wire.decode(sample.payload, wire.LeaderCmdMsg)
+            assert cmd.tick == k
+            got.append(cmd)
+            rates, s_ref_dot = leader_update(
+                x, s_ref, cmd.u, cmd.u_dot, sc.operator.scale, sc.vnf_gains, sc.airframe.g
+            )
+            states.append(x)
+            vnf_pub.put(wire.encode(wire.VnfMsg(
+                j=1, tick=k, t=k * sc.dt, p=x.p[0], R=x.R[0], s=float(x.s[0]),
+                s_dot=float(x.s_dot[0]), w=x.w[0], w_dot=rates.w_dot[0],
+                s_ddot=float(rates.s_ddot[0]), u_LI=float(x.u_LI[0]), theta=float(x.theta[0]),
+            )))  # fmt: skip
+            x, s_ref = vnf_step(x, rates, sc.dt), s_ref + sc.dt * s_ref_dot
+        thread.join(10.0)
+        assert not thread.is_alive(), "the station did not finish after the last tick"
+    finally:
+        stop.set()
+        thread.join(5.0)
+        me.close()
+    evs = [wire.decode(s.payload, wire.EventMsg) for s in events.drain()]
+    return got, states, evs, out["result"], source
+
+
+def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simulation(tmp_path):
+    """A scripted key session through the station role, with every assist acting: the command
+    stream is the filter's (u_dot its exact derivative), assist activations are events, the
+    recorded trace is what was published, and tools.simulation.run of the trace (loaded with
+    platoon sim's --set overrides) flies the leader VNF along the same trajectory.
+
+    Tolerance. Recorded at every tick, the replay's u equals the published u bit for bit at every
+    tick (a spline interpolates its knots), so the one difference is u_dot: the clamped cubic
+    spline's derivative at a knot is not the filter's. Next to a jump J of u_ddot (a key event,
+    |J| <= 4 omega^2 A) a cubic spline's derivative is off by about dt |J| / 6 (asserted below
+    with the looser dt |J|), decaying by 2 - sqrt(3) per knot and alternating in sign, so its
+    running integral stays ~1e-4. u_dot enters only the reference rates' derivatives
+    (w_ref_dot, s_ref_ddot), which the twist laws filter: speed and body rate move by ~1e-5,
+    the position by ~2e-4 m over the 225 m flown. We allow 1e-3 m and 1e-4 (rotation, speed),
+    check that the replay is exactly the reference loop fed with the spline's command (so
+    nothing but u_dot differs), and that a trace one tick late fails the tolerance 100 times
+    over."""
+    dt = 0.01
+    sc = station_scenario(15.0)
+    record = tmp_path / "session.csv"
+    presses = session_presses(dt)
+    cmds, states, events, result, source = run_station_with_fake_agent(
+        sc, presses, SESSION_ASSISTS, record
+    )
+    assert result.completed and result.commands == sc.n_ticks + 1
+    # the stream: u_user starts at rest, moves smoothly, u_dot bounded and consistent with u
+    u = np.array([c.u for c in cmds])
+    u_dot = np.array([c.u_dot for c in cmds])
+    assert np.all(u[0] == 0.0) and np.all(u_dot[0] == 0.0)
+    assert np.abs(u[:, 1]).max() > 0.25 and np.abs(u[:, 2]).max() > 0.1
+    filt = StickFilter()
+    v_max, a_max = stick_bounds(float(np.max(SESSION_ASSISTS.limits.max_pitch_rate)), filt)
+    assert np.all(np.abs(np.diff(u_dot, axis=0)) <= a_max * 2.0 * dt)
+    trapezoid = 0.5 * (u_dot[1:] + u_dot[:-1])
+    assert np.all(np.abs(np.diff(u, axis=0) / dt - trapezoid) <= a_max * 2.0 * dt / 4)
+    # every assist acted, and each activation was published as an event
+    kinds = [(e.source, e.kind) for e in events]
+    assert ("leader", "assist") in kinds
+    on = {e.detail.split()[0] for e in events if e.kind == "assist" and " on" in e.detail}
+    assert on == {LEVEL, GROUND_FLOOR, SPEED_FLOOR}, [e.detail for e in events]
+    assert result.assist_events == sum(1 for e in events if e.kind == "assist")
+    assert result.assist_events <= 12  # an on and an off per manoeuvre: no flicker
+    assert any("ASSIST" in line for line in source.lines)
+    alt = np.array([-s.p[0, 2] for s in states])
+    assert alt.min() >= SESSION_ASSISTS.ground_floor.floor - 0.01
+    assert np.array([s.s[0] for s in states]).min() >= 13.5 - 1e-3
+    # the trace is what was published
+    trace = load_trace(record)
+    np.testing.assert_array_equal(trace.t, np.arange(sc.n_ticks + 1) * dt)
+    np.testing.assert_array_equal(trace.u, u)
+    # replay it as `platoon sim paper --set operator.kind=trace --set operator.file=FILE
+    # --set operator.segments=[]` would
+    replay_sc = station_scenario(15.0, *trace_overrides(str(record)))
+    assert replay_sc.operator.kind == "trace" and replay_sc.operator.file == str(record)
+    rec = simulate(replay_sc, record=True).recording
+    p = np.array([s.p[0] for s in states])
+    R = np.array([s.R[0] for s in states])
+    speed = np.array([s.s[0] for s in states])
+    dev_p = np.abs(rec.vnf_p[:, 0] - p).max()
+    dev_R = np.abs(rec.vnf_R[:, 0] - R).max()
+    dev_s = np.abs(rec.vnf_s[:, 0] - speed).max()
+    print(f"\nreplay: max |dp| {dev_p:.2e} m, |dR| {dev_R:.2e}, |ds| {dev_s:.2e} m/s")
+    assert dev_p <= 1e-3 and dev_R <= 1e-4 and dev_s <= 1e-4
+    # at the knots the replayed command is the published one, bit for bit; only u_dot differs,
+    # by at most dt times the largest jump of u_ddot
+    op = load_trace(record)
+    replayed = [command(op, k * dt) for k in range(sc.n_ticks + 1)]
+    np.testing.assert_array_equal(np.array([c[0] for c in replayed]), u)
+    spline_u_dot = np.array([c[1] for c in replayed])
+    jump = 4.0 * filt.omega**2 * 2.0 * max(KeyMap().accel, SESSION_ASSISTS.limits.max_accel)
+    assert np.abs(spline_u_dot - u_dot).max() <= dt * jump
+    # the replay is exactly the reference loop (the fake agent 1) fed with the spline's command
+    st0 = initial_state(sc, make_context(sc))
+    x, s_ref = st0.vnf.take(slice(0, 1)), st0.s_ref
+    for k, (u_k, u_dot_k) in enumerate(replayed):
+        np.testing.assert_array_equal(rec.vnf_p[k, 0], x.p[0])
+        rates, s_ref_dot = leader_update(x, s_ref, u_k, u_dot_k, SCALE, GAINS, G)
+        x, s_ref = vnf_step(x, rates, dt), s_ref + dt * s_ref_dot
+    # the tolerance discriminates: the same trace one tick late is far off
+    late = tmp_path / "late.csv"
+    shifted = load_trace(record)
+    with late.open("w") as fh:
+        fh.write("t,u1,u2,u3\n0.0,0.0,0.0,0.0\n")
+        for t, row in zip(shifted.t, shifted.u, strict=True):
+            fh.write(",".join(repr(float(x)) for x in (t + dt, *row)) + "\n")
+    rec_late = simulate(station_scenario(15.0, *trace_overrides(str(late))), record=True).recording
+    assert np.abs(rec_late.vnf_p[:, 0] - p).max() > 100 * 1e-3
+
+
+def test_the_reference_leader_loop_is_the_simulations():
+    """The fake agent 1 above (leader_update + vnf.step on the published command) is exactly the
+    simulation's leader: checked with a scripted operator, whose command both evaluate."""
+    seg = "operator.segments=[{start=0.5, end=3.5, ramp=0.8, u=[0.4, 0.3, -0.1]}]"
+    sc = load_scenario("paper", ["n_uavs=3", "duration=4.0", seg])
+    op = ScriptedOperator(segments=sc.operator.segments)
+    st0 = initial_state(sc, make_context(sc))
+    x, s_ref = st0.vnf.take(slice(0, 1)), st0.s_ref
+    rec = simulate(sc, record=True).recording
+    worst = 0.0
+    for k in range(sc.n_ticks + 1):
+        worst = max(worst, np.abs(rec.vnf_p[k, 0] - x.p[0]).max())
+        u, u_dot = command(op, k * sc.dt)
+        rates, s_ref_dot = leader_update(x, s_ref, u, u_dot, SCALE, sc.vnf_gains, sc.airframe.g)
+        x, s_ref = vnf_step(x, rates, sc.dt), s_ref + sc.dt * s_ref_dot
+    assert worst <= 1e-9
+
+
+def test_the_scripted_operator_is_unchanged_and_can_be_recorded(tmp_path):
+    """--operator script keeps its contract (the scenario's command at k dt, stateless) and with
+    --record writes it as a trace."""
+    sc = load_scenario("paper", ["n_uavs=2", "duration=0.5"])
+    op = ScriptedOperator(segments=sc.operator.segments)
+    hub = InMemoryHub()
+    record = tmp_path / "script.csv"
+    cfg = LeaderConfig(scenario=sc, run=RUN, record=record)
+    res: dict = {}
+    me = hub.bus("world")
+    sub = me.subscribe(keys.leader_cmd(RUN))
+    alive = me.subscribe_alive(keys.alive(RUN, "leader"))
+
+    def role() -> None:
+        with hub.bus("leader") as bus:
+            res["r"] = leader_main(cfg, bus)
+
+    th = threading.Thread(target=role, daemon=True)
+    th.start()
+    assert alive.recv(timeout=10.0) is not None
+    pub = me.publisher(world_tick_key(RUN))
+    for k in range(sc.n_ticks + 1):
+        pub.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
+    th.join(10.0)
+    assert not th.is_alive() and res["r"].completed
+    got = [wire.decode(s.payload, wire.LeaderCmdMsg) for s in sub.drain()]
+    assert [c.tick for c in got] == list(range(sc.n_ticks + 1))
+    for c in got:
+        u, u_dot = command(op, c.tick * sc.dt)
+        np.testing.assert_array_equal(c.u, u)
+        np.testing.assert_array_equal(c.u_dot, u_dot)
+    np.testing.assert_array_equal(load_trace(record).u, [c.u for c in got])
+
+
+def test_a_live_station_needs_an_input_source():
+    sc = load_scenario("paper", ["n_uavs=2", "duration=0.5"])
+    with InMemoryHub().bus("x") as bus, pytest.raises(ValueError, match="input source"):
+        leader_main(LeaderConfig(scenario=sc, run=RUN, operator=KEYBOARD), bus)
+    with pytest.raises(ValueError, match="operator"):
+        LeaderConfig(scenario=sc, run=RUN, operator="joystick")
+    assert replace(LeaderConfig(scenario=sc, run=RUN), operator=KEYBOARD).operator == KEYBOARD
+
+
+# ---------------------------------------------------------------------------------------------
+# The keyboard station in a terminal (tmux), against the real roles over real Zenoh
+
+
+class Proc:
+    """A ``python -m`` role in its own process group, output to a log file; killed in finally."""
+
+    def __init__(self, log: Path, *args: str) -> None:
+        self.args, self.log = args, log
+        env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+        with log.open("w") as fh:
+            self.popen = subprocess.Popen(
+                [sys.executable, "-m", *args], cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
+                stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+            )  # fmt: skip
+
+    def wait_for(self, text: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.log.read_text() or self.popen.poll() is not None:
+                break
+            time.sleep(0.05)
+        assert text in self.log.read_text(), f"{self.args[0]}: no {text!r}:\n{self.output()}"
+
+    def output(self) -> str:
+        return self.log.read_text()
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            os.killpg(self.popen.pid, signal.SIGINT)
+            try:
+                self.popen.wait(3)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+                self.popen.wait(3)
+
+
+class Tmux:
+    """A private tmux server (its own socket) running one session; killed in finally."""
+
+    def __init__(self, name: str) -> None:
+        self.socket, self.name = name, name
+
+    def run(self, *args: str) -> str:
+        out = subprocess.run(
+            ["tmux", "-L", self.socket, "-f", "/dev/null", *args],
+            capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    def start(self, command: str) -> None:
+        self.run("new-session", "-d", "-s", self.name, "-x", "220", "-y", "40", command)
+
+    def keys(self, *keys: str) -> None:
+        self.run("send-keys", "-t", self.name, *keys)
+
+    def screen(self) -> str:
+        return self.run("capture-pane", "-p", "-J", "-t", self.name)
+
+    def kill(self) -> None:
+        subprocess.run(["tmux", "-L", self.socket, "kill-server"], capture_output=True, timeout=10)
+
+
+def heading(R: np.ndarray) -> float:
+    """Heading of a frame's e1 in NED [rad]: 0 north, +pi/2 east."""
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+@pytest.mark.integration
+def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
+    """python -m leader --operator keyboard in a tmux terminal, the world (real time) and three
+    agents as processes over a real Zenoh router. Before any key the commands are exactly zero;
+    after the left arrow (sent with tmux send-keys, held by repetition) the yaw command u2 > 0
+    appears and the whole platoon turns left (the heading of VNF 1 and VNF 3 falls); the status
+    line shows on the terminal; q quits with status 0; the trace the station recorded is the
+    stream it published."""
+    if shutil.which("tmux") is None:
+        pytest.skip("tmux is not installed (apt-get install tmux)")
+    from common.router import free_port
+    from common.zenoh_bus import ZenohBus
+
+    n, run = 3, f"tmux-{os.getpid()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sets = [f"n_uavs={n}", "duration=12.0", "operator.segments=[]"]
+    common = ["--scenario", "paper", *[a for s in sets for a in ("--set", s)], "--run", run,
+              "--connect", endpoint]  # fmt: skip
+    record = tmp_path / "session.csv"
+    procs: list[Proc] = []
+    tmux = Tmux(f"platoon-station-{os.getpid()}")
+    try:
+        router = Proc(tmp_path / "router.log", "common.router", "--listen", endpoint)
+        procs.append(router)
+        router.wait_for("READY", 15)
+        with ZenohBus(endpoint) as observer:
+            cmd_sub = observer.subscribe(keys.leader_cmd(run))
+            vnf_sub = observer.subscribe(keys.all_vnfs(run))
+            for j in range(1, n + 1):
+                procs.append(Proc(tmp_path / f"agent{j}.log", "agent", *common, "--id", str(j)))
+            procs.append(Proc(tmp_path / "world.log", "world", *common, "--pace", "realtime",
+                              "--deadline-ms", "500", "--start-timeout", "40"))  # fmt: skip
+            station = " ".join(
+                [f"cd {ROOT} && env PYTHONPATH={ROOT} PYTHONUNBUFFERED=1", sys.executable,
+                 "-m leader", *common, "--operator keyboard --record", str(record),
+                 "--log-level WARNING; echo STATION-EXIT=$?; sleep 60"]
+            )  # fmt: skip
+            tmux.start(station)
+            cmds: dict[int, wire.LeaderCmdMsg] = {}
+            vnfs: dict[int, dict[int, wire.VnfMsg]] = {j: {} for j in range(1, n + 1)}
+
+            def collect(until: float, stop_when=lambda: False) -> None:
+                while time.monotonic() < until and not stop_when():
+                    s = cmd_sub.recv(timeout=0.05)
+                    if s is not None:
+                        c = wire.decode(s.payload, wire.LeaderCmdMsg)
+                        cmds[c.tick] = c
+                    for s in vnf_sub.drain():
+                        v = wire.decode(s.payload, wire.VnfMsg)
+                        vnfs[v.j][v.tick] = v
+
+            collect(time.monotonic() + 60, lambda: len(cmds) >= 150)
+            assert len(cmds) >= 150, "the world did not start:\n" + tmux.screen()
+            collect(time.monotonic() + 0.3)
+            before = max(cmds)
+            assert all(np.all(c.u == 0.0) and np.all(c.u_dot == 0.0) for c in cmds.values())
+            psi0 = {j: heading(vnfs[j][max(vnfs[j])].R) for j in (1, n)}
+            for _ in range(20):  # the left arrow held for 2 s (a terminal's auto-repeat)
+                tmux.keys("Left")
+                collect(time.monotonic() + 0.1)
+            collect(time.monotonic() + 2.5)
+            screen = tmux.screen()
+            after = [c for k, c in sorted(cmds.items()) if k > before]
+            assert max(c.u[1] for c in after) > 0.25, screen
+            assert all(abs(c.u[0]) < 1e-12 for c in after), "no speed command was given"
+            turned = {j: heading(vnfs[j][max(vnfs[j])].R) - psi0[j] for j in (1, n)}
+            print(f"\nheading change after the left arrow: {np.degrees(list(turned.values()))}")
+            # about 40 deg at real time; a loaded machine (real-time factor < 1) turns less
+            assert turned[1] < -math.radians(10), (turned, screen)  # left = towards west
+            assert turned[n] < -math.radians(5), (turned, screen)  # the tail follows
+            print(screen.rstrip())
+            for part in ("READY", "t ", " s | V ", "alt ", "|h| ", "x | link ", "3/3 agents"):
+                assert part in screen, (part, screen)
+            tmux.keys("q")
+            deadline = time.monotonic() + 10
+            while "STATION-EXIT=" not in screen and time.monotonic() < deadline:
+                time.sleep(0.1)
+                screen = tmux.screen()
+            assert "STATION-EXIT=0" in screen, screen
+            collect(time.monotonic() + 0.3)
+        trace = load_trace(record)
+        published = [cmds[k] for k in sorted(cmds)]
+        assert len(trace.t) >= len(published) - 2  # the observer may miss the very first ones
+        by_t = {round(t / 0.01): u for t, u in zip(trace.t, trace.u, strict=True)}
+        for c in published:
+            np.testing.assert_array_equal(by_t[c.tick], c.u)
+    finally:
+        tmux.kill()
+        for p in reversed(procs):
+            p.stop()
