@@ -1,5 +1,8 @@
 """The ``platoon`` command line: ``platoon sim SCENARIO`` runs a scenario in one process and
-writes a run folder; ``platoon scenarios`` lists the shipped scenarios. See ``platoon --help``."""
+writes a run folder; ``platoon run SCENARIO`` runs it distributed, one OS process per UAV over
+Zenoh (tools/supervisor.py), and writes the same run folder; ``platoon agents --ids 1-12`` runs a
+range of agents on this host for a multi-host deployment (tools/agents.py); ``platoon scenarios``
+lists the shipped scenarios. See ``platoon --help``."""
 
 from __future__ import annotations
 
@@ -19,15 +22,24 @@ def _default_out(name: str) -> Path:
 def cmd_sim(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from common.faults import NO_FAULTS
+    from common.roles import faults_for
     from common.scenario import ScenarioError, load_scenario
     from tools.runfolder import write_run_folder
     from tools.simulation import run
 
     try:
         scenario = load_scenario(args.scenario, args.set or ())
+        faults, faults_path = faults_for(scenario, args.faults)
     except ScenarioError as err:
         print(f"platoon sim: {err}", file=sys.stderr)
         return 2
+    if faults is not None and faults.processes:
+        print(
+            f"platoon sim: {len(faults.processes)} process fault(s) in {faults_path} are applied "
+            "by 'platoon run' only; the simulation runs the link faults",
+            file=sys.stderr,
+        )
     out = Path(args.out) if args.out else _default_out(scenario.name)
     n_ticks = scenario.n_ticks
     with tqdm(
@@ -41,8 +53,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
         def progress(k: int) -> None:
             bar.update(k + 1 - bar.n)  # tqdm redraws at most every mininterval
 
-        result = run(scenario, progress=progress)
-    metrics = write_run_folder(out, scenario, result, plots=not args.no_plots)
+        result = run(scenario, progress=progress, faults=faults or NO_FAULTS)
+    metrics = write_run_folder(
+        out,
+        scenario,
+        result,
+        plots=not args.no_plots,
+        faults_path=faults_path,
+        fault_counters=result.final.counters if faults is not None else None,
+    )
     fin, man = metrics["final"], metrics["manoeuvres"]
     print(f"run folder: {out}")
     print(
@@ -50,6 +69,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
         f"manoeuvres h_max={_fmt(man['h_max'])} e_max={_fmt(man['e_max'])}  "
         f"final h_max={_fmt(fin['h_max'])} e_max={_fmt(fin['e_max'])} m"
     )
+    if "faults" in metrics:
+        f = metrics["faults"]
+        print(
+            f"faults: refused {f['refused_total']} {f['refused']}  safe flight "
+            f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
+        )
     return 1 if metrics["diverged"] else 0
 
 
@@ -89,9 +114,40 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a config value, e.g. --set n_uavs=5 --set information.pattern=previous-tick",
     )
+    s.add_argument(
+        "--faults",
+        metavar="FAULTS",
+        help="fault scenario: a shipped name from tools/faults (e.g. delay2-loss20) or a path "
+        "to a faults TOML file (common/faults.py); copied into the run folder as faults.toml, "
+        "its effect summarised under 'faults' in metrics.json",
+    )
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
+
+    from tools.agents import add_agents_arguments, cmd_agents
+    from tools.supervisor import add_run_arguments, cmd_run
+
+    r = sub.add_parser(
+        "run",
+        help="run a scenario distributed (one process per UAV over Zenoh), write a run folder",
+        description="Run SCENARIO as OS processes talking over Zenoh: an embedded router (unless "
+        "--connect), the recorder, the world, the leader and one agent per UAV. Writes the same "
+        "run folder as 'platoon sim', plus processes.json and logs/. Ctrl-C or SIGTERM stops "
+        "every process within 5 s; a crashed agent is restarted with --rejoin.",
+    )
+    add_run_arguments(r)
+    r.set_defaults(func=cmd_run)
+
+    a = sub.add_parser(
+        "agents",
+        help="run a range of agents on this host (multi-host deployments)",
+        description="Launch agents --ids A-B (e.g. 1-12, or 1,3,5-7) of run RUN as processes on "
+        "this host, connected to the router ENDPOINT, and supervise them (restart on failure "
+        "with --rejoin). Prints READY once every agent is ready; exits when they have all left.",
+    )
+    add_agents_arguments(a)
+    a.set_defaults(func=cmd_agents)
 
     sc = sub.add_parser("scenarios", help="list the shipped scenarios")
     sc.set_defaults(func=cmd_scenarios)

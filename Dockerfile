@@ -1,0 +1,20 @@
+# The image of every platoon service in compose.yaml: the package and its roles
+# (python -m world | leader | agent | tools.recorder, and the `platoon` command).
+FROM python:3.11-slim
+
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY common ./common
+COPY agent ./agent
+COPY leader ./leader
+COPY world ./world
+COPY tools ./tools
+RUN pip install . && python -c "import zenoh, world, leader, agent, tools.recorder"
+
+# A run folder is written under /runs (mount a volume there).
+VOLUME ["/runs"]
+CMD ["platoon", "--help"]

@@ -1,0 +1,224 @@
+"""Several hosts on one machine: network namespaces joined by veth pairs through a bridge, every
+address in 127.0.0.0/8 (route_localnet on), real processes over real Zenoh.
+
+    host R  (namespace plt-r-<pid>): bridge br0 127.1.0.1/24; the router (listening on
+            tcp/127.1.0.1:7447), the recorder, the world and the leader
+    host A  (plt-a-<pid>): eth0 127.1.0.2/24; ``platoon agents --ids 1-2``
+    host B  (plt-b-<pid>): eth0 127.1.0.3/24; ``platoon agents --ids 3-4``
+
+A and B reach the router only through their veth link (their own loopback is another world), so
+every message between an agent and the world, the leader or another host's agent crosses the
+bridge. The recorded states must match tools.simulation.run within 1e-9. Skipped with the reason
+when the kernel refuses ``ip netns add`` (no root, no namespaces); everything (processes,
+namespaces, links) is torn down in ``finally`` with bounded waits.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from common.scenario import load_scenario
+from tools.simulation import run as simulate
+from tools.supervisor import compare_recordings
+from tools.timeseries import read_timeseries
+
+ROOT = Path(__file__).resolve().parents[1]
+SETS = ["--set", "n_uavs=4", "--set", "duration=2.5", "--set", "operator.segments=[]"]
+ROUTER_IP = "127.1.0.1"
+ENDPOINT = f"tcp/{ROUTER_IP}:7447"
+
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10, check=check)
+
+
+def sysctl(ns: str, key: str) -> None:
+    subprocess.run(
+        ["ip", "netns", "exec", ns, "sysctl", "-qw", f"{key}=1"],
+        check=True,
+        capture_output=True,
+        timeout=10,
+    )
+
+
+class Hosts:
+    """Three namespaces on a bridge (see the module docstring); ``close()`` removes them."""
+
+    def __init__(self) -> None:
+        tag = os.getpid()
+        self.r, self.a, self.b = f"plt-r-{tag}", f"plt-a-{tag}", f"plt-b-{tag}"
+        self.names: list[str] = []
+
+    def create(self) -> None:
+        if shutil.which("ip") is None:
+            pytest.skip("no `ip` command (iproute2) to create network namespaces")
+        res = ip("netns", "add", self.r, check=False)
+        if res.returncode != 0:
+            pytest.skip(f"`ip netns add` refused: {res.stderr.strip()} (needs root and netns)")
+        self.names.append(self.r)
+        for ns in (self.a, self.b):
+            ip("netns", "add", ns)
+            self.names.append(ns)
+        for ns in self.names:
+            ip("-n", ns, "link", "set", "lo", "up")
+            sysctl(ns, "net.ipv4.conf.all.route_localnet")
+        ip("-n", self.r, "link", "add", "br0", "type", "bridge")
+        ip("-n", self.r, "addr", "add", f"{ROUTER_IP}/24", "dev", "br0")
+        ip("-n", self.r, "link", "set", "br0", "up")
+        sysctl(self.r, "net.ipv4.conf.br0.route_localnet")
+        for ns, end, addr in ((self.a, "va", "127.1.0.2"), (self.b, "vb", "127.1.0.3")):
+            ip(
+                "link",
+                "add",
+                end,
+                "netns",
+                self.r,
+                "type",
+                "veth",
+                "peer",
+                "name",
+                "eth0",
+                "netns",
+                ns,
+            )
+            ip("-n", self.r, "link", "set", end, "master", "br0")
+            ip("-n", self.r, "link", "set", end, "up")
+            ip("-n", ns, "addr", "add", f"{addr}/24", "dev", "eth0")
+            ip("-n", ns, "link", "set", "eth0", "up")
+            sysctl(ns, "net.ipv4.conf.eth0.route_localnet")
+
+    def close(self) -> None:
+        for ns in self.names:
+            pids = ip("netns", "pids", ns, check=False).stdout.split()
+            for pid in pids:
+                try:
+                    os.kill(int(pid), signal.SIGKILL)
+                except (ProcessLookupError, ValueError):
+                    pass
+        for ns in self.names:
+            ip("netns", "del", ns, check=False)
+        self.names = []
+
+
+class Proc:
+    """A process in a namespace, in its own process group, stdout read for READY."""
+
+    def __init__(self, ns: str, log: Path, *args: str) -> None:
+        env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+        self.log = open(log, "w")  # noqa: SIM115
+        self.popen = subprocess.Popen(
+            ["ip", "netns", "exec", ns, sys.executable, *args],
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=self.log,
+            text=True,
+            start_new_session=True,
+        )
+        self.out = ""
+        self.ready = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.popen.stdout:
+            self.out += line
+            if line.startswith("READY"):
+                self.ready.set()
+
+    def wait_ready(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self.popen.poll() is None:
+            if self.ready.wait(0.05):
+                return
+        if not self.ready.is_set():
+            pytest.fail(f"{self.popen.args[4:]} not READY within {timeout} s: {self.out}")
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{self.popen.args[4:]} did not finish within {timeout} s")
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        try:
+            self.popen.wait(5)
+        finally:
+            self._reader.join(2)
+            self.popen.stdout.close()
+            self.log.close()
+
+
+@pytest.mark.integration
+def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces need root")
+    hosts = Hosts()
+    procs: list[Proc] = []
+    out = tmp_path / "run"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    run_id = f"mh-{os.getpid()}"
+
+    def start(ns: str, name: str, *args: str) -> Proc:
+        proc = Proc(ns, logs / f"{name}.log", *args)
+        procs.append(proc)
+        return proc
+
+    common = ["--scenario", "paper", *SETS, "--run", run_id, "--connect", ENDPOINT]
+    try:
+        hosts.create()
+        start(hosts.r, "router", "-m", "common.router", "--listen", ENDPOINT).wait_ready(20)
+        recorder = start(
+            hosts.r,
+            "recorder",
+            "-m",
+            "tools.recorder",
+            *common,
+            "--out",
+            str(out),
+            "--no-plots",
+            "--serve-cache",
+            "--timeout",
+            "90",
+        )
+        recorder.wait_ready(30)
+        agents_a = start(hosts.a, "agents-a", "-m", "tools", "agents", "--ids", "1-2", *common)
+        agents_b = start(hosts.b, "agents-b", "-m", "tools", "agents", "--ids", "3-4", *common)
+        start(hosts.r, "leader", "-m", "leader", *common)
+        world = start(hosts.r, "world", "-m", "world", *common, "--start-timeout", "60")
+        assert world.wait(90) == 0, (logs / "world.log").read_text()[-3000:]
+        assert recorder.wait(60) == 0, (logs / "recorder.log").read_text()[-3000:]
+        assert agents_a.wait(20) == 0, (logs / "agents-a.log").read_text()[-3000:]
+        assert agents_b.wait(20) == 0, (logs / "agents-b.log").read_text()[-3000:]
+        # the agents of host A really talked to the router across the link
+        assert "READY" in agents_a.out and "READY" in agents_b.out
+    finally:
+        for proc in reversed(procs):
+            proc.kill()
+        hosts.close()
+    assert all(ns not in ip("netns", "list").stdout for ns in (hosts.r, hosts.a, hosts.b))
+    scenario = load_scenario("paper", SETS[1::2])
+    ref = simulate(scenario).recording
+    cmp = compare_recordings(read_timeseries(out / "timeseries.parquet"), ref)
+    assert cmp["passed"], cmp
+    assert cmp["ticks_compared"] == scenario.n_ticks + 1
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["distributed"]["complete"] and metrics["distributed"]["refused"] == {}
+    assert sum(metrics["distributed"]["filled"].values()) == 0

@@ -1,0 +1,423 @@
+"""The supervisor (``platoon run``), the recorder and ``platoon agents``.
+
+Unit tests (no process): the recorder's assembly of wire messages equals what the in-process
+simulation records, gaps are filled and counted, the check against the simulation detects a
+difference, restart policy and id ranges.
+
+Integration tests (real processes over real Zenoh, each bounded, nothing left behind):
+``platoon run paper --agents 4 --set duration=2 --check-against-sim`` in chain and previous-tick;
+SIGTERM to the supervisor mid-run stops every process within 5 s; ``kill -9`` of agent 2 mid-run:
+it is restarted with --rejoin, the run completes and does not diverge.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import keys, wire
+from common.bus import Sample
+from common.scenario import load_scenario
+from tools.agents import parse_ids
+from tools.recorder import Recorder, RecorderConfig, TickAssembler
+from tools.simulation import make_context, run, step
+from tools.supervisor import RestartPolicy, compare_recordings
+from tools.timeseries import read_timeseries
+from world.airframe import measure
+from world.wind import wind_velocity
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = "rt"
+
+# ---------------------------------------------------------------------------------------------
+# The recorder against the simulation, in process
+
+
+def simulated_messages(scenario):
+    """Every VnfMsg, UavStateMsg and UavCmdMsg the distributed roles would publish for the
+    scenario, computed with tools.simulation (tick by tick), as (key, payload) in tick order."""
+    ctx = make_context(scenario)
+    result_state = run(scenario, record=False).initial
+    state = result_state
+    out = []
+    for k in range(scenario.n_ticks + 1):
+        nxt, o = step(state, ctx)
+        v_w, v_w_dot = wind_velocity(ctx.wind, state.wind)
+        meas = measure(state.uav, v_w, v_w_dot, scenario.airframe, scenario.true_aero)
+        x = state.vnf
+        for i in range(scenario.n_uavs):
+            j = i + 1
+            msgs = {
+                keys.uav_state(RUN, j): wire.UavStateMsg(
+                    j=j,
+                    tick=k,
+                    t=k * scenario.dt,
+                    p=meas.p[i],
+                    R=meas.R[i],
+                    p_dot=meas.p_dot[i],
+                    p_ddot=meas.p_ddot[i],
+                    f_t=float(meas.f_t[i]),
+                    v_w=meas.v_w[i],
+                    v_w_dot=meas.v_w_dot[i],
+                ),
+                keys.vnf(RUN, j): wire.VnfMsg(
+                    j=j,
+                    tick=k,
+                    t=k * scenario.dt,
+                    p=x.p[i],
+                    R=x.R[i],
+                    s=float(x.s[i]),
+                    s_dot=float(x.s_dot[i]),
+                    w=x.w[i],
+                    w_dot=o.rates.w_dot[i],
+                    s_ddot=float(o.rates.s_ddot[i]),
+                    u_LI=float(x.u_LI[i]),
+                    theta=float(x.theta[i]),
+                ),
+                keys.uav_cmd(RUN, j): wire.UavCmdMsg(
+                    j=j, tick=k, f_t_dot=float(o.f_t_dot[i]), omega_B=o.omega_B[i]
+                ),
+            }
+            out += [(key, wire.encode(m)) for key, m in msgs.items()]
+        state = nxt
+    return out
+
+
+@pytest.fixture(scope="module")
+def small():
+    return load_scenario("paper", ["n_uavs=4", "duration=0.5", "operator.segments=[]"])
+
+
+@pytest.fixture(scope="module")
+def small_messages(small):
+    return simulated_messages(small)
+
+
+def record(scenario, messages, tmp_path, *, drop=()):
+    rec = Recorder(RecorderConfig(scenario=scenario, run=RUN, out=tmp_path, plots=False))
+    stamp = 0.0
+    for key, payload in messages:
+        if key not in drop:
+            rec.take([Sample(key, payload)], stamp)
+        stamp += 1e-4
+    rec.decode_some(None)
+    return rec
+
+
+def test_recorder_assembles_exactly_what_the_simulation_records(small, small_messages, tmp_path):
+    rec = record(small, small_messages, tmp_path)
+    stats, recording, _ = rec.assembler.assemble(small)
+    ref = run(small)
+    cmp = compare_recordings(recording, ref.recording, tolerance=0.0)
+    assert cmp["passed"], cmp
+    assert cmp["max_abs_diff_all_fields"] == 0.0, cmp["fields"]
+    for name in ("h_max", "h_ms", "e_max", "e_ms", "v_side_max", "alpha_max", "body_rate_max"):
+        np.testing.assert_array_equal(getattr(stats, name), getattr(ref.stats, name), name)
+    np.testing.assert_array_equal(stats.finite, ref.stats.finite)
+    assert rec.assembler.filled() == {keys.VNF: 0, keys.UAV_STATE: 0, keys.UAV_CMD: 0}
+    assert rec.counters.refused == {}
+
+
+def test_recorder_writes_the_run_folder_with_distributed_metrics(small, small_messages, tmp_path):
+    rec = record(small, small_messages, tmp_path)
+    end = wire.EventMsg(tick=small.n_ticks, t=0.5, source="world", kind="end", detail="done")
+    rec.take([Sample(keys.events(RUN), wire.encode(end))], 1.0)
+    assert rec.end_at == 1.0
+    metrics = rec.write()
+    for name in ("config.toml", "initial_state.npz", "timeseries.parquet", "metrics.json"):
+        assert (tmp_path / name).is_file(), name
+    d = json.loads((tmp_path / "metrics.json").read_text())["distributed"]
+    assert d == metrics["distributed"]
+    assert d["complete"] and d["ticks"] == small.n_ticks + 1
+    assert d["tick_latency_ms"]["n"] == small.n_ticks + 1
+    # 12 messages per tick 0.1 ms apart: first state (index 0) to last command (index 11)
+    assert d["tick_latency_ms"]["p50"] == pytest.approx(1.1, abs=1e-6)
+    assert d["events"] == {"end": 1}
+
+
+def test_recorder_counts_refusals_and_fills_gaps(small, small_messages, tmp_path):
+    msgs = list(small_messages)
+    # a missing VnfMsg of agent 2 at tick 3, a duplicate, a corrupt payload, a wrong sender
+    gap = 3 * 12 + 3 + 1  # tick 3, UAV 2, its VnfMsg (state, vnf, cmd per UAV)
+    assert msgs[gap][0] == keys.vnf(RUN, 2)
+    dropped = msgs.pop(gap)
+    msgs.append(msgs[0])
+    msgs.append((keys.uav_cmd(RUN, 1), b"\x93garbage"))
+    msgs.append((keys.uav_cmd(RUN, 3), msgs[2][1]))  # UAV 1's command on UAV 3's key
+    rec = record(small, msgs, tmp_path)
+    with pytest.raises(wire.DecodeError) as garbage:
+        wire.decode(b"\x93garbage")
+    assert rec.counters.refused == {"duplicate": 1, garbage.value.reason: 1, "wrong-sender": 1}
+    assert rec.assembler.filled() == {keys.VNF: 1, keys.UAV_STATE: 0, keys.UAV_CMD: 0}
+    _, recording, _ = rec.assembler.assemble(small)
+    # VNF 2's tick 3 is its tick-2 message stepped with its rates: exactly the real one, but for
+    # the roll-law states whose rates are not on the wire
+    lost = wire.decode(dropped[1])
+    assert (lost.tick, lost.j) == (3, 2)
+    for name in ("p", "R", "s", "s_dot", "w"):
+        np.testing.assert_array_equal(getattr(recording, f"vnf_{name}")[3, 1], getattr(lost, name))
+    prev = wire.decode(msgs[2 * 12 + 3 + 1][1])
+    assert (prev.tick, prev.j) == (2, 2)
+    assert recording.vnf_u_LI[3, 1] == prev.u_LI != lost.u_LI
+
+
+def test_compare_recordings_sees_a_difference_and_a_missing_tick(small):
+    ref = run(small).recording
+    fields = {name: np.array(getattr(ref, name)) for name in type(ref).__slots__}
+    fields["uav_p"][7, 2, 1] += 2e-9
+    bumped = type(ref)(**fields)
+    cmp = compare_recordings(bumped, ref)
+    assert not cmp["passed"]
+    assert cmp["worst_field"] == "uav_p" and cmp["worst_tick"] == 7
+    assert cmp["max_abs_diff"] == pytest.approx(2e-9, rel=1e-3)
+    short = type(ref)(**{name: a[:-1] for name, a in fields.items()})
+    assert not compare_recordings(short, ref)["passed"]
+    assert compare_recordings(ref, ref)["passed"]
+
+
+def test_restart_backoff_and_ids():
+    p = RestartPolicy(max_restarts=3, backoff_s=0.2, factor=2.0, max_backoff_s=0.5)
+    assert [p.delay(n) for n in range(4)] == [0.2, 0.4, 0.5, 0.5]
+    assert parse_ids("1-12") == list(range(1, 13))
+    assert parse_ids("1,3,5-7") == [1, 3, 5, 6, 7]
+    for bad in ("0-3", "5-2", "a", "1-", ""):
+        with pytest.raises(ValueError):
+            parse_ids(bad)
+
+
+def test_tick_assembler_refuses_ticks_beyond_the_end():
+    a = TickAssembler(2, 3)
+    cmd = wire.UavCmdMsg(j=1, tick=4, f_t_dot=0.0, omega_B=np.zeros(3))
+    assert a.add(cmd, 0.0) == "beyond-end"
+    assert a.add(wire.UavCmdMsg(j=1, tick=3, f_t_dot=0.0, omega_B=np.zeros(3)), 0.0) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Real processes
+
+
+def platoon(*args: str, **kw) -> subprocess.Popen:
+    env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "tools", *args],
+        cwd=ROOT,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        **kw,
+    )
+
+
+def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=5)
+        pytest.fail(f"platoon did not finish in {timeout} s:\n{out}\n{err[-4000:]}")
+    return proc.returncode, out, err
+
+
+def child_pids(folder: Path) -> list[int]:
+    doc = json.loads((folder / "processes.json").read_text())
+    return [pid for p in doc["processes"] for pid in p["pids"]]
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie is gone for our purposes
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def kill_leftovers(folder: Path) -> list[int]:
+    """SIGKILL (and report) any process of the run still alive."""
+    alive = []
+    if (folder / "processes.json").exists():
+        for pid in child_pids(folder):
+            if pid_alive(pid):
+                alive.append(pid)
+                try:
+                    os.killpg(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+    return alive
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("pattern", ["chain", "previous-tick"])
+def test_run_matches_the_simulation(pattern, tmp_path):
+    out = tmp_path / "run"
+    proc = platoon(
+        "run",
+        "paper",
+        "--agents",
+        "4",
+        "--set",
+        "duration=2",
+        "--set",
+        f"information.pattern={pattern}",
+        "--check-against-sim",
+        "--out",
+        str(out),
+        "-q",
+        *(("--no-plots",) if pattern != "chain" else ()),
+    )
+    try:
+        code, stdout, stderr = finish(proc, 90)
+    finally:
+        leftovers = kill_leftovers(out)
+    assert code == 0, f"{stdout}\n{stderr[-4000:]}"
+    assert leftovers == []
+    assert "PASS" in stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    chk = metrics["check_against_sim"]
+    assert chk["passed"] and chk["max_abs_diff"] <= 1e-9
+    assert chk["ticks_compared"] == 201 == chk["ticks_simulation"]
+    assert not metrics["diverged"]
+    d = metrics["distributed"]
+    assert d["complete"] and d["refused"] == {} and sum(d["filled"].values()) == 0
+    files = ["config.toml", "initial_state.npz", "timeseries.parquet", "processes.json"]
+    if pattern == "chain":
+        files += ["h.png", "e.png", "v_side.png", "trajectory.png", "states.png"]
+    for name in files:
+        assert (out / name).is_file(), name
+    procs = json.loads((out / "processes.json").read_text())["processes"]
+    roles = sorted(p["role"] for p in procs)
+    assert roles == sorted(
+        ["router", "recorder", "world", "leader", *(f"agent/{j}" for j in range(1, 5))]
+    )
+    assert all(p["exit_code"] is not None for p in procs)
+    assert all(p["restarts"] == [] for p in procs)
+    assert (out / "logs" / "agent-3.log").is_file()
+
+
+@pytest.mark.integration
+def test_sigterm_stops_everything_within_5_s(tmp_path):
+    out = tmp_path / "run"
+    proc = platoon(
+        "run",
+        "paper",
+        "--agents",
+        "4",
+        "--set",
+        "duration=30",
+        "--pace",
+        "realtime",
+        "--out",
+        str(out),
+        "-q",
+        "--no-plots",
+    )
+    try:
+        # wait until the world ticks (processes.json is written at the end; use the logs)
+        deadline = time.monotonic() + 60
+        world_log = out / "logs" / "world.log"
+        while time.monotonic() < deadline:
+            if world_log.exists() and "stdout: READY" in world_log.read_text():
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        time.sleep(1.5)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        code, stdout, stderr = finish(proc, 10)
+        elapsed = time.monotonic() - t0
+    finally:
+        leftovers = kill_leftovers(out)
+    assert code == 128 + signal.SIGTERM, stderr[-3000:]
+    assert elapsed < 5.0
+    assert leftovers == []
+    doc = json.loads((out / "processes.json").read_text())
+    assert doc["stopped_by"] == "SIGTERM"
+    assert len(doc["processes"]) == 8
+    assert all(p["exit_code"] is not None for p in doc["processes"])
+
+
+@pytest.mark.integration
+def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
+    out = tmp_path / "run"
+    run_id = f"kill-{os.getpid()}"
+    proc = platoon(
+        "run",
+        "paper",
+        "--agents",
+        "4",
+        "--set",
+        "duration=4",
+        "--pace",
+        "realtime",
+        "--out",
+        str(out),
+        "--run-id",
+        run_id,
+        "-q",
+        "--no-plots",
+    )
+    try:
+        deadline = time.monotonic() + 60
+        world_log = out / "logs" / "world.log"
+        while time.monotonic() < deadline:
+            if world_log.exists() and "stdout: READY" in world_log.read_text():
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        time.sleep(1.0)
+        pid = _pid_of(run_id, "agent/2")
+        os.kill(pid, signal.SIGKILL)
+        code, stdout, stderr = finish(proc, 60)
+    finally:
+        leftovers = kill_leftovers(out)
+    assert code == 0, f"{stdout}\n{stderr[-4000:]}"
+    assert leftovers == []
+    doc = json.loads((out / "processes.json").read_text())
+    agent2 = next(p for p in doc["processes"] if p["role"] == "agent/2")
+    assert len(agent2["restarts"]) == 1 and agent2["restarts"][0]["after_exit"] == -9
+    assert agent2["exits"][0]["code"] == -9 and agent2["pids"][0] == pid
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert not metrics["diverged"]
+    assert metrics["distributed"]["complete"]
+    assert metrics["distributed"]["events"].get("restart", 0) >= 1
+    # the outage is bridged: |h| and |e| stay within what the initial 1 m errors give, and the
+    # platoon has converged again by the end
+    assert metrics["final"]["h_max"] < 2.0 and metrics["final"]["e_max"] < 2.0
+    ts = read_timeseries(out / "timeseries.parquet")
+    assert np.linalg.norm(ts.h[-1], axis=-1).max() < 0.5
+    assert np.linalg.norm(ts.e[-1], axis=-1).max() < 0.1
+
+
+def _pid_of(run_id: str, role: str) -> int:
+    """A running role's pid, from /proc (the supervisor writes processes.json only at the end):
+    the process whose command line has the role's module, id and the run id."""
+    name, _, j = role.partition("/")
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv]
+        if "-m" in args and args[args.index("-m") + 1 : args.index("-m") + 2] == [name]:
+            if (not j or ("--id" in args and args[args.index("--id") + 1] == j)) and (
+                run_id in args
+            ):
+                return int(d.name)
+    raise AssertionError(f"no process for {role}")

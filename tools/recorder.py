@@ -1,0 +1,692 @@
+"""The recorder role: everything a distributed run puts on the bus, assembled into the run folder
+that ``platoon sim`` writes (docs/DISTRIBUTED.md).
+
+    python -m tools.recorder --scenario paper --run RUN --connect tcp/127.0.0.1:7447 --out DIR
+
+It subscribes to ``platoon/<run>/**`` (common/keys.py) and prints ``READY`` once subscribed. It
+keeps the raw samples with their arrival time, decodes them with common.wire when the bus is idle
+(and whatever is left after the run), and assembles per tick, as tools.simulation._record_tick does
+in process:
+
+    VNF state   p_N, R_N, s, s_dot, w, u_LI, theta     from VnfMsg j at tick k
+    UAV state   p_B, R_B, p_B_dot, f_t, v_w             from UavStateMsg j at tick k
+    command     f_t_dot, omega_B                        from UavCmdMsg j at tick k
+    h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j   (5)          e_j = p_B - p_N
+    v_B = R_B^T p_B_dot (v_side = its e2 component), v_air = R_B^T (p_B_dot - v_w) -> alpha, beta,
+    airspeed
+
+When the world's EventMsg ``end`` arrives (and the last tick's messages are in, or
+``end_grace_s`` has passed) it writes the run folder (tools/runfolder.py) and exits 0. Its
+metrics.json gains a ``distributed`` section: the real-time factor (simulated time over the wall
+time from the first tick-0 state to the last command), the tick latency (from a tick's first
+UavStateMsg to its last UavCmdMsg, as the recorder receives them) p50/p99, deadline misses and
+every other event kind counted, and the refused messages counted by reason.
+
+A message the wire refuses, one on a key that does not match its type or sender, a duplicate of
+a (kind, UAV, tick) already held and a tick beyond the scenario's end are counted by reason and
+logged (the first few of each reason, then every 1000th). A (kind, UAV, tick) never received (an
+agent that died and rejoined) is filled and counted in ``distributed.filled``: a VNF is carried
+across the gap from its last message with that message's rates (as its follower and the rejoining
+agent carry it), a UAV state or command is held (the command is what the world applied).
+
+With ``--serve-cache`` the recorder also serves the run's last-value cache (every key's latest
+sample, answered to a one-shot get: what a restarted agent rejoins from).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import keys, wire
+from common.bus import Bus, Sample
+from common.scenario import Scenario, ScenarioError, load_scenario
+from common.so3 import rotate, rotate_T
+
+log = logging.getLogger("platoon.recorder")
+
+END_EVENT = "end"
+DEADLINE_MISS_EVENTS = ("deadline-miss", "deadline_miss", "miss")
+LOG_FIRST = 5  # refusals of one reason logged in full before rate limiting
+DECODE_CHUNK = 16  # samples decoded per idle slice (keeps arrival stamps within ~0.2 ms)
+
+
+# ---------------------------------------------------------------------------------------------
+# The functional core: per-tick arrays in, TickStats / Recording out
+
+
+VNF_FIELDS = {
+    "p": (3,),
+    "R": (3, 3),
+    "s": (),
+    "s_dot": (),
+    "w": (3,),
+    "u_LI": (),
+    "theta": (),
+    "w_dot": (3,),  # the tick's rates, to carry a VNF across a gap
+    "s_ddot": (),
+}
+UAV_FIELDS = {"p": (3,), "R": (3, 3), "p_dot": (3,), "f_t": (), "v_w": (3,)}
+CMD_FIELDS = {"f_t_dot": (), "omega_B": (3,)}
+_KIND_OF_TYPE = {
+    wire.VnfMsg: keys.VNF,
+    wire.UavStateMsg: keys.UAV_STATE,
+    wire.UavCmdMsg: keys.UAV_CMD,
+}
+
+
+class TickAssembler:
+    """Preallocated (tick, UAV) arrays of every VNF state, UAV state and command of a run.
+
+    ``add(msg, stamp)`` files one decoded VnfMsg / UavStateMsg / UavCmdMsg (``stamp``: its arrival
+    time [s], perf_counter) and returns None, or the reason it was refused ("duplicate",
+    "beyond-end"). ``assemble(scenario)`` turns ticks 0..K (K the last tick with a UAV state)
+    into the TickStats and Recording of tools/recording.py.
+    """
+
+    def __init__(self, n_uavs: int, n_ticks: int) -> None:
+        self.n = n_uavs
+        self.capacity = n_ticks + 1
+        T, N = self.capacity, n_uavs
+        self.arrays: dict[str, dict[str, np.ndarray]] = {
+            keys.VNF: {f: np.full((T, N, *s), np.nan) for f, s in VNF_FIELDS.items()},
+            keys.UAV_STATE: {f: np.full((T, N, *s), np.nan) for f, s in UAV_FIELDS.items()},
+            keys.UAV_CMD: {f: np.full((T, N, *s), np.nan) for f, s in CMD_FIELDS.items()},
+        }
+        self.have = {kind: np.zeros((T, N), dtype=bool) for kind in self.arrays}
+        self.first_state = np.full(T, np.inf)  # arrival of the tick's first UavStateMsg
+        self.last_cmd = np.full(T, -np.inf)  # arrival of the tick's last UavCmdMsg
+        self.last_state_tick = -1
+
+    def add(self, msg: Any, stamp: float) -> str | None:
+        kind = _KIND_OF_TYPE[type(msg)]
+        k, i = msg.tick, msg.j - 1
+        if k >= self.capacity or i >= self.n:
+            return "beyond-end"
+        if self.have[kind][k, i]:
+            return "duplicate"
+        row = self.arrays[kind]
+        for name in row:
+            row[name][k, i] = getattr(msg, name)
+        self.have[kind][k, i] = True
+        if kind == keys.UAV_STATE:
+            self.first_state[k] = min(self.first_state[k], stamp)
+            self.last_state_tick = max(self.last_state_tick, k)
+        elif kind == keys.UAV_CMD:
+            self.last_cmd[k] = max(self.last_cmd[k], stamp)
+        return None
+
+    def complete(self, k: int) -> bool:
+        """Every VNF, UAV state and command of tick k is in."""
+        return 0 <= k < self.capacity and all(h[k].all() for h in self.have.values())
+
+    def n_ticks_received(self) -> int:
+        """K + 1: the ticks 0..K up to the last one with a UAV state."""
+        return self.last_state_tick + 1
+
+    def filled(self) -> dict[str, int]:
+        """How many (UAV, tick) entries of ticks 0..K are missing, per kind."""
+        m = self.n_ticks_received()
+        return {kind: int((~h[:m]).sum()) for kind, h in self.have.items()}
+
+    def latencies(self) -> np.ndarray:
+        """Per complete tick: last command arrival - first state arrival [s]."""
+        m = self.n_ticks_received()
+        lat = self.last_cmd[:m] - self.first_state[:m]
+        done = np.array([self.complete(k) for k in range(m)], dtype=bool)
+        return lat[done & np.isfinite(lat)]
+
+    def _filled_arrays(self, m: int, dt: float) -> dict[str, dict[str, np.ndarray]]:
+        """The arrays of ticks 0..m-1 with every missing entry filled: a UAV state or command
+        is carried forward from the UAV's previous tick (for a command, what the world holds),
+        a VNF is propagated from its last message with that message's rates (what a follower
+        and the rejoining agent itself do: agent/core.py, tools.simulation.propagate). Entries
+        before a UAV's first message take that first one."""
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for kind, row in self.arrays.items():
+            have = self.have[kind][:m]
+            # index of the last tick <= k that has the entry (per UAV), else the first one after
+            idx = np.where(have, np.arange(m)[:, None], -1)
+            idx = np.maximum.accumulate(idx, axis=0)
+            first = np.where(have.any(axis=0), have.argmax(axis=0), 0)
+            idx = np.where(idx < 0, first[None, :], idx)
+            cols = np.arange(self.n)[None, :]
+            out[kind] = {name: a[:m][idx, cols] for name, a in row.items()}
+        self._propagate_vnf_gaps(out[keys.VNF], self.have[keys.VNF][:m], dt)
+        return out
+
+    @staticmethod
+    def _propagate_vnf_gaps(x: dict[str, np.ndarray], have: np.ndarray, dt: float) -> None:
+        """Overwrite each VNF gap (missing ticks after a received one) with the last received
+        state stepped tick by tick with its rates held (u_LI_dot, theta_dot are not on the wire:
+        zero, as agent/core.vnf_rates_of)."""
+        from agent.vnf import step as vnf_step
+        from common.states import VnfRates, VnfState
+
+        m, n = have.shape
+        for i in range(n):
+            k = 1
+            while k < m:
+                if have[k, i] or not have[:k, i].any():
+                    k += 1
+                    continue
+                k0 = k - 1  # last received tick before the gap
+                state = VnfState(**{f: x[f][k0 : k0 + 1, i].copy() for f in VnfState.__slots__})
+                rates = VnfRates(
+                    w_dot=x["w_dot"][k0 : k0 + 1, i].copy(),
+                    s_ddot=x["s_ddot"][k0 : k0 + 1, i].copy(),
+                    u_LI_dot=np.zeros(1),
+                    theta_dot=np.zeros(1),
+                )
+                while k < m and not have[k, i]:
+                    state = vnf_step(state, rates, dt)
+                    for f in VnfState.__slots__:
+                        x[f][k, i] = getattr(state, f)[0]
+                    k += 1
+
+    def assemble(self, scenario: Scenario):
+        """(TickStats, Recording, arrays) of ticks 0..K; ``arrays`` are the filled raw arrays."""
+        from tools.recording import RecordingBuilder, TickStatsBuilder
+
+        m = self.n_ticks_received()
+        if m < 1:
+            raise ValueError("no UAV state was received: nothing to record")
+        a = self._filled_arrays(m, scenario.dt)
+        x, uav, cmd = a[keys.VNF], a[keys.UAV_STATE], a[keys.UAV_CMD]
+        l = np.asarray(scenario.offsets, dtype=float).reshape(-1, 3)
+        if self.n > 1:
+            h = x["p"][:, :-1] - x["p"][:, 1:] - rotate(x["R"][:, 1:], l)  # (5)
+        else:
+            h = np.zeros((m, 0, 3))
+        e = uav["p"] - x["p"]
+        v_body = rotate_T(uav["R"], uav["p_dot"])
+        v_air = rotate_T(uav["R"], uav["p_dot"] - uav["v_w"])
+        stats = self._stats(scenario, m, x, uav, cmd, h, e, v_body, v_air)
+        rec = self._recording(scenario, m, x, uav, cmd, h, e, v_body, v_air)
+        stats_b = TickStatsBuilder(m)
+        for k in range(m):
+            stats_b.set(k, **{name: v[k] for name, v in stats.items()})
+        every = scenario.output.record_every
+        rows = list(range(0, m, every))
+        rec_b = RecordingBuilder(len(rows), self.n)
+        for r, k in enumerate(rows):
+            rec_b.set(r, **{name: v[k] for name, v in rec.items()})
+        return stats_b.build(), rec_b.build(), a
+
+    @staticmethod
+    def _stats(sc, m, x, uav, cmd, h, e, v_body, v_air) -> dict[str, np.ndarray]:
+        h_sq = np.einsum("kni,kni->kn", h, h)
+        e_sq = np.einsum("kni,kni->kn", e, e)
+        air_sq = np.einsum("kni,kni->kn", v_air, v_air)
+        w_sq = np.einsum("kni,kni->kn", cmd["omega_B"], cmd["omega_B"])
+        total = (
+            x["p"].sum(axis=(1, 2))
+            + x["R"].sum(axis=(1, 2, 3))
+            + uav["p"].sum(axis=(1, 2))
+            + uav["R"].sum(axis=(1, 2, 3))
+            + uav["p_dot"].sum(axis=(1, 2))
+            + cmd["omega_B"].sum(axis=(1, 2))
+            + cmd["f_t_dot"].sum(axis=1)
+        )
+        links = h_sq.shape[1] > 0
+        return {
+            "t": np.arange(m) * sc.dt,
+            "h_max": np.sqrt(h_sq.max(axis=1)) if links else np.zeros(m),
+            "h_ms": h_sq.mean(axis=1) if links else np.zeros(m),
+            "e_max": np.sqrt(e_sq.max(axis=1)),
+            "e_ms": e_sq.mean(axis=1),
+            "v_side_max": np.abs(v_body[:, :, 1]).max(axis=1),
+            "thrust_min": uav["f_t"].min(axis=1),
+            "thrust_max": uav["f_t"].max(axis=1),
+            "alpha_max": np.arcsin(
+                np.minimum(1.0, np.sqrt((v_air[:, :, 2] ** 2 / air_sq).max(axis=1)))
+            ),
+            "body_rate_max": np.sqrt(w_sq.max(axis=1)),
+            "finite": np.isfinite(total),
+        }
+
+    @staticmethod
+    def _recording(sc, m, x, uav, cmd, h, e, v_body, v_air) -> dict[str, np.ndarray]:
+        from common.airframe import angle_of_attack, sideslip
+
+        return {
+            "tick": np.arange(m, dtype=np.int64),
+            "t": np.arange(m) * sc.dt,
+            "vnf_p": x["p"],
+            "vnf_R": x["R"],
+            "vnf_s": x["s"],
+            "vnf_s_dot": x["s_dot"],
+            "vnf_w": x["w"],
+            "vnf_u_LI": x["u_LI"],
+            "vnf_theta": x["theta"],
+            "uav_p": uav["p"],
+            "uav_R": uav["R"],
+            "uav_p_dot": uav["p_dot"],
+            "uav_f_t": uav["f_t"],
+            "f_t_dot": cmd["f_t_dot"],
+            "omega_B": cmd["omega_B"],
+            "h": h,
+            "e": e,
+            "v_side": v_body[:, :, 1],
+            "alpha": angle_of_attack(v_air),
+            "beta": sideslip(v_air),
+            "airspeed": np.sqrt(np.einsum("kni,kni->kn", v_air, v_air)),
+        }
+
+
+def percentile_ms(values_s: np.ndarray) -> dict[str, float | None]:
+    """p50, p99, max and mean of latencies given in seconds, in milliseconds (None if empty)."""
+    if values_s.size == 0:
+        return {"p50": None, "p99": None, "max": None, "mean": None, "n": 0}
+    ms = values_s * 1e3
+    return {
+        "p50": float(np.percentile(ms, 50)),
+        "p99": float(np.percentile(ms, 99)),
+        "max": float(ms.max()),
+        "mean": float(ms.mean()),
+        "n": int(ms.size),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# The shell: samples off the bus, decoded, filed
+
+
+@dataclass(slots=True)
+class Counters:
+    """What the recorder refused or saw besides the tick data."""
+
+    refused: dict[str, int] = field(default_factory=dict)
+    events: dict[str, int] = field(default_factory=dict)
+    deadline_misses: int = 0
+    leader_cmds: int = 0
+    other: int = 0
+
+    def refuse(self, reason: str, detail: str) -> None:
+        n = self.refused.get(reason, 0) + 1
+        self.refused[reason] = n
+        if n <= LOG_FIRST or n % 1000 == 0:
+            log.warning("refused (%s, #%d): %s", reason, n, detail)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RecorderConfig:
+    """What one recorder needs: the run, its scenario and where to write."""
+
+    scenario: Scenario
+    run: str
+    out: Path
+    plots: bool = True
+    end_grace_s: float = 2.0  # after "end", wait at most this long for the last tick's messages
+    ready_file: Path | None = None  # touched once subscribed (a container health check)
+    timeout_s: float | None = None  # give up (exit 1) if no "end" arrives by then
+
+
+class Recorder:
+    """Collects one run's samples; ``run(bus, stop)`` until the end event, then ``write()``."""
+
+    def __init__(self, config: RecorderConfig) -> None:
+        self.config = config
+        sc = config.scenario
+        self.assembler = TickAssembler(sc.n_uavs, sc.n_ticks)
+        self.counters = Counters()
+        self.backlog: list[tuple[float, str, bytes]] = []  # (arrival, key, payload), undecoded
+        self._pos = 0  # next backlog entry to decode
+        self._kinds: dict[str, tuple[str, int | None] | None] = {}
+        self.end_at: float | None = None  # arrival time of the end event
+        self.end_detail = ""
+        self.cache: LastValues | None = None
+
+    # --- filing
+    def _kind(self, key: str) -> tuple[str, int | None] | None:
+        kind = self._kinds.get(key, False)
+        if kind is False:
+            try:
+                run, k, j = keys.split(key)
+                kind = (k, j) if run == self.config.run else None
+            except ValueError:
+                kind = None
+            self._kinds[key] = kind
+        return kind
+
+    def take(self, samples: list[Sample], stamp: float) -> None:
+        """Keep samples that arrived at ``stamp``; events are decoded at once."""
+        if self.cache is not None:
+            self.cache.store(samples)
+        for s in samples:
+            kind = self._kind(s.key)
+            if kind is not None and kind[0] == keys.EVENTS:
+                self._event(s.key, s.payload, stamp)
+            else:
+                self.backlog.append((stamp, s.key, s.payload))
+
+    def _event(self, key: str, payload: bytes, stamp: float) -> None:
+        try:
+            ev = wire.decode(payload, wire.EventMsg)
+        except wire.DecodeError as exc:
+            self.counters.refuse(exc.reason, f"{key}: {exc}")
+            return
+        c = self.counters
+        c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
+        if ev.kind in DEADLINE_MISS_EVENTS:
+            c.deadline_misses += 1  # the world publishes one per UAV and tick
+        if ev.kind == END_EVENT and ev.source.startswith("world") and self.end_at is None:
+            self.end_at = stamp
+            self.end_detail = ev.detail
+            log.info("end event at tick %d: %s", ev.tick, ev.detail)
+        elif ev.kind != END_EVENT:
+            n = c.events[ev.kind]
+            if n <= LOG_FIRST or n % 1000 == 0:
+                log.info(
+                    "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
+                )
+
+    def decode_some(self, limit: int | None = DECODE_CHUNK) -> int:
+        """Decode and file up to ``limit`` backlog samples (None: all); returns how many."""
+        stop = len(self.backlog) if limit is None else min(len(self.backlog), self._pos + limit)
+        done = 0
+        while self._pos < stop:
+            stamp, key, payload = self.backlog[self._pos]
+            self.backlog[self._pos] = None  # type: ignore[call-overload]  # free as we go
+            self._pos += 1
+            done += 1
+            self._file(stamp, key, payload)
+        if self._pos == len(self.backlog) and self._pos:
+            self.backlog.clear()
+            self._pos = 0
+        return done
+
+    @property
+    def pending(self) -> int:
+        return len(self.backlog) - self._pos
+
+    def _file(self, stamp: float, key: str, payload: bytes) -> None:
+        kind = self._kind(key)
+        if kind is None:
+            self.counters.other += 1
+            return
+        k, j = kind
+        if k == keys.LEADER_CMD:
+            self.counters.leader_cmds += 1
+            return
+        expected = {keys.VNF: wire.VnfMsg, keys.UAV_STATE: wire.UavStateMsg}.get(k)
+        if k == keys.UAV_CMD:
+            expected = wire.UavCmdMsg
+        if expected is None:
+            self.counters.other += 1
+            return
+        try:
+            msg = wire.decode(payload, expected)
+        except wire.DecodeError as exc:
+            self.counters.refuse(exc.reason, f"{key}: {exc}")
+            return
+        if msg.j != j:
+            self.counters.refuse(wire.WRONG_SENDER, f"{key}: message of j={msg.j}")
+            return
+        reason = self.assembler.add(msg, stamp)
+        if reason is not None:
+            self.counters.refuse(reason, f"{key}: tick {msg.tick}")
+
+    # --- the loop
+    def run(self, bus: Bus, stop: threading.Event, *, on_ready=None) -> bool:
+        """Subscribe and collect until the end event (True) or ``stop`` / timeout (False)."""
+        cfg = self.config
+        sub = bus.subscribe(keys.everything(cfg.run))
+        if on_ready is not None:
+            on_ready()
+        clock = time.perf_counter
+        t0 = clock()
+        last_tick = cfg.scenario.n_ticks
+        while not stop.is_set():
+            batch = sub.drain()
+            if batch:
+                self.take(batch, clock())
+                continue
+            if self.end_at is not None:
+                self.decode_some(None)
+                if self.assembler.complete(min(self.assembler.last_state_tick, last_tick)):
+                    return True
+                if clock() - self.end_at > cfg.end_grace_s:
+                    log.warning(
+                        "end + %.1f s: tick %d still incomplete, writing what arrived",
+                        cfg.end_grace_s,
+                        self.assembler.last_state_tick,
+                    )
+                    return True
+                s = sub.recv(timeout=0.01)
+            elif self.pending:
+                self.decode_some()
+                continue
+            else:
+                s = sub.recv(timeout=0.1)
+            if s is not None:
+                self.take([s], clock())
+            if cfg.timeout_s is not None and clock() - t0 > cfg.timeout_s:
+                log.error("no end event within %.0f s", cfg.timeout_s)
+                return False
+        return False
+
+    # --- the output
+    def write(self, *, complete: bool = True) -> dict:
+        """Write the run folder; returns its metrics."""
+        from tools.metrics import write_metrics
+        from tools.runfolder import write_run_folder
+
+        self.decode_some(None)
+        cfg, sc = self.config, self.config.scenario
+        a = self.assembler
+        stats, rec, arrays = a.assemble(sc)
+        m = a.n_ticks_received()
+        started = a.first_state[0] if np.isfinite(a.first_state[0]) else math.nan
+        ended = np.max(a.last_cmd[:m]) if np.isfinite(a.last_cmd[:m]).any() else math.nan
+        wall = float(ended - started) if math.isfinite(started) and math.isfinite(ended) else 0.0
+        result = DistributedResult(
+            stats=stats, recording=rec, initial=_initial_state(sc, arrays), wall_s=wall
+        )
+        metrics = write_run_folder(cfg.out, sc, result, plots=cfg.plots and complete)
+        sim_s = float(stats.t[-1])
+        c = self.counters
+        metrics["distributed"] = {
+            "run": cfg.run,
+            "complete": bool(complete and m == sc.n_ticks + 1),
+            "ticks": m,
+            "ticks_expected": sc.n_ticks + 1,
+            "wall_s": wall,
+            "real_time_factor": sim_s / wall if wall > 0 else None,
+            "tick_latency_ms": percentile_ms(a.latencies()),
+            "deadline_misses": c.deadline_misses,
+            "events": dict(sorted(c.events.items())),
+            "refused": dict(sorted(c.refused.items())),
+            "filled": a.filled(),
+            "leader_cmds": c.leader_cmds,
+            "other_samples": c.other,
+            "world": _world_summary(self.end_detail),
+        }
+        world = metrics["distributed"]["world"]
+        if world is not None and isinstance(world.get("deadline_misses"), dict):
+            # the world's own count is authoritative (events are informative)
+            metrics["distributed"]["deadline_misses"] = sum(
+                int(v) for v in world["deadline_misses"].values()
+            )
+        write_metrics(Path(cfg.out) / "metrics.json", metrics)
+        log.info(
+            "wrote %s: %d ticks, real-time factor %s, latency p50 %s ms",
+            cfg.out,
+            m,
+            _fmt(metrics["distributed"]["real_time_factor"]),
+            _fmt(metrics["distributed"]["tick_latency_ms"]["p50"]),
+        )
+        return metrics
+
+
+def _fmt(x) -> str:
+    return "n/a" if x is None else f"{x:.3g}"
+
+
+def _world_summary(detail: str) -> dict | None:
+    """The JSON summary the world puts in its end event's detail (world/main.py), or None."""
+    try:
+        doc = json.loads(detail)
+    except ValueError:
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DistributedResult:
+    """What tools.runfolder.write_run_folder reads of a tools.simulation.SimResult."""
+
+    stats: Any  # tools.recording.TickStats
+    recording: Any  # tools.recording.Recording
+    initial: Any  # tools.simulation.SimState (tick 0 as recorded)
+    wall_s: float
+
+
+def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):
+    """The tick-0 state as recorded, in tools.simulation's SimState (s_ref and the wind filters
+    at tick 0 are the scenario's, which the roles start from too)."""
+    from common.states import AirframeState, VnfState
+    from tools.simulation import initial_state
+
+    ref = initial_state(sc)
+    x, uav = arrays[keys.VNF], arrays[keys.UAV_STATE]
+    vnf = VnfState(**{f: np.array(x[f][0]) for f in VnfState.__slots__})
+    af = AirframeState(**{f: np.array(uav[f][0]) for f in AirframeState.__slots__})
+    return dataclasses.replace(ref, tick=0, vnf=vnf, uav=af)
+
+
+# ---------------------------------------------------------------------------------------------
+# The role
+
+
+def main(
+    config: RecorderConfig,
+    bus: Bus,
+    stop: threading.Event | None = None,
+    *,
+    serve_cache: bool = False,
+) -> int:
+    """Record one run on ``bus`` (and serve its last-value cache); 0 once the run folder is
+    written after the end event, 1 if stopped or timed out before it (what arrived is written)."""
+    stop = stop or threading.Event()
+    rec = Recorder(config)
+    if serve_cache:
+        rec.cache = LastValues(bus, config.run)
+
+    def ready() -> None:
+        if config.ready_file is not None:
+            Path(config.ready_file).parent.mkdir(parents=True, exist_ok=True)
+            Path(config.ready_file).touch()
+        print("READY", flush=True)
+
+    ended = rec.run(bus, stop, on_ready=ready)
+    if rec.assembler.n_ticks_received() == 0:
+        log.error("nothing recorded (no UAV state arrived)")
+        return 1
+    rec.write(complete=ended)
+    return 0 if ended else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m tools.recorder",
+        description="Record a distributed run (every message under platoon/<run>/**) and write "
+        "its run folder when the world's end event arrives. Prints READY once subscribed.",
+    )
+    p.add_argument("--scenario", required=True, help="shipped scenario name or TOML path")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--run", required=True, help="run id (the key prefix platoon/<run>)")
+    p.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint")
+    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--serve-cache",
+        action="store_true",
+        help="also serve the run's last-value cache (what a restarted agent rejoins from)",
+    )
+    p.add_argument("--ready-file", help="file touched once subscribed (container health check)")
+    p.add_argument("--timeout", type=float, help="give up after this many seconds without end")
+    p.add_argument("--end-grace", type=float, default=2.0, help="seconds to wait after end")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+class LastValues:
+    """The run's last-value cache, fed by the recorder's own subscription (no second copy of the
+    traffic): the latest payload of every key under ``platoon/<run>/**``, answered to a
+    ``Bus.get`` through a queryable on the same key expression (common.bus.Bus.queryable)."""
+
+    def __init__(self, bus: Bus, run: str) -> None:
+        from common.bus import includes
+
+        self._includes = includes
+        self.key_expr = keys.everything(run)
+        self._latest: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        self.queries = 0
+        self._queryable = bus.queryable(self.key_expr, self._answer)
+
+    def store(self, samples: list[Sample]) -> None:
+        with self._lock:
+            for s in samples:
+                self._latest[s.key] = s.payload
+
+    def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
+        with self._lock:
+            self.queries += 1
+            return [(k, v) for k, v in self._latest.items() if self._includes(query_key_expr, k)]
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    try:
+        scenario = load_scenario(args.scenario, args.set)
+        keys.check_run(args.run)
+    except (ScenarioError, ValueError) as err:
+        log.error("%s", err)
+        return 2
+    # Arrival stamps are taken in this thread: let Zenoh's callback thread in promptly.
+    sys.setswitchinterval(0.0005)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("signal %s: writing what arrived", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    config = RecorderConfig(
+        scenario=scenario,
+        run=args.run,
+        out=Path(args.out),
+        plots=not args.no_plots,
+        end_grace_s=args.end_grace,
+        ready_file=Path(args.ready_file) if args.ready_file else None,
+        timeout_s=args.timeout,
+    )
+    from common.zenoh_bus import ZenohBus
+
+    with ZenohBus(args.connect, open_timeout=30.0) as bus:
+        return main(config, bus, stop, serve_cache=args.serve_cache)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
