@@ -32,12 +32,14 @@ metrics.json as ``check_against_sim`` and passes when the max abs difference is 
 
 from __future__ import annotations
 
+import argparse
 import atexit
 import json
 import logging
 import os
 import re
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
@@ -445,16 +447,20 @@ def compare_recordings(dist, ref, tolerance: float = CHECK_TOLERANCE) -> dict[st
     }
 
 
-def check_against_sim(out: Path, scenario) -> dict[str, Any]:
-    """Run the in-process simulation of ``scenario`` and compare it with the run folder's
-    time series; stores the result in metrics.json (``check_against_sim``) and returns it."""
+def check_against_sim(out: Path, scenario, faults=None) -> dict[str, Any]:
+    """Run the in-process simulation of ``scenario`` (with the same link ``faults``) and compare
+    it with the run folder's time series; stores the result in metrics.json
+    (``check_against_sim``) and returns it. Process faults have no simulated counterpart."""
+    from common.faults import NO_FAULTS
     from tools.metrics import write_metrics
     from tools.simulation import run as simulate
     from tools.timeseries import read_timeseries
 
     dist = read_timeseries(out / "timeseries.parquet")
     t0 = time.perf_counter()
-    ref = simulate(scenario, record=True, stop_on_divergence=False).recording
+    ref = simulate(
+        scenario, record=True, stop_on_divergence=False, faults=faults or NO_FAULTS
+    ).recording
     result = compare_recordings(dist, ref)
     result["simulation_wall_s"] = round(time.perf_counter() - t0, 3)
     path = out / "metrics.json"
@@ -496,6 +502,11 @@ class RunConfig:
     end_timeout_s: float = 300.0  # world ended -> recorder done
     max_wall_s: float | None = None  # give up (status 1) after this long
     role_log_level: str = "INFO"
+    faults: str | None = None  # a faults file (name or path): link faults to every role,
+    #                            process faults executed by the supervisor
+    monitor: bool = True  # start the Rerun monitor (monitor.rrd in the run folder)
+    web: bool = False  # the monitor serves the web viewer on 127.0.0.1
+    operator: str = "script"  # script | trace:FILE | keyboard | gamepad
 
 
 def make_run_id(name: str) -> str:
@@ -516,6 +527,13 @@ class Supervisor:
             sets.append(f"n_uavs={int(config.agents)}")
         self.sets = tuple(sets)
         self.scenario = load_scenario(config.scenario, self.sets)  # ScenarioError on bad input
+        from common.roles import faults_for
+
+        self.faults, self.faults_path = faults_for(self.scenario, config.faults)
+        self.pending_faults = list(self.faults.processes) if self.faults else []
+        self.fault_log: list[dict[str, Any]] = []
+        self.no_restart: set[str] = set()  # roles a fault killed for good (the leader)
+        self.monitor: ManagedProcess | None = None
         self.run_id = config.run_id or make_run_id(self.scenario.name)
         self.out = Path(config.out) if config.out else _default_out(self.scenario.name)
         self.log_dir = self.out / "logs"
@@ -550,6 +568,64 @@ class Supervisor:
         proc = self.group.add(ManagedProcess(spec, self.log_dir, self.env))
         proc.start()
         return proc
+
+    def _faults_args(self) -> list[str]:
+        return ["--faults", str(self.faults_path)] if self.faults_path else []
+
+    def _live_operator(self) -> bool:
+        return self.config.operator in ("keyboard", "gamepad")
+
+    def _operator_args(self) -> list[str]:
+        op = self.config.operator
+        if op == "script" or op.startswith("trace:"):
+            return []  # the trace is in the overrides every role sees
+        if not sys.stdin.isatty():
+            raise ValueError(f"--operator {op} needs a terminal")
+        return ["--operator", op, "--record", str(self.out / "operator_trace.csv"),
+                "--tty", os.ttyname(sys.stdin.fileno())]  # fmt: skip
+
+    # --- process faults (common/faults.py ProcessFault), executed at the world's tick
+    def _process_faults(self) -> None:
+        if not self.pending_faults or self.last_tick < 0:
+            return
+        t = self.last_tick * self.scenario.dt
+        for fault in [f for f in self.pending_faults if f.at <= t]:
+            self.pending_faults.remove(fault)
+            proc = self.leader if fault.target == "leader" else self._agent(fault.target)
+            if proc is None or proc.pid is None:
+                log.warning("fault %s: no running %s", fault.kind, fault.target)
+                continue
+            entry = {"kind": fault.kind, "target": fault.target, "at_s": round(t, 3),
+                     "pid": proc.pid, "duration_s": fault.duration}  # fmt: skip
+            log.info("fault: %s %s at t = %.2f s", fault.kind, fault.target, t)
+            if fault.kind == "kill":
+                if fault.target == "leader":
+                    self.no_restart.add("leader")  # a killed operator station stays down
+                proc.signal(signal.SIGKILL)
+            elif fault.kind == "freeze":
+                proc.signal(signal.SIGSTOP)
+                threading.Timer(fault.duration, proc.signal, args=(signal.SIGCONT,)).start()
+            elif fault.kind == "slow":  # stopped for slow_ms of every 50 ms: it misses deadlines
+                threading.Thread(target=_slow_down, args=(proc, fault), daemon=True).start()
+            self.fault_log.append(entry)
+            self._publish_event("fault", f"{fault.kind} {fault.target} at t={t:.2f} s")
+
+    def _agent(self, target: str) -> ManagedProcess | None:
+        j = int(target.split("/")[1])
+        return self.agents[j - 1] if 1 <= j <= len(self.agents) else None
+
+    def _publish_event(self, kind: str, detail: str) -> None:
+        if self._events_pub is None:
+            return
+        from common import wire
+
+        tick = max(self.last_tick, 0)
+        ev = wire.EventMsg(tick=tick, t=tick * self.scenario.dt, source="supervisor",
+                           kind=kind, detail=detail)  # fmt: skip
+        try:
+            self._events_pub.put(wire.encode(ev))
+        except Exception:  # the bus may be closing; the fault is logged anyway
+            log.debug("could not publish the %s event", kind, exc_info=True)
 
     # --- the run
     def run(self) -> int:
@@ -633,15 +709,31 @@ class Supervisor:
         if wait_ready([self.recorder], 60.0, stop):
             return self._fail("the recorder did not start")
         level = ("--log-level", cfg.role_log_level)
+        if cfg.monitor:
+            web = ("--web",) if cfg.web else ()
+            self.monitor = self._spawn(
+                ProcessSpec(
+                    role="monitor",
+                    argv=("monitor", *self._common(), "--out", str(self.out), *web, *level),
+                    restart=True,
+                )
+            )
+            if wait_ready([self.monitor], 60.0, stop):
+                return self._fail("the monitor did not start")
         self.leader = self._spawn(
-            ProcessSpec(role="leader", argv=("leader", *self._common(), *level), restart=True)
+            ProcessSpec(
+                role="leader",
+                argv=("leader", *self._common(), *self._operator_args(), *level),
+                restart=not self._live_operator(),
+            )
         )
         for j in range(1, sc.n_uavs + 1):
             self.agents.append(
                 self._spawn(
                     ProcessSpec(
                         role=f"agent/{j}",
-                        argv=("agent", *self._common(), "--id", str(j), *level),
+                        argv=("agent", *self._common(), "--id", str(j), *self._faults_args(),
+                              *level),
                         restart=True,
                         rejoin_argv=("--rejoin",),
                     )
@@ -651,6 +743,7 @@ class Supervisor:
         world_args.append(f"{cfg.start_timeout_s:g}")
         if cfg.deadline_ms is not None:
             world_args += ["--deadline-ms", f"{cfg.deadline_ms:g}"]
+        world_args += self._faults_args()
         self.world = self._spawn(ProcessSpec(role="world", argv=("world", *world_args, *level)))
         missing = wait_ready([self.leader, *self.agents, self.world], cfg.start_timeout_s, stop)
         if stop.is_set():
@@ -668,7 +761,7 @@ class Supervisor:
         cfg, sc = self.config, self.scenario
         stop = self.stop.event
         restarter = Restarter(cfg.restart, self._announce_restart)
-        restartable = [self.leader, *self.agents]
+        restartable = [self.leader, *self.agents, *([self.monitor] if self.monitor else [])]
         t_start = time.monotonic()
         world_done_at: float | None = None
         with (
@@ -685,6 +778,7 @@ class Supervisor:
             while not stop.is_set():
                 self._progress(bar)
                 self._events()
+                self._process_faults()
                 rc = self.router.poll() if self.router else None
                 if rc is not None:
                     return self._fail(f"the router exited {rc}")
@@ -710,6 +804,8 @@ class Supervisor:
                         log.info("the world ended; waiting for the recorder")
                     else:
                         for p in restartable:
+                            if p.role in self.no_restart:
+                                continue
                             if p.restart_due is None and p.popen is not None and p.running:
                                 code = p.poll()
                                 if code is not None:
@@ -723,6 +819,11 @@ class Supervisor:
         if stop.is_set():
             return 1
         # Done: the leader and agents leave on the end event; give them a moment.
+        if self.monitor is not None:  # at pace max the monitor lags: let it finish its file
+            end = time.monotonic() + cfg.end_timeout_s
+            while self.monitor.poll() is None and time.monotonic() < end and not stop.is_set():
+                time.sleep(0.1)
+            self._merge_monitor_metrics()
         others = [p for p in (self.leader, *self.agents) if p is not None]
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline and any(p.poll() is None for p in others):
@@ -731,8 +832,28 @@ class Supervisor:
         if lingering:
             log.info("stopping %d processes still running: %s", len(lingering), _roles(lingering))
             self.group.stop(lingering)
-        failed = [p for p in others if p.gave_up]
+        failed = [p for p in others if p.gave_up and p.role not in self.no_restart]
+        self._write_fault_log()
         return 1 if failed else 0
+
+    def _merge_monitor_metrics(self) -> None:
+        """metrics.json gets the monitor's own figures (lag, cost per tick) under ``monitor``."""
+        path, mon = self.out / "metrics.json", self.out / "monitor.json"
+        if not (path.exists() and mon.exists()):
+            return
+        metrics = json.loads(path.read_text())
+        metrics["monitor"] = json.loads(mon.read_text())
+        path.write_text(json.dumps(metrics, indent=2) + "\n")
+
+    def _write_fault_log(self) -> None:
+        if self.faults_path is None:
+            return
+        shutil.copyfile(self.faults_path, self.out / "faults.toml")
+        path = self.out / "metrics.json"
+        if path.exists():
+            metrics = json.loads(path.read_text())
+            metrics["process_faults"] = self.fault_log
+            path.write_text(json.dumps(metrics, indent=2) + "\n")
 
     def _events(self) -> None:
         """Watch the run's events: the world's end, deadline misses (counted)."""
@@ -849,6 +970,17 @@ class Supervisor:
         (self.out / "processes.json").write_text(json.dumps(doc, indent=2) + "\n")
 
 
+def _slow_down(proc: ManagedProcess, fault) -> None:
+    """A ``slow`` fault: the process is stopped for slow_ms of every 50 ms for the duration."""
+    end = time.monotonic() + fault.duration
+    pause = min(fault.slow_ms, 45.0) / 1000.0
+    while time.monotonic() < end and proc.running:
+        proc.signal(signal.SIGSTOP)
+        time.sleep(pause)
+        proc.signal(signal.SIGCONT)
+        time.sleep(0.05 - pause)
+
+
 def _roles(procs: Sequence[ManagedProcess]) -> str:
     names = [p.role for p in procs]
     return ", ".join(names[:8]) + (f" (+{len(names) - 8})" if len(names) > 8 else "")
@@ -864,7 +996,9 @@ def run_supervised(config: RunConfig) -> tuple[int, Supervisor]:
     code = sup.run()
     metrics_path = sup.out / "metrics.json"
     if code == 0 and config.check_against_sim:
-        result = check_against_sim(sup.out, sup.scenario)
+        if sup.faults is not None and sup.faults.processes:
+            raise ValueError("--check-against-sim: process faults have no simulated counterpart")
+        result = check_against_sim(sup.out, sup.scenario, sup.faults)
         sup.result["check_against_sim"] = result
         if not result["passed"]:
             code = 1
@@ -911,7 +1045,7 @@ def add_run_arguments(p) -> None:
     p.add_argument("--agents", type=int, metavar="N", help="number of agents (sets n_uavs)")
     p.add_argument(
         "--pace",
-        default="max",
+        default=None,
         help="max (as fast as possible), realtime, or a multiple of real time such as 2x",
     )
     p.add_argument("--out", help="run folder (default: runs/<name>-dist-<timestamp>)")
@@ -930,14 +1064,36 @@ def add_run_arguments(p) -> None:
     p.add_argument("--max-restarts", type=int, default=RestartPolicy().max_restarts)
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--faults",
+        metavar="FAULTS",
+        help="fault scenario (a shipped name from tools/faults or a TOML path): link faults for "
+        "every role, process faults (kill, freeze, slow) executed by the supervisor",
+    )
+    p.add_argument("--no-monitor", action="store_true", help="do not start the Rerun monitor")
+    p.add_argument("--web", action="store_true", help="the monitor serves the web viewer")
+    p.add_argument(
+        "--operator",
+        default="script",
+        metavar="KIND",
+        help="script (the scenario's mission), trace:FILE, keyboard or gamepad (a person in "
+        "the loop: the pace defaults to realtime)",
+    )
 
 
 def config_from_args(args) -> RunConfig:
+    from leader.__main__ import operator_arg, trace_overrides
+
+    kind, trace = operator_arg(args.operator)  # argparse.ArgumentTypeError on a bad value
+    live = kind in ("keyboard", "gamepad")
+    overrides = tuple(args.set or ())
+    if trace:
+        overrides += tuple(trace_overrides(str(Path(trace).resolve())))
     return RunConfig(
         scenario=args.scenario,
-        overrides=tuple(args.set or ()),
+        overrides=overrides,
         agents=args.agents,
-        pace=args.pace,
+        pace=args.pace or ("realtime" if live else "max"),
         out=Path(args.out) if args.out else None,
         connect=args.connect,
         deadline_ms=args.deadline_ms,
@@ -947,6 +1103,10 @@ def config_from_args(args) -> RunConfig:
         run_id=args.run_id,
         restart=RestartPolicy(max_restarts=args.max_restarts),
         start_timeout_s=args.start_timeout,
+        faults=args.faults,
+        monitor=not args.no_monitor,
+        web=args.web,
+        operator=args.operator,
     )
 
 
@@ -958,7 +1118,7 @@ def cmd_run(args) -> int:
     if args.agents is not None and args.agents < 1:
         print("platoon run: --agents must be >= 1", file=sys.stderr)
         return 2
-    if not _valid_pace(args.pace):
+    if args.pace is not None and not _valid_pace(args.pace):
         print(
             f"platoon run: --pace must be max, realtime or Nx, got {args.pace!r}", file=sys.stderr
         )
@@ -967,7 +1127,7 @@ def cmd_run(args) -> int:
         if args.run_id:
             check_run(args.run_id)
         code, sup = run_supervised(config_from_args(args))
-    except (ScenarioError, ValueError) as err:
+    except (ScenarioError, ValueError, argparse.ArgumentTypeError) as err:
         print(f"platoon run: {err}", file=sys.stderr)
         return 2
     for line in summary_lines(code, sup):
