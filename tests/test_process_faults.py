@@ -54,7 +54,7 @@ staleness_ticks = 100
     assert code == 0
     procs = json.loads((out / "processes.json").read_text())
     agent12 = [p for p in procs["processes"] if p["role"] == "agent/12"][0]
-    assert agent12["restarts"] >= 1
+    assert len(agent12["restarts"]) >= 1
     assert m["process_faults"][0]["target"] == "agent/12"
     assert not m["diverged"]
     # re-converged: the final window within the no-fault thresholds of the paper scenario
