@@ -64,6 +64,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     )
     fin, man = metrics["final"], metrics["manoeuvres"]
     print(f"run folder: {out}")
+    if args.rrd and result.recording is not None:
+        from tools.rrd_export import write_rrd
+
+        rrd = write_rrd(out / "sim.rrd", result.recording, result.stats, name=out.name)
+        print(f"recording: {rrd}")
     print(
         f"diverged={metrics['diverged']}  real-time factor {metrics['real_time_factor']:.1f}x  "
         f"manoeuvres h_max={_fmt(man['h_max'])} e_max={_fmt(man['e_max'])}  "
@@ -122,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
         "its effect summarised under 'faults' in metrics.json",
     )
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    s.add_argument(
+        "--rrd", action="store_true", help="also write sim.rrd, the Rerun recording (rerun sim.rrd)"
+    )
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 
