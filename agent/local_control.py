@@ -23,6 +23,7 @@ Control input u_B = (f_t_dot; omega_B) from the null-space hierarchy (27):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,12 @@ _G2 = np.zeros((3, 4))
 _G2[:, 1:] = -hat(E2)  # G2 = [0, -e2^] (25)
 _G3 = np.zeros((3, 4))
 _G3[:, 1:] = -hat(E1)  # G3 = [0, -e1^] (26)
+
+
+@functools.lru_cache(maxsize=16)
+def _constant_objectives(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """G2 and G3 of (25)-(26) for n UAVs: constants, built once per batch size (read-only)."""
+    return np.broadcast_to(_G2, (n, 3, 4)), np.broadcast_to(_G3, (n, 3, 4))
 
 
 def pinv(A: np.ndarray) -> np.ndarray:
@@ -203,8 +210,7 @@ def objectives(
 
     R_BN = np.swapaxes(R_B, -1, -2) @ R_N  # R_B^T R_N
     RwN = R_BN @ hat(w_N)  # columns: R_B^T R_N w_N^ e1, R_B^T R_N w_N^ e2, ...
-    G2 = np.broadcast_to(_G2, (n, 3, 4))
-    G3 = np.broadcast_to(_G3, (n, 3, 4))
+    G2, G3 = _constant_objectives(n)
     d2 = RwN[:, :, 1] - gains.k_r * (E2 - R_BN[:, :, 1])  # (25)
     d3 = RwN[:, :, 0] - gains.k_s * (E1 - R_BN[:, :, 0])  # (26), erratum E3
     return Objectives(

@@ -22,10 +22,7 @@ class Links:
     base_delay: int
     receivers: tuple[LinkReceiver | None, ...]  # None: an ideal link
     latest: tuple[int, ...]
-
-    @property
-    def faulty(self) -> bool:
-        return any(r is not None for r in self.receivers)
+    faulty: bool  # some link has fault rules
 
 
 def make_links(names: tuple[str, ...], base_delay: int, faults: Faults) -> Links:
@@ -38,7 +35,11 @@ def make_links(names: tuple[str, ...], base_delay: int, faults: Faults) -> Links
             else None
         )
     return Links(
-        names=names, base_delay=base_delay, receivers=tuple(receivers), latest=(0,) * len(names)
+        names=names,
+        base_delay=base_delay,
+        receivers=tuple(receivers),
+        latest=(0,) * len(names),
+        faulty=any(r is not None for r in receivers),
     )
 
 

@@ -86,8 +86,8 @@ def measure(
         p_dot=state.p_dot,
         p_ddot=acceleration(state, v_w, airframe, aero),
         f_t=state.f_t,
-        v_w=np.broadcast_to(v_w, (n, 3)).copy(),
-        v_w_dot=np.broadcast_to(v_w_dot, (n, 3)).copy(),
+        v_w=v_w if np.shape(v_w) == (n, 3) else np.broadcast_to(v_w, (n, 3)).copy(),
+        v_w_dot=v_w_dot if np.shape(v_w_dot) == (n, 3) else np.broadcast_to(v_w_dot, (n, 3)).copy(),
     )
 
 
