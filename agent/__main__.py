@@ -7,7 +7,14 @@ import sys
 from collections.abc import Sequence
 
 from agent.main import AgentConfig, main
-from common.roles import add_common_arguments, run_role, scenario_from_args
+from common.roles import (
+    add_common_arguments,
+    add_faults_argument,
+    faults_from_args,
+    parse_pace,
+    run_role,
+    scenario_from_args,
+)
 
 
 def _index(text: str) -> int:
@@ -27,6 +34,23 @@ def _seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not 0 <= x < float("inf"):
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return x
+
+
+def _pace(text: str) -> float | None:
+    try:
+        return parse_pace(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive_ms(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < x < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
     return x
 
 
@@ -52,6 +76,23 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="oldest cached VnfMsg a rejoin continues from, in simulated seconds (default 5)",
     )
+    add_faults_argument(parser)
+    parser.add_argument(
+        "--pace",
+        type=_pace,
+        default=None,
+        metavar="max|realtime|Nx",
+        help="the world's pace (default max); only sets the default --input-deadline-ms",
+    )
+    parser.add_argument(
+        "--input-deadline-ms",
+        type=_positive_ms,
+        default=None,
+        metavar="MS",
+        help="with --faults: how long a missing predecessor input is waited for after the "
+        "world's tick has started before the agent proceeds with what it holds (default "
+        "2 dt/factor at a paced run, 1000 at pace max)",
+    )
     return parser
 
 
@@ -67,6 +108,9 @@ def cli(argv: Sequence[str] | None = None) -> int:
         j=args.id,
         rejoin=args.rejoin,
         rejoin_max_age_s=args.rejoin_max_age,
+        faults=faults_from_args(parser, args, scenario),
+        pace=args.pace,
+        input_deadline_s=None if args.input_deadline_ms is None else args.input_deadline_ms / 1e3,
     )
 
     def body(bus, ready, stop) -> int:

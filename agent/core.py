@@ -30,6 +30,15 @@ message with ``needed <= tick <= k`` (exactly the ``needed`` one whenever it was
 a link delivers in order); if the oldest buffered message is already newer than k, the needed
 ones can no longer arrive and the agent jumps ahead (:func:`jump`).
 
+Receiver policy (a faults file, agent/main.py "Faults"). The input of tick k is then whatever
+the link's seeded transform holds at k (common.roles.FaultyLink), of any tick <= k: its age
+k - tick enters exactly as above (age 0: the chain form; else follower_update, propagated by its
+age if the policy is ``propagate``: tools.simulation.make_context sets ``predictor``), and past
+``staleness_ticks`` the follower flies safe flight (agent/safe_flight.py) as the simulation's
+``vnf_rates`` does: :func:`held_vnf_update`. Agent 1 then uses the held leader command of its
+tick (u_user of that time, as the simulation's agent 1 holds it), or safe flight if the leader is
+gone (agent/main.py decides, from the physical age of its newest command).
+
 A VnfMsg carries the sender's w_dot and s_ddot but not u_LI_dot, theta_dot: the follower never
 needs the predecessor's roll-law states (only p, R, s, s_dot, w and their rates), so they are
 propagated with zero rates, which leaves every quantity the follower uses exact.
@@ -42,6 +51,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent.local_control import local_control
+from agent.safe_flight import safe_flight_update
 from agent.vnf import (
     FrameKinematics,
     chain_coefficient,
@@ -54,6 +64,7 @@ from agent.vnf import (
 )
 from agent.vnf import step as vnf_step
 from common.airframe import AeroCoefficients, Airframe
+from common.faults import Faults
 from common.gains import LocalGains, OperatorScale, VnfGains
 from common.scenario import Scenario
 from common.states import AirframeMeasurement, VnfRates, VnfState
@@ -83,25 +94,34 @@ class AgentParams:
     airframe: Airframe
     estimated_aero: AeroCoefficients
     scale: OperatorScale  # eta1..eta3 (agent 1)
+    staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (faults only)
 
     @property
     def is_head(self) -> bool:
         return self.j == 1
 
 
-def agent_params(scenario: Scenario, j: int) -> AgentParams:
-    """The constants of agent j (1 <= j <= n_uavs, else ValueError)."""
+def agent_params(scenario: Scenario, j: int, faults: Faults | None = None) -> AgentParams:
+    """The constants of agent j (1 <= j <= n_uavs, else ValueError). With ``faults`` the
+    receiver policy is the simulation's (tools.simulation.make_context: the faults file's
+    ``[receiver]``, else ``information.predictor``), and a faults file the simulation refuses
+    for this scenario is a ScenarioError here too."""
     if isinstance(j, bool) or not isinstance(j, int) or not 1 <= j <= scenario.n_uavs:
         raise ValueError(f"agent index must be in 1..{scenario.n_uavs}, got {j!r}")
     info = scenario.information
     offsets = np.asarray(scenario.offsets, dtype=float).reshape(-1, 3)
+    predictor, staleness = info.predictor, 10**9
+    if faults is not None:
+        ctx = make_context(scenario, faults)
+        predictor, staleness = ctx.propagate, ctx.staleness_ticks
     return AgentParams(
         j=j,
         n_uavs=scenario.n_uavs,
         n_ticks=scenario.n_ticks,
         dt=scenario.dt,
         lag=(1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks,
-        predictor=info.predictor,
+        predictor=predictor,
+        staleness_ticks=staleness,
         l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
         vnf_gains=scenario.vnf_gains,
         local_gains=scenario.local_gains,
@@ -305,6 +325,11 @@ def vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> 
     k = state.tick
     if not needed_tick(params, k) <= pred.tick <= k:
         raise ValueError(f"agent {params.j} at tick {k} cannot use a predecessor tick {pred.tick}")
+    return _vnf_update(state, pred, params)
+
+
+def _vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
+    k = state.tick
     x = state.vnf
     s_ref = state.s_ref
     if params.is_head:
@@ -327,13 +352,62 @@ def vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> 
     )
 
 
+def held_vnf_update(
+    state: AgentState, pred: PredecessorMsg | None, params: AgentParams, *, safe: bool
+) -> VnfUpdate:
+    """The VNF layer of tick ``state.tick`` under a receiver policy (a faults file): ``pred`` is
+    the message the link holds, of any tick <= k (None: nothing usable), used at its age
+    exactly as the simulation does (:func:`vnf_update`'s arithmetic); ``safe`` (or no ``pred``)
+    flies safe flight instead (agent.safe_flight.safe_flight_update: level, constant speed),
+    the simulation's fallback past the staleness limit. Agent 1 in safe flight holds s_ref."""
+    k = state.tick
+    if pred is not None and not pred.tick <= k:
+        raise ValueError(f"agent {params.j} at tick {k} cannot use a predecessor tick {pred.tick}")
+    if pred is None or safe:
+        return _safe_update(state, params)
+    if params.is_head and not isinstance(pred, LeaderCmdMsg):
+        raise TypeError("agent 1 needs the leader's LeaderCmdMsg")
+    if not params.is_head and not isinstance(pred, VnfMsg):
+        raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
+    return _vnf_update(state, pred, params)
+
+
+def follower_safe(params: AgentParams, k: int, pred: PredecessorMsg | None) -> bool:
+    """A follower flies safe flight at tick k if its held predecessor data is older than the
+    staleness limit (or it has none), as tools.simulation.vnf_rates decides."""
+    return pred is None or k - pred.tick > params.staleness_ticks
+
+
+def _safe_update(state: AgentState, params: AgentParams) -> VnfUpdate:
+    """Safe flight of N_j for one tick: the rates of agent/safe_flight.py, the stale-pattern
+    jerk (the simulation's fallback rows), s_ref held (agent 1)."""
+    k = state.tick
+    x = state.vnf
+    rates = safe_flight_update(x, params.vnf_gains, params.airframe.g)
+    p_dot, p_ddot = velocity_and_acceleration(x)
+    return VnfUpdate(
+        msg=vnf_message(params.j, k, params.dt, x, rates),
+        rates=rates,
+        p_dot=p_dot,
+        p_ddot=p_ddot,
+        p_dddot=jerk(x, rates.w_dot, rates.s_ddot),
+        s_ref_next=state.s_ref,
+    )
+
+
 def local_command(
-    state: AgentState, update: VnfUpdate, meas_msg: UavStateMsg, params: AgentParams
+    state: AgentState,
+    update: VnfUpdate,
+    meas_msg: UavStateMsg,
+    params: AgentParams,
+    *,
+    held: bool = False,
 ) -> UavCmdMsg:
     """The local control layer (21)-(27) of UAV j at tick ``state.tick``: its command from its
-    measurement and its VNF's kinematics."""
+    measurement and its VNF's kinematics. ``held``: the measurement may be an older one (the
+    one a faulty state link holds), as the simulation's agents control with it."""
     k = state.tick
-    if meas_msg.j != params.j or meas_msg.tick != k:
+    if meas_msg.j != params.j or (meas_msg.tick > k if held else meas_msg.tick != k):
         raise ValueError(
             f"agent {params.j} at tick {k} got the state of {meas_msg.j}@{meas_msg.tick}"
         )

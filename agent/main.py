@@ -2,14 +2,16 @@
 s_ref) and UAV j's local controller. The mathematics is agent/core.py; this is the shell.
 
     python -m agent --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN --connect ENDPOINT
-                    --id J [--rejoin] [--rejoin-max-age S] [--log-level L]
+                    --id J [--rejoin] [--rejoin-max-age S] [--faults NAME_OR_PATH]
+                    [--pace max|realtime|Nx] [--input-deadline-ms MS] [--log-level L]
 
 Neighbour-only. It subscribes to exactly two keys, its airframe's state
 ``platoon/<run>/uav/<j>/state`` and its predecessor's VNF ``platoon/<run>/vnf/<j-1>`` (agent 1:
 the leader's command ``platoon/<run>/leader/cmd``), and publishes exactly two,
 ``platoon/<run>/vnf/<j>`` (VnfMsg: state and rates of N_j at tick k) and
 ``platoon/<run>/uav/<j>/cmd`` (UavCmdMsg), plus its liveliness token
-``platoon/<run>/alive/agent/<j>``. Refusals are logged, not published (it owns no other key).
+``platoon/<run>/alive/agent/<j>``. Refusals are logged, not published (it owns no other key),
+except with a faults file (below), which adds ``platoon/<run>/events``.
 
 Tick k: wait for the predecessor input the information pattern asks for (agent/core.py: the
 message of tick max(k - lag, 0); agent 1: the leader's of tick k), compute the VNF layer and
@@ -50,12 +52,48 @@ outage of agent 2 of 4 at t = 0.8 s (paper scenario, chain), the largest |h| 1.8
 rejoin: 0.11 m (rates held 10 ticks, then coasting), 0.09 m (coasting at once), 0.41 m (rates
 held throughout), 0.59 m (VNF placed on its UAV). For a gap of a few ticks holding the rates is
 ten times closer to the undisturbed run than coasting at once, hence the 10 ticks.
+
+Faults (``--faults``, common/faults.py; without it none of this runs and the agent behaves as
+above). The agent becomes the receiving end of its two links exactly as tools/sim_links.py is in
+the simulation, so a faulty run reproduces ``platoon sim --faults`` (tests/test_runtime_faults.py):
+    links      ``vnf/<j-1>`` (base delay = the pattern's lag; agent 1: ``leader/cmd``, base 0)
+               and ``uav/<j>/state`` (base 0), each a common.roles.FaultyLink: every physically
+               received message of tick m is decoded, checked (sender, physical order) and sent
+               into the link's seeded transform, in tick order;
+    tick k     wait until the predecessor's physical messages up to k - base delay are in (the
+               transport must be complete; the transform decides what is delivered), release
+               tick k, and use the message the link holds, at its age: ``hold`` uses it as is,
+               ``propagate`` carries it forward by its age with the predecessor's own rates
+               (the faults file's ``[receiver]``, else ``information.predictor``); past
+               ``staleness_ticks`` the follower flies safe flight (agent/safe_flight.py: level,
+               constant speed) until fresh data returns. Then the same for its airframe state
+               (the world is the clock: no deadline), the local layer with the state the link
+               holds, UavCmdMsg(k);
+    corrupt    a delivery marked corrupt has its bytes really flipped (common.roles.
+               corrupt_payload, seeded) and is refused by decode's CRC32 check; every refusal
+               (corrupt, duplicate, out-of-order, and garbage on the wire) is counted, logged and
+               published as an EventMsg(kind="refused"); so are safe-flight entry and exit
+               (kinds ``safe-flight``, ``safe-flight-exit``).
+Dead neighbours. A follower never stalls on a dead predecessor: once the world's tick k has
+started (its UavStateMsg(k) is in) it waits at most ``--input-deadline-ms`` (default 2 dt / factor
+at a paced run, ``--pace``; 1000 ms at pace max, half the world's default 2 s, so it still
+answers the world in time), and not at all if the world is already past tick k. Then it proceeds
+with what the link holds (EventMsg ``input-timeout``) and waits no more on that link until
+something arrives on it again (``input-resumed``): one deadline per outage, so it keeps the
+world's pace. Past the staleness limit it flies safe flight. Agent 1 holds the leader's last
+command as the simulation does (u_user of that tick); when its newest *physically received*
+command is older than the staleness limit (the leader process is gone; ``staleness_ticks`` of
+the faults file, else 100 ticks) it flies the forefront VNF in safe flight, holding s_ref, and
+resumes the forefront law when commands return. In a complete run every message arrives, so
+deadlines and this leader check never fire and the run stays the simulation's. Process faults
+in the file (kill, freeze, slow) are the supervisor's to apply; the agent ignores them.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -66,6 +104,8 @@ from agent.core import (
     advance,
     agent_params,
     buffer_input,
+    follower_safe,
+    held_vnf_update,
     initial_agent_state_of,
     input_lost,
     jump,
@@ -76,8 +116,9 @@ from agent.core import (
     warm_up,
 )
 from common import keys
-from common.bus import Bus, BusError, Subscription
-from common.roles import POLL_S, Refusals
+from common.bus import Bus, BusError, Publisher, Subscription
+from common.faults import Faults, ReceiverPolicy
+from common.roles import POLL_S, FaultyLink, Refusals, publish_event
 from common.scenario import Scenario
 from common.wire import (
     DecodeError,
@@ -93,6 +134,8 @@ from common.wire import (
 log = logging.getLogger("platoon.agent")
 
 RECOVER_TIMEOUT_S = 1.0  # bound of the rejoin's get [s]
+MAX_PACE_INPUT_DEADLINE_S = 1.0  # default input deadline at pace max [s]
+DEADLINE_POLLS = 4  # the input deadline's clock starts within 1/4 of it (faults only)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -102,6 +145,20 @@ class AgentConfig:
     j: int  # 1..n_uavs
     rejoin: bool = False  # start from the current tick (after a crash)
     rejoin_max_age_s: float = 5.0  # oldest own VnfMsg a rejoin continues from [s]
+    faults: Faults | None = None  # a faults file: the receiving links run its transforms
+    pace: float | None = None  # the world's real-time factor (None: max); sets the deadline
+    input_deadline_s: float | None = None  # per-input deadline (faults only); None: default
+
+    @property
+    def input_deadline(self) -> float:
+        """How long a missing predecessor input is waited for once the world's tick has started
+        [s]: input_deadline_s, else 2 dt / factor at a paced run and 1 s at pace max (half the
+        world's default 2 s, so a follower of a dead agent still answers in time)."""
+        if self.input_deadline_s is not None:
+            return self.input_deadline_s
+        if self.pace is None:
+            return MAX_PACE_INPUT_DEADLINE_S
+        return 2.0 * self.scenario.dt / self.pace
 
 
 @dataclass(slots=True, kw_only=True)
@@ -112,6 +169,9 @@ class AgentResult:
     jumps: list[tuple[int, int, str]] = field(default_factory=list)  # (from, to, why)
     rejoined: str | None = None  # how a rejoin initialised the VNF
     refused: dict[str, int] = field(default_factory=dict)
+    safe_flight_ticks: int = 0  # ticks flown in safe flight (faults only)
+    max_age_ticks: int = 0  # oldest predecessor data used, in ticks (faults only)
+    input_timeouts: int = 0  # input deadlines that expired (faults only)
 
 
 def predecessor_key(run: str, j: int) -> str:
@@ -221,9 +281,10 @@ def main(
     """Run agent j to the end of the scenario (or until ``stop`` is set)."""
     sc, run, j = config.scenario, config.run, config.j
     stop = stop or threading.Event()
-    params = agent_params(sc, j)
+    params = agent_params(sc, j, config.faults)
     result = AgentResult()
     name = keys.agent_role(j)
+    faulty = config.faults is not None
 
     # the predecessor link first: whoever sees our airframe's tick k also reaches us with the
     # predecessor's tick-k message
@@ -231,13 +292,14 @@ def main(
     state_sub = bus.subscribe(keys.uav_state(run, j))
     vnf_pub = bus.publisher(keys.vnf(run, j))
     cmd_pub = bus.publisher(keys.uav_cmd(run, j))
+    events = bus.publisher(keys.events(run)) if faulty else None
     initial = initial_agent_state_of(sc, j)
     warm_up(params, initial)
     bus.liveliness_token(keys.alive(run, name))
     if ready is not None:
         ready()
 
-    refusals = Refusals(source=name, log=log)
+    refusals = Refusals(source=name, log=log, events=events, publish_every=faulty)
     links = _Links(params, run, state_sub, pred_sub, refusals)
     last = None
     if config.rejoin:
@@ -271,7 +333,30 @@ def main(
             [(a, b) for a, b, _ in result.jumps],
             result.refused,
         )
+        if faulty:
+            log.info(
+                "%s faults: safe flight %d ticks, oldest data %d ticks, input timeouts %d",
+                name,
+                result.safe_flight_ticks,
+                result.max_age_ticks,
+                result.input_timeouts,
+            )
         return result
+
+    if faulty:
+        shell = _FaultShell(
+            config=config,
+            params=params,
+            result=result,
+            refusals=refusals,
+            events=events,
+            pred_sub=pred_sub,
+            state_sub=state_sub,
+            stop=stop,
+        )
+        shell.run(state, last, max_age, lambda msg: publish(vnf_pub, msg),
+                  lambda msg: publish(cmd_pub, msg))  # fmt: skip
+        return finish()
 
     def wait_state(k: int) -> UavStateMsg | None:
         """The airframe state of tick k, or a newer one if k's can no longer come; None on stop."""
@@ -333,3 +418,180 @@ def main(
             result.completed = True
             break
     return finish()
+
+
+class _FaultShell:
+    """The agent's loop with a faults file (module docstring, "Faults"): both receiving links
+    through their seeded transforms (common.roles.FaultyLink), the receiver policy, the input
+    deadline and safe flight."""
+
+    def __init__(
+        self,
+        *,
+        config: AgentConfig,
+        params: AgentParams,
+        result: AgentResult,
+        refusals: Refusals,
+        events: Publisher | None,
+        pred_sub: Subscription,
+        state_sub: Subscription,
+        stop: threading.Event,
+    ) -> None:
+        sc, run, j = config.scenario, config.run, config.j
+        faults = config.faults
+        assert faults is not None
+        self.params, self.result, self.events, self.stop = params, result, events, stop
+        self.name = keys.agent_role(j)
+        self.dt = sc.dt
+        self.pred_sub, self.state_sub = pred_sub, state_sub
+        self.deadline_s = config.input_deadline
+        self.poll_s = min(POLL_S, self.deadline_s / DEADLINE_POLLS)
+        self.pred = FaultyLink(
+            run=run,
+            key=predecessor_key(run, j),
+            cls=LeaderCmdMsg if params.is_head else VnfMsg,
+            faults=faults,
+            base_delay=0 if params.is_head else params.lag,
+            dt=sc.dt,
+            sender=None if params.is_head else j - 1,
+            refusals=refusals,
+        )
+        self.state = FaultyLink(
+            run=run,
+            key=keys.uav_state(run, j),
+            cls=UavStateMsg,
+            faults=faults,
+            base_delay=0,
+            dt=sc.dt,
+            sender=j,
+            refusals=refusals,
+        )
+        # agent 1: safe flight once its newest leader command is physically this old (the
+        # leader is gone); the simulation's agent 1 only ever holds, so this is the receiver
+        # policy's limit, or ReceiverPolicy's default without one
+        receiver = faults.receiver or ReceiverPolicy()
+        self.leader_staleness = receiver.staleness_ticks
+        self.safe = False
+
+    def event(self, k: int, kind: str, detail: str) -> None:
+        log.warning("%s tick %d: %s: %s", self.name, k, kind, detail)
+        publish_event(self.events, k, k * self.dt, self.name, kind, detail)
+
+    def pump(self, sub: Subscription, link: FaultyLink, timeout: float, now: int) -> None:
+        """Receive what has come on one link (waiting up to timeout for the first)."""
+        sample = sub.recv(timeout=timeout) if timeout > 0 else sub.try_recv()
+        while sample is not None:
+            msg = link.receive(sample.payload, now)
+            if msg is not None and link.silent:
+                link.silent = False
+                self.event(now, "input-resumed", f"{link.key}: tick {msg.tick} arrived")
+            sample = sub.try_recv()
+
+    def wait_predecessor(self, k: int) -> None:
+        """Until the predecessor's physical messages up to tick k - base_delay are in, or the
+        input deadline (counted from the arrival of the world's tick k) expires, or the world
+        is already past tick k. After an expiry the link is silent: not waited for again until
+        something arrives on it."""
+        link = self.pred
+        needed = max(k - link.base_delay, 0)
+        started = None
+        while not self.stop.is_set():
+            self.pump(self.state_sub, self.state, 0.0, k)
+            self.pump(self.pred_sub, link, 0.0, k)  # what has come (and ends a silence)
+            if link.has_through(needed) or link.silent:
+                return
+            newest = self.state.newest
+            if newest is not None and newest > k:  # the world has finished tick k without us
+                return
+            now = time.monotonic()
+            if started is None and newest is not None and newest >= k:
+                started = now
+            if started is not None and now - started >= self.deadline_s:
+                link.silent = True
+                self.result.input_timeouts += 1
+                self.event(
+                    k,
+                    "input-timeout",
+                    f"{link.key}: no tick {needed} within {self.deadline_s * 1e3:.0f} ms of "
+                    f"tick {k}'s start; proceeding with what it holds",
+                )
+                return
+            # block on the predecessor; until the tick has started, wake now and then to see
+            # the airframe state (which starts the deadline's clock) arrive
+            wait = self.poll_s if started is None else self.deadline_s - (now - started)
+            self.pump(self.pred_sub, link, min(max(wait, 1e-4), POLL_S), k)
+
+    def predecessor_input(self, k: int):
+        """(message, safe flight?) of tick k after the link's release."""
+        self.pred.release(k)
+        held = self.pred.holding()
+        if held is None:  # a late joiner (rejoin): the held tick-0 message never came
+            held = self.pred.newest_message(k)
+        params = self.params
+        if params.is_head:
+            newest = self.pred.newest
+            gone = newest is None or k - newest > self.leader_staleness
+            return held, held is None or gone
+        if k > 0:
+            age = k - self.pred.held_tick
+            self.result.max_age_ticks = max(self.result.max_age_ticks, age)
+        return held, follower_safe(params, k, held)
+
+    def run(
+        self,
+        state: AgentState | None,
+        last: VnfMsg | None,
+        max_age: int,
+        publish_vnf: Callable[[VnfMsg], bool],
+        publish_cmd: Callable[[object], bool],
+    ) -> None:
+        params, result, stop = self.params, self.result, self.stop
+        while not stop.is_set():
+            if state is None:  # rejoin: the first airframe state fixes the tick
+                self.pump(self.state_sub, self.state, POLL_S, 0)
+                if self.state.newest is None:
+                    continue
+                first = self.state.store[self.state.newest][0]
+                state, how = rejoin_state(params, first, last, max_age)
+                result.rejoined = how
+                log.info("%s rejoins at tick %d: VNF %s", self.name, state.tick, how)
+            k = state.tick
+
+            # --- the predecessor's input (held, aged, or safe flight), then the VNF layer
+            self.wait_predecessor(k)
+            if stop.is_set():
+                break
+            pred, safe = self.predecessor_input(k)
+            if safe != self.safe:
+                self.safe = safe
+                if safe:
+                    age = "none" if pred is None else f"{k - pred.tick} ticks old"
+                    self.event(k, "safe-flight", f"enter: predecessor data {age}; flying level")
+                else:
+                    self.event(k, "safe-flight-exit", f"data of tick {pred.tick} again")
+            if safe:
+                result.safe_flight_ticks += 1
+            update = held_vnf_update(state, pred, params, safe=safe)
+            if not publish_vnf(update.msg):
+                break
+
+            # --- the airframe's state (the world is the clock: no deadline), the local layer
+            while not stop.is_set() and not self.state.has_through(k):
+                self.pump(self.state_sub, self.state, POLL_S, k)
+            if stop.is_set():
+                break
+            self.state.release(k)
+            meas = self.state.holding()
+            if meas is None:  # a late joiner whose held tick never arrived
+                meas = self.state.newest_message(k)
+            if result.first_tick is None:
+                result.first_tick = k
+            result.ticks += 1
+            if meas is not None:
+                cmd = local_command(state, update, meas, params, held=True)
+                if not publish_cmd(cmd):
+                    break
+            state = advance(state, update, params)
+            if k >= params.n_ticks:
+                result.completed = True
+                break

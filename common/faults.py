@@ -240,11 +240,11 @@ def plan(
         delay += int(held_back)
         duplicate |= draws[4] < r.duplicate
         corrupt |= draws[5] < r.corrupt
-        if r.freeze_from <= t < r.freeze_until:
-            frozen = tick if frozen is None else frozen
-            source = frozen
-        else:
-            frozen = None
+    if any(r.freeze_from <= t < r.freeze_until for r in active):
+        frozen = tick if frozen is None else frozen  # the first frozen tick's message, again
+        source = frozen
+    else:
+        frozen = None
     channel = LinkChannel(bad=bad, frozen_tick=frozen)
     if lost:
         return (), channel

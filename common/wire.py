@@ -1,8 +1,10 @@
 """Wire messages: the only interface between the platoon's roles (agent, world, leader, monitor).
 
 Every message is a frozen dataclass; :func:`encode` turns it into a msgpack map
-``{"schema": SCHEMA_VERSION, "type": <tag>, <field>: <value>, ...}`` and :func:`decode` turns
-bytes back into the message, validating everything on the way. Arrays travel as flat lists of
+``{"schema": SCHEMA_VERSION, "type": <tag>, <field>: <value>, ...}`` followed by a 4-byte
+integrity check, the big-endian CRC32 (zlib.crc32) of that msgpack body, and :func:`decode`
+turns bytes back into the message, verifying the checksum first and then validating everything
+on the way. Arrays travel as flat lists of
 float64 (row-major) and come back as read-only float64 numpy arrays of the right shape; msgpack
 keeps float64 exactly, so a round trip is bit-identical (``-0.0`` included).
 
@@ -18,7 +20,12 @@ Symbols (NED inertial frame {O}, see docs/SYMBOLS.md and common/states.py):
 Validation on decode raises :class:`DecodeError` and nothing else, whatever the bytes; its
 ``reason`` is one of :data:`REASONS`:
 
-    malformed        not msgpack, trailing bytes, not a map, not bytes at all
+    malformed        not bytes at all, too short to carry a checksum, not opening with a
+                     msgpack map header (not a message at all), or, checksum intact, not
+                     msgpack / trailing bytes / not a map
+    corrupt          a message (it opens with a map header) whose CRC32 trailer does not match
+                     its body: bytes changed in transit (missing or extra bytes included);
+                     checked before the body is read
     too-large        payload above MAX_PAYLOAD bytes, or a string above its length limit
     unknown-version  ``schema`` is not SCHEMA_VERSION
     unknown-type     ``type`` is not a known message tag
@@ -42,6 +49,7 @@ from __future__ import annotations
 import math
 import numbers
 import operator
+import zlib
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -49,7 +57,8 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
-MAX_PAYLOAD = 64 * 1024  # bytes; anything larger is refused unread
+MAX_PAYLOAD = 64 * 1024  # bytes, checksum included; anything larger is refused unread
+CHECKSUM_BYTES = 4  # the CRC32 trailer
 ROTATION_TOL = 1e-6  # max |(R^T R - I)_ik| accepted for a rotation
 MAX_SHORT_TEXT = 256  # characters in EventMsg.source / .kind
 MAX_LONG_TEXT = 4096  # characters in EventMsg.detail
@@ -57,6 +66,7 @@ MAX_LONG_TEXT = 4096  # characters in EventMsg.detail
 REASONS = frozenset(
     {
         "malformed",
+        "corrupt",
         "too-large",
         "unknown-version",
         "unknown-type",
@@ -358,10 +368,27 @@ def encode(msg: Message) -> bytes:
         out[name] = _check_value(
             kind, _plain(kind, getattr(msg, name), name), name, max_len, EncodeError
         )
-    data = msgpack.packb(out, use_bin_type=True)
+    data = add_checksum(msgpack.packb(out, use_bin_type=True))
     if len(data) > MAX_PAYLOAD:
         raise EncodeError("too-large", f"{len(data)} bytes > {MAX_PAYLOAD}")
     return data
+
+
+def add_checksum(body: bytes) -> bytes:
+    """``body`` followed by its big-endian CRC32: the frame :func:`decode` accepts. encode does
+    this; tests use it to put hand-built msgpack maps on the wire."""
+    return body + zlib.crc32(body).to_bytes(CHECKSUM_BYTES, "big")
+
+
+def _is_map_header(b: int) -> bool:
+    """fixmap (0x80-0x8f), map 16 (0xde) or map 32 (0xdf): what every message starts with."""
+    return 0x80 <= b <= 0x8F or b == 0xDE or b == 0xDF
+
+
+def strip_checksum(data: bytes) -> bytes:
+    """The msgpack body of a frame, without checking the trailer (for tests and tools that take
+    valid messages apart; receivers use :func:`decode`)."""
+    return bytes(data[:-CHECKSUM_BYTES])
 
 
 def _array(v: list[float], shape: tuple[int, ...]) -> np.ndarray:
@@ -384,8 +411,18 @@ def decode(data: bytes, expected: type | None = None) -> Message:
     size = len(data) if not isinstance(data, memoryview) else data.nbytes
     if size > MAX_PAYLOAD:
         raise DecodeError("too-large", f"{size} bytes > {MAX_PAYLOAD}")
+    if size <= CHECKSUM_BYTES:
+        raise DecodeError("malformed", f"{size} bytes: too short for a message and its checksum")
+    if isinstance(data, memoryview):
+        data = data.tobytes()
+    if not _is_map_header(data[0]):
+        raise DecodeError("malformed", f"first byte {data[0]:#04x} does not open a msgpack map")
+    body = data[:-CHECKSUM_BYTES]
+    crc = int.from_bytes(data[-CHECKSUM_BYTES:], "big")
+    if zlib.crc32(body) != crc:
+        raise DecodeError("corrupt", f"CRC32 {zlib.crc32(body):08x} of the body, trailer {crc:08x}")
     try:
-        d = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        d = msgpack.unpackb(body, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises many types (ExtraData, ValueError, StackError...)
         raise DecodeError("malformed", f"not msgpack: {type(exc).__name__}: {exc}") from None
     if type(d) is not dict:

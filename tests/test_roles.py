@@ -282,9 +282,9 @@ def test_each_agent_declares_only_its_neighbours_keys():
 
 
 def _nan_vnf(msg: wire.VnfMsg) -> bytes:
-    d = msgpack.unpackb(wire.encode(msg), raw=False)
+    d = msgpack.unpackb(wire.strip_checksum(wire.encode(msg)), raw=False)
     d["s"] = float("nan")
-    return msgpack.packb(d, use_bin_type=True)
+    return wire.add_checksum(msgpack.packb(d, use_bin_type=True))
 
 
 class Injector:

@@ -1,9 +1,11 @@
-"""Wire messages: bit-identical round trips, every refusal reason, fuzzing, LinkGuard."""
+"""Wire messages: bit-identical round trips, the CRC32 integrity check, every refusal reason,
+fuzzing, LinkGuard."""
 
 from __future__ import annotations
 
 import math
 import struct
+import zlib
 
 import msgpack
 import numpy as np
@@ -83,11 +85,12 @@ def sample_messages() -> list:
 
 
 def as_wire_dict(msg) -> dict:
-    return msgpack.unpackb(encode(msg), raw=False)
+    return msgpack.unpackb(wire.strip_checksum(encode(msg)), raw=False)
 
 
 def pack(d) -> bytes:
-    return msgpack.packb(d, use_bin_type=True)
+    """A hand-built msgpack value framed with a valid checksum (so the field checks run)."""
+    return wire.add_checksum(msgpack.packb(d, use_bin_type=True))
 
 
 def reason_of(data, expected=None) -> str:
@@ -184,12 +187,60 @@ def test_event_round_trip_property(source, kind, detail):
 
 def test_malformed():
     assert reason_of(b"") == "malformed"
-    assert reason_of(b"\xc1") == "malformed"  # never-used msgpack byte
-    assert reason_of(encode(sample_messages()[2]) + b"\x00") == "malformed"  # trailing bytes
+    assert reason_of(b"\xc1") == "malformed"  # shorter than a checksum
+    assert reason_of(b"\xc1 not msgpack") == "malformed"  # not even a map header
+    assert reason_of(pack({"a": 1})[:-1] + b"\x00") == "corrupt"  # a map with a bad trailer
+    assert reason_of(wire.add_checksum(b"\xc1")) == "malformed"  # never-used msgpack byte
+    body = wire.strip_checksum(encode(sample_messages()[2]))
+    assert reason_of(wire.add_checksum(body + b"\x00")) == "malformed"  # trailing bytes
     assert reason_of(pack([1, 2, 3])) == "malformed"  # not a map
     assert reason_of(pack(5)) == "malformed"
     assert reason_of("not bytes") == "malformed"
     assert reason_of(None) == "malformed"
+
+
+# ---------------------------------------------------------------------------------------------
+# The integrity check
+
+
+def test_the_frame_is_the_body_and_its_crc32():
+    for msg in sample_messages():
+        data = encode(msg)
+        body = wire.strip_checksum(data)
+        assert data == body + zlib.crc32(body).to_bytes(4, "big")
+        assert wire.add_checksum(body) == data
+        assert messages_equal(decode(data), msg)
+
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
+def test_every_flipped_byte_is_corrupt(msg):
+    """A single changed byte anywhere (body or trailer) is refused as corrupt, and so are a
+    truncated or an extended message; only a first byte that no longer opens a map is
+    malformed (not a message at all)."""
+    data = encode(msg)
+    for i in range(len(data)):
+        for mask in (0x01, 0x80, 0xFF):
+            b = bytearray(data)
+            b[i] ^= mask
+            want = "corrupt" if i > 0 or wire._is_map_header(b[0]) else "malformed"
+            assert reason_of(bytes(b)) == want, (i, mask)
+    assert reason_of(data[:-1]) == "corrupt"
+    assert reason_of(data + b"\x00") == "corrupt"
+    assert reason_of(wire.strip_checksum(data)) == "corrupt"  # no checksum at all
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    which=st.integers(0, 4),
+    flips=st.lists(st.tuples(st.integers(0, 10**6), st.integers(1, 255)), min_size=1, max_size=8),
+)
+def test_random_corruption_is_refused_as_corrupt(which, flips):
+    data = bytearray(encode(sample_messages()[which]))
+    for pos, mask in flips:
+        data[pos % len(data)] ^= mask
+    if bytes(data) != encode(sample_messages()[which]):  # flips may cancel out
+        want = "corrupt" if wire._is_map_header(data[0]) else "malformed"
+        assert reason_of(bytes(data)) == want
 
 
 def test_too_large():
@@ -298,6 +349,7 @@ def test_every_reason_is_reachable():
     d = as_wire_dict(sample_messages()[0])
     seen = {
         reason_of(b"\xc1"),
+        reason_of(encode(sample_messages()[0])[:-1]),
         reason_of(b"\x00" * (MAX_PAYLOAD + 1)),
         reason_of(pack(d | {"schema": 9})),
         reason_of(pack(d | {"type": "x"})),
@@ -433,7 +485,7 @@ def test_fuzz_truncated_and_spliced(data, cut):
 
 def test_deep_nesting_is_malformed_not_a_crash():
     data = b"\x91" * 100_000 + b"\x00"  # fixarray of fixarray of ... (too deep)
-    assert reason_of(data[:MAX_PAYLOAD]) == "malformed"
+    assert reason_of(wire.add_checksum(data[: MAX_PAYLOAD - 4])) == "malformed"
 
 
 # ---------------------------------------------------------------------------------------------

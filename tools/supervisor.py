@@ -732,8 +732,16 @@ class Supervisor:
                 self._spawn(
                     ProcessSpec(
                         role=f"agent/{j}",
-                        argv=("agent", *self._common(), "--id", str(j), *self._faults_args(),
-                              *level),
+                        argv=(
+                            "agent",
+                            *self._common(),
+                            "--id",
+                            str(j),
+                            "--pace",
+                            cfg.pace,
+                            *self._faults_args(),
+                            *level,
+                        ),
                         restart=True,
                         rejoin_argv=("--rejoin",),
                     )

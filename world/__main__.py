@@ -6,7 +6,13 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from common.roles import add_common_arguments, run_role, scenario_from_args
+from common.roles import (
+    add_common_arguments,
+    add_faults_argument,
+    faults_from_args,
+    run_role,
+    scenario_from_args,
+)
 from world.main import WorldConfig, main, parse_pace
 
 
@@ -57,18 +63,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="seconds to wait for every agent's and the leader's liveliness token (default 30)",
     )
+    add_faults_argument(parser)
     return parser
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    scenario = scenario_from_args(parser, args)
     config = WorldConfig(
-        scenario=scenario_from_args(parser, args),
+        scenario=scenario,
         run=args.run,
         pace=args.pace,
         deadline_s=None if args.deadline_ms is None else args.deadline_ms / 1e3,
         start_timeout_s=args.start_timeout,
+        faults=faults_from_args(parser, args, scenario),
     )
 
     def body(bus, ready, stop) -> int:

@@ -2,7 +2,7 @@
 
     python -m world --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN --connect ENDPOINT
                     [--pace max|realtime|Nx] [--deadline-ms MS] [--start-timeout S]
-                    [--log-level L]
+                    [--faults NAME_OR_PATH] [--log-level L]
 
 Tick k (the semantics of tools/simulation.step, world/core.py):
     1. (paced runs) sleep until t0 + k dt / factor;
@@ -22,6 +22,15 @@ Commands are decoded and checked (common.wire.decode, LinkGuard per UAV: sender 
 in tick order, not stale); a malformed, wrong-sender, duplicate, stale or future command is
 refused with a counted, logged reason and never changes the control.
 
+Faults (``--faults``, common/faults.py; without it all of this is off). Each command link
+``uav/<j>/cmd`` (base delay 0) runs through its seeded transform exactly as tools/sim_links.py
+runs it in the simulation (common.roles.FaultyLink): every physically received UavCmdMsg of tick
+m is sent into the transform in tick order; after step 3 the world releases tick k and applies,
+for each UAV, the command the link holds (the newest accepted delivery; before the first, the
+tick-0 command), falling back to the held one of step 3 if it never arrived. Deadline misses stay
+physical (no UavCmdMsg(k) by the deadline). Corrupt deliveries are really corrupted and refused
+by decode; every refusal is logged and published as an EventMsg(kind="refused").
+
 Before tick 0 the world prints ``READY`` (bus open, subscriptions and token
 ``platoon/<run>/alive/world`` declared) and waits up to ``--start-timeout`` s for the liveliness
 tokens of all N agents and of the leader; without them it exits with status 1.
@@ -38,11 +47,14 @@ from dataclasses import dataclass, field
 
 from common import keys
 from common.bus import DELETE, Bus, BusError, Sample
+from common.faults import Faults
 from common.roles import (
     BAD_KEY,
     FUTURE,
     POLL_S,
+    FaultyLink,
     Refusals,
+    parse_pace,
     publish_event,
     world_tick_key,
 )
@@ -72,22 +84,7 @@ log = logging.getLogger("platoon.world")
 MAX_PACE_DEADLINE_S = 2.0  # default deadline at pace max [s]
 
 
-def parse_pace(text: str) -> float | None:
-    """``max`` -> None (as fast as possible), ``realtime`` -> 1.0, ``<float>x`` -> that factor
-    (> 0); ValueError otherwise."""
-    t = text.strip().lower()
-    if t == "max":
-        return None
-    if t in ("realtime", "real-time", "1x"):
-        return 1.0
-    if t.endswith("x"):
-        try:
-            factor = float(t[:-1])
-        except ValueError:
-            factor = float("nan")
-        if factor > 0 and factor < float("inf"):
-            return factor
-    raise ValueError(f"pace must be max, realtime or a positive factor like 2x, got {text!r}")
+__all__ = ["WorldConfig", "WorldResult", "main", "parse_pace"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -99,6 +96,7 @@ class WorldConfig:
     pace: float | None = None  # real-time factor; None = as fast as possible
     deadline_s: float | None = None  # per-tick command deadline; None = the pace's default
     start_timeout_s: float = 30.0  # wait for every agent's and the leader's token [s]
+    faults: Faults | None = None  # a faults file: the command links run its transforms
 
     @property
     def deadline(self) -> float:
@@ -187,7 +185,23 @@ def main(
     )
 
     guards = {j: LinkGuard(sender=j, max_age_ticks=0) for j in range(1, n + 1)}
-    refusals = Refusals(source="world", log=log, events=events)
+    faulty = config.faults is not None
+    refusals = Refusals(source="world", log=log, events=events, publish_every=faulty)
+    links: dict[int, FaultyLink] = {}
+    if config.faults is not None:
+        links = {
+            j: FaultyLink(
+                run=run,
+                key=keys.uav_cmd(run, j),
+                cls=UavCmdMsg,
+                faults=config.faults,
+                base_delay=0,
+                dt=sc.dt,
+                sender=j,
+                refusals=refusals,
+            )
+            for j in range(1, n + 1)
+        }
     hold = zero_hold(n)
     dt = sc.dt
     t0 = time.monotonic()
@@ -200,6 +214,9 @@ def main(
             kind, j = None, None
         if kind != keys.UAV_CMD or j not in guards:
             refusals.refuse(sample.key, BAD_KEY, "not the command key of a UAV of this run", k, t)
+            return
+        if faulty:
+            links[j].receive(sample.payload, k, max_tick=k)
             return
         try:
             msg = decode(sample.payload, UavCmdMsg)
@@ -246,7 +263,11 @@ def main(
         tick_deadline = time.monotonic() + config.deadline
         while True:
             update_alive()
-            waiting = [j for key, j in agent_keys.items() if j not in received and key in alive]
+            waiting = [
+                j
+                for key, j in agent_keys.items()
+                if key in alive and not (links[j].has_through(k) if faulty else j in received)
+            ]
             if not waiting:
                 break
             left = tick_deadline - time.monotonic()
@@ -259,7 +280,16 @@ def main(
         if stop.is_set():
             break
 
-        cmd, missed, hold = assemble_commands(hold, received)
+        if faulty:  # what each link's transform holds at tick k; misses stay physical
+            missed = tuple(j for j, link in links.items() if not link.has_through(k))
+            for j, link in links.items():
+                link.release(k)
+                held = link.holding()
+                if held is not None:
+                    received[j] = held
+            cmd, _, hold = assemble_commands(hold, received)
+        else:
+            cmd, missed, hold = assemble_commands(hold, received)
         for j in missed:
             count = result.misses.get(j, 0) + 1
             result.misses[j] = count
