@@ -302,7 +302,7 @@ def test_run_matches_the_simulation(pattern, tmp_path):
     procs = json.loads((out / "processes.json").read_text())["processes"]
     roles = sorted(p["role"] for p in procs)
     assert roles == sorted(
-        ["router", "recorder", "world", "leader", *(f"agent/{j}" for j in range(1, 5))]
+        ["router", "recorder", "monitor", "world", "leader", *(f"agent/{j}" for j in range(1, 5))]
     )
     assert all(p["exit_code"] is not None for p in procs)
     assert all(p["restarts"] == [] for p in procs)
@@ -347,7 +347,7 @@ def test_sigterm_stops_everything_within_5_s(tmp_path):
     assert leftovers == []
     doc = json.loads((out / "processes.json").read_text())
     assert doc["stopped_by"] == "SIGTERM"
-    assert len(doc["processes"]) == 8
+    assert len(doc["processes"]) == 9  # router, recorder, monitor, world, leader, 4 agents
     assert all(p["exit_code"] is not None for p in doc["processes"])
 
 
