@@ -145,3 +145,8 @@ def test_cli_refuses_bad_settings(capsys):
     assert "dt" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main(["sim"])
+
+
+def test_cli_sweep_is_wired_and_refuses_a_bad_grid(capsys):
+    assert cli_main(["sweep", "paper", "--grid", "delay=x"]) == 2
+    assert "delay" in capsys.readouterr().err

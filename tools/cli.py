@@ -157,6 +157,21 @@ def build_parser() -> argparse.ArgumentParser:
     add_agents_arguments(a)
     a.set_defaults(func=cmd_agents)
 
+    from tools.sweep import build_parser as sweep_parser
+    from tools.sweep import cmd_sweep
+
+    template = sweep_parser()
+    w = sub.add_parser(
+        "sweep",
+        parents=[template],
+        add_help=False,
+        help="run a grid of fault/parameter combinations in parallel: table and heatmaps",
+        description=template.description,
+        epilog=template.epilog,
+        formatter_class=template.formatter_class,
+    )
+    w.set_defaults(func=cmd_sweep)
+
     sc = sub.add_parser("scenarios", help="list the shipped scenarios")
     sc.set_defaults(func=cmd_scenarios)
     return p

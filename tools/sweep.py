@@ -28,8 +28,10 @@ Outputs in ``--out`` (default ``runs/sweep-<scenario>-<timestamp>``):
     results.csv, results.parquet   one row per run: ``run`` (its index), the grid parameters, the
                    ``seed``, every metric of metrics.json flattened (``final.h_max``,
                    ``manoeuvres.e_max``, ..., ``diverged``, ``wall_s``), the fault counters
-                   (``faults.refused.corrupt``, ..., ``faults.max_age_ticks``) and ``error``
-                   (empty, or why the run failed: a failed run is a row, never the sweep's end)
+                   (``faults.refused.corrupt``, ..., ``faults.max_age_ticks``; --mode run: as its metrics.json has them),
+                   ``error`` (empty, or why the run failed: a failed run is a row, never the
+                   sweep's end), ``error_at_s`` (the simulated time it got to) and
+                   ``run_wall_s`` (the run's whole wall time, loading included)
     summary.csv    per combination, medians over seeds (the table printed at the end)
     heatmap_final_h_max.png, heatmap_manoeuvres_e_max.png, heatmap_diverged.png   over the
                    first two grid axes, one panel per value of the third (further axes and seeds:
@@ -281,24 +283,34 @@ def run_job(job: Job) -> dict[str, Any]:
     """Run one job (in a worker process) and return its row; never raises."""
     t0 = time.perf_counter()
     row: dict[str, Any] = {"run": job.index, **dict(job.params), "seed": job.seed}
+    reached = [None]  # --mode sim: the simulated time [s] of the last tick run
     try:
-        metrics = _run_sim(job) if job.mode == "sim" else _run_distributed(job)
+        metrics = _run_sim(job, reached) if job.mode == "sim" else _run_distributed(job)
         row |= flatten(metrics)
         row["error"] = ""
     except Exception as err:  # a failed run is a row, whatever the reason
         row["error"] = f"{type(err).__name__}: {err}"
+        row["error_at_s"] = reached[0]
     row["run_wall_s"] = time.perf_counter() - t0
     return row
 
 
-def _run_sim(job: Job) -> dict:
+def _run_sim(job: Job, reached: list) -> dict:
+    import numpy as np
+
     from common.scenario import load_scenario
     from tools.metrics import compute_metrics
     from tools.runfolder import fault_metrics
     from tools.simulation import run
 
     sc = load_scenario(job.scenario, job.overrides)
-    result = run(sc, record=False, faults=job.faults)
+
+    def progress(k: int) -> None:
+        reached[0] = k * sc.dt
+
+    # a diverging run overflows: its row says so (``diverged``), numpy need not warn on stderr
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        result = run(sc, record=False, faults=job.faults, progress=progress)
     metrics = compute_metrics(result.stats, duration=sc.duration, wall_s=result.wall_s)
     metrics["faults"] = fault_metrics(result.final.counters)
     return metrics
@@ -427,11 +439,12 @@ def execute(jobs: Sequence[Job], n_jobs: int, quiet: bool) -> list[dict[str, Any
 
 
 def columns_of(rows: Sequence[dict[str, Any]]) -> list[str]:
-    """Every column, in order of first appearance, ``error`` and ``run_wall_s`` last."""
+    """Every column, in order of first appearance, ``error``, ``error_at_s`` and ``run_wall_s``
+    last."""
     cols: dict[str, None] = {}
     for r in rows:
         cols |= dict.fromkeys(r)
-    tail = [c for c in ("error", "run_wall_s") if c in cols]
+    tail = [c for c in ("error", "error_at_s", "run_wall_s") if c in cols]
     return [c for c in cols if c not in tail] + tail
 
 
@@ -555,7 +568,7 @@ def heatmap_cells(
                 if metric == "diverged":
                     value = float(n_div) if len(rs) > n_err else None
                 else:
-                    value = _median(r.get(metric) for r in rs if not r.get("diverged"))
+                    value = _median(r.get(metric) for r in rs)
                 cells.append(
                     (
                         (p, v1, v2),
@@ -769,7 +782,11 @@ def _fail(message: str) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``platoon sweep``; returns the exit status (module docstring)."""
-    args = build_parser().parse_args(argv)
+    return cmd_sweep(build_parser().parse_args(argv))
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``platoon sweep`` with parsed arguments (tools/cli.py)."""
     try:
         axes = parse_grid(args.grid)
     except GridError as err:
