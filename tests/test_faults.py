@@ -150,3 +150,16 @@ def test_staleness_limit_sends_followers_to_safe_flight_and_back():
     assert 230 < c.safe_flight_ticks < 260  # 3 s minus the 0.5 s staleness limit, one follower
     m = compute_metrics(result.stats, duration=sc.duration, wall_s=result.wall_s)
     assert not m["diverged"] and m["final"]["h_max"] < 1e-2
+
+
+def test_a_blown_up_run_is_reported_as_diverged_not_raised():
+    """Propagating over 10 ticks of delay with loss destabilises the platoon (NOTES.md): the
+    run stops and reports divergence instead of failing inside the controller's SVD."""
+    sc = load_scenario("paper", ["information.pattern=previous-tick", "duration=4"])
+    faults = Faults(
+        links=(LinkFault(links="vnf/*", delay_ticks=10, loss=0.1),),
+        receiver=ReceiverPolicy(policy="propagate"),
+    )
+    result = run(sc, record=False, faults=faults)
+    m = compute_metrics(result.stats, duration=sc.duration, wall_s=result.wall_s)
+    assert m["diverged"] and m["diverged_at_s"] < 3.0

@@ -206,6 +206,8 @@ def test_a_failing_run_is_a_row_with_its_error(tmp_path):
     assert rows[1]["error"].startswith("ScenarioError") and "missing.toml" in rows[1]["error"]
     assert rows[1]["delay"] == 1 and "final.h_max" not in rows[1]
     assert reproducible(run_job(good)) == reproducible(rows[0])  # in-process = worker
+    row = run_job(bad)  # the run itself turns its failure into a row, with where it got to
+    assert row["error"] == rows[1]["error"] and row["error_at_s"] is None and row["run_wall_s"] > 0
 
 
 def test_faults_of_a_combination_compose_with_the_base():

@@ -544,19 +544,29 @@ def run(
     gc_thresholds = gc.get_threshold()
     gc.set_threshold(100_000, 50, 50)
     t0 = time.perf_counter()
-    for k in range(n_ticks + 1):
-        if k < n_ticks:
-            nxt, out = step(state, ctx)
-        else:  # the last tick is measured, not stepped
-            _, out = step(state, ctx)
-            nxt = state
-        finite = buffer.add(k, state, out)
-        _record_state(rec, k, state, out, every, scenario.dt)
-        if progress is not None:
-            progress(k)
-        if not finite and stop_on_divergence:
-            break
-        state = nxt
+    # A diverging run overflows before it is caught by the finiteness check: that is reported
+    # as divergence in the statistics, not as floating-point warnings.
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(n_ticks + 1):
+            try:
+                if k < n_ticks:
+                    nxt, out = step(state, ctx)
+                else:  # the last tick is measured, not stepped
+                    _, out = step(state, ctx)
+                    nxt = state
+            except np.linalg.LinAlgError:
+                # a state that has already blown up (|e| far past the divergence limit) can make the
+                # controller's linear algebra fail before it turns non-finite: that is divergence
+                if not stop_on_divergence:
+                    raise
+                break
+            finite = buffer.add(k, state, out)
+            _record_state(rec, k, state, out, every, scenario.dt)
+            if progress is not None:
+                progress(k)
+            if not finite and stop_on_divergence:
+                break
+            state = nxt
     buffer.flush()
     wall = time.perf_counter() - t0
     gc.set_threshold(*gc_thresholds)

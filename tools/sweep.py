@@ -28,7 +28,8 @@ Outputs in ``--out`` (default ``runs/sweep-<scenario>-<timestamp>``):
     results.csv, results.parquet   one row per run: ``run`` (its index), the grid parameters, the
                    ``seed``, every metric of metrics.json flattened (``final.h_max``,
                    ``manoeuvres.e_max``, ..., ``diverged``, ``wall_s``), the fault counters
-                   (``faults.refused.corrupt``, ..., ``faults.max_age_ticks``; --mode run: as its metrics.json has them),
+                   (``faults.refused.corrupt``, ..., ``faults.max_age_ticks``; with --mode run
+                   those its metrics.json has),
                    ``error`` (empty, or why the run failed: a failed run is a row, never the
                    sweep's end), ``error_at_s`` (the simulated time it got to) and
                    ``run_wall_s`` (the run's whole wall time, loading included)
@@ -137,8 +138,6 @@ def parse_axis(spec: str) -> Axis:
     texts = split_values(rest)
     if not rest.strip() or any(not t for t in texts):
         raise GridError(f"{where}: empty value in the list of {name}")
-    if len(set(texts)) != len(texts):
-        raise GridError(f"{where}: a value of {name} is repeated")
     values: list[Any] = []
     for t in texts:
         if name == "delay":
@@ -161,6 +160,8 @@ def parse_axis(spec: str) -> Axis:
             values.append(_scenario_value(t))
     if name not in AXES:
         values = _uniform(values)
+    if len(set(map(repr, values))) != len(values):
+        raise GridError(f"{where}: a value of {name} is repeated")
     return Axis(name=name, values=tuple(values), texts=tuple(texts))
 
 
@@ -709,9 +710,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="platoon sweep",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run SCENARIO for every combination of the --grid axes and every seed, in "
-        "parallel; write results.csv/.parquet (one row per run: parameters, seed, the metrics "
-        "of metrics.json flattened, fault counters), print a summary and plot heatmaps.",
+        description="Run SCENARIO for every combination of the --grid axes and every seed, in\n"
+        "parallel. Writes results.csv and results.parquet (one row per run: parameters, seed,\n"
+        "the metrics of metrics.json flattened, fault counters, error), prints a summary\n"
+        "(medians over seeds) and plots heatmaps over the first two axes (PNG).",
         epilog="""grid axes (--grid NAME=V1,V2,...):
   delay    extra delay on every VNF link [ticks]: LinkFault(links="vnf/*", delay_ticks=d)
   loss     Bernoulli loss probability on every VNF link
