@@ -166,7 +166,7 @@ def _open_record(config: LeaderConfig) -> TraceWriter | None:
         return None
     path = Path(config.record)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return TraceWriter(path)
+    return TraceWriter(path, rates=True)
 
 
 def _accept_tick(sample, guard: LinkGuard, refusals: Refusals, link: str, sc: Scenario):
@@ -223,7 +223,7 @@ def _scripted(
                 raise
             result.commands += 1
             if rec is not None:
-                rec.write(cmd.t, cmd.u)
+                rec.write(cmd.t, cmd.u, cmd.u_dot)
             if msg.tick == n_ticks:
                 result.completed = True
                 break
@@ -399,7 +399,7 @@ def _live(
             result.commands += 1
             last_k = k
             if rec is not None:
-                rec.write(cmd.t, cmd.u)
+                rec.write(cmd.t, cmd.u, cmd.u_dot)
             for name, on in assist_changes(active, now_active):
                 detail = f"{name} {'on' if on else 'off'}"
                 if view is not None:

@@ -26,11 +26,15 @@ import os
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicHermiteSpline, CubicSpline
 
 from common.scenario import OperatorConfig, Segment
 
 TRACE_HEADER = ("t", "u1", "u2", "u3")
+# A trace may also carry the derivative of u_user at each sample (what the operator station
+# publishes): then it is replayed by a cubic Hermite interpolant, exact in u and u_dot at the
+# samples, so a session recorded at every tick replays to the same trajectory.
+TRACE_HEADER_WITH_RATES = (*TRACE_HEADER, "du1", "du2", "du3")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -46,6 +50,7 @@ class TraceOperator:
 
     t: np.ndarray  # (T,) [s], T >= 2
     u: np.ndarray  # (T, 3)
+    u_dot: np.ndarray | None = None  # (T, 3) recorded derivative: Hermite replay, else a spline
     spline: CubicSpline = field(init=False, repr=False)  # clamped: u_dot(t[0]) = u_dot(t[-1]) = 0
 
     def __post_init__(self) -> None:
@@ -63,7 +68,16 @@ class TraceOperator:
         u.setflags(write=False)
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "u", u)
-        object.__setattr__(self, "spline", CubicSpline(t, u, axis=0, bc_type="clamped"))
+        if self.u_dot is None:
+            spline = CubicSpline(t, u, axis=0, bc_type="clamped")
+        else:
+            du = np.array(self.u_dot, dtype=float)
+            if du.shape != u.shape or not np.all(np.isfinite(du)):
+                raise ValueError(f"trace: u_dot must be finite with shape {u.shape}")
+            du.setflags(write=False)
+            object.__setattr__(self, "u_dot", du)
+            spline = CubicHermiteSpline(t, u, du, axis=0)
+        object.__setattr__(self, "spline", spline)
 
 
 Operator = ScriptedOperator | TraceOperator
@@ -119,6 +133,9 @@ def command(op: ScriptedOperator | TraceOperator, t: float) -> tuple[np.ndarray,
                 u_dot += dp * a
         return u, u_dot
     if isinstance(op, TraceOperator):
+        i = int(np.searchsorted(op.t, t))
+        if op.u_dot is not None and i < len(op.t) and op.t[i] == t:
+            return op.u[i].copy(), op.u_dot[i].copy()  # a recorded sample: exactly what was flown
         if t <= op.t[0]:
             return op.u[0].copy(), np.zeros(3)
         if t >= op.t[-1]:
@@ -128,10 +145,12 @@ def command(op: ScriptedOperator | TraceOperator, t: float) -> tuple[np.ndarray,
 
 
 def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
-    """Read a CSV trace with header "t,u1,u2,u3"; ValueError naming the file and line if bad."""
+    """Read a CSV trace with header "t,u1,u2,u3" (optionally ",du1,du2,du3": the recorded
+    derivative); ValueError naming the file and line if bad."""
     name = os.fspath(path)
     ts: list[float] = []
     us: list[list[float]] = []
+    header = TRACE_HEADER
     with open(name, newline="", encoding="utf-8") as fh:
         rows = csv.reader(fh)
         header_seen = False
@@ -141,17 +160,18 @@ def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
                 continue  # blank line
             cells = [c.strip() for c in row]
             if not header_seen:
-                if tuple(cells) != TRACE_HEADER:
+                if tuple(cells) not in (TRACE_HEADER, TRACE_HEADER_WITH_RATES):
                     raise ValueError(
-                        f"{name}:{line}: expected the header {','.join(TRACE_HEADER)!r}, "
-                        f"got {','.join(cells)!r}"
+                        f"{name}:{line}: expected the header {','.join(TRACE_HEADER)!r} "
+                        f"(or {','.join(TRACE_HEADER_WITH_RATES)!r}), got {','.join(cells)!r}"
                     )
+                header = tuple(cells)
                 header_seen = True
                 continue
-            if len(cells) != len(TRACE_HEADER):
+            if len(cells) != len(header):
                 raise ValueError(
-                    f"{name}:{line}: expected {len(TRACE_HEADER)} columns "
-                    f"({','.join(TRACE_HEADER)}), got {len(cells)}"
+                    f"{name}:{line}: expected {len(header)} columns "
+                    f"({','.join(header)}), got {len(cells)}"
                 )
             try:
                 values = [float(c) for c in cells]
@@ -171,7 +191,10 @@ def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
         raise ValueError(f"{name}:1: empty file, expected the header {','.join(TRACE_HEADER)!r}")
     if len(ts) < 2:
         raise ValueError(f"{name}:{last_line}: need at least 2 samples, got {len(ts)}")
-    return TraceOperator(t=np.array(ts), u=np.array(us))
+    values = np.array(us)
+    if header == TRACE_HEADER_WITH_RATES:
+        return TraceOperator(t=np.array(ts), u=values[:, :3], u_dot=values[:, 3:])
+    return TraceOperator(t=np.array(ts), u=values)
 
 
 def save_trace(path: str | os.PathLike[str], t: np.ndarray, u: np.ndarray) -> None:
@@ -188,16 +211,22 @@ class TraceWriter:
     reads it back bit for bit); line-buffered, so a killed writer leaves whole rows. Times must
     strictly increase. Use as a context manager."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, rates: bool = False) -> None:
         self.path = os.fspath(path)
         self.rows = 0
+        self.rates = rates  # also write u_dot (du1..du3): exact replay (TRACE_HEADER_WITH_RATES)
         self.last_t: float | None = None
         self._fh = open(self.path, "w", newline="", encoding="utf-8", buffering=1)
-        self._fh.write(",".join(TRACE_HEADER) + "\n")
+        header = TRACE_HEADER_WITH_RATES if rates else TRACE_HEADER
+        self._fh.write(",".join(header) + "\n")
 
-    def write(self, t: float, u: np.ndarray) -> None:
-        """Append the sample u_user(t) = u (3,)."""
+    def write(self, t: float, u: np.ndarray, u_dot: np.ndarray | None = None) -> None:
+        """Append the sample u_user(t) = u (3,) (and its derivative u_dot with ``rates``)."""
         values = [float(t), *(float(x) for x in np.asarray(u, dtype=float).reshape(3))]
+        if self.rates:
+            if u_dot is None:
+                raise ValueError("trace: this writer records u_dot too")
+            values += [float(x) for x in np.asarray(u_dot, dtype=float).reshape(3)]
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"trace: non-finite sample {values}")
         if self.last_t is not None and not values[0] > self.last_t:

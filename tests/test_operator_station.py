@@ -602,17 +602,10 @@ def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simul
     recorded trace is what was published, and tools.simulation.run of the trace (loaded with
     platoon sim's --set overrides) flies the leader VNF along the same trajectory.
 
-    Tolerance. Recorded at every tick, the replay's u equals the published u bit for bit at every
-    tick (a spline interpolates its knots), so the one difference is u_dot: the clamped cubic
-    spline's derivative at a knot is not the filter's. Next to a jump J of u_ddot (a key event,
-    |J| <= 4 omega^2 A) a cubic spline's derivative is off by about dt |J| / 6 (asserted below
-    with the looser dt |J|), decaying by 2 - sqrt(3) per knot and alternating in sign, so its
-    running integral stays ~1e-4. u_dot enters only the reference rates' derivatives
-    (w_ref_dot, s_ref_ddot), which the twist laws filter: speed and body rate move by ~1e-5,
-    the position by ~2e-4 m over the 225 m flown. We allow 1e-3 m and 1e-4 (rotation, speed),
-    check that the replay is exactly the reference loop fed with the spline's command (so
-    nothing but u_dot differs), and that a trace one tick late fails the tolerance 100 times
-    over."""
+    Tolerance. The station records u and its derivative u_dot at every tick (the trace's
+    du1..du3 columns), and the trace operator returns exactly the recorded pair at a recorded
+    sample (a cubic Hermite interpolant between samples), so the replay is the flown trajectory
+    to float tolerance (1e-9); a trace one tick late fails it by orders of magnitude."""
     dt = 0.01
     sc = station_scenario(15.0)
     record = tmp_path / "session.csv"
@@ -658,15 +651,12 @@ def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simul
     dev_R = np.abs(rec.vnf_R[:, 0] - R).max()
     dev_s = np.abs(rec.vnf_s[:, 0] - speed).max()
     print(f"\nreplay: max |dp| {dev_p:.2e} m, |dR| {dev_R:.2e}, |ds| {dev_s:.2e} m/s")
-    assert dev_p <= 1e-3 and dev_R <= 1e-4 and dev_s <= 1e-4
-    # at the knots the replayed command is the published one, bit for bit; only u_dot differs,
-    # by at most dt times the largest jump of u_ddot
+    assert dev_p <= 1e-9 and dev_R <= 1e-9 and dev_s <= 1e-9
+    # at the samples the replayed command is the published one, u and u_dot, bit for bit
     op = load_trace(record)
     replayed = [command(op, k * dt) for k in range(sc.n_ticks + 1)]
     np.testing.assert_array_equal(np.array([c[0] for c in replayed]), u)
-    spline_u_dot = np.array([c[1] for c in replayed])
-    jump = 4.0 * filt.omega**2 * 2.0 * max(KeyMap().accel, SESSION_ASSISTS.limits.max_accel)
-    assert np.abs(spline_u_dot - u_dot).max() <= dt * jump
+    np.testing.assert_array_equal(np.array([c[1] for c in replayed]), u_dot)
     # the replay is exactly the reference loop (the fake agent 1) fed with the spline's command
     st0 = initial_state(sc, make_context(sc))
     x, s_ref = st0.vnf.take(slice(0, 1)), st0.s_ref
@@ -682,7 +672,7 @@ def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simul
         for t, row in zip(shifted.t, shifted.u, strict=True):
             fh.write(",".join(repr(float(x)) for x in (t + dt, *row)) + "\n")
     rec_late = simulate(station_scenario(15.0, *trace_overrides(str(late))), record=True).recording
-    assert np.abs(rec_late.vnf_p[:, 0] - p).max() > 100 * 1e-3
+    assert np.abs(rec_late.vnf_p[:, 0] - p).max() > 1e-3
 
 
 def test_the_reference_leader_loop_is_the_simulations():
