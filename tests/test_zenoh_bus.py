@@ -212,7 +212,9 @@ def test_liveliness_token_appears_and_goes_on_kill_9(router_endpoint):
         try:
             holder.wait_for("TOKEN", timeout=15.0)
             assert wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0)
-            assert bus.alive(keys.all_agents_alive(RUN)) == {key}
+            # alive() is a liveliness query with a bounded wait: under load one query can come
+            # back before the router's reply, so ask until it answers (the set must be exact)
+            assert wait_until(lambda: bus.alive(keys.all_agents_alive(RUN)) == {key}, 5.0)
             first = watch.recv(timeout=2.0)
             assert first is not None and (first.key, first.kind) == (key, PUT)
             holder.popen.send_signal(signal.SIGKILL)
