@@ -64,6 +64,8 @@ def add_agents_arguments(p) -> None:
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S")
     p.add_argument("--status-file", help="write pids, exits and restarts here (JSON) at the end")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--pace", help="the run's pace (max, realtime, Nx): sets the input deadlines")
+    p.add_argument("--faults", metavar="FAULTS", help="the run's faults file (name or path)")
 
 
 def cmd_agents(args) -> int:
@@ -87,6 +89,17 @@ def cmd_agents(args) -> int:
     for s in args.set:
         common += ["--set", s]
     common += ["--run", args.run, "--connect", args.connect, "--log-level", args.log_level]
+    if args.pace:
+        common += ["--pace", args.pace]
+    if args.faults:
+        from common.roles import faults_for
+
+        try:
+            _, path = faults_for(scenario, args.faults)
+        except ScenarioError as err:
+            print(f"platoon agents: {err}", file=sys.stderr)
+            return 2
+        common += ["--faults", str(path)]
     return supervise_agents(
         ids,
         common,
