@@ -732,8 +732,8 @@ def distributed_run(
         mon.wait_for("READY", 60)
         sup = Proc(
             sys.executable, "-m", "tools", "run", "paper", "--connect", endpoint, "--run-id", run,
-            "--out", str(out), "-q", "--no-plots", *set_args,
-        )  # fmt: skip
+            "--out", str(out), "-q", "--no-plots", "--no-monitor", *set_args,
+        )  # fmt: skip  (this test runs its own monitor on the run folder: not a second one)
         procs.append(sup)
         assert sup.popen.wait(240) == 0, "\n".join(sup.lines[-40:])
         if web:
