@@ -417,16 +417,20 @@ def test_a_silent_agent_is_held_counted_and_the_world_finishes():
     n = sc.n_uavs
     hub = InMemoryHub()
     cmd = (0.5, np.array([0.0, 0.0, 0.01]))
-    zombie, zombie_bus = _zombie(hub, n, answer_until=10, leave_at=None, cmd=cmd)
+    # The deadline must cover one whole chain of live agents, all threads of this one process
+    # sharing the GIL: 40 ms was missed at tick 0 on a loaded CI machine by the live agents too.
+    # 0.2 s leaves them room; the zombie goes silent late so that the waits stay short.
+    answer_until = 24
+    zombie, zombie_bus = _zombie(hub, n, answer_until=answer_until, leave_at=None, cmd=cmd)
     events = hub.bus("events").subscribe(keys.events(RUN))
-    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.04, start_timeout_s=10)
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.2, start_timeout_s=10)
     try:
         p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
     finally:
         zombie_bus.close()
         zombie.join(2.0)
     result = p.results["world"]
-    n_missed = sc.n_ticks + 1 - 10
+    n_missed = sc.n_ticks + 1 - answer_until
     assert result.completed and result.misses == {n: n_missed}
     kinds = [wire.decode(s.payload, wire.EventMsg).kind for s in events.drain()]
     assert kinds.count("deadline-miss") == n_missed and kinds[-1] == "end"
