@@ -24,6 +24,7 @@ Control input u_B = (f_t_dot; omega_B) from the null-space hierarchy (27):
 from __future__ import annotations
 
 import functools
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,14 +113,24 @@ def _hierarchy_svd(G1, d1, G2, d2, G3, d3):
 RANK3_MIN = 1e-6
 
 
-_MINOR_COLUMNS = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
-_MINOR_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])
+def _levi_civita_4() -> np.ndarray:
+    """The 4D Levi-Civita symbol eps_ijkl arranged (jkl, i) so that, for the rows r1, r2, r3 of
+    G, (r1 (x) r2 (x) r3).reshape(64) @ _EPS4 = eps_ijkl r1_j r2_k r3_l."""
+    eps = np.zeros((4, 4, 4, 4))
+    for perm in itertools.permutations(range(4)):
+        inversions = sum(perm[a] > perm[b] for a in range(4) for b in range(a + 1, 4))
+        eps[perm] = (-1.0) ** inversions
+    return eps.transpose(1, 2, 3, 0).reshape(64, 4).copy()
+
+
+_EPS4 = _levi_civita_4()
 
 
 def _null_vector(G: np.ndarray) -> np.ndarray:
-    """n with G n = 0 for G (n, 3, 4): n_i = (-1)^i det(G without column i); |n|^2 = det(G G^T)."""
-    minors = np.swapaxes(G[:, :, _MINOR_COLUMNS], 1, 2)  # (n, 4, 3, 3)
-    return np.linalg.det(minors) * _MINOR_SIGNS
+    """n with G n = 0 for G (n, 3, 4): n_i = (-1)^i det(G without column i) = eps_ijkl G_1j G_2k
+    G_3l (the generalised cross product of the three rows); |n|^2 = det(G G^T)."""
+    r12 = (G[:, 0, :, None] * G[:, 1, None, :]).reshape(-1, 16)
+    return (r12[:, :, None] * G[:, 2, None, :]).reshape(-1, 64) @ _EPS4
 
 
 def _well_conditioned(M: np.ndarray, det: np.ndarray) -> np.ndarray:

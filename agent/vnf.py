@@ -36,10 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.gains import VnfGains
-from common.so3 import cross, exp, rotate, rotate_T
+from common.so3 import cross, exp, hat, rotate, rotate_T
 from common.states import VnfRates, VnfState
 
 E1 = np.array([1.0, 0.0, 0.0])
+_E1_CROSS_T = hat(E1).T  # q @ _E1_CROSS_T = e1 x q, row by row
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -165,16 +166,18 @@ def twist_rate(
     h = formation_error(p, x, l)  # (5)
     h_dot = p_dot - rotate(x.R, v + cross(x.w, l))
     r_dot = p_ddot + k_h * h_dot
-    # the four vectors stage A and B need in {N_j+1}, rotated in one batched product
-    body = np.swapaxes(x.R, -1, -2) @ np.stack((p_dot + k_h * h, r_dot, h, h_dot), axis=-1)
-    q, RT_r_dot, y, RT_h_dot = body[:, :, 0], body[:, :, 1], body[:, :, 2], body[:, :, 3]
+    # the four vectors stage A and B need in {N_j+1}, rotated in one batched product:
+    # row i of (V R) is (R^T V_i)^T
+    body = np.empty((n, 4, 3))
+    body[:, 0], body[:, 1], body[:, 2], body[:, 3] = p_dot + k_h * h, r_dot, h, h_dot
+    body = body @ x.R
+    q, RT_r_dot, y, RT_h_dot = body[:, 0], body[:, 1], body[:, 2], body[:, 3]
     q_dot = -cross(x.w, q) + RT_r_dot
 
     s_ref = np.einsum("ni,ni->n", l, q) / l1  # (10), first row
     s_ref_dot = np.einsum("ni,ni->n", l, q_dot) / l1
-    # e1 x q = (0, -q3, q2)
-    w_bar = np.stack((np.zeros(n), -q[:, 2], q[:, 1]), axis=-1) / l1[:, None]
-    w_bar_dot = np.stack((np.zeros(n), -q_dot[:, 2], q_dot[:, 1]), axis=-1) / l1[:, None]
+    w_bar = (q @ _E1_CROSS_T) / l1[:, None]  # (e1 x q) / l1, e1 x q = (0, -q3, q2)
+    w_bar_dot = (q_dot @ _E1_CROSS_T) / l1[:, None]
     u_LI_dot, theta_dot = roll_law(w_bar, s_ref, x, gains, g)
     w_ref = w_bar + l * (x.u_LI / l1)[:, None]  # (10), second row
     w_ref_dot = w_bar_dot + l * (u_LI_dot / l1)[:, None]
@@ -199,15 +202,22 @@ def twist_rate(
 
 
 def reference_speed_ddot(
-    a: TwistStage, p_ddot: np.ndarray, p_dddot: np.ndarray, x: VnfState, l: np.ndarray, k_h: float
+    a: TwistStage,
+    p_ddot: np.ndarray,
+    p_dddot: np.ndarray,
+    x: VnfState,
+    l: np.ndarray,
+    k_h: float,
+    own_p_ddot: np.ndarray | None = None,
 ) -> np.ndarray:
     """s_ref_ddot = l . q_ddot / l1 (second derivative of the first row of (10)), shape (n,).
 
         h_ddot = p_j_ddot - p_Nj+1_ddot - R (w x (w x l) + w_dot x l)
         q_ddot = -w_dot x q - w x q_dot - w x (R^T r_dot) + R^T (p_j_dddot + k_h h_ddot)
-    with w_dot the follower's own update (16), already in ``a``.
+    with w_dot the follower's own update (16), already in ``a``; own_p_ddot: p_Nj+1_ddot when
+    the caller has it already (``velocity_and_acceleration(x)[1]``).
     """
-    _, p_f_ddot = velocity_and_acceleration(x)
+    p_f_ddot = velocity_and_acceleration(x)[1] if own_p_ddot is None else own_p_ddot
     h_ddot = p_ddot - p_f_ddot - rotate(x.R, cross(x.w, cross(x.w, l)) + cross(a.w_dot, l))
     q_ddot = (
         -cross(a.w_dot, a.q)
@@ -225,6 +235,7 @@ def speed_rate(
     x: VnfState,
     l: np.ndarray,
     gains: VnfGains,
+    own_p_ddot: np.ndarray | None = None,
 ) -> np.ndarray:
     """Stage B: the speed update law (18), corrected sign (E2), returns s_ddot (n,).
 
@@ -233,7 +244,7 @@ def speed_rate(
     with y = R^T h and its derivative y_dot from stage A.
     """
     k1, k2 = gains.k1, gains.k2
-    s_ref_ddot = reference_speed_ddot(a, p_ddot, p_dddot, x, l, gains.k_h)
+    s_ref_ddot = reference_speed_ddot(a, p_ddot, p_dddot, x, l, gains.k_h, own_p_ddot)
     return (
         s_ref_ddot
         - (k1 + k2) * (x.s_dot - a.s_ref_dot)

@@ -61,7 +61,9 @@ def aero_force(v: np.ndarray, c: AeroCoefficients, airframe: Airframe) -> np.nda
     fx = -k * (c.C0_X * speed * speed + c.CA_X * wz * wz)
     fy = -k * c.Cb_Y * speed * v2
     fz = -k * speed * wz
-    return np.stack([fx, fy, fz], axis=-1)
+    f = np.empty(v.shape)
+    f[..., 0], f[..., 1], f[..., 2] = fx, fy, fz
+    return f
 
 
 def aero_jacobian(v: np.ndarray, c: AeroCoefficients, airframe: Airframe) -> np.ndarray:
@@ -69,15 +71,16 @@ def aero_jacobian(v: np.ndarray, c: AeroCoefficients, airframe: Airframe) -> np.
     k = 0.5 * airframe.rho * airframe.wing_area
     speed = np.linalg.norm(v, axis=-1)
     u = v / speed[..., None]  # d|v|/dv
-    v2, v3 = v[..., 1], v[..., 2]
-    e2 = np.array([0.0, 1.0, 0.0])
-    e3 = np.array([0.0, 0.0, 1.0])
-    wz = c.C0_Z * speed + c.Ca_Z * v3
-    dwz = c.C0_Z * u + c.Ca_Z * e3  # d wz / dv
-    dfx = -k * (2.0 * c.C0_X * v + 2.0 * c.CA_X * wz[..., None] * dwz)
-    dfy = -k * c.Cb_Y * (v2[..., None] * u + speed[..., None] * e2)
-    dfz = -k * (wz[..., None] * u + speed[..., None] * dwz)
-    return np.stack([dfx, dfy, dfz], axis=-2)
+    v2, v3 = v[..., 1:2], v[..., 2]
+    wz = (c.C0_Z * speed + c.Ca_Z * v3)[..., None]
+    dwz = c.C0_Z * u  # d wz / dv = C0_Z u + Ca_Z e3
+    dwz[..., 2] += c.Ca_Z
+    J = np.empty(v.shape[:-1] + (3, 3))
+    J[..., 0, :] = (-2.0 * k * c.C0_X) * v - (2.0 * k * c.CA_X) * wz * dwz  # d fx / dv
+    J[..., 1, :] = (-k * c.Cb_Y) * v2 * u  # d fy / dv = -k Cb_Y (v2 u + |v| e2)
+    J[..., 1, 1] -= (k * c.Cb_Y) * speed
+    J[..., 2, :] = -k * (wz * u + speed[..., None] * dwz)  # d fz / dv
+    return J
 
 
 def angle_of_attack(v: np.ndarray) -> np.ndarray:

@@ -6,6 +6,8 @@ a leading batch shape ``(...)`` so the whole platoon is processed in one call.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # Levi-Civita symbol flattened so that (a x b) = (a outer b).reshape(9) @ _EPS: one multiply and
@@ -28,6 +30,15 @@ def vee(S: np.ndarray) -> np.ndarray:
     return np.stack([S[..., 2, 1], S[..., 0, 2], S[..., 1, 0]], axis=-1)
 
 
+# Taylor coefficients in t^2 of A = sin(t)/t and B = (1 - cos t)/t^2, to t^10: columns (A, B).
+_SERIES_POWERS = np.arange(6)
+_SERIES = np.array(
+    [[(-1) ** k / math.factorial(2 * k + 1), (-1) ** k / math.factorial(2 * k + 2)]
+     for k in range(6)]
+)  # fmt: skip
+_I9 = np.eye(3).reshape(9)
+
+
 def exp(phi: np.ndarray) -> np.ndarray:
     """Exponential map so(3) -> SO(3) by Rodrigues' formula, shape (..., 3) -> (..., 3, 3):
 
@@ -35,25 +46,25 @@ def exp(phi: np.ndarray) -> np.ndarray:
         A = sin(t) / t,  B = (1 - cos t) / t^2,  cos t = 1 - B t^2.
 
     For t < 0.1 rad (nearly every step of a simulation: dt |omega| is a few hundredths) A, B come
-    from their even Taylor series to t^10, exact to round-off (next term < 1e-16); otherwise from
-    sin and cos, with the series below t = 1e-4.
+    from their even Taylor series to t^10, exact to round-off (next term < 1e-16), evaluated as
+    one product of the powers of t^2 with the coefficient table; otherwise from sin and cos, with
+    the series below t = 1e-4.
     """
     phi = np.asarray(phi, dtype=float)
-    t2 = np.einsum("...i,...i->...", phi, phi)
+    batch = phi.shape[:-1]
+    phi = phi.reshape(-1, 3)
+    t2 = np.einsum("ni,ni->n", phi, phi)
     if t2.size and t2.max() < 0.01:
-        A = 1.0 - t2 / 6.0 * (
-            1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0)))
-        )
-        B = 0.5 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))))
+        A, B = ((t2[:, None] ** _SERIES_POWERS) @ _SERIES).T
     else:
         small = t2 < 1e-8
         ts = np.sqrt(np.where(small, 1.0, t2))
         A = np.where(small, 1.0 - t2 / 6.0, np.sin(ts) / ts)
         B = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
-    R = (phi[..., :, None] * phi[..., None, :]) * B[..., None, None]
-    R += hat(phi) * A[..., None, None]
-    R += np.eye(3) * (1.0 - B * t2)[..., None, None]
-    return R
+    R = (phi[:, :, None] * phi[:, None, :]).reshape(-1, 9) * B[:, None]
+    R += (phi @ _HAT) * A[:, None]
+    R += _I9 * (1.0 - B * t2)[:, None]
+    return R.reshape(batch + (3, 3))
 
 
 def log(R: np.ndarray) -> np.ndarray:

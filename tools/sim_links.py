@@ -49,7 +49,13 @@ def advance(links: Links, tick: int, dt: float) -> tuple[Links, list[tuple[str, 
     Returns the links and the refusals (link, reason, source tick) of this tick."""
     ideal = max(tick - links.base_delay, 0)
     if not links.faulty:
-        return replace(links, latest=(ideal,) * len(links.names)), []
+        if links.latest and links.latest[0] == ideal:  # (before the delay has elapsed)
+            return links, []
+        latest = (ideal,) * len(links.names)
+        return Links(  # the constructor, not dataclasses.replace: this runs 4 times a tick
+            names=links.names, base_delay=links.base_delay, receivers=links.receivers,
+            latest=latest, faulty=False,
+        ), []  # fmt: skip
     receivers, latest, refusals = [], [], []
     for rx in links.receivers:
         if rx is None:

@@ -349,7 +349,7 @@ def vnf_rates(
         a = twist_rate(x.p[:-1], p_dot[:-1], p_ddot[:-1], fol, l, gains, g)
         w_dot = np.concatenate((lead_rates.w_dot, a.w_dot))
         jerk0 = jerk(x, w_dot, np.zeros(sc.n_uavs))  # every jerk but the s_ddot term
-        c = speed_rate(a, p_ddot[:-1], jerk0[:-1], fol, l, gains)
+        c = speed_rate(a, p_ddot[:-1], jerk0[:-1], fol, l, gains, own_p_ddot=p_ddot[1:])
         b = chain_coefficient(x.R[:-1], fol, l)
         chain = [float(lead_rates.s_ddot[0])]
         for c_j, b_j in zip(c.tolist(), b.tolist(), strict=True):
