@@ -135,7 +135,7 @@ def _null_vector(G: np.ndarray) -> np.ndarray:
 
 def _well_conditioned(M: np.ndarray, det: np.ndarray) -> np.ndarray:
     """Rows with M = G1 G1^T and det = det(M) that pass RANK3_MIN."""
-    tr = np.trace(M, axis1=-2, axis2=-1)
+    tr = np.einsum("nii->n", M)
     e2 = 0.5 * (tr * tr - np.einsum("nij,nij->n", M, M))
     return det > RANK3_MIN * tr * e2
 
@@ -150,11 +150,14 @@ def _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv=None, M=None):
     if nv is None:
         nv = _null_vector(G1)
     u1 = (np.linalg.solve(M, d1[..., None])[..., 0][..., None, :] @ G1)[..., 0, :]  # G1^T M^-1 d1
+    n_rows = len(d1)
     nv = nv / np.sqrt(np.einsum("ni,ni->n", nv, nv))[:, None]
     # both lower levels at once: a = G2 n, b = G3 n and their residuals at u1
     G23 = np.concatenate((G2, G3), axis=-2)  # (n, 6, 4)
-    ab = (G23 @ np.stack((nv, u1), axis=-1)).reshape(-1, 2, 3, 2)  # [level, row, (n, u1)]
-    a, res = ab[..., 0], np.stack((d2, d3), axis=1) - ab[..., 1]
+    a = (G23 @ nv[:, :, None]).reshape(n_rows, 2, 3)  # [level, row]
+    res = np.concatenate((d2, d3), axis=1).reshape(n_rows, 2, 3) - (
+        G23 @ u1[:, :, None]
+    ).reshape(n_rows, 2, 3)
     a2 = np.einsum("nli,nli->nl", a, a)
     active = a2 > PINV_ATOL**2
     gain = np.where(active, np.einsum("nli,nli->nl", a, res) / np.where(active, a2, 1.0), 0.0)
@@ -202,18 +205,15 @@ def objectives(
 
     R_B = meas.R
     # the four {O} vectors the objectives need in {B}, rotated in one batched product
-    body = np.swapaxes(R_B, -1, -2) @ np.stack(
-        (
-            meas.p_dot - meas.v_w,
-            meas.p_ddot - airframe.g * E3,
-            meas.p_ddot - meas.v_w_dot,
-            a_des_dot - u_nua,
-        ),
-        axis=-1,
-    )
+    n = len(e)
+    body = np.empty((n, 4, 3))  # row i of (V R_B) is (R_B^T V_i)^T
+    body[:, 0] = meas.p_dot - meas.v_w
+    body[:, 1] = meas.p_ddot - airframe.g * E3
+    body[:, 2] = meas.p_ddot - meas.v_w_dot
+    body[:, 3] = a_des_dot - u_nua
+    body = (body @ R_B).transpose(0, 2, 1)  # columns: the four vectors in {B}
     v, f = body[:, :, 0], m * body[:, :, 1]  # relative wind; measured body force
     J = aero_jacobian(v, aero_estimate, airframe)
-    n = len(v)
     G1 = np.empty((n, 3, 4))
     G1[:, :, 0] = E1
     G1[:, :, 1:] = J @ hat(v) - hat(f)  # (24)

@@ -136,6 +136,7 @@ class TwistStage:
     w_dot: np.ndarray  # (n, 3) twist update (16)
     u_LI_dot: np.ndarray  # (n,) (11)
     theta_dot: np.ndarray  # (n,) (12)
+    wl: np.ndarray  # (n, 3) w x l, in {N_j+1}
 
 
 def twist_rate(
@@ -164,7 +165,8 @@ def twist_rate(
     v = np.zeros((n, 3))
     v[:, 0] = x.s
     h = formation_error(p, x, l)  # (5)
-    h_dot = p_dot - rotate(x.R, v + cross(x.w, l))
+    wl = cross(x.w, l)
+    h_dot = p_dot - rotate(x.R, v + wl)
     r_dot = p_ddot + k_h * h_dot
     # the four vectors stage A and B need in {N_j+1}, rotated in one batched product:
     # row i of (V R) is (R^T V_i)^T
@@ -172,7 +174,7 @@ def twist_rate(
     body[:, 0], body[:, 1], body[:, 2], body[:, 3] = p_dot + k_h * h, r_dot, h, h_dot
     body = body @ x.R
     q, RT_r_dot, y, RT_h_dot = body[:, 0], body[:, 1], body[:, 2], body[:, 3]
-    q_dot = -cross(x.w, q) + RT_r_dot
+    q_dot = RT_r_dot - cross(x.w, q)
 
     s_ref = np.einsum("ni,ni->n", l, q) / l1  # (10), first row
     s_ref_dot = np.einsum("ni,ni->n", l, q_dot) / l1
@@ -190,7 +192,8 @@ def twist_rate(
         q_dot=q_dot,
         RT_r_dot=RT_r_dot,
         y=y,
-        y_dot=-cross(x.w, y) + RT_h_dot,
+        y_dot=RT_h_dot - cross(x.w, y),
+        wl=wl,
         s_ref=s_ref,
         s_ref_dot=s_ref_dot,
         w_ref=w_ref,
@@ -218,12 +221,11 @@ def reference_speed_ddot(
     the caller has it already (``velocity_and_acceleration(x)[1]``).
     """
     p_f_ddot = velocity_and_acceleration(x)[1] if own_p_ddot is None else own_p_ddot
-    h_ddot = p_ddot - p_f_ddot - rotate(x.R, cross(x.w, cross(x.w, l)) + cross(a.w_dot, l))
+    h_ddot = p_ddot - p_f_ddot - rotate(x.R, cross(x.w, a.wl) + cross(a.w_dot, l))
     q_ddot = (
-        -cross(a.w_dot, a.q)
-        - cross(x.w, a.q_dot)
-        - cross(x.w, a.RT_r_dot)
-        + rotate_T(x.R, p_dddot + k_h * h_ddot)
+        rotate_T(x.R, p_dddot + k_h * h_ddot)
+        - cross(a.w_dot, a.q)
+        - cross(x.w, a.q_dot + a.RT_r_dot)  # w x q_dot + w x (R^T r_dot)
     )
     return np.einsum("ni,ni->n", l, q_ddot) / l[:, 0]
 

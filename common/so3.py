@@ -127,8 +127,10 @@ def rot_z(a: float) -> np.ndarray:
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis, shapes (n, 3) -> (n, 3)."""
-    return (a[:, :, None] * b[:, None, :]).reshape(-1, 9) @ _EPS
+    """a x b over the last axis; the leading axes broadcast, e.g. (n, 1, 3) x (n, k, 3) ->
+    (n, k, 3) crosses one vector with k others."""
+    outer = a[..., :, None] * b[..., None, :]
+    return outer.reshape(outer.shape[:-2] + (9,)) @ _EPS
 
 
 def rotate(R: np.ndarray, x: np.ndarray) -> np.ndarray:
