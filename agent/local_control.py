@@ -155,9 +155,8 @@ def _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv=None, M=None):
     # both lower levels at once: a = G2 n, b = G3 n and their residuals at u1
     G23 = np.concatenate((G2, G3), axis=-2)  # (n, 6, 4)
     a = (G23 @ nv[:, :, None]).reshape(n_rows, 2, 3)  # [level, row]
-    res = np.concatenate((d2, d3), axis=1).reshape(n_rows, 2, 3) - (
-        G23 @ u1[:, :, None]
-    ).reshape(n_rows, 2, 3)
+    d23 = np.concatenate((d2, d3), axis=1).reshape(n_rows, 2, 3)
+    res = d23 - (G23 @ u1[:, :, None]).reshape(n_rows, 2, 3)  # d - G u1, both levels
     a2 = np.einsum("nli,nli->nl", a, a)
     active = a2 > PINV_ATOL**2
     gain = np.where(active, np.einsum("nli,nli->nl", a, res) / np.where(active, a2, 1.0), 0.0)
