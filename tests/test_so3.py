@@ -17,14 +17,13 @@ def test_exp_is_the_matrix_exponential_of_hat(scale):
     rng = np.random.default_rng(int(scale * 1e9) % 2**32)
     phi = rng.normal(size=(40, 3)) * scale
     R = so3.exp(phi)
+    tol = 4e-15 * max(1.0, scale) ** 2  # round-off grows with the angle
     for p, r in zip(phi, R, strict=True):
-        np.testing.assert_allclose(
-            r, expm(so3.hat(p)), rtol=0, atol=4e-15 * max(1.0, scale) ** 2
-        )  # round-off
+        np.testing.assert_allclose(r, expm(so3.hat(p)), rtol=0, atol=tol)
     # one batch mixing both branches (a large angle switches off the series for all rows)
     mixed = np.concatenate((phi[:5], [[2.0, 0.0, 0.0]]))
     for p, r in zip(mixed, so3.exp(mixed), strict=True):
-        np.testing.assert_allclose(r, expm(so3.hat(p)), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(r, expm(so3.hat(p)), rtol=0, atol=max(tol, 1e-14))
 
 
 def test_exp_keeps_batch_shapes_and_lands_on_so3():
