@@ -12,18 +12,30 @@ from agent.local_control import _null_vector
 from common import so3
 
 
+def _rodrigues_long_double(phi: np.ndarray) -> np.ndarray:
+    """exp(hat(phi)) in long double by the closed form (accurate away from 0; scipy's expm
+    loses ~1e-13 at angles of several radians)."""
+    p = phi.astype(np.longdouble)
+    t = np.sqrt((p * p).sum())
+    K = np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]], dtype=np.longdouble)
+    return np.eye(3, dtype=np.longdouble) + np.sin(t) / t * K + (1 - np.cos(t)) / t**2 * (K @ K)
+
+
+def _reference(phi: np.ndarray) -> np.ndarray:
+    return expm(so3.hat(phi)) if np.linalg.norm(phi) < 0.5 else _rodrigues_long_double(phi)
+
+
 @pytest.mark.parametrize("scale", [1e-9, 1e-5, 1e-3, 0.02, 0.05, 0.3, 1.0, 3.0])
 def test_exp_is_the_matrix_exponential_of_hat(scale):
     rng = np.random.default_rng(int(scale * 1e9) % 2**32)
     phi = rng.normal(size=(40, 3)) * scale
     R = so3.exp(phi)
-    tol = 4e-15 * max(1.0, scale) ** 2  # round-off grows with the angle
     for p, r in zip(phi, R, strict=True):
-        np.testing.assert_allclose(r, expm(so3.hat(p)), rtol=0, atol=tol)
+        np.testing.assert_allclose(r, _reference(p).astype(float), rtol=0, atol=2e-15)
     # one batch mixing both branches (a large angle switches off the series for all rows)
     mixed = np.concatenate((phi[:5], [[2.0, 0.0, 0.0]]))
     for p, r in zip(mixed, so3.exp(mixed), strict=True):
-        np.testing.assert_allclose(r, expm(so3.hat(p)), rtol=0, atol=max(tol, 1e-14))
+        np.testing.assert_allclose(r, _reference(p).astype(float), rtol=0, atol=2e-15)
 
 
 def test_exp_keeps_batch_shapes_and_lands_on_so3():
