@@ -1,7 +1,8 @@
 """``python -m monitor``: the monitor role's command line (see monitor/main.py).
 
     python -m monitor --run RUN --connect ENDPOINT --out DIR [--web] [--viewer]
-                      [--scenario NAME_OR_PATH] [--set KEY=VALUE ...] [--log-level LEVEL]
+                      [--scenario NAME_OR_PATH] [--set KEY=VALUE ...] [--max-wait-ticks K]
+                      [--log-level LEVEL]
 
 The scenario (N, dt, the offsets l_j) comes from --scenario/--set, as the other roles get it from
 the supervisor, or else from DIR/config.toml (waited for up to --config-timeout s). Prints
@@ -11,6 +12,9 @@ the supervisor, or else from DIR/config.toml (waited for up to --config-timeout 
 --web      serves the web viewer on 127.0.0.1 (``rerun --serve-web --bind 127.0.0.1``); after
            the run's end it keeps serving until SIGINT/SIGTERM (the recording is complete).
 --viewer   spawns the native viewer where a display exists; without one it only saves.
+--max-wait-ticks K   a tick still missing messages is shown once the newest tick seen is K
+           ahead (monitor/ticks.py; default 25): a small K shows a late link at once, as link
+           age and drops, and leaves its late messages out of the recording.
 Exit status: 0 (end of run or a signal), 1 (bus or viewer failure), 2 (bad arguments).
 """
 
@@ -70,6 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--pose-every", type=int, default=5, help="ticks between 3D poses (default 5)")
     p.add_argument(
+        "--max-wait-ticks",
+        type=int,
+        default=None,
+        metavar="K",
+        help="show an incomplete tick once the newest tick is K ahead (default 25)",
+    )
+    p.add_argument(
         "--config-timeout", type=float, default=30.0, help="wait this long for OUT/config.toml"
     )
     p.add_argument(
@@ -107,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         keys.check_run(args.run)
     except ValueError as exc:
         parser.error(str(exc))
+    if args.max_wait_ticks is not None and args.max_wait_ticks < 1:
+        parser.error(f"--max-wait-ticks must be >= 1, got {args.max_wait_ticks}")
+    waits = {} if args.max_wait_ticks is None else {"max_wait_ticks": args.max_wait_ticks}
     from common.roles import run_role
 
     scenario = _scenario(args, parser)
@@ -145,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush_s=args.flush_s,
                 pose_every=args.pose_every,
                 exit_on_end=not args.no_exit_on_end,
+                **waits,
             )
             rrd = out / RRD_NAME
             summary = monitor_main(config, bus, ready=ready, stop=stop)

@@ -1,8 +1,8 @@
 """Real network faults on the multi-host setup of tests/test_multihost.py (issue 5, "Real network
 faults"): namespaces joined by veth through a bridge, every address in 127.0.0.0/8.
 
-    host R  (plt-r-<pid>): bridge br0 127.1.0.1; router tcp/127.1.0.1:7447, recorder, world,
-            leader (and, in the delay case, tools.delay_proxy on 127.1.0.1:7448)
+    host R  (plt-r-<pid>): bridge br0 127.1.0.1; router tcp/127.1.0.1:7447, recorder, monitor,
+            world, leader (and, in the delay case, tools.delay_proxy on 127.1.0.1:7448)
     host A  (plt-a-<pid>): eth0 127.1.0.2; agents 1-2
     host B  (plt-b-<pid>): eth0 127.1.0.3; agents 3-4
 
@@ -13,11 +13,29 @@ Two cases, one real fault each:
              front of the router instead of the router itself
 
 The agents are started one process per agent (``python -m agent``, as ``platoon agents`` starts
-them) because ``platoon agents`` does not forward ``--faults`` / ``--pace``. Pattern
-previous-tick, pace realtime, and a faults file with no link rules but the receiver policy
-``propagate`` (staleness 50 ticks) for the agents and the world, so nothing stalls on late data:
-the run must complete and stay bounded (final |h|, |e| < 1 m, no NaN). The figures (deadline
-misses, input timeouts, tick latency, max |h|, packets dropped) are printed and written to
+them). Pattern previous-tick, pace realtime, and a faults file with no link rules but the
+receiver policy ``propagate`` (staleness 50 ticks) for the agents and the world, so nothing
+stalls on late data: the run must complete and stay bounded (final |h|, |e| < 1 m, no NaN).
+
+The dashboard. The monitor (``python -m monitor``) runs on host R beside the router, as the
+supervisor starts it, and writes ``monitor.rrd`` into the run folder; it shows a tick once the
+newest tick seen is ``--max-wait-ticks 2`` ahead, so a VnfMsg that is late on its way to the
+router shows at once as link age > 0 and a link drop (with the default 25 ticks a TCP
+retransmission of 200 ms never would). The recording is read back with Rerun's reader
+(``rr.chunk.RrdReader``) and checked against the run:
+    - link_age of every follower j >= 2 at every tick the monitor showed, and link_drops;
+      a tick with link age > 0 is a tick with a link drop (the final drops count them);
+    - every link drop on (j-1) -> j at tick k coincides with the world's deadline miss of UAV
+      j-1 at tick k: VnfMsg j-1(k) goes out before UavCmdMsg j-1(k) on the same session, and a
+      message of tick k+2 (what makes the monitor show tick k) comes only after the world has
+      decided tick k, so a VnfMsg still missing then means the command missed the world too;
+    - the dashboard's deadline misses per UAV equal the world's own count (its end summary);
+    - the agents' input timeouts (their logs) are in the dashboard's event log at their ticks;
+    - the world's real-time factor on the dashboard agrees with the recorder's; in the delay
+      case it is at most dt over the round trip through the proxy, and the monitor's lag p50 is
+      at least that round trip (a tick is complete only when host B's commands are back).
+The figures (deadline misses, input timeouts, tick latency, max |h|, packets dropped, and the
+dashboard's max link age, link drops, monitor lag p50/p99) are printed and written to
 ``figures.json`` in the test's tmp_path. Skipped with the reason when namespaces or nft are
 unavailable; namespaces, nft tables and processes are torn down in ``finally``.
 """
@@ -31,10 +49,15 @@ import re
 import shutil
 import subprocess
 import time
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun as rr
 
+from monitor import dashboard
+from monitor.main import LOG_FIRST
 from tools.timeseries import read_timeseries
 
 try:  # tests/ is on sys.path under pytest's default (prepend) import mode
@@ -60,6 +83,7 @@ LOSS_PERCENT = 5
 DELAY_MS = 20
 TABLE = "platoonloss"
 BOUND_M = 1.0  # final |h| and |e| below this (the paper scenario starts at 1 m)
+MONITOR_WAIT_TICKS = 2  # the monitor shows a tick once the newest is this far ahead (see above)
 FAULTS_TOML = """\
 # no link rules: the network itself is faulty; the receiver policy only keeps late data usable
 seed = 0
@@ -118,6 +142,55 @@ def need_netns_and_nft() -> None:
         pytest.skip("no `ip` command (iproute2) to create network namespaces")
     if shutil.which("nft") is None:
         pytest.skip("no `nft` command (package nftables) for packet loss")
+
+
+@dataclass
+class Recorded:
+    """What the monitor's recording holds: per entity every (tick, value) row of its Scalars
+    (first value of each row, in file order), and the text log as (tick, text)."""
+
+    rows: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+    texts: list[tuple[int, str]] = field(default_factory=list)
+
+    def series(self, entity: str) -> dict[int, float]:
+        """tick -> value; several rows at one tick (cumulative counters): the largest."""
+        out: dict[int, float] = {}
+        for k, v in self.rows.get("/" + entity, []):
+            out[k] = max(out.get(k, -math.inf), v)
+        return out
+
+
+def read_dashboard(path: Path) -> Recorded:
+    out = Recorded()
+    for chunk in rr.chunk.RrdReader(path).stream().collect().stream():
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        if "tick" not in names:
+            continue  # static: styles, geometry
+        ticks = rb.column("tick").to_pylist()
+        if "Scalars:scalars" in names:
+            rows = out.rows.setdefault(chunk.entity_path, [])
+            for k, v in zip(ticks, rb.column("Scalars:scalars").to_pylist(), strict=True):
+                rows.append((k, float("nan") if not v else float(v[0])))
+        if "TextLog:text" in names:
+            for k, text in zip(ticks, rb.column("TextLog:text").to_pylist(), strict=True):
+                out.texts.append((k, text[0]))
+    return out
+
+
+def increments(counter: dict[int, float]) -> set[int]:
+    """The ticks at which a cumulative counter (tick -> value) went up."""
+    ticks, last = set(), 0.0
+    for k in sorted(counter):
+        if counter[k] > last:
+            ticks.add(k)
+        last = max(last, counter[k])
+    return ticks
+
+
+def input_timeouts_logged(log: Path, j: int) -> list[int]:
+    """The ticks of agent j's input timeouts, from its own log (every one is logged)."""
+    return [int(k) for k in re.findall(rf"agent/{j} tick (\d+): input-timeout:", log.read_text())]
 
 
 @pytest.mark.integration
@@ -196,7 +269,19 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
             "--timeout",
             "90",
         )
+        monitor = start(
+            hosts.r,
+            "monitor",
+            "-m",
+            "monitor",
+            *common(),
+            "--out",
+            str(out),
+            "--max-wait-ticks",
+            str(MONITOR_WAIT_TICKS),
+        )
         recorder.wait_ready(30)
+        monitor.wait_ready(60)
         agents = []
         for j in range(1, N_UAVS + 1):
             ns, ep = (hosts.a, ENDPOINT) if j <= 2 else (hosts.b, endpoint_b)
@@ -211,6 +296,7 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
         )
         assert world.wait(90) == 0, (logs / "world.log").read_text()[-3000:]
         assert recorder.wait(60) == 0, (logs / "recorder.log").read_text()[-3000:]
+        assert monitor.wait(60) == 0, monitor.out[-3000:] + (logs / "monitor.log").read_text()
         for j, a in enumerate(agents, 1):
             assert a.wait(20) == 0, (logs / f"agent-{j}.log").read_text()[-3000:]
         drops = {ns: dropped(ns) for ns in nft_hosts}
@@ -229,6 +315,34 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
     h = np.linalg.norm(rec.h, axis=-1)  # (T', N-1)
     e = np.linalg.norm(rec.e, axis=-1)  # (T', N)
     assert np.isfinite(h).all() and np.isfinite(e).all()
+    n_ticks = dist["ticks_expected"] - 1
+    dt = DURATION / n_ticks
+    world_misses = {j: 0 for j in range(1, N_UAVS + 1)}
+    world_misses |= {int(j): int(c) for j, c in dist["world"]["deadline_misses"].items()}
+    timeouts = {j: input_timeouts_logged(logs / f"agent-{j}.log", j) for j in world_misses}
+
+    # --- the dashboard: the monitor's recording, read back with Rerun's reader
+    mon = json.loads((out / "monitor.json").read_text())
+    dash = read_dashboard(out / "monitor.rrd")
+    shown = range(mon["first_tick"] if mon["first_tick"] is not None else n_ticks + 1, n_ticks + 1)
+    misses = {j: dash.series(dashboard.health_path(j, "deadline_misses")) for j in world_misses}
+    ages = {j: dash.series(dashboard.health_path(j, "link_age")) for j in range(2, N_UAVS + 1)}
+    link_drops = {j: dash.series(dashboard.health_path(j, "link_drops")) for j in ages}
+    age_of = {j: np.array([a.get(k, np.nan) for k in shown]) for j, a in ages.items()}
+    late_at = {j: {k for k in shown if a.get(k, 0) > 0} for j, a in ages.items()}  # age > 0
+    rtf = [v for _, v in sorted(dash.series(f"{dashboard.ROOT}/world/rtf").items())]
+    shown_timeouts = {
+        j: sorted(k for k, text in dash.texts if text.startswith(f"agent/{j} input-timeout"))
+        for j in world_misses
+    }
+    lag = mon["lag_s"]
+
+    def ms(x):
+        return None if x is None else round(1e3 * x, 1)
+
+    def nanmax(a):
+        return float(np.nanmax(a)) if np.isfinite(a).any() else None
+
     figures = {
         "case": case,
         "loss_percent": LOSS_PERCENT if case == "loss5" else 0,
@@ -239,13 +353,28 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
         "wall_s": round(dist["wall_s"], 3),
         "real_time_factor": dist["real_time_factor"],
         "deadline_misses": dist["deadline_misses"],
+        "deadline_misses_per_uav": world_misses,
         "input_timeouts": dist["events"].get("input-timeout", 0),
+        "input_timeouts_per_agent": {j: len(t) for j, t in timeouts.items()},
         "events": dist["events"],
         "tick_latency_ms": dist["tick_latency_ms"],
         "max_h_m": float(h.max()),
         "max_h_after_1s_m": float(h[rec.t >= 1.0].max()),
         "final_h_m": float(h[-1].max()),
         "final_e_m": float(e[-1].max()),
+        "dashboard": {
+            "max_wait_ticks": MONITOR_WAIT_TICKS,
+            "ticks_shown": len(shown),
+            "max_link_age_ticks": nanmax(np.concatenate(list(age_of.values()))),
+            "link_age_max_ticks": {j: nanmax(a) for j, a in age_of.items()},
+            "link_drops_total": mon["link_drops"],
+            "link_drops": {j: len(t) for j, t in late_at.items()},
+            "deadline_misses": {j: max(c.values(), default=None) for j, c in misses.items()},
+            "late_messages": mon["late"],
+            "real_time_factor_median": float(np.median(rtf)) if rtf else None,
+            "monitor_lag_ms": {q: ms(lag[q]) for q in ("p50", "p99", "max")},
+            "monitor_cost_ms_per_tick": mon["cost_ms_per_tick"],
+        },
         "test_wall_s": round(time.monotonic() - t_start, 1),
     }
     (tmp_path / "figures.json").write_text(json.dumps(figures, indent=2))
@@ -254,3 +383,39 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
     assert figures["final_e_m"] < BOUND_M, figures
     if case == "loss5":
         assert figures["packets_dropped"] > 0, "nftables dropped nothing: the loss is not real"
+
+    # the dashboard saw the whole run (a partial first tick may be left out, monitor/ticks.py)
+    assert mon["ended"] and mon["last_tick"] == n_ticks and len(shown) >= 0.9 * (n_ticks + 1), mon
+    # deadline misses: the world's own count per UAV, each at the tick it happened
+    for j, counter in misses.items():
+        assert counter, f"no {dashboard.health_path(j, 'deadline_misses')} on the dashboard"
+        assert max(counter.values()) == world_misses[j], (j, world_misses)
+        assert len(increments(counter)) == world_misses[j], (j, sorted(increments(counter)))
+    # link health: a link age at every tick shown, for every follower; the drops are its ticks
+    # of age > 0; and each is a tick at which the world missed the sender's command (above)
+    for j, a in age_of.items():
+        entity = dashboard.health_path(j, "link_age")
+        assert np.isfinite(a).all(), (
+            f"{entity}: no value at ticks {np.flatnonzero(~np.isfinite(a))}"
+        )
+        assert (a >= 0).all() and (a <= np.arange(len(a)) + shown.start).all(), entity
+        assert link_drops[j], f"no {dashboard.health_path(j, 'link_drops')} on the dashboard"
+        assert max(link_drops[j].values()) == len(late_at[j]), (j, sorted(late_at[j])[:20])
+        not_missed = late_at[j] - increments(misses[j - 1])
+        assert not not_missed, (
+            f"link {j - 1}->{j} late at ticks {sorted(not_missed)[:20]} "
+            f"without a deadline miss of UAV {j - 1}"
+        )
+    assert sum(len(t) for t in late_at.values()) == mon["link_drops"], mon
+    # the agents' input timeouts: in the dashboard's event log at their ticks (the first few)
+    assert sum(len(t) for t in timeouts.values()) == figures["input_timeouts"], timeouts
+    for j, ticks in timeouts.items():
+        assert shown_timeouts[j] == ticks[:LOG_FIRST], (j, shown_timeouts[j], ticks)
+    # the pace: the world's real-time factor as the dashboard shows it, and the delay's cost
+    rtf_shown = figures["dashboard"]["real_time_factor_median"]
+    assert rtf_shown is not None, "no world/rtf on the dashboard"
+    assert abs(rtf_shown / dist["real_time_factor"] - 1) < 0.25, (rtf, dist["real_time_factor"])
+    if case == "delay20":
+        round_trip = 2 * DELAY_MS / 1e3  # host B's state out and its command back, via the proxy
+        assert rtf_shown <= 1.1 * dt / round_trip, rtf
+        assert lag["p50"] >= round_trip, lag
