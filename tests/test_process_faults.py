@@ -5,11 +5,16 @@ level flight. Bounded in time; the supervisor tears everything down."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import tools
+from common.faults import load_faults
+from common.scenario import load_scenario
 from tools.cli import main as cli_main
+from tools.simulation import run as simulate
 from tools.timeseries import read_timeseries
 
 pytestmark = pytest.mark.integration
@@ -39,26 +44,43 @@ def run_with(tmp_path, faults: str, *sets: str) -> tuple[int, dict, object]:
     return code, metrics, out
 
 
-def test_killed_agent_12_is_restarted_rejoins_and_the_platoon_reconverges(tmp_path):
-    faults = """
-seed = 0
-[[process]]
-kind = "kill"
-target = "agent/12"
-at = 8.0
-[receiver]
-policy = "propagate"
-staleness_ticks = 100
-"""
-    code, m, out = run_with(tmp_path, faults, "n_uavs=13", "duration=30", "operator.segments=[]")
+def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverges(tmp_path):
+    """The shipped ``kill-agent12`` faults on the paper scenario (25 UAVs, 80 s, the pilot's loops
+    and descent; information pattern previous-tick): agent 12 is SIGKILLed at t = 30 s, in the
+    middle of the second lateral loop. The supervisor restarts it, it rejoins from its last
+    VnfMsg, the platoon re-converges (the final window within the no-fault thresholds), and the
+    UAVs ahead of it are not disturbed at all: they fly exactly the in-process simulation of the
+    same scenario and faults file (which runs no process fault)."""
+    shipped = Path(tools.__file__).parent / "faults" / "kill-agent12.toml"
+    code, m, out = run_with(tmp_path, shipped.read_text())
     assert code == 0
     procs = json.loads((out / "processes.json").read_text())
     agent12 = [p for p in procs["processes"] if p["role"] == "agent/12"][0]
     assert len(agent12["restarts"]) >= 1
-    assert m["process_faults"][0]["target"] == "agent/12"
+    fault = m["process_faults"][0]
+    assert fault["target"] == "agent/12" and fault["kind"] == "kill"
+    assert abs(fault["at_s"] - 30.0) <= 0.05  # executed at the world tick of t = 30 s
+    log12 = "".join(p.read_text() for p in (out / "logs").glob("agent-12*"))
+    assert "rejoins at tick" in log12, log12[-2000:]
     assert not m["diverged"]
     # re-converged: the final window within the no-fault thresholds of the paper scenario
     assert m["final"]["h_max"] < 1e-3 and m["final"]["e_max"] < 1e-3
+    # the run is the in-process simulation of the same scenario and faults file (which runs no
+    # process fault) up to the kill, for every UAV; the UAVs ahead of agent 12 stay exactly on
+    # it to the end; the ones from 12 on leave it at the kill (the fault was real) but their
+    # formation error stays far below a metre (nothing diverges meanwhile)
+    sc = load_scenario("paper", ['information.pattern="previous-tick"'])
+    ref = simulate(sc, faults=load_faults(shipped)).recording
+    rec = read_timeseries(out / "timeseries.parquet")
+    assert rec.tick.tolist() == ref.tick.tolist()
+    killed_at = int(np.searchsorted(rec.t, fault["at_s"] - 1e-9))
+    for name in ("vnf_p", "vnf_R", "uav_p", "uav_R"):
+        got, want = getattr(rec, name), getattr(ref, name)
+        np.testing.assert_allclose(got[:killed_at], want[:killed_at], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got[:, :11], want[:, :11], rtol=0, atol=1e-9, err_msg=name)
+    left = np.abs(rec.vnf_p[killed_at:, 11:] - ref.vnf_p[killed_at:, 11:]).max()
+    assert left > 1e-6
+    assert np.linalg.norm(rec.h[killed_at:, 11:], axis=-1).max() < 0.5
 
 
 def test_killed_leader_leaves_the_platoon_in_level_flight(tmp_path):
