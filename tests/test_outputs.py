@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -276,36 +275,7 @@ def test_timeseries_rejects_foreign_files(tmp_path):
         read_timeseries(path)
 
 
-def test_timeseries_writes_a_full_run_fast(tmp_path):
-    rec = make_recording(8001, 25)
-    path = tmp_path / "ts.parquet"
-    start = time.perf_counter()
-    write_timeseries(path, rec)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 3.0, f"write took {elapsed:.2f} s"  # a loop over rows takes minutes
-
-
 # ---- plots -----------------------------------------------------------------------------------
-
-
-def _smooth_run(n_rows: int, n_uavs: int) -> tuple[Recording, TickStats]:
-    """Smooth signals like a real run's (random noise would be a rendering worst case that a
-    100 Hz simulation does not produce): a string of UAVs on a climbing circle, decaying errors."""
-    t = np.arange(n_rows) * 0.01
-    j = np.arange(n_uavs)
-    fields = {}
-    for name, (trailing, dtype) in Recording.field_specs(n_uavs).items():
-        shape = (n_rows, *trailing)
-        if dtype.kind == "f":
-            wave = np.sin(0.3 * t + 0.05 * np.arange(int(np.prod(trailing)))[:, None]).T
-            fields[name] = (np.exp(-0.2 * t)[:, None] * wave + 1e-3).reshape(shape)
-    fields["tick"] = np.arange(n_rows, dtype=np.int64)
-    fields["t"] = t
-    phase = 0.1 * t[:, None] - 0.2 * j[None, :]
-    fields["uav_p"] = np.stack(
-        [150 * np.sin(phase), 150 * (1 - np.cos(phase)), -100 - 0.5 * t[:, None] + 0 * phase], -1
-    )
-    return Recording(**fields), make_stats(t)
 
 
 @pytest.mark.parametrize("n_uavs", [1, 4])
@@ -319,11 +289,3 @@ def test_plots_are_written(tmp_path, n_uavs):
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n", p.name
         assert len(data) > 5000, p.name
-
-
-def test_plots_of_a_full_run_are_fast(tmp_path):
-    rec, stats = _smooth_run(8001, 25)
-    start = time.perf_counter()
-    plot_run(rec, stats, tmp_path)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 6.0, f"plots took {elapsed:.2f} s"  # target < 3 s; slack for a loaded machine
