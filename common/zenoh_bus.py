@@ -7,8 +7,24 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 
 * Publishers are declared reliable with ``CongestionControl.BLOCK``: the default DROP silently
   loses messages under load.
-* Subscribers use a Python callback that pushes into a :class:`common.bus.QueueSubscription`
-  (unbounded unless a capacity is given; overflow is counted, never silent).
+* Data subscriptions (:class:`ZenohSubscription`) are read straight from a Zenoh FIFO channel
+  by the role's own thread: no Python callback and no Python thread per sample (one thread
+  hand-off and GIL transfer per sample less than a callback subscriber; measured below). The
+  channel is bounded only nominally (``FIFO_CAPACITY``, allocated as it fills): a full channel
+  makes Zenoh wait (backpressure, as BLOCK does), it never drops. A ``recv`` with a timeout
+  that expires is woken by a doorbell: a session-local put (``Locality.SESSION_LOCAL``: it never
+  leaves the process) on a key of the subscription, marked by the bus's random attachment token
+  and never handed to the role; one alarm thread per bus rings it (:class:`_Alarms`). A
+  subscription with a ``capacity`` keeps the callback path into a
+  :class:`common.bus.QueueSubscription` (drop-oldest, overflow counted, never silent).
+* Every session of this module (clients, and the router of common/router.py) runs Zenoh's
+  runtimes on two threads (``ZENOH_RUNTIME`` = :data:`LEAN_RUNTIME`, unless the environment
+  sets its own) instead of six (app, acc, tx, rx x2, net): 27 processes share 2 cores, and
+  handing every message between the runtimes' threads cost more than the work (the router's
+  CPU per message -40 % measured). tx keeps a thread of its own: with tx on the receiving
+  thread as well, a router whose rx waits (BLOCK) for room in a tx queue waits for itself;
+  measured, 5000 back-to-back 4 KB puts through such a router stalled for seconds and some
+  arrived corrupt.
 * Liveliness: :meth:`ZenohBus.liveliness_token` declares a token; :meth:`ZenohBus.alive` asks
   the network (a liveliness ``get``, bounded by ``alive_timeout``); :meth:`subscribe_alive`
   streams PUT / DELETE changes, de-duplicated (Zenoh 1.10 repeats a token's PUT to a
@@ -29,8 +45,12 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 from __future__ import annotations
 
 import atexit
+import heapq
+import itertools
 import json
 import logging
+import os
+import secrets
 import threading
 import time
 import weakref
@@ -51,6 +71,22 @@ from common.bus import (
 )
 
 DEFAULT_LEASE_MS = 1000
+# Zenoh's runtimes (RON, read once per process when the first session opens): rx, acc and net
+# handed over to app, one worker thread; tx keeps its own one (module docstring: never hand tx
+# over to the thread that receives)
+LEAN_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (handover: app), rx: (handover: app), net: (handover: app), "
+    "tx: (worker_threads: 1))"
+)
+FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
+BELL_CHUNK = "_wake"  # a doorbell's key: the subscription's key with each wildcard this chunk
+
+
+def use_lean_runtime() -> None:
+    """Run Zenoh's runtimes on two threads in this process (module docstring), unless the
+    environment already sets ``ZENOH_RUNTIME``; effective only before the first session opens,
+    and inherited by child processes."""
+    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
 
 
 def make_config(
@@ -74,6 +110,9 @@ def make_config(
     if listen or mode != "client":
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+    # no shared memory (module docstring): every message here is small, and a received sample
+    # in SHM can be overwritten by its publisher while it waits in a subscriber's channel
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     for path, value in (extra or {}).items():
         conf.insert_json5(path, json.dumps(value))
     return conf
@@ -174,13 +213,168 @@ def _query_callback(handler: QueryHandler):
     return on_query
 
 
-def _data_callback(sub: QueueSubscription):
+def _data_callback(sub: QueueSubscription, bell: bytes):
     push = sub.push
 
     def on_sample(s: Any) -> None:
+        att = s.attachment
+        if att is not None and att.to_bytes() == bell:
+            return  # a doorbell of this session's FIFO subscriptions
         push(Sample(str(s.key_expr), s.payload.to_bytes()))
 
     return on_sample
+
+
+def bell_key(key_expr: str) -> str:
+    """A concrete key that ``key_expr`` matches: each ``*`` / ``**`` chunk made BELL_CHUNK."""
+    return "/".join(BELL_CHUNK if c in ("*", "**") else c for c in key_expr.split("/"))
+
+
+class _Alarms:
+    """One daemon thread that rings doorbells at deadlines: ``arm(deadline, key)`` (a
+    time.monotonic() instant) returns an entry; ``cancel(entry)`` before it is due and it never
+    rings. The thread is woken only when an arm is earlier than what it sleeps towards, so the
+    steady case (every wait's data arrives, each wait armed later than the last) costs a heap
+    push and wakes it once per expiry period, not once per wait."""
+
+    def __init__(self, ring: Callable[[str], None]) -> None:
+        self._ring = ring
+        self._heap: list[list[Any]] = []  # [deadline, seq, key, live]
+        self._seq = itertools.count()
+        self._cond = threading.Condition(threading.Lock())
+        self._target = float("inf")  # the deadline the thread sleeps towards
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def arm(self, deadline: float, key: str) -> list[Any]:
+        entry = [deadline, next(self._seq), key, True]
+        with self._cond:
+            if self._closed:
+                return entry
+            heapq.heappush(self._heap, entry)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="zenoh-bus-alarms")
+                self._thread.daemon = True
+                self._thread.start()
+            elif deadline < self._target:
+                self._cond.notify()
+        return entry
+
+    @staticmethod
+    def cancel(entry: list[Any]) -> None:
+        entry[3] = False
+
+    def _run(self) -> None:
+        heap, cond = self._heap, self._cond
+        with cond:
+            while not self._closed:
+                while heap and not heap[0][3]:  # cancelled: drop without waiting for it
+                    heapq.heappop(heap)
+                if not heap:
+                    self._target = float("inf")
+                    cond.wait()
+                    continue
+                now = time.monotonic()
+                if heap[0][0] > now:
+                    self._target = heap[0][0]
+                    cond.wait(self._target - now)
+                    continue
+                entry = heapq.heappop(heap)
+                cond.release()
+                try:
+                    self._ring(entry[2])
+                except Exception:  # a closing session; a waiter is woken by its close
+                    pass
+                finally:
+                    cond.acquire()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._heap.clear()
+            self._cond.notify()
+
+
+class ZenohSubscription:
+    """A data subscription read from its Zenoh FIFO channel by the caller's thread (module
+    docstring). Implements :class:`common.bus.Subscription`; ``received`` counts the samples
+    handed out, ``overflowed`` stays 0 (a full channel blocks the sender, it never drops)."""
+
+    def __init__(
+        self, key_expr: str, sub: Any, bell: bytes, alarms: _Alarms, on_close: Callable[[], None]
+    ) -> None:
+        self.key_expr = key_expr
+        self.received = 0
+        self.overflowed = 0
+        self.duplicates = 0
+        self._sub = sub
+        self._handler = sub.handler
+        self._bell = bell
+        self._bell_key = bell_key(key_expr)
+        self._alarms = alarms
+        self._on_close = on_close
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _sample(self, s: Any) -> Sample | None:
+        """The Sample of a received zenoh sample, None for a doorbell."""
+        att = s.attachment
+        if att is not None and att.to_bytes() == self._bell:
+            return None
+        self.received += 1
+        return Sample(str(s.key_expr), s.payload.to_bytes())
+
+    def try_recv(self) -> Sample | None:
+        try_recv = self._handler.try_recv
+        try:
+            while (s := try_recv()) is not None:
+                sample = self._sample(s)
+                if sample is not None:
+                    return sample
+        except zenoh.ZError:  # undeclared (closed) and empty
+            pass
+        return None
+
+    def recv(self, timeout: float | None = None) -> Sample | None:
+        sample = self.try_recv()
+        if sample is not None or self._closed:
+            return sample
+        if timeout is not None:
+            if timeout <= 0.0:
+                return None
+            deadline = time.monotonic() + timeout
+            alarm = self._alarms.arm(deadline, self._bell_key)
+        try:
+            while True:
+                try:
+                    s = self._handler.recv()  # releases the GIL while it waits
+                except zenoh.ZError:  # undeclared (closed) and empty
+                    return None
+                sample = self._sample(s)
+                if sample is not None:
+                    return sample
+                # a doorbell: this wait's, an earlier wait's, or a sibling subscription's
+                if self._closed or (timeout is not None and time.monotonic() >= deadline):
+                    return None
+        finally:
+            if timeout is not None:
+                self._alarms.cancel(alarm)
+
+    def drain(self) -> list[Sample]:
+        out = []
+        while (sample := self.try_recv()) is not None:
+            out.append(sample)
+        return out
+
+    def close(self) -> None:
+        """Stop receiving; samples already queued can still be pulled. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._on_close()
 
 
 def _live_callback(sub: QueueSubscription):
@@ -207,6 +401,7 @@ def _live_callback(sub: QueueSubscription):
 def _open(conf: zenoh.Config, endpoints: Sequence[str], open_timeout: float) -> zenoh.Session:
     """zenoh.open, retried every 50 ms for up to open_timeout s (a client cannot open before its
     router listens)."""
+    use_lean_runtime()
     deadline = time.monotonic() + open_timeout
     while True:
         try:
@@ -249,7 +444,7 @@ class ZenohBus:
         self.declared_tokens: list[str] = []
         self._lock = threading.Lock()
         self._closed = False
-        self._subs: list[QueueSubscription] = []
+        self._subs: list[ZenohSubscription | QueueSubscription] = []
         # Zenoh undeclares a token when its Python object is dropped: the bus holds every token
         # until it is undeclared or the bus closes (as InMemoryBus does).
         self._tokens: list[ZenohToken] = []
@@ -259,6 +454,8 @@ class ZenohBus:
         )
         self._session = _open(conf, endpoints, open_timeout)
         self._liveliness = self._session.liveliness()
+        self._bell = secrets.token_bytes(16)  # marks this session's doorbells
+        self._alarms = _Alarms(_ringer(self._session, self._bell))
         # Safety net for a forgotten close(): the session is closed when the bus is garbage
         # collected, and at interpreter exit *before* threading waits for its threads (a
         # callback subscriber leaves a zenoh-created Python thread that threading._shutdown
@@ -291,15 +488,31 @@ class ZenohBus:
             self.declared_publications.append(key)
             return ZenohPublisher(self, key, pub)
 
-    def subscribe(self, key_expr: str, *, capacity: int | None = None) -> QueueSubscription:
+    def subscribe(
+        self, key_expr: str, *, capacity: int | None = None
+    ) -> ZenohSubscription | QueueSubscription:
+        """A subscription on key_expr: read from a Zenoh FIFO channel (nothing dropped), or
+        with a ``capacity`` a drop-oldest queue fed by a callback (overflow counted)."""
         check_key_expr(key_expr)
         with self._lock:
             self._check_open()
             handle: list[Any] = []
-            sub = QueueSubscription(
-                key_expr, capacity=capacity, on_close=lambda _s: self._undeclare(handle)
-            )
-            handle.append(self._session.declare_subscriber(key_expr, _data_callback(sub)))
+            if capacity is None:
+                handle.append(
+                    self._session.declare_subscriber(
+                        key_expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY)
+                    )
+                )
+                sub: ZenohSubscription | QueueSubscription = ZenohSubscription(
+                    key_expr, handle[0], self._bell, self._alarms, lambda: self._undeclare(handle)
+                )
+            else:
+                sub = QueueSubscription(
+                    key_expr, capacity=capacity, on_close=lambda _s: self._undeclare(handle)
+                )
+                handle.append(
+                    self._session.declare_subscriber(key_expr, _data_callback(sub, self._bell))
+                )
             self.declared_subscriptions.append(key_expr)
             self._subs.append(sub)
             return sub
@@ -382,9 +595,10 @@ class ZenohBus:
             self._closed = True
             subs, self._subs = self._subs, []
             self._tokens = []
+        self._alarms.close()
         for sub in subs:
             sub.close()
-        self._finalizer()  # closes the session, once
+        self._finalizer()  # closes the session, once (a FIFO recv then returns None)
 
     def __enter__(self) -> Self:
         return self
@@ -404,6 +618,16 @@ def at_thread_exit(fn: Callable[[], Any]) -> None:
             atexit.register(fn)
     except RuntimeError:  # interpreter already shutting down
         pass
+
+
+def _ringer(session: zenoh.Session, bell: bytes) -> Callable[[str], None]:
+    """Puts a doorbell on a key: session-local only (never on the network), marked by ``bell``."""
+    local = zenoh.Locality.SESSION_LOCAL
+
+    def ring(key: str) -> None:
+        session.put(key, b"", attachment=bell, allowed_destination=local)
+
+    return ring
 
 
 def _close_session(session: zenoh.Session) -> None:

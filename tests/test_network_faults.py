@@ -42,11 +42,13 @@ unavailable; namespaces, nft tables and processes are torn down in ``finally``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -71,8 +73,6 @@ SETS = [
     "--set",
     f"n_uavs={N_UAVS}",
     "--set",
-    f"duration={DURATION}",
-    "--set",
     "operator.segments=[]",
     "--set",
     "information.pattern=previous-tick",
@@ -80,7 +80,8 @@ SETS = [
 ENDPOINT = f"tcp/{ROUTER_IP}:7447"
 PROXY_PORT = 7448
 LOSS_PERCENT = 5
-DELAY_MS = 20
+DELAY_MS = 20  # the delay20 case, with a deadline covering the round trip
+RT_DELAY_MS = 2  # the largest one-way delay that stays bounded at the default deadline
 TABLE = "platoonloss"
 BOUND_M = 1.0  # final |h| and |e| below this (the paper scenario starts at 1 m)
 MONITOR_WAIT_TICKS = 2  # the monitor shows a tick once the newest is this far ahead (see above)
@@ -193,41 +194,88 @@ def input_timeouts_logged(log: Path, j: int) -> list[int]:
     return [int(k) for k in re.findall(rf"agent/{j} tick (\d+): input-timeout:", log.read_text())]
 
 
-@pytest.mark.integration
-@pytest.mark.parametrize(
-    "case",
-    # (Known limit, in the note: with the world's default real-time deadline (dt = 10 ms) below
-    # the 40 ms round trip through the proxy, every command of agents 3-4 misses and the world
-    # flies them on stale commands until the airframes diverge; the delay case therefore runs
-    # with --deadline-ms 100.)
-    ["loss5", "delay20"],
-)
-def test_real_network_faults_stay_bounded(tmp_path, case):
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Case:
+    """One real network fault: nftables loss on both agent hosts, or host B's agents through
+    tools.delay_proxy; the world's command deadline (None: its default, dt at pace realtime)."""
+
+    name: str
+    loss_percent: int = 0
+    delay_ms: float | None = None  # one-way delay of the proxy [ms]; None: no proxy
+    deadline_ms: float | None = None  # the world's --deadline-ms; None: the default
+    duration: float = DURATION  # simulated seconds, at pace realtime
+
+
+CASES = {
+    case.name: case
+    for case in (
+        Case(name="loss5", loss_percent=LOSS_PERCENT),
+        # a deadline covering the round trip through the proxy (2 x 2 x 20 ms plus margin): the
+        # world waits for host B's commands, so lockstep runs slower than real time
+        Case(name="delay20", delay_ms=DELAY_MS, deadline_ms=4 * DELAY_MS + 20),
+        # the world's default deadline: real-time pace, host B's commands held when late
+        Case(name=f"delay{RT_DELAY_MS}-realtime", delay_ms=RT_DELAY_MS),
+    )
+}
+
+
+@dataclass(slots=True, kw_only=True)
+class Run:
+    """What one run of a case left: its run folder, the role logs, exit statuses, nft drops."""
+
+    case: Case
+    out: Path
+    logs: Path
+    returncodes: dict[str, int | None] = field(default_factory=dict)
+    packets_dropped: int = 0
+    wall_s: float = 0.0
+
+
+def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
+    """Start the setup of the module docstring for ``case`` in ``tmp_path``, run it to the end
+    and tear it all down. ``strict`` (the test): every role must exit with status 0 in time.
+    Otherwise (a sweep, tolerant of a diverging run): once the world has exited, the recorder
+    and the monitor are interrupted if still running (they then write what arrived) and the
+    agents given a few seconds; exit statuses are returned, None for a killed role."""
     need_netns_and_nft()
     hosts = Hosts()
     procs: list[Proc] = []
-    out = tmp_path / "run"
-    logs = tmp_path / "logs"
-    logs.mkdir()
+    run = Run(case=case, out=tmp_path / "run", logs=tmp_path / "logs")
+    run.logs.mkdir(parents=True)
     faults = tmp_path / "faults.toml"
     faults.write_text(FAULTS_TOML)
-    run_id = f"nf-{case}-{os.getpid()}"
+    run_id = f"nf-{case.name}-{os.getpid()}"
     nft_hosts: list[str] = []
-    drops: dict[str, int] = {}
+    sets = [*SETS, "--set", f"duration={case.duration}"]
 
     def start(ns: str, name: str, *args: str) -> Proc:
-        proc = Proc(ns, logs / f"{name}.log", *args)
+        proc = Proc(ns, run.logs / f"{name}.log", *args)
         procs.append(proc)
         return proc
 
     def common(endpoint: str = ENDPOINT) -> list[str]:
-        return ["--scenario", "paper", *SETS, "--run", run_id, "--connect", endpoint]
+        return ["--scenario", "paper", *sets, "--run", run_id, "--connect", endpoint]
+
+    def finish(name: str, proc: Proc, timeout: float, log: str | None = None) -> None:
+        if strict:
+            code = proc.wait(timeout)
+            assert code == 0, (
+                proc.out[-3000:] + (run.logs / f"{log or name}.log").read_text()[-3000:]
+            )
+        else:
+            try:
+                code = proc.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                code = None
+        run.returncodes[name] = code
+
+    def interrupt(proc: Proc) -> None:
+        if proc.popen.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.popen.pid, signal.SIGINT)
 
     role = ["--faults", str(faults), "--pace", "realtime"]
-    # delay20: a command deadline covering the round trip through the proxy (2 x 2 x 20 ms plus
-    # margin), so the world waits for host B's commands: lockstep then runs slower than real
-    # time (pace realtime is a lower bound on the tick period).
-    world_extra = ["--deadline-ms", str(4 * DELAY_MS + 20)] if case == "delay20" else []
+    world_extra = [] if case.deadline_ms is None else ["--deadline-ms", f"{case.deadline_ms:g}"]
     t_start = time.monotonic()
     try:
         hosts.create()
@@ -237,11 +285,11 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
             pytest.skip(f"nft refused inside a namespace: {probe.stderr.strip()}")
         start(hosts.r, "router", "-m", "common.router", "--listen", ENDPOINT).wait_ready(20)
         endpoint_b = ENDPOINT
-        if case == "loss5":
+        if case.loss_percent:
             for ns in (hosts.a, hosts.b):
                 nft_hosts.append(ns)
-                add_loss(ns, LOSS_PERCENT)
-        else:
+                add_loss(ns, case.loss_percent)
+        if case.delay_ms is not None:
             proxy = start(
                 hosts.r,
                 "delay-proxy",
@@ -252,7 +300,7 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
                 "--to",
                 f"{ROUTER_IP}:7447",
                 "--delay-ms",
-                str(DELAY_MS),
+                f"{case.delay_ms:g}",
             )
             proxy.wait_ready(15)
             endpoint_b = f"tcp/{ROUTER_IP}:{PROXY_PORT}"
@@ -263,7 +311,7 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
             "tools.recorder",
             *common(),
             "--out",
-            str(out),
+            str(run.out),
             "--no-plots",
             "--serve-cache",
             "--timeout",
@@ -276,7 +324,7 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
             "monitor",
             *common(),
             "--out",
-            str(out),
+            str(run.out),
             "--max-wait-ticks",
             str(MONITOR_WAIT_TICKS),
         )
@@ -294,12 +342,15 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
         world = start(
             hosts.r, "world", "-m", "world", *common(), *role, *world_extra, "--start-timeout", "60"
         )
-        assert world.wait(90) == 0, (logs / "world.log").read_text()[-3000:]
-        assert recorder.wait(60) == 0, (logs / "recorder.log").read_text()[-3000:]
-        assert monitor.wait(60) == 0, monitor.out[-3000:] + (logs / "monitor.log").read_text()
+        finish("world", world, case.duration * 10 + 60)
+        if not strict and run.returncodes["world"] != 0:
+            interrupt(recorder)
+            interrupt(monitor)
+        finish("recorder", recorder, 60)
+        finish("monitor", monitor, 60 if strict else 15)
         for j, a in enumerate(agents, 1):
-            assert a.wait(20) == 0, (logs / f"agent-{j}.log").read_text()[-3000:]
-        drops = {ns: dropped(ns) for ns in nft_hosts}
+            finish(f"agent-{j}", a, 20 if strict else 5)
+        run.packets_dropped = sum(dropped(ns) for ns in nft_hosts)
     finally:
         for proc in reversed(procs):
             proc.kill()
@@ -307,18 +358,44 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
             nft(ns, "delete", "table", "inet", TABLE, check=False)
         hosts.close()
     assert all(ns not in ip("netns", "list").stdout for ns in (hosts.r, hosts.a, hosts.b))
+    run.wall_s = time.monotonic() - t_start
+    return run
 
-    metrics = json.loads((out / "metrics.json").read_text())
-    dist = metrics["distributed"]
-    assert dist["complete"], dist
+
+@dataclass(slots=True, kw_only=True)
+class Observed:
+    """A completed run read back: the recorder's metrics and time series, the world's and the
+    agents' own counts, the monitor's summary and its recording (the dashboard)."""
+
+    dist: dict
+    mon: dict
+    n_ticks: int
+    dt: float
+    world_misses: dict[int, int]  # UAV j -> the world's deadline misses
+    timeouts: dict[int, list[int]]  # agent j -> the ticks of its input timeouts (its log)
+    shown: range  # the ticks the dashboard showed
+    misses: dict[int, dict[int, float]]  # the dashboard's deadline-miss counter per UAV
+    age_of: dict[int, np.ndarray]  # follower j -> link age at every tick shown
+    link_drops: dict[int, dict[int, float]]  # the dashboard's link-drop counter per follower
+    late_at: dict[int, set[int]]  # follower j -> the ticks shown with link age > 0
+    rtf: list[float]  # the dashboard's world/rtf series
+    shown_timeouts: dict[int, list[int]]  # agent j -> ticks of its timeouts in the event log
+    figures: dict
+
+
+def observe(run: Run) -> Observed:
+    """Read a completed run back and compute its figures (module docstring)."""
+    case, out, logs = run.case, run.out, run.logs
+    dist = json.loads((out / "metrics.json").read_text())["distributed"]
     rec = read_timeseries(out / "timeseries.parquet")
     h = np.linalg.norm(rec.h, axis=-1)  # (T', N-1)
     e = np.linalg.norm(rec.e, axis=-1)  # (T', N)
-    assert np.isfinite(h).all() and np.isfinite(e).all()
     n_ticks = dist["ticks_expected"] - 1
-    dt = DURATION / n_ticks
+    dt = case.duration / n_ticks
     world_misses = {j: 0 for j in range(1, N_UAVS + 1)}
-    world_misses |= {int(j): int(c) for j, c in dist["world"]["deadline_misses"].items()}
+    world_misses |= {
+        int(j): int(c) for j, c in (dist["world"] or {}).get("deadline_misses", {}).items()
+    }
     timeouts = {j: input_timeouts_logged(logs / f"agent-{j}.log", j) for j in world_misses}
 
     # --- the dashboard: the monitor's recording, read back with Rerun's reader
@@ -344,11 +421,12 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
         return float(np.nanmax(a)) if np.isfinite(a).any() else None
 
     figures = {
-        "case": case,
-        "loss_percent": LOSS_PERCENT if case == "loss5" else 0,
-        "delay_ms": DELAY_MS if case.startswith("delay") else 0,
-        "world_deadline_ms": float(world_extra[1]) if world_extra else 10.0,
-        "packets_dropped": sum(drops.values()),
+        "case": case.name,
+        "loss_percent": case.loss_percent,
+        "delay_ms": case.delay_ms or 0,
+        "world_deadline_ms": case.deadline_ms if case.deadline_ms is not None else 1e3 * dt,
+        "duration_s": case.duration,
+        "packets_dropped": run.packets_dropped,
         "ticks": dist["ticks"],
         "wall_s": round(dist["wall_s"], 3),
         "real_time_factor": dist["real_time_factor"],
@@ -361,7 +439,9 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
         "max_h_m": float(h.max()),
         "max_h_after_1s_m": float(h[rec.t >= 1.0].max()),
         "final_h_m": float(h[-1].max()),
+        "max_e_after_1s_m": float(e[rec.t >= 1.0].max()),
         "final_e_m": float(e[-1].max()),
+        "finite": bool(np.isfinite(h).all() and np.isfinite(e).all()),
         "dashboard": {
             "max_wait_ticks": MONITOR_WAIT_TICKS,
             "ticks_shown": len(shown),
@@ -375,47 +455,78 @@ def test_real_network_faults_stay_bounded(tmp_path, case):
             "monitor_lag_ms": {q: ms(lag[q]) for q in ("p50", "p99", "max")},
             "monitor_cost_ms_per_tick": mon["cost_ms_per_tick"],
         },
-        "test_wall_s": round(time.monotonic() - t_start, 1),
+        "test_wall_s": round(run.wall_s, 1),
     }
+    return Observed(
+        dist=dist,
+        mon=mon,
+        n_ticks=n_ticks,
+        dt=dt,
+        world_misses=world_misses,
+        timeouts=timeouts,
+        shown=shown,
+        misses=misses,
+        age_of=age_of,
+        link_drops=link_drops,
+        late_at=late_at,
+        rtf=rtf,
+        shown_timeouts=shown_timeouts,
+        figures=figures,
+    )
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("name", list(CASES))
+def test_real_network_faults_stay_bounded(tmp_path, name):
+    case = CASES[name]
+    run = run_case(tmp_path, case)
+    obs = observe(run)
+    dist, mon, figures = obs.dist, obs.mon, obs.figures
     (tmp_path / "figures.json").write_text(json.dumps(figures, indent=2))
     print(f"\nFIGURES {json.dumps(figures)}")
+    assert dist["complete"], dist
+    assert figures["finite"], figures
     assert math.isfinite(figures["final_h_m"]) and figures["final_h_m"] < BOUND_M, figures
     assert figures["final_e_m"] < BOUND_M, figures
-    if case == "loss5":
+    if case.loss_percent:
         assert figures["packets_dropped"] > 0, "nftables dropped nothing: the loss is not real"
 
     # the dashboard saw the whole run (a partial first tick may be left out, monitor/ticks.py)
+    n_ticks, shown = obs.n_ticks, obs.shown
     assert mon["ended"] and mon["last_tick"] == n_ticks and len(shown) >= 0.9 * (n_ticks + 1), mon
     # deadline misses: the world's own count per UAV, each at the tick it happened
-    for j, counter in misses.items():
+    for j, counter in obs.misses.items():
         assert counter, f"no {dashboard.health_path(j, 'deadline_misses')} on the dashboard"
-        assert max(counter.values()) == world_misses[j], (j, world_misses)
-        assert len(increments(counter)) == world_misses[j], (j, sorted(increments(counter)))
+        assert max(counter.values()) == obs.world_misses[j], (j, obs.world_misses)
+        assert len(increments(counter)) == obs.world_misses[j], (j, sorted(increments(counter)))
     # link health: a link age at every tick shown, for every follower; the drops are its ticks
     # of age > 0; and each is a tick at which the world missed the sender's command (above)
-    for j, a in age_of.items():
+    for j, a in obs.age_of.items():
         entity = dashboard.health_path(j, "link_age")
         assert np.isfinite(a).all(), (
             f"{entity}: no value at ticks {np.flatnonzero(~np.isfinite(a))}"
         )
         assert (a >= 0).all() and (a <= np.arange(len(a)) + shown.start).all(), entity
-        assert link_drops[j], f"no {dashboard.health_path(j, 'link_drops')} on the dashboard"
-        assert max(link_drops[j].values()) == len(late_at[j]), (j, sorted(late_at[j])[:20])
-        not_missed = late_at[j] - increments(misses[j - 1])
+        drops = obs.link_drops[j]
+        assert drops, f"no {dashboard.health_path(j, 'link_drops')} on the dashboard"
+        assert max(drops.values()) == len(obs.late_at[j]), (j, sorted(obs.late_at[j])[:20])
+        not_missed = obs.late_at[j] - increments(obs.misses[j - 1])
         assert not not_missed, (
             f"link {j - 1}->{j} late at ticks {sorted(not_missed)[:20]} "
             f"without a deadline miss of UAV {j - 1}"
         )
-    assert sum(len(t) for t in late_at.values()) == mon["link_drops"], mon
+    assert sum(len(t) for t in obs.late_at.values()) == mon["link_drops"], mon
     # the agents' input timeouts: in the dashboard's event log at their ticks (the first few)
-    assert sum(len(t) for t in timeouts.values()) == figures["input_timeouts"], timeouts
-    for j, ticks in timeouts.items():
-        assert shown_timeouts[j] == ticks[:LOG_FIRST], (j, shown_timeouts[j], ticks)
+    assert sum(len(t) for t in obs.timeouts.values()) == figures["input_timeouts"], obs.timeouts
+    for j, ticks in obs.timeouts.items():
+        assert obs.shown_timeouts[j] == ticks[:LOG_FIRST], (j, obs.shown_timeouts[j], ticks)
     # the pace: the world's real-time factor as the dashboard shows it, and the delay's cost
     rtf_shown = figures["dashboard"]["real_time_factor_median"]
     assert rtf_shown is not None, "no world/rtf on the dashboard"
-    assert abs(rtf_shown / dist["real_time_factor"] - 1) < 0.25, (rtf, dist["real_time_factor"])
-    if case == "delay20":
-        round_trip = 2 * DELAY_MS / 1e3  # host B's state out and its command back, via the proxy
-        assert rtf_shown <= 1.1 * dt / round_trip, rtf
-        assert lag["p50"] >= round_trip, lag
+    assert abs(rtf_shown / dist["real_time_factor"] - 1) < 0.25, (obs.rtf, dist["real_time_factor"])
+    if case.delay_ms is not None:
+        round_trip = 2 * case.delay_ms / 1e3  # host B's state out and its command back
+        assert obs.dist["tick_latency_ms"]["p50"] >= 1e3 * round_trip, dist["tick_latency_ms"]
+        if case.deadline_ms is not None:  # the world waits for host B: the round trip paces it
+            assert rtf_shown <= 1.1 * obs.dt / round_trip, obs.rtf
+            assert mon["lag_s"]["p50"] >= round_trip, mon["lag_s"]
