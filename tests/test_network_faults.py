@@ -2,20 +2,50 @@
 faults"): namespaces joined by veth through a bridge, every address in 127.0.0.0/8.
 
     host R  (plt-r-<pid>): bridge br0 127.1.0.1; router tcp/127.1.0.1:7447, recorder, monitor,
-            world, leader (and, in the delay case, tools.delay_proxy on 127.1.0.1:7448)
+            world, leader (and, in the delay cases, tools.delay_proxy on 127.1.0.1:7448)
     host A  (plt-a-<pid>): eth0 127.1.0.2; agents 1-2
     host B  (plt-b-<pid>): eth0 127.1.0.3; agents 3-4
 
-Two cases, one real fault each:
-    loss5    nftables in both agent namespaces drops 5 % of the packets leaving and entering
-             eth0 (``numgen random mod 100 < 5 drop``); Zenoh over TCP retransmits
-    delay20  host B's agents connect to tools.delay_proxy (20 ms per chunk, each direction) in
-             front of the router instead of the router itself
+Three cases, one real fault each:
+    loss5           nftables in both agent namespaces drops 5 % of the packets leaving and
+                    entering eth0 (``numgen random mod 100 < 5 drop``); Zenoh over TCP retransmits
+    delay20         host B's agents connect to tools.delay_proxy (20 ms per chunk, each
+                    direction) in front of the router instead of the router itself, and the
+                    world's command deadline covers the round trip (``--deadline-ms 100``): the
+                    world waits for host B, so lockstep runs at ~dt / round trip (0.21x)
+    delay5-realtime the same proxy at 5 ms with the world's default deadline (dt = 10 ms at pace
+                    realtime): the world does not wait for host B and flies its UAVs on the
+                    newest command in; real-time pace (0.9x: the world's own publish and step
+                    come on top of its 10 ms wait), every command of host B misses (its round
+                    trip is the deadline) and is applied one tick late
+
+The boundary at the default deadline. A command that misses is replaced by the newest one in, so
+host B's UAVs fly with an actuation delay of ceil((round trip + processing) / dt) - 1 ticks, and
+UAV 4 one more once its predecessor's VnfMsg, which crosses the proxy twice, comes after its
+state. The local layer tolerates 2 ticks and not 3 (in-process, ``platoon sim`` with
+``delay_ticks`` on ``uav/*/cmd``: 2 ticks as without delay, 3 ticks diverge by t = 1.5 s).
+Measured (4 UAVs, 5-10 s, runs at load average <= 7, some with 2-4 busy loops beside; actuation
+delay of UAVs 3/4 (median) from the arrival times of states and commands on host R):
+
+    one-way delay [ms]     0      2      5      7      10       12     15       20
+    actuation [ticks]      0/0    0/0    1/1    1/1-2  2/2      2/3    3-4/4    4/5
+    runs bounded           1/1    1/1    10/10  5/5    7/8 (*)  0/2    0/2      0/1
+    tick latency p50 [ms]  5      8      14     18-24  27-30    34-35  46-61    59
+    real-time factor       1.00   1.00   0.89-0.92 (host B misses every tick)  0.77-0.89
+
+(*) the eighth ended at |e| 0.05 m but had |e| 22 m at its worst (4 busy loops beside): 10 ms has
+no margin. In the unbounded runs |e| never gets below 1 m after t = 1 s and they diverge (UAV 4
+first) within 1-2.2 s, so the case's 3 s and its bound on max |e| after 1 s would catch them. The
+case runs at 5 ms, where host B's commands may come up to 16 ms later before the limit. Under
+heavy load (load average 10-27 on 2 cores: a 25-UAV run at 100 Hz beside) 5 ms stayed bounded in
+2 runs of 5, 2, 10 and 20 ms diverged and 0 ms did not: the processing time then eats the margin
+(figures.json has the load average).
 
 The agents are started one process per agent (``python -m agent``, as ``platoon agents`` starts
 them). Pattern previous-tick, pace realtime, and a faults file with no link rules but the
 receiver policy ``propagate`` (staleness 50 ticks) for the agents and the world, so nothing
-stalls on late data: the run must complete and stay bounded (final |h|, |e| < 1 m, no NaN).
+stalls on late data: the run must complete and stay bounded (final |h|, |e| < 1 m, no NaN;
+delay5-realtime also max |h|, |e| < 1 m after the first second).
 
 The dashboard. The monitor (``python -m monitor``) runs on host R beside the router, as the
 supervisor starts it, and writes ``monitor.rrd`` into the run folder; it shows a tick once the
@@ -31,13 +61,19 @@ retransmission of 200 ms never would). The recording is read back with Rerun's r
       decided tick k, so a VnfMsg still missing then means the command missed the world too;
     - the dashboard's deadline misses per UAV equal the world's own count (its end summary);
     - the agents' input timeouts (their logs) are in the dashboard's event log at their ticks;
-    - the world's real-time factor on the dashboard agrees with the recorder's; in the delay
-      case it is at most dt over the round trip through the proxy, and the monitor's lag p50 is
-      at least that round trip (a tick is complete only when host B's commands are back).
-The figures (deadline misses, input timeouts, tick latency, max |h|, packets dropped, and the
-dashboard's max link age, link drops, monitor lag p50/p99) are printed and written to
-``figures.json`` in the test's tmp_path. Skipped with the reason when namespaces or nft are
-unavailable; namespaces, nft tables and processes are torn down in ``finally``.
+    - the world's real-time factor on the dashboard agrees with the recorder's.
+The delay really acted: the recorder's tick latency p50 (host R: last command in - first state
+out) is at least the round trip through the proxy; with the long deadline the real-time factor
+is at most dt over that round trip and the monitor's lag p50 at least it (a tick is complete
+only when host B's commands are back); with the default one, whose 10 ms the round trip fills,
+the world misses host B's commands at >= 95 % of the ticks (without the proxy: ~1 %) and still
+keeps real-time factor >= 0.5.
+The figures (deadline misses, input timeouts, tick latency, max |h|, |e|, packets dropped, and
+the dashboard's max link age, link drops, monitor lag p50/p99) are printed and written to
+``figures.json`` in the test's tmp_path. ``run_case`` and ``observe`` also serve sweeps over the
+delay (strict=False: a diverging run is read back, not failed). Skipped with the reason when
+namespaces or nft are unavailable; namespaces, nft tables and processes are torn down in
+``finally``.
 """
 
 from __future__ import annotations
@@ -81,7 +117,7 @@ ENDPOINT = f"tcp/{ROUTER_IP}:7447"
 PROXY_PORT = 7448
 LOSS_PERCENT = 5
 DELAY_MS = 20  # the delay20 case, with a deadline covering the round trip
-RT_DELAY_MS = 2  # the largest one-way delay that stays bounded at the default deadline
+RT_DELAY_MS = 5  # at the default deadline: bounded with margin (module docstring)
 TABLE = "platoonloss"
 BOUND_M = 1.0  # final |h| and |e| below this (the paper scenario starts at 1 m)
 MONITOR_WAIT_TICKS = 2  # the monitor shows a tick once the newest is this far ahead (see above)
@@ -456,6 +492,7 @@ def observe(run: Run) -> Observed:
             "monitor_cost_ms_per_tick": mon["cost_ms_per_tick"],
         },
         "test_wall_s": round(run.wall_s, 1),
+        "load_average_1min": os.getloadavg()[0],
     }
     return Observed(
         dist=dist,
@@ -526,7 +563,15 @@ def test_real_network_faults_stay_bounded(tmp_path, name):
     assert abs(rtf_shown / dist["real_time_factor"] - 1) < 0.25, (obs.rtf, dist["real_time_factor"])
     if case.delay_ms is not None:
         round_trip = 2 * case.delay_ms / 1e3  # host B's state out and its command back
-        assert obs.dist["tick_latency_ms"]["p50"] >= 1e3 * round_trip, dist["tick_latency_ms"]
+        assert dist["tick_latency_ms"]["p50"] >= 1e3 * round_trip, dist["tick_latency_ms"]
         if case.deadline_ms is not None:  # the world waits for host B: the round trip paces it
             assert rtf_shown <= 1.1 * obs.dt / round_trip, obs.rtf
             assert mon["lag_s"]["p50"] >= round_trip, mon["lag_s"]
+        else:  # the default deadline: real-time pace, bounded throughout, host B missing
+            assert figures["max_h_after_1s_m"] < BOUND_M, figures
+            assert figures["max_e_after_1s_m"] < BOUND_M, figures
+            assert rtf_shown >= 0.5, obs.rtf
+            if round_trip >= obs.dt:  # no command of host B can be in by the deadline
+                ticks = dist["ticks"]
+                for j in (3, 4):
+                    assert obs.world_misses[j] >= 0.95 * ticks, (j, obs.world_misses, ticks)
