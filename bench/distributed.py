@@ -2,16 +2,21 @@
 
     python bench/distributed.py [--n 25] [--seconds 10] [--probe] [--probe-seconds 5]
                                 [--cases chain-max,previous-tick-max,chain-realtime] [--json F]
+                                [--repeat R] [--no-pin] [--no-monitor]
 
 Cases (the paper scenario, dt = 0.01 s, one process per UAV, an embedded router on loopback):
     chain-max           information pattern chain, pace max (as fast as the lockstep allows)
     previous-tick-max   previous-tick, pace max
     chain-realtime      chain, pace realtime (deadline dt: a late command is held and counted)
     previous-tick-realtime
-For each: the real-time factor (simulated time / wall time of the tick loop, as the recorder saw
-it), the tick latency p50/p99 (a tick's first UavStateMsg to its last UavCmdMsg at the recorder),
-deadline misses (and their share of all N x ticks commands), and each process's CPU share while
-the world ticks (psutil, share of one core; the machine has ``os.cpu_count()`` of them).
+For each: the real-time factor (simulated time / wall time of the tick loop, by the router's
+timestamps of the samples as the recorder recorded them), the tick latency p50/p99 (a tick's first
+UavStateMsg to its last UavCmdMsg, as the router received them), deadline misses (and their share
+of all N x ticks commands), and each process's CPU share while the world ticks (psutil, share of
+one core; the machine has ``os.cpu_count()`` of them). ``--repeat R`` runs the cases R times,
+interleaved, and prints the median of each figure too (this machine's figures vary by 30 % from
+run to run). ``--no-pin``: the processes are not pinned to CPUs (tools/supervisor.py, "CPUs");
+``--no-monitor``: no Rerun monitor.
 
 ``--probe``: the largest N that still runs in real time, for each pattern of
 ``--probe-patterns`` and pace of ``--probe-paces``: at pace max a real-time factor >= 1, at pace
@@ -101,7 +106,16 @@ class CpuSampler(threading.Thread):
         return out
 
 
-def run_case(n: int, seconds: float, pattern: str, pace: str, out: Path) -> dict:
+def run_case(
+    n: int,
+    seconds: float,
+    pattern: str,
+    pace: str,
+    out: Path,
+    *,
+    pin: bool = True,
+    monitor: bool = True,
+) -> dict:
     cfg = RunConfig(
         scenario="paper",
         overrides=(f"duration={seconds}", f"information.pattern={pattern}"),
@@ -111,6 +125,8 @@ def run_case(n: int, seconds: float, pattern: str, pace: str, out: Path) -> dict
         quiet=True,
         plots=False,
         start_timeout_s=300.0,
+        pin=pin,
+        monitor=monitor,
     )
     sup = Supervisor(cfg)
     load_before = os.getloadavg()[0]
@@ -150,6 +166,7 @@ def run_case(n: int, seconds: float, pattern: str, pace: str, out: Path) -> dict
             "leader": shares.get("leader"),
             "recorder": shares.get("recorder"),
             "router": shares.get("router"),
+            "monitor": shares.get("monitor"),
             "supervisor": shares.get("supervisor"),
             "agent_mean": statistics.fmean(agents) if agents else None,
             "agent_max": max(agents) if agents else None,
@@ -177,15 +194,54 @@ def print_case(r: dict) -> None:
     )
     print(
         f"{'':>13} CPU share (1.0 = one core): world {_f(c['world'])}  leader {_f(c['leader'])}"
-        f"  recorder {_f(c['recorder'])}  router {_f(c['router'])}  supervisor "
+        f"  recorder {_f(c['recorder'])}  router {_f(c['router'])}  monitor {_f(c['monitor'])}"
+        f"  supervisor "
         f"{_f(c['supervisor'])}  agent mean {_f(c['agent_mean'])} max {_f(c['agent_max'])} "
         f"(all agents {_f(c['agents_total'])})  total {_f(c['total'])} of {os.cpu_count()}"
     )
     sys.stdout.flush()
 
 
+def medians(runs: list[dict]) -> dict:
+    """The median of each figure over repeated runs of one case (None where none has it)."""
+
+    def med(values):
+        values = [v for v in values if v is not None]
+        return statistics.median(values) if values else None
+
+    lat = [r["tick_latency_ms"] or {} for r in runs]
+    return {
+        "real_time_factor": med(r["real_time_factor"] for r in runs),
+        "latency_p50_ms": med(x.get("p50") for x in lat),
+        "latency_p99_ms": med(x.get("p99") for x in lat),
+        "deadline_miss_share": med(r["deadline_miss_share"] for r in runs),
+        "exit_codes": [r["exit_code"] for r in runs],
+        "cpu_share": {k: med(r["cpu_share"][k] for r in runs) for k in runs[0]["cpu_share"]},
+    }
+
+
+def print_medians(name: str, m: dict, n: int) -> None:
+    c = m["cpu_share"]
+    miss = m["deadline_miss_share"]
+    print(
+        f"median of {n} {name}: RTF {_f(m['real_time_factor'])}x  latency p50 "
+        f"{_f(m['latency_p50_ms'])} ms p99 {_f(m['latency_p99_ms'])} ms  misses "
+        f"{_f(None if miss is None else 100 * miss, '.3f')} %  exits {m['exit_codes']}\n"
+        f"{'':>13} CPU share: world {_f(c['world'])}  leader {_f(c['leader'])}  recorder "
+        f"{_f(c['recorder'])}  router {_f(c['router'])}  monitor {_f(c.get('monitor'))}  agent "
+        f"mean {_f(c['agent_mean'])} (all agents {_f(c['agents_total'])})  total {_f(c['total'])}"
+    )
+    sys.stdout.flush()
+
+
 def probe(
-    pattern: str, pace: str, seconds: float, step: int, tmp: Path, start: int = 25
+    pattern: str,
+    pace: str,
+    seconds: float,
+    step: int,
+    tmp: Path,
+    start: int = 25,
+    **opts,
 ) -> tuple[int, list]:
     """Largest N that runs in real time, doubling from ``start`` and then bisecting to within
     ``step``: at pace max, a real-time factor >= 1; at pace realtime, a completed run with
@@ -193,7 +249,7 @@ def probe(
     tried: list[dict] = []
 
     def ok(n: int) -> bool:
-        r = run_case(n, seconds, pattern, pace, tmp / f"probe-{pattern}-{pace}-{n}")
+        r = run_case(n, seconds, pattern, pace, tmp / f"probe-{pattern}-{pace}-{n}", **opts)
         tried.append(r)
         print_case(r)
         if r["exit_code"] != 0:
@@ -269,24 +325,44 @@ def main() -> int:
     p.add_argument("--probe-paces", default="max,realtime")
     p.add_argument("--probe-step", type=int, default=5, help="bisection resolution in N")
     p.add_argument("--json", help="also write every figure to this JSON file")
+    p.add_argument("--repeat", type=int, default=1, help="run the cases this many times")
+    p.add_argument("--no-pin", action="store_true", help="do not pin the processes to CPUs")
+    p.add_argument("--no-monitor", action="store_true", help="run without the Rerun monitor")
     args = p.parse_args()
+    opts = {"pin": not args.no_pin, "monitor": not args.no_monitor}
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
     results: dict = {"cpu_count": os.cpu_count(), "cases": [], "probe": {}}
-    print(f"{os.cpu_count()} cores; paper scenario, dt = 0.01 s, {args.seconds:g} s simulated")
+    print(
+        f"{os.cpu_count()} cores; paper scenario, dt = 0.01 s, {args.seconds:g} s simulated; "
+        f"processes {'pinned to' if opts['pin'] else 'free over'} the CPUs, "
+        f"{'with' if opts['monitor'] else 'without'} the monitor"
+    )
+    names = [name.strip() for name in args.cases.split(",") if name.strip()]
     with tempfile.TemporaryDirectory(prefix="platoon-bench-") as tmp:
         tmp = Path(tmp)
-        for name in args.cases.split(","):
-            pattern, pace = CASES[name.strip()]
-            r = run_case(args.n, args.seconds, pattern, pace, tmp / name)
-            results["cases"].append(r)
-            print_case(r)
+        for rep in range(args.repeat):
+            for name in names:
+                pattern, pace = CASES[name]
+                r = run_case(args.n, args.seconds, pattern, pace, tmp / f"{name}-{rep}", **opts)
+                results["cases"].append(r)
+                print_case(r)
+        if args.repeat > 1:
+            results["medians"] = {}
+            for name in names:
+                pattern, pace = CASES[name]
+                runs = [r for r in results["cases"] if (r["pattern"], r["pace"]) == CASES[name]]
+                m = medians(runs)
+                results["medians"][name] = m
+                print_medians(name, m, len(runs))
         if args.probe:
             for pattern in args.probe_patterns.split(","):
                 for pace in args.probe_paces.split(","):
                     pattern, pace = pattern.strip(), pace.strip()
-                    best_n, tried = probe(pattern, pace, args.probe_seconds, args.probe_step, tmp)
+                    best_n, tried = probe(
+                        pattern, pace, args.probe_seconds, args.probe_step, tmp, **opts
+                    )
                     results["probe"][f"{pattern}/{pace}"] = {"max_n": best_n, "runs": tried}
                     print(f"largest N in real time ({pattern}, pace {pace}): {best_n}")
     b = breakdown(args.n)

@@ -35,7 +35,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, Self, runtime_checkable
 
 PUT = "put"
@@ -51,12 +51,16 @@ class Sample:
     """One received sample: the concrete key it was put on and its payload.
 
     For liveliness subscriptions ``kind`` is PUT when the token appears and DELETE when it
-    goes away (payload empty); for data it is always PUT.
+    goes away (payload empty); for data it is always PUT. ``timestamp``: when the network
+    received it [s since the epoch, time.time()'s clock], one clock for every sample of a run:
+    over Zenoh the router's timestamp (a Zenoh router stamps every sample it routes), in memory
+    the hub's delivery; None if the transport gave none.
     """
 
     key: str
     payload: bytes
     kind: str = PUT
+    timestamp: float | None = field(default=None, compare=False)  # not part of the content
 
 
 # ---------------------------------------------------------------------------------------------
@@ -352,7 +356,7 @@ class InMemoryHub:
         with self._lock:
             routes = self._routes(key)
             if routes:
-                sample = Sample(key, payload)
+                sample = Sample(key, payload, PUT, time.time())
                 for sub in routes:
                     sub.push(sample)
 

@@ -3,9 +3,6 @@
 No ``zenohd`` binary is available here, and a Python router session routes, timestamps and
 enforces access control like zenohd (/work/shared/PLATFORM.md). Multicast scouting is off and
 the router listens only on the endpoints given, loopback (127.0.0.0/8) unless allowed otherwise.
-Its Zenoh runtimes run on two threads (common.zenoh_bus.LEAN_RUNTIME): receiving and routing
-on one, sending on the other. It routes about 7,500 small messages per second for 25 agents at
-100 Hz; on 2 cores that costs about 40 % less CPU than Zenoh's default six threads.
 
     python -m common.router --listen tcp/127.0.0.1:7447
 
@@ -27,12 +24,7 @@ from typing import Any, Self
 
 import zenoh
 
-from common.zenoh_bus import (
-    DEFAULT_LEASE_MS,
-    at_thread_exit,
-    make_config,
-    use_lean_runtime,
-)
+from common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
 
 log = logging.getLogger("platoon.router")
 
@@ -109,7 +101,6 @@ def start_router(
         for ep in endpoints:
             check_loopback_endpoint(ep)
     conf = make_config("router", listen=endpoints, lease_ms=lease_ms, extra=extra_config)
-    use_lean_runtime()  # common/zenoh_bus.py: two runtime threads instead of six
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:

@@ -50,6 +50,7 @@ import math
 import numbers
 import operator
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -363,11 +364,14 @@ def encode(msg: Message) -> bytes:
     spec = _SCHEMAS.get(cls)
     if spec is None:
         raise TypeError(f"not a wire message: {cls.__name__}")
-    out: dict[str, Any] = {"schema": SCHEMA_VERSION, "type": cls.TAG}
-    for name, kind, max_len in spec:
-        out[name] = _check_value(
-            kind, _plain(kind, getattr(msg, name), name), name, max_len, EncodeError
-        )
+    fast = _FAST.get(cls)
+    out = None if fast is None else fast.plain(msg)
+    if out is None:  # a text message, or something to convert or refuse: every field checked
+        out = {"schema": SCHEMA_VERSION, "type": cls.TAG}
+        for name, kind, max_len in spec:
+            out[name] = _check_value(
+                kind, _plain(kind, getattr(msg, name), name), name, max_len, EncodeError
+            )
     data = add_checksum(msgpack.packb(out, use_bin_type=True))
     if len(data) > MAX_PAYLOAD:
         raise EncodeError("too-large", f"{len(data)} bytes > {MAX_PAYLOAD}")
@@ -448,7 +452,12 @@ def decode(data: bytes, expected: type | None = None) -> Message:
             raise DecodeError("missing-field", f"{tag}: {', '.join(sorted(missing))}")
         extra = sorted(repr(k)[:40] for k in keys - want)
         raise DecodeError("extra-field", f"{tag}: {', '.join(extra[:5])}")
-    kwargs: dict[str, Any] = {}
+    fast = _FAST.get(cls)
+    if fast is not None:
+        msg = fast.message(d)
+        if msg is not None:
+            return msg
+    kwargs: dict[str, Any] = {}  # something to convert or refuse: field by field, in order
     for name, kind, max_len in _SCHEMAS[cls]:
         v = _check_value(kind, d[name], name, max_len, DecodeError)
         if kind == _VEC3:
@@ -457,6 +466,109 @@ def decode(data: bytes, expected: type | None = None) -> Message:
             v = _array(v, (3, 3))
         kwargs[name] = v
     return cls(**kwargs)
+
+
+class _FastPath:
+    """encode / decode of a message without text fields when every value is already what the
+    wire wants (ints, floats, float64 arrays of the right shape, all finite, R a rotation): the
+    common case. It only accepts; anything else (an int for a float, a NaN, a bad shape, ...)
+    returns None and the field-by-field path converts it or refuses it with its exact reason,
+    so both paths give the same bytes, messages and errors.
+
+    Per message class, the two functions are generated once from its schema (as dataclasses
+    generates ``__init__``): straight-line code, no loop over field kinds. Decoding, the arrays
+    of one message are read-only views of one float64 array (one np.array of all their values
+    instead of one per field). Finiteness is one check, ``isfinite(sum(values))``: a NaN or an
+    infinity makes the sum non-finite (so does an overflowing sum of finite values, which then
+    takes the checking path and passes).
+    """
+
+    def __init__(self, cls: type) -> None:
+        spec = [(name, kind) for name, kind, _ in _SCHEMAS[cls]]
+        ints = [(n, 1 if k == _INDEX else 0) for n, k in spec if k in (_TICK, _INDEX)]
+        floats = [n for n, k in spec if k == _FLOAT]
+        arrays = [(n, 3 if k == _VEC3 else 9) for n, k in spec if k in (_VEC3, _ROT)]
+        rots, offset, views = [], 0, []
+        for n, size in arrays:
+            view = f"base[{offset}:{offset + size}]"
+            views.append(f"{n}={view}.reshape(3, 3)" if size == 9 else f"{n}={view}")
+            if size == 9:
+                rots.append(f"flat[{offset}:{offset + size}], {n!r}")
+            offset += size
+        all_floats = " + ".join([f"[{', '.join(floats)}]"] * bool(floats) + ["flat"] * bool(arrays))
+        dec = [
+            "def message(d):",
+            f"    {', '.join(n for n, _ in spec)}, = map(d.__getitem__, NAMES)",
+        ]
+        for n, lo in ints:
+            dec.append(f"    if type({n}) is not int or {n} < {lo}: return None")
+        for n in floats:
+            dec.append(f"    if type({n}) is not float: return None")
+        for n, size in arrays:
+            dec.append(f"    if type({n}) is not list or len({n}) != {size}: return None")
+        if arrays:
+            dec.append(f"    flat = {' + '.join(n for n, _ in arrays)}")
+            dec.append("    if set(map(type, flat)) != FLOAT: return None")
+        if floats or arrays:
+            dec.append(f"    if not isfinite(sum({all_floats})): return None")
+        for r in rots:
+            dec.append(f"    if not rotation_ok({r}): return None")
+        if arrays:
+            dec.append("    base = array(flat, dtype=float64)")
+            dec.append("    base.flags.writeable = False")
+        kw = [f"{n}={n}" for n, _ in ints] + [f"{n}={n}" for n in floats] + views
+        dec.append(f"    return cls({', '.join(kw)})")
+        enc = [
+            "def plain(msg):",
+            f"    {', '.join(n for n, _ in spec)}, = [getattr(msg, n) for n in NAMES]",
+        ]
+        for n, lo in ints:
+            enc.append(f"    if type({n}) is not int or {n} < {lo}: return None")
+        for n in floats:
+            enc.append(f"    if type({n}) is not float: return None")
+        for n, size in arrays:
+            shape = "(3,)" if size == 3 else "(3, 3)"
+            enc.append(f"    if type({n}) is not ndarray or {n}.dtype != float64: return None")
+            enc.append(f"    if {n}.shape != {shape}: return None")
+            enc.append(f"    {n} = {n}.ravel().tolist()")
+        if arrays:
+            enc.append(f"    flat = {' + '.join(n for n, _ in arrays)}")
+        if floats or arrays:
+            enc.append(f"    if not isfinite(sum({all_floats})): return None")
+        for r in rots:
+            enc.append(f"    if not rotation_ok({r}): return None")
+        fields = ", ".join(f"{n!r}: {n}" for n, _ in spec)
+        enc.append(f"    return {{'schema': {SCHEMA_VERSION}, 'type': {cls.TAG!r}, {fields}}}")
+        env = {
+            "NAMES": tuple(n for n, _ in spec),
+            "FLOAT": {float},
+            "cls": cls,
+            "isfinite": math.isfinite,
+            "rotation_ok": _rotation_ok,
+            "array": np.array,
+            "float64": np.float64,
+            "ndarray": np.ndarray,
+        }
+        self.source = "\n".join(dec) + "\n\n" + "\n".join(enc)  # to read: print(_FAST[cls].source)
+        exec(self.source, env)  # noqa: S102 -- generated from our own schema only
+        self.message: Callable[[dict], Any | None] = env["message"]
+        self.plain: Callable[[Any], dict[str, Any] | None] = env["plain"]
+
+
+def _rotation_ok(r: list[float], name: str) -> bool:
+    try:
+        _check_rotation(r, name, DecodeError)
+    except DecodeError:
+        return False
+    return True
+
+
+# the fast path of every message without text fields
+_FAST: dict[type, _FastPath] = {
+    cls: _FastPath(cls)
+    for cls in MESSAGE_TYPES
+    if all(kind != _TEXT for _, kind, _ in _SCHEMAS[cls])
+}
 
 
 def messages_equal(a: Any, b: Any) -> bool:

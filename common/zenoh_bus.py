@@ -8,8 +8,9 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 * Publishers are declared reliable with ``CongestionControl.BLOCK``: the default DROP silently
   loses messages under load.
 * Data subscriptions (:class:`ZenohSubscription`) are read straight from a Zenoh FIFO channel
-  by the role's own thread: no Python callback and no Python thread per sample (one thread
-  hand-off and GIL transfer per sample less than a callback subscriber; measured below). The
+  by the role's own thread: no Python callback and no Python thread per sample (a callback
+  subscriber runs each sample on a Python thread of its own, which then hands it over: one
+  more thread wake-up and GIL transfer per sample, 25-35 us of CPU measured here). The
   channel is bounded only nominally (``FIFO_CAPACITY``, allocated as it fills): a full channel
   makes Zenoh wait (backpressure, as BLOCK does), it never drops. A ``recv`` with a timeout
   that expires is woken by a doorbell: a session-local put (``Locality.SESSION_LOCAL``: it never
@@ -17,14 +18,9 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
   and never handed to the role; one alarm thread per bus rings it (:class:`_Alarms`). A
   subscription with a ``capacity`` keeps the callback path into a
   :class:`common.bus.QueueSubscription` (drop-oldest, overflow counted, never silent).
-* Every session of this module (clients, and the router of common/router.py) runs Zenoh's
-  runtimes on two threads (``ZENOH_RUNTIME`` = :data:`LEAN_RUNTIME`, unless the environment
-  sets its own) instead of six (app, acc, tx, rx x2, net): 27 processes share 2 cores, and
-  handing every message between the runtimes' threads cost more than the work (the router's
-  CPU per message -40 % measured). tx keeps a thread of its own: with tx on the receiving
-  thread as well, a router whose rx waits (BLOCK) for room in a tx queue waits for itself;
-  measured, 5000 back-to-back 4 KB puts through such a router stalled for seconds and some
-  arrived corrupt.
+* A received sample carries its Zenoh timestamp as ``Sample.timestamp`` (seconds since the
+  epoch): a Zenoh router stamps every sample it routes (``timestamping`` is on for routers by
+  default), so every sample of a run has a time on the router's one clock.
 * Liveliness: :meth:`ZenohBus.liveliness_token` declares a token; :meth:`ZenohBus.alive` asks
   the network (a liveliness ``get``, bounded by ``alive_timeout``); :meth:`subscribe_alive`
   streams PUT / DELETE changes, de-duplicated (Zenoh 1.10 repeats a token's PUT to a
@@ -40,6 +36,10 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 * The session is always closed: ``close()`` is idempotent, the bus is a context manager, and a
   finaliser closes a forgotten bus when it is collected or at interpreter exit, before Python
   joins its threads (an unclosed session with a callback subscriber hangs the process at exit).
+* Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset). Measured: with every
+  process pinned to one CPU (the supervisor's default, tools/supervisor.py), handing rx, acc and
+  net over to one thread was no faster; handing tx over to that thread as well stalled a router
+  under a burst of BLOCK puts for seconds and delivered some of it corrupt.
 """
 
 from __future__ import annotations
@@ -49,7 +49,6 @@ import heapq
 import itertools
 import json
 import logging
-import os
 import secrets
 import threading
 import time
@@ -71,22 +70,8 @@ from common.bus import (
 )
 
 DEFAULT_LEASE_MS = 1000
-# Zenoh's runtimes (RON, read once per process when the first session opens): rx, acc and net
-# handed over to app, one worker thread; tx keeps its own one (module docstring: never hand tx
-# over to the thread that receives)
-LEAN_RUNTIME = (
-    "(app: (worker_threads: 1), acc: (handover: app), rx: (handover: app), net: (handover: app), "
-    "tx: (worker_threads: 1))"
-)
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
 BELL_CHUNK = "_wake"  # a doorbell's key: the subscription's key with each wildcard this chunk
-
-
-def use_lean_runtime() -> None:
-    """Run Zenoh's runtimes on two threads in this process (module docstring), unless the
-    environment already sets ``ZENOH_RUNTIME``; effective only before the first session opens,
-    and inherited by child processes."""
-    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
 
 
 def make_config(
@@ -110,9 +95,6 @@ def make_config(
     if listen or mode != "client":
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
-    # no shared memory (module docstring): every message here is small, and a received sample
-    # in SHM can be overwritten by its publisher while it waits in a subscriber's channel
-    conf.insert_json5("transport/shared_memory/enabled", "false")
     for path, value in (extra or {}).items():
         conf.insert_json5(path, json.dumps(value))
     return conf
@@ -220,9 +202,14 @@ def _data_callback(sub: QueueSubscription, bell: bytes):
         att = s.attachment
         if att is not None and att.to_bytes() == bell:
             return  # a doorbell of this session's FIFO subscriptions
-        push(Sample(str(s.key_expr), s.payload.to_bytes()))
+        push(Sample(str(s.key_expr), s.payload.to_bytes(), PUT, _seconds(s.timestamp)))
 
     return on_sample
+
+
+def _seconds(ts: Any) -> float | None:
+    """A Zenoh timestamp as seconds since the epoch (None: no timestamp)."""
+    return None if ts is None else ts.get_time_as_ntp64().as_secs_f64()
 
 
 def bell_key(key_expr: str) -> str:
@@ -325,7 +312,7 @@ class ZenohSubscription:
         if att is not None and att.to_bytes() == self._bell:
             return None
         self.received += 1
-        return Sample(str(s.key_expr), s.payload.to_bytes())
+        return Sample(str(s.key_expr), s.payload.to_bytes(), PUT, _seconds(s.timestamp))
 
     def try_recv(self) -> Sample | None:
         try_recv = self._handler.try_recv
@@ -401,7 +388,6 @@ def _live_callback(sub: QueueSubscription):
 def _open(conf: zenoh.Config, endpoints: Sequence[str], open_timeout: float) -> zenoh.Session:
     """zenoh.open, retried every 50 ms for up to open_timeout s (a client cannot open before its
     router listens)."""
-    use_lean_runtime()
     deadline = time.monotonic() + open_timeout
     while True:
         try:

@@ -730,10 +730,11 @@ def distributed_run(
         procs.append(mon)
         url = mon.wait_for("WEB ", 60).split(" ", 1)[1] if web else None
         mon.wait_for("READY", 60)
+        # this test runs its own monitor on the run folder: not a second one (--no-monitor)
         sup = Proc(
             sys.executable, "-m", "tools", "run", "paper", "--connect", endpoint, "--run-id", run,
             "--out", str(out), "-q", "--no-plots", "--no-monitor", *set_args,
-        )  # fmt: skip  (this test runs its own monitor on the run folder: not a second one)
+        )  # fmt: skip
         procs.append(sup)
         assert sup.popen.wait(240) == 0, "\n".join(sup.lines[-40:])
         if web:

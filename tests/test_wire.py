@@ -489,6 +489,100 @@ def test_deep_nesting_is_malformed_not_a_crash():
 
 
 # ---------------------------------------------------------------------------------------------
+# The fast path (common.wire._FastPath) accepts or defers, never decides differently
+
+
+def outcome(fn, *args):
+    """What a call gives: ("ok", value) or ("refused", reason, detail)."""
+    try:
+        return ("ok", fn(*args))
+    except wire.WireError as exc:
+        return ("refused", exc.reason, exc.detail)
+
+
+def checking_path(fn, *args):
+    """fn(*args) with the fast path off: every field checked one by one."""
+    saved, wire._FAST = wire._FAST, {}
+    try:
+        return outcome(fn, *args)
+    finally:
+        wire._FAST = saved
+
+
+def same(a, b) -> bool:
+    if a[0] != b[0]:
+        return False
+    if a[0] == "refused":
+        return a == b
+    x, y = a[1], b[1]
+    return x == y if isinstance(x, bytes) else messages_equal(x, y)
+
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
+def test_fast_path_takes_every_valid_message_without_text(msg):
+    fast = wire._FAST.get(type(msg))
+    if type(msg) is EventMsg:
+        assert fast is None  # text fields: always the checking path
+        return
+    assert fast.plain(msg) == as_wire_dict(msg)
+    back = fast.message(as_wire_dict(msg))
+    assert messages_equal(back, msg)
+    assert all(not getattr(back, n).flags.writeable for n in msg.__slots__ if n in ("p", "R"))
+    assert same(outcome(encode, msg), checking_path(encode, msg))
+    assert same(outcome(decode, encode(msg)), checking_path(decode, encode(msg)))
+
+
+@fuzz
+@given(which=st.integers(0, len(sample_messages()) - 1), data=st.data())
+def test_fast_path_decodes_exactly_as_the_checking_path(which, data):
+    d = as_wire_dict(sample_messages()[which])
+    for _ in range(data.draw(st.integers(1, 3))):
+        key = data.draw(st.sampled_from(sorted(d)))
+        if isinstance(d[key], list) and d[key] and data.draw(st.booleans()):
+            i = data.draw(st.integers(0, len(d[key]) - 1))
+            d[key][i] = data.draw(msgpack_leaf | st.sampled_from([math.nan, -math.inf, 1e308]))
+        else:
+            d[key] = data.draw(msgpack_value | st.sampled_from([math.nan, 1, True, -1, 2.5]))
+    frame = pack(d)
+    assert same(outcome(decode, frame), checking_path(decode, frame))
+
+
+odd_values = st.sampled_from(
+    [
+        math.nan,
+        math.inf,
+        1,
+        True,
+        -1,
+        np.float64(2.5),
+        np.int64(3),
+        np.array([1.0, 2.0, 3.0], dtype=np.float32),
+        np.array([1, 2, 3]),
+        [1.0, 2.0, 3.0],
+        np.zeros(4),
+        np.eye(3),
+        np.eye(3)[::-1],
+        np.eye(3).T,
+        np.full((3, 3), 1e308),
+        np.array([1e308, 1e308, 0.0]),
+        "x",
+        None,
+    ]
+)
+
+
+@fuzz
+@given(which=st.integers(0, len(sample_messages()) - 2), data=st.data())
+def test_fast_path_encodes_exactly_as_the_checking_path(which, data):
+    msg = sample_messages()[which]  # not the EventMsg (no fast path)
+    fields = {n: getattr(msg, n) for n in msg.__slots__}
+    for _ in range(data.draw(st.integers(1, 2))):
+        fields[data.draw(st.sampled_from(sorted(fields)))] = data.draw(odd_values)
+    odd = type(msg)(**fields)
+    assert same(outcome(encode, odd), checking_path(encode, odd))
+
+
+# ---------------------------------------------------------------------------------------------
 # LinkGuard
 
 

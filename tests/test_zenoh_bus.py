@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 from common import keys, wire
 from common.bus import DELETE, PUT, Bus, BusError, check_key_expr, includes
 from common.router import check_loopback_endpoint, free_port, start_router
-from common.zenoh_bus import ZenohBus
+from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "zt"
@@ -110,7 +110,7 @@ PUBLISHER = textwrap.dedent(
     import sys, time
     import numpy as np
     from common import keys, wire
-    from common.zenoh_bus import ZenohBus
+    from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
     endpoint, run, n, size = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     with ZenohBus(endpoint) as bus:
         pub = bus.publisher(keys.uav_cmd(run, 1) if size == "small" else keys.events(run))
@@ -135,7 +135,7 @@ TOKEN_HOLDER = textwrap.dedent(
     """
     import sys, time
     from common import keys
-    from common.zenoh_bus import ZenohBus
+    from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
     endpoint, run, role = sys.argv[1], sys.argv[2], sys.argv[3]
     with ZenohBus(endpoint) as bus:
         bus.liveliness_token(keys.alive(run, role))
@@ -274,7 +274,7 @@ def test_router_process_stops_on_signal(sig):
 FORGETFUL = textwrap.dedent(
     """
     from common.router import free_port, start_router
-    from common.zenoh_bus import ZenohBus
+    from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(endpoint)
     bus = ZenohBus(endpoint)
@@ -326,13 +326,15 @@ def test_in_process_router_and_two_buses():
             assert pub.wait_matched(5.0)
             assert a.declared_publications == [keys.vnf(RUN, 1)]
             assert a.declared_subscriptions == [keys.vnf(RUN, 1)]
+            # matched is true at once (sub_a is local): b's token, declared after sub_b on the
+            # same link, shows the router has sub_b too (as the roles' tokens do)
+            tok = b.liveliness_token(keys.alive(RUN, "leader"))
+            assert b.declared_tokens == [keys.alive(RUN, "leader")]
+            assert wait_until(lambda: a.alive(keys.all_alive(RUN)) == {tok.key}, 5.0)
             pub.put(b"hello")
             for sub in (sub_a, sub_b):
                 s = sub.recv(timeout=5.0)
                 assert s is not None and s.payload == b"hello" and s.key == keys.vnf(RUN, 1)
-            tok = b.liveliness_token(keys.alive(RUN, "leader"))
-            assert b.declared_tokens == [keys.alive(RUN, "leader")]
-            assert wait_until(lambda: a.alive(keys.all_alive(RUN)) == {tok.key}, 5.0)
             tok.undeclare()
             assert wait_until(lambda: a.alive(keys.all_alive(RUN)) == set(), 5.0)
             sub_b.close()
@@ -381,6 +383,60 @@ def test_liveliness_changes_are_reported_once_while_alive_is_polled():
                 assert [s.kind for s in watch.drain()] == [PUT, DELETE], trial
                 suppressed += watch.duplicates
         print(f"\n{suppressed} repeated liveliness PUTs suppressed in 20 trials")
+
+
+@pytest.mark.integration
+def test_fifo_subscription_timeouts_doorbells_and_close():
+    """A data subscription is read from a Zenoh FIFO channel: recv(timeout) returns None on time
+    (woken by a session-local doorbell), data wakes it at once, doorbells (its own, a sibling
+    subscription's, one left from an earlier wait) never reach the caller, nor a callback
+    subscription of the same session, nor another session; close() wakes a blocked recv."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_router(endpoint), ZenohBus(endpoint) as a, ZenohBus(endpoint) as b:
+        exact = a.subscribe(keys.vnf(RUN, 1))
+        star = a.subscribe(keys.all_vnfs(RUN))  # the doorbell of `exact` matches it too
+        ring = a.subscribe(keys.all_vnfs(RUN), capacity=8)  # the callback path
+        other = b.subscribe(keys.everything(RUN))
+        assert isinstance(exact, ZenohSubscription) and not isinstance(ring, ZenohSubscription)
+        tok = a.liveliness_token(keys.alive(RUN, "leader"))  # a's subscriptions are routed
+        assert wait_until(lambda: b.alive(keys.all_alive(RUN)) == {tok.key}, 5.0)
+        for timeout in (0.02, 0.1, 0.3):
+            t0 = time.monotonic()
+            assert exact.recv(timeout=timeout) is None
+            took = time.monotonic() - t0
+            assert timeout <= took < timeout + 0.25, (timeout, took)
+        t0 = time.monotonic()
+        assert star.recv(timeout=0.05) is None
+        assert time.monotonic() - t0 < 0.3
+        assert exact.recv(timeout=0) is None and exact.try_recv() is None
+        pub = b.publisher(keys.vnf(RUN, 1))
+        threading.Timer(0.1, pub.put, args=(b"late",)).start()
+        t0 = time.monotonic()
+        got = exact.recv(timeout=5.0)  # woken by the data, not by the 5 s deadline
+        assert got is not None and got.payload == b"late" and time.monotonic() - t0 < 2.0
+        for sub in (star, ring, other):
+            got = sub.recv(timeout=2.0)
+            assert got is not None and got.payload == b"late"
+        time.sleep(0.2)  # any doorbell still on its way has arrived
+        for sub in (exact, star, ring, other):
+            assert sub.drain() == []
+        assert ring.overflowed == 0 and exact.overflowed == 0
+        assert exact.received == 1 and star.received == 1
+
+        threading.Timer(0.2, exact.close).start()
+        t0 = time.monotonic()
+        assert exact.recv() is None  # no timeout: only the close ends it
+        assert time.monotonic() - t0 < 2.0 and exact.closed
+        pub.put(b"after close")
+        assert exact.recv(timeout=0.2) is None
+        assert star.recv(timeout=2.0).payload == b"after close"
+    assert exact.recv(timeout=0.1) is None and star.try_recv() is None  # bus closed
+
+
+def test_bell_key_is_a_concrete_key_its_expression_matches():
+    for expr in ("a/b", "a/*/c", "a/**", "**", "*/x/**"):
+        key = bell_key(expr)
+        assert "*" not in key and includes(expr, key), expr
 
 
 @pytest.mark.integration

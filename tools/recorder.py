@@ -4,9 +4,12 @@ that ``platoon sim`` writes (docs/DISTRIBUTED.md).
     python -m tools.recorder --scenario paper --run RUN --connect tcp/127.0.0.1:7447 --out DIR
 
 It subscribes to ``platoon/<run>/**`` (common/keys.py) and prints ``READY`` once subscribed. It
-keeps the raw samples with their arrival time, decodes them with common.wire when the bus is idle
-(and whatever is left after the run), and assembles per tick, as tools.simulation._record_tick does
-in process:
+reads the bus in windows: woken by a sample, it takes what has queued, decodes it with common.wire,
+and sleeps ``BATCH_S`` before it takes the next, so it wakes a few times per tick instead of once
+per sample (75 samples per tick at 25 UAVs; per sample, the wake-up cost more than the decoding).
+Each sample is stamped with its ``Sample.timestamp``, the time the router received it (a Zenoh
+router stamps every sample it routes), else its arrival here (to within BATCH_S). It assembles per
+tick, as tools.simulation._record_tick does in process:
 
     VNF state   p_N, R_N, s, s_dot, w, u_LI, theta     from VnfMsg j at tick k
     UAV state   p_B, R_B, p_B_dot, f_t, v_w             from UavStateMsg j at tick k
@@ -19,8 +22,8 @@ When the world's EventMsg ``end`` arrives (and the last tick's messages are in, 
 ``end_grace_s`` has passed) it writes the run folder (tools/runfolder.py) and exits 0. Its
 metrics.json gains a ``distributed`` section: the real-time factor (simulated time over the wall
 time from the first tick-0 state to the last command), the tick latency (from a tick's first
-UavStateMsg to its last UavCmdMsg, as the recorder receives them) p50/p99, deadline misses and
-every other event kind counted, and the refused messages counted by reason.
+UavStateMsg to its last UavCmdMsg, by their stamps: as the router received them) p50/p99,
+deadline misses and every other event kind counted, and the refused messages counted by reason.
 
 A message the wire refuses, one on a key that does not match its type or sender, a duplicate of
 a (kind, UAV, tick) already held and a tick beyond the scenario's end are counted by reason and
@@ -60,7 +63,8 @@ log = logging.getLogger("platoon.recorder")
 END_EVENT = "end"
 DEADLINE_MISS_EVENTS = ("deadline-miss", "deadline_miss", "miss")
 LOG_FIRST = 5  # refusals of one reason logged in full before rate limiting
-DECODE_CHUNK = 16  # samples decoded per idle slice (keeps arrival stamps within ~0.2 ms)
+DECODE_CHUNK = 16  # samples decode_some() decodes by default
+BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while samples come
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,10 +94,10 @@ _KIND_OF_TYPE = {
 class TickAssembler:
     """Preallocated (tick, UAV) arrays of every VNF state, UAV state and command of a run.
 
-    ``add(msg, stamp)`` files one decoded VnfMsg / UavStateMsg / UavCmdMsg (``stamp``: its arrival
-    time [s], perf_counter) and returns None, or the reason it was refused ("duplicate",
-    "beyond-end"). ``assemble(scenario)`` turns ticks 0..K (K the last tick with a UAV state)
-    into the TickStats and Recording of tools/recording.py.
+    ``add(msg, stamp)`` files one decoded VnfMsg / UavStateMsg / UavCmdMsg (``stamp``: when the
+    router received it [s], module docstring) and returns None, or the reason it was refused
+    ("duplicate", "beyond-end"). ``assemble(scenario)`` turns ticks 0..K (K the last tick with a
+    UAV state) into the TickStats and Recording of tools/recording.py.
     """
 
     def __init__(self, n_uavs: int, n_ticks: int) -> None:
@@ -106,8 +110,8 @@ class TickAssembler:
             keys.UAV_CMD: {f: np.full((T, N, *s), np.nan) for f, s in CMD_FIELDS.items()},
         }
         self.have = {kind: np.zeros((T, N), dtype=bool) for kind in self.arrays}
-        self.first_state = np.full(T, np.inf)  # arrival of the tick's first UavStateMsg
-        self.last_cmd = np.full(T, -np.inf)  # arrival of the tick's last UavCmdMsg
+        self.first_state = np.full(T, np.inf)  # stamp of the tick's first UavStateMsg
+        self.last_cmd = np.full(T, -np.inf)  # stamp of the tick's last UavCmdMsg
         self.last_state_tick = -1
 
     def add(self, msg: Any, stamp: float) -> str | None:
@@ -142,7 +146,7 @@ class TickAssembler:
         return {kind: int((~h[:m]).sum()) for kind, h in self.have.items()}
 
     def latencies(self) -> np.ndarray:
-        """Per complete tick: last command arrival - first state arrival [s]."""
+        """Per complete tick: last command's stamp - first state's stamp [s]."""
         m = self.n_ticks_received()
         lat = self.last_cmd[:m] - self.first_state[:m]
         done = np.array([self.complete(k) for k in range(m)], dtype=bool)
@@ -342,10 +346,11 @@ class Recorder:
         sc = config.scenario
         self.assembler = TickAssembler(sc.n_uavs, sc.n_ticks)
         self.counters = Counters()
-        self.backlog: list[tuple[float, str, bytes]] = []  # (arrival, key, payload), undecoded
+        self.backlog: list[tuple[float, str, bytes]] = []  # (stamp, key, payload), undecoded
         self._pos = 0  # next backlog entry to decode
         self._kinds: dict[str, tuple[str, int | None] | None] = {}
-        self.end_at: float | None = None  # arrival time of the end event
+        self.end_at: float | None = None  # stamp of the end event
+        self.end_seen: float | None = None  # when it arrived here [s, time.monotonic()]
         self.end_detail = ""
         self.cache: LastValues | None = None
 
@@ -362,15 +367,17 @@ class Recorder:
         return kind
 
     def take(self, samples: list[Sample], stamp: float) -> None:
-        """Keep samples that arrived at ``stamp``; events are decoded at once."""
+        """Keep samples that arrived at ``stamp`` [s, time.time()'s clock], each stamped with its
+        own ``timestamp`` if it has one (the router's); events are decoded at once."""
         if self.cache is not None:
             self.cache.store(samples)
         for s in samples:
+            t = stamp if s.timestamp is None else s.timestamp
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
-                self._event(s.key, s.payload, stamp)
+                self._event(s.key, s.payload, t)
             else:
-                self.backlog.append((stamp, s.key, s.payload))
+                self.backlog.append((t, s.key, s.payload))
 
     def _event(self, key: str, payload: bytes, stamp: float) -> None:
         try:
@@ -384,6 +391,7 @@ class Recorder:
             c.deadline_misses += 1  # the world publishes one per UAV and tick
         if ev.kind == END_EVENT and ev.source.startswith("world") and self.end_at is None:
             self.end_at = stamp
+            self.end_seen = time.monotonic()
             self.end_detail = ev.detail
             log.info("end event at tick %d: %s", ev.tick, ev.detail)
         elif ev.kind != END_EVENT:
@@ -446,36 +454,33 @@ class Recorder:
         sub = bus.subscribe(keys.everything(cfg.run))
         if on_ready is not None:
             on_ready()
-        clock = time.perf_counter
+        clock = time.monotonic
         t0 = clock()
         last_tick = cfg.scenario.n_ticks
         while not stop.is_set():
             batch = sub.drain()
-            if batch:
-                self.take(batch, clock())
-                continue
-            if self.end_at is not None:
+            if batch:  # the window's samples (module docstring)
+                self.take(batch, time.time())
                 self.decode_some(None)
+            if self.end_seen is not None:
                 if self.assembler.complete(min(self.assembler.last_state_tick, last_tick)):
                     return True
-                if clock() - self.end_at > cfg.end_grace_s:
+                if clock() - self.end_seen > cfg.end_grace_s:
                     log.warning(
                         "end + %.1f s: tick %d still incomplete, writing what arrived",
                         cfg.end_grace_s,
                         self.assembler.last_state_tick,
                     )
                     return True
-                s = sub.recv(timeout=0.01)
-            elif self.pending:
-                self.decode_some()
-                continue
-            else:
-                s = sub.recv(timeout=0.1)
-            if s is not None:
-                self.take([s], clock())
             if cfg.timeout_s is not None and clock() - t0 > cfg.timeout_s:
                 log.error("no end event within %.0f s", cfg.timeout_s)
                 return False
+            if batch:
+                stop.wait(BATCH_S)  # let the next samples gather
+                continue
+            s = sub.recv(timeout=0.1 if self.end_seen is None else 0.01)
+            if s is not None:
+                self.take([s], time.time())
         return False
 
     # --- the output
@@ -663,8 +668,6 @@ def cli(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError) as err:
         log.error("%s", err)
         return 2
-    # Arrival stamps are taken in this thread: let Zenoh's callback thread in promptly.
-    sys.setswitchinterval(0.0005)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

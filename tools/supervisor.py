@@ -21,6 +21,13 @@ Failures: an agent that exits non-zero (or by a signal) while the world runs is 
 backoff), each restart an EventMsg ``restart`` on ``platoon/<run>/events`` and an entry in
 ``processes.json``. A crash of the router, world or recorder ends the run with status 1.
 
+CPUs (``RunConfig.pin``, default on; ``--no-pin``): each process, and every thread it starts, runs
+on one CPU, assigned round-robin in start order over the CPUs the supervisor may use (its restarts
+keep it). A process's threads (its main thread and Zenoh's two) then hand every message to each
+other on one CPU: no inter-processor wake-up, no migration, and its caches stay warm. Measured on
+2 cores, 25 agents at pace max: about 1.2x the ticks per second, the monitor's CPU per tick
+-40 % (bench/distributed.py, the note). Off with a single CPU.
+
 Stopping: on SIGINT or SIGTERM every process group gets SIGINT, the router last, and whatever is
 left after ``STOP_GRACE_S`` gets SIGKILL; everything is reaped within ``STOP_BOUND_S`` (5 s).
 An ``atexit`` hook SIGKILLs any group still alive if the supervisor leaves by another path.
@@ -122,6 +129,7 @@ class ManagedProcess:
         self.restart_due: float | None = None  # monotonic time of a scheduled restart
         self.gave_up = False
         self.cpu_s = 0.0  # user + system CPU of every incarnation reaped so far
+        self.cpus: frozenset[int] | None = None  # CPUs it runs on (every incarnation); None: any
         self._reader: threading.Thread | None = None
         self._log = None
 
@@ -158,6 +166,13 @@ class ManagedProcess:
             start_new_session=True,  # own process group: signals reach it only from us
         )
         self.pids.append(self.popen.pid)
+        if self.cpus:
+            # before the child starts any thread (Zenoh's start when it opens its session):
+            # every thread it creates inherits the set
+            try:
+                os.sched_setaffinity(self.popen.pid, self.cpus)
+            except OSError:  # gone already, or CPUs not ours: it runs anywhere
+                pass
         self._reader = threading.Thread(
             target=self._read, args=(self.popen,), name=f"stdout-{self.role}", daemon=True
         )
@@ -234,6 +249,7 @@ class ManagedProcess:
             "restarts": self.restarts,
             "gave_up": self.gave_up,
             "cpu_s": round(self.cpu_s, 3),
+            "cpus": None if self.cpus is None else sorted(self.cpus),
             "log": None if self.log_path is None else str(self.log_path),
         }
 
@@ -505,6 +521,7 @@ class RunConfig:
     faults: str | None = None  # a faults file (name or path): link faults to every role,
     #                            process faults executed by the supervisor
     monitor: bool = True  # start the Rerun monitor (monitor.rrd in the run folder)
+    pin: bool = True  # each role on one CPU, spread round-robin (module docstring, "CPUs")
     web: bool = False  # the monitor serves the web viewer on 127.0.0.1
     operator: str = "script"  # script | trace:FILE | keyboard | gamepad
 
@@ -556,6 +573,8 @@ class Supervisor:
         self.status = "starting"
         self.started_wall = time.time()
         self.result: dict[str, Any] = {}
+        self._cpus = sorted(os.sched_getaffinity(0)) if config.pin else []
+        self._spawned = 0
 
     # --- specs
     def _common(self) -> list[str]:
@@ -566,6 +585,9 @@ class Supervisor:
 
     def _spawn(self, spec: ProcessSpec) -> ManagedProcess:
         proc = self.group.add(ManagedProcess(spec, self.log_dir, self.env))
+        if len(self._cpus) > 1:  # the next CPU, round-robin in start order
+            proc.cpus = frozenset({self._cpus[self._spawned % len(self._cpus)]})
+        self._spawned += 1
         proc.start()
         return proc
 
@@ -1079,6 +1101,11 @@ def add_run_arguments(p) -> None:
         "every role, process faults (kill, freeze, slow) executed by the supervisor",
     )
     p.add_argument("--no-monitor", action="store_true", help="do not start the Rerun monitor")
+    p.add_argument(
+        "--no-pin",
+        action="store_true",
+        help="let every process run on any CPU (default: each on one, round-robin)",
+    )
     p.add_argument("--web", action="store_true", help="the monitor serves the web viewer")
     p.add_argument(
         "--operator",
@@ -1113,6 +1140,7 @@ def config_from_args(args) -> RunConfig:
         start_timeout_s=args.start_timeout,
         faults=args.faults,
         monitor=not args.no_monitor,
+        pin=not args.no_pin,
         web=args.web,
         operator=args.operator,
     )
