@@ -286,7 +286,7 @@ class TickAssembler:
             "v_side": v_body[:, :, 1],
             "alpha": angle_of_attack(v_air),
             "beta": sideslip(v_air),
-            "airspeed": np.sqrt(np.einsum("kni,kni->kn", v_air, v_air)),
+            "airspeed": np.linalg.norm(v_air, axis=-1),  # as tools/simulation.py: bit-equal
         }
 
 
