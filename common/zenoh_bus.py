@@ -38,8 +38,10 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
   joins its threads (an unclosed session with a callback subscriber hangs the process at exit).
 * Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset). Measured: with every
   process pinned to one CPU (the supervisor's default, tools/supervisor.py), handing rx, acc and
-  net over to one thread was no faster; handing tx over to that thread as well stalled a router
-  under a burst of BLOCK puts for seconds and delivered some of it corrupt.
+  net over to one thread was no faster (unpinned it cut the router's CPU per message by about
+  40 %, but the 5000-message test of tests/test_zenoh_bus.py then stalled twice in about 60
+  runs); handing tx over to that thread as well stalled a router under a burst of BLOCK puts
+  for seconds and delivered some of it corrupt.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ from common.scenario import load_scenario
 from tools.agents import parse_ids
 from tools.recorder import Recorder, RecorderConfig, TickAssembler
 from tools.simulation import make_context, run, step
-from tools.supervisor import RestartPolicy, compare_recordings
+from tools.supervisor import ManagedProcess, ProcessSpec, RestartPolicy, compare_recordings
 from tools.timeseries import read_timeseries
 from world.airframe import measure
 from world.wind import wind_velocity
@@ -191,6 +191,28 @@ def test_restart_backoff_and_ids():
     for bad in ("0-3", "5-2", "a", "1-", ""):
         with pytest.raises(ValueError):
             parse_ids(bad)
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to pin to one")
+def test_a_pinned_process_and_its_threads_run_on_its_cpu(tmp_path):
+    """ManagedProcess.cpus: the child, and the threads it starts later (as Zenoh's), run there."""
+    cpu = max(os.sched_getaffinity(0))
+    code = "import threading, time; threading.Thread(target=time.sleep, args=(5,)).start()"
+    spec = ProcessSpec(role="pinned", argv=("timeit", "-n", "1", "-r", "1", code))
+    proc = ManagedProcess(spec, tmp_path, dict(os.environ))
+    proc.cpus = frozenset({cpu})
+    proc.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        tids: list[str] = []
+        while len(tids) < 2 and time.monotonic() < deadline:  # the main thread and its thread
+            tids = os.listdir(f"/proc/{proc.pid}/task")
+            time.sleep(0.05)
+        assert len(tids) >= 2
+        assert all(os.sched_getaffinity(int(tid)) == {cpu} for tid in tids)
+    finally:
+        proc.signal(signal.SIGKILL)
+        proc.wait(5.0)
 
 
 def test_tick_assembler_refuses_ticks_beyond_the_end():

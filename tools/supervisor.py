@@ -23,10 +23,13 @@ backoff), each restart an EventMsg ``restart`` on ``platoon/<run>/events`` and a
 
 CPUs (``RunConfig.pin``, default on; ``--no-pin``): each process, and every thread it starts, runs
 on one CPU, assigned round-robin in start order over the CPUs the supervisor may use (its restarts
-keep it). A process's threads (its main thread and Zenoh's two) then hand every message to each
-other on one CPU: no inter-processor wake-up, no migration, and its caches stay warm. Measured on
-2 cores, 25 agents at pace max: about 1.2x the ticks per second, the monitor's CPU per tick
--40 % (bench/distributed.py, the note). Off with a single CPU.
+keep it). A process's threads (its main thread, Zenoh's runtime threads, Rerun's in the monitor)
+then hand every message to each other on one CPU: no inter-processor wake-up, no migration, and
+its caches stay warm. Measured on 2 cores, 25 agents at pace max, previous-tick: 1.26x the ticks
+per second of the same code unpinned (real-time factor 0.43 against 0.34, medians of 2 runs in
+one quiet session), the monitor's CPU per tick -40 %; chain unchanged (0.17, latency-bound).
+Static placement cannot move away from other load on a CPU: on a machine busy with other work
+pinned chain runs were slower. Off with a single CPU.
 
 Stopping: on SIGINT or SIGTERM every process group gets SIGINT, the router last, and whatever is
 left after ``STOP_GRACE_S`` gets SIGKILL; everything is reaped within ``STOP_BOUND_S`` (5 s).
