@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -375,6 +376,17 @@ def test_sigterm_stops_everything_within_5_s(tmp_path):
 
 @pytest.mark.integration
 def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
+    """kill -9 of agent 2 about 1 s into a real-time run of 4 UAVs: the supervisor restarts it,
+    it rejoins by continuing its VNF, the VNF layer never notices and every UAV converges again.
+
+    How long the outage lasts is up to the machine (backoff plus the start of a new Python
+    process: about 0.8 s here, seconds on a loaded machine), and meanwhile the world holds UAV 2's
+    last command (and its followers', which wait for it), so how far the UAVs drift from their
+    VNFs is physics, not control. The checks therefore measure the outage from the agent's own
+    log, run 10 s so that a rejoin by 6 s leaves 4 s to converge, and assert what the design
+    guarantees: |h| bridged by the continued VNF over the whole run, and |e| back down by the
+    end by the local layer's exponential rate (about 1.4 / s in the paper scenario: a factor 0.2
+    takes about 1.2 s, a margin of 3x)."""
     out = tmp_path / "run"
     run_id = f"kill-{os.getpid()}"
     proc = platoon(
@@ -383,7 +395,7 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
         "--agents",
         "4",
         "--set",
-        "duration=4",
+        "duration=10",
         "--pace",
         "realtime",
         "--out",
@@ -404,7 +416,7 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
         time.sleep(1.0)
         pid = _pid_of(run_id, "agent/2")
         os.kill(pid, signal.SIGKILL)
-        code, stdout, stderr = finish(proc, 60)
+        code, stdout, stderr = finish(proc, 90)
     finally:
         leftovers = kill_leftovers(out)
     assert code == 0, f"{stdout}\n{stderr[-4000:]}"
@@ -417,12 +429,23 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
     assert not metrics["diverged"]
     assert metrics["distributed"]["complete"]
     assert metrics["distributed"]["events"].get("restart", 0) >= 1
-    # the outage is bridged: |h| and |e| stay within what the initial 1 m errors give, and the
-    # platoon has converged again by the end
-    assert metrics["final"]["h_max"] < 2.0 and metrics["final"]["e_max"] < 2.0
-    ts = read_timeseries(out / "timeseries.parquet")
-    assert np.linalg.norm(ts.h[-1], axis=-1).max() < 0.5
-    assert np.linalg.norm(ts.e[-1], axis=-1).max() < 0.1
+    # the outage, from the restarted agent's log: its last VnfMsg before the kill, its rejoin
+    log = (out / "logs" / "agent-2.log").read_text()
+    found = re.search(r"rejoins at tick (\d+): VNF continued from its VnfMsg of tick (\d+)", log)
+    assert found, log[-2000:]
+    rejoin, last = int(found[1]), int(found[2])
+    rec = read_timeseries(out / "timeseries.parquet")
+    n_ticks = rec.h.shape[0]
+    assert 0 < last < rejoin <= n_ticks - 400, f"outage ticks {last}-{rejoin} of {n_ticks}"
+    # the VNF layer bridges it: |h| never exceeds the initial 1 m formation errors
+    h = np.linalg.norm(rec.h, axis=-1)
+    assert h.max() < 1.0 + 1e-6, h.max()
+    # every UAV converges again: by the end |e| is below a fifth of its largest value after the
+    # rejoin (or 5 cm, whichever is larger); the peak itself is reported on failure
+    e = np.linalg.norm(rec.e, axis=-1)
+    peak = e[rejoin:].max(axis=0)
+    end = e[-50:].max(axis=0)
+    assert np.all(end < np.maximum(0.2 * peak, 0.05)), (end, peak, last, rejoin)
 
 
 def _pid_of(run_id: str, role: str) -> int:
