@@ -117,6 +117,7 @@ from agent.core import (
 )
 from common import keys
 from common.bus import Bus, BusError, Publisher, Subscription
+from common.cpu_budget import CpuBudget
 from common.faults import Faults, ReceiverPolicy
 from common.roles import POLL_S, FaultyLink, Refusals, publish_event
 from common.scenario import Scenario
@@ -172,6 +173,13 @@ class AgentResult:
     safe_flight_ticks: int = 0  # ticks flown in safe flight (faults only)
     max_age_ticks: int = 0  # oldest predecessor data used, in ticks (faults only)
     input_timeouts: int = 0  # input deadlines that expired (faults only)
+    cpu_us: dict[str, float] = field(default_factory=dict)  # CPU per tick by phase (no faults)
+
+
+# The phases of the fault-free tick loop whose thread CPU time the agent accounts and logs
+# (common/cpu_budget.py): the Zenoh calls that receive, decoding and checking the inputs, the
+# VNF layer, serialising, the Zenoh puts, the local layer, the state update, and the rest.
+CPU_PHASES = ("receive", "decode", "vnf", "encode", "put", "local", "advance", "other")
 
 
 def predecessor_key(run: str, j: int) -> str:
@@ -207,8 +215,10 @@ class _Links:
         state_sub: Subscription,
         pred_sub: Subscription,
         refusals: Refusals,
+        budget: CpuBudget,
     ) -> None:
         self.params = params
+        self.budget = budget
         self.state_sub = state_sub
         self.pred_sub = pred_sub
         self.refusals = refusals
@@ -227,6 +237,7 @@ class _Links:
         ``now``: the agent's tick (None before it knows one: any tick is accepted)."""
         sample = self.state_sub.recv(timeout=timeout)
         while sample is not None:
+            self.budget.add("receive")
             try:
                 msg = decode(sample.payload, UavStateMsg)
             except DecodeError as exc:
@@ -237,12 +248,15 @@ class _Links:
                     self.states.append(msg)
                 else:
                     self._refuse(self.state_key, reason, f"j={msg.j} tick {msg.tick}", now)
+            self.budget.add("decode")
             sample = self.state_sub.try_recv()
+        self.budget.add("receive")
 
     def pump_predecessor(self, state: AgentState, timeout: float) -> AgentState:
         """Receive predecessor messages (waiting up to timeout for the first) into the inbox."""
         sample = self.pred_sub.recv(timeout=timeout)
         while sample is not None:
+            self.budget.add("receive")
             try:
                 msg = decode(sample.payload, self.pred_cls)
             except DecodeError as exc:
@@ -263,7 +277,9 @@ class _Links:
                         f"j={sender} tick {msg.tick} at tick {state.tick}",
                         state.tick,
                     )
+            self.budget.add("decode")
             sample = self.pred_sub.try_recv()
+        self.budget.add("receive")
         return state
 
     def _refuse(self, link: str, reason: str, detail: str, now: int | None) -> None:
@@ -300,7 +316,8 @@ def main(
         ready()
 
     refusals = Refusals(source=name, log=log, events=events, publish_every=faulty)
-    links = _Links(params, run, state_sub, pred_sub, refusals)
+    budget = CpuBudget(CPU_PHASES)
+    links = _Links(params, run, state_sub, pred_sub, refusals, budget)
     last = None
     if config.rejoin:
         last = recover_last_vnf(bus, run, j, RECOVER_TIMEOUT_S)
@@ -311,19 +328,27 @@ def main(
 
     def publish(pub, msg) -> bool:
         """Put a message; False if the agent must stop (diverged, or the bus closed on stop)."""
+        budget.add("other")
         try:
-            pub.put(encode(msg))
+            payload = encode(msg)
         except EncodeError as exc:  # NaN / inf: the closed loop diverged
             log.error("%s: tick %d cannot be sent (%s): diverged, giving up", name, msg.tick, exc)
             return False
+        budget.add("encode")
+        try:
+            pub.put(payload)
         except BusError:
             if stop.is_set():
                 return False
             raise
+        budget.add("put")
         return True
 
     def finish() -> AgentResult:
         result.refused = refusals.by_reason()
+        if budget.ticks:
+            result.cpu_us = budget.per_tick_us()
+            log.info("%s %s", name, budget.summary())
         log.info(
             "%s %s after %d ticks (first %s); jumps %s; refused %s",
             name,
@@ -375,6 +400,7 @@ def main(
         log.warning("%s jumps from tick %d to %d: %s", name, state.tick, tick, why)
         state = jump(state, tick, params)
 
+    budget.mark()
     while not stop.is_set():
         if state is None:  # rejoin: the first airframe state fixes the tick
             if not links.states:
@@ -394,7 +420,9 @@ def main(
             else:
                 state = links.pump_predecessor(state, POLL_S)
             continue
+        budget.add("other")
         update = vnf_update(state, pred, params)
+        budget.add("vnf")
         if not publish(vnf_pub, update.msg):
             break
 
@@ -411,9 +439,14 @@ def main(
                 jump_to(meas.tick, f"no airframe state for tick {k}")
             continue
         links.states.popleft()
-        if not publish(cmd_pub, local_command(state, update, meas, params)):
+        budget.add("other")
+        command = local_command(state, update, meas, params)
+        budget.add("local")
+        if not publish(cmd_pub, command):
             break
         state = advance(state, update, params)
+        budget.add("advance")
+        budget.tick()
         if k >= params.n_ticks:
             result.completed = True
             break

@@ -46,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 
 import psutil  # noqa: E402
 
+from common.cpu_budget import parse_summary  # noqa: E402
 from tools.supervisor import RunConfig, Supervisor  # noqa: E402
 
 CASES = {
@@ -67,6 +68,27 @@ class CpuSampler(threading.Thread):
         self.last: dict[str, tuple[float, float]] = {}
         self._handles: dict[int, psutil.Process] = {}
         self.done = threading.Event()
+        # per-thread CPU and run-queue wait (/proc/<pid>/task/<tid>/schedstat) at the first and
+        # last sample, with the world's tick then: {(role, tid, name): (cpu_ns, wait_ns)}
+        self.threads_first: tuple[int, dict] | None = None
+        self.threads_last: tuple[int, dict] | None = None
+
+    def _threads(self) -> dict[tuple[str, str, str], tuple[int, int]]:
+        out = {}
+        for p in list(self.sup.group.procs):
+            if p.pid is None or not p.running:
+                continue
+            try:
+                for tid in os.listdir(f"/proc/{p.pid}/task"):
+                    base = f"/proc/{p.pid}/task/{tid}"
+                    with open(f"{base}/comm") as f:
+                        name = f.read().strip()
+                    with open(f"{base}/schedstat") as f:
+                        cpu, wait, _ = (int(x) for x in f.read().split())
+                    out[(p.role, tid, name)] = (cpu, wait)
+            except OSError:  # the process or thread is gone: skip it
+                continue
+        return out
 
     def _sample(self) -> dict[str, float]:
         out = {}
@@ -95,7 +117,39 @@ class CpuSampler(threading.Thread):
             for role, cpu in self._sample().items():
                 self.first.setdefault(role, (now, cpu))
                 self.last[role] = (now, cpu)
+            snapshot = (self.sup.last_tick, self._threads())
+            if self.threads_first is None:
+                self.threads_first = snapshot
+            self.threads_last = snapshot
             time.sleep(self.period_s)
+
+    def thread_costs(self) -> list[dict]:
+        """CPU and run-queue wait per tick of every thread kind: agents' threads averaged over
+        the agents, Zenoh's runtime threads by name (rx-0, rx-1: "rx"), biggest first."""
+        if self.threads_first is None or self.threads_last is None:
+            return []
+        (k0, a), (k1, b) = self.threads_first, self.threads_last
+        ticks = k1 - k0
+        if ticks <= 0:
+            return []
+        sums: dict[tuple[str, str], list[float]] = {}
+        agents = {role for role, _, _ in b if role.startswith("agent/")}
+        for key, (cpu1, wait1) in b.items():
+            if key not in a:
+                continue
+            role, _, name = key
+            kind = "agent" if role.startswith("agent/") else role
+            name = name.rstrip("0123456789").rstrip("-") or name
+            acc = sums.setdefault((kind, name), [0.0, 0.0])
+            acc[0] += cpu1 - a[key][0]
+            acc[1] += wait1 - a[key][1]
+        rows = []
+        for (kind, name), (cpu, wait) in sums.items():
+            per = ticks * (len(agents) if kind == "agent" else 1) * 1e3  # ns -> us per tick
+            rows.append({"process": kind, "thread": name, "cpu_us": cpu / per,
+                         "runq_wait_us": wait / per})  # fmt: skip
+        return sorted(rows, key=lambda r: -r["cpu_us"] * (len(agents) if r["process"] ==
+                                                          "agent" else 1))  # fmt: skip
 
     def shares(self) -> dict[str, float]:
         out = {}
@@ -144,6 +198,7 @@ def run_case(
     misses = d.get("deadline_misses", sup.deadline_misses)
     shares = sampler.shares()
     agents = [v for k, v in shares.items() if k.startswith("agent/")]
+    budgets = agent_budgets(out / "logs")
     return {
         "n": n,
         "pattern": pattern,
@@ -161,6 +216,14 @@ def run_case(
         "wall_total_s": wall,
         # 1-min load average before and after: other work on the machine skews every figure
         "load_avg": (round(load_before, 2), round(os.getloadavg()[0], 2)),
+        "threads": sampler.thread_costs(),
+        # the agents' own accounting of their main thread (common/cpu_budget.py), the median
+        # over the agents of each phase [us per tick]
+        "agent_cpu_us": {
+            phase: statistics.median(b[phase] for b in budgets) for phase in budgets[0]
+        }
+        if budgets
+        else {},
         "cpu_share": {
             "world": shares.get("world"),
             "leader": shares.get("leader"),
@@ -174,6 +237,18 @@ def run_case(
             "total": sum(shares.values()) if shares else None,
         },
     }
+
+
+def agent_budgets(logs: Path) -> list[dict[str, float]]:
+    """The CPU budget each agent logged when it finished (the last one in its log)."""
+    out = []
+    for path in sorted(logs.glob("agent-*.log")):
+        found = None
+        for line in path.read_text(errors="replace").splitlines():
+            found = parse_summary(line) or found
+        if found:
+            out.append(found)
+    return out
 
 
 def _f(x, fmt=".2f") -> str:
@@ -199,6 +274,22 @@ def print_case(r: dict) -> None:
         f"{_f(c['supervisor'])}  agent mean {_f(c['agent_mean'])} max {_f(c['agent_max'])} "
         f"(all agents {_f(c['agents_total'])})  total {_f(c['total'])} of {os.cpu_count()}"
     )
+    if r.get("agent_cpu_us"):
+        b = r["agent_cpu_us"]
+        print(
+            f"{'':>13} one agent's main thread per tick (median of its own accounting): "
+            + ", ".join(f"{k} {v:.0f}" for k, v in b.items())
+            + f" us; total {sum(b.values()):.0f} us"
+        )
+    if r.get("threads"):
+        print(
+            f"{'':>13} per thread, per tick (agents: mean of one agent): CPU us / run-queue wait us"
+        )
+        for t in r["threads"][:14]:
+            print(
+                f"{'':>15} {t['process']:>10} {t['thread']:<16} {t['cpu_us']:8.0f} "
+                f"{t['runq_wait_us']:10.0f}"
+            )
     sys.stdout.flush()
 
 

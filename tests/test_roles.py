@@ -16,7 +16,7 @@ import pytest
 
 from agent import core as agent_core
 from agent.__main__ import cli as agent_cli
-from agent.main import AgentConfig
+from agent.main import CPU_PHASES, AgentConfig
 from agent.main import main as agent_main
 from common import keys, wire
 from common.bus import Bus, InMemoryHub, LastValueCache, Sample
@@ -233,6 +233,9 @@ def test_the_platoon_reproduces_the_simulation(pattern):
     for j in range(1, sc.n_uavs + 1):
         r = p.results[f"agent/{j}"]
         assert r.completed and r.ticks == sc.n_ticks + 1 and r.jumps == [] and r.refused == {}
+        # its CPU budget covers every phase, and the control law's phases cost something
+        assert set(r.cpu_us) == set(CPU_PHASES)
+        assert r.cpu_us["vnf"] > 0 and r.cpu_us["local"] > 0 and r.cpu_us["encode"] > 0
     assert p.results["leader"].completed
     assert_reproduces(sc, p.observed.drain())
 
