@@ -41,6 +41,7 @@ import numpy as np
 from common import keys
 from common.bus import Bus, BusError, Publisher
 from common.faults import Faults, LinkReceiver, link_seed, load_faults
+from common.lifeline import tie_to_supervisor
 from common.scenario import Scenario, ScenarioError, load_scenario
 from common.wire import (
     MAX_LONG_TEXT,
@@ -230,6 +231,7 @@ def run_role(
     setup_logging(log_level, role)
     log = logging.getLogger(f"platoon.{role.split('/')[0]}")
     stop = install_stop_signals()
+    tie_to_supervisor()
     from common.zenoh_bus import ZenohBus  # the one adapter module that imports zenoh
 
     try:

@@ -24,6 +24,7 @@ from typing import Any, Self
 
 import zenoh
 
+from common.lifeline import tie_to_supervisor
 from common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
 
 log = logging.getLogger("platoon.router")
@@ -140,6 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    tie_to_supervisor()
     try:
         router = start_router(listen, lease_ms=args.lease_ms)
     except (ValueError, RuntimeError) as exc:

@@ -6,7 +6,8 @@ difference, restart policy and id ranges.
 
 Integration tests (real processes over real Zenoh, each bounded, nothing left behind):
 ``platoon run paper --agents 4 --set duration=2 --check-against-sim`` in chain and previous-tick;
-SIGTERM to the supervisor mid-run stops every process within 5 s; ``kill -9`` of agent 2 mid-run:
+SIGTERM to the supervisor mid-run stops every process within 5 s, and so does its SIGKILL (each
+child dies with it); ``kill -9`` of agent 2 mid-run:
 it is restarted with --rejoin, the run completes and does not diverge.
 """
 
@@ -372,6 +373,56 @@ def test_sigterm_stops_everything_within_5_s(tmp_path):
     assert doc["stopped_by"] == "SIGTERM"
     assert len(doc["processes"]) == 9  # router, recorder, monitor, world, leader, 4 agents
     assert all(p["exit_code"] is not None for p in doc["processes"])
+
+
+def _children_of(pid: int) -> list[int]:
+    """Every process whose parent is pid (from /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == pid:
+            found.append(int(entry))
+    return found
+
+
+@pytest.mark.integration
+def test_a_killed_supervisor_leaves_no_process_behind(tmp_path):
+    """SIGKILL of the supervisor itself (nothing of it runs to clean up): every process it
+    started gets SIGTERM from the kernel (common/lifeline.py) and is gone within 5 s."""
+    out = tmp_path / "run"
+    proc = platoon(
+        "run", "paper", "--agents", "3", "--set", "duration=60", "--pace", "realtime",
+        "--out", str(out), "-q", "--no-plots",
+    )  # fmt: skip
+    children: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        world_log = out / "logs" / "world.log"
+        while time.monotonic() < deadline:
+            if world_log.exists() and "stdout: READY" in world_log.read_text():
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        children = _children_of(proc.pid)
+        # router, recorder, monitor, world, leader, 3 agents
+        assert len(children) == 8, children
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=10)
+        deadline = time.monotonic() + 5.0
+        while any(pid_alive(c) for c in children) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        left = [c for c in children if pid_alive(c)]
+    finally:
+        for c in children:
+            if pid_alive(c):
+                os.kill(c, signal.SIGKILL)
+    assert left == [], f"still running 5 s after the supervisor was killed: {left}"
 
 
 @pytest.mark.integration

@@ -55,6 +55,7 @@ import numpy as np
 
 from common import keys, wire
 from common.bus import Bus, Sample
+from common.lifeline import tie_to_supervisor
 from common.scenario import Scenario, ScenarioError, load_scenario
 from common.so3 import rotate, rotate_T
 
@@ -676,6 +677,7 @@ def cli(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    tie_to_supervisor()
     config = RecorderConfig(
         scenario=scenario,
         run=args.run,

@@ -62,6 +62,8 @@ from typing import Any
 
 import numpy as np
 
+from common.lifeline import SUPERVISOR_PID_ENV
+
 log = logging.getLogger("platoon.supervisor")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -258,8 +260,9 @@ class ManagedProcess:
 
 
 def child_env() -> dict[str, str]:
-    """The environment of every role: ours, the repo importable, one BLAS thread."""
+    """The environment of every role: ours, the repo importable, one BLAS thread, our pid."""
     env = dict(os.environ) | CHILD_ENV
+    env[SUPERVISOR_PID_ENV] = str(os.getpid())  # each child stops when we die (common/lifeline.py)
     path = env.get("PYTHONPATH")
     env["PYTHONPATH"] = str(ROOT) if not path else f"{ROOT}{os.pathsep}{path}"
     return env
