@@ -21,8 +21,9 @@ first message arriving to the tick being handed to Rerun. The ticks go to the da
 batches (``flush_s``), the 3D poses every ``pose_every`` ticks.
 
 Outputs in ``config.out``: ``monitor.rrd`` (restarted: the earlier file's recording is carried
-over into the new one; compacted at the end by ``rerun rrd optimize``) and ``monitor.json``
-(ticks, lag percentiles, cost per tick, refusals).
+over into the new one; compacted at the end by ``rerun rrd optimize``, except when stopped by a
+signal, which must be quick: the supervisor kills what is left after 2 s) and ``monitor.json``
+(ticks, lag percentiles, cost per tick, refusals; written before the compaction).
 The run ends on the world's ``end`` event (then every pending tick is handed on) or on ``stop``.
 """
 
@@ -669,12 +670,17 @@ def main(
             f"p99 {_ms(lag.get('p99'))} ms, {sum(summary.refused.values())} refused",
         )
         if dashboard is None:
-            dash.close()
-            if config.optimize:
+            dash.close()  # the recording is complete from here (flushed, its footer written)
+        write_summary(config.out, summary)  # before compacting, which a stop may cut short
+        if dashboard is None and config.optimize:
+            if stop.is_set():  # stopping (Ctrl-C, a failed run): no time for it; file kept
+                log.info("stopping: %s left uncompacted", RRD_NAME)
+            else:
                 from monitor.viewer import optimize_rrd
 
                 summary.optimized = optimize_rrd(Path(config.out) / RRD_NAME)
-        write_summary(config.out, summary)
+                if summary.optimized:
+                    write_summary(config.out, summary)
     return summary
 
 

@@ -253,6 +253,19 @@ def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
     return proc.returncode, out, err
 
 
+def wait_world_ready(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> None:
+    """Wait until the run's world has printed READY (processes.json is written only at the end,
+    so this reads its log); fails if the supervisor exits first."""
+    deadline = time.monotonic() + timeout
+    world_log = out / "logs" / "world.log"
+    while time.monotonic() < deadline:
+        if world_log.exists() and "stdout: READY" in world_log.read_text():
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    pytest.fail(f"the world was not READY within {timeout} s")
+
+
 def child_pids(folder: Path) -> list[int]:
     doc = json.loads((folder / "processes.json").read_text())
     return [pid for p in doc["processes"] for pid in p["pids"]]
@@ -351,14 +364,7 @@ def test_sigterm_stops_everything_within_5_s(tmp_path):
         "--no-plots",
     )
     try:
-        # wait until the world ticks (processes.json is written at the end; use the logs)
-        deadline = time.monotonic() + 60
-        world_log = out / "logs" / "world.log"
-        while time.monotonic() < deadline:
-            if world_log.exists() and "stdout: READY" in world_log.read_text():
-                break
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
+        wait_world_ready(proc, out)
         time.sleep(1.5)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
@@ -373,6 +379,11 @@ def test_sigterm_stops_everything_within_5_s(tmp_path):
     assert doc["stopped_by"] == "SIGTERM"
     assert len(doc["processes"]) == 9  # router, recorder, monitor, world, leader, 4 agents
     assert all(p["exit_code"] is not None for p in doc["processes"])
+    # every role stopped by itself on SIGINT (none needed the SIGKILL after the grace), and the
+    # monitor's recording and summary are there
+    killed = [p["role"] for p in doc["processes"] if p["exit_code"] == -signal.SIGKILL]
+    assert killed == []
+    assert (out / "monitor.json").exists() and (out / "monitor.rrd").stat().st_size > 0
 
 
 def _children_of(pid: int) -> list[int]:
@@ -402,13 +413,7 @@ def test_a_killed_supervisor_leaves_no_process_behind(tmp_path):
     )  # fmt: skip
     children: list[int] = []
     try:
-        deadline = time.monotonic() + 60
-        world_log = out / "logs" / "world.log"
-        while time.monotonic() < deadline:
-            if world_log.exists() and "stdout: READY" in world_log.read_text():
-                break
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
+        wait_world_ready(proc, out)
         children = _children_of(proc.pid)
         # router, recorder, monitor, world, leader, 3 agents
         assert len(children) == 8, children
@@ -457,13 +462,7 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
         "--no-plots",
     )
     try:
-        deadline = time.monotonic() + 60
-        world_log = out / "logs" / "world.log"
-        while time.monotonic() < deadline:
-            if world_log.exists() and "stdout: READY" in world_log.read_text():
-                break
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
+        wait_world_ready(proc, out)
         time.sleep(1.0)
         pid = _pid_of(run_id, "agent/2")
         os.kill(pid, signal.SIGKILL)
