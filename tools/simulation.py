@@ -539,6 +539,7 @@ def run(
     stats = TickStatsBuilder(n_ticks + 1)
     rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
     buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt)
+    recorded = _RecordBuffer(rec, scenario.n_uavs, every, scenario.dt) if rec is not None else None
     state = state0
     # The loop makes many short-lived containers and no reference cycles: collect rarely.
     gc_thresholds = gc.get_threshold()
@@ -561,13 +562,16 @@ def run(
                     raise
                 break
             finite = buffer.add(k, state, out)
-            _record_state(rec, k, state, out, every, scenario.dt)
+            if recorded is not None:
+                recorded.add(k, state, out)
             if progress is not None:
                 progress(k)
             if not finite and stop_on_divergence:
                 break
             state = nxt
     buffer.flush()
+    if recorded is not None:
+        recorded.flush()
     wall = time.perf_counter() - t0
     gc.set_threshold(*gc_thresholds)
     return SimResult(
@@ -641,31 +645,56 @@ class _StatsBuffer:
         self.i = 0
 
 
-def _record_state(rec, k: int, state: SimState, out: TickOutput, every: int, dt: float) -> None:
-    if rec is None or k % every:
-        return
-    x, uav = state.vnf, state.uav
-    rec.set(
-        k // every,
-        tick=k,
-        t=k * dt,
-        vnf_p=x.p,
-        vnf_R=x.R,
-        vnf_s=x.s,
-        vnf_s_dot=x.s_dot,
-        vnf_w=x.w,
-        vnf_u_LI=x.u_LI,
-        vnf_theta=x.theta,
-        uav_p=uav.p,
-        uav_R=uav.R,
-        uav_p_dot=uav.p_dot,
-        uav_f_t=uav.f_t,
-        f_t_dot=out.f_t_dot,
-        omega_B=out.omega_B,
-        h=out.h,
-        e=out.e,
-        v_side=out.v_body[:, 1],
-        alpha=angle_of_attack(out.v_air),
-        beta=sideslip(out.v_air),
-        airspeed=np.linalg.norm(out.v_air, axis=1),
-    )
+class _RecordBuffer:
+    """The recorded rows (every ``every``-th tick) buffered for a chunk and handed to the
+    RecordingBuilder with one ``set_rows`` per chunk: its per-row ``set`` checks every field's
+    shape, about 50 us a tick for 25 UAVs, a tenth of the run. Angle of attack, sideslip and
+    airspeed are computed per chunk from the buffered air-relative velocities; they are
+    elementwise, so the values are bit-identical to computing them row by row (the distributed
+    recorder, tools/recorder.py, computes them the same way)."""
+
+    CHUNK = 256
+    DERIVED = ("alpha", "beta", "airspeed")
+
+    def __init__(self, rec: RecordingBuilder, n: int, every: int, dt: float) -> None:
+        from tools.recording import Recording
+
+        self.rec, self.every, self.dt, self.start, self.i = rec, every, dt, 0, 0
+        specs = Recording.field_specs(n)
+        self.buf = {
+            name: np.empty((self.CHUNK, *shape), dtype=dtype)
+            for name, (shape, dtype) in specs.items()
+            if name not in self.DERIVED
+        }
+        self.v_air = np.empty((self.CHUNK, n, 3))
+
+    def add(self, k: int, state: SimState, out: TickOutput) -> None:
+        if k % self.every:
+            return
+        x, uav, b, i = state.vnf, state.uav, self.buf, self.i
+        if i == 0:
+            self.start = k // self.every
+        b["tick"][i], b["t"][i] = k, k * self.dt
+        b["vnf_p"][i], b["vnf_R"][i], b["vnf_s"][i], b["vnf_s_dot"][i] = x.p, x.R, x.s, x.s_dot
+        b["vnf_w"][i], b["vnf_u_LI"][i], b["vnf_theta"][i] = x.w, x.u_LI, x.theta
+        b["uav_p"][i], b["uav_R"][i], b["uav_p_dot"][i] = uav.p, uav.R, uav.p_dot
+        b["uav_f_t"][i], b["f_t_dot"][i], b["omega_B"][i] = uav.f_t, out.f_t_dot, out.omega_B
+        b["h"][i], b["e"][i], b["v_side"][i] = out.h, out.e, out.v_body[:, 1]
+        self.v_air[i] = out.v_air
+        self.i += 1
+        if self.i == self.CHUNK:
+            self.flush()
+
+    def flush(self) -> None:
+        m = self.i
+        if m == 0:
+            return
+        v_air = self.v_air[:m]
+        self.rec.set_rows(
+            self.start,
+            **{name: a[:m] for name, a in self.buf.items()},
+            alpha=angle_of_attack(v_air),
+            beta=sideslip(v_air),
+            airspeed=np.linalg.norm(v_air, axis=-1),
+        )
+        self.i = 0
