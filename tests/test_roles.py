@@ -26,6 +26,7 @@ from leader.__main__ import cli as leader_cli
 from leader.main import LeaderConfig
 from leader.main import main as leader_main
 from tools.simulation import initial_state, make_context, step
+from world import core as world_core
 from world.__main__ import cli as world_cli
 from world.core import CommandHold, assemble_commands, zero_hold
 from world.main import WorldConfig, parse_pace
@@ -229,7 +230,7 @@ def test_the_platoon_reproduces_the_simulation(pattern):
     p = run_platoon(sc)
     world = p.results["world"]
     assert world.completed and world.ticks == sc.n_ticks + 1
-    assert world.misses == {} and world.refused == {}
+    assert world.misses == {} and world.refused == {} and not world.overloaded
     for j in range(1, sc.n_uavs + 1):
         r = p.results[f"agent/{j}"]
         assert r.completed and r.ticks == sc.n_ticks + 1 and r.jumps == [] and r.refused == {}
@@ -448,6 +449,43 @@ def test_a_silent_agent_is_held_counted_and_the_world_finishes():
     ref = reference(sc)
     for j in range(1, n):
         assert max(deviation(seen[(keys.VNF, j, k)][0], ref) for k in range(sc.n_ticks + 1)) <= TOL
+
+
+def test_a_live_agent_that_keeps_missing_is_reported_as_overload():
+    """An agent that is alive but never answers in time (as on a machine too slow for the pace)
+    makes 1 in 5 commands late: past 10 % over 100 ticks the world warns, once, with the way
+    out. A platoon that keeps up never warns (test_the_platoon_reproduces_the_simulation)."""
+    sc = scenario(duration=1.2)
+    n = sc.n_uavs
+    hub = InMemoryHub()
+    zombie, zombie_bus = _zombie(hub, n, answer_until=0, leave_at=None, cmd=(0.0, np.zeros(3)))
+    events = hub.bus("events").subscribe(keys.events(RUN))
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.01, start_timeout_s=10)
+    try:
+        p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
+    finally:
+        zombie_bus.close()
+        zombie.join(2.0)
+    result = p.results["world"]
+    assert result.completed and result.overloaded and result.misses[n] == sc.n_ticks + 1
+    overload = [
+        m for s in events.drain() if (m := wire.decode(s.payload, wire.EventMsg)).kind == "overload"
+    ]
+    assert len(overload) == 1 and "--deadline-ms" in overload[0].detail
+    assert overload[0].tick >= world_core.OVERLOAD_WINDOW_TICKS - 1
+
+
+def test_the_late_window_counts_only_a_full_window():
+    w = world_core.LateWindow()
+    for _ in range(world_core.OVERLOAD_WINDOW_TICKS - 1):
+        w = w.add(late=5, live=5)
+    assert not w.overloaded  # every command late, but the window is not full yet
+    assert w.add(late=5, live=5).overloaded
+    w = world_core.LateWindow()
+    for k in range(2 * world_core.OVERLOAD_WINDOW_TICKS):
+        w = w.add(late=1 if k % 10 == 5 else 0, live=1)  # exactly 10 %: not over
+    assert len(w.late) == world_core.OVERLOAD_WINDOW_TICKS and not w.overloaded
+    assert w.add(late=1, live=1).overloaded  # 11 of 100
 
 
 def test_a_dead_agent_is_not_waited_for():

@@ -153,3 +153,31 @@ def assemble_commands(
             omega_B[i] = msg.omega_B
     nxt = CommandHold(f_t_dot=f_t_dot, omega_B=omega_B)
     return AirframeCommand(f_t_dot=f_t_dot, omega_B=omega_B), tuple(missed), nxt
+
+
+# Overload: live agents whose commands keep missing the deadline
+
+
+OVERLOAD_WINDOW_TICKS = 100  # ticks over which the late commands of live agents are counted
+OVERLOAD_SHARE = 0.1  # more than this share of them late: the machine cannot keep the pace
+
+
+@dataclass(frozen=True, slots=True)
+class LateWindow:
+    """The late commands of live agents over the last ``OVERLOAD_WINDOW_TICKS`` ticks: one count
+    per tick (``late``) and the live agents then (``live``), oldest first."""
+
+    late: tuple[int, ...] = ()
+    live: tuple[int, ...] = ()
+
+    def add(self, late: int, live: int) -> LateWindow:
+        w = OVERLOAD_WINDOW_TICKS
+        return LateWindow(late=(self.late + (late,))[-w:], live=(self.live + (live,))[-w:])
+
+    @property
+    def overloaded(self) -> bool:
+        """A full window in which more than OVERLOAD_SHARE of the live agents' commands were
+        late: the agents are there but cannot keep up (the machine is too slow for this pace,
+        or a link too slow for this deadline), and the held commands open their loops."""
+        full = len(self.late) == OVERLOAD_WINDOW_TICKS
+        return full and sum(self.late) > OVERLOAD_SHARE * sum(self.live)

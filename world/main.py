@@ -13,7 +13,10 @@ Tick k (the semantics of tools/simulation.step, world/core.py):
        liveliness token is gone is not waited for. A command that misses the deadline is replaced
        by the last one received from that UAV (zero before the first), counted and published as
        an EventMsg(kind="deadline-miss") on ``platoon/<run>/events``: the world never stalls on a
-       dead agent;
+       dead agent. When more than 10 % of the live agents' commands miss it over 100 ticks
+       (world/core.LateWindow: the agents are there but cannot keep the pace, as 25 agents at
+       real time on 2 cores), it warns once, in its log and as EventMsg(kind="overload"), with
+       the ways out (a slower pace, fewer agents, a longer deadline);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
 Then it publishes EventMsg(kind="end") with a JSON summary and exits with status 0.
@@ -69,6 +72,7 @@ from common.wire import (
     encode,
 )
 from world.core import (
+    LateWindow,
     WorldState,
     assemble_commands,
     initial_world_state_of,
@@ -118,6 +122,7 @@ class WorldResult:
     diverged: bool = False  # stopped because an airframe's state became non-finite
     ticks: int = 0  # ticks measured and published
     misses: dict[int, int] = field(default_factory=dict)  # UAV j -> commands held
+    overloaded: bool = False  # live agents kept missing the deadline (world/core.LateWindow)
     refused: dict[str, int] = field(default_factory=dict)  # reason -> count
     wall_s: float = 0.0  # from tick 0 to the end
 
@@ -203,6 +208,7 @@ def main(
             for j in range(1, n + 1)
         }
     hold = zero_hold(n)
+    window = LateWindow()  # late commands of live agents, for the overload warning
     dt = sc.dt
     t0 = time.monotonic()
 
@@ -290,6 +296,19 @@ def main(
             cmd, _, hold = assemble_commands(hold, received)
         else:
             cmd, missed, hold = assemble_commands(hold, received)
+        late = sum(1 for j in missed if key_of[j] in alive)
+        window = window.add(late, sum(1 for key in agent_keys if key in alive))
+        if window.overloaded and not result.overloaded:
+            result.overloaded = True
+            detail = (
+                f"{sum(window.late)} of {sum(window.live)} commands of live agents missed the "
+                f"{config.deadline * 1e3:.0f} ms deadline over the last {len(window.late)} "
+                "ticks: the agents cannot keep this pace (held commands open their loops); "
+                "run at a slower pace (--pace max, 0.5x), with fewer agents, or with a longer "
+                "--deadline-ms"
+            )
+            log.warning("tick %d: %s", k, detail)
+            publish_event(events, k, t, "world", "overload", detail)
         for j in missed:
             count = result.misses.get(j, 0) + 1
             result.misses[j] = count
