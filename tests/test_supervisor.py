@@ -31,7 +31,13 @@ from common.scenario import load_scenario
 from tools.agents import parse_ids
 from tools.recorder import Recorder, RecorderConfig, TickAssembler
 from tools.simulation import make_context, run, step
-from tools.supervisor import ManagedProcess, ProcessSpec, RestartPolicy, compare_recordings
+from tools.supervisor import (
+    ManagedProcess,
+    ProcessSpec,
+    RestartPolicy,
+    child_env,
+    compare_recordings,
+)
 from tools.timeseries import read_timeseries
 from world.airframe import measure
 from world.wind import wind_velocity
@@ -516,3 +522,39 @@ def _pid_of(run_id: str, role: str) -> int:
             ):
                 return int(d.name)
     raise AssertionError(f"no process for {role}")
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--agents", "0"], "--agents"),
+        (["--pace", "0x"], "--pace"),
+        (["--pace", "fast"], "--pace"),
+        (["--deadline-ms", "-5"], "--deadline-ms"),
+        (["--deadline-ms", "nan"], "--deadline-ms"),
+        (["--start-timeout", "0"], "--start-timeout"),
+        (["--max-restarts", "-1"], "--max-restarts"),
+        (["--faults", "no-such-faults"], "no-such-faults"),
+        (["--set", "n_uavs=abc"], "n_uavs"),
+    ],
+)
+def test_run_refuses_bad_arguments_before_starting_anything(args, named, capsys, tmp_path):
+    from tools.cli import main as cli_main
+
+    out = tmp_path / "run"
+    assert cli_main(["run", "paper", "--out", str(out), "-q", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("platoon run: ") and named in err, err
+    assert not (out / "logs").exists()  # no process was started
+
+
+def test_a_role_that_exits_before_ready_is_named_with_its_last_log_line(tmp_path):
+    from tools.supervisor import _not_ready
+
+    spec = ProcessSpec(role="world", argv=("world", "--deadline-ms", "-5"))
+    proc = ManagedProcess(spec, tmp_path, child_env())
+    proc.start()
+    assert proc.wait(60.0) == 2
+    why = _not_ready([proc], 120.0)
+    assert why.startswith("world exited 2 before it was ready (logs/world.log: ")
+    assert "--deadline-ms: must be > 0" in why, why

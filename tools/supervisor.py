@@ -46,6 +46,7 @@ import argparse
 import atexit
 import json
 import logging
+import math
 import os
 import re
 import secrets
@@ -785,7 +786,7 @@ class Supervisor:
         if stop.is_set():
             return 1
         if missing:
-            return self._fail(f"not ready within {cfg.start_timeout_s:g} s: {_roles(missing)}")
+            return self._fail(_not_ready(missing, cfg.start_timeout_s))
         log.info("all %d processes ready", len(self.group.procs))
         self.status = "running"
         return self._supervise()
@@ -1017,6 +1018,24 @@ def _slow_down(proc: ManagedProcess, fault) -> None:
         time.sleep(0.05 - pause)
 
 
+def _not_ready(missing: Sequence[ManagedProcess], timeout: float) -> str:
+    """Why the run did not start: a role that exited (with its log's last line: a bad argument,
+    a traceback), or the roles still not READY after ``timeout`` s."""
+    exited = [p for p in missing if p.returncode is not None]
+    if not exited:
+        return f"not ready within {timeout:g} s: {_roles(missing)}"
+    p = exited[0]
+    last = ""
+    if p.log_path is not None and p.log_path.exists():
+        lines = [
+            line
+            for line in p.log_path.read_text(errors="replace").splitlines()
+            if line.strip() and not line.startswith("---")
+        ]
+        last = f": {lines[-1].strip()}" if lines else ""
+    return f"{p.role} exited {p.returncode} before it was ready (logs/{p.log_path.name}{last})"
+
+
 def _roles(procs: Sequence[ManagedProcess]) -> str:
     names = [p.role for p in procs]
     return ", ".join(names[:8]) + (f" (+{len(names) - 8})" if len(names) > 8 else "")
@@ -1165,6 +1184,17 @@ def cmd_run(args) -> int:
             f"platoon run: --pace must be max, realtime or Nx, got {args.pace!r}", file=sys.stderr
         )
         return 2
+    for flag, value, least in (
+        ("--deadline-ms", args.deadline_ms, None),
+        ("--start-timeout", args.start_timeout, None),
+        ("--max-restarts", args.max_restarts, 0),
+    ):
+        if value is None:
+            continue
+        if not math.isfinite(value) or (value <= 0 if least is None else value < least):
+            need = "> 0" if least is None else f">= {least}"
+            print(f"platoon run: {flag} must be {need}, got {value:g}", file=sys.stderr)
+            return 2
     try:
         if args.run_id:
             check_run(args.run_id)
