@@ -416,27 +416,35 @@ def _zombie(hub: InMemoryHub, j: int, answer_until: int, leave_at: int | None, c
     return thread, bus
 
 
-def test_a_silent_agent_is_held_counted_and_the_world_finishes():
-    sc = scenario(duration=0.3)
+def _run_with_a_silent_agent(sc: Scenario, answer_until: int, deadline_s: float, cmd):
+    """The platoon with agent N replaced by a zombie that answers until ``answer_until`` and
+    then stays silent, alive; returns (platoon, the run's events as EventMsg)."""
     n = sc.n_uavs
     hub = InMemoryHub()
-    cmd = (0.5, np.array([0.0, 0.0, 0.01]))
-    # The deadline must cover one whole chain of live agents, all threads of this one process
-    # sharing the GIL: 40 ms was missed at tick 0 on a loaded CI machine by the live agents too.
-    # 0.2 s leaves them room; the zombie goes silent late so that the waits stay short.
-    answer_until = 24
     zombie, zombie_bus = _zombie(hub, n, answer_until=answer_until, leave_at=None, cmd=cmd)
     events = hub.bus("events").subscribe(keys.events(RUN))
-    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.2, start_timeout_s=10)
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=deadline_s, start_timeout_s=10)
     try:
         p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
     finally:
         zombie_bus.close()
         zombie.join(2.0)
+    return p, [wire.decode(s.payload, wire.EventMsg) for s in events.drain()]
+
+
+def test_a_silent_agent_is_held_counted_and_the_world_finishes():
+    sc = scenario(duration=0.3)
+    n = sc.n_uavs
+    cmd = (0.5, np.array([0.0, 0.0, 0.01]))
+    # The deadline must cover one whole chain of live agents, all threads of this one process
+    # sharing the GIL: 40 ms was missed at tick 0 on a loaded CI machine by the live agents too.
+    # 0.2 s leaves them room; the zombie goes silent late so that the waits stay short.
+    answer_until = 24
+    p, events = _run_with_a_silent_agent(sc, answer_until, 0.2, cmd)
     result = p.results["world"]
     n_missed = sc.n_ticks + 1 - answer_until
     assert result.completed and result.misses == {n: n_missed}
-    kinds = [wire.decode(s.payload, wire.EventMsg).kind for s in events.drain()]
+    kinds = [m.kind for m in events]
     assert kinds.count("deadline-miss") == n_missed and kinds[-1] == "end"
     # UAV n flew the zombie's last command, held: f_t grows by dt f_t_dot every tick
     seen = decode_run(p.observed.drain())
@@ -456,21 +464,10 @@ def test_a_live_agent_that_keeps_missing_is_reported_as_overload():
     makes 1 in 5 commands late: past 10 % over 100 ticks the world warns, once, with the way
     out. A platoon that keeps up never warns (test_the_platoon_reproduces_the_simulation)."""
     sc = scenario(duration=1.2)
-    n = sc.n_uavs
-    hub = InMemoryHub()
-    zombie, zombie_bus = _zombie(hub, n, answer_until=0, leave_at=None, cmd=(0.0, np.zeros(3)))
-    events = hub.bus("events").subscribe(keys.events(RUN))
-    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.01, start_timeout_s=10)
-    try:
-        p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
-    finally:
-        zombie_bus.close()
-        zombie.join(2.0)
+    p, events = _run_with_a_silent_agent(sc, 0, 0.01, (0.0, np.zeros(3)))
     result = p.results["world"]
-    assert result.completed and result.overloaded and result.misses[n] == sc.n_ticks + 1
-    overload = [
-        m for s in events.drain() if (m := wire.decode(s.payload, wire.EventMsg)).kind == "overload"
-    ]
+    assert result.completed and result.overloaded and result.misses[sc.n_uavs] == sc.n_ticks + 1
+    overload = [m for m in events if m.kind == "overload"]
     assert len(overload) == 1 and "--deadline-ms" in overload[0].detail
     assert overload[0].tick >= world_core.OVERLOAD_WINDOW_TICKS - 1
 
