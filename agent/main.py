@@ -22,7 +22,9 @@ the world is still stepping. Every input is decoded and checked
 (common.wire.decode, then a LinkGuard per link: sender, tick order, not older than needed);
 malformed, wrong-sender, duplicate, out-of-order and stale messages are refused with a counted,
 logged reason and never change the control. Predecessor messages that come early are buffered
-until needed. It exits with status 0 after publishing tick n_ticks.
+until needed. It exits with status 0 after publishing tick n_ticks, and logs what a tick cost
+its main thread, by phase (``cpu per tick: receive .. us, decode .., vnf .., ...``: thread CPU
+time, common/cpu_budget.py; bench/distributed.py reads it back).
 
 Gaps. A link delivers in order, so if the oldest input held is already newer than the tick the
 agent is at (its state or its predecessor skipped ticks: a rejoined predecessor, a lost
