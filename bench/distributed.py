@@ -145,11 +145,15 @@ class CpuSampler(threading.Thread):
             acc[1] += wait1 - a[key][1]
         rows = []
         for (kind, name), (cpu, wait) in sums.items():
-            per = ticks * (len(agents) if kind == "agent" else 1) * 1e3  # ns -> us per tick
-            rows.append({"process": kind, "thread": name, "cpu_us": cpu / per,
-                         "runq_wait_us": wait / per})  # fmt: skip
-        return sorted(rows, key=lambda r: -r["cpu_us"] * (len(agents) if r["process"] ==
-                                                          "agent" else 1))  # fmt: skip
+            count = len(agents) if kind == "agent" else 1  # agents: the mean of one
+            rows.append({
+                "process": kind,
+                "thread": name,
+                "cpu_us": cpu / (ticks * count * 1e3),  # ns -> us per tick (of one agent)
+                "runq_wait_us": wait / (ticks * count * 1e3),
+                "total_cpu_us": cpu / (ticks * 1e3),  # every agent's such thread together
+            })  # fmt: skip
+        return sorted(rows, key=lambda r: -r["total_cpu_us"])  # biggest share first
 
     def shares(self) -> dict[str, float]:
         out = {}
