@@ -558,3 +558,26 @@ def test_a_role_that_exits_before_ready_is_named_with_its_last_log_line(tmp_path
     why = _not_ready([proc], 120.0)
     assert why.startswith("world exited 2 before it was ready (logs/world.log: ")
     assert "--deadline-ms: must be > 0" in why, why
+
+
+def test_the_worlds_overload_warning_is_shown_and_summarised(tmp_path):
+    """The world's 'overload' event (world/core.LateWindow) reaches the supervisor's log and the
+    final summary of ``platoon run``, where a user looks; deadline misses are still counted."""
+    from common.bus import InMemoryHub
+    from tools.supervisor import RunConfig, Supervisor, summary_lines
+
+    sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True))
+    hub = InMemoryHub()
+    sup._events_sub = hub.bus("supervisor").subscribe(keys.events(sup.run_id))
+    pub = hub.bus("world").publisher(keys.events(sup.run_id))
+    for kind, detail in (
+        ("deadline-miss", "uav 2: no command for tick 99"),
+        ("overload", "150 of 200 commands of live agents missed the 10 ms deadline"),
+        ("overload", "a second one is not news"),
+    ):
+        ev = wire.EventMsg(tick=99, t=0.99, source="world", kind=kind, detail=detail)
+        pub.put(wire.encode(ev))
+    sup._events()
+    assert sup.deadline_misses == 1
+    assert sup.overload == "tick 99: 150 of 200 commands of live agents missed the 10 ms deadline"
+    assert f"overload at {sup.overload}" in summary_lines(1, sup)

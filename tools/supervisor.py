@@ -576,6 +576,7 @@ class Supervisor:
         self._events_sub = None
         self.end_seen = False
         self.deadline_misses = 0
+        self.overload: str | None = None  # the world's overload warning, if it gave one
         self.last_tick = -1
         self.status = "starting"
         self.started_wall = time.time()
@@ -893,7 +894,8 @@ class Supervisor:
             path.write_text(json.dumps(metrics, indent=2) + "\n")
 
     def _events(self) -> None:
-        """Watch the run's events: the world's end, deadline misses (counted)."""
+        """Watch the run's events: the world's end, deadline misses (counted), overload (the
+        world's warning that live agents cannot keep the pace: shown, and kept for the summary)."""
         sub = self._events_sub
         if sub is None:
             return
@@ -910,6 +912,9 @@ class Supervisor:
                 self.deadline_misses += 1
                 if self.deadline_misses <= 3 or self.deadline_misses % 1000 == 0:
                     log.info("deadline miss #%d: %s", self.deadline_misses, ev.detail)
+            elif ev.kind == "overload" and self.overload is None:
+                self.overload = f"tick {ev.tick}: {ev.detail}"
+                log.warning("overload at %s", self.overload)
 
     def _progress(self, bar) -> None:
         sub = self._tick_sub
@@ -1080,6 +1085,8 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
             f"manoeuvres h_max={_f(man.get('h_max'))} e_max={_f(man.get('e_max'))}  "
             f"final h_max={_f(fin.get('h_max'))} e_max={_f(fin.get('e_max'))} m"
         )
+    if sup.overload is not None:
+        lines.append(f"overload at {sup.overload}")
     chk = sup.result.get("check_against_sim")
     if chk is not None:
         lines.append(
