@@ -57,7 +57,7 @@ from common.states import (
 from leader.forefront import leader_update
 from leader.operator import command as operator_command
 from leader.operator import operator_from_config
-from tools.recording import RecordingBuilder, TickStatsBuilder
+from tools.recording import Recording, RecordingBuilder, TickStatsBuilder
 from tools.sim_links import Links, advance, make_links, oldest_needed
 from world.airframe import measure, trim_thrust_x_balance
 from world.airframe import step as airframe_step
@@ -657,8 +657,6 @@ class _RecordBuffer:
     DERIVED = ("alpha", "beta", "airspeed")
 
     def __init__(self, rec: RecordingBuilder, n: int, every: int, dt: float) -> None:
-        from tools.recording import Recording
-
         self.rec, self.every, self.dt, self.start, self.i = rec, every, dt, 0, 0
         specs = Recording.field_specs(n)
         self.buf = {

@@ -296,19 +296,20 @@ def main(
             cmd, _, hold = assemble_commands(hold, received)
         else:
             cmd, missed, hold = assemble_commands(hold, received)
-        late = sum(1 for j in missed if key_of[j] in alive)
-        window = window.add(late, sum(1 for key in agent_keys if key in alive))
-        if window.overloaded and not result.overloaded:
-            result.overloaded = True
-            detail = (
-                f"{sum(window.late)} of {sum(window.live)} commands of live agents missed the "
-                f"{config.deadline * 1e3:.0f} ms deadline over the last {len(window.late)} "
-                "ticks: the agents cannot keep this pace (held commands open their loops); "
-                "run at a slower pace (--pace max, 0.5x), with fewer agents, or with a longer "
-                "--deadline-ms"
-            )
-            log.warning("tick %d: %s", k, detail)
-            publish_event(events, k, t, "world", "overload", detail)
+        if not result.overloaded:  # the window is only needed until the one warning
+            late = sum(1 for j in missed if key_of[j] in alive)
+            window = window.add(late, sum(1 for key in agent_keys if key in alive))
+            if window.overloaded:
+                result.overloaded = True
+                detail = (
+                    f"{sum(window.late)} of {sum(window.live)} commands of live agents missed "
+                    f"the {config.deadline * 1e3:.0f} ms deadline over the last "
+                    f"{len(window.late)} ticks: the agents cannot keep this pace (held commands "
+                    "open their loops); run at a slower pace (--pace max, 0.5x), with fewer "
+                    "agents, or with a longer --deadline-ms"
+                )
+                log.warning("tick %d: %s", k, detail)
+                publish_event(events, k, t, "world", "overload", detail)
         for j in missed:
             count = result.misses.get(j, 0) + 1
             result.misses[j] = count
