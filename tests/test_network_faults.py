@@ -8,7 +8,14 @@ faults"): namespaces joined by veth through a bridge, every address in 127.0.0.0
 
 Three cases, one real fault each:
     loss5           nftables in both agent namespaces drops 5 % of the packets leaving and
-                    entering eth0 (``numgen random mod 100 < 5 drop``); Zenoh over TCP retransmits
+                    entering eth0 (``numgen random mod 100 < 5 drop``); Zenoh over TCP retransmits,
+                    with the routes of the three hosts at ``rto_min 20ms``. With Linux's default
+                    200 ms minimum retransmission timeout a lost retransmission stalls a link for
+                    600 ms (200 + 400): at real-time pace that is 60 ticks of held commands, |e|
+                    reached 11 m and a CI run ended at |e| 1.02 m; with 20 ms the worst tick
+                    latency was 32-42 ms, |e| after the first second at most 0.42 m and at the
+                    end 0.021 m (3 runs). A real-time platoon over a lossy LAN needs the same
+                    setting (docs/DISTRIBUTED.md, "Across hosts").
     delay20         host B's agents connect to tools.delay_proxy (20 ms per chunk, each
                     direction) in front of the router instead of the router itself, and the
                     world's command deadline covers the round trip (``--deadline-ms 100``): the
@@ -116,6 +123,7 @@ SETS = [
 ENDPOINT = f"tcp/{ROUTER_IP}:7447"
 PROXY_PORT = 7448
 LOSS_PERCENT = 5
+RTO_MIN_MS = 20  # TCP's minimum retransmission timeout on the lossy links (Linux: 200 ms)
 DELAY_MS = 20  # the delay20 case, with a deadline covering the round trip
 RT_DELAY_MS = 5  # at the default deadline: bounded with margin (module docstring)
 TABLE = "platoonloss"
@@ -325,6 +333,10 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
             for ns in (hosts.a, hosts.b):
                 nft_hosts.append(ns)
                 add_loss(ns, case.loss_percent)
+            for ns, dev, src in ((hosts.r, "br0", ROUTER_IP), (hosts.a, "eth0", "127.1.0.2"),
+                                 (hosts.b, "eth0", "127.1.0.3")):  # fmt: skip
+                ip("-n", ns, "route", "replace", "127.1.0.0/24", "dev", dev, "proto", "kernel",
+                   "scope", "link", "src", src, "rto_min", f"{RTO_MIN_MS}ms")  # fmt: skip
         if case.delay_ms is not None:
             proxy = start(
                 hosts.r,
