@@ -50,6 +50,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from agent import kernel
 from agent.local_control import local_control
 from agent.safe_flight import safe_flight_update
 from agent.vnf import (
@@ -68,7 +69,7 @@ from common.faults import Faults
 from common.gains import LocalGains, OperatorScale, VnfGains
 from common.scenario import Scenario
 from common.states import AirframeMeasurement, VnfRates, VnfState
-from common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg
+from common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg, decode, encode
 from leader.forefront import leader_update
 from tools.simulation import SimState, initial_state, make_context, propagate
 
@@ -95,17 +96,25 @@ class AgentParams:
     estimated_aero: AeroCoefficients
     scale: OperatorScale  # eta1..eta3 (agent 1)
     staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (faults only)
+    compiled: bool = False  # run the tick through agent/kernel.py (numba) instead of numpy
+    VG: np.ndarray | None = None  # the VNF gains and g packed for the kernel (kernel.vnf_gains)
+    LG: np.ndarray | None = None  # the local gains, airframe, estimates (kernel.local_gains)
+    eta: np.ndarray | None = None  # (eta1, eta2, eta3) for the kernel
 
     @property
     def is_head(self) -> bool:
         return self.j == 1
 
 
-def agent_params(scenario: Scenario, j: int, faults: Faults | None = None) -> AgentParams:
+def agent_params(
+    scenario: Scenario, j: int, faults: Faults | None = None, *, compiled: bool | None = None
+) -> AgentParams:
     """The constants of agent j (1 <= j <= n_uavs, else ValueError). With ``faults`` the
     receiver policy is the simulation's (tools.simulation.make_context: the faults file's
     ``[receiver]``, else ``information.predictor``), and a faults file the simulation refuses
-    for this scenario is a ScenarioError here too."""
+    for this scenario is a ScenarioError here too. ``compiled``: run the tick through
+    agent/kernel.py (default: :func:`agent.kernel.wanted`, numba there and PLATOON_KERNEL not
+    ``numpy``)."""
     if isinstance(j, bool) or not isinstance(j, int) or not 1 <= j <= scenario.n_uavs:
         raise ValueError(f"agent index must be in 1..{scenario.n_uavs}, got {j!r}")
     info = scenario.information
@@ -128,6 +137,16 @@ def agent_params(scenario: Scenario, j: int, faults: Faults | None = None) -> Ag
         airframe=scenario.airframe,
         estimated_aero=scenario.estimated_aero,
         scale=scenario.operator.scale,
+        compiled=kernel.wanted() if compiled is None else compiled,
+        VG=kernel.vnf_gains(scenario.vnf_gains, scenario.airframe.g),
+        LG=kernel.local_gains(scenario.local_gains, scenario.airframe, scenario.estimated_aero),
+        eta=np.array(
+            [
+                scenario.operator.scale.eta1,
+                scenario.operator.scale.eta2,
+                scenario.operator.scale.eta3,
+            ]
+        ),  # fmt: skip
     )
 
 
@@ -329,6 +348,8 @@ def vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> 
 
 
 def _vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
+    if params.compiled:
+        return _compiled_vnf_update(state, pred, params)
     k = state.tick
     x = state.vnf
     s_ref = state.s_ref
@@ -348,6 +369,44 @@ def _vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) ->
         p_dot=p_dot,
         p_ddot=p_ddot,
         p_dddot=p_dddot,
+        s_ref_next=s_ref,
+    )
+
+
+def _vnf_args(x: VnfState) -> tuple:
+    """VNF x (one row) as the kernel takes it (agent/kernel.py, "a VNF")."""
+    return (x.p[0], x.R[0], float(x.s[0]), float(x.s_dot[0]), x.w[0], float(x.u_LI[0]),
+            float(x.theta[0]))  # fmt: skip
+
+
+def _compiled_vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
+    """:func:`_vnf_update` through agent.kernel: the same rates, jerk and kinematics."""
+    k = state.tick
+    x = state.vnf
+    s_ref = state.s_ref
+    if params.is_head:
+        if not isinstance(pred, LeaderCmdMsg) or s_ref is None:
+            raise TypeError("agent 1 needs the leader's LeaderCmdMsg and its s_ref")
+        chain_form = params.n_uavs > 1 and (params.lag == 0 or k == 0)  # as _head_rates
+        out = kernel.head_layer(*_vnf_args(x), float(s_ref[0]), pred.u, pred.u_dot, params.eta,
+                                chain_form, params.VG)  # fmt: skip
+        s_ref = s_ref + params.dt * out[15:16]
+    else:
+        if not isinstance(pred, VnfMsg):
+            raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
+        out = kernel.follower_layer(
+            *_vnf_args(x), pred.p, pred.R, pred.s, pred.s_dot, pred.w, pred.w_dot, pred.s_ddot,
+            k - pred.tick, params.predictor, params.dt, params.l[0], params.VG,
+        )  # fmt: skip
+    rates = VnfRates(
+        w_dot=out[0:3].reshape(1, 3), s_ddot=out[3:4], u_LI_dot=out[4:5], theta_dot=out[5:6]
+    )
+    return VnfUpdate(
+        msg=vnf_message(params.j, k, params.dt, x, rates),
+        rates=rates,
+        p_dot=out[6:9].reshape(1, 3),
+        p_ddot=out[9:12].reshape(1, 3),
+        p_dddot=out[12:15].reshape(1, 3),
         s_ref_next=s_ref,
     )
 
@@ -412,6 +471,14 @@ def local_command(
             f"agent {params.j} at tick {k} got the state of {meas_msg.j}@{meas_msg.tick}"
         )
     x = state.vnf
+    if params.compiled:
+        m = meas_msg
+        ok, u = kernel.local_layer(
+            x.p[0], update.p_dot[0], update.p_ddot[0], update.p_dddot[0], x.R[0], x.w[0],
+            m.p, m.R, m.p_dot, m.p_ddot, m.v_w, m.v_w_dot, params.LG,
+        )  # fmt: skip
+        if ok:  # else G1 is ill conditioned: the numpy code's SVD form of (27) below
+            return UavCmdMsg(j=params.j, tick=k, f_t_dot=float(u[0]), omega_B=u[1:])
     own = FrameKinematics(p=x.p, p_dot=update.p_dot, p_ddot=update.p_ddot, p_dddot=update.p_dddot)
     cmd = local_control(
         own,
@@ -430,10 +497,29 @@ def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentS
     k = state.tick
     return AgentState(
         tick=k + 1,
-        vnf=vnf_step(state.vnf, update.rates, params.dt),
+        vnf=_step(state.vnf, update.rates, params),
         s_ref=update.s_ref_next,
         inbox=_prune(state.inbox, needed_tick(params, k + 1)),
         rates=update.rates,
+    )
+
+
+def _step(x: VnfState, rates: VnfRates, params: AgentParams) -> VnfState:
+    """agent.vnf.step, through agent.kernel if ``params.compiled``."""
+    if not params.compiled:
+        return vnf_step(x, rates, params.dt)
+    p, R, s, s_dot, w, u_LI, theta = kernel.step(
+        *_vnf_args(x), rates.w_dot[0], float(rates.s_ddot[0]), float(rates.u_LI_dot[0]),
+        float(rates.theta_dot[0]), params.dt,
+    )  # fmt: skip
+    return VnfState(
+        p=p.reshape(1, 3),
+        R=R.reshape(1, 3, 3),
+        s=np.array([s]),
+        s_dot=np.array([s_dot]),
+        w=w.reshape(1, 3),
+        u_LI=np.array([u_LI]),
+        theta=np.array([theta]),
     )
 
 
@@ -449,7 +535,9 @@ def agent_step(
 
 def warm_up(params: AgentParams, state: AgentState) -> None:
     """Throw-away ticks on made-up inputs (both forms of the update), so that first-call costs
-    are paid before tick 0 instead of in it. Pure: nothing is kept."""
+    are paid before tick 0 instead of in it (the kernel's compilation or cache load included:
+    the inputs go through the wire, so they have the types a run's messages have). Pure:
+    nothing is kept."""
     x = state.vnf
     meas = UavStateMsg(
         j=params.j,
@@ -463,14 +551,28 @@ def warm_up(params: AgentParams, state: AgentState) -> None:
         v_w=np.zeros(3),
         v_w_dot=np.zeros(3),
     )
+    meas = decode(encode(meas))
     if params.is_head:
-        cmd = LeaderCmdMsg(tick=0, t=0.0, u=np.zeros(3), u_dot=np.zeros(3))
+        cmd = decode(encode(LeaderCmdMsg(tick=0, t=0.0, u=np.zeros(3), u_dot=np.zeros(3))))
         agent_step(replace(state, tick=0, s_ref=x.s[:1].copy()), meas, cmd, params)
         return
-    pred = vnf_message(params.j - 1, 0, params.dt, x, _zero_rates())
+    pred = decode(encode(vnf_message(params.j - 1, 0, params.dt, x, _zero_rates())))
     agent_step(replace(state, tick=0), meas, pred, params)  # age 0: the chain form
     one = replace(meas, tick=1)
     agent_step(replace(state, tick=1), one, pred, replace(params, lag=1))  # age 1
+    agent_step(replace(state, tick=1), one, pred, replace(params, lag=1, predictor=True))
+
+
+def kernel_warm_up() -> None:
+    """Compile agent/kernel.py's entry points, or load them from numba's cache, on the argument
+    types of a run: :func:`warm_up` of a head and of a follower of the paper scenario."""
+    from common.scenario import load_scenario
+
+    sc = load_scenario("paper")
+    platoon = initial_state(sc, make_context(sc))
+    for j in (1, 2):
+        params = agent_params(sc, j, compiled=True)
+        warm_up(params, initial_agent_state(params, platoon))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from tools.supervisor import (
     RestartPolicy,
     StopSignal,
     child_env,
+    prepare_kernel,
     wait_ready,
 )
 
@@ -127,6 +128,7 @@ def supervise_agents(
 ) -> int:
     """Start agents ``ids`` (``python -m agent <common> --id j``), restart failures, return when
     all have left (0) or one gave up (1); SIGINT / SIGTERM stop them all (128 + signal)."""
+    prepare_kernel()
     group = ProcessGroup()
     stop = StopSignal()
     stop.install()

@@ -533,6 +533,16 @@ class RunConfig:
     operator: str = "script"  # script | trace:FILE | keyboard | gamepad
 
 
+def prepare_kernel() -> None:
+    """Fill numba's cache of the agents' compiled tick (agent/kernel.py) before they start, so
+    that they load it instead of each compiling it at once."""
+    from agent import kernel
+
+    took = kernel.compile_all()
+    if took > 1.0:
+        log.info("compiled the agents' kernel in %.1f s (cached for later runs)", took)
+
+
 def make_run_id(name: str) -> str:
     """``<scenario name>-<6 hex>``, one key chunk ([A-Za-z0-9_-])."""
     base = re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-") or "run"
@@ -706,6 +716,7 @@ class Supervisor:
             cfg.pace,
             self.out,
         )
+        prepare_kernel()
         if self.endpoint is None:
             from common.router import free_port
 
