@@ -14,6 +14,9 @@ COPY leader ./leader
 COPY world ./world
 COPY tools ./tools
 RUN pip install . && python -c "import zenoh, world, leader, agent, tools.recorder"
+# the agents' compiled tick (agent/kernel.py), compiled once into the image's numba cache
+ENV NUMBA_CACHE_DIR=/app/numba-cache
+RUN python -c "from agent.kernel import compile_all; compile_all()"
 
 # A run folder is written under /runs (mount a volume there).
 VOLUME ["/runs"]

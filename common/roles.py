@@ -235,7 +235,7 @@ def run_role(
     from common.zenoh_bus import ZenohBus  # the one adapter module that imports zenoh
 
     try:
-        with ZenohBus(connect) as bus:
+        with ZenohBus(connect, stop=stop) as bus:
             return body(bus, print_ready, stop)
     except BusError as exc:
         if stop.is_set():  # the session went away while stopping

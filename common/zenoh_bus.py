@@ -387,17 +387,28 @@ def _live_callback(sub: QueueSubscription):
     return on_sample
 
 
-def _open(conf: zenoh.Config, endpoints: Sequence[str], open_timeout: float) -> zenoh.Session:
+def _open(
+    conf: zenoh.Config,
+    endpoints: Sequence[str],
+    open_timeout: float,
+    stop: threading.Event | None = None,
+) -> zenoh.Session:
     """zenoh.open, retried every 50 ms for up to open_timeout s (a client cannot open before its
-    router listens)."""
+    router listens), and no longer once ``stop`` is set (a role told to stop while its router is
+    gone, with the supervisor that started both, must not keep trying)."""
     deadline = time.monotonic() + open_timeout
     while True:
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
+            if stop is not None and stop.is_set():
+                raise BusError(f"stopped while opening a Zenoh session: {exc}") from None
             if time.monotonic() >= deadline:
                 raise BusError(f"cannot open a Zenoh session to {list(endpoints)}: {exc}") from None
-        time.sleep(0.05)
+        if stop is not None:
+            stop.wait(0.05)
+        else:
+            time.sleep(0.05)
 
 
 class ZenohBus:
@@ -405,7 +416,8 @@ class ZenohBus:
 
     ``connect``: a router endpoint (or several) such as ``tcp/127.0.0.1:7447``. ``mode``:
     "client" (default) or "peer". ``lease_ms``: link lease. ``open_timeout``: how long to keep
-    retrying while the router is not up yet. ``alive_timeout``: bound of :meth:`alive`.
+    retrying while the router is not up yet (``stop``: until it is set, if sooner).
+    ``alive_timeout``: bound of :meth:`alive`.
     """
 
     def __init__(
@@ -418,6 +430,7 @@ class ZenohBus:
         open_timeout: float = 5.0,
         alive_timeout: float = 1.0,
         extra_config: dict[str, Any] | None = None,
+        stop: threading.Event | None = None,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         if mode not in ("client", "peer"):
@@ -440,7 +453,7 @@ class ZenohBus:
         conf = make_config(
             mode, connect=endpoints, listen=listen, lease_ms=lease_ms, extra=extra_config
         )
-        self._session = _open(conf, endpoints, open_timeout)
+        self._session = _open(conf, endpoints, open_timeout, stop)
         self._liveliness = self._session.liveliness()
         self._bell = secrets.token_bytes(16)  # marks this session's doorbells
         self._alarms = _Alarms(_ringer(self._session, self._bell))

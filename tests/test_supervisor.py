@@ -433,7 +433,8 @@ def test_a_killed_supervisor_leaves_no_process_behind(tmp_path):
         for c in children:
             if pid_alive(c):
                 os.kill(c, signal.SIGKILL)
-    assert left == [], f"still running 5 s after the supervisor was killed: {left}"
+    names = [Path(f"/proc/{c}/cmdline").read_bytes()[:300] for c in left]
+    assert left == [], f"still running 5 s after the supervisor was killed: {names}"
 
 
 @pytest.mark.integration

@@ -448,6 +448,19 @@ def test_client_without_router_fails_to_open_within_its_timeout():
     assert time.monotonic() - t0 < 3.0
 
 
+@pytest.mark.integration
+def test_a_client_told_to_stop_gives_up_opening_at_once():
+    """A role stopped while its router is gone (its supervisor killed with it) stops retrying
+    within a retry period, long before its open timeout."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    t0 = time.monotonic()
+    with pytest.raises(BusError, match="stopped while opening"):
+        ZenohBus(endpoint, open_timeout=30.0, stop=stop)
+    assert time.monotonic() - t0 < 3.0
+
+
 def test_router_refuses_non_loopback_endpoints():
     for bad in ("tcp/0.0.0.0:7447", "tcp/10.0.0.1:7447", "tcp/[::]:7447", "tcp/localhost:1"):
         with pytest.raises(ValueError):
