@@ -16,9 +16,19 @@ except with a faults file (below), which adds ``platoon/<run>/events``.
 Tick k: wait for the predecessor input the information pattern asks for (agent/core.py: the
 message of tick max(k - lag, 0); agent 1: the leader's of tick k), compute the VNF layer and
 publish VnfMsg(k) at once (its follower waits for it; the VNF layer needs no measurement); then
-wait for UavStateMsg(k), run the local layer, publish UavCmdMsg(k) and step the VNF. With a
-stale pattern the input of tick k + 1 is usually there already, so VnfMsg(k + 1) goes out while
-the world is still stepping. Every input is decoded and checked
+wait for UavStateMsg(k), run the local layer and publish UavCmdMsg(k).
+
+Run-ahead. The VNF layer of tick k + 1 needs only the VNF's own state after tick k and the
+predecessor's input, never an airframe state, so the agent runs its VNF side ahead of its local
+side: whenever it wakes it runs the VNF layer (and steps the VNF) of every tick whose
+predecessor input is in, up to VNF_AHEAD_TICKS ahead of the oldest tick still waiting for its
+airframe state, and publishes each VnfMsg at once. It waits on its predecessor only when the
+oldest waiting tick has no VNF yet, otherwise on its airframe. The numbers are those of the
+tick-by-tick order (each tick's VNF layer sees exactly the same inputs); only the time they go
+out changes. With a leader that publishes its commands ahead (a scripted or recorded operator:
+leader/main.py, ``--lookahead``), VnfMsgs run down the chain while the world is still stepping:
+in ``chain`` a tick then waits for one hop per agent no longer, only for the local layers.
+Every input is decoded and checked
 (common.wire.decode, then a LinkGuard per link: sender, tick order, not older than needed);
 malformed, wrong-sender, duplicate, out-of-order and stale messages are refused with a counted,
 logged reason and never change the control. Predecessor messages that come early are buffered
@@ -98,11 +108,12 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from agent.core import (
     AgentParams,
     AgentState,
+    VnfUpdate,
     advance,
     agent_params,
     buffer_input,
@@ -112,6 +123,7 @@ from agent.core import (
     input_lost,
     jump,
     local_command,
+    needed_tick,
     rejoin_state,
     select_input,
     vnf_update,
@@ -184,27 +196,45 @@ class AgentResult:
 CPU_PHASES = ("receive", "decode", "vnf", "encode", "put", "local", "advance", "other")
 
 
+# How far the VNF side may run ahead of the local side (module docstring, "Run-ahead") [ticks]
+VNF_AHEAD_TICKS = 64
+
+
 def predecessor_key(run: str, j: int) -> str:
     """The one key agent j reads its predecessor from."""
     return keys.leader_cmd(run) if j == 1 else keys.vnf(run, j - 1)
 
 
-def recover_last_vnf(bus: Bus, run: str, j: int, timeout: float) -> VnfMsg | None:
-    """The newest valid VnfMsg of agent j a last-value cache answers with, or None."""
+def recover_history(bus: Bus, key: str, cls: type, sender: int | None, timeout: float) -> list:
+    """The valid messages of ``cls`` from ``sender`` (None: any) that a last-value cache answers
+    for ``key`` with (common.bus.REJOIN_HISTORY of them), one per tick, in tick order."""
     try:
-        samples = bus.get(keys.vnf(run, j), timeout=timeout)
+        samples = bus.get(key, timeout=timeout)
     except BusError as exc:
-        log.warning("agent %d: recovering its last VnfMsg failed: %s", j, exc)
-        return None
-    best = None
+        log.warning("recovering %s failed: %s", key, exc)
+        return []
+    by_tick = {}
     for s in samples:
         try:
-            msg = decode(s.payload, VnfMsg)
+            msg = decode(s.payload, cls)
         except DecodeError:
             continue
-        if msg.j == j and (best is None or msg.tick > best.tick):
-            best = msg
-    return best
+        if sender is None or msg.j == sender:
+            by_tick[msg.tick] = msg
+    return [by_tick[k] for k in sorted(by_tick)]
+
+
+def recover_last_vnf(bus: Bus, run: str, j: int, timeout: float) -> VnfMsg | None:
+    """The newest valid VnfMsg of agent j a last-value cache answers with, or None."""
+    history = recover_history(bus, keys.vnf(run, j), VnfMsg, j, timeout)
+    return history[-1] if history else None
+
+
+def own_vnf_at(history: list[VnfMsg], k: int) -> VnfMsg | None:
+    """The newest of an agent's own cached VnfMsgs that is not newer than tick k (with the VNF
+    run ahead, the newest one may be ahead of the world), or None."""
+    older = [m for m in history if m.tick <= k]
+    return older[-1] if older else None
 
 
 class _Links:
@@ -284,6 +314,25 @@ class _Links:
         self.budget.add("receive")
         return state
 
+    def prefill_predecessor(self, state: AgentState, history: list) -> AgentState:
+        """At a rejoin: the predecessor's recent messages from the cache (``history``, in tick
+        order) and those the link has received meanwhile, one per tick, into the inbox in tick
+        order; those older than the rejoin tick needs are not wanted and are dropped."""
+        by_tick = {m.tick: m for m in history}
+        state = self.pump_predecessor(replace(state, inbox=()), 0.0)  # what the link holds
+        received, state = list(state.inbox), replace(state, inbox=())
+        for m in received:
+            by_tick.setdefault(m.tick, m)
+        self.pred_guard.last_tick = None  # in tick order from here, the merged list included
+        lo = needed_tick(self.params, state.tick)
+        for tick in sorted(by_tick):
+            if tick < lo:
+                continue
+            msg = by_tick[tick]
+            if self.pred_guard.accept(msg, state.tick) is None:
+                state, _ = buffer_input(state, msg)
+        return state
+
     def _refuse(self, link: str, reason: str, detail: str, now: int | None) -> None:
         k = 0 if now is None else now
         self.refusals.refuse(link, reason, detail, k, k * self.params.dt)
@@ -321,8 +370,16 @@ def main(
     budget = CpuBudget(CPU_PHASES)
     links = _Links(params, run, state_sub, pred_sub, refusals, budget)
     last = None
+    own_history: list[VnfMsg] = []
+    pred_history: list = []
     if config.rejoin:
-        last = recover_last_vnf(bus, run, j, RECOVER_TIMEOUT_S)
+        own_history = recover_history(bus, keys.vnf(run, j), VnfMsg, j, RECOVER_TIMEOUT_S)
+        last = own_history[-1] if own_history else None
+        if not faulty:
+            pred_history = recover_history(
+                bus, predecessor_key(run, j), links.pred_cls, links.pred_guard.sender,
+                RECOVER_TIMEOUT_S,
+            )  # fmt: skip
         state: AgentState | None = None
     else:
         state = initial
@@ -385,16 +442,6 @@ def main(
                   lambda msg: publish(cmd_pub, msg))  # fmt: skip
         return finish()
 
-    def wait_state(k: int) -> UavStateMsg | None:
-        """The airframe state of tick k, or a newer one if k's can no longer come; None on stop."""
-        while not stop.is_set():
-            while links.states and links.states[0].tick < k:  # of ticks skipped by a jump
-                links.states.popleft()
-            if links.states:
-                return links.states[0]
-            links.pump_states(k, POLL_S)
-        return None
-
     def jump_to(tick: int, why: str) -> None:
         nonlocal state
         assert state is not None
@@ -402,52 +449,85 @@ def main(
         log.warning("%s jumps from tick %d to %d: %s", name, state.tick, tick, why)
         state = jump(state, tick, params)
 
+    # Two sides in one thread (module docstring, "Run-ahead"): ``state`` is the VNF side, at
+    # the next tick whose VNF layer is to run; ``pending`` the ticks whose VNF layer has run
+    # and whose local layer waits for the airframe's state, oldest first.
+    pending: deque[tuple[AgentState, VnfUpdate]] = deque()
+    republished_upto = -1  # a rejoin: the newest tick of its own cached VnfMsgs
+
+    def run_vnf_ahead() -> bool:
+        """Run the VNF layer for every tick whose predecessor input is in, up to VNF_AHEAD_TICKS
+        ahead of the local layer; False if the agent must stop."""
+        nonlocal state
+        assert state is not None
+        while state.tick <= params.n_ticks and (
+            not pending or state.tick - pending[0][0].tick < VNF_AHEAD_TICKS
+        ):
+            pred = select_input(state, params)
+            if pred is None:
+                lost = input_lost(state, params)
+                if lost is None:
+                    return True
+                jump_to(lost, f"predecessor skipped to tick {lost}")
+                continue
+            budget.add("other")
+            update = vnf_update(state, pred, params)
+            budget.add("vnf")
+            if state.tick > republished_upto and not publish(vnf_pub, update.msg):
+                return False
+            pending.append((state, update))
+            state = advance(state, update, params)
+            budget.add("advance")
+        return True
+
     budget.mark()
     while not stop.is_set():
         if state is None:  # rejoin: the first airframe state fixes the tick
             if not links.states:
                 links.pump_states(None, POLL_S)
                 continue
-            state, how = rejoin_state(params, links.states[0], last, max_age)
+            k0 = links.states[0].tick
+            state, how = rejoin_state(params, links.states[0], own_vnf_at(own_history, k0), max_age)
             result.rejoined = how
-            log.info("%s rejoins at tick %d: VNF %s", name, state.tick, how)
-        k = state.tick
+            state = links.prefill_predecessor(state, pred_history)
+            # what it published before it went down is out already: not again
+            republished_upto = own_history[-1].tick if own_history else -1
+            log.info(
+                "%s rejoins at tick %d: VNF %s; %d predecessor messages from the cache",
+                name, state.tick, how, len(pred_history),
+            )  # fmt: skip
 
-        # --- the predecessor's input, then the VNF layer: the follower waits for this first
-        pred = select_input(state, params)
-        if pred is None:
-            lost = input_lost(state, params)
-            if lost is not None:
-                jump_to(lost, f"predecessor skipped to tick {lost}")
-            else:
-                state = links.pump_predecessor(state, POLL_S)
+        # --- the VNF side: every predecessor input that is in, as far ahead as allowed
+        state = links.pump_predecessor(state, 0.0)
+        if not run_vnf_ahead():
+            break
+        if not pending:  # the oldest uncontrolled tick's VNF waits for its predecessor
+            state = links.pump_predecessor(state, POLL_S)
             continue
-        budget.add("other")
-        update = vnf_update(state, pred, params)
-        budget.add("vnf")
-        if not publish(vnf_pub, update.msg):
-            break
 
-        # --- the airframe's state, then the local layer
-        meas = wait_state(k)
-        if meas is None:
-            break
+        # --- the local side: the oldest pending tick, once its airframe state is in
+        before, update = pending[0]
+        k = before.tick
+        while links.states and links.states[0].tick < k:  # of ticks skipped by a jump
+            links.states.popleft()
+        if not links.states:
+            links.pump_states(k, POLL_S)
+            continue
+        meas = links.states[0]
+        pending.popleft()
         if result.first_tick is None:
             result.first_tick = k
         result.ticks += 1
         if meas.tick > k:  # state k will not come: the world is ahead
-            state = advance(state, update, params)
-            if meas.tick > state.tick:
+            if not pending and meas.tick > state.tick:
                 jump_to(meas.tick, f"no airframe state for tick {k}")
             continue
         links.states.popleft()
         budget.add("other")
-        command = local_command(state, update, meas, params)
+        command = local_command(before, update, meas, params)
         budget.add("local")
         if not publish(cmd_pub, command):
             break
-        state = advance(state, update, params)
-        budget.add("advance")
         budget.tick()
         if k >= params.n_ticks:
             result.completed = True

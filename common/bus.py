@@ -591,23 +591,36 @@ class InMemoryBus:
 # A last-value cache
 
 
+# Payloads per key a run's last-value cache keeps (this one, and tools/recorder.LastValues): a
+# restarted agent rejoins from its own and its predecessor's recent messages, which run up to
+# the leader's lookahead (50 ticks) ahead of the world (agent/main.py, "Rejoin").
+REJOIN_HISTORY = 128
+
+
 class LastValueCache:
-    """Holds the latest payload of every key under ``key_expr`` and answers :meth:`Bus.get`.
+    """Holds the latest ``depth`` payloads of every key under ``key_expr`` and answers
+    :meth:`Bus.get`.
 
     It subscribes to key_expr and declares a queryable on it; a daemon thread moves received
-    samples into a dict (key -> latest payload). A query on a key expression is answered with
-    the latest payload of every cached key it matches. Use as a context manager or call
-    :meth:`close`; closing the bus also stops it. Any bus works (in memory or Zenoh).
+    samples into a dict (key -> its latest payloads, oldest first). A query on a key expression
+    is answered with the cached payloads of every key it matches, oldest first. Use as a
+    context manager or call :meth:`close`; closing the bus also stops it. Any bus works (in
+    memory or Zenoh).
 
     Keys listed in ``exclude`` (key expressions) are not cached (e.g. high-rate keys nobody
     needs to recover).
     """
 
-    def __init__(self, bus: Bus, key_expr: str, *, exclude: Iterable[str] = ()) -> None:
+    def __init__(
+        self, bus: Bus, key_expr: str, *, exclude: Iterable[str] = (), depth: int = REJOIN_HISTORY
+    ) -> None:
         check_key_expr(key_expr)
+        if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
+            raise ValueError(f"depth must be an int >= 1, got {depth!r}")
         self.key_expr = key_expr
         self.exclude = tuple(check_key_expr(e) for e in exclude)
-        self._latest: dict[str, bytes] = {}
+        self.depth = depth
+        self._latest: dict[str, deque[bytes]] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._sub = bus.subscribe(key_expr)
@@ -630,18 +643,27 @@ class LastValueCache:
         if sample.kind != PUT or any(includes(e, sample.key) for e in self.exclude):
             return
         with self._lock:
-            self._latest[sample.key] = sample.payload
+            held = self._latest.get(sample.key)
+            if held is None:
+                held = self._latest[sample.key] = deque(maxlen=self.depth)
+            held.append(sample.payload)
 
     def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
         # Only the pump thread pops samples (two poppers could store an older payload last), so
         # a sample put a moment ago may not be cached yet.
         with self._lock:
-            return [(k, v) for k, v in self._latest.items() if includes(query_key_expr, k)]
+            return [
+                (k, v)
+                for k, held in self._latest.items()
+                if includes(query_key_expr, k)
+                for v in held
+            ]
 
     def latest(self, key: str) -> bytes | None:
         """The latest payload cached for a concrete key, or None."""
         with self._lock:
-            return self._latest.get(key)
+            held = self._latest.get(key)
+            return held[-1] if held else None
 
     def __len__(self) -> int:
         with self._lock:

@@ -11,7 +11,15 @@ from pathlib import Path
 
 from common.roles import add_common_arguments, run_role, scenario_from_args
 from leader.assists import ASSIST_NAMES, Assists, load_assists, with_overrides
-from leader.main import GAMEPAD, KEYBOARD, LIVE, SCRIPT, LeaderConfig, main
+from leader.main import (
+    DEFAULT_LOOKAHEAD_TICKS,
+    GAMEPAD,
+    KEYBOARD,
+    LIVE,
+    SCRIPT,
+    LeaderConfig,
+    main,
+)
 from leader.stick import StickFilter
 
 
@@ -85,6 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--gamepad-index", type=int, default=0, metavar="I", help="which joystick (default 0)"
     )
     parser.add_argument(
+        "--lookahead",
+        type=int,
+        default=DEFAULT_LOOKAHEAD_TICKS,
+        metavar="TICKS",
+        help="script and trace: publish the commands this many ticks ahead of the world, so "
+        "the agents can run their VNF layers ahead (default %(default)s; live operators: 0)",
+    )
+    parser.add_argument(
         "--no-watch",
         action="store_true",
         help="do not watch vnf/* and uav/*/state (no |h|, |e| on the status line)",
@@ -111,6 +127,8 @@ def cli(argv: Sequence[str] | None = None) -> int:
         stick = StickFilter(omega=args.stick_omega)
     except ValueError as exc:
         parser.error(str(exc))
+    if args.lookahead < 0:
+        parser.error(f"--lookahead must be >= 0 ticks, got {args.lookahead}")
     record = Path(args.record) if args.record else None
     if record is None and operator in LIVE:
         record = Path("runs") / f"operator-{args.run}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
@@ -122,6 +140,7 @@ def cli(argv: Sequence[str] | None = None) -> int:
         assists=assists,
         stick=stick,
         watch=not args.no_watch,
+        lookahead=0 if operator in LIVE else args.lookahead,
     )
     if operator == KEYBOARD:
         return _keyboard(config, args)

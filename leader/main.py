@@ -9,8 +9,12 @@ the operator's 3-DOF command u_user and its derivative (Sec. IV) on every world 
 
 On every world tick announcement TickMsg(k) (``platoon/<run>/world/tick``) it publishes
 LeaderCmdMsg(tick=k, t=k dt, u, u_dot) on ``platoon/<run>/leader/cmd`` (lockstep: agent 1 waits
-for it). Anything else that publishes LeaderCmdMsg there flies the platoon the same way (a
-script, a ROS 2 bridge). Announcements are decoded and checked (LinkGuard: in tick order, no
+for it); a scripted or recorded operator, a function of time, publishes every command up to
+tick k + ``--lookahead`` (default DEFAULT_LOOKAHEAD_TICKS) at once, so that the agents can run
+their VNF layers ahead (agent/main.py, "Run-ahead"); a restarted leader starts again from the
+tick it is told, and agent 1 refuses, as duplicates, the commands it has already. Anything
+else that publishes LeaderCmdMsg there flies the platoon the same way (a script, a ROS 2
+bridge). Announcements are decoded and checked (LinkGuard: in tick order, no
 duplicate); refusals are counted and logged. Liveliness token ``platoon/<run>/alive/leader``.
 
 Operators:
@@ -117,6 +121,14 @@ class InputSource(Protocol):
         ...
 
 
+# A scripted or recorded operator is a function of time, so its commands can go out ahead of the
+# world: on TickMsg(k) the leader publishes every command up to tick k + lookahead. Agents run
+# their VNF layer ahead on them (agent/main.py, "Run-ahead"); in ``chain`` that takes the hops
+# of the chain off the world's tick. 50 ticks (0.5 s at 100 Hz) covers a chain of 50 agents
+# that each pass a tick on within one world tick. A live operator is sampled at its tick: 0.
+DEFAULT_LOOKAHEAD_TICKS = 50
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class LeaderConfig:
     scenario: Scenario
@@ -127,10 +139,15 @@ class LeaderConfig:
     stick: StickFilter = StickFilter()  # live operators only
     watch: bool = True  # live: watch vnf/* and uav/*/state for the worst |h| and |e|
     status_period_s: float = 0.2  # [s] between status line refreshes (wall time)
+    lookahead: int = DEFAULT_LOOKAHEAD_TICKS  # scripted: commands published this far ahead
 
     def __post_init__(self) -> None:
         if self.operator not in OPERATORS:
             raise ValueError(f"operator: one of {', '.join(OPERATORS)} (got {self.operator!r})")
+        if isinstance(self.lookahead, bool) or not isinstance(self.lookahead, int):
+            raise ValueError(f"lookahead: an int number of ticks (got {self.lookahead!r})")
+        if self.lookahead < 0:
+            raise ValueError(f"lookahead: >= 0 ticks (got {self.lookahead})")
 
 
 @dataclass(slots=True, kw_only=True)
@@ -205,6 +222,7 @@ def _scripted(
     guard = LinkGuard(sender=None, max_age_ticks=n_ticks + 1)
     refusals = Refusals(source="leader", log=log, events=events)
     link = world_tick_key(run)
+    sent = -1  # the last tick whose command is out
 
     try:
         while not stop.is_set():
@@ -214,16 +232,23 @@ def _scripted(
             msg = _accept_tick(sample, guard, refusals, link, sc)
             if msg is None:
                 continue
-            cmd = leader_message(op, msg.tick, sc.dt)
-            try:
-                pub.put(encode(cmd))
-            except BusError:
-                if stop.is_set():
-                    break
-                raise
-            result.commands += 1
-            if rec is not None:
-                rec.write(cmd.t, cmd.u, cmd.u_dot)
+            # every command from the announced tick (a restarted leader: from its first) up to
+            # lookahead ticks ahead that is not out yet
+            first = max(sent + 1, msg.tick)
+            for tick in range(first, min(msg.tick + config.lookahead, n_ticks) + 1):
+                cmd = leader_message(op, tick, sc.dt)
+                try:
+                    pub.put(encode(cmd))
+                except BusError:
+                    if stop.is_set():
+                        break
+                    raise
+                sent = tick
+                result.commands += 1
+                if rec is not None:
+                    rec.write(cmd.t, cmd.u, cmd.u_dot)
+            if stop.is_set():
+                break
             if msg.tick == n_ticks:
                 result.completed = True
                 break

@@ -23,8 +23,9 @@ from common.bus import Bus, InMemoryHub, LastValueCache, Sample
 from common.roles import world_tick_key
 from common.scenario import Scenario, load_scenario
 from leader.__main__ import cli as leader_cli
-from leader.main import LeaderConfig
+from leader.main import LeaderConfig, leader_message
 from leader.main import main as leader_main
+from leader.operator import operator_from_config
 from tools.simulation import initial_state, make_context, step
 from world import core as world_core
 from world.__main__ import cli as world_cli
@@ -189,13 +190,14 @@ def start_platoon(
     agents: list[int] | None = None,
     world: WorldConfig | None = None,
     hub: InMemoryHub | None = None,
+    leader: LeaderConfig | None = None,
 ) -> Platoon:
     hub = hub or InMemoryHub()
     observer = hub.bus("observer")
     p = Platoon(hub=hub, observed=observer.subscribe(keys.everything(RUN)))
     for j in agents if agents is not None else range(1, sc.n_uavs + 1):
         p.start(f"agent/{j}", agent_main, AgentConfig(scenario=sc, run=RUN, j=j))
-    p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
+    p.start("leader", leader_main, leader or LeaderConfig(scenario=sc, run=RUN))
     p.start("world", world_main, world or WorldConfig(scenario=sc, run=RUN, start_timeout_s=10))
     return p
 
@@ -239,6 +241,34 @@ def test_the_platoon_reproduces_the_simulation(pattern):
         assert r.cpu_us["vnf"] > 0 and r.cpu_us["local"] > 0 and r.cpu_us["encode"] > 0
     assert p.results["leader"].completed
     assert_reproduces(sc, p.observed.drain())
+
+
+@pytest.mark.parametrize("lookahead", [50, 0])
+def test_in_chain_the_vnf_layers_run_ahead_of_the_world(lookahead):
+    """With the leader's commands out ahead, the last agent publishes VnfMsgs of ticks the
+    world has not reached (agent/main.py, "Run-ahead"); with a leader at its tick (a live
+    operator's lookahead 0) nobody can, and the VnfMsgs trail the world's ticks. Either way the
+    numbers are the simulation's (test_the_platoon_reproduces_the_simulation)."""
+    sc = scenario()
+    p = start_platoon(sc, leader=LeaderConfig(scenario=sc, run=RUN, lookahead=lookahead))
+    try:
+        p.join("world", 30.0)
+    finally:
+        p.stop_all()
+    world_tick, lead = -1, []
+    for s in p.observed.drain():
+        if s.key == world_tick_key(RUN):
+            continue
+        kind, j = keys.parse(s.key)
+        if kind == keys.UAV_STATE:
+            world_tick = max(world_tick, wire.decode(s.payload, wire.UavStateMsg).tick)
+        elif kind == keys.VNF and j == sc.n_uavs:
+            lead.append(wire.decode(s.payload, wire.VnfMsg).tick - world_tick)
+    assert len(lead) == sc.n_ticks + 1
+    if lookahead:
+        assert max(lead) > 5, max(lead)
+    else:
+        assert max(lead) <= 1, max(lead)
 
 
 def test_the_comparison_sees_a_wrong_number():
@@ -520,14 +550,17 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
     sc = scenario(*PATTERNS[pattern], duration=2.0)
     hub = InMemoryHub()
     cache = LastValueCache(hub.bus("cache"), keys.everything(RUN))
-    watch = hub.bus("watch").subscribe(keys.vnf(RUN, 3))
-    world = WorldConfig(scenario=sc, run=RUN, deadline_s=0.1, start_timeout_s=10)
+    watch = hub.bus("watch").subscribe(keys.uav_state(RUN, 3))
+    # real-time pace: the outage lasts as many ticks as it lasts tenths of a second (at pace
+    # max the world would race through it: agents 4 and 5 fly on the VnfMsgs agent 3 ran
+    # ahead, agent/main.py "Run-ahead", and UAV 3 would fly its held command all along)
+    world = WorldConfig(scenario=sc, run=RUN, pace=1.0, deadline_s=0.1, start_timeout_s=10)
     p = start_platoon(sc, world=world, hub=hub)
     try:
-        while True:  # crash agent 3 once it has published tick 60
+        while True:  # crash agent 3 once the world is at tick 60
             s = watch.recv(timeout=10.0)
             assert s is not None
-            if wire.decode(s.payload, wire.VnfMsg).tick >= 60:
+            if wire.decode(s.payload, wire.UavStateMsg).tick >= 60:
                 break
         p.stops["agent/3"].set()
         p.join("agent/3", 2.0)
@@ -555,9 +588,12 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
                 dev = _position_deviation(m, ref)
                 worst[kind] = max(worst.get(kind, 0.0), dev)
     assert worst[keys.VNF] < 0.05 and worst[keys.UAV_STATE] < 0.05, worst
-    # ... and the run had to get through the gap: followers skipped the ticks they waited for
-    if pattern == "chain":
-        assert p.results["agent/4"].jumps and p.results["agent/5"].jumps
+    # ... and seamlessly: agent 3 had run its VNF ahead of the world (agent/main.py,
+    # "Run-ahead"), so the cache holds its VnfMsg of the very rejoin tick, and its followers
+    # had its VnfMsgs for the whole outage: nobody skipped a tick or refused a message
+    assert again.rejoined.endswith("(0 ticks old)"), again.rejoined
+    for j in (4, 5):
+        assert p.results[f"agent/{j}"].jumps == [] and p.results[f"agent/{j}"].refused == {}
 
 
 def _position_deviation(msg, ref: Reference) -> float:
@@ -698,22 +734,26 @@ def test_parse_pace():
 
 
 def test_last_value_cache_answers_gets():
+    """A get is answered with the last ``depth`` payloads of every matching key, oldest first."""
     hub = InMemoryHub()
     a, b = hub.bus("a"), hub.bus("b")
-    cache = LastValueCache(a, keys.everything(RUN), exclude=[keys.all_uav_states(RUN)])
+    cache = LastValueCache(a, keys.everything(RUN), exclude=[keys.all_uav_states(RUN)], depth=2)
     pub = b.publisher(keys.vnf(RUN, 2))
     for i in range(3):
         pub.put(bytes([i]))
     b.publisher(keys.uav_state(RUN, 2)).put(b"s")
     deadline = time.monotonic() + 2
-    while len(cache) < 1 and time.monotonic() < deadline:
+    while cache.latest(keys.vnf(RUN, 2)) != bytes([2]) and time.monotonic() < deadline:
         time.sleep(0.01)
     time.sleep(0.05)
-    assert b.get(keys.vnf(RUN, 2)) == [Sample(keys.vnf(RUN, 2), bytes([2]))]
-    assert b.get(keys.all_vnfs(RUN)) == [Sample(keys.vnf(RUN, 2), bytes([2]))]
+    last_two = [Sample(keys.vnf(RUN, 2), bytes([1])), Sample(keys.vnf(RUN, 2), bytes([2]))]
+    assert b.get(keys.vnf(RUN, 2)) == last_two
+    assert b.get(keys.all_vnfs(RUN)) == last_two
     assert b.get(keys.vnf(RUN, 3)) == [] and b.get(keys.uav_state(RUN, 2)) == []
     cache.close()
     assert b.get(keys.vnf(RUN, 2)) == []
+    with pytest.raises(ValueError, match="depth"):
+        LastValueCache(a, keys.everything(RUN), depth=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -749,11 +789,48 @@ def test_cli_specific_bad_arguments(capsys):
         (agent_cli, ["--id", "0"]),
         (world_cli, ["--pace", "slow"]),
         (world_cli, ["--deadline-ms", "-5"]),
+        (leader_cli, ["--lookahead", "-1"]),
+        (leader_cli, ["--lookahead", "many"]),
     ):
         with pytest.raises(SystemExit) as info:
             cli([*base, *extra])
         assert info.value.code == 2, extra
     capsys.readouterr()
+
+
+def test_a_scripted_leader_publishes_its_lookahead_once():
+    """On TickMsg(k) every command up to k + lookahead that is not out yet, each once, each
+    the operator's command of its tick; a negative lookahead is refused."""
+    sc = scenario()
+    hub = InMemoryHub()
+    cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
+    ticks = hub.bus("world").publisher(world_tick_key(RUN))
+    stop = threading.Event()
+    cfg = LeaderConfig(scenario=sc, run=RUN, lookahead=7)
+    ready = threading.Event()
+    t = threading.Thread(target=leader_main, args=(cfg, hub.bus("leader")),
+                         kwargs={"ready": ready.set, "stop": stop})  # fmt: skip
+    t.start()
+    try:
+        assert ready.wait(5.0)
+        for k in (0, 1, 2, 5):
+            ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
+        seen = []
+        deadline = time.monotonic() + 5.0
+        while len(seen) < 13 and time.monotonic() < deadline:
+            s = cmds.recv(timeout=0.1)
+            if s is not None:
+                seen.append(wire.decode(s.payload, wire.LeaderCmdMsg))
+    finally:
+        stop.set()
+        t.join(5.0)
+    assert [m.tick for m in seen] == list(range(13))  # 0..7, then 8, 9, then 10..12
+    op = operator_from_config(sc.operator)
+    for m in seen:
+        want = leader_message(op, m.tick, sc.dt)
+        assert np.array_equal(m.u, want.u) and np.array_equal(m.u_dot, want.u_dot)
+    with pytest.raises(ValueError, match="lookahead"):
+        LeaderConfig(scenario=sc, run=RUN, lookahead=-1)
 
 
 def test_tick_message_round_trip_and_refusals():

@@ -33,7 +33,8 @@ across the gap from its last message with that message's rates (as its follower 
 agent carry it), a UAV state or command is held (the command is what the world applied).
 
 With ``--serve-cache`` the recorder also serves the run's last-value cache (every key's latest
-sample, answered to a one-shot get: what a restarted agent rejoins from).
+samples, common.bus.REJOIN_HISTORY of them, answered to a one-shot get: what a restarted agent
+rejoins from).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from common import keys, wire
-from common.bus import Bus, Sample
+from common.bus import REJOIN_HISTORY, Bus, Sample
 from common.lifeline import tie_to_supervisor
 from common.scenario import Scenario, ScenarioError, load_scenario
 from common.so3 import rotate, rotate_T
@@ -631,28 +633,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 class LastValues:
     """The run's last-value cache, fed by the recorder's own subscription (no second copy of the
-    traffic): the latest payload of every key under ``platoon/<run>/**``, answered to a
-    ``Bus.get`` through a queryable on the same key expression (common.bus.Bus.queryable)."""
+    traffic): the latest ``depth`` payloads of every key under ``platoon/<run>/**`` (default
+    common.bus.REJOIN_HISTORY), answered to a ``Bus.get``, oldest first, through a queryable on
+    the same key expression (common.bus.Bus.queryable)."""
 
-    def __init__(self, bus: Bus, run: str) -> None:
+    def __init__(self, bus: Bus, run: str, depth: int = REJOIN_HISTORY) -> None:
         from common.bus import includes
 
         self._includes = includes
         self.key_expr = keys.everything(run)
-        self._latest: dict[str, bytes] = {}
+        self.depth = depth
+        self._latest: dict[str, deque[bytes]] = {}
         self._lock = threading.Lock()
         self.queries = 0
         self._queryable = bus.queryable(self.key_expr, self._answer)
 
     def store(self, samples: list[Sample]) -> None:
         with self._lock:
+            latest, depth = self._latest, self.depth
             for s in samples:
-                self._latest[s.key] = s.payload
+                held = latest.get(s.key)
+                if held is None:
+                    held = latest[s.key] = deque(maxlen=depth)
+                held.append(s.payload)
 
     def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
         with self._lock:
             self.queries += 1
-            return [(k, v) for k, v in self._latest.items() if self._includes(query_key_expr, k)]
+            return [
+                (k, v)
+                for k, held in self._latest.items()
+                if self._includes(query_key_expr, k)
+                for v in held
+            ]
 
     def close(self) -> None:
         self._queryable.undeclare()
