@@ -20,10 +20,12 @@ wait for UavStateMsg(k), run the local layer and publish UavCmdMsg(k).
 
 Run-ahead. The VNF layer of tick k + 1 needs only the VNF's own state after tick k and the
 predecessor's input, never an airframe state, so the agent runs its VNF side ahead of its local
-side: whenever it wakes it runs the VNF layer (and steps the VNF) of every tick whose
-predecessor input is in, up to VNF_AHEAD_TICKS ahead of the oldest tick still waiting for its
-airframe state, and publishes each VnfMsg at once. It waits on its predecessor only when the
-oldest waiting tick has no VNF yet, otherwise on its airframe. The numbers are those of the
+side: whenever it wakes it first runs the local layer of the oldest tick whose airframe state
+is in (the world waits for it), then the VNF layer (and the VNF step) of every tick whose
+predecessor input is in, up to :func:`vnf_ahead_ticks` ahead of the oldest tick still waiting
+for its airframe state (16 in chain, 1 with a stale pattern), and publishes each VnfMsg at
+once. It waits on its predecessor only when the oldest waiting tick has no VNF yet, otherwise
+on its airframe. The numbers are those of the
 tick-by-tick order (each tick's VNF layer sees exactly the same inputs); only the time they go
 out changes. With a leader that publishes its commands ahead (a scripted or recorded operator:
 leader/main.py, ``--lookahead``), VnfMsgs run down the chain while the world is still stepping:
@@ -196,8 +198,17 @@ class AgentResult:
 CPU_PHASES = ("receive", "decode", "vnf", "encode", "put", "local", "advance", "other")
 
 
-# How far the VNF side may run ahead of the local side (module docstring, "Run-ahead") [ticks]
-VNF_AHEAD_TICKS = 64
+# How far the VNF side may run ahead of the local side (module docstring, "Run-ahead") [ticks]:
+# in chain as far as a few ticks of hops need; with a stale pattern one tick (the input is
+# there anyway; measured with 25 agents, previous-tick, pace max: 0.69x at 1 tick, 0.58x at 16,
+# median of 3 interleaved runs, the deeper pipeline costing every process more per tick)
+VNF_AHEAD_CHAIN_TICKS = 16
+VNF_AHEAD_STALE_TICKS = 1
+
+
+def vnf_ahead_ticks(params: AgentParams) -> int:
+    """How many ticks agent j's VNF side may run ahead of its local side."""
+    return VNF_AHEAD_CHAIN_TICKS if params.lag == 0 else VNF_AHEAD_STALE_TICKS
 
 
 def predecessor_key(run: str, j: int) -> str:
@@ -453,17 +464,21 @@ def main(
     # the next tick whose VNF layer is to run; ``pending`` the ticks whose VNF layer has run
     # and whose local layer waits for the airframe's state, oldest first.
     pending: deque[tuple[AgentState, VnfUpdate]] = deque()
+    ahead = vnf_ahead_ticks(params)
     republished_upto = -1  # a rejoin: the newest tick of its own cached VnfMsgs
 
     def run_vnf_ahead() -> bool:
-        """Run the VNF layer for every tick whose predecessor input is in, up to VNF_AHEAD_TICKS
+        """Run the VNF layer for every tick whose predecessor input is in, up to ``ahead`` ticks
         ahead of the local layer; False if the agent must stop."""
         nonlocal state
         assert state is not None
         while state.tick <= params.n_ticks and (
-            not pending or state.tick - pending[0][0].tick < VNF_AHEAD_TICKS
+            not pending or state.tick - pending[0][0].tick < ahead
         ):
             pred = select_input(state, params)
+            if pred is None:  # not in the inbox: what the link holds now, then again
+                state = links.pump_predecessor(state, 0.0)
+                pred = select_input(state, params)
             if pred is None:
                 lost = input_lost(state, params)
                 if lost is None:
@@ -497,41 +512,44 @@ def main(
                 name, state.tick, how, len(pred_history),
             )  # fmt: skip
 
-        # --- the VNF side: every predecessor input that is in, as far ahead as allowed
-        state = links.pump_predecessor(state, 0.0)
+        # --- the local side first (the world waits for it): the oldest pending tick, if its
+        # airframe state is in
+        if pending:
+            before, update = pending[0]
+            k = before.tick
+            while links.states and links.states[0].tick < k:  # of ticks skipped by a jump
+                links.states.popleft()
+            if not links.states:
+                links.pump_states(k, 0.0)
+            if links.states:
+                meas = links.states[0]
+                pending.popleft()
+                if result.first_tick is None:
+                    result.first_tick = k
+                result.ticks += 1
+                if meas.tick > k:  # state k will not come: the world is ahead
+                    if not pending and meas.tick > state.tick:
+                        jump_to(meas.tick, f"no airframe state for tick {k}")
+                    continue
+                links.states.popleft()
+                budget.add("other")
+                command = local_command(before, update, meas, params)
+                budget.add("local")
+                if not publish(cmd_pub, command):
+                    break
+                budget.tick()
+                if k >= params.n_ticks:
+                    result.completed = True
+                    break
+                continue
+
+        # --- then the VNF side: every predecessor input that is in, as far ahead as allowed
         if not run_vnf_ahead():
             break
         if not pending:  # the oldest uncontrolled tick's VNF waits for its predecessor
             state = links.pump_predecessor(state, POLL_S)
-            continue
-
-        # --- the local side: the oldest pending tick, once its airframe state is in
-        before, update = pending[0]
-        k = before.tick
-        while links.states and links.states[0].tick < k:  # of ticks skipped by a jump
-            links.states.popleft()
-        if not links.states:
-            links.pump_states(k, POLL_S)
-            continue
-        meas = links.states[0]
-        pending.popleft()
-        if result.first_tick is None:
-            result.first_tick = k
-        result.ticks += 1
-        if meas.tick > k:  # state k will not come: the world is ahead
-            if not pending and meas.tick > state.tick:
-                jump_to(meas.tick, f"no airframe state for tick {k}")
-            continue
-        links.states.popleft()
-        budget.add("other")
-        command = local_command(before, update, meas, params)
-        budget.add("local")
-        if not publish(cmd_pub, command):
-            break
-        budget.tick()
-        if k >= params.n_ticks:
-            result.completed = True
-            break
+        else:  # its VNF is out: wait for its airframe state
+            links.pump_states(pending[0][0].tick, POLL_S)
     return finish()
 
 

@@ -124,9 +124,10 @@ class InputSource(Protocol):
 # A scripted or recorded operator is a function of time, so its commands can go out ahead of the
 # world: on TickMsg(k) the leader publishes every command up to tick k + lookahead. Agents run
 # their VNF layer ahead on them (agent/main.py, "Run-ahead"); in ``chain`` that takes the hops
-# of the chain off the world's tick. 50 ticks (0.5 s at 100 Hz) covers a chain of 50 agents
-# that each pass a tick on within one world tick. A live operator is sampled at its tick: 0.
-DEFAULT_LOOKAHEAD_TICKS = 50
+# of the chain off the world's tick. 12 ticks: with 25 agents in chain at pace max a tick's 25
+# hops take 2-3 world ticks (50 and 12 measured the same, 0.60-0.66x). A live operator is
+# sampled at its tick: 0.
+DEFAULT_LOOKAHEAD_TICKS = 12
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
