@@ -19,7 +19,8 @@ Tick k (the semantics of tools/simulation.step, world/core.py):
        the ways out (a slower pace, fewer agents, a longer deadline);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
-Then it publishes EventMsg(kind="end") with a JSON summary and exits with status 0.
+Then it publishes EventMsg(kind="end") with a JSON summary, lingers END_LINGER_S for it to
+leave (a Zenoh session closed at once can drop its last puts), and exits with status 0.
 
 Commands are decoded and checked (common.wire.decode, LinkGuard per UAV: sender = the key's j,
 in tick order, not stale); a malformed, wrong-sender, duplicate, stale or future command is
@@ -86,6 +87,7 @@ from world.core import (
 log = logging.getLogger("platoon.world")
 
 MAX_PACE_DEADLINE_S = 2.0  # default deadline at pace max [s]
+END_LINGER_S = 0.25  # [s] after the end event, before the session closes
 
 
 __all__ = ["WorldConfig", "WorldResult", "main", "parse_pace"]
@@ -340,6 +342,9 @@ def main(
         publish_event(
             events, params.n_ticks, params.n_ticks * dt, "world", "end", json.dumps(summary)
         )
+        # a Zenoh session closed right after a put can drop it (seen once in about 50 runs:
+        # the supervisor and the recorder never got the end event); the run waits for it
+        time.sleep(END_LINGER_S)
     log.info(
         "%s after %d ticks in %.2f s (%.0f ticks/s, %.2fx real time); misses %s; refused %s",
         "finished" if result.completed else "stopped",
