@@ -548,8 +548,9 @@ def main(
             break
         if not pending:  # the oldest uncontrolled tick's VNF waits for its predecessor
             state = links.pump_predecessor(state, POLL_S)
-        else:  # its VNF is out: wait for its airframe state
+        elif not links.states:  # its VNF is out: wait for its airframe state
             links.pump_states(pending[0][0].tick, POLL_S)
+        # else its state came meanwhile: the local side runs at the top of the loop
     return finish()
 
 

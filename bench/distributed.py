@@ -435,6 +435,10 @@ def main() -> int:
         f"{'with' if opts['monitor'] else 'without'} the monitor"
     )
     names = [name.strip() for name in args.cases.split(",") if name.strip()]
+    unknown = [name for name in names if name not in CASES]
+    if unknown:
+        p.error(f"unknown case(s) {', '.join(unknown)}: the cases are {', '.join(CASES)} "
+                "(--cases '' for none)")  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="platoon-bench-") as tmp:
         tmp = Path(tmp)
         for rep in range(args.repeat):

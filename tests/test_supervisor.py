@@ -582,3 +582,24 @@ def test_the_worlds_overload_warning_is_shown_and_summarised(tmp_path):
     assert sup.deadline_misses == 1
     assert sup.overload == "tick 99: 150 of 200 commands of live agents missed the 10 ms deadline"
     assert f"overload at {sup.overload}" in summary_lines(1, sup)
+
+
+@pytest.mark.integration
+def test_six_agents_hold_real_time_pace(tmp_path):
+    """Six agents, previous-tick, real-time pace (deadline one tick), real processes: after the
+    start-up every command is in time. An agent whose airframe state came while it ran its VNF
+    layer uses it at once; when it instead waited for the next one, an agent that fell one tick
+    behind at the start stayed behind, and the world refused its every command (500 of 500)."""
+    out = tmp_path / "run"
+    proc = platoon(
+        "run", "paper", "--agents", "6", "--set", "information.pattern=previous-tick",
+        "--set", "duration=3", "--pace", "realtime", "--out", str(out), "-q", "--no-plots",
+    )  # fmt: skip
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-3000:]
+    d = json.loads((out / "metrics.json").read_text())["distributed"]
+    world = d["world"]
+    misses = sum(world["deadline_misses"].values())
+    # start-up: each agent's first ticks may be late (processes still settling); not every tick
+    assert misses <= 6 * 5, world["deadline_misses"]
+    assert world["refused"].get("stale", 0) <= 6 * 5, world["refused"]
