@@ -47,10 +47,14 @@ command meanwhile) and jumps when the predecessor comes back.
 
 Rejoin (``--rejoin``), the choice made. A restarted agent must not upset the platoon, and what
 its followers see is its VNF, not its UAV, so the VNF is continued rather than restarted:
-    1. after READY, one ``get`` on its own key ``platoon/<run>/vnf/<j>`` asks the supervisor's
-       last-value cache (common.bus.LastValueCache) for the last VnfMsg it published;
-    2. the first UavStateMsg it receives fixes the current tick k0;
-    3. if that message is at most ``--rejoin-max-age`` simulated seconds old (default 5 s), the
+    1. after READY, a ``get`` on its own key ``platoon/<run>/vnf/<j>`` and one on its
+       predecessor's key ask the run's last-value cache (the recorder's; common.bus.
+       REJOIN_HISTORY payloads per key) for the VnfMsgs it published last and for its
+       predecessor's recent messages;
+    2. the newest UavStateMsg it has then received fixes the current tick k0 (older ones, queued
+       while it started, are of ticks already past and are dropped);
+    3. if its newest own VnfMsg not after k0 (with the VNF run ahead, usually the one of k0
+       itself) is at most ``--rejoin-max-age`` simulated seconds old (default 5 s), the
        VNF continues from it, carried to k0 by agent/core.coast: Euler steps with its own rates
        held for up to 10 ticks (tools.simulation.propagate, the short-delay predictor; its first
        step is exactly the one the agent would have taken), then with its twist held instead.
@@ -60,8 +64,9 @@ its followers see is its VNF, not its UAV, so the VNF is continued rather than r
        is placed on its UAV (position, speed along the measured velocity, e2 the right wing:
        zero tracking error, zero rates). Agent 1's s_ref restarts at its VNF's speed (s_ref is
        not on the wire).
-It then runs as usual from k0, taking the first predecessor message of a tick in
-[max(k0 - lag, 0), k0] (the ones before it subscribed are gone). Measured in-process for a 1.4 s
+It then runs as usual from k0, with its inbox filled from the predecessor's cached messages of
+ticks >= max(k0 - lag, 0) and those its link received meanwhile (one per tick, in order); its
+own VnfMsgs that went out before it died are not published again. Measured in-process for a 1.4 s
 outage of agent 2 of 4 at t = 0.8 s (paper scenario, chain), the largest |h| 1.8 s after the
 rejoin: 0.11 m (rates held 10 ticks, then coasting), 0.09 m (coasting at once), 0.41 m (rates
 held throughout), 0.59 m (VNF placed on its UAV). For a gap of a few ticks holding the rates is
@@ -501,6 +506,9 @@ def main(
             if not links.states:
                 links.pump_states(None, POLL_S)
                 continue
+            links.pump_states(None, 0.0)  # the newest state is the world's tick: rejoin there
+            while len(links.states) > 1:  # (older ones queued while it started are past)
+                links.states.popleft()
             k0 = links.states[0].tick
             state, how = rejoin_state(params, links.states[0], own_vnf_at(own_history, k0), max_age)
             result.rejoined = how

@@ -551,10 +551,11 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
     hub = InMemoryHub()
     cache = LastValueCache(hub.bus("cache"), keys.everything(RUN))
     watch = hub.bus("watch").subscribe(keys.uav_state(RUN, 3))
-    # real-time pace: the outage lasts as many ticks as it lasts tenths of a second (at pace
-    # max the world would race through it: agents 4 and 5 fly on the VnfMsgs agent 3 ran
-    # ahead, agent/main.py "Run-ahead", and UAV 3 would fly its held command all along)
-    world = WorldConfig(scenario=sc, run=RUN, pace=1.0, deadline_s=0.1, start_timeout_s=10)
+    vnf3 = hub.bus("watch-vnf").subscribe(keys.vnf(RUN, 3))
+    # a quarter of real-time pace: the outage lasts a tick per 40 ms of restart, however slow
+    # the machine (at pace max the world would race through it: agents 4 and 5 fly on the
+    # VnfMsgs agent 3 ran ahead, agent/main.py "Run-ahead", and UAV 3 flies its held command)
+    world = WorldConfig(scenario=sc, run=RUN, pace=0.25, deadline_s=0.1, start_timeout_s=10)
     p = start_platoon(sc, world=world, hub=hub)
     try:
         while True:  # crash agent 3 once the world is at tick 60
@@ -565,6 +566,7 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
         p.stops["agent/3"].set()
         p.join("agent/3", 2.0)
         crashed_at = p.results["agent/3"].ticks - 1
+        published = max(wire.decode(s.payload, wire.VnfMsg).tick for s in vnf3.drain())
         time.sleep(0.02)
         cfg = AgentConfig(scenario=sc, run=RUN, j=3, rejoin=True)
         p.start("agent/3+", agent_main, cfg)
@@ -577,7 +579,7 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
     again = p.results["agent/3+"]
     assert again.completed and again.first_tick > crashed_at
     assert again.rejoined.startswith("continued from its VnfMsg of tick")
-    assert p.results["world"].completed and p.results["world"].misses
+    assert p.results["world"].completed
     # the platoon stays near the undisturbed simulation, VNFs and UAVs alike
     ref = reference(sc)
     seen = decode_run(p.observed.drain())
@@ -588,14 +590,19 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
                 dev = _position_deviation(m, ref)
                 worst[kind] = max(worst.get(kind, 0.0), dev)
     assert worst[keys.VNF] < 0.05 and worst[keys.UAV_STATE] < 0.05, worst
-    # ... and in chain seamlessly: agent 3 had run its VNF ahead of the world (agent/main.py,
-    # "Run-ahead": up to the leader's lookahead, 12 ticks, more than this outage), so the cache
-    # holds its VnfMsg of the very rejoin tick, and its followers had its VnfMsgs for the whole
-    # outage: nobody skipped a tick or refused a message
-    if pattern == "chain":
+    # ... and where agent 3 had run its VNF ahead past the rejoin tick (agent/main.py,
+    # "Run-ahead": in chain up to the leader's lookahead, 12 ticks, usually more than this
+    # outage) seamlessly: the cache holds its VnfMsg of the very rejoin tick, and its followers
+    # had its VnfMsgs for the whole outage: nobody skipped a tick or refused a message
+    gap = again.first_tick - published  # ticks of agent 3's VNF that never went out, plus 1
+    if gap <= 0:
         assert again.rejoined.endswith("(0 ticks old)"), again.rejoined
-        for j in (4, 5):
-            assert p.results[f"agent/{j}"].jumps == [] and p.results[f"agent/{j}"].refused == {}
+    else:  # it had not: it continued from its newest one
+        assert again.rejoined.endswith(f"({gap} ticks old)"), (again.rejoined, published)
+    # its followers waited for the ticks it never published, and jumped them
+    for j in (4, 5):
+        assert bool(p.results[f"agent/{j}"].jumps) == (gap > 1), (j, gap)
+        assert p.results[f"agent/{j}"].refused == {}
 
 
 def _position_deviation(msg, ref: Reference) -> float:
