@@ -185,13 +185,15 @@ def initial_agent_state_of(scenario: Scenario, j: int) -> AgentState:
 
 
 def vnf_state_of(msg: VnfMsg) -> VnfState:
-    """The (1)-row VnfState a VnfMsg carries."""
+    """The (1)-row VnfState a VnfMsg carries, in arrays of its own (a decoded message's are
+    read-only views; an agent state built from them, at a rejoin, would hand agent.kernel a
+    read-only array type it has not compiled for, and compiling it then stalls the agent)."""
     return VnfState(
-        p=np.asarray(msg.p, dtype=float).reshape(1, 3),
-        R=np.asarray(msg.R, dtype=float).reshape(1, 3, 3),
+        p=np.array(msg.p, dtype=float).reshape(1, 3),
+        R=np.array(msg.R, dtype=float).reshape(1, 3, 3),
         s=np.array([msg.s]),
         s_dot=np.array([msg.s_dot]),
-        w=np.asarray(msg.w, dtype=float).reshape(1, 3),
+        w=np.array(msg.w, dtype=float).reshape(1, 3),
         u_LI=np.array([msg.u_LI]),
         theta=np.array([msg.theta]),
     )

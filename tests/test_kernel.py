@@ -234,3 +234,29 @@ def test_the_environment_chooses_the_kernel(monkeypatch, paper):
     monkeypatch.setenv(kernel.ENV, "fortran")
     with pytest.raises(ValueError, match="PLATOON_KERNEL must be"):
         kernel.wanted()
+
+
+def test_a_rejoined_agent_needs_no_new_compilation(paper):
+    """The warm-up compiles every argument type a run passes, the rejoin's too: a state built
+    from a decoded (read-only) VnfMsg once made numba compile a new specialisation mid-run,
+    which stalled the rejoining agent for seconds in a fresh clone."""
+    from agent.core import kernel_warm_up, rejoin_state
+
+    sc, platoon = paper
+    kernel_warm_up()
+    entries = (kernel.follower_layer, kernel.head_layer, kernel.local_layer, kernel.step)
+    before = [len(f.signatures) for f in entries]
+    rng = np.random.default_rng(3)
+    for j in (1, 4):
+        params = agent_params(sc, j, compiled=True)
+        x, r = random_vnf(rng)
+        last = decode(encode(vnf_message(j, 9, sc.dt, x, r)))  # of the rejoin tick itself
+        meas = random_measurement(rng, x, 9, j)
+        state, how = rejoin_state(params, meas, last, 500)
+        assert how.startswith("continued")
+        if j == 1:
+            pred = decode(encode(LeaderCmdMsg(tick=9, t=0.09, u=np.zeros(3), u_dot=np.zeros(3))))
+        else:
+            pred = decode(encode(vnf_message(j - 1, 9, sc.dt, replace(x, p=x.p + 8.0), r)))
+        agent_step(state, meas, pred, params)
+    assert [len(f.signatures) for f in entries] == before
