@@ -272,6 +272,19 @@ def wait_world_ready(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -
     pytest.fail(f"the world was not READY within {timeout} s")
 
 
+def wait_world_running(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> None:
+    """Wait until the run's world has started tick 0 (every agent and the leader up: agents
+    load their compiled kernel first, so that can be a few seconds after the world's READY)."""
+    deadline = time.monotonic() + timeout
+    world_log = out / "logs" / "world.log"
+    while time.monotonic() < deadline:
+        if world_log.exists() and "are up: running" in world_log.read_text():
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    pytest.fail(f"the world did not start within {timeout} s")
+
+
 def child_pids(folder: Path) -> list[int]:
     doc = json.loads((folder / "processes.json").read_text())
     return [pid for p in doc["processes"] for pid in p["pids"]]
@@ -469,7 +482,7 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
         "--no-plots",
     )
     try:
-        wait_world_ready(proc, out)
+        wait_world_running(proc, out)
         time.sleep(1.0)
         pid = _pid_of(run_id, "agent/2")
         os.kill(pid, signal.SIGKILL)

@@ -70,6 +70,7 @@ log = logging.getLogger("platoon.supervisor")
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE_S = 2.0  # SIGINT -> SIGKILL for the roles
 ROUTER_GRACE_S = 1.0  # then as long again for the router
+STOP_MARGIN_S = 0.5  # of STOP_BOUND_S, for reaping
 STOP_BOUND_S = 5.0  # everything reaped within this
 RECORDER_WRITE_S = 30.0  # after a failure (not a signal): time for the recorder's partial folder
 CHECK_TOLERANCE = 1e-9
@@ -693,14 +694,22 @@ class Supervisor:
         return code
 
     def _stop_all(self) -> None:
-        """Stop everything. On Ctrl-C / SIGTERM within STOP_BOUND_S; after a failure the
-        recorder is stopped last among the roles and given RECORDER_WRITE_S to write what it
-        has (a partial run folder, metrics ``distributed.complete`` false)."""
+        """Stop everything, the recorder last among the roles, so that it writes the run folder
+        with the machine to itself. On Ctrl-C / SIGTERM within STOP_BOUND_S: the recorder gets
+        what the others leave of it before the router's grace (writing took 2 s, and was
+        SIGKILLed, when every process stopped at once on 2 loaded cores). After a failure it is
+        given RECORDER_WRITE_S to write what it has (a partial run folder, metrics
+        ``distributed.complete`` false)."""
         rec = self.recorder
-        if self.stop.signum is None and rec is not None and rec.running:
+        if rec is not None and rec.running:
+            t0 = time.monotonic()
             others = [p for p in self.group.procs if p not in (rec, self.router)]
             self.group.stop(others)
-            self.group.stop([rec], grace_s=RECORDER_WRITE_S, abort=self.stop.event)
+            if self.stop.signum is None:
+                self.group.stop([rec], grace_s=RECORDER_WRITE_S, abort=self.stop.event)
+            else:
+                left = STOP_BOUND_S - (time.monotonic() - t0) - ROUTER_GRACE_S - STOP_MARGIN_S
+                self.group.stop([rec], grace_s=max(left, STOP_MARGIN_S))
         self.group.stop(last=[self.router] if self.router else ())
 
     def _run(self) -> int:
