@@ -350,19 +350,20 @@ def vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> 
 
 
 def _vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
+    if params.is_head:
+        if not isinstance(pred, LeaderCmdMsg) or state.s_ref is None:
+            raise TypeError("agent 1 needs the leader's LeaderCmdMsg and its s_ref")
+    elif not isinstance(pred, VnfMsg):
+        raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
     if params.compiled:
         return _compiled_vnf_update(state, pred, params)
     k = state.tick
     x = state.vnf
     s_ref = state.s_ref
     if params.is_head:
-        if not isinstance(pred, LeaderCmdMsg) or s_ref is None:
-            raise TypeError("agent 1 needs the leader's LeaderCmdMsg and its s_ref")
         rates, p_dddot, s_ref_dot = _head_rates(x, s_ref, pred, k, params)
         s_ref = s_ref + params.dt * s_ref_dot
     else:
-        if not isinstance(pred, VnfMsg):
-            raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
         rates, p_dddot = _follower_rates(x, pred, k, params)
     p_dot, p_ddot = velocity_and_acceleration(x)
     return VnfUpdate(
@@ -382,20 +383,17 @@ def _vnf_args(x: VnfState) -> tuple:
 
 
 def _compiled_vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
-    """:func:`_vnf_update` through agent.kernel: the same rates, jerk and kinematics."""
+    """:func:`_vnf_update` through agent.kernel: the same rates, jerk and kinematics (the
+    input's type checked by the caller)."""
     k = state.tick
     x = state.vnf
     s_ref = state.s_ref
     if params.is_head:
-        if not isinstance(pred, LeaderCmdMsg) or s_ref is None:
-            raise TypeError("agent 1 needs the leader's LeaderCmdMsg and its s_ref")
         chain_form = params.n_uavs > 1 and (params.lag == 0 or k == 0)  # as _head_rates
         out = kernel.head_layer(*_vnf_args(x), float(s_ref[0]), pred.u, pred.u_dot, params.eta,
                                 chain_form, params.VG)  # fmt: skip
         s_ref = s_ref + params.dt * out[15:16]
     else:
-        if not isinstance(pred, VnfMsg):
-            raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
         out = kernel.follower_layer(
             *_vnf_args(x), pred.p, pred.R, pred.s, pred.s_dot, pred.w, pred.w_dot, pred.s_ddot,
             k - pred.tick, params.predictor, params.dt, params.l[0], params.VG,

@@ -262,27 +262,24 @@ def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
 def wait_world_ready(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> None:
     """Wait until the run's world has printed READY (processes.json is written only at the end,
     so this reads its log); fails if the supervisor exits first."""
-    deadline = time.monotonic() + timeout
-    world_log = out / "logs" / "world.log"
-    while time.monotonic() < deadline:
-        if world_log.exists() and "stdout: READY" in world_log.read_text():
-            return
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.1)
-    pytest.fail(f"the world was not READY within {timeout} s")
+    _wait_world_log(proc, out, "stdout: READY", timeout)
 
 
 def wait_world_running(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> None:
     """Wait until the run's world has started tick 0 (every agent and the leader up: agents
     load their compiled kernel first, so that can be a few seconds after the world's READY)."""
+    _wait_world_log(proc, out, "are up: running", timeout)
+
+
+def _wait_world_log(proc: subprocess.Popen, out: Path, marker: str, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     world_log = out / "logs" / "world.log"
     while time.monotonic() < deadline:
-        if world_log.exists() and "are up: running" in world_log.read_text():
+        if world_log.exists() and marker in world_log.read_text():
             return
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.1)
-    pytest.fail(f"the world did not start within {timeout} s")
+    pytest.fail(f"the world's log did not show {marker!r} within {timeout} s")
 
 
 def child_pids(folder: Path) -> list[int]:
