@@ -240,12 +240,6 @@ def recover_history(bus: Bus, key: str, cls: type, sender: int | None, timeout: 
     return [by_tick[k] for k in sorted(by_tick)]
 
 
-def recover_last_vnf(bus: Bus, run: str, j: int, timeout: float) -> VnfMsg | None:
-    """The newest valid VnfMsg of agent j a last-value cache answers with, or None."""
-    history = recover_history(bus, keys.vnf(run, j), VnfMsg, j, timeout)
-    return history[-1] if history else None
-
-
 def own_vnf_at(history: list[VnfMsg], k: int) -> VnfMsg | None:
     """The newest of an agent's own cached VnfMsgs that is not newer than tick k (with the VNF
     run ahead, the newest one may be ahead of the world), or None."""

@@ -187,6 +187,17 @@ def _open_record(config: LeaderConfig) -> TraceWriter | None:
     return TraceWriter(path, rates=True)
 
 
+def _put(pub, cmd: LeaderCmdMsg, stop: threading.Event) -> bool:
+    """Publish a command; False if the bus closed because the leader is stopping."""
+    try:
+        pub.put(encode(cmd))
+    except BusError:
+        if stop.is_set():
+            return False
+        raise
+    return True
+
+
 def _accept_tick(sample, guard: LinkGuard, refusals: Refusals, link: str, sc: Scenario):
     """The TickMsg of a sample if it is acceptable, else None (refusal counted)."""
     try:
@@ -238,12 +249,8 @@ def _scripted(
             first = max(sent + 1, msg.tick)
             for tick in range(first, min(msg.tick + config.lookahead, n_ticks) + 1):
                 cmd = leader_message(op, tick, sc.dt)
-                try:
-                    pub.put(encode(cmd))
-                except BusError:
-                    if stop.is_set():
-                        break
-                    raise
+                if not _put(pub, cmd, stop):
+                    break
                 sent = tick
                 result.commands += 1
                 if rec is not None:
@@ -416,12 +423,8 @@ def _live(
                 last_acted.update((name, k) for name in acting)
             now_active = reported_assists(last_acted, k, hold_ticks)
             cmd = LeaderCmdMsg(tick=k, t=k * dt, u=stick.u, u_dot=stick.u_dot)
-            try:
-                pub.put(encode(cmd))
-            except BusError:
-                if stop.is_set():
-                    break
-                raise
+            if not _put(pub, cmd, stop):
+                break
             result.commands += 1
             last_k = k
             if rec is not None:
