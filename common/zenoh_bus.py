@@ -73,6 +73,7 @@ from common.bus import (
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
+ALARMS_JOIN_S = 2.0  # how long close() waits for a doorbell ring in progress
 BELL_CHUNK = "_wake"  # a doorbell's key: the subscription's key with each wildcard this chunk
 
 
@@ -278,10 +279,21 @@ class _Alarms:
                     cond.acquire()
 
     def close(self) -> None:
+        """Stop ringing, and wait (bounded) for a ring in progress: the session must outlive
+        it. A daemon thread still inside a Zenoh call when Python finalises is torn down with
+        a forced unwind that pyo3 catches, and the process aborts ("FATAL: exception not
+        rethrown", SIGABRT at exit; seen 1 in 10 stops of tests/test_distributed.py)."""
         with self._cond:
             self._closed = True
             self._heap.clear()
             self._cond.notify()
+            thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(ALARMS_JOIN_S)
+            if thread.is_alive():
+                logging.getLogger("platoon.zenoh_bus").warning(
+                    "doorbell thread still ringing %.1f s after close", ALARMS_JOIN_S
+                )
 
 
 class ZenohSubscription:
@@ -461,7 +473,7 @@ class ZenohBus:
         # collected, and at interpreter exit *before* threading waits for its threads (a
         # callback subscriber leaves a zenoh-created Python thread that threading._shutdown
         # would join forever, before plain atexit handlers ever run).
-        self._finalizer = weakref.finalize(self, _close_session, self._session)
+        self._finalizer = weakref.finalize(self, _close_session, self._session, self._alarms)
         at_thread_exit(self._finalizer)
 
     @property
@@ -599,7 +611,7 @@ class ZenohBus:
         self._alarms.close()
         for sub in subs:
             sub.close()
-        self._finalizer()  # closes the session, once (a FIFO recv then returns None)
+        self._finalizer()  # closes the alarms and the session, once (a FIFO recv returns None)
 
     def __enter__(self) -> Self:
         return self
@@ -631,7 +643,8 @@ def _ringer(session: zenoh.Session, bell: bytes) -> Callable[[str], None]:
     return ring
 
 
-def _close_session(session: zenoh.Session) -> None:
+def _close_session(session: zenoh.Session, alarms: _Alarms) -> None:
+    alarms.close()  # first: a doorbell ring is a put on the session
     try:
         session.close()
     except zenoh.ZError:

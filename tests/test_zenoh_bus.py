@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 from common import keys, wire
 from common.bus import DELETE, PUT, Bus, BusError, check_key_expr, includes
 from common.router import check_loopback_endpoint, free_port, start_router
-from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
+from common.zenoh_bus import ZenohBus, ZenohSubscription, _Alarms, bell_key
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "zt"
@@ -438,6 +438,28 @@ def test_bell_key_is_a_concrete_key_its_expression_matches():
         key = bell_key(expr)
         assert "*" not in key and includes(expr, key), expr
 
+
+
+def test_closing_the_alarms_waits_for_a_ring_in_progress():
+    """A ring is a put on the session: close() returns only once a ring in progress is done,
+    so the session (closed next) outlives it, and no daemon thread is inside Zenoh when Python
+    finalises (which aborted the process: "FATAL: exception not rethrown")."""
+    started, release, rung = threading.Event(), threading.Event(), []
+
+    def slow_ring(key: str) -> None:
+        started.set()
+        release.wait(5.0)
+        rung.append(key)
+
+    alarms = _Alarms(slow_ring)
+    alarms.arm(time.monotonic(), "a/_wake")
+    assert started.wait(5.0)
+    threading.Timer(0.2, release.set).start()
+    alarms.close()
+    assert rung == ["a/_wake"]
+    alarms.arm(time.monotonic(), "a/_wake")  # closed: never rings again
+    time.sleep(0.05)
+    assert rung == ["a/_wake"]
 
 @pytest.mark.integration
 def test_client_without_router_fails_to_open_within_its_timeout():
