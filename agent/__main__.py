@@ -6,7 +6,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from agent.main import AgentConfig, main
+from agent.core import agent_params
+from agent.main import AgentConfig, lowers_tx_priority, main
 from common.roles import (
     add_common_arguments,
     add_faults_argument,
@@ -117,7 +118,8 @@ def cli(argv: Sequence[str] | None = None) -> int:
         result = main(config, bus, ready=ready, stop=stop)
         return 0 if result.completed or stop.is_set() else 1
 
-    return run_role(f"agent/{args.id}", args.log_level, args.connect, body)
+    lower_tx = lowers_tx_priority(agent_params(scenario, args.id, config.faults, compiled=False))
+    return run_role(f"agent/{args.id}", args.log_level, args.connect, body, lower_tx=lower_tx)
 
 
 if __name__ == "__main__":

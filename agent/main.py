@@ -216,6 +216,14 @@ def vnf_ahead_ticks(params: AgentParams) -> int:
     return VNF_AHEAD_CHAIN_TICKS if params.lag == 0 else VNF_AHEAD_STALE_TICKS
 
 
+def lowers_tx_priority(params: AgentParams) -> bool:
+    """Whether agent j's Zenoh tx threads run at lower priority (common.zenoh_bus,
+    ``lower_tx_priority``): yes when its VNF side runs one tick ahead (stale patterns), so a
+    put no longer preempts the agent; not in chain, where its command would wait behind the VNF
+    ticks it runs ahead next (measured there: 11 % fewer ticks per second)."""
+    return vnf_ahead_ticks(params) == VNF_AHEAD_STALE_TICKS
+
+
 def predecessor_key(run: str, j: int) -> str:
     """The one key agent j reads its predecessor from."""
     return keys.leader_cmd(run) if j == 1 else keys.vnf(run, j - 1)

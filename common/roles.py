@@ -224,18 +224,23 @@ def run_role(
     log_level: str,
     connect: str,
     body: Callable[[Bus, Callable[[], None], threading.Event], int],
+    *,
+    lower_tx: bool = True,
 ) -> int:
-    """The shell of every role: logging, signals, a Zenoh client session in a ``with`` block,
-    then body(bus, ready, stop), whose value is the exit status (0 also after a signal); 1 on a
-    bus failure."""
+    """The shell of every role: logging, signals, a Zenoh client session in a ``with`` block
+    (with ``lower_tx``, its tx threads at niceness ``common.zenoh_bus.TX_NICE``: see
+    ``lower_tx_priority``), then body(bus, ready, stop), whose value is the exit status (0
+    also after a signal); 1 on a bus failure."""
     setup_logging(log_level, role)
     log = logging.getLogger(f"platoon.{role.split('/')[0]}")
     stop = install_stop_signals()
     tie_to_supervisor()
-    from common.zenoh_bus import ZenohBus  # the one adapter module that imports zenoh
+    from common.zenoh_bus import ZenohBus, lower_tx_priority  # the one module importing zenoh
 
     try:
         with ZenohBus(connect, stop=stop) as bus:
+            if lower_tx:
+                lower_tx_priority()
             return body(bus, print_ready, stop)
     except BusError as exc:
         if stop.is_set():  # the session went away while stopping

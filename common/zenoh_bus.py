@@ -36,6 +36,15 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 * The session is always closed: ``close()`` is idempotent, the bus is a context manager, and a
   finaliser closes a forgotten bus when it is collected or at interpreter exit, before Python
   joins its threads (an unclosed session with a callback subscriber hangs the process at exit).
+* :func:`lower_tx_priority` runs the process's Zenoh tx threads at niceness ``TX_NICE``: a
+  ``put`` wakes the tx thread, which otherwise preempts the thread that put at once (two
+  context switches a message, and the putter's caches evicted); at lower priority it ships what
+  was put when that thread blocks, in fewer batches. Measured in one run of 25 agents at pace
+  max, previous-tick, alternating 4 s phases (bench/distributed.py; docs/DISTRIBUTED.md): every
+  role's tx threads at nice 10, +12 % ticks per second and 27 % fewer context switches a tick
+  (620 -> 450). In ``chain`` an agent's command waits behind the VNF ticks it runs ahead: its
+  tx threads at nice 10 cost 11 % there, so agents lower them only in stale patterns
+  (agent.__main__).
 * Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset). Measured: with every
   process pinned to one CPU (the supervisor's default, tools/supervisor.py), handing rx, acc and
   net over to one thread was no faster (unpinned it cut the router's CPU per message by about
@@ -51,6 +60,7 @@ import heapq
 import itertools
 import json
 import logging
+import os
 import secrets
 import threading
 import time
@@ -73,6 +83,7 @@ from common.bus import (
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
+TX_NICE = 10  # niceness of a role's Zenoh tx threads (lower_tx_priority)
 ALARMS_JOIN_S = 2.0  # how long close() waits for a doorbell ring in progress
 BELL_CHUNK = "_wake"  # a doorbell's key: the subscription's key with each wildcard this chunk
 
@@ -618,6 +629,30 @@ class ZenohBus:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def lower_tx_priority(nice: int = TX_NICE) -> int:
+    """Set the niceness of this process's Zenoh tx threads (named ``tx-<n>``) to ``nice``
+    (module docstring); the other threads keep theirs. Returns how many were changed: 0 where
+    there is no /proc (not Linux) or no session has started them yet. Raising niceness needs no
+    privilege; a thread that is gone or refuses is skipped."""
+    if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
+        raise ValueError(f"nice must be an int in 0..19, got {nice!r}")
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return 0
+    changed = 0
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm", encoding="utf-8") as f:
+                name = f.read().strip()
+            if name.startswith("tx-"):
+                os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+                changed += 1
+        except (OSError, ValueError):
+            continue
+    return changed
 
 
 def at_thread_exit(fn: Callable[[], Any]) -> None:

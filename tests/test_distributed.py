@@ -24,7 +24,7 @@ from common import keys, wire
 from common.bus import LastValueCache
 from common.router import free_port
 from common.scenario import load_scenario
-from common.zenoh_bus import ZenohBus
+from common.zenoh_bus import TX_NICE, ZenohBus
 
 pytestmark = pytest.mark.integration
 
@@ -86,6 +86,16 @@ class Proc:
         self._reader.join(2.0)
         if self.popen.stdout is not None:
             self.popen.stdout.close()
+
+
+def tx_nices(pid: int) -> set[int]:
+    """The niceness of every Zenoh tx thread (``tx-<n>``) of a process."""
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/comm", encoding="utf-8") as f:
+            if f.read().startswith("tx-"):
+                out.add(os.getpriority(os.PRIO_PROCESS, int(tid)))
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -240,6 +250,11 @@ def test_sigint_stops_every_role_within_5_s(router):
                     break
             else:
                 pytest.fail("no VnfMsg from the last agent")
+            # chain: the agents' Zenoh tx threads keep their priority, the others' run lower
+            # (common.zenoh_bus.lower_tx_priority, agent.main.lowers_tx_priority)
+            for p in procs:
+                want = 0 if p.args[0] == "agent" else TX_NICE
+                assert tx_nices(p.popen.pid) == {want}, p.args
             t0 = time.monotonic()
             for i, p in enumerate(procs):  # agents 2 and 4 get SIGTERM, the others SIGINT
                 p.popen.send_signal(signal.SIGTERM if i in (1, 3) else signal.SIGINT)

@@ -16,7 +16,7 @@ import pytest
 
 from agent import core as agent_core
 from agent.__main__ import cli as agent_cli
-from agent.main import CPU_PHASES, AgentConfig
+from agent.main import CPU_PHASES, AgentConfig, lowers_tx_priority
 from agent.main import main as agent_main
 from common import keys, wire
 from common.bus import Bus, InMemoryHub, LastValueCache, Sample
@@ -241,6 +241,20 @@ def test_the_platoon_reproduces_the_simulation(pattern):
         assert r.cpu_us["vnf"] > 0 and r.cpu_us["local"] > 0 and r.cpu_us["encode"] > 0
     assert p.results["leader"].completed
     assert_reproduces(sc, p.observed.drain())
+
+
+@pytest.mark.parametrize(
+    "overrides, lowers",
+    [
+        ((), False),  # chain: its command must not wait behind the VNF ticks it runs ahead
+        (("information.pattern=previous-tick",), True),
+        (("information.link_delay_ticks=2",), True),
+    ],
+)
+def test_an_agent_lowers_its_tx_priority_only_with_a_stale_pattern(overrides, lowers):
+    sc = scenario(*overrides)
+    for j in (1, 2, sc.n_uavs):
+        assert lowers_tx_priority(agent_core.agent_params(sc, j, compiled=False)) is lowers
 
 
 @pytest.mark.parametrize("lookahead", [50, 0])

@@ -7,6 +7,7 @@ The key-expression cross-check against zenoh.KeyExpr needs no process and is not
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import signal
@@ -25,7 +26,7 @@ from hypothesis import strategies as st
 from common import keys, wire
 from common.bus import DELETE, PUT, Bus, BusError, check_key_expr, includes
 from common.router import check_loopback_endpoint, free_port, start_router
-from common.zenoh_bus import ZenohBus, ZenohSubscription, _Alarms, bell_key
+from common.zenoh_bus import ZenohBus, ZenohSubscription, _Alarms, bell_key, lower_tx_priority
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "zt"
@@ -296,6 +297,53 @@ def test_forgotten_close_does_not_hang_at_exit():
         assert proc.popen.wait(timeout=5.0) == 0, proc.lines
     finally:
         proc.kill()
+
+
+NICENESS = textwrap.dedent(
+    """
+    import json, os, sys
+    from common.zenoh_bus import TX_NICE, ZenohBus, lower_tx_priority
+    def nices():
+        out = {}
+        for tid in os.listdir("/proc/self/task"):
+            name = open(f"/proc/self/task/{tid}/comm").read().strip()
+            out.setdefault(name.split("-")[0], []).append(os.getpriority(os.PRIO_PROCESS, int(tid)))
+        return {k: sorted(v) for k, v in out.items()}
+    with ZenohBus(sys.argv[1]) as bus:
+        before = nices()
+        changed = lower_tx_priority()
+        print("NICES", json.dumps({"before": before, "after": nices(), "changed": changed,
+                                   "TX_NICE": TX_NICE}), flush=True)
+    """
+)
+
+
+@pytest.mark.integration
+def test_lower_tx_priority_renices_the_zenoh_tx_threads_only(router_endpoint):
+    """In a process of its own (niceness is per thread and cannot be lowered back): after the
+    call every ``tx-<n>`` thread runs at TX_NICE, and every other thread as before."""
+    proc = Proc("-c", NICENESS, router_endpoint)
+    try:
+        line = proc.wait_for("NICES", timeout=15.0)
+        assert proc.popen.wait(timeout=5.0) == 0, proc.lines
+    finally:
+        proc.kill()
+    got = json.loads(line.split(" ", 1)[1])
+    nice = got["TX_NICE"]
+    assert nice > 0
+    n_tx = len(got["before"]["tx"])
+    assert n_tx >= 1 and got["changed"] == n_tx
+    assert got["before"]["tx"] == [0] * n_tx
+    assert got["after"]["tx"] == [nice] * n_tx
+    others = {k: v for k, v in got["after"].items() if k != "tx"}
+    assert others == {k: v for k, v in got["before"].items() if k != "tx"}
+    assert all(set(v) == {0} for v in others.values()), others
+
+
+@pytest.mark.parametrize("bad", [-1, 20, 2.5, True, "10"])
+def test_lower_tx_priority_refuses_a_bad_niceness(bad):
+    with pytest.raises(ValueError, match="nice"):
+        lower_tx_priority(bad)
 
 
 @pytest.mark.integration
