@@ -216,12 +216,15 @@ def vnf_ahead_ticks(params: AgentParams) -> int:
     return VNF_AHEAD_CHAIN_TICKS if params.lag == 0 else VNF_AHEAD_STALE_TICKS
 
 
-def lowers_tx_priority(params: AgentParams) -> bool:
+def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     """Whether agent j's Zenoh tx threads run at lower priority (common.zenoh_bus,
-    ``lower_tx_priority``): yes when its VNF side runs one tick ahead (stale patterns), so a
-    put no longer preempts the agent; not in chain, where its command would wait behind the VNF
-    ticks it runs ahead next (measured there: 11 % fewer ticks per second)."""
-    return vnf_ahead_ticks(params) == VNF_AHEAD_STALE_TICKS
+    ``lower_tx_priority``), a trade of latency for throughput: only at pace max (``pace``
+    None), where a put then no longer preempts the agent, and only when its VNF side runs one
+    tick ahead (stale patterns). Not in chain, where its command would wait behind the VNF ticks
+    it runs ahead next (measured: 11 % fewer ticks per second); not at a paced run, where every
+    message's latency counts against the deadline (measured, the world's at nice 10, chain at
+    real-time pace: 0.5-3 % of the commands late against 0.3-0.6 %)."""
+    return pace is None and vnf_ahead_ticks(params) == VNF_AHEAD_STALE_TICKS
 
 
 def predecessor_key(run: str, j: int) -> str:

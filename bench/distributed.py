@@ -12,11 +12,12 @@ Cases (the paper scenario, dt = 0.01 s, one process per UAV, an embedded router 
 For each: the real-time factor (simulated time / wall time of the tick loop, by the router's
 timestamps of the samples as the recorder recorded them), the tick latency p50/p99 (a tick's first
 UavStateMsg to its last UavCmdMsg, as the router received them), deadline misses (and their share
-of all N x ticks commands), and each process's CPU share while the world ticks (psutil, share of
-one core; the machine has ``os.cpu_count()`` of them). ``--repeat R`` runs the cases R times,
-interleaved, and prints the median of each figure too (this machine's figures vary by 30 % from
-run to run). ``--no-pin``: the processes are not pinned to CPUs (tools/supervisor.py, "CPUs");
-``--no-monitor``: no Rerun monitor.
+of all N x ticks commands), each process's CPU share while the world ticks (psutil, share of
+one core; the machine has ``os.cpu_count()`` of them), and per thread its CPU, run-queue wait and
+context switches (times scheduled in) per tick, from /proc/<pid>/task/<tid>/schedstat.
+``--repeat R`` runs the cases R times, interleaved, and prints the median of each figure too
+(this machine's figures vary by 30 % from run to run). ``--no-pin``: the processes are not
+pinned to CPUs (tools/supervisor.py, "CPUs"); ``--no-monitor``: no Rerun monitor.
 
 ``--probe``: the largest N that still runs in real time, for each pattern of
 ``--probe-patterns`` and pace of ``--probe-paces``: at pace max a real-time factor >= 1, at pace
@@ -68,12 +69,13 @@ class CpuSampler(threading.Thread):
         self.last: dict[str, tuple[float, float]] = {}
         self._handles: dict[int, psutil.Process] = {}
         self.done = threading.Event()
-        # per-thread CPU and run-queue wait (/proc/<pid>/task/<tid>/schedstat) at the first and
-        # last sample, with the world's tick then: {(role, tid, name): (cpu_ns, wait_ns)}
+        # per-thread CPU, run-queue wait and times scheduled in (/proc/<pid>/task/<tid>/schedstat)
+        # at the first and last sample, with the world's tick then:
+        # {(role, tid, name): (cpu_ns, wait_ns, runs)}
         self.threads_first: tuple[int, dict] | None = None
         self.threads_last: tuple[int, dict] | None = None
 
-    def _threads(self) -> dict[tuple[str, str, str], tuple[int, int]]:
+    def _threads(self) -> dict[tuple[str, str, str], tuple[int, int, int]]:
         out = {}
         for p in list(self.sup.group.procs):
             if p.pid is None or not p.running:
@@ -84,8 +86,8 @@ class CpuSampler(threading.Thread):
                     with open(f"{base}/comm") as f:
                         name = f.read().strip()
                     with open(f"{base}/schedstat") as f:
-                        cpu, wait, _ = (int(x) for x in f.read().split())
-                    out[(p.role, tid, name)] = (cpu, wait)
+                        cpu, wait, runs = (int(x) for x in f.read().split())
+                    out[(p.role, tid, name)] = (cpu, wait, runs)
             except OSError:  # the process or thread is gone: skip it
                 continue
         return out
@@ -124,8 +126,9 @@ class CpuSampler(threading.Thread):
             time.sleep(self.period_s)
 
     def thread_costs(self) -> list[dict]:
-        """CPU and run-queue wait per tick of every thread kind: agents' threads averaged over
-        the agents, Zenoh's runtime threads by name (rx-0, rx-1: "rx"), biggest first."""
+        """CPU, run-queue wait and times scheduled in (each one a context switch onto a CPU) per
+        tick of every thread kind: agents' threads averaged over the agents, Zenoh's runtime
+        threads by name (rx-0, rx-1: "rx"), biggest first."""
         if self.threads_first is None or self.threads_last is None:
             return []
         (k0, a), (k1, b) = self.threads_first, self.threads_last
@@ -134,23 +137,26 @@ class CpuSampler(threading.Thread):
             return []
         sums: dict[tuple[str, str], list[float]] = {}
         agents = {role for role, _, _ in b if role.startswith("agent/")}
-        for key, (cpu1, wait1) in b.items():
+        for key, (cpu1, wait1, runs1) in b.items():
             if key not in a:
                 continue
             role, _, name = key
             kind = "agent" if role.startswith("agent/") else role
             name = name.rstrip("0123456789").rstrip("-") or name
-            acc = sums.setdefault((kind, name), [0.0, 0.0])
+            acc = sums.setdefault((kind, name), [0.0, 0.0, 0.0])
             acc[0] += cpu1 - a[key][0]
             acc[1] += wait1 - a[key][1]
+            acc[2] += runs1 - a[key][2]
         rows = []
-        for (kind, name), (cpu, wait) in sums.items():
+        for (kind, name), (cpu, wait, runs) in sums.items():
             count = len(agents) if kind == "agent" else 1  # agents: the mean of one
             rows.append({
                 "process": kind,
                 "thread": name,
                 "cpu_us": cpu / (ticks * count * 1e3),  # ns -> us per tick (of one agent)
                 "runq_wait_us": wait / (ticks * count * 1e3),
+                "switches": runs / (ticks * count),  # times scheduled in per tick (of one agent)
+                "total_switches": runs / ticks,
                 "total_cpu_us": cpu / (ticks * 1e3),  # every agent's such thread together
             })  # fmt: skip
         return sorted(rows, key=lambda r: -r["total_cpu_us"])  # biggest share first
@@ -287,13 +293,16 @@ def print_case(r: dict) -> None:
         )
     if r.get("threads"):
         print(
-            f"{'':>13} per thread, per tick (agents: mean of one agent): CPU us / run-queue wait us"
+            f"{'':>13} per thread, per tick (agents: mean of one agent): CPU us / run-queue "
+            "wait us / context switches (times scheduled in)"
         )
         for t in r["threads"][:14]:
             print(
                 f"{'':>15} {t['process']:>10} {t['thread']:<16} {t['cpu_us']:8.0f} "
-                f"{t['runq_wait_us']:10.0f}"
+                f"{t['runq_wait_us']:10.0f} {t.get('switches', float('nan')):8.1f}"
             )
+        total = sum(t.get("total_switches", 0.0) for t in r["threads"])
+        print(f"{'':>15} context switches per tick, every thread of every process: {total:.0f}")
     sys.stdout.flush()
 
 

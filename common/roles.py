@@ -225,7 +225,7 @@ def run_role(
     connect: str,
     body: Callable[[Bus, Callable[[], None], threading.Event], int],
     *,
-    lower_tx: bool = True,
+    lower_tx: bool = False,
 ) -> int:
     """The shell of every role: logging, signals, a Zenoh client session in a ``with`` block
     (with ``lower_tx``, its tx threads at niceness ``common.zenoh_bus.TX_NICE``: see

@@ -39,12 +39,13 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 * :func:`lower_tx_priority` runs the process's Zenoh tx threads at niceness ``TX_NICE``: a
   ``put`` wakes the tx thread, which otherwise preempts the thread that put at once (two
   context switches a message, and the putter's caches evicted); at lower priority it ships what
-  was put when that thread blocks, in fewer batches. Measured in one run of 25 agents at pace
-  max, previous-tick, alternating 4 s phases (bench/distributed.py; docs/DISTRIBUTED.md): every
-  role's tx threads at nice 10, +12 % ticks per second and 27 % fewer context switches a tick
-  (620 -> 450). In ``chain`` an agent's command waits behind the VNF ticks it runs ahead: its
-  tx threads at nice 10 cost 11 % there, so agents lower them only in stale patterns
-  (agent.__main__).
+  was put when that thread blocks, in fewer batches, and later: a trade of latency for
+  throughput, made only at pace max, by the world and by agents in stale patterns
+  (``run_role(lower_tx=...)``). Measured in one run of 25 agents at pace max, previous-tick,
+  alternating 4 s phases (docs/DISTRIBUTED.md, "Scheduling"): +9-14 % ticks per second,
+  27-30 % fewer context switches a tick. An agent in ``chain`` (its command waits behind the VNF
+  ticks it runs ahead: -11 %) and a paced run (the world's at nice 10, chain at real-time
+  pace: more commands late, 0.5-3 % against 0.3-0.6 %) keep their priority.
 * Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset). Measured: with every
   process pinned to one CPU (the supervisor's default, tools/supervisor.py), handing rx, acc and
   net over to one thread was no faster (unpinned it cut the router's CPU per message by about

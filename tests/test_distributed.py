@@ -116,14 +116,21 @@ def router():
 
 
 def start_roles(
-    endpoint: str, run: str, overrides: list[str], pace: str = "max", world: tuple[str, ...] = ()
+    endpoint: str,
+    run: str,
+    overrides: list[str],
+    pace: str = "max",
+    world: tuple[str, ...] = (),
+    leader: bool = True,
 ) -> list[Proc]:
-    """Agents 1..N, the leader and the world (last), with extra world arguments."""
+    """Agents 1..N, the leader (unless not ``leader``) and the world (last), with extra world
+    arguments."""
     common = ["--scenario", "paper", "--run", run, "--connect", endpoint, "--log-level", "INFO"]
     for o in overrides:
         common += ["--set", o]
     procs = [Proc("agent", *common, "--id", str(j)) for j in range(1, N + 1)]
-    procs.append(Proc("leader", *common))
+    if leader:
+        procs.append(Proc("leader", *common))
     procs.append(Proc("world", *common, "--pace", pace, "--start-timeout", "30", *world))
     return procs
 
@@ -250,11 +257,10 @@ def test_sigint_stops_every_role_within_5_s(router):
                     break
             else:
                 pytest.fail("no VnfMsg from the last agent")
-            # chain: the agents' Zenoh tx threads keep their priority, the others' run lower
-            # (common.zenoh_bus.lower_tx_priority, agent.main.lowers_tx_priority)
+            # a paced run: every role's Zenoh tx threads keep their priority (common.zenoh_bus,
+            # lower_tx_priority; the pace-max test at the end)
             for p in procs:
-                want = 0 if p.args[0] == "agent" else TX_NICE
-                assert tx_nices(p.popen.pid) == {want}, p.args
+                assert tx_nices(p.popen.pid) == {0}, p.args
             t0 = time.monotonic()
             for i, p in enumerate(procs):  # agents 2 and 4 get SIGTERM, the others SIGINT
                 p.popen.send_signal(signal.SIGTERM if i in (1, 3) else signal.SIGINT)
@@ -272,3 +278,28 @@ def test_sigint_stops_every_role_within_5_s(router):
         finally:
             for p in procs:
                 p.kill()
+
+
+@pytest.mark.parametrize("pattern", ["previous-tick", "chain"])
+def test_at_pace_max_the_world_and_stale_pattern_agents_lower_their_tx_priority(router, pattern):
+    """At pace max the world's and (previous-tick) every agent's Zenoh tx threads run at
+    TX_NICE; in chain the agents keep theirs. No leader is started, so the world waits for it
+    and the agents for their inputs: their threads are looked at while they wait; SIGINT then
+    ends them."""
+    run = f"dist-nice-{pattern}"
+    overrides = [f"n_uavs={N}"] + ([] if pattern == "chain" else [f"information.pattern={pattern}"])
+    procs = start_roles(router, run, overrides, pace="max", leader=False)
+    try:
+        deadline = time.monotonic() + 60
+        for p in procs:
+            p.wait_for("READY", deadline)
+        for p in procs:
+            lowered = p.args[0] == "world" or pattern != "chain"
+            assert tx_nices(p.popen.pid) == {TX_NICE if lowered else 0}, p.args
+        for p in procs:
+            p.popen.send_signal(signal.SIGINT)
+        for p in procs:
+            assert p.popen.wait(10) == 0, p.output()
+    finally:
+        for p in procs:
+            p.kill()

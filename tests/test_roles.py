@@ -244,17 +244,22 @@ def test_the_platoon_reproduces_the_simulation(pattern):
 
 
 @pytest.mark.parametrize(
-    "overrides, lowers",
+    "overrides, pace, lowers",
     [
-        ((), False),  # chain: its command must not wait behind the VNF ticks it runs ahead
-        (("information.pattern=previous-tick",), True),
-        (("information.link_delay_ticks=2",), True),
+        ((), None, False),  # chain: its command must not wait behind the VNF ticks it runs ahead
+        (("information.pattern=previous-tick",), None, True),
+        (("information.link_delay_ticks=2",), None, True),
+        (("information.pattern=previous-tick",), 1.0, False),  # paced: latency counts
+        (("information.pattern=previous-tick",), 0.5, False),
     ],
 )
-def test_an_agent_lowers_its_tx_priority_only_with_a_stale_pattern(overrides, lowers):
+def test_an_agent_lowers_its_tx_priority_only_at_pace_max_with_a_stale_pattern(
+    overrides, pace, lowers
+):
     sc = scenario(*overrides)
     for j in (1, 2, sc.n_uavs):
-        assert lowers_tx_priority(agent_core.agent_params(sc, j, compiled=False)) is lowers
+        params = agent_core.agent_params(sc, j, compiled=False)
+        assert lowers_tx_priority(params, pace) is lowers
 
 
 @pytest.mark.parametrize("lookahead", [50, 0])

@@ -487,7 +487,6 @@ def test_bell_key_is_a_concrete_key_its_expression_matches():
         assert "*" not in key and includes(expr, key), expr
 
 
-
 def test_closing_the_alarms_waits_for_a_ring_in_progress():
     """A ring is a put on the session: close() returns only once a ring in progress is done,
     so the session (closed next) outlives it, and no daemon thread is inside Zenoh when Python
@@ -508,6 +507,7 @@ def test_closing_the_alarms_waits_for_a_ring_in_progress():
     alarms.arm(time.monotonic(), "a/_wake")  # closed: never rings again
     time.sleep(0.05)
     assert rung == ["a/_wake"]
+
 
 @pytest.mark.integration
 def test_client_without_router_fails_to_open_within_its_timeout():

@@ -700,10 +700,9 @@ def cli(argv: list[str] | None = None) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         timeout_s=args.timeout,
     )
-    from common.zenoh_bus import ZenohBus, lower_tx_priority
+    from common.zenoh_bus import ZenohBus
 
     with ZenohBus(args.connect, open_timeout=30.0) as bus:
-        lower_tx_priority()
         return main(config, bus, stop, serve_cache=args.serve_cache)
 
 

@@ -84,7 +84,9 @@ def cli(argv: Sequence[str] | None = None) -> int:
         result = main(config, bus, ready=ready, stop=stop)
         return 0 if result.completed or stop.is_set() else 1
 
-    return run_role("world", args.log_level, args.connect, body)
+    # at pace max its 26 puts a tick go out in fewer batches (common.zenoh_bus, lower_tx_priority);
+    # at a paced run their latency counts against the agents' deadline
+    return run_role("world", args.log_level, args.connect, body, lower_tx=config.pace is None)
 
 
 if __name__ == "__main__":
