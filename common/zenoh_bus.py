@@ -632,13 +632,24 @@ class ZenohBus:
         self.close()
 
 
-def lower_tx_priority(nice: int = TX_NICE) -> int:
+def lower_tx_priority(nice: int = TX_NICE, wait_s: float = 1.0) -> int:
     """Set the niceness of this process's Zenoh tx threads (named ``tx-<n>``) to ``nice``
-    (module docstring); the other threads keep theirs. Returns how many were changed: 0 where
-    there is no /proc (not Linux) or no session has started them yet. Raising niceness needs no
+    (module docstring); the other threads keep theirs. Zenoh starts its tx thread lazily, at
+    times just after a session has opened: this waits up to ``wait_s`` for one to exist (an agent's
+    was not there yet in about 1 start in 8). Returns how many were changed: 0 where
+    there is no /proc (not Linux) or none started within ``wait_s``. Raising niceness needs no
     privilege; a thread that is gone or refuses is skipped."""
     if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
         raise ValueError(f"nice must be an int in 0..19, got {nice!r}")
+    deadline = time.monotonic() + wait_s
+    while True:
+        changed = _renice_tx_threads(nice)
+        if changed or time.monotonic() >= deadline:
+            return changed
+        time.sleep(0.005)
+
+
+def _renice_tx_threads(nice: int) -> int:
     try:
         tids = os.listdir("/proc/self/task")
     except OSError:
