@@ -294,7 +294,7 @@ class _Alarms:
         """Stop ringing, and wait (bounded) for a ring in progress: the session must outlive
         it. A daemon thread still inside a Zenoh call when Python finalises is torn down with
         a forced unwind that pyo3 catches, and the process aborts ("FATAL: exception not
-        rethrown", SIGABRT at exit; seen 1 in 10 stops of tests/test_distributed.py)."""
+        rethrown", SIGABRT at exit; about 1 stop in 15 of tests/test_distributed.py did)."""
         with self._cond:
             self._closed = True
             self._heap.clear()
@@ -620,10 +620,9 @@ class ZenohBus:
             self._closed = True
             subs, self._subs = self._subs, []
             self._tokens = []
-        self._alarms.close()
         for sub in subs:
             sub.close()
-        self._finalizer()  # closes the alarms and the session, once (a FIFO recv returns None)
+        self._finalizer()  # closes the alarms, then the session, once (a FIFO recv returns None)
 
     def __enter__(self) -> Self:
         return self
