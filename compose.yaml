@@ -63,7 +63,7 @@ services:
 
   leader:
     <<: *platoon
-    command: ["python", "-m", "leader", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}"]
+    command: ["python", "-m", "leader", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}", "--pace", "${PLATOON_PACE:-realtime}"]
     depends_on:
       - router
 

@@ -20,18 +20,29 @@ wait for UavStateMsg(k), run the local layer and publish UavCmdMsg(k).
 
 Run-ahead. The VNF layer of tick k + 1 needs only the VNF's own state after tick k and the
 predecessor's input, never an airframe state, so the agent runs its VNF side ahead of its local
-side: whenever it wakes it first runs the local layer of the oldest tick whose airframe state
-is in (the world waits for it), then the VNF layer (and the VNF step) of every tick whose
+side: whenever it wakes it first runs the local layer of the oldest tick whose airframe state is
+in (the world waits for it), then the VNF layer (and the VNF step) of every tick whose
 predecessor input is in, up to :func:`vnf_ahead_ticks` ahead of the oldest tick still waiting
-for its airframe state (16 in chain, 1 with a stale pattern), and publishes each VnfMsg at
-once. It waits on its predecessor only when the oldest waiting tick has no VNF yet, otherwise
-on its airframe. The numbers are those of the
-tick-by-tick order (each tick's VNF layer sees exactly the same inputs); only the time they go
-out changes. With a leader that publishes its commands ahead (a scripted or recorded operator:
-leader/main.py, ``--lookahead``), VnfMsgs run down the chain while the world is still stepping:
-in ``chain`` a tick then waits for one hop per agent no longer, only for the local layers.
+for its airframe state (16; with a stale pattern at a paced run 1), and publishes the VnfMsgs of
+that wake at once, as one batch if there are several (below). It waits on its predecessor only
+when the oldest waiting tick has no VNF yet, otherwise on its airframe. The numbers are those of
+the tick-by-tick order (each tick's VNF layer sees exactly the same inputs); only the time they
+go out changes. With a leader that publishes its commands ahead (a scripted or recorded
+operator: leader/main.py, ``--lookahead``), VnfMsgs run down the chain while the world is still
+stepping: in ``chain`` a tick then waits for one hop per agent no longer, only for the local
+layers.
+
+Batches. The VnfMsgs of one wake go out as one frame (common.wire.encode_batch, up to
+MAX_BATCH), and the predecessor's frames are read with common.wire.decode_many, each message
+through the link's guard in order. A scripted leader publishes its commands in blocks at pace
+max (leader/main.py, ``--block``, 8 ticks), so agent 1 runs 8 VNF ticks in one wake and puts one
+frame, and so does every agent down the chain: per tick an agent then handles one airframe
+state, one command and an eighth of a predecessor frame and of its own, instead of four
+messages, and so do the router and the observers. A live operator (lookahead 0) and a paced run
+(block 1) give frames of one message, which go out as a plain VnfMsg.
+
 Every input is decoded and checked
-(common.wire.decode, then a LinkGuard per link: sender, tick order, not older than needed);
+(common.wire.decode_many, then a LinkGuard per link: sender, tick order, not older than needed);
 malformed, wrong-sender, duplicate, out-of-order and stale messages are refused with a counted,
 logged reason and never change the control. Predecessor messages that come early are buffered
 until needed. It exits with status 0 after publishing tick n_ticks, and logs what a tick cost
@@ -143,6 +154,7 @@ from common.faults import Faults, ReceiverPolicy
 from common.roles import POLL_S, FaultyLink, Refusals, publish_event
 from common.scenario import Scenario
 from common.wire import (
+    MAX_BATCH,
     DecodeError,
     EncodeError,
     LeaderCmdMsg,
@@ -150,7 +162,9 @@ from common.wire import (
     UavStateMsg,
     VnfMsg,
     decode,
+    decode_many,
     encode,
+    encode_batch,
 )
 
 log = logging.getLogger("platoon.agent")
@@ -204,27 +218,31 @@ CPU_PHASES = ("receive", "decode", "vnf", "encode", "put", "local", "advance", "
 
 
 # How far the VNF side may run ahead of the local side (module docstring, "Run-ahead") [ticks]:
-# in chain as far as a few ticks of hops need; with a stale pattern one tick (the input is
-# there anyway; measured with 25 agents, previous-tick, pace max: 0.69x at 1 tick, 0.58x at 16,
-# median of 3 interleaved runs, the deeper pipeline costing every process more per tick)
-VNF_AHEAD_CHAIN_TICKS = 16
-VNF_AHEAD_STALE_TICKS = 1
+# in chain, and at pace max in any pattern, more than the leader's lookahead (12), so that its
+# blocks of commands run down the chain as batches; with a stale pattern at a paced run one tick
+# (the input is there anyway, and the leader sends no blocks: before the batches, 16 ticks ahead
+# measured slower than 1 at pace max, 0.58x against 0.69x, one message per VNF tick)
+VNF_AHEAD_TICKS = 16
+VNF_AHEAD_STALE_PACED_TICKS = 1
 
 
-def vnf_ahead_ticks(params: AgentParams) -> int:
-    """How many ticks agent j's VNF side may run ahead of its local side."""
-    return VNF_AHEAD_CHAIN_TICKS if params.lag == 0 else VNF_AHEAD_STALE_TICKS
+def vnf_ahead_ticks(params: AgentParams, pace: float | None) -> int:
+    """How many ticks agent j's VNF side may run ahead of its local side (``pace``: the
+    world's, None at pace max)."""
+    if params.lag > 0 and pace is not None:
+        return VNF_AHEAD_STALE_PACED_TICKS
+    return VNF_AHEAD_TICKS
 
 
 def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     """Whether agent j's Zenoh tx threads run at lower priority (common.zenoh_bus,
     ``lower_tx_priority``), a trade of latency for throughput: only at pace max (``pace``
-    None), where a put then no longer preempts the agent, and only when its VNF side runs one
-    tick ahead (stale patterns). Not in chain, where its command would wait behind the VNF ticks
-    it runs ahead next (measured: 11 % fewer ticks per second); not at a paced run, where every
+    None), where a put then no longer preempts the agent, and only in a stale pattern. Not in
+    chain, where its command would wait behind the VNF ticks it runs ahead next (measured: 11 %
+    fewer ticks per second); not at a paced run, where every
     message's latency counts against the deadline (measured, the world's at nice 10, chain at
     real-time pace: 0.5-3 % of the commands late against 0.3-0.6 %)."""
-    return pace is None and vnf_ahead_ticks(params) == VNF_AHEAD_STALE_TICKS
+    return pace is None and params.lag > 0
 
 
 def predecessor_key(run: str, j: int) -> str:
@@ -243,11 +261,12 @@ def recover_history(bus: Bus, key: str, cls: type, sender: int | None, timeout: 
     by_tick = {}
     for s in samples:
         try:
-            msg = decode(s.payload, cls)
+            msgs = decode_many(s.payload, cls)
         except DecodeError:
             continue
-        if sender is None or msg.j == sender:
-            by_tick[msg.tick] = msg
+        for msg in msgs:
+            if sender is None or msg.j == sender:
+                by_tick[msg.tick] = msg
     return [by_tick[k] for k in sorted(by_tick)]
 
 
@@ -311,10 +330,11 @@ class _Links:
         while sample is not None:
             self.budget.add("receive")
             try:
-                msg = decode(sample.payload, self.pred_cls)
+                msgs = decode_many(sample.payload, self.pred_cls)
             except DecodeError as exc:
                 self._refuse(self.pred_key, exc.reason, str(exc), state.tick)
-            else:
+                msgs = ()
+            for msg in msgs:
                 reason = self.pred_guard.accept(msg, state.tick)
                 if reason is None:
                     state, dropped = buffer_input(state, msg)
@@ -407,12 +427,14 @@ def main(
     max_age = int(round(config.rejoin_max_age_s / sc.dt))
 
     def publish(pub, msg) -> bool:
-        """Put a message; False if the agent must stop (diverged, or the bus closed on stop)."""
+        """Put a message, or a list of them as one batch; False if the agent must stop
+        (diverged, or the bus closed on stop)."""
         budget.add("other")
         try:
-            payload = encode(msg)
+            payload = encode_batch(msg) if isinstance(msg, list) else encode(msg)
         except EncodeError as exc:  # NaN / inf: the closed loop diverged
-            log.error("%s: tick %d cannot be sent (%s): diverged, giving up", name, msg.tick, exc)
+            tick = msg[0].tick if isinstance(msg, list) else msg.tick
+            log.error("%s: tick %d cannot be sent (%s): diverged, giving up", name, tick, exc)
             return False
         budget.add("encode")
         try:
@@ -474,7 +496,7 @@ def main(
     # the next tick whose VNF layer is to run; ``pending`` the ticks whose VNF layer has run
     # and whose local layer waits for the airframe's state, oldest first.
     pending: deque[tuple[AgentState, VnfUpdate]] = deque()
-    ahead = vnf_ahead_ticks(params)
+    ahead = vnf_ahead_ticks(params, config.pace)
     republished_upto = -1  # a rejoin: the newest tick of its own cached VnfMsgs
 
     def run_vnf_ahead() -> bool:
@@ -482,6 +504,15 @@ def main(
         ahead of the local layer; False if the agent must stop."""
         nonlocal state
         assert state is not None
+        out: list[VnfMsg] = []  # the VnfMsgs of this call, put as one batch at its end
+
+        def flush() -> bool:
+            if not out:
+                return True
+            ok = publish(vnf_pub, out if len(out) > 1 else out[0])
+            out.clear()
+            return ok
+
         while state.tick <= params.n_ticks and (
             not pending or state.tick - pending[0][0].tick < ahead
         ):
@@ -492,18 +523,22 @@ def main(
             if pred is None:
                 lost = input_lost(state, params)
                 if lost is None:
-                    return True
+                    return flush()
+                if not flush():
+                    return False
                 jump_to(lost, f"predecessor skipped to tick {lost}")
                 continue
             budget.add("other")
             update = vnf_update(state, pred, params)
             budget.add("vnf")
-            if state.tick > republished_upto and not publish(vnf_pub, update.msg):
-                return False
+            if state.tick > republished_upto:
+                out.append(update.msg)
+                if len(out) == MAX_BATCH and not flush():
+                    return False
             pending.append((state, update))
             state = advance(state, update, params)
             budget.add("advance")
-        return True
+        return flush()
 
     budget.mark()
     while not stop.is_set():

@@ -5,7 +5,8 @@ router never see each other's traffic::
 
     platoon/<run>/uav/<j>/state    UavStateMsg   world   -> agent j
     platoon/<run>/uav/<j>/cmd      UavCmdMsg     agent j -> world
-    platoon/<run>/vnf/<j>          VnfMsg        agent j -> agent j+1 (and the monitor)
+    platoon/<run>/vnf/<j>          VnfMsg        agent j -> agent j+1 (and the monitor); a
+                                   batch of them (common.wire.encode_batch)
     platoon/<run>/leader/cmd       LeaderCmdMsg  leader  -> agent 1
     platoon/<run>/events           EventMsg      anyone  -> monitor (faults, misses, restarts)
     platoon/<run>/alive/<role>     liveliness token of a process; <role> is ``agent/<j>``,

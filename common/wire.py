@@ -40,8 +40,18 @@ Validation on decode raises :class:`DecodeError` and nothing else, whatever the 
 :func:`encode` applies the same rules and raises :class:`EncodeError` (same reasons), so a
 sender never puts a message on the wire that a receiver would refuse.
 
+Batches. :func:`encode_batch` puts 1..MAX_BATCH messages of one type in one frame, the map
+``{"schema": SCHEMA_VERSION, "type": "batch", "of": <tag>, "msgs": [<field map>, ...]}`` (each
+message's fields without the header) with the same CRC32 trailer; :func:`decode_many` reads a
+frame that is either a single message or a batch and returns the list of its messages, each
+validated as :func:`decode` validates one. A batch is refused whole if any part of it is bad,
+so a receiver never acts on part of a frame. :func:`decode` refuses a batch
+("unexpected-type"): a key that may carry batches (``vnf/<j>``: an agent puts the VNF ticks it
+runs ahead in one wake as one batch, agent/main.py) is read with decode_many.
+
 :class:`LinkGuard` is the receiver-side check applied after decoding: expected sender, no
-duplicate or older tick, not older than a staleness limit.
+duplicate or older tick, not older than a staleness limit; it sees a batch's messages one by
+one, in order.
 """
 
 from __future__ import annotations
@@ -50,7 +60,7 @@ import math
 import numbers
 import operator
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -63,6 +73,8 @@ CHECKSUM_BYTES = 4  # the CRC32 trailer
 ROTATION_TOL = 1e-6  # max |(R^T R - I)_ik| accepted for a rotation
 MAX_SHORT_TEXT = 256  # characters in EventMsg.source / .kind
 MAX_LONG_TEXT = 4096  # characters in EventMsg.detail
+BATCH_TAG = "batch"  # the type of a frame of several messages (encode_batch)
+MAX_BATCH = 64  # messages in one batch
 
 REASONS = frozenset(
     {
@@ -246,6 +258,7 @@ _FIELD_SETS: dict[type, frozenset[str]] = {
     cls: frozenset(name for name, _, _ in spec) for cls, spec in _SCHEMAS.items()
 }
 _HEADER = frozenset({"schema", "type"})
+_BATCH_KEYS = frozenset({"schema", "type", "of", "msgs"})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -358,8 +371,8 @@ def _plain(kind: str, v: Any, name: str) -> Any:
     return v
 
 
-def encode(msg: Message) -> bytes:
-    """msgpack bytes of a message; EncodeError if the receiver's decode would refuse it."""
+def _plain_map(msg: Message) -> dict[str, Any]:
+    """The msgpack map of a message, header included; EncodeError if decode would refuse it."""
     cls = type(msg)
     spec = _SCHEMAS.get(cls)
     if spec is None:
@@ -372,10 +385,37 @@ def encode(msg: Message) -> bytes:
             out[name] = _check_value(
                 kind, _plain(kind, getattr(msg, name), name), name, max_len, EncodeError
             )
+    return out
+
+
+def _frame(out: Any) -> bytes:
     data = add_checksum(msgpack.packb(out, use_bin_type=True))
     if len(data) > MAX_PAYLOAD:
         raise EncodeError("too-large", f"{len(data)} bytes > {MAX_PAYLOAD}")
     return data
+
+
+def encode(msg: Message) -> bytes:
+    """msgpack bytes of a message; EncodeError if the receiver's decode would refuse it."""
+    return _frame(_plain_map(msg))
+
+
+def encode_batch(msgs: Sequence[Message]) -> bytes:
+    """One frame carrying 1..MAX_BATCH messages of one type, in order (module docstring,
+    "Batches"); EncodeError if :func:`decode_many` would refuse it."""
+    if not 1 <= len(msgs) <= MAX_BATCH:
+        raise EncodeError("bad-shape", f"a batch holds 1 to {MAX_BATCH} messages, not {len(msgs)}")
+    cls = type(msgs[0])
+    if cls not in _SCHEMAS:
+        raise TypeError(f"not a wire message: {cls.__name__}")
+    bodies = []
+    for msg in msgs:
+        if type(msg) is not cls:
+            raise EncodeError("bad-type", f"a batch of {cls.TAG} holds a {type(msg).__name__}")
+        body = _plain_map(msg)
+        del body["schema"], body["type"]
+        bodies.append(body)
+    return _frame({"schema": SCHEMA_VERSION, "type": BATCH_TAG, "of": cls.TAG, "msgs": bodies})
 
 
 def add_checksum(body: bytes) -> bytes:
@@ -402,12 +442,8 @@ def _array(v: list[float], shape: tuple[int, ...]) -> np.ndarray:
     return a
 
 
-def decode(data: bytes, expected: type | None = None) -> Message:
-    """The message in ``data``; DecodeError (and never anything else) if it is not valid.
-
-    ``expected``: a message class; a valid message of another type is refused with reason
-    "unexpected-type". Passing something that is not a message class is a TypeError.
-    """
+def _unframe(data: Any, expected: type | None) -> dict:
+    """The checked msgpack map of a frame (size, map header, CRC32, msgpack, schema version)."""
     if expected is not None and expected not in _SCHEMAS:
         raise TypeError(f"expected must be one of {[c.__name__ for c in MESSAGE_TYPES]}")
     if not isinstance(data, bytes | bytearray | memoryview):
@@ -438,20 +474,28 @@ def decode(data: bytes, expected: type | None = None) -> Message:
         raise DecodeError("unknown-version", f"schema {version!r}, expected {SCHEMA_VERSION}")
     if "type" not in d:
         raise DecodeError("missing-field", "type")
-    tag = d["type"]
+    return d
+
+
+def _class_of(tag: Any, expected: type | None) -> type:
     cls = _BY_TAG.get(tag) if type(tag) is str else None
     if cls is None:
         raise DecodeError("unknown-type", repr(tag)[:100])
     if expected is not None and cls is not expected:
         raise DecodeError("unexpected-type", f"got {tag}, expected {expected.TAG}")
+    return cls
+
+
+def _message_of(cls: type, d: dict) -> Message:
+    """The message of class ``cls`` whose fields are the map ``d`` (header keys ignored)."""
     keys = d.keys() - _HEADER
     want = _FIELD_SETS[cls]
     if keys != want:
         missing = want - keys
         if missing:
-            raise DecodeError("missing-field", f"{tag}: {', '.join(sorted(missing))}")
+            raise DecodeError("missing-field", f"{cls.TAG}: {', '.join(sorted(missing))}")
         extra = sorted(repr(k)[:40] for k in keys - want)
-        raise DecodeError("extra-field", f"{tag}: {', '.join(extra[:5])}")
+        raise DecodeError("extra-field", f"{cls.TAG}: {', '.join(extra[:5])}")
     fast = _FAST.get(cls)
     if fast is not None:
         msg = fast.message(d)
@@ -466,6 +510,55 @@ def decode(data: bytes, expected: type | None = None) -> Message:
             v = _array(v, (3, 3))
         kwargs[name] = v
     return cls(**kwargs)
+
+
+def decode(data: bytes, expected: type | None = None) -> Message:
+    """The message in ``data``; DecodeError (and never anything else) if it is not valid.
+
+    ``expected``: a message class; a valid message of another type is refused with reason
+    "unexpected-type". Passing something that is not a message class is a TypeError.
+    A batch is refused ("unexpected-type"): read a key that may carry one with
+    :func:`decode_many`.
+    """
+    d = _unframe(data, expected)
+    if d["type"] == BATCH_TAG:
+        raise DecodeError("unexpected-type", "a batch: read with decode_many")
+    return _message_of(_class_of(d["type"], expected), d)
+
+
+def decode_many(data: bytes, expected: type | None = None) -> list[Message]:
+    """The messages in ``data``, a single message or a batch (:func:`encode_batch`), in order;
+    DecodeError (and never anything else) if any of them is not valid: a batch is refused
+    whole, so a receiver never acts on part of a frame. A batch's own reasons: ``unknown-type``
+    (``of`` not a message tag), ``unexpected-type`` (``of`` not ``expected``), ``missing-field``
+    / ``extra-field`` (its keys are not schema, type, of, msgs), ``bad-type`` (``msgs`` not a
+    list of maps), ``bad-shape`` (no message), ``too-large`` (more than MAX_BATCH)."""
+    d = _unframe(data, expected)
+    if d["type"] != BATCH_TAG:
+        return [_message_of(_class_of(d["type"], expected), d)]
+    keys = d.keys()
+    if keys != _BATCH_KEYS:
+        missing = _BATCH_KEYS - keys
+        if missing:
+            raise DecodeError("missing-field", f"{BATCH_TAG}: {', '.join(sorted(missing))}")
+        extra = sorted(repr(k)[:40] for k in keys - _BATCH_KEYS)
+        raise DecodeError("extra-field", f"{BATCH_TAG}: {', '.join(extra[:5])}")
+    cls = _class_of(d["of"], expected)
+    bodies = d["msgs"]
+    if type(bodies) is not list:
+        raise DecodeError("bad-type", f"{BATCH_TAG}: msgs is {type(bodies).__name__}, not a list")
+    if not bodies:
+        raise DecodeError("bad-shape", f"{BATCH_TAG}: no message")
+    if len(bodies) > MAX_BATCH:
+        raise DecodeError("too-large", f"{BATCH_TAG}: {len(bodies)} messages > {MAX_BATCH}")
+    out = []
+    for i, body in enumerate(bodies):
+        if type(body) is not dict:
+            raise DecodeError("bad-type", f"{BATCH_TAG}: msgs[{i}] is {type(body).__name__}")
+        if body.keys() & _HEADER:
+            raise DecodeError("extra-field", f"{BATCH_TAG}: msgs[{i}] has a header")
+        out.append(_message_of(cls, body))
+    return out
 
 
 class _FastPath:

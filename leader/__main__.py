@@ -9,9 +9,10 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.roles import add_common_arguments, run_role, scenario_from_args
+from common.roles import add_common_arguments, parse_pace, run_role, scenario_from_args
 from leader.assists import ASSIST_NAMES, Assists, load_assists, with_overrides
 from leader.main import (
+    DEFAULT_BLOCK_TICKS,
     DEFAULT_LOOKAHEAD_TICKS,
     GAMEPAD,
     KEYBOARD,
@@ -101,11 +102,34 @@ def build_parser() -> argparse.ArgumentParser:
         "the agents can run their VNF layers ahead (default %(default)s; live operators: 0)",
     )
     parser.add_argument(
+        "--block",
+        type=int,
+        default=None,
+        metavar="TICKS",
+        help="script and trace: publish the commands in blocks of at least this many ticks, "
+        f"1 to lookahead + 1 (default at pace max: min({DEFAULT_BLOCK_TICKS}, lookahead + 1); "
+        "at a paced run and for live operators: 1)",
+    )
+    parser.add_argument(
+        "--pace",
+        type=_pace,
+        default=None,
+        metavar="max|realtime|Nx",
+        help="the world's pace (default max); only sets the default --block",
+    )
+    parser.add_argument(
         "--no-watch",
         action="store_true",
         help="do not watch vnf/* and uav/*/state (no |h|, |e| on the status line)",
     )
     return parser
+
+
+def _pace(text: str) -> float | None:
+    try:
+        return parse_pace(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
@@ -129,6 +153,8 @@ def cli(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))
     if args.lookahead < 0:
         parser.error(f"--lookahead must be >= 0 ticks, got {args.lookahead}")
+    if args.block is not None and not 1 <= args.block <= args.lookahead + 1:
+        parser.error(f"--block must be 1 to lookahead + 1 = {args.lookahead + 1}, got {args.block}")
     record = Path(args.record) if args.record else None
     if record is None and operator in LIVE:
         record = Path("runs") / f"operator-{args.run}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
@@ -141,6 +167,8 @@ def cli(argv: Sequence[str] | None = None) -> int:
         stick=stick,
         watch=not args.no_watch,
         lookahead=0 if operator in LIVE else args.lookahead,
+        block=1 if operator in LIVE else args.block,
+        pace=args.pace,
     )
     if operator == KEYBOARD:
         return _keyboard(config, args)

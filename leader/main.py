@@ -76,6 +76,7 @@ from common.wire import (
     UavStateMsg,
     VnfMsg,
     decode,
+    decode_many,
     encode,
 )
 from leader.assists import Assists, LeaderView, assist_changes, leader_view_of
@@ -128,6 +129,13 @@ class InputSource(Protocol):
 # hops take 2-3 world ticks (50 and 12 measured the same, 0.60-0.66x). A live operator is
 # sampled at its tick: 0.
 DEFAULT_LOOKAHEAD_TICKS = 12
+# ... and at pace max in blocks: once no more than lookahead - block commands are out ahead of
+# the announced tick, the next ones up to tick k + lookahead go out together (at least
+# ``block``), so agent 1 runs that many VNF ticks in one wake and puts them as one batch, and so
+# does every agent down the chain (agent/main.py, "Batches"). At a paced run one at a time
+# (block 1): a block's burst of VNF ticks down the chain made commands late (6 agents,
+# previous-tick, real-time pace: 26-38 of 1800 missed against 2-9).
+DEFAULT_BLOCK_TICKS = 8
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -141,14 +149,32 @@ class LeaderConfig:
     watch: bool = True  # live: watch vnf/* and uav/*/state for the worst |h| and |e|
     status_period_s: float = 0.2  # [s] between status line refreshes (wall time)
     lookahead: int = DEFAULT_LOOKAHEAD_TICKS  # scripted: commands published this far ahead
+    block: int | None = None  # scripted: ... at least this many at a time (None: block_ticks)
+    pace: float | None = None  # the world's pace (None: max); sets the default block
 
     def __post_init__(self) -> None:
         if self.operator not in OPERATORS:
             raise ValueError(f"operator: one of {', '.join(OPERATORS)} (got {self.operator!r})")
-        if isinstance(self.lookahead, bool) or not isinstance(self.lookahead, int):
-            raise ValueError(f"lookahead: an int number of ticks (got {self.lookahead!r})")
+        for name in ("lookahead", "block"):
+            v = getattr(self, name)
+            if (v is not None or name == "lookahead") and (
+                isinstance(v, bool) or not isinstance(v, int)
+            ):
+                raise ValueError(f"{name}: an int number of ticks (got {v!r})")
         if self.lookahead < 0:
             raise ValueError(f"lookahead: >= 0 ticks (got {self.lookahead})")
+        if not 1 <= self.block_ticks <= self.lookahead + 1:
+            raise ValueError(
+                f"block: 1 to lookahead + 1 = {self.lookahead + 1} ticks (got {self.block})"
+            )
+
+    @property
+    def block_ticks(self) -> int:
+        """The block: ``block``; else at pace max DEFAULT_BLOCK_TICKS (or lookahead + 1 if that
+        is less), at a paced run 1."""
+        if self.block is not None:
+            return self.block
+        return min(DEFAULT_BLOCK_TICKS, self.lookahead + 1) if self.pace is None else 1
 
 
 @dataclass(slots=True, kw_only=True)
@@ -245,7 +271,9 @@ def _scripted(
             if msg is None:
                 continue
             # every command from the announced tick (a restarted leader: from its first) up to
-            # lookahead ticks ahead that is not out yet
+            # lookahead ticks ahead that is not out yet, once a block of them is due
+            if sent - msg.tick > config.lookahead - config.block_ticks and msg.tick < n_ticks:
+                continue
             first = max(sent + 1, msg.tick)
             for tick in range(first, min(msg.tick + config.lookahead, n_ticks) + 1):
                 cmd = leader_message(op, tick, sc.dt)
@@ -297,7 +325,7 @@ class _Watch:
                     latest[j] = s.payload
             for j, payload in latest.items():
                 try:
-                    msg = decode(payload, cls)
+                    msg = decode_many(payload, cls)[-1]  # a VNF key carries batches
                 except DecodeError:
                     continue
                 if msg.j == j and (j not in into or into[j].tick <= msg.tick):
@@ -407,15 +435,16 @@ def _live(
             k = msg.tick
             for s in vnf1_sub.drain():  # the leader VNF's newest state (tick k-1 in lockstep)
                 try:
-                    v = decode(s.payload, VnfMsg)
+                    vs = decode_many(s.payload, VnfMsg)  # a VNF key carries batches
                 except DecodeError as exc:
                     refusals.refuse(vnf1_link, exc.reason, str(exc), k, k * dt)
                     continue
-                reason = vnf1_guard.accept(v, v.tick)
-                if reason is not None:
-                    refusals.refuse(vnf1_link, reason, f"j={v.j} tick {v.tick}", k, k * dt)
-                    continue
-                view = leader_view_of(v)
+                for v in vs:
+                    reason = vnf1_guard.accept(v, v.tick)
+                    if reason is not None:
+                        refusals.refuse(vnf1_link, reason, f"j={v.j} tick {v.tick}", k, k * dt)
+                        continue
+                    view = leader_view_of(v)
             target, quit_ = source.poll(k, k * dt)
             if last_k is not None:
                 skipped += max(k - last_k - 1, 0)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -164,14 +165,13 @@ def main(argv: list[str] | None = None) -> int:
             rrd = out / RRD_NAME
             summary = monitor_main(config, bus, ready=ready, stop=stop)
             lag = summary.lag_s
-            print(
+            _say(
                 f"monitor: {summary.ticks_logged} ticks, lag p50 {_ms(lag['p50'])} ms, "
-                f"p99 {_ms(lag['p99'])} ms, {sum(summary.refused.values())} refused",
-                flush=True,
+                f"p99 {_ms(lag['p99'])} ms, {sum(summary.refused.values())} refused"
             )
-            print(f"recording: {rrd}  (open it with: rerun {rrd})", flush=True)
+            _say(f"recording: {rrd}  (open it with: rerun {rrd})")
             if isinstance(viewer, WebViewer) and not stop.is_set():
-                print(f"serving {viewer.url} until stopped (Ctrl-C)", flush=True)
+                _say(f"serving {viewer.url} until stopped (Ctrl-C)")
                 while not stop.wait(0.2):
                     pass
         finally:
@@ -179,6 +179,19 @@ def main(argv: list[str] | None = None) -> int:
                 viewer.close()
 
     return run_role("monitor", args.log_level, args.connect, body)
+
+
+def _say(line: str) -> None:
+    """A line on stdout for whoever started the monitor; logged instead once that reader is
+    gone (a supervisor killed: the pipe is broken, and the monitor still exits cleanly)."""
+    try:
+        print(line, flush=True)
+    except (BrokenPipeError, ValueError):  # ValueError: stdout already closed after a failure
+        logging.getLogger("platoon.monitor").info("stdout gone: %s", line)
+        try:  # what is still buffered must not fail again at exit (Python's own recipe)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
 
 
 def _ms(x) -> str:

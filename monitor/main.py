@@ -180,11 +180,17 @@ def agent_of(event: wire.EventMsg) -> int | None:
 
 
 class _Receiver:
-    """Moves samples from a subscription into a queue of (arrival stamp, samples) batches."""
+    """Moves samples from a subscription into a queue of (arrival stamp, samples) batches.
+
+    A ``queue.Queue``, not a ``SimpleQueue``: in CPython 3.11 a ``SimpleQueue.get(timeout=...)``
+    that a signal interrupts near its timeout can wait forever (the retry computes a negative
+    timeout, which means none). The main thread waits on it and receives SIGINT / SIGTERM:
+    that hung a monitor told to stop, about 1 kill of the supervisor in 8
+    (tests/test_supervisor.py); tests/test_monitor.py pesters the wait with signals."""
 
     def __init__(self, sub, poll_s: float = 0.001) -> None:
         self.sub = sub
-        self.batches: queue.SimpleQueue = queue.SimpleQueue()
+        self.batches: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._poll_s = poll_s
         self._thread = threading.Thread(target=self._run, name="monitor-receiver", daemon=True)
@@ -292,10 +298,15 @@ class Monitor:
                 return
             self.refuse(key, BAD_KEY, "not a key of the scheme")
             return
-        if kind == keys.VNF:
-            msg = self._decode(key, payload, wire.VnfMsg, kind)
-            if msg is not None and self._sender_ok(key, kind, msg, j):
-                self.asm.add_vnf(msg.j, msg.tick, msg.t, msg.p, msg.R, stamp)
+        if kind == keys.VNF:  # a single VnfMsg or a batch of them
+            try:
+                msgs = wire.decode_many(payload, wire.VnfMsg)
+            except wire.DecodeError as exc:
+                self.refuse(kind, exc.reason, f"{key}: {exc}")
+                msgs = ()
+            for msg in msgs:
+                if self._sender_ok(key, kind, msg, j):
+                    self.asm.add_vnf(msg.j, msg.tick, msg.t, msg.p, msg.R, stamp)
         elif kind == keys.UAV_STATE:
             msg = self._decode(key, payload, wire.UavStateMsg, kind)
             if msg is not None and self._sender_ok(key, kind, msg, j):

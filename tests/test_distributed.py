@@ -208,7 +208,7 @@ def test_a_killed_agent_rejoins_over_zenoh(router):
                 p.wait_for("READY", deadline)
             while time.monotonic() < deadline:
                 s = watch.recv(timeout=0.5)
-                if s is not None and wire.decode(s.payload, wire.VnfMsg).tick >= 50:
+                if s is not None and wire.decode_many(s.payload, wire.VnfMsg)[-1].tick >= 50:
                     break
             procs[1].popen.kill()  # agent 2
             procs[1].popen.wait(5)

@@ -830,3 +830,56 @@ def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path
     rec = sim_run(sc).recording
     np.testing.assert_allclose([e[k][0] for k in early], norms(rec.e[early, 1]), atol=TOL)
     assert_matches_recording(rrd, rec, range(cut, sc.n_ticks + 1))
+
+
+_PESTERED = """
+import queue, signal, sys, threading, time
+from monitor.main import _Receiver
+
+class Never:  # a subscription that never delivers
+    closed = False
+    def recv(self, timeout=None):
+        time.sleep(timeout)
+    def drain(self):
+        return []
+
+stop = threading.Event()
+signal.signal(signal.SIGUSR1, lambda *a: None)
+signal.signal(signal.SIGTERM, lambda *a: stop.set())
+receiver = _Receiver(Never())
+print("READY", flush=True)
+while not stop.is_set():  # the monitor's main loop waits like this
+    try:
+        receiver.batches.get(timeout=0.02)
+    except queue.Empty:
+        pass
+receiver.close()
+print("STOPPED", flush=True)
+"""
+
+
+@pytest.mark.integration
+def test_the_monitors_wait_survives_signals():
+    """The main loop's wait for batches, pestered with signals at random 1-9 ms intervals for
+    3 s, still stops on SIGTERM (a SimpleQueue.get(timeout) interrupted by a signal could wait
+    forever: within 1-2.5 s of this, 5 times in 5)."""
+    root = Path(__file__).resolve().parents[1]
+    env = os.environ | {"PYTHONPATH": str(root)}
+    proc = subprocess.Popen([sys.executable, "-c", _PESTERED], cwd=root, env=env,
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "READY"
+        rng = np.random.default_rng(7)
+        end = time.monotonic() + 3.0
+        sent = 0
+        while time.monotonic() < end:
+            proc.send_signal(signal.SIGUSR1)
+            sent += 1
+            time.sleep(rng.integers(1, 10) * 1e-3)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=2.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"the wait hung: no stop within 2 s of SIGTERM after {sent} signals")
+    assert out.strip() == "STOPPED" and proc.returncode == 0, (out, proc.returncode)

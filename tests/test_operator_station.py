@@ -853,8 +853,8 @@ def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
                         c = wire.decode(s.payload, wire.LeaderCmdMsg)
                         cmds[c.tick] = c
                     for s in vnf_sub.drain():
-                        v = wire.decode(s.payload, wire.VnfMsg)
-                        vnfs[v.j][v.tick] = v
+                        for v in wire.decode_many(s.payload, wire.VnfMsg):
+                            vnfs[v.j][v.tick] = v
 
             collect(time.monotonic() + 60, lambda: len(cmds) >= 150)
             assert len(cmds) >= 150, "the world did not start:\n" + tmux.screen()

@@ -16,14 +16,19 @@ import pytest
 
 from agent import core as agent_core
 from agent.__main__ import cli as agent_cli
-from agent.main import CPU_PHASES, AgentConfig, lowers_tx_priority
+from agent.main import CPU_PHASES, AgentConfig, lowers_tx_priority, vnf_ahead_ticks
 from agent.main import main as agent_main
 from common import keys, wire
 from common.bus import Bus, InMemoryHub, LastValueCache, Sample
 from common.roles import world_tick_key
 from common.scenario import Scenario, load_scenario
 from leader.__main__ import cli as leader_cli
-from leader.main import LeaderConfig, leader_message
+from leader.main import (
+    DEFAULT_BLOCK_TICKS,
+    DEFAULT_LOOKAHEAD_TICKS,
+    LeaderConfig,
+    leader_message,
+)
 from leader.main import main as leader_main
 from leader.operator import operator_from_config
 from tools.simulation import initial_state, make_context, step
@@ -116,8 +121,8 @@ def decode_run(samples: list[Sample]) -> dict[tuple[str, int, int], list]:
         except ValueError:  # platoon/<run>/world/tick
             continue
         if kind in CLASSES:
-            msg = wire.decode(s.payload, CLASSES[kind])
-            seen.setdefault((kind, j, msg.tick), []).append(msg)
+            for msg in wire.decode_many(s.payload, CLASSES[kind]):  # VNF keys carry batches
+                seen.setdefault((kind, j, msg.tick), []).append(msg)
     return seen
 
 
@@ -244,6 +249,23 @@ def test_the_platoon_reproduces_the_simulation(pattern):
 
 
 @pytest.mark.parametrize(
+    ("overrides", "pace", "ahead"),
+    [
+        ((), None, 16),
+        ((), 1.0, 16),
+        (("information.pattern=previous-tick",), None, 16),  # the leader's blocks: batches
+        (("information.pattern=previous-tick",), 1.0, 1),  # paced: no blocks, one tick
+        (("information.link_delay_ticks=2",), 2.0, 1),
+    ],
+)
+def test_how_far_an_agent_runs_its_vnf_ahead(overrides, pace, ahead):
+    sc = scenario(*overrides)
+    for j in (1, 2, sc.n_uavs):
+        params = agent_core.agent_params(sc, j, compiled=False)
+        assert vnf_ahead_ticks(params, pace) == ahead
+
+
+@pytest.mark.parametrize(
     "overrides, pace, lowers",
     [
         ((), None, False),  # chain: its command must not wait behind the VNF ticks it runs ahead
@@ -262,19 +284,21 @@ def test_an_agent_lowers_its_tx_priority_only_at_pace_max_with_a_stale_pattern(
         assert lowers_tx_priority(params, pace) is lowers
 
 
-@pytest.mark.parametrize("lookahead", [50, 0])
+@pytest.mark.parametrize("lookahead", [DEFAULT_LOOKAHEAD_TICKS, 50, 0])
 def test_in_chain_the_vnf_layers_run_ahead_of_the_world(lookahead):
     """With the leader's commands out ahead, the last agent publishes VnfMsgs of ticks the
-    world has not reached (agent/main.py, "Run-ahead"); with a leader at its tick (a live
-    operator's lookahead 0) nobody can, and the VnfMsgs trail the world's ticks. Either way the
-    numbers are the simulation's (test_the_platoon_reproduces_the_simulation)."""
+    world has not reached (agent/main.py, "Run-ahead"), and with the default lookahead and
+    blocks, in batches ("Batches"; with lookahead 50 the agents' own window of 16 ticks is what
+    stops them, and it opens a tick at a time); with a leader at its tick (a live operator's
+    lookahead 0) nobody can, and the VnfMsgs trail the world's ticks, one per frame. Either
+    way the numbers are the simulation's (test_the_platoon_reproduces_the_simulation)."""
     sc = scenario()
     p = start_platoon(sc, leader=LeaderConfig(scenario=sc, run=RUN, lookahead=lookahead))
     try:
         p.join("world", 30.0)
     finally:
         p.stop_all()
-    world_tick, lead = -1, []
+    world_tick, lead, sizes = -1, [], []
     for s in p.observed.drain():
         if s.key == world_tick_key(RUN):
             continue
@@ -282,12 +306,18 @@ def test_in_chain_the_vnf_layers_run_ahead_of_the_world(lookahead):
         if kind == keys.UAV_STATE:
             world_tick = max(world_tick, wire.decode(s.payload, wire.UavStateMsg).tick)
         elif kind == keys.VNF and j == sc.n_uavs:
-            lead.append(wire.decode(s.payload, wire.VnfMsg).tick - world_tick)
+            batch = wire.decode_many(s.payload, wire.VnfMsg)
+            sizes.append(len(batch))
+            lead.extend(m.tick - world_tick for m in batch)
     assert len(lead) == sc.n_ticks + 1
     if lookahead:
         assert max(lead) > 5, max(lead)
-    else:
+    if lookahead == DEFAULT_LOOKAHEAD_TICKS:
+        # the leader's blocks of 8 run down the chain as batches of 8
+        assert sorted(sizes)[len(sizes) // 2] == DEFAULT_BLOCK_TICKS, sizes
+    elif not lookahead:
         assert max(lead) <= 1, max(lead)
+        assert max(sizes) == 1, sizes
 
 
 def test_the_comparison_sees_a_wrong_number():
@@ -299,9 +329,10 @@ def test_the_comparison_sees_a_wrong_number():
     forged = []
     for s in samples:
         if s.key == keys.vnf(RUN, 3):
-            msg = wire.decode(s.payload, wire.VnfMsg)
-            if msg.tick == 2:
-                s = Sample(s.key, wire.encode(_replace_field(msg, "s", msg.s + 1e-8)))
+            msgs = wire.decode_many(s.payload, wire.VnfMsg)
+            if any(m.tick == 2 for m in msgs):
+                msgs = [_replace_field(m, "s", m.s + 1e-8) if m.tick == 2 else m for m in msgs]
+                s = Sample(s.key, wire.encode_batch(msgs))
         forged.append(s)
     with pytest.raises(AssertionError):
         assert_reproduces(sc, forged)
@@ -340,11 +371,20 @@ def _nan_vnf(msg: wire.VnfMsg) -> bytes:
     return wire.add_checksum(msgpack.packb(d, use_bin_type=True))
 
 
+def _batch_with_a_nan(msgs: list[wire.VnfMsg]) -> bytes:
+    """A batch of msgs whose last message's s is NaN (the whole frame must be refused)."""
+    d = msgpack.unpackb(wire.strip_checksum(wire.encode_batch(msgs)), raw=False)
+    d["msgs"][-1]["s"] = float("nan")
+    return wire.add_checksum(msgpack.packb(d, use_bin_type=True))
+
+
 class Injector:
     """Echoes every real message on agent 3's inputs, agent 1's leader link and the world's
     command link of UAV 3 with garbage: a duplicate, an older message again, malformed bytes, a
-    message of the wrong type, a NaN, a wrong sender; and a future-tick command to the world.
-    ``injected`` counts every (key, payload) it put, to tell the real traffic apart."""
+    message of the wrong type, a NaN, a wrong sender; on the VNF link a batch of the real
+    messages again with a NaN in its last (decode_many refuses it whole: non-finite);
+    and a future-tick command to the world. ``injected`` counts every (key, payload) it put, to
+    tell the real traffic apart."""
 
     KEYS = (keys.vnf(RUN, 2), keys.uav_state(RUN, 3), keys.leader_cmd(RUN), keys.uav_cmd(RUN, 3))
 
@@ -366,10 +406,12 @@ class Injector:
             self._put(key, older)  # out of order
         self._put(key, b"\xc1 not msgpack")
         self._put(key, wire.encode(wire.EventMsg(tick=0, t=0.0, source="x", kind="y", detail="")))
-        msg = wire.decode(payload)
+        msgs = wire.decode_many(payload)  # the VNF link carries batches
+        msg = msgs[-1]
         if isinstance(msg, wire.VnfMsg):
             self._put(key, _nan_vnf(msg))
             self._put(key, wire.encode(_replace_field(msg, "j", 4)))
+            self._put(key, _batch_with_a_nan(msgs))
         elif isinstance(msg, wire.UavStateMsg):
             self._put(key, wire.encode(_replace_field(msg, "j", 2)))
         elif isinstance(msg, wire.UavCmdMsg):
@@ -585,7 +627,7 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
         p.stops["agent/3"].set()
         p.join("agent/3", 2.0)
         crashed_at = p.results["agent/3"].ticks - 1
-        published = max(wire.decode(s.payload, wire.VnfMsg).tick for s in vnf3.drain())
+        published = max(wire.decode_many(s.payload, wire.VnfMsg)[-1].tick for s in vnf3.drain())
         time.sleep(0.02)
         cfg = AgentConfig(scenario=sc, run=RUN, j=3, rejoin=True)
         p.start("agent/3+", agent_main, cfg)
@@ -819,6 +861,9 @@ def test_cli_specific_bad_arguments(capsys):
         (world_cli, ["--deadline-ms", "-5"]),
         (leader_cli, ["--lookahead", "-1"]),
         (leader_cli, ["--lookahead", "many"]),
+        (leader_cli, ["--block", "0"]),
+        (leader_cli, ["--pace", "slow"]),
+        (leader_cli, ["--lookahead", "4", "--block", "6"]),
     ):
         with pytest.raises(SystemExit) as info:
             cli([*base, *extra])
@@ -834,7 +879,7 @@ def test_a_scripted_leader_publishes_its_lookahead_once():
     cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
     ticks = hub.bus("world").publisher(world_tick_key(RUN))
     stop = threading.Event()
-    cfg = LeaderConfig(scenario=sc, run=RUN, lookahead=7)
+    cfg = LeaderConfig(scenario=sc, run=RUN, lookahead=7, block=1)
     ready = threading.Event()
     t = threading.Thread(target=leader_main, args=(cfg, hub.bus("leader")),
                          kwargs={"ready": ready.set, "stop": stop})  # fmt: skip
@@ -859,6 +904,45 @@ def test_a_scripted_leader_publishes_its_lookahead_once():
         assert np.array_equal(m.u, want.u) and np.array_equal(m.u_dot, want.u_dot)
     with pytest.raises(ValueError, match="lookahead"):
         LeaderConfig(scenario=sc, run=RUN, lookahead=-1)
+
+
+def test_a_scripted_leader_publishes_in_blocks():
+    """With lookahead 12 and blocks of 8 (the defaults), announced ticks 0..20 one by one get
+    the commands 0..12 at tick 0, 13..20 at tick 8 (4 out ahead) and 21..28 at tick 16: every
+    command once, in order; the block must be 1 to lookahead + 1."""
+    sc = scenario()
+    hub = InMemoryHub()
+    cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
+    ticks = hub.bus("world").publisher(world_tick_key(RUN))
+    stop = threading.Event()
+    cfg = LeaderConfig(scenario=sc, run=RUN)
+    assert (cfg.lookahead, cfg.block_ticks) == (12, 8)
+    ready = threading.Event()
+    t = threading.Thread(target=leader_main, args=(cfg, hub.bus("leader")),
+                         kwargs={"ready": ready.set, "stop": stop})  # fmt: skip
+    t.start()
+    try:
+        assert ready.wait(5.0)
+        after = {}  # announced tick -> the newest command out once the leader has read it
+        for k in range(21):
+            ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
+            seen = []
+            while (s := cmds.recv(timeout=0.3 if k in (0, 8, 16) else 0.05)) is not None:
+                seen.append(wire.decode(s.payload, wire.LeaderCmdMsg).tick)
+                if k in (0, 8, 16) and seen[-1] == {0: 12, 8: 20, 16: 28}[k]:
+                    break
+            if seen:
+                after[k] = seen
+    finally:
+        stop.set()
+        t.join(5.0)
+    assert after == {0: list(range(13)), 8: list(range(13, 21)), 16: list(range(21, 29))}
+    assert LeaderConfig(scenario=sc, run=RUN, lookahead=0).block_ticks == 1
+    assert LeaderConfig(scenario=sc, run=RUN, pace=1.0).block_ticks == 1  # paced: no blocks
+    assert LeaderConfig(scenario=sc, run=RUN, pace=1.0, block=4).block_ticks == 4
+    for bad in (0, 14):
+        with pytest.raises(ValueError, match="block"):
+            LeaderConfig(scenario=sc, run=RUN, block=bad)
 
 
 def test_tick_message_round_trip_and_refusals():

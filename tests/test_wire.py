@@ -628,3 +628,117 @@ def test_link_guard_without_sender():
     assert g.accept(cmd, now_tick=1) is None
     assert g.accept(vnf_from(1, 2), now_tick=2) == "wrong-sender"  # carries a sender
     assert g.accept(cmd, now_tick=2) == "duplicate"
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches: several messages of one type in one frame (encode_batch / decode_many)
+
+
+def vnf_run(n: int, first: int = 100) -> list[VnfMsg]:
+    base = sample_messages()[0]
+    fields = {name: getattr(base, name) for name in base.__slots__}
+    return [VnfMsg(**(fields | {"tick": first + i, "s": 15.0 + i / 3})) for i in range(n)]
+
+
+def batch_reason(data, expected=None) -> str:
+    with pytest.raises(DecodeError) as info:
+        wire.decode_many(data, expected)
+    assert info.value.reason in REASONS
+    return info.value.reason
+
+
+@pytest.mark.parametrize("n", [1, 2, 8, wire.MAX_BATCH])
+def test_a_batch_round_trips_bit_identical_in_order(n):
+    msgs = vnf_run(n)
+    out = wire.decode_many(wire.encode_batch(msgs), VnfMsg)
+    assert len(out) == n
+    assert all(messages_equal(a, b) for a, b in zip(msgs, out, strict=True))
+    for m in out:
+        assert not m.p.flags.writeable
+
+
+def test_decode_many_takes_a_single_message_and_decode_refuses_a_batch():
+    for msg in sample_messages():
+        (out,) = wire.decode_many(encode(msg))
+        assert messages_equal(out, msg)
+    batch = wire.encode_batch(vnf_run(3))
+    assert reason_of(batch) == "unexpected-type"
+    assert reason_of(batch, VnfMsg) == "unexpected-type"
+
+
+def test_a_batch_of_another_type_or_a_bad_frame_is_refused():
+    batch = wire.encode_batch(vnf_run(3))
+    assert batch_reason(batch, UavStateMsg) == "unexpected-type"
+    assert batch_reason(batch[:-1] + bytes([batch[-1] ^ 1]), VnfMsg) == "corrupt"
+    cmds = [LeaderCmdMsg(tick=k, t=k / 100, u=np.zeros(3), u_dot=np.ones(3)) for k in range(3)]
+    assert [m.tick for m in wire.decode_many(wire.encode_batch(cmds), LeaderCmdMsg)] == [0, 1, 2]
+
+
+def test_a_batch_is_refused_whole_with_the_reason_of_its_worst_part():
+    bodies = [as_wire_dict(m) for m in vnf_run(3)]
+    for b in bodies:
+        del b["schema"], b["type"]
+    frame = {"schema": wire.SCHEMA_VERSION, "type": wire.BATCH_TAG, "of": "vnf", "msgs": bodies}
+    assert len(wire.decode_many(pack(frame), VnfMsg)) == 3  # the hand-built frame is valid
+    nan = [bodies[0], bodies[1] | {"s": math.nan}, bodies[2]]
+    cases = [
+        (frame | {"schema": 2}, "unknown-version"),
+        (frame | {"of": "nope"}, "unknown-type"),
+        (frame | {"of": 7}, "unknown-type"),
+        ({k: v for k, v in frame.items() if k != "msgs"}, "missing-field"),
+        (frame | {"extra": 1}, "extra-field"),
+        (frame | {"msgs": {"a": 1}}, "bad-type"),
+        (frame | {"msgs": []}, "bad-shape"),
+        (frame | {"msgs": [bodies[0]] * (wire.MAX_BATCH + 1)}, "too-large"),
+        (frame | {"msgs": [bodies[0], 5]}, "bad-type"),
+        (frame | {"msgs": [bodies[0] | {"schema": 1}]}, "extra-field"),
+        (frame | {"msgs": nan}, "non-finite"),
+        (
+            frame | {"msgs": [bodies[0], {k: v for k, v in bodies[1].items() if k != "p"}]},
+            "missing-field",
+        ),  # fmt: skip
+        (frame | {"msgs": [bodies[0] | {"R": [2.0] * 9}]}, "not-rotation"),
+    ]
+    for d, reason in cases:
+        assert batch_reason(pack(d), VnfMsg) == reason, (reason, d.keys())
+
+
+def test_encode_batch_refuses_what_decode_many_would():
+    msgs = vnf_run(3)
+    for bad, reason in (([], "bad-shape"), (vnf_run(wire.MAX_BATCH + 1), "bad-shape")):
+        with pytest.raises(EncodeError) as info:
+            wire.encode_batch(bad)
+        assert info.value.reason == reason
+    mixed = [msgs[0], sample_messages()[2]]
+    with pytest.raises(EncodeError) as info:
+        wire.encode_batch(mixed)
+    assert info.value.reason == "bad-type"
+    fields = {name: getattr(msgs[1], name) for name in msgs[1].__slots__}
+    with pytest.raises(EncodeError) as info:
+        wire.encode_batch([msgs[0], VnfMsg(**(fields | {"s": math.inf}))])
+    assert info.value.reason == "non-finite"
+    with pytest.raises(TypeError):
+        wire.encode_batch([{"j": 1}])
+
+
+@fuzz
+@given(which=st.integers(0, 2), data=st.data())
+def test_fuzz_mutated_batches(which, data):
+    """Whatever is done to a valid batch's frame map, decode_many raises DecodeError or gives
+    messages of the expected type."""
+    bodies = [as_wire_dict(m) for m in vnf_run(3)]
+    for b in bodies:
+        del b["schema"], b["type"]
+    d = {"schema": wire.SCHEMA_VERSION, "type": wire.BATCH_TAG, "of": "vnf", "msgs": bodies}
+    target = d if which == 0 else bodies[which]
+    key = data.draw(st.sampled_from(sorted(target)))
+    if data.draw(st.booleans()):
+        target[key] = data.draw(msgpack_value)
+    else:
+        del target[key]
+    try:
+        out = wire.decode_many(pack(d), VnfMsg)
+    except DecodeError as exc:
+        assert exc.reason in REASONS
+    else:
+        assert out and all(type(m) is VnfMsg for m in out)

@@ -439,16 +439,17 @@ class Recorder:
             self.counters.other += 1
             return
         try:
-            msg = wire.decode(payload, expected)
+            msgs = wire.decode_many(payload, expected)  # a VNF key carries batches
         except wire.DecodeError as exc:
             self.counters.refuse(exc.reason, f"{key}: {exc}")
             return
-        if msg.j != j:
-            self.counters.refuse(wire.WRONG_SENDER, f"{key}: message of j={msg.j}")
-            return
-        reason = self.assembler.add(msg, stamp)
-        if reason is not None:
-            self.counters.refuse(reason, f"{key}: tick {msg.tick}")
+        for msg in msgs:
+            if msg.j != j:
+                self.counters.refuse(wire.WRONG_SENDER, f"{key}: message of j={msg.j}")
+                continue
+            reason = self.assembler.add(msg, stamp)
+            if reason is not None:
+                self.counters.refuse(reason, f"{key}: tick {msg.tick}")
 
     # --- the loop
     def run(self, bus: Bus, stop: threading.Event, *, on_ready=None) -> bool:

@@ -773,7 +773,14 @@ class Supervisor:
         self.leader = self._spawn(
             ProcessSpec(
                 role="leader",
-                argv=("leader", *self._common(), *self._operator_args(), *level),
+                argv=(
+                    "leader",
+                    *self._common(),
+                    "--pace",
+                    cfg.pace,
+                    *self._operator_args(),
+                    *level,
+                ),
                 restart=not self._live_operator(),
             )
         )
