@@ -591,6 +591,39 @@ def test_a_dead_agent_is_not_waited_for():
     zombie.join(2.0)
 
 
+def test_a_command_that_comes_after_its_agents_token_is_taken():
+    """The withdrawal of a token can overtake the agent's last data (it is a declaration): an
+    agent that answers the last tick and leaves at once must not be counted as a miss. Here
+    its token goes first and its command 10 ms later; the world waits for it (world/main.py,
+    LEFT_GRACE_S) and takes it."""
+    sc = scenario(duration=0.1)
+    n, last = sc.n_uavs, sc.n_ticks
+    hub = InMemoryHub()
+    bus = hub.bus(f"zombie/{n}")
+    sub = bus.subscribe(keys.uav_state(RUN, n))
+    pub = bus.publisher(keys.uav_cmd(RUN, n))
+    token = bus.liveliness_token(keys.alive(RUN, keys.agent_role(n)))
+
+    def body() -> None:
+        with bus:
+            while (s := sub.recv(timeout=10.0)) is not None:
+                k = wire.decode(s.payload, wire.UavStateMsg).tick
+                msg = wire.UavCmdMsg(j=n, tick=k, f_t_dot=0.0, omega_B=np.zeros(3))
+                if k == last:
+                    token.undeclare()  # gone first ...
+                    time.sleep(0.01)
+                pub.put(wire.encode(msg))  # ... its last command after
+                if k == last:
+                    return
+
+    zombie = threading.Thread(target=body, daemon=True)
+    zombie.start()
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=5.0, start_timeout_s=10)
+    p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
+    zombie.join(2.0)
+    assert p.results["world"].completed and p.results["world"].misses == {}
+
+
 def test_the_world_gives_up_without_its_agents():
     sc = scenario(duration=0.1)
     world = WorldConfig(scenario=sc, run=RUN, start_timeout_s=0.3)

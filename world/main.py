@@ -10,12 +10,13 @@ Tick k (the semantics of tools/simulation.step, world/core.py):
        UAV j on ``platoon/<run>/uav/<j>/state``;
     3. wait for the UavCmdMsg(k) of every agent on ``platoon/<run>/uav/*/cmd``, until the deadline
        (``--deadline-ms``: default 2000 ms at pace max, dt / factor otherwise). An agent whose
-       liveliness token is gone is not waited for. A command that misses the deadline is replaced
-       by the last one received from that UAV (zero before the first), counted and published as
-       an EventMsg(kind="deadline-miss") on ``platoon/<run>/events``: the world never stalls on a
-       dead agent. When more than 10 % of the live agents' commands miss it over 100 ticks
-       (world/core.LateWindow: the agents are there but cannot keep the pace, as 25 agents at
-       real time on 2 cores), it warns once, in its log and as EventMsg(kind="overload"), with
+       liveliness token is gone is not waited for (one that leaves during the tick, for
+       LEFT_GRACE_S more: its last command can come after its token's withdrawal). A command
+       that misses the deadline is replaced by the last one received from that UAV (zero before
+       the first), counted and published as an EventMsg(kind="deadline-miss") on
+       ``platoon/<run>/events``: the world never stalls on a dead agent. When more than 10 % of
+       the live agents' commands miss it over 100 ticks (world/core.LateWindow: the agents are
+       there but cannot keep the pace, as 25 agents at real time on 2 cores), it warns once, in its log and as EventMsg(kind="overload"), with
        the ways out (a slower pace, fewer agents, a longer deadline);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
@@ -88,6 +89,11 @@ log = logging.getLogger("platoon.world")
 
 MAX_PACE_DEADLINE_S = 2.0  # default deadline at pace max [s]
 END_LINGER_S = 0.25  # [s] after the end event, before the session closes
+# [s] how long a command is still waited for (within the tick's deadline) from an agent whose
+# liveliness token went away during the tick: the token's withdrawal is a declaration, which can
+# overtake the agent's last data on the way (seen: an agent that put its command of the last
+# tick and exited was counted as a miss, its command arriving after its token's DELETE)
+LEFT_GRACE_S = 0.05
 
 
 __all__ = ["WorldConfig", "WorldResult", "main", "parse_pace"]
@@ -269,18 +275,28 @@ def main(
 
         received: dict[int, UavCmdMsg] = {}
         tick_deadline = time.monotonic() + config.deadline
+        update_alive()
+        alive_at_start = set(alive)
+        left_at: float | None = None  # when an agent alive at the tick's start was seen gone
         while True:
             update_alive()
+            now = time.monotonic()
+            if left_at is None and not alive_at_start <= alive:
+                left_at = now
+            in_grace = left_at is not None and now - left_at < LEFT_GRACE_S
             waiting = [
                 j
                 for key, j in agent_keys.items()
-                if key in alive and not (links[j].has_through(k) if faulty else j in received)
+                if (key in alive or (in_grace and key in alive_at_start))
+                and not (links[j].has_through(k) if faulty else j in received)
             ]
             if not waiting:
                 break
-            left = tick_deadline - time.monotonic()
+            left = tick_deadline - now
             if left <= 0 or stop.is_set():
                 break
+            if in_grace:  # then for the live ones only
+                left = min(left, left_at + LEFT_GRACE_S - now)
             sample = cmd_sub.recv(timeout=min(left, POLL_S))
             while sample is not None:
                 take(sample, k, received)
