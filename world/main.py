@@ -16,8 +16,9 @@ Tick k (the semantics of tools/simulation.step, world/core.py):
        the first), counted and published as an EventMsg(kind="deadline-miss") on
        ``platoon/<run>/events``: the world never stalls on a dead agent. When more than 10 % of
        the live agents' commands miss it over 100 ticks (world/core.LateWindow: the agents are
-       there but cannot keep the pace, as 25 agents at real time on 2 cores), it warns once, in its log and as EventMsg(kind="overload"), with
-       the ways out (a slower pace, fewer agents, a longer deadline);
+       there but cannot keep the pace, as 25 agents at real time on 2 cores), it warns once, in
+       its log and as EventMsg(kind="overload"), with the ways out (a slower pace, fewer agents,
+       a longer deadline);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
 Then it publishes EventMsg(kind="end") with a JSON summary, lingers END_LINGER_S for it to
