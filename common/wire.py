@@ -486,16 +486,19 @@ def _class_of(tag: Any, expected: type | None) -> type:
     return cls
 
 
-def _message_of(cls: type, d: dict) -> Message:
-    """The message of class ``cls`` whose fields are the map ``d`` (header keys ignored)."""
-    keys = d.keys() - _HEADER
-    want = _FIELD_SETS[cls]
+def _check_keys(tag: str, keys: Any, want: frozenset[str]) -> None:
+    """DecodeError missing-field / extra-field unless the map of ``tag`` has exactly ``want``."""
     if keys != want:
         missing = want - keys
         if missing:
-            raise DecodeError("missing-field", f"{cls.TAG}: {', '.join(sorted(missing))}")
+            raise DecodeError("missing-field", f"{tag}: {', '.join(sorted(missing))}")
         extra = sorted(repr(k)[:40] for k in keys - want)
-        raise DecodeError("extra-field", f"{cls.TAG}: {', '.join(extra[:5])}")
+        raise DecodeError("extra-field", f"{tag}: {', '.join(extra[:5])}")
+
+
+def _message_of(cls: type, d: dict) -> Message:
+    """The message of class ``cls`` whose fields are the map ``d`` (header keys ignored)."""
+    _check_keys(cls.TAG, d.keys() - _HEADER, _FIELD_SETS[cls])
     fast = _FAST.get(cls)
     if fast is not None:
         msg = fast.message(d)
@@ -536,13 +539,7 @@ def decode_many(data: bytes, expected: type | None = None) -> list[Message]:
     d = _unframe(data, expected)
     if d["type"] != BATCH_TAG:
         return [_message_of(_class_of(d["type"], expected), d)]
-    keys = d.keys()
-    if keys != _BATCH_KEYS:
-        missing = _BATCH_KEYS - keys
-        if missing:
-            raise DecodeError("missing-field", f"{BATCH_TAG}: {', '.join(sorted(missing))}")
-        extra = sorted(repr(k)[:40] for k in keys - _BATCH_KEYS)
-        raise DecodeError("extra-field", f"{BATCH_TAG}: {', '.join(extra[:5])}")
+    _check_keys(BATCH_TAG, d.keys(), _BATCH_KEYS)
     cls = _class_of(d["of"], expected)
     bodies = d["msgs"]
     if type(bodies) is not list:

@@ -904,6 +904,16 @@ def test_cli_specific_bad_arguments(capsys):
     capsys.readouterr()
 
 
+def _start_leader(cfg: LeaderConfig, hub: InMemoryHub, stop: threading.Event) -> threading.Thread:
+    """The leader in a thread on the hub, once it is ready."""
+    ready = threading.Event()
+    t = threading.Thread(target=leader_main, args=(cfg, hub.bus("leader")),
+                         kwargs={"ready": ready.set, "stop": stop})  # fmt: skip
+    t.start()
+    assert ready.wait(5.0)
+    return t
+
+
 def test_a_scripted_leader_publishes_its_lookahead_once():
     """On TickMsg(k) every command up to k + lookahead that is not out yet, each once, each
     the operator's command of its tick; a negative lookahead is refused."""
@@ -912,13 +922,8 @@ def test_a_scripted_leader_publishes_its_lookahead_once():
     cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
     ticks = hub.bus("world").publisher(world_tick_key(RUN))
     stop = threading.Event()
-    cfg = LeaderConfig(scenario=sc, run=RUN, lookahead=7, block=1)
-    ready = threading.Event()
-    t = threading.Thread(target=leader_main, args=(cfg, hub.bus("leader")),
-                         kwargs={"ready": ready.set, "stop": stop})  # fmt: skip
-    t.start()
+    t = _start_leader(LeaderConfig(scenario=sc, run=RUN, lookahead=7, block=1), hub, stop)
     try:
-        assert ready.wait(5.0)
         for k in (0, 1, 2, 5):
             ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
         seen = []
@@ -950,12 +955,8 @@ def test_a_scripted_leader_publishes_in_blocks():
     stop = threading.Event()
     cfg = LeaderConfig(scenario=sc, run=RUN)
     assert (cfg.lookahead, cfg.block_ticks) == (12, 8)
-    ready = threading.Event()
-    t = threading.Thread(target=leader_main, args=(cfg, hub.bus("leader")),
-                         kwargs={"ready": ready.set, "stop": stop})  # fmt: skip
-    t.start()
+    t = _start_leader(cfg, hub, stop)
     try:
-        assert ready.wait(5.0)
         after = {}  # announced tick -> the newest command out once the leader has read it
         for k in range(21):
             ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
