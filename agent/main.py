@@ -239,9 +239,11 @@ def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     ``lower_tx_priority``), a trade of latency for throughput: only at pace max (``pace``
     None), where a put then no longer preempts the agent, and only in a stale pattern. Not in
     chain, where its command would wait behind the VNF ticks it runs ahead next (measured: 11 %
-    fewer ticks per second); not at a paced run, where every
-    message's latency counts against the deadline (measured, the world's at nice 10, chain at
-    real-time pace: 0.5-3 % of the commands late against 0.3-0.6 %)."""
+    fewer ticks per second); not at a paced run, where every message's latency counts against
+    the deadline (measured, the world's at nice 10, chain at real-time pace: 0.5-3 % of the
+    commands late against 0.3-0.6 %). With the VNF batches the gain in previous-tick is gone
+    (in-run A/B: 67.7 against 69.4 ticks/s, docs/DISTRIBUTED.md "Scheduling"); kept, neutral
+    within the noise."""
     return pace is None and params.lag > 0
 
 

@@ -155,11 +155,10 @@ class LeaderConfig:
     def __post_init__(self) -> None:
         if self.operator not in OPERATORS:
             raise ValueError(f"operator: one of {', '.join(OPERATORS)} (got {self.operator!r})")
-        for name in ("lookahead", "block"):
-            v = getattr(self, name)
-            if (v is not None or name == "lookahead") and (
-                isinstance(v, bool) or not isinstance(v, int)
-            ):
+        for name, v in (("lookahead", self.lookahead), ("block", self.block)):
+            if v is None and name == "block":
+                continue
+            if isinstance(v, bool) or not isinstance(v, int):
                 raise ValueError(f"{name}: an int number of ticks (got {v!r})")
         if self.lookahead < 0:
             raise ValueError(f"lookahead: >= 0 ticks (got {self.lookahead})")
