@@ -403,8 +403,10 @@ def encode(msg: Message) -> bytes:
 def encode_batch(msgs: Sequence[Message]) -> bytes:
     """One frame carrying 1..MAX_BATCH messages of one type, in order (module docstring,
     "Batches"); EncodeError if :func:`decode_many` would refuse it."""
-    if not 1 <= len(msgs) <= MAX_BATCH:
-        raise EncodeError("bad-shape", f"a batch holds 1 to {MAX_BATCH} messages, not {len(msgs)}")
+    if not msgs:
+        raise EncodeError("bad-shape", "a batch holds at least one message")
+    if len(msgs) > MAX_BATCH:  # the reasons decode_many gives
+        raise EncodeError("too-large", f"{len(msgs)} messages > {MAX_BATCH}")
     cls = type(msgs[0])
     if cls not in _SCHEMAS:
         raise TypeError(f"not a wire message: {cls.__name__}")

@@ -705,7 +705,7 @@ def test_a_batch_is_refused_whole_with_the_reason_of_its_worst_part():
 
 def test_encode_batch_refuses_what_decode_many_would():
     msgs = vnf_run(3)
-    for bad, reason in (([], "bad-shape"), (vnf_run(wire.MAX_BATCH + 1), "bad-shape")):
+    for bad, reason in (([], "bad-shape"), (vnf_run(wire.MAX_BATCH + 1), "too-large")):
         with pytest.raises(EncodeError) as info:
             wire.encode_batch(bad)
         assert info.value.reason == reason
