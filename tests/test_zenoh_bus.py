@@ -335,9 +335,12 @@ def test_lower_tx_priority_renices_the_zenoh_tx_threads_only(router_endpoint):
     assert n_tx >= 1 and got["changed"] == n_tx
     assert got["before"]["tx"] == [0] * n_tx
     assert got["after"]["tx"] == [nice] * n_tx
-    others = {k: v for k, v in got["after"].items() if k != "tx"}
-    assert others == {k: v for k, v in got["before"].items() if k != "tx"}
-    assert all(set(v) == {0} for v in others.values()), others
+    # every other thread at 0 before and after (Zenoh's runtimes start and end threads of their
+    # own meanwhile, so the two snapshots need not list the same threads: seen in CI, one more rx
+    # thread and one python thread fewer after)
+    for when in ("before", "after"):
+        others = {k: v for k, v in got[when].items() if k != "tx"}
+        assert others and all(set(v) == {0} for v in others.values()), (when, others)
 
 
 @pytest.mark.parametrize("bad", [-1, 20, 2.5, True, "10"])
