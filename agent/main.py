@@ -23,14 +23,14 @@ predecessor's input, never an airframe state, so the agent runs its VNF side ahe
 side: whenever it wakes it first runs the local layer of the oldest tick whose airframe state is
 in (the world waits for it), then the VNF layer (and the VNF step) of every tick whose
 predecessor input is in, up to :func:`vnf_ahead_ticks` ahead of the oldest tick still waiting
-for its airframe state (16; with a stale pattern at a paced run 1), and publishes the VnfMsgs of
-that wake at once, as one batch if there are several (below). It waits on its predecessor only
-when the oldest waiting tick has no VNF yet, otherwise on its airframe. The numbers are those of
-the tick-by-tick order (each tick's VNF layer sees exactly the same inputs); only the time they
-go out changes. With a leader that publishes its commands ahead (a scripted or recorded
-operator: leader/main.py, ``--lookahead``), VnfMsgs run down the chain while the world is still
-stepping: in ``chain`` a tick then waits for one hop per agent no longer, only for the local
-layers.
+for its airframe state (64 at pace max; at a paced run 16 in chain, 1 with a stale pattern), and
+publishes the VnfMsgs of that wake at once, as one batch if there are several (below). It waits
+on its predecessor only when the oldest waiting tick has no VNF yet, otherwise on its airframe.
+The numbers are those of the tick-by-tick order (each tick's VNF layer sees exactly the same
+inputs); only the time they go out changes. With a leader that publishes its commands ahead (a
+scripted or recorded operator: leader/main.py, ``--lookahead``), VnfMsgs run down the chain
+while the world is still stepping: in ``chain`` a tick then waits for one hop per agent no
+longer, only for the local layers.
 
 Batches. The VnfMsgs of one wake go out as one frame (common.wire.encode_batch, up to
 MAX_BATCH), and the predecessor's frames are read with common.wire.decode_many, each message
@@ -218,20 +218,23 @@ CPU_PHASES = ("receive", "decode", "vnf", "encode", "put", "local", "advance", "
 
 
 # How far the VNF side may run ahead of the local side (module docstring, "Run-ahead") [ticks]:
-# in chain, and at pace max in any pattern, more than the leader's lookahead (12), so that its
-# blocks of commands run down the chain as batches; with a stale pattern at a paced run one tick
-# (the input is there anyway, and the leader sends no blocks: before the batches, 16 ticks ahead
-# measured slower than 1 at pace max, 0.58x against 0.69x, one message per VNF tick)
-VNF_AHEAD_TICKS = 16
+# at pace max more than the leader's lookahead (56), so that its blocks of commands run down the
+# chain as whole batches (a window below the lookahead opens a tick at a time: frames of one);
+# at a paced run in chain 16, more than the paced lookahead (12); with a stale pattern at a paced
+# run one tick (the input is there anyway, and the leader sends no blocks: before the batches,
+# 16 ticks ahead measured slower than 1 at pace max, 0.58x against 0.69x, one message per VNF
+# tick).
+VNF_AHEAD_TICKS = 64
+VNF_AHEAD_PACED_TICKS = 16
 VNF_AHEAD_STALE_PACED_TICKS = 1
 
 
 def vnf_ahead_ticks(params: AgentParams, pace: float | None) -> int:
     """How many ticks agent j's VNF side may run ahead of its local side (``pace``: the
     world's, None at pace max)."""
-    if params.lag > 0 and pace is not None:
-        return VNF_AHEAD_STALE_PACED_TICKS
-    return VNF_AHEAD_TICKS
+    if pace is None:
+        return VNF_AHEAD_TICKS
+    return VNF_AHEAD_STALE_PACED_TICKS if params.lag > 0 else VNF_AHEAD_PACED_TICKS
 
 
 def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:

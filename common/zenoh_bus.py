@@ -599,11 +599,16 @@ class ZenohBus:
             return q
 
     def get(self, key_expr: str, timeout: float = 1.0) -> list[Sample]:
-        """A one-shot Zenoh get: every ok reply (key, payload), waiting at most timeout s."""
+        """A one-shot Zenoh get: every ok reply (key, payload), in the order they came, waiting at
+        most timeout s. Without consolidation: Zenoh's default (AUTO, that is LATEST here) keeps
+        only the newest reply per key, and a last-value cache answers with several payloads of
+        one key (a rejoining agent got its predecessor's newest frame only)."""
         check_key_expr(key_expr)
         self._check_open()
         try:
-            replies = self._session.get(key_expr, timeout=timeout)
+            replies = self._session.get(
+                key_expr, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+            )
             out = []
             for reply in replies:
                 if reply.ok is not None:

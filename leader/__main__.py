@@ -17,6 +17,7 @@ from leader.main import (
     GAMEPAD,
     KEYBOARD,
     LIVE,
+    PACED_LOOKAHEAD_TICKS,
     SCRIPT,
     LeaderConfig,
     main,
@@ -96,10 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--lookahead",
         type=int,
-        default=DEFAULT_LOOKAHEAD_TICKS,
+        default=None,
         metavar="TICKS",
         help="script and trace: publish the commands this many ticks ahead of the world, so "
-        "the agents can run their VNF layers ahead (default %(default)s; live operators: 0)",
+        f"the agents can run their VNF layers ahead (default {DEFAULT_LOOKAHEAD_TICKS} at pace "
+        f"max, {PACED_LOOKAHEAD_TICKS} at a paced run; live operators: 0)",
     )
     parser.add_argument(
         "--block",
@@ -115,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_pace,
         default=None,
         metavar="max|realtime|Nx",
-        help="the world's pace (default max); only sets the default --block",
+        help="the world's pace (default max); only sets the defaults of --lookahead and --block",
     )
     parser.add_argument(
         "--no-watch",
@@ -151,10 +153,11 @@ def cli(argv: Sequence[str] | None = None) -> int:
         stick = StickFilter(omega=args.stick_omega)
     except ValueError as exc:
         parser.error(str(exc))
-    if args.lookahead < 0:
-        parser.error(f"--lookahead must be >= 0 ticks, got {args.lookahead}")
-    if args.block is not None and not 1 <= args.block <= args.lookahead + 1:
-        parser.error(f"--block must be 1 to lookahead + 1 = {args.lookahead + 1}, got {args.block}")
+    try:  # --lookahead and --block as LeaderConfig checks them
+        LeaderConfig(scenario=scenario, run=args.run, lookahead=args.lookahead, block=args.block,
+                     pace=args.pace)  # fmt: skip
+    except ValueError as exc:
+        parser.error(f"--{exc}")
     record = Path(args.record) if args.record else None
     if record is None and operator in LIVE:
         record = Path("runs") / f"operator-{args.run}-{time.strftime('%Y%m%d-%H%M%S')}.csv"

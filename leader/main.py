@@ -10,7 +10,8 @@ the operator's 3-DOF command u_user and its derivative (Sec. IV) on every world 
 On every world tick announcement TickMsg(k) (``platoon/<run>/world/tick``) it publishes
 LeaderCmdMsg(tick=k, t=k dt, u, u_dot) on ``platoon/<run>/leader/cmd`` (lockstep: agent 1 waits
 for it); a scripted or recorded operator, a function of time, publishes every command up to
-tick k + ``--lookahead`` (default DEFAULT_LOOKAHEAD_TICKS) at once, so that the agents can run
+tick k + ``--lookahead`` (default DEFAULT_LOOKAHEAD_TICKS, 56, at pace max, PACED_LOOKAHEAD_TICKS,
+12, at a paced run) at once, so that the agents can run
 their VNF layers ahead (agent/main.py, "Run-ahead"); a restarted leader starts again from the
 tick it is told, and agent 1 refuses, as duplicates, the commands it has already. Anything
 else that publishes LeaderCmdMsg there flies the platoon the same way (a script, a ROS 2
@@ -125,16 +126,15 @@ class InputSource(Protocol):
 # A scripted or recorded operator is a function of time, so its commands can go out ahead of the
 # world: on TickMsg(k) the leader publishes every command up to tick k + lookahead. Agents run
 # their VNF layer ahead on them (agent/main.py, "Run-ahead"); in ``chain`` that takes the hops
-# of the chain off the world's tick. 12 ticks: with 25 agents in chain at pace max a tick's 25
-# hops take 2-3 world ticks (50 and 12 measured the same, 0.60-0.66x). A live operator is
-# sampled at its tick: 0.
-DEFAULT_LOOKAHEAD_TICKS = 12
-# ... and at pace max in blocks: once no more than lookahead - block commands are out ahead of
-# the announced tick, the next ones up to tick k + lookahead go out together (at least
-# ``block``), so agent 1 runs that many VNF ticks in one wake and puts them as one batch, and so
-# does every agent down the chain (agent/main.py, "Batches"). At a paced run one at a time
-# (block 1): a block's burst of VNF ticks down the chain made commands late (6 agents,
-# previous-tick, real-time pace: 26-38 of 1800 missed against 2-9).
+# of the chain off the world's tick. At pace max 56 ticks: a block (below) must get down the
+# chain of 25 agents before the world reaches it, and lookahead - block ticks is the time it has
+# (25 agents, chain, pace max, one run each, interleaved: lookahead 12 0.55-0.57x with p99 tick
+# latency 62-64 ms, 24 0.72-0.75x, 40 0.75-0.84x, 56 0.91x with p99 16 ms; previous-tick, whose
+# chain has a tick of slack per hop, unchanged); below the agents' window (64). At a paced run
+# 12 (one command a tick, so there is no block to wait for). A live operator is sampled at its
+# tick: 0.
+DEFAULT_LOOKAHEAD_TICKS = 56
+PACED_LOOKAHEAD_TICKS = 12
 DEFAULT_BLOCK_TICKS = 8
 
 
@@ -148,24 +148,30 @@ class LeaderConfig:
     stick: StickFilter = StickFilter()  # live operators only
     watch: bool = True  # live: watch vnf/* and uav/*/state for the worst |h| and |e|
     status_period_s: float = 0.2  # [s] between status line refreshes (wall time)
-    lookahead: int = DEFAULT_LOOKAHEAD_TICKS  # scripted: commands published this far ahead
+    lookahead: int | None = None  # scripted: commands published this far ahead (None: below)
     block: int | None = None  # scripted: ... at least this many at a time (None: block_ticks)
-    pace: float | None = None  # the world's pace (None: max); sets the default block
+    pace: float | None = None  # the world's pace (None: max); sets the defaults of both
 
     def __post_init__(self) -> None:
         if self.operator not in OPERATORS:
             raise ValueError(f"operator: one of {', '.join(OPERATORS)} (got {self.operator!r})")
         for name, v in (("lookahead", self.lookahead), ("block", self.block)):
-            if v is None and name == "block":
-                continue
-            if isinstance(v, bool) or not isinstance(v, int):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
                 raise ValueError(f"{name}: an int number of ticks (got {v!r})")
-        if self.lookahead < 0:
+        if self.lookahead_ticks < 0:
             raise ValueError(f"lookahead: >= 0 ticks (got {self.lookahead})")
-        if not 1 <= self.block_ticks <= self.lookahead + 1:
+        if not 1 <= self.block_ticks <= self.lookahead_ticks + 1:
             raise ValueError(
-                f"block: 1 to lookahead + 1 = {self.lookahead + 1} ticks (got {self.block})"
+                f"block: 1 to lookahead + 1 = {self.lookahead_ticks + 1} ticks (got {self.block})"
             )
+
+    @property
+    def lookahead_ticks(self) -> int:
+        """The lookahead: ``lookahead``; else DEFAULT_LOOKAHEAD_TICKS at pace max,
+        PACED_LOOKAHEAD_TICKS at a paced run."""
+        if self.lookahead is not None:
+            return self.lookahead
+        return DEFAULT_LOOKAHEAD_TICKS if self.pace is None else PACED_LOOKAHEAD_TICKS
 
     @property
     def block_ticks(self) -> int:
@@ -173,7 +179,7 @@ class LeaderConfig:
         is less), at a paced run 1."""
         if self.block is not None:
             return self.block
-        return min(DEFAULT_BLOCK_TICKS, self.lookahead + 1) if self.pace is None else 1
+        return min(DEFAULT_BLOCK_TICKS, self.lookahead_ticks + 1) if self.pace is None else 1
 
 
 @dataclass(slots=True, kw_only=True)
@@ -271,10 +277,10 @@ def _scripted(
                 continue
             # every command from the announced tick (a restarted leader: from its first) up to
             # lookahead ticks ahead that is not out yet, once a block of them is due
-            if sent - msg.tick > config.lookahead - config.block_ticks and msg.tick < n_ticks:
+            if sent - msg.tick > config.lookahead_ticks - config.block_ticks and msg.tick < n_ticks:
                 continue
             first = max(sent + 1, msg.tick)
-            for tick in range(first, min(msg.tick + config.lookahead, n_ticks) + 1):
+            for tick in range(first, min(msg.tick + config.lookahead_ticks, n_ticks) + 1):
                 cmd = leader_message(op, tick, sc.dt)
                 if not _put(pub, cmd, stop):
                     break

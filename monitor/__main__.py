@@ -12,9 +12,10 @@ the supervisor, or else from DIR/config.toml (waited for up to --config-timeout 
 --web      serves the web viewer on 127.0.0.1 (``rerun --serve-web --bind 127.0.0.1``); after
            the run's end it keeps serving until SIGINT/SIGTERM (the recording is complete).
 --viewer   spawns the native viewer where a display exists; without one it only saves.
---max-wait-ticks K   a tick still missing messages is shown once the newest tick seen is K
-           ahead (monitor/ticks.py; default 25): a small K shows a late link at once, as link
-           age and drops, and leaves its late messages out of the recording.
+--max-wait-ticks K   a tick still missing messages is shown once the world's newest tick (its
+           newest UavStateMsg) is K ahead (monitor/ticks.py; default 25): a small K shows a late
+           link at once, as link age and drops, and leaves its late messages out of the
+           recording.
 Exit status: 0 (end of run or a signal), 1 (bus or viewer failure), 2 (bad arguments).
 """
 
@@ -79,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="K",
-        help="show an incomplete tick once the newest tick is K ahead (default 25)",
+        help="show an incomplete tick once the world's newest tick is K ahead (default 25)",
     )
     p.add_argument(
         "--config-timeout", type=float, default=30.0, help="wait this long for OUT/config.toml"

@@ -1,10 +1,13 @@
 """Assembles the messages of a tick as they arrive, in any order, and hands ticks on in order.
 
 A tick k is *ready* when every UAV still expected has delivered its VnfMsg, UavStateMsg and
-UavCmdMsg of tick k, or when the newest tick seen is ``max_wait_ticks`` ahead of it (it then goes
-on with NaN where something is missing). A UAV is no longer expected once none of its messages of
-a kind has arrived for ``absent_after_ticks`` ticks (a dead agent does not stall the dashboard);
-it is expected again as soon as one arrives.
+UavCmdMsg of tick k, or when the newest tick the world has reached (its newest UavStateMsg) is
+``max_wait_ticks`` ahead of it (it then goes on with NaN where something is missing). The
+world's states are the clock, not the VnfMsgs: those run ahead of the world (up to 64 ticks at
+pace max, agent/main.py "Run-ahead"), and would hand ticks on before their states came. A UAV
+is no longer expected once none of its messages of a kind has arrived for
+``absent_after_ticks`` ticks (a dead agent does not stall the dashboard); it is expected again
+as soon as one arrives.
 
 A monitor that starts late (or restarts) begins at the first tick it sees complete: the partial
 ticks before it are discarded, not counted as drops. A message for a tick already handed on is
@@ -26,7 +29,8 @@ class TickFrame:
     """Everything of one tick; NaN rows where a message was missing (``have`` says which).
 
     t: simulation time [s] (from the messages; tick * dt if none carried it).
-    first_arrival: when the first message of the tick arrived (monitor clock [s]).
+    first_arrival: when the tick's first UavStateMsg arrived, that is when the world reached it
+        (its first message of any kind if no state came) (monitor clock [s]).
     have: (3, N) bool, per kind (VNF, STATE, CMD) and UAV.
     """
 
@@ -51,6 +55,7 @@ class _Building:
         "tick",
         "t",
         "first_arrival",
+        "state_arrival",
         "vnf_p",
         "vnf_R",
         "uav_p",
@@ -67,6 +72,7 @@ class _Building:
         self.tick = tick
         self.t = nan
         self.first_arrival = stamp
+        self.state_arrival: float | None = None
         self.vnf_p = np.full((n, 3), nan)
         self.vnf_R = np.full((n, 3, 3), nan)
         self.uav_p = np.full((n, 3), nan)
@@ -81,7 +87,7 @@ class _Building:
         return TickFrame(
             tick=self.tick,
             t=self.tick * dt if np.isnan(self.t) else self.t,
-            first_arrival=self.first_arrival,
+            first_arrival=self.first_arrival if self.state_arrival is None else self.state_arrival,
             vnf_p=self.vnf_p,
             vnf_R=self.vnf_R,
             uav_p=self.uav_p,
@@ -117,7 +123,7 @@ class TickAssembler:
         self.max_wait_ticks = max_wait_ticks
         self.absent_after_ticks = absent_after_ticks
         self._open: dict[int, _Building] = {}
-        self.newest = -1  # newest tick any message was for
+        self.newest = -1  # newest tick of a UavStateMsg: the world's
         self.next_tick: int | None = None  # ticks below it were handed on (None: not started)
         self._last_seen = np.full((3, n_uavs), -1, dtype=np.int64)  # per kind and UAV
         self._first_seen: int | None = None
@@ -136,8 +142,6 @@ class TickAssembler:
             if self._first_seen is None:
                 self._first_seen = tick
                 self._last_seen[:] = tick  # every UAV is expected from the start
-        if tick > self.newest:
-            self.newest = tick
         return b
 
     def _seen(self, kind: int, i: int, tick: int) -> None:
@@ -168,6 +172,10 @@ class TickAssembler:
         b.f_t[i] = f_t
         b.have[STATE, i] = True
         b.t = t
+        if b.state_arrival is None:
+            b.state_arrival = stamp
+        if tick > self.newest:
+            self.newest = tick
         self._seen(STATE, i, tick)
         return True
 

@@ -122,15 +122,16 @@ def start_roles(
     pace: str = "max",
     world: tuple[str, ...] = (),
     leader: bool = True,
+    leader_args: tuple[str, ...] = (),
 ) -> list[Proc]:
     """Agents 1..N, the leader (unless not ``leader``) and the world (last), with extra world
-    arguments."""
+    and leader arguments."""
     common = ["--scenario", "paper", "--run", run, "--connect", endpoint, "--log-level", "INFO"]
     for o in overrides:
         common += ["--set", o]
     procs = [Proc("agent", *common, "--id", str(j)) for j in range(1, N + 1)]
     if leader:
-        procs.append(Proc("leader", *common))
+        procs.append(Proc("leader", *common, *leader_args))
     procs.append(Proc("world", *common, "--pace", pace, "--start-timeout", "30", *world))
     return procs
 
@@ -170,8 +171,10 @@ def test_real_processes_reproduce_the_simulation(router, pattern):
     print(f"{pattern}: largest deviation from the simulation {worst:.3g}")
 
 
-def test_a_rejoining_agent_gets_its_last_vnf_over_zenoh(router):
-    """The supervisor's last-value cache answers the rejoin's get across processes."""
+def test_a_rejoining_agent_gets_its_last_vnfs_over_zenoh(router):
+    """The supervisor's last-value cache answers the rejoin's get across processes with every
+    payload it holds of the key, oldest first (not only the newest: Zenoh's default
+    consolidation would keep that one alone)."""
     run = "dist-cache"
     with ZenohBus(router) as cache_bus, ZenohBus(router) as other:
         with LastValueCache(cache_bus, keys.everything(run)):
@@ -182,10 +185,12 @@ def test_a_rejoining_agent_gets_its_last_vnf_over_zenoh(router):
             deadline = time.monotonic() + 5
             while True:
                 got = other.get(keys.vnf(run, 2), timeout=1.0)
-                if got and got[0].payload == bytes([2]) or time.monotonic() > deadline:
+                if len(got) == 3 or time.monotonic() > deadline:
                     break
                 time.sleep(0.05)
-            assert [(s.key, s.payload) for s in got] == [(keys.vnf(run, 2), bytes([2]))]
+            assert [(s.key, s.payload) for s in got] == [
+                (keys.vnf(run, 2), bytes([i])) for i in range(3)
+            ]
             assert other.get(keys.vnf(run, 3), timeout=1.0) == []
 
 
@@ -199,16 +204,22 @@ def test_a_killed_agent_rejoins_over_zenoh(router):
     with ZenohBus(router) as observer, ZenohBus(router) as cache_bus:
         cache = LastValueCache(cache_bus, keys.everything(run))
         sub = observer.subscribe(keys.everything(run))
-        watch = observer.subscribe(keys.vnf(run, 2))
+        watch = observer.subscribe(keys.uav_state(run, 2))  # the world's tick, not the VNF's
         procs: list[Proc] = []
         try:
-            procs = start_roles(router, run, overrides, world=("--deadline-ms", "100"))
+            # The leader 12 ticks ahead, not 56: at pace max the world does not wait for a dead
+            # agent, so UAV 2 flies on held commands for as many ticks as the world makes while
+            # agent 2 restarts; with 56 its followers still have its VNFs for all of that and
+            # the whole platoon keeps the world's full rate (50-60 ticks held, 0.6 m off), with
+            # 12 they soon wait for its VNFs, and so does the world (about 0.03 m)
+            procs = start_roles(router, run, overrides, world=("--deadline-ms", "100"),
+                                leader_args=("--lookahead", "12"))  # fmt: skip
             deadline = time.monotonic() + 60
             for p in procs:
                 p.wait_for("READY", deadline)
             while time.monotonic() < deadline:
                 s = watch.recv(timeout=0.5)
-                if s is not None and wire.decode_many(s.payload, wire.VnfMsg)[-1].tick >= 50:
+                if s is not None and wire.decode(s.payload, wire.UavStateMsg).tick >= 50:
                     break
             procs[1].popen.kill()  # agent 2
             procs[1].popen.wait(5)

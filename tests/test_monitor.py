@@ -588,6 +588,29 @@ def test_the_assembler_waits_in_order_and_gives_up_on_the_absent():
     assert a.next_tick == 10**9 - 4 and [f.tick for f in a.flush_all()] == [10**9]
 
 
+def test_vnfs_that_run_ahead_of_the_world_do_not_hand_its_ticks_on():
+    """VnfMsgs come up to 64 ticks before the world's states (agent/main.py, "Run-ahead"): the
+    world's newest state is the assembler's clock, so a tick waits for its states and commands
+    however far the VNFs are ahead, and its first arrival is the world's (its first state)."""
+    a = TickAssembler(2, 0.01, max_wait_ticks=5, absent_after_ticks=8)
+    z, eye = np.zeros(3), np.eye(3)
+    for k in range(60):  # the VNF side, 60 ticks ahead, at time 0
+        for j in (1, 2):
+            a.add_vnf(j, k, k * 0.01, z, eye, 0.0)
+    assert a.ready() == [] and a.late == 0
+    for k in range(20):  # then the world, tick by tick, at time 1 + k
+        for j in (1, 2):
+            a.add_state(j, k, k * 0.01, z, eye, z, z, 1.0, 1.0 + k)
+        got = a.ready()
+        assert got == []  # its commands are not in yet (and far from 5 ticks behind)
+        for j in (1, 2):
+            a.add_cmd(j, k, z, 1.0 + k)
+        got = a.ready()
+        assert [f.tick for f in got] == [k]
+        assert got[0].have.all() and got[0].first_arrival == 1.0 + k
+    assert a.late == 0 and a.discarded == 0 and a.drops.tolist() == [0]
+
+
 # ---------------------------------------------------------------------------------------------
 # Servers on 127.0.0.1 only
 

@@ -26,6 +26,7 @@ from leader.__main__ import cli as leader_cli
 from leader.main import (
     DEFAULT_BLOCK_TICKS,
     DEFAULT_LOOKAHEAD_TICKS,
+    PACED_LOOKAHEAD_TICKS,
     LeaderConfig,
     leader_message,
 )
@@ -251,9 +252,9 @@ def test_the_platoon_reproduces_the_simulation(pattern):
 @pytest.mark.parametrize(
     ("overrides", "pace", "ahead"),
     [
-        ((), None, 16),
-        ((), 1.0, 16),
-        (("information.pattern=previous-tick",), None, 16),  # the leader's blocks: batches
+        ((), None, 64),  # more than the leader's lookahead at pace max (56)
+        ((), 1.0, 16),  # more than the paced one (12)
+        (("information.pattern=previous-tick",), None, 64),  # the leader's blocks: batches
         (("information.pattern=previous-tick",), 1.0, 1),  # paced: no blocks, one tick
         (("information.link_delay_ticks=2",), 2.0, 1),
     ],
@@ -284,14 +285,15 @@ def test_an_agent_lowers_its_tx_priority_only_at_pace_max_with_a_stale_pattern(
         assert lowers_tx_priority(params, pace) is lowers
 
 
-@pytest.mark.parametrize("lookahead", [DEFAULT_LOOKAHEAD_TICKS, 50, 0])
+@pytest.mark.parametrize("lookahead", [None, 100, 0])
 def test_in_chain_the_vnf_layers_run_ahead_of_the_world(lookahead):
     """With the leader's commands out ahead, the last agent publishes VnfMsgs of ticks the
-    world has not reached (agent/main.py, "Run-ahead"), and with the default lookahead and
-    blocks, in batches ("Batches"; with lookahead 50 the agents' own window of 16 ticks is what
-    stops them, and it opens a tick at a time); with a leader at its tick (a live operator's
-    lookahead 0) nobody can, and the VnfMsgs trail the world's ticks, one per frame. Either
-    way the numbers are the simulation's (test_the_platoon_reproduces_the_simulation)."""
+    world has not reached (agent/main.py, "Run-ahead"), and with the default lookahead (56 at
+    pace max) and blocks, in batches ("Batches"; with lookahead 100 the agents' own window of
+    64 ticks is what stops them, and it opens a tick at a time); with a leader at its tick (a
+    live operator's lookahead 0) nobody can, and the VnfMsgs trail the world's ticks, one per
+    frame. Either way the numbers are the simulation's
+    (test_the_platoon_reproduces_the_simulation)."""
     sc = scenario()
     p = start_platoon(sc, leader=LeaderConfig(scenario=sc, run=RUN, lookahead=lookahead))
     try:
@@ -310,9 +312,9 @@ def test_in_chain_the_vnf_layers_run_ahead_of_the_world(lookahead):
             sizes.append(len(batch))
             lead.extend(m.tick - world_tick for m in batch)
     assert len(lead) == sc.n_ticks + 1
-    if lookahead:
+    if lookahead != 0:
         assert max(lead) > 5, max(lead)
-    if lookahead == DEFAULT_LOOKAHEAD_TICKS:
+    if lookahead is None:
         # the leader's blocks of 8 run down the chain as batches of 8
         assert sorted(sizes)[len(sizes) // 2] == DEFAULT_BLOCK_TICKS, sizes
     elif not lookahead:
@@ -454,8 +456,12 @@ def test_garbage_is_refused_counted_and_changes_nothing(pattern):
     hub = InMemoryHub()
     injector = Injector(hub)
     injector.thread.start()
+    # the leader 12 ticks ahead, not the default 56 (more than this run's 51 ticks): with every
+    # command out at tick 0 the agents would have run their whole VNF side before the garbage
+    # came, and never read those links again
+    leader = LeaderConfig(scenario=sc, run=RUN, lookahead=PACED_LOOKAHEAD_TICKS)
     try:
-        p = run_platoon(sc, hub=hub)
+        p = run_platoon(sc, hub=hub, leader=leader)
     finally:
         injector.stop.set()
         injector.thread.join(2.0)
@@ -685,7 +691,7 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
                 worst[kind] = max(worst.get(kind, 0.0), dev)
     assert worst[keys.VNF] < 0.05 and worst[keys.UAV_STATE] < 0.05, worst
     # ... and where agent 3 had run its VNF ahead past the rejoin tick (agent/main.py,
-    # "Run-ahead": in chain up to the leader's lookahead, 12 ticks, usually more than this
+    # "Run-ahead": in chain up to the leader's lookahead, 56 ticks, usually more than this
     # outage) seamlessly: the cache holds its VnfMsg of the very rejoin tick, and its followers
     # had its VnfMsgs for the whole outage: nobody skipped a tick or refused a message
     gap = again.first_tick - published  # ticks of agent 3's VNF that never went out, plus 1
@@ -945,16 +951,21 @@ def test_a_scripted_leader_publishes_its_lookahead_once():
 
 
 def test_a_scripted_leader_publishes_in_blocks():
-    """With lookahead 12 and blocks of 8 (the defaults), announced ticks 0..20 one by one get
-    the commands 0..12 at tick 0, 13..20 at tick 8 (4 out ahead) and 21..28 at tick 16: every
-    command once, in order; the block must be 1 to lookahead + 1."""
+    """With lookahead 12 and blocks of 8 (the default block at pace max), announced ticks 0..20
+    one by one get the commands 0..12 at tick 0, 13..20 at tick 8 (4 out ahead) and 21..28 at
+    tick 16: every command once, in order; the block must be 1 to lookahead + 1. The default
+    lookahead is 56 ticks at pace max, 12 at a paced run."""
     sc = scenario()
     hub = InMemoryHub()
     cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
     ticks = hub.bus("world").publisher(world_tick_key(RUN))
     stop = threading.Event()
-    cfg = LeaderConfig(scenario=sc, run=RUN)
-    assert (cfg.lookahead, cfg.block_ticks) == (12, 8)
+    default = LeaderConfig(scenario=sc, run=RUN)
+    assert (default.lookahead_ticks, default.block_ticks) == (DEFAULT_LOOKAHEAD_TICKS, 8) == (56, 8)
+    paced = LeaderConfig(scenario=sc, run=RUN, pace=1.0)
+    assert (paced.lookahead_ticks, paced.block_ticks) == (PACED_LOOKAHEAD_TICKS, 1) == (12, 1)
+    cfg = LeaderConfig(scenario=sc, run=RUN, lookahead=12)
+    assert (cfg.lookahead_ticks, cfg.block_ticks) == (12, 8)
     t = _start_leader(cfg, hub, stop)
     try:
         after = {}  # announced tick -> the newest command out once the leader has read it
@@ -976,7 +987,9 @@ def test_a_scripted_leader_publishes_in_blocks():
     assert LeaderConfig(scenario=sc, run=RUN, pace=1.0, block=4).block_ticks == 4
     for bad in (0, 14):
         with pytest.raises(ValueError, match="block"):
-            LeaderConfig(scenario=sc, run=RUN, block=bad)
+            LeaderConfig(scenario=sc, run=RUN, lookahead=12, block=bad)
+    with pytest.raises(ValueError, match="block"):
+        LeaderConfig(scenario=sc, run=RUN, pace=1.0, block=14)  # the paced lookahead, 12
 
 
 def test_tick_message_round_trip_and_refusals():
