@@ -582,6 +582,45 @@ def test_the_late_window_counts_only_a_full_window():
     assert w.add(late=1, live=1).overloaded  # 11 of 100
 
 
+def test_a_paced_world_gives_the_start_its_time():
+    """Tick 0 is the platoon's start (WorldConfig.start_deadline): at a paced run an agent that
+    answers it 300 ms late, far past the paced deadline, costs no miss, and the world's clock
+    starts from there (tick 1 comes after that answer, the later ticks at the pace, not in a
+    burst to catch up). Before, every agent missed the first ticks of a real-time run and tick 0
+    flew zero commands."""
+    sc = scenario(n=1, duration=0.1)
+    hub = InMemoryHub()
+    bus = hub.bus("slow-starter")
+    sub = bus.subscribe(keys.uav_state(RUN, 1))
+    pub = bus.publisher(keys.uav_cmd(RUN, 1))
+    bus.liveliness_token(keys.alive(RUN, keys.agent_role(1)))
+    arrived: list[float] = []
+
+    def body() -> None:
+        with bus:
+            while (s := sub.recv(timeout=5.0)) is not None:
+                k = wire.decode(s.payload, wire.UavStateMsg).tick
+                arrived.append(time.monotonic())
+                if k == 0:
+                    time.sleep(0.3)
+                pub.put(wire.encode(wire.UavCmdMsg(j=1, tick=k, f_t_dot=0.0, omega_B=np.zeros(3))))
+                if k == sc.n_ticks:
+                    return
+
+    thread = threading.Thread(target=body, daemon=True)
+    thread.start()
+    world = WorldConfig(scenario=sc, run=RUN, pace=0.5, start_timeout_s=10)
+    assert world.deadline == pytest.approx(0.02) and world.start_deadline == 2.0
+    p = run_platoon(sc, hub=hub, agents=[], world=world)
+    thread.join(2.0)
+    result = p.results["world"]
+    assert result.completed and result.misses == {}, result.misses
+    assert len(arrived) == sc.n_ticks + 1
+    assert arrived[1] - arrived[0] >= 0.3
+    # ticks 1..n at the pace (20 ms apart), not all at once after the slow start
+    assert arrived[-1] - arrived[1] >= 0.9 * (sc.n_ticks - 1) * sc.dt / 0.5
+
+
 def test_a_dead_agent_is_not_waited_for():
     """An agent whose token is gone costs no deadline: a 5 s deadline, 31 ticks, well under 5 s."""
     sc = scenario(duration=0.3)

@@ -53,8 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive,
         default=None,
         metavar="MS",
-        help="per-tick command deadline (default 2000 at pace max, dt/factor otherwise); a late "
-        "command is replaced by the UAV's last one",
+        help="per-tick command deadline (default 2000 at pace max, dt/factor otherwise; tick 0, "
+        "the start, at least 2000); a late command is replaced by the UAV's last one",
     )
     parser.add_argument(
         "--start-timeout",

@@ -9,7 +9,9 @@ Tick k (the semantics of tools/simulation.step, world/core.py):
     2. publish TickMsg(k) on ``platoon/<run>/world/tick`` and the measured UavStateMsg(k) of every
        UAV j on ``platoon/<run>/uav/<j>/state``;
     3. wait for the UavCmdMsg(k) of every agent on ``platoon/<run>/uav/*/cmd``, until the deadline
-       (``--deadline-ms``: default 2000 ms at pace max, dt / factor otherwise). An agent whose
+       (``--deadline-ms``: default 2000 ms at pace max, dt / factor otherwise; tick 0, the
+       platoon's start, at least 2000 ms at every pace, and a paced world's clock starts when
+       its wait ends: WorldConfig.start_deadline). An agent whose
        liveliness token is gone is not waited for (one that leaves during the tick, for
        LEFT_GRACE_S more: its last command can come after its token's withdrawal). A command
        that misses the deadline is replaced by the last one received from that UAV (zero before
@@ -120,6 +122,15 @@ class WorldConfig:
         if self.pace is None:
             return MAX_PACE_DEADLINE_S
         return self.scenario.dt / self.pace
+
+    @property
+    def start_deadline(self) -> float:
+        """Tick 0's command deadline [s], the platoon's start: at least MAX_PACE_DEADLINE_S at
+        every pace. Its messages meet processes that have not run their tick yet (first calls,
+        first routes) and, in chain, the leader's whole lookahead going down the chain at once:
+        at real-time pace every agent missed ticks 0-1 and most of them 2-4 (6 agents, chain:
+        23-31 of 3000 commands, 1 %, all at the start, zero commands applied at tick 0)."""
+        return max(self.deadline, MAX_PACE_DEADLINE_S)
 
 
 @dataclass(slots=True, kw_only=True)
@@ -247,9 +258,10 @@ def main(
             return
         received[j] = msg
 
+    paced_from = t0  # a paced world's clock: from the end of tick 0's wait (start_deadline)
     for k in range(params.n_ticks + 1):
-        if config.pace is not None:
-            target = t0 + k * dt / config.pace
+        if config.pace is not None and k > 0:
+            target = paced_from + k * dt / config.pace
             wait = target - time.monotonic()
             if wait > 0 and stop.wait(wait):
                 break
@@ -275,7 +287,7 @@ def main(
         result.ticks = k + 1
 
         received: dict[int, UavCmdMsg] = {}
-        tick_deadline = time.monotonic() + config.deadline
+        tick_deadline = time.monotonic() + (config.start_deadline if k == 0 else config.deadline)
         update_alive()
         alive_at_start = set(alive)
         left_at: float | None = None  # when an agent alive at the tick's start was seen gone
@@ -304,6 +316,8 @@ def main(
                 sample = cmd_sub.try_recv()
         if stop.is_set():
             break
+        if k == 0:
+            paced_from = time.monotonic()
 
         if faulty:  # what each link's transform holds at tick k; misses stay physical
             missed = tuple(j for j, link in links.items() if not link.has_through(k))
