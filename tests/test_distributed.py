@@ -125,13 +125,14 @@ def start_roles(
     leader_args: tuple[str, ...] = (),
 ) -> list[Proc]:
     """Agents 1..N, the leader (unless not ``leader``) and the world (last), with extra world
-    and leader arguments."""
+    and leader arguments; the leader is told the world's pace, as the supervisor does (it sets
+    the leader's default lookahead and block)."""
     common = ["--scenario", "paper", "--run", run, "--connect", endpoint, "--log-level", "INFO"]
     for o in overrides:
         common += ["--set", o]
     procs = [Proc("agent", *common, "--id", str(j)) for j in range(1, N + 1)]
     if leader:
-        procs.append(Proc("leader", *common, *leader_args))
+        procs.append(Proc("leader", *common, "--pace", pace, *leader_args))
     procs.append(Proc("world", *common, "--pace", pace, "--start-timeout", "30", *world))
     return procs
 
