@@ -244,9 +244,9 @@ def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     chain, where its command would wait behind the VNF ticks it runs ahead next (measured: 11 %
     fewer ticks per second); not at a paced run, where every message's latency counts against
     the deadline (measured, the world's at nice 10, chain at real-time pace: 0.5-3 % of the
-    commands late against 0.3-0.6 %). With the VNF batches the gain in previous-tick is gone
-    (in-run A/B: 67.7 against 69.4 ticks/s, docs/DISTRIBUTED.md "Scheduling"); kept, neutral
-    within the noise."""
+    commands late against 0.3-0.6 %). With the VNF batches it is about neutral in previous-tick
+    (in-run A/Bs, docs/DISTRIBUTED.md "Scheduling": 67.7 against 69.4 ticks/s in session 6;
+    with the 64-tick window of session 7, 63.2 against 61.5), so it is kept."""
     return pace is None and params.lag > 0
 
 
