@@ -594,6 +594,50 @@ def test_the_worlds_overload_warning_is_shown_and_summarised(tmp_path):
     assert f"overload at {sup.overload}" in summary_lines(1, sup)
 
 
+def test_a_near_process_fault_lands_on_its_tick_not_a_pause_later(tmp_path):
+    """The supervision loop pauses 50 ms between rounds, 5-6 ticks at 1x real time. With a process
+    fault near, it waits on the world's tick messages instead and executes the fault at the first
+    tick at or after its time: here all ticks 0..100 are queued before one pause, and the kill
+    due at t = 0.5 s is sent at tick 50 (the old loop drained to tick 100 and sent it at 1.0 s)."""
+    from common.bus import InMemoryHub
+    from common.faults import ProcessFault
+    from common.roles import world_tick_key
+    from tools.supervisor import RunConfig, Supervisor
+
+    sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True))
+    sup.pending_faults = [ProcessFault(kind="kill", target="agent/2", at=0.5)]
+
+    class Agent:
+        pid = 4242
+
+        def __init__(self):
+            self.signals = []
+
+        def signal(self, sig):
+            self.signals.append((sup.last_tick, sig))
+
+    sup.agents = [Agent(), Agent()]
+    hub = InMemoryHub()
+    sup._tick_sub = hub.bus("supervisor").subscribe(world_tick_key(sup.run_id))
+    pub = hub.bus("world").publisher(world_tick_key(sup.run_id))
+    sup.last_tick = 0
+    for k in range(1, 101):
+        pub.put(wire.encode(wire.TickMsg(tick=k, t=k * 0.01)))
+
+    class Bar:
+        total, n = 10**6, 0
+
+        def update(self, d):
+            self.n += d
+
+    sup._pause(0.05, Bar())
+    assert sup.agents[1].signals == [(50, signal.SIGKILL)]
+    assert sup.fault_log[0]["at_s"] == 0.5 and not sup.pending_faults
+    assert sup.last_tick == 50  # the ticks after it wait for the next round, none is lost
+    sup._progress(Bar())
+    assert sup.last_tick == 100
+
+
 @pytest.mark.integration
 def test_six_agents_hold_real_time_pace(tmp_path):
     """Six agents, previous-tick, real-time pace (deadline one tick), real processes: after the

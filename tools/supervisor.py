@@ -74,6 +74,11 @@ STOP_MARGIN_S = 0.5  # of STOP_BOUND_S, for reaping
 STOP_BOUND_S = 5.0  # everything reaped within this
 RECORDER_WRITE_S = 30.0  # after a failure (not a signal): time for the recorder's partial folder
 CHECK_TOLERANCE = 1e-9
+SUPERVISE_PERIOD_S = 0.05  # the supervision loop's pause between its rounds
+# A process fault due within this much simulated time: the loop waits on the world's tick
+# messages, tick by tick, instead of pausing, so the fault lands on its tick (not up to a
+# period late, 5-6 ticks at 1x real time).
+FAULT_WATCH_S = 1.0
 CHILD_ENV = {
     "PYTHONUNBUFFERED": "1",
     # one BLAS / OpenMP thread per process: 27 processes share 2 cores
@@ -880,7 +885,7 @@ class Supervisor:
                     return self._fail(f"the recorder did not finish in {cfg.end_timeout_s:g} s")
                 if cfg.max_wall_s is not None and time.monotonic() - t_start > cfg.max_wall_s:
                     return self._fail(f"the run took longer than {cfg.max_wall_s:g} s")
-                time.sleep(0.05)
+                self._pause(SUPERVISE_PERIOD_S, bar)
         if stop.is_set():
             return 1
         # Done: the leader and agents leave on the end event; give them a moment.
@@ -948,18 +953,43 @@ class Supervisor:
         if sub is None:
             return
         samples = sub.drain()
-        if not samples:
-            return
+        if samples:
+            self._take_tick(samples[-1], bar)
+
+    def _take_tick(self, sample, bar) -> None:
+        """The world's tick message ``sample`` moves ``last_tick`` (and the bar) on."""
         from common import wire
 
         try:
-            msg = wire.decode(samples[-1].payload)
+            msg = wire.decode(sample.payload)
         except wire.DecodeError:
             return
         k = getattr(msg, "tick", None)
         if isinstance(k, int) and k > self.last_tick:
             self.last_tick = k
             bar.update(min(k + 1, bar.total) - bar.n)
+
+    def _fault_near(self) -> bool:
+        t = max(self.last_tick, 0) * self.scenario.dt
+        return any(f.at - t <= FAULT_WATCH_S for f in self.pending_faults)
+
+    def _pause(self, period: float, bar) -> None:
+        """Pause the supervision loop for ``period`` s. With a process fault near, wait on the
+        world's tick messages meanwhile and execute the fault as soon as its tick is seen."""
+        sub = self._tick_sub
+        if sub is None or not self._fault_near():
+            time.sleep(period)
+            return
+        end = time.monotonic() + period
+        while self.pending_faults and (left := end - time.monotonic()) > 0:
+            sample = sub.recv(timeout=left)
+            if sample is None:
+                break
+            self._take_tick(sample, bar)
+            self._process_faults()
+        left = end - time.monotonic()
+        if left > 0:
+            time.sleep(left)
 
     def _wait_end(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
