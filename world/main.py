@@ -291,8 +291,7 @@ def main(
         update_alive()
         alive_at_start = set(alive)
         left_at: float | None = None  # when an agent alive at the tick's start was seen gone
-        while True:
-            update_alive()
+        while True:  # the liveliness is updated just above, then after every receive
             now = time.monotonic()
             if left_at is None and not alive_at_start <= alive:
                 left_at = now
@@ -314,6 +313,7 @@ def main(
             while sample is not None:
                 take(sample, k, received)
                 sample = cmd_sub.try_recv()
+            update_alive()
         if stop.is_set():
             break
         if k == 0:
