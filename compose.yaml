@@ -41,7 +41,7 @@ services:
 
   recorder:
     <<: *platoon
-    command: ["python", "-m", "tools.recorder", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}", "--out", "/runs/${PLATOON_RUN:-compose}", "--serve-cache", "--ready-file", "/tmp/recorder.ready"]
+    command: ["python", "-m", "platoon.tools.recorder", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}", "--out", "/runs/${PLATOON_RUN:-compose}", "--serve-cache", "--ready-file", "/tmp/recorder.ready"]
     volumes:
       - ./runs:/runs
     depends_on:
@@ -54,7 +54,7 @@ services:
 
   world:
     <<: *platoon
-    command: ["python", "-m", "world", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}", "--pace", "${PLATOON_PACE:-realtime}", "--start-timeout", "300"]
+    command: ["python", "-m", "platoon.world", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}", "--pace", "${PLATOON_PACE:-realtime}", "--start-timeout", "300"]
     depends_on:
       router:
         condition: service_started
@@ -63,7 +63,7 @@ services:
 
   leader:
     <<: *platoon
-    command: ["python", "-m", "leader", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}", "--pace", "${PLATOON_PACE:-realtime}"]
+    command: ["python", "-m", "platoon.leader", "--scenario", "${PLATOON_SCENARIO:-paper}", "--run", "${PLATOON_RUN:-compose}", "--connect", "${PLATOON_ROUTER:-tcp/router:7447}", "--pace", "${PLATOON_PACE:-realtime}"]
     depends_on:
       - router
 

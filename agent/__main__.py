@@ -6,9 +6,9 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from agent.core import agent_params
-from agent.main import AgentConfig, lowers_tx_priority, main
-from common.roles import (
+from platoon.agent.core import agent_params
+from platoon.agent.main import AgentConfig, lowers_tx_priority, main
+from platoon.common.roles import (
     add_common_arguments,
     add_faults_argument,
     faults_from_args,

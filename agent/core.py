@@ -3,7 +3,7 @@ and UAV j's local controller (Sec. III), as pure functions of explicit state.
 
 The numbers are those of the in-process reference, tools/simulation.py, computed for one row:
 the same functions (``leader_update``, ``twist_rate`` / ``speed_rate`` / ``chain_coefficient``,
-``follower_update``, ``jerk``, ``local_control``, ``agent.vnf.step``) in the same order and the
+``follower_update``, ``jerk``, ``local_control``, ``model.vnf.step``) in the same order and the
 same arithmetic form, so an agent reproduces the simulation's VNF and the command of its UAV.
 Not always to the last bit: numpy's batched linear algebra in ``local_control`` (N rows in the
 simulation, one here) can differ by an ulp, which the closed loop carries to about 1e-11 after
@@ -19,7 +19,7 @@ k follower j uses its predecessor's VnfMsg of tick ``needed = max(k - lag, 0)``:
         without its s_ddot term and b = chain_coefficient; own jerk = jerk(w_dot, 0) + R e1 s_ddot.
     age >= 1
         follower_update on the predecessor's kinematics, propagated by its age with its own rates
-        (tools.simulation.propagate) if ``predictor``; own jerk = jerk(w_dot, s_ddot).
+        (model.tick.propagate) if ``predictor``; own jerk = jerk(w_dot, s_ddot).
 
 Agent 1 uses the leader's LeaderCmdMsg of the same tick (the operator command is never stale);
 its own jerk takes the chain form when the simulation's does (lag 0 or tick 0, n_uavs > 1).
@@ -33,8 +33,8 @@ ones can no longer arrive and the agent jumps ahead (:func:`jump`).
 Receiver policy (a faults file, agent/main.py "Faults"). The input of tick k is then whatever
 the link's seeded transform holds at k (common.roles.FaultyLink), of any tick <= k: its age
 k - tick enters exactly as above (age 0: the chain form; else follower_update, propagated by its
-age if the policy is ``propagate``: tools.simulation.make_context sets ``predictor``), and past
-``staleness_ticks`` the follower flies safe flight (agent/safe_flight.py) as the simulation's
+age if the policy is ``propagate``: model.tick.make_context sets ``predictor``), and past
+``staleness_ticks`` the follower flies safe flight (model/safe_flight.py) as the simulation's
 ``vnf_rates`` does: :func:`held_vnf_update`. Agent 1 then uses the held leader command of its
 tick (u_user of that time, as the simulation's agent 1 holds it), or safe flight if the leader is
 gone (agent/main.py decides, from the physical age of its newest command).
@@ -46,14 +46,22 @@ propagated with zero rates, which leaves every quantity the follower uses exact.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-
-from agent import kernel
-from agent.local_control import local_control
-from agent.safe_flight import safe_flight_update
-from agent.vnf import (
+from platoon.agent import kernel
+from platoon.common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg, decode, encode
+from platoon.model.airframe import AeroCoefficients, Airframe
+from platoon.model.faults import Faults
+from platoon.model.forefront import leader_update
+from platoon.model.gains import LocalGains, OperatorScale, VnfGains
+from platoon.model.local_control import local_control
+from platoon.model.safe_flight import safe_flight_update
+from platoon.model.scenario import Scenario
+from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
+from platoon.model.tick import SimState, initial_state, make_context, propagate
+from platoon.model.vnf import (
     FrameKinematics,
     chain_coefficient,
     follower_update,
@@ -63,15 +71,7 @@ from agent.vnf import (
     twist_rate,
     velocity_and_acceleration,
 )
-from agent.vnf import step as vnf_step
-from common.airframe import AeroCoefficients, Airframe
-from common.faults import Faults
-from common.gains import LocalGains, OperatorScale, VnfGains
-from common.scenario import Scenario
-from common.states import AirframeMeasurement, VnfRates, VnfState
-from common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg, decode, encode
-from leader.forefront import leader_update
-from tools.simulation import SimState, initial_state, make_context, propagate
+from platoon.model.vnf import step as vnf_step
 
 INBOX_CAPACITY = 1024  # predecessor messages held at most; beyond, the oldest is dropped
 HOLD_TICKS = 10  # over a gap, a VNF's rates are held this long, then its twist (coast)
@@ -110,7 +110,7 @@ def agent_params(
     scenario: Scenario, j: int, faults: Faults | None = None, *, compiled: bool | None = None
 ) -> AgentParams:
     """The constants of agent j (1 <= j <= n_uavs, else ValueError). With ``faults`` the
-    receiver policy is the simulation's (tools.simulation.make_context: the faults file's
+    receiver policy is the simulation's (model.tick.make_context: the faults file's
     ``[receiver]``, else ``information.predictor``), and a faults file the simulation refuses
     for this scenario is a ScenarioError here too. ``compiled``: run the tick through
     agent/kernel.py (default: :func:`agent.kernel.wanted`, numba there and PLATOON_KERNEL not
@@ -162,7 +162,7 @@ class AgentState:
 
 
 def initial_agent_state(params: AgentParams, platoon: SimState) -> AgentState:
-    """Agent j's rows of the platoon's initial state (tools.simulation.initial_state)."""
+    """Agent j's rows of the platoon's initial state (model.tick.initial_state)."""
     i = params.j - 1
     return AgentState(
         tick=platoon.tick,
@@ -417,7 +417,7 @@ def held_vnf_update(
     """The VNF layer of tick ``state.tick`` under a receiver policy (a faults file): ``pred`` is
     the message the link holds, of any tick <= k (None: nothing usable), used at its age
     exactly as the simulation does (:func:`vnf_update`'s arithmetic); ``safe`` (or no ``pred``)
-    flies safe flight instead (agent.safe_flight.safe_flight_update: level, constant speed),
+    flies safe flight instead (model.safe_flight.safe_flight_update: level, constant speed),
     the simulation's fallback past the staleness limit. Agent 1 in safe flight holds s_ref."""
     k = state.tick
     if pred is not None and not pred.tick <= k:
@@ -433,12 +433,12 @@ def held_vnf_update(
 
 def follower_safe(params: AgentParams, k: int, pred: PredecessorMsg | None) -> bool:
     """A follower flies safe flight at tick k if its held predecessor data is older than the
-    staleness limit (or it has none), as tools.simulation.vnf_rates decides."""
+    staleness limit (or it has none), as model.tick.vnf_rates decides."""
     return pred is None or k - pred.tick > params.staleness_ticks
 
 
 def _safe_update(state: AgentState, params: AgentParams) -> VnfUpdate:
-    """Safe flight of N_j for one tick: the rates of agent/safe_flight.py, the stale-pattern
+    """Safe flight of N_j for one tick: the rates of model/safe_flight.py, the stale-pattern
     jerk (the simulation's fallback rows), s_ref held (agent 1)."""
     k = state.tick
     x = state.vnf
@@ -493,7 +493,7 @@ def local_command(
 
 
 def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentState:
-    """The Euler step of the VNF (agent.vnf.step) and of s_ref: the state of tick k + 1."""
+    """The Euler step of the VNF (model.vnf.step) and of s_ref: the state of tick k + 1."""
     k = state.tick
     return AgentState(
         tick=k + 1,
@@ -505,7 +505,7 @@ def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentS
 
 
 def _step(x: VnfState, rates: VnfRates, params: AgentParams) -> VnfState:
-    """agent.vnf.step, through agent.kernel if ``params.compiled``."""
+    """model.vnf.step, through agent.kernel if ``params.compiled``."""
     if not params.compiled:
         return vnf_step(x, rates, params.dt)
     p, R, s, s_dot, w, u_LI, theta = kernel.step(
@@ -566,13 +566,25 @@ def warm_up(params: AgentParams, state: AgentState) -> None:
 def kernel_warm_up() -> None:
     """Compile agent/kernel.py's entry points, or load them from numba's cache, on the argument
     types of a run: :func:`warm_up` of a head and of a follower of the paper scenario."""
-    from common.scenario import load_scenario
+    from platoon.model.scenario import load_scenario
 
     sc = load_scenario("paper")
     platoon = initial_state(sc, make_context(sc))
     for j in (1, 2):
         params = agent_params(sc, j, compiled=True)
         warm_up(params, initial_agent_state(params, platoon))
+
+
+def compile_all() -> float:
+    """Compile (or load from the cache) every entry point on the argument types an agent passes
+    them (:func:`kernel_warm_up`), unless the agents will not use the kernel (kernel.wanted).
+    A supervisor calls it before it starts its agents: the first run on a machine compiles for
+    about 12 s here, later runs load the cache in about 0.2 s. Returns the seconds it took."""
+    if not kernel.wanted():
+        return 0.0
+    t0 = time.perf_counter()
+    kernel_warm_up()
+    return time.perf_counter() - t0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -587,7 +599,7 @@ def _zero_rates() -> VnfRates:
 
 def coast(x: VnfState, rates: VnfRates | None, ticks: int, dt: float) -> VnfState:
     """A VNF carried over a gap of ``ticks`` ticks without inputs: Euler steps with its own
-    ``rates`` held for the first HOLD_TICKS ticks (tools.simulation.propagate, the short-delay
+    ``rates`` held for the first HOLD_TICKS ticks (model.tick.propagate, the short-delay
     predictor: its first tick is exactly the step the VNF would have taken), then with zero
     rates, holding its twist (w, s_dot) instead. Held rates are the better guess for a few
     ticks, but over a long gap they let w drift by w_dot per second; coasting keeps the frames

@@ -12,10 +12,10 @@ in the same order, for one row, and tests/test_kernel.py checks every entry poin
 (to round-off: BLAS and libm may round the last bit differently). The equations and their
 numbers are documented where they live:
 
-    twist_rate, speed_rate, chain_coefficient, jerk, roll_law, step   agent/vnf.py (5)-(18)
-    leader_update                                                      leader/forefront.py
-    objectives, _hierarchy_rank3, aero_jacobian      agent/local_control.py (21)-(27), E3, E4
-    exp (Rodrigues, the same Taylor series)                            common/so3.py
+    twist_rate, speed_rate, chain_coefficient, jerk, roll_law, step   model/vnf.py (5)-(18)
+    leader_update                                                      model/forefront.py
+    objectives, _hierarchy_rank3, aero_jacobian      model/local_control.py (21)-(27), E3, E4
+    exp (Rodrigues, the same Taylor series)                            model/so3.py
 
 Errata (../shared/paper/NOTES.md) as there: E1 in h_dot = -k_h h (the compact q form of (10)),
 E2 the + sign of (18), E3 k_s in (26), E4 the Jacobian in (24), E5 (11).
@@ -29,7 +29,7 @@ Layout of the flat arguments:
 
 ``AVAILABLE`` is False if numba cannot be imported; agent/core.py then runs the numpy code
 (also when PLATOON_KERNEL=numpy). The compiled code is cached on disk (numba ``cache=True``,
-next to this file or in NUMBA_CACHE_DIR); :func:`compile_all` fills the cache, which the
+next to this file or in NUMBA_CACHE_DIR); agent.core.compile_all fills the cache, which the
 supervisor does once before it starts the agents, so they load it instead of each compiling it.
 """
 
@@ -37,13 +37,11 @@ from __future__ import annotations
 
 import math
 import os
-import time
 
 import numpy as np
-
-from agent.local_control import PINV_ATOL, RANK3_MIN
-from common.airframe import AeroCoefficients, Airframe
-from common.gains import LocalGains, VnfGains
+from platoon.model.airframe import AeroCoefficients, Airframe
+from platoon.model.gains import LocalGains, VnfGains
+from platoon.model.local_control import PINV_ATOL, RANK3_MIN
 
 try:
     import numba
@@ -54,7 +52,7 @@ ENV = "PLATOON_KERNEL"  # "compiled" (default) or "numpy"
 AVAILABLE = numba is not None
 OUT_SIZE = 16  # a VNF layer's output (module docstring)
 
-# the even Taylor series of A = sin t / t and B = (1 - cos t) / t^2 in t^2, as common/so3.py
+# the even Taylor series of A = sin t / t and B = (1 - cos t) / t^2 in t^2, as model/so3.py
 _SERIES = np.array(
     [[(-1) ** k / math.factorial(2 * k + 1), (-1) ** k / math.factorial(2 * k + 2)]
      for k in range(6)]
@@ -184,12 +182,12 @@ def _solve3(M, b):
 
 
 # ---------------------------------------------------------------------------------------------
-# The VNF layer (agent/vnf.py, leader/forefront.py)
+# The VNF layer (model/vnf.py, model/forefront.py)
 
 
 @_jit
 def velocity_and_acceleration(R, s, s_dot, w):
-    """p_dot = R s e1, p_ddot = R_col1 s_dot + s (w3 R_col2 - w2 R_col3) (agent.vnf)."""
+    """p_dot = R s e1, p_ddot = R_col1 s_dot + s (w3 R_col2 - w2 R_col3) (model.vnf)."""
     p_dot = np.empty(3)
     p_ddot = np.empty(3)
     for i in range(3):
@@ -200,7 +198,7 @@ def velocity_and_acceleration(R, s, s_dot, w):
 
 @_jit
 def jerk(R, s, s_dot, w, w_dot, s_ddot):
-    """p_dddot = R (v_ddot + 2 w x v_dot + w_dot x v + w x (w x v)), v = s e1 (agent.vnf.jerk)."""
+    """p_dddot = R (v_ddot + 2 w x v_dot + w_dot x v + w x (w x v)), v = s e1 (model.vnf.jerk)."""
     t1 = 2.0 * s_dot * w[1] + s * w_dot[1]
     t2 = 2.0 * s_dot * w[2] + s * w_dot[2]
     sw0 = s * w[0]
@@ -213,7 +211,7 @@ def jerk(R, s, s_dot, w, w_dot, s_ddot):
 
 @_jit
 def roll_law(w_bar, s_ref, R, u_LI, theta, VG):
-    """(11)-(12), erratum E5: (u_LI_dot, theta_dot) (agent.vnf.roll_law)."""
+    """(11)-(12), erratum E5: (u_LI_dot, theta_dot) (model.vnf.roll_law)."""
     g = VG[9]
     a2 = s_ref * w_bar[2] - g * R[2, 1]
     a3 = -s_ref * w_bar[1] - g * R[2, 2]
@@ -225,7 +223,7 @@ def roll_law(w_bar, s_ref, R, u_LI, theta, VG):
 
 @_jit
 def twist_rate(pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, VG):
-    """Stage A, (10), (14) corrected (E1), (11)-(12), (16) (agent.vnf.twist_rate) for follower
+    """Stage A, (10), (14) corrected (E1), (11)-(12), (16) (model.vnf.twist_rate) for follower
     (p, R, s, w, u_LI, theta) of a predecessor at pp with velocity pp_dot, acceleration pp_ddot.
     Returns (w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl)."""
     k_h = VG[4]
@@ -258,7 +256,7 @@ def twist_rate(pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, VG):
 @_jit
 def speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y, y_dot,
                s_ref, s_ref_dot, wl, VG):  # fmt: skip
-    """Stage B, (18) with erratum E2: s_ddot (agent.vnf.speed_rate, reference_speed_ddot)."""
+    """Stage B, (18) with erratum E2: s_ddot (model.vnf.speed_rate, reference_speed_ddot)."""
     k_h, gamma1, k1, gamma2, k2 = VG[4], VG[5], VG[6], VG[7], VG[8]
     _, p_f_ddot = velocity_and_acceleration(R, s, s_dot, w)
     h_ddot = pp_ddot - p_f_ddot - _rot(R, _cross(w, wl) + _cross(w_dot, l))
@@ -274,7 +272,7 @@ def speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, 
 
 @_jit
 def exp_so3(phi):
-    """exp(hat(phi)) by Rodrigues' formula with common/so3.py's series below t^2 = 0.01."""
+    """exp(hat(phi)) by Rodrigues' formula with model/so3.py's series below t^2 = 0.01."""
     t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
     if t2 < 0.01:
         A = 0.0
@@ -284,7 +282,7 @@ def exp_so3(phi):
             A += power * _SERIES[k, 0]
             B += power * _SERIES[k, 1]
             power *= t2
-    else:  # t2 >= 0.01: common.so3.exp's "small" branch (t2 < 1e-8) cannot apply
+    else:  # t2 >= 0.01: model.so3.exp's "small" branch (t2 < 1e-8) cannot apply
         t = math.sqrt(t2)
         A = math.sin(t) / t
         B = (1.0 - math.cos(t)) / (t * t)
@@ -307,7 +305,7 @@ def exp_so3(phi):
 
 @_jit
 def step(p, R, s, s_dot, w, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt):
-    """Explicit Euler of (1) and the update laws, R <- R exp(dt hat(w)) (agent.vnf.step).
+    """Explicit Euler of (1) and the update laws, R <- R exp(dt hat(w)) (model.vnf.step).
     Returns the next (p, R, s, s_dot, w, u_LI, theta)."""
     v = np.zeros(3)
     v[0] = s
@@ -382,7 +380,7 @@ def follower_layer(p, R, s, s_dot, w, u_LI, theta,
 @_jit
 def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, eta, chain_form, VG):
     """The VNF layer of the forefront VNF N_1 from the operator input u_user = u and its rate
-    (leader.forefront.leader_update with the scales eta = (eta1, eta2, eta3)); its jerk takes
+    (model.forefront.leader_update with the scales eta = (eta1, eta2, eta3)); its jerk takes
     the chain form jerk(w_dot, 0) + R e1 s_ddot if ``chain_form``. Returns the output array with
     s_ref_dot = eta1 u1 last."""
     k1, gamma2, k2 = VG[6], VG[7], VG[8]
@@ -408,12 +406,12 @@ def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, eta, chain_form,
 
 
 # ---------------------------------------------------------------------------------------------
-# The local layer (agent/local_control.py)
+# The local layer (model/local_control.py)
 
 
 @_jit
 def aero_jacobian(v, LG):
-    """d f_v / d v with the estimated coefficients (erratum E4; common.airframe.aero_jacobian)."""
+    """d f_v / d v with the estimated coefficients (erratum E4; model.airframe.aero_jacobian)."""
     k = 0.5 * LG[9] * LG[10]
     C0_Z, Ca_Z, Cb_Y, C0_X, CA_X = LG[11], LG[12], LG[13], LG[14], LG[15]
     speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -467,7 +465,7 @@ def _null_vector(G):
 @_jit
 def local_layer(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
                 p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, LG):  # fmt: skip
-    """The local control layer (21)-(27) of one UAV (agent.local_control.local_control):
+    """The local control layer (21)-(27) of one UAV (model.local_control.local_control):
     returns (ok, u) with u = (f_t_dot, omega_B). ``ok`` is False when G1 is not well
     conditioned (RANK3_MIN): the caller then runs the numpy code's SVD form of (27)."""
     b_a, k_a, eps, gamma, k = LG[0], LG[1], LG[2], LG[3], LG[4]
@@ -501,7 +499,7 @@ def local_layer(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
     d3[1] -= k_s * (0.0 - R_BN[1, 0])
     d3[2] -= k_s * (0.0 - R_BN[2, 0])
 
-    # (27) with rank(G1) = 3 (agent.local_control._hierarchy_rank3)
+    # (27) with rank(G1) = 3 (model.local_control._hierarchy_rank3)
     nv = _null_vector(G1)
     M = _matmul(G1, G1.T)
     det = nv[0] * nv[0] + nv[1] * nv[1] + nv[2] * nv[2] + nv[3] * nv[3]
@@ -534,17 +532,3 @@ def local_layer(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
     for i in range(4):
         u[i] = u1[i] + nv[i] * gain
     return True, u
-
-
-def compile_all() -> float:
-    """Compile (or load from the cache) every entry point on the argument types an agent passes
-    them (agent.core.kernel_warm_up), unless the agents will not use the kernel (:func:`wanted`).
-    A supervisor calls it before it starts its agents: the first run on a machine compiles for
-    about 12 s here, later runs load the cache in about 0.2 s. Returns the seconds it took."""
-    if not wanted():
-        return 0.0
-    from agent.core import kernel_warm_up
-
-    t0 = time.perf_counter()
-    kernel_warm_up()
-    return time.perf_counter() - t0

@@ -67,7 +67,7 @@ its followers see is its VNF, not its UAV, so the VNF is continued rather than r
     3. if its newest own VnfMsg not after k0 (with the VNF run ahead, usually the one of k0
        itself) is at most ``--rejoin-max-age`` simulated seconds old (default 5 s), the
        VNF continues from it, carried to k0 by agent/core.coast: Euler steps with its own rates
-       held for up to 10 ticks (tools.simulation.propagate, the short-delay predictor; its first
+       held for up to 10 ticks (model.tick.propagate, the short-delay predictor; its first
        step is exactly the one the agent would have taken), then with its twist held instead.
        Holding the rates over a long outage lets the body rate drift by w_dot per second; the
        followers that waited meanwhile carry their VNFs the same way when they jump (see Gaps),
@@ -83,8 +83,8 @@ rejoin: 0.11 m (rates held 10 ticks, then coasting), 0.09 m (coasting at once), 
 held throughout), 0.59 m (VNF placed on its UAV). For a gap of a few ticks holding the rates is
 ten times closer to the undisturbed run than coasting at once, hence the 10 ticks.
 
-Faults (``--faults``, common/faults.py; without it none of this runs and the agent behaves as
-above). The agent becomes the receiving end of its two links exactly as tools/sim_links.py is in
+Faults (``--faults``, model/faults.py; without it none of this runs and the agent behaves as
+above). The agent becomes the receiving end of its two links exactly as model/links.py is in
 the simulation, so a faulty run reproduces ``platoon sim --faults`` (tests/test_runtime_faults.py):
     links      ``vnf/<j-1>`` (base delay = the pattern's lag; agent 1: ``leader/cmd``, base 0)
                and ``uav/<j>/state`` (base 0), each a common.roles.FaultyLink: every physically
@@ -95,7 +95,7 @@ the simulation, so a faulty run reproduces ``platoon sim --faults`` (tests/test_
                tick k, and use the message the link holds, at its age: ``hold`` uses it as is,
                ``propagate`` carries it forward by its age with the predecessor's own rates
                (the faults file's ``[receiver]``, else ``information.predictor``); past
-               ``staleness_ticks`` the follower flies safe flight (agent/safe_flight.py: level,
+               ``staleness_ticks`` the follower flies safe flight (model/safe_flight.py: level,
                constant speed) until fresh data returns. Then the same for its airframe state
                (the world is the clock: no deadline), the local layer with the state the link
                holds, UavCmdMsg(k);
@@ -128,7 +128,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
-from agent.core import (
+from platoon.agent.core import (
     AgentParams,
     AgentState,
     VnfUpdate,
@@ -147,13 +147,11 @@ from agent.core import (
     vnf_update,
     warm_up,
 )
-from common import keys
-from common.bus import Bus, BusError, Publisher, Subscription
-from common.cpu_budget import CpuBudget
-from common.faults import Faults, ReceiverPolicy
-from common.roles import POLL_S, FaultyLink, Refusals, publish_event
-from common.scenario import Scenario
-from common.wire import (
+from platoon.common import keys
+from platoon.common.bus import Bus, BusError, Publisher, Subscription
+from platoon.common.cpu_budget import CpuBudget
+from platoon.common.roles import POLL_S, FaultyLink, Refusals, publish_event
+from platoon.common.wire import (
     MAX_BATCH,
     DecodeError,
     EncodeError,
@@ -166,6 +164,8 @@ from common.wire import (
     encode,
     encode_batch,
 )
+from platoon.model.faults import Faults, ReceiverPolicy
+from platoon.model.scenario import Scenario
 
 log = logging.getLogger("platoon.agent")
 

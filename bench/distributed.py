@@ -46,9 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import psutil  # noqa: E402
-
-from common.cpu_budget import parse_summary  # noqa: E402
-from tools.supervisor import RunConfig, Supervisor  # noqa: E402
+from platoon.common.cpu_budget import parse_summary  # noqa: E402
+from platoon.tools.supervisor import RunConfig, Supervisor  # noqa: E402
 
 CASES = {
     "chain-max": ("chain", "max"),
@@ -381,12 +380,17 @@ def probe(
 
 def breakdown(n: int = 25) -> dict:
     """One follower's tick in process: compute and serialisation [us]."""
-    from agent.core import agent_params, agent_step, initial_agent_state_of
-    from common import wire
-    from common.scenario import load_scenario
-    from leader.main import leader_message
-    from leader.operator import operator_from_config
-    from world.core import initial_world_state_of, state_messages, world_measure, world_params
+    from platoon.agent.core import agent_params, agent_step, initial_agent_state_of
+    from platoon.common import wire
+    from platoon.leader.main import leader_message
+    from platoon.model.operator import operator_from_config
+    from platoon.model.scenario import load_scenario
+    from platoon.world.core import (
+        initial_world_state_of,
+        state_messages,
+        world_measure,
+        world_params,
+    )
 
     sc = load_scenario("paper", [f"n_uavs={n}"])
     w, wp = initial_world_state_of(sc), world_params(sc)

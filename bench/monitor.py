@@ -31,7 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.scenario import load_scenario  # noqa: E402
+from platoon.model.scenario import load_scenario  # noqa: E402
 
 
 def scenario(n: int, seconds: float):
@@ -39,9 +39,9 @@ def scenario(n: int, seconds: float):
 
 
 def cost(n: int, seconds: float, flush_ticks: int = 10) -> dict:
-    from monitor.dashboard import Dashboard, recording_id
-    from monitor.main import Monitor, config_from_scenario
-    from monitor.replay import sim_messages
+    from platoon.monitor.dashboard import Dashboard, recording_id
+    from platoon.monitor.main import Monitor, config_from_scenario
+    from platoon.monitor.replay import sim_messages
 
     sc = scenario(n, seconds)
     ticks = list(sim_messages(sc, "bench"))
@@ -91,7 +91,7 @@ def cost(n: int, seconds: float, flush_ticks: int = 10) -> dict:
 
 def publisher(pickle_path: str, endpoint: str, dt: float) -> None:
     """The child process: put every tick's messages at t0 + k dt (real time)."""
-    from common.zenoh_bus import ZenohBus
+    from platoon.common.zenoh_bus import ZenohBus
 
     with open(pickle_path, "rb") as f:
         ticks = pickle.load(f)
@@ -168,8 +168,8 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def live(n: int, seconds: float) -> dict:
-    from common.router import free_port
-    from monitor.replay import sim_messages
+    from platoon.common.router import free_port
+    from platoon.monitor.replay import sim_messages
 
     sc = scenario(n, seconds)
     run = "bench-live"
@@ -182,12 +182,14 @@ def live(n: int, seconds: float) -> dict:
         pk.write_bytes(pickle.dumps(ticks))
         out = Path(tmp) / "run"
         try:
-            router = _spawn("-m", "common.router", "--listen", endpoint, "--log-level", "WARNING")
+            router = _spawn(
+                "-m", "platoon.common.router", "--listen", endpoint, "--log-level", "WARNING"
+            )
             procs.append(router)
             _wait_line(router, "READY", 20, logs["router"])
             sets = [a for s in (f"n_uavs={n}", f"duration={seconds}") for a in ("--set", s)]
             mon = _spawn(
-                "-m", "monitor", "--run", run, "--connect", endpoint, "--out", str(out),
+                "-m", "platoon.monitor", "--run", run, "--connect", endpoint, "--out", str(out),
                 "--scenario", "paper", *sets,
             )  # fmt: skip
             procs.append(mon)

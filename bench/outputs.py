@@ -18,10 +18,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.scenario import load_scenario  # noqa: E402
-from tools.plots import plot_run  # noqa: E402
-from tools.simulation import run  # noqa: E402
-from tools.timeseries import write_timeseries  # noqa: E402
+from platoon.model.scenario import load_scenario  # noqa: E402
+from platoon.tools.plots import plot_run  # noqa: E402
+from platoon.tools.simulation import run  # noqa: E402
+from platoon.tools.timeseries import write_timeseries  # noqa: E402
 
 
 def timed(fn) -> float:

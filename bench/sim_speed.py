@@ -12,8 +12,8 @@ import argparse
 import statistics
 import time
 
-from common.scenario import load_scenario
-from tools.simulation import run
+from platoon.model.scenario import load_scenario
+from platoon.tools.simulation import run
 
 
 def measure(n: int, seconds: float, pattern: str) -> float:

@@ -1,2 +1,3 @@
-"""What every platoon process shares: SO(3) helpers, airframe parameters and aerodynamics,
-scenario configuration and (later) the wire messages. See docs/SYMBOLS.md for the symbol table."""
+"""Messages and transport, the layer between the model and the roles: the wire format, the key
+scheme, the bus (in memory and over Zenoh), the embedded router and what every role process
+shares at start-up."""

@@ -10,8 +10,8 @@ Keys used besides common/keys.py:
 
     platoon/<run>/world/tick   TickMsg   world -> leader (and any observer): tick k has started
 
-The fault shell (``--faults FILE``, common/faults.py). A role given a faults file runs each of
-its receiving links through :class:`FaultyLink`, the transport-side twin of tools/sim_links.py:
+The fault shell (``--faults FILE``, model/faults.py). A role given a faults file runs each of
+its receiving links through :class:`FaultyLink`, the transport-side twin of model/links.py:
 every physically received message of tick m is decoded, checked and handed to the link's seeded
 transform (``LinkReceiver.send(m)``, in tick order); at tick k the role calls
 ``release(k)`` and uses the message the link is ``holding``. Because a role releases tick k only
@@ -37,13 +37,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from common import keys
-from common.bus import Bus, BusError, Publisher
-from common.faults import Faults, LinkReceiver, link_seed, load_faults
-from common.lifeline import tie_to_supervisor
-from common.scenario import Scenario, ScenarioError, load_scenario
-from common.wire import (
+from platoon.common import keys
+from platoon.common.bus import Bus, BusError, Publisher
+from platoon.common.lifeline import tie_to_supervisor
+from platoon.common.wire import (
     MAX_LONG_TEXT,
     DecodeError,
     EncodeError,
@@ -52,6 +49,8 @@ from common.wire import (
     decode,
     encode,
 )
+from platoon.model.faults import Faults, LinkReceiver, link_seed, load_faults
+from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 
 POLL_S = 0.05  # [s] longest wait between checks of the stop flag
 
@@ -104,7 +103,7 @@ def add_faults_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--faults",
         metavar="NAME_OR_PATH",
-        help="fault scenario (common/faults.py): a shipped name from tools/faults or a .toml "
+        help="fault scenario (model/faults.py): a shipped name from model/fault_plans or a .toml "
         "path; the link faults and the receiver policy apply to this process's receiving links "
         "(process faults are the supervisor's). Without it the process runs as without faults.",
     )
@@ -129,16 +128,16 @@ def parse_pace(text: str) -> float | None:
 
 
 def _faults_dir() -> Path:
-    return Path(str(resources.files("tools").joinpath("faults")))
+    return Path(str(resources.files("platoon.model").joinpath("fault_plans")))
 
 
 def shipped_faults() -> list[str]:
-    """Names of the fault scenarios shipped in tools/faults, sorted."""
+    """Names of the fault scenarios shipped in model/fault_plans, sorted."""
     return sorted(p.stem for p in _faults_dir().glob("*.toml"))
 
 
 def resolve_faults_path(name_or_path: str | os.PathLike[str]) -> Path:
-    """A bare name ("delay2-loss20") -> the shipped tools/faults/delay2-loss20.toml; anything
+    """A bare name ("delay2-loss20") -> the shipped model/fault_plans/delay2-loss20.toml; anything
     else is a path. ScenarioError for an unknown name."""
     text = os.fspath(name_or_path)
     if text and os.sep not in text and "/" not in text and not text.endswith(".toml"):
@@ -154,12 +153,12 @@ def resolve_faults_path(name_or_path: str | os.PathLike[str]) -> Path:
 
 def faults_for(scenario: Scenario, name_or_path: str | None) -> tuple[Faults | None, Path | None]:
     """The faults file of ``--faults`` (None: no faults), checked against the scenario (VNF-link
-    faults need a stale-tolerant pattern; tools.simulation.make_context); ScenarioError."""
+    faults need a stale-tolerant pattern; model.tick.make_context); ScenarioError."""
     if name_or_path is None:
         return None, None
     path = resolve_faults_path(name_or_path)
     faults = load_faults(path)
-    from tools.simulation import make_context  # the simulation's rules for a faulty run
+    from platoon.model.tick import make_context  # the simulation's rules for a faulty run
 
     make_context(scenario, faults)
     return faults, path
@@ -235,7 +234,10 @@ def run_role(
     log = logging.getLogger(f"platoon.{role.split('/')[0]}")
     stop = install_stop_signals()
     tie_to_supervisor()
-    from common.zenoh_bus import ZenohBus, lower_tx_priority  # the one module importing zenoh
+    from platoon.common.zenoh_bus import (  # the one module importing zenoh
+        ZenohBus,
+        lower_tx_priority,
+    )
 
     try:
         with ZenohBus(connect, stop=stop) as bus:
@@ -314,7 +316,7 @@ CORRUPT_EXTRA_BYTES = 3  # bytes flipped besides the first one after the map hea
 
 
 def link_name(run: str, key: str) -> str:
-    """A link's name for common/faults.py: its key relative to the run prefix
+    """A link's name for model/faults.py: its key relative to the run prefix
     (``platoon/r/vnf/12`` -> ``vnf/12``)."""
     prefix = keys.run_prefix(run) + "/"
     if not key.startswith(prefix):
@@ -350,7 +352,7 @@ class FaultyLink:
     decode refuse it. ``holding()`` is the message the receiver uses at that tick: the newest
     accepted delivery (until the first: the sender's tick-0 message), or None if that message
     was never physically received (a late joiner). Only the messages the transform may still
-    deliver or hold are stored. A link no rule matches is ideal, as in tools/sim_links.py: it
+    deliver or hold are stored. A link no rule matches is ideal, as in model/links.py: it
     holds the message of tick max(k - base_delay, 0), without running the transform.
     """
 
@@ -378,7 +380,7 @@ class FaultyLink:
             seed=faults.seed,
             base_delay=base_delay,
         )
-        # a link without rules is ideal, as in tools/sim_links.py: at tick k it holds the
+        # a link without rules is ideal, as in model/links.py: at tick k it holds the
         # message of tick max(k - base_delay, 0) (in a complete run; else the newest one due),
         # what the transform without an active rule gives, without running it
         self.ideal = not self.rx.rules

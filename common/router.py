@@ -23,9 +23,8 @@ from collections.abc import Sequence
 from typing import Any, Self
 
 import zenoh
-
-from common.lifeline import tie_to_supervisor
-from common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
+from platoon.common.lifeline import tie_to_supervisor
+from platoon.common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
 
 log = logging.getLogger("platoon.router")
 

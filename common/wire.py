@@ -8,7 +8,7 @@ on the way. Arrays travel as flat lists of
 float64 (row-major) and come back as read-only float64 numpy arrays of the right shape; msgpack
 keeps float64 exactly, so a round trip is bit-identical (``-0.0`` included).
 
-Symbols (NED inertial frame {O}, see docs/SYMBOLS.md and common/states.py):
+Symbols (NED inertial frame {O}, see docs/SYMBOLS.md and model/states.py):
 
     VnfMsg        state of VNF j and its tick rates, what follower j+1 needs (Sec. II-III)
     UavStateMsg   world -> agent j: the measured state of UAV j

@@ -70,8 +70,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, Self
 
 import zenoh
-
-from common.bus import (
+from platoon.common.bus import (
     DELETE,
     PUT,
     BusError,

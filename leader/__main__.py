@@ -9,9 +9,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.roles import add_common_arguments, parse_pace, run_role, scenario_from_args
-from leader.assists import ASSIST_NAMES, Assists, load_assists, with_overrides
-from leader.main import (
+from platoon.common.roles import add_common_arguments, parse_pace, run_role, scenario_from_args
+from platoon.leader.assists import ASSIST_NAMES, Assists, load_assists, with_overrides
+from platoon.leader.main import (
     DEFAULT_BLOCK_TICKS,
     DEFAULT_LOOKAHEAD_TICKS,
     GAMEPAD,
@@ -22,7 +22,7 @@ from leader.main import (
     LeaderConfig,
     main,
 )
-from leader.stick import StickFilter
+from platoon.leader.stick import StickFilter
 
 
 def operator_arg(text: str) -> tuple[str, str | None]:
@@ -192,7 +192,7 @@ def _finish(result, stop) -> int:
 
 
 def _keyboard(config: LeaderConfig, args) -> int:
-    from leader.keyboard import HELP, KeyboardInput, KeyMap, TerminalError, TerminalKeys
+    from platoon.leader.keyboard import HELP, KeyboardInput, KeyMap, TerminalError, TerminalKeys
 
     try:
         keymap = KeyMap() if args.key_hold is None else KeyMap(hold_s=args.key_hold)
@@ -215,8 +215,8 @@ def _keyboard(config: LeaderConfig, args) -> int:
 
 
 def _gamepad(config: LeaderConfig, args) -> int:
-    from leader.gamepad import GamepadInput, GamepadUnavailable, open_gamepad
-    from leader.keyboard import TerminalError, TerminalKeys
+    from platoon.leader.gamepad import GamepadInput, GamepadUnavailable, open_gamepad
+    from platoon.leader.keyboard import TerminalError, TerminalKeys
 
     with contextlib.ExitStack() as stack:
         try:

@@ -10,7 +10,7 @@ NED e3 down) and its rate are exact functions of the attitude R_N and the body r
     sin(gamma) = -e3^T R e1
     cos(gamma) gamma_dot = R32 w2 - R31 w3            (R31 = R[2, 1], R32 = R[2, 2], 0-based)
 
-and the forefront law (leader/forefront.py) sets w2 = -eta3 u3, w3 = -eta2 u2 as references, so a
+and the forefront law (model/forefront.py) sets w2 = -eta3 u3, w3 = -eta2 u2 as references, so a
 wanted gamma_dot gives the pitch command
 
     u3 = (R31 eta2 u2 - cos(gamma) gamma_dot) / (R32 eta3)     (needs R32 > R32_MIN: bank < ~72 deg)
@@ -51,8 +51,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-
-from common.gains import OperatorScale
+from platoon.model.gains import OperatorScale
 
 GROUND_FLOOR, LEVEL, SPEED_FLOOR = "ground-floor", "level", "speed-floor"
 ASSIST_NAMES = (LEVEL, GROUND_FLOOR, SPEED_FLOOR)

@@ -151,7 +151,7 @@ class GamepadInput:
         axes, buttons = self.pad.read()
         target, quit_ = axes_targets(axes, buttons, self.gmap)
         if self.term is not None:
-            from leader.keyboard import LEVEL, QUIT, parse_keys
+            from platoon.leader.keyboard import LEVEL, QUIT, parse_keys
 
             keys, _ = parse_keys(self.term.read())
             quit_ = quit_ or QUIT in keys

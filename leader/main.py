@@ -19,7 +19,7 @@ bridge). Announcements are decoded and checked (LinkGuard: in tick order, no
 duplicate); refusals are counted and logged. Liveliness token ``platoon/<run>/alive/leader``.
 
 Operators:
-    script       the scenario's operator (leader/operator.py: its scripted segments, or its trace
+    script       the scenario's operator (model/operator.py: its scripted segments, or its trace
                  if operator.kind = "trace"): (u, u_dot) = operator.command(op, k dt), the call
                  tools/simulation.step makes. Stateless between ticks (u_user is a function of
                  time), so a restarted leader is exact at once.
@@ -45,7 +45,7 @@ Every session with --record FILE (live operators: always; default
 was published, one row per tick, replayable with ``--operator trace:FILE`` or
 ``platoon sim SCENARIO --set operator.kind=trace --set operator.file=FILE
 --set operator.segments=[]``. Sampled at every tick, the replay's u is exact at every tick and
-its u_dot is the clamped cubic spline's (leader/operator.py), which differs from the filter's by
+its u_dot is the clamped cubic spline's (model/operator.py), which differs from the filter's by
 a little near the kinks of u_ddot (tests/test_operator_station.py bounds the effect).
 
 It exits with status 0 after tick n_ticks (or when the operator quits).
@@ -64,12 +64,10 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-
-from common import keys
-from common.bus import DELETE, Bus, BusError
-from common.roles import POLL_S, Refusals, publish_event, world_tick_key
-from common.scenario import Scenario
-from common.wire import (
+from platoon.common import keys
+from platoon.common.bus import DELETE, Bus, BusError
+from platoon.common.roles import POLL_S, Refusals, publish_event, world_tick_key
+from platoon.common.wire import (
     DecodeError,
     LeaderCmdMsg,
     LinkGuard,
@@ -80,10 +78,8 @@ from common.wire import (
     decode_many,
     encode,
 )
-from leader.assists import Assists, LeaderView, assist_changes, leader_view_of
-from leader.operator import Operator, TraceWriter, operator_from_config
-from leader.operator import command as operator_command
-from leader.station import (
+from platoon.leader.assists import Assists, LeaderView, assist_changes, leader_view_of
+from platoon.leader.station import (
     LinkHealth,
     StationParams,
     Status,
@@ -92,7 +88,10 @@ from leader.station import (
     platoon_errors,
     reported_assists,
 )
-from leader.stick import StickFilter, stick_rest
+from platoon.leader.stick import StickFilter, stick_rest
+from platoon.model.operator import Operator, TraceWriter, operator_from_config
+from platoon.model.operator import command as operator_command
+from platoon.model.scenario import Scenario
 
 log = logging.getLogger("platoon.leader")
 

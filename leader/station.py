@@ -17,10 +17,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-
-from common.gains import OperatorScale
-from leader.assists import ASSIST_NAMES, Assists, LeaderView, shape
-from leader.stick import StickFilter, StickState, stick_step
+from platoon.leader.assists import ASSIST_NAMES, Assists, LeaderView, shape
+from platoon.leader.stick import StickFilter, StickState, stick_step
+from platoon.model.gains import OperatorScale
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -1,6 +1,6 @@
 """The operator's stick: discrete inputs (keys, a digital pad) smoothed into u_user and its exact
 time derivative u_user_dot, as the forefront VNF needs them (Sec. IV: "u_user_dot, which is
-provided by the device and smooth enough"; leader/forefront.py differentiates w_ref with it).
+provided by the device and smooth enough"; model/forefront.py differentiates w_ref with it).
 
 Each axis of u_user = (u1, u2, u3) is a critically damped second-order filter of its target r
 (a step function of time: a key pressed, a stick released, an assist's shaped command):

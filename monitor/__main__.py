@@ -28,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import keys
+from platoon.common import keys
 
 log = logging.getLogger("platoon.monitor")
 
@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _scenario(args: argparse.Namespace, parser: argparse.ArgumentParser):
-    from common.scenario import ScenarioError, load_scenario
+    from platoon.model.scenario import ScenarioError, load_scenario
 
     source = args.scenario
     if source is None:
@@ -123,16 +123,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_wait_ticks is not None and args.max_wait_ticks < 1:
         parser.error(f"--max-wait-ticks must be >= 1, got {args.max_wait_ticks}")
     waits = {} if args.max_wait_ticks is None else {"max_wait_ticks": args.max_wait_ticks}
-    from common.roles import run_role
+    from platoon.common.roles import run_role
 
     scenario = _scenario(args, parser)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
     def body(bus, ready, stop) -> None:
-        from monitor.main import RRD_NAME, config_from_scenario
-        from monitor.main import main as monitor_main
-        from monitor.viewer import NativeViewer, WebViewer, has_display
+        from platoon.monitor.main import RRD_NAME, config_from_scenario
+        from platoon.monitor.main import main as monitor_main
+        from platoon.monitor.viewer import NativeViewer, WebViewer, has_display
 
         viewer = None
         grpc_url = None

@@ -54,8 +54,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-
-from monitor.quantities import TickFigures
+from platoon.monitor.quantities import TickFigures
 
 APP_ID = "platoon"
 TICK = "tick"

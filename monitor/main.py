@@ -42,12 +42,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from common import keys, wire
-from common.bus import DELETE, Bus
-from monitor.dashboard import Poses, TickSeries, concat_series
-from monitor.quantities import tick_figures
-from monitor.ticks import STATE, VNF, TickAssembler, TickFrame
+from platoon.common import keys, wire
+from platoon.common.bus import DELETE, Bus
+from platoon.monitor.dashboard import Poses, TickSeries, concat_series
+from platoon.monitor.quantities import tick_figures
+from platoon.monitor.ticks import STATE, VNF, TickAssembler, TickFrame
 
 log = logging.getLogger("platoon.monitor")
 
@@ -111,7 +110,7 @@ class MonitorConfig:
 
 
 def config_from_scenario(scenario, *, run: str, out: str | Path, **options) -> MonitorConfig:
-    """The monitor config of a run of ``scenario`` (common.scenario.Scenario)."""
+    """The monitor config of a run of ``scenario`` (model.scenario.Scenario)."""
     offsets = np.asarray(scenario.offsets, dtype=float).reshape(-1, 3)
     return MonitorConfig(
         run=run,
@@ -572,7 +571,7 @@ class Monitor:
 
 def _open_dashboard(config: MonitorConfig):
     """The dashboard on out/monitor.rrd; an earlier monitor.rrd (a restart) is carried over."""
-    from monitor.dashboard import Dashboard, camera, recording_id
+    from platoon.monitor.dashboard import Dashboard, camera, recording_id
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -687,7 +686,7 @@ def main(
             if stop.is_set():  # stopping (Ctrl-C, a failed run): no time for it; file kept
                 log.info("stopping: %s left uncompacted", RRD_NAME)
             else:
-                from monitor.viewer import optimize_rrd
+                from platoon.monitor.viewer import optimize_rrd
 
                 summary.optimized = optimize_rrd(Path(config.out) / RRD_NAME)
                 if summary.optimized:

@@ -8,7 +8,7 @@ run's own time series agree to float rounding:
     e_j     = p_Bj - p_Nj                          tracking error, {O} [m]
     v_B     = R_B^T p_B_dot, v_side = v_B(2)       body velocity, its sideways component [m/s]
     v       = R_B^T (p_B_dot - v_w)                relative wind in {B} [m/s]
-    alpha   = asin(v3 / |v|), beta = asin(v2 / |v|), airspeed = |v|   (common/airframe.py)
+    alpha   = asin(v3 / |v|), beta = asin(v2 / |v|), airspeed = |v|   (model/airframe.py)
 """
 
 from __future__ import annotations
@@ -16,8 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from common.airframe import angle_of_attack, sideslip
+from platoon.model.airframe import angle_of_attack, sideslip
 
 
 def formation_error(vnf_p: np.ndarray, vnf_R: np.ndarray, offsets: np.ndarray) -> np.ndarray:

@@ -1,10 +1,10 @@
 """The messages an in-process simulation would put on the bus, tick by tick: what the world,
 the leader and the agents of a distributed run publish (common/keys.py, common/wire.py), made
-from tools.simulation so a test or benchmark can drive the monitor without the real roles and
+from model/tick.py so a test or benchmark can drive the monitor without the real roles and
 compare its recording with the simulation's own Recording.
 
 Per tick k, in the order the roles publish: the world's TickMsg (if the wire has it) and every
-UavStateMsg j (the measurement of tools.simulation.step), the leader's LeaderCmdMsg, every
+UavStateMsg j (the measurement of model.tick.step), the leader's LeaderCmdMsg, every
 VnfMsg j (state at tick k and its rates) and every UavCmdMsg j; after the last tick the world's
 ``end`` event.
 """
@@ -15,13 +15,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-
-from common import keys, wire
-from common.scenario import Scenario
-from leader.operator import command as operator_command
-from tools.simulation import SimState, initial_state, make_context, step
-from world.airframe import measure
-from world.wind import wind_velocity
+from platoon.common import keys, wire
+from platoon.model.dynamics import measure
+from platoon.model.operator import command as operator_command
+from platoon.model.scenario import Scenario
+from platoon.model.tick import SimState, initial_state, make_context, step
+from platoon.model.wind import wind_velocity
 
 Payloads = list[tuple[str, bytes]]
 

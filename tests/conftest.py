@@ -5,6 +5,6 @@ from __future__ import annotations
 
 
 def pytest_sessionstart(session) -> None:
-    from agent import kernel
+    from platoon.agent import core
 
-    kernel.compile_all()
+    core.compile_all()

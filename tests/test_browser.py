@@ -22,9 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from platoon.monitor import dashboard
 from test_monitor import children_of, distributed_run, listening_sockets
-
-from monitor import dashboard
 
 pytestmark = pytest.mark.integration
 
@@ -38,8 +37,7 @@ class DevTools:
 
     def __init__(self, profile: Path) -> None:
         import websocket  # websocket-client (the test extra)
-
-        from monitor.viewer import free_port
+        from platoon.monitor.viewer import free_port
 
         self.port = free_port()
         self.proc = subprocess.Popen(

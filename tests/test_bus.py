@@ -7,9 +7,8 @@ import threading
 import time
 
 import pytest
-
-from common import keys
-from common.bus import (
+from platoon.common import keys
+from platoon.common.bus import (
     DELETE,
     PUT,
     Bus,

@@ -133,7 +133,7 @@ def test_every_service_command_is_accepted_by_its_module():
             args = argv[3:]
         else:
             assert argv[0] == "platoon", f"{name}: unknown program {argv[0]}"
-            from tools.cli import build_parser
+            from platoon.tools.cli import build_parser
 
             parser, args = build_parser(), argv[1:]
         try:
@@ -145,8 +145,8 @@ def test_every_service_command_is_accepted_by_its_module():
 
 
 def test_the_two_agent_services_cover_every_uav_once():
-    from common.scenario import load_scenario
-    from tools.agents import parse_ids
+    from platoon.model.scenario import load_scenario
+    from platoon.tools.agents import parse_ids
 
     commands = service_commands()
     ids = [parse_ids(commands[s][commands[s].index("--ids") + 1]) for s in ("agents-a", "agents-b")]

@@ -5,8 +5,7 @@ from __future__ import annotations
 import time
 
 import pytest
-
-from common.cpu_budget import CpuBudget, parse_summary
+from platoon.common.cpu_budget import CpuBudget, parse_summary
 
 
 def _spin(seconds: float) -> None:

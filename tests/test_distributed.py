@@ -18,13 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from platoon.common import keys, wire
+from platoon.common.bus import LastValueCache
+from platoon.common.router import free_port
+from platoon.common.zenoh_bus import TX_NICE, ZenohBus
+from platoon.model.scenario import load_scenario
 from test_roles import SEGMENT, assert_reproduces, decode_run, reference
-
-from common import keys, wire
-from common.bus import LastValueCache
-from common.router import free_port
-from common.scenario import load_scenario
-from common.zenoh_bus import TX_NICE, ZenohBus
 
 pytestmark = pytest.mark.integration
 
@@ -101,7 +100,7 @@ def tx_nices(pid: int) -> set[int]:
 @pytest.fixture(scope="module")
 def router():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = Proc("common.router", "--listen", endpoint)
+    proc = Proc("platoon.common.router", "--listen", endpoint)
     try:
         proc.wait_for("READY", time.monotonic() + 15)
         yield endpoint
@@ -130,10 +129,10 @@ def start_roles(
     common = ["--scenario", "paper", "--run", run, "--connect", endpoint, "--log-level", "INFO"]
     for o in overrides:
         common += ["--set", o]
-    procs = [Proc("agent", *common, "--id", str(j)) for j in range(1, N + 1)]
+    procs = [Proc("platoon.agent", *common, "--id", str(j)) for j in range(1, N + 1)]
     if leader:
-        procs.append(Proc("leader", *common, "--pace", pace, *leader_args))
-    procs.append(Proc("world", *common, "--pace", pace, "--start-timeout", "30", *world))
+        procs.append(Proc("platoon.leader", *common, "--pace", pace, *leader_args))
+    procs.append(Proc("platoon.world", *common, "--pace", pace, "--start-timeout", "30", *world))
     return procs
 
 
@@ -225,7 +224,7 @@ def test_a_killed_agent_rejoins_over_zenoh(router):
             procs[1].popen.kill()  # agent 2
             procs[1].popen.wait(5)
             common = procs[1].args[1:]
-            procs.append(Proc("agent", *common, "--rejoin"))
+            procs.append(Proc("platoon.agent", *common, "--rejoin"))
             procs[-1].wait_for("READY", deadline)
             for p in procs[:1] + procs[2:]:
                 assert p.popen.wait(max(deadline - time.monotonic(), 0.1)) == 0, p.output()

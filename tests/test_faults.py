@@ -1,12 +1,11 @@
-"""Link faults as seeded transforms of a message stream (common/faults.py), their validation,
+"""Link faults as seeded transforms of a message stream (model/faults.py), their validation,
 and their effect on the in-process simulation."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from common.faults import (
+from platoon.model.faults import (
     Faults,
     LinkFault,
     LinkReceiver,
@@ -14,9 +13,9 @@ from common.faults import (
     faults_from_dict,
     load_faults,
 )
-from common.scenario import ScenarioError, load_scenario
-from tools.metrics import compute_metrics
-from tools.simulation import run
+from platoon.model.scenario import ScenarioError, load_scenario
+from platoon.tools.metrics import compute_metrics
+from platoon.tools.simulation import run
 
 DT = 0.01
 

@@ -4,11 +4,10 @@ driven by a smooth operator command, checked by finite differences."""
 from __future__ import annotations
 
 import numpy as np
-
-from common.gains import OperatorScale, VnfGains
-from common.so3 import exp
-from common.states import VnfState
-from leader.forefront import leader_update
+from platoon.model.forefront import leader_update
+from platoon.model.gains import OperatorScale, VnfGains
+from platoon.model.so3 import exp
+from platoon.model.states import VnfState
 
 G = 9.81
 GAINS = VnfGains()

@@ -1,5 +1,5 @@
-"""agent/kernel.py, the compiled tick, against the numpy code it repeats (agent/vnf.py,
-leader/forefront.py, agent/local_control.py, common/so3.py): every entry point on random states,
+"""agent/kernel.py, the compiled tick, against the numpy code it repeats (model/vnf.py,
+model/forefront.py, model/local_control.py, model/so3.py): every entry point on random states,
 every branch (chain form, stale and propagated predecessors, the head's two jerk forms, the
 ill-conditioned G1 that falls back to the SVD form), to round-off."""
 
@@ -9,25 +9,24 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from agent import kernel
-from agent.core import (
+from platoon.agent import kernel
+from platoon.agent.core import (
     AgentParams,
     agent_params,
     agent_step,
     initial_agent_state,
     vnf_message,
 )
-from agent.local_control import local_control
-from agent.vnf import FrameKinematics, velocity_and_acceleration
-from agent.vnf import step as vnf_step
-from common.airframe import ESTIMATED_AERO, Airframe
-from common.gains import LocalGains, VnfGains
-from common.scenario import load_scenario
-from common.so3 import exp
-from common.states import AirframeMeasurement, VnfRates, VnfState
-from common.wire import LeaderCmdMsg, UavStateMsg, decode, encode
-from tools.simulation import initial_state, make_context
+from platoon.common.wire import LeaderCmdMsg, UavStateMsg, decode, encode
+from platoon.model.airframe import ESTIMATED_AERO, Airframe
+from platoon.model.gains import LocalGains, VnfGains
+from platoon.model.local_control import local_control
+from platoon.model.scenario import load_scenario
+from platoon.model.so3 import exp
+from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
+from platoon.model.tick import initial_state, make_context
+from platoon.model.vnf import FrameKinematics, velocity_and_acceleration
+from platoon.model.vnf import step as vnf_step
 
 pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed")
 
@@ -240,7 +239,7 @@ def test_a_rejoined_agent_needs_no_new_compilation(paper):
     """The warm-up compiles every argument type a run passes, the rejoin's too: a state built
     from a decoded (read-only) VnfMsg once made numba compile a new specialisation mid-run,
     which stalled the rejoining agent for seconds in a fresh clone."""
-    from agent.core import kernel_warm_up, rejoin_state
+    from platoon.agent.core import kernel_warm_up, rejoin_state
 
     sc, platoon = paper
     kernel_warm_up()

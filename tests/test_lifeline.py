@@ -9,12 +9,12 @@ import os
 import subprocess
 import sys
 
-from common.lifeline import SUPERVISOR_PID_ENV, tie_to_supervisor
+from platoon.common.lifeline import SUPERVISOR_PID_ENV, tie_to_supervisor
 
 CHILD = """
 import signal, sys, time
 signal.signal(signal.SIGTERM, lambda *_: sys.exit(7))
-from common.lifeline import tie_to_supervisor
+from platoon.common.lifeline import tie_to_supervisor
 print(tie_to_supervisor(), flush=True)
 time.sleep(0.5)
 """

@@ -6,16 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from agent.local_control import local_control, objectives, pinv, solve_hierarchy
-from agent.vnf import kinematics
-from agent.vnf import step as vnf_step
-from common.airframe import ESTIMATED_AERO, TRUE_AERO, Airframe
-from common.gains import LocalGains
-from common.so3 import exp
-from common.states import AirframeCommand, AirframeState, VnfRates, VnfState
-from world.airframe import acceleration, level_trim, measure
-from world.airframe import step as airframe_step
+from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, Airframe
+from platoon.model.dynamics import acceleration, level_trim, measure
+from platoon.model.dynamics import step as airframe_step
+from platoon.model.gains import LocalGains
+from platoon.model.local_control import local_control, objectives, pinv, solve_hierarchy
+from platoon.model.so3 import exp
+from platoon.model.states import AirframeCommand, AirframeState, VnfRates, VnfState
+from platoon.model.vnf import kinematics
+from platoon.model.vnf import step as vnf_step
 
 AIRFRAME = Airframe()
 GAINS = LocalGains()
@@ -206,7 +205,7 @@ def test_local_control_shapes(n):
 def test_rank3_form_of_27_equals_the_literal_svd_form():
     """The fast path is exactly (27): compare with the literal SVD form on random states and on
     hand-made cases where the second objective is inactive."""
-    from agent.local_control import _hierarchy_rank3, _hierarchy_svd, _null_vector
+    from platoon.model.local_control import _hierarchy_rank3, _hierarchy_svd, _null_vector
 
     rng = np.random.default_rng(9)
     n = 200

@@ -20,17 +20,16 @@ import msgpack
 import numpy as np
 import pytest
 import rerun as rr
-
-from common import keys, wire
-from common.bus import InMemoryHub
-from common.scenario import load_scenario
-from monitor import dashboard
-from monitor.main import MonitorConfig, agent_of, config_from_scenario
-from monitor.main import main as monitor_main
-from monitor.replay import sim_messages
-from monitor.ticks import TickAssembler
-from monitor.viewer import WebViewer
-from tools.simulation import run as sim_run
+from platoon.common import keys, wire
+from platoon.common.bus import InMemoryHub
+from platoon.model.scenario import load_scenario
+from platoon.monitor import dashboard
+from platoon.monitor.main import MonitorConfig, agent_of, config_from_scenario
+from platoon.monitor.main import main as monitor_main
+from platoon.monitor.replay import sim_messages
+from platoon.monitor.ticks import TickAssembler
+from platoon.monitor.viewer import WebViewer
+from platoon.tools.simulation import run as sim_run
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "mon-test"
@@ -331,9 +330,9 @@ def test_link_colour_follows_h():
 
 
 def test_the_roles_in_threads_match_the_simulation(tmp_path):
-    agent_main = pytest.importorskip("agent.main")
-    leader_main = pytest.importorskip("leader.main")
-    world_main = pytest.importorskip("world.main")
+    agent_main = pytest.importorskip("platoon.agent.main")
+    leader_main = pytest.importorskip("platoon.leader.main")
+    world_main = pytest.importorskip("platoon.world.main")
     sc = scenario(n=3, duration=1.0)
     hub = InMemoryHub()
     mon = Runner(hub, monitor_config(sc, tmp_path))
@@ -730,8 +729,8 @@ def distributed_run(
 ):
     """A router, the monitor (with --web or not) and ``platoon run`` joining that router; returns
     (run folder, monitor Proc still running if web, web url or None)."""
-    pytest.importorskip("tools.supervisor")
-    from common.router import free_port
+    pytest.importorskip("platoon.tools.supervisor")
+    from platoon.common.router import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = f"mon-{os.getpid()}-{int(time.time() * 1e3) % 100000}"
@@ -740,14 +739,20 @@ def distributed_run(
     set_args = [a for s in sets for a in ("--set", s)]
     procs: list[Proc] = []
     router = Proc(
-        sys.executable, "-m", "common.router", "--listen", endpoint, "--log-level", "WARNING"
+        sys.executable,
+        "-m",
+        "platoon.common.router",
+        "--listen",
+        endpoint,
+        "--log-level",
+        "WARNING",
     )
     procs.append(router)
     try:
         router.wait_for("READY", 20)
         mon = Proc(
-            sys.executable, "-m", "monitor", "--run", run, "--connect", endpoint, "--out", str(out),
-            "--scenario", "paper", *set_args, *(["--web"] if web else []),
+            sys.executable, "-m", "platoon.monitor", "--run", run, "--connect", endpoint,
+            "--out", str(out), "--scenario", "paper", *set_args, *(["--web"] if web else []),
             *(["--viewer"] if viewer else []), drop_env=("DISPLAY", "WAYLAND_DISPLAY"),
         )  # fmt: skip
         procs.append(mon)
@@ -755,8 +760,8 @@ def distributed_run(
         mon.wait_for("READY", 60)
         # this test runs its own monitor on the run folder: not a second one (--no-monitor)
         sup = Proc(
-            sys.executable, "-m", "tools", "run", "paper", "--connect", endpoint, "--run-id", run,
-            "--out", str(out), "-q", "--no-plots", "--no-monitor", *set_args,
+            sys.executable, "-m", "platoon.tools", "run", "paper", "--connect", endpoint,
+            "--run-id", run, "--out", str(out), "-q", "--no-plots", "--no-monitor", *set_args,
         )  # fmt: skip
         procs.append(sup)
         assert sup.popen.wait(240) == 0, "\n".join(sup.lines[-40:])
@@ -801,7 +806,7 @@ def test_a_real_distributed_run_is_recorded_tick_by_tick(tmp_path):
 
 
 def test_the_sim_recording_has_the_monitors_entities_and_values(tmp_path, replayed):
-    from tools.rrd_export import write_rrd
+    from platoon.tools.rrd_export import write_rrd
 
     sc, _, _, run_rrd, _, _ = replayed
     result = sim_run(sc)
@@ -815,7 +820,7 @@ def test_the_sim_recording_has_the_monitors_entities_and_values(tmp_path, replay
 
 
 def test_the_sim_recording_keeps_full_rate_worst_cases(tmp_path):
-    from tools.rrd_export import write_rrd
+    from platoon.tools.rrd_export import write_rrd
 
     sc = scenario(3, 0.5, "output.record_every=4")
     result = sim_run(sc)
@@ -857,7 +862,7 @@ def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path
 
 _PESTERED = """
 import queue, signal, sys, threading, time
-from monitor.main import _Receiver
+from platoon.monitor.main import _Receiver
 
 class Never:  # a subscription that never delivers
     closed = False

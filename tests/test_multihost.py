@@ -26,11 +26,10 @@ import time
 from pathlib import Path
 
 import pytest
-
-from common.scenario import load_scenario
-from tools.simulation import run as simulate
-from tools.supervisor import compare_recordings
-from tools.timeseries import read_timeseries
+from platoon.model.scenario import load_scenario
+from platoon.tools.simulation import run as simulate
+from platoon.tools.supervisor import compare_recordings
+from platoon.tools.timeseries import read_timeseries
 
 ROOT = Path(__file__).resolve().parents[1]
 SETS = ["--set", "n_uavs=4", "--set", "duration=2.5", "--set", "operator.segments=[]"]
@@ -184,7 +183,7 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
     common = ["--scenario", "paper", *SETS, "--run", run_id, "--connect", ENDPOINT]
     try:
         hosts.create()
-        start(hosts.r, "router", "-m", "common.router", "--listen", ENDPOINT).wait_ready(20)
+        start(hosts.r, "router", "-m", "platoon.common.router", "--listen", ENDPOINT).wait_ready(20)
         recorder = start(
             hosts.r,
             "recorder",
@@ -199,10 +198,14 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
             "90",
         )
         recorder.wait_ready(30)
-        agents_a = start(hosts.a, "agents-a", "-m", "tools", "agents", "--ids", "1-2", *common)
-        agents_b = start(hosts.b, "agents-b", "-m", "tools", "agents", "--ids", "3-4", *common)
-        start(hosts.r, "leader", "-m", "leader", *common)
-        world = start(hosts.r, "world", "-m", "world", *common, "--start-timeout", "60")
+        agents_a = start(
+            hosts.a, "agents-a", "-m", "platoon.tools", "agents", "--ids", "1-2", *common
+        )
+        agents_b = start(
+            hosts.b, "agents-b", "-m", "platoon.tools", "agents", "--ids", "3-4", *common
+        )
+        start(hosts.r, "leader", "-m", "platoon.leader", *common)
+        world = start(hosts.r, "world", "-m", "platoon.world", *common, "--start-timeout", "60")
         assert world.wait(90) == 0, (logs / "world.log").read_text()[-3000:]
         assert recorder.wait(60) == 0, (logs / "recorder.log").read_text()[-3000:]
         assert agents_a.wait(20) == 0, (logs / "agents-a.log").read_text()[-3000:]

@@ -100,10 +100,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
-
-from monitor import dashboard
-from monitor.main import LOG_FIRST
-from tools.timeseries import read_timeseries
+from platoon.monitor import dashboard
+from platoon.monitor.main import LOG_FIRST
+from platoon.tools.timeseries import read_timeseries
 
 try:  # tests/ is on sys.path under pytest's default (prepend) import mode
     from test_multihost import ROUTER_IP, Hosts, Proc, ip
@@ -327,7 +326,7 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
         probe = nft(hosts.a, "list", "tables", check=False)
         if probe.returncode != 0:
             pytest.skip(f"nft refused inside a namespace: {probe.stderr.strip()}")
-        start(hosts.r, "router", "-m", "common.router", "--listen", ENDPOINT).wait_ready(20)
+        start(hosts.r, "router", "-m", "platoon.common.router", "--listen", ENDPOINT).wait_ready(20)
         endpoint_b = ENDPOINT
         if case.loss_percent:
             for ns in (hosts.a, hosts.b):
@@ -382,13 +381,21 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
         for j in range(1, N_UAVS + 1):
             ns, ep = (hosts.a, ENDPOINT) if j <= 2 else (hosts.b, endpoint_b)
             agents.append(
-                start(ns, f"agent-{j}", "-m", "agent", "--id", str(j), *common(ep), *role)
+                start(ns, f"agent-{j}", "-m", "platoon.agent", "--id", str(j), *common(ep), *role)
             )
         for a in agents:
             a.wait_ready(30)
-        start(hosts.r, "leader", "-m", "leader", *common())
+        start(hosts.r, "leader", "-m", "platoon.leader", *common())
         world = start(
-            hosts.r, "world", "-m", "world", *common(), *role, *world_extra, "--start-timeout", "60"
+            hosts.r,
+            "world",
+            "-m",
+            "platoon.world",
+            *common(),
+            *role,
+            *world_extra,
+            "--start-timeout",
+            "60",
         )
         finish("world", world, case.duration * 10 + 60)
         if not strict and run.returncodes["world"] != 0:

@@ -7,9 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from common.scenario import OperatorConfig, Segment, load_scenario
-from leader.operator import (
+from platoon.model.operator import (
     ScriptedOperator,
     TraceOperator,
     command,
@@ -19,6 +17,7 @@ from leader.operator import (
     segment_profile,
     smoothstep,
 )
+from platoon.model.scenario import OperatorConfig, Segment, load_scenario
 
 SEG_A = Segment(start=1.0, end=4.0, ramp=0.8, u=(0.5, -1.0, 2.0))
 SEG_B = Segment(start=2.0, end=3.0, ramp=0.5, u=(-0.2, 0.3, 0.0))  # 2 ramp = length: no plateau

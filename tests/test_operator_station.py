@@ -19,16 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from agent.vnf import step as vnf_step
-from common import keys, wire
-from common.bus import InMemoryHub
-from common.gains import OperatorScale, VnfGains
-from common.roles import world_tick_key
-from common.scenario import load_scenario
-from common.states import VnfState
-from leader.__main__ import build_parser, operator_arg, trace_overrides
-from leader.assists import (
+from platoon.common import keys, wire
+from platoon.common.bus import InMemoryHub
+from platoon.common.roles import world_tick_key
+from platoon.leader.__main__ import build_parser, operator_arg, trace_overrides
+from platoon.leader.assists import (
     ASSIST_NAMES,
     GROUND_FLOOR,
     LEVEL,
@@ -47,8 +42,7 @@ from leader.assists import (
     shape,
     with_overrides,
 )
-from leader.forefront import leader_update
-from leader.gamepad import (
+from platoon.leader.gamepad import (
     GamepadInput,
     GamepadMap,
     GamepadUnavailable,
@@ -56,7 +50,7 @@ from leader.gamepad import (
     deadzone,
     open_gamepad,
 )
-from leader.keyboard import (
+from platoon.leader.keyboard import (
     DOWN,
     FASTER,
     LEFT,
@@ -71,11 +65,10 @@ from leader.keyboard import (
     parse_keys,
     press,
 )
-from leader.keyboard import LEVEL as LEVEL_KEY
-from leader.main import KEYBOARD, LeaderConfig
-from leader.main import main as leader_main
-from leader.operator import ScriptedOperator, command, load_trace
-from leader.station import (
+from platoon.leader.keyboard import LEVEL as LEVEL_KEY
+from platoon.leader.main import KEYBOARD, LeaderConfig
+from platoon.leader.main import main as leader_main
+from platoon.leader.station import (
     LinkHealth,
     StationParams,
     Status,
@@ -84,9 +77,15 @@ from leader.station import (
     platoon_errors,
     reported_assists,
 )
-from leader.stick import StickFilter, StickState, stick_bounds, stick_rest, stick_step
-from tools.simulation import initial_state, make_context
-from tools.simulation import run as simulate
+from platoon.leader.stick import StickFilter, StickState, stick_bounds, stick_rest, stick_step
+from platoon.model.forefront import leader_update
+from platoon.model.gains import OperatorScale, VnfGains
+from platoon.model.operator import ScriptedOperator, command, load_trace
+from platoon.model.scenario import load_scenario
+from platoon.model.states import VnfState
+from platoon.model.tick import initial_state, make_context
+from platoon.model.vnf import step as vnf_step
+from platoon.tools.simulation import run as simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 G = 9.81
@@ -399,7 +398,7 @@ def test_shaping_only_acts_when_it_must():
     assert shape(target, None, Assists(), SCALE) == (pytest.approx(target), ())
     # the pitch the assists solve for gives the wanted flight-path rate
     rng = np.random.default_rng(5)
-    from common.so3 import exp
+    from platoon.model.so3 import exp
 
     for _ in range(20):
         R = exp(rng.normal(size=3) * 0.5)
@@ -815,8 +814,8 @@ def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
     stream it published."""
     if shutil.which("tmux") is None:
         pytest.skip("tmux is not installed (apt-get install tmux)")
-    from common.router import free_port
-    from common.zenoh_bus import ZenohBus
+    from platoon.common.router import free_port
+    from platoon.common.zenoh_bus import ZenohBus
 
     n, run = 3, f"tmux-{os.getpid()}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -827,16 +826,19 @@ def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
     procs: list[Proc] = []
     tmux = Tmux(f"platoon-station-{os.getpid()}")
     try:
-        router = Proc(tmp_path / "router.log", "common.router", "--listen", endpoint)
+        router = Proc(tmp_path / "router.log", "platoon.common.router", "--listen", endpoint)
         procs.append(router)
         router.wait_for("READY", 15)
         with ZenohBus(endpoint) as observer:
             cmd_sub = observer.subscribe(keys.leader_cmd(run))
             vnf_sub = observer.subscribe(keys.all_vnfs(run))
             for j in range(1, n + 1):
-                procs.append(Proc(tmp_path / f"agent{j}.log", "agent", *common, "--id", str(j)))
-            procs.append(Proc(tmp_path / "world.log", "world", *common, "--pace", "realtime",
-                              "--deadline-ms", "500", "--start-timeout", "40"))  # fmt: skip
+                procs.append(
+                    Proc(tmp_path / f"agent{j}.log", "platoon.agent", *common, "--id", str(j))
+                )
+            procs.append(Proc(tmp_path / "world.log", "platoon.world", *common,
+                              "--pace", "realtime", "--deadline-ms", "500",
+                              "--start-timeout", "40"))  # fmt: skip
             station = " ".join(
                 [f"cd {ROOT} && env PYTHONPATH={ROOT} PYTHONUNBUFFERED=1", sys.executable,
                  "-m leader", *common, "--operator keyboard --record", str(record),

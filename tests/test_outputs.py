@@ -9,11 +9,10 @@ import math
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
-from tools.metrics import DIVERGENCE_LIMIT_M, compute_metrics, write_metrics
-from tools.plots import plot_run
-from tools.recording import Recording, RecordingBuilder, TickStats, TickStatsBuilder
-from tools.timeseries import SCHEMA_VERSION, column_names, read_timeseries, write_timeseries
+from platoon.tools.metrics import DIVERGENCE_LIMIT_M, compute_metrics, write_metrics
+from platoon.tools.plots import plot_run
+from platoon.tools.recording import Recording, RecordingBuilder, TickStats, TickStatsBuilder
+from platoon.tools.timeseries import SCHEMA_VERSION, column_names, read_timeseries, write_timeseries
 
 
 def make_stats(t: np.ndarray, **over) -> TickStats:

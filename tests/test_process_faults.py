@@ -5,17 +5,16 @@ level flight. Bounded in time; the supervisor tears everything down."""
 from __future__ import annotations
 
 import json
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-import tools
-from common.faults import load_faults
-from common.scenario import load_scenario
-from tools.cli import main as cli_main
-from tools.simulation import run as simulate
-from tools.timeseries import read_timeseries
+from platoon.model.faults import load_faults
+from platoon.model.scenario import load_scenario
+from platoon.tools.cli import main as cli_main
+from platoon.tools.simulation import run as simulate
+from platoon.tools.timeseries import read_timeseries
 
 pytestmark = pytest.mark.integration
 
@@ -51,7 +50,7 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
     VnfMsg, the platoon re-converges (the final window within the no-fault thresholds), and the
     UAVs ahead of it are not disturbed at all: they fly exactly the in-process simulation of the
     same scenario and faults file (which runs no process fault)."""
-    shipped = Path(tools.__file__).parent / "faults" / "kill-agent12.toml"
+    shipped = Path(str(resources.files("platoon.model"))) / "fault_plans" / "kill-agent12.toml"
     code, m, out = run_with(tmp_path, shipped.read_text())
     assert code == 0
     procs = json.loads((out / "processes.json").read_text())

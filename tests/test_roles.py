@@ -13,31 +13,30 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 import pytest
-
-from agent import core as agent_core
-from agent.__main__ import cli as agent_cli
-from agent.main import CPU_PHASES, AgentConfig, lowers_tx_priority, vnf_ahead_ticks
-from agent.main import main as agent_main
-from common import keys, wire
-from common.bus import Bus, InMemoryHub, LastValueCache, Sample
-from common.roles import world_tick_key
-from common.scenario import Scenario, load_scenario
-from leader.__main__ import cli as leader_cli
-from leader.main import (
+from platoon.agent import core as agent_core
+from platoon.agent.__main__ import cli as agent_cli
+from platoon.agent.main import CPU_PHASES, AgentConfig, lowers_tx_priority, vnf_ahead_ticks
+from platoon.agent.main import main as agent_main
+from platoon.common import keys, wire
+from platoon.common.bus import Bus, InMemoryHub, LastValueCache, Sample
+from platoon.common.roles import world_tick_key
+from platoon.leader.__main__ import cli as leader_cli
+from platoon.leader.main import (
     DEFAULT_BLOCK_TICKS,
     DEFAULT_LOOKAHEAD_TICKS,
     PACED_LOOKAHEAD_TICKS,
     LeaderConfig,
     leader_message,
 )
-from leader.main import main as leader_main
-from leader.operator import operator_from_config
-from tools.simulation import initial_state, make_context, step
-from world import core as world_core
-from world.__main__ import cli as world_cli
-from world.core import CommandHold, assemble_commands, zero_hold
-from world.main import WorldConfig, parse_pace
-from world.main import main as world_main
+from platoon.leader.main import main as leader_main
+from platoon.model.operator import operator_from_config
+from platoon.model.scenario import Scenario, load_scenario
+from platoon.model.tick import initial_state, make_context, step
+from platoon.world import core as world_core
+from platoon.world.__main__ import cli as world_cli
+from platoon.world.core import CommandHold, assemble_commands, zero_hold
+from platoon.world.main import WorldConfig, parse_pace
+from platoon.world.main import main as world_main
 
 RUN = "roles"
 TOL = 1e-9
@@ -58,7 +57,7 @@ def scenario(*overrides: str, n: int = 5, duration: float = 2.0) -> Scenario:
 
 @dataclass
 class Reference:
-    """tools.simulation.step at every tick: the state at the start of the tick and its outputs."""
+    """model.tick.step at every tick: the state at the start of the tick and its outputs."""
 
     states: list
     outputs: list

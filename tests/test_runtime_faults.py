@@ -15,30 +15,29 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from test_roles import RUN, Platoon, Reference, decode_run, deviation, scenario
-
-from agent.__main__ import build_parser as agent_parser
-from agent.main import AgentConfig
-from agent.main import main as agent_main
-from common import keys, wire
-from common.bus import InMemoryHub, LastValueCache
-from common.faults import Faults, LinkFault, LinkReceiver, ReceiverPolicy, load_faults
-from common.roles import (
+from platoon.agent.__main__ import build_parser as agent_parser
+from platoon.agent.main import AgentConfig
+from platoon.agent.main import main as agent_main
+from platoon.common import keys, wire
+from platoon.common.bus import InMemoryHub, LastValueCache
+from platoon.common.roles import (
     corrupt_payload,
     faults_from_args,
     link_name,
     resolve_faults_path,
     shipped_faults,
 )
-from common.scenario import Scenario, ScenarioError, load_scenario
-from leader.main import LeaderConfig
-from leader.main import main as leader_main
-from tools.cli import main as cli_main
-from tools.simulation import initial_state, make_context, step
-from tools.simulation import run as sim_run
-from world.__main__ import build_parser as world_parser
-from world.main import WorldConfig
-from world.main import main as world_main
+from platoon.leader.main import LeaderConfig
+from platoon.leader.main import main as leader_main
+from platoon.model.faults import Faults, LinkFault, LinkReceiver, ReceiverPolicy, load_faults
+from platoon.model.scenario import Scenario, ScenarioError, load_scenario
+from platoon.model.tick import initial_state, make_context, step
+from platoon.tools.cli import main as cli_main
+from platoon.tools.simulation import run as sim_run
+from platoon.world.__main__ import build_parser as world_parser
+from platoon.world.main import WorldConfig
+from platoon.world.main import main as world_main
+from test_roles import RUN, Platoon, Reference, decode_run, deviation, scenario
 
 TOL = 1e-9
 STALE = "information.pattern=previous-tick"
@@ -72,7 +71,7 @@ OTHER_FAULTS = (
 
 
 def faulty_reference(sc: Scenario, faults: Faults) -> tuple[Reference, object]:
-    """tools.simulation.step with the faults at every tick; and the fault counters over every
+    """model.tick.step with the faults at every tick; and the fault counters over every
     tick, the last (measured only) included, as the roles count them."""
     ctx = make_context(sc, faults)
     st = initial_state(sc, ctx)
@@ -244,7 +243,7 @@ def test_an_ideal_link_holds_what_the_transform_without_an_active_rule_holds():
     """FaultyLink's fast path for links no rule matches, over a stream with an outage."""
     import logging
 
-    from common.roles import FaultyLink, Refusals
+    from platoon.common.roles import FaultyLink, Refusals
 
     def held_ticks(faults: Faults) -> list[int | None]:
         refusals = Refusals(source="t", log=logging.getLogger("t"))
@@ -521,10 +520,9 @@ def test_real_processes_with_loss_and_corruption_reproduce_the_simulation(tmp_pa
     loss and 15 % corruption on every VNF link, previous-tick with hold. Every message equals
     the faulty simulation's within 1e-9; the agents refuse exactly the corrupt deliveries the
     simulation counts, and publish each as an event."""
+    from platoon.common.router import free_port
+    from platoon.common.zenoh_bus import ZenohBus
     from test_distributed import N, Proc, overrides_of
-
-    from common.router import free_port
-    from common.zenoh_bus import ZenohBus
 
     path = tmp_path / "faults.toml"
     path.write_text(
@@ -539,7 +537,7 @@ def test_real_processes_with_loss_and_corruption_reproduce_the_simulation(tmp_pa
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs: list[Proc] = []
     try:
-        procs.append(Proc("common.router", "--listen", endpoint))
+        procs.append(Proc("platoon.common.router", "--listen", endpoint))
         procs[0].wait_for("READY", time.monotonic() + 15)
         with ZenohBus(endpoint) as observer:
             sub = observer.subscribe(keys.everything(run))
@@ -548,11 +546,13 @@ def test_real_processes_with_loss_and_corruption_reproduce_the_simulation(tmp_pa
                 common += ["--set", o]
             common += ["--faults", str(path)]
             roles = [
-                Proc("agent", *common, "--id", str(j), "--input-deadline-ms", "20000")
+                Proc("platoon.agent", *common, "--id", str(j), "--input-deadline-ms", "20000")
                 for j in range(1, N + 1)
             ]
-            roles.append(Proc("leader", *common[:-2]))
-            roles.append(Proc("world", *common, "--start-timeout", "30", "--deadline-ms", "20000"))
+            roles.append(Proc("platoon.leader", *common[:-2]))
+            roles.append(
+                Proc("platoon.world", *common, "--start-timeout", "30", "--deadline-ms", "20000")
+            )
             procs += roles
             deadline = time.monotonic() + 90
             for p in roles:

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
-
-from agent.safe_flight import safe_flight_update
-from agent.vnf import step, velocity_and_acceleration
-from common.gains import VnfGains
-from common.so3 import exp, rot_x, rot_y, rot_z
-from common.states import VnfState
+from platoon.model.gains import VnfGains
+from platoon.model.safe_flight import safe_flight_update
+from platoon.model.so3 import exp, rot_x, rot_y, rot_z
+from platoon.model.states import VnfState
+from platoon.model.vnf import step, velocity_and_acceleration
 
 
 def test_safe_flight_levels_the_flight_path_and_holds_speed():

@@ -8,10 +8,9 @@ import tomllib
 from pathlib import Path
 
 import pytest
-
-from common.airframe import ESTIMATED_AERO, TRUE_AERO, Airframe
-from common.gains import LocalGains, OperatorScale, VnfGains
-from common.scenario import (
+from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, Airframe
+from platoon.model.gains import LocalGains, OperatorScale, VnfGains
+from platoon.model.scenario import (
     Scenario,
     ScenarioError,
     Segment,

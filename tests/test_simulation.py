@@ -7,11 +7,11 @@ import json
 
 import numpy as np
 import pytest
-
-from common.scenario import load_scenario
-from tools.cli import main as cli_main
-from tools.metrics import compute_metrics
-from tools.simulation import run, save_initial_state
+from platoon.model.scenario import load_scenario
+from platoon.model.tick import save_initial_state
+from platoon.tools.cli import main as cli_main
+from platoon.tools.metrics import compute_metrics
+from platoon.tools.simulation import run
 
 
 def metrics_of(scenario, result):

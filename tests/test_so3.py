@@ -6,10 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from platoon.model import so3
+from platoon.model.local_control import _null_vector
 from scipy.linalg import expm
-
-from agent.local_control import _null_vector
-from common import so3
 
 
 def _rodrigues_long_double(phi: np.ndarray) -> np.ndarray:

@@ -24,23 +24,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from common import keys, wire
-from common.bus import Sample
-from common.scenario import load_scenario
-from tools.agents import parse_ids
-from tools.recorder import Recorder, RecorderConfig, TickAssembler
-from tools.simulation import make_context, run, step
-from tools.supervisor import (
+from platoon.common import keys, wire
+from platoon.common.bus import Sample
+from platoon.model.dynamics import measure
+from platoon.model.scenario import load_scenario
+from platoon.model.tick import make_context, step
+from platoon.model.wind import wind_velocity
+from platoon.tools.agents import parse_ids
+from platoon.tools.recorder import Recorder, RecorderConfig, TickAssembler
+from platoon.tools.simulation import run
+from platoon.tools.supervisor import (
     ManagedProcess,
     ProcessSpec,
     RestartPolicy,
     child_env,
     compare_recordings,
 )
-from tools.timeseries import read_timeseries
-from world.airframe import measure
-from world.wind import wind_velocity
+from platoon.tools.timeseries import read_timeseries
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "rt"
@@ -237,7 +237,7 @@ def test_tick_assembler_refuses_ticks_beyond_the_end():
 def platoon(*args: str, **kw) -> subprocess.Popen:
     env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "tools", *args],
+        [sys.executable, "-m", "platoon.tools", *args],
         cwd=ROOT,
         env=env,
         stdin=subprocess.DEVNULL,
@@ -550,7 +550,7 @@ def _pid_of(run_id: str, role: str) -> int:
     ],
 )
 def test_run_refuses_bad_arguments_before_starting_anything(args, named, capsys, tmp_path):
-    from tools.cli import main as cli_main
+    from platoon.tools.cli import main as cli_main
 
     out = tmp_path / "run"
     assert cli_main(["run", "paper", "--out", str(out), "-q", *args]) == 2
@@ -560,9 +560,9 @@ def test_run_refuses_bad_arguments_before_starting_anything(args, named, capsys,
 
 
 def test_a_role_that_exits_before_ready_is_named_with_its_last_log_line(tmp_path):
-    from tools.supervisor import _not_ready
+    from platoon.tools.supervisor import _not_ready
 
-    spec = ProcessSpec(role="world", argv=("world", "--deadline-ms", "-5"))
+    spec = ProcessSpec(role="world", argv=("platoon.world", "--deadline-ms", "-5"))
     proc = ManagedProcess(spec, tmp_path, child_env())
     proc.start()
     assert proc.wait(60.0) == 2
@@ -574,8 +574,8 @@ def test_a_role_that_exits_before_ready_is_named_with_its_last_log_line(tmp_path
 def test_the_worlds_overload_warning_is_shown_and_summarised(tmp_path):
     """The world's 'overload' event (world/core.LateWindow) reaches the supervisor's log and the
     final summary of ``platoon run``, where a user looks; deadline misses are still counted."""
-    from common.bus import InMemoryHub
-    from tools.supervisor import RunConfig, Supervisor, summary_lines
+    from platoon.common.bus import InMemoryHub
+    from platoon.tools.supervisor import RunConfig, Supervisor, summary_lines
 
     sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True))
     hub = InMemoryHub()
@@ -599,10 +599,10 @@ def test_a_near_process_fault_lands_on_its_tick_not_a_pause_later(tmp_path):
     fault near, it waits on the world's tick messages instead and executes the fault at the first
     tick at or after its time: here all ticks 0..100 are queued before one pause, and the kill
     due at t = 0.5 s is sent at tick 50 (the old loop drained to tick 100 and sent it at 1.0 s)."""
-    from common.bus import InMemoryHub
-    from common.faults import ProcessFault
-    from common.roles import world_tick_key
-    from tools.supervisor import RunConfig, Supervisor
+    from platoon.common.bus import InMemoryHub
+    from platoon.common.roles import world_tick_key
+    from platoon.model.faults import ProcessFault
+    from platoon.tools.supervisor import RunConfig, Supervisor
 
     sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True))
     sup.pending_faults = [ProcessFault(kind="kill", target="agent/2", at=0.5)]

@@ -9,12 +9,11 @@ import json
 import math
 
 import matplotlib.image
+import platoon.tools.sweep as sweep_module
 import pyarrow.parquet as pq
 import pytest
-
-import tools.sweep as sweep_module
-from common.faults import Faults, LinkFault, ReceiverPolicy
-from tools.sweep import (
+from platoon.model.faults import Faults, LinkFault, ReceiverPolicy
+from platoon.tools.sweep import (
     TIMING_COLUMNS,
     GridError,
     Job,
@@ -267,7 +266,7 @@ def test_mode_run_gives_the_rows_of_the_simulation(tmp_path):
 
 
 def test_zero_error_cells_do_not_break_the_log_scale(tmp_path):
-    from tools.sweep import parse_grid, plot_heatmap
+    from platoon.tools.sweep import parse_grid, plot_heatmap
 
     axes = parse_grid(["delay=0,1", "loss=0"])
     rows = [

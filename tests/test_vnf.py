@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from agent.vnf import (
+from platoon.model.gains import VnfGains
+from platoon.model.so3 import exp, rotate_T
+from platoon.model.states import VnfRates, VnfState
+from platoon.model.vnf import (
     FrameKinematics,
     chain_coefficient,
     follower_update,
@@ -18,10 +20,7 @@ from agent.vnf import (
     twist_rate,
     velocity_and_acceleration,
 )
-from agent.vnf import step as vnf_step
-from common.gains import VnfGains
-from common.so3 import exp, rotate_T
-from common.states import VnfRates, VnfState
+from platoon.model.vnf import step as vnf_step
 
 G = 9.81
 GAINS = VnfGains()

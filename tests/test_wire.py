@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from common import wire
-from common.wire import (
+from platoon.common import wire
+from platoon.common.wire import (
     MAX_PAYLOAD,
     REASONS,
     DecodeError,

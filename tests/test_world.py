@@ -4,12 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import brentq
-
-from common import so3
-from common.airframe import TRUE_AERO, Airframe, aero_force, aero_jacobian, angle_of_attack
-from common.states import AirframeCommand, AirframeState
-from world.airframe import (
+from platoon.model import so3
+from platoon.model.airframe import TRUE_AERO, Airframe, aero_force, aero_jacobian, angle_of_attack
+from platoon.model.dynamics import (
     acceleration,
     body_force,
     level_trim,
@@ -18,7 +15,8 @@ from world.airframe import (
     step,
     trim_thrust_x_balance,
 )
-from world.wind import (
+from platoon.model.states import AirframeCommand, AirframeState
+from platoon.model.wind import (
     WindModel,
     WindState,
     tick_noise,
@@ -28,6 +26,7 @@ from world.wind import (
     wind_tick,
     wind_velocity,
 )
+from scipy.optimize import brentq
 
 AF = Airframe()
 
@@ -48,7 +47,7 @@ def test_acceleration_is_zero_at_level_trim():
     V = 15.0
     m_g = AF.mass * AF.g
 
-    # Solve the trim independently of world.airframe: pitch = alpha, flight path level.
+    # Solve the trim independently of model.dynamics: pitch = alpha, flight path level.
     def v_body(a):
         return V * np.array([[np.cos(a), 0.0, np.sin(a)]])
 
@@ -71,7 +70,7 @@ def test_acceleration_is_zero_at_level_trim():
     windy = AirframeState(p=state.p, R=state.R, p_dot=state.p_dot + v_w, f_t=state.f_t)
     np.testing.assert_allclose(acceleration(windy, v_w, AF, TRUE_AERO), 0.0, atol=1e-9)
 
-    # The helper in world.airframe agrees, and matches NOTES.md (trim about 2.6 N at 15 m/s).
+    # The helper in model.dynamics agrees, and matches NOTES.md (trim about 2.6 N at 15 m/s).
     alpha_h, f_t_h = level_trim(V, AF, TRUE_AERO)
     assert alpha_h == pytest.approx(alpha, abs=1e-10)
     assert f_t_h == pytest.approx(f_t, abs=1e-9)

@@ -22,11 +22,16 @@ import pytest
 import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from common import keys, wire
-from common.bus import DELETE, PUT, Bus, BusError, check_key_expr, includes
-from common.router import check_loopback_endpoint, free_port, start_router
-from common.zenoh_bus import ZenohBus, ZenohSubscription, _Alarms, bell_key, lower_tx_priority
+from platoon.common import keys, wire
+from platoon.common.bus import DELETE, PUT, Bus, BusError, check_key_expr, includes
+from platoon.common.router import check_loopback_endpoint, free_port, start_router
+from platoon.common.zenoh_bus import (
+    ZenohBus,
+    ZenohSubscription,
+    _Alarms,
+    bell_key,
+    lower_tx_priority,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "zt"
@@ -97,7 +102,7 @@ class Proc:
 
 
 def start_router_proc(endpoint: str) -> Proc:
-    proc = Proc("-m", "common.router", "--listen", endpoint, "--log-level", "INFO")
+    proc = Proc("-m", "platoon.common.router", "--listen", endpoint, "--log-level", "INFO")
     try:
         proc.wait_for("READY", timeout=15.0)
     except BaseException:
@@ -110,8 +115,8 @@ PUBLISHER = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from common import keys, wire
-    from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
+    from platoon.common import keys, wire
+    from platoon.common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
     endpoint, run, n, size = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     with ZenohBus(endpoint) as bus:
         pub = bus.publisher(keys.uav_cmd(run, 1) if size == "small" else keys.events(run))
@@ -135,8 +140,8 @@ PUBLISHER = textwrap.dedent(
 TOKEN_HOLDER = textwrap.dedent(
     """
     import sys, time
-    from common import keys
-    from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
+    from platoon.common import keys
+    from platoon.common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
     endpoint, run, role = sys.argv[1], sys.argv[2], sys.argv[3]
     with ZenohBus(endpoint) as bus:
         bus.liveliness_token(keys.alive(run, role))
@@ -274,8 +279,8 @@ def test_router_process_stops_on_signal(sig):
 
 FORGETFUL = textwrap.dedent(
     """
-    from common.router import free_port, start_router
-    from common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
+    from platoon.common.router import free_port, start_router
+    from platoon.common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(endpoint)
     bus = ZenohBus(endpoint)
@@ -302,7 +307,7 @@ def test_forgotten_close_does_not_hang_at_exit():
 NICENESS = textwrap.dedent(
     """
     import json, os, sys
-    from common.zenoh_bus import TX_NICE, ZenohBus, lower_tx_priority
+    from platoon.common.zenoh_bus import TX_NICE, ZenohBus, lower_tx_priority
     def nices():
         out = {}
         for tid in os.listdir("/proc/self/task"):
@@ -352,7 +357,7 @@ def test_lower_tx_priority_refuses_a_bad_niceness(bad):
 @pytest.mark.integration
 def test_router_help_exits_zero():
     out = subprocess.run(
-        [sys.executable, "-m", "common.router", "--help"],
+        [sys.executable, "-m", "platoon.common.router", "--help"],
         cwd=ROOT,
         env=os.environ | {"PYTHONPATH": str(ROOT)},
         capture_output=True,

@@ -2,6 +2,6 @@
 
 import sys
 
-from tools.cli import main
+from platoon.tools.cli import main
 
 sys.exit(main())

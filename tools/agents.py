@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from tools.supervisor import (
+from platoon.tools.supervisor import (
     ManagedProcess,
     ProcessGroup,
     ProcessSpec,
@@ -70,8 +70,8 @@ def add_agents_arguments(p) -> None:
 
 
 def cmd_agents(args) -> int:
-    from common import keys
-    from common.scenario import ScenarioError, load_scenario
+    from platoon.common import keys
+    from platoon.model.scenario import ScenarioError, load_scenario
 
     try:
         ids = parse_ids(args.ids)
@@ -93,7 +93,7 @@ def cmd_agents(args) -> int:
     if args.pace:
         common += ["--pace", args.pace]
     if args.faults:
-        from common.roles import faults_for
+        from platoon.common.roles import faults_for
 
         try:
             _, path = faults_for(scenario, args.faults)
@@ -140,7 +140,7 @@ def supervise_agents(
         for j in ids:
             spec = ProcessSpec(
                 role=f"agent/{j}",
-                argv=("agent", *common, "--id", str(j)),
+                argv=("platoon.agent", *common, "--id", str(j)),
                 restart=True,
                 rejoin_argv=("--rejoin",),
             )
@@ -191,11 +191,11 @@ class _EventPublisher:
         self._pub = None
 
     def restart(self, proc: ManagedProcess, entry: dict) -> None:
-        from common import keys, wire
+        from platoon.common import keys, wire
 
         try:
             if self._bus is None:
-                from common.zenoh_bus import ZenohBus
+                from platoon.common.zenoh_bus import ZenohBus
 
                 self._bus = ZenohBus(self.connect, open_timeout=2.0)
                 self._pub = self._bus.publisher(keys.events(self.run))

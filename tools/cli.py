@@ -20,13 +20,12 @@ def _default_out(name: str) -> Path:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from platoon.common.roles import faults_for
+    from platoon.model.faults import NO_FAULTS
+    from platoon.model.scenario import ScenarioError, load_scenario
+    from platoon.tools.runfolder import write_run_folder
+    from platoon.tools.simulation import run
     from tqdm import tqdm
-
-    from common.faults import NO_FAULTS
-    from common.roles import faults_for
-    from common.scenario import ScenarioError, load_scenario
-    from tools.runfolder import write_run_folder
-    from tools.simulation import run
 
     try:
         scenario = load_scenario(args.scenario, args.set or ())
@@ -65,7 +64,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     fin, man = metrics["final"], metrics["manoeuvres"]
     print(f"run folder: {out}")
     if args.rrd and result.recording is not None:
-        from tools.rrd_export import write_rrd
+        from platoon.tools.rrd_export import write_rrd
 
         rrd = write_rrd(out / "sim.rrd", result.recording, result.stats, name=out.name)
         print(f"recording: {rrd}")
@@ -88,7 +87,7 @@ def _fmt(x) -> str:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    from common.scenario import load_scenario, shipped_scenarios
+    from platoon.model.scenario import load_scenario, shipped_scenarios
 
     for name in shipped_scenarios():
         sc = load_scenario(name)
@@ -122,8 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--faults",
         metavar="FAULTS",
-        help="fault scenario: a shipped name from tools/faults (e.g. delay2-loss20) or a path "
-        "to a faults TOML file (common/faults.py); copied into the run folder as faults.toml, "
+        help="fault scenario: a shipped name from model/fault_plans (e.g. delay2-loss20) or a path "
+        "to a faults TOML file (model/faults.py); copied into the run folder as faults.toml, "
         "its effect summarised under 'faults' in metrics.json",
     )
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -133,8 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 
-    from tools.agents import add_agents_arguments, cmd_agents
-    from tools.supervisor import add_run_arguments, cmd_run
+    from platoon.tools.agents import add_agents_arguments, cmd_agents
+    from platoon.tools.supervisor import add_run_arguments, cmd_run
 
     r = sub.add_parser(
         "run",
@@ -157,8 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_agents_arguments(a)
     a.set_defaults(func=cmd_agents)
 
-    from tools.sweep import build_parser as sweep_parser
-    from tools.sweep import cmd_sweep
+    from platoon.tools.sweep import build_parser as sweep_parser
+    from platoon.tools.sweep import cmd_sweep
 
     template = sweep_parser()
     w = sub.add_parser(

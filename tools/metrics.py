@@ -19,8 +19,7 @@ import math
 import os
 
 import numpy as np
-
-from tools.recording import TickStats
+from platoon.tools.recording import TickStats
 
 DIVERGENCE_LIMIT_M = 100.0
 """A run has diverged if, at any tick, a state is non-finite or |h| or |e| exceeds this [m].

@@ -17,8 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
-
-from tools.recording import Recording, TickStats
+from platoon.tools.recording import Recording, TickStats
 
 DPI = 150
 _CMAP = colormaps["viridis"]

@@ -54,12 +54,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from common import keys, wire
-from common.bus import REJOIN_HISTORY, Bus, Sample
-from common.lifeline import tie_to_supervisor
-from common.scenario import Scenario, ScenarioError, load_scenario
-from common.so3 import rotate, rotate_T
+from platoon.common import keys, wire
+from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
+from platoon.common.lifeline import tie_to_supervisor
+from platoon.model.scenario import Scenario, ScenarioError, load_scenario
+from platoon.model.so3 import rotate, rotate_T
 
 log = logging.getLogger("platoon.recorder")
 
@@ -159,7 +158,7 @@ class TickAssembler:
         """The arrays of ticks 0..m-1 with every missing entry filled: a UAV state or command
         is carried forward from the UAV's previous tick (for a command, what the world holds),
         a VNF is propagated from its last message with that message's rates (what a follower
-        and the rejoining agent itself do: agent/core.py, tools.simulation.propagate). Entries
+        and the rejoining agent itself do: agent/core.py, model.tick.propagate). Entries
         before a UAV's first message take that first one."""
         out: dict[str, dict[str, np.ndarray]] = {}
         for kind, row in self.arrays.items():
@@ -179,8 +178,8 @@ class TickAssembler:
         """Overwrite each VNF gap (missing ticks after a received one) with the last received
         state stepped tick by tick with its rates held (u_LI_dot, theta_dot are not on the wire:
         zero, as agent/core.vnf_rates_of)."""
-        from agent.vnf import step as vnf_step
-        from common.states import VnfRates, VnfState
+        from platoon.model.states import VnfRates, VnfState
+        from platoon.model.vnf import step as vnf_step
 
         m, n = have.shape
         for i in range(n):
@@ -205,7 +204,7 @@ class TickAssembler:
 
     def assemble(self, scenario: Scenario):
         """(TickStats, Recording, arrays) of ticks 0..K; ``arrays`` are the filled raw arrays."""
-        from tools.recording import RecordingBuilder, TickStatsBuilder
+        from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
 
         m = self.n_ticks_received()
         if m < 1:
@@ -266,7 +265,7 @@ class TickAssembler:
 
     @staticmethod
     def _recording(sc, m, x, uav, cmd, h, e, v_body, v_air) -> dict[str, np.ndarray]:
-        from common.airframe import angle_of_attack, sideslip
+        from platoon.model.airframe import angle_of_attack, sideslip
 
         return {
             "tick": np.arange(m, dtype=np.int64),
@@ -490,8 +489,8 @@ class Recorder:
     # --- the output
     def write(self, *, complete: bool = True) -> dict:
         """Write the run folder; returns its metrics."""
-        from tools.metrics import write_metrics
-        from tools.runfolder import write_run_folder
+        from platoon.tools.metrics import write_metrics
+        from platoon.tools.runfolder import write_run_folder
 
         self.decode_some(None)
         cfg, sc = self.config, self.config.scenario
@@ -559,15 +558,15 @@ class DistributedResult:
 
     stats: Any  # tools.recording.TickStats
     recording: Any  # tools.recording.Recording
-    initial: Any  # tools.simulation.SimState (tick 0 as recorded)
+    initial: Any  # model.tick.SimState (tick 0 as recorded)
     wall_s: float
 
 
 def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):
     """The tick-0 state as recorded, in tools.simulation's SimState (s_ref and the wind filters
     at tick 0 are the scenario's, which the roles start from too)."""
-    from common.states import AirframeState, VnfState
-    from tools.simulation import initial_state
+    from platoon.model.states import AirframeState, VnfState
+    from platoon.model.tick import initial_state
 
     ref = initial_state(sc)
     x, uav = arrays[keys.VNF], arrays[keys.UAV_STATE]
@@ -639,7 +638,7 @@ class LastValues:
     the same key expression (common.bus.Bus.queryable)."""
 
     def __init__(self, bus: Bus, run: str, depth: int = REJOIN_HISTORY) -> None:
-        from common.bus import includes
+        from platoon.model.keyexpr import includes
 
         self._includes = includes
         self.key_expr = keys.everything(run)
@@ -701,7 +700,7 @@ def cli(argv: list[str] | None = None) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         timeout_s=args.timeout,
     )
-    from common.zenoh_bus import ZenohBus
+    from platoon.common.zenoh_bus import ZenohBus
 
     with ZenohBus(args.connect, open_timeout=30.0) as bus:
         return main(config, bus, stop, serve_cache=args.serve_cache)

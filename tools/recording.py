@@ -8,7 +8,7 @@ end of the run:
 * ``Recording``: the full state at every k-th tick, for the time-series file
   (``tools.timeseries``) and the plots (``tools.plots``).
 
-Symbols (common/states.py; NED inertial frame {O}, e1 north, e2 east, e3 down):
+Symbols (model/states.py; NED inertial frame {O}, e1 north, e2 east, e3 down):
     p_N, R_N   VNF position in {O} [m] and attitude (body -> {O})
     s, s_dot   VNF forward speed [m/s] (v_N = s e1, constraint (2)) and its rate [m/s^2]
     w          VNF body rate omega_N [rad/s]

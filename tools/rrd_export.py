@@ -16,10 +16,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from monitor.dashboard import Dashboard, Poses, TickSeries, camera, recording_id
-from monitor.quantities import TickFigures
-from tools.recording import Recording, TickStats
+from platoon.monitor.dashboard import Dashboard, Poses, TickSeries, camera, recording_id
+from platoon.monitor.quantities import TickFigures
+from platoon.tools.recording import Recording, TickStats
 
 CHUNK_ROWS = 1000  # rows per record batch
 

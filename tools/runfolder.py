@@ -14,11 +14,12 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from common.scenario import Scenario, scenario_to_toml
-from tools.metrics import compute_metrics, write_metrics
-from tools.plots import plot_run
-from tools.simulation import FaultCounters, SimResult, save_initial_state
-from tools.timeseries import write_timeseries
+from platoon.model.scenario import Scenario, scenario_to_toml
+from platoon.model.tick import FaultCounters, save_initial_state
+from platoon.tools.metrics import compute_metrics, write_metrics
+from platoon.tools.plots import plot_run
+from platoon.tools.simulation import SimResult
+from platoon.tools.timeseries import write_timeseries
 
 
 def fault_metrics(counters: FaultCounters) -> dict:

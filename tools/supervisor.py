@@ -62,8 +62,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from common.lifeline import SUPERVISOR_PID_ENV
+from platoon.common.lifeline import SUPERVISOR_PID_ENV
 
 log = logging.getLogger("platoon.supervisor")
 
@@ -480,10 +479,10 @@ def check_against_sim(out: Path, scenario, faults=None) -> dict[str, Any]:
     """Run the in-process simulation of ``scenario`` (with the same link ``faults``) and compare
     it with the run folder's time series; stores the result in metrics.json
     (``check_against_sim``) and returns it. Process faults have no simulated counterpart."""
-    from common.faults import NO_FAULTS
-    from tools.metrics import write_metrics
-    from tools.simulation import run as simulate
-    from tools.timeseries import read_timeseries
+    from platoon.model.faults import NO_FAULTS
+    from platoon.tools.metrics import write_metrics
+    from platoon.tools.simulation import run as simulate
+    from platoon.tools.timeseries import read_timeseries
 
     dist = read_timeseries(out / "timeseries.parquet")
     t0 = time.perf_counter()
@@ -542,9 +541,9 @@ class RunConfig:
 def prepare_kernel() -> None:
     """Fill numba's cache of the agents' compiled tick (agent/kernel.py) before they start, so
     that they load it instead of each compiling it at once."""
-    from agent import kernel
+    from platoon.agent import core
 
-    took = kernel.compile_all()
+    took = core.compile_all()
     if took > 1.0:
         log.info("compiled the agents' kernel in %.1f s (cached for later runs)", took)
 
@@ -559,7 +558,7 @@ class Supervisor:
     """One ``platoon run``: see the module docstring. ``run()`` returns the exit status."""
 
     def __init__(self, config: RunConfig) -> None:
-        from common.scenario import load_scenario
+        from platoon.model.scenario import load_scenario
 
         self.config = config
         sets = list(config.overrides)
@@ -567,7 +566,7 @@ class Supervisor:
             sets.append(f"n_uavs={int(config.agents)}")
         self.sets = tuple(sets)
         self.scenario = load_scenario(config.scenario, self.sets)  # ScenarioError on bad input
-        from common.roles import faults_for
+        from platoon.common.roles import faults_for
 
         self.faults, self.faults_path = faults_for(self.scenario, config.faults)
         self.pending_faults = list(self.faults.processes) if self.faults else []
@@ -630,7 +629,7 @@ class Supervisor:
         return ["--operator", op, "--record", str(self.out / "operator_trace.csv"),
                 "--tty", os.ttyname(sys.stdin.fileno())]  # fmt: skip
 
-    # --- process faults (common/faults.py ProcessFault), executed at the world's tick
+    # --- process faults (model/faults.py ProcessFault), executed at the world's tick
     def _process_faults(self) -> None:
         if not self.pending_faults or self.last_tick < 0:
             return
@@ -663,7 +662,7 @@ class Supervisor:
     def _publish_event(self, kind: str, detail: str) -> None:
         if self._events_pub is None:
             return
-        from common import wire
+        from platoon.common import wire
 
         tick = max(self.last_tick, 0)
         ev = wire.EventMsg(tick=tick, t=tick * self.scenario.dt, source="supervisor",
@@ -732,13 +731,19 @@ class Supervisor:
         )
         prepare_kernel()
         if self.endpoint is None:
-            from common.router import free_port
+            from platoon.common.router import free_port
 
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
             self.router = self._spawn(
                 ProcessSpec(
                     role="router",
-                    argv=("common.router", "--listen", self.endpoint, "--log-level", "WARNING"),
+                    argv=(
+                        "platoon.common.router",
+                        "--listen",
+                        self.endpoint,
+                        "--log-level",
+                        "WARNING",
+                    ),
                 )
             )
             if wait_ready([self.router], 20.0, stop):
@@ -750,7 +755,7 @@ class Supervisor:
             ProcessSpec(
                 role="recorder",
                 argv=(
-                    "tools.recorder",
+                    "platoon.tools.recorder",
                     *self._common(),
                     "--out",
                     str(self.out),
@@ -769,7 +774,7 @@ class Supervisor:
             self.monitor = self._spawn(
                 ProcessSpec(
                     role="monitor",
-                    argv=("monitor", *self._common(), "--out", str(self.out), *web, *level),
+                    argv=("platoon.monitor", *self._common(), "--out", str(self.out), *web, *level),
                     restart=True,
                 )
             )
@@ -779,7 +784,7 @@ class Supervisor:
             ProcessSpec(
                 role="leader",
                 argv=(
-                    "leader",
+                    "platoon.leader",
                     *self._common(),
                     "--pace",
                     cfg.pace,
@@ -795,7 +800,7 @@ class Supervisor:
                     ProcessSpec(
                         role=f"agent/{j}",
                         argv=(
-                            "agent",
+                            "platoon.agent",
                             *self._common(),
                             "--id",
                             str(j),
@@ -814,7 +819,9 @@ class Supervisor:
         if cfg.deadline_ms is not None:
             world_args += ["--deadline-ms", f"{cfg.deadline_ms:g}"]
         world_args += self._faults_args()
-        self.world = self._spawn(ProcessSpec(role="world", argv=("world", *world_args, *level)))
+        self.world = self._spawn(
+            ProcessSpec(role="world", argv=("platoon.world", *world_args, *level))
+        )
         missing = wait_ready([self.leader, *self.agents, self.world], cfg.start_timeout_s, stop)
         if stop.is_set():
             return 1
@@ -931,7 +938,7 @@ class Supervisor:
         sub = self._events_sub
         if sub is None:
             return
-        from common import wire
+        from platoon.common import wire
 
         for sample in sub.drain():
             try:
@@ -958,7 +965,7 @@ class Supervisor:
 
     def _take_tick(self, sample, bar) -> None:
         """The world's tick message ``sample`` moves ``last_tick`` (and the bar) on."""
-        from common import wire
+        from platoon.common import wire
 
         try:
             msg = wire.decode(sample.payload)
@@ -1000,7 +1007,7 @@ class Supervisor:
     def _announce_restart(self, proc: ManagedProcess, entry: dict[str, Any]) -> None:
         if self._events_pub is None:
             return
-        from common import wire
+        from platoon.common import wire
 
         n = len(proc.restarts)
         detail = (
@@ -1021,9 +1028,9 @@ class Supervisor:
             log.warning("cannot publish the restart event: %s", exc)
 
     def _open_bus(self) -> None:
-        from common import keys
-        from common.roles import world_tick_key
-        from common.zenoh_bus import ZenohBus
+        from platoon.common import keys
+        from platoon.common.roles import world_tick_key
+        from platoon.common.zenoh_bus import ZenohBus
 
         self.bus = ZenohBus(self.endpoint, open_timeout=20.0)
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
@@ -1186,8 +1193,8 @@ def add_run_arguments(p) -> None:
     p.add_argument(
         "--faults",
         metavar="FAULTS",
-        help="fault scenario (a shipped name from tools/faults or a TOML path): link faults for "
-        "every role, process faults (kill, freeze, slow) executed by the supervisor",
+        help="fault scenario (a shipped name from model/fault_plans or a TOML path): link faults "
+        "for every role, process faults (kill, freeze, slow) executed by the supervisor",
     )
     p.add_argument("--no-monitor", action="store_true", help="do not start the Rerun monitor")
     p.add_argument(
@@ -1206,7 +1213,7 @@ def add_run_arguments(p) -> None:
 
 
 def config_from_args(args) -> RunConfig:
-    from leader.__main__ import operator_arg, trace_overrides
+    from platoon.leader.__main__ import operator_arg, trace_overrides
 
     kind, trace = operator_arg(args.operator)  # argparse.ArgumentTypeError on a bad value
     live = kind in ("keyboard", "gamepad")
@@ -1237,8 +1244,8 @@ def config_from_args(args) -> RunConfig:
 
 def cmd_run(args) -> int:
     """``platoon run``."""
-    from common.keys import check_run
-    from common.scenario import ScenarioError
+    from platoon.common.keys import check_run
+    from platoon.model.scenario import ScenarioError
 
     if args.agents is not None and args.agents < 1:
         print("platoon run: --agents must be >= 1", file=sys.stderr)

@@ -67,7 +67,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.faults import NO_FAULTS, REFUSALS, Faults, LinkFault, ReceiverPolicy
+from platoon.model.faults import NO_FAULTS, REFUSALS, Faults, LinkFault, ReceiverPolicy
 
 LINK_AXES = {"delay": "delay_ticks", "loss": "loss", "ge": "ge_good_to_bad"}  # -> LinkFault field
 AXES = (*LINK_AXES, "policy")
@@ -166,8 +166,8 @@ def parse_axis(spec: str) -> Axis:
 
 
 def _scenario_value(text: str) -> Any:
-    """A scenario axis value as a table cell: what ``--set`` parses it to (common.scenario)."""
-    from common.scenario import parse_override
+    """A scenario axis value as a table cell: what ``--set`` parses it to (model.scenario)."""
+    from platoon.model.scenario import parse_override
 
     _, value = parse_override(f"x={text}")
     if isinstance(value, bool | int | float | str):
@@ -199,7 +199,7 @@ def parse_grid(specs: Sequence[str]) -> tuple[Axis, ...]:
 
 def check_scenario_axis(scenario: str, base: Sequence[str], axis: Axis) -> None:
     """Each value of a scenario-key axis must load (GridError naming the axis otherwise)."""
-    from common.scenario import ScenarioError, load_scenario
+    from platoon.model.scenario import ScenarioError, load_scenario
 
     for t in axis.texts:
         try:
@@ -298,11 +298,10 @@ def run_job(job: Job) -> dict[str, Any]:
 
 def _run_sim(job: Job, reached: list) -> dict:
     import numpy as np
-
-    from common.scenario import load_scenario
-    from tools.metrics import compute_metrics
-    from tools.runfolder import fault_metrics
-    from tools.simulation import run
+    from platoon.model.scenario import load_scenario
+    from platoon.tools.metrics import compute_metrics
+    from platoon.tools.runfolder import fault_metrics
+    from platoon.tools.simulation import run
 
     sc = load_scenario(job.scenario, job.overrides)
 
@@ -321,7 +320,7 @@ def run_mode_problem() -> str | None:
     """Why ``--mode run`` cannot run here (None: it can): it needs tools/supervisor.py with the
     ``platoon run`` options and its ``--faults``."""
     try:
-        from tools import supervisor
+        from platoon.tools import supervisor
     except Exception as err:  # any import failure means no runtime
         return f"the distributed runtime (tools/supervisor.py) cannot be imported: {err}"
     for name in ("add_run_arguments", "config_from_args", "run_supervised"):
@@ -338,7 +337,7 @@ def run_mode_problem() -> str | None:
 
 
 def _run_distributed(job: Job) -> dict:
-    from tools import supervisor
+    from platoon.tools import supervisor
 
     out = Path(job.run_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -361,9 +360,9 @@ def _run_distributed(job: Job) -> dict:
 
 
 def faults_to_toml(faults: Faults) -> str:
-    """A faults file (common/faults.py) for ``faults``; fields at their default are left out
+    """A faults file (model/faults.py) for ``faults``; fields at their default are left out
     (TOML writes no infinity)."""
-    from common.scenario import dumps_toml
+    from platoon.model.scenario import dumps_toml
 
     def table(obj: Any) -> dict[str, Any]:
         return {
@@ -384,7 +383,7 @@ def faults_to_toml(faults: Faults) -> str:
 
 def flatten(metrics: dict, prefix: str = "") -> dict[str, Any]:
     """``{"final": {"h_max": x}}`` -> ``{"final.h_max": x}``; lists as JSON text; the faults'
-    refusal counts get a column per reason (common.faults.REFUSALS) even when zero."""
+    refusal counts get a column per reason (model.faults.REFUSALS) even when zero."""
     out: dict[str, Any] = {}
     for key, value in metrics.items():
         name = f"{prefix}{key}"
@@ -762,7 +761,7 @@ example:
     p.add_argument(
         "--faults",
         metavar="BASE",
-        help="base fault scenario (a shipped name from tools/faults or a path) the "
+        help="base fault scenario (a shipped name from model/fault_plans or a path) the "
         "grid is composed with",
     )
     p.add_argument(
@@ -798,9 +797,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.jobs is not None and args.jobs < 1:
         return _fail(f"--jobs: must be >= 1 (got {args.jobs})")
 
-    from common.roles import resolve_faults_path
-    from common.scenario import ScenarioError, load_scenario, scenario_to_toml
-    from tools.simulation import make_context
+    from platoon.common.roles import resolve_faults_path
+    from platoon.model.scenario import ScenarioError, load_scenario, scenario_to_toml
+    from platoon.model.tick import make_context
 
     user_keys = {s.partition("=")[0].strip() for s in args.set} | {a.name for a in axes}
     base = tuple(args.set)
@@ -819,7 +818,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return _fail(str(err))
     base_faults, faults_path = NO_FAULTS, None
     if args.faults:
-        from common.faults import load_faults
+        from platoon.model.faults import load_faults
 
         try:
             faults_path = resolve_faults_path(args.faults)

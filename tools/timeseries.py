@@ -24,8 +24,7 @@ from itertools import product
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-from tools.recording import Recording
+from platoon.tools.recording import Recording
 
 SCHEMA_VERSION = 1
 _META_VERSION = b"platoon.schema_version"

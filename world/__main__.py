@@ -6,14 +6,14 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from common.roles import (
+from platoon.common.roles import (
     add_common_arguments,
     add_faults_argument,
     faults_from_args,
     run_role,
     scenario_from_args,
 )
-from world.main import WorldConfig, main, parse_pace
+from platoon.world.main import WorldConfig, main, parse_pace
 
 
 def _pace(text: str) -> float | None:

@@ -2,7 +2,7 @@
 wind, as pure functions of explicit state, exactly as tools/simulation.step does it.
 
 Tick k (tools/simulation.py): the wind (v_w, v_w_dot) at tick k, the measurement of every
-airframe (world.airframe.measure: the ideal accelerometer p_ddot of (19) at the tick-k state),
+airframe (model.dynamics.measure: the ideal accelerometer p_ddot of (19) at the tick-k state),
 then, once the commands of tick k are known, the explicit-Euler airframe step with that measured
 p_ddot and the wind step.
 
@@ -16,15 +16,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-
-from common.airframe import AeroCoefficients, Airframe
-from common.scenario import Scenario
-from common.states import AirframeCommand, AirframeMeasurement, AirframeState
-from common.wire import UavCmdMsg, UavStateMsg
-from tools.simulation import SimState, initial_state, make_context
-from world.airframe import measure
-from world.airframe import step as airframe_step
-from world.wind import WindModel, WindState, wind_step, wind_velocity
+from platoon.common.wire import UavCmdMsg, UavStateMsg
+from platoon.model.airframe import AeroCoefficients, Airframe
+from platoon.model.dynamics import measure
+from platoon.model.dynamics import step as airframe_step
+from platoon.model.scenario import Scenario
+from platoon.model.states import AirframeCommand, AirframeMeasurement, AirframeState
+from platoon.model.tick import SimState, initial_state, make_context
+from platoon.model.wind import WindModel, WindState, wind_step, wind_velocity
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -60,7 +59,7 @@ class WorldState:
 
 
 def initial_world_state(platoon: SimState) -> WorldState:
-    """The airframes and wind of the platoon's initial state (tools.simulation.initial_state)."""
+    """The airframes and wind of the platoon's initial state (model.tick.initial_state)."""
     return WorldState(tick=platoon.tick, uav=platoon.uav, wind=platoon.wind)
 
 
@@ -77,7 +76,7 @@ class Measured:
 
 
 def world_measure(state: WorldState, params: WorldParams) -> Measured:
-    """The wind at tick k and the measurement of every airframe (world.airframe.measure)."""
+    """The wind at tick k and the measurement of every airframe (model.dynamics.measure)."""
     v_w, v_w_dot = wind_velocity(params.wind, state.wind)
     meas = measure(state.uav, v_w, v_w_dot, params.airframe, params.true_aero)
     return Measured(meas=meas, v_w=v_w)

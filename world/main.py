@@ -30,8 +30,8 @@ Commands are decoded and checked (common.wire.decode, LinkGuard per UAV: sender 
 in tick order, not stale); a malformed, wrong-sender, duplicate, stale or future command is
 refused with a counted, logged reason and never changes the control.
 
-Faults (``--faults``, common/faults.py; without it all of this is off). Each command link
-``uav/<j>/cmd`` (base delay 0) runs through its seeded transform exactly as tools/sim_links.py
+Faults (``--faults``, model/faults.py; without it all of this is off). Each command link
+``uav/<j>/cmd`` (base delay 0) runs through its seeded transform exactly as model/links.py
 runs it in the simulation (common.roles.FaultyLink): every physically received UavCmdMsg of tick
 m is sent into the transform in tick order; after step 3 the world releases tick k and applies,
 for each UAV, the command the link holds (the newest accepted delivery; before the first, the
@@ -53,10 +53,9 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from common import keys
-from common.bus import DELETE, Bus, BusError, Sample
-from common.faults import Faults
-from common.roles import (
+from platoon.common import keys
+from platoon.common.bus import DELETE, Bus, BusError, Sample
+from platoon.common.roles import (
     BAD_KEY,
     FUTURE,
     POLL_S,
@@ -66,8 +65,7 @@ from common.roles import (
     publish_event,
     world_tick_key,
 )
-from common.scenario import Scenario
-from common.wire import (
+from platoon.common.wire import (
     DecodeError,
     EncodeError,
     LinkGuard,
@@ -76,7 +74,9 @@ from common.wire import (
     decode,
     encode,
 )
-from world.core import (
+from platoon.model.faults import Faults
+from platoon.model.scenario import Scenario
+from platoon.world.core import (
     LateWindow,
     WorldState,
     assemble_commands,

@@ -40,9 +40,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from common.bus import includes
-from common.scenario import ScenarioError, _build, _check_keys
+from platoon.model.keyexpr import includes
+from platoon.model.scenario import ScenarioError, _build, _check_keys
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -10,7 +10,7 @@ so u1 is a forward acceleration, u2 a yaw rate (u2 > 0 turns left in NED) and u3
 not here. The VNF's update law differentiates w_ref, so it needs u_user_dot, and both must be
 smooth; two sources are provided:
 
-- ScriptedOperator: a sum of smooth trapezoids (common.scenario.Segment). Each is zero before
+- ScriptedOperator: a sum of smooth trapezoids (model.scenario.Segment). Each is zero before
   `start`, rises over `ramp` seconds with the quintic smoothstep S(x) = 10x^3 - 15x^4 + 6x^5
   (C^2: S, S', S'' are 0/1, 0, 0 at both ends), holds `u`, and falls over the last `ramp`
   seconds to zero at `end`. Its time integral is u (end - start - ramp).
@@ -26,9 +26,8 @@ import os
 from dataclasses import dataclass, field
 
 import numpy as np
+from platoon.model.scenario import OperatorConfig, Segment
 from scipy.interpolate import CubicHermiteSpline, CubicSpline
-
-from common.scenario import OperatorConfig, Segment
 
 TRACE_HEADER = ("t", "u1", "u2", "u3")
 # A trace may also carry the derivative of u_user at each sample (what the operator station

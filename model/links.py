@@ -3,7 +3,7 @@
 Each family of links (the VNF links ``vnf/j``, the commands ``uav/j/cmd``, the measurements
 ``uav/j/state``, the leader's ``leader/cmd``) has one receiving end per receiver. A link without
 fault rules is ideal: at tick k its receiver holds the message of tick max(k - base_delay, 0).
-A link with rules runs the seeded transform of common/faults.py, exactly as the distributed
+A link with rules runs the seeded transform of model/faults.py, exactly as the distributed
 runtime's transport shell does, so a faulty run is the same in both.
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from common.faults import Faults, LinkReceiver
+from platoon.model.faults import Faults, LinkReceiver
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

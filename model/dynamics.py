@@ -8,18 +8,17 @@ Frames (../shared/paper/NOTES.md): inertial NED {O} (e3 down), body {B} (e1 forw
 the right wing, e3 down). ``p_B``, ``p_B_dot``, ``v_w`` are in {O}; ``v``, ``f``, ``omega_B`` in
 {B}. Units SI: m, s, N, rad.
 
-The world integrates these with the true aerodynamic coefficients (``common.airframe.TRUE_AERO``)
+The world integrates these with the true aerodynamic coefficients (``model.airframe.TRUE_AERO``)
 by explicit Euler, as the paper does, with the attitude stepped on SO(3) by the exponential map
-(``common.so3.lie_euler``). Every function is pure; shapes carry a leading batch axis n.
+(``model.so3.lie_euler``). Every function is pure; shapes carry a leading batch axis n.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from common.airframe import AeroCoefficients, Airframe, aero_force
-from common.so3 import lie_euler
-from common.states import AirframeCommand, AirframeMeasurement, AirframeState
+from platoon.model.airframe import AeroCoefficients, Airframe, aero_force
+from platoon.model.so3 import lie_euler
+from platoon.model.states import AirframeCommand, AirframeMeasurement, AirframeState
 
 __all__ = [
     "acceleration",

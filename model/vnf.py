@@ -3,7 +3,7 @@
 Every function is pure and batched over a leading axis of n followers: follower i uses the
 kinematics of its own predecessor in row i of ``FrameKinematics``.
 
-Symbols (NED inertial frame {O}, e3 down; see common/states.py):
+Symbols (NED inertial frame {O}, e3 down; see model/states.py):
     h       formation error h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j in {O} [m]            (5)
     l       l_j, the desired position of N_j seen from N_j+1, in {N_j+1}, l(1) > 0     (5)
     q       R_Nj+1^T (p_Nj_dot + k_h h), the compact form of (10) with (14) (NOTES.md):
@@ -34,10 +34,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from common.gains import VnfGains
-from common.so3 import cross, exp, hat, rotate, rotate_T
-from common.states import VnfRates, VnfState
+from platoon.model.gains import VnfGains
+from platoon.model.so3 import cross, exp, hat, rotate, rotate_T
+from platoon.model.states import VnfRates, VnfState
 
 E1 = np.array([1.0, 0.0, 0.0])
 _E1_CROSS_T = hat(E1).T  # q @ _E1_CROSS_T = e1 x q, row by row

@@ -1,6 +1,6 @@
 """Local control layer: UAV j tracks its VNF N_j (Sec. III of Lee & Lee).
 
-Pure and batched over n UAVs. Symbols (NED inertial {O}, body {B}; common/states.py):
+Pure and batched over n UAVs. Symbols (NED inertial {O}, body {B}; model/states.py):
     e       p_B - p_N, position tracking error in {O} [m]
     a_des   p_N_ddot - b_a e_dot - k_a e, desired acceleration [m/s^2]               (Sec. III-A)
     nu_a    a_des - p_B_ddot, acceleration error from the under-actuation [m/s^2]. Not an
@@ -28,12 +28,11 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-
-from agent.vnf import FrameKinematics
-from common.airframe import AeroCoefficients, Airframe, aero_jacobian
-from common.gains import LocalGains
-from common.so3 import hat
-from common.states import AirframeCommand, AirframeMeasurement
+from platoon.model.airframe import AeroCoefficients, Airframe, aero_jacobian
+from platoon.model.gains import LocalGains
+from platoon.model.so3 import hat
+from platoon.model.states import AirframeCommand, AirframeMeasurement
+from platoon.model.vnf import FrameKinematics
 
 # Absolute singular-value floor of the pseudo-inverses of (27) (NOTES.md): singular values below
 # max(PINV_RTOL * s_max, PINV_ATOL) count as zero. A purely relative cutoff inverts the round-off

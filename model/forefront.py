@@ -9,16 +9,15 @@ and the twist update law reuses the gains of (16), (18):
     w_dot  = w_ref_dot - k1 e_w
     s_ddot = s_ref_ddot - (k1 + k2) e_v_dot - (k1 k2 + gamma2) e_v
 with e_w = w - w_ref, e_v = s - s_ref. w_ref_dot and s_ref_ddot need u_user_dot, which the
-operator provides (leader/operator.py makes every command smooth).
+operator provides (model/operator.py makes every command smooth).
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from agent.vnf import roll_law
-from common.gains import OperatorScale, VnfGains
-from common.states import VnfRates, VnfState
+from platoon.model.gains import OperatorScale, VnfGains
+from platoon.model.states import VnfRates, VnfState
+from platoon.model.vnf import roll_law
 
 
 def leader_update(

@@ -14,9 +14,9 @@ TOML layout (every table optional; ``name, n_uavs, dt, duration, seed`` required
 
     name, description, n_uavs, dt, duration, seed
     [formation]        offset = [3.0, 0.0, 0.0]  or  offsets = [[...], ...] (n_uavs - 1 of them)
-    [vnf_gains]        common.gains.VnfGains fields
-    [local_gains]      common.gains.LocalGains fields
-    [airframe]         common.airframe.Airframe fields
+    [vnf_gains]        model.gains.VnfGains fields
+    [local_gains]      model.gains.LocalGains fields
+    [airframe]         model.airframe.Airframe fields
     [aero.true]        AeroCoefficients fields (default TRUE_AERO)
     [aero.estimated]   AeroCoefficients fields (default ESTIMATED_AERO)
     [wind]             WindConfig fields
@@ -44,8 +44,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from common.airframe import ESTIMATED_AERO, TRUE_AERO, AeroCoefficients, Airframe
-from common.gains import LocalGains, OperatorScale, VnfGains
+from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, AeroCoefficients, Airframe
+from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 
 MAX_DT = 0.02  # [s] NOTES.md "Time step"
 PATTERNS = ("chain", "previous-tick")
@@ -84,7 +84,7 @@ class InitialConfig:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Segment:
-    """One smooth trapezoid of the scripted operator command u_user (leader/operator.py)."""
+    """One smooth trapezoid of the scripted operator command u_user (model/operator.py)."""
 
     start: float  # [s] the command leaves zero
     end: float  # [s] the command is back at zero
@@ -177,16 +177,16 @@ _PATH_KEYS = ("initial.file", "operator.file")
 
 
 def _scenario_dir() -> Path:
-    return Path(str(resources.files("tools").joinpath("scenarios")))
+    return Path(str(resources.files("platoon.model").joinpath("scenarios")))
 
 
 def shipped_scenarios() -> list[str]:
-    """Names of the scenarios shipped in tools/scenarios, sorted."""
+    """Names of the scenarios shipped in model/scenarios, sorted."""
     return sorted(p.stem for p in _scenario_dir().glob("*.toml"))
 
 
 def resolve_scenario_path(name_or_path: str | os.PathLike[str]) -> Path:
-    """A bare name ("paper") -> the shipped tools/scenarios/paper.toml; anything else is a path."""
+    """A bare name ("paper") -> the shipped model/scenarios/paper.toml; anything else is a path."""
     text = os.fspath(name_or_path)
     if text and os.sep not in text and "/" not in text and not text.endswith(".toml"):
         path = _scenario_dir() / f"{text}.toml"

@@ -1,7 +1,7 @@
 """Safe flight of a follower VNF that has lost its predecessor (fault handling, not in the paper).
 
 When the predecessor's data is older than the staleness limit, the follower flies its VNF like a
-forefront VNF (leader/forefront.py) whose "operator" levels the flight path and holds the speed:
+forefront VNF (model/forefront.py) whose "operator" levels the flight path and holds the speed:
 
     w_ref  = (u_LI, -k_level gamma, 0)    pitch to level (gamma: flight-path angle, climb > 0),
                                           no yaw; the roll law (11)-(12) levels the wings
@@ -15,10 +15,9 @@ so w_ref_dot is exact. When fresh data returns the follower law (16), (18) takes
 from __future__ import annotations
 
 import numpy as np
-
-from agent.vnf import roll_law
-from common.gains import VnfGains
-from common.states import VnfRates, VnfState
+from platoon.model.gains import VnfGains
+from platoon.model.states import VnfRates, VnfState
+from platoon.model.vnf import roll_law
 
 K_LEVEL = 0.5  # [1/s] flight-path levelling rate
 

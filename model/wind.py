@@ -1,7 +1,7 @@
 """Wind: a constant wind plus seeded Dryden turbulence, batched over n UAVs.
 
 The paper assumes the wind velocity v_w in {O} is measured ([18], after (20)); the world computes
-it here and hands v_w and its rate to each agent (``world.airframe.measure``).
+it here and hands v_w and its rate to each agent (``model.dynamics.measure``).
 
 Dryden spectra in the MIL-F-8785C form, with three simplifications (stated, not hidden):
   * one intensity ``sigma`` [m/s] and one length scale ``length`` L [m] on all three axes;
