@@ -305,7 +305,7 @@ def test_at_pace_max_the_world_and_stale_pattern_agents_lower_their_tx_priority(
         for p in procs:
             p.wait_for("READY", deadline)
         for p in procs:
-            lowered = p.args[0] == "world" or pattern != "chain"
+            lowered = p.args[0] == "platoon.world" or pattern != "chain"
             assert tx_nices(p.popen.pid) == {TX_NICE if lowered else 0}, p.args
         for p in procs:
             p.popen.send_signal(signal.SIGINT)
