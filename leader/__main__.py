@@ -1,16 +1,27 @@
-"""``python -m leader``: the leader role's command line (leader/main.py has the behaviour)."""
+"""``python -m platoon.leader``: the leader role's command line (leader/main.py has the
+behaviour)."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from platoon.common.roles import add_common_arguments, parse_pace, run_role, scenario_from_args
+from platoon.common.bus import Bus
+from platoon.common.command_line import (
+    add_common_arguments,
+    parse_pace,
+    run_role,
+    scenario_from_args,
+)
 from platoon.leader.assists import ASSIST_NAMES, Assists, load_assists, with_overrides
+from platoon.leader.gamepad import GamepadInput, GamepadUnavailable, open_gamepad
+from platoon.leader.keyboard import HELP, KeyboardInput, KeyMap, TerminalError, TerminalKeys
 from platoon.leader.main import (
     DEFAULT_BLOCK_TICKS,
     DEFAULT_LOOKAHEAD_TICKS,
@@ -19,6 +30,7 @@ from platoon.leader.main import (
     LIVE,
     PACED_LOOKAHEAD_TICKS,
     SCRIPT,
+    InputSource,
     LeaderConfig,
     main,
 )
@@ -43,7 +55,7 @@ def trace_overrides(path: str) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m leader",
+        prog="python -m platoon.leader",
         description="The operator station: answers every world tick with the operator's "
         "command on platoon/<run>/leader/cmd: the scenario's scripted mission or recorded trace, "
         "or a person at the keyboard or a gamepad (with assists, a status line, and the session "
@@ -134,9 +146,8 @@ def _pace(text: str) -> float | None:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def cli(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> LeaderConfig:
+    """The leader's config from its command line; exits through ``parser.error`` on a bad one."""
     kind, trace = args.operator
     if trace is not None:
         args.set = [*args.set, *trace_overrides(trace)]
@@ -154,14 +165,19 @@ def cli(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     try:  # --lookahead and --block as LeaderConfig checks them
-        LeaderConfig(scenario=scenario, run=args.run, lookahead=args.lookahead, block=args.block,
-                     pace=args.pace)  # fmt: skip
+        LeaderConfig(
+            scenario=scenario,
+            run=args.run,
+            lookahead=args.lookahead,
+            block=args.block,
+            pace=args.pace,
+        )
     except ValueError as exc:
         parser.error(f"--{exc}")
     record = Path(args.record) if args.record else None
     if record is None and operator in LIVE:
         record = Path("runs") / f"operator-{args.run}-{time.strftime('%Y%m%d-%H%M%S')}.csv"
-    config = LeaderConfig(
+    return LeaderConfig(
         scenario=scenario,
         run=args.run,
         operator=operator,
@@ -173,56 +189,58 @@ def cli(argv: Sequence[str] | None = None) -> int:
         block=1 if operator in LIVE else args.block,
         pace=args.pace,
     )
-    if operator == KEYBOARD:
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    config = config_from_args(parser, args)
+    if config.operator == KEYBOARD:
         return _keyboard(config, args)
-    if operator == GAMEPAD:
+    if config.operator == GAMEPAD:
         return _gamepad(config, args)
-
-    def body(bus, ready, stop) -> int:
-        result = main(config, bus, ready=ready, stop=stop)
-        return 0 if result.completed or stop.is_set() else 1
-
-    return run_role("leader", args.log_level, args.connect, body)
+    return run_role("leader", args.log_level, args.connect, functools.partial(_serve, config, None))
 
 
-def _finish(result, stop) -> int:
-    if result.record:
+def _serve(
+    config: LeaderConfig,
+    source: InputSource | None,
+    bus: Bus,
+    ready: Callable[[], None],
+    stop: threading.Event,
+) -> int:
+    """The role on an open bus: 0 once it answered the last tick, the operator quit or it was
+    stopped; a live station also says where its trace is."""
+    result = main(config, bus, ready=ready, stop=stop, source=source)
+    if source is not None and result.record:
         print(f"operator trace: {result.record} ({result.commands} commands)", file=sys.stderr)
     return 0 if result.completed or result.quit or stop.is_set() else 1
 
 
-def _keyboard(config: LeaderConfig, args) -> int:
-    from platoon.leader.keyboard import HELP, KeyboardInput, KeyMap, TerminalError, TerminalKeys
-
+def _keyboard(config: LeaderConfig, args: argparse.Namespace) -> int:
     try:
         keymap = KeyMap() if args.key_hold is None else KeyMap(hold_s=args.key_hold)
     except ValueError as exc:
-        print(f"python -m leader: --key-hold: {exc}", file=sys.stderr)
+        print(f"python -m platoon.leader: --key-hold: {exc}", file=sys.stderr)
         return 2
     with contextlib.ExitStack() as stack:
         try:  # the terminal first: without one, fail before opening the bus
             term = stack.enter_context(TerminalKeys(args.tty))
         except TerminalError as exc:
-            print(f"python -m leader: {exc}", file=sys.stderr)
+            print(f"python -m platoon.leader: {exc}", file=sys.stderr)
             return 2
         term.write(HELP + "\r\n")
         source = KeyboardInput(term, keymap)
-
-        def body(bus, ready, stop) -> int:
-            return _finish(main(config, bus, ready=ready, stop=stop, source=source), stop)
-
+        body = functools.partial(_serve, config, source)
         return run_role("leader", args.log_level, args.connect, body)
 
 
-def _gamepad(config: LeaderConfig, args) -> int:
-    from platoon.leader.gamepad import GamepadInput, GamepadUnavailable, open_gamepad
-    from platoon.leader.keyboard import TerminalError, TerminalKeys
-
+def _gamepad(config: LeaderConfig, args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         try:
             pad = stack.enter_context(open_gamepad(args.gamepad_index))
         except GamepadUnavailable as exc:
-            print(f"python -m leader: {exc}", file=sys.stderr)
+            print(f"python -m platoon.leader: {exc}", file=sys.stderr)
             return 2
         try:
             term = stack.enter_context(TerminalKeys(args.tty))
@@ -230,10 +248,7 @@ def _gamepad(config: LeaderConfig, args) -> int:
         except TerminalError:
             term = None  # no terminal: no status line, the pad alone
         source = GamepadInput(pad, term=term)
-
-        def body(bus, ready, stop) -> int:
-            return _finish(main(config, bus, ready=ready, stop=stop, source=source), stop)
-
+        body = functools.partial(_serve, config, source)
         return run_role("leader", args.log_level, args.connect, body)
 
 

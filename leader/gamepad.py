@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from platoon.leader.keyboard import LEVEL, QUIT, parse_keys
 
 
 class GamepadUnavailable(RuntimeError):
@@ -112,7 +113,7 @@ def open_gamepad(index: int = 0) -> Gamepad:
     """Joystick ``index`` through pygame; GamepadUnavailable with the reason otherwise."""
     try:
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
-        import pygame
+        import pygame  # noqa: PLC0415 (optional dependency; imported after the env var is set)
     except ImportError:
         raise GamepadUnavailable(
             "gamepad station: pygame is not installed; install it with "
@@ -151,8 +152,6 @@ class GamepadInput:
         axes, buttons = self.pad.read()
         target, quit_ = axes_targets(axes, buttons, self.gmap)
         if self.term is not None:
-            from platoon.leader.keyboard import LEVEL, QUIT, parse_keys
-
             keys, _ = parse_keys(self.term.read())
             quit_ = quit_ or QUIT in keys
             if LEVEL in keys:

@@ -31,7 +31,9 @@ from __future__ import annotations
 import math
 import os
 import select
+import termios
 import time
+import tty
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -167,9 +169,6 @@ class TerminalKeys:
         self._saved: list | None = None
 
     def __enter__(self) -> TerminalKeys:
-        import termios
-        import tty
-
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_NOCTTY)
         except OSError as exc:
@@ -216,8 +215,6 @@ class TerminalKeys:
         self.write("\r" + line[: max(self.width() - 1, 10)] + "\x1b[K")
 
     def __exit__(self, *exc: object) -> None:
-        import termios
-
         if self.fd is None:
             return
         self.write("\x1b[?25h\r\n")  # show the cursor, leave the status line

@@ -1,22 +1,22 @@
 """The leader role: the operator station. It flies the forefront VNF {N1} (agent 1) by publishing
 the operator's 3-DOF command u_user and its derivative (Sec. IV) on every world tick.
 
-    python -m leader --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN --connect ENDPOINT
-                     [--operator script|trace:FILE|keyboard|gamepad] [--record FILE]
-                     [--tty PATH] [--assists FILE] [--assist-floor M] [--assist-min-speed V]
-                     [--no-assist NAME] [--stick-omega W] [--key-hold S] [--no-watch]
-                     [--log-level L]
+    python -m platoon.leader --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN
+                             --connect ENDPOINT [--operator script|trace:FILE|keyboard|gamepad]
+                             [--record FILE] [--tty PATH] [--assists FILE] [--assist-floor M]
+                             [--assist-min-speed V] [--no-assist NAME] [--stick-omega W]
+                             [--key-hold S] [--no-watch] [--log-level L]
 
 On every world tick announcement TickMsg(k) (``platoon/<run>/world/tick``) it publishes
 LeaderCmdMsg(tick=k, t=k dt, u, u_dot) on ``platoon/<run>/leader/cmd`` (lockstep: agent 1 waits
 for it); a scripted or recorded operator, a function of time, publishes every command up to
-tick k + ``--lookahead`` (default DEFAULT_LOOKAHEAD_TICKS, 56, at pace max, PACED_LOOKAHEAD_TICKS,
-12, at a paced run) at once, so that the agents can run
-their VNF layers ahead (agent/main.py, "Run-ahead"); a restarted leader starts again from the
-tick it is told, and agent 1 refuses, as duplicates, the commands it has already. Anything
-else that publishes LeaderCmdMsg there flies the platoon the same way (a script, a ROS 2
-bridge). Announcements are decoded and checked (LinkGuard: in tick order, no
-duplicate); refusals are counted and logged. Liveliness token ``platoon/<run>/alive/leader``.
+tick k + ``--lookahead`` (default DEFAULT_LOOKAHEAD_TICKS, 56, at pace max,
+PACED_LOOKAHEAD_TICKS, 12, at a paced run) at once, so that the agents can run their VNF layers
+ahead (agent/main.py, "Run-ahead"); a restarted leader starts again from the tick it is told,
+and agent 1 refuses, as duplicates, the commands it has already. Anything else that publishes
+LeaderCmdMsg there flies the platoon the same way (a script, a ROS 2 bridge). Announcements are
+decoded and checked (LinkGuard: in tick order, no duplicate); refusals are counted and logged.
+Liveliness token ``platoon/<run>/alive/leader``.
 
 Operators:
     script       the scenario's operator (model/operator.py: its scripted segments, or its trace
@@ -38,7 +38,7 @@ Operators:
                  assist counts as active from the tick it first changes the command until
                  ASSIST_HOLD_S after it last did; each activation and release is an
                  EventMsg(kind="assist") on ``platoon/<run>/events``. q quits (EventMsg
-                 kind="operator").
+                 kind="operator"). The pure step of a tick is leader/station.station_tick.
 
 Every session with --record FILE (live operators: always; default
 ``runs/operator-<run>-<time>.csv``) is written as an operator trace CSV ``t,u1,u2,u3`` of what
@@ -59,18 +59,19 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 from platoon.common import keys
-from platoon.common.bus import DELETE, Bus, BusError
-from platoon.common.roles import POLL_S, Refusals, publish_event, world_tick_key
+from platoon.common.bus import DELETE, Bus, BusError, Sample
+from platoon.common.link_guard import LinkGuard
+from platoon.common.refusals import Refusals, publish_event
+from platoon.common.roles import POLL_S, world_tick_key
 from platoon.common.wire import (
     DecodeError,
     LeaderCmdMsg,
-    LinkGuard,
     TickMsg,
     UavStateMsg,
     VnfMsg,
@@ -81,14 +82,15 @@ from platoon.common.wire import (
 from platoon.leader.assists import Assists, LeaderView, assist_changes, leader_view_of
 from platoon.leader.station import (
     LinkHealth,
+    LiveState,
     StationParams,
     Status,
     format_status,
-    live_step,
     platoon_errors,
-    reported_assists,
+    real_time_factor,
+    station_tick,
 )
-from platoon.leader.stick import StickFilter, stick_rest
+from platoon.leader.stick import StickFilter
 from platoon.model.operator import Operator, TraceWriter, operator_from_config
 from platoon.model.operator import command as operator_command
 from platoon.model.scenario import Scenario
@@ -99,7 +101,6 @@ SCRIPT, KEYBOARD, GAMEPAD = "script", "keyboard", "gamepad"
 OPERATORS = (SCRIPT, KEYBOARD, GAMEPAD)
 LIVE = (KEYBOARD, GAMEPAD)
 RTF_WINDOW_S = 2.0  # [s] of wall time the real-time factor is measured over
-ASSIST_HOLD_S = 0.5  # [s] of simulation time an assist is still reported after it last acted
 
 
 def leader_message(op: Operator, tick: int, dt: float) -> LeaderCmdMsg:
@@ -123,15 +124,12 @@ class InputSource(Protocol):
 
 
 # A scripted or recorded operator is a function of time, so its commands can go out ahead of the
-# world: on TickMsg(k) the leader publishes every command up to tick k + lookahead. Agents run
-# their VNF layer ahead on them (agent/main.py, "Run-ahead"); in ``chain`` that takes the hops
-# of the chain off the world's tick. At pace max 56 ticks: a block (below) must get down the
-# chain of 25 agents before the world reaches it, and lookahead - block ticks is the time it has
-# (25 agents, chain, pace max, one run each, interleaved: lookahead 12 0.55-0.57x with p99 tick
-# latency 62-64 ms, 24 0.72-0.75x, 40 0.75-0.84x, 56 0.91x with p99 16 ms; previous-tick, whose
-# chain has a tick of slack per hop, unchanged); below the agents' window (64). At a paced run
-# 12 (one command a tick, so there is no block to wait for). A live operator is sampled at its
-# tick: 0.
+# world: on TickMsg(k) the leader publishes every command up to tick k + lookahead, a block of at
+# least `block` ticks at a time. The agents run their VNF layers ahead on them (agent/main.py,
+# "Run-ahead"), which takes the hops of the chain off the world's tick. At pace max a block must
+# get down the whole chain before the world reaches it (it has lookahead - block ticks), and the
+# lookahead stays below the agents' window (64 ticks): 56 and 8. At a paced run one command goes
+# out a tick, so there is no block to wait for: 12 and 1. A live operator is sampled at its tick: 0.
 DEFAULT_LOOKAHEAD_TICKS = 56
 PACED_LOOKAHEAD_TICKS = 12
 DEFAULT_BLOCK_TICKS = 8
@@ -209,6 +207,16 @@ def main(
     return _scripted(config, bus, ready, stop)
 
 
+def commands_due(sent: int, tick: int, config: LeaderConfig) -> range:
+    """The ticks whose scripted commands go out on TickMsg(tick) when those up to ``sent`` are
+    out: every one from the announced tick (a restarted leader: from its first) up to lookahead
+    ticks ahead that is not out yet, once a block of them is due."""
+    n_ticks, ahead = config.scenario.n_ticks, config.lookahead_ticks
+    if sent - tick > ahead - config.block_ticks and tick < n_ticks:
+        return range(0)
+    return range(max(sent + 1, tick), min(tick + ahead, n_ticks) + 1)
+
+
 def _open_record(config: LeaderConfig) -> TraceWriter | None:
     if config.record is None:
         return None
@@ -217,92 +225,115 @@ def _open_record(config: LeaderConfig) -> TraceWriter | None:
     return TraceWriter(path, rates=True)
 
 
-def _put(pub, cmd: LeaderCmdMsg, stop: threading.Event) -> bool:
-    """Publish a command; False if the bus closed because the leader is stopping."""
-    try:
-        pub.put(encode(cmd))
-    except BusError:
-        if stop.is_set():
-            return False
-        raise
-    return True
+class _Ticks:
+    """The world's tick announcements, decoded and checked (in tick order, no duplicate, within
+    the run)."""
+
+    def __init__(self, bus: Bus, config: LeaderConfig) -> None:
+        self.scenario = config.scenario
+        self.link = world_tick_key(config.run)
+        self.sub = bus.subscribe(self.link)
+        self.guard = LinkGuard(sender=None, max_age_ticks=self.scenario.n_ticks + 1)
+
+    def recv(self) -> Sample | None:
+        return self.sub.recv(timeout=POLL_S)
+
+    def accept(self, sample: Sample, refusals: Refusals) -> TickMsg | None:
+        """The TickMsg of a sample if it is acceptable, else None (refusal counted)."""
+        guard, sc = self.guard, self.scenario
+        try:
+            msg = decode(sample.payload, TickMsg)
+        except DecodeError as exc:
+            refusals.refuse(self.link, exc.reason, str(exc), guard.last_tick or 0, 0.0)
+            return None
+        now = guard.last_tick if guard.last_tick is not None else msg.tick
+        reason = guard.accept(msg, now)
+        if reason is None and msg.tick > sc.n_ticks:
+            reason = "out-of-range"
+        if reason is not None:
+            refusals.refuse(self.link, reason, f"tick {msg.tick}", now, now * sc.dt)
+            return None
+        return msg
 
 
-def _accept_tick(sample, guard: LinkGuard, refusals: Refusals, link: str, sc: Scenario):
-    """The TickMsg of a sample if it is acceptable, else None (refusal counted)."""
-    try:
-        msg = decode(sample.payload, TickMsg)
-    except DecodeError as exc:
-        refusals.refuse(link, exc.reason, str(exc), guard.last_tick or 0, 0.0)
-        return None
-    now = guard.last_tick if guard.last_tick is not None else msg.tick
-    reason = guard.accept(msg, now)
-    if reason is None and msg.tick > sc.n_ticks:
-        reason = "out-of-range"
-    if reason is not None:
-        refusals.refuse(link, reason, f"tick {msg.tick}", now, now * sc.dt)
-        return None
-    return msg
+class _Outlet:
+    """What the leader puts out: the commands (also written to the trace record), its events,
+    its refusals and its liveliness token."""
+
+    def __init__(self, config: LeaderConfig, bus: Bus, stop: threading.Event) -> None:
+        run = config.run
+        self.pub = bus.publisher(keys.leader_cmd(run))
+        self.events = bus.publisher(keys.events(run))
+        bus.liveliness_token(keys.alive(run, "leader"))
+        self.rec = _open_record(config)
+        self.refusals = Refusals(source="leader", log=log, events=self.events)
+        self.stop = stop
+        self.commands = 0
+
+    @property
+    def record(self) -> str | None:
+        return None if self.rec is None else self.rec.path
+
+    def send(self, cmd: LeaderCmdMsg) -> bool:
+        """Publish and record a command; False if the bus closed because the leader is stopping."""
+        try:
+            self.pub.put(encode(cmd))
+        except BusError:
+            if self.stop.is_set():
+                return False
+            raise
+        self.commands += 1
+        if self.rec is not None:
+            self.rec.write(cmd.t, cmd.u, cmd.u_dot)
+        return True
+
+    def event(self, tick: int, t: float, kind: str, detail: str) -> None:
+        publish_event(self.events, tick, t, "leader", kind, detail)
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.close()
+
+
+def _finish(result: LeaderResult, out: _Outlet) -> LeaderResult:
+    result.commands = out.commands
+    result.record = out.record
+    result.refused = out.refusals.by_reason()
+    how = "finished" if result.completed else ("quit" if result.quit else "stopped")
+    trace = "" if result.record is None else f"; trace {result.record}"
+    log.info("%s after %d commands; refused %s%s", how, result.commands, result.refused, trace)
+    return result
 
 
 def _scripted(
     config: LeaderConfig, bus: Bus, ready: Callable[[], None] | None, stop: threading.Event
 ) -> LeaderResult:
-    sc, run = config.scenario, config.run
+    sc = config.scenario
     op = operator_from_config(sc.operator)
-    n_ticks = sc.n_ticks
-    result = LeaderResult()
-
-    tick_sub = bus.subscribe(world_tick_key(run))
-    pub = bus.publisher(keys.leader_cmd(run))
-    events = bus.publisher(keys.events(run))
-    bus.liveliness_token(keys.alive(run, "leader"))
-    rec = _open_record(config)
-    result.record = None if rec is None else rec.path
+    ticks = _Ticks(bus, config)
+    out = _Outlet(config, bus, stop)
     if ready is not None:
         ready()
-    guard = LinkGuard(sender=None, max_age_ticks=n_ticks + 1)
-    refusals = Refusals(source="leader", log=log, events=events)
-    link = world_tick_key(run)
+    result = LeaderResult()
     sent = -1  # the last tick whose command is out
-
     try:
         while not stop.is_set():
-            sample = tick_sub.recv(timeout=POLL_S)
-            if sample is None:
-                continue
-            msg = _accept_tick(sample, guard, refusals, link, sc)
+            sample = ticks.recv()
+            msg = None if sample is None else ticks.accept(sample, out.refusals)
             if msg is None:
                 continue
-            # every command from the announced tick (a restarted leader: from its first) up to
-            # lookahead ticks ahead that is not out yet, once a block of them is due
-            if sent - msg.tick > config.lookahead_ticks - config.block_ticks and msg.tick < n_ticks:
-                continue
-            first = max(sent + 1, msg.tick)
-            for tick in range(first, min(msg.tick + config.lookahead_ticks, n_ticks) + 1):
-                cmd = leader_message(op, tick, sc.dt)
-                if not _put(pub, cmd, stop):
+            for tick in commands_due(sent, msg.tick, config):
+                if not out.send(leader_message(op, tick, sc.dt)):
                     break
                 sent = tick
-                result.commands += 1
-                if rec is not None:
-                    rec.write(cmd.t, cmd.u, cmd.u_dot)
             if stop.is_set():
                 break
-            if msg.tick == n_ticks:
+            if msg.tick == sc.n_ticks:
                 result.completed = True
                 break
     finally:
-        if rec is not None:
-            rec.close()
-    result.refused = refusals.by_reason()
-    log.info(
-        "%s after %d commands; refused %s",
-        "finished" if result.completed else "stopped",
-        result.commands,
-        result.refused,
-    )
-    return result
+        out.close()
+    return _finish(result, out)
 
 
 class _Watch:
@@ -336,6 +367,102 @@ class _Watch:
                     into[j] = msg
 
 
+class _LeaderVnf:
+    """The leader VNF's state as the assists see it, from its VnfMsg on ``vnf/1``."""
+
+    def __init__(self, bus: Bus, config: LeaderConfig) -> None:
+        self.link = keys.vnf(config.run, 1)
+        self.sub = bus.subscribe(self.link)
+        self.guard = LinkGuard(sender=1, max_age_ticks=config.scenario.n_ticks + 1)
+        self.dt = config.scenario.dt
+
+    def newest(self, view: LeaderView | None, k: int, refusals: Refusals) -> LeaderView | None:
+        """The newest acceptable state (tick k-1 in lockstep), else ``view``."""
+        for s in self.sub.drain():
+            try:
+                vs = decode_many(s.payload, VnfMsg)  # a VNF key carries batches
+            except DecodeError as exc:
+                refusals.refuse(self.link, exc.reason, str(exc), k, k * self.dt)
+                continue
+            for v in vs:
+                reason = self.guard.accept(v, v.tick)
+                if reason is not None:
+                    refusals.refuse(self.link, reason, f"j={v.j} tick {v.tick}", k, k * self.dt)
+                    continue
+                view = leader_view_of(v)
+        return view
+
+
+class _StatusLine:
+    """The status line on the operator's device, refreshed every status_period_s of wall time:
+    the station's state, the worst |h| and |e| (the watch), the real-time factor over the last
+    RTF_WINDOW_S and the health of the links (liveliness tokens, refusals)."""
+
+    def __init__(self, bus: Bus, config: LeaderConfig, source: InputSource) -> None:
+        run, n = config.run, config.scenario.n_uavs
+        self.alive_sub = bus.subscribe_alive(keys.all_alive(run), history=True)
+        self.watch = _Watch(bus, run, n) if config.watch else None
+        self.source = source
+        self.config = config
+        self.offsets = np.asarray(config.scenario.offsets, dtype=float).reshape(-1, 3)
+        self.agent_keys = {keys.alive(run, keys.agent_role(j)) for j in range(1, n + 1)}
+        self.world_key = keys.alive(run, "world")
+        self.alive: set[str] = set()
+        self.rates: deque[tuple[float, int]] = deque()  # (wall time, tick) of answered ticks
+        self.next_at = 0.0
+
+    def answered(self, now: float, k: int) -> None:
+        self.rates.append((now, k))
+        while self.rates and self.rates[0][0] < now - RTF_WINDOW_S:
+            self.rates.popleft()
+
+    def refresh(self, now: float, state: LiveState, refused: int) -> None:
+        if now >= self.next_at:
+            self.show(state, refused)
+            self.next_at = now + self.config.status_period_s
+
+    def show(self, state: LiveState, refused: int) -> None:
+        while (s := self.alive_sub.try_recv()) is not None:
+            (self.alive.discard if s.kind == DELETE else self.alive.add)(s.key)
+        h_max = e_max = None
+        if self.watch is not None:
+            self.watch.update()
+            h_max, e_max = platoon_errors(self.watch.vnfs, self.watch.states, self.offsets)
+        dt, view, k = self.config.scenario.dt, state.view, state.last_k
+        health = LinkHealth(
+            ticks_skipped=state.skipped,
+            vnf1_age=None if view is None or k is None else k - view.tick,
+            agents_alive=len(self.agent_keys & self.alive),
+            n_agents=len(self.agent_keys),
+            world_alive=self.world_key in self.alive,
+            refused=refused,
+        )
+        status = Status(
+            tick=k,
+            t=None if k is None else k * dt,
+            view=view,
+            h_max=h_max,
+            e_max=e_max,
+            rtf=real_time_factor(self.rates, dt),
+            link=health,
+            active=state.active,
+            enabled=self.config.assists.enabled,
+            u=state.stick.u,
+        )
+        self.source.show(format_status(status))
+
+
+@dataclass(slots=True, kw_only=True)
+class _Live:
+    """The live station's inputs and outputs."""
+
+    ticks: _Ticks
+    leader: _LeaderVnf
+    status: _StatusLine
+    out: _Outlet
+    source: InputSource
+
+
 def _live(
     config: LeaderConfig,
     bus: Bus,
@@ -343,167 +470,81 @@ def _live(
     stop: threading.Event,
     source: InputSource,
 ) -> LeaderResult:
-    sc, run = config.scenario, config.run
-    n_ticks, dt, n = sc.n_ticks, sc.dt, sc.n_uavs
+    sc = config.scenario
     params = StationParams(
-        dt=dt, scale=sc.operator.scale, assists=config.assists, filt=config.stick
+        dt=sc.dt, scale=sc.operator.scale, assists=config.assists, filt=config.stick
     )
-    offsets = np.asarray(sc.offsets, dtype=float).reshape(-1, 3)
-    result = LeaderResult()
-
-    tick_sub = bus.subscribe(world_tick_key(run))
-    vnf1_sub = bus.subscribe(keys.vnf(run, 1))
-    alive_sub = bus.subscribe_alive(keys.all_alive(run), history=True)
-    watch = _Watch(bus, run, n) if config.watch else None
-    pub = bus.publisher(keys.leader_cmd(run))
-    events = bus.publisher(keys.events(run))
-    bus.liveliness_token(keys.alive(run, "leader"))
-    rec = _open_record(config)
-    result.record = None if rec is None else rec.path
+    io = _Live(
+        ticks=_Ticks(bus, config),
+        leader=_LeaderVnf(bus, config),
+        status=_StatusLine(bus, config, source),
+        out=_Outlet(config, bus, stop),
+        source=source,
+    )
     if ready is not None:
         ready()
-    guard = LinkGuard(sender=None, max_age_ticks=n_ticks + 1)
-    refusals = Refusals(source="leader", log=log, events=events)
-    link = world_tick_key(run)
-    vnf1_link = keys.vnf(run, 1)
-    vnf1_guard = LinkGuard(sender=1, max_age_ticks=n_ticks + 1)
-
-    stick = stick_rest()
-    view: LeaderView | None = None
-    last_k: int | None = None
-    active: tuple[str, ...] = ()  # the assists reported active (held ASSIST_HOLD_S)
-    last_acted: dict[str, int] = {}  # assist -> the last tick it changed the command
-    hold_ticks = max(int(round(ASSIST_HOLD_S / dt)), 0)
-    skipped = 0
-    alive: set[str] = set()
-    rates: deque[tuple[float, int]] = deque()
-    next_status = 0.0
-    agent_keys = {keys.alive(run, keys.agent_role(j)) for j in range(1, n + 1)}
-    world_key = keys.alive(run, "world")
-
-    def status(now: float) -> None:
-        while (s := alive_sub.try_recv()) is not None:
-            (alive.discard if s.kind == DELETE else alive.add)(s.key)
-        h_max = e_max = None
-        if watch is not None:
-            watch.update()
-            h_max, e_max = platoon_errors(watch.vnfs, watch.states, offsets)
-        rtf = None
-        if len(rates) >= 2 and rates[-1][0] > rates[0][0]:
-            rtf = (rates[-1][1] - rates[0][1]) * dt / (rates[-1][0] - rates[0][0])
-        health = LinkHealth(
-            ticks_skipped=skipped,
-            vnf1_age=None if view is None or last_k is None else last_k - view.tick,
-            agents_alive=len(agent_keys & alive),
-            n_agents=n,
-            world_alive=world_key in alive,
-            refused=refusals.total,
-        )
-        source.show(
-            format_status(
-                Status(
-                    tick=last_k,
-                    t=None if last_k is None else last_k * dt,
-                    view=view,
-                    h_max=h_max,
-                    e_max=e_max,
-                    rtf=rtf,
-                    link=health,
-                    active=active,
-                    enabled=config.assists.enabled,
-                    u=stick.u,
-                )
-            )
-        )
-
-    publish_event(
-        events, 0, 0.0, "leader", "operator",
-        f"{source.name} station up; assists {', '.join(config.assists.enabled) or 'off'}",
-    )  # fmt: skip
+    result = LeaderResult()
+    enabled = ", ".join(config.assists.enabled) or "off"
+    io.out.event(0, 0.0, "operator", f"{source.name} station up; assists {enabled}")
     try:
-        while not stop.is_set():
-            sample = tick_sub.recv(timeout=POLL_S)
-            now = time.monotonic()
-            if sample is None:
-                _, quit_ = source.poll(last_k or 0, (last_k or 0) * dt)
-                if quit_:
-                    result.quit = True
-                    break
-                if now >= next_status:
-                    status(now)
-                    next_status = now + config.status_period_s
-                continue
-            msg = _accept_tick(sample, guard, refusals, link, sc)
-            if msg is None:
-                continue
-            k = msg.tick
-            for s in vnf1_sub.drain():  # the leader VNF's newest state (tick k-1 in lockstep)
-                try:
-                    vs = decode_many(s.payload, VnfMsg)  # a VNF key carries batches
-                except DecodeError as exc:
-                    refusals.refuse(vnf1_link, exc.reason, str(exc), k, k * dt)
-                    continue
-                for v in vs:
-                    reason = vnf1_guard.accept(v, v.tick)
-                    if reason is not None:
-                        refusals.refuse(vnf1_link, reason, f"j={v.j} tick {v.tick}", k, k * dt)
-                        continue
-                    view = leader_view_of(v)
-            target, quit_ = source.poll(k, k * dt)
-            if last_k is not None:
-                skipped += max(k - last_k - 1, 0)
-                stick, _, acting = live_step(stick, target, view, params, ticks=k - last_k)
-                last_acted.update((name, k) for name in acting)
-            now_active = reported_assists(last_acted, k, hold_ticks)
-            cmd = LeaderCmdMsg(tick=k, t=k * dt, u=stick.u, u_dot=stick.u_dot)
-            if not _put(pub, cmd, stop):
-                break
-            result.commands += 1
-            last_k = k
-            if rec is not None:
-                rec.write(cmd.t, cmd.u, cmd.u_dot)
-            for name, on in assist_changes(active, now_active):
-                detail = f"{name} {'on' if on else 'off'}"
-                if view is not None:
-                    detail += (
-                        f" (altitude {view.altitude:.1f} m, speed {view.speed:.1f} m/s, "
-                        f"flight path {math.degrees(view.gamma):+.1f} deg)"
-                    )
-                publish_event(events, k, k * dt, "leader", "assist", detail)
-                result.assist_events += 1
-            active = now_active
-            rates.append((now, k))
-            while rates and rates[0][0] < now - RTF_WINDOW_S:
-                rates.popleft()
-            if now >= next_status:
-                status(now)
-                next_status = now + config.status_period_s
-            if quit_:
+        state = _fly(io, params, stop, result)
+        if result.quit:
+            k = state.last_k or 0
+            io.out.event(k, k * sc.dt, "operator", f"quit by the operator at t={k * sc.dt:.2f} s")
+        io.status.show(state, io.out.refusals.total)
+    finally:
+        io.out.close()
+    return _finish(result, io.out)
+
+
+def _fly(
+    io: _Live, params: StationParams, stop: threading.Event, result: LeaderResult
+) -> LiveState:
+    """Answer the ticks to n_ticks, the operator's quit or ``stop``; the station's last state."""
+    dt, n_ticks = params.dt, io.ticks.scenario.n_ticks
+    state = LiveState()
+    while not stop.is_set():
+        sample = io.ticks.recv()
+        now = time.monotonic()
+        if sample is None:  # between ticks: the operator may quit, the status line moves on
+            k = state.last_k or 0
+            if io.source.poll(k, k * dt)[1]:
                 result.quit = True
                 break
-            if k == n_ticks:
-                result.completed = True
-                break
-        if result.quit:
-            t_q = (last_k or 0) * dt
-            publish_event(
-                events,
-                last_k or 0,
-                t_q,
-                "leader",
-                "operator",
-                f"quit by the operator at t={t_q:.2f} s",
+            io.status.refresh(now, state, io.out.refusals.total)
+            continue
+        msg = io.ticks.accept(sample, io.out.refusals)
+        if msg is None:
+            continue
+        k = msg.tick
+        state = replace(state, view=io.leader.newest(state.view, k, io.out.refusals))
+        target, quit_ = io.source.poll(k, k * dt)
+        answered = station_tick(state, k, target, params)
+        if not io.out.send(
+            LeaderCmdMsg(tick=k, t=k * dt, u=answered.stick.u, u_dot=answered.stick.u_dot)
+        ):
+            break
+        result.assist_events += _assist_events(io.out, state.active, answered, dt)
+        state = answered
+        io.status.answered(now, k)
+        io.status.refresh(now, state, io.out.refusals.total)
+        if quit_ or k == n_ticks:
+            result.quit, result.completed = quit_, not quit_
+            break
+    return state
+
+
+def _assist_events(out: _Outlet, before: tuple[str, ...], state: LiveState, dt: float) -> int:
+    """Publish an EventMsg(kind="assist") for every assist that started or stopped acting at
+    the state's tick; returns how many."""
+    k, view = state.last_k or 0, state.view
+    changes = assist_changes(before, state.active)
+    for name, on in changes:
+        detail = f"{name} {'on' if on else 'off'}"
+        if view is not None:
+            detail += (
+                f" (altitude {view.altitude:.1f} m, speed {view.speed:.1f} m/s, "
+                f"flight path {math.degrees(view.gamma):+.1f} deg)"
             )
-        status(time.monotonic())
-    finally:
-        if rec is not None:
-            rec.close()
-    result.refused = refusals.by_reason()
-    log.info(
-        "%s after %d commands; refused %s; trace %s",
-        "finished" if result.completed else ("quit" if result.quit else "stopped"),
-        result.commands,
-        result.refused,
-        result.record,
-    )
-    return result
+        out.event(k, k * dt, "assist", detail)
+    return len(changes)

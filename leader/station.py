@@ -8,18 +8,22 @@ One tick k of the station (lockstep with the world's TickMsg(k)):
     the assists shape r (leader/assists.py) -> the stick filter moves from tick k-1 to k under
     the shaped target (leader/stick.py) -> LeaderCmdMsg(k, k dt, u, u_dot) with the filter's u
     and its exact derivative. The first command of a session is the stick at rest.
+
+:func:`station_tick` is that step on the station's explicit state (:class:`LiveState`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from platoon.leader.assists import ASSIST_NAMES, Assists, LeaderView, shape
-from platoon.leader.stick import StickFilter, StickState, stick_step
+from platoon.leader.stick import StickFilter, StickState, stick_rest, stick_step
 from platoon.model.gains import OperatorScale
+
+ASSIST_HOLD_S = 0.5  # [s] of simulation time an assist is still reported after it last acted
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -30,6 +34,11 @@ class StationParams:
     scale: OperatorScale  # eta1..eta3 (the assists convert between u_user and rates)
     assists: Assists = Assists()
     filt: StickFilter = StickFilter()
+    hold_s: float = ASSIST_HOLD_S  # an assist is reported active this long after it acted [s]
+
+    @property
+    def hold_ticks(self) -> int:
+        return max(int(round(self.hold_s / self.dt)), 0)
 
 
 def live_step(
@@ -50,6 +59,46 @@ def reported_assists(last_acted: Mapping[str, int], tick: int, hold_ticks: int) 
     ticks (last_acted: name -> last tick it acted), so the status line and the events do not
     flicker when an assist hovers at its threshold. Ordered as leader.assists.ASSIST_NAMES."""
     return tuple(n for n in ASSIST_NAMES if n in last_acted and tick - last_acted[n] <= hold_ticks)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class LiveState:
+    """What the station carries from one tick to the next."""
+
+    stick: StickState = field(default_factory=stick_rest)
+    view: LeaderView | None = None  # the leader VNF's newest state (None: none yet)
+    last_k: int | None = None  # the last tick answered
+    active: tuple[str, ...] = ()  # the assists reported active (reported_assists)
+    last_acted: Mapping[str, int] = field(default_factory=dict)  # assist -> last tick it acted
+    skipped: int = 0  # world ticks that never reached the station
+
+
+def station_tick(state: LiveState, k: int, target: np.ndarray, params: StationParams) -> LiveState:
+    """The state after answering tick k with the operator's stick ``target``: the stick moves
+    from the last tick answered to k under the shaped target (the first tick: at rest), and the
+    assists that acted are reported for hold_ticks. The command is LeaderCmdMsg(k, k dt,
+    stick.u, stick.u_dot) of the result."""
+    stick, last_acted, skipped = state.stick, state.last_acted, state.skipped
+    if state.last_k is not None:
+        skipped += max(k - state.last_k - 1, 0)
+        stick, _, acting = live_step(stick, target, state.view, params, ticks=k - state.last_k)
+        last_acted = {**last_acted, **{name: k for name in acting}}
+    return replace(
+        state,
+        stick=stick,
+        last_k=k,
+        active=reported_assists(last_acted, k, params.hold_ticks),
+        last_acted=last_acted,
+        skipped=skipped,
+    )
+
+
+def real_time_factor(rates: Sequence[tuple[float, int]], dt: float) -> float | None:
+    """Simulated seconds per wall second over (wall time [s], tick) samples, oldest first;
+    None with fewer than two samples or no wall time between them."""
+    if len(rates) < 2 or rates[-1][0] <= rates[0][0]:
+        return None
+    return (rates[-1][1] - rates[0][1]) * dt / (rates[-1][0] - rates[0][0])
 
 
 def platoon_errors(
@@ -154,11 +203,15 @@ def format_status(st: Status) -> str:
 
 
 __all__ = [
+    "ASSIST_HOLD_S",
     "LinkHealth",
+    "LiveState",
     "StationParams",
     "Status",
     "format_status",
     "live_step",
     "platoon_errors",
+    "real_time_factor",
     "reported_assists",
+    "station_tick",
 ]
