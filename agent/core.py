@@ -9,7 +9,7 @@ Not always to the last bit: numpy's batched linear algebra in ``local_control`` 
 simulation, one here) can differ by an ulp, which the closed loop carries to about 1e-11 after
 a few hundred ticks (tests/test_roles.py checks 1e-9).
 
-Information pattern (``scenario.information``; NOTES.md "The information pattern";
+Information pattern (``scenario.information``; docs/CONVENTIONS.md, "Information patterns";
 tools/simulation.py docstring). ``lag = (1 if previous-tick else 0) + link_delay_ticks``. At tick
 k follower j uses its predecessor's VnfMsg of tick ``needed = max(k - lag, 0)``:
 

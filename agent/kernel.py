@@ -17,7 +17,7 @@ numbers are documented where they live:
     objectives, _hierarchy_rank3, aero_jacobian      model/local_control.py (21)-(27), E3, E4
     exp (Rodrigues, the same Taylor series)                            model/so3.py
 
-Errata (../shared/paper/NOTES.md) as there: E1 in h_dot = -k_h h (the compact q form of (10)),
+Errata (docs/ERRATA.md) as there: E1 in h_dot = -k_h h (the compact q form of (10)),
 E2 the + sign of (18), E3 k_s in (26), E4 the Jacobian in (24), E5 (11).
 
 Layout of the flat arguments:

@@ -12,7 +12,7 @@ sin(alpha) = v3/|v| and sin(beta) = v2/|v| the force is a smooth function of v a
     f_Z = -k (C0_Z |v|^2 + Ca_Z |v| v3),          k = 0.5 rho A
 
 The world uses the true coefficients; the local controller uses the estimated ones only in the
-Jacobian d f_v / d v of (24) (NOTES.md, "Readings").
+Jacobian d f_v / d v of (24) (docs/CONVENTIONS.md, "The body force in G1").
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ class AeroCoefficients:
 
 
 # Sec. IV, true values ("C0_X = 0.01602": the extracted text splits it as "0.01 602"; it gives the
-# trim thrust of about 2.6 N quoted in NOTES.md).
+# level trim thrust of about 2.6 N at 15 m/s: docs/CONVENTIONS.md, "The aerodynamic coefficients").
 TRUE_AERO = AeroCoefficients(C0_Z=0.1601, Ca_Z=4.4851, Cb_Y=0.7076, C0_X=0.01602, CA_X=0.1347)
 # Sec. IV, the controller's estimates.
 ESTIMATED_AERO = AeroCoefficients(C0_Z=0.15, Ca_Z=4.5, Cb_Y=0.7, C0_X=0.015, CA_X=0.15)

@@ -4,7 +4,7 @@
     R_B_dot    = R_B hat(omega_B)                                             (20)
     f = f_t e1 + f_v(rho, v),   v = R_B^T (p_B_dot - v_w)
 
-Frames (../shared/paper/NOTES.md): inertial NED {O} (e3 down), body {B} (e1 forward, e2 along
+Frames (docs/CONVENTIONS.md): inertial NED {O} (e3 down), body {B} (e1 forward, e2 along
 the right wing, e3 down). ``p_B``, ``p_B_dot``, ``v_w`` are in {O}; ``v``, ``f``, ``omega_B`` in
 {B}. Units SI: m, s, N, rad.
 

@@ -5,10 +5,10 @@ Pure and batched over n UAVs. Symbols (NED inertial {O}, body {B}; model/states.
     a_des   p_N_ddot - b_a e_dot - k_a e, desired acceleration [m/s^2]               (Sec. III-A)
     nu_a    a_des - p_B_ddot, acceleration error from the under-actuation [m/s^2]. Not an
             integrated state: the body acceleration is measured (Sec. IV), and (23) is imposed
-            through the jerk law (24) (NOTES.md, "Readings").
+            through the jerk law (24) (docs/CONVENTIONS.md, "nu_a is measured").
     u_nua   nu_a_dot = -k nu_a + gamma (e_dot + eps e)                                 (23)
     v       R_B^T (p_B_dot - v_w), relative wind in {B} [m/s]
-    f       measured total body force m R_B^T (p_B_ddot - g e3) [N] (NOTES.md)
+    f       measured total body force m R_B^T (p_B_ddot - g e3) [N] (docs/CONVENTIONS.md)
     J       d f_v / d v with the *estimated* coefficients (erratum E4: a Jacobian, not f_v / v)
     r, s    (R_B - R_N) e2 and (R_B - R_N) e1, symmetric-plane and heading errors   (25), (26)
 
@@ -34,7 +34,7 @@ from platoon.model.so3 import hat
 from platoon.model.states import AirframeCommand, AirframeMeasurement
 from platoon.model.vnf import FrameKinematics
 
-# Absolute singular-value floor of the pseudo-inverses of (27) (NOTES.md): singular values below
+# Absolute singular-value floor of the pseudo-inverses of (27) (docs/CONVENTIONS.md): values below
 # max(PINV_RTOL * s_max, PINV_ATOL) count as zero. A purely relative cutoff inverts the round-off
 # of G3 P2 when rank([G1; G2]) = 4 and the roll rate explodes.
 PINV_RTOL = 1e-9

@@ -1,7 +1,7 @@
 """The operator command u_user(t) of the forefront VNF {N1} and its exact time derivative (Sec. IV).
 
 u_user = (u1, u2, u3) is the 3-DOF operator input: in the paper, the Cartesian position of a
-haptic device. The leader VNF maps it (Sec. IV; NOTES.md "Readings") to
+haptic device. The leader VNF maps it (Sec. IV; docs/CONVENTIONS.md, "The leader VNF") to
 
     e1^T v_ref_dot = eta1 u1,   e3^T w_ref = -eta2 u2,   e2^T w_ref = -eta3 u3,
 

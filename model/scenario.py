@@ -1,7 +1,7 @@
 """Scenario configuration: a strict TOML file (stdlib ``tomllib``) loaded into frozen dataclasses.
 
 A scenario fixes everything a run needs: the platoon size and formation offsets ``l_j`` (Sec. II,
-(5), expressed in the follower's frame {N_j+1}, ../shared/paper/NOTES.md "Conventions"), both
+(5), expressed in the follower's frame {N_j+1}: docs/CONVENTIONS.md, "Notation"), both
 layers' gains, the airframe and the true/estimated aerodynamics (Sec. IV), wind, the initial
 errors, the operator's command, the information pattern between followers and the output rate.
 
@@ -47,7 +47,7 @@ from typing import Any
 from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, AeroCoefficients, Airframe
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 
-MAX_DT = 0.02  # [s] NOTES.md "Time step"
+MAX_DT = 0.02  # [s] docs/CONVENTIONS.md, "The time step"
 PATTERNS = ("chain", "previous-tick")
 OPERATOR_KINDS = ("script", "trace")
 
@@ -104,7 +104,8 @@ class OperatorConfig:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InformationConfig:
-    """What each follower knows of its predecessor, and when (NOTES.md "information pattern")."""
+    """What each follower knows of its predecessor, and when (docs/CONVENTIONS.md, "Information
+    patterns")."""
 
     pattern: str = "chain"  # "chain" (same tick, sequential) | "previous-tick"
     predictor: bool = False  # propagate stale predecessor messages forward by their age
@@ -292,7 +293,7 @@ def scenario_from_dict(
         raise ScenarioError(
             f"dt: must be in (0, {MAX_DT}] s (got {dt}): explicit Euler of the local layer is "
             "unstable for dt >= 0.042 s and rings above 0.021 s (the fastest closed-loop mode is "
-            "about -47.6 1/s; NOTES.md 'Time step')"
+            "about -47.6 1/s; docs/CONVENTIONS.md, 'The time step')"
         )
     duration = _convert(raw["duration"], float, "duration")
     if duration <= 0.0:

@@ -1,6 +1,6 @@
 """SO(3) helpers used by both control layers and the airframe physics.
 
-Conventions (../shared/paper/NOTES.md): ``hat(x) @ y == cross(x, y)``; every function accepts
+Conventions (docs/CONVENTIONS.md): ``hat(x) @ y == cross(x, y)``; every function accepts
 a leading batch shape ``(...)`` so the whole platoon is processed in one call.
 """
 
@@ -104,7 +104,7 @@ def project(R: np.ndarray) -> np.ndarray:
 
 
 def lie_euler(R: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
-    """Explicit Euler on SO(3) (NOTES.md): R <- R expm(dt hat(omega)), omega in the body frame."""
+    """Explicit Euler on SO(3) (docs/CONVENTIONS.md): R <- R expm(dt hat(omega)), omega in {B}."""
     return R @ exp(dt * np.asarray(omega))
 
 

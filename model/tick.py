@@ -10,7 +10,7 @@ One tick k (dt seconds), all derivatives at the tick-k state, then explicit Eule
        controllers' commands;
     4. Euler steps of the VNFs, the leader's reference speed, the airframes and the wind.
 
-Information patterns (``scenario.information``; NOTES.md "The information pattern"):
+Information patterns (``scenario.information``; docs/CONVENTIONS.md, "Information patterns"):
     chain          follower j+1 uses its predecessor's same-tick outputs. Stage A of every follower
                    runs in parallel; the predecessors' jerk then enters the speed law (18)
                    affinely, s_ddot_j+1 = c_j+1 + b_j+1 s_ddot_j, resolved by a scan down the chain.

@@ -6,7 +6,7 @@ kinematics of its own predecessor in row i of ``FrameKinematics``.
 Symbols (NED inertial frame {O}, e3 down; see model/states.py):
     h       formation error h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j in {O} [m]            (5)
     l       l_j, the desired position of N_j seen from N_j+1, in {N_j+1}, l(1) > 0     (5)
-    q       R_Nj+1^T (p_Nj_dot + k_h h), the compact form of (10) with (14) (NOTES.md):
+    q       R_Nj+1^T (p_Nj_dot + k_h h), the compact form of (10) with (14) (docs/CONVENTIONS.md):
             v_ref = e1 (l . q) / l1,  w_ref = (e1 x q) / l1 + (l / l1) u_LI
     s_ref   e1^T v_ref, the reference forward speed [m/s]
     w_ref   omega_ref_Nj+1, the reference body rate [rad/s]
@@ -14,7 +14,7 @@ Symbols (NED inertial frame {O}, e3 down; see model/states.py):
     a_g     w_bar x v_ref - g R^T e3, the "sum of accelerations" of the roll law [m/s^2]
     phi     bank-angle error atan2(a_g(2), -a_g(3)) [rad]
 
-Errata (../shared/paper/NOTES.md), implemented corrected:
+Errata (docs/ERRATA.md, with their derivations), implemented corrected:
     E1: (14) is u_C = K_h D(2,1,1) R_Nj^T h (transpose), so h_dot = -k_h h.
     E2: (18) has + gamma1 D(1,0,0)(d/dt(R^T h) + k2 R^T h).
     E5: (11) is u_LI_dot = -b_w u_LI + k_w theta.
@@ -255,8 +255,9 @@ def speed_rate(
 
 
 def chain_coefficient(R_pred: np.ndarray, x: VnfState, l: np.ndarray) -> np.ndarray:
-    """b_j+1 = l^T R_Nj+1^T R_Nj e1 / l1: d s_ddot_j+1 / d s_ddot_j (NOTES.md, information
-    pattern), shape (n,). s_ddot_j enters p_j_dddot as R_Nj e1 s_ddot_j, and only through q_ddot."""
+    """b_j+1 = l^T R_Nj+1^T R_Nj e1 / l1: d s_ddot_j+1 / d s_ddot_j (docs/CONVENTIONS.md,
+    "Information patterns"), shape (n,). s_ddot_j enters p_j_dddot as R_Nj e1 s_ddot_j, and
+    only through q_ddot."""
     return np.einsum("ni,ni->n", l, rotate_T(x.R, R_pred[:, :, 0])) / l[:, 0]
 
 
@@ -272,7 +273,8 @@ def follower_update(
 
 def step(x: VnfState, rates: VnfRates, dt: float) -> VnfState:
     """Explicit Euler of the VNF kinematics (1) and its update laws, as in the paper (Sec. IV);
-    the attitude by Lie-Euler R <- R expm(dt hat(w)) (NOTES.md). Derivatives at the old state."""
+    the attitude by Lie-Euler R <- R expm(dt hat(w)) (docs/CONVENTIONS.md, "Euler on SO(3)").
+    Derivatives at the old state."""
     n = len(x.s)
     v = np.zeros((n, 3))
     v[:, 0] = x.s

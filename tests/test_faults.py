@@ -152,8 +152,8 @@ def test_staleness_limit_sends_followers_to_safe_flight_and_back():
 
 
 def test_a_blown_up_run_is_reported_as_diverged_not_raised():
-    """Propagating over 10 ticks of delay with loss destabilises the platoon (NOTES.md): the
-    run stops and reports divergence instead of failing inside the controller's SVD."""
+    """Propagating over 10 ticks of delay with loss destabilises the platoon (docs/CONVENTIONS.md):
+    the run stops and reports divergence instead of failing inside the controller's SVD."""
     sc = load_scenario("paper", ["information.pattern=previous-tick", "duration=4"])
     faults = Faults(
         links=(LinkFault(links="vnf/*", delay_ticks=10, loss=0.1),),

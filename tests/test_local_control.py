@@ -87,7 +87,7 @@ def test_pinv_matches_numpy_when_well_conditioned():
 
 def test_pinv_absolute_cutoff_ignores_round_off():
     """A matrix that is zero up to round-off has pseudo-inverse 0 (a relative cutoff inverts the
-    round-off: NOTES.md)."""
+    round-off: docs/CONVENTIONS.md)."""
     A = np.full((1, 3, 4), 1e-17)
     A[0, 1, 2] = -3e-17
     assert np.abs(pinv(A)).max() == 0.0

@@ -1,5 +1,5 @@
-"""The in-process simulation against the paper (Sec. IV, NOTES.md "What the paper's own scenario
-looks like"), the information patterns, reproducibility, and the ``platoon sim`` command."""
+"""The in-process simulation against the paper (Sec. IV, docs/CONVENTIONS.md "The paper's
+scenario, implemented"), the information patterns, reproducibility, and ``platoon sim``."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def test_paper_scenario_chain_reproduces_the_paper(paper_chain):
     assert m["final"]["h_max"] < 1e-3
     assert m["final"]["e_max"] < 1e-3
     assert m["final"]["v_side_max"] < 0.05
-    # NOTES.md: |h| decays at k_h = 0.5 1/s, about 0.14 m left at t = 5 s
+    # docs/CONVENTIONS.md: |h| decays at k_h = 0.5 1/s, about 0.14 m left at t = 5 s
     assert m["transient"]["h_max"] == pytest.approx(1.0, abs=1e-6)
 
 

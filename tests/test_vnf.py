@@ -151,7 +151,7 @@ def test_constraint_2_holds_by_construction(pair):
 
 
 def test_speed_law_is_affine_in_predecessor_s_ddot(pair):
-    """s_ddot_j+1 = c + b s_ddot_j with b from chain_coefficient (NOTES.md)."""
+    """s_ddot_j+1 = c + b s_ddot_j with b from chain_coefficient (docs/CONVENTIONS.md)."""
     rng = np.random.default_rng(3)
     n = len(pair[1].s)
     pred_state, pred_rates = random_vnf(rng, n), random_rates(rng, n)

@@ -70,7 +70,7 @@ def test_acceleration_is_zero_at_level_trim():
     windy = AirframeState(p=state.p, R=state.R, p_dot=state.p_dot + v_w, f_t=state.f_t)
     np.testing.assert_allclose(acceleration(windy, v_w, AF, TRUE_AERO), 0.0, atol=1e-9)
 
-    # The helper in model.dynamics agrees, and matches NOTES.md (trim about 2.6 N at 15 m/s).
+    # The helper in model.dynamics agrees, and matches docs/CONVENTIONS.md (trim about 2.6 N).
     alpha_h, f_t_h = level_trim(V, AF, TRUE_AERO)
     assert alpha_h == pytest.approx(alpha, abs=1e-10)
     assert f_t_h == pytest.approx(f_t, abs=1e-9)
