@@ -19,6 +19,7 @@ import numpy as np
 from platoon.model.airframe import AeroCoefficients, Airframe, aero_force
 from platoon.model.so3 import lie_euler
 from platoon.model.states import AirframeCommand, AirframeMeasurement, AirframeState
+from scipy.optimize import brentq
 
 __all__ = [
     "acceleration",
@@ -142,8 +143,6 @@ def level_trim(speed: float, airframe: Airframe, aero: AeroCoefficients) -> tupl
     The first is solved for alpha by bracketing on (-pi/4, pi/4) (brentq); returns
     (alpha [rad], f_t [N]). About (0.061 rad, 2.62 N) for the Sec. IV airframe at 15 m/s.
     """
-    from scipy.optimize import brentq
-
     m_g = airframe.mass * airframe.g
 
     def v_of(alpha: float) -> np.ndarray:

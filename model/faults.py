@@ -109,47 +109,57 @@ def faults_from_dict(raw: dict[str, Any]) -> Faults:
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(f"seed: expected an integer >= 0, got {seed!r}")
-    links = []
-    for i, item in enumerate(_array_of_tables(raw, "link")):
-        path = f"link[{i}]"
-        f = _build(LinkFault, item, path)
-        for name in _PROBABILITIES:
-            p = getattr(f, name)
-            if not 0.0 <= p <= 1.0:
-                raise ScenarioError(f"{path}.{name}: a probability in [0, 1] (got {p})")
-        for name in ("delay_ticks", "jitter_ticks"):
-            if getattr(f, name) < 0:
-                raise ScenarioError(f"{path}.{name}: must be >= 0 (got {getattr(f, name)})")
-        if not f.end > f.start:
-            raise ScenarioError(f"{path}.end: must be after start ({f.end} <= {f.start})")
-        if f.freeze_until < f.freeze_from:
-            raise ScenarioError(f"{path}.freeze_until: before freeze_from")
-        try:
-            includes(f.links, "vnf/1")
-        except ValueError as err:
-            raise ScenarioError(f"{path}.links: {err}") from err
-        links.append(f)
-    processes = []
-    for i, item in enumerate(_array_of_tables(raw, "process")):
-        path = f"process[{i}]"
-        p = _build(ProcessFault, item, path)
-        if p.kind not in ("kill", "freeze", "slow"):
-            raise ScenarioError(f"{path}.kind: one of kill, freeze, slow (got {p.kind!r})")
-        if not (p.target == "leader" or _agent_id(p.target) is not None):
-            raise ScenarioError(f"{path}.target: 'leader' or 'agent/<j>' (got {p.target!r})")
-        if p.at < 0 or p.duration < 0 or p.slow_ms < 0:
-            raise ScenarioError(f"{path}: at, duration and slow_ms must be >= 0")
-        processes.append(p)
-    receiver = None
-    if "receiver" in raw:
-        if not isinstance(raw["receiver"], dict):
-            raise ScenarioError("receiver: expected a table")
-        receiver = _build(ReceiverPolicy, raw["receiver"], "receiver")
-        if receiver.policy not in ("hold", "propagate"):
-            raise ScenarioError(f"receiver.policy: 'hold' or 'propagate' (got {receiver.policy!r})")
-        if receiver.staleness_ticks < 1:
-            raise ScenarioError("receiver.staleness_ticks: must be >= 1")
-    return Faults(seed=seed, links=tuple(links), processes=tuple(processes), receiver=receiver)
+    links = tuple(
+        _link_fault(item, f"link[{i}]") for i, item in enumerate(_array_of_tables(raw, "link"))
+    )
+    processes = tuple(
+        _process_fault(item, f"process[{i}]")
+        for i, item in enumerate(_array_of_tables(raw, "process"))
+    )
+    receiver = _receiver_policy(raw["receiver"]) if "receiver" in raw else None
+    return Faults(seed=seed, links=links, processes=processes, receiver=receiver)
+
+
+def _link_fault(item: dict[str, Any], path: str) -> LinkFault:
+    f = _build(LinkFault, item, path)
+    for name in _PROBABILITIES:
+        p = getattr(f, name)
+        if not 0.0 <= p <= 1.0:
+            raise ScenarioError(f"{path}.{name}: a probability in [0, 1] (got {p})")
+    for name in ("delay_ticks", "jitter_ticks"):
+        if getattr(f, name) < 0:
+            raise ScenarioError(f"{path}.{name}: must be >= 0 (got {getattr(f, name)})")
+    if not f.end > f.start:
+        raise ScenarioError(f"{path}.end: must be after start ({f.end} <= {f.start})")
+    if f.freeze_until < f.freeze_from:
+        raise ScenarioError(f"{path}.freeze_until: before freeze_from")
+    try:
+        includes(f.links, "vnf/1")
+    except ValueError as err:
+        raise ScenarioError(f"{path}.links: {err}") from err
+    return f
+
+
+def _process_fault(item: dict[str, Any], path: str) -> ProcessFault:
+    p = _build(ProcessFault, item, path)
+    if p.kind not in ("kill", "freeze", "slow"):
+        raise ScenarioError(f"{path}.kind: one of kill, freeze, slow (got {p.kind!r})")
+    if not (p.target == "leader" or _agent_id(p.target) is not None):
+        raise ScenarioError(f"{path}.target: 'leader' or 'agent/<j>' (got {p.target!r})")
+    if p.at < 0 or p.duration < 0 or p.slow_ms < 0:
+        raise ScenarioError(f"{path}: at, duration and slow_ms must be >= 0")
+    return p
+
+
+def _receiver_policy(raw: object) -> ReceiverPolicy:
+    if not isinstance(raw, dict):
+        raise ScenarioError("receiver: expected a table")
+    receiver = _build(ReceiverPolicy, raw, "receiver")
+    if receiver.policy not in ("hold", "propagate"):
+        raise ScenarioError(f"receiver.policy: 'hold' or 'propagate' (got {receiver.policy!r})")
+    if receiver.staleness_ticks < 1:
+        raise ScenarioError("receiver.staleness_ticks: must be >= 1")
+    return receiver
 
 
 def load_faults(path: str | Path) -> Faults:
@@ -275,7 +285,7 @@ class LinkReceiver:
     latest_tick: int = -1
     sent: int = 0  # messages the sender published
     delivered: int = 0  # deliveries that reached the receiver (accepted or refused)
-    refused: tuple[int, int, int] = (0, 0, 0)  # counts per REFUSALS reason
+    refused: tuple[int, ...] = (0, 0, 0)  # counts per REFUSALS reason
 
     def send(self, tick: int, dt: float) -> LinkReceiver:
         """The sender published its message of ``tick``: plan its deliveries."""

@@ -51,12 +51,13 @@ def advance(links: Links, tick: int, dt: float) -> tuple[Links, list[tuple[str, 
     if not links.faulty:
         if links.latest and links.latest[0] == ideal:  # (before the delay has elapsed)
             return links, []
-        latest = (ideal,) * len(links.names)
         return Links(  # the constructor, not dataclasses.replace: this runs 4 times a tick
             names=links.names, base_delay=links.base_delay, receivers=links.receivers,
-            latest=latest, faulty=False,
+            latest=(ideal,) * len(links.names), faulty=False,
         ), []  # fmt: skip
-    receivers, latest, refusals = [], [], []
+    receivers: list[LinkReceiver | None] = []
+    latest: list[int] = []
+    refusals: list[tuple[str, str, int]] = []
     for rx in links.receivers:
         if rx is None:
             receivers.append(None)

@@ -90,7 +90,9 @@ def solve_hierarchy(
     return out
 
 
-def _hierarchy_svd(G1, d1, G2, d2, G3, d3):
+def _hierarchy_svd(
+    G1: np.ndarray, d1: np.ndarray, G2: np.ndarray, d2: np.ndarray, G3: np.ndarray, d3: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(27) literally, with the absolute-cutoff pseudo-inverse."""
     G1p = pinv(G1)
     u1 = (G1p @ d1[..., None])[..., 0]
@@ -139,7 +141,16 @@ def _well_conditioned(M: np.ndarray, det: np.ndarray) -> np.ndarray:
     return det > RANK3_MIN * tr * e2
 
 
-def _hierarchy_rank3(G1, d1, G2, d2, G3, d3, nv=None, M=None):
+def _hierarchy_rank3(
+    G1: np.ndarray,
+    d1: np.ndarray,
+    G2: np.ndarray,
+    d2: np.ndarray,
+    G3: np.ndarray,
+    d3: np.ndarray,
+    nv: np.ndarray | None = None,
+    M: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(27) when rank(G1) = 3. Then P1 = n n^T with n the unit null vector of G1, and
     G2 P1 = a n^T (a = G2 n) has the pseudo-inverse n a^T / |a|^2 (zero if |a| is below the
     absolute cutoff), so u2 = u1 + n a^T (d2 - G2 u1) / |a|^2 and P2 = 0 unless a = 0, in which

@@ -149,7 +149,7 @@ def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
     name = os.fspath(path)
     ts: list[float] = []
     us: list[list[float]] = []
-    header = TRACE_HEADER
+    header: tuple[str, ...] = TRACE_HEADER
     with open(name, newline="", encoding="utf-8") as fh:
         rows = csv.reader(fh)
         header_seen = False
@@ -190,10 +190,10 @@ def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
         raise ValueError(f"{name}:1: empty file, expected the header {','.join(TRACE_HEADER)!r}")
     if len(ts) < 2:
         raise ValueError(f"{name}:{last_line}: need at least 2 samples, got {len(ts)}")
-    values = np.array(us)
+    samples = np.array(us)
     if header == TRACE_HEADER_WITH_RATES:
-        return TraceOperator(t=np.array(ts), u=values[:, :3], u_dot=values[:, 3:])
-    return TraceOperator(t=np.array(ts), u=values)
+        return TraceOperator(t=np.array(ts), u=samples[:, :3], u_dot=samples[:, 3:])
+    return TraceOperator(t=np.array(ts), u=samples)
 
 
 def save_trace(path: str | os.PathLike[str], t: np.ndarray, u: np.ndarray) -> None:

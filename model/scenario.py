@@ -517,10 +517,15 @@ def _build(cls: type, raw: Mapping[str, Any], path: str, defaults: Any = None) -
 
 
 def _describe(value: Any) -> str:
-    kinds = {bool: "a boolean", int: "an integer", float: "a float", str: "a string"}
-    kind = kinds.get(type(value))
-    if kind is None:
-        kind = {list: "an array", dict: "a table"}.get(type(value), type(value).__name__)
+    kinds: dict[type, str] = {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a float",
+        str: "a string",
+        list: "an array",
+        dict: "a table",
+    }
+    kind = kinds.get(type(value), type(value).__name__)
     return f"{kind} {value!r}" if not isinstance(value, dict | list) else kind
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 # Levi-Civita symbol flattened so that (a x b) = (a outer b).reshape(9) @ _EPS: one multiply and
 # one small matmul, 2x faster than np.cross on small batches and exact (the other terms are 0).
-_EPS = np.zeros((3, 3, 3))
+_EPS: np.ndarray = np.zeros((3, 3, 3))
 _EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
 _EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
 _EPS = _EPS.reshape(9, 3)

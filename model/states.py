@@ -31,7 +31,7 @@ class VnfState:
     u_LI: np.ndarray  # (n,) roll-law state of (11) [rad/s]
     theta: np.ndarray  # (n,) filtered bank-angle error of (12) [rad]
 
-    def take(self, idx) -> VnfState:
+    def take(self, idx: int | slice | np.ndarray) -> VnfState:
         """The frames selected by an index or slice along the batch axis."""
         return VnfState(**{f: getattr(self, f)[idx] for f in self.__slots__})
 
@@ -55,7 +55,7 @@ class AirframeState:
     p_dot: np.ndarray  # (n, 3) [m/s]
     f_t: np.ndarray  # (n,) thrust [N]
 
-    def take(self, idx) -> AirframeState:
+    def take(self, idx: int | slice | np.ndarray) -> AirframeState:
         return AirframeState(**{f: getattr(self, f)[idx] for f in self.__slots__})
 
 

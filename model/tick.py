@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from platoon.model.dynamics import measure, trim_thrust_x_balance
@@ -33,8 +34,8 @@ from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.forefront import leader_update
 from platoon.model.links import Links, advance, make_links, oldest_needed
 from platoon.model.local_control import local_control
+from platoon.model.operator import ScriptedOperator, TraceOperator, operator_from_config
 from platoon.model.operator import command as operator_command
-from platoon.model.operator import operator_from_config
 from platoon.model.safe_flight import safe_flight_update
 from platoon.model.scenario import Scenario, ScenarioError
 from platoon.model.so3 import rotate_T
@@ -109,7 +110,7 @@ class Context:
     offsets: np.ndarray  # (N-1, 3) l_j
     lag: int  # ticks of age of every link message (0 = chain within the tick)
     wind: WindModel
-    operator: object
+    operator: ScriptedOperator | TraceOperator
     faults: Faults
     propagate: bool  # receiver policy: propagate stale messages by their age (else hold)
     staleness_ticks: int  # older predecessor data than this: safe flight
@@ -123,7 +124,7 @@ class FaultCounters:
     safe_flight_ticks: int = 0  # follower-ticks flown in safe flight
     max_age_ticks: int = 0  # oldest predecessor data any follower used
 
-    def add(self, refusals, safe: int, age: int) -> FaultCounters:
+    def add(self, refusals: list[tuple[str, str, int]], safe: int, age: int) -> FaultCounters:
         counts = dict(self.refused)
         for _, reason, _ in refusals:
             counts[reason] = counts.get(reason, 0) + 1
@@ -146,7 +147,7 @@ def make_context(scenario: Scenario, faults: Faults = NO_FAULTS) -> Context:
     receiver = faults.receiver
     w = scenario.wind
     wind = WindModel(
-        constant=np.asarray(w.constant, dtype=float),
+        constant=w.constant,
         sigma=w.turbulence_sigma,
         length=w.turbulence_length,
         airspeed=scenario.initial.speed,
@@ -323,7 +324,7 @@ def vnf_rates(
     u_dot: np.ndarray,
     p_dot: np.ndarray,
     p_ddot: np.ndarray,
-    vnf_links: Links | None = None,
+    vnf_links: Links,
 ) -> tuple[VnfRates, np.ndarray]:
     """The rates of every VNF at this tick, in the scenario's information pattern, for the
     operator command u_user = u and its derivative u_dot; and every VNF's jerk p_dddot (N, 3).
@@ -378,11 +379,14 @@ def vnf_rates(
     return rates, jerk(x, rates.w_dot, rates.s_ddot)
 
 
-def _trim(history: tuple, oldest: int) -> tuple:
+Row = TypeVar("Row", AirframeMeasurement, AirframeCommand)
+
+
+def _trim(history: tuple[tuple[int, Row], ...], oldest: int) -> tuple[tuple[int, Row], ...]:
     return tuple(item for item in history if item[0] >= oldest)
 
 
-def _rows(history: tuple, latest: tuple[int, ...], cls):
+def _rows(history: tuple[tuple[int, Row], ...], latest: tuple[int, ...], cls: type[Row]) -> Row:
     """A ``cls`` whose row i comes from the stored item of tick latest[i]."""
     by_tick = dict(history)
     if len(set(latest)) == 1:
@@ -412,8 +416,8 @@ def _gather(
     ticks = set(latest)
     if len(ticks) == 1:  # the usual case: every link delivered the same tick
         m = by_tick[latest[0]]
-        rates = VnfRates(**{f: getattr(m.rates, f)[:n] for f in VnfRates.__slots__})
-        return m.state.take(slice(0, n)), rates
+        head = VnfRates(**{f: getattr(m.rates, f)[:n] for f in VnfRates.__slots__})
+        return m.state.take(slice(0, n)), head
     rows = np.arange(n)
     src = np.asarray(latest)
     state = {f: np.empty_like(getattr(history[0].state, f)[:n]) for f in VnfState.__slots__}
@@ -458,7 +462,7 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         cmd_history = _trim(cmd_history + ((k, cmd),), min(cmd_links.latest))
         applied = _rows(cmd_history, cmd_links.latest, AirframeCommand)
 
-    history = ()
+    history: tuple[VnfMessage, ...] = ()
     if ctx.lag > 0:
         keep_from = min(k + 1 - ctx.lag, oldest_needed(vnf_links))
         history = tuple(m for m in state.history if m.tick >= keep_from)
