@@ -1,8 +1,8 @@
-"""``python -m monitor``: the monitor role's command line (see monitor/main.py).
+"""``python -m platoon.monitor``: the monitor role's command line (see monitor/main.py).
 
-    python -m monitor --run RUN --connect ENDPOINT --out DIR [--web] [--viewer]
-                      [--scenario NAME_OR_PATH] [--set KEY=VALUE ...] [--max-wait-ticks K]
-                      [--log-level LEVEL]
+    python -m platoon.monitor --run RUN --connect ENDPOINT --out DIR [--web] [--viewer]
+                              [--scenario NAME_OR_PATH] [--set KEY=VALUE ...]
+                              [--max-wait-ticks K] [--log-level LEVEL]
 
 The scenario (N, dt, the offsets l_j) comes from --scenario/--set, as the other roles get it from
 the supervisor, or else from DIR/config.toml (waited for up to --config-timeout s). Prints
@@ -22,20 +22,29 @@ Exit status: 0 (end of run or a signal), 1 (bus or viewer failure), 2 (bad argum
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import os
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from platoon.common import keys
+from platoon.common.bus import Bus
+from platoon.common.command_line import run_role
+from platoon.model.scenario import Scenario, ScenarioError, load_scenario
+from platoon.monitor.main import RRD_NAME, MonitorConfig, config_from_scenario
+from platoon.monitor.main import main as monitor_main
+from platoon.monitor.viewer import NativeViewer, WebViewer, has_display
 
 log = logging.getLogger("platoon.monitor")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m monitor",
+        prog="python -m platoon.monitor",
         description="Observe a run on the bus and stream it to a Rerun dashboard; always saves "
         "OUT/monitor.rrd and OUT/monitor.json.",
     )
@@ -94,14 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _scenario(args: argparse.Namespace, parser: argparse.ArgumentParser):
-    from platoon.model.scenario import ScenarioError, load_scenario
-
+def _scenario(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Scenario:
     source = args.scenario
     if source is None:
         path = Path(args.out) / "config.toml"
         deadline = time.monotonic() + args.config_timeout
-        while not path.exists():
+        while not path.exists():  # the supervisor writes it
             if time.monotonic() > deadline:
                 parser.error(f"no --scenario and no {path} after {args.config_timeout:g} s")
             time.sleep(0.1)
@@ -122,64 +129,78 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     if args.max_wait_ticks is not None and args.max_wait_ticks < 1:
         parser.error(f"--max-wait-ticks must be >= 1, got {args.max_wait_ticks}")
-    waits = {} if args.max_wait_ticks is None else {"max_wait_ticks": args.max_wait_ticks}
-    from platoon.common.roles import run_role
-
     scenario = _scenario(args, parser)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-
-    def body(bus, ready, stop) -> None:
-        from platoon.monitor.main import RRD_NAME, config_from_scenario
-        from platoon.monitor.main import main as monitor_main
-        from platoon.monitor.viewer import NativeViewer, WebViewer, has_display
-
-        viewer = None
-        grpc_url = None
-        try:
-            if args.web:
-                viewer = WebViewer(
-                    bind=args.bind,
-                    grpc_port=args.grpc_port,
-                    web_port=args.web_port,
-                    log_path=out / "monitor-web.log",
-                )
-                grpc_url = viewer.grpc_url
-                print(f"WEB {viewer.url}", flush=True)
-                log.info("web viewer: %s", viewer.url)
-            elif args.viewer:
-                if has_display():
-                    viewer = NativeViewer(bind=args.bind, grpc_port=args.grpc_port)
-                    grpc_url = viewer.grpc_url
-                else:
-                    log.warning("--viewer: no display here (DISPLAY unset); saving only")
-            config = config_from_scenario(
-                scenario,
-                run=args.run,
-                out=out,
-                grpc_url=grpc_url,
-                flush_s=args.flush_s,
-                pose_every=args.pose_every,
-                exit_on_end=not args.no_exit_on_end,
-                **waits,
-            )
-            rrd = out / RRD_NAME
-            summary = monitor_main(config, bus, ready=ready, stop=stop)
-            lag = summary.lag_s
-            _say(
-                f"monitor: {summary.ticks_logged} ticks, lag p50 {_ms(lag['p50'])} ms, "
-                f"p99 {_ms(lag['p99'])} ms, {sum(summary.refused.values())} refused"
-            )
-            _say(f"recording: {rrd}  (open it with: rerun {rrd})")
-            if isinstance(viewer, WebViewer) and not stop.is_set():
-                _say(f"serving {viewer.url} until stopped (Ctrl-C)")
-                while not stop.wait(0.2):
-                    pass
-        finally:
-            if viewer is not None:
-                viewer.close()
-
+    body = functools.partial(_observe, args, scenario, out)
     return run_role("monitor", args.log_level, args.connect, body)
+
+
+def _observe(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    out: Path,
+    bus: Bus,
+    ready: Callable[[], None],
+    stop: threading.Event,
+) -> None:
+    """The role on an open bus: the viewer asked for, the monitor to the run's end, a report;
+    a web viewer then keeps serving until stopped."""
+    viewer, grpc_url = _start_viewer(args, out)
+    try:
+        summary = monitor_main(_config(args, scenario, out, grpc_url), bus, ready=ready, stop=stop)
+        lag = summary.lag_s
+        _say(
+            f"monitor: {summary.ticks_logged} ticks, lag p50 {_ms(lag['p50'])} ms, "
+            f"p99 {_ms(lag['p99'])} ms, {sum(summary.refused.values())} refused"
+        )
+        rrd = out / RRD_NAME
+        _say(f"recording: {rrd}  (open it with: rerun {rrd})")
+        if isinstance(viewer, WebViewer) and not stop.is_set():
+            _say(f"serving {viewer.url} until stopped (Ctrl-C)")
+            while not stop.wait(0.2):  # a bounded wait, so the signal handler gets its turn
+                pass
+    finally:
+        if viewer is not None:
+            viewer.close()
+
+
+def _start_viewer(
+    args: argparse.Namespace, out: Path
+) -> tuple[WebViewer | NativeViewer | None, str | None]:
+    """(the viewer of --web or --viewer, the gRPC URL the monitor streams to), or (None, None)."""
+    if args.web:
+        viewer = WebViewer(
+            bind=args.bind,
+            grpc_port=args.grpc_port,
+            web_port=args.web_port,
+            log_path=out / "monitor-web.log",
+        )
+        print(f"WEB {viewer.url}", flush=True)
+        log.info("web viewer: %s", viewer.url)
+        return viewer, viewer.grpc_url
+    if args.viewer:
+        if has_display():
+            native = NativeViewer(bind=args.bind, grpc_port=args.grpc_port)
+            return native, native.grpc_url
+        log.warning("--viewer: no display here (DISPLAY unset); saving only")
+    return None, None
+
+
+def _config(
+    args: argparse.Namespace, scenario: Scenario, out: Path, grpc_url: str | None
+) -> MonitorConfig:
+    waits = {} if args.max_wait_ticks is None else {"max_wait_ticks": args.max_wait_ticks}
+    return config_from_scenario(
+        scenario,
+        run=args.run,
+        out=out,
+        grpc_url=grpc_url,
+        flush_s=args.flush_s,
+        pose_every=args.pose_every,
+        exit_on_end=not args.no_exit_on_end,
+        **waits,
+    )
 
 
 def _say(line: str) -> None:

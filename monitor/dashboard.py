@@ -35,7 +35,7 @@ j = 1..N the UAV index (1 is the platoon's head, the leader):
     platoon/monitor/backlog, refused, late, cost_ms     its queue, refusals, late messages, cost
     platoon/events                        TextLog: faults, crashes, restarts, refused messages
 
-Cost (PLATFORM.md; bench/monitor.py): Rerun's cost is per entity and batch, not per row, so
+Cost (bench/monitor.py measures it): Rerun's cost is per entity and batch, not per row, so
 every batch of ticks goes out as one Arrow record batch (``rr.send_record_batch``, one column
 per entity), the 3D scene as a few batched entities (instanced meshes, arrow and strip batches)
 rather than 2 N transforms, at a lower rate.

@@ -38,15 +38,24 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 from platoon.common import keys, wire
 from platoon.common.bus import DELETE, Bus
-from platoon.monitor.dashboard import Poses, TickSeries, concat_series
+from platoon.common.link_guard import WRONG_SENDER
+from platoon.monitor.dashboard import (
+    Dashboard,
+    Poses,
+    TickSeries,
+    camera,
+    concat_series,
+    recording_id,
+)
 from platoon.monitor.quantities import tick_figures
 from platoon.monitor.ticks import STATE, VNF, TickAssembler, TickFrame
+from platoon.monitor.viewer import optimize_rrd
 
 log = logging.getLogger("platoon.monitor")
 
@@ -183,9 +192,9 @@ class _Receiver:
 
     A ``queue.Queue``, not a ``SimpleQueue``: in CPython 3.11 a ``SimpleQueue.get(timeout=...)``
     that a signal interrupts near its timeout can wait forever (the retry computes a negative
-    timeout, which means none). The main thread waits on it and receives SIGINT / SIGTERM:
-    that hung a monitor told to stop, about 1 kill of the supervisor in 8
-    (tests/test_supervisor.py); tests/test_monitor.py pesters the wait with signals."""
+    timeout, which means none), and the main thread, which waits on it, is the one that receives
+    SIGINT / SIGTERM: a monitor told to stop would hang. tests/test_monitor.py pesters the wait
+    with signals."""
 
     def __init__(self, sub, poll_s: float = 0.001) -> None:
         self.sub = sub
@@ -206,6 +215,15 @@ class _Receiver:
             stamp = clock()
             put((stamp, [s, *sub.drain()]))
             time.sleep(self._poll_s)  # batch the next arrivals (1 ms resolution of the stamps)
+
+    def next(self, timeout: float = 0.0) -> tuple[float, list] | None:
+        """The next (stamp, samples) batch, waiting up to ``timeout`` [s] (0: not at all)."""
+        try:
+            if timeout > 0:
+                return self.batches.get(timeout=timeout)
+            return self.batches.get_nowait()
+        except queue.Empty:
+            return None
 
     def close(self) -> None:
         self._stop.set()
@@ -337,7 +355,7 @@ class Monitor:
     def _sender_ok(self, key: str, kind: str, msg, key_j: int | None) -> bool:
         """The message's sender is its key's, within the platoon, at a tick of the run."""
         if msg.j != key_j:
-            self.refuse(kind, wire.WRONG_SENDER, f"{key}: message of j={msg.j}")
+            self.refuse(kind, WRONG_SENDER, f"{key}: message of j={msg.j}")
             return False
         if msg.j > self.n:
             self.refuse(kind, "out-of-range", f"{key}: j={msg.j} > N={self.n}")
@@ -429,6 +447,35 @@ class Monitor:
         c0 = time.thread_time()
         frames, self.frames = self.frames, []
         self._last_flush = self.clock()
+        self._flush_counters()
+        self._flush_leader()
+        if not frames:
+            if final:
+                self._flush_slow()
+            return 0
+        tick = np.array([f.tick for f in frames], dtype=np.int64)
+        t = np.array([f.t for f in frames])
+        if self.summary.first_tick is None:
+            self._zero_counters(tick[:1], t[:1])
+        series, poses = self._series(frames, tick, t)
+        self.dash.log_series(series, slow=False)
+        self._slow.append(series)
+        if final or self._last_flush - self._last_slow >= self.cfg.slow_flush_s:
+            self._flush_slow()
+        rows = [r for r, f in enumerate(frames) if f.tick % self.cfg.pose_every == 0]
+        if rows:
+            self.dash.log_poses(_rows(poses, rows))
+        self._flush_drops(tick, t)
+        rtf = self._count_arrivals(frames)
+        self._flush_health(tick, t, rtf, c0, len(frames))
+        s = self.summary
+        s.ticks_logged += len(frames)
+        s.first_tick = int(tick[0]) if s.first_tick is None else s.first_tick
+        s.last_tick = int(tick[-1])
+        return len(frames)
+
+    def _flush_counters(self) -> None:
+        """The counters the events changed since the last flush, at the events' ticks."""
         for name, rows in self._counter_rows.items():
             if rows:
                 self.dash.log_counters(
@@ -439,6 +486,8 @@ class Monitor:
                     1,
                 )
                 rows.clear()
+
+    def _flush_leader(self) -> None:
         if self.leader_rows:
             rows, self.leader_rows = self.leader_rows, []
             self.dash.log_scalars(
@@ -446,20 +495,21 @@ class Monitor:
                 np.array([r[1] for r in rows]),
                 {"leader/u": np.stack([r[2] for r in rows])},
             )
-        if not frames:
-            if final:
-                self._flush_slow()
-            return 0
-        T, n = len(frames), self.n
-        tick = np.array([f.tick for f in frames], dtype=np.int64)
-        t = np.array([f.t for f in frames])
-        if self.summary.first_tick is None:  # the health counters start at 0, at the first tick
-            k0, t0 = tick[:1], t[:1]
-            for name in ("deadline_misses", "restarts"):
-                if not self.summary.ticks_logged and not np.any(getattr(self, name)):
-                    self.dash.log_counters(k0, t0, name, np.zeros((1, n)), 1)
-            if n > 1 and not self.asm.drops.any():
-                self.dash.log_counters(k0, t0, "link_drops", np.zeros((1, n - 1)), 2)
+
+    def _zero_counters(self, k0: np.ndarray, t0: np.ndarray) -> None:
+        """The health counters start at 0, at the first tick (unless one has counted already)."""
+        n = self.n
+        for name in ("deadline_misses", "restarts"):
+            if not self.summary.ticks_logged and not np.any(getattr(self, name)):
+                self.dash.log_counters(k0, t0, name, np.zeros((1, n)), 1)
+        if n > 1 and not self.asm.drops.any():
+            self.dash.log_counters(k0, t0, "link_drops", np.zeros((1, n - 1)), 2)
+
+    def _series(
+        self, frames: list[TickFrame], tick: np.ndarray, t: np.ndarray
+    ) -> tuple[TickSeries, Poses]:
+        """The per-tick series of the frames (figures, link ages, the monitor's lag) and every
+        frame's poses."""
         vnf_p = np.stack([f.vnf_p for f in frames])
         vnf_R = np.stack([f.vnf_R for f in frames])
         uav_p = np.stack([f.uav_p for f in frames])
@@ -473,13 +523,7 @@ class Monitor:
             v_w=np.stack([f.v_w for f in frames]),
             offsets=self.offsets,
         )
-        # link age: ticks since the newest VnfMsg j-1 the monitor holds, at tick k
-        link_age = np.full((T, max(n - 1, 0)), np.nan)
-        for r, f in enumerate(frames):
-            have = f.have[VNF]
-            self._last_vnf_tick[have] = f.tick
-            known = self._last_vnf_tick[:-1] >= 0
-            link_age[r, known] = f.tick - self._last_vnf_tick[:-1][known]
+        link_age = self._link_ages(frames)
         now = self.clock()
         lag = np.array([now - f.first_arrival for f in frames])
         self.lags.extend(lag.tolist())
@@ -492,51 +536,63 @@ class Monitor:
             link_age=link_age,
             lag=lag,
         )
-        self.dash.log_series(series, slow=False)
-        self._slow.append(series)
-        if final or self._last_flush - self._last_slow >= self.cfg.slow_flush_s:
-            self._flush_slow()
-        rows = [r for r, f in enumerate(frames) if f.tick % self.cfg.pose_every == 0]
-        if rows:
-            self.dash.log_poses(
-                Poses(
-                    tick=tick[rows],
-                    t=t[rows],
-                    uav_p=uav_p[rows],
-                    uav_R=uav_R[rows],
-                    vnf_p=vnf_p[rows],
-                    vnf_R=vnf_R[rows],
-                    h_norm=figures.h_norm[rows],
-                )
-            )
-        if n > 1 and np.any(self.asm.drops != self._logged_drops):
+        poses = Poses(
+            tick=tick,
+            t=t,
+            uav_p=uav_p,
+            uav_R=uav_R,
+            vnf_p=vnf_p,
+            vnf_R=vnf_R,
+            h_norm=figures.h_norm,
+        )
+        return series, poses
+
+    def _link_ages(self, frames: list[TickFrame]) -> np.ndarray:
+        """(T, N-1): at tick k, the ticks since the newest VnfMsg j-1 the monitor holds."""
+        link_age = np.full((len(frames), max(self.n - 1, 0)), np.nan)
+        for r, f in enumerate(frames):
+            self._last_vnf_tick[f.have[VNF]] = f.tick
+            known = self._last_vnf_tick[:-1] >= 0
+            link_age[r, known] = f.tick - self._last_vnf_tick[:-1][known]
+        return link_age
+
+    def _flush_drops(self, tick: np.ndarray, t: np.ndarray) -> None:
+        if self.n > 1 and np.any(self.asm.drops != self._logged_drops):
             self._logged_drops = self.asm.drops.copy()
             self.dash.log_counters(int(tick[-1]), float(t[-1]), "link_drops", self._logged_drops, 2)
+
+    def _count_arrivals(self, frames: list[TickFrame]) -> float | None:
+        """The world's real-time factor: simulated time over the wall time of the first arrivals
+        of the ticks with a state, over about a second (None: not measurable yet)."""
         for f in frames:
             if f.have[STATE].any():
                 self._arrivals.append((f.first_arrival, f.t))
         while len(self._arrivals) > 2 and self._arrivals[-1][0] - self._arrivals[0][0] > 1.0:
             self._arrivals.popleft()
-        monitor_series = {
-            "monitor/backlog": np.array([float(self.asm.pending)]),
-            "monitor/refused": np.array([float(self.refused_total)]),
-            "monitor/late": np.array([float(self.asm.late)]),
-        }
         if len(self._arrivals) >= 2:
             (a0, t0), (a1, t1) = self._arrivals[0], self._arrivals[-1]
             if a1 > a0:
                 self.rtf = (t1 - t0) / (a1 - a0)
-                monitor_series["world/rtf"] = np.array([self.rtf])
+                return self.rtf
+        return None
+
+    def _flush_health(
+        self, tick: np.ndarray, t: np.ndarray, rtf: float | None, c0: float, n_frames: int
+    ) -> None:
+        """The monitor's own series at the last tick: backlog, refusals, late messages, the
+        world's real-time factor and the cost per tick of this flush (CPU time since c0)."""
+        series = {
+            "monitor/backlog": np.array([float(self.asm.pending)]),
+            "monitor/refused": np.array([float(self.refused_total)]),
+            "monitor/late": np.array([float(self.asm.late)]),
+        }
+        if rtf is not None:
+            series["world/rtf"] = np.array([rtf])
         cost = time.thread_time() - c0
         self.cost_s += cost
-        self.cost_ticks += T
-        monitor_series["monitor/cost_ms"] = np.array([1e3 * cost / T])
-        self.dash.log_scalars(tick[-1:], t[-1:], monitor_series)
-        s = self.summary
-        s.ticks_logged += T
-        s.first_tick = int(tick[0]) if s.first_tick is None else s.first_tick
-        s.last_tick = int(tick[-1])
-        return T
+        self.cost_ticks += n_frames
+        series["monitor/cost_ms"] = np.array([1e3 * cost / n_frames])
+        self.dash.log_scalars(tick[-1:], t[-1:], series)
 
     def add_cost(self, seconds: float) -> None:
         """CPU time of the main thread spent outside flush (decoding), for the cost per tick
@@ -571,8 +627,6 @@ class Monitor:
 
 def _open_dashboard(config: MonitorConfig):
     """The dashboard on out/monitor.rrd; an earlier monitor.rrd (a restart) is carried over."""
-    from platoon.monitor.dashboard import Dashboard, camera, recording_id
-
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / RRD_NAME
@@ -600,6 +654,11 @@ def _open_dashboard(config: MonitorConfig):
             log.warning("could not read the earlier recording %s; kept it", previous)
     dash.setup()
     return dash, carried
+
+
+def _rows(p: Poses, rows: list[int]) -> Poses:
+    """The poses of the given rows."""
+    return Poses(**{f.name: getattr(p, f.name)[rows] for f in fields(p)})
 
 
 def write_summary(out: Path, summary: MonitorSummary) -> Path:
@@ -641,56 +700,72 @@ def main(
     if ready is not None:
         ready()
     try:
-        while not stop.is_set():
-            try:
-                batch = receiver.batches.get(timeout=0.02)
-            except queue.Empty:
-                batch = None
-            c0 = time.thread_time()
-            while batch is not None:
-                stamp, samples = batch
-                for s in samples:
-                    mon.handle(s.key, s.payload, stamp)
-                try:
-                    batch = receiver.batches.get_nowait()
-                except queue.Empty:
-                    batch = None
-            for s in live.drain():
-                mon.on_liveliness(s.key, s.kind)
-            mon.add_cost(time.thread_time() - c0)
-            mon.poll()
-            if mon.ended and config.exit_on_end:
-                nxt = mon.asm.next_tick
-                done = config.n_ticks is not None and nxt is not None and nxt > config.n_ticks
-                if done or mon.clock() - mon.end_stamp > config.end_grace_s:
-                    break
+        _observe(mon, receiver, live, stop)
     finally:
         receiver.close()
         data.close()
         live.close()
-        mon.finish()
-        summary = mon.final_summary(time.perf_counter() - wall0)
-        lag = summary.lag_s
-        k, t = mon._now_tick()
-        dash.log_event(
-            k,
-            t,
-            "info",
-            f"monitor done: {summary.ticks_logged} ticks, lag p50 {_ms(lag.get('p50'))} "
-            f"p99 {_ms(lag.get('p99'))} ms, {sum(summary.refused.values())} refused",
+        summary = _close(
+            mon, time.perf_counter() - wall0, own_dashboard=dashboard is None, stop=stop
         )
-        if dashboard is None:
-            dash.close()  # the recording is complete from here (flushed, its footer written)
-        write_summary(config.out, summary)  # before compacting, which a stop may cut short
-        if dashboard is None and config.optimize:
-            if stop.is_set():  # stopping (Ctrl-C, a failed run): no time for it; file kept
-                log.info("stopping: %s left uncompacted", RRD_NAME)
-            else:
-                from platoon.monitor.viewer import optimize_rrd
+    return summary
 
-                summary.optimized = optimize_rrd(Path(config.out) / RRD_NAME)
-                if summary.optimized:
-                    write_summary(config.out, summary)
+
+def _observe(mon: Monitor, receiver: _Receiver, live, stop: threading.Event) -> None:
+    """Hand every sample and liveliness change to the monitor and its ready ticks to the
+    dashboard, until ``stop`` or (with exit_on_end) the run is over."""
+    while not stop.is_set():
+        batch = receiver.next(timeout=0.02)
+        c0 = time.thread_time()
+        while batch is not None:
+            stamp, samples = batch
+            for s in samples:
+                mon.handle(s.key, s.payload, stamp)
+            batch = receiver.next()
+        for s in live.drain():
+            mon.on_liveliness(s.key, s.kind)
+        mon.add_cost(time.thread_time() - c0)
+        mon.poll()
+        if mon.cfg.exit_on_end and _run_over(mon):
+            return
+
+
+def _run_over(mon: Monitor) -> bool:
+    """The world's end event has come, and with it every tick of the run, or end_grace_s."""
+    if not mon.ended:
+        return False
+    cfg, nxt = mon.cfg, mon.asm.next_tick
+    done = cfg.n_ticks is not None and nxt is not None and nxt > cfg.n_ticks
+    return done or mon.clock() - mon.end_stamp > cfg.end_grace_s
+
+
+def _close(
+    mon: Monitor, wall_s: float, *, own_dashboard: bool, stop: threading.Event
+) -> MonitorSummary:
+    """Hand on every pending tick, close the recording (if the monitor opened it), write
+    monitor.json and compact monitor.rrd (unless stopping: a stop must be quick)."""
+    config, dash = mon.cfg, mon.dash
+    mon.finish()
+    summary = mon.final_summary(wall_s)
+    lag = summary.lag_s
+    k, t = mon._now_tick()
+    dash.log_event(
+        k,
+        t,
+        "info",
+        f"monitor done: {summary.ticks_logged} ticks, lag p50 {_ms(lag.get('p50'))} "
+        f"p99 {_ms(lag.get('p99'))} ms, {sum(summary.refused.values())} refused",
+    )
+    if own_dashboard:
+        dash.close()  # the recording is complete from here (flushed, its footer written)
+    write_summary(config.out, summary)  # before compacting, which a stop may cut short
+    if own_dashboard and config.optimize:
+        if stop.is_set():  # stopping (Ctrl-C, a failed run): no time for it; file kept
+            log.info("stopping: %s left uncompacted", RRD_NAME)
+        else:
+            summary.optimized = optimize_rrd(Path(config.out) / RRD_NAME)
+            if summary.optimized:
+                write_summary(config.out, summary)
     return summary
 
 

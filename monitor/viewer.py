@@ -1,9 +1,9 @@
 """The ``rerun`` command line: the viewers the monitor can stream to, as child processes, and
 ``rerun rrd optimize`` for a finished recording.
 
-``rr.serve_grpc`` and ``rr.serve_web_viewer`` listen on 0.0.0.0 with no bind option
-(/work/shared/PLATFORM.md), so the monitor never calls them: it runs the ``rerun`` CLI with
-``--bind 127.0.0.1`` instead (the address is an argument, loopback by default).
+``rr.serve_grpc`` and ``rr.serve_web_viewer`` listen on 0.0.0.0 with no bind option (Rerun
+0.41), so the monitor never calls them: it runs the ``rerun`` CLI with ``--bind 127.0.0.1``
+instead (the address is an argument, loopback by default).
 
     WebViewer     rerun --serve-web --bind 127.0.0.1 --port P --web-viewer-port W [files]
                   a gRPC proxy (buffering the stream for late viewers, up to memory_limit) and
@@ -39,7 +39,7 @@ def rerun_binary() -> str:
     if env:
         return env
     try:
-        import rerun_cli
+        import rerun_cli  # noqa: PLC0415 (optional: the binary may come from PATH instead)
 
         exe = Path(rerun_cli.__file__).parent / "rerun"
         if exe.exists():
