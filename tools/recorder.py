@@ -1,7 +1,7 @@
 """The recorder role: everything a distributed run puts on the bus, assembled into the run folder
 that ``platoon sim`` writes (docs/DISTRIBUTED.md).
 
-    python -m tools.recorder --scenario paper --run RUN --connect tcp/127.0.0.1:7447 --out DIR
+    python -m platoon.tools.recorder --scenario paper --run RUN --connect ENDPOINT --out DIR
 
 It subscribes to ``platoon/<run>/**`` (common/keys.py) and prints ``READY`` once subscribed. It
 reads the bus in windows: woken by a sample, it takes what has queued, decodes it with common.wire,
@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -57,8 +58,16 @@ import numpy as np
 from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
 from platoon.common.lifeline import tie_to_supervisor
+from platoon.common.link_guard import WRONG_SENDER
+from platoon.common.zenoh_bus import ZenohBus
+from platoon.model.airframe import angle_of_attack, sideslip
+from platoon.model.keyexpr import includes
 from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.model.so3 import rotate, rotate_T
+from platoon.model.states import AirframeState, VnfRates, VnfState
+from platoon.model.vnf import step as vnf_step
+from platoon.tools.metrics import write_metrics
+from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
 
 log = logging.getLogger("platoon.recorder")
 
@@ -178,9 +187,6 @@ class TickAssembler:
         """Overwrite each VNF gap (missing ticks after a received one) with the last received
         state stepped tick by tick with its rates held (u_LI_dot, theta_dot are not on the wire:
         zero, as agent/core.vnf_rates_of)."""
-        from platoon.model.states import VnfRates, VnfState
-        from platoon.model.vnf import step as vnf_step
-
         m, n = have.shape
         for i in range(n):
             k = 1
@@ -204,8 +210,6 @@ class TickAssembler:
 
     def assemble(self, scenario: Scenario):
         """(TickStats, Recording, arrays) of ticks 0..K; ``arrays`` are the filled raw arrays."""
-        from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
-
         m = self.n_ticks_received()
         if m < 1:
             raise ValueError("no UAV state was received: nothing to record")
@@ -265,8 +269,6 @@ class TickAssembler:
 
     @staticmethod
     def _recording(sc, m, x, uav, cmd, h, e, v_body, v_air) -> dict[str, np.ndarray]:
-        from platoon.model.airframe import angle_of_attack, sideslip
-
         return {
             "tick": np.arange(m, dtype=np.int64),
             "t": np.arange(m) * sc.dt,
@@ -444,7 +446,7 @@ class Recorder:
             return
         for msg in msgs:
             if msg.j != j:
-                self.counters.refuse(wire.WRONG_SENDER, f"{key}: message of j={msg.j}")
+                self.counters.refuse(WRONG_SENDER, f"{key}: message of j={msg.j}")
                 continue
             reason = self.assembler.add(msg, stamp)
             if reason is not None:
@@ -489,8 +491,9 @@ class Recorder:
     # --- the output
     def write(self, *, complete: bool = True) -> dict:
         """Write the run folder; returns its metrics."""
-        from platoon.tools.metrics import write_metrics
-        from platoon.tools.runfolder import write_run_folder
+        # the run folder's plots and the run model bring matplotlib and scipy, seconds of
+        # imports: loaded only here, after the run, so that the recorder is READY at once
+        from platoon.tools.runfolder import write_run_folder  # noqa: PLC0415
 
         self.decode_some(None)
         cfg, sc = self.config, self.config.scenario
@@ -565,8 +568,7 @@ class DistributedResult:
 def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):
     """The tick-0 state as recorded, in tools.simulation's SimState (s_ref and the wind filters
     at tick 0 are the scenario's, which the roles start from too)."""
-    from platoon.model.states import AirframeState, VnfState
-    from platoon.model.tick import initial_state
+    from platoon.model.tick import initial_state  # noqa: PLC0415 (scipy: as write_run_folder)
 
     ref = initial_state(sc)
     x, uav = arrays[keys.VNF], arrays[keys.UAV_STATE]
@@ -593,13 +595,7 @@ def main(
     if serve_cache:
         rec.cache = LastValues(bus, config.run)
 
-    def ready() -> None:
-        if config.ready_file is not None:
-            Path(config.ready_file).parent.mkdir(parents=True, exist_ok=True)
-            Path(config.ready_file).touch()
-        print("READY", flush=True)
-
-    ended = rec.run(bus, stop, on_ready=ready)
+    ended = rec.run(bus, stop, on_ready=functools.partial(_announce_ready, config.ready_file))
     if rec.assembler.n_ticks_received() == 0:
         log.error("nothing recorded (no UAV state arrived)")
         return 1
@@ -607,9 +603,17 @@ def main(
     return 0 if ended else 1
 
 
+def _announce_ready(ready_file: Path | None) -> None:
+    """READY on stdout (what the supervisor waits for), and the ready file touched."""
+    if ready_file is not None:
+        Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
+        Path(ready_file).touch()
+    print("READY", flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m tools.recorder",
+        prog="python -m platoon.tools.recorder",
         description="Record a distributed run (every message under platoon/<run>/**) and write "
         "its run folder when the world's end event arrives. Prints READY once subscribed.",
     )
@@ -638,9 +642,6 @@ class LastValues:
     the same key expression (common.bus.Bus.queryable)."""
 
     def __init__(self, bus: Bus, run: str, depth: int = REJOIN_HISTORY) -> None:
-        from platoon.model.keyexpr import includes
-
-        self._includes = includes
         self.key_expr = keys.everything(run)
         self.depth = depth
         self._latest: dict[str, deque[bytes]] = {}
@@ -663,7 +664,7 @@ class LastValues:
             return [
                 (k, v)
                 for k, held in self._latest.items()
-                if self._includes(query_key_expr, k)
+                if includes(query_key_expr, k)
                 for v in held
             ]
 
@@ -700,8 +701,6 @@ def cli(argv: list[str] | None = None) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         timeout_s=args.timeout,
     )
-    from platoon.common.zenoh_bus import ZenohBus
-
     with ZenohBus(args.connect, open_timeout=30.0) as bus:
         return main(config, bus, stop, serve_cache=args.serve_cache)
 
