@@ -27,8 +27,8 @@ from pathlib import Path
 
 import pytest
 from platoon.model.scenario import load_scenario
+from platoon.tools.check_sim import compare_recordings
 from platoon.tools.simulation import run as simulate
-from platoon.tools.supervisor import compare_recordings
 from platoon.tools.timeseries import read_timeseries
 
 ROOT = Path(__file__).resolve().parents[1]

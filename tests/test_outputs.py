@@ -7,6 +7,7 @@ import json
 import math
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from platoon.tools.metrics import DIVERGENCE_LIMIT_M, compute_metrics, write_metrics
@@ -266,8 +267,6 @@ def test_timeseries_layout(tmp_path):
 
 
 def test_timeseries_rejects_foreign_files(tmp_path):
-    import pyarrow as pa
-
     path = tmp_path / "other.parquet"
     pq.write_table(pa.table({"x": [1.0]}), path)
     with pytest.raises(ValueError, match="schema version"):

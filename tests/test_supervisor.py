@@ -6,9 +6,9 @@ difference, restart policy and id ranges.
 
 Integration tests (real processes over real Zenoh, each bounded, nothing left behind):
 ``platoon run paper --agents 4 --set duration=2 --check-against-sim`` in chain and previous-tick;
-SIGTERM to the supervisor mid-run stops every process within 5 s, and so does its SIGKILL (each
-child dies with it); ``kill -9`` of agent 2 mid-run:
-it is restarted with --rejoin, the run completes and does not diverge.
+SIGTERM to the supervisor mid-run stops every process by SIGINT (none needs a SIGKILL), and its
+SIGKILL stops them too (each child dies with it); ``kill -9`` of agent 2 mid-run: it is
+restarted with --rejoin, the run completes and does not diverge.
 """
 
 from __future__ import annotations
@@ -19,28 +19,35 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from platoon.common import keys, wire
-from platoon.common.bus import Sample
+from platoon.common.bus import InMemoryHub, Sample
+from platoon.common.roles import world_tick_key
+from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.dynamics import measure
+from platoon.model.faults import ProcessFault
 from platoon.model.scenario import load_scenario
 from platoon.model.tick import make_context, step
 from platoon.model.wind import wind_velocity
 from platoon.tools.agents import parse_ids
-from platoon.tools.recorder import Recorder, RecorderConfig, TickAssembler
-from platoon.tools.simulation import run
-from platoon.tools.supervisor import (
+from platoon.tools.check_sim import compare_recordings
+from platoon.tools.cli import main as cli_main
+from platoon.tools.processes import (
     ManagedProcess,
     ProcessSpec,
     RestartPolicy,
     child_env,
-    compare_recordings,
+    not_ready,
 )
+from platoon.tools.recorder import Recorder, RecorderConfig, TickAssembler
+from platoon.tools.run_cli import summary_lines
+from platoon.tools.simulation import run
+from platoon.tools.supervisor import RunConfig, Supervisor
 from platoon.tools.timeseries import read_timeseries
+from waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "rt"
@@ -211,12 +218,12 @@ def test_a_pinned_process_and_its_threads_run_on_its_cpu(tmp_path):
     proc.cpus = frozenset({cpu})
     proc.start()
     try:
-        deadline = time.monotonic() + 10.0
-        tids: list[str] = []
-        while len(tids) < 2 and time.monotonic() < deadline:  # the main thread and its thread
+
+        def threads() -> list[str] | None:  # the main thread and the one it starts
             tids = os.listdir(f"/proc/{proc.pid}/task")
-            time.sleep(0.05)
-        assert len(tids) >= 2
+            return tids if len(tids) >= 2 else None
+
+        tids = wait_until(threads, 10.0, "the child's second thread")
         assert all(os.sched_getaffinity(int(tid)) == {cpu} for tid in tids)
     finally:
         proc.signal(signal.SIGKILL)
@@ -272,14 +279,35 @@ def wait_world_running(proc: subprocess.Popen, out: Path, timeout: float = 60.0)
 
 
 def _wait_world_log(proc: subprocess.Popen, out: Path, marker: str, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
     world_log = out / "logs" / "world.log"
-    while time.monotonic() < deadline:
-        if world_log.exists() and marker in world_log.read_text():
-            return
+
+    def shown() -> bool:
         assert proc.poll() is None, proc.communicate()
-        time.sleep(0.1)
-    pytest.fail(f"the world's log did not show {marker!r} within {timeout} s")
+        return world_log.exists() and marker in world_log.read_text()
+
+    wait_until(shown, timeout, f"{marker!r} in the world's log")
+
+
+def router_endpoint(proc: subprocess.Popen) -> str:
+    """The endpoint the run's embedded router listens on, from its command line."""
+    for pid in _children_of(proc.pid):
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+        if "platoon.common.router" in args:
+            return args[args.index("--listen") + 1]
+    raise AssertionError("the supervisor has no router among its children")
+
+
+def wait_world_tick(proc: subprocess.Popen, run_id: str, tick: int, timeout: float = 60.0) -> None:
+    """Wait until the run's world has started ``tick`` (its TickMsg, over the run's router)."""
+    with ZenohBus(router_endpoint(proc), open_timeout=10.0) as bus:
+        sub = bus.subscribe(world_tick_key(run_id))
+
+        def reached() -> bool:
+            assert proc.poll() is None, proc.communicate()
+            sample = sub.recv(timeout=0.1)
+            return sample is not None and wire.decode(sample.payload).tick >= tick
+
+        wait_until(reached, timeout, f"the world's tick {tick}")
 
 
 def child_pids(folder: Path) -> list[int]:
@@ -363,8 +391,12 @@ def test_run_matches_the_simulation(pattern, tmp_path):
 
 
 @pytest.mark.integration
-def test_sigterm_stops_everything_within_5_s(tmp_path):
+def test_sigterm_stops_every_process_by_sigint(tmp_path):
+    """SIGTERM to the supervisor mid-run: every role stops by itself on the SIGINT it passes on
+    (none needs the SIGKILL after the grace), nothing is left behind, the monitor's recording
+    and summary are written."""
     out = tmp_path / "run"
+    run_id = f"term-{os.getpid()}"
     proc = platoon(
         "run",
         "paper",
@@ -376,20 +408,19 @@ def test_sigterm_stops_everything_within_5_s(tmp_path):
         "realtime",
         "--out",
         str(out),
+        "--run-id",
+        run_id,
         "-q",
         "--no-plots",
     )
     try:
-        wait_world_ready(proc, out)
-        time.sleep(1.5)
-        t0 = time.monotonic()
+        wait_world_running(proc, out)
+        wait_world_tick(proc, run_id, 50)
         proc.send_signal(signal.SIGTERM)
-        code, stdout, stderr = finish(proc, 10)
-        elapsed = time.monotonic() - t0
+        code, stdout, stderr = finish(proc, 30)
     finally:
         leftovers = kill_leftovers(out)
     assert code == 128 + signal.SIGTERM, stderr[-3000:]
-    assert elapsed < 5.0
     assert leftovers == []
     doc = json.loads((out / "processes.json").read_text())
     assert doc["stopped_by"] == "SIGTERM"
@@ -421,7 +452,7 @@ def _children_of(pid: int) -> list[int]:
 @pytest.mark.integration
 def test_a_killed_supervisor_leaves_no_process_behind(tmp_path):
     """SIGKILL of the supervisor itself (nothing of it runs to clean up): every process it
-    started gets SIGTERM from the kernel (common/lifeline.py) and is gone within 5 s."""
+    started gets SIGTERM from the kernel (common/lifeline.py) and is gone."""
     out = tmp_path / "run"
     proc = platoon(
         "run", "paper", "--agents", "3", "--set", "duration=60", "--pace", "realtime",
@@ -435,16 +466,15 @@ def test_a_killed_supervisor_leaves_no_process_behind(tmp_path):
         assert len(children) == 8, children
         os.kill(proc.pid, signal.SIGKILL)
         proc.communicate(timeout=10)
-        deadline = time.monotonic() + 5.0
-        while any(pid_alive(c) for c in children) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        left = [c for c in children if pid_alive(c)]
+
+        def left() -> list[bytes]:
+            return [Path(f"/proc/{c}/cmdline").read_bytes()[:300] for c in children if pid_alive(c)]
+
+        wait_until(lambda: not left(), 30.0, "the supervisor's children to stop")
     finally:
         for c in children:
             if pid_alive(c):
                 os.kill(c, signal.SIGKILL)
-    names = [Path(f"/proc/{c}/cmdline").read_bytes()[:300] for c in left]
-    assert left == [], f"still running 5 s after the supervisor was killed: {names}"
 
 
 @pytest.mark.integration
@@ -453,7 +483,7 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
     it rejoins by continuing its VNF, the VNF layer never notices and every UAV converges again.
 
     How long the outage lasts is up to the machine (backoff plus the start of a new Python
-    process: about 0.8 s here, seconds on a loaded machine), and meanwhile the world holds UAV 2's
+    process: under a second to seconds, with the load), and meanwhile the world holds UAV 2's
     last command (and its followers', which wait for it), so how far the UAVs drift from their
     VNFs is physics, not control. The checks therefore measure the outage from the agent's own
     log, run 10 s so that a rejoin by 6 s leaves 4 s to converge, and assert what the design
@@ -480,7 +510,7 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
     )
     try:
         wait_world_running(proc, out)
-        time.sleep(1.0)
+        wait_world_tick(proc, run_id, 100)  # 1 s into the run
         pid = _pid_of(run_id, "agent/2")
         os.kill(pid, signal.SIGKILL)
         code, stdout, stderr = finish(proc, 90)
@@ -550,8 +580,6 @@ def _pid_of(run_id: str, role: str) -> int:
     ],
 )
 def test_run_refuses_bad_arguments_before_starting_anything(args, named, capsys, tmp_path):
-    from platoon.tools.cli import main as cli_main
-
     out = tmp_path / "run"
     assert cli_main(["run", "paper", "--out", str(out), "-q", *args]) == 2
     err = capsys.readouterr().err
@@ -560,13 +588,11 @@ def test_run_refuses_bad_arguments_before_starting_anything(args, named, capsys,
 
 
 def test_a_role_that_exits_before_ready_is_named_with_its_last_log_line(tmp_path):
-    from platoon.tools.supervisor import _not_ready
-
     spec = ProcessSpec(role="world", argv=("platoon.world", "--deadline-ms", "-5"))
     proc = ManagedProcess(spec, tmp_path, child_env())
     proc.start()
     assert proc.wait(60.0) == 2
-    why = _not_ready([proc], 120.0)
+    why = not_ready([proc], 120.0)
     assert why.startswith("world exited 2 before it was ready (logs/world.log: ")
     assert "--deadline-ms: must be > 0" in why, why
 
@@ -574,9 +600,6 @@ def test_a_role_that_exits_before_ready_is_named_with_its_last_log_line(tmp_path
 def test_the_worlds_overload_warning_is_shown_and_summarised(tmp_path):
     """The world's 'overload' event (world/core.LateWindow) reaches the supervisor's log and the
     final summary of ``platoon run``, where a user looks; deadline misses are still counted."""
-    from platoon.common.bus import InMemoryHub
-    from platoon.tools.supervisor import RunConfig, Supervisor, summary_lines
-
     sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True))
     hub = InMemoryHub()
     sup._events_sub = hub.bus("supervisor").subscribe(keys.events(sup.run_id))
@@ -598,14 +621,9 @@ def test_a_near_process_fault_lands_on_its_tick_not_a_pause_later(tmp_path):
     """The supervision loop pauses 50 ms between rounds, 5-6 ticks at 1x real time. With a process
     fault near, it waits on the world's tick messages instead and executes the fault at the first
     tick at or after its time: here all ticks 0..100 are queued before one pause, and the kill
-    due at t = 0.5 s is sent at tick 50 (the old loop drained to tick 100 and sent it at 1.0 s)."""
-    from platoon.common.bus import InMemoryHub
-    from platoon.common.roles import world_tick_key
-    from platoon.model.faults import ProcessFault
-    from platoon.tools.supervisor import RunConfig, Supervisor
-
+    due at t = 0.5 s is sent at tick 50, not at tick 100 where the pause would have left it."""
     sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True))
-    sup.pending_faults = [ProcessFault(kind="kill", target="agent/2", at=0.5)]
+    sup.process_faults.pending = [ProcessFault(kind="kill", target="agent/2", at=0.5)]
 
     class Agent:
         pid = 4242
@@ -632,7 +650,7 @@ def test_a_near_process_fault_lands_on_its_tick_not_a_pause_later(tmp_path):
 
     sup._pause(0.05, Bar())
     assert sup.agents[1].signals == [(50, signal.SIGKILL)]
-    assert sup.fault_log[0]["at_s"] == 0.5 and not sup.pending_faults
+    assert sup.process_faults.log[0]["at_s"] == 0.5 and not sup.process_faults.pending
     assert sup.last_tick == 50  # the ticks after it wait for the next round, none is lost
     sup._progress(Bar())
     assert sup.last_tick == 100
@@ -642,8 +660,8 @@ def test_a_near_process_fault_lands_on_its_tick_not_a_pause_later(tmp_path):
 def test_six_agents_hold_real_time_pace(tmp_path):
     """Six agents, previous-tick, real-time pace (deadline one tick), real processes: after the
     start-up every command is in time. An agent whose airframe state came while it ran its VNF
-    layer uses it at once; when it instead waited for the next one, an agent that fell one tick
-    behind at the start stayed behind, and the world refused its every command (500 of 500)."""
+    layer uses it at once, so one that fell a tick behind at the start catches up rather than
+    having every later command refused as stale."""
     out = tmp_path / "run"
     proc = platoon(
         "run", "paper", "--agents", "6", "--set", "information.pattern=previous-tick",

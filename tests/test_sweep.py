@@ -1,4 +1,4 @@
-"""``platoon sweep`` (tools/sweep.py, issue 5): the table has a row per combination x seed with
+"""``platoon sweep`` (tools/sweep.py): the table has a row per combination x seed with
 its parameters, the heatmaps are written, the same seed gives the same row, a failed run is a
 row, and a bad grid is refused with a message naming it."""
 
@@ -9,7 +9,6 @@ import json
 import math
 
 import matplotlib.image
-import platoon.tools.sweep as sweep_module
 import pyarrow.parquet as pq
 import pytest
 from platoon.model.faults import Faults, LinkFault, ReceiverPolicy
@@ -22,8 +21,9 @@ from platoon.tools.sweep import (
     job_faults,
     main,
     parse_axis,
+    parse_grid,
+    plot_heatmap,
     run_job,
-    run_mode_problem,
     split_values,
 )
 
@@ -240,16 +240,7 @@ def test_grid_parsing():
     assert "policy" in build_parser().format_help() and "vnf_gains.k_h" in build_parser().epilog
 
 
-def test_mode_run_without_the_runtime_exits_2(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(sweep_module, "run_mode_problem", lambda: "no runtime here")
-    assert sweep(tmp_path / "run", "--mode", "run") == 2
-    err = capsys.readouterr().err
-    assert "--mode run is not available: no runtime here" in err and "--mode sim" in err
-    assert not (tmp_path / "run").exists()
-
-
 @pytest.mark.integration
-@pytest.mark.skipif(run_mode_problem() is not None, reason="no distributed runtime with faults")
 def test_mode_run_gives_the_rows_of_the_simulation(tmp_path):
     """The distributed runtime (real processes over Zenoh) under the sweep's faults gives the
     simulation's metrics (the runtime reproduces the simulation within 1e-9)."""
@@ -266,8 +257,6 @@ def test_mode_run_gives_the_rows_of_the_simulation(tmp_path):
 
 
 def test_zero_error_cells_do_not_break_the_log_scale(tmp_path):
-    from platoon.tools.sweep import parse_grid, plot_heatmap
-
     axes = parse_grid(["delay=0,1", "loss=0"])
     rows = [
         {"delay": 0, "loss": 0.0, "final.h_max": 0.0, "diverged": False, "error": ""},

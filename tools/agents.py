@@ -3,7 +3,7 @@ deployments across hosts (compose.yaml runs one such service per host; docs/DIST
 
     platoon agents --ids 1-12 --scenario paper --run RUN --connect tcp/router:7447
 
-Each agent is ``python -m agent ... --id j`` in its own process group (tools/supervisor.py's
+Each agent is ``python -m platoon.agent ... --id j`` in its own process group (tools/processes.py's
 ManagedProcess). An agent that exits non-zero or by a signal is restarted with ``--rejoin`` under
 the same on-failure policy as ``platoon run`` (a limit and exponential backoff); a restart is
 published as an EventMsg ``restart`` on ``platoon/<run>/events``. Prints ``READY`` once every agent
@@ -19,7 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-from platoon.tools.supervisor import (
+from platoon.common import keys, wire
+from platoon.common.command_line import faults_for
+from platoon.common.zenoh_bus import ZenohBus
+from platoon.model.scenario import ScenarioError, load_scenario
+from platoon.tools.processes import (
     ManagedProcess,
     ProcessGroup,
     ProcessSpec,
@@ -32,6 +36,8 @@ from platoon.tools.supervisor import (
 )
 
 log = logging.getLogger("platoon.agents")
+
+WATCH_PERIOD_S = 0.05  # the supervision loop's pause between its rounds
 
 
 def parse_ids(text: str) -> list[int]:
@@ -70,9 +76,6 @@ def add_agents_arguments(p) -> None:
 
 
 def cmd_agents(args) -> int:
-    from platoon.common import keys
-    from platoon.model.scenario import ScenarioError, load_scenario
-
     try:
         ids = parse_ids(args.ids)
         keys.check_run(args.run)
@@ -93,8 +96,6 @@ def cmd_agents(args) -> int:
     if args.pace:
         common += ["--pace", args.pace]
     if args.faults:
-        from platoon.common.roles import faults_for
-
         try:
             _, path = faults_for(scenario, args.faults)
         except ScenarioError as err:
@@ -126,8 +127,9 @@ def supervise_agents(
     start_timeout_s: float,
     status_file: Path | None = None,
 ) -> int:
-    """Start agents ``ids`` (``python -m agent <common> --id j``), restart failures, return when
-    all have left (0) or one gave up (1); SIGINT / SIGTERM stop them all (128 + signal)."""
+    """Start agents ``ids`` (``python -m platoon.agent <common> --id j``), restart failures,
+    return when all have left (0) or one gave up (1); SIGINT / SIGTERM stop them all (128 +
+    signal)."""
     prepare_kernel()
     group = ProcessGroup()
     stop = StopSignal()
@@ -154,21 +156,7 @@ def supervise_agents(
         if not stop.event.is_set():
             print("READY", flush=True)
             log.info("agents %s ready", ",".join(str(j) for j in ids))
-        restarter = Restarter(policy, events.restart)
-        while not stop.event.is_set():
-            for p in procs:
-                if p.restart_due is None and p.running:
-                    rc = p.poll()
-                    if rc is not None:
-                        restarter.exited(p, rc)
-            restarter.due(procs)
-            if all(not p.running and p.restart_due is None for p in procs):
-                gave_up = [p.role for p in procs if p.gave_up]
-                if gave_up:
-                    log.error("gave up on %s", ", ".join(gave_up))
-                code = 1 if gave_up else 0
-                break
-            time.sleep(0.05)
+        code = _watch(procs, Restarter(policy, events.restart), stop)
     finally:
         events.close()
         group.stop()
@@ -182,6 +170,25 @@ def supervise_agents(
     return code
 
 
+def _watch(procs: list[ManagedProcess], restarter: Restarter, stop: StopSignal) -> int:
+    """Restart the agents that fail until every one has left (0) or one gave up (1), or a stop
+    signal came (1)."""
+    while not stop.event.is_set():
+        for p in procs:
+            if p.restart_due is None and p.running:
+                rc = p.poll()
+                if rc is not None:
+                    restarter.exited(p, rc)
+        restarter.due(procs)
+        if all(not p.running and p.restart_due is None for p in procs):
+            gave_up = [p.role for p in procs if p.gave_up]
+            if gave_up:
+                log.error("gave up on %s", ", ".join(gave_up))
+            return 1 if gave_up else 0
+        time.sleep(WATCH_PERIOD_S)
+    return 1
+
+
 class _EventPublisher:
     """Publishes the restart events (a Zenoh session opened on the first restart)."""
 
@@ -191,12 +198,8 @@ class _EventPublisher:
         self._pub = None
 
     def restart(self, proc: ManagedProcess, entry: dict) -> None:
-        from platoon.common import keys, wire
-
         try:
             if self._bus is None:
-                from platoon.common.zenoh_bus import ZenohBus
-
                 self._bus = ZenohBus(self.connect, open_timeout=2.0)
                 self._pub = self._bus.publisher(keys.events(self.run))
             detail = (

@@ -1,8 +1,9 @@
 """The ``platoon`` command line: ``platoon sim SCENARIO`` runs a scenario in one process and
 writes a run folder; ``platoon run SCENARIO`` runs it distributed, one OS process per UAV over
-Zenoh (tools/supervisor.py), and writes the same run folder; ``platoon agents --ids 1-12`` runs a
-range of agents on this host for a multi-host deployment (tools/agents.py); ``platoon scenarios``
-lists the shipped scenarios. See ``platoon --help``."""
+Zenoh (tools/run_cli.py, tools/supervisor.py), and writes the same run folder; ``platoon agents
+--ids 1-12`` runs a range of agents on this host for a multi-host deployment (tools/agents.py);
+``platoon sweep`` runs a grid of fault experiments (tools/sweep.py); ``platoon scenarios`` lists
+the shipped scenarios. See ``platoon --help``."""
 
 from __future__ import annotations
 
@@ -12,6 +13,17 @@ import sys
 import time
 from pathlib import Path
 
+from platoon.common.command_line import faults_for
+from platoon.model.faults import NO_FAULTS
+from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
+from platoon.tools.agents import add_agents_arguments, cmd_agents
+from platoon.tools.run_cli import add_run_arguments, cmd_run
+from platoon.tools.runfolder import write_run_folder
+from platoon.tools.simulation import run
+from platoon.tools.sweep import build_parser as sweep_parser
+from platoon.tools.sweep import cmd_sweep
+from tqdm import tqdm
+
 log = logging.getLogger("platoon")
 
 
@@ -20,13 +32,6 @@ def _default_out(name: str) -> Path:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from platoon.common.roles import faults_for
-    from platoon.model.faults import NO_FAULTS
-    from platoon.model.scenario import ScenarioError, load_scenario
-    from platoon.tools.runfolder import write_run_folder
-    from platoon.tools.simulation import run
-    from tqdm import tqdm
-
     try:
         scenario = load_scenario(args.scenario, args.set or ())
         faults, faults_path = faults_for(scenario, args.faults)
@@ -64,7 +69,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     fin, man = metrics["final"], metrics["manoeuvres"]
     print(f"run folder: {out}")
     if args.rrd and result.recording is not None:
-        from platoon.tools.rrd_export import write_rrd
+        # rerun (through the dashboard) is a heavy import only --rrd needs
+        from platoon.tools.rrd_export import write_rrd  # noqa: PLC0415
 
         rrd = write_rrd(out / "sim.rrd", result.recording, result.stats, name=out.name)
         print(f"recording: {rrd}")
@@ -87,22 +93,14 @@ def _fmt(x) -> str:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    from platoon.model.scenario import load_scenario, shipped_scenarios
-
     for name in shipped_scenarios():
         sc = load_scenario(name)
         print(f"{name:10s} {sc.n_uavs:4d} UAVs  {sc.duration:5.0f} s  {sc.description}")
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="platoon",
-        description="Teleoperated platooning of fixed-wing UAVs (Lee & Lee), simulated.",
-    )
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_sim(sub) -> None:
+    """The ``platoon sim`` command."""
     s = sub.add_parser(
         "sim",
         help="run a scenario in one process and write a run folder",
@@ -132,9 +130,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 
-    from platoon.tools.agents import add_agents_arguments, cmd_agents
-    from platoon.tools.supervisor import add_run_arguments, cmd_run
 
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="platoon",
+        description="Teleoperated platooning of fixed-wing UAVs (Lee & Lee), simulated.",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_sim(sub)
     r = sub.add_parser(
         "run",
         help="run a scenario distributed (one process per UAV over Zenoh), write a run folder",
@@ -155,9 +159,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_agents_arguments(a)
     a.set_defaults(func=cmd_agents)
-
-    from platoon.tools.sweep import build_parser as sweep_parser
-    from platoon.tools.sweep import cmd_sweep
 
     template = sweep_parser()
     w = sub.add_parser(

@@ -58,56 +58,60 @@ def write_rrd(
         dash.setup()
         for lo in range(0, rec.n_rows, CHUNK_ROWS):
             sl = slice(lo, min(lo + CHUNK_ROWS, rec.n_rows))
-            h_norm = _norm(rec.h[sl])
-            e_norm = _norm(rec.e[sl])
-            figures = TickFigures(
-                h_norm=h_norm,
-                e_norm=e_norm,
-                v_side=rec.v_side[sl],
-                alpha=rec.alpha[sl],
-                beta=rec.beta[sl],
-                airspeed=rec.airspeed[sl],
-                h_worst=h_norm.max(axis=1) if n > 1 else np.zeros(h_norm.shape[0]),
-                e_worst=e_norm.max(axis=1),
-                v_side_worst=np.abs(rec.v_side[sl]).max(axis=1),
-            )
-            dash.log_series(
-                TickSeries(
-                    tick=rec.tick[sl],
-                    t=rec.t[sl],
-                    figures=figures,
-                    thrust=rec.uav_f_t[sl],
-                    omega_B=rec.omega_B[sl],
-                ),
-                worst=stats is None,
-            )
+            dash.log_series(_series(rec, sl), worst=stats is None)
             rows = np.arange(sl.start, sl.stop)
-            rows = rows[rows % stride == 0]
-            dash.log_poses(
-                Poses(
-                    tick=rec.tick[rows],
-                    t=rec.t[rows],
-                    uav_p=rec.uav_p[rows],
-                    uav_R=rec.uav_R[rows],
-                    vnf_p=rec.vnf_p[rows],
-                    vnf_R=rec.vnf_R[rows],
-                    h_norm=_norm(rec.h[rows]),
-                )
-            )
+            dash.log_poses(_poses(rec, rows[rows % stride == 0]))
         if stats is not None:
-            ticks = np.arange(stats.n_ticks, dtype=np.int64)
-            for lo in range(0, stats.n_ticks, 10 * CHUNK_ROWS):
-                sl = slice(lo, min(lo + 10 * CHUNK_ROWS, stats.n_ticks))
-                dash.log_worst(
-                    ticks[sl], stats.t[sl], stats.h_max[sl], stats.e_max[sl], stats.v_side_max[sl]
-                )
-            diverged = not bool(np.all(stats.finite))
-            k = stats.n_ticks - 1
-            dash.log_event(
-                k,
-                float(stats.t[-1]),
-                "error" if diverged else "info",
-                f"platoon sim {name}: {stats.n_ticks} ticks, "
-                + ("diverged" if diverged else "finite"),
-            )
+            _log_stats(dash, stats, name)
     return path
+
+
+def _series(rec: Recording, sl: slice) -> TickSeries:
+    """The recorded rows ``sl`` as the dashboard's time series."""
+    h_norm = _norm(rec.h[sl])
+    e_norm = _norm(rec.e[sl])
+    figures = TickFigures(
+        h_norm=h_norm,
+        e_norm=e_norm,
+        v_side=rec.v_side[sl],
+        alpha=rec.alpha[sl],
+        beta=rec.beta[sl],
+        airspeed=rec.airspeed[sl],
+        h_worst=h_norm.max(axis=1) if rec.n_uavs > 1 else np.zeros(h_norm.shape[0]),
+        e_worst=e_norm.max(axis=1),
+        v_side_worst=np.abs(rec.v_side[sl]).max(axis=1),
+    )
+    return TickSeries(
+        tick=rec.tick[sl], t=rec.t[sl], figures=figures, thrust=rec.uav_f_t[sl],
+        omega_B=rec.omega_B[sl],
+    )  # fmt: skip
+
+
+def _poses(rec: Recording, rows: np.ndarray) -> Poses:
+    """The poses of the recorded rows ``rows``."""
+    return Poses(
+        tick=rec.tick[rows],
+        t=rec.t[rows],
+        uav_p=rec.uav_p[rows],
+        uav_R=rec.uav_R[rows],
+        vnf_p=rec.vnf_p[rows],
+        vnf_R=rec.vnf_R[rows],
+        h_norm=_norm(rec.h[rows]),
+    )
+
+
+def _log_stats(dash: Dashboard, stats: TickStats, name: str) -> None:
+    """The full-rate worst cases of every tick, and the run's end as an event."""
+    ticks = np.arange(stats.n_ticks, dtype=np.int64)
+    for lo in range(0, stats.n_ticks, 10 * CHUNK_ROWS):
+        sl = slice(lo, min(lo + 10 * CHUNK_ROWS, stats.n_ticks))
+        dash.log_worst(
+            ticks[sl], stats.t[sl], stats.h_max[sl], stats.e_max[sl], stats.v_side_max[sl]
+        )
+    diverged = not bool(np.all(stats.finite))
+    dash.log_event(
+        stats.n_ticks - 1,
+        float(stats.t[-1]),
+        "error" if diverged else "info",
+        f"platoon sim {name}: {stats.n_ticks} ticks, " + ("diverged" if diverged else "finite"),
+    )

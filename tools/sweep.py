@@ -1,4 +1,4 @@
-"""``platoon sweep``: a grid of fault experiments, run in parallel, tabulated and plotted (issue 5).
+"""``platoon sweep``: a grid of fault experiments, run in parallel, tabulated and plotted.
 
     platoon sweep SCENARIO --grid delay=0,1,2,5,10 --grid loss=0,0.05,0.2,0.5
                   [--grid policy=hold,propagate] --seeds 3 [--mode sim|run] [--jobs N]
@@ -44,8 +44,7 @@ Outputs in ``--out`` (default ``runs/sweep-<scenario>-<timestamp>``):
 ``--mode sim`` runs tools.simulation.run in a pool of processes; every run is deterministic, so
 the same (parameters, seed) gives the same row whatever ``--jobs``. ``--mode run`` runs each
 combination through the distributed runtime (tools/supervisor.py, ``platoon run --faults``) one
-after another by default (each run is already one process per UAV); if that runtime or its
-``--faults`` option is missing the sweep says so and exits with status 2.
+after another by default (each run is already one process per UAV).
 
 Exit status: 0 every run produced its row, 1 some run failed (see ``error``), 2 bad usage.
 """
@@ -58,16 +57,47 @@ import dataclasses
 import itertools
 import json
 import math
+import multiprocessing
 import os
 import statistics
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from platoon.model.faults import NO_FAULTS, REFUSALS, Faults, LinkFault, ReceiverPolicy
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.figure import Figure
+from platoon.common.command_line import resolve_faults_path
+from platoon.model.faults import (
+    NO_FAULTS,
+    REFUSALS,
+    Faults,
+    LinkFault,
+    ReceiverPolicy,
+    load_faults,
+)
+from platoon.model.scenario import (
+    ScenarioError,
+    dumps_toml,
+    load_scenario,
+    parse_override,
+    scenario_to_toml,
+)
+from platoon.model.tick import make_context
+from platoon.tools.metrics import compute_metrics
+from platoon.tools.run_cli import add_run_arguments, config_from_args
+from platoon.tools.runfolder import fault_metrics
+from platoon.tools.simulation import run as simulate
+from platoon.tools.supervisor import run_supervised
+from tqdm import tqdm
 
 LINK_AXES = {"delay": "delay_ticks", "loss": "loss", "ge": "ge_good_to_bad"}  # -> LinkFault field
 AXES = (*LINK_AXES, "policy")
@@ -167,8 +197,6 @@ def parse_axis(spec: str) -> Axis:
 
 def _scenario_value(text: str) -> Any:
     """A scenario axis value as a table cell: what ``--set`` parses it to (model.scenario)."""
-    from platoon.model.scenario import parse_override
-
     _, value = parse_override(f"x={text}")
     if isinstance(value, bool | int | float | str):
         return value
@@ -199,8 +227,6 @@ def parse_grid(specs: Sequence[str]) -> tuple[Axis, ...]:
 
 def check_scenario_axis(scenario: str, base: Sequence[str], axis: Axis) -> None:
     """Each value of a scenario-key axis must load (GridError naming the axis otherwise)."""
-    from platoon.model.scenario import ScenarioError, load_scenario
-
     for t in axis.texts:
         try:
             load_scenario(scenario, [*base, f"{axis.name}={t}"])
@@ -297,12 +323,6 @@ def run_job(job: Job) -> dict[str, Any]:
 
 
 def _run_sim(job: Job, reached: list) -> dict:
-    import numpy as np
-    from platoon.model.scenario import load_scenario
-    from platoon.tools.metrics import compute_metrics
-    from platoon.tools.runfolder import fault_metrics
-    from platoon.tools.simulation import run
-
     sc = load_scenario(job.scenario, job.overrides)
 
     def progress(k: int) -> None:
@@ -310,46 +330,24 @@ def _run_sim(job: Job, reached: list) -> dict:
 
     # a diverging run overflows: its row says so (``diverged``), numpy need not warn on stderr
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        result = run(sc, record=False, faults=job.faults, progress=progress)
+        result = simulate(sc, record=False, faults=job.faults, progress=progress)
     metrics = compute_metrics(result.stats, duration=sc.duration, wall_s=result.wall_s)
     metrics["faults"] = fault_metrics(result.final.counters)
     return metrics
 
 
-def run_mode_problem() -> str | None:
-    """Why ``--mode run`` cannot run here (None: it can): it needs tools/supervisor.py with the
-    ``platoon run`` options and its ``--faults``."""
-    try:
-        from platoon.tools import supervisor
-    except Exception as err:  # any import failure means no runtime
-        return f"the distributed runtime (tools/supervisor.py) cannot be imported: {err}"
-    for name in ("add_run_arguments", "config_from_args", "run_supervised"):
-        if not hasattr(supervisor, name):
-            return f"tools/supervisor.py has no {name}() to start a distributed run"
-    parser = argparse.ArgumentParser()
-    supervisor.add_run_arguments(parser)
-    if "--faults" not in parser._option_string_actions:
-        return (
-            "'platoon run' has no --faults option (see 'platoon run --help'), so the "
-            "distributed runtime cannot inject the sweep's link faults yet"
-        )
-    return None
-
-
 def _run_distributed(job: Job) -> dict:
-    from platoon.tools import supervisor
-
     out = Path(job.run_dir)
     out.mkdir(parents=True, exist_ok=True)
     faults_path = out.parent / f"{out.name}-faults.toml"
     faults_path.write_text(faults_to_toml(job.faults))
     parser = argparse.ArgumentParser()
-    supervisor.add_run_arguments(parser)
+    add_run_arguments(parser)
     argv = [job.scenario, "--out", str(out), "--faults", str(faults_path), "--no-plots", "-q"]
     for o in job.overrides:
         argv += ["--set", o]
     args = parser.parse_args(argv)
-    code, _ = supervisor.run_supervised(supervisor.config_from_args(args))
+    code, _ = run_supervised(config_from_args(args))
     path = out / "metrics.json"
     if not path.exists():
         raise RuntimeError(f"the distributed run exited with status {code} and no metrics.json")
@@ -362,7 +360,6 @@ def _run_distributed(job: Job) -> dict:
 def faults_to_toml(faults: Faults) -> str:
     """A faults file (model/faults.py) for ``faults``; fields at their default are left out
     (TOML writes no infinity)."""
-    from platoon.model.scenario import dumps_toml
 
     def table(obj: Any) -> dict[str, Any]:
         return {
@@ -401,11 +398,6 @@ def flatten(metrics: dict, prefix: str = "") -> dict[str, Any]:
 def execute(jobs: Sequence[Job], n_jobs: int, quiet: bool) -> list[dict[str, Any]]:
     """Run the jobs over ``n_jobs`` processes with a progress bar; rows in job order. A worker
     that dies (or any failure outside the run) still gives its job a row with ``error``."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from tqdm import tqdm
-
     rows: dict[int, dict[str, Any]] = {}
     ctx = multiprocessing.get_context("spawn")  # a clean interpreter per worker
     with (
@@ -450,9 +442,6 @@ def columns_of(rows: Sequence[dict[str, Any]]) -> list[str]:
 
 def write_results(rows: Sequence[dict[str, Any]], out: Path) -> tuple[Path, Path]:
     """``results.csv`` and ``results.parquet``: one row per run, missing values empty/null."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     cols = columns_of(rows)
     csv_path, pq_path = out / "results.csv", out / "results.parquet"
     with open(csv_path, "w", newline="", encoding="utf-8") as f:
@@ -469,8 +458,6 @@ def write_results(rows: Sequence[dict[str, Any]], out: Path) -> tuple[Path, Path
 
 
 def _arrow_type(values: list[Any]):
-    import pyarrow as pa
-
     present = [v for v in values if v is not None]
     if present and all(isinstance(v, bool) for v in present):
         return pa.bool_()
@@ -582,62 +569,20 @@ def plot_heatmap(
     rows: Sequence[dict[str, Any]], axes: Sequence[Axis], metric: str, path: Path, title: str
 ) -> Path:
     """One PNG: x the first grid axis, y the second, a panel per value of the third."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.colors import LogNorm, Normalize
-
-    a1 = axes[0]
-    a2 = axes[1] if len(axes) > 1 else None
+    a1, a2 = axes[0], (axes[1] if len(axes) > 1 else None)
     a3 = axes[2] if len(axes) > 2 else None
     panels, cells = heatmap_cells(rows, axes, metric)
     nx, ny = len(a1.values), len(a2.values) if a2 else 1
-    values = [c["value"] for _, c in cells]
     counts = metric == "diverged"
-    finite = _finite(values)
-    if counts:
-        top = max([c["runs"] for _, c in cells] + [1])
-        norm, cmap = Normalize(0, top), plt.get_cmap("Reds")
-    else:
-        positive = [v for v in finite if v > 0]
-        lo = min(positive) if positive else 1e-6
-        hi = max(positive) if positive else 1.0
-        if hi <= lo:
-            lo, hi = lo / 10, hi * 10
-        norm, cmap = LogNorm(lo, hi), plt.get_cmap("viridis")
-    cmap = cmap.with_extremes(bad="0.8")  # no value (all diverged or failed): grey
+    norm, cmap = _colour_scale(cells, counts)
     width = 1.4 + 0.75 * nx
-    fig, axs = plt.subplots(
-        1,
-        len(panels),
-        figsize=(width * len(panels) + 1.2, 1.6 + 0.5 * ny),
-        squeeze=False,
-        constrained_layout=True,
-    )
+    fig = Figure(figsize=(width * len(panels) + 1.2, 1.6 + 0.5 * ny), layout="constrained")
+    FigureCanvasAgg(fig)
+    axs = fig.subplots(1, len(panels), squeeze=False)
     image = None
     for k, (ax, p) in enumerate(zip(axs[0], panels, strict=True)):
-        part = cells[k * nx * ny : (k + 1) * nx * ny]
-        grid = np.full((ny, nx), np.nan)
-        for idx, (_, c) in enumerate(part):
-            i, j = divmod(idx, ny)  # i along the first axis (x), j along the second (y)
-            v = c["value"]
-            if v is not None and not counts:
-                v = max(v, norm.vmin)  # zero error: the bottom of the log scale
-            grid[j, i] = np.nan if v is None else v
-            ax.text(
-                i,
-                j,
-                _annotation(c, counts),
-                ha="center",
-                va="center",
-                fontsize=7,
-                color=_text_colour(cmap, norm, v),
-            )
-        image = ax.imshow(
-            np.ma.masked_invalid(grid), origin="lower", aspect="auto", cmap=cmap, norm=norm
-        )
+        image = _draw_panel(ax, cells[k * nx * ny : (k + 1) * nx * ny], (nx, ny), counts, norm,
+                            cmap)  # fmt: skip
         ax.set_xticks(range(nx), [_tick(v) for v in a1.values])
         ax.set_xlabel(_label(a1))
         if a2:
@@ -651,8 +596,40 @@ def plot_heatmap(
     fig.colorbar(image, ax=axs[0].tolist(), label=label, shrink=0.9)
     fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
+
+
+def _colour_scale(cells: list, counts: bool):
+    """(norm, colour map): run counts on a linear scale, errors on a log scale over the positive
+    values; no value (all diverged or failed) is grey."""
+    if counts:
+        top = max([c["runs"] for _, c in cells] + [1])
+        norm, cmap = Normalize(0, top), colormaps["Reds"]
+    else:
+        positive = [v for v in _finite([c["value"] for _, c in cells]) if v > 0]
+        lo = min(positive) if positive else 1e-6
+        hi = max(positive) if positive else 1.0
+        if hi <= lo:
+            lo, hi = lo / 10, hi * 10
+        norm, cmap = LogNorm(lo, hi), colormaps["viridis"]
+    return norm, cmap.with_extremes(bad="0.8")
+
+
+def _draw_panel(ax, part: list, shape: tuple[int, int], counts: bool, norm, cmap):
+    """One panel's cells, annotated; returns its image (for the colour bar)."""
+    nx, ny = shape
+    grid = np.full((ny, nx), np.nan)
+    for idx, (_, c) in enumerate(part):
+        i, j = divmod(idx, ny)  # i along the first axis (x), j along the second (y)
+        v = c["value"]
+        if v is not None and not counts:
+            v = max(v, norm.vmin)  # zero error: the bottom of the log scale
+        grid[j, i] = np.nan if v is None else v
+        colour = _text_colour(cmap, norm, v)
+        ax.text(i, j, _annotation(c, counts), ha="center", va="center", fontsize=7, color=colour)
+    return ax.imshow(
+        np.ma.masked_invalid(grid), origin="lower", aspect="auto", cmap=cmap, norm=norm
+    )
 
 
 def _annotation(cell: dict[str, Any], counts: bool) -> str:
@@ -705,15 +682,7 @@ def plot_heatmaps(
 # The command line
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="platoon sweep",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run SCENARIO for every combination of the --grid axes and every seed, in\n"
-        "parallel. Writes results.csv and results.parquet (one row per run: parameters, seed,\n"
-        "the metrics of metrics.json flattened, fault counters, error), prints a summary\n"
-        "(medians over seeds) and plots heatmaps over the first two axes (PNG).",
-        epilog="""grid axes (--grid NAME=V1,V2,...):
+EPILOG = """grid axes (--grid NAME=V1,V2,...):
   delay    extra delay on every VNF link [ticks]: LinkFault(links="vnf/*", delay_ticks=d)
   loss     Bernoulli loss probability on every VNF link
   ge       Gilbert-Elliott P(good->bad) on every VNF link (burst length from the base
@@ -728,7 +697,18 @@ rule (or a new one), policy replaces its [receiver] policy.
 
 example:
   platoon sweep paper --grid delay=0,1,2,5,10 --grid loss=0,0.05,0.2,0.5 \\
-      --grid policy=hold,propagate --seeds 3 --out runs/sweep-paper""",
+      --grid policy=hold,propagate --seeds 3 --out runs/sweep-paper"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="platoon sweep",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run SCENARIO for every combination of the --grid axes and every seed, in\n"
+        "parallel. Writes results.csv and results.parquet (one row per run: parameters, seed,\n"
+        "the metrics of metrics.json flattened, fault counters, error), prints a summary\n"
+        "(medians over seeds) and plots heatmaps over the first two axes (PNG).",
+        epilog=EPILOG,
     )
     p.add_argument("scenario", help="shipped scenario name or path to a scenario TOML file")
     p.add_argument(
@@ -796,68 +776,24 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return _fail(f"--seeds: must be >= 1 (got {args.seeds})")
     if args.jobs is not None and args.jobs < 1:
         return _fail(f"--jobs: must be >= 1 (got {args.jobs})")
-
-    from platoon.common.roles import resolve_faults_path
-    from platoon.model.scenario import ScenarioError, load_scenario, scenario_to_toml
-    from platoon.model.tick import make_context
-
     user_keys = {s.partition("=")[0].strip() for s in args.set} | {a.name for a in axes}
-    base = tuple(args.set)
     forced = "information.pattern" not in user_keys
-    if forced:
-        base = (STALE_TOLERANT, *base)
+    base = (STALE_TOLERANT, *args.set) if forced else tuple(args.set)
     try:
         scenario = load_scenario(args.scenario, base)
-    except ScenarioError as err:
-        return _fail(str(err))
-    try:
         for axis in axes:
             if axis.scenario_key:
                 check_scenario_axis(args.scenario, base, axis)
-    except GridError as err:
+        base_faults, faults_path = _base_faults(args)
+    except (ScenarioError, GridError) as err:
         return _fail(str(err))
-    base_faults, faults_path = NO_FAULTS, None
-    if args.faults:
-        from platoon.model.faults import load_faults
-
-        try:
-            faults_path = resolve_faults_path(args.faults)
-            base_faults = load_faults(faults_path)
-        except ScenarioError as err:
-            return _fail(f"--faults {args.faults}: {err}")
-        if base_faults.processes and args.mode == "sim":
-            print(
-                f"platoon sweep: {len(base_faults.processes)} process fault(s) in "
-                f"{faults_path} are applied by --mode run only",
-                file=sys.stderr,
-            )
-
     seeds = list(range(args.seeds))
-    out = (
-        Path(args.out)
-        if args.out
-        else (Path("runs") / f"sweep-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    )
+    out = Path(args.out) if args.out else default_out(scenario.name)
     jobs = build_jobs(args.scenario, axes, seeds, base, base_faults, args.mode, out)
-    # every combination must be a valid faulty run (e.g. VNF-link faults on a chain pattern)
-    checked: set[tuple] = set()
-    for job in jobs:
-        key = (job.overrides, job.params)
-        if key in checked:
-            continue
-        checked.add(key)
-        try:
-            make_context(load_scenario(job.scenario, job.overrides), job.faults)
-        except ScenarioError as err:
-            where = " ".join(f"{c}={v}" for c, v in job.params)
-            return _fail(f"the run {where}: {err}")
-    if args.mode == "run":
-        problem = run_mode_problem()
-        if problem is not None:
-            return _fail(f"--mode run is not available: {problem}. Use --mode sim.")
-
-    n_jobs = args.jobs or ((os.cpu_count() or 1) if args.mode == "sim" else 1)
-    n_jobs = min(n_jobs, len(jobs))
+    invalid = invalid_combination(jobs)
+    if invalid is not None:
+        return _fail(invalid)
+    n_jobs = min(args.jobs or ((os.cpu_count() or 1) if args.mode == "sim" else 1), len(jobs))
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(scenario_to_toml(scenario))
     sweep = {
@@ -879,12 +815,56 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             f"{len(seeds)} seeds) of {scenario.name}, {n_jobs} at a time -> {out}",
             file=sys.stderr,
         )
-
     rows = execute(jobs, n_jobs, args.quiet)
+    return report(rows, axes, out, scenario.name)
+
+
+def default_out(name: str) -> Path:
+    return Path("runs") / f"sweep-{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _base_faults(args: argparse.Namespace) -> tuple[Faults, Path | None]:
+    """The ``--faults`` base file (NO_FAULTS without one) and its path; ScenarioError naming
+    it if it does not load."""
+    if not args.faults:
+        return NO_FAULTS, None
+    try:
+        path = resolve_faults_path(args.faults)
+        faults = load_faults(path)
+    except ScenarioError as err:
+        raise ScenarioError(f"--faults {args.faults}: {err}") from None
+    if faults.processes and args.mode == "sim":
+        print(
+            f"platoon sweep: {len(faults.processes)} process fault(s) in "
+            f"{path} are applied by --mode run only",
+            file=sys.stderr,
+        )
+    return faults, path
+
+
+def invalid_combination(jobs: Sequence[Job]) -> str | None:
+    """Why a combination is not a valid faulty run (e.g. VNF-link faults on a chain pattern),
+    or None when all are."""
+    checked: set[tuple] = set()
+    for job in jobs:
+        key = (job.overrides, job.params)
+        if key in checked:
+            continue
+        checked.add(key)
+        try:
+            make_context(load_scenario(job.scenario, job.overrides), job.faults)
+        except ScenarioError as err:
+            where = " ".join(f"{c}={v}" for c, v in job.params)
+            return f"the run {where}: {err}"
+    return None
+
+
+def report(rows: list[dict[str, Any]], axes: Sequence[Axis], out: Path, name: str) -> int:
+    """Write the results, the summary and the heatmaps, print the table; the exit status."""
     write_results(rows, out)
     table = summarize(rows, axes)
     write_summary(table, out / "summary.csv")
-    plots = plot_heatmaps(rows, axes, out, scenario.name)
+    plots = plot_heatmaps(rows, axes, out, name)
     print(format_table(table))
     failed = [r for r in rows if r.get("error")]
     n_div = sum(bool(r.get("diverged")) for r in rows)

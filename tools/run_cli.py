@@ -1,0 +1,165 @@
+"""``platoon run``: its options, their checks, and the summary it prints (the run itself is
+tools/supervisor.py)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+from pathlib import Path
+
+from platoon.common.keys import check_run
+from platoon.leader.__main__ import operator_arg, trace_overrides
+from platoon.model.scenario import ScenarioError
+from platoon.tools.processes import RestartPolicy
+from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
+
+
+def summary_lines(code: int, sup: Supervisor) -> list[str]:
+    """The final summary printed by ``platoon run``."""
+    m = sup.result.get("metrics") or {}
+    d = m.get("distributed") or {}
+    lat = d.get("tick_latency_ms") or {}
+    lines = [f"run folder: {sup.out}  (run {sup.run_id}, status {sup.status})"]
+    if m:
+        man, fin = m.get("manoeuvres") or {}, m.get("final") or {}
+        lines.append(
+            f"diverged={m.get('diverged')}  real-time factor {_f(d.get('real_time_factor'))}x  "
+            f"tick latency p50 {_f(lat.get('p50'))} ms p99 {_f(lat.get('p99'))} ms  "
+            f"deadline misses {d.get('deadline_misses')}  "
+            f"restarts {sum(len(p.restarts) for p in sup.group.procs)}"
+        )
+        lines.append(
+            f"manoeuvres h_max={_f(man.get('h_max'))} e_max={_f(man.get('e_max'))}  "
+            f"final h_max={_f(fin.get('h_max'))} e_max={_f(fin.get('e_max'))} m"
+        )
+    if sup.overload is not None:
+        lines.append(f"overload at {sup.overload}")
+    chk = sup.result.get("check_against_sim")
+    if chk is not None:
+        lines.append(
+            f"check against sim: max |diff| {chk['max_abs_diff']:.3g} over "
+            f"{chk['ticks_compared']} ticks ({chk['worst_field']}) -> "
+            f"{'PASS' if chk['passed'] else 'FAIL'} (tolerance {chk['tolerance']:g})"
+        )
+    return lines
+
+
+def _f(x) -> str:
+    return "n/a" if x is None else f"{x:.3g}"
+
+
+def add_run_arguments(p) -> None:
+    """The ``platoon run`` options (tools/cli.py)."""
+    p.add_argument("scenario", help="shipped scenario name or path to a scenario TOML file")
+    p.add_argument("--agents", type=int, metavar="N", help="number of agents (sets n_uavs)")
+    p.add_argument(
+        "--pace",
+        default=None,
+        help="max (as fast as possible), realtime, or a multiple of real time such as 2x",
+    )
+    p.add_argument("--out", help="run folder (default: runs/<name>-dist-<timestamp>)")
+    p.add_argument(
+        "--connect", metavar="ENDPOINT", help="join this Zenoh router instead of starting one"
+    )
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--check-against-sim",
+        action="store_true",
+        help="compare every recorded state with the in-process simulation (pass: <= 1e-9)",
+    )
+    p.add_argument("--deadline-ms", type=float, metavar="MS", help="the world's command deadline")
+    p.add_argument("--run-id", help="run id (default: <name>-<random>)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--max-restarts", type=int, default=RestartPolicy().max_restarts)
+    p.add_argument("--start-timeout", type=float, default=120.0, metavar="S")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--faults",
+        metavar="FAULTS",
+        help="fault scenario (a shipped name from model/fault_plans or a TOML path): link faults "
+        "for every role, process faults (kill, freeze, slow) executed by the supervisor",
+    )
+    p.add_argument("--no-monitor", action="store_true", help="do not start the Rerun monitor")
+    p.add_argument(
+        "--no-pin",
+        action="store_true",
+        help="let every process run on any CPU (default: each on one, round-robin)",
+    )
+    p.add_argument("--web", action="store_true", help="the monitor serves the web viewer")
+    p.add_argument(
+        "--operator",
+        default="script",
+        metavar="KIND",
+        help="script (the scenario's mission), trace:FILE, keyboard or gamepad (a person in "
+        "the loop: the pace defaults to realtime)",
+    )
+
+
+def config_from_args(args) -> RunConfig:
+    kind, trace = operator_arg(args.operator)  # argparse.ArgumentTypeError on a bad value
+    live = kind in ("keyboard", "gamepad")
+    overrides = tuple(args.set or ())
+    if trace:
+        overrides += tuple(trace_overrides(str(Path(trace).resolve())))
+    return RunConfig(
+        scenario=args.scenario,
+        overrides=overrides,
+        agents=args.agents,
+        pace=args.pace or ("realtime" if live else "max"),
+        out=Path(args.out) if args.out else None,
+        connect=args.connect,
+        deadline_ms=args.deadline_ms,
+        check_against_sim=args.check_against_sim,
+        quiet=args.quiet,
+        plots=not args.no_plots,
+        run_id=args.run_id,
+        restart=RestartPolicy(max_restarts=args.max_restarts),
+        start_timeout_s=args.start_timeout,
+        faults=args.faults,
+        monitor=not args.no_monitor,
+        pin=not args.no_pin,
+        web=args.web,
+        operator=args.operator,
+    )
+
+
+def cmd_run(args) -> int:
+    """``platoon run``."""
+    if args.agents is not None and args.agents < 1:
+        print("platoon run: --agents must be >= 1", file=sys.stderr)
+        return 2
+    if args.pace is not None and not _valid_pace(args.pace):
+        print(
+            f"platoon run: --pace must be max, realtime or Nx, got {args.pace!r}", file=sys.stderr
+        )
+        return 2
+    for flag, value, least in (
+        ("--deadline-ms", args.deadline_ms, None),
+        ("--start-timeout", args.start_timeout, None),
+        ("--max-restarts", args.max_restarts, 0),
+    ):
+        if value is None:
+            continue
+        if not math.isfinite(value) or (value <= 0 if least is None else value < least):
+            need = "> 0" if least is None else f">= {least}"
+            print(f"platoon run: {flag} must be {need}, got {value:g}", file=sys.stderr)
+            return 2
+    try:
+        if args.run_id:
+            check_run(args.run_id)
+        code, sup = run_supervised(config_from_args(args))
+    except (ScenarioError, ValueError, argparse.ArgumentTypeError) as err:
+        print(f"platoon run: {err}", file=sys.stderr)
+        return 2
+    for line in summary_lines(code, sup):
+        print(line)
+    return code
+
+
+def _valid_pace(pace: str) -> bool:
+    if pace in ("max", "realtime"):
+        return True
+    m = re.fullmatch(r"(\d+(\.\d*)?|\.\d+)x", pace)
+    return m is not None and float(pace[:-1]) > 0
