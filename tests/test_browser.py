@@ -5,7 +5,7 @@ plots: pixels of the worst-case series colour and of the UAVs' colours, which ne
 page nor the viewer's loading screen has. The screenshot is kept in the run folder
 (``browser.png``). The monitor's servers must listen on 127.0.0.1 only.
 
-The viewer renders in software here (WebGL2 through SwiftShader; /work/shared/PLATFORM.md);
+The viewer renders in software where there is no GPU (WebGL2 through SwiftShader), slowly:
 ``chromium --screenshot`` would catch only the loading screen. Every wait is bounded, every
 process is stopped in a ``finally``."""
 
@@ -16,16 +16,19 @@ import io
 import json
 import shutil
 import subprocess
-import time
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 from platoon.monitor import dashboard
+from platoon.monitor.viewer import free_port
 from test_monitor import children_of, distributed_run, listening_sockets
+from waiting import wait_until
 
 pytestmark = pytest.mark.integration
+websocket = pytest.importorskip("websocket", reason="websocket-client (the test extra)")
+Image = pytest.importorskip("PIL.Image", reason="pillow is not installed")
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 WINDOW = (1600, 1000)
@@ -36,9 +39,6 @@ class DevTools:
     """A headless Chromium and one page, driven over the DevTools protocol (a websocket)."""
 
     def __init__(self, profile: Path) -> None:
-        import websocket  # websocket-client (the test extra)
-        from platoon.monitor.viewer import free_port
-
         self.port = free_port()
         self.proc = subprocess.Popen(
             [
@@ -60,24 +60,25 @@ class DevTools:
             stderr=subprocess.DEVNULL,
             start_new_session=True,
         )
-        deadline = time.monotonic() + 30
-        targets = None
-        while targets is None:
-            try:
-                with urllib.request.urlopen(
-                    f"http://127.0.0.1:{self.port}/json/list", timeout=1
-                ) as r:
-                    targets = [t for t in json.load(r) if t["type"] == "page"]
-            except OSError:
-                if time.monotonic() > deadline or self.proc.poll() is not None:
-                    self.close()
-                    raise AssertionError("chromium's DevTools endpoint did not come up") from None
-                time.sleep(0.2)
+        try:
+            targets = wait_until(self._pages, 30.0, "chromium's DevTools endpoint", step=0.2)
+        except AssertionError:
+            self.close()
+            raise
         self.ws = websocket.create_connection(
             targets[0]["webSocketDebuggerUrl"], timeout=60, suppress_origin=True
         )
         self._id = 0
         self.call("Page.enable")
+
+    def _pages(self) -> list[dict] | None:
+        """The browser's pages, once its DevTools endpoint answers."""
+        assert self.proc.poll() is None, "chromium exited before its DevTools endpoint came up"
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/json/list", timeout=1) as r:
+                return [t for t in json.load(r) if t["type"] == "page"]
+        except OSError:
+            return None
 
     def call(self, method: str, **params) -> dict:
         self._id += 1
@@ -106,15 +107,11 @@ class DevTools:
 
 
 def pixels_near(png: bytes, color, tol: int = 40) -> int:
-    from PIL import Image
-
     a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
     return int((np.abs(a - np.array(color)).sum(axis=-1) <= tol).sum())
 
 
 def n_colors(png: bytes) -> int:
-    from PIL import Image
-
     a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
     return len(np.unique(a.reshape(-1, 3), axis=0))
 
@@ -131,8 +128,6 @@ def rendered(png: bytes, n_uavs: int) -> tuple[bool, dict]:
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium here: apt-get install -y chromium")
 def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
-    pytest.importorskip("websocket", reason="websocket-client (the test extra) is not installed")
-    pytest.importorskip("PIL", reason="pillow is not installed")
     n = 3
     out, mon, url, procs = distributed_run(tmp_path, web=True, n=n, duration=2.0)
     browser = None
@@ -148,15 +143,20 @@ def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
         blank = browser.screenshot()
         assert not rendered(blank, n)[0]  # the check fails on a page without the recording
         browser.call("Page.navigate", url=url)
-        deadline = time.monotonic() + RENDER_TIMEOUT_S
-        while True:
-            time.sleep(3.0)
-            png = browser.screenshot()
-            ok, figures = rendered(png, n)
-            if ok or time.monotonic() > deadline:
-                break
-        (out / "browser.png").write_bytes(png)
-        assert ok, f"the viewer did not render the plots in {RENDER_TIMEOUT_S:g} s: {figures}"
+        shot: dict = {}
+
+        def shows_the_plots() -> bool:
+            shot["png"] = browser.screenshot()
+            ok, shot["figures"] = rendered(shot["png"], n)
+            return ok
+
+        try:  # a screenshot every 3 s: software rendering is slow, a screenshot costs too
+            wait_until(shows_the_plots, RENDER_TIMEOUT_S, "the viewer to render the plots", 3.0)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}: {shot.get('figures')}") from None
+        finally:
+            if "png" in shot:
+                (out / "browser.png").write_bytes(shot["png"])
     finally:
         if browser is not None:
             browser.close()

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +23,7 @@ import pytest
 import rerun as rr
 from platoon.common import keys, wire
 from platoon.common.bus import InMemoryHub
+from platoon.common.router import free_port
 from platoon.model.scenario import load_scenario
 from platoon.monitor import dashboard
 from platoon.monitor.main import MonitorConfig, agent_of, config_from_scenario
@@ -29,7 +31,9 @@ from platoon.monitor.main import main as monitor_main
 from platoon.monitor.replay import sim_messages
 from platoon.monitor.ticks import TickAssembler
 from platoon.monitor.viewer import WebViewer
+from platoon.tools.rrd_export import write_rrd
 from platoon.tools.simulation import run as sim_run
+from waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "mon-test"
@@ -97,6 +101,24 @@ def read_rrd(path: Path) -> Rrd:
                 lvl = levels[r][0] if levels and levels[r] else ""
                 out.texts.append((ticks[r] if ticks else None, lvl, text[0]))
     return out
+
+
+def torn_copy(path: Path, copy: Path) -> Rrd | None:
+    """The recording a live monitor has written to ``path`` so far, as a kill -9 would leave it
+    (copied to ``copy``: no footer yet); None if the copy ends inside a frame."""
+    copy.write_bytes(path.read_bytes())
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        try:
+            return read_rrd(copy)
+        except RuntimeError:  # "Failed to read RRD file": a frame still being written
+            return None
+
+
+def holds_ticks(path: Path, copy: Path, entity: str, ticks: range) -> Rrd | None:
+    """The torn copy of ``path`` if it holds ``entity`` at every one of ``ticks``, else None."""
+    rrd = torn_copy(path, copy)
+    return rrd if rrd is not None and set(ticks) <= set(rrd.series(entity)) else None
 
 
 def norms(a: np.ndarray) -> np.ndarray:
@@ -189,7 +211,7 @@ def publish(hub: InMemoryHub, messages, *, skip=lambda tick, key: False, extra=N
                     pub = pubs[key] = bus.publisher(key)
                 pub.put(data)
             if pace_s:
-                time.sleep(pace_s)
+                time.sleep(pace_s)  # the feed's pace: ticks arrive over time, as from a run
 
 
 def monitor_config(sc, out: Path, **kw) -> MonitorConfig:
@@ -474,7 +496,14 @@ def test_a_restarted_monitor_keeps_the_earlier_recording(tmp_path):
     cut = 50
     first = Runner(hub, monitor_config(sc, tmp_path))
     publish(hub, ticks[:cut])
-    time.sleep(0.3)
+    last = dashboard.uav_path(sc.n_uavs, "e")
+    wait_until(
+        lambda: holds_ticks(tmp_path / "monitor.rrd", tmp_path / "probe.rrd", last, range(cut)),
+        30.0,
+        f"the first monitor to record ticks 0..{cut - 1}",
+        step=0.1,
+    )
+    (tmp_path / "probe.rrd").unlink()
     first.stop.set()
     s1 = first.result()
     assert s1.last_tick == cut - 1 and not s1.ended
@@ -696,17 +725,19 @@ class Proc:
             self.lines.append(line.rstrip("\n"))
 
     def wait_for(self, prefix: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for line in list(self.lines):
-                if line.startswith(prefix):
-                    return line
-            if self.popen.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(
-            f"no {prefix!r} line from {self.popen.args}:\n" + "\n".join(self.lines[-40:])
-        )
+        """The first line that starts with ``prefix``; fails once the process exits without."""
+
+        def line() -> str | None:
+            return next((ln for ln in list(self.lines) if ln.startswith(prefix)), None)
+
+        tail = f"from {self.popen.args}:\n"
+        try:
+            wait_until(lambda: line() or self.popen.poll() is not None, timeout, repr(prefix))
+        except AssertionError as exc:
+            raise AssertionError(f"{exc} {tail}" + "\n".join(self.lines[-40:])) from None
+        found = line()
+        assert found is not None, f"no {prefix!r} line {tail}" + "\n".join(self.lines[-40:])
+        return found
 
     def stop(self, timeout: float = 10.0) -> int | None:
         if self.popen.poll() is None:
@@ -730,39 +761,27 @@ def distributed_run(
     """A router, the monitor (with --web or not) and ``platoon run`` joining that router; returns
     (run folder, monitor Proc still running if web, web url or None)."""
     pytest.importorskip("platoon.tools.supervisor")
-    from platoon.common.router import free_port
-
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = f"mon-{os.getpid()}-{int(time.time() * 1e3) % 100000}"
     out = tmp_path / "run"
     sets = [f"n_uavs={n}", f"duration={duration}", SEGMENT]
     set_args = [a for s in sets for a in ("--set", s)]
     procs: list[Proc] = []
-    router = Proc(
-        sys.executable,
-        "-m",
-        "platoon.common.router",
-        "--listen",
-        endpoint,
-        "--log-level",
-        "WARNING",
-    )
+    argv = f"-m platoon.common.router --listen {endpoint} --log-level WARNING".split()
+    router = Proc(sys.executable, *argv)
     procs.append(router)
     try:
         router.wait_for("READY", 20)
-        mon = Proc(
-            sys.executable, "-m", "platoon.monitor", "--run", run, "--connect", endpoint,
-            "--out", str(out), "--scenario", "paper", *set_args, *(["--web"] if web else []),
-            *(["--viewer"] if viewer else []), drop_env=("DISPLAY", "WAYLAND_DISPLAY"),
-        )  # fmt: skip
+        argv = f"-m platoon.monitor --run {run} --connect {endpoint} --scenario paper".split()
+        argv += ["--out", str(out), *set_args] + ["--web"] * web + ["--viewer"] * viewer
+        mon = Proc(sys.executable, *argv, drop_env=("DISPLAY", "WAYLAND_DISPLAY"))
         procs.append(mon)
         url = mon.wait_for("WEB ", 60).split(" ", 1)[1] if web else None
         mon.wait_for("READY", 60)
         # this test runs its own monitor on the run folder: not a second one (--no-monitor)
-        sup = Proc(
-            sys.executable, "-m", "platoon.tools", "run", "paper", "--connect", endpoint,
-            "--run-id", run, "--out", str(out), "-q", "--no-plots", "--no-monitor", *set_args,
-        )  # fmt: skip
+        argv = f"-m platoon.tools run paper --connect {endpoint} --run-id {run} -q".split()
+        argv += ["--no-plots", "--no-monitor", "--out", str(out), *set_args]
+        sup = Proc(sys.executable, *argv)
         procs.append(sup)
         assert sup.popen.wait(240) == 0, "\n".join(sup.lines[-40:])
         if web:
@@ -806,8 +825,6 @@ def test_a_real_distributed_run_is_recorded_tick_by_tick(tmp_path):
 
 
 def test_the_sim_recording_has_the_monitors_entities_and_values(tmp_path, replayed):
-    from platoon.tools.rrd_export import write_rrd
-
     sc, _, _, run_rrd, _, _ = replayed
     result = sim_run(sc)
     path = write_rrd(tmp_path / "sim.rrd", result.recording, result.stats)
@@ -820,8 +837,6 @@ def test_the_sim_recording_has_the_monitors_entities_and_values(tmp_path, replay
 
 
 def test_the_sim_recording_keeps_full_rate_worst_cases(tmp_path):
-    from platoon.tools.rrd_export import write_rrd
-
     sc = scenario(3, 0.5, "output.record_every=4")
     result = sim_run(sc)
     rrd = read_rrd(write_rrd(tmp_path / "sim.rrd", result.recording, result.stats))
@@ -840,10 +855,18 @@ def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path
     cut = 50
     first = Runner(hub, monitor_config(sc, tmp_path / "first", optimize=False))
     publish(hub, ticks[:cut])
-    time.sleep(0.5)  # flushed to the file by now
     (tmp_path / "run").mkdir()
-    torn = (tmp_path / "first" / "monitor.rrd").read_bytes()  # as a kill -9 would leave it
-    (tmp_path / "run" / "monitor.rrd").write_bytes(torn)
+    e2 = dashboard.uav_path(2, "e")
+    # the run folder gets the recording as a kill -9 would leave it, once it holds every |e|
+    # of the ticks published (the dashboard's other entities may still be on their way)
+    wait_until(
+        lambda: holds_ticks(
+            tmp_path / "first" / "monitor.rrd", tmp_path / "run" / "monitor.rrd", e2, range(cut)
+        ),
+        30.0,
+        f"the first monitor to write |e| of ticks 0..{cut - 1}",
+        step=0.1,
+    )
     first.stop.set()
     first.result()
     second = Runner(hub, monitor_config(sc, tmp_path / "run"))
@@ -851,11 +874,10 @@ def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path
     s2 = second.result()
     assert s2.carried_over
     rrd = read_rrd(tmp_path / "run" / "monitor.rrd")
-    e = rrd.series(dashboard.uav_path(2, "e"))
-    assert set(range(cut, sc.n_ticks + 1)) <= set(e)
-    early = sorted(set(range(cut)) & set(e))
-    assert len(early) >= cut // 2  # most of what the dead one had written (|e| goes out first)
+    e = rrd.series(e2)
+    assert set(range(sc.n_ticks + 1)) <= set(e)  # what the dead one wrote, and the rest
     rec = sim_run(sc).recording
+    early = list(range(cut))
     np.testing.assert_allclose([e[k][0] for k in early], norms(rec.e[early, 1]), atol=TOL)
     assert_matches_recording(rrd, rec, range(cut, sc.n_ticks + 1))
 
@@ -867,7 +889,7 @@ from platoon.monitor.main import _Receiver
 class Never:  # a subscription that never delivers
     closed = False
     def recv(self, timeout=None):
-        time.sleep(timeout)
+        time.sleep(timeout)  # a subscription's recv waits out its timeout when nothing comes
     def drain(self):
         return []
 
@@ -889,12 +911,13 @@ print("STOPPED", flush=True)
 @pytest.mark.integration
 def test_the_monitors_wait_survives_signals():
     """The main loop's wait for batches, pestered with signals at random 1-9 ms intervals for
-    3 s, still stops on SIGTERM (a SimpleQueue.get(timeout) interrupted by a signal could wait
-    forever: within 1-2.5 s of this, 5 times in 5)."""
+    3 s, still stops on SIGTERM (a SimpleQueue.get(timeout) interrupted by a signal can wait
+    forever, which this pestering brings about within seconds)."""
     root = Path(__file__).resolve().parents[1]
     env = os.environ | {"PYTHONPATH": str(root)}
-    proc = subprocess.Popen([sys.executable, "-c", _PESTERED], cwd=root, env=env,
-                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _PESTERED], cwd=root, env=env, stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "READY"
         rng = np.random.default_rng(7)
@@ -903,7 +926,7 @@ def test_the_monitors_wait_survives_signals():
         while time.monotonic() < end:
             proc.send_signal(signal.SIGUSR1)
             sent += 1
-            time.sleep(rng.integers(1, 10) * 1e-3)
+            time.sleep(rng.integers(1, 10) * 1e-3)  # the scenario: signals 1-9 ms apart
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=2.0)
     except subprocess.TimeoutExpired:

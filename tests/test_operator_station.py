@@ -6,6 +6,7 @@ roles over real Zenoh."""
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import shutil
@@ -19,9 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from platoon.agent.core import vnf_message
 from platoon.common import keys, wire
 from platoon.common.bus import InMemoryHub
 from platoon.common.roles import world_tick_key
+from platoon.common.router import free_port
+from platoon.common.zenoh_bus import ZenohBus
 from platoon.leader.__main__ import build_parser, operator_arg, trace_overrides
 from platoon.leader.assists import (
     ASSIST_NAMES,
@@ -82,10 +86,12 @@ from platoon.model.forefront import leader_update
 from platoon.model.gains import OperatorScale, VnfGains
 from platoon.model.operator import ScriptedOperator, command, load_trace
 from platoon.model.scenario import load_scenario
+from platoon.model.so3 import exp
 from platoon.model.states import VnfState
 from platoon.model.tick import initial_state, make_context
 from platoon.model.vnf import step as vnf_step
 from platoon.tools.simulation import run as simulate
+from waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 G = 9.81
@@ -187,11 +193,10 @@ def test_parse_keys_maps_arrows_wasd_and_commands():
     text = "\x1b[A\x1b[B\x1b[C\x1b[D\x1bOA\x1bODwasdWASD+=-_ qQ\x03x\x1b[15~Z"
     got, rest = parse_keys(text)
     assert rest == ""
-    assert got == [
-        UP, DOWN, RIGHT, LEFT, UP, LEFT,
-        UP, LEFT, DOWN, RIGHT, UP, LEFT, DOWN, RIGHT,
-        FASTER, FASTER, SLOWER, SLOWER, LEVEL_KEY, QUIT, QUIT, QUIT,
-    ]  # fmt: skip
+    arrows = [UP, DOWN, RIGHT, LEFT, UP, LEFT]  # CSI and SS3 sequences
+    wasd = [UP, LEFT, DOWN, RIGHT] * 2  # either case
+    commands = [FASTER, FASTER, SLOWER, SLOWER, LEVEL_KEY, QUIT, QUIT, QUIT]
+    assert got == arrows + wasd + commands
     # an escape sequence split across two reads is completed by the next one
     got, rest = parse_keys("a\x1b[")
     assert got == [LEFT] and rest == "\x1b["
@@ -291,9 +296,7 @@ def test_gamepad_input_with_the_terminal_keys():
 
 
 def test_gamepad_without_pygame_or_joystick_says_so():
-    try:
-        import pygame  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("pygame") is None:
         with pytest.raises(GamepadUnavailable, match="pip install"):
             open_gamepad()
         return
@@ -398,8 +401,6 @@ def test_shaping_only_acts_when_it_must():
     assert shape(target, None, Assists(), SCALE) == (pytest.approx(target), ())
     # the pitch the assists solve for gives the wanted flight-path rate
     rng = np.random.default_rng(5)
-    from platoon.model.so3 import exp
-
     for _ in range(20):
         R = exp(rng.normal(size=3) * 0.5)
         v = leader_view(0, np.zeros(3), R, 15.0)
@@ -456,8 +457,9 @@ def test_status_line_and_platoon_errors():
         u=np.array([0.0, 0.3, -0.15]),
     )
     line = format_status(st)
-    for part in ("t   12.34 s", "V 15.0 m/s", "alt 101.2 m", "|h| 0.012", "|e| - m", "1.00x",
-                 "link ok 5/5 agents", "ASSIST ground-floor", "u +0.00 +0.30 -0.15"):  # fmt: skip
+    parts = ["t   12.34 s", "V 15.0 m/s", "alt 101.2 m", "|h| 0.012", "|e| - m", "1.00x"]
+    parts += ["link ok 5/5 agents", "ASSIST ground-floor", "u +0.00 +0.30 -0.15"]
+    for part in parts:
         assert part in line, (part, line)
     bad = LinkHealth(vnf1_age=40, agents_alive=4, n_agents=5, world_alive=True, refused=2)
     assert bad.text() == "BAD 4/5 agents, vnf/1 40 ticks old, 2 refused"
@@ -465,17 +467,18 @@ def test_status_line_and_platoon_errors():
     l = np.array([[3.0, 0.0, 0.0]])
 
     def vnf(j, tick, p):
-        return wire.VnfMsg(
-            j=j, tick=tick, t=0.0, p=np.array(p, float), R=np.eye(3), s=15.0, s_dot=0.0,
-            w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0, theta=0.0,
-        )  # fmt: skip
+        zero = dict(s_dot=0.0, w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0, theta=0.0)
+        return wire.VnfMsg(j=j, tick=tick, t=0.0, p=np.array(p, float), R=np.eye(3), s=15.0, **zero)
 
     class S:
         def __init__(self, tick, p):
             self.tick, self.p = tick, np.array(p, float)
 
-    h, e = platoon_errors({1: vnf(1, 5, [3.5, 0, 0]), 2: vnf(2, 5, [0, 0, 0])},
-                          {1: S(5, [3.5, 0, 0.2]), 2: S(4, [9, 9, 9])}, l)  # fmt: skip
+    h, e = platoon_errors(
+        {1: vnf(1, 5, [3.5, 0, 0]), 2: vnf(2, 5, [0, 0, 0])},
+        {1: S(5, [3.5, 0, 0.2]), 2: S(4, [9, 9, 9])},
+        l,
+    )
     assert h == pytest.approx(0.5) and e == pytest.approx(0.2)
     assert platoon_errors({1: vnf(1, 5, [0, 0, 0]), 2: vnf(2, 6, [0, 0, 0])}, {}, l) == (None, None)
 
@@ -532,8 +535,9 @@ SESSION_ASSISTS = Assists(
 
 
 def station_scenario(duration: float, *extra: str):
-    return load_scenario("paper", ["n_uavs=3", f"duration={duration}", "operator.segments=[]",
-                                   *extra])  # fmt: skip
+    return load_scenario(
+        "paper", ["n_uavs=3", f"duration={duration}", "operator.segments=[]", *extra]
+    )
 
 
 def run_station_with_fake_agent(sc, presses, assists, record: Path):
@@ -543,8 +547,9 @@ def run_station_with_fake_agent(sc, presses, assists, record: Path):
     of every tick, the events and the station's result."""
     hub = InMemoryHub()
     source = ScriptedKeys(presses, KeyMap())
-    config = LeaderConfig(scenario=sc, run=RUN, operator=KEYBOARD, record=record, assists=assists,
-                          status_period_s=0.0)  # fmt: skip
+    config = LeaderConfig(
+        scenario=sc, run=RUN, operator=KEYBOARD, record=record, assists=assists, status_period_s=0.0
+    )
     out: dict = {}
     stop = threading.Event()
 
@@ -579,11 +584,7 @@ def run_station_with_fake_agent(sc, presses, assists, record: Path):
                 x, s_ref, cmd.u, cmd.u_dot, sc.operator.scale, sc.vnf_gains, sc.airframe.g
             )
             states.append(x)
-            vnf_pub.put(wire.encode(wire.VnfMsg(
-                j=1, tick=k, t=k * sc.dt, p=x.p[0], R=x.R[0], s=float(x.s[0]),
-                s_dot=float(x.s_dot[0]), w=x.w[0], w_dot=rates.w_dot[0],
-                s_ddot=float(rates.s_ddot[0]), u_LI=float(x.u_LI[0]), theta=float(x.theta[0]),
-            )))  # fmt: skip
+            vnf_pub.put(wire.encode(vnf_message(1, k, sc.dt, x, rates)))  # as agent 1 does
             x, s_ref = vnf_step(x, rates, sc.dt), s_ref + sc.dt * s_ref_dot
         thread.join(10.0)
         assert not thread.is_alive(), "the station did not finish after the last tick"
@@ -747,17 +748,22 @@ class Proc:
         env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
         with log.open("w") as fh:
             self.popen = subprocess.Popen(
-                [sys.executable, "-m", *args], cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
-                stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
-            )  # fmt: skip
+                [sys.executable, "-m", *args],
+                cwd=ROOT,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
 
     def wait_for(self, text: str, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if text in self.log.read_text() or self.popen.poll() is not None:
-                break
-            time.sleep(0.05)
-        assert text in self.log.read_text(), f"{self.args[0]}: no {text!r}:\n{self.output()}"
+        wait_until(
+            lambda: text in self.output() or self.popen.poll() is not None,
+            timeout,
+            f"{text!r} from {self.args[0]}",
+        )
+        assert text in self.output(), f"{self.args[0]}: no {text!r}:\n{self.output()}"
 
     def output(self) -> str:
         return self.log.read_text()
@@ -781,8 +787,10 @@ class Tmux:
     def run(self, *args: str) -> str:
         out = subprocess.run(
             ["tmux", "-L", self.socket, "-f", "/dev/null", *args],
-            capture_output=True, text=True, timeout=10,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         assert out.returncode == 0, out.stderr
         return out.stdout
 
@@ -806,22 +814,19 @@ def heading(R: np.ndarray) -> float:
 
 @pytest.mark.integration
 def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
-    """python -m leader --operator keyboard in a tmux terminal, the world (real time) and three
-    agents as processes over a real Zenoh router. Before any key the commands are exactly zero;
-    after the left arrow (sent with tmux send-keys, held by repetition) the yaw command u2 > 0
-    appears and the whole platoon turns left (the heading of VNF 1 and VNF 3 falls); the status
-    line shows on the terminal; q quits with status 0; the trace the station recorded is the
-    stream it published."""
+    """python -m platoon.leader --operator keyboard in a tmux terminal, the world (real time)
+    and three agents as processes over a real Zenoh router. Before any key the commands are
+    exactly zero; after the left arrow (sent with tmux send-keys, held by repetition) the yaw
+    command u2 > 0 appears and the whole platoon turns left (the heading of VNF 1 and VNF 3
+    falls); the status line shows on the terminal; q quits with status 0; the trace the station
+    recorded is the stream it published."""
     if shutil.which("tmux") is None:
         pytest.skip("tmux is not installed (apt-get install tmux)")
-    from platoon.common.router import free_port
-    from platoon.common.zenoh_bus import ZenohBus
-
     n, run = 3, f"tmux-{os.getpid()}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sets = [f"n_uavs={n}", "duration=12.0", "operator.segments=[]"]
-    common = ["--scenario", "paper", *[a for s in sets for a in ("--set", s)], "--run", run,
-              "--connect", endpoint]  # fmt: skip
+    common = ["--scenario", "paper", *[a for s in sets for a in ("--set", s)]]
+    common += ["--run", run, "--connect", endpoint]
     record = tmp_path / "session.csv"
     procs: list[Proc] = []
     tmux = Tmux(f"platoon-station-{os.getpid()}")
@@ -836,14 +841,11 @@ def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
                 procs.append(
                     Proc(tmp_path / f"agent{j}.log", "platoon.agent", *common, "--id", str(j))
                 )
-            procs.append(Proc(tmp_path / "world.log", "platoon.world", *common,
-                              "--pace", "realtime", "--deadline-ms", "500",
-                              "--start-timeout", "40"))  # fmt: skip
-            station = " ".join(
-                [f"cd {ROOT} && env PYTHONPATH={ROOT} PYTHONUNBUFFERED=1", sys.executable,
-                 "-m leader", *common, "--operator keyboard --record", str(record),
-                 "--log-level WARNING; echo STATION-EXIT=$?; sleep 60"]
-            )  # fmt: skip
+            world = "--pace realtime --deadline-ms 500 --start-timeout 40".split()
+            procs.append(Proc(tmp_path / "world.log", "platoon.world", *common, *world))
+            station = f"cd {ROOT} && env PYTHONPATH={ROOT} PYTHONUNBUFFERED=1 {sys.executable}"
+            station += f" -m platoon.leader {' '.join(common)} --operator keyboard --record"
+            station += f" {record} --log-level WARNING; echo STATION-EXIT=$?; sleep 60"
             tmux.start(station)
             cmds: dict[int, wire.LeaderCmdMsg] = {}
             vnfs: dict[int, dict[int, wire.VnfMsg]] = {j: {} for j in range(1, n + 1)}
@@ -881,10 +883,12 @@ def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
             for part in ("READY", "t ", " s | V ", "alt ", "|h| ", "x | link ", "3/3 agents"):
                 assert part in screen, (part, screen)
             tmux.keys("q")
-            deadline = time.monotonic() + 10
-            while "STATION-EXIT=" not in screen and time.monotonic() < deadline:
-                time.sleep(0.1)
-                screen = tmux.screen()
+
+            def exited() -> str | None:
+                shown = tmux.screen()
+                return shown if "STATION-EXIT=" in shown else None
+
+            screen = wait_until(exited, 10.0, "the station to exit", step=0.1)
             assert "STATION-EXIT=0" in screen, screen
             collect(time.monotonic() + 0.3)
         trace = load_trace(record)
