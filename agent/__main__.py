@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 from platoon.agent.core import agent_params
 from platoon.agent.main import AgentConfig, lowers_tx_priority, main
-from platoon.common.roles import (
+from platoon.common.command_line import (
     add_common_arguments,
     add_faults_argument,
     faults_from_args,

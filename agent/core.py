@@ -31,8 +31,9 @@ a link delivers in order); if the oldest buffered message is already newer than 
 ones can no longer arrive and the agent jumps ahead (:func:`jump`).
 
 Receiver policy (a faults file, agent/main.py "Faults"). The input of tick k is then whatever
-the link's seeded transform holds at k (common.roles.FaultyLink), of any tick <= k: its age
-k - tick enters exactly as above (age 0: the chain form; else follower_update, propagated by its
+the link's seeded transform holds at k (common/faulty_bus.py; :func:`held_input`), of any
+tick <= k: its age k - tick enters exactly as above (age 0: the chain form; else
+follower_update, propagated by its
 age if the policy is ``propagate``: model.tick.make_context sets ``predictor``), and past
 ``staleness_ticks`` the follower flies safe flight (model/safe_flight.py) as the simulation's
 ``vnf_rates`` does: :func:`held_vnf_update`. Agent 1 then uses the held leader command of its
@@ -58,7 +59,7 @@ from platoon.model.forefront import leader_update
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 from platoon.model.local_control import local_control
 from platoon.model.safe_flight import safe_flight_update
-from platoon.model.scenario import Scenario
+from platoon.model.scenario import Scenario, load_scenario
 from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
 from platoon.model.tick import SimState, initial_state, make_context, propagate
 from platoon.model.vnf import (
@@ -96,6 +97,7 @@ class AgentParams:
     estimated_aero: AeroCoefficients
     scale: OperatorScale  # eta1..eta3 (agent 1)
     staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (faults only)
+    holds: bool = False  # a faults file's receiver: inputs of any age are held (hold_input)
     compiled: bool = False  # run the tick through agent/kernel.py (numba) instead of numpy
     VG: np.ndarray | None = None  # the VNF gains and g packed for the kernel (kernel.vnf_gains)
     LG: np.ndarray | None = None  # the local gains, airframe, estimates (kernel.local_gains)
@@ -131,6 +133,7 @@ def agent_params(
         lag=(1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks,
         predictor=predictor,
         staleness_ticks=staleness,
+        holds=faults is not None,
         l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
         vnf_gains=scenario.vnf_gains,
         local_gains=scenario.local_gains,
@@ -278,8 +281,27 @@ def input_lost(state: AgentState, params: AgentParams) -> int | None:
     return None
 
 
-def _prune(inbox: tuple[PredecessorMsg, ...], keep_from: int) -> tuple[PredecessorMsg, ...]:
-    return tuple(m for m in inbox if m.tick >= keep_from)
+def held_input(state: AgentState, params: AgentParams) -> PredecessorMsg | None:
+    """Under a receiver policy (``params.holds``): the message the link holds at tick
+    ``state.tick``, the newest delivered one not after the tick the pattern needs, or None."""
+    held, lo = None, needed_tick(params, state.tick)
+    for msg in state.inbox:
+        if msg.tick > lo:
+            break
+        held = msg
+    return held
+
+
+def _prune(
+    inbox: tuple[PredecessorMsg, ...], keep_from: int, params: AgentParams
+) -> tuple[PredecessorMsg, ...]:
+    """The inbox without the messages older than ``keep_from``; under a receiver policy the
+    newest of them stays (it is what the link holds until a newer one is delivered)."""
+    newer = tuple(m for m in inbox if m.tick >= keep_from)
+    if not params.holds:
+        return newer
+    older = [m for m in inbox if m.tick < keep_from]
+    return tuple(older[-1:]) + newer
 
 
 # ---------------------------------------------------------------------------------------------
@@ -499,7 +521,7 @@ def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentS
         tick=k + 1,
         vnf=_step(state.vnf, update.rates, params),
         s_ref=update.s_ref_next,
-        inbox=_prune(state.inbox, needed_tick(params, k + 1)),
+        inbox=_prune(state.inbox, needed_tick(params, k + 1), params),
         rates=update.rates,
     )
 
@@ -566,8 +588,6 @@ def warm_up(params: AgentParams, state: AgentState) -> None:
 def kernel_warm_up() -> None:
     """Compile agent/kernel.py's entry points, or load them from numba's cache, on the argument
     types of a run: :func:`warm_up` of a head and of a follower of the paper scenario."""
-    from platoon.model.scenario import load_scenario
-
     sc = load_scenario("paper")
     platoon = initial_state(sc, make_context(sc))
     for j in (1, 2):
@@ -621,7 +641,7 @@ def jump(state: AgentState, tick: int, params: AgentParams) -> AgentState:
         tick=tick,
         vnf=coast(state.vnf, state.rates, tick - state.tick, params.dt),
         s_ref=state.s_ref,
-        inbox=_prune(state.inbox, needed_tick(params, tick)),
+        inbox=_prune(state.inbox, needed_tick(params, tick), params),
         rates=state.rates,
     )
 

@@ -1,7 +1,8 @@
 """The agent role: agent j owns VNF N_j (agent 1: the forefront VNF N_1 and its reference speed
 s_ref) and UAV j's local controller. The mathematics is agent/core.py; this is the shell.
 
-    python -m agent --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN --connect ENDPOINT
+    python -m platoon.agent --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN
+                    --connect ENDPOINT
                     --id J [--rejoin] [--rejoin-max-age S] [--faults NAME_OR_PATH]
                     [--pace max|realtime|Nx] [--input-deadline-ms MS] [--log-level L]
 
@@ -77,33 +78,24 @@ its followers see is its VNF, not its UAV, so the VNF is continued rather than r
        not on the wire).
 It then runs as usual from k0, with its inbox filled from the predecessor's cached messages of
 ticks >= max(k0 - lag, 0) and those its link received meanwhile (one per tick, in order); its
-own VnfMsgs that went out before it died are not published again. Measured in-process for a 1.4 s
-outage of agent 2 of 4 at t = 0.8 s (paper scenario, chain), the largest |h| 1.8 s after the
-rejoin: 0.11 m (rates held 10 ticks, then coasting), 0.09 m (coasting at once), 0.41 m (rates
-held throughout), 0.59 m (VNF placed on its UAV). For a gap of a few ticks holding the rates is
-ten times closer to the undisturbed run than coasting at once, hence the 10 ticks.
+own VnfMsgs that went out before it died are not published again. For a gap of a few ticks holding
+the rates is far closer to the undisturbed run than coasting at once, hence the 10 ticks.
 
-Faults (``--faults``, model/faults.py; without it none of this runs and the agent behaves as
-above). The agent becomes the receiving end of its two links exactly as model/links.py is in
-the simulation, so a faulty run reproduces ``platoon sim --faults`` (tests/test_runtime_faults.py):
-    links      ``vnf/<j-1>`` (base delay = the pattern's lag; agent 1: ``leader/cmd``, base 0)
-               and ``uav/<j>/state`` (base 0), each a common.roles.FaultyLink: every physically
-               received message of tick m is decoded, checked (sender, physical order) and sent
-               into the link's seeded transform, in tick order;
-    tick k     wait until the predecessor's physical messages up to k - base delay are in (the
-               transport must be complete; the transform decides what is delivered), release
-               tick k, and use the message the link holds, at its age: ``hold`` uses it as is,
-               ``propagate`` carries it forward by its age with the predecessor's own rates
-               (the faults file's ``[receiver]``, else ``information.predictor``); past
-               ``staleness_ticks`` the follower flies safe flight (model/safe_flight.py: level,
-               constant speed) until fresh data returns. Then the same for its airframe state
-               (the world is the clock: no deadline), the local layer with the state the link
-               holds, UavCmdMsg(k);
-    corrupt    a delivery marked corrupt has its bytes really flipped (common.roles.
-               corrupt_payload, seeded) and is refused by decode's CRC32 check; every refusal
-               (corrupt, duplicate, out-of-order, and garbage on the wire) is counted, logged and
-               published as an EventMsg(kind="refused"); so are safe-flight entry and exit
-               (kinds ``safe-flight``, ``safe-flight-exit``).
+Faults (``--faults``, model/faults.py). The agent subscribes through a
+common.faulty_bus.FaultyBus, which runs each of its two links, ``vnf/<j-1>`` (base delay = the
+pattern's lag; agent 1: ``leader/cmd``, base 0) and ``uav/<j>/state`` (base 0), through its
+seeded transform exactly as model/links.py does in the simulation, so a faulty run reproduces
+``platoon sim --faults`` (tests/test_runtime_faults.py). The loop is the one above: each side
+releases its link at its own tick once the sender's physical messages up to that tick (less the
+base delay) are in, and takes what it delivers. With a faults file the receiver policy is the
+simulation's (agent/core.py, ``holds``): the message the link holds is used at its age, ``hold``
+as is, ``propagate`` carried forward by its age with the predecessor's own rates (the faults
+file's ``[receiver]``, else ``information.predictor``); past ``staleness_ticks`` the follower
+flies safe flight (model/safe_flight.py: level, constant speed) until fresh data returns; the
+local layer uses the airframe state the link holds (the world is the clock: no deadline). Every
+refusal (corrupt, duplicate, out-of-order, and garbage on the wire) is counted, logged and
+published as an EventMsg(kind="refused"); so are safe-flight entry and exit (kinds
+``safe-flight``, ``safe-flight-exit``).
 Dead neighbours. A follower never stalls on a dead predecessor: once the world's tick k has
 started (its UavStateMsg(k) is in) it waits at most ``--input-deadline-ms`` (default 2 dt / factor
 at a paced run, ``--pace``; 1000 ms at pace max, half the world's default 2 s, so it still
@@ -126,7 +118,8 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from typing import Any
 
 from platoon.agent.core import (
     AgentParams,
@@ -136,6 +129,7 @@ from platoon.agent.core import (
     agent_params,
     buffer_input,
     follower_safe,
+    held_input,
     held_vnf_update,
     initial_agent_state_of,
     input_lost,
@@ -148,18 +142,19 @@ from platoon.agent.core import (
     warm_up,
 )
 from platoon.common import keys
-from platoon.common.bus import Bus, BusError, Publisher, Subscription
+from platoon.common.bus import Bus, BusError, Publisher
 from platoon.common.cpu_budget import CpuBudget
-from platoon.common.roles import POLL_S, FaultyLink, Refusals, publish_event
+from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
+from platoon.common.link_guard import LinkGuard
+from platoon.common.refusals import Refusals, publish_event
+from platoon.common.roles import POLL_S
 from platoon.common.wire import (
     MAX_BATCH,
     DecodeError,
     EncodeError,
     LeaderCmdMsg,
-    LinkGuard,
     UavStateMsg,
     VnfMsg,
-    decode,
     decode_many,
     encode,
     encode_batch,
@@ -208,10 +203,10 @@ class AgentResult:
     safe_flight_ticks: int = 0  # ticks flown in safe flight (faults only)
     max_age_ticks: int = 0  # oldest predecessor data used, in ticks (faults only)
     input_timeouts: int = 0  # input deadlines that expired (faults only)
-    cpu_us: dict[str, float] = field(default_factory=dict)  # CPU per tick by phase (no faults)
+    cpu_us: dict[str, float] = field(default_factory=dict)  # CPU per tick by phase
 
 
-# The phases of the fault-free tick loop whose thread CPU time the agent accounts and logs
+# The phases of the tick loop whose thread CPU time the agent accounts and logs
 # (common/cpu_budget.py): the Zenoh calls that receive, decoding and checking the inputs, the
 # VNF layer, serialising, the Zenoh puts, the local layer, the state update, and the rest.
 CPU_PHASES = ("receive", "decode", "vnf", "encode", "put", "local", "advance", "other")
@@ -221,9 +216,7 @@ CPU_PHASES = ("receive", "decode", "vnf", "encode", "put", "local", "advance", "
 # at pace max more than the leader's lookahead (56), so that its blocks of commands run down the
 # chain as whole batches (a window below the lookahead opens a tick at a time: frames of one);
 # at a paced run in chain 16, more than the paced lookahead (12); with a stale pattern at a paced
-# run one tick (the input is there anyway, and the leader sends no blocks: before the batches,
-# 16 ticks ahead measured slower than 1 at pace max, 0.58x against 0.69x, one message per VNF
-# tick).
+# run one tick (the input is there anyway, and the leader sends no blocks).
 VNF_AHEAD_TICKS = 64
 VNF_AHEAD_PACED_TICKS = 16
 VNF_AHEAD_STALE_PACED_TICKS = 1
@@ -241,12 +234,9 @@ def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     """Whether agent j's Zenoh tx threads run at lower priority (common.zenoh_bus,
     ``lower_tx_priority``), a trade of latency for throughput: only at pace max (``pace``
     None), where a put then no longer preempts the agent, and only in a stale pattern. Not in
-    chain, where its command would wait behind the VNF ticks it runs ahead next (measured: 11 %
-    fewer ticks per second); not at a paced run, where every message's latency counts against
-    the deadline (measured, the world's at nice 10, chain at real-time pace: 0.5-3 % of the
-    commands late against 0.3-0.6 %). With the VNF batches it is about neutral in previous-tick
-    (in-run A/Bs, docs/DISTRIBUTED.md "Scheduling": 67.7 against 69.4 ticks/s in session 6;
-    with the 64-tick window of session 7, 63.2 against 61.5), so it is kept."""
+    chain, where its command would wait behind the VNF ticks it runs ahead next; not at a paced
+    run, where every message's latency counts against the deadline (docs/PERFORMANCE.md,
+    "Choices and the figures behind them")."""
     return pace is None and params.lag > 0
 
 
@@ -282,106 +272,500 @@ def own_vnf_at(history: list[VnfMsg], k: int) -> VnfMsg | None:
     return older[-1] if older else None
 
 
-class _Links:
-    """The agent's two input links: decode, LinkGuard, refusal accounting, queues."""
+# ---------------------------------------------------------------------------------------------
+# The shell's pieces
+
+
+class Inlet:
+    """One receiving link: what its subscription delivers, decoded (common.wire.decode_many) and
+    checked by a LinkGuard (sender, tick order, age), refusals counted."""
 
     def __init__(
         self,
-        params: AgentParams,
-        run: str,
-        state_sub: Subscription,
-        pred_sub: Subscription,
+        sub: LinkSubscription,
+        key: str,
+        cls: type,
+        guard: LinkGuard,
         refusals: Refusals,
         budget: CpuBudget,
+        dt: float,
     ) -> None:
-        self.params = params
-        self.budget = budget
-        self.state_sub = state_sub
-        self.pred_sub = pred_sub
-        self.refusals = refusals
-        self.state_key = keys.uav_state(run, params.j)
-        self.pred_key = predecessor_key(run, params.j)
-        self.pred_cls = LeaderCmdMsg if params.is_head else VnfMsg
-        self.state_guard = LinkGuard(sender=params.j, max_age_ticks=0)
-        self.pred_guard = LinkGuard(
-            sender=None if params.is_head else params.j - 1,
-            max_age_ticks=0 if params.is_head else params.lag,
-        )
-        self.states: deque[UavStateMsg] = deque()
+        self.sub, self.key, self.cls, self.guard = sub, key, cls, guard
+        self.refusals, self.budget, self.dt = refusals, budget, dt
 
-    def pump_states(self, now: int | None, timeout: float) -> None:
-        """Receive airframe states (waiting up to timeout for the first) into ``states``.
-        ``now``: the agent's tick (None before it knows one: any tick is accepted)."""
-        sample = self.state_sub.recv(timeout=timeout)
+    def pump(self, now: int | None, timeout: float) -> list[Any]:
+        """The accepted messages of what is delivered (waiting up to timeout for the first).
+        ``now``: the receiver's tick (None before it knows one: any tick is accepted)."""
+        out: list[Any] = []
+        sample = self.sub.recv(timeout=timeout)
         while sample is not None:
             self.budget.add("receive")
             try:
-                msg = decode(sample.payload, UavStateMsg)
+                msgs = decode_many(sample.payload, self.cls)
             except DecodeError as exc:
-                self._refuse(self.state_key, exc.reason, str(exc), now)
-            else:
-                reason = self.state_guard.accept(msg, msg.tick if now is None else now)
-                if reason is None:
-                    self.states.append(msg)
-                else:
-                    self._refuse(self.state_key, reason, f"j={msg.j} tick {msg.tick}", now)
-            self.budget.add("decode")
-            sample = self.state_sub.try_recv()
-        self.budget.add("receive")
-
-    def pump_predecessor(self, state: AgentState, timeout: float) -> AgentState:
-        """Receive predecessor messages (waiting up to timeout for the first) into the inbox."""
-        sample = self.pred_sub.recv(timeout=timeout)
-        while sample is not None:
-            self.budget.add("receive")
-            try:
-                msgs = decode_many(sample.payload, self.pred_cls)
-            except DecodeError as exc:
-                self._refuse(self.pred_key, exc.reason, str(exc), state.tick)
-                msgs = ()
+                self.refuse(exc.reason, str(exc), now)
+                msgs = []
             for msg in msgs:
-                reason = self.pred_guard.accept(msg, state.tick)
+                reason = self.guard.accept(msg, msg.tick if now is None else now)
                 if reason is None:
-                    state, dropped = buffer_input(state, msg)
-                    if dropped:
-                        self._refuse(
-                            self.pred_key, "inbox-full", f"{dropped} oldest dropped", state.tick
-                        )
+                    out.append(msg)
                 else:
-                    sender = getattr(msg, "j", "-")
-                    self._refuse(
-                        self.pred_key,
-                        reason,
-                        f"j={sender} tick {msg.tick} at tick {state.tick}",
-                        state.tick,
-                    )
+                    at = "" if now is None else f" at tick {now}"
+                    self.refuse(reason, f"j={getattr(msg, 'j', '-')} tick {msg.tick}{at}", now)
             self.budget.add("decode")
-            sample = self.pred_sub.try_recv()
+            sample = self.sub.try_recv()
         self.budget.add("receive")
-        return state
+        return out
 
-    def prefill_predecessor(self, state: AgentState, history: list) -> AgentState:
-        """At a rejoin: the predecessor's recent messages from the cache (``history``, in tick
-        order) and those the link has received meanwhile, one per tick, into the inbox in tick
-        order; those older than the rejoin tick needs are not wanted and are dropped."""
-        by_tick = {m.tick: m for m in history}
-        state = self.pump_predecessor(replace(state, inbox=()), 0.0)  # what the link holds
-        received, state = list(state.inbox), replace(state, inbox=())
-        for m in received:
-            by_tick.setdefault(m.tick, m)
-        self.pred_guard.last_tick = None  # in tick order from here, the merged list included
-        lo = needed_tick(self.params, state.tick)
-        for tick in sorted(by_tick):
-            if tick < lo:
-                continue
-            msg = by_tick[tick]
-            if self.pred_guard.accept(msg, state.tick) is None:
-                state, _ = buffer_input(state, msg)
-        return state
+    def reached(self, tick: int) -> bool:
+        """True once the link has delivered, or physically received, a message of ``tick`` or
+        later (it delivers in order: nothing older can change what it holds)."""
+        last, horizon = self.guard.last_tick, self.sub.horizon(self.key)
+        return (last is not None and last >= tick) or (horizon is not None and horizon >= tick)
 
-    def _refuse(self, link: str, reason: str, detail: str, now: int | None) -> None:
+    @property
+    def newest(self) -> int | None:
+        """The tick of the newest message accepted on the link."""
+        return self.guard.last_tick
+
+    def refuse(self, reason: str, detail: str, now: int | None) -> None:
         k = 0 if now is None else now
-        self.refusals.refuse(link, reason, detail, k, k * self.params.dt)
+        self.refusals.refuse(self.key, reason, detail, k, k * self.dt)
+
+
+class Outbox:
+    """Puts a message, or a list of them as one batch (common.wire.encode_batch)."""
+
+    def __init__(self, name: str, budget: CpuBudget, stop: threading.Event) -> None:
+        self.name, self.budget, self.stop = name, budget, stop
+
+    def put(self, pub: Publisher, msg: Any) -> bool:
+        """False if the agent must stop (diverged, or the bus closed on stop)."""
+        self.budget.add("other")
+        try:
+            payload = encode_batch(msg) if isinstance(msg, list) else encode(msg)
+        except EncodeError as exc:  # NaN / inf: the closed loop diverged
+            tick = msg[0].tick if isinstance(msg, list) else msg.tick
+            log.error("%s: tick %d cannot be sent (%s): diverged, giving up", self.name, tick, exc)
+            return False
+        self.budget.add("encode")
+        try:
+            pub.put(payload)
+        except BusError:
+            if self.stop.is_set():
+                return False
+            raise
+        self.budget.add("put")
+        return True
+
+
+@dataclass(slots=True)
+class InputWait:
+    """The input deadline of a receiver policy: when the world's tick ``tick`` was first seen
+    started while its predecessor input was missing, and whether the link is silent (its
+    deadline expired and nothing has been delivered since)."""
+
+    deadline_s: float
+    tick: int = -1
+    started: float | None = None
+    silent: bool = False
+
+    def expired(self, k: int, world_at_k: bool) -> bool:
+        """True once the deadline of tick k has expired (counted from the world's tick k)."""
+        if self.tick != k:
+            self.tick, self.started = k, None
+        if not world_at_k:
+            return False
+        now = time.monotonic()
+        if self.started is None:
+            self.started = now
+        return now - self.started >= self.deadline_s
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Recovered:
+    """What a rejoin found in the last-value cache: its own VnfMsgs and its predecessor's."""
+
+    own: list[VnfMsg]
+    pred: list[Any]
+
+
+def recover(bus: Bus, config: AgentConfig, params: AgentParams) -> Recovered:
+    """The cached messages a rejoin starts from (none without ``--rejoin``)."""
+    if not config.rejoin:
+        return Recovered(own=[], pred=[])
+    run, j = config.run, config.j
+    own = recover_history(bus, keys.vnf(run, j), VnfMsg, j, RECOVER_TIMEOUT_S)
+    cls = LeaderCmdMsg if params.is_head else VnfMsg
+    sender = None if params.is_head else j - 1
+    pred = recover_history(bus, predecessor_key(run, j), cls, sender, RECOVER_TIMEOUT_S)
+    return Recovered(own=own, pred=pred)
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+
+
+class AgentLoop:
+    """Agent j's one loop (module docstring, "Run-ahead"), fault or not: ``state`` is the VNF
+    side, at the next tick whose VNF layer is to run; ``pending`` the ticks whose VNF layer has
+    run and whose local layer waits for the airframe's state, oldest first; ``states`` the
+    airframe states delivered and not yet used."""
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        params: AgentParams,
+        ports: Ports,
+        result: AgentResult,
+        stop: threading.Event,
+    ) -> None:
+        self.config, self.params, self.ports, self.result, self.stop = (
+            config, params, ports, result, stop,
+        )  # fmt: skip
+        self.name = keys.agent_role(params.j)
+        self.ahead = vnf_ahead_ticks(params, config.pace)
+        self.pending: deque[tuple[AgentState, VnfUpdate]] = deque()
+        self.states: deque[UavStateMsg] = deque()
+        self.state: AgentState | None = None
+        self.republished_upto = -1  # a rejoin: the newest tick of its own cached VnfMsgs
+        self.wait = InputWait(deadline_s=config.input_deadline)
+        self.poll_s = (
+            min(POLL_S, config.input_deadline / DEADLINE_POLLS) if params.holds else POLL_S
+        )
+        self.safe = False
+        # agent 1 under a receiver policy: safe flight once its newest leader command is this
+        # old (the leader is gone); the simulation's agent 1 only ever holds
+        receiver = (config.faults.receiver if config.faults else None) or ReceiverPolicy()
+        self.leader_staleness = receiver.staleness_ticks
+
+    def run(self, state: AgentState | None, recovered: Recovered) -> None:
+        self.state = state
+        self.ports.budget.mark()
+        while not self.stop.is_set():
+            if self.state is None and not self.rejoin(recovered):
+                continue
+            ran = self.local_side()
+            if ran is None:
+                return
+            if ran:
+                continue
+            if not self.vnf_side():
+                return
+            self.idle()
+
+    # -- events
+
+    def event(self, k: int, kind: str, detail: str) -> None:
+        log.warning("%s tick %d: %s: %s", self.name, k, kind, detail)
+        publish_event(self.ports.events, k, k * self.params.dt, self.name, kind, detail)
+
+    def jump_to(self, tick: int, why: str) -> None:
+        assert self.state is not None
+        self.result.jumps.append((self.state.tick, tick, why))
+        log.warning("%s jumps from tick %d to %d: %s", self.name, self.state.tick, tick, why)
+        self.state = jump(self.state, tick, self.params)
+
+    # -- inputs
+
+    def take_states(self, now: int | None, timeout: float) -> None:
+        self.states.extend(self.ports.states.pump(now, timeout))
+
+    def take_predecessor(self, timeout: float) -> None:
+        k = self.current.tick
+        msgs = self.ports.pred.pump(k, timeout)
+        if msgs and self.wait.silent:
+            self.wait.silent = False
+            self.event(k, "input-resumed", f"{self.ports.pred.key}: tick {msgs[-1].tick} arrived")
+        for msg in msgs:
+            self.state, dropped = buffer_input(self.current, msg)
+            if dropped:
+                self.ports.pred.refuse("inbox-full", f"{dropped} oldest dropped", k)
+
+    # -- a rejoin: the first airframe state fixes the tick
+
+    def rejoin(self, recovered: Recovered) -> bool:
+        states = self.ports.states
+        self.take_states(None, POLL_S)
+        horizon = states.sub.horizon(states.key)
+        if not self.states and horizon is not None:  # the link delivers in its ticks
+            states.sub.release(horizon)
+            self.take_states(None, 0.0)
+        if not self.states:
+            return False
+        while len(self.states) > 1:  # the newest is the world's tick (older ones are past)
+            self.states.popleft()
+        k0 = self.states[0].tick
+        max_age = int(round(self.config.rejoin_max_age_s / self.params.dt))
+        own = own_vnf_at(recovered.own, k0)
+        self.state, how = rejoin_state(self.params, self.states[0], own, max_age)
+        self.result.rejoined = how
+        self.prefill(recovered.pred)
+        self.republished_upto = recovered.own[-1].tick if recovered.own else -1
+        log.info("%s rejoins at tick %d: VNF %s; %d predecessor messages from the cache",
+                 self.name, k0, how, len(recovered.pred))  # fmt: skip
+        return True
+
+    def prefill(self, history: list) -> None:
+        """The predecessor's recent messages from the cache and those its link delivered
+        meanwhile, one per tick, into the inbox in tick order (not older than needed)."""
+        k = self.current.tick
+        guard = self.ports.pred.guard
+        by_tick = {m.tick: m for m in history}
+        for m in self.ports.pred.pump(k, 0.0):
+            by_tick.setdefault(m.tick, m)
+        guard.last_tick = None  # in tick order from here, the merged list included
+        for tick in sorted(t for t in by_tick if t >= needed_tick(self.params, k)):
+            if guard.accept(by_tick[tick], k) is None:
+                self.state, _ = buffer_input(self.current, by_tick[tick])
+
+    # -- the local side (the world waits for it): the oldest pending tick
+
+    def local_side(self) -> bool | None:
+        """Run the local layer of the oldest pending tick if its airframe state is in: True if
+        a tick was used, False if it waits, None if the agent must stop."""
+        if not self.pending:
+            return False
+        before, update = self.pending[0]
+        k = before.tick
+        meas = self.measurement(k)
+        if meas is False:
+            return False
+        self.pending.popleft()
+        result = self.result
+        if result.first_tick is None:
+            result.first_tick = k
+        result.ticks += 1
+        if meas is None:  # no airframe state for tick k: the world is ahead, or none held
+            return True
+        self.ports.budget.add("other")
+        command = local_command(before, update, meas, self.params, held=self.params.holds)
+        self.ports.budget.add("local")
+        if not self.ports.outbox.put(self.ports.cmd_pub, command):
+            return None
+        self.ports.budget.tick()
+        if k >= self.params.n_ticks:
+            result.completed = True
+            return None
+        return True
+
+    def measurement(self, k: int) -> UavStateMsg | None | bool:
+        """The airframe state the local layer of tick k uses; False: not in yet; None: there
+        is none to use (the tick is skipped)."""
+        if self.params.holds:  # what the link holds once tick k is complete
+            if not self.ports.states.reached(k):
+                self.take_states(k, 0.0)
+                if not self.ports.states.reached(k):
+                    return False
+            self.ports.states.sub.release(k)
+            self.take_states(k, 0.0)
+            while len(self.states) > 1 and self.states[1].tick <= k:
+                self.states.popleft()
+            return self.states[0] if self.states and self.states[0].tick <= k else None
+        while self.states and self.states[0].tick < k:  # of ticks skipped by a jump
+            self.states.popleft()
+        if not self.states:
+            self.take_states(k, 0.0)
+        if not self.states:
+            return False
+        meas = self.states[0]
+        if meas.tick > k:  # state k will not come: the world is ahead
+            if len(self.pending) == 1 and meas.tick > self.current.tick:
+                self.jump_to(meas.tick, f"no airframe state for tick {k}")
+            return None
+        self.states.popleft()
+        return meas
+
+    # -- the VNF side: every tick whose predecessor input is in, as far ahead as allowed
+
+    def vnf_side(self) -> bool:
+        """Run the VNF layer of every tick whose input is in, up to ``ahead`` ticks ahead of
+        the local side, its VnfMsgs put as one batch; False if the agent must stop."""
+        out: list[VnfMsg] = []
+        while self.may_run_ahead():
+            update = self.vnf_update()
+            if update is None:
+                break
+            state = self.current
+            if state.tick > self.republished_upto:
+                out.append(update.msg)
+                if len(out) == MAX_BATCH and not self.flush(out):
+                    return False
+            self.pending.append((state, update))
+            self.state = advance(state, update, self.params)
+            self.ports.budget.add("advance")
+        return self.flush(out)
+
+    @property
+    def current(self) -> AgentState:
+        """The VNF side's state (known once a rejoin has fixed the tick)."""
+        assert self.state is not None
+        return self.state
+
+    def may_run_ahead(self) -> bool:
+        k = self.current.tick
+        window = not self.pending or k - self.pending[0][0].tick < self.ahead
+        return k <= self.params.n_ticks and window
+
+    def flush(self, out: list[VnfMsg]) -> bool:
+        if not out:
+            return True
+        ok = self.ports.outbox.put(self.ports.vnf_pub, out if len(out) > 1 else out[0])
+        out.clear()
+        return ok
+
+    def vnf_update(self) -> VnfUpdate | None:
+        """The VNF layer of tick ``state.tick``, or None if its input is not in yet."""
+        if self.params.holds:
+            return self.held_update()
+        pred = select_input(self.current, self.params)
+        while pred is None:  # not in the inbox: what the link delivered by now, then again
+            self.take_predecessor(0.0)
+            pred = select_input(self.current, self.params)
+            if pred is not None:
+                break
+            lost = input_lost(self.current, self.params)
+            if lost is None:
+                return None
+            self.jump_to(lost, f"predecessor skipped to tick {lost}")
+            pred = select_input(self.current, self.params)
+        self.ports.budget.add("other")
+        update = vnf_update(self.current, pred, self.params)
+        self.ports.budget.add("vnf")
+        return update
+
+    def held_update(self) -> VnfUpdate | None:
+        """Under a receiver policy: once the predecessor's link is complete for tick k (or its
+        deadline expired, or the world is past tick k), release it and use what it holds."""
+        k = self.current.tick
+        if not self.input_ready(k):
+            return None
+        self.ports.pred.sub.release(k)
+        self.take_predecessor(0.0)
+        pred = held_input(self.current, self.params)
+        safe = self.input_safe(k, pred)
+        if safe:
+            self.result.safe_flight_ticks += 1
+        self.ports.budget.add("other")
+        update = held_vnf_update(self.current, pred, self.params, safe=safe)
+        self.ports.budget.add("vnf")
+        return update
+
+    def input_ready(self, k: int) -> bool:
+        """Whether tick k's predecessor input is settled: its link is complete through tick
+        needed(k), or silent, or the world is already past tick k, or the deadline expired."""
+        pred = self.ports.pred
+        self.take_predecessor(0.0)  # what has come (and ends a silence)
+        needed = needed_tick(self.params, k)
+        if pred.reached(needed):
+            return True
+        self.take_states(k, 0.0)
+        world_at_k = self.ports.states.reached(k)
+        if self.wait.silent:  # not waited for, but not run ahead of the world either
+            return world_at_k
+        if self.ports.states.reached(k + 1):  # the world has finished tick k without us
+            return True
+        if not self.wait.expired(k, world_at_k):
+            return False
+        self.wait.silent = True
+        self.result.input_timeouts += 1
+        self.event(k, "input-timeout", f"{pred.key}: no tick {needed} within "
+                   f"{self.wait.deadline_s * 1e3:.0f} ms of tick {k}'s start; proceeding with "
+                   "what it holds")  # fmt: skip
+        return True
+
+    def input_safe(self, k: int, pred: Any) -> bool:
+        """Safe flight at tick k (and its entry and exit events): a follower's held data is
+        older than the staleness limit; agent 1's newest leader command is (the leader is gone)."""
+        params = self.params
+        if params.is_head:
+            newest = self.ports.pred.newest
+            safe = pred is None or newest is None or k - newest > self.leader_staleness
+        else:
+            if k > 0 and pred is not None:
+                self.result.max_age_ticks = max(self.result.max_age_ticks, k - pred.tick)
+            safe = follower_safe(params, k, pred)
+        if safe != self.safe:
+            self.safe = safe
+            if safe:
+                age = "none" if pred is None else f"{k - pred.tick} ticks old"
+                self.event(k, "safe-flight", f"enter: predecessor data {age}; flying level")
+            else:
+                self.event(k, "safe-flight-exit", f"data of tick {pred.tick} again")
+        return safe
+
+    # -- waiting
+
+    def idle(self) -> None:
+        """Wait for what the loop needs next: the predecessor if the oldest uncontrolled tick's
+        VNF waits for it, else the airframe's state."""
+        if not self.pending:
+            self.take_predecessor(self.poll_s)
+            return
+        k = self.pending[0][0].tick
+        if not (self.ports.states.reached(k) if self.params.holds else self.states):
+            self.take_states(k, POLL_S)
+
+
+# ---------------------------------------------------------------------------------------------
+# The role
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Ports:
+    """What agent j declares on its bus, and the accounting its loop shares."""
+
+    pred: Inlet
+    states: Inlet
+    vnf_pub: Publisher
+    cmd_pub: Publisher
+    events: Publisher | None
+    outbox: Outbox
+    budget: CpuBudget
+    refusals: Refusals
+
+
+def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threading.Event) -> Ports:
+    """Subscriptions (through a common.faulty_bus.FaultyBus: the faults file's links), then
+    publishers: the predecessor link first, since whoever sees our airframe's tick k also
+    reaches us with the predecessor's tick-k message."""
+    run, j, name = config.run, config.j, keys.agent_role(config.j)
+    faulty = config.faults is not None
+    refusals = Refusals(source=name, log=log, publish_every=faulty)
+    links = FaultyBus(
+        bus, faults=config.faults, run=run, dt=params.dt, refusals=refusals, vnf_delay=params.lag
+    )
+    budget = CpuBudget(CPU_PHASES)
+    pred_key, state_key = predecessor_key(run, j), keys.uav_state(run, j)
+    pred_age = 0 if params.is_head else params.lag
+    pred = Inlet(
+        links.subscribe(pred_key),
+        pred_key,
+        LeaderCmdMsg if params.is_head else VnfMsg,
+        LinkGuard(
+            sender=None if params.is_head else j - 1,
+            max_age_ticks=NO_AGE_LIMIT if params.holds else pred_age,  # a policy holds any age
+        ),
+        refusals,
+        budget,
+        params.dt,
+    )
+    state_guard = LinkGuard(sender=j, max_age_ticks=NO_AGE_LIMIT if params.holds else 0)
+    states = Inlet(
+        links.subscribe(state_key), state_key, UavStateMsg, state_guard, refusals, budget, params.dt
+    )
+    vnf_pub, cmd_pub = bus.publisher(keys.vnf(run, j)), bus.publisher(keys.uav_cmd(run, j))
+    refusals.events = bus.publisher(keys.events(run)) if faulty else None
+    return Ports(
+        pred=pred,
+        states=states,
+        vnf_pub=vnf_pub,
+        cmd_pub=cmd_pub,
+        events=refusals.events,
+        outbox=Outbox(name, budget, stop),
+        budget=budget,
+        refusals=refusals,
+    )
 
 
 def main(
@@ -392,393 +776,43 @@ def main(
     stop: threading.Event | None = None,
 ) -> AgentResult:
     """Run agent j to the end of the scenario (or until ``stop`` is set)."""
-    sc, run, j = config.scenario, config.run, config.j
     stop = stop or threading.Event()
-    params = agent_params(sc, j, config.faults)
-    result = AgentResult()
-    name = keys.agent_role(j)
-    faulty = config.faults is not None
-
-    # the predecessor link first: whoever sees our airframe's tick k also reaches us with the
-    # predecessor's tick-k message
-    pred_sub = bus.subscribe(predecessor_key(run, j))
-    state_sub = bus.subscribe(keys.uav_state(run, j))
-    vnf_pub = bus.publisher(keys.vnf(run, j))
-    cmd_pub = bus.publisher(keys.uav_cmd(run, j))
-    events = bus.publisher(keys.events(run)) if faulty else None
-    initial = initial_agent_state_of(sc, j)
+    params = agent_params(config.scenario, config.j, config.faults)
+    ports = open_ports(config, params, bus, stop)
+    initial = initial_agent_state_of(config.scenario, config.j)
     warm_up(params, initial)
-    bus.liveliness_token(keys.alive(run, name))
+    bus.liveliness_token(keys.alive(config.run, keys.agent_role(config.j)))
     if ready is not None:
         ready()
+    recovered = recover(bus, config, params)
+    result = AgentResult()
+    loop = AgentLoop(config, params, ports, result, stop)
+    loop.run(None if config.rejoin else initial, recovered)
+    return finish(keys.agent_role(config.j), result, ports, faulty=config.faults is not None)
 
-    refusals = Refusals(source=name, log=log, events=events, publish_every=faulty)
-    budget = CpuBudget(CPU_PHASES)
-    links = _Links(params, run, state_sub, pred_sub, refusals, budget)
-    last = None
-    own_history: list[VnfMsg] = []
-    pred_history: list = []
-    if config.rejoin:
-        own_history = recover_history(bus, keys.vnf(run, j), VnfMsg, j, RECOVER_TIMEOUT_S)
-        last = own_history[-1] if own_history else None
-        if not faulty:
-            pred_history = recover_history(
-                bus, predecessor_key(run, j), links.pred_cls, links.pred_guard.sender,
-                RECOVER_TIMEOUT_S,
-            )  # fmt: skip
-        state: AgentState | None = None
-    else:
-        state = initial
-    max_age = int(round(config.rejoin_max_age_s / sc.dt))
 
-    def publish(pub, msg) -> bool:
-        """Put a message, or a list of them as one batch; False if the agent must stop
-        (diverged, or the bus closed on stop)."""
-        budget.add("other")
-        try:
-            payload = encode_batch(msg) if isinstance(msg, list) else encode(msg)
-        except EncodeError as exc:  # NaN / inf: the closed loop diverged
-            tick = msg[0].tick if isinstance(msg, list) else msg.tick
-            log.error("%s: tick %d cannot be sent (%s): diverged, giving up", name, tick, exc)
-            return False
-        budget.add("encode")
-        try:
-            pub.put(payload)
-        except BusError:
-            if stop.is_set():
-                return False
-            raise
-        budget.add("put")
-        return True
-
-    def finish() -> AgentResult:
-        result.refused = refusals.by_reason()
-        if budget.ticks:
-            result.cpu_us = budget.per_tick_us()
-            log.info("%s %s", name, budget.summary())
-        log.info(
-            "%s %s after %d ticks (first %s); jumps %s; refused %s",
-            name,
-            "finished" if result.completed else "stopped",
-            result.ticks,
-            result.first_tick,
-            [(a, b) for a, b, _ in result.jumps],
-            result.refused,
-        )
-        if faulty:
-            log.info(
-                "%s faults: safe flight %d ticks, oldest data %d ticks, input timeouts %d",
-                name,
-                result.safe_flight_ticks,
-                result.max_age_ticks,
-                result.input_timeouts,
-            )
-        return result
-
+def finish(name: str, result: AgentResult, ports: Ports, *, faulty: bool) -> AgentResult:
+    """The result with its refusals and CPU costs, logged."""
+    result.refused = ports.refusals.by_reason()
+    budget = ports.budget
+    if budget.ticks:
+        result.cpu_us = budget.per_tick_us()
+        log.info("%s %s", name, budget.summary())
+    log.info(
+        "%s %s after %d ticks (first %s); jumps %s; refused %s",
+        name,
+        "finished" if result.completed else "stopped",
+        result.ticks,
+        result.first_tick,
+        [(a, b) for a, b, _ in result.jumps],
+        result.refused,
+    )
     if faulty:
-        shell = _FaultShell(
-            config=config,
-            params=params,
-            result=result,
-            refusals=refusals,
-            events=events,
-            pred_sub=pred_sub,
-            state_sub=state_sub,
-            stop=stop,
+        log.info(
+            "%s faults: safe flight %d ticks, oldest data %d ticks, input timeouts %d",
+            name,
+            result.safe_flight_ticks,
+            result.max_age_ticks,
+            result.input_timeouts,
         )
-        shell.run(state, last, max_age, lambda msg: publish(vnf_pub, msg),
-                  lambda msg: publish(cmd_pub, msg))  # fmt: skip
-        return finish()
-
-    def jump_to(tick: int, why: str) -> None:
-        nonlocal state
-        assert state is not None
-        result.jumps.append((state.tick, tick, why))
-        log.warning("%s jumps from tick %d to %d: %s", name, state.tick, tick, why)
-        state = jump(state, tick, params)
-
-    # Two sides in one thread (module docstring, "Run-ahead"): ``state`` is the VNF side, at
-    # the next tick whose VNF layer is to run; ``pending`` the ticks whose VNF layer has run
-    # and whose local layer waits for the airframe's state, oldest first.
-    pending: deque[tuple[AgentState, VnfUpdate]] = deque()
-    ahead = vnf_ahead_ticks(params, config.pace)
-    republished_upto = -1  # a rejoin: the newest tick of its own cached VnfMsgs
-
-    def run_vnf_ahead() -> bool:
-        """Run the VNF layer for every tick whose predecessor input is in, up to ``ahead`` ticks
-        ahead of the local layer; False if the agent must stop."""
-        nonlocal state
-        assert state is not None
-        out: list[VnfMsg] = []  # the VnfMsgs of this call, put as one batch at its end
-
-        def flush() -> bool:
-            if not out:
-                return True
-            ok = publish(vnf_pub, out if len(out) > 1 else out[0])
-            out.clear()
-            return ok
-
-        while state.tick <= params.n_ticks and (
-            not pending or state.tick - pending[0][0].tick < ahead
-        ):
-            pred = select_input(state, params)
-            if pred is None:  # not in the inbox: what the link holds now, then again
-                state = links.pump_predecessor(state, 0.0)
-                pred = select_input(state, params)
-            if pred is None:
-                lost = input_lost(state, params)
-                if lost is None:
-                    return flush()
-                if not flush():
-                    return False
-                jump_to(lost, f"predecessor skipped to tick {lost}")
-                continue
-            budget.add("other")
-            update = vnf_update(state, pred, params)
-            budget.add("vnf")
-            if state.tick > republished_upto:
-                out.append(update.msg)
-                if len(out) == MAX_BATCH and not flush():
-                    return False
-            pending.append((state, update))
-            state = advance(state, update, params)
-            budget.add("advance")
-        return flush()
-
-    budget.mark()
-    while not stop.is_set():
-        if state is None:  # rejoin: the first airframe state fixes the tick
-            if not links.states:
-                links.pump_states(None, POLL_S)
-                continue
-            links.pump_states(None, 0.0)  # the newest state is the world's tick: rejoin there
-            while len(links.states) > 1:  # (older ones queued while it started are past)
-                links.states.popleft()
-            k0 = links.states[0].tick
-            state, how = rejoin_state(params, links.states[0], own_vnf_at(own_history, k0), max_age)
-            result.rejoined = how
-            state = links.prefill_predecessor(state, pred_history)
-            # what it published before it went down is out already: not again
-            republished_upto = own_history[-1].tick if own_history else -1
-            log.info(
-                "%s rejoins at tick %d: VNF %s; %d predecessor messages from the cache",
-                name, state.tick, how, len(pred_history),
-            )  # fmt: skip
-
-        # --- the local side first (the world waits for it): the oldest pending tick, if its
-        # airframe state is in
-        if pending:
-            before, update = pending[0]
-            k = before.tick
-            while links.states and links.states[0].tick < k:  # of ticks skipped by a jump
-                links.states.popleft()
-            if not links.states:
-                links.pump_states(k, 0.0)
-            if links.states:
-                meas = links.states[0]
-                pending.popleft()
-                if result.first_tick is None:
-                    result.first_tick = k
-                result.ticks += 1
-                if meas.tick > k:  # state k will not come: the world is ahead
-                    if not pending and meas.tick > state.tick:
-                        jump_to(meas.tick, f"no airframe state for tick {k}")
-                    continue
-                links.states.popleft()
-                budget.add("other")
-                command = local_command(before, update, meas, params)
-                budget.add("local")
-                if not publish(cmd_pub, command):
-                    break
-                budget.tick()
-                if k >= params.n_ticks:
-                    result.completed = True
-                    break
-                continue
-
-        # --- then the VNF side: every predecessor input that is in, as far ahead as allowed
-        if not run_vnf_ahead():
-            break
-        if not pending:  # the oldest uncontrolled tick's VNF waits for its predecessor
-            state = links.pump_predecessor(state, POLL_S)
-        elif not links.states:  # its VNF is out: wait for its airframe state
-            links.pump_states(pending[0][0].tick, POLL_S)
-        # else its state came meanwhile: the local side runs at the top of the loop
-    return finish()
-
-
-class _FaultShell:
-    """The agent's loop with a faults file (module docstring, "Faults"): both receiving links
-    through their seeded transforms (common.roles.FaultyLink), the receiver policy, the input
-    deadline and safe flight."""
-
-    def __init__(
-        self,
-        *,
-        config: AgentConfig,
-        params: AgentParams,
-        result: AgentResult,
-        refusals: Refusals,
-        events: Publisher | None,
-        pred_sub: Subscription,
-        state_sub: Subscription,
-        stop: threading.Event,
-    ) -> None:
-        sc, run, j = config.scenario, config.run, config.j
-        faults = config.faults
-        assert faults is not None
-        self.params, self.result, self.events, self.stop = params, result, events, stop
-        self.name = keys.agent_role(j)
-        self.dt = sc.dt
-        self.pred_sub, self.state_sub = pred_sub, state_sub
-        self.deadline_s = config.input_deadline
-        self.poll_s = min(POLL_S, self.deadline_s / DEADLINE_POLLS)
-        self.pred = FaultyLink(
-            run=run,
-            key=predecessor_key(run, j),
-            cls=LeaderCmdMsg if params.is_head else VnfMsg,
-            faults=faults,
-            base_delay=0 if params.is_head else params.lag,
-            dt=sc.dt,
-            sender=None if params.is_head else j - 1,
-            refusals=refusals,
-        )
-        self.state = FaultyLink(
-            run=run,
-            key=keys.uav_state(run, j),
-            cls=UavStateMsg,
-            faults=faults,
-            base_delay=0,
-            dt=sc.dt,
-            sender=j,
-            refusals=refusals,
-        )
-        # agent 1: safe flight once its newest leader command is physically this old (the
-        # leader is gone); the simulation's agent 1 only ever holds, so this is the receiver
-        # policy's limit, or ReceiverPolicy's default without one
-        receiver = faults.receiver or ReceiverPolicy()
-        self.leader_staleness = receiver.staleness_ticks
-        self.safe = False
-
-    def event(self, k: int, kind: str, detail: str) -> None:
-        log.warning("%s tick %d: %s: %s", self.name, k, kind, detail)
-        publish_event(self.events, k, k * self.dt, self.name, kind, detail)
-
-    def pump(self, sub: Subscription, link: FaultyLink, timeout: float, now: int) -> None:
-        """Receive what has come on one link (waiting up to timeout for the first)."""
-        sample = sub.recv(timeout=timeout) if timeout > 0 else sub.try_recv()
-        while sample is not None:
-            msg = link.receive(sample.payload, now)
-            if msg is not None and link.silent:
-                link.silent = False
-                self.event(now, "input-resumed", f"{link.key}: tick {msg.tick} arrived")
-            sample = sub.try_recv()
-
-    def wait_predecessor(self, k: int) -> None:
-        """Until the predecessor's physical messages up to tick k - base_delay are in, or the
-        input deadline (counted from the arrival of the world's tick k) expires, or the world
-        is already past tick k. After an expiry the link is silent: not waited for again until
-        something arrives on it."""
-        link = self.pred
-        needed = max(k - link.base_delay, 0)
-        started = None
-        while not self.stop.is_set():
-            self.pump(self.state_sub, self.state, 0.0, k)
-            self.pump(self.pred_sub, link, 0.0, k)  # what has come (and ends a silence)
-            if link.has_through(needed) or link.silent:
-                return
-            newest = self.state.newest
-            if newest is not None and newest > k:  # the world has finished tick k without us
-                return
-            now = time.monotonic()
-            if started is None and newest is not None and newest >= k:
-                started = now
-            if started is not None and now - started >= self.deadline_s:
-                link.silent = True
-                self.result.input_timeouts += 1
-                self.event(
-                    k,
-                    "input-timeout",
-                    f"{link.key}: no tick {needed} within {self.deadline_s * 1e3:.0f} ms of "
-                    f"tick {k}'s start; proceeding with what it holds",
-                )
-                return
-            # block on the predecessor; until the tick has started, wake now and then to see
-            # the airframe state (which starts the deadline's clock) arrive
-            wait = self.poll_s if started is None else self.deadline_s - (now - started)
-            self.pump(self.pred_sub, link, min(max(wait, 1e-4), POLL_S), k)
-
-    def predecessor_input(self, k: int):
-        """(message, safe flight?) of tick k after the link's release."""
-        self.pred.release(k)
-        held = self.pred.holding()
-        if held is None:  # a late joiner (rejoin): the held tick-0 message never came
-            held = self.pred.newest_message(k)
-        params = self.params
-        if params.is_head:
-            newest = self.pred.newest
-            gone = newest is None or k - newest > self.leader_staleness
-            return held, held is None or gone
-        if k > 0:
-            age = k - self.pred.held_tick
-            self.result.max_age_ticks = max(self.result.max_age_ticks, age)
-        return held, follower_safe(params, k, held)
-
-    def run(
-        self,
-        state: AgentState | None,
-        last: VnfMsg | None,
-        max_age: int,
-        publish_vnf: Callable[[VnfMsg], bool],
-        publish_cmd: Callable[[object], bool],
-    ) -> None:
-        params, result, stop = self.params, self.result, self.stop
-        while not stop.is_set():
-            if state is None:  # rejoin: the first airframe state fixes the tick
-                self.pump(self.state_sub, self.state, POLL_S, 0)
-                if self.state.newest is None:
-                    continue
-                first = self.state.store[self.state.newest][0]
-                state, how = rejoin_state(params, first, last, max_age)
-                result.rejoined = how
-                log.info("%s rejoins at tick %d: VNF %s", self.name, state.tick, how)
-            k = state.tick
-
-            # --- the predecessor's input (held, aged, or safe flight), then the VNF layer
-            self.wait_predecessor(k)
-            if stop.is_set():
-                break
-            pred, safe = self.predecessor_input(k)
-            if safe != self.safe:
-                self.safe = safe
-                if safe:
-                    age = "none" if pred is None else f"{k - pred.tick} ticks old"
-                    self.event(k, "safe-flight", f"enter: predecessor data {age}; flying level")
-                else:
-                    self.event(k, "safe-flight-exit", f"data of tick {pred.tick} again")
-            if safe:
-                result.safe_flight_ticks += 1
-            update = held_vnf_update(state, pred, params, safe=safe)
-            if not publish_vnf(update.msg):
-                break
-
-            # --- the airframe's state (the world is the clock: no deadline), the local layer
-            while not stop.is_set() and not self.state.has_through(k):
-                self.pump(self.state_sub, self.state, POLL_S, k)
-            if stop.is_set():
-                break
-            self.state.release(k)
-            meas = self.state.holding()
-            if meas is None:  # a late joiner whose held tick never arrived
-                meas = self.state.newest_message(k)
-            if result.first_tick is None:
-                result.first_tick = k
-            result.ticks += 1
-            if meas is not None:
-                cmd = local_command(state, update, meas, params, held=True)
-                if not publish_cmd(cmd):
-                    break
-            state = advance(state, update, params)
-            if k >= params.n_ticks:
-                result.completed = True
-                break
+    return result

@@ -1,7 +1,7 @@
 """The distributed runtime applies the same seeded link faults as the simulation (issue 5):
-with a faults file the roles run every receiving link through its transform
-(common.roles.FaultyLink), so a faulty platoon of threads on the in-memory bus, and of real
-processes over real Zenoh, reproduces tools.simulation.run(..., faults=...) within 1e-9, with
+with a faults file the roles subscribe through a faulty bus that runs every receiving link
+through its transform (common.faulty_bus.FaultyBus), so a faulty platoon of threads on the
+in-memory bus, and of real processes over real Zenoh, reproduces tools.simulation.run(..., faults=...) within 1e-9, with
 the same refusals; corrupted messages are really corrupted, refused by the CRC32 check and
 counted, and no role crashes; a dead predecessor or a dead leader never stalls a follower, which
 holds, then flies safe flight. Also the command lines (``--faults``, ``platoon sim --faults``)."""
@@ -9,6 +9,7 @@ holds, then flies safe flight. Also the command lines (``--faults``, ``platoon s
 from __future__ import annotations
 
 import json
+import logging
 import re
 import time
 from collections import Counter
@@ -20,13 +21,9 @@ from platoon.agent.main import AgentConfig
 from platoon.agent.main import main as agent_main
 from platoon.common import keys, wire
 from platoon.common.bus import InMemoryHub, LastValueCache
-from platoon.common.roles import (
-    corrupt_payload,
-    faults_from_args,
-    link_name,
-    resolve_faults_path,
-    shipped_faults,
-)
+from platoon.common.command_line import faults_from_args, resolve_faults_path, shipped_faults
+from platoon.common.faulty_bus import FaultyBus, corrupt_payload, link_name
+from platoon.common.refusals import Refusals
 from platoon.leader.main import LeaderConfig
 from platoon.leader.main import main as leader_main
 from platoon.model.faults import Faults, LinkFault, LinkReceiver, ReceiverPolicy, load_faults
@@ -240,22 +237,24 @@ def test_a_corrupted_payload_is_refused_by_decode_and_reproducible():
 
 
 def test_an_ideal_link_holds_what_the_transform_without_an_active_rule_holds():
-    """FaultyLink's fast path for links no rule matches, over a stream with an outage."""
-    import logging
-
-    from platoon.common.roles import FaultyLink, Refusals
+    """The faulty bus's fast path for links no rule matches, over a stream with an outage."""
 
     def held_ticks(faults: Faults) -> list[int | None]:
+        hub = InMemoryHub()
         refusals = Refusals(source="t", log=logging.getLogger("t"))
-        link = FaultyLink(run=RUN, key=keys.vnf(RUN, 2), cls=wire.VnfMsg, faults=faults,
-                          base_delay=2, dt=0.01, sender=2, refusals=refusals)  # fmt: skip
-        out = []
+        bus = FaultyBus(hub.bus("rx"), faults=faults, run=RUN, dt=0.01, refusals=refusals,
+                        vnf_delay=2)  # fmt: skip
+        sub = bus.subscribe(keys.vnf(RUN, 2))
+        pub = hub.bus("tx").publisher(keys.vnf(RUN, 2))
+        out, held = [], None
         for k in range(100):
             if not 40 <= k < 60:  # the sender is gone for 20 ticks
-                link.receive(wire.encode(_vnf(2, k)), k)
-            link.release(k)
-            held = link.holding()
-            out.append(None if held is None else held.tick)
+                pub.put(wire.encode(_vnf(2, k)))
+            sub.release(k)
+            for sample in sub.drain():  # what is delivered at tick k; the newest is held
+                held = wire.decode(sample.payload, wire.VnfMsg).tick
+            out.append(held)
+        assert refusals.total == 0
         return out
 
     ideal = held_ticks(Faults())
@@ -337,7 +336,7 @@ def test_a_dead_predecessor_and_a_dead_leader_never_stall_the_platoon():
         while True:
             s = watch.recv(timeout=10.0)
             assert s is not None
-            if wire.decode(s.payload, wire.VnfMsg).tick >= 100:
+            if wire.decode_many(s.payload, wire.VnfMsg)[-1].tick >= 100:  # a batch
                 break
         p.stops["agent/3"].set()
         p.stops["leader"].set()
@@ -404,7 +403,7 @@ def test_a_crashed_agent_rejoins_a_faulty_platoon():
         while True:
             s = watch.recv(timeout=10.0)
             assert s is not None
-            if wire.decode(s.payload, wire.VnfMsg).tick >= 60:
+            if wire.decode_many(s.payload, wire.VnfMsg)[-1].tick >= 60:  # a batch
                 break
         p.stops["agent/3"].set()
         p.join("agent/3", 2.0)
@@ -431,7 +430,7 @@ def test_a_crashed_agent_rejoins_a_faulty_platoon():
 
 
 def _ticks(samples, key: str, cls) -> list[int]:
-    return [wire.decode(s.payload, cls).tick for s in samples if s.key == key]
+    return [m.tick for s in samples if s.key == key for m in wire.decode_many(s.payload, cls)]
 
 
 # ---------------------------------------------------------------------------------------------

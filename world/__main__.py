@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from platoon.common.roles import (
+from platoon.common.command_line import (
     add_common_arguments,
     add_faults_argument,
     faults_from_args,

@@ -1,6 +1,7 @@
 """The world role: owns every airframe and the wind, and runs the platoon in lockstep.
 
-    python -m world --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN --connect ENDPOINT
+    python -m platoon.world --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN
+                    --connect ENDPOINT
                     [--pace max|realtime|Nx] [--deadline-ms MS] [--start-timeout S]
                     [--faults NAME_OR_PATH] [--log-level L]
 
@@ -30,14 +31,14 @@ Commands are decoded and checked (common.wire.decode, LinkGuard per UAV: sender 
 in tick order, not stale); a malformed, wrong-sender, duplicate, stale or future command is
 refused with a counted, logged reason and never changes the control.
 
-Faults (``--faults``, model/faults.py; without it all of this is off). Each command link
-``uav/<j>/cmd`` (base delay 0) runs through its seeded transform exactly as model/links.py
-runs it in the simulation (common.roles.FaultyLink): every physically received UavCmdMsg of tick
-m is sent into the transform in tick order; after step 3 the world releases tick k and applies,
-for each UAV, the command the link holds (the newest accepted delivery; before the first, the
-tick-0 command), falling back to the held one of step 3 if it never arrived. Deadline misses stay
-physical (no UavCmdMsg(k) by the deadline). Corrupt deliveries are really corrupted and refused
-by decode; every refusal is logged and published as an EventMsg(kind="refused").
+Faults (``--faults``, model/faults.py). The world subscribes through a common.faulty_bus.
+FaultyBus, which runs each command link ``uav/<j>/cmd`` (base delay 0) through its seeded
+transform exactly as model/links.py does in the simulation. The loop is the one above: step 3
+waits until UAV j's link has its UavCmdMsg(k) (delivered, or physically in), then the world
+releases tick k and applies, for each UAV, the newest command the link delivered (else the one
+it holds from before). Deadline misses stay physical (no UavCmdMsg(k) by the deadline). Corrupt
+deliveries are really corrupted and refused by decode; every refusal is logged and published as
+an EventMsg(kind="refused").
 
 Before tick 0 the world prints ``READY`` (bus open, subscriptions and token
 ``platoon/<run>/alive/world`` declared) and waits up to ``--start-timeout`` s for the liveliness
@@ -54,30 +55,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from platoon.common import keys
-from platoon.common.bus import DELETE, Bus, BusError, Sample
-from platoon.common.roles import (
-    BAD_KEY,
-    FUTURE,
-    POLL_S,
-    FaultyLink,
-    Refusals,
-    parse_pace,
-    publish_event,
-    world_tick_key,
-)
-from platoon.common.wire import (
-    DecodeError,
-    EncodeError,
-    LinkGuard,
-    TickMsg,
-    UavCmdMsg,
-    decode,
-    encode,
-)
+from platoon.common.bus import DELETE, Bus, BusError, Publisher, Subscription
+from platoon.common.command_line import parse_pace
+from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
+from platoon.common.link_guard import LinkGuard
+from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
+from platoon.common.roles import POLL_S, world_tick_key
+from platoon.common.wire import DecodeError, EncodeError, TickMsg, UavCmdMsg, decode, encode
 from platoon.model.faults import Faults
 from platoon.model.scenario import Scenario
 from platoon.world.core import (
+    CommandHold,
     LateWindow,
+    WorldParams,
     WorldState,
     assemble_commands,
     initial_world_state_of,
@@ -91,11 +81,10 @@ from platoon.world.core import (
 log = logging.getLogger("platoon.world")
 
 MAX_PACE_DEADLINE_S = 2.0  # default deadline at pace max [s]
-END_LINGER_S = 0.25  # [s] after the end event, before the session closes
+END_LINGER_S = 0.25  # [s] after the end event, before the session closes (its last puts)
 # [s] how long a command is still waited for (within the tick's deadline) from an agent whose
 # liveliness token went away during the tick: the token's withdrawal is a declaration, which can
-# overtake the agent's last data on the way (seen: an agent that put its command of the last
-# tick and exited was counted as a miss, its command arriving after its token's DELETE)
+# overtake the agent's last data on the way
 LEFT_GRACE_S = 0.05
 
 
@@ -127,9 +116,7 @@ class WorldConfig:
     def start_deadline(self) -> float:
         """Tick 0's command deadline [s], the platoon's start: at least MAX_PACE_DEADLINE_S at
         every pace. Its messages meet processes that have not run their tick yet (first calls,
-        first routes) and, in chain, the leader's whole lookahead going down the chain at once:
-        at real-time pace every agent missed ticks 0-1 and most of them 2-4 (6 agents, chain:
-        23-31 of 3000 commands, 1 %, all at the start, zero commands applied at tick 0)."""
+        first routes) and, in chain, the leader's whole lookahead going down the chain at once."""
         return max(self.deadline, MAX_PACE_DEADLINE_S)
 
 
@@ -151,6 +138,258 @@ class WorldResult:
         return self.ticks / self.wall_s if self.wall_s > 0 else 0.0
 
 
+class Liveliness:
+    """The agents' liveliness tokens as the world sees them."""
+
+    def __init__(self, sub: Subscription, run: str, n: int) -> None:
+        self.sub = sub
+        self.agents = {keys.alive(run, keys.agent_role(j)): j for j in range(1, n + 1)}
+        self.key_of = {j: key for key, j in self.agents.items()}
+        self.needed = set(self.agents) | {keys.alive(run, "leader")}
+        self.alive: set[str] = set()
+
+    def update(self, timeout: float = 0.0) -> None:
+        s = self.sub.recv(timeout=timeout) if timeout > 0 else self.sub.try_recv()
+        while s is not None:
+            (self.alive.discard if s.kind == DELETE else self.alive.add)(s.key)
+            s = self.sub.try_recv()
+
+    def is_up(self, j: int) -> bool:
+        return self.key_of[j] in self.alive
+
+    def live_count(self) -> int:
+        return sum(1 for key in self.agents if key in self.alive)
+
+    def missing(self) -> list[str]:
+        return sorted(k.split("/alive/", 1)[1] for k in self.needed - self.alive)
+
+
+class CommandInlet:
+    """The command links ``uav/*/cmd``: decoded, checked (a LinkGuard per UAV), refused with a
+    counted reason; ``reached(j, k)`` once UAV j's link has its command of tick k."""
+
+    def __init__(
+        self,
+        sub: LinkSubscription,
+        run: str,
+        n: int,
+        refusals: Refusals,
+        dt: float,
+        *,
+        any_age: bool,
+    ) -> None:
+        self.sub, self.run, self.refusals, self.dt = sub, run, refusals, dt
+        age = NO_AGE_LIMIT if any_age else 0  # a faulty link delivers old commands too
+        self.guards = {j: LinkGuard(sender=j, max_age_ticks=age) for j in range(1, n + 1)}
+
+    def take(self, k: int, received: dict[int, UavCmdMsg], timeout: float) -> None:
+        """What is delivered (waiting up to timeout for the first) into ``received``."""
+        sample = self.sub.recv(timeout=timeout)
+        while sample is not None:
+            msg = self.accept(sample.key, sample.payload, k)
+            if msg is not None:
+                received[msg.j] = msg
+            sample = self.sub.try_recv()
+
+    def accept(self, key: str, payload: bytes, k: int) -> UavCmdMsg | None:
+        t = k * self.dt
+        try:
+            kind, j = keys.parse(key)
+        except ValueError:
+            kind, j = None, None
+        if kind != keys.UAV_CMD or j not in self.guards:
+            self.refusals.refuse(key, BAD_KEY, "not the command key of a UAV of this run", k, t)
+            return None
+        try:
+            msg = decode(payload, UavCmdMsg)
+        except DecodeError as exc:
+            self.refusals.refuse(key, exc.reason, str(exc), k, t)
+            return None
+        if msg.tick > k:
+            self.refusals.refuse(key, FUTURE, f"tick {msg.tick} while at tick {k}", k, t)
+            return None
+        reason = self.guards[j].accept(msg, k)
+        if reason is not None:
+            self.refusals.refuse(key, reason, f"j={msg.j} tick {msg.tick} at tick {k}", k, t)
+            return None
+        return msg
+
+    def reached(self, j: int, k: int) -> bool:
+        last = self.guards[j].last_tick
+        horizon = self.sub.horizon(keys.uav_cmd(self.run, j))
+        return (last is not None and last >= k) or (horizon is not None and horizon >= k)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Ports:
+    """What the world declares on its bus."""
+
+    commands: CommandInlet
+    liveliness: Liveliness
+    state_pubs: list[Publisher]
+    tick_pub: Publisher
+    events: Publisher
+    refusals: Refusals
+
+
+def open_ports(config: WorldConfig, bus: Bus) -> Ports:
+    run, n = config.run, config.scenario.n_uavs
+    events = bus.publisher(keys.events(run))
+    faulty = config.faults is not None
+    refusals = Refusals(source="world", log=log, events=events, publish_every=faulty)
+    links = FaultyBus(bus, faults=config.faults, run=run, dt=config.scenario.dt, refusals=refusals)
+    sub = links.subscribe(keys.all_uav_cmds(run))
+    alive = Liveliness(bus.subscribe_alive(keys.all_alive(run), history=True), run, n)
+    return Ports(
+        commands=CommandInlet(sub, run, n, refusals, config.scenario.dt, any_age=faulty),
+        liveliness=alive,
+        state_pubs=[bus.publisher(keys.uav_state(run, j)) for j in range(1, n + 1)],
+        tick_pub=bus.publisher(world_tick_key(run)),
+        events=events,
+        refusals=refusals,
+    )
+
+
+def wait_for_platoon(config: WorldConfig, ports: Ports, stop: threading.Event) -> bool:
+    """Until every agent's and the leader's token is alive; False on stop or timeout."""
+    alive = ports.liveliness
+    deadline = time.monotonic() + config.start_timeout_s
+    while not alive.needed <= alive.alive:
+        if stop.is_set():
+            return False
+        if time.monotonic() >= deadline:
+            missing = alive.missing()
+            log.error("start timeout after %.1f s: missing %s", config.start_timeout_s, missing)
+            publish_event(ports.events, 0, 0.0, "world", "start-timeout", f"missing {missing}")
+            return False
+        alive.update(POLL_S)
+    return True
+
+
+def publish_tick(
+    k: int, state: WorldState, params: WorldParams, ports: Ports, result: WorldResult
+) -> object | None:
+    """TickMsg(k) and every UAV's UavStateMsg(k); the measurement, or None if the airframes
+    diverged."""
+    t = k * params.dt
+    measured = world_measure(state, params)
+    try:
+        payloads = [encode(msg) for msg in state_messages(measured, k, params.dt)]
+    except EncodeError as exc:  # an airframe's state is no longer finite
+        log.error("tick %d: the airframes diverged (%s); stopping", k, exc)
+        publish_event(ports.events, k, t, "world", "diverged", str(exc))
+        result.diverged = True
+        return None
+    ports.tick_pub.put(encode(TickMsg(tick=k, t=t)))
+    for pub, payload in zip(ports.state_pubs, payloads, strict=True):
+        pub.put(payload)
+    result.ticks = k + 1
+    return measured
+
+
+def collect_commands(
+    k: int, deadline_s: float, ports: Ports, stop: threading.Event
+) -> tuple[dict[int, UavCmdMsg], tuple[int, ...]]:
+    """Step 3: wait until every live agent's link has its command of tick k, or the deadline;
+    then release tick k. Returns the commands delivered and the UAVs that missed."""
+    commands, alive = ports.commands, ports.liveliness
+    received: dict[int, UavCmdMsg] = {}
+    tick_deadline = time.monotonic() + deadline_s
+    alive.update()
+    at_start = set(alive.alive)
+    left_at: float | None = None  # when an agent alive at the tick's start was seen gone
+    while not stop.is_set():  # the liveliness is updated just above, then after every receive
+        now = time.monotonic()
+        if left_at is None and not at_start <= alive.alive:
+            left_at = now
+        in_grace = left_at is not None and now - left_at < LEFT_GRACE_S
+        waiting = [
+            j
+            for key, j in alive.agents.items()
+            if (key in alive.alive or (in_grace and key in at_start)) and not commands.reached(j, k)
+        ]
+        left = tick_deadline - now
+        if not waiting or left <= 0:
+            break
+        if in_grace:  # then for the live ones only
+            left = min(left, left_at + LEFT_GRACE_S - now)  # type: ignore[operator]
+        commands.take(k, received, min(left, POLL_S))
+        alive.update()
+    missed = tuple(j for j in alive.agents.values() if not commands.reached(j, k))
+    commands.sub.release(k)
+    commands.take(k, received, 0.0)
+    return received, missed
+
+
+@dataclass(slots=True)
+class MissReport:
+    """Deadline misses and the overload warning (world/core.LateWindow)."""
+
+    deadline_s: float
+    window: LateWindow = field(default_factory=LateWindow)
+
+    def report(
+        self, k: int, t: float, missed: tuple[int, ...], ports: Ports, result: WorldResult
+    ) -> None:
+        alive = ports.liveliness
+        if not result.overloaded:  # the window is only needed until the one warning
+            late = sum(1 for j in missed if alive.is_up(j))
+            self.window = self.window.add(late, alive.live_count())
+            if self.window.overloaded:
+                result.overloaded = True
+                self.warn_overload(k, t, ports)
+        for j in missed:
+            count = result.misses.get(j, 0) + 1
+            result.misses[j] = count
+            detail = (
+                f"uav {j}: no command for tick {k} within {self.deadline_s * 1e3:.0f} ms "
+                f"(agent {'alive' if alive.is_up(j) else 'not alive'}); holding its last command"
+            )
+            if count <= 5 or count % 100 == 0:
+                log.warning("%s (miss #%d)", detail, count)
+            publish_event(ports.events, k, t, "world", "deadline-miss", detail)
+
+    def warn_overload(self, k: int, t: float, ports: Ports) -> None:
+        w = self.window
+        detail = (
+            f"{sum(w.late)} of {sum(w.live)} commands of live agents missed the "
+            f"{self.deadline_s * 1e3:.0f} ms deadline over the last {len(w.late)} ticks: the "
+            "agents cannot keep this pace (held commands open their loops); run at a slower pace "
+            "(--pace max, 0.5x), with fewer agents, or with a longer --deadline-ms"
+        )
+        log.warning("tick %d: %s", k, detail)
+        publish_event(ports.events, k, t, "world", "overload", detail)
+
+
+def run_ticks(config: WorldConfig, params: WorldParams, ports: Ports, result: WorldResult,
+              stop: threading.Event) -> None:  # fmt: skip
+    """Ticks 0..n_ticks (module docstring, "Tick k")."""
+    state = initial_world_state_of(config.scenario)
+    hold: CommandHold = zero_hold(params.n_uavs)
+    misses = MissReport(deadline_s=config.deadline)
+    paced_from = time.monotonic()  # a paced world's clock: from the end of tick 0's wait
+    for k in range(params.n_ticks + 1):
+        if config.pace is not None and k > 0:
+            wait = paced_from + k * params.dt / config.pace - time.monotonic()
+            if wait > 0 and stop.wait(wait):
+                return
+        if stop.is_set():
+            return
+        measured = publish_tick(k, state, params, ports, result)
+        if measured is None:
+            return
+        deadline = config.start_deadline if k == 0 else config.deadline
+        received, missed = collect_commands(k, deadline, ports, stop)
+        if stop.is_set():
+            return
+        if k == 0:
+            paced_from = time.monotonic()
+        cmd, _, hold = assemble_commands(hold, received)
+        misses.report(k, k * params.dt, missed, ports, result)
+        if k < params.n_ticks:
+            state = world_step(state, measured, cmd, params)  # type: ignore[arg-type]
+
+
 def main(
     config: WorldConfig,
     bus: Bus,
@@ -159,206 +398,40 @@ def main(
     stop: threading.Event | None = None,
 ) -> WorldResult:
     """Run the world of a scenario to its end (or until ``stop`` is set)."""
-    sc, run = config.scenario, config.run
     stop = stop or threading.Event()
-    params = world_params(sc)
-    n = sc.n_uavs
+    params = world_params(config.scenario)
     result = WorldResult()
-
-    cmd_sub = bus.subscribe(keys.all_uav_cmds(run))
-    alive_sub = bus.subscribe_alive(keys.all_alive(run), history=True)
-    state_pubs = [bus.publisher(keys.uav_state(run, j)) for j in range(1, n + 1)]
-    tick_pub = bus.publisher(world_tick_key(run))
-    events = bus.publisher(keys.events(run))
-    state: WorldState = initial_world_state_of(sc)
-    for msg in state_messages(world_measure(state, params), 0, sc.dt):  # first-call costs
+    ports = open_ports(config, bus)
+    state = initial_world_state_of(config.scenario)
+    for msg in state_messages(world_measure(state, params), 0, params.dt):  # first-call costs
         encode(msg)
-    bus.liveliness_token(keys.alive(run, "world"))
+    bus.liveliness_token(keys.alive(config.run, "world"))
     if ready is not None:
         ready()
-
-    agent_keys = {keys.alive(run, keys.agent_role(j)): j for j in range(1, n + 1)}
-    key_of = {j: key for key, j in agent_keys.items()}
-    alive: set[str] = set()
-
-    def update_alive() -> None:
-        while (s := alive_sub.try_recv()) is not None:
-            (alive.discard if s.kind == DELETE else alive.add)(s.key)
-
-    # --- wait for the platoon
-    needed = set(agent_keys) | {keys.alive(run, "leader")}
-    deadline = time.monotonic() + config.start_timeout_s
-    while not needed <= alive:
-        if stop.is_set():
-            return result
-        if time.monotonic() >= deadline:
-            missing = sorted(k.split("/alive/", 1)[1] for k in needed - alive)
-            log.error("start timeout after %.1f s: missing %s", config.start_timeout_s, missing)
-            publish_event(events, 0, 0.0, "world", "start-timeout", f"missing {missing}")
-            return result
-        s = alive_sub.recv(timeout=POLL_S)
-        if s is not None:
-            (alive.discard if s.kind == DELETE else alive.add)(s.key)
-            update_alive()
+    if not wait_for_platoon(config, ports, stop):
+        return result
     result.started = True
     log.info(
         "%d agents and the leader are up: running %d ticks, pace %s, deadline %.0f ms",
-        n,
+        params.n_uavs,
         params.n_ticks,
         "max" if config.pace is None else f"{config.pace:g}x",
         config.deadline * 1e3,
     )
-
-    guards = {j: LinkGuard(sender=j, max_age_ticks=0) for j in range(1, n + 1)}
-    faulty = config.faults is not None
-    refusals = Refusals(source="world", log=log, events=events, publish_every=faulty)
-    links: dict[int, FaultyLink] = {}
-    if config.faults is not None:
-        links = {
-            j: FaultyLink(
-                run=run,
-                key=keys.uav_cmd(run, j),
-                cls=UavCmdMsg,
-                faults=config.faults,
-                base_delay=0,
-                dt=sc.dt,
-                sender=j,
-                refusals=refusals,
-            )
-            for j in range(1, n + 1)
-        }
-    hold = zero_hold(n)
-    window = LateWindow()  # late commands of live agents, for the overload warning
-    dt = sc.dt
     t0 = time.monotonic()
-
-    def take(sample: Sample, k: int, received: dict[int, UavCmdMsg]) -> None:
-        t = k * dt
-        try:
-            kind, j = keys.parse(sample.key)
-        except ValueError:
-            kind, j = None, None
-        if kind != keys.UAV_CMD or j not in guards:
-            refusals.refuse(sample.key, BAD_KEY, "not the command key of a UAV of this run", k, t)
-            return
-        if faulty:
-            links[j].receive(sample.payload, k, max_tick=k)
-            return
-        try:
-            msg = decode(sample.payload, UavCmdMsg)
-        except DecodeError as exc:
-            refusals.refuse(sample.key, exc.reason, str(exc), k, t)
-            return
-        if msg.tick > k:
-            refusals.refuse(sample.key, FUTURE, f"tick {msg.tick} while at tick {k}", k, t)
-            return
-        reason = guards[j].accept(msg, k)
-        if reason is not None:
-            refusals.refuse(sample.key, reason, f"j={msg.j} tick {msg.tick} at tick {k}", k, t)
-            return
-        received[j] = msg
-
-    paced_from = t0  # a paced world's clock: from the end of tick 0's wait (start_deadline)
-    for k in range(params.n_ticks + 1):
-        if config.pace is not None and k > 0:
-            target = paced_from + k * dt / config.pace
-            wait = target - time.monotonic()
-            if wait > 0 and stop.wait(wait):
-                break
-        if stop.is_set():
-            break
-        t = k * dt
-        measured = world_measure(state, params)
-        try:
-            payloads = [encode(msg) for msg in state_messages(measured, k, dt)]
-        except EncodeError as exc:  # an airframe's state is no longer finite
-            log.error("tick %d: the airframes diverged (%s); stopping", k, exc)
-            publish_event(events, k, t, "world", "diverged", str(exc))
-            result.diverged = True
-            break
-        try:
-            tick_pub.put(encode(TickMsg(tick=k, t=t)))
-            for pub, payload in zip(state_pubs, payloads, strict=True):
-                pub.put(payload)
-        except BusError:
-            if stop.is_set():
-                break
+    try:
+        run_ticks(config, params, ports, result, stop)
+    except BusError:
+        if not stop.is_set():
             raise
-        result.ticks = k + 1
-
-        received: dict[int, UavCmdMsg] = {}
-        tick_deadline = time.monotonic() + (config.start_deadline if k == 0 else config.deadline)
-        update_alive()
-        alive_at_start = set(alive)
-        left_at: float | None = None  # when an agent alive at the tick's start was seen gone
-        while True:  # the liveliness is updated just above, then after every receive
-            now = time.monotonic()
-            if left_at is None and not alive_at_start <= alive:
-                left_at = now
-            in_grace = left_at is not None and now - left_at < LEFT_GRACE_S
-            waiting = [
-                j
-                for key, j in agent_keys.items()
-                if (key in alive or (in_grace and key in alive_at_start))
-                and not (links[j].has_through(k) if faulty else j in received)
-            ]
-            if not waiting:
-                break
-            left = tick_deadline - now
-            if left <= 0 or stop.is_set():
-                break
-            if in_grace:  # then for the live ones only
-                left = min(left, left_at + LEFT_GRACE_S - now)
-            sample = cmd_sub.recv(timeout=min(left, POLL_S))
-            while sample is not None:
-                take(sample, k, received)
-                sample = cmd_sub.try_recv()
-            update_alive()
-        if stop.is_set():
-            break
-        if k == 0:
-            paced_from = time.monotonic()
-
-        if faulty:  # what each link's transform holds at tick k; misses stay physical
-            missed = tuple(j for j, link in links.items() if not link.has_through(k))
-            for j, link in links.items():
-                link.release(k)
-                held = link.holding()
-                if held is not None:
-                    received[j] = held
-            cmd, _, hold = assemble_commands(hold, received)
-        else:
-            cmd, missed, hold = assemble_commands(hold, received)
-        if not result.overloaded:  # the window is only needed until the one warning
-            late = sum(1 for j in missed if key_of[j] in alive)
-            window = window.add(late, sum(1 for key in agent_keys if key in alive))
-            if window.overloaded:
-                result.overloaded = True
-                detail = (
-                    f"{sum(window.late)} of {sum(window.live)} commands of live agents missed "
-                    f"the {config.deadline * 1e3:.0f} ms deadline over the last "
-                    f"{len(window.late)} ticks: the agents cannot keep this pace (held commands "
-                    "open their loops); run at a slower pace (--pace max, 0.5x), with fewer "
-                    "agents, or with a longer --deadline-ms"
-                )
-                log.warning("tick %d: %s", k, detail)
-                publish_event(events, k, t, "world", "overload", detail)
-        for j in missed:
-            count = result.misses.get(j, 0) + 1
-            result.misses[j] = count
-            up = key_of[j] in alive
-            detail = (
-                f"uav {j}: no command for tick {k} within {config.deadline * 1e3:.0f} ms "
-                f"(agent {'alive' if up else 'not alive'}); holding its last command"
-            )
-            if count <= 5 or count % 100 == 0:
-                log.warning("%s (miss #%d)", detail, count)
-            publish_event(events, k, t, "world", "deadline-miss", detail)
-        if k < params.n_ticks:
-            state = world_step(state, measured, cmd, params)
-
     result.wall_s = time.monotonic() - t0
-    result.refused = refusals.by_reason()
+    return finish(config, params, ports, result, stop)
+
+
+def finish(config: WorldConfig, params: WorldParams, ports: Ports, result: WorldResult,
+           stop: threading.Event) -> WorldResult:  # fmt: skip
+    """The end event with a JSON summary (a completed run), and the log line."""
+    result.refused = ports.refusals.by_reason()
     if result.ticks == params.n_ticks + 1 and not stop.is_set() and not result.diverged:
         result.completed = True
     summary = {
@@ -370,19 +443,16 @@ def main(
         "refused": result.refused,
     }
     if result.completed:
-        publish_event(
-            events, params.n_ticks, params.n_ticks * dt, "world", "end", json.dumps(summary)
-        )
-        # a Zenoh session closed right after a put can drop it (seen once in about 50 runs:
-        # the supervisor and the recorder never got the end event); the run waits for it
-        time.sleep(END_LINGER_S)
+        end = params.n_ticks
+        publish_event(ports.events, end, end * params.dt, "world", "end", json.dumps(summary))
+        time.sleep(END_LINGER_S)  # a Zenoh session closed right after a put can drop it
     log.info(
         "%s after %d ticks in %.2f s (%.0f ticks/s, %.2fx real time); misses %s; refused %s",
         "finished" if result.completed else "stopped",
         result.ticks,
         result.wall_s,
         result.ticks_per_s,
-        result.ticks_per_s * dt,
+        result.ticks_per_s * params.dt,
         summary["deadline_misses"],
         result.refused,
     )
