@@ -20,7 +20,7 @@ def test_cpu_goes_to_its_phase_and_blocking_costs_none():
         b.mark()
         _spin(0.005)
         b.add("busy")
-        time.sleep(0.02)  # blocked: no CPU
+        time.sleep(0.02)  # the scenario: a blocked phase, which costs no CPU
         b.add("blocked")
         b.tick()
     us = b.per_tick_us()

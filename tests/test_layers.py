@@ -6,6 +6,7 @@ or inside a function."""
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -54,14 +55,19 @@ def _imports(module: str, path: Path) -> set[str]:
 
 
 MODULES = _modules()
-GRAPH = {
-    m: {i for i in _imports(m, p) if i in MODULES and i != m} for m, p in MODULES.items()
-}
+GRAPH = {m: {i for i in _imports(m, p) if i in MODULES and i != m} for m, p in MODULES.items()}
 EXTERNAL = {m: _imports(m, p) for m, p in MODULES.items()}
 
 
 def _package(module: str) -> str:
     return module.split(".")[1]
+
+
+def test_the_layers_are_the_packages_pyproject_installs():
+    # a folder installed under platoon but missing here would escape every check below
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert setuptools["package-dir"] == {f"platoon.{pkg}": pkg for pkg in LAYER}
+    assert sorted(setuptools["packages"]) == sorted(setuptools["package-dir"])
 
 
 def test_the_layout_is_what_the_test_reads():
@@ -136,8 +142,17 @@ def test_only_the_adapters_import_outside_systems(system):
 
 
 def test_nothing_imports_the_old_top_level_names():
-    old = {"common", "agent", "world", "leader", "monitor", "tools", "model"}
+    # the package, the benchmarks and the tests: everything goes through platoon
+    scripts = {
+        f"{path.parent.name}/{path.name}": _imports(path.stem, path)
+        for folder in ("bench", "tests")
+        for path in sorted((ROOT / folder).glob("*.py"))
+    }
+    assert len(scripts) > 10
     wrong = sorted(
-        f"{m} imports {n}" for m, names in EXTERNAL.items() for n in names if n.split(".")[0] in old
+        f"{m} imports {n}"
+        for m, names in (EXTERNAL | scripts).items()
+        for n in names
+        if n.split(".")[0] in LAYER
     )
     assert not wrong, "\n".join(wrong)

@@ -16,7 +16,7 @@ import signal, sys, time
 signal.signal(signal.SIGTERM, lambda *_: sys.exit(7))
 from platoon.common.lifeline import tie_to_supervisor
 print(tie_to_supervisor(), flush=True)
-time.sleep(0.5)
+time.sleep(0.5)  # the scenario: a child that lives on for its watch to act (or not)
 """
 
 
