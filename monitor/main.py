@@ -45,6 +45,8 @@ import numpy as np
 from platoon.common import keys, wire
 from platoon.common.bus import DELETE, Bus
 from platoon.common.link_guard import WRONG_SENDER
+from platoon.common.refusals import BAD_KEY
+from platoon.common.roles import world_tick_key
 from platoon.monitor.dashboard import (
     Dashboard,
     Poses,
@@ -66,7 +68,6 @@ DEADLINE_MISS_EVENTS = ("deadline-miss", "deadline_miss", "miss")
 RESTART_EVENTS = ("restart",)
 WARN_EVENTS = ("refused", "fault", "kill", "freeze", "slow", "crash", "stale", "drop")
 ERROR_EVENTS = ("diverged", "start-timeout")
-BAD_KEY = "bad-key"  # as common.roles.BAD_KEY
 BEYOND_END = "beyond-end"  # a tick after the scenario's last (as the recorder says)
 LOG_FIRST = 5  # refusals / events of one kind written in full before thinning
 LOG_EVERY = 1000
@@ -253,8 +254,7 @@ class Monitor:
             max_wait_ticks=config.max_wait_ticks,
             absent_after_ticks=config.absent_after_ticks,
         )
-        self._tick_key = f"{keys.run_prefix(config.run)}/world/tick"
-        self._tick_msg = getattr(wire, "TickMsg", None)
+        self._tick_key = world_tick_key(config.run)
         self.frames: list[TickFrame] = []  # ready, not yet flushed
         self.leader_rows: list[tuple[int, float, np.ndarray]] = []
         self.refusals: dict[tuple[str, str], int] = {}
@@ -310,8 +310,8 @@ class Monitor:
         try:
             _, kind, j = keys.split(key)
         except ValueError:
-            if key == self._tick_key and self._tick_msg is not None:
-                self._decode(key, payload, self._tick_msg, "world_tick")
+            if key == self._tick_key:
+                self._decode(key, payload, wire.TickMsg, "world_tick")
                 return
             self.refuse(key, BAD_KEY, "not a key of the scheme")
             return

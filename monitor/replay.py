@@ -3,7 +3,7 @@ the leader and the agents of a distributed run publish (common/keys.py, common/w
 from model/tick.py so a test or benchmark can drive the monitor without the real roles and
 compare its recording with the simulation's own Recording.
 
-Per tick k, in the order the roles publish: the world's TickMsg (if the wire has it) and every
+Per tick k, in the order the roles publish: the world's TickMsg and every
 UavStateMsg j (the measurement of model.tick.step), the leader's LeaderCmdMsg, every
 VnfMsg j (state at tick k and its rates) and every UavCmdMsg j; after the last tick the world's
 ``end`` event.
@@ -16,18 +16,15 @@ from dataclasses import dataclass
 
 import numpy as np
 from platoon.common import keys, wire
+from platoon.common.roles import world_tick_key
 from platoon.model.dynamics import measure
 from platoon.model.operator import command as operator_command
 from platoon.model.scenario import Scenario
-from platoon.model.tick import SimState, initial_state, make_context, step
+from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
+from platoon.model.tick import SimState, TickOutput, initial_state, make_context, step
 from platoon.model.wind import wind_velocity
 
 Payloads = list[tuple[str, bytes]]
-
-
-def tick_key(run: str) -> str:
-    """``platoon/<run>/world/tick`` (common.roles.world_tick_key)."""
-    return f"{keys.run_prefix(run)}/world/tick"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -35,10 +32,6 @@ class TickMessages:
     tick: int
     t: float
     messages: Payloads  # (key, encoded message), in publishing order
-
-
-def _f(x) -> float:
-    return float(x)
 
 
 def sim_messages(
@@ -50,84 +43,20 @@ def sim_messages(
     ctx = make_context(sc)
     state: SimState = initial_state(sc, ctx)
     last = sc.n_ticks if n_ticks is None else min(n_ticks, sc.n_ticks)
-    tick_msg = getattr(wire, "TickMsg", None)
-    n = sc.n_uavs
     for k in range(last + 1):
         t = k * sc.dt
         u, u_dot = operator_command(ctx.operator, t)
         v_w, v_w_dot = wind_velocity(ctx.wind, state.wind)
         meas = measure(state.uav, v_w, v_w_dot, sc.airframe, sc.true_aero)
         nxt, out = step(state, ctx)
-        x, r = state.vnf, out.rates
-        msgs: Payloads = []
-        if tick_msg is not None:
-            msgs.append((tick_key(run), wire.encode(tick_msg(tick=k, t=t))))
-        for i in range(n):
-            j = i + 1
-            msgs.append(
-                (
-                    keys.uav_state(run, j),
-                    wire.encode(
-                        wire.UavStateMsg(
-                            j=j,
-                            tick=k,
-                            t=t,
-                            p=meas.p[i],
-                            R=meas.R[i],
-                            p_dot=meas.p_dot[i],
-                            p_ddot=meas.p_ddot[i],
-                            f_t=_f(meas.f_t[i]),
-                            v_w=meas.v_w[i],
-                            v_w_dot=meas.v_w_dot[i],
-                        )
-                    ),
-                )
-            )
-        msgs.append(
-            (
-                keys.leader_cmd(run),
-                wire.encode(
-                    wire.LeaderCmdMsg(
-                        tick=k, t=t, u=np.asarray(u, float), u_dot=np.asarray(u_dot, float)
-                    )
-                ),
-            )
+        leader = wire.LeaderCmdMsg(
+            tick=k, t=t, u=np.asarray(u, float), u_dot=np.asarray(u_dot, float)
         )
-        for i in range(n):
-            j = i + 1
-            msgs.append(
-                (
-                    keys.vnf(run, j),
-                    wire.encode(
-                        wire.VnfMsg(
-                            j=j,
-                            tick=k,
-                            t=t,
-                            p=x.p[i],
-                            R=x.R[i],
-                            s=_f(x.s[i]),
-                            s_dot=_f(x.s_dot[i]),
-                            w=x.w[i],
-                            w_dot=r.w_dot[i],
-                            s_ddot=_f(r.s_ddot[i]),
-                            u_LI=_f(x.u_LI[i]),
-                            theta=_f(x.theta[i]),
-                        )
-                    ),
-                )
-            )
-        for i in range(n):
-            j = i + 1
-            msgs.append(
-                (
-                    keys.uav_cmd(run, j),
-                    wire.encode(
-                        wire.UavCmdMsg(
-                            j=j, tick=k, f_t_dot=_f(out.f_t_dot[i]), omega_B=out.omega_B[i]
-                        )
-                    ),
-                )
-            )
+        msgs: Payloads = [(world_tick_key(run), wire.encode(wire.TickMsg(tick=k, t=t)))]
+        msgs += _states(run, k, t, meas)
+        msgs.append((keys.leader_cmd(run), wire.encode(leader)))
+        msgs += _vnfs(run, k, t, state.vnf, out.rates)
+        msgs += _commands(run, k, out)
         yield TickMessages(tick=k, t=t, messages=msgs)
         state = nxt
     end = wire.EventMsg(
@@ -136,3 +65,68 @@ def sim_messages(
     yield TickMessages(
         tick=last + 1, t=(last + 1) * sc.dt, messages=[(keys.events(run), wire.encode(end))]
     )
+
+
+def _states(run: str, k: int, t: float, meas: AirframeMeasurement) -> Payloads:
+    """The world's UavStateMsg j of tick k: the measurement of every airframe."""
+    return [
+        (
+            keys.uav_state(run, i + 1),
+            wire.encode(
+                wire.UavStateMsg(
+                    j=i + 1,
+                    tick=k,
+                    t=t,
+                    p=meas.p[i],
+                    R=meas.R[i],
+                    p_dot=meas.p_dot[i],
+                    p_ddot=meas.p_ddot[i],
+                    f_t=float(meas.f_t[i]),
+                    v_w=meas.v_w[i],
+                    v_w_dot=meas.v_w_dot[i],
+                )
+            ),
+        )
+        for i in range(len(meas.p))
+    ]
+
+
+def _vnfs(run: str, k: int, t: float, x: VnfState, r: VnfRates) -> Payloads:
+    """Agent j's VnfMsg of tick k: the VNF's state at k and its rates."""
+    return [
+        (
+            keys.vnf(run, i + 1),
+            wire.encode(
+                wire.VnfMsg(
+                    j=i + 1,
+                    tick=k,
+                    t=t,
+                    p=x.p[i],
+                    R=x.R[i],
+                    s=float(x.s[i]),
+                    s_dot=float(x.s_dot[i]),
+                    w=x.w[i],
+                    w_dot=r.w_dot[i],
+                    s_ddot=float(r.s_ddot[i]),
+                    u_LI=float(x.u_LI[i]),
+                    theta=float(x.theta[i]),
+                )
+            ),
+        )
+        for i in range(len(x.p))
+    ]
+
+
+def _commands(run: str, k: int, out: TickOutput) -> Payloads:
+    """Agent j's UavCmdMsg of tick k."""
+    return [
+        (
+            keys.uav_cmd(run, i + 1),
+            wire.encode(
+                wire.UavCmdMsg(
+                    j=i + 1, tick=k, f_t_dot=float(out.f_t_dot[i]), omega_B=out.omega_B[i]
+                )
+            ),
+        )
+        for i in range(len(out.omega_B))
+    ]
