@@ -3,7 +3,7 @@ numba functions of flat float64 arrays.
 
 Why: in a distributed run each agent is a process that computes one UAV per tick, and numpy on
 (1, 3) arrays costs about 1 us per call whatever the size: about 300 calls, 270 us a warm tick
-and 3-4 times that in a machine full of processes (docs/DISTRIBUTED.md, "Where the time goes").
+and 3-4 times that in a machine full of processes (docs/PERFORMANCE.md, "Where the time goes").
 The same arithmetic as scalar code is a few microseconds.
 
 The reference is the numpy code, which stays the one the simulation runs and the one the

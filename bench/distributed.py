@@ -16,8 +16,8 @@ of all N x ticks commands), each process's CPU share while the world ticks (psut
 one core; the machine has ``os.cpu_count()`` of them), and per thread its CPU, run-queue wait and
 context switches (times scheduled in) per tick, from /proc/<pid>/task/<tid>/schedstat.
 ``--repeat R`` runs the cases R times, interleaved, and prints the median of each figure too
-(this machine's figures vary by 30 % from run to run). ``--no-pin``: the processes are not
-pinned to CPUs (tools/supervisor.py, "CPUs"); ``--no-monitor``: no Rerun monitor.
+(on a 2-core machine the figures vary by 30 % from run to run). ``--no-pin``: the processes are
+not pinned to CPUs (the supervisor's default pins them); ``--no-monitor``: no Rerun monitor.
 
 ``--probe``: the largest N that still runs in real time, for each pattern of
 ``--probe-patterns`` and pace of ``--probe-paces``: at pace max a real-time factor >= 1, at pace

@@ -7,9 +7,9 @@ real-time pace over real Zenoh.
    monitor/replay.py: 3 N + 2 messages a tick) are fed straight into a Monitor writing a .rrd;
    CPU time per tick of decoding and assembling, and of the flushes (figures, the Rerun record
    batches, the 3D poses), at the default batching (a flush every 10 ticks, poses every 5).
-2. Lag (live): an embedded router, ``python -m monitor`` (the real command line) and a publisher
-   process that puts the same messages on the bus at 100 Hz in real time (every tick's
-   messages at t0 + k dt, as the world and agents would). The monitor's own figures
+2. Lag (live): an embedded router, ``python -m platoon.monitor`` (the real command line) and a
+   publisher process that puts the same messages on the bus at 100 Hz in real time (every
+   tick's messages at t0 + k dt, as the world and agents would). The monitor's own figures
    (monitor.json: lag from a tick's first message arriving to the tick being in Rerun) and its
    whole-process CPU (/proc, every thread: Zenoh's, the receiver's, Rerun's) per tick.
 """

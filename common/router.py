@@ -1,10 +1,12 @@
 """An embedded Zenoh router: a Python Zenoh session opened with ``mode: "router"``.
 
-No ``zenohd`` binary is available here, and a Python router session routes, timestamps and
-enforces access control like zenohd (/work/shared/PLATFORM.md). Multicast scouting is off and
-the router listens only on the endpoints given, loopback (127.0.0.0/8) unless allowed otherwise.
+A Python router session routes, timestamps and enforces access control as zenohd does (Zenoh
+1.10), so a run needs no ``zenohd`` binary; across hosts, compose.yaml runs the official
+``eclipse/zenoh`` router instead. Multicast scouting is off and the router listens only on the
+endpoints given: loopback (127.0.0.0/8) unless ``start_router(allow_non_loopback=True)``; the
+command line is loopback only.
 
-    python -m common.router --listen tcp/127.0.0.1:7447
+    python -m platoon.common.router --listen tcp/127.0.0.1:7447
 
 runs until SIGINT or SIGTERM and exits with status 0 well within a second. Once listening it
 prints one line ``READY <endpoint> ...`` on stdout (flushed), which launchers and tests wait for.
@@ -110,7 +112,7 @@ def start_router(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m common.router",
+        prog="python -m platoon.common.router",
         description="Run an embedded Zenoh router (Python session in router mode) until "
         "SIGINT/SIGTERM. Prints 'READY <endpoints>' on stdout once listening.",
     )

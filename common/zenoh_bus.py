@@ -1,23 +1,24 @@
-"""The Zenoh implementation of :class:`common.bus.Bus` (with common/router.py, the only modules
-that import zenoh).
+"""The Zenoh implementation of :class:`platoon.common.bus.Bus` (with common/router.py, the only
+modules that import zenoh).
 
 A :class:`ZenohBus` is a Zenoh 1.x session, by default in client mode connected to one router
-endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socket each:
-/work/shared/PLATFORM.md). Multicast scouting is off; only loopback endpoints are expected here.
+endpoint such as ``tcp/127.0.0.1:7447``: clients of one router keep one socket each, where peers
+would gossip into a full mesh. Multicast scouting is off; endpoints are loopback unless a
+deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
 
 * Publishers are declared reliable with ``CongestionControl.BLOCK``: the default DROP silently
   loses messages under load.
 * Data subscriptions (:class:`ZenohSubscription`) are read straight from a Zenoh FIFO channel
   by the role's own thread: no Python callback and no Python thread per sample (a callback
   subscriber runs each sample on a Python thread of its own, which then hands it over: one
-  more thread wake-up and GIL transfer per sample, 25-35 us of CPU measured here). The
-  channel is bounded only nominally (``FIFO_CAPACITY``, allocated as it fills): a full channel
-  makes Zenoh wait (backpressure, as BLOCK does), it never drops. A ``recv`` with a timeout
-  that expires is woken by a doorbell: a session-local put (``Locality.SESSION_LOCAL``: it never
-  leaves the process) on a key of the subscription, marked by the bus's random attachment token
-  and never handed to the role; one alarm thread per bus rings it (:class:`_Alarms`). A
-  subscription with a ``capacity`` keeps the callback path into a
-  :class:`common.bus.QueueSubscription` (drop-oldest, overflow counted, never silent).
+  more thread wake-up and GIL transfer per sample). The channel is bounded only nominally
+  (``FIFO_CAPACITY``, allocated as it fills): a full channel makes Zenoh wait (backpressure, as
+  BLOCK does), it never drops. A ``recv`` with a timeout that expires is woken by a doorbell: a
+  session-local put (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the
+  subscription, marked by the bus's random attachment token and never handed to the role; one
+  alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the
+  callback path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, overflow
+  counted, never silent).
 * A received sample carries its Zenoh timestamp as ``Sample.timestamp`` (seconds since the
   epoch): a Zenoh router stamps every sample it routes (``timestamping`` is on for routers by
   default), so every sample of a run has a time on the router's one clock.
@@ -27,9 +28,10 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
   history=True liveliness subscriber when its session runs liveliness gets). The bus holds
   every token it declared: Zenoh undeclares a token whose Python object is dropped.
 * Queries: :meth:`ZenohBus.queryable` declares a Zenoh queryable whose callback replies with a
-  :data:`common.bus.QueryHandler`'s (key, payload) pairs (a reply that does not intersect the
-  query is dropped: Zenoh would refuse it); :meth:`ZenohBus.get` collects the replies of a
-  one-shot ``get``, bounded by its timeout.
+  :data:`platoon.common.bus.QueryHandler`'s (key, payload) pairs (a reply that does not intersect
+  the query is dropped: Zenoh would refuse it); :meth:`ZenohBus.get` collects every reply of a
+  one-shot ``get`` (consolidation off: Zenoh's default keeps only the newest reply per key),
+  bounded by its timeout.
 * The link lease (``transport/link/tx/lease``, default here 1000 ms instead of Zenoh's 10 s)
   bounds how long a frozen peer or a partition goes unnoticed; a killed process is noticed at
   once (its socket closes).
@@ -39,19 +41,13 @@ endpoint such as ``tcp/127.0.0.1:7447`` (clients through a router keep one socke
 * :func:`lower_tx_priority` runs the process's Zenoh tx threads at niceness ``TX_NICE``: a
   ``put`` wakes the tx thread, which otherwise preempts the thread that put at once (two
   context switches a message, and the putter's caches evicted); at lower priority it ships what
-  was put when that thread blocks, in fewer batches, and later: a trade of latency for
-  throughput, made only at pace max, by the world and by agents in stale patterns
-  (``run_role(lower_tx=...)``). Measured in one run of 25 agents at pace max, previous-tick,
-  alternating 4 s phases (docs/DISTRIBUTED.md, "Scheduling"): +9-14 % ticks per second,
-  27-30 % fewer context switches a tick. An agent in ``chain`` (its command waits behind the VNF
-  ticks it runs ahead: -11 %) and a paced run (the world's at nice 10, chain at real-time
-  pace: more commands late, 0.5-3 % against 0.3-0.6 %) keep their priority.
-* Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset). Measured: with every
-  process pinned to one CPU (the supervisor's default, tools/supervisor.py), handing rx, acc and
-  net over to one thread was no faster (unpinned it cut the router's CPU per message by about
-  40 %, but the 5000-message test of tests/test_zenoh_bus.py then stalled twice in about 60
-  runs); handing tx over to that thread as well stalled a router under a burst of BLOCK puts
-  for seconds and delivered some of it corrupt.
+  was put when that thread blocks, in fewer batches, and later. That trades latency for
+  throughput, so only the world and the agents in stale patterns do it, and only at pace max
+  (``run_role(lower_tx=...)``): an agent in ``chain`` would make its command wait behind the VNF
+  ticks it runs ahead, and a paced run would have more late commands (docs/PERFORMANCE.md).
+* Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset): handing its runtimes over
+  to fewer threads was no faster with the processes pinned, and handing tx over as well stalled a
+  router under a burst of BLOCK puts (docs/PERFORMANCE.md, "Not kept").
 """
 
 from __future__ import annotations
@@ -435,7 +431,7 @@ def _open(
 
 
 class ZenohBus:
-    """A :class:`common.bus.Bus` over a Zenoh session.
+    """A :class:`platoon.common.bus.Bus` over a Zenoh session.
 
     ``connect``: a router endpoint (or several) such as ``tcp/127.0.0.1:7447``. ``mode``:
     "client" (default) or "peer". ``lease_ms``: link lease. ``open_timeout``: how long to keep
@@ -638,8 +634,8 @@ class ZenohBus:
 def lower_tx_priority(nice: int = TX_NICE, wait_s: float = 1.0) -> int:
     """Set the niceness of this process's Zenoh tx threads (named ``tx-<n>``) to ``nice``
     (module docstring); the other threads keep theirs. Zenoh starts its tx thread lazily, at
-    times just after a session has opened: this waits up to ``wait_s`` for one to exist (an agent's
-    was not there yet in about 1 start in 8). Returns how many were changed: 0 where
+    times just after a session has opened: this waits up to ``wait_s`` for one to exist (at an
+    agent's start it is sometimes not there yet). Returns how many were changed: 0 where
     there is no /proc (not Linux) or none started within ``wait_s``. Raising niceness needs no
     privilege; a thread that is gone or refuses is skipped."""
     if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:

@@ -32,7 +32,7 @@ from scipy.interpolate import CubicHermiteSpline, CubicSpline
 TRACE_HEADER = ("t", "u1", "u2", "u3")
 # A trace may also carry the derivative of u_user at each sample (what the operator station
 # publishes): then it is replayed by a cubic Hermite interpolant, exact in u and u_dot at the
-# samples, so a session recorded at every tick replays to the same trajectory.
+# samples, so a flight recorded at every tick replays to the same trajectory.
 TRACE_HEADER_WITH_RATES = (*TRACE_HEADER, "du1", "du2", "du3")
 
 
@@ -206,7 +206,7 @@ def save_trace(path: str | os.PathLike[str], t: np.ndarray, u: np.ndarray) -> No
 
 
 class TraceWriter:
-    """Writes a trace CSV row by row as a session goes (the format of save_trace, so load_trace
+    """Writes a trace CSV row by row as a flight goes (the format of save_trace, so load_trace
     reads it back bit for bit); line-buffered, so a killed writer leaves whole rows. Times must
     strictly increase. Use as a context manager."""
 
