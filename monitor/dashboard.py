@@ -411,6 +411,11 @@ class Dashboard:
     # --- static
     def setup(self, *, ground_extent: float = 1500.0, ground_spacing: float = 100.0) -> None:
         """Static: view coordinates, ground grid, airframe meshes, VNF axes, series styles."""
+        self._log_scene(ground_extent, ground_spacing)
+        self._log_styles()
+
+    def _log_scene(self, ground_extent: float, ground_spacing: float) -> None:
+        """The 3D scene's static parts: coordinates, ground, meshes, arrows, trails, labels."""
         n, rec = self.n, self.rec
         rr.log(ROOT, rr.ViewCoordinates.FRD, static=True, recording=rec)  # NED: down is down
         a = ground_extent
@@ -460,6 +465,11 @@ class Dashboard:
             recording=rec,
         )
         rr.log(LINKS, rr.LineStrips3D.from_fields(radii=0.08), static=True, recording=rec)
+
+    def _log_styles(self) -> None:
+        """The series' names, colours and widths: per UAV, the worst cases, the health."""
+        n, rec = self.n, self.rec
+        colors = [uav_color(j, n) for j in range(1, n + 1)]
         for j in range(1, n + 1):
             color = colors[j - 1]
             label = "leader" if j == 1 else f"UAV {j}"
