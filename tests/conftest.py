@@ -3,8 +3,9 @@ before any test starts agent processes, so that they load it instead of compilin
 
 from __future__ import annotations
 
+import pytest
+from platoon.agent import core
 
-def pytest_sessionstart(session) -> None:
-    from platoon.agent import core
 
+def pytest_sessionstart(session: pytest.Session) -> None:
     core.compile_all()

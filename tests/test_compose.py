@@ -18,6 +18,10 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import zenoh
+from platoon.model.scenario import load_scenario
+from platoon.tools.agents import parse_ids
+from platoon.tools.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
@@ -133,8 +137,6 @@ def test_every_service_command_is_accepted_by_its_module():
             args = argv[3:]
         else:
             assert argv[0] == "platoon", f"{name}: unknown program {argv[0]}"
-            from platoon.tools.cli import build_parser
-
             parser, args = build_parser(), argv[1:]
         try:
             parser.parse_args(args)
@@ -145,9 +147,6 @@ def test_every_service_command_is_accepted_by_its_module():
 
 
 def test_the_two_agent_services_cover_every_uav_once():
-    from platoon.model.scenario import load_scenario
-    from platoon.tools.agents import parse_ids
-
     commands = service_commands()
     ids = [parse_ids(commands[s][commands[s].index("--ids") + 1]) for s in ("agents-a", "agents-b")]
     assert ids[0] == list(range(1, 13)) and ids[1] == list(range(13, 26))
@@ -162,8 +161,6 @@ def test_a_wrong_command_would_be_caught():
 
 
 def test_router_config_loads_in_zenoh():
-    import zenoh
-
     conf = zenoh.Config.from_file(str(ROOT / "docker" / "zenoh-router.json5"))
     assert json.loads(conf.get_json("mode")) == "router"
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]

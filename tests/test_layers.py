@@ -54,6 +54,24 @@ def _imports(module: str, path: Path) -> set[str]:
     return names
 
 
+def _run_modules(path: Path) -> set[str]:
+    """Every module the file starts as ``python -m <module>``: a string after a "-m" string in
+    a list, a tuple or a call's arguments."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.List | ast.Tuple):
+            items = node.elts
+        elif isinstance(node, ast.Call):
+            items = node.args
+        else:
+            continue
+        for flag, name in zip(items, items[1:], strict=False):
+            if isinstance(flag, ast.Constant) and flag.value == "-m":
+                if isinstance(name, ast.Constant) and isinstance(name.value, str):
+                    out.add(name.value)
+    return out
+
+
 MODULES = _modules()
 GRAPH = {m: {i for i in _imports(m, p) if i in MODULES and i != m} for m, p in MODULES.items()}
 EXTERNAL = {m: _imports(m, p) for m, p in MODULES.items()}
@@ -141,18 +159,18 @@ def test_only_the_adapters_import_outside_systems(system):
     assert users, f"nothing imports {system}: the adapter list is stale"
 
 
-def test_nothing_imports_the_old_top_level_names():
-    # the package, the benchmarks and the tests: everything goes through platoon
-    scripts = {
-        f"{path.parent.name}/{path.name}": _imports(path.stem, path)
+def test_nothing_imports_or_runs_the_old_top_level_names():
+    # the package, the benchmarks and the tests, in their imports and in the ``python -m``
+    # commands they start: everything goes through platoon
+    paths = dict(MODULES) | {
+        f"{path.parent.name}/{path.name}": path
         for folder in ("bench", "tests")
         for path in sorted((ROOT / folder).glob("*.py"))
     }
-    assert len(scripts) > 10
+    names = {m: _imports(m, p) | _run_modules(p) for m, p in paths.items()}
+    assert len(paths) > len(MODULES) + 10
+    assert "platoon.common.router" in _run_modules(ROOT / "tests" / "test_zenoh_bus.py")
     wrong = sorted(
-        f"{m} imports {n}"
-        for m, names in (EXTERNAL | scripts).items()
-        for n in names
-        if n.split(".")[0] in LAYER
+        f"{m} uses {n}" for m, ns in names.items() for n in ns if n.split(".")[0] in LAYER
     )
     assert not wrong, "\n".join(wrong)

@@ -188,7 +188,7 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
             hosts.r,
             "recorder",
             "-m",
-            "tools.recorder",
+            "platoon.tools.recorder",
             *common,
             "--out",
             str(out),

@@ -274,6 +274,25 @@ class Run:
     wall_s: float = 0.0
 
 
+def _finish(run: Run, name: str, proc: Proc, timeout: float, strict: bool) -> int | None:
+    """The exit status of a role; strict: it must be 0 within timeout, else None if it was not
+    done by then."""
+    if strict:
+        code = proc.wait(timeout)
+        assert code == 0, proc.out[-3000:] + (run.logs / f"{name}.log").read_text()[-3000:]
+        return code
+    try:
+        return proc.popen.wait(timeout)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def _interrupt(proc: Proc) -> None:
+    if proc.popen.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.popen.pid, signal.SIGINT)
+
+
 def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
     """Start the setup of the module docstring for ``case`` in ``tmp_path``, run it to the end
     and tear it all down. ``strict`` (the test): every role must exit with status 0 in time.
@@ -299,23 +318,8 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
     def common(endpoint: str = ENDPOINT) -> list[str]:
         return ["--scenario", "paper", *sets, "--run", run_id, "--connect", endpoint]
 
-    def finish(name: str, proc: Proc, timeout: float, log: str | None = None) -> None:
-        if strict:
-            code = proc.wait(timeout)
-            assert code == 0, (
-                proc.out[-3000:] + (run.logs / f"{log or name}.log").read_text()[-3000:]
-            )
-        else:
-            try:
-                code = proc.popen.wait(timeout)
-            except subprocess.TimeoutExpired:
-                code = None
-        run.returncodes[name] = code
-
-    def interrupt(proc: Proc) -> None:
-        if proc.popen.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.popen.pid, signal.SIGINT)
+    def finish(name: str, proc: Proc, timeout: float) -> None:
+        run.returncodes[name] = _finish(run, name, proc, timeout, strict)
 
     role = ["--faults", str(faults), "--pace", "realtime"]
     world_extra = [] if case.deadline_ms is None else ["--deadline-ms", f"{case.deadline_ms:g}"]
@@ -341,7 +345,7 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
                 hosts.r,
                 "delay-proxy",
                 "-m",
-                "tools.delay_proxy",
+                "platoon.tools.delay_proxy",
                 "--listen",
                 f"{ROUTER_IP}:{PROXY_PORT}",
                 "--to",
@@ -355,7 +359,7 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
             hosts.r,
             "recorder",
             "-m",
-            "tools.recorder",
+            "platoon.tools.recorder",
             *common(),
             "--out",
             str(run.out),
@@ -368,7 +372,7 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
             hosts.r,
             "monitor",
             "-m",
-            "monitor",
+            "platoon.monitor",
             *common(),
             "--out",
             str(run.out),
@@ -399,8 +403,8 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
         )
         finish("world", world, case.duration * 10 + 60)
         if not strict and run.returncodes["world"] != 0:
-            interrupt(recorder)
-            interrupt(monitor)
+            _interrupt(recorder)
+            _interrupt(monitor)
         finish("recorder", recorder, 60)
         finish("monitor", monitor, 60 if strict else 15)
         for j, a in enumerate(agents, 1):
