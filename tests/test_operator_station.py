@@ -70,16 +70,19 @@ from platoon.leader.keyboard import (
     press,
 )
 from platoon.leader.keyboard import LEVEL as LEVEL_KEY
-from platoon.leader.main import KEYBOARD, LeaderConfig
+from platoon.leader.main import KEYBOARD, LeaderConfig, commands_due
 from platoon.leader.main import main as leader_main
 from platoon.leader.station import (
     LinkHealth,
+    LiveState,
     StationParams,
     Status,
     format_status,
     live_step,
     platoon_errors,
+    real_time_factor,
     reported_assists,
+    station_tick,
 )
 from platoon.leader.stick import StickFilter, StickState, stick_bounds, stick_rest, stick_step
 from platoon.model.forefront import leader_update
@@ -441,6 +444,44 @@ def test_assist_settings_file_and_command_line():
     assert operator_arg("keyboard") == ("keyboard", None)
     with pytest.raises(Exception, match="trace:FILE"):
         operator_arg("joystick")
+
+
+def test_station_tick_counts_skipped_ticks_and_holds_an_assist():
+    """The first tick answers with the stick at rest; over a gap of ticks the stick moves the
+    whole gap at once and the gap is counted; an assist that acted is reported for hold_ticks
+    after it last did, then not."""
+    params = StationParams(dt=0.01, scale=SCALE, hold_s=0.05)
+    assert params.hold_ticks == 5
+    slow = leader_view(0, np.array([0.0, 0.0, -100.0]), np.eye(3), 5.0)  # below min_speed
+    fast = leader_view(0, np.array([0.0, 0.0, -100.0]), np.eye(3), 15.0)
+    target = np.array([0.0, 0.2, 0.0])
+    st = station_tick(LiveState(view=slow), 3, target, params)
+    assert (st.last_k, st.skipped, st.active) == (3, 0, ())
+    np.testing.assert_array_equal(st.stick.u, np.zeros(3))
+    st = station_tick(st, 6, target, params)  # ticks 4 and 5 never came
+    assert st.skipped == 2 and st.active == (SPEED_FLOOR,)
+    shaped, _ = shape(target, slow, params.assists, SCALE)
+    want = stick_step(stick_rest(), shaped, 3 * params.dt, params.filt)
+    np.testing.assert_array_equal(st.stick.u, want.u)
+    np.testing.assert_array_equal(st.stick.u_dot, want.u_dot)
+    st = station_tick(replace(st, view=fast), 11, target, params)  # fast: the floor is idle
+    assert st.active == (SPEED_FLOOR,)  # held: it acted at tick 6
+    st = station_tick(st, 12, target, params)
+    assert st.active == () and st.last_acted == {SPEED_FLOOR: 6}
+    assert real_time_factor([(0.0, 0)], 0.01) is None
+    assert real_time_factor([(1.0, 0), (3.0, 100)], 0.01) == pytest.approx(0.5)
+
+
+def test_scripted_commands_go_out_a_block_at_a_time_ahead_of_the_world():
+    sc = load_scenario("paper", ["n_uavs=2", "duration=1.0"])
+    last = sc.n_ticks
+    cfg = LeaderConfig(scenario=sc, run=RUN, lookahead=10, block=4)
+    assert list(commands_due(-1, 0, cfg)) == list(range(0, 11))  # the whole lookahead
+    assert list(commands_due(10, 1, cfg)) == []  # 9 ahead: less than a block is due
+    assert list(commands_due(10, 4, cfg)) == list(range(11, 15))  # a block of 4
+    assert list(commands_due(10, 30, cfg)) == list(range(30, 41))  # the world ahead: from its tick
+    assert list(commands_due(last - 1, last - 5, cfg)) == [last]  # up to the last tick only
+    assert list(commands_due(last, last, cfg)) == []
 
 
 def test_status_line_and_platoon_errors():
