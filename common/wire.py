@@ -4,9 +4,9 @@ Every message is a frozen dataclass; :func:`encode` turns it into a msgpack map
 ``{"schema": SCHEMA_VERSION, "type": <tag>, <field>: <value>, ...}`` followed by a 4-byte
 integrity check, the big-endian CRC32 (zlib.crc32) of that msgpack body, and :func:`decode`
 turns bytes back into the message, verifying the checksum first and then validating everything
-on the way. Arrays travel as flat lists of
-float64 (row-major) and come back as read-only float64 numpy arrays of the right shape; msgpack
-keeps float64 exactly, so a round trip is bit-identical (``-0.0`` included).
+on the way. Arrays travel as flat lists of float64 (row-major) and come back as read-only
+float64 numpy arrays of the right shape; msgpack keeps float64 exactly, so a round trip is
+bit-identical (``-0.0`` included).
 
 Symbols (NED inertial frame {O}, see docs/SYMBOLS.md and model/states.py):
 
@@ -49,9 +49,14 @@ so a receiver never acts on part of a frame. :func:`decode` refuses a batch
 ("unexpected-type"): a key that may carry batches (``vnf/<j>``: an agent puts the VNF ticks it
 runs ahead in one wake as one batch, agent/main.py) is read with decode_many.
 
-:class:`LinkGuard` is the receiver-side check applied after decoding: expected sender, no
-duplicate or older tick, not older than a staleness limit; it sees a batch's messages one by
-one, in order.
+Each field declares its kind (index, tick, float, vec3, rot, text) in its dataclass metadata;
+the checking path validates a message field by field from these kinds and gives the exact
+reason of a refusal. The common case, a message without text whose values are already what the
+wire wants, takes the fast path instead: one written-out encode / decode pair per message type
+(:class:`_FastPath`) that only accepts, and leaves anything else to the checking path.
+
+The receiver-side checks after decoding (expected sender, tick order, staleness) are
+:class:`platoon.common.link_guard.LinkGuard`.
 """
 
 from __future__ import annotations
@@ -239,7 +244,7 @@ class TickMsg:
 
 
 Message = VnfMsg | UavStateMsg | UavCmdMsg | LeaderCmdMsg | EventMsg | TickMsg
-MESSAGE_TYPES: tuple[type, ...] = (
+MESSAGE_TYPES: tuple[type[Message], ...] = (
     VnfMsg,
     UavStateMsg,
     UavCmdMsg,
@@ -249,15 +254,16 @@ MESSAGE_TYPES: tuple[type, ...] = (
 )
 
 # per class: tuple of (name, kind, max_len); per tag: the class
-_SCHEMAS: dict[type, tuple[tuple[str, str, int], ...]] = {
+_SCHEMAS: dict[type[Message], tuple[tuple[str, str, int], ...]] = {
     cls: tuple((f.name, f.metadata["wire"], f.metadata.get("max_len", 0)) for f in fields(cls))
     for cls in MESSAGE_TYPES
 }
-_BY_TAG: dict[str, type] = {cls.TAG: cls for cls in MESSAGE_TYPES}
-_FIELD_SETS: dict[type, frozenset[str]] = {
+_BY_TAG: dict[str, type[Message]] = {cls.TAG: cls for cls in MESSAGE_TYPES}
+_FIELD_SETS: dict[type[Message], frozenset[str]] = {
     cls: frozenset(name for name, _, _ in spec) for cls, spec in _SCHEMAS.items()
 }
 _HEADER = frozenset({"schema", "type"})
+_MESSAGE_KEYS = {cls: keys | _HEADER for cls, keys in _FIELD_SETS.items()}  # a whole message
 _BATCH_KEYS = frozenset({"schema", "type", "of", "msgs"})
 
 
@@ -302,8 +308,24 @@ def _check_floats(v: Any, name: str, n: int, err: type[WireError]) -> list[float
     return v
 
 
-def _check_rotation(r: list[float], name: str, err: type[WireError]) -> None:
-    """max |(R^T R - I)_ik| <= ROTATION_TOL and det R > 0, R given row-major as 9 floats."""
+def _is_rotation(r: list[float]) -> bool:
+    """True if R, given row-major as 9 floats, is a rotation: max |(R^T R - I)_ik| <=
+    ROTATION_TOL and det R >= 0."""
+    a, b, c, d, e, f, g, h, i = r
+    tol = ROTATION_TOL
+    return (
+        abs(a * a + d * d + g * g - 1.0) <= tol
+        and abs(b * b + e * e + h * h - 1.0) <= tol
+        and abs(c * c + f * f + i * i - 1.0) <= tol
+        and abs(a * b + d * e + g * h) <= tol
+        and abs(a * c + d * f + g * i) <= tol
+        and abs(b * c + e * f + h * i) <= tol
+        and not a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0.0
+    )
+
+
+def _rotation_fault(r: list[float]) -> str:
+    """What is wrong with R (row-major, 9 floats), which :func:`_is_rotation` refused."""
     a, b, c, d, e, f, g, h, i = r
     dev = max(
         abs(a * a + d * d + g * g - 1.0),
@@ -314,10 +336,9 @@ def _check_rotation(r: list[float], name: str, err: type[WireError]) -> None:
         abs(b * c + e * f + h * i),
     )
     if not dev <= ROTATION_TOL:
-        raise err("not-rotation", f"{name}: max|R^T R - I| = {dev:.3g} > {ROTATION_TOL:g}")
+        return f"max|R^T R - I| = {dev:.3g} > {ROTATION_TOL:g}"
     det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    if det < 0.0:
-        raise err("not-rotation", f"{name}: det R = {det:.6g} < 0 (a reflection)")
+    return f"det R = {det:.6g} < 0 (a reflection)"
 
 
 def _check_value(kind: str, v: Any, name: str, max_len: int, err: type[WireError]) -> Any:
@@ -327,7 +348,8 @@ def _check_value(kind: str, v: Any, name: str, max_len: int, err: type[WireError
         return _check_floats(v, name, 3, err)
     if kind == _ROT:
         v = _check_floats(v, name, 9, err)
-        _check_rotation(v, name, err)
+        if not _is_rotation(v):
+            raise err("not-rotation", f"{name}: {_rotation_fault(v)}")
         return v
     if kind == _TICK:
         return _check_int(v, name, 0, err)
@@ -374,17 +396,19 @@ def _plain(kind: str, v: Any, name: str) -> Any:
 def _plain_map(msg: Message) -> dict[str, Any]:
     """The msgpack map of a message, header included; EncodeError if decode would refuse it."""
     cls = type(msg)
+    fast = _FAST.get(cls)
+    if fast is not None:
+        out = fast.plain(msg)
+        if out is not None:
+            return out
     spec = _SCHEMAS.get(cls)
     if spec is None:
         raise TypeError(f"not a wire message: {cls.__name__}")
-    fast = _FAST.get(cls)
-    out = None if fast is None else fast.plain(msg)
-    if out is None:  # a text message, or something to convert or refuse: every field checked
-        out = {"schema": SCHEMA_VERSION, "type": cls.TAG}
-        for name, kind, max_len in spec:
-            out[name] = _check_value(
-                kind, _plain(kind, getattr(msg, name), name), name, max_len, EncodeError
-            )
+    out = {"schema": SCHEMA_VERSION, "type": cls.TAG}  # every field checked, in order
+    for name, kind, max_len in spec:
+        out[name] = _check_value(
+            kind, _plain(kind, getattr(msg, name), name), name, max_len, EncodeError
+        )
     return out
 
 
@@ -444,19 +468,29 @@ def _array(v: list[float], shape: tuple[int, ...]) -> np.ndarray:
     return a
 
 
-def _unframe(data: Any, expected: type | None) -> dict:
+def _payload_bytes(data: Any) -> bytes | bytearray:
+    """A payload that is not a bytes object as bytes or bytearray; DecodeError "malformed" if
+    it is not bytes-like, "too-large" for a memoryview above MAX_PAYLOAD (refused uncopied)."""
+    if isinstance(data, bytes | bytearray):
+        return data
+    if not isinstance(data, memoryview):
+        raise DecodeError("malformed", f"payload is {type(data).__name__}, not bytes")
+    if data.nbytes > MAX_PAYLOAD:
+        raise DecodeError("too-large", f"{data.nbytes} bytes > {MAX_PAYLOAD}")
+    return data.tobytes()
+
+
+def _unframe(data: Any, expected: type[Message] | None) -> dict:
     """The checked msgpack map of a frame (size, map header, CRC32, msgpack, schema version)."""
     if expected is not None and expected not in _SCHEMAS:
         raise TypeError(f"expected must be one of {[c.__name__ for c in MESSAGE_TYPES]}")
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise DecodeError("malformed", f"payload is {type(data).__name__}, not bytes")
-    size = len(data) if not isinstance(data, memoryview) else data.nbytes
+    if type(data) is not bytes:  # one type check for the common case
+        data = _payload_bytes(data)
+    size = len(data)
     if size > MAX_PAYLOAD:
         raise DecodeError("too-large", f"{size} bytes > {MAX_PAYLOAD}")
     if size <= CHECKSUM_BYTES:
         raise DecodeError("malformed", f"{size} bytes: too short for a message and its checksum")
-    if isinstance(data, memoryview):
-        data = data.tobytes()
     if not _is_map_header(data[0]):
         raise DecodeError("malformed", f"first byte {data[0]:#04x} does not open a msgpack map")
     body = data[:-CHECKSUM_BYTES]
@@ -479,7 +513,7 @@ def _unframe(data: Any, expected: type | None) -> dict:
     return d
 
 
-def _class_of(tag: Any, expected: type | None) -> type:
+def _class_of(tag: Any, expected: type[Message] | None) -> type[Message]:
     cls = _BY_TAG.get(tag) if type(tag) is str else None
     if cls is None:
         raise DecodeError("unknown-type", repr(tag)[:100])
@@ -498,9 +532,11 @@ def _check_keys(tag: str, keys: Any, want: frozenset[str]) -> None:
         raise DecodeError("extra-field", f"{tag}: {', '.join(extra[:5])}")
 
 
-def _message_of(cls: type, d: dict) -> Message:
-    """The message of class ``cls`` whose fields are the map ``d`` (header keys ignored)."""
-    _check_keys(cls.TAG, d.keys() - _HEADER, _FIELD_SETS[cls])
+def _message_of(cls: type[Message], d: dict, keys: frozenset[str]) -> Message:
+    """The message of class ``cls`` whose fields are the map ``d``, whose keys must be ``keys``:
+    the fields, and the header if ``d`` is a whole message (not one of a batch)."""
+    if d.keys() != keys:
+        _check_keys(cls.TAG, d.keys() - _HEADER, _FIELD_SETS[cls])
     fast = _FAST.get(cls)
     if fast is not None:
         msg = fast.message(d)
@@ -517,7 +553,7 @@ def _message_of(cls: type, d: dict) -> Message:
     return cls(**kwargs)
 
 
-def decode(data: bytes, expected: type | None = None) -> Message:
+def decode(data: bytes, expected: type[Message] | None = None) -> Message:
     """The message in ``data``; DecodeError (and never anything else) if it is not valid.
 
     ``expected``: a message class; a valid message of another type is refused with reason
@@ -528,10 +564,11 @@ def decode(data: bytes, expected: type | None = None) -> Message:
     d = _unframe(data, expected)
     if d["type"] == BATCH_TAG:
         raise DecodeError("unexpected-type", "a batch: read with decode_many")
-    return _message_of(_class_of(d["type"], expected), d)
+    cls = _class_of(d["type"], expected)
+    return _message_of(cls, d, _MESSAGE_KEYS[cls])
 
 
-def decode_many(data: bytes, expected: type | None = None) -> list[Message]:
+def decode_many(data: bytes, expected: type[Message] | None = None) -> list[Message]:
     """The messages in ``data``, a single message or a batch (:func:`encode_batch`), in order;
     DecodeError (and never anything else) if any of them is not valid: a batch is refused
     whole, so a receiver never acts on part of a frame. A batch's own reasons: ``unknown-type``
@@ -540,7 +577,8 @@ def decode_many(data: bytes, expected: type | None = None) -> list[Message]:
     list of maps), ``bad-shape`` (no message), ``too-large`` (more than MAX_BATCH)."""
     d = _unframe(data, expected)
     if d["type"] != BATCH_TAG:
-        return [_message_of(_class_of(d["type"], expected), d)]
+        cls = _class_of(d["type"], expected)
+        return [_message_of(cls, d, _MESSAGE_KEYS[cls])]
     _check_keys(BATCH_TAG, d.keys(), _BATCH_KEYS)
     cls = _class_of(d["of"], expected)
     bodies = d["msgs"]
@@ -550,116 +588,293 @@ def decode_many(data: bytes, expected: type | None = None) -> list[Message]:
         raise DecodeError("bad-shape", f"{BATCH_TAG}: no message")
     if len(bodies) > MAX_BATCH:
         raise DecodeError("too-large", f"{BATCH_TAG}: {len(bodies)} messages > {MAX_BATCH}")
-    out = []
+    out, fields = [], _FIELD_SETS[cls]
     for i, body in enumerate(bodies):
         if type(body) is not dict:
             raise DecodeError("bad-type", f"{BATCH_TAG}: msgs[{i}] is {type(body).__name__}")
         if body.keys() & _HEADER:
             raise DecodeError("extra-field", f"{BATCH_TAG}: msgs[{i}] has a header")
-        out.append(_message_of(cls, body))
+        out.append(_message_of(cls, body, fields))
     return out
 
 
-class _FastPath:
-    """encode / decode of a message without text fields when every value is already what the
-    wire wants (ints, floats, float64 arrays of the right shape, all finite, R a rotation): the
-    common case. It only accepts; anything else (an int for a float, a NaN, a bad shape, ...)
-    returns None and the field-by-field path converts it or refuses it with its exact reason,
-    so both paths give the same bytes, messages and errors.
+# ---------------------------------------------------------------------------------------------
+# The fast path: an encode / decode pair per message type without text fields
 
-    Per message class, the two functions are generated once from its schema (as dataclasses
-    generates ``__init__``): straight-line code, no loop over field kinds. Decoding, the arrays
-    of one message are read-only views of one float64 array (one np.array of all their values
-    instead of one per field). Finiteness is one check, ``isfinite(sum(values))``: a NaN or an
-    infinity makes the sum non-finite (so does an overflowing sum of finite values, which then
-    takes the checking path and passes).
+
+@dataclass(frozen=True, slots=True)
+class _FastPath:
+    """encode / decode of a message when every value is already what the wire wants (ints in
+    range, floats, float64 arrays of the right shape, all finite, R a rotation): the common
+    case. Both functions only accept; anything else (an int for a float, a NaN, a bad shape, ...)
+    returns None and the checking path (:func:`_check_value`, field by field) converts it or
+    refuses it with its exact reason, so both paths give the same bytes, messages and errors.
+
+    Straight-line code, one pair per message type: on the hot path a loop over the schema or a
+    helper call per check costs more than the checks. Finiteness is one check,
+    ``isfinite(sum(values))``: a NaN or an infinity makes the sum non-finite (so does an
+    overflowing sum of finite values, which then takes the checking path and passes). Decoding,
+    the arrays of one message are read-only views of one float64 array (one np.array of all
+    their values instead of one per field).
     """
 
-    def __init__(self, cls: type) -> None:
-        spec = [(name, kind) for name, kind, _ in _SCHEMAS[cls]]
-        ints = [(n, 1 if k == _INDEX else 0) for n, k in spec if k in (_TICK, _INDEX)]
-        floats = [n for n, k in spec if k == _FLOAT]
-        arrays = [(n, 3 if k == _VEC3 else 9) for n, k in spec if k in (_VEC3, _ROT)]
-        rots, offset, views = [], 0, []
-        for n, size in arrays:
-            view = f"base[{offset}:{offset + size}]"
-            views.append(f"{n}={view}.reshape(3, 3)" if size == 9 else f"{n}={view}")
-            if size == 9:
-                rots.append(f"flat[{offset}:{offset + size}], {n!r}")
-            offset += size
-        all_floats = " + ".join([f"[{', '.join(floats)}]"] * bool(floats) + ["flat"] * bool(arrays))
-        dec = [
-            "def message(d):",
-            f"    {', '.join(n for n, _ in spec)}, = map(d.__getitem__, NAMES)",
-        ]
-        for n, lo in ints:
-            dec.append(f"    if type({n}) is not int or {n} < {lo}: return None")
-        for n in floats:
-            dec.append(f"    if type({n}) is not float: return None")
-        for n, size in arrays:
-            dec.append(f"    if type({n}) is not list or len({n}) != {size}: return None")
-        if arrays:
-            dec.append(f"    flat = {' + '.join(n for n, _ in arrays)}")
-            dec.append("    if set(map(type, flat)) != FLOAT: return None")
-        if floats or arrays:
-            dec.append(f"    if not isfinite(sum({all_floats})): return None")
-        for r in rots:
-            dec.append(f"    if not rotation_ok({r}): return None")
-        if arrays:
-            dec.append("    base = array(flat, dtype=float64)")
-            dec.append("    base.flags.writeable = False")
-        kw = [f"{n}={n}" for n, _ in ints] + [f"{n}={n}" for n in floats] + views
-        dec.append(f"    return cls({', '.join(kw)})")
-        enc = [
-            "def plain(msg):",
-            f"    {', '.join(n for n, _ in spec)}, = [getattr(msg, n) for n in NAMES]",
-        ]
-        for n, lo in ints:
-            enc.append(f"    if type({n}) is not int or {n} < {lo}: return None")
-        for n in floats:
-            enc.append(f"    if type({n}) is not float: return None")
-        for n, size in arrays:
-            shape = "(3,)" if size == 3 else "(3, 3)"
-            enc.append(f"    if type({n}) is not ndarray or {n}.dtype != float64: return None")
-            enc.append(f"    if {n}.shape != {shape}: return None")
-            enc.append(f"    {n} = {n}.ravel().tolist()")
-        if arrays:
-            enc.append(f"    flat = {' + '.join(n for n, _ in arrays)}")
-        if floats or arrays:
-            enc.append(f"    if not isfinite(sum({all_floats})): return None")
-        for r in rots:
-            enc.append(f"    if not rotation_ok({r}): return None")
-        fields = ", ".join(f"{n!r}: {n}" for n, _ in spec)
-        enc.append(f"    return {{'schema': {SCHEMA_VERSION}, 'type': {cls.TAG!r}, {fields}}}")
-        env = {
-            "NAMES": tuple(n for n, _ in spec),
-            "FLOAT": {float},
-            "cls": cls,
-            "isfinite": math.isfinite,
-            "rotation_ok": _rotation_ok,
-            "array": np.array,
-            "float64": np.float64,
-            "ndarray": np.ndarray,
-        }
-        self.source = "\n".join(dec) + "\n\n" + "\n".join(enc)  # to read: print(_FAST[cls].source)
-        exec(self.source, env)  # noqa: S102 -- generated from our own schema only
-        self.message: Callable[[dict], Any | None] = env["message"]
-        self.plain: Callable[[Any], dict[str, Any] | None] = env["plain"]
+    plain: Callable[[Any], dict[str, Any] | None]  # the msgpack map of a message, header included
+    message: Callable[[dict], Message | None]  # the message of a msgpack map (keys checked)
 
 
-def _rotation_ok(r: list[float], name: str) -> bool:
-    try:
-        _check_rotation(r, name, DecodeError)
-    except DecodeError:
-        return False
-    return True
+_F64 = np.dtype(np.float64)
+_FLOAT_ONLY = {float}
+_V3 = (3,)
+_M33 = (3, 3)
+
+
+def _frozen(values: list[float]) -> np.ndarray:
+    a = np.array(values, dtype=np.float64)
+    a.flags.writeable = False
+    return a
+
+
+def _vnf_plain(m: VnfMsg) -> dict[str, Any] | None:
+    j, tick, t, p, R, s, s_dot = m.j, m.tick, m.t, m.p, m.R, m.s, m.s_dot
+    w, w_dot, s_ddot, u_LI, theta = m.w, m.w_dot, m.s_ddot, m.u_LI, m.theta
+    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+        return None
+    scalars = [t, s, s_dot, s_ddot, u_LI, theta]
+    if set(map(type, scalars)) != _FLOAT_ONLY:
+        return None
+    if type(p) is not np.ndarray or type(R) is not np.ndarray:
+        return None
+    if type(w) is not np.ndarray or type(w_dot) is not np.ndarray:
+        return None
+    if p.dtype != _F64 or R.dtype != _F64 or w.dtype != _F64 or w_dot.dtype != _F64:
+        return None
+    if p.shape != _V3 or R.shape != _M33 or w.shape != _V3 or w_dot.shape != _V3:
+        return None
+    p_, R_, w_, w_dot_ = p.tolist(), R.ravel().tolist(), w.tolist(), w_dot.tolist()
+    if not math.isfinite(sum(scalars + p_ + R_ + w_ + w_dot_)) or not _is_rotation(R_):
+        return None
+    return {
+        "schema": SCHEMA_VERSION,
+        "type": VnfMsg.TAG,
+        "j": j,
+        "tick": tick,
+        "t": t,
+        "p": p_,
+        "R": R_,
+        "s": s,
+        "s_dot": s_dot,
+        "w": w_,
+        "w_dot": w_dot_,
+        "s_ddot": s_ddot,
+        "u_LI": u_LI,
+        "theta": theta,
+    }
+
+
+def _vnf_message(d: dict) -> VnfMsg | None:
+    j, tick, t, p, R, s, s_dot = d["j"], d["tick"], d["t"], d["p"], d["R"], d["s"], d["s_dot"]
+    w, w_dot, s_ddot, u_LI, theta = d["w"], d["w_dot"], d["s_ddot"], d["u_LI"], d["theta"]
+    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+        return None
+    if type(p) is not list or type(R) is not list or type(w) is not list or type(w_dot) is not list:
+        return None
+    if len(p) != 3 or len(R) != 9 or len(w) != 3 or len(w_dot) != 3:
+        return None
+    values = [t, s, s_dot, s_ddot, u_LI, theta] + p + R + w + w_dot
+    if (
+        set(map(type, values)) != _FLOAT_ONLY
+        or not math.isfinite(sum(values))
+        or not _is_rotation(R)
+    ):
+        return None
+    a = _frozen(values[6:])
+    return VnfMsg(
+        j=j,
+        tick=tick,
+        t=t,
+        p=a[0:3],
+        R=a[3:12].reshape(_M33),
+        s=s,
+        s_dot=s_dot,
+        w=a[12:15],
+        w_dot=a[15:18],
+        s_ddot=s_ddot,
+        u_LI=u_LI,
+        theta=theta,
+    )
+
+
+def _uav_state_plain(m: UavStateMsg) -> dict[str, Any] | None:
+    j, tick, t, p, R, p_dot, p_ddot = m.j, m.tick, m.t, m.p, m.R, m.p_dot, m.p_ddot
+    f_t, v_w, v_w_dot = m.f_t, m.v_w, m.v_w_dot
+    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+        return None
+    if type(t) is not float or type(f_t) is not float:
+        return None
+    if type(p) is not np.ndarray or type(R) is not np.ndarray or type(p_dot) is not np.ndarray:
+        return None
+    if type(p_ddot) is not np.ndarray or type(v_w) is not np.ndarray:
+        return None
+    if type(v_w_dot) is not np.ndarray or p.dtype != _F64 or R.dtype != _F64:
+        return None
+    if p_dot.dtype != _F64 or p_ddot.dtype != _F64 or v_w.dtype != _F64 or v_w_dot.dtype != _F64:
+        return None
+    if p.shape != _V3 or R.shape != _M33 or p_dot.shape != _V3 or p_ddot.shape != _V3:
+        return None
+    if v_w.shape != _V3 or v_w_dot.shape != _V3:
+        return None
+    p_, R_, p_dot_, p_ddot_ = p.tolist(), R.ravel().tolist(), p_dot.tolist(), p_ddot.tolist()
+    v_w_, v_w_dot_ = v_w.tolist(), v_w_dot.tolist()
+    if not math.isfinite(sum([t, f_t] + p_ + R_ + p_dot_ + p_ddot_ + v_w_ + v_w_dot_)):
+        return None
+    if not _is_rotation(R_):
+        return None
+    return {
+        "schema": SCHEMA_VERSION,
+        "type": UavStateMsg.TAG,
+        "j": j,
+        "tick": tick,
+        "t": t,
+        "p": p_,
+        "R": R_,
+        "p_dot": p_dot_,
+        "p_ddot": p_ddot_,
+        "f_t": f_t,
+        "v_w": v_w_,
+        "v_w_dot": v_w_dot_,
+    }
+
+
+def _uav_state_message(d: dict) -> UavStateMsg | None:
+    j, tick, t, p, R, p_dot, p_ddot = (
+        d["j"],
+        d["tick"],
+        d["t"],
+        d["p"],
+        d["R"],
+        d["p_dot"],
+        d["p_ddot"],
+    )
+    f_t, v_w, v_w_dot = d["f_t"], d["v_w"], d["v_w_dot"]
+    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+        return None
+    if type(p) is not list or type(R) is not list or type(p_dot) is not list:
+        return None
+    if type(p_ddot) is not list or type(v_w) is not list or type(v_w_dot) is not list:
+        return None
+    if len(p) != 3 or len(R) != 9 or len(p_dot) != 3 or len(p_ddot) != 3:
+        return None
+    if len(v_w) != 3 or len(v_w_dot) != 3:
+        return None
+    values = [t, f_t] + p + R + p_dot + p_ddot + v_w + v_w_dot
+    if (
+        set(map(type, values)) != _FLOAT_ONLY
+        or not math.isfinite(sum(values))
+        or not _is_rotation(R)
+    ):
+        return None
+    a = _frozen(values[2:])
+    return UavStateMsg(
+        j=j,
+        tick=tick,
+        t=t,
+        p=a[0:3],
+        R=a[3:12].reshape(_M33),
+        p_dot=a[12:15],
+        p_ddot=a[15:18],
+        f_t=f_t,
+        v_w=a[18:21],
+        v_w_dot=a[21:24],
+    )
+
+
+def _uav_cmd_plain(m: UavCmdMsg) -> dict[str, Any] | None:
+    j, tick, f_t_dot, omega_B = m.j, m.tick, m.f_t_dot, m.omega_B
+    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+        return None
+    if type(f_t_dot) is not float or type(omega_B) is not np.ndarray:
+        return None
+    if omega_B.dtype != _F64 or omega_B.shape != _V3:
+        return None
+    omega_B_ = omega_B.tolist()
+    if not math.isfinite(sum(omega_B_, f_t_dot)):
+        return None
+    return {
+        "schema": SCHEMA_VERSION,
+        "type": UavCmdMsg.TAG,
+        "j": j,
+        "tick": tick,
+        "f_t_dot": f_t_dot,
+        "omega_B": omega_B_,
+    }
+
+
+def _uav_cmd_message(d: dict) -> UavCmdMsg | None:
+    j, tick, f_t_dot, omega_B = d["j"], d["tick"], d["f_t_dot"], d["omega_B"]
+    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+        return None
+    if type(f_t_dot) is not float or type(omega_B) is not list or len(omega_B) != 3:
+        return None
+    if set(map(type, omega_B)) != _FLOAT_ONLY or not math.isfinite(sum(omega_B, f_t_dot)):
+        return None
+    return UavCmdMsg(j=j, tick=tick, f_t_dot=f_t_dot, omega_B=_frozen(omega_B))
+
+
+def _leader_cmd_plain(m: LeaderCmdMsg) -> dict[str, Any] | None:
+    tick, t, u, u_dot = m.tick, m.t, m.u, m.u_dot
+    if type(tick) is not int or tick < 0 or type(t) is not float:
+        return None
+    if type(u) is not np.ndarray or type(u_dot) is not np.ndarray:
+        return None
+    if u.dtype != _F64 or u_dot.dtype != _F64 or u.shape != _V3 or u_dot.shape != _V3:
+        return None
+    u_, u_dot_ = u.tolist(), u_dot.tolist()
+    if not math.isfinite(sum(u_ + u_dot_, t)):
+        return None
+    return {
+        "schema": SCHEMA_VERSION,
+        "type": LeaderCmdMsg.TAG,
+        "tick": tick,
+        "t": t,
+        "u": u_,
+        "u_dot": u_dot_,
+    }
+
+
+def _leader_cmd_message(d: dict) -> LeaderCmdMsg | None:
+    tick, t, u, u_dot = d["tick"], d["t"], d["u"], d["u_dot"]
+    if type(tick) is not int or tick < 0 or type(u) is not list or type(u_dot) is not list:
+        return None
+    if len(u) != 3 or len(u_dot) != 3:
+        return None
+    values = [t] + u + u_dot
+    if set(map(type, values)) != _FLOAT_ONLY or not math.isfinite(sum(values)):
+        return None
+    a = _frozen(values[1:])
+    return LeaderCmdMsg(tick=tick, t=t, u=a[0:3], u_dot=a[3:6])
+
+
+def _tick_plain(m: TickMsg) -> dict[str, Any] | None:
+    tick, t = m.tick, m.t
+    if type(tick) is not int or tick < 0 or type(t) is not float or not math.isfinite(t):
+        return None
+    return {"schema": SCHEMA_VERSION, "type": TickMsg.TAG, "tick": tick, "t": t}
+
+
+def _tick_message(d: dict) -> TickMsg | None:
+    tick, t = d["tick"], d["t"]
+    if type(tick) is not int or tick < 0 or type(t) is not float or not math.isfinite(t):
+        return None
+    return TickMsg(tick=tick, t=t)
 
 
 # the fast path of every message without text fields
-_FAST: dict[type, _FastPath] = {
-    cls: _FastPath(cls)
-    for cls in MESSAGE_TYPES
-    if all(kind != _TEXT for _, kind, _ in _SCHEMAS[cls])
+_FAST: dict[type[Message], _FastPath] = {
+    VnfMsg: _FastPath(plain=_vnf_plain, message=_vnf_message),
+    UavStateMsg: _FastPath(plain=_uav_state_plain, message=_uav_state_message),
+    UavCmdMsg: _FastPath(plain=_uav_cmd_plain, message=_uav_cmd_message),
+    LeaderCmdMsg: _FastPath(plain=_leader_cmd_plain, message=_leader_cmd_message),
+    TickMsg: _FastPath(plain=_tick_plain, message=_tick_message),
 }
 
 
@@ -677,101 +892,3 @@ def messages_equal(a: Any, b: Any) -> bool:
         elif type(x) is not type(y) or x != y:
             return False
     return True
-
-
-# ---------------------------------------------------------------------------------------------
-# Receiver-side guard
-
-WRONG_SENDER = "wrong-sender"
-DUPLICATE = "duplicate"
-OUT_OF_ORDER = "out-of-order"
-STALE = "stale"
-GUARD_REASONS = (WRONG_SENDER, DUPLICATE, OUT_OF_ORDER, STALE)
-
-
-@dataclass(slots=True, kw_only=True)
-class LinkGuard:
-    """Accepts the decoded messages of one link, in tick order, from one sender.
-
-    ``sender``: the expected ``msg.j`` (None: the message type carries no sender, e.g.
-    LeaderCmdMsg). ``max_age_ticks``: a message with ``now_tick - msg.tick > max_age_ticks`` is
-    stale. State (mutated by :meth:`accept`): ``last_tick`` of the last accepted message,
-    ``accepted`` count and ``refused`` counts per reason.
-    """
-
-    sender: int | None
-    max_age_ticks: int
-    last_tick: int | None = None
-    accepted: int = 0
-    refused: dict[str, int] = field(default_factory=dict)
-
-    def accept(self, msg: Any, now_tick: int) -> str | None:
-        """None if msg is accepted (and becomes the latest), else the refusal reason."""
-        reason = self.check(msg, now_tick)
-        if reason is None:
-            self.last_tick = msg.tick
-            self.accepted += 1
-        else:
-            self.refused[reason] = self.refused.get(reason, 0) + 1
-        return reason
-
-    def check(self, msg: Any, now_tick: int) -> str | None:
-        """The refusal reason :meth:`accept` would give, without changing any state."""
-        if getattr(msg, "j", None) != self.sender:
-            return WRONG_SENDER
-        tick = msg.tick
-        if self.last_tick is not None:
-            if tick == self.last_tick:
-                return DUPLICATE
-            if tick < self.last_tick:
-                return OUT_OF_ORDER
-        if now_tick - tick > self.max_age_ticks:
-            return STALE
-        return None
-
-    def age(self, now_tick: int) -> int | None:
-        """Ticks since the last accepted message's tick (None if nothing accepted yet)."""
-        return None if self.last_tick is None else now_tick - self.last_tick
-
-
-# ---------------------------------------------------------------------------------------------
-
-
-def _sample_vnf() -> VnfMsg:
-    c, s = math.cos(0.3), math.sin(0.3)
-    return VnfMsg(
-        j=3,
-        tick=12345,
-        t=123.45,
-        p=np.array([100.0, -20.5, -50.25]),
-        R=np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
-        s=15.0,
-        s_dot=0.01,
-        w=np.array([0.01, -0.02, 0.3]),
-        w_dot=np.array([1e-3, 2e-3, -3e-3]),
-        s_ddot=-0.5,
-        u_LI=0.02,
-        theta=-0.001,
-    )
-
-
-def bench(number: int = 20000) -> dict[str, float]:
-    """Microseconds per encode, decode and round trip of a VnfMsg (printed and returned)."""
-    import timeit
-
-    msg = _sample_vnf()
-    data = encode(msg)
-    out = {}
-    for label, fn in (
-        ("encode", lambda: encode(msg)),
-        ("decode", lambda: decode(data, VnfMsg)),
-        ("round trip", lambda: decode(encode(msg), VnfMsg)),
-    ):
-        best = min(timeit.repeat(fn, number=number, repeat=5)) / number * 1e6
-        out[label] = best
-        print(f"VnfMsg {label:10s}: {best:6.2f} us  ({len(data)} bytes)")
-    return out
-
-
-if __name__ == "__main__":
-    bench()

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from platoon.common import wire
+from platoon.common.link_guard import LinkGuard
 from platoon.common.wire import (
     MAX_PAYLOAD,
     REASONS,
@@ -20,7 +21,6 @@ from platoon.common.wire import (
     EncodeError,
     EventMsg,
     LeaderCmdMsg,
-    LinkGuard,
     UavCmdMsg,
     UavStateMsg,
     VnfMsg,
