@@ -217,14 +217,6 @@ def commands_due(sent: int, tick: int, config: LeaderConfig) -> range:
     return range(max(sent + 1, tick), min(tick + ahead, n_ticks) + 1)
 
 
-def _open_record(config: LeaderConfig) -> TraceWriter | None:
-    if config.record is None:
-        return None
-    path = Path(config.record)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return TraceWriter(path, rates=True)
-
-
 class _Ticks:
     """The world's tick announcements, decoded and checked (in tick order, no duplicate, within
     the run)."""
@@ -265,7 +257,10 @@ class _Outlet:
         self.pub = bus.publisher(keys.leader_cmd(run))
         self.events = bus.publisher(keys.events(run))
         bus.liveliness_token(keys.alive(run, "leader"))
-        self.rec = _open_record(config)
+        self.rec: TraceWriter | None = None
+        if config.record is not None:
+            Path(config.record).parent.mkdir(parents=True, exist_ok=True)
+            self.rec = TraceWriter(Path(config.record), rates=True)
         self.refusals = Refusals(source="leader", log=log, events=self.events)
         self.stop = stop
         self.commands = 0
