@@ -5,7 +5,7 @@ blocked in a ``recv`` or waiting for a CPU does not count) between marks, per ph
 the mean per tick. The agent keeps one for its tick loop (agent/main.py) and logs it when it
 finishes, so every run's logs say what one tick cost in compute, serialisation and the Zenoh
 calls; bench/distributed.py prints the medians over the agents beside each thread's CPU from
-/proc. A mark is one ``clock_gettime`` system call, about 1 us here: an agent makes about ten
+/proc. A mark is one ``clock_gettime`` system call, about 1 us: an agent makes about ten
 a tick, under 1 % of its tick.
 """
 
