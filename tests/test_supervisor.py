@@ -39,6 +39,7 @@ from platoon.tools.processes import (
     ManagedProcess,
     ProcessSpec,
     RestartPolicy,
+    Spares,
     child_env,
     not_ready,
 )
@@ -228,6 +229,42 @@ def test_a_pinned_process_and_its_threads_run_on_its_cpu(tmp_path):
     finally:
         proc.signal(signal.SIGKILL)
         proc.wait(5.0)
+
+
+def test_a_restart_becomes_the_warm_spare_and_runs_the_module_as_python_m_would(tmp_path):
+    """Spares: the restarted process is the spare (its pid), runs ``python -m <argv>`` (here the
+    agent's --help, so its usage and exit status), its stderr in the role's log; taking the
+    spare starts the next one."""
+    spares = Spares(child_env(), tmp_path)
+    spares.start()
+    spare = spares.take()
+    assert spare is not None
+    spec = ProcessSpec(role="agent/1", argv=("platoon.agent", "--help"), from_spare=True)
+    proc = ManagedProcess(spec, tmp_path, child_env())
+    try:
+        proc.start(spare=spare)
+        assert proc.pid == spare.pid
+        assert proc.wait(120.0) == 0
+        log = (tmp_path / "agent-1.log").read_text()
+        assert f"start (spare pid {spare.pid})" in log and "stdout: usage:" in log, log
+        assert "--rejoin" in log
+    finally:
+        spares.close()
+        proc.signal(signal.SIGKILL)
+        proc.wait(5.0)
+
+
+def test_a_spare_that_gets_no_task_exits_0_and_close_ends_the_waiting_one(tmp_path):
+    spares = Spares(child_env(), tmp_path)
+    spares.start()
+    spare = spares.take()
+    successor = spares._spare
+    spares.close()
+    assert spare is not None and successor is not None
+    assert successor.returncode == -signal.SIGKILL
+    spare.stdin.close()
+    assert spare.wait(120.0) == 0
+    spare.stdout.close()
 
 
 def test_tick_assembler_refuses_ticks_beyond_the_end():

@@ -29,6 +29,7 @@ from platoon.tools.processes import (
     ProcessSpec,
     Restarter,
     RestartPolicy,
+    Spares,
     StopSignal,
     child_env,
     prepare_kernel,
@@ -137,6 +138,7 @@ def supervise_agents(
     env = child_env()
     events = _EventPublisher(connect, run, dt)
     procs: list[ManagedProcess] = []
+    spares = Spares(env, log_dir)
     code = 1
     try:
         for j in ids:
@@ -145,6 +147,7 @@ def supervise_agents(
                 argv=("platoon.agent", *common, "--id", str(j)),
                 restart=True,
                 rejoin_argv=("--rejoin",),
+                from_spare=True,
             )
             proc = group.add(ManagedProcess(spec, log_dir, env))
             proc.start()
@@ -156,8 +159,10 @@ def supervise_agents(
         if not stop.event.is_set():
             print("READY", flush=True)
             log.info("agents %s ready", ",".join(str(j) for j in ids))
-        code = _watch(procs, Restarter(policy, events.restart), stop)
+            spares.start()
+        code = _watch(procs, Restarter(policy, events.restart, spares), stop)
     finally:
+        spares.close()
         events.close()
         group.stop()
         stop.restore()

@@ -17,6 +17,8 @@ owner leaves by another path.
 from __future__ import annotations
 
 import atexit
+import contextlib
+import json
 import logging
 import os
 import signal
@@ -71,6 +73,7 @@ class ProcessSpec:
     argv: tuple[str, ...]  # after "python -m"
     restart: bool = False  # on-failure restarts
     rejoin_argv: tuple[str, ...] = ()
+    from_spare: bool = False  # a restart becomes a warm spare of an agent (tools/spare.py)
 
 
 def log_name(role: str) -> str:
@@ -113,26 +116,30 @@ class ManagedProcess:
     def running(self) -> bool:
         return self.popen is not None and self.returncode is None
 
-    def start(self, *, rejoin: bool = False) -> None:
+    def start(self, *, rejoin: bool = False, spare: subprocess.Popen | None = None) -> None:
+        """Start the process (``rejoin``: with the spec's rejoin arguments); with a ``spare``
+        (tools/spare.py), the spare becomes it, else a new process is started."""
         argv = [sys.executable, "-m", *self.spec.argv, *(self.spec.rejoin_argv if rejoin else ())]
         if self.log_path is not None:
             self.log_path.parent.mkdir(parents=True, exist_ok=True)
             self._log = open(self.log_path, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
-            self._log.write(f"--- {time.strftime('%H:%M:%S')} start: {' '.join(argv)}\n")
+            how = "start" if spare is None else f"start (spare pid {spare.pid})"
+            self._log.write(f"--- {time.strftime('%H:%M:%S')} {how}: {' '.join(argv)}\n")
         self.ready.clear()
         self.ready_at = None
         self.returncode = None
         self.started_at = time.monotonic()
-        self.popen = subprocess.Popen(
-            argv,
-            cwd=os.getcwd(),
-            env=self.env,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=self._log if self._log is not None else None,
-            text=True,
-            start_new_session=True,  # own process group: signals reach it only from us
-        )
+        if spare is None or not self._hand_over(spare, argv[2:]):
+            self.popen = subprocess.Popen(
+                argv,
+                cwd=os.getcwd(),
+                env=self.env,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=self._log if self._log is not None else None,
+                text=True,
+                start_new_session=True,  # own process group: signals reach it only from us
+            )
         self.pids.append(self.popen.pid)
         if self.cpus:
             # before the child starts any thread (Zenoh's start when it opens its session):
@@ -145,6 +152,18 @@ class ManagedProcess:
             target=self._read, args=(self.popen,), name=f"stdout-{self.role}", daemon=True
         )
         self._reader.start()
+
+    def _hand_over(self, spare: subprocess.Popen, argv: list[str]) -> bool:
+        """Tell the spare what to become; False if it is gone."""
+        log = None if self.log_path is None else str(self.log_path)
+        assert spare.stdin is not None
+        try:
+            spare.stdin.write(json.dumps({"argv": argv, "log": log}) + "\n")
+            spare.stdin.close()
+        except (BrokenPipeError, ValueError):
+            return False
+        self.popen = spare
+        return True
 
     def _read(self, popen: subprocess.Popen) -> None:
         assert popen.stdout is not None
@@ -313,9 +332,11 @@ class Restarter:
         self,
         policy: RestartPolicy,
         on_restart: Callable[[ManagedProcess, dict[str, Any]], None] | None = None,
+        spares: Spares | None = None,
     ) -> None:
         self.policy = policy
         self.on_restart = on_restart
+        self.spares = spares
 
     def exited(self, proc: ManagedProcess, code: int) -> bool:
         """True if a restart was scheduled for proc (which exited with code)."""
@@ -338,7 +359,8 @@ class Restarter:
         for p in procs:
             if p.restart_due is not None and now >= p.restart_due:
                 p.restart_due = None
-                p.start(rejoin=True)
+                spare = self.spares.take() if self.spares and p.spec.from_spare else None
+                p.start(rejoin=True, spare=spare)
                 entry = p.restarts[-1]
                 entry["pid"] = p.pid
                 entry["at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
@@ -347,6 +369,58 @@ class Restarter:
                     self.on_restart(p, entry)
                 started.append(p)
         return started
+
+
+class Spares:
+    """One warm spare of an agent (tools/spare.py) for restarts to take; the next one is started
+    as soon as one is taken. An agent's cold start costs it a second or so of CPU, which on a
+    busy machine takes many seconds of wall time (and at pace max many ticks of the world)."""
+
+    def __init__(self, env: dict[str, str], log_dir: Path | None) -> None:
+        self.env = env
+        self.log_path = None if log_dir is None else Path(log_dir) / "spare.log"
+        self._spare: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        """Start a spare (if none is waiting)."""
+        if self._spare is not None and self._spare.poll() is None:
+            return
+        err = None
+        if self.log_path is not None:
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            err = open(self.log_path, "a", encoding="utf-8")  # noqa: SIM115 (the child's now)
+        try:
+            self._spare = subprocess.Popen(
+                [sys.executable, "-m", "platoon.tools.spare"],
+                cwd=os.getcwd(),
+                env=self.env,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=err,
+                text=True,
+                start_new_session=True,
+            )
+        finally:
+            if err is not None:
+                err.close()
+
+    def take(self) -> subprocess.Popen | None:
+        """The waiting spare (None if there is none or it died), and a new one started."""
+        spare, self._spare = self._spare, None
+        self.start()
+        return spare if spare is not None and spare.poll() is None else None
+
+    def close(self) -> None:
+        """End the waiting spare: SIGKILL (it has nothing to save), reaped."""
+        spare, self._spare = self._spare, None
+        if spare is None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(spare.pid, signal.SIGKILL)
+        spare.wait()
+        for pipe in (spare.stdin, spare.stdout):
+            if pipe is not None:
+                pipe.close()
 
 
 class StopSignal:

@@ -22,8 +22,11 @@ given a moment to leave, and are stopped otherwise.
 Failures: an agent (or the leader, or the monitor) that exits non-zero (or by a signal) while
 the world runs is restarted, an agent with ``--rejoin`` (policy on-failure: at most
 ``RestartPolicy.max_restarts`` restarts, exponential backoff), each restart an EventMsg
-``restart`` on ``platoon/<run>/events`` and an entry in ``processes.json``. A crash of the
-router, world or recorder ends the run with status 1.
+``restart`` on ``platoon/<run>/events`` and an entry in ``processes.json``. A restarted agent
+is a warm spare (tools/spare.py, kept from the start of the run on), so that its outage is the
+rejoin rather than a cold start, which on a busy machine takes seconds, and at pace max as many
+ticks as the world runs meanwhile. A crash of the router, world or recorder ends the run with
+status 1.
 
 Process faults of a faults file (tools/process_faults.py) are executed at the world's tick: with
 one due within ``FAULT_WATCH_S`` of simulated time, the loop waits on the world's tick messages
@@ -74,6 +77,7 @@ from platoon.tools.processes import (
     ProcessSpec,
     Restarter,
     RestartPolicy,
+    Spares,
     StopSignal,
     child_env,
     not_ready,
@@ -152,6 +156,7 @@ class Supervisor:
         self.group = ProcessGroup()
         self.stop = StopSignal()
         self.env = child_env()
+        self.spares = Spares(self.env, self.log_dir)
         self.endpoint: str | None = config.connect
         self.router: ManagedProcess | None = None
         self.recorder: ManagedProcess | None = None
@@ -221,7 +226,9 @@ class Supervisor:
     def _agent_spec(self, j: int) -> ProcessSpec:
         argv = ("platoon.agent", *self._common(), "--id", str(j), "--pace", self.config.pace,
                 *self._faults_args(), *self._level())  # fmt: skip
-        return ProcessSpec(role=f"agent/{j}", argv=argv, restart=True, rejoin_argv=("--rejoin",))
+        return ProcessSpec(
+            role=f"agent/{j}", argv=argv, restart=True, rejoin_argv=("--rejoin",), from_spare=True
+        )
 
     def _world_spec(self) -> ProcessSpec:
         cfg = self.config
@@ -261,6 +268,7 @@ class Supervisor:
             log.exception("supervisor failed")
             code = 1
         finally:
+            self.spares.close()
             self._close_bus()
             self._stop_all()
             self.stop.restore()
@@ -321,6 +329,7 @@ class Supervisor:
         if missing:
             return self._fail(not_ready(missing, cfg.start_timeout_s))
         log.info("all %d processes ready", len(self.group.procs))
+        self.spares.start()  # now, not to slow the others' start
         self.status = "running"
         return self._supervise()
 
@@ -347,7 +356,7 @@ class Supervisor:
         """Rounds of watching until the run is done or stopped; returns why it failed, if it
         did."""
         cfg = self.config
-        restarter = Restarter(cfg.restart, self._announce_restart)
+        restarter = Restarter(cfg.restart, self._announce_restart, self.spares)
         t_start = time.monotonic()
         while not self.stop.event.is_set():
             self._progress(bar)
