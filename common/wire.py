@@ -335,10 +335,10 @@ def _rotation_fault(r: list[float]) -> str:
         abs(a * c + d * f + g * i),
         abs(b * c + e * f + h * i),
     )
-    if not dev <= ROTATION_TOL:
-        return f"max|R^T R - I| = {dev:.3g} > {ROTATION_TOL:g}"
     det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    return f"det R = {det:.6g} < 0 (a reflection)"
+    return (
+        f"max|R^T R - I| = {dev:.3g} (wanted <= {ROTATION_TOL:g}), det R = {det:.6g} (wanted >= 0)"
+    )
 
 
 def _check_value(kind: str, v: Any, name: str, max_len: int, err: type[WireError]) -> Any:
@@ -624,6 +624,7 @@ class _FastPath:
 
 _F64 = np.dtype(np.float64)
 _FLOAT_ONLY = {float}
+_NDARRAY_ONLY = {np.ndarray}
 _V3 = (3,)
 _M33 = (3, 3)
 
@@ -642,13 +643,11 @@ def _vnf_plain(m: VnfMsg) -> dict[str, Any] | None:
     scalars = [t, s, s_dot, s_ddot, u_LI, theta]
     if set(map(type, scalars)) != _FLOAT_ONLY:
         return None
-    if type(p) is not np.ndarray or type(R) is not np.ndarray:
-        return None
-    if type(w) is not np.ndarray or type(w_dot) is not np.ndarray:
+    if {type(p), type(R), type(w), type(w_dot)} != _NDARRAY_ONLY:
         return None
     if p.dtype != _F64 or R.dtype != _F64 or w.dtype != _F64 or w_dot.dtype != _F64:
         return None
-    if p.shape != _V3 or R.shape != _M33 or w.shape != _V3 or w_dot.shape != _V3:
+    if (p.shape, R.shape, w.shape, w_dot.shape) != (_V3, _M33, _V3, _V3):
         return None
     p_, R_, w_, w_dot_ = p.tolist(), R.ravel().tolist(), w.tolist(), w_dot.tolist()
     if not math.isfinite(sum(scalars + p_ + R_ + w_ + w_dot_)) or not _is_rotation(R_):
@@ -681,11 +680,9 @@ def _vnf_message(d: dict) -> VnfMsg | None:
     if len(p) != 3 or len(R) != 9 or len(w) != 3 or len(w_dot) != 3:
         return None
     values = [t, s, s_dot, s_ddot, u_LI, theta] + p + R + w + w_dot
-    if (
-        set(map(type, values)) != _FLOAT_ONLY
-        or not math.isfinite(sum(values))
-        or not _is_rotation(R)
-    ):
+    if set(map(type, values)) != _FLOAT_ONLY or not math.isfinite(sum(values)):
+        return None
+    if not _is_rotation(R):
         return None
     a = _frozen(values[6:])
     return VnfMsg(
@@ -711,15 +708,13 @@ def _uav_state_plain(m: UavStateMsg) -> dict[str, Any] | None:
         return None
     if type(t) is not float or type(f_t) is not float:
         return None
-    if type(p) is not np.ndarray or type(R) is not np.ndarray or type(p_dot) is not np.ndarray:
+    if {type(p), type(R), type(p_dot), type(p_ddot), type(v_w), type(v_w_dot)} != _NDARRAY_ONLY:
         return None
-    if type(p_ddot) is not np.ndarray or type(v_w) is not np.ndarray:
+    if p.dtype != _F64 or R.dtype != _F64 or p_dot.dtype != _F64 or p_ddot.dtype != _F64:
         return None
-    if type(v_w_dot) is not np.ndarray or p.dtype != _F64 or R.dtype != _F64:
+    if v_w.dtype != _F64 or v_w_dot.dtype != _F64:
         return None
-    if p_dot.dtype != _F64 or p_ddot.dtype != _F64 or v_w.dtype != _F64 or v_w_dot.dtype != _F64:
-        return None
-    if p.shape != _V3 or R.shape != _M33 or p_dot.shape != _V3 or p_ddot.shape != _V3:
+    if (p.shape, R.shape, p_dot.shape, p_ddot.shape) != (_V3, _M33, _V3, _V3):
         return None
     if v_w.shape != _V3 or v_w_dot.shape != _V3:
         return None
@@ -746,32 +741,20 @@ def _uav_state_plain(m: UavStateMsg) -> dict[str, Any] | None:
 
 
 def _uav_state_message(d: dict) -> UavStateMsg | None:
-    j, tick, t, p, R, p_dot, p_ddot = (
-        d["j"],
-        d["tick"],
-        d["t"],
-        d["p"],
-        d["R"],
-        d["p_dot"],
-        d["p_ddot"],
-    )
-    f_t, v_w, v_w_dot = d["f_t"], d["v_w"], d["v_w_dot"]
+    j, tick, t, p, R = d["j"], d["tick"], d["t"], d["p"], d["R"]
+    p_dot, p_ddot, f_t, v_w, v_w_dot = d["p_dot"], d["p_ddot"], d["f_t"], d["v_w"], d["v_w_dot"]
     if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
         return None
     if type(p) is not list or type(R) is not list or type(p_dot) is not list:
         return None
     if type(p_ddot) is not list or type(v_w) is not list or type(v_w_dot) is not list:
         return None
-    if len(p) != 3 or len(R) != 9 or len(p_dot) != 3 or len(p_ddot) != 3:
-        return None
-    if len(v_w) != 3 or len(v_w_dot) != 3:
+    if (len(p), len(R), len(p_dot), len(p_ddot), len(v_w), len(v_w_dot)) != (3, 9, 3, 3, 3, 3):
         return None
     values = [t, f_t] + p + R + p_dot + p_ddot + v_w + v_w_dot
-    if (
-        set(map(type, values)) != _FLOAT_ONLY
-        or not math.isfinite(sum(values))
-        or not _is_rotation(R)
-    ):
+    if set(map(type, values)) != _FLOAT_ONLY or not math.isfinite(sum(values)):
+        return None
+    if not _is_rotation(R):
         return None
     a = _frozen(values[2:])
     return UavStateMsg(

@@ -21,6 +21,7 @@ from platoon.common.wire import (
     EncodeError,
     EventMsg,
     LeaderCmdMsg,
+    TickMsg,
     UavCmdMsg,
     UavStateMsg,
     VnfMsg,
@@ -80,6 +81,7 @@ def sample_messages() -> list:
         UavCmdMsg(j=1, tick=2**40, f_t_dot=-3.25, omega_B=np.array([0.1, -0.2, 1 / 7])),
         LeaderCmdMsg(tick=7, t=0.07, u=np.array([0.0, 0.5, -0.5]), u_dot=np.array([1.0, 0, 0])),
         EventMsg(tick=9, t=0.09, source="agent/7", kind="deadline-miss", detail="späť 2 ticks"),
+        TickMsg(tick=2**33, t=-0.0),
     ]
 
 
@@ -244,6 +246,8 @@ def test_random_corruption_is_refused_as_corrupt(which, flips):
 
 def test_too_large():
     assert reason_of(b"\x00" * (MAX_PAYLOAD + 1)) == "too-large"
+    assert reason_of(bytearray(MAX_PAYLOAD + 1)) == "too-large"
+    assert reason_of(memoryview(bytes(MAX_PAYLOAD + 1))) == "too-large"
     d = as_wire_dict(sample_messages()[4])
     d["detail"] = "x" * (wire.MAX_LONG_TEXT + 1)
     assert reason_of(pack(d)) == "too-large"
@@ -278,6 +282,7 @@ def test_field_set(msg):
         assert info.value.reason == "missing-field" and name in info.value.detail
     assert reason_of(pack(d | {"extra": 1.0})) == "extra-field"
     assert reason_of(pack({**d, b"j": 1})) == "extra-field"  # bytes key is not a field name
+    assert reason_of(pack({**d, 1: 1.0})) == "malformed"  # msgpack map keys are str or bytes
 
 
 def test_bad_types():
@@ -562,6 +567,8 @@ odd_values = st.sampled_from(
         np.eye(3),
         np.eye(3)[::-1],
         np.eye(3).T,
+        np.eye(3).astype(">f8"),
+        np.array([1.0, 2.0, 3.0]).astype(">f8"),
         np.full((3, 3), 1e308),
         np.array([1e308, 1e308, 0.0]),
         "x",
@@ -573,7 +580,7 @@ odd_values = st.sampled_from(
 @fuzz
 @given(which=st.integers(0, len(sample_messages()) - 2), data=st.data())
 def test_fast_path_encodes_exactly_as_the_checking_path(which, data):
-    msg = sample_messages()[which]  # not the EventMsg (no fast path)
+    msg = [m for m in sample_messages() if type(m) is not EventMsg][which]  # EventMsg: no fast path
     fields = {n: getattr(msg, n) for n in msg.__slots__}
     for _ in range(data.draw(st.integers(1, 2))):
         fields[data.draw(st.sampled_from(sorted(fields)))] = data.draw(odd_values)
@@ -718,6 +725,11 @@ def test_encode_batch_refuses_what_decode_many_would():
     assert info.value.reason == "non-finite"
     with pytest.raises(TypeError):
         wire.encode_batch([{"j": 1}])
+    long = EventMsg(tick=0, t=0.0, source="s", kind="k", detail="\u20ac" * wire.MAX_LONG_TEXT)
+    with pytest.raises(EncodeError) as info:  # each message fits, the frame does not
+        wire.encode_batch([long] * 8)
+    assert info.value.reason == "too-large"
+    assert len(wire.encode_batch([long] * 4)) <= MAX_PAYLOAD
 
 
 @fuzz
