@@ -25,6 +25,7 @@ def paper_chain():
     return sc, result, metrics_of(sc, result)
 
 
+@pytest.mark.slow
 def test_paper_scenario_chain_reproduces_the_paper(paper_chain):
     _, _, m = paper_chain
     assert not m["diverged"]
@@ -37,6 +38,7 @@ def test_paper_scenario_chain_reproduces_the_paper(paper_chain):
     assert m["transient"]["h_max"] == pytest.approx(1.0, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_paper_scenario_h_at_5s_matches_designed_decay(paper_chain):
     sc, result, _ = paper_chain
     k5 = int(round(5.0 / sc.dt))
@@ -44,6 +46,7 @@ def test_paper_scenario_h_at_5s_matches_designed_decay(paper_chain):
     assert result.stats.e_max[k5] < 0.01
 
 
+@pytest.mark.slow
 def test_leader_turning_east_stays_converged():
     """Erratum E1: with the printed (14) a platoon heading east diverges (|h| ~ e^{0.5 t})."""
     sc = load_scenario("east")
@@ -66,6 +69,7 @@ def test_previous_tick_without_predictor_shows_the_V_tau_bias():
     np.testing.assert_allclose(h, bias, rtol=0.02)
 
 
+@pytest.mark.slow
 def test_previous_tick_with_predictor_removes_the_bias():
     sc = load_scenario("paper", ["information.pattern=previous-tick", "information.predictor=true"])
     m = metrics_of(sc, run(sc, record=False))
