@@ -53,6 +53,7 @@ def two_seeds(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_table_has_one_row_per_combination_and_seed(two_seeds):
     rows = rows_of(two_seeds)
     assert len(rows) == len(DELAYS) * len(LOSSES) * len(SEEDS)
@@ -84,6 +85,7 @@ def test_table_has_one_row_per_combination_and_seed(two_seeds):
     assert 'pattern = "previous-tick"' in (two_seeds / "config.toml").read_text()
 
 
+@pytest.mark.slow
 def test_heatmaps_are_non_empty_pngs(two_seeds):
     for name in ("heatmap_final_h_max.png", "heatmap_manoeuvres_e_max.png", "heatmap_diverged.png"):
         path = two_seeds / name
@@ -92,6 +94,7 @@ def test_heatmaps_are_non_empty_pngs(two_seeds):
         assert image.shape[0] > 100 and image.shape[1] > 100 and image.std() > 0.01, name
 
 
+@pytest.mark.slow
 def test_third_axis_gives_panels_and_summary(tmp_path):
     out = tmp_path / "policies"
     assert sweep(out, "--grid", "policy=hold,propagate") == 0
@@ -105,6 +108,7 @@ def test_third_axis_gives_panels_and_summary(tmp_path):
     assert image.shape[1] > 1.8 * image.shape[0]
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_row(two_seeds, tmp_path):
     """Seed 0 again, in one process instead of two: the same rows; seed 1 with loss differs."""
     out = tmp_path / "again"
@@ -122,6 +126,7 @@ def test_same_seed_gives_the_same_row(two_seeds, tmp_path):
         }  # no loss: nothing random, the seed changes nothing
 
 
+@pytest.mark.slow
 def test_scenario_key_and_gilbert_elliott_axes(tmp_path):
     out = tmp_path / "gains"
     code = main(
@@ -180,6 +185,7 @@ def test_other_bad_arguments_exit_2(tmp_path, capsys):
     assert not any((tmp_path / x).exists() for x in "abcde")
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_a_row_with_its_error(tmp_path):
     good = Job(
         index=0,
