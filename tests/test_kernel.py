@@ -15,6 +15,8 @@ from platoon.agent.core import (
     agent_params,
     agent_step,
     initial_agent_state,
+    kernel_warm_up,
+    rejoin_state,
     vnf_message,
 )
 from platoon.common.wire import LeaderCmdMsg, UavStateMsg, decode, encode
@@ -239,8 +241,6 @@ def test_a_rejoined_agent_needs_no_new_compilation(paper):
     """The warm-up compiles every argument type a run passes, the rejoin's too: a state built
     from a decoded (read-only) VnfMsg once made numba compile a new specialisation mid-run,
     which stalled the rejoining agent for seconds in a fresh clone."""
-    from platoon.agent.core import kernel_warm_up, rejoin_state
-
     sc, platoon = paper
     kernel_warm_up()
     entries = (kernel.follower_layer, kernel.head_layer, kernel.local_layer, kernel.step)

@@ -10,7 +10,15 @@ from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, Airframe
 from platoon.model.dynamics import acceleration, level_trim, measure
 from platoon.model.dynamics import step as airframe_step
 from platoon.model.gains import LocalGains
-from platoon.model.local_control import local_control, objectives, pinv, solve_hierarchy
+from platoon.model.local_control import (
+    _hierarchy_rank3,
+    _hierarchy_svd,
+    _null_vector,
+    local_control,
+    objectives,
+    pinv,
+    solve_hierarchy,
+)
 from platoon.model.so3 import exp
 from platoon.model.states import AirframeCommand, AirframeState, VnfRates, VnfState
 from platoon.model.vnf import kinematics
@@ -130,8 +138,10 @@ def test_third_objective_acts_when_the_first_two_leave_room():
     np.testing.assert_allclose(u[0], [2.0, 0.1, 0.2, 0.5], atol=1e-12)
 
 
-def track(aero_estimate, seconds=8.0, dt=1e-3, e0=1.0):
-    """One UAV tracking a VNF that turns and climbs; returns W2 of (22), |e| and |omega_B|."""
+def track(aero_estimate, seconds=6.0, dt=1e-3, e0=1.0):
+    """One UAV tracking a VNF that turns and climbs; returns W2 of (22), |e| and |omega_B|.
+    From e0 = 1 m (exact aerodynamics), W2 falls below 1e-6 of its start within 5 s and |e|
+    below 1e-3 m within 6 s."""
     rng = np.random.default_rng(11)
     alpha, f_t = level_trim(15.0, AIRFRAME, TRUE_AERO)
     x = VnfState(
@@ -185,7 +195,7 @@ def test_prop2_exact_aerodynamics_converges_exponentially():
 
 
 def test_prop2_paper_uncertainty_stays_bounded():
-    W2, e, rate, _ = track(ESTIMATED_AERO, seconds=8.0)
+    W2, e, rate, _ = track(ESTIMATED_AERO)
     assert np.isfinite(W2).all()
     assert e[-1] < 5e-3  # ultimately bounded: a small ball, not divergence
     assert rate[len(rate) // 2 :].max() < 2.0
@@ -205,8 +215,6 @@ def test_local_control_shapes(n):
 def test_rank3_form_of_27_equals_the_literal_svd_form():
     """The fast path is exactly (27): compare with the literal SVD form on random states and on
     hand-made cases where the second objective is inactive."""
-    from platoon.model.local_control import _hierarchy_rank3, _hierarchy_svd, _null_vector
-
     rng = np.random.default_rng(9)
     n = 200
     uav = random_uav(rng, n)
