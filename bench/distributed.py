@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import statistics
 import sys
@@ -42,12 +43,15 @@ import time
 import timeit
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import psutil  # noqa: E402
-from platoon.common.cpu_budget import parse_summary  # noqa: E402
-from platoon.tools.supervisor import RunConfig, Supervisor  # noqa: E402
+import psutil
+from platoon.agent.core import agent_params, agent_step, initial_agent_state_of
+from platoon.common import wire
+from platoon.common.cpu_budget import parse_summary
+from platoon.leader.main import leader_message
+from platoon.model.operator import operator_from_config
+from platoon.model.scenario import load_scenario
+from platoon.tools.supervisor import RunConfig, Supervisor
+from platoon.world.core import initial_world_state_of, state_messages, world_measure, world_params
 
 CASES = {
     "chain-max": ("chain", "max"),
@@ -380,18 +384,6 @@ def probe(
 
 def breakdown(n: int = 25) -> dict:
     """One follower's tick in process: compute and serialisation [us]."""
-    from platoon.agent.core import agent_params, agent_step, initial_agent_state_of
-    from platoon.common import wire
-    from platoon.leader.main import leader_message
-    from platoon.model.operator import operator_from_config
-    from platoon.model.scenario import load_scenario
-    from platoon.world.core import (
-        initial_world_state_of,
-        state_messages,
-        world_measure,
-        world_params,
-    )
-
     sc = load_scenario("paper", [f"n_uavs={n}"])
     w, wp = initial_world_state_of(sc), world_params(sc)
     states = state_messages(world_measure(w, wp), 0, sc.dt)
@@ -438,8 +430,6 @@ def main() -> int:
     p.add_argument("--no-monitor", action="store_true", help="run without the Rerun monitor")
     args = p.parse_args()
     opts = {"pin": not args.no_pin, "monitor": not args.no_monitor}
-    import logging
-
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
     results: dict = {"cpu_count": os.cpu_count(), "cases": [], "probe": {}}
     print(

@@ -28,10 +28,12 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from platoon.model.scenario import load_scenario  # noqa: E402
+from platoon.common.router import free_port
+from platoon.common.zenoh_bus import ZenohBus
+from platoon.model.scenario import load_scenario
+from platoon.monitor.dashboard import Dashboard, recording_id
+from platoon.monitor.main import Monitor, config_from_scenario
+from platoon.monitor.replay import sim_messages
 
 
 def scenario(n: int, seconds: float):
@@ -39,10 +41,6 @@ def scenario(n: int, seconds: float):
 
 
 def cost(n: int, seconds: float, flush_ticks: int = 10) -> dict:
-    from platoon.monitor.dashboard import Dashboard, recording_id
-    from platoon.monitor.main import Monitor, config_from_scenario
-    from platoon.monitor.replay import sim_messages
-
     sc = scenario(n, seconds)
     ticks = list(sim_messages(sc, "bench"))
     with tempfile.TemporaryDirectory() as tmp:
@@ -91,8 +89,6 @@ def cost(n: int, seconds: float, flush_ticks: int = 10) -> dict:
 
 def publisher(pickle_path: str, endpoint: str, dt: float) -> None:
     """The child process: put every tick's messages at t0 + k dt (real time)."""
-    from platoon.common.zenoh_bus import ZenohBus
-
     with open(pickle_path, "rb") as f:
         ticks = pickle.load(f)
     with ZenohBus(endpoint) as bus:
@@ -125,8 +121,7 @@ def _cpu_s(pid: int) -> float:
 def _spawn(*argv: str) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, *argv],
-        cwd=ROOT,
-        env=os.environ | {"PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)},
+        env=os.environ | {"PYTHONUNBUFFERED": "1"},
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -168,9 +163,6 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def live(n: int, seconds: float) -> dict:
-    from platoon.common.router import free_port
-    from platoon.monitor.replay import sim_messages
-
     sc = scenario(n, seconds)
     run = "bench-live"
     ticks = [(tm.tick, tm.messages) for tm in sim_messages(sc, run)]

@@ -11,17 +11,14 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from platoon.model.scenario import load_scenario  # noqa: E402
-from platoon.tools.plots import plot_run  # noqa: E402
-from platoon.tools.simulation import run  # noqa: E402
-from platoon.tools.timeseries import write_timeseries  # noqa: E402
+from platoon.model.scenario import load_scenario
+from platoon.tools.plots import plot_run
+from platoon.tools.simulation import run
+from platoon.tools.timeseries import write_timeseries
 
 
 def timed(fn) -> float:
