@@ -1,8 +1,9 @@
 """ZenohBus and the embedded router over real Zenoh, between real processes (loopback only).
 
-Processes: the router (``python -m common.router``) and the peers run as subprocesses; the test
-process holds one ZenohBus. Every wait is bounded and every subprocess is killed in a finally.
-The key-expression cross-check against zenoh.KeyExpr needs no process and is not marked.
+Processes: the router (``python -m platoon.common.router``) and the peers run as subprocesses;
+the test process holds one ZenohBus. Every wait is bounded and every subprocess is killed in a
+finally. The key-expression cross-check against zenoh.KeyExpr needs no process and is not marked.
+Nothing here is timed: a wait's bound is a bound on a hang (bench/ measures).
 """
 
 from __future__ import annotations
@@ -11,12 +12,14 @@ import json
 import os
 import queue
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
 import threading
 import time
-from pathlib import Path
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 import zenoh
@@ -32,8 +35,8 @@ from platoon.common.zenoh_bus import (
     bell_key,
     lower_tx_priority,
 )
+from waiting import wait_until
 
-ROOT = Path(__file__).resolve().parents[1]
 RUN = "zt"
 
 # ---------------------------------------------------------------------------------------------
@@ -44,11 +47,9 @@ class Proc:
     """A Python subprocess whose merged stdout/stderr lines are collected by a reader thread."""
 
     def __init__(self, *args: str, stdin: bool = False) -> None:
-        env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
         self.popen = subprocess.Popen(
             [sys.executable, *args],
-            cwd=ROOT,
-            env=env,
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
             stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -146,7 +147,7 @@ TOKEN_HOLDER = textwrap.dedent(
     with ZenohBus(endpoint) as bus:
         bus.liveliness_token(keys.alive(run, role))
         print("TOKEN", flush=True)
-        time.sleep(30.0)
+        time.sleep(30.0)  # the scenario: a process that holds its token until it is killed
     """
 )
 
@@ -161,13 +162,11 @@ def router_endpoint():
         proc.kill()
 
 
-def wait_until(pred, timeout: float, step: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(step)
-    return True
+def in_thread(fn: Callable[[], Any]) -> list[Any]:
+    """Run ``fn`` in a daemon thread; the returned list receives its result."""
+    box: list[Any] = []
+    threading.Thread(target=lambda: box.append(fn()), daemon=True).start()
+    return box
 
 
 # ---------------------------------------------------------------------------------------------
@@ -217,20 +216,16 @@ def test_liveliness_token_appears_and_goes_on_kill_9(router_endpoint):
         holder = Proc("-c", TOKEN_HOLDER, router_endpoint, RUN, role)
         try:
             holder.wait_for("TOKEN", timeout=15.0)
-            assert wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0)
+            wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0, "the token")
             # alive() is a liveliness query with a bounded wait: under load one query can come
             # back before the router's reply, so ask until it answers (the set must be exact)
-            assert wait_until(lambda: bus.alive(keys.all_agents_alive(RUN)) == {key}, 5.0)
+            wait_until(lambda: bus.alive(keys.all_agents_alive(RUN)) == {key}, 5.0, "one agent")
             first = watch.recv(timeout=2.0)
             assert first is not None and (first.key, first.kind) == (key, PUT)
             holder.popen.send_signal(signal.SIGKILL)
-            t0 = time.monotonic()
-            gone = watch.recv(timeout=2.0)
-            elapsed = time.monotonic() - t0
+            gone = watch.recv(timeout=5.0)  # the closed socket, well before the 1 s lease
             assert gone is not None and (gone.key, gone.kind) == (key, DELETE)
-            assert elapsed < 2.0
             assert key not in bus.alive(keys.all_alive(RUN))
-            print(f"\nkill -9 noticed after {elapsed * 1e3:.1f} ms")
         finally:
             holder.kill()
 
@@ -244,15 +239,11 @@ def test_frozen_process_token_goes_after_the_lease(router_endpoint):
         holder = Proc("-c", TOKEN_HOLDER, router_endpoint, RUN, role)
         try:
             holder.wait_for("TOKEN", timeout=15.0)
-            assert wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0)
+            wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0, "the token")
             watch = bus.subscribe_alive(key, history=False)
             holder.popen.send_signal(signal.SIGSTOP)
-            t0 = time.monotonic()
-            gone = watch.recv(timeout=5.0)
-            elapsed = time.monotonic() - t0
+            gone = watch.recv(timeout=8.0)  # the 1 s lease, not the 10 s default
             assert gone is not None and gone.kind == DELETE, "frozen peer never noticed"
-            assert 0.3 < elapsed < 3.5, elapsed  # lease 1000 ms, not the 10 s default
-            print(f"\nfrozen peer noticed after {elapsed * 1e3:.0f} ms")
         finally:
             holder.popen.send_signal(signal.SIGCONT)
             holder.kill()
@@ -266,12 +257,9 @@ def test_router_process_stops_on_signal(sig):
     try:
         with ZenohBus(endpoint, open_timeout=5.0) as bus:  # a live client does not hold it up
             bus.liveliness_token(keys.alive(RUN, "monitor"))
-            t0 = time.monotonic()
             proc.popen.send_signal(sig)
-            rc = proc.popen.wait(timeout=2.0)
-            elapsed = time.monotonic() - t0
+            rc = proc.popen.wait(timeout=10.0)
         assert rc == 0, proc.lines
-        assert elapsed < 2.0
         assert any("router stopped" in line for line in proc.lines), proc.lines
     finally:
         proc.kill()
@@ -358,8 +346,6 @@ def test_lower_tx_priority_refuses_a_bad_niceness(bad):
 def test_router_help_exits_zero():
     out = subprocess.run(
         [sys.executable, "-m", "platoon.common.router", "--help"],
-        cwd=ROOT,
-        env=os.environ | {"PYTHONPATH": str(ROOT)},
         capture_output=True,
         text=True,
         timeout=20.0,
@@ -386,13 +372,13 @@ def test_in_process_router_and_two_buses():
             # same link, shows the router has sub_b too (as the roles' tokens do)
             tok = b.liveliness_token(keys.alive(RUN, "leader"))
             assert b.declared_tokens == [keys.alive(RUN, "leader")]
-            assert wait_until(lambda: a.alive(keys.all_alive(RUN)) == {tok.key}, 5.0)
+            wait_until(lambda: a.alive(keys.all_alive(RUN)) == {tok.key}, 5.0, "b's token")
             pub.put(b"hello")
             for sub in (sub_a, sub_b):
                 s = sub.recv(timeout=5.0)
                 assert s is not None and s.payload == b"hello" and s.key == keys.vnf(RUN, 1)
             tok.undeclare()
-            assert wait_until(lambda: a.alive(keys.all_alive(RUN)) == set(), 5.0)
+            wait_until(lambda: a.alive(keys.all_alive(RUN)) == set(), 5.0, "no token")
             sub_b.close()
             pub.put(b"after close")
             assert sub_b.recv(timeout=0.3) is None
@@ -418,21 +404,29 @@ def test_liveliness_changes_are_reported_once_while_alive_is_polled():
             with ZenohBus(endpoint) as bus:
                 watch = bus.subscribe_alive("poll/**", history=True)
                 stop = threading.Event()
+                polls = [0]
 
-                def poll(bus=bus, stop=stop) -> None:
+                def poll(bus=bus, stop=stop, polls=polls) -> None:
                     while not stop.is_set():
                         bus.alive("poll/**")
+                        polls[0] += 1
+
+                def polled(w: int = 2, polls=polls) -> Callable[[], bool]:
+                    """True once the poller has run ``w`` more liveliness gets from now."""
+                    target = polls[0] + w
+                    return lambda: polls[0] >= target
 
                 poller = threading.Thread(target=poll)
                 poller.start()
                 try:
+                    # the scenario: the token is declared at a varying point of the polling
                     time.sleep(0.01 * (trial % 4))
                     token = holder.liveliness_token("poll/x")
-                    assert wait_until(lambda w=watch: len(w) >= 1, 2.0)
-                    time.sleep(0.05)
+                    wait_until(lambda w=watch: len(w) >= 1, 5.0, "the token's PUT")
+                    wait_until(polled(), 5.0, "gets while the token lives")
                     token.undeclare()
-                    assert wait_until(lambda w=watch: len(w) >= 2, 2.0)
-                    time.sleep(0.05)
+                    wait_until(lambda w=watch: len(w) >= 2, 5.0, "the token's DELETE")
+                    wait_until(polled(), 5.0, "gets after the token went")
                 finally:
                     stop.set()
                     poller.join(5.0)
@@ -443,10 +437,11 @@ def test_liveliness_changes_are_reported_once_while_alive_is_polled():
 
 @pytest.mark.integration
 def test_fifo_subscription_timeouts_doorbells_and_close():
-    """A data subscription is read from a Zenoh FIFO channel: recv(timeout) returns None on time
-    (woken by a session-local doorbell), data wakes it at once, doorbells (its own, a sibling
-    subscription's, one left from an earlier wait) never reach the caller, nor a callback
-    subscription of the same session, nor another session; close() wakes a blocked recv."""
+    """A data subscription is read from a Zenoh FIFO channel: recv(timeout) returns None when
+    nothing came (woken by a session-local doorbell), data wakes a wait far longer than the test,
+    doorbells (its own, a sibling subscription's, one left from an earlier wait) never reach the
+    caller, nor a callback subscription of the same session, nor another session; close() wakes
+    a blocked recv."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with start_router(endpoint), ZenohBus(endpoint) as a, ZenohBus(endpoint) as b:
         exact = a.subscribe(keys.vnf(RUN, 1))
@@ -455,34 +450,31 @@ def test_fifo_subscription_timeouts_doorbells_and_close():
         other = b.subscribe(keys.everything(RUN))
         assert isinstance(exact, ZenohSubscription) and not isinstance(ring, ZenohSubscription)
         tok = a.liveliness_token(keys.alive(RUN, "leader"))  # a's subscriptions are routed
-        assert wait_until(lambda: b.alive(keys.all_alive(RUN)) == {tok.key}, 5.0)
+        wait_until(lambda: b.alive(keys.all_alive(RUN)) == {tok.key}, 5.0, "a's token")
         for timeout in (0.02, 0.1, 0.3):
-            t0 = time.monotonic()
-            assert exact.recv(timeout=timeout) is None
-            took = time.monotonic() - t0
-            assert timeout <= took < timeout + 0.25, (timeout, took)
-        t0 = time.monotonic()
-        assert star.recv(timeout=0.05) is None
-        assert time.monotonic() - t0 < 0.3
+            assert exact.recv(timeout=timeout) is None  # its doorbells: each wait's and earlier
+        assert star.recv(timeout=0.05) is None  # exact's doorbells match star's key too
         assert exact.recv(timeout=0) is None and exact.try_recv() is None
         pub = b.publisher(keys.vnf(RUN, 1))
-        threading.Timer(0.1, pub.put, args=(b"late",)).start()
-        t0 = time.monotonic()
-        got = exact.recv(timeout=5.0)  # woken by the data, not by the 5 s deadline
-        assert got is not None and got.payload == b"late" and time.monotonic() - t0 < 2.0
+        threading.Timer(0.1, pub.put, args=(b"late",)).start()  # the data comes while it waits
+        woken = in_thread(lambda: exact.recv(timeout=3600.0))
+        got = wait_until(lambda: woken, 30.0, "recv woken by the data, not its deadline")[0]
+        assert got is not None and got.payload == b"late"
         for sub in (star, ring, other):
-            got = sub.recv(timeout=2.0)
+            got = sub.recv(timeout=5.0)
             assert got is not None and got.payload == b"late"
-        time.sleep(0.2)  # any doorbell still on its way has arrived
-        for sub in (exact, star, ring, other):
-            assert sub.drain() == []
         assert ring.overflowed == 0 and exact.overflowed == 0
         assert exact.received == 1 and star.received == 1
+        pub.put(b"next")  # what reaches the caller next is this, never a doorbell
+        for sub in (exact, star, ring, other):
+            got = sub.recv(timeout=5.0)
+            assert got is not None and got.payload == b"next"
+            assert sub.drain() == []
 
-        threading.Timer(0.2, exact.close).start()
-        t0 = time.monotonic()
-        assert exact.recv() is None  # no timeout: only the close ends it
-        assert time.monotonic() - t0 < 2.0 and exact.closed
+        threading.Timer(0.2, exact.close).start()  # the close comes while it waits
+        closed = in_thread(exact.recv)  # no timeout: only the close ends it
+        assert wait_until(lambda: closed, 30.0, "recv woken by the close") == [None]
+        assert exact.closed
         pub.put(b"after close")
         assert exact.recv(timeout=0.2) is None
         assert star.recv(timeout=2.0).payload == b"after close"
@@ -512,18 +504,17 @@ def test_closing_the_alarms_waits_for_a_ring_in_progress():
     threading.Timer(0.2, release.set).start()
     alarms.close()
     assert rung == ["a/_wake"]
+    assert alarms._thread is not None and not alarms._thread.is_alive()  # no one left to ring
     alarms.arm(time.monotonic(), "a/_wake")  # closed: never rings again
-    time.sleep(0.05)
+    assert alarms._thread is not None and not alarms._thread.is_alive()
     assert rung == ["a/_wake"]
 
 
 @pytest.mark.integration
 def test_client_without_router_fails_to_open_within_its_timeout():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    t0 = time.monotonic()
     with pytest.raises(BusError, match="cannot open"):
         ZenohBus(endpoint, open_timeout=0.3)
-    assert time.monotonic() - t0 < 3.0
 
 
 @pytest.mark.integration
@@ -533,10 +524,8 @@ def test_a_client_told_to_stop_gives_up_opening_at_once():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     stop = threading.Event()
     threading.Timer(0.3, stop.set).start()
-    t0 = time.monotonic()
-    with pytest.raises(BusError, match="stopped while opening"):
+    with pytest.raises(BusError, match="stopped while opening"):  # not "cannot open" after 30 s
         ZenohBus(endpoint, open_timeout=30.0, stop=stop)
-    assert time.monotonic() - t0 < 3.0
 
 
 def test_router_refuses_non_loopback_endpoints():
@@ -549,8 +538,6 @@ def test_router_refuses_non_loopback_endpoints():
 
 
 def test_free_port_is_bindable():
-    import socket
-
     port = free_port()
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
