@@ -96,15 +96,17 @@ local layer uses the airframe state the link holds (the world is the clock: no d
 refusal (corrupt, duplicate, out-of-order, and garbage on the wire) is counted, logged and
 published as an EventMsg(kind="refused"); so are safe-flight entry and exit (kinds
 ``safe-flight``, ``safe-flight-exit``).
-Dead neighbours. A follower never stalls on a dead predecessor: once the world's tick k has
-started (its UavStateMsg(k) is in) it waits at most ``--input-deadline-ms`` (default 2 dt / factor
+Dead neighbours. A follower never stalls on a dead predecessor: once its link has delivered
+anything (before, the predecessor is still starting: the platoon's start, whose first batches
+run down the chain at once) and the world's tick k has started (its UavStateMsg(k) is in) it
+waits at most ``--input-deadline-ms`` (default 2 dt / factor
 at a paced run, ``--pace``; 1000 ms at pace max, half the world's default 2 s, so it still
 answers the world in time), and not at all if the world is already past tick k. Then it proceeds
 with what the link holds (EventMsg ``input-timeout``) and waits no more on that link until
 something arrives on it again (``input-resumed``): one deadline per outage, so it keeps the
 world's pace. Past the staleness limit it flies safe flight. Agent 1 holds the leader's last
-command as the simulation does (u_user of that tick); when its newest *physically received*
-command is older than the staleness limit (the leader process is gone; ``staleness_ticks`` of
+command as the simulation does (u_user of that tick); when its newest delivered command is
+older than the staleness limit (the leader process is gone; ``staleness_ticks`` of
 the faults file, else 100 ticks) it flies the forefront VNF in safe flight, holding s_ref, and
 resumes the forefront law when commands return. In a complete run every message arrives, so
 deadlines and this leader check never fire and the run stays the simulation's. Process faults
@@ -665,7 +667,7 @@ class AgentLoop:
             return world_at_k
         if self.ports.states.reached(k + 1):  # the world has finished tick k without us
             return True
-        if not self.wait.expired(k, world_at_k):
+        if not self.wait.expired(k, world_at_k and pred.reached(0)):  # a link that has spoken
             return False
         self.wait.silent = True
         self.result.input_timeouts += 1

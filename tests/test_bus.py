@@ -3,11 +3,14 @@ the key scheme of common/keys.py."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
+from dataclasses import replace
 
+import numpy as np
 import pytest
-from platoon.common import keys
+from platoon.common import keys, wire
 from platoon.common.bus import (
     DELETE,
     PUT,
@@ -20,6 +23,9 @@ from platoon.common.bus import (
     check_key_expr,
     includes,
 )
+from platoon.common.faulty_bus import FaultyBus
+from platoon.common.refusals import Refusals
+from platoon.model.faults import Faults, LinkFault, LinkReceiver
 
 # ---------------------------------------------------------------------------------------------
 # Key-expression matching
@@ -384,3 +390,96 @@ def test_keys_refuse_bad_indices(j):
 def test_keys_refuse_bad_roles(role):
     with pytest.raises(ValueError, match="role"):
         keys.alive("r", role)
+
+
+# ---------------------------------------------------------------------------------------------
+# The faulty bus: link faults at the seam, in the receiver's ticks
+
+RUN = "fb"
+
+
+def _faulty(faults: Faults | None, vnf_delay: int = 1) -> tuple[FaultyBus, Refusals, InMemoryHub]:
+    hub = InMemoryHub()
+    refusals = Refusals(source="t", log=logging.getLogger("t"))
+    bus = FaultyBus(hub.bus("rx"), faults=faults, run=RUN, dt=0.01, refusals=refusals,
+                    vnf_delay=vnf_delay)  # fmt: skip
+    return bus, refusals, hub
+
+
+def _vnf_msg(j: int, tick: int) -> wire.VnfMsg:
+    return wire.VnfMsg(j=j, tick=tick, t=0.01 * tick, p=np.zeros(3), R=np.eye(3), s=15.0,
+                       s_dot=0.0, w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0,
+                       theta=0.0)  # fmt: skip
+
+
+def _delivered(sub) -> list[int]:
+    return [m.tick for s in sub.drain() for m in wire.decode_many(s.payload, wire.VnfMsg)]
+
+
+def test_without_faults_a_subscription_delivers_as_it_receives_and_vouches_for_nothing():
+    bus, refusals, hub = _faulty(None)
+    sub = bus.subscribe(keys.vnf(RUN, 1))
+    hub.bus("tx").publisher(keys.vnf(RUN, 1)).put(wire.encode(_vnf_msg(1, 5)))
+    sub.release(0)  # nothing is held back
+    assert _delivered(sub) == [5] and sub.horizon(keys.vnf(RUN, 1)) is None
+    assert bus.declared_subscriptions == [keys.vnf(RUN, 1)] and refusals.total == 0
+
+
+def test_a_faulty_link_delivers_what_the_seeded_transform_accepts_tick_by_tick():
+    """Loss, delay with jitter, duplicates and reordering on vnf/1 (base delay 1): the newest
+    delivery at every tick is the tick model/faults.LinkReceiver holds, its refusals are the
+    receiver's, and a batch on the wire is split into its messages."""
+    rules = (LinkFault(links="vnf/1", loss=0.2, delay_ticks=1, jitter_ticks=2, duplicate=0.2,
+                       reorder=0.2),)  # fmt: skip
+    faults = Faults(seed=3, links=rules)
+    bus, refusals, hub = _faulty(faults)
+    sub = bus.subscribe(keys.vnf(RUN, 1))
+    pub = hub.bus("tx").publisher(keys.vnf(RUN, 1))
+    rx = LinkReceiver(link="vnf/1", rules=rules, seed=3, base_delay=1)
+    held, got, want = 0, [], []
+    for k in range(0, 200, 2):  # the sender puts two ticks per frame
+        pub.put(wire.encode_batch([_vnf_msg(1, k), _vnf_msg(1, k + 1)]))
+        for tick in (k, k + 1):
+            rx = rx.send(tick, 0.01)
+            assert sub.horizon(keys.vnf(RUN, 1)) in (None, k - 1, k + 1)
+            sub.release(tick)
+            assert sub.horizon(keys.vnf(RUN, 1)) == k + 1
+            ticks = _delivered(sub)
+            assert ticks == sorted(ticks) and all(t <= tick - 1 for t in ticks if t > 0)
+            held = ticks[-1] if ticks else held
+            rx, _, _ = rx.release(tick)
+            got.append(held)
+            want.append(rx.holding)
+    assert got == want and len(set(got)) < 150  # the faults bite
+    reasons = refusals.by_reason()
+    assert reasons == {"duplicate": rx.refused[1], "out-of-order": rx.refused[2]}
+    assert sum(reasons.values()) > 10
+
+
+def test_a_corrupt_delivery_is_refused_by_the_checksum_and_never_delivered():
+    faults = Faults(seed=1, links=(LinkFault(links="uav/*/state", corrupt=1.0),))
+    bus, refusals, hub = _faulty(faults)
+    key = keys.uav_state(RUN, 2)
+    sub = bus.subscribe(keys.everything(RUN))
+    hub.bus("tx").publisher(keys.events(RUN)).put(b"not a link: passes as it came")
+    state = wire.UavStateMsg(
+        j=2,
+        tick=0,
+        t=0.0,
+        p=np.zeros(3),
+        R=np.eye(3),
+        p_dot=np.zeros(3),
+        p_ddot=np.zeros(3),
+        f_t=1.0,
+        v_w=np.zeros(3),
+        v_w_dot=np.zeros(3),
+    )
+    hub.bus("tx").publisher(key).put(wire.encode(state))
+    sub.release(0)
+    out = sub.drain()
+    # the tick-0 message is held until the first acceptance: delivered once, as it was sent
+    assert [s.key for s in out] == [keys.events(RUN), key]
+    hub.bus("tx").publisher(key).put(wire.encode(replace(state, tick=1, t=0.01)))
+    sub.release(1)
+    assert sub.drain() == [] and refusals.by_reason() == {"corrupt": 2}
+    assert sub.horizon(key) == 1

@@ -67,6 +67,7 @@ from platoon.model.scenario import Scenario
 from platoon.world.core import (
     CommandHold,
     LateWindow,
+    Measured,
     WorldParams,
     WorldState,
     assemble_commands,
@@ -268,7 +269,7 @@ def wait_for_platoon(config: WorldConfig, ports: Ports, stop: threading.Event) -
 
 def publish_tick(
     k: int, state: WorldState, params: WorldParams, ports: Ports, result: WorldResult
-) -> object | None:
+) -> Measured | None:
     """TickMsg(k) and every UAV's UavStateMsg(k); the measurement, or None if the airframes
     diverged."""
     t = k * params.dt
@@ -311,8 +312,8 @@ def collect_commands(
         left = tick_deadline - now
         if not waiting or left <= 0:
             break
-        if in_grace:  # then for the live ones only
-            left = min(left, left_at + LEFT_GRACE_S - now)  # type: ignore[operator]
+        if left_at is not None and in_grace:  # then for the live ones only
+            left = min(left, left_at + LEFT_GRACE_S - now)
         commands.take(k, received, min(left, POLL_S))
         alive.update()
     missed = tuple(j for j in alive.agents.values() if not commands.reached(j, k))
@@ -387,7 +388,7 @@ def run_ticks(config: WorldConfig, params: WorldParams, ports: Ports, result: Wo
         cmd, _, hold = assemble_commands(hold, received)
         misses.report(k, k * params.dt, missed, ports, result)
         if k < params.n_ticks:
-            state = world_step(state, measured, cmd, params)  # type: ignore[arg-type]
+            state = world_step(state, measured, cmd, params)
 
 
 def main(
