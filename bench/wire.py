@@ -5,7 +5,7 @@ type, and of a batch of VnfMsgs (what an agent that runs ahead sends in one wake
 
 Each repetition times ``number`` calls of every case; the table shows the median over the
 repetitions. :func:`compare` takes several codec modules with the API of platoon.common.wire
-and interleaves them case by case, so that a change of the machine's load hits them alike.
+and interleaves them call by call of the same case, so that the machine's load hits them alike.
 """
 
 from __future__ import annotations
@@ -105,8 +105,9 @@ def compare(codecs: dict[str, ModuleType], repeat: int, number: int, batch: int)
     names = list(codecs)
     for r in range(repeat):
         for label in labels:
-            for name in names[r % len(names) :] + names[: r % len(names)]:  # rotate the order
-                for op, fn in zip(("encode", "decode"), by_codec[name][label], strict=True):
+            for i, op in enumerate(("encode", "decode")):
+                for name in names[r % len(names) :] + names[: r % len(names)]:  # rotate the order
+                    fn = by_codec[name][label][i]
                     times.setdefault((label, op, name), []).append(per_call_us(fn, number))
     head = "".join(f" {f'{op} {name}':>14}" for op in ("encode", "decode") for name in names)
     print(f"median us per call over {repeat} x {number} calls")

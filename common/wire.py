@@ -406,9 +406,10 @@ def _plain_map(msg: Message) -> dict[str, Any]:
         raise TypeError(f"not a wire message: {cls.__name__}")
     out = {"schema": SCHEMA_VERSION, "type": cls.TAG}  # every field checked, in order
     for name, kind, max_len in spec:
-        out[name] = _check_value(
-            kind, _plain(kind, getattr(msg, name), name), name, max_len, EncodeError
-        )
+        v = getattr(msg, name)
+        if kind != _TEXT:  # text is already plain
+            v = _plain(kind, v, name)
+        out[name] = _check_value(kind, v, name, max_len, EncodeError)
     return out
 
 
