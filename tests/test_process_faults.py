@@ -49,7 +49,12 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
     middle of the second lateral loop. The supervisor restarts it, it rejoins from its last
     VnfMsg, the platoon re-converges (the final window within the no-fault thresholds), and the
     UAVs ahead of it are not disturbed at all: they fly exactly the in-process simulation of the
-    same scenario and faults file (which runs no process fault)."""
+    same scenario and faults file (which runs no process fault).
+
+    The restart takes the supervisor's warm spare, so the outage is the rejoin (a fraction of a
+    second) even on a busy machine, where a cold start took seconds; at pace max the world runs
+    on meanwhile, and an outage past the follower's staleness limit (100 ticks) has it fly safe
+    flight while the rejoined VNF continues the turn."""
     shipped = Path(str(resources.files("platoon.model"))) / "fault_plans" / "kill-agent12.toml"
     code, m, out = run_with(tmp_path, shipped.read_text())
     assert code == 0
@@ -61,13 +66,16 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
     assert abs(fault["at_s"] - 30.0) <= 0.05  # executed at the world tick of t = 30 s
     log12 = "".join(p.read_text() for p in (out / "logs").glob("agent-12*"))
     assert "rejoins at tick" in log12, log12[-2000:]
+    # the restart is the warm spare (tools/spare.py): the outage is the rejoin, not a cold start
+    assert f"start (spare pid {agent12['restarts'][0]['pid']})" in log12, log12[-2000:]
     assert not m["diverged"]
     # re-converged: the final window within the no-fault thresholds of the paper scenario
     assert m["final"]["h_max"] < 1e-3 and m["final"]["e_max"] < 1e-3
     # the run is the in-process simulation of the same scenario and faults file (which runs no
     # process fault) up to the kill, for every UAV; the UAVs ahead of agent 12 stay exactly on
-    # it to the end; the ones from 12 on leave it at the kill (the fault was real) but their
-    # formation error stays far below a metre (nothing diverges meanwhile)
+    # it to the end; from 12 on the UAVs leave it at the kill (the fault was real: the world
+    # held UAV 12's commands while its agent was down; the VNFs its follower had received ahead
+    # carried the chain over the outage) but their formation error stays far below a metre
     sc = load_scenario("paper", ['information.pattern="previous-tick"'])
     ref = simulate(sc, faults=load_faults(shipped)).recording
     rec = read_timeseries(out / "timeseries.parquet")
@@ -77,7 +85,7 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
         got, want = getattr(rec, name), getattr(ref, name)
         np.testing.assert_allclose(got[:killed_at], want[:killed_at], rtol=0, atol=1e-9)
         np.testing.assert_allclose(got[:, :11], want[:, :11], rtol=0, atol=1e-9, err_msg=name)
-    left = np.abs(rec.vnf_p[killed_at:, 11:] - ref.vnf_p[killed_at:, 11:]).max()
+    left = np.abs(rec.uav_p[killed_at:, 11:] - ref.uav_p[killed_at:, 11:]).max()
     assert left > 1e-6
     assert np.linalg.norm(rec.h[killed_at:, 11:], axis=-1).max() < 0.5
 

@@ -233,8 +233,8 @@ def test_a_pinned_process_and_its_threads_run_on_its_cpu(tmp_path):
 
 def test_a_restart_becomes_the_warm_spare_and_runs_the_module_as_python_m_would(tmp_path):
     """Spares: the restarted process is the spare (its pid), runs ``python -m <argv>`` (here the
-    agent's --help, so its usage and exit status), its stderr in the role's log; taking the
-    spare starts the next one."""
+    agent's --help, so its usage and exit status), its stderr in the role's log; the next spare
+    is started once the restarted process is READY."""
     spares = Spares(child_env(), tmp_path)
     spares.start()
     spare = spares.take()
@@ -244,7 +244,11 @@ def test_a_restart_becomes_the_warm_spare_and_runs_the_module_as_python_m_would(
     try:
         proc.start(spare=spare)
         assert proc.pid == spare.pid
+        spares.refill([proc])
+        assert spares._spare is None or proc.ready.is_set()  # not while it is starting
         assert proc.wait(120.0) == 0
+        spares.refill([proc])
+        assert spares._spare is not None  # it has ended: nothing running is starting
         log = (tmp_path / "agent-1.log").read_text()
         assert f"start (spare pid {spare.pid})" in log and "stdout: usage:" in log, log
         assert "--rejoin" in log
@@ -258,6 +262,7 @@ def test_a_spare_that_gets_no_task_exits_0_and_close_ends_the_waiting_one(tmp_pa
     spares = Spares(child_env(), tmp_path)
     spares.start()
     spare = spares.take()
+    spares.refill([])
     successor = spares._spare
     spares.close()
     assert spare is not None and successor is not None
@@ -594,7 +599,8 @@ def _pid_of(run_id: str, role: str) -> int:
         except OSError:
             continue
         args = [a.decode(errors="replace") for a in argv]
-        if "-m" in args and args[args.index("-m") + 1 : args.index("-m") + 2] == [name]:
+        module = args[args.index("-m") + 1 : args.index("-m") + 2] if "-m" in args else []
+        if module == [f"platoon.{name}"]:
             if (not j or ("--id" in args and args[args.index("--id") + 1] == j)) and (
                 run_id in args
             ):

@@ -141,6 +141,7 @@ def supervise_agents(
     spares = Spares(env, log_dir)
     code = 1
     try:
+        spares.start()  # it loads while the agents start, not once the run is going
         for j in ids:
             spec = ProcessSpec(
                 role=f"agent/{j}",
@@ -159,8 +160,7 @@ def supervise_agents(
         if not stop.event.is_set():
             print("READY", flush=True)
             log.info("agents %s ready", ",".join(str(j) for j in ids))
-            spares.start()
-        code = _watch(procs, Restarter(policy, events.restart, spares), stop)
+        code = _watch(procs, Restarter(policy, events.restart, spares), spares, stop)
     finally:
         spares.close()
         events.close()
@@ -175,7 +175,9 @@ def supervise_agents(
     return code
 
 
-def _watch(procs: list[ManagedProcess], restarter: Restarter, stop: StopSignal) -> int:
+def _watch(
+    procs: list[ManagedProcess], restarter: Restarter, spares: Spares, stop: StopSignal
+) -> int:
     """Restart the agents that fail until every one has left (0) or one gave up (1), or a stop
     signal came (1)."""
     while not stop.event.is_set():
@@ -185,6 +187,7 @@ def _watch(procs: list[ManagedProcess], restarter: Restarter, stop: StopSignal) 
                 if rc is not None:
                     restarter.exited(p, rc)
         restarter.due(procs)
+        spares.refill(procs)
         if all(not p.running and p.restart_due is None for p in procs):
             gave_up = [p.role for p in procs if p.gave_up]
             if gave_up:

@@ -373,8 +373,9 @@ class Restarter:
 
 class Spares:
     """One warm spare of an agent (tools/spare.py) for restarts to take; the next one is started
-    as soon as one is taken. An agent's cold start costs it a second or so of CPU, which on a
-    busy machine takes many seconds of wall time (and at pace max many ticks of the world)."""
+    once the restarted process is ready. An agent's cold start costs it a second or so of CPU,
+    which on a busy machine takes many seconds of wall time (and at pace max many ticks of the
+    world)."""
 
     def __init__(self, env: dict[str, str], log_dir: Path | None) -> None:
         self.env = env
@@ -405,10 +406,15 @@ class Spares:
                 err.close()
 
     def take(self) -> subprocess.Popen | None:
-        """The waiting spare (None if there is none or it died), and a new one started."""
+        """The waiting spare (None if there is none or it died); ``refill`` starts the next."""
         spare, self._spare = self._spare, None
-        self.start()
         return spare if spare is not None and spare.poll() is None else None
+
+    def refill(self, procs: Sequence[ManagedProcess]) -> None:
+        """Start the next spare once every running process of ``procs`` is READY again (not
+        while a restarted one rejoins: the spare's loading would compete with it)."""
+        if self._spare is None and all(p.ready.is_set() for p in procs if p.running):
+            self.start()
 
     def close(self) -> None:
         """End the waiting spare: SIGKILL (it has nothing to save), reaped."""

@@ -304,6 +304,7 @@ class Supervisor:
         log.info("run %s: %s, %d UAVs, %d ticks, %s, pace %s -> %s", self.run_id, sc.name,
                  sc.n_uavs, sc.n_ticks, sc.information.pattern, cfg.pace, self.out)  # fmt: skip
         prepare_kernel()
+        self.spares.start()  # it loads while the roles start, not once the world runs
         if self.endpoint is None:
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
             self.router = self._spawn(self._router_spec())
@@ -329,7 +330,6 @@ class Supervisor:
         if missing:
             return self._fail(not_ready(missing, cfg.start_timeout_s))
         log.info("all %d processes ready", len(self.group.procs))
-        self.spares.start()  # now, not to slow the others' start
         self.status = "running"
         return self._supervise()
 
@@ -420,6 +420,7 @@ class Supervisor:
                 if code is not None:
                     restarter.exited(p, code)
         restarter.due(restartable)
+        self.spares.refill(self.agents)
 
     def _finish(self) -> int:
         """After the run: the monitor finishes its file; the leader and agents leave on the end
