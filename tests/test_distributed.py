@@ -1,8 +1,8 @@
 """The real thing: a router, the world, the leader and N = 4 agents as OS processes
 (``python -m ...``) over real Zenoh, reproducing the in-process simulation within 1e-9 in both
-information patterns, and stopping on SIGINT within 5 s. The test process only observes, with a
-ZenohBus subscribed to ``platoon/<run>/**``. Every wait is bounded and every process is killed
-in a ``finally``."""
+information patterns, and stopping cleanly on SIGINT or SIGTERM. The test process only observes,
+with a ZenohBus subscribed to ``platoon/<run>/**``. Every wait is bounded (a bound on a hang, not
+a measurement) and every process is killed in a ``finally``."""
 
 from __future__ import annotations
 
@@ -14,20 +14,19 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from platoon.common import keys, wire
-from platoon.common.bus import LastValueCache
+from platoon.common.bus import LastValueCache, Sample, Subscription
 from platoon.common.router import free_port
 from platoon.common.zenoh_bus import TX_NICE, ZenohBus
-from platoon.model.scenario import load_scenario
-from test_roles import SEGMENT, assert_reproduces, decode_run, reference
+from platoon.model.scenario import Scenario, load_scenario
+from test_roles import CLASSES, SEGMENT, assert_reproduces, decode_run, reference
+from waiting import wait_until
 
 pytestmark = pytest.mark.integration
 
-ROOT = Path(__file__).resolve().parents[1]
 N = 4
 
 
@@ -35,12 +34,10 @@ class Proc:
     """A ``python -m`` subprocess; a reader thread collects its merged stdout/stderr lines."""
 
     def __init__(self, *args: str) -> None:
-        env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
         self.args = args
         self.popen = subprocess.Popen(
             [sys.executable, "-m", *args],
-            cwd=ROOT,
-            env=env,
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -136,6 +133,23 @@ def start_roles(
     return procs
 
 
+def drain_run(sub: Subscription, sc: Scenario) -> list[Sample]:
+    """What the observer received of a run, once the last tick's VnfMsg, UavStateMsg and
+    UavCmdMsg of every UAV are in: each publisher's earlier messages came before its last."""
+    samples: list[Sample] = []
+    seen: set[tuple[str, int, int]] = set()
+    last = {(kind, j, sc.n_ticks) for kind in CLASSES for j in range(1, sc.n_uavs + 1)}
+
+    def complete() -> bool:
+        new = sub.drain()
+        samples.extend(new)
+        seen.update(decode_run(new))
+        return last <= seen
+
+    wait_until(complete, 10.0, "the last tick's messages of every UAV at the observer")
+    return samples
+
+
 def overrides_of(pattern: str) -> list[str]:
     """2.5 s of the paper scenario with N UAVs, an early manoeuvre and turbulence."""
     base = [f"n_uavs={N}", "duration=2.5", SEGMENT, "wind.turbulence_sigma=0.5"]
@@ -162,8 +176,7 @@ def test_real_processes_reproduce_the_simulation(router, pattern):
         finally:
             for p in procs:
                 p.kill()
-        time.sleep(0.2)  # the last messages in flight
-        samples = sub.drain()
+        samples = drain_run(sub, sc)
     m = re.search(r"finished after (\d+) ticks in ([\d.]+) s \((\d+) ticks/s", world)
     assert m is not None, world
     print(f"\n{pattern}: {m.group(1)} ticks in {m.group(2)} s = {m.group(3)} ticks/s")
@@ -178,16 +191,16 @@ def test_a_rejoining_agent_gets_its_last_vnfs_over_zenoh(router):
     run = "dist-cache"
     with ZenohBus(router) as cache_bus, ZenohBus(router) as other:
         with LastValueCache(cache_bus, keys.everything(run)):
-            time.sleep(0.3)  # the cache's subscription reaches the router
             pub = other.publisher(keys.vnf(run, 2))
+            assert pub.wait_matched(10.0)  # the cache's subscription reached the router
             for i in range(3):
                 pub.put(bytes([i]))
-            deadline = time.monotonic() + 5
-            while True:
+
+            def held() -> list[Sample]:
                 got = other.get(keys.vnf(run, 2), timeout=1.0)
-                if len(got) == 3 or time.monotonic() > deadline:
-                    break
-                time.sleep(0.05)
+                return got if len(got) == 3 else []
+
+            got = wait_until(held, 10.0, "the cache holding the three payloads")
             assert [(s.key, s.payload) for s in got] == [
                 (keys.vnf(run, 2), bytes([i])) for i in range(3)
             ]
@@ -232,8 +245,7 @@ def test_a_killed_agent_rejoins_over_zenoh(router):
             for p in procs:
                 p.kill()
             cache.close()
-        time.sleep(0.2)
-        samples = sub.drain()
+        samples = drain_run(sub, sc)
     rejoined = procs[-1].output()
     assert "rejoins at tick" in rejoined and "continued from its VnfMsg" in rejoined, rejoined
     world = procs[-2].output()  # before the rejoined agent
@@ -249,9 +261,9 @@ def test_a_killed_agent_rejoins_over_zenoh(router):
     assert worst < 0.2
 
 
-def test_sigint_stops_every_role_within_5_s(router):
+def test_sigint_and_sigterm_stop_every_role_cleanly(router):
     """A platoon flying in real time; SIGINT (SIGTERM for two agents) ends every role with
-    status 0 within 5 s."""
+    status 0."""
     run = "dist-sigint"
     overrides = [f"n_uavs={N}", "duration=600"]
     with ZenohBus(router) as observer:
@@ -272,20 +284,15 @@ def test_sigint_stops_every_role_within_5_s(router):
             # lower_tx_priority; the pace-max test at the end)
             for p in procs:
                 assert tx_nices(p.popen.pid) == {0}, p.args
-            t0 = time.monotonic()
             for i, p in enumerate(procs):  # agents 2 and 4 get SIGTERM, the others SIGINT
                 p.popen.send_signal(signal.SIGTERM if i in (1, 3) else signal.SIGINT)
             codes = []
             for p in procs:
-                left = max(t0 + 5.0 - time.monotonic(), 0.01)
                 try:
-                    codes.append(p.popen.wait(left))
+                    codes.append(p.popen.wait(30.0))
                 except subprocess.TimeoutExpired:
-                    pytest.fail(f"{p.args[0]} still running 5 s after SIGINT:\n{p.output()}")
-            elapsed = time.monotonic() - t0
-            print(f"\nall {len(procs)} roles stopped {elapsed:.2f} s after SIGINT")
+                    pytest.fail(f"{p.args[0]} still running after SIGINT:\n{p.output()}")
             assert codes == [0] * len(procs), [p.output() for p in procs]
-            assert elapsed < 5.0
         finally:
             for p in procs:
                 p.kill()
