@@ -504,8 +504,8 @@ def test_a_killed_supervisor_leaves_no_process_behind(tmp_path):
     try:
         wait_world_ready(proc, out)
         children = _children_of(proc.pid)
-        # router, recorder, monitor, world, leader, 3 agents
-        assert len(children) == 8, children
+        # router, recorder, monitor, world, leader, 3 agents and the agents' spare
+        assert len(children) == 9, children
         os.kill(proc.pid, signal.SIGKILL)
         proc.communicate(timeout=10)
 
