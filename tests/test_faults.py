@@ -128,6 +128,7 @@ def test_paper_delay_and_loss_hold_bounded_propagate_better():
     assert prop["final"]["h_max"] * 5 <= hold["final"]["h_max"]
 
 
+@pytest.mark.slow
 def test_staleness_limit_sends_followers_to_safe_flight_and_back():
     """A VNF link frozen for 3 s: its follower flies level, then rejoins when data returns."""
     sc = load_scenario(
