@@ -6,6 +6,7 @@ or inside a function."""
 from __future__ import annotations
 
 import ast
+import functools
 import tomllib
 from pathlib import Path
 
@@ -35,9 +36,14 @@ def _modules() -> dict[str, Path]:
     return out
 
 
+@functools.cache
+def _parse(path: Path) -> ast.Module:
+    return ast.parse(path.read_text(), filename=str(path))
+
+
 def _imports(module: str, path: Path) -> set[str]:
     """Every module name this file imports (absolute, resolved for relative imports)."""
-    tree = ast.parse(path.read_text(), filename=str(path))
+    tree = _parse(path)
     pkg = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
     names: set[str] = set()
     for node in ast.walk(tree):
@@ -58,7 +64,7 @@ def _run_modules(path: Path) -> set[str]:
     """Every module the file starts as ``python -m <module>``: a string after a "-m" string in
     a list, a tuple or a call's arguments."""
     out = set()
-    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+    for node in ast.walk(_parse(path)):
         if isinstance(node, ast.List | ast.Tuple):
             items = node.elts
         elif isinstance(node, ast.Call):
