@@ -1,7 +1,7 @@
 """Agent j's per-tick mathematics: VNF N_j (Sec. II; agent 1: the forefront VNF N_1 of Sec. IV)
 and UAV j's local controller (Sec. III), as pure functions of explicit state.
 
-The numbers are those of the in-process reference, tools/simulation.py, computed for one row:
+The numbers are those of the per-tick model, model/tick.py, computed for one row:
 the same functions (``leader_update``, ``twist_rate`` / ``speed_rate`` / ``chain_coefficient``,
 ``follower_update``, ``jerk``, ``local_control``, ``model.vnf.step``) in the same order and the
 same arithmetic form, so an agent reproduces the simulation's VNF and the command of its UAV.
@@ -10,7 +10,7 @@ simulation, one here) can differ by an ulp, which the closed loop carries to abo
 a few hundred ticks (tests/test_roles.py checks 1e-9).
 
 Information pattern (``scenario.information``; docs/CONVENTIONS.md, "Information patterns";
-tools/simulation.py docstring). ``lag = (1 if previous-tick else 0) + link_delay_ticks``. At tick
+model/tick.py docstring). ``lag = (1 if previous-tick else 0) + link_delay_ticks``. At tick
 k follower j uses its predecessor's VnfMsg of tick ``needed = max(k - lag, 0)``:
 
     age 0 (chain, and tick 0 of every pattern)

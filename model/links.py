@@ -4,7 +4,7 @@ Each family of links (the VNF links ``vnf/j``, the commands ``uav/j/cmd``, the m
 ``uav/j/state``, the leader's ``leader/cmd``) has one receiving end per receiver. A link without
 fault rules is ideal: at tick k its receiver holds the message of tick max(k - base_delay, 0).
 A link with rules runs the seeded transform of model/faults.py, exactly as the distributed
-runtime's transport shell does, so a faulty run is the same in both.
+runtime's faulty bus does (common/faulty_bus.py), so a faulty run is the same in both.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The world's per-tick mathematics: every airframe (19)-(20) with the true aerodynamics and the
-wind, as pure functions of explicit state, exactly as tools/simulation.step does it.
+wind, as pure functions of explicit state, exactly as model.tick.step does it.
 
-Tick k (tools/simulation.py): the wind (v_w, v_w_dot) at tick k, the measurement of every
+Tick k (model/tick.py): the wind (v_w, v_w_dot) at tick k, the measurement of every
 airframe (model.dynamics.measure: the ideal accelerometer p_ddot of (19) at the tick-k state),
 then, once the commands of tick k are known, the explicit-Euler airframe step with that measured
 p_ddot and the wind step.

@@ -5,7 +5,7 @@
                     [--pace max|realtime|Nx] [--deadline-ms MS] [--start-timeout S]
                     [--faults NAME_OR_PATH] [--log-level L]
 
-Tick k (the semantics of tools/simulation.step, world/core.py):
+Tick k (the semantics of model.tick.step, world/core.py):
     1. (paced runs) sleep until t0 + k dt / factor;
     2. publish TickMsg(k) on ``platoon/<run>/world/tick`` and the measured UavStateMsg(k) of every
        UAV j on ``platoon/<run>/uav/<j>/state``;
