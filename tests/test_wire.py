@@ -438,24 +438,28 @@ def check_decode_total(data: bytes) -> None:
 fuzz = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
+@pytest.mark.slow
 @fuzz
 @given(st.binary(max_size=600))
 def test_fuzz_random_bytes(data):
     check_decode_total(data)
 
 
+@pytest.mark.slow
 @fuzz
 @given(st.dictionaries(st.sampled_from(FIELD_NAMES) | st.text(max_size=6), msgpack_value))
 def test_fuzz_random_maps(d):
     check_decode_total(pack(d))
 
 
+@pytest.mark.slow
 @fuzz
 @given(msgpack_value)
 def test_fuzz_random_structures(v):
     check_decode_total(pack(v))
 
 
+@pytest.mark.slow
 @fuzz
 @given(
     which=st.integers(0, len(sample_messages()) - 1),
@@ -479,6 +483,7 @@ def test_fuzz_mutated_valid_messages(which, data):
     check_decode_total(pack(d))
 
 
+@pytest.mark.slow
 @fuzz
 @given(data=st.binary(min_size=1, max_size=40), cut=st.integers(0, 400))
 def test_fuzz_truncated_and_spliced(data, cut):
@@ -536,6 +541,7 @@ def test_fast_path_takes_every_valid_message_without_text(msg):
     assert same(outcome(decode, encode(msg)), checking_path(decode, encode(msg)))
 
 
+@pytest.mark.slow
 @fuzz
 @given(which=st.integers(0, len(sample_messages()) - 1), data=st.data())
 def test_fast_path_decodes_exactly_as_the_checking_path(which, data):
@@ -577,6 +583,7 @@ odd_values = st.sampled_from(
 )
 
 
+@pytest.mark.slow
 @fuzz
 @given(which=st.integers(0, len(sample_messages()) - 2), data=st.data())
 def test_fast_path_encodes_exactly_as_the_checking_path(which, data):
@@ -732,6 +739,7 @@ def test_encode_batch_refuses_what_decode_many_would():
     assert len(wire.encode_batch([long] * 4)) <= MAX_PAYLOAD
 
 
+@pytest.mark.slow
 @fuzz
 @given(which=st.integers(0, 2), data=st.data())
 def test_fuzz_mutated_batches(which, data):
