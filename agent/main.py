@@ -733,7 +733,8 @@ def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threadi
     reaches us with the predecessor's tick-k message."""
     run, j, name = config.run, config.j, keys.agent_role(config.j)
     faulty = config.faults is not None
-    refusals = Refusals(source=name, log=log, publish_every=faulty)
+    events = bus.publisher(keys.events(run)) if faulty else None
+    refusals = Refusals(source=name, log=log, events=events, publish_every=faulty)
     links = FaultyBus(
         bus, faults=config.faults, run=run, dt=params.dt, refusals=refusals, vnf_delay=params.lag
     )
@@ -756,14 +757,12 @@ def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threadi
     states = Inlet(
         links.subscribe(state_key), state_key, UavStateMsg, state_guard, refusals, budget, params.dt
     )
-    vnf_pub, cmd_pub = bus.publisher(keys.vnf(run, j)), bus.publisher(keys.uav_cmd(run, j))
-    refusals.events = bus.publisher(keys.events(run)) if faulty else None
     return Ports(
         pred=pred,
         states=states,
-        vnf_pub=vnf_pub,
-        cmd_pub=cmd_pub,
-        events=refusals.events,
+        vnf_pub=bus.publisher(keys.vnf(run, j)),
+        cmd_pub=bus.publisher(keys.uav_cmd(run, j)),
+        events=events,
         outbox=Outbox(name, budget, stop),
         budget=budget,
         refusals=refusals,

@@ -179,9 +179,10 @@ class CommandInlet:
         *,
         any_age: bool,
     ) -> None:
-        self.sub, self.run, self.refusals, self.dt = sub, run, refusals, dt
+        self.sub, self.refusals, self.dt = sub, refusals, dt
         age = NO_AGE_LIMIT if any_age else 0  # a faulty link delivers old commands too
         self.guards = {j: LinkGuard(sender=j, max_age_ticks=age) for j in range(1, n + 1)}
+        self.keys = {j: keys.uav_cmd(run, j) for j in range(1, n + 1)}
 
     def take(self, k: int, received: dict[int, UavCmdMsg], timeout: float) -> None:
         """What is delivered (waiting up to timeout for the first) into ``received``."""
@@ -217,8 +218,10 @@ class CommandInlet:
 
     def reached(self, j: int, k: int) -> bool:
         last = self.guards[j].last_tick
-        horizon = self.sub.horizon(keys.uav_cmd(self.run, j))
-        return (last is not None and last >= k) or (horizon is not None and horizon >= k)
+        if last is not None and last >= k:
+            return True
+        horizon = self.sub.horizon(self.keys[j])
+        return horizon is not None and horizon >= k
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
