@@ -1,10 +1,11 @@
-"""The distributed runtime applies the same seeded link faults as the simulation (issue 5):
-with a faults file the roles subscribe through a faulty bus that runs every receiving link
-through its transform (common.faulty_bus.FaultyBus), so a faulty platoon of threads on the
-in-memory bus, and of real processes over real Zenoh, reproduces tools.simulation.run(..., faults=...) within 1e-9, with
-the same refusals; corrupted messages are really corrupted, refused by the CRC32 check and
-counted, and no role crashes; a dead predecessor or a dead leader never stalls a follower, which
-holds, then flies safe flight. Also the command lines (``--faults``, ``platoon sim --faults``)."""
+"""The distributed runtime applies the same seeded link faults as the simulation: with a
+faults file the roles subscribe through a faulty bus that runs every receiving link through its
+transform (common.faulty_bus.FaultyBus), so a faulty platoon of threads on the in-memory bus,
+and of real processes over real Zenoh, reproduces tools.simulation.run(..., faults=...) within
+1e-9, with the same refusals; corrupted messages are really corrupted, refused by the CRC32
+check and counted, and no role crashes; a dead predecessor or a dead leader never stalls a
+follower, which holds, then flies safe flight. Also the command lines (``--faults``,
+``platoon sim --faults``)."""
 
 from __future__ import annotations
 
@@ -24,6 +25,8 @@ from platoon.common.bus import InMemoryHub, LastValueCache
 from platoon.common.command_line import faults_from_args, resolve_faults_path, shipped_faults
 from platoon.common.faulty_bus import FaultyBus, corrupt_payload, link_name
 from platoon.common.refusals import Refusals
+from platoon.common.router import free_port
+from platoon.common.zenoh_bus import ZenohBus
 from platoon.leader.main import LeaderConfig
 from platoon.leader.main import main as leader_main
 from platoon.model.faults import Faults, LinkFault, LinkReceiver, ReceiverPolicy, load_faults
@@ -34,6 +37,7 @@ from platoon.tools.simulation import run as sim_run
 from platoon.world.__main__ import build_parser as world_parser
 from platoon.world.main import WorldConfig
 from platoon.world.main import main as world_main
+from test_distributed import N, Proc, overrides_of
 from test_roles import RUN, Platoon, Reference, decode_run, deviation, scenario
 
 TOL = 1e-9
@@ -519,10 +523,6 @@ def test_real_processes_with_loss_and_corruption_reproduce_the_simulation(tmp_pa
     loss and 15 % corruption on every VNF link, previous-tick with hold. Every message equals
     the faulty simulation's within 1e-9; the agents refuse exactly the corrupt deliveries the
     simulation counts, and publish each as an event."""
-    from platoon.common.router import free_port
-    from platoon.common.zenoh_bus import ZenohBus
-    from test_distributed import N, Proc, overrides_of
-
     path = tmp_path / "faults.toml"
     path.write_text(
         'seed = 21\n[[link]]\nlinks = "vnf/*"\nloss = 0.2\ncorrupt = 0.15\n'
