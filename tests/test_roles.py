@@ -555,6 +555,7 @@ def test_a_silent_agent_is_held_counted_and_the_world_finishes():
         assert max(deviation(seen[(keys.VNF, j, k)][0], ref) for k in range(sc.n_ticks + 1)) <= TOL
 
 
+@pytest.mark.slow
 def test_a_live_agent_that_keeps_missing_is_reported_as_overload():
     """An agent that is alive but never answers in time (as on a machine too slow for the pace)
     makes 1 in 5 commands late: past 10 % over 100 ticks the world warns, once, with the way
@@ -683,6 +684,7 @@ def test_the_world_gives_up_without_its_agents():
 # Rejoin
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pattern", ["chain", "previous-tick+predictor"])
 def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
     sc = scenario(*PATTERNS[pattern], duration=2.0)

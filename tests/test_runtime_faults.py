@@ -318,6 +318,7 @@ def test_corrupted_messages_are_refused_counted_published_and_nothing_crashes():
 # Dead neighbours
 
 
+@pytest.mark.slow
 def test_a_dead_predecessor_and_a_dead_leader_never_stall_the_platoon():
     """Agent 3 and the leader stop at tick 100: agent 4 and agent 1 wait one input deadline,
     then go on with what they hold, and fly safe flight past the staleness limit (level,
