@@ -37,6 +37,7 @@ from platoon.world.__main__ import cli as world_cli
 from platoon.world.core import CommandHold, assemble_commands, zero_hold
 from platoon.world.main import WorldConfig, parse_pace
 from platoon.world.main import main as world_main
+from waiting import wait_until
 
 RUN = "roles"
 TOL = 1e-9
@@ -433,7 +434,7 @@ class Injector:
                         continue
                     self._garbage(s.key, s.payload, older.get(s.key))
                     older[s.key] = s.payload
-                if idle:
+                if idle:  # a poll interval, not a wait for anything
                     time.sleep(0.0002)
 
     def real(self, samples: list[Sample]) -> list[Sample]:
@@ -602,7 +603,7 @@ def test_a_paced_world_gives_the_start_its_time():
                 k = wire.decode(s.payload, wire.UavStateMsg).tick
                 arrived.append(time.monotonic())
                 if k == 0:
-                    time.sleep(0.3)
+                    time.sleep(0.3)  # the scenario: a slow start, late with its first command
                 pub.put(wire.encode(wire.UavCmdMsg(j=1, tick=k, f_t_dot=0.0, omega_B=np.zeros(3))))
                 if k == sc.n_ticks:
                     return
@@ -622,15 +623,14 @@ def test_a_paced_world_gives_the_start_its_time():
 
 
 def test_a_dead_agent_is_not_waited_for():
-    """An agent whose token is gone costs no deadline: a 5 s deadline, 31 ticks, well under 5 s."""
+    """An agent whose token is gone costs no deadline: with a deadline of an hour, the world's
+    31 ticks end (run_platoon's join bounds a hang) with the gone agent's commands held."""
     sc = scenario(duration=0.3)
     n = sc.n_uavs
     hub = InMemoryHub()
     zombie, _ = _zombie(hub, n, answer_until=5, leave_at=5, cmd=(0.0, np.zeros(3)))
-    world = WorldConfig(scenario=sc, run=RUN, deadline_s=5.0, start_timeout_s=10)
-    t0 = time.monotonic()
+    world = WorldConfig(scenario=sc, run=RUN, deadline_s=3600.0, start_timeout_s=10)
     p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
-    assert time.monotonic() - t0 < 4.0
     result = p.results["world"]
     assert result.completed and result.misses == {n: sc.n_ticks + 1 - 5}
     zombie.join(2.0)
@@ -656,7 +656,7 @@ def test_a_command_that_comes_after_its_agents_token_is_taken():
                 msg = wire.UavCmdMsg(j=n, tick=k, f_t_dot=0.0, omega_B=np.zeros(3))
                 if k == last:
                     token.undeclare()  # gone first ...
-                    time.sleep(0.01)
+                    time.sleep(0.01)  # (the scenario: the withdrawal overtakes the command)
                 pub.put(wire.encode(msg))  # ... its last command after
                 if k == last:
                     return
@@ -707,7 +707,7 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
         p.join("agent/3", 2.0)
         crashed_at = p.results["agent/3"].ticks - 1
         published = max(wire.decode_many(s.payload, wire.VnfMsg)[-1].tick for s in vnf3.drain())
-        time.sleep(0.02)
+        time.sleep(0.02)  # the outage: agent 3 is down a moment before its restart
         cfg = AgentConfig(scenario=sc, run=RUN, j=3, rejoin=True)
         p.start("agent/3+", agent_main, cfg)
         p.join("world", 30.0)
@@ -755,20 +755,22 @@ def _position_deviation(msg, ref: Reference) -> float:
 # Stopping
 
 
-def test_every_role_stops_within_a_second():
+def test_every_role_stops_mid_flight_when_asked():
+    """Stop set mid-flight (a 60 s run at real-time pace): every role returns its result, and
+    the world says it did not complete. (How fast they stop is bench/ material; the join's
+    bound is a bound on a hang.)"""
     sc = scenario(duration=60.0)
     p = start_platoon(sc, world=WorldConfig(scenario=sc, run=RUN, pace=1.0, start_timeout_s=10))
     try:
-        deadline = time.monotonic() + 10
-        while not any(s.key.endswith("/vnf/5") for s in p.observed.drain()):
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
-        t0 = time.monotonic()
+        wait_until(
+            lambda: any(s.key.endswith("/vnf/5") for s in p.observed.drain()),
+            10.0,
+            "the last agent's first VnfMsg",
+        )
         for stop in p.stops.values():
             stop.set()
         for name in p.threads:
-            p.join(name, 1.0)
-        assert time.monotonic() - t0 < 1.0
+            p.join(name, 10.0)
         assert not p.results["world"].completed
     finally:
         p.stop_all()
@@ -888,13 +890,10 @@ def test_last_value_cache_answers_gets():
     a, b = hub.bus("a"), hub.bus("b")
     cache = LastValueCache(a, keys.everything(RUN), exclude=[keys.all_uav_states(RUN)], depth=2)
     pub = b.publisher(keys.vnf(RUN, 2))
+    b.publisher(keys.uav_state(RUN, 2)).put(b"s")  # excluded; the cache sees it before the VNFs
     for i in range(3):
         pub.put(bytes([i]))
-    b.publisher(keys.uav_state(RUN, 2)).put(b"s")
-    deadline = time.monotonic() + 2
-    while cache.latest(keys.vnf(RUN, 2)) != bytes([2]) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(0.05)
+    wait_until(lambda: cache.latest(keys.vnf(RUN, 2)) == bytes([2]), 2.0, "the cache's VNFs")
     last_two = [Sample(keys.vnf(RUN, 2), bytes([1])), Sample(keys.vnf(RUN, 2), bytes([2]))]
     assert b.get(keys.vnf(RUN, 2)) == last_two
     assert b.get(keys.all_vnfs(RUN)) == last_two

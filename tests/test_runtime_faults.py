@@ -39,6 +39,7 @@ from platoon.world.main import WorldConfig
 from platoon.world.main import main as world_main
 from test_distributed import N, Proc, overrides_of
 from test_roles import RUN, Platoon, Reference, decode_run, deviation, scenario
+from waiting import wait_until
 
 TOL = 1e-9
 STALE = "information.pattern=previous-tick"
@@ -336,7 +337,6 @@ def test_a_dead_predecessor_and_a_dead_leader_never_stall_the_platoon():
     p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
     world = WorldConfig(scenario=sc, run=RUN, start_timeout_s=10, faults=faults, deadline_s=0.5)
     p.start("world", world_main, world)
-    t0 = time.monotonic()
     try:
         while True:
             s = watch.recv(timeout=10.0)
@@ -350,13 +350,12 @@ def test_a_dead_predecessor_and_a_dead_leader_never_stall_the_platoon():
             p.join(name, 5.0)
     finally:
         p.stop_all()
-    elapsed = time.monotonic() - t0
     assert not p.errors
     assert p.results["world"].completed and 3 in p.results["world"].misses
     a1, a4 = p.results["agent/1"], p.results["agent/4"]
     assert a1.completed and a4.completed and p.results["agent/5"].completed
     # one deadline per outage, not one per tick: 200 ticks without inputs cost 0.2 s, not 40 s
-    assert a1.input_timeouts == 1 and a4.input_timeouts == 1 and elapsed < 20
+    assert a1.input_timeouts == 1 and a4.input_timeouts == 1
     samples = p.observed.drain()
     last = {  # the last tick each dead sender published
         "agent/1": max(_ticks(samples, keys.leader_cmd(RUN), wire.LeaderCmdMsg)),
@@ -412,7 +411,7 @@ def test_a_crashed_agent_rejoins_a_faulty_platoon():
                 break
         p.stops["agent/3"].set()
         p.join("agent/3", 2.0)
-        time.sleep(0.1)
+        time.sleep(0.1)  # the outage: agent 3 is down a moment before its restart
         cfg = AgentConfig(
             scenario=sc, run=RUN, j=3, rejoin=True, faults=faults, input_deadline_s=0.1
         )
@@ -559,8 +558,16 @@ def test_real_processes_with_loss_and_corruption_reproduce_the_simulation(tmp_pa
                 p.wait_for("READY", deadline)
             for p in roles:
                 assert p.popen.wait(max(deadline - time.monotonic(), 0.1)) == 0, p.output()
-            time.sleep(0.3)  # the last messages in flight
-            samples = sub.drain()
+            samples: list = []
+            seen: set = set()
+
+            def every_message_in() -> bool:  # the last ones may still be in flight
+                new = sub.drain()
+                samples.extend(new)
+                seen.update(decode_run(new))
+                return len(seen) == 3 * sc.n_uavs * (sc.n_ticks + 1)
+
+            wait_until(every_message_in, 15.0, "every state, command and VNF of the run", 0.1)
     finally:
         for p in reversed(procs):
             p.kill()
