@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 from platoon.common.lifeline import SUPERVISOR_PID_ENV, tie_to_supervisor
 
 CHILD = """
@@ -36,6 +37,7 @@ def test_a_child_whose_supervisor_is_gone_stops_at_once():
     assert r.returncode == 7 and "supervisor 1 is gone" in r.stderr, r  # its SIGTERM handler ran
 
 
+@pytest.mark.slow  # real child processes that must outlive a wait (about 1.6 s)
 def test_a_child_of_its_supervisor_runs_on_and_untied_children_are_left_alone():
     r = _child(str(os.getpid()))  # we are its parent
     assert r.returncode == 0 and r.stdout.strip() == "True", r

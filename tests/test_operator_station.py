@@ -637,6 +637,7 @@ def run_station_with_fake_agent(sc, presses, assists, record: Path):
     return got, states, evs, out["result"], source
 
 
+@pytest.mark.slow  # a whole flight through the station and its replay (about 3 s)
 def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simulation(tmp_path):
     """A scripted key session through the station role, with every assist acting: the command
     stream is the filter's (u_dot its exact derivative), assist activations are events, the
