@@ -146,7 +146,12 @@ def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
         shot: dict = {}
 
         def shows_the_plots() -> bool:
-            shot["png"] = browser.screenshot()
+            try:
+                shot["png"] = browser.screenshot()
+            except AssertionError as exc:  # the page being replaced by the navigation
+                if "Not attached to an active page" in str(exc):
+                    return False
+                raise
             ok, shot["figures"] = rendered(shot["png"], n)
             return ok
 
