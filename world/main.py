@@ -20,7 +20,7 @@ Tick k (the semantics of model.tick.step, world/core.py):
        ``platoon/<run>/events``: the world never stalls on a dead agent. When more than 10 % of
        the live agents' commands miss it over 100 ticks (world/core.LateWindow: the agents are
        there but cannot keep the pace, as 25 agents at real time on 2 cores), it warns once, in
-       its log and as EventMsg(kind="overload"), with the ways out (a slower pace, fewer agents,
+       its log and as EventMsg(kind="overload"), with the ways out (pace max, a slower pace, fewer agents,
        a longer deadline);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
@@ -358,8 +358,9 @@ class MissReport:
         detail = (
             f"{sum(w.late)} of {sum(w.live)} commands of live agents missed the "
             f"{self.deadline_s * 1e3:.0f} ms deadline over the last {len(w.late)} ticks: the "
-            "agents cannot keep this pace (held commands open their loops); run at a slower pace "
-            "(--pace max, 0.5x), with fewer agents, or with a longer --deadline-ms"
+            "agents cannot keep this pace (held commands open their loops); run at --pace max "
+            "(the world waits for every command), at a slower pace such as 0.5x, with fewer "
+            "agents, or with a longer --deadline-ms"
         )
         log.warning("tick %d: %s", k, detail)
         publish_event(ports.events, k, t, "world", "overload", detail)
