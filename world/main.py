@@ -20,8 +20,8 @@ Tick k (the semantics of model.tick.step, world/core.py):
        ``platoon/<run>/events``: the world never stalls on a dead agent. When more than 10 % of
        the live agents' commands miss it over 100 ticks (world/core.LateWindow: the agents are
        there but cannot keep the pace, as 25 agents at real time on 2 cores), it warns once, in
-       its log and as EventMsg(kind="overload"), with the ways out (pace max, a slower pace, fewer agents,
-       a longer deadline);
+       its log and as EventMsg(kind="overload"), with the ways out (pace max, a slower pace,
+       fewer agents, a longer deadline);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
 Then it publishes EventMsg(kind="end") with a JSON summary, lingers END_LINGER_S for it to
