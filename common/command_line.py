@@ -16,14 +16,19 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
-from importlib import resources
 from pathlib import Path
 
 from platoon.common import keys
 from platoon.common.bus import Bus, BusError
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.model.faults import Faults, load_faults
-from platoon.model.scenario import Scenario, ScenarioError, load_scenario
+from platoon.model.scenario import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    shipped_names,
+    shipped_path,
+)
 from platoon.model.tick import make_context
 
 
@@ -86,28 +91,17 @@ def parse_pace(text: str) -> float | None:
     raise ValueError(f"pace must be max, realtime or a positive factor like 2x, got {text!r}")
 
 
-def _faults_dir() -> Path:
-    return Path(str(resources.files("platoon.model").joinpath("fault_plans")))
-
-
 def shipped_faults() -> list[str]:
     """Names of the fault scenarios shipped in model/fault_plans, sorted."""
-    return sorted(p.stem for p in _faults_dir().glob("*.toml"))
+    return shipped_names("fault_plans")
 
 
 def resolve_faults_path(name_or_path: str | os.PathLike[str]) -> Path:
     """A bare name ("delay2-loss20") -> the shipped model/fault_plans/delay2-loss20.toml; anything
     else is a path. ScenarioError for an unknown name."""
     text = os.fspath(name_or_path)
-    if text and os.sep not in text and "/" not in text and not text.endswith(".toml"):
-        path = _faults_dir() / f"{text}.toml"
-        if path.is_file():
-            return path
-        raise ScenarioError(
-            f"faults: unknown fault scenario {text!r}; shipped: {', '.join(shipped_faults())} "
-            "(or give a path to a .toml file)"
-        )
-    return Path(text)
+    shipped = shipped_path("fault_plans", "faults", "fault scenario", text)
+    return shipped if shipped is not None else Path(text)
 
 
 def faults_for(scenario: Scenario, name_or_path: str | None) -> tuple[Faults | None, Path | None]:

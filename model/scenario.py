@@ -177,26 +177,41 @@ _REQUIRED_TOP = ("name", "n_uavs", "dt", "duration", "seed")
 _PATH_KEYS = ("initial.file", "operator.file")
 
 
-def _scenario_dir() -> Path:
-    return Path(str(resources.files("platoon.model").joinpath("scenarios")))
+def shipped_names(folder: str) -> list[str]:
+    """Names of the TOML files shipped in model/<folder> (scenarios, fault_plans), sorted."""
+    return sorted(p.stem for p in _shipped_dir(folder).glob("*.toml"))
+
+
+def shipped_path(folder: str, key: str, noun: str, text: str) -> Path | None:
+    """The shipped model/<folder>/<text>.toml if ``text`` is a bare name (no separator, no
+    .toml); None if it is a path. ScenarioError, naming ``key`` and ``noun``, for an unknown
+    name."""
+    if not text or os.sep in text or "/" in text or text.endswith(".toml"):
+        return None
+    path = _shipped_dir(folder) / f"{text}.toml"
+    if not path.is_file():
+        raise ScenarioError(
+            f"{key}: unknown {noun} {text!r}; shipped: {', '.join(shipped_names(folder))} "
+            "(or give a path to a .toml file)"
+        )
+    return path
+
+
+def _shipped_dir(folder: str) -> Path:
+    return Path(str(resources.files("platoon.model").joinpath(folder)))
 
 
 def shipped_scenarios() -> list[str]:
     """Names of the scenarios shipped in model/scenarios, sorted."""
-    return sorted(p.stem for p in _scenario_dir().glob("*.toml"))
+    return shipped_names("scenarios")
 
 
 def resolve_scenario_path(name_or_path: str | os.PathLike[str]) -> Path:
     """A bare name ("paper") -> the shipped model/scenarios/paper.toml; anything else is a path."""
     text = os.fspath(name_or_path)
-    if text and os.sep not in text and "/" not in text and not text.endswith(".toml"):
-        path = _scenario_dir() / f"{text}.toml"
-        if path.is_file():
-            return path
-        raise ScenarioError(
-            f"scenario: unknown scenario {text!r}; shipped: {', '.join(shipped_scenarios())} "
-            "(or give a path to a .toml file)"
-        )
+    shipped = shipped_path("scenarios", "scenario", "scenario", text)
+    if shipped is not None:
+        return shipped
     path = Path(text).expanduser()
     if not path.is_file():
         raise ScenarioError(
@@ -727,5 +742,7 @@ __all__ = [
     "scenario_from_dict",
     "scenario_to_dict",
     "scenario_to_toml",
+    "shipped_names",
+    "shipped_path",
     "shipped_scenarios",
 ]
