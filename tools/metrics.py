@@ -114,13 +114,3 @@ def write_metrics(path: str | os.PathLike, metrics: dict) -> None:
     text = json.dumps(metrics, indent=2, allow_nan=False)
     with open(path, "w", encoding="utf-8") as f:
         f.write(text + "\n")
-
-
-__all__ = [
-    "DIVERGENCE_LIMIT_M",
-    "WINDOW_TOLERANCE_S",
-    "compute_metrics",
-    "diverged_ticks",
-    "window_bounds",
-    "write_metrics",
-]

@@ -165,6 +165,3 @@ def plot_run(rec: Recording, stats: TickStats, out_dir: str | os.PathLike) -> li
         plot_trajectory(rec, out / "trajectory.png"),
         plot_states(rec, out / "states.png"),
     ]
-
-
-__all__ = ["DPI", "plot_e", "plot_h", "plot_run", "plot_states", "plot_trajectory", "plot_v_side"]

@@ -646,7 +646,6 @@ class LastValues:
         self.depth = depth
         self._latest: dict[str, deque[bytes]] = {}
         self._lock = threading.Lock()
-        self.queries = 0
         self._queryable = bus.queryable(self.key_expr, self._answer)
 
     def store(self, samples: list[Sample]) -> None:
@@ -660,7 +659,6 @@ class LastValues:
 
     def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
         with self._lock:
-            self.queries += 1
             return [
                 (k, v)
                 for k, held in self._latest.items()

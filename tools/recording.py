@@ -295,6 +295,3 @@ class RecordingBuilder(_Builder):
 
     def build(self) -> Recording:
         return super().build()
-
-
-__all__ = ["Recording", "RecordingBuilder", "TickStats", "TickStatsBuilder"]

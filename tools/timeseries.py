@@ -128,6 +128,3 @@ def read_timeseries(path: str | os.PathLike) -> Recording:
             a = a[:, 1:]
         fields[name] = np.ascontiguousarray(a, dtype=np.float64)
     return Recording(**fields)
-
-
-__all__ = ["SCHEMA_VERSION", "column_names", "read_timeseries", "write_timeseries"]
