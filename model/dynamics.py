@@ -21,16 +21,6 @@ from platoon.model.so3 import lie_euler
 from platoon.model.states import AirframeCommand, AirframeMeasurement, AirframeState
 from scipy.optimize import brentq
 
-__all__ = [
-    "acceleration",
-    "body_force",
-    "level_trim",
-    "measure",
-    "relative_wind",
-    "step",
-    "trim_thrust_x_balance",
-]
-
 
 def relative_wind(state: AirframeState, v_w: np.ndarray) -> np.ndarray:
     """Relative wind velocity v = R_B^T (p_B_dot - v_w) in {B} [m/s], shape (n, 3).

@@ -243,17 +243,3 @@ class TraceWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-__all__ = [
-    "Operator",
-    "TraceWriter",
-    "ScriptedOperator",
-    "TraceOperator",
-    "command",
-    "load_trace",
-    "operator_from_config",
-    "save_trace",
-    "segment_profile",
-    "smoothstep",
-]

@@ -724,25 +724,3 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, Mapping):
         return "{" + ", ".join(f"{_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {type(v).__name__} {v!r} as TOML")
-
-
-__all__ = [
-    "InformationConfig",
-    "InitialConfig",
-    "OperatorConfig",
-    "OutputConfig",
-    "Scenario",
-    "ScenarioError",
-    "Segment",
-    "WindConfig",
-    "apply_overrides",
-    "dumps_toml",
-    "load_scenario",
-    "resolve_scenario_path",
-    "scenario_from_dict",
-    "scenario_to_dict",
-    "scenario_to_toml",
-    "shipped_names",
-    "shipped_path",
-    "shipped_scenarios",
-]

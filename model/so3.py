@@ -90,19 +90,6 @@ def log(R: np.ndarray) -> np.ndarray:
     return phi
 
 
-def project(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation matrix (polar decomposition by SVD), shape (..., 3, 3).
-
-    The Lie-Euler step below stays on SO(3) up to round-off; this re-projection is kept as its own
-    named step so a long run can remove the accumulated drift.
-    """
-    U, _, Vt = np.linalg.svd(R)
-    d = np.sign(np.linalg.det(U @ Vt))
-    U = U.copy()
-    U[..., :, 2] *= d[..., None]
-    return U @ Vt
-
-
 def lie_euler(R: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
     """Explicit Euler on SO(3) (docs/CONVENTIONS.md): R <- R expm(dt hat(omega)), omega in {B}."""
     return R @ exp(dt * np.asarray(omega))

@@ -14,7 +14,7 @@ Symbols (frames in the names, NED inertial frame {O}, e3 down):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -79,13 +79,3 @@ class AirframeMeasurement:
     f_t: np.ndarray  # (n,) [N]
     v_w: np.ndarray  # (n, 3) wind velocity in {O} [m/s]
     v_w_dot: np.ndarray  # (n, 3) its rate [m/s^2]
-
-
-__all__ = [
-    "AirframeCommand",
-    "AirframeMeasurement",
-    "AirframeState",
-    "VnfRates",
-    "VnfState",
-    "replace",
-]

@@ -46,18 +46,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-__all__ = [
-    "N_STATES",
-    "WindModel",
-    "WindState",
-    "tick_noise",
-    "wind_initial",
-    "wind_output",
-    "wind_step",
-    "wind_tick",
-    "wind_velocity",
-]
-
 N_STATES = 5  # u: 1, v: 2, w: 2
 
 
