@@ -303,28 +303,3 @@ def with_overrides(
     if LEVEL in disabled:
         lv = replace(lv, enabled=False)
     return replace(a, ground_floor=gf, speed_floor=sf, level=lv)
-
-
-__all__ = [
-    "ACTIVE_TOL",
-    "ASSIST_NAMES",
-    "Assists",
-    "GROUND_FLOOR",
-    "GroundFloor",
-    "LEVEL",
-    "LeaderView",
-    "Level",
-    "Limits",
-    "NO_ASSISTS",
-    "SPEED_FLOOR",
-    "SpeedFloor",
-    "assist_changes",
-    "assists_from_dict",
-    "gamma_rate",
-    "leader_view",
-    "leader_view_of",
-    "load_assists",
-    "pitch_for",
-    "shape",
-    "with_overrides",
-]

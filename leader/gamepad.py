@@ -161,14 +161,3 @@ class GamepadInput:
     def show(self, line: str) -> None:
         if self.term is not None:
             self.term.status(line)
-
-
-__all__ = [
-    "Gamepad",
-    "GamepadInput",
-    "GamepadMap",
-    "GamepadUnavailable",
-    "axes_targets",
-    "deadzone",
-    "open_gamepad",
-]

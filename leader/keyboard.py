@@ -254,16 +254,3 @@ HELP = (
     "keys: arrows/WASD yaw and pitch, +/- speed, space level, q quit "
     "(a key held keeps its axis deflected; released, it centres)"
 )
-
-__all__ = [
-    "HELP",
-    "KEYS",
-    "KeyMap",
-    "KeyState",
-    "KeyboardInput",
-    "TerminalError",
-    "TerminalKeys",
-    "key_targets",
-    "parse_keys",
-    "press",
-]

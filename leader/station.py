@@ -200,18 +200,3 @@ def format_status(st: Status) -> str:
         f"{_num(st.e_max, '.3f')} m | {_num(st.rtf, '.2f')}x | link {st.link.text()} | "
         f"{assists} | u {u[0]:+.2f} {u[1]:+.2f} {u[2]:+.2f}"
     )
-
-
-__all__ = [
-    "ASSIST_HOLD_S",
-    "LinkHealth",
-    "LiveState",
-    "StationParams",
-    "Status",
-    "format_status",
-    "live_step",
-    "platoon_errors",
-    "real_time_factor",
-    "reported_assists",
-    "station_tick",
-]

@@ -76,6 +76,3 @@ def stick_step(
 def stick_bounds(amplitude: float, filt: StickFilter = StickFilter()) -> tuple[float, float]:
     """(max |u_dot|, max |u_ddot|) from rest for targets bounded by amplitude (module docstring)."""
     return 2.0 * filt.omega * amplitude, 4.0 * filt.omega**2 * amplitude
-
-
-__all__ = ["StickFilter", "StickState", "stick_bounds", "stick_rest", "stick_step"]

@@ -771,14 +771,3 @@ def _close(
 
 def _ms(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{1e3 * x:.1f}"
-
-
-__all__ = [
-    "MonitorConfig",
-    "MonitorSummary",
-    "Monitor",
-    "agent_of",
-    "config_from_scenario",
-    "main",
-    "write_summary",
-]

@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 
 from platoon.common import keys
 from platoon.common.bus import DELETE, Bus, BusError, Publisher, Subscription
-from platoon.common.command_line import parse_pace
+from platoon.common.command_line import parse_pace as parse_pace  # re-exported: tests, __main__
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
@@ -87,9 +87,6 @@ END_LINGER_S = 0.25  # [s] after the end event, before the session closes (its l
 # liveliness token went away during the tick: the token's withdrawal is a declaration, which can
 # overtake the agent's last data on the way
 LEFT_GRACE_S = 0.05
-
-
-__all__ = ["WorldConfig", "WorldResult", "main", "parse_pace"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
