@@ -165,10 +165,6 @@ def install_stop_signals() -> threading.Event:
     return stop
 
 
-def print_ready() -> None:
-    print("READY", flush=True)
-
-
 def run_role(
     role: str,
     log_level: str,
@@ -194,7 +190,7 @@ def run_role(
         with ZenohBus(connect, stop=stop) as bus:
             if lower_tx:
                 lower_tx_priority()
-            return body(bus, print_ready, stop)
+            return body(bus, lambda: print("READY", flush=True), stop)
     except BusError as exc:
         if stop.is_set():  # the session went away while stopping
             return 0

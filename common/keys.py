@@ -35,7 +35,6 @@ VNF = "vnf"
 LEADER_CMD = "leader_cmd"
 EVENTS = "events"
 ALIVE = "alive"
-KINDS = (UAV_STATE, UAV_CMD, VNF, LEADER_CMD, EVENTS, ALIVE)
 
 
 def check_run(run: str) -> str:
@@ -172,7 +171,7 @@ def split(key: str) -> tuple[str, str, int | None]:
 def parse(key: str) -> tuple[str, int | None]:
     """``(kind, j | None)`` of a concrete key (inverse of the constructors), else ValueError.
 
-    kind is one of :data:`KINDS`; j is the UAV index for ``uav_state``, ``uav_cmd``, ``vnf``
+    kind is one of the kind names above; j is the UAV index for ``uav_state``, ``uav_cmd``, ``vnf``
     and ``alive`` of an agent, None otherwise.
     """
     _, kind, j = split(key)

@@ -2,7 +2,7 @@
 expected sender, no duplicate or older tick, not older than a staleness limit. A batch's
 messages (:func:`platoon.common.wire.decode_many`) are seen one by one, in order.
 
-The refusal reasons are :data:`GUARD_REASONS`, beside the wire's own (common.wire.REASONS).
+The refusal reasons are the four constants below, beside the wire's own (common.wire.REASONS).
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ WRONG_SENDER = "wrong-sender"
 DUPLICATE = "duplicate"
 OUT_OF_ORDER = "out-of-order"
 STALE = "stale"
-GUARD_REASONS = (WRONG_SENDER, DUPLICATE, OUT_OF_ORDER, STALE)
 
 
 @dataclass(slots=True, kw_only=True)

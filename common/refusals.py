@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from platoon.common.bus import BusError, Publisher
 from platoon.common.wire import MAX_LONG_TEXT, EncodeError, EventMsg, encode
 
-# Refusal reasons beyond common.wire.REASONS and GUARD_REASONS
+# Refusal reasons beyond common.wire.REASONS and common.link_guard's
 FUTURE = "future"  # a tick the receiver cannot have asked for yet
 BAD_KEY = "bad-key"  # a sample on a key outside the scheme
 
