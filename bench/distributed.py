@@ -347,10 +347,9 @@ def probe(
     seconds: float,
     step: int,
     tmp: Path,
-    start: int = 25,
     **opts,
 ) -> tuple[int, list]:
-    """Largest N that runs in real time, doubling from ``start`` and then bisecting to within
+    """Largest N that runs in real time, doubling from 25 and then bisecting to within
     ``step``: at pace max, a real-time factor >= 1; at pace realtime, a completed run with
     under 1 % of the commands missing their deadline. 0 if not even the smallest N tried."""
     tried: list[dict] = []
@@ -365,7 +364,7 @@ def probe(
             return r["real_time_factor"] is not None and r["real_time_factor"] >= 1.0
         return r["deadline_miss_share"] is not None and r["deadline_miss_share"] < 0.01
 
-    lo, hi, n = 0, None, start
+    lo, hi, n = 0, None, 25
     while hi is None and n <= 400:
         if ok(n):
             lo, n = n, n * 2
@@ -453,7 +452,6 @@ def main() -> int:
         if args.repeat > 1:
             results["medians"] = {}
             for name in names:
-                pattern, pace = CASES[name]
                 runs = [r for r in results["cases"] if (r["pattern"], r["pace"]) == CASES[name]]
                 m = medians(runs)
                 results["medians"][name] = m

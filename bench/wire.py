@@ -11,7 +11,6 @@ and interleaves them call by call of the same case, so that the machine's load h
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 from collections.abc import Callable
@@ -20,11 +19,7 @@ from typing import Any
 
 import numpy as np
 from platoon.common import wire
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+from platoon.model.so3 import rot_z
 
 
 def samples(w: ModuleType, batch: int) -> dict[str, Any]:
