@@ -217,10 +217,6 @@ class _Builder:
         self._n_set = 0
         self._built = False
 
-    @property
-    def capacity(self) -> int:
-        return self._capacity
-
     def set(self, i: int, **arrays) -> None:
         if self._built:
             raise RuntimeError("set() after build()")
@@ -291,7 +287,6 @@ class RecordingBuilder(_Builder):
 
     def __init__(self, n_rows: int, n_uavs: int) -> None:
         super().__init__(Recording, n_rows, Recording.field_specs(n_uavs))
-        self.n_uavs = n_uavs
 
     def build(self) -> Recording:
         return super().build()
