@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import os
 import tomllib
@@ -506,13 +507,9 @@ def _check_keys(raw: Mapping[str, Any], allowed: Sequence[str], parent: str) -> 
             )
 
 
-_HINTS_CACHE: dict[type, dict[str, Any]] = {}
-
-
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
-    if cls not in _HINTS_CACHE:
-        _HINTS_CACHE[cls] = typing.get_type_hints(cls)
-    return _HINTS_CACHE[cls]
+    return typing.get_type_hints(cls)
 
 
 def _build(cls: type, raw: Mapping[str, Any], path: str, defaults: Any = None) -> Any:
@@ -687,19 +684,14 @@ def _key(k: str) -> str:
     return _toml_string(k)
 
 
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\t": "\\t", "\r": "\\r"}
+
+
 def _toml_string(s: str) -> str:
     out = ['"']
     for c in s:
-        if c == '"':
-            out.append('\\"')
-        elif c == "\\":
-            out.append("\\\\")
-        elif c == "\n":
-            out.append("\\n")
-        elif c == "\t":
-            out.append("\\t")
-        elif c == "\r":
-            out.append("\\r")
+        if c in _ESCAPES:
+            out.append(_ESCAPES[c])
         elif ord(c) < 0x20 or ord(c) == 0x7F:
             out.append(f"\\u{ord(c):04X}")
         else:
