@@ -105,13 +105,14 @@ class Assists:
     limits: Limits = Limits()
 
     def __post_init__(self) -> None:
-        for table, obj in _tables(self):
+        for table in dataclasses.fields(self):
+            obj = getattr(self, table.name)
             for f in dataclasses.fields(obj):
                 v = getattr(obj, f.name)
                 if f.name == "enabled" or f.name == "floor":
                     continue
                 if not (math.isfinite(v) and v > 0.0):
-                    raise ValueError(f"{table}.{f.name}: must be > 0 (got {v})")
+                    raise ValueError(f"{table.name}.{f.name}: must be > 0 (got {v})")
         if not math.isfinite(self.ground_floor.floor):
             raise ValueError(f"ground_floor.floor: must be finite (got {self.ground_floor.floor})")
 
@@ -124,10 +125,6 @@ class Assists:
             SPEED_FLOOR: self.speed_floor.enabled,
         }
         return tuple(name for name in ASSIST_NAMES if on[name])
-
-
-def _tables(a: Assists) -> list[tuple[str, Any]]:
-    return [(f.name, getattr(a, f.name)) for f in dataclasses.fields(a)]
 
 
 NO_ASSISTS = Assists(

@@ -27,6 +27,7 @@ import socket
 import subprocess
 import time
 from pathlib import Path
+from typing import Self
 from urllib.parse import quote
 
 LOOPBACK = "127.0.0.1"
@@ -89,7 +90,15 @@ def _wait_listening(proc: subprocess.Popen, host: str, ports: list[int], timeout
 
 
 class _Child:
-    def __init__(self, argv: list[str], log_path: Path | None) -> None:
+    """A rerun child whose gRPC server listens on ``bind``:``grpc_port`` (set before __init__),
+    started and waited for until every port of ``ports`` listens."""
+
+    bind: str
+    grpc_port: int
+
+    def __init__(
+        self, argv: list[str], log_path: Path | None, ports: list[int], timeout: float
+    ) -> None:
         self.argv = argv
         self._log = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(
@@ -99,6 +108,11 @@ class _Child:
             stderr=subprocess.STDOUT,
             preexec_fn=_die_with_parent,
         )
+        try:
+            _wait_listening(self.proc, self.bind, ports, timeout)
+        except RuntimeError:
+            self.close()
+            raise
 
     @property
     def pid(self) -> int:
@@ -116,6 +130,16 @@ class _Child:
         if self._log is not subprocess.DEVNULL:
             self._log.close()
             self._log = subprocess.DEVNULL
+
+    @property
+    def grpc_url(self) -> str:
+        return f"rerun+http://{self.bind}:{self.grpc_port}/proxy"
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class WebViewer(_Child):
@@ -149,27 +173,12 @@ class WebViewer(_Child):
             memory_limit,
             *(str(r) for r in recordings),
         ]
-        super().__init__(argv, log_path)
-        try:
-            _wait_listening(self.proc, bind, [self.grpc_port, self.web_port], timeout)
-        except RuntimeError:
-            self.close()
-            raise
-
-    @property
-    def grpc_url(self) -> str:
-        return f"rerun+http://{self.bind}:{self.grpc_port}/proxy"
+        super().__init__(argv, log_path, [self.grpc_port, self.web_port], timeout)
 
     @property
     def url(self) -> str:
         """The web viewer, opened on this server's stream."""
         return f"http://{self.bind}:{self.web_port}/?url={quote(self.grpc_url, safe='')}"
-
-    def __enter__(self) -> WebViewer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class NativeViewer(_Child):
@@ -196,22 +205,7 @@ class NativeViewer(_Child):
             memory_limit,
             "--expect-data-soon",
         ]
-        super().__init__(argv, log_path)
-        try:
-            _wait_listening(self.proc, bind, [self.grpc_port], timeout)
-        except RuntimeError:
-            self.close()
-            raise
-
-    @property
-    def grpc_url(self) -> str:
-        return f"rerun+http://{self.bind}:{self.grpc_port}/proxy"
-
-    def __enter__(self) -> NativeViewer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        super().__init__(argv, log_path, [self.grpc_port], timeout)
 
 
 def optimize_rrd(path: str | Path, timeout: float = 120.0) -> bool:

@@ -22,7 +22,7 @@ from platoon.model.dynamics import measure
 from platoon.model.dynamics import step as airframe_step
 from platoon.model.scenario import Scenario
 from platoon.model.states import AirframeCommand, AirframeMeasurement, AirframeState
-from platoon.model.tick import SimState, initial_state, make_context
+from platoon.model.tick import initial_state, make_context
 from platoon.model.wind import WindModel, WindState, wind_step, wind_velocity
 
 
@@ -58,13 +58,10 @@ class WorldState:
     wind: WindState
 
 
-def initial_world_state(platoon: SimState) -> WorldState:
-    """The airframes and wind of the platoon's initial state (model.tick.initial_state)."""
-    return WorldState(tick=platoon.tick, uav=platoon.uav, wind=platoon.wind)
-
-
 def initial_world_state_of(scenario: Scenario) -> WorldState:
-    return initial_world_state(initial_state(scenario, make_context(scenario)))
+    """The airframes and wind of the platoon's initial state (model.tick.initial_state)."""
+    platoon = initial_state(scenario, make_context(scenario))
+    return WorldState(tick=platoon.tick, uav=platoon.uav, wind=platoon.wind)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
