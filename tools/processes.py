@@ -143,11 +143,10 @@ class ManagedProcess:
         self.pids.append(self.popen.pid)
         if self.cpus:
             # before the child starts any thread (Zenoh's start when it opens its session):
-            # every thread it creates inherits the set
-            try:
+            # every thread it creates inherits the set; OSError: gone already, or CPUs not
+            # ours: it runs anywhere
+            with contextlib.suppress(OSError):
                 os.sched_setaffinity(self.popen.pid, self.cpus)
-            except OSError:  # gone already, or CPUs not ours: it runs anywhere
-                pass
         self._reader = threading.Thread(
             target=self._read, args=(self.popen,), name=f"stdout-{self.role}", daemon=True
         )
@@ -173,10 +172,8 @@ class ManagedProcess:
                 self.ready_at = time.monotonic()
                 self.ready.set()
             if self._log is not None and not self._log.closed:
-                try:
+                with contextlib.suppress(ValueError):  # closed meanwhile
                     self._log.write(f"stdout: {line}\n")
-                except ValueError:  # closed meanwhile
-                    pass
 
     def poll(self) -> int | None:
         """The exit status once the process has ended (reaped here with wait4, which also gives
@@ -209,10 +206,8 @@ class ManagedProcess:
         """Send sig to the process group (the process and anything it started)."""
         if self.popen is None:
             return
-        try:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(self.popen.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
 
     def wait(self, timeout: float) -> int | None:
         deadline = time.monotonic() + timeout
@@ -262,9 +257,6 @@ class ProcessGroup:
         with self._lock:
             self.procs.append(proc)
         return proc
-
-    def alive(self) -> list[ManagedProcess]:
-        return [p for p in self.procs if p.poll() is None and p.popen is not None]
 
     def stop(
         self,
@@ -353,9 +345,8 @@ class Restarter:
         proc.restarts.append({"after_exit": code, "delay_s": delay, "pid": None})
         return True
 
-    def due(self, procs: Sequence[ManagedProcess]) -> list[ManagedProcess]:
+    def due(self, procs: Sequence[ManagedProcess]) -> None:
         now = time.monotonic()
-        started = []
         for p in procs:
             if p.restart_due is not None and now >= p.restart_due:
                 p.restart_due = None
@@ -367,8 +358,6 @@ class Restarter:
                 log.info("%s restarted (pid %d, --rejoin)", p.role, p.pid)
                 if self.on_restart is not None:
                     self.on_restart(p, entry)
-                started.append(p)
-        return started
 
 
 class Spares:
