@@ -58,9 +58,8 @@ def check_loopback_endpoint(endpoint: str) -> str:
 class Router:
     """A running router session; ``close()`` is idempotent, also a context manager."""
 
-    def __init__(self, session: zenoh.Session, listen: list[str]) -> None:
+    def __init__(self, session: zenoh.Session) -> None:
         self.session = session
-        self.listen = listen
         self._closed = False
         self._lock = threading.Lock()
         at_thread_exit(self.close)  # never hang at exit with a forgotten router
@@ -107,7 +106,7 @@ def start_router(
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise RuntimeError(f"router cannot listen on {endpoints}: {exc}") from None
-    return Router(session, endpoints)
+    return Router(session)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

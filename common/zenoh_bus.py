@@ -456,8 +456,6 @@ class ZenohBus:
             raise ValueError(f"ZenohBus mode must be client or peer, got {mode!r}")
         if mode == "client" and not endpoints:
             raise ValueError("a client needs at least one router endpoint to connect to")
-        self.endpoints = endpoints
-        self.mode = mode
         self.alive_timeout = alive_timeout
         self.declared_publications: list[str] = []
         self.declared_subscriptions: list[str] = []
@@ -486,11 +484,6 @@ class ZenohBus:
     @property
     def closed(self) -> bool:
         return self._closed
-
-    @property
-    def zid(self) -> str:
-        """This session's Zenoh id."""
-        return str(self._session.info.zid())
 
     def _check_open(self) -> None:
         if self._closed:
