@@ -152,7 +152,7 @@ def make_context(scenario: Scenario, faults: Faults = NO_FAULTS) -> Context:
         length=w.turbulence_length,
         airspeed=scenario.initial.speed,
         dt=scenario.dt,
-        seed=scenario.seed if w.seed is None else w.seed,
+        seed=scenario.wind_seed,
     )
     offsets = np.asarray(scenario.offsets, dtype=float).reshape(-1, 3)
     return Context(
@@ -468,8 +468,7 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         history = tuple(m for m in state.history if m.tick >= keep_from)
         history += (VnfMessage(tick=k, state=x, rates=rates),)
 
-    safe = 0
-    age = 0
+    safe = age = 0
     if sc.n_uavs > 1 and ctx.lag > 0 and k > 0:
         ages = k - np.asarray(vnf_links.latest)
         safe, age = int((ages > ctx.staleness_ticks).sum()), int(ages.max())
@@ -495,7 +494,6 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         cmd_history=cmd_history,
         counters=counters,
     )
-    cmd = applied
     h = (
         formation_error(x.p[:-1], x.take(slice(1, None)), ctx.offsets)
         if sc.n_uavs > 1
@@ -503,8 +501,8 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     )
     out = TickOutput(
         rates=rates,
-        f_t_dot=cmd.f_t_dot,
-        omega_B=cmd.omega_B,
+        f_t_dot=applied.f_t_dot,
+        omega_B=applied.omega_B,
         h=h,
         e=meas.p - x.p,
         v_body=rotate_T(meas.R, meas.p_dot),
