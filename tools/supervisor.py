@@ -56,7 +56,7 @@ import shutil
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -191,9 +191,6 @@ class Supervisor:
     def _faults_args(self) -> list[str]:
         return ["--faults", str(self.faults_path)] if self.faults_path else []
 
-    def _live_operator(self) -> bool:
-        return self.config.operator in ("keyboard", "gamepad")
-
     def _operator_args(self) -> list[str]:
         op = self.config.operator
         if op == "script" or op.startswith("trace:"):
@@ -221,7 +218,8 @@ class Supervisor:
     def _leader_spec(self) -> ProcessSpec:
         argv = ("platoon.leader", *self._common(), "--pace", self.config.pace,
                 *self._operator_args(), *self._level())  # fmt: skip
-        return ProcessSpec(role="leader", argv=argv, restart=not self._live_operator())
+        live = self.config.operator in ("keyboard", "gamepad")
+        return ProcessSpec(role="leader", argv=argv, restart=not live)
 
     def _agent_spec(self, j: int) -> ProcessSpec:
         argv = ("platoon.agent", *self._common(), "--id", str(j), "--pace", self.config.pace,
@@ -249,10 +247,6 @@ class Supervisor:
     def _not_up(self, proc: ManagedProcess, timeout: float) -> bool:
         """True if proc did not print READY within timeout (or a stop came first)."""
         return bool(wait_ready([proc], timeout, self.stop.event))
-
-    def _restartable(self) -> list[ManagedProcess]:
-        procs = [self.leader, *self.agents, self.monitor]
-        return [p for p in procs if p is not None]
 
     # --- the run
     def run(self) -> int:
@@ -411,7 +405,7 @@ class Supervisor:
         return None
 
     def _restart_failed(self, restarter: Restarter) -> None:
-        restartable = self._restartable()
+        restartable = [p for p in (self.leader, *self.agents, self.monitor) if p is not None]
         for p in restartable:
             if p.role in self.process_faults.no_restart:
                 continue
@@ -590,7 +584,7 @@ class Supervisor:
     def _write_processes(self, code_hint: int | None) -> None:
         if not self.out.exists():
             return
-        policy, signum = self.config.restart, self.stop.signum
+        signum = self.stop.signum
         doc = {
             "run": self.run_id,
             "scenario": self.scenario.name,
@@ -602,12 +596,7 @@ class Supervisor:
             "status": self.status,
             "stopped_by": None if signum is None else signal.Signals(signum).name,
             "exit_code": code_hint,
-            "restart_policy": {
-                "max_restarts": policy.max_restarts,
-                "backoff_s": policy.backoff_s,
-                "factor": policy.factor,
-                "max_backoff_s": policy.max_backoff_s,
-            },
+            "restart_policy": asdict(self.config.restart),
             "processes": [p.summary() for p in self.group.procs],
         }
         (self.out / "processes.json").write_text(json.dumps(doc, indent=2) + "\n")
