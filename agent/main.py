@@ -325,11 +325,6 @@ class Inlet:
         last, horizon = self.guard.last_tick, self.sub.horizon(self.key)
         return (last is not None and last >= tick) or (horizon is not None and horizon >= tick)
 
-    @property
-    def newest(self) -> int | None:
-        """The tick of the newest message accepted on the link."""
-        return self.guard.last_tick
-
     def refuse(self, reason: str, detail: str, now: int | None) -> None:
         k = 0 if now is None else now
         self.refusals.refuse(self.key, reason, detail, k, k * self.dt)
@@ -681,7 +676,7 @@ class AgentLoop:
         older than the staleness limit; agent 1's newest leader command is (the leader is gone)."""
         params = self.params
         if params.is_head:
-            newest = self.ports.pred.newest
+            newest = self.ports.pred.guard.last_tick  # the newest accepted
             safe = pred is None or newest is None or k - newest > self.leader_staleness
         else:
             if k > 0 and pred is not None:

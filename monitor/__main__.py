@@ -35,7 +35,7 @@ from platoon.common import keys
 from platoon.common.bus import Bus
 from platoon.common.command_line import run_role
 from platoon.model.scenario import Scenario, ScenarioError, load_scenario
-from platoon.monitor.main import RRD_NAME, MonitorConfig, config_from_scenario
+from platoon.monitor.main import RRD_NAME, MonitorConfig, _ms, config_from_scenario
 from platoon.monitor.main import main as monitor_main
 from platoon.monitor.viewer import NativeViewer, WebViewer, has_display
 
@@ -214,10 +214,6 @@ def _say(line: str) -> None:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         except (OSError, ValueError):
             pass
-
-
-def _ms(x) -> str:
-    return "n/a" if x is None else f"{1e3 * x:.1f}"
 
 
 if __name__ == "__main__":

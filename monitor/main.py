@@ -299,10 +299,6 @@ class Monitor:
                 k, t, "warn", f"monitor refused a message on {link} ({reason}, #{n}): {detail}"
             )
 
-    @property
-    def refused_total(self) -> int:
-        return sum(self.refusals.values())
-
     # --- input
     def handle(self, key: str, payload: bytes, stamp: float) -> None:
         """One sample of the run's key space."""
@@ -583,7 +579,7 @@ class Monitor:
         world's real-time factor and the cost per tick of this flush (CPU time since c0)."""
         series = {
             "monitor/backlog": np.array([float(self.asm.pending)]),
-            "monitor/refused": np.array([float(self.refused_total)]),
+            "monitor/refused": np.array([float(sum(self.refusals.values()))]),
             "monitor/late": np.array([float(self.asm.late)]),
         }
         if rtf is not None:
