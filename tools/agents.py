@@ -108,7 +108,6 @@ def cmd_agents(args) -> int:
         common,
         run=args.run,
         connect=args.connect,
-        dt=scenario.dt,
         log_dir=Path(args.log_dir) if args.log_dir else None,
         policy=RestartPolicy(max_restarts=args.max_restarts),
         start_timeout_s=args.start_timeout,
@@ -122,7 +121,6 @@ def supervise_agents(
     *,
     run: str,
     connect: str,
-    dt: float,
     log_dir: Path | None,
     policy: RestartPolicy,
     start_timeout_s: float,
@@ -136,7 +134,7 @@ def supervise_agents(
     stop = StopSignal()
     stop.install()
     env = child_env()
-    events = _EventPublisher(connect, run, dt)
+    events = _EventPublisher(connect, run)
     procs: list[ManagedProcess] = []
     spares = Spares(env, log_dir)
     code = 1
@@ -200,8 +198,8 @@ def _watch(
 class _EventPublisher:
     """Publishes the restart events (a Zenoh session opened on the first restart)."""
 
-    def __init__(self, connect: str, run: str, dt: float) -> None:
-        self.connect, self.run, self.dt = connect, run, dt
+    def __init__(self, connect: str, run: str) -> None:
+        self.connect, self.run = connect, run
         self._bus = None
         self._pub = None
 
