@@ -462,13 +462,6 @@ def strip_checksum(data: bytes) -> bytes:
     return bytes(data[:-CHECKSUM_BYTES])
 
 
-def _array(v: list[float], shape: tuple[int, ...]) -> np.ndarray:
-    a = np.array(v, dtype=np.float64)
-    a.shape = shape
-    a.flags.writeable = False
-    return a
-
-
 def _payload_bytes(data: Any) -> bytes | bytearray:
     """A payload that is not a bytes object as bytes or bytearray; DecodeError "malformed" if
     it is not bytes-like, "too-large" for a memoryview above MAX_PAYLOAD (refused uncopied)."""
@@ -547,9 +540,9 @@ def _message_of(cls: type[Message], d: dict, keys: frozenset[str]) -> Message:
     for name, kind, max_len in _SCHEMAS[cls]:
         v = _check_value(kind, d[name], name, max_len, DecodeError)
         if kind == _VEC3:
-            v = _array(v, (3,))
+            v = _frozen(v)
         elif kind == _ROT:
-            v = _array(v, (3, 3))
+            v = _frozen(v).reshape(_M33)
         kwargs[name] = v
     return cls(**kwargs)
 
@@ -868,7 +861,7 @@ def messages_equal(a: Any, b: Any) -> bool:
         return False
     for name, kind, _ in _SCHEMAS[type(a)]:
         x, y = getattr(a, name), getattr(b, name)
-        if kind in (_VEC3, _ROT) or kind == _FLOAT:
+        if kind in (_VEC3, _ROT, _FLOAT):
             x = np.asarray(x, dtype=np.float64)
             y = np.asarray(y, dtype=np.float64)
             if x.shape != y.shape or x.tobytes() != y.tobytes():
