@@ -283,7 +283,6 @@ class LinkReceiver:
     channel: LinkChannel = field(default_factory=LinkChannel)
     pending: tuple[Delivery, ...] = ()
     latest_tick: int = -1
-    sent: int = 0  # messages the sender published
     delivered: int = 0  # deliveries that reached the receiver (accepted or refused)
     refused: tuple[int, ...] = (0, 0, 0)  # counts per REFUSALS reason
 
@@ -292,7 +291,7 @@ class LinkReceiver:
         new, channel = plan(self.rules, self.seed, self.link, tick, dt, self.base_delay,
                             self.channel)  # fmt: skip
         pending = tuple(sorted(self.pending + new, key=lambda d: (d.deliver_tick, d.late)))
-        return replace(self, channel=channel, pending=pending, sent=self.sent + 1)
+        return replace(self, channel=channel, pending=pending)
 
     def release(
         self, now: int

@@ -212,7 +212,6 @@ class TraceWriter:
 
     def __init__(self, path: str | os.PathLike[str], *, rates: bool = False) -> None:
         self.path = os.fspath(path)
-        self.rows = 0
         self.rates = rates  # also write u_dot (du1..du3): exact replay (TRACE_HEADER_WITH_RATES)
         self.last_t: float | None = None
         self._fh = open(self.path, "w", newline="", encoding="utf-8", buffering=1)
@@ -232,7 +231,6 @@ class TraceWriter:
             raise ValueError(f"trace: t must increase (t = {values[0]!r} after {self.last_t!r})")
         self._fh.write(",".join(repr(v) for v in values) + "\n")
         self.last_t = values[0]
-        self.rows += 1
 
     def close(self) -> None:
         if not self._fh.closed:
