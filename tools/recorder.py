@@ -637,24 +637,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 class LastValues:
     """The run's last-value cache, fed by the recorder's own subscription (no second copy of the
-    traffic): the latest ``depth`` payloads of every key under ``platoon/<run>/**`` (default
-    common.bus.REJOIN_HISTORY), answered to a ``Bus.get``, oldest first, through a queryable on
+    traffic): the latest common.bus.REJOIN_HISTORY payloads of every key under
+    ``platoon/<run>/**``, answered to a ``Bus.get``, oldest first, through a queryable on
     the same key expression (common.bus.Bus.queryable)."""
 
-    def __init__(self, bus: Bus, run: str, depth: int = REJOIN_HISTORY) -> None:
-        self.key_expr = keys.everything(run)
-        self.depth = depth
+    def __init__(self, bus: Bus, run: str) -> None:
         self._latest: dict[str, deque[bytes]] = {}
         self._lock = threading.Lock()
-        self._queryable = bus.queryable(self.key_expr, self._answer)
+        self._queryable = bus.queryable(keys.everything(run), self._answer)
 
     def store(self, samples: list[Sample]) -> None:
         with self._lock:
-            latest, depth = self._latest, self.depth
+            latest = self._latest
             for s in samples:
                 held = latest.get(s.key)
                 if held is None:
-                    held = latest[s.key] = deque(maxlen=depth)
+                    held = latest[s.key] = deque(maxlen=REJOIN_HISTORY)
                 held.append(s.payload)
 
     def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
