@@ -227,9 +227,6 @@ class _Ticks:
         self.sub = bus.subscribe(self.link)
         self.guard = LinkGuard(sender=None, max_age_ticks=self.scenario.n_ticks + 1)
 
-    def recv(self) -> Sample | None:
-        return self.sub.recv(timeout=POLL_S)
-
     def accept(self, sample: Sample, refusals: Refusals) -> TickMsg | None:
         """The TickMsg of a sample if it is acceptable, else None (refusal counted)."""
         guard, sc = self.guard, self.scenario
@@ -265,10 +262,6 @@ class _Outlet:
         self.stop = stop
         self.commands = 0
 
-    @property
-    def record(self) -> str | None:
-        return None if self.rec is None else self.rec.path
-
     def send(self, cmd: LeaderCmdMsg) -> bool:
         """Publish and record a command; False if the bus closed because the leader is stopping."""
         try:
@@ -292,7 +285,7 @@ class _Outlet:
 
 def _finish(result: LeaderResult, out: _Outlet) -> LeaderResult:
     result.commands = out.commands
-    result.record = out.record
+    result.record = None if out.rec is None else out.rec.path
     result.refused = out.refusals.by_reason()
     how = "finished" if result.completed else ("quit" if result.quit else "stopped")
     trace = "" if result.record is None else f"; trace {result.record}"
@@ -313,7 +306,7 @@ def _scripted(
     sent = -1  # the last tick whose command is out
     try:
         while not stop.is_set():
-            sample = ticks.recv()
+            sample = ticks.sub.recv(timeout=POLL_S)
             msg = None if sample is None else ticks.accept(sample, out.refusals)
             if msg is None:
                 continue
@@ -499,7 +492,7 @@ def _fly(
     dt, n_ticks = params.dt, io.ticks.scenario.n_ticks
     state = LiveState()
     while not stop.is_set():
-        sample = io.ticks.recv()
+        sample = io.ticks.sub.recv(timeout=POLL_S)
         now = time.monotonic()
         if sample is None:  # between ticks: the operator may quit, the status line moves on
             k = state.last_k or 0
