@@ -170,16 +170,6 @@ def wind_step(model: WindModel, state: WindState) -> WindState:
 
 
 def wind_tick(model: WindModel, state: WindState) -> tuple[np.ndarray, np.ndarray, WindState]:
-    """``wind_velocity`` and ``wind_step`` together, drawing the tick's noise once:
-    returns (v_w, v_w_dot, next_state)."""
-    n = state.x.shape[0]
-    if model.sigma == 0.0:
-        return (
-            np.tile(model.v_const, (n, 1)),
-            np.zeros((n, 3)),
-            WindState(x=state.x, tick=state.tick + 1),
-        )
-    noise = tick_noise(model, n, state.tick)
-    v_w, v_w_dot = wind_output(model, state.x, noise)
-    x_next = state.x @ model.Ad.T + noise @ model.Bd.T
-    return v_w, v_w_dot, WindState(x=x_next, tick=state.tick + 1)
+    """``wind_velocity`` and ``wind_step`` together: returns (v_w, v_w_dot, next_state)."""
+    v_w, v_w_dot = wind_velocity(model, state)
+    return v_w, v_w_dot, wind_step(model, state)
