@@ -74,7 +74,6 @@ log = logging.getLogger("platoon.recorder")
 END_EVENT = "end"
 DEADLINE_MISS_EVENTS = ("deadline-miss", "deadline_miss", "miss")
 LOG_FIRST = 5  # refusals of one reason logged in full before rate limiting
-DECODE_CHUNK = 16  # samples decode_some() decodes by default
 BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while samples come
 
 
@@ -405,20 +404,17 @@ class Recorder:
                     "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
                 )
 
-    def decode_some(self, limit: int | None = DECODE_CHUNK) -> int:
-        """Decode and file up to ``limit`` backlog samples (None: all); returns how many."""
+    def decode_some(self, limit: int | None = None) -> None:
+        """Decode and file up to ``limit`` backlog samples (None: all)."""
         stop = len(self.backlog) if limit is None else min(len(self.backlog), self._pos + limit)
-        done = 0
         while self._pos < stop:
             stamp, key, payload = self.backlog[self._pos]
             self.backlog[self._pos] = None  # type: ignore[call-overload]  # free as we go
             self._pos += 1
-            done += 1
             self._file(stamp, key, payload)
         if self._pos == len(self.backlog) and self._pos:
             self.backlog.clear()
             self._pos = 0
-        return done
 
     @property
     def pending(self) -> int:
