@@ -264,14 +264,13 @@ class ProcessGroup:
         *,
         grace_s: float = STOP_GRACE_S,
         last: Sequence[ManagedProcess] = (),
-        last_grace_s: float = ROUTER_GRACE_S,
         abort: threading.Event | None = None,
     ) -> None:
         """SIGINT to ``procs`` (default: all but ``last``), SIGKILL after grace_s (at once when
         ``abort`` is set, e.g. by a Ctrl-C during a long grace); then the same for ``last``
         (the router). Reaps everything."""
         first = [p for p in (procs if procs is not None else self.procs) if p not in last]
-        for batch, grace in ((first, grace_s), (list(last), last_grace_s)):
+        for batch, grace in ((first, grace_s), (list(last), ROUTER_GRACE_S)):
             live = [p for p in batch if p.poll() is None and p.popen is not None]
             for p in live:
                 p.signal(signal.SIGINT)
@@ -323,8 +322,8 @@ class Restarter:
     def __init__(
         self,
         policy: RestartPolicy,
-        on_restart: Callable[[ManagedProcess, dict[str, Any]], None] | None = None,
-        spares: Spares | None = None,
+        on_restart: Callable[[ManagedProcess, dict[str, Any]], None],
+        spares: Spares,
     ) -> None:
         self.policy = policy
         self.on_restart = on_restart
@@ -350,14 +349,13 @@ class Restarter:
         for p in procs:
             if p.restart_due is not None and now >= p.restart_due:
                 p.restart_due = None
-                spare = self.spares.take() if self.spares and p.spec.from_spare else None
+                spare = self.spares.take() if p.spec.from_spare else None
                 p.start(rejoin=True, spare=spare)
                 entry = p.restarts[-1]
                 entry["pid"] = p.pid
                 entry["at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
                 log.info("%s restarted (pid %d, --rejoin)", p.role, p.pid)
-                if self.on_restart is not None:
-                    self.on_restart(p, entry)
+                self.on_restart(p, entry)
 
 
 class Spares:
