@@ -444,11 +444,7 @@ def write_results(rows: Sequence[dict[str, Any]], out: Path) -> tuple[Path, Path
     """``results.csv`` and ``results.parquet``: one row per run, missing values empty/null."""
     cols = columns_of(rows)
     csv_path, pq_path = out / "results.csv", out / "results.parquet"
-    with open(csv_path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(cols)
-        for r in rows:
-            w.writerow(["" if r.get(c) is None else r[c] for c in cols])
+    write_csv(csv_path, rows, cols)
     arrays = {
         c: pa.array([r.get(c) for r in rows], type=_arrow_type([r.get(c) for r in rows]))
         for c in cols
@@ -516,13 +512,13 @@ def format_table(table: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def write_summary(table: Sequence[dict[str, Any]], path: Path) -> None:
+def write_csv(path: Path, rows: Sequence[dict[str, Any]], cols: Sequence[str]) -> None:
+    """A header of ``cols``, then a line per row, missing values empty."""
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        cols = list(table[0]) if table else []
         w.writerow(cols)
-        for r in table:
-            w.writerow(["" if r[c] is None else r[c] for c in cols])
+        for r in rows:
+            w.writerow(["" if r.get(c) is None else r[c] for c in cols])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -863,7 +859,7 @@ def report(rows: list[dict[str, Any]], axes: Sequence[Axis], out: Path, name: st
     """Write the results, the summary and the heatmaps, print the table; the exit status."""
     write_results(rows, out)
     table = summarize(rows, axes)
-    write_summary(table, out / "summary.csv")
+    write_csv(out / "summary.csv", table, list(table[0]) if table else [])
     plots = plot_heatmaps(rows, axes, out, name)
     print(format_table(table))
     failed = [r for r in rows if r.get("error")]
