@@ -145,8 +145,7 @@ class TickAssembler:
         return b
 
     def _seen(self, kind: int, i: int, tick: int) -> None:
-        if tick > self._last_seen[kind, i]:
-            self._last_seen[kind, i] = tick
+        self._last_seen[kind, i] = max(self._last_seen[kind, i], tick)
 
     def add_vnf(self, j: int, tick: int, t: float, p, R, stamp: float) -> bool:
         b = self._slot(tick, stamp)
@@ -174,8 +173,7 @@ class TickAssembler:
         b.t = t
         if b.state_arrival is None:
             b.state_arrival = stamp
-        if tick > self.newest:
-            self.newest = tick
+        self.newest = max(self.newest, tick)
         self._seen(STATE, i, tick)
         return True
 
