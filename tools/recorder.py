@@ -225,13 +225,10 @@ class TickAssembler:
         stats = self._stats(scenario, m, x, uav, cmd, h, e, v_body, v_air)
         rec = self._recording(scenario, m, x, uav, cmd, h, e, v_body, v_air)
         stats_b = TickStatsBuilder(m)
-        for k in range(m):
-            stats_b.set(k, **{name: v[k] for name, v in stats.items()})
+        stats_b.set_rows(0, **stats)
         every = scenario.output.record_every
-        rows = list(range(0, m, every))
-        rec_b = RecordingBuilder(len(rows), self.n)
-        for r, k in enumerate(rows):
-            rec_b.set(r, **{name: v[k] for name, v in rec.items()})
+        rec_b = RecordingBuilder(len(range(0, m, every)), self.n)
+        rec_b.set_rows(0, **{name: v[::every] for name, v in rec.items()})
         return stats_b.build(), rec_b.build(), a
 
     @staticmethod
