@@ -17,7 +17,7 @@ from platoon.common.command_line import faults_for
 from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
-from platoon.tools.run_cli import add_run_arguments, cmd_run
+from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
 from platoon.tools.runfolder import write_run_folder
 from platoon.tools.simulation import run
 from platoon.tools.sweep import build_parser as sweep_parser
@@ -76,8 +76,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(f"recording: {rrd}")
     print(
         f"diverged={metrics['diverged']}  real-time factor {metrics['real_time_factor']:.1f}x  "
-        f"manoeuvres h_max={_fmt(man['h_max'])} e_max={_fmt(man['e_max'])}  "
-        f"final h_max={_fmt(fin['h_max'])} e_max={_fmt(fin['e_max'])} m"
+        f"manoeuvres h_max={fmt(man['h_max'])} e_max={fmt(man['e_max'])}  "
+        f"final h_max={fmt(fin['h_max'])} e_max={fmt(fin['e_max'])} m"
     )
     if "faults" in metrics:
         f = metrics["faults"]
@@ -86,10 +86,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
     return 1 if metrics["diverged"] else 0
-
-
-def _fmt(x) -> str:
-    return "n/a" if x is None else f"{x:.3g}"
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:

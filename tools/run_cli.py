@@ -25,14 +25,14 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
     if m:
         man, fin = m.get("manoeuvres") or {}, m.get("final") or {}
         lines.append(
-            f"diverged={m.get('diverged')}  real-time factor {_f(d.get('real_time_factor'))}x  "
-            f"tick latency p50 {_f(lat.get('p50'))} ms p99 {_f(lat.get('p99'))} ms  "
+            f"diverged={m.get('diverged')}  real-time factor {fmt(d.get('real_time_factor'))}x  "
+            f"tick latency p50 {fmt(lat.get('p50'))} ms p99 {fmt(lat.get('p99'))} ms  "
             f"deadline misses {d.get('deadline_misses')}  "
             f"restarts {sum(len(p.restarts) for p in sup.group.procs)}"
         )
         lines.append(
-            f"manoeuvres h_max={_f(man.get('h_max'))} e_max={_f(man.get('e_max'))}  "
-            f"final h_max={_f(fin.get('h_max'))} e_max={_f(fin.get('e_max'))} m"
+            f"manoeuvres h_max={fmt(man.get('h_max'))} e_max={fmt(man.get('e_max'))}  "
+            f"final h_max={fmt(fin.get('h_max'))} e_max={fmt(fin.get('e_max'))} m"
         )
     if sup.overload is not None:
         lines.append(f"overload at {sup.overload}")
@@ -46,7 +46,8 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
     return lines
 
 
-def _f(x) -> str:
+def fmt(x) -> str:
+    """A figure of the summary, 3 significant digits (n/a for None)."""
     return "n/a" if x is None else f"{x:.3g}"
 
 
