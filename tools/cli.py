@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from pathlib import Path
 
 from platoon.common.command_line import faults_for
@@ -20,15 +19,12 @@ from platoon.tools.agents import add_agents_arguments, cmd_agents
 from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
 from platoon.tools.runfolder import write_run_folder
 from platoon.tools.simulation import run
+from platoon.tools.supervisor import default_out
 from platoon.tools.sweep import build_parser as sweep_parser
 from platoon.tools.sweep import cmd_sweep
 from tqdm import tqdm
 
 log = logging.getLogger("platoon")
-
-
-def _default_out(name: str) -> Path:
-    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -44,7 +40,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             "by 'platoon run' only; the simulation runs the link faults",
             file=sys.stderr,
         )
-    out = Path(args.out) if args.out else _default_out(scenario.name)
+    out = Path(args.out) if args.out else default_out(scenario.name)
     n_ticks = scenario.n_ticks
     with tqdm(
         total=n_ticks + 1,

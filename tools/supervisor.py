@@ -132,8 +132,9 @@ def make_run_id(name: str) -> str:
     return f"{base[:40]}-{secrets.token_hex(3)}"
 
 
-def default_out(name: str) -> Path:
-    return Path("runs") / f"{name}-dist-{time.strftime('%Y%m%d-%H%M%S')}"
+def default_out(stem: str) -> Path:
+    """``runs/<stem>-<timestamp>``: the default run folder (platoon run, sim and sweep)."""
+    return Path("runs") / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 class Supervisor:
@@ -151,7 +152,7 @@ class Supervisor:
             self.faults.processes if self.faults else (), self.scenario.dt
         )
         self.run_id = config.run_id or make_run_id(self.scenario.name)
-        self.out = Path(config.out) if config.out else default_out(self.scenario.name)
+        self.out = Path(config.out) if config.out else default_out(f"{self.scenario.name}-dist")
         self.log_dir = self.out / "logs"
         self.group = ProcessGroup()
         self.stop = StopSignal()

@@ -96,7 +96,7 @@ from platoon.tools.metrics import compute_metrics
 from platoon.tools.run_cli import add_run_arguments, config_from_args
 from platoon.tools.runfolder import fault_metrics
 from platoon.tools.simulation import run as simulate
-from platoon.tools.supervisor import run_supervised
+from platoon.tools.supervisor import default_out, run_supervised
 from tqdm import tqdm
 
 LINK_AXES = {"delay": "delay_ticks", "loss": "loss", "ge": "ge_good_to_bad"}  # -> LinkFault field
@@ -784,7 +784,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     except (ScenarioError, GridError) as err:
         return _fail(str(err))
     seeds = list(range(args.seeds))
-    out = Path(args.out) if args.out else default_out(scenario.name)
+    out = Path(args.out) if args.out else default_out(f"sweep-{scenario.name}")
     jobs = build_jobs(args.scenario, axes, seeds, base, base_faults, args.mode, out)
     invalid = invalid_combination(jobs)
     if invalid is not None:
@@ -813,10 +813,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         )
     rows = execute(jobs, n_jobs, args.quiet)
     return report(rows, axes, out, scenario.name)
-
-
-def default_out(name: str) -> Path:
-    return Path("runs") / f"sweep-{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def _base_faults(args: argparse.Namespace) -> tuple[Faults, Path | None]:
