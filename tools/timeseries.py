@@ -71,7 +71,6 @@ def write_timeseries(path: str | os.PathLike, rec: Recording) -> None:
         pa.array(np.repeat(rec.t, n), f64),
         pa.array(np.tile(np.arange(1, n + 1, dtype=np.int32), n_rows), pa.int32()),
     ]
-    names = ["tick", "t", "uav"]
     for name, _, cols in _layout(n):
         a = getattr(rec, name)
         if name == "h":
@@ -81,12 +80,10 @@ def write_timeseries(path: str | os.PathLike, rec: Recording) -> None:
             a = per_uav
         flat = a.reshape(rows, len(cols))
         arrays += [pa.array(np.ascontiguousarray(flat[:, k]), f64) for k in range(len(cols))]
-        names += cols
         if name in ("h", "e"):
             arrays.append(pa.array(np.sqrt(np.einsum("ij,ij->i", flat, flat)), f64))
-            names.append(f"{name}_norm")
     meta = {_META_VERSION: str(SCHEMA_VERSION).encode(), _META_N_UAVS: str(n).encode()}
-    table = pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
+    table = pa.Table.from_arrays(arrays, names=column_names(n)).replace_schema_metadata(meta)
     # Plain encoding: float state does not dictionary-encode, and trying costs time.
     pq.write_table(table, path, use_dictionary=["tick", "uav"], compression="snappy")
 
