@@ -1,4 +1,4 @@
-"""``python -m agent``: the agent role's command line (agent/main.py has the behaviour)."""
+"""``python -m platoon.agent``: the agent role's command line (agent/main.py has the behaviour)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from platoon.common.command_line import (
     add_common_arguments,
     add_faults_argument,
     faults_from_args,
-    parse_pace,
+    pace_arg,
     run_role,
     scenario_from_args,
 )
@@ -38,13 +38,6 @@ def _seconds(text: str) -> float:
     return x
 
 
-def _pace(text: str) -> float | None:
-    try:
-        return parse_pace(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def _positive_ms(text: str) -> float:
     try:
         x = float(text)
@@ -57,7 +50,7 @@ def _positive_ms(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m agent",
+        prog="python -m platoon.agent",
         description="Agent J: VNF N_J and UAV J's local controller. Reads only its airframe's "
         "state and its predecessor's VNF (agent 1: the leader's command); writes only its VNF "
         "and its airframe command. Prints READY once its bus is open.",
@@ -80,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_faults_argument(parser)
     parser.add_argument(
         "--pace",
-        type=_pace,
+        type=pace_arg,
         default=None,
         metavar="max|realtime|Nx",
         help="the world's pace (default max); only sets the default --input-deadline-ms",

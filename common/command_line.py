@@ -73,6 +73,14 @@ def add_faults_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def pace_arg(text: str) -> float | None:
+    """:func:`parse_pace` as an argparse ``type``: its ValueError as argparse's error."""
+    try:
+        return parse_pace(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def parse_pace(text: str) -> float | None:
     """``max`` -> None (as fast as possible), ``realtime`` -> 1.0, ``<float>x`` -> that factor
     (> 0); ValueError otherwise."""

@@ -15,7 +15,7 @@ from pathlib import Path
 from platoon.common.bus import Bus
 from platoon.common.command_line import (
     add_common_arguments,
-    parse_pace,
+    pace_arg,
     run_role,
     scenario_from_args,
 )
@@ -126,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--pace",
-        type=_pace,
+        type=pace_arg,
         default=None,
         metavar="max|realtime|Nx",
         help="the world's pace (default max); only sets the defaults of --lookahead and --block",
@@ -137,13 +137,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="do not watch vnf/* and uav/*/state (no |h|, |e| on the status line)",
     )
     return parser
-
-
-def _pace(text: str) -> float | None:
-    try:
-        return parse_pace(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> LeaderConfig:

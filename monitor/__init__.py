@@ -1,6 +1,7 @@
 """The monitor role: observes a run on the bus and streams it to a Rerun dashboard.
 
-    python -m monitor --run RUN --connect tcp/127.0.0.1:7447 --out RUNFOLDER [--web] [--viewer]
+    python -m platoon.monitor --run RUN --connect tcp/127.0.0.1:7447 --out RUNFOLDER
+                              [--web] [--viewer]
 
 It subscribes to ``platoon/<run>/**`` and never publishes anything but its liveliness token, so a
 monitor that starts late, restarts or dies leaves the platoon undisturbed. Modules:

@@ -696,7 +696,7 @@ def test_the_web_viewer_listens_on_loopback_only(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# The real thing: a router, `python -m monitor --web`, and `platoon run` over real Zenoh
+# The real thing: a router, `python -m platoon.monitor --web`, and `platoon run` over real Zenoh
 
 
 class Proc:

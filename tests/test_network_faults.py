@@ -48,13 +48,13 @@ heavy load (load average 10-27 on 2 cores: a 25-UAV run at 100 Hz beside) 5 ms s
 2 runs of 5, 2, 10 and 20 ms diverged and 0 ms did not: the processing time then eats the margin
 (figures.json has the load average).
 
-The agents are started one process per agent (``python -m agent``, as ``platoon agents`` starts
-them). Pattern previous-tick, pace realtime, and a faults file with no link rules but the
-receiver policy ``propagate`` (staleness 50 ticks) for the agents and the world, so nothing
-stalls on late data: the run must complete and stay bounded (final |h|, |e| < 1 m, no NaN;
-delay5-realtime also max |h|, |e| < 1 m after the first second).
+The agents are started one process per agent (``python -m platoon.agent``, as ``platoon
+agents`` starts them). Pattern previous-tick, pace realtime, and a faults file with no link
+rules but the receiver policy ``propagate`` (staleness 50 ticks) for the agents and the world,
+so nothing stalls on late data: the run must complete and stay bounded (final |h|, |e| < 1 m, no
+NaN; delay5-realtime also max |h|, |e| < 1 m after the first second).
 
-The dashboard. The monitor (``python -m monitor``) runs on host R beside the router, as the
+The dashboard. The monitor (``python -m platoon.monitor``) runs on host R beside the router, as the
 supervisor starts it, and writes ``monitor.rrd`` into the run folder; it shows a tick once the
 newest tick seen is ``--max-wait-ticks 2`` ahead, so a VnfMsg that is late on its way to the
 router shows at once as link age > 0 and a link drop (with the default 25 ticks a TCP

@@ -19,6 +19,7 @@ from platoon.agent.main import CPU_PHASES, AgentConfig, lowers_tx_priority, vnf_
 from platoon.agent.main import main as agent_main
 from platoon.common import keys, wire
 from platoon.common.bus import Bus, InMemoryHub, LastValueCache, Sample
+from platoon.common.command_line import parse_pace
 from platoon.common.roles import world_tick_key
 from platoon.leader.__main__ import cli as leader_cli
 from platoon.leader.main import (
@@ -35,7 +36,7 @@ from platoon.model.tick import initial_state, make_context, step
 from platoon.world import core as world_core
 from platoon.world.__main__ import cli as world_cli
 from platoon.world.core import CommandHold, assemble_commands, zero_hold
-from platoon.world.main import WorldConfig, parse_pace
+from platoon.world.main import WorldConfig
 from platoon.world.main import main as world_main
 from waiting import wait_until
 

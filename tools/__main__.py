@@ -1,4 +1,4 @@
-"""``python -m tools`` is the ``platoon`` command."""
+"""``python -m platoon.tools`` is the ``platoon`` command."""
 
 import sys
 

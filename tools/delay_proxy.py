@@ -1,6 +1,6 @@
 """A userspace TCP delay proxy: real network delay where ``tc netem`` is unavailable.
 
-    python -m tools.delay_proxy --listen 127.1.0.3:7448 --to 127.1.0.1:7447 --delay-ms 20
+    python -m platoon.tools.delay_proxy --listen 127.1.0.3:7448 --to 127.1.0.1:7447 --delay-ms 20
 
 Every connection accepted on ``--listen`` is forwarded to ``--to``; bytes flow both ways and
 each chunk read from one side is written to the other ``--delay-ms`` after it was read (a fixed
@@ -150,7 +150,7 @@ async def serve(listen: tuple[str, int], to: tuple[str, int], delay_ms: float) -
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m tools.delay_proxy",
+        prog="python -m platoon.tools.delay_proxy",
         description="TCP proxy adding a fixed delay to every chunk, both directions "
         "(a stand-in for tc netem). Prints READY once listening; SIGINT exits cleanly.",
     )

@@ -1,4 +1,4 @@
-"""``python -m world``: the world role's command line (world/main.py has the behaviour)."""
+"""``python -m platoon.world``: the world role's command line (world/main.py has the behaviour)."""
 
 from __future__ import annotations
 
@@ -10,17 +10,11 @@ from platoon.common.command_line import (
     add_common_arguments,
     add_faults_argument,
     faults_from_args,
+    pace_arg,
     run_role,
     scenario_from_args,
 )
-from platoon.world.main import WorldConfig, main, parse_pace
-
-
-def _pace(text: str) -> float | None:
-    try:
-        return parse_pace(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+from platoon.world.main import WorldConfig, main
 
 
 def _positive(text: str) -> float:
@@ -35,7 +29,7 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m world",
+        prog="python -m platoon.world",
         description="The world: integrates every airframe and the wind in lockstep with the "
         "agents (publishes the tick-k states, waits for the tick-k commands, steps). Prints "
         "READY once its bus is open, then waits for every agent and the leader.",
@@ -43,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_common_arguments(parser)
     parser.add_argument(
         "--pace",
-        type=_pace,
+        type=pace_arg,
         default=None,
         metavar="max|realtime|Nx",
         help="max (as fast as possible, the default), realtime, or a factor of it such as 2x",

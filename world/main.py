@@ -56,7 +56,6 @@ from dataclasses import dataclass, field
 
 from platoon.common import keys
 from platoon.common.bus import DELETE, Bus, BusError, Publisher, Subscription
-from platoon.common.command_line import parse_pace as parse_pace  # re-exported: tests, __main__
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
