@@ -51,28 +51,14 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-from platoon.agent import kernel
 from platoon.common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg, decode, encode
-from platoon.model.airframe import AeroCoefficients, Airframe
+from platoon.model import law
 from platoon.model.faults import Faults
-from platoon.model.forefront import leader_update
-from platoon.model.gains import LocalGains, OperatorScale, VnfGains
-from platoon.model.local_control import local_control
-from platoon.model.safe_flight import safe_flight_update
 from platoon.model.scenario import Scenario, load_scenario
 from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
 from platoon.model.tick import SimState, initial_state, make_context, propagate
-from platoon.model.vnf import (
-    FrameKinematics,
-    chain_coefficient,
-    follower_update,
-    jerk,
-    kinematics,
-    speed_rate,
-    twist_rate,
-    velocity_and_acceleration,
-)
-from platoon.model.vnf import step as vnf_step
+from platoon.model.tick import warm_up as tick_warm_up
+from platoon.model.vnf import rates_of
 
 INBOX_CAPACITY = 1024  # predecessor messages held at most; beyond, the oldest is dropped
 HOLD_TICKS = 10  # over a gap, a VNF's rates are held this long, then its twist (coast)
@@ -90,33 +76,22 @@ class AgentParams:
     dt: float  # [s]
     lag: int  # age in ticks of the predecessor message a follower uses (0: same tick)
     predictor: bool  # propagate a stale predecessor message by its age
-    l: np.ndarray  # (1, 3) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
-    vnf_gains: VnfGains
-    local_gains: LocalGains
-    airframe: Airframe
-    estimated_aero: AeroCoefficients
-    scale: OperatorScale  # eta1..eta3 (agent 1)
+    l: np.ndarray  # (3,) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
+    G: law.VnfLaw  # the VNF layer's gains, g, the operator scales
+    L: law.LocalLaw  # the local layer's gains, the airframe, the estimated coefficients
     staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (faults only)
     holds: bool = False  # a faults file's receiver: inputs of any age are held (hold_input)
-    compiled: bool = False  # run the tick through agent/kernel.py (numba) instead of numpy
-    VG: np.ndarray | None = None  # the VNF gains and g packed for the kernel (kernel.vnf_gains)
-    LG: np.ndarray | None = None  # the local gains, airframe, estimates (kernel.local_gains)
-    eta: np.ndarray | None = None  # (eta1, eta2, eta3) for the kernel
 
     @property
     def is_head(self) -> bool:
         return self.j == 1
 
 
-def agent_params(
-    scenario: Scenario, j: int, faults: Faults | None = None, *, compiled: bool | None = None
-) -> AgentParams:
+def agent_params(scenario: Scenario, j: int, faults: Faults | None = None) -> AgentParams:
     """The constants of agent j (1 <= j <= n_uavs, else ValueError). With ``faults`` the
     receiver policy is the simulation's (model.tick.make_context: the faults file's
     ``[receiver]``, else ``information.predictor``), and a faults file the simulation refuses
-    for this scenario is a ScenarioError here too. ``compiled``: run the tick through
-    agent/kernel.py (default: :func:`agent.kernel.wanted`, numba there and PLATOON_KERNEL not
-    ``numpy``)."""
+    for this scenario is a ScenarioError here too."""
     if isinstance(j, bool) or not isinstance(j, int) or not 1 <= j <= scenario.n_uavs:
         raise ValueError(f"agent index must be in 1..{scenario.n_uavs}, got {j!r}")
     info = scenario.information
@@ -134,22 +109,9 @@ def agent_params(
         predictor=predictor,
         staleness_ticks=staleness,
         holds=faults is not None,
-        l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
-        vnf_gains=scenario.vnf_gains,
-        local_gains=scenario.local_gains,
-        airframe=scenario.airframe,
-        estimated_aero=scenario.estimated_aero,
-        scale=scenario.operator.scale,
-        compiled=kernel.wanted() if compiled is None else compiled,
-        VG=kernel.vnf_gains(scenario.vnf_gains, scenario.airframe.g),
-        LG=kernel.local_gains(scenario.local_gains, scenario.airframe, scenario.estimated_aero),
-        eta=np.array(
-            [
-                scenario.operator.scale.eta1,
-                scenario.operator.scale.eta2,
-                scenario.operator.scale.eta3,
-            ]
-        ),  # fmt: skip
+        l=offsets[j - 2].copy() if j >= 2 else np.zeros(3),
+        G=law.vnf_law(scenario.vnf_gains, scenario.airframe.g, scenario.operator.scale),
+        L=law.local_law(scenario.local_gains, scenario.airframe, scenario.estimated_aero),
     )
 
 
@@ -308,46 +270,6 @@ def _prune(
 # One tick
 
 
-def _follower_rates(
-    x: VnfState, pred: VnfMsg, k: int, params: AgentParams
-) -> tuple[VnfRates, np.ndarray]:
-    """Rates of follower N_j and its jerk p_dddot (1, 3) from its predecessor's message."""
-    gains, g = params.vnf_gains, params.airframe.g
-    l = params.l
-    pred_x = vnf_state_of(pred)
-    age = k - pred.tick
-    if age == 0:
-        # the simulation's chain: stage A, then s_ddot = c + b s_ddot_pred
-        pp_dot, pp_ddot = velocity_and_acceleration(pred_x)
-        a = twist_rate(pred_x.p, pp_dot, pp_ddot, x, l, gains, g)
-        pred_jerk0 = jerk(pred_x, np.asarray(pred.w_dot, dtype=float).reshape(1, 3), np.zeros(1))
-        c = speed_rate(a, pp_ddot, pred_jerk0, x, l, gains)
-        b = chain_coefficient(pred_x.R, x, l)
-        s_ddot = np.array([float(c[0]) + float(b[0]) * pred.s_ddot])
-        rates = VnfRates(w_dot=a.w_dot, s_ddot=s_ddot, u_LI_dot=a.u_LI_dot, theta_dot=a.theta_dot)
-        return rates, jerk(x, a.w_dot, np.zeros(1)) + x.R[:, :, 0] * s_ddot[:, None]
-    pred_rates = vnf_rates_of(pred)
-    if params.predictor:
-        pred_x = propagate(pred_x, pred_rates, age, params.dt)
-    rates, _ = follower_update(kinematics(pred_x, pred_rates), x, l, gains, g)
-    return rates, jerk(x, rates.w_dot, rates.s_ddot)
-
-
-def _head_rates(
-    x: VnfState, s_ref: np.ndarray, cmd: LeaderCmdMsg, k: int, params: AgentParams
-) -> tuple[VnfRates, np.ndarray, np.ndarray]:
-    """Rates of the forefront VNF N_1, its jerk (1, 3) and its reference speed's rate (1,)."""
-    rates, _ = leader_update(
-        x, s_ref, cmd.u, cmd.u_dot, params.scale, params.vnf_gains, params.airframe.g
-    )
-    s_ref_dot = params.scale.eta1 * np.asarray(cmd.u, dtype=float)[:1]
-    if params.n_uavs > 1 and (params.lag == 0 or k == 0):  # the simulation's chain form
-        p_dddot = jerk(x, rates.w_dot, np.zeros(1)) + x.R[:, :, 0] * rates.s_ddot[:, None]
-    else:
-        p_dddot = jerk(x, rates.w_dot, rates.s_ddot)
-    return rates, p_dddot, s_ref_dot
-
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class VnfUpdate:
     """What the VNF layer computes at tick k; the local layer and the Euler step use it."""
@@ -372,65 +294,44 @@ def vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> 
 
 
 def _vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
-    if params.is_head:
-        if not isinstance(pred, LeaderCmdMsg) or state.s_ref is None:
-            raise TypeError("agent 1 needs the leader's LeaderCmdMsg and its s_ref")
-    elif not isinstance(pred, VnfMsg):
-        raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
-    if params.compiled:
-        return _compiled_vnf_update(state, pred, params)
     k = state.tick
     x = state.vnf
     s_ref = state.s_ref
     if params.is_head:
-        rates, p_dddot, s_ref_dot = _head_rates(x, s_ref, pred, k, params)
-        s_ref = s_ref + params.dt * s_ref_dot
+        if not isinstance(pred, LeaderCmdMsg) or s_ref is None:
+            raise TypeError("agent 1 needs the leader's LeaderCmdMsg and its s_ref")
+        chain_form = params.n_uavs > 1 and (params.lag == 0 or k == 0)  # the simulation's
+        out = law.head_layer(*_vnf_args(x), float(s_ref[0]), pred.u, pred.u_dot, chain_form,
+                             params.G)  # fmt: skip
+        s_ref = s_ref + params.dt * out[15:16]
+    elif not isinstance(pred, VnfMsg):
+        raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
     else:
-        rates, p_dddot = _follower_rates(x, pred, k, params)
-    p_dot, p_ddot = velocity_and_acceleration(x)
+        out = law.follower_layer(
+            *_vnf_args(x), pred.p, pred.R, pred.s, pred.s_dot, pred.w, pred.w_dot, pred.s_ddot,
+            k - pred.tick, params.predictor, params.dt, params.l, params.G,
+        )  # fmt: skip
+    return _update(params, k, x, out, s_ref)
+
+
+def _update(
+    params: AgentParams, k: int, x: VnfState, out: np.ndarray, s_ref: np.ndarray | None
+) -> VnfUpdate:
+    rates = rates_of(out[None])
     return VnfUpdate(
         msg=vnf_message(params.j, k, params.dt, x, rates),
         rates=rates,
-        p_dot=p_dot,
-        p_ddot=p_ddot,
-        p_dddot=p_dddot,
+        p_dot=out[6:9],
+        p_ddot=out[9:12],
+        p_dddot=out[12:15],
         s_ref_next=s_ref,
     )
 
 
 def _vnf_args(x: VnfState) -> tuple:
-    """VNF x (one row) as the kernel takes it (agent/kernel.py, "a VNF")."""
+    """VNF x (one row) as the law takes it: p, R, s, s_dot, w, u_LI, theta."""
     return (x.p[0], x.R[0], float(x.s[0]), float(x.s_dot[0]), x.w[0], float(x.u_LI[0]),
             float(x.theta[0]))  # fmt: skip
-
-
-def _compiled_vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
-    """:func:`_vnf_update` through agent.kernel: the same rates, jerk and kinematics (the
-    input's type checked by the caller)."""
-    k = state.tick
-    x = state.vnf
-    s_ref = state.s_ref
-    if params.is_head:
-        chain_form = params.n_uavs > 1 and (params.lag == 0 or k == 0)  # as _head_rates
-        out = kernel.head_layer(*_vnf_args(x), float(s_ref[0]), pred.u, pred.u_dot, params.eta,
-                                chain_form, params.VG)  # fmt: skip
-        s_ref = s_ref + params.dt * out[15:16]
-    else:
-        out = kernel.follower_layer(
-            *_vnf_args(x), pred.p, pred.R, pred.s, pred.s_dot, pred.w, pred.w_dot, pred.s_ddot,
-            k - pred.tick, params.predictor, params.dt, params.l[0], params.VG,
-        )  # fmt: skip
-    rates = VnfRates(
-        w_dot=out[0:3].reshape(1, 3), s_ddot=out[3:4], u_LI_dot=out[4:5], theta_dot=out[5:6]
-    )
-    return VnfUpdate(
-        msg=vnf_message(params.j, k, params.dt, x, rates),
-        rates=rates,
-        p_dot=out[6:9].reshape(1, 3),
-        p_ddot=out[9:12].reshape(1, 3),
-        p_dddot=out[12:15].reshape(1, 3),
-        s_ref_next=s_ref,
-    )
 
 
 def held_vnf_update(
@@ -460,20 +361,10 @@ def follower_safe(params: AgentParams, k: int, pred: PredecessorMsg | None) -> b
 
 
 def _safe_update(state: AgentState, params: AgentParams) -> VnfUpdate:
-    """Safe flight of N_j for one tick: the rates of model/safe_flight.py, the stale-pattern
-    jerk (the simulation's fallback rows), s_ref held (agent 1)."""
-    k = state.tick
-    x = state.vnf
-    rates = safe_flight_update(x, params.vnf_gains, params.airframe.g)
-    p_dot, p_ddot = velocity_and_acceleration(x)
-    return VnfUpdate(
-        msg=vnf_message(params.j, k, params.dt, x, rates),
-        rates=rates,
-        p_dot=p_dot,
-        p_ddot=p_ddot,
-        p_dddot=jerk(x, rates.w_dot, rates.s_ddot),
-        s_ref_next=state.s_ref,
-    )
+    """Safe flight of N_j for one tick (law.safe_layer: level, constant speed; the simulation's
+    fallback rows), s_ref held (agent 1)."""
+    out = law.safe_layer(*_vnf_args(state.vnf)[1:], params.G)
+    return _update(params, state.tick, state.vnf, out, state.s_ref)
 
 
 def local_command(
@@ -492,26 +383,12 @@ def local_command(
         raise ValueError(
             f"agent {params.j} at tick {k} got the state of {meas_msg.j}@{meas_msg.tick}"
         )
-    x = state.vnf
-    if params.compiled:
-        m = meas_msg
-        ok, u = kernel.local_layer(
-            x.p[0], update.p_dot[0], update.p_ddot[0], update.p_dddot[0], x.R[0], x.w[0],
-            m.p, m.R, m.p_dot, m.p_ddot, m.v_w, m.v_w_dot, params.LG,
-        )  # fmt: skip
-        if ok:  # else G1 is ill conditioned: the numpy code's SVD form of (27) below
-            return UavCmdMsg(j=params.j, tick=k, f_t_dot=float(u[0]), omega_B=u[1:])
-    own = FrameKinematics(p=x.p, p_dot=update.p_dot, p_ddot=update.p_ddot, p_dddot=update.p_dddot)
-    cmd = local_control(
-        own,
-        x.R,
-        x.w,
-        measurement_of(meas_msg),
-        params.local_gains,
-        params.airframe,
-        params.estimated_aero,
-    )
-    return UavCmdMsg(j=params.j, tick=k, f_t_dot=float(cmd.f_t_dot[0]), omega_B=cmd.omega_B[0])
+    x, m = state.vnf, meas_msg
+    u = law.local_layer(
+        x.p[0], update.p_dot, update.p_ddot, update.p_dddot, x.R[0], x.w[0],
+        m.p, m.R, m.p_dot, m.p_ddot, m.v_w, m.v_w_dot, params.L,
+    )  # fmt: skip
+    return UavCmdMsg(j=params.j, tick=k, f_t_dot=float(u[0]), omega_B=u[1:])
 
 
 def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentState:
@@ -527,10 +404,8 @@ def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentS
 
 
 def _step(x: VnfState, rates: VnfRates, params: AgentParams) -> VnfState:
-    """model.vnf.step, through agent.kernel if ``params.compiled``."""
-    if not params.compiled:
-        return vnf_step(x, rates, params.dt)
-    p, R, s, s_dot, w, u_LI, theta = kernel.step(
+    """model.vnf.step of the one row (law.step)."""
+    p, R, s, s_dot, w, u_LI, theta = law.step(
         *_vnf_args(x), rates.w_dot[0], float(rates.s_ddot[0]), float(rates.u_LI_dot[0]),
         float(rates.theta_dot[0]), params.dt,
     )  # fmt: skip
@@ -586,21 +461,24 @@ def warm_up(params: AgentParams, state: AgentState) -> None:
 
 
 def kernel_warm_up() -> None:
-    """Compile agent/kernel.py's entry points, or load them from numba's cache, on the argument
-    types of a run: :func:`warm_up` of a head and of a follower of the paper scenario."""
+    """Compile model/law.py's entry points, or load them from numba's cache, on the argument
+    types of a run: :func:`warm_up` of a head and of a follower of the paper scenario, and a few
+    ticks of the per-tick model in both information patterns (model.tick.warm_up)."""
     sc = load_scenario("paper")
     platoon = initial_state(sc, make_context(sc))
     for j in (1, 2):
-        params = agent_params(sc, j, compiled=True)
+        params = agent_params(sc, j)
         warm_up(params, initial_agent_state(params, platoon))
+    tick_warm_up()
 
 
 def compile_all() -> float:
-    """Compile (or load from the cache) every entry point on the argument types an agent passes
-    them (:func:`kernel_warm_up`), unless the agents will not use the kernel (kernel.wanted).
-    A supervisor calls it before it starts its agents: the first run on a machine compiles for
-    about 12 s here, later runs load the cache in about 0.2 s. Returns the seconds it took."""
-    if not kernel.wanted():
+    """Compile (or load from the cache) every entry point on the argument types an agent and the
+    simulation pass them (:func:`kernel_warm_up`), unless the law runs uncompiled
+    (NUMBA_DISABLE_JIT=1). A supervisor calls it before it starts its agents: the first run on a
+    machine compiles for about 20 s here, later runs load the cache in well under a second.
+    Returns the seconds it took."""
+    if law.jit_disabled():
         return 0.0
     t0 = time.perf_counter()
     kernel_warm_up()

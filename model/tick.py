@@ -23,21 +23,19 @@ Information patterns (``scenario.information``; docs/CONVENTIONS.md, "Informatio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TypeVar
 
 import numpy as np
+from platoon.model import law
 from platoon.model.dynamics import measure, trim_thrust_x_balance
 from platoon.model.dynamics import step as airframe_step
 from platoon.model.faults import NO_FAULTS, Faults
-from platoon.model.forefront import leader_update
 from platoon.model.links import Links, advance, make_links, oldest_needed
-from platoon.model.local_control import local_control
 from platoon.model.operator import ScriptedOperator, TraceOperator, operator_from_config
 from platoon.model.operator import command as operator_command
-from platoon.model.safe_flight import safe_flight_update
-from platoon.model.scenario import Scenario, ScenarioError
+from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.model.so3 import rotate_T
 from platoon.model.states import (
     AirframeCommand,
@@ -46,17 +44,7 @@ from platoon.model.states import (
     VnfRates,
     VnfState,
 )
-from platoon.model.vnf import (
-    FrameKinematics,
-    chain_coefficient,
-    follower_update,
-    formation_error,
-    jerk,
-    kinematics,
-    speed_rate,
-    twist_rate,
-    velocity_and_acceleration,
-)
+from platoon.model.vnf import arrays, rates_of
 from platoon.model.vnf import step as vnf_step
 from platoon.model.wind import WindModel, WindState, wind_initial, wind_step, wind_velocity
 
@@ -114,6 +102,8 @@ class Context:
     faults: Faults
     propagate: bool  # receiver policy: propagate stale messages by their age (else hold)
     staleness_ticks: int  # older predecessor data than this: safe flight
+    vnf_law: law.VnfLaw  # the VNF layer's gains, g, the operator scales (model/law.py)
+    local_law: law.LocalLaw  # the local layer's gains, airframe, estimated coefficients
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -164,6 +154,8 @@ def make_context(scenario: Scenario, faults: Faults = NO_FAULTS) -> Context:
         faults=faults,
         propagate=info.predictor if receiver is None else receiver.policy == "propagate",
         staleness_ticks=10**9 if receiver is None else receiver.staleness_ticks,
+        vnf_law=law.vnf_law(scenario.vnf_gains, scenario.airframe.g, scenario.operator.scale),
+        local_law=law.local_law(scenario.local_gains, scenario.airframe, scenario.estimated_aero),
     )
 
 
@@ -284,99 +276,34 @@ def initial_state(scenario: Scenario, ctx: Context | None = None) -> SimState:
 
 def propagate(state: VnfState, rates: VnfRates, ticks: int, dt: float) -> VnfState:
     """The predictor: a stale VNF message carried forward by its age, replaying the sender's own
-    Euler kinematics with its rates held. One tick reproduces the sender's next state exactly."""
-    for _ in range(ticks):
-        state = vnf_step(state, rates, dt)
-    return state
+    Euler kinematics with its rates held. One tick reproduces the sender's next state exactly.
+    (In the per-tick model and the agents' tick the predictor runs inside law.follower_layer,
+    the same steps.)"""
+    return vnf_step(state, rates, dt, ticks)
 
 
-def propagate_by_age(state: VnfState, rates: VnfRates, ages: np.ndarray, dt: float) -> VnfState:
-    """``propagate`` for n messages of different ages (n,): row i is stepped ages[i] times."""
-    ages = np.asarray(ages)
-    if np.all(ages == ages[0]):
-        return propagate(state, rates, int(ages[0]), dt)
-    for a in range(1, int(ages.max()) + 1):
-        moved = vnf_step(state, rates, dt)
-        keep = ages < a
-        state = VnfState(
-            **{
-                f: np.where(_bcast(keep, getattr(moved, f)), getattr(state, f), getattr(moved, f))
-                for f in VnfState.__slots__
-            }
-        )
-    return state
-
-
-def _bcast(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
-    return mask.reshape(mask.shape + (1,) * (like.ndim - 1))
-
-
-def _concat_rates(a: VnfRates, b: VnfRates) -> VnfRates:
-    return VnfRates(
-        **{f: np.concatenate((getattr(a, f), getattr(b, f))) for f in VnfRates.__slots__}
-    )
-
-
-def vnf_rates(
-    state: SimState,
-    ctx: Context,
-    u: np.ndarray,
-    u_dot: np.ndarray,
-    p_dot: np.ndarray,
-    p_ddot: np.ndarray,
-    vnf_links: Links,
-) -> tuple[VnfRates, np.ndarray]:
-    """The rates of every VNF at this tick, in the scenario's information pattern, for the
-    operator command u_user = u and its derivative u_dot; and every VNF's jerk p_dddot (N, 3).
-    p_dot, p_ddot: every VNF's velocity and acceleration (``velocity_and_acceleration``);
-    vnf_links: the followers' links after this tick's deliveries (stale-tolerant patterns)."""
+def vnf_layer(
+    state: SimState, ctx: Context, u: np.ndarray, u_dot: np.ndarray, vnf_links: Links
+) -> np.ndarray:
+    """The VNF layer of every VNF at this tick (model/law.py's output rows: rates, velocity,
+    acceleration, jerk; the head's s_ref_dot), in the scenario's information pattern, for the
+    operator command u_user = u and its derivative u_dot; vnf_links: the followers' links after
+    this tick's deliveries (stale-tolerant patterns)."""
     sc = ctx.scenario
     k = state.tick
-    x = state.vnf
-    gains, g = sc.vnf_gains, sc.airframe.g
-    lead_rates, _ = leader_update(
-        x.take(slice(0, 1)), state.s_ref, u, u_dot, sc.operator.scale, gains, g
-    )
-    if sc.n_uavs == 1:
-        return lead_rates, jerk(x, lead_rates.w_dot, lead_rates.s_ddot)
-    fol = x.take(slice(1, None))
-    l = ctx.offsets
-    if ctx.lag == 0 or k == 0:
-        # chain: stage A in parallel, then the affine scan of the speed law down the string
-        a = twist_rate(x.p[:-1], p_dot[:-1], p_ddot[:-1], fol, l, gains, g)
-        w_dot = np.concatenate((lead_rates.w_dot, a.w_dot))
-        jerk0 = jerk(x, w_dot, np.zeros(sc.n_uavs))  # every jerk but the s_ddot term
-        c = speed_rate(a, p_ddot[:-1], jerk0[:-1], fol, l, gains, own_p_ddot=p_ddot[1:])
-        b = chain_coefficient(x.R[:-1], fol, l)
-        chain = [float(lead_rates.s_ddot[0])]
-        for c_j, b_j in zip(c.tolist(), b.tolist(), strict=True):
-            chain.append(c_j + b_j * chain[-1])  # s_ddot_j+1 = c_j+1 + b_j+1 s_ddot_j
-        s_ddot = np.array(chain)
-        rates = VnfRates(
-            w_dot=w_dot,
-            s_ddot=s_ddot,
-            u_LI_dot=np.concatenate((lead_rates.u_LI_dot, a.u_LI_dot)),
-            theta_dot=np.concatenate((lead_rates.theta_dot, a.theta_dot)),
-        )
-        return rates, jerk0 + x.R[:, :, 0] * s_ddot[:, None]  # p_dddot: + R e1 s_ddot
+    x = arrays(state.vnf)
+    s_ref = float(state.s_ref[0])
+    if sc.n_uavs == 1 or ctx.lag == 0 or k == 0:
+        return law.chain_layers(*x, s_ref, u, u_dot, ctx.offsets, ctx.vnf_law)
     # stale-tolerant: each follower reads the newest message its link delivered
     latest = vnf_links.latest
     pred_state, pred_rates = _gather(state.history, latest, sc.n_uavs - 1)
-    ages = k - np.asarray(latest)
-    if ctx.propagate:
-        pred_state = propagate_by_age(pred_state, pred_rates, ages, sc.dt)
-    follower_rates, _ = follower_update(kinematics(pred_state, pred_rates), fol, l, gains, g)
-    safe = ages > ctx.staleness_ticks
-    if safe.any():
-        fallback = safe_flight_update(fol.take(safe), gains, g)
-        follower_rates = VnfRates(
-            **{
-                f: _where_rows(safe, getattr(fallback, f), getattr(follower_rates, f))
-                for f in VnfRates.__slots__
-            }
-        )
-    rates = _concat_rates(lead_rates, follower_rates)
-    return rates, jerk(x, rates.w_dot, rates.s_ddot)
+    ages = k - np.asarray(latest, dtype=np.int64)
+    return law.stale_layers(
+        *x, s_ref, u, u_dot, *arrays(pred_state)[:5], np.ascontiguousarray(pred_rates.w_dot),
+        np.ascontiguousarray(pred_rates.s_ddot), ages, ages > ctx.staleness_ticks,
+        ctx.propagate, sc.dt, ctx.offsets, ctx.vnf_law,
+    )  # fmt: skip
 
 
 Row = TypeVar("Row", AirframeMeasurement, AirframeCommand)
@@ -400,12 +327,6 @@ def _rows(history: tuple[tuple[int, Row], ...], latest: tuple[int, ...], cls: ty
             out[sel] = getattr(by_tick[t], f)[sel]
         fields[f] = out
     return cls(**fields)
-
-
-def _where_rows(mask: np.ndarray, subset: np.ndarray, full: np.ndarray) -> np.ndarray:
-    out = full.copy()
-    out[mask] = subset
-    return out
 
 
 def _gather(
@@ -444,10 +365,9 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     cmd_links, r_cmd = advance(state.cmd_links, k, dt)
 
     u, u_dot = operator_command(ctx.operator, leader_link.latest[0] * dt)  # agent 1 holds
-    p_dot, p_ddot = velocity_and_acceleration(x)
-    rates, p_dddot = vnf_rates(state, ctx, u, u_dot, p_dot, p_ddot, vnf_links)
-    s_ref_dot = sc.operator.scale.eta1 * np.asarray(u, dtype=float)[:1]
-    own = FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=p_dddot)
+    layer = vnf_layer(state, ctx, np.asarray(u, dtype=float), np.asarray(u_dot, dtype=float),
+                      vnf_links)  # fmt: skip
+    rates = rates_of(layer)
     v_w, v_w_dot = wind_velocity(ctx.wind, state.wind)
     meas = measure(state.uav, v_w, v_w_dot, sc.airframe, sc.true_aero)
     meas_history = state.meas_history
@@ -455,7 +375,10 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     if state_links.faulty:  # each agent controls with the newest measurement it received
         meas_history = _trim(meas_history + ((k, meas),), min(state_links.latest))
         seen = _rows(meas_history, state_links.latest, AirframeMeasurement)
-    cmd = local_control(own, x.R, x.w, seen, sc.local_gains, sc.airframe, sc.estimated_aero)
+    m = [np.ascontiguousarray(getattr(seen, f)) for f in ("p", "R", "p_dot", "p_ddot", "v_w",
+                                                          "v_w_dot")]  # fmt: skip
+    u_B = law.local_layers(x.p, x.R, x.w, layer, *m, ctx.local_law)  # (21)-(27)
+    cmd = AirframeCommand(f_t_dot=u_B[:, 0], omega_B=u_B[:, 1:])
     cmd_history = state.cmd_history
     applied = cmd
     if cmd_links.faulty:  # the world applies the newest command it received from each agent
@@ -480,7 +403,7 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     nxt = SimState(
         tick=k + 1,
         vnf=vnf_step(x, rates, dt),
-        s_ref=state.s_ref + dt * s_ref_dot,
+        s_ref=state.s_ref + dt * layer[:1, 15],
         uav=airframe_step(
             state.uav, applied, v_w, dt, sc.airframe, sc.true_aero, p_ddot=meas.p_ddot
         ),
@@ -494,11 +417,7 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         cmd_history=cmd_history,
         counters=counters,
     )
-    h = (
-        formation_error(x.p[:-1], x.take(slice(1, None)), ctx.offsets)
-        if sc.n_uavs > 1
-        else np.zeros((0, 3))
-    )
+    h = law.formation_errors(x.p, x.R, ctx.offsets)
     out = TickOutput(
         rates=rates,
         f_t_dot=applied.f_t_dot,
@@ -509,3 +428,17 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         v_air=rotate_T(meas.R, meas.p_dot - meas.v_w),
     )
     return nxt, out
+
+
+def warm_up() -> None:
+    """Compile model/law.py's loops (or load them from numba's cache) on the argument types the
+    simulation passes: a few ticks of a 3-UAV paper scenario in the chain and in previous-tick
+    with the predictor, and with safe-flight followers."""
+    for pattern, staleness in (("chain", 10**9), ("previous-tick", 10**9), ("previous-tick", 0)):
+        sc = load_scenario("paper", ["n_uavs=3", f'information.pattern="{pattern}"',
+                                     "information.predictor=true"])  # fmt: skip
+        ctx = make_context(sc)
+        ctx = replace(ctx, staleness_ticks=staleness)
+        state = initial_state(sc, ctx)
+        for _ in range(3):
+            state, _ = step(state, ctx)

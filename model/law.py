@@ -1,0 +1,737 @@
+"""The control law of Lee & Lee, compiled: the VNF layer (Sec. II), the forefront VNF (Sec. IV),
+safe flight, the local layer (Sec. III) and the Euler step of a VNF, as numba functions of one
+UAV's rows, and the loops over a string of UAVs that the in-process simulation runs.
+
+This is the only implementation: an agent calls the one-UAV entry points (agent/core.py), the
+simulation calls the loops (model/tick.py), so both run the same arithmetic. With
+NUMBA_DISABLE_JIT=1 every function runs as plain Python on numpy scalars, the same formulas in
+the same order (to debug with pdb or print). tests/reference_law.py is an independent numpy
+transcription of the paper's equations, itself checked by finite differences and the Lyapunov
+identity; tests/test_kernel.py compares every entry point here with it at random gains.
+
+Symbols (NED inertial frame {O}, e3 down; model/states.py):
+    h       formation error h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j in {O} [m]            (5)
+    l       l_j, the desired position of N_j seen from N_j+1, in {N_j+1}, l(1) > 0     (5)
+    q       R_Nj+1^T (p_Nj_dot + k_h h), the compact form of (10) with (14) (docs/CONVENTIONS.md):
+            v_ref = e1 (l . q) / l1,  w_ref = (e1 x q) / l1 + (l / l1) u_LI
+    s_ref   e1^T v_ref, the reference forward speed [m/s]
+    w_bar   w_ref - (l / l1) u_LI, the part of w_ref independent of the roll input
+    a_g     w_bar x v_ref - g R^T e3, the "sum of accelerations" of the roll law [m/s^2]
+    phi     bank-angle error atan2(a_g(2), -a_g(3)) [rad]
+    e       p_B - p_N, position tracking error in {O} [m]
+    nu_a    a_des - p_B_ddot, the acceleration error (measured, docs/CONVENTIONS.md)
+    v, f    relative wind and measured body force in {B}; J = d f_v / d v (estimates)
+
+Errata (docs/ERRATA.md), implemented corrected: E1 h_dot = -k_h h (the compact q form of (10)),
+E2 the + sign of (18), E3 k_s in (26), E4 the Jacobian in (24), E5 (11).
+
+The follower update has two stages because in the zero-delay ("chain") pattern the
+predecessor's jerk, which needs its own s_ddot, enters only the speed law (18):
+    stage A ``twist_rate``: h, the reference twist and its derivative, (16), (11)-(12)
+    stage B ``speed_rate``: s_ddot (18) on the predecessor's jerk; s_ddot_j enters it
+        affinely, s_ddot_j+1 = c + b s_ddot_j with b from ``chain_coefficient``.
+
+Gains arrive as named records (``VnfLaw``, ``LocalLaw``: numba reads NamedTuple fields by name).
+A VNF layer's output is one array of OUT_SIZE:
+    w_dot (3) s_ddot u_LI_dot theta_dot p_dot (3) p_ddot (3) p_dddot (3) s_ref_dot (head)
+The compiled code is cached on disk (numba ``cache=True``, next to this file or in
+NUMBA_CACHE_DIR): a machine compiles it once.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict
+from typing import NamedTuple
+
+import numpy as np
+from platoon.model.airframe import AeroCoefficients, Airframe
+from platoon.model.gains import LocalGains, OperatorScale, VnfGains
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps plain Python alive
+    numba = None
+
+OUT_SIZE = 16  # a VNF layer's output (module docstring)
+K_LEVEL = 0.5  # [1/s] safe flight's flight-path levelling rate
+
+# Absolute singular-value floor of the pseudo-inverses of (27) (docs/CONVENTIONS.md): values below
+# max(PINV_RTOL * s_max, PINV_ATOL) count as zero. A purely relative cutoff inverts the round-off
+# of G3 P2 when rank([G1; G2]) = 4 and the roll rate explodes.
+PINV_RTOL = 1e-9
+PINV_ATOL = 1e-9
+# G1 counts as well conditioned when lambda_min(M) >= RANK3_MIN * tr(M) with M = G1 G1^T, which
+# bounds its condition number by 1/sqrt(RANK3_MIN) = 1000, so the normal equations lose at most
+# ~1e-10 relative accuracy. lambda_min is bounded below without an eigen-solver by det(M) / e2(M),
+# e2 = (tr(M)^2 - |M|_F^2) / 2 >= lambda_max lambda_mid. (In the paper scenario cond(G1) ~ 150.)
+RANK3_MIN = 1e-6
+
+# the even Taylor series of A = sin t / t and B = (1 - cos t) / t^2 in t^2, as model/so3.py
+_SERIES = np.array(
+    [[(-1) ** k / math.factorial(2 * k + 1), (-1) ** k / math.factorial(2 * k + 2)]
+     for k in range(6)]
+)  # fmt: skip
+
+
+class VnfLaw(NamedTuple):
+    """What the VNF layer reads: its gains (model.gains.VnfGains), g, the operator scales."""
+
+    b_w: float
+    k_w: float
+    b_theta: float
+    k_theta: float
+    k_h: float
+    gamma1: float
+    k1: float
+    gamma2: float
+    k2: float
+    g: float  # [m/s^2]
+    eta1: float
+    eta2: float
+    eta3: float
+
+
+class LocalLaw(NamedTuple):
+    """What the local layer reads: its gains, the airframe, the *estimated* coefficients."""
+
+    b_a: float
+    k_a: float
+    eps: float
+    gamma: float
+    k: float
+    k_r: float
+    k_s: float
+    mass: float  # [kg]
+    g: float  # [m/s^2]
+    rho: float  # [kg/m^3]
+    wing_area: float  # [m^2]
+    C0_Z: float
+    Ca_Z: float
+    Cb_Y: float
+    C0_X: float
+    CA_X: float
+
+
+def vnf_law(gains: VnfGains, g: float, scale: OperatorScale) -> VnfLaw:
+    return VnfLaw(g=g, **asdict(gains), **asdict(scale))
+
+
+def local_law(gains: LocalGains, airframe: Airframe, aero: AeroCoefficients) -> LocalLaw:
+    af = airframe
+    return LocalLaw(
+        **asdict(gains), mass=af.mass, g=af.g, rho=af.rho, wing_area=af.wing_area, **asdict(aero)
+    )
+
+
+def _jit(f):  # type: ignore[no-untyped-def]
+    if numba is None:
+        return f
+    # error_model="numpy": a division by zero gives inf / nan as numpy does, never an exception
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(f)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3-vectors and small matrices (plain loops: no BLAS call for a 3 x 3)
+
+
+@_jit
+def _cross(a, b):
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@_jit
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@_jit
+def _rot(R, x):
+    """R x."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = R[i, 0] * x[0] + R[i, 1] * x[1] + R[i, 2] * x[2]
+    return out
+
+
+@_jit
+def _rot_T(R, x):
+    """R^T x."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = R[0, i] * x[0] + R[1, i] * x[1] + R[2, i] * x[2]
+    return out
+
+
+@_jit
+def _matmul(A, B):
+    n, m, p = A.shape[0], A.shape[1], B.shape[1]
+    out = np.zeros((n, p))
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for k in range(m):
+                acc += A[i, k] * B[k, j]
+            out[i, j] = acc
+    return out
+
+
+@_jit
+def _matvec(A, x):
+    out = np.zeros(A.shape[0])
+    for i in range(A.shape[0]):
+        acc = 0.0
+        for k in range(A.shape[1]):
+            acc += A[i, k] * x[k]
+        out[i] = acc
+    return out
+
+
+@_jit
+def _hat(x):
+    S = np.zeros((3, 3))
+    S[0, 1], S[0, 2] = -x[2], x[1]
+    S[1, 0], S[1, 2] = x[2], -x[0]
+    S[2, 0], S[2, 1] = -x[1], x[0]
+    return S
+
+
+@_jit
+def _solve3(M, b):
+    """M^-1 b for a 3 x 3 M by Gaussian elimination with partial pivoting (LAPACK's dgesv)."""
+    A = M.copy()
+    x = b.copy()
+    for c in range(3):
+        piv = c
+        for r in range(c + 1, 3):
+            if abs(A[r, c]) > abs(A[piv, c]):
+                piv = r
+        if piv != c:
+            for j in range(3):
+                A[c, j], A[piv, j] = A[piv, j], A[c, j]
+            x[c], x[piv] = x[piv], x[c]
+        inv = 1.0 / A[c, c]
+        for r in range(c + 1, 3):
+            f = A[r, c] * inv
+            for j in range(c + 1, 3):
+                A[r, j] -= f * A[c, j]
+            x[r] -= f * x[c]
+    for c in range(2, -1, -1):
+        acc = x[c]
+        for j in range(c + 1, 3):
+            acc -= A[c, j] * x[j]
+        x[c] = acc / A[c, c]
+    return x
+
+
+@_jit
+def exp_so3(phi):
+    """exp(hat(phi)) by Rodrigues' formula, with model/so3.py's series below t^2 = 0.01."""
+    t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    if t2 < 0.01:
+        A = 0.0
+        B = 0.0
+        power = 1.0
+        for k in range(6):
+            A += power * _SERIES[k, 0]
+            B += power * _SERIES[k, 1]
+            power *= t2
+    else:
+        t = math.sqrt(t2)
+        A = math.sin(t) / t
+        B = (1.0 - math.cos(t)) / (t * t)
+    c = 1.0 - B * t2
+    R = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = phi[i] * phi[j] * B
+    R[0, 1] += -phi[2] * A
+    R[0, 2] += phi[1] * A
+    R[1, 0] += phi[2] * A
+    R[1, 2] += -phi[0] * A
+    R[2, 0] += -phi[1] * A
+    R[2, 1] += phi[0] * A
+    R[0, 0] += c
+    R[1, 1] += c
+    R[2, 2] += c
+    return R
+
+
+# ---------------------------------------------------------------------------------------------
+# The VNF layer (Sec. II) and the forefront VNF (Sec. IV)
+
+
+@_jit
+def velocity_and_acceleration(R, s, s_dot, w):
+    """p_dot = R s e1 (1)-(2); p_ddot = R (v_dot + w x v), v = s e1: R_col1 s_dot
+    + s (w3 R_col2 - w2 R_col3)."""
+    p_dot = np.empty(3)
+    p_ddot = np.empty(3)
+    for i in range(3):
+        p_dot[i] = R[i, 0] * s  # (1)-(2)
+        p_ddot[i] = R[i, 0] * s_dot + s * (R[i, 1] * w[2] - R[i, 2] * w[1])
+    return p_dot, p_ddot
+
+
+@_jit
+def jerk(R, s, s_dot, w, w_dot, s_ddot):
+    """p_dddot = R (v_ddot + 2 w x v_dot + w_dot x v + w x (w x v)), v = s e1: with
+    t = 2 s_dot w + s w_dot, t x e1 = (0, t3, -t2) and w x (w x e1) = w1 w - |w|^2 e1."""
+    t1 = 2.0 * s_dot * w[1] + s * w_dot[1]
+    t2 = 2.0 * s_dot * w[2] + s * w_dot[2]
+    sw0 = s * w[0]
+    body = np.empty(3)
+    body[0] = sw0 * w[0] + (s_ddot - s * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
+    body[1] = sw0 * w[1] + t2
+    body[2] = sw0 * w[2] - t1
+    return _rot(R, body)
+
+
+@_jit
+def formation_error(pp, p, R, l):
+    """h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j in {O} (5)."""
+    return pp - p - _rot(R, l)  # (5)
+
+
+@_jit
+def roll_law(w_bar, s_ref, R, u_LI, theta, G):
+    """Roll motion of a VNF (11)-(12), erratum E5: returns (u_LI_dot, theta_dot). a_g = w_bar x
+    (s_ref e1) - g R^T e3 = (., s_ref w_bar3 - g R32, -s_ref w_bar2 - g R33)."""
+    a2 = s_ref * w_bar[2] - G.g * R[2, 1]
+    a3 = -s_ref * w_bar[1] - G.g * R[2, 2]
+    phi = math.atan2(a2, -a3)
+    u_LI_dot = -G.b_w * u_LI + G.k_w * theta  # (11), erratum E5
+    theta_dot = -u_LI - G.b_theta * theta + G.k_theta * phi * math.tanh(math.hypot(a2, a3) / G.g)
+    return u_LI_dot, theta_dot  # (12)
+
+
+@_jit
+def twist_rate(pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G):
+    """Stage A for follower (p, R, s, w, u_LI, theta) of a predecessor at pp with velocity pp_dot
+    and acceleration pp_ddot: the reference twist (10) with u_C of (14) (erratum E1) and u_LI of
+    (11)-(12), its exact derivative, and the angular update law (16):
+        h_dot = p_j_dot - R (v + w x l),  q = R^T (p_j_dot + k_h h),
+        q_dot = -w x q + R^T (p_j_ddot + k_h h_dot),
+        w_dot = w_ref_dot - k1 (w - w_ref) + gamma1 l x y,  y = R^T h                (16)
+    Returns (w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl)."""
+    l1 = l[0]
+    v = np.zeros(3)
+    v[0] = s
+    h = formation_error(pp, p, R, l)  # (5)
+    wl = _cross(w, l)
+    h_dot = pp_dot - _rot(R, v + wl)
+    r_dot = pp_ddot + G.k_h * h_dot
+    q = _rot_T(R, pp_dot + G.k_h * h)  # (10) with (14), erratum E1
+    RT_r_dot = _rot_T(R, r_dot)
+    y = _rot_T(R, h)
+    q_dot = RT_r_dot - _cross(w, q)
+    s_ref = _dot(l, q) / l1  # (10), first row
+    s_ref_dot = _dot(l, q_dot) / l1
+    w_bar = np.empty(3)  # (e1 x q) / l1 = (0, -q3, q2) / l1
+    w_bar[0], w_bar[1], w_bar[2] = 0.0, -q[2] / l1, q[1] / l1
+    w_bar_dot = np.empty(3)
+    w_bar_dot[0], w_bar_dot[1], w_bar_dot[2] = 0.0, -q_dot[2] / l1, q_dot[1] / l1
+    u_LI_dot, theta_dot = roll_law(w_bar, s_ref, R, u_LI, theta, G)  # (11)-(12)
+    w_ref = w_bar + l * (u_LI / l1)  # (10), second row
+    w_ref_dot = w_bar_dot + l * (u_LI_dot / l1)
+    w_dot = w_ref_dot - G.k1 * (w - w_ref) + G.gamma1 * _cross(l, y)  # (16)
+    y_dot = _rot_T(R, h_dot) - _cross(w, y)
+    return w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl
+
+
+@_jit
+def speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y, y_dot,
+               s_ref, s_ref_dot, wl, G):  # fmt: skip
+    """Stage B: the speed update law (18), erratum E2, on the predecessor's acceleration and jerk
+    and stage A's quantities. s_ref_ddot = l . q_ddot / l1 with
+        h_ddot = p_j_ddot - p_Nj+1_ddot - R (w x (w x l) + w_dot x l)
+        q_ddot = -w_dot x q - w x q_dot - w x (R^T r_dot) + R^T (p_j_dddot + k_h h_ddot)"""
+    _, p_f_ddot = velocity_and_acceleration(R, s, s_dot, w)
+    h_ddot = pp_ddot - p_f_ddot - _rot(R, _cross(w, wl) + _cross(w_dot, l))
+    q_ddot = _rot_T(R, pp_dddot + G.k_h * h_ddot) - _cross(w_dot, q) - _cross(w, q_dot + RT_r_dot)
+    s_ref_ddot = _dot(l, q_ddot) / l[0]
+    return (
+        s_ref_ddot
+        - (G.k1 + G.k2) * (s_dot - s_ref_dot)
+        - (G.k1 * G.k2 + G.gamma2) * (s - s_ref)
+        + G.gamma1 * (y_dot[0] + G.k2 * y[0])
+    )  # (18), erratum E2
+
+
+@_jit
+def chain_coefficient(pR, R, l):
+    """b_j+1 = l^T R_Nj+1^T R_Nj e1 / l1 = d s_ddot_j+1 / d s_ddot_j (docs/CONVENTIONS.md,
+    "Information patterns"): s_ddot_j enters p_j_dddot as R_Nj e1 s_ddot_j, only through q_ddot."""
+    return _dot(l, _rot_T(R, pR[:, 0])) / l[0]
+
+
+@_jit
+def step(p, R, s, s_dot, w, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt):
+    """Explicit Euler of the VNF kinematics (1) and its update laws (Sec. IV), the attitude by
+    Lie-Euler R <- R exp(dt hat(w)) (docs/CONVENTIONS.md, "Euler on SO(3)"), derivatives at the
+    old state. Returns the next (p, R, s, s_dot, w, u_LI, theta)."""
+    v = np.zeros(3)
+    v[0] = s
+    return (
+        p + dt * _rot(R, v),  # (1)
+        _matmul(R, exp_so3(dt * w)),
+        s + dt * s_dot,
+        s_dot + dt * s_ddot,
+        w + dt * w_dot,
+        u_LI + dt * u_LI_dot,
+        theta + dt * theta_dot,
+    )
+
+
+@_jit
+def _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot):
+    out = np.zeros(OUT_SIZE)
+    out[0:3] = w_dot
+    out[3] = s_ddot
+    out[4] = u_LI_dot
+    out[5] = theta_dot
+    p_dot, p_ddot = velocity_and_acceleration(R, s, s_dot, w)
+    out[6:9] = p_dot
+    out[9:12] = p_ddot
+    out[12:15] = p_dddot
+    return out
+
+
+@_jit
+def follower_layer(p, R, s, s_dot, w, u_LI, theta,
+                   pp, pR, ps, ps_dot, pw, pw_dot, ps_ddot, age, predictor, dt, l, G):  # fmt: skip
+    """The VNF layer of follower N_j+1 from its predecessor's message (pp, pR, ps, ps_dot, pw,
+    pw_dot, ps_ddot) of age ``age`` ticks (docs/CONVENTIONS.md, "Information patterns"):
+        age 0   stage A on the predecessor's same-tick kinematics; s_ddot = c + b s_ddot_pred
+                with c from stage B on its jerk without its s_ddot, b the chain coefficient;
+                own jerk = jerk(w_dot, 0) + R e1 s_ddot
+        age > 0 the predecessor propagated by its age with its own rates (u_LI_dot, theta_dot
+                zero: the follower reads none of its roll-law states) if ``predictor``; stages
+                A and B on its kinematics; own jerk = jerk(w_dot, s_ddot)
+    Returns the output array (module docstring)."""
+    if age == 0:
+        pp_dot, pp_ddot = velocity_and_acceleration(pR, ps, ps_dot, pw)
+        w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = twist_rate(
+            pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
+        )
+        pred_jerk0 = jerk(pR, ps, ps_dot, pw, pw_dot, 0.0)
+        c = speed_rate(pp_ddot, pred_jerk0, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
+                       y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
+        s_ddot = c + chain_coefficient(pR, R, l) * ps_ddot
+        p_dddot = jerk(R, s, s_dot, w, w_dot, 0.0) + R[:, 0] * s_ddot
+    else:
+        qp, qR, qs, qs_dot, qw = pp.copy(), pR.copy(), ps, ps_dot, pw.copy()
+        if predictor:
+            for _ in range(age):
+                qp, qR, qs, qs_dot, qw, _u, _t = step(
+                    qp, qR, qs, qs_dot, qw, 0.0, 0.0, pw_dot, ps_ddot, 0.0, 0.0, dt
+                )
+        pp_dot, pp_ddot = velocity_and_acceleration(qR, qs, qs_dot, qw)
+        pp_dddot = jerk(qR, qs, qs_dot, qw, pw_dot, ps_ddot)
+        w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = twist_rate(
+            qp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
+        )
+        s_ddot = speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
+                            y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
+        p_dddot = jerk(R, s, s_dot, w, w_dot, s_ddot)
+    return _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+
+
+@_jit
+def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
+    """The forefront VNF N_1 (Sec. IV) from the operator input u_user = u and its rate:
+        e1^T v_ref_dot = eta1 u1,  w_ref = (u_LI, -eta3 u3, -eta2 u2)
+        w_dot  = w_ref_dot - k1 (w - w_ref)
+        s_ddot = s_ref_ddot - (k1 + k2)(s_dot - s_ref_dot) - (k1 k2 + gamma2)(s - s_ref)
+    its jerk in the chain form jerk(w_dot, 0) + R e1 s_ddot if ``chain_form``. Returns the output
+    array with s_ref_dot = eta1 u1 last."""
+    s_ref_dot = G.eta1 * u[0]
+    s_ref_ddot = G.eta1 * u_dot[0]
+    w_ref = np.empty(3)
+    w_ref[0], w_ref[1], w_ref[2] = 0.0, -G.eta3 * u[2], -G.eta2 * u[1]
+    w_ref_dot = np.empty(3)
+    w_ref_dot[1], w_ref_dot[2] = -G.eta3 * u_dot[2], -G.eta2 * u_dot[1]
+    u_LI_dot, theta_dot = roll_law(w_ref, s_ref, R, u_LI, theta, G)  # (11)-(12)
+    w_ref[0] = u_LI
+    w_ref_dot[0] = u_LI_dot
+    w_dot = w_ref_dot - G.k1 * (w - w_ref)
+    s_ddot = (
+        s_ref_ddot - (G.k1 + G.k2) * (s_dot - s_ref_dot) - (G.k1 * G.k2 + G.gamma2) * (s - s_ref)
+    )
+    if chain_form:
+        p_dddot = jerk(R, s, s_dot, w, w_dot, 0.0) + R[:, 0] * s_ddot
+    else:
+        p_dddot = jerk(R, s, s_dot, w, w_dot, s_ddot)
+    out = _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+    out[15] = s_ref_dot
+    return out
+
+
+@_jit
+def safe_layer(R, s, s_dot, w, u_LI, theta, G):
+    """Safe flight of a VNF that has lost its predecessor (fault handling, not in the paper): a
+    forefront VNF whose "operator" levels the flight path and holds the speed,
+        w_ref = (u_LI, -K_LEVEL gamma, 0),  s_ref = s,  w_dot = w_ref_dot - k1 (w - w_ref),
+        s_ddot = -(k1 + k2) s_dot
+    with gamma = asin(-e3^T R e1) (climb > 0) and gamma_dot = -(R32 w3 - R33 w2) / cos(gamma);
+    the roll law (11)-(12) levels the wings. Jerk in the stale form. Returns the output array."""
+    sin_gamma = min(max(-R[2, 0], -1.0), 1.0)
+    cos_gamma = math.sqrt(max(1.0 - sin_gamma * sin_gamma, 1e-12))
+    gamma_dot = -(R[2, 1] * w[2] - R[2, 2] * w[1]) / cos_gamma
+    w_ref = np.zeros(3)
+    w_ref[1] = -K_LEVEL * math.asin(sin_gamma)
+    u_LI_dot, theta_dot = roll_law(w_ref, s, R, u_LI, theta, G)  # (11)-(12), v_ref = s e1
+    w_ref[0] = u_LI
+    w_ref_dot = np.zeros(3)
+    w_ref_dot[0] = u_LI_dot
+    w_ref_dot[1] = -K_LEVEL * gamma_dot
+    w_dot = w_ref_dot - G.k1 * (w - w_ref)
+    s_ddot = -(G.k1 + G.k2) * s_dot  # s_ref = s: e_v = 0, e_v_dot = s_dot
+    return _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w,
+                 jerk(R, s, s_dot, w, w_dot, s_ddot))  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# The local layer (Sec. III)
+
+
+@_jit
+def aero_jacobian(v, L):
+    """d f_v / d v with the estimated coefficients (erratum E4; model.airframe.aero_jacobian)."""
+    k = 0.5 * L.rho * L.wing_area
+    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    u = v / speed
+    wz = L.C0_Z * speed + L.Ca_Z * v[2]
+    dwz = L.C0_Z * u
+    dwz[2] += L.Ca_Z
+    J = np.empty((3, 3))
+    J[0, :] = (-2.0 * k * L.C0_X) * v - (2.0 * k * L.CA_X) * wz * dwz
+    J[1, :] = (-k * L.Cb_Y) * v[1] * u
+    J[1, 1] -= (k * L.Cb_Y) * speed
+    J[2, :] = -k * (wz * u + speed * dwz)
+    return J
+
+
+@_jit
+def objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+               p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
+    """The objectives G_i u = d_i of (24)-(26) of UAV j tracking its VNF N_j:
+        a_des = p_N_ddot - b_a e_dot - k_a e,  nu_a = a_des - p_B_ddot
+        G1 = [e1, J v^ - f^],  d1 = -J R_B^T (p_B_ddot - v_w_dot) + m R_B^T (a_des_dot - u_nua)
+        d2 = R_B^T R_N w_N^ e2 - k_r (I - R_B^T R_N) e2,  d3 = ... e1 with k_s (erratum E3)
+    (G2 = [0, -e2^], G3 = [0, -e1^] are constants). Returns (G1, d1, d2, d3)."""
+    e = p_B - p_N
+    e_dot = p_dot - p_dot_N
+    e_ddot = p_ddot - p_ddot_N
+    nu_a = p_ddot_N - L.b_a * e_dot - L.k_a * e - p_ddot
+    a_des_dot = p_dddot_N - L.b_a * e_ddot - L.k_a * e_dot
+    u_nua = -L.k * nu_a + L.gamma * (e_dot + L.eps * e)  # (23)
+    v = _rot_T(R_B, p_dot - v_w)  # relative wind in {B}
+    gravity = np.zeros(3)
+    gravity[2] = L.g
+    f = L.mass * _rot_T(R_B, p_ddot - gravity)  # measured body force
+    J = aero_jacobian(v, L)
+    G1 = np.zeros((3, 4))
+    G1[0, 0] = 1.0
+    G1[:, 1:] = _matmul(J, _hat(v)) - _hat(f)  # (24)
+    d1 = -_matvec(J, _rot_T(R_B, p_ddot - v_w_dot)) + L.mass * _rot_T(R_B, a_des_dot - u_nua)
+    R_BN = _matmul(R_B.T, R_N)
+    RwN = _matmul(R_BN, _hat(w_N))
+    d2 = RwN[:, 1] - L.k_r * (np.array([0.0, 1.0, 0.0]) - R_BN[:, 1])  # (25)
+    d3 = RwN[:, 0] - L.k_s * (np.array([1.0, 0.0, 0.0]) - R_BN[:, 0])  # (26), erratum E3
+    return G1, d1, d2, d3
+
+
+@_jit
+def _G23():
+    """G2 = [0, -e2^] (25) and G3 = [0, -e1^] (26)."""
+    G2 = np.zeros((3, 4))
+    G2[0, 3], G2[2, 1] = -1.0, 1.0
+    G3 = np.zeros((3, 4))
+    G3[1, 3], G3[2, 2] = 1.0, -1.0
+    return G2, G3
+
+
+@_jit
+def _pinv(A):
+    """Moore-Penrose pseudo-inverse with the absolute cutoff PINV_ATOL."""
+    U, S, Vt = np.linalg.svd(A, full_matrices=False)
+    cutoff = max(PINV_RTOL * S[0], PINV_ATOL)
+    S_inv = np.zeros(len(S))
+    for i in range(len(S)):
+        if S[i] > cutoff:
+            S_inv[i] = 1.0 / S[i]
+    return _matmul(Vt.T, S_inv.reshape(-1, 1) * U.T)
+
+
+@_jit
+def hierarchy_svd(G1, d1, d2, d3):
+    """Null-space hierarchical control (27) literally:
+    u1 = G1^+ d1
+    u2 = u1 + P1 (G2 P1)^+ (d2 - G2 u1),    P1 = I - G1^+ G1
+    u  = u2 + P2 (G3 P2)^+ (d3 - G3 u2),    P2 = P1 - (G2 P1)^+ G2 P1"""
+    G2, G3 = _G23()
+    G1p = _pinv(G1)
+    u1 = _matvec(G1p, d1)
+    P1 = np.eye(4) - _matmul(G1p, G1)
+    G2P1 = _matmul(G2, P1)
+    G2P1p = _pinv(G2P1)
+    u2 = u1 + _matvec(P1, _matvec(G2P1p, d2 - _matvec(G2, u1)))
+    P2 = P1 - _matmul(G2P1p, G2P1)
+    return u2 + _matvec(P2, _matvec(_pinv(_matmul(G3, P2)), d3 - _matvec(G3, u2)))  # (27)
+
+
+@_jit
+def _det3(a00, a01, a02, a10, a11, a12, a20, a21, a22):
+    return (
+        a00 * (a11 * a22 - a12 * a21)
+        - a01 * (a10 * a22 - a12 * a20)
+        + a02 * (a10 * a21 - a11 * a20)
+    )
+
+
+@_jit
+def _minor(G, a, b, c):
+    """det of the columns a, b, c of the 3 x 4 G."""
+    return _det3(G[0, a], G[0, b], G[0, c], G[1, a], G[1, b], G[1, c], G[2, a], G[2, b], G[2, c])
+
+
+@_jit
+def null_vector(G):
+    """n_i = (-1)^i det(G without column i), the generalised cross product of G's rows:
+    G n = 0, |n|^2 = det(G G^T) (Cauchy-Binet)."""
+    nv = np.empty(4)
+    nv[0] = _minor(G, 1, 2, 3)
+    nv[1] = -_minor(G, 0, 2, 3)
+    nv[2] = _minor(G, 0, 1, 3)
+    nv[3] = -_minor(G, 0, 1, 2)
+    return nv
+
+
+@_jit
+def hierarchy(G1, d1, d2, d3):
+    """(27). When rank(G1) = 3 (well conditioned, RANK3_MIN): P1 = n n^T with n the unit null
+    vector of G1, G2 P1 = a n^T (a = G2 n) has the pseudo-inverse n a^T / |a|^2 (zero if |a| is
+    below PINV_ATOL), so u = u1 + n a^T (d2 - G2 u1) / |a|^2 and P2 = 0 unless a = 0, when the
+    third level acts the same way with b = G3 n. Exactly (27) without SVDs; else
+    ``hierarchy_svd``. Returns u = (f_t_dot, omega_B)."""
+    nv = null_vector(G1)
+    M = _matmul(G1, G1.T)
+    det = nv[0] * nv[0] + nv[1] * nv[1] + nv[2] * nv[2] + nv[3] * nv[3]
+    tr = M[0, 0] + M[1, 1] + M[2, 2]
+    e2 = 0.5 * (tr * tr - np.sum(M * M))
+    if not det > RANK3_MIN * tr * e2:
+        return hierarchy_svd(G1, d1, d2, d3)
+    u1 = _matvec(G1.T, _solve3(M, d1))  # G1^T M^-1 d1
+    nv = nv / math.sqrt(det)
+    G2, G3 = _G23()
+    a_2 = _matvec(G2, nv)
+    a_3 = _matvec(G3, nv)
+    n2 = _dot(a_2, a_2)
+    n3 = _dot(a_3, a_3)
+    if n2 > PINV_ATOL * PINV_ATOL:  # level 2 acts on the null direction
+        gain = _dot(a_2, d2 - _matvec(G2, u1)) / n2
+    elif n3 > PINV_ATOL * PINV_ATOL:  # it cannot: level 3 does
+        gain = _dot(a_3, d3 - _matvec(G3, u1)) / n3
+    else:
+        gain = 0.0
+    return u1 + nv * gain  # (27)
+
+
+@_jit
+def local_layer(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+                p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
+    """The local control layer (21)-(27) of one UAV: u = (f_t_dot, omega_B)."""
+    G1, d1, d2, d3 = objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+                                p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L)  # fmt: skip
+    return hierarchy(G1, d1, d2, d3)
+
+
+# ---------------------------------------------------------------------------------------------
+# A string of UAVs (the in-process simulation): row i of every array is UAV / VNF i + 1
+
+
+@_jit
+def chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot, offsets, G):
+    """The VNF layer of the whole string in the chain pattern: the head from the operator input,
+    then each follower from its predecessor's same-tick output (age 0). Returns (N, OUT_SIZE)."""
+    n = len(S)
+    out = np.empty((n, OUT_SIZE))
+    out[0] = head_layer(P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u, u_dot,
+                        n > 1, G)  # fmt: skip
+    for i in range(1, n):
+        out[i] = follower_layer(
+            P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
+            P[i - 1], R[i - 1], S[i - 1], S_dot[i - 1], W[i - 1], out[i - 1, 0:3],
+            out[i - 1, 3], 0, False, 0.0, offsets[i - 1], G,
+        )  # fmt: skip
+    return out
+
+
+@_jit
+def stale_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot,
+                 QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, predictor, dt,
+                 offsets, G):  # fmt: skip
+    """The VNF layer of the whole string in a stale-tolerant pattern: the head from the operator
+    input (stale-form jerk), follower i + 1 from predecessor message row i (QP ... QS_ddot) of age
+    ages[i], or safe flight where safe[i]. Returns (N, OUT_SIZE)."""
+    n = len(S)
+    out = np.empty((n, OUT_SIZE))
+    out[0] = head_layer(P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u, u_dot,
+                        False, G)  # fmt: skip
+    for i in range(1, n):
+        if safe[i - 1]:
+            out[i] = safe_layer(R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], G)
+        else:
+            out[i] = follower_layer(
+                P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
+                QP[i - 1], QR[i - 1], QS[i - 1], QS_dot[i - 1], QW[i - 1], QW_dot[i - 1],
+                QS_ddot[i - 1], ages[i - 1], predictor, dt, offsets[i - 1], G,
+            )  # fmt: skip
+    return out
+
+
+@_jit
+def local_layers(P_N, R_N, W_N, layer, P_B, R_B, P_dot, P_ddot, V_w, V_w_dot, L):
+    """The local layer of every UAV from its VNF (its state and its VNF layer's output rows) and
+    its measurement. Returns (N, 4): (f_t_dot, omega_B) per row."""
+    n = len(P_N)
+    u = np.empty((n, 4))
+    for i in range(n):
+        u[i] = local_layer(P_N[i], layer[i, 6:9], layer[i, 9:12], layer[i, 12:15], R_N[i],
+                           W_N[i], P_B[i], R_B[i], P_dot[i], P_ddot[i], V_w[i], V_w_dot[i],
+                           L)  # fmt: skip
+    return u
+
+
+@_jit
+def steps(P, R, S, S_dot, W, U_LI, Theta, layer, dt, ticks):
+    """``ticks`` Euler steps of every VNF with its rates (layer rows) held. Returns the arrays."""
+    P, R, S, S_dot, W = P.copy(), R.copy(), S.copy(), S_dot.copy(), W.copy()
+    U_LI, Theta = U_LI.copy(), Theta.copy()
+    for _ in range(ticks):
+        for i in range(len(S)):
+            r = layer[i]
+            P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i] = step(
+                P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], r[0:3], r[3], r[4], r[5], dt
+            )
+    return P, R, S, S_dot, W, U_LI, Theta
+
+
+@_jit
+def formation_errors(P, R, offsets):
+    """h_j,j+1 (5) of every follower, (N-1, 3)."""
+    h = np.empty((len(offsets), 3))
+    for i in range(len(offsets)):
+        h[i] = formation_error(P[i], P[i + 1], R[i + 1], offsets[i])
+    return h
+
+
+def jit_disabled() -> bool:
+    """Whether the law runs as plain Python (NUMBA_DISABLE_JIT=1, or numba missing)."""
+    return numba is None or os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
