@@ -4,10 +4,10 @@ driven by a smooth operator command, checked by finite differences."""
 from __future__ import annotations
 
 import numpy as np
-from platoon.model.forefront import leader_update
 from platoon.model.gains import OperatorScale, VnfGains
 from platoon.model.so3 import exp
 from platoon.model.states import VnfState
+from reference_law import leader_update
 
 G = 9.81
 GAINS = VnfGains()

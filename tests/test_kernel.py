@@ -1,17 +1,20 @@
-"""agent/kernel.py, the compiled tick, against the numpy code it repeats (model/vnf.py,
-model/forefront.py, model/local_control.py, model/so3.py): every entry point on random states,
-every branch (chain form, stale and propagated predecessors, the head's two jerk forms, the
-ill-conditioned G1 that falls back to the SVD form), to round-off."""
+"""model/law.py, the compiled control law, against tests/reference_law.py (the paper's equations
+in numpy, itself checked by test_vnf.py, test_forefront.py, test_local_control.py): every entry
+point at random, distinct gains, states and inputs (hypothesis), near-singular (27) included;
+finite-difference checks of the compiled derivatives; and a mutation check that a kernel reading
+any gain of a layer in place of another is seen."""
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
 import pytest
-from platoon.agent import kernel
+import reference_law as ref
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from platoon.agent.core import (
-    AgentParams,
     agent_params,
     agent_step,
     initial_agent_state,
@@ -20,237 +23,501 @@ from platoon.agent.core import (
     vnf_message,
 )
 from platoon.common.wire import LeaderCmdMsg, UavStateMsg, decode, encode
-from platoon.model.airframe import ESTIMATED_AERO, Airframe
-from platoon.model.gains import LocalGains, VnfGains
-from platoon.model.local_control import local_control
+from platoon.model import law
+from platoon.model.airframe import ESTIMATED_AERO, AeroCoefficients, Airframe
+from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 from platoon.model.scenario import load_scenario
 from platoon.model.so3 import exp
 from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
 from platoon.model.tick import initial_state, make_context
-from platoon.model.vnf import FrameKinematics, velocity_and_acceleration
-from platoon.model.vnf import step as vnf_step
 
-pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed")
-
-RTOL = 1e-11  # round-off of a few dozen operations, BLAS and libm's last bits
-SAMPLES = 40
-
-
-def close(a, b, scale=1.0):
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    tol = RTOL * max(scale, float(np.max(np.abs(b))))
-    assert a.shape == b.shape
-    assert np.max(np.abs(a - b)) <= tol, (a, b)
+RTOL = 1e-10  # round-off of a few hundred operations, libm's and LAPACK's last bits
+HYPOTHESIS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+VNF_FIELDS = law.VnfLaw._fields
+LOCAL_FIELDS = law.LocalLaw._fields
+_PAPER_LOCAL = law.local_law(LocalGains(), Airframe(), ESTIMATED_AERO)
 
 
-def random_vnf(rng) -> tuple[VnfState, VnfRates]:
+# ---------------------------------------------------------------------------------------------
+# Random gains, states and inputs
+
+
+def random_vnf_law(rng) -> law.VnfLaw:
+    """Distinct gains of the VNF layer (no two fields equal: a mix-up of two cannot hide)."""
+    values = rng.permutation(np.linspace(0.3, 4.0, len(VNF_FIELDS))) + rng.uniform(0, 0.02)
+    G = law.VnfLaw(*values)
+    return G._replace(g=9.0 + rng.uniform(0, 1.5))
+
+
+def random_local_law(rng) -> law.LocalLaw:
+    """Distinct local gains, and the airframe and estimates each scaled by a distinct factor."""
+    gains = rng.permutation(np.linspace(0.5, 6.0, 7)) + rng.uniform(0, 0.05)
+    gains[4] *= 8.0  # k: the nu_a gain, large as in the paper (48)
+    factors = 1.0 + rng.permutation(np.linspace(-0.3, 0.3, len(LOCAL_FIELDS) - 7))
+    physics = np.array(_PAPER_LOCAL[7:]) * factors
+    return law.LocalLaw(*gains, *physics)
+
+
+def reference_gains(G: law.VnfLaw) -> tuple[VnfGains, float, OperatorScale]:
+    d = G._asdict()
+    scale = OperatorScale(eta1=d.pop("eta1"), eta2=d.pop("eta2"), eta3=d.pop("eta3"))
+    g = d.pop("g")
+    return VnfGains(**d), g, scale
+
+
+def reference_local(L: law.LocalLaw) -> tuple[LocalGains, Airframe, AeroCoefficients]:
+    d = L._asdict()
+    airframe = Airframe(**{k: d.pop(k) for k in ("mass", "g", "rho", "wing_area")})
+    aero = AeroCoefficients(**{k: d.pop(k) for k in ("C0_Z", "Ca_Z", "Cb_Y", "C0_X", "CA_X")})
+    return LocalGains(**d), airframe, aero
+
+
+def random_vnf(rng, n=1, scale=1.0) -> tuple[VnfState, VnfRates]:
     x = VnfState(
-        p=rng.normal(size=(1, 3)) * 20,
-        R=exp(rng.normal(size=(1, 3)) * 0.5),
-        s=15 + rng.normal(size=1),
-        s_dot=rng.normal(size=1) * 0.5,
-        w=rng.normal(size=(1, 3)) * 0.3,
-        u_LI=rng.normal(size=1) * 0.1,
-        theta=rng.normal(size=1) * 0.1,
+        p=rng.normal(size=(n, 3)) * 20,
+        R=exp(rng.normal(size=(n, 3)) * 0.7),
+        s=15 + rng.normal(size=n),
+        s_dot=rng.normal(size=n) * 0.5,
+        w=rng.normal(size=(n, 3)) * 0.3 * scale,
+        u_LI=rng.normal(size=n) * 0.2,
+        theta=rng.normal(size=n) * 0.2,
     )
     r = VnfRates(
-        w_dot=rng.normal(size=(1, 3)) * 0.3,
-        s_ddot=rng.normal(size=1) * 0.3,
-        u_LI_dot=rng.normal(size=1) * 0.1,
-        theta_dot=rng.normal(size=1) * 0.1,
+        w_dot=rng.normal(size=(n, 3)) * 0.3,
+        s_ddot=rng.normal(size=n) * 0.3,
+        u_LI_dot=rng.normal(size=n) * 0.1,
+        theta_dot=rng.normal(size=n) * 0.1,
     )
     return x, r
 
 
-def random_measurement(rng, x: VnfState, tick: int, j: int) -> UavStateMsg:
-    R = exp(rng.normal(size=3) * 0.2) @ x.R[0]
-    return decode(
-        encode(
-            UavStateMsg(
-                j=j,
-                tick=tick,
-                t=0.0,
-                p=x.p[0] + rng.normal(size=3),
-                R=R,
-                p_dot=R @ np.array([15.0, 0.0, 0.8]) + rng.normal(size=3),
-                p_ddot=rng.normal(size=3) * 2,
-                f_t=2.6,
-                v_w=rng.normal(size=3),
-                v_w_dot=rng.normal(size=3) * 0.1,
-            )
+def near(rng, x: VnfState) -> VnfState:
+    """A predecessor a few metres ahead of x."""
+    return replace(x, p=x.p + np.array([[8.0, 3.0, -1.0]]) + rng.normal(size=(1, 3)))
+
+
+def row(x: VnfState, i: int = 0) -> tuple:
+    return (x.p[i], x.R[i], float(x.s[i]), float(x.s_dot[i]), x.w[i], float(x.u_LI[i]),
+            float(x.theta[i]))  # fmt: skip
+
+
+def random_measurement(rng, x: VnfState, singular: float | None, L: law.LocalLaw):
+    """A UAV near VNF x. ``singular``: instead, the rank-2 G1 of relative wind v = s e1 and
+    measured body force f = c e1 (c = -k s^2 Ca_Z with the estimates: the columns of G1 are e1,
+    0, a multiple of e1 and one of e2), perturbed by ``singular``."""
+    if singular is None:
+        R = exp(rng.normal(size=3) * 0.2) @ x.R[0]
+        p_dot = R @ np.array([15.0, 0.0, 0.8]) + rng.normal(size=3)
+        return AirframeMeasurement(
+            p=x.p + rng.normal(size=(1, 3)),
+            R=R[None],
+            p_dot=p_dot[None],
+            p_ddot=rng.normal(size=(1, 3)) * 2,
+            f_t=np.array([2.6]),
+            v_w=rng.normal(size=(1, 3)),
+            v_w_dot=rng.normal(size=(1, 3)) * 0.1,
         )
+    s = 15.0
+    c = -0.5 * L.rho * L.wing_area * s * s * L.Ca_Z
+    d = singular * rng.normal(size=3)
+    return AirframeMeasurement(
+        p=x.p + 0.5,
+        R=np.eye(3)[None],
+        p_dot=np.array([[s, 0.0, 0.0]]) + d,
+        p_ddot=np.array([[c / L.mass, 0.0, L.g]]) + d,
+        f_t=np.array([2.6]),
+        v_w=np.zeros((1, 3)),
+        v_w_dot=np.zeros((1, 3)),
     )
 
 
-@pytest.fixture(scope="module")
-def paper():
-    sc = load_scenario("paper")
-    return sc, initial_state(sc, make_context(sc))
+# ---------------------------------------------------------------------------------------------
+# Each entry point and its reference: (kernel value, reference value) pairs
 
 
-def both(sc, j, **changes) -> tuple[AgentParams, AgentParams]:
-    numpy_p = replace(agent_params(sc, j, compiled=False), **changes)
-    return numpy_p, replace(numpy_p, compiled=True)
+def follower_case(rng, G_kernel: law.VnfLaw, G: law.VnfLaw, age: int, predictor: bool):
+    gains, g, _ = reference_gains(G)
+    x, _ = random_vnf(rng)
+    px, pr = random_vnf(rng)
+    px = near(rng, x)
+    l = np.array([rng.uniform(1.0, 5.0), rng.normal(), rng.normal()])
+    out = law.follower_layer(*row(x), *row(px)[:5], pr.w_dot[0], float(pr.s_ddot[0]), age,
+                             predictor, 0.01, l, G_kernel)  # fmt: skip
+    L1 = l[None]
+    if age == 0:
+        p_dot, p_ddot = ref.velocity_and_acceleration(px)
+        a = ref.twist_rate(px.p, p_dot, p_ddot, x, L1, gains, g)
+        c = ref.speed_rate(a, p_ddot, ref.jerk(px, pr.w_dot, np.zeros(1)), x, L1, gains)
+        s_ddot = c + ref.chain_coefficient(px.R, x, L1) * pr.s_ddot
+        rates = VnfRates(w_dot=a.w_dot, s_ddot=s_ddot, u_LI_dot=a.u_LI_dot, theta_dot=a.theta_dot)
+        p_dddot = ref.jerk(x, a.w_dot, np.zeros(1)) + x.R[:, :, 0] * s_ddot[:, None]
+    else:
+        held = VnfRates(w_dot=pr.w_dot, s_ddot=pr.s_ddot, u_LI_dot=np.zeros(1),
+                        theta_dot=np.zeros(1))  # fmt: skip
+        for _ in range(age if predictor else 0):
+            px = ref.step(px, held, 0.01)
+        rates, _ = ref.follower_update(ref.kinematics(px, held), x, L1, gains, g)
+        p_dddot = ref.jerk(x, rates.w_dot, rates.s_ddot)
+    return out, expected(x, rates, p_dddot)
 
 
-def assert_same_step(numpy_out, compiled_out):
-    (m0, c0, s0), (m1, c1, s1) = numpy_out, compiled_out
-    for f in ("p", "R", "s", "s_dot", "w", "w_dot", "s_ddot", "u_LI", "theta"):
-        close(getattr(m1, f), getattr(m0, f))
-    close(c1.f_t_dot, c0.f_t_dot, scale=10.0)
-    close(c1.omega_B, c0.omega_B)
-    for f in ("p", "R", "s", "s_dot", "w", "u_LI", "theta"):
-        close(getattr(s1.vnf, f), getattr(s0.vnf, f))
-    if s0.s_ref is not None:
-        close(s1.s_ref, s0.s_ref)
+def expected(x: VnfState, rates: VnfRates, p_dddot: np.ndarray, s_ref_dot: float = 0.0):
+    """The layer output (model/law.py, OUT_SIZE) the reference computes."""
+    p_dot, p_ddot = ref.velocity_and_acceleration(x)
+    return np.concatenate(
+        (
+            rates.w_dot[0],
+            rates.s_ddot,
+            rates.u_LI_dot,
+            rates.theta_dot,
+            p_dot[0],
+            p_ddot[0],
+            p_dddot[0],
+            [s_ref_dot],
+        )  # fmt: skip
+    )
+
+
+def head_case(rng, G_kernel: law.VnfLaw, G: law.VnfLaw, chain_form: bool):
+    gains, g, scale = reference_gains(G)
+    x, _ = random_vnf(rng)
+    s_ref = 15 + rng.normal()
+    u, u_dot = rng.normal(size=3) * 0.3, rng.normal(size=3)
+    out = law.head_layer(*row(x), s_ref, u, u_dot, chain_form, G_kernel)
+    rates, s_ref_dot = ref.leader_update(x, np.array([s_ref]), u, u_dot, scale, gains, g)
+    if chain_form:
+        p_dddot = ref.jerk(x, rates.w_dot, np.zeros(1)) + x.R[:, :, 0] * rates.s_ddot[:, None]
+    else:
+        p_dddot = ref.jerk(x, rates.w_dot, rates.s_ddot)
+    return out, expected(x, rates, p_dddot, float(s_ref_dot[0]))
+
+
+def safe_case(rng, G_kernel: law.VnfLaw, G: law.VnfLaw):
+    gains, g, _ = reference_gains(G)
+    x, _ = random_vnf(rng)
+    out = law.safe_layer(*row(x)[1:], G_kernel)
+    rates = ref.safe_flight_update(x, gains, g)
+    return out, expected(x, rates, ref.jerk(x, rates.w_dot, rates.s_ddot))
+
+
+def local_case(rng, L_kernel: law.LocalLaw, L: law.LocalLaw, singular: float | None):
+    gains, airframe, aero = reference_local(L)
+    x, r = random_vnf(rng)
+    p_dot, p_ddot = ref.velocity_and_acceleration(x)
+    p_dddot = rng.normal(size=(1, 3))
+    m = random_measurement(rng, x, singular, L)
+    u = law.local_layer(x.p[0], p_dot[0], p_ddot[0], p_dddot[0], x.R[0], x.w[0], m.p[0], m.R[0],
+                        m.p_dot[0], m.p_ddot[0], m.v_w[0], m.v_w_dot[0], L_kernel)  # fmt: skip
+    own = ref.FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=p_dddot)
+    cmd = ref.local_control(own, x.R, x.w, m, gains, airframe, aero)
+    return u, np.concatenate((cmd.f_t_dot, cmd.omega_B[0]))
+
+
+def step_case(rng, scale: float):
+    x, r = random_vnf(rng, scale=scale * 10)
+    phi = rng.normal(size=3) * scale
+    moved = law.step(*row(x), r.w_dot[0], float(r.s_ddot[0]), float(r.u_LI_dot[0]),
+                     float(r.theta_dot[0]), 0.1)  # fmt: skip
+    want = ref.step(x, r, 0.1)
+    got = np.concatenate([np.ravel(v) for v in (*moved, law.exp_so3(phi))])
+    return got, np.concatenate([np.ravel(v) for v in (*row(want), exp(phi))])
+
+
+def assert_agrees(got, want, rtol=RTOL):
+    got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
+    assert got.shape == want.shape
+    if got.size == 0:
+        return
+    err = np.abs(got - want).max() / max(1.0, float(np.abs(want).max()))
+    assert err <= rtol, (err, got, want)
+
+
+def error(pair) -> float:
+    got, want = pair
+    return float(np.abs(got - want).max() / max(1.0, float(np.abs(want).max())))
+
+
+# ---------------------------------------------------------------------------------------------
+# Every entry point at random gains, states and inputs
+
+
+@HYPOTHESIS
+@given(seed=st.integers(0, 2**32 - 1), age=st.integers(0, 4), predictor=st.booleans())
+def test_the_follower_layer_is_the_reference(seed, age, predictor):
+    rng = np.random.default_rng(seed)
+    G = random_vnf_law(rng)
+    assert_agrees(*follower_case(rng, G, G, age, predictor))
+
+
+@HYPOTHESIS
+@given(seed=st.integers(0, 2**32 - 1), chain_form=st.booleans())
+def test_the_head_layer_is_the_reference(seed, chain_form):
+    rng = np.random.default_rng(seed)
+    G = random_vnf_law(rng)
+    assert_agrees(*head_case(rng, G, G, chain_form))
+
+
+@HYPOTHESIS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_the_safe_layer_is_the_reference(seed):
+    rng = np.random.default_rng(seed)
+    G = random_vnf_law(rng)
+    assert_agrees(*safe_case(rng, G, G))
+
+
+@HYPOTHESIS
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    singular=st.sampled_from([None, None, 0.0, 1e-12, 1e-9, 1e-3, 1e-2]),
+)
+def test_the_local_layer_is_the_reference(seed, singular):
+    """Near-singular (27) included: G1 of rank 2 exactly, and perturbed so that its smallest
+    singular value is below the cutoff (1e-12), just above it (1e-9) or about 1e-2 .. 1e-1
+    (1e-3, 1e-2), where the closed form of rank 3 hands over to the SVD form. (Between, near
+    1e-6, (27) is ill-posed: the reference's own result moves by O(1) when G1 moves by 1e-22.)"""
+    rng = np.random.default_rng(seed)
+    L = random_local_law(rng)
+    got, want = local_case(rng, L, L, singular)
+    assert np.all(np.isfinite(got))
+    # at a near-singular G1 both compute the same (27), but its conditioning amplifies round-off
+    assert_agrees(got, want, RTOL if singular is None else 1e-6)
+
+
+@HYPOTHESIS
+@given(seed=st.integers(0, 2**32 - 1), scale=st.sampled_from([1e-3, 0.05, 0.5, 2.0]))
+def test_the_euler_step_and_exp_are_the_reference(seed, scale):
+    """Both branches of exp (the series below |phi|^2 = 0.01, sin and cos above)."""
+    assert_agrees(*step_case(np.random.default_rng(seed), scale))
+
+
+@HYPOTHESIS
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 6), stale=st.booleans())
+def test_the_string_loops_are_their_rows(seed, n, stale):
+    """chain_layers, stale_layers (ages, predictor, safe rows), local_layers, steps and
+    formation_errors: row i is the one-UAV entry point on row i's inputs."""
+    rng = np.random.default_rng(seed)
+    G, L = random_vnf_law(rng), random_local_law(rng)
+    x, r = random_vnf(rng, n)
+    X = [np.ascontiguousarray(a) for a in row_arrays(x)]
+    offsets = np.column_stack(
+        (rng.uniform(1, 5, n - 1), rng.normal(size=n - 1), rng.normal(size=n - 1))
+    )
+    s_ref, u, u_dot = 15.0, rng.normal(size=3), rng.normal(size=3)
+    if stale:
+        q, qr = random_vnf(rng, max(n - 1, 1))
+        ages = rng.integers(1, 4, size=n - 1)
+        safe = rng.random(n - 1) < 0.3
+        Q = row_arrays(q)[:5]
+        layer = law.stale_layers(*X, s_ref, u, u_dot, *(a[: n - 1] for a in Q),
+                                 qr.w_dot[: n - 1], qr.s_ddot[: n - 1], ages, safe, True, 0.01,
+                                 offsets, G)  # fmt: skip
+        want = [law.head_layer(*row(x), s_ref, u, u_dot, False, G)]
+        for i in range(1, n):
+            if safe[i - 1]:
+                want.append(law.safe_layer(*row(x, i)[1:], G))
+            else:
+                want.append(law.follower_layer(*row(x, i), *row(q, i - 1)[:5], qr.w_dot[i - 1],
+                                               float(qr.s_ddot[i - 1]), int(ages[i - 1]), True,
+                                               0.01, offsets[i - 1], G))  # fmt: skip
+    else:
+        layer = law.chain_layers(*X, s_ref, u, u_dot, offsets, G)
+        want = [law.head_layer(*row(x), s_ref, u, u_dot, n > 1, G)]
+        for i in range(1, n):
+            prev = want[-1]
+            want.append(law.follower_layer(*row(x, i), *row(x, i - 1)[:5], prev[0:3], prev[3],
+                                           0, False, 0.0, offsets[i - 1], G))  # fmt: skip
+    np.testing.assert_array_equal(layer, np.array(want))
+    m = random_measurement(rng, x, None, L)
+    meas = [np.ascontiguousarray(np.broadcast_to(a, (n, *a.shape[1:])))
+            for a in (m.p, m.R, m.p_dot, m.p_ddot, m.v_w, m.v_w_dot)]  # fmt: skip
+    u_B = law.local_layers(X[0], X[1], X[4], layer, *meas, L)
+    for i in range(n):
+        one = law.local_layer(X[0][i], layer[i, 6:9], layer[i, 9:12], layer[i, 12:15], X[1][i],
+                              X[4][i], *(a[i] for a in meas), L)  # fmt: skip
+        np.testing.assert_array_equal(u_B[i], one)
+    moved = law.steps(*X, layer, 0.01, 2)
+    for i in range(n):
+        once = law.step(*row(x, i), layer[i, 0:3], layer[i, 3], layer[i, 4], layer[i, 5], 0.01)
+        twice = law.step(*once, layer[i, 0:3], layer[i, 3], layer[i, 4], layer[i, 5], 0.01)
+        for got, w in zip(moved, twice, strict=True):
+            np.testing.assert_array_equal(got[i], w)
+    h = law.formation_errors(X[0], X[1], offsets)
+    assert_agrees(h, ref.formation_error(x.p[:-1], x.take(slice(1, None)), offsets))
+
+
+def row_arrays(x: VnfState) -> list[np.ndarray]:
+    return [getattr(x, f) for f in VnfState.__slots__]
+
+
+# ---------------------------------------------------------------------------------------------
+# Finite differences on the compiled code
+
+
+DELTA = 1e-5
+
+
+def flow(x: VnfState, r: VnfRates, d: float) -> VnfState:
+    """A curve through x with the given first derivatives (rotation on the manifold)."""
+    v = np.zeros((len(x.s), 3))
+    v[:, 0] = x.s
+    return VnfState(
+        p=x.p + d * (x.R @ v[..., None])[..., 0],
+        R=x.R @ exp(d * x.w),
+        s=x.s + d * x.s_dot,
+        s_dot=x.s_dot + d * r.s_ddot,
+        w=x.w + d * r.w_dot,
+        u_LI=x.u_LI + d * r.u_LI_dot,
+        theta=x.theta + d * r.theta_dot,
+    )
+
+
+def central(f):
+    return (np.asarray(f(DELTA)) - np.asarray(f(-DELTA))) / (2 * DELTA)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_compiled_velocity_acceleration_jerk_match_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    x, r = random_vnf(rng)
+
+    def kin(d):
+        y = flow(x, r, d)
+        return law.velocity_and_acceleration(y.R[0], y.s[0], y.s_dot[0], y.w[0])
+
+    p_dot, p_ddot = kin(0.0)
+    assert_agrees(p_dot, central(lambda d: flow(x, r, d).p[0]), 1e-7)
+    assert_agrees(p_ddot, central(lambda d: kin(d)[0]), 1e-7)
+    j = law.jerk(x.R[0], x.s[0], x.s_dot[0], x.w[0], r.w_dot[0], r.s_ddot[0])
+    assert_agrees(j, central(lambda d: kin(d)[1]), 1e-7)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_compiled_twist_and_speed_laws_match_finite_differences(seed):
+    """Along the joint curve of a predecessor (constant jerk) and a follower moving with its own
+    compiled rates: q_dot, y_dot and s_ref_dot of stage A are the derivatives of q, y and s_ref,
+    and stage B's s_ddot is (18) with s_ref_ddot the derivative of s_ref_dot, at random gains."""
+    rng = np.random.default_rng(100 + seed)
+    G = random_vnf_law(rng)
+    x, _ = random_vnf(rng)
+    px, pr = random_vnf(rng)
+    px = near(rng, x)
+    l = np.array([rng.uniform(1.0, 5.0), rng.normal(), rng.normal()])
+    pp_dot, pp_ddot = ref.velocity_and_acceleration(px)
+    pp_dddot = ref.jerk(px, pr.w_dot, pr.s_ddot)
+    out = law.follower_layer(*row(x), *row(px)[:5], pr.w_dot[0], float(pr.s_ddot[0]), 1, False,
+                             0.01, l, G)  # fmt: skip
+    rates = VnfRates(w_dot=out[None, 0:3], s_ddot=out[3:4], u_LI_dot=out[4:5],
+                     theta_dot=out[5:6])  # fmt: skip
+
+    def stage_a(d):
+        p = px.p[0] + d * pp_dot[0] + d * d / 2 * pp_ddot[0] + d**3 / 6 * pp_dddot[0]
+        v = pp_dot[0] + d * pp_ddot[0] + d * d / 2 * pp_dddot[0]
+        a = pp_ddot[0] + d * pp_dddot[0]
+        y = flow(x, rates, d)
+        return law.twist_rate(p, v, a, *row(y)[:2], y.s[0], y.w[0], y.u_LI[0], y.theta[0], l, G)
+
+    w_dot, u_LI_dot, theta_dot, q, q_dot, _, y, y_dot, s_ref, s_ref_dot, _ = stage_a(0.0)
+    assert_agrees(w_dot, out[0:3], 1e-12)
+    assert_agrees(q_dot, central(lambda d: stage_a(d)[3]), 1e-7)
+    assert_agrees(y_dot, central(lambda d: stage_a(d)[6]), 1e-7)
+    assert_agrees(s_ref_dot, central(lambda d: stage_a(d)[8]), 1e-7)
+    s_ref_ddot = central(lambda d: stage_a(d)[9])
+    s, s_dot = x.s[0], x.s_dot[0]
+    law_18 = (
+        s_ref_ddot
+        - (G.k1 + G.k2) * (s_dot - s_ref_dot)
+        - (G.k1 * G.k2 + G.gamma2) * (s - s_ref)
+        + G.gamma1 * (y_dot[0] + G.k2 * y[0])
+    )  # (18), erratum E2
+    assert_agrees(out[3], law_18, 1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# A swapped gain is seen
+
+
+def vnf_comparisons(G_kernel: law.VnfLaw, G: law.VnfLaw, seed: int) -> float:
+    rng = np.random.default_rng(seed)
+    cases = [follower_case(rng, G_kernel, G, age, pred) for age, pred in ((0, False), (2, True))]
+    cases += [head_case(rng, G_kernel, G, form) for form in (False, True)]
+    cases.append(safe_case(rng, G_kernel, G))
+    return max(error(c) for c in cases)
+
+
+def local_comparisons(L_kernel: law.LocalLaw, L: law.LocalLaw, seed: int) -> float:
+    return error(local_case(np.random.default_rng(seed), L_kernel, L, None))
+
+
+def swapped(record, a: str, b: str):
+    return record._replace(**{a: getattr(record, b), b: getattr(record, a)})
 
 
 @pytest.mark.parametrize(
-    "lag, predictor",
-    [(0, False), (1, False), (1, True), (3, True), (3, False)],
-    ids=["chain", "stale", "stale+predictor", "age3+predictor", "age3"],
+    "make, comparisons",
+    [(random_vnf_law, vnf_comparisons), (random_local_law, local_comparisons)],
+    ids=["VnfLaw", "LocalLaw"],
 )
-def test_a_follower_tick_is_the_numpy_tick(paper, lag, predictor):
-    sc, platoon = paper
-    rng = np.random.default_rng(lag * 10 + predictor)
-    numpy_p, compiled_p = both(sc, 5, lag=lag, predictor=predictor)
-    state = initial_agent_state(numpy_p, platoon)
-    for _ in range(SAMPLES):
-        x, _ = random_vnf(rng)
-        pred_x, pred_r = random_vnf(rng)
-        pred_x = replace(pred_x, p=x.p + rng.normal(size=(1, 3)) + np.array([[8.0, 3.0, 0.0]]))
-        k = 10
-        s = replace(state, tick=k, vnf=x)
-        pred = decode(encode(vnf_message(4, k - lag, sc.dt, pred_x, pred_r)))
-        meas = random_measurement(rng, x, k, 5)
-        assert_same_step(agent_step(s, meas, pred, numpy_p), agent_step(s, meas, pred, compiled_p))
+def test_every_swap_of_two_gains_is_seen(make, comparisons):
+    """The kernel gets the gains record with two fields' values exchanged (as if it read one in
+    place of the other), the reference the true one: for every pair of fields of each layer,
+    some comparison of the suite above fails. VnfLaw: all 78 pairs. LocalLaw: 119 of its 120;
+    rho and wing_area enter the law only as their product (the dynamic pressure's rho A / 2), so
+    exchanging them is no error, and the test asserts that it changes nothing."""
+    rng = np.random.default_rng(5)
+    records = [make(rng) for _ in range(2)]
+    assert all(comparisons(r, r, seed) <= RTOL for seed, r in enumerate(records))
+    fields = records[0]._fields
+    pairs = list(itertools.combinations(fields, 2))
+    missed = [
+        (a, b)
+        for a, b in pairs
+        if not any(comparisons(swapped(r, a, b), r, seed) > 1e-6 for seed, r in enumerate(records))
+    ]
+    equivalent = [("rho", "wing_area")] if "rho" in fields else []
+    assert missed == equivalent, f"{len(pairs) - len(missed)} of {len(pairs)} swaps seen"
+    for a, b in equivalent:
+        assert all(comparisons(swapped(r, a, b), r, seed) <= RTOL for seed, r in enumerate(records))
 
 
-@pytest.mark.parametrize("lag", [0, 1], ids=["chain-form jerk", "stale-pattern jerk"])
-def test_the_head_tick_is_the_numpy_tick(paper, lag):
-    sc, platoon = paper
-    rng = np.random.default_rng(7 + lag)
-    numpy_p, compiled_p = both(sc, 1, lag=lag)
-    state = initial_agent_state(numpy_p, platoon)
-    for _ in range(SAMPLES):
-        x, _ = random_vnf(rng)
-        s = replace(state, tick=5, vnf=x, s_ref=15 + rng.normal(size=1))
-        cmd = decode(encode(LeaderCmdMsg(tick=5, t=0.05, u=rng.normal(size=3) * 0.3,
-                                         u_dot=rng.normal(size=3))))  # fmt: skip
-        meas = random_measurement(rng, x, 5, 1)
-        assert_same_step(agent_step(s, meas, cmd, numpy_p), agent_step(s, meas, cmd, compiled_p))
+# ---------------------------------------------------------------------------------------------
+# The agents' use of it
 
 
-def test_the_local_layer_is_the_numpy_one():
-    rng = np.random.default_rng(11)
-    gains, airframe = LocalGains(), Airframe()
-    LG = kernel.local_gains(gains, airframe, ESTIMATED_AERO)
-    for _ in range(SAMPLES):
-        x, r = random_vnf(rng)
-        p_dot, p_ddot = velocity_and_acceleration(x)
-        p_dddot = rng.normal(size=(1, 3))
-        m = random_measurement(rng, x, 0, 1)
-        ok, u = kernel.local_layer(
-            x.p[0], p_dot[0], p_ddot[0], p_dddot[0], x.R[0], x.w[0],
-            m.p, m.R, m.p_dot, m.p_ddot, m.v_w, m.v_w_dot, LG,
-        )  # fmt: skip
-        meas = AirframeMeasurement(
-            p=m.p[None], R=m.R[None], p_dot=m.p_dot[None], p_ddot=m.p_ddot[None],
-            f_t=np.array([m.f_t]), v_w=m.v_w[None], v_w_dot=m.v_w_dot[None],
-        )  # fmt: skip
-        own = FrameKinematics(p=x.p, p_dot=p_dot, p_ddot=p_ddot, p_dddot=p_dddot)
-        ref = local_control(own, x.R, x.w, meas, gains, airframe, ESTIMATED_AERO)
-        assert ok
-        close(u[0], ref.f_t_dot[0], scale=10.0)
-        close(u[1:], ref.omega_B[0])
+def test_the_records_carry_the_scenarios_values():
+    G = law.vnf_law(VnfGains(b_w=1.5, k_h=0.7), 9.8, OperatorScale(eta2=0.4))
+    assert (G.b_w, G.k_h, G.g, G.eta2, G.k1) == (1.5, 0.7, 9.8, 0.4, VnfGains().k1)
+    L = law.local_law(LocalGains(k_s=2.5), Airframe(mass=2.0), ESTIMATED_AERO)
+    assert (L.k_s, L.mass, L.CA_X, L.k_r) == (2.5, 2.0, ESTIMATED_AERO.CA_X, LocalGains().k_r)
 
 
-def test_an_ill_conditioned_G1_falls_back_to_the_svd_form(paper):
-    """rank(G1) = 2: with the relative wind v = s e1 and the measured body force f = c e1,
-    c = -k s^2 Ca_Z (k = rho A / 2, the estimates), the columns of G1 = [e1, J v^ - f^] are e1,
-    0, a multiple of e1 and one of e2. The kernel says so (ok False), and the agent's command is
-    then the numpy code's SVD form of (27)."""
-    sc, platoon = paper
-    numpy_p, compiled_p = both(sc, 3, lag=1)
-    state = replace(initial_agent_state(numpy_p, platoon), tick=1)
-    x = state.vnf
-    s, af = 15.0, sc.airframe
-    c = -0.5 * af.rho * af.wing_area * s * s * sc.estimated_aero.Ca_Z
-    meas = decode(encode(UavStateMsg(
-        j=3, tick=1, t=0.01, p=x.p[0] + 0.5, R=np.eye(3), p_dot=np.array([s, 0.0, 0.0]),
-        p_ddot=np.array([c / af.mass, 0.0, af.g]),  # f = m R^T (p_ddot - g e3) = c e1
-        f_t=2.6, v_w=np.zeros(3), v_w_dot=np.zeros(3),
-    )))  # fmt: skip
-    p_dot, p_ddot = velocity_and_acceleration(x)
-    ok, _ = kernel.local_layer(
-        x.p[0], p_dot[0], p_ddot[0], np.zeros(3), x.R[0], x.w[0],
-        meas.p, meas.R, meas.p_dot, meas.p_ddot, meas.v_w, meas.v_w_dot, compiled_p.LG,
+def random_state_msg(rng, x: VnfState, tick: int, j: int) -> UavStateMsg:
+    m = random_measurement(rng, x, None, _PAPER_LOCAL)
+    return decode(
+        encode(
+            UavStateMsg(j=j, tick=tick, t=0.0, p=m.p[0], R=m.R[0], p_dot=m.p_dot[0],
+                        p_ddot=m.p_ddot[0], f_t=2.6, v_w=m.v_w[0], v_w_dot=m.v_w_dot[0])
+        )
     )  # fmt: skip
-    assert not ok
-    pred = decode(encode(vnf_message(2, 0, sc.dt, replace(x, p=x.p + 8.0), _rates())))
-    numpy_out = agent_step(state, meas, pred, numpy_p)
-    compiled_out = agent_step(state, meas, pred, compiled_p)
-    assert np.all(np.isfinite(compiled_out[1].omega_B))
-    assert_same_step(numpy_out, compiled_out)
 
 
-def _rates() -> VnfRates:
-    return VnfRates(w_dot=np.zeros((1, 3)), s_ddot=np.zeros(1), u_LI_dot=np.zeros(1),
-                    theta_dot=np.zeros(1))  # fmt: skip
-
-
-@pytest.mark.parametrize("scale", [1e-3, 0.05, 0.5, 2.0], ids=str)
-def test_the_euler_step_and_exp_are_the_numpy_ones(scale):
-    """Both of exp's branches (its series below |phi|^2 = 0.01, sin and cos above)."""
-    rng = np.random.default_rng(int(scale * 1000))
-    for _ in range(SAMPLES):
-        phi = rng.normal(size=3) * scale
-        close(kernel.exp_so3(phi), exp(phi))
-        x, r = random_vnf(rng)
-        x = replace(x, w=x.w * scale * 10)
-        ref = vnf_step(x, r, 0.1)
-        out = kernel.step(
-            x.p[0], x.R[0], float(x.s[0]), float(x.s_dot[0]), x.w[0], float(x.u_LI[0]),
-            float(x.theta[0]), r.w_dot[0], float(r.s_ddot[0]), float(r.u_LI_dot[0]),
-            float(r.theta_dot[0]), 0.1,
-        )  # fmt: skip
-        for got, f in zip(out, ("p", "R", "s", "s_dot", "w", "u_LI", "theta"), strict=True):
-            close(got, getattr(ref, f)[0])
-
-
-def test_the_packed_gains_are_the_scenarios():
-    g = VnfGains(b_w=1.5, k_h=0.7, k2=3.0)
-    VG = kernel.vnf_gains(g, 9.8)
-    assert VG[0] == 1.5 and VG[4] == 0.7 and VG[8] == 3.0 and VG[9] == 9.8
-    LG = kernel.local_gains(LocalGains(k_s=2.5), Airframe(mass=2.0), ESTIMATED_AERO)
-    assert LG[6] == 2.5 and LG[7] == 2.0 and LG[15] == ESTIMATED_AERO.CA_X
-
-
-def test_the_environment_chooses_the_kernel(monkeypatch, paper):
-    sc, _ = paper
-    monkeypatch.setenv(kernel.ENV, "numpy")
-    assert not kernel.wanted() and not agent_params(sc, 2).compiled
-    monkeypatch.setenv(kernel.ENV, "compiled")
-    assert kernel.wanted() and agent_params(sc, 2).compiled
-    monkeypatch.setenv(kernel.ENV, "fortran")
-    with pytest.raises(ValueError, match="PLATOON_KERNEL must be"):
-        kernel.wanted()
-
-
-def test_a_rejoined_agent_needs_no_new_compilation(paper):
+def test_a_rejoined_agent_needs_no_new_compilation():
     """The warm-up compiles every argument type a run passes, the rejoin's too: a state built
     from a decoded (read-only) VnfMsg once made numba compile a new specialisation mid-run,
     which stalled the rejoining agent for seconds in a fresh clone."""
-    sc, platoon = paper
+    if law.jit_disabled():
+        pytest.skip("the law runs uncompiled")
+    sc = load_scenario("paper")
     kernel_warm_up()
-    entries = (kernel.follower_layer, kernel.head_layer, kernel.local_layer, kernel.step)
+    entries = (law.follower_layer, law.head_layer, law.local_layer, law.step)
     before = [len(f.signatures) for f in entries]
     rng = np.random.default_rng(3)
+    platoon = initial_state(sc, make_context(sc))
     for j in (1, 4):
-        params = agent_params(sc, j, compiled=True)
+        params = agent_params(sc, j)
+        initial_agent_state(params, platoon)
         x, r = random_vnf(rng)
         last = decode(encode(vnf_message(j, 9, sc.dt, x, r)))  # of the rejoin tick itself
-        meas = random_measurement(rng, x, 9, j)
+        meas = random_state_msg(rng, x, 9, j)
         state, how = rejoin_state(params, meas, last, 500)
         assert how.startswith("continued")
         if j == 1:

@@ -10,19 +10,19 @@ from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, Airframe
 from platoon.model.dynamics import acceleration, level_trim, measure
 from platoon.model.dynamics import step as airframe_step
 from platoon.model.gains import LocalGains
-from platoon.model.local_control import (
+from platoon.model.so3 import exp
+from platoon.model.states import AirframeCommand, AirframeState, VnfRates, VnfState
+from reference_law import (
     _hierarchy_rank3,
     _hierarchy_svd,
     _null_vector,
+    kinematics,
     local_control,
     objectives,
     pinv,
     solve_hierarchy,
 )
-from platoon.model.so3 import exp
-from platoon.model.states import AirframeCommand, AirframeState, VnfRates, VnfState
-from platoon.model.vnf import kinematics
-from platoon.model.vnf import step as vnf_step
+from reference_law import step as vnf_step
 
 AIRFRAME = Airframe()
 GAINS = LocalGains()

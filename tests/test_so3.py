@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from platoon.model import so3
-from platoon.model.local_control import _null_vector
+from reference_law import _null_vector
 from scipy.linalg import expm
 
 

@@ -9,7 +9,7 @@ import pytest
 from platoon.model.gains import VnfGains
 from platoon.model.so3 import exp, rotate_T
 from platoon.model.states import VnfRates, VnfState
-from platoon.model.vnf import (
+from reference_law import (
     FrameKinematics,
     chain_coefficient,
     follower_update,
@@ -20,7 +20,7 @@ from platoon.model.vnf import (
     twist_rate,
     velocity_and_acceleration,
 )
-from platoon.model.vnf import step as vnf_step
+from reference_law import step as vnf_step
 
 G = 9.81
 GAINS = VnfGains()
