@@ -111,7 +111,7 @@ def cli(argv: Sequence[str] | None = None) -> int:
         result = main(config, bus, ready=ready, stop=stop)
         return 0 if result.completed or stop.is_set() else 1
 
-    params = agent_params(scenario, args.id, config.faults, )
+    params = agent_params(scenario, args.id, config.faults)
     lower_tx = lowers_tx_priority(params, config.pace)
     return run_role(f"agent/{args.id}", args.log_level, args.connect, body, lower_tx=lower_tx)
 

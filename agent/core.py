@@ -76,7 +76,7 @@ class AgentParams:
     dt: float  # [s]
     lag: int  # age in ticks of the predecessor message a follower uses (0: same tick)
     predictor: bool  # propagate a stale predecessor message by its age
-    l: np.ndarray  # (3,) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
+    l: np.ndarray  # (1, 3) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
     G: law.VnfLaw  # the VNF layer's gains, g, the operator scales
     L: law.LocalLaw  # the local layer's gains, the airframe, the estimated coefficients
     staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (faults only)
@@ -109,7 +109,7 @@ def agent_params(scenario: Scenario, j: int, faults: Faults | None = None) -> Ag
         predictor=predictor,
         staleness_ticks=staleness,
         holds=faults is not None,
-        l=offsets[j - 2].copy() if j >= 2 else np.zeros(3),
+        l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
         G=law.vnf_law(scenario.vnf_gains, scenario.airframe.g, scenario.operator.scale),
         L=law.local_law(scenario.local_gains, scenario.airframe, scenario.estimated_aero),
     )
@@ -309,7 +309,7 @@ def _vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) ->
     else:
         out = law.follower_layer(
             *_vnf_args(x), pred.p, pred.R, pred.s, pred.s_dot, pred.w, pred.w_dot, pred.s_ddot,
-            k - pred.tick, params.predictor, params.dt, params.l, params.G,
+            k - pred.tick, params.predictor, params.dt, params.l[0], params.G,
         )  # fmt: skip
     return _update(params, k, x, out, s_ref)
 

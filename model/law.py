@@ -41,18 +41,13 @@ NUMBA_CACHE_DIR): a machine compiles it once.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import asdict
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from platoon.model.airframe import AeroCoefficients, Airframe
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
-
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency; this keeps plain Python alive
-    numba = None
 
 OUT_SIZE = 16  # a VNF layer's output (module docstring)
 K_LEVEL = 0.5  # [1/s] safe flight's flight-path levelling rate
@@ -125,9 +120,7 @@ def local_law(gains: LocalGains, airframe: Airframe, aero: AeroCoefficients) -> 
     )
 
 
-def _jit(f):  # type: ignore[no-untyped-def]
-    if numba is None:
-        return f
+def _jit(f):
     # error_model="numpy": a division by zero gives inf / nan as numpy does, never an exception
     return numba.njit(cache=True, nogil=True, error_model="numpy")(f)
 
@@ -724,6 +717,15 @@ def steps(P, R, S, S_dot, W, U_LI, Theta, layer, dt, ticks):
 
 
 @_jit
+def lie_euler(R, omega, dt):
+    """R_i exp(dt hat(omega_i)) of every row (model.so3.lie_euler), (N, 3, 3)."""
+    out = np.empty_like(R)
+    for i in range(len(R)):
+        out[i] = _matmul(R[i], exp_so3(dt * omega[i]))
+    return out
+
+
+@_jit
 def formation_errors(P, R, offsets):
     """h_j,j+1 (5) of every follower, (N-1, 3)."""
     h = np.empty((len(offsets), 3))
@@ -733,5 +735,5 @@ def formation_errors(P, R, offsets):
 
 
 def jit_disabled() -> bool:
-    """Whether the law runs as plain Python (NUMBA_DISABLE_JIT=1, or numba missing)."""
-    return numba is None or os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
+    """Whether the law runs as plain Python (NUMBA_DISABLE_JIT=1)."""
+    return bool(getattr(numba.config, "DISABLE_JIT", False))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from platoon.model import law
 
 # Levi-Civita symbol flattened so that (a x b) = (a outer b).reshape(9) @ _EPS: one multiply and
 # one small matmul, 2x faster than np.cross on small batches and exact (the other terms are 0).
@@ -91,8 +92,11 @@ def log(R: np.ndarray) -> np.ndarray:
 
 
 def lie_euler(R: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
-    """Explicit Euler on SO(3) (docs/CONVENTIONS.md): R <- R expm(dt hat(omega)), omega in {B}."""
-    return R @ exp(dt * np.asarray(omega))
+    """Explicit Euler on SO(3) (docs/CONVENTIONS.md): R <- R expm(dt hat(omega)), omega in {B},
+    for (n, 3, 3) R and (n, 3) omega (compiled: model.law.lie_euler)."""
+    R = np.ascontiguousarray(R, dtype=float)
+    omega = np.ascontiguousarray(omega, dtype=float)
+    return law.lie_euler(R.reshape(-1, 3, 3), omega.reshape(-1, 3), dt).reshape(R.shape)
 
 
 def rot_x(a: float) -> np.ndarray:

@@ -402,7 +402,7 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
 
     nxt = SimState(
         tick=k + 1,
-        vnf=vnf_step(x, rates, dt),
+        vnf=vnf_step(x, layer, dt),
         s_ref=state.s_ref + dt * layer[:1, 15],
         uav=airframe_step(
             state.uav, applied, v_w, dt, sc.airframe, sc.true_aero, p_ddot=meas.p_ddot

@@ -29,9 +29,11 @@ def layer_of(rates: VnfRates) -> np.ndarray:
     return layer
 
 
-def step(x: VnfState, rates: VnfRates, dt: float, ticks: int = 1) -> VnfState:
-    """``ticks`` explicit-Euler steps of every VNF with its rates held (law.step)."""
-    moved = law.steps(*arrays(x), layer_of(rates), dt, ticks)
+def step(x: VnfState, rates: VnfRates | np.ndarray, dt: float, ticks: int = 1) -> VnfState:
+    """``ticks`` explicit-Euler steps of every VNF with its rates held (law.step); ``rates``
+    also as a VNF layer's output rows."""
+    layer = rates if isinstance(rates, np.ndarray) else layer_of(rates)
+    moved = law.steps(*arrays(x), layer, dt, ticks)
     return VnfState(**dict(zip(VnfState.__slots__, moved, strict=True)))
 
 

@@ -1,4 +1,4 @@
-"""Session set-up: numba's cache of the agents' compiled tick (agent/kernel.py) is filled once,
+"""Session set-up: numba's cache of the compiled law (model/law.py) is filled once,
 before any test starts agent processes, so that they load it instead of compiling it at once."""
 
 from __future__ import annotations

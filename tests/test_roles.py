@@ -263,7 +263,7 @@ def test_the_platoon_reproduces_the_simulation(pattern):
 def test_how_far_an_agent_runs_its_vnf_ahead(overrides, pace, ahead):
     sc = scenario(*overrides)
     for j in (1, 2, sc.n_uavs):
-        params = agent_core.agent_params(sc, j, )
+        params = agent_core.agent_params(sc, j)
         assert vnf_ahead_ticks(params, pace) == ahead
 
 
@@ -282,7 +282,7 @@ def test_an_agent_lowers_its_tx_priority_only_at_pace_max_with_a_stale_pattern(
 ):
     sc = scenario(*overrides)
     for j in (1, 2, sc.n_uavs):
-        params = agent_core.agent_params(sc, j, )
+        params = agent_core.agent_params(sc, j)
         assert lowers_tx_priority(params, pace) is lowers
 
 

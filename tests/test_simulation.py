@@ -4,6 +4,9 @@ scenario, implemented"), the information patterns, reproducibility, and ``platoo
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -154,3 +157,35 @@ def test_cli_refuses_bad_settings(capsys):
 def test_cli_sweep_is_wired_and_refuses_a_bad_grid(capsys):
     assert cli_main(["sweep", "paper", "--grid", "delay=x"]) == 2
     assert "delay" in capsys.readouterr().err
+
+
+def _final_states() -> dict[str, np.ndarray]:
+    """VNF and airframe states after 50 ticks of 4 UAVs, chain and previous-tick + predictor."""
+    out = {}
+    for pattern in ("chain", "previous-tick"):
+        sc = load_scenario("paper", ["n_uavs=4", "duration=0.5", f'information.pattern="{pattern}"',
+                                     "information.predictor=true"])  # fmt: skip
+        final = run(sc, record=False).final
+        out[pattern] = np.concatenate([final.vnf.p.ravel(), final.vnf.R.ravel(),
+                                       final.uav.p.ravel(), final.uav.R.ravel()])  # fmt: skip
+    return out
+
+
+_UNCOMPILED_RUN = (
+    "import sys, numpy as np, test_simulation as t; np.savez(sys.argv[1], **t._final_states())"
+)
+
+
+@pytest.mark.slow
+def test_the_uncompiled_law_gives_the_same_numbers(tmp_path):
+    """NUMBA_DISABLE_JIT=1 (to debug the law in plain Python) runs the same arithmetic: the
+    states after 50 ticks agree with the compiled run's to round-off, in both patterns."""
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [os.path.dirname(__file__),
+                                                      env.get("PYTHONPATH")]))  # fmt: skip
+    out = tmp_path / "uncompiled.npz"
+    subprocess.run([sys.executable, "-c", _UNCOMPILED_RUN, str(out)], env=env, check=True)
+    compiled = _final_states()
+    with np.load(out) as plain:
+        for pattern, x in compiled.items():
+            np.testing.assert_allclose(plain[pattern], x, rtol=0, atol=1e-11)

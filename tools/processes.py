@@ -441,7 +441,7 @@ class StopSignal:
 
 
 def prepare_kernel() -> None:
-    """Fill numba's cache of the agents' compiled tick (agent/kernel.py) before they start, so
+    """Fill numba's cache of the compiled law (model/law.py) before the agents start, so
     that they load it instead of each compiling it at once."""
     took = agent_core.compile_all()
     if took > 1.0:

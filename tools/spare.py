@@ -3,7 +3,7 @@
 
     python -m platoon.tools.spare
 
-imports the agent's code and loads its compiled kernel (agent/kernel.py, from numba's cache),
+imports the agent's code and loads its compiled law (model/law.py, from numba's cache),
 then waits for one line on stdin, the JSON ``{"argv": [MODULE, ARG, ...], "log": PATH}`` of
 the process it is to become. It sends its stderr to PATH (appending) and runs ``python -m
 MODULE ARG ...`` in this process (runpy, with ``sys.argv`` as ``-m`` sets it), so the code that
