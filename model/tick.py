@@ -1,7 +1,8 @@
 """The per-tick model of the whole platoon: its state (SimState), its fixed context (Context), its
-initial state, and one tick (step) of every VNF, controller and airframe of a scenario, vectorised
-across UAVs. The in-process simulation (tools/simulation.py) steps it; the roles step their rows
-of it.
+initial state, and one tick (step) of every VNF, controller and airframe of a scenario: the VNF
+and local layers through the compiled law's loops over the UAVs (model/law.py, the functions the
+agents run for their one row), the airframes and the wind vectorised in numpy. The in-process
+simulation (tools/simulation.py) steps it; the roles step their rows of it.
 
 One tick k (dt seconds), all derivatives at the tick-k state, then explicit Euler (Sec. IV):
     1. the operator command u_user(t_k) and its derivative; the leader VNF's rates;
@@ -11,9 +12,9 @@ One tick k (dt seconds), all derivatives at the tick-k state, then explicit Eule
     4. Euler steps of the VNFs, the leader's reference speed, the airframes and the wind.
 
 Information patterns (``scenario.information``; docs/CONVENTIONS.md, "Information patterns"):
-    chain          follower j+1 uses its predecessor's same-tick outputs. Stage A of every follower
-                   runs in parallel; the predecessors' jerk then enters the speed law (18)
-                   affinely, s_ddot_j+1 = c_j+1 + b_j+1 s_ddot_j, resolved by a scan down the chain.
+    chain          follower j+1 uses its predecessor's same-tick outputs: law.chain_layers runs
+                   down the string, the predecessor's s_ddot entering the speed law (18)
+                   affinely, s_ddot_j+1 = c_j+1 + b_j+1 s_ddot_j (law.follower_layer, age 0).
     previous-tick  follower j+1 uses its predecessor's message of tick k-1 (what a distributed
                    agent has without waiting), optionally propagated by its age with the
                    predecessor's own kinematics and rates (``predictor``).
