@@ -113,7 +113,14 @@ def cli(argv: Sequence[str] | None = None) -> int:
 
     params = agent_params(scenario, args.id, config.faults, compiled=False)
     lower_tx = lowers_tx_priority(params, config.pace)
-    return run_role(f"agent/{args.id}", args.log_level, args.connect, body, lower_tx=lower_tx)
+    return run_role(
+        f"agent/{args.id}",
+        args.log_level,
+        args.connect,
+        body,
+        lower_tx=lower_tx,
+        credentials=args.credentials,
+    )
 
 
 if __name__ == "__main__":

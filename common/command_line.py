@@ -20,6 +20,7 @@ from pathlib import Path
 
 from platoon.common import keys
 from platoon.common.bus import Bus, BusError
+from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.model.faults import Faults, load_faults
 from platoon.model.scenario import (
@@ -52,6 +53,12 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         required=True,
         metavar="ENDPOINT",
         help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (client mode)",
+    )
+    parser.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="this process's Zenoh user and password (and TLS identity), a JSON file of mode "
+        "0600 (common/credentials.py); needed by a router with authentication",
     )
     parser.add_argument(
         "--log-level",
@@ -180,11 +187,12 @@ def run_role(
     body: Callable[[Bus, Callable[[], None], threading.Event], int],
     *,
     lower_tx: bool = False,
+    credentials: str | None = None,
 ) -> int:
     """The shell of every role: logging, signals, a Zenoh client session in a ``with`` block
     (with ``lower_tx``, its tx threads at niceness ``common.zenoh_bus.TX_NICE``: see
     ``lower_tx_priority``), then body(bus, ready, stop), whose value is the exit status (0
-    also after a signal); 1 on a bus failure."""
+    also after a signal); 1 on a bus failure, 2 for a bad ``credentials`` file."""
     setup_logging(log_level, role)
     log = logging.getLogger(f"platoon.{role.split('/')[0]}")
     stop = install_stop_signals()
@@ -195,7 +203,12 @@ def run_role(
     )
 
     try:
-        with ZenohBus(connect, stop=stop) as bus:
+        cred = None if credentials is None else load_credentials(credentials)
+    except CredentialsError as exc:
+        log.error("%s", exc)
+        return 2
+    try:
+        with ZenohBus(connect, stop=stop, credentials=cred) as bus:
             if lower_tx:
                 lower_tx_priority()
             return body(bus, lambda: print("READY", flush=True), stop)

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from typing import Any, Self
 
 import zenoh
+from platoon.common.credentials import load_router_security
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
 
@@ -125,6 +126,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="link lease in ms (default 1000)"
     )
     parser.add_argument(
+        "--security",
+        metavar="FILE",
+        help="authenticate every client and apply access control: a router security file "
+        "(0600; common/credentials.py); without it any client may connect",
+    )
+    parser.add_argument(
         "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
     )
     args = parser.parse_args(argv)
@@ -143,7 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     tie_to_supervisor()
     try:
-        router = start_router(listen, lease_ms=args.lease_ms)
+        security = None if args.security is None else load_router_security(args.security)
+        router = start_router(listen, lease_ms=args.lease_ms, extra_config=security)
     except (ValueError, RuntimeError) as exc:
         log.error("%s", exc)
         return 2

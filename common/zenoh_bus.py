@@ -76,6 +76,7 @@ from platoon.common.bus import (
     check_key,
     check_key_expr,
 )
+from platoon.common.credentials import Credentials, client_config
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
@@ -436,7 +437,9 @@ class ZenohBus:
     ``connect``: a router endpoint (or several) such as ``tcp/127.0.0.1:7447``. ``mode``:
     "client" (default) or "peer". ``lease_ms``: link lease. ``open_timeout``: how long to keep
     retrying while the router is not up yet (``stop``: until it is set, if sooner).
-    ``alive_timeout``: bound of :meth:`alive`.
+    ``alive_timeout``: bound of :meth:`alive`. ``credentials``: the user, password and
+    optionally the TLS identity the router authenticates (common/credentials.py); a router
+    with authentication refuses a session without them (the open fails as with no router).
     """
 
     def __init__(
@@ -450,6 +453,7 @@ class ZenohBus:
         alive_timeout: float = 1.0,
         extra_config: dict[str, Any] | None = None,
         stop: threading.Event | None = None,
+        credentials: Credentials | None = None,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         if mode not in ("client", "peer"):
@@ -467,9 +471,10 @@ class ZenohBus:
         # until it is undeclared or the bus closes (as InMemoryBus does).
         self._tokens: list[ZenohToken] = []
         self._queryables: list[ZenohQueryable] = []
-        conf = make_config(
-            mode, connect=endpoints, listen=listen, lease_ms=lease_ms, extra=extra_config
-        )
+        extra = dict(extra_config or {})
+        if credentials is not None:
+            extra |= client_config(credentials)
+        conf = make_config(mode, connect=endpoints, listen=listen, lease_ms=lease_ms, extra=extra)
         self._session = _open(conf, endpoints, open_timeout, stop)
         self._liveliness = self._session.liveliness()
         self._bell = secrets.token_bytes(16)  # marks this session's doorbells

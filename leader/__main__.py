@@ -192,7 +192,13 @@ def cli(argv: Sequence[str] | None = None) -> int:
         return _keyboard(config, args)
     if config.operator == GAMEPAD:
         return _gamepad(config, args)
-    return run_role("leader", args.log_level, args.connect, functools.partial(_serve, config, None))
+    return run_role(
+        "leader",
+        args.log_level,
+        args.connect,
+        functools.partial(_serve, config, None),
+        credentials=args.credentials,
+    )
 
 
 def _serve(
@@ -225,7 +231,7 @@ def _keyboard(config: LeaderConfig, args: argparse.Namespace) -> int:
         term.write(HELP + "\r\n")
         source = KeyboardInput(term, keymap)
         body = functools.partial(_serve, config, source)
-        return run_role("leader", args.log_level, args.connect, body)
+        return run_role("leader", args.log_level, args.connect, body, credentials=args.credentials)
 
 
 def _gamepad(config: LeaderConfig, args: argparse.Namespace) -> int:
@@ -242,7 +248,7 @@ def _gamepad(config: LeaderConfig, args: argparse.Namespace) -> int:
             term = None  # no terminal: no status line, the pad alone
         source = GamepadInput(pad, term=term)
         body = functools.partial(_serve, config, source)
-        return run_role("leader", args.log_level, args.connect, body)
+        return run_role("leader", args.log_level, args.connect, body, credentials=args.credentials)
 
 
 if __name__ == "__main__":

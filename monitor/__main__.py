@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     body = functools.partial(_observe, args, scenario, out)
-    return run_role("monitor", args.log_level, args.connect, body)
+    return run_role("monitor", args.log_level, args.connect, body, credentials=args.credentials)
 
 
 def _observe(

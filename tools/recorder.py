@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
+from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import WRONG_SENDER
 from platoon.common.zenoh_bus import ZenohBus
@@ -614,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--run", required=True, help="run id (the key prefix platoon/<run>)")
     p.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint")
+    p.add_argument("--credentials", metavar="FILE", help="Zenoh credentials file (0600)")
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
@@ -690,7 +692,12 @@ def cli(argv: list[str] | None = None) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         timeout_s=args.timeout,
     )
-    with ZenohBus(args.connect, open_timeout=30.0) as bus:
+    try:
+        cred = None if args.credentials is None else load_credentials(args.credentials)
+    except CredentialsError as exc:
+        log.error("%s", exc)
+        return 2
+    with ZenohBus(args.connect, open_timeout=30.0, credentials=cred) as bus:
         return main(config, bus, stop, serve_cache=args.serve_cache)
 
 

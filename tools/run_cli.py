@@ -64,6 +64,12 @@ def add_run_arguments(p) -> None:
     p.add_argument(
         "--connect", metavar="ENDPOINT", help="join this Zenoh router instead of starting one"
     )
+    p.add_argument(
+        "--credentials",
+        metavar="DIR",
+        help="with --connect: the run's credentials folder (python -m platoon.common.credentials "
+        "--run ID ...: one 0600 <role>.json per role), for a router with authentication",
+    )
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument(
         "--check-against-sim",
@@ -111,6 +117,7 @@ def config_from_args(args) -> RunConfig:
         pace=args.pace or ("realtime" if live else "max"),
         out=Path(args.out) if args.out else None,
         connect=args.connect,
+        credentials=Path(args.credentials) if args.credentials else None,
         deadline_ms=args.deadline_ms,
         check_against_sim=args.check_against_sim,
         quiet=args.quiet,

@@ -55,6 +55,7 @@ import secrets
 import shutil
 import signal
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -62,6 +63,7 @@ from typing import Any
 
 from platoon.common import keys, wire
 from platoon.common.command_line import faults_for
+from platoon.common.credentials import load_credentials, make_run_credentials, role_file
 from platoon.common.roles import world_tick_key
 from platoon.common.router import free_port
 from platoon.common.zenoh_bus import ZenohBus
@@ -108,6 +110,8 @@ class RunConfig:
     pace: str = "max"
     out: Path | None = None
     connect: str | None = None  # an external router; None: start one
+    credentials: Path | None = None  # with connect: the run's credentials folder (one
+    #   <role>.json per role, common/credentials.py); the embedded router makes fresh ones
     deadline_ms: float | None = None
     check_against_sim: bool = False
     quiet: bool = False
@@ -166,6 +170,8 @@ class Supervisor:
         self.leader: ManagedProcess | None = None
         self.agents: list[ManagedProcess] = []
         self.bus: ZenohBus | None = None
+        self.keys: Path | None = config.credentials  # the folder of every role's credentials
+        self._keys_made: Path | None = None  # made for this run's router: removed at the end
         self._events_pub = None
         self._tick_sub = None
         self._events_sub = None
@@ -201,29 +207,43 @@ class Supervisor:
         return ["--operator", op, "--record", str(self.out / "operator_trace.csv"),
                 "--tty", os.ttyname(sys.stdin.fileno())]  # fmt: skip
 
+    def _cred(self, role: str) -> tuple[str, ...]:
+        """``--credentials <file>`` of a role (its path only), none without credentials."""
+        return () if self.keys is None else ("--credentials", str(self.keys / role_file(role)))
+
+    def _make_credentials(self) -> None:
+        """Fresh users and passwords for every role of this run, in a private temporary folder
+        (0700, files 0600) that lives as long as the run (a restarted agent reads its file)."""
+        self._keys_made = Path(tempfile.mkdtemp(prefix="platoon-credentials-"))
+        self.keys = make_run_credentials(self._keys_made, self.run_id, self.scenario.n_uavs).folder
+
     def _router_spec(self) -> ProcessSpec:
         argv = ("platoon.common.router", "--listen", self.endpoint or "", "--log-level", "WARNING")
+        if self.keys is not None:
+            argv += ("--security", str(self.keys / "router-security.json"))
         return ProcessSpec(role="router", argv=argv)
 
     def _recorder_spec(self) -> ProcessSpec:
         plots = () if self.config.plots else ("--no-plots",)
-        argv = ("platoon.tools.recorder", *self._common(), "--out", str(self.out),
-                "--serve-cache", *plots, *self._level())  # fmt: skip
+        argv = ("platoon.tools.recorder", *self._common(), *self._cred("recorder"),
+                "--out", str(self.out), "--serve-cache", *plots, *self._level())  # fmt: skip
         return ProcessSpec(role="recorder", argv=argv)
 
     def _monitor_spec(self) -> ProcessSpec:
         web = ("--web",) if self.config.web else ()
-        argv = ("platoon.monitor", *self._common(), "--out", str(self.out), *web, *self._level())
+        argv = ("platoon.monitor", *self._common(), *self._cred("monitor"), "--out", str(self.out),
+                *web, *self._level())  # fmt: skip
         return ProcessSpec(role="monitor", argv=argv, restart=True)
 
     def _leader_spec(self) -> ProcessSpec:
-        argv = ("platoon.leader", *self._common(), "--pace", self.config.pace,
-                *self._operator_args(), *self._level())  # fmt: skip
+        argv = ("platoon.leader", *self._common(), *self._cred("leader"),
+                "--pace", self.config.pace, *self._operator_args(), *self._level())  # fmt: skip
         live = self.config.operator in ("keyboard", "gamepad")
         return ProcessSpec(role="leader", argv=argv, restart=not live)
 
     def _agent_spec(self, j: int) -> ProcessSpec:
-        argv = ("platoon.agent", *self._common(), "--id", str(j), "--pace", self.config.pace,
+        argv = ("platoon.agent", *self._common(), *self._cred(f"agent/{j}"), "--id", str(j),
+                "--pace", self.config.pace,
                 *self._faults_args(), *self._level())  # fmt: skip
         return ProcessSpec(
             role=f"agent/{j}", argv=argv, restart=True, rejoin_argv=("--rejoin",), from_spare=True
@@ -231,7 +251,8 @@ class Supervisor:
 
     def _world_spec(self) -> ProcessSpec:
         cfg = self.config
-        args = [*self._common(), "--pace", cfg.pace, "--start-timeout", f"{cfg.start_timeout_s:g}"]
+        args = [*self._common(), *self._cred("world"), "--pace", cfg.pace,
+                "--start-timeout", f"{cfg.start_timeout_s:g}"]  # fmt: skip
         if cfg.deadline_ms is not None:
             args += ["--deadline-ms", f"{cfg.deadline_ms:g}"]
         args += self._faults_args()
@@ -266,6 +287,8 @@ class Supervisor:
             self.spares.close()
             self._close_bus()
             self._stop_all()
+            if self._keys_made is not None:  # every process that read them has stopped
+                shutil.rmtree(self._keys_made, ignore_errors=True)
             self.stop.restore()
             self._write_processes(code_hint=None)
             logging.getLogger("platoon").removeHandler(handler)
@@ -301,6 +324,7 @@ class Supervisor:
         prepare_kernel()
         self.spares.start()  # it loads while the roles start, not once the world runs
         if self.endpoint is None:
+            self._make_credentials()
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
             self.router = self._spawn(self._router_spec())
             if self._not_up(self.router, ROUTER_READY_S):
@@ -545,7 +569,8 @@ class Supervisor:
             log.warning("cannot publish the %s event: %s", kind, exc)
 
     def _open_bus(self) -> None:
-        self.bus = ZenohBus(self.endpoint, open_timeout=20.0)
+        cred = None if self.keys is None else load_credentials(self.keys / role_file("supervisor"))
+        self.bus = ZenohBus(self.endpoint, open_timeout=20.0, credentials=cred)
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
         self._events_sub = self.bus.subscribe(keys.events(self.run_id))
         self._events_pub = self.bus.publisher(keys.events(self.run_id))

@@ -80,7 +80,14 @@ def cli(argv: Sequence[str] | None = None) -> int:
 
     # at pace max its 26 puts a tick go out in fewer batches (common.zenoh_bus, lower_tx_priority);
     # at a paced run their latency counts against the agents' deadline
-    return run_role("world", args.log_level, args.connect, body, lower_tx=config.pace is None)
+    return run_role(
+        "world",
+        args.log_level,
+        args.connect,
+        body,
+        lower_tx=config.pace is None,
+        credentials=args.credentials,
+    )
 
 
 if __name__ == "__main__":

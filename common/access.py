@@ -1,0 +1,204 @@
+"""Least privilege on the router: who may do what on which keys of a run, as a Zenoh
+``access_control`` section that denies everything not granted.
+
+One user per role instance of a run (:func:`role_user`); each gets a :class:`Grant`, the key
+expressions of everything it may do (:func:`grants`), all inside ``platoon/<run>/``, so no user of
+one run can touch another run's keys on a router the runs share:
+
+    role        puts                              subscribes to              other
+    agent j     uav/<j>/cmd, vnf/<j>, events      uav/<j>/state, pred key    token alive/agent/<j>;
+                                                                             gets on vnf/<j>, pred
+    world       uav/*/state, world/tick, events   uav/*/cmd                  token; alive/** watch
+    leader      leader/cmd, events                world/tick, vnf/*,         token; alive/** watch
+                                                  uav/*/state
+    recorder    events, cache replies             platoon/<run>/**           queryable on the run
+    monitor     events                            platoon/<run>/**           token; alive/** watch
+    supervisor  events                            world/tick, events         token; alive/** watch
+
+where "pred key" is agent j's predecessor's key (``vnf/<j-1>``, agent 1: ``leader/cmd``) and a
+role's token is ``alive/<role>``. :func:`acl_rules` turns a grant into Zenoh rules per message
+and direction as the router sees them: a put the user sends is ``ingress`` ``put``, a sample the
+router delivers to a subscriber is ``egress`` ``put``, a ``get`` is ``ingress query`` answered by
+``egress reply``, a queryable is asked by ``egress query`` and answers with ``ingress reply``, a
+liveliness watcher receives ``egress liveliness_token``. Anything else (another key, another
+message kind, a client without a user) is denied by ``default_permission: "deny"``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from platoon.common import keys
+
+ROLES = ("world", "leader", "recorder", "monitor", "supervisor")  # besides agent/<j>
+
+
+@dataclass(frozen=True, slots=True)
+class Grant:
+    """What one user may do: key expressions per capability (all concrete or with ``*``)."""
+
+    user: str
+    run_keys: str  # platoon/<run>/**
+    puts: tuple[str, ...] = ()
+    subscribes: tuple[str, ...] = ()
+    tokens: tuple[str, ...] = ()
+    watches: tuple[str, ...] = ()  # liveliness subscribers and liveliness gets
+    queries: tuple[str, ...] = ()  # gets (the last-value cache)
+    queryables: tuple[str, ...] = ()  # queryables it serves (and the replies it sends)
+
+
+def role_user(run: str, role: str) -> str:
+    """The Zenoh user name of a role instance of a run: ``<role with . for />@<run>``."""
+    return f"{keys.check_role(role).replace('/', '.')}@{keys.check_run(run)}"
+
+
+def predecessor_key(run: str, j: int) -> str:
+    """Agent j's predecessor's key: ``leader/cmd`` for agent 1, else ``vnf/<j-1>``."""
+    return keys.leader_cmd(run) if keys.check_j(j) == 1 else keys.vnf(run, j - 1)
+
+
+def tick_key(run: str) -> str:
+    """``platoon/<run>/world/tick`` (common.roles.world_tick_key; restated: common.roles sits
+    beside this module, both below the roles)."""
+    return f"{keys.run_prefix(run)}/world/tick"
+
+
+def agent_grant(run: str, j: int) -> Grant:
+    pred = predecessor_key(run, j)
+    return Grant(
+        user=role_user(run, keys.agent_role(j)),
+        run_keys=keys.everything(run),
+        puts=(keys.uav_cmd(run, j), keys.vnf(run, j), keys.events(run)),
+        subscribes=(keys.uav_state(run, j), pred),
+        tokens=(keys.alive(run, keys.agent_role(j)),),
+        queries=(keys.vnf(run, j), pred),
+    )
+
+
+def role_grant(run: str, role: str) -> Grant:
+    """The grant of a role other than an agent (``ROLES``)."""
+    user, ev, alive = role_user(run, role), keys.events(run), keys.alive(run, role)
+    watch = (keys.all_alive(run),)
+    if role == "world":
+        return Grant(
+            user=user,
+            run_keys=keys.everything(run),
+            puts=(keys.all_uav_states(run), tick_key(run), ev),
+            subscribes=(keys.all_uav_cmds(run),),
+            tokens=(alive,),
+            watches=watch,
+        )
+    if role == "leader":
+        return Grant(
+            user=user,
+            run_keys=keys.everything(run),
+            puts=(keys.leader_cmd(run), ev),
+            subscribes=(tick_key(run), keys.all_vnfs(run), keys.all_uav_states(run)),
+            tokens=(alive,),
+            watches=watch,
+        )
+    if role == "recorder":
+        return Grant(
+            user=user,
+            run_keys=keys.everything(run),
+            puts=(ev,),
+            subscribes=(keys.everything(run),),
+            tokens=(alive,),
+            watches=watch,
+            queryables=(keys.everything(run),),
+        )
+    if role == "monitor":
+        return Grant(
+            user=user,
+            run_keys=keys.everything(run),
+            puts=(ev,),
+            subscribes=(keys.everything(run),),
+            tokens=(alive,),
+            watches=watch,
+        )
+    if role == "supervisor":
+        return Grant(
+            user=user,
+            run_keys=keys.everything(run),
+            puts=(ev,),
+            subscribes=(tick_key(run), ev),
+            tokens=(alive,),
+            watches=watch,
+        )
+    raise ValueError(f"no grant for role {role!r} (one of {', '.join(ROLES)} or agent/<j>)")
+
+
+def run_roles(n_agents: int) -> list[str]:
+    """Every role instance of a run of n agents: ``ROLES`` then ``agent/1`` .. ``agent/n``."""
+    if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
+        raise ValueError(f"a run needs n_agents >= 1, got {n_agents!r}")
+    return [*ROLES, *(keys.agent_role(j) for j in range(1, n_agents + 1))]
+
+
+def grant_for(run: str, role: str) -> Grant:
+    """The grant of any role instance (``agent/<j>`` or one of ``ROLES``)."""
+    if role.startswith("agent/"):
+        return agent_grant(run, int(role.split("/", 1)[1]))
+    return role_grant(run, role)
+
+
+def grants(run: str, n_agents: int) -> list[Grant]:
+    """The grants of every role instance of a run of n agents."""
+    return [grant_for(run, role) for role in run_roles(n_agents)]
+
+
+def acl_rules(grant: Grant) -> list[dict[str, Any]]:
+    """Zenoh ACL rules (allow) for one grant; ids are ``<user>:<capability>``."""
+    rules: list[dict[str, Any]] = []
+
+    def allow(tag: str, messages: list[str], flow: str, kes: Iterable[str]) -> None:
+        kes = list(kes)
+        if kes:
+            rules.append(
+                {
+                    "id": f"{grant.user}:{tag}",
+                    "messages": messages,
+                    "flows": [flow],
+                    "permission": "allow",
+                    "key_exprs": kes,
+                }
+            )
+
+    allow("put", ["put"], "ingress", grant.puts)
+    # A client sends a put only where it knows of a matching subscriber, and a subscriber
+    # (uav/*/cmd) is rarely included in a publisher's key (uav/3/cmd): every user may learn the
+    # key expressions of its run's subscriptions and queryables (declarations, never data).
+    allow("matching", ["declare_subscriber"], "egress", (grant.run_keys,) if grant.puts else ())
+    allow("routes", ["declare_queryable"], "egress", (grant.run_keys,) if grant.queries else ())
+    allow("subscribe", ["declare_subscriber"], "ingress", grant.subscribes)
+    allow("deliver", ["put"], "egress", grant.subscribes)
+    allow("token", ["liveliness_token"], "ingress", grant.tokens)
+    allow("watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", grant.watches)
+    allow("watched", ["liveliness_token", "reply"], "egress", grant.watches)
+    allow("query", ["query"], "ingress", grant.queries)
+    allow("answer", ["reply"], "egress", grant.queries)
+    allow("queryable", ["declare_queryable"], "ingress", grant.queryables)
+    allow("asked", ["query"], "egress", grant.queryables)
+    allow("reply", ["reply"], "ingress", grant.queryables)
+    return rules
+
+
+def access_control(all_grants: Sequence[Grant]) -> dict[str, Any]:
+    """The router's ``access_control`` section: deny by default, each user its grant."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for g in all_grants:
+        mine = acl_rules(g)
+        rules += mine
+        subjects.append({"id": g.user, "usernames": [g.user]})
+        policies.append({"id": g.user, "rules": [r["id"] for r in mine], "subjects": [g.user]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
