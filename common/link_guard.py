@@ -1,8 +1,15 @@
 """The receiver-side check of one link, applied after :func:`platoon.common.wire.decode`:
-expected sender, no duplicate or older tick, not older than a staleness limit. A batch's
-messages (:func:`platoon.common.wire.decode_many`) are seen one by one, in order.
+expected sender, values within physical bounds (common.wire.implausible), no duplicate or older
+tick, not older than a staleness limit, not further ahead of the receiver than ``max_ahead``.
+A batch's messages (:func:`platoon.common.wire.decode_many`) are seen one by one, in order.
 
-The refusal reasons are the four constants below, beside the wire's own (common.wire.REASONS).
+A refused message changes nothing but the refusal counts: the link's tick order
+(``last_tick``) and its age (the staleness clock, :meth:`LinkGuard.age`) move only on an
+accepted message, so a receiver that refuses everything its link brings sees the link as lost.
+The jump ahead bound keeps a message with a tick far in the future (a forgery, a bug) from
+making a receiver catch up over that many ticks.
+
+The refusal reasons are the constants below, beside the wire's own (common.wire.REASONS).
 """
 
 from __future__ import annotations
@@ -10,10 +17,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from platoon.common.wire import implausible
+
 WRONG_SENDER = "wrong-sender"
 DUPLICATE = "duplicate"
 OUT_OF_ORDER = "out-of-order"
 STALE = "stale"
+TOO_FAR_AHEAD = "too-far-ahead"
+IMPLAUSIBLE = "implausible"
+
+# How far a message may be ahead of the receiver's tick [ticks]: ten seconds at 100 Hz, far
+# beyond the leader's lookahead (56) and the agents' run-ahead window (64), and a catch-up
+# over it costs milliseconds.
+DEFAULT_MAX_AHEAD = 1000
 
 
 @dataclass(slots=True, kw_only=True)
@@ -22,12 +38,15 @@ class LinkGuard:
 
     ``sender``: the expected ``msg.j`` (None: the message type carries no sender, e.g.
     LeaderCmdMsg). ``max_age_ticks``: a message with ``now_tick - msg.tick > max_age_ticks`` is
-    stale. State (mutated by :meth:`accept`): ``last_tick`` of the last accepted message,
+    stale. ``max_ahead``: a message with ``msg.tick - now_tick > max_ahead`` is too far ahead
+    (with ``now_tick`` the receiver's tick; a caller that has none passes the last accepted
+    tick). State (mutated by :meth:`accept`): ``last_tick`` of the last accepted message,
     ``accepted`` count and ``refused`` counts per reason.
     """
 
     sender: int | None
     max_age_ticks: int
+    max_ahead: int = DEFAULT_MAX_AHEAD
     last_tick: int | None = None
     accepted: int = 0
     refused: dict[str, int] = field(default_factory=dict)
@@ -54,7 +73,15 @@ class LinkGuard:
                 return OUT_OF_ORDER
         if now_tick - tick > self.max_age_ticks:
             return STALE
+        if tick - now_tick > self.max_ahead:
+            return TOO_FAR_AHEAD
+        if implausible(msg) is not None:
+            return IMPLAUSIBLE
         return None
+
+    def why(self, msg: Any) -> str:
+        """The physical bound a refused message broke, else ""."""
+        return implausible(msg) or ""
 
     def age(self, now_tick: int) -> int | None:
         """Ticks since the last accepted message's tick (None if nothing accepted yet)."""

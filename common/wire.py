@@ -34,7 +34,7 @@ Validation on decode raises :class:`DecodeError` and nothing else, whatever the 
     bad-type         wrong value type (bool is not a number, a string is not a float)
     bad-shape        an array of the wrong length
     non-finite       NaN or infinity anywhere
-    out-of-range     negative tick, sender index j < 1
+    out-of-range     negative tick or above MAX_TICK, sender index j < 1
     not-rotation     R with max|R^T R - I| > ROTATION_TOL or det R < 0
 
 :func:`encode` applies the same rules and raises :class:`EncodeError` (same reasons), so a
@@ -80,6 +80,7 @@ MAX_SHORT_TEXT = 256  # characters in EventMsg.source / .kind
 MAX_LONG_TEXT = 4096  # characters in EventMsg.detail
 BATCH_TAG = "batch"  # the type of a frame of several messages (encode_batch)
 MAX_BATCH = 64  # messages in one batch
+MAX_TICK = 10**8  # the largest tick on the wire: 11.6 days at 100 Hz, beyond any run
 
 REASONS = frozenset(
     {
@@ -352,7 +353,10 @@ def _check_value(kind: str, v: Any, name: str, max_len: int, err: type[WireError
             raise err("not-rotation", f"{name}: {_rotation_fault(v)}")
         return v
     if kind == _TICK:
-        return _check_int(v, name, 0, err)
+        v = _check_int(v, name, 0, err)
+        if v > MAX_TICK:
+            raise err("out-of-range", f"{name}: {v} > {MAX_TICK}")
+        return v
     if kind == _INDEX:
         return _check_int(v, name, 1, err)
     # _TEXT
@@ -632,7 +636,7 @@ def _frozen(values: list[float]) -> np.ndarray:
 def _vnf_plain(m: VnfMsg) -> dict[str, Any] | None:
     j, tick, t, p, R, s, s_dot = m.j, m.tick, m.t, m.p, m.R, m.s, m.s_dot
     w, w_dot, s_ddot, u_LI, theta = m.w, m.w_dot, m.s_ddot, m.u_LI, m.theta
-    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+    if type(j) is not int or j < 1 or type(tick) is not int or not 0 <= tick <= MAX_TICK:
         return None
     scalars = [t, s, s_dot, s_ddot, u_LI, theta]
     if set(map(type, scalars)) != _FLOAT_ONLY:
@@ -667,7 +671,7 @@ def _vnf_plain(m: VnfMsg) -> dict[str, Any] | None:
 def _vnf_message(d: dict) -> VnfMsg | None:
     j, tick, t, p, R, s, s_dot = d["j"], d["tick"], d["t"], d["p"], d["R"], d["s"], d["s_dot"]
     w, w_dot, s_ddot, u_LI, theta = d["w"], d["w_dot"], d["s_ddot"], d["u_LI"], d["theta"]
-    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+    if type(j) is not int or j < 1 or type(tick) is not int or not 0 <= tick <= MAX_TICK:
         return None
     if type(p) is not list or type(R) is not list or type(w) is not list or type(w_dot) is not list:
         return None
@@ -698,7 +702,7 @@ def _vnf_message(d: dict) -> VnfMsg | None:
 def _uav_state_plain(m: UavStateMsg) -> dict[str, Any] | None:
     j, tick, t, p, R, p_dot, p_ddot = m.j, m.tick, m.t, m.p, m.R, m.p_dot, m.p_ddot
     f_t, v_w, v_w_dot = m.f_t, m.v_w, m.v_w_dot
-    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+    if type(j) is not int or j < 1 or type(tick) is not int or not 0 <= tick <= MAX_TICK:
         return None
     if type(t) is not float or type(f_t) is not float:
         return None
@@ -737,7 +741,7 @@ def _uav_state_plain(m: UavStateMsg) -> dict[str, Any] | None:
 def _uav_state_message(d: dict) -> UavStateMsg | None:
     j, tick, t, p, R = d["j"], d["tick"], d["t"], d["p"], d["R"]
     p_dot, p_ddot, f_t, v_w, v_w_dot = d["p_dot"], d["p_ddot"], d["f_t"], d["v_w"], d["v_w_dot"]
-    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+    if type(j) is not int or j < 1 or type(tick) is not int or not 0 <= tick <= MAX_TICK:
         return None
     if type(p) is not list or type(R) is not list or type(p_dot) is not list:
         return None
@@ -767,7 +771,7 @@ def _uav_state_message(d: dict) -> UavStateMsg | None:
 
 def _uav_cmd_plain(m: UavCmdMsg) -> dict[str, Any] | None:
     j, tick, f_t_dot, omega_B = m.j, m.tick, m.f_t_dot, m.omega_B
-    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+    if type(j) is not int or j < 1 or type(tick) is not int or not 0 <= tick <= MAX_TICK:
         return None
     if type(f_t_dot) is not float or type(omega_B) is not np.ndarray:
         return None
@@ -788,7 +792,7 @@ def _uav_cmd_plain(m: UavCmdMsg) -> dict[str, Any] | None:
 
 def _uav_cmd_message(d: dict) -> UavCmdMsg | None:
     j, tick, f_t_dot, omega_B = d["j"], d["tick"], d["f_t_dot"], d["omega_B"]
-    if type(j) is not int or j < 1 or type(tick) is not int or tick < 0:
+    if type(j) is not int or j < 1 or type(tick) is not int or not 0 <= tick <= MAX_TICK:
         return None
     if type(f_t_dot) is not float or type(omega_B) is not list or len(omega_B) != 3:
         return None
@@ -799,7 +803,7 @@ def _uav_cmd_message(d: dict) -> UavCmdMsg | None:
 
 def _leader_cmd_plain(m: LeaderCmdMsg) -> dict[str, Any] | None:
     tick, t, u, u_dot = m.tick, m.t, m.u, m.u_dot
-    if type(tick) is not int or tick < 0 or type(t) is not float:
+    if type(tick) is not int or not 0 <= tick <= MAX_TICK or type(t) is not float:
         return None
     if type(u) is not np.ndarray or type(u_dot) is not np.ndarray:
         return None
@@ -820,7 +824,12 @@ def _leader_cmd_plain(m: LeaderCmdMsg) -> dict[str, Any] | None:
 
 def _leader_cmd_message(d: dict) -> LeaderCmdMsg | None:
     tick, t, u, u_dot = d["tick"], d["t"], d["u"], d["u_dot"]
-    if type(tick) is not int or tick < 0 or type(u) is not list or type(u_dot) is not list:
+    if (
+        type(tick) is not int
+        or not 0 <= tick <= MAX_TICK
+        or type(u) is not list
+        or type(u_dot) is not list
+    ):
         return None
     if len(u) != 3 or len(u_dot) != 3:
         return None
@@ -833,14 +842,24 @@ def _leader_cmd_message(d: dict) -> LeaderCmdMsg | None:
 
 def _tick_plain(m: TickMsg) -> dict[str, Any] | None:
     tick, t = m.tick, m.t
-    if type(tick) is not int or tick < 0 or type(t) is not float or not math.isfinite(t):
+    if (
+        type(tick) is not int
+        or not 0 <= tick <= MAX_TICK
+        or type(t) is not float
+        or not math.isfinite(t)
+    ):
         return None
     return {"schema": SCHEMA_VERSION, "type": TickMsg.TAG, "tick": tick, "t": t}
 
 
 def _tick_message(d: dict) -> TickMsg | None:
     tick, t = d["tick"], d["t"]
-    if type(tick) is not int or tick < 0 or type(t) is not float or not math.isfinite(t):
+    if (
+        type(tick) is not int
+        or not 0 <= tick <= MAX_TICK
+        or type(t) is not float
+        or not math.isfinite(t)
+    ):
         return None
     return TickMsg(tick=tick, t=t)
 
@@ -853,6 +872,75 @@ _FAST: dict[type[Message], _FastPath] = {
     LeaderCmdMsg: _FastPath(plain=_leader_cmd_plain, message=_leader_cmd_message),
     TickMsg: _FastPath(plain=_tick_plain, message=_tick_message),
 }
+
+
+# ---------------------------------------------------------------------------------------------
+# Physical bounds: values no airframe, VNF or operator could produce. They are checked by the
+# receivers (common.link_guard.LinkGuard), not by encode: a sender's own diverging state still
+# goes out and is judged downstream. Each bound is far outside any flight of the scenarios
+# (15 m/s cruise, body rates below 2 rad/s), so only a fault or a forgery reaches one.
+
+MAX_POSITION = 1.0e6  # |p| component [m]: 1000 km from the origin
+MAX_SPEED = 1.0e3  # |velocity| component, VNF speed s [m/s]: Mach 3
+MAX_ACCEL = 1.0e4  # |acceleration| component, s_dot [m/s^2]: 1000 g
+MAX_JERK = 1.0e6  # |s_ddot| [m/s^3]
+MAX_RATE = 1.0e2  # |body rate| component, omega_B, omega_N [rad/s]
+MAX_RATE_DOT = 1.0e5  # |w_dot| component [rad/s^2]
+MAX_ANGLE = 1.0e2  # |u_LI|, |theta| [rad/s, rad]
+MAX_THRUST = 1.0e5  # |f_t| [N]
+MAX_THRUST_DOT = 1.0e7  # |f_t_dot| [N/s]
+MAX_WIND = 2.0e2  # |v_w| component [m/s]
+MAX_OPERATOR = 1.0e2  # |u_user| component (eta-scaled: 100 m/s^2, 100 rad/s)
+MAX_OPERATOR_DOT = 1.0e6  # |u_user_dot| component [1/s]: a full step within a tick, x100
+MAX_TIME = MAX_TICK * 1.0  # |t| [s]: MAX_TICK ticks of 1 s
+
+
+def _over(bound: float, name: str, *values: Any) -> str | None:
+    """``"<name>: |v| > bound"`` for the first value (a float or a numpy array) beyond bound."""
+    for v in values:
+        m = max(map(abs, v.tolist())) if type(v) is np.ndarray else abs(v)
+        if m > bound:
+            return f"{name}: |{m:.6g}| > {bound:g}"
+    return None
+
+
+def implausible(msg: Message) -> str | None:
+    """Why a decoded message holds a value outside the physical bounds above (``"<field>:
+    |value| > bound"``), or None if every value is within them."""
+    if isinstance(msg, VnfMsg):
+        return (
+            _over(MAX_TIME, "t", msg.t)
+            or _over(MAX_POSITION, "p", msg.p)
+            or _over(MAX_SPEED, "s", msg.s)
+            or _over(MAX_ACCEL, "s_dot", msg.s_dot)
+            or _over(MAX_JERK, "s_ddot", msg.s_ddot)
+            or _over(MAX_RATE, "w", msg.w)
+            or _over(MAX_RATE_DOT, "w_dot", msg.w_dot)
+            or _over(MAX_ANGLE, "u_LI/theta", msg.u_LI, msg.theta)
+        )
+    if isinstance(msg, UavStateMsg):
+        return (
+            _over(MAX_TIME, "t", msg.t)
+            or _over(MAX_POSITION, "p", msg.p)
+            or _over(MAX_SPEED, "p_dot", msg.p_dot)
+            or _over(MAX_ACCEL, "p_ddot", msg.p_ddot)
+            or _over(MAX_THRUST, "f_t", msg.f_t)
+            or _over(MAX_WIND, "v_w", msg.v_w)
+            or _over(MAX_ACCEL, "v_w_dot", msg.v_w_dot)
+        )
+    if isinstance(msg, UavCmdMsg):
+        return _over(MAX_THRUST_DOT, "f_t_dot", msg.f_t_dot) or _over(
+            MAX_RATE, "omega_B", msg.omega_B
+        )
+    if isinstance(msg, LeaderCmdMsg):
+        return (
+            _over(MAX_TIME, "t", msg.t)
+            or _over(MAX_OPERATOR, "u", msg.u)
+            or _over(MAX_OPERATOR_DOT, "u_dot", msg.u_dot)
+        )
+    if isinstance(msg, TickMsg):
+        return _over(MAX_TIME, "t", msg.t)
+    return None
 
 
 def messages_equal(a: Any, b: Any) -> bool:

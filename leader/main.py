@@ -101,6 +101,7 @@ SCRIPT, KEYBOARD, GAMEPAD = "script", "keyboard", "gamepad"
 OPERATORS = (SCRIPT, KEYBOARD, GAMEPAD)
 LIVE = (KEYBOARD, GAMEPAD)
 RTF_WINDOW_S = 2.0  # [s] of wall time the real-time factor is measured over
+TICK_MAX_AHEAD = 50  # [ticks] furthest a world tick may be ahead of the last one (LinkGuard)
 
 
 def leader_message(op: Operator, tick: int, dt: float) -> LeaderCmdMsg:
@@ -225,7 +226,10 @@ class _Ticks:
         self.scenario = config.scenario
         self.link = world_tick_key(config.run)
         self.sub = bus.subscribe(self.link)
-        self.guard = LinkGuard(sender=None, max_age_ticks=self.scenario.n_ticks + 1)
+        # max_ahead: a lost tick or two pass; the last tick from the middle of the run does not
+        self.guard = LinkGuard(
+            sender=None, max_age_ticks=self.scenario.n_ticks + 1, max_ahead=TICK_MAX_AHEAD
+        )
 
     def accept(self, sample: Sample, refusals: Refusals) -> TickMsg | None:
         """The TickMsg of a sample if it is acceptable, else None (refusal counted)."""

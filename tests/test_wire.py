@@ -78,10 +78,10 @@ def sample_messages() -> list:
             v_w=np.array([math.pi, -math.e, 0.0]),
             v_w_dot=np.zeros(3),
         ),
-        UavCmdMsg(j=1, tick=2**40, f_t_dot=-3.25, omega_B=np.array([0.1, -0.2, 1 / 7])),
+        UavCmdMsg(j=1, tick=wire.MAX_TICK, f_t_dot=-3.25, omega_B=np.array([0.1, -0.2, 1 / 7])),
         LeaderCmdMsg(tick=7, t=0.07, u=np.array([0.0, 0.5, -0.5]), u_dot=np.array([1.0, 0, 0])),
         EventMsg(tick=9, t=0.09, source="agent/7", kind="deadline-miss", detail="späť 2 ticks"),
-        TickMsg(tick=2**33, t=-0.0),
+        TickMsg(tick=2**26, t=-0.0),
     ]
 
 
@@ -162,7 +162,7 @@ quat = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(
     lambda q: sum(x * x for x in q) > 1e-3
 )
 rot = quat.map(lambda q: rot_from_quat(np.array(q)))
-tick = st.integers(0, 2**63 - 1)
+tick = st.integers(0, wire.MAX_TICK)
 index = st.integers(1, 10_000)
 
 
@@ -761,3 +761,54 @@ def test_fuzz_mutated_batches(which, data):
         assert exc.reason in REASONS
     else:
         assert out and all(type(m) is VnfMsg for m in out)
+
+
+# ---------------------------------------------------------------------------------------------
+# Hostile values: ticks beyond the wire's range or far ahead, values no airframe could produce
+
+
+def test_tick_beyond_max_tick_is_refused_both_ways():
+    too_far = TickMsg(tick=wire.MAX_TICK + 1, t=0.0)
+    with pytest.raises(EncodeError) as info:
+        encode(too_far)
+    assert info.value.reason == "out-of-range"
+    body = msgpack.packb({"schema": wire.SCHEMA_VERSION, "type": "tick", "tick": 10**9, "t": 0.0})
+    with pytest.raises(DecodeError) as dinfo:
+        decode(wire.add_checksum(body))
+    assert dinfo.value.reason == "out-of-range"
+    vnf = msgpack.unpackb(wire.strip_checksum(encode(vnf_from(2, 5))))
+    with pytest.raises(DecodeError) as vinfo:
+        wire.decode_many(wire.add_checksum(msgpack.packb(vnf | {"tick": 10**9})), VnfMsg)
+    assert vinfo.value.reason == "out-of-range"
+
+
+def test_link_guard_refuses_a_jump_ahead_without_moving():
+    g = LinkGuard(sender=2, max_age_ticks=5, max_ahead=10)
+    assert g.accept(vnf_from(2, 100), now_tick=100) is None
+    assert g.accept(vnf_from(2, 111), now_tick=100) == "too-far-ahead"
+    assert g.last_tick == 100 and g.age(103) == 3  # neither the order nor the age moved
+    assert g.accept(vnf_from(2, 101), now_tick=101) is None  # the link goes on
+    default = LinkGuard(sender=2, max_age_ticks=5)
+    assert default.max_ahead == 1000
+    assert default.accept(vnf_from(2, 1001), now_tick=0) == "too-far-ahead"
+    assert default.accept(vnf_from(2, 1000), now_tick=0) is None
+
+
+def test_link_guard_refuses_values_no_airframe_could_produce():
+    g = LinkGuard(sender=None, max_age_ticks=5)
+    huge = LeaderCmdMsg(tick=3, t=0.03, u=np.array([0.0, 1e300, 0.0]), u_dot=np.zeros(3))
+    assert g.accept(huge, now_tick=3) == "implausible"
+    assert g.last_tick is None and g.why(huge).startswith("u: |1e+300|")
+    ok = LeaderCmdMsg(tick=3, t=0.03, u=np.array([1.0, -1.0, 0.5]), u_dot=np.array([50.0, 0, 0]))
+    assert g.accept(ok, now_tick=3) is None
+    state = sample_messages()[1]
+    assert isinstance(state, UavStateMsg)
+    assert wire.implausible(state) == "p_ddot: |1e+308| > 10000"
+    fields = {name: getattr(state, name) for name in state.__slots__}
+    sane = UavStateMsg(**(fields | {"p_ddot": np.array([0.0, 0.1, -9.81])}))
+    assert wire.implausible(sane) is None
+    fast = UavStateMsg(**(fields | {"p_ddot": sane.p_ddot, "p_dot": np.array([1e4, 0.0, 0.0])}))
+    assert wire.implausible(fast) == "p_dot: |10000| > 1000"
+    spin = UavCmdMsg(j=1, tick=1, f_t_dot=0.0, omega_B=np.array([0.0, 150.0, 0.0]))
+    assert wire.implausible(spin) == "omega_B: |150| > 100"
+    assert wire.implausible(vnf_from(2, 1)) is None
