@@ -30,6 +30,9 @@ IMPLAUSIBLE = "implausible"
 # beyond the leader's lookahead (56) and the agents' run-ahead window (64), and a catch-up
 # over it costs milliseconds.
 DEFAULT_MAX_AHEAD = 1000
+# The world's ticks come one by one: a receiver of world/tick lets a lost one or two pass, never
+# a jump from the middle of the run to its end (a forged "last tick").
+WORLD_TICK_MAX_AHEAD = 50
 
 
 @dataclass(slots=True, kw_only=True)

@@ -66,7 +66,7 @@ from typing import Protocol
 import numpy as np
 from platoon.common import keys
 from platoon.common.bus import DELETE, Bus, BusError, Sample
-from platoon.common.link_guard import LinkGuard
+from platoon.common.link_guard import WORLD_TICK_MAX_AHEAD, LinkGuard
 from platoon.common.refusals import Refusals, publish_event
 from platoon.common.roles import POLL_S, world_tick_key
 from platoon.common.wire import (
@@ -101,7 +101,6 @@ SCRIPT, KEYBOARD, GAMEPAD = "script", "keyboard", "gamepad"
 OPERATORS = (SCRIPT, KEYBOARD, GAMEPAD)
 LIVE = (KEYBOARD, GAMEPAD)
 RTF_WINDOW_S = 2.0  # [s] of wall time the real-time factor is measured over
-TICK_MAX_AHEAD = 50  # [ticks] furthest a world tick may be ahead of the last one (LinkGuard)
 
 
 def leader_message(op: Operator, tick: int, dt: float) -> LeaderCmdMsg:
@@ -228,7 +227,7 @@ class _Ticks:
         self.sub = bus.subscribe(self.link)
         # max_ahead: a lost tick or two pass; the last tick from the middle of the run does not
         self.guard = LinkGuard(
-            sender=None, max_age_ticks=self.scenario.n_ticks + 1, max_ahead=TICK_MAX_AHEAD
+            sender=None, max_age_ticks=self.scenario.n_ticks + 1, max_ahead=WORLD_TICK_MAX_AHEAD
         )
 
     def accept(self, sample: Sample, refusals: Refusals) -> TickMsg | None:

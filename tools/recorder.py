@@ -59,7 +59,7 @@ from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
 from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
-from platoon.common.link_guard import WRONG_SENDER
+from platoon.common.link_guard import WORLD_TICK_MAX_AHEAD, WRONG_SENDER
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.keyexpr import includes
@@ -354,6 +354,11 @@ class Recorder:
         self.end_seen: float | None = None  # when it arrived here [s, time.monotonic()]
         self.end_detail = ""
         self.cache: LastValues | None = None
+        # The end is the world's: its last TickMsg, on a key only the world may put (the
+        # router's access control, common/access.py), comes first; an end event before it
+        # (anyone may put events) is refused.
+        self._tick_key = f"{keys.run_prefix(config.run)}/world/tick"
+        self.world_tick = -1  # the newest tick the world announced
 
     # --- filing
     def _kind(self, key: str) -> tuple[str, int | None] | None:
@@ -374,6 +379,8 @@ class Recorder:
             self.cache.store(samples)
         for s in samples:
             t = stamp if s.timestamp is None else s.timestamp
+            if s.key == self._tick_key:
+                self._world_tick(s.payload)
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
                 self._event(s.key, s.payload, t)
@@ -390,7 +397,10 @@ class Recorder:
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
         if ev.kind in DEADLINE_MISS_EVENTS:
             c.deadline_misses += 1  # the world publishes one per UAV and tick
-        if ev.kind == END_EVENT and ev.source.startswith("world") and self.end_at is None:
+        if ev.kind == END_EVENT and self.end_at is None and not self._end_owned(ev):
+            self.counters.refuse("not-owner", f"{key}: end at tick {ev.tick} from {ev.source!r}, "
+                                 f"the world announced tick {self.world_tick}")  # fmt: skip
+        elif ev.kind == END_EVENT and self.end_at is None:
             self.end_at = stamp
             self.end_seen = time.monotonic()
             self.end_detail = ev.detail
@@ -401,6 +411,24 @@ class Recorder:
                 log.info(
                     "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
                 )
+
+    def _world_tick(self, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.TickMsg)
+        except wire.DecodeError:
+            return  # refused where it is filed
+        k = msg.tick
+        if (
+            self.world_tick
+            < k
+            <= min(self.config.scenario.n_ticks, self.world_tick + WORLD_TICK_MAX_AHEAD)
+        ):
+            self.world_tick = k
+
+    def _end_owned(self, ev: wire.EventMsg) -> bool:
+        """The end event is the world's: source world, the run's last tick, announced."""
+        last = self.config.scenario.n_ticks
+        return ev.source == "world" and ev.tick == last and self.world_tick >= last
 
     def decode_some(self, limit: int | None = None) -> None:
         """Decode and file up to ``limit`` backlog samples (None: all)."""
