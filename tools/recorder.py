@@ -59,7 +59,7 @@ from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
 from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
-from platoon.common.link_guard import WORLD_TICK_MAX_AHEAD, WRONG_SENDER
+from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.keyexpr import includes
@@ -469,6 +469,10 @@ class Recorder:
         for msg in msgs:
             if msg.j != j:
                 self.counters.refuse(WRONG_SENDER, f"{key}: message of j={msg.j}")
+                continue
+            bound = wire.implausible(msg)  # a value no airframe could produce is no data
+            if bound is not None:
+                self.counters.refuse(IMPLAUSIBLE, f"{key}: tick {msg.tick}: {bound}")
                 continue
             reason = self.assembler.add(msg, stamp)
             if reason is not None:

@@ -1,0 +1,389 @@
+"""Authentication, least privilege and hostile messages over real Zenoh and real processes.
+
+One router with authentication and deny-by-default access control (common/access.py) serves
+two runs' users plus two test users: ``forger``, which the test authorises to put on a few keys
+of the attacked run (so that its messages reach the receivers, as from a compromised peer, and
+show what the receivers refuse on their own), and ``observer``, which may read both runs. One
+``platoon run --connect`` of 5 agents (module fixture) flies while the test attacks it with
+agent 3's credentials (everything the ACL must stop) and with the forger's (everything the
+receivers must stop); the run must complete and match the in-process simulation to 1e-9
+(``--check-against-sim``), and every hostile message is refused where it lands.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import secrets
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from platoon.common import keys, wire
+from platoon.common.access import Grant, access_control, grants, tick_key
+from platoon.common.bus import BusError
+from platoon.common.credentials import (
+    Credentials,
+    CredentialsError,
+    load_credentials,
+    make_run_credentials,
+    router_security,
+    save_credentials,
+    write_private,
+)
+from platoon.common.router import free_port, start_router
+from platoon.common.zenoh_bus import ZenohBus
+from platoon.model.scenario import load_scenario
+from waiting import wait_until
+
+pytestmark = pytest.mark.integration
+
+RUN, OTHER, N = "attacked", "neighbour", 5
+DURATION = 3.0  # [s] of flight: 300 ticks
+ATTACK_AT = 40  # the world tick after which the attack starts
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def forged(msg: wire.Message, **fields) -> bytes:
+    """A checksummed frame of msg with fields replaced, bypassing encode's checks."""
+    body = msgpack.unpackb(wire.strip_checksum(wire.encode(msg)))
+    return wire.add_checksum(msgpack.packb(body | fields))
+
+
+def _user(folder: Path, name: str, grant: Grant) -> tuple[Path, str, Grant]:
+    cred = Credentials(name, secrets.token_urlsafe(24))
+    return save_credentials(folder / f"{name}.json", cred), f"{name}:{cred.password}\n", grant
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory):
+    """The router (loopback, auth + ACL) and every credentials file."""
+    base = tmp_path_factory.mktemp("security")
+    run = make_run_credentials(base / "run", RUN, N)
+    other = make_run_credentials(base / "other", OTHER, N)
+    forger = _user(
+        base,
+        "forger",
+        Grant(
+            user="forger",
+            run_keys=keys.everything(RUN),
+            puts=(
+                keys.vnf(RUN, 2),
+                keys.leader_cmd(RUN),
+                keys.uav_state(RUN, 2),
+                tick_key(RUN),
+                keys.events(RUN),
+            ),
+            tokens=(keys.alive(RUN, "agent/3"),),
+        ),
+    )
+    observer = _user(
+        base,
+        "observer",
+        Grant(
+            user="observer",
+            run_keys=keys.everything(RUN),
+            subscribes=(keys.everything(RUN), keys.everything(OTHER)),
+        ),
+    )
+    users = run.users.read_text() + other.users.read_text() + forger[1] + observer[1]
+    dictionary = write_private(base / "users.txt", users)
+    acl = access_control([*grants(RUN, N), *grants(OTHER, N), forger[2], observer[2]])
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_router(endpoint, extra_config=router_security(str(dictionary), acl)):
+        yield {
+            "endpoint": endpoint,
+            "run": run,
+            "forger": load_credentials(forger[0]),
+            "observer": load_credentials(observer[0]),
+            "base": base,
+        }
+
+
+class Observer:
+    """A reader of both runs: every sample it got, by key (payloads kept)."""
+
+    def __init__(self, bus: ZenohBus) -> None:
+        self.samples: list[tuple[str, bytes]] = []
+        self.tick = -1
+        self._subs = [bus.subscribe(keys.everything(RUN)), bus.subscribe(keys.everything(OTHER))]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for sub in self._subs:
+                for s in sub.drain():
+                    self.samples.append((s.key, s.payload))
+                    if s.key == tick_key(RUN):
+                        try:
+                            self.tick = max(self.tick, wire.decode(s.payload, wire.TickMsg).tick)
+                        except wire.DecodeError:
+                            pass
+            time.sleep(0.002)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def marked(self, marker: bytes) -> list[str]:
+        return [k for k, p in self.samples if marker in p]
+
+
+@pytest.fixture(scope="module")
+def attacked(secured):
+    """A 5-agent run flown through the attack; what was sent and what came through."""
+    base, ep = secured["base"], secured["endpoint"]
+    out = base / "out"
+    argv = [sys.executable, "-m", "platoon.tools", "run", "paper", "--agents", str(N),
+            "--set", f"duration={DURATION}", "--connect", ep,
+            "--credentials", str(secured["run"].folder), "--run-id", RUN, "--out", str(out),
+            "--no-monitor", "--no-plots", "-q", "--check-against-sim"]  # fmt: skip
+    sc = load_scenario("paper", [f"n_uavs={N}", f"duration={DURATION}"])
+    t0 = time.monotonic()
+    sent: dict[str, int] = {}
+    denied_markers: dict[str, bytes] = {}
+    ps_text = ""
+    with (
+        ZenohBus(ep, credentials=secured["observer"]) as obs_bus,
+        ZenohBus(ep, credentials=load_credentials(secured["run"].of("agent/3"))) as as_agent3,
+        ZenohBus(ep, credentials=secured["forger"]) as forger,
+    ):
+        observer = Observer(obs_bus)
+        snoop = as_agent3.subscribe(keys.uav_state(RUN, 5))  # not agent 3's: nothing comes
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            wait_until(lambda: observer.tick >= ATTACK_AT, 120, f"world tick {ATTACK_AT}")
+            ps_text = subprocess.run(["ps", "-efww"], capture_output=True, text=True).stdout
+            k = observer.tick
+            # 1. agent 3's credentials on keys that are not its own: the router drops them
+            for name, key in [
+                ("vnf/4", keys.vnf(RUN, 4)),
+                ("uav/4/cmd", keys.uav_cmd(RUN, 4)),
+                ("leader/cmd", keys.leader_cmd(RUN)),
+                ("uav/3/state", keys.uav_state(RUN, 3)),
+                ("other run vnf/3", keys.vnf(OTHER, 3)),
+                ("outside the scheme", f"{keys.run_prefix(RUN)}/junk"),
+            ]:
+                marker = f"forbidden:{name}".encode()
+                denied_markers[name] = marker
+                as_agent3.publisher(key).put(marker + b"\x00" * 64)
+                sent[f"agent 3 -> {name}"] = 1
+            # 2. the forger's messages, each on a key it may put: the receivers refuse them
+            vnf2 = wire.VnfMsg(j=2, tick=k, t=k * sc.dt, p=np.zeros(3), R=np.eye(3), s=15.0,
+                               s_dot=0.0, w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0,
+                               u_LI=0.0, theta=0.0)  # fmt: skip
+            cmd = wire.LeaderCmdMsg(tick=k + 150, t=(k + 150) * sc.dt, u=np.zeros(3),
+                                    u_dot=np.zeros(3))  # fmt: skip
+            state2 = next(
+                wire.decode(p, wire.UavStateMsg)
+                for key, p in list(observer.samples)
+                if key == keys.uav_state(RUN, 2)
+            )
+            attacks = [
+                ("tick 1e9 on vnf/2", keys.vnf(RUN, 2), forged(vnf2, tick=10**9)),
+                ("tick 1e9 on leader/cmd", keys.leader_cmd(RUN), forged(cmd, tick=10**9)),
+                ("tick 1e9 on uav/2/state", keys.uav_state(RUN, 2), forged(state2, tick=10**9)),
+                (
+                    "u2 = 1e300 on leader/cmd",
+                    keys.leader_cmd(RUN),
+                    wire.encode(
+                        wire.LeaderCmdMsg(
+                            tick=k + 150, t=cmd.t, u=np.array([0.0, 1e300, 0.0]), u_dot=np.zeros(3)
+                        )  # fmt: skip
+                    ),
+                ),
+                ("NaN on leader/cmd", keys.leader_cmd(RUN), forged(cmd, u=[0.0, math.nan, 0.0])),
+                ("wrong version on uav/2/state", keys.uav_state(RUN, 2), forged(state2, schema=2)),
+                (
+                    "wrong sender on vnf/2",
+                    keys.vnf(RUN, 2),
+                    wire.encode(
+                        wire.VnfMsg(
+                            **{n: getattr(vnf2, n) for n in vnf2.__slots__}
+                            | {"j": 1, "tick": k + 190}
+                        )
+                    ),
+                ),  # fmt: skip
+                ("replay on uav/2/state", keys.uav_state(RUN, 2), wire.encode(state2)),
+                ("huge payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(1 << 20)),
+                (
+                    "body rate 500 rad/s on vnf/2",
+                    keys.vnf(RUN, 2),
+                    forged(vnf2, tick=k + 200, w=[0.0, 0.0, 500.0]),
+                ),
+                (
+                    "forged last world tick",
+                    tick_key(RUN),
+                    wire.encode(wire.TickMsg(tick=sc.n_ticks, t=sc.n_ticks * sc.dt)),
+                ),
+                (
+                    "forged end",
+                    keys.events(RUN),
+                    wire.encode(
+                        wire.EventMsg(
+                            tick=sc.n_ticks,
+                            t=sc.n_ticks * sc.dt,
+                            source="world",
+                            kind="end",
+                            detail="forged",
+                        )
+                    ),
+                ),  # fmt: skip
+            ]
+            for name, key, payload in attacks:
+                forger.publisher(key).put(payload)
+                sent[f"forger: {name}"] = 1
+            token = forger.liveliness_token(keys.alive(RUN, "agent/3"))
+            sent["forger: foreign liveliness token alive/agent/3"] = 1
+            try:
+                output, _ = proc.communicate(timeout=240)
+            finally:
+                token.undeclare()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            observer.close()
+        snooped = snoop.drain()
+    return {
+        "rc": proc.returncode,
+        "output": output.decode(errors="replace"),
+        "out": out,
+        "observer": observer,
+        "snooped": snooped,
+        "sent": sent,
+        "denied_markers": denied_markers,
+        "ps": ps_text,
+        "wall_s": time.monotonic() - t0,
+        "attack_tick": k,
+    }
+
+
+def _log(out: Path, role: str) -> str:
+    return (out / "logs" / f"{role}.log").read_text(errors="replace")
+
+
+# --- authentication
+
+
+def test_a_client_without_credentials_cannot_connect(secured):
+    with pytest.raises(BusError):
+        ZenohBus(secured["endpoint"], open_timeout=1.0)
+    wrong = Credentials(secured["forger"].user, "not-the-password")
+    with pytest.raises(BusError):
+        ZenohBus(secured["endpoint"], open_timeout=1.0, credentials=wrong)
+
+
+def test_the_embedded_router_refuses_clients_without_credentials(tmp_path):
+    creds = make_run_credentials(tmp_path / "c", "embedded", 2)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "platoon.common.router", "--listen", endpoint,
+           "--security", str(creds.router), "--log-level", "WARNING"]  # fmt: skip
+    with subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True) as router:
+        try:
+            assert router.stdout is not None
+            assert router.stdout.readline().startswith("READY")
+            with pytest.raises(BusError):
+                ZenohBus(endpoint, open_timeout=1.0)
+            with ZenohBus(endpoint, credentials=load_credentials(creds.of("monitor"))) as bus:
+                sub = bus.subscribe(keys.everything("embedded"))
+                with ZenohBus(endpoint, credentials=load_credentials(creds.of("world"))) as w:
+                    w.publisher(keys.uav_state("embedded", 1)).put(b"x")
+                    got = wait_until(sub.drain, 10, "the world's state at the monitor")
+                assert [s.key for s in got] == [keys.uav_state("embedded", 1)]
+        finally:
+            router.terminate()
+            router.wait(10)
+
+
+def test_credentials_files_are_private(tmp_path):
+    creds = make_run_credentials(tmp_path / "c", "private", 3)
+    assert stat.S_IMODE(creds.folder.stat().st_mode) == 0o700
+    files = [*creds.roles.values(), creds.router, creds.users]
+    assert len(creds.roles) == 5 + 3  # world, leader, recorder, monitor, supervisor, 3 agents
+    for f in files:
+        assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    users = {c.user for c in map(load_credentials, creds.roles.values())}
+    assert len(users) == len(creds.roles)  # one user per role instance
+    creds.of("agent/2").chmod(0o644)
+    with pytest.raises(CredentialsError, match="chmod 600"):
+        load_credentials(creds.of("agent/2"))
+
+
+# --- the attacked run
+
+
+@pytest.mark.slow
+def test_the_attacked_run_completes_and_matches_the_simulation(attacked):
+    assert attacked["rc"] == 0, attacked["output"][-3000:]
+    metrics = json.loads((attacked["out"] / "metrics.json").read_text())
+    check = metrics["check_against_sim"]
+    assert check["passed"] and check["max_abs_diff"] <= 1e-9, check
+    assert metrics["distributed"]["complete"]
+    assert not metrics["diverged"]
+    assert attacked["attack_tick"] < load_scenario("paper", [f"duration={DURATION}"]).n_ticks - 50
+
+
+@pytest.mark.slow
+def test_agent_3_cannot_put_on_keys_that_are_not_its_own(attacked):
+    obs = attacked["observer"]
+    assert obs.tick > 0 and len(obs.samples) > 1000  # it saw the run
+    for name, marker in attacked["denied_markers"].items():
+        assert obs.marked(marker) == [], name
+
+
+@pytest.mark.slow
+def test_agent_3_cannot_subscribe_to_another_uavs_state(attacked):
+    obs = attacked["observer"]
+    assert sum(1 for k, _ in obs.samples if k == keys.uav_state(RUN, 5)) > 100
+    assert attacked["snooped"] == []
+
+
+@pytest.mark.slow
+def test_every_forged_message_is_refused_where_it_lands(attacked):
+    out = attacked["out"]
+    agent1, agent2, agent3 = (_log(out, f"agent-{j}") for j in (1, 2, 3))
+    vnf2, cmd, state2 = keys.vnf(RUN, 2), keys.leader_cmd(RUN), keys.uav_state(RUN, 2)
+    expected = [
+        (agent3, vnf2, "out-of-range"),  # tick 1e9
+        (agent3, vnf2, "too-large"),  # 1 MB
+        (agent3, vnf2, "wrong-sender"),
+        (agent3, vnf2, "implausible"),  # 500 rad/s
+        (agent1, cmd, "out-of-range"),  # tick 1e9
+        (agent1, cmd, "implausible"),  # u2 = 1e300
+        (agent1, cmd, "non-finite"),
+        (agent2, state2, "out-of-range"),  # tick 1e9
+        (agent2, state2, "unknown-version"),
+    ]
+    for log, key, reason in expected:
+        assert f"refused on {key} ({reason}" in log, (key, reason)
+    replay = [f"refused on {state2} ({r}" in agent2 for r in ("duplicate", "out-of-order", "stale")]
+    assert any(replay)
+    leader = _log(out, "leader")
+    assert f"refused on {tick_key(RUN)} (too-far-ahead" in leader
+    recorder = _log(out, "recorder")
+    assert "refused (not-owner" in recorder and "from 'world'" in recorder
+    assert f"refused (implausible, #1): {vnf2}" in recorder  # not stored as the run's data
+    print("\nhostile messages sent:", json.dumps(attacked["sent"], indent=1))
+    print(f"attacked run wall time {attacked['wall_s']:.1f} s, attack at tick "
+          f"{attacked['attack_tick']}")  # fmt: skip
+
+
+@pytest.mark.slow
+def test_credentials_are_files_only_their_owner_reads_and_never_on_a_command_line(
+    attacked, secured
+):
+    ps = attacked["ps"]
+    assert "--credentials" in ps and "agent.3.json" in ps  # the children were running
+    for role, path in secured["run"].roles.items():
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, role
+        assert load_credentials(path).password not in ps, role
