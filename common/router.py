@@ -40,10 +40,10 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def check_loopback_endpoint(endpoint: str) -> str:
-    """endpoint itself if it is ``tcp/<127.x.y.z>:<port>`` (or udp), else ValueError."""
+    """endpoint itself if it is ``tcp/<127.x.y.z>:<port>`` (or udp, tls), else ValueError."""
     proto, sep, addr = endpoint.partition("/")
     host, colon, port = addr.rpartition(":")
-    if not sep or proto not in ("tcp", "udp") or not colon or not port.isdigit():
+    if not sep or proto not in ("tcp", "udp", "tls") or not colon or not port.isdigit():
         raise ValueError(f"endpoint must look like tcp/127.0.0.1:7447, got {endpoint!r}")
     try:
         ip = ipaddress.ip_address(host)

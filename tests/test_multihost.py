@@ -8,8 +8,13 @@ address in 127.0.0.0/8 (route_localnet on), real processes over real Zenoh.
 
 A and B reach the router only through their veth link (their own loopback is another world), so
 every message between an agent and the world, the leader or another host's agent crosses the
-bridge. The recorded states must match tools.simulation.run within 1e-9. Skipped with the reason
-when the kernel refuses ``ip netns add`` (no root, no namespaces); everything (processes,
+bridge. The recorded states must match tools.simulation.run within 1e-9.
+
+The link is mutual TLS with user/password authentication and the run's access control
+(``python -m platoon.common.credentials --tls``: a run CA, a certificate per role and one for the
+router's address): every process connects to ``tls/127.1.0.1:7447`` with its own credentials
+file, and a client from host A with a certificate of another CA, or none, is refused. Skipped
+with the reason when the kernel refuses ``ip netns add`` (no root, no namespaces); everything (processes,
 namespaces, links) is torn down in ``finally`` with bounded waits.
 """
 
@@ -26,6 +31,8 @@ import time
 from pathlib import Path
 
 import pytest
+from platoon.common.credentials import main as make_credentials
+from platoon.common.credentials import make_ca, make_cert
 from platoon.model.scenario import load_scenario
 from platoon.tools.check_sim import compare_recordings
 from platoon.tools.simulation import run as simulate
@@ -34,7 +41,22 @@ from platoon.tools.timeseries import read_timeseries
 ROOT = Path(__file__).resolve().parents[1]
 SETS = ["--set", "n_uavs=4", "--set", "duration=2.5", "--set", "operator.segments=[]"]
 ROUTER_IP = "127.1.0.1"
-ENDPOINT = f"tcp/{ROUTER_IP}:7447"
+ENDPOINT = f"tls/{ROUTER_IP}:7447"
+
+# run in host A: exit 0 if the router refused the session, 3 if it opened
+ROGUE = """
+import sys
+from platoon.common.bus import BusError
+from platoon.common.credentials import Credentials, Tls, load_credentials
+from platoon.common.zenoh_bus import ZenohBus
+good = load_credentials(sys.argv[2])
+tls = None if sys.argv[3] == "-" else Tls(sys.argv[3], sys.argv[4], sys.argv[5])
+try:
+    ZenohBus(sys.argv[1], open_timeout=2.0, credentials=Credentials(good.user, good.password, tls))
+except BusError:
+    sys.exit(0)
+sys.exit(3)
+"""
 
 
 def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -180,16 +202,41 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
         procs.append(proc)
         return proc
 
+    secrets = tmp_path / "secrets"
+    assert make_credentials(["--run", run_id, "--agents", "4", "--out", str(secrets), "--tls",
+                             "--host", ROUTER_IP]) == 0  # fmt: skip
+    rogue = tmp_path / "rogue"
+    rogue.mkdir()
+    make_ca(rogue, subject="another CA")
+    make_cert(rogue, "world", f"world@{run_id}")
+
+    def cred(role: str) -> list[str]:
+        return ["--credentials", str(secrets / f"{role}.json")]
+
     common = ["--scenario", "paper", *SETS, "--run", run_id, "--connect", ENDPOINT]
     try:
         hosts.create()
-        start(hosts.r, "router", "-m", "platoon.common.router", "--listen", ENDPOINT).wait_ready(20)
+        security = str(secrets / "router-security.json")
+        start(
+            hosts.r, "router", "-m", "platoon.common.router", "--listen", ENDPOINT,
+            "--security", security,
+        ).wait_ready(20)  # fmt: skip
+        for tls in (
+            [str(rogue / "ca.pem"), str(rogue / "world.pem"), str(rogue / "world.key")],
+            [str(secrets / "ca.pem"), str(rogue / "world.pem"), str(rogue / "world.key")],
+            ["-"],
+        ):
+            refused = Proc(hosts.a, logs / "rogue.log", "-c", ROGUE, ENDPOINT,
+                           str(secrets / "world.json"), *tls)  # fmt: skip
+            procs.append(refused)
+            assert refused.wait(30) == 0, f"a client with {tls} was let in"
         recorder = start(
             hosts.r,
             "recorder",
             "-m",
             "platoon.tools.recorder",
             *common,
+            *cred("recorder"),
             "--out",
             str(out),
             "--no-plots",
@@ -199,13 +246,24 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
         )
         recorder.wait_ready(30)
         agents_a = start(
-            hosts.a, "agents-a", "-m", "platoon.tools", "agents", "--ids", "1-2", *common
-        )
+            hosts.a, "agents-a", "-m", "platoon.tools", "agents", "--ids", "1-2", *common,
+            "--credentials", str(secrets),
+        )  # fmt: skip
         agents_b = start(
-            hosts.b, "agents-b", "-m", "platoon.tools", "agents", "--ids", "3-4", *common
+            hosts.b, "agents-b", "-m", "platoon.tools", "agents", "--ids", "3-4", *common,
+            "--credentials", str(secrets),
+        )  # fmt: skip
+        start(hosts.r, "leader", "-m", "platoon.leader", *common, *cred("leader"))
+        world = start(
+            hosts.r,
+            "world",
+            "-m",
+            "platoon.world",
+            *common,
+            *cred("world"),
+            "--start-timeout",
+            "60",
         )
-        start(hosts.r, "leader", "-m", "platoon.leader", *common)
-        world = start(hosts.r, "world", "-m", "platoon.world", *common, "--start-timeout", "60")
         assert world.wait(90) == 0, (logs / "world.log").read_text()[-3000:]
         assert recorder.wait(60) == 0, (logs / "recorder.log").read_text()[-3000:]
         assert agents_a.wait(20) == 0, (logs / "agents-a.log").read_text()[-3000:]

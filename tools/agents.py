@@ -21,6 +21,7 @@ from pathlib import Path
 
 from platoon.common import keys, wire
 from platoon.common.command_line import faults_for
+from platoon.common.credentials import load_credentials, role_file
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.scenario import ScenarioError, load_scenario
 from platoon.tools.processes import (
@@ -63,6 +64,12 @@ def add_agents_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--run", required=True, help="run id (the key prefix platoon/<run>)")
     p.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint")
+    p.add_argument(
+        "--credentials",
+        metavar="DIR",
+        help="the run's credentials folder (python -m platoon.common.credentials): agent j "
+        "reads DIR/agent.<j>.json, the restart events go out as DIR/supervisor.json",
+    )
     p.add_argument(
         "--log-dir",
         help="write each agent's stderr to DIR/agent-<j>.log "
@@ -112,6 +119,7 @@ def cmd_agents(args) -> int:
         policy=RestartPolicy(max_restarts=args.max_restarts),
         start_timeout_s=args.start_timeout,
         status_file=Path(args.status_file) if args.status_file else None,
+        credentials=Path(args.credentials) if args.credentials else None,
     )
 
 
@@ -125,6 +133,7 @@ def supervise_agents(
     policy: RestartPolicy,
     start_timeout_s: float,
     status_file: Path | None = None,
+    credentials: Path | None = None,
 ) -> int:
     """Start agents ``ids`` (``python -m platoon.agent <common> --id j``), restart failures,
     return when all have left (0) or one gave up (1); SIGINT / SIGTERM stop them all (128 +
@@ -134,7 +143,7 @@ def supervise_agents(
     stop = StopSignal()
     stop.install()
     env = child_env()
-    events = _EventPublisher(connect, run)
+    events = _EventPublisher(connect, run, credentials)
     procs: list[ManagedProcess] = []
     spares = Spares(env, log_dir)
     code = 1
@@ -143,7 +152,7 @@ def supervise_agents(
         for j in ids:
             spec = ProcessSpec(
                 role=f"agent/{j}",
-                argv=("platoon.agent", *common, "--id", str(j)),
+                argv=("platoon.agent", *common, *_cred(credentials, f"agent/{j}"), "--id", str(j)),
                 restart=True,
                 rejoin_argv=("--rejoin",),
                 from_spare=True,
@@ -195,18 +204,26 @@ def _watch(
     return 1
 
 
+def _cred(folder: Path | None, role: str) -> tuple[str, ...]:
+    """``--credentials <folder>/<role file>`` (a path only), none without a folder."""
+    return () if folder is None else ("--credentials", str(folder / role_file(role)))
+
+
 class _EventPublisher:
     """Publishes the restart events (a Zenoh session opened on the first restart)."""
 
-    def __init__(self, connect: str, run: str) -> None:
-        self.connect, self.run = connect, run
+    def __init__(self, connect: str, run: str, credentials: Path | None = None) -> None:
+        self.connect, self.run, self.credentials = connect, run, credentials
         self._bus = None
         self._pub = None
 
     def restart(self, proc: ManagedProcess, entry: dict) -> None:
         try:
             if self._bus is None:
-                self._bus = ZenohBus(self.connect, open_timeout=2.0)
+                cred = None
+                if self.credentials is not None:
+                    cred = load_credentials(self.credentials / role_file("supervisor"))
+                self._bus = ZenohBus(self.connect, open_timeout=2.0, credentials=cred)
                 self._pub = self._bus.publisher(keys.events(self.run))
             detail = (
                 f"{proc.role} exited {entry['after_exit']}; restart {len(proc.restarts)} after "
