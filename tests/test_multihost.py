@@ -14,8 +14,8 @@ The link is mutual TLS with user/password authentication and the run's access co
 (``python -m platoon.common.credentials --tls``: a run CA, a certificate per role and one for the
 router's address): every process connects to ``tls/127.1.0.1:7447`` with its own credentials
 file, and a client from host A with a certificate of another CA, or none, is refused. Skipped
-with the reason when the kernel refuses ``ip netns add`` (no root, no namespaces); everything (processes,
-namespaces, links) is torn down in ``finally`` with bounded waits.
+with the reason when the kernel refuses ``ip netns add`` (no root, no namespaces); everything
+(processes, namespaces, links) is torn down in ``finally`` with bounded waits.
 """
 
 from __future__ import annotations
