@@ -1,6 +1,8 @@
 """compose.yaml: Debian's compose v1 validates it (``docker-compose -f compose.yaml config``, no
 engine needed), every service's command is accepted by the argument parser of the module it
-runs, the router's config loads in Zenoh, and the Dockerfile copies every package the roles use.
+runs with its own credentials file, the router's configuration made by ``python -m
+platoon.common.credentials`` loads in Zenoh (authentication, deny-by-default access control, and
+with ``--tls`` mutual TLS), and the Dockerfile copies every package the roles use.
 
 ``docker-compose`` is installed by .ci/run (``apt-get install -y docker-compose``); without it the
 validation test is skipped with that reason, and the command checks read compose.yaml's one-line
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from platoon.common.credentials import main as make_credentials
 from platoon.model.scenario import load_scenario
 from platoon.tools.agents import parse_ids
 from platoon.tools.cli import build_parser
@@ -144,6 +147,9 @@ def test_every_service_command_is_accepted_by_its_module():
             pytest.fail(f"{name}: {' '.join(argv)} refused by its parser ({exc})")
         assert "--connect" in args and args[args.index("--connect") + 1] == "tcp/router:7447"
         assert args[args.index("--run") + 1] == "compose"
+        cred = args[args.index("--credentials") + 1]
+        agents = name.startswith("agents-")
+        assert cred == ("/secrets" if agents else f"/secrets/{name}.json"), name
 
 
 def test_the_two_agent_services_cover_every_uav_once():
@@ -160,13 +166,29 @@ def test_a_wrong_command_would_be_caught():
         parser.parse_args(["--scenario", "paper", "--run", "x", "--conect", "tcp/router:7447"])
 
 
-def test_router_config_loads_in_zenoh():
-    conf = zenoh.Config.from_file(str(ROOT / "docker" / "zenoh-router.json5"))
+@pytest.mark.parametrize("tls", [False, True], ids=["tcp", "mtls"])
+def test_router_config_loads_in_zenoh(tmp_path, tls):
+    out = tmp_path / "secrets"
+    argv = ["--run", "compose", "--agents", "25", "--out", str(out)] + (["--tls"] if tls else [])
+    assert make_credentials(argv) == 0
+    conf = zenoh.Config.from_file(str(out / "zenohd.json5"))  # unknown keys are refused
     assert json.loads(conf.get_json("mode")) == "router"
-    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    proto = "tls" if tls else "tcp"
+    assert json.loads(conf.get_json("listen/endpoints")) == [f"{proto}/0.0.0.0:7447"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
-    mounted = [ln for ln in COMPOSE.read_text().splitlines() if "zenoh-router.json5:" in ln]
-    assert mounted and "/etc/zenoh/router.json5" in mounted[0]
+    users = "/etc/zenoh/secrets/users.txt"
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == users
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert len(acl["subjects"]) == 5 + 25
+    if tls:
+        assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+        ca = json.loads(conf.get_json("transport/link/tls/root_ca_certificate"))
+        assert ca == "/etc/zenoh/secrets/ca.pem" and (out / "ca.pem").is_file()
+        assert (out / "agent.25.pem").is_file() and (out / "router.key").stat().st_mode & 0o077 == 0
+    mounted = [ln.strip() for ln in COMPOSE.read_text().splitlines() if ":/etc/zenoh/secrets" in ln]
+    assert mounted == ["- ./secrets:/etc/zenoh/secrets:ro"]
+    assert service_commands()["router"] == ["-c", "/etc/zenoh/secrets/zenohd.json5"]
 
 
 def test_dockerfile_copies_every_package():

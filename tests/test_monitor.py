@@ -439,7 +439,7 @@ def test_malformed_messages_are_counted_logged_and_the_monitor_goes_on(tmp_path)
         (f"{keys.run_prefix(run)}/nonsense", b"\x80", "bad-key"),  # outside the scheme
         (keys.events(run), too_large, "too-large"),
         (keys.uav_cmd(run, 9), wire.encode(cmd9), "out-of-range"),  # no UAV 9 of 3
-        (keys.vnf(run, 3), _payload_of(sc, keys.vnf(run, 3), tick=10**9), "beyond-end"),
+        (keys.vnf(run, 3), _payload_of(sc, keys.vnf(run, 3), tick=10**6), "beyond-end"),
     ]
     assert _codec_reason(a_cmd, wire.UavStateMsg) == "unexpected-type"
     assert _codec_reason(nan_vnf, wire.VnfMsg) == "non-finite"
