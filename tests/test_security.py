@@ -163,6 +163,7 @@ def attacked(secured):
         try:
             wait_until(lambda: observer.tick >= ATTACK_AT, 120, f"world tick {ATTACK_AT}")
             ps_text = subprocess.run(["ps", "-efww"], capture_output=True, text=True).stdout
+            listening = listeners(descendants(proc.pid, ps_text))
             k = observer.tick
             # 1. agent 3's credentials on keys that are not its own: the router drops them
             for name, key in [
@@ -263,9 +264,36 @@ def attacked(secured):
         "sent": sent,
         "denied_markers": denied_markers,
         "ps": ps_text,
+        "listening": listening,
         "wall_s": time.monotonic() - t0,
         "attack_tick": k,
     }
+
+
+def descendants(pid: int, ps_text: str) -> set[int]:
+    """pid and every process below it, from ``ps -ef`` output."""
+    children: dict[int, list[int]] = {}
+    for line in ps_text.splitlines()[1:]:
+        parts = line.split()
+        if len(parts) > 2 and parts[1].isdigit() and parts[2].isdigit():
+            children.setdefault(int(parts[2]), []).append(int(parts[1]))
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        if p not in out:
+            out.add(p)
+            todo += children.get(p, [])
+    return out
+
+
+def listeners(pids: set[int]) -> list[str]:
+    """The local addresses the processes pids listen on (TCP and UDP, ``ss -lntup``)."""
+    text = subprocess.run(["ss", "-lntupH"], capture_output=True, text=True).stdout
+    out = []
+    for line in text.splitlines():
+        if any(f"pid={p}," in line for p in pids):
+            out.append(line.split()[4])
+    return out
 
 
 def _log(out: Path, role: str) -> str:
@@ -339,6 +367,12 @@ def test_agent_3_cannot_put_on_keys_that_are_not_its_own(attacked):
     assert obs.tick > 0 and len(obs.samples) > 1000  # it saw the run
     for name, marker in attacked["denied_markers"].items():
         assert obs.marked(marker) == [], name
+
+
+@pytest.mark.slow
+def test_nothing_of_the_run_listens_beyond_loopback(attacked):
+    for address in attacked["listening"]:
+        assert address.startswith(("127.", "[::ffff:127.")), address
 
 
 @pytest.mark.slow

@@ -1,0 +1,110 @@
+"""The run's access control (common/access.py) and credentials files (common/credentials.py):
+least privilege per role instance, every key inside the run, files only their owner reads.
+Unit tests; tests/test_security.py checks the same rules on a real router."""
+
+from __future__ import annotations
+
+import json
+import stat
+
+import pytest
+from platoon.common import access, keys
+from platoon.common.credentials import (
+    Credentials,
+    CredentialsError,
+    client_config,
+    load_credentials,
+    make_run_credentials,
+    save_credentials,
+)
+from platoon.model.keyexpr import includes
+
+RUN = "r1"
+
+
+def test_agent_grants_are_its_own_keys_only():
+    g = access.agent_grant(RUN, 3)
+    p = keys.run_prefix(RUN)
+    assert g.user == "agent.3@r1"
+    assert set(g.puts) == {f"{p}/uav/3/cmd", f"{p}/vnf/3", f"{p}/events"}
+    assert set(g.subscribes) == {f"{p}/uav/3/state", f"{p}/vnf/2"}
+    assert g.tokens == (f"{p}/alive/agent/3",)
+    assert set(g.queries) == {f"{p}/vnf/3", f"{p}/vnf/2"}
+    assert g.queryables == () and g.watches == ()
+    head = access.agent_grant(RUN, 1)
+    assert f"{p}/leader/cmd" in head.subscribes and f"{p}/leader/cmd" in head.queries
+
+
+def test_roles_grants():
+    p = keys.run_prefix(RUN)
+    world = access.role_grant(RUN, "world")
+    assert set(world.puts) == {f"{p}/uav/*/state", f"{p}/world/tick", f"{p}/events"}
+    leader = access.role_grant(RUN, "leader")
+    assert set(leader.puts) == {f"{p}/leader/cmd", f"{p}/events"}
+    for name in ("recorder", "monitor"):
+        g = access.role_grant(RUN, name)
+        assert g.puts == (f"{p}/events",) and g.subscribes == (f"{p}/**",)
+    assert access.role_grant(RUN, "recorder").queryables == (f"{p}/**",)
+    assert access.role_grant(RUN, "monitor").queryables == ()
+    with pytest.raises(ValueError):
+        access.role_grant(RUN, "intruder")
+
+
+def test_every_rule_stays_inside_its_run_and_denies_by_default():
+    acl = access.access_control(access.grants(RUN, 4) + access.grants("r2", 4))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert all(r["permission"] == "allow" for r in acl["rules"])
+    by_user = {s["id"]: s["usernames"] for s in acl["subjects"]}
+    assert len(by_user) == 2 * (5 + 4)
+    rules = {r["id"]: r for r in acl["rules"]}
+    for policy in acl["policies"]:
+        (user,) = policy["subjects"]
+        run = user.split("@")[1]
+        for rid in policy["rules"]:
+            assert rid.startswith(f"{user}:")
+            for ke in rules[rid]["key_exprs"]:
+                assert includes(keys.everything(run), ke), (user, ke)
+    # an agent may put nothing another agent owns
+    a3 = access.agent_grant(RUN, 3)
+    for ke in (
+        keys.vnf(RUN, 4),
+        keys.uav_cmd(RUN, 4),
+        keys.leader_cmd(RUN),
+        keys.uav_state(RUN, 3),
+    ):
+        assert not any(includes(own, ke) for own in a3.puts), ke
+
+
+def test_credentials_round_trip_and_refusals(tmp_path):
+    path = save_credentials(tmp_path / "c.json", Credentials("u@r", "pw"))
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    cred = load_credentials(path)
+    assert cred == Credentials("u@r", "pw") and "pw" not in repr(cred)
+    assert client_config(cred) == {
+        "transport/auth/usrpwd/user": "u@r",
+        "transport/auth/usrpwd/password": "pw",
+    }
+    bad = tmp_path / "bad.json"
+    for text, match in [
+        ("not json", "not JSON"),
+        (json.dumps({"user": "u"}), "needs"),
+        (json.dumps({"user": "a:b", "password": "p"}), "no ':'"),
+        (json.dumps({"user": "u", "password": "p", "x": 1}), "unknown field"),
+    ]:
+        bad.unlink(missing_ok=True)
+        bad.write_text(text)
+        bad.chmod(0o600)
+        with pytest.raises(CredentialsError, match=match):
+            load_credentials(bad)
+    with pytest.raises(CredentialsError, match="cannot read"):
+        load_credentials(tmp_path / "missing.json")
+
+
+def test_run_credentials_are_fresh(tmp_path):
+    a = make_run_credentials(tmp_path / "a", RUN, 2)
+    b = make_run_credentials(tmp_path / "b", RUN, 2)
+    pa = load_credentials(a.of("agent/1")).password
+    pb = load_credentials(b.of("agent/1")).password
+    assert pa != pb and len(pa) >= 32
+    lines = a.users.read_text().splitlines()
+    assert len(lines) == 5 + 2 and all(":" in ln for ln in lines)
