@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--connect", required=True, metavar="ENDPOINT", help="Zenoh router, e.g. tcp/127.0.0.1:7447"
     )
+    p.add_argument(
+        "--credentials", metavar="FILE", help="Zenoh credentials file (0600, common/credentials.py)"
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="the run folder")
     p.add_argument(
         "--scenario", metavar="NAME_OR_PATH", help="the run's scenario (default: OUT/config.toml)"

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 from platoon.common import keys, wire
 from platoon.common.bus import InMemoryHub, Sample
+from platoon.common.credentials import load_credentials, role_file
 from platoon.common.roles import world_tick_key
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.dynamics import measure
@@ -332,18 +333,33 @@ def _wait_world_log(proc: subprocess.Popen, out: Path, marker: str, timeout: flo
     wait_until(shown, timeout, f"{marker!r} in the world's log")
 
 
-def router_endpoint(proc: subprocess.Popen) -> str:
-    """The endpoint the run's embedded router listens on, from its command line."""
+def router_args(proc: subprocess.Popen) -> list[str]:
+    """The command line of the run's embedded router."""
     for pid in _children_of(proc.pid):
         args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
         if "platoon.common.router" in args:
-            return args[args.index("--listen") + 1]
+            return args
     raise AssertionError("the supervisor has no router among its children")
 
 
+def router_endpoint(proc: subprocess.Popen) -> str:
+    """The endpoint the run's embedded router listens on, from its command line."""
+    args = router_args(proc)
+    return args[args.index("--listen") + 1]
+
+
+def run_credentials(proc: subprocess.Popen, role: str):
+    """A role's credentials of the run (its router's --security file sits among them)."""
+    args = router_args(proc)
+    folder = Path(args[args.index("--security") + 1]).parent
+    return load_credentials(folder / role_file(role))
+
+
 def wait_world_tick(proc: subprocess.Popen, run_id: str, tick: int, timeout: float = 60.0) -> None:
-    """Wait until the run's world has started ``tick`` (its TickMsg, over the run's router)."""
-    with ZenohBus(router_endpoint(proc), open_timeout=10.0) as bus:
+    """Wait until the run's world has started ``tick`` (its TickMsg, over the run's router, as
+    the supervisor's user: the router refuses a client without credentials)."""
+    cred = run_credentials(proc, "supervisor")
+    with ZenohBus(router_endpoint(proc), open_timeout=10.0, credentials=cred) as bus:
         sub = bus.subscribe(world_tick_key(run_id))
 
         def reached() -> bool:
