@@ -8,7 +8,8 @@ import json
 import stat
 
 import pytest
-from platoon.common import access, keys
+from platoon.common import access, keys, wire
+from platoon.common.bus import Sample
 from platoon.common.credentials import (
     Credentials,
     CredentialsError,
@@ -18,6 +19,8 @@ from platoon.common.credentials import (
     save_credentials,
 )
 from platoon.model.keyexpr import includes
+from platoon.model.scenario import load_scenario
+from platoon.tools.recorder import Recorder, RecorderConfig
 
 RUN = "r1"
 
@@ -108,3 +111,29 @@ def test_run_credentials_are_fresh(tmp_path):
     assert pa != pb and len(pa) >= 32
     lines = a.users.read_text().splitlines()
     assert len(lines) == 5 + 2 and all(":" in ln for ln in lines)
+
+
+def test_the_recorder_takes_the_end_only_after_the_worlds_last_tick(tmp_path):
+    sc = load_scenario("paper", ["n_uavs=2", "duration=2"])  # 200 ticks
+    rec = Recorder(RecorderConfig(scenario=sc, run=RUN, out=tmp_path, plots=False))
+    tick_key = f"{keys.run_prefix(RUN)}/world/tick"
+
+    def end(source: str = "world", tick: int = sc.n_ticks) -> None:
+        ev = wire.EventMsg(tick=tick, t=tick * sc.dt, source=source, kind="end", detail="")
+        rec.take([Sample(keys.events(RUN), wire.encode(ev))], 1.0)
+
+    def tick(k: int) -> None:
+        rec.take([Sample(tick_key, wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))], 0.5)
+
+    for k in range(10):
+        tick(k)
+    end()  # forged: the world is at tick 9
+    tick(sc.n_ticks)  # a forged last tick from the middle of the run is not taken either
+    end()
+    assert rec.end_at is None and rec.counters.refused == {"not-owner": 2}
+    for k in range(10, sc.n_ticks + 1):
+        tick(k)
+    end(source="agent/1")
+    assert rec.end_at is None
+    end()
+    assert rec.end_at == 1.0

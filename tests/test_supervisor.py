@@ -145,8 +145,9 @@ def test_recorder_assembles_exactly_what_the_simulation_records(small, small_mes
 
 def test_recorder_writes_the_run_folder_with_distributed_metrics(small, small_messages, tmp_path):
     rec = record(small, small_messages, tmp_path)
-    last = wire.TickMsg(tick=small.n_ticks, t=0.5)  # the world announces its last tick first
-    rec.take([Sample(f"{keys.run_prefix(RUN)}/world/tick", wire.encode(last))], 0.9)
+    tick_key = f"{keys.run_prefix(RUN)}/world/tick"  # the world announces every tick first
+    for k in range(small.n_ticks + 1):
+        rec.take([Sample(tick_key, wire.encode(wire.TickMsg(tick=k, t=k * small.dt)))], 0.9)
     end = wire.EventMsg(tick=small.n_ticks, t=0.5, source="world", kind="end", detail="done")
     rec.take([Sample(keys.events(RUN), wire.encode(end))], 1.0)
     assert rec.end_at == 1.0
