@@ -66,7 +66,7 @@ from typing import Protocol
 import numpy as np
 from platoon.common import keys
 from platoon.common.bus import DELETE, Bus, BusError, Sample
-from platoon.common.link_guard import LinkGuard
+from platoon.common.link_guard import WORLD_TICK_MAX_AHEAD, LinkGuard
 from platoon.common.refusals import Refusals, publish_event
 from platoon.common.roles import POLL_S, world_tick_key
 from platoon.common.wire import (
@@ -225,7 +225,10 @@ class _Ticks:
         self.scenario = config.scenario
         self.link = world_tick_key(config.run)
         self.sub = bus.subscribe(self.link)
-        self.guard = LinkGuard(sender=None, max_age_ticks=self.scenario.n_ticks + 1)
+        # max_ahead: a lost tick or two pass; the last tick from the middle of the run does not
+        self.guard = LinkGuard(
+            sender=None, max_age_ticks=self.scenario.n_ticks + 1, max_ahead=WORLD_TICK_MAX_AHEAD
+        )
 
     def accept(self, sample: Sample, refusals: Refusals) -> TickMsg | None:
         """The TickMsg of a sample if it is acceptable, else None (refusal counted)."""

@@ -57,8 +57,9 @@ from typing import Any
 import numpy as np
 from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
+from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
-from platoon.common.link_guard import WRONG_SENDER
+from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.keyexpr import includes
@@ -353,6 +354,11 @@ class Recorder:
         self.end_seen: float | None = None  # when it arrived here [s, time.monotonic()]
         self.end_detail = ""
         self.cache: LastValues | None = None
+        # The end is the world's: its last TickMsg, on a key only the world may put (the
+        # router's access control, common/access.py), comes first; an end event before it
+        # (anyone may put events) is refused.
+        self._tick_key = f"{keys.run_prefix(config.run)}/world/tick"
+        self.world_tick = -1  # the newest tick the world announced
 
     # --- filing
     def _kind(self, key: str) -> tuple[str, int | None] | None:
@@ -373,6 +379,8 @@ class Recorder:
             self.cache.store(samples)
         for s in samples:
             t = stamp if s.timestamp is None else s.timestamp
+            if s.key == self._tick_key:
+                self._world_tick(s.payload)
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
                 self._event(s.key, s.payload, t)
@@ -389,7 +397,10 @@ class Recorder:
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
         if ev.kind in DEADLINE_MISS_EVENTS:
             c.deadline_misses += 1  # the world publishes one per UAV and tick
-        if ev.kind == END_EVENT and ev.source.startswith("world") and self.end_at is None:
+        if ev.kind == END_EVENT and self.end_at is None and not self._end_owned(ev):
+            self.counters.refuse("not-owner", f"{key}: end at tick {ev.tick} from {ev.source!r}, "
+                                 f"the world announced tick {self.world_tick}")  # fmt: skip
+        elif ev.kind == END_EVENT and self.end_at is None:
             self.end_at = stamp
             self.end_seen = time.monotonic()
             self.end_detail = ev.detail
@@ -400,6 +411,24 @@ class Recorder:
                 log.info(
                     "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
                 )
+
+    def _world_tick(self, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.TickMsg)
+        except wire.DecodeError:
+            return  # refused where it is filed
+        k = msg.tick
+        if (
+            self.world_tick
+            < k
+            <= min(self.config.scenario.n_ticks, self.world_tick + WORLD_TICK_MAX_AHEAD)
+        ):
+            self.world_tick = k
+
+    def _end_owned(self, ev: wire.EventMsg) -> bool:
+        """The end event is the world's: source world, the run's last tick, announced."""
+        last = self.config.scenario.n_ticks
+        return ev.source == "world" and ev.tick == last and self.world_tick >= last
 
     def decode_some(self, limit: int | None = None) -> None:
         """Decode and file up to ``limit`` backlog samples (None: all)."""
@@ -440,6 +469,10 @@ class Recorder:
         for msg in msgs:
             if msg.j != j:
                 self.counters.refuse(WRONG_SENDER, f"{key}: message of j={msg.j}")
+                continue
+            bound = wire.implausible(msg)  # a value no airframe could produce is no data
+            if bound is not None:
+                self.counters.refuse(IMPLAUSIBLE, f"{key}: tick {msg.tick}: {bound}")
                 continue
             reason = self.assembler.add(msg, stamp)
             if reason is not None:
@@ -614,6 +647,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--run", required=True, help="run id (the key prefix platoon/<run>)")
     p.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint")
+    p.add_argument("--credentials", metavar="FILE", help="Zenoh credentials file (0600)")
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
@@ -690,7 +724,12 @@ def cli(argv: list[str] | None = None) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         timeout_s=args.timeout,
     )
-    with ZenohBus(args.connect, open_timeout=30.0) as bus:
+    try:
+        cred = None if args.credentials is None else load_credentials(args.credentials)
+    except CredentialsError as exc:
+        log.error("%s", exc)
+        return 2
+    with ZenohBus(args.connect, open_timeout=30.0, credentials=cred) as bus:
         return main(config, bus, stop, serve_cache=args.serve_cache)
 
 
