@@ -25,6 +25,8 @@ TOML layout (every table optional; ``name, n_uavs, dt, duration, seed`` required
                        ramp, u
     [information]      InformationConfig fields
     [output]           OutputConfig fields
+    [envelope]         model.envelope.EnvelopeLimits fields (the airframe's flight envelope)
+    [limits]           model.envelope.LimitsConfig fields (what the world saturates; off)
 
 TOML has no null: an optional field (``= None`` below) is simply left out.
 """
@@ -46,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, AeroCoefficients, Airframe
+from platoon.model.envelope import EnvelopeLimits, LimitsConfig
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 
 MAX_DT = 0.02  # [s] docs/CONVENTIONS.md, "The time step"
@@ -141,6 +144,8 @@ class Scenario:
     operator: OperatorConfig = OperatorConfig()
     information: InformationConfig = InformationConfig()
     output: OutputConfig = OutputConfig()
+    envelope: EnvelopeLimits = EnvelopeLimits()
+    limits: LimitsConfig = LimitsConfig()
 
     @property
     def n_ticks(self) -> int:
@@ -173,6 +178,8 @@ _TOP_KEYS = (
     "operator",
     "information",
     "output",
+    "envelope",
+    "limits",
 )
 _REQUIRED_TOP = ("name", "n_uavs", "dt", "duration", "seed")
 _PATH_KEYS = ("initial.file", "operator.file")
@@ -367,6 +374,9 @@ def scenario_from_dict(
     output = _build(OutputConfig, _table(raw, "output", ""), "output")
     _at_least(output.record_every, 1, "output.record_every")
 
+    envelope = _envelope(_table(raw, "envelope", ""))
+    limits = _build(LimitsConfig, _table(raw, "limits", ""), "limits")
+
     return Scenario(
         name=name,
         description=description,
@@ -385,7 +395,28 @@ def scenario_from_dict(
         operator=operator,
         information=information,
         output=output,
+        envelope=envelope,
+        limits=limits,
     )
+
+
+def _envelope(raw: Mapping[str, Any]) -> EnvelopeLimits:
+    env = _build(EnvelopeLimits, raw, "envelope")
+    _at_least(env.stall_airspeed, 0.0, "envelope.stall_airspeed")
+    if not -90.0 <= env.alpha_min_deg < env.alpha_max_deg <= 90.0:
+        raise ScenarioError(
+            f"envelope.alpha_max_deg: need -90 <= alpha_min_deg < alpha_max_deg <= 90 "
+            f"(got {env.alpha_min_deg}, {env.alpha_max_deg})"
+        )
+    if not 0.0 < env.beta_max_deg <= 90.0:
+        raise ScenarioError(f"envelope.beta_max_deg: must be in (0, 90] (got {env.beta_max_deg})")
+    if not env.thrust_min < env.thrust_max:
+        raise ScenarioError(
+            f"envelope.thrust_max: must be > envelope.thrust_min = {env.thrust_min} "
+            f"(got {env.thrust_max})"
+        )
+    _positive(env.body_rate_max, "envelope.body_rate_max")
+    return env
 
 
 def _formation(raw: Mapping[str, Any], n_uavs: int) -> tuple[tuple[float, float, float], ...]:
@@ -633,6 +664,8 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
         "operator": operator,
         "information": flat(s.information),
         "output": flat(s.output),
+        "envelope": flat(s.envelope),
+        "limits": flat(s.limits),
     }
 
 

@@ -30,6 +30,7 @@ from typing import TypeVar
 import numpy as np
 from platoon.model.dynamics import measure, trim_thrust_x_balance
 from platoon.model.dynamics import step as airframe_step
+from platoon.model.envelope import limit_command
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.forefront import leader_update
 from platoon.model.links import Links, advance, make_links, oldest_needed
@@ -461,6 +462,8 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     if cmd_links.faulty:  # the world applies the newest command it received from each agent
         cmd_history = _trim(cmd_history + ((k, cmd),), min(cmd_links.latest))
         applied = _rows(cmd_history, cmd_links.latest, AirframeCommand)
+    # the world's saturations, if the scenario turns them on (model/envelope.py; off: unchanged)
+    applied = limit_command(applied, state.uav.f_t, dt, sc.envelope, sc.limits)
 
     history: tuple[VnfMessage, ...] = ()
     if ctx.lag > 0:

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from platoon.model.envelope import report as envelope_report
 from platoon.model.scenario import load_scenario
 from platoon.model.tick import save_initial_state
 from platoon.tools.cli import main as cli_main
@@ -154,3 +155,23 @@ def test_cli_refuses_bad_settings(capsys):
 def test_cli_sweep_is_wired_and_refuses_a_bad_grid(capsys):
     assert cli_main(["sweep", "paper", "--grid", "delay=x"]) == 2
     assert "delay" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_paper_run_after_the_transient_flags_exactly_alpha_beta_and_thrust(paper_chain):
+    """The flight envelope (model/envelope.py) of the paper's mission at its gains, 5-80 s: the
+    airspeed never falls below stall and the body rate stays under PX4's default, but the
+    longitudinal loop takes the angle of attack to 13.7 deg (past the 12 deg linear range), the
+    lateral loops sideslip the trailing UAVs up to 38.8 deg, and the law commands thrust from
+    -13.8 N (a propeller cannot) to 21.0 N (above the 16.9 N of a thrust-to-weight ratio of 1)."""
+    sc, result, m = paper_chain
+    rep = envelope_report(result.envelope, sc.envelope, sc.dt)
+    after = rep["after"]
+    assert rep["from_s"] == 5.0
+    assert after["stall"] == {"count": 0} and after["body_rate"] == {"count": 0}
+    assert after["alpha"]["worst_value"] == pytest.approx(13.7, abs=0.05)
+    assert 41.0 <= after["alpha"]["worst_t"] <= 50.0  # the longitudinal loop
+    assert after["beta"]["worst_value"] == pytest.approx(38.8, abs=0.05)
+    assert after["thrust"]["worst_value"] == pytest.approx(-13.8, abs=0.05)
+    assert m["thrust_max"] == pytest.approx(21.0, abs=0.05)
+    assert not m["diverged"]  # outside the envelope is not diverged

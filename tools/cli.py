@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from platoon.common.command_line import faults_for
+from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
@@ -75,6 +76,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         f"manoeuvres h_max={fmt(man['h_max'])} e_max={fmt(man['e_max'])}  "
         f"final h_max={fmt(fin['h_max'])} e_max={fmt(fin['e_max'])} m"
     )
+    if "envelope" in metrics:
+        print(envelope_summary_line(metrics["envelope"]))
     if "faults" in metrics:
         f = metrics["faults"]
         print(

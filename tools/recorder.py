@@ -61,6 +61,7 @@ from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import WRONG_SENDER
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
+from platoon.model.envelope import after_tick, envelope_of_run
 from platoon.model.keyexpr import includes
 from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.model.so3 import rotate, rotate_T
@@ -496,8 +497,20 @@ class Recorder:
         started = a.first_state[0] if np.isfinite(a.first_state[0]) else math.nan
         ended = np.max(a.last_cmd[:m]) if np.isfinite(a.last_cmd[:m]).any() else math.nan
         wall = float(ended - started) if math.isfinite(started) and math.isfinite(ended) else 0.0
+        uav, cmd = arrays[keys.UAV_STATE], arrays[keys.UAV_CMD]
+        envelope = envelope_of_run(  # model/envelope.py, from every tick's state and command
+            rotate_T(uav["R"], uav["p_dot"] - uav["v_w"]),
+            uav["f_t"],
+            cmd["omega_B"],
+            sc.envelope,
+            after_tick(sc.dt),
+        )
         result = DistributedResult(
-            stats=stats, recording=rec, initial=_initial_state(sc, arrays), wall_s=wall
+            stats=stats,
+            recording=rec,
+            initial=_initial_state(sc, arrays),
+            wall_s=wall,
+            envelope=envelope,
         )
         metrics = write_run_folder(cfg.out, sc, result, plots=cfg.plots and complete)
         sim_s = float(stats.t[-1])
@@ -556,6 +569,7 @@ class DistributedResult:
     recording: Any  # tools.recording.Recording
     initial: Any  # model.tick.SimState (tick 0 as recorded)
     wall_s: float
+    envelope: Any = None  # model.envelope.EnvelopeTally
 
 
 def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):

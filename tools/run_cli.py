@@ -11,6 +11,7 @@ from pathlib import Path
 
 from platoon.common.keys import check_run
 from platoon.leader.__main__ import operator_arg, trace_overrides
+from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.scenario import ScenarioError
 from platoon.tools.processes import RestartPolicy
 from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
@@ -34,6 +35,8 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
             f"manoeuvres h_max={fmt(man.get('h_max'))} e_max={fmt(man.get('e_max'))}  "
             f"final h_max={fmt(fin.get('h_max'))} e_max={fmt(fin.get('e_max'))} m"
         )
+        if m.get("envelope"):
+            lines.append(envelope_summary_line(m["envelope"]))
     if sup.overload is not None:
         lines.append(f"overload at {sup.overload}")
     chk = sup.result.get("check_against_sim")

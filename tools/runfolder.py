@@ -4,7 +4,8 @@ config.toml         the fully resolved scenario (loadable by ``platoon sim``)
 initial_state.npz   every VNF's and UAV's initial state (scenario key ``initial.file``)
 timeseries.parquet  one row per recorded tick and UAV (tools/timeseries.py)
 metrics.json        windowed formation/tracking errors and run figures (tools/metrics.py); with
-                    faults also a ``faults`` section (:func:`fault_metrics`)
+                    faults also a ``faults`` section (:func:`fault_metrics`); the flight-envelope
+                    violations under ``envelope`` (model/envelope.py)
 faults.toml         the faults file of the run, copied as given (runs with ``--faults`` only)
 h.png, e.png, v_side.png, trajectory.png, states.png   (tools/plots.py)
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from platoon.model.envelope import report as envelope_report
 from platoon.model.scenario import Scenario, scenario_to_toml
 from platoon.model.tick import FaultCounters, save_initial_state
 from platoon.tools.metrics import compute_metrics, write_metrics
@@ -58,6 +60,9 @@ def write_run_folder(
         shutil.copyfile(faults_path, out / "faults.toml")
     save_initial_state(out / "initial_state.npz", result.initial)
     metrics = compute_metrics(result.stats, duration=scenario.duration, wall_s=result.wall_s)
+    tally = getattr(result, "envelope", None)
+    if tally is not None:  # model/envelope.py: the flight-envelope violations
+        metrics["envelope"] = envelope_report(tally, scenario.envelope, scenario.dt)
     if fault_counters is not None:
         metrics["faults"] = fault_metrics(fault_counters)
     write_metrics(out / "metrics.json", metrics)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from platoon.model.airframe import angle_of_attack, sideslip
+from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, after_tick, tally_update
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.scenario import Scenario
 from platoon.model.tick import SimState, TickOutput, initial_state, make_context, step
@@ -25,6 +26,7 @@ class SimResult:
     initial: SimState
     final: SimState
     wall_s: float
+    envelope: EnvelopeTally | None = None  # model/envelope.py: the flight-envelope violations
 
 
 def run(
@@ -44,6 +46,8 @@ def run(
     stats = TickStatsBuilder(n_ticks + 1)
     rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
     buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt)
+    buffer.limits = scenario.envelope
+    buffer.envelope = EnvelopeTally(from_tick=after_tick(scenario.dt))
     recorded = _RecordBuffer(rec, scenario.n_uavs, every, scenario.dt) if rec is not None else None
     state = state0
     # The loop makes many short-lived containers and no reference cycles: collect rarely.
@@ -85,6 +89,7 @@ def run(
         initial=state0,
         final=state,
         wall_s=wall,
+        envelope=buffer.envelope,
     )
 
 
@@ -104,6 +109,8 @@ class _StatsBuffer:
         self.f_t = np.zeros((c, n))
         self.omega = np.zeros((c, n, 3))
         self.total = np.zeros(c)
+        self.limits = EnvelopeLimits()  # the scenario's, set by run()
+        self.envelope = EnvelopeTally(from_tick=0)
 
     def add(self, k: int, state: SimState, out: TickOutput) -> bool:
         x, uav, i = state.vnf, state.uav, self.i
@@ -147,6 +154,9 @@ class _StatsBuffer:
             body_rate_max=np.sqrt(rate_sq.max(axis=1)),
             finite=np.isfinite(self.total[:m]),
         )  # fmt: skip
+        self.envelope = tally_update(
+            self.envelope, self.start, air, self.f_t[:m], self.omega[:m], self.limits
+        )
         self.i = 0
 
 

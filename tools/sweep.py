@@ -29,11 +29,13 @@ Outputs in ``--out`` (default ``runs/sweep-<scenario>-<timestamp>``):
                    ``seed``, every metric of metrics.json flattened (``final.h_max``,
                    ``manoeuvres.e_max``, ..., ``diverged``, ``wall_s``), the fault counters
                    (``faults.refused.corrupt``, ..., ``faults.max_age_ticks``; with --mode run
-                   those its metrics.json has),
+                   those its metrics.json has), the flight envelope (``envelope.run.<check>.count``
+                   and its first and worst violation, model/envelope.py),
                    ``error`` (empty, or why the run failed: a failed run is a row, never the
                    sweep's end), ``error_at_s`` (the simulated time it got to) and
                    ``run_wall_s`` (the run's whole wall time, loading included)
-    summary.csv    per combination, medians over seeds (the table printed at the end)
+    summary.csv    per combination, medians over seeds (the table printed at the end), with
+                   the UAV-ticks outside the envelope per check (``median <check> out``)
     heatmap_final_h_max.png, heatmap_manoeuvres_e_max.png, heatmap_diverged.png   over the
                    first two grid axes, one panel per value of the third (further axes and seeds:
                    median; diverged: count), log colour scale for the errors, annotated cells
@@ -76,6 +78,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import LogNorm, Normalize
 from matplotlib.figure import Figure
 from platoon.common.command_line import resolve_faults_path
+from platoon.model.envelope import CHECKS
+from platoon.model.envelope import report as envelope_report
 from platoon.model.faults import (
     NO_FAULTS,
     REFUSALS,
@@ -105,6 +109,7 @@ POLICIES = ("hold", "propagate")
 STALE_TOLERANT = "information.pattern=previous-tick"
 HEATMAPS = ("final.h_max", "manoeuvres.e_max", "diverged")
 SUMMARY = ("final.h_max", "manoeuvres.h_max", "final.e_max")  # medians over seeds
+ENVELOPE_COUNTS = tuple(f"envelope.run.{c}.count" for c in CHECKS)  # UAV-ticks outside, per check
 TIMING_COLUMNS = ("wall_s", "real_time_factor", "run_wall_s")  # not reproducible by a seed
 
 
@@ -333,6 +338,7 @@ def _run_sim(job: Job, reached: list) -> dict:
         result = simulate(sc, record=False, faults=job.faults, progress=progress)
     metrics = compute_metrics(result.stats, duration=sc.duration, wall_s=result.wall_s)
     metrics["faults"] = fault_metrics(result.final.counters)
+    metrics["envelope"] = envelope_report(result.envelope, sc.envelope, sc.dt)
     return metrics
 
 
@@ -483,6 +489,9 @@ def summarize(rows: Sequence[dict[str, Any]], axes: Sequence[Axis]) -> list[dict
     for key, rs in groups.items():
         s = dict(zip((a.column for a in axes), key, strict=True))
         s |= {f"median {m}": _median(r.get(m) for r in rs) for m in SUMMARY}
+        s |= {  # model/envelope.py: the median over seeds of each check's UAV-ticks outside
+            f"median {m.split('.')[2]} out": _median(r.get(m) for r in rs) for m in ENVELOPE_COUNTS
+        }
         s |= {
             "runs": len(rs),
             "diverged": sum(bool(r.get("diverged")) for r in rs),

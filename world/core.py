@@ -20,6 +20,7 @@ from platoon.common.wire import UavCmdMsg, UavStateMsg
 from platoon.model.airframe import AeroCoefficients, Airframe
 from platoon.model.dynamics import measure
 from platoon.model.dynamics import step as airframe_step
+from platoon.model.envelope import EnvelopeLimits, LimitsConfig, limit_command
 from platoon.model.scenario import Scenario
 from platoon.model.states import AirframeCommand, AirframeMeasurement, AirframeState
 from platoon.model.tick import initial_state, make_context
@@ -36,6 +37,8 @@ class WorldParams:
     airframe: Airframe
     true_aero: AeroCoefficients
     wind: WindModel
+    envelope: EnvelopeLimits = EnvelopeLimits()  # the saturation bounds (model/envelope.py)
+    limits: LimitsConfig = LimitsConfig()  # which saturations the world applies (default none)
 
 
 def world_params(scenario: Scenario) -> WorldParams:
@@ -46,6 +49,8 @@ def world_params(scenario: Scenario) -> WorldParams:
         airframe=scenario.airframe,
         true_aero=scenario.true_aero,
         wind=make_context(scenario).wind,
+        envelope=scenario.envelope,
+        limits=scenario.limits,
     )
 
 
@@ -103,7 +108,9 @@ def state_messages(measured: Measured, tick: int, dt: float) -> list[UavStateMsg
 def world_step(
     state: WorldState, measured: Measured, cmd: AirframeCommand, params: WorldParams
 ) -> WorldState:
-    """The Euler step of every airframe with the measured p_ddot, and of the wind."""
+    """The Euler step of every airframe with the measured p_ddot, and of the wind; the command
+    saturated first if the scenario asks (model.envelope.limit_command)."""
+    cmd = limit_command(cmd, state.uav.f_t, params.dt, params.envelope, params.limits)
     return WorldState(
         tick=state.tick + 1,
         uav=airframe_step(
