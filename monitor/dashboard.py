@@ -16,7 +16,7 @@ j = 1..N the UAV index (1 is the platoon's head, the leader):
     platoon/uav/<j>/h                     |h_j-1,j| [m], the link (j-1) -> j that ends at UAV j
                                           (j >= 2; as timeseries.parquet files h)
     platoon/uav/<j>/e                     |e_j| = |p_B - p_N| [m]
-    platoon/uav/<j>/v_side                v_B(2) = e2^T R_B^T p_B_dot [m/s]
+    platoon/uav/<j>/v_side                v(2) = e2^T R_B^T (p_B_dot - v_w), air-relative [m/s]
     platoon/uav/<j>/alpha, beta           angle of attack, sideslip [deg]
     platoon/uav/<j>/airspeed              |v| [m/s]
     platoon/uav/<j>/thrust                f_t [N]
@@ -342,7 +342,7 @@ def blueprint(n_uavs: int, eye: tuple[np.ndarray, np.ndarray] | None = None) -> 
             rrb.Vertical(
                 _series_view("|h| formation error [m]", "h", n, first=2),
                 _series_view("|e| tracking error [m]", "e", n),
-                _series_view("v_B(2) sideways velocity [m/s]", "v_side", n),
+                _series_view("v(2) sideways air-relative velocity [m/s]", "v_side", n),
             ),
             rrb.Tabs(health, flight, monitor, name="health / flight"),
             column_shares=[4, 3, 3],

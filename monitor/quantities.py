@@ -6,8 +6,9 @@ run's own time series agree to float rounding:
 
     h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j          formation error of link j -> j+1 (5), {O} [m]
     e_j     = p_Bj - p_Nj                          tracking error, {O} [m]
-    v_B     = R_B^T p_B_dot, v_side = v_B(2)       body velocity, its sideways component [m/s]
-    v       = R_B^T (p_B_dot - v_w)                relative wind in {B} [m/s]
+    v_B     = R_B^T p_B_dot                        inertial velocity in {B} [m/s]
+    v       = R_B^T (p_B_dot - v_w), v_side = v(2) air-relative velocity in {B}, its sideways
+                                                   component (defines sideslip) [m/s]
     alpha   = asin(v3 / |v|), beta = asin(v2 / |v|), airspeed = |v|   (model/airframe.py)
 """
 
@@ -40,9 +41,9 @@ def in_body(uav_R: np.ndarray, v_O: np.ndarray) -> np.ndarray:
 class TickFigures:
     """The figures of T ticks of N UAVs (NaN where a message was missing).
 
-    h_norm (T, N-1) |h_j,j+1| [m]; e_norm (T, N) |e_j| [m]; v_side (T, N) v_B(2) [m/s];
+    h_norm (T, N-1) |h_j,j+1| [m]; e_norm (T, N) |e_j| [m]; v_side (T, N) v(2) [m/s];
     alpha, beta (T, N) [rad]; airspeed (T, N) [m/s]; and the worst case over the platoon of each
-    of the first three: h_worst, e_worst (T,) max norms, v_side_worst (T,) max |v_B(2)|.
+    of the first three: h_worst, e_worst (T,) max norms, v_side_worst (T,) max |v(2)|.
     """
 
     h_norm: np.ndarray
@@ -78,7 +79,6 @@ def tick_figures(
     """The figures of T ticks: states (T, N, 3) and (T, N, 3, 3), wind v_w (T, N, 3) in {O}."""
     h = formation_error(vnf_p, vnf_R, offsets)
     e = tracking_error(uav_p, vnf_p)
-    v_B = in_body(uav_R, uav_p_dot)
     v_air = in_body(uav_R, uav_p_dot - v_w)
     h_norm = np.sqrt(np.einsum("...i,...i->...", h, h))
     e_norm = np.sqrt(np.einsum("...i,...i->...", e, e))
@@ -86,7 +86,7 @@ def tick_figures(
         alpha = angle_of_attack(v_air)
         beta = sideslip(v_air)
     airspeed = np.sqrt(np.einsum("...i,...i->...", v_air, v_air))
-    v_side = v_B[..., 1]
+    v_side = v_air[..., 1]  # air-relative: the sideslip the aerodynamics see
     return TickFigures(
         h_norm=h_norm,
         e_norm=e_norm,

@@ -31,7 +31,9 @@ STATE_FIELDS = (
     "uav_p_dot",
     "uav_f_t",
 )
-OTHER_FIELDS = ("f_t_dot", "omega_B", "h", "e", "v_side", "alpha", "beta", "airspeed")
+OTHER_FIELDS = (
+    "f_t_dot", "omega_B", "v_air", "v_body", "h", "e", "v_side", "alpha", "beta", "airspeed",
+)  # fmt: skip
 
 
 def compare_recordings(dist, ref, tolerance: float = CHECK_TOLERANCE) -> dict[str, Any]:

@@ -92,14 +92,15 @@ def plot_e(rec: Recording, stats: TickStats, path: Path) -> Path:
 
 
 def plot_v_side(rec: Recording, path: Path) -> Path:
-    """v_B(2) = e2^T R_B^T p_B_dot [m/s] per UAV against t."""
+    """v(2) = e2^T R_B^T (p_B_dot - v_w) [m/s], the sideways air-relative velocity (which
+    defines sideslip), per UAV against t."""
     fig = _figure()
     ax = fig.add_subplot()
     _lines(ax, rec.t, rec.v_side)
     ax.axhline(0.0, color="k", lw=0.5)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("v_B(2) [m/s]")
-    ax.set_title("Sideways body velocity per UAV")
+    ax.set_ylabel("v(2) = e2^T R_B^T (p_B_dot - v_w) [m/s]")
+    ax.set_title("Sideways air-relative velocity per UAV")
     ax.grid(True, alpha=0.3)
     _colourbar(fig, ax, rec.n_uavs, "UAV j")
     fig.savefig(path, dpi=DPI)

@@ -15,7 +15,7 @@ tick, as tools.simulation._record_tick does in process:
     UAV state   p_B, R_B, p_B_dot, f_t, v_w             from UavStateMsg j at tick k
     command     f_t_dot, omega_B                        from UavCmdMsg j at tick k
     h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j   (5)          e_j = p_B - p_N
-    v_B = R_B^T p_B_dot (v_side = its e2 component), v_air = R_B^T (p_B_dot - v_w) -> alpha, beta,
+    v_B = R_B^T p_B_dot, v_air = R_B^T (p_B_dot - v_w) (v_side = its e2 component) -> alpha, beta,
     airspeed
 
 When the world's EventMsg ``end`` arrives (and the last tick's messages are in, or
@@ -254,7 +254,7 @@ class TickAssembler:
             "h_ms": h_sq.mean(axis=1) if links else np.zeros(m),
             "e_max": np.sqrt(e_sq.max(axis=1)),
             "e_ms": e_sq.mean(axis=1),
-            "v_side_max": np.abs(v_body[:, :, 1]).max(axis=1),
+            "v_side_max": np.abs(v_air[:, :, 1]).max(axis=1),  # sideslip: air-relative
             "thrust_min": uav["f_t"].min(axis=1),
             "thrust_max": uav["f_t"].max(axis=1),
             "alpha_max": np.arcsin(
@@ -282,9 +282,11 @@ class TickAssembler:
             "uav_f_t": uav["f_t"],
             "f_t_dot": cmd["f_t_dot"],
             "omega_B": cmd["omega_B"],
+            "v_air": v_air,
+            "v_body": v_body,
             "h": h,
             "e": e,
-            "v_side": v_body[:, :, 1],
+            "v_side": v_air[:, :, 1],
             "alpha": angle_of_attack(v_air),
             "beta": sideslip(v_air),
             "airspeed": np.linalg.norm(v_air, axis=-1),  # as tools/simulation.py: bit-equal

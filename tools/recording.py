@@ -38,8 +38,8 @@ class TickStats:
         h_ms           mean over links of |h_j,j+1|^2 [m^2]; 0 for a single UAV
         e_max          max over UAVs of |e_j| = |p_B - p_N| [m]
         e_ms           mean over UAVs of |e_j|^2 [m^2]
-        v_side_max     max over UAVs of |v_B(2)| = |e2^T R_B^T p_B_dot|, the sideways body
-                       velocity [m/s]
+        v_side_max     max over UAVs of |v(2)| = |e2^T R_B^T (p_B_dot - v_w)|, the sideways
+                       air-relative velocity, which defines sideslip [m/s]
         thrust_min     min over UAVs of f_t [N]
         thrust_max     max over UAVs of f_t [N]
         alpha_max      max over UAVs of |angle of attack| [rad]
@@ -97,10 +97,14 @@ class Recording:
         uav_f_t    (T', N)         f_t, thrust along body e1 [N]
         f_t_dot    (T', N)         thrust-rate command applied at that tick [N/s]
         omega_B    (T', N, 3)      body-rate command applied at that tick, in {B} [rad/s]
+        v_air      (T', N, 3)      v = R_B^T (p_B_dot - v_w), air-relative velocity in {B}: what
+                                   the aerodynamics see, defines alpha, beta, airspeed [m/s]
+        v_body     (T', N, 3)      v_B = R_B^T p_B_dot, inertial velocity in {B} [m/s]
         h          (T', N-1, 3)    h_j,j+1, formation error of link j -> j+1 (index j-1), in {O}
                                    [m]
         e          (T', N, 3)      e_j = p_B - p_N, tracking error in {O} [m]
-        v_side     (T', N)         v_B(2) = e2^T R_B^T p_B_dot, sideways body velocity [m/s]
+        v_side     (T', N)         v(2) = e2^T R_B^T (p_B_dot - v_w), sideways air-relative
+                                   velocity (sideslip: beta = asin(v(2) / |v|)) [m/s]
         alpha      (T', N)         angle of attack [rad]
         beta       (T', N)         sideslip angle [rad]
         airspeed   (T', N)         |air-relative velocity| [m/s]
@@ -121,6 +125,8 @@ class Recording:
     uav_f_t: np.ndarray
     f_t_dot: np.ndarray
     omega_B: np.ndarray
+    v_air: np.ndarray
+    v_body: np.ndarray
     h: np.ndarray
     e: np.ndarray
     v_side: np.ndarray
@@ -151,6 +157,8 @@ class Recording:
             "uav_f_t": (n,),
             "f_t_dot": (n,),
             "omega_B": (n, 3),
+            "v_air": (n, 3),
+            "v_body": (n, 3),
             "h": (n - 1, 3),
             "e": (n, 3),
             "v_side": (n,),

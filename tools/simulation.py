@@ -117,7 +117,7 @@ class _StatsBuffer:
         if i == 0:
             self.start = k
         self.h[i], self.e[i], self.v_air[i], self.omega[i] = out.h, out.e, out.v_air, out.omega_B
-        self.v_side[i], self.f_t[i] = out.v_body[:, 1], uav.f_t
+        self.v_side[i], self.f_t[i] = out.v_air[:, 1], uav.f_t  # sideslip: air-relative
         # a sum is finite iff every term is (an overflow to inf counts as divergence too)
         self.total[i] = total = (
             x.p.sum() + x.R.sum() + uav.p.sum() + uav.R.sum() + uav.p_dot.sum()
@@ -192,7 +192,8 @@ class _RecordBuffer:
         b["vnf_w"][i], b["vnf_u_LI"][i], b["vnf_theta"][i] = x.w, x.u_LI, x.theta
         b["uav_p"][i], b["uav_R"][i], b["uav_p_dot"][i] = uav.p, uav.R, uav.p_dot
         b["uav_f_t"][i], b["f_t_dot"][i], b["omega_B"][i] = uav.f_t, out.f_t_dot, out.omega_B
-        b["h"][i], b["e"][i], b["v_side"][i] = out.h, out.e, out.v_body[:, 1]
+        b["h"][i], b["e"][i], b["v_side"][i] = out.h, out.e, out.v_air[:, 1]
+        b["v_air"][i], b["v_body"][i] = out.v_air, out.v_body
         self.v_air[i] = out.v_air
         self.i += 1
         if self.i == self.CHUNK:

@@ -26,7 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from platoon.tools.recording import Recording
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: v_air, v_body; v_side air-relative
 _META_VERSION = b"platoon.schema_version"
 _META_N_UAVS = b"platoon.n_uavs"
 _INDEX_FIELDS = ("tick", "t")
