@@ -54,6 +54,7 @@ import numpy as np
 from platoon.agent import kernel
 from platoon.common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg, decode, encode
 from platoon.model.airframe import AeroCoefficients, Airframe
+from platoon.model.delay_compensation import fed_forward_rates
 from platoon.model.faults import Faults
 from platoon.model.forefront import leader_update
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
@@ -90,6 +91,7 @@ class AgentParams:
     dt: float  # [s]
     lag: int  # age in ticks of the predecessor message a follower uses (0: same tick)
     predictor: bool  # propagate a stale predecessor message by its age
+    compensation: str = "rates"  # the stale jerk fed forward (model/delay_compensation.py)
     l: np.ndarray  # (1, 3) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
     vnf_gains: VnfGains
     local_gains: LocalGains
@@ -132,6 +134,7 @@ def agent_params(
         dt=scenario.dt,
         lag=(1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks,
         predictor=predictor,
+        compensation=info.compensation,
         staleness_ticks=staleness,
         holds=faults is not None,
         l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
@@ -329,6 +332,7 @@ def _follower_rates(
     pred_rates = vnf_rates_of(pred)
     if params.predictor:
         pred_x = propagate(pred_x, pred_rates, age, params.dt)
+        pred_rates = fed_forward_rates(pred_rates, age, params.compensation)  # as model.tick
     rates, _ = follower_update(kinematics(pred_x, pred_rates), x, l, gains, g)
     return rates, jerk(x, rates.w_dot, rates.s_ddot)
 
@@ -415,6 +419,13 @@ def _compiled_vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentP
         out = kernel.head_layer(*_vnf_args(x), float(s_ref[0]), pred.u, pred.u_dot, params.eta,
                                 chain_form, params.VG)  # fmt: skip
         s_ref = s_ref + params.dt * out[15:16]
+    elif params.predictor and params.compensation == "state" and k > pred.tick:
+        # model/delay_compensation.py: the state propagated here, no stale jerk fed forward
+        q = propagate(vnf_state_of(pred), vnf_rates_of(pred), k - pred.tick, params.dt)
+        out = kernel.follower_layer(
+            *_vnf_args(x), q.p[0], q.R[0], float(q.s[0]), float(q.s_dot[0]), q.w[0],
+            np.zeros(3), 0.0, k - pred.tick, False, params.dt, params.l[0], params.VG,
+        )  # fmt: skip
     else:
         out = kernel.follower_layer(
             *_vnf_args(x), pred.p, pred.R, pred.s, pred.s_dot, pred.w, pred.w_dot, pred.s_ddot,

@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, AeroCoefficients, Airframe
+from platoon.model.delay_compensation import COMPENSATIONS
 from platoon.model.envelope import EnvelopeLimits, LimitsConfig
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 
@@ -114,6 +115,9 @@ class InformationConfig:
     pattern: str = "chain"  # "chain" (same tick, sequential) | "previous-tick"
     predictor: bool = False  # propagate stale predecessor messages forward by their age
     link_delay_ticks: int = 0  # extra link delay on top of the pattern [ticks]
+    # with the predictor, the stale jerk fed forward: "rates" (the message's), "state" (none,
+    # string-stable to 10 ticks; model/delay_compensation.py)
+    compensation: str = "rates"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -370,6 +374,11 @@ def scenario_from_dict(
             f"(got {information.pattern!r})"
         )
     _at_least(information.link_delay_ticks, 0, "information.link_delay_ticks")
+    if information.compensation not in COMPENSATIONS:
+        raise ScenarioError(
+            f"information.compensation: must be one of {', '.join(map(repr, COMPENSATIONS))} "
+            f"(got {information.compensation!r})"
+        )
 
     output = _build(OutputConfig, _table(raw, "output", ""), "output")
     _at_least(output.record_every, 1, "output.record_every")

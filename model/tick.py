@@ -30,6 +30,7 @@ from typing import TypeVar
 import numpy as np
 from platoon.model.dynamics import measure, trim_thrust_x_balance
 from platoon.model.dynamics import step as airframe_step
+from platoon.model.delay_compensation import fed_forward_rates
 from platoon.model.envelope import limit_command
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.forefront import leader_update
@@ -366,6 +367,8 @@ def vnf_rates(
     ages = k - np.asarray(latest)
     if ctx.propagate:
         pred_state = propagate_by_age(pred_state, pred_rates, ages, sc.dt)
+        # the jerk fed forward (model/delay_compensation.py: "state" feeds none that is stale)
+        pred_rates = fed_forward_rates(pred_rates, ages, sc.information.compensation)
     follower_rates, _ = follower_update(kinematics(pred_state, pred_rates), fol, l, gains, g)
     safe = ages > ctx.staleness_ticks
     if safe.any():

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from platoon.common.command_line import faults_for
+from platoon.model.delay_compensation import information_warning
 from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
@@ -35,6 +36,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     except ScenarioError as err:
         print(f"platoon sim: {err}", file=sys.stderr)
         return 2
+    delay_warning = information_warning(scenario.information)  # model/delay_compensation.py
+    if delay_warning:
+        print(f"platoon sim: {delay_warning}", file=sys.stderr)
     if faults is not None and faults.processes:
         print(
             f"platoon sim: {len(faults.processes)} process fault(s) in {faults_path} are applied "

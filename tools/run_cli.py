@@ -12,7 +12,8 @@ from pathlib import Path
 from platoon.common.keys import check_run
 from platoon.leader.__main__ import operator_arg, trace_overrides
 from platoon.model.envelope import summary_line as envelope_summary_line
-from platoon.model.scenario import ScenarioError
+from platoon.model.delay_compensation import information_warning
+from platoon.model.scenario import ScenarioError, load_scenario
 from platoon.tools.processes import RestartPolicy
 from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
 
@@ -153,7 +154,13 @@ def cmd_run(args) -> int:
     try:
         if args.run_id:
             check_run(args.run_id)
-        code, sup = run_supervised(config_from_args(args))
+        config = config_from_args(args)
+        delay_warning = information_warning(  # model/delay_compensation.py
+            load_scenario(config.scenario, config.overrides).information
+        )
+        if delay_warning:
+            print(f"platoon run: {delay_warning}", file=sys.stderr)
+        code, sup = run_supervised(config)
     except (ScenarioError, ValueError, argparse.ArgumentTypeError) as err:
         print(f"platoon run: {err}", file=sys.stderr)
         return 2
