@@ -12,7 +12,7 @@ p_dddot = jerk(w_dot, s_ddot), and the jerk is what breaks the string:
         jerk enters the speed law (18) with gain ~1 (model.vnf.chain_coefficient), which is what
         makes each follower replay its predecessor exactly; a jerk ``a`` ticks late, fed forward
         with the same gain, adds its delay at every link, and the transients grow down the string
-        (about x1.2 per link at 5 ticks on the paper's mission: measured, bench/delay_compensation.py).
+        (bench/delay_compensation.py measures it on the paper's mission).
     information.compensation = "state"   the state propagated by its age exactly as above (so the
         bias is removed: in steady flight, straight or turning, the rates are zero and the
         propagated state is the predecessor's own), but no stale jerk fed forward: the follower's

@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import TypeVar
 
 import numpy as np
+from platoon.model.delay_compensation import fed_forward_rates
 from platoon.model.dynamics import measure, trim_thrust_x_balance
 from platoon.model.dynamics import step as airframe_step
-from platoon.model.delay_compensation import fed_forward_rates
 from platoon.model.envelope import limit_command
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.forefront import leader_update

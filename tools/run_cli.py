@@ -11,8 +11,8 @@ from pathlib import Path
 
 from platoon.common.keys import check_run
 from platoon.leader.__main__ import operator_arg, trace_overrides
-from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.delay_compensation import information_warning
+from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.scenario import ScenarioError, load_scenario
 from platoon.tools.processes import RestartPolicy
 from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
