@@ -26,8 +26,13 @@ jerk the follower feeds forward, the propagation is model.tick.propagate.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from platoon.model.states import VnfRates
+
+if TYPE_CHECKING:  # model.scenario imports this module
+    from platoon.model.scenario import InformationConfig
 
 COMPENSATIONS = ("rates", "state")
 """The values of ``information.compensation`` (module docstring)."""
@@ -61,7 +66,7 @@ def fed_forward_rates(rates: VnfRates, ages: np.ndarray | int, compensation: str
     )
 
 
-def information_warning(info) -> str | None:
+def information_warning(info: InformationConfig) -> str | None:
     """:func:`delay_warning` for a scenario's ``information`` (model.scenario.InformationConfig):
     its links are ``link_delay_ticks`` old, one more with the ``previous-tick`` pattern."""
     lag = (1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks

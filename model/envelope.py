@@ -9,7 +9,8 @@ thrust. This module says so. Per UAV and tick it computes
     alpha     asin(v3 / |v|)      angle of attack [rad] (model.airframe.angle_of_attack)
     beta      asin(v2 / |v|)      sideslip [rad] (model.airframe.sideslip)
     f_t       thrust along e1 [N]
-    |omega_B| body-rate magnitude [rad/s]
+    |omega_B| body-rate magnitude [rad/s] of the command the agent sent (with limits.body_rate
+              on the airframe flies it saturated: the check says what the law asked for)
 
 and checks them against :class:`EnvelopeLimits` (scenario table ``[envelope]``). A violation is
 reported per check: how many UAV-ticks, the first (tick, UAV, value) and the worst (tick, UAV,

@@ -465,8 +465,6 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     if cmd_links.faulty:  # the world applies the newest command it received from each agent
         cmd_history = _trim(cmd_history + ((k, cmd),), min(cmd_links.latest))
         applied = _rows(cmd_history, cmd_links.latest, AirframeCommand)
-    # the world's saturations, if the scenario turns them on (model/envelope.py; off: unchanged)
-    applied = limit_command(applied, state.uav.f_t, dt, sc.envelope, sc.limits)
 
     history: tuple[VnfMessage, ...] = ()
     if ctx.lag > 0:
@@ -488,7 +486,15 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         vnf=vnf_step(x, rates, dt),
         s_ref=state.s_ref + dt * s_ref_dot,
         uav=airframe_step(
-            state.uav, applied, v_w, dt, sc.airframe, sc.true_aero, p_ddot=meas.p_ddot
+            state.uav,
+            # the world's saturations, if the scenario turns them on (model/envelope.py); the
+            # recorded command stays the one the agent sent, as the distributed recorder sees it
+            limit_command(applied, state.uav.f_t, dt, sc.envelope, sc.limits),
+            v_w,
+            dt,
+            sc.airframe,
+            sc.true_aero,
+            p_ddot=meas.p_ddot,
         ),
         wind=wind_step(ctx.wind, state.wind),
         history=history,

@@ -20,6 +20,7 @@ from platoon.model.envelope import (
     tally_update,
 )
 from platoon.model.scenario import ScenarioError, load_scenario, scenario_to_toml
+from platoon.model.so3 import log
 from platoon.model.states import AirframeCommand
 from platoon.tools.runfolder import write_run_folder
 from platoon.tools.simulation import run
@@ -156,9 +157,13 @@ def test_thrust_saturation_keeps_thrust_in_range_at_every_tick():
     assert rec.tick.shape[0] == sc.n_ticks + 1  # every tick recorded
     assert rec.uav_f_t.min() >= sc.envelope.thrust_min - 1e-9
     assert rec.uav_f_t.max() <= sc.envelope.thrust_max + 1e-9
-    assert np.linalg.norm(rec.omega_B, axis=-1).max() <= sc.envelope.body_rate_max + 1e-9
+    # the body rate the airframe flew, from its attitude: R_k+1 = R_k expm(dt hat(omega)) (20)
+    flown = np.linalg.norm(log(np.swapaxes(rec.uav_R[:-1], -1, -2) @ rec.uav_R[1:]), axis=-1)
+    assert flown.max() / sc.dt <= sc.envelope.body_rate_max * (1 + 1e-9)
+    # the recorded command is the agents' (as the distributed recorder sees it): above the bound
+    assert np.linalg.norm(rec.omega_B, axis=-1).max() > sc.envelope.body_rate_max
     rep = report(res.envelope, sc.envelope, sc.dt)
-    assert rep["run"]["thrust"] == {"count": 0} and rep["run"]["body_rate"] == {"count": 0}
+    assert rep["run"]["thrust"] == {"count": 0}
     # and without the saturation the same mission leaves the thrust range
     free = run(load_scenario("paper", ["n_uavs=5", "duration=12.0"]), record=False)
     assert report(free.envelope, sc.envelope, sc.dt)["run"]["thrust"]["count"] > 0

@@ -230,6 +230,13 @@ PATTERNS = {
         "information.link_delay_ticks=2",
     ),
     "chain+delay2": ("information.link_delay_ticks=2",),
+    # model/delay_compensation.py and the world's saturations (model/envelope.py)
+    "chain+delay3+state-compensation": (
+        "information.link_delay_ticks=3",
+        "information.predictor=true",
+        'information.compensation="state"',
+    ),
+    "limits": ("limits.thrust=true", "limits.body_rate=true"),
 }
 
 
