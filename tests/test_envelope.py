@@ -167,3 +167,13 @@ def test_thrust_saturation_keeps_thrust_in_range_at_every_tick():
     # and without the saturation the same mission leaves the thrust range
     free = run(load_scenario("paper", ["n_uavs=5", "duration=12.0"]), record=False)
     assert report(free.envelope, sc.envelope, sc.dt)["run"]["thrust"]["count"] > 0
+
+
+@pytest.mark.slow
+def test_echelon_flies_inside_the_envelope_after_the_transient():
+    """echelon.toml's wide level loop: the UAV 18 m inside the turn stays above stall (with the
+    paper's loop rate it slowed to 2 m/s at 88 deg angle of attack)."""
+    sc = load_scenario("echelon")
+    res = run(sc, record=False)
+    rep = report(res.envelope, sc.envelope, sc.dt)
+    assert rep["inside_after"], rep["after"]

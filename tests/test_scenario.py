@@ -106,8 +106,14 @@ def test_east_turns_ninety_degrees_right():
     s = load_scenario("east")
     assert s.n_uavs == 5 and s.duration == 60.0
     (turn,) = s.operator.segments
-    # A right turn is a positive body yaw rate, e3^T w_ref = -eta2 u2 > 0.
-    assert -s.operator.scale.eta2 * turn.u[1] * integral(turn) == pytest.approx(math.pi / 2)
+    # A right turn is a positive body yaw rate, e3^T w_ref = -eta2 u2 > 0. It is a level
+    # coordinated turn: body yaw and pitch rates psi_dot (cos phi, sin phi) with
+    # tan phi = V psi_dot / g, so |(u2, u3)| is the heading rate psi_dot, 90 deg over the turn.
+    assert -s.operator.scale.eta2 * turn.u[1] > 0 and -s.operator.scale.eta3 * turn.u[2] > 0
+    psi_dot = math.hypot(turn.u[1], turn.u[2])
+    assert psi_dot * integral(turn) == pytest.approx(math.pi / 2, abs=1e-3)
+    tan_phi = s.initial.speed * psi_dot / s.airframe.g
+    assert abs(turn.u[2] / turn.u[1]) == pytest.approx(tan_phi, abs=1e-3)
 
 
 def test_v_and_echelon_offsets():
@@ -115,7 +121,7 @@ def test_v_and_echelon_offsets():
     assert v.n_uavs == 9 and v.duration == 40.0
     assert [l_j[1] for l_j in v.offsets] == [(-1) ** j * 2.0 * (j + 1) for j in range(8)]
     e = load_scenario("echelon")
-    assert e.n_uavs == 10 and e.duration == 40.0
+    assert e.n_uavs == 10 and e.duration == 55.0
     assert e.offsets == ((3.0, 2.0, 0.0),) * 9
     assert len(e.operator.segments) == 1
 
