@@ -26,13 +26,21 @@ jerk the follower feeds forward, the propagation is model.tick.propagate.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 from platoon.model.states import VnfRates
 
-if TYPE_CHECKING:  # model.scenario imports this module
-    from platoon.model.scenario import InformationConfig
+
+class Information(Protocol):
+    """What :func:`information_warning` reads of model.scenario.InformationConfig (which
+    imports this module, so it is not imported here)."""
+
+    pattern: str
+    predictor: bool
+    link_delay_ticks: int
+    compensation: str
+
 
 COMPENSATIONS = ("rates", "state")
 """The values of ``information.compensation`` (module docstring)."""
@@ -66,7 +74,7 @@ def fed_forward_rates(rates: VnfRates, ages: np.ndarray | int, compensation: str
     )
 
 
-def information_warning(info: InformationConfig) -> str | None:
+def information_warning(info: Information) -> str | None:
     """:func:`delay_warning` for a scenario's ``information`` (model.scenario.InformationConfig):
     its links are ``link_delay_ticks`` old, one more with the ``previous-tick`` pattern."""
     lag = (1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks
