@@ -76,6 +76,7 @@ class AgentParams:
     dt: float  # [s]
     lag: int  # age in ticks of the predecessor message a follower uses (0: same tick)
     predictor: bool  # propagate a stale predecessor message by its age
+    compensation: str = "rates"  # the stale jerk fed forward (model/delay_compensation.py)
     l: np.ndarray  # (1, 3) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
     G: law.VnfLaw  # the VNF layer's gains, g, the operator scales
     L: law.LocalLaw  # the local layer's gains, the airframe, the estimated coefficients
@@ -107,6 +108,7 @@ def agent_params(scenario: Scenario, j: int, faults: Faults | None = None) -> Ag
         dt=scenario.dt,
         lag=(1 if info.pattern == "previous-tick" else 0) + info.link_delay_ticks,
         predictor=predictor,
+        compensation=info.compensation,
         staleness_ticks=staleness,
         holds=faults is not None,
         l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
@@ -309,7 +311,8 @@ def _vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) ->
     else:
         out = law.follower_layer(
             *_vnf_args(x), pred.p, pred.R, pred.s, pred.s_dot, pred.w, pred.w_dot, pred.s_ddot,
-            k - pred.tick, params.predictor, params.dt, params.l[0], params.G,
+            k - pred.tick, params.predictor, params.compensation == "rates", params.dt,
+            params.l[0], params.G,
         )  # fmt: skip
     return _update(params, k, x, out, s_ref)
 

@@ -397,7 +397,8 @@ def _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot):
 
 @_jit
 def follower_layer(p, R, s, s_dot, w, u_LI, theta,
-                   pp, pR, ps, ps_dot, pw, pw_dot, ps_ddot, age, predictor, dt, l, G):  # fmt: skip
+                   pp, pR, ps, ps_dot, pw, pw_dot, ps_ddot, age, predictor, stale_jerk, dt, l,
+                   G):  # fmt: skip
     """The VNF layer of follower N_j+1 from its predecessor's message (pp, pR, ps, ps_dot, pw,
     pw_dot, ps_ddot) of age ``age`` ticks (docs/CONVENTIONS.md, "Information patterns"):
         age 0   stage A on the predecessor's same-tick kinematics; s_ddot = c + b s_ddot_pred
@@ -405,7 +406,10 @@ def follower_layer(p, R, s, s_dot, w, u_LI, theta,
                 own jerk = jerk(w_dot, 0) + R e1 s_ddot
         age > 0 the predecessor propagated by its age with its own rates (u_LI_dot, theta_dot
                 zero: the follower reads none of its roll-law states) if ``predictor``; stages
-                A and B on its kinematics; own jerk = jerk(w_dot, s_ddot)
+                A and B on its kinematics, with the predecessor's jerk from the message's rates
+                if ``stale_jerk`` (information.compensation = "rates"), else with none of its
+                stale jerk fed forward (compensation "state", model/delay_compensation.py:
+                jerk(0, 0) when propagated); own jerk = jerk(w_dot, s_ddot)
     Returns the output array (module docstring)."""
     if age == 0:
         pp_dot, pp_ddot = velocity_and_acceleration(pR, ps, ps_dot, pw)
@@ -425,7 +429,10 @@ def follower_layer(p, R, s, s_dot, w, u_LI, theta,
                     qp, qR, qs, qs_dot, qw, 0.0, 0.0, pw_dot, ps_ddot, 0.0, 0.0, dt
                 )
         pp_dot, pp_ddot = velocity_and_acceleration(qR, qs, qs_dot, qw)
-        pp_dddot = jerk(qR, qs, qs_dot, qw, pw_dot, ps_ddot)
+        if predictor and not stale_jerk:
+            pp_dddot = jerk(qR, qs, qs_dot, qw, np.zeros(3), 0.0)
+        else:
+            pp_dddot = jerk(qR, qs, qs_dot, qw, pw_dot, ps_ddot)
         w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = twist_rate(
             qp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
         )
@@ -661,15 +668,15 @@ def chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot, offsets, G):
         out[i] = follower_layer(
             P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
             P[i - 1], R[i - 1], S[i - 1], S_dot[i - 1], W[i - 1], out[i - 1, 0:3],
-            out[i - 1, 3], 0, False, 0.0, offsets[i - 1], G,
+            out[i - 1, 3], 0, False, True, 0.0, offsets[i - 1], G,
         )  # fmt: skip
     return out
 
 
 @_jit
 def stale_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot,
-                 QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, predictor, dt,
-                 offsets, G):  # fmt: skip
+                 QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, predictor, stale_jerk,
+                 dt, offsets, G):  # fmt: skip
     """The VNF layer of the whole string in a stale-tolerant pattern: the head from the operator
     input (stale-form jerk), follower i + 1 from predecessor message row i (QP ... QS_ddot) of age
     ages[i], or safe flight where safe[i]. Returns (N, OUT_SIZE)."""
@@ -684,7 +691,7 @@ def stale_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot,
             out[i] = follower_layer(
                 P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
                 QP[i - 1], QR[i - 1], QS[i - 1], QS_dot[i - 1], QW[i - 1], QW_dot[i - 1],
-                QS_ddot[i - 1], ages[i - 1], predictor, dt, offsets[i - 1], G,
+                QS_ddot[i - 1], ages[i - 1], predictor, stale_jerk, dt, offsets[i - 1], G,
             )  # fmt: skip
     return out
 

@@ -32,6 +32,7 @@ import numpy as np
 from platoon.model import law
 from platoon.model.dynamics import measure, trim_thrust_x_balance
 from platoon.model.dynamics import step as airframe_step
+from platoon.model.envelope import limit_command
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.links import Links, advance, make_links, oldest_needed
 from platoon.model.operator import ScriptedOperator, TraceOperator, operator_from_config
@@ -303,7 +304,7 @@ def vnf_layer(
     return law.stale_layers(
         *x, s_ref, u, u_dot, *arrays(pred_state)[:5], np.ascontiguousarray(pred_rates.w_dot),
         np.ascontiguousarray(pred_rates.s_ddot), ages, ages > ctx.staleness_ticks,
-        ctx.propagate, sc.dt, ctx.offsets, ctx.vnf_law,
+        ctx.propagate, sc.information.compensation == "rates", sc.dt, ctx.offsets, ctx.vnf_law,
     )  # fmt: skip
 
 
@@ -406,7 +407,15 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
         vnf=vnf_step(x, layer, dt),
         s_ref=state.s_ref + dt * layer[:1, 15],
         uav=airframe_step(
-            state.uav, applied, v_w, dt, sc.airframe, sc.true_aero, p_ddot=meas.p_ddot
+            state.uav,
+            # the world's saturations, if the scenario turns them on (model/envelope.py); the
+            # recorded command stays the one the agent sent, as the distributed recorder sees it
+            limit_command(applied, state.uav.f_t, dt, sc.envelope, sc.limits),
+            v_w,
+            dt,
+            sc.airframe,
+            sc.true_aero,
+            p_ddot=meas.p_ddot,
         ),
         wind=wind_step(ctx.wind, state.wind),
         history=history,

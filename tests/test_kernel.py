@@ -25,6 +25,7 @@ from platoon.agent.core import (
 from platoon.common.wire import LeaderCmdMsg, UavStateMsg, decode, encode
 from platoon.model import law
 from platoon.model.airframe import ESTIMATED_AERO, AeroCoefficients, Airframe
+from platoon.model.delay_compensation import fed_forward_rates
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 from platoon.model.scenario import load_scenario
 from platoon.model.so3 import exp
@@ -135,14 +136,16 @@ def random_measurement(rng, x: VnfState, singular: float | None, L: law.LocalLaw
 # Each entry point and its reference: (kernel value, reference value) pairs
 
 
-def follower_case(rng, G_kernel: law.VnfLaw, G: law.VnfLaw, age: int, predictor: bool):
+def follower_case(
+    rng, G_kernel: law.VnfLaw, G: law.VnfLaw, age: int, predictor: bool, stale_jerk: bool = True
+):
     gains, g, _ = reference_gains(G)
     x, _ = random_vnf(rng)
     px, pr = random_vnf(rng)
     px = near(rng, x)
     l = np.array([rng.uniform(1.0, 5.0), rng.normal(), rng.normal()])
     out = law.follower_layer(*row(x), *row(px)[:5], pr.w_dot[0], float(pr.s_ddot[0]), age,
-                             predictor, 0.01, l, G_kernel)  # fmt: skip
+                             predictor, stale_jerk, 0.01, l, G_kernel)  # fmt: skip
     L1 = l[None]
     if age == 0:
         p_dot, p_ddot = ref.velocity_and_acceleration(px)
@@ -156,6 +159,8 @@ def follower_case(rng, G_kernel: law.VnfLaw, G: law.VnfLaw, age: int, predictor:
                         theta_dot=np.zeros(1))  # fmt: skip
         for _ in range(age if predictor else 0):
             px = ref.step(px, held, 0.01)
+        if predictor:  # the jerk fed forward: the message's, or none (compensation "state")
+            held = fed_forward_rates(held, age, "rates" if stale_jerk else "state")
         rates, _ = ref.follower_update(ref.kinematics(px, held), x, L1, gains, g)
         p_dddot = ref.jerk(x, rates.w_dot, rates.s_ddot)
     return out, expected(x, rates, p_dddot)
@@ -242,11 +247,16 @@ def error(pair) -> float:
 
 
 @HYPOTHESIS
-@given(seed=st.integers(0, 2**32 - 1), age=st.integers(0, 4), predictor=st.booleans())
-def test_the_follower_layer_is_the_reference(seed, age, predictor):
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    age=st.integers(0, 4),
+    predictor=st.booleans(),
+    stale_jerk=st.booleans(),
+)
+def test_the_follower_layer_is_the_reference(seed, age, predictor, stale_jerk):
     rng = np.random.default_rng(seed)
     G = random_vnf_law(rng)
-    assert_agrees(*follower_case(rng, G, G, age, predictor))
+    assert_agrees(*follower_case(rng, G, G, age, predictor, stale_jerk))
 
 
 @HYPOTHESIS
@@ -309,8 +319,8 @@ def test_the_string_loops_are_their_rows(seed, n, stale):
         safe = rng.random(n - 1) < 0.3
         Q = row_arrays(q)[:5]
         layer = law.stale_layers(*X, s_ref, u, u_dot, *(a[: n - 1] for a in Q),
-                                 qr.w_dot[: n - 1], qr.s_ddot[: n - 1], ages, safe, True, 0.01,
-                                 offsets, G)  # fmt: skip
+                                 qr.w_dot[: n - 1], qr.s_ddot[: n - 1], ages, safe, True, True,
+                                 0.01, offsets, G)  # fmt: skip
         want = [law.head_layer(*row(x), s_ref, u, u_dot, False, G)]
         for i in range(1, n):
             if safe[i - 1]:
@@ -318,14 +328,14 @@ def test_the_string_loops_are_their_rows(seed, n, stale):
             else:
                 want.append(law.follower_layer(*row(x, i), *row(q, i - 1)[:5], qr.w_dot[i - 1],
                                                float(qr.s_ddot[i - 1]), int(ages[i - 1]), True,
-                                               0.01, offsets[i - 1], G))  # fmt: skip
+                                               True, 0.01, offsets[i - 1], G))  # fmt: skip
     else:
         layer = law.chain_layers(*X, s_ref, u, u_dot, offsets, G)
         want = [law.head_layer(*row(x), s_ref, u, u_dot, n > 1, G)]
         for i in range(1, n):
             prev = want[-1]
             want.append(law.follower_layer(*row(x, i), *row(x, i - 1)[:5], prev[0:3], prev[3],
-                                           0, False, 0.0, offsets[i - 1], G))  # fmt: skip
+                                           0, False, True, 0.0, offsets[i - 1], G))  # fmt: skip
     np.testing.assert_array_equal(layer, np.array(want))
     m = random_measurement(rng, x, None, L)
     meas = [np.ascontiguousarray(np.broadcast_to(a, (n, *a.shape[1:])))
@@ -405,7 +415,7 @@ def test_compiled_twist_and_speed_laws_match_finite_differences(seed):
     pp_dot, pp_ddot = ref.velocity_and_acceleration(px)
     pp_dddot = ref.jerk(px, pr.w_dot, pr.s_ddot)
     out = law.follower_layer(*row(x), *row(px)[:5], pr.w_dot[0], float(pr.s_ddot[0]), 1, False,
-                             0.01, l, G)  # fmt: skip
+                             True, 0.01, l, G)  # fmt: skip
     rates = VnfRates(w_dot=out[None, 0:3], s_ddot=out[3:4], u_LI_dot=out[4:5],
                      theta_dot=out[5:6])  # fmt: skip
 

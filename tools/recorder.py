@@ -15,7 +15,7 @@ tick, as tools.simulation._record_tick does in process:
     UAV state   p_B, R_B, p_B_dot, f_t, v_w             from UavStateMsg j at tick k
     command     f_t_dot, omega_B                        from UavCmdMsg j at tick k
     h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j   (5)          e_j = p_B - p_N
-    v_B = R_B^T p_B_dot (v_side = its e2 component), v_air = R_B^T (p_B_dot - v_w) -> alpha, beta,
+    v_B = R_B^T p_B_dot, v_air = R_B^T (p_B_dot - v_w) (v_side = its e2 component) -> alpha, beta,
     airspeed
 
 When the world's EventMsg ``end`` arrives (and the last tick's messages are in, or
@@ -62,6 +62,7 @@ from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
+from platoon.model.envelope import after_tick, envelope_of_run
 from platoon.model.keyexpr import includes
 from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.model.so3 import rotate, rotate_T
@@ -254,7 +255,7 @@ class TickAssembler:
             "h_ms": h_sq.mean(axis=1) if links else np.zeros(m),
             "e_max": np.sqrt(e_sq.max(axis=1)),
             "e_ms": e_sq.mean(axis=1),
-            "v_side_max": np.abs(v_body[:, :, 1]).max(axis=1),
+            "v_side_max": np.abs(v_air[:, :, 1]).max(axis=1),  # sideslip: air-relative
             "thrust_min": uav["f_t"].min(axis=1),
             "thrust_max": uav["f_t"].max(axis=1),
             "alpha_max": np.arcsin(
@@ -282,9 +283,11 @@ class TickAssembler:
             "uav_f_t": uav["f_t"],
             "f_t_dot": cmd["f_t_dot"],
             "omega_B": cmd["omega_B"],
+            "v_air": v_air,
+            "v_body": v_body,
             "h": h,
             "e": e,
-            "v_side": v_body[:, :, 1],
+            "v_side": v_air[:, :, 1],
             "alpha": angle_of_attack(v_air),
             "beta": sideslip(v_air),
             "airspeed": np.linalg.norm(v_air, axis=-1),  # as tools/simulation.py: bit-equal
@@ -529,8 +532,20 @@ class Recorder:
         started = a.first_state[0] if np.isfinite(a.first_state[0]) else math.nan
         ended = np.max(a.last_cmd[:m]) if np.isfinite(a.last_cmd[:m]).any() else math.nan
         wall = float(ended - started) if math.isfinite(started) and math.isfinite(ended) else 0.0
+        uav, cmd = arrays[keys.UAV_STATE], arrays[keys.UAV_CMD]
+        envelope = envelope_of_run(  # model/envelope.py, from every tick's state and command
+            rotate_T(uav["R"], uav["p_dot"] - uav["v_w"]),
+            uav["f_t"],
+            cmd["omega_B"],
+            sc.envelope,
+            after_tick(sc.dt),
+        )
         result = DistributedResult(
-            stats=stats, recording=rec, initial=_initial_state(sc, arrays), wall_s=wall
+            stats=stats,
+            recording=rec,
+            initial=_initial_state(sc, arrays),
+            wall_s=wall,
+            envelope=envelope,
         )
         metrics = write_run_folder(cfg.out, sc, result, plots=cfg.plots and complete)
         sim_s = float(stats.t[-1])
@@ -589,6 +604,7 @@ class DistributedResult:
     recording: Any  # tools.recording.Recording
     initial: Any  # model.tick.SimState (tick 0 as recorded)
     wall_s: float
+    envelope: Any = None  # model.envelope.EnvelopeTally
 
 
 def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):
