@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -21,6 +20,7 @@ from pathlib import Path
 from platoon.common import keys
 from platoon.common.bus import Bus, BusError
 from platoon.common.lifeline import tie_to_supervisor
+from platoon.common.stopping import stop_event_on_signals
 from platoon.model.faults import Faults, load_faults
 from platoon.model.scenario import (
     Scenario,
@@ -161,16 +161,9 @@ def setup_logging(level: str, role: str) -> None:
 
 
 def install_stop_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (main thread only)."""
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        logging.getLogger("platoon.roles").info("%s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    return stop
+    """An event set by SIGINT or SIGTERM (main thread only), by a handler that cannot deadlock
+    (common/stopping.py)."""
+    return stop_event_on_signals(logging.getLogger("platoon.roles"))
 
 
 def run_role(

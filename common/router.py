@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import logging
-import signal
 import socket
 import sys
 import threading
@@ -26,6 +25,7 @@ from typing import Any, Self
 
 import zenoh
 from platoon.common.lifeline import tie_to_supervisor
+from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
 
 log = logging.getLogger("platoon.router")
@@ -133,14 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     listen = args.listen or ["tcp/127.0.0.1:7447"]
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals(log)  # a handler that cannot deadlock (common/stopping.py)
     tie_to_supervisor()
     try:
         router = start_router(listen, lease_ms=args.lease_ms)
@@ -152,6 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("READY " + " ".join(listen), flush=True)
         while not stop.wait(0.1):
             pass
+        ignore_stop_signals()
     log.info("router stopped")
     return 0
 

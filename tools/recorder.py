@@ -45,7 +45,6 @@ import functools
 import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -59,6 +58,7 @@ from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import WRONG_SENDER
+from platoon.common.stopping import stop_event_on_signals
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.keyexpr import includes
@@ -672,14 +672,7 @@ def cli(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError) as err:
         log.error("%s", err)
         return 2
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %s: writing what arrived", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals(log)  # then writes what arrived (common/stopping.py)
     tie_to_supervisor()
     config = RecorderConfig(
         scenario=scenario,
