@@ -6,16 +6,18 @@ difference is at most ``CHECK_TOLERANCE``."""
 
 from __future__ import annotations
 
-import json
+import logging
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from platoon.model.faults import NO_FAULTS
-from platoon.tools.metrics import write_metrics
+from platoon.tools.runfolder import require_complete, update_json, write_json
 from platoon.tools.simulation import run as simulate
 from platoon.tools.timeseries import read_timeseries
+
+log = logging.getLogger("platoon.check_sim")
 
 CHECK_TOLERANCE = 1e-9
 STATE_FIELDS = (
@@ -78,6 +80,7 @@ def check_against_sim(out: Path, scenario, faults=None) -> dict[str, Any]:
     """Run the in-process simulation of ``scenario`` (with the same link ``faults``) and compare
     it with the run folder's time series; stores the result in metrics.json
     (``check_against_sim``) and returns it. Process faults have no simulated counterpart."""
+    require_complete(out, what="--check-against-sim", warn=log.warning)
     dist = read_timeseries(out / "timeseries.parquet")
     t0 = time.perf_counter()
     ref = simulate(
@@ -85,10 +88,11 @@ def check_against_sim(out: Path, scenario, faults=None) -> dict[str, Any]:
     ).recording
     result = compare_recordings(dist, ref)
     result["simulation_wall_s"] = round(time.perf_counter() - t0, 3)
-    path = out / "metrics.json"
-    metrics = json.loads(path.read_text()) if path.exists() else {}
-    metrics["check_against_sim"] = _json_safe(result)
-    write_metrics(path, metrics)
+    if (out / "metrics.json").exists():
+        safe = _json_safe(result)
+        update_json(out, "metrics.json", lambda m: m.update(check_against_sim=safe))
+    else:
+        write_json(out / "metrics.json", {"check_against_sim": _json_safe(result)})
     return result
 
 

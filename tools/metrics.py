@@ -109,8 +109,13 @@ def compute_metrics(stats: TickStats, *, duration: float, wall_s: float) -> dict
     return out
 
 
+def metrics_text(metrics: dict) -> str:
+    """``metrics`` as pretty JSON; raises ValueError if a NaN or infinity slipped in."""
+    return json.dumps(metrics, indent=2, allow_nan=False) + "\n"
+
+
 def write_metrics(path: str | os.PathLike, metrics: dict) -> None:
     """Write ``metrics`` as pretty JSON; raises ValueError if a NaN or infinity slipped in."""
-    text = json.dumps(metrics, indent=2, allow_nan=False)
+    text = metrics_text(metrics)
     with open(path, "w", encoding="utf-8") as f:
-        f.write(text + "\n")
+        f.write(text)

@@ -40,11 +40,14 @@ rejoins from).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
 import logging
 import math
+import os
+import shutil
 import sys
 import threading
 import time
@@ -58,7 +61,7 @@ from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import WRONG_SENDER
-from platoon.common.stopping import stop_event_on_signals
+from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.keyexpr import includes
@@ -66,8 +69,8 @@ from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.model.so3 import rotate, rotate_T
 from platoon.model.states import AirframeState, VnfRates, VnfState
 from platoon.model.vnf import step as vnf_step
-from platoon.tools.metrics import write_metrics
 from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
+from platoon.tools.runfolder import FINISHED, SEGMENTS, mark_status, write_with
 
 log = logging.getLogger("platoon.recorder")
 
@@ -75,6 +78,9 @@ END_EVENT = "end"
 DEADLINE_MISS_EVENTS = ("deadline-miss", "deadline_miss", "miss")
 LOG_FIRST = 5  # refusals of one reason logged in full before rate limiting
 BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while samples come
+SEGMENT_S = 2.0  # [s of simulated time] the ticks of one durable segment (module docstring)
+REPLAY_WAIT_S = 60.0  # [s] a resumed recorder waits this long for the supervisor's replay
+RECORDED_EVENT = "recorded"  # the recorder's EventMsg: ticks < tick+1 are durable
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,6 +310,124 @@ def percentile_ms(values_s: np.ndarray) -> dict[str, float | None]:
     }
 
 
+class Segments:
+    """The durable segments of a recording: ticks [k0, k0 + size) of every array of a
+    TickAssembler (values, received masks, stamps) in ``<out>/segments/seg-<k0>.npz``, each
+    written atomically (tools/runfolder.write_with) once ready, with the counters of the
+    recorder as of then. ``load`` fills an assembler from them (a restarted recorder)."""
+
+    def __init__(self, out: Path, capacity: int, dt: float, segment_s: float) -> None:
+        self.folder = Path(out) / SEGMENTS
+        self.capacity = capacity
+        self.size = max(1, round(segment_s / dt))  # ticks per segment
+        self.next_tick = 0  # ticks < next_tick are durable
+        self.written = 0
+        self.bytes = 0
+
+    def replay_path(self, pid: int) -> Path:
+        return self.folder / f"replay-{pid}.bin"
+
+    def _ready(self, a: TickAssembler, k1: int, final: bool) -> bool:
+        if final:
+            return self.next_tick < a.n_ticks_received()
+        if k1 > a.n_ticks_received():
+            return False
+        done = all(h[self.next_tick : k1].all() for h in a.have.values())
+        return done or a.last_state_tick >= k1 - 1 + self.size  # late ones: written anyway
+
+    def write_ready(self, a: TickAssembler, counters: Counters, max_stamp: float, *,
+                    final: bool = False) -> int:  # fmt: skip
+        """Write the segments that are ready (``final``: also the last, partial one); returns
+        how many were written."""
+        n = 0
+        while self.next_tick < self.capacity:
+            k0 = self.next_tick
+            k1 = min(k0 + self.size, self.capacity)
+            if final:
+                k1 = min(k1, a.n_ticks_received())
+            if k1 <= k0 or not self._ready(a, k1, final):
+                break
+            self._write(a, k0, k1, counters, max_stamp)
+            self.next_tick = k1
+            n += 1
+        return n
+
+    def _write(self, a: TickAssembler, k0: int, k1: int, counters: Counters, stamp: float):
+        self.folder.mkdir(parents=True, exist_ok=True)
+        arrays = {f"{kind}.{name}": v[k0:k1] for kind, row in a.arrays.items()
+                  for name, v in row.items()}  # fmt: skip
+        arrays |= {f"have.{kind}": h[k0:k1] for kind, h in a.have.items()}
+        meta = {
+            "k0": k0,
+            "k1": k1,
+            "n_uavs": a.n,
+            "counters": dataclasses.asdict(counters),
+            "max_stamp": stamp if math.isfinite(stamp) else None,
+        }
+        path = self.folder / f"seg-{k0:09d}.npz"
+        arrays |= {"first_state": a.first_state[k0:k1], "last_cmd": a.last_cmd[k0:k1]}
+        arrays["meta"] = np.array(json.dumps(meta))
+        write_with(path, lambda tmp: np.savez(tmp, **arrays))
+        self.written += 1
+        self.bytes += path.stat().st_size
+
+    def load(self, a: TickAssembler) -> tuple[int, int, Counters, float] | None:
+        """Fill ``a`` from the folder's segments (contiguous from tick 0); returns (segments,
+        ticks, the counters and newest stamp as of the last one), None if there are none. A
+        segment that cannot be read ends the loading (its ticks come from the replay, if
+        it still holds them, else are filled)."""
+        paths = sorted(self.folder.glob("seg-*.npz")) if self.folder.is_dir() else []
+        n, counters, stamp = 0, None, -math.inf
+        for path in paths:
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    meta = json.loads(str(z["meta"]))
+                    k0, k1 = int(meta["k0"]), int(meta["k1"])
+                    if k0 != self.next_tick or meta["n_uavs"] != a.n or k1 > a.capacity:
+                        log.warning("%s: not the next segment of this run: ignored", path)
+                        break
+                    for kind, row in a.arrays.items():
+                        for name, v in row.items():
+                            v[k0:k1] = z[f"{kind}.{name}"]
+                        a.have[kind][k0:k1] = z[f"have.{kind}"]
+                    a.first_state[k0:k1] = z["first_state"]
+                    a.last_cmd[k0:k1] = z["last_cmd"]
+            except (OSError, ValueError, KeyError) as exc:
+                log.warning("%s: unreadable segment (%s): loading stops there", path, exc)
+                break
+            have_states = np.flatnonzero(a.have[keys.UAV_STATE][k0:k1].any(axis=1))
+            if have_states.size:
+                a.last_state_tick = max(a.last_state_tick, k0 + int(have_states[-1]))
+            c = meta["counters"]
+            counters = Counters(**c)
+            stamp = meta["max_stamp"] if meta["max_stamp"] is not None else -math.inf
+            self.next_tick = k1
+            n += 1
+        self.written = n
+        if counters is None:
+            return None
+        return n, self.next_tick, counters, stamp
+
+    def bump_restarts(self) -> int:
+        """Count this start as a restart of the recorder (a file in the segments' folder)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / "restarts"
+        n = int(path.read_text()) + 1 if path.exists() else 1
+        write_with(path, lambda tmp: tmp.write_text(str(n)))
+        return n
+
+    def summary(self) -> dict:
+        return {
+            "ticks_per_segment": self.size,
+            "written": self.written,
+            "bytes_per_segment": round(self.bytes / self.written) if self.written else None,
+        }
+
+    def remove(self) -> None:
+        """Once the run folder's files are in place: the segments are superseded."""
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
 # ---------------------------------------------------------------------------------------------
 # The shell: samples off the bus, decoded, filed
 
@@ -336,6 +460,8 @@ class RecorderConfig:
     end_grace_s: float = 2.0  # after "end", wait at most this long for the last tick's messages
     ready_file: Path | None = None  # touched once subscribed (a container health check)
     timeout_s: float | None = None  # give up (exit 1) if no "end" arrives by then
+    resume: bool = False  # a restarted recorder: load the durable segments, take the replay
+    segment_s: float = SEGMENT_S  # [s of simulated time] per durable segment
 
 
 class Recorder:
@@ -353,6 +479,12 @@ class Recorder:
         self.end_seen: float | None = None  # when it arrived here [s, time.monotonic()]
         self.end_detail = ""
         self.cache: LastValues | None = None
+        self.segments = Segments(Path(config.out), sc.n_ticks + 1, sc.dt, config.segment_s)
+        self.max_stamp = -math.inf  # the newest stamp taken (events up to it are counted)
+        self.replay_pending = False  # resumed, the supervisor's replay not yet taken
+        self._replaying = False
+        self.recovery = {"segments_loaded": 0, "ticks_loaded": 0, "replayed": 0, "restarts": 0}
+        self._watermark_pub = None
 
     # --- filing
     def _kind(self, key: str) -> tuple[str, int | None] | None:
@@ -375,9 +507,13 @@ class Recorder:
             t = stamp if s.timestamp is None else s.timestamp
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
+                if self._replaying and t <= self.max_stamp:
+                    continue  # counted already (live, or in the loaded segments' counters)
                 self._event(s.key, s.payload, t)
             else:
                 self.backlog.append((t, s.key, s.payload))
+            if not self._replaying:
+                self.max_stamp = max(self.max_stamp, t)
 
     def _event(self, key: str, payload: bytes, stamp: float) -> None:
         try:
@@ -386,6 +522,8 @@ class Recorder:
             self.counters.refuse(exc.reason, f"{key}: {exc}")
             return
         c = self.counters
+        if ev.kind == RECORDED_EVENT and ev.source == "recorder":
+            return  # our own watermark (tools/replay.py trims by it)
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
         if ev.kind in DEADLINE_MISS_EVENTS:
             c.deadline_misses += 1  # the world publishes one per UAV and tick
@@ -442,14 +580,22 @@ class Recorder:
                 self.counters.refuse(WRONG_SENDER, f"{key}: message of j={msg.j}")
                 continue
             reason = self.assembler.add(msg, stamp)
+            if reason == "duplicate" and self._replaying:
+                continue  # the replay overlaps what came live: expected
             if reason is not None:
                 self.counters.refuse(reason, f"{key}: tick {msg.tick}")
+            elif self._replaying:
+                self.recovery["replayed"] += 1
 
     # --- the loop
     def run(self, bus: Bus, stop: threading.Event, *, on_ready=None) -> bool:
         """Subscribe and collect until the end event (True) or ``stop`` / timeout (False)."""
         cfg = self.config
         sub = bus.subscribe(keys.everything(cfg.run))
+        with contextlib.suppress(Exception):  # informative only (the replay's trim)
+            self._watermark_pub = bus.publisher(keys.events(cfg.run))
+        if cfg.resume:
+            self.resume()
         if on_ready is not None:
             on_ready()
         clock = time.monotonic
@@ -460,7 +606,10 @@ class Recorder:
             if batch:  # the window's samples (module docstring)
                 self.take(batch, time.time())
                 self.decode_some(None)
-            if self.end_seen is not None:
+                self._write_segments()
+            if self.replay_pending:
+                self._take_replay(t0)
+            if self.end_seen is not None and not self.replay_pending:
                 if self.assembler.complete(min(self.assembler.last_state_tick, last_tick)):
                     return True
                 if clock() - self.end_seen > cfg.end_grace_s:
@@ -481,6 +630,69 @@ class Recorder:
                 self.take([s], time.time())
         return False
 
+    # --- durability (module docstring, "Durable recording")
+    def _write_segments(self, *, final: bool = False) -> None:
+        """Write every segment that is ready (all its ticks in, or a segment's worth of ticks
+        after it arrived) and announce the watermark."""
+        a = self.assembler
+        wrote = self.segments.write_ready(a, self.counters, self.max_stamp, final=final)
+        if wrote and self._watermark_pub is not None:
+            k = self.segments.next_tick - 1
+            sc = self.config.scenario
+            ev = wire.EventMsg(tick=k, t=k * sc.dt, source="recorder", kind=RECORDED_EVENT,
+                               detail=f"ticks 0..{k} durable")  # fmt: skip
+            with contextlib.suppress(Exception):
+                self._watermark_pub.put(wire.encode(ev))
+
+    def resume(self) -> None:
+        """A restarted recorder: the durable segments of the folder loaded (ticks, stamps, the
+        counters as of the last one); what came after them is the supervisor's replay."""
+        loaded = self.segments.load(self.assembler)
+        if loaded is not None:
+            n, ticks, counters, max_stamp = loaded
+            self.counters = counters
+            self.max_stamp = max_stamp
+            self.recovery.update(segments_loaded=n, ticks_loaded=ticks)
+        self.recovery["restarts"] = self.segments.bump_restarts()
+        self.replay_pending = True
+        log.info("resumed: %d segments, ticks 0..%d", self.recovery["segments_loaded"],
+                 self.segments.next_tick - 1)  # fmt: skip
+
+    def _take_replay(self, t0: float) -> None:
+        """The supervisor's replay file for this process, once it is there: taken as samples
+        (duplicates of what came live dropped)."""
+        from platoon.tools.replay import read_replay  # noqa: PLC0415
+
+        path = self.segments.replay_path(os.getpid())
+        if not path.exists():
+            if time.monotonic() - t0 > REPLAY_WAIT_S:
+                log.error(
+                    "no replay after %.0f s: the ticks of the outage are filled", REPLAY_WAIT_S
+                )
+                self.replay_pending = False
+            return
+        self.decode_some(None)
+        samples = read_replay(path)
+        self._replaying = True
+        try:
+            self.take(samples, time.time())
+            self.decode_some(None)
+        finally:
+            self._replaying = False
+        self.replay_pending = False
+        log.info(
+            "replay: %d samples, %d entries recovered", len(samples), self.recovery["replayed"]
+        )
+
+    def outcome(self, ended: bool) -> str:
+        """ "finished" (the end event and every tick), else "aborted at tick k" (k: the last
+        tick recorded)."""
+        sc = self.config.scenario
+        m = self.assembler.n_ticks_received()
+        if ended and m == sc.n_ticks + 1:
+            return FINISHED
+        return f"aborted at tick {m - 1}"
+
     # --- the output
     def write(self, *, complete: bool = True) -> dict:
         """Write the run folder; returns its metrics."""
@@ -499,12 +711,13 @@ class Recorder:
         result = DistributedResult(
             stats=stats, recording=rec, initial=_initial_state(sc, arrays), wall_s=wall
         )
-        metrics = write_run_folder(cfg.out, sc, result, plots=cfg.plots and complete)
         sim_s = float(stats.t[-1])
         c = self.counters
-        metrics["distributed"] = {
+        outcome = self.outcome(complete)
+        distributed = {
             "run": cfg.run,
-            "complete": bool(complete and m == sc.n_ticks + 1),
+            "complete": outcome == FINISHED,
+            "outcome": outcome,
             "ticks": m,
             "ticks_expected": sc.n_ticks + 1,
             "wall_s": wall,
@@ -517,14 +730,22 @@ class Recorder:
             "leader_cmds": c.leader_cmds,
             "other_samples": c.other,
             "world": _world_summary(self.end_detail),
+            "segments": self.segments.summary(),
+            "recorder_recovery": self.recovery,
         }
-        world = metrics["distributed"]["world"]
+        world = distributed["world"]
         if world is not None and isinstance(world.get("deadline_misses"), dict):
             # the world's own count is authoritative (events are informative)
-            metrics["distributed"]["deadline_misses"] = sum(
-                int(v) for v in world["deadline_misses"].values()
-            )
-        write_metrics(Path(cfg.out) / "metrics.json", metrics)
+            distributed["deadline_misses"] = sum(int(v) for v in world["deadline_misses"].values())
+        metrics = write_run_folder(
+            cfg.out,
+            sc,
+            result,
+            plots=cfg.plots and complete,
+            outcome=outcome,
+            extra={"distributed": distributed},
+        )
+        self.segments.remove()  # superseded by the folder's files, which are in place
         log.info(
             "wrote %s: %d ticks, real-time factor %s, latency p50 %s ms",
             cfg.out,
@@ -584,6 +805,8 @@ def main(
     """Record one run on ``bus`` (and serve its last-value cache); 0 once the run folder is
     written after the end event, 1 if stopped or timed out before it (what arrived is written)."""
     stop = stop or threading.Event()
+    Path(config.out).mkdir(parents=True, exist_ok=True)
+    mark_status(config.out, complete=False, outcome="recording")
     rec = Recorder(config)
     if serve_cache:
         rec.cache = LastValues(bus, config.run)
@@ -592,8 +815,16 @@ def main(
     if rec.assembler.n_ticks_received() == 0:
         log.error("nothing recorded (no UAV state arrived)")
         return 1
+    ignore_stop_signals_if_main()  # a second signal must not cut the folder's write short
     rec.write(complete=ended)
     return 0 if ended else 1
+
+
+def ignore_stop_signals_if_main() -> None:
+    """common.stopping.ignore_stop_signals, where it can be (the main thread: not in tests that
+    run the recorder in a thread)."""
+    if threading.current_thread() is threading.main_thread():
+        ignore_stop_signals()
 
 
 def _announce_ready(ready_file: Path | None) -> None:
@@ -624,6 +855,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-file", help="file touched once subscribed (container health check)")
     p.add_argument("--timeout", type=float, help="give up after this many seconds without end")
     p.add_argument("--end-grace", type=float, default=2.0, help="seconds to wait after end")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="a restarted recorder: load the folder's durable segments and take the "
+        "supervisor's replay of what came after them",
+    )
+    p.add_argument(
+        "--segment-s",
+        type=float,
+        default=SEGMENT_S,
+        help=f"simulated seconds per durable segment (default {SEGMENT_S:g})",
+    )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -682,6 +925,8 @@ def cli(argv: list[str] | None = None) -> int:
         end_grace_s=args.end_grace,
         ready_file=Path(args.ready_file) if args.ready_file else None,
         timeout_s=args.timeout,
+        resume=args.resume,
+        segment_s=args.segment_s,
     )
     with ZenohBus(args.connect, open_timeout=30.0) as bus:
         return main(config, bus, stop, serve_cache=args.serve_cache)

@@ -62,6 +62,11 @@ def add_run_arguments(p) -> None:
     )
     p.add_argument("--out", help="run folder (default: runs/<name>-dist-<timestamp>)")
     p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="clear a non-empty --out first (without it a non-empty folder is refused)",
+    )
+    p.add_argument(
         "--connect", metavar="ENDPOINT", help="join this Zenoh router instead of starting one"
     )
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -123,6 +128,7 @@ def config_from_args(args) -> RunConfig:
         pin=not args.no_pin,
         web=args.web,
         operator=args.operator,
+        overwrite=args.overwrite,
     )
 
 

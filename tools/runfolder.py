@@ -4,22 +4,40 @@ config.toml         the fully resolved scenario (loadable by ``platoon sim``)
 initial_state.npz   every VNF's and UAV's initial state (scenario key ``initial.file``)
 timeseries.parquet  one row per recorded tick and UAV (tools/timeseries.py)
 metrics.json        windowed formation/tracking errors and run figures (tools/metrics.py); with
-                    faults also a ``faults`` section (:func:`fault_metrics`)
+                    faults also a ``faults`` section (:func:`fault_metrics`); ``run_status``:
+                    whether the run finished, and how (``"finished"``, ``"aborted at tick k"``)
 faults.toml         the faults file of the run, copied as given (runs with ``--faults`` only)
 h.png, e.png, v_side.png, trajectory.png, states.png   (tools/plots.py)
+status.json         the completion marker, written last (:func:`mark_status`)
+
+Durability: every file is written to a temporary name in the folder, fsynced and renamed over
+its name (:func:`write_atomic`), so a file of the folder is either absent, its previous version
+or whole. ``status.json`` is written first with ``complete`` false (the run is being recorded)
+and rewritten once the other files are in place with ``complete``, the ``outcome`` and the size
+and SHA-256 of every file: a folder whose marker is missing, says incomplete, or whose files do
+not match it is incomplete (:func:`folder_problems`), and the tools that read a run folder
+refuse or warn on it (:func:`require_complete`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
+import os
 import shutil
+import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from platoon.model.scenario import Scenario, scenario_to_toml
-from platoon.model.tick import FaultCounters, save_initial_state
-from platoon.tools.metrics import compute_metrics, write_metrics
-from platoon.tools.plots import plot_run
-from platoon.tools.simulation import SimResult
+from platoon.tools.metrics import compute_metrics, metrics_text
 from platoon.tools.timeseries import write_timeseries
+
+if TYPE_CHECKING:  # the run model and the plots bring scipy and matplotlib: imported where used
+    from platoon.model.tick import FaultCounters
+    from platoon.tools.simulation import SimResult
 
 
 def fault_metrics(counters: FaultCounters) -> dict:
@@ -39,6 +57,196 @@ def fault_metrics(counters: FaultCounters) -> dict:
     }
 
 
+STATUS = "status.json"
+SEGMENTS = "segments"  # the recorder's durable segments while a run goes (tools/recorder.py)
+FINISHED = "finished"
+OPEN = ("recording", "writing")  # outcomes of a folder still being written (no file list)
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked (non-empty ``--out``, an incomplete folder)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Atomic files
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path beside ``path`` (same suffix: writers that pick the format by it still
+    do) to write; on success it is fsynced and renamed over ``path``, the folder fsynced; on an
+    error it is removed and ``path`` left as it was."""
+    path = Path(path)
+    fd, name = tempfile.mkstemp(prefix=f".tmp-{path.stem}-", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    os.chmod(tmp, 0o644)  # as open() would make it (mkstemp's is 0o600)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
+    """Write ``data`` (str: UTF-8) to ``path`` atomically (:func:`atomic_path`)."""
+    raw = data.encode("utf-8") if isinstance(data, str) else data
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(raw)
+
+
+def write_with(path: str | os.PathLike, writer: Callable[[Path], object]) -> None:
+    """``writer(tmp)`` writes the file at a temporary path, then it is renamed to ``path``."""
+    with atomic_path(path) as tmp:
+        writer(tmp)
+
+
+def write_json(path: str | os.PathLike, doc: dict) -> None:
+    """A JSON document (pretty, no NaN: tools.metrics.metrics_text) written atomically."""
+    write_atomic(path, metrics_text(doc))
+
+
+# ---------------------------------------------------------------------------------------------
+# The completion marker
+
+
+def _digest(path: Path) -> dict:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"bytes": path.stat().st_size, "sha256": h.hexdigest()}
+
+
+def _listed(out: Path) -> list[Path]:
+    """The files the marker vouches for: the folder's files but the marker, temporary files,
+    the logs and processes.json (the supervisor's own records, each written atomically)."""
+    skip = {STATUS, "processes.json"}
+    return sorted(
+        p
+        for p in out.iterdir()
+        if p.is_file() and p.name not in skip and not p.name.startswith(".tmp-")
+    )
+
+
+def mark_status(out: str | os.PathLike, *, complete: bool, outcome: str, **extra) -> dict:
+    """Write ``status.json``: ``complete`` (the run finished and every file is written),
+    ``outcome`` ("finished", "aborted at tick k"; "recording", "writing" while open), and for
+    a closed folder the size and SHA-256 of each file. Returns the document."""
+    out = Path(out)
+    doc: dict = {"complete": bool(complete), "outcome": outcome, **extra}
+    if outcome not in OPEN:
+        doc["files"] = {p.name: _digest(p) for p in _listed(out)}
+    write_json(out / STATUS, doc)
+    return doc
+
+
+def read_status(out: str | os.PathLike) -> dict | None:
+    """The folder's ``status.json`` (None if it has none or it is unreadable)."""
+    try:
+        doc = json.loads((Path(out) / STATUS).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def folder_problems(out: str | os.PathLike) -> list[str]:
+    """Why the run folder ``out`` is not a complete run (empty: it is): no marker, a marker
+    that says incomplete, a listed file missing, truncated or changed."""
+    out = Path(out)
+    doc = read_status(out)
+    if doc is None:
+        return [f"{out}: no {STATUS} (a run folder being written, killed, or of an old version)"]
+    problems = []
+    if not doc.get("complete"):
+        problems.append(f"{out}: incomplete run ({doc.get('outcome', 'no outcome')})")
+    for name, want in (doc.get("files") or {}).items():
+        p = out / name
+        if not p.exists():
+            problems.append(f"{out}: {name} is missing")
+        elif _digest(p) != want:
+            problems.append(f"{out}: {name} differs from {STATUS} (truncated or rewritten)")
+    return problems
+
+
+def require_complete(out: str | os.PathLike, *, what: str, warn: Callable[[str], None] | None):
+    """Refuse (RunFolderError) a run folder that is not complete, or with ``warn`` only report
+    each problem through it; ``what`` names the tool."""
+    problems = folder_problems(out)
+    if problems and warn is None:
+        raise RunFolderError(f"{what}: {problems[0]}")
+    for p in problems:
+        if warn is not None:
+            warn(f"{what}: warning: {p}")
+
+
+def update_json(out: str | os.PathLike, name: str, change: Callable[[dict], None]) -> None:
+    """Rewrite the JSON file ``name`` of a run folder (``change`` edits the document in place),
+    atomically, and its entry in the marker, so that a closed folder stays verifiable."""
+    out = Path(out)
+    path = out / name
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    change(doc)
+    write_json(path, doc)
+    status = read_status(out)
+    if status is not None and "files" in status:
+        status["files"][name] = _digest(path)
+        write_json(out / STATUS, status)
+
+
+# ---------------------------------------------------------------------------------------------
+# The folder of a new run
+
+
+def prepare_out(out: str | os.PathLike, *, overwrite: bool = False, resume: bool = False) -> Path:
+    """The folder a new run writes: created if absent; a non-empty one is refused
+    (RunFolderError) unless ``overwrite`` (its contents removed first) or ``resume`` (kept:
+    what resumes there knows what it finds)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if resume:
+            return out
+        if not overwrite:
+            raise RunFolderError(
+                f"--out {out}: the folder is not empty (a previous run's files); "
+                "--overwrite clears it first, or choose another folder"
+            )
+        for p in out.iterdir():
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def write_plots(out: Path, recording, stats) -> None:
+    """The PNG plots (tools/plots.py), each written to a temporary name and renamed."""
+    from platoon.tools.plots import plot_run  # noqa: PLC0415 (matplotlib)
+
+    with tempfile.TemporaryDirectory(prefix=".tmp-plots-", dir=out) as tmp:
+        plot_run(recording, stats, Path(tmp))
+        for png in sorted(Path(tmp).iterdir()):
+            with open(png, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(png, out / png.name)
+    _fsync_dir(out)
+
+
 def write_run_folder(
     out: Path,
     scenario: Scenario,
@@ -47,22 +255,33 @@ def write_run_folder(
     plots: bool = True,
     faults_path: Path | None = None,
     fault_counters: FaultCounters | None = None,
+    outcome: str = FINISHED,
+    extra: dict | None = None,
 ) -> dict:
-    """Write every output of a finished run into ``out`` (created); returns the metrics.
+    """Write every output of a run into ``out`` (created), each file atomically, then the
+    marker (status.json, complete iff ``outcome`` is "finished"); returns the metrics.
     ``faults_path``: the run's faults file, copied as faults.toml; ``fault_counters`` (the
-    simulation's ``result.final.counters``): the ``faults`` section of metrics.json."""
+    simulation's ``result.final.counters``): the ``faults`` section of metrics.json; ``extra``:
+    more sections of metrics.json (the recorder's ``distributed``)."""
+    from platoon.model.tick import save_initial_state  # noqa: PLC0415 (scipy)
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(scenario_to_toml(scenario))
+    complete = outcome == FINISHED
+    mark_status(out, complete=False, outcome="writing")
+    write_atomic(out / "config.toml", scenario_to_toml(scenario))
     if faults_path is not None:
-        shutil.copyfile(faults_path, out / "faults.toml")
-    save_initial_state(out / "initial_state.npz", result.initial)
+        write_atomic(out / "faults.toml", Path(faults_path).read_bytes())
+    write_with(out / "initial_state.npz", lambda tmp: save_initial_state(tmp, result.initial))
+    if result.recording is not None:
+        write_with(out / "timeseries.parquet", lambda tmp: write_timeseries(tmp, result.recording))
+        if plots:
+            write_plots(out, result.recording, result.stats)
     metrics = compute_metrics(result.stats, duration=scenario.duration, wall_s=result.wall_s)
     if fault_counters is not None:
         metrics["faults"] = fault_metrics(fault_counters)
-    write_metrics(out / "metrics.json", metrics)
-    if result.recording is not None:
-        write_timeseries(out / "timeseries.parquet", result.recording)
-        if plots:
-            plot_run(result.recording, result.stats, out)
+    metrics.update(extra or {})
+    metrics["run_status"] = {"complete": complete, "outcome": outcome}
+    write_json(out / "metrics.json", metrics)
+    mark_status(out, complete=complete, outcome=outcome)
     return metrics

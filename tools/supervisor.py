@@ -52,7 +52,6 @@ import logging
 import os
 import re
 import secrets
-import shutil
 import signal
 import sys
 import time
@@ -84,6 +83,14 @@ from platoon.tools.processes import (
     prepare_kernel,
     role_names,
     wait_ready,
+)
+from platoon.tools.replay import ReplayBuffer, write_replay
+from platoon.tools.runfolder import (
+    SEGMENTS,
+    prepare_out,
+    update_json,
+    write_atomic,
+    write_json,
 )
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
@@ -124,6 +131,7 @@ class RunConfig:
     pin: bool = True  # each role on one CPU, spread round-robin (module docstring, "CPUs")
     web: bool = False  # the monitor serves the web viewer on 127.0.0.1
     operator: str = "script"  # script | trace:FILE | keyboard | gamepad
+    overwrite: bool = False  # a non-empty --out is cleared first (else refused)
 
 
 def make_run_id(name: str) -> str:
@@ -177,6 +185,7 @@ class Supervisor:
         self.status = "starting"
         self.result: dict[str, Any] = {}
         self._cpus = sorted(os.sched_getaffinity(0)) if config.pin else []
+        self.replay: ReplayBuffer | None = None  # for a restarted recorder (tools/replay.py)
         self._spawned = 0
 
     # --- the processes
@@ -209,7 +218,7 @@ class Supervisor:
         plots = () if self.config.plots else ("--no-plots",)
         argv = ("platoon.tools.recorder", *self._common(), "--out", str(self.out),
                 "--serve-cache", *plots, *self._level())  # fmt: skip
-        return ProcessSpec(role="recorder", argv=argv)
+        return ProcessSpec(role="recorder", argv=argv, rejoin_argv=("--resume",))
 
     def _monitor_spec(self) -> ProcessSpec:
         web = ("--web",) if self.config.web else ()
@@ -251,7 +260,7 @@ class Supervisor:
 
     # --- the run
     def run(self) -> int:
-        self.out.mkdir(parents=True, exist_ok=True)
+        prepare_out(self.out, overwrite=self.config.overwrite)  # RunFolderError: not empty
         self.log_dir.mkdir(parents=True, exist_ok=True)
         handler = logging.FileHandler(self.log_dir / "supervisor.log", encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
@@ -357,6 +366,8 @@ class Supervisor:
             self._progress(bar)
             self._events()
             self._process_faults()
+            if self.replay is not None:
+                self.replay.pump()
             why = self._round(bar, restarter)
             if why is not None or self.status == "done":
                 return why
@@ -373,6 +384,8 @@ class Supervisor:
             return f"the router exited {rc}"
         assert self.recorder is not None
         rc = self.recorder.poll()
+        if rc is not None and rc != 0 and self._restart_recorder(rc):
+            return None
         if rc is not None:
             if self.world_done_at is None:
                 return f"the recorder exited {rc} before the world ended"
@@ -404,6 +417,27 @@ class Supervisor:
         bar.update(bar.total - bar.n)
         log.info("the world ended; waiting for the recorder")
         return None
+
+    def _restart_recorder(self, code: int) -> bool:
+        """The recorder failed: start it again with --resume (its durable segments), and once
+        it is subscribed hand it the replay of what it missed (tools/replay.py). False if the
+        restart limit is reached or it does not come up."""
+        rec, replay = self.recorder, self.replay
+        limit = self.config.restart.max_restarts
+        if rec is None or replay is None or len(rec.restarts) >= limit:
+            return False
+        log.warning("the recorder exited %d: restart %d (--resume)", code, len(rec.restarts) + 1)
+        rec.restarts.append({"after_exit": code, "delay_s": 0.0, "pid": None})
+        rec.start(rejoin=True)
+        rec.restarts[-1]["pid"] = rec.pid
+        rec.restarts[-1]["at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        if self._not_up(rec, ROLE_READY_S):
+            return False
+        n = write_replay(self.out / SEGMENTS / f"replay-{rec.pid}.bin", replay.samples())
+        log.info("recorder restarted (pid %s), replay of %d bytes, %d samples overflowed",
+                 rec.pid, n, replay.overflowed)  # fmt: skip
+        self._publish_event("restart", f"recorder exited {code}; restarted, pid {rec.pid}")
+        return True
 
     def _restart_failed(self, restarter: Restarter) -> None:
         restartable = [p for p in (self.leader, *self.agents, self.monitor) if p is not None]
@@ -549,10 +583,14 @@ class Supervisor:
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
         self._events_sub = self.bus.subscribe(keys.events(self.run_id))
         self._events_pub = self.bus.publisher(keys.events(self.run_id))
+        self.replay = ReplayBuffer(self.bus, self.run_id)
         self.bus.liveliness_token(keys.alive(self.run_id, "supervisor"))
 
     def _close_bus(self) -> None:
         bus, self.bus = self.bus, None
+        if self.replay is not None:
+            self.replay.close()
+            self.replay = None
         self._tick_sub = self._events_pub = self._events_sub = None
         if bus is not None:
             bus.close()
@@ -568,19 +606,16 @@ class Supervisor:
         path, mon = self.out / "metrics.json", self.out / "monitor.json"
         if not (path.exists() and mon.exists()):
             return
-        metrics = json.loads(path.read_text())
-        metrics["monitor"] = json.loads(mon.read_text())
-        path.write_text(json.dumps(metrics, indent=2) + "\n")
+        monitor = json.loads(mon.read_text())
+        update_json(self.out, "metrics.json", lambda m: m.update(monitor=monitor))
 
     def _write_fault_log(self) -> None:
         if self.faults_path is None:
             return
-        shutil.copyfile(self.faults_path, self.out / "faults.toml")
-        path = self.out / "metrics.json"
-        if path.exists():
-            metrics = json.loads(path.read_text())
-            metrics["process_faults"] = self.process_faults.log
-            path.write_text(json.dumps(metrics, indent=2) + "\n")
+        write_atomic(self.out / "faults.toml", Path(self.faults_path).read_bytes())
+        if (self.out / "metrics.json").exists():
+            log_ = self.process_faults.log
+            update_json(self.out, "metrics.json", lambda m: m.update(process_faults=log_))
 
     def _write_processes(self, code_hint: int | None) -> None:
         if not self.out.exists():
@@ -600,7 +635,7 @@ class Supervisor:
             "restart_policy": asdict(self.config.restart),
             "processes": [p.summary() for p in self.group.procs],
         }
-        (self.out / "processes.json").write_text(json.dumps(doc, indent=2) + "\n")
+        write_json(self.out / "processes.json", doc)
 
 
 def run_supervised(config: RunConfig) -> tuple[int, Supervisor]:

@@ -94,7 +94,7 @@ from platoon.model.scenario import (
 from platoon.model.tick import make_context
 from platoon.tools.metrics import compute_metrics
 from platoon.tools.run_cli import add_run_arguments, config_from_args
-from platoon.tools.runfolder import fault_metrics
+from platoon.tools.runfolder import fault_metrics, folder_problems
 from platoon.tools.simulation import run as simulate
 from platoon.tools.supervisor import default_out, run_supervised
 from tqdm import tqdm
@@ -344,6 +344,7 @@ def _run_distributed(job: Job) -> dict:
     parser = argparse.ArgumentParser()
     add_run_arguments(parser)
     argv = [job.scenario, "--out", str(out), "--faults", str(faults_path), "--no-plots", "-q"]
+    argv.append("--overwrite")  # the job's own folder: what a previous attempt left goes
     for o in job.overrides:
         argv += ["--set", o]
     args = parser.parse_args(argv)
@@ -351,6 +352,9 @@ def _run_distributed(job: Job) -> dict:
     path = out / "metrics.json"
     if not path.exists():
         raise RuntimeError(f"the distributed run exited with status {code} and no metrics.json")
+    problems = folder_problems(out)  # tools/runfolder.py: marked complete, files intact
+    if problems:
+        raise RuntimeError(f"the distributed run exited with status {code}: {problems[0]}")
     metrics = json.loads(path.read_text())
     if code not in (0, 1) or (code == 1 and not metrics.get("diverged")):
         raise RuntimeError(f"the distributed run exited with status {code} (see {out}/logs)")
