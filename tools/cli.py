@@ -17,7 +17,13 @@ from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
 from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
-from platoon.tools.runfolder import write_run_folder
+from platoon.tools.runfolder import (
+    RunFolderError,
+    prepare_out,
+    refresh_marker,
+    require_complete,
+    write_run_folder,
+)
 from platoon.tools.simulation import run
 from platoon.tools.supervisor import default_out
 from platoon.tools.sweep import build_parser as sweep_parser
@@ -40,7 +46,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
             "by 'platoon run' only; the simulation runs the link faults",
             file=sys.stderr,
         )
+    if Path(args.scenario).name == "config.toml":  # a run folder's config: is that run whole?
+        require_complete(Path(args.scenario).parent, what="platoon sim", warn=_warn)
     out = Path(args.out) if args.out else default_out(scenario.name)
+    try:
+        prepare_out(out, overwrite=args.overwrite)
+    except RunFolderError as err:
+        print(f"platoon sim: {err}", file=sys.stderr)
+        return 2
     n_ticks = scenario.n_ticks
     with tqdm(
         total=n_ticks + 1,
@@ -69,6 +82,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from platoon.tools.rrd_export import write_rrd  # noqa: PLC0415
 
         rrd = write_rrd(out / "sim.rrd", result.recording, result.stats, name=out.name)
+        refresh_marker(out, rrd.name)
         print(f"recording: {rrd}")
     print(
         f"diverged={metrics['diverged']}  real-time factor {metrics['real_time_factor']:.1f}x  "
@@ -82,6 +96,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
     return 1 if metrics["diverged"] else 0
+
+
+def _warn(text: str) -> None:
+    print(text, file=sys.stderr)
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -116,6 +134,11 @@ def _add_sim(sub) -> None:
         "its effect summarised under 'faults' in metrics.json",
     )
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    s.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="clear a non-empty --out first (without it a non-empty folder is refused)",
+    )
     s.add_argument(
         "--rrd", action="store_true", help="also write sim.rrd, the Rerun recording (rerun sim.rrd)"
     )

@@ -19,6 +19,7 @@ import numpy as np
 from platoon.monitor.dashboard import Dashboard, Poses, TickSeries, camera, recording_id
 from platoon.monitor.quantities import TickFigures
 from platoon.tools.recording import Recording, TickStats
+from platoon.tools.runfolder import atomic_path
 
 CHUNK_ROWS = 1000  # rows per record batch
 
@@ -47,14 +48,17 @@ def write_rrd(
     stride = max(1, round(pose_every / every))  # recorded rows between poses
     l_guess = rec.vnf_p[0, :-1] - rec.vnf_p[0, 1:]  # the camera only: the platoon's extent
     eye = camera(l_guess, float(-rec.vnf_p[0, 0, 2]))
-    with Dashboard(
-        n_uavs=n,
-        path=path,
-        rec_id=recording_id("sim", name),
-        name=f"sim {name}",
-        eye=eye,
-        trail_points=max(2, round(3.0 / (dt * every * stride))),
-    ) as dash:
+    with (
+        atomic_path(path) as tmp,
+        Dashboard(  # written whole or not at all (tools/runfolder.py)
+            n_uavs=n,
+            path=tmp,
+            rec_id=recording_id("sim", name),
+            name=f"sim {name}",
+            eye=eye,
+            trail_points=max(2, round(3.0 / (dt * every * stride))),
+        ) as dash,
+    ):
         dash.setup()
         for lo in range(0, rec.n_rows, CHUNK_ROWS):
             sl = slice(lo, min(lo + CHUNK_ROWS, rec.n_rows))

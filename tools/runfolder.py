@@ -162,6 +162,10 @@ def read_status(out: str | os.PathLike) -> dict | None:
     return doc if isinstance(doc, dict) else None
 
 
+def _plain(entry: dict) -> dict:
+    return {k: v for k, v in entry.items() if k != "previous"}
+
+
 def folder_problems(out: str | os.PathLike) -> list[str]:
     """Why the run folder ``out`` is not a complete run (empty: it is): no marker, a marker
     that says incomplete, a listed file missing, truncated or changed."""
@@ -176,7 +180,7 @@ def folder_problems(out: str | os.PathLike) -> list[str]:
         p = out / name
         if not p.exists():
             problems.append(f"{out}: {name} is missing")
-        elif _digest(p) != want:
+        elif _digest(p) not in (_plain(want), want.get("previous")):
             problems.append(f"{out}: {name} differs from {STATUS} (truncated or rewritten)")
     return problems
 
@@ -194,15 +198,32 @@ def require_complete(out: str | os.PathLike, *, what: str, warn: Callable[[str],
 
 def update_json(out: str | os.PathLike, name: str, change: Callable[[dict], None]) -> None:
     """Rewrite the JSON file ``name`` of a run folder (``change`` edits the document in place),
-    atomically, and its entry in the marker, so that a closed folder stays verifiable."""
+    atomically, keeping a closed marker true at every instant: first the marker accepts the
+    old and the new version, then the file is replaced, then the marker names the new one."""
     out = Path(out)
     path = out / name
     doc = json.loads(path.read_text(encoding="utf-8"))
     change(doc)
-    write_json(path, doc)
+    raw = metrics_text(doc).encode("utf-8")
+    new = {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()}
+    status = read_status(out)
+    closed = status is not None and "files" in status
+    if closed:
+        status["files"][name] = {**new, "previous": _digest(path)}  # type: ignore[index]
+        write_json(out / STATUS, status)  # type: ignore[arg-type]
+    write_atomic(path, raw)
+    if closed:
+        status["files"][name] = new  # type: ignore[index]
+        write_json(out / STATUS, status)  # type: ignore[arg-type]
+
+
+def refresh_marker(out: str | os.PathLike, name: str) -> None:
+    """The closed marker of ``out`` vouches for the file ``name`` as it is now (a file added
+    or rewritten after the marker: the supervisor's merges, ``platoon sim --rrd``)."""
+    out = Path(out)
     status = read_status(out)
     if status is not None and "files" in status:
-        status["files"][name] = _digest(path)
+        status["files"][name] = _digest(out / name)
         write_json(out / STATUS, status)
 
 

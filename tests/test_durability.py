@@ -1,0 +1,286 @@
+"""Nothing lost (issue 15, items 1-3 and 7): a recorder that may crash, a world that may die, a run
+folder written atomically and marked, no silent reuse of ``--out``, true process times.
+
+The real runs are small (3 agents, 6 s of flight at pace max, no monitor, no plots): the segments
+are 2 s of simulated time (200 ticks), so a kill at 40 % lands after one durable segment and the
+restarted recorder needs both its segment and the supervisor's replay.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pickle
+import random
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from platoon.model.scenario import load_scenario
+from platoon.tools.check_sim import compare_recordings
+from platoon.tools.runfolder import RunFolderError, folder_problems, prepare_out, read_status
+from platoon.tools.simulation import run as simulate
+from platoon.tools.timeseries import read_timeseries
+
+from tests.test_supervisor import _pid_of, finish, kill_leftovers, platoon, wait_world_tick
+
+ROOT = Path(__file__).resolve().parents[1]
+DURATION = 6.0
+SEGMENT_TICKS = 200  # tools/recorder.SEGMENT_S / dt
+RUN_ARGS = ("--agents", "3", "--set", f"duration={DURATION:g}", "-q", "--no-plots", "--no-monitor")
+
+
+def _small():
+    return load_scenario("paper", ["n_uavs=3", f"duration={DURATION:g}"])
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_a_killed_recorder_is_restarted_and_loses_no_tick(tmp_path):
+    """kill -9 of the recorder at 40 % of a real run: restarted with --resume, and the final
+    time series has every tick, equal to the in-process simulation (which a clean run equals,
+    test_supervisor.test_run_matches_the_simulation) to 1e-9."""
+    out, run_id = tmp_path / "run", f"krec-{os.getpid()}"
+    proc = platoon("run", "paper", *RUN_ARGS, "--out", str(out), "--run-id", run_id,
+                   "--check-against-sim")  # fmt: skip
+    try:
+        wait_world_tick(proc, run_id, int(0.4 * DURATION * 100))
+        recorder = _pid_of(run_id, "tools.recorder")
+        os.kill(recorder, signal.SIGKILL)
+        code, stdout, stderr = finish(proc, 120)
+    finally:
+        leftovers = kill_leftovers(out)
+    assert code == 0, f"{stdout}\n{stderr[-4000:]}"
+    assert leftovers == []
+    metrics = json.loads((out / "metrics.json").read_text())
+    chk = metrics["check_against_sim"]
+    assert chk["passed"] and chk["max_abs_diff"] <= 1e-9, chk
+    assert chk["ticks_compared"] == int(DURATION * 100) + 1 == chk["ticks_simulation"]
+    d = metrics["distributed"]
+    assert d["outcome"] == "finished" and sum(d["filled"].values()) == 0, d["filled"]
+    assert d["recorder_recovery"]["restarts"] == 1
+    assert d["recorder_recovery"]["segments_loaded"] >= 1  # the kill came after a segment
+    assert folder_problems(out) == []
+    assert not (out / "segments").exists()  # superseded once the folder is complete
+    doc = json.loads((out / "processes.json").read_text())
+    rec = next(p for p in doc["processes"] if p["role"] == "recorder")
+    assert rec["exits"][0]["code"] == -9 and len(rec["restarts"]) == 1
+    assert rec["pids"][0] == recorder
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_a_killed_world_leaves_every_tick_so_far_marked_aborted(tmp_path):
+    """kill -9 of the world at 50 %: the folder holds every tick up to the kill (at most one
+    segment less), equal to the simulation, and says "aborted at tick k"."""
+    out, run_id = tmp_path / "run", f"kworld-{os.getpid()}"
+    proc = platoon("run", "paper", *RUN_ARGS, "--out", str(out), "--run-id", run_id)
+    k_kill = int(0.5 * DURATION * 100)
+    try:
+        wait_world_tick(proc, run_id, k_kill)
+        os.kill(_pid_of(run_id, "world"), signal.SIGKILL)
+        code, stdout, stderr = finish(proc, 120)
+    finally:
+        leftovers = kill_leftovers(out)
+    assert code == 1, f"{stdout}\n{stderr[-4000:]}"
+    assert leftovers == []
+    metrics = json.loads((out / "metrics.json").read_text())
+    k = metrics["distributed"]["ticks"] - 1
+    assert k >= k_kill - SEGMENT_TICKS
+    assert metrics["run_status"] == {"complete": False, "outcome": f"aborted at tick {k}"}
+    status = read_status(out)
+    assert status is not None and status["complete"] is False
+    assert status["outcome"] == f"aborted at tick {k}"
+    rec = read_timeseries(out / "timeseries.parquet")
+    assert rec.tick.tolist() == list(range(k + 1))
+    ref = simulate(_small(), record=True, stop_on_divergence=False).recording
+    cmp = compare_recordings(rec, ref)
+    assert cmp["ticks_compared"] == k + 1 and cmp["max_abs_diff"] <= 1e-9, cmp
+    assert folder_problems(out)  # incomplete, and said so
+    doc = json.loads((out / "processes.json").read_text())
+    world = next(p for p in doc["processes"] if p["role"] == "world")
+    assert world["exit_code"] == -9
+
+
+def test_out_reuse_is_refused_and_overwrite_clears(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")
+    (out / "logs").mkdir()
+    (out / "logs" / "world.log").write_text("old")
+    with pytest.raises(RunFolderError, match="not empty.*--overwrite"):
+        prepare_out(out)
+    assert (out / "metrics.json").exists()
+    prepare_out(out, overwrite=True)
+    assert list(out.iterdir()) == []
+    prepare_out(tmp_path / "new" / "run")  # created, with its parents
+    assert (tmp_path / "new" / "run").is_dir()
+    (out / "x").write_text("kept")
+    assert prepare_out(out, resume=True) == out and (out / "x").exists()
+
+
+@pytest.mark.parametrize("command", ["sim", "run"])
+def test_the_cli_refuses_a_non_empty_out_with_exit_2(command, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text('{"old": true}')
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools",
+            command,
+            "paper",
+            "--set",
+            "duration=0.05",
+            "--set",
+            "n_uavs=2",
+            "--out",
+            str(out),
+            "-q",
+            "--no-plots",
+        ],  # fmt: skip
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert p.returncode == 2, p.stderr
+    assert "not empty" in p.stderr and "--overwrite" in p.stderr
+    assert "Traceback" not in p.stderr
+    assert json.loads((out / "metrics.json").read_text()) == {"old": True}
+
+
+def test_sim_overwrite_clears_and_writes_a_marked_folder(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "stale.txt").write_text("a previous run's")
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools",
+            "sim",
+            "paper",
+            "--set",
+            "duration=0.05",
+            "--set",
+            "n_uavs=2",
+            "--out",
+            str(out),
+            "-q",
+            "--no-plots",
+            "--overwrite",
+        ],  # fmt: skip
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert p.returncode == 0, p.stderr
+    assert not (out / "stale.txt").exists()
+    assert folder_problems(out) == []
+    assert read_status(out)["outcome"] == "finished"  # type: ignore[index]
+
+
+# ---------------------------------------------------------------------------------------------
+# SIGKILL at random points of the final write
+
+WRITER = textwrap.dedent(
+    """
+    import os, pickle, sys, time
+    from pathlib import Path
+    from platoon.model.tick import save_initial_state  # noqa: F401 (loaded before the forks)
+    from platoon.tools.runfolder import mark_status, update_json, write_json, write_run_folder
+    scenario, result = pickle.loads(Path(sys.argv[1]).read_bytes())
+    print("LOADED", flush=True)
+    for line in sys.stdin:  # one forked writer per folder: no import per kill
+        out = Path(line.strip())
+        pid = os.fork()
+        if pid == 0:
+            out.mkdir(parents=True, exist_ok=True)
+            mark_status(out, complete=False, outcome="recording")  # as the recorder's start
+            print("WRITING", os.getpid(), flush=True)
+            t0 = time.perf_counter()
+            write_run_folder(out, scenario, result, plots=False)  # the recorder's final write
+            update_json(out, "metrics.json", lambda m: m.update(monitor={"lag": 0}))  # supervisor
+            write_json(out / "processes.json", {"processes": []})
+            print("DONE", time.perf_counter() - t0, flush=True)
+            os._exit(0)
+        os.waitpid(pid, 0)
+        print("REAPED", flush=True)
+    """
+)
+
+
+def _check_folder(out: Path) -> str:
+    """ "complete" or "incomplete"; fails on a folder that is neither honestly."""
+    status = read_status(out)
+    assert status is not None, f"{out}: no readable status.json"
+    if not status["complete"]:
+        return "incomplete"
+    assert folder_problems(out) == [], folder_problems(out)
+    for p in out.iterdir():
+        if p.is_file():
+            assert p.stat().st_size > 0, f"{p}: 0 bytes in a complete folder"
+    json.loads((out / "metrics.json").read_text())
+    read_timeseries(out / "timeseries.parquet")
+    with np.load(out / "initial_state.npz") as z:
+        assert "uav_R" in z
+    return "complete"
+
+
+@pytest.mark.integration
+def test_a_kill_during_the_final_write_never_leaves_an_unmarked_broken_folder(tmp_path):
+    """SIGKILL of the writing process at 20 random points of the final write (the recorder's
+    write_run_folder, then the supervisor's metrics merge and processes.json): each folder is
+    complete and verifiable, or marked incomplete."""
+    sc = load_scenario("paper", ["n_uavs=5", "duration=2"])
+    blob = tmp_path / "result.pickle"
+    blob.write_bytes(pickle.dumps((sc, simulate(sc))))
+    zygote = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(blob)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    assert zygote.stdin is not None and zygote.stdout is not None
+    lines = zygote.stdout
+
+    def write(out: Path, kill_after: float | None) -> list[str]:
+        zygote.stdin.write(f"{out}\n")  # type: ignore[union-attr]
+        zygote.stdin.flush()  # type: ignore[union-attr]
+        writing = lines.readline().split()
+        assert writing[0] == "WRITING", writing
+        if kill_after is not None:
+            time.sleep(kill_after)  # the kill point, not a synchronisation
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(writing[1]), signal.SIGKILL)
+        got = []
+        while (line := lines.readline().strip()) != "REAPED":
+            got.append(line)
+        return got
+
+    try:
+        assert lines.readline().strip() == "LOADED"
+        done = write(tmp_path / "probe", None)  # how long an unkilled write takes
+        write_s = float(done[0].split()[1])
+        assert _check_folder(tmp_path / "probe") == "complete"
+        rng = random.Random(15)
+        seen = []
+        for i in range(20):
+            out = tmp_path / f"run{i}"
+            write(out, rng.uniform(0.0, 1.2 * write_s))
+            seen.append(_check_folder(out))
+    finally:
+        zygote.stdin.close()
+        zygote.wait(30)
+        lines.close()
+    assert "incomplete" in seen  # the kills did land inside the write
