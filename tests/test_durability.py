@@ -28,7 +28,14 @@ from platoon.tools.runfolder import RunFolderError, folder_problems, prepare_out
 from platoon.tools.simulation import run as simulate
 from platoon.tools.timeseries import read_timeseries
 
-from tests.test_supervisor import _pid_of, finish, kill_leftovers, platoon, wait_world_tick
+from tests.test_supervisor import (
+    _pid_of,
+    finish,
+    kill_leftovers,
+    platoon,
+    wait_world_running,
+    wait_world_tick,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION = 6.0
@@ -50,6 +57,7 @@ def test_a_killed_recorder_is_restarted_and_loses_no_tick(tmp_path):
     proc = platoon("run", "paper", *RUN_ARGS, "--out", str(out), "--run-id", run_id,
                    "--check-against-sim")  # fmt: skip
     try:
+        wait_world_running(proc, out)
         wait_world_tick(proc, run_id, int(0.4 * DURATION * 100))
         recorder = _pid_of(run_id, "tools.recorder")
         os.kill(recorder, signal.SIGKILL)
@@ -83,6 +91,7 @@ def test_a_killed_world_leaves_every_tick_so_far_marked_aborted(tmp_path):
     proc = platoon("run", "paper", *RUN_ARGS, "--out", str(out), "--run-id", run_id)
     k_kill = int(0.5 * DURATION * 100)
     try:
+        wait_world_running(proc, out)
         wait_world_tick(proc, run_id, k_kill)
         os.kill(_pid_of(run_id, "world"), signal.SIGKILL)
         code, stdout, stderr = finish(proc, 120)
