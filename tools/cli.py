@@ -25,6 +25,7 @@ from platoon.tools.runfolder import (
     write_run_folder,
 )
 from platoon.tools.simulation import run
+from platoon.tools.sizing import SizeError, check_sim_size
 from platoon.tools.supervisor import default_out
 from platoon.tools.sweep import build_parser as sweep_parser
 from platoon.tools.sweep import cmd_sweep
@@ -50,8 +51,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         require_complete(Path(args.scenario).parent, what="platoon sim", warn=_warn)
     out = Path(args.out) if args.out else default_out(scenario.name)
     try:
+        if not args.no_size_check:  # before any array is allocated (tools/sizing.py)
+            check_sim_size(scenario, record=not args.no_record)
         prepare_out(out, overwrite=args.overwrite)
-    except RunFolderError as err:
+    except (RunFolderError, SizeError) as err:
         print(f"platoon sim: {err}", file=sys.stderr)
         return 2
     n_ticks = scenario.n_ticks
@@ -66,7 +69,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         def progress(k: int) -> None:
             bar.update(k + 1 - bar.n)  # tqdm redraws at most every mininterval
 
-        result = run(scenario, progress=progress, faults=faults or NO_FAULTS)
+        result = run(
+            scenario, progress=progress, faults=faults or NO_FAULTS, record=not args.no_record
+        )
     metrics = write_run_folder(
         out,
         scenario,
@@ -134,6 +139,16 @@ def _add_sim(sub) -> None:
         "its effect summarised under 'faults' in metrics.json",
     )
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    s.add_argument(
+        "--no-record",
+        action="store_true",
+        help="no time series (metrics, config and initial state only): the memory of long runs",
+    )
+    s.add_argument(
+        "--no-size-check",
+        action="store_true",
+        help="run even if the estimate of its memory exceeds what this machine has",
+    )
     s.add_argument(
         "--overwrite",
         action="store_true",

@@ -11,8 +11,9 @@ from pathlib import Path
 
 from platoon.common.keys import check_run
 from platoon.leader.__main__ import operator_arg, trace_overrides
-from platoon.model.scenario import ScenarioError
+from platoon.model.scenario import ScenarioError, load_scenario
 from platoon.tools.processes import RestartPolicy
+from platoon.tools.sizing import check_run_size
 from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
 
 
@@ -61,6 +62,11 @@ def add_run_arguments(p) -> None:
         help="max (as fast as possible), realtime, or a multiple of real time such as 2x",
     )
     p.add_argument("--out", help="run folder (default: runs/<name>-dist-<timestamp>)")
+    p.add_argument(
+        "--no-size-check",
+        action="store_true",
+        help="start even if the estimate of memory and processes exceeds this machine's",
+    )
     p.add_argument(
         "--overwrite",
         action="store_true",
@@ -156,7 +162,15 @@ def cmd_run(args) -> int:
     try:
         if args.run_id:
             check_run(args.run_id)
-        code, sup = run_supervised(config_from_args(args))
+        config = config_from_args(args)
+        if not args.no_size_check:  # before anything starts (tools/sizing.py)
+            sets = [*config.overrides, *([f"n_uavs={config.agents}"] if config.agents else [])]
+            check_run_size(
+                load_scenario(config.scenario, sets),
+                start_timeout_s=config.start_timeout_s,
+                check_against_sim=config.check_against_sim,
+            )
+        code, sup = run_supervised(config)
     except (ScenarioError, ValueError, argparse.ArgumentTypeError) as err:
         print(f"platoon run: {err}", file=sys.stderr)
         return 2
