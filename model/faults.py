@@ -167,10 +167,15 @@ def load_faults(path: str | Path) -> Faults:
     try:
         raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as err:
-        raise ScenarioError(f"faults: cannot read {path}: {err}") from err
+        raise ScenarioError(f"faults: cannot read {path}: {err.strerror or err}") from err
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"faults: {path} is not UTF-8 text ({err.reason})") from err
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"faults: {path} is not valid TOML: {err}") from err
-    return faults_from_dict(raw)
+    try:
+        return faults_from_dict(raw)
+    except ScenarioError as err:  # the key's error, named with its file
+        raise ScenarioError(f"faults file {path}: {err}") from err
 
 
 def _array_of_tables(raw: dict[str, Any], key: str) -> list[dict[str, Any]]:

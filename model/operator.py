@@ -147,45 +147,64 @@ def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
     """Read a CSV trace with header "t,u1,u2,u3" (optionally ",du1,du2,du3": the recorded
     derivative); ValueError naming the file and line if bad."""
     name = os.fspath(path)
+    try:
+        fh = open(name, newline="", encoding="utf-8")  # noqa: SIM115 (closed below)
+    except OSError as err:
+        raise ValueError(f"{name}: cannot read the trace: {err.strerror or err}") from None
+    try:
+        return _read_trace(name, fh)
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{name}: not UTF-8 text ({err.reason})") from None
+    except csv.Error as err:
+        raise ValueError(f"{name}: not a CSV trace ({err})") from None
+    finally:
+        fh.close()
+
+
+def _read_trace(name: str, fh) -> TraceOperator:
+    """load_trace's reading of the open file ``fh``."""
     ts: list[float] = []
     us: list[list[float]] = []
     header: tuple[str, ...] = TRACE_HEADER
-    with open(name, newline="", encoding="utf-8") as fh:
-        rows = csv.reader(fh)
-        header_seen = False
-        for row in rows:
-            line = rows.line_num
-            if not row or all(not c.strip() for c in row):
-                continue  # blank line
-            cells = [c.strip() for c in row]
-            if not header_seen:
-                if tuple(cells) not in (TRACE_HEADER, TRACE_HEADER_WITH_RATES):
-                    raise ValueError(
-                        f"{name}:{line}: expected the header {','.join(TRACE_HEADER)!r} "
-                        f"(or {','.join(TRACE_HEADER_WITH_RATES)!r}), got {','.join(cells)!r}"
-                    )
-                header = tuple(cells)
-                header_seen = True
-                continue
-            if len(cells) != len(header):
+    rows = csv.reader(fh)
+    header_seen = False
+    for row in rows:
+        line = rows.line_num
+        if not row or all(not c.strip() for c in row):
+            continue  # blank line
+        cells = [c.strip() for c in row]
+        if not header_seen:
+            if tuple(cells) not in (TRACE_HEADER, TRACE_HEADER_WITH_RATES):
                 raise ValueError(
-                    f"{name}:{line}: expected {len(header)} columns "
-                    f"({','.join(header)}), got {len(cells)}"
+                    f"{name}:{line}: expected the header {','.join(TRACE_HEADER)!r} "
+                    f"(or {','.join(TRACE_HEADER_WITH_RATES)!r}), got {','.join(cells)!r}"
                 )
-            try:
-                values = [float(c) for c in cells]
-            except ValueError:
-                raise ValueError(f"{name}:{line}: not a number in {','.join(cells)!r}") from None
-            if not all(math.isfinite(v) for v in values):
-                raise ValueError(f"{name}:{line}: NaN or infinite value in {','.join(cells)!r}")
-            if ts and not values[0] > ts[-1]:
-                raise ValueError(
-                    f"{name}:{line}: t must be strictly increasing (t = {values[0]!r} after "
-                    f"{ts[-1]!r})"
-                )
-            ts.append(values[0])
-            us.append(values[1:])
-        last_line = rows.line_num
+            header = tuple(cells)
+            header_seen = True
+            continue
+        if len(cells) != len(header):
+            raise ValueError(
+                f"{name}:{line}: expected {len(header)} columns "
+                f"({','.join(header)}), got {len(cells)}"
+            )
+        try:
+            values = [float(c) for c in cells]
+        except ValueError:
+            raise ValueError(f"{name}:{line}: not a number in {','.join(cells)!r}") from None
+        bad = [c for c, v in zip(header, values, strict=True) if not math.isfinite(v)]
+        if bad:
+            raise ValueError(
+                f"{name}:{line}: column {bad[0]}: NaN or infinite value in {','.join(cells)!r}"
+            )
+        if ts and not values[0] > ts[-1]:
+            what = "duplicate t" if values[0] == ts[-1] else "t not sorted"
+            raise ValueError(
+                f"{name}:{line}: column t: {what}, it must be strictly increasing "
+                f"(t = {values[0]!r} after {ts[-1]!r})"
+            )
+        ts.append(values[0])
+        us.append(values[1:])
+    last_line = rows.line_num
     if not header_seen:
         raise ValueError(f"{name}:1: empty file, expected the header {','.join(TRACE_HEADER)!r}")
     if len(ts) < 2:

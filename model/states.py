@@ -79,3 +79,24 @@ class AirframeMeasurement:
     f_t: np.ndarray  # (n,) [N]
     v_w: np.ndarray  # (n, 3) wind velocity in {O} [m/s]
     v_w_dot: np.ndarray  # (n, 3) its rate [m/s^2]
+
+
+ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1| an attitude may be off by (float round-off)
+
+
+def check_rotations(where: str, name: str, R: np.ndarray) -> None:
+    """ValueError naming ``where`` (a file), the array ``name`` and the first entry of the
+    (n, 3, 3) stack ``R`` that is not a rotation matrix (orthonormal, det +1, to ROTATION_TOL)."""
+    R = np.asarray(R, dtype=float)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"{where}: array {name} has shape {R.shape}, expected (n, 3, 3)")
+    gram = np.einsum("nki,nkj->nij", R, R) - np.eye(3)
+    off = np.abs(gram).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((off > ROTATION_TOL) | (np.abs(det - 1.0) > ROTATION_TOL))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"{where}: array {name}[{i}] is not a rotation matrix "
+            f"(max |R^T R - I| = {off[i]:.3g}, det R = {det[i]:.3g})"
+        )

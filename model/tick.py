@@ -23,6 +23,7 @@ Information patterns (``scenario.information``; docs/CONVENTIONS.md, "Informatio
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -45,6 +46,7 @@ from platoon.model.states import (
     AirframeState,
     VnfRates,
     VnfState,
+    check_rotations,
 )
 from platoon.model.vnf import (
     FrameKinematics,
@@ -231,20 +233,29 @@ def load_initial_state(path: str | Path, n: int) -> tuple[VnfState, np.ndarray, 
     """Read an initial-state file (.npz with the arrays of INITIAL_STATE_KEYS and ``s_ref``)."""
     try:
         data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"initial.file: cannot read {path}: {err}") from err
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"initial.file: {path} is not a readable .npz file ({err})") from err
     with data:
         arrays = {}
         for key, shape in {**INITIAL_STATE_KEYS, "s_ref": ()}.items():
             if key not in data:
                 raise ValueError(f"initial.file: {path} has no array {key!r}")
-            a = np.asarray(data[key], dtype=float)
+            try:
+                a = np.asarray(data[key], dtype=float)
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+                raise ValueError(
+                    f"initial.file: {path}: array {key} is unreadable ({err})"
+                ) from err
             want = (1,) if key == "s_ref" else (n, *shape)
             if a.shape != want:
-                raise ValueError(f"initial.file: {key} has shape {a.shape}, expected {want}")
+                raise ValueError(
+                    f"initial.file: {path}: array {key} has shape {a.shape}, expected {want}"
+                )
             if not np.all(np.isfinite(a)):
-                raise ValueError(f"initial.file: {key} has non-finite values")
+                raise ValueError(f"initial.file: {path}: array {key} has non-finite values")
             arrays[key] = a
+    for key in ("vnf_R", "uav_R"):  # attitudes must be rotations (model/states.py)
+        check_rotations(f"initial.file: {path}", key, arrays[key])
     vnf = VnfState(**{k[4:]: arrays[k] for k in INITIAL_STATE_KEYS if k.startswith("vnf_")})
     uav = AirframeState(**{k[4:]: arrays[k] for k in INITIAL_STATE_KEYS if k.startswith("uav_")})
     return vnf, arrays["s_ref"], uav

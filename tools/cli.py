@@ -16,6 +16,7 @@ from platoon.common.command_line import faults_for
 from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
+from platoon.tools.check_folder import add_check_arguments, cmd_check
 from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
 from platoon.tools.runfolder import (
     RunFolderError,
@@ -25,7 +26,7 @@ from platoon.tools.runfolder import (
     write_run_folder,
 )
 from platoon.tools.simulation import run
-from platoon.tools.sizing import SizeError, check_sim_size
+from platoon.tools.sizing import SizeError, check_inputs, check_sim_size
 from platoon.tools.supervisor import default_out
 from platoon.tools.sweep import build_parser as sweep_parser
 from platoon.tools.sweep import cmd_sweep
@@ -53,8 +54,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     try:
         if not args.no_size_check:  # before any array is allocated (tools/sizing.py)
             check_sim_size(scenario, record=not args.no_record)
+        check_inputs(scenario)
         prepare_out(out, overwrite=args.overwrite)
-    except (RunFolderError, SizeError) as err:
+    except (RunFolderError, SizeError, ValueError) as err:
         print(f"platoon sim: {err}", file=sys.stderr)
         return 2
     n_ticks = scenario.n_ticks
@@ -201,6 +203,16 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=template.formatter_class,
     )
     w.set_defaults(func=cmd_sweep)
+
+    c = sub.add_parser(
+        "check",
+        help="is a run folder (or its .parquet, .rrd, .npz) whole and readable?",
+        description="Check run folders or files: the completion marker and the files it lists "
+        "(size and SHA-256), the time series, the initial state, the Rerun recordings. One line "
+        "per problem; exit status 2 if there is any.",
+    )
+    add_check_arguments(c)
+    c.set_defaults(func=cmd_check)
 
     sc = sub.add_parser("scenarios", help="list the shipped scenarios")
     sc.set_defaults(func=cmd_scenarios)

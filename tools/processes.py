@@ -94,6 +94,8 @@ class ManagedProcess:
         self.ready = threading.Event()
         self.ready_at: float | None = None
         self.started_at: float | None = None
+        self.started_wall: float | None = None  # time.time() of the incarnation's start
+        self._ended: dict[int, tuple[float, float]] = {}  # pid -> (monotonic, wall) of its exit
         self.returncode: int | None = None
         self.exits: list[dict[str, Any]] = []
         self.restarts: list[dict[str, Any]] = []
@@ -141,6 +143,8 @@ class ManagedProcess:
                 start_new_session=True,  # own process group: signals reach it only from us
             )
         self.pids.append(self.popen.pid)
+        self.started_wall = time.time()
+        _watch_exit(self.popen.pid, self._ended)
         if self.cpus:
             # before the child starts any thread (Zenoh's start when it opens its session):
             # every thread it creates inherits the set; OSError: gone already, or CPUs not
@@ -191,8 +195,16 @@ class ManagedProcess:
         self.returncode = code
         cpu = (usage.ru_utime + usage.ru_stime) if usage is not None else 0.0
         self.cpu_s += cpu
-        wall = time.monotonic() - (self.started_at or time.monotonic())
-        self.exits.append({"pid": pid, "code": code, "wall_s": round(wall, 3), "cpu_s": cpu})
+        ended_mono, ended_wall = self._ended.get(pid) or (time.monotonic(), time.time())
+        wall = ended_mono - (self.started_at or ended_mono)  # to its exit, not to its reaping
+        self.exits.append({
+            "pid": pid,
+            "code": code,
+            "started": _iso(self.started_wall),
+            "ended": _iso(ended_wall),
+            "wall_s": round(wall, 3),
+            "cpu_s": cpu,
+        })  # fmt: skip
         if self._reader is not None:
             self._reader.join(1.0)
         if self.popen.stdout is not None:
@@ -226,6 +238,7 @@ class ManagedProcess:
             "ready_s": None
             if self.ready_at is None or self.started_at is None
             else round(self.ready_at - self.started_at, 3),
+            "started": _iso(self.started_wall),
             "exit_code": self.returncode,
             "exits": self.exits,
             "restarts": self.restarts,
@@ -234,6 +247,28 @@ class ManagedProcess:
             "cpus": None if self.cpus is None else sorted(self.cpus),
             "log": None if self.log_path is None else str(self.log_path),
         }
+
+
+def _iso(wall: float | None) -> str | None:
+    """A wall time as ISO 8601 UTC to the millisecond (processes.json)."""
+    if wall is None:
+        return None
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(wall)) + f".{int(wall % 1 * 1000):03d}Z"
+
+
+def _watch_exit(pid: int, ended: dict[int, tuple[float, float]]) -> None:
+    """Note when child ``pid`` exits (a daemon thread blocked in waitid with WNOWAIT: the exit
+    is seen at once and the child left for ``ManagedProcess.poll`` to reap, with its status and
+    CPU time), so that processes.json gives its true end, not the moment it was reaped."""
+
+    def wait() -> None:
+        try:
+            os.waitid(os.P_PID, pid, os.WEXITED | os.WNOWAIT)
+        except (ChildProcessError, OSError):
+            return
+        ended[pid] = (time.monotonic(), time.time())
+
+    threading.Thread(target=wait, name=f"exit-{pid}", daemon=True).start()
 
 
 def child_env() -> dict[str, str]:

@@ -13,7 +13,7 @@ from platoon.common.keys import check_run
 from platoon.leader.__main__ import operator_arg, trace_overrides
 from platoon.model.scenario import ScenarioError, load_scenario
 from platoon.tools.processes import RestartPolicy
-from platoon.tools.sizing import check_run_size
+from platoon.tools.sizing import check_inputs, check_run_size
 from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
 
 
@@ -163,10 +163,12 @@ def cmd_run(args) -> int:
         if args.run_id:
             check_run(args.run_id)
         config = config_from_args(args)
-        if not args.no_size_check:  # before anything starts (tools/sizing.py)
-            sets = [*config.overrides, *([f"n_uavs={config.agents}"] if config.agents else [])]
+        sets = [*config.overrides, *([f"n_uavs={config.agents}"] if config.agents else [])]
+        scenario = load_scenario(config.scenario, sets)
+        check_inputs(scenario)  # a bad trace or initial state: refused before anything starts
+        if not args.no_size_check:  # tools/sizing.py
             check_run_size(
-                load_scenario(config.scenario, sets),
+                scenario,
                 start_timeout_s=config.start_timeout_s,
                 check_against_sim=config.check_against_sim,
             )

@@ -215,3 +215,15 @@ def check_sim_size(sc: Scenario, *, record: bool = True, machine: Machine | None
         f"of {_gb(m.memory_b)} available). What fits: {', '.join(options) or 'nothing'} "
         "(--no-size-check runs it anyway)"
     )
+
+
+def check_inputs(sc: Scenario) -> None:
+    """The files a run of ``sc`` reads (the operator's trace, the initial state), read now, so
+    that a bad one is refused before anything starts: ValueError naming the file, the column
+    or array and what is wrong (model/operator.py, model/tick.load_initial_state)."""
+    from platoon.model.operator import operator_from_config  # noqa: PLC0415
+    from platoon.model.tick import load_initial_state  # noqa: PLC0415 (scipy)
+
+    operator_from_config(sc.operator)
+    if sc.initial.file:
+        load_initial_state(sc.initial.file, sc.n_uavs)

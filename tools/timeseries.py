@@ -86,18 +86,26 @@ def write_timeseries(path: str | os.PathLike, rec: Recording) -> None:
     table = pa.Table.from_arrays(arrays, names=column_names(n)).replace_schema_metadata(meta)
     # Plain encoding: float state does not dictionary-encode, and trying costs time.
     pq.write_table(table, path, use_dictionary=["tick", "uav"], compression="snappy")
+    # (a run folder writes it through tools/runfolder.write_with: a temporary name, renamed)
 
 
 def read_timeseries(path: str | os.PathLike) -> Recording:
     """Read a file written by ``write_timeseries`` back into the same ``Recording``."""
-    table = pq.read_table(path)
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as err:  # truncated, not Parquet, unreadable
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{path}: not a readable Parquet time series ({first})") from None
     meta = table.schema.metadata or {}
     if meta.get(_META_VERSION) != str(SCHEMA_VERSION).encode():
         raise ValueError(
             f"{path}: not a platoon time-series file of schema version {SCHEMA_VERSION} "
             f"(found {meta.get(_META_VERSION)!r})"
         )
-    n = int(meta[_META_N_UAVS])
+    try:
+        n = int(meta[_META_N_UAVS])
+    except (KeyError, ValueError):
+        raise ValueError(f"{path}: metadata platoon.n_uavs missing or not an integer") from None
     expected = column_names(n)
     if table.column_names != expected:
         raise ValueError(f"{path}: columns {table.column_names} differ from the schema {expected}")
