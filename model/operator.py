@@ -175,9 +175,21 @@ def _read_trace(name: str, fh) -> TraceOperator:
         cells = [c.strip() for c in row]
         if not header_seen:
             if tuple(cells) not in (TRACE_HEADER, TRACE_HEADER_WITH_RATES):
+                want = min(  # the header it is nearest to
+                    (TRACE_HEADER, TRACE_HEADER_WITH_RATES),
+                    key=lambda h: len(set(h) ^ set(cells)),
+                )
+                missing = [c for c in want if c not in cells]
+                extra = [c for c in cells if c not in want]
+                which = "; ".join(
+                    f"{what} column{'s' * (len(cols) > 1)} {','.join(cols)}"
+                    for what, cols in (("missing", missing), ("extra", extra))
+                    if cols
+                )
                 raise ValueError(
-                    f"{name}:{line}: expected the header {','.join(TRACE_HEADER)!r} "
-                    f"(or {','.join(TRACE_HEADER_WITH_RATES)!r}), got {','.join(cells)!r}"
+                    f"{name}:{line}: {which or 'columns out of order'}: expected the header "
+                    f"{','.join(TRACE_HEADER)!r} (or {','.join(TRACE_HEADER_WITH_RATES)!r}), "
+                    f"got {','.join(cells)!r}"
                 )
             header = tuple(cells)
             header_seen = True

@@ -229,23 +229,24 @@ def random_initial_state(
     return vnf, np.array([init.speed]), uav
 
 
-def load_initial_state(path: str | Path, n: int) -> tuple[VnfState, np.ndarray, AirframeState]:
-    """Read an initial-state file (.npz with the arrays of INITIAL_STATE_KEYS and ``s_ref``)."""
+def _read_initial_arrays(path: str | Path, fh, n: int) -> dict[str, np.ndarray]:
+    """The arrays of an initial-state file open as ``fh``, each checked for shape and
+    finiteness (ValueError naming the file and the array)."""
     try:
-        data = np.load(path, allow_pickle=False)
+        data = np.load(fh, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        raise ValueError(f"initial.file: {path} is not a readable .npz file ({err})") from err
+        raise ValueError(f"initial.file: {path} is not a readable .npz file ({err})") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ValueError(f"initial.file: {path} is not an .npz archive of arrays")
+    arrays = {}
     with data:
-        arrays = {}
         for key, shape in {**INITIAL_STATE_KEYS, "s_ref": ()}.items():
             if key not in data:
                 raise ValueError(f"initial.file: {path} has no array {key!r}")
             try:
                 a = np.asarray(data[key], dtype=float)
             except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-                raise ValueError(
-                    f"initial.file: {path}: array {key} is unreadable ({err})"
-                ) from err
+                raise ValueError(f"initial.file: {path}: array {key}: unreadable ({err})") from None
             want = (1,) if key == "s_ref" else (n, *shape)
             if a.shape != want:
                 raise ValueError(
@@ -254,6 +255,16 @@ def load_initial_state(path: str | Path, n: int) -> tuple[VnfState, np.ndarray, 
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"initial.file: {path}: array {key} has non-finite values")
             arrays[key] = a
+    return arrays
+
+
+def load_initial_state(path: str | Path, n: int) -> tuple[VnfState, np.ndarray, AirframeState]:
+    """Read an initial-state file (.npz with the arrays of INITIAL_STATE_KEYS and ``s_ref``)."""
+    try:
+        with open(path, "rb") as fh:  # closed also when numpy gives up on a broken file
+            arrays = _read_initial_arrays(path, fh, n)
+    except OSError as err:
+        raise ValueError(f"initial.file: cannot read {path}: {err.strerror or err}") from None
     for key in ("vnf_R", "uav_R"):  # attitudes must be rotations (model/states.py)
         check_rotations(f"initial.file: {path}", key, arrays[key])
     vnf = VnfState(**{k[4:]: arrays[k] for k in INITIAL_STATE_KEYS if k.startswith("vnf_")})

@@ -52,7 +52,7 @@ def _rrd(path: Path) -> None:
         raise ValueError(f"{path}: cannot verify the recording ({err})") from None
     if p.returncode != 0:
         lines = [ln.strip() for ln in (p.stderr + p.stdout).splitlines() if ln.strip()]
-        why = lines[-1] if lines else f"rerun rrd verify exited {p.returncode}"
+        why = lines[0] if lines else f"rerun rrd verify exited {p.returncode}"
         raise ValueError(f"{path}: not a valid Rerun recording ({why})")
 
 
