@@ -32,6 +32,19 @@ agent that died and rejoined) is filled and counted in ``distributed.filled``: a
 across the gap from its last message with that message's rates (as its follower and the rejoining
 agent carry it), a UAV state or command is held (the command is what the world applied).
 
+Durable recording: as the run goes, every ``--segment-s`` of simulated time (SEGMENT_S = 2 s,
+200 ticks at 100 Hz) the recorder writes the ticks of one segment, once all their messages are in
+(or a segment's worth of ticks later), to ``<out>/segments/seg-<k0>.npz`` (the raw arrays, the
+received masks, the stamps and its counters; written to a temporary name, fsynced, renamed) and
+puts an EventMsg ``recorded`` (its watermark) on the events key. A recorder killed outright
+loses at most what came after its last segment, and the supervisor restarts it with
+``--resume``: it loads its segments, subscribes, and takes the supervisor's replay of
+everything since (tools/replay.py), so the final folder has every tick. A recorder that stops
+without the world's end (the world or the router died, a signal) writes the folder from what it
+has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and in the
+folder's marker status.json (tools/runfolder.py); the segments are removed once the folder is
+written.
+
 With ``--serve-cache`` the recorder also serves the run's last-value cache (every key's latest
 samples, common.bus.REJOIN_HISTORY of them, answered to a one-shot get: what a restarted agent
 rejoins from).
@@ -319,7 +332,7 @@ class Segments:
     def __init__(self, out: Path, capacity: int, dt: float, segment_s: float) -> None:
         self.folder = Path(out) / SEGMENTS
         self.capacity = capacity
-        self.size = max(1, round(segment_s / dt))  # ticks per segment
+        self.size = max(1, round(segment_s / dt))  # ticks per segment (segment_s > 0)
         self.next_tick = 0  # ticks < next_tick are durable
         self.written = 0
         self.bytes = 0
@@ -480,6 +493,7 @@ class Recorder:
         self.end_detail = ""
         self.cache: LastValues | None = None
         self.segments = Segments(Path(config.out), sc.n_ticks + 1, sc.dt, config.segment_s)
+        self.durable = config.segment_s > 0  # --segment-s 0: the folder at the end only
         self.max_stamp = -math.inf  # the newest stamp taken (events up to it are counted)
         self.replay_pending = False  # resumed, the supervisor's replay not yet taken
         self._replaying = False
@@ -606,7 +620,8 @@ class Recorder:
             if batch:  # the window's samples (module docstring)
                 self.take(batch, time.time())
                 self.decode_some(None)
-                self._write_segments()
+                if self.durable:
+                    self._write_segments()
             if self.replay_pending:
                 self._take_replay(t0)
             if self.end_seen is not None and not self.replay_pending:
@@ -865,7 +880,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--segment-s",
         type=float,
         default=SEGMENT_S,
-        help=f"simulated seconds per durable segment (default {SEGMENT_S:g})",
+        help=f"simulated seconds per durable segment (default {SEGMENT_S:g}; 0: none, the run "
+        "folder is written at the end only)",
     )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p

@@ -63,6 +63,12 @@ def add_run_arguments(p) -> None:
     )
     p.add_argument("--out", help="run folder (default: runs/<name>-dist-<timestamp>)")
     p.add_argument(
+        "--no-durable-recording",
+        action="store_true",
+        help="the recorder writes the run folder at the end only: no segments as the run goes, "
+        "no replay for a restarted recorder (a crash of the recorder loses the run)",
+    )
+    p.add_argument(
         "--no-size-check",
         action="store_true",
         help="start even if the estimate of memory and processes exceeds this machine's",
@@ -135,6 +141,7 @@ def config_from_args(args) -> RunConfig:
         web=args.web,
         operator=args.operator,
         overwrite=args.overwrite,
+        durable=not args.no_durable_recording,
     )
 
 

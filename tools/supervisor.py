@@ -132,6 +132,7 @@ class RunConfig:
     web: bool = False  # the monitor serves the web viewer on 127.0.0.1
     operator: str = "script"  # script | trace:FILE | keyboard | gamepad
     overwrite: bool = False  # a non-empty --out is cleared first (else refused)
+    durable: bool = True  # the recorder's segments and the replay (False: written at the end)
 
 
 def make_run_id(name: str) -> str:
@@ -216,8 +217,9 @@ class Supervisor:
 
     def _recorder_spec(self) -> ProcessSpec:
         plots = () if self.config.plots else ("--no-plots",)
+        durable = () if self.config.durable else ("--segment-s", "0")
         argv = ("platoon.tools.recorder", *self._common(), "--out", str(self.out),
-                "--serve-cache", *plots, *self._level())  # fmt: skip
+                "--serve-cache", *plots, *durable, *self._level())  # fmt: skip
         return ProcessSpec(role="recorder", argv=argv, rejoin_argv=("--resume",))
 
     def _monitor_spec(self) -> ProcessSpec:
@@ -583,7 +585,8 @@ class Supervisor:
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
         self._events_sub = self.bus.subscribe(keys.events(self.run_id))
         self._events_pub = self.bus.publisher(keys.events(self.run_id))
-        self.replay = ReplayBuffer(self.bus, self.run_id)
+        if self.config.durable:
+            self.replay = ReplayBuffer(self.bus, self.run_id)
         self.bus.liveliness_token(keys.alive(self.run_id, "supervisor"))
 
     def _close_bus(self) -> None:
