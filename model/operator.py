@@ -24,6 +24,7 @@ import csv
 import math
 import os
 from dataclasses import dataclass, field
+from typing import TextIO
 
 import numpy as np
 from platoon.model.scenario import OperatorConfig, Segment
@@ -161,7 +162,7 @@ def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
         fh.close()
 
 
-def _read_trace(name: str, fh) -> TraceOperator:
+def _read_trace(name: str, fh: TextIO) -> TraceOperator:
     """load_trace's reading of the open file ``fh``."""
     ts: list[float] = []
     us: list[list[float]] = []

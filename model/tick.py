@@ -26,7 +26,7 @@ from __future__ import annotations
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
+from typing import BinaryIO, TypeVar
 
 import numpy as np
 from platoon.model.dynamics import measure, trim_thrust_x_balance
@@ -229,7 +229,7 @@ def random_initial_state(
     return vnf, np.array([init.speed]), uav
 
 
-def _read_initial_arrays(path: str | Path, fh, n: int) -> dict[str, np.ndarray]:
+def _read_initial_arrays(path: str | Path, fh: BinaryIO, n: int) -> dict[str, np.ndarray]:
     """The arrays of an initial-state file open as ``fh``, each checked for shape and
     finiteness (ValueError naming the file and the array)."""
     try:
