@@ -293,3 +293,25 @@ def test_a_kill_during_the_final_write_never_leaves_an_unmarked_broken_folder(tm
         zygote.wait(30)
         lines.close()
     assert "incomplete" in seen  # the kills did land inside the write
+
+
+def test_processes_json_gives_the_true_exit_not_the_reaping(tmp_path):
+    """A child that exits at once but is reaped later: its ``wall_s`` is to its exit (the
+    watcher thread's waitid), its ``ended`` before the reaping (processes.json, item 7)."""
+    from platoon.tools.processes import ManagedProcess, ProcessSpec, child_env  # noqa: PLC0415
+
+    from tests.waiting import wait_until  # noqa: PLC0415
+
+    proc = ManagedProcess(ProcessSpec(role="quick", argv=("json.tool", "--help")), tmp_path,
+                          child_env())  # fmt: skip
+    proc.start()
+    pid = proc.pid
+    wait_until(lambda: pid in proc._ended, 30.0, "the exit to be seen")
+    reap_after = time.monotonic() + 1.0
+    wait_until(lambda: time.monotonic() > reap_after, 5.0, "a second to pass before reaping")
+    assert proc.poll() == 0
+    (exit_,) = proc.exits
+    assert proc.started_at is not None
+    assert exit_["wall_s"] < reap_after - proc.started_at - 0.5  # not the moment it was reaped
+    assert exit_["started"] <= exit_["ended"]
+    assert proc.summary()["started"] == exit_["started"]
