@@ -315,3 +315,19 @@ def test_processes_json_gives_the_true_exit_not_the_reaping(tmp_path):
     assert exit_["wall_s"] < reap_after - proc.started_at - 0.5  # not the moment it was reaped
     assert exit_["started"] <= exit_["ended"]
     assert proc.summary()["started"] == exit_["started"]
+
+
+def test_sim_of_an_incomplete_folders_config_warns(tmp_path, capsys):
+    from platoon.tools import cli  # noqa: PLC0415
+    from platoon.tools.runfolder import mark_status  # noqa: PLC0415
+
+    tiny = ["--set", "n_uavs=2", "--set", "duration=0.05", "-q", "--no-plots"]
+    first = tmp_path / "first"
+    assert cli.main(["sim", "paper", *tiny, "--out", str(first)]) == 0
+    again = ["sim", str(first / "config.toml"), "-q", "--no-plots"]
+    assert cli.main([*again, "--out", str(tmp_path / "second")]) == 0
+    assert "warning" not in capsys.readouterr().err
+    mark_status(first, complete=False, outcome="aborted at tick 3")
+    assert cli.main([*again, "--out", str(tmp_path / "third")]) == 0
+    err = capsys.readouterr().err
+    assert "platoon sim: warning:" in err and "incomplete run (aborted at tick 3)" in err
