@@ -18,9 +18,17 @@ from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
+from platoon.tools.check_folder import add_check_arguments, cmd_check
 from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
-from platoon.tools.runfolder import write_run_folder
+from platoon.tools.runfolder import (
+    RunFolderError,
+    prepare_out,
+    refresh_marker,
+    require_complete,
+    write_run_folder,
+)
 from platoon.tools.simulation import run
+from platoon.tools.sizing import SizeError, check_inputs, check_sim_size
 from platoon.tools.supervisor import default_out
 from platoon.tools.sweep import build_parser as sweep_parser
 from platoon.tools.sweep import cmd_sweep
@@ -45,7 +53,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
             "by 'platoon run' only; the simulation runs the link faults",
             file=sys.stderr,
         )
+    if Path(args.scenario).name == "config.toml":  # a run folder's config: is that run whole?
+        require_complete(Path(args.scenario).parent, what="platoon sim", warn=_warn)
     out = Path(args.out) if args.out else default_out(scenario.name)
+    try:
+        if not args.no_size_check:  # before any array is allocated (tools/sizing.py)
+            check_sim_size(scenario, record=not args.no_record)
+        check_inputs(scenario)
+        prepare_out(out, overwrite=args.overwrite)
+    except (RunFolderError, SizeError, ValueError) as err:
+        print(f"platoon sim: {err}", file=sys.stderr)
+        return 2
     n_ticks = scenario.n_ticks
     with tqdm(
         total=n_ticks + 1,
@@ -58,7 +76,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         def progress(k: int) -> None:
             bar.update(k + 1 - bar.n)  # tqdm redraws at most every mininterval
 
-        result = run(scenario, progress=progress, faults=faults or NO_FAULTS)
+        result = run(
+            scenario, progress=progress, faults=faults or NO_FAULTS, record=not args.no_record
+        )
     metrics = write_run_folder(
         out,
         scenario,
@@ -74,6 +94,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from platoon.tools.rrd_export import write_rrd  # noqa: PLC0415
 
         rrd = write_rrd(out / "sim.rrd", result.recording, result.stats, name=out.name)
+        refresh_marker(out, rrd.name)
         print(f"recording: {rrd}")
     print(
         f"diverged={metrics['diverged']}  real-time factor {metrics['real_time_factor']:.1f}x  "
@@ -89,6 +110,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
     return 1 if metrics["diverged"] else 0
+
+
+def _warn(text: str) -> None:
+    print(text, file=sys.stderr)
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -123,6 +148,21 @@ def _add_sim(sub) -> None:
         "its effect summarised under 'faults' in metrics.json",
     )
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    s.add_argument(
+        "--no-record",
+        action="store_true",
+        help="no time series (metrics, config and initial state only): the memory of long runs",
+    )
+    s.add_argument(
+        "--no-size-check",
+        action="store_true",
+        help="run even if the estimate of its memory exceeds what this machine has",
+    )
+    s.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="clear a non-empty --out first (without it a non-empty folder is refused)",
+    )
     s.add_argument(
         "--rrd", action="store_true", help="also write sim.rrd, the Rerun recording (rerun sim.rrd)"
     )
@@ -170,6 +210,16 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=template.formatter_class,
     )
     w.set_defaults(func=cmd_sweep)
+
+    c = sub.add_parser(
+        "check",
+        help="is a run folder (or its .parquet, .rrd, .npz) whole and readable?",
+        description="Check run folders or files: the completion marker and the files it lists "
+        "(size and SHA-256), the time series, the initial state, the Rerun recordings. One line "
+        "per problem; exit status 2 if there is any.",
+    )
+    add_check_arguments(c)
+    c.set_defaults(func=cmd_check)
 
     sc = sub.add_parser("scenarios", help="list the shipped scenarios")
     sc.set_defaults(func=cmd_scenarios)

@@ -15,6 +15,7 @@ from platoon.model.delay_compensation import information_warning
 from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.scenario import ScenarioError, load_scenario
 from platoon.tools.processes import RestartPolicy
+from platoon.tools.sizing import check_inputs, check_run_size
 from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
 
 
@@ -65,6 +66,22 @@ def add_run_arguments(p) -> None:
         help="max (as fast as possible), realtime, or a multiple of real time such as 2x",
     )
     p.add_argument("--out", help="run folder (default: runs/<name>-dist-<timestamp>)")
+    p.add_argument(
+        "--no-durable-recording",
+        action="store_true",
+        help="the recorder writes the run folder at the end only: no segments as the run goes, "
+        "no replay for a restarted recorder (a crash of the recorder loses the run)",
+    )
+    p.add_argument(
+        "--no-size-check",
+        action="store_true",
+        help="start even if the estimate of memory and processes exceeds this machine's",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="clear a non-empty --out first (without it a non-empty folder is refused)",
+    )
     p.add_argument(
         "--connect", metavar="ENDPOINT", help="join this Zenoh router instead of starting one"
     )
@@ -134,6 +151,8 @@ def config_from_args(args) -> RunConfig:
         pin=not args.no_pin,
         web=args.web,
         operator=args.operator,
+        overwrite=args.overwrite,
+        durable=not args.no_durable_recording,
     )
 
 
@@ -162,9 +181,16 @@ def cmd_run(args) -> int:
         if args.run_id:
             check_run(args.run_id)
         config = config_from_args(args)
-        delay_warning = information_warning(  # model/delay_compensation.py
-            load_scenario(config.scenario, config.overrides).information
-        )
+        sets = [*config.overrides, *([f"n_uavs={config.agents}"] if config.agents else [])]
+        scenario = load_scenario(config.scenario, sets)
+        check_inputs(scenario)  # a bad trace or initial state: refused before anything starts
+        if not args.no_size_check:  # tools/sizing.py
+            check_run_size(
+                scenario,
+                start_timeout_s=config.start_timeout_s,
+                check_against_sim=config.check_against_sim,
+            )
+        delay_warning = information_warning(scenario.information)  # model/delay_compensation.py
         if delay_warning:
             print(f"platoon run: {delay_warning}", file=sys.stderr)
         code, sup = run_supervised(config)
