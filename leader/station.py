@@ -167,10 +167,12 @@ class Status:
     h_max: float | None
     e_max: float | None
     rtf: float | None  # real-time factor: sim seconds per wall second
-    link: LinkHealth
+    link: LinkHealth | None  # None: no links (the simulation in one process)
     active: tuple[str, ...]
     enabled: tuple[str, ...]
     u: np.ndarray  # (3,) the last command published
+    lag_s: float | None = None  # how far the simulated clock is behind the wall clock [s]
+    late_ticks: int | None = None  # ticks that overran their wall-clock slot so far
 
 
 def _num(x: float | None, fmt: str) -> str:
@@ -180,7 +182,8 @@ def _num(x: float | None, fmt: str) -> str:
 def format_status(st: Status) -> str:
     """The status line, e.g.
     ``t 12.34 s | V 15.0 m/s alt 100.0 m gam -1.2 deg | |h| 0.012 |e| 0.008 m | 1.00x |
-    link ok 5/5 agents | assist: level | u +0.00 +0.30 +0.00``."""
+    link ok 5/5 agents | assist: level | u +0.00 +0.30 +0.00``; with a lag or late ticks
+    known, ``1.00x lag 0.00 s late 0``; without links, ``in process`` in place of the link."""
     v = st.view
     lead = (
         f"V {_num(v.speed, '.1f')} m/s alt {_num(v.altitude, '.1f')} m "
@@ -195,8 +198,14 @@ def format_status(st: Status) -> str:
     else:
         assists = "assists off"
     u = st.u
+    pace = f"{_num(st.rtf, '.2f')}x"
+    if st.lag_s is not None:
+        pace += f" lag {_num(st.lag_s, '.2f')} s"
+    if st.late_ticks is not None:
+        pace += f" late {st.late_ticks}"
+    link = "in process" if st.link is None else f"link {st.link.text()}"
     return (
         f"t {_num(st.t, '7.2f')} s | {lead} | |h| {_num(st.h_max, '.3f')} |e| "
-        f"{_num(st.e_max, '.3f')} m | {_num(st.rtf, '.2f')}x | link {st.link.text()} | "
+        f"{_num(st.e_max, '.3f')} m | {pace} | {link} | "
         f"{assists} | u {u[0]:+.2f} {u[1]:+.2f} {u[2]:+.2f}"
     )

@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--flush-s", type=float, default=0.1, help="wall seconds between batches to Rerun"
     )
-    p.add_argument("--pose-every", type=int, default=5, help="ticks between 3D poses (default 5)")
+    p.add_argument("--pose-every", type=int, default=10, help="ticks between 3D poses (default 10)")
     p.add_argument(
         "--max-wait-ticks",
         type=int,

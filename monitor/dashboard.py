@@ -13,18 +13,28 @@ j = 1..N the UAV index (1 is the platoon's head, the leader):
     platoon/followers                     static airframe mesh drawn at every follower's pose
                                           (InstancePoses3D p_B, R_B; instance i is UAV i+2)
     platoon/vnfs                          every VNF frame as three arrows R_N e1, e2, e3 at p_N
-    platoon/uav/<j>/h                     |h_j-1,j| [m], the link (j-1) -> j that ends at UAV j
-                                          (j >= 2; as timeseries.parquet files h)
-    platoon/uav/<j>/e                     |e_j| = |p_B - p_N| [m]
-    platoon/uav/<j>/v_side                v_B(2) = e2^T R_B^T p_B_dot [m/s]
-    platoon/uav/<j>/alpha, beta           angle of attack, sideslip [deg]
-    platoon/uav/<j>/airspeed              |v| [m/s]
-    platoon/uav/<j>/thrust                f_t [N]
-    platoon/uav/<j>/body_rate             omega_B command (p, q, r) [rad/s]
-    platoon/uav/<j>/health/link_age       ticks since the newest VnfMsg j-1 (j >= 2), at tick k
+    platoon/full/h                        |h_j,j+1| of every link at every tick [m] (N-1
+                                          values a tick; value i is the link that ends at UAV
+                                          i+2; as timeseries.parquet's h)
+    platoon/full/e, v_side                |e_j| = |p_B - p_N| [m] and v_B(2) = e2^T R_B^T p_B_dot
+                                          [m/s] of every UAV at every tick (N values; value i is
+                                          UAV i+1)
+    platoon/worst/h, e, v_side            the worst over the platoon (max |.|) at every tick
+    platoon/plot/<name>                   what the plots show: one entity per quantity, a value
+                                          per UAV (h: per link) and, for h, e and v_side, the
+                                          worst case last; decimated to one row every
+                                          ``plot_every`` ticks (default 10: 10 Hz), each the
+                                          value of largest magnitude of its window, so no peak
+                                          is lost; <name> is h, e, v_side, alpha, beta [deg],
+                                          airspeed [m/s], thrust [N], body_rate (omega_B command
+                                          p, q, r of every UAV [rad/s]), link_age [ticks]
+    platoon/uav/<j>/health/link_age       ticks since the newest VnfMsg j-1 (j >= 2), at every
+                                          tick
     platoon/uav/<j>/health/link_drops     VnfMsg j-1 never received, cumulative (j >= 2)
     platoon/uav/<j>/health/deadline_misses, restarts    cumulative counts from the events
-    platoon/worst/h, e, v_side            the worst over the platoon (max |.|)
+    platoon/chase                         the chase frame: a translation to the leader's p_B
+                                          (no rotation), the 3D view's origin, so the view
+                                          follows the platoon through the whole mission
     platoon/links                         segments p_Nj -> p_Nj+1 (that is l_j + h), coloured
                                           by |h_j,j+1| (green 0, yellow h_scale, red 2 h_scale)
     platoon/trails                        the last few seconds of every p_B, in the UAV colours
@@ -35,10 +45,12 @@ j = 1..N the UAV index (1 is the platoon's head, the leader):
     platoon/monitor/backlog, refused, late, cost_ms     its queue, refusals, late messages, cost
     platoon/events                        TextLog: faults, crashes, restarts, refused messages
 
-Cost (bench/monitor.py measures it): Rerun's cost is per entity and batch, not per row, so
-every batch of ticks goes out as one Arrow record batch (``rr.send_record_batch``, one column
-per entity), the 3D scene as a few batched entities (instanced meshes, arrow and strip batches)
-rather than 2 N transforms, at a lower rate.
+Cost (bench/monitor.py measures it): Rerun's cost is per entity and row, not per value, in the
+recording as in the viewer, so every batch of ticks goes out as one Arrow record batch
+(``rr.send_record_batch``), a quantity of all UAVs is one entity with a value per UAV, the plots
+read decimated series (a person cannot see 100 Hz on a plot a few hundred pixels wide) beside
+the full-rate h, e and v_B(2), and the 3D scene is a few batched entities (instanced meshes,
+arrow and strip batches) at a lower rate (``pose_every``).
 """
 
 from __future__ import annotations
@@ -67,14 +79,20 @@ LABELS = f"{ROOT}/labels"
 GROUND = f"{ROOT}/ground"
 FOLLOWERS = f"{ROOT}/followers"
 VNFS = f"{ROOT}/vnfs"
+CHASE = f"{ROOT}/chase"
+PLOT = f"{ROOT}/plot"
+FULL = f"{ROOT}/full"
 
 LEADER_COLOR = (255, 190, 0)
 FOLLOWER_COLOR = (70, 110, 170)
 WORST_COLOR = (230, 0, 120)  # the worst-case series; no UAV colour is near it
 TEXT_LEVEL = {"info": "INFO", "warn": "WARN", "error": "ERROR", "debug": "DEBUG"}
 
-SERIES_NAMES = ("h", "e", "v_side", "alpha", "beta", "airspeed", "thrust", "body_rate")
+FULL_NAMES = ("h", "e", "v_side")  # at every tick, in platoon/full
+PLOT_NAMES = ("h", "e", "v_side", "alpha", "beta", "airspeed", "thrust", "body_rate", "link_age")
+WORST_NAMES = ("h", "e", "v_side")  # their plots end with the worst case
 HEALTH_NAMES = ("link_age", "link_drops", "deadline_misses", "restarts")
+PLOT_EVERY = 10  # ticks per row of the plots' series (10 Hz at dt = 0.01 s)
 
 
 def uav_path(j: int, name: str = "") -> str:
@@ -88,6 +106,39 @@ def health_path(j: int, name: str) -> str:
 
 def worst_path(name: str) -> str:
     return f"{ROOT}/worst/{name}"
+
+
+def full_path(name: str) -> str:
+    """``platoon/full/<name>``: h, e or v_side of every UAV at every tick."""
+    return f"{FULL}/{name}"
+
+
+def plot_path(name: str) -> str:
+    """``platoon/plot/<name>``: the decimated series a plot shows."""
+    return f"{PLOT}/{name}"
+
+
+def first_uav(name: str) -> int:
+    """The UAV of value 0 of a per-UAV entity: 2 for the links' h and link_age, else 1."""
+    return 2 if name in ("h", "link_age") else 1
+
+
+def peaks(tick: np.ndarray, values: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decimation that keeps every peak: the rows of ``values`` (T, k) at ``tick`` (T,) grouped
+    in windows of ``every`` ticks (tick // every); per window and column the value of largest
+    magnitude (sign kept; NaN only if the window has no value). Returns (the row index where
+    each window starts (W,), the peaks (W, k))."""
+    w = np.asarray(tick) // every
+    starts = np.flatnonzero(np.r_[True, w[1:] != w[:-1]]) if len(w) else np.zeros(0, int)
+    v = np.asarray(values, dtype=float).reshape(len(w), -1)
+    out = np.empty((len(starts), v.shape[1]))
+    cols = np.arange(v.shape[1])
+    for r, (a, b) in enumerate(zip(starts, np.r_[starts[1:], len(w)], strict=True)):
+        block = v[a:b]
+        mag = np.abs(block)
+        mag[np.isnan(mag)] = -1.0
+        out[r] = block[mag.argmax(axis=0), cols]
+    return starts, out
 
 
 def recording_id(kind: str, name: str) -> str:
@@ -155,21 +206,6 @@ class TickSeries:
     omega_B: np.ndarray
     link_age: np.ndarray | None = None
     lag: np.ndarray | None = None
-
-
-def concat_series(parts: list[TickSeries]) -> TickSeries:
-    """The TickSeries of consecutive batches, joined along the tick axis."""
-    if len(parts) == 1:
-        return parts[0]
-
-    def cat(name: str, objs) -> np.ndarray | None:
-        arrays = [getattr(o, name) for o in objs]
-        return None if any(a is None for a in arrays) else np.concatenate(arrays)
-
-    figs = [p.figures for p in parts]
-    figures = TickFigures(**{f: cat(f, figs) for f in TickFigures.__slots__})
-    names = ("tick", "t", "thrust", "omega_B", "link_age", "lag")
-    return TickSeries(figures=figures, **{f: cat(f, parts) for f in names})
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -256,58 +292,78 @@ class _Batch:
 # The blueprint
 
 
-def _series_view(name: str, entity: str, n: int, *, first: int = 1, worst: bool = True):
-    contents = [f"+ {uav_path(j, entity)}" for j in range(first, n + 1)]
-    if worst:
-        contents.append(f"+ {worst_path(entity)}")
-    return rrb.TimeSeriesView(
-        name=name,
-        origin="/",
-        contents=contents,
-        plot_legend=rrb.PlotLegend(visible=n <= 8),
+def _time_axis(duration: float | None):
+    """The plots' time axis: the whole run, 0 to its duration, so a live plot fills from the
+    left and shows how far the run has come (None: fitted to the data)."""
+    if duration is None:
+        return None
+    return rrb.TimeAxis(
+        view_range=rr.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+            end=rrb.TimeRangeBoundary.absolute(seconds=float(duration)),
+        )
     )
 
 
-def _health_view(name: str, entity: str, n: int, first: int = 1):
+def _series_view(name: str, entity: str, n: int, duration: float | None):
+    return rrb.TimeSeriesView(
+        name=name,
+        origin="/",
+        contents=[f"+ {plot_path(entity)}"],
+        plot_legend=rrb.PlotLegend(visible=n <= 8),
+        axis_x=_time_axis(duration),
+    )
+
+
+def _health_view(name: str, entity: str, n: int, duration: float | None, first: int = 1):
     return rrb.TimeSeriesView(
         name=name,
         origin="/",
         contents=[f"+ {health_path(j, entity)}" for j in range(first, n + 1)],
         plot_legend=rrb.PlotLegend(visible=n <= 8),
+        axis_x=_time_axis(duration),
     )
 
 
 def camera(offsets: np.ndarray, altitude: float) -> tuple[np.ndarray, np.ndarray]:
-    """(eye position, look target) in {O} for the start of a run, a chase camera: it looks at
-    the leader (at (0, 0, -altitude)), from behind the platoon, to its left and above; the 3D
-    view then tracks the leader."""
+    """(eye position, look target) of the chase camera in the chase frame (platoon/chase: NED
+    axes, origin at the leader; ``altitude`` is no longer needed there and kept for callers):
+    it looks at the middle of the platoon, from behind it, to its left and above, far enough
+    to keep the whole formation in sight while it turns."""
+    del altitude  # the chase frame moves with the leader
     offsets = np.asarray(offsets, dtype=float).reshape(-1, 3)
     length = float(np.abs(offsets[:, 0]).sum()) if len(offsets) else 0.0
     width = float(np.abs(offsets[:, 1]).sum()) if len(offsets) else 0.0
     reach = max(length, width, 10.0)
-    target = np.array([0.0, 0.0, -altitude])
-    eye = target + np.array([-length - 0.3 * reach - 10.0, -0.5 * reach - 10.0, -0.4 * reach - 8.0])
+    target = np.array([-0.5 * length, 0.0, 0.0])
+    eye = target + np.array([-0.6 * reach - 10.0, -0.9 * reach - 10.0, -0.6 * reach - 8.0])
     return eye, target
 
 
-def blueprint(n_uavs: int, eye: tuple[np.ndarray, np.ndarray] | None = None) -> rrb.Blueprint:
-    """The layout: the 3D view over the events, the |h| / |e| / v_B(2) plots (every UAV plus the
-    worst case), and tabs of health (link age and drops, deadline misses, restarts, the world's
-    real-time factor, the monitor's lag) and flight figures (alpha, beta, airspeed, thrust, body
-    rates, operator input)."""
+def blueprint(
+    n_uavs: int,
+    eye: tuple[np.ndarray, np.ndarray] | None = None,
+    duration: float | None = None,
+) -> rrb.Blueprint:
+    """The layout: the 3D view (in the chase frame, so it follows the platoon) over the events,
+    the |h| / |e| / v_B(2) plots (every UAV plus the worst case), and tabs of flight figures
+    (alpha, beta, airspeed, thrust, body rates, operator input) and health (link age and drops,
+    deadline misses, restarts, the world's real-time factor, the monitor's lag). The plots read
+    the decimated platoon/plot series over the run's ``duration`` [s] (None: fitted)."""
     n = n_uavs
     view3d = rrb.Spatial3DView(
-        name="platoon (NED, altitude up)",
-        origin=ROOT,
+        name="platoon (NED, altitude up; follows the leader)",
+        origin=CHASE,
         contents=[
             f"+ {ROOT}/**",
             f"- {ROOT}/worst/**",
             f"- {ROOT}/world/**",
             f"- {ROOT}/monitor/**",
             f"- {ROOT}/leader/**",
+            f"- {FULL}/**",
+            f"- {PLOT}/**",
         ],
         eye_controls=rrb.EyeControls3D(
-            tracking_entity=uav_path(1, "body"),
             eye_up=(0.0, 0.0, -1.0),  # altitude -p3 is up
             **({} if eye is None else {"position": eye[0], "look_target": eye[1]}),
         ),
@@ -315,24 +371,27 @@ def blueprint(n_uavs: int, eye: tuple[np.ndarray, np.ndarray] | None = None) -> 
     )
     events = rrb.TextLogView(name="events", origin=EVENTS)
     health = rrb.Vertical(
-        _health_view("link message age [ticks]", "link_age", n, first=2),
-        _health_view("link drops", "link_drops", n, first=2),
-        _health_view("deadline misses", "deadline_misses", n),
-        _health_view("restarts", "restarts", n),
+        _series_view("link message age [ticks]", "link_age", n, duration),
+        _health_view("link drops", "link_drops", n, duration, first=2),
+        _health_view("deadline misses", "deadline_misses", n, duration),
+        _health_view("restarts", "restarts", n, duration),
         rrb.TimeSeriesView(
             name="world real-time factor, monitor lag [s]",
             origin="/",
             contents=[f"+ {ROOT}/world/rtf", f"+ {ROOT}/monitor/lag"],
+            axis_x=_time_axis(duration),
         ),
         name="health",
     )
     flight = rrb.Vertical(
-        _series_view("angle of attack [deg]", "alpha", n, worst=False),
-        _series_view("sideslip [deg]", "beta", n, worst=False),
-        _series_view("airspeed [m/s]", "airspeed", n, worst=False),
-        _series_view("thrust [N]", "thrust", n, worst=False),
-        _series_view("body rates [rad/s]", "body_rate", n, worst=False),
-        rrb.TimeSeriesView(name="operator input", origin=f"{ROOT}/leader"),
+        _series_view("angle of attack [deg]", "alpha", n, duration),
+        _series_view("sideslip [deg]", "beta", n, duration),
+        _series_view("airspeed [m/s]", "airspeed", n, duration),
+        _series_view("thrust [N]", "thrust", n, duration),
+        _series_view("body rates [rad/s]", "body_rate", n, duration),
+        rrb.TimeSeriesView(
+            name="operator input", origin=f"{ROOT}/leader", axis_x=_time_axis(duration)
+        ),
         name="flight",
     )
     monitor = rrb.TimeSeriesView(name="monitor", origin=f"{ROOT}/monitor")
@@ -340,9 +399,9 @@ def blueprint(n_uavs: int, eye: tuple[np.ndarray, np.ndarray] | None = None) -> 
         rrb.Horizontal(
             rrb.Vertical(view3d, events, row_shares=[3, 1]),
             rrb.Vertical(
-                _series_view("|h| formation error [m]", "h", n, first=2),
-                _series_view("|e| tracking error [m]", "e", n),
-                _series_view("v_B(2) sideways velocity [m/s]", "v_side", n),
+                _series_view("|h| formation error [m]", "h", n, duration),
+                _series_view("|e| tracking error [m]", "e", n, duration),
+                _series_view("v_B(2) sideways velocity [m/s]", "v_side", n, duration),
             ),
             rrb.Tabs(health, flight, monitor, name="health / flight"),
             column_shares=[4, 3, 3],
@@ -379,8 +438,15 @@ class Dashboard:
         body_scale: float = 0.7,
         vnf_axis: float = 1.0,
         eye: tuple[np.ndarray, np.ndarray] | None = None,
+        plot_every: int = PLOT_EVERY,
+        duration: float | None = None,
     ) -> None:
+        if plot_every < 1:
+            raise ValueError(f"plot_every must be >= 1, got {plot_every}")
         self.n = n_uavs
+        self.plot_every = plot_every
+        # the rows of the plots' series not yet in a complete window: tick, t, name -> values
+        self._pending: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None = None
         self.path = Path(path) if path is not None else None
         self.h_scale = h_scale
         self.body_scale = body_scale
@@ -405,7 +471,7 @@ class Dashboard:
             sinks.append(rr.GrpcSink(grpc_url))
         if not sinks:
             raise ValueError("a dashboard needs a file path or a gRPC url")
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(n_uavs, eye))
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint(n_uavs, eye, duration))
         self.rec.send_recording_name(name)
 
     # --- static
@@ -418,6 +484,7 @@ class Dashboard:
         """The 3D scene's static parts: coordinates, ground, meshes, arrows, trails, labels."""
         n, rec = self.n, self.rec
         rr.log(ROOT, rr.ViewCoordinates.FRD, static=True, recording=rec)  # NED: down is down
+        rr.log(CHASE, rr.ViewCoordinates.FRD, static=True, recording=rec)
         a = ground_extent
         ticks = np.arange(-a, a + ground_spacing / 2, ground_spacing)
         strips = [[[x, -a, 0.0], [x, a, 0.0]] for x in ticks]
@@ -470,29 +537,36 @@ class Dashboard:
         """The series' names, colours and widths: per UAV, the worst cases, the health."""
         n, rec = self.n, self.rec
         colors = [uav_color(j, n) for j in range(1, n + 1)]
+        labels = ["leader" if j == 1 else f"UAV {j}" for j in range(1, n + 1)]
+        for name in PLOT_NAMES:
+            first = first_uav(name)
+            c, lab = colors[first - 1 :], labels[first - 1 :]
+            if name == "body_rate":
+                c = [x for x in c for _ in range(3)]
+                lab = [f"{x} {axis}" for x in lab for axis in "pqr"]
+            widths = [1.0] * len(c)
+            if name in FULL_NAMES:
+                rr.log(full_path(name), rr.SeriesLines(colors=c, names=lab), static=True,
+                       recording=rec)  # fmt: skip
+            if name in WORST_NAMES:
+                c, lab, widths = [*c, WORST_COLOR], [*lab, "worst"], [*widths, 2.5]
+            rr.log(
+                plot_path(name),
+                rr.SeriesLines(colors=c, names=lab, widths=widths),
+                static=True,
+                recording=rec,
+            )
         for j in range(1, n + 1):
-            color = colors[j - 1]
-            label = "leader" if j == 1 else f"UAV {j}"
-            for name in SERIES_NAMES:
-                if name == "h" and j == 1:
-                    continue
-                if name == "body_rate":
-                    style = rr.SeriesLines(
-                        colors=[color] * 3, names=[f"{label} p", f"{label} q", f"{label} r"]
-                    )
-                else:
-                    style = rr.SeriesLines(colors=[color], names=[label], widths=[1.0])
-                rr.log(uav_path(j, name), style, static=True, recording=rec)
             for name in HEALTH_NAMES:
                 if name.startswith("link") and j == 1:
                     continue
                 rr.log(
                     health_path(j, name),
-                    rr.SeriesLines(colors=[color], names=[label]),
+                    rr.SeriesLines(colors=[colors[j - 1]], names=[labels[j - 1]]),
                     static=True,
                     recording=rec,
                 )
-        for name in ("h", "e", "v_side"):
+        for name in WORST_NAMES:
             rr.log(
                 worst_path(name),
                 rr.SeriesLines(colors=[WORST_COLOR], names=["worst"], widths=[2.5]),
@@ -512,36 +586,75 @@ class Dashboard:
         )
 
     # --- per tick
-    def log_series(
-        self, s: TickSeries, *, fast: bool = True, slow: bool = True, worst: bool = True
-    ) -> None:
-        """The per-tick series of T ticks, in one record batch. ``fast``: |h|, |e|, v_B(2), the
-        worst cases and the monitor's lag; ``slow``: alpha, beta, airspeed, thrust, body rates
-        and link ages (the monitor sends these less often: the cost is per entity and batch).
-        ``worst`` False leaves the worst cases out (see :meth:`log_worst`)."""
+    def log_series(self, s: TickSeries, *, worst: bool = True, final: bool = False) -> None:
+        """The per-tick series of T ticks: h, e, v_B(2) of every UAV at every tick
+        (platoon/full), the worst cases at every tick (``worst`` False leaves them out: see
+        :meth:`log_worst`), the link ages and the monitor's lag at every tick, and the plots'
+        decimated series of every complete window of plot_every ticks (``final``: the last,
+        incomplete one too; :meth:`close` sends it otherwise)."""
         f = s.figures
         b = _Batch(s.tick, s.t)
-        deg = 180.0 / np.pi
-        for i in range(self.n):
-            j = i + 1
-            if fast:
-                if j >= 2:
-                    b.scalars(uav_path(j, "h"), f.h_norm[:, i - 1])
-                b.scalars(uav_path(j, "e"), f.e_norm[:, i])
-                b.scalars(uav_path(j, "v_side"), f.v_side[:, i])
-            if slow:
-                b.scalars(uav_path(j, "alpha"), f.alpha[:, i] * deg)
-                b.scalars(uav_path(j, "beta"), f.beta[:, i] * deg)
-                b.scalars(uav_path(j, "airspeed"), f.airspeed[:, i])
-                b.scalars(uav_path(j, "thrust"), s.thrust[:, i])
-                b.scalars(uav_path(j, "body_rate"), s.omega_B[:, i, :])
-                if j >= 2 and s.link_age is not None:
-                    b.scalars(health_path(j, "link_age"), s.link_age[:, i - 1])
-        if fast and worst:
+        if self.n >= 2:
+            b.scalars(full_path("h"), f.h_norm)
+        b.scalars(full_path("e"), f.e_norm)
+        b.scalars(full_path("v_side"), f.v_side)
+        if worst:
             self._add_worst(b, f.h_worst, f.e_worst, f.v_side_worst)
-            if s.lag is not None:
-                b.scalars(f"{ROOT}/monitor/lag", s.lag)
+        if s.link_age is not None:
+            for i in range(self.n - 1):
+                b.scalars(health_path(i + 2, "link_age"), s.link_age[:, i])
+        if s.lag is not None:
+            b.scalars(f"{ROOT}/monitor/lag", s.lag)
         b.send(self.rec)
+        self._plot(s, final=final)
+
+    def _plot(self, s: TickSeries, *, final: bool) -> None:
+        """Queue the rows of the plots' series; send the complete windows (all if final)."""
+        f, deg = s.figures, 180.0 / np.pi
+        rows = {
+            "e": np.column_stack((f.e_norm, f.e_worst)),
+            "v_side": np.column_stack((f.v_side, f.v_side_worst)),
+            "alpha": f.alpha * deg,
+            "beta": f.beta * deg,
+            "airspeed": f.airspeed,
+            "thrust": s.thrust,
+            "body_rate": np.asarray(s.omega_B).reshape(len(s.tick), -1),
+        }
+        if self.n >= 2:
+            rows["h"] = np.column_stack((f.h_norm, f.h_worst))
+            if s.link_age is not None:
+                rows["link_age"] = s.link_age
+        tick, t = np.asarray(s.tick, dtype=np.int64), np.asarray(s.t, dtype=float)
+        if self._pending is not None:
+            p_tick, p_t, p_rows = self._pending
+            tick, t = np.concatenate((p_tick, tick)), np.concatenate((p_t, t))
+            rows = {k: np.concatenate((p_rows[k], v)) for k, v in rows.items() if k in p_rows}
+        self._pending = None
+        if not final and len(tick):  # the last window may get more rows
+            last = tick // self.plot_every == tick[-1] // self.plot_every
+            keep = int(np.argmax(last))
+            self._pending = (tick[keep:], t[keep:], {k: v[keep:] for k, v in rows.items()})
+            tick, t, rows = tick[:keep], t[:keep], {k: v[:keep] for k, v in rows.items()}
+        if not len(tick):
+            return
+        b = None
+        for name, v in rows.items():
+            starts, values = peaks(tick, v, self.plot_every)
+            if b is None:
+                b = _Batch(tick[starts], t[starts])
+            b.scalars(plot_path(name), values)
+        if b is not None:
+            b.send(self.rec)
+
+    def flush_plots(self) -> None:
+        """Send the plots' last, incomplete window (the run has ended)."""
+        if self._pending is not None:
+            tick, t, rows = self._pending
+            self._pending = None
+            b = _Batch(tick[:1], t[:1])
+            for name, v in rows.items():
+                b.scalars(plot_path(name), peaks(tick, v, self.plot_every)[1][:1])
+            b.send(self.rec)
 
     def _add_worst(self, b: _Batch, h: np.ndarray, e: np.ndarray, v_side: np.ndarray) -> None:
         if self.n >= 2:
@@ -568,6 +681,8 @@ class Dashboard:
         b = _Batch(p.tick, p.t)
         for col in rr.Transform3D.columns(translation=uav_p[:, 0], mat3x3=uav_R[:, 0]):
             b.column(uav_path(1, "body"), col)
+        for col in rr.Transform3D.columns(translation=uav_p[:, 0]):  # the chase frame
+            b.column(CHASE, col)
         if n >= 2:
             poses = rr.InstancePoses3D.columns(
                 translations=uav_p[:, 1:].reshape(-1, 3), mat3x3=uav_R[:, 1:].reshape(-1, 3, 3)
@@ -651,6 +766,7 @@ class Dashboard:
         if self._closed:
             return
         self._closed = True
+        self.flush_plots()
         self.rec.flush()
         self.rec.disconnect()
 

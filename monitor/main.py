@@ -18,7 +18,9 @@ j-1 at tick k) and drops (VnfMsg never received), the deadline misses and restar
 events report per agent, the world's real-time factor (simulated over wall time of the ticks'
 first arrivals, over about a second), and the monitor's own lag: the wall time from a tick's
 first message arriving to the tick being handed to Rerun. The ticks go to the dashboard in
-batches (``flush_s``), the 3D poses every ``pose_every`` ticks.
+batches (``flush_s``): h, e, v_B(2) and the link ages at every tick, the plots' series
+decimated to every ``plot_every``-th tick (monitor/dashboard.py), the 3D poses every
+``pose_every`` ticks.
 
 Outputs in ``config.out``: ``monitor.rrd`` (restarted: the earlier file's recording is carried
 over into the new one; compacted at the end by ``rerun rrd optimize``, except when stopped by a
@@ -52,7 +54,6 @@ from platoon.monitor.dashboard import (
     Poses,
     TickSeries,
     camera,
-    concat_series,
     recording_id,
 )
 from platoon.monitor.quantities import tick_figures
@@ -80,10 +81,9 @@ class MonitorConfig:
 
     offsets: l_j (N-1, 3) of the formation [m]. out: the run folder. grpc_url: a viewer to
     stream to besides the file (``rerun+http://127.0.0.1:PORT/proxy``). flush_s: wall time
-    between batches to Rerun (|h|, |e|, v_B(2), poses, health); slow_flush_s: the same for the
-    other flight series (every tick of them, sent less often). pose_every: ticks between 3D
-    poses. h_scale: |h| [m] at which a link turns yellow (red at twice). exit_on_end: return
-    after the world's end event.
+    between batches to Rerun. pose_every: ticks between 3D poses; plot_every: ticks per row of
+    the plots' decimated series. h_scale: |h| [m] at which a link turns yellow (red at twice).
+    exit_on_end: return after the world's end event.
     """
 
     run: str
@@ -96,13 +96,13 @@ class MonitorConfig:
     altitude: float = 100.0  # the leader's initial height [m] (where the camera looks first)
     grpc_url: str | None = None
     flush_s: float = 0.1
-    slow_flush_s: float = 0.5  # alpha, beta, airspeed, thrust, body rates, link ages
-    pose_every: int = 5
+    pose_every: int = 10
+    plot_every: int = 10
     max_wait_ticks: int = 25
     absent_after_ticks: int = 50
     end_grace_s: float = 2.0
     h_scale: float = 1.0
-    trail_s: float = 3.0
+    trail_s: float = 2.0
     exit_on_end: bool = True
     carry_over: bool = True  # a restarted monitor re-sends the earlier monitor.rrd
     optimize: bool = True  # compact monitor.rrd at the end (rerun rrd optimize)
@@ -117,6 +117,8 @@ class MonitorConfig:
             raise ValueError(f"dt must be > 0, got {self.dt}")
         if self.pose_every < 1:
             raise ValueError(f"pose_every must be >= 1, got {self.pose_every}")
+        if self.plot_every < 1:
+            raise ValueError(f"plot_every must be >= 1, got {self.plot_every}")
 
 
 def config_from_scenario(scenario, *, run: str, out: str | Path, **options) -> MonitorConfig:
@@ -274,8 +276,6 @@ class Monitor:
         self.alive: dict[str, bool] = {}
         self.rtf: float | None = None
         self._last_flush = clock()
-        self._last_slow = self._last_flush
-        self._slow: list[TickSeries] = []
         # counter values at the events that changed them, sent at the next flush
         self._counter_rows: dict[str, list[tuple[int, float, np.ndarray]]] = {
             "deadline_misses": [],
@@ -431,15 +431,8 @@ class Monitor:
         self.frames.extend(self.asm.flush_all())
         return self.flush(final=True)
 
-    def _flush_slow(self) -> None:
-        if self._slow:
-            parts, self._slow = self._slow, []
-            self.dash.log_series(concat_series(parts), fast=False)
-        self._last_slow = self._last_flush
-
     def flush(self, *, final: bool = False) -> int:
-        """Send the ready ticks to the dashboard (the slow series only every slow_flush_s, or
-        if final)."""
+        """Send the ready ticks to the dashboard (if final, the plots' last window too)."""
         c0 = time.thread_time()
         frames, self.frames = self.frames, []
         self._last_flush = self.clock()
@@ -447,17 +440,14 @@ class Monitor:
         self._flush_leader()
         if not frames:
             if final:
-                self._flush_slow()
+                self.dash.flush_plots()
             return 0
         tick = np.array([f.tick for f in frames], dtype=np.int64)
         t = np.array([f.t for f in frames])
         if self.summary.first_tick is None:
             self._zero_counters(tick[:1], t[:1])
         series, poses = self._series(frames, tick, t)
-        self.dash.log_series(series, slow=False)
-        self._slow.append(series)
-        if final or self._last_flush - self._last_slow >= self.cfg.slow_flush_s:
-            self._flush_slow()
+        self.dash.log_series(series, final=final)
         rows = [r for r, f in enumerate(frames) if f.tick % self.cfg.pose_every == 0]
         if rows:
             self.dash.log_poses(_rows(poses, rows))
@@ -639,6 +629,8 @@ def _open_dashboard(config: MonitorConfig):
         h_scale=config.h_scale,
         trail_points=max(2, int(round(config.trail_s / (config.dt * config.pose_every)))),
         eye=camera(np.asarray(config.offsets).reshape(-1, 3), config.altitude),
+        plot_every=config.plot_every,
+        duration=None if config.n_ticks is None else config.n_ticks * config.dt,
     )
     carried = False
     if previous is not None:

@@ -1,9 +1,10 @@
 """The ``platoon`` command line: ``platoon sim SCENARIO`` runs a scenario in one process and
-writes a run folder; ``platoon run SCENARIO`` runs it distributed, one OS process per UAV over
-Zenoh (tools/run_cli.py, tools/supervisor.py), and writes the same run folder; ``platoon agents
---ids 1-12`` runs a range of agents on this host for a multi-host deployment (tools/agents.py);
-``platoon sweep`` runs a grid of fault experiments (tools/sweep.py); ``platoon scenarios`` lists
-the shipped scenarios. See ``platoon --help``."""
+writes a run folder (with ``--pace``, ``--operator keyboard|gamepad``, ``--web`` or ``--viewer``
+it flies live, tools/live_sim.py); ``platoon run SCENARIO`` runs it distributed, one OS process
+per UAV over Zenoh (tools/run_cli.py, tools/supervisor.py), and writes the same run folder;
+``platoon agents --ids 1-12`` runs a range of agents on this host for a multi-host deployment
+(tools/agents.py); ``platoon sweep`` runs a grid of fault experiments (tools/sweep.py);
+``platoon scenarios`` lists the shipped scenarios. See ``platoon --help``."""
 
 from __future__ import annotations
 
@@ -12,10 +13,12 @@ import logging
 import sys
 from pathlib import Path
 
-from platoon.common.command_line import faults_for
+from platoon.common.command_line import faults_for, pace_arg
+from platoon.leader.__main__ import operator_arg, trace_overrides
 from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
+from platoon.tools.metrics import write_metrics
 from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
 from platoon.tools.runfolder import write_run_folder
 from platoon.tools.simulation import run
@@ -27,12 +30,24 @@ from tqdm import tqdm
 log = logging.getLogger("platoon")
 
 
+def _is_live(args: argparse.Namespace) -> bool:
+    kind = args.operator[0]
+    return args.pace is not None or kind in ("keyboard", "gamepad") or args.web or args.viewer
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
+    kind, trace = args.operator
+    overrides = tuple(args.set or ())
+    if trace:
+        overrides += tuple(trace_overrides(str(Path(trace).resolve())))
     try:
-        scenario = load_scenario(args.scenario, args.set or ())
+        scenario = load_scenario(args.scenario, overrides)
         faults, faults_path = faults_for(scenario, args.faults)
     except ScenarioError as err:
         print(f"platoon sim: {err}", file=sys.stderr)
+        return 2
+    if args.web and args.viewer:
+        print("platoon sim: --web or --viewer, not both", file=sys.stderr)
         return 2
     if faults is not None and faults.processes:
         print(
@@ -41,6 +56,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     out = Path(args.out) if args.out else default_out(scenario.name)
+    if _is_live(args):
+        from platoon.tools.live_cli import cmd_live  # noqa: PLC0415 (the live driver's devices)
+
+        return cmd_live(args, scenario, faults, faults_path, out)
     n_ticks = scenario.n_ticks
     with tqdm(
         total=n_ticks + 1,
@@ -54,14 +73,32 @@ def cmd_sim(args: argparse.Namespace) -> int:
             bar.update(k + 1 - bar.n)  # tqdm redraws at most every mininterval
 
         result = run(scenario, progress=progress, faults=faults or NO_FAULTS)
+    metrics = write_outputs(args, scenario, result, out, faults_path, faults is not None)
+    return 1 if metrics["diverged"] else 0
+
+
+def write_outputs(
+    args: argparse.Namespace,
+    scenario,
+    result,
+    out: Path,
+    faults_path: Path | None,
+    faulty: bool,
+    live: dict | None = None,
+) -> dict:
+    """The run folder of a finished ``platoon sim`` (``live``: the live run's figures, in
+    metrics.json as ``live``), and its summary on stdout; returns the metrics."""
     metrics = write_run_folder(
         out,
         scenario,
         result,
         plots=not args.no_plots,
         faults_path=faults_path,
-        fault_counters=result.final.counters if faults is not None else None,
+        fault_counters=result.final.counters if faulty else None,
     )
+    if live is not None:
+        metrics["live"] = live
+        write_metrics(out / "metrics.json", metrics)
     fin, man = metrics["final"], metrics["manoeuvres"]
     print(f"run folder: {out}")
     if args.rrd and result.recording is not None:
@@ -81,7 +118,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             f"faults: refused {f['refused_total']} {f['refused']}  safe flight "
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
-    return 1 if metrics["diverged"] else 0
+    return metrics
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -120,6 +157,44 @@ def _add_sim(sub) -> None:
         "--rrd", action="store_true", help="also write sim.rrd, the Rerun recording (rerun sim.rrd)"
     )
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    live = s.add_argument_group(
+        "live flight",
+        "With --pace, a live operator, --web or --viewer the simulation flies live: paced to the "
+        "wall clock, flown by the operator station, with a status line and the dashboard of "
+        "'platoon run' (monitor.rrd). A tick whose work overruns its wall-clock slot is counted "
+        "as late (summary, metrics.json 'live', the dashboard): the simulated clock then falls "
+        "behind. q (or Ctrl-C) ends the run at its tick and writes the run folder.",
+    )
+    live.add_argument(
+        "--pace",
+        type=pace_arg,
+        default=None,
+        metavar="max|realtime|Nx",
+        help="fly paced: realtime, or N times real time (default: max, not live; realtime with "
+        "a live operator)",
+    )
+    live.add_argument(
+        "--operator",
+        type=operator_arg,
+        default=("script", None),
+        metavar="KIND",
+        help="script (the scenario's mission), trace:FILE (a recorded trace), keyboard or "
+        "gamepad (a person in the loop, leader/station.py; the session is recorded as "
+        "operator_trace.csv in the run folder)",
+    )
+    live.add_argument(
+        "--web",
+        action="store_true",
+        help="serve the live dashboard in the web viewer on 127.0.0.1 and print its URL; after "
+        "the run it keeps serving until Enter or Ctrl-C",
+    )
+    live.add_argument(
+        "--viewer", action="store_true", help="stream the live dashboard to the native viewer"
+    )
+    live.add_argument("--assists", metavar="FILE", help="assist settings (leader/assists.toml)")
+    live.add_argument(
+        "--tty", default="/dev/tty", help="the keyboard's terminal (default /dev/tty)"
+    )
     s.set_defaults(func=cmd_sim)
 
 

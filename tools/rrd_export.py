@@ -5,10 +5,11 @@ compare entity by entity.
 
     write_rrd(path, recording, stats)
 
-From the Recording (every ``output.record_every``-th tick): per UAV |h|, |e|, v_B(2), alpha,
-beta, airspeed, thrust and the body-rate command, the airframe and VNF poses (every
-``pose_every``-th recorded row); from the TickStats (every tick): the worst case of |h|, |e| and
-|v_B(2)| over the platoon. There is no transport in process, so no health series.
+From the Recording (every ``output.record_every``-th tick): per UAV |h|, |e|, v_B(2) at every
+recorded tick, the plots' decimated series (alpha, beta, airspeed, thrust and the body-rate
+command too), the airframe and VNF poses (every ``pose_every``-th recorded row); from the
+TickStats (every tick): the worst case of |h|, |e| and |v_B(2)| over the platoon. There is no
+transport in process, so no health series.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def write_rrd(
     stats: TickStats | None = None,
     *,
     name: str | None = None,
-    pose_every: int = 5,
+    pose_every: int = 10,
 ) -> Path:
     """Write ``recording`` (and the full-rate worst cases of ``stats``) as a .rrd at path;
     returns the path. ``name``: the recording's name in the viewer (default: the file's
@@ -53,7 +54,8 @@ def write_rrd(
         rec_id=recording_id("sim", name),
         name=f"sim {name}",
         eye=eye,
-        trail_points=max(2, round(3.0 / (dt * every * stride))),
+        trail_points=max(2, round(2.0 / (dt * every * stride))),
+        duration=float(rec.t[-1]),
     ) as dash:
         dash.setup()
         for lo in range(0, rec.n_rows, CHUNK_ROWS):

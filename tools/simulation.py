@@ -9,12 +9,20 @@ import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.scenario import Scenario
-from platoon.model.tick import SimState, TickOutput, initial_state, make_context, step
+from platoon.model.tick import (
+    Context,
+    SimState,
+    TickOutput,
+    initial_state,
+    make_context,
+    step,
+)
 from platoon.tools.recording import Recording, RecordingBuilder, TickStatsBuilder
 
 
@@ -27,6 +35,18 @@ class SimResult:
     wall_s: float
 
 
+class TickHooks(Protocol):
+    """What a driver adds around every tick (tools/live_sim.py flies the run live with it)."""
+
+    def before(self, k: int, state: SimState, ctx: Context) -> Context:
+        """The context tick k steps with (a live operator's command goes in here)."""
+        ...
+
+    def after(self, k: int, state: SimState, out: TickOutput) -> bool:
+        """Tick k is done (state: its start, out: what it computed); False ends the run here."""
+        ...
+
+
 def run(
     scenario: Scenario,
     *,
@@ -34,9 +54,10 @@ def run(
     progress: Callable[[int], None] | None = None,
     stop_on_divergence: bool = True,
     faults: Faults = NO_FAULTS,
+    hooks: TickHooks | None = None,
 ) -> SimResult:
     """Run a scenario (with ``faults``) to its end or until it diverges; ``progress(k)`` is
-    called every tick."""
+    called every tick; ``hooks`` (a live driver) around every tick, and may end the run."""
     ctx = make_context(scenario, faults)
     state0 = initial_state(scenario, ctx)
     n_ticks = scenario.n_ticks
@@ -54,11 +75,12 @@ def run(
     # as divergence in the statistics, not as floating-point warnings.
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n_ticks + 1):
+            ctx_k = ctx if hooks is None else hooks.before(k, state, ctx)
             try:
                 if k < n_ticks:
-                    nxt, out = step(state, ctx)
+                    nxt, out = step(state, ctx_k)
                 else:  # the last tick is measured, not stepped
-                    _, out = step(state, ctx)
+                    _, out = step(state, ctx_k)
                     nxt = state
             except np.linalg.LinAlgError:
                 # a state that has already blown up (|e| far past the divergence limit) can make the
@@ -72,6 +94,8 @@ def run(
             if progress is not None:
                 progress(k)
             if not finite and stop_on_divergence:
+                break
+            if hooks is not None and not hooks.after(k, state, out):
                 break
             state = nxt
     buffer.flush()
