@@ -68,6 +68,11 @@ class Rrd:
     def series(self, entity: str) -> dict[int, np.ndarray]:
         return self.scalars.get("/" + entity, {})
 
+    def uav(self, name: str, j: int) -> dict[int, np.ndarray]:
+        """UAV j's values (1,) by tick of h, e or v_side at every tick (platoon/full/<name>)."""
+        i = j - dashboard.first_uav(name)
+        return {k: v[i : i + 1] for k, v in self.series(dashboard.full_path(name)).items()}
+
 
 def read_rrd(path: Path) -> Rrd:
     reader = rr.chunk.RrdReader(path)
@@ -125,36 +130,62 @@ def norms(a: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("...i,...i->...", a, a))
 
 
-def assert_matches_recording(rrd: Rrd, rec, ticks: range) -> None:
-    """|h|, |e|, v_B(2) (and alpha, beta, airspeed, thrust) of every UAV at every tick equal the
-    simulation's Recording (record_every = 1, so row k is tick k) within TOL."""
+def window_peaks(ticks: list[int], values: np.ndarray, every: int) -> dict[int, np.ndarray]:
+    """What a plot must show: per window of ``every`` ticks (tick // every) of the rows
+    ``values`` (len(ticks), k), the value of largest magnitude of each column, at the window's
+    first tick."""
+    out: dict[int, np.ndarray] = {}
+    windows: dict[int, list[int]] = {}
+    for r, k in enumerate(ticks):
+        windows.setdefault(k // every, []).append(r)
+    for rows in windows.values():
+        block = values[rows].reshape(len(rows), -1)
+        out[ticks[rows[0]]] = block[np.abs(block).argmax(axis=0), np.arange(block.shape[1])]
+    return out
+
+
+def assert_matches_recording(rrd: Rrd, rec, ticks: range, every: int = 10) -> None:
+    """|h|, |e|, v_B(2) of every UAV and their worst cases at every tick equal the simulation's
+    Recording (record_every = 1, so row k is tick k) within TOL; and every plot (those and alpha,
+    beta, airspeed, thrust, body rates) shows the value of largest magnitude of each window of
+    ``every`` ticks."""
     n = rec.n_uavs
+    idx = list(ticks)
     h, e = norms(rec.h), norms(rec.e)
-    checks = [("e", e, 1.0), ("v_side", rec.v_side, 1.0), ("airspeed", rec.airspeed, 1.0)]
-    checks += [("alpha", rec.alpha, 180 / np.pi), ("beta", rec.beta, 180 / np.pi)]
-    checks += [("thrust", rec.uav_f_t, 1.0)]
-    for j in range(1, n + 1):
-        for name, ref, scale in checks:
-            got = rrd.series(dashboard.uav_path(j, name))
-            assert set(ticks) <= set(got), (j, name, sorted(set(ticks) - set(got))[:5])
-            want = np.array([ref[k, j - 1] * scale for k in ticks])
-            have = np.array([got[k][0] for k in ticks])
-            np.testing.assert_allclose(have, want, rtol=0, atol=TOL, err_msg=f"{name} UAV {j}")
-        if j >= 2:
-            got = rrd.series(dashboard.uav_path(j, "h"))
-            have = np.array([got[k][0] for k in ticks])
-            np.testing.assert_allclose(have, h[list(ticks), j - 2], rtol=0, atol=TOL)
-        rates = rrd.series(dashboard.uav_path(j, "body_rate"))
+    v_side = rec.v_side
+    full = [("e", e), ("v_side", v_side)] + ([("h", h)] if n > 1 else [])
+    for name, ref in full:
+        got = rrd.series(dashboard.full_path(name))
+        assert set(ticks) <= set(got), (name, sorted(set(ticks) - set(got))[:5])
         np.testing.assert_allclose(
-            np.stack([rates[k] for k in ticks]), rec.omega_B[list(ticks), j - 1], atol=TOL
+            np.stack([got[k] for k in idx]), ref[idx], rtol=0, atol=TOL, err_msg=name
         )
     worst = rrd.series(dashboard.worst_path("e"))
-    np.testing.assert_allclose([worst[k][0] for k in ticks], e[list(ticks)].max(axis=1), atol=TOL)
+    np.testing.assert_allclose([worst[k][0] for k in idx], e[idx].max(axis=1), atol=TOL)
     if n > 1:
         worst = rrd.series(dashboard.worst_path("h"))
+        np.testing.assert_allclose([worst[k][0] for k in idx], h[idx].max(axis=1), atol=TOL)
+    side_worst = v_side[idx, np.abs(v_side[idx]).argmax(axis=1)]
+    deg = 180 / np.pi
+    plots = {
+        "e": np.column_stack((e[idx], e[idx].max(axis=1))),
+        "v_side": np.column_stack((v_side[idx], np.abs(side_worst))),
+        "alpha": rec.alpha[idx] * deg,
+        "beta": rec.beta[idx] * deg,
+        "airspeed": rec.airspeed[idx],
+        "thrust": rec.uav_f_t[idx],
+        "body_rate": rec.omega_B[idx].reshape(len(idx), -1),
+    }
+    if n > 1:
+        plots["h"] = np.column_stack((h[idx], h[idx].max(axis=1)))
+    for name, ref in plots.items():
+        want = window_peaks(idx, ref, every)
+        got = rrd.series(dashboard.plot_path(name))
+        assert set(want) <= set(got), (name, sorted(set(want) - set(got))[:5])
         np.testing.assert_allclose(
-            [worst[k][0] for k in ticks], h[list(ticks)].max(axis=1), atol=TOL
-        )
+            np.stack([got[k] for k in want]), np.stack(list(want.values())), atol=TOL,
+            err_msg=f"plot {name}",
+        )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -247,11 +278,16 @@ def test_the_recording_matches_the_simulation_at_every_tick(replayed):
 def test_a_wrong_value_is_caught(replayed):
     """The comparison above can fail: one wrong |e| at one tick is seen."""
     sc, out, summary, rrd, rec, bus = replayed
-    e = rrd.series(dashboard.uav_path(3, "e"))
-    e[17] = e[17] + 1e-6
+    e = rrd.series(dashboard.full_path("e"))
+    e[17][2] += 1e-6  # UAV 3's
     with pytest.raises(AssertionError):
         assert_matches_recording(rrd, rec, range(sc.n_ticks + 1))
-    e[17] = e[17] - 1e-6
+    e[17][2] -= 1e-6
+    plot = rrd.series(dashboard.plot_path("thrust"))  # and one decimated value of a plot
+    plot[20][1] += 1e-6
+    with pytest.raises(AssertionError, match="plot thrust"):
+        assert_matches_recording(rrd, rec, range(sc.n_ticks + 1))
+    plot[20][1] -= 1e-6
 
 
 def test_the_entities_and_the_blueprint_are_there(replayed):
@@ -261,12 +297,13 @@ def test_the_entities_and_the_blueprint_are_there(replayed):
     want = {"/platoon", "/platoon/ground", "/platoon/links", "/platoon/trails", "/platoon/events"}
     want |= {"/platoon/uav/1/body", "/platoon/uav/1/body/shape", "/platoon/followers"}
     want |= {"/platoon/vnfs", "/platoon/labels"}
+    want |= {f"/platoon/full/{s}" for s in ("h", "e", "v_side")}
+    want |= {f"/platoon/plot/{s}" for s in dashboard.PLOT_NAMES}
+    want |= {"/platoon/chase"}
     for j in range(1, n + 1):
-        want |= {f"/platoon/uav/{j}/{s}" for s in ("e", "v_side", "alpha", "beta", "airspeed")}
-        want |= {f"/platoon/uav/{j}/{s}" for s in ("thrust", "body_rate")}
         want |= {f"/platoon/uav/{j}/health/deadline_misses", f"/platoon/uav/{j}/health/restarts"}
         if j >= 2:
-            want |= {f"/platoon/uav/{j}/h", f"/platoon/uav/{j}/health/link_age"}
+            want |= {f"/platoon/uav/{j}/health/link_age"}
     want |= {"/platoon/worst/h", "/platoon/worst/e", "/platoon/worst/v_side"}
     want |= {"/platoon/world/rtf", "/platoon/monitor/lag", "/platoon/leader/u"}
     assert want <= ents, sorted(want - ents)
@@ -289,7 +326,7 @@ def test_the_3d_scene_follows_the_run(replayed):
     R_B, the VNF arrows start at p_N along the columns of R_N, the links join p_Nj, p_Nj+1 in
     the colour of |h_j,j+1| (float32 in the recording: 1e-4 relative)."""
     sc, out, summary, rrd, rec, bus = replayed
-    n, every = sc.n_uavs, 5
+    n, every = sc.n_uavs, 10
     lead = rrd.temporal["/platoon/uav/1/body"]
     fol = rrd.temporal["/platoon/followers"]
     vnfs = rrd.temporal["/platoon/vnfs"]
@@ -486,7 +523,7 @@ def test_a_late_monitor_picks_up_the_running_platoon(tmp_path):
     assert summary.link_drops == 0 and summary.discarded == 1
     rrd = read_rrd(tmp_path / "monitor.rrd")
     assert_matches_recording(rrd, sim_run(sc).recording, range(start + 1, sc.n_ticks + 1))
-    assert not rrd.series(dashboard.uav_path(1, "e")).keys() & set(range(start + 1))
+    assert not rrd.series(dashboard.full_path("e")).keys() & set(range(start + 1))
 
 
 def test_a_restarted_monitor_keeps_the_earlier_recording(tmp_path):
@@ -496,7 +533,7 @@ def test_a_restarted_monitor_keeps_the_earlier_recording(tmp_path):
     cut = 50
     first = Runner(hub, monitor_config(sc, tmp_path))
     publish(hub, ticks[:cut])
-    last = dashboard.uav_path(sc.n_uavs, "e")
+    last = dashboard.full_path("e")
     wait_until(
         lambda: holds_ticks(tmp_path / "monitor.rrd", tmp_path / "probe.rrd", last, range(cut)),
         30.0,
@@ -529,13 +566,13 @@ def test_a_dead_agent_does_not_stall_the_dashboard(tmp_path):
     assert summary.ticks_logged == sc.n_ticks + 1
     assert summary.link_drops == sc.n_ticks + 1 - 30
     rrd = read_rrd(tmp_path / "monitor.rrd")
-    e2 = rrd.series(dashboard.uav_path(2, "e"))
+    e2 = rrd.uav("e", 2)
     assert np.isfinite(e2[29][0]) and np.isnan(e2[30][0]) and np.isnan(e2[sc.n_ticks][0])
     age = rrd.series(dashboard.health_path(3, "link_age"))
     assert age[29][0] == 0 and age[35][0] == 6
     drops = rrd.series(dashboard.health_path(3, "link_drops"))
     assert max(v[0] for v in drops.values()) == sc.n_ticks + 1 - 30
-    e3 = rrd.series(dashboard.uav_path(3, "e"))
+    e3 = rrd.uav("e", 3)
     assert np.isfinite(e3[sc.n_ticks][0])
 
 
@@ -808,12 +845,13 @@ def test_a_real_distributed_run_is_recorded_tick_by_tick(tmp_path):
     rrd = read_rrd(out / "monitor.rrd")
     n_rows = len(ts["tick"])
     assert n_rows > 0
+    series = {name: rrd.series(dashboard.full_path(name)) for name in ("e", "v_side", "h")}
     for r in range(n_rows):
         k, j = ts["tick"][r], ts["uav"][r]
-        assert abs(rrd.series(dashboard.uav_path(j, "e"))[k][0] - ts["e_norm"][r]) <= TOL
-        assert abs(rrd.series(dashboard.uav_path(j, "v_side"))[k][0] - ts["v_side"][r]) <= TOL
+        assert abs(series["e"][k][j - 1] - ts["e_norm"][r]) <= TOL
+        assert abs(series["v_side"][k][j - 1] - ts["v_side"][r]) <= TOL
         if j >= 2:
-            assert abs(rrd.series(dashboard.uav_path(j, "h"))[k][0] - ts["h_norm"][r]) <= TOL
+            assert abs(series["h"][k][j - 2] - ts["h_norm"][r]) <= TOL
     ticks = sorted(set(ts["tick"]))
     assert ticks == list(range(ticks[-1] + 1))
     assert "monitor.json" in os.listdir(out)
@@ -829,9 +867,9 @@ def test_the_sim_recording_has_the_monitors_entities_and_values(tmp_path, replay
     path = write_rrd(tmp_path / "sim.rrd", result.recording, result.stats)
     rrd = read_rrd(path)
     assert_matches_recording(rrd, result.recording, range(sc.n_ticks + 1))
-    per_uav = {e for e in run_rrd.components if e.startswith("/platoon/uav/")}
-    per_uav -= {e for e in per_uav if "/health/" in e}  # no transport in process
-    assert per_uav <= set(rrd.components), sorted(per_uav - set(rrd.components))
+    transport = ("/health/", "/platoon/monitor", "/platoon/world", "/platoon/leader", "link_age")
+    shared = {e for e in run_rrd.components if not any(w in e for w in transport)}
+    assert shared <= set(rrd.components), sorted(shared - set(rrd.components))
     assert rrd.n_blueprints == 1
 
 
@@ -839,7 +877,7 @@ def test_the_sim_recording_keeps_full_rate_worst_cases(tmp_path):
     sc = scenario(3, 0.5, "output.record_every=4")
     result = sim_run(sc)
     rrd = read_rrd(write_rrd(tmp_path / "sim.rrd", result.recording, result.stats))
-    assert sorted(rrd.series(dashboard.uav_path(2, "e"))) == list(range(0, sc.n_ticks + 1, 4))
+    assert sorted(rrd.series(dashboard.full_path("e"))) == list(range(0, sc.n_ticks + 1, 4))
     worst = rrd.series(dashboard.worst_path("e"))
     assert sorted(worst) == list(range(sc.n_ticks + 1))
     np.testing.assert_allclose([worst[k][0] for k in sorted(worst)], result.stats.e_max, atol=TOL)
@@ -855,7 +893,7 @@ def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path
     first = Runner(hub, monitor_config(sc, tmp_path / "first", optimize=False))
     publish(hub, ticks[:cut])
     (tmp_path / "run").mkdir()
-    e2 = dashboard.uav_path(2, "e")
+    e2 = dashboard.full_path("e")
     # the run folder gets the recording as a kill -9 would leave it, once it holds every |e|
     # of the ticks published (the dashboard's other entities may still be on their way)
     wait_until(
@@ -877,7 +915,7 @@ def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path
     assert set(range(sc.n_ticks + 1)) <= set(e)  # what the dead one wrote, and the rest
     rec = sim_run(sc).recording
     early = list(range(cut))
-    np.testing.assert_allclose([e[k][0] for k in early], norms(rec.e[early, 1]), atol=TOL)
+    np.testing.assert_allclose([e[k][1] for k in early], norms(rec.e[early, 1]), atol=TOL)
     assert_matches_recording(rrd, rec, range(cut, sc.n_ticks + 1))
 
 
