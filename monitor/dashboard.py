@@ -41,7 +41,10 @@ j = 1..N the UAV index (1 is the platoon's head, the leader):
     platoon/labels                        the UAV numbers at p_B, in the UAV colours
     platoon/leader/u                      operator input u_user (u1, u2, u3)
     platoon/world/rtf                     the world's real-time factor (sim s per wall s)
-    platoon/monitor/lag                   monitor lag behind the world [s] (logged - arrived)
+    platoon/world/lag, late_ticks         a paced run's simulated clock behind the wall clock
+                                          [s], and the ticks that overran their slot
+    platoon/monitor/lag                   monitor lag behind the world [s] (logged - arrived),
+                                          every tick; platoon/plot/lag decimated
     platoon/monitor/backlog, refused, late, cost_ms     its queue, refusals, late messages, cost
     platoon/events                        TextLog: faults, crashes, restarts, refused messages
 
@@ -56,6 +59,7 @@ arrow and strip batches) at a lower rate (``pose_every``).
 from __future__ import annotations
 
 import colorsys
+import time
 import uuid
 import warnings
 from collections import deque
@@ -90,6 +94,7 @@ TEXT_LEVEL = {"info": "INFO", "warn": "WARN", "error": "ERROR", "debug": "DEBUG"
 
 FULL_NAMES = ("h", "e", "v_side")  # at every tick, in platoon/full
 PLOT_NAMES = ("h", "e", "v_side", "alpha", "beta", "airspeed", "thrust", "body_rate", "link_age")
+# ... and the monitor's lag, plot/lag
 WORST_NAMES = ("h", "e", "v_side")  # their plots end with the worst case
 HEALTH_NAMES = ("link_age", "link_drops", "deadline_misses", "restarts")
 PLOT_EVERY = 10  # ticks per row of the plots' series (10 Hz at dt = 0.01 s)
@@ -282,10 +287,39 @@ class _Batch:
         self.fields.append(pa.field(f"/{path}:{m[b'rerun:component'].decode()}", typ, metadata=m))
         self.arrays.append(array)
 
-    def send(self, rec: rr.RecordingStream) -> None:
+    def send(self, *recs) -> None:
+        """To each of ``recs``: a RecordingStream, or a _Pending that gathers for one."""
         if len(self.fields) > 2 and self.n:
             batch = pa.RecordBatch.from_arrays(self.arrays, schema=pa.schema(self.fields))
-            rr.send_record_batch(batch, recording=rec)
+            for rec in recs:
+                if isinstance(rec, _Pending):
+                    rec.add(batch)
+                else:
+                    rr.send_record_batch(batch, recording=rec)
+
+
+class _Pending:
+    """Record batches for a viewer's stream, sent together every ``period_s`` of wall time
+    (batches of one kind joined into one): a viewer redraws on every batch it gets, and in
+    software rendering a redraw costs more than the data."""
+
+    def __init__(self, rec: rr.RecordingStream, period_s: float, clock=time.monotonic) -> None:
+        self.rec, self.period_s, self.clock = rec, period_s, clock
+        self.batches: dict[tuple[str, ...], list[pa.RecordBatch]] = {}
+        self.next_at = clock() + period_s
+
+    def add(self, batch: pa.RecordBatch) -> None:
+        self.batches.setdefault(tuple(batch.schema.names), []).append(batch)
+        if self.clock() >= self.next_at:
+            self.flush()
+
+    def flush(self) -> None:
+        groups, self.batches = self.batches, {}
+        self.next_at = self.clock() + self.period_s
+        for batches in groups.values():
+            table = pa.Table.from_batches(batches).combine_chunks()
+            for batch in table.to_batches():
+                rr.send_record_batch(batch, recording=self.rec)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,9 +410,9 @@ def blueprint(
         _health_view("deadline misses", "deadline_misses", n, duration),
         _health_view("restarts", "restarts", n, duration),
         rrb.TimeSeriesView(
-            name="world real-time factor, monitor lag [s]",
+            name="world real-time factor, lag [s]; monitor lag [s]",
             origin="/",
-            contents=[f"+ {ROOT}/world/rtf", f"+ {ROOT}/monitor/lag"],
+            contents=[f"+ {ROOT}/world/rtf", f"+ {ROOT}/world/lag", f"+ {plot_path('lag')}"],
             axis_x=_time_axis(duration),
         ),
         name="health",
@@ -440,6 +474,7 @@ class Dashboard:
         eye: tuple[np.ndarray, np.ndarray] | None = None,
         plot_every: int = PLOT_EVERY,
         duration: float | None = None,
+        viewer_every_s: float = 0.5,
     ) -> None:
         if plot_every < 1:
             raise ValueError(f"plot_every must be >= 1, got {plot_every}")
@@ -460,29 +495,45 @@ class Dashboard:
             "vnf_R": np.broadcast_to(np.eye(3), (n_uavs, 3, 3)).copy(),
         }
         self._closed = False
-        self.rec = rr.RecordingStream(APP_ID, recording_id=rec_id, send_properties=True)
-        rr.set_log_time_enabled(False, recording=self.rec)
-        rr.set_log_tick_enabled(False, recording=self.rec)
-        sinks = []
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.path)))
+        if self.path is None and grpc_url is None:
+            raise ValueError("a dashboard needs a file path or a gRPC url")
+        bp = blueprint(n_uavs, eye, duration)
+        # the file gets everything; a viewer only what its views show (the plots' decimated
+        # series, not the full-rate ones): what it must ingest live is what it draws
+        self.rec = self._stream(rec_id, name, bp, self.path, None if self.path else grpc_url)
+        self.streams = [self.rec]
+        self._viewer: _Pending | None = None  # what goes to the viewer, in batches
+        self._out: list = [self.rec]  # where the views' data go
+        if self.path is not None and grpc_url is not None:
+            self.streams.append(self._stream(rec_id, name, bp, None, grpc_url))
+            self._viewer = _Pending(self.streams[-1], viewer_every_s)
+            self._out.append(self._viewer)
+
+    @staticmethod
+    def _stream(rec_id: str, name: str, bp, path: Path | None, grpc_url: str | None):
+        rec = rr.RecordingStream(APP_ID, recording_id=rec_id, send_properties=True)
+        rr.set_log_time_enabled(False, recording=rec)
+        rr.set_log_tick_enabled(False, recording=rec)
+        sinks: list = []
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(path)))
         if grpc_url is not None:
             sinks.append(rr.GrpcSink(grpc_url))
-        if not sinks:
-            raise ValueError("a dashboard needs a file path or a gRPC url")
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(n_uavs, eye, duration))
-        self.rec.send_recording_name(name)
+        rec.set_sinks(*sinks, default_blueprint=bp)
+        rec.send_recording_name(name)
+        return rec
 
     # --- static
     def setup(self, *, ground_extent: float = 1500.0, ground_spacing: float = 100.0) -> None:
         """Static: view coordinates, ground grid, airframe meshes, VNF axes, series styles."""
-        self._log_scene(ground_extent, ground_spacing)
-        self._log_styles()
+        for rec in self.streams:
+            self._log_scene(rec, ground_extent, ground_spacing)
+            self._log_styles(rec)
 
-    def _log_scene(self, ground_extent: float, ground_spacing: float) -> None:
+    def _log_scene(self, rec, ground_extent: float, ground_spacing: float) -> None:
         """The 3D scene's static parts: coordinates, ground, meshes, arrows, trails, labels."""
-        n, rec = self.n, self.rec
+        n = self.n
         rr.log(ROOT, rr.ViewCoordinates.FRD, static=True, recording=rec)  # NED: down is down
         rr.log(CHASE, rr.ViewCoordinates.FRD, static=True, recording=rec)
         a = ground_extent
@@ -533,9 +584,9 @@ class Dashboard:
         )
         rr.log(LINKS, rr.LineStrips3D.from_fields(radii=0.08), static=True, recording=rec)
 
-    def _log_styles(self) -> None:
+    def _log_styles(self, rec) -> None:
         """The series' names, colours and widths: per UAV, the worst cases, the health."""
-        n, rec = self.n, self.rec
+        n = self.n
         colors = [uav_color(j, n) for j in range(1, n + 1)]
         labels = ["leader" if j == 1 else f"UAV {j}" for j in range(1, n + 1)]
         for name in PLOT_NAMES:
@@ -575,7 +626,10 @@ class Dashboard:
             )
         for path, label in (
             (f"{ROOT}/world/rtf", "world real-time factor"),
+            (f"{ROOT}/world/lag", "world lag behind the wall clock [s]"),
+            (f"{ROOT}/world/late_ticks", "late ticks"),
             (f"{ROOT}/monitor/lag", "monitor lag [s]"),
+            (plot_path("lag"), "monitor lag [s]"),
         ):
             rr.log(path, rr.SeriesLines(names=[label], widths=[1.5]), static=True, recording=rec)
         rr.log(
@@ -624,6 +678,8 @@ class Dashboard:
             rows["h"] = np.column_stack((f.h_norm, f.h_worst))
             if s.link_age is not None:
                 rows["link_age"] = s.link_age
+        if s.lag is not None:
+            rows["lag"] = np.asarray(s.lag).reshape(-1, 1)
         tick, t = np.asarray(s.tick, dtype=np.int64), np.asarray(s.t, dtype=float)
         if self._pending is not None:
             p_tick, p_t, p_rows = self._pending
@@ -644,7 +700,7 @@ class Dashboard:
                 b = _Batch(tick[starts], t[starts])
             b.scalars(plot_path(name), values)
         if b is not None:
-            b.send(self.rec)
+            b.send(*self._out)
 
     def flush_plots(self) -> None:
         """Send the plots' last, incomplete window (the run has ended)."""
@@ -654,7 +710,7 @@ class Dashboard:
             b = _Batch(tick[:1], t[:1])
             for name, v in rows.items():
                 b.scalars(plot_path(name), peaks(tick, v, self.plot_every)[1][:1])
-            b.send(self.rec)
+            b.send(*self._out)
 
     def _add_worst(self, b: _Batch, h: np.ndarray, e: np.ndarray, v_side: np.ndarray) -> None:
         if self.n >= 2:
@@ -711,7 +767,7 @@ class Dashboard:
             b.column(TRAILS, col)
         for col in rr.Points3D.columns(positions=uav_p.reshape(-1, 3)).partition([n] * T):
             b.column(LABELS, col)
-        b.send(self.rec)
+        b.send(*self._out)
 
     def _hold(self, name: str, a: np.ndarray) -> np.ndarray:
         """a (T', N, ...) with every UAV's NaN rows replaced by its last known value."""
@@ -730,20 +786,21 @@ class Dashboard:
         b = _Batch(np.atleast_1d(tick), np.atleast_1d(t))
         for i in range(values.shape[1]):
             b.scalars(health_path(first + i, name), values[:, i])
-        b.send(self.rec)
+        b.send(*self._out)
 
     def log_scalars(self, tick: np.ndarray, t: np.ndarray, series: dict[str, np.ndarray]) -> None:
         """Series of ``platoon/<name>`` (e.g. "world/rtf", "leader/u"), values (T,) or (T, k)."""
         b = _Batch(np.asarray(tick), np.asarray(t))
         for name, v in series.items():
             b.scalars(f"{ROOT}/{name}", v)
-        b.send(self.rec)
+        b.send(*self._out)
 
     def log_event(self, tick: int, t: float, level: str, text: str) -> None:
         """A text log entry at its simulation time; level one of info, warn, error, debug."""
-        rr.set_time(TICK, sequence=int(tick), recording=self.rec)
-        rr.set_time(SIM_TIME, duration=float(t), recording=self.rec)
-        rr.log(EVENTS, rr.TextLog(text, level=TEXT_LEVEL.get(level, "INFO")), recording=self.rec)
+        for rec in self.streams:
+            rr.set_time(TICK, sequence=int(tick), recording=rec)
+            rr.set_time(SIM_TIME, duration=float(t), recording=rec)
+            rr.log(EVENTS, rr.TextLog(text, level=TEXT_LEVEL.get(level, "INFO")), recording=rec)
 
     # --- files
     def append_file(self, path: str | Path) -> bool:
@@ -759,7 +816,10 @@ class Dashboard:
             return False
 
     def flush(self) -> None:
-        self.rec.flush()
+        if self._viewer is not None:
+            self._viewer.flush()
+        for rec in self.streams:
+            rec.flush()
 
     def close(self) -> None:
         """Flush and finish the sinks (the file gets its footer). Idempotent."""
@@ -767,8 +827,11 @@ class Dashboard:
             return
         self._closed = True
         self.flush_plots()
-        self.rec.flush()
-        self.rec.disconnect()
+        if self._viewer is not None:
+            self._viewer.flush()
+        for rec in self.streams:
+            rec.flush()
+            rec.disconnect()
 
     def __enter__(self) -> Dashboard:
         return self

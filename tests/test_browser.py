@@ -14,8 +14,13 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
 import shutil
+import signal
 import subprocess
+import sys
+import threading
+import time
 import urllib.request
 from pathlib import Path
 
@@ -167,4 +172,123 @@ def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
             browser.close()
         for p in reversed(procs):
             p.stop()
+    assert (out / "monitor.rrd").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# A live flight of 25 UAVs in one process, watched from its start: the viewer keeps up
+
+LIVE_N, LIVE_S = 25, 20.0  # UAVs, simulated seconds at real-time pace
+CATCH_UP_S = 60.0  # [s] after the run's end for the plots to reach it (software rendering)
+PLOT_COLUMN = (0.4, 0.7)  # the plots' column of the layout (column_shares 4, 3, 3)
+VIEW_3D = (0.0, 0.4, 0.06, 0.7)  # x0, x1, y0, y1 of the 3D view (over the events)
+
+
+def plot_reach(png: bytes) -> float | None:
+    """How far the |h| plot's worst-case curve reaches along its time axis (0 to the run's
+    duration, fixed by the blueprint): the span of its pixels from the left end (t = 0) to the
+    right edge of the plots' column; None if it is not drawn."""
+    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    h, w = a.shape[:2]
+    x0, x1 = int(PLOT_COLUMN[0] * w), int(PLOT_COLUMN[1] * w)
+    top = a[int(0.04 * h) : int(0.36 * h), x0:x1]  # the first of three plots: |h|
+    near = np.abs(top - np.array(dashboard.WORST_COLOR)).sum(axis=-1) <= 60
+    cols = np.flatnonzero(near.sum(axis=0) > 0)
+    if len(cols) < 10:
+        return None
+    right = (x1 - x0) - 0.02 * w  # the plot's right end, inside the column's margin
+    return float((cols[-1] - cols[0]) / (right - cols[0]))
+
+
+def platoon_pixels(png: bytes, n: int) -> dict[int, int]:
+    """Pixels of each UAV's colour (its label and trail) in the 3D view."""
+    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    h, w = a.shape[:2]
+    x0, x1, y0, y1 = VIEW_3D
+    view = a[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w)]
+    return {
+        j: int((np.abs(view - np.array(dashboard.uav_color(j, n))).sum(axis=-1) <= 30).sum())
+        for j in range(1, n + 1)
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium here: apt-get install -y chromium")
+def test_the_web_viewer_keeps_up_with_a_live_flight_of_25_uavs(tmp_path):
+    """``platoon sim paper --pace realtime --web`` with 25 UAVs for 20 s, the browser on its URL
+    from the start: within CATCH_UP_S of the run's end the plots reach its last seconds (the
+    time axis spans the run, so a plot that lags ends short of the right), and the 3D view,
+    which follows the leader, shows the platoon (the UAVs' colours, most of them)."""
+    out = tmp_path / "live"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools",
+            "sim",
+            "paper",
+            "--set",
+            f"n_uavs={LIVE_N}",
+            "--set",
+            f"duration={LIVE_S}",
+            "--pace",
+            "realtime",
+            "--web",
+            "--no-plots",
+            "-q",
+            "--out",
+            str(out),
+        ],  # fmt: skip
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    browser = None
+    shot: dict = {}
+    try:
+        url = wait_until(
+            lambda: next((ln.split()[-1] for ln in lines if ln.startswith("web viewer: ")), None),
+            60.0,
+            "the web viewer's URL",
+            step=0.1,
+        )
+        assert url.startswith("http://127.0.0.1:")
+        browser = DevTools(tmp_path / "chromium-profile")
+        browser.call("Page.navigate", url=url)
+        wait_until(lambda: any(ln.startswith("live: ") for ln in lines), LIVE_S + 90.0,
+                   "the run's end", step=0.5)  # fmt: skip
+        ended = time.monotonic()
+
+        def caught_up() -> bool:
+            shot["png"] = browser.screenshot()
+            shot["reach"] = plot_reach(shot["png"])
+            shot["lag_s"] = time.monotonic() - ended
+            return shot["reach"] is not None and shot["reach"] >= 1.0 - 1.5 / LIVE_S
+
+        try:
+            wait_until(caught_up, CATCH_UP_S, "the plots to reach the run's last seconds", 2.0)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}: reach {shot.get('reach')}") from None
+        finally:
+            if "png" in shot:
+                (out / "browser-live.png").write_bytes(shot["png"])
+        print(f"\nFIGURES web viewer lag at the end of the run: {shot['lag_s']:.1f} s")
+        seen = platoon_pixels(shot["png"], LIVE_N)
+        assert sum(v >= 5 for v in seen.values()) >= LIVE_N // 2, seen
+    finally:
+        if browser is not None:
+            browser.close()
+        if proc.poll() is None:
+            proc.stdin.close()  # the viewer serves until Enter or the end of stdin
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+    assert proc.returncode == 0, "\n".join(lines[-30:])
     assert (out / "monitor.rrd").exists()

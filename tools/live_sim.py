@@ -6,11 +6,12 @@ and live dashboard of ``platoon run``.
     platoon sim SCENARIO --pace realtime|Nx [--operator script|trace:FILE|keyboard|gamepad]
                          [--web | --viewer]
 
-Pacing (:class:`Pacer`): tick k owns the wall-clock slot [start_k, start_k + dt / pace). The
-operator is read at the start of the slot and the tick is computed in it (the step, the
-recording, the dashboard, the status line), so the state of sim time (k+1) dt exists by the
-wall time it stands for; then the driver sleeps to the next slot. A tick whose work ends after
-its slot is *late*: it is counted, the dashboard's event log and the status line say so, and
+Pacing (:class:`Pacer`): the clock starts after a first tick stepped and thrown away (its
+one-off costs are not the platoon's); then tick k owns the wall-clock slot [start_k, start_k +
+dt / pace). The operator is read at the start of the slot and the tick is computed in it (the
+step, the recording, the dashboard, the status line), so the state of sim time (k+1) dt exists
+by the wall time it stands for; then the driver sleeps to the next slot. A tick whose work ends
+after its slot is *late*: it is counted, the dashboard's event log and the status line say so, and
 the next slot starts when it ends (the simulated clock falls behind the wall clock by the
 overrun, the *lag*; a late tick never opens a loop, there is no other process to wait for).
 The run's summary and metrics.json (``live``) give the late ticks, the worst overrun, the lag
@@ -61,7 +62,7 @@ from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.operator import TraceOperator, TraceWriter
 from platoon.model.scenario import Scenario
-from platoon.model.tick import Context, SimState, TickOutput
+from platoon.model.tick import Context, SimState, TickOutput, step
 from platoon.tools.simulation import SimResult, run
 
 SCRIPT, TRACE, KEYBOARD, GAMEPAD = "script", "trace", "keyboard", "gamepad"
@@ -124,7 +125,7 @@ class Pacer:
     late: int = 0
     worst_over_s: float = 0.0  # the largest overrun of a slot [s]
     lag_s: float = 0.0  # how far the simulated clock is behind the wall clock [s]
-    end: float = 0.0  # when the last tick's work ended
+    end: float = 0.0  # when the last tick's slot ended (its work, unpaced)
     costs: list[float] = field(default_factory=list)  # each tick's work [s]
 
     def begin(self) -> None:
@@ -133,11 +134,10 @@ class Pacer:
     def done(self) -> float | None:
         """The tick's work is done: returns its overrun [s] if it was late, else None."""
         now = self.clock()
-        self.end = now
         self.costs.append(now - self.start)
         self.ticks += 1
         if self.period_s is None:
-            self.start = now
+            self.start = self.end = now
             return None
         deadline = self.start + self.period_s
         over = None
@@ -149,7 +149,7 @@ class Pacer:
         self.lag_s = max(deadline - (self.t0 + self.ticks * self.period_s), 0.0)
         if deadline > now:
             self.sleep(deadline - now)
-        self.start = deadline
+        self.start = self.end = deadline
         return over
 
     def real_time_factor(self, dt: float) -> float | None:
@@ -362,8 +362,9 @@ class _Hooks:
         self.started = False
 
     def before(self, k: int, state: SimState, ctx: Context) -> Context:
-        if not self.started:
-            self.started = True
+        if not self.started:  # the first step's one-off costs (caches, allocations) come
+            self.started = True  # before the clock starts: a tick stepped and thrown away
+            step(state, ctx)
             self.pacer.begin()
         if self.station is None:
             return ctx
