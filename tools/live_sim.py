@@ -71,6 +71,9 @@ TRACE_NAME = "operator_trace.csv"
 SAMPLES_KEPT = 32  # the live operator's last samples a tick can read (a delayed leader link)
 LOG_LATE_FIRST = 5  # late ticks written to the event log in full, then every LOG_LATE_EVERY-th
 LOG_LATE_EVERY = 100
+# the ticks the statistics and the recording buffer between their vectorised passes: a pass
+# lands on one tick, and 256 ticks of 100 UAVs (the batch run's chunk) cost more than a slot
+LIVE_CHUNK_TICKS = 16
 
 
 class InputSource(Protocol):
@@ -477,7 +480,7 @@ def fly(
     hooks = _Hooks(scenario, options, station=station, feed=feed, show=show, stop=stop)
     try:
         with _sigint_sets(stop):
-            result = run(scenario, faults=faults, hooks=hooks)
+            result = run(scenario, faults=faults, hooks=hooks, chunk_ticks=LIVE_CHUNK_TICKS)
     finally:
         if station is not None:
             station.close()

@@ -55,17 +55,24 @@ def run(
     stop_on_divergence: bool = True,
     faults: Faults = NO_FAULTS,
     hooks: TickHooks | None = None,
+    chunk_ticks: int = 256,
 ) -> SimResult:
     """Run a scenario (with ``faults``) to its end or until it diverges; ``progress(k)`` is
-    called every tick; ``hooks`` (a live driver) around every tick, and may end the run."""
+    called every tick; ``hooks`` (a live driver) around every tick, and may end the run.
+    ``chunk_ticks``: the ticks buffered before the statistics and the recording take them in
+    one vectorised pass (a live run wants small passes: each lands on one tick)."""
     ctx = make_context(scenario, faults)
     state0 = initial_state(scenario, ctx)
     n_ticks = scenario.n_ticks
     every = scenario.output.record_every
     stats = TickStatsBuilder(n_ticks + 1)
     rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
-    buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt)
-    recorded = _RecordBuffer(rec, scenario.n_uavs, every, scenario.dt) if rec is not None else None
+    buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt, chunk_ticks)
+    recorded = (
+        _RecordBuffer(rec, scenario.n_uavs, every, scenario.dt, chunk_ticks)
+        if rec is not None
+        else None
+    )
     state = state0
     # The loop makes many short-lived containers and no reference cycles: collect rarely.
     gc_thresholds = gc.get_threshold()
@@ -116,10 +123,8 @@ class _StatsBuffer:
     """Per-tick raw values buffered for a chunk of ticks, reduced to TickStats rows in one
     vectorised pass per chunk (cheaper than reducing every tick)."""
 
-    CHUNK = 256
-
-    def __init__(self, stats: TickStatsBuilder, n: int, dt: float) -> None:
-        c = self.CHUNK
+    def __init__(self, stats: TickStatsBuilder, n: int, dt: float, chunk: int = 256) -> None:
+        self.CHUNK = c = chunk
         self.stats, self.dt, self.start, self.i = stats, dt, 0, 0
         self.h = np.zeros((c, max(n - 1, 0), 3))
         self.e = np.zeros((c, n, 3))
@@ -182,10 +187,12 @@ class _RecordBuffer:
     elementwise, so the values are bit-identical to computing them row by row (the distributed
     recorder, tools/recorder.py, computes them the same way)."""
 
-    CHUNK = 256
     DERIVED = ("alpha", "beta", "airspeed")
 
-    def __init__(self, rec: RecordingBuilder, n: int, every: int, dt: float) -> None:
+    def __init__(
+        self, rec: RecordingBuilder, n: int, every: int, dt: float, chunk: int = 256
+    ) -> None:
+        self.CHUNK = chunk
         self.rec, self.every, self.dt, self.start, self.i = rec, every, dt, 0, 0
         specs = Recording.field_specs(n)
         self.buf = {
