@@ -7,7 +7,8 @@
 The scenario (N, dt, the offsets l_j) comes from --scenario/--set, as the other roles get it from
 the supervisor, or else from DIR/config.toml (waited for up to --config-timeout s). Prints
 ``READY`` on stdout once subscribed (what the supervisor waits for); with --web first a line
-``WEB <url>``. Without --web or --viewer it saves DIR/monitor.rrd and says how to open it.
+``WEB <url>``, also written to DIR/viewer-url.txt (monitor/viewer.py), which ``platoon run``
+prints. Without --web or --viewer it saves DIR/monitor.rrd and says how to open it.
 
 --web      serves the web viewer on 127.0.0.1 (``rerun --serve-web --bind 127.0.0.1``); after
            the run's end it keeps serving until SIGINT/SIGTERM (the recording is complete).
@@ -37,7 +38,7 @@ from platoon.common.command_line import run_role
 from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.monitor.main import RRD_NAME, MonitorConfig, _ms, config_from_scenario
 from platoon.monitor.main import main as monitor_main
-from platoon.monitor.viewer import NativeViewer, WebViewer, has_display
+from platoon.monitor.viewer import NativeViewer, WebViewer, has_display, write_url
 
 log = logging.getLogger("platoon.monitor")
 
@@ -176,6 +177,7 @@ def _start_viewer(
             web_port=args.web_port,
             log_path=out / "monitor-web.log",
         )
+        write_url(out, viewer.url)  # platoon run prints it from there (before READY)
         print(f"WEB {viewer.url}", flush=True)
         log.info("web viewer: %s", viewer.url)
         return viewer, viewer.grpc_url

@@ -32,6 +32,24 @@ from urllib.parse import quote
 
 LOOPBACK = "127.0.0.1"
 PR_SET_PDEATHSIG = 1
+URL_FILE = "viewer-url.txt"  # in the run folder: the web viewer's URL, for whoever started it
+
+
+def write_url(out: str | Path, url: str) -> Path:
+    """Write the web viewer's URL into the run folder (``URL_FILE``), whole or not at all."""
+    path = Path(out) / URL_FILE
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(url + "\n")
+    tmp.replace(path)
+    return path
+
+
+def read_url(out: str | Path) -> str | None:
+    """The web viewer's URL a monitor wrote into the run folder, or None."""
+    try:
+        return (Path(out) / URL_FILE).read_text().strip() or None
+    except OSError:
+        return None
 
 
 def rerun_binary() -> str:

@@ -20,7 +20,7 @@ from platoon.tools import cli
 from platoon.tools.live_sim import KEYBOARD, SCRIPT, LiveOptions, Pacer, fly, open_dashboard
 from platoon.tools.recording import Recording
 from platoon.tools.simulation import run as sim_run
-from test_monitor import assert_matches_recording, read_rrd
+from test_monitor import Proc, assert_matches_recording, read_rrd
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -232,3 +232,31 @@ def test_100_uavs_fly_live_at_real_time_with_no_tick_late(tmp_path):
     assert live["ticks"] == 2001 and live["ended"] == "completed"
     assert live["late_ticks"] == 0, live
     assert "0 late ticks" in done.stdout
+
+
+@pytest.mark.integration
+def test_web_prints_the_viewers_url_in_the_terminal(tmp_path):
+    """``platoon sim --web`` prints the viewer's URL before it flies, serves it after the run
+    until the end of its input (here at once) and exits with the run's status; ``platoon run
+    --web`` prints the URL the monitor serves (it is stopped once it has)."""
+    sim = Proc(sys.executable, "-m", "platoon.tools", "sim", "paper", "--set", "n_uavs=2",
+               "--set", "duration=0.3", "--pace", "5x", "--web", "--no-plots", "-q",
+               "--out", str(tmp_path / "sim"))  # fmt: skip
+    try:
+        url = sim.wait_for("web viewer: ", 60).split()[-1]
+        assert url.startswith("http://127.0.0.1:") and "?url=rerun%2Bhttp" in url
+        sim.wait_for("serving ", 60)
+        assert sim.popen.wait(30) == 0, "\n".join(sim.lines)
+    finally:
+        sim.stop()
+    assert any(ln.startswith("live: completed") for ln in sim.lines), sim.lines
+    assert (tmp_path / "sim" / "monitor.rrd").exists()
+
+    run = Proc(sys.executable, "-m", "platoon.tools", "run", "paper", "--set", "n_uavs=2",
+               "--set", "duration=0.3", "--web", "--no-plots", "-q",
+               "--out", str(tmp_path / "run"))  # fmt: skip
+    try:
+        url = run.wait_for("web viewer: ", 90).split()[-1]
+        assert url.startswith("http://127.0.0.1:") and "?url=rerun%2Bhttp" in url
+    finally:
+        run.stop()

@@ -66,6 +66,7 @@ from platoon.common.roles import world_tick_key
 from platoon.common.router import free_port
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.scenario import load_scenario
+from platoon.monitor.viewer import read_url
 from platoon.tools.check_sim import check_against_sim
 from platoon.tools.process_faults import ProcessFaults
 from platoon.tools.processes import (
@@ -315,6 +316,8 @@ class Supervisor:
             self.monitor = self._spawn(self._monitor_spec())
             if self._not_up(self.monitor, ROLE_READY_S):
                 return self._fail("the monitor did not start")
+            if cfg.web and (url := read_url(self.out)):  # the monitor wrote it before READY
+                print(f"web viewer: {url}", flush=True)
         self.leader = self._spawn(self._leader_spec())
         for j in range(1, sc.n_uavs + 1):
             self.agents.append(self._spawn(self._agent_spec(j)))
