@@ -27,9 +27,10 @@ j = 1..N the UAV index (1 is the platoon's head, the leader):
                                           value of largest magnitude of its window, so no peak
                                           is lost; <name> is h, e, v_side, alpha, beta [deg],
                                           airspeed [m/s], thrust [N], body_rate (omega_B command
-                                          p, q, r of every UAV [rad/s]), link_age [ticks]
-    platoon/uav/<j>/health/link_age       ticks since the newest VnfMsg j-1 (j >= 2), at every
-                                          tick
+                                          p, q, r of every UAV [rad/s]), link_age [ticks],
+                                          lag (the monitor's)
+    platoon/full/link_age                 at every tick, for every follower j >= 2 (value
+                                          j-2): the ticks since the newest VnfMsg j-1
     platoon/uav/<j>/health/link_drops     VnfMsg j-1 never received, cumulative (j >= 2)
     platoon/uav/<j>/health/deadline_misses, restarts    cumulative counts from the events
     platoon/chase                         the chase frame: a translation to the leader's p_B
@@ -92,11 +93,11 @@ FOLLOWER_COLOR = (70, 110, 170)
 WORST_COLOR = (230, 0, 120)  # the worst-case series; no UAV colour is near it
 TEXT_LEVEL = {"info": "INFO", "warn": "WARN", "error": "ERROR", "debug": "DEBUG"}
 
-FULL_NAMES = ("h", "e", "v_side")  # at every tick, in platoon/full
+FULL_NAMES = ("h", "e", "v_side", "link_age")  # at every tick, in platoon/full
 PLOT_NAMES = ("h", "e", "v_side", "alpha", "beta", "airspeed", "thrust", "body_rate", "link_age")
 # ... and the monitor's lag, plot/lag
 WORST_NAMES = ("h", "e", "v_side")  # their plots end with the worst case
-HEALTH_NAMES = ("link_age", "link_drops", "deadline_misses", "restarts")
+HEALTH_NAMES = ("link_drops", "deadline_misses", "restarts")  # per UAV, when they change
 PLOT_EVERY = 10  # ticks per row of the plots' series (10 Hz at dt = 0.01 s)
 
 
@@ -114,7 +115,7 @@ def worst_path(name: str) -> str:
 
 
 def full_path(name: str) -> str:
-    """``platoon/full/<name>``: h, e or v_side of every UAV at every tick."""
+    """``platoon/full/<name>``: h, e, v_side or link_age of every UAV at every tick."""
     return f"{FULL}/{name}"
 
 
@@ -475,11 +476,13 @@ class Dashboard:
         plot_every: int = PLOT_EVERY,
         duration: float | None = None,
         viewer_every_s: float = 0.5,
+        detail_every: int = 20,
     ) -> None:
         if plot_every < 1:
             raise ValueError(f"plot_every must be >= 1, got {plot_every}")
         self.n = n_uavs
         self.plot_every = plot_every
+        self.detail_every = detail_every  # ticks between the VNF axes' and trails' rows
         # the rows of the plots' series not yet in a complete window: tick, t, name -> values
         self._pending: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None = None
         self.path = Path(path) if path is not None else None
@@ -654,9 +657,8 @@ class Dashboard:
         b.scalars(full_path("v_side"), f.v_side)
         if worst:
             self._add_worst(b, f.h_worst, f.e_worst, f.v_side_worst)
-        if s.link_age is not None:
-            for i in range(self.n - 1):
-                b.scalars(health_path(i + 2, "link_age"), s.link_age[:, i])
+        if s.link_age is not None and self.n >= 2:
+            b.scalars(full_path("link_age"), s.link_age)
         if s.lag is not None:
             b.scalars(f"{ROOT}/monitor/lag", s.lag)
         b.send(self.rec)
@@ -725,8 +727,9 @@ class Dashboard:
         b.send(self.rec)
 
     def log_poses(self, p: Poses) -> None:
-        """The 3D scene at T' ticks, in one record batch: the leader's transform, the followers'
-        instance poses, the VNF axes, the links coloured by |h|, the trails and the labels."""
+        """The 3D scene at T' ticks, in one record batch: the leader's transform (and the chase
+        frame), the followers' instance poses, the links coloured by |h| and the labels; at the
+        ticks that are multiples of detail_every, the VNF axes and the trails too."""
         T, n = len(p.tick), self.n
         if T == 0:
             return
@@ -745,13 +748,6 @@ class Dashboard:
             ).partition([n - 1] * T)
             for col in poses:
                 b.column(FOLLOWERS, col)
-        # VNF axes: 3 arrows per frame, R_N e_i scaled, from p_N (the columns of R_N)
-        vectors = self.vnf_axis * vnf_R.transpose(0, 1, 3, 2)  # (T', N, axis i, R e_i)
-        origins = np.broadcast_to(vnf_p[:, :, None, :], vectors.shape)
-        for col in rr.Arrows3D.columns(
-            origins=origins.reshape(-1, 3), vectors=vectors.reshape(-1, 3)
-        ).partition([3 * n] * T):
-            b.column(VNFS, col)
         if n >= 2:
             segs = np.stack((vnf_p[:, :-1], vnf_p[:, 1:]), axis=2).reshape(-1, 2, 3)
             colors = link_colors(p.h_norm, self.h_scale).reshape(-1, 3)
@@ -759,14 +755,31 @@ class Dashboard:
                 [n - 1] * T
             ):
                 b.column(LINKS, col)
+        for col in rr.Points3D.columns(positions=uav_p.reshape(-1, 3)).partition([n] * T):
+            b.column(LABELS, col)
+        b.send(*self._out)
+        rows = np.flatnonzero(np.asarray(p.tick) % self.detail_every == 0)
+        if len(rows):
+            self._log_details(p, rows, uav_p[rows], vnf_p[rows], vnf_R[rows])
+
+    def _log_details(self, p: Poses, rows: np.ndarray, uav_p, vnf_p, vnf_R) -> None:
+        """The 3D scene's details at the rows of every detail_every-th tick: the VNF axes and
+        the trails (a point per row)."""
+        T, n = len(rows), self.n
+        b = _Batch(np.asarray(p.tick)[rows], np.asarray(p.t)[rows])
+        # VNF axes: 3 arrows per frame, R_N e_i scaled, from p_N (the columns of R_N)
+        vectors = self.vnf_axis * vnf_R.transpose(0, 1, 3, 2)  # (T', N, axis i, R e_i)
+        origins = np.broadcast_to(vnf_p[:, :, None, :], vectors.shape)
+        for col in rr.Arrows3D.columns(
+            origins=origins.reshape(-1, 3), vectors=vectors.reshape(-1, 3)
+        ).partition([3 * n] * T):
+            b.column(VNFS, col)
         trails = []
         for r in range(T):
             self._trail.append(uav_p[r])
             trails.extend(np.stack(self._trail, axis=1))  # N strips of the last K positions
         for col in rr.LineStrips3D.columns(strips=trails).partition([n] * T):
             b.column(TRAILS, col)
-        for col in rr.Points3D.columns(positions=uav_p.reshape(-1, 3)).partition([n] * T):
-            b.column(LABELS, col)
         b.send(*self._out)
 
     def _hold(self, name: str, a: np.ndarray) -> np.ndarray:

@@ -297,13 +297,13 @@ def test_the_entities_and_the_blueprint_are_there(replayed):
     want = {"/platoon", "/platoon/ground", "/platoon/links", "/platoon/trails", "/platoon/events"}
     want |= {"/platoon/uav/1/body", "/platoon/uav/1/body/shape", "/platoon/followers"}
     want |= {"/platoon/vnfs", "/platoon/labels"}
-    want |= {f"/platoon/full/{s}" for s in ("h", "e", "v_side")}
+    want |= {f"/platoon/full/{s}" for s in ("h", "e", "v_side", "link_age")}
     want |= {f"/platoon/plot/{s}" for s in dashboard.PLOT_NAMES}
     want |= {"/platoon/chase"}
     for j in range(1, n + 1):
         want |= {f"/platoon/uav/{j}/health/deadline_misses", f"/platoon/uav/{j}/health/restarts"}
         if j >= 2:
-            want |= {f"/platoon/uav/{j}/health/link_age"}
+            want |= {f"/platoon/uav/{j}/health/link_drops"}
     want |= {"/platoon/worst/h", "/platoon/worst/e", "/platoon/worst/v_side"}
     want |= {"/platoon/world/rtf", "/platoon/monitor/lag", "/platoon/leader/u"}
     assert want <= ents, sorted(want - ents)
@@ -323,16 +323,19 @@ def test_the_entities_and_the_blueprint_are_there(replayed):
 
 def test_the_3d_scene_follows_the_run(replayed):
     """At every pose tick: the leader's transform and the followers' instance poses are p_B and
-    R_B, the VNF arrows start at p_N along the columns of R_N, the links join p_Nj, p_Nj+1 in
-    the colour of |h_j,j+1| (float32 in the recording: 1e-4 relative)."""
+    R_B, the chase frame is at the leader's p_B, the links join p_Nj, p_Nj+1 in the colour of
+    |h_j,j+1|; at every other pose tick the VNF arrows start at p_N along the columns of R_N
+    (float32 in the recording: 1e-4 relative)."""
     sc, out, summary, rrd, rec, bus = replayed
     n, every = sc.n_uavs, 10
+    chase = rrd.temporal["/platoon/chase"]
     lead = rrd.temporal["/platoon/uav/1/body"]
     fol = rrd.temporal["/platoon/followers"]
     vnfs = rrd.temporal["/platoon/vnfs"]
     links = rrd.temporal["/platoon/links"]
     pose_ticks = sorted(fol["InstancePoses3D:translations"])
     assert pose_ticks == list(range(0, sc.n_ticks + 1, every))
+    assert sorted(vnfs["Arrows3D:origins"]) == list(range(0, sc.n_ticks + 1, 2 * every))
 
     def close(a, b):
         np.testing.assert_allclose(np.asarray(a, dtype=float), b, rtol=1e-4, atol=1e-4)
@@ -345,10 +348,12 @@ def test_the_3d_scene_follows_the_run(replayed):
         close(fol["InstancePoses3D:translations"][k], rec.uav_p[k, 1:])
         mats = np.reshape(fol["InstancePoses3D:mat3x3"][k], (n - 1, 3, 3)).transpose(0, 2, 1)
         close(mats, rec.uav_R[k, 1:])
-        origins = np.reshape(vnfs["Arrows3D:origins"][k], (n, 3, 3))
-        vectors = np.reshape(vnfs["Arrows3D:vectors"][k], (n, 3, 3))
-        close(origins, np.repeat(rec.vnf_p[k][:, None, :], 3, axis=1))
-        close(vectors.transpose(0, 2, 1), rec.vnf_R[k])  # arrow i is R_N e_i
+        close(chase["Transform3D:translation"][k][0], rec.uav_p[k, 0])
+        if k % (2 * every) == 0:
+            origins = np.reshape(vnfs["Arrows3D:origins"][k], (n, 3, 3))
+            vectors = np.reshape(vnfs["Arrows3D:vectors"][k], (n, 3, 3))
+            close(origins, np.repeat(rec.vnf_p[k][:, None, :], 3, axis=1))
+            close(vectors.transpose(0, 2, 1), rec.vnf_R[k])  # arrow i is R_N e_i
         segs = np.array(links["LineStrips3D:strips"][k])
         close(segs[:, 0], rec.vnf_p[k, :-1])
         close(segs[:, 1], rec.vnf_p[k, 1:])
@@ -568,7 +573,7 @@ def test_a_dead_agent_does_not_stall_the_dashboard(tmp_path):
     rrd = read_rrd(tmp_path / "monitor.rrd")
     e2 = rrd.uav("e", 2)
     assert np.isfinite(e2[29][0]) and np.isnan(e2[30][0]) and np.isnan(e2[sc.n_ticks][0])
-    age = rrd.series(dashboard.health_path(3, "link_age"))
+    age = rrd.uav("link_age", 3)
     assert age[29][0] == 0 and age[35][0] == 6
     drops = rrd.series(dashboard.health_path(3, "link_drops"))
     assert max(v[0] for v in drops.values()) == sc.n_ticks + 1 - 30
@@ -971,3 +976,30 @@ def test_the_monitors_wait_survives_signals():
         proc.communicate()
         pytest.fail(f"the wait hung: no stop within 2 s of SIGTERM after {sent} signals")
     assert out.strip() == "STOPPED" and proc.returncode == 0, (out, proc.returncode)
+
+
+PAPER_RRD_MAX_BYTES = 15e6  # the issue's bound for the paper run's monitor.rrd (80 s, 25 UAVs)
+
+
+@pytest.mark.slow
+def test_the_paper_runs_recording_fits_in_15_mb_with_every_tick_of_h_e_v_side(tmp_path):
+    """The paper scenario (25 UAVs) through the monitor for 3 s and 6 s: the recording grows
+    linearly with the run (the bytes of 3 s more), so the 80 s run's monitor.rrd is the 6 s one
+    plus 74 s at that rate, and must stay within 15 MB; and the 6 s recording holds |h|, |e| and
+    v_B(2) of every UAV at every tick (and every plot's peaks)."""
+    sizes = {}
+    for seconds in (3.0, 6.0):
+        sc = load_scenario("paper", [f"duration={seconds}", "wind.turbulence_sigma=0.5"])
+        out = tmp_path / f"run-{seconds:g}"
+        hub = InMemoryHub()
+        mon = Runner(hub, monitor_config(sc, out))
+        publish(hub, sim_messages(sc, RUN), pace_s=0.0005)
+        summary = mon.result(180)
+        assert summary.optimized and summary.ticks_logged == sc.n_ticks + 1
+        sizes[seconds] = (out / "monitor.rrd").stat().st_size
+    per_s = (sizes[6.0] - sizes[3.0]) / 3.0
+    paper = sizes[6.0] + per_s * (80.0 - 6.0)
+    print(f"\nFIGURES monitor.rrd {sizes}: {per_s / 1e3:.0f} kB/s, 80 s: {paper / 1e6:.1f} MB")
+    assert per_s > 0 and paper <= PAPER_RRD_MAX_BYTES, (sizes, paper)
+    rrd = read_rrd(out / "monitor.rrd")
+    assert_matches_recording(rrd, sim_run(sc).recording, range(sc.n_ticks + 1))

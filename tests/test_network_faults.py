@@ -193,14 +193,14 @@ class Recorded:
     """What the monitor's recording holds: per entity every (tick, value) row of its Scalars
     (first value of each row, in file order), and the text log as (tick, text)."""
 
-    rows: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+    rows: dict[str, list[tuple[int, list[float]]]] = field(default_factory=dict)
     texts: list[tuple[int, str]] = field(default_factory=list)
 
-    def series(self, entity: str) -> dict[int, float]:
-        """tick -> value; several rows at one tick (cumulative counters): the largest."""
+    def series(self, entity: str, i: int = 0) -> dict[int, float]:
+        """tick -> value i; several rows at one tick (cumulative counters): the largest."""
         out: dict[int, float] = {}
         for k, v in self.rows.get("/" + entity, []):
-            out[k] = max(out.get(k, -math.inf), v)
+            out[k] = max(out.get(k, -math.inf), v[i] if len(v) > i else math.nan)
         return out
 
 
@@ -215,7 +215,7 @@ def read_dashboard(path: Path) -> Recorded:
         if "Scalars:scalars" in names:
             rows = out.rows.setdefault(chunk.entity_path, [])
             for k, v in zip(ticks, rb.column("Scalars:scalars").to_pylist(), strict=True):
-                rows.append((k, float("nan") if not v else float(v[0])))
+                rows.append((k, [float(x) for x in v or ()]))
         if "TextLog:text" in names:
             for k, text in zip(ticks, rb.column("TextLog:text").to_pylist(), strict=True):
                 out.texts.append((k, text[0]))
@@ -462,7 +462,7 @@ def observe(run: Run) -> Observed:
     dash = read_dashboard(out / "monitor.rrd")
     shown = range(mon["first_tick"] if mon["first_tick"] is not None else n_ticks + 1, n_ticks + 1)
     misses = {j: dash.series(dashboard.health_path(j, "deadline_misses")) for j in world_misses}
-    ages = {j: dash.series(dashboard.health_path(j, "link_age")) for j in range(2, N_UAVS + 1)}
+    ages = {j: dash.series(dashboard.full_path("link_age"), j - 2) for j in range(2, N_UAVS + 1)}
     link_drops = {j: dash.series(dashboard.health_path(j, "link_drops")) for j in ages}
     age_of = {j: np.array([a.get(k, np.nan) for k in shown]) for j, a in ages.items()}
     late_at = {j: {k for k in shown if a.get(k, 0) > 0} for j, a in ages.items()}  # age > 0
@@ -562,7 +562,7 @@ def test_real_network_faults_stay_bounded(tmp_path, name):
     # link health: a link age at every tick shown, for every follower; the drops are its ticks
     # of age > 0; and each is a tick at which the world missed the sender's command (above)
     for j, a in obs.age_of.items():
-        entity = dashboard.health_path(j, "link_age")
+        entity = f"{dashboard.full_path('link_age')} value {j - 2}"
         assert np.isfinite(a).all(), (
             f"{entity}: no value at ticks {np.flatnonzero(~np.isfinite(a))}"
         )

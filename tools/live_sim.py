@@ -315,7 +315,8 @@ def open_dashboard(scenario: Scenario, out: Path, grpc_url: str | None, options:
         rec_id=recording_id("sim-live", out.name),
         name=f"sim {out.name} ({scenario.name}, live)",
         eye=camera(offsets, scenario.initial.altitude),
-        trail_points=max(2, round(2.0 / (scenario.dt * options.pose_every))),
+        trail_points=max(2, round(2.0 / (scenario.dt * 2 * options.pose_every))),
+        detail_every=2 * options.pose_every,
         plot_every=options.plot_every,
         duration=scenario.n_ticks * scenario.dt,
     )

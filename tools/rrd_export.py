@@ -54,7 +54,8 @@ def write_rrd(
         rec_id=recording_id("sim", name),
         name=f"sim {name}",
         eye=eye,
-        trail_points=max(2, round(2.0 / (dt * every * stride))),
+        trail_points=max(2, round(2.0 / (dt * every * stride * 2))),
+        detail_every=2 * every * stride,
         duration=float(rec.t[-1]),
     ) as dash:
         dash.setup()
