@@ -1,12 +1,25 @@
 """Benchmark of the monitor: its cost per tick for 25 UAVs, and its lag behind the world at
-real-time pace over real Zenoh.
+real-time pace over real Zenoh; and of live flight in one process and its dashboard.
 
     python bench/monitor.py [--n 25] [--seconds 20] [--skip-live]
+    python bench/monitor.py --headroom [--repeat 3]   # live in one process: 25, 100, 400 UAVs
+    python bench/monitor.py --paper-rrd               # the paper run's monitor.rrd (80 s)
+    python bench/monitor.py --browser                 # the web viewer's lag at a run's end
 
 1. Cost (in process): the paper scenario's messages (tools.simulation replayed by
    monitor/replay.py: 3 N + 2 messages a tick) are fed straight into a Monitor writing a .rrd;
    CPU time per tick of decoding and assembling, and of the flushes (figures, the Rerun record
    batches, the 3D poses), at the default batching (a flush every 10 ticks, poses every 5).
+3. Headroom (--headroom): ``platoon sim``'s live driver (tools/live_sim.py) unpaced, 5
+   simulated seconds of the paper scenario at 25, 100 and 400 UAVs, without and with the
+   dashboard (monitor.rrd, as --web writes it): the work of a tick (p50, p99) against the 10 ms
+   slot of real time, the headroom 1 - p99 / 10 ms, and the fastest pace p50 allows (medians of
+   --repeat runs).
+4. The paper run's monitor.rrd (--paper-rrd): the 80 s, 25-UAV paper scenario's messages
+   through a Monitor, compacted as the monitor does at a run's end (rerun rrd optimize).
+5. The web viewer's lag (--browser, needs chromium): ``platoon sim paper --pace realtime --web``
+   with 25 UAVs for 20 s, headless Chromium on its URL from the start (tests/test_browser.py's
+   driver); the wall time from the run's end until the |h| plot reaches its last 1.5 s.
 2. Lag (live): an embedded router, ``python -m platoon.monitor`` (the real command line) and a
    publisher process that puts the same messages on the bus at 100 Hz in real time (every
    tick's messages at t0 + k dt, as the world and agents would). The monitor's own figures
@@ -220,6 +233,79 @@ def live(n: int, seconds: float) -> dict:
     }
 
 
+def headroom(n: int, seconds: float, dashboard: bool) -> dict:
+    """The live driver unpaced: its per-tick figures (tools.live_sim.Pacer.figures)."""
+    from platoon.tools.live_sim import LiveOptions, fly, open_dashboard  # noqa: PLC0415
+
+    sc = scenario(n, seconds)
+    options = LiveOptions(pace=None)
+    with tempfile.TemporaryDirectory() as tmp:
+        dash = open_dashboard(sc, Path(tmp), None, options) if dashboard else None
+        live = fly(sc, options, out=Path(tmp), dashboard=dash)
+        if dash is not None:
+            dash.close()
+    return live.pacing
+
+
+def print_headroom(repeat: int) -> None:
+    import numpy as np  # noqa: PLC0415
+
+    for n in (25, 100, 400):
+        for dashboard in (False, True):
+            runs = [headroom(n, 5.0, dashboard) for _ in range(repeat)]
+            p50 = float(np.median([r["tick_ms"]["p50"] for r in runs]))
+            p99 = float(np.median([r["tick_ms"]["p99"] for r in runs]))
+            print(
+                f"live in one process, {n} UAVs, {'with' if dashboard else 'no'} dashboard: tick "
+                f"p50 {p50:.2f} ms, p99 {p99:.2f} ms of 10 ms at real time: headroom "
+                f"{1 - p99 / 10:.0%} at p99, fastest pace {10 / p50:.1f}x (median of {repeat})",
+                flush=True,
+            )
+
+
+def paper_rrd() -> None:
+    from platoon.monitor.viewer import optimize_rrd  # noqa: PLC0415
+
+    sc = load_scenario("paper")
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = config_from_scenario(sc, run="bench", out=tmp, flush_s=1e9)
+        path = Path(tmp) / "monitor.rrd"
+        dash = Dashboard(
+            n_uavs=sc.n_uavs, path=path, rec_id=recording_id("run", "bench"), name="bench",
+            plot_every=cfg.plot_every, duration=sc.duration, detail_every=2 * cfg.pose_every,
+        )  # fmt: skip
+        dash.setup()
+        mon = Monitor(cfg, dash)
+        for k, tm in enumerate(sim_messages(sc, "bench")):
+            stamp = time.perf_counter()
+            for key, data in tm.messages:
+                mon.handle(key, data, stamp)
+            if k % 10 == 9:
+                mon.poll(force=True)
+        mon.finish()
+        dash.close()
+        raw = path.stat().st_size
+        optimize_rrd(path)
+        size = path.stat().st_size
+        print(
+            f"paper run ({sc.n_uavs} UAVs, {sc.duration:g} s): monitor.rrd {size / 1e6:.1f} MB "
+            f"compacted ({raw / 1e6:.1f} MB as written)"
+        )
+
+
+def browser_lag() -> None:
+    """The web viewer's lag at the end of a live 25-UAV run (tests/test_browser.py's test,
+    which prints it)."""
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
+         "tests/test_browser.py::test_the_web_viewer_keeps_up_with_a_live_flight_of_25_uavs"],
+        cwd=root, capture_output=True, text=True,
+    )  # fmt: skip
+    figures = [ln for ln in done.stdout.splitlines() if "FIGURES" in ln]
+    print(figures[0] if figures else f"no figure (the test failed):\n{done.stdout[-3000:]}")
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--publish":
         publisher(sys.argv[2], sys.argv[3], float(sys.argv[4]))
@@ -228,7 +314,19 @@ def main() -> None:
     p.add_argument("--n", type=int, default=25)
     p.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
     p.add_argument("--skip-live", action="store_true", help="only the in-process cost")
+    p.add_argument("--headroom", action="store_true", help="live in one process, 25-400 UAVs")
+    p.add_argument("--repeat", type=int, default=3, help="runs per --headroom figure")
+    p.add_argument("--paper-rrd", action="store_true", help="the paper run's monitor.rrd size")
+    p.add_argument("--browser", action="store_true", help="the web viewer's lag (chromium)")
     args = p.parse_args()
+    if args.headroom or args.paper_rrd or args.browser:
+        if args.headroom:
+            print_headroom(args.repeat)
+        if args.paper_rrd:
+            paper_rrd()
+        if args.browser:
+            browser_lag()
+        return
     c = cost(args.n, min(args.seconds, 10.0))
     print(
         f"cost, {c['n_uavs']} UAVs, {c['ticks']} ticks, {c['messages_per_tick']} messages/tick: "
