@@ -74,6 +74,7 @@ LOG_LATE_EVERY = 100
 # the ticks the statistics and the recording buffer between their vectorised passes: a pass
 # lands on one tick, and 256 ticks of 100 UAVs (the batch run's chunk) cost more than a slot
 LIVE_CHUNK_TICKS = 16
+MAX_DEFER_S = 0.2  # [s] a batch to the dashboard waits at most this long for a slot with time
 
 
 class InputSource(Protocol):
@@ -133,6 +134,12 @@ class Pacer:
 
     def begin(self) -> None:
         self.t0 = self.start = self.end = self.clock()
+
+    def left_s(self) -> float:
+        """Wall time left in the current slot [s] (unpaced: unlimited)."""
+        if self.period_s is None:
+            return math.inf
+        return self.start + self.period_s - self.clock()
 
     def done(self) -> float | None:
         """The tick's work is done: returns its overrun [s] if it was late, else None."""
@@ -361,6 +368,7 @@ class _Hooks:
         dt = scenario.dt
         self.pacer = Pacer(None if options.pace is None else dt / options.pace, clock=clock)
         self.next_flush = self.next_status = 0.0
+        self.flush_cost = 0.0  # [s] the last batch to the dashboard took
         self.last_k = -1
         self.last: tuple[SimState, TickOutput] | None = None
         self.started = False
@@ -382,10 +390,17 @@ class _Hooks:
             if self.station is not None:
                 for name, on in self.station.changes:
                     self._event(k, "info", f"assist {name} {'on' if on else 'off'}")
-            if now >= self.next_flush:
+            # a batch goes out in a slot that has the time for it (the last one's cost), or once
+            # it is MAX_DEFER_S overdue: the dashboard uses the ticks' slack, not their slots
+            due = now >= self.next_flush
+            if due and (
+                self.pacer.left_s() > self.flush_cost or now >= self.next_flush + MAX_DEFER_S
+            ):
                 self.feed.flush()
                 self._log_pacing(k)
-                self.next_flush = now + self.options.flush_s
+                after = self.clock()
+                self.flush_cost = after - now
+                self.next_flush = after + self.options.flush_s
         if self.show is not None and now >= self.next_status:
             self.show(self._status(k, state, out))
             self.next_status = now + self.options.status_period_s
