@@ -59,7 +59,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if _is_live(args):
         from platoon.tools.live_cli import cmd_live  # noqa: PLC0415 (the live driver's devices)
 
-        return cmd_live(args, scenario, faults, faults_path, out)
+        return cmd_live(args, scenario, faults, faults_path, out, write_outputs)
     n_ticks = scenario.n_ticks
     with tqdm(
         total=n_ticks + 1,

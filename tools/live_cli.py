@@ -17,6 +17,7 @@ import select
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from platoon.leader.assists import Assists, load_assists
@@ -47,9 +48,11 @@ def cmd_live(
     faults: Faults | None,
     faults_path: Path | None,
     out: Path,
+    write_outputs: Callable[..., dict],
 ) -> int:
     """Fly ``scenario`` live as ``args`` ask (tools/cli.py parsed them; ``faults``: the faults
-    file's, None without one); write the run folder."""
+    file's, None without one); write the run folder with ``write_outputs`` (tools/cli.py's,
+    which prints the summary of platoon sim)."""
     kind = args.operator[0]
     operator = SCRIPT if kind == "trace" else kind
     live = operator in LIVE_OPERATORS
@@ -107,8 +110,6 @@ def cmd_live(
             sys.stderr.write("\n")
         if dash is not None:
             dash.close()
-    from platoon.tools.cli import write_outputs  # noqa: PLC0415 (cli imports this module lazily)
-
     metrics = write_outputs(
         args, scenario, result.result, out, faults_path, faults is not None,
         live=_live_metrics(result, options),

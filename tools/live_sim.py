@@ -61,6 +61,7 @@ from platoon.leader.stick import StickFilter
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.operator import TraceOperator, TraceWriter
+from platoon.model.operator import command as operator_command
 from platoon.model.scenario import Scenario
 from platoon.model.tick import Context, SimState, TickOutput, step
 from platoon.tools.simulation import SimResult, run
@@ -371,6 +372,7 @@ class _Hooks:
         self.flush_cost = 0.0  # [s] the last batch to the dashboard took
         self.last_k = -1
         self.last: tuple[SimState, TickOutput] | None = None
+        self.ctx: Context | None = None  # the context of the last tick
         self.started = False
 
     def before(self, k: int, state: SimState, ctx: Context) -> Context:
@@ -378,9 +380,8 @@ class _Hooks:
             self.started = True  # before the clock starts: a tick stepped and thrown away
             step(state, ctx)
             self.pacer.begin()
-        if self.station is None:
-            return ctx
-        return self.station.command(k, state, ctx)
+        self.ctx = ctx if self.station is None else self.station.command(k, state, ctx)
+        return self.ctx
 
     def after(self, k: int, state: SimState, out: TickOutput) -> bool:
         self.last_k, self.last = k, (state, out)
@@ -426,6 +427,12 @@ class _Hooks:
             series["world/rtf"] = np.array([rtf])
         self.feed.dash.log_scalars(np.array([k]), np.array([k * self.sc.dt]), series)
 
+    def _scripted_u(self, k: int) -> np.ndarray:
+        """The scripted (or recorded) operator's u_user at tick k."""
+        if self.ctx is None:
+            return np.zeros(3)
+        return operator_command(self.ctx.operator, k * self.sc.dt)[0]
+
     def _status(self, k: int, state: SimState, out: TickOutput) -> str:
         x = state.vnf
         h_max = float(np.sqrt((out.h**2).sum(axis=1).max())) if len(out.h) else None
@@ -442,7 +449,7 @@ class _Hooks:
                 link=None,
                 active=() if st is None else st.active,
                 enabled=self.options.assists.enabled if st is not None else (),
-                u=np.zeros(3) if st is None else st.stick.u,
+                u=st.stick.u if st is not None else self._scripted_u(k),
                 lag_s=self.pacer.lag_s if self.pacer.period_s is not None else None,
                 late_ticks=self.pacer.late if self.pacer.period_s is not None else None,
             )
