@@ -3,7 +3,10 @@ monitor --web``, ``platoon run``), then headless Chromium (Debian's ``chromium``
 DevTools protocol opens the URL the monitor printed, and a screenshot must show the recording's
 plots: pixels of the worst-case series colour and of the UAVs' colours, which neither a blank
 page nor the viewer's loading screen has. The screenshot is kept in the run folder
-(``browser.png``). The monitor's servers must listen on 127.0.0.1 only.
+(``browser.png``). The monitor's servers must listen on 127.0.0.1 only. A second test watches a
+live 25-UAV flight in one process (``platoon sim --pace realtime --web``) from its start: at its
+end the plots must reach its last seconds and the 3D view show the platoon
+(``browser-live.png``); it prints the viewer's lag at the end.
 
 The viewer renders in software where there is no GPU (WebGL2 through SwiftShader), slowly:
 ``chromium --screenshot`` would catch only the loading screen. Every wait is bounded, every
