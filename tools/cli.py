@@ -160,10 +160,12 @@ def _add_sim(sub) -> None:
     live = s.add_argument_group(
         "live flight",
         "With --pace, a live operator, --web or --viewer the simulation flies live: paced to the "
-        "wall clock, flown by the operator station, with a status line and the dashboard of "
-        "'platoon run' (monitor.rrd). A tick whose work overruns its wall-clock slot is counted "
-        "as late (summary, metrics.json 'live', the dashboard): the simulated clock then falls "
-        "behind. q (or Ctrl-C) ends the run at its tick and writes the run folder.",
+        "wall clock, flown by the operator station, with a status line and (--web, --viewer) "
+        "the dashboard of 'platoon run', saved as monitor.rrd. A tick whose work overruns its "
+        "wall-clock slot is counted as late (summary, metrics.json 'live', the dashboard): the "
+        "simulated clock then falls behind. q or Ctrl-C ends the run at its tick and writes the "
+        "run folder. Exit status 0 (completed, or q), 1 (diverged), 2 (bad arguments, no "
+        "terminal or gamepad), 130 (Ctrl-C).",
     )
     live.add_argument(
         "--pace",
