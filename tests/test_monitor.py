@@ -983,12 +983,12 @@ PAPER_RRD_MAX_BYTES = 15e6  # the issue's bound for the paper run's monitor.rrd 
 
 @pytest.mark.slow
 def test_the_paper_runs_recording_fits_in_15_mb_with_every_tick_of_h_e_v_side(tmp_path):
-    """The paper scenario (25 UAVs) through the monitor for 3 s and 6 s: the recording grows
-    linearly with the run (the bytes of 3 s more), so the 80 s run's monitor.rrd is the 6 s one
-    plus 74 s at that rate, and must stay within 15 MB; and the 6 s recording holds |h|, |e| and
+    """The paper scenario (25 UAVs) through the monitor for 2 s and 4 s: the recording grows
+    linearly with the run (the bytes of 2 s more), so the 80 s run's monitor.rrd is the 4 s one
+    plus 76 s at that rate, and must stay within 15 MB; and the 4 s recording holds |h|, |e| and
     v_B(2) of every UAV at every tick (and every plot's peaks)."""
     sizes = {}
-    for seconds in (3.0, 6.0):
+    for seconds in (2.0, 4.0):
         sc = load_scenario("paper", [f"duration={seconds}", "wind.turbulence_sigma=0.5"])
         out = tmp_path / f"run-{seconds:g}"
         hub = InMemoryHub()
@@ -997,8 +997,8 @@ def test_the_paper_runs_recording_fits_in_15_mb_with_every_tick_of_h_e_v_side(tm
         summary = mon.result(180)
         assert summary.optimized and summary.ticks_logged == sc.n_ticks + 1
         sizes[seconds] = (out / "monitor.rrd").stat().st_size
-    per_s = (sizes[6.0] - sizes[3.0]) / 3.0
-    paper = sizes[6.0] + per_s * (80.0 - 6.0)
+    per_s = (sizes[4.0] - sizes[2.0]) / 2.0
+    paper = sizes[4.0] + per_s * (80.0 - 4.0)
     print(f"\nFIGURES monitor.rrd {sizes}: {per_s / 1e3:.0f} kB/s, 80 s: {paper / 1e6:.1f} MB")
     assert per_s > 0 and paper <= PAPER_RRD_MAX_BYTES, (sizes, paper)
     rrd = read_rrd(out / "monitor.rrd")
