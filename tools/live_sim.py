@@ -254,11 +254,25 @@ class _Feed:
         self.dt = scenario.dt
         self.pose_every = options.pose_every
         self.rows: list[tuple[int, SimState, TickOutput]] = []
+        self.poses: list = []  # the 3D poses of the series already sent, not yet sent
 
     def add(self, k: int, state: SimState, out: TickOutput) -> None:
         self.rows.append((k, state, out))
 
     def flush(self, *, final: bool = False) -> None:
+        """Send the series and the 3D poses of the ticks so far."""
+        self.flush_series(final=final)
+        self.flush_poses()
+
+    def flush_poses(self) -> None:
+        """Send the 3D poses that flush_series left (a batch of its own: a live run sends the
+        two on different ticks, each in a slot's slack)."""
+        poses, self.poses = self.poses, []
+        for p in poses:
+            self.dash.log_poses(p)
+
+    def flush_series(self, *, final: bool = False) -> None:
+        """Send the series of the ticks so far; keep their 3D poses for flush_poses."""
         # the dashboard's types, imported with it (rerun is a heavy import only a dashboard needs)
         from platoon.monitor.dashboard import Poses, TickSeries  # noqa: PLC0415
         from platoon.monitor.quantities import TickFigures  # noqa: PLC0415
@@ -298,7 +312,7 @@ class _Feed:
         pose = [i for i, r in enumerate(rows) if r[0] % self.pose_every == 0]
         if pose:
             sel = [rows[i] for i in pose]
-            self.dash.log_poses(
+            self.poses.append(
                 Poses(
                     tick=tick[pose],
                     t=t[pose],
@@ -393,15 +407,19 @@ class _Hooks:
                     self._event(k, "info", f"assist {name} {'on' if on else 'off'}")
             # a batch goes out in a slot that has the time for it (the last one's cost), or once
             # it is MAX_DEFER_S overdue: the dashboard uses the ticks' slack, not their slots
+            # (the series and the poses of a batch go out on different ticks)
             due = now >= self.next_flush
             if due and (
                 self.pacer.left_s() > self.flush_cost or now >= self.next_flush + MAX_DEFER_S
             ):
-                self.feed.flush()
-                self._log_pacing(k)
-                after = self.clock()
-                self.flush_cost = after - now
-                self.next_flush = after + self.options.flush_s
+                if self.feed.poses:
+                    self.feed.flush_poses()
+                    self.next_flush = self.clock() + self.options.flush_s
+                else:
+                    self.feed.flush_series()
+                    self._log_pacing(k)
+                    self.next_flush = self.clock()  # the poses: the next slot with the time
+                self.flush_cost = self.clock() - now
         if self.show is not None and now >= self.next_status:
             self.show(self._status(k, state, out))
             self.next_status = now + self.options.status_period_s
