@@ -287,12 +287,13 @@ def test_the_web_viewer_keeps_up_with_a_live_flight_of_25_uavs(tmp_path):
     finally:
         if browser is not None:
             browser.close()
-        if proc.poll() is None:
-            proc.stdin.close()  # the viewer serves until Enter or the end of stdin
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
+        proc.stdin.close()  # the viewer serves until Enter or the end of stdin
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        reader.join(5)
+        proc.stdout.close()
     assert proc.returncode == 0, "\n".join(lines[-30:])
     assert (out / "monitor.rrd").exists()
