@@ -29,7 +29,7 @@ from platoon.tools.live_sim import (
     GAMEPAD,
     KEYBOARD,
     LIVE_OPERATORS,
-    SCRIPT,
+    TRACE,
     TRACE_NAME,
     LiveOptions,
     LiveResult,
@@ -54,7 +54,7 @@ def cmd_live(
     file's, None without one); write the run folder with ``write_outputs`` (tools/cli.py's,
     which prints the summary of platoon sim)."""
     kind = args.operator[0]
-    operator = SCRIPT if kind == "trace" else kind
+    operator = TRACE if kind == "trace" else kind
     live = operator in LIVE_OPERATORS
     try:
         assists = load_assists(args.assists) if args.assists else Assists()
