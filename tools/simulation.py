@@ -9,13 +9,21 @@ import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, after_tick, tally_update
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.scenario import Scenario
-from platoon.model.tick import SimState, TickOutput, initial_state, make_context, step
+from platoon.model.tick import (
+    Context,
+    SimState,
+    TickOutput,
+    initial_state,
+    make_context,
+    step,
+)
 from platoon.tools.recording import Recording, RecordingBuilder, TickStatsBuilder
 
 
@@ -29,6 +37,18 @@ class SimResult:
     envelope: EnvelopeTally | None = None  # model/envelope.py: the flight-envelope violations
 
 
+class TickHooks(Protocol):
+    """What a driver adds around every tick (tools/live_sim.py flies the run live with it)."""
+
+    def before(self, k: int, state: SimState, ctx: Context) -> Context:
+        """The context tick k steps with (a live operator's command goes in here)."""
+        ...
+
+    def after(self, k: int, state: SimState, out: TickOutput) -> bool:
+        """Tick k is done (state: its start, out: what it computed); False ends the run here."""
+        ...
+
+
 def run(
     scenario: Scenario,
     *,
@@ -36,19 +56,27 @@ def run(
     progress: Callable[[int], None] | None = None,
     stop_on_divergence: bool = True,
     faults: Faults = NO_FAULTS,
+    hooks: TickHooks | None = None,
+    chunk_ticks: int = 256,
 ) -> SimResult:
     """Run a scenario (with ``faults``) to its end or until it diverges; ``progress(k)`` is
-    called every tick."""
+    called every tick; ``hooks`` (a live driver) around every tick, and may end the run.
+    ``chunk_ticks``: the ticks buffered before the statistics and the recording take them in
+    one vectorised pass (a live run wants small passes: each lands on one tick)."""
     ctx = make_context(scenario, faults)
     state0 = initial_state(scenario, ctx)
     n_ticks = scenario.n_ticks
     every = scenario.output.record_every
     stats = TickStatsBuilder(n_ticks + 1)
     rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
-    buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt)
+    buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt, chunk_ticks)
     buffer.limits = scenario.envelope
     buffer.envelope = EnvelopeTally(from_tick=after_tick(scenario.dt))
-    recorded = _RecordBuffer(rec, scenario.n_uavs, every, scenario.dt) if rec is not None else None
+    recorded = (
+        _RecordBuffer(rec, scenario.n_uavs, every, scenario.dt, chunk_ticks)
+        if rec is not None
+        else None
+    )
     state = state0
     # The loop makes many short-lived containers and no reference cycles: collect rarely.
     gc_thresholds = gc.get_threshold()
@@ -58,11 +86,12 @@ def run(
     # as divergence in the statistics, not as floating-point warnings.
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n_ticks + 1):
+            ctx_k = ctx if hooks is None else hooks.before(k, state, ctx)
             try:
                 if k < n_ticks:
-                    nxt, out = step(state, ctx)
+                    nxt, out = step(state, ctx_k)
                 else:  # the last tick is measured, not stepped
-                    _, out = step(state, ctx)
+                    _, out = step(state, ctx_k)
                     nxt = state
             except np.linalg.LinAlgError:
                 # a state that has already blown up (|e| far past the divergence limit) can make the
@@ -76,6 +105,8 @@ def run(
             if progress is not None:
                 progress(k)
             if not finite and stop_on_divergence:
+                break
+            if hooks is not None and not hooks.after(k, state, out):
                 break
             state = nxt
     buffer.flush()
@@ -97,10 +128,8 @@ class _StatsBuffer:
     """Per-tick raw values buffered for a chunk of ticks, reduced to TickStats rows in one
     vectorised pass per chunk (cheaper than reducing every tick)."""
 
-    CHUNK = 256
-
-    def __init__(self, stats: TickStatsBuilder, n: int, dt: float) -> None:
-        c = self.CHUNK
+    def __init__(self, stats: TickStatsBuilder, n: int, dt: float, chunk: int = 256) -> None:
+        self.CHUNK = c = chunk
         self.stats, self.dt, self.start, self.i = stats, dt, 0, 0
         self.h = np.zeros((c, max(n - 1, 0), 3))
         self.e = np.zeros((c, n, 3))
@@ -168,10 +197,12 @@ class _RecordBuffer:
     elementwise, so the values are bit-identical to computing them row by row (the distributed
     recorder, tools/recorder.py, computes them the same way)."""
 
-    CHUNK = 256
     DERIVED = ("alpha", "beta", "airspeed")
 
-    def __init__(self, rec: RecordingBuilder, n: int, every: int, dt: float) -> None:
+    def __init__(
+        self, rec: RecordingBuilder, n: int, every: int, dt: float, chunk: int = 256
+    ) -> None:
+        self.CHUNK = chunk
         self.rec, self.every, self.dt, self.start, self.i = rec, every, dt, 0, 0
         specs = Recording.field_specs(n)
         self.buf = {
