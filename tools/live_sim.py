@@ -289,7 +289,7 @@ class _Feed:
         v_air = np.stack([r[2].v_air for r in rows])
         h_norm = np.sqrt(np.einsum("tni,tni->tn", h, h))
         e_norm = np.sqrt(np.einsum("tni,tni->tn", e, e))
-        v_side = np.stack([r[2].v_body[:, 1] for r in rows])
+        v_side = v_air[..., 1]  # air-relative, as in the recording (README, timeseries.parquet)
         figures = TickFigures(
             h_norm=h_norm,
             e_norm=e_norm,
