@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from platoon.common.command_line import faults_for
+from platoon.common.roles import EXIT_STATUS_HELP
 from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
@@ -81,7 +82,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
             f"faults: refused {f['refused_total']} {f['refused']}  safe flight "
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
-    return 1 if metrics["diverged"] else 0
+    outcome = metrics["outcome"]  # tools/metrics.judge
+    print(f"outcome: {outcome['reason']}")
+    return int(outcome["exit_status"])
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -99,6 +102,7 @@ def _add_sim(sub) -> None:
         description="Run SCENARIO (a shipped name such as 'paper', or a path to a TOML file) in "
         "one process. Writes the resolved config, the time series (Parquet), metrics.json, the "
         "initial state and PNG plots to the run folder.",
+        epilog=EXIT_STATUS_HELP,
     )
     s.add_argument("scenario", help="shipped scenario name or path to a scenario TOML file")
     s.add_argument("--out", help="run folder (default: runs/<name>-<timestamp>)")
@@ -138,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--connect), the recorder, the world, the leader and one agent per UAV. Writes the same "
         "run folder as 'platoon sim', plus processes.json and logs/. Ctrl-C or SIGTERM stops "
         "every process within 5 s; a crashed agent is restarted with --rejoin.",
+        epilog=EXIT_STATUS_HELP,
     )
     add_run_arguments(r)
     r.set_defaults(func=cmd_run)

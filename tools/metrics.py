@@ -19,7 +19,8 @@ import math
 import os
 
 import numpy as np
-from platoon.tools.recording import TickStats
+from platoon.common.roles import OUTCOME_EXIT, OUTCOME_TEXT
+from platoon.tools.recording import Recording, TickStats
 
 DIVERGENCE_LIMIT_M = 100.0
 """A run has diverged if, at any tick, a state is non-finite or |h| or |e| exceeds this [m].
@@ -107,6 +108,97 @@ def compute_metrics(stats: TickStats, *, duration: float, wall_s: float) -> dict
         "real_time_factor": _num(sim_s / wall_s) if wall_s > 0 else None,
     }
     return out
+
+
+def judge(stats: TickStats, recording: Recording | None, *, n_ticks: int) -> dict:
+    """The run's outcome, checked at every tick: the first tick at which a state is not finite
+    (``non-finite``), |h| or |e| is beyond DIVERGENCE_LIMIT_M (``limit``), or a VNF speed s is
+    at or below zero (``vnf-speed``), with the UAV and the quantity named; else ``stopped``
+    if the run has fewer than n_ticks + 1 ticks, else ``done``. The tick comes from the
+    per-tick statistics (every tick); the UAV and the quantity from the recording's row of that
+    tick (or the next recorded one), the VNF speed from every recorded row. Returns
+    ``{"outcome", "tick", "t", "uav", "quantity", "value", "reason", "exit_status"}``."""
+    found: list[tuple[int, str, str]] = []  # (tick, kind, quantity)
+    bad_finite = ~stats.finite
+    if bad_finite.any():
+        found.append((int(np.argmax(bad_finite)), "non-finite", "state"))
+    for name, series in (("h", stats.h_max), ("e", stats.e_max)):
+        over = ~(series <= DIVERGENCE_LIMIT_M) & stats.finite
+        if over.any():
+            found.append((int(np.argmax(over)), "limit", name))
+    speed_at: tuple[int, int, float] | None = None  # (tick, UAV j, s)
+    if recording is not None and recording.tick.size:
+        low = ~(recording.vnf_s > 0.0)  # (T', N); NaN counts
+        rows = np.flatnonzero(low.any(axis=1))
+        if rows.size:
+            r = int(rows[0])
+            i = int(np.argmax(low[r]))
+            speed_at = (int(recording.tick[r]), i + 1, float(recording.vnf_s[r, i]))
+            found.append((speed_at[0], "vnf-speed", "s"))
+    out: dict = {"outcome": "done", "tick": None, "t": None, "uav": None, "quantity": None,
+                 "value": None}  # fmt: skip
+    if found:
+        tick, kind, quantity = min(found)
+        uav, value = _culprit(recording, tick, quantity)
+        if kind == "vnf-speed" and speed_at is not None and speed_at[0] == tick:
+            uav, value = speed_at[1], speed_at[2]
+        t = float(stats.t[tick]) if tick < stats.n_ticks else None
+        out |= {"outcome": kind, "tick": tick, "t": t, "uav": uav, "quantity": quantity,
+                "value": _num(value) if value is not None else None}  # fmt: skip
+    elif stats.n_ticks < n_ticks + 1:
+        last = stats.n_ticks - 1
+        out |= {"outcome": "stopped", "tick": last, "t": float(stats.t[last]) if last >= 0 else None}
+    out["reason"] = outcome_reason(out)
+    out["exit_status"] = OUTCOME_EXIT[out["outcome"]]
+    return out
+
+
+def _culprit(recording: Recording | None, tick: int, quantity: str) -> tuple[int | None, float | None]:
+    """(UAV j, value) of the quantity at the recording's row of ``tick`` (or the next one): the
+    UAV with the largest |h| (j: the link j -> j+1), |e|, or a non-finite state."""
+    if recording is None or not recording.tick.size:
+        return None, None
+    rows = np.flatnonzero(recording.tick >= tick)
+    if not rows.size:
+        return None, None
+    r = int(rows[0])
+    with np.errstate(invalid="ignore", over="ignore"):
+        if quantity in ("h", "e"):
+            arr = recording.h[r] if quantity == "h" else recording.e[r]
+            if arr.shape[0] == 0:
+                return None, None
+            norm = np.linalg.norm(arr, axis=-1)
+            norm = np.where(np.isfinite(norm), norm, np.inf)
+            i = int(np.argmax(norm))
+            return i + 1, float(norm[i])
+        per_uav = np.ones(recording.vnf_s.shape[1], dtype=bool)
+        for name in ("vnf_p", "vnf_s", "uav_p", "uav_p_dot", "uav_f_t", "uav_R", "vnf_R"):
+            a = getattr(recording, name)[r]
+            per_uav &= np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
+    bad = np.flatnonzero(~per_uav)
+    return (int(bad[0]) + 1, None) if bad.size else (None, None)
+
+
+def outcome_reason(o: dict) -> str:
+    """One line naming an outcome: what, at which tick, of which UAV."""
+    kind = o["outcome"]
+    text = OUTCOME_TEXT[kind]
+    if kind == "done":
+        return text
+    where = f" at tick {o['tick']}" if o.get("tick") is not None else ""
+    uav = o.get("uav")
+    if kind == "limit":
+        q = o["quantity"]
+        who = f" (link {uav}->{uav + 1})" if q == "h" and uav else (f" (UAV {uav})" if uav else "")
+        val = f" = {o['value']:.3g} m" if o.get("value") is not None else ""
+        return f"{text}: |{q}|{val} > {DIVERGENCE_LIMIT_M:g} m{where}{who}"
+    if kind == "vnf-speed":
+        val = f" = {o['value']:.3g} m/s" if o.get("value") is not None else ""
+        return f"{text}: VNF {uav} speed s{val} <= 0{where}"
+    if kind == "non-finite":
+        who = f" (UAV {uav})" if uav else ""
+        return f"{text}{where}{who}"
+    return f"{text}{where}"
 
 
 def write_metrics(path: str | os.PathLike, metrics: dict) -> None:

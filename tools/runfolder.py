@@ -16,7 +16,7 @@ from pathlib import Path
 
 from platoon.model.scenario import Scenario, scenario_to_toml
 from platoon.model.tick import FaultCounters, save_initial_state
-from platoon.tools.metrics import compute_metrics, write_metrics
+from platoon.tools.metrics import compute_metrics, judge, write_metrics
 from platoon.tools.plots import plot_run
 from platoon.tools.simulation import SimResult
 from platoon.tools.timeseries import write_timeseries
@@ -58,6 +58,9 @@ def write_run_folder(
         shutil.copyfile(faults_path, out / "faults.toml")
     save_initial_state(out / "initial_state.npz", result.initial)
     metrics = compute_metrics(result.stats, duration=scenario.duration, wall_s=result.wall_s)
+    outcome = judge(result.stats, getattr(result, "recording", None), n_ticks=scenario.n_ticks)
+    metrics["outcome"] = outcome  # tools/metrics.judge: checked at every tick
+    metrics["diverged"] = outcome["outcome"] in ("non-finite", "limit", "vnf-speed")
     if fault_counters is not None:
         metrics["faults"] = fault_metrics(fault_counters)
     write_metrics(out / "metrics.json", metrics)
