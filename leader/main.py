@@ -68,9 +68,10 @@ from platoon.common import keys
 from platoon.common.bus import DELETE, Bus, BusError, Sample
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import Refusals, publish_event
-from platoon.common.roles import POLL_S, world_tick_key
+from platoon.common.roles import END_REQUEST, POLL_S, world_end_key, world_tick_key
 from platoon.common.wire import (
     DecodeError,
+    EventMsg,
     LeaderCmdMsg,
     TickMsg,
     UavStateMsg,
@@ -253,6 +254,7 @@ class _Outlet:
         run = config.run
         self.pub = bus.publisher(keys.leader_cmd(run))
         self.events = bus.publisher(keys.events(run))
+        self.end = bus.publisher(world_end_key(run))  # the operator's quit ends the run
         bus.liveliness_token(keys.alive(run, "leader"))
         self.rec: TraceWriter | None = None
         if config.record is not None:
@@ -277,6 +279,14 @@ class _Outlet:
 
     def event(self, tick: int, t: float, kind: str, detail: str) -> None:
         publish_event(self.events, tick, t, "leader", kind, detail)
+
+    def end_run(self, tick: int, t: float, detail: str) -> None:
+        """Ask the world to end the run at its current tick (common.roles.world_end_key)."""
+        ev = EventMsg(tick=tick, t=t, source="leader", kind=END_REQUEST, detail=detail)
+        try:
+            self.end.put(encode(ev))
+        except BusError as exc:
+            log.warning("cannot ask the world to end the run: %s", exc)
 
     def close(self) -> None:
         if self.rec is not None:
@@ -478,7 +488,9 @@ def _live(
         state = _fly(io, params, stop, result)
         if result.quit:
             k = state.last_k or 0
-            io.out.event(k, k * sc.dt, "operator", f"quit by the operator at t={k * sc.dt:.2f} s")
+            quit_detail = f"quit by the operator at t={k * sc.dt:.2f} s"
+            io.out.end_run(k, k * sc.dt, quit_detail)
+            io.out.event(k, k * sc.dt, "operator", quit_detail)
         io.status.show(state, io.out.refusals.total)
     finally:
         io.out.close()

@@ -47,8 +47,25 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive,
         default=None,
         metavar="MS",
-        help="per-tick command deadline (default 2000 at pace max, dt/factor otherwise; tick 0, "
-        "the start, at least 2000); a late command is replaced by the UAV's last one",
+        help="a hard per-tick command deadline (implies --hard-deadline; tick 0, the start, "
+        "at least 2000); a late command is replaced by the UAV's last one",
+    )
+    parser.add_argument(
+        "--hard-deadline",
+        action="store_true",
+        help="hold every command that misses its tick's deadline (2000 ms at pace max, dt/factor "
+        "otherwise), as an experiment on deadlines wants. Default: elastic, the world waits for "
+        "every live agent's command (the simulated clock falls behind the pace) and holds only "
+        "those of agents gone or stalled past --stall-ms",
+    )
+    parser.add_argument(
+        "--stall-ms",
+        type=_positive,
+        default=None,
+        metavar="MS",
+        help="elastic runs: a live agent from which nothing came for this long while the world "
+        "waits is stalled, and its commands are held until it catches up (default 1000 at a "
+        "paced run, 2000 at pace max)",
     )
     parser.add_argument(
         "--start-timeout",
@@ -72,11 +89,13 @@ def cli(argv: Sequence[str] | None = None) -> int:
         deadline_s=None if args.deadline_ms is None else args.deadline_ms / 1e3,
         start_timeout_s=args.start_timeout,
         faults=faults_from_args(parser, args, scenario),
+        hard_deadline=args.hard_deadline,
+        stall_s=None if args.stall_ms is None else args.stall_ms / 1e3,
     )
 
     def body(bus, ready, stop) -> int:
         result = main(config, bus, ready=ready, stop=stop)
-        return 0 if result.completed or stop.is_set() else 1
+        return 0 if result.completed or result.ended_by or stop.is_set() else 1
 
     # at pace max its 26 puts a tick go out in fewer batches (common.zenoh_bus, lower_tx_priority);
     # at a paced run their latency counts against the agents' deadline

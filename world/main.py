@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -59,8 +60,16 @@ from platoon.common.bus import DELETE, Bus, BusError, Publisher, Subscription
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
-from platoon.common.roles import POLL_S, world_tick_key
-from platoon.common.wire import DecodeError, EncodeError, TickMsg, UavCmdMsg, decode, encode
+from platoon.common.roles import END_REQUEST, POLL_S, world_end_key, world_tick_key
+from platoon.common.wire import (
+    DecodeError,
+    EncodeError,
+    EventMsg,
+    TickMsg,
+    UavCmdMsg,
+    decode,
+    encode,
+)
 from platoon.model.faults import Faults
 from platoon.model.scenario import Scenario
 from platoon.world.core import (
@@ -86,6 +95,9 @@ END_LINGER_S = 0.25  # [s] after the end event, before the session closes (its l
 # liveliness token went away during the tick: the token's withdrawal is a declaration, which can
 # overtake the agent's last data on the way
 LEFT_GRACE_S = 0.05
+DEFAULT_STALL_S = 1.0  # [s] elastic paced runs: a live agent silent this long is stalled
+BEHIND_WARN_S = 1.0  # [s] elastic paced runs: this far behind the pace, warn once (overload)
+PACE_REPORT_S = 1.0  # [s] of wall time between the world's "pace" events (achieved factor, lag)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -98,13 +110,33 @@ class WorldConfig:
     deadline_s: float | None = None  # per-tick command deadline; None = the pace's default
     start_timeout_s: float = 30.0  # wait for every agent's and the leader's token [s]
     faults: Faults | None = None  # a faults file: the command links run its transforms
+    hard_deadline: bool = False  # every tick's deadline held (see deadline); False: elastic
+    stall_s: float | None = None  # elastic: a live agent silent this long is stalled [s]
+
+    @property
+    def elastic(self) -> bool:
+        """The default: a live agent's late command is waited for (the simulated clock falls
+        behind the pace); held only once the agent is gone or stalled (``stall``). A hard
+        deadline (``--hard-deadline``, or a ``--deadline-ms``) holds every late command."""
+        return not self.hard_deadline and self.deadline_s is None
+
+    @property
+    def stall(self) -> float:
+        """Elastic runs: how long a live agent may go without any command arriving from it
+        while the world waits for one before it counts as stalled [s]: stall_s, else
+        DEFAULT_STALL_S at a paced run and MAX_PACE_DEADLINE_S at pace max."""
+        if self.stall_s is not None:
+            return self.stall_s
+        return MAX_PACE_DEADLINE_S if self.pace is None else DEFAULT_STALL_S
 
     @property
     def deadline(self) -> float:
         """The command deadline of a tick [s]: deadline_s, else 2 s at pace max and one paced
-        tick (dt / factor) otherwise."""
+        tick (dt / factor) otherwise (a hard deadline); elastic: no per-tick deadline."""
         if self.deadline_s is not None:
             return self.deadline_s
+        if self.elastic:
+            return math.inf
         if self.pace is None:
             return MAX_PACE_DEADLINE_S
         return self.scenario.dt / self.pace
@@ -115,6 +147,12 @@ class WorldConfig:
         every pace. Its messages meet processes that have not run their tick yet (first calls,
         first routes) and, in chain, the leader's whole lookahead going down the chain at once."""
         return max(self.deadline, MAX_PACE_DEADLINE_S)
+
+    @property
+    def start_stall(self) -> float:
+        """Tick 0's stall bound (elastic runs) [s]: at least MAX_PACE_DEADLINE_S, as
+        start_deadline."""
+        return max(self.stall, MAX_PACE_DEADLINE_S)
 
 
 @dataclass(slots=True, kw_only=True)
@@ -129,6 +167,10 @@ class WorldResult:
     overloaded: bool = False  # live agents kept missing the deadline (world/core.LateWindow)
     refused: dict[str, int] = field(default_factory=dict)  # reason -> count
     wall_s: float = 0.0  # from tick 0 to the end
+    ended_by: str | None = None  # an end request's source (leader: the operator; supervisor)
+    end_reason: str | None = None  # what the end request said
+    stalled: dict[int, int] = field(default_factory=dict)  # UAV j -> times it stalled
+    lag_s: list[float] = field(default_factory=list)  # paced: per tick, behind the pace [s]
 
     @property
     def ticks_per_s(self) -> float:
@@ -179,6 +221,7 @@ class CommandInlet:
         age = NO_AGE_LIMIT if any_age else 0  # a faulty link delivers old commands too
         self.guards = {j: LinkGuard(sender=j, max_age_ticks=age) for j in range(1, n + 1)}
         self.keys = {j: keys.uav_cmd(run, j) for j in range(1, n + 1)}
+        self.seen: dict[int, float] = {}  # UAV j -> when anything last came on its link
 
     def take(self, k: int, received: dict[int, UavCmdMsg], timeout: float) -> None:
         """What is delivered (waiting up to timeout for the first) into ``received``."""
@@ -198,6 +241,7 @@ class CommandInlet:
         if kind != keys.UAV_CMD or j not in self.guards:
             self.refusals.refuse(key, BAD_KEY, "not the command key of a UAV of this run", k, t)
             return None
+        self.seen[j] = time.monotonic()  # the agent is making progress, late or not
         try:
             msg = decode(payload, UavCmdMsg)
         except DecodeError as exc:
@@ -230,6 +274,7 @@ class Ports:
     tick_pub: Publisher
     events: Publisher
     refusals: Refusals
+    end_requests: Subscription
 
 
 def open_ports(config: WorldConfig, bus: Bus) -> Ports:
@@ -247,6 +292,7 @@ def open_ports(config: WorldConfig, bus: Bus) -> Ports:
         tick_pub=bus.publisher(world_tick_key(run)),
         events=events,
         refusals=refusals,
+        end_requests=bus.subscribe(world_end_key(run)),
     )
 
 
@@ -287,17 +333,56 @@ def publish_tick(
     return measured
 
 
+@dataclass(slots=True)
+class StallWatch:
+    """Elastic runs: which live agents the world no longer waits for. Agent j owes the command
+    of every tick it has not reached since ``owed_since[j]`` (when the world started waiting for
+    it); it is stalled once neither that nor anything arriving on its link
+    (``CommandInlet.seen``) is more recent than ``bound`` s, and waited for again as soon as
+    something arrives from it (an agent back from a freeze catches up)."""
+
+    bound: float = math.inf  # [s]; inf: never stalled (a hard deadline decides instead)
+    owed_since: dict[int, float] = field(default_factory=dict)
+    stalled: set[int] = field(default_factory=set)
+
+    def owes(self, j: int, now: float) -> None:
+        self.owed_since.setdefault(j, now)
+
+    def paid(self, j: int) -> None:
+        self.owed_since.pop(j, None)
+        self.stalled.discard(j)
+
+    def is_stalled(self, j: int, now: float, seen: float | None, bound: float) -> bool:
+        ref = self.owed_since.get(j, now)
+        if seen is not None:
+            ref = max(ref, seen)
+        return now - ref > bound
+
+
 def collect_commands(
-    k: int, deadline_s: float, ports: Ports, stop: threading.Event
-) -> tuple[dict[int, UavCmdMsg], tuple[int, ...]]:
-    """Step 3: wait until every live agent's link has its command of tick k, or the deadline;
-    then release tick k. Returns the commands delivered and the UAVs that missed."""
+    k: int,
+    deadline_s: float,
+    ports: Ports,
+    stop: threading.Event,
+    watch: StallWatch | None = None,
+    stall_s: float = math.inf,
+) -> tuple[dict[int, UavCmdMsg], tuple[int, ...], tuple[int, ...]]:
+    """Step 3: wait until every live agent's link has its command of tick k, or the deadline
+    (hard deadline), or until each one still missing is stalled (elastic: ``watch``); then
+    release tick k. Returns the commands delivered, the UAVs that missed, and the UAVs that
+    stalled at this tick."""
     commands, alive = ports.commands, ports.liveliness
     received: dict[int, UavCmdMsg] = {}
-    tick_deadline = time.monotonic() + deadline_s
+    start = time.monotonic()
+    tick_deadline = start + deadline_s
     alive.update()
     at_start = set(alive.alive)
     left_at: float | None = None  # when an agent alive at the tick's start was seen gone
+    if watch is not None:
+        for j in alive.agents.values():
+            if not commands.reached(j, k):
+                watch.owes(j, start)
+    newly: list[int] = []
     while not stop.is_set():  # the liveliness is updated just above, then after every receive
         now = time.monotonic()
         if left_at is None and not at_start <= alive.alive:
@@ -308,6 +393,17 @@ def collect_commands(
             for key, j in alive.agents.items()
             if (key in alive.alive or (in_grace and key in at_start)) and not commands.reached(j, k)
         ]
+        if watch is not None:
+            still = []
+            for j in waiting:
+                if watch.is_stalled(j, now, commands.seen.get(j), stall_s):
+                    if j not in watch.stalled:
+                        watch.stalled.add(j)
+                        newly.append(j)
+                else:
+                    watch.stalled.discard(j)
+                    still.append(j)
+            waiting = still
         left = tick_deadline - now
         if not waiting or left <= 0:
             break
@@ -318,7 +414,11 @@ def collect_commands(
     missed = tuple(j for j in alive.agents.values() if not commands.reached(j, k))
     commands.sub.release(k)
     commands.take(k, received, 0.0)
-    return received, missed
+    if watch is not None:
+        for j in alive.agents.values():
+            if commands.reached(j, k):
+                watch.paid(j)
+    return received, missed, tuple(newly)
 
 
 @dataclass(slots=True)
@@ -326,13 +426,38 @@ class MissReport:
     """Deadline misses and the overload warning (world/core.LateWindow)."""
 
     deadline_s: float
+    elastic: bool = False
     window: LateWindow = field(default_factory=LateWindow)
+
+    def stalled(self, k: int, t: float, j: int, bound: float, ports: Ports) -> None:
+        detail = (
+            f"uav {j}: agent alive but nothing from it for {bound * 1e3:.0f} ms: stalled; "
+            "holding its last command until it catches up"
+        )
+        log.warning("tick %d: %s", k, detail)
+        publish_event(ports.events, k, t, "world", "stalled", detail)
+
+    def behind(self, k: int, t: float, lag: float | None, rtf: float | None, ports: Ports,
+               result: WorldResult) -> None:  # fmt: skip
+        """Elastic: warn once when the simulated clock is BEHIND_WARN_S behind the pace."""
+        if not self.elastic or result.overloaded or lag is None or lag < BEHIND_WARN_S:
+            return
+        result.overloaded = True
+        achieved = "" if rtf is None else f" (lately {rtf:.2f}x real time)"
+        detail = (
+            f"the platoon cannot keep the pace{achieved}: the simulated clock is {lag:.1f} s "
+            "behind; the world waits for every live agent, so the loops stay closed. To keep "
+            "up: fewer agents, a slower pace such as 0.5x, or --pace max (as fast as the "
+            "machine allows, no pace)"
+        )
+        log.warning("tick %d: %s", k, detail)
+        publish_event(ports.events, k, t, "world", "overload", detail)
 
     def report(
         self, k: int, t: float, missed: tuple[int, ...], ports: Ports, result: WorldResult
     ) -> None:
         alive = ports.liveliness
-        if not result.overloaded:  # the window is only needed until the one warning
+        if not result.overloaded and not self.elastic:  # only until the one warning
             late = sum(1 for j in missed if alive.is_up(j))
             self.window = self.window.add(late, alive.live_count())
             if self.window.overloaded:
@@ -341,9 +466,10 @@ class MissReport:
         for j in missed:
             count = result.misses.get(j, 0) + 1
             result.misses[j] = count
+            within = "" if self.elastic else f" within {self.deadline_s * 1e3:.0f} ms"
+            why = "stalled" if alive.is_up(j) else "not alive"
             detail = (
-                f"uav {j}: no command for tick {k} within {self.deadline_s * 1e3:.0f} ms "
-                f"(agent {'alive' if alive.is_up(j) else 'not alive'}); holding its last command"
+                f"uav {j}: no command for tick {k}{within} (agent {why}); holding its last command"
             )
             if count <= 5 or count % 100 == 0:
                 log.warning("%s (miss #%d)", detail, count)
@@ -354,12 +480,74 @@ class MissReport:
         detail = (
             f"{sum(w.late)} of {sum(w.live)} commands of live agents missed the "
             f"{self.deadline_s * 1e3:.0f} ms deadline over the last {len(w.late)} ticks: the "
-            "agents cannot keep this pace (held commands open their loops); run at --pace max "
-            "(the world waits for every command), at a slower pace such as 0.5x, with fewer "
-            "agents, or with a longer --deadline-ms"
+            "agents cannot keep this pace (held commands open their loops); drop the hard "
+            "deadline (the world then waits for live agents and falls behind instead), or run "
+            "at a slower pace such as 0.5x, with fewer agents, with a longer --deadline-ms, or "
+            "at --pace max (as fast as the machine allows)"
         )
         log.warning("tick %d: %s", k, detail)
         publish_event(ports.events, k, t, "world", "overload", detail)
+
+
+@dataclass(slots=True)
+class PaceKeeper:
+    """A paced world's clock. Hard deadline: tick k is released at t0 + k dt / factor (late
+    ticks go out in a burst to catch up). Elastic: each tick at least dt / factor after the
+    previous one's release, never to catch up, so a late platoon flies at its own speed and the
+    simulated clock falls behind the wall clock (``lag``), and one faster than the pace again
+    sleeps to it. ``report`` publishes the achieved real-time factor and the lag every
+    PACE_REPORT_S (EventMsg kind ``pace``, detail JSON ``{"rtf", "lag_s", "tick"}``)."""
+
+    period: float  # dt / factor [s]
+    dt: float
+    elastic: bool
+    t0: float = 0.0  # tick 0's release (the end of its wait)
+    next_at: float = 0.0
+    report_at: float = 0.0
+    report_tick: int = 0
+    report_wall: float = 0.0
+    rtf: float | None = None  # achieved over the last report interval
+
+    def start(self, now: float) -> None:
+        self.t0 = self.next_at = self.report_wall = now
+        self.next_at = now + self.period
+        self.report_at = now + PACE_REPORT_S
+
+    def wait_s(self, k: int, now: float) -> float:
+        target = self.next_at if self.elastic else self.t0 + k * self.period
+        return target - now
+
+    def released(self, k: int, now: float) -> float:
+        """Tick k goes out at ``now``: the next release, and the lag [s] (how far the simulated
+        clock is behind the pace's)."""
+        if self.elastic:
+            self.next_at = max(self.next_at, now) + self.period
+        return max(now - self.t0 - k * self.period, 0.0)
+
+    def report(self, k: int, now: float, lag: float | None, ports: Ports) -> None:
+        if now < self.report_at:
+            return
+        wall = now - self.report_wall
+        self.rtf = (k - self.report_tick) * self.dt / wall if wall > 0 else None
+        self.report_tick, self.report_wall, self.report_at = k, now, now + PACE_REPORT_S
+        detail = {"rtf": None if self.rtf is None else round(self.rtf, 4), "tick": k,
+                  "lag_s": None if lag is None else round(lag, 4)}  # fmt: skip
+        publish_event(ports.events, k, k * self.dt, "world", "pace", json.dumps(detail))
+
+
+def end_request(ports: Ports) -> EventMsg | None:
+    """An end request on ``world/end`` (common.roles.world_end_key), if one came."""
+    sample = ports.end_requests.try_recv()
+    while sample is not None:
+        try:
+            ev = decode(sample.payload, EventMsg)
+        except DecodeError as exc:
+            ports.refusals.refuse(sample.key, exc.reason, str(exc), 0, 0.0)
+        else:
+            if ev.kind == END_REQUEST:
+                return ev
+        sample = ports.end_requests.try_recv()
+    return None
 
 
 def run_ticks(config: WorldConfig, params: WorldParams, ports: Ports, result: WorldResult,
@@ -367,26 +555,46 @@ def run_ticks(config: WorldConfig, params: WorldParams, ports: Ports, result: Wo
     """Ticks 0..n_ticks (module docstring, "Tick k")."""
     state = initial_world_state_of(config.scenario)
     hold: CommandHold = zero_hold(params.n_uavs)
-    misses = MissReport(deadline_s=config.deadline)
-    paced_from = time.monotonic()  # a paced world's clock: from the end of tick 0's wait
+    misses = MissReport(deadline_s=config.deadline, elastic=config.elastic)
+    paced = config.pace is not None
+    clock = PaceKeeper(
+        period=params.dt / config.pace if config.pace else 0.0, dt=params.dt, elastic=config.elastic
+    )
+    clock.start(time.monotonic())
+    watch = StallWatch() if config.elastic else None
     for k in range(params.n_ticks + 1):
-        if config.pace is not None and k > 0:
-            wait = paced_from + k * params.dt / config.pace - time.monotonic()
+        if paced and k > 0:
+            wait = clock.wait_s(k, time.monotonic())
             if wait > 0 and stop.wait(wait):
                 return
         if stop.is_set():
             return
+        req = end_request(ports)
+        if req is not None:
+            result.ended_by, result.end_reason = req.source, req.detail
+            log.info("tick %d: the %s ends the run: %s", k, req.source, req.detail)
+            return
+        now = time.monotonic()
+        lag = clock.released(k, now) if paced and k > 0 else (0.0 if paced else None)
+        if lag is not None:
+            result.lag_s.append(lag)
         measured = publish_tick(k, state, params, ports, result)
         if measured is None:
             return
         deadline = config.start_deadline if k == 0 else config.deadline
-        received, missed = collect_commands(k, deadline, ports, stop)
+        stall = config.start_stall if k == 0 else config.stall
+        received, missed, stalled = collect_commands(k, deadline, ports, stop, watch, stall)
         if stop.is_set():
             return
         if k == 0:
-            paced_from = time.monotonic()
+            clock.start(time.monotonic())
         cmd, _, hold = assemble_commands(hold, received)
         misses.report(k, k * params.dt, missed, ports, result)
+        for j in stalled:
+            result.stalled[j] = result.stalled.get(j, 0) + 1
+            misses.stalled(k, k * params.dt, j, stall, ports)
+        misses.behind(k, k * params.dt, lag, clock.rtf, ports, result)
+        clock.report(k, time.monotonic(), lag, ports)
         if k < params.n_ticks:
             state = world_step(state, measured, cmd, params)
 
@@ -435,21 +643,40 @@ def finish(config: WorldConfig, params: WorldParams, ports: Ports, result: World
     result.refused = ports.refusals.by_reason()
     if result.ticks == params.n_ticks + 1 and not stop.is_set() and not result.diverged:
         result.completed = True
+    lag = sorted(result.lag_s)
     summary = {
         "ticks": result.ticks,
         "completed": result.completed,
+        "ended_by": result.ended_by,
+        "end_reason": result.end_reason,
         "wall_s": round(result.wall_s, 6),
         "ticks_per_s": round(result.ticks_per_s, 3),
+        "real_time_factor": round(result.ticks_per_s * params.dt, 4),
+        "pace": config.pace,
+        "hard_deadline": not config.elastic,
+        "lag_s": {
+            "p50": round(_quantile(lag, 0.5), 4),
+            "p99": round(_quantile(lag, 0.99), 4),
+            "max": round(lag[-1], 4),
+            "final": round(result.lag_s[-1], 4),
+        }
+        if lag
+        else None,
+        "stalled": {str(j): c for j, c in sorted(result.stalled.items())},
         "deadline_misses": {str(j): c for j, c in sorted(result.misses.items())},
         "refused": result.refused,
     }
-    if result.completed:
-        end = params.n_ticks
+    if result.completed or result.ended_by is not None:
+        end = max(result.ticks - 1, 0)
         publish_event(ports.events, end, end * params.dt, "world", "end", json.dumps(summary))
         time.sleep(END_LINGER_S)  # a Zenoh session closed right after a put can drop it
     log.info(
         "%s after %d ticks in %.2f s (%.0f ticks/s, %.2fx real time); misses %s; refused %s",
-        "finished" if result.completed else "stopped",
+        "finished"
+        if result.completed
+        else f"ended by the {result.ended_by}"
+        if result.ended_by
+        else "stopped",
         result.ticks,
         result.wall_s,
         result.ticks_per_s,
@@ -458,3 +685,9 @@ def finish(config: WorldConfig, params: WorldParams, ports: Ports, result: World
         result.refused,
     )
     return result
+
+
+def _quantile(sorted_values: list[float], q: float) -> float:
+    """The q-quantile of sorted values (nearest rank)."""
+    i = min(int(math.ceil(q * len(sorted_values))) - 1, len(sorted_values) - 1)
+    return sorted_values[max(i, 0)]
