@@ -147,13 +147,16 @@ def judge(stats: TickStats, recording: Recording | None, *, n_ticks: int) -> dic
                 "value": _num(value) if value is not None else None}  # fmt: skip
     elif stats.n_ticks < n_ticks + 1:
         last = stats.n_ticks - 1
-        out |= {"outcome": "stopped", "tick": last, "t": float(stats.t[last]) if last >= 0 else None}
+        t_last = float(stats.t[last]) if last >= 0 else None
+        out |= {"outcome": "stopped", "tick": last, "t": t_last}
     out["reason"] = outcome_reason(out)
     out["exit_status"] = OUTCOME_EXIT[out["outcome"]]
     return out
 
 
-def _culprit(recording: Recording | None, tick: int, quantity: str) -> tuple[int | None, float | None]:
+def _culprit(
+    recording: Recording | None, tick: int, quantity: str
+) -> tuple[int | None, float | None]:
     """(UAV j, value) of the quantity at the recording's row of ``tick`` (or the next one): the
     UAV with the largest |h| (j: the link j -> j+1), |e|, or a non-finite state."""
     if recording is None or not recording.tick.size:
