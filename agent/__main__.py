@@ -16,6 +16,7 @@ from platoon.common.command_line import (
     run_role,
     scenario_from_args,
 )
+from platoon.common.roles import DIVERGED_EXIT
 
 
 def _index(text: str) -> int:
@@ -83,9 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_ms,
         default=None,
         metavar="MS",
-        help="with --faults: how long a missing predecessor input is waited for after the "
-        "world's tick has started before the agent proceeds with what it holds (default "
-        "2 dt/factor at a paced run, 1000 at pace max)",
+        help="how long a missing predecessor input is waited for after the world's tick has "
+        "started before the agent proceeds with what it holds (default 2 dt/factor at a paced "
+        "run, 1000 at pace max; platoon run passes the world's stall bound unless it has a hard "
+        "deadline)",
     )
     return parser
 
@@ -109,6 +111,8 @@ def cli(argv: Sequence[str] | None = None) -> int:
 
     def body(bus, ready, stop) -> int:
         result = main(config, bus, ready=ready, stop=stop)
+        if result.diverged is not None and not stop.is_set():
+            return DIVERGED_EXIT
         return 0 if result.completed or stop.is_set() else 1
 
     params = agent_params(scenario, args.id, config.faults, compiled=False)

@@ -54,8 +54,10 @@ Gaps. A link delivers in order, so if the oldest input held is already newer tha
 agent is at (its state or its predecessor skipped ticks: a rejoined predecessor, a lost
 message), the inputs in between can no longer come: the agent jumps to that tick, carrying its
 VNF forward (agent/core.jump, agent/core.coast: its last rates for up to 10 ticks, then its
-twist). A follower does not time out on a silent predecessor: it waits (the world holds its
-command meanwhile) and jumps when the predecessor comes back.
+twist). A follower does not stall on a silent predecessor: it flies under the default receiver
+policy (below, "Dead neighbours"; :func:`live_params`) and resumes when the predecessor comes back.
+An agent whose closed loop is no longer finite (a VnfMsg or UavCmdMsg cannot be encoded) gives
+up with exit status common.roles.DIVERGED_EXIT, which the supervisor does not restart.
 
 Rejoin (``--rejoin``), the choice made. A restarted agent must not upset the platoon, and what
 its followers see is its VNF, not its UAV, so the VNF is continued rather than restarted:
@@ -120,7 +122,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from platoon.agent.core import (
@@ -206,6 +208,7 @@ class AgentResult:
     max_age_ticks: int = 0  # oldest predecessor data used, in ticks (faults only)
     input_timeouts: int = 0  # input deadlines that expired (faults only)
     cpu_us: dict[str, float] = field(default_factory=dict)  # CPU per tick by phase
+    diverged: str | None = None  # the tick and quantity that was no longer finite
 
 
 # The phases of the tick loop whose thread CPU time the agent accounts and logs
@@ -240,6 +243,17 @@ def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     run, where every message's latency counts against the deadline (docs/PERFORMANCE.md,
     "Choices and the figures behind them")."""
     return pace is None and params.lag > 0
+
+
+def live_params(params: AgentParams) -> AgentParams:
+    """Agent j's constants as it flies in a distributed run: always under a receiver policy
+    (``holds``), without a faults file the default one (model.faults.ReceiverPolicy: hold, safe
+    flight past 100 ticks), so that a gone or stalled predecessor is waited for at most the
+    input deadline and then flown past (module docstring, "Dead neighbours"). In a complete run
+    every input arrives and the numbers are those of the simulation."""
+    if params.holds:
+        return params
+    return replace(params, holds=True, staleness_ticks=ReceiverPolicy().staleness_ticks)
 
 
 def predecessor_key(run: str, j: int) -> str:
@@ -335,6 +349,7 @@ class Outbox:
 
     def __init__(self, name: str, budget: CpuBudget, stop: threading.Event) -> None:
         self.name, self.budget, self.stop = name, budget, stop
+        self.diverged: str | None = None  # what could not be sent: the closed loop diverged
 
     def put(self, pub: Publisher, msg: Any) -> bool:
         """False if the agent must stop (diverged, or the bus closed on stop)."""
@@ -344,6 +359,7 @@ class Outbox:
         except EncodeError as exc:  # NaN / inf: the closed loop diverged
             tick = msg[0].tick if isinstance(msg, list) else msg.tick
             log.error("%s: tick %d cannot be sent (%s): diverged, giving up", self.name, tick, exc)
+            self.diverged = f"tick {tick}: {exc}"
             return False
         self.budget.add("encode")
         try:
@@ -773,7 +789,7 @@ def main(
 ) -> AgentResult:
     """Run agent j to the end of the scenario (or until ``stop`` is set)."""
     stop = stop or threading.Event()
-    params = agent_params(config.scenario, config.j, config.faults)
+    params = live_params(agent_params(config.scenario, config.j, config.faults))
     ports = open_ports(config, params, bus, stop)
     initial = initial_agent_state_of(config.scenario, config.j)
     warm_up(params, initial)
@@ -790,6 +806,7 @@ def main(
 def finish(name: str, result: AgentResult, ports: Ports, *, faulty: bool) -> AgentResult:
     """The result with its refusals and CPU costs, logged."""
     result.refused = ports.refusals.by_reason()
+    result.diverged = ports.outbox.diverged
     budget = ports.budget
     if budget.ticks:
         result.cpu_us = budget.per_tick_us()

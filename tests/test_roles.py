@@ -5,6 +5,7 @@ world, and a crashed agent rejoins. Also the pure cores and the command lines.""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -611,8 +612,10 @@ def test_a_paced_world_gives_the_start_its_time():
 
     thread = threading.Thread(target=body, daemon=True)
     thread.start()
-    world = WorldConfig(scenario=sc, run=RUN, pace=0.5, start_timeout_s=10)
+    world = WorldConfig(scenario=sc, run=RUN, pace=0.5, start_timeout_s=10, hard_deadline=True)
     assert world.deadline == pytest.approx(0.02) and world.start_deadline == 2.0
+    elastic = WorldConfig(scenario=sc, run=RUN, pace=0.5)
+    assert elastic.deadline == math.inf and elastic.stall == 1.0 and elastic.start_stall == 2.0
     p = run_platoon(sc, hub=hub, agents=[], world=world)
     thread.join(2.0)
     result = p.results["world"]
