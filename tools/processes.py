@@ -403,17 +403,32 @@ class Spares:
         if self._spare is None and all(p.ready.is_set() for p in procs if p.running):
             self.start()
 
-    def close(self) -> None:
-        """End the waiting spare: SIGKILL (it has nothing to save), reaped."""
+    def release(self) -> None:
+        """Tell the waiting spare to leave (the end of its input), without waiting for it."""
+        spare = self._spare
+        if spare is not None and spare.stdin is not None and not spare.stdin.closed:
+            with contextlib.suppress(OSError):
+                spare.stdin.close()
+
+    def close(self, grace_s: float = STOP_GRACE_S) -> None:
+        """End the waiting spare: the end of its input, on which it exits by itself (status 0;
+        tools/spare.py), reaped; SIGINT, then SIGKILL, only if it is still there after the
+        grace (logged)."""
+        self.release()
         spare, self._spare = self._spare, None
         if spare is None:
             return
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(spare.pid, signal.SIGKILL)
+        for sig in (signal.SIGINT, signal.SIGKILL):
+            try:
+                spare.wait(timeout=grace_s)
+                break
+            except subprocess.TimeoutExpired:
+                log.warning("the warm spare did not leave within %.1f s: %s", grace_s, sig.name)
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(spare.pid, sig)
         spare.wait()
-        for pipe in (spare.stdin, spare.stdout):
-            if pipe is not None:
-                pipe.close()
+        if spare.stdout is not None:
+            spare.stdout.close()
 
 
 class StopSignal:

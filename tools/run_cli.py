@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from platoon.common.keys import check_run
+from platoon.common.roles import OUTCOME_TEXT
 from platoon.leader.__main__ import operator_arg, trace_overrides
 from platoon.model.scenario import ScenarioError
 from platoon.tools.processes import RestartPolicy
@@ -21,11 +22,18 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
     m = sup.result.get("metrics") or {}
     d = m.get("distributed") or {}
     lat = d.get("tick_latency_ms") or {}
-    lines = [f"run folder: {sup.out}  (run {sup.run_id}, status {sup.status})"]
+    outcome = sup.outcome or {}
+    if outcome.get("outcome") == "user":
+        return [f"run folder: {sup.out}  (run {sup.run_id}): {OUTCOME_TEXT['user']}"]
+    lines = [f"run folder: {sup.out}  (run {sup.run_id}): {sup.status}"]
     if m:
         man, fin = m.get("manoeuvres") or {}, m.get("final") or {}
+        world = d.get("world") or sup.world_end or {}
+        lag = world.get("lag_s") or {}
+        behind = f" (lag p99 {fmt(lag.get('p99'))} s)" if lag else ""
         lines.append(
-            f"diverged={m.get('diverged')}  real-time factor {fmt(d.get('real_time_factor'))}x  "
+            f"diverged={m.get('diverged')}  real-time factor "
+            f"{fmt(world.get('real_time_factor'))}x{behind}  "
             f"tick latency p50 {fmt(lat.get('p50'))} ms p99 {fmt(lat.get('p99'))} ms  "
             f"deadline misses {d.get('deadline_misses')}  "
             f"restarts {sum(len(p.restarts) for p in sup.group.procs)}"
@@ -70,7 +78,35 @@ def add_run_arguments(p) -> None:
         action="store_true",
         help="compare every recorded state with the in-process simulation (pass: <= 1e-9)",
     )
-    p.add_argument("--deadline-ms", type=float, metavar="MS", help="the world's command deadline")
+    p.add_argument(
+        "--deadline-ms",
+        type=float,
+        metavar="MS",
+        help="a hard per-tick command deadline for the world (implies --hard-deadline)",
+    )
+    p.add_argument(
+        "--hard-deadline",
+        action="store_true",
+        help="the world holds every command that misses its tick's deadline (2000 ms at pace "
+        "max, one paced tick otherwise): for experiments on deadlines. Default: elastic, the "
+        "world waits for every live agent (an overloaded platoon falls behind the pace instead "
+        "of opening its loops) and holds only the commands of agents gone or stalled",
+    )
+    p.add_argument(
+        "--stall-ms",
+        type=float,
+        metavar="MS",
+        help="elastic runs: an agent from which nothing came for this long is stalled, its "
+        "commands held and its follower flying on without it (default 1000 at a paced run, "
+        "2000 at pace max)",
+    )
+    p.add_argument(
+        "--on-lost",
+        choices=("stop", "continue"),
+        default="stop",
+        help="an agent lost for good (restarts used up): stop the run at once (default) or "
+        "continue without it (its follower flies safe flight); the outcome is 'lost' either way",
+    )
     p.add_argument("--run-id", help="run id (default: <name>-<random>)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--max-restarts", type=int, default=RestartPolicy().max_restarts)
@@ -123,6 +159,9 @@ def config_from_args(args) -> RunConfig:
         pin=not args.no_pin,
         web=args.web,
         operator=args.operator,
+        hard_deadline=args.hard_deadline,
+        stall_ms=args.stall_ms,
+        on_lost=args.on_lost,
     )
 
 
@@ -138,6 +177,7 @@ def cmd_run(args) -> int:
         return 2
     for flag, value, least in (
         ("--deadline-ms", args.deadline_ms, None),
+        ("--stall-ms", args.stall_ms, None),
         ("--start-timeout", args.start_timeout, None),
         ("--max-restarts", args.max_restarts, 0),
     ):

@@ -62,7 +62,14 @@ from typing import Any
 
 from platoon.common import keys, wire
 from platoon.common.command_line import faults_for
-from platoon.common.roles import world_tick_key
+from platoon.common.roles import (
+    DIVERGED_EXIT,
+    END_REQUEST,
+    OUTCOME_EXIT,
+    OUTCOME_TEXT,
+    world_end_key,
+    world_tick_key,
+)
 from platoon.common.router import free_port
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.scenario import load_scenario
@@ -85,6 +92,7 @@ from platoon.tools.processes import (
     role_names,
     wait_ready,
 )
+from platoon.world.main import DEFAULT_STALL_S
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -124,6 +132,9 @@ class RunConfig:
     pin: bool = True  # each role on one CPU, spread round-robin (module docstring, "CPUs")
     web: bool = False  # the monitor serves the web viewer on 127.0.0.1
     operator: str = "script"  # script | trace:FILE | keyboard | gamepad
+    hard_deadline: bool = False  # the world holds every late command (world/main.py)
+    stall_ms: float | None = None  # elastic: a live agent silent this long is stalled
+    on_lost: str = "stop"  # an agent lost for good: "stop" the run at once, or "continue"
 
 
 def make_run_id(name: str) -> str:
@@ -174,6 +185,12 @@ class Supervisor:
         self.deadline_misses = 0
         self.overload: str | None = None  # the world's overload warning, if it gave one
         self.last_tick = -1
+        self.world_end: dict[str, Any] | None = None  # the world's end summary
+        self.pace: dict[str, Any] | None = None  # the world's latest "pace" event
+        self.lost: str | None = None  # "agent j lost at tick k: the platoon split"
+        self.diverged: str | None = None  # an agent whose closed loop diverged
+        self.outcome: dict[str, Any] | None = None  # the run's verdict (run())
+        self._end_pub = None
         self.status = "starting"
         self.result: dict[str, Any] = {}
         self._cpus = sorted(os.sched_getaffinity(0)) if config.pin else []
@@ -219,12 +236,17 @@ class Supervisor:
     def _leader_spec(self) -> ProcessSpec:
         argv = ("platoon.leader", *self._common(), "--pace", self.config.pace,
                 *self._operator_args(), *self._level())  # fmt: skip
-        live = self.config.operator in ("keyboard", "gamepad")
-        return ProcessSpec(role="leader", argv=argv, restart=not live)
+        return ProcessSpec(role="leader", argv=argv, restart=True)
+
+    def _elastic(self) -> bool:
+        return not self.config.hard_deadline and self.config.deadline_ms is None
 
     def _agent_spec(self, j: int) -> ProcessSpec:
+        wait: tuple[str, ...] = ()
+        if self._elastic() and self.config.pace != "max":  # as long as the world waits for it
+            wait = ("--input-deadline-ms", f"{self.config.stall_ms or 1e3 * DEFAULT_STALL_S:g}")
         argv = ("platoon.agent", *self._common(), "--id", str(j), "--pace", self.config.pace,
-                *self._faults_args(), *self._level())  # fmt: skip
+                *wait, *self._faults_args(), *self._level())  # fmt: skip
         return ProcessSpec(
             role=f"agent/{j}", argv=argv, restart=True, rejoin_argv=("--rejoin",), from_spare=True
         )
@@ -234,6 +256,10 @@ class Supervisor:
         args = [*self._common(), "--pace", cfg.pace, "--start-timeout", f"{cfg.start_timeout_s:g}"]
         if cfg.deadline_ms is not None:
             args += ["--deadline-ms", f"{cfg.deadline_ms:g}"]
+        if cfg.hard_deadline:
+            args += ["--hard-deadline"]
+        if cfg.stall_ms is not None:
+            args += ["--stall-ms", f"{cfg.stall_ms:g}"]
         args += self._faults_args()
         return ProcessSpec(role="world", argv=("platoon.world", *args, *self._level()))
 
@@ -263,17 +289,49 @@ class Supervisor:
             log.exception("supervisor failed")
             code = 1
         finally:
-            self.spares.close()
+            self.spares.release()  # it leaves while the others stop
             self._close_bus()
             self._stop_all()
+            self.spares.close()
             self.stop.restore()
             self._write_processes(code_hint=None)
             logging.getLogger("platoon").removeHandler(handler)
             handler.close()
-        if self.stop.signum is not None:
-            code = 128 + self.stop.signum
+        code = self._verdict(code)
         self._write_processes(code_hint=code)
         return code
+
+    def _verdict(self, code: int) -> int:
+        """The run's outcome (common/roles.py, OUTCOME_EXIT): stopped by the user, an agent
+        lost or diverged, a failure, else the recorded run's judgement (tools/metrics.judge;
+        an end by the operator is a clean end); the status says it, metrics.json keeps it under
+        ``outcome``, and it is the exit status."""
+        path = self.out / "metrics.json"
+        metrics = json.loads(path.read_text()) if path.exists() else None
+        judged = (metrics or {}).get("outcome") or {}
+        kind, reason = judged.get("outcome"), judged.get("reason")
+        if self.stop.signum is not None:
+            kind, reason = "user", OUTCOME_TEXT["user"]
+        elif self.diverged is not None:
+            kind, reason = "non-finite", f"{OUTCOME_TEXT['non-finite']}: {self.diverged}"
+        elif kind in ("non-finite", "limit", "vnf-speed"):
+            pass  # a divergence the recording shows: named whatever else happened
+        elif self.lost is not None:
+            kind, reason = "lost", self.lost
+        elif code != 0 or kind is None:
+            kind, reason = "failed", self.status.removeprefix("failed: ")
+        elif (self.world_end or {}).get("ended_by") == "leader":
+            kind = "operator"
+            reason = f"{OUTCOME_TEXT['operator']} ({self.world_end.get('end_reason')})"  # type: ignore[union-attr]
+        status = OUTCOME_EXIT[kind] if kind != "user" else 128 + (self.stop.signum or 2)
+        self.status = reason or kind
+        self.outcome = {**judged, "outcome": kind, "reason": self.status, "exit_status": status}
+        if metrics is not None:
+            metrics["outcome"] = self.outcome
+            path.write_text(json.dumps(metrics, indent=2) + "\n")
+        if kind != "done":
+            log.warning("outcome: %s (exit status %d)", self.status, status)
+        return status
 
     def _stop_all(self) -> None:
         """Stop everything, the recorder last among the roles, so that it writes the run folder
@@ -412,10 +470,44 @@ class Supervisor:
                 continue
             if p.restart_due is None and p.popen is not None and p.running:
                 code = p.poll()
-                if code is not None:
-                    restarter.exited(p, code)
+                if code is None:
+                    continue
+                if p in self.agents and code == DIVERGED_EXIT:  # no restart flies it again
+                    p.gave_up = True
+                    self._agent_ends(p, diverged=True)
+                elif not restarter.exited(p, code) and p.gave_up and p in self.agents:
+                    self._agent_ends(p, diverged=False)
         restarter.due(restartable)
         self.spares.refill(self.agents)
+
+    def _agent_ends(self, proc: ManagedProcess, *, diverged: bool) -> None:
+        """An agent gone for good: its closed loop diverged, or its restarts are used up (the
+        platoon split). The run ends at the world's current tick (``--on-lost stop``, and
+        always on a divergence), or goes on (``--on-lost continue``: its follower flies safe
+        flight); the outcome is named either way."""
+        j, k = proc.role.split("/")[1], max(self.last_tick, 0)
+        if diverged:
+            self.diverged = self.diverged or f"agent {j}'s closed loop at tick {k} (its log)"
+            detail = f"agent {j} diverged at tick {k}"
+        else:
+            self.lost = self.lost or f"agent {j} lost at tick {k}: the platoon split"
+            detail = f"agent {j} lost at tick {k}: the platoon split"
+        log.error("%s", detail)
+        self._publish_event("lost" if not diverged else "diverged", detail)
+        if diverged or self.config.on_lost == "stop":
+            self._request_end(detail)
+
+    def _request_end(self, detail: str) -> None:
+        """Ask the world to end the run at its current tick (common.roles.world_end_key)."""
+        if self._end_pub is None:
+            return
+        k = max(self.last_tick, 0)
+        ev = wire.EventMsg(tick=k, t=k * self.scenario.dt, source="supervisor",
+                           kind=END_REQUEST, detail=detail)  # fmt: skip
+        try:
+            self._end_pub.put(wire.encode(ev))
+        except Exception as exc:
+            log.warning("cannot ask the world to end the run: %s", exc)
 
     def _finish(self) -> int:
         """After the run: the monitor finishes its file; the leader and agents leave on the end
@@ -423,7 +515,12 @@ class Supervisor:
         cfg, stop = self.config, self.stop.event
         if self.monitor is not None:  # at pace max the monitor lags: let it finish its file
             end = time.monotonic() + cfg.end_timeout_s
+            summary = self.out / "monitor.json"  # written once its recording is complete
             while self.monitor.poll() is None and time.monotonic() < end and not stop.is_set():
+                if cfg.web and summary.exists():  # a web viewer serves until stopped
+                    log.info("the monitor's recording is written; stopping its web viewer")
+                    self.group.stop([self.monitor])
+                    break
                 time.sleep(0.1)
             self._merge_monitor_metrics()
         others = [p for p in (self.leader, *self.agents) if p is not None]
@@ -437,6 +534,8 @@ class Supervisor:
             self.group.stop(lingering)
         no_restart = self.process_faults.no_restart
         failed = [p for p in others if p.gave_up and p.role not in no_restart]
+        if self.lost is not None or self.diverged is not None:
+            return 0  # named by the verdict (run())
         self._write_fault_log()
         return 1 if failed else 0
 
@@ -490,6 +589,18 @@ class Supervisor:
                 continue
             if ev.kind == "end" and ev.source == "world":
                 self.end_seen = True
+                try:
+                    doc = json.loads(ev.detail)
+                except ValueError:
+                    doc = None
+                self.world_end = doc if isinstance(doc, dict) else None
+            elif ev.kind == "pace" and ev.source == "world":
+                try:
+                    doc = json.loads(ev.detail)
+                except ValueError:
+                    continue
+                if isinstance(doc, dict):
+                    self.pace = doc
             elif ev.kind == "deadline-miss":
                 self.deadline_misses += 1
                 if self.deadline_misses <= 3 or self.deadline_misses % 1000 == 0:
@@ -505,6 +616,11 @@ class Supervisor:
         samples = sub.drain()
         if samples:
             self._take_tick(samples[-1], bar)
+        pace = self.pace
+        if pace is not None and pace.get("rtf") is not None:
+            lag = pace.get("lag_s")
+            behind = "" if lag is None else f", {lag:.1f} s behind"
+            bar.set_postfix_str(f"{pace['rtf']:.2f}x real time{behind}", refresh=False)
 
     def _take_tick(self, sample, bar) -> None:
         """The world's tick message ``sample`` moves ``last_tick`` (and the bar) on."""
@@ -549,11 +665,12 @@ class Supervisor:
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
         self._events_sub = self.bus.subscribe(keys.events(self.run_id))
         self._events_pub = self.bus.publisher(keys.events(self.run_id))
+        self._end_pub = self.bus.publisher(world_end_key(self.run_id))
         self.bus.liveliness_token(keys.alive(self.run_id, "supervisor"))
 
     def _close_bus(self) -> None:
         bus, self.bus = self.bus, None
-        self._tick_sub = self._events_pub = self._events_sub = None
+        self._tick_sub = self._events_pub = self._events_sub = self._end_pub = None
         if bus is not None:
             bus.close()
 
