@@ -52,8 +52,6 @@ class ProcessFaults:
         )  # fmt: skip
         log.info("fault: %s %s at t = %.2f s", fault.kind, fault.target, t)
         if fault.kind == "kill":
-            if fault.target == "leader":
-                self.no_restart.add("leader")  # a killed operator station stays down
             proc.signal(signal.SIGKILL)
         elif fault.kind == "freeze":
             proc.signal(signal.SIGSTOP)

@@ -487,8 +487,9 @@ class Supervisor:
         flight); the outcome is named either way."""
         j, k = proc.role.split("/")[1], max(self.last_tick, 0)
         if diverged:
-            self.diverged = self.diverged or f"agent {j}'s closed loop at tick {k} (its log)"
-            detail = f"agent {j} diverged at tick {k}"
+            why = _diverged_line(proc.log_path) or f"at the world's tick {k}"
+            self.diverged = self.diverged or f"agent {j}, {why}"
+            detail = f"agent {j} diverged: {why}"
         else:
             self.lost = self.lost or f"agent {j} lost at tick {k}: the platoon split"
             detail = f"agent {j} lost at tick {k}: the platoon split"
@@ -718,6 +719,17 @@ class Supervisor:
             "processes": [p.summary() for p in self.group.procs],
         }
         (self.out / "processes.json").write_text(json.dumps(doc, indent=2) + "\n")
+
+
+def _diverged_line(path: Path | None) -> str | None:
+    """What an agent that gave up on a diverged loop logged: ``tick k cannot be sent (...)``."""
+    if path is None or not path.exists():
+        return None
+    for line in reversed(path.read_text(errors="replace").splitlines()):
+        m = re.search(r"(tick \d+) cannot be sent \((.*)\): diverged", line)
+        if m:
+            return f"{m.group(1)}: {m.group(2)}"
+    return None
 
 
 def run_supervised(config: RunConfig) -> tuple[int, Supervisor]:
