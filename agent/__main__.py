@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 
 from platoon.agent.core import agent_params
@@ -11,6 +10,7 @@ from platoon.agent.main import AgentConfig, lowers_tx_priority, main
 from platoon.common.command_line import (
     add_common_arguments,
     add_faults_argument,
+    exit_process,
     faults_from_args,
     pace_arg,
     run_role,
@@ -121,4 +121,4 @@ def cli(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    exit_process(cli())

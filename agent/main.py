@@ -245,15 +245,22 @@ def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     return pace is None and params.lag > 0
 
 
+NEVER_STALE_TICKS = 10**9  # agent/core.py and model/tick.py: the staleness of no receiver policy
+
+
 def live_params(params: AgentParams) -> AgentParams:
     """Agent j's constants as it flies in a distributed run: always under a receiver policy
     (``holds``), without a faults file the default one (model.faults.ReceiverPolicy: hold, safe
     flight past 100 ticks), so that a gone or stalled predecessor is waited for at most the
     input deadline and then flown past (module docstring, "Dead neighbours"). In a complete run
     every input arrives and the numbers are those of the simulation."""
-    if params.holds:
+    unbounded = params.staleness_ticks >= NEVER_STALE_TICKS
+    if params.holds and not unbounded:
         return params
-    return replace(params, holds=True, staleness_ticks=ReceiverPolicy().staleness_ticks)
+    # no faults file, or one without a [receiver] (whose simulation never flies safe flight:
+    # its links lose no predecessor for good); a predecessor gone for good is flown past
+    staleness = ReceiverPolicy().staleness_ticks if unbounded else params.staleness_ticks
+    return replace(params, holds=True, staleness_ticks=staleness)
 
 
 def predecessor_key(run: str, j: int) -> str:

@@ -10,6 +10,7 @@ common.roles.POLL_S seconds. :func:`run_role` turns SIGINT and SIGTERM into ``st
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -17,6 +18,7 @@ import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 from platoon.common import keys
 from platoon.common.bus import Bus, BusError
@@ -171,6 +173,20 @@ def install_stop_signals() -> threading.Event:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     return stop
+
+
+def exit_process(code: int) -> NoReturn:
+    """Leave a role's process with ``code`` once its bus is closed (``run_role`` has returned):
+    logs and stdio flushed, then ``os._exit``, without the interpreter's finalisation. Torn down
+    by finalisation, the Zenoh runtime of a closed session could hang the process for seconds
+    when every role of a run stopped at once (Ctrl-C at 25 agents: SIGKILLed after the
+    supervisor's grace, with no Python frame left to run); nothing of a role's is left to do
+    there. Only the ``__main__`` of a role process calls it, never code run in-process."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def run_role(

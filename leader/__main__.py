@@ -15,6 +15,7 @@ from pathlib import Path
 from platoon.common.bus import Bus
 from platoon.common.command_line import (
     add_common_arguments,
+    exit_process,
     pace_arg,
     run_role,
     scenario_from_args,
@@ -246,4 +247,4 @@ def _gamepad(config: LeaderConfig, args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    exit_process(cli())

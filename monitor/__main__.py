@@ -33,7 +33,7 @@ from pathlib import Path
 
 from platoon.common import keys
 from platoon.common.bus import Bus
-from platoon.common.command_line import run_role
+from platoon.common.command_line import exit_process, run_role
 from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.monitor.main import RRD_NAME, MonitorConfig, _ms, config_from_scenario
 from platoon.monitor.main import main as monitor_main
@@ -217,4 +217,4 @@ def _say(line: str) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -602,6 +602,13 @@ def _announce_ready(ready_file: Path | None) -> None:
         Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
         Path(ready_file).touch()
     print("READY", flush=True)
+    # the run folder's heavy imports (Recorder.write) load now, while the roles start, so that
+    # a Ctrl-C's partial folder is written within the supervisor's stop bound
+    threading.Thread(target=_preload_writer, name="preload", daemon=True).start()
+
+
+def _preload_writer() -> None:
+    import platoon.tools.runfolder  # noqa: F401, PLC0415
 
 
 def build_parser() -> argparse.ArgumentParser:

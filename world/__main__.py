@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 
 from platoon.common.command_line import (
     add_common_arguments,
     add_faults_argument,
+    exit_process,
     faults_from_args,
     pace_arg,
     run_role,
@@ -103,4 +103,4 @@ def cli(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    exit_process(cli())
