@@ -98,12 +98,14 @@ local layer uses the airframe state the link holds (the world is the clock: no d
 refusal (corrupt, duplicate, out-of-order, and garbage on the wire) is counted, logged and
 published as an EventMsg(kind="refused"); so are safe-flight entry and exit (kinds
 ``safe-flight``, ``safe-flight-exit``).
-Dead neighbours. A follower never stalls on a dead predecessor: once its link has delivered
-anything (before, the predecessor is still starting: the platoon's start, whose first batches
-run down the chain at once) and the world's tick k has started (its UavStateMsg(k) is in) it
-waits at most ``--input-deadline-ms`` (default 2 dt / factor
-at a paced run, ``--pace``; 1000 ms at pace max, half the world's default 2 s, so it still
-answers the world in time), and not at all if the world is already past tick k. Then it proceeds
+Dead neighbours (every distributed run: without a faults file the agent flies under the default
+receiver policy, :func:`live_params`). A follower never stalls on a dead predecessor: once its
+link has delivered anything (before, the predecessor is still starting: the platoon's start,
+whose first batches run down the chain at once) and the world's tick k has started (its
+UavStateMsg(k) is in) it waits at most ``--input-deadline-ms`` (default 2 dt / factor at a paced
+run, ``--pace``, and platoon run passes the world's stall bound in an elastic run; 1000 ms at
+pace max, half the world's default 2 s, so it still answers the world in time), and not at all
+if the world is already past tick k. Then it proceeds
 with what the link holds (EventMsg ``input-timeout``) and waits no more on that link until
 something arrives on it again (``input-resumed``): one deadline per outage, so it keeps the
 world's pace. Past the staleness limit it flies safe flight. Agent 1 holds the leader's last
@@ -182,7 +184,7 @@ class AgentConfig:
     rejoin_max_age_s: float = 5.0  # oldest own VnfMsg a rejoin continues from [s]
     faults: Faults | None = None  # a faults file: the receiving links run its transforms
     pace: float | None = None  # the world's real-time factor (None: max); sets the deadline
-    input_deadline_s: float | None = None  # per-input deadline (faults only); None: default
+    input_deadline_s: float | None = None  # per-input deadline; None: the default
 
     @property
     def input_deadline(self) -> float:
@@ -250,10 +252,11 @@ NEVER_STALE_TICKS = 10**9  # agent/core.py and model/tick.py: the staleness of n
 
 def live_params(params: AgentParams) -> AgentParams:
     """Agent j's constants as it flies in a distributed run: always under a receiver policy
-    (``holds``), without a faults file the default one (model.faults.ReceiverPolicy: hold, safe
-    flight past 100 ticks), so that a gone or stalled predecessor is waited for at most the
-    input deadline and then flown past (module docstring, "Dead neighbours"). In a complete run
-    every input arrives and the numbers are those of the simulation."""
+    (``holds``); without a faults file, or with one without ``[receiver]``, the default
+    staleness (model.faults.ReceiverPolicy: safe flight past 100 ticks), so that a gone or
+    stalled predecessor is waited for at most the input deadline and then flown past (module
+    docstring, "Dead neighbours"). In a complete run every input arrives and the numbers are
+    those of the simulation."""
     unbounded = params.staleness_ticks >= NEVER_STALE_TICKS
     if params.holds and not unbounded:
         return params

@@ -5,6 +5,7 @@ level flight. Bounded in time; the supervisor tears everything down."""
 from __future__ import annotations
 
 import json
+import re
 from importlib import resources
 from pathlib import Path
 
@@ -90,7 +91,11 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
     assert np.linalg.norm(rec.h[killed_at:, 11:], axis=-1).max() < 0.5
 
 
-def test_killed_leader_leaves_the_platoon_in_level_flight(tmp_path):
+def test_killed_leader_leaves_the_platoon_in_level_flight_and_is_restarted(tmp_path):
+    """The leader SIGKILLed at t = 2 s in the middle of a climbing turn: agent 1 flies the
+    forefront VNF in safe flight (level, at constant speed) once its last command is 50 ticks
+    old, nothing diverges, and the supervisor restarts the leader, whose commands take the
+    platoon over again from where it is (agent 1 leaves safe flight)."""
     faults = """
 seed = 0
 [[process]]
@@ -103,13 +108,21 @@ staleness_ticks = 50
 """
     # the operator climbs and turns from t = 1 s on; the leader dies in the middle of it
     climb = "operator.segments=[{start=1.0, end=30.0, ramp=0.5, u=[0.0, 0.15, -0.1]}]"
-    code, m, out = run_with(tmp_path, faults, "n_uavs=3", "duration=20", climb)
-    assert code == 0 and not m["diverged"]
+    code, m, out = run_with(tmp_path, faults, "n_uavs=3", "duration=12", climb)
+    assert code == 0 and not m["diverged"], m["outcome"]
+    doc = json.loads((out / "processes.json").read_text())
+    leader = next(p for p in doc["processes"] if p["role"] == "leader")
+    assert len(leader["restarts"]) == 1 and leader["restarts"][0]["after_exit"] == -9
+    log = (out / "logs" / "agent-1.log").read_text()
+    enter = [int(x) for x in re.findall(r"tick (\d+): safe-flight: enter", log)]
+    leave = [int(x) for x in re.findall(r"tick (\d+): safe-flight-exit", log)]
+    assert enter and leave and enter[0] < leave[0], log[-3000:]
     rec = read_timeseries(out / "timeseries.parquet")
-    R = rec.vnf_R[-1, 0]  # the forefront VNF at the end
-    climb_angle = np.degrees(np.arcsin(-R[2, 0]))
-    bank = np.degrees(np.arctan2(R[2, 1], R[2, 2]))
-    assert abs(climb_angle) < 0.5 and abs(bank) < 0.5
-    speeds = rec.vnf_s[-200:, 0]
-    assert np.ptp(speeds) < 0.01  # constant speed
-    assert m["final"]["h_max"] < 1e-2
+    window = slice(enter[0], leave[0])
+    assert np.ptp(rec.vnf_s[window, 0]) < 0.01  # constant speed
+
+    def tilt(k: int) -> float:  # |climb| + |bank| of the forefront VNF at tick k [deg]
+        R = rec.vnf_R[k, 0]
+        return abs(np.degrees(np.arcsin(-R[2, 0]))) + abs(np.degrees(np.arctan2(R[2, 1], R[2, 2])))
+
+    assert tilt(leave[0] - 1) < tilt(enter[0])  # levelling off

@@ -2,30 +2,40 @@
 
     python -m platoon.world --scenario NAME_OR_PATH [--set KEY=VALUE ...] --run RUN
                     --connect ENDPOINT
-                    [--pace max|realtime|Nx] [--deadline-ms MS] [--start-timeout S]
+                    [--pace max|realtime|Nx] [--hard-deadline] [--deadline-ms MS]
+                    [--stall-ms MS] [--start-timeout S]
                     [--faults NAME_OR_PATH] [--log-level L]
 
 Tick k (the semantics of model.tick.step, world/core.py):
     1. (paced runs) sleep until t0 + k dt / factor;
     2. publish TickMsg(k) on ``platoon/<run>/world/tick`` and the measured UavStateMsg(k) of every
        UAV j on ``platoon/<run>/uav/<j>/state``;
-    3. wait for the UavCmdMsg(k) of every agent on ``platoon/<run>/uav/*/cmd``, until the deadline
-       (``--deadline-ms``: default 2000 ms at pace max, dt / factor otherwise; tick 0, the
-       platoon's start, at least 2000 ms at every pace, and a paced world's clock starts when
-       its wait ends: WorldConfig.start_deadline). An agent whose
-       liveliness token is gone is not waited for (one that leaves during the tick, for
-       LEFT_GRACE_S more: its last command can come after its token's withdrawal). A command
-       that misses the deadline is replaced by the last one received from that UAV (zero before
-       the first), counted and published as an EventMsg(kind="deadline-miss") on
-       ``platoon/<run>/events``: the world never stalls on a dead agent. When more than 10 % of
-       the live agents' commands miss it over 100 ticks (world/core.LateWindow: the agents are
-       there but cannot keep the pace, as 25 agents at real time on 2 cores), it warns once, in
-       its log and as EventMsg(kind="overload"), with the ways out (pace max, a slower pace,
-       fewer agents, a longer deadline);
+    3. wait for the UavCmdMsg(k) of every agent on ``platoon/<run>/uav/*/cmd``. Elastic (the
+       default): every live agent is waited for, so a platoon slower than the pace makes the
+       simulated clock fall behind the wall clock (the lag) instead of opening its loops; an
+       agent from which nothing came for ``--stall-ms`` while the world waited (1000 ms at a
+       paced run, 2000 at pace max; StallWatch) is stalled: its commands are held, and it is
+       waited for again as soon as anything arrives from it. ``--hard-deadline`` (or a
+       ``--deadline-ms``) keeps a deadline per tick instead (2000 ms at pace max, dt / factor
+       otherwise): every late command is held. Tick 0, the platoon's start, at least 2000 ms
+       at every pace, and a paced world's clock starts when its wait ends
+       (WorldConfig.start_deadline, start_stall). An agent whose liveliness token is gone is
+       not waited for (one that leaves during the tick, for LEFT_GRACE_S more: its last
+       command can come after its token's withdrawal). A held command is the last one
+       received from that UAV (zero before the first), counted and published as an
+       EventMsg(kind="deadline-miss") on ``platoon/<run>/events``: the world never stalls on
+       a dead agent. A paced world publishes the achieved real-time factor and the lag every
+       PACE_REPORT_S (EventMsg kind ``pace``) and warns once (kind ``overload``) when it is
+       BEHIND_WARN_S behind; with a hard deadline, when more than 10 % of the live agents'
+       commands miss it over 100 ticks (world/core.LateWindow). An end request on
+       ``platoon/<run>/world/end`` (the operator's ``q``, the supervisor's end of a run that
+       lost an agent) ends the run at the current tick, with the end event;
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
-Then it publishes EventMsg(kind="end") with a JSON summary, lingers END_LINGER_S for it to
-leave (a Zenoh session closed at once can drop its last puts), and exits with status 0.
+Then it publishes EventMsg(kind="end") with a JSON summary (ticks, wall time, achieved
+real-time factor, lag p50/p99/max, stalls and misses per UAV, who ended it), lingers
+END_LINGER_S for it to leave (a Zenoh session closed at once can drop its last puts), and exits
+with status 0.
 
 Commands are decoded and checked (common.wire.decode, LinkGuard per UAV: sender = the key's j,
 in tick order, not stale); a malformed, wrong-sender, duplicate, stale or future command is
