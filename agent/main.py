@@ -723,7 +723,11 @@ class AgentLoop:
         """Wait for what the loop needs next: the predecessor if the oldest uncontrolled tick's
         VNF waits for it, else the airframe's state."""
         if not self.pending:
-            self.take_predecessor(self.poll_s)
+            if self.params.holds and self.wait.silent:  # flown past: the world is the clock
+                self.take_states(self.current.tick, self.poll_s)
+                self.take_predecessor(0.0)
+            else:
+                self.take_predecessor(self.poll_s)
             return
         k = self.pending[0][0].tick
         if not (self.ports.states.reached(k) if self.params.holds else self.states):

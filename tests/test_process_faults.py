@@ -93,7 +93,7 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
 
 def test_killed_leader_leaves_the_platoon_in_level_flight_and_is_restarted(tmp_path):
     """The leader SIGKILLed at t = 2 s in the middle of a climbing turn: agent 1 flies the
-    forefront VNF in safe flight (level, at constant speed) once its last command is 50 ticks
+    forefront VNF in safe flight (level, at constant speed) once its last command is 20 ticks
     old, nothing diverges, and the supervisor restarts the leader, whose commands take the
     platoon over again from where it is (agent 1 leaves safe flight)."""
     faults = """
@@ -104,7 +104,7 @@ target = "leader"
 at = 2.0
 [receiver]
 policy = "propagate"
-staleness_ticks = 50
+staleness_ticks = 20
 """
     # the operator climbs and turns from t = 1 s on; the leader dies in the middle of it
     climb = "operator.segments=[{start=1.0, end=30.0, ramp=0.5, u=[0.0, 0.15, -0.1]}]"

@@ -276,3 +276,49 @@ def test_wind_model_rejects_bad_parameters():
         WindModel(sigma=-1.0)
     with pytest.raises(ValueError, match="constant"):
         WindModel(constant=(1.0, 2.0))
+
+
+# The world's elastic clock and stall watch (world/main.py), and the outcome judge
+
+
+def test_an_elastic_pace_never_bursts_to_catch_up_and_measures_its_lag():
+    from platoon.world.main import PaceKeeper  # noqa: PLC0415
+
+    clock = PaceKeeper(period=0.01, dt=0.01, elastic=True)
+    clock.start(100.0)
+    assert clock.wait_s(1, 100.0) == pytest.approx(0.01)
+    assert clock.released(1, 100.5) == pytest.approx(0.49)  # 0.5 s late: the lag
+    assert clock.wait_s(2, 100.5) == pytest.approx(0.01)  # the next one period later, no burst
+    assert clock.released(2, 100.51) == pytest.approx(0.49)
+    hard = PaceKeeper(period=0.01, dt=0.01, elastic=False)
+    hard.start(100.0)
+    hard.released(1, 100.5)
+    assert hard.wait_s(2, 100.5) < 0  # the hard clock catches up
+
+
+def test_a_stalled_agent_is_waited_for_again_once_anything_arrives():
+    from platoon.world.main import StallWatch  # noqa: PLC0415
+
+    w = StallWatch()
+    w.owes(2, 10.0)
+    assert not w.is_stalled(2, 10.9, seen=9.0, bound=1.0)
+    assert w.is_stalled(2, 11.1, seen=9.0, bound=1.0)
+    assert w.is_stalled(2, 20.0, seen=9.0, bound=1.0)  # still owed: no 1 s wait every tick
+    assert not w.is_stalled(2, 20.0, seen=19.5, bound=1.0)  # back from a freeze
+    w.paid(2)
+    assert not w.is_stalled(2, 30.0, seen=9.0, bound=1.0)  # owes nothing since now
+
+
+def test_an_operator_command_of_1e308_is_judged_not_finite(tmp_path, capsys):
+    from platoon.tools.cli import main as cli_main  # noqa: PLC0415
+
+    seg = "operator.segments=[{start=0.2, end=30.0, ramp=0.1, u=[1e308, 0.0, 0.0]}]"
+    out = tmp_path / "run"
+    code = cli_main(["sim", "paper", "--set", "n_uavs=2", "--set", "duration=3", "--set", seg,
+                     "--no-plots", "-q", "--out", str(out)])  # fmt: skip
+    import json  # noqa: PLC0415
+
+    outcome = json.loads((out / "metrics.json").read_text())["outcome"]
+    assert code == 3 == outcome["exit_status"] and outcome["outcome"] == "non-finite"
+    assert outcome["tick"] is not None and outcome["uav"] == 1
+    assert "not finite at tick" in capsys.readouterr().out

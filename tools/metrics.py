@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import fields
 
 import numpy as np
 from platoon.common.roles import OUTCOME_EXIT, OUTCOME_TEXT
@@ -174,10 +175,14 @@ def _culprit(
             norm = np.where(np.isfinite(norm), norm, np.inf)
             i = int(np.argmax(norm))
             return i + 1, float(norm[i])
-        per_uav = np.ones(recording.vnf_s.shape[1], dtype=bool)
-        for name in ("vnf_p", "vnf_s", "uav_p", "uav_p_dot", "uav_f_t", "uav_R", "vnf_R"):
-            a = getattr(recording, name)[r]
-            per_uav &= np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
+        n = recording.vnf_s.shape[1]
+        per_uav = np.ones(n, dtype=bool)
+        for f in fields(recording):
+            a = getattr(recording, f.name)
+            if not isinstance(a, np.ndarray) or a.ndim < 2 or a.shape[1] != n:
+                continue  # the per-UAV fields (T', N, ...): states, commands, errors
+            row = a[r]
+            per_uav &= np.isfinite(row.reshape(n, -1)).all(axis=1)
     bad = np.flatnonzero(~per_uav)
     return (int(bad[0]) + 1, None) if bad.size else (None, None)
 
