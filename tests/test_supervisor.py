@@ -266,7 +266,7 @@ def test_a_spare_that_gets_no_task_exits_0_and_close_ends_the_waiting_one(tmp_pa
     successor = spares._spare
     spares.close()
     assert spare is not None and successor is not None
-    assert successor.returncode == -signal.SIGKILL
+    assert successor.returncode == 0  # left by itself on the end of its input, not killed
     spare.stdin.close()
     assert spare.wait(120.0) == 0
     spare.stdout.close()
@@ -708,7 +708,8 @@ def test_six_agents_hold_real_time_pace(tmp_path):
     out = tmp_path / "run"
     proc = platoon(
         "run", "paper", "--agents", "6", "--set", "information.pattern=previous-tick",
-        "--set", "duration=3", "--pace", "realtime", "--out", str(out), "-q", "--no-plots",
+        "--set", "duration=3", "--pace", "realtime", "--hard-deadline", "--out", str(out), "-q",
+        "--no-plots",
     )  # fmt: skip
     _, err = proc.communicate(timeout=180)
     assert proc.returncode == 0, err[-3000:]
