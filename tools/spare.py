@@ -11,19 +11,18 @@ runs is the one a new process would run, without the second or so of CPU that im
 loading cost. That second matters on a busy machine: a new process gets its share of a CPU
 behind every running role, and at pace max the world runs on while it starts, so a cold restart
 can take more ticks than a follower holds its predecessor's data before it flies safe flight.
-End of input without a line: the spare exits with status 0.
+End of input without a line: the spare exits with status 0 (what the supervisor's close asks).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import queue
 import runpy
 import sys
+import threading
 
-import platoon.agent.__main__  # noqa: F401  (importing the agent's code is the warm-up)
-import platoon.common.zenoh_bus  # noqa: F401  (its command line loads it in the process)
-from platoon.agent import core
 from platoon.common.lifeline import tie_to_supervisor
 
 
@@ -42,15 +41,32 @@ def become(argv: list[str], log: str | None) -> None:
 
 
 def main() -> int:
+    """Load, then become the process of the line that comes; the end of input, even while it
+    still loads, ends it at once with status 0 (the supervisor's close)."""
     tie_to_supervisor()
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:
+        line = sys.stdin.readline()
+        if not line:
+            os._exit(0)  # no task will come: leave now, loaded or not (nothing to flush)
+        lines.put(line)
+
+    threading.Thread(target=read, name="task", daemon=True).start()
+    # the warm-up, once the end of input can end it: importing the agent's code (and zenoh,
+    # which its command line loads in the process), then loading its compiled kernel
+    import platoon.agent.__main__  # noqa: F401, PLC0415
+    import platoon.common.zenoh_bus  # noqa: F401, PLC0415
+    from platoon.agent import core  # noqa: PLC0415
+
     core.compile_all()
-    line = sys.stdin.readline()
-    if not line:
-        return 0
-    task = json.loads(line)
+    task = json.loads(lines.get())
     become(task["argv"], task.get("log"))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    from platoon.common.command_line import exit_process  # noqa: PLC0415
+
+    exit_process(code)  # as a role leaves: no interpreter finalisation (common/command_line)
