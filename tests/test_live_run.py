@@ -229,3 +229,17 @@ def test_ctrl_c_at_25_agents_stops_every_process_by_itself_within_5_s(tmp_path):
     summary = [line for line in text.splitlines() if line.startswith("run folder:")]
     assert len(summary) == 1 and summary[0].endswith("stopped by the user"), text[-2000:]
     assert "diverged=" not in text and "status" not in summary[0]
+
+
+def test_a_web_run_ends_once_the_world_has_ended(tmp_path):
+    """platoon run --web: the monitor's web viewer serves until stopped, and the supervisor
+    stops it once its recording is written instead of waiting for it (the run used to sit at
+    "waiting for the recorder" until Ctrl-C)."""
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "platoon.tools.cli", "run", "paper", "--agents", "2", "--set",
+            "duration=2", "--web", "--no-plots", "-q", "--out", str(out)]  # fmt: skip
+    proc = subprocess.run(argv, cwd=ROOT, stdin=subprocess.DEVNULL, capture_output=True,
+                          text=True, timeout=240)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "stopping its web viewer" in (out / "logs" / "supervisor.log").read_text()
+    assert (out / "monitor.json").exists() and (out / "metrics.json").exists()
