@@ -115,9 +115,16 @@ def cli(argv: Sequence[str] | None = None) -> int:
             return DIVERGED_EXIT
         return 0 if result.completed or stop.is_set() else 1
 
-    params = agent_params(scenario, args.id, config.faults, compiled=False)
+    params = agent_params(scenario, args.id, config.faults)
     lower_tx = lowers_tx_priority(params, config.pace)
-    return run_role(f"agent/{args.id}", args.log_level, args.connect, body, lower_tx=lower_tx)
+    return run_role(
+        f"agent/{args.id}",
+        args.log_level,
+        args.connect,
+        body,
+        lower_tx=lower_tx,
+        credentials=args.credentials,
+    )
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import logging
-import signal
 import socket
 import sys
 import threading
@@ -25,7 +24,9 @@ from collections.abc import Sequence
 from typing import Any, Self
 
 import zenoh
+from platoon.common.credentials import load_router_security
 from platoon.common.lifeline import tie_to_supervisor
+from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import DEFAULT_LEASE_MS, at_thread_exit, make_config
 
 log = logging.getLogger("platoon.router")
@@ -39,10 +40,10 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def check_loopback_endpoint(endpoint: str) -> str:
-    """endpoint itself if it is ``tcp/<127.x.y.z>:<port>`` (or udp), else ValueError."""
+    """endpoint itself if it is ``tcp/<127.x.y.z>:<port>`` (or udp, tls), else ValueError."""
     proto, sep, addr = endpoint.partition("/")
     host, colon, port = addr.rpartition(":")
-    if not sep or proto not in ("tcp", "udp") or not colon or not port.isdigit():
+    if not sep or proto not in ("tcp", "udp", "tls") or not colon or not port.isdigit():
         raise ValueError(f"endpoint must look like tcp/127.0.0.1:7447, got {endpoint!r}")
     try:
         ip = ipaddress.ip_address(host)
@@ -125,6 +126,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="link lease in ms (default 1000)"
     )
     parser.add_argument(
+        "--security",
+        metavar="FILE",
+        help="authenticate every client and apply access control: a router security file "
+        "(0600; common/credentials.py); without it any client may connect",
+    )
+    parser.add_argument(
         "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
     )
     args = parser.parse_args(argv)
@@ -133,17 +140,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     listen = args.listen or ["tcp/127.0.0.1:7447"]
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals(log)  # a handler that cannot deadlock (common/stopping.py)
     tie_to_supervisor()
     try:
-        router = start_router(listen, lease_ms=args.lease_ms)
+        security = None if args.security is None else load_router_security(args.security)
+        router = start_router(listen, lease_ms=args.lease_ms, extra_config=security)
     except (ValueError, RuntimeError) as exc:
         log.error("%s", exc)
         return 2
@@ -152,6 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("READY " + " ".join(listen), flush=True)
         while not stop.wait(0.1):
             pass
+        ignore_stop_signals()
     log.info("router stopped")
     return 0
 

@@ -231,6 +231,13 @@ PATTERNS = {
         "information.link_delay_ticks=2",
     ),
     "chain+delay2": ("information.link_delay_ticks=2",),
+    # model/delay_compensation.py and the world's saturations (model/envelope.py)
+    "chain+delay3+state-compensation": (
+        "information.link_delay_ticks=3",
+        "information.predictor=true",
+        'information.compensation="state"',
+    ),
+    "limits": ("limits.thrust=true", "limits.body_rate=true"),
 }
 
 
@@ -264,7 +271,7 @@ def test_the_platoon_reproduces_the_simulation(pattern):
 def test_how_far_an_agent_runs_its_vnf_ahead(overrides, pace, ahead):
     sc = scenario(*overrides)
     for j in (1, 2, sc.n_uavs):
-        params = agent_core.agent_params(sc, j, compiled=False)
+        params = agent_core.agent_params(sc, j)
         assert vnf_ahead_ticks(params, pace) == ahead
 
 
@@ -283,7 +290,7 @@ def test_an_agent_lowers_its_tx_priority_only_at_pace_max_with_a_stale_pattern(
 ):
     sc = scenario(*overrides)
     for j in (1, 2, sc.n_uavs):
-        params = agent_core.agent_params(sc, j, compiled=False)
+        params = agent_core.agent_params(sc, j)
         assert lowers_tx_priority(params, pace) is lowers
 
 

@@ -4,9 +4,13 @@ scenario, implemented"), the information patterns, reproducibility, and ``platoo
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+from platoon.model.envelope import report as envelope_report
 from platoon.model.scenario import load_scenario
 from platoon.model.tick import save_initial_state
 from platoon.tools.cli import main as cli_main
@@ -154,3 +158,55 @@ def test_cli_refuses_bad_settings(capsys):
 def test_cli_sweep_is_wired_and_refuses_a_bad_grid(capsys):
     assert cli_main(["sweep", "paper", "--grid", "delay=x"]) == 2
     assert "delay" in capsys.readouterr().err
+
+
+def _final_states() -> dict[str, np.ndarray]:
+    """VNF and airframe states after 50 ticks of 4 UAVs, chain and previous-tick + predictor."""
+    out = {}
+    for pattern in ("chain", "previous-tick"):
+        sc = load_scenario("paper", ["n_uavs=4", "duration=0.5", f'information.pattern="{pattern}"',
+                                     "information.predictor=true"])  # fmt: skip
+        final = run(sc, record=False).final
+        out[pattern] = np.concatenate([final.vnf.p.ravel(), final.vnf.R.ravel(),
+                                       final.uav.p.ravel(), final.uav.R.ravel()])  # fmt: skip
+    return out
+
+
+_UNCOMPILED_RUN = (
+    "import sys, numpy as np, test_simulation as t; np.savez(sys.argv[1], **t._final_states())"
+)
+
+
+@pytest.mark.slow
+def test_the_uncompiled_law_gives_the_same_numbers(tmp_path):
+    """NUMBA_DISABLE_JIT=1 (to debug the law in plain Python) runs the same arithmetic: the
+    states after 50 ticks agree with the compiled run's to round-off, in both patterns."""
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [os.path.dirname(__file__),
+                                                      env.get("PYTHONPATH")]))  # fmt: skip
+    out = tmp_path / "uncompiled.npz"
+    subprocess.run([sys.executable, "-c", _UNCOMPILED_RUN, str(out)], env=env, check=True)
+    compiled = _final_states()
+    with np.load(out) as plain:
+        for pattern, x in compiled.items():
+            np.testing.assert_allclose(plain[pattern], x, rtol=0, atol=1e-11)
+
+
+@pytest.mark.slow
+def test_paper_run_after_the_transient_flags_exactly_alpha_beta_and_thrust(paper_chain):
+    """The flight envelope (model/envelope.py) of the paper's mission at its gains, 5-80 s: the
+    airspeed never falls below stall and the body rate stays under PX4's default, but the
+    longitudinal loop takes the angle of attack to 13.7 deg (past the 12 deg linear range), the
+    lateral loops sideslip the trailing UAVs up to 38.8 deg, and the law commands thrust from
+    -13.8 N (a propeller cannot) to 21.0 N (above the 16.9 N of a thrust-to-weight ratio of 1)."""
+    sc, result, m = paper_chain
+    rep = envelope_report(result.envelope, sc.envelope, sc.dt)
+    after = rep["after"]
+    assert rep["from_s"] == 5.0
+    assert after["stall"] == {"count": 0} and after["body_rate"] == {"count": 0}
+    assert after["alpha"]["worst_value"] == pytest.approx(13.7, abs=0.05)
+    assert 41.0 <= after["alpha"]["worst_t"] <= 50.0  # the longitudinal loop
+    assert after["beta"]["worst_value"] == pytest.approx(38.8, abs=0.05)
+    assert after["thrust"]["worst_value"] == pytest.approx(-13.8, abs=0.05)
+    assert m["thrust_max"] == pytest.approx(21.0, abs=0.05)
+    assert not m["diverged"]  # outside the envelope is not diverged

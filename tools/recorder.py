@@ -15,7 +15,7 @@ tick, as tools.simulation._record_tick does in process:
     UAV state   p_B, R_B, p_B_dot, f_t, v_w             from UavStateMsg j at tick k
     command     f_t_dot, omega_B                        from UavCmdMsg j at tick k
     h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j   (5)          e_j = p_B - p_N
-    v_B = R_B^T p_B_dot (v_side = its e2 component), v_air = R_B^T (p_B_dot - v_w) -> alpha, beta,
+    v_B = R_B^T p_B_dot, v_air = R_B^T (p_B_dot - v_w) (v_side = its e2 component) -> alpha, beta,
     airspeed
 
 When the world's EventMsg ``end`` arrives (and the last tick's messages are in, or
@@ -32,6 +32,19 @@ agent that died and rejoined) is filled and counted in ``distributed.filled``: a
 across the gap from its last message with that message's rates (as its follower and the rejoining
 agent carry it), a UAV state or command is held (the command is what the world applied).
 
+Durable recording: as the run goes, every ``--segment-s`` of simulated time (SEGMENT_S = 2 s,
+200 ticks at 100 Hz) the recorder writes the ticks of one segment, once all their messages are in
+(or a segment's worth of ticks later), to ``<out>/segments/seg-<k0>.npz`` (the raw arrays, the
+received masks, the stamps and its counters; written to a temporary name, fsynced, renamed) and
+puts an EventMsg ``recorded`` (its watermark) on the events key. A recorder killed outright
+loses at most what came after its last segment, and the supervisor restarts it with
+``--resume``: it loads its segments, subscribes, and takes the supervisor's replay of
+everything since (tools/replay.py), so the final folder has every tick. A recorder that stops
+without the world's end (the world or the router died, a signal) writes the folder from what it
+has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and in the
+folder's marker status.json (tools/runfolder.py); the segments are removed once the folder is
+written.
+
 With ``--serve-cache`` the recorder also serves the run's last-value cache (every key's latest
 samples, common.bus.REJOIN_HISTORY of them, answered to a one-shot get: what a restarted agent
 rejoins from).
@@ -40,12 +53,14 @@ rejoins from).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
 import logging
 import math
-import signal
+import os
+import shutil
 import sys
 import threading
 import time
@@ -57,17 +72,20 @@ from typing import Any
 import numpy as np
 from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
+from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
-from platoon.common.link_guard import WRONG_SENDER
+from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
+from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
+from platoon.model.envelope import after_tick, envelope_of_run
 from platoon.model.keyexpr import includes
 from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.model.so3 import rotate, rotate_T
 from platoon.model.states import AirframeState, VnfRates, VnfState
 from platoon.model.vnf import step as vnf_step
-from platoon.tools.metrics import write_metrics
 from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
+from platoon.tools.runfolder import FINISHED, SEGMENTS, mark_status, write_with
 
 log = logging.getLogger("platoon.recorder")
 
@@ -75,6 +93,9 @@ END_EVENT = "end"
 DEADLINE_MISS_EVENTS = ("deadline-miss", "deadline_miss", "miss")
 LOG_FIRST = 5  # refusals of one reason logged in full before rate limiting
 BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while samples come
+SEGMENT_S = 2.0  # [s of simulated time] the ticks of one durable segment (module docstring)
+REPLAY_WAIT_S = 60.0  # [s] a resumed recorder waits this long for the supervisor's replay
+RECORDED_EVENT = "recorded"  # the recorder's EventMsg: ticks < tick+1 are durable
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,7 +274,7 @@ class TickAssembler:
             "h_ms": h_sq.mean(axis=1) if links else np.zeros(m),
             "e_max": np.sqrt(e_sq.max(axis=1)),
             "e_ms": e_sq.mean(axis=1),
-            "v_side_max": np.abs(v_body[:, :, 1]).max(axis=1),
+            "v_side_max": np.abs(v_air[:, :, 1]).max(axis=1),  # sideslip: air-relative
             "thrust_min": uav["f_t"].min(axis=1),
             "thrust_max": uav["f_t"].max(axis=1),
             "alpha_max": np.arcsin(
@@ -281,9 +302,11 @@ class TickAssembler:
             "uav_f_t": uav["f_t"],
             "f_t_dot": cmd["f_t_dot"],
             "omega_B": cmd["omega_B"],
+            "v_air": v_air,
+            "v_body": v_body,
             "h": h,
             "e": e,
-            "v_side": v_body[:, :, 1],
+            "v_side": v_air[:, :, 1],
             "alpha": angle_of_attack(v_air),
             "beta": sideslip(v_air),
             "airspeed": np.linalg.norm(v_air, axis=-1),  # as tools/simulation.py: bit-equal
@@ -302,6 +325,124 @@ def percentile_ms(values_s: np.ndarray) -> dict[str, float | None]:
         "mean": float(ms.mean()),
         "n": int(ms.size),
     }
+
+
+class Segments:
+    """The durable segments of a recording: ticks [k0, k0 + size) of every array of a
+    TickAssembler (values, received masks, stamps) in ``<out>/segments/seg-<k0>.npz``, each
+    written atomically (tools/runfolder.write_with) once ready, with the counters of the
+    recorder as of then. ``load`` fills an assembler from them (a restarted recorder)."""
+
+    def __init__(self, out: Path, capacity: int, dt: float, segment_s: float) -> None:
+        self.folder = Path(out) / SEGMENTS
+        self.capacity = capacity
+        self.size = max(1, round(segment_s / dt))  # ticks per segment (segment_s > 0)
+        self.next_tick = 0  # ticks < next_tick are durable
+        self.written = 0
+        self.bytes = 0
+
+    def replay_path(self, pid: int) -> Path:
+        return self.folder / f"replay-{pid}.bin"
+
+    def _ready(self, a: TickAssembler, k1: int, final: bool) -> bool:
+        if final:
+            return self.next_tick < a.n_ticks_received()
+        if k1 > a.n_ticks_received():
+            return False
+        done = all(h[self.next_tick : k1].all() for h in a.have.values())
+        return done or a.last_state_tick >= k1 - 1 + self.size  # late ones: written anyway
+
+    def write_ready(self, a: TickAssembler, counters: Counters, max_stamp: float, *,
+                    final: bool = False) -> int:  # fmt: skip
+        """Write the segments that are ready (``final``: also the last, partial one); returns
+        how many were written."""
+        n = 0
+        while self.next_tick < self.capacity:
+            k0 = self.next_tick
+            k1 = min(k0 + self.size, self.capacity)
+            if final:
+                k1 = min(k1, a.n_ticks_received())
+            if k1 <= k0 or not self._ready(a, k1, final):
+                break
+            self._write(a, k0, k1, counters, max_stamp)
+            self.next_tick = k1
+            n += 1
+        return n
+
+    def _write(self, a: TickAssembler, k0: int, k1: int, counters: Counters, stamp: float):
+        self.folder.mkdir(parents=True, exist_ok=True)
+        arrays = {f"{kind}.{name}": v[k0:k1] for kind, row in a.arrays.items()
+                  for name, v in row.items()}  # fmt: skip
+        arrays |= {f"have.{kind}": h[k0:k1] for kind, h in a.have.items()}
+        meta = {
+            "k0": k0,
+            "k1": k1,
+            "n_uavs": a.n,
+            "counters": dataclasses.asdict(counters),
+            "max_stamp": stamp if math.isfinite(stamp) else None,
+        }
+        path = self.folder / f"seg-{k0:09d}.npz"
+        arrays |= {"first_state": a.first_state[k0:k1], "last_cmd": a.last_cmd[k0:k1]}
+        arrays["meta"] = np.array(json.dumps(meta))
+        write_with(path, lambda tmp: np.savez(tmp, **arrays))
+        self.written += 1
+        self.bytes += path.stat().st_size
+
+    def load(self, a: TickAssembler) -> tuple[int, int, Counters, float] | None:
+        """Fill ``a`` from the folder's segments (contiguous from tick 0); returns (segments,
+        ticks, the counters and newest stamp as of the last one), None if there are none. A
+        segment that cannot be read ends the loading (its ticks come from the replay, if
+        it still holds them, else are filled)."""
+        paths = sorted(self.folder.glob("seg-*.npz")) if self.folder.is_dir() else []
+        n, counters, stamp = 0, None, -math.inf
+        for path in paths:
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    meta = json.loads(str(z["meta"]))
+                    k0, k1 = int(meta["k0"]), int(meta["k1"])
+                    if k0 != self.next_tick or meta["n_uavs"] != a.n or k1 > a.capacity:
+                        log.warning("%s: not the next segment of this run: ignored", path)
+                        break
+                    for kind, row in a.arrays.items():
+                        for name, v in row.items():
+                            v[k0:k1] = z[f"{kind}.{name}"]
+                        a.have[kind][k0:k1] = z[f"have.{kind}"]
+                    a.first_state[k0:k1] = z["first_state"]
+                    a.last_cmd[k0:k1] = z["last_cmd"]
+            except (OSError, ValueError, KeyError) as exc:
+                log.warning("%s: unreadable segment (%s): loading stops there", path, exc)
+                break
+            have_states = np.flatnonzero(a.have[keys.UAV_STATE][k0:k1].any(axis=1))
+            if have_states.size:
+                a.last_state_tick = max(a.last_state_tick, k0 + int(have_states[-1]))
+            c = meta["counters"]
+            counters = Counters(**c)
+            stamp = meta["max_stamp"] if meta["max_stamp"] is not None else -math.inf
+            self.next_tick = k1
+            n += 1
+        self.written = n
+        if counters is None:
+            return None
+        return n, self.next_tick, counters, stamp
+
+    def bump_restarts(self) -> int:
+        """Count this start as a restart of the recorder (a file in the segments' folder)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / "restarts"
+        n = int(path.read_text()) + 1 if path.exists() else 1
+        write_with(path, lambda tmp: tmp.write_text(str(n)))
+        return n
+
+    def summary(self) -> dict:
+        return {
+            "ticks_per_segment": self.size,
+            "written": self.written,
+            "bytes_per_segment": round(self.bytes / self.written) if self.written else None,
+        }
+
+    def remove(self) -> None:
+        """Once the run folder's files are in place: the segments are superseded."""
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,6 +477,8 @@ class RecorderConfig:
     end_grace_s: float = 2.0  # after "end", wait at most this long for the last tick's messages
     ready_file: Path | None = None  # touched once subscribed (a container health check)
     timeout_s: float | None = None  # give up (exit 1) if no "end" arrives by then
+    resume: bool = False  # a restarted recorder: load the durable segments, take the replay
+    segment_s: float = SEGMENT_S  # [s of simulated time] per durable segment
 
 
 class Recorder:
@@ -353,6 +496,18 @@ class Recorder:
         self.end_seen: float | None = None  # when it arrived here [s, time.monotonic()]
         self.end_detail = ""
         self.cache: LastValues | None = None
+        # The end is the world's: its last TickMsg, on a key only the world may put (the
+        # router's access control, common/access.py), comes first; an end event before it
+        # (anyone may put events) is refused.
+        self._tick_key = f"{keys.run_prefix(config.run)}/world/tick"
+        self.world_tick = -1  # the newest tick the world announced
+        self.segments = Segments(Path(config.out), sc.n_ticks + 1, sc.dt, config.segment_s)
+        self.durable = config.segment_s > 0  # --segment-s 0: the folder at the end only
+        self.max_stamp = -math.inf  # the newest stamp taken (events up to it are counted)
+        self.replay_pending = False  # resumed, the supervisor's replay not yet taken
+        self._replaying = False
+        self.recovery = {"segments_loaded": 0, "ticks_loaded": 0, "replayed": 0, "restarts": 0}
+        self._watermark_pub = None
 
     # --- filing
     def _kind(self, key: str) -> tuple[str, int | None] | None:
@@ -373,11 +528,17 @@ class Recorder:
             self.cache.store(samples)
         for s in samples:
             t = stamp if s.timestamp is None else s.timestamp
+            if s.key == self._tick_key:
+                self._world_tick(s.payload)
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
+                if self._replaying and t <= self.max_stamp:
+                    continue  # counted already (live, or in the loaded segments' counters)
                 self._event(s.key, s.payload, t)
             else:
                 self.backlog.append((t, s.key, s.payload))
+            if not self._replaying:
+                self.max_stamp = max(self.max_stamp, t)
 
     def _event(self, key: str, payload: bytes, stamp: float) -> None:
         try:
@@ -386,10 +547,15 @@ class Recorder:
             self.counters.refuse(exc.reason, f"{key}: {exc}")
             return
         c = self.counters
+        if ev.kind == RECORDED_EVENT and ev.source == "recorder":
+            return  # our own watermark (tools/replay.py trims by it)
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
         if ev.kind in DEADLINE_MISS_EVENTS:
             c.deadline_misses += 1  # the world publishes one per UAV and tick
-        if ev.kind == END_EVENT and ev.source.startswith("world") and self.end_at is None:
+        if ev.kind == END_EVENT and self.end_at is None and not self._end_owned(ev):
+            self.counters.refuse("not-owner", f"{key}: end at tick {ev.tick} from {ev.source!r}, "
+                                 f"the world announced tick {self.world_tick}")  # fmt: skip
+        elif ev.kind == END_EVENT and self.end_at is None:
             self.end_at = stamp
             self.end_seen = time.monotonic()
             self.end_detail = ev.detail
@@ -400,6 +566,31 @@ class Recorder:
                 log.info(
                     "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
                 )
+
+    def _world_tick(self, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, wire.TickMsg)
+        except wire.DecodeError:
+            return  # refused where it is filed
+        k = msg.tick
+        if (
+            self.world_tick
+            < k
+            <= min(self.config.scenario.n_ticks, self.world_tick + WORLD_TICK_MAX_AHEAD)
+        ):
+            self.world_tick = k
+
+    def _end_owned(self, ev: wire.EventMsg) -> bool:
+        """The end event is the world's: source world, the run's last tick, announced; or an
+        end the world was asked for (its summary names ``ended_by``: the operator's q, the
+        supervisor's end of a run that lost an agent) at a tick it announced."""
+        last = self.config.scenario.n_ticks
+        if ev.source != "world":
+            return False
+        if ev.tick == last and self.world_tick >= last:
+            return True
+        summary = _world_summary(ev.detail) or {}
+        return summary.get("ended_by") is not None and 0 <= ev.tick <= self.world_tick
 
     def decode_some(self, limit: int | None = None) -> None:
         """Decode and file up to ``limit`` backlog samples (None: all)."""
@@ -441,15 +632,27 @@ class Recorder:
             if msg.j != j:
                 self.counters.refuse(WRONG_SENDER, f"{key}: message of j={msg.j}")
                 continue
+            bound = wire.implausible(msg)  # a value no airframe could produce is no data
+            if bound is not None:
+                self.counters.refuse(IMPLAUSIBLE, f"{key}: tick {msg.tick}: {bound}")
+                continue
             reason = self.assembler.add(msg, stamp)
+            if reason == "duplicate" and self._replaying:
+                continue  # the replay overlaps what came live: expected
             if reason is not None:
                 self.counters.refuse(reason, f"{key}: tick {msg.tick}")
+            elif self._replaying:
+                self.recovery["replayed"] += 1
 
     # --- the loop
     def run(self, bus: Bus, stop: threading.Event, *, on_ready=None) -> bool:
         """Subscribe and collect until the end event (True) or ``stop`` / timeout (False)."""
         cfg = self.config
         sub = bus.subscribe(keys.everything(cfg.run))
+        with contextlib.suppress(Exception):  # informative only (the replay's trim)
+            self._watermark_pub = bus.publisher(keys.events(cfg.run))
+        if cfg.resume:
+            self.resume()
         if on_ready is not None:
             on_ready()
         clock = time.monotonic
@@ -460,7 +663,11 @@ class Recorder:
             if batch:  # the window's samples (module docstring)
                 self.take(batch, time.time())
                 self.decode_some(None)
-            if self.end_seen is not None:
+                if self.durable:
+                    self._write_segments()
+            if self.replay_pending:
+                self._take_replay(t0)
+            if self.end_seen is not None and not self.replay_pending:
                 if self.assembler.complete(min(self.assembler.last_state_tick, last_tick)):
                     return True
                 if clock() - self.end_seen > cfg.end_grace_s:
@@ -481,6 +688,69 @@ class Recorder:
                 self.take([s], time.time())
         return False
 
+    # --- durability (module docstring, "Durable recording")
+    def _write_segments(self, *, final: bool = False) -> None:
+        """Write every segment that is ready (all its ticks in, or a segment's worth of ticks
+        after it arrived) and announce the watermark."""
+        a = self.assembler
+        wrote = self.segments.write_ready(a, self.counters, self.max_stamp, final=final)
+        if wrote and self._watermark_pub is not None:
+            k = self.segments.next_tick - 1
+            sc = self.config.scenario
+            ev = wire.EventMsg(tick=k, t=k * sc.dt, source="recorder", kind=RECORDED_EVENT,
+                               detail=f"ticks 0..{k} durable")  # fmt: skip
+            with contextlib.suppress(Exception):
+                self._watermark_pub.put(wire.encode(ev))
+
+    def resume(self) -> None:
+        """A restarted recorder: the durable segments of the folder loaded (ticks, stamps, the
+        counters as of the last one); what came after them is the supervisor's replay."""
+        loaded = self.segments.load(self.assembler)
+        if loaded is not None:
+            n, ticks, counters, max_stamp = loaded
+            self.counters = counters
+            self.max_stamp = max_stamp
+            self.recovery.update(segments_loaded=n, ticks_loaded=ticks)
+        self.recovery["restarts"] = self.segments.bump_restarts()
+        self.replay_pending = True
+        log.info("resumed: %d segments, ticks 0..%d", self.recovery["segments_loaded"],
+                 self.segments.next_tick - 1)  # fmt: skip
+
+    def _take_replay(self, t0: float) -> None:
+        """The supervisor's replay file for this process, once it is there: taken as samples
+        (duplicates of what came live dropped)."""
+        from platoon.tools.replay import read_replay  # noqa: PLC0415
+
+        path = self.segments.replay_path(os.getpid())
+        if not path.exists():
+            if time.monotonic() - t0 > REPLAY_WAIT_S:
+                log.error(
+                    "no replay after %.0f s: the ticks of the outage are filled", REPLAY_WAIT_S
+                )
+                self.replay_pending = False
+            return
+        self.decode_some(None)
+        samples = read_replay(path)
+        self._replaying = True
+        try:
+            self.take(samples, time.time())
+            self.decode_some(None)
+        finally:
+            self._replaying = False
+        self.replay_pending = False
+        log.info(
+            "replay: %d samples, %d entries recovered", len(samples), self.recovery["replayed"]
+        )
+
+    def outcome(self, ended: bool) -> str:
+        """ "finished" (the end event and every tick), else "aborted at tick k" (k: the last
+        tick recorded)."""
+        sc = self.config.scenario
+        m = self.assembler.n_ticks_received()
+        if ended and m == sc.n_ticks + 1:
+            return FINISHED
+        return f"aborted at tick {m - 1}"
+
     # --- the output
     def write(self, *, complete: bool = True) -> dict:
         """Write the run folder; returns its metrics."""
@@ -496,15 +766,28 @@ class Recorder:
         started = a.first_state[0] if np.isfinite(a.first_state[0]) else math.nan
         ended = np.max(a.last_cmd[:m]) if np.isfinite(a.last_cmd[:m]).any() else math.nan
         wall = float(ended - started) if math.isfinite(started) and math.isfinite(ended) else 0.0
-        result = DistributedResult(
-            stats=stats, recording=rec, initial=_initial_state(sc, arrays), wall_s=wall
+        uav, cmd = arrays[keys.UAV_STATE], arrays[keys.UAV_CMD]
+        envelope = envelope_of_run(  # model/envelope.py, from every tick's state and command
+            rotate_T(uav["R"], uav["p_dot"] - uav["v_w"]),
+            uav["f_t"],
+            cmd["omega_B"],
+            sc.envelope,
+            after_tick(sc.dt),
         )
-        metrics = write_run_folder(cfg.out, sc, result, plots=cfg.plots and complete)
+        result = DistributedResult(
+            stats=stats,
+            recording=rec,
+            initial=_initial_state(sc, arrays),
+            wall_s=wall,
+            envelope=envelope,
+        )
         sim_s = float(stats.t[-1])
         c = self.counters
-        metrics["distributed"] = {
+        outcome = self.outcome(complete)
+        distributed = {
             "run": cfg.run,
-            "complete": bool(complete and m == sc.n_ticks + 1),
+            "complete": outcome == FINISHED,
+            "outcome": outcome,
             "ticks": m,
             "ticks_expected": sc.n_ticks + 1,
             "wall_s": wall,
@@ -517,14 +800,22 @@ class Recorder:
             "leader_cmds": c.leader_cmds,
             "other_samples": c.other,
             "world": _world_summary(self.end_detail),
+            "segments": self.segments.summary(),
+            "recorder_recovery": self.recovery,
         }
-        world = metrics["distributed"]["world"]
+        world = distributed["world"]
         if world is not None and isinstance(world.get("deadline_misses"), dict):
             # the world's own count is authoritative (events are informative)
-            metrics["distributed"]["deadline_misses"] = sum(
-                int(v) for v in world["deadline_misses"].values()
-            )
-        write_metrics(Path(cfg.out) / "metrics.json", metrics)
+            distributed["deadline_misses"] = sum(int(v) for v in world["deadline_misses"].values())
+        metrics = write_run_folder(
+            cfg.out,
+            sc,
+            result,
+            plots=cfg.plots and complete,
+            outcome=outcome,
+            extra={"distributed": distributed},
+        )
+        self.segments.remove()  # superseded by the folder's files, which are in place
         log.info(
             "wrote %s: %d ticks, real-time factor %s, latency p50 %s ms",
             cfg.out,
@@ -556,6 +847,7 @@ class DistributedResult:
     recording: Any  # tools.recording.Recording
     initial: Any  # model.tick.SimState (tick 0 as recorded)
     wall_s: float
+    envelope: Any = None  # model.envelope.EnvelopeTally
 
 
 def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):
@@ -584,6 +876,8 @@ def main(
     """Record one run on ``bus`` (and serve its last-value cache); 0 once the run folder is
     written after the end event, 1 if stopped or timed out before it (what arrived is written)."""
     stop = stop or threading.Event()
+    Path(config.out).mkdir(parents=True, exist_ok=True)
+    mark_status(config.out, complete=False, outcome="recording")
     rec = Recorder(config)
     if serve_cache:
         rec.cache = LastValues(bus, config.run)
@@ -592,8 +886,16 @@ def main(
     if rec.assembler.n_ticks_received() == 0:
         log.error("nothing recorded (no UAV state arrived)")
         return 1
+    ignore_stop_signals_if_main()  # a second signal must not cut the folder's write short
     rec.write(complete=ended)
     return 0 if ended else 1
+
+
+def ignore_stop_signals_if_main() -> None:
+    """common.stopping.ignore_stop_signals, where it can be (the main thread: not in tests that
+    run the recorder in a thread)."""
+    if threading.current_thread() is threading.main_thread():
+        ignore_stop_signals()
 
 
 def _announce_ready(ready_file: Path | None) -> None:
@@ -621,6 +923,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--run", required=True, help="run id (the key prefix platoon/<run>)")
     p.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint")
+    p.add_argument("--credentials", metavar="FILE", help="Zenoh credentials file (0600)")
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
@@ -631,6 +934,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-file", help="file touched once subscribed (container health check)")
     p.add_argument("--timeout", type=float, help="give up after this many seconds without end")
     p.add_argument("--end-grace", type=float, default=2.0, help="seconds to wait after end")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="a restarted recorder: load the folder's durable segments and take the "
+        "supervisor's replay of what came after them",
+    )
+    p.add_argument(
+        "--segment-s",
+        type=float,
+        default=SEGMENT_S,
+        help=f"simulated seconds per durable segment (default {SEGMENT_S:g}; 0: none, the run "
+        "folder is written at the end only)",
+    )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -679,14 +995,7 @@ def cli(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError) as err:
         log.error("%s", err)
         return 2
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %s: writing what arrived", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_event_on_signals(log)  # then writes what arrived (common/stopping.py)
     tie_to_supervisor()
     config = RecorderConfig(
         scenario=scenario,
@@ -696,8 +1005,15 @@ def cli(argv: list[str] | None = None) -> int:
         end_grace_s=args.end_grace,
         ready_file=Path(args.ready_file) if args.ready_file else None,
         timeout_s=args.timeout,
+        resume=args.resume,
+        segment_s=args.segment_s,
     )
-    with ZenohBus(args.connect, open_timeout=30.0) as bus:
+    try:
+        cred = None if args.credentials is None else load_credentials(args.credentials)
+    except CredentialsError as exc:
+        log.error("%s", exc)
+        return 2
+    with ZenohBus(args.connect, open_timeout=30.0, credentials=cred) as bus:
         return main(config, bus, stop, serve_cache=args.serve_cache)
 
 

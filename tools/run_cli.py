@@ -12,8 +12,11 @@ from pathlib import Path
 from platoon.common.keys import check_run
 from platoon.common.roles import OUTCOME_TEXT
 from platoon.leader.__main__ import operator_arg, trace_overrides
-from platoon.model.scenario import ScenarioError
+from platoon.model.delay_compensation import information_warning
+from platoon.model.envelope import summary_line as envelope_summary_line
+from platoon.model.scenario import ScenarioError, load_scenario
 from platoon.tools.processes import RestartPolicy
+from platoon.tools.sizing import check_inputs, check_run_size
 from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
 
 
@@ -42,6 +45,8 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
             f"manoeuvres h_max={fmt(man.get('h_max'))} e_max={fmt(man.get('e_max'))}  "
             f"final h_max={fmt(fin.get('h_max'))} e_max={fmt(fin.get('e_max'))} m"
         )
+        if m.get("envelope"):
+            lines.append(envelope_summary_line(m["envelope"]))
     if sup.overload is not None:
         lines.append(f"overload at {sup.overload}")
     chk = sup.result.get("check_against_sim")
@@ -70,7 +75,29 @@ def add_run_arguments(p) -> None:
     )
     p.add_argument("--out", help="run folder (default: runs/<name>-dist-<timestamp>)")
     p.add_argument(
+        "--no-durable-recording",
+        action="store_true",
+        help="the recorder writes the run folder at the end only: no segments as the run goes, "
+        "no replay for a restarted recorder (a crash of the recorder loses the run)",
+    )
+    p.add_argument(
+        "--no-size-check",
+        action="store_true",
+        help="start even if the estimate of memory and processes exceeds this machine's",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="clear a non-empty --out first (without it a non-empty folder is refused)",
+    )
+    p.add_argument(
         "--connect", metavar="ENDPOINT", help="join this Zenoh router instead of starting one"
+    )
+    p.add_argument(
+        "--credentials",
+        metavar="DIR",
+        help="with --connect: the run's credentials folder (python -m platoon.common.credentials "
+        "--run ID ...: one 0600 <role>.json per role), for a router with authentication",
     )
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument(
@@ -147,6 +174,7 @@ def config_from_args(args) -> RunConfig:
         pace=args.pace or ("realtime" if live else "max"),
         out=Path(args.out) if args.out else None,
         connect=args.connect,
+        credentials=Path(args.credentials) if args.credentials else None,
         deadline_ms=args.deadline_ms,
         check_against_sim=args.check_against_sim,
         quiet=args.quiet,
@@ -162,6 +190,8 @@ def config_from_args(args) -> RunConfig:
         hard_deadline=args.hard_deadline,
         stall_ms=args.stall_ms,
         on_lost=args.on_lost,
+        overwrite=args.overwrite,
+        durable=not args.no_durable_recording,
     )
 
 
@@ -190,7 +220,20 @@ def cmd_run(args) -> int:
     try:
         if args.run_id:
             check_run(args.run_id)
-        code, sup = run_supervised(config_from_args(args))
+        config = config_from_args(args)
+        sets = [*config.overrides, *([f"n_uavs={config.agents}"] if config.agents else [])]
+        scenario = load_scenario(config.scenario, sets)
+        check_inputs(scenario)  # a bad trace or initial state: refused before anything starts
+        if not args.no_size_check:  # tools/sizing.py
+            check_run_size(
+                scenario,
+                start_timeout_s=config.start_timeout_s,
+                check_against_sim=config.check_against_sim,
+            )
+        delay_warning = information_warning(scenario.information)  # model/delay_compensation.py
+        if delay_warning:
+            print(f"platoon run: {delay_warning}", file=sys.stderr)
+        code, sup = run_supervised(config)
     except (ScenarioError, ValueError, argparse.ArgumentTypeError) as err:
         print(f"platoon run: {err}", file=sys.stderr)
         return 2

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from platoon.model.airframe import angle_of_attack, sideslip
+from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, after_tick, tally_update
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.scenario import Scenario
 from platoon.model.tick import SimState, TickOutput, initial_state, make_context, step
@@ -25,6 +26,7 @@ class SimResult:
     initial: SimState
     final: SimState
     wall_s: float
+    envelope: EnvelopeTally | None = None  # model/envelope.py: the flight-envelope violations
 
 
 def run(
@@ -44,6 +46,8 @@ def run(
     stats = TickStatsBuilder(n_ticks + 1)
     rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
     buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt)
+    buffer.limits = scenario.envelope
+    buffer.envelope = EnvelopeTally(from_tick=after_tick(scenario.dt))
     recorded = _RecordBuffer(rec, scenario.n_uavs, every, scenario.dt) if rec is not None else None
     state = state0
     # The loop makes many short-lived containers and no reference cycles: collect rarely.
@@ -85,6 +89,7 @@ def run(
         initial=state0,
         final=state,
         wall_s=wall,
+        envelope=buffer.envelope,
     )
 
 
@@ -104,13 +109,15 @@ class _StatsBuffer:
         self.f_t = np.zeros((c, n))
         self.omega = np.zeros((c, n, 3))
         self.total = np.zeros(c)
+        self.limits = EnvelopeLimits()  # the scenario's, set by run()
+        self.envelope = EnvelopeTally(from_tick=0)
 
     def add(self, k: int, state: SimState, out: TickOutput) -> bool:
         x, uav, i = state.vnf, state.uav, self.i
         if i == 0:
             self.start = k
         self.h[i], self.e[i], self.v_air[i], self.omega[i] = out.h, out.e, out.v_air, out.omega_B
-        self.v_side[i], self.f_t[i] = out.v_body[:, 1], uav.f_t
+        self.v_side[i], self.f_t[i] = out.v_air[:, 1], uav.f_t  # sideslip: air-relative
         # a sum is finite iff every term is (an overflow to inf counts as divergence too)
         self.total[i] = total = (
             x.p.sum() + x.R.sum() + uav.p.sum() + uav.R.sum() + uav.p_dot.sum()
@@ -147,6 +154,9 @@ class _StatsBuffer:
             body_rate_max=np.sqrt(rate_sq.max(axis=1)),
             finite=np.isfinite(self.total[:m]),
         )  # fmt: skip
+        self.envelope = tally_update(
+            self.envelope, self.start, air, self.f_t[:m], self.omega[:m], self.limits
+        )
         self.i = 0
 
 
@@ -182,7 +192,8 @@ class _RecordBuffer:
         b["vnf_w"][i], b["vnf_u_LI"][i], b["vnf_theta"][i] = x.w, x.u_LI, x.theta
         b["uav_p"][i], b["uav_R"][i], b["uav_p_dot"][i] = uav.p, uav.R, uav.p_dot
         b["uav_f_t"][i], b["f_t_dot"][i], b["omega_B"][i] = uav.f_t, out.f_t_dot, out.omega_B
-        b["h"][i], b["e"][i], b["v_side"][i] = out.h, out.e, out.v_body[:, 1]
+        b["h"][i], b["e"][i], b["v_side"][i] = out.h, out.e, out.v_air[:, 1]
+        b["v_air"][i], b["v_body"][i] = out.v_air, out.v_body
         self.v_air[i] = out.v_air
         self.i += 1
         if self.i == self.CHUNK:

@@ -55,6 +55,7 @@ import secrets
 import shutil
 import signal
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -62,6 +63,7 @@ from typing import Any
 
 from platoon.common import keys, wire
 from platoon.common.command_line import faults_for
+from platoon.common.credentials import load_credentials, make_run_credentials, role_file
 from platoon.common.roles import (
     DIVERGED_EXIT,
     END_REQUEST,
@@ -92,6 +94,14 @@ from platoon.tools.processes import (
     role_names,
     wait_ready,
 )
+from platoon.tools.replay import ReplayBuffer, write_replay
+from platoon.tools.runfolder import (
+    SEGMENTS,
+    prepare_out,
+    update_json,
+    write_atomic,
+    write_json,
+)
 from platoon.world.main import DEFAULT_STALL_S
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
@@ -116,6 +126,8 @@ class RunConfig:
     pace: str = "max"
     out: Path | None = None
     connect: str | None = None  # an external router; None: start one
+    credentials: Path | None = None  # with connect: the run's credentials folder (one
+    #   <role>.json per role, common/credentials.py); the embedded router makes fresh ones
     deadline_ms: float | None = None
     check_against_sim: bool = False
     quiet: bool = False
@@ -135,6 +147,8 @@ class RunConfig:
     hard_deadline: bool = False  # the world holds every late command (world/main.py)
     stall_ms: float | None = None  # elastic: a live agent silent this long is stalled
     on_lost: str = "stop"  # an agent lost for good: "stop" the run at once, or "continue"
+    overwrite: bool = False  # a non-empty --out is cleared first (else refused)
+    durable: bool = True  # the recorder's segments and the replay (False: written at the end)
 
 
 def make_run_id(name: str) -> str:
@@ -177,6 +191,8 @@ class Supervisor:
         self.leader: ManagedProcess | None = None
         self.agents: list[ManagedProcess] = []
         self.bus: ZenohBus | None = None
+        self.keys: Path | None = config.credentials  # the folder of every role's credentials
+        self._keys_made: Path | None = None  # made for this run's router: removed at the end
         self._events_pub = None
         self._tick_sub = None
         self._events_sub = None
@@ -194,6 +210,7 @@ class Supervisor:
         self.status = "starting"
         self.result: dict[str, Any] = {}
         self._cpus = sorted(os.sched_getaffinity(0)) if config.pin else []
+        self.replay: ReplayBuffer | None = None  # for a restarted recorder (tools/replay.py)
         self._spawned = 0
 
     # --- the processes
@@ -218,24 +235,39 @@ class Supervisor:
         return ["--operator", op, "--record", str(self.out / "operator_trace.csv"),
                 "--tty", os.ttyname(sys.stdin.fileno())]  # fmt: skip
 
+    def _cred(self, role: str) -> tuple[str, ...]:
+        """``--credentials <file>`` of a role (its path only), none without credentials."""
+        return () if self.keys is None else ("--credentials", str(self.keys / role_file(role)))
+
+    def _make_credentials(self) -> None:
+        """Fresh users and passwords for every role of this run, in a private temporary folder
+        (0700, files 0600) that lives as long as the run (a restarted agent reads its file)."""
+        self._keys_made = Path(tempfile.mkdtemp(prefix="platoon-credentials-"))
+        self.keys = make_run_credentials(self._keys_made, self.run_id, self.scenario.n_uavs).folder
+
     def _router_spec(self) -> ProcessSpec:
         argv = ("platoon.common.router", "--listen", self.endpoint or "", "--log-level", "WARNING")
+        if self.keys is not None:
+            argv += ("--security", str(self.keys / "router-security.json"))
         return ProcessSpec(role="router", argv=argv)
 
     def _recorder_spec(self) -> ProcessSpec:
         plots = () if self.config.plots else ("--no-plots",)
-        argv = ("platoon.tools.recorder", *self._common(), "--out", str(self.out),
-                "--serve-cache", *plots, *self._level())  # fmt: skip
-        return ProcessSpec(role="recorder", argv=argv)
+        durable = () if self.config.durable else ("--segment-s", "0")
+        argv = ("platoon.tools.recorder", *self._common(), *self._cred("recorder"),
+                "--out", str(self.out), "--serve-cache", *plots, *durable,
+                *self._level())  # fmt: skip
+        return ProcessSpec(role="recorder", argv=argv, rejoin_argv=("--resume",))
 
     def _monitor_spec(self) -> ProcessSpec:
         web = ("--web",) if self.config.web else ()
-        argv = ("platoon.monitor", *self._common(), "--out", str(self.out), *web, *self._level())
+        argv = ("platoon.monitor", *self._common(), *self._cred("monitor"), "--out", str(self.out),
+                *web, *self._level())  # fmt: skip
         return ProcessSpec(role="monitor", argv=argv, restart=True)
 
     def _leader_spec(self) -> ProcessSpec:
-        argv = ("platoon.leader", *self._common(), "--pace", self.config.pace,
-                *self._operator_args(), *self._level())  # fmt: skip
+        argv = ("platoon.leader", *self._common(), *self._cred("leader"),
+                "--pace", self.config.pace, *self._operator_args(), *self._level())  # fmt: skip
         return ProcessSpec(role="leader", argv=argv, restart=True)
 
     def _elastic(self) -> bool:
@@ -245,7 +277,8 @@ class Supervisor:
         wait: tuple[str, ...] = ()
         if self._elastic() and self.config.pace != "max":  # as long as the world waits for it
             wait = ("--input-deadline-ms", f"{self.config.stall_ms or 1e3 * DEFAULT_STALL_S:g}")
-        argv = ("platoon.agent", *self._common(), "--id", str(j), "--pace", self.config.pace,
+        argv = ("platoon.agent", *self._common(), *self._cred(f"agent/{j}"), "--id", str(j),
+                "--pace", self.config.pace,
                 *wait, *self._faults_args(), *self._level())  # fmt: skip
         return ProcessSpec(
             role=f"agent/{j}", argv=argv, restart=True, rejoin_argv=("--rejoin",), from_spare=True
@@ -253,7 +286,8 @@ class Supervisor:
 
     def _world_spec(self) -> ProcessSpec:
         cfg = self.config
-        args = [*self._common(), "--pace", cfg.pace, "--start-timeout", f"{cfg.start_timeout_s:g}"]
+        args = [*self._common(), *self._cred("world"), "--pace", cfg.pace,
+                "--start-timeout", f"{cfg.start_timeout_s:g}"]  # fmt: skip
         if cfg.deadline_ms is not None:
             args += ["--deadline-ms", f"{cfg.deadline_ms:g}"]
         if cfg.hard_deadline:
@@ -277,7 +311,7 @@ class Supervisor:
 
     # --- the run
     def run(self) -> int:
-        self.out.mkdir(parents=True, exist_ok=True)
+        prepare_out(self.out, overwrite=self.config.overwrite)  # RunFolderError: not empty
         self.log_dir.mkdir(parents=True, exist_ok=True)
         handler = logging.FileHandler(self.log_dir / "supervisor.log", encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
@@ -293,6 +327,8 @@ class Supervisor:
             self._close_bus()
             self._stop_all()
             self.spares.close()
+            if self._keys_made is not None:  # every process that read them has stopped
+                shutil.rmtree(self._keys_made, ignore_errors=True)
             self.stop.restore()
             self._write_processes(code_hint=None)
             logging.getLogger("platoon").removeHandler(handler)
@@ -327,8 +363,8 @@ class Supervisor:
         self.status = reason or kind
         self.outcome = {**judged, "outcome": kind, "reason": self.status, "exit_status": status}
         if metrics is not None:
-            metrics["outcome"] = self.outcome
-            path.write_text(json.dumps(metrics, indent=2) + "\n")
+            outcome = self.outcome
+            update_json(self.out, "metrics.json", lambda doc: doc.__setitem__("outcome", outcome))
         if kind != "done":
             log.warning("outcome: %s (exit status %d)", self.status, status)
         return status
@@ -359,6 +395,7 @@ class Supervisor:
         prepare_kernel()
         self.spares.start()  # it loads while the roles start, not once the world runs
         if self.endpoint is None:
+            self._make_credentials()
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
             self.router = self._spawn(self._router_spec())
             if self._not_up(self.router, ROUTER_READY_S):
@@ -415,6 +452,8 @@ class Supervisor:
             self._progress(bar)
             self._events()
             self._process_faults()
+            if self.replay is not None:
+                self.replay.pump()
             why = self._round(bar, restarter)
             if why is not None or self.status == "done":
                 return why
@@ -431,6 +470,8 @@ class Supervisor:
             return f"the router exited {rc}"
         assert self.recorder is not None
         rc = self.recorder.poll()
+        if rc is not None and rc != 0 and self._restart_recorder(rc):
+            return None
         if rc is not None:
             if self.world_done_at is None:
                 return f"the recorder exited {rc} before the world ended"
@@ -462,6 +503,27 @@ class Supervisor:
         bar.update(bar.total - bar.n)
         log.info("the world ended; waiting for the recorder")
         return None
+
+    def _restart_recorder(self, code: int) -> bool:
+        """The recorder failed: start it again with --resume (its durable segments), and once
+        it is subscribed hand it the replay of what it missed (tools/replay.py). False if the
+        restart limit is reached or it does not come up."""
+        rec, replay = self.recorder, self.replay
+        limit = self.config.restart.max_restarts
+        if rec is None or replay is None or len(rec.restarts) >= limit:
+            return False
+        log.warning("the recorder exited %d: restart %d (--resume)", code, len(rec.restarts) + 1)
+        rec.restarts.append({"after_exit": code, "delay_s": 0.0, "pid": None})
+        rec.start(rejoin=True)
+        rec.restarts[-1]["pid"] = rec.pid
+        rec.restarts[-1]["at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        if self._not_up(rec, ROLE_READY_S):
+            return False
+        n = write_replay(self.out / SEGMENTS / f"replay-{rec.pid}.bin", replay.samples())
+        log.info("recorder restarted (pid %s), replay of %d bytes, %d samples overflowed",
+                 rec.pid, n, replay.overflowed)  # fmt: skip
+        self._publish_event("restart", f"recorder exited {code}; restarted, pid {rec.pid}")
+        return True
 
     def _restart_failed(self, restarter: Restarter) -> None:
         restartable = [p for p in (self.leader, *self.agents, self.monitor) if p is not None]
@@ -662,15 +724,21 @@ class Supervisor:
             log.warning("cannot publish the %s event: %s", kind, exc)
 
     def _open_bus(self) -> None:
-        self.bus = ZenohBus(self.endpoint, open_timeout=20.0)
+        cred = None if self.keys is None else load_credentials(self.keys / role_file("supervisor"))
+        self.bus = ZenohBus(self.endpoint, open_timeout=20.0, credentials=cred)
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
         self._events_sub = self.bus.subscribe(keys.events(self.run_id))
         self._events_pub = self.bus.publisher(keys.events(self.run_id))
         self._end_pub = self.bus.publisher(world_end_key(self.run_id))
+        if self.config.durable:
+            self.replay = ReplayBuffer(self.bus, self.run_id)
         self.bus.liveliness_token(keys.alive(self.run_id, "supervisor"))
 
     def _close_bus(self) -> None:
         bus, self.bus = self.bus, None
+        if self.replay is not None:
+            self.replay.close()
+            self.replay = None
         self._tick_sub = self._events_pub = self._events_sub = self._end_pub = None
         if bus is not None:
             bus.close()
@@ -686,19 +754,16 @@ class Supervisor:
         path, mon = self.out / "metrics.json", self.out / "monitor.json"
         if not (path.exists() and mon.exists()):
             return
-        metrics = json.loads(path.read_text())
-        metrics["monitor"] = json.loads(mon.read_text())
-        path.write_text(json.dumps(metrics, indent=2) + "\n")
+        monitor = json.loads(mon.read_text())
+        update_json(self.out, "metrics.json", lambda m: m.update(monitor=monitor))
 
     def _write_fault_log(self) -> None:
         if self.faults_path is None:
             return
-        shutil.copyfile(self.faults_path, self.out / "faults.toml")
-        path = self.out / "metrics.json"
-        if path.exists():
-            metrics = json.loads(path.read_text())
-            metrics["process_faults"] = self.process_faults.log
-            path.write_text(json.dumps(metrics, indent=2) + "\n")
+        write_atomic(self.out / "faults.toml", Path(self.faults_path).read_bytes())
+        if (self.out / "metrics.json").exists():
+            log_ = self.process_faults.log
+            update_json(self.out, "metrics.json", lambda m: m.update(process_faults=log_))
 
     def _write_processes(self, code_hint: int | None) -> None:
         if not self.out.exists():
@@ -718,7 +783,7 @@ class Supervisor:
             "restart_policy": asdict(self.config.restart),
             "processes": [p.summary() for p in self.group.procs],
         }
-        (self.out / "processes.json").write_text(json.dumps(doc, indent=2) + "\n")
+        write_json(self.out / "processes.json", doc)
 
 
 def _diverged_line(path: Path | None) -> str | None:
