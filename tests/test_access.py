@@ -42,8 +42,10 @@ def test_roles_grants():
     p = keys.run_prefix(RUN)
     world = access.role_grant(RUN, "world")
     assert set(world.puts) == {f"{p}/uav/*/state", f"{p}/world/tick", f"{p}/events"}
+    assert f"{p}/world/end" in world.subscribes  # an end request (the operator's q)
     leader = access.role_grant(RUN, "leader")
-    assert set(leader.puts) == {f"{p}/leader/cmd", f"{p}/events"}
+    assert set(leader.puts) == {f"{p}/leader/cmd", f"{p}/events", f"{p}/world/end"}
+    assert set(access.role_grant(RUN, "supervisor").puts) == {f"{p}/events", f"{p}/world/end"}
     for name in ("recorder", "monitor"):
         g = access.role_grant(RUN, name)
         assert g.puts == (f"{p}/events",) and g.subscribes == (f"{p}/**",)
