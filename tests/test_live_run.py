@@ -70,6 +70,7 @@ def lost_runs(tmp_path_factory):
     return tmp, stop, go_on
 
 
+@pytest.mark.slow  # two 8 s runs at pace max (the fixture): 35-75 s
 def test_a_lost_agent_ends_the_run_at_once(lost_runs):
     tmp, (code, m, wall), _ = lost_runs
     assert code == OUTCOME_EXIT["lost"] == m["outcome"]["exit_status"]
@@ -84,6 +85,7 @@ def test_a_lost_agent_ends_the_run_at_once(lost_runs):
     assert wall < 90.0, wall
 
 
+@pytest.mark.slow
 def test_with_on_lost_continue_the_follower_flies_safe_flight(lost_runs):
     tmp, _, (code, m, wall) = lost_runs
     assert code == OUTCOME_EXIT["lost"] and "agent 2 lost" in m["outcome"]["reason"]
@@ -93,6 +95,7 @@ def test_with_on_lost_continue_the_follower_flies_safe_flight(lost_runs):
     assert wall < 90.0, wall  # 8 s of simulated time at pace max: no crawl
 
 
+@pytest.mark.slow  # two 6 s runs at real-time pace: 35-70 s
 def test_an_agent_frozen_for_2_s_costs_about_the_stall_bound(tmp_path):
     """Real-time pace: the world waits for the frozen agent up to the stall bound (1 s), then
     holds its commands; back from the freeze it catches up. Compared with a clean run's time on
