@@ -20,7 +20,9 @@ from platoon.tools.timeseries import read_timeseries
 pytestmark = pytest.mark.integration
 
 
-def run_with(tmp_path, faults: str, *sets: str) -> tuple[int, dict, object]:
+def run_with(
+    tmp_path, faults: str, *sets: str, pace: str = "max", extra: tuple[str, ...] = ()
+) -> tuple[int, dict, object]:
     path = tmp_path / "faults.toml"
     path.write_text(faults)
     out = tmp_path / "run"
@@ -39,7 +41,7 @@ def run_with(tmp_path, faults: str, *sets: str) -> tuple[int, dict, object]:
     ]
     for s in sets:
         args += ["--set", s]
-    code = cli_main(args)
+    code = cli_main([*args, "--pace", pace, *extra])
     metrics = json.loads((out / "metrics.json").read_text())
     return code, metrics, out
 
@@ -108,7 +110,11 @@ staleness_ticks = 20
 """
     # the operator climbs and turns from t = 1 s on; the leader dies in the middle of it
     climb = "operator.segments=[{start=1.0, end=30.0, ramp=0.5, u=[0.0, 0.15, -0.1]}]"
-    code, m, out = run_with(tmp_path, faults, "n_uavs=3", "duration=12", climb)
+    # real-time pace, agent 1 waiting at most 200 ms for a command (--stall-ms): the leader's
+    # restart (a second or more of wall time) is 100+ ticks of flight, past the staleness
+    # limit (an elastic world waits for a live agent 1 while it waits for its leader)
+    code, m, out = run_with(tmp_path, faults, "n_uavs=3", "duration=8", climb, pace="realtime",
+                            extra=("--stall-ms", "200"))  # fmt: skip
     assert code == 0 and not m["diverged"], m["outcome"]
     doc = json.loads((out / "processes.json").read_text())
     leader = next(p for p in doc["processes"] if p["role"] == "leader")
@@ -116,7 +122,7 @@ staleness_ticks = 20
     log = (out / "logs" / "agent-1.log").read_text()
     enter = [int(x) for x in re.findall(r"tick (\d+): safe-flight: enter", log)]
     leave = [int(x) for x in re.findall(r"tick (\d+): safe-flight-exit", log)]
-    assert enter and leave and enter[0] < leave[0], log[-3000:]
+    assert enter and leave and enter[0] + 20 < leave[0], log[-3000:]
     rec = read_timeseries(out / "timeseries.parquet")
     window = slice(enter[0], leave[0])
     assert np.ptp(rec.vnf_s[window, 0]) < 0.01  # constant speed
