@@ -54,8 +54,10 @@ Gaps. A link delivers in order, so if the oldest input held is already newer tha
 agent is at (its state or its predecessor skipped ticks: a rejoined predecessor, a lost
 message), the inputs in between can no longer come: the agent jumps to that tick, carrying its
 VNF forward (agent/core.jump, agent/core.coast: its last rates for up to 10 ticks, then its
-twist). A follower does not time out on a silent predecessor: it waits (the world holds its
-command meanwhile) and jumps when the predecessor comes back.
+twist). A follower does not stall on a silent predecessor: it flies under the default receiver
+policy (below, "Dead neighbours"; :func:`live_params`) and resumes when the predecessor comes back.
+An agent whose closed loop is no longer finite (a VnfMsg or UavCmdMsg cannot be encoded) gives
+up with exit status common.roles.DIVERGED_EXIT, which the supervisor does not restart.
 
 Rejoin (``--rejoin``), the choice made. A restarted agent must not upset the platoon, and what
 its followers see is its VNF, not its UAV, so the VNF is continued rather than restarted:
@@ -96,12 +98,14 @@ local layer uses the airframe state the link holds (the world is the clock: no d
 refusal (corrupt, duplicate, out-of-order, and garbage on the wire) is counted, logged and
 published as an EventMsg(kind="refused"); so are safe-flight entry and exit (kinds
 ``safe-flight``, ``safe-flight-exit``).
-Dead neighbours. A follower never stalls on a dead predecessor: once its link has delivered
-anything (before, the predecessor is still starting: the platoon's start, whose first batches
-run down the chain at once) and the world's tick k has started (its UavStateMsg(k) is in) it
-waits at most ``--input-deadline-ms`` (default 2 dt / factor
-at a paced run, ``--pace``; 1000 ms at pace max, half the world's default 2 s, so it still
-answers the world in time), and not at all if the world is already past tick k. Then it proceeds
+Dead neighbours (every distributed run: without a faults file the agent flies under the default
+receiver policy, :func:`live_params`). A follower never stalls on a dead predecessor: once its
+link has delivered anything (before, the predecessor is still starting: the platoon's start,
+whose first batches run down the chain at once) and the world's tick k has started (its
+UavStateMsg(k) is in) it waits at most ``--input-deadline-ms`` (default 2 dt / factor at a paced
+run, ``--pace``, and platoon run passes the world's stall bound in an elastic run; 1000 ms at
+pace max, half the world's default 2 s, so it still answers the world in time), and not at all
+if the world is already past tick k. Then it proceeds
 with what the link holds (EventMsg ``input-timeout``) and waits no more on that link until
 something arrives on it again (``input-resumed``): one deadline per outage, so it keeps the
 world's pace. Past the staleness limit it flies safe flight. Agent 1 holds the leader's last
@@ -120,7 +124,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from platoon.agent.core import (
@@ -180,7 +184,7 @@ class AgentConfig:
     rejoin_max_age_s: float = 5.0  # oldest own VnfMsg a rejoin continues from [s]
     faults: Faults | None = None  # a faults file: the receiving links run its transforms
     pace: float | None = None  # the world's real-time factor (None: max); sets the deadline
-    input_deadline_s: float | None = None  # per-input deadline (faults only); None: default
+    input_deadline_s: float | None = None  # per-input deadline; None: the default
 
     @property
     def input_deadline(self) -> float:
@@ -206,6 +210,7 @@ class AgentResult:
     max_age_ticks: int = 0  # oldest predecessor data used, in ticks (faults only)
     input_timeouts: int = 0  # input deadlines that expired (faults only)
     cpu_us: dict[str, float] = field(default_factory=dict)  # CPU per tick by phase
+    diverged: str | None = None  # the tick and quantity that was no longer finite
 
 
 # The phases of the tick loop whose thread CPU time the agent accounts and logs
@@ -240,6 +245,25 @@ def lowers_tx_priority(params: AgentParams, pace: float | None) -> bool:
     run, where every message's latency counts against the deadline (docs/PERFORMANCE.md,
     "Choices and the figures behind them")."""
     return pace is None and params.lag > 0
+
+
+NEVER_STALE_TICKS = 10**9  # agent/core.py and model/tick.py: the staleness of no receiver policy
+
+
+def live_params(params: AgentParams) -> AgentParams:
+    """Agent j's constants as it flies in a distributed run: always under a receiver policy
+    (``holds``); without a faults file, or with one without ``[receiver]``, the default
+    staleness (model.faults.ReceiverPolicy: safe flight past 100 ticks), so that a gone or
+    stalled predecessor is waited for at most the input deadline and then flown past (module
+    docstring, "Dead neighbours"). In a complete run every input arrives and the numbers are
+    those of the simulation."""
+    unbounded = params.staleness_ticks >= NEVER_STALE_TICKS
+    if params.holds and not unbounded:
+        return params
+    # no faults file, or one without a [receiver] (whose simulation never flies safe flight:
+    # its links lose no predecessor for good); a predecessor gone for good is flown past
+    staleness = ReceiverPolicy().staleness_ticks if unbounded else params.staleness_ticks
+    return replace(params, holds=True, staleness_ticks=staleness)
 
 
 def predecessor_key(run: str, j: int) -> str:
@@ -335,6 +359,7 @@ class Outbox:
 
     def __init__(self, name: str, budget: CpuBudget, stop: threading.Event) -> None:
         self.name, self.budget, self.stop = name, budget, stop
+        self.diverged: str | None = None  # what could not be sent: the closed loop diverged
 
     def put(self, pub: Publisher, msg: Any) -> bool:
         """False if the agent must stop (diverged, or the bus closed on stop)."""
@@ -344,6 +369,7 @@ class Outbox:
         except EncodeError as exc:  # NaN / inf: the closed loop diverged
             tick = msg[0].tick if isinstance(msg, list) else msg.tick
             log.error("%s: tick %d cannot be sent (%s): diverged, giving up", self.name, tick, exc)
+            self.diverged = f"tick {tick}: {exc}"
             return False
         self.budget.add("encode")
         try:
@@ -697,7 +723,11 @@ class AgentLoop:
         """Wait for what the loop needs next: the predecessor if the oldest uncontrolled tick's
         VNF waits for it, else the airframe's state."""
         if not self.pending:
-            self.take_predecessor(self.poll_s)
+            if self.params.holds and self.wait.silent:  # flown past: the world is the clock
+                self.take_states(self.current.tick, self.poll_s)
+                self.take_predecessor(0.0)
+            else:
+                self.take_predecessor(self.poll_s)
             return
         k = self.pending[0][0].tick
         if not (self.ports.states.reached(k) if self.params.holds else self.states):
@@ -773,7 +803,7 @@ def main(
 ) -> AgentResult:
     """Run agent j to the end of the scenario (or until ``stop`` is set)."""
     stop = stop or threading.Event()
-    params = agent_params(config.scenario, config.j, config.faults)
+    params = live_params(agent_params(config.scenario, config.j, config.faults))
     ports = open_ports(config, params, bus, stop)
     initial = initial_agent_state_of(config.scenario, config.j)
     warm_up(params, initial)
@@ -790,6 +820,7 @@ def main(
 def finish(name: str, result: AgentResult, ports: Ports, *, faulty: bool) -> AgentResult:
     """The result with its refusals and CPU costs, logged."""
     result.refused = ports.refusals.by_reason()
+    result.diverged = ports.outbox.diverged
     budget = ports.budget
     if budget.ticks:
         result.cpu_us = budget.per_tick_us()

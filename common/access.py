@@ -8,7 +8,7 @@ one run can touch another run's keys on a router the runs share:
     role        puts                              subscribes to              other
     agent j     uav/<j>/cmd, vnf/<j>, events      uav/<j>/state, pred key    token alive/agent/<j>;
                                                                              gets on vnf/<j>, pred
-    world       uav/*/state, world/tick, events   uav/*/cmd                  token; alive/** watch
+    world       uav/*/state, world/tick, events   uav/*/cmd, world/end       token; alive/** watch
     leader      leader/cmd, events                world/tick, vnf/*,         token; alive/** watch
                                                   uav/*/state
     recorder    events, cache replies             platoon/<run>/**           queryable on the run
@@ -65,6 +65,12 @@ def tick_key(run: str) -> str:
     return f"{keys.run_prefix(run)}/world/tick"
 
 
+def end_key(run: str) -> str:
+    """``platoon/<run>/world/end`` (common.roles.world_end_key, restated): an end request,
+    leader or supervisor -> world."""
+    return f"{keys.run_prefix(run)}/world/end"
+
+
 def agent_grant(run: str, j: int) -> Grant:
     pred = predecessor_key(run, j)
     return Grant(
@@ -86,7 +92,7 @@ def role_grant(run: str, role: str) -> Grant:
             user=user,
             run_keys=keys.everything(run),
             puts=(keys.all_uav_states(run), tick_key(run), ev),
-            subscribes=(keys.all_uav_cmds(run),),
+            subscribes=(keys.all_uav_cmds(run), end_key(run)),
             tokens=(alive,),
             watches=watch,
         )
@@ -94,7 +100,7 @@ def role_grant(run: str, role: str) -> Grant:
         return Grant(
             user=user,
             run_keys=keys.everything(run),
-            puts=(keys.leader_cmd(run), ev),
+            puts=(keys.leader_cmd(run), ev, end_key(run)),
             subscribes=(tick_key(run), keys.all_vnfs(run), keys.all_uav_states(run)),
             tokens=(alive,),
             watches=watch,
@@ -122,7 +128,7 @@ def role_grant(run: str, role: str) -> Grant:
         return Grant(
             user=user,
             run_keys=keys.everything(run),
-            puts=(ev,),
+            puts=(ev, end_key(run)),
             subscribes=(tick_key(run), ev),
             tokens=(alive,),
             watches=watch,

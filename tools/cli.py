@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from platoon.common.command_line import faults_for, pace_arg
+from platoon.common.roles import EXIT_STATUS_HELP, OUTCOME_EXIT
 from platoon.leader.__main__ import operator_arg, trace_overrides
 from platoon.model.delay_compensation import information_warning
 from platoon.model.envelope import summary_line as envelope_summary_line
@@ -21,6 +22,7 @@ from platoon.model.faults import NO_FAULTS
 from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
 from platoon.tools.agents import add_agents_arguments, cmd_agents
 from platoon.tools.check_folder import add_check_arguments, cmd_check
+from platoon.tools.metrics import outcome_reason
 from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
 from platoon.tools.runfolder import (
     RunFolderError,
@@ -99,7 +101,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             scenario, progress=progress, faults=faults or NO_FAULTS, record=not args.no_record
         )
     metrics = write_outputs(args, scenario, result, out, faults_path, faults is not None)
-    return 1 if metrics["diverged"] else 0
+    return int(metrics["outcome"]["exit_status"])
 
 
 def write_outputs(
@@ -146,7 +148,23 @@ def write_outputs(
             f"faults: refused {f['refused_total']} {f['refused']}  safe flight "
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
+    outcome = metrics["outcome"]  # tools/metrics.judge
+    if live is not None and outcome["outcome"] == "stopped" and live.get("ended") in LIVE_ENDS:
+        # a live run cut short on purpose: the operator's q, or Ctrl-C (nothing diverged)
+        outcome = outcome | {"outcome": LIVE_ENDS[live["ended"]]}
+        outcome |= {
+            "reason": outcome_reason(outcome),
+            "exit_status": OUTCOME_EXIT[outcome["outcome"]],
+        }
+        metrics["outcome"] = outcome
+        update_json(out, "metrics.json", lambda doc: doc.update(outcome=outcome))
+    print(f"outcome: {outcome['reason']}")
     return metrics
+
+
+LIVE_ENDS = {"quit": "operator", "stopped": "user"}
+"""The outcome of a live flight that ended before its last tick (tools/live_sim.fly's
+``ended``) without diverging: the operator's q, or Ctrl-C."""
 
 
 def _warn(text: str) -> None:
@@ -168,6 +186,7 @@ def _add_sim(sub) -> None:
         description="Run SCENARIO (a shipped name such as 'paper', or a path to a TOML file) in "
         "one process. Writes the resolved config, the time series (Parquet), metrics.json, the "
         "initial state and PNG plots to the run folder.",
+        epilog=EXIT_STATUS_HELP,
     )
     s.add_argument("scenario", help="shipped scenario name or path to a scenario TOML file")
     s.add_argument("--out", help="run folder (default: runs/<name>-<timestamp>)")
@@ -262,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--connect), the recorder, the world, the leader and one agent per UAV. Writes the same "
         "run folder as 'platoon sim', plus processes.json and logs/. Ctrl-C or SIGTERM stops "
         "every process within 5 s; a crashed agent is restarted with --rejoin.",
+        epilog=EXIT_STATUS_HELP,
     )
     add_run_arguments(r)
     r.set_defaults(func=cmd_run)

@@ -5,8 +5,9 @@ folder and the summary.
 The web viewer (``--web``) is ``rerun --serve-web`` on 127.0.0.1 (monitor/viewer.py); its URL is
 printed before the run starts. After the run the recording is complete in the viewer and in
 ``monitor.rrd``; the viewer keeps serving until Enter or Ctrl-C, and the exit status is the
-run's. Exit status: 0 (the run completed, or the operator quit), 1 (diverged), 2 (bad
-arguments, no terminal or gamepad), 130 (stopped by Ctrl-C).
+run's outcome (tools/metrics.judge, common/roles.EXIT_STATUS_HELP): 0 (the run completed, or the
+operator quit), 3-5 (diverged, by kind), 2 (bad arguments, no terminal or gamepad), 130
+(stopped by Ctrl-C).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from platoon.tools.live_sim import (
     summary_line,
 )
 
-EXIT_OK, EXIT_DIVERGED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 130
+EXIT_USAGE = 2
 
 
 def cmd_live(
@@ -122,9 +123,7 @@ def cmd_live(
     if viewer is not None and args.web:
         _serve_until_done(viewer.url)
         viewer.close()
-    if result.ended == "stopped":
-        return EXIT_STOPPED
-    return EXIT_DIVERGED if metrics["diverged"] or result.ended == "diverged" else EXIT_OK
+    return int(metrics["outcome"]["exit_status"])  # tools/metrics.judge, as the batch run's
 
 
 def _live_metrics(result: LiveResult, options: LiveOptions) -> dict:

@@ -581,9 +581,16 @@ class Recorder:
             self.world_tick = k
 
     def _end_owned(self, ev: wire.EventMsg) -> bool:
-        """The end event is the world's: source world, the run's last tick, announced."""
+        """The end event is the world's: source world, the run's last tick, announced; or an
+        end the world was asked for (its summary names ``ended_by``: the operator's q, the
+        supervisor's end of a run that lost an agent) at a tick it announced."""
         last = self.config.scenario.n_ticks
-        return ev.source == "world" and ev.tick == last and self.world_tick >= last
+        if ev.source != "world":
+            return False
+        if ev.tick == last and self.world_tick >= last:
+            return True
+        summary = _world_summary(ev.detail) or {}
+        return summary.get("ended_by") is not None and 0 <= ev.tick <= self.world_tick
 
     def decode_some(self, limit: int | None = None) -> None:
         """Decode and file up to ``limit`` backlog samples (None: all)."""
@@ -897,6 +904,13 @@ def _announce_ready(ready_file: Path | None) -> None:
         Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
         Path(ready_file).touch()
     print("READY", flush=True)
+    # the run folder's heavy imports (Recorder.write) load now, while the roles start, so that
+    # a Ctrl-C's partial folder is written within the supervisor's stop bound
+    threading.Thread(target=_preload_writer, name="preload", daemon=True).start()
+
+
+def _preload_writer() -> None:
+    import platoon.tools.runfolder  # noqa: F401, PLC0415
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 
 from platoon.model.envelope import report as envelope_report
 from platoon.model.scenario import Scenario, scenario_to_toml
-from platoon.tools.metrics import compute_metrics, metrics_text
+from platoon.tools.metrics import compute_metrics, judge, metrics_text
 from platoon.tools.timeseries import write_timeseries
 
 if TYPE_CHECKING:  # the run model and the plots bring scipy and matplotlib: imported where used
@@ -301,6 +301,9 @@ def write_run_folder(
         if plots:
             write_plots(out, result.recording, result.stats)
     metrics = compute_metrics(result.stats, duration=scenario.duration, wall_s=result.wall_s)
+    outcome = judge(result.stats, getattr(result, "recording", None), n_ticks=scenario.n_ticks)
+    metrics["outcome"] = outcome  # tools/metrics.judge: checked at every tick
+    metrics["diverged"] = outcome["outcome"] in ("non-finite", "limit", "vnf-speed")
     tally = getattr(result, "envelope", None)
     if tally is not None:  # model/envelope.py: the flight-envelope violations
         metrics["envelope"] = envelope_report(tally, scenario.envelope, scenario.dt)
