@@ -301,9 +301,10 @@ def write_run_folder(
         if plots:
             write_plots(out, result.recording, result.stats)
     metrics = compute_metrics(result.stats, duration=scenario.duration, wall_s=result.wall_s)
-    outcome = judge(result.stats, getattr(result, "recording", None), n_ticks=scenario.n_ticks)
-    metrics["outcome"] = outcome  # tools/metrics.judge: checked at every tick
-    metrics["diverged"] = outcome["outcome"] in ("non-finite", "limit", "vnf-speed")
+    # the flight's outcome, checked at every tick (tools/metrics.judge); ``outcome`` is the folder's
+    verdict = judge(result.stats, getattr(result, "recording", None), n_ticks=scenario.n_ticks)
+    metrics["outcome"] = verdict
+    metrics["diverged"] = verdict["outcome"] in ("non-finite", "limit", "vnf-speed")
     tally = getattr(result, "envelope", None)
     if tally is not None:  # model/envelope.py: the flight-envelope violations
         metrics["envelope"] = envelope_report(tally, scenario.envelope, scenario.dt)
