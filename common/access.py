@@ -13,7 +13,8 @@ one run can touch another run's keys on a router the runs share:
                                                   uav/*/state
     recorder    events, cache replies             platoon/<run>/**           queryable on the run
     monitor     events                            platoon/<run>/**           token; alive/** watch
-    supervisor  events                            world/tick, events         token; alive/** watch
+    supervisor  events, world/end                 platoon/<run>/**           token; alive/** watch
+                                                  (the recorder's replay)
 
 where "pred key" is agent j's predecessor's key (``vnf/<j-1>``, agent 1: ``leader/cmd``) and a
 role's token is ``alive/<role>``. :func:`acl_rules` turns a grant into Zenoh rules per message
@@ -129,7 +130,8 @@ def role_grant(run: str, role: str) -> Grant:
             user=user,
             run_keys=keys.everything(run),
             puts=(ev, end_key(run)),
-            subscribes=(tick_key(run), ev),
+            # the whole run: the replay it keeps for a restarted recorder (tools/replay.py)
+            subscribes=(keys.everything(run),),
             tokens=(alive,),
             watches=watch,
         )

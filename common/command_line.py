@@ -175,18 +175,19 @@ def install_stop_signals() -> threading.Event:
     return stop_event_on_signals(logging.getLogger("platoon.roles"))
 
 
-def exit_process(code: int) -> NoReturn:
+def exit_process(code: int | None) -> NoReturn:
     """Leave a role's process with ``code`` once its bus is closed (``run_role`` has returned):
     logs and stdio flushed, then ``os._exit``, without the interpreter's finalisation. Torn down
     by finalisation, the Zenoh runtime of a closed session could hang the process for seconds
     when every role of a run stopped at once (Ctrl-C at 25 agents: SIGKILLed after the
     supervisor's grace, with no Python frame left to run); nothing of a role's is left to do
-    there. Only the ``__main__`` of a role process calls it, never code run in-process."""
+    there. Only the ``__main__`` of a role process calls it, never code run in-process. ``None``
+    (a main that returns nothing) is 0, as for ``sys.exit``."""
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
-    os._exit(code)
+    os._exit(0 if code is None else int(code))
 
 
 def run_role(

@@ -137,7 +137,7 @@ def rendered(png: bytes, n_uavs: int) -> tuple[bool, dict]:
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium here: apt-get install -y chromium")
 def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
     n = 3
-    out, mon, url, procs = distributed_run(tmp_path, web=True, n=n, duration=2.0)
+    out, _, mon, url, procs = distributed_run(tmp_path, web=True, n=n, duration=2.0)
     browser = None
     try:
         assert url.startswith("http://127.0.0.1:")

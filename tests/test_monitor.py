@@ -800,11 +800,12 @@ def distributed_run(
     tmp_path: Path, *, web: bool, n: int = 3, duration: float = 1.0, viewer: bool = False
 ):
     """A router, the monitor (with --web or not) and ``platoon run`` joining that router; returns
-    (run folder, monitor Proc still running if web, web url or None)."""
+    (run folder, the monitor's folder, monitor Proc still running if web, web url or None). The
+    monitor writes beside the run folder: ``platoon run`` refuses a non-empty --out."""
     pytest.importorskip("platoon.tools.supervisor")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = f"mon-{os.getpid()}-{int(time.time() * 1e3) % 100000}"
-    out = tmp_path / "run"
+    out, mon_out = tmp_path / "run", tmp_path / "monitor"
     sets = [f"n_uavs={n}", f"duration={duration}", SEGMENT]
     set_args = [a for s in sets for a in ("--set", s)]
     procs: list[Proc] = []
@@ -814,7 +815,7 @@ def distributed_run(
     try:
         router.wait_for("READY", 20)
         argv = f"-m platoon.monitor --run {run} --connect {endpoint} --scenario paper".split()
-        argv += ["--out", str(out), *set_args] + ["--web"] * web + ["--viewer"] * viewer
+        argv += ["--out", str(mon_out), *set_args] + ["--web"] * web + ["--viewer"] * viewer
         mon = Proc(sys.executable, *argv, drop_env=("DISPLAY", "WAYLAND_DISPLAY"))
         procs.append(mon)
         url = mon.wait_for("WEB ", 60).split(" ", 1)[1] if web else None
@@ -829,7 +830,7 @@ def distributed_run(
             mon.wait_for("serving ", 60)
         else:
             assert mon.popen.wait(60) == 0, "\n".join(mon.lines[-40:])
-        return out, mon, url, procs
+        return out, mon_out, mon, url, procs
     except BaseException:
         for p in reversed(procs):
             p.stop()
@@ -839,15 +840,16 @@ def distributed_run(
 @pytest.mark.integration
 def test_a_real_distributed_run_is_recorded_tick_by_tick(tmp_path):
     pq = pytest.importorskip("pyarrow.parquet")
-    out, mon, _, procs = distributed_run(tmp_path, web=False, viewer=True)
+    out, mon_out, mon, _, procs = distributed_run(tmp_path, web=False, viewer=True)
     for p in reversed(procs):
         p.stop()
     text = "\n".join(mon.lines)
     assert "--viewer: no display here" in text  # no display: it saves only, and says so
-    assert f"recording: {out / 'monitor.rrd'}  (open it with: rerun {out / 'monitor.rrd'})" in text
-    assert (out / "monitor.rrd").exists() and (out / "timeseries.parquet").exists()
+    rrd_path = mon_out / "monitor.rrd"
+    assert f"recording: {rrd_path}  (open it with: rerun {rrd_path})" in text
+    assert rrd_path.exists() and (out / "timeseries.parquet").exists()
     ts = pq.read_table(out / "timeseries.parquet").to_pydict()
-    rrd = read_rrd(out / "monitor.rrd")
+    rrd = read_rrd(rrd_path)
     n_rows = len(ts["tick"])
     assert n_rows > 0
     series = {name: rrd.series(dashboard.full_path(name)) for name in ("e", "v_side", "h")}
@@ -859,7 +861,7 @@ def test_a_real_distributed_run_is_recorded_tick_by_tick(tmp_path):
             assert abs(series["h"][k][j - 2] - ts["h_norm"][r]) <= TOL
     ticks = sorted(set(ts["tick"]))
     assert ticks == list(range(ticks[-1] + 1))
-    assert "monitor.json" in os.listdir(out)
+    assert "monitor.json" in os.listdir(mon_out)
 
 
 # ---------------------------------------------------------------------------------------------

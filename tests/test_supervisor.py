@@ -365,8 +365,9 @@ def wait_world_tick(proc: subprocess.Popen, run_id: str, tick: int, timeout: flo
 
         def reached() -> bool:
             assert proc.poll() is None, proc.communicate()
-            sample = sub.recv(timeout=0.1)
-            return sample is not None and wire.decode(sample.payload).tick >= tick
+            first = sub.recv(timeout=0.1)  # then everything queued: the newest tick counts
+            samples = [first, *sub.drain()] if first is not None else []
+            return any(wire.decode(s.payload).tick >= tick for s in samples)
 
         wait_until(reached, timeout, f"the world's tick {tick}")
 

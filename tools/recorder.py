@@ -573,11 +573,12 @@ class Recorder:
         except wire.DecodeError:
             return  # refused where it is filed
         k = msg.tick
-        if (
-            self.world_tick
-            < k
-            <= min(self.config.scenario.n_ticks, self.world_tick + WORLD_TICK_MAX_AHEAD)
-        ):
+        n_ticks = self.config.scenario.n_ticks
+        if self.config.resume and self.world_tick < 0 and 0 <= k <= n_ticks:
+            # a restarted recorder joins mid-run: the first tick it hears is where the world is
+            # (only the world may put this key: common/access.py); from it, the bound holds
+            self.world_tick = k
+        elif self.world_tick < k <= min(n_ticks, self.world_tick + WORLD_TICK_MAX_AHEAD):
             self.world_tick = k
 
     def _end_owned(self, ev: wire.EventMsg) -> bool:
