@@ -137,7 +137,7 @@ def rendered(png: bytes, n_uavs: int) -> tuple[bool, dict]:
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium here: apt-get install -y chromium")
 def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
     n = 3
-    out, _, mon, url, procs = distributed_run(tmp_path, web=True, n=n, duration=2.0)
+    out, mon_out, mon, url, procs = distributed_run(tmp_path, web=True, n=n, duration=2.0)
     browser = None
     try:
         assert url.startswith("http://127.0.0.1:")
@@ -175,7 +175,7 @@ def test_a_browser_renders_the_monitors_web_viewer(tmp_path):
             browser.close()
         for p in reversed(procs):
             p.stop()
-    assert (out / "monitor.rrd").exists()
+    assert (mon_out / "monitor.rrd").exists()
 
 
 # ---------------------------------------------------------------------------------------------

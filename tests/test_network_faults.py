@@ -20,11 +20,13 @@ Three cases, one real fault each:
                     direction) in front of the router instead of the router itself, and the
                     world's command deadline covers the round trip (``--deadline-ms 100``): the
                     world waits for host B, so lockstep runs at ~dt / round trip (0.21x)
-    delay5-realtime the same proxy at 5 ms with the world's default deadline (dt = 10 ms at pace
-                    realtime): the world does not wait for host B and flies its UAVs on the
-                    newest command in; real-time pace (0.9x: the world's own publish and step
-                    come on top of its 10 ms wait), every command of host B misses (its round
-                    trip is the deadline) and is applied one tick late
+    delay5-realtime the same proxy at 5 ms with the world's hard deadline (``--hard-deadline``:
+                    dt = 10 ms at pace realtime; the default, elastic world would wait for a live
+                    host B and fall behind the pace instead): the world does not wait for host
+                    B and flies its UAVs on the newest command in; real-time pace (0.9x: the
+                    world's own publish and step come on top of its 10 ms wait), every command
+                    of host B misses (its round trip is the deadline) and is applied one tick
+                    late
 
 The boundary at the default deadline. A command that misses is replaced by the newest one in, so
 host B's UAVs fly with an actuation delay of ceil((round trip + processing) / dt) - 1 ticks, and
@@ -256,7 +258,7 @@ CASES = {
         # a deadline covering the round trip through the proxy (2 x 2 x 20 ms plus margin): the
         # world waits for host B's commands, so lockstep runs slower than real time
         Case(name="delay20", delay_ms=DELAY_MS, deadline_ms=4 * DELAY_MS + 20),
-        # the world's default deadline: real-time pace, host B's commands held when late
+        # the world's hard deadline (dt): real-time pace, host B's commands held when late
         Case(name=f"delay{RT_DELAY_MS}-realtime", delay_ms=RT_DELAY_MS),
     )
 }
@@ -322,7 +324,8 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
         run.returncodes[name] = _finish(run, name, proc, timeout, strict)
 
     role = ["--faults", str(faults), "--pace", "realtime"]
-    world_extra = [] if case.deadline_ms is None else ["--deadline-ms", f"{case.deadline_ms:g}"]
+    deadline = case.deadline_ms
+    world_extra = ["--hard-deadline"] if deadline is None else ["--deadline-ms", f"{deadline:g}"]
     t_start = time.monotonic()
     try:
         hosts.create()
