@@ -559,13 +559,10 @@ class Monitor:
         tick is its own: ticks may be missing): the first violation of each check is an event on
         the dashboard; the whole run's report is the last event (:func:`_close`)."""
         before = [c.count for c in self.envelope.run]
-        if len(tick) and tick[-1] - tick[0] == len(tick) - 1:  # consecutive: one pass
-            runs = [(int(tick[0]), slice(0, len(tick)))]
-        else:
-            runs = [(int(k), slice(i, i + 1)) for i, k in enumerate(tick)]
-        for k0, rows in runs:
+        for i, k in enumerate(tick):
+            one = slice(i, i + 1)
             self.envelope = tally_update(
-                self.envelope, k0, v_air[rows], f_t[rows], omega_B[rows], self.cfg.envelope
+                self.envelope, int(k), v_air[one], f_t[one], omega_B[one], self.cfg.envelope
             )
         for name, count, c in zip(CHECKS, before, self.envelope.run, strict=True):
             if count == 0 and c.count:
