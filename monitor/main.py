@@ -49,6 +49,16 @@ from platoon.common.bus import DELETE, Bus
 from platoon.common.link_guard import WRONG_SENDER
 from platoon.common.refusals import BAD_KEY
 from platoon.common.roles import world_tick_key
+from platoon.model.envelope import (
+    CHECKS,
+    UNITS,
+    EnvelopeLimits,
+    EnvelopeTally,
+    after_tick,
+    tally_update,
+)
+from platoon.model.envelope import report as envelope_report
+from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.monitor.dashboard import (
     Dashboard,
     Poses,
@@ -56,7 +66,7 @@ from platoon.monitor.dashboard import (
     camera,
     recording_id,
 )
-from platoon.monitor.quantities import tick_figures
+from platoon.monitor.quantities import in_body, tick_figures
 from platoon.monitor.ticks import STATE, VNF, TickAssembler, TickFrame
 from platoon.monitor.viewer import optimize_rrd
 
@@ -106,6 +116,7 @@ class MonitorConfig:
     exit_on_end: bool = True
     carry_over: bool = True  # a restarted monitor re-sends the earlier monitor.rrd
     optimize: bool = True  # compact monitor.rrd at the end (rerun rrd optimize)
+    envelope: EnvelopeLimits = EnvelopeLimits()  # the flight envelope checked (model/envelope.py)
 
     def __post_init__(self) -> None:
         keys.check_run(self.run)
@@ -132,6 +143,7 @@ def config_from_scenario(scenario, *, run: str, out: str | Path, **options) -> M
         offsets=tuple(tuple(float(v) for v in row) for row in offsets),
         n_ticks=scenario.n_ticks,
         altitude=scenario.initial.altitude,
+        envelope=scenario.envelope,
         out=Path(out),
         **options,
     )
@@ -161,6 +173,7 @@ class MonitorSummary:
     wall_s: float = 0.0
     carried_over: bool = False
     optimized: bool = False
+    envelope: dict = field(default_factory=dict)  # model/envelope.report of the ticks shown
 
 
 def _percentiles(values: list[float]) -> dict[str, float | None]:
@@ -282,6 +295,7 @@ class Monitor:
             "restarts": [],
         }
         self.summary = MonitorSummary(run=config.run, rrd=RRD_NAME)
+        self.envelope = EnvelopeTally(from_tick=after_tick(config.dt))  # of the ticks shown
 
     # --- time of "now" for things that have no tick of their own
     def _now_tick(self) -> tuple[int, float]:
@@ -509,6 +523,11 @@ class Monitor:
             v_w=np.stack([f.v_w for f in frames]),
             offsets=self.offsets,
         )
+        thrust = np.stack([f.f_t for f in frames])
+        omega_B = np.stack([f.omega_B for f in frames])
+        v_w = np.stack([f.v_w for f in frames])
+        self._check_envelope(tick, in_body(uav_R, np.stack([f.uav_p_dot for f in frames]) - v_w),
+                             thrust, omega_B)  # fmt: skip
         link_age = self._link_ages(frames)
         now = self.clock()
         lag = np.array([now - f.first_arrival for f in frames])
@@ -517,8 +536,8 @@ class Monitor:
             tick=tick,
             t=t,
             figures=figures,
-            thrust=np.stack([f.f_t for f in frames]),
-            omega_B=np.stack([f.omega_B for f in frames]),
+            thrust=thrust,
+            omega_B=omega_B,
             link_age=link_age,
             lag=lag,
         )
@@ -532,6 +551,29 @@ class Monitor:
             h_norm=figures.h_norm,
         )
         return series, poses
+
+    def _check_envelope(
+        self, tick: np.ndarray, v_air: np.ndarray, f_t: np.ndarray, omega_B: np.ndarray
+    ) -> None:
+        """The flight envelope (model/envelope.py) on the ticks shown, tick by tick (a frame's
+        tick is its own: ticks may be missing): the first violation of each check is an event on
+        the dashboard; the whole run's report is the last event (:func:`_close`)."""
+        before = [c.count for c in self.envelope.run]
+        if len(tick) and tick[-1] - tick[0] == len(tick) - 1:  # consecutive: one pass
+            runs = [(int(tick[0]), slice(0, len(tick)))]
+        else:
+            runs = [(int(k), slice(i, i + 1)) for i, k in enumerate(tick)]
+        for k0, rows in runs:
+            self.envelope = tally_update(
+                self.envelope, k0, v_air[rows], f_t[rows], omega_B[rows], self.cfg.envelope
+            )
+        for name, count, c in zip(CHECKS, before, self.envelope.run, strict=True):
+            if count == 0 and c.count:
+                self.dash.log_event(
+                    c.first_tick, c.first_tick * self.cfg.dt, "warn",
+                    f"envelope: UAV {c.first_uav} left it ({name} {c.first_value:.3g} "
+                    f"{UNITS[name]})",
+                )  # fmt: skip
 
     def _link_ages(self, frames: list[TickFrame]) -> np.ndarray:
         """(T, N-1): at tick k, the ticks since the newest VnfMsg j-1 the monitor holds."""
@@ -745,6 +787,9 @@ def _close(
         f"monitor done: {summary.ticks_logged} ticks, lag p50 {_ms(lag.get('p50'))} "
         f"p99 {_ms(lag.get('p99'))} ms, {sum(summary.refused.values())} refused",
     )
+    envelope = envelope_report(mon.envelope, config.envelope, config.dt)
+    summary.envelope = envelope
+    dash.log_event(k, t, "info", envelope_summary_line(envelope))  # model/envelope.py
     if own_dashboard:
         dash.close()  # the recording is complete from here (flushed, its footer written)
     write_summary(config.out, summary)  # before compacting, which a stop may cut short

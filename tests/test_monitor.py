@@ -24,6 +24,8 @@ import rerun as rr
 from platoon.common import keys, wire
 from platoon.common.bus import InMemoryHub
 from platoon.common.router import free_port
+from platoon.model.envelope import report as envelope_report
+from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.scenario import load_scenario
 from platoon.monitor import dashboard
 from platoon.monitor.main import MonitorConfig, agent_of, config_from_scenario
@@ -273,6 +275,24 @@ def test_the_recording_matches_the_simulation_at_every_tick(replayed):
     assert summary.refused == {} and summary.late == 0 and summary.link_drops == 0
     assert summary.ended
     assert_matches_recording(rrd, rec, range(sc.n_ticks + 1))
+
+
+def test_the_dashboard_reports_the_flight_envelope_as_the_simulation_does(replayed):
+    """The monitor checks the envelope (model/envelope.py) on the ticks it shows: its report
+    (monitor.json) equals the simulation's of the same run, check by check, each check's first
+    violation is a warning on the dashboard at its tick, and the run's line closes the log."""
+    sc, out, summary, rrd, rec, bus = replayed
+    want = envelope_report(sim_run(sc).envelope, sc.envelope, sc.dt)
+    assert summary.envelope["run"] == want["run"] and summary.envelope["after"] == want["after"]
+    fired = [name for name, c in want["run"].items() if c["count"]]
+    assert fired  # the random initial errors ask for body rates beyond the bound at t = 0
+    warned = {txt.split("(")[1].split()[0]: (k, lvl) for k, lvl, txt in rrd.texts
+              if txt.startswith("envelope: UAV")}  # fmt: skip
+    assert set(warned) == set(fired)
+    for name in fired:
+        assert warned[name][1] == "WARN"  # the text log level of log_event("warn")
+        assert warned[name][0] == round(want["run"][name]["first_t"] / sc.dt)
+    assert any(txt == envelope_summary_line(want) for _, _, txt in rrd.texts)
 
 
 def test_a_wrong_value_is_caught(replayed):
