@@ -19,7 +19,6 @@ import numpy as np
 from platoon.model.airframe import AeroCoefficients, Airframe, aero_force
 from platoon.model.so3 import lie_euler
 from platoon.model.states import AirframeCommand, AirframeMeasurement, AirframeState
-from scipy.optimize import brentq
 
 
 def relative_wind(state: AirframeState, v_w: np.ndarray) -> np.ndarray:
@@ -140,6 +139,8 @@ def level_trim(speed: float, airframe: Airframe, aero: AeroCoefficients) -> tupl
 
     def lift_residual(alpha: float) -> float:
         return float(aero_force(v_of(alpha), aero, airframe)[0, 2] + m_g * np.cos(alpha))
+
+    from scipy.optimize import brentq  # noqa: PLC0415 (scipy.optimize: a second of every role's start)
 
     alpha = brentq(lift_residual, -np.pi / 4, np.pi / 4, xtol=1e-15, rtol=1e-15)
     f_t = trim_thrust_x_balance(v_of(alpha)[0], airframe, aero) + m_g * np.sin(alpha)

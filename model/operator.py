@@ -24,11 +24,13 @@ import csv
 import math
 import os
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 from platoon.model.scenario import OperatorConfig, Segment
-from scipy.interpolate import CubicHermiteSpline, CubicSpline
+
+if TYPE_CHECKING:  # scipy.interpolate is imported where a trace is read: not every role's start
+    from scipy.interpolate import CubicSpline
 
 TRACE_HEADER = ("t", "u1", "u2", "u3")
 # A trace may also carry the derivative of u_user at each sample (what the operator station
@@ -68,6 +70,8 @@ class TraceOperator:
         u.setflags(write=False)
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "u", u)
+        from scipy.interpolate import CubicHermiteSpline, CubicSpline  # noqa: PLC0415 (above)
+
         if self.u_dot is None:
             spline = CubicSpline(t, u, axis=0, bc_type="clamped")
         else:

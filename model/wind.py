@@ -44,7 +44,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
 
 N_STATES = 5  # u: 1, v: 2, w: 2
 
@@ -107,6 +106,8 @@ class WindModel:
         M = np.zeros((N_STATES + 3, N_STATES + 3))
         M[:N_STATES, :N_STATES] = A
         M[:N_STATES, N_STATES:] = B
+        import scipy.linalg  # noqa: PLC0415 (only a turbulent wind needs it; not every role's start)
+
         E = scipy.linalg.expm(M * self.dt)
         for name, val in (
             ("A", A),
