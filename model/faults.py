@@ -71,7 +71,7 @@ class ProcessFault:
     kind: str  # "kill" | "freeze" | "slow"
     target: str  # "agent/<j>" | "leader"
     at: float  # [s] of simulation time
-    duration: float = 0.0  # freeze / slow: for how long [s]
+    duration: float = 0.0  # freeze / slow: for how long; kill: restarted no sooner [s, simulated]
     slow_ms: float = 0.0  # slow: extra compute time per tick [ms]
 
 

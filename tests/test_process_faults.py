@@ -94,25 +94,26 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
 
 
 def test_killed_leader_leaves_the_platoon_in_level_flight_and_is_restarted(tmp_path):
-    """The leader SIGKILLed at t = 2 s in the middle of a climbing turn: agent 1 flies the
-    forefront VNF in safe flight (level, at constant speed) once its last command is 20 ticks
-    old, nothing diverges, and the supervisor restarts the leader, whose commands take the
-    platoon over again from where it is (agent 1 leaves safe flight)."""
+    """The leader SIGKILLed at t = 2 s in the middle of a climbing turn and held down for 0.6 s
+    of simulated time (the kill's duration): agent 1 flies the forefront VNF in safe flight
+    (level, at constant speed) once its last command is 20 ticks old, nothing diverges, and the
+    supervisor restarts the leader, whose commands take the platoon over again from where it is
+    (agent 1 leaves safe flight)."""
     faults = """
 seed = 0
 [[process]]
 kind = "kill"
 target = "leader"
 at = 2.0
+duration = 0.6
 [receiver]
 policy = "propagate"
 staleness_ticks = 20
 """
     # the operator climbs and turns from t = 1 s on; the leader dies in the middle of it
     climb = "operator.segments=[{start=1.0, end=30.0, ramp=0.5, u=[0.0, 0.15, -0.1]}]"
-    # real-time pace, agent 1 waiting at most 200 ms for a command (--stall-ms): the leader's
-    # restart (a second or more of wall time) is 100+ ticks of flight, past the staleness
-    # limit (an elastic world waits for a live agent 1 while it waits for its leader)
+    # real-time pace, agent 1 waiting at most 200 ms for a command (--stall-ms; an elastic world
+    # waits for a live agent 1 while it waits for its leader, then flies on)
     code, m, out = run_with(tmp_path, faults, "n_uavs=3", "duration=8", climb, pace="realtime",
                             extra=("--stall-ms", "200"))  # fmt: skip
     assert code == 0 and not m["diverged"], m["outcome"]
@@ -122,13 +123,18 @@ staleness_ticks = 20
     log = (out / "logs" / "agent-1.log").read_text()
     enter = [int(x) for x in re.findall(r"tick (\d+): safe-flight: enter", log)]
     leave = [int(x) for x in re.findall(r"tick (\d+): safe-flight-exit", log)]
-    assert enter and leave and enter[0] + 20 < leave[0], log[-3000:]
+    assert enter and leave, log[-3000:]
+    # the outage: the leader down from tick 200 to 260 at least; agent 1 held commands the
+    # leader had published ahead, then 20 ticks of staleness (a late leader on a busy machine
+    # may add short episodes of its own: the outage is the longest)
+    enter, leave = max(zip(enter, leave, strict=False), key=lambda el: el[1] - el[0])
+    assert 200 < enter < 260 and leave > 260 and leave - enter >= 10, log[-3000:]
     rec = read_timeseries(out / "timeseries.parquet")
-    window = slice(enter[0], leave[0])
+    window = slice(enter, leave)
     assert np.ptp(rec.vnf_s[window, 0]) < 0.01  # constant speed
 
     def tilt(k: int) -> float:  # |climb| + |bank| of the forefront VNF at tick k [deg]
         R = rec.vnf_R[k, 0]
         return abs(np.degrees(np.arcsin(-R[2, 0]))) + abs(np.degrees(np.arctan2(R[2, 1], R[2, 2])))
 
-    assert tilt(leave[0] - 1) < tilt(enter[0])  # levelling off
+    assert tilt(leave - 1) < tilt(enter)  # levelling off

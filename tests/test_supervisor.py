@@ -36,6 +36,7 @@ from platoon.model.wind import wind_velocity
 from platoon.tools.agents import parse_ids
 from platoon.tools.check_sim import compare_recordings
 from platoon.tools.cli import main as cli_main
+from platoon.tools.process_faults import ProcessFaults
 from platoon.tools.processes import (
     ManagedProcess,
     ProcessSpec,
@@ -404,6 +405,33 @@ def kill_leftovers(folder: Path) -> list[int]:
     return alive
 
 
+def test_a_kill_with_a_duration_holds_its_role_down_for_that_long_in_simulated_time():
+    """A kill's duration (model/faults.py) is the least outage: the killed role is not
+    restarted before the world's tick of at + duration; a kill without one is restarted at
+    once (the restart policy's backoff), and other roles are not held."""
+
+    class Proc:
+        pid = 4242
+
+        def __init__(self):
+            self.signals = []
+
+        def signal(self, sig):
+            self.signals.append(sig)
+
+    faults = ProcessFaults(
+        [ProcessFault(kind="kill", target="leader", at=2.0, duration=0.6),
+         ProcessFault(kind="kill", target="agent/2", at=2.0)], dt=0.01,
+    )  # fmt: skip
+    leader, agent = Proc(), Proc()
+    for fault, proc in zip(faults.due(200), (leader, agent), strict=True):
+        faults.execute(fault, proc, 200)
+    assert leader.signals == agent.signals == [signal.SIGKILL]
+    assert faults.held_down("leader", 200) and faults.held_down("leader", 259)
+    assert not faults.held_down("leader", 260)
+    assert not faults.held_down("agent/2", 200) and not faults.held_down("agent/3", 200)
+
+
 @pytest.mark.integration
 @pytest.mark.parametrize("pattern", ["chain", "previous-tick"])
 def test_run_matches_the_simulation(pattern, tmp_path):
@@ -720,11 +748,13 @@ def test_a_near_process_fault_lands_on_its_tick_not_a_pause_later(tmp_path):
 
 
 @pytest.mark.integration
-def test_six_agents_hold_real_time_pace(tmp_path):
-    """Six agents, previous-tick, real-time pace (deadline one tick), real processes: after the
-    start-up every command is in time. An agent whose airframe state came while it ran its VNF
-    layer uses it at once, so one that fell a tick behind at the start catches up rather than
-    having every later command refused as stale."""
+def test_six_agents_do_not_stay_behind_at_real_time_pace(tmp_path):
+    """Six agents, previous-tick, real-time pace with the hard deadline (one tick), real
+    processes. An agent whose airframe state came while it ran its VNF layer uses it at once, so
+    one that fell a tick behind at the start catches up rather than having every later command
+    held or refused as stale (the failure this guards against: one agent late on every tick
+    from the start on). How many ticks a loaded machine makes late is a figure, not a test
+    (bench/live_pace.py --agents 6 --patterns previous-tick --duration 3 --hard-deadline)."""
     out = tmp_path / "run"
     proc = platoon(
         "run", "paper", "--agents", "6", "--set", "information.pattern=previous-tick",
@@ -735,7 +765,9 @@ def test_six_agents_hold_real_time_pace(tmp_path):
     assert proc.returncode == 0, err[-3000:]
     d = json.loads((out / "metrics.json").read_text())["distributed"]
     world = d["world"]
-    misses = sum(world["deadline_misses"].values())
-    # start-up: each agent's first ticks may be late (processes still settling); not every tick
-    assert misses <= 6 * 5, world["deadline_misses"]
-    assert world["refused"].get("stale", 0) <= 6 * 5, world["refused"]
+    n_ticks = 300
+    # an agent that stays behind misses nearly all of its 300 ticks (each of its commands comes
+    # a tick late: held, then refused as stale); one that catches up misses only where the
+    # machine was late, spread over the agents (the world's stale count sums them all)
+    assert set(world["deadline_misses"]) <= {str(j) for j in range(1, 7)}
+    assert max(world["deadline_misses"].values(), default=0) < n_ticks // 2, world

@@ -1,7 +1,9 @@
 """The process faults of a faults file (model/faults.py ProcessFault), executed by ``platoon run``
-at the world's tick: ``kill`` (SIGKILL; a killed agent is restarted with ``--rejoin``, a killed
-leader stays down), ``freeze`` (SIGSTOP, SIGCONT after the fault's duration) and ``slow``
-(stopped for slow_ms of every 50 ms for the duration: the process misses deadlines)."""
+at the world's tick: ``kill`` (SIGKILL; the killed role, agent or leader, is restarted with
+``--rejoin``, no sooner than the fault's duration in simulated time after the kill: an outage of
+a known length whatever the machine's speed), ``freeze`` (SIGSTOP, SIGCONT after the fault's
+duration) and ``slow`` (stopped for slow_ms of every 50 ms for the duration: the process misses
+deadlines)."""
 
 from __future__ import annotations
 
@@ -22,14 +24,21 @@ SLOW_MAX_MS = 45.0  # at most this much of a cycle stopped
 
 
 class ProcessFaults:
-    """The faults still to execute, those executed (``log``, for metrics.json) and the roles a
-    fault took down for good (``no_restart``)."""
+    """The faults still to execute, those executed (``log``, for metrics.json), the roles a
+    fault took down for good (``no_restart``) and the roles a kill holds down until a world
+    tick (``down_until``)."""
 
     def __init__(self, faults: Sequence[ProcessFault], dt: float) -> None:
         self.pending = list(faults)
         self.dt = dt
         self.log: list[dict[str, Any]] = []
         self.no_restart: set[str] = set()
+        self.down_until: dict[str, int] = {}
+
+    def held_down(self, role: str, tick: int) -> bool:
+        """True while a kill's duration keeps ``role`` from being restarted (the world at
+        ``tick``)."""
+        return tick < self.down_until.get(role, -1)
 
     def near(self, tick: int, within_s: float) -> bool:
         """True if a pending fault is due within ``within_s`` simulated seconds of ``tick``."""
@@ -52,6 +61,8 @@ class ProcessFaults:
         )  # fmt: skip
         log.info("fault: %s %s at t = %.2f s", fault.kind, fault.target, t)
         if fault.kind == "kill":
+            if fault.duration > 0:
+                self.down_until[fault.target] = tick + round(fault.duration / self.dt)
             proc.signal(signal.SIGKILL)
         elif fault.kind == "freeze":
             proc.signal(signal.SIGSTOP)

@@ -542,7 +542,8 @@ class Supervisor:
                     self._agent_ends(p, diverged=True)
                 elif not restarter.exited(p, code) and p.gave_up and p in self.agents:
                     self._agent_ends(p, diverged=False)
-        restarter.due(restartable)
+        held = self.process_faults.held_down
+        restarter.due([p for p in restartable if not held(p.role, self.last_tick)])
         self.spares.refill(self.agents)
 
     def _agent_ends(self, proc: ManagedProcess, *, diverged: bool) -> None:
