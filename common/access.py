@@ -10,8 +10,9 @@ one run can touch another run's keys on a router the runs share:
                                                                              gets on vnf/<j>, pred
     world       uav/*/state, world/tick, events   uav/*/cmd, world/end       token; alive/** watch
     leader      leader/cmd, events                world/tick, vnf/*,         token; alive/** watch
-                                                  uav/*/state
-    recorder    events, cache replies             platoon/<run>/**           queryable on the run
+                                                  uav/*/state, events
+    recorder    events, recorder/verdict,         platoon/<run>/**           queryable on the run
+                cache replies
     monitor     events                            platoon/<run>/**           token; alive/** watch
     supervisor  events, world/end                 platoon/<run>/**           token; alive/** watch
                                                   (the recorder's replay)
@@ -72,6 +73,12 @@ def end_key(run: str) -> str:
     return f"{keys.run_prefix(run)}/world/end"
 
 
+def verdict_key(run: str) -> str:
+    """``platoon/<run>/recorder/verdict`` (common.roles.recorder_verdict_key, restated): the
+    recorder's judgement of a tick beyond the limit, recorder -> supervisor."""
+    return f"{keys.run_prefix(run)}/recorder/verdict"
+
+
 def agent_grant(run: str, j: int) -> Grant:
     pred = predecessor_key(run, j)
     return Grant(
@@ -102,7 +109,8 @@ def role_grant(run: str, role: str) -> Grant:
             user=user,
             run_keys=keys.everything(run),
             puts=(keys.leader_cmd(run), ev, end_key(run)),
-            subscribes=(tick_key(run), keys.all_vnfs(run), keys.all_uav_states(run)),
+            # events: the world's pace reports, for the operator station's status line
+            subscribes=(tick_key(run), keys.all_vnfs(run), keys.all_uav_states(run), ev),
             tokens=(alive,),
             watches=watch,
         )
@@ -110,7 +118,7 @@ def role_grant(run: str, role: str) -> Grant:
         return Grant(
             user=user,
             run_keys=keys.everything(run),
-            puts=(ev,),
+            puts=(ev, verdict_key(run)),
             subscribes=(keys.everything(run),),
             tokens=(alive,),
             watches=watch,

@@ -7,6 +7,10 @@ Keys used besides common/keys.py:
     platoon/<run>/world/tick   TickMsg   world -> leader (and any observer): tick k has started
     platoon/<run>/world/end    EventMsg  leader or supervisor -> world: end the run at the
                                          current tick (kind ``end-request``; its detail says why)
+    platoon/<run>/recorder/verdict
+                               EventMsg  recorder -> supervisor: a tick's |h| or |e| is beyond
+                                         the limit (kind ``limit``; detail JSON: tick, uav,
+                                         quantity, value), judged as the tick is recorded
 
 The outcomes of a run and their exit statuses (``platoon sim`` and ``platoon run``; named in
 both --help texts):
@@ -68,3 +72,9 @@ def world_end_key(run: str) -> str:
     """``platoon/<run>/world/end``: EventMsg(kind="end-request"), leader or supervisor ->
     world: end the run at the current tick."""
     return f"{keys.run_prefix(run)}/world/end"
+
+
+def recorder_verdict_key(run: str) -> str:
+    """``platoon/<run>/recorder/verdict``: EventMsg(kind="limit"), recorder -> supervisor: the
+    run has passed the divergence limit at a tick (only the recorder may put it)."""
+    return f"{keys.run_prefix(run)}/recorder/verdict"

@@ -57,7 +57,6 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -86,10 +85,11 @@ from platoon.leader.station import (
     LiveState,
     StationParams,
     Status,
+    WorldPace,
     format_status,
     platoon_errors,
-    real_time_factor,
     station_tick,
+    world_pace,
 )
 from platoon.leader.stick import StickFilter
 from platoon.model.operator import Operator, TraceWriter, operator_from_config
@@ -101,7 +101,6 @@ log = logging.getLogger("platoon.leader")
 SCRIPT, KEYBOARD, GAMEPAD = "script", "keyboard", "gamepad"
 OPERATORS = (SCRIPT, KEYBOARD, GAMEPAD)
 LIVE = (KEYBOARD, GAMEPAD)
-RTF_WINDOW_S = 2.0  # [s] of wall time the real-time factor is measured over
 
 
 def leader_message(op: Operator, tick: int, dt: float) -> LeaderCmdMsg:
@@ -396,8 +395,9 @@ class _LeaderVnf:
 
 class _StatusLine:
     """The status line on the operator's device, refreshed every status_period_s of wall time:
-    the station's state, the worst |h| and |e| (the watch), the real-time factor over the last
-    RTF_WINDOW_S and the health of the links (liveliness tokens, refusals)."""
+    the station's state, the worst |h| and |e| (the watch), the world's achieved real-time
+    factor and lag (its ``pace`` events, station.world_pace) and the health of the links
+    (liveliness tokens, refusals)."""
 
     def __init__(self, bus: Bus, config: LeaderConfig, source: InputSource) -> None:
         run, n = config.run, config.scenario.n_uavs
@@ -409,13 +409,17 @@ class _StatusLine:
         self.agent_keys = {keys.alive(run, keys.agent_role(j)) for j in range(1, n + 1)}
         self.world_key = keys.alive(run, "world")
         self.alive: set[str] = set()
-        self.rates: deque[tuple[float, int]] = deque()  # (wall time, tick) of answered ticks
+        self.events_sub = bus.subscribe(keys.events(run))
+        self.pace: WorldPace | None = None  # the world's latest pace report
         self.next_at = 0.0
 
-    def answered(self, now: float, k: int) -> None:
-        self.rates.append((now, k))
-        while self.rates and self.rates[0][0] < now - RTF_WINDOW_S:
-            self.rates.popleft()
+    def _take_pace(self) -> None:
+        for s in self.events_sub.drain():
+            try:
+                ev = decode(s.payload, EventMsg)
+            except DecodeError:
+                continue
+            self.pace = world_pace(ev, self.pace)
 
     def refresh(self, now: float, state: LiveState, refused: int) -> None:
         if now >= self.next_at:
@@ -429,6 +433,8 @@ class _StatusLine:
         if self.watch is not None:
             self.watch.update()
             h_max, e_max = platoon_errors(self.watch.vnfs, self.watch.states, self.offsets)
+        self._take_pace()
+        pace = self.pace
         dt, view, k = self.config.scenario.dt, state.view, state.last_k
         health = LinkHealth(
             ticks_skipped=state.skipped,
@@ -444,7 +450,8 @@ class _StatusLine:
             view=view,
             h_max=h_max,
             e_max=e_max,
-            rtf=real_time_factor(self.rates, dt),
+            rtf=None if pace is None else pace.rtf,
+            lag_s=None if pace is None else pace.lag_s,
             link=health,
             active=state.active,
             enabled=self.config.assists.enabled,
@@ -529,7 +536,6 @@ def _fly(
             break
         result.assist_events += _assist_events(io.out, state.active, answered, dt)
         state = answered
-        io.status.answered(now, k)
         io.status.refresh(now, state, io.out.refusals.total)
         if quit_ or k == n_ticks:
             result.quit, result.completed = quit_, not quit_

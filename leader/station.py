@@ -14,6 +14,7 @@ One tick k of the station (lockstep with the world's TickMsg(k)):
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -99,6 +100,42 @@ def real_time_factor(rates: Sequence[tuple[float, int]], dt: float) -> float | N
     if len(rates) < 2 or rates[-1][0] <= rates[0][0]:
         return None
     return (rates[-1][1] - rates[0][1]) * dt / (rates[-1][0] - rates[0][0])
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldPace:
+    """The world's own measure of its pace (world/main.PaceKeeper, EventMsg kind ``pace``,
+    detail JSON ``{"rtf", "lag_s", "tick"}``): what the status line shows, not the station's
+    view of it (the station answers ticks ahead of the world at pace max, and stops counting
+    once it is gone)."""
+
+    tick: int  # the world's tick of the report
+    rtf: float | None  # achieved real-time factor over the last report interval
+    lag_s: float | None  # how far the simulated clock is behind the wall clock [s]
+
+
+def world_pace(ev: object, current: WorldPace | None) -> WorldPace | None:
+    """``current`` updated by one decoded EventMsg ``ev``: a ``pace`` event of the world with a
+    well-formed detail, newer than ``current``, replaces it; anything else leaves it."""
+    if getattr(ev, "kind", None) != "pace" or getattr(ev, "source", None) != "world":
+        return current
+    try:
+        doc = json.loads(ev.detail)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        return current
+    if not isinstance(doc, dict):
+        return current
+
+    def num(x: object) -> float | None:
+        ok = isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+        return float(x) if ok else None  # type: ignore[arg-type]
+
+    tick = doc.get("tick", getattr(ev, "tick", None))
+    if not isinstance(tick, int) or isinstance(tick, bool):
+        return current
+    if current is not None and tick < current.tick:
+        return current  # an older report, late
+    return WorldPace(tick=tick, rtf=num(doc.get("rtf")), lag_s=num(doc.get("lag_s")))
 
 
 def platoon_errors(

@@ -46,9 +46,11 @@ def test_roles_grants():
     leader = access.role_grant(RUN, "leader")
     assert set(leader.puts) == {f"{p}/leader/cmd", f"{p}/events", f"{p}/world/end"}
     assert set(access.role_grant(RUN, "supervisor").puts) == {f"{p}/events", f"{p}/world/end"}
-    for name in ("recorder", "monitor"):
+    assert f"{p}/events" in leader.subscribes  # the world's pace, for the status line
+    for name, puts in (("recorder", (f"{p}/events", f"{p}/recorder/verdict")),
+                       ("monitor", (f"{p}/events",))):  # fmt: skip
         g = access.role_grant(RUN, name)
-        assert g.puts == (f"{p}/events",) and g.subscribes == (f"{p}/**",)
+        assert g.puts == puts and g.subscribes == (f"{p}/**",)
     assert access.role_grant(RUN, "recorder").queryables == (f"{p}/**",)
     assert access.role_grant(RUN, "monitor").queryables == ()
     with pytest.raises(ValueError):

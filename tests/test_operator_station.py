@@ -7,6 +7,7 @@ roles over real Zenoh."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 import os
 import shutil
@@ -83,6 +84,7 @@ from platoon.leader.station import (
     real_time_factor,
     reported_assists,
     station_tick,
+    world_pace,
 )
 from platoon.leader.stick import StickFilter, StickState, stick_bounds, stick_rest, stick_step
 from platoon.model.forefront import leader_update
@@ -522,6 +524,46 @@ def test_status_line_and_platoon_errors():
     )
     assert h == pytest.approx(0.5) and e == pytest.approx(0.2)
     assert platoon_errors({1: vnf(1, 5, [0, 0, 0]), 2: vnf(2, 6, [0, 0, 0])}, {}, l) == (None, None)
+
+
+def test_the_status_line_shows_the_worlds_pace_not_the_stations():
+    """The status line's real-time factor and lag are the world's (its ``pace`` events), not
+    the rate at which the station answers ticks: a station that answers 100 ticks in a wall
+    second would say 1.00x; the world says it flew 0.84x and is 1.5 s behind."""
+    from platoon.leader.main import _StatusLine  # noqa: PLC0415 (the shell under test)
+
+    def pace(tick, rtf, lag, source="world"):
+        detail = json.dumps({"rtf": rtf, "tick": tick, "lag_s": lag})
+        return wire.EventMsg(tick=tick, t=tick * 0.01, source=source, kind="pace", detail=detail)
+
+    # the pure part: newest world report wins; others, older or malformed ones leave it
+    p = world_pace(pace(100, 0.84, 1.5), None)
+    assert (p.tick, p.rtf, p.lag_s) == (100, 0.84, 1.5)
+    assert world_pace(pace(50, 2.0, 0.0), p) is p
+    assert world_pace(pace(200, 2.0, 0.0, source="agent/1"), p) is p
+    bad = wire.EventMsg(tick=300, t=3.0, source="world", kind="pace", detail="{not json")
+    assert world_pace(bad, p) is p
+    at_max = world_pace(pace(300, 3.2, None), p)
+    assert (at_max.rtf, at_max.lag_s) == (3.2, None)
+    # the shell: the line on the device, from a world's event on the bus
+    hub = InMemoryHub()
+    sc = station_scenario(2.0)
+    source = ScriptedKeys({}, KeyMap())
+    config = LeaderConfig(scenario=sc, run=RUN, operator=KEYBOARD, status_period_s=0.0)
+    with hub.bus("leader") as bus, hub.bus("world") as world:
+        line = _StatusLine(bus, config, source)
+        state = station_tick(
+            LiveState(), 0, np.zeros(3), StationParams(dt=sc.dt, scale=sc.operator.scale)
+        )
+        for k in range(1, 101):  # the station answers 100 ticks at once: its own rate is high
+            state = station_tick(
+                state, k, np.zeros(3), StationParams(dt=sc.dt, scale=sc.operator.scale)
+            )
+        line.show(state, 0)
+        assert "-x" in source.lines[-1], source.lines[-1]  # no report yet: not known
+        world.publisher(keys.events(RUN)).put(wire.encode(pace(100, 0.84, 1.5)))
+        line.show(state, 0)
+    assert "0.84x lag 1.50 s" in source.lines[-1], source.lines[-1]
 
 
 # ---------------------------------------------------------------------------------------------

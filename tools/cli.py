@@ -12,32 +12,13 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
-from platoon.common.command_line import faults_for, pace_arg
 from platoon.common.roles import EXIT_STATUS_HELP, OUTCOME_EXIT
-from platoon.leader.__main__ import operator_arg, trace_overrides
-from platoon.model.delay_compensation import information_warning
-from platoon.model.envelope import summary_line as envelope_summary_line
-from platoon.model.faults import NO_FAULTS
-from platoon.model.scenario import ScenarioError, load_scenario, shipped_scenarios
-from platoon.tools.agents import add_agents_arguments, cmd_agents
-from platoon.tools.check_folder import add_check_arguments, cmd_check
-from platoon.tools.metrics import outcome_reason
-from platoon.tools.run_cli import add_run_arguments, cmd_run, fmt
-from platoon.tools.runfolder import (
-    RunFolderError,
-    prepare_out,
-    refresh_marker,
-    require_complete,
-    update_json,
-    write_run_folder,
-)
-from platoon.tools.simulation import run
-from platoon.tools.sizing import SizeError, check_inputs, check_sim_size
-from platoon.tools.supervisor import default_out
-from platoon.tools.sweep import build_parser as sweep_parser
-from platoon.tools.sweep import cmd_sweep
-from tqdm import tqdm
+
+# The command line imports light: numba, numpy, scipy, matplotlib, pyarrow and zenoh come with
+# the subcommand that needs them (imported in its function, each marked noqa: PLC0415), so
+# that ``platoon --help`` and a refusal (tools/sizing.py) come back at once.
 
 log = logging.getLogger("platoon")
 
@@ -48,6 +29,15 @@ def _is_live(args: argparse.Namespace) -> bool:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    # the run model and its inputs (numpy, numba, scipy), the run folder (pyarrow): this command's
+    from platoon.common.command_line import faults_for  # noqa: PLC0415
+    from platoon.leader.__main__ import trace_overrides  # noqa: PLC0415
+    from platoon.model.delay_compensation import information_warning  # noqa: PLC0415
+    from platoon.model.scenario import ScenarioError, load_scenario  # noqa: PLC0415
+    from platoon.tools.runfolder import RunFolderError, prepare_out, require_complete  # noqa: PLC0415
+    from platoon.tools.sizing import SizeError, check_inputs, check_sim_size  # noqa: PLC0415
+    from platoon.tools.supervisor import default_out  # noqa: PLC0415
+
     kind, trace = args.operator
     overrides = tuple(args.set or ())
     if trace:
@@ -85,6 +75,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from platoon.tools.live_cli import cmd_live  # noqa: PLC0415 (the live driver's devices)
 
         return cmd_live(args, scenario, faults, faults_path, out, write_outputs)
+    from platoon.model.faults import NO_FAULTS  # noqa: PLC0415 (numpy)
+    from platoon.tools.simulation import run  # noqa: PLC0415 (numba)
+    from tqdm import tqdm  # noqa: PLC0415
+
     n_ticks = scenario.n_ticks
     with tqdm(
         total=n_ticks + 1,
@@ -115,6 +109,11 @@ def write_outputs(
 ) -> dict:
     """The run folder of a finished ``platoon sim`` (``live``: the live run's figures, in
     metrics.json as ``live``), and its summary on stdout; returns the metrics."""
+    from platoon.model.envelope import summary_line as envelope_summary_line  # noqa: PLC0415
+    from platoon.tools.metrics import outcome_reason  # noqa: PLC0415 (numpy)
+    from platoon.tools.run_cli import fmt  # noqa: PLC0415
+    from platoon.tools.runfolder import refresh_marker, update_json, write_run_folder  # noqa: PLC0415
+
     metrics = write_run_folder(
         out,
         scenario,
@@ -172,6 +171,8 @@ def _warn(text: str) -> None:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
+    from platoon.model.scenario import load_scenario, shipped_scenarios  # noqa: PLC0415
+
     for name in shipped_scenarios():
         sc = load_scenario(name)
         print(f"{name:10s} {sc.n_uavs:4d} UAVs  {sc.duration:5.0f} s  {sc.description}")
@@ -182,7 +183,7 @@ def _add_sim(sub) -> None:
     """The ``platoon sim`` command."""
     s = sub.add_parser(
         "sim",
-        help="run a scenario in one process and write a run folder",
+        help=HELP["sim"],
         description="Run SCENARIO (a shipped name such as 'paper', or a path to a TOML file) in "
         "one process. Writes the resolved config, the time series (Parquet), metrics.json, the "
         "initial state and PNG plots to the run folder.",
@@ -235,7 +236,7 @@ def _add_sim(sub) -> None:
     )
     live.add_argument(
         "--pace",
-        type=pace_arg,
+        type=_pace_arg,
         default=None,
         metavar="max|realtime|Nx",
         help="fly paced: realtime, or N times real time (default: max, not live; realtime with "
@@ -243,7 +244,7 @@ def _add_sim(sub) -> None:
     )
     live.add_argument(
         "--operator",
-        type=operator_arg,
+        type=_operator_arg,
         default=("script", None),
         metavar="KIND",
         help="script (the scenario's mission), trace:FILE (a recorded trace), keyboard or "
@@ -266,17 +267,26 @@ def _add_sim(sub) -> None:
     s.set_defaults(func=cmd_sim)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="platoon",
-        description="Teleoperated platooning of fixed-wing UAVs (Lee & Lee), simulated.",
-    )
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    _add_sim(sub)
+def _pace_arg(text: str):
+    """common.command_line.pace_arg, imported when an argument is parsed."""
+    from platoon.common.command_line import pace_arg  # noqa: PLC0415 (the run model: numba)
+
+    return pace_arg(text)
+
+
+def _operator_arg(text: str):
+    """leader.__main__.operator_arg, imported when an argument is parsed."""
+    from platoon.leader.__main__ import operator_arg  # noqa: PLC0415 (the station: numba)
+
+    return operator_arg(text)
+
+
+def _add_run(sub) -> None:
+    from platoon.tools.run_cli import add_run_arguments  # noqa: PLC0415 (light: its checks only)
+
     r = sub.add_parser(
         "run",
-        help="run a scenario distributed (one process per UAV over Zenoh), write a run folder",
+        help=HELP["run"],
         description="Run SCENARIO as OS processes talking over Zenoh: an embedded router (unless "
         "--connect), the recorder, the world, the leader and one agent per UAV. Writes the same "
         "run folder as 'platoon sim', plus processes.json and logs/. Ctrl-C or SIGTERM stops "
@@ -284,11 +294,21 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXIT_STATUS_HELP,
     )
     add_run_arguments(r)
-    r.set_defaults(func=cmd_run)
+    r.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from platoon.tools.run_cli import cmd_run  # noqa: PLC0415
+
+    return cmd_run(args)
+
+
+def _add_agents(sub) -> None:
+    from platoon.tools.agents import add_agents_arguments, cmd_agents  # noqa: PLC0415 (zenoh)
 
     a = sub.add_parser(
         "agents",
-        help="run a range of agents on this host (multi-host deployments)",
+        help=HELP["agents"],
         description="Launch agents --ids A-B (e.g. 1-12, or 1,3,5-7) of run RUN as processes on "
         "this host, connected to the router ENDPOINT, and supervise them (restart on failure "
         "with --rejoin). Prints READY once every agent is ready; exits when they have all left.",
@@ -296,21 +316,30 @@ def build_parser() -> argparse.ArgumentParser:
     add_agents_arguments(a)
     a.set_defaults(func=cmd_agents)
 
+
+def _add_sweep(sub) -> None:
+    from platoon.tools.sweep import build_parser as sweep_parser  # noqa: PLC0415 (matplotlib)
+    from platoon.tools.sweep import cmd_sweep  # noqa: PLC0415
+
     template = sweep_parser()
     w = sub.add_parser(
         "sweep",
         parents=[template],
         add_help=False,
-        help="run a grid of fault/parameter combinations in parallel: table and heatmaps",
+        help=HELP["sweep"],
         description=template.description,
         epilog=template.epilog,
         formatter_class=template.formatter_class,
     )
     w.set_defaults(func=cmd_sweep)
 
+
+def _add_check(sub) -> None:
+    from platoon.tools.check_folder import add_check_arguments, cmd_check  # noqa: PLC0415 (pyarrow)
+
     c = sub.add_parser(
         "check",
-        help="is a run folder (or its .parquet, .rrd, .npz) whole and readable?",
+        help=HELP["check"],
         description="Check run folders or files: the completion marker and the files it lists "
         "(size and SHA-256), the time series, the initial state, the Rerun recordings. One line "
         "per problem; exit status 2 if there is any.",
@@ -318,13 +347,63 @@ def build_parser() -> argparse.ArgumentParser:
     add_check_arguments(c)
     c.set_defaults(func=cmd_check)
 
-    sc = sub.add_parser("scenarios", help="list the shipped scenarios")
+
+def _add_scenarios(sub) -> None:
+    sc = sub.add_parser("scenarios", help=HELP["scenarios"])
     sc.set_defaults(func=cmd_scenarios)
+
+
+HELP = {
+    "sim": "run a scenario in one process and write a run folder",
+    "run": "run a scenario distributed (one process per UAV over Zenoh), write a run folder",
+    "agents": "run a range of agents on this host (multi-host deployments)",
+    "sweep": "run a grid of fault/parameter combinations in parallel: table and heatmaps",
+    "check": "is a run folder (or its .parquet, .rrd, .npz) whole and readable?",
+    "scenarios": "list the shipped scenarios",
+}
+COMMANDS: dict[str, Any] = {
+    "sim": _add_sim,
+    "run": _add_run,
+    "agents": _add_agents,
+    "sweep": _add_sweep,
+    "check": _add_check,
+    "scenarios": _add_scenarios,
+}
+ALL = frozenset(COMMANDS)
+
+
+def build_parser(full: frozenset[str] | set[str] = ALL) -> argparse.ArgumentParser:
+    """The ``platoon`` parser. The commands in ``full`` get their options (importing what
+    they need, tools/sweep.py's matplotlib for one); the others only their line in
+    ``platoon --help`` (main builds the one command it is given)."""
+    p = argparse.ArgumentParser(
+        prog="platoon",
+        description="Teleoperated platooning of fixed-wing UAVs (Lee & Lee), simulated.",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, add in COMMANDS.items():
+        if name in full:
+            add(sub)
+        else:  # listed only: never parsed (main builds the command it is given in full)
+            sub.add_parser(name, help=HELP[name], add_help=False)
     return p
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The command of a ``platoon`` command line (its first word that names one), if any."""
+    for word in argv:
+        if word in COMMANDS:
+            return word
+        if not word.startswith("-"):
+            return None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = _command_of(argv)
+    args = build_parser(frozenset({command}) if command else frozenset()).parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",

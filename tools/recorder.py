@@ -75,6 +75,7 @@ from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
 from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
+from platoon.common.roles import recorder_verdict_key
 from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
@@ -84,6 +85,7 @@ from platoon.model.scenario import Scenario, ScenarioError, load_scenario
 from platoon.model.so3 import rotate, rotate_T
 from platoon.model.states import AirframeState, VnfRates, VnfState
 from platoon.model.vnf import step as vnf_step
+from platoon.tools.metrics import DIVERGENCE_LIMIT_M
 from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
 from platoon.tools.runfolder import FINISHED, SEGMENTS, mark_status, write_with
 
@@ -313,6 +315,53 @@ class TickAssembler:
         }
 
 
+class LimitWatch:
+    """|h| and |e| of every tick judged as the tick is recorded (tools/metrics.judge judges
+    the same after the run): h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j (5) and e_j = p_B - p_N from
+    the tick's VnfMsg and UavStateMsg. ``scan(a)`` moves over the ticks whose VNFs and UAV
+    states are all in (or, for one with a gap, once LATE_TICKS newer ticks have a UAV state:
+    its entries that came are judged) and returns the first (tick, UAV j, quantity, value)
+    beyond ``limit`` [m] (for h, j is the link j -> j+1), else None; a tick is judged once."""
+
+    LATE_TICKS = 200  # a tick still missing entries this many ticks on is judged as it is
+
+    def __init__(self, offsets: np.ndarray, limit: float) -> None:
+        self.l = np.asarray(offsets, dtype=float).reshape(-1, 3)  # l_j of (5)
+        self.limit = limit
+        self.next_tick = 0  # ticks < next_tick are judged
+
+    def scan(self, a: TickAssembler) -> tuple[int, int, str, float] | None:
+        k0, newest = self.next_tick, a.last_state_tick
+        if newest < k0:
+            return None
+        window = slice(k0, newest + 1)
+        whole = a.have[keys.VNF][window].all(axis=1) & a.have[keys.UAV_STATE][window].all(axis=1)
+        late = np.arange(k0, newest + 1) <= newest - self.LATE_TICKS
+        ready = whole | late
+        k1 = k0 + (int(np.argmin(ready)) if not ready.all() else ready.size)
+        if k1 == k0:
+            return None
+        self.next_tick = k1
+        x, uav = a.arrays[keys.VNF], a.arrays[keys.UAV_STATE]
+        p, R = x["p"][k0:k1], x["R"][k0:k1]
+        with np.errstate(invalid="ignore", over="ignore"):
+            found = []
+            if a.n > 1:
+                h = p[:, :-1] - p[:, 1:] - rotate(R[:, 1:], self.l)  # (5)
+                found.append(("h", np.linalg.norm(h, axis=-1)))
+            found.append(("e", np.linalg.norm(uav["p"][k0:k1] - p, axis=-1)))
+            first = None
+            for quantity, norm in found:
+                over = norm > self.limit  # a missing entry (NaN) is not judged
+                rows = np.flatnonzero(over.any(axis=1))
+                if rows.size:
+                    r = int(rows[0])
+                    i = int(np.argmax(np.where(over[r], norm[r], -np.inf)))
+                    hit = (k0 + r, i + 1, quantity, float(norm[r, i]))
+                    first = hit if first is None or hit[0] < first[0] else first
+        return first
+
+
 def percentile_ms(values_s: np.ndarray) -> dict[str, float | None]:
     """p50, p99, max and mean of latencies given in seconds, in milliseconds (None if empty)."""
     if values_s.size == 0:
@@ -508,6 +557,9 @@ class Recorder:
         self._replaying = False
         self.recovery = {"segments_loaded": 0, "ticks_loaded": 0, "replayed": 0, "restarts": 0}
         self._watermark_pub = None
+        self.limits = LimitWatch(sc.offsets, DIVERGENCE_LIMIT_M)  # judged at the tick
+        self.beyond: tuple[int, int, str, float] | None = None  # the first tick beyond it
+        self._verdict_pub = None
 
     # --- filing
     def _kind(self, key: str) -> tuple[str, int | None] | None:
@@ -652,6 +704,7 @@ class Recorder:
         sub = bus.subscribe(keys.everything(cfg.run))
         with contextlib.suppress(Exception):  # informative only (the replay's trim)
             self._watermark_pub = bus.publisher(keys.events(cfg.run))
+        self._verdict_pub = bus.publisher(recorder_verdict_key(cfg.run))
         if cfg.resume:
             self.resume()
         if on_ready is not None:
@@ -666,6 +719,7 @@ class Recorder:
                 self.decode_some(None)
                 if self.durable:
                     self._write_segments()
+                self._judge_ticks()
             if self.replay_pending:
                 self._take_replay(t0)
             if self.end_seen is not None and not self.replay_pending:
@@ -688,6 +742,27 @@ class Recorder:
             if s is not None:
                 self.take([s], time.time())
         return False
+
+    def _judge_ticks(self) -> None:
+        """|h| and |e| of the ticks recorded since the last call (LimitWatch); the first tick
+        beyond the limit is put on recorder/verdict, once: the supervisor ends the run there."""
+        if self.beyond is not None:
+            return
+        hit = self.limits.scan(self.assembler)
+        if hit is None:
+            return
+        self.beyond = hit
+        k, j, quantity, value = hit
+        detail = {"tick": k, "uav": j, "quantity": quantity, "value": value}
+        log.error("tick %d: |%s| = %.3g m > %g m (%s %d): beyond the limit", k, quantity, value,
+                  DIVERGENCE_LIMIT_M, "link" if quantity == "h" else "UAV", j)  # fmt: skip
+        ev = wire.EventMsg(tick=k, t=k * self.config.scenario.dt, source="recorder",
+                           kind="limit", detail=json.dumps(detail))  # fmt: skip
+        if self._verdict_pub is not None:
+            try:
+                self._verdict_pub.put(wire.encode(ev))
+            except Exception as exc:  # noqa: BLE001 (the folder still judges it after the run)
+                log.warning("cannot put the verdict: %s", exc)
 
     # --- durability (module docstring, "Durable recording")
     def _write_segments(self, *, final: bool = False) -> None:

@@ -8,20 +8,23 @@ import math
 import re
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from platoon.common.keys import check_run
 from platoon.common.roles import OUTCOME_TEXT
-from platoon.leader.__main__ import operator_arg, trace_overrides
-from platoon.model.delay_compensation import information_warning
-from platoon.model.envelope import summary_line as envelope_summary_line
-from platoon.model.scenario import ScenarioError, load_scenario
-from platoon.tools.processes import RestartPolicy
-from platoon.tools.sizing import check_inputs, check_run_size
-from platoon.tools.supervisor import RunConfig, Supervisor, run_supervised
+
+# Light at import (the options and their checks): the run model, the supervisor and zenoh are
+# imported where a run needs them (noqa: PLC0415), after its refusals (tools/cli.py)
+if TYPE_CHECKING:
+    from platoon.tools.supervisor import RunConfig, Supervisor
+
+DEFAULT_MAX_RESTARTS = 3  # tools/processes.RestartPolicy's (tests/test_supervisor.py checks)
 
 
 def summary_lines(code: int, sup: Supervisor) -> list[str]:
     """The final summary printed by ``platoon run``."""
+    from platoon.model.envelope import summary_line as envelope_summary_line  # noqa: PLC0415
+
     m = sup.result.get("metrics") or {}
     d = m.get("distributed") or {}
     lat = d.get("tick_latency_ms") or {}
@@ -29,7 +32,20 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
     if outcome.get("outcome") == "user":
         return [f"run folder: {sup.out}  (run {sup.run_id}): {OUTCOME_TEXT['user']}"]
     lines = [f"run folder: {sup.out}  (run {sup.run_id}): {sup.status}"]
-    if m:
+    if m.get("recorded") is False or not sup.config.record:  # --no-record
+        world = d.get("world") or sup.world_end or {}
+        lag = world.get("lag_s") or {}
+        behind = f" (lag p99 {fmt(lag.get('p99'))} s)" if lag else ""
+        lines.append(
+            "nothing recorded (--no-record): no time series, plots or h and e; the outcome is "
+            "the world's end and what the supervisor saw"
+        )
+        lines.append(
+            f"world ticks {world.get('ticks', 'n/a')}  real-time factor "
+            f"{fmt(world.get('real_time_factor'))}x{behind}  deadline misses "
+            f"{sup.deadline_misses}  restarts {sum(len(p.restarts) for p in sup.group.procs)}"
+        )
+    elif m:
         man, fin = m.get("manoeuvres") or {}, m.get("final") or {}
         world = d.get("world") or sup.world_end or {}
         lag = world.get("lag_s") or {}
@@ -79,6 +95,14 @@ def add_run_arguments(p) -> None:
         action="store_true",
         help="the recorder writes the run folder at the end only: no segments as the run goes, "
         "no replay for a restarted recorder (a crash of the recorder loses the run)",
+    )
+    p.add_argument(
+        "--no-record",
+        action="store_true",
+        help="no recorder: nothing recorded (no time series, metrics of h and e, or plots; the "
+        "monitor only with --web, for the live view), the memory and CPU of long or large "
+        "runs; the outcome and exit status are the world's end and what the supervisor sees "
+        "(lost or diverged agents, Ctrl-C), metrics.json says recorded false",
     )
     p.add_argument(
         "--no-size-check",
@@ -136,7 +160,12 @@ def add_run_arguments(p) -> None:
     )
     p.add_argument("--run-id", help="run id (default: <name>-<random>)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--max-restarts", type=int, default=RestartPolicy().max_restarts)
+    p.add_argument(
+        "--max-restarts",
+        type=int,
+        default=DEFAULT_MAX_RESTARTS,
+        help=f"restarts of a failed process before it is lost (default {DEFAULT_MAX_RESTARTS})",
+    )
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument(
@@ -162,6 +191,10 @@ def add_run_arguments(p) -> None:
 
 
 def config_from_args(args) -> RunConfig:
+    from platoon.leader.__main__ import operator_arg, trace_overrides  # noqa: PLC0415 (numba)
+    from platoon.tools.processes import RestartPolicy  # noqa: PLC0415
+    from platoon.tools.supervisor import RunConfig  # noqa: PLC0415 (zenoh)
+
     kind, trace = operator_arg(args.operator)  # argparse.ArgumentTypeError on a bad value
     live = kind in ("keyboard", "gamepad")
     overrides = tuple(args.set or ())
@@ -183,7 +216,8 @@ def config_from_args(args) -> RunConfig:
         restart=RestartPolicy(max_restarts=args.max_restarts),
         start_timeout_s=args.start_timeout,
         faults=args.faults,
-        monitor=not args.no_monitor,
+        monitor=not args.no_monitor and (args.web or not args.no_record),
+        record=not args.no_record,
         pin=not args.no_pin,
         web=args.web,
         operator=args.operator,
@@ -197,6 +231,11 @@ def config_from_args(args) -> RunConfig:
 
 def cmd_run(args) -> int:
     """``platoon run``."""
+    from platoon.model.delay_compensation import information_warning  # noqa: PLC0415
+    from platoon.model.scenario import ScenarioError, load_scenario  # noqa: PLC0415 (numpy)
+    from platoon.tools.sizing import check_inputs, check_run_size  # noqa: PLC0415
+    from platoon.tools.supervisor import run_supervised  # noqa: PLC0415 (zenoh, numba)
+
     if args.agents is not None and args.agents < 1:
         print("platoon run: --agents must be >= 1", file=sys.stderr)
         return 2
@@ -220,16 +259,18 @@ def cmd_run(args) -> int:
     try:
         if args.run_id:
             check_run(args.run_id)
-        config = config_from_args(args)
-        sets = [*config.overrides, *([f"n_uavs={config.agents}"] if config.agents else [])]
-        scenario = load_scenario(config.scenario, sets)
-        check_inputs(scenario)  # a bad trace or initial state: refused before anything starts
-        if not args.no_size_check:  # tools/sizing.py
+        agents = [f"n_uavs={args.agents}"] if args.agents else []
+        if not args.no_size_check:  # tools/sizing.py, first: a refusal comes back at once
+            # (the operator's trace changes neither the UAVs nor the ticks: not needed here)
             check_run_size(
-                scenario,
-                start_timeout_s=config.start_timeout_s,
-                check_against_sim=config.check_against_sim,
+                load_scenario(args.scenario, [*(args.set or ()), *agents]),
+                start_timeout_s=args.start_timeout,
+                check_against_sim=args.check_against_sim,
+                record=not args.no_record,
             )
+        config = config_from_args(args)
+        scenario = load_scenario(config.scenario, [*config.overrides, *agents])
+        check_inputs(scenario)  # a bad trace or initial state: refused before anything starts
         delay_warning = information_warning(scenario.information)  # model/delay_compensation.py
         if delay_warning:
             print(f"platoon run: {delay_warning}", file=sys.stderr)

@@ -105,16 +105,17 @@ def _fit_duration(per_s: float, fixed: float, limit: float, sc: Scenario) -> flo
     return max(0.0, (limit - fixed) / per_s) if per_s > 0 else math.inf
 
 
-def run_estimate(sc: Scenario, *, check_against_sim: bool = False) -> dict:
-    """The estimate of a distributed run of ``sc`` (module docstring)."""
+def run_estimate(sc: Scenario, *, check_against_sim: bool = False, record: bool = True) -> dict:
+    """The estimate of a distributed run of ``sc`` (module docstring; ``record`` False:
+    ``--no-record``, no recorder)."""
     n, ticks = sc.n_uavs, sc.n_ticks + 1
-    record = n * ticks * RECORDER_UAV_TICK_B
+    recorded = n * ticks * RECORDER_UAV_TICK_B if record else 0
     if check_against_sim:
-        record += n * ticks * SIM_UAV_TICK_B
+        recorded += n * ticks * SIM_UAV_TICK_B
     return {
-        "memory_b": n * AGENT_B + ROLES_B + record,
+        "memory_b": n * AGENT_B + ROLES_B + recorded,
         "agents_b": n * AGENT_B,
-        "record_b": record,
+        "record_b": recorded,
         "processes": n + FIXED_ROLES,
         "start_cpu_s": n * AGENT_START_CPU_S,
     }
@@ -125,12 +126,13 @@ def check_run_size(
     *,
     start_timeout_s: float,
     check_against_sim: bool = False,
+    record: bool = True,
     machine: Machine | None = None,
 ) -> dict:
     """The estimate of ``platoon run`` (returned), or SizeError naming it, the limit and what
     would fit."""
     m = machine or this_machine()
-    est = run_estimate(sc, check_against_sim=check_against_sim)
+    est = run_estimate(sc, check_against_sim=check_against_sim, record=record)
     limit = MEMORY_MARGIN * m.memory_b
     n, ticks = sc.n_uavs, sc.n_ticks + 1
     per_agent = AGENT_B + ticks * (est["record_b"] / max(1, n * ticks))
@@ -144,6 +146,8 @@ def check_run_size(
         longest = _fit_duration(per_s, n * AGENT_B + ROLES_B, limit, sc)
         shorter = (f", or --set duration={math.floor(longest):g}" if longest >= 1
                    else "")  # fmt: skip
+        if record and n * AGENT_B + ROLES_B <= limit:  # without the recorder it would fit
+            shorter += ", or --no-record"
         problems.append(
             f"needs about {_gb(est['memory_b'])} of memory ({n} agent processes x "
             f"{AGENT_B // MB} MB = {_gb(est['agents_b'])}, the recording of {n} x {ticks} "
@@ -222,8 +226,9 @@ def check_inputs(sc: Scenario) -> None:
     that a bad one is refused before anything starts: ValueError naming the file, the column
     or array and what is wrong (model/operator.py, model/tick.load_initial_state)."""
     from platoon.model.operator import operator_from_config  # noqa: PLC0415
-    from platoon.model.tick import load_initial_state  # noqa: PLC0415 (scipy)
 
     operator_from_config(sc.operator)
     if sc.initial.file:
+        from platoon.model.tick import load_initial_state  # noqa: PLC0415 (scipy, numba)
+
         load_initial_state(sc.initial.file, sc.n_uavs)

@@ -69,6 +69,7 @@ from platoon.common.roles import (
     END_REQUEST,
     OUTCOME_EXIT,
     OUTCOME_TEXT,
+    recorder_verdict_key,
     world_end_key,
     world_tick_key,
 )
@@ -77,6 +78,7 @@ from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.scenario import load_scenario
 from platoon.monitor.viewer import read_url
 from platoon.tools.check_sim import check_against_sim
+from platoon.tools.metrics import outcome_reason
 from platoon.tools.process_faults import ProcessFaults
 from platoon.tools.processes import (
     ROUTER_GRACE_S,
@@ -97,7 +99,9 @@ from platoon.tools.processes import (
 )
 from platoon.tools.replay import ReplayBuffer, write_replay
 from platoon.tools.runfolder import (
+    FINISHED,
     SEGMENTS,
+    mark_status,
     prepare_out,
     update_json,
     write_atomic,
@@ -150,6 +154,8 @@ class RunConfig:
     on_lost: str = "stop"  # an agent lost for good: "stop" the run at once, or "continue"
     overwrite: bool = False  # a non-empty --out is cleared first (else refused)
     durable: bool = True  # the recorder's segments and the replay (False: written at the end)
+    record: bool = True  # False (--no-record): no recorder; the outcome is
+    #   judged from what the supervisor sees (the world's end summary, lost or diverged agents)
 
 
 def make_run_id(name: str) -> str:
@@ -197,6 +203,8 @@ class Supervisor:
         self._events_pub = None
         self._tick_sub = None
         self._events_sub = None
+        self._verdict_sub = None
+        self.beyond: str | None = None  # the recorder's verdict: a tick beyond the limit
         self.end_seen = False
         self.world_done_at: float | None = None  # monotonic time the world ended
         self.deadline_misses = 0
@@ -344,6 +352,8 @@ class Supervisor:
         an end by the operator is a clean end); the status says it, metrics.json keeps it under
         ``outcome``, and it is the exit status."""
         path = self.out / "metrics.json"
+        if not self.config.record and code == 0:
+            self._write_unrecorded()
         metrics = json.loads(path.read_text()) if path.exists() else None
         judged = (metrics or {}).get("outcome") or {}
         kind, reason = judged.get("outcome"), judged.get("reason")
@@ -369,6 +379,33 @@ class Supervisor:
         if kind != "done":
             log.warning("outcome: %s (exit status %d)", self.status, status)
         return status
+
+    def _write_unrecorded(self) -> None:
+        """--no-record: metrics.json from what the supervisor saw (the world's end summary,
+        under ``world``), ``recorded`` false, its ``outcome`` the world's end: done (every tick),
+        or stopped at the world's last tick; status.json marks it (complete iff done)."""
+        world = self.world_end or {}
+        last = int(world.get("ticks") or 0) - 1
+        done = bool(world.get("completed"))
+        kind = "done" if done else "stopped"
+        judged = {"outcome": kind, "tick": None if done else last,
+                  "t": None if done else last * self.scenario.dt, "uav": None, "quantity": None,
+                  "value": None}  # fmt: skip
+        judged["reason"] = outcome_reason(judged)
+        judged["exit_status"] = OUTCOME_EXIT[kind]
+        metrics = {
+            "recorded": False,
+            "outcome": judged,
+            "real_time_factor": world.get("real_time_factor"),
+            "distributed": {
+                "run": self.run_id,
+                "world": world or None,
+                "deadline_misses": self.deadline_misses,
+            },  # fmt: skip
+        }
+        write_json(self.out / "metrics.json", metrics)
+        status = FINISHED if done else f"aborted at tick {last}"
+        mark_status(self.out, complete=done, outcome=status, recorded=False)
 
     def _stop_all(self) -> None:
         """Stop everything, the recorder last among the roles, so that it writes the run folder
@@ -404,9 +441,10 @@ class Supervisor:
         self._open_bus()
         if stop.is_set():
             return 1
-        self.recorder = self._spawn(self._recorder_spec())
-        if self._not_up(self.recorder, ROLE_READY_S):
-            return self._fail("the recorder did not start")
+        if cfg.record:  # --no-record: none (the run's outcome is what the supervisor sees)
+            self.recorder = self._spawn(self._recorder_spec())
+            if self._not_up(self.recorder, ROLE_READY_S):
+                return self._fail("the recorder did not start")
         if cfg.monitor:
             self.monitor = self._spawn(self._monitor_spec())
             if self._not_up(self.monitor, ROLE_READY_S):
@@ -471,7 +509,11 @@ class Supervisor:
         rc = self.router.poll() if self.router else None
         if rc is not None:
             return f"the router exited {rc}"
-        assert self.recorder is not None
+        if self.recorder is None:  # --no-record: the run is done once the world has ended
+            if self.world_done_at is None:
+                return self._watch_world(bar, restarter)
+            self.status = "done"
+            return None
         rc = self.recorder.poll()
         if rc is not None and rc != 0 and self._restart_recorder(rc):
             return None
@@ -645,6 +687,7 @@ class Supervisor:
     def _events(self) -> None:
         """Watch the run's events: the world's end, deadline misses (counted), overload (the
         world's warning that live agents cannot keep the pace: shown, and kept for the summary)."""
+        self._verdict()
         sub = self._events_sub
         if sub is None:
             return
@@ -674,6 +717,29 @@ class Supervisor:
             elif ev.kind == "overload" and self.overload is None:
                 self.overload = f"tick {ev.tick}: {ev.detail}"
                 log.warning("overload at %s", self.overload)
+
+    def _verdict(self) -> None:
+        """The recorder's verdict (recorder/verdict, only the recorder may put it): a tick's
+        |h| or |e| beyond the limit ends the run at once; its outcome is the recording's
+        judgement (tools/metrics.judge: ``limit``, the tick, the UAV, the quantity)."""
+        sub = self._verdict_sub
+        if sub is None or self.beyond is not None:
+            return
+        for sample in sub.drain():
+            try:
+                ev = wire.decode(sample.payload, wire.EventMsg)
+                doc = json.loads(ev.detail)
+                k, j, q = int(doc["tick"]), int(doc["uav"]), str(doc["quantity"])
+                value = float(doc["value"])
+            except (wire.DecodeError, ValueError, KeyError, TypeError):
+                continue
+            if ev.kind != "limit" or q not in ("h", "e"):
+                continue
+            who = f"link {j}->{j + 1}" if q == "h" else f"UAV {j}"
+            self.beyond = f"|{q}| = {value:.3g} m beyond the limit at tick {k} ({who})"
+            log.error("the recorder: %s: ending the run", self.beyond)
+            self._request_end(self.beyond)
+            return
 
     def _progress(self, bar) -> None:
         sub = self._tick_sub
@@ -731,9 +797,10 @@ class Supervisor:
         self.bus = ZenohBus(self.endpoint, open_timeout=20.0, credentials=cred)
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
         self._events_sub = self.bus.subscribe(keys.events(self.run_id))
+        self._verdict_sub = self.bus.subscribe(recorder_verdict_key(self.run_id))
         self._events_pub = self.bus.publisher(keys.events(self.run_id))
         self._end_pub = self.bus.publisher(world_end_key(self.run_id))
-        if self.config.durable:
+        if self.config.durable and self.config.record:
             self.replay = ReplayBuffer(self.bus, self.run_id)
         self.bus.liveliness_token(keys.alive(self.run_id, "supervisor"))
 
@@ -743,6 +810,7 @@ class Supervisor:
             self.replay.close()
             self.replay = None
         self._tick_sub = self._events_pub = self._events_sub = self._end_pub = None
+        self._verdict_sub = None
         if bus is not None:
             bus.close()
 
