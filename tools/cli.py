@@ -35,7 +35,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from platoon.model.delay_compensation import information_warning  # noqa: PLC0415
     from platoon.model.scenario import ScenarioError, load_scenario  # noqa: PLC0415
     from platoon.tools.runfolder import RunFolderError, prepare_out, require_complete  # noqa: PLC0415
-    from platoon.tools.sizing import SizeError, check_inputs, check_sim_size  # noqa: PLC0415
+    from platoon.tools.sizing import (  # noqa: PLC0415
+        SizeError,
+        check_inputs,
+        check_segmented_size,
+        check_sim_size,
+    )
     from platoon.tools.supervisor import default_out  # noqa: PLC0415
 
     kind, trace = args.operator
@@ -63,22 +68,75 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if Path(args.scenario).name == "config.toml":  # a run folder's config: is that run whole?
         require_complete(Path(args.scenario).parent, what="platoon sim", warn=_warn)
     out = Path(args.out) if args.out else default_out(scenario.name)
+    live, record = _is_live(args), not args.no_record
+    durable = args.durable and not live
     try:
         if not args.no_size_check:  # before any array is allocated (tools/sizing.py)
-            check_sim_size(scenario, record=not args.no_record)
+            try:
+                if durable:
+                    check_segmented_size(scenario, out, record=record)
+                else:
+                    check_sim_size(scenario, record=record)
+            except SizeError as err:
+                if live or durable:
+                    raise
+                check_segmented_size(scenario, out, record=record)  # SizeError: not even so
+                print(f"platoon sim: {str(err).split('; ')[0]} in memory: it runs in segments "
+                      "instead (--durable: bounded memory, no plots)", file=sys.stderr)  # fmt: skip
+                durable = True
         check_inputs(scenario)
         prepare_out(out, overwrite=args.overwrite)
     except (RunFolderError, SizeError, ValueError) as err:
         print(f"platoon sim: {err}", file=sys.stderr)
         return 2
-    if _is_live(args):
+    if live:
         from platoon.tools.live_cli import cmd_live  # noqa: PLC0415 (the live driver's devices)
 
         return cmd_live(args, scenario, faults, faults_path, out, write_outputs)
+    return _fly(args, scenario, faults, faults_path, out, durable=durable)
+
+
+class _StopOnSignal:
+    """Hooks (tools/simulation.TickHooks) that end the run at its tick once SIGINT or SIGTERM
+    came: the handler only records the signal (no lock taken: common/stopping.py says why),
+    the run loop ends at the next tick and the folder is written (``aborted at tick k``)."""
+
+    def __init__(self) -> None:
+        self.signals: list[int] = []
+
+    def install(self) -> None:
+        import signal  # noqa: PLC0415
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, _frame: self.signals.append(signum))
+
+    def before(self, k, state, ctx):
+        return ctx
+
+    def after(self, k, state, out) -> bool:
+        return not self.signals
+
+
+def _fly(args, scenario, faults, faults_path, out: Path, *, durable: bool) -> int:
+    """The in-process run of ``platoon sim`` (not live), in memory or in segments
+    (tools/segmented.py), and its folder; SIGINT / SIGTERM end it at its tick."""
+    from platoon.common.stopping import ignore_stop_signals  # noqa: PLC0415
     from platoon.model.faults import NO_FAULTS  # noqa: PLC0415 (numpy)
+    from platoon.model.tick import initial_state, make_context  # noqa: PLC0415 (numba)
+    from platoon.tools.runfolder import FINISHED  # noqa: PLC0415
+    from platoon.tools.segmented import SimSegments, open_segmented_folder  # noqa: PLC0415
     from platoon.tools.simulation import run  # noqa: PLC0415 (numba)
     from tqdm import tqdm  # noqa: PLC0415
 
+    record = not args.no_record
+    segments, sinks = None, None
+    if durable:
+        segments = SimSegments(out, scenario, record=record)
+        sinks = segments.sinks
+        initial = initial_state(scenario, make_context(scenario, faults or NO_FAULTS))
+        open_segmented_folder(out, scenario, initial, faults_path)
+    stopper = _StopOnSignal()
+    stopper.install()
     n_ticks = scenario.n_ticks
     with tqdm(
         total=n_ticks + 1,
@@ -92,9 +150,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
             bar.update(k + 1 - bar.n)  # tqdm redraws at most every mininterval
 
         result = run(
-            scenario, progress=progress, faults=faults or NO_FAULTS, record=not args.no_record
+            scenario,
+            progress=progress,
+            faults=faults or NO_FAULTS,
+            record=record,
+            hooks=stopper,
+            sinks=sinks,
         )
-    metrics = write_outputs(args, scenario, result, out, faults_path, faults is not None)
+    if stopper.signals:
+        ignore_stop_signals()  # a second signal must not cut the folder's write short
+    # a run cut short by a signal is aborted (one that diverged ran as it should: finished)
+    ticks = segments.next_tick if segments is not None else result.stats.n_ticks
+    outcome = (
+        FINISHED if ticks == n_ticks + 1 or not stopper.signals else f"aborted at tick {ticks - 1}"
+    )
+    metrics = write_outputs(args, scenario, result, out, faults_path, faults is not None,
+                            folder_outcome=outcome, segments=segments,
+                            signum=stopper.signals[0] if stopper.signals else None)  # fmt: skip
     return int(metrics["outcome"]["exit_status"])
 
 
@@ -106,22 +178,41 @@ def write_outputs(
     faults_path: Path | None,
     faulty: bool,
     live: dict | None = None,
+    *,
+    folder_outcome: str = "finished",
+    segments=None,
+    signum: int | None = None,
 ) -> dict:
     """The run folder of a finished ``platoon sim`` (``live``: the live run's figures, in
-    metrics.json as ``live``), and its summary on stdout; returns the metrics."""
+    metrics.json as ``live``; ``segments``: a run in segments, tools/segmented.py;
+    ``folder_outcome``: the folder's, finished or aborted at tick k; ``signum``: the signal
+    that ended the run), and its summary on stdout; returns the metrics."""
     from platoon.model.envelope import summary_line as envelope_summary_line  # noqa: PLC0415
     from platoon.tools.metrics import outcome_reason  # noqa: PLC0415 (numpy)
     from platoon.tools.run_cli import fmt  # noqa: PLC0415
     from platoon.tools.runfolder import refresh_marker, update_json, write_run_folder  # noqa: PLC0415
 
-    metrics = write_run_folder(
-        out,
-        scenario,
-        result,
-        plots=not args.no_plots,
-        faults_path=faults_path,
-        fault_counters=result.final.counters if faulty else None,
-    )
+    if segments is not None:
+        from platoon.tools.segmented import write_segmented_folder  # noqa: PLC0415
+
+        metrics = write_segmented_folder(
+            out,
+            scenario,
+            result,
+            segments,
+            outcome=folder_outcome,
+            fault_counters=result.final.counters if faulty else None,
+        )
+    else:
+        metrics = write_run_folder(
+            out,
+            scenario,
+            result,
+            plots=not args.no_plots and folder_outcome == "finished",
+            faults_path=faults_path,
+            fault_counters=result.final.counters if faulty else None,
+            outcome=folder_outcome,
+        )
     if live is not None:
         metrics["live"] = live
         update_json(out, "metrics.json", lambda doc: doc.update(live=live))  # the marker kept
@@ -147,7 +238,15 @@ def write_outputs(
             f"faults: refused {f['refused_total']} {f['refused']}  safe flight "
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
-    outcome = metrics["outcome"]  # tools/metrics.judge
+    if segments is not None:
+        print(f"segments: {segments.written} of {segments.size} ticks, merged into the folder")
+    verdict = metrics["outcome"]  # tools/metrics.judge
+    if signum is not None and verdict["outcome"] == "stopped":  # Ctrl-C or SIGTERM
+        verdict = verdict | {"outcome": "user", "exit_status": 128 + signum}
+        verdict["reason"] = outcome_reason(verdict)
+        metrics["outcome"] = verdict
+        update_json(out, "metrics.json", lambda doc: doc.update(outcome=verdict))
+    outcome = verdict
     if live is not None and outcome["outcome"] == "stopped" and live.get("ended") in LIVE_ENDS:
         # a live run cut short on purpose: the operator's q, or Ctrl-C (nothing diverged)
         outcome = outcome | {"outcome": LIVE_ENDS[live["ended"]]}
@@ -209,6 +308,13 @@ def _add_sim(sub) -> None:
         "--no-record",
         action="store_true",
         help="no time series (metrics, config and initial state only): the memory of long runs",
+    )
+    s.add_argument(
+        "--durable",
+        action="store_true",
+        help="write the run in segments of 2 s as it goes (a crash or kill loses at most the "
+        "last one; the folder then says 'aborted at tick k'), with memory bounded whatever the "
+        "duration, no plots; a run that does not fit in memory runs so without asking",
     )
     s.add_argument(
         "--no-size-check",

@@ -87,7 +87,7 @@ from platoon.model.states import AirframeState, VnfRates, VnfState
 from platoon.model.vnf import step as vnf_step
 from platoon.tools.metrics import DIVERGENCE_LIMIT_M
 from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
-from platoon.tools.runfolder import FINISHED, SEGMENTS, mark_status, write_with
+from platoon.tools.runfolder import FINISHED, SEGMENTS, mark_status, write_segment, write_with
 
 log = logging.getLogger("platoon.recorder")
 
@@ -419,7 +419,6 @@ class Segments:
         return n
 
     def _write(self, a: TickAssembler, k0: int, k1: int, counters: Counters, stamp: float):
-        self.folder.mkdir(parents=True, exist_ok=True)
         arrays = {f"{kind}.{name}": v[k0:k1] for kind, row in a.arrays.items()
                   for name, v in row.items()}  # fmt: skip
         arrays |= {f"have.{kind}": h[k0:k1] for kind, h in a.have.items()}
@@ -430,10 +429,8 @@ class Segments:
             "counters": dataclasses.asdict(counters),
             "max_stamp": stamp if math.isfinite(stamp) else None,
         }
-        path = self.folder / f"seg-{k0:09d}.npz"
         arrays |= {"first_state": a.first_state[k0:k1], "last_cmd": a.last_cmd[k0:k1]}
-        arrays["meta"] = np.array(json.dumps(meta))
-        write_with(path, lambda tmp: np.savez(tmp, **arrays))
+        path = write_segment(self.folder, k0, arrays, meta)
         self.written += 1
         self.bytes += path.stat().st_size
 

@@ -32,6 +32,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 from platoon.model.envelope import report as envelope_report
 from platoon.model.scenario import Scenario, scenario_to_toml
 from platoon.tools.metrics import compute_metrics, judge, metrics_text
@@ -113,6 +114,42 @@ def write_with(path: str | os.PathLike, writer: Callable[[Path], object]) -> Non
     """``writer(tmp)`` writes the file at a temporary path, then it is renamed to ``path``."""
     with atomic_path(path) as tmp:
         writer(tmp)
+
+
+def write_segment(folder: Path, k0: int, arrays: dict, meta: dict) -> Path:
+    """One durable segment of a run being recorded, ``<folder>/seg-<k0>.npz``: the ``arrays``
+    and ``meta`` (JSON, under ``meta``; it names ``k0`` and ``k1``, the segment's ticks
+    [k0, k1)), written atomically. The recorder's (tools/recorder.py) and the simulation's
+    (tools/segmented.py) writer."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"seg-{k0:09d}.npz"
+    doc = {**arrays, "meta": np.array(json.dumps(meta))}
+    write_with(path, lambda tmp: np.savez(tmp, **doc))
+    return path
+
+
+def segment_problems(out: str | os.PathLike) -> tuple[int, list[str]]:
+    """(ticks, problems) of a folder's segments (a run killed while recording): the ticks
+    0 .. ticks - 1 the segments hold, contiguous from tick 0, and why a segment is not
+    readable or not the next one (empty: every segment whole)."""
+    folder = Path(out) / SEGMENTS
+    paths = sorted(folder.glob("seg-*.npz")) if folder.is_dir() else []
+    ticks, problems = 0, []
+    for path in paths:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                for name in z.files:
+                    z[name]  # noqa: B018 (read every array: a truncated file fails here)
+            k0, k1 = int(meta["k0"]), int(meta["k1"])
+        except Exception as err:  # noqa: BLE001 (any unreadable segment, in one line)
+            problems.append(f"{path}: not a readable segment ({err})")
+            break
+        if k0 != ticks or k1 <= k0:
+            problems.append(f"{path}: ticks {k0}..{k1 - 1}, expected from tick {ticks}")
+            break
+        ticks = k1
+    return ticks, problems
 
 
 def write_json(path: str | os.PathLike, doc: dict) -> None:

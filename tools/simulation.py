@@ -58,17 +58,23 @@ def run(
     faults: Faults = NO_FAULTS,
     hooks: TickHooks | None = None,
     chunk_ticks: int = 256,
+    sinks: tuple | None = None,
 ) -> SimResult:
     """Run a scenario (with ``faults``) to its end or until it diverges; ``progress(k)`` is
     called every tick; ``hooks`` (a live driver) around every tick, and may end the run.
     ``chunk_ticks``: the ticks buffered before the statistics and the recording take them in
-    one vectorised pass (a live run wants small passes: each lands on one tick)."""
+    one vectorised pass (a live run wants small passes: each lands on one tick). ``sinks``:
+    (statistics, recording or None) taking the rows in place of the in-memory builders (their
+    ``set_rows`` and ``build``; tools/segmented.py writes them to disk as the run goes)."""
     ctx = make_context(scenario, faults)
     state0 = initial_state(scenario, ctx)
     n_ticks = scenario.n_ticks
     every = scenario.output.record_every
-    stats = TickStatsBuilder(n_ticks + 1)
-    rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
+    if sinks is None:
+        stats = TickStatsBuilder(n_ticks + 1)
+        rec = RecordingBuilder((n_ticks // every) + 1, scenario.n_uavs) if record else None
+    else:
+        stats, rec = sinks
     buffer = _StatsBuffer(stats, scenario.n_uavs, scenario.dt, chunk_ticks)
     buffer.limits = scenario.envelope
     buffer.envelope = EnvelopeTally(from_tick=after_tick(scenario.dt))

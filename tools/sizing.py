@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import os
 import resource
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -218,6 +219,37 @@ def check_sim_size(sc: Scenario, *, record: bool = True, machine: Machine | None
         f"{_gb(est['stats_b'])}); this machine has {_gb(limit)} for it ({MEMORY_MARGIN:.0%} "
         f"of {_gb(m.memory_b)} available). What fits: {', '.join(options) or 'nothing'} "
         "(--no-size-check runs it anyway)"
+    )
+
+
+DISK_UAV_ROW_B = 1024  # a segmented sim per recorded UAV-tick on disk: its segment (about
+#                       450 B) and its Parquet row (about 530 B) side by side while it ends
+DISK_TICK_B = 128  # ... per tick: its statistics in the segments
+
+
+def check_segmented_size(sc: Scenario, out: Path, *, record: bool = True) -> dict:
+    """``platoon sim`` in segments (tools/segmented.py: memory bounded whatever the duration)
+    needs the disk instead: the estimate (returned), or SizeError naming it, the free space
+    where ``out`` goes and a duration that fits."""
+    rows = (sc.n_ticks // sc.output.record_every) + 1 if record else 0
+    disk = sc.n_uavs * rows * DISK_UAV_ROW_B + (sc.n_ticks + 1) * DISK_TICK_B
+    where = Path(out).resolve()
+    while not where.exists():
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    limit = MEMORY_MARGIN * free
+    if disk <= limit:
+        return {"disk_b": disk, "free_b": free}
+    per_s = (sc.n_uavs * DISK_UAV_ROW_B / sc.output.record_every if record else 0) / sc.dt
+    per_s += DISK_TICK_B / sc.dt
+    longest = limit / per_s
+    raise SizeError(
+        f"this run does not fit on this machine, even in segments: it needs about "
+        f"{_gb(disk)} of disk ({sc.n_uavs} UAVs x {rows} recorded ticks, the statistics of "
+        f"{sc.n_ticks + 1} ticks); {where} has {_gb(limit)} for it ({MEMORY_MARGIN:.0%} of "
+        f"{_gb(free)} free). What fits: --set duration={longest:.4g}"
+        + ("" if not record else ", or --no-record")
+        + " (--no-size-check runs it anyway)"
     )
 
 

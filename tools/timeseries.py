@@ -63,6 +63,38 @@ def column_names(n_uavs: int) -> list[str]:
 
 def write_timeseries(path: str | os.PathLike, rec: Recording) -> None:
     """Write ``rec`` to a Parquet file at ``path``, one row per (tick, UAV), T' * N rows."""
+    # Plain encoding: float state does not dictionary-encode, and trying costs time.
+    pq.write_table(_table(rec), path, use_dictionary=["tick", "uav"], compression="snappy")
+    # (a run folder writes it through tools/runfolder.write_with: a temporary name, renamed)
+
+
+class TimeseriesWriter:
+    """``write_timeseries`` in row groups: ``write(rec)`` appends the rows of a Recording of
+    the following ticks (a segment of a long run, tools/segmented.py), ``close()`` ends the
+    file; ``read_timeseries`` reads the whole file back as one Recording."""
+
+    def __init__(self, path: str | os.PathLike, n_uavs: int) -> None:
+        self.path, self.n = path, n_uavs
+        self._writer: pq.ParquetWriter | None = None
+
+    def write(self, rec: Recording) -> None:
+        if rec.n_uavs != self.n:
+            raise ValueError(f"{self.path}: a recording of {rec.n_uavs} UAVs, not {self.n}")
+        table = _table(rec)
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(
+                self.path, table.schema, use_dictionary=["tick", "uav"], compression="snappy"
+            )
+        self._writer.write_table(table)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+def _table(rec: Recording) -> pa.Table:
+    """The rows of ``rec`` as a table of the file's schema (module docstring)."""
     n_rows, n = rec.n_rows, rec.n_uavs
     rows = n_rows * n
     f64 = pa.float64()
@@ -83,10 +115,7 @@ def write_timeseries(path: str | os.PathLike, rec: Recording) -> None:
         if name in ("h", "e"):
             arrays.append(pa.array(np.sqrt(np.einsum("ij,ij->i", flat, flat)), f64))
     meta = {_META_VERSION: str(SCHEMA_VERSION).encode(), _META_N_UAVS: str(n).encode()}
-    table = pa.Table.from_arrays(arrays, names=column_names(n)).replace_schema_metadata(meta)
-    # Plain encoding: float state does not dictionary-encode, and trying costs time.
-    pq.write_table(table, path, use_dictionary=["tick", "uav"], compression="snappy")
-    # (a run folder writes it through tools/runfolder.write_with: a temporary name, renamed)
+    return pa.Table.from_arrays(arrays, names=column_names(n)).replace_schema_metadata(meta)
 
 
 def read_timeseries(path: str | os.PathLike) -> Recording:
