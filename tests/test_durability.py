@@ -36,6 +36,7 @@ from tests.test_supervisor import (
     wait_world_running,
     wait_world_tick,
 )
+from tests.waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION = 6.0
@@ -300,8 +301,6 @@ def test_processes_json_gives_the_true_exit_not_the_reaping(tmp_path):
     watcher thread's waitid), its ``ended`` before the reaping (processes.json, item 7)."""
     from platoon.tools.processes import ManagedProcess, ProcessSpec, child_env  # noqa: PLC0415
 
-    from tests.waiting import wait_until  # noqa: PLC0415
-
     proc = ManagedProcess(ProcessSpec(role="quick", argv=("json.tool", "--help")), tmp_path,
                           child_env())  # fmt: skip
     proc.start()
@@ -331,3 +330,79 @@ def test_sim_of_an_incomplete_folders_config_warns(tmp_path, capsys):
     assert cli.main([*again, "--out", str(tmp_path / "third")]) == 0
     err = capsys.readouterr().err
     assert "platoon sim: warning:" in err and "incomplete run (aborted at tick 3)" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# platoon sim in segments, killed mid-run
+
+SIM_KILL = ("paper", "--set", "n_uavs=3", "--set", "duration=120", "-q", "--no-plots")
+
+
+def _sims_in_segments(*outs: Path) -> list[subprocess.Popen]:
+    """``platoon sim --durable`` of a run far longer than the test (120 s of flight) into each
+    folder, side by side, each waited for until it has written two segments."""
+    argv = [sys.executable, "-m", "platoon.tools", "sim", *SIM_KILL, "--durable", "--out"]
+    procs = [subprocess.Popen([*argv, str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for out in outs]  # fmt: skip
+    try:
+        for p, out in zip(procs, outs, strict=True):
+            segs = out / "segments"
+            wait_until(lambda segs=segs, p=p: len(list(segs.glob("seg-*.npz"))) >= 2
+                       or p.poll() is not None, 120, "two segments of the sim")  # fmt: skip
+            assert p.poll() is None, p.communicate()[1][-2000:]
+    except BaseException:
+        for p in procs:
+            p.kill()
+        raise
+    return procs
+
+
+def _check(out: Path) -> tuple[int, str]:
+    c = subprocess.run([sys.executable, "-m", "platoon.tools", "check", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    return c.returncode, c.stdout
+
+
+@pytest.mark.integration
+def test_a_sim_in_segments_killed_mid_run_keeps_every_segment_up_to_the_kill(tmp_path):
+    """SIGTERM: the run ends at its tick, the folder is written from the segments, marked
+    "aborted at tick k", outcome "stopped by the user" (exit 143), and ``platoon check`` reads it
+    as an aborted run (exit 3). SIGKILL: no handler runs; the folder holds its config, initial
+    state and every segment written, each equal to the same ticks of the SIGTERM run (the
+    simulation is deterministic), contiguous from tick 0, ending within one segment of the
+    kill; ``platoon check`` reads it as a run aborted at the last segment's tick."""
+    term, kill = tmp_path / "term", tmp_path / "kill"
+    p, q = _sims_in_segments(term, kill)
+    q.kill()
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 128 + signal.SIGTERM, err[-2000:]
+    status = read_status(term)
+    assert status is not None and status["complete"] is False
+    k = int(status["outcome"].removeprefix("aborted at tick "))
+    metrics = json.loads((term / "metrics.json").read_text())
+    assert metrics["outcome"]["outcome"] == "user" and metrics["outcome"]["tick"] == k
+    assert metrics["run_status"]["outcome"] == f"aborted at tick {k}"
+    rec = read_timeseries(term / "timeseries.parquet")
+    assert np.array_equal(rec.tick, np.arange(k + 1))  # every tick up to the end, none lost
+    assert not (term / "segments").exists()  # merged into the folder
+    code, text = _check(term)
+    assert code == 3 and f"aborted at tick {k}" in text, text
+
+    q.communicate(timeout=60)
+    assert (read_status(kill) or {}).get("outcome") == "recording"
+    assert (kill / "config.toml").exists() and (kill / "initial_state.npz").exists()
+    segs = sorted((kill / "segments").glob("seg-*.npz"))
+    assert len(segs) >= 2
+    k0 = 0
+    for path in segs:
+        with np.load(path) as z:
+            meta = json.loads(str(z["meta"]))
+            assert meta["k0"] == k0 and meta["k1"] - k0 == SEGMENT_TICKS
+            ticks = z["rec.tick"]
+            assert np.array_equal(ticks, np.arange(k0, meta["k1"]))
+            if meta["k1"] <= k + 1:  # the same ticks as the SIGTERM run's, bit for bit
+                assert np.array_equal(z["rec.uav_p"], rec.uav_p[k0 : meta["k1"]])
+            k0 = meta["k1"]
+    code, text = _check(kill)
+    assert code == 3 and f"aborted at tick {k0 - 1} (killed while recording" in text, text

@@ -4,7 +4,9 @@ A folder: its completion marker (tools/runfolder.py: complete, every listed file
 SHA-256 it had), then its metrics.json, timeseries.parquet and initial_state.npz read back. A
 ``.parquet`` file: read as a time series (tools/timeseries.py). A ``.rrd`` file: ``rerun rrd
 verify``. A ``.npz``: read as an initial state. Each problem is one line naming the file; the
-exit status is 0 if everything is whole, 2 otherwise.
+exit status is 0 if everything is whole, 2 if there is a problem, and 3 if everything is whole
+but a folder is an aborted run (:func:`aborted`: marked so, or killed while recording with its
+durable segments whole), one line each saying at which tick.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import json
 import subprocess
 from pathlib import Path
 
-from platoon.tools.runfolder import folder_problems
+from platoon.tools.runfolder import SEGMENTS, folder_problems, read_status, segment_problems
 from platoon.tools.timeseries import read_timeseries
 
 RRD_VERIFY_S = 120.0  # [s] bound on rerun's verification of one file
@@ -85,13 +87,44 @@ def check_path(path: Path) -> list[str]:
     return problems
 
 
+def aborted(path: Path) -> str | None:
+    """ "aborted at tick k" for a run folder that is an aborted run and whole as such: its
+    marker says so and every file it lists is as listed, or it was killed while recording
+    (marker ``recording``) and its segments (tools/runfolder.segment_problems) are readable
+    and contiguous from tick 0 (k: their last tick); None otherwise."""
+    status = read_status(path)
+    if status is None or status.get("complete"):
+        return None
+    outcome = str(status.get("outcome", ""))
+    if outcome.startswith("aborted at tick "):
+        return outcome if len(folder_problems(path)) == 1 else None  # the incomplete line only
+    if outcome == "recording":
+        ticks, problems = segment_problems(path)
+        if ticks and not problems:
+            held = f"{SEGMENTS}/ holds ticks 0..{ticks - 1}"
+            return f"aborted at tick {ticks - 1} (killed while recording: {held})"
+    return None
+
+
 def cmd_check(args) -> int:
-    problems = [p for path in args.paths for p in check_path(Path(path))]
+    """Exit status 0: every path whole; 3: whole, but a run folder is an aborted run (its
+    line says at which tick); 2: a problem."""
+    problems, stopped = [], []
+    for path in map(Path, args.paths):
+        why = aborted(path) if path.is_dir() else None
+        if why is not None:
+            stopped.append(f"{path}: {why}")
+            found = check_path(path)
+            problems += [p for p in found if "incomplete run" not in p and "no status" not in p]
+        else:
+            problems += check_path(path)
     for p in problems:
         print(f"platoon check: {p}", flush=True)
-    if not problems:
+    for p in stopped:
+        print(f"platoon check: {p}", flush=True)
+    if not problems and not stopped:
         print(f"platoon check: {len(args.paths)} whole", flush=True)
-    return 2 if problems else 0
+    return 2 if problems else 3 if stopped else 0
 
 
 def add_check_arguments(p) -> None:

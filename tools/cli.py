@@ -156,6 +156,8 @@ def _fly(args, scenario, faults, faults_path, out: Path, *, durable: bool) -> in
             record=record,
             hooks=stopper,
             sinks=sinks,
+            # in segments: the engine's passes are the segments' (a kill loses at most one)
+            **({"chunk_ticks": segments.size} if segments is not None else {}),
         )
     if stopper.signals:
         ignore_stop_signals()  # a second signal must not cut the folder's write short
@@ -448,7 +450,8 @@ def _add_check(sub) -> None:
         help=HELP["check"],
         description="Check run folders or files: the completion marker and the files it lists "
         "(size and SHA-256), the time series, the initial state, the Rerun recordings. One line "
-        "per problem; exit status 2 if there is any.",
+        "per problem; exit status 2 if there is any, 3 if all is whole but a folder is an "
+        "aborted run (marked so, or killed while recording with its segments whole).",
     )
     add_check_arguments(c)
     c.set_defaults(func=cmd_check)
