@@ -687,7 +687,7 @@ class Supervisor:
     def _events(self) -> None:
         """Watch the run's events: the world's end, deadline misses (counted), overload (the
         world's warning that live agents cannot keep the pace: shown, and kept for the summary)."""
-        self._verdict()
+        self._take_verdict()
         sub = self._events_sub
         if sub is None:
             return
@@ -718,7 +718,7 @@ class Supervisor:
                 self.overload = f"tick {ev.tick}: {ev.detail}"
                 log.warning("overload at %s", self.overload)
 
-    def _verdict(self) -> None:
+    def _take_verdict(self) -> None:
         """The recorder's verdict (recorder/verdict, only the recorder may put it): a tick's
         |h| or |e| beyond the limit ends the run at once; its outcome is the recording's
         judgement (tools/metrics.judge: ``limit``, the tick, the UAV, the quantity)."""
