@@ -1,0 +1,118 @@
+"""Every run's outcome judged as it goes (issue 13): the recorder judges |h| and |e| at the tick
+(tools/recorder.LimitWatch) and the supervisor ends a ``platoon run`` there, with the outcome
+and exit status ``platoon sim`` gives (tools/metrics.judge); and ``platoon run --no-record``
+(issue 15), judged from what the supervisor sees.
+
+The diverging scenario: 3 UAVs, the links 150 ticks late (information.link_delay_ticks) while
+the operator accelerates the leader at 100 m/s^2 from t = 1 s: the followers' stale view of
+their predecessors opens |h| of link 1->2 past the 100 m limit at about tick 260 of 2000,
+finite and with every VNF speed positive (a limit, not a blow-up)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from platoon.common import keys
+from platoon.common.roles import OUTCOME_EXIT
+from platoon.model.scenario import load_scenario
+from platoon.tools.metrics import DIVERGENCE_LIMIT_M, judge
+from platoon.tools.recorder import LimitWatch, TickAssembler
+from platoon.tools.simulation import run as simulate
+
+from tests.test_supervisor import finish, kill_leftovers, platoon
+
+LIMIT_SETS = (
+    "duration=20",
+    "information.link_delay_ticks=150",
+    "operator.segments=[{start=1.0, end=20.0, ramp=0.5, u=[100.0, 0.0, 0.0]}]",
+)
+
+
+def test_the_limit_watch_finds_the_first_tick_beyond_the_limit_once():
+    """LimitWatch on an assembler: h (5) and e of each tick once its VNFs and UAV states are
+    in; the first tick beyond the limit with its UAV and quantity; a tick missing entries
+    waits for them (or LATE_TICKS newer ticks); a judged tick is not judged again."""
+    n, ticks = 3, 600
+    offsets = np.array([[-5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]])
+    a = TickAssembler(n, ticks)
+    p = np.zeros((ticks + 1, n, 3))
+    p[:, 1, 0], p[:, 2, 0] = 5.0, 10.0  # h = p_j - p_j+1 - l_j = 0 (R = I)
+    p[250:260, 2, 0] += 150.0  # link 2->3 opens past the limit at ticks 250-259
+    uav_p = p.copy()
+    uav_p[50:60, 1, 2] += 120.0  # and UAV 2 leaves its VNF at ticks 50-59
+    vnf = a.arrays[keys.VNF]
+    vnf["p"][:], vnf["R"][:] = p, np.eye(3)
+    a.arrays[keys.UAV_STATE]["p"][:] = uav_p
+    watch = LimitWatch(offsets, DIVERGENCE_LIMIT_M)
+    a.have[keys.VNF][:40] = a.have[keys.UAV_STATE][:40] = True
+    a.last_state_tick = 39
+    assert watch.scan(a) is None and watch.next_tick == 40
+    a.have[keys.VNF][:300] = a.have[keys.UAV_STATE][:300] = True
+    a.have[keys.VNF][200, 0] = False  # tick 200 misses VNF 1: judged once 200 are newer
+    a.last_state_tick = 299
+    k, j, quantity, value = watch.scan(a)
+    assert (k, j, quantity, value) == (50, 2, "e", pytest.approx(120.0))
+    assert watch.next_tick == 200  # up to the gap
+    a.have[keys.VNF][200, 0] = True
+    k, j, quantity, value = watch.scan(a)
+    assert (k, j, quantity) == (250, 2, "h") and value == pytest.approx(150.0)
+    a.have[keys.VNF][:] = a.have[keys.UAV_STATE][:] = True
+    a.have[keys.VNF][320, 1] = False  # late: 200 newer ticks have a state
+    a.last_state_tick = ticks
+    assert watch.scan(a) is None and watch.next_tick == ticks + 1
+    assert watch.scan(a) is None  # nothing new
+
+
+@pytest.mark.integration
+def test_a_run_beyond_the_limit_ends_at_that_tick_as_the_sim_judges_it(tmp_path):
+    """The distributed run of the diverging scenario ends soon after its |h| passes the limit
+    (not at its last tick), with the outcome ``limit`` of the simulation's judgement: its
+    quantity and link, its tick within a few ticks (the distributed run is not bit-equal: its
+    agents see their predecessors through the bus), exit status 4 for both."""
+    sc = load_scenario("paper", ["n_uavs=3", *LIMIT_SETS])
+    sim = simulate(sc)
+    want = judge(sim.stats, sim.recording, n_ticks=sc.n_ticks)
+    assert want["outcome"] == "limit" and 100 < want["tick"] < sc.n_ticks // 2, want
+    out = tmp_path / "run"
+    sets = [a for s in LIMIT_SETS for a in ("--set", s)]
+    proc = platoon("run", "paper", "--agents", "3", *sets, "-q", "--no-plots", "--no-monitor",
+                   "--out", str(out))  # fmt: skip
+    try:
+        code, stdout, err = finish(proc, 240)
+    finally:
+        kill_leftovers(out)
+    assert code == OUTCOME_EXIT["limit"] == want["exit_status"], err[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    got = metrics["outcome"]
+    assert (got["outcome"], got["quantity"], got["uav"]) == ("limit", want["quantity"], want["uav"])
+    assert abs(got["tick"] - want["tick"]) <= 10, (got, want)
+    ticks = metrics["distributed"]["ticks"]
+    assert got["tick"] < ticks < sc.n_ticks + 1  # ended there, not at the last tick
+    log = (out / "logs" / "supervisor.log").read_text()
+    assert "beyond the limit at tick" in log and "ending the run" in log
+    assert got["reason"] in stdout
+
+
+@pytest.mark.integration
+def test_run_no_record_starts_no_recorder_and_says_so(tmp_path):
+    """--no-record: no recorder process; the outcome is the world's end (done, exit 0), in
+    metrics.json with ``recorded`` false and in the summary, which says nothing was recorded."""
+    out = tmp_path / "run"
+    proc = platoon("run", "paper", "--agents", "2", "--set", "duration=1", "-q", "--no-plots",
+                   "--no-record", "--out", str(out))  # fmt: skip
+    try:
+        code, stdout, err = finish(proc, 180)
+    finally:
+        kill_leftovers(out)
+    assert code == 0, err[-3000:]
+    roles = [p["role"] for p in json.loads((out / "processes.json").read_text())["processes"]]
+    assert "recorder" not in roles and "world" in roles and "monitor" not in roles
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["recorded"] is False and metrics["outcome"]["outcome"] == "done"
+    assert metrics["distributed"]["world"]["ticks"] == 101
+    assert not (out / "timeseries.parquet").exists()
+    assert "nothing recorded (--no-record)" in stdout and ": done" in stdout, stdout
+    status = json.loads((out / "status.json").read_text())
+    assert status["complete"] is True and status["recorded"] is False
