@@ -6,13 +6,15 @@ the run folder written at the end only), interleaved so that both see the same m
 
 Each repeat runs ``platoon run paper --agents N --pace max --no-monitor --no-plots`` once in each
 mode (alternating which goes first) and reads ``distributed.real_time_factor`` of metrics.json;
-prints every figure and the medians. Bounded: each run is given ``--max-wall`` seconds.
+prints every figure, the medians and the load average (1 min) before and after: the figures
+are only comparable on a quiet machine. Bounded: each run is given ``--max-wall`` seconds.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -45,6 +47,7 @@ def main() -> None:
     p.add_argument("--max-wall", type=float, default=600.0, help="bound per run [s]")
     args = p.parse_args()
     got: dict[bool, list[float]] = {True: [], False: []}
+    print(f"load average before: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs)", flush=True)
     with tempfile.TemporaryDirectory(prefix="bench-durable-") as tmp:
         for i in range(args.repeat):
             for durable in (True, False) if i % 2 == 0 else (False, True):
@@ -58,6 +61,7 @@ def main() -> None:
         vals = got[durable]
         med = f"{statistics.median(vals):.3f}" if vals else "n/a"
         print(f"{label:28s} median RTF {med} over {len(vals)} runs", flush=True)
+    print(f"load average after: {os.getloadavg()[0]:.2f}", flush=True)
     if got[True] and got[False]:
         ratio = statistics.median(got[True]) / statistics.median(got[False])
         print(f"durable / at-end: {ratio:.3f}", flush=True)

@@ -234,7 +234,6 @@ def cmd_run(args) -> int:
     from platoon.model.delay_compensation import information_warning  # noqa: PLC0415
     from platoon.model.scenario import ScenarioError, load_scenario  # noqa: PLC0415 (numpy)
     from platoon.tools.sizing import check_inputs, check_run_size  # noqa: PLC0415
-    from platoon.tools.supervisor import run_supervised  # noqa: PLC0415 (zenoh, numba)
 
     if args.agents is not None and args.agents < 1:
         print("platoon run: --agents must be >= 1", file=sys.stderr)
@@ -274,6 +273,8 @@ def cmd_run(args) -> int:
         delay_warning = information_warning(scenario.information)  # model/delay_compensation.py
         if delay_warning:
             print(f"platoon run: {delay_warning}", file=sys.stderr)
+        from platoon.tools.supervisor import run_supervised  # noqa: PLC0415 (zenoh, numba)
+
         code, sup = run_supervised(config)
     except (ScenarioError, ValueError, argparse.ArgumentTypeError) as err:
         print(f"platoon run: {err}", file=sys.stderr)
