@@ -10,6 +10,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -964,8 +965,10 @@ def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
             assert turned[1] < -math.radians(10), (turned, screen)  # left = towards west
             assert turned[n] < -math.radians(5), (turned, screen)  # the tail follows
             print(screen.rstrip())
-            for part in ("READY", "t ", " s | V ", "alt ", "|h| ", "x | link ", "3/3 agents"):
+            for part in ("READY", "t ", " s | V ", "alt ", "|h| ", " | link ", "3/3 agents"):
                 assert part in screen, (part, screen)
+            # the world's pace (its pace events): the factor, and the lag behind real time
+            assert re.search(r"(\d+\.\d\d|-)x( lag \d+\.\d\d s)? \| link ", screen), screen
             tmux.keys("q")
 
             def exited() -> str | None:

@@ -69,7 +69,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         require_complete(Path(args.scenario).parent, what="platoon sim", warn=_warn)
     out = Path(args.out) if args.out else default_out(scenario.name)
     live, record = _is_live(args), not args.no_record
-    durable = args.durable and not live
+    if args.durable and live:
+        print("platoon sim: --durable is for a run not flown live", file=sys.stderr)
+        return 2
+    durable = args.durable
     try:
         if not args.no_size_check:  # before any array is allocated (tools/sizing.py)
             try:
@@ -103,12 +106,23 @@ class _StopOnSignal:
 
     def __init__(self) -> None:
         self.signals: list[int] = []
+        self._before: dict = {}
 
     def install(self) -> None:
         import signal  # noqa: PLC0415
+        import threading  # noqa: PLC0415
 
+        if threading.current_thread() is not threading.main_thread():
+            return  # (a caller's thread: its signals are not ours)
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, _frame: self.signals.append(signum))
+            self._before[sig] = signal.signal(sig, lambda signum, _: self.signals.append(signum))
+
+    def restore(self) -> None:
+        import signal  # noqa: PLC0415
+
+        for sig, handler in self._before.items():
+            signal.signal(sig, handler)
+        self._before = {}
 
     def before(self, k, state, ctx):
         return ctx
@@ -161,6 +175,8 @@ def _fly(args, scenario, faults, faults_path, out: Path, *, durable: bool) -> in
         )
     if stopper.signals:
         ignore_stop_signals()  # a second signal must not cut the folder's write short
+    else:
+        stopper.restore()
     # a run cut short by a signal is aborted (one that diverged ran as it should: finished)
     ticks = segments.next_tick if segments is not None else result.stats.n_ticks
     outcome = (

@@ -45,6 +45,12 @@ has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) a
 folder's marker status.json (tools/runfolder.py); the segments are removed once the folder is
 written.
 
+Judged at the tick: as each tick's VNFs and UAV states are in, the recorder computes its |h|
+(5) and |e| (LimitWatch); the first tick beyond tools/metrics.DIVERGENCE_LIMIT_M it puts as an
+EventMsg ``limit`` (detail JSON: tick, uav, quantity, value) on ``recorder/verdict``
+(common/roles.recorder_verdict_key, only the recorder may put it), and the supervisor ends the
+run there; the folder's judgement (tools/metrics.judge) names it as ``platoon sim`` does.
+
 With ``--serve-cache`` the recorder also serves the run's last-value cache (every key's latest
 samples, common.bus.REJOIN_HISTORY of them, answered to a one-shot get: what a restarted agent
 rejoins from).

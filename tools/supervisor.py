@@ -28,6 +28,12 @@ rejoin rather than a cold start, which on a busy machine takes seconds, and at p
 ticks as the world runs meanwhile. A crash of the router, world or recorder ends the run with
 status 1.
 
+Judged at the tick: the recorder's verdict on ``recorder/verdict`` (a tick's |h| or |e| beyond
+the limit, tools/recorder.LimitWatch) ends the run there through the world's end request; the
+outcome is the folder's judgement. ``--no-record`` (``RunConfig.record`` False) starts no
+recorder: the run is done once the world has ended, and metrics.json (``recorded`` false)
+holds the world's end summary and its outcome (done, or stopped at its last tick).
+
 Process faults of a faults file (tools/process_faults.py) are executed at the world's tick: with
 one due within ``FAULT_WATCH_S`` of simulated time, the loop waits on the world's tick messages
 instead of pausing, so that the fault lands on its tick rather than up to a pause later.
