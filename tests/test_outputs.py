@@ -287,3 +287,51 @@ def test_plots_are_written(tmp_path, n_uavs):
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n", p.name
         assert len(data) > 5000, p.name
+
+
+@pytest.mark.parametrize(
+    ("sets", "segment_s"),
+    [(["duration=2"], 0.5), (["duration=1", "vnf_gains.k_h=300"], 0.02)],
+    ids=["done", "diverged"],
+)
+def test_a_run_in_segments_writes_the_folder_of_the_run_in_memory(sets, segment_s, tmp_path):
+    """tools/segmented.py: the run through SimSegments (segments of segment_s) gives the time
+    series of the in-memory run bit for bit (one row group per segment), and its streamed
+    metrics and judgement equal tools/metrics.compute_metrics and judge of the whole run (the
+    diverging one judged in a later segment than the first: its tick counted from tick 0)."""
+    from platoon.model.scenario import load_scenario  # noqa: PLC0415
+    from platoon.model.tick import initial_state, make_context  # noqa: PLC0415
+    from platoon.tools.metrics import judge  # noqa: PLC0415
+    from platoon.tools.segmented import (  # noqa: PLC0415
+        SimSegments,
+        open_segmented_folder,
+        write_segmented_folder,
+    )
+    from platoon.tools.simulation import run  # noqa: PLC0415
+
+    sc = load_scenario("paper", ["n_uavs=3", *sets])
+    whole = run(sc)
+    segments = SimSegments(tmp_path, sc, record=True, segment_s=segment_s)
+    open_segmented_folder(tmp_path, sc, initial_state(sc, make_context(sc)), None)
+    assert json.loads((tmp_path / "status.json").read_text())["outcome"] == "recording"
+    part = run(sc, sinks=segments.sinks, chunk_ticks=segments.size)
+    assert segments.written == math.ceil(whole.stats.n_ticks / segments.size) > 1
+    metrics = write_segmented_folder(tmp_path, sc, part, segments)
+    got = read_timeseries(tmp_path / "timeseries.parquet")
+    for f in Recording.__slots__:
+        assert np.array_equal(getattr(got, f), getattr(whole.recording, f), equal_nan=True), f
+    assert pq.ParquetFile(tmp_path / "timeseries.parquet").num_row_groups == segments.written
+    want = compute_metrics(whole.stats, duration=sc.duration, wall_s=part.wall_s)
+    want["outcome"] = judge(whole.stats, whole.recording, n_ticks=sc.n_ticks)
+
+    def same(a, b) -> bool:  # floats to 1e-12 (sums in another order), the rest exactly
+        if isinstance(b, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in b)
+        if isinstance(b, float) and isinstance(a, float):
+            return a == pytest.approx(b, rel=1e-12)
+        return a == b
+
+    for key, value in want.items():
+        assert same(metrics[key], value), (key, metrics[key], value)
+    assert not (tmp_path / "segments").exists()
+    assert json.loads((tmp_path / "status.json").read_text())["complete"] is True
