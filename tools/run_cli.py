@@ -238,6 +238,10 @@ def cmd_run(args) -> int:
     if args.agents is not None and args.agents < 1:
         print("platoon run: --agents must be >= 1", file=sys.stderr)
         return 2
+    if args.no_record and args.check_against_sim:
+        print("platoon run: --check-against-sim compares the recording: not with --no-record",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if args.pace is not None and not _valid_pace(args.pace):
         print(
             f"platoon run: --pace must be max, realtime or Nx, got {args.pace!r}", file=sys.stderr
