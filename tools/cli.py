@@ -257,7 +257,7 @@ def write_outputs(
             f"{f['safe_flight_ticks']} follower-ticks  oldest data {f['max_age_ticks']} ticks"
         )
     if segments is not None:
-        print(f"segments: {segments.written} of {segments.size} ticks, merged into the folder")
+        print(f"segments: {segments.written} of {segments.size} ticks each, merged into the folder")
     verdict = metrics["outcome"]  # tools/metrics.judge
     if signum is not None and verdict["outcome"] == "stopped":  # Ctrl-C or SIGTERM
         verdict = verdict | {"outcome": "user", "exit_status": 128 + signum}
