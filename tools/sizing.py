@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import os
 import resource
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,16 +106,17 @@ def _fit_duration(per_s: float, fixed: float, limit: float, sc: Scenario) -> flo
     return max(0.0, (limit - fixed) / per_s) if per_s > 0 else math.inf
 
 
-def run_estimate(sc: Scenario, *, check_against_sim: bool = False) -> dict:
-    """The estimate of a distributed run of ``sc`` (module docstring)."""
+def run_estimate(sc: Scenario, *, check_against_sim: bool = False, record: bool = True) -> dict:
+    """The estimate of a distributed run of ``sc`` (module docstring; ``record`` False:
+    ``--no-record``, no recorder)."""
     n, ticks = sc.n_uavs, sc.n_ticks + 1
-    record = n * ticks * RECORDER_UAV_TICK_B
+    recorded = n * ticks * RECORDER_UAV_TICK_B if record else 0
     if check_against_sim:
-        record += n * ticks * SIM_UAV_TICK_B
+        recorded += n * ticks * SIM_UAV_TICK_B
     return {
-        "memory_b": n * AGENT_B + ROLES_B + record,
+        "memory_b": n * AGENT_B + ROLES_B + recorded,
         "agents_b": n * AGENT_B,
-        "record_b": record,
+        "record_b": recorded,
         "processes": n + FIXED_ROLES,
         "start_cpu_s": n * AGENT_START_CPU_S,
     }
@@ -125,12 +127,13 @@ def check_run_size(
     *,
     start_timeout_s: float,
     check_against_sim: bool = False,
+    record: bool = True,
     machine: Machine | None = None,
 ) -> dict:
     """The estimate of ``platoon run`` (returned), or SizeError naming it, the limit and what
     would fit."""
     m = machine or this_machine()
-    est = run_estimate(sc, check_against_sim=check_against_sim)
+    est = run_estimate(sc, check_against_sim=check_against_sim, record=record)
     limit = MEMORY_MARGIN * m.memory_b
     n, ticks = sc.n_uavs, sc.n_ticks + 1
     per_agent = AGENT_B + ticks * (est["record_b"] / max(1, n * ticks))
@@ -144,6 +147,8 @@ def check_run_size(
         longest = _fit_duration(per_s, n * AGENT_B + ROLES_B, limit, sc)
         shorter = (f", or --set duration={math.floor(longest):g}" if longest >= 1
                    else "")  # fmt: skip
+        if record and n * AGENT_B + ROLES_B <= limit:  # without the recorder it would fit
+            shorter += ", or --no-record"
         problems.append(
             f"needs about {_gb(est['memory_b'])} of memory ({n} agent processes x "
             f"{AGENT_B // MB} MB = {_gb(est['agents_b'])}, the recording of {n} x {ticks} "
@@ -217,13 +222,45 @@ def check_sim_size(sc: Scenario, *, record: bool = True, machine: Machine | None
     )
 
 
+DISK_UAV_ROW_B = 1024  # a segmented sim per recorded UAV-tick on disk: its segment (about
+#                       450 B) and its Parquet row (about 530 B) side by side while it ends
+DISK_TICK_B = 128  # ... per tick: its statistics in the segments
+
+
+def check_segmented_size(sc: Scenario, out: Path, *, record: bool = True) -> dict:
+    """``platoon sim`` in segments (tools/segmented.py: memory bounded whatever the duration)
+    needs the disk instead: the estimate (returned), or SizeError naming it, the free space
+    where ``out`` goes and a duration that fits."""
+    rows = (sc.n_ticks // sc.output.record_every) + 1 if record else 0
+    disk = sc.n_uavs * rows * DISK_UAV_ROW_B + (sc.n_ticks + 1) * DISK_TICK_B
+    where = Path(out).resolve()
+    while not where.exists():
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    limit = MEMORY_MARGIN * free
+    if disk <= limit:
+        return {"disk_b": disk, "free_b": free}
+    per_s = (sc.n_uavs * DISK_UAV_ROW_B / sc.output.record_every if record else 0) / sc.dt
+    per_s += DISK_TICK_B / sc.dt
+    longest = limit / per_s
+    raise SizeError(
+        f"this run does not fit on this machine, even in segments: it needs about "
+        f"{_gb(disk)} of disk ({sc.n_uavs} UAVs x {rows} recorded ticks, the statistics of "
+        f"{sc.n_ticks + 1} ticks); {where} has {_gb(limit)} for it ({MEMORY_MARGIN:.0%} of "
+        f"{_gb(free)} free). What fits: --set duration={longest:.4g}"
+        + ("" if not record else ", or --no-record")
+        + " (--no-size-check runs it anyway)"
+    )
+
+
 def check_inputs(sc: Scenario) -> None:
     """The files a run of ``sc`` reads (the operator's trace, the initial state), read now, so
     that a bad one is refused before anything starts: ValueError naming the file, the column
     or array and what is wrong (model/operator.py, model/tick.load_initial_state)."""
     from platoon.model.operator import operator_from_config  # noqa: PLC0415
-    from platoon.model.tick import load_initial_state  # noqa: PLC0415 (scipy)
 
     operator_from_config(sc.operator)
     if sc.initial.file:
+        from platoon.model.tick import load_initial_state  # noqa: PLC0415 (scipy, numba)
+
         load_initial_state(sc.initial.file, sc.n_uavs)
