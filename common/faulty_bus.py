@@ -182,6 +182,7 @@ class FaultySubscription:
         self._links: dict[str, _Link] = {}
         self._out: deque[Sample] = deque()
         self._now = 0  # the newest released tick (the time of physical refusals)
+        self._released = False  # a tick released: from then on the jump-ahead bound holds
 
     # -- the queue of delivered samples
 
@@ -213,6 +214,7 @@ class FaultySubscription:
     def release(self, tick: int) -> None:
         """Take in what has arrived, then deliver what every link delivers by ``tick``."""
         self._now = tick
+        self._released = True
         while (sample := self._sub.try_recv()) is not None:
             self._arrive(sample)
         for key, link in self._links.items():
@@ -242,7 +244,10 @@ class FaultySubscription:
             return
         one = len(msgs) == 1
         for msg in msgs:
-            reason = link.guard.accept(msg, msg.tick)
+            # a tick far ahead of the receiver's (a forgery) must not move the link's tick
+            # order on (every later genuine message would be out of order): the guard's
+            # max_ahead from the first release on (a rejoining receiver's first tick is unknown)
+            reason = link.guard.accept(msg, self._now if self._released else msg.tick)
             if reason is not None:
                 self._refuse(sample.key, reason, f"j={getattr(msg, 'j', '-')} tick {msg.tick}")
                 continue

@@ -10,14 +10,21 @@ The jump ahead bound keeps a message with a tick far in the future (a forgery, a
 making a receiver catch up over that many ticks.
 
 The refusal reasons are the constants below, beside the wire's own (common.wire.REASONS).
+
+Control messages: :func:`next_world_tick` takes the world's announced ticks one by one (the key
+``world/tick`` only the world may put, common/access.py; a jump of more than
+``WORLD_TICK_MAX_AHEAD`` is refused all the same), and :func:`world_end_owned` accepts an ``end``
+event (on the events key, which every role may put) only as the world's: at the last tick the
+world announced, or the end the world was asked for at a tick it announced.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from platoon.common.wire import implausible
+from platoon.common.wire import EventMsg, implausible
 
 WRONG_SENDER = "wrong-sender"
 DUPLICATE = "duplicate"
@@ -89,3 +96,33 @@ class LinkGuard:
     def age(self, now_tick: int) -> int | None:
         """Ticks since the last accepted message's tick (None if nothing accepted yet)."""
         return None if self.last_tick is None else now_tick - self.last_tick
+
+
+NOT_OWNER = "not-owner"
+
+
+def next_world_tick(announced: int, tick: int, last_tick: int) -> int:
+    """The world's tick after it announces ``tick`` while at ``announced`` (-1: none yet): a
+    later tick within ``WORLD_TICK_MAX_AHEAD`` and the run's ``last_tick`` moves it on, anything
+    else (older, a jump, past the end) leaves it."""
+    if announced < tick <= min(last_tick, announced + WORLD_TICK_MAX_AHEAD):
+        return tick
+    return announced
+
+
+def world_end_owned(ev: EventMsg, announced: int, last_tick: int) -> bool:
+    """True if the end event ``ev`` is the world's: source ``world`` and either the run's
+    ``last_tick`` once the world announced it (``announced``: the newest tick it did), or an end
+    the world was asked for (its JSON summary names ``ended_by``: the operator, the supervisor)
+    at a tick it announced. A forged end from any other role, or one claiming the world's name
+    before the world got there, is not."""
+    if ev.kind != "end" or ev.source != "world":
+        return False
+    if ev.tick == last_tick and announced >= last_tick:
+        return True
+    try:
+        summary = json.loads(ev.detail)
+    except ValueError:
+        return False
+    asked = isinstance(summary, dict) and summary.get("ended_by") is not None
+    return asked and 0 <= ev.tick <= announced

@@ -64,6 +64,7 @@ from typing import Any
 from platoon.common import keys, wire
 from platoon.common.command_line import faults_for
 from platoon.common.credentials import load_credentials, make_run_credentials, role_file
+from platoon.common.link_guard import NOT_OWNER, next_world_tick, world_end_owned
 from platoon.common.roles import (
     DIVERGED_EXIT,
     END_REQUEST,
@@ -198,6 +199,8 @@ class Supervisor:
         self._tick_sub = None
         self._events_sub = None
         self.end_seen = False
+        self.refused_ends = 0  # end events not the world's (_end_event)
+        self._end_candidate: wire.EventMsg | None = None  # the world's end, as far as known
         self.world_done_at: float | None = None  # monotonic time the world ended
         self.deadline_misses = 0
         self.overload: str | None = None  # the world's overload warning, if it gave one
@@ -653,13 +656,8 @@ class Supervisor:
                 ev = wire.decode(sample.payload, wire.EventMsg)
             except wire.DecodeError:
                 continue
-            if ev.kind == "end" and ev.source == "world":
-                self.end_seen = True
-                try:
-                    doc = json.loads(ev.detail)
-                except ValueError:
-                    doc = None
-                self.world_end = doc if isinstance(doc, dict) else None
+            if ev.kind == "end":
+                self._end_event(ev)
             elif ev.kind == "pace" and ev.source == "world":
                 try:
                     doc = json.loads(ev.detail)
@@ -679,9 +677,8 @@ class Supervisor:
         sub = self._tick_sub
         if sub is None:
             return
-        samples = sub.drain()
-        if samples:
-            self._take_tick(samples[-1], bar)
+        for sample in sub.drain():
+            self._take_tick(sample, bar)
         pace = self.pace
         if pace is not None and pace.get("rtf") is not None:
             lag = pace.get("lag_s")
@@ -689,20 +686,61 @@ class Supervisor:
             bar.set_postfix_str(f"{pace['rtf']:.2f}x real time{behind}", refresh=False)
 
     def _take_tick(self, sample, bar) -> None:
-        """The world's tick message ``sample`` moves ``last_tick`` (and the bar) on."""
+        """The world's tick message ``sample`` moves ``last_tick`` (and the bar, if given) on,
+        one tick at a time (common.link_guard.next_world_tick)."""
         try:
-            msg = wire.decode(sample.payload)
+            k = wire.decode(sample.payload, wire.TickMsg).tick
         except wire.DecodeError:
             return
-        k = getattr(msg, "tick", None)
-        if isinstance(k, int) and k > self.last_tick:
+        k = next_world_tick(self.last_tick, k, self.scenario.n_ticks)
+        if k > self.last_tick:
             self.last_tick = k
-            bar.update(min(k + 1, bar.total) - bar.n)
+            if bar is not None:
+                bar.update(min(k + 1, bar.total) - bar.n)
+
+    def _end_event(self, ev: wire.EventMsg) -> None:
+        """An ``end`` on the events key (which every role may put) is a candidate only as the
+        world's (common.link_guard.world_end_owned: at the last tick the world announced on its
+        own key, or the end it was asked for at a tick it announced), and then only if its tick
+        is later than the candidate's: a forged end is refused, counted and logged. Once the
+        world has exited, :meth:`_take_end` takes the candidate at its last announced tick."""
+        owned = world_end_owned(ev, self.last_tick, self.scenario.n_ticks)
+        if not owned:
+            self._drain_ticks()  # the world's tick may have come after this round's
+            owned = world_end_owned(ev, self.last_tick, self.scenario.n_ticks)
+        best = self._end_candidate
+        if owned and (best is None or ev.tick > best.tick):
+            self._end_candidate = ev
+            return
+        self.refused_ends += 1
+        if self.refused_ends <= 5 or self.refused_ends % 1000 == 0:
+            log.warning("refused (%s, #%d): end at tick %d from %r, the world announced tick "
+                        "%d", NOT_OWNER, self.refused_ends, ev.tick, ev.source,
+                        self.last_tick)  # fmt: skip
+
+    def _drain_ticks(self) -> None:
+        if self._tick_sub is not None:
+            for sample in self._tick_sub.drain():
+                self._take_tick(sample, None)
+
+    def _take_end(self) -> None:
+        """The world has exited: its end is the candidate at the last tick it announced."""
+        self._drain_ticks()
+        ev = self._end_candidate
+        if ev is None or ev.tick != self.last_tick:
+            return
+        self.end_seen = True
+        try:
+            doc = json.loads(ev.detail)
+        except ValueError:
+            doc = None
+        self.world_end = doc if isinstance(doc, dict) else None
 
     def _wait_end(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while not self.end_seen and time.monotonic() < deadline:
             self._events()
+            self._take_end()
             time.sleep(0.02)
 
     def _announce_restart(self, proc: ManagedProcess, entry: dict[str, Any]) -> None:
