@@ -9,7 +9,7 @@ import stat
 
 import pytest
 from platoon.common import access, keys, wire
-from platoon.common.bus import Sample
+from platoon.common.bus import InMemoryHub, Sample
 from platoon.common.credentials import (
     Credentials,
     CredentialsError,
@@ -21,6 +21,7 @@ from platoon.common.credentials import (
 from platoon.model.keyexpr import includes
 from platoon.model.scenario import load_scenario
 from platoon.tools.recorder import Recorder, RecorderConfig
+from platoon.tools.supervisor import RunConfig, Supervisor
 
 RUN = "r1"
 
@@ -139,3 +140,45 @@ def test_the_recorder_takes_the_end_only_after_the_worlds_last_tick(tmp_path):
     assert rec.end_at is None
     end()
     assert rec.end_at == 1.0
+
+
+def test_the_supervisor_takes_only_the_worlds_end(tmp_path):
+    """Every role may put on the events key, so an ``end`` naming the world as its source is the
+    world's only at the last tick the world announced on its own key (which only the world may
+    put): a forged end before it, a forged asked-for end mid-run, a forged last tick and an end
+    after the world's are refused and counted, and the verdict reads the world's own summary."""
+    sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True,
+                               overrides=("duration=1",)))  # fmt: skip
+    n = sup.scenario.n_ticks
+    hub = InMemoryHub()
+    sup._events_sub = hub.bus("supervisor").subscribe(keys.events(sup.run_id))
+    sup._tick_sub = hub.bus("supervisor").subscribe(access.tick_key(sup.run_id))
+    events = hub.bus("forger").publisher(keys.events(sup.run_id))
+    ticks = hub.bus("world").publisher(access.tick_key(sup.run_id))
+
+    def end(tick: int, summary: dict, source: str = "world") -> None:
+        ev = wire.EventMsg(tick=tick, t=tick * 0.01, source=source, kind="end",
+                           detail=json.dumps(summary))  # fmt: skip
+        events.put(wire.encode(ev))
+        sup._events()
+
+    def tick(k: int) -> None:
+        ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * 0.01)))
+
+    for k in range(40):
+        tick(k)
+    sup._progress(None)
+    end(n, {"completed": True, "ended_by": None})  # the last tick, before the world got there
+    tick(n)  # a forged last tick from the middle of the run moves nothing (jump > 50)
+    end(n, {"completed": True, "ended_by": None})
+    end(20, {"ended_by": "leader", "end_reason": "forged"}, source="agent/1")
+    assert sup.last_tick == 39 and sup._end_candidate is None and sup.refused_ends == 3
+    end(39, {"ended_by": "leader", "end_reason": "forged"})  # asked for, at a tick announced
+    for k in range(40, n + 1):
+        tick(k)
+    world = {"completed": True, "ended_by": None, "ticks": n + 1}
+    end(n, world)  # the world's own: later than the candidate, at its last tick
+    end(n, {"ended_by": "leader", "end_reason": "forged after the end"})
+    assert sup.refused_ends == 4
+    sup._take_end()
+    assert sup.end_seen and sup.world_end == world
