@@ -821,6 +821,7 @@ class Supervisor:
             "status": self.status,
             "stopped_by": None if signum is None else signal.Signals(signum).name,
             "exit_code": code_hint,
+            "refused_end_events": self.refused_ends,  # not the world's (_end_event)
             "restart_policy": asdict(self.config.restart),
             "processes": [p.summary() for p in self.group.procs],
         }
