@@ -77,9 +77,20 @@ from platoon.common.bus import (
     check_key_expr,
 )
 from platoon.common.credentials import Credentials, client_config
+from platoon.common.wire import MAX_PAYLOAD
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
+# ... in a role's session (``ZenohBus(fifo_capacity=...)``): with Zenoh's receive limit below,
+# what one subscription holds is bounded by ROLE_FIFO_CAPACITY * RX_MAX_MESSAGE in the channel
+# and as much again in one drain's copies (32 MiB each); 3 ticks of a 25-UAV run's traffic
+# (77 samples a tick) for a role that reads all of it.
+ROLE_FIFO_CAPACITY = 256
+# Zenoh's defragmentation limit [bytes] (``transport/link/rx/max_message_size``, default 1 GiB):
+# a message larger than this is dropped by the first hop that receives it (the router), never
+# reassembled; twice the largest payload the wire accepts (common.wire.MAX_PAYLOAD), so that
+# every frame a receiver could accept passes, key and attachment included.
+RX_MAX_MESSAGE = 2 * MAX_PAYLOAD
 TX_NICE = 10  # niceness of a role's Zenoh tx threads (lower_tx_priority)
 ALARMS_JOIN_S = 2.0  # how long close() waits for a doorbell ring in progress
 BELL_CHUNK = "_wake"  # a doorbell's key: the subscription's key with each wildcard this chunk
@@ -106,6 +117,10 @@ def make_config(
     if listen or mode != "client":
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE))
+    # shared memory would carry every payload of 3 KB and more past that limit (on one host),
+    # in buffers mapped into the receiver
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     for path, value in (extra or {}).items():
         conf.insert_json5(path, json.dumps(value))
     return conf
@@ -310,9 +325,16 @@ class ZenohSubscription:
     handed out, ``overflowed`` stays 0 (a full channel blocks the sender, it never drops)."""
 
     def __init__(
-        self, key_expr: str, sub: Any, bell: bytes, alarms: _Alarms, on_close: Callable[[], None]
+        self,
+        key_expr: str,
+        sub: Any,
+        bell: bytes,
+        alarms: _Alarms,
+        on_close: Callable[[], None],
+        drain_limit: int = FIFO_CAPACITY,
     ) -> None:
         self.key_expr = key_expr
+        self._drain_limit = drain_limit
         self.received = 0
         self.overflowed = 0
         self.duplicates = 0
@@ -373,8 +395,11 @@ class ZenohSubscription:
                 self._alarms.cancel(alarm)
 
     def drain(self) -> list[Sample]:
-        out = []
-        while (sample := self.try_recv()) is not None:
+        """What is queued, oldest first; from a bounded channel at most its capacity, the rest
+        left for the next call (a drain racing a flood would otherwise copy all of it)."""
+        out: list[Sample] = []
+        n = self._drain_limit
+        while len(out) < n and (sample := self.try_recv()) is not None:
             out.append(sample)
         return out
 
@@ -440,6 +465,9 @@ class ZenohBus:
     ``alive_timeout``: bound of :meth:`alive`. ``credentials``: the user, password and
     optionally the TLS identity the router authenticates (common/credentials.py); a router
     with authentication refuses a session without them (the open fails as with no router).
+    ``fifo_capacity``: samples a data subscription's channel holds before Zenoh waits for the
+    reader (backpressure: the sender is slowed, nothing is dropped); the roles bound it
+    (ROLE_FIFO_CAPACITY), an observer that collects a run to read it later leaves it unbounded.
     """
 
     def __init__(
@@ -454,8 +482,14 @@ class ZenohBus:
         extra_config: dict[str, Any] | None = None,
         stop: threading.Event | None = None,
         credentials: Credentials | None = None,
+        fifo_capacity: int = FIFO_CAPACITY,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
+        if isinstance(fifo_capacity, bool) or not isinstance(fifo_capacity, int):
+            raise ValueError(f"fifo_capacity must be an int, got {fifo_capacity!r}")
+        if fifo_capacity < 1:
+            raise ValueError(f"fifo_capacity must be >= 1, got {fifo_capacity}")
+        self.fifo_capacity = fifo_capacity
         if mode not in ("client", "peer"):
             raise ValueError(f"ZenohBus mode must be client or peer, got {mode!r}")
         if mode == "client" and not endpoints:
@@ -518,11 +552,16 @@ class ZenohBus:
             if capacity is None:
                 handle.append(
                     self._session.declare_subscriber(
-                        key_expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY)
+                        key_expr, zenoh.handlers.FifoChannel(self.fifo_capacity)
                     )
                 )
                 sub: ZenohSubscription | QueueSubscription = ZenohSubscription(
-                    key_expr, handle[0], self._bell, self._alarms, lambda: self._undeclare(handle)
+                    key_expr,
+                    handle[0],
+                    self._bell,
+                    self._alarms,
+                    lambda: self._undeclare(handle),
+                    drain_limit=self.fifo_capacity,
                 )
             else:
                 sub = QueueSubscription(

@@ -215,7 +215,10 @@ def attacked(secured):
                     ),
                 ),  # fmt: skip
                 ("replay on uav/2/state", keys.uav_state(RUN, 2), wire.encode(state2)),
-                ("huge payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(1 << 20)),
+                # above the wire's limit, below Zenoh's receive limit: the receiver refuses it
+                ("huge payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(100_000)),
+                # above Zenoh's receive limit: the router drops it, no receiver sees it
+                ("1 MiB payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(1 << 20)),
                 (
                     "body rate 500 rad/s on vnf/2",
                     keys.vnf(RUN, 2),
@@ -421,3 +424,196 @@ def test_credentials_are_files_only_their_owner_reads_and_never_on_a_command_lin
     for role, path in secured["run"].roles.items():
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, role
         assert load_credentials(path).password not in ps, role
+
+
+# --- floods: memory stays bounded, and SIGINT stops every role within its grace
+
+FLOODED, STOPPED, N_FLOOD = "flooded", "stopped", 3
+JUNK = 200 << 20  # [bytes] of junk per flood
+RSS_BOUND = 64 << 20  # [bytes] the recorder's and the monitor's growth while it lands
+
+
+def flood_grant(run: str) -> Grant:
+    return Grant(
+        user=f"flooder@{run}",
+        run_keys=keys.everything(run),
+        puts=(keys.vnf(run, 2), keys.uav_state(run, 2), keys.leader_cmd(run), keys.events(run)),
+        subscribes=(tick_key(run),),
+    )
+
+
+@pytest.fixture(scope="module")
+def flood_router(tmp_path_factory):
+    """A router (auth + ACL) for two 3-agent runs and a flooder allowed to put on a few of
+    their keys (a compromised peer: what reaches the receivers)."""
+    base = tmp_path_factory.mktemp("flood")
+    runs = {r: make_run_credentials(base / r, r, N_FLOOD) for r in (FLOODED, STOPPED)}
+    flooders = {r: _user(base, f"flooder@{r}", flood_grant(r)) for r in runs}
+    users = "".join(c.users.read_text() for c in runs.values())
+    users += "".join(f[1] for f in flooders.values())
+    dictionary = write_private(base / "users.txt", users)
+    acl = access_control(
+        [g for r in runs for g in grants(r, N_FLOOD)] + [f[2] for f in flooders.values()]
+    )
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_router(endpoint, extra_config=router_security(str(dictionary), acl)):
+        yield {
+            "endpoint": endpoint,
+            "base": base,
+            "runs": runs,
+            "flooders": {r: load_credentials(f[0]) for r, f in flooders.items()},
+        }
+
+
+def run_argv(router: dict, run: str, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "platoon.tools", "run", "paper", "--agents", str(N_FLOOD),
+            "--connect", router["endpoint"], "--credentials", str(router["runs"][run].folder),
+            "--run-id", run, "--out", str(out), "--no-plots", *extra]  # fmt: skip
+
+
+def world_tick(bus: ZenohBus, run: str):
+    """A function giving the newest world tick seen so far (-1: none yet)."""
+    sub = bus.subscribe(tick_key(run))
+    seen = [-1]
+
+    def newest() -> int:
+        for s in sub.drain():
+            seen[0] = max(seen[0], wire.decode(s.payload, wire.TickMsg).tick)
+        return seen[0]
+
+    return newest
+
+
+def rss(pid: int, field: str = "VmRSS") -> int:
+    """A process's resident set (or its peak, ``VmHWM``) [bytes]; 0 once it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0
+    lines = [ln for ln in text.splitlines() if ln.startswith(field + ":")]
+    return int(lines[0].split()[1]) * 1024 if lines else 0  # none: a zombie
+
+
+def role_pids(root: int) -> dict[str, int]:
+    """The recorder's and the monitor's pids below the supervisor ``root``."""
+    ps = subprocess.run(["ps", "-eo", "pid,ppid,args", "-ww"], capture_output=True, text=True)
+    rows = [ln.split(None, 2) for ln in ps.stdout.splitlines()[1:]]
+    children: dict[int, list[int]] = {}
+    for pid, ppid, *_ in rows:
+        children.setdefault(int(ppid), []).append(int(pid))
+    below, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        if pid not in below:
+            below.add(pid)
+            todo += children.get(pid, [])
+    out = {}
+    for pid, _, *args in rows:
+        for role, module in (
+            ("recorder", "platoon.tools.recorder"),
+            ("monitor", "platoon.monitor"),
+        ):
+            if int(pid) in below and args and f"-m {module} " in args[0] + " ":
+                out[role] = int(pid)
+    return out
+
+
+def junk_frames(run: str, k: int, dt: float) -> list[tuple[str, bytes]]:
+    """One round of junk on the flooder's keys: random bytes just under the wire's payload
+    limit, a checksummed 1 MiB frame (above Zenoh's receive limit), and well-formed messages
+    with ticks far ahead."""
+    vnf2 = wire.VnfMsg(j=2, tick=k, t=k * dt, p=np.zeros(3), R=np.eye(3), s=15.0, s_dot=0.0,
+                       w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0,
+                       theta=0.0)  # fmt: skip
+    big = os.urandom(wire.MAX_PAYLOAD - 64)
+    return [
+        (keys.vnf(run, 2), big),
+        (keys.events(run), big),
+        (keys.uav_state(run, 2), big),
+        (keys.vnf(run, 2), os.urandom(1 << 20)),
+        (keys.vnf(run, 2), forged(vnf2, tick=k + 10**6)),
+        (
+            keys.leader_cmd(run),
+            forged(
+                wire.LeaderCmdMsg(tick=k, t=k * dt, u=np.zeros(3), u_dot=np.zeros(3)), tick=k + 5000
+            ),
+        ),  # fmt: skip
+    ]
+
+
+class Flood:
+    """Junk rounds (junk_frames) on a thread until ``JUNK`` bytes are out, with the world's tick
+    of each round; ``sent`` counts bytes, ``done`` is set at the end."""
+
+    def __init__(self, bus: ZenohBus, run: str, tick, dt: float) -> None:
+        self.sent = 0
+        self.rounds = 0
+        self.done = threading.Event()
+        self.stop = threading.Event()
+        self._pubs: dict[str, object] = {}
+        self._args = (bus, run, tick, dt)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        bus, run, tick, dt = self._args
+        try:
+            while self.sent < JUNK and not self.stop.is_set():
+                for key, frame in junk_frames(run, max(tick(), 0), dt):
+                    pub = self._pubs.get(key) or self._pubs.setdefault(key, bus.publisher(key))
+                    pub.put(frame)  # type: ignore[attr-defined]
+                    self.sent += len(frame)
+                self.rounds += 1
+        except BusError:
+            pass  # the run is gone
+        finally:
+            self.done.set()
+
+
+@pytest.mark.slow
+def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulation(flood_router):
+    """200 MB of junk under the run's prefix while a 3-agent run flies (with the monitor): the
+    recorder's and the monitor's resident memory grow by less than RSS_BOUND, and the run
+    completes equal to the simulation."""
+    out = flood_router["base"] / "flooded-out"
+    sc = load_scenario("paper", [f"n_uavs={N_FLOOD}", "duration=4"])
+    argv = run_argv(flood_router, FLOODED, out, "--set", "duration=4", "--pace", "realtime",
+                    "--check-against-sim", "-q")  # fmt: skip
+    t0 = time.monotonic()
+    growth: dict[str, int] = {}
+    with ZenohBus(flood_router["endpoint"], credentials=flood_router["flooders"][FLOODED]) as bus:
+        tick = world_tick(bus, FLOODED)
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            wait_until(lambda: tick() >= 50, 180, "world tick 50")
+            pids = role_pids(proc.pid)
+            assert set(pids) == {"recorder", "monitor"}, pids
+            base = {role: rss(pid) for role, pid in pids.items()}
+            peak = dict(base)
+            flood = Flood(bus, FLOODED, tick, sc.dt)
+            while not flood.done.wait(0.02):
+                for role, pid in pids.items():
+                    peak[role] = max(peak[role], rss(pid))
+            for _ in range(25):  # what is still queued lands within half a second
+                for role, pid in pids.items():
+                    peak[role] = max(peak[role], rss(pid))
+                time.sleep(0.02)
+            flood_end_tick = tick()
+            growth = {role: peak[role] - base[role] for role in pids}
+            output, _ = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = output.decode(errors="replace")
+    print(f"\n200 MB flood: {flood.sent / 1e6:.0f} MB in {flood.rounds} rounds, until world tick "
+          f"{flood_end_tick} of {sc.n_ticks}; growth " + ", ".join(
+              f"{r} {g / 1e6:.1f} MB" for r, g in growth.items())
+          + f"; wall {time.monotonic() - t0:.1f} s")  # fmt: skip
+    assert flood.sent >= JUNK
+    assert proc.returncode == 0, text[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    check = metrics["check_against_sim"]
+    assert check["passed"] and check["max_abs_diff"] <= 1e-9, check
+    for role, g in growth.items():
+        assert g <= RSS_BOUND, (role, g, growth)
