@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from platoon.common import access, keys
+from platoon.common import access, keys, wire
 
 PASSWORD_BYTES = 24  # secrets.token_urlsafe: 32 characters
 CERT_DAYS = 30  # validity of a run's certificates
@@ -311,12 +311,21 @@ def _dns(name: str) -> str:
 
 def zenohd_config(security: dict[str, Any], listen: str, lease_ms: int = 1000) -> dict[str, Any]:
     """A complete zenohd configuration: router mode, listen, no multicast scouting, the lease,
-    and the security map's entries (config paths) nested in place."""
+    the receive limit, no shared memory, and the security map's entries (config paths) nested
+    in place."""
     conf: dict[str, Any] = {
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": lease_ms}}},
+        "transport": {
+            "link": {
+                "tx": {"lease": lease_ms},
+                # the embedded router's receive limit and no shared memory (common/zenoh_bus.py,
+                # RX_MAX_MESSAGE: twice the wire's payload limit)
+                "rx": {"max_message_size": 2 * wire.MAX_PAYLOAD},
+            },
+            "shared_memory": {"enabled": False},
+        },
     }
     for path, value in security.items():
         node = conf
