@@ -403,6 +403,16 @@ class ZenohSubscription:
             out.append(sample)
         return out
 
+    def discard(self) -> int:
+        """Drop what is queued (a closing bus); how many samples that was."""
+        n = 0
+        try:
+            while self._handler.try_recv() is not None:
+                n += 1
+        except zenoh.ZError:  # undeclared and empty
+            pass
+        return n
+
     def close(self) -> None:
         """Stop receiving; samples already queued can still be pulled. Idempotent."""
         if self._closed:
@@ -657,15 +667,38 @@ class ZenohBus:
             self._closed = True
             subs, self._subs = self._subs, []
             self._tokens = []
-        for sub in subs:
-            sub.close()
-        self._finalizer()  # closes the alarms, then the session, once (a FIFO recv returns None)
+        # A full bounded channel holds Zenoh's receive thread (backpressure) and with it the
+        # undeclarations and the session's close: what keeps arriving is discarded meanwhile.
+        fifos = [sub for sub in subs if isinstance(sub, ZenohSubscription)]
+        done = threading.Event()
+        discarder = None
+        if fifos and self.fifo_capacity < FIFO_CAPACITY:
+            discarder = threading.Thread(
+                target=_discard_until, args=(fifos, done), name="zenoh-bus-close", daemon=True
+            )
+            discarder.start()
+        try:
+            for sub in subs:
+                sub.close()
+            self._finalizer()  # closes the alarms, then the session, once (a FIFO recv: None)
+        finally:
+            done.set()
+            if discarder is not None:
+                discarder.join(ALARMS_JOIN_S)
 
     def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _discard_until(subs: list[ZenohSubscription], done: threading.Event) -> None:
+    """Empty the channels of subs until done is set (ZenohBus.close)."""
+    while not done.is_set():
+        for sub in subs:
+            sub.discard()
+        done.wait(0.001)
 
 
 def lower_tx_priority(nice: int = TX_NICE, wait_s: float = 1.0) -> int:

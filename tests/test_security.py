@@ -16,6 +16,7 @@ import json
 import math
 import os
 import secrets
+import signal
 import stat
 import subprocess
 import sys
@@ -41,6 +42,7 @@ from platoon.common.credentials import (
 from platoon.common.router import free_port, start_router
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.scenario import load_scenario
+from platoon.tools.processes import STOP_BOUND_S
 from waiting import wait_until
 
 pytestmark = pytest.mark.integration
@@ -545,7 +547,8 @@ class Flood:
     """Junk rounds (junk_frames) on a thread until ``JUNK`` bytes are out, with the world's tick
     of each round; ``sent`` counts bytes, ``done`` is set at the end."""
 
-    def __init__(self, bus: ZenohBus, run: str, tick, dt: float) -> None:
+    def __init__(self, bus: ZenohBus, run: str, tick, dt: float, limit: int = JUNK) -> None:
+        self.limit = limit
         self.sent = 0
         self.rounds = 0
         self.done = threading.Event()
@@ -558,7 +561,7 @@ class Flood:
     def _run(self) -> None:
         bus, run, tick, dt = self._args
         try:
-            while self.sent < JUNK and not self.stop.is_set():
+            while self.sent < self.limit and not self.stop.is_set():
                 for key, frame in junk_frames(run, max(tick(), 0), dt):
                     pub = self._pubs.get(key) or self._pubs.setdefault(key, bus.publisher(key))
                     pub.put(frame)  # type: ignore[attr-defined]
@@ -617,3 +620,46 @@ def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulati
     assert check["passed"] and check["max_abs_diff"] <= 1e-9, check
     for role, g in growth.items():
         assert g <= RSS_BOUND, (role, g, growth)
+
+
+@pytest.mark.slow
+def test_sigint_during_a_flood_stops_every_role_within_its_grace(flood_router):
+    """SIGINT to ``platoon run`` while far-ahead ticks, oversized frames and junk pour in: every
+    role stops on SIGINT within its grace (no SIGKILL: processes.json and the supervisor's log),
+    and the whole run within STOP_BOUND_S."""
+    out = flood_router["base"] / "stopped-out"
+    sc = load_scenario("paper", [f"n_uavs={N_FLOOD}"])
+    argv = run_argv(flood_router, STOPPED, out, "--set", "duration=60", "--pace", "realtime",
+                    "--no-monitor")  # fmt: skip
+    with ZenohBus(flood_router["endpoint"], credentials=flood_router["flooders"][STOPPED]) as bus:
+        tick = world_tick(bus, STOPPED)
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        flood = None
+        try:
+            wait_until(lambda: tick() >= 20, 180, "world tick 20")
+            flood = Flood(bus, STOPPED, tick, sc.dt, limit=1 << 40)
+            wait_until(lambda: flood.rounds >= 20, 60, "20 rounds of the flood")
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGINT)
+            output, _ = proc.communicate(timeout=30)
+            stop_s = time.monotonic() - t0
+        finally:
+            if flood is not None:
+                flood.stop.set()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = output.decode(errors="replace")
+    print(f"\nSIGINT after {flood.rounds} rounds of the flood at world tick {tick()}: "
+          f"stopped in {stop_s:.2f} s (rc {proc.returncode})")  # fmt: skip
+    assert stop_s <= STOP_BOUND_S + 1.0, (stop_s, text[-3000:])  # + the supervisor's own exit
+    assert "did not stop on SIGINT" not in text, text[-3000:]
+    doc = json.loads((out / "processes.json").read_text())
+    assert doc["stopped_by"] == "SIGINT"
+    roles = {p["role"]: p for p in doc["processes"]}
+    assert {"world", "leader", "recorder", "agent/1", "agent/3"} <= set(roles), sorted(roles)
+    for role, p in roles.items():
+        assert p["exit_code"] is not None and p["exit_code"] != -signal.SIGKILL, (role, p)
+    ps = subprocess.run(["ps", "-eo", "pid"], capture_output=True, text=True).stdout.split()
+    left = {p["pid"] for p in roles.values()} & {int(x) for x in ps[1:]}
+    assert not left, left
