@@ -11,9 +11,13 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
 * Data subscriptions (:class:`ZenohSubscription`) are read straight from a Zenoh FIFO channel
   by the role's own thread: no Python callback and no Python thread per sample (a callback
   subscriber runs each sample on a Python thread of its own, which then hands it over: one
-  more thread wake-up and GIL transfer per sample). The channel is bounded only nominally
-  (``FIFO_CAPACITY``, allocated as it fills): a full channel makes Zenoh wait (backpressure, as
-  BLOCK does), it never drops. A ``recv`` with a timeout that expires is woken by a doorbell: a
+  more thread wake-up and GIL transfer per sample). A full channel makes Zenoh wait
+  (backpressure, as BLOCK does), it never drops: a role's channels hold ``ROLE_FIFO_CAPACITY``
+  samples (memory bounded: a flood slows its sender instead), an observer's are bounded only
+  nominally (``FIFO_CAPACITY``, allocated as it fills), so that it can collect a whole run.
+* Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
+  ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
+  payload past that limit into the receiver's mappings). A ``recv`` with a timeout that expires is woken by a doorbell: a
   session-local put (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the
   subscription, marked by the bus's random attachment token and never handed to the role; one
   alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the
