@@ -11,11 +11,10 @@ making a receiver catch up over that many ticks.
 
 The refusal reasons are the constants below, beside the wire's own (common.wire.REASONS).
 
-Control messages: :func:`next_world_tick` takes the world's announced ticks one by one (the key
-``world/tick`` only the world may put, common/access.py; a jump of more than
-``WORLD_TICK_MAX_AHEAD`` is refused all the same), and :func:`world_end_owned` accepts an ``end``
-event (on the events key, which every role may put) only as the world's: at the last tick the
-world announced, or the end the world was asked for at a tick it announced.
+Control messages: :func:`world_end_owned` accepts an ``end`` event (on the events key, which
+every role may put) only as the world's: at the last tick the world announced on ``world/tick``
+(a key only the world may put, common/access.py), or the end the world was asked for at a tick
+it announced.
 """
 
 from __future__ import annotations
@@ -99,15 +98,6 @@ class LinkGuard:
 
 
 NOT_OWNER = "not-owner"
-
-
-def next_world_tick(announced: int, tick: int, last_tick: int) -> int:
-    """The world's tick after it announces ``tick`` while at ``announced`` (-1: none yet): a
-    later tick within ``WORLD_TICK_MAX_AHEAD`` and the run's ``last_tick`` moves it on, anything
-    else (older, a jump, past the end) leaves it."""
-    if announced < tick <= min(last_tick, announced + WORLD_TICK_MAX_AHEAD):
-        return tick
-    return announced
 
 
 def world_end_owned(ev: EventMsg, announced: int, last_tick: int) -> bool:

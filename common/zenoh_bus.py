@@ -15,14 +15,15 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
   (backpressure, as BLOCK does), it never drops: a role's channels hold ``ROLE_FIFO_CAPACITY``
   samples (memory bounded: a flood slows its sender instead), an observer's are bounded only
   nominally (``FIFO_CAPACITY``, allocated as it fills), so that it can collect a whole run.
+  A ``recv`` with a timeout that expires is woken by a doorbell: a session-local put
+  (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the subscription,
+  marked by the bus's random attachment token and never handed to the role; one alarm thread
+  per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the callback
+  path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, overflow counted,
+  never silent).
 * Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
   ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
-  payload past that limit into the receiver's mappings). A ``recv`` with a timeout that expires is woken by a doorbell: a
-  session-local put (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the
-  subscription, marked by the bus's random attachment token and never handed to the role; one
-  alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the
-  callback path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, overflow
-  counted, never silent).
+  payload past that limit into the receiver's mappings).
 * A received sample carries its Zenoh timestamp as ``Sample.timestamp`` (seconds since the
   epoch): a Zenoh router stamps every sample it routes (``timestamping`` is on for routers by
   default), so every sample of a run has a time on the router's one clock.

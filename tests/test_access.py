@@ -145,8 +145,8 @@ def test_the_recorder_takes_the_end_only_after_the_worlds_last_tick(tmp_path):
 def test_the_supervisor_takes_only_the_worlds_end(tmp_path):
     """Every role may put on the events key, so an ``end`` naming the world as its source is the
     world's only at the last tick the world announced on its own key (which only the world may
-    put): a forged end before it, a forged asked-for end mid-run, a forged last tick and an end
-    after the world's are refused and counted, and the verdict reads the world's own summary."""
+    put): forged ends before it, a forged asked-for end mid-run and an end after the world's are
+    refused and counted, and the verdict reads the world's own summary."""
     sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True,
                                overrides=("duration=1",)))  # fmt: skip
     n = sup.scenario.n_ticks
@@ -169,7 +169,6 @@ def test_the_supervisor_takes_only_the_worlds_end(tmp_path):
         tick(k)
     sup._progress(None)
     end(n, {"completed": True, "ended_by": None})  # the last tick, before the world got there
-    tick(n)  # a forged last tick from the middle of the run moves nothing (jump > 50)
     end(n, {"completed": True, "ended_by": None})
     end(20, {"ended_by": "leader", "end_reason": "forged"}, source="agent/1")
     assert sup.last_tick == 39 and sup._end_candidate is None and sup.refused_ends == 3

@@ -64,7 +64,7 @@ from typing import Any
 from platoon.common import keys, wire
 from platoon.common.command_line import faults_for
 from platoon.common.credentials import load_credentials, make_run_credentials, role_file
-from platoon.common.link_guard import NOT_OWNER, next_world_tick, world_end_owned
+from platoon.common.link_guard import NOT_OWNER, world_end_owned
 from platoon.common.roles import (
     DIVERGED_EXIT,
     END_REQUEST,
@@ -503,7 +503,10 @@ class Supervisor:
             return f"the world exited {rc}"
         self._wait_end(1.0)
         if not self.end_seen:
-            return "the world exited without its end event"
+            best = self._end_candidate
+            return (f"the world exited without its end event (its last tick {self.last_tick}, "
+                    f"an end at tick {None if best is None else best.tick}, "
+                    f"{self.refused_ends} refused)")  # fmt: skip
         self.world_done_at = time.monotonic()
         self.status = "ending"
         bar.update(bar.total - bar.n)
@@ -686,13 +689,12 @@ class Supervisor:
             bar.set_postfix_str(f"{pace['rtf']:.2f}x real time{behind}", refresh=False)
 
     def _take_tick(self, sample, bar) -> None:
-        """The world's tick message ``sample`` moves ``last_tick`` (and the bar, if given) on,
-        one tick at a time (common.link_guard.next_world_tick)."""
+        """The world's tick message ``sample`` moves ``last_tick`` (and the bar, if given) on."""
         try:
             k = wire.decode(sample.payload, wire.TickMsg).tick
         except wire.DecodeError:
             return
-        k = next_world_tick(self.last_tick, k, self.scenario.n_ticks)
+        k = min(k, self.scenario.n_ticks)  # only the world may put this key (common/access.py)
         if k > self.last_tick:
             self.last_tick = k
             if bar is not None:
