@@ -208,7 +208,6 @@ def run_role(
     stop = install_stop_signals()
     tie_to_supervisor()
     from platoon.common.zenoh_bus import (  # noqa: PLC0415 (zenoh loads only in a process)
-        ROLE_FIFO_CAPACITY,
         ZenohBus,
         lower_tx_priority,
     )
@@ -219,9 +218,7 @@ def run_role(
         log.error("%s", exc)
         return 2
     try:
-        with ZenohBus(
-            connect, stop=stop, credentials=cred, fifo_capacity=ROLE_FIFO_CAPACITY
-        ) as bus:
+        with ZenohBus(connect, stop=stop, credentials=cred) as bus:
             if lower_tx:
                 lower_tx_priority()
             return body(bus, lambda: print("READY", flush=True), stop)

@@ -11,16 +11,14 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
 * Data subscriptions (:class:`ZenohSubscription`) are read straight from a Zenoh FIFO channel
   by the role's own thread: no Python callback and no Python thread per sample (a callback
   subscriber runs each sample on a Python thread of its own, which then hands it over: one
-  more thread wake-up and GIL transfer per sample). A full channel makes Zenoh wait
-  (backpressure, as BLOCK does), it never drops: a role's channels hold ``ROLE_FIFO_CAPACITY``
-  samples (memory bounded: a flood slows its sender instead), an observer's are bounded only
-  nominally (``FIFO_CAPACITY``, allocated as it fills), so that it can collect a whole run.
-  A ``recv`` with a timeout that expires is woken by a doorbell: a session-local put
-  (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the subscription,
-  marked by the bus's random attachment token and never handed to the role; one alarm thread
-  per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the callback
-  path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, overflow counted,
-  never silent).
+  more thread wake-up and GIL transfer per sample). The channel is bounded only nominally
+  (``FIFO_CAPACITY``, allocated as it fills): a full channel makes Zenoh wait (backpressure, as
+  BLOCK does), it never drops. A ``recv`` with a timeout that expires is woken by a doorbell: a
+  session-local put (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the
+  subscription, marked by the bus's random attachment token and never handed to the role; one
+  alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the
+  callback path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, overflow
+  counted, never silent).
 * Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
   ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
   payload past that limit into the receiver's mappings).
@@ -86,11 +84,6 @@ from platoon.common.wire import MAX_PAYLOAD
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
-# ... in a role's session (``ZenohBus(fifo_capacity=...)``): with Zenoh's receive limit below,
-# what one subscription holds is bounded by ROLE_FIFO_CAPACITY * RX_MAX_MESSAGE in the channel
-# and as much again in one drain's copies (32 MiB each); 3 ticks of a 25-UAV run's traffic
-# (77 samples a tick) for a role that reads all of it.
-ROLE_FIFO_CAPACITY = 256
 # Zenoh's defragmentation limit [bytes] (``transport/link/rx/max_message_size``, default 1 GiB):
 # a message larger than this is dropped by the first hop that receives it (the router), never
 # reassembled; twice the largest payload the wire accepts (common.wire.MAX_PAYLOAD), so that
@@ -330,16 +323,9 @@ class ZenohSubscription:
     handed out, ``overflowed`` stays 0 (a full channel blocks the sender, it never drops)."""
 
     def __init__(
-        self,
-        key_expr: str,
-        sub: Any,
-        bell: bytes,
-        alarms: _Alarms,
-        on_close: Callable[[], None],
-        drain_limit: int = FIFO_CAPACITY,
+        self, key_expr: str, sub: Any, bell: bytes, alarms: _Alarms, on_close: Callable[[], None]
     ) -> None:
         self.key_expr = key_expr
-        self._drain_limit = drain_limit
         self.received = 0
         self.overflowed = 0
         self.duplicates = 0
@@ -400,23 +386,10 @@ class ZenohSubscription:
                 self._alarms.cancel(alarm)
 
     def drain(self) -> list[Sample]:
-        """What is queued, oldest first; from a bounded channel at most its capacity, the rest
-        left for the next call (a drain racing a flood would otherwise copy all of it)."""
-        out: list[Sample] = []
-        n = self._drain_limit
-        while len(out) < n and (sample := self.try_recv()) is not None:
+        out = []
+        while (sample := self.try_recv()) is not None:
             out.append(sample)
         return out
-
-    def discard(self) -> int:
-        """Drop what is queued (a closing bus); how many samples that was."""
-        n = 0
-        try:
-            while self._handler.try_recv() is not None:
-                n += 1
-        except zenoh.ZError:  # undeclared and empty
-            pass
-        return n
 
     def close(self) -> None:
         """Stop receiving; samples already queued can still be pulled. Idempotent."""
@@ -480,9 +453,6 @@ class ZenohBus:
     ``alive_timeout``: bound of :meth:`alive`. ``credentials``: the user, password and
     optionally the TLS identity the router authenticates (common/credentials.py); a router
     with authentication refuses a session without them (the open fails as with no router).
-    ``fifo_capacity``: samples a data subscription's channel holds before Zenoh waits for the
-    reader (backpressure: the sender is slowed, nothing is dropped); the roles bound it
-    (ROLE_FIFO_CAPACITY), an observer that collects a run to read it later leaves it unbounded.
     """
 
     def __init__(
@@ -497,14 +467,8 @@ class ZenohBus:
         extra_config: dict[str, Any] | None = None,
         stop: threading.Event | None = None,
         credentials: Credentials | None = None,
-        fifo_capacity: int = FIFO_CAPACITY,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
-        if isinstance(fifo_capacity, bool) or not isinstance(fifo_capacity, int):
-            raise ValueError(f"fifo_capacity must be an int, got {fifo_capacity!r}")
-        if fifo_capacity < 1:
-            raise ValueError(f"fifo_capacity must be >= 1, got {fifo_capacity}")
-        self.fifo_capacity = fifo_capacity
         if mode not in ("client", "peer"):
             raise ValueError(f"ZenohBus mode must be client or peer, got {mode!r}")
         if mode == "client" and not endpoints:
@@ -567,16 +531,11 @@ class ZenohBus:
             if capacity is None:
                 handle.append(
                     self._session.declare_subscriber(
-                        key_expr, zenoh.handlers.FifoChannel(self.fifo_capacity)
+                        key_expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY)
                     )
                 )
                 sub: ZenohSubscription | QueueSubscription = ZenohSubscription(
-                    key_expr,
-                    handle[0],
-                    self._bell,
-                    self._alarms,
-                    lambda: self._undeclare(handle),
-                    drain_limit=self.fifo_capacity,
+                    key_expr, handle[0], self._bell, self._alarms, lambda: self._undeclare(handle)
                 )
             else:
                 sub = QueueSubscription(
@@ -672,38 +631,15 @@ class ZenohBus:
             self._closed = True
             subs, self._subs = self._subs, []
             self._tokens = []
-        # A full bounded channel holds Zenoh's receive thread (backpressure) and with it the
-        # undeclarations and the session's close: what keeps arriving is discarded meanwhile.
-        fifos = [sub for sub in subs if isinstance(sub, ZenohSubscription)]
-        done = threading.Event()
-        discarder = None
-        if fifos and self.fifo_capacity < FIFO_CAPACITY:
-            discarder = threading.Thread(
-                target=_discard_until, args=(fifos, done), name="zenoh-bus-close", daemon=True
-            )
-            discarder.start()
-        try:
-            for sub in subs:
-                sub.close()
-            self._finalizer()  # closes the alarms, then the session, once (a FIFO recv: None)
-        finally:
-            done.set()
-            if discarder is not None:
-                discarder.join(ALARMS_JOIN_S)
+        for sub in subs:
+            sub.close()
+        self._finalizer()  # closes the alarms, then the session, once (a FIFO recv returns None)
 
     def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _discard_until(subs: list[ZenohSubscription], done: threading.Event) -> None:
-    """Empty the channels of subs until done is set (ZenohBus.close)."""
-    while not done.is_set():
-        for sub in subs:
-            sub.discard()
-        done.wait(0.001)
 
 
 def lower_tx_priority(nice: int = TX_NICE, wait_s: float = 1.0) -> int:

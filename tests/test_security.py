@@ -432,7 +432,10 @@ def test_credentials_are_files_only_their_owner_reads_and_never_on_a_command_lin
 
 FLOODED, STOPPED, N_FLOOD = "flooded", "stopped", 3
 JUNK = 200 << 20  # [bytes] of junk per flood
-RSS_BOUND = 64 << 20  # [bytes] the recorder's and the monitor's growth while it lands
+# [bytes] the recorder's and the monitor's growth while it lands: the recorder's last-value
+# cache keeps 128 payloads of each of the 3 junk keys (24 MiB), and a role's channel holds what
+# it lags behind the flood (the flood's frames above the receive limit never reach it)
+RSS_BOUND = 96 << 20
 
 
 def flood_grant(run: str) -> Grant:

@@ -177,11 +177,9 @@ def in_thread(fn: Callable[[], Any]) -> list[Any]:
 @pytest.mark.integration
 def test_a_message_above_the_receive_limit_never_reaches_a_subscriber(router_endpoint):
     """Zenoh's receive limit (RX_MAX_MESSAGE, shared memory off): the router drops a message
-    larger than it; the largest payload the wire accepts and one just under the limit pass; a
-    bounded channel backs the sender up instead of growing, and its drain takes at most its
-    capacity."""
+    larger than it; the largest payload the wire accepts and one just under the limit pass."""
     sizes = [wire.MAX_PAYLOAD, RX_MAX_MESSAGE - 1024, RX_MAX_MESSAGE + 1024, 1 << 20, 100]
-    with ZenohBus(router_endpoint) as a, ZenohBus(router_endpoint, fifo_capacity=4) as b:
+    with ZenohBus(router_endpoint) as a, ZenohBus(router_endpoint) as b:
         sub = b.subscribe(f"{RUN}/big")
         pub = a.publisher(f"{RUN}/big")
         assert pub.wait_matched(5.0)
@@ -191,11 +189,6 @@ def test_a_message_above_the_receive_limit_never_reaches_a_subscriber(router_end
         wait_until(lambda: got.extend(len(s.payload) for s in sub.drain()) or 100 in got, 10,
                    "the last message")  # fmt: skip
         assert got == [wire.MAX_PAYLOAD, RX_MAX_MESSAGE - 1024, 100]
-        for _ in range(12):  # 12 into a channel of 4: the sender waits, nothing is lost
-            pub.put(b"x")
-        counts: list[int] = []
-        wait_until(lambda: counts.append(len(sub.drain())) or sum(counts) == 12, 10, "12 samples")
-        assert max(counts) <= 4, counts
 
 
 @pytest.mark.integration

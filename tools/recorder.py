@@ -76,7 +76,7 @@ from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
 from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
-from platoon.common.zenoh_bus import ROLE_FIFO_CAPACITY, ZenohBus
+from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.envelope import after_tick, envelope_of_run
 from platoon.model.keyexpr import includes
@@ -1014,9 +1014,7 @@ def cli(argv: list[str] | None = None) -> int:
     except CredentialsError as exc:
         log.error("%s", exc)
         return 2
-    with ZenohBus(
-        args.connect, open_timeout=30.0, credentials=cred, fifo_capacity=ROLE_FIFO_CAPACITY
-    ) as bus:
+    with ZenohBus(args.connect, open_timeout=30.0, credentials=cred) as bus:
         return main(config, bus, stop, serve_cache=args.serve_cache)
 
 
