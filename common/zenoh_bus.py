@@ -84,6 +84,7 @@ from platoon.common.wire import MAX_PAYLOAD
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
+DRAIN_LIMIT = 4096  # samples one drain() takes at most (53 ticks of a 25-UAV run's traffic)
 # Zenoh's defragmentation limit [bytes] (``transport/link/rx/max_message_size``, default 1 GiB):
 # a message larger than this is dropped by the first hop that receives it (the router), never
 # reassembled; twice the largest payload the wire accepts (common.wire.MAX_PAYLOAD), so that
@@ -386,8 +387,11 @@ class ZenohSubscription:
                 self._alarms.cancel(alarm)
 
     def drain(self) -> list[Sample]:
-        out = []
-        while (sample := self.try_recv()) is not None:
+        """What is queued, oldest first, at most ``DRAIN_LIMIT`` samples (the rest stays for the
+        next call): a drain racing a flood would otherwise not return while it lasts, and the
+        caller would neither check its stop nor bound what it copies."""
+        out: list[Sample] = []
+        while len(out) < DRAIN_LIMIT and (sample := self.try_recv()) is not None:
             out.append(sample)
         return out
 
