@@ -632,7 +632,7 @@ def test_sigint_during_a_flood_stops_every_role_within_its_grace(flood_router):
     and nothing of the run is left."""
     out = flood_router["base"] / "stopped-out"
     sc = load_scenario("paper", [f"n_uavs={N_FLOOD}"])
-    argv = run_argv(flood_router, STOPPED, out, "--set", "duration=60", "--pace", "realtime",
+    argv = run_argv(flood_router, STOPPED, out, "--set", "duration=10", "--pace", "realtime",
                     "--no-monitor")  # fmt: skip
     with ZenohBus(flood_router["endpoint"], credentials=flood_router["flooders"][STOPPED]) as bus:
         tick = world_tick(bus, STOPPED)
