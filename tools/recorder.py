@@ -656,6 +656,13 @@ class Recorder:
             self.resume()
         if on_ready is not None:
             on_ready()
+        try:
+            return self._collect(sub, stop)
+        finally:
+            sub.close()  # nothing more lands while the folder is written (a flood, a stop)
+
+    def _collect(self, sub, stop: threading.Event) -> bool:
+        cfg = self.config
         clock = time.monotonic
         t0 = clock()
         last_tick = cfg.scenario.n_ticks
