@@ -19,6 +19,9 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
   alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the
   callback path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, overflow
   counted, never silent).
+* Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
+  ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
+  payload past that limit into the receiver's mappings).
 * A received sample carries its Zenoh timestamp as ``Sample.timestamp`` (seconds since the
   epoch): a Zenoh router stamps every sample it routes (``timestamping`` is on for routers by
   default), so every sample of a run has a time on the router's one clock.
@@ -77,9 +80,16 @@ from platoon.common.bus import (
     check_key_expr,
 )
 from platoon.common.credentials import Credentials, client_config
+from platoon.common.wire import MAX_PAYLOAD
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
+DRAIN_LIMIT = 4096  # samples one drain() takes at most (53 ticks of a 25-UAV run's traffic)
+# Zenoh's defragmentation limit [bytes] (``transport/link/rx/max_message_size``, default 1 GiB):
+# a message larger than this is dropped by the first hop that receives it (the router), never
+# reassembled; twice the largest payload the wire accepts (common.wire.MAX_PAYLOAD), so that
+# every frame a receiver could accept passes, key and attachment included.
+RX_MAX_MESSAGE = 2 * MAX_PAYLOAD
 TX_NICE = 10  # niceness of a role's Zenoh tx threads (lower_tx_priority)
 ALARMS_JOIN_S = 2.0  # how long close() waits for a doorbell ring in progress
 BELL_CHUNK = "_wake"  # a doorbell's key: the subscription's key with each wildcard this chunk
@@ -106,6 +116,10 @@ def make_config(
     if listen or mode != "client":
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE))
+    # shared memory would carry every payload of 3 KB and more past that limit (on one host),
+    # in buffers mapped into the receiver
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     for path, value in (extra or {}).items():
         conf.insert_json5(path, json.dumps(value))
     return conf
@@ -373,8 +387,11 @@ class ZenohSubscription:
                 self._alarms.cancel(alarm)
 
     def drain(self) -> list[Sample]:
-        out = []
-        while (sample := self.try_recv()) is not None:
+        """What is queued, oldest first, at most ``DRAIN_LIMIT`` samples (the rest stays for the
+        next call): a drain racing a flood would otherwise not return while it lasts, and the
+        caller would neither check its stop nor bound what it copies."""
+        out: list[Sample] = []
+        while len(out) < DRAIN_LIMIT and (sample := self.try_recv()) is not None:
             out.append(sample)
         return out
 

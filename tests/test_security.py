@@ -16,6 +16,7 @@ import json
 import math
 import os
 import secrets
+import signal
 import stat
 import subprocess
 import sys
@@ -41,6 +42,7 @@ from platoon.common.credentials import (
 from platoon.common.router import free_port, start_router
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.scenario import load_scenario
+from platoon.tools.processes import STOP_BOUND_S
 from waiting import wait_until
 
 pytestmark = pytest.mark.integration
@@ -215,7 +217,10 @@ def attacked(secured):
                     ),
                 ),  # fmt: skip
                 ("replay on uav/2/state", keys.uav_state(RUN, 2), wire.encode(state2)),
-                ("huge payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(1 << 20)),
+                # above the wire's limit, below Zenoh's receive limit: the receiver refuses it
+                ("huge payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(100_000)),
+                # above Zenoh's receive limit: the router drops it, no receiver sees it
+                ("1 MiB payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(1 << 20)),
                 (
                     "body rate 500 rad/s on vnf/2",
                     keys.vnf(RUN, 2),
@@ -421,3 +426,245 @@ def test_credentials_are_files_only_their_owner_reads_and_never_on_a_command_lin
     for role, path in secured["run"].roles.items():
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, role
         assert load_credentials(path).password not in ps, role
+
+
+# --- floods: memory stays bounded, and SIGINT stops every role within its grace
+
+FLOODED, STOPPED, N_FLOOD = "flooded", "stopped", 3
+JUNK = 200 << 20  # [bytes] of junk per flood
+# [bytes] the recorder's and the monitor's growth while it lands: the recorder's last-value
+# cache keeps 128 payloads of each of the 3 junk keys (24 MiB), and a role's channel holds what
+# it lags behind the flood (the flood's frames above the receive limit never reach it)
+RSS_BOUND = 96 << 20
+
+
+def flood_grant(run: str) -> Grant:
+    return Grant(
+        user=f"flooder@{run}",
+        run_keys=keys.everything(run),
+        puts=(keys.vnf(run, 2), keys.uav_state(run, 2), keys.leader_cmd(run), keys.events(run)),
+        subscribes=(tick_key(run),),
+    )
+
+
+@pytest.fixture(scope="module")
+def flood_router(tmp_path_factory):
+    """A router (auth + ACL) for two 3-agent runs and a flooder allowed to put on a few of
+    their keys (a compromised peer: what reaches the receivers)."""
+    base = tmp_path_factory.mktemp("flood")
+    runs = {r: make_run_credentials(base / r, r, N_FLOOD) for r in (FLOODED, STOPPED)}
+    flooders = {r: _user(base, f"flooder@{r}", flood_grant(r)) for r in runs}
+    users = "".join(c.users.read_text() for c in runs.values())
+    users += "".join(f[1] for f in flooders.values())
+    dictionary = write_private(base / "users.txt", users)
+    acl = access_control(
+        [g for r in runs for g in grants(r, N_FLOOD)] + [f[2] for f in flooders.values()]
+    )
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_router(endpoint, extra_config=router_security(str(dictionary), acl)):
+        yield {
+            "endpoint": endpoint,
+            "base": base,
+            "runs": runs,
+            "flooders": {r: load_credentials(f[0]) for r, f in flooders.items()},
+        }
+
+
+def run_argv(router: dict, run: str, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "platoon.tools", "run", "paper", "--agents", str(N_FLOOD),
+            "--connect", router["endpoint"], "--credentials", str(router["runs"][run].folder),
+            "--run-id", run, "--out", str(out), "--no-plots", *extra]  # fmt: skip
+
+
+def world_tick(bus: ZenohBus, run: str):
+    """A function giving the newest world tick seen so far (-1: none yet)."""
+    sub = bus.subscribe(tick_key(run))
+    seen = [-1]
+
+    def newest() -> int:
+        for s in sub.drain():
+            seen[0] = max(seen[0], wire.decode(s.payload, wire.TickMsg).tick)
+        return seen[0]
+
+    return newest
+
+
+def rss(pid: int, field: str = "VmRSS") -> int:
+    """A process's resident set (or its peak, ``VmHWM``) [bytes]; 0 once it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0
+    lines = [ln for ln in text.splitlines() if ln.startswith(field + ":")]
+    return int(lines[0].split()[1]) * 1024 if lines else 0  # none: a zombie
+
+
+def role_pids(root: int) -> dict[str, int]:
+    """The recorder's and the monitor's pids below the supervisor ``root``."""
+    ps = subprocess.run(["ps", "-eo", "pid,ppid,args", "-ww"], capture_output=True, text=True)
+    rows = [ln.split(None, 2) for ln in ps.stdout.splitlines()[1:]]
+    children: dict[int, list[int]] = {}
+    for pid, ppid, *_ in rows:
+        children.setdefault(int(ppid), []).append(int(pid))
+    below, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        if pid not in below:
+            below.add(pid)
+            todo += children.get(pid, [])
+    out = {}
+    for pid, _, *args in rows:
+        for role, module in (
+            ("recorder", "platoon.tools.recorder"),
+            ("monitor", "platoon.monitor"),
+        ):
+            if int(pid) in below and args and f"-m {module} " in args[0] + " ":
+                out[role] = int(pid)
+    return out
+
+
+def junk_frames(run: str, k: int, dt: float) -> list[tuple[str, bytes]]:
+    """One round of junk on the flooder's keys: random bytes just under the wire's payload
+    limit, a checksummed 1 MiB frame (above Zenoh's receive limit), and well-formed messages
+    with ticks far ahead."""
+    vnf2 = wire.VnfMsg(j=2, tick=k, t=k * dt, p=np.zeros(3), R=np.eye(3), s=15.0, s_dot=0.0,
+                       w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0,
+                       theta=0.0)  # fmt: skip
+    big = os.urandom(wire.MAX_PAYLOAD - 64)
+    return [
+        (keys.vnf(run, 2), big),
+        (keys.events(run), big),
+        (keys.uav_state(run, 2), big),
+        (keys.vnf(run, 2), os.urandom(1 << 20)),
+        (keys.vnf(run, 2), forged(vnf2, tick=k + 10**6)),
+        (
+            keys.leader_cmd(run),
+            forged(
+                wire.LeaderCmdMsg(tick=k, t=k * dt, u=np.zeros(3), u_dot=np.zeros(3)), tick=k + 5000
+            ),
+        ),  # fmt: skip
+    ]
+
+
+class Flood:
+    """Junk rounds (junk_frames) on a thread until ``JUNK`` bytes are out, with the world's tick
+    of each round; ``sent`` counts bytes, ``done`` is set at the end."""
+
+    def __init__(self, bus: ZenohBus, run: str, tick, dt: float, limit: int = JUNK) -> None:
+        self.limit = limit
+        self.sent = 0
+        self.rounds = 0
+        self.done = threading.Event()
+        self.stop = threading.Event()
+        self._pubs: dict[str, object] = {}
+        self._args = (bus, run, tick, dt)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        bus, run, tick, dt = self._args
+        try:
+            while self.sent < self.limit and not self.stop.is_set():
+                for key, frame in junk_frames(run, max(tick(), 0), dt):
+                    pub = self._pubs.get(key) or self._pubs.setdefault(key, bus.publisher(key))
+                    pub.put(frame)  # type: ignore[attr-defined]
+                    self.sent += len(frame)
+                self.rounds += 1
+        except BusError:
+            pass  # the run is gone
+        finally:
+            self.done.set()
+
+
+@pytest.mark.slow
+def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulation(flood_router):
+    """200 MB of junk under the run's prefix while a 3-agent run flies (with the monitor): the
+    recorder's and the monitor's resident memory grow by less than RSS_BOUND, and the run
+    completes equal to the simulation."""
+    out = flood_router["base"] / "flooded-out"
+    sc = load_scenario("paper", [f"n_uavs={N_FLOOD}", "duration=4"])
+    argv = run_argv(flood_router, FLOODED, out, "--set", "duration=4", "--pace", "realtime",
+                    "--check-against-sim", "-q")  # fmt: skip
+    t0 = time.monotonic()
+    growth: dict[str, int] = {}
+    with ZenohBus(flood_router["endpoint"], credentials=flood_router["flooders"][FLOODED]) as bus:
+        tick = world_tick(bus, FLOODED)
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            wait_until(lambda: tick() >= 50, 180, "world tick 50")
+            pids = role_pids(proc.pid)
+            assert set(pids) == {"recorder", "monitor"}, pids
+            base = {role: rss(pid) for role, pid in pids.items()}
+            peak = dict(base)
+            flood = Flood(bus, FLOODED, tick, sc.dt)
+            while not flood.done.wait(0.02):
+                for role, pid in pids.items():
+                    peak[role] = max(peak[role], rss(pid))
+            for _ in range(25):  # what is still queued lands within half a second
+                for role, pid in pids.items():
+                    peak[role] = max(peak[role], rss(pid))
+                time.sleep(0.02)
+            flood_end_tick = tick()
+            growth = {role: peak[role] - base[role] for role in pids}
+            output, _ = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = output.decode(errors="replace")
+    print(f"\n200 MB flood: {flood.sent / 1e6:.0f} MB in {flood.rounds} rounds, until world tick "
+          f"{flood_end_tick} of {sc.n_ticks}; growth " + ", ".join(
+              f"{r} {g / 1e6:.1f} MB" for r, g in growth.items())
+          + f"; wall {time.monotonic() - t0:.1f} s")  # fmt: skip
+    assert flood.sent >= JUNK
+    assert proc.returncode == 0, text[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    check = metrics["check_against_sim"]
+    assert check["passed"] and check["max_abs_diff"] <= 1e-9, check
+    for role, g in growth.items():
+        assert g <= RSS_BOUND, (role, g, growth)
+
+
+@pytest.mark.slow
+def test_sigint_during_a_flood_stops_every_role_within_its_grace(flood_router):
+    """SIGINT to ``platoon run`` while far-ahead ticks, oversized frames and junk pour in: every
+    role stops on SIGINT within its grace (no SIGKILL: processes.json and the supervisor's log),
+    and nothing of the run is left."""
+    out = flood_router["base"] / "stopped-out"
+    sc = load_scenario("paper", [f"n_uavs={N_FLOOD}"])
+    argv = run_argv(flood_router, STOPPED, out, "--set", "duration=10", "--pace", "realtime",
+                    "--no-monitor")  # fmt: skip
+    with ZenohBus(flood_router["endpoint"], credentials=flood_router["flooders"][STOPPED]) as bus:
+        tick = world_tick(bus, STOPPED)
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        flood = None
+        try:
+            wait_until(lambda: tick() >= 20, 180, "world tick 20")
+            flood = Flood(bus, STOPPED, tick, sc.dt, limit=1 << 40)
+            wait_until(lambda: flood.rounds >= 20, 60, "20 rounds of the flood")
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGINT)
+            output, _ = proc.communicate(timeout=30)
+            stop_s = time.monotonic() - t0
+        finally:
+            if flood is not None:
+                flood.stop.set()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = output.decode(errors="replace")
+    print(f"\nSIGINT after {flood.rounds} rounds of the flood at world tick {tick()}: "
+          f"stopped in {stop_s:.2f} s (rc {proc.returncode})")  # fmt: skip
+    # each role within its grace: the supervisor SIGKILLs whatever is left after it, so no
+    # SIGKILL is the test; the whole stop, the supervisor's records included, generously bounded
+    assert "did not stop on SIGINT" not in text, text[-3000:]
+    assert stop_s <= 3 * STOP_BOUND_S, (stop_s, text[-3000:])
+    doc = json.loads((out / "processes.json").read_text())
+    assert doc["stopped_by"] == "SIGINT"
+    roles = {p["role"]: p for p in doc["processes"]}
+    assert {"world", "leader", "recorder", "agent/1", "agent/3"} <= set(roles), sorted(roles)
+    for role, p in roles.items():
+        assert p["exit_code"] is not None and p["exit_code"] != -signal.SIGKILL, (role, p)
+    ps = subprocess.run(["ps", "-eo", "pid"], capture_output=True, text=True).stdout.split()
+    left = {p["pid"] for p in roles.values()} & {int(x) for x in ps[1:]}
+    assert not left, left
