@@ -724,11 +724,17 @@ def steps(P, R, S, S_dot, W, U_LI, Theta, layer, dt, ticks):
 
 
 @_jit
+def lie_euler_row(R, omega, dt):
+    """R exp(dt hat(omega)): explicit Euler on SO(3) (docs/CONVENTIONS.md, "Euler on SO(3)")."""
+    return _matmul(R, exp_so3(dt * omega))
+
+
+@_jit
 def lie_euler(R, omega, dt):
     """R_i exp(dt hat(omega_i)) of every row (model.so3.lie_euler), (N, 3, 3)."""
     out = np.empty_like(R)
     for i in range(len(R)):
-        out[i] = _matmul(R[i], exp_so3(dt * omega[i]))
+        out[i] = lie_euler_row(R[i], omega[i], dt)
     return out
 
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+from platoon.model import law
 
 N_STATES = 5  # u: 1, v: 2, w: 2
 
@@ -140,13 +141,56 @@ def tick_noise(model: WindModel, n: int, tick: int) -> np.ndarray:
     return model.noise_std * rng.standard_normal((n, 3))
 
 
+@law._jit
+def wind_rows(X, noise, A, B, C, v_const, V_w, V_w_dot):
+    """v_w = C x + constant and v_w_dot = C (A x + B n) of every UAV's filters x (n, N_STATES)
+    with the held noise n (n, 3), into V_w and V_w_dot (n, 3) (``wind_output``)."""
+    z = np.empty(N_STATES)
+    for i in range(len(X)):
+        for s in range(N_STATES):
+            acc = 0.0
+            for r in range(N_STATES):
+                acc += X[i, r] * A[s, r]
+            acc2 = 0.0
+            for b in range(3):
+                acc2 += noise[i, b] * B[s, b]
+            z[s] = acc + acc2
+        for a in range(3):
+            acc = 0.0
+            acc_dot = 0.0
+            for s in range(N_STATES):
+                acc += X[i, s] * C[a, s]
+                acc_dot += z[s] * C[a, s]
+            V_w[i, a] = acc + v_const[a]
+            V_w_dot[i, a] = acc_dot
+
+
+@law._jit
+def wind_next(X, noise, Ad, Bd):
+    """x <- Ad x + Bd n of every UAV's filters, in place (``wind_step``)."""
+    z = np.empty(N_STATES)
+    for i in range(len(X)):
+        for s in range(N_STATES):
+            acc = 0.0
+            for r in range(N_STATES):
+                acc += X[i, r] * Ad[s, r]
+            acc2 = 0.0
+            for b in range(3):
+                acc2 += noise[i, b] * Bd[s, b]
+            z[s] = acc + acc2
+        for s in range(N_STATES):
+            X[i, s] = z[s]
+
+
 def wind_output(
     model: WindModel, x: np.ndarray, noise: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(v_w, v_w_dot) in {O} [m/s, m/s^2], shapes (n, 3), at filter state x (n, 5) with the held
     input ``noise`` (n, 3): v_w = C x + constant, v_w_dot = C (A x + B noise)."""
-    v_w = x @ model.C.T + model.v_const
-    v_w_dot = (x @ model.A.T + noise @ model.B.T) @ model.C.T
+    n = x.shape[0]
+    v_w, v_w_dot = np.empty((n, 3)), np.empty((n, 3))
+    wind_rows(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(noise, dtype=float),
+              model.A, model.B, model.C, model.v_const, v_w, v_w_dot)  # fmt: skip
     return v_w, v_w_dot
 
 
@@ -166,7 +210,9 @@ def wind_step(model: WindModel, state: WindState) -> WindState:
     if model.sigma == 0.0:
         return WindState(x=state.x, tick=state.tick + 1)
     noise = tick_noise(model, state.x.shape[0], state.tick)
-    return WindState(x=state.x @ model.Ad.T + noise @ model.Bd.T, tick=state.tick + 1)
+    x = np.array(state.x, dtype=float, order="C")
+    wind_next(x, noise, model.Ad, model.Bd)  # x <- Ad x + Bd n
+    return WindState(x=x, tick=state.tick + 1)
 
 
 def wind_tick(model: WindModel, state: WindState) -> tuple[np.ndarray, np.ndarray, WindState]:

@@ -1,6 +1,12 @@
 """The in-process platoon simulation: every VNF, controller and airframe of a scenario in one
-process, vectorised across UAVs, stepped tick by tick by model/tick.py. It is the reference that
-the distributed runtime must reproduce.
+process. It is the reference that the distributed runtime must reproduce.
+
+Two paths, the same arithmetic (the same compiled functions in the same order):
+    fast      model/chunk.py runs chunks of ticks in one compiled loop, with the per-tick
+              statistics and the recorded rows written by it: whenever ``fast_path_applies``
+              (no saturation, no faults but on the VNF links) and no live driver's hooks;
+    per tick  model/tick.step tick by tick (every fault, ``[limits]``, a live run's hooks).
+``run(..., fast=False)`` forces the per-tick path (tests/test_kernel.py compares the two).
 """
 
 from __future__ import annotations
@@ -8,22 +14,30 @@ from __future__ import annotations
 import gc
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import dataclass, replace
+from typing import NamedTuple, Protocol
 
 import numpy as np
+from platoon.model import chunk, law
 from platoon.model.airframe import angle_of_attack, sideslip
+from platoon.model.dynamics import physics
 from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, after_tick, tally_update
 from platoon.model.faults import NO_FAULTS, Faults
+from platoon.model.links import Links, advance, make_links, oldest_needed
+from platoon.model.operator import command as operator_command
 from platoon.model.scenario import Scenario
+from platoon.model.states import AirframeState, VnfState
 from platoon.model.tick import (
     Context,
     SimState,
     TickOutput,
+    VnfMessage,
     initial_state,
     make_context,
     step,
 )
+from platoon.model.vnf import layer_of, rates_of
+from platoon.model.wind import WindState, tick_noise
 from platoon.tools.recording import Recording, RecordingBuilder, TickStatsBuilder
 
 
@@ -58,11 +72,14 @@ def run(
     faults: Faults = NO_FAULTS,
     hooks: TickHooks | None = None,
     chunk_ticks: int = 256,
+    fast: bool = True,
 ) -> SimResult:
     """Run a scenario (with ``faults``) to its end or until it diverges; ``progress(k)`` is
-    called every tick; ``hooks`` (a live driver) around every tick, and may end the run.
-    ``chunk_ticks``: the ticks buffered before the statistics and the recording take them in
-    one vectorised pass (a live run wants small passes: each lands on one tick)."""
+    called every tick (on the fast path after each compiled chunk); ``hooks`` (a live driver)
+    around every tick, and may end the run. ``chunk_ticks``: the ticks buffered before the
+    statistics and the recording take them in one vectorised pass (a live run wants small
+    passes: each lands on one tick), on the fast path at most the ticks of one compiled chunk.
+    ``fast``: use model/chunk.py where it applies (module docstring)."""
     ctx = make_context(scenario, faults)
     state0 = initial_state(scenario, ctx)
     n_ticks = scenario.n_ticks
@@ -85,7 +102,13 @@ def run(
     # A diverging run overflows before it is caught by the finiteness check: that is reported
     # as divergence in the statistics, not as floating-point warnings.
     with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(n_ticks + 1):
+        k_start, over = 0, False
+        if fast and hooks is None and fast_path_applies(ctx):
+            state, over = _run_fast(
+                state0, ctx, buffer, rec, progress, stop_on_divergence, FAST_CHUNK_TICKS
+            )
+            k_start = state.tick
+        for k in range(k_start, n_ticks + 1) if not over else ():
             ctx_k = ctx if hooks is None else hooks.before(k, state, ctx)
             try:
                 if k < n_ticks:
@@ -243,3 +266,257 @@ class _RecordBuffer:
             airspeed=np.linalg.norm(v_air, axis=-1),
         )
         self.i = 0
+
+
+FAST_CHUNK_TICKS = 1024
+FAST_VALUES_PER_CHUNK = 1_000_000
+"""The fast path's chunk: at most FAST_CHUNK_TICKS ticks and FAST_VALUES_PER_CHUNK UAV-ticks per
+compiled call (its per-tick output arrays hold about 7 doubles per UAV-tick)."""
+
+
+def fast_path_applies(ctx: Context) -> bool:
+    """Whether model/chunk.py runs this context: no saturation (``[limits]``) and no fault rules
+    on the leader's, state or command links (the VNF links may have any)."""
+    sc = ctx.scenario
+    if sc.limits.thrust or sc.limits.body_rate:
+        return False
+    if not ctx.faults.links:
+        return True
+    names = ["leader/cmd"] + [f"uav/{j}/{kind}" for j in range(1, sc.n_uavs + 1)
+                              for kind in ("state", "cmd")]  # fmt: skip
+    return not any(ctx.faults.for_link(name) for name in names)
+
+
+class _FastRun:
+    """A run on model/chunk.py: the arrays the compiled loop updates in place, the ring of the
+    last VNF messages, the VNF links (their fault schedule runs here, in Python, per chunk), and
+    the fault counters, as the per-tick path's SimState holds them."""
+
+    def __init__(self, state: SimState, ctx: Context) -> None:
+        sc = ctx.scenario
+        self.ctx, self.n, self.dt = ctx, sc.n_uavs, sc.dt
+        self.k = state.tick
+        self.arrays = _state_arrays(state)
+        self.vnf_links = state.vnf_links
+        self.counters = state.counters
+        self.ring = self._empty_ring(ctx.lag + 2 if ctx.lag > 0 else 0)
+        for msg in state.history:
+            self._put(msg)
+        w = ctx.wind
+        self.consts = (
+            np.ascontiguousarray(ctx.offsets, dtype=float), ctx.vnf_law, ctx.local_law,
+            physics(sc.airframe, sc.true_aero),
+            tuple(np.ascontiguousarray(a, dtype=float) for a in (w.A, w.B, w.C, w.Ad, w.Bd,
+                                                                  w.v_const)),
+            w.sigma > 0.0, ctx.lag, ctx.staleness_ticks, ctx.propagate,
+            sc.information.compensation == "rates", sc.dt,
+        )  # fmt: skip
+        n, q = self.n, max(self.n - 1, 0)
+        self.scratch = (
+            np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((q, 3)),
+            np.zeros((q, 3, 3)), np.zeros(q), np.zeros(q), np.zeros((q, 3)), np.zeros((q, 3)),
+            np.zeros(q), np.zeros(q, dtype=np.int64), np.zeros(q, dtype=bool), np.zeros((n, 3)),
+            np.zeros((n, 3)),
+        )  # fmt: skip
+        commands = [operator_command(ctx.operator, k * sc.dt) for k in range(sc.n_ticks + 1)]
+        self.U = np.array([c[0] for c in commands], dtype=float).reshape(-1, 3)
+        self.U_dot = np.array([c[1] for c in commands], dtype=float).reshape(-1, 3)
+        self._pending: list[tuple[Links, list[tuple[str, str, int]], int, int]] = []
+
+    def _empty_ring(self, size: int) -> tuple[np.ndarray, ...]:
+        n = self.n
+        return (np.zeros((size, n, 3)), np.zeros((size, n, 3, 3)), np.zeros((size, n)),
+                np.zeros((size, n)), np.zeros((size, n, 3)), np.zeros((size, n)),
+                np.zeros((size, n)), np.zeros((size, n, law.OUT_SIZE)))  # fmt: skip
+
+    def _put(self, msg: VnfMessage) -> None:
+        slot = msg.tick % len(self.ring[0])
+        x = msg.state
+        for a, v in zip(self.ring, (x.p, x.R, x.s, x.s_dot, x.w, x.u_LI, x.theta), strict=False):
+            a[slot] = v
+        self.ring[7][slot] = layer_of(msg.rates)
+
+    def _grow_ring(self, size: int) -> None:
+        """A ring of ``size`` slots holding the old one's messages (ticks k - H .. k - 1)."""
+        old, H = self.ring, len(self.ring[0])
+        new = self._empty_ring(size)
+        for t in range(max(self.k - H, 0), self.k):
+            for a, b in zip(new, old, strict=True):
+                a[t % size] = b[t % H]
+        self.ring = new
+
+    def schedule(self, m: int) -> np.ndarray:
+        """The source tick each follower's VNF link holds at ticks k .. k + m - 1, (m, n - 1):
+        the links advanced through them (model/links.py); ``commit`` keeps what the ticks
+        that were stepped did to the links and the fault counters."""
+        ctx, k0, q = self.ctx, self.k, max(self.n - 1, 0)
+        held = np.empty((m, q), dtype=np.int64)
+        links = self.vnf_links
+        self._pending = []
+        for j in range(m):
+            k = k0 + j
+            links, refusals = advance(links, k, self.dt)
+            held[j] = links.latest
+            safe = age = 0
+            if q and ctx.lag > 0 and k > 0:
+                ages = k - held[j]
+                safe, age = int((ages > ctx.staleness_ticks).sum()), int(ages.max())
+                used = int(np.where(ages > ctx.staleness_ticks, 0, ages).max())
+                if used + 2 > len(self.ring[0]):  # the ring must hold every message still read
+                    self._grow_ring(max(used + 2, 2 * len(self.ring[0])))
+            self._pending.append((links, refusals, safe, age))
+        return held
+
+    def commit(self, stepped: int) -> None:
+        """Ticks k .. k + stepped - 1 were stepped: the links and counters after them."""
+        for links, refusals, safe, age in self._pending[:stepped]:
+            c = self.counters
+            if refusals or safe or age > c.max_age_ticks:
+                self.counters = c.add(refusals, safe, age)
+            self.vnf_links = links
+        self.k += stepped
+        self._pending = []
+
+    def noise(self, m: int) -> np.ndarray:
+        w, n = self.ctx.wind, self.n
+        if w.sigma == 0.0:
+            return np.zeros((m, n, 3))
+        return np.stack([tick_noise(w, n, self.k + j) for j in range(m)]).reshape(m, n, 3)
+
+    def sim_state(self) -> SimState:
+        """The run's state at the start of tick k, as the per-tick path holds it."""
+        ctx, k, lag = self.ctx, self.k, self.ctx.lag
+        P, R, S, S_dot, W, U_LI, Theta, s_ref, Pb, Rb, Pb_dot, F_t, X = (
+            a.copy() for a in self.arrays
+        )
+        history: tuple[VnfMessage, ...] = ()
+        if lag > 0 and k > 0:
+            H = len(self.ring[0])
+            oldest = min(k - lag, oldest_needed(self.vnf_links))
+            for t in range(max(oldest, k - H + 1, 0), k):
+                rows = [a[t % H].copy() for a in self.ring]
+                vnf = VnfState(**dict(zip(VnfState.__slots__, rows[:7], strict=True)))
+                history += (VnfMessage(tick=t, state=vnf, rates=rates_of(rows[7])),)
+        first = initial_state_links(ctx)
+
+        def at(links: Links) -> Links:  # an ideal link after tick k - 1
+            if k == 0:
+                return links
+            return replace(links, latest=(max(k - 1 - links.base_delay, 0),) * len(links.names))
+
+        return SimState(
+            tick=k,
+            vnf=VnfState(p=P, R=R, s=S, s_dot=S_dot, w=W, u_LI=U_LI, theta=Theta),
+            s_ref=s_ref,
+            uav=AirframeState(p=Pb, R=Rb, p_dot=Pb_dot, f_t=F_t),
+            wind=WindState(x=X, tick=k),
+            history=history,
+            vnf_links=self.vnf_links,
+            leader_link=at(first.leader_link),
+            state_links=at(first.state_links),
+            cmd_links=at(first.cmd_links),
+            meas_history=(),
+            cmd_history=(),
+            counters=self.counters,
+        )
+
+
+def _state_arrays(state: SimState) -> tuple[np.ndarray, ...]:
+    x, uav = state.vnf, state.uav
+    return tuple(np.array(a, dtype=float, order="C") for a in (
+        x.p, x.R, x.s, x.s_dot, x.w, x.u_LI, x.theta, state.s_ref,
+        uav.p, uav.R, uav.p_dot, uav.f_t, state.wind.x))  # fmt: skip
+
+
+def _run_fast(
+    state: SimState,
+    ctx: Context,
+    buffer: _StatsBuffer,
+    rec: RecordingBuilder | None,
+    progress: Callable[[int], None] | None,
+    stop_on_divergence: bool,
+    chunk_ticks: int,
+) -> tuple[SimState, bool]:
+    """Ticks state.tick .. n_ticks on model/chunk.py. Returns the state it stopped at and
+    whether the run is over (False: a compiled chunk failed, and the per-tick path takes over at
+    the returned state, the chunk's start, which then reports what failed)."""
+    sc = ctx.scenario
+    n, last, dt = sc.n_uavs, sc.n_ticks, sc.dt
+    every = sc.output.record_every
+    fast = _FastRun(state, ctx)
+    size = max(1, min(chunk_ticks, FAST_VALUES_PER_CHUNK // n))
+    stats = np.zeros((size, chunk.N_STATS))
+    v_air, f_t, omega = np.zeros((size, n, 3)), np.zeros((size, n)), np.zeros((size, n, 3))
+    specs = Recording.field_specs(n)
+    rows = size // every + 1 if rec is not None else 0
+    rec_buf = {name: np.zeros((rows, *shape), dtype=dtype) for name, (shape, dtype) in
+               specs.items() if name in _REC_FIELDS}  # fmt: skip
+    while fast.k <= last:
+        k0 = fast.k
+        m = min(size, last + 1 - k0)
+        held = fast.schedule(m)
+        backup = (tuple(a.copy() for a in fast.arrays), tuple(a.copy() for a in fast.ring))
+        r0 = -(-k0 // every)  # the first recorded row of the chunk
+        try:
+            done = chunk.run_chunk(
+                k0, m, last, stop_on_divergence, fast.arrays, fast.ring,
+                (fast.U[k0:k0 + m], fast.U_dot[k0:k0 + m], fast.noise(m), held),
+                fast.consts, (stats, v_air, f_t, omega),
+                (every if rec is not None else 0, r0, *(rec_buf[f] for f in _REC_FIELDS)),
+                fast.scratch,
+            )  # fmt: skip
+        except (np.linalg.LinAlgError, ZeroDivisionError, ValueError):
+            fast.arrays, fast.ring = backup
+            fast.commit(0)
+            return fast.sim_state(), False
+        finite = stats[:done, 10] > 0.0
+        buffer.stats.set_rows(
+            k0, t=(k0 + np.arange(done)) * dt,
+            **{name: stats[:done, i] for i, name in enumerate(_STAT_FIELDS)}, finite=finite,
+        )  # fmt: skip
+        buffer.envelope = tally_update(buffer.envelope, k0, v_air[:done], f_t[:done],
+                                       omega[:done], buffer.limits)  # fmt: skip
+        if rec is not None:
+            got = (k0 + done - 1) // every - r0 + 1  # recorded rows of the ticks done
+            if got > 0:
+                b = {name: a[:got] for name, a in rec_buf.items()}
+                air = b["v_air"]
+                rec.set_rows(
+                    r0, **b, t=b["tick"] * dt, v_side=air[:, :, 1].copy(),
+                    alpha=angle_of_attack(air), beta=sideslip(air),
+                    airspeed=np.linalg.norm(air, axis=-1),
+                )  # fmt: skip
+        if progress is not None:
+            for k in range(k0, k0 + done):
+                progress(k)
+        diverged = done < m
+        stepped = done - 1 if diverged or k0 + done - 1 == last else done
+        fast.commit(stepped)
+        if diverged or k0 + done - 1 == last:
+            return fast.sim_state(), True
+    return fast.sim_state(), True
+
+
+_STAT_FIELDS = ("h_max", "h_ms", "e_max", "e_ms", "v_side_max", "thrust_min", "thrust_max",
+                "alpha_max", "body_rate_max")  # fmt: skip
+_REC_FIELDS = ("tick", "vnf_p", "vnf_R", "vnf_s", "vnf_s_dot", "vnf_w", "vnf_u_LI", "vnf_theta",
+               "uav_p", "uav_R", "uav_p_dot", "uav_f_t", "f_t_dot", "omega_B", "h", "e",
+               "v_air", "v_body")  # fmt: skip
+
+
+class _StartLinks(NamedTuple):
+    leader_link: Links
+    state_links: Links
+    cmd_links: Links
+
+
+def initial_state_links(ctx: Context) -> _StartLinks:
+    """The leader's, state and command links of a run's start (model/tick.py's
+    initial_state): ideal on the fast path, which does not keep them, rebuilt for the state it
+    hands back."""
+    n, f = ctx.scenario.n_uavs, ctx.faults
+    return _StartLinks(
+        leader_link=make_links(("leader/cmd",), 0, f),
+        state_links=make_links(tuple(f"uav/{j}/state" for j in range(1, n + 1)), 0, f),
+        cmd_links=make_links(tuple(f"uav/{j}/cmd" for j in range(1, n + 1)), 0, f),
+    )
