@@ -536,3 +536,157 @@ def test_a_rejoined_agent_needs_no_new_compilation():
             pred = decode(encode(vnf_message(j - 1, 9, sc.dt, replace(x, p=x.p + 8.0), r)))
         agent_step(state, meas, pred, params)
     assert [len(f.signatures) for f in entries] == before
+
+
+# ---------------------------------------------------------------------------------------------
+# The in-process simulation's compiled chunks (model/chunk.py) against its per-tick path
+
+DISTINCT_GAINS = [  # no two equal, none the paper's: a mix-up of two cannot hide
+    "vnf_gains.b_w=2.7", "vnf_gains.k_w=1.3", "vnf_gains.b_theta=0.8", "vnf_gains.k_theta=1.15",
+    "vnf_gains.k_h=0.55", "vnf_gains.gamma1=0.12", "vnf_gains.k1=9.0", "vnf_gains.gamma2=1.4",
+    "vnf_gains.k2=0.9", "local_gains.b_a=4.3", "local_gains.k_a=3.6", "local_gains.eps=1.2",
+    "local_gains.gamma=15.0", "local_gains.k=45.0", "local_gains.k_r=1.7", "local_gains.k_s=0.7",
+    "operator.scale.eta1=1.1", "operator.scale.eta2=0.95", "operator.scale.eta3=1.05",
+]  # fmt: skip
+PT = 'information.pattern="previous-tick"'
+FAULTS_FOR_CHUNKS = """seed = 4
+[[link]]
+links = "vnf/*"
+delay_ticks = 1
+jitter_ticks = 2
+loss = 0.3
+[receiver]
+policy = "{policy}"
+staleness_ticks = 3
+"""
+
+
+def _same_run(a, b) -> None:
+    """Every statistic, recorded field, envelope tally, final state and fault counter of two
+    runs agree (1e-9, round-off of the summation orders)."""
+    for name in a.stats.__slots__:
+        np.testing.assert_allclose(getattr(b.stats, name), getattr(a.stats, name), rtol=0,
+                                   atol=1e-9, err_msg=f"stats.{name}")  # fmt: skip
+    for name in a.recording.__slots__:
+        np.testing.assert_allclose(getattr(b.recording, name), getattr(a.recording, name),
+                                   rtol=0, atol=1e-9, err_msg=f"recording.{name}")  # fmt: skip
+    assert b.envelope == a.envelope
+    assert b.final.tick == a.final.tick
+    assert b.final.counters == a.final.counters
+    for part in ("vnf", "uav", "wind"):
+        x, y = getattr(a.final, part), getattr(b.final, part)
+        for name in x.__slots__:
+            np.testing.assert_allclose(getattr(y, name), getattr(x, name), rtol=0, atol=1e-9)
+    assert [m.tick for m in b.final.history] == [m.tick for m in a.final.history]
+    assert b.final.vnf_links.latest == a.final.vnf_links.latest
+
+
+@pytest.mark.parametrize(
+    "overrides, policy",
+    [
+        (["n_uavs=5"], None),
+        (
+            [
+                "n_uavs=4",
+                PT,
+                "information.predictor=true",
+                "information.link_delay_ticks=1",
+                "wind.turbulence_sigma=0.8",
+                "wind.constant=[1.0, -2.0, 0.3]",
+            ],
+            None,
+        ),
+        (["n_uavs=4", PT, "information.predictor=true", 'information.compensation="state"'], None),
+        (["n_uavs=5", PT], "hold"),
+        (["n_uavs=4", PT], "propagate"),
+    ],  # fmt: skip
+    ids=[
+        "chain",
+        "predictor-delay-turbulence",
+        "predictor-state",
+        "faults-hold",
+        "faults-propagate",
+    ],  # fmt: skip
+)
+def test_the_compiled_chunks_are_the_per_tick_path(overrides, policy, tmp_path):
+    """tools.simulation.run on model/chunk.py (compiled chunks of ticks) against model/tick.step
+    tick by tick, at distinct gains: array by array to 1e-9, with the recorded rows every 3rd
+    tick, chunks of 64 ticks (the schedule of the faulty links crosses them), safe flight
+    (staleness 3 ticks under 30 % loss with jitter) and turbulence."""
+    from platoon.model.faults import NO_FAULTS, load_faults  # noqa: PLC0415
+    from platoon.tools import simulation  # noqa: PLC0415
+
+    sc = load_scenario("paper", [*DISTINCT_GAINS, "duration=1.5", "output.record_every=3",
+                                 *overrides])  # fmt: skip
+    faults = NO_FAULTS
+    if policy is not None:
+        (tmp_path / "f.toml").write_text(FAULTS_FOR_CHUNKS.format(policy=policy))
+        faults = load_faults(tmp_path / "f.toml")
+    slow = simulation.run(sc, faults=faults, fast=False)
+    ctx = make_context(sc, faults)
+    assert simulation.fast_path_applies(ctx)
+    old = simulation.FAST_CHUNK_TICKS
+    simulation.FAST_CHUNK_TICKS = 64
+    try:
+        quick = simulation.run(sc, faults=faults)
+    finally:
+        simulation.FAST_CHUNK_TICKS = old
+    _same_run(slow, quick)
+    if policy is not None:
+        c = quick.final.counters
+        assert c.safe_flight_ticks > 0 and c.refused and c.max_age_ticks > 3
+
+
+def test_the_per_tick_path_takes_what_the_chunks_do_not():
+    """Saturated commands and faults on the state or command links are the per-tick path's."""
+    from platoon.model.faults import faults_from_dict  # noqa: PLC0415
+    from platoon.tools.simulation import fast_path_applies  # noqa: PLC0415
+
+    sc = load_scenario("paper", ["n_uavs=3"])
+    assert fast_path_applies(make_context(sc))
+    saturated = load_scenario("paper", ["n_uavs=3", "limits.thrust=true"])
+    assert not fast_path_applies(make_context(saturated))
+    lossy_cmd = faults_from_dict({"link": [{"links": "uav/2/cmd", "loss": 0.1}]})
+    assert not fast_path_applies(make_context(sc, lossy_cmd))
+
+
+@HYPOTHESIS
+@given(seed=st.integers(0, 2**32 - 1), turbulent=st.booleans())
+def test_the_compiled_wind_and_physics_are_their_formulas(seed, turbulent):
+    """model/wind.py's filters and model/dynamics.py's (19)-(20), compiled, against their numpy
+    formulas: v_w = C x + constant, v_w_dot = C (A x + B n), x' = Ad x + Bd n; p_B_ddot =
+    (R_B (f_t e1 + f_v(v)) + m g e3) / m with model/airframe.py's aero_force; the Euler step."""
+    from platoon.model.airframe import TRUE_AERO, aero_force  # noqa: PLC0415
+    from platoon.model.dynamics import acceleration, step  # noqa: PLC0415
+    from platoon.model.states import AirframeCommand, AirframeState  # noqa: PLC0415
+    from platoon.model.wind import WindModel, WindState, wind_output, wind_step  # noqa: PLC0415
+
+    rng = np.random.default_rng(seed)
+    n = 4
+    model = WindModel(constant=tuple(rng.normal(size=3)), sigma=1.3 if turbulent else 0.0,
+                      length=150.0 + 100 * rng.uniform(), seed=seed % 1000)  # fmt: skip
+    x, noise = rng.normal(size=(n, 5)), rng.normal(size=(n, 3))
+    v_w, v_w_dot = wind_output(model, x, noise)
+    assert_agrees(v_w, x @ model.C.T + model.v_const)
+    assert_agrees(v_w_dot, (x @ model.A.T + noise @ model.B.T) @ model.C.T)
+    if turbulent:
+        from platoon.model.wind import tick_noise  # noqa: PLC0415
+
+        nxt = wind_step(model, WindState(x=x, tick=7))
+        assert_agrees(nxt.x, x @ model.Ad.T + tick_noise(model, n, 7) @ model.Bd.T)
+    af = Airframe(mass=1.5 + rng.uniform(), wing_area=0.2 + 0.1 * rng.uniform())
+    R = exp(rng.normal(scale=0.4, size=(n, 3)))
+    state = AirframeState(p=rng.normal(size=(n, 3)), R=R,
+                          p_dot=np.array([15.0, 0.0, 0.0]) + rng.normal(size=(n, 3)),
+                          f_t=2.0 + rng.uniform(size=n))  # fmt: skip
+    v = np.einsum("nij,ni->nj", R, state.p_dot - v_w)
+    f = aero_force(v, TRUE_AERO, af)
+    f[:, 0] += state.f_t
+    a = acceleration(state, v_w, af, TRUE_AERO)
+    assert_agrees(a, np.einsum("nij,nj->ni", R, f) / af.mass + np.array([0.0, 0.0, af.g]))
+    cmd = AirframeCommand(f_t_dot=rng.normal(size=n), omega_B=rng.normal(size=(n, 3)))
+    nxt_uav = step(state, cmd, v_w, 0.01, af, TRUE_AERO)
+    assert_agrees(nxt_uav.p, state.p + 0.01 * state.p_dot)
+    assert_agrees(nxt_uav.p_dot, state.p_dot + 0.01 * a)
+    assert_agrees(nxt_uav.f_t, state.f_t + 0.01 * cmd.f_t_dot)
+    assert_agrees(nxt_uav.R, R @ exp(0.01 * cmd.omega_B))
