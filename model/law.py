@@ -255,40 +255,119 @@ def exp_so3(phi):
     return R
 
 
+# 3-vectors as tuples (registers, not heap arrays): every helper below indexes its arguments
+# only, so an argument may be a tuple or an array row
+
+
+@_jit
+def _v3(a):
+    return (a[0], a[1], a[2])
+
+
+@_jit
+def _add(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+@_jit
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@_jit
+def _mul(c, a):
+    """c a for a scalar c."""
+    return (c * a[0], c * a[1], c * a[2])
+
+
+@_jit
+def _crs(a, b):
+    """a x b."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@_jit
+def _Rx(R, x):
+    """R x."""
+    return (
+        R[0, 0] * x[0] + R[0, 1] * x[1] + R[0, 2] * x[2],
+        R[1, 0] * x[0] + R[1, 1] * x[1] + R[1, 2] * x[2],
+        R[2, 0] * x[0] + R[2, 1] * x[1] + R[2, 2] * x[2],
+    )
+
+
+@_jit
+def _RTx(R, x):
+    """R^T x."""
+    return (
+        R[0, 0] * x[0] + R[1, 0] * x[1] + R[2, 0] * x[2],
+        R[0, 1] * x[0] + R[1, 1] * x[1] + R[2, 1] * x[2],
+        R[0, 2] * x[0] + R[1, 2] * x[1] + R[2, 2] * x[2],
+    )
+
+
+@_jit
+def _array3(a):
+    out = np.empty(3)
+    out[0], out[1], out[2] = a[0], a[1], a[2]
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # The VNF layer (Sec. II) and the forefront VNF (Sec. IV)
 
 
 @_jit
-def velocity_and_acceleration(R, s, s_dot, w):
+def _kinematics(R, s, s_dot, w):
     """p_dot = R s e1 (1)-(2); p_ddot = R (v_dot + w x v), v = s e1: R_col1 s_dot
-    + s (w3 R_col2 - w2 R_col3)."""
-    p_dot = np.empty(3)
-    p_ddot = np.empty(3)
-    for i in range(3):
-        p_dot[i] = R[i, 0] * s  # (1)-(2)
-        p_ddot[i] = R[i, 0] * s_dot + s * (R[i, 1] * w[2] - R[i, 2] * w[1])
+    + s (w3 R_col2 - w2 R_col3). Tuples."""
+    p_dot = (R[0, 0] * s, R[1, 0] * s, R[2, 0] * s)  # (1)-(2)
+    p_ddot = (
+        R[0, 0] * s_dot + s * (R[0, 1] * w[2] - R[0, 2] * w[1]),
+        R[1, 0] * s_dot + s * (R[1, 1] * w[2] - R[1, 2] * w[1]),
+        R[2, 0] * s_dot + s * (R[2, 1] * w[2] - R[2, 2] * w[1]),
+    )
     return p_dot, p_ddot
 
 
 @_jit
-def jerk(R, s, s_dot, w, w_dot, s_ddot):
+def velocity_and_acceleration(R, s, s_dot, w):
+    """``_kinematics`` as arrays: (p_dot, p_ddot)."""
+    p_dot, p_ddot = _kinematics(R, s, s_dot, w)
+    return _array3(p_dot), _array3(p_ddot)
+
+
+@_jit
+def _jerk(R, s, s_dot, w, w_dot, s_ddot):
     """p_dddot = R (v_ddot + 2 w x v_dot + w_dot x v + w x (w x v)), v = s e1: with
-    t = 2 s_dot w + s w_dot, t x e1 = (0, t3, -t2) and w x (w x e1) = w1 w - |w|^2 e1."""
+    t = 2 s_dot w + s w_dot, t x e1 = (0, t3, -t2) and w x (w x e1) = w1 w - |w|^2 e1. A tuple."""
     t1 = 2.0 * s_dot * w[1] + s * w_dot[1]
     t2 = 2.0 * s_dot * w[2] + s * w_dot[2]
     sw0 = s * w[0]
-    body = np.empty(3)
-    body[0] = sw0 * w[0] + (s_ddot - s * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
-    body[1] = sw0 * w[1] + t2
-    body[2] = sw0 * w[2] - t1
-    return _rot(R, body)
+    body = (
+        sw0 * w[0] + (s_ddot - s * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])),
+        sw0 * w[1] + t2,
+        sw0 * w[2] - t1,
+    )
+    return _Rx(R, body)
+
+
+@_jit
+def jerk(R, s, s_dot, w, w_dot, s_ddot):
+    """``_jerk`` as an array."""
+    return _array3(_jerk(R, s, s_dot, w, w_dot, s_ddot))
+
+
+@_jit
+def _formation_error(pp, p, R, l):
+    """h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j in {O} (5), a tuple."""
+    return _sub(_sub(pp, p), _Rx(R, l))  # (5)
 
 
 @_jit
 def formation_error(pp, p, R, l):
     """h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j in {O} (5)."""
-    return pp - p - _rot(R, l)  # (5)
+    return _array3(_formation_error(pp, p, R, l))  # (5)
 
 
 @_jit
@@ -304,6 +383,30 @@ def roll_law(w_bar, s_ref, R, u_LI, theta, G):
 
 
 @_jit
+def _twist(pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G):
+    """Stage A (``twist_rate``) on tuples."""
+    l1 = l[0]
+    h = _formation_error(pp, p, R, l)  # (5)
+    wl = _crs(w, l)
+    h_dot = _sub(pp_dot, _Rx(R, (s + wl[0], wl[1], wl[2])))  # R (v + w x l), v = s e1
+    r_dot = _add(pp_ddot, _mul(G.k_h, h_dot))
+    q = _RTx(R, _add(pp_dot, _mul(G.k_h, h)))  # (10) with (14), erratum E1
+    RT_r_dot = _RTx(R, r_dot)
+    y = _RTx(R, h)
+    q_dot = _sub(RT_r_dot, _crs(w, q))
+    s_ref = (l[0] * q[0] + l[1] * q[1] + l[2] * q[2]) / l1  # (10), first row
+    s_ref_dot = (l[0] * q_dot[0] + l[1] * q_dot[1] + l[2] * q_dot[2]) / l1
+    w_bar = (0.0, -q[2] / l1, q[1] / l1)  # (e1 x q) / l1
+    w_bar_dot = (0.0, -q_dot[2] / l1, q_dot[1] / l1)
+    u_LI_dot, theta_dot = roll_law(w_bar, s_ref, R, u_LI, theta, G)  # (11)-(12)
+    w_ref = _add(w_bar, _mul(u_LI / l1, l))  # (10), second row
+    w_ref_dot = _add(w_bar_dot, _mul(u_LI_dot / l1, l))
+    w_dot = _add(_sub(w_ref_dot, _mul(G.k1, _sub(w, w_ref))), _mul(G.gamma1, _crs(l, y)))  # (16)
+    y_dot = _sub(_RTx(R, h_dot), _crs(w, y))
+    return w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl
+
+
+@_jit
 def twist_rate(pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G):
     """Stage A for follower (p, R, s, w, u_LI, theta) of a predecessor at pp with velocity pp_dot
     and acceleration pp_ddot: the reference twist (10) with u_C of (14) (erratum E1) and u_LI of
@@ -311,30 +414,13 @@ def twist_rate(pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G):
         h_dot = p_j_dot - R (v + w x l),  q = R^T (p_j_dot + k_h h),
         q_dot = -w x q + R^T (p_j_ddot + k_h h_dot),
         w_dot = w_ref_dot - k1 (w - w_ref) + gamma1 l x y,  y = R^T h                (16)
-    Returns (w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl)."""
-    l1 = l[0]
-    v = np.zeros(3)
-    v[0] = s
-    h = formation_error(pp, p, R, l)  # (5)
-    wl = _cross(w, l)
-    h_dot = pp_dot - _rot(R, v + wl)
-    r_dot = pp_ddot + G.k_h * h_dot
-    q = _rot_T(R, pp_dot + G.k_h * h)  # (10) with (14), erratum E1
-    RT_r_dot = _rot_T(R, r_dot)
-    y = _rot_T(R, h)
-    q_dot = RT_r_dot - _cross(w, q)
-    s_ref = _dot(l, q) / l1  # (10), first row
-    s_ref_dot = _dot(l, q_dot) / l1
-    w_bar = np.empty(3)  # (e1 x q) / l1 = (0, -q3, q2) / l1
-    w_bar[0], w_bar[1], w_bar[2] = 0.0, -q[2] / l1, q[1] / l1
-    w_bar_dot = np.empty(3)
-    w_bar_dot[0], w_bar_dot[1], w_bar_dot[2] = 0.0, -q_dot[2] / l1, q_dot[1] / l1
-    u_LI_dot, theta_dot = roll_law(w_bar, s_ref, R, u_LI, theta, G)  # (11)-(12)
-    w_ref = w_bar + l * (u_LI / l1)  # (10), second row
-    w_ref_dot = w_bar_dot + l * (u_LI_dot / l1)
-    w_dot = w_ref_dot - G.k1 * (w - w_ref) + G.gamma1 * _cross(l, y)  # (16)
-    y_dot = _rot_T(R, h_dot) - _cross(w, y)
-    return w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl
+    Returns (w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl),
+    the vectors as arrays (``_twist`` computes them as tuples)."""
+    w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = _twist(
+        pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
+    )
+    return (_array3(w_dot), u_LI_dot, theta_dot, _array3(q), _array3(q_dot), _array3(RT_r_dot),
+            _array3(y), _array3(y_dot), s_ref, s_ref_dot, _array3(wl))  # fmt: skip
 
 
 @_jit
@@ -344,10 +430,13 @@ def speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, 
     and stage A's quantities. s_ref_ddot = l . q_ddot / l1 with
         h_ddot = p_j_ddot - p_Nj+1_ddot - R (w x (w x l) + w_dot x l)
         q_ddot = -w_dot x q - w x q_dot - w x (R^T r_dot) + R^T (p_j_dddot + k_h h_ddot)"""
-    _, p_f_ddot = velocity_and_acceleration(R, s, s_dot, w)
-    h_ddot = pp_ddot - p_f_ddot - _rot(R, _cross(w, wl) + _cross(w_dot, l))
-    q_ddot = _rot_T(R, pp_dddot + G.k_h * h_ddot) - _cross(w_dot, q) - _cross(w, q_dot + RT_r_dot)
-    s_ref_ddot = _dot(l, q_ddot) / l[0]
+    _, p_f_ddot = _kinematics(R, s, s_dot, w)
+    h_ddot = _sub(_sub(pp_ddot, p_f_ddot), _Rx(R, _add(_crs(w, wl), _crs(w_dot, l))))
+    q_ddot = _sub(
+        _sub(_RTx(R, _add(pp_dddot, _mul(G.k_h, h_ddot))), _crs(w_dot, q)),
+        _crs(w, _add(q_dot, RT_r_dot)),
+    )
+    s_ref_ddot = (l[0] * q_ddot[0] + l[1] * q_ddot[1] + l[2] * q_ddot[2]) / l[0]
     return (
         s_ref_ddot
         - (G.k1 + G.k2) * (s_dot - s_ref_dot)
@@ -360,7 +449,8 @@ def speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, 
 def chain_coefficient(pR, R, l):
     """b_j+1 = l^T R_Nj+1^T R_Nj e1 / l1 = d s_ddot_j+1 / d s_ddot_j (docs/CONVENTIONS.md,
     "Information patterns"): s_ddot_j enters p_j_dddot as R_Nj e1 s_ddot_j, only through q_ddot."""
-    return _dot(l, _rot_T(R, pR[:, 0])) / l[0]
+    c = _RTx(R, (pR[0, 0], pR[1, 0], pR[2, 0]))
+    return (l[0] * c[0] + l[1] * c[1] + l[2] * c[2]) / l[0]
 
 
 @_jit
@@ -382,17 +472,73 @@ def step(p, R, s, s_dot, w, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt)
 
 
 @_jit
-def _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot):
-    out = np.zeros(OUT_SIZE)
-    out[0:3] = w_dot
+def _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot):
+    """A VNF layer's output row (module docstring) into ``out`` (OUT_SIZE; s_ref_dot zero)."""
+    p_dot, p_ddot = _kinematics(R, s, s_dot, w)
+    for c in range(3):
+        out[c] = w_dot[c]
+        out[6 + c] = p_dot[c]
+        out[9 + c] = p_ddot[c]
+        out[12 + c] = p_dddot[c]
     out[3] = s_ddot
     out[4] = u_LI_dot
     out[5] = theta_dot
-    p_dot, p_ddot = velocity_and_acceleration(R, s, s_dot, w)
-    out[6:9] = p_dot
-    out[9:12] = p_ddot
-    out[12:15] = p_dddot
+    out[15] = 0.0
+
+
+@_jit
+def _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot):
+    out = np.empty(OUT_SIZE)
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
     return out
+
+
+@_jit
+def _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, qp, qR, qs, qs_dot, qw, pw_dot,
+                         ps_ddot, propagated, stale_jerk, l, G):  # fmt: skip
+    """``follower_layer`` of age > 0 on the predecessor's (propagated) kinematics."""
+    pp_dot, pp_ddot = _kinematics(qR, qs, qs_dot, qw)
+    if propagated and not stale_jerk:
+        pp_dddot = _jerk(qR, qs, qs_dot, qw, (0.0, 0.0, 0.0), 0.0)
+    else:
+        pp_dddot = _jerk(qR, qs, qs_dot, qw, pw_dot, ps_ddot)
+    w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = _twist(
+        qp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
+    )
+    s_ddot = speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
+                        y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
+    p_dddot = _jerk(R, s, s_dot, w, w_dot, s_ddot)
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+
+
+@_jit
+def follower_layer_into(out, p, R, s, s_dot, w, u_LI, theta,
+                        pp, pR, ps, ps_dot, pw, pw_dot, ps_ddot, age, predictor, stale_jerk, dt, l,
+                        G):  # fmt: skip
+    """``follower_layer`` into the output row ``out``."""
+    if age == 0:
+        pp_dot, pp_ddot = _kinematics(pR, ps, ps_dot, pw)
+        w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = _twist(
+            pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
+        )
+        pred_jerk0 = _jerk(pR, ps, ps_dot, pw, pw_dot, 0.0)
+        c = speed_rate(pp_ddot, pred_jerk0, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
+                       y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
+        s_ddot = c + chain_coefficient(pR, R, l) * ps_ddot
+        p_dddot = _add(_jerk(R, s, s_dot, w, w_dot, 0.0), _mul(s_ddot, (R[0, 0], R[1, 0],
+                                                                        R[2, 0])))  # fmt: skip
+        _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+    elif predictor:
+        qp, qR, qs, qs_dot, qw = pp.copy(), pR.copy(), ps, ps_dot, pw.copy()
+        for _ in range(age):
+            qp, qR, qs, qs_dot, qw, _u, _t = step(
+                qp, qR, qs, qs_dot, qw, 0.0, 0.0, pw_dot, ps_ddot, 0.0, 0.0, dt
+            )
+        _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, qp, qR, qs, qs_dot, qw, pw_dot,
+                             ps_ddot, True, stale_jerk, l, G)  # fmt: skip
+    else:
+        _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
+                             ps_ddot, False, stale_jerk, l, G)  # fmt: skip
 
 
 @_jit
@@ -411,35 +557,10 @@ def follower_layer(p, R, s, s_dot, w, u_LI, theta,
                 stale jerk fed forward (compensation "state", model/delay_compensation.py:
                 jerk(0, 0) when propagated); own jerk = jerk(w_dot, s_ddot)
     Returns the output array (module docstring)."""
-    if age == 0:
-        pp_dot, pp_ddot = velocity_and_acceleration(pR, ps, ps_dot, pw)
-        w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = twist_rate(
-            pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
-        )
-        pred_jerk0 = jerk(pR, ps, ps_dot, pw, pw_dot, 0.0)
-        c = speed_rate(pp_ddot, pred_jerk0, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
-                       y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
-        s_ddot = c + chain_coefficient(pR, R, l) * ps_ddot
-        p_dddot = jerk(R, s, s_dot, w, w_dot, 0.0) + R[:, 0] * s_ddot
-    else:
-        qp, qR, qs, qs_dot, qw = pp.copy(), pR.copy(), ps, ps_dot, pw.copy()
-        if predictor:
-            for _ in range(age):
-                qp, qR, qs, qs_dot, qw, _u, _t = step(
-                    qp, qR, qs, qs_dot, qw, 0.0, 0.0, pw_dot, ps_ddot, 0.0, 0.0, dt
-                )
-        pp_dot, pp_ddot = velocity_and_acceleration(qR, qs, qs_dot, qw)
-        if predictor and not stale_jerk:
-            pp_dddot = jerk(qR, qs, qs_dot, qw, np.zeros(3), 0.0)
-        else:
-            pp_dddot = jerk(qR, qs, qs_dot, qw, pw_dot, ps_ddot)
-        w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = twist_rate(
-            qp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
-        )
-        s_ddot = speed_rate(pp_ddot, pp_dddot, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
-                            y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
-        p_dddot = jerk(R, s, s_dot, w, w_dot, s_ddot)
-    return _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+    out = np.empty(OUT_SIZE)
+    follower_layer_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
+                        ps_ddot, age, predictor, stale_jerk, dt, l, G)  # fmt: skip
+    return out
 
 
 @_jit
@@ -548,6 +669,70 @@ def objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
 
 
 @_jit
+def _jacobian_rows(v, L):
+    """``aero_jacobian`` as three row tuples."""
+    k = 0.5 * L.rho * L.wing_area
+    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    u = (v[0] / speed, v[1] / speed, v[2] / speed)
+    wz = L.C0_Z * speed + L.Ca_Z * v[2]
+    dwz = (L.C0_Z * u[0], L.C0_Z * u[1], L.C0_Z * u[2] + L.Ca_Z)
+    cx1 = -2.0 * k * L.C0_X
+    cx2 = (2.0 * k * L.CA_X) * wz
+    J0 = (cx1 * v[0] - cx2 * dwz[0], cx1 * v[1] - cx2 * dwz[1], cx1 * v[2] - cx2 * dwz[2])
+    cy = (-k * L.Cb_Y) * v[1]
+    J1 = (cy * u[0], cy * u[1] - (k * L.Cb_Y) * speed, cy * u[2])
+    J2 = (-k * (wz * u[0] + speed * dwz[0]), -k * (wz * u[1] + speed * dwz[1]),
+          -k * (wz * u[2] + speed * dwz[2]))  # fmt: skip
+    return J0, J1, J2
+
+
+@_jit
+def _G1_row(Jr, v, f_hat_r):
+    """Columns 1..3 of a row of G1 = [e1, J hat(v) - hat(f)]: (J_r hat(v)) - hat(f)_r."""
+    return (
+        Jr[0] * 0.0 + Jr[1] * v[2] + Jr[2] * -v[1] - f_hat_r[0],
+        Jr[0] * -v[2] + Jr[1] * 0.0 + Jr[2] * v[0] - f_hat_r[1],
+        Jr[0] * v[1] + Jr[1] * -v[0] + Jr[2] * 0.0 - f_hat_r[2],
+    )
+
+
+@_jit
+def _objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+                p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
+    """``objectives`` on tuples: G1 as three rows of 4, d1, d2, d3."""
+    e = _sub(p_B, p_N)
+    e_dot = _sub(p_dot, p_dot_N)
+    e_ddot = _sub(p_ddot, p_ddot_N)
+    nu_a = _sub(_sub(_sub(p_ddot_N, _mul(L.b_a, e_dot)), _mul(L.k_a, e)), p_ddot)
+    a_des_dot = _sub(_sub(p_dddot_N, _mul(L.b_a, e_ddot)), _mul(L.k_a, e_dot))
+    u_nua = _add(_mul(-L.k, nu_a), _mul(L.gamma, _add(e_dot, _mul(L.eps, e))))  # (23)
+    v = _RTx(R_B, _sub(p_dot, v_w))  # relative wind in {B}
+    f = _mul(L.mass, _RTx(R_B, (p_ddot[0], p_ddot[1], p_ddot[2] - L.g)))  # measured body force
+    J0, J1, J2 = _jacobian_rows(v, L)
+    # (24): hat(f) rows (0, -f3, f2), (f3, 0, -f1), (-f2, f1, 0)
+    a0 = _G1_row(J0, v, (0.0, -f[2], f[1]))
+    a1 = _G1_row(J1, v, (f[2], 0.0, -f[0]))
+    a2 = _G1_row(J2, v, (-f[1], f[0], 0.0))
+    g0 = (1.0, a0[0], a0[1], a0[2])
+    g1 = (0.0, a1[0], a1[1], a1[2])
+    g2 = (0.0, a2[0], a2[1], a2[2])
+    b = _RTx(R_B, _sub(p_ddot, v_w_dot))
+    Jb = (J0[0] * b[0] + J0[1] * b[1] + J0[2] * b[2], J1[0] * b[0] + J1[1] * b[1] + J1[2] * b[2],
+          J2[0] * b[0] + J2[1] * b[1] + J2[2] * b[2])  # fmt: skip
+    d1 = _add(_mul(-1.0, Jb), _mul(L.mass, _RTx(R_B, _sub(a_des_dot, u_nua))))
+    # R_BN = R_B^T R_N: its columns 0 and 1, and those of R_BN hat(w_N)
+    c0 = _RTx(R_B, (R_N[0, 0], R_N[1, 0], R_N[2, 0]))
+    c1 = _RTx(R_B, (R_N[0, 1], R_N[1, 1], R_N[2, 1]))
+    c2 = _RTx(R_B, (R_N[0, 2], R_N[1, 2], R_N[2, 2]))
+    w = w_N
+    Rw0 = (c1[0] * w[2] + c2[0] * -w[1], c1[1] * w[2] + c2[1] * -w[1], c1[2] * w[2] + c2[2] * -w[1])
+    Rw1 = (c0[0] * -w[2] + c2[0] * w[0], c0[1] * -w[2] + c2[1] * w[0], c0[2] * -w[2] + c2[2] * w[0])
+    d2 = _sub(Rw1, _mul(L.k_r, (0.0 - c1[0], 1.0 - c1[1], 0.0 - c1[2])))  # (25)
+    d3 = _sub(Rw0, _mul(L.k_s, (1.0 - c0[0], 0.0 - c0[1], 0.0 - c0[2])))  # (26), erratum E3
+    return g0, g1, g2, d1, d2, d3
+
+
+@_jit
 def _G23():
     """G2 = [0, -e2^] (25) and G3 = [0, -e1^] (26)."""
     G2 = np.zeros((3, 4))
@@ -614,42 +799,84 @@ def null_vector(G):
 
 
 @_jit
+def _hierarchy_rows(g0, g1, g2, d1, d2, d3):
+    """``hierarchy`` on G1's rows as tuples. Returns u as a tuple of 4."""
+    nv0 = _det3(g0[1], g0[2], g0[3], g1[1], g1[2], g1[3], g2[1], g2[2], g2[3])
+    nv1 = -_det3(g0[0], g0[2], g0[3], g1[0], g1[2], g1[3], g2[0], g2[2], g2[3])
+    nv2 = _det3(g0[0], g0[1], g0[3], g1[0], g1[1], g1[3], g2[0], g2[1], g2[3])
+    nv3 = -_det3(g0[0], g0[1], g0[2], g1[0], g1[1], g1[2], g2[0], g2[1], g2[2])
+    M = np.empty((3, 3))
+    rows = (g0, g1, g2)
+    for i in range(3):
+        for j in range(3):
+            a, b = rows[i], rows[j]
+            M[i, j] = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    det = nv0 * nv0 + nv1 * nv1 + nv2 * nv2 + nv3 * nv3
+    tr = M[0, 0] + M[1, 1] + M[2, 2]
+    sq = 0.0
+    for i in range(3):
+        for j in range(3):
+            sq += M[i, j] * M[i, j]
+    e2 = 0.5 * (tr * tr - sq)
+    if not det > RANK3_MIN * tr * e2:
+        G1 = np.empty((3, 4))
+        for c in range(4):
+            G1[0, c], G1[1, c], G1[2, c] = g0[c], g1[c], g2[c]
+        u = hierarchy_svd(G1, _array3(d1), _array3(d2), _array3(d3))
+        return (u[0], u[1], u[2], u[3])
+    z = _solve3(M, _array3(d1))
+    u1 = (  # G1^T M^-1 d1
+        g0[0] * z[0] + g1[0] * z[1] + g2[0] * z[2],
+        g0[1] * z[0] + g1[1] * z[1] + g2[1] * z[2],
+        g0[2] * z[0] + g1[2] * z[1] + g2[2] * z[2],
+        g0[3] * z[0] + g1[3] * z[1] + g2[3] * z[2],
+    )
+    norm = math.sqrt(det)
+    n0, n1, n2, n3 = nv0 / norm, nv1 / norm, nv2 / norm, nv3 / norm
+    # G2 n = (-n4, 0, n2) and G3 n = (0, n4, -n3) ((25), (26): G2 = [0, -e2^], G3 = [0, -e1^])
+    sq2 = n3 * n3 + n1 * n1
+    sq3 = n3 * n3 + n2 * n2
+    if sq2 > PINV_ATOL * PINV_ATOL:  # level 2 acts on the null direction
+        gain = (-n3 * (d2[0] + u1[3]) + n1 * (d2[2] - u1[1])) / sq2
+    elif sq3 > PINV_ATOL * PINV_ATOL:  # it cannot: level 3 does
+        gain = (n3 * (d3[1] - u1[3]) - n2 * (d3[2] + u1[2])) / sq3
+    else:
+        gain = 0.0
+    return (u1[0] + n0 * gain, u1[1] + n1 * gain, u1[2] + n2 * gain, u1[3] + n3 * gain)  # (27)
+
+
+@_jit
 def hierarchy(G1, d1, d2, d3):
     """(27). When rank(G1) = 3 (well conditioned, RANK3_MIN): P1 = n n^T with n the unit null
     vector of G1, G2 P1 = a n^T (a = G2 n) has the pseudo-inverse n a^T / |a|^2 (zero if |a| is
     below PINV_ATOL), so u = u1 + n a^T (d2 - G2 u1) / |a|^2 and P2 = 0 unless a = 0, when the
     third level acts the same way with b = G3 n. Exactly (27) without SVDs; else
     ``hierarchy_svd``. Returns u = (f_t_dot, omega_B)."""
-    nv = null_vector(G1)
-    M = _matmul(G1, G1.T)
-    det = nv[0] * nv[0] + nv[1] * nv[1] + nv[2] * nv[2] + nv[3] * nv[3]
-    tr = M[0, 0] + M[1, 1] + M[2, 2]
-    e2 = 0.5 * (tr * tr - np.sum(M * M))
-    if not det > RANK3_MIN * tr * e2:
-        return hierarchy_svd(G1, d1, d2, d3)
-    u1 = _matvec(G1.T, _solve3(M, d1))  # G1^T M^-1 d1
-    nv = nv / math.sqrt(det)
-    G2, G3 = _G23()
-    a_2 = _matvec(G2, nv)
-    a_3 = _matvec(G3, nv)
-    n2 = _dot(a_2, a_2)
-    n3 = _dot(a_3, a_3)
-    if n2 > PINV_ATOL * PINV_ATOL:  # level 2 acts on the null direction
-        gain = _dot(a_2, d2 - _matvec(G2, u1)) / n2
-    elif n3 > PINV_ATOL * PINV_ATOL:  # it cannot: level 3 does
-        gain = _dot(a_3, d3 - _matvec(G3, u1)) / n3
-    else:
-        gain = 0.0
-    return u1 + nv * gain  # (27)
+    u = _hierarchy_rows((G1[0, 0], G1[0, 1], G1[0, 2], G1[0, 3]),
+                        (G1[1, 0], G1[1, 1], G1[1, 2], G1[1, 3]),
+                        (G1[2, 0], G1[2, 1], G1[2, 2], G1[2, 3]), d1, d2, d3)  # fmt: skip
+    out = np.empty(4)
+    out[0], out[1], out[2], out[3] = u
+    return out
+
+
+@_jit
+def local_layer_into(out, p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+                     p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
+    """``local_layer`` into ``out`` (4)."""
+    g0, g1, g2, d1, d2, d3 = _objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+                                         p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L)  # fmt: skip
+    out[0], out[1], out[2], out[3] = _hierarchy_rows(g0, g1, g2, d1, d2, d3)  # (27)
 
 
 @_jit
 def local_layer(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
                 p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
     """The local control layer (21)-(27) of one UAV: u = (f_t_dot, omega_B)."""
-    G1, d1, d2, d3 = objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
-                                p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L)  # fmt: skip
-    return hierarchy(G1, d1, d2, d3)
+    out = np.empty(4)
+    local_layer_into(out, p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+                     p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L)  # fmt: skip
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -665,8 +892,8 @@ def chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot, offsets, G):
     out[0] = head_layer(P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u, u_dot,
                         n > 1, G)  # fmt: skip
     for i in range(1, n):
-        out[i] = follower_layer(
-            P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
+        follower_layer_into(
+            out[i], P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
             P[i - 1], R[i - 1], S[i - 1], S_dot[i - 1], W[i - 1], out[i - 1, 0:3],
             out[i - 1, 3], 0, False, True, 0.0, offsets[i - 1], G,
         )  # fmt: skip
@@ -688,8 +915,8 @@ def stale_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot,
         if safe[i - 1]:
             out[i] = safe_layer(R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], G)
         else:
-            out[i] = follower_layer(
-                P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
+            follower_layer_into(
+                out[i], P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
                 QP[i - 1], QR[i - 1], QS[i - 1], QS_dot[i - 1], QW[i - 1], QW_dot[i - 1],
                 QS_ddot[i - 1], ages[i - 1], predictor, stale_jerk, dt, offsets[i - 1], G,
             )  # fmt: skip
@@ -703,9 +930,9 @@ def local_layers(P_N, R_N, W_N, layer, P_B, R_B, P_dot, P_ddot, V_w, V_w_dot, L)
     n = len(P_N)
     u = np.empty((n, 4))
     for i in range(n):
-        u[i] = local_layer(P_N[i], layer[i, 6:9], layer[i, 9:12], layer[i, 12:15], R_N[i],
-                           W_N[i], P_B[i], R_B[i], P_dot[i], P_ddot[i], V_w[i], V_w_dot[i],
-                           L)  # fmt: skip
+        local_layer_into(u[i], P_N[i], layer[i, 6:9], layer[i, 9:12], layer[i, 12:15], R_N[i],
+                         W_N[i], P_B[i], R_B[i], P_dot[i], P_ddot[i], V_w[i], V_w_dot[i],
+                         L)  # fmt: skip
     return u
 
 
@@ -743,7 +970,7 @@ def formation_errors(P, R, offsets):
     """h_j,j+1 (5) of every follower, (N-1, 3)."""
     h = np.empty((len(offsets), 3))
     for i in range(len(offsets)):
-        h[i] = formation_error(P[i], P[i + 1], R[i + 1], offsets[i])
+        h[i, 0], h[i, 1], h[i, 2] = _formation_error(P[i], P[i + 1], R[i + 1], offsets[i])
     return h
 
 
