@@ -623,54 +623,8 @@ def safe_layer(R, s, s_dot, w, u_LI, theta, G):
 
 @_jit
 def aero_jacobian(v, L):
-    """d f_v / d v with the estimated coefficients (erratum E4; model.airframe.aero_jacobian)."""
-    k = 0.5 * L.rho * L.wing_area
-    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    u = v / speed
-    wz = L.C0_Z * speed + L.Ca_Z * v[2]
-    dwz = L.C0_Z * u
-    dwz[2] += L.Ca_Z
-    J = np.empty((3, 3))
-    J[0, :] = (-2.0 * k * L.C0_X) * v - (2.0 * k * L.CA_X) * wz * dwz
-    J[1, :] = (-k * L.Cb_Y) * v[1] * u
-    J[1, 1] -= (k * L.Cb_Y) * speed
-    J[2, :] = -k * (wz * u + speed * dwz)
-    return J
-
-
-@_jit
-def objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
-               p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
-    """The objectives G_i u = d_i of (24)-(26) of UAV j tracking its VNF N_j:
-        a_des = p_N_ddot - b_a e_dot - k_a e,  nu_a = a_des - p_B_ddot
-        G1 = [e1, J v^ - f^],  d1 = -J R_B^T (p_B_ddot - v_w_dot) + m R_B^T (a_des_dot - u_nua)
-        d2 = R_B^T R_N w_N^ e2 - k_r (I - R_B^T R_N) e2,  d3 = ... e1 with k_s (erratum E3)
-    (G2 = [0, -e2^], G3 = [0, -e1^] are constants). Returns (G1, d1, d2, d3)."""
-    e = p_B - p_N
-    e_dot = p_dot - p_dot_N
-    e_ddot = p_ddot - p_ddot_N
-    nu_a = p_ddot_N - L.b_a * e_dot - L.k_a * e - p_ddot
-    a_des_dot = p_dddot_N - L.b_a * e_ddot - L.k_a * e_dot
-    u_nua = -L.k * nu_a + L.gamma * (e_dot + L.eps * e)  # (23)
-    v = _rot_T(R_B, p_dot - v_w)  # relative wind in {B}
-    gravity = np.zeros(3)
-    gravity[2] = L.g
-    f = L.mass * _rot_T(R_B, p_ddot - gravity)  # measured body force
-    J = aero_jacobian(v, L)
-    G1 = np.zeros((3, 4))
-    G1[0, 0] = 1.0
-    G1[:, 1:] = _matmul(J, _hat(v)) - _hat(f)  # (24)
-    d1 = -_matvec(J, _rot_T(R_B, p_ddot - v_w_dot)) + L.mass * _rot_T(R_B, a_des_dot - u_nua)
-    R_BN = _matmul(R_B.T, R_N)
-    RwN = _matmul(R_BN, _hat(w_N))
-    d2 = RwN[:, 1] - L.k_r * (np.array([0.0, 1.0, 0.0]) - R_BN[:, 1])  # (25)
-    d3 = RwN[:, 0] - L.k_s * (np.array([1.0, 0.0, 0.0]) - R_BN[:, 0])  # (26), erratum E3
-    return G1, d1, d2, d3
-
-
-@_jit
-def _jacobian_rows(v, L):
-    """``aero_jacobian`` as three row tuples."""
+    """d f_v / d v with the estimated coefficients (erratum E4; model.airframe.aero_jacobian), as
+    three row tuples."""
     k = 0.5 * L.rho * L.wing_area
     speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     u = (v[0] / speed, v[1] / speed, v[2] / speed)
@@ -697,9 +651,13 @@ def _G1_row(Jr, v, f_hat_r):
 
 
 @_jit
-def _objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
-                p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
-    """``objectives`` on tuples: G1 as three rows of 4, d1, d2, d3."""
+def objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+               p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
+    """The objectives G_i u = d_i of (24)-(26) of UAV j tracking its VNF N_j:
+        a_des = p_N_ddot - b_a e_dot - k_a e,  nu_a = a_des - p_B_ddot
+        G1 = [e1, J v^ - f^],  d1 = -J R_B^T (p_B_ddot - v_w_dot) + m R_B^T (a_des_dot - u_nua)
+        d2 = R_B^T R_N w_N^ e2 - k_r (I - R_B^T R_N) e2,  d3 = ... e1 with k_s (erratum E3)
+    (G2 = [0, -e2^], G3 = [0, -e1^] are constants). Returns (G1's rows, d1, d2, d3), tuples."""
     e = _sub(p_B, p_N)
     e_dot = _sub(p_dot, p_dot_N)
     e_ddot = _sub(p_ddot, p_ddot_N)
@@ -708,7 +666,7 @@ def _objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
     u_nua = _add(_mul(-L.k, nu_a), _mul(L.gamma, _add(e_dot, _mul(L.eps, e))))  # (23)
     v = _RTx(R_B, _sub(p_dot, v_w))  # relative wind in {B}
     f = _mul(L.mass, _RTx(R_B, (p_ddot[0], p_ddot[1], p_ddot[2] - L.g)))  # measured body force
-    J0, J1, J2 = _jacobian_rows(v, L)
+    J0, J1, J2 = aero_jacobian(v, L)
     # (24): hat(f) rows (0, -f3, f2), (f3, 0, -f1), (-f2, f1, 0)
     a0 = _G1_row(J0, v, (0.0, -f[2], f[1]))
     a1 = _G1_row(J1, v, (f[2], 0.0, -f[0]))
@@ -781,26 +739,10 @@ def _det3(a00, a01, a02, a10, a11, a12, a20, a21, a22):
 
 
 @_jit
-def _minor(G, a, b, c):
-    """det of the columns a, b, c of the 3 x 4 G."""
-    return _det3(G[0, a], G[0, b], G[0, c], G[1, a], G[1, b], G[1, c], G[2, a], G[2, b], G[2, c])
-
-
-@_jit
-def null_vector(G):
-    """n_i = (-1)^i det(G without column i), the generalised cross product of G's rows:
-    G n = 0, |n|^2 = det(G G^T) (Cauchy-Binet)."""
-    nv = np.empty(4)
-    nv[0] = _minor(G, 1, 2, 3)
-    nv[1] = -_minor(G, 0, 2, 3)
-    nv[2] = _minor(G, 0, 1, 3)
-    nv[3] = -_minor(G, 0, 1, 2)
-    return nv
-
-
-@_jit
 def _hierarchy_rows(g0, g1, g2, d1, d2, d3):
-    """``hierarchy`` on G1's rows as tuples. Returns u as a tuple of 4."""
+    """``hierarchy`` on G1's rows as tuples. Returns u as a tuple of 4. n_i = (-1)^i det(G1
+    without column i) is the generalised cross product of G1's rows: G1 n = 0,
+    |n|^2 = det(G1 G1^T) (Cauchy-Binet)."""
     nv0 = _det3(g0[1], g0[2], g0[3], g1[1], g1[2], g1[3], g2[1], g2[2], g2[3])
     nv1 = -_det3(g0[0], g0[2], g0[3], g1[0], g1[2], g1[3], g2[0], g2[2], g2[3])
     nv2 = _det3(g0[0], g0[1], g0[3], g1[0], g1[1], g1[3], g2[0], g2[1], g2[3])
@@ -864,8 +806,8 @@ def hierarchy(G1, d1, d2, d3):
 def local_layer_into(out, p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
                      p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L):  # fmt: skip
     """``local_layer`` into ``out`` (4)."""
-    g0, g1, g2, d1, d2, d3 = _objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
-                                         p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L)  # fmt: skip
+    g0, g1, g2, d1, d2, d3 = objectives(p_N, p_dot_N, p_ddot_N, p_dddot_N, R_N, w_N,
+                                        p_B, R_B, p_dot, p_ddot, v_w, v_w_dot, L)  # fmt: skip
     out[0], out[1], out[2], out[3] = _hierarchy_rows(g0, g1, g2, d1, d2, d3)  # (27)
 
 
