@@ -230,12 +230,7 @@ def run_chunk(k0, m, last_tick, stop, state, ring, inputs, consts, outputs, rec,
         if k >= last_tick:  # the last tick is measured, not stepped
             continue
         # 5. the Euler steps
-        for i in range(n):
-            r_ = layer[i]
-            P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i] = law.step(
-                P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], r_[0:3], r_[3], r_[4],
-                r_[5], dt,
-            )  # fmt: skip
+        law.step_rows(P, R, S, S_dot, W, U_LI, Theta, layer, dt)
         s_ref[0] = s_ref[0] + dt * layer[0, 15]
         euler_rows(Pb, Rb, Pb_dot, F_t, u_B[:, 0], u_B[:, 1:], Acc, dt)  # (19)-(20)
         if turbulent:

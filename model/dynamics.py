@@ -10,7 +10,7 @@ the right wing, e3 down). ``p_B``, ``p_B_dot``, ``v_w`` are in {O}; ``v``, ``f``
 
 The world integrates these with the true aerodynamic coefficients (``model.airframe.TRUE_AERO``)
 by explicit Euler, as the paper does, with the attitude stepped on SO(3) by the exponential map
-(``model.law.lie_euler_row``). Every function on records is pure; shapes carry a leading batch
+(``model.law.lie_euler_into``). Every function on records is pure; shapes carry a leading batch
 axis n.
 
 The arithmetic is compiled (numba, model/law.py's ``_jit``) and has one source: ``accelerations``
@@ -95,7 +95,7 @@ def euler_rows(P, R, P_dot, F_t, f_t_dot, omega_B, P_ddot, dt):
             P[i, c] = P[i, c] + dt * P_dot[i, c]
             P_dot[i, c] = P_dot[i, c] + dt * P_ddot[i, c]  # (19)
         F_t[i] = F_t[i] + dt * f_t_dot[i]
-        R[i] = law.lie_euler_row(R[i], omega_B[i], dt)  # (20)
+        law.lie_euler_into(R[i], omega_B[i], dt)  # (20)
 
 
 def relative_wind(state: AirframeState, v_w: np.ndarray) -> np.ndarray:

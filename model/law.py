@@ -130,38 +130,6 @@ def _jit(f):
 
 
 @_jit
-def _cross(a, b):
-    out = np.empty(3)
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
-
-
-@_jit
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@_jit
-def _rot(R, x):
-    """R x."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = R[i, 0] * x[0] + R[i, 1] * x[1] + R[i, 2] * x[2]
-    return out
-
-
-@_jit
-def _rot_T(R, x):
-    """R^T x."""
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = R[0, i] * x[0] + R[1, i] * x[1] + R[2, i] * x[2]
-    return out
-
-
-@_jit
 def _matmul(A, B):
     n, m, p = A.shape[0], A.shape[1], B.shape[1]
     out = np.zeros((n, p))
@@ -186,46 +154,10 @@ def _matvec(A, x):
 
 
 @_jit
-def _hat(x):
-    S = np.zeros((3, 3))
-    S[0, 1], S[0, 2] = -x[2], x[1]
-    S[1, 0], S[1, 2] = x[2], -x[0]
-    S[2, 0], S[2, 1] = -x[1], x[0]
-    return S
-
-
-@_jit
-def _solve3(M, b):
-    """M^-1 b for a 3 x 3 M by Gaussian elimination with partial pivoting (LAPACK's dgesv)."""
-    A = M.copy()
-    x = b.copy()
-    for c in range(3):
-        piv = c
-        for r in range(c + 1, 3):
-            if abs(A[r, c]) > abs(A[piv, c]):
-                piv = r
-        if piv != c:
-            for j in range(3):
-                A[c, j], A[piv, j] = A[piv, j], A[c, j]
-            x[c], x[piv] = x[piv], x[c]
-        inv = 1.0 / A[c, c]
-        for r in range(c + 1, 3):
-            f = A[r, c] * inv
-            for j in range(c + 1, 3):
-                A[r, j] -= f * A[c, j]
-            x[r] -= f * x[c]
-    for c in range(2, -1, -1):
-        acc = x[c]
-        for j in range(c + 1, 3):
-            acc -= A[c, j] * x[j]
-        x[c] = acc / A[c, c]
-    return x
-
-
-@_jit
-def exp_so3(phi):
-    """exp(hat(phi)) by Rodrigues' formula, with model/so3.py's series below t^2 = 0.01."""
-    t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+def _exp_t(phi0, phi1, phi2):
+    """exp(hat(phi)) by Rodrigues' formula, with model/so3.py's series below t^2 = 0.01, as a
+    9-tuple in row-major order."""
+    t2 = phi0 * phi0 + phi1 * phi1 + phi2 * phi2
     if t2 < 0.01:
         A = 0.0
         B = 0.0
@@ -239,20 +171,34 @@ def exp_so3(phi):
         A = math.sin(t) / t
         B = (1.0 - math.cos(t)) / (t * t)
     c = 1.0 - B * t2
+    return (
+        phi0 * phi0 * B + c, phi0 * phi1 * B + -phi2 * A, phi0 * phi2 * B + phi1 * A,
+        phi1 * phi0 * B + phi2 * A, phi1 * phi1 * B + c, phi1 * phi2 * B + -phi0 * A,
+        phi2 * phi0 * B + -phi1 * A, phi2 * phi1 * B + phi0 * A, phi2 * phi2 * B + c,
+    )  # fmt: skip
+
+
+@_jit
+def exp_so3(phi):
+    """exp(hat(phi)) (``_exp_t``) as a 3 x 3 array."""
+    E = _exp_t(phi[0], phi[1], phi[2])
     R = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
-            R[i, j] = phi[i] * phi[j] * B
-    R[0, 1] += -phi[2] * A
-    R[0, 2] += phi[1] * A
-    R[1, 0] += phi[2] * A
-    R[1, 2] += -phi[0] * A
-    R[2, 0] += -phi[1] * A
-    R[2, 1] += phi[0] * A
-    R[0, 0] += c
-    R[1, 1] += c
-    R[2, 2] += c
+            R[i, j] = E[3 * i + j]
     return R
+
+
+@_jit
+def lie_euler_into(R, omega, dt):
+    """R <- R exp(dt hat(omega)) in place: explicit Euler on SO(3) (docs/CONVENTIONS.md, "Euler
+    on SO(3)")."""
+    E = _exp_t(dt * omega[0], dt * omega[1], dt * omega[2])
+    for i in range(3):
+        r0, r1, r2 = R[i, 0], R[i, 1], R[i, 2]
+        R[i, 0] = r0 * E[0] + r1 * E[3] + r2 * E[6]
+        R[i, 1] = r0 * E[1] + r1 * E[4] + r2 * E[7]
+        R[i, 2] = r0 * E[2] + r1 * E[5] + r2 * E[8]
 
 
 # 3-vectors as tuples (registers, not heap arrays): every helper below indexes its arguments
@@ -454,21 +400,35 @@ def chain_coefficient(pR, R, l):
 
 
 @_jit
-def step(p, R, s, s_dot, w, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt):
+def step_into(p, R, w, s, s_dot, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt):
     """Explicit Euler of the VNF kinematics (1) and its update laws (Sec. IV), the attitude by
     Lie-Euler R <- R exp(dt hat(w)) (docs/CONVENTIONS.md, "Euler on SO(3)"), derivatives at the
-    old state. Returns the next (p, R, s, s_dot, w, u_LI, theta)."""
-    v = np.zeros(3)
-    v[0] = s
-    return (
-        p + dt * _rot(R, v),  # (1)
-        _matmul(R, exp_so3(dt * w)),
-        s + dt * s_dot,
-        s_dot + dt * s_ddot,
-        w + dt * w_dot,
-        u_LI + dt * u_LI_dot,
-        theta + dt * theta_dot,
-    )
+    old state: p, R and w in place. Returns the next (s, s_dot, u_LI, theta)."""
+    for c in range(3):
+        p[c] = p[c] + dt * (R[c, 0] * s)  # (1), v = s e1
+    lie_euler_into(R, w, dt)
+    for c in range(3):
+        w[c] = w[c] + dt * w_dot[c]
+    return s + dt * s_dot, s_dot + dt * s_ddot, u_LI + dt * u_LI_dot, theta + dt * theta_dot
+
+
+@_jit
+def step(p, R, s, s_dot, w, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt):
+    """``step_into`` on copies. Returns the next (p, R, s, s_dot, w, u_LI, theta)."""
+    p, R, w = p.copy(), R.copy(), w.copy()
+    s, s_dot, u_LI, theta = step_into(p, R, w, s, s_dot, u_LI, theta, w_dot, s_ddot, u_LI_dot,
+                                      theta_dot, dt)  # fmt: skip
+    return p, R, s, s_dot, w, u_LI, theta
+
+
+@_jit
+def step_rows(P, R, S, S_dot, W, U_LI, Theta, layer, dt):
+    """One Euler step (``step_into``) of every VNF with its rates (layer rows), in place."""
+    for i in range(len(S)):
+        r = layer[i]
+        S[i], S_dot[i], U_LI[i], Theta[i] = step_into(
+            P[i], R[i], W[i], S[i], S_dot[i], U_LI[i], Theta[i], r[0:3], r[3], r[4], r[5], dt
+        )
 
 
 @_jit
@@ -739,6 +699,40 @@ def _det3(a00, a01, a02, a10, a11, a12, a20, a21, a22):
 
 
 @_jit
+def _dot4(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+
+
+@_jit
+def _solve3_t(M, b):
+    """M^-1 b for a 3 x 3 M (a row-major 9-tuple) by Gaussian elimination with partial pivoting
+    (LAPACK's dgesv), on tuples."""
+    r0 = (M[0], M[1], M[2], b[0])
+    r1 = (M[3], M[4], M[5], b[1])
+    r2 = (M[6], M[7], M[8], b[2])
+    if abs(r1[0]) > abs(r0[0]):
+        if abs(r2[0]) > abs(r1[0]):
+            r0, r2 = r2, r0
+        else:
+            r0, r1 = r1, r0
+    elif abs(r2[0]) > abs(r0[0]):
+        r0, r2 = r2, r0
+    inv = 1.0 / r0[0]
+    f = r1[0] * inv
+    r1 = (r1[0], r1[1] - f * r0[1], r1[2] - f * r0[2], r1[3] - f * r0[3])
+    f = r2[0] * inv
+    r2 = (r2[0], r2[1] - f * r0[1], r2[2] - f * r0[2], r2[3] - f * r0[3])
+    if abs(r2[1]) > abs(r1[1]):
+        r1, r2 = r2, r1
+    f = r2[1] * (1.0 / r1[1])
+    r2 = (r2[0], r2[1], r2[2] - f * r1[2], r2[3] - f * r1[3])
+    x2 = r2[3] / r2[2]
+    x1 = (r1[3] - r1[2] * x2) / r1[1]
+    x0 = (r0[3] - r0[1] * x1 - r0[2] * x2) / r0[0]
+    return (x0, x1, x2)
+
+
+@_jit
 def _hierarchy_rows(g0, g1, g2, d1, d2, d3):
     """``hierarchy`` on G1's rows as tuples. Returns u as a tuple of 4. n_i = (-1)^i det(G1
     without column i) is the generalised cross product of G1's rows: G1 n = 0,
@@ -747,18 +741,13 @@ def _hierarchy_rows(g0, g1, g2, d1, d2, d3):
     nv1 = -_det3(g0[0], g0[2], g0[3], g1[0], g1[2], g1[3], g2[0], g2[2], g2[3])
     nv2 = _det3(g0[0], g0[1], g0[3], g1[0], g1[1], g1[3], g2[0], g2[1], g2[3])
     nv3 = -_det3(g0[0], g0[1], g0[2], g1[0], g1[1], g1[2], g2[0], g2[1], g2[2])
-    M = np.empty((3, 3))
-    rows = (g0, g1, g2)
-    for i in range(3):
-        for j in range(3):
-            a, b = rows[i], rows[j]
-            M[i, j] = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    M = (_dot4(g0, g0), _dot4(g0, g1), _dot4(g0, g2), _dot4(g1, g0), _dot4(g1, g1),
+         _dot4(g1, g2), _dot4(g2, g0), _dot4(g2, g1), _dot4(g2, g2))  # fmt: skip
     det = nv0 * nv0 + nv1 * nv1 + nv2 * nv2 + nv3 * nv3
-    tr = M[0, 0] + M[1, 1] + M[2, 2]
+    tr = M[0] + M[4] + M[8]  # M = G1 G1^T, row-major
     sq = 0.0
-    for i in range(3):
-        for j in range(3):
-            sq += M[i, j] * M[i, j]
+    for i in range(9):
+        sq += M[i] * M[i]
     e2 = 0.5 * (tr * tr - sq)
     if not det > RANK3_MIN * tr * e2:
         G1 = np.empty((3, 4))
@@ -766,7 +755,7 @@ def _hierarchy_rows(g0, g1, g2, d1, d2, d3):
             G1[0, c], G1[1, c], G1[2, c] = g0[c], g1[c], g2[c]
         u = hierarchy_svd(G1, _array3(d1), _array3(d2), _array3(d3))
         return (u[0], u[1], u[2], u[3])
-    z = _solve3(M, _array3(d1))
+    z = _solve3_t(M, d1)
     u1 = (  # G1^T M^-1 d1
         g0[0] * z[0] + g1[0] * z[1] + g2[0] * z[2],
         g0[1] * z[0] + g1[1] * z[1] + g2[1] * z[2],
@@ -884,26 +873,16 @@ def steps(P, R, S, S_dot, W, U_LI, Theta, layer, dt, ticks):
     P, R, S, S_dot, W = P.copy(), R.copy(), S.copy(), S_dot.copy(), W.copy()
     U_LI, Theta = U_LI.copy(), Theta.copy()
     for _ in range(ticks):
-        for i in range(len(S)):
-            r = layer[i]
-            P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i] = step(
-                P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], r[0:3], r[3], r[4], r[5], dt
-            )
+        step_rows(P, R, S, S_dot, W, U_LI, Theta, layer, dt)
     return P, R, S, S_dot, W, U_LI, Theta
-
-
-@_jit
-def lie_euler_row(R, omega, dt):
-    """R exp(dt hat(omega)): explicit Euler on SO(3) (docs/CONVENTIONS.md, "Euler on SO(3)")."""
-    return _matmul(R, exp_so3(dt * omega))
 
 
 @_jit
 def lie_euler(R, omega, dt):
     """R_i exp(dt hat(omega_i)) of every row (model.so3.lie_euler), (N, 3, 3)."""
-    out = np.empty_like(R)
+    out = R.copy()
     for i in range(len(R)):
-        out[i] = lie_euler_row(R[i], omega[i], dt)
+        lie_euler_into(out[i], omega[i], dt)
     return out
 
 
