@@ -269,9 +269,10 @@ class _RecordBuffer:
 
 
 FAST_CHUNK_TICKS = 1024
-FAST_VALUES_PER_CHUNK = 1_000_000
+FAST_VALUES_PER_CHUNK = 2**17
 """The fast path's chunk: at most FAST_CHUNK_TICKS ticks and FAST_VALUES_PER_CHUNK UAV-ticks per
-compiled call (its per-tick output arrays hold about 7 doubles per UAV-tick)."""
+compiled call (its per-tick output arrays hold about 7 doubles per UAV-tick: a chunk's stay
+in the caches for the envelope's numpy pass over them)."""
 
 
 def fast_path_applies(ctx: Context) -> bool:
@@ -350,9 +351,18 @@ class _FastRun:
         the links advanced through them (model/links.py); ``commit`` keeps what the ticks
         that were stepped did to the links and the fault counters."""
         ctx, k0, q = self.ctx, self.k, max(self.n - 1, 0)
+        self._pending = []
+        if not self.vnf_links.faulty:  # ideal links: tick max(k - delay, 0), no refusal
+            ticks = np.arange(k0, k0 + m)
+            held = np.empty((m, q), dtype=np.int64)
+            held[:] = np.maximum(ticks - self.vnf_links.base_delay, 0)[:, None]
+            for k in ticks.tolist():
+                age = min(k, ctx.lag) if q and ctx.lag > 0 and k > 0 else 0
+                safe = q if age > ctx.staleness_ticks else 0
+                self._pending.append((None, [], safe, age))
+            return held
         held = np.empty((m, q), dtype=np.int64)
         links = self.vnf_links
-        self._pending = []
         for j in range(m):
             k = k0 + j
             links, refusals = advance(links, k, self.dt)
@@ -373,14 +383,19 @@ class _FastRun:
             c = self.counters
             if refusals or safe or age > c.max_age_ticks:
                 self.counters = c.add(refusals, safe, age)
-            self.vnf_links = links
+            if links is not None:
+                self.vnf_links = links
+        if stepped and self._pending[0][0] is None:  # ideal links after tick k + stepped - 1
+            v = self.vnf_links
+            latest = max(self.k + stepped - 1 - v.base_delay, 0)
+            self.vnf_links = replace(v, latest=(latest,) * len(v.names))
         self.k += stepped
         self._pending = []
 
     def noise(self, m: int) -> np.ndarray:
         w, n = self.ctx.wind, self.n
-        if w.sigma == 0.0:
-            return np.zeros((m, n, 3))
+        if w.sigma == 0.0:  # not read
+            return np.zeros((m, 0, 3))
         return np.stack([tick_noise(w, n, self.k + j) for j in range(m)]).reshape(m, n, 3)
 
     def sim_state(self) -> SimState:
