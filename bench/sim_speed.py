@@ -54,8 +54,9 @@ def main() -> None:
     warm_up()
     for fast in (True, False):  # the compiled chunk too, on a tiny run
         run(load_scenario("paper", ["n_uavs=3", "duration=0.05"]), record=False, fast=fast)
-    print(f"{args.pattern}{' + predictor' if args.predictor else ''}, "
-          f"{'per-tick path' if args.per_tick else 'compiled chunks'}, medians of {args.repeat}")  # fmt: skip
+    path = "per-tick path" if args.per_tick else "compiled chunks"
+    print(f"{args.pattern}{' + predictor' if args.predictor else ''}, {path}, "
+          f"medians of {args.repeat}")  # fmt: skip
     print(f"{'N':>6} {'sim s':>6} {'wall s':>8} {'x (wall)':>9} {'us/step':>8} "
           f"{'CPU s':>8} {'x (CPU)':>9} {'us/step':>8}  load")  # fmt: skip
     for n in args.n:

@@ -41,7 +41,7 @@ state that is finite iff every term is), finite (1.0 or 0.0)."""
 
 
 @law._jit
-def _max(m, x):
+def _max(m: float, x: float) -> float:
     """max(m, x) that keeps a NaN once it has seen one (as numpy's max does)."""
     if x > m or x != x:
         return x
@@ -49,14 +49,21 @@ def _max(m, x):
 
 
 @law._jit
-def _min(m, x):
+def _min(m: float, x: float) -> float:
     if x < m or x != x:
         return x
     return m
 
 
 @law._jit
-def tick_statistics(H, E, V_air, F_t, Omega, out):
+def tick_statistics(
+    H: np.ndarray,
+    E: np.ndarray,
+    V_air: np.ndarray,
+    F_t: np.ndarray,
+    Omega: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """The per-tick statistics of tools/simulation.py into ``out`` (N_STATS, the finiteness
     columns left to the caller): max and mean square of |h| (5) and |e|, the largest |sideslip
     velocity|, the thrust range, the largest |angle of attack| (asin(|v3| / |v|) is monotonic in
@@ -96,7 +103,7 @@ def tick_statistics(H, E, V_air, F_t, Omega, out):
 
 
 @law._jit
-def _sum(a):
+def _sum(a: np.ndarray) -> float:
     acc = 0.0
     for x in a.ravel():
         acc += x
@@ -104,7 +111,19 @@ def _sum(a):
 
 
 @law._jit
-def run_chunk(k0, m, last_tick, stop, state, ring, inputs, consts, outputs, rec, scratch):
+def run_chunk(
+    k0: int,
+    m: int,
+    last_tick: int,
+    stop: bool,
+    state: tuple,
+    ring: tuple,
+    inputs: tuple,
+    consts: tuple,
+    outputs: tuple,
+    rec: tuple,
+    scratch: tuple,
+) -> int:
     """Ticks k0 .. k0 + m - 1 (tick ``last_tick`` measured, not stepped). Returns the number of
     ticks done (fewer than m if ``stop`` and a state turned non-finite).
 

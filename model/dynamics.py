@@ -54,7 +54,7 @@ def physics(airframe: Airframe, aero: AeroCoefficients) -> Physics:
 
 
 @law._jit
-def aero_force_row(v0, v1, v2, PH):
+def aero_force_row(v0: float, v1: float, v2: float, PH: Physics) -> tuple[float, float, float]:
     """f_v(rho, v) in {B} [N] of one relative wind v (model/airframe.py's aero_force, Sec. IV):
     f_X = -k (C0_X |v|^2 + CA_X wz^2), f_Y = -k Cb_Y |v| v2, f_Z = -k |v| wz,
     wz = C0_Z |v| + Ca_Z v3 = |v| C_Z, k = rho A / 2. Returns (f_X, f_Y, f_Z)."""
@@ -68,7 +68,14 @@ def aero_force_row(v0, v1, v2, PH):
 
 
 @law._jit
-def accelerations(R, P_dot, F_t, V_w, PH, out):
+def accelerations(
+    R: np.ndarray,
+    P_dot: np.ndarray,
+    F_t: np.ndarray,
+    V_w: np.ndarray,
+    PH: Physics,
+    out: np.ndarray,
+) -> None:
     """p_B_ddot = (R_B f + m g e3) / m (19) of every airframe into ``out`` (n, 3), with
     f = f_t e1 + f_v(rho, v), v = R_B^T (p_B_dot - v_w) the relative wind in {B}."""
     for i in range(len(F_t)):
@@ -86,7 +93,16 @@ def accelerations(R, P_dot, F_t, V_w, PH, out):
 
 
 @law._jit
-def euler_rows(P, R, P_dot, F_t, f_t_dot, omega_B, P_ddot, dt):
+def euler_rows(
+    P: np.ndarray,
+    R: np.ndarray,
+    P_dot: np.ndarray,
+    F_t: np.ndarray,
+    f_t_dot: np.ndarray,
+    omega_B: np.ndarray,
+    P_ddot: np.ndarray,
+    dt: float,
+) -> None:
     """One explicit-Euler step of (19)-(20) of every airframe, in place (``step``):
     p_B += dt p_B_dot, p_B_dot += dt p_B_ddot (19), f_t += dt f_t_dot,
     R_B <- R_B exp(dt hat(omega_B)) (20), Lie-Euler."""

@@ -142,7 +142,16 @@ def tick_noise(model: WindModel, n: int, tick: int) -> np.ndarray:
 
 
 @law._jit
-def wind_rows(X, noise, A, B, C, v_const, V_w, V_w_dot):
+def wind_rows(
+    X: np.ndarray,
+    noise: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    v_const: np.ndarray,
+    V_w: np.ndarray,
+    V_w_dot: np.ndarray,
+) -> None:
     """v_w = C x + constant and v_w_dot = C (A x + B n) of every UAV's filters x (n, N_STATES)
     with the held noise n (n, 3), into V_w and V_w_dot (n, 3) (``wind_output``)."""
     z = np.empty(N_STATES)
@@ -166,7 +175,7 @@ def wind_rows(X, noise, A, B, C, v_const, V_w, V_w_dot):
 
 
 @law._jit
-def wind_next(X, noise, Ad, Bd):
+def wind_next(X: np.ndarray, noise: np.ndarray, Ad: np.ndarray, Bd: np.ndarray) -> None:
     """x <- Ad x + Bd n of every UAV's filters, in place (``wind_step``)."""
     z = np.empty(N_STATES)
     for i in range(len(X)):
