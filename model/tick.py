@@ -1,8 +1,10 @@
 """The per-tick model of the whole platoon: its state (SimState), its fixed context (Context), its
 initial state, and one tick (step) of every VNF, controller and airframe of a scenario: the VNF
 and local layers through the compiled law's loops over the UAVs (model/law.py, the functions the
-agents run for their one row), the airframes and the wind vectorised in numpy. The in-process
-simulation (tools/simulation.py) steps it; the roles step their rows of it.
+agents run for their one row), the airframes (model/dynamics.py) and the wind (model/wind.py)
+through their compiled row functions. The roles step their rows of it; the in-process simulation
+(tools/simulation.py) steps it where model/chunk.py, the same functions in one compiled loop over
+many ticks, does not apply (faults on the state or command links, saturation, a live driver).
 
 One tick k (dt seconds), all derivatives at the tick-k state, then explicit Euler (Sec. IV):
     1. the operator command u_user(t_k) and its derivative; the leader VNF's rates;
