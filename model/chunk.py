@@ -8,8 +8,10 @@ operations, the same compiled functions) without returning to Python between tic
     2. the wind at the tick (model/wind.py's ``wind_rows``) and every airframe's measurement, the
        ideal accelerometer of (19) (model/dynamics.py's ``accelerations``);
     3. the local layer (21)-(27) of every UAV (law.local_layers), its command applied unchanged;
-    4. the outputs (h (5), e, the body and air-relative velocities) and the per-tick statistics
-       of tools/simulation.py, written into preallocated arrays;
+    4. the outputs (h (5), e, the body and air-relative velocities, the thrust and the commands)
+       written into preallocated arrays, from which tools/simulation.py computes the per-tick
+       statistics (the numpy code of the per-tick path, so that both give the same bits), and
+       whether the state is finite;
     5. the explicit-Euler steps of the VNFs (law.step), the leader's reference speed, the
        airframes (model/dynamics.py's ``euler_rows``, (19)-(20)) and the wind filters.
 
@@ -34,72 +36,9 @@ from platoon.model import law
 from platoon.model.dynamics import accelerations, euler_rows
 from platoon.model.wind import wind_next, wind_rows
 
-N_STATS = 11
-"""Columns of the per-tick statistics (tools/recording.py's TickStats order): h_max, h_ms,
-e_max, e_ms, v_side_max, thrust_min, thrust_max, alpha_max, body_rate_max, total (a sum of the
-state that is finite iff every term is), finite (1.0 or 0.0)."""
-
-
-@law._jit
-def _max(m: float, x: float) -> float:
-    """max(m, x) that keeps a NaN once it has seen one (as numpy's max does)."""
-    if x > m or x != x:
-        return x
-    return m
-
-
-@law._jit
-def _min(m: float, x: float) -> float:
-    if x < m or x != x:
-        return x
-    return m
-
-
-@law._jit
-def tick_statistics(
-    H: np.ndarray,
-    E: np.ndarray,
-    V_air: np.ndarray,
-    F_t: np.ndarray,
-    Omega: np.ndarray,
-    out: np.ndarray,
-) -> None:
-    """The per-tick statistics of tools/simulation.py into ``out`` (N_STATS, the finiteness
-    columns left to the caller): max and mean square of |h| (5) and |e|, the largest |sideslip
-    velocity|, the thrust range, the largest |angle of attack| (asin(|v3| / |v|) is monotonic in
-    v3^2 / |v|^2) and the largest |omega_B|."""
-    n = len(F_t)
-    h_max, h_sum = -np.inf, 0.0
-    for i in range(len(H)):
-        sq = H[i, 0] * H[i, 0] + H[i, 1] * H[i, 1] + H[i, 2] * H[i, 2]
-        h_max = _max(h_max, sq)
-        h_sum += sq
-    e_max, e_sum = -np.inf, 0.0
-    side, t_min, t_max, a_max, r_max = -np.inf, np.inf, -np.inf, -np.inf, -np.inf
-    for i in range(n):
-        sq = E[i, 0] * E[i, 0] + E[i, 1] * E[i, 1] + E[i, 2] * E[i, 2]
-        e_max = _max(e_max, sq)
-        e_sum += sq
-        side = _max(side, abs(V_air[i, 1]))
-        t_min = _min(t_min, F_t[i])
-        t_max = _max(t_max, F_t[i])
-        air_sq = V_air[i, 0] * V_air[i, 0] + V_air[i, 1] * V_air[i, 1] + V_air[i, 2] * V_air[i, 2]
-        a_max = _max(a_max, V_air[i, 2] * V_air[i, 2] / air_sq)
-        r_sq = Omega[i, 0] * Omega[i, 0] + Omega[i, 1] * Omega[i, 1] + Omega[i, 2] * Omega[i, 2]
-        r_max = _max(r_max, r_sq)
-    if len(H) > 0:
-        out[0] = math.sqrt(h_max)
-        out[1] = h_sum / len(H)
-    else:
-        out[0] = 0.0
-        out[1] = 0.0
-    out[2] = math.sqrt(e_max)
-    out[3] = e_sum / n
-    out[4] = side
-    out[5] = t_min
-    out[6] = t_max
-    out[7] = math.asin(min(1.0, math.sqrt(a_max))) if a_max == a_max else a_max
-    out[8] = math.sqrt(r_max)
+N_STATS = 2
+"""Columns of the per-tick statistics the loop computes: a sum of the state that is finite iff
+every term is, and finite (1.0 or 0.0). The others (tools/simulation.py) come from its outputs."""
 
 
 @law._jit
@@ -138,20 +77,21 @@ def run_chunk(
     consts   (offsets, G, L, PH, WM, turbulent, lag, staleness, predictor, stale_jerk, dt):
              l_j, the law's records (model/law.py), the airframe and true aerodynamics
              (model/dynamics.py's Physics), the wind's matrices (A, B, C, Ad, Bd, v_const), ...
-    outputs  (stats (m, N_STATS), v_air (m, n, 3), f_t (m, n), omega_B (m, n, 3)) per tick
+    outputs  (stats (m, N_STATS), h (m, n - 1, 3), e (m, n, 3), v_air (m, n, 3), f_t (m, n),
+             omega_B (m, n, 3)) per tick
     rec      (every, r0, tick, vnf_p, vnf_R, vnf_s, vnf_s_dot, vnf_w, vnf_u_LI, vnf_theta, uav_p,
              uav_R, uav_p_dot, uav_f_t, f_t_dot, omega_B, h, e, v_air, v_body): the recorded
              rows (every ``every``-th tick; row k // every - r0); every = 0: none
-    scratch  (V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, E, V_body)
+    scratch  (V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, V_body)
     """
     P, R, S, S_dot, W, U_LI, Theta, s_ref, Pb, Rb, Pb_dot, F_t, X = state
     RP, RR, RS, RS_dot, RW, RU, RT, RL = ring
     U, U_dot, noise, held = inputs
     offsets, G, L, PH, WM, turbulent, lag, staleness, predictor, stale_jerk, dt = consts
     WA, WB, WC, WAd, WBd, v_const = WM
-    stats, out_v_air, out_f_t, out_omega = outputs
+    stats, out_h, out_e, out_v_air, out_f_t, out_omega = outputs
     every, r0 = rec[0], rec[1]
-    V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, E, V_body = scratch
+    V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, V_body = scratch
     n = len(S)
     H = len(RP)
     for j in range(m):
@@ -200,6 +140,8 @@ def run_chunk(
         u_B = law.local_layers(P, R, W, layer, Pb, Rb, Pb_dot, Acc, V_w, V_w_dot, L)
         # 4. outputs and statistics
         h = law.formation_errors(P, R, offsets)  # (5)
+        out_h[j] = h
+        E = out_e[j]
         v_air = out_v_air[j]
         for i in range(n):
             for c in range(3):
@@ -216,14 +158,13 @@ def run_chunk(
             out_f_t[j, i] = F_t[i]
             out_omega[j, i] = u_B[i, 1:]
         row = stats[j]
-        tick_statistics(h, E, v_air, F_t, out_omega[j], row)
         total = (
             _sum(P) + _sum(R) + _sum(Pb) + _sum(Rb) + _sum(Pb_dot)
             + _sum(u_B[:, 1:]) + _sum(u_B[:, 0])
         )  # fmt: skip
-        row[9] = total
+        row[0] = total
         finite = math.isfinite(total)
-        row[10] = 1.0 if finite else 0.0
+        row[1] = 1.0 if finite else 0.0
         if every > 0 and k % every == 0:
             r = k // every - r0
             rec[2][r] = k

@@ -156,7 +156,6 @@ class _StatsBuffer:
         self.stats, self.dt, self.start, self.i = stats, dt, 0, 0
         self.h = np.zeros((c, max(n - 1, 0), 3))
         self.e = np.zeros((c, n, 3))
-        self.v_side = np.zeros((c, n))
         self.v_air = np.zeros((c, n, 3))
         self.f_t = np.zeros((c, n))
         self.omega = np.zeros((c, n, 3))
@@ -169,7 +168,7 @@ class _StatsBuffer:
         if i == 0:
             self.start = k
         self.h[i], self.e[i], self.v_air[i], self.omega[i] = out.h, out.e, out.v_air, out.omega_B
-        self.v_side[i], self.f_t[i] = out.v_air[:, 1], uav.f_t  # sideslip: air-relative
+        self.f_t[i] = uav.f_t
         # a sum is finite iff every term is (an overflow to inf counts as divergence too)
         self.total[i] = total = (
             x.p.sum() + x.R.sum() + uav.p.sum() + uav.R.sum() + uav.p_dot.sum()
@@ -185,31 +184,49 @@ class _StatsBuffer:
         m = self.i
         if m == 0:
             return
-        h_sq = np.einsum("tni,tni->tn", self.h[:m], self.h[:m])
-        e_sq = np.einsum("tni,tni->tn", self.e[:m], self.e[:m])
-        air = self.v_air[:m]
-        air_sq = np.einsum("tni,tni->tn", air, air)
-        has_links = h_sq.shape[1] > 0
-        rate_sq = np.einsum("tni,tni->tn", self.omega[:m], self.omega[:m])
         self.stats.set_rows(
             self.start,
-            t=(self.start + np.arange(m)) * self.dt,
-            h_max=np.sqrt(h_sq.max(axis=1)) if has_links else np.zeros(m),
-            h_ms=h_sq.mean(axis=1) if has_links else np.zeros(m),
-            e_max=np.sqrt(e_sq.max(axis=1)),
-            e_ms=e_sq.mean(axis=1),
-            v_side_max=np.abs(self.v_side[:m]).max(axis=1),
-            thrust_min=self.f_t[:m].min(axis=1),
-            thrust_max=self.f_t[:m].max(axis=1),
-            # |alpha| = asin(|v3| / |v|) is monotonic in |v3|^2 / |v|^2
-            alpha_max=np.arcsin(np.minimum(1.0, np.sqrt((air[:, :, 2] ** 2 / air_sq).max(axis=1)))),
-            body_rate_max=np.sqrt(rate_sq.max(axis=1)),
+            **tick_stats_rows(self.start, self.dt, self.h[:m], self.e[:m], self.v_air[:m],
+                              self.f_t[:m], self.omega[:m]),
             finite=np.isfinite(self.total[:m]),
         )  # fmt: skip
         self.envelope = tally_update(
-            self.envelope, self.start, air, self.f_t[:m], self.omega[:m], self.limits
+            self.envelope, self.start, self.v_air[:m], self.f_t[:m], self.omega[:m], self.limits
         )
         self.i = 0
+
+
+def tick_stats_rows(
+    start: int,
+    dt: float,
+    h: np.ndarray,
+    e: np.ndarray,
+    v_air: np.ndarray,
+    f_t: np.ndarray,
+    omega: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The TickStats rows (tools/recording.py) of ticks start.. from their (m, N(-1), 3) h, e,
+    air-relative velocities, (m, N) thrusts and (m, N, 3) body-rate commands, in one vectorised
+    pass (the distributed recorder computes the same rows the same way, tools/recorder.py)."""
+    m = len(f_t)
+    h_sq = np.einsum("tni,tni->tn", h, h)
+    e_sq = np.einsum("tni,tni->tn", e, e)
+    air_sq = np.einsum("tni,tni->tn", v_air, v_air)
+    has_links = h_sq.shape[1] > 0
+    rate_sq = np.einsum("tni,tni->tn", omega, omega)
+    return dict(
+        t=(start + np.arange(m)) * dt,
+        h_max=np.sqrt(h_sq.max(axis=1)) if has_links else np.zeros(m),
+        h_ms=h_sq.mean(axis=1) if has_links else np.zeros(m),
+        e_max=np.sqrt(e_sq.max(axis=1)),
+        e_ms=e_sq.mean(axis=1),
+        v_side_max=np.abs(v_air[:, :, 1]).max(axis=1),
+        thrust_min=f_t.min(axis=1),
+        thrust_max=f_t.max(axis=1),
+        # |alpha| = asin(|v3| / |v|) is monotonic in |v3|^2 / |v|^2
+        alpha_max=np.arcsin(np.minimum(1.0, np.sqrt((v_air[:, :, 2] ** 2 / air_sq).max(axis=1)))),
+        body_rate_max=np.sqrt(rate_sq.max(axis=1)),
+    )
 
 
 class _RecordBuffer:
@@ -317,7 +334,6 @@ class _FastRun:
             np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((q, 3)),
             np.zeros((q, 3, 3)), np.zeros(q), np.zeros(q), np.zeros((q, 3)), np.zeros((q, 3)),
             np.zeros(q), np.zeros(q, dtype=np.int64), np.zeros(q, dtype=bool), np.zeros((n, 3)),
-            np.zeros((n, 3)),
         )  # fmt: skip
         commands = [operator_command(ctx.operator, k * sc.dt) for k in range(sc.n_ticks + 1)]
         self.U = np.array([c[0] for c in commands], dtype=float).reshape(-1, 3)
@@ -461,6 +477,7 @@ def _run_fast(
     fast = _FastRun(state, ctx)
     size = max(1, min(chunk_ticks, FAST_VALUES_PER_CHUNK // n))
     stats = np.zeros((size, chunk.N_STATS))
+    h, e = np.zeros((size, max(n - 1, 0), 3)), np.zeros((size, n, 3))
     v_air, f_t, omega = np.zeros((size, n, 3)), np.zeros((size, n)), np.zeros((size, n, 3))
     specs = Recording.field_specs(n)
     rows = size // every + 1 if rec is not None else 0
@@ -476,7 +493,7 @@ def _run_fast(
             done = chunk.run_chunk(
                 k0, m, last, stop_on_divergence, fast.arrays, fast.ring,
                 (fast.U[k0:k0 + m], fast.U_dot[k0:k0 + m], fast.noise(m), held),
-                fast.consts, (stats, v_air, f_t, omega),
+                fast.consts, (stats, h, e, v_air, f_t, omega),
                 (every if rec is not None else 0, r0, *(rec_buf[f] for f in _REC_FIELDS)),
                 fast.scratch,
             )  # fmt: skip
@@ -484,10 +501,10 @@ def _run_fast(
             fast.arrays, fast.ring = backup
             fast.commit(0)
             return fast.sim_state(), False
-        finite = stats[:done, 10] > 0.0
         buffer.stats.set_rows(
-            k0, t=(k0 + np.arange(done)) * dt,
-            **{name: stats[:done, i] for i, name in enumerate(_STAT_FIELDS)}, finite=finite,
+            k0, **tick_stats_rows(k0, dt, h[:done], e[:done], v_air[:done], f_t[:done],
+                                  omega[:done]),
+            finite=stats[:done, 1] > 0.0,
         )  # fmt: skip
         buffer.envelope = tally_update(buffer.envelope, k0, v_air[:done], f_t[:done],
                                        omega[:done], buffer.limits)  # fmt: skip
@@ -512,8 +529,6 @@ def _run_fast(
     return fast.sim_state(), True
 
 
-_STAT_FIELDS = ("h_max", "h_ms", "e_max", "e_ms", "v_side_max", "thrust_min", "thrust_max",
-                "alpha_max", "body_rate_max")  # fmt: skip
 _REC_FIELDS = ("tick", "vnf_p", "vnf_R", "vnf_s", "vnf_s_dot", "vnf_w", "vnf_u_LI", "vnf_theta",
                "uav_p", "uav_R", "uav_p_dot", "uav_f_t", "f_t_dot", "omega_B", "h", "e",
                "v_air", "v_body")  # fmt: skip
