@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -183,6 +184,7 @@ def test_check_refuses_a_corrupted_parquet_and_rrd(tmp_path, capsys):
 )
 @pytest.mark.slow  # the command line's imports: seconds per case on a busy machine
 def test_the_command_line_exits_2_in_one_line(argv, named, tmp_path):
+    t0 = time.monotonic()
     p = subprocess.run(
         [sys.executable, "-m", "platoon.tools", *argv, "--out", str(tmp_path / "o"), "-q"],
         capture_output=True,
@@ -190,10 +192,15 @@ def test_the_command_line_exits_2_in_one_line(argv, named, tmp_path):
         cwd=ROOT,
         timeout=120,
     )
+    wall = time.monotonic() - t0
     assert p.returncode == 2, p.stderr[-2000:]
     line = one_line(p.stderr)
     assert named in line, line
     assert not (tmp_path / "o").exists()
+    if argv[:2] == ["run", "paper"]:
+        # the bound: the refusal comes before the run's heavy imports (0.6 s measured
+        # at load 10; the command line importing everything first took 3-15 s)
+        assert wall < 2.0, wall
 
 
 # ---------------------------------------------------------------------------------------------
