@@ -100,9 +100,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 class _StopOnSignal:
-    """Hooks (tools/simulation.TickHooks) that end the run at its tick once SIGINT or SIGTERM
-    came: the handler only records the signal (no lock taken: common/stopping.py says why),
-    the run loop ends at the next tick and the folder is written (``aborted at tick k``)."""
+    """SIGINT and SIGTERM recorded for the run loop (tools/simulation.run's ``stop``), which
+    ends after the tick (the compiled chunk) it is in: the handler only records the signal (no
+    lock taken: common/stopping.py says why), and the folder is written (``aborted at tick
+    k``)."""
 
     def __init__(self) -> None:
         self.signals: list[int] = []
@@ -124,11 +125,8 @@ class _StopOnSignal:
             signal.signal(sig, handler)
         self._before = {}
 
-    def before(self, k, state, ctx):
-        return ctx
-
-    def after(self, k, state, out) -> bool:
-        return not self.signals
+    def stopped(self) -> bool:
+        return bool(self.signals)
 
 
 def _fly(args, scenario, faults, faults_path, out: Path, *, durable: bool) -> int:
@@ -168,7 +166,7 @@ def _fly(args, scenario, faults, faults_path, out: Path, *, durable: bool) -> in
             progress=progress,
             faults=faults or NO_FAULTS,
             record=record,
-            hooks=stopper,
+            stop=stopper.stopped,
             sinks=sinks,
             # in segments: the engine's passes are the segments' (a kill loses at most one)
             **({"chunk_ticks": segments.size} if segments is not None else {}),

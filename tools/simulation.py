@@ -74,6 +74,7 @@ def run(
     chunk_ticks: int = 256,
     sinks: tuple | None = None,
     fast: bool = True,
+    stop: Callable[[], bool] | None = None,
 ) -> SimResult:
     """Run a scenario (with ``faults``) to its end or until it diverges; ``progress(k)`` is
     called every tick (on the fast path after each compiled chunk); ``hooks`` (a live driver)
@@ -82,7 +83,8 @@ def run(
     passes: each lands on one tick), on the fast path at most the ticks of one compiled chunk.
     ``sinks``: (statistics, recording or None) taking the rows in place of the in-memory
     builders (their ``set_rows`` and ``build``; tools/segmented.py writes them to disk as the
-    run goes). ``fast``: use model/chunk.py where it applies (module docstring)."""
+    run goes). ``fast``: use model/chunk.py where it applies (module docstring). ``stop()``:
+    True ends the run after the tick just done (on the fast path after the compiled chunk)."""
     ctx = make_context(scenario, faults)
     state0 = initial_state(scenario, ctx)
     n_ticks = scenario.n_ticks
@@ -112,7 +114,9 @@ def run(
         if fast and hooks is None and fast_path_applies(ctx):
             # sinks on disk (tools/segmented.py) take a segment per pass: a kill loses at most one
             size = FAST_CHUNK_TICKS if sinks is None else min(FAST_CHUNK_TICKS, chunk_ticks)
-            state, over = _run_fast(state0, ctx, buffer, rec, progress, stop_on_divergence, size)
+            state, over = _run_fast(
+                state0, ctx, buffer, rec, progress, stop_on_divergence, size, stop
+            )
             k_start = state.tick
         for k in range(k_start, n_ticks + 1) if not over else ():
             ctx_k = ctx if hooks is None else hooks.before(k, state, ctx)
@@ -136,6 +140,8 @@ def run(
             if not finite and stop_on_divergence:
                 break
             if hooks is not None and not hooks.after(k, state, out):
+                break
+            if stop is not None and stop():
                 break
             state = nxt
     buffer.flush()
@@ -473,6 +479,7 @@ def _run_fast(
     progress: Callable[[int], None] | None,
     stop_on_divergence: bool,
     chunk_ticks: int,
+    stop: Callable[[], bool] | None = None,
 ) -> tuple[SimState, bool]:
     """Ticks state.tick .. n_ticks on model/chunk.py. Returns the state it stopped at and
     whether the run is over (False: a compiled chunk failed, and the per-tick path takes over at
@@ -528,9 +535,9 @@ def _run_fast(
             for k in range(k0, k0 + done):
                 progress(k)
         diverged = done < m
-        stepped = done - 1 if diverged or k0 + done - 1 == last else done
-        fast.commit(stepped)
-        if diverged or k0 + done - 1 == last:
+        ended = diverged or k0 + done - 1 == last or (stop is not None and stop())
+        fast.commit(done - 1 if ended else done)  # an ended run keeps its last tick's start
+        if ended:
             return fast.sim_state(), True
     return fast.sim_state(), True
 
