@@ -21,7 +21,7 @@ from platoon.agent.main import main as agent_main
 from platoon.common import keys, wire
 from platoon.common.bus import Bus, InMemoryHub, LastValueCache, Sample
 from platoon.common.command_line import parse_pace
-from platoon.common.roles import world_tick_key
+from platoon.common.roles import END_REQUEST, world_end_key, world_tick_key
 from platoon.leader.__main__ import cli as leader_cli
 from platoon.leader.main import (
     DEFAULT_BLOCK_TICKS,
@@ -1054,3 +1054,32 @@ def test_tick_message_round_trip_and_refusals():
     assert world_tick_key("r1") == "platoon/r1/world/tick"
     with pytest.raises(ValueError):
         world_tick_key("r/*")
+
+
+def test_an_end_request_while_the_world_waits_ends_the_run_with_no_miss():
+    """The operator quits after answering tick k - 1 while the world waits for tick k, which
+    agent 1 cannot answer without the leader: the end request ends the run at tick k, and
+    nobody has missed or stalled. Here agent N, alive, stops answering at tick 20 and the stall
+    bound is 30 s: the end request, sent once the world has published tick 20, ends the run."""
+    sc = scenario(duration=1.0)
+    n = sc.n_uavs
+    hub = InMemoryHub()
+    zombie, zombie_bus = _zombie(hub, n, answer_until=20, leave_at=None, cmd=(0.0, np.zeros(3)))
+    ender = hub.bus("leader-ends")
+    states = ender.subscribe(keys.uav_state(RUN, n))
+    end = ender.publisher(world_end_key(RUN))
+    world = WorldConfig(scenario=sc, run=RUN, stall_s=30.0, start_timeout_s=10)
+    p = start_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
+    try:
+        wait_until(lambda: any(wire.decode(s.payload, wire.UavStateMsg).tick == 20
+                               for s in states.drain()), 10.0, "tick 20")  # fmt: skip
+        end.put(wire.encode(wire.EventMsg(tick=19, t=0.19, source="leader", kind=END_REQUEST,
+                                          detail="quit by the operator at t=0.19 s")))  # fmt: skip
+        result = p.join("world", 10.0)
+    finally:
+        p.stop_all()
+        zombie_bus.close()
+        zombie.join(2.0)
+    assert result.ended_by == "leader" and result.end_reason.startswith("quit by the operator")
+    assert result.ticks == 21 and not result.completed  # 0..20 published, 0..19 flown
+    assert result.misses == {} and result.stalled == {}

@@ -29,7 +29,9 @@ Tick k (the semantics of model.tick.step, world/core.py):
        BEHIND_WARN_S behind; with a hard deadline, when more than 10 % of the live agents'
        commands miss it over 100 ticks (world/core.LateWindow). An end request on
        ``platoon/<run>/world/end`` (the operator's ``q``, the supervisor's end of a run that
-       lost an agent) ends the run at the current tick, with the end event;
+       lost an agent) ends the run at the current tick, with the end event, also one that comes
+       while the world waits in step 3 (an operator who quits after answering tick k - 1
+       leaves agent 1 without a command of tick k: nobody has missed it);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
 Then it publishes EventMsg(kind="end") with a JSON summary (ticks, wall time, achieved
@@ -368,6 +370,20 @@ class StallWatch:
             ref = max(ref, seen)
         return now - ref > bound
 
+    def still_waited(self, waiting: list[int], now: float, seen: dict[int, float], bound: float,
+                     newly: list[int]) -> list[int]:  # fmt: skip
+        """The UAVs of ``waiting`` not stalled; those that stall now are appended to newly."""
+        still = []
+        for j in waiting:
+            if self.is_stalled(j, now, seen.get(j), bound):
+                if j not in self.stalled:
+                    self.stalled.add(j)
+                    newly.append(j)
+            else:
+                self.stalled.discard(j)
+                still.append(j)
+        return still
+
 
 def collect_commands(
     k: int,
@@ -376,11 +392,13 @@ def collect_commands(
     stop: threading.Event,
     watch: StallWatch | None = None,
     stall_s: float = math.inf,
-) -> tuple[dict[int, UavCmdMsg], tuple[int, ...], tuple[int, ...]]:
+) -> tuple[dict[int, UavCmdMsg], tuple[int, ...], tuple[int, ...], EventMsg | None]:
     """Step 3: wait until every live agent's link has its command of tick k, or the deadline
     (hard deadline), or until each one still missing is stalled (elastic: ``watch``); then
-    release tick k. Returns the commands delivered, the UAVs that missed, and the UAVs that
-    stalled at this tick."""
+    release tick k. Returns the commands delivered, the UAVs that missed, the UAVs that
+    stalled at this tick, and an end request that came while the world waited (then tick k
+    is not flown, and nobody has missed it: agent 1 of an operator who quit after tick k - 1
+    waits for a command of tick k that never comes)."""
     commands, alive = ports.commands, ports.liveliness
     received: dict[int, UavCmdMsg] = {}
     start = time.monotonic()
@@ -394,6 +412,9 @@ def collect_commands(
                 watch.owes(j, start)
     newly: list[int] = []
     while not stop.is_set():  # the liveliness is updated just above, then after every receive
+        req = end_request(ports)
+        if req is not None:
+            return received, (), (), req
         now = time.monotonic()
         if left_at is None and not at_start <= alive.alive:
             left_at = now
@@ -404,16 +425,7 @@ def collect_commands(
             if (key in alive.alive or (in_grace and key in at_start)) and not commands.reached(j, k)
         ]
         if watch is not None:
-            still = []
-            for j in waiting:
-                if watch.is_stalled(j, now, commands.seen.get(j), stall_s):
-                    if j not in watch.stalled:
-                        watch.stalled.add(j)
-                        newly.append(j)
-                else:
-                    watch.stalled.discard(j)
-                    still.append(j)
-            waiting = still
+            waiting = watch.still_waited(waiting, now, commands.seen, stall_s, newly)
         left = tick_deadline - now
         if not waiting or left <= 0:
             break
@@ -428,7 +440,7 @@ def collect_commands(
         for j in alive.agents.values():
             if commands.reached(j, k):
                 watch.paid(j)
-    return received, missed, tuple(newly)
+    return received, missed, tuple(newly), None
 
 
 @dataclass(slots=True)
@@ -560,6 +572,12 @@ def end_request(ports: Ports) -> EventMsg | None:
     return None
 
 
+def ended(k: int, req: EventMsg, result: WorldResult) -> None:
+    """The run ends at tick k on an end request (common.roles.world_end_key)."""
+    result.ended_by, result.end_reason = req.source, req.detail
+    log.info("tick %d: the %s ends the run: %s", k, req.source, req.detail)
+
+
 def run_ticks(config: WorldConfig, params: WorldParams, ports: Ports, result: WorldResult,
               stop: threading.Event) -> None:  # fmt: skip
     """Ticks 0..n_ticks (module docstring, "Tick k")."""
@@ -581,8 +599,7 @@ def run_ticks(config: WorldConfig, params: WorldParams, ports: Ports, result: Wo
             return
         req = end_request(ports)
         if req is not None:
-            result.ended_by, result.end_reason = req.source, req.detail
-            log.info("tick %d: the %s ends the run: %s", k, req.source, req.detail)
+            ended(k, req, result)
             return
         now = time.monotonic()
         lag = clock.released(k, now) if paced and k > 0 else (0.0 if paced else None)
@@ -593,8 +610,11 @@ def run_ticks(config: WorldConfig, params: WorldParams, ports: Ports, result: Wo
             return
         deadline = config.start_deadline if k == 0 else config.deadline
         stall = config.start_stall if k == 0 else config.stall
-        received, missed, stalled = collect_commands(k, deadline, ports, stop, watch, stall)
+        received, missed, stalled, req = collect_commands(k, deadline, ports, stop, watch, stall)
         if stop.is_set():
+            return
+        if req is not None:
+            ended(k, req, result)
             return
         if k == 0:
             clock.start(time.monotonic())
