@@ -22,8 +22,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from platoon.common import keys, wire
+from platoon.common.bus import Sample
 from platoon.model.scenario import load_scenario
 from platoon.tools.check_sim import compare_recordings
+from platoon.tools.recorder import Recorder, RecorderConfig
+from platoon.tools.replay import write_replay
 from platoon.tools.runfolder import RunFolderError, folder_problems, prepare_out, read_status
 from platoon.tools.simulation import run as simulate
 from platoon.tools.timeseries import read_timeseries
@@ -81,6 +85,34 @@ def test_a_killed_recorder_is_restarted_and_loses_no_tick(tmp_path):
     rec = next(p for p in doc["processes"] if p["role"] == "recorder")
     assert rec["exits"][0]["code"] == -9 and len(rec["restarts"]) == 1
     assert rec["pids"][0] == recorder
+
+
+def test_a_restarted_recorder_takes_the_worlds_end_from_the_replay(tmp_path):
+    """The world may end while no recorder is up (a kill near the end of a run at pace max): the
+    restarted recorder then finds the world's end only in the supervisor's replay, older than
+    what it took live before reading it (the supervisor's restart event). The end is taken; an
+    event that came both live and in the replay is counted once."""
+
+    sc = load_scenario("paper", ["n_uavs=2", "duration=1"])
+    run = "rr"
+    rec = Recorder(RecorderConfig(scenario=sc, run=run, out=tmp_path, plots=False, resume=True))
+    rec.resume()  # no segments yet: everything is in the replay
+    tick_key = f"{keys.run_prefix(run)}/world/tick"
+
+    def event(source: str, kind: str, tick: int, stamp: float) -> Sample:
+        ev = wire.EventMsg(tick=tick, t=tick * sc.dt, source=source, kind=kind, detail="")
+        return Sample(keys.events(run), wire.encode(ev), timestamp=stamp)
+
+    ticks = [Sample(tick_key, wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)), timestamp=k * 1e-3)
+             for k in range(sc.n_ticks + 1)]  # fmt: skip
+    end = event("world", "end", sc.n_ticks, 5.0)
+    restart = event("supervisor", "restart", sc.n_ticks, 9.0)
+    rec.take([restart], 9.0)  # live, before the replay is read
+    write_replay(rec.segments.replay_path(os.getpid()), [*ticks, end, restart])
+    rec._take_replay(time.monotonic())
+    assert not rec.replay_pending
+    assert rec.end_at == 5.0 and rec.counters.events == {"restart": 1, "end": 1}
+    assert rec.counters.refused == {}
 
 
 @pytest.mark.integration

@@ -39,7 +39,8 @@ received masks, the stamps and its counters; written to a temporary name, fsynce
 puts an EventMsg ``recorded`` (its watermark) on the events key. A recorder killed outright
 loses at most what came after its last segment, and the supervisor restarts it with
 ``--resume``: it loads its segments, subscribes, and takes the supervisor's replay of
-everything since (tools/replay.py), so the final folder has every tick. A recorder that stops
+everything since (tools/replay.py), so the final folder has every tick, and the world's end
+even if it came while no recorder was up (Recorder.take). A recorder that stops
 without the world's end (the world or the router died, a signal) writes the folder from what it
 has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and in the
 folder's marker status.json (tools/runfolder.py); the segments are removed once the folder is
@@ -556,6 +557,9 @@ class Recorder:
         self.segments = Segments(Path(config.out), sc.n_ticks + 1, sc.dt, config.segment_s)
         self.durable = config.segment_s > 0  # --segment-s 0: the folder at the end only
         self.max_stamp = -math.inf  # the newest stamp taken (events up to it are counted)
+        self.resumed_stamp = -math.inf  # resumed: the loaded segments' counters cover events to it
+        self.live_events: set[tuple[str, float | None, bytes]] = set()  # resumed: taken live
+        #   before the replay (the replay holds them too; see take)
         self.replay_pending = False  # resumed, the supervisor's replay not yet taken
         self._replaying = False
         self.recovery = {"segments_loaded": 0, "ticks_loaded": 0, "replayed": 0, "restarts": 0}
@@ -578,7 +582,11 @@ class Recorder:
 
     def take(self, samples: list[Sample], stamp: float) -> None:
         """Keep samples that arrived at ``stamp`` [s, time.time()'s clock], each stamped with its
-        own ``timestamp`` if it has one (the router's); events are decoded at once."""
+        own ``timestamp`` if it has one (the router's); events are decoded at once. An event of
+        the supervisor's replay is counted already if the loaded segments' counters cover its
+        stamp, or if it also came live before the replay was taken (the replay is written once
+        the restarted recorder has subscribed, so both can hold it); every other one is taken,
+        however old: the world's end, put while no recorder was up, comes only in the replay."""
         if self.cache is not None:
             self.cache.store(samples)
         for s in samples:
@@ -587,8 +595,11 @@ class Recorder:
                 self._world_tick(s.payload)
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
-                if self._replaying and t <= self.max_stamp:
-                    continue  # counted already (live, or in the loaded segments' counters)
+                seen = (s.key, s.timestamp, s.payload)
+                if self._replaying and (t <= self.resumed_stamp or seen in self.live_events):
+                    continue
+                if self.replay_pending and not self._replaying:
+                    self.live_events.add(seen)
                 self._event(s.key, s.payload, t)
             else:
                 self.backlog.append((t, s.key, s.payload))
@@ -795,7 +806,7 @@ class Recorder:
         if loaded is not None:
             n, ticks, counters, max_stamp = loaded
             self.counters = counters
-            self.max_stamp = max_stamp
+            self.max_stamp = self.resumed_stamp = max_stamp
             self.recovery.update(segments_loaded=n, ticks_loaded=ticks)
         self.recovery["restarts"] = self.segments.bump_restarts()
         self.replay_pending = True
@@ -814,6 +825,7 @@ class Recorder:
                     "no replay after %.0f s: the ticks of the outage are filled", REPLAY_WAIT_S
                 )
                 self.replay_pending = False
+                self.live_events.clear()
             return
         self.decode_some(None)
         samples = read_replay(path)
@@ -824,6 +836,7 @@ class Recorder:
         finally:
             self._replaying = False
         self.replay_pending = False
+        self.live_events.clear()
         log.info(
             "replay: %d samples, %d entries recovered", len(samples), self.recovery["replayed"]
         )

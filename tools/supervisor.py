@@ -119,7 +119,6 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 log = logging.getLogger("platoon.supervisor")
-END_RESEND_S = 2.0  # a restarted recorder that has not finished gets the world's end again
 
 RECORDER_WRITE_S = 30.0  # after a failure (not a signal): time for the recorder's partial folder
 SUPERVISE_PERIOD_S = 0.05  # the supervision loop's pause between its rounds
@@ -214,7 +213,6 @@ class Supervisor:
         self._verdict_sub = None
         self.beyond: str | None = None  # the recorder's verdict: a tick beyond the limit
         self.end_seen = False
-        self._end_resent_at = 0.0  # the last time _resend_end put the world's end
         self.refused_ends = 0  # end events not the world's (_end_event)
         self._end_candidate: wire.EventMsg | None = None  # the world's end, as far as known
         self.world_done_at: float | None = None  # monotonic time the world ended
@@ -539,28 +537,7 @@ class Supervisor:
             return self._watch_world(bar, restarter)
         if time.monotonic() - self.world_done_at > self.config.end_timeout_s:
             return f"the recorder did not finish in {self.config.end_timeout_s:g} s"
-        self._resend_end()
         return None
-
-    def _resend_end(self) -> None:
-        """A restarted recorder can miss the world's end (at pace max the world may end within
-        moments of the restart): every END_RESEND_S after the world ended, while the restarted
-        recorder has not finished, the supervisor puts the world's own end event again (the
-        recorder takes the first end that is the world's and ignores the rest)."""
-        rec, ev = self.recorder, self._end_candidate
-        if rec is None or not rec.restarts or not self.end_seen or ev is None:
-            return
-        if self._events_pub is None or self.world_done_at is None:
-            return
-        now = time.monotonic()
-        if now - max(self.world_done_at, self._end_resent_at) < END_RESEND_S:
-            return
-        self._end_resent_at = now
-        log.info("the restarted recorder has not finished: the world's end event again")
-        try:
-            self._events_pub.put(wire.encode(ev))
-        except Exception as exc:
-            log.warning("cannot put the world's end event again: %s", exc)
 
     def _watch_world(self, bar, restarter: Restarter) -> str | None:
         """While the world runs: restart the roles that failed. Once it has ended: its end
