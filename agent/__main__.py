@@ -12,41 +12,13 @@ from platoon.common.command_line import (
     add_faults_argument,
     exit_process,
     faults_from_args,
+    index_arg,
+    number_arg,
     pace_arg,
     run_role,
     scenario_from_args,
 )
 from platoon.common.roles import DIVERGED_EXIT
-
-
-def _index(text: str) -> int:
-    try:
-        j = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if j < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {j}")
-    return j
-
-
-def _seconds(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= x < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return x
-
-
-def _positive_ms(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 < x < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return x
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,7 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
         "and its airframe command. Prints READY once its bus is open.",
     )
     add_common_arguments(parser)
-    parser.add_argument("--id", type=_index, required=True, metavar="J", help="UAV index, 1 = head")
+    parser.add_argument(
+        "--id", type=index_arg, required=True, metavar="J", help="UAV index, 1 = head"
+    )
     parser.add_argument(
         "--rejoin",
         action="store_true",
@@ -66,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--rejoin-max-age",
-        type=_seconds,
+        type=number_arg(zero=True),
         default=5.0,
         metavar="S",
         help="oldest cached VnfMsg a rejoin continues from, in simulated seconds (default 5)",
@@ -81,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--input-deadline-ms",
-        type=_positive_ms,
+        type=number_arg(zero=False),
         default=None,
         metavar="MS",
         help="how long a missing predecessor input is waited for after the world's tick has "

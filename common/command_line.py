@@ -82,6 +82,32 @@ def add_faults_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def index_arg(text: str) -> int:
+    """An argparse ``type``: an integer >= 1 (a UAV index)."""
+    try:
+        j = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if j < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {j}")
+    return j
+
+
+def number_arg(*, zero: bool) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number > 0, or >= 0 with ``zero``."""
+
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (0 <= x < float("inf") if zero else 0 < x < float("inf")):
+            raise argparse.ArgumentTypeError(f"must be {'>=' if zero else '>'} 0, got {text!r}")
+        return x
+
+    return parse
+
+
 def pace_arg(text: str) -> float | None:
     """:func:`parse_pace` as an argparse ``type``: its ValueError as argparse's error."""
     try:

@@ -10,21 +10,12 @@ from platoon.common.command_line import (
     add_faults_argument,
     exit_process,
     faults_from_args,
+    number_arg,
     pace_arg,
     run_role,
     scenario_from_args,
 )
 from platoon.world.main import WorldConfig, main
-
-
-def _positive(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 < x < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return x
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--deadline-ms",
-        type=_positive,
+        type=number_arg(zero=False),
         default=None,
         metavar="MS",
         help="a hard per-tick command deadline (implies --hard-deadline; tick 0, the start, "
@@ -60,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--stall-ms",
-        type=_positive,
+        type=number_arg(zero=False),
         default=None,
         metavar="MS",
         help="elastic runs: a live agent from which nothing came for this long while the world "
@@ -69,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--start-timeout",
-        type=_positive,
+        type=number_arg(zero=False),
         default=30.0,
         metavar="S",
         help="seconds to wait for every agent's and the leader's liveliness token (default 30)",
