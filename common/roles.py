@@ -9,8 +9,10 @@ Keys used besides common/keys.py:
                                          current tick (kind ``end-request``; its detail says why)
     platoon/<run>/recorder/verdict
                                EventMsg  recorder -> supervisor: a tick's |h| or |e| is beyond
-                                         the limit (kind ``limit``; detail JSON: tick, uav,
-                                         quantity, value), judged as the tick is recorded
+                                         the limit (kind ``limit``) or a VNF speed is at or
+                                         below zero (kind ``vnf-speed``); detail JSON: tick,
+                                         uav, quantity (h, e, s), value; judged as the tick is
+                                         recorded
 
 The outcomes of a run and their exit statuses (``platoon sim`` and ``platoon run``; named in
 both --help texts):

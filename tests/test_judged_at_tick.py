@@ -6,7 +6,9 @@ and exit status ``platoon sim`` gives (tools/metrics.judge); and ``platoon run -
 The diverging scenario: 3 UAVs, the links 150 ticks late (information.link_delay_ticks) while
 the operator accelerates the leader at 100 m/s^2 from t = 1 s: the followers' stale view of
 their predecessors opens |h| of link 1->2 past the 100 m limit at about tick 260 of 2000,
-finite and with every VNF speed positive (a limit, not a blow-up)."""
+finite and with every VNF speed positive (a limit, not a blow-up). The slowing scenario: 2 UAVs,
+the operator decelerating the leader at 50 m/s^2 from t = 0.5 s to 1 s: VNF 1's speed s goes
+below zero at tick 86 of 1000, with |h| and |e| about 1 m and every state finite to the end."""
 
 from __future__ import annotations
 
@@ -29,6 +31,11 @@ LIMIT_SETS = (
     "operator.segments=[{start=1.0, end=20.0, ramp=0.5, u=[100.0, 0.0, 0.0]}]",
 )
 
+SPEED_SETS = (
+    "duration=10",
+    "operator.segments=[{start=0.5, end=1.0, ramp=0.1, u=[-50.0, 0.0, 0.0]}]",
+)
+
 
 def test_the_limit_watch_finds_the_first_tick_beyond_the_limit_once():
     """LimitWatch on an assembler: h (5) and e of each tick once its VNFs and UAV states are
@@ -43,7 +50,7 @@ def test_the_limit_watch_finds_the_first_tick_beyond_the_limit_once():
     uav_p = p.copy()
     uav_p[50:60, 1, 2] += 120.0  # and UAV 2 leaves its VNF at ticks 50-59
     vnf = a.arrays[keys.VNF]
-    vnf["p"][:], vnf["R"][:] = p, np.eye(3)
+    vnf["p"][:], vnf["R"][:], vnf["s"][:] = p, np.eye(3), 15.0
     a.arrays[keys.UAV_STATE]["p"][:] = uav_p
     watch = LimitWatch(offsets, DIVERGENCE_LIMIT_M)
     a.have[keys.VNF][:40] = a.have[keys.UAV_STATE][:40] = True
@@ -63,6 +70,36 @@ def test_the_limit_watch_finds_the_first_tick_beyond_the_limit_once():
     a.last_state_tick = ticks
     assert watch.scan(a) is None and watch.next_tick == ticks + 1
     assert watch.scan(a) is None  # nothing new
+
+
+def test_the_limit_watch_finds_the_first_vnf_speed_at_or_below_zero():
+    """LimitWatch judges every VNF speed s of a tick that is in: the first tick with s <= 0
+    (0 itself counts), the first such VNF of that tick (as tools/metrics.judge names it), a
+    missing entry (NaN in the arrays) not judged; at one tick a limit comes first."""
+    n, ticks = 3, 400
+    offsets = np.array([[-5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]])
+    a = TickAssembler(n, ticks)
+    vnf = a.arrays[keys.VNF]
+    vnf["p"][:] = 0.0
+    vnf["p"][:, :, 0] = [0.0, 5.0, 10.0]
+    vnf["R"][:] = np.eye(3)
+    vnf["s"][:] = 15.0
+    a.arrays[keys.UAV_STATE]["p"][:] = vnf["p"]
+    vnf["s"][100, 1] = np.nan  # not in (a gap): not judged
+    a.have[keys.UAV_STATE][:] = a.have[keys.VNF][:] = True
+    a.have[keys.VNF][100, 1] = False
+    vnf["s"][120, 2], vnf["s"][120, 1] = -3.0, 0.0  # VNF 2 is the first of tick 120 at <= 0
+    a.last_state_tick = ticks
+    watch = LimitWatch(offsets, DIVERGENCE_LIMIT_M)
+    assert watch.scan(a) == (120, 2, "s", 0.0)
+    b = TickAssembler(n, ticks)  # the same tick with e beyond the limit: the limit first
+    for kind in (keys.VNF, keys.UAV_STATE):
+        for name, v in a.arrays[kind].items():
+            b.arrays[kind][name][:] = v
+        b.have[kind][:] = a.have[kind]
+    b.arrays[keys.UAV_STATE]["p"][120, 0, 2] += 150.0
+    b.last_state_tick = ticks
+    assert LimitWatch(offsets, DIVERGENCE_LIMIT_M).scan(b) == (120, 1, "e", pytest.approx(150.0))
 
 
 @pytest.mark.integration
@@ -116,3 +153,38 @@ def test_run_no_record_starts_no_recorder_and_says_so(tmp_path):
     assert "nothing recorded (--no-record)" in stdout and ": done" in stdout, stdout
     status = json.loads((out / "status.json").read_text())
     assert status["complete"] is True and status["recorded"] is False
+
+
+@pytest.mark.integration
+def test_a_run_whose_vnf_speed_goes_to_zero_ends_at_the_tick_the_sim_names(tmp_path):
+    """The distributed run of the slowing scenario ends soon after VNF 1's speed goes below
+    zero (not at its last tick), with the simulation's judgement word for word: the outcome
+    ``vnf-speed``, its tick, UAV and value (2 agents in the default pattern fly as the
+    simulation does), exit status 5 for both."""
+    sc = load_scenario("paper", ["n_uavs=2", *SPEED_SETS])
+    sim = simulate(sc)
+    want = judge(sim.stats, sim.recording, n_ticks=sc.n_ticks)
+    assert want["outcome"] == "vnf-speed" and 50 < want["tick"] < sc.n_ticks // 4, want
+    assert sim.stats.finite.all()  # a speed, not a blow-up
+    out = tmp_path / "run"
+    sets = [a for s in SPEED_SETS for a in ("--set", s)]
+    proc = platoon("run", "paper", "--agents", "2", *sets, "-q", "--no-plots", "--no-monitor",
+                   "--out", str(out))  # fmt: skip
+    try:
+        code, stdout, err = finish(proc, 240)
+    finally:
+        kill_leftovers(out)
+    assert code == OUTCOME_EXIT["vnf-speed"] == want["exit_status"], err[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    got = metrics["outcome"]
+    for name in ("outcome", "tick", "uav", "quantity", "reason", "exit_status"):
+        assert got[name] == want[name], (name, got, want)
+    assert got["value"] == pytest.approx(want["value"], abs=1e-9)
+    ticks = metrics["distributed"]["ticks"]
+    assert got["tick"] < ticks < sc.n_ticks + 1  # ended there, not at the last tick
+    log = (out / "logs" / "supervisor.log").read_text()
+    assert (
+        f"the recorder: VNF 1 speed s = {want['value']:.3g} m/s <= 0 at tick {want['tick']}"
+        f": ending the run" in log
+    ), log[-3000:]
+    assert want["reason"] in stdout

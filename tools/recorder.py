@@ -46,8 +46,9 @@ folder's marker status.json (tools/runfolder.py); the segments are removed once 
 written.
 
 Judged at the tick: as each tick's VNFs and UAV states are in, the recorder computes its |h|
-(5) and |e| (LimitWatch); the first tick beyond tools/metrics.DIVERGENCE_LIMIT_M it puts as an
-EventMsg ``limit`` (detail JSON: tick, uav, quantity, value) on ``recorder/verdict``
+(5), |e| and VNF speeds s (LimitWatch); the first tick beyond tools/metrics.DIVERGENCE_LIMIT_M
+it puts as an EventMsg ``limit``, the first with a VNF speed s <= 0 as one ``vnf-speed`` (detail
+JSON: tick, uav, quantity, value) on ``recorder/verdict``
 (common/roles.recorder_verdict_key, only the recorder may put it), and the supervisor ends the
 run there; the folder's judgement (tools/metrics.judge) names it as ``platoon sim`` does.
 
@@ -104,6 +105,8 @@ BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while 
 SEGMENT_S = 2.0  # [s of simulated time] the ticks of one durable segment (module docstring)
 REPLAY_WAIT_S = 60.0  # [s] a resumed recorder waits this long for the supervisor's replay
 RECORDED_EVENT = "recorded"  # the recorder's EventMsg: ticks < tick+1 are durable
+LIMIT_VERDICT = "limit"  # the recorder's verdict kinds (recorder/verdict): |h| or |e| beyond
+VNF_SPEED_VERDICT = "vnf-speed"  # the limit, a VNF speed at or below zero
 
 
 # ---------------------------------------------------------------------------------------------
@@ -322,12 +325,14 @@ class TickAssembler:
 
 
 class LimitWatch:
-    """|h| and |e| of every tick judged as the tick is recorded (tools/metrics.judge judges
-    the same after the run): h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j (5) and e_j = p_B - p_N from
-    the tick's VnfMsg and UavStateMsg. ``scan(a)`` moves over the ticks whose VNFs and UAV
-    states are all in (or, for one with a gap, once LATE_TICKS newer ticks have a UAV state:
-    its entries that came are judged) and returns the first (tick, UAV j, quantity, value)
-    beyond ``limit`` [m] (for h, j is the link j -> j+1), else None; a tick is judged once."""
+    """|h|, |e| and the VNF speeds of every tick judged as the tick is recorded
+    (tools/metrics.judge judges the same after the run): h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j
+    (5) and e_j = p_B - p_N from the tick's VnfMsg and UavStateMsg beyond ``limit`` [m], or a
+    VNF speed s at or below zero. ``scan(a)`` moves over the ticks whose VNFs and UAV states
+    are all in (or, for one with a gap, once LATE_TICKS newer ticks have a UAV state: its
+    entries that came are judged) and returns the first (tick, UAV j, quantity, value) with
+    quantity ``h`` (j: the link j -> j+1), ``e`` or ``s``, else None; a tick is judged once.
+    At one tick a limit comes before a speed, as in judge."""
 
     LATE_TICKS = 200  # a tick still missing entries this many ticks on is judged as it is
 
@@ -354,16 +359,22 @@ class LimitWatch:
             found = []
             if a.n > 1:
                 h = p[:, :-1] - p[:, 1:] - rotate(R[:, 1:], self.l)  # (5)
-                found.append(("h", np.linalg.norm(h, axis=-1)))
-            found.append(("e", np.linalg.norm(uav["p"][k0:k1] - p, axis=-1)))
+                norm = np.linalg.norm(h, axis=-1)
+                found.append(("h", norm, norm > self.limit))  # a missing entry (NaN): not judged
+            norm = np.linalg.norm(uav["p"][k0:k1] - p, axis=-1)
+            found.append(("e", norm, norm > self.limit))
+            s = x["s"][k0:k1]
+            found.append(("s", s, a.have[keys.VNF][k0:k1] & ~(s > 0.0)))  # s <= 0 of a VNF in
             first = None
-            for quantity, norm in found:
-                over = norm > self.limit  # a missing entry (NaN) is not judged
-                rows = np.flatnonzero(over.any(axis=1))
+            for quantity, value, bad in found:
+                rows = np.flatnonzero(bad.any(axis=1))
                 if rows.size:
                     r = int(rows[0])
-                    i = int(np.argmax(np.where(over[r], norm[r], -np.inf)))
-                    hit = (k0 + r, i + 1, quantity, float(norm[r, i]))
+                    if quantity == "s":  # the first such VNF (judge names it)
+                        i = int(np.argmax(bad[r]))
+                    else:  # the largest beyond the limit
+                        i = int(np.argmax(np.where(bad[r], value[r], -np.inf)))
+                    hit = (k0 + r, i + 1, quantity, float(value[r, i]))
                     first = hit if first is None or hit[0] < first[0] else first
         return first
 
@@ -754,8 +765,10 @@ class Recorder:
         return False
 
     def _judge_ticks(self) -> None:
-        """|h| and |e| of the ticks recorded since the last call (LimitWatch); the first tick
-        beyond the limit is put on recorder/verdict, once: the supervisor ends the run there."""
+        """|h|, |e| and the VNF speeds of the ticks recorded since the last call (LimitWatch);
+        the first tick beyond the limit (EventMsg kind ``limit``) or with a VNF speed at or
+        below zero (kind ``vnf-speed``) is put on recorder/verdict, once: the supervisor ends
+        the run there."""
         if self.beyond is not None:
             return
         hit = self.limits.scan(self.assembler)
@@ -764,10 +777,16 @@ class Recorder:
         self.beyond = hit
         k, j, quantity, value = hit
         detail = {"tick": k, "uav": j, "quantity": quantity, "value": value}
-        log.error("tick %d: |%s| = %.3g m > %g m (%s %d): beyond the limit", k, quantity, value,
-                  DIVERGENCE_LIMIT_M, "link" if quantity == "h" else "UAV", j)  # fmt: skip
+        if quantity == "s":
+            kind = VNF_SPEED_VERDICT
+            log.error("tick %d: VNF %d speed s = %.3g m/s <= 0", k, j, value)
+        else:
+            kind = LIMIT_VERDICT
+            log.error("tick %d: |%s| = %.3g m > %g m (%s %d): beyond the limit", k, quantity,
+                      value, DIVERGENCE_LIMIT_M, "link" if quantity == "h" else "UAV",
+                      j)  # fmt: skip
         ev = wire.EventMsg(tick=k, t=k * self.config.scenario.dt, source="recorder",
-                           kind="limit", detail=json.dumps(detail))  # fmt: skip
+                           kind=kind, detail=json.dumps(detail))  # fmt: skip
         if self._verdict_pub is not None:
             try:
                 self._verdict_pub.put(wire.encode(ev))

@@ -29,10 +29,11 @@ ticks as the world runs meanwhile. A crash of the router, world or recorder ends
 status 1.
 
 Judged at the tick: the recorder's verdict on ``recorder/verdict`` (a tick's |h| or |e| beyond
-the limit, tools/recorder.LimitWatch) ends the run there through the world's end request; the
-outcome is the folder's judgement. ``--no-record`` (``RunConfig.record`` False) starts no
-recorder: the run is done once the world has ended, and metrics.json (``recorded`` false)
-holds the world's end summary and its outcome (done, or stopped at its last tick).
+the limit, or a VNF speed at or below zero, tools/recorder.LimitWatch) ends the run there
+through the world's end request; the outcome is the folder's judgement. ``--no-record``
+(``RunConfig.record`` False) starts no recorder: the run is done once the world has ended, and
+metrics.json (``recorded`` false) holds the world's end summary and its outcome (done, or
+stopped at its last tick).
 
 Process faults of a faults file (tools/process_faults.py) are executed at the world's tick: with
 one due within ``FAULT_WATCH_S`` of simulated time, the loop waits on the world's tick messages
@@ -751,8 +752,9 @@ class Supervisor:
 
     def _take_verdict(self) -> None:
         """The recorder's verdict (recorder/verdict, only the recorder may put it): a tick's
-        |h| or |e| beyond the limit ends the run at once; its outcome is the recording's
-        judgement (tools/metrics.judge: ``limit``, the tick, the UAV, the quantity)."""
+        |h| or |e| beyond the limit, or a VNF speed at or below zero, ends the run at once; its
+        outcome is the recording's judgement (tools/metrics.judge: ``limit`` or ``vnf-speed``,
+        the tick, the UAV, the quantity)."""
         sub = self._verdict_sub
         if sub is None or self.beyond is not None:
             return
@@ -764,10 +766,13 @@ class Supervisor:
                 value = float(doc["value"])
             except (wire.DecodeError, ValueError, KeyError, TypeError):
                 continue
-            if ev.kind != "limit" or q not in ("h", "e"):
+            if ev.kind == "limit" and q in ("h", "e"):
+                who = f"link {j}->{j + 1}" if q == "h" else f"UAV {j}"
+                self.beyond = f"|{q}| = {value:.3g} m beyond the limit at tick {k} ({who})"
+            elif ev.kind == "vnf-speed" and q == "s":
+                self.beyond = f"VNF {j} speed s = {value:.3g} m/s <= 0 at tick {k}"
+            else:
                 continue
-            who = f"link {j}->{j + 1}" if q == "h" else f"UAV {j}"
-            self.beyond = f"|{q}| = {value:.3g} m beyond the limit at tick {k} ({who})"
             log.error("the recorder: %s: ending the run", self.beyond)
             self._request_end(self.beyond)
             return
