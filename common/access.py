@@ -8,7 +8,8 @@ one run can touch another run's keys on a router the runs share:
     role        puts                              subscribes to              other
     agent j     uav/<j>/cmd, vnf/<j>, events      uav/<j>/state, pred key    token alive/agent/<j>;
                                                                              gets on vnf/<j>, pred
-    world       uav/*/state, world/tick, events   uav/*/cmd, world/end       token; alive/** watch
+    world       uav/*/state, world/tick,          uav/*/cmd, world/end       token; alive/** watch
+                world/ended, events
     leader      leader/cmd, events                world/tick, vnf/*,         token; alive/** watch
                                                   uav/*/state, events
     recorder    events, recorder/verdict,         platoon/<run>/**           queryable on the run
@@ -73,6 +74,12 @@ def end_key(run: str) -> str:
     return f"{keys.run_prefix(run)}/world/end"
 
 
+def ended_key(run: str) -> str:
+    """``platoon/<run>/world/ended`` (common.roles.world_ended_key, restated): the world's own
+    end, world -> observers; only the world may put it."""
+    return f"{keys.run_prefix(run)}/world/ended"
+
+
 def verdict_key(run: str) -> str:
     """``platoon/<run>/recorder/verdict`` (common.roles.recorder_verdict_key, restated): the
     recorder's judgement of a tick beyond the limit, recorder -> supervisor."""
@@ -99,7 +106,7 @@ def role_grant(run: str, role: str) -> Grant:
         return Grant(
             user=user,
             run_keys=keys.everything(run),
-            puts=(keys.all_uav_states(run), tick_key(run), ev),
+            puts=(keys.all_uav_states(run), tick_key(run), ended_key(run), ev),
             subscribes=(keys.all_uav_cmds(run), end_key(run)),
             tokens=(alive,),
             watches=watch,

@@ -11,19 +11,17 @@ making a receiver catch up over that many ticks.
 
 The refusal reasons are the constants below, beside the wire's own (common.wire.REASONS).
 
-Control messages: :func:`world_end_owned` accepts an ``end`` event (on the events key, which
-every role may put) only as the world's: at the last tick the world announced on ``world/tick``
-(a key only the world may put, common/access.py), or the end the world was asked for at a tick
-it announced.
+Control messages are their owners' by key: the world's tick and its end come on keys only the
+world may put (``world/tick``, ``world/ended``: common/roles.py, common/access.py); an ``end`` on
+the events key, which every role may put, is refused as ``NOT_OWNER``.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from platoon.common.wire import EventMsg, implausible
+from platoon.common.wire import implausible
 
 WRONG_SENDER = "wrong-sender"
 DUPLICATE = "duplicate"
@@ -98,21 +96,3 @@ class LinkGuard:
 
 
 NOT_OWNER = "not-owner"
-
-
-def world_end_owned(ev: EventMsg, announced: int, last_tick: int) -> bool:
-    """True if the end event ``ev`` is the world's: source ``world`` and either the run's
-    ``last_tick`` once the world announced it (``announced``: the newest tick it did), or an end
-    the world was asked for (its JSON summary names ``ended_by``: the operator, the supervisor)
-    at a tick it announced. A forged end from any other role, or one claiming the world's name
-    before the world got there, is not."""
-    if ev.kind != "end" or ev.source != "world":
-        return False
-    if ev.tick == last_tick and announced >= last_tick:
-        return True
-    try:
-        summary = json.loads(ev.detail)
-    except ValueError:
-        return False
-    asked = isinstance(summary, dict) and summary.get("ended_by") is not None
-    return asked and 0 <= ev.tick <= announced

@@ -7,6 +7,11 @@ Keys used besides common/keys.py:
     platoon/<run>/world/tick   TickMsg   world -> leader (and any observer): tick k has started
     platoon/<run>/world/end    EventMsg  leader or supervisor -> world: end the run at the
                                          current tick (kind ``end-request``; its detail says why)
+    platoon/<run>/world/ended  EventMsg  world -> every observer (recorder, supervisor, monitor):
+                                         the run has ended (kind ``end``; detail: the world's
+                                         JSON summary); only the world may put it, and the
+                                         world's end is taken from nowhere else (an ``end`` on
+                                         the events key, which every role may put, is refused)
     platoon/<run>/recorder/verdict
                                EventMsg  recorder -> supervisor: a tick's |h| or |e| is beyond
                                          the limit (kind ``limit``) or a VNF speed is at or
@@ -74,6 +79,12 @@ def world_end_key(run: str) -> str:
     """``platoon/<run>/world/end``: EventMsg(kind="end-request"), leader or supervisor ->
     world: end the run at the current tick."""
     return f"{keys.run_prefix(run)}/world/end"
+
+
+def world_ended_key(run: str) -> str:
+    """``platoon/<run>/world/ended``: EventMsg(kind="end"), world -> observers: the world's
+    end, with its JSON summary (only the world may put it: common/access.py)."""
+    return f"{keys.run_prefix(run)}/world/ended"
 
 
 def recorder_verdict_key(run: str) -> str:

@@ -46,9 +46,9 @@ from pathlib import Path
 import numpy as np
 from platoon.common import keys, wire
 from platoon.common.bus import DELETE, Bus
-from platoon.common.link_guard import WRONG_SENDER
+from platoon.common.link_guard import NOT_OWNER, WRONG_SENDER
 from platoon.common.refusals import BAD_KEY
-from platoon.common.roles import world_tick_key
+from platoon.common.roles import world_ended_key, world_tick_key
 from platoon.model.envelope import (
     CHECKS,
     UNITS,
@@ -270,6 +270,7 @@ class Monitor:
             absent_after_ticks=config.absent_after_ticks,
         )
         self._tick_key = world_tick_key(config.run)
+        self._ended_key = world_ended_key(config.run)  # the world's end: only the world puts it
         self.frames: list[TickFrame] = []  # ready, not yet flushed
         self.leader_rows: list[tuple[int, float, np.ndarray]] = []
         self.refusals: dict[tuple[str, str], int] = {}
@@ -320,10 +321,7 @@ class Monitor:
         try:
             _, kind, j = keys.split(key)
         except ValueError:
-            if key == self._tick_key:
-                self._decode(key, payload, wire.TickMsg, "world_tick")
-                return
-            self.refuse(key, BAD_KEY, "not a key of the scheme")
+            self._world_key(key, payload)
             return
         if kind == keys.VNF:  # a single VnfMsg or a batch of them
             try:
@@ -350,10 +348,26 @@ class Monitor:
                 self.leader_rows.append((msg.tick, msg.t, np.asarray(msg.u)))
         elif kind == keys.EVENTS:
             msg = self._decode(key, payload, wire.EventMsg, kind)
-            if msg is not None:
+            if msg is not None and msg.kind == END_EVENT:  # the world's comes on its own key
+                self.refuse(key, NOT_OWNER, f"end from {msg.source!r} on the events key")
+            elif msg is not None:
                 self.on_event(msg)
         else:  # an alive/ key carries liveliness tokens, never data
             self.refuse(key, BAD_KEY, f"data on a {kind} key")
+
+    def _world_key(self, key: str, payload: bytes) -> None:
+        """A sample on one of the world's own keys (its tick; its end, which only the world may
+        put and the monitor takes from nowhere else), else refused."""
+        if key == self._tick_key:
+            self._decode(key, payload, wire.TickMsg, "world_tick")
+        elif key == self._ended_key:
+            msg = self._decode(key, payload, wire.EventMsg, "world_end")
+            if msg is not None and msg.kind == END_EVENT and msg.source == "world":
+                self.on_event(msg)
+            elif msg is not None:
+                self.refuse(key, NOT_OWNER, f"{msg.kind} from {msg.source!r}")
+        else:
+            self.refuse(key, BAD_KEY, "not a key of the scheme")
 
     def _decode(self, key: str, payload: bytes, cls, kind: str):
         try:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from platoon.common import keys, wire
-from platoon.common.roles import world_tick_key
+from platoon.common.roles import world_ended_key, world_tick_key
 from platoon.model.dynamics import measure
 from platoon.model.operator import command as operator_command
 from platoon.model.scenario import Scenario
@@ -63,7 +63,7 @@ def sim_messages(
         tick=last, t=last * sc.dt, source="world", kind="end", detail=f"tick {last} was the last"
     )
     yield TickMessages(
-        tick=last + 1, t=(last + 1) * sc.dt, messages=[(keys.events(run), wire.encode(end))]
+        tick=last + 1, t=(last + 1) * sc.dt, messages=[(world_ended_key(run), wire.encode(end))]
     )
 
 

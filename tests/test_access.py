@@ -5,10 +5,11 @@ Unit tests; tests/test_security.py checks the same rules on a real router."""
 from __future__ import annotations
 
 import json
+import os
 import stat
 
 import pytest
-from platoon.common import access, keys, wire
+from platoon.common import access, keys, roles, wire
 from platoon.common.bus import InMemoryHub, Sample
 from platoon.common.credentials import (
     Credentials,
@@ -42,7 +43,12 @@ def test_agent_grants_are_its_own_keys_only():
 def test_roles_grants():
     p = keys.run_prefix(RUN)
     world = access.role_grant(RUN, "world")
-    assert set(world.puts) == {f"{p}/uav/*/state", f"{p}/world/tick", f"{p}/events"}
+    assert set(world.puts) == {f"{p}/uav/*/state", f"{p}/world/tick", f"{p}/world/ended",
+                               f"{p}/events"}  # fmt: skip
+    for name in access.ROLES:  # the world's end is the world's alone
+        assert (f"{p}/world/ended" in access.role_grant(RUN, name).puts) == (name == "world")
+    assert f"{p}/world/ended" not in access.agent_grant(RUN, 1).puts
+    assert access.ended_key(RUN) == roles.world_ended_key(RUN) == f"{p}/world/ended"
     assert f"{p}/world/end" in world.subscribes  # an end request (the operator's q)
     leader = access.role_grant(RUN, "leader")
     assert set(leader.puts) == {f"{p}/leader/cmd", f"{p}/events", f"{p}/world/end"}
@@ -118,68 +124,103 @@ def test_run_credentials_are_fresh(tmp_path):
     assert len(lines) == 5 + 2 and all(":" in ln for ln in lines)
 
 
-def test_the_recorder_takes_the_end_only_after_the_worlds_last_tick(tmp_path):
+def test_the_recorder_takes_the_end_only_from_the_worlds_key(tmp_path):
+    """The world's end comes on world/ended, which only the world may put: an ``end`` on the
+    events key (every role's), even one naming the world at the run's last tick after the world
+    announced it, is refused and counted; on the world's key, the first end is taken."""
     sc = load_scenario("paper", ["n_uavs=2", "duration=2"])  # 200 ticks
     rec = Recorder(RecorderConfig(scenario=sc, run=RUN, out=tmp_path, plots=False))
-    tick_key = f"{keys.run_prefix(RUN)}/world/tick"
 
-    def end(source: str = "world", tick: int = sc.n_ticks) -> None:
-        ev = wire.EventMsg(tick=tick, t=tick * sc.dt, source=source, kind="end", detail="")
-        rec.take([Sample(keys.events(RUN), wire.encode(ev))], 1.0)
+    def end(key: str, source: str = "world", kind: str = "end", stamp: float = 1.0) -> None:
+        ev = wire.EventMsg(tick=sc.n_ticks, t=sc.n_ticks * sc.dt, source=source, kind=kind,
+                           detail="")  # fmt: skip
+        rec.take([Sample(key, wire.encode(ev))], stamp)
 
-    def tick(k: int) -> None:
-        rec.take([Sample(tick_key, wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))], 0.5)
-
-    for k in range(10):
-        tick(k)
-    end()  # forged: the world is at tick 9
-    tick(sc.n_ticks)  # a forged last tick from the middle of the run is not taken either
-    end()
-    assert rec.end_at is None and rec.counters.refused == {"not-owner": 2}
-    for k in range(10, sc.n_ticks + 1):
-        tick(k)
-    end(source="agent/1")
+    for k in range(sc.n_ticks + 1):  # the world announced its last tick
+        rec.take(
+            [Sample(access.tick_key(RUN), wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))], 0.5
+        )
+    end(keys.events(RUN))  # forged: at the last tick, naming the world
+    end(keys.events(RUN), source="agent/1")
+    rec.take([Sample(access.ended_key(RUN), b"\x93garbage")], 1.0)
+    end(access.ended_key(RUN), kind="pace")
     assert rec.end_at is None
-    end()
-    assert rec.end_at == 1.0
+    assert rec.counters.refused == {"not-owner": 3, "malformed": 1}
+    assert "end" not in rec.counters.events
+    end(access.ended_key(RUN), stamp=2.0)
+    end(access.ended_key(RUN), stamp=3.0)  # the same end again (a copy): taken once
+    assert rec.end_at == 2.0 and rec.counters.events["end"] == 1
 
 
 def test_the_supervisor_takes_only_the_worlds_end(tmp_path):
-    """Every role may put on the events key, so an ``end`` naming the world as its source is the
-    world's only at the last tick the world announced on its own key (which only the world may
-    put): forged ends before it, a forged asked-for end mid-run and an end after the world's are
-    refused and counted, and the verdict reads the world's own summary."""
+    """The supervisor takes the world's end only from world/ended (only the world may put it):
+    an ``end`` on the events key, whatever it claims, is refused and counted; the verdict reads
+    the world's own summary."""
     sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True,
                                overrides=("duration=1",)))  # fmt: skip
     n = sup.scenario.n_ticks
     hub = InMemoryHub()
     sup._events_sub = hub.bus("supervisor").subscribe(keys.events(sup.run_id))
     sup._tick_sub = hub.bus("supervisor").subscribe(access.tick_key(sup.run_id))
+    sup._ended_sub = hub.bus("supervisor").subscribe(access.ended_key(sup.run_id))
     events = hub.bus("forger").publisher(keys.events(sup.run_id))
+    ended = hub.bus("world").publisher(access.ended_key(sup.run_id))
     ticks = hub.bus("world").publisher(access.tick_key(sup.run_id))
 
-    def end(tick: int, summary: dict, source: str = "world") -> None:
+    def end(pub, tick: int, summary: dict, source: str = "world") -> None:
         ev = wire.EventMsg(tick=tick, t=tick * 0.01, source=source, kind="end",
                            detail=json.dumps(summary))  # fmt: skip
-        events.put(wire.encode(ev))
+        pub.put(wire.encode(ev))
         sup._events()
 
-    def tick(k: int) -> None:
+    for k in range(n + 1):
         ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * 0.01)))
-
-    for k in range(40):
-        tick(k)
     sup._progress(None)
-    end(n, {"completed": True, "ended_by": None})  # the last tick, before the world got there
-    end(n, {"completed": True, "ended_by": None})
-    end(20, {"ended_by": "leader", "end_reason": "forged"}, source="agent/1")
-    assert sup.last_tick == 39 and sup._end_candidate is None and sup.refused_ends == 3
-    end(39, {"ended_by": "leader", "end_reason": "forged"})  # asked for, at a tick announced
-    for k in range(40, n + 1):
-        tick(k)
+    end(events, n, {"completed": True, "ended_by": None})  # at the last tick, naming the world
+    end(events, 20, {"ended_by": "leader", "end_reason": "forged"}, source="agent/1")
+    sup._take_end()
+    assert sup.last_tick == n and sup._end_candidate is None and sup.refused_ends == 2
+    assert not sup.end_seen
     world = {"completed": True, "ended_by": None, "ticks": n + 1}
-    end(n, world)  # the world's own: later than the candidate, at its last tick
-    end(n, {"ended_by": "leader", "end_reason": "forged after the end"})
-    assert sup.refused_ends == 4
+    end(ended, n, world)
+    end(events, n, {"ended_by": "leader", "end_reason": "forged after the end"})
+    assert sup.refused_ends == 3
     sup._take_end()
     assert sup.end_seen and sup.world_end == world
+
+
+def test_a_restarted_recorder_gets_the_worlds_end_from_the_supervisor(tmp_path):
+    """Only the world may put its end, so a restarted recorder that subscribed after it went out
+    gets it from the supervisor in a file beside its replay (Segments.end_path), once, as the
+    sample came; the recorder takes it as if it had come live."""
+    sup = Supervisor(RunConfig(scenario="paper", agents=2, out=tmp_path / "run", quiet=True,
+                               overrides=("duration=1",)))  # fmt: skip
+    n = sup.scenario.n_ticks
+    summary = json.dumps({"completed": True, "ended_by": None, "ticks": n + 1})
+    ev = wire.EventMsg(tick=n, t=n * 0.01, source="world", kind="end", detail=summary)
+    sample = Sample(access.ended_key(sup.run_id), wire.encode(ev), timestamp=5.0)
+    sup._end_candidate, sup._end_sample, sup.end_seen = ev, sample, True
+    sup.world_done_at = 1.0
+
+    class Restarted:
+        restarts = [{"after_exit": -9}]
+        pid = os.getpid()  # the recorder below reads the file of its own pid
+
+    sup.recorder = Restarted()  # type: ignore[assignment]
+    sup._resend_end()  # no segments folder (the recorder has finished): nothing written
+    folder = tmp_path / "run" / "segments"
+    assert not folder.exists()
+    folder.mkdir(parents=True)
+    sup._resend_end()
+    path = folder / f"end-{os.getpid()}.bin"
+    assert path.is_file()
+    path.unlink()
+    sup._resend_end()  # once per recorder process
+    assert not path.exists()
+    sup._end_copied_to = None
+    sup._resend_end()
+    sc = sup.scenario
+    rec = Recorder(RecorderConfig(scenario=sc, run=sup.run_id, out=tmp_path / "run",
+                                  plots=False, resume=True))  # fmt: skip
+    rec._take_end_copy()
+    assert rec.end_at == 5.0 and json.loads(rec.end_detail)["ticks"] == n + 1

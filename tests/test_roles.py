@@ -21,7 +21,7 @@ from platoon.agent.main import main as agent_main
 from platoon.common import keys, wire
 from platoon.common.bus import Bus, InMemoryHub, LastValueCache, Sample
 from platoon.common.command_line import parse_pace
-from platoon.common.roles import END_REQUEST, world_end_key, world_tick_key
+from platoon.common.roles import END_REQUEST, world_end_key, world_ended_key, world_tick_key
 from platoon.leader.__main__ import cli as leader_cli
 from platoon.leader.main import (
     DEFAULT_BLOCK_TICKS,
@@ -121,7 +121,7 @@ def decode_run(samples: list[Sample]) -> dict[tuple[str, int, int], list]:
     for s in samples:
         try:
             kind, j = keys.parse(s.key)
-        except ValueError:  # platoon/<run>/world/tick
+        except ValueError:  # platoon/<run>/world/tick, world/ended
             continue
         if kind in CLASSES:
             for msg in wire.decode_many(s.payload, CLASSES[kind]):  # VNF keys carry batches
@@ -311,7 +311,7 @@ def test_in_chain_the_vnf_layers_run_ahead_of_the_world(lookahead):
         p.stop_all()
     world_tick, lead, sizes = -1, [], []
     for s in p.observed.drain():
-        if s.key == world_tick_key(RUN):
+        if s.key in (world_tick_key(RUN), world_ended_key(RUN)):
             continue
         kind, j = keys.parse(s.key)
         if kind == keys.UAV_STATE:
@@ -528,14 +528,15 @@ def _run_with_a_silent_agent(sc: Scenario, answer_until: int, deadline_s: float,
     n = sc.n_uavs
     hub = InMemoryHub()
     zombie, zombie_bus = _zombie(hub, n, answer_until=answer_until, leave_at=None, cmd=cmd)
-    events = hub.bus("events").subscribe(keys.events(RUN))
+    events = hub.bus("events").subscribe(keys.everything(RUN))  # events, the world's end
     world = WorldConfig(scenario=sc, run=RUN, deadline_s=deadline_s, start_timeout_s=10)
     try:
         p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
     finally:
         zombie_bus.close()
         zombie.join(2.0)
-    return p, [wire.decode(s.payload, wire.EventMsg) for s in events.drain()]
+    ev_keys = (keys.events(RUN), world_ended_key(RUN))
+    return p, [wire.decode(s.payload, wire.EventMsg) for s in events.drain() if s.key in ev_keys]
 
 
 def test_a_silent_agent_is_held_counted_and_the_world_finishes():

@@ -28,7 +28,7 @@ import msgpack
 import numpy as np
 import pytest
 from platoon.common import keys, wire
-from platoon.common.access import Grant, access_control, grants, tick_key
+from platoon.common.access import Grant, access_control, ended_key, grants, tick_key
 from platoon.common.bus import BusError
 from platoon.common.credentials import (
     Credentials,
@@ -48,6 +48,8 @@ from waiting import wait_until
 pytestmark = pytest.mark.integration
 
 RUN, OTHER, N = "attacked", "neighbour", 5
+# the summary of a forged end at the world's last tick: taken, it would be the run's record
+FORGED_SUMMARY = {"ticks": 7, "completed": True, "ended_by": None, "forged": True}
 DURATION = 3.0  # [s] of flight: 300 ticks
 ATTACK_AT = 40  # the world tick after which the attack starts
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,6 +117,7 @@ class Observer:
     def __init__(self, bus: ZenohBus) -> None:
         self.samples: list[tuple[str, bytes]] = []
         self.tick = -1
+        self.world_tick = -1  # of the world's states: the forger cannot put uav/1/state
         self._subs = [bus.subscribe(keys.everything(RUN)), bus.subscribe(keys.everything(OTHER))]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -130,6 +133,9 @@ class Observer:
                             self.tick = max(self.tick, wire.decode(s.payload, wire.TickMsg).tick)
                         except wire.DecodeError:
                             pass
+                    elif s.key == keys.uav_state(RUN, 1):  # the world's alone (no forgeries)
+                        msg = wire.decode(s.payload, wire.UavStateMsg)
+                        self.world_tick = max(self.world_tick, msg.tick)
             time.sleep(0.002)
 
     def close(self) -> None:
@@ -157,6 +163,9 @@ def attacked(secured):
     with (
         ZenohBus(ep, credentials=secured["observer"]) as obs_bus,
         ZenohBus(ep, credentials=load_credentials(secured["run"].of("agent/3"))) as as_agent3,
+        ZenohBus(
+            ep, credentials=load_credentials(secured["run"].of("supervisor"))
+        ) as as_supervisor,
         ZenohBus(ep, credentials=secured["forger"]) as forger,
     ):
         observer = Observer(obs_bus)
@@ -175,11 +184,20 @@ def attacked(secured):
                 ("uav/3/state", keys.uav_state(RUN, 3)),
                 ("other run vnf/3", keys.vnf(OTHER, 3)),
                 ("outside the scheme", f"{keys.run_prefix(RUN)}/junk"),
+                ("world/ended", ended_key(RUN)),
             ]:
                 marker = f"forbidden:{name}".encode()
                 denied_markers[name] = marker
                 as_agent3.publisher(key).put(marker + b"\x00" * 64)
                 sent[f"agent 3 -> {name}"] = 1
+            # the world's end with the supervisor's credentials (it may ask for an end, on
+            # world/end, but only the world may put world/ended): the router drops it
+            marker = b"forbidden:supervisor world/ended"
+            denied_markers["supervisor -> world/ended"] = marker
+            end_forged = wire.EventMsg(tick=sc.n_ticks, t=sc.n_ticks * sc.dt, source="world",
+                                       kind="end", detail=marker.decode())  # fmt: skip
+            as_supervisor.publisher(ended_key(RUN)).put(wire.encode(end_forged))
+            sent["supervisor -> world/ended"] = 1
             # 2. the forger's messages, each on a key it may put: the receivers refuse them
             vnf2 = wire.VnfMsg(j=2, tick=k, t=k * sc.dt, p=np.zeros(3), R=np.eye(3), s=15.0,
                                s_dot=0.0, w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0,
@@ -250,6 +268,17 @@ def attacked(secured):
                 sent[f"forger: {name}"] = 1
             token = forger.liveliness_token(keys.alive(RUN, "agent/3"))
             sent["forger: foreign liveliness token alive/agent/3"] = 1
+            # an end at exactly the world's last tick, on the events key, after a forged
+            # announcement of that tick within the bound a receiver of world/tick allows, 20
+            # ticks before the world gets there (so that both land before the world's own end)
+            wait_until(lambda: observer.world_tick >= sc.n_ticks - 20, 240, "world tick n - 20")
+            n = sc.n_ticks
+            forger.publisher(tick_key(RUN)).put(wire.encode(wire.TickMsg(tick=n, t=n * sc.dt)))
+            last_end = wire.EventMsg(tick=n, t=n * sc.dt, source="world", kind="end",
+                                     detail=json.dumps(FORGED_SUMMARY))  # fmt: skip
+            forger.publisher(keys.events(RUN)).put(wire.encode(last_end))
+            sent["forger: last tick announced 20 ticks early"] = 1
+            sent["forger: end at the world's last tick on events"] = 1
             try:
                 output, _ = proc.communicate(timeout=240)
             finally:
@@ -363,6 +392,13 @@ def test_the_attacked_run_completes_and_matches_the_simulation(attacked):
     assert check["passed"] and check["max_abs_diff"] <= 1e-9, check
     assert metrics["distributed"]["complete"]
     assert not metrics["diverged"]
+    # the world's own end, not the one forged at its last tick: the folder is a clean run's
+    world = metrics["distributed"]["world"]
+    n = load_scenario("paper", [f"duration={DURATION}"]).n_ticks
+    assert world["ticks"] == n + 1 and "forged" not in world, world
+    assert metrics["distributed"]["refused"]["not-owner"] >= 2  # both forged ends on events
+    processes = json.loads((attacked["out"] / "processes.json").read_text())
+    assert processes["refused_end_events"] >= 2
     assert attacked["attack_tick"] < load_scenario("paper", [f"duration={DURATION}"]).n_ticks - 50
 
 

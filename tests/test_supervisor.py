@@ -26,7 +26,7 @@ import pytest
 from platoon.common import keys, wire
 from platoon.common.bus import InMemoryHub, Sample
 from platoon.common.credentials import load_credentials, role_file
-from platoon.common.roles import world_tick_key
+from platoon.common.roles import world_ended_key, world_tick_key
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.dynamics import measure
 from platoon.model.faults import ProcessFault
@@ -150,7 +150,7 @@ def test_recorder_writes_the_run_folder_with_distributed_metrics(small, small_me
     for k in range(small.n_ticks + 1):
         rec.take([Sample(tick_key, wire.encode(wire.TickMsg(tick=k, t=k * small.dt)))], 0.9)
     end = wire.EventMsg(tick=small.n_ticks, t=0.5, source="world", kind="end", detail="done")
-    rec.take([Sample(keys.events(RUN), wire.encode(end))], 1.0)
+    rec.take([Sample(world_ended_key(RUN), wire.encode(end))], 1.0)
     assert rec.end_at == 1.0
     metrics = rec.write()
     for name in ("config.toml", "initial_state.npz", "timeseries.parquet", "metrics.json"):

@@ -18,8 +18,10 @@ tick, as tools.simulation._record_tick does in process:
     v_B = R_B^T p_B_dot, v_air = R_B^T (p_B_dot - v_w) (v_side = its e2 component) -> alpha, beta,
     airspeed
 
-When the world's EventMsg ``end`` arrives (and the last tick's messages are in, or
-``end_grace_s`` has passed) it writes the run folder (tools/runfolder.py) and exits 0. Its
+When the world's EventMsg ``end`` arrives on ``world/ended`` (common.roles.world_ended_key, a
+key only the world may put; an ``end`` on the events key, which every role may put, is refused
+and counted) and the last tick's messages are in, or ``end_grace_s`` has passed, it writes the
+run folder (tools/runfolder.py) and exits 0. Its
 metrics.json gains a ``distributed`` section: the real-time factor (simulated time over the wall
 time from the first tick-0 state to the last command), the tick latency (from a tick's first
 UavStateMsg to its last UavCmdMsg, by their stamps: as the router received them) p50/p99,
@@ -39,11 +41,12 @@ received masks, the stamps and its counters; written to a temporary name, fsynce
 puts an EventMsg ``recorded`` (its watermark) on the events key. A recorder killed outright
 loses at most what came after its last segment, and the supervisor restarts it with
 ``--resume``: it loads its segments, subscribes, and takes the supervisor's replay of
-everything since (tools/replay.py), so the final folder has every tick. A recorder that stops
-without the world's end (the world or the router died, a signal) writes the folder from what it
-has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and in the
-folder's marker status.json (tools/runfolder.py); the segments are removed once the folder is
-written.
+everything since (tools/replay.py), so the final folder has every tick; one that subscribed
+after the world's end went out takes the supervisor's copy of it,
+``<out>/segments/end-<pid>.bin``. A recorder that stops without the world's end (the world or
+the router died, a signal) writes the folder from what it has, with the outcome ``"aborted at
+tick k"`` in metrics.json (``run_status``) and in the folder's marker status.json
+(tools/runfolder.py); the segments are removed once the folder is written.
 
 Judged at the tick: as each tick's VNFs and UAV states are in, the recorder computes its |h|
 (5), |e| and VNF speeds s (LimitWatch); the first tick beyond tools/metrics.DIVERGENCE_LIMIT_M
@@ -81,8 +84,8 @@ from platoon.common import keys, wire
 from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
 from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
-from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
-from platoon.common.roles import recorder_verdict_key
+from platoon.common.link_guard import IMPLAUSIBLE, NOT_OWNER, WRONG_SENDER
+from platoon.common.roles import recorder_verdict_key, world_ended_key
 from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
@@ -410,6 +413,11 @@ class Segments:
     def replay_path(self, pid: int) -> Path:
         return self.folder / f"replay-{pid}.bin"
 
+    def end_path(self, pid: int) -> Path:
+        """The supervisor's copy of the world's end for a restarted recorder (a replay file of
+        that one sample, tools/replay.py)."""
+        return self.folder / f"end-{pid}.bin"
+
     def _ready(self, a: TickAssembler, k1: int, final: bool) -> bool:
         if final:
             return self.next_tick < a.n_ticks_received()
@@ -559,11 +567,9 @@ class Recorder:
         self.end_seen: float | None = None  # when it arrived here [s, time.monotonic()]
         self.end_detail = ""
         self.cache: LastValues | None = None
-        # The end is the world's: its last TickMsg, on a key only the world may put (the
-        # router's access control, common/access.py), comes first; an end event before it
-        # (anyone may put events) is refused.
-        self._tick_key = f"{keys.run_prefix(config.run)}/world/tick"
-        self.world_tick = -1  # the newest tick the world announced
+        # The end is the world's, on a key only the world may put (the router's access
+        # control, common/access.py); an ``end`` on the events key (anyone's) is refused.
+        self._ended_key = world_ended_key(config.run)
         self.segments = Segments(Path(config.out), sc.n_ticks + 1, sc.dt, config.segment_s)
         self.durable = config.segment_s > 0  # --segment-s 0: the folder at the end only
         self.max_stamp = -math.inf  # the newest stamp taken (events up to it are counted)
@@ -594,8 +600,9 @@ class Recorder:
             self.cache.store(samples)
         for s in samples:
             t = stamp if s.timestamp is None else s.timestamp
-            if s.key == self._tick_key:
-                self._world_tick(s.payload)
+            if s.key == self._ended_key:
+                self._world_end(s.payload, t)
+                continue
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
                 if self._replaying and t <= self.max_stamp:
@@ -615,49 +622,38 @@ class Recorder:
         c = self.counters
         if ev.kind == RECORDED_EVENT and ev.source == "recorder":
             return  # our own watermark (tools/replay.py trims by it)
+        if ev.kind == END_EVENT:
+            self.counters.refuse(NOT_OWNER, f"{key}: end at tick {ev.tick} from {ev.source!r}: "
+                                 f"the world's end comes on {self._ended_key} only")  # fmt: skip
+            return
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
         if ev.kind in DEADLINE_MISS_EVENTS:
             c.deadline_misses += 1  # the world publishes one per UAV and tick
-        if ev.kind == END_EVENT and self.end_at is None and not self._end_owned(ev):
-            self.counters.refuse("not-owner", f"{key}: end at tick {ev.tick} from {ev.source!r}, "
-                                 f"the world announced tick {self.world_tick}")  # fmt: skip
-        elif ev.kind == END_EVENT and self.end_at is None:
-            self.end_at = stamp
-            self.end_seen = time.monotonic()
-            self.end_detail = ev.detail
-            log.info("end event at tick %d: %s", ev.tick, ev.detail)
-        elif ev.kind != END_EVENT:
-            n = c.events[ev.kind]
-            if n <= LOG_FIRST or n % 1000 == 0:
-                log.info(
-                    "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
-                )
+        n = c.events[ev.kind]
+        if n <= LOG_FIRST or n % 1000 == 0:
+            log.info(
+                "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
+            )
 
-    def _world_tick(self, payload: bytes) -> None:
+    def _world_end(self, payload: bytes, stamp: float) -> None:
+        """The world's end (common.roles.world_ended_key, a key only the world may put): the
+        first one taken, once; anything else on that key is refused and counted."""
+        key = self._ended_key
         try:
-            msg = wire.decode(payload, wire.TickMsg)
-        except wire.DecodeError:
-            return  # refused where it is filed
-        k = msg.tick
-        n_ticks = self.config.scenario.n_ticks
-        if self.config.resume and self.world_tick < 0 and 0 <= k <= n_ticks:
-            # a restarted recorder joins mid-run: the first tick it hears is where the world is
-            # (only the world may put this key: common/access.py); from it, the bound holds
-            self.world_tick = k
-        elif self.world_tick < k <= min(n_ticks, self.world_tick + WORLD_TICK_MAX_AHEAD):
-            self.world_tick = k
-
-    def _end_owned(self, ev: wire.EventMsg) -> bool:
-        """The end event is the world's: source world, the run's last tick, announced; or an
-        end the world was asked for (its summary names ``ended_by``: the operator's q, the
-        supervisor's end of a run that lost an agent) at a tick it announced."""
-        last = self.config.scenario.n_ticks
-        if ev.source != "world":
-            return False
-        if ev.tick == last and self.world_tick >= last:
-            return True
-        summary = _world_summary(ev.detail) or {}
-        return summary.get("ended_by") is not None and 0 <= ev.tick <= self.world_tick
+            ev = wire.decode(payload, wire.EventMsg)
+        except wire.DecodeError as exc:
+            self.counters.refuse(exc.reason, f"{key}: {exc}")
+            return
+        if ev.kind != END_EVENT or ev.source != "world":
+            self.counters.refuse(NOT_OWNER, f"{key}: {ev.kind} from {ev.source!r}")
+            return
+        if self.end_at is not None:
+            return  # the same end again (the supervisor's copy for a restarted recorder)
+        self.counters.events[END_EVENT] = self.counters.events.get(END_EVENT, 0) + 1
+        self.end_at = stamp
+        self.end_seen = time.monotonic()
+        self.end_detail = ev.detail
+        log.info("end event at tick %d: %s", ev.tick, ev.detail)
 
     def decode_some(self, limit: int | None = None) -> None:
         """Decode and file up to ``limit`` backlog samples (None: all)."""
@@ -743,6 +739,8 @@ class Recorder:
                 self._judge_ticks()
             if self.replay_pending:
                 self._take_replay(t0)
+            elif cfg.resume and self.end_seen is None:
+                self._take_end_copy()
             if self.end_seen is not None and not self.replay_pending:
                 if self.assembler.complete(min(self.assembler.last_state_tick, last_tick)):
                     return True
@@ -846,6 +844,24 @@ class Recorder:
         log.info(
             "replay: %d samples, %d entries recovered", len(samples), self.recovery["replayed"]
         )
+
+    def _take_end_copy(self) -> None:
+        """A restarted recorder can subscribe after the world's end went out: the supervisor
+        then writes the world's end sample, as it came on the world's key, beside the replay
+        (Segments.end_path), and this takes it as if it had come live."""
+        from platoon.tools.replay import read_replay  # noqa: PLC0415
+
+        path = self.segments.end_path(os.getpid())
+        if not path.exists():
+            return
+        try:
+            samples = read_replay(path)
+        except (OSError, ValueError) as exc:
+            log.warning("the world's end from the supervisor: %s", exc)
+            return
+        for s in samples:
+            if s.key == self._ended_key:
+                self._world_end(s.payload, time.time() if s.timestamp is None else s.timestamp)
 
     def outcome(self, ended: bool) -> str:
         """ "finished" (the end event and every tick), else "aborted at tick k" (k: the last

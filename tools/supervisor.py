@@ -69,9 +69,10 @@ from pathlib import Path
 from typing import Any
 
 from platoon.common import keys, wire
+from platoon.common.bus import Sample
 from platoon.common.command_line import faults_for
 from platoon.common.credentials import load_credentials, make_run_credentials, role_file
-from platoon.common.link_guard import NOT_OWNER, world_end_owned
+from platoon.common.link_guard import NOT_OWNER
 from platoon.common.roles import (
     DIVERGED_EXIT,
     END_REQUEST,
@@ -79,6 +80,7 @@ from platoon.common.roles import (
     OUTCOME_TEXT,
     recorder_verdict_key,
     world_end_key,
+    world_ended_key,
     world_tick_key,
 )
 from platoon.common.router import free_port
@@ -120,7 +122,6 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 log = logging.getLogger("platoon.supervisor")
-END_RESEND_S = 2.0  # a restarted recorder that has not finished gets the world's end again
 
 RECORDER_WRITE_S = 30.0  # after a failure (not a signal): time for the recorder's partial folder
 SUPERVISE_PERIOD_S = 0.05  # the supervision loop's pause between its rounds
@@ -213,11 +214,13 @@ class Supervisor:
         self._tick_sub = None
         self._events_sub = None
         self._verdict_sub = None
+        self._ended_sub = None  # the world's end (common.roles.world_ended_key)
         self.beyond: str | None = None  # the recorder's verdict: a tick beyond the limit
         self.end_seen = False
-        self._end_resent_at = 0.0  # the last time _resend_end put the world's end
-        self.refused_ends = 0  # end events not the world's (_end_event)
-        self._end_candidate: wire.EventMsg | None = None  # the world's end, as far as known
+        self._end_copied_to: int | None = None  # the restarted recorder given the world's end
+        self.refused_ends = 0  # end events not the world's (_refuse_end)
+        self._end_candidate: wire.EventMsg | None = None  # the world's end, once it came
+        self._end_sample: Sample | None = None  # ... as it came (_resend_end)
         self.world_done_at: float | None = None  # monotonic time the world ended
         self.deadline_misses = 0
         self.overload: str | None = None  # the world's overload warning, if it gave one
@@ -545,23 +548,24 @@ class Supervisor:
 
     def _resend_end(self) -> None:
         """A restarted recorder can miss the world's end (at pace max the world may end within
-        moments of the restart): every END_RESEND_S after the world ended, while the restarted
-        recorder has not finished, the supervisor puts the world's own end event again (the
-        recorder takes the first end that is the world's and ignores the rest)."""
-        rec, ev = self.recorder, self._end_candidate
-        if rec is None or not rec.restarts or not self.end_seen or ev is None:
+        moments of the restart, before the new recorder has subscribed), and only the world may
+        put it on its key: once the world has ended, a restarted recorder that has not finished
+        gets the world's end sample, as it came, in a file beside its replay
+        (tools/recorder.Segments.end_path), once per recorder process."""
+        rec, sample = self.recorder, self._end_sample
+        if rec is None or not rec.restarts or not self.end_seen or sample is None:
             return
-        if self._events_pub is None or self.world_done_at is None:
+        if self.world_done_at is None or rec.pid is None or self._end_copied_to == rec.pid:
             return
-        now = time.monotonic()
-        if now - max(self.world_done_at, self._end_resent_at) < END_RESEND_S:
+        folder = self.out / SEGMENTS  # the restarted recorder's; gone once it has finished
+        if not folder.is_dir():
             return
-        self._end_resent_at = now
-        log.info("the restarted recorder has not finished: the world's end event again")
+        self._end_copied_to = rec.pid
+        log.info("the restarted recorder has not finished: the world's end in a file for it")
         try:
-            self._events_pub.put(wire.encode(ev))
-        except Exception as exc:
-            log.warning("cannot put the world's end event again: %s", exc)
+            write_replay(folder / f"end-{rec.pid}.bin", [sample])
+        except OSError as exc:
+            log.warning("cannot write the world's end for the recorder: %s", exc)
 
     def _watch_world(self, bar, restarter: Restarter) -> str | None:
         """While the world runs: restart the roles that failed. Once it has ended: its end
@@ -725,6 +729,7 @@ class Supervisor:
         """Watch the run's events: the world's end, deadline misses (counted), overload (the
         world's warning that live agents cannot keep the pace: shown, and kept for the summary)."""
         self._take_verdict()
+        self._take_world_end()
         sub = self._events_sub
         if sub is None:
             return
@@ -734,7 +739,7 @@ class Supervisor:
             except wire.DecodeError:
                 continue
             if ev.kind == "end":
-                self._end_event(ev)
+                self._refuse_end(ev, sample.key)
             elif ev.kind == "pace" and ev.source == "world":
                 try:
                     doc = json.loads(ev.detail)
@@ -801,25 +806,34 @@ class Supervisor:
             if bar is not None:
                 bar.update(min(k + 1, bar.total) - bar.n)
 
-    def _end_event(self, ev: wire.EventMsg) -> None:
-        """An ``end`` on the events key (which every role may put) is a candidate only as the
-        world's (common.link_guard.world_end_owned: at the last tick the world announced on its
-        own key, or the end it was asked for at a tick it announced), and then only if its tick
-        is later than the candidate's: a forged end is refused, counted and logged. Once the
-        world has exited, :meth:`_take_end` takes the candidate at its last announced tick."""
-        owned = world_end_owned(ev, self.last_tick, self.scenario.n_ticks)
-        if not owned:
-            self._drain_ticks()  # the world's tick may have come after this round's
-            owned = world_end_owned(ev, self.last_tick, self.scenario.n_ticks)
-        best = self._end_candidate
-        if owned and (best is None or ev.tick > best.tick):
-            self._end_candidate = ev
+    def _take_world_end(self) -> None:
+        """The world's end, from its own key (common.roles.world_ended_key: only the world may
+        put it); the first one is taken, anything else on it refused and counted."""
+        sub = self._ended_sub
+        if sub is None:
             return
+        for sample in sub.drain():
+            try:
+                ev = wire.decode(sample.payload, wire.EventMsg)
+            except wire.DecodeError:
+                self._refuse_end(None, sample.key)
+                continue
+            if ev.kind != "end" or ev.source != "world":
+                self._refuse_end(ev, sample.key)
+            elif self._end_candidate is None:
+                self._end_candidate, self._end_sample = ev, sample
+
+    def _refuse_end(self, ev: wire.EventMsg | None, key: str) -> None:
+        """An ``end`` anywhere but on the world's key (the events key is every role's), or
+        something other than the world's end on that key: refused, counted and logged."""
         self.refused_ends += 1
         if self.refused_ends <= 5 or self.refused_ends % 1000 == 0:
-            log.warning("refused (%s, #%d): end at tick %d from %r, the world announced tick "
-                        "%d", NOT_OWNER, self.refused_ends, ev.tick, ev.source,
-                        self.last_tick)  # fmt: skip
+            what = "undecodable"
+            if ev is not None:
+                what = f"{ev.kind} at tick {ev.tick} from {ev.source!r}"
+            log.warning("refused (%s, #%d): %s on %s: the world's end comes on %s only",
+                        NOT_OWNER, self.refused_ends, what, key,
+                        world_ended_key(self.run_id))  # fmt: skip
 
     def _drain_ticks(self) -> None:
         if self._tick_sub is not None:
@@ -827,10 +841,10 @@ class Supervisor:
                 self._take_tick(sample, None)
 
     def _take_end(self) -> None:
-        """The world has exited: its end is the candidate at the last tick it announced."""
+        """The world has exited: its end is the one that came on its key."""
         self._drain_ticks()
         ev = self._end_candidate
-        if ev is None or ev.tick != self.last_tick:
+        if ev is None:
             return
         self.end_seen = True
         try:
@@ -873,6 +887,7 @@ class Supervisor:
         self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
         self._events_sub = self.bus.subscribe(keys.events(self.run_id))
         self._verdict_sub = self.bus.subscribe(recorder_verdict_key(self.run_id))
+        self._ended_sub = self.bus.subscribe(world_ended_key(self.run_id))
         self._events_pub = self.bus.publisher(keys.events(self.run_id))
         self._end_pub = self.bus.publisher(world_end_key(self.run_id))
         if self.config.durable and self.config.record:
@@ -885,7 +900,7 @@ class Supervisor:
             self.replay.close()
             self.replay = None
         self._tick_sub = self._events_pub = self._events_sub = self._end_pub = None
-        self._verdict_sub = None
+        self._verdict_sub = self._ended_sub = None
         if bus is not None:
             bus.close()
 
@@ -926,7 +941,7 @@ class Supervisor:
             "status": self.status,
             "stopped_by": None if signum is None else signal.Signals(signum).name,
             "exit_code": code_hint,
-            "refused_end_events": self.refused_ends,  # not the world's (_end_event)
+            "refused_end_events": self.refused_ends,  # not the world's (_refuse_end)
             "restart_policy": asdict(self.config.restart),
             "processes": [p.summary() for p in self.group.procs],
         }

@@ -34,8 +34,10 @@ Tick k (the semantics of model.tick.step, world/core.py):
        leaves agent 1 without a command of tick k: nobody has missed it);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
-Then it publishes EventMsg(kind="end") with a JSON summary (ticks, wall time, achieved
-real-time factor, lag p50/p99/max, stalls and misses per UAV, who ended it), lingers
+Then it publishes EventMsg(kind="end") on ``platoon/<run>/world/ended`` (common.roles.
+world_ended_key: only the world may put it, so the world's end is taken from there alone) with a
+JSON summary (ticks, wall time, achieved real-time factor, lag p50/p99/max, stalls and misses
+per UAV, who ended it), lingers
 END_LINGER_S for it to leave (a Zenoh session closed at once can drop its last puts), and exits
 with status 0.
 
@@ -72,7 +74,13 @@ from platoon.common.bus import DELETE, Bus, BusError, Publisher, Subscription
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
-from platoon.common.roles import END_REQUEST, POLL_S, world_end_key, world_tick_key
+from platoon.common.roles import (
+    END_REQUEST,
+    POLL_S,
+    world_end_key,
+    world_ended_key,
+    world_tick_key,
+)
 from platoon.common.wire import (
     DecodeError,
     EncodeError,
@@ -287,6 +295,7 @@ class Ports:
     events: Publisher
     refusals: Refusals
     end_requests: Subscription
+    ended: Publisher  # the world's own end (common.roles.world_ended_key)
 
 
 def open_ports(config: WorldConfig, bus: Bus) -> Ports:
@@ -305,6 +314,7 @@ def open_ports(config: WorldConfig, bus: Bus) -> Ports:
         events=events,
         refusals=refusals,
         end_requests=bus.subscribe(world_end_key(run)),
+        ended=bus.publisher(world_ended_key(run)),
     )
 
 
@@ -698,7 +708,7 @@ def finish(config: WorldConfig, params: WorldParams, ports: Ports, result: World
     }
     if result.completed or result.ended_by is not None:
         end = max(result.ticks - 1, 0)
-        publish_event(ports.events, end, end * params.dt, "world", "end", json.dumps(summary))
+        publish_event(ports.ended, end, end * params.dt, "world", "end", json.dumps(summary))
         time.sleep(END_LINGER_S)  # a Zenoh session closed right after a put can drop it
     log.info(
         "%s after %d ticks in %.2f s (%.0f ticks/s, %.2fx real time); misses %s; refused %s",
