@@ -15,8 +15,15 @@ wildcard); subscriptions and :meth:`Bus.alive` take key expressions.
 
 A subscription is a queue: the transport pushes :class:`Sample` objects, the role pulls them with
 ``recv(timeout)``, ``try_recv()`` or ``drain()``. No sample is dropped silently: the queue is
-unbounded unless a ``capacity`` is given, and then each overflow drops the oldest sample and is
-counted in ``overflowed``.
+unbounded unless a ``capacity`` or a ``budget`` is given. With a ``capacity`` [samples] each
+overflow drops the oldest sample and is counted in ``overflowed``. With a ``budget`` [bytes] a
+sample that would take the queue's bytes (:func:`sample_bytes`: payload, key and the objects'
+overhead) past it is refused: dropped on arrival, never blocking the transport (no backpressure:
+a full queue that made its sender wait closed cycles through the one router and stalled a
+25-agent run), counted per key in ``refused`` and logged (the first LOG_FIRST of a key, then
+every 1000th). ``SUBSCRIPTION_BUDGET`` is the budget of the roles' wide subscriptions (the
+recorder, the monitor, the supervisor: every key of a run, or the events key that every role
+may put).
 
 One-shot queries: :meth:`Bus.queryable` answers :meth:`Bus.get` with the replies of a handler
 (``handler(query_key_expr) -> [(key, payload), ...]``; a reply must match both the query and
@@ -31,6 +38,7 @@ should.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
@@ -42,6 +50,21 @@ from platoon.model.keyexpr import check_key, check_key_expr, includes
 
 PUT = "put"
 DELETE = "delete"
+
+OVER_BUDGET = "over-budget"  # the refusal reason of a sample beyond its queue's byte budget
+# [bytes] the budget of a role's wide subscription: 25 agents at pace max put about 1.5 MB/s
+# (75 messages a tick of 0.2-2 kB, about 50 ticks/s), so this is 20 s and more of lag behind the
+# run, which no role of a legitimate run comes near; a flood beyond it is refused.
+SUBSCRIPTION_BUDGET = 32 << 20
+SAMPLE_OVERHEAD = 200  # [bytes] a Sample and its bytes and str objects, besides their contents
+LOG_FIRST = 5  # refusals of one key logged in full before rate limiting
+
+log = logging.getLogger("platoon.bus")
+
+
+def sample_bytes(sample: Sample) -> int:
+    """What a queued sample holds in memory [bytes]: payload, key and SAMPLE_OVERHEAD."""
+    return len(sample.payload) + len(sample.key) + SAMPLE_OVERHEAD
 
 
 class BusError(RuntimeError):
@@ -136,7 +159,9 @@ class Bus(Protocol):
 
     def publisher(self, key: str) -> Publisher: ...
 
-    def subscribe(self, key_expr: str, *, capacity: int | None = None) -> Subscription: ...
+    def subscribe(
+        self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
+    ) -> Subscription: ...
 
     def liveliness_token(self, key: str) -> Token: ...
 
@@ -172,9 +197,12 @@ class Bus(Protocol):
 class QueueSubscription:
     """Thread-safe FIFO of samples; the transport calls :meth:`push`, the role pulls.
 
-    ``capacity`` None: unbounded. Otherwise a push onto a full queue drops the oldest sample and
-    counts it in ``overflowed``. ``received`` counts every push; ``duplicates`` counts what a
-    transport suppressed before pushing (repeated liveliness reports).
+    ``capacity`` None: no bound in samples; otherwise a push onto a full queue drops the oldest
+    sample and counts it in ``overflowed``. ``budget`` None: no bound in bytes; otherwise a push
+    that would take ``held_bytes`` past it is refused (module docstring), counted per key in
+    ``refused`` and logged; a push never waits. ``received`` counts every sample queued;
+    ``duplicates`` counts what a transport suppressed before pushing (repeated liveliness
+    reports).
     """
 
     def __init__(
@@ -182,15 +210,22 @@ class QueueSubscription:
         key_expr: str,
         *,
         capacity: int | None = None,
+        budget: int | None = None,
         on_close: Callable[[QueueSubscription], None] | None = None,
     ) -> None:
         if capacity is not None and capacity < 1:
             raise ValueError(f"capacity must be >= 1 or None, got {capacity}")
+        if budget is not None and budget < 1:
+            raise ValueError(f"budget must be >= 1 byte or None, got {budget}")
         self.key_expr = key_expr
         self.capacity = capacity
+        self.budget = budget
         self.received = 0
         self.overflowed = 0
         self.duplicates = 0
+        self.held_bytes = 0  # what the queued samples hold (sample_bytes)
+        self.peak_bytes = 0
+        self.refused: dict[str, int] = {}  # key -> samples refused beyond the budget
         self._items: deque[Sample] = deque()
         self._cond = threading.Condition(threading.Lock())
         self._closed = False
@@ -200,17 +235,39 @@ class QueueSubscription:
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def refused_total(self) -> int:
+        return sum(self.refused.values())
+
     def push(self, sample: Sample) -> None:
-        """Enqueue a sample (ignored once closed)."""
+        """Enqueue a sample (ignored once closed; refused beyond the budget)."""
+        size = len(sample.payload) + len(sample.key) + SAMPLE_OVERHEAD  # sample_bytes
         with self._cond:
             if self._closed:
                 return
-            if self.capacity is not None and len(self._items) >= self.capacity:
-                self._items.popleft()
-                self.overflowed += 1
-            self._items.append(sample)
-            self.received += 1
-            self._cond.notify()
+            if self.budget is not None and self.held_bytes + size > self.budget:
+                n = self.refused[sample.key] = self.refused.get(sample.key, 0) + 1
+                held = self.held_bytes
+            else:
+                n = 0
+                if self.capacity is not None and len(self._items) >= self.capacity:
+                    old = self._items.popleft()
+                    self.held_bytes -= len(old.payload) + len(old.key) + SAMPLE_OVERHEAD
+                    self.overflowed += 1
+                self._items.append(sample)
+                self.held_bytes += size
+                self.peak_bytes = max(self.peak_bytes, self.held_bytes)
+                self.received += 1
+                self._cond.notify()
+        if n and (n <= LOG_FIRST or n % 1000 == 0):  # outside the lock: never holds a pusher
+            log.warning("refused (%s, #%d): %s: %d bytes, %d of the %d-byte budget of %s held",
+                        OVER_BUDGET, n, sample.key, size, held, self.budget,
+                        self.key_expr)  # fmt: skip
+
+    def _pop(self) -> Sample:
+        s = self._items.popleft()
+        self.held_bytes -= len(s.payload) + len(s.key) + SAMPLE_OVERHEAD
+        return s
 
     def recv(self, timeout: float | None = None) -> Sample | None:
         with self._cond:
@@ -224,16 +281,17 @@ class QueueSubscription:
                     if left <= 0.0:
                         break
                     self._cond.wait(left)
-            return self._items.popleft() if self._items else None
+            return self._pop() if self._items else None
 
     def try_recv(self) -> Sample | None:
         with self._cond:
-            return self._items.popleft() if self._items else None
+            return self._pop() if self._items else None
 
     def drain(self) -> list[Sample]:
         with self._cond:
             out = list(self._items)
             self._items.clear()
+            self.held_bytes = 0
             return out
 
     def __len__(self) -> int:
@@ -455,11 +513,15 @@ class InMemoryBus:
             self.declared_publications.append(key)
             return InMemoryPublisher(self, key)
 
-    def subscribe(self, key_expr: str, *, capacity: int | None = None) -> QueueSubscription:
+    def subscribe(
+        self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
+    ) -> QueueSubscription:
         check_key_expr(key_expr)
         with self._lock:
             self._check_open()
-            sub = QueueSubscription(key_expr, capacity=capacity, on_close=self.hub._remove_sub)
+            sub = QueueSubscription(
+                key_expr, capacity=capacity, budget=budget, on_close=self.hub._remove_sub
+            )
             self.declared_subscriptions.append(key_expr)
             self._subs.append(sub)
             self.hub._add_sub(sub)
@@ -533,11 +595,45 @@ class InMemoryBus:
 # restarted agent rejoins from its own and its predecessor's recent messages, which run up to
 # the leader's lookahead (50 ticks) ahead of the world (agent/main.py, "Rejoin").
 REJOIN_HISTORY = 128
+# [bytes] what a last-value cache keeps of one key at most: REJOIN_HISTORY payloads of 16 KiB (a
+# batch of 64 VnfMsgs, the largest frame a legitimate run puts, is about 14 KiB); beyond it the
+# oldest payloads go first. The keys themselves are the run's concrete keys that someone may put
+# (common/access.py), so a cache's memory is bounded by both.
+CACHE_KEY_BYTES = REJOIN_HISTORY * (16 << 10)
+
+
+class LastPayloads:
+    """The latest payloads of every key, per key at most ``depth`` of them and
+    CACHE_KEY_BYTES (the oldest go first); not thread-safe (its owner locks)."""
+
+    def __init__(self, depth: int = REJOIN_HISTORY, key_bytes: int = CACHE_KEY_BYTES) -> None:
+        self.depth = depth
+        self.key_bytes = key_bytes
+        self.held: dict[str, deque[bytes]] = {}
+        self._bytes: dict[str, int] = {}
+        self.evicted = 0  # payloads dropped for the byte bound (not the depth)
+
+    def add(self, key: str, payload: bytes) -> None:
+        held = self.held.get(key)
+        if held is None:
+            held = self.held[key] = deque()
+            self._bytes[key] = 0
+        held.append(payload)
+        size = self._bytes[key] + len(payload)
+        if len(held) > self.depth:
+            size -= len(held.popleft())
+        while size > self.key_bytes and len(held) > 1:
+            size -= len(held.popleft())
+            self.evicted += 1
+        self._bytes[key] = size
+
+    def total_bytes(self) -> int:
+        return sum(self._bytes.values())
 
 
 class LastValueCache:
-    """Holds the latest ``depth`` payloads of every key under ``key_expr`` and answers
-    :meth:`Bus.get`.
+    """Holds the latest ``depth`` payloads of every key under ``key_expr`` (at most
+    CACHE_KEY_BYTES of each: :class:`LastPayloads`) and answers :meth:`Bus.get`.
 
     It subscribes to key_expr and declares a queryable on it; a daemon thread moves received
     samples into a dict (key -> its latest payloads, oldest first). A query on a key expression
@@ -558,7 +654,7 @@ class LastValueCache:
         self.key_expr = key_expr
         self.exclude = tuple(check_key_expr(e) for e in exclude)
         self.depth = depth
-        self._latest: dict[str, deque[bytes]] = {}
+        self._latest = LastPayloads(depth)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._sub = bus.subscribe(key_expr)
@@ -581,10 +677,7 @@ class LastValueCache:
         if sample.kind != PUT or any(includes(e, sample.key) for e in self.exclude):
             return
         with self._lock:
-            held = self._latest.get(sample.key)
-            if held is None:
-                held = self._latest[sample.key] = deque(maxlen=self.depth)
-            held.append(sample.payload)
+            self._latest.add(sample.key, sample.payload)
 
     def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
         # Only the pump thread pops samples (two poppers could store an older payload last), so
@@ -592,7 +685,7 @@ class LastValueCache:
         with self._lock:
             return [
                 (k, v)
-                for k, held in self._latest.items()
+                for k, held in self._latest.held.items()
                 if includes(query_key_expr, k)
                 for v in held
             ]
@@ -600,12 +693,12 @@ class LastValueCache:
     def latest(self, key: str) -> bytes | None:
         """The latest payload cached for a concrete key, or None."""
         with self._lock:
-            held = self._latest.get(key)
+            held = self._latest.held.get(key)
             return held[-1] if held else None
 
     def __len__(self) -> int:
         with self._lock:
-            return len(self._latest)
+            return len(self._latest.held)
 
     def close(self) -> None:
         """Stop caching and answering. Idempotent."""

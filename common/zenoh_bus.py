@@ -16,9 +16,14 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
   BLOCK does), it never drops. A ``recv`` with a timeout that expires is woken by a doorbell: a
   session-local put (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the
   subscription, marked by the bus's random attachment token and never handed to the role; one
-  alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` keeps the
-  callback path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, overflow
-  counted, never silent).
+  alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` or a
+  byte ``budget`` keeps the callback path into a :class:`platoon.common.bus.QueueSubscription`
+  (drop-oldest, or refused beyond the budget: counted and logged, never silent, and the callback
+  never waits). The roles' wide subscriptions (every key of a run, the events key that every
+  role may put: the recorder, the monitor, the supervisor, the leader's status line) take
+  ``common.bus.SUBSCRIPTION_BUDGET``; the narrow ones of the agents and the world (keys only
+  their owner may put, ``common/access.py``) keep the FIFO channel, whose per-sample cost is
+  lower (no Python callback per sample).
 * Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
   ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
   payload past that limit into the receiver's mappings).
@@ -524,15 +529,17 @@ class ZenohBus:
             return ZenohPublisher(self, key, pub)
 
     def subscribe(
-        self, key_expr: str, *, capacity: int | None = None
+        self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
     ) -> ZenohSubscription | QueueSubscription:
         """A subscription on key_expr: read from a Zenoh FIFO channel (nothing dropped), or
-        with a ``capacity`` a drop-oldest queue fed by a callback (overflow counted)."""
+        with a ``capacity`` (a drop-oldest queue, overflow counted) or a ``budget`` [bytes]
+        (beyond it a sample is refused, counted per key and logged) a
+        common.bus.QueueSubscription fed by a callback that never waits."""
         check_key_expr(key_expr)
         with self._lock:
             self._check_open()
             handle: list[Any] = []
-            if capacity is None:
+            if capacity is None and budget is None:
                 handle.append(
                     self._session.declare_subscriber(
                         key_expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY)
@@ -543,7 +550,10 @@ class ZenohBus:
                 )
             else:
                 sub = QueueSubscription(
-                    key_expr, capacity=capacity, on_close=lambda _s: self._undeclare(handle)
+                    key_expr,
+                    capacity=capacity,
+                    budget=budget,
+                    on_close=lambda _s: self._undeclare(handle),
                 )
                 handle.append(
                     self._session.declare_subscriber(key_expr, _data_callback(sub, self._bell))

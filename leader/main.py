@@ -64,7 +64,7 @@ from typing import Protocol
 
 import numpy as np
 from platoon.common import keys
-from platoon.common.bus import DELETE, Bus, BusError, Sample
+from platoon.common.bus import DELETE, SUBSCRIPTION_BUDGET, Bus, BusError, Sample
 from platoon.common.link_guard import WORLD_TICK_MAX_AHEAD, LinkGuard
 from platoon.common.refusals import Refusals, publish_event
 from platoon.common.roles import END_REQUEST, POLL_S, world_end_key, world_tick_key
@@ -409,7 +409,9 @@ class _StatusLine:
         self.agent_keys = {keys.alive(run, keys.agent_role(j)) for j in range(1, n + 1)}
         self.world_key = keys.alive(run, "world")
         self.alive: set[str] = set()
-        self.events_sub = bus.subscribe(keys.events(run))
+        self.events_sub = bus.subscribe(
+            keys.events(run), budget=SUBSCRIPTION_BUDGET
+        )  # every role's
         self.pace: WorldPace | None = None  # the world's latest pace report
         self.next_at = 0.0
 

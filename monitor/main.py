@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 from platoon.common import keys, wire
-from platoon.common.bus import DELETE, Bus
+from platoon.common.bus import DELETE, OVER_BUDGET, SUBSCRIPTION_BUDGET, Bus, sample_bytes
 from platoon.common.link_guard import NOT_OWNER, WRONG_SENDER
 from platoon.common.refusals import BAD_KEY
 from platoon.common.roles import world_ended_key, world_tick_key
@@ -210,11 +210,19 @@ class _Receiver:
     that a signal interrupts near its timeout can wait forever (the retry computes a negative
     timeout, which means none), and the main thread, which waits on it, is the one that receives
     SIGINT / SIGTERM: a monitor told to stop would hang. tests/test_monitor.py pesters the wait
-    with signals."""
+    with signals.
 
-    def __init__(self, sub, poll_s: float = 0.001) -> None:
+    What the batches hold is bounded by ``budget`` [bytes] (common.bus.sample_bytes): a sample
+    that would take them past it is refused, counted per key (``take_refused``: the monitor's
+    refusals, reason common.bus.OVER_BUDGET); the receiver never waits for the main thread."""
+
+    def __init__(self, sub, poll_s: float = 0.001, budget: int = SUBSCRIPTION_BUDGET) -> None:
         self.sub = sub
         self.batches: queue.Queue = queue.Queue()
+        self.budget = budget
+        self.held = 0  # [bytes] in the batches not yet taken
+        self._refused: dict[str, int] = {}
+        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._poll_s = poll_s
         self._thread = threading.Thread(target=self._run, name="monitor-receiver", daemon=True)
@@ -229,17 +237,42 @@ class _Receiver:
                     return
                 continue
             stamp = clock()
-            put((stamp, [s, *sub.drain()]))
+            put(self._within_budget(stamp, [s, *sub.drain()]))
             time.sleep(self._poll_s)  # batch the next arrivals (1 ms resolution of the stamps)
+
+    def _within_budget(self, stamp: float, samples: list) -> tuple[float, list, int]:
+        with self._lock:
+            room = self.budget - self.held
+        kept, size = [], 0
+        for x in samples:
+            b = sample_bytes(x)
+            if size + b > room:
+                self._refused[x.key] = self._refused.get(x.key, 0) + 1
+                continue
+            kept.append(x)
+            size += b
+        with self._lock:
+            self.held += size
+        return stamp, kept, size
+
+    def take_refused(self) -> dict[str, int]:
+        """Samples refused beyond the budget since the last call, per key."""
+        with self._lock:
+            out, self._refused = self._refused, {}
+        return out
 
     def next(self, timeout: float = 0.0) -> tuple[float, list] | None:
         """The next (stamp, samples) batch, waiting up to ``timeout`` [s] (0: not at all)."""
         try:
             if timeout > 0:
-                return self.batches.get(timeout=timeout)
-            return self.batches.get_nowait()
+                stamp, samples, size = self.batches.get(timeout=timeout)
+            else:
+                stamp, samples, size = self.batches.get_nowait()
         except queue.Empty:
             return None
+        with self._lock:
+            self.held -= size
+        return stamp, samples
 
     def close(self) -> None:
         self._stop.set()
@@ -736,7 +769,7 @@ def main(
     mon = Monitor(config, dash)
     mon.summary.carried_over = carried
     run = config.run
-    data = bus.subscribe(keys.everything(run))
+    data = bus.subscribe(keys.everything(run), budget=SUBSCRIPTION_BUDGET)
     live = bus.subscribe_alive(keys.all_alive(run))
     bus.liveliness_token(keys.alive(run, "monitor"))
     receiver = _Receiver(data)
@@ -769,6 +802,9 @@ def _observe(mon: Monitor, receiver: _Receiver, live, stop: threading.Event) -> 
             batch = receiver.next()
         for s in live.drain():
             mon.on_liveliness(s.key, s.kind)
+        for key, n in receiver.take_refused().items():
+            mon.refuse(key, OVER_BUDGET, f"{n} samples beyond its {receiver.budget}-byte budget")
+            mon.refusals[(key, OVER_BUDGET)] += n - 1
         mon.add_cost(time.thread_time() - c0)
         mon.poll()
         if mon.cfg.exit_on_end and _run_over(mon):

@@ -8,6 +8,7 @@ import json
 import os
 import stat
 
+import numpy as np
 import pytest
 from platoon.common import access, keys, roles, wire
 from platoon.common.bus import InMemoryHub, Sample
@@ -224,3 +225,44 @@ def test_a_restarted_recorder_gets_the_worlds_end_from_the_supervisor(tmp_path):
                                   plots=False, resume=True))  # fmt: skip
     rec._take_end_copy()
     assert rec.end_at == 5.0 and json.loads(rec.end_detail)["ticks"] == n + 1
+
+
+def test_a_prepared_recorder_writes_without_the_scenarios_start_up_costs(tmp_path, monkeypatch):
+    """The run folder's write at a stop (a Ctrl-C under a flood) does only the recording's own
+    work: the scenario's initial state (scipy, the compiled trim's first call: seconds of CPU
+    under load) was prepared after READY (Recorder.prepare_write), so the write never builds
+    it again."""
+    from platoon.model import tick  # noqa: PLC0415
+
+    sc = load_scenario("paper", ["n_uavs=2", "duration=0.05"])
+    rec = Recorder(RecorderConfig(scenario=sc, run=RUN, out=tmp_path, plots=False))
+    rec.prepare_write_ahead()
+    want = tick.initial_state(sc)
+    assert rec._preparing is not None
+    rec._preparing.join()
+    assert rec._reference is not None
+
+    def refuse(_sc):
+        raise AssertionError("the write built the initial state again")
+
+    monkeypatch.setattr(tick, "initial_state", refuse)
+    for k in range(sc.n_ticks + 1):
+        for j in (1, 2):
+            for msg in _tick_messages(want, k, j, sc.dt):
+                rec.take([Sample(*msg)], 1.0 + k * sc.dt)
+    metrics = rec.write(complete=False)
+    assert metrics["distributed"]["ticks"] == sc.n_ticks + 1
+
+
+def _tick_messages(state, k: int, j: int, dt: float) -> list[tuple[str, bytes]]:
+    """A VnfMsg, UavStateMsg and UavCmdMsg of UAV j at tick k, from ``state`` (its tick 0)."""
+    i, v, u = j - 1, state.vnf, state.uav
+    vnf = wire.VnfMsg(j=j, tick=k, t=k * dt, p=v.p[i], R=v.R[i], s=float(v.s[i]),
+                      s_dot=float(v.s_dot[i]), w=v.w[i], w_dot=np.zeros(3), s_ddot=0.0,
+                      u_LI=float(v.u_LI[i]), theta=float(v.theta[i]))  # fmt: skip
+    st = wire.UavStateMsg(j=j, tick=k, t=k * dt, p=u.p[i], R=u.R[i], p_dot=u.p_dot[i],
+                          p_ddot=np.zeros(3), f_t=float(u.f_t[i]), v_w=np.zeros(3),
+                          v_w_dot=np.zeros(3))  # fmt: skip
+    cmd = wire.UavCmdMsg(j=j, tick=k, f_t_dot=0.0, omega_B=np.zeros(3))
+    return [(keys.vnf(RUN, j), wire.encode(vnf)), (keys.uav_state(RUN, j), wire.encode(st)),
+            (keys.uav_cmd(RUN, j), wire.encode(cmd))]  # fmt: skip

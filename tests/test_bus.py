@@ -14,14 +14,17 @@ from platoon.common import keys, wire
 from platoon.common.bus import (
     DELETE,
     PUT,
+    SAMPLE_OVERHEAD,
     Bus,
     BusError,
     InMemoryHub,
+    LastPayloads,
     QueueSubscription,
     Sample,
     check_key,
     check_key_expr,
     includes,
+    sample_bytes,
 )
 from platoon.common.faulty_bus import FaultyBus
 from platoon.common.refusals import Refusals
@@ -205,6 +208,48 @@ def test_capacity_overflow_is_counted():
     assert [s.payload for s in q.drain()] == [b"\x03", b"\x04"]
     with pytest.raises(ValueError):
         QueueSubscription("x", capacity=0)
+
+
+def test_a_byte_budget_refuses_beyond_it_counts_per_key_and_logs(caplog):
+    """A push that would take the queue past its budget is refused at once (dropped, never
+    waiting), counted per key and logged; what the role takes gives its bytes back."""
+    size = sample_bytes(Sample("a", b"x" * 100))
+    assert size == 100 + 1 + SAMPLE_OVERHEAD
+    q = QueueSubscription("*", budget=3 * size)
+    with caplog.at_level(logging.WARNING, logger="platoon.bus"):
+        for i in range(5):
+            q.push(Sample("a", bytes([i]) * 100))
+        q.push(Sample("b", b"y" * 100))
+    assert q.received == 3 and q.held_bytes == 3 * size and q.refused == {"a": 2, "b": 1}
+    assert q.refused_total == 3 and q.peak_bytes == 3 * size
+    assert (
+        "refused (over-budget, #2): a" in caplog.text
+        and "refused (over-budget, #1): b" in caplog.text
+    )
+    assert q.try_recv().payload == b"\x00" * 100 and q.held_bytes == 2 * size
+    q.push(Sample("b", b"z" * 100))  # room again
+    assert [s.payload[:1] for s in q.drain()] == [b"\x01", b"\x02", b"z"] and q.held_bytes == 0
+    with pytest.raises(ValueError):
+        QueueSubscription("x", budget=0)
+    hub = InMemoryHub()
+    sub = hub.bus().subscribe("k/**", budget=sample_bytes(Sample("k/1", b"p" * 100)))
+    pub = hub.bus().publisher("k/1")
+    for _ in range(3):
+        pub.put(b"p" * 100)
+    assert len(sub) == 1 and sub.refused == {"k/1": 2}
+
+
+def test_a_last_value_cache_keeps_at_most_its_bytes_per_key():
+    """LastPayloads: the latest ``depth`` payloads of each key, and at most ``key_bytes`` of
+    them (the oldest go first, counted), each key on its own."""
+    held = LastPayloads(depth=4, key_bytes=250)
+    for i in range(6):
+        held.add("a", bytes([i]) * 10)
+    assert list(held.held["a"]) == [bytes([i]) * 10 for i in (2, 3, 4, 5)] and held.evicted == 0
+    for i in range(3):
+        held.add("b", bytes([i]) * 100)
+    assert list(held.held["b"]) == [b"\x01" * 100, b"\x02" * 100] and held.evicted == 1
+    assert held.total_bytes() == 40 + 200
 
 
 def test_closed_bus_refuses_use_and_close_is_idempotent():

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 from platoon.common import keys, wire
 from platoon.common.access import Grant, access_control, ended_key, grants, tick_key
-from platoon.common.bus import BusError
+from platoon.common.bus import CACHE_KEY_BYTES, SUBSCRIPTION_BUDGET, BusError
 from platoon.common.credentials import (
     Credentials,
     CredentialsError,
@@ -468,10 +468,11 @@ def test_credentials_are_files_only_their_owner_reads_and_never_on_a_command_lin
 
 FLOODED, STOPPED, N_FLOOD = "flooded", "stopped", 3
 JUNK = 200 << 20  # [bytes] of junk per flood
-# [bytes] the recorder's and the monitor's growth while it lands: the recorder's last-value
-# cache keeps 128 payloads of each of the 3 junk keys (24 MiB), and a role's channel holds what
-# it lags behind the flood (the flood's frames above the receive limit never reach it)
-RSS_BOUND = 96 << 20
+# [bytes] the recorder's and the monitor's growth while it lands, from their budgets: what a role
+# buffers of its subscription to the run is at most SUBSCRIPTION_BUDGET, twice while a batch
+# taken from it is decoded and the next one arrives; the recorder's last-value cache keeps at most
+# CACHE_KEY_BYTES of each of the 4 junk keys; and 16 MiB for the allocator and the rest
+RSS_BOUND = 2 * SUBSCRIPTION_BUDGET + 4 * CACHE_KEY_BYTES + (16 << 20)
 
 
 def flood_grant(run: str) -> Grant:
@@ -659,6 +660,10 @@ def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulati
     assert check["passed"] and check["max_abs_diff"] <= 1e-9, check
     for role, g in growth.items():
         assert g <= RSS_BOUND, (role, g, growth)
+    over = metrics["distributed"]["over_budget"]  # refusals beyond it are counted, never silent
+    assert over["budget_bytes"] == SUBSCRIPTION_BUDGET and over["peak_bytes"] <= SUBSCRIPTION_BUDGET
+    print(f"recorder: subscription peak {over['peak_bytes'] / 1e6:.1f} MB of "
+          f"{SUBSCRIPTION_BUDGET / 1e6:.1f}, refused beyond it {over['by_key']}")  # fmt: skip
 
 
 @pytest.mark.slow

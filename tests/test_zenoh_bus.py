@@ -26,7 +26,17 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from platoon.common import keys, wire
-from platoon.common.bus import DELETE, PUT, Bus, BusError, check_key_expr, includes
+from platoon.common.bus import (
+    DELETE,
+    PUT,
+    Bus,
+    BusError,
+    QueueSubscription,
+    Sample,
+    check_key_expr,
+    includes,
+    sample_bytes,
+)
 from platoon.common.router import check_loopback_endpoint, free_port, start_router
 from platoon.common.zenoh_bus import (
     RX_MAX_MESSAGE,
@@ -451,6 +461,32 @@ def test_liveliness_changes_are_reported_once_while_alive_is_polled():
                 assert [s.kind for s in watch.drain()] == [PUT, DELETE], trial
                 suppressed += watch.duplicates
         print(f"\n{suppressed} repeated liveliness PUTs suppressed in 20 trials")
+
+
+@pytest.mark.integration
+def test_a_subscription_with_a_byte_budget_refuses_a_flood_without_holding_the_sender():
+    """Over real Zenoh, a flood into a subscription with a byte budget (the roles' wide ones)
+    that nobody reads: the queue holds at most the budget, every sample beyond it is refused and
+    counted per key, and the sender never waits (its puts all go out, and a subscription of
+    the same session on the same keys gets every one of them)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    n, payload = 400, b"j" * 20_000
+    budget = 50 * sample_bytes(Sample(keys.events(RUN), payload))
+    with start_router(endpoint), ZenohBus(endpoint) as a, ZenohBus(endpoint) as b:
+        bounded = a.subscribe(keys.everything(RUN), budget=budget)
+        exact = a.subscribe(keys.events(RUN))  # a FIFO channel, read at the end
+        assert isinstance(bounded, QueueSubscription) and bounded.budget == budget
+        tok = a.liveliness_token(keys.alive(RUN, "monitor"))  # a's subscriptions are routed
+        wait_until(lambda: b.alive(keys.all_alive(RUN)) == {tok.key}, 5.0, "a's token")
+        pub = b.publisher(keys.events(RUN))
+        for _ in range(n):
+            pub.put(payload)
+        got = []
+        wait_until(lambda: got.extend(exact.drain()) or len(got) >= n, 30.0, "every put")
+        wait_until(lambda: bounded.received + bounded.refused_total >= n, 30.0, "all counted")
+        assert bounded.received == 50 and bounded.refused == {keys.events(RUN): n - 50}
+        assert bounded.peak_bytes <= budget and len(bounded.drain()) == 50
+        assert len(got) == n
 
 
 @pytest.mark.integration

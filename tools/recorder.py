@@ -74,14 +74,13 @@ import shutil
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from platoon.common import keys, wire
-from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
+from platoon.common.bus import OVER_BUDGET, SUBSCRIPTION_BUDGET, Bus, LastPayloads, Sample
 from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import IMPLAUSIBLE, NOT_OWNER, WRONG_SENDER
@@ -580,6 +579,9 @@ class Recorder:
         self.limits = LimitWatch(sc.offsets, DIVERGENCE_LIMIT_M)  # judged at the tick
         self.beyond: tuple[int, int, str, float] | None = None  # the first tick beyond it
         self._verdict_pub = None
+        self._sub: Any = None  # the subscription to the run's keys (run)
+        self._reference: Any = None  # model.tick.initial_state of the scenario (prepare_write)
+        self._preparing: threading.Thread | None = None
 
     # --- filing
     def _kind(self, key: str) -> tuple[str, int | None] | None:
@@ -711,7 +713,8 @@ class Recorder:
     def run(self, bus: Bus, stop: threading.Event, *, on_ready=None) -> bool:
         """Subscribe and collect until the end event (True) or ``stop`` / timeout (False)."""
         cfg = self.config
-        sub = bus.subscribe(keys.everything(cfg.run))
+        sub = bus.subscribe(keys.everything(cfg.run), budget=SUBSCRIPTION_BUDGET)
+        self._sub = sub  # its refusals beyond the budget go into metrics.json (write)
         with contextlib.suppress(Exception):  # informative only (the replay's trim)
             self._watermark_pub = bus.publisher(keys.events(cfg.run))
         self._verdict_pub = bus.publisher(recorder_verdict_key(cfg.run))
@@ -873,10 +876,31 @@ class Recorder:
         return f"aborted at tick {m - 1}"
 
     # --- the output
+    def prepare_write(self) -> None:
+        """What the run folder's write needs besides the recording, done before it is needed:
+        the run folder's modules (matplotlib, pyarrow) and the scenario's initial state
+        (model.tick.initial_state: scipy, and the compiled trim's first call, which loads numba's
+        typing registry: about 1 s of CPU, 2.5 s and more under load). At a stop, under a flood
+        of junk that took the CPU, the write did this first and needed most of the stop's grace
+        for it; prepared, the write is the recording's own work (about 0.1 s for a short run)."""
+        import platoon.tools.runfolder  # noqa: F401, PLC0415
+        from platoon.model.tick import initial_state  # noqa: PLC0415
+
+        self._reference = initial_state(self.config.scenario)
+
+    def prepare_write_ahead(self) -> None:
+        """prepare_write on a daemon thread (write waits for it if it has not finished)."""
+        self._preparing = threading.Thread(target=self.prepare_write, name="prepare", daemon=True)
+        self._preparing.start()
+
     def write(self, *, complete: bool = True) -> dict:
         """Write the run folder; returns its metrics."""
         # the run folder's plots and the run model bring matplotlib and scipy, seconds of
-        # imports: loaded only here, after the run, so that the recorder is READY at once
+        # imports: loaded after READY (prepare_write_ahead), so that the recorder is READY at once
+        if self._preparing is not None:
+            self._preparing.join()
+        if self._reference is None:
+            self.prepare_write()
         from platoon.tools.runfolder import write_run_folder  # noqa: PLC0415
 
         self.decode_some(None)
@@ -898,12 +922,15 @@ class Recorder:
         result = DistributedResult(
             stats=stats,
             recording=rec,
-            initial=_initial_state(sc, arrays),
+            initial=_initial_state(self._reference, arrays),
             wall_s=wall,
             envelope=envelope,
         )
         sim_s = float(stats.t[-1])
         c = self.counters
+        over = dict(getattr(self._sub, "refused", None) or {})  # beyond the byte budget
+        if over:
+            c.refused[OVER_BUDGET] = c.refused.get(OVER_BUDGET, 0) + sum(over.values())
         outcome = self.outcome(complete)
         distributed = {
             "run": cfg.run,
@@ -917,6 +944,11 @@ class Recorder:
             "deadline_misses": c.deadline_misses,
             "events": dict(sorted(c.events.items())),
             "refused": dict(sorted(c.refused.items())),
+            "over_budget": {
+                "budget_bytes": SUBSCRIPTION_BUDGET,
+                "by_key": dict(sorted(over.items())),
+                "peak_bytes": getattr(self._sub, "peak_bytes", None),
+            },  # fmt: skip
             "filled": a.filled(),
             "leader_cmds": c.leader_cmds,
             "other_samples": c.other,
@@ -971,12 +1003,10 @@ class DistributedResult:
     envelope: Any = None  # model.envelope.EnvelopeTally
 
 
-def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):
-    """The tick-0 state as recorded, in tools.simulation's SimState (s_ref and the wind filters
+def _initial_state(ref, arrays: dict[str, dict[str, np.ndarray]]):
+    """The tick-0 state as recorded, in tools.simulation's SimState: ``ref`` (the scenario's
+    model.tick.initial_state) with the recorded VNFs and airframes (s_ref and the wind filters
     at tick 0 are the scenario's, which the roles start from too)."""
-    from platoon.model.tick import initial_state  # noqa: PLC0415 (scipy: as write_run_folder)
-
-    ref = initial_state(sc)
     x, uav = arrays[keys.VNF], arrays[keys.UAV_STATE]
     vnf = VnfState(**{f: np.array(x[f][0]) for f in VnfState.__slots__})
     af = AirframeState(**{f: np.array(uav[f][0]) for f in AirframeState.__slots__})
@@ -1003,7 +1033,7 @@ def main(
     if serve_cache:
         rec.cache = LastValues(bus, config.run)
 
-    ended = rec.run(bus, stop, on_ready=functools.partial(_announce_ready, config.ready_file))
+    ended = rec.run(bus, stop, on_ready=functools.partial(_announce_ready, config.ready_file, rec))
     if rec.assembler.n_ticks_received() == 0:
         log.error("nothing recorded (no UAV state arrived)")
         return 1
@@ -1019,19 +1049,16 @@ def ignore_stop_signals_if_main() -> None:
         ignore_stop_signals()
 
 
-def _announce_ready(ready_file: Path | None) -> None:
-    """READY on stdout (what the supervisor waits for), and the ready file touched."""
+def _announce_ready(ready_file: Path | None, rec: Recorder | None = None) -> None:
+    """READY on stdout (what the supervisor waits for), and the ready file touched; then the
+    writer's preparation (Recorder.prepare_write) on a thread of its own, while the roles
+    start, so that a Ctrl-C's partial folder is written within the supervisor's stop bound."""
     if ready_file is not None:
         Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
         Path(ready_file).touch()
     print("READY", flush=True)
-    # the run folder's heavy imports (Recorder.write) load now, while the roles start, so that
-    # a Ctrl-C's partial folder is written within the supervisor's stop bound
-    threading.Thread(target=_preload_writer, name="preload", daemon=True).start()
-
-
-def _preload_writer() -> None:
-    import platoon.tools.runfolder  # noqa: F401, PLC0415
+    if rec is not None:
+        rec.prepare_write_ahead()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1074,29 +1101,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 class LastValues:
     """The run's last-value cache, fed by the recorder's own subscription (no second copy of the
-    traffic): the latest common.bus.REJOIN_HISTORY payloads of every key under
+    traffic): the latest common.bus.REJOIN_HISTORY payloads (at most common.bus.CACHE_KEY_BYTES,
+    common.bus.LastPayloads) of every key under
     ``platoon/<run>/**``, answered to a ``Bus.get``, oldest first, through a queryable on
     the same key expression (common.bus.Bus.queryable)."""
 
     def __init__(self, bus: Bus, run: str) -> None:
-        self._latest: dict[str, deque[bytes]] = {}
+        self._latest = LastPayloads()  # at most CACHE_KEY_BYTES of each key
         self._lock = threading.Lock()
         self._queryable = bus.queryable(keys.everything(run), self._answer)
 
     def store(self, samples: list[Sample]) -> None:
         with self._lock:
-            latest = self._latest
+            add = self._latest.add
             for s in samples:
-                held = latest.get(s.key)
-                if held is None:
-                    held = latest[s.key] = deque(maxlen=REJOIN_HISTORY)
-                held.append(s.payload)
+                add(s.key, s.payload)
 
     def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
         with self._lock:
             return [
                 (k, v)
-                for k, held in self._latest.items()
+                for k, held in self._latest.held.items()
                 if includes(query_key_expr, k)
                 for v in held
             ]

@@ -24,13 +24,17 @@ from collections import deque
 from pathlib import Path
 
 from platoon.common import keys, wire
-from platoon.common.bus import Bus, Sample
+from platoon.common.bus import Bus, Sample, sample_bytes
 from platoon.tools.runfolder import write_atomic
 
 log = logging.getLogger("platoon.supervisor")
 
 RECORDED_EVENT = "recorded"  # tools/recorder.py's watermark
 CAPACITY = 2_000_000  # samples held at most (overflow counted: the replay is then short)
+# [bytes] held at most (common.bus.sample_bytes), the subscription's queue and the buffer each:
+# two segments of a 25-agent run and what follows them are about 15 MB; beyond it a sample is
+# refused and counted in ``overflowed`` (the replay is then short, and says so)
+BUDGET = 64 << 20
 _HEAD = struct.Struct("<dII")
 
 
@@ -41,22 +45,31 @@ class ReplayBuffer:
 
     def __init__(self, bus: Bus, run: str) -> None:
         self.events_key = keys.events(run)
-        self._sub = bus.subscribe(keys.everything(run), capacity=CAPACITY)  # never blocks Zenoh
+        self._sub = bus.subscribe(keys.everything(run), capacity=CAPACITY, budget=BUDGET)
         self._held: deque[Sample] = deque()
+        self._held_bytes = 0
+        self._refused = 0  # samples beyond BUDGET in the buffer
         self._dropped = 0  # samples trimmed so far
         self._marks: deque[int] = deque([0, 0])  # absolute positions of the last two marks
         self.watermark = -1  # the recorder's last durable tick
 
     @property
     def overflowed(self) -> int:
-        return int(getattr(self._sub, "overflowed", 0))
+        sub = self._sub
+        over = getattr(sub, "overflowed", 0) + sum(getattr(sub, "refused", {}).values())
+        return int(over) + self._refused
 
     def pump(self) -> None:
         batch = self._sub.drain()
         if not batch:
             return
         for s in batch:
+            size = sample_bytes(s)
+            if self._held_bytes + size > BUDGET:
+                self._refused += 1
+                continue
             self._held.append(s)
+            self._held_bytes += size
             if s.key == self.events_key:
                 self._watermark(s)
 
@@ -71,7 +84,7 @@ class ReplayBuffer:
         here = self._dropped + len(self._held)
         oldest = self._marks.popleft()  # what came before the last-but-one mark goes
         for _ in range(oldest - self._dropped):
-            self._held.popleft()
+            self._held_bytes -= sample_bytes(self._held.popleft())
         self._dropped = max(self._dropped, oldest)
         self._marks.append(here)
 

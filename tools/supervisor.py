@@ -69,7 +69,7 @@ from pathlib import Path
 from typing import Any
 
 from platoon.common import keys, wire
-from platoon.common.bus import Sample
+from platoon.common.bus import SUBSCRIPTION_BUDGET, Sample
 from platoon.common.command_line import faults_for
 from platoon.common.credentials import load_credentials, make_run_credentials, role_file
 from platoon.common.link_guard import NOT_OWNER
@@ -884,10 +884,11 @@ class Supervisor:
     def _open_bus(self) -> None:
         cred = None if self.keys is None else load_credentials(self.keys / role_file("supervisor"))
         self.bus = ZenohBus(self.endpoint, open_timeout=20.0, credentials=cred)
-        self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id))
-        self._events_sub = self.bus.subscribe(keys.events(self.run_id))
-        self._verdict_sub = self.bus.subscribe(recorder_verdict_key(self.run_id))
-        self._ended_sub = self.bus.subscribe(world_ended_key(self.run_id))
+        budget = SUBSCRIPTION_BUDGET  # the events key is every role's: a flood is refused
+        self._tick_sub = self.bus.subscribe(world_tick_key(self.run_id), budget=budget)
+        self._events_sub = self.bus.subscribe(keys.events(self.run_id), budget=budget)
+        self._verdict_sub = self.bus.subscribe(recorder_verdict_key(self.run_id), budget=budget)
+        self._ended_sub = self.bus.subscribe(world_ended_key(self.run_id), budget=budget)
         self._events_pub = self.bus.publisher(keys.events(self.run_id))
         self._end_pub = self.bus.publisher(world_end_key(self.run_id))
         if self.config.durable and self.config.record:
