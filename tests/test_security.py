@@ -43,6 +43,7 @@ from platoon.common.router import free_port, start_router
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.scenario import load_scenario
 from platoon.tools.processes import STOP_BOUND_S
+from platoon.tools.recorder import PREPARED_LOG
 from waiting import wait_until
 
 pytestmark = pytest.mark.integration
@@ -629,6 +630,8 @@ def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulati
         proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
             wait_until(lambda: tick() >= 50, 180, "world tick 50")
+            log = out / "logs" / "recorder.log"  # its imports before the baseline, not in it
+            wait_until(lambda: PREPARED_LOG in log.read_text(), 60, "the recorder prepared")
             pids = role_pids(proc.pid)
             assert set(pids) == {"recorder", "monitor"}, pids
             base = {role: rss(pid) for role, pid in pids.items()}

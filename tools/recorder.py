@@ -3,7 +3,9 @@ that ``platoon sim`` writes (docs/DISTRIBUTED.md).
 
     python -m platoon.tools.recorder --scenario paper --run RUN --connect ENDPOINT --out DIR
 
-It subscribes to ``platoon/<run>/**`` (common/keys.py) and prints ``READY`` once subscribed. It
+It subscribes to ``platoon/<run>/**`` (common/keys.py), within common.bus.SUBSCRIPTION_BUDGET
+bytes (beyond it a sample is refused, counted per key in metrics.json's
+``distributed.over_budget`` and logged), and prints ``READY`` once subscribed. It
 reads the bus in windows: woken by a sample, it takes what has queued, decodes it with common.wire,
 and sleeps ``BATCH_S`` before it takes the next, so it wakes a few times per tick instead of once
 per sample (75 samples per tick at 25 UAVs; per sample, the wake-up cost more than the decoding).
@@ -107,6 +109,7 @@ BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while 
 SEGMENT_S = 2.0  # [s of simulated time] the ticks of one durable segment (module docstring)
 REPLAY_WAIT_S = 60.0  # [s] a resumed recorder waits this long for the supervisor's replay
 RECORDED_EVENT = "recorded"  # the recorder's EventMsg: ticks < tick+1 are durable
+PREPARED_LOG = "prepared the run folder's write"  # logged once prepare_write is done
 LIMIT_VERDICT = "limit"  # the recorder's verdict kinds (recorder/verdict): |h| or |e| beyond
 VNF_SPEED_VERDICT = "vnf-speed"  # the limit, a VNF speed at or below zero
 
@@ -883,10 +886,12 @@ class Recorder:
         typing registry: about 1 s of CPU, 2.5 s and more under load). At a stop, under a flood
         of junk that took the CPU, the write did this first and needed most of the stop's grace
         for it; prepared, the write is the recording's own work (about 0.1 s for a short run)."""
+        t0 = time.monotonic()
         import platoon.tools.runfolder  # noqa: F401, PLC0415
         from platoon.model.tick import initial_state  # noqa: PLC0415
 
         self._reference = initial_state(self.config.scenario)
+        log.info("%s in %.1f s", PREPARED_LOG, time.monotonic() - t0)
 
     def prepare_write_ahead(self) -> None:
         """prepare_write on a daemon thread (write waits for it if it has not finished)."""
