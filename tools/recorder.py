@@ -3,7 +3,9 @@ that ``platoon sim`` writes (docs/DISTRIBUTED.md).
 
     python -m platoon.tools.recorder --scenario paper --run RUN --connect ENDPOINT --out DIR
 
-It subscribes to ``platoon/<run>/**`` (common/keys.py) and prints ``READY`` once subscribed. It
+It subscribes to ``platoon/<run>/**`` (common/keys.py), within common.bus.SUBSCRIPTION_BUDGET
+bytes (beyond it a sample is refused, counted per key in metrics.json's
+``distributed.over_budget`` and logged), and prints ``READY`` once subscribed. It
 reads the bus in windows: woken by a sample, it takes what has queued, decodes it with common.wire,
 and sleeps ``BATCH_S`` before it takes the next, so it wakes a few times per tick instead of once
 per sample (75 samples per tick at 25 UAVs; per sample, the wake-up cost more than the decoding).
@@ -18,8 +20,10 @@ tick, as tools.simulation._record_tick does in process:
     v_B = R_B^T p_B_dot, v_air = R_B^T (p_B_dot - v_w) (v_side = its e2 component) -> alpha, beta,
     airspeed
 
-When the world's EventMsg ``end`` arrives (and the last tick's messages are in, or
-``end_grace_s`` has passed) it writes the run folder (tools/runfolder.py) and exits 0. Its
+When the world's EventMsg ``end`` arrives on ``world/ended`` (common.roles.world_ended_key, a
+key only the world may put; an ``end`` on the events key, which every role may put, is refused
+and counted) and the last tick's messages are in, or ``end_grace_s`` has passed, it writes the
+run folder (tools/runfolder.py) and exits 0. Its
 metrics.json gains a ``distributed`` section: the real-time factor (simulated time over the wall
 time from the first tick-0 state to the last command), the tick latency (from a tick's first
 UavStateMsg to its last UavCmdMsg, by their stamps: as the router received them) p50/p99,
@@ -40,15 +44,17 @@ puts an EventMsg ``recorded`` (its watermark) on the events key. A recorder kill
 loses at most what came after its last segment, and the supervisor restarts it with
 ``--resume``: it loads its segments, subscribes, and takes the supervisor's replay of
 everything since (tools/replay.py), so the final folder has every tick, and the world's end
-even if it came while no recorder was up (Recorder.take). A recorder that stops
-without the world's end (the world or the router died, a signal) writes the folder from what it
-has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and in the
-folder's marker status.json (tools/runfolder.py); the segments are removed once the folder is
-written.
+even if it came while no recorder was up (Recorder.take); one that subscribed after the world's
+end went out takes the supervisor's copy of it, ``<out>/segments/end-<pid>.bin``. A recorder
+that stops without the world's end (the world or the router died, a signal) writes the folder
+from what it has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and
+in the folder's marker status.json (tools/runfolder.py); the segments are removed once the
+folder is written.
 
 Judged at the tick: as each tick's VNFs and UAV states are in, the recorder computes its |h|
-(5) and |e| (LimitWatch); the first tick beyond tools/metrics.DIVERGENCE_LIMIT_M it puts as an
-EventMsg ``limit`` (detail JSON: tick, uav, quantity, value) on ``recorder/verdict``
+(5), |e| and VNF speeds s (LimitWatch); the first tick beyond tools/metrics.DIVERGENCE_LIMIT_M
+it puts as an EventMsg ``limit``, the first with a VNF speed s <= 0 as one ``vnf-speed`` (detail
+JSON: tick, uav, quantity, value) on ``recorder/verdict``
 (common/roles.recorder_verdict_key, only the recorder may put it), and the supervisor ends the
 run there; the folder's judgement (tools/metrics.judge) names it as ``platoon sim`` does.
 
@@ -71,18 +77,17 @@ import shutil
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from platoon.common import keys, wire
-from platoon.common.bus import REJOIN_HISTORY, Bus, Sample
+from platoon.common.bus import OVER_BUDGET, SUBSCRIPTION_BUDGET, Bus, LastPayloads, Sample
 from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
-from platoon.common.link_guard import IMPLAUSIBLE, WORLD_TICK_MAX_AHEAD, WRONG_SENDER
-from platoon.common.roles import recorder_verdict_key
+from platoon.common.link_guard import IMPLAUSIBLE, NOT_OWNER, WRONG_SENDER
+from platoon.common.roles import recorder_verdict_key, world_ended_key
 from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
@@ -105,6 +110,9 @@ BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while 
 SEGMENT_S = 2.0  # [s of simulated time] the ticks of one durable segment (module docstring)
 REPLAY_WAIT_S = 60.0  # [s] a resumed recorder waits this long for the supervisor's replay
 RECORDED_EVENT = "recorded"  # the recorder's EventMsg: ticks < tick+1 are durable
+PREPARED_LOG = "prepared the run folder's write"  # logged once prepare_write is done
+LIMIT_VERDICT = "limit"  # the recorder's verdict kinds (recorder/verdict): |h| or |e| beyond
+VNF_SPEED_VERDICT = "vnf-speed"  # the limit, a VNF speed at or below zero
 
 
 # ---------------------------------------------------------------------------------------------
@@ -323,12 +331,14 @@ class TickAssembler:
 
 
 class LimitWatch:
-    """|h| and |e| of every tick judged as the tick is recorded (tools/metrics.judge judges
-    the same after the run): h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j (5) and e_j = p_B - p_N from
-    the tick's VnfMsg and UavStateMsg. ``scan(a)`` moves over the ticks whose VNFs and UAV
-    states are all in (or, for one with a gap, once LATE_TICKS newer ticks have a UAV state:
-    its entries that came are judged) and returns the first (tick, UAV j, quantity, value)
-    beyond ``limit`` [m] (for h, j is the link j -> j+1), else None; a tick is judged once."""
+    """|h|, |e| and the VNF speeds of every tick judged as the tick is recorded
+    (tools/metrics.judge judges the same after the run): h_j,j+1 = p_Nj - p_Nj+1 - R_Nj+1 l_j
+    (5) and e_j = p_B - p_N from the tick's VnfMsg and UavStateMsg beyond ``limit`` [m], or a
+    VNF speed s at or below zero. ``scan(a)`` moves over the ticks whose VNFs and UAV states
+    are all in (or, for one with a gap, once LATE_TICKS newer ticks have a UAV state: its
+    entries that came are judged) and returns the first (tick, UAV j, quantity, value) with
+    quantity ``h`` (j: the link j -> j+1), ``e`` or ``s``, else None; a tick is judged once.
+    At one tick a limit comes before a speed, as in judge."""
 
     LATE_TICKS = 200  # a tick still missing entries this many ticks on is judged as it is
 
@@ -355,16 +365,22 @@ class LimitWatch:
             found = []
             if a.n > 1:
                 h = p[:, :-1] - p[:, 1:] - rotate(R[:, 1:], self.l)  # (5)
-                found.append(("h", np.linalg.norm(h, axis=-1)))
-            found.append(("e", np.linalg.norm(uav["p"][k0:k1] - p, axis=-1)))
+                norm = np.linalg.norm(h, axis=-1)
+                found.append(("h", norm, norm > self.limit))  # a missing entry (NaN): not judged
+            norm = np.linalg.norm(uav["p"][k0:k1] - p, axis=-1)
+            found.append(("e", norm, norm > self.limit))
+            s = x["s"][k0:k1]
+            found.append(("s", s, a.have[keys.VNF][k0:k1] & ~(s > 0.0)))  # s <= 0 of a VNF in
             first = None
-            for quantity, norm in found:
-                over = norm > self.limit  # a missing entry (NaN) is not judged
-                rows = np.flatnonzero(over.any(axis=1))
+            for quantity, value, bad in found:
+                rows = np.flatnonzero(bad.any(axis=1))
                 if rows.size:
                     r = int(rows[0])
-                    i = int(np.argmax(np.where(over[r], norm[r], -np.inf)))
-                    hit = (k0 + r, i + 1, quantity, float(norm[r, i]))
+                    if quantity == "s":  # the first such VNF (judge names it)
+                        i = int(np.argmax(bad[r]))
+                    else:  # the largest beyond the limit
+                        i = int(np.argmax(np.where(bad[r], value[r], -np.inf)))
+                    hit = (k0 + r, i + 1, quantity, float(value[r, i]))
                     first = hit if first is None or hit[0] < first[0] else first
         return first
 
@@ -399,6 +415,11 @@ class Segments:
 
     def replay_path(self, pid: int) -> Path:
         return self.folder / f"replay-{pid}.bin"
+
+    def end_path(self, pid: int) -> Path:
+        """The supervisor's copy of the world's end for a restarted recorder (a replay file of
+        that one sample, tools/replay.py)."""
+        return self.folder / f"end-{pid}.bin"
 
     def _ready(self, a: TickAssembler, k1: int, final: bool) -> bool:
         if final:
@@ -549,11 +570,9 @@ class Recorder:
         self.end_seen: float | None = None  # when it arrived here [s, time.monotonic()]
         self.end_detail = ""
         self.cache: LastValues | None = None
-        # The end is the world's: its last TickMsg, on a key only the world may put (the
-        # router's access control, common/access.py), comes first; an end event before it
-        # (anyone may put events) is refused.
-        self._tick_key = f"{keys.run_prefix(config.run)}/world/tick"
-        self.world_tick = -1  # the newest tick the world announced
+        # The end is the world's, on a key only the world may put (the router's access
+        # control, common/access.py); an ``end`` on the events key (anyone's) is refused.
+        self._ended_key = world_ended_key(config.run)
         self.segments = Segments(Path(config.out), sc.n_ticks + 1, sc.dt, config.segment_s)
         self.durable = config.segment_s > 0  # --segment-s 0: the folder at the end only
         self.max_stamp = -math.inf  # the newest stamp taken (events up to it are counted)
@@ -567,6 +586,9 @@ class Recorder:
         self.limits = LimitWatch(sc.offsets, DIVERGENCE_LIMIT_M)  # judged at the tick
         self.beyond: tuple[int, int, str, float] | None = None  # the first tick beyond it
         self._verdict_pub = None
+        self._sub: Any = None  # the subscription to the run's keys (run)
+        self._reference: Any = None  # model.tick.initial_state of the scenario (prepare_write)
+        self._preparing: threading.Thread | None = None
 
     # --- filing
     def _kind(self, key: str) -> tuple[str, int | None] | None:
@@ -591,8 +613,9 @@ class Recorder:
             self.cache.store(samples)
         for s in samples:
             t = stamp if s.timestamp is None else s.timestamp
-            if s.key == self._tick_key:
-                self._world_tick(s.payload)
+            if s.key == self._ended_key:
+                self._world_end(s.payload, t)
+                continue
             kind = self._kind(s.key)
             if kind is not None and kind[0] == keys.EVENTS:
                 seen = (s.key, s.timestamp, s.payload)
@@ -615,49 +638,38 @@ class Recorder:
         c = self.counters
         if ev.kind == RECORDED_EVENT and ev.source == "recorder":
             return  # our own watermark (tools/replay.py trims by it)
+        if ev.kind == END_EVENT:
+            self.counters.refuse(NOT_OWNER, f"{key}: end at tick {ev.tick} from {ev.source!r}: "
+                                 f"the world's end comes on {self._ended_key} only")  # fmt: skip
+            return
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
         if ev.kind in DEADLINE_MISS_EVENTS:
             c.deadline_misses += 1  # the world publishes one per UAV and tick
-        if ev.kind == END_EVENT and self.end_at is None and not self._end_owned(ev):
-            self.counters.refuse("not-owner", f"{key}: end at tick {ev.tick} from {ev.source!r}, "
-                                 f"the world announced tick {self.world_tick}")  # fmt: skip
-        elif ev.kind == END_EVENT and self.end_at is None:
-            self.end_at = stamp
-            self.end_seen = time.monotonic()
-            self.end_detail = ev.detail
-            log.info("end event at tick %d: %s", ev.tick, ev.detail)
-        elif ev.kind != END_EVENT:
-            n = c.events[ev.kind]
-            if n <= LOG_FIRST or n % 1000 == 0:
-                log.info(
-                    "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
-                )
+        n = c.events[ev.kind]
+        if n <= LOG_FIRST or n % 1000 == 0:
+            log.info(
+                "event %s #%d from %s at tick %d: %s", ev.kind, n, ev.source, ev.tick, ev.detail
+            )
 
-    def _world_tick(self, payload: bytes) -> None:
+    def _world_end(self, payload: bytes, stamp: float) -> None:
+        """The world's end (common.roles.world_ended_key, a key only the world may put): the
+        first one taken, once; anything else on that key is refused and counted."""
+        key = self._ended_key
         try:
-            msg = wire.decode(payload, wire.TickMsg)
-        except wire.DecodeError:
-            return  # refused where it is filed
-        k = msg.tick
-        n_ticks = self.config.scenario.n_ticks
-        if self.config.resume and self.world_tick < 0 and 0 <= k <= n_ticks:
-            # a restarted recorder joins mid-run: the first tick it hears is where the world is
-            # (only the world may put this key: common/access.py); from it, the bound holds
-            self.world_tick = k
-        elif self.world_tick < k <= min(n_ticks, self.world_tick + WORLD_TICK_MAX_AHEAD):
-            self.world_tick = k
-
-    def _end_owned(self, ev: wire.EventMsg) -> bool:
-        """The end event is the world's: source world, the run's last tick, announced; or an
-        end the world was asked for (its summary names ``ended_by``: the operator's q, the
-        supervisor's end of a run that lost an agent) at a tick it announced."""
-        last = self.config.scenario.n_ticks
-        if ev.source != "world":
-            return False
-        if ev.tick == last and self.world_tick >= last:
-            return True
-        summary = _world_summary(ev.detail) or {}
-        return summary.get("ended_by") is not None and 0 <= ev.tick <= self.world_tick
+            ev = wire.decode(payload, wire.EventMsg)
+        except wire.DecodeError as exc:
+            self.counters.refuse(exc.reason, f"{key}: {exc}")
+            return
+        if ev.kind != END_EVENT or ev.source != "world":
+            self.counters.refuse(NOT_OWNER, f"{key}: {ev.kind} from {ev.source!r}")
+            return
+        if self.end_at is not None:
+            return  # the same end again (the supervisor's copy for a restarted recorder)
+        self.counters.events[END_EVENT] = self.counters.events.get(END_EVENT, 0) + 1
+        self.end_at = stamp
+        self.end_seen = time.monotonic()
+        self.end_detail = ev.detail
+        log.info("end event at tick %d: %s", ev.tick, ev.detail)
 
     def decode_some(self, limit: int | None = None) -> None:
         """Decode and file up to ``limit`` backlog samples (None: all)."""
@@ -715,7 +727,8 @@ class Recorder:
     def run(self, bus: Bus, stop: threading.Event, *, on_ready=None) -> bool:
         """Subscribe and collect until the end event (True) or ``stop`` / timeout (False)."""
         cfg = self.config
-        sub = bus.subscribe(keys.everything(cfg.run))
+        sub = bus.subscribe(keys.everything(cfg.run), budget=SUBSCRIPTION_BUDGET)
+        self._sub = sub  # its refusals beyond the budget go into metrics.json (write)
         with contextlib.suppress(Exception):  # informative only (the replay's trim)
             self._watermark_pub = bus.publisher(keys.events(cfg.run))
         self._verdict_pub = bus.publisher(recorder_verdict_key(cfg.run))
@@ -743,6 +756,8 @@ class Recorder:
                 self._judge_ticks()
             if self.replay_pending:
                 self._take_replay(t0)
+            elif cfg.resume and self.end_seen is None:
+                self._take_end_copy()
             if self.end_seen is not None and not self.replay_pending:
                 if self.assembler.complete(min(self.assembler.last_state_tick, last_tick)):
                     return True
@@ -765,8 +780,10 @@ class Recorder:
         return False
 
     def _judge_ticks(self) -> None:
-        """|h| and |e| of the ticks recorded since the last call (LimitWatch); the first tick
-        beyond the limit is put on recorder/verdict, once: the supervisor ends the run there."""
+        """|h|, |e| and the VNF speeds of the ticks recorded since the last call (LimitWatch);
+        the first tick beyond the limit (EventMsg kind ``limit``) or with a VNF speed at or
+        below zero (kind ``vnf-speed``) is put on recorder/verdict, once: the supervisor ends
+        the run there."""
         if self.beyond is not None:
             return
         hit = self.limits.scan(self.assembler)
@@ -775,10 +792,16 @@ class Recorder:
         self.beyond = hit
         k, j, quantity, value = hit
         detail = {"tick": k, "uav": j, "quantity": quantity, "value": value}
-        log.error("tick %d: |%s| = %.3g m > %g m (%s %d): beyond the limit", k, quantity, value,
-                  DIVERGENCE_LIMIT_M, "link" if quantity == "h" else "UAV", j)  # fmt: skip
+        if quantity == "s":
+            kind = VNF_SPEED_VERDICT
+            log.error("tick %d: VNF %d speed s = %.3g m/s <= 0", k, j, value)
+        else:
+            kind = LIMIT_VERDICT
+            log.error("tick %d: |%s| = %.3g m > %g m (%s %d): beyond the limit", k, quantity,
+                      value, DIVERGENCE_LIMIT_M, "link" if quantity == "h" else "UAV",
+                      j)  # fmt: skip
         ev = wire.EventMsg(tick=k, t=k * self.config.scenario.dt, source="recorder",
-                           kind="limit", detail=json.dumps(detail))  # fmt: skip
+                           kind=kind, detail=json.dumps(detail))  # fmt: skip
         if self._verdict_pub is not None:
             try:
                 self._verdict_pub.put(wire.encode(ev))
@@ -841,6 +864,24 @@ class Recorder:
             "replay: %d samples, %d entries recovered", len(samples), self.recovery["replayed"]
         )
 
+    def _take_end_copy(self) -> None:
+        """A restarted recorder can subscribe after the world's end went out: the supervisor
+        then writes the world's end sample, as it came on the world's key, beside the replay
+        (Segments.end_path), and this takes it as if it had come live."""
+        from platoon.tools.replay import read_replay  # noqa: PLC0415
+
+        path = self.segments.end_path(os.getpid())
+        if not path.exists():
+            return
+        try:
+            samples = read_replay(path)
+        except (OSError, ValueError) as exc:
+            log.warning("the world's end from the supervisor: %s", exc)
+            return
+        for s in samples:
+            if s.key == self._ended_key:
+                self._world_end(s.payload, time.time() if s.timestamp is None else s.timestamp)
+
     def outcome(self, ended: bool) -> str:
         """ "finished" (the end event and every tick), else "aborted at tick k" (k: the last
         tick recorded)."""
@@ -851,10 +892,33 @@ class Recorder:
         return f"aborted at tick {m - 1}"
 
     # --- the output
+    def prepare_write(self) -> None:
+        """What the run folder's write needs besides the recording, done before it is needed:
+        the run folder's modules (matplotlib, pyarrow) and the scenario's initial state
+        (model.tick.initial_state: scipy, and the compiled trim's first call, which loads numba's
+        typing registry: about 1 s of CPU, 2.5 s and more under load). At a stop, under a flood
+        of junk that took the CPU, the write did this first and needed most of the stop's grace
+        for it; prepared, the write is the recording's own work (about 0.1 s for a short run)."""
+        t0 = time.monotonic()
+        import platoon.tools.runfolder  # noqa: F401, PLC0415
+        from platoon.model.tick import initial_state  # noqa: PLC0415
+
+        self._reference = initial_state(self.config.scenario)
+        log.info("%s in %.1f s", PREPARED_LOG, time.monotonic() - t0)
+
+    def prepare_write_ahead(self) -> None:
+        """prepare_write on a daemon thread (write waits for it if it has not finished)."""
+        self._preparing = threading.Thread(target=self.prepare_write, name="prepare", daemon=True)
+        self._preparing.start()
+
     def write(self, *, complete: bool = True) -> dict:
         """Write the run folder; returns its metrics."""
         # the run folder's plots and the run model bring matplotlib and scipy, seconds of
-        # imports: loaded only here, after the run, so that the recorder is READY at once
+        # imports: loaded after READY (prepare_write_ahead), so that the recorder is READY at once
+        if self._preparing is not None:
+            self._preparing.join()
+        if self._reference is None:
+            self.prepare_write()
         from platoon.tools.runfolder import write_run_folder  # noqa: PLC0415
 
         self.decode_some(None)
@@ -876,12 +940,15 @@ class Recorder:
         result = DistributedResult(
             stats=stats,
             recording=rec,
-            initial=_initial_state(sc, arrays),
+            initial=_initial_state(self._reference, arrays),
             wall_s=wall,
             envelope=envelope,
         )
         sim_s = float(stats.t[-1])
         c = self.counters
+        over = dict(getattr(self._sub, "refused", None) or {})  # beyond the byte budget
+        if over:
+            c.refused[OVER_BUDGET] = c.refused.get(OVER_BUDGET, 0) + sum(over.values())
         outcome = self.outcome(complete)
         distributed = {
             "run": cfg.run,
@@ -895,6 +962,11 @@ class Recorder:
             "deadline_misses": c.deadline_misses,
             "events": dict(sorted(c.events.items())),
             "refused": dict(sorted(c.refused.items())),
+            "over_budget": {
+                "budget_bytes": SUBSCRIPTION_BUDGET,
+                "by_key": dict(sorted(over.items())),
+                "peak_bytes": getattr(self._sub, "peak_bytes", None),
+            },  # fmt: skip
             "filled": a.filled(),
             "leader_cmds": c.leader_cmds,
             "other_samples": c.other,
@@ -949,12 +1021,10 @@ class DistributedResult:
     envelope: Any = None  # model.envelope.EnvelopeTally
 
 
-def _initial_state(sc: Scenario, arrays: dict[str, dict[str, np.ndarray]]):
-    """The tick-0 state as recorded, in tools.simulation's SimState (s_ref and the wind filters
+def _initial_state(ref, arrays: dict[str, dict[str, np.ndarray]]):
+    """The tick-0 state as recorded, in tools.simulation's SimState: ``ref`` (the scenario's
+    model.tick.initial_state) with the recorded VNFs and airframes (s_ref and the wind filters
     at tick 0 are the scenario's, which the roles start from too)."""
-    from platoon.model.tick import initial_state  # noqa: PLC0415 (scipy: as write_run_folder)
-
-    ref = initial_state(sc)
     x, uav = arrays[keys.VNF], arrays[keys.UAV_STATE]
     vnf = VnfState(**{f: np.array(x[f][0]) for f in VnfState.__slots__})
     af = AirframeState(**{f: np.array(uav[f][0]) for f in AirframeState.__slots__})
@@ -981,7 +1051,7 @@ def main(
     if serve_cache:
         rec.cache = LastValues(bus, config.run)
 
-    ended = rec.run(bus, stop, on_ready=functools.partial(_announce_ready, config.ready_file))
+    ended = rec.run(bus, stop, on_ready=functools.partial(_announce_ready, config.ready_file, rec))
     if rec.assembler.n_ticks_received() == 0:
         log.error("nothing recorded (no UAV state arrived)")
         return 1
@@ -997,19 +1067,16 @@ def ignore_stop_signals_if_main() -> None:
         ignore_stop_signals()
 
 
-def _announce_ready(ready_file: Path | None) -> None:
-    """READY on stdout (what the supervisor waits for), and the ready file touched."""
+def _announce_ready(ready_file: Path | None, rec: Recorder | None = None) -> None:
+    """READY on stdout (what the supervisor waits for), and the ready file touched; then the
+    writer's preparation (Recorder.prepare_write) on a thread of its own, while the roles
+    start, so that a Ctrl-C's partial folder is written within the supervisor's stop bound."""
     if ready_file is not None:
         Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
         Path(ready_file).touch()
     print("READY", flush=True)
-    # the run folder's heavy imports (Recorder.write) load now, while the roles start, so that
-    # a Ctrl-C's partial folder is written within the supervisor's stop bound
-    threading.Thread(target=_preload_writer, name="preload", daemon=True).start()
-
-
-def _preload_writer() -> None:
-    import platoon.tools.runfolder  # noqa: F401, PLC0415
+    if rec is not None:
+        rec.prepare_write_ahead()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1052,29 +1119,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 class LastValues:
     """The run's last-value cache, fed by the recorder's own subscription (no second copy of the
-    traffic): the latest common.bus.REJOIN_HISTORY payloads of every key under
+    traffic): the latest common.bus.REJOIN_HISTORY payloads (at most common.bus.CACHE_KEY_BYTES,
+    common.bus.LastPayloads) of every key under
     ``platoon/<run>/**``, answered to a ``Bus.get``, oldest first, through a queryable on
     the same key expression (common.bus.Bus.queryable)."""
 
     def __init__(self, bus: Bus, run: str) -> None:
-        self._latest: dict[str, deque[bytes]] = {}
+        self._latest = LastPayloads()  # at most CACHE_KEY_BYTES of each key
         self._lock = threading.Lock()
         self._queryable = bus.queryable(keys.everything(run), self._answer)
 
     def store(self, samples: list[Sample]) -> None:
         with self._lock:
-            latest = self._latest
+            add = self._latest.add
             for s in samples:
-                held = latest.get(s.key)
-                if held is None:
-                    held = latest[s.key] = deque(maxlen=REJOIN_HISTORY)
-                held.append(s.payload)
+                add(s.key, s.payload)
 
     def _answer(self, query_key_expr: str) -> list[tuple[str, bytes]]:
         with self._lock:
             return [
                 (k, v)
-                for k, held in self._latest.items()
+                for k, held in self._latest.held.items()
                 if includes(query_key_expr, k)
                 for v in held
             ]
