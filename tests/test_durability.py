@@ -313,9 +313,12 @@ def test_a_kill_during_the_final_write_never_leaves_an_unmarked_broken_folder(tm
 
     try:
         assert lines.readline().strip() == "LOADED"
-        done = write(tmp_path / "probe", None)  # how long an unkilled write takes
-        write_s = float(done[0].split()[1])
-        assert _check_folder(tmp_path / "probe") == "complete"
+        probes = []  # how long an unkilled write takes: the median of 3 (one can be slowed)
+        for i in range(3):
+            done = write(tmp_path / f"probe{i}", None)
+            probes.append(float(done[0].split()[1]))
+            assert _check_folder(tmp_path / f"probe{i}") == "complete"
+        write_s = sorted(probes)[1]
         rng = random.Random(15)
         seen = []
         for i in range(20):
