@@ -269,8 +269,9 @@ def _check_folder(out: Path) -> str:
     if not status["complete"]:
         return "incomplete"
     assert folder_problems(out) == [], folder_problems(out)
-    for p in out.iterdir():
-        if p.is_file():
+    for p in out.iterdir():  # but the temporary file of a write the kill cut short (its name
+        # says so, and the marker does not vouch for it: tools/runfolder._listed)
+        if p.is_file() and not p.name.startswith(".tmp-"):
             assert p.stat().st_size > 0, f"{p}: 0 bytes in a complete folder"
     json.loads((out / "metrics.json").read_text())
     read_timeseries(out / "timeseries.parquet")
