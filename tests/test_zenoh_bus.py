@@ -322,7 +322,7 @@ def test_forgotten_close_does_not_hang_at_exit():
 
 NICENESS = textwrap.dedent(
     """
-    import json, os, sys
+    import json, os, sys, time
     from platoon.common.zenoh_bus import TX_NICE, ZenohBus, lower_tx_priority
     def nices():
         out = {}
@@ -331,6 +331,9 @@ NICENESS = textwrap.dedent(
             out.setdefault(name.split("-")[0], []).append(os.getpriority(os.PRIO_PROCESS, int(tid)))
         return {k: sorted(v) for k, v in out.items()}
     with ZenohBus(sys.argv[1]) as bus:
+        until = time.monotonic() + 10.0  # Zenoh starts its tx thread lazily, after the open
+        while "tx" not in nices() and time.monotonic() < until:
+            time.sleep(0.01)
         before = nices()
         changed = lower_tx_priority()
         print("NICES", json.dumps({"before": before, "after": nices(), "changed": changed,
