@@ -1,7 +1,9 @@
 """Many ticks of the whole platoon in one compiled loop: the in-process simulation's fast path.
 
-``run_chunk`` runs ticks k0 .. k0 + m - 1 of model/tick.py's ``step`` (the same order of
-operations, the same compiled functions) without returning to Python between ticks:
+``run_chain_chunk`` (the chain pattern without link delay) and ``run_stale_chunk`` (a
+stale-tolerant pattern: previous-tick, link delays, faulty VNF links) run ticks k0 .. k0 + m - 1
+of model/tick.py's ``step`` (the same order of operations, the same compiled functions) without
+returning to Python between ticks; a scenario compiles only the one it needs:
 
     1. the VNF layer in the scenario's information pattern (law.chain_layers, law.stale_layers
        on the messages the followers' links hold, from a ring of the last VNF messages);
@@ -9,10 +11,10 @@ operations, the same compiled functions) without returning to Python between tic
        ideal accelerometer of (19) (model/dynamics.py's ``accelerations``);
     3. the local layer (21)-(27) of every UAV (law.local_layers), its command applied unchanged;
     4. the outputs (h (5), e, the body and air-relative velocities, the thrust and the commands)
-       written into preallocated arrays, from which tools/simulation.py computes the per-tick
-       statistics (the numpy code of the per-tick path, so that both give the same bits), and
-       whether the state is finite;
-    5. the explicit-Euler steps of the VNFs (law.step), the leader's reference speed, the
+       of every UAV into the tick's statistics row and the envelope tally (model/tick_stats.py,
+       the functions the per-tick path runs on its rows), whether the state is finite, and on
+       a recorded tick into the recorded rows;
+    5. the explicit-Euler steps of the VNFs (law.step_rows), the leader's reference speed, the
        airframes (model/dynamics.py's ``euler_rows``, (19)-(20)) and the wind filters.
 
 What it covers: links without fault rules on the leader's, state and command links; the VNF
@@ -24,48 +26,28 @@ turbulence (its seeded noise drawn in Python per chunk). Saturated commands (sce
 per-tick path (model/tick.step). tools/simulation.py decides.
 
 The state arrays are updated in place; the loop stops early, after the statistics of the tick,
-at the first tick whose state is not finite (``stop``), as the per-tick path does.
+at the first tick whose state is not finite (``stop``), as the per-tick path does. Copies
+between arrays are element loops (a whole-row assignment compiles numba's shape-error
+messages, seconds of a first run).
 """
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
 from platoon.model import law
 from platoon.model.dynamics import accelerations, euler_rows
+from platoon.model.tick_stats import STATS, add_follower, add_uav, finish_tick, start_tick
 from platoon.model.wind import wind_next, wind_rows
 
-N_STATS = 2
-"""Columns of the per-tick statistics the loop computes: a sum of the state that is finite iff
-every term is, and finite (1.0 or 0.0). The others (tools/simulation.py) come from its outputs."""
+N_STATS = 2 + len(STATS)
+"""Columns of the per-tick row the loop writes: a sum of the state that is finite iff every term
+is, finite (1.0 or 0.0), then model/tick_stats.py's STATS."""
 
-
-@law._jit
-def _sum(a: np.ndarray) -> float:
-    acc = 0.0
-    for x in a.ravel():
-        acc += x
-    return acc
-
-
-@law._jit
-def run_chunk(
-    k0: int,
-    m: int,
-    last_tick: int,
-    stop: bool,
-    state: tuple,
-    ring: tuple,
-    inputs: tuple,
-    consts: tuple,
-    outputs: tuple,
-    rec: tuple,
-    scratch: tuple,
-) -> int:
-    """Ticks k0 .. k0 + m - 1 (tick ``last_tick`` measured, not stepped). Returns the number of
-    ticks done (fewer than m if ``stop`` and a state turned non-finite).
-
+# The arguments of run_chain_chunk and run_stale_chunk:
+ARGUMENTS = """
+    k0, m    the chunk's ticks k0 .. k0 + m - 1; tick ``last_tick`` is measured, not stepped;
+             ``stop``: end the chunk after the first tick whose state is not finite
     state    (P, R, S, S_dot, W, U_LI, Theta, s_ref, Pb, Rb, Pb_dot, F_t, X): the VNFs (rows of
              model.states.VnfState), the leader's reference speed (1,), the airframes
              (AirframeState) and the wind filters (n, 5), at tick k0, updated in place
@@ -77,122 +59,222 @@ def run_chunk(
     consts   (offsets, G, L, PH, WM, turbulent, lag, staleness, predictor, stale_jerk, dt):
              l_j, the law's records (model/law.py), the airframe and true aerodynamics
              (model/dynamics.py's Physics), the wind's matrices (A, B, C, Ad, Bd, v_const), ...
-    outputs  (stats (m, N_STATS), h (m, n - 1, 3), e (m, n, 3), v_air (m, n, 3), f_t (m, n),
-             omega_B (m, n, 3)) per tick
+    outputs  (stats (m, N_STATS), env, from_tick, bounds): the per-tick rows, the envelope tally
+             (model/tick_stats.py) updated in place, its first tick of ``after``, its limits
     rec      (every, r0, tick, vnf_p, vnf_R, vnf_s, vnf_s_dot, vnf_w, vnf_u_LI, vnf_theta, uav_p,
              uav_R, uav_p_dot, uav_f_t, f_t_dot, omega_B, h, e, v_air, v_body): the recorded
              rows (every ``every``-th tick; row k // every - r0); every = 0: none
-    scratch  (V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, V_body)
-    """
+    scratch  (V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, acc)
+Returns the number of ticks done (fewer than m if ``stop`` and a state turned non-finite)."""
+
+
+@law._jit
+def _copy_rows(dst, r, src):
+    """dst[r] = src for (n, c) rows, element by element."""
+    for i in range(src.shape[0]):
+        for c in range(src.shape[1]):
+            dst[r, i, c] = src[i, c]
+
+
+@law._jit
+def _copy_frames(dst, r, src):
+    """dst[r] = src for (n, 3, 3) attitudes."""
+    for i in range(src.shape[0]):
+        for a in range(3):
+            for b in range(3):
+                dst[r, i, a, b] = src[i, a, b]
+
+
+@law._jit
+def _copy_values(dst, r, src):
+    """dst[r] = src for (n,) values."""
+    for i in range(src.shape[0]):
+        dst[r, i] = src[i]
+
+
+@law._jit
+def _body(Rb, i, x0, x1, x2):
+    """R_B^T x of airframe i, a tuple."""
+    return (
+        x0 * Rb[i, 0, 0] + x1 * Rb[i, 1, 0] + x2 * Rb[i, 2, 0],
+        x0 * Rb[i, 0, 1] + x1 * Rb[i, 1, 1] + x2 * Rb[i, 2, 1],
+        x0 * Rb[i, 0, 2] + x1 * Rb[i, 1, 2] + x2 * Rb[i, 2, 2],
+    )
+
+
+@law._jit
+def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scratch):
+    """Steps 2-4 of tick k (the j-th of the chunk) with the VNF layer's rows ``layer``. Returns
+    the commands u_B (n, 4) and whether the state is finite."""
     P, R, S, S_dot, W, U_LI, Theta, s_ref, Pb, Rb, Pb_dot, F_t, X = state
-    RP, RR, RS, RS_dot, RW, RU, RT, RL = ring
-    U, U_dot, noise, held = inputs
-    offsets, G, L, PH, WM, turbulent, lag, staleness, predictor, stale_jerk, dt = consts
+    noise = inputs[2]
+    offsets, L, PH, WM, turbulent = consts[0], consts[2], consts[3], consts[4], consts[5]
     WA, WB, WC, WAd, WBd, v_const = WM
-    stats, out_h, out_e, out_v_air, out_f_t, out_omega = outputs
+    stats, env, from_tick, B = outputs
     every, r0 = rec[0], rec[1]
-    V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, V_body = scratch
+    V_w, V_w_dot, Acc, acc = scratch[0], scratch[1], scratch[2], scratch[12]
     n = len(S)
+    # 2. the wind and the measurement: p_B_ddot of (19) at the tick's state
+    if turbulent:
+        wind_rows(X, noise[j], WA, WB, WC, v_const, V_w, V_w_dot)
+    else:
+        for i in range(n):
+            for c in range(3):
+                V_w[i, c] = v_const[c]
+                V_w_dot[i, c] = 0.0
+    accelerations(Rb, Pb_dot, F_t, V_w, PH, Acc)  # (19)
+    # 3. the local layer (21)-(27)
+    u_B = law.local_layers(P, R, W, layer, Pb, Rb, Pb_dot, Acc, V_w, V_w_dot, L)
+    # 4. outputs, statistics, the envelope and the recorded rows
+    recorded = every > 0 and k % every == 0
+    r = k // every - r0 if recorded else 0
+    start_tick(acc)
+    for i in range(n - 1):
+        h = law._formation_error(P[i], P[i + 1], R[i + 1], offsets[i])  # (5)
+        add_follower(acc, h[0], h[1], h[2])
+        if recorded:
+            for c in range(3):
+                rec[16][r, i, c] = h[c]
+    total = 0.0
+    for i in range(n):
+        e = (Pb[i, 0] - P[i, 0], Pb[i, 1] - P[i, 1], Pb[i, 2] - P[i, 2])
+        v_body = _body(Rb, i, Pb_dot[i, 0], Pb_dot[i, 1], Pb_dot[i, 2])  # R_B^T p_B_dot
+        v_air = _body(Rb, i, Pb_dot[i, 0] - V_w[i, 0], Pb_dot[i, 1] - V_w[i, 1],
+                      Pb_dot[i, 2] - V_w[i, 2])  # fmt: skip
+        for c in range(3):
+            total += P[i, c] + Pb[i, c] + Pb_dot[i, c] + u_B[i, c + 1]
+            for d in range(3):
+                total += R[i, c, d] + Rb[i, c, d]
+        total += u_B[i, 0]
+        add_uav(acc, env, k, i, e[0], e[1], e[2], v_air[0], v_air[1], v_air[2], F_t[i],
+                u_B[i, 1], u_B[i, 2], u_B[i, 3], from_tick, B)  # fmt: skip
+        if recorded:
+            for c in range(3):
+                rec[17][r, i, c] = e[c]
+                rec[18][r, i, c] = v_air[c]
+                rec[19][r, i, c] = v_body[c]
+                rec[15][r, i, c] = u_B[i, c + 1]
+            rec[14][r, i] = u_B[i, 0]
+    row = stats[j]
+    finish_tick(acc, n, row[2:])
+    row[0] = total
+    finite = math.isfinite(total)
+    row[1] = 1.0 if finite else 0.0
+    if recorded:
+        rec[2][r] = k
+        _copy_rows(rec[3], r, P)
+        _copy_frames(rec[4], r, R)
+        _copy_values(rec[5], r, S)
+        _copy_values(rec[6], r, S_dot)
+        _copy_rows(rec[7], r, W)
+        _copy_values(rec[8], r, U_LI)
+        _copy_values(rec[9], r, Theta)
+        _copy_rows(rec[10], r, Pb)
+        _copy_frames(rec[11], r, Rb)
+        _copy_rows(rec[12], r, Pb_dot)
+        _copy_values(rec[13], r, F_t)
+    return u_B, finite
+
+
+@law._jit
+def _euler(j, layer, u_B, state, inputs, consts, scratch):
+    """Step 5: the Euler steps of the VNFs, the leader's reference speed, the airframes (19)-(20)
+    and the wind filters."""
+    P, R, S, S_dot, W, U_LI, Theta, s_ref, Pb, Rb, Pb_dot, F_t, X = state
+    WM, turbulent, dt = consts[4], consts[5], consts[10]
+    law.step_rows(P, R, S, S_dot, W, U_LI, Theta, layer, dt)
+    s_ref[0] = s_ref[0] + dt * layer[0, 15]
+    euler_rows(Pb, Rb, Pb_dot, F_t, u_B[:, 0], u_B[:, 1:], scratch[2], dt)  # (19)-(20)
+    if turbulent:
+        wind_next(X, inputs[2][j], WM[3], WM[4])
+
+
+@law._jit
+def run_chain_chunk(k0, m, last_tick, stop, state, ring, inputs, consts, outputs, rec, scratch):
+    """The chunk in the chain pattern without link delay (no ring of messages)."""
+    P, R, S, S_dot, W, U_LI, Theta, s_ref = state[:8]
+    U, U_dot = inputs[0], inputs[1]
+    offsets, G = consts[0], consts[1]
+    for j in range(m):
+        k = k0 + j
+        layer = law.chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref[0], U[j], U_dot[j],
+                                 offsets, G)  # fmt: skip
+        u_B, finite = _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec,
+                                           scratch)  # fmt: skip
+        if stop and not finite:
+            return j + 1
+        if k < last_tick:  # the last tick is measured, not stepped
+            _euler(j, layer, u_B, state, inputs, consts, scratch)
+    return m
+
+
+@law._jit
+def _put_message(ring, k, state, layer):
+    """Tick k's VNF message (the state rows and the layer's rows) into its slot of the ring."""
+    RP, RR, RS, RS_dot, RW, RU, RT, RL = ring
+    P, R, S, S_dot, W, U_LI, Theta = state[:7]
+    slot = k % len(RP)
+    _copy_rows(RP, slot, P)
+    _copy_frames(RR, slot, R)
+    _copy_values(RS, slot, S)
+    _copy_values(RS_dot, slot, S_dot)
+    _copy_rows(RW, slot, W)
+    _copy_values(RU, slot, U_LI)
+    _copy_values(RT, slot, Theta)
+    _copy_rows(RL, slot, layer)
+
+
+@law._jit
+def _held_messages(j, k, ring, held, staleness, scratch):
+    """Row i of the predecessor messages the followers hold at tick k (the message of tick
+    held[j, i], sender i) into the scratch rows QP .. QS_ddot, their ages and safe flight."""
+    RP, RR, RS, RS_dot, RW, RU, RT, RL = ring
+    QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe = scratch[3:12]
     H = len(RP)
+    for i in range(len(QS)):
+        t = held[j, i]
+        slot = t % H
+        for c in range(3):
+            QP[i, c] = RP[slot, i, c]
+            QW[i, c] = RW[slot, i, c]
+            QW_dot[i, c] = RL[slot, i, c]
+            for d in range(3):
+                QR[i, c, d] = RR[slot, i, c, d]
+        QS[i] = RS[slot, i]
+        QS_dot[i] = RS_dot[slot, i]
+        QS_ddot[i] = RL[slot, i, 3]
+        ages[i] = k - t
+        safe[i] = ages[i] > staleness
+
+
+@law._jit
+def run_stale_chunk(k0, m, last_tick, stop, state, ring, inputs, consts, outputs, rec, scratch):
+    """The chunk in a stale-tolerant pattern (link delay > 0): every tick's message into the
+    ring, the followers reading what their links hold."""
+    P, R, S, S_dot, W, U_LI, Theta, s_ref = state[:8]
+    U, U_dot, held = inputs[0], inputs[1], inputs[3]
+    offsets, G, staleness = consts[0], consts[1], consts[7]
+    predictor, stale_jerk, dt = consts[8], consts[9], consts[10]
+    QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe = scratch[3:12]
+    n = len(S)
     for j in range(m):
         k = k0 + j
         # 1. the VNF layer (model/tick.py's vnf_layer)
-        if n == 1 or lag == 0 or k == 0:
+        if n == 1 or k == 0:
             layer = law.chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref[0], U[j], U_dot[j],
                                      offsets, G)  # fmt: skip
         else:
-            for i in range(n - 1):
-                t = held[j, i]
-                slot = t % H
-                QP[i] = RP[slot, i]
-                QR[i] = RR[slot, i]
-                QS[i] = RS[slot, i]
-                QS_dot[i] = RS_dot[slot, i]
-                QW[i] = RW[slot, i]
-                QW_dot[i] = RL[slot, i, 0:3]
-                QS_ddot[i] = RL[slot, i, 3]
-                ages[i] = k - t
-                safe[i] = ages[i] > staleness
+            _held_messages(j, k, ring, held, staleness, scratch)
             layer = law.stale_layers(
                 P, R, S, S_dot, W, U_LI, Theta, s_ref[0], U[j], U_dot[j],
                 QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, predictor, stale_jerk, dt,
                 offsets, G,
             )  # fmt: skip
-        if H > 0:  # this tick's message, for the followers of later ticks
-            slot = k % H
-            RP[slot] = P
-            RR[slot] = R
-            RS[slot] = S
-            RS_dot[slot] = S_dot
-            RW[slot] = W
-            RU[slot] = U_LI
-            RT[slot] = Theta
-            RL[slot] = layer
-        # 2. the wind and the measurement: p_B_ddot of (19) at the tick's state
-        if turbulent:
-            wind_rows(X, noise[j], WA, WB, WC, v_const, V_w, V_w_dot)
-        else:
-            for i in range(n):
-                V_w[i] = v_const
-                V_w_dot[i] = 0.0
-        accelerations(Rb, Pb_dot, F_t, V_w, PH, Acc)  # (19)
-        # 3. the local layer (21)-(27)
-        u_B = law.local_layers(P, R, W, layer, Pb, Rb, Pb_dot, Acc, V_w, V_w_dot, L)
-        # 4. outputs and statistics
-        h = law.formation_errors(P, R, offsets)  # (5)
-        out_h[j] = h
-        E = out_e[j]
-        v_air = out_v_air[j]
-        for i in range(n):
-            for c in range(3):
-                E[i, c] = Pb[i, c] - P[i, c]
-                V_body[i, c] = (
-                    Pb_dot[i, 0] * Rb[i, 0, c] + Pb_dot[i, 1] * Rb[i, 1, c]
-                    + Pb_dot[i, 2] * Rb[i, 2, c]
-                )  # fmt: skip
-                v_air[i, c] = (
-                    (Pb_dot[i, 0] - V_w[i, 0]) * Rb[i, 0, c]
-                    + (Pb_dot[i, 1] - V_w[i, 1]) * Rb[i, 1, c]
-                    + (Pb_dot[i, 2] - V_w[i, 2]) * Rb[i, 2, c]
-                )
-            out_f_t[j, i] = F_t[i]
-            out_omega[j, i] = u_B[i, 1:]
-        row = stats[j]
-        total = (
-            _sum(P) + _sum(R) + _sum(Pb) + _sum(Rb) + _sum(Pb_dot)
-            + _sum(u_B[:, 1:]) + _sum(u_B[:, 0])
-        )  # fmt: skip
-        row[0] = total
-        finite = math.isfinite(total)
-        row[1] = 1.0 if finite else 0.0
-        if every > 0 and k % every == 0:
-            r = k // every - r0
-            rec[2][r] = k
-            rec[3][r] = P
-            rec[4][r] = R
-            rec[5][r] = S
-            rec[6][r] = S_dot
-            rec[7][r] = W
-            rec[8][r] = U_LI
-            rec[9][r] = Theta
-            rec[10][r] = Pb
-            rec[11][r] = Rb
-            rec[12][r] = Pb_dot
-            rec[13][r] = F_t
-            rec[14][r] = u_B[:, 0]
-            rec[15][r] = u_B[:, 1:]
-            rec[16][r] = h
-            rec[17][r] = E
-            rec[18][r] = v_air
-            rec[19][r] = V_body
+        _put_message(ring, k, state, layer)  # for the followers of later ticks
+        u_B, finite = _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec,
+                                           scratch)  # fmt: skip
         if stop and not finite:
             return j + 1
-        if k >= last_tick:  # the last tick is measured, not stepped
-            continue
-        # 5. the Euler steps
-        law.step_rows(P, R, S, S_dot, W, U_LI, Theta, layer, dt)
-        s_ref[0] = s_ref[0] + dt * layer[0, 15]
-        euler_rows(Pb, Rb, Pb_dot, F_t, u_B[:, 0], u_B[:, 1:], Acc, dt)  # (19)-(20)
-        if turbulent:
-            wind_next(X, noise[j], WAd, WBd)
+        if k < last_tick:  # the last tick is measured, not stepped
+            _euler(j, layer, u_B, state, inputs, consts, scratch)
     return m

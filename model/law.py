@@ -524,13 +524,13 @@ def follower_layer(p, R, s, s_dot, w, u_LI, theta,
 
 
 @_jit
-def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
+def head_layer_into(out, p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
     """The forefront VNF N_1 (Sec. IV) from the operator input u_user = u and its rate:
         e1^T v_ref_dot = eta1 u1,  w_ref = (u_LI, -eta3 u3, -eta2 u2)
         w_dot  = w_ref_dot - k1 (w - w_ref)
         s_ddot = s_ref_ddot - (k1 + k2)(s_dot - s_ref_dot) - (k1 k2 + gamma2)(s - s_ref)
     its jerk in the chain form jerk(w_dot, 0) + R e1 s_ddot if ``chain_form``. Returns the output
-    array with s_ref_dot = eta1 u1 last."""
+    array with s_ref_dot = eta1 u1 last (``head_layer``; into ``out``)."""
     s_ref_dot = G.eta1 * u[0]
     s_ref_ddot = G.eta1 * u_dot[0]
     w_ref = np.empty(3)
@@ -548,19 +548,26 @@ def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
         p_dddot = jerk(R, s, s_dot, w, w_dot, 0.0) + R[:, 0] * s_ddot
     else:
         p_dddot = jerk(R, s, s_dot, w, w_dot, s_ddot)
-    out = _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
     out[15] = s_ref_dot
+
+
+@_jit
+def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
+    """``head_layer_into`` a new output array."""
+    out = np.empty(OUT_SIZE)
+    head_layer_into(out, p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G)
     return out
 
 
 @_jit
-def safe_layer(R, s, s_dot, w, u_LI, theta, G):
+def safe_layer_into(out, R, s, s_dot, w, u_LI, theta, G):
     """Safe flight of a VNF that has lost its predecessor (fault handling, not in the paper): a
     forefront VNF whose "operator" levels the flight path and holds the speed,
         w_ref = (u_LI, -K_LEVEL gamma, 0),  s_ref = s,  w_dot = w_ref_dot - k1 (w - w_ref),
         s_ddot = -(k1 + k2) s_dot
     with gamma = asin(-e3^T R e1) (climb > 0) and gamma_dot = -(R32 w3 - R33 w2) / cos(gamma);
-    the roll law (11)-(12) levels the wings. Jerk in the stale form. Returns the output array."""
+    the roll law (11)-(12) levels the wings. Jerk in the stale form. Into the output row ``out``."""
     sin_gamma = min(max(-R[2, 0], -1.0), 1.0)
     cos_gamma = math.sqrt(max(1.0 - sin_gamma * sin_gamma, 1e-12))
     gamma_dot = -(R[2, 1] * w[2] - R[2, 2] * w[1]) / cos_gamma
@@ -573,8 +580,16 @@ def safe_layer(R, s, s_dot, w, u_LI, theta, G):
     w_ref_dot[1] = -K_LEVEL * gamma_dot
     w_dot = w_ref_dot - G.k1 * (w - w_ref)
     s_ddot = -(G.k1 + G.k2) * s_dot  # s_ref = s: e_v = 0, e_v_dot = s_dot
-    return _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w,
-                 jerk(R, s, s_dot, w, w_dot, s_ddot))  # fmt: skip
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w,
+               jerk(R, s, s_dot, w, w_dot, s_ddot))  # fmt: skip
+
+
+@_jit
+def safe_layer(R, s, s_dot, w, u_LI, theta, G):
+    """``safe_layer_into`` a new output array."""
+    out = np.empty(OUT_SIZE)
+    safe_layer_into(out, R, s, s_dot, w, u_LI, theta, G)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -820,8 +835,8 @@ def chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot, offsets, G):
     then each follower from its predecessor's same-tick output (age 0). Returns (N, OUT_SIZE)."""
     n = len(S)
     out = np.empty((n, OUT_SIZE))
-    out[0] = head_layer(P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u, u_dot,
-                        n > 1, G)  # fmt: skip
+    head_layer_into(out[0], P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u,
+                    u_dot, n > 1, G)  # fmt: skip
     for i in range(1, n):
         follower_layer_into(
             out[i], P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
@@ -840,15 +855,15 @@ def stale_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot,
     ages[i], or safe flight where safe[i]. Returns (N, OUT_SIZE)."""
     n = len(S)
     out = np.empty((n, OUT_SIZE))
-    out[0] = head_layer(P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u, u_dot,
-                        False, G)  # fmt: skip
+    head_layer_into(out[0], P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u,
+                    u_dot, n < 0, G)  # fmt: skip  # (n < 0: False, typed as the chain's)
     for i in range(1, n):
         if safe[i - 1]:
-            out[i] = safe_layer(R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], G)
+            safe_layer_into(out[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], G)
         else:
             follower_layer_into(
                 out[i], P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
-                QP[i - 1], QR[i - 1], QS[i - 1], QS_dot[i - 1], QW[i - 1], QW_dot[i - 1],
+                QP[i - 1], QR[i - 1], QS[i - 1], QS_dot[i - 1], QW[i - 1], QW_dot[i - 1, 0:3],
                 QS_ddot[i - 1], ages[i - 1], predictor, stale_jerk, dt, offsets[i - 1], G,
             )  # fmt: skip
     return out

@@ -21,7 +21,7 @@ import numpy as np
 from platoon.model import chunk, law
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.dynamics import physics
-from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, after_tick, tally_update
+from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, after_tick
 from platoon.model.faults import NO_FAULTS, Faults
 from platoon.model.links import Links, advance, make_links, oldest_needed
 from platoon.model.operator import command as operator_command
@@ -36,6 +36,7 @@ from platoon.model.tick import (
     make_context,
     step,
 )
+from platoon.model.tick_stats import STATS, bounds, env_array, env_tally, stats_rows
 from platoon.model.vnf import layer_of, rates_of
 from platoon.model.wind import WindState, tick_noise
 from platoon.tools.recording import Recording, RecordingBuilder, TickStatsBuilder
@@ -196,49 +197,23 @@ class _StatsBuffer:
         m = self.i
         if m == 0:
             return
-        self.stats.set_rows(
-            self.start,
-            **tick_stats_rows(self.start, self.dt, self.h[:m], self.e[:m], self.v_air[:m],
-                              self.f_t[:m], self.omega[:m]),
-            finite=np.isfinite(self.total[:m]),
-        )  # fmt: skip
-        self.envelope = tally_update(
-            self.envelope, self.start, self.v_air[:m], self.f_t[:m], self.omega[:m], self.limits
-        )
+        rows = np.empty((m, len(STATS)))
+        env = env_array(self.envelope)
+        stats_rows(self.start, self.h[:m], self.e[:m], self.v_air[:m], self.f_t[:m],
+                   self.omega[:m], self.envelope.from_tick, bounds(self.limits), env,
+                   rows)  # fmt: skip  # model/tick_stats.py
+        self.stats.set_rows(self.start, **stats_table(self.start, self.dt, rows),
+                            finite=np.isfinite(self.total[:m]))  # fmt: skip
+        self.envelope = env_tally(env, self.envelope.from_tick)
         self.i = 0
 
 
-def tick_stats_rows(
-    start: int,
-    dt: float,
-    h: np.ndarray,
-    e: np.ndarray,
-    v_air: np.ndarray,
-    f_t: np.ndarray,
-    omega: np.ndarray,
-) -> dict[str, np.ndarray]:
-    """The TickStats rows (tools/recording.py) of ticks start.. from their (m, N(-1), 3) h, e,
-    air-relative velocities, (m, N) thrusts and (m, N, 3) body-rate commands, in one vectorised
-    pass (the distributed recorder computes the same rows the same way, tools/recorder.py)."""
-    m = len(f_t)
-    h_sq = np.einsum("tni,tni->tn", h, h)
-    e_sq = np.einsum("tni,tni->tn", e, e)
-    air_sq = np.einsum("tni,tni->tn", v_air, v_air)
-    has_links = h_sq.shape[1] > 0
-    rate_sq = np.einsum("tni,tni->tn", omega, omega)
-    return dict(
-        t=(start + np.arange(m)) * dt,
-        h_max=np.sqrt(h_sq.max(axis=1)) if has_links else np.zeros(m),
-        h_ms=h_sq.mean(axis=1) if has_links else np.zeros(m),
-        e_max=np.sqrt(e_sq.max(axis=1)),
-        e_ms=e_sq.mean(axis=1),
-        v_side_max=np.abs(v_air[:, :, 1]).max(axis=1),
-        thrust_min=f_t.min(axis=1),
-        thrust_max=f_t.max(axis=1),
-        # |alpha| = asin(|v3| / |v|) is monotonic in |v3|^2 / |v|^2
-        alpha_max=np.arcsin(np.minimum(1.0, np.sqrt((v_air[:, :, 2] ** 2 / air_sq).max(axis=1)))),
-        body_rate_max=np.sqrt(rate_sq.max(axis=1)),
-    )
+def stats_table(start: int, dt: float, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The TickStats rows (tools/recording.py) of ticks start.. from model/tick_stats.py's
+    (m, len(STATS)) rows (the distributed recorder computes the same rows in numpy,
+    tools/recorder.py)."""
+    return dict(t=(start + np.arange(len(rows))) * dt,
+                **{name: rows[:, c] for c, name in enumerate(STATS)})  # fmt: skip
 
 
 class _RecordBuffer:
@@ -345,7 +320,7 @@ class _FastRun:
         self.scratch = (
             np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((q, 3)),
             np.zeros((q, 3, 3)), np.zeros(q), np.zeros(q), np.zeros((q, 3)), np.zeros((q, 3)),
-            np.zeros(q), np.zeros(q, dtype=np.int64), np.zeros(q, dtype=bool), np.zeros((n, 3)),
+            np.zeros(q), np.zeros(q, dtype=np.int64), np.zeros(q, dtype=bool), np.zeros(16),
         )  # fmt: skip
         commands = [operator_command(ctx.operator, k * sc.dt) for k in range(sc.n_ticks + 1)]
         self.U = np.array([c[0] for c in commands], dtype=float).reshape(-1, 3)
@@ -489,57 +464,59 @@ def _run_fast(
     every = sc.output.record_every
     fast = _FastRun(state, ctx)
     size = max(1, min(chunk_ticks, FAST_VALUES_PER_CHUNK // n))
+    # the chain without link delay keeps no ring of messages: it compiles only its own loop
+    run_chunk = chunk.run_stale_chunk if ctx.lag > 0 else chunk.run_chain_chunk
     stats = np.zeros((size, chunk.N_STATS))
-    h, e = np.zeros((size, max(n - 1, 0), 3)), np.zeros((size, n, 3))
-    v_air, f_t, omega = np.zeros((size, n, 3)), np.zeros((size, n)), np.zeros((size, n, 3))
+    env = env_array(buffer.envelope)
+    from_tick = buffer.envelope.from_tick
+    limits = bounds(buffer.limits)
     specs = Recording.field_specs(n)
     rows = size // every + 1 if rec is not None else 0
     rec_buf = {name: np.zeros((rows, *shape), dtype=dtype) for name, (shape, dtype) in
                specs.items() if name in _REC_FIELDS}  # fmt: skip
-    while fast.k <= last:
-        k0 = fast.k
-        m = min(size, last + 1 - k0)
-        held = fast.schedule(m)
-        backup = (tuple(a.copy() for a in fast.arrays), tuple(a.copy() for a in fast.ring))
-        r0 = -(-k0 // every)  # the first recorded row of the chunk
-        try:
-            done = chunk.run_chunk(
-                k0, m, last, stop_on_divergence, fast.arrays, fast.ring,
-                (fast.U[k0:k0 + m], fast.U_dot[k0:k0 + m], fast.noise(m), held),
-                fast.consts, (stats, h, e, v_air, f_t, omega),
-                (every if rec is not None else 0, r0, *(rec_buf[f] for f in _REC_FIELDS)),
-                fast.scratch,
-            )  # fmt: skip
-        except (np.linalg.LinAlgError, ZeroDivisionError, ValueError):
-            fast.arrays, fast.ring = backup
-            fast.commit(0)
-            return fast.sim_state(), False
-        buffer.stats.set_rows(
-            k0, **tick_stats_rows(k0, dt, h[:done], e[:done], v_air[:done], f_t[:done],
-                                  omega[:done]),
-            finite=stats[:done, 1] > 0.0,
-        )  # fmt: skip
-        buffer.envelope = tally_update(buffer.envelope, k0, v_air[:done], f_t[:done],
-                                       omega[:done], buffer.limits)  # fmt: skip
-        if rec is not None:
-            got = (k0 + done - 1) // every - r0 + 1  # recorded rows of the ticks done
-            if got > 0:
-                b = {name: a[:got] for name, a in rec_buf.items()}
-                air = b["v_air"]
-                rec.set_rows(
-                    r0, **b, t=b["tick"] * dt, v_side=air[:, :, 1].copy(),
-                    alpha=angle_of_attack(air), beta=sideslip(air),
-                    airspeed=np.linalg.norm(air, axis=-1),
+    try:
+        while fast.k <= last:
+            k0 = fast.k
+            m = min(size, last + 1 - k0)
+            held = fast.schedule(m)
+            backup = (tuple(a.copy() for a in fast.arrays), tuple(a.copy() for a in fast.ring),
+                      env.copy())  # fmt: skip
+            r0 = -(-k0 // every)  # the first recorded row of the chunk
+            try:
+                done = run_chunk(
+                    k0, m, last, stop_on_divergence, fast.arrays, fast.ring,
+                    (fast.U[k0:k0 + m], fast.U_dot[k0:k0 + m], fast.noise(m), held),
+                    fast.consts, (stats, env, from_tick, limits),
+                    (every if rec is not None else 0, r0, *(rec_buf[f] for f in _REC_FIELDS)),
+                    fast.scratch,
                 )  # fmt: skip
-        if progress is not None:
-            for k in range(k0, k0 + done):
-                progress(k)
-        diverged = done < m
-        ended = diverged or k0 + done - 1 == last or (stop is not None and stop())
-        fast.commit(done - 1 if ended else done)  # an ended run keeps its last tick's start
-        if ended:
-            return fast.sim_state(), True
-    return fast.sim_state(), True
+            except (np.linalg.LinAlgError, ZeroDivisionError, ValueError):
+                fast.arrays, fast.ring, env = backup
+                fast.commit(0)
+                return fast.sim_state(), False
+            buffer.stats.set_rows(k0, **stats_table(k0, dt, stats[:done, 2:]),
+                                  finite=stats[:done, 1] > 0.0)  # fmt: skip
+            if rec is not None:
+                got = (k0 + done - 1) // every - r0 + 1  # recorded rows of the ticks done
+                if got > 0:
+                    b = {name: a[:got] for name, a in rec_buf.items()}
+                    air = b["v_air"]
+                    rec.set_rows(
+                        r0, **b, t=b["tick"] * dt, v_side=air[:, :, 1].copy(),
+                        alpha=angle_of_attack(air), beta=sideslip(air),
+                        airspeed=np.linalg.norm(air, axis=-1),
+                    )  # fmt: skip
+            if progress is not None:
+                for k in range(k0, k0 + done):
+                    progress(k)
+            diverged = done < m
+            ended = diverged or k0 + done - 1 == last or (stop is not None and stop())
+            fast.commit(done - 1 if ended else done)  # an ended run keeps its last tick's start
+            if ended:
+                return fast.sim_state(), True
+        return fast.sim_state(), True
+    finally:
+        buffer.envelope = env_tally(env, from_tick)
 
 
 _REC_FIELDS = ("tick", "vnf_p", "vnf_R", "vnf_s", "vnf_s_dot", "vnf_w", "vnf_u_LI", "vnf_theta",
