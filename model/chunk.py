@@ -93,16 +93,6 @@ def _copy_values(dst, r, src):
 
 
 @law._jit
-def _body(Rb, i, x0, x1, x2):
-    """R_B^T x of airframe i, a tuple."""
-    return (
-        x0 * Rb[i, 0, 0] + x1 * Rb[i, 1, 0] + x2 * Rb[i, 2, 0],
-        x0 * Rb[i, 0, 1] + x1 * Rb[i, 1, 1] + x2 * Rb[i, 2, 1],
-        x0 * Rb[i, 0, 2] + x1 * Rb[i, 1, 2] + x2 * Rb[i, 2, 2],
-    )
-
-
-@law._jit
 def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scratch):
     """Steps 2-4 of tick k (the j-th of the chunk) with the VNF layer's rows ``layer``. Returns
     the commands u_B (n, 4) and whether the state is finite."""
@@ -130,7 +120,8 @@ def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scrat
     r = k // every - r0 if recorded else 0
     start_tick(acc)
     for i in range(n - 1):
-        h = law._formation_error(P[i], P[i + 1], R[i + 1], offsets[i])  # (5)
+        h = law._formation_error(law._row(P, i), law._row(P, i + 1), R[i + 1],
+                                 law._row(offsets, i))  # fmt: skip  # (5)
         add_follower(acc, h[0], h[1], h[2])
         if recorded:
             for c in range(3):
@@ -138,9 +129,9 @@ def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scrat
     total = 0.0
     for i in range(n):
         e = (Pb[i, 0] - P[i, 0], Pb[i, 1] - P[i, 1], Pb[i, 2] - P[i, 2])
-        v_body = _body(Rb, i, Pb_dot[i, 0], Pb_dot[i, 1], Pb_dot[i, 2])  # R_B^T p_B_dot
-        v_air = _body(Rb, i, Pb_dot[i, 0] - V_w[i, 0], Pb_dot[i, 1] - V_w[i, 1],
-                      Pb_dot[i, 2] - V_w[i, 2])  # fmt: skip
+        R_B = Rb[i]
+        v_body = law._RTx(R_B, law._row(Pb_dot, i))  # R_B^T p_B_dot
+        v_air = law._RTx(R_B, law._sub(law._row(Pb_dot, i), law._row(V_w, i)))
         for c in range(3):
             total += P[i, c] + Pb[i, c] + Pb_dot[i, c] + u_B[i, c + 1]
             for d in range(3):

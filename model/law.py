@@ -253,6 +253,12 @@ def _RTx(R, x):
 
 
 @_jit
+def _row(A, i, c=0):
+    """(A[i, c], A[i, c + 1], A[i, c + 2]), a row of an (n, k) array as a tuple."""
+    return (A[i, c], A[i, c + 1], A[i, c + 2])
+
+
+@_jit
 def _array3(a):
     out = np.empty(3)
     out[0], out[1], out[2] = a[0], a[1], a[2]
@@ -472,22 +478,30 @@ def _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, qp, qR, qs, qs_dot
 
 
 @_jit
+def chain_follower_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
+                        ps_ddot, l, G):  # fmt: skip
+    """``follower_layer`` of age 0 (the chain) into the output row ``out``."""
+    pp_dot, pp_ddot = _kinematics(pR, ps, ps_dot, pw)
+    w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = _twist(
+        pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
+    )
+    pred_jerk0 = _jerk(pR, ps, ps_dot, pw, pw_dot, 0.0)
+    c = speed_rate(pp_ddot, pred_jerk0, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
+                   y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
+    s_ddot = c + chain_coefficient(pR, R, l) * ps_ddot
+    p_dddot = _add(_jerk(R, s, s_dot, w, w_dot, 0.0), _mul(s_ddot, (R[0, 0], R[1, 0],
+                                                                    R[2, 0])))  # fmt: skip
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+
+
+@_jit
 def follower_layer_into(out, p, R, s, s_dot, w, u_LI, theta,
                         pp, pR, ps, ps_dot, pw, pw_dot, ps_ddot, age, predictor, stale_jerk, dt, l,
                         G):  # fmt: skip
     """``follower_layer`` into the output row ``out``."""
     if age == 0:
-        pp_dot, pp_ddot = _kinematics(pR, ps, ps_dot, pw)
-        w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = _twist(
-            pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
-        )
-        pred_jerk0 = _jerk(pR, ps, ps_dot, pw, pw_dot, 0.0)
-        c = speed_rate(pp_ddot, pred_jerk0, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
-                       y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
-        s_ddot = c + chain_coefficient(pR, R, l) * ps_ddot
-        p_dddot = _add(_jerk(R, s, s_dot, w, w_dot, 0.0), _mul(s_ddot, (R[0, 0], R[1, 0],
-                                                                        R[2, 0])))  # fmt: skip
-        _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+        chain_follower_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
+                            ps_ddot, l, G)  # fmt: skip
     elif predictor:
         qp, qR, qs, qs_dot, qw = pp.copy(), pR.copy(), ps, ps_dot, pw.copy()
         for _ in range(age):
@@ -495,10 +509,10 @@ def follower_layer_into(out, p, R, s, s_dot, w, u_LI, theta,
                 qp, qR, qs, qs_dot, qw, 0.0, 0.0, pw_dot, ps_ddot, 0.0, 0.0, dt
             )
         _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, qp, qR, qs, qs_dot, qw, pw_dot,
-                             ps_ddot, True, stale_jerk, l, G)  # fmt: skip
+                             ps_ddot, predictor, stale_jerk, l, G)  # fmt: skip  # True
     else:
         _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
-                             ps_ddot, False, stale_jerk, l, G)  # fmt: skip
+                             ps_ddot, predictor, stale_jerk, l, G)  # fmt: skip  # False
 
 
 @_jit
@@ -837,11 +851,11 @@ def chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot, offsets, G):
     out = np.empty((n, OUT_SIZE))
     head_layer_into(out[0], P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u,
                     u_dot, n > 1, G)  # fmt: skip
-    for i in range(1, n):
-        follower_layer_into(
-            out[i], P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
-            P[i - 1], R[i - 1], S[i - 1], S_dot[i - 1], W[i - 1], out[i - 1, 0:3],
-            out[i - 1, 3], 0, False, True, 0.0, offsets[i - 1], G,
+    for i in range(1, n):  # vector rows as tuples (``local_layers``)
+        chain_follower_into(
+            out[i], _row(P, i), R[i], S[i], S_dot[i], _row(W, i), U_LI[i], Theta[i],
+            _row(P, i - 1), R[i - 1], S[i - 1], S_dot[i - 1], _row(W, i - 1), _row(out, i - 1),
+            out[i - 1, 3], _row(offsets, i - 1), G,
         )  # fmt: skip
     return out
 
@@ -856,7 +870,7 @@ def stale_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot,
     n = len(S)
     out = np.empty((n, OUT_SIZE))
     head_layer_into(out[0], P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u,
-                    u_dot, n < 0, G)  # fmt: skip  # (n < 0: False, typed as the chain's)
+                    u_dot, n < 0, G)  # fmt: skip  # n < 0: a bool False (a literal compiles anew)
     for i in range(1, n):
         if safe[i - 1]:
             safe_layer_into(out[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], G)
@@ -876,9 +890,14 @@ def local_layers(P_N, R_N, W_N, layer, P_B, R_B, P_dot, P_ddot, V_w, V_w_dot, L)
     n = len(P_N)
     u = np.empty((n, 4))
     for i in range(n):
-        local_layer_into(u[i], P_N[i], layer[i, 6:9], layer[i, 9:12], layer[i, 12:15], R_N[i],
-                         W_N[i], P_B[i], R_B[i], P_dot[i], P_ddot[i], V_w[i], V_w_dot[i],
-                         L)  # fmt: skip
+        # vector rows as tuples: an array view costs two atomic reference counts where it is
+        # made and two in every compiled function it is passed to, more than the law itself
+        g0, g1, g2, d1, d2, d3 = objectives(
+            _row(P_N, i), _row(layer, i, 6), _row(layer, i, 9), _row(layer, i, 12), R_N[i],
+            _row(W_N, i), _row(P_B, i), R_B[i], _row(P_dot, i), _row(P_ddot, i), _row(V_w, i),
+            _row(V_w_dot, i), L,
+        )  # fmt: skip
+        u[i, 0], u[i, 1], u[i, 2], u[i, 3] = _hierarchy_rows(g0, g1, g2, d1, d2, d3)  # (27)
     return u
 
 

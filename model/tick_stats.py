@@ -121,18 +121,6 @@ def add_follower(acc, h0, h1, h2):
 
 
 @_jit
-def _tally(env, part, check, k, i, value, over):
-    """A UAV-tick's excess ``over`` (> EXCESS_TOLERANCE violates) into a check's tally."""
-    if over > EXCESS_TOLERANCE:
-        t = env[part, check]
-        t[0] += 1.0
-        if t[0] == 1.0:
-            t[1], t[2], t[3] = k, i + 1, value
-        if over > t[7]:  # the first of equal worsts, as argmax
-            t[4], t[5], t[6], t[7] = k, i + 1, value, over
-
-
-@_jit
 def add_uav(acc, env, k, i, e0, e1, e2, v0, v1, v2, f_t, w0, w1, w2, from_tick, B):
     """UAV i at tick k into the tick's ``acc`` and the envelope tally ``env`` (its tracking
     error e, its air-relative velocity v in {B}, its thrust and its body-rate command), B the
@@ -164,9 +152,19 @@ def add_uav(acc, env, k, i, e0, e1, e2, v0, v1, v2, f_t, w0, w1, w2, from_tick, 
             value, over = f_t, max(f_t - B.thrust_max, B.thrust_min - f_t)
         else:
             value, over = rate, rate - B.body_rate_max
-        _tally(env, 0, check, k, i, value, over)
-        if late:
-            _tally(env, 1, check, k, i, value, over)
+        if not over > EXCESS_TOLERANCE:
+            continue
+        for part in range(2 if late else 1):  # the run, and the ticks from from_tick on
+            env[part, check, 0] += 1.0
+            if env[part, check, 0] == 1.0:  # the first violation
+                env[part, check, 1] = k
+                env[part, check, 2] = i + 1
+                env[part, check, 3] = value
+            if over > env[part, check, 7]:  # the worst: the first of equal ones, as argmax
+                env[part, check, 4] = k
+                env[part, check, 5] = i + 1
+                env[part, check, 6] = value
+                env[part, check, 7] = over
 
 
 @_jit
