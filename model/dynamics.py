@@ -110,7 +110,7 @@ def euler_rows(
             P[i, c] = P[i, c] + dt * P_dot[i, c]
             P_dot[i, c] = P_dot[i, c] + dt * P_ddot[i, c]  # (19)
         F_t[i] = F_t[i] + dt * f_t_dot[i]
-        law.lie_euler_into(R[i], omega_B[i], dt)  # (20)
+        law.lie_euler_into(R[i], law._row(omega_B, i), dt)  # (20)
 
 
 def relative_wind(state: AirframeState, v_w: np.ndarray) -> np.ndarray:

@@ -412,7 +412,7 @@ def step_into(p, R, w, s, s_dot, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot
     old state: p, R and w in place. Returns the next (s, s_dot, u_LI, theta)."""
     for c in range(3):
         p[c] = p[c] + dt * (R[c, 0] * s)  # (1), v = s e1
-    lie_euler_into(R, w, dt)
+    lie_euler_into(R, (w[0], w[1], w[2]), dt)
     for c in range(3):
         w[c] = w[c] + dt * w_dot[c]
     return s + dt * s_dot, s_dot + dt * s_ddot, u_LI + dt * u_LI_dot, theta + dt * theta_dot
@@ -430,11 +430,11 @@ def step(p, R, s, s_dot, w, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt)
 @_jit
 def step_rows(P, R, S, S_dot, W, U_LI, Theta, layer, dt):
     """One Euler step (``step_into``) of every VNF with its rates (layer rows), in place."""
-    for i in range(len(S)):
-        r = layer[i]
+    for i in range(len(S)):  # w_dot as a tuple (``local_layers``)
         S[i], S_dot[i], U_LI[i], Theta[i] = step_into(
-            P[i], R[i], W[i], S[i], S_dot[i], U_LI[i], Theta[i], r[0:3], r[3], r[4], r[5], dt
-        )
+            P[i], R[i], W[i], S[i], S_dot[i], U_LI[i], Theta[i], _row(layer, i), layer[i, 3],
+            layer[i, 4], layer[i, 5], dt,
+        )  # fmt: skip
 
 
 @_jit
