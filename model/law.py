@@ -691,14 +691,40 @@ def _G23():
 
 @_jit
 def _pinv(A):
-    """Moore-Penrose pseudo-inverse with the absolute cutoff PINV_ATOL."""
+    """Moore-Penrose pseudo-inverse with the absolute cutoff PINV_ATOL: V diag(1 / S) U^T."""
     U, S, Vt = np.linalg.svd(A, full_matrices=False)
     cutoff = max(PINV_RTOL * S[0], PINV_ATOL)
     S_inv = np.zeros(len(S))
     for i in range(len(S)):
         if S[i] > cutoff:
             S_inv[i] = 1.0 / S[i]
-    return _matmul(Vt.T, S_inv.reshape(-1, 1) * U.T)
+    out = np.empty((A.shape[1], A.shape[0]))
+    for a in range(A.shape[1]):  # plain loops (numpy's broadcasting compiles for seconds)
+        for b in range(A.shape[0]):
+            acc = 0.0
+            for k in range(len(S)):
+                acc += Vt[k, a] * (S_inv[k] * U[b, k])
+            out[a, b] = acc
+    return out
+
+
+@_jit
+def _vplus(a, b, sign):
+    """a + sign b for vectors (sign = 1.0 or -1.0), in a plain loop."""
+    out = np.empty(len(a))
+    for i in range(len(a)):
+        out[i] = a[i] + b[i] if sign > 0.0 else a[i] - b[i]
+    return out
+
+
+@_jit
+def _mminus(A, B):
+    """A - B for matrices, in a plain loop."""
+    out = np.empty((A.shape[0], A.shape[1]))
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            out[i, j] = A[i, j] - B[i, j]
+    return out
 
 
 @_jit
@@ -710,12 +736,16 @@ def hierarchy_svd(G1, d1, d2, d3):
     G2, G3 = _G23()
     G1p = _pinv(G1)
     u1 = _matvec(G1p, d1)
-    P1 = np.eye(4) - _matmul(G1p, G1)
+    eye = np.zeros((4, 4))
+    for i in range(4):
+        eye[i, i] = 1.0
+    P1 = _mminus(eye, _matmul(G1p, G1))
     G2P1 = _matmul(G2, P1)
     G2P1p = _pinv(G2P1)
-    u2 = u1 + _matvec(P1, _matvec(G2P1p, d2 - _matvec(G2, u1)))
-    P2 = P1 - _matmul(G2P1p, G2P1)
-    return u2 + _matvec(P2, _matvec(_pinv(_matmul(G3, P2)), d3 - _matvec(G3, u2)))  # (27)
+    u2 = _vplus(u1, _matvec(P1, _matvec(G2P1p, _vplus(d2, _matvec(G2, u1), -1.0))), 1.0)
+    P2 = _mminus(P1, _matmul(G2P1p, G2P1))
+    G3P2p = _pinv(_matmul(G3, P2))
+    return _vplus(u2, _matvec(P2, _matvec(G3P2p, _vplus(d3, _matvec(G3, u2), -1.0))), 1.0)  # (27)
 
 
 @_jit
