@@ -64,7 +64,8 @@ ARGUMENTS = """
     rec      (every, r0, tick, vnf_p, vnf_R, vnf_s, vnf_s_dot, vnf_w, vnf_u_LI, vnf_theta, uav_p,
              uav_R, uav_p_dot, uav_f_t, f_t_dot, omega_B, h, e, v_air, v_body): the recorded
              rows (every ``every``-th tick; row k // every - r0); every = 0: none
-    scratch  (V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, acc)
+    scratch  (V_w, V_w_dot, Acc, QP, QR, QS, QS_dot, QW, QW_dot, QS_ddot, ages, safe, acc,
+             sums): model/tick_stats.py's (2, n) per-UAV squares
 Returns the number of ticks done (fewer than m if ``stop`` and a state turned non-finite)."""
 
 
@@ -102,7 +103,7 @@ def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scrat
     WA, WB, WC, WAd, WBd, v_const = WM
     stats, env, from_tick, B = outputs
     every, r0 = rec[0], rec[1]
-    V_w, V_w_dot, Acc, acc = scratch[0], scratch[1], scratch[2], scratch[12]
+    V_w, V_w_dot, Acc, acc, sums = scratch[0], scratch[1], scratch[2], scratch[12], scratch[13]
     n = len(S)
     # 2. the wind and the measurement: p_B_ddot of (19) at the tick's state
     if turbulent:
@@ -122,7 +123,7 @@ def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scrat
     for i in range(n - 1):
         h = law._formation_error(law._row(P, i), law._row(P, i + 1), R[i + 1],
                                  law._row(offsets, i))  # fmt: skip  # (5)
-        add_follower(acc, h[0], h[1], h[2])
+        add_follower(acc, sums, i, h[0], h[1], h[2])
         if recorded:
             for c in range(3):
                 rec[16][r, i, c] = h[c]
@@ -137,7 +138,7 @@ def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scrat
             for d in range(3):
                 total += R[i, c, d] + Rb[i, c, d]
         total += u_B[i, 0]
-        add_uav(acc, env, k, i, e[0], e[1], e[2], v_air[0], v_air[1], v_air[2], F_t[i],
+        add_uav(acc, sums, env, k, i, e[0], e[1], e[2], v_air[0], v_air[1], v_air[2], F_t[i],
                 u_B[i, 1], u_B[i, 2], u_B[i, 3], from_tick, B)  # fmt: skip
         if recorded:
             for c in range(3):
@@ -147,7 +148,7 @@ def _measure_and_control(j, k, layer, state, inputs, consts, outputs, rec, scrat
                 rec[15][r, i, c] = u_B[i, c + 1]
             rec[14][r, i] = u_B[i, 0]
     row = stats[j]
-    finish_tick(acc, n, row[2:])
+    finish_tick(acc, sums, n, row[2:])
     row[0] = total
     finite = math.isfinite(total)
     row[1] = 1.0 if finite else 0.0

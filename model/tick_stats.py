@@ -102,9 +102,74 @@ def _min(m, x):
 
 
 @_jit
+def _sq(x0, x1, x2):
+    """|x|^2 as numpy's einsum("...i,...i") sums it: (x0^2 + x2^2) + x1^2 (the same bits as the
+    distributed recorder's statistics, tools/recorder.py)."""
+    return (x0 * x0 + x2 * x2) + x1 * x1
+
+
+@_jit
+def _block_sum(a, lo, n):
+    """numpy's pairwise summation of at most 128 values: eight running sums."""
+    if n < 8:
+        res = -0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@_jit
+def pairwise_sum(a, n):
+    """a[0] + ... + a[n - 1] as numpy sums a contiguous row: blocks of at most 128 values
+    (``_block_sum``), above that the sum of two halves, the first a multiple of 8 long. The
+    halving runs on an explicit stack (numba's cache cannot load a recursive function)."""
+    if n <= 128:
+        return _block_sum(a, 0, n)
+    los, ns, combine = np.empty(64, np.int64), np.empty(64, np.int64), np.empty(64, np.bool_)
+    values = np.empty(64)
+    top, nv = 1, 0
+    los[0], ns[0], combine[0] = 0, n, False
+    while top > 0:
+        top -= 1
+        lo, c = los[top], ns[top]
+        if combine[top]:  # both halves summed: left then right on the stack of values
+            nv -= 1
+            values[nv - 1] = values[nv - 1] + values[nv]
+        elif c <= 128:
+            values[nv] = _block_sum(a, lo, c)
+            nv += 1
+        else:
+            n2 = c // 2
+            n2 -= n2 % 8
+            los[top], ns[top], combine[top] = lo, c, True
+            los[top + 1], ns[top + 1], combine[top + 1] = lo + n2, c - n2, False
+            los[top + 2], ns[top + 2], combine[top + 2] = lo, n2, False
+            top += 3
+    return values[0]
+
+
+@_jit
 def start_tick(acc):
-    """Running sums and extremes of a tick (``acc``, _ACC): |h|^2 sum and max, |e|^2 sum and
-    max, |v2| max, f_t min and max, v3^2 / |v|^2 max, |omega_B|^2 max."""
+    """Running extremes of a tick (``acc``, _ACC): |h|^2 max (1), |e|^2 max (3), |v2| max,
+    f_t min and max, v3^2 / |v|^2 max, |omega_B|^2 max (the sums of squares go in ``sums``)."""
     for c in range(_ACC):
         acc[c] = 0.0
     for c in (1, 3, 4, 6, 7, 8):
@@ -113,22 +178,22 @@ def start_tick(acc):
 
 
 @_jit
-def add_follower(acc, h0, h1, h2):
-    """A follower's formation error h (5) into the tick's ``acc``."""
-    sq = h0 * h0 + h1 * h1 + h2 * h2
-    acc[0] += sq
+def add_follower(acc, sums, i, h0, h1, h2):
+    """Follower i's formation error h (5) into the tick's ``acc`` and ``sums`` (2, N)."""
+    sq = _sq(h0, h1, h2)
+    sums[0, i] = sq
     acc[1] = _max(acc[1], sq)
 
 
 @_jit
-def add_uav(acc, env, k, i, e0, e1, e2, v0, v1, v2, f_t, w0, w1, w2, from_tick, B):
-    """UAV i at tick k into the tick's ``acc`` and the envelope tally ``env`` (its tracking
-    error e, its air-relative velocity v in {B}, its thrust and its body-rate command), B the
-    envelope's Bounds."""
-    e_sq = e0 * e0 + e1 * e1 + e2 * e2
-    air_sq = v0 * v0 + v1 * v1 + v2 * v2
-    rate_sq = w0 * w0 + w1 * w1 + w2 * w2
-    acc[2] += e_sq
+def add_uav(acc, sums, env, k, i, e0, e1, e2, v0, v1, v2, f_t, w0, w1, w2, from_tick, B):
+    """UAV i at tick k into the tick's ``acc`` and ``sums`` (2, N) and the envelope tally
+    ``env`` (its tracking error e, its air-relative velocity v in {B}, its thrust and its
+    body-rate command), B the envelope's Bounds."""
+    e_sq = _sq(e0, e1, e2)
+    air_sq = _sq(v0, v1, v2)
+    rate_sq = _sq(w0, w1, w2)
+    sums[1, i] = e_sq
     acc[3] = _max(acc[3], e_sq)
     acc[4] = _max(acc[4], abs(v1))
     acc[5] = _min(acc[5], f_t)
@@ -136,10 +201,10 @@ def add_uav(acc, env, k, i, e0, e1, e2, v0, v1, v2, f_t, w0, w1, w2, from_tick, 
     acc[7] = _max(acc[7], v2 * v2 / air_sq)
     acc[8] = _max(acc[8], rate_sq)
     # model/envelope.py's quantities and excesses (NaN: no violation)
-    speed = math.sqrt(air_sq)
+    speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)  # numpy's norm: in order
     alpha = math.asin(min(max(v2 / speed, -1.0), 1.0)) * _DEG
     beta = math.asin(min(max(v1 / speed, -1.0), 1.0)) * _DEG
-    rate = math.sqrt(rate_sq)
+    rate = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     late = k >= from_tick
     for check in range(5):
         if check == 0:
@@ -168,13 +233,13 @@ def add_uav(acc, env, k, i, e0, e1, e2, v0, v1, v2, f_t, w0, w1, w2, from_tick, 
 
 
 @_jit
-def finish_tick(acc, n, row):
-    """The tick's statistics row (STATS) of n UAVs from its ``acc``."""
+def finish_tick(acc, sums, n, row):
+    """The tick's statistics row (STATS) of n UAVs from its ``acc`` and ``sums``."""
     q = n - 1
     row[0] = math.sqrt(acc[1]) if q > 0 else 0.0
-    row[1] = acc[0] / q if q > 0 else 0.0
+    row[1] = pairwise_sum(sums[0], q) / q if q > 0 else 0.0  # numpy's mean
     row[2] = math.sqrt(acc[3])
-    row[3] = acc[2] / n
+    row[3] = pairwise_sum(sums[1], n) / n
     row[4] = acc[4]
     row[5] = acc[5]
     row[6] = acc[6]
@@ -189,12 +254,13 @@ def stats_rows(tick0, h, e, v_air, f_t, omega, from_tick, B, env, rows):
     ``rows`` (m, len(STATS)) and the envelope into ``env`` (the per-tick path's pass)."""
     acc = np.empty(_ACC)
     m, n = f_t.shape
+    sums = np.empty((2, n))
     for j in range(m):
         start_tick(acc)
         for i in range(n - 1):
-            add_follower(acc, h[j, i, 0], h[j, i, 1], h[j, i, 2])
+            add_follower(acc, sums, i, h[j, i, 0], h[j, i, 1], h[j, i, 2])
         for i in range(n):
-            add_uav(acc, env, tick0 + j, i, e[j, i, 0], e[j, i, 1], e[j, i, 2], v_air[j, i, 0],
-                    v_air[j, i, 1], v_air[j, i, 2], f_t[j, i], omega[j, i, 0], omega[j, i, 1],
-                    omega[j, i, 2], from_tick, B)  # fmt: skip
-        finish_tick(acc, n, rows[j])
+            add_uav(acc, sums, env, tick0 + j, i, e[j, i, 0], e[j, i, 1], e[j, i, 2],
+                    v_air[j, i, 0], v_air[j, i, 1], v_air[j, i, 2], f_t[j, i], omega[j, i, 0],
+                    omega[j, i, 1], omega[j, i, 2], from_tick, B)  # fmt: skip
+        finish_tick(acc, sums, n, rows[j])

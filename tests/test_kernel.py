@@ -693,12 +693,14 @@ def test_the_compiled_wind_and_physics_are_their_formulas(seed, turbulent):
 
 
 @HYPOTHESIS
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 6), blown=st.booleans())
+@given(seed=st.integers(0, 2**32 - 1), n=st.sampled_from([1, 2, 5, 9, 25, 130, 300]),
+       blown=st.booleans())  # fmt: skip
 def test_the_compiled_tick_statistics_are_their_numpy_forms(seed, n, blown):
     """model/tick_stats.py (the statistics rows and the envelope tally the simulation computes
     in its compiled loop) against their numpy forms: the TickStats reductions over the UAVs and
     model/envelope.py's tally_update, on ticks with violations of every check, ties of the
-    worst value, and (``blown``) NaN and inf entries as a diverging run has."""
+    worst value, and (``blown``) NaN and inf entries as a diverging run has: the same bits
+    (the distributed recorder computes them in numpy, tools/recorder.py)."""
     from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, tally_update  # noqa: PLC0415
     from platoon.model.tick_stats import STATS, bounds, env_array, env_tally, stats_rows  # noqa: PLC0415
 
@@ -713,27 +715,28 @@ def test_the_compiled_tick_statistics_are_their_numpy_forms(seed, n, blown):
         f_t[rng.integers(m), rng.integers(n)] = np.inf
         h[..., 0][rng.random(h.shape[:2]) < 0.2] = np.nan
     with np.errstate(invalid="ignore"):
-        want = {"h_max": np.sqrt((h**2).sum(-1).max(1)) if n > 1 else np.zeros(m),
-                "h_ms": (h**2).sum(-1).mean(1) if n > 1 else np.zeros(m),
-                "e_max": np.sqrt((e**2).sum(-1).max(1)), "e_ms": (e**2).sum(-1).mean(1),
+        h_sq, e_sq = (np.einsum("kni,kni->kn", a, a) for a in (h, e))
+        air_sq, w_sq = (np.einsum("kni,kni->kn", a, a) for a in (v_air, omega))
+        want = {"h_max": np.sqrt(h_sq.max(1)) if n > 1 else np.zeros(m),
+                "h_ms": h_sq.mean(1) if n > 1 else np.zeros(m),
+                "e_max": np.sqrt(e_sq.max(1)), "e_ms": e_sq.mean(1),
                 "v_side_max": np.abs(v_air[..., 1]).max(1), "thrust_min": f_t.min(1),
                 "thrust_max": f_t.max(1),
                 "alpha_max": np.arcsin(np.minimum(1.0, np.sqrt(
-                    (v_air[..., 2] ** 2 / (v_air**2).sum(-1)).max(1)))),
-                "body_rate_max": np.sqrt((omega**2).sum(-1).max(1))}  # fmt: skip
+                    (v_air[..., 2] ** 2 / air_sq).max(1)))),
+                "body_rate_max": np.sqrt(w_sq.max(1))}  # fmt: skip
         start = EnvelopeTally(from_tick=4)
         tally = tally_update(tally_update(start, 0, v_air[:3], f_t[:3], omega[:3], limits), 3,
                              v_air[3:], f_t[3:], omega[3:], limits)  # fmt: skip
     rows, env = np.empty((m, len(STATS))), env_array(start)
     stats_rows(0, h[:3], e[:3], v_air[:3], f_t[:3], omega[:3], 4, bounds(limits), env, rows[:3])
     stats_rows(3, h[3:], e[3:], v_air[3:], f_t[3:], omega[3:], 4, bounds(limits), env, rows[3:])
-    for c, name in enumerate(STATS):
-        np.testing.assert_allclose(rows[:, c], want[name], rtol=1e-13, atol=0, err_msg=name)
+    for c, name in enumerate(STATS):  # the same bits (the distributed recorder's numpy)
+        np.testing.assert_array_equal(rows[:, c], want[name], err_msg=name)
     got = env_tally(env, 4)
     assert any(t.count for t in got.run)
     for a, b in zip(got.run + got.after, tally.run + tally.after, strict=True):
         assert (a.count, a.first_tick, a.first_uav, a.worst_tick, a.worst_uav) == (
             b.count, b.first_tick, b.first_uav, b.worst_tick, b.worst_uav)  # fmt: skip
         values = [a.first_value, a.worst_value, a.worst_excess]
-        np.testing.assert_allclose(values, [b.first_value, b.worst_value, b.worst_excess],
-                                   rtol=1e-13)  # fmt: skip
+        np.testing.assert_array_equal(values, [b.first_value, b.worst_value, b.worst_excess])

@@ -321,6 +321,7 @@ class _FastRun:
             np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((q, 3)),
             np.zeros((q, 3, 3)), np.zeros(q), np.zeros(q), np.zeros((q, 3)), np.zeros((q, 3)),
             np.zeros(q), np.zeros(q, dtype=np.int64), np.zeros(q, dtype=bool), np.zeros(16),
+            np.zeros((2, n)),
         )  # fmt: skip
         commands = [operator_command(ctx.operator, k * sc.dt) for k in range(sc.n_ticks + 1)]
         self.U = np.array([c[0] for c in commands], dtype=float).reshape(-1, 3)
