@@ -52,8 +52,10 @@ def main() -> None:
     p.add_argument("--per-tick", action="store_true", help="the per-tick path (model/tick.step)")
     args = p.parse_args()
     warm_up()
-    for fast in (True, False):  # the compiled chunk too, on a tiny run
-        run(load_scenario("paper", ["n_uavs=3", "duration=0.05"]), record=False, fast=fast)
+    tiny = ["n_uavs=3", "duration=0.05", f'information.pattern="{args.pattern}"',
+            f"information.predictor={str(args.predictor).lower()}"]  # fmt: skip
+    for fast in (True, False):  # the compiled chunk of the pattern too, on a tiny run
+        run(load_scenario("paper", tiny), record=False, fast=fast)
     path = "per-tick path" if args.per_tick else "compiled chunks"
     print(f"{args.pattern}{' + predictor' if args.predictor else ''}, {path}, "
           f"medians of {args.repeat}")  # fmt: skip

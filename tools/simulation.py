@@ -161,8 +161,9 @@ def run(
 
 
 class _StatsBuffer:
-    """Per-tick raw values buffered for a chunk of ticks, reduced to TickStats rows in one
-    vectorised pass per chunk (cheaper than reducing every tick)."""
+    """Per-tick raw values buffered for a chunk of ticks, reduced to TickStats rows and the
+    envelope tally in one compiled pass per chunk (model/tick_stats.py, the functions the
+    compiled chunks run inside their loop)."""
 
     def __init__(self, stats: TickStatsBuilder, n: int, dt: float, chunk: int = 256) -> None:
         self.CHUNK = c = chunk
@@ -275,8 +276,7 @@ class _RecordBuffer:
 FAST_CHUNK_TICKS = 1024
 FAST_VALUES_PER_CHUNK = 2**17
 """The fast path's chunk: at most FAST_CHUNK_TICKS ticks and FAST_VALUES_PER_CHUNK UAV-ticks per
-compiled call (its per-tick output arrays hold about 7 doubles per UAV-tick: a chunk's stay
-in the caches for the envelope's numpy pass over them)."""
+compiled call (a chunk's recorded rows stay in the caches until they are handed over)."""
 
 
 def fast_path_applies(ctx: Context) -> bool:
