@@ -253,6 +253,12 @@ def _RTx(R, x):
 
 
 @_jit
+def _row(A, i, c=0):
+    """(A[i, c], A[i, c + 1], A[i, c + 2]), a row of an (n, k) array as a tuple."""
+    return (A[i, c], A[i, c + 1], A[i, c + 2])
+
+
+@_jit
 def _array3(a):
     out = np.empty(3)
     out[0], out[1], out[2] = a[0], a[1], a[2]
@@ -406,7 +412,7 @@ def step_into(p, R, w, s, s_dot, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot
     old state: p, R and w in place. Returns the next (s, s_dot, u_LI, theta)."""
     for c in range(3):
         p[c] = p[c] + dt * (R[c, 0] * s)  # (1), v = s e1
-    lie_euler_into(R, w, dt)
+    lie_euler_into(R, (w[0], w[1], w[2]), dt)
     for c in range(3):
         w[c] = w[c] + dt * w_dot[c]
     return s + dt * s_dot, s_dot + dt * s_ddot, u_LI + dt * u_LI_dot, theta + dt * theta_dot
@@ -424,11 +430,11 @@ def step(p, R, s, s_dot, w, u_LI, theta, w_dot, s_ddot, u_LI_dot, theta_dot, dt)
 @_jit
 def step_rows(P, R, S, S_dot, W, U_LI, Theta, layer, dt):
     """One Euler step (``step_into``) of every VNF with its rates (layer rows), in place."""
-    for i in range(len(S)):
-        r = layer[i]
+    for i in range(len(S)):  # w_dot as a tuple (``local_layers``)
         S[i], S_dot[i], U_LI[i], Theta[i] = step_into(
-            P[i], R[i], W[i], S[i], S_dot[i], U_LI[i], Theta[i], r[0:3], r[3], r[4], r[5], dt
-        )
+            P[i], R[i], W[i], S[i], S_dot[i], U_LI[i], Theta[i], _row(layer, i), layer[i, 3],
+            layer[i, 4], layer[i, 5], dt,
+        )  # fmt: skip
 
 
 @_jit
@@ -472,22 +478,30 @@ def _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, qp, qR, qs, qs_dot
 
 
 @_jit
+def chain_follower_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
+                        ps_ddot, l, G):  # fmt: skip
+    """``follower_layer`` of age 0 (the chain) into the output row ``out``."""
+    pp_dot, pp_ddot = _kinematics(pR, ps, ps_dot, pw)
+    w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = _twist(
+        pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
+    )
+    pred_jerk0 = _jerk(pR, ps, ps_dot, pw, pw_dot, 0.0)
+    c = speed_rate(pp_ddot, pred_jerk0, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
+                   y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
+    s_ddot = c + chain_coefficient(pR, R, l) * ps_ddot
+    p_dddot = _add(_jerk(R, s, s_dot, w, w_dot, 0.0), _mul(s_ddot, (R[0, 0], R[1, 0],
+                                                                    R[2, 0])))  # fmt: skip
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+
+
+@_jit
 def follower_layer_into(out, p, R, s, s_dot, w, u_LI, theta,
                         pp, pR, ps, ps_dot, pw, pw_dot, ps_ddot, age, predictor, stale_jerk, dt, l,
                         G):  # fmt: skip
     """``follower_layer`` into the output row ``out``."""
     if age == 0:
-        pp_dot, pp_ddot = _kinematics(pR, ps, ps_dot, pw)
-        w_dot, u_LI_dot, theta_dot, q, q_dot, RT_r_dot, y, y_dot, s_ref, s_ref_dot, wl = _twist(
-            pp, pp_dot, pp_ddot, p, R, s, w, u_LI, theta, l, G
-        )
-        pred_jerk0 = _jerk(pR, ps, ps_dot, pw, pw_dot, 0.0)
-        c = speed_rate(pp_ddot, pred_jerk0, R, s, s_dot, w, l, w_dot, q, q_dot, RT_r_dot, y,
-                       y_dot, s_ref, s_ref_dot, wl, G)  # fmt: skip
-        s_ddot = c + chain_coefficient(pR, R, l) * ps_ddot
-        p_dddot = _add(_jerk(R, s, s_dot, w, w_dot, 0.0), _mul(s_ddot, (R[0, 0], R[1, 0],
-                                                                        R[2, 0])))  # fmt: skip
-        _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+        chain_follower_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
+                            ps_ddot, l, G)  # fmt: skip
     elif predictor:
         qp, qR, qs, qs_dot, qw = pp.copy(), pR.copy(), ps, ps_dot, pw.copy()
         for _ in range(age):
@@ -495,10 +509,10 @@ def follower_layer_into(out, p, R, s, s_dot, w, u_LI, theta,
                 qp, qR, qs, qs_dot, qw, 0.0, 0.0, pw_dot, ps_ddot, 0.0, 0.0, dt
             )
         _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, qp, qR, qs, qs_dot, qw, pw_dot,
-                             ps_ddot, True, stale_jerk, l, G)  # fmt: skip
+                             ps_ddot, predictor, stale_jerk, l, G)  # fmt: skip  # True
     else:
         _stale_follower_into(out, p, R, s, s_dot, w, u_LI, theta, pp, pR, ps, ps_dot, pw, pw_dot,
-                             ps_ddot, False, stale_jerk, l, G)  # fmt: skip
+                             ps_ddot, predictor, stale_jerk, l, G)  # fmt: skip  # False
 
 
 @_jit
@@ -524,13 +538,13 @@ def follower_layer(p, R, s, s_dot, w, u_LI, theta,
 
 
 @_jit
-def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
+def head_layer_into(out, p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
     """The forefront VNF N_1 (Sec. IV) from the operator input u_user = u and its rate:
         e1^T v_ref_dot = eta1 u1,  w_ref = (u_LI, -eta3 u3, -eta2 u2)
         w_dot  = w_ref_dot - k1 (w - w_ref)
         s_ddot = s_ref_ddot - (k1 + k2)(s_dot - s_ref_dot) - (k1 k2 + gamma2)(s - s_ref)
     its jerk in the chain form jerk(w_dot, 0) + R e1 s_ddot if ``chain_form``. Returns the output
-    array with s_ref_dot = eta1 u1 last."""
+    array with s_ref_dot = eta1 u1 last (``head_layer``; into ``out``)."""
     s_ref_dot = G.eta1 * u[0]
     s_ref_ddot = G.eta1 * u_dot[0]
     w_ref = np.empty(3)
@@ -548,19 +562,26 @@ def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
         p_dddot = jerk(R, s, s_dot, w, w_dot, 0.0) + R[:, 0] * s_ddot
     else:
         p_dddot = jerk(R, s, s_dot, w, w_dot, s_ddot)
-    out = _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
     out[15] = s_ref_dot
+
+
+@_jit
+def head_layer(p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G):
+    """``head_layer_into`` a new output array."""
+    out = np.empty(OUT_SIZE)
+    head_layer_into(out, p, R, s, s_dot, w, u_LI, theta, s_ref, u, u_dot, chain_form, G)
     return out
 
 
 @_jit
-def safe_layer(R, s, s_dot, w, u_LI, theta, G):
+def safe_layer_into(out, R, s, s_dot, w, u_LI, theta, G):
     """Safe flight of a VNF that has lost its predecessor (fault handling, not in the paper): a
     forefront VNF whose "operator" levels the flight path and holds the speed,
         w_ref = (u_LI, -K_LEVEL gamma, 0),  s_ref = s,  w_dot = w_ref_dot - k1 (w - w_ref),
         s_ddot = -(k1 + k2) s_dot
     with gamma = asin(-e3^T R e1) (climb > 0) and gamma_dot = -(R32 w3 - R33 w2) / cos(gamma);
-    the roll law (11)-(12) levels the wings. Jerk in the stale form. Returns the output array."""
+    the roll law (11)-(12) levels the wings. Jerk in the stale form. Into the output row ``out``."""
     sin_gamma = min(max(-R[2, 0], -1.0), 1.0)
     cos_gamma = math.sqrt(max(1.0 - sin_gamma * sin_gamma, 1e-12))
     gamma_dot = -(R[2, 1] * w[2] - R[2, 2] * w[1]) / cos_gamma
@@ -573,8 +594,16 @@ def safe_layer(R, s, s_dot, w, u_LI, theta, G):
     w_ref_dot[1] = -K_LEVEL * gamma_dot
     w_dot = w_ref_dot - G.k1 * (w - w_ref)
     s_ddot = -(G.k1 + G.k2) * s_dot  # s_ref = s: e_v = 0, e_v_dot = s_dot
-    return _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w,
-                 jerk(R, s, s_dot, w, w_dot, s_ddot))  # fmt: skip
+    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w,
+               jerk(R, s, s_dot, w, w_dot, s_ddot))  # fmt: skip
+
+
+@_jit
+def safe_layer(R, s, s_dot, w, u_LI, theta, G):
+    """``safe_layer_into`` a new output array."""
+    out = np.empty(OUT_SIZE)
+    safe_layer_into(out, R, s, s_dot, w, u_LI, theta, G)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -662,14 +691,40 @@ def _G23():
 
 @_jit
 def _pinv(A):
-    """Moore-Penrose pseudo-inverse with the absolute cutoff PINV_ATOL."""
+    """Moore-Penrose pseudo-inverse with the absolute cutoff PINV_ATOL: V diag(1 / S) U^T."""
     U, S, Vt = np.linalg.svd(A, full_matrices=False)
     cutoff = max(PINV_RTOL * S[0], PINV_ATOL)
     S_inv = np.zeros(len(S))
     for i in range(len(S)):
         if S[i] > cutoff:
             S_inv[i] = 1.0 / S[i]
-    return _matmul(Vt.T, S_inv.reshape(-1, 1) * U.T)
+    out = np.empty((A.shape[1], A.shape[0]))
+    for a in range(A.shape[1]):  # plain loops (numpy's broadcasting compiles for seconds)
+        for b in range(A.shape[0]):
+            acc = 0.0
+            for k in range(len(S)):
+                acc += Vt[k, a] * (S_inv[k] * U[b, k])
+            out[a, b] = acc
+    return out
+
+
+@_jit
+def _vplus(a, b, sign):
+    """a + sign b for vectors (sign = 1.0 or -1.0), in a plain loop."""
+    out = np.empty(len(a))
+    for i in range(len(a)):
+        out[i] = a[i] + b[i] if sign > 0.0 else a[i] - b[i]
+    return out
+
+
+@_jit
+def _mminus(A, B):
+    """A - B for matrices, in a plain loop."""
+    out = np.empty((A.shape[0], A.shape[1]))
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            out[i, j] = A[i, j] - B[i, j]
+    return out
 
 
 @_jit
@@ -681,12 +736,16 @@ def hierarchy_svd(G1, d1, d2, d3):
     G2, G3 = _G23()
     G1p = _pinv(G1)
     u1 = _matvec(G1p, d1)
-    P1 = np.eye(4) - _matmul(G1p, G1)
+    eye = np.zeros((4, 4))
+    for i in range(4):
+        eye[i, i] = 1.0
+    P1 = _mminus(eye, _matmul(G1p, G1))
     G2P1 = _matmul(G2, P1)
     G2P1p = _pinv(G2P1)
-    u2 = u1 + _matvec(P1, _matvec(G2P1p, d2 - _matvec(G2, u1)))
-    P2 = P1 - _matmul(G2P1p, G2P1)
-    return u2 + _matvec(P2, _matvec(_pinv(_matmul(G3, P2)), d3 - _matvec(G3, u2)))  # (27)
+    u2 = _vplus(u1, _matvec(P1, _matvec(G2P1p, _vplus(d2, _matvec(G2, u1), -1.0))), 1.0)
+    P2 = _mminus(P1, _matmul(G2P1p, G2P1))
+    G3P2p = _pinv(_matmul(G3, P2))
+    return _vplus(u2, _matvec(P2, _matvec(G3P2p, _vplus(d3, _matvec(G3, u2), -1.0))), 1.0)  # (27)
 
 
 @_jit
@@ -820,13 +879,13 @@ def chain_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot, offsets, G):
     then each follower from its predecessor's same-tick output (age 0). Returns (N, OUT_SIZE)."""
     n = len(S)
     out = np.empty((n, OUT_SIZE))
-    out[0] = head_layer(P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u, u_dot,
-                        n > 1, G)  # fmt: skip
-    for i in range(1, n):
-        follower_layer_into(
-            out[i], P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
-            P[i - 1], R[i - 1], S[i - 1], S_dot[i - 1], W[i - 1], out[i - 1, 0:3],
-            out[i - 1, 3], 0, False, True, 0.0, offsets[i - 1], G,
+    head_layer_into(out[0], P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u,
+                    u_dot, n > 1, G)  # fmt: skip
+    for i in range(1, n):  # vector rows as tuples (``local_layers``)
+        chain_follower_into(
+            out[i], _row(P, i), R[i], S[i], S_dot[i], _row(W, i), U_LI[i], Theta[i],
+            _row(P, i - 1), R[i - 1], S[i - 1], S_dot[i - 1], _row(W, i - 1), _row(out, i - 1),
+            out[i - 1, 3], _row(offsets, i - 1), G,
         )  # fmt: skip
     return out
 
@@ -840,15 +899,15 @@ def stale_layers(P, R, S, S_dot, W, U_LI, Theta, s_ref, u, u_dot,
     ages[i], or safe flight where safe[i]. Returns (N, OUT_SIZE)."""
     n = len(S)
     out = np.empty((n, OUT_SIZE))
-    out[0] = head_layer(P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u, u_dot,
-                        False, G)  # fmt: skip
+    head_layer_into(out[0], P[0], R[0], S[0], S_dot[0], W[0], U_LI[0], Theta[0], s_ref, u,
+                    u_dot, n < 0, G)  # fmt: skip  # n < 0: a bool False (a literal compiles anew)
     for i in range(1, n):
         if safe[i - 1]:
-            out[i] = safe_layer(R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], G)
+            safe_layer_into(out[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i], G)
         else:
             follower_layer_into(
                 out[i], P[i], R[i], S[i], S_dot[i], W[i], U_LI[i], Theta[i],
-                QP[i - 1], QR[i - 1], QS[i - 1], QS_dot[i - 1], QW[i - 1], QW_dot[i - 1],
+                QP[i - 1], QR[i - 1], QS[i - 1], QS_dot[i - 1], QW[i - 1], QW_dot[i - 1, 0:3],
                 QS_ddot[i - 1], ages[i - 1], predictor, stale_jerk, dt, offsets[i - 1], G,
             )  # fmt: skip
     return out
@@ -861,9 +920,14 @@ def local_layers(P_N, R_N, W_N, layer, P_B, R_B, P_dot, P_ddot, V_w, V_w_dot, L)
     n = len(P_N)
     u = np.empty((n, 4))
     for i in range(n):
-        local_layer_into(u[i], P_N[i], layer[i, 6:9], layer[i, 9:12], layer[i, 12:15], R_N[i],
-                         W_N[i], P_B[i], R_B[i], P_dot[i], P_ddot[i], V_w[i], V_w_dot[i],
-                         L)  # fmt: skip
+        # vector rows as tuples: an array view costs two atomic reference counts where it is
+        # made and two in every compiled function it is passed to, more than the law itself
+        g0, g1, g2, d1, d2, d3 = objectives(
+            _row(P_N, i), _row(layer, i, 6), _row(layer, i, 9), _row(layer, i, 12), R_N[i],
+            _row(W_N, i), _row(P_B, i), R_B[i], _row(P_dot, i), _row(P_ddot, i), _row(V_w, i),
+            _row(V_w_dot, i), L,
+        )  # fmt: skip
+        u[i, 0], u[i, 1], u[i, 2], u[i, 3] = _hierarchy_rows(g0, g1, g2, d1, d2, d3)  # (27)
     return u
 
 
