@@ -46,20 +46,29 @@ def run_with(
     return code, metrics, out
 
 
+KILL_RUN_S = 68.0
+"""[s] The paper scenario flown to 68 s of its 80 (this is the suite's longest run: 25 agent
+processes at pace max): the loops, the descent and the start of its pull-up. The final window,
+63-68 s, comes 33 s after the kill; there the scenario's own formation error is at most 2.0e-4 m
+of h and 1.0e-4 m of e (the simulation of the same scenario and faults file; over 75-80 s, 6e-5 m
+and 2e-5 m), 5 times under the 1e-3 m asserted. Until 61 s the pilot's manoeuvres alone keep
+|h| above 1e-3 m: no run much shorter can assert the re-convergence."""
+
+
 def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverges(tmp_path):
-    """The shipped ``kill-agent12`` faults on the paper scenario (25 UAVs, 80 s, the pilot's loops
-    and descent; information pattern previous-tick): agent 12 is SIGKILLed at t = 30 s, in the
-    middle of the second lateral loop. The supervisor restarts it, it rejoins from its last
-    VnfMsg, the platoon re-converges (the final window within the no-fault thresholds), and the
-    UAVs ahead of it are not disturbed at all: they fly exactly the in-process simulation of the
-    same scenario and faults file (which runs no process fault).
+    """The shipped ``kill-agent12`` faults on the paper scenario (25 UAVs, its first KILL_RUN_S,
+    the pilot's loops and descent; information pattern previous-tick): agent 12 is SIGKILLed at
+    t = 30 s, in the middle of the second lateral loop. The supervisor restarts it, it rejoins
+    from its last VnfMsg, the platoon re-converges (the final window within the no-fault
+    thresholds), and the UAVs ahead of it are not disturbed at all: they fly exactly the
+    in-process simulation of the same scenario and faults file (which runs no process fault).
 
     The restart takes the supervisor's warm spare, so the outage is the rejoin (a fraction of a
     second) even on a busy machine, where a cold start took seconds; at pace max the world runs
     on meanwhile, and an outage past the follower's staleness limit (100 ticks) has it fly safe
     flight while the rejoined VNF continues the turn."""
     shipped = Path(str(resources.files("platoon.model"))) / "fault_plans" / "kill-agent12.toml"
-    code, m, out = run_with(tmp_path, shipped.read_text())
+    code, m, out = run_with(tmp_path, shipped.read_text(), f"duration={KILL_RUN_S:g}")
     assert code == 0
     procs = json.loads((out / "processes.json").read_text())
     agent12 = [p for p in procs["processes"] if p["role"] == "agent/12"][0]
@@ -79,7 +88,7 @@ def test_killed_agent_12_at_30s_restarts_rejoins_and_the_paper_platoon_reconverg
     # it to the end; from 12 on the UAVs leave it at the kill (the fault was real: the world
     # held UAV 12's commands while its agent was down; the VNFs its follower had received ahead
     # carried the chain over the outage) but their formation error stays far below a metre
-    sc = load_scenario("paper", ['information.pattern="previous-tick"'])
+    sc = load_scenario("paper", ['information.pattern="previous-tick"', f"duration={KILL_RUN_S:g}"])
     ref = simulate(sc, faults=load_faults(shipped)).recording
     rec = read_timeseries(out / "timeseries.parquet")
     assert rec.tick.tolist() == ref.tick.tolist()
