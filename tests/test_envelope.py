@@ -170,6 +170,7 @@ def test_thrust_saturation_keeps_thrust_in_range_at_every_tick():
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_echelon_flies_inside_the_envelope_after_the_transient():
     """echelon.toml's wide level loop: the UAV 18 m inside the turn stays above stall (with the
     paper's loop rate it slowed to 2 m/s at 88 deg angle of attack)."""

@@ -118,6 +118,7 @@ def paper_with(faults: Faults):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_paper_delay_and_loss_hold_bounded_propagate_better():
     """2 ticks of delay and 20 % loss on every VNF link (issue 5)."""
     rule = (LinkFault(links="vnf/*", delay_ticks=2, loss=0.2),)
@@ -129,6 +130,7 @@ def test_paper_delay_and_loss_hold_bounded_propagate_better():
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_staleness_limit_sends_followers_to_safe_flight_and_back():
     """A VNF link frozen for 3 s: its follower flies level, then rejoins when data returns."""
     sc = load_scenario(

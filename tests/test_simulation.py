@@ -30,6 +30,7 @@ def paper_chain():
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_paper_scenario_chain_reproduces_the_paper(paper_chain):
     _, _, m = paper_chain
     assert not m["diverged"]
@@ -43,6 +44,7 @@ def test_paper_scenario_chain_reproduces_the_paper(paper_chain):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_paper_scenario_h_at_5s_matches_designed_decay(paper_chain):
     sc, result, _ = paper_chain
     k5 = int(round(5.0 / sc.dt))
@@ -51,6 +53,7 @@ def test_paper_scenario_h_at_5s_matches_designed_decay(paper_chain):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_leader_turning_east_stays_converged():
     """Erratum E1: with the printed (14) a platoon heading east diverges (|h| ~ e^{0.5 t})."""
     sc = load_scenario("east")
@@ -74,6 +77,7 @@ def test_previous_tick_without_predictor_shows_the_V_tau_bias():
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_previous_tick_with_predictor_removes_the_bias():
     sc = load_scenario("paper", ["information.pattern=previous-tick", "information.predictor=true"])
     m = metrics_of(sc, run(sc, record=False))
@@ -178,6 +182,7 @@ _UNCOMPILED_RUN = (
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_the_uncompiled_law_gives_the_same_numbers(tmp_path):
     """NUMBA_DISABLE_JIT=1 (to debug the law in plain Python) runs the same arithmetic: the
     states after 50 ticks agree with the compiled run's to round-off, in both patterns."""
@@ -193,6 +198,7 @@ def test_the_uncompiled_law_gives_the_same_numbers(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 def test_paper_run_after_the_transient_flags_exactly_alpha_beta_and_thrust(paper_chain):
     """The flight envelope (model/envelope.py) of the paper's mission at its gains, 5-80 s: the
     airspeed never falls below stall and the body rate stays under PX4's default, but the

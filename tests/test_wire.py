@@ -439,6 +439,7 @@ fuzz = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCh
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(st.binary(max_size=600))
 def test_fuzz_random_bytes(data):
@@ -446,6 +447,7 @@ def test_fuzz_random_bytes(data):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(st.dictionaries(st.sampled_from(FIELD_NAMES) | st.text(max_size=6), msgpack_value))
 def test_fuzz_random_maps(d):
@@ -453,6 +455,7 @@ def test_fuzz_random_maps(d):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(msgpack_value)
 def test_fuzz_random_structures(v):
@@ -460,6 +463,7 @@ def test_fuzz_random_structures(v):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(
     which=st.integers(0, len(sample_messages()) - 1),
@@ -484,6 +488,7 @@ def test_fuzz_mutated_valid_messages(which, data):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(data=st.binary(min_size=1, max_size=40), cut=st.integers(0, 400))
 def test_fuzz_truncated_and_spliced(data, cut):
@@ -542,6 +547,7 @@ def test_fast_path_takes_every_valid_message_without_text(msg):
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(which=st.integers(0, len(sample_messages()) - 1), data=st.data())
 def test_fast_path_decodes_exactly_as_the_checking_path(which, data):
@@ -584,6 +590,7 @@ odd_values = st.sampled_from(
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(which=st.integers(0, len(sample_messages()) - 2), data=st.data())
 def test_fast_path_encodes_exactly_as_the_checking_path(which, data):
@@ -740,6 +747,7 @@ def test_encode_batch_refuses_what_decode_many_would():
 
 
 @pytest.mark.slow
+@pytest.mark.parallel
 @fuzz
 @given(which=st.integers(0, 2), data=st.data())
 def test_fuzz_mutated_batches(which, data):
