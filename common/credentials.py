@@ -39,7 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from platoon.common import access, keys, wire
+from platoon.common import access, keys
+from platoon.common.sizes import MAX_PAYLOAD
 
 PASSWORD_BYTES = 24  # secrets.token_urlsafe: 32 characters
 CERT_DAYS = 30  # validity of a run's certificates
@@ -322,7 +323,7 @@ def zenohd_config(security: dict[str, Any], listen: str, lease_ms: int = 1000) -
                 "tx": {"lease": lease_ms},
                 # the embedded router's receive limit and no shared memory (common/zenoh_bus.py,
                 # RX_MAX_MESSAGE: twice the wire's payload limit)
-                "rx": {"max_message_size": 2 * wire.MAX_PAYLOAD},
+                "rx": {"max_message_size": 2 * MAX_PAYLOAD},
             },
             "shared_memory": {"enabled": False},
         },

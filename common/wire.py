@@ -71,9 +71,9 @@ from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
+from platoon.common.sizes import MAX_PAYLOAD
 
 SCHEMA_VERSION = 1
-MAX_PAYLOAD = 64 * 1024  # bytes, checksum included; anything larger is refused unread
 CHECKSUM_BYTES = 4  # the CRC32 trailer
 ROTATION_TOL = 1e-6  # max |(R^T R - I)_ik| accepted for a rotation
 MAX_SHORT_TEXT = 256  # characters in EventMsg.source / .kind

@@ -85,14 +85,14 @@ from platoon.common.bus import (
     check_key_expr,
 )
 from platoon.common.credentials import Credentials, client_config
-from platoon.common.wire import MAX_PAYLOAD
+from platoon.common.sizes import MAX_PAYLOAD
 
 DEFAULT_LEASE_MS = 1000
 FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
 DRAIN_LIMIT = 4096  # samples one drain() takes at most (53 ticks of a 25-UAV run's traffic)
 # Zenoh's defragmentation limit [bytes] (``transport/link/rx/max_message_size``, default 1 GiB):
 # a message larger than this is dropped by the first hop that receives it (the router), never
-# reassembled; twice the largest payload the wire accepts (common.wire.MAX_PAYLOAD), so that
+# reassembled; twice the largest payload the wire accepts (common.sizes.MAX_PAYLOAD), so that
 # every frame a receiver could accept passes, key and attachment included.
 RX_MAX_MESSAGE = 2 * MAX_PAYLOAD
 TX_NICE = 10  # niceness of a role's Zenoh tx threads (lower_tx_priority)
