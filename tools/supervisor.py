@@ -128,6 +128,7 @@ SUPERVISE_PERIOD_S = 0.05  # the supervision loop's pause between its rounds
 FAULT_WATCH_S = 1.0  # [s of simulated time] a process fault this near: wait on the ticks
 ROUTER_READY_S = 20.0  # [s] the router's start
 ROLE_READY_S = 60.0  # [s] the recorder's and the monitor's start
+WORLD_CLOSE_S = 5.0  # [s] from the world's end event to its exit: its session's close
 END_GRACE_S = 3.0  # [s] after the run, for the leader and agents to leave by themselves
 
 
@@ -533,6 +534,10 @@ class Supervisor:
         if rc is not None and rc != 0 and self._restart_recorder(rc):
             return None
         if rc is not None:
+            if self.world_done_at is None and rc == 0:
+                why = self._world_after_recorder(bar, restarter)
+                if why is not None:
+                    return why
             if self.world_done_at is None:
                 return f"the recorder exited {rc} before the world ended"
             if rc != 0:
@@ -545,6 +550,15 @@ class Supervisor:
             return f"the recorder did not finish in {self.config.end_timeout_s:g} s"
         self._resend_end()
         return None
+
+    def _world_after_recorder(self, bar, restarter: Restarter) -> str | None:
+        """The recorder exited 0 while the world still ran: it finishes on the world's end,
+        which the world puts before it closes its session, and with the run folder's write
+        prepared the recorder can be out first. The world gets WORLD_CLOSE_S to exit, and is then
+        judged as always (its exit status, its end event)."""
+        assert self.world is not None
+        self.world.wait(WORLD_CLOSE_S)
+        return self._watch_world(bar, restarter)
 
     def _resend_end(self) -> None:
         """A restarted recorder can miss the world's end (at pace max the world may end within
