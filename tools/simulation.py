@@ -119,6 +119,8 @@ def run(
                 state0, ctx, buffer, rec, progress, stop_on_divergence, size, stop
             )
             k_start = state.tick
+        if hooks is not None:  # a live run's slots start at its first tick: the compiled
+            buffer.warm()  # reduction's first call (a load from the cache) comes before it
         for k in range(k_start, n_ticks + 1) if not over else ():
             ctx_k = ctx if hooks is None else hooks.before(k, state, ctx)
             try:
@@ -193,6 +195,15 @@ class _StatsBuffer:
         if self.i == self.CHUNK or not finite:
             self.flush()
         return finite
+
+    def warm(self) -> None:
+        """The compiled reduction called once on a tick of zeros, its results thrown away: its
+        first call's cost (about 10 ms, the load from numba's cache) before a paced run, not in
+        the slot of the tick that fills the first chunk."""
+        rows, env = np.empty((1, len(STATS))), env_array(self.envelope)
+        stats_rows(0, self.h[:1] * 0.0, self.e[:1] * 0.0, self.v_air[:1] * 0.0,
+                   self.f_t[:1] * 0.0, self.omega[:1] * 0.0, self.envelope.from_tick,
+                   bounds(self.limits), env, rows)  # fmt: skip
 
     def flush(self) -> None:
         m = self.i
