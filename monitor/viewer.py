@@ -230,7 +230,7 @@ def optimize_rrd(path: str | Path, timeout: float = 120.0) -> bool:
     """Compact a finished .rrd in place (``rerun rrd optimize``; recording and blueprint are
     kept). False, and the file untouched, if it failed or took longer than timeout."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".optimizing")
+    tmp = path.with_name(f".tmp-{path.name}")  # a run folder's marker skips .tmp- files
     try:
         done = subprocess.run(
             [rerun_binary(), "rrd", "optimize", str(path), "-o", str(tmp)],

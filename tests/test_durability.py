@@ -443,3 +443,29 @@ def test_a_sim_in_segments_killed_mid_run_keeps_every_segment_up_to_the_kill(tmp
             k0 = meta["k1"]
     code, text = _check(kill)
     assert code == 3 and f"aborted at tick {k0 - 1} (killed while recording" in text, text
+
+
+def test_the_recorders_marker_leaves_the_monitors_files_to_the_supervisor(tmp_path):
+    """The monitor writes monitor.rrd while and after the recorder marks the folder (it compacts
+    it once it has the last tick): the recorder's marker leaves the monitor's files out, so the
+    monitor's later write does not make a finished folder look rewritten; once the supervisor
+    vouches for them (refresh_marker, after the monitor has exited) a change to them shows."""
+    from platoon.tools.runfolder import MONITOR_FILES, mark_status, refresh_marker  # noqa: PLC0415
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")
+    rrd = out / "monitor.rrd"
+    rrd.write_bytes(b"while the run goes")
+    mark_status(out, complete=True, outcome="finished", leave=MONITOR_FILES)
+    rrd.write_bytes(b"compacted at the end")
+    (out / "monitor.json").write_text("{}")
+    assert folder_problems(out) == []
+    for name in MONITOR_FILES:
+        refresh_marker(out, name)
+    assert set(read_status(out)["files"]) == {"metrics.json", *MONITOR_FILES}  # type: ignore[index]
+    assert folder_problems(out) == []
+    rrd.write_bytes(b"truncated")
+    assert folder_problems(out) == [
+        f"{out}: monitor.rrd differs from status.json (truncated or rewritten)"
+    ]

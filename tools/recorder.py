@@ -99,7 +99,14 @@ from platoon.model.states import AirframeState, VnfRates, VnfState
 from platoon.model.vnf import step as vnf_step
 from platoon.tools.metrics import DIVERGENCE_LIMIT_M
 from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
-from platoon.tools.runfolder import FINISHED, SEGMENTS, mark_status, write_segment, write_with
+from platoon.tools.runfolder import (
+    FINISHED,
+    MONITOR_FILES,
+    SEGMENTS,
+    mark_status,
+    write_segment,
+    write_with,
+)
 
 log = logging.getLogger("platoon.recorder")
 
@@ -985,6 +992,7 @@ class Recorder:
             plots=cfg.plots and complete,
             outcome=outcome,
             extra={"distributed": distributed},
+            leave=MONITOR_FILES,  # the monitor's, vouched for by the supervisor
         )
         self.segments.remove()  # superseded by the folder's files, which are in place
         log.info(

@@ -64,6 +64,11 @@ STATUS = "status.json"
 SEGMENTS = "segments"  # the recorder's durable segments while a run goes (tools/recorder.py)
 FINISHED = "finished"
 OPEN = ("recording", "writing")  # outcomes of a folder still being written (no file list)
+# The monitor's files (monitor/main.py) in a distributed run's folder: the monitor writes them
+# while and after the recorder writes the folder (it compacts monitor.rrd once it has taken the
+# last tick), so the recorder's marker leaves them out and the supervisor vouches for them once
+# the monitor has exited (tools/supervisor.py, refresh_marker)
+MONITOR_FILES = ("monitor.rrd", "monitor.json")
 
 
 class RunFolderError(ValueError):
@@ -180,14 +185,22 @@ def _listed(out: Path) -> list[Path]:
     )
 
 
-def mark_status(out: str | os.PathLike, *, complete: bool, outcome: str, **extra) -> dict:
+def mark_status(
+    out: str | os.PathLike,
+    *,
+    complete: bool,
+    outcome: str,
+    leave: tuple[str, ...] = (),
+    **extra,
+) -> dict:
     """Write ``status.json``: ``complete`` (the run finished and every file is written),
     ``outcome`` ("finished", "aborted at tick k"; "recording", "writing" while open), and for
-    a closed folder the size and SHA-256 of each file. Returns the document."""
+    a closed folder the size and SHA-256 of each file but those named in ``leave`` (files
+    another process is still writing). Returns the document."""
     out = Path(out)
     doc: dict = {"complete": bool(complete), "outcome": outcome, **extra}
     if outcome not in OPEN:
-        doc["files"] = {p.name: _digest(p) for p in _listed(out)}
+        doc["files"] = {p.name: _digest(p) for p in _listed(out) if p.name not in leave}
     write_json(out / STATUS, doc)
     return doc
 
@@ -317,12 +330,14 @@ def write_run_folder(
     fault_counters: FaultCounters | None = None,
     outcome: str = FINISHED,
     extra: dict | None = None,
+    leave: tuple[str, ...] = (),
 ) -> dict:
     """Write every output of a run into ``out`` (created), each file atomically, then the
     marker (status.json, complete iff ``outcome`` is "finished"); returns the metrics.
     ``faults_path``: the run's faults file, copied as faults.toml; ``fault_counters`` (the
     simulation's ``result.final.counters``): the ``faults`` section of metrics.json; ``extra``:
-    more sections of metrics.json (the recorder's ``distributed``)."""
+    more sections of metrics.json (the recorder's ``distributed``); ``leave``: files of the
+    folder that the marker does not vouch for (:func:`mark_status`)."""
     from platoon.model.tick import save_initial_state  # noqa: PLC0415 (scipy)
 
     out = Path(out)
@@ -350,5 +365,5 @@ def write_run_folder(
     metrics.update(extra or {})
     metrics["run_status"] = {"complete": complete, "outcome": outcome}
     write_json(out / "metrics.json", metrics)
-    mark_status(out, complete=complete, outcome=outcome)
+    mark_status(out, complete=complete, outcome=outcome, leave=leave)
     return metrics

@@ -110,9 +110,11 @@ from platoon.tools.processes import (
 from platoon.tools.replay import ReplayBuffer, write_replay
 from platoon.tools.runfolder import (
     FINISHED,
+    MONITOR_FILES,
     SEGMENTS,
     mark_status,
     prepare_out,
+    refresh_marker,
     update_json,
     write_atomic,
     write_json,
@@ -686,6 +688,7 @@ class Supervisor:
                     break
                 time.sleep(0.1)
             self._merge_monitor_metrics()
+            self._vouch_for_monitor()
         others = [p for p in (self.leader, *self.agents) if p is not None]
         deadline = time.monotonic() + END_GRACE_S
         while time.monotonic() < deadline and any(p.poll() is None for p in others):
@@ -932,6 +935,19 @@ class Supervisor:
             return
         monitor = json.loads(mon.read_text())
         update_json(self.out, "metrics.json", lambda m: m.update(monitor=monitor))
+
+    def _vouch_for_monitor(self) -> None:
+        """The marker vouches for the monitor's files (runfolder.MONITOR_FILES, which the
+        recorder's marker leaves out) once the monitor has exited with its recording complete
+        (monitor.json is written then); a monitor still running or that failed before leaves
+        them out."""
+        if self.monitor is None or self.monitor.poll() is None:
+            return
+        if not (self.out / "monitor.json").exists():
+            return
+        for name in MONITOR_FILES:
+            if (self.out / name).exists():
+                refresh_marker(self.out, name)
 
     def _write_fault_log(self) -> None:
         if self.faults_path is None:
