@@ -135,6 +135,7 @@ def test_a_killed_world_leaves_every_tick_so_far_marked_aborted(tmp_path):
     assert leftovers == []
     metrics = json.loads((out / "metrics.json").read_text())
     k = metrics["distributed"]["ticks"] - 1
+    print(f"\nFIGURES world killed at tick >= {k_kill}: the folder holds ticks 0..{k}")
     assert k >= k_kill - SEGMENT_TICKS
     assert metrics["run_status"] == {"complete": False, "outcome": f"aborted at tick {k}"}
     status = read_status(out)
