@@ -102,6 +102,22 @@ def test_the_limit_watch_finds_the_first_vnf_speed_at_or_below_zero():
     assert LimitWatch(offsets, DIVERGENCE_LIMIT_M).scan(b) == (120, 1, "e", pytest.approx(150.0))
 
 
+def _run(tmp_path, agents: int, settings: list[str]):
+    """``platoon run paper`` with ``agents`` and the scenario ``settings``: its exit status,
+    stdout, stderr, metrics.json and the supervisor's log."""
+    out = tmp_path / "run"
+    sets = [a for s in settings for a in ("--set", s)]
+    proc = platoon("run", "paper", "--agents", str(agents), *sets, "-q", "--no-plots",
+                   "--no-monitor", "--out", str(out))  # fmt: skip
+    try:
+        code, stdout, err = finish(proc, 240)
+    finally:
+        kill_leftovers(out)
+    path, log = out / "metrics.json", out / "logs" / "supervisor.log"
+    metrics = json.loads(path.read_text()) if path.exists() else {}  # asserted by the caller
+    return code, stdout, err, metrics, log.read_text() if log.exists() else ""
+
+
 @pytest.mark.integration
 def test_a_run_beyond_the_limit_ends_at_that_tick_as_the_sim_judges_it(tmp_path):
     """The distributed run of the diverging scenario ends soon after its |h| passes the limit
@@ -112,22 +128,13 @@ def test_a_run_beyond_the_limit_ends_at_that_tick_as_the_sim_judges_it(tmp_path)
     sim = simulate(sc)
     want = judge(sim.stats, sim.recording, n_ticks=sc.n_ticks)
     assert want["outcome"] == "limit" and 100 < want["tick"] < sc.n_ticks // 2, want
-    out = tmp_path / "run"
-    sets = [a for s in LIMIT_SETS for a in ("--set", s)]
-    proc = platoon("run", "paper", "--agents", "3", *sets, "-q", "--no-plots", "--no-monitor",
-                   "--out", str(out))  # fmt: skip
-    try:
-        code, stdout, err = finish(proc, 240)
-    finally:
-        kill_leftovers(out)
+    code, stdout, err, metrics, log = _run(tmp_path, 3, LIMIT_SETS)
     assert code == OUTCOME_EXIT["limit"] == want["exit_status"], err[-3000:]
-    metrics = json.loads((out / "metrics.json").read_text())
     got = metrics["outcome"]
     assert (got["outcome"], got["quantity"], got["uav"]) == ("limit", want["quantity"], want["uav"])
     assert abs(got["tick"] - want["tick"]) <= 10, (got, want)
     ticks = metrics["distributed"]["ticks"]
     assert got["tick"] < ticks < sc.n_ticks + 1  # ended there, not at the last tick
-    log = (out / "logs" / "supervisor.log").read_text()
     assert "beyond the limit at tick" in log and "ending the run" in log
     assert got["reason"] in stdout
 
@@ -166,23 +173,14 @@ def test_a_run_whose_vnf_speed_goes_to_zero_ends_at_the_tick_the_sim_names(tmp_p
     want = judge(sim.stats, sim.recording, n_ticks=sc.n_ticks)
     assert want["outcome"] == "vnf-speed" and 50 < want["tick"] < sc.n_ticks // 4, want
     assert sim.stats.finite.all()  # a speed, not a blow-up
-    out = tmp_path / "run"
-    sets = [a for s in SPEED_SETS for a in ("--set", s)]
-    proc = platoon("run", "paper", "--agents", "2", *sets, "-q", "--no-plots", "--no-monitor",
-                   "--out", str(out))  # fmt: skip
-    try:
-        code, stdout, err = finish(proc, 240)
-    finally:
-        kill_leftovers(out)
+    code, stdout, err, metrics, log = _run(tmp_path, 2, SPEED_SETS)
     assert code == OUTCOME_EXIT["vnf-speed"] == want["exit_status"], err[-3000:]
-    metrics = json.loads((out / "metrics.json").read_text())
     got = metrics["outcome"]
     for name in ("outcome", "tick", "uav", "quantity", "reason", "exit_status"):
         assert got[name] == want[name], (name, got, want)
     assert got["value"] == pytest.approx(want["value"], abs=1e-9)
     ticks = metrics["distributed"]["ticks"]
     assert got["tick"] < ticks < sc.n_ticks + 1  # ended there, not at the last tick
-    log = (out / "logs" / "supervisor.log").read_text()
     assert (
         f"the recorder: VNF 1 speed s = {want['value']:.3g} m/s <= 0 at tick {want['tick']}"
         f": ending the run" in log

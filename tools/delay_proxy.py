@@ -20,6 +20,8 @@ import sys
 import time
 from collections.abc import Sequence
 
+from platoon.common.command_line import number_arg
+
 log = logging.getLogger("delay_proxy")
 
 CHUNK = 65536
@@ -30,16 +32,6 @@ def _addr(text: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
     return host, int(port)
-
-
-def _delay(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected milliseconds, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError("--delay-ms must be >= 0")
-    return v
 
 
 async def _pump(
@@ -156,7 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--listen", type=_addr, required=True, metavar="HOST:PORT")
     p.add_argument("--to", type=_addr, required=True, metavar="HOST:PORT", help="upstream")
-    p.add_argument("--delay-ms", type=_delay, required=True, metavar="D", help="one-way delay")
+    p.add_argument(
+        "--delay-ms", type=number_arg(zero=True), required=True, metavar="D", help="one-way delay"
+    )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
