@@ -142,8 +142,11 @@ staleness_ticks = 20
     window = slice(enter, leave)
     assert np.ptp(rec.vnf_s[window, 0]) < 0.01  # constant speed
 
-    def tilt(k: int) -> float:  # |climb| + |bank| of the forefront VNF at tick k [deg]
-        R = rec.vnf_R[k, 0]
-        return abs(np.degrees(np.arcsin(-R[2, 0]))) + abs(np.degrees(np.arctan2(R[2, 1], R[2, 2])))
-
-    assert tilt(leave - 1) < tilt(enter)  # levelling off
+    # levelling off: safe flight's references are no turn and a pitch rate against the climb
+    # (model/law.py safe_layer); the VNF's rates follow them within tenths of a second, while
+    # its attitude keeps turning for longer than the leader may stay down (the restarted
+    # leader can take over 4 ticks after the outage's 0.6 s), so the rates are what is checked
+    w = rec.vnf_w[:, 0]
+    assert w[enter, 1] > 0 and w[enter, 2] < 0  # climbing and turning when the leader died
+    assert abs(w[leave - 1, 2]) < 0.5 * abs(w[enter, 2]), (w[enter], w[leave - 1])
+    assert w[leave - 1, 1] < 0, (w[enter], w[leave - 1])  # pitching the climb down
