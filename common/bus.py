@@ -241,7 +241,7 @@ class QueueSubscription:
 
     def push(self, sample: Sample) -> None:
         """Enqueue a sample (ignored once closed; refused beyond the budget)."""
-        size = len(sample.payload) + len(sample.key) + SAMPLE_OVERHEAD  # sample_bytes
+        size = sample_bytes(sample)
         with self._cond:
             if self._closed:
                 return
@@ -251,8 +251,7 @@ class QueueSubscription:
             else:
                 n = 0
                 if self.capacity is not None and len(self._items) >= self.capacity:
-                    old = self._items.popleft()
-                    self.held_bytes -= len(old.payload) + len(old.key) + SAMPLE_OVERHEAD
+                    self.held_bytes -= sample_bytes(self._items.popleft())
                     self.overflowed += 1
                 self._items.append(sample)
                 self.held_bytes += size
@@ -266,7 +265,7 @@ class QueueSubscription:
 
     def _pop(self) -> Sample:
         s = self._items.popleft()
-        self.held_bytes -= len(s.payload) + len(s.key) + SAMPLE_OVERHEAD
+        self.held_bytes -= sample_bytes(s)
         return s
 
     def recv(self, timeout: float | None = None) -> Sample | None:

@@ -87,6 +87,10 @@ def world_ended_key(run: str) -> str:
     return f"{keys.run_prefix(run)}/world/ended"
 
 
+LIMIT_VERDICT = "limit"  # the recorder's verdict kinds on recorder/verdict (the outcomes'
+VNF_SPEED_VERDICT = "vnf-speed"  # names): |h| or |e| beyond the limit; a VNF speed s <= 0
+
+
 def recorder_verdict_key(run: str) -> str:
     """``platoon/<run>/recorder/verdict``: EventMsg(kind="limit"), recorder -> supervisor: the
     run has passed the divergence limit at a tick (only the recorder may put it)."""

@@ -87,7 +87,12 @@ from platoon.common.bus import OVER_BUDGET, SUBSCRIPTION_BUDGET, Bus, LastPayloa
 from platoon.common.credentials import CredentialsError, load_credentials
 from platoon.common.lifeline import tie_to_supervisor
 from platoon.common.link_guard import IMPLAUSIBLE, NOT_OWNER, WRONG_SENDER
-from platoon.common.roles import recorder_verdict_key, world_ended_key
+from platoon.common.roles import (
+    LIMIT_VERDICT,
+    VNF_SPEED_VERDICT,
+    recorder_verdict_key,
+    world_ended_key,
+)
 from platoon.common.stopping import ignore_stop_signals, stop_event_on_signals
 from platoon.common.zenoh_bus import ZenohBus
 from platoon.model.airframe import angle_of_attack, sideslip
@@ -118,8 +123,6 @@ SEGMENT_S = 2.0  # [s of simulated time] the ticks of one durable segment (modul
 REPLAY_WAIT_S = 60.0  # [s] a resumed recorder waits this long for the supervisor's replay
 RECORDED_EVENT = "recorded"  # the recorder's EventMsg: ticks < tick+1 are durable
 PREPARED_LOG = "prepared the run folder's write"  # logged once prepare_write is done
-LIMIT_VERDICT = "limit"  # the recorder's verdict kinds (recorder/verdict): |h| or |e| beyond
-VNF_SPEED_VERDICT = "vnf-speed"  # the limit, a VNF speed at or below zero
 
 
 # ---------------------------------------------------------------------------------------------

@@ -76,8 +76,10 @@ from platoon.common.link_guard import NOT_OWNER
 from platoon.common.roles import (
     DIVERGED_EXIT,
     END_REQUEST,
+    LIMIT_VERDICT,
     OUTCOME_EXIT,
     OUTCOME_TEXT,
+    VNF_SPEED_VERDICT,
     recorder_verdict_key,
     world_end_key,
     world_ended_key,
@@ -555,9 +557,9 @@ class Supervisor:
 
     def _world_after_recorder(self, bar, restarter: Restarter) -> str | None:
         """The recorder exited 0 while the world still ran: it finishes on the world's end,
-        which the world puts before it closes its session, and with the run folder's write
-        prepared the recorder can be out first. The world gets WORLD_CLOSE_S to exit, and is then
-        judged as always (its exit status, its end event)."""
+        which the world puts END_LINGER_S (world/main.py) before it closes its session, and with
+        the run folder's write prepared the recorder can be out first. The world gets
+        WORLD_CLOSE_S to exit, and is then judged as always (its exit status, its end event)."""
         assert self.world is not None
         self.world.wait(WORLD_CLOSE_S)
         return self._watch_world(bar, restarter)
@@ -788,10 +790,10 @@ class Supervisor:
                 value = float(doc["value"])
             except (wire.DecodeError, ValueError, KeyError, TypeError):
                 continue
-            if ev.kind == "limit" and q in ("h", "e"):
+            if ev.kind == LIMIT_VERDICT and q in ("h", "e"):
                 who = f"link {j}->{j + 1}" if q == "h" else f"UAV {j}"
                 self.beyond = f"|{q}| = {value:.3g} m beyond the limit at tick {k} ({who})"
-            elif ev.kind == "vnf-speed" and q == "s":
+            elif ev.kind == VNF_SPEED_VERDICT and q == "s":
                 self.beyond = f"VNF {j} speed s = {value:.3g} m/s <= 0 at tick {k}"
             else:
                 continue
