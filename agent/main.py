@@ -128,6 +128,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from platoon.agent.core import (
+    INBOX_CAPACITY,
     AgentParams,
     AgentState,
     VnfUpdate,
@@ -153,7 +154,7 @@ from platoon.common.cpu_budget import CpuBudget
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import Refusals, publish_event
-from platoon.common.roles import POLL_S
+from platoon.common.roles import POLL_S, TAKE_LIMIT
 from platoon.common.wire import (
     MAX_BATCH,
     DecodeError,
@@ -324,6 +325,7 @@ class Inlet:
         ``now``: the receiver's tick (None before it knows one: any tick is accepted)."""
         out: list[Any] = []
         sample = self.sub.recv(timeout=timeout)
+        taken = 0
         while sample is not None:
             self.budget.add("receive")
             try:
@@ -339,7 +341,8 @@ class Inlet:
                     at = "" if now is None else f" at tick {now}"
                     self.refuse(reason, f"j={getattr(msg, 'j', '-')} tick {msg.tick}{at}", now)
             self.budget.add("decode")
-            sample = self.sub.try_recv()
+            taken += 1
+            sample = self.sub.try_recv() if taken < TAKE_LIMIT else None
         self.budget.add("receive")
         return out
 
@@ -450,6 +453,7 @@ class AgentLoop:
         self.ahead = vnf_ahead_ticks(params, config.pace)
         self.pending: deque[tuple[AgentState, VnfUpdate]] = deque()
         self.states: deque[UavStateMsg] = deque()
+        self.early: list[Any] = []  # the predecessor's messages before a rejoin (prefill)
         self.state: AgentState | None = None
         self.republished_upto = -1  # a rejoin: the newest tick of its own cached VnfMsgs
         self.wait = InputWait(deadline_s=config.input_deadline)
@@ -510,6 +514,7 @@ class AgentLoop:
     def rejoin(self, recovered: Recovered) -> bool:
         states = self.ports.states
         self.take_states(None, POLL_S)
+        self.take_early_predecessor()
         horizon = states.sub.horizon(states.key)
         if not self.states and horizon is not None:  # the link delivers in its ticks
             states.sub.release(horizon)
@@ -529,14 +534,25 @@ class AgentLoop:
                  self.name, k0, how, len(recovered.pred))  # fmt: skip
         return True
 
+    def take_early_predecessor(self) -> None:
+        """Before a rejoin fixes the tick: what the predecessor's link delivers, kept for
+        ``prefill`` (left in its channel, it could fill it and hold back the airframe's states:
+        ``idle``), at most INBOX_CAPACITY messages, the oldest dropped and counted."""
+        self.early.extend(self.ports.pred.pump(None, 0.0))
+        dropped = len(self.early) - INBOX_CAPACITY
+        if dropped > 0:
+            del self.early[:dropped]
+            self.ports.pred.refuse("inbox-full", f"{dropped} oldest dropped before a rejoin", None)
+
     def prefill(self, history: list) -> None:
         """The predecessor's recent messages from the cache and those its link delivered
         meanwhile, one per tick, into the inbox in tick order (not older than needed)."""
         k = self.current.tick
         guard = self.ports.pred.guard
         by_tick = {m.tick: m for m in history}
-        for m in self.ports.pred.pump(k, 0.0):
+        for m in [*self.early, *self.ports.pred.pump(k, 0.0)]:
             by_tick.setdefault(m.tick, m)
+        self.early.clear()
         guard.last_tick = None  # in tick order from here, the merged list included
         for tick in sorted(t for t in by_tick if t >= needed_tick(self.params, k)):
             if guard.accept(by_tick[tick], k) is None:
@@ -721,17 +737,21 @@ class AgentLoop:
 
     def idle(self) -> None:
         """Wait for what the loop needs next: the predecessor if the oldest uncontrolled tick's
-        VNF waits for it, else the airframe's state."""
+        VNF waits for it, else the airframe's state; then take what the other link has
+        delivered meanwhile: a full channel holds back every link of the agent's session
+        (common/zenoh_bus.py, ``FIFO_CAPACITY``), so no wait leaves one undrained."""
         if not self.pending:
             if self.params.holds and self.wait.silent:  # flown past: the world is the clock
                 self.take_states(self.current.tick, self.poll_s)
                 self.take_predecessor(0.0)
             else:
                 self.take_predecessor(self.poll_s)
+                self.take_states(self.current.tick, 0.0)
             return
         k = self.pending[0][0].tick
         if not (self.ports.states.reached(k) if self.params.holds else self.states):
             self.take_states(k, POLL_S)
+            self.take_predecessor(0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -804,9 +824,9 @@ def main(
     """Run agent j to the end of the scenario (or until ``stop`` is set)."""
     stop = stop or threading.Event()
     params = live_params(agent_params(config.scenario, config.j, config.faults))
-    ports = open_ports(config, params, bus, stop)
     initial = initial_agent_state_of(config.scenario, config.j)
-    warm_up(params, initial)
+    warm_up(params, initial)  # before subscribing: a restarted agent's links fill meanwhile
+    ports = open_ports(config, params, bus, stop)
     bus.liveliness_token(keys.alive(config.run, keys.agent_role(config.j)))
     if ready is not None:
         ready()

@@ -11,19 +11,30 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
 * Data subscriptions (:class:`ZenohSubscription`) are read straight from a Zenoh FIFO channel
   by the role's own thread: no Python callback and no Python thread per sample (a callback
   subscriber runs each sample on a Python thread of its own, which then hands it over: one
-  more thread wake-up and GIL transfer per sample). The channel is bounded only nominally
-  (``FIFO_CAPACITY``, allocated as it fills): a full channel makes Zenoh wait (backpressure, as
-  BLOCK does), it never drops. A ``recv`` with a timeout that expires is woken by a doorbell: a
-  session-local put (``Locality.SESSION_LOCAL``: it never leaves the process) on a key of the
-  subscription, marked by the bus's random attachment token and never handed to the role; one
-  alarm thread per bus rings it (:class:`_Alarms`). A subscription with a ``capacity`` or a
-  byte ``budget`` keeps the callback path into a :class:`platoon.common.bus.QueueSubscription`
-  (drop-oldest, or refused beyond the budget: counted and logged, never silent, and the callback
-  never waits). The roles' wide subscriptions (every key of a run, the events key that every
-  role may put: the recorder, the monitor, the supervisor, the leader's status line) take
-  ``common.bus.SUBSCRIPTION_BUDGET``; the narrow ones of the agents and the world (keys only
-  their owner may put, ``common/access.py``) keep the FIFO channel, whose per-sample cost is
-  lower (no Python callback per sample).
+  more thread wake-up and GIL transfer per sample). The channel holds at most
+  ``FIFO_CAPACITY`` samples (allocated as it fills), each at most ``RX_MAX_MESSAGE`` bytes, so
+  what it buffers is at most ``common.bus.SUBSCRIPTION_BUDGET`` bytes. A full channel makes
+  Zenoh wait (backpressure, as BLOCK does), it never drops: the session's receiving thread
+  waits, and every other subscription of the session with it, until the role takes a sample.
+  So a role never waits on one subscription without bound: every wait ends within
+  ``common.roles.POLL_S``, and the role then takes what its other subscriptions hold (the
+  agents' ``AgentLoop.idle``, the world's wait for commands). A legitimate run never fills a
+  channel (a predecessor runs at most 65 ticks ahead, the world's commands are one a UAV a
+  tick); a flood by a key's owner is slowed to the pace the receiver refuses it at. A ``recv``
+  with a timeout that expires is woken by a doorbell: a session-local put
+  (``Locality.SESSION_LOCAL``: it never leaves the process, and a full channel of another
+  subscription does not hold it) on a key of the subscription, marked by the bus's random
+  attachment token and never handed to the role; one alarm thread per bus rings it
+  (:class:`_Alarms`). A subscription with a ``capacity`` or a byte ``budget`` keeps the
+  callback path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, or refused
+  beyond the budget: counted and logged, never silent, and the callback never waits). The
+  roles' wide subscriptions (every key of a run, the events key that every role may put: the
+  recorder, the monitor, the supervisor, the leader's status line) take
+  ``common.bus.SUBSCRIPTION_BUDGET``: a wide subscription that made Zenoh wait would close
+  cycles through the one router (common/bus.py). The narrow ones of the agents, the world and
+  the leader (keys only their owner may put, ``common/access.py``) keep the FIFO channel, whose
+  per-sample cost is lower (no Python callback per sample). Liveliness changes take the budget
+  too.
 * Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
   ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
   payload past that limit into the receiver's mappings).
@@ -77,6 +88,7 @@ import zenoh
 from platoon.common.bus import (
     DELETE,
     PUT,
+    SUBSCRIPTION_BUDGET,
     BusError,
     QueryHandler,
     QueueSubscription,
@@ -88,13 +100,15 @@ from platoon.common.credentials import Credentials, client_config
 from platoon.common.sizes import MAX_PAYLOAD
 
 DEFAULT_LEASE_MS = 1000
-FIFO_CAPACITY = 1 << 30  # samples a data subscription's channel holds before Zenoh waits
 DRAIN_LIMIT = 4096  # samples one drain() takes at most (53 ticks of a 25-UAV run's traffic)
 # Zenoh's defragmentation limit [bytes] (``transport/link/rx/max_message_size``, default 1 GiB):
 # a message larger than this is dropped by the first hop that receives it (the router), never
 # reassembled; twice the largest payload the wire accepts (common.sizes.MAX_PAYLOAD), so that
 # every frame a receiver could accept passes, key and attachment included.
 RX_MAX_MESSAGE = 2 * MAX_PAYLOAD
+# samples a data subscription's channel holds before Zenoh waits: 256, so that it buffers at most
+# SUBSCRIPTION_BUDGET (32 MiB) of samples of at most RX_MAX_MESSAGE bytes
+FIFO_CAPACITY = SUBSCRIPTION_BUDGET // RX_MAX_MESSAGE
 TX_NICE = 10  # niceness of a role's Zenoh tx threads (lower_tx_priority)
 ALARMS_JOIN_S = 2.0  # how long close() waits for a doorbell ring in progress
 BELL_CHUNK = "_wake"  # a doorbell's key: the subscription's key with each wildcard this chunk
@@ -531,7 +545,8 @@ class ZenohBus:
     def subscribe(
         self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
     ) -> ZenohSubscription | QueueSubscription:
-        """A subscription on key_expr: read from a Zenoh FIFO channel (nothing dropped), or
+        """A subscription on key_expr: read from a Zenoh FIFO channel of FIFO_CAPACITY samples
+        (nothing dropped: a full one makes Zenoh wait), or
         with a ``capacity`` (a drop-oldest queue, overflow counted) or a ``budget`` [bytes]
         (beyond it a sample is refused, counted per key and logged) a
         common.bus.QueueSubscription fed by a callback that never waits."""
@@ -567,7 +582,9 @@ class ZenohBus:
         with self._lock:
             self._check_open()
             handle: list[Any] = []
-            sub = QueueSubscription(key_expr, on_close=lambda _s: self._undeclare(handle))
+            sub = QueueSubscription(
+                key_expr, budget=SUBSCRIPTION_BUDGET, on_close=lambda _s: self._undeclare(handle)
+            )
             handle.append(
                 self._liveliness.declare_subscriber(key_expr, _live_callback(sub), history=history)
             )

@@ -520,6 +520,9 @@ def _fly(
         now = time.monotonic()
         if sample is None:  # between ticks: the operator may quit, the status line moves on
             k = state.last_k or 0
+            # what vnf/1 delivered meanwhile: a full channel would hold back the world's ticks
+            # (common/zenoh_bus.py, FIFO_CAPACITY)
+            state = replace(state, view=io.leader.newest(state.view, k, io.out.refusals))
             if io.source.poll(k, k * dt)[1]:
                 result.quit = True
                 break

@@ -9,14 +9,23 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import msgpack
 import numpy as np
 import pytest
 from platoon.agent import core as agent_core
 from platoon.agent.__main__ import cli as agent_cli
-from platoon.agent.main import CPU_PHASES, AgentConfig, lowers_tx_priority, vnf_ahead_ticks
+from platoon.agent.main import (
+    CPU_PHASES,
+    AgentConfig,
+    AgentLoop,
+    AgentResult,
+    live_params,
+    lowers_tx_priority,
+    open_ports,
+    vnf_ahead_ticks,
+)
 from platoon.agent.main import main as agent_main
 from platoon.common import keys, wire
 from platoon.common.bus import Bus, InMemoryHub, LastValueCache, Sample
@@ -1084,3 +1093,44 @@ def test_an_end_request_while_the_world_waits_ends_the_run_with_no_miss():
     assert result.ended_by == "leader" and result.end_reason.startswith("quit by the operator")
     assert result.ticks == 21 and not result.completed  # 0..20 published, 0..19 flown
     assert result.misses == {} and result.stalled == {}
+
+
+def test_every_wait_of_an_agent_ends_with_both_its_links_taken():
+    """A full channel holds back every link of a Zenoh session (common/zenoh_bus.py,
+    FIFO_CAPACITY), so whichever link agent j waits for, the wait ends with what the other one
+    delivered taken too: waiting for its predecessor it takes the airframe's state, waiting for
+    the airframe's state it takes the predecessor's message."""
+    sc = scenario(n=3)
+    hub = InMemoryHub()
+    config = AgentConfig(scenario=sc, run=RUN, j=3)
+    params = live_params(agent_core.agent_params(sc, 3))
+    stop = threading.Event()
+    loop = AgentLoop(config, params, open_ports(config, params, hub.bus("agent/3"), stop),
+                     AgentResult(), stop)  # fmt: skip
+    loop.state = agent_core.initial_agent_state_of(sc, 3)
+    x = loop.state.vnf
+    world, agent2 = hub.bus("world"), hub.bus("agent/2")
+    state_pub, vnf_pub = world.publisher(keys.uav_state(RUN, 3)), agent2.publisher(keys.vnf(RUN, 2))
+    rates = agent_core.VnfRates(w_dot=np.zeros((1, 3)), s_ddot=np.zeros(1),
+                                u_LI_dot=np.zeros(1), theta_dot=np.zeros(1))  # fmt: skip
+
+    def airframe(k: int) -> bytes:
+        zero = np.zeros(3)
+        msg = wire.UavStateMsg(j=3, tick=k, t=k * sc.dt, p=x.p[0], R=x.R[0],
+                               p_dot=x.R[0][:, 0] * x.s[0], p_ddot=zero, f_t=0.0, v_w=zero,
+                               v_w_dot=zero)  # fmt: skip
+        return wire.encode(msg)
+
+    state_pub.put(airframe(0))  # nothing pending: the agent waits for its predecessor
+    loop.idle()
+    assert [m.tick for m in loop.states] == [0] and ports_empty(loop)
+    # tick 1's VNF layer has run, its local layer waits for the airframe's state
+    loop.pending.append((replace(loop.current, tick=1), None))
+    vnf_pub.put(wire.encode(agent_core.vnf_message(2, 0, sc.dt, x, rates)))
+    loop.idle()
+    assert [m.tick for m in loop.current.inbox] == [0] and ports_empty(loop)
+
+
+def ports_empty(loop: AgentLoop) -> bool:
+    """Both of the agent's subscriptions are empty (what they delivered has been taken)."""
+    return all(inlet.sub.try_recv() is None for inlet in (loop.ports.pred, loop.ports.states))

@@ -40,7 +40,7 @@ from platoon.common.credentials import (
     write_private,
 )
 from platoon.common.router import free_port, start_router
-from platoon.common.zenoh_bus import ZenohBus
+from platoon.common.zenoh_bus import FIFO_CAPACITY, RX_MAX_MESSAGE, ZenohBus
 from platoon.model.scenario import load_scenario
 from platoon.tools.processes import STOP_BOUND_S
 from platoon.tools.recorder import PREPARED_LOG
@@ -474,6 +474,9 @@ JUNK = 200 << 20  # [bytes] of junk per flood
 # taken from it is decoded and the next one arrives; the recorder's last-value cache keeps at most
 # CACHE_KEY_BYTES of each of the 4 junk keys; and 16 MiB for the allocator and the rest
 RSS_BOUND = 2 * SUBSCRIPTION_BUDGET + 4 * CACHE_KEY_BYTES + (16 << 20)
+# [bytes] an agent's and the world's growth: each of its FIFO channels (two) holds at most
+# FIFO_CAPACITY samples of at most RX_MAX_MESSAGE bytes (common/zenoh_bus.py), and 16 MiB
+CHANNEL_RSS_BOUND = 2 * FIFO_CAPACITY * RX_MAX_MESSAGE + (16 << 20)
 
 
 def flood_grant(run: str) -> Grant:
@@ -538,7 +541,8 @@ def rss(pid: int, field: str = "VmRSS") -> int:
 
 
 def role_pids(root: int) -> dict[str, int]:
-    """The recorder's and the monitor's pids below the supervisor ``root``."""
+    """The pids of the recorder, the monitor, the world and the agents (``agent/<j>``) below
+    the supervisor ``root``."""
     ps = subprocess.run(["ps", "-eo", "pid,ppid,args", "-ww"], capture_output=True, text=True)
     rows = [ln.split(None, 2) for ln in ps.stdout.splitlines()[1:]]
     children: dict[int, list[int]] = {}
@@ -552,12 +556,17 @@ def role_pids(root: int) -> dict[str, int]:
             todo += children.get(pid, [])
     out = {}
     for pid, _, *args in rows:
+        argv = (args[0] + " ") if args and int(pid) in below else ""
         for role, module in (
             ("recorder", "platoon.tools.recorder"),
             ("monitor", "platoon.monitor"),
+            ("world", "platoon.world"),
+            ("agent", "platoon.agent"),
         ):
-            if int(pid) in below and args and f"-m {module} " in args[0] + " ":
-                out[role] = int(pid)
+            if f"-m {module} " in argv:
+                words = argv.split()
+                name = f"agent/{words[words.index('--id') + 1]}" if role == "agent" else role
+                out[name] = int(pid)
     return out
 
 
@@ -617,8 +626,9 @@ class Flood:
 @pytest.mark.slow
 def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulation(flood_router):
     """200 MB of junk under the run's prefix while a 3-agent run flies (with the monitor): the
-    recorder's and the monitor's resident memory grow by less than RSS_BOUND, and the run
-    completes equal to the simulation."""
+    recorder's and the monitor's resident memory grow by less than RSS_BOUND, the agents' (the
+    junk's receivers) and the world's by less than CHANNEL_RSS_BOUND, and the run completes
+    equal to the simulation."""
     out = flood_router["base"] / "flooded-out"
     sc = load_scenario("paper", [f"n_uavs={N_FLOOD}", "duration=4"])
     argv = run_argv(flood_router, FLOODED, out, "--set", "duration=4", "--pace", "realtime",
@@ -633,7 +643,8 @@ def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulati
             log = out / "logs" / "recorder.log"  # its imports before the baseline, not in it
             wait_until(lambda: PREPARED_LOG in log.read_text(), 60, "the recorder prepared")
             pids = role_pids(proc.pid)
-            assert set(pids) == {"recorder", "monitor"}, pids
+            agents = {f"agent/{j}" for j in range(1, N_FLOOD + 1)}
+            assert set(pids) == {"recorder", "monitor", "world", *agents}, pids
             base = {role: rss(pid) for role, pid in pids.items()}
             peak = dict(base)
             flood = Flood(bus, FLOODED, tick, sc.dt)
@@ -662,7 +673,7 @@ def test_a_flood_of_junk_leaves_memory_bounded_and_the_run_equal_to_the_simulati
     check = metrics["check_against_sim"]
     assert check["passed"] and check["max_abs_diff"] <= 1e-9, check
     for role, g in growth.items():
-        assert g <= RSS_BOUND, (role, g, growth)
+        assert g <= (RSS_BOUND if role in ("recorder", "monitor") else CHANNEL_RSS_BOUND), growth
     over = metrics["distributed"]["over_budget"]  # refusals beyond it are counted, never silent
     assert over["budget_bytes"] == SUBSCRIPTION_BUDGET and over["peak_bytes"] <= SUBSCRIPTION_BUDGET
     print(f"recorder: subscription peak {over['peak_bytes'] / 1e6:.1f} MB of "

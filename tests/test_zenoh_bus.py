@@ -19,6 +19,7 @@ import textwrap
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -29,6 +30,8 @@ from platoon.common import keys, wire
 from platoon.common.bus import (
     DELETE,
     PUT,
+    SAMPLE_OVERHEAD,
+    SUBSCRIPTION_BUDGET,
     Bus,
     BusError,
     QueueSubscription,
@@ -39,6 +42,7 @@ from platoon.common.bus import (
 )
 from platoon.common.router import check_loopback_endpoint, free_port, start_router
 from platoon.common.zenoh_bus import (
+    FIFO_CAPACITY,
     RX_MAX_MESSAGE,
     ZenohBus,
     ZenohSubscription,
@@ -113,8 +117,10 @@ class Proc:
                 self.popen.stdout.close()
 
 
-def start_router_proc(endpoint: str) -> Proc:
-    proc = Proc("-m", "platoon.common.router", "--listen", endpoint, "--log-level", "INFO")
+def start_router_proc(endpoint: str, *options: str) -> Proc:
+    proc = Proc(
+        "-m", "platoon.common.router", "--listen", endpoint, "--log-level", "INFO", *options
+    )
     try:
         proc.wait_for("READY", timeout=15.0)
     except BaseException:
@@ -490,6 +496,93 @@ def test_a_subscription_with_a_byte_budget_refuses_a_flood_without_holding_the_s
         assert bounded.received == 50 and bounded.refused == {keys.events(RUN): n - 50}
         assert bounded.peak_bytes <= budget and len(bounded.drain()) == 50
         assert len(got) == n
+
+
+FLOODER = textwrap.dedent(
+    """
+    import os, sys
+    from platoon.common.zenoh_bus import ZenohBus
+    endpoint, key, n, size, lease = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:6])
+    with ZenohBus(endpoint, lease_ms=lease) as bus:
+        pub = bus.publisher(key)
+        if not pub.wait_matched(10.0):
+            print("NOMATCH", flush=True)
+            sys.exit(3)
+        print("MATCHED", flush=True)
+        body = os.urandom(size - 4)
+        for i in range(n):
+            pub.put(i.to_bytes(4, "big") + body)
+            print(f"PUT {i}", flush=True)
+        print(f"SENT {n}", flush=True)
+        sys.stdin.read()  # keep the session until the test has everything (or kills us)
+    """
+)
+FLOOD_BYTES = 200 << 20  # [bytes] put at a subscriber that does not read
+HOLD_S = 2.0  # [s] it does not read for, within the link lease and block/wait_before_close (5 s)
+FLOOD_LEASE_MS = 10_000  # the link lease of that test's router and sessions
+
+
+def own_rss() -> int:
+    """This process's resident set [bytes]."""
+    line = next(ln for ln in Path("/proc/self/status").read_text().splitlines()
+                if ln.startswith("VmRSS:"))  # fmt: skip
+    return int(line.split()[1]) * 1024
+
+
+@pytest.mark.integration
+def test_a_full_fifo_channel_bounds_memory_holds_back_the_sender_and_loses_nothing():
+    """A data subscription whose role does not read for HOLD_S: its FIFO channel fills to
+    FIFO_CAPACITY samples and Zenoh then holds the sender back (another process, putting 200 MB
+    of the largest payloads the wire accepts) instead of buffering, so this process's resident
+    memory grows by at most the channel's bytes plus 16 MiB. The full channel holds back the
+    session's other subscriptions too (why a role takes every link after each wait), and a wait
+    on one of them still ends at its timeout (its doorbell is session-local). Once the channel
+    is read, every sample arrives, in order, and then the other subscription's.
+
+    The sessions' link lease here is FLOOD_LEASE_MS: the session's receiving thread, held by the
+    full channel, reads no keep-alive, so a channel left full longer than the lease (1 s in a
+    run) closes the link and what was in flight on it is lost, and one left full longer than
+    Zenoh's ``block/wait_before_close`` (5 s) does too; every role takes its links within
+    ``common.roles.POLL_S``."""
+    size = wire.MAX_PAYLOAD
+    n = FLOOD_BYTES // size
+    assert FIFO_CAPACITY * RX_MAX_MESSAGE <= SUBSCRIPTION_BUDGET  # what a channel may hold
+    bound = FIFO_CAPACITY * (size + SAMPLE_OVERHEAD) + (16 << 20)
+    key, side = f"{RUN}/full", f"{RUN}/side"
+    endpoint, lease = f"tcp/127.0.0.1:{free_port()}", FLOOD_LEASE_MS
+    router = start_router_proc(endpoint, "--lease-ms", str(lease))
+    try:
+        with ZenohBus(endpoint, lease_ms=lease) as bus, ZenohBus(endpoint, lease_ms=lease) as other:
+            full, beside = bus.subscribe(key), bus.subscribe(side)
+            side_pub = other.publisher(side)
+            assert side_pub.wait_matched(5.0)
+            base = peak = own_rss()
+            proc = Proc("-c", FLOODER, endpoint, key, str(n), str(size), str(lease), stdin=True)
+            try:
+                proc.wait_for("MATCHED", timeout=30.0)
+                until = time.monotonic() + HOLD_S  # the channel unread, its memory watched
+                while time.monotonic() < until:
+                    peak = max(peak, own_rss())
+                    time.sleep(0.02)
+                puts = sum(1 for ln in proc.lines if ln.startswith("PUT "))
+                print(f"\nheld back after {puts} of {n} puts of {size} bytes; resident memory "
+                      f"+{(peak - base) / 1e6:.1f} MB (bound {bound / 1e6:.1f} MB)")  # fmt: skip
+                assert not any(ln.startswith("SENT") for ln in proc.lines), "never held back"
+                assert peak - base <= bound, (peak - base, bound)
+                side_pub.put(b"beside")
+                assert beside.recv(timeout=0.3) is None  # held back behind the full channel
+                got = []
+                while len(got) < n and (sample := full.recv(timeout=10.0)) is not None:
+                    got.append(int.from_bytes(sample.payload[:4], "big"))
+                    assert len(sample.payload) == size
+                assert got == list(range(n))
+                sample = beside.recv(timeout=10.0)
+                assert sample is not None and sample.payload == b"beside"
+                proc.wait_for("SENT", timeout=30.0)
+            finally:
+                proc.kill()
+    finally:
+        router.kill()
 
 
 @pytest.mark.integration

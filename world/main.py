@@ -77,6 +77,7 @@ from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
 from platoon.common.roles import (
     END_REQUEST,
     POLL_S,
+    TAKE_LIMIT,
     world_end_key,
     world_ended_key,
     world_tick_key,
@@ -246,11 +247,13 @@ class CommandInlet:
     def take(self, k: int, received: dict[int, UavCmdMsg], timeout: float) -> None:
         """What is delivered (waiting up to timeout for the first) into ``received``."""
         sample = self.sub.recv(timeout=timeout)
+        taken = 0
         while sample is not None:
             msg = self.accept(sample.key, sample.payload, k)
             if msg is not None:
                 received[msg.j] = msg
-            sample = self.sub.try_recv()
+            taken += 1
+            sample = self.sub.try_recv() if taken < TAKE_LIMIT else None
 
     def accept(self, key: str, payload: bytes, k: int) -> UavCmdMsg | None:
         t = k * self.dt
