@@ -787,7 +787,7 @@ def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threadi
     pred_key, state_key = predecessor_key(run, j), keys.uav_state(run, j)
     pred_age = 0 if params.is_head else params.lag
     pred = Inlet(
-        links.subscribe(pred_key),
+        links.subscribe(pred_key, fifo=True),
         pred_key,
         LeaderCmdMsg if params.is_head else VnfMsg,
         LinkGuard(
@@ -800,7 +800,13 @@ def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threadi
     )
     state_guard = LinkGuard(sender=j, max_age_ticks=NO_AGE_LIMIT if params.holds else 0)
     states = Inlet(
-        links.subscribe(state_key), state_key, UavStateMsg, state_guard, refusals, budget, params.dt
+        links.subscribe(state_key, fifo=True),
+        state_key,
+        UavStateMsg,
+        state_guard,
+        refusals,
+        budget,
+        params.dt,
     )
     return Ports(
         pred=pred,

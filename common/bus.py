@@ -14,8 +14,11 @@ chunk, ``**`` zero or more; ``#``, ``?`` and ``$`` refused; canonical form only,
 wildcard); subscriptions and :meth:`Bus.alive` take key expressions.
 
 A subscription is a queue: the transport pushes :class:`Sample` objects, the role pulls them with
-``recv(timeout)``, ``try_recv()`` or ``drain()``. No sample is dropped silently: the queue is
-unbounded unless a ``capacity`` or a ``budget`` is given. With a ``capacity`` [samples] each
+``recv(timeout)``, ``try_recv()`` or ``drain()``. No sample is dropped silently: in memory the
+queue is unbounded unless a ``capacity`` or a ``budget`` is given; over Zenoh it has the budget
+``SUBSCRIPTION_BUDGET`` unless another bound is given, and a role's own link read at least every
+common.roles.POLL_S may ask for ``fifo`` (common/zenoh_bus.py: less work a sample, and a sender
+held back once it holds a bounded number). With a ``capacity`` [samples] each
 overflow drops the oldest sample and is counted in ``overflowed``. With a ``budget`` [bytes] a
 sample that would take the queue's bytes (:func:`sample_bytes`: payload, key and the objects'
 overhead) past it is refused: dropped on arrival, never blocking the transport (no backpressure:
@@ -23,7 +26,7 @@ a full queue that made its sender wait closed cycles through the one router and 
 25-agent run), counted per key in ``refused`` and logged (the first LOG_FIRST of a key, then
 every 1000th). ``SUBSCRIPTION_BUDGET`` is the budget of the roles' wide subscriptions (the
 recorder, the monitor, the supervisor: every key of a run, or the events key that every role
-may put).
+may put) and of every Zenoh subscription that names no other bound.
 
 One-shot queries: :meth:`Bus.queryable` answers :meth:`Bus.get` with the replies of a handler
 (``handler(query_key_expr) -> [(key, payload), ...]``; a reply must match both the query and
@@ -160,8 +163,19 @@ class Bus(Protocol):
     def publisher(self, key: str) -> Publisher: ...
 
     def subscribe(
-        self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
-    ) -> Subscription: ...
+        self,
+        key_expr: str,
+        *,
+        capacity: int | None = None,
+        budget: int | None = None,
+        fifo: bool = False,
+    ) -> Subscription:
+        """Samples put on keys matching key_expr, in a queue (module docstring): with a
+        ``capacity`` drop-oldest, with a ``budget`` refused beyond it. ``fifo``: the caller
+        reads it at least every common.roles.POLL_S (a role's own link), and a transport may
+        then hand samples over with less work and make their sender wait once it holds a
+        bounded number (common/zenoh_bus.py); a reader that may fall behind leaves it off."""
+        ...
 
     def liveliness_token(self, key: str) -> Token: ...
 
@@ -513,8 +527,14 @@ class InMemoryBus:
             return InMemoryPublisher(self, key)
 
     def subscribe(
-        self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
+        self,
+        key_expr: str,
+        *,
+        capacity: int | None = None,
+        budget: int | None = None,
+        fifo: bool = False,
     ) -> QueueSubscription:
+        """A queue on this hub (``fifo`` changes nothing here: a put is pushed as it is made)."""
         check_key_expr(key_expr)
         with self._lock:
             self._check_open()

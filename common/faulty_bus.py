@@ -315,9 +315,14 @@ class FaultyBus:
         return _Link(name, cls, None if kind == keys.LEADER_CMD else j, rx)
 
     def subscribe(
-        self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
+        self,
+        key_expr: str,
+        *,
+        capacity: int | None = None,
+        budget: int | None = None,
+        fifo: bool = False,
     ) -> LiveSubscription | FaultySubscription:
-        sub = self.bus.subscribe(key_expr, capacity=capacity, budget=budget)
+        sub = self.bus.subscribe(key_expr, capacity=capacity, budget=budget, fifo=fifo)
         return LiveSubscription(sub) if self.faults is None else FaultySubscription(sub, self)
 
     def publisher(self, key: str) -> Publisher:

@@ -8,33 +8,34 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
 
 * Publishers are declared reliable with ``CongestionControl.BLOCK``: the default DROP silently
   loses messages under load.
-* Data subscriptions (:class:`ZenohSubscription`) are read straight from a Zenoh FIFO channel
-  by the role's own thread: no Python callback and no Python thread per sample (a callback
-  subscriber runs each sample on a Python thread of its own, which then hands it over: one
-  more thread wake-up and GIL transfer per sample). The channel holds at most
-  ``FIFO_CAPACITY`` samples (allocated as it fills), each at most ``RX_MAX_MESSAGE`` bytes, so
-  what it buffers is at most ``common.bus.SUBSCRIPTION_BUDGET`` bytes. A full channel makes
-  Zenoh wait (backpressure, as BLOCK does), it never drops: the session's receiving thread
-  waits, and every other subscription of the session with it, until the role takes a sample.
-  So a role never waits on one subscription without bound: every wait ends within
-  ``common.roles.POLL_S``, and the role then takes what its other subscriptions hold (the
-  agents' ``AgentLoop.idle``, the world's wait for commands). A legitimate run never fills a
-  channel (a predecessor runs at most 65 ticks ahead, the world's commands are one a UAV a
-  tick); a flood by a key's owner is slowed to the pace the receiver refuses it at. A ``recv``
-  with a timeout that expires is woken by a doorbell: a session-local put
-  (``Locality.SESSION_LOCAL``: it never leaves the process, and a full channel of another
-  subscription does not hold it) on a key of the subscription, marked by the bus's random
-  attachment token and never handed to the role; one alarm thread per bus rings it
-  (:class:`_Alarms`). A subscription with a ``capacity`` or a byte ``budget`` keeps the
-  callback path into a :class:`platoon.common.bus.QueueSubscription` (drop-oldest, or refused
-  beyond the budget: counted and logged, never silent, and the callback never waits). The
-  roles' wide subscriptions (every key of a run, the events key that every role may put: the
-  recorder, the monitor, the supervisor, the leader's status line) take
-  ``common.bus.SUBSCRIPTION_BUDGET``: a wide subscription that made Zenoh wait would close
-  cycles through the one router (common/bus.py). The narrow ones of the agents, the world and
-  the leader (keys only their owner may put, ``common/access.py``) keep the FIFO channel, whose
-  per-sample cost is lower (no Python callback per sample). Liveliness changes take the budget
-  too.
+* A data subscription is a :class:`platoon.common.bus.QueueSubscription` fed by a callback
+  that never waits: drop-oldest with a ``capacity``, or refused beyond a byte ``budget``
+  (``common.bus.SUBSCRIPTION_BUDGET`` unless another is given), counted and logged, never
+  silent. A reader that falls behind (an observer, the recorder, the monitor, the supervisor)
+  costs only its own memory, within the budget.
+* A role's own links (``fifo=True``: the agents', the world's commands, the station's) are
+  read straight from a Zenoh FIFO channel (:class:`ZenohSubscription`) by the role's own
+  thread: no Python callback and no Python thread per sample (a callback subscriber runs each
+  sample on a Python thread of its own, which then hands it over: one more thread wake-up and
+  GIL transfer per sample, 25-35 us of CPU). The channel holds at most ``FIFO_CAPACITY``
+  samples (allocated as it fills), each at most ``RX_MAX_MESSAGE`` bytes, so what it buffers
+  is at most ``common.bus.SUBSCRIPTION_BUDGET`` bytes. A full channel makes Zenoh wait
+  (backpressure, as BLOCK does), it never drops: the session's receiving thread waits, and
+  every other subscription of the session with it, until the role takes a sample, and the
+  router holds back the senders. So such a role never waits on one subscription without
+  bound: every wait ends within ``common.roles.POLL_S``, and the role then takes what its
+  other subscriptions hold (the agents' ``AgentLoop.idle``, the world's wait for commands,
+  the station between ticks). A channel left full for longer than the link lease closes the
+  session's link (its receiving thread reads no keep-alive meanwhile), and what was in flight
+  on it is lost. A legitimate run never fills a channel (a predecessor runs at most 65 ticks
+  ahead, the world's commands are one a UAV a tick); a flood by a key's owner is slowed to
+  the pace the receiver refuses it at. The keys of these links only their owner may put
+  (``common/access.py``). A ``recv`` with a timeout that expires is woken by a doorbell: a
+  session-local put (``Locality.SESSION_LOCAL``: it never leaves the process, and a full
+  channel of another subscription does not hold it) on a key of the subscription, marked by
+  the bus's random attachment token and never handed to the role; one alarm thread per bus
+  rings it (:class:`_Alarms`).
+* Liveliness changes take the byte budget too.
 * Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
   ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
   payload past that limit into the receiver's mappings).
@@ -543,18 +544,28 @@ class ZenohBus:
             return ZenohPublisher(self, key, pub)
 
     def subscribe(
-        self, key_expr: str, *, capacity: int | None = None, budget: int | None = None
+        self,
+        key_expr: str,
+        *,
+        capacity: int | None = None,
+        budget: int | None = None,
+        fifo: bool = False,
     ) -> ZenohSubscription | QueueSubscription:
-        """A subscription on key_expr: read from a Zenoh FIFO channel of FIFO_CAPACITY samples
-        (nothing dropped: a full one makes Zenoh wait), or
-        with a ``capacity`` (a drop-oldest queue, overflow counted) or a ``budget`` [bytes]
-        (beyond it a sample is refused, counted per key and logged) a
-        common.bus.QueueSubscription fed by a callback that never waits."""
+        """A subscription on key_expr. ``fifo``: read from a Zenoh FIFO channel of FIFO_CAPACITY
+        samples (nothing dropped: a full one makes Zenoh wait; the caller reads it at least
+        every common.roles.POLL_S). Otherwise a common.bus.QueueSubscription fed by a callback
+        that never waits: with a ``capacity`` a drop-oldest queue (overflow counted), with a
+        ``budget`` [bytes], by default common.bus.SUBSCRIPTION_BUDGET, a sample beyond it is
+        refused, counted per key and logged."""
         check_key_expr(key_expr)
+        if fifo and (capacity is not None or budget is not None):
+            raise ValueError("a FIFO subscription takes neither a capacity nor a budget")
+        if capacity is None and budget is None:
+            budget = SUBSCRIPTION_BUDGET
         with self._lock:
             self._check_open()
             handle: list[Any] = []
-            if capacity is None and budget is None:
+            if fifo:
                 handle.append(
                     self._session.declare_subscriber(
                         key_expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY)

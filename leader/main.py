@@ -224,7 +224,7 @@ class _Ticks:
     def __init__(self, bus: Bus, config: LeaderConfig) -> None:
         self.scenario = config.scenario
         self.link = world_tick_key(config.run)
-        self.sub = bus.subscribe(self.link)
+        self.sub = bus.subscribe(self.link, fifo=True)  # read in every wait
         # max_ahead: a lost tick or two pass; the last tick from the middle of the run does not
         self.guard = LinkGuard(
             sender=None, max_age_ticks=self.scenario.n_ticks + 1, max_ahead=WORLD_TICK_MAX_AHEAD
@@ -372,7 +372,7 @@ class _LeaderVnf:
 
     def __init__(self, bus: Bus, config: LeaderConfig) -> None:
         self.link = keys.vnf(config.run, 1)
-        self.sub = bus.subscribe(self.link)
+        self.sub = bus.subscribe(self.link, fifo=True)  # read at every tick and between
         self.guard = LinkGuard(sender=1, max_age_ticks=config.scenario.n_ticks + 1)
         self.dt = config.scenario.dt
 

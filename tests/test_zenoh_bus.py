@@ -477,14 +477,17 @@ def test_a_subscription_with_a_byte_budget_refuses_a_flood_without_holding_the_s
     """Over real Zenoh, a flood into a subscription with a byte budget (the roles' wide ones)
     that nobody reads: the queue holds at most the budget, every sample beyond it is refused and
     counted per key, and the sender never waits (its puts all go out, and a subscription of
-    the same session on the same keys gets every one of them)."""
+    the same session on the same keys, with the default budget, gets every one of them)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     n, payload = 400, b"j" * 20_000
     budget = 50 * sample_bytes(Sample(keys.events(RUN), payload))
     with start_router(endpoint), ZenohBus(endpoint) as a, ZenohBus(endpoint) as b:
         bounded = a.subscribe(keys.everything(RUN), budget=budget)
-        exact = a.subscribe(keys.events(RUN))  # a FIFO channel, read at the end
+        exact = a.subscribe(keys.events(RUN))  # the default budget (32 MiB), read at the end
         assert isinstance(bounded, QueueSubscription) and bounded.budget == budget
+        assert isinstance(exact, QueueSubscription) and exact.budget == SUBSCRIPTION_BUDGET
+        with pytest.raises(ValueError, match="neither a capacity nor a budget"):
+            a.subscribe(keys.everything(RUN), budget=budget, fifo=True)
         tok = a.liveliness_token(keys.alive(RUN, "monitor"))  # a's subscriptions are routed
         wait_until(lambda: b.alive(keys.all_alive(RUN)) == {tok.key}, 5.0, "a's token")
         pub = b.publisher(keys.events(RUN))
@@ -553,7 +556,7 @@ def test_a_full_fifo_channel_bounds_memory_holds_back_the_sender_and_loses_nothi
     router = start_router_proc(endpoint, "--lease-ms", str(lease))
     try:
         with ZenohBus(endpoint, lease_ms=lease) as bus, ZenohBus(endpoint, lease_ms=lease) as other:
-            full, beside = bus.subscribe(key), bus.subscribe(side)
+            full, beside = bus.subscribe(key, fifo=True), bus.subscribe(side, fifo=True)
             side_pub = other.publisher(side)
             assert side_pub.wait_matched(5.0)
             base = peak = own_rss()
@@ -587,15 +590,15 @@ def test_a_full_fifo_channel_bounds_memory_holds_back_the_sender_and_loses_nothi
 
 @pytest.mark.integration
 def test_fifo_subscription_timeouts_doorbells_and_close():
-    """A data subscription is read from a Zenoh FIFO channel: recv(timeout) returns None when
-    nothing came (woken by a session-local doorbell), data wakes a wait far longer than the test,
-    doorbells (its own, a sibling subscription's, one left from an earlier wait) never reach the
-    caller, nor a callback subscription of the same session, nor another session; close() wakes
-    a blocked recv."""
+    """A data subscription with ``fifo`` is read from a Zenoh FIFO channel: recv(timeout)
+    returns None when nothing came (woken by a session-local doorbell), data wakes a wait far
+    longer than the test, doorbells (its own, a sibling subscription's, one left from an earlier
+    wait) never reach the caller, nor a callback subscription of the same session, nor another
+    session; close() wakes a blocked recv."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with start_router(endpoint), ZenohBus(endpoint) as a, ZenohBus(endpoint) as b:
-        exact = a.subscribe(keys.vnf(RUN, 1))
-        star = a.subscribe(keys.all_vnfs(RUN))  # the doorbell of `exact` matches it too
+        exact = a.subscribe(keys.vnf(RUN, 1), fifo=True)
+        star = a.subscribe(keys.all_vnfs(RUN), fifo=True)  # the doorbell of `exact` matches it
         ring = a.subscribe(keys.all_vnfs(RUN), capacity=8)  # the callback path
         other = b.subscribe(keys.everything(RUN))
         assert isinstance(exact, ZenohSubscription) and not isinstance(ring, ZenohSubscription)

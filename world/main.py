@@ -307,7 +307,7 @@ def open_ports(config: WorldConfig, bus: Bus) -> Ports:
     faulty = config.faults is not None
     refusals = Refusals(source="world", log=log, events=events, publish_every=faulty)
     links = FaultyBus(bus, faults=config.faults, run=run, dt=config.scenario.dt, refusals=refusals)
-    sub = links.subscribe(keys.all_uav_cmds(run))
+    sub = links.subscribe(keys.all_uav_cmds(run), fifo=True)  # read in every wait
     alive = Liveliness(bus.subscribe_alive(keys.all_alive(run), history=True), run, n)
     return Ports(
         commands=CommandInlet(sub, run, n, refusals, config.scenario.dt, any_age=faulty),
