@@ -149,12 +149,12 @@ from platoon.agent.core import (
     warm_up,
 )
 from platoon.common import keys
-from platoon.common.bus import Bus, BusError, Publisher
+from platoon.common.bus import TAKE_LIMIT, Bus, BusError, Publisher
 from platoon.common.cpu_budget import CpuBudget
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import Refusals, publish_event
-from platoon.common.roles import POLL_S, TAKE_LIMIT
+from platoon.common.roles import POLL_S
 from platoon.common.wire import (
     MAX_BATCH,
     DecodeError,

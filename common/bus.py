@@ -59,6 +59,9 @@ OVER_BUDGET = "over-budget"  # the refusal reason of a sample beyond its queue's
 # (75 messages a tick of 0.2-2 kB, about 50 ticks/s), so this is 20 s and more of lag behind the
 # run, which no role of a legitimate run comes near; a flood beyond it is refused.
 SUBSCRIPTION_BUDGET = 32 << 20
+# samples one receive loop takes at most before its caller looks at its stop flag and its other
+# links again (a flood that arrives as fast as it is refused would otherwise keep it in one loop)
+TAKE_LIMIT = 4096
 SAMPLE_OVERHEAD = 200  # [bytes] a Sample and its bytes and str objects, besides their contents
 LOG_FIRST = 5  # refusals of one key logged in full before rate limiting
 
@@ -68,6 +71,12 @@ log = logging.getLogger("platoon.bus")
 def sample_bytes(sample: Sample) -> int:
     """What a queued sample holds in memory [bytes]: payload, key and SAMPLE_OVERHEAD."""
     return len(sample.payload) + len(sample.key) + SAMPLE_OVERHEAD
+
+
+def check_bounds(capacity: int | None, budget: int | None, fifo: bool) -> None:
+    """Refuse a FIFO subscription with a bound of its own (Bus.subscribe)."""
+    if fifo and (capacity is not None or budget is not None):
+        raise ValueError("a FIFO subscription takes neither a capacity nor a budget")
 
 
 class BusError(RuntimeError):
@@ -536,6 +545,7 @@ class InMemoryBus:
     ) -> QueueSubscription:
         """A queue on this hub (``fifo`` changes nothing here: a put is pushed as it is made)."""
         check_key_expr(key_expr)
+        check_bounds(capacity, budget, fifo)
         with self._lock:
             self._check_open()
             sub = QueueSubscription(

@@ -33,7 +33,16 @@ from typing import Any, Protocol, Self, runtime_checkable
 
 import numpy as np
 from platoon.common import keys
-from platoon.common.bus import Bus, Publisher, Queryable, QueryHandler, Sample, Subscription, Token
+from platoon.common.bus import (
+    TAKE_LIMIT,
+    Bus,
+    Publisher,
+    Queryable,
+    QueryHandler,
+    Sample,
+    Subscription,
+    Token,
+)
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import Refusals
 from platoon.common.wire import (
@@ -191,17 +200,16 @@ class FaultySubscription:
         timeout (a sample a release may then deliver) and look again."""
         if not self._out:
             sample = self._sub.recv(timeout=timeout)
-            while sample is not None:
+            if sample is not None:
                 self._arrive(sample)
-                sample = self._sub.try_recv()
+                self._take_in(TAKE_LIMIT - 1)
         return self._out.popleft() if self._out else None
 
     def try_recv(self) -> Sample | None:
         return self.recv(timeout=0.0)
 
     def drain(self) -> list[Sample]:
-        while (sample := self._sub.try_recv()) is not None:
-            self._arrive(sample)
+        self._take_in(TAKE_LIMIT)
         out = list(self._out)
         self._out.clear()
         return out
@@ -215,8 +223,7 @@ class FaultySubscription:
         """Take in what has arrived, then deliver what every link delivers by ``tick``."""
         self._now = tick
         self._released = True
-        while (sample := self._sub.try_recv()) is not None:
-            self._arrive(sample)
+        self._take_in(TAKE_LIMIT)
         for key, link in self._links.items():
             ticks, refused = link.release(tick)
             for source in ticks:
@@ -230,6 +237,14 @@ class FaultySubscription:
         return None if link is None else link.newest
 
     # -- physical arrivals
+
+    def _take_in(self, limit: int) -> None:
+        """What has physically arrived, at most ``limit`` samples (common.bus.TAKE_LIMIT)."""
+        for _ in range(limit):
+            sample = self._sub.try_recv()
+            if sample is None:
+                return
+            self._arrive(sample)
 
     def _arrive(self, sample: Sample) -> None:
         link = self._links.get(sample.key) or self._bus.link_for(sample.key)

@@ -68,9 +68,6 @@ END_REQUEST = "end-request"  # the EventMsg kind on world_end_key
 DIVERGED_EXIT = 3  # an agent's exit status when its closed loop is no longer finite
 
 POLL_S = 0.05  # [s] longest wait between checks of the stop flag
-# samples one receive takes at most before the role looks at its stop flag and its other links
-# again (a flood that arrives as fast as it is refused would otherwise keep it in one receive)
-TAKE_LIMIT = 4096
 
 
 def world_tick_key(run: str) -> str:

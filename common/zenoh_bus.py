@@ -94,6 +94,7 @@ from platoon.common.bus import (
     QueryHandler,
     QueueSubscription,
     Sample,
+    check_bounds,
     check_key,
     check_key_expr,
 )
@@ -558,8 +559,7 @@ class ZenohBus:
         ``budget`` [bytes], by default common.bus.SUBSCRIPTION_BUDGET, a sample beyond it is
         refused, counted per key and logged."""
         check_key_expr(key_expr)
-        if fifo and (capacity is not None or budget is not None):
-            raise ValueError("a FIFO subscription takes neither a capacity nor a budget")
+        check_bounds(capacity, budget, fifo)
         if capacity is None and budget is None:
             budget = SUBSCRIPTION_BUDGET
         with self._lock:

@@ -210,6 +210,20 @@ def test_capacity_overflow_is_counted():
         QueueSubscription("x", capacity=0)
 
 
+def test_a_fifo_subscription_takes_no_bound_of_its_own_and_is_a_queue_in_memory():
+    """``fifo`` with a capacity or a budget is refused (as over Zenoh); in memory a FIFO
+    subscription is the queue it is without (a put is pushed as it is made)."""
+    bus = InMemoryHub().bus("a")
+    for bound in ({"capacity": 4}, {"budget": 1 << 10}):
+        with pytest.raises(ValueError, match="neither a capacity nor a budget"):
+            bus.subscribe("k/*", fifo=True, **bound)
+    sub = bus.subscribe("k/*", fifo=True)
+    pub = bus.publisher("k/1")
+    for i in range(3):
+        pub.put(bytes([i]))
+    assert [s.payload for s in sub.drain()] == [b"\x00", b"\x01", b"\x02"]
+
+
 def test_a_byte_budget_refuses_beyond_it_counts_per_key_and_logs(caplog):
     """A push that would take the queue past its budget is refused at once (dropped, never
     waiting), counted per key and logged; what the role takes gives its bytes back."""

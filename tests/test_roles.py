@@ -5,6 +5,7 @@ world, and a crashed agent rejoins. Also the pure cores and the command lines.""
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -28,8 +29,10 @@ from platoon.agent.main import (
 )
 from platoon.agent.main import main as agent_main
 from platoon.common import keys, wire
-from platoon.common.bus import Bus, InMemoryHub, LastValueCache, Sample
+from platoon.common.bus import TAKE_LIMIT, Bus, InMemoryHub, LastValueCache, Sample
 from platoon.common.command_line import parse_pace
+from platoon.common.faulty_bus import FaultyBus
+from platoon.common.refusals import Refusals
 from platoon.common.roles import END_REQUEST, world_end_key, world_ended_key, world_tick_key
 from platoon.leader.__main__ import cli as leader_cli
 from platoon.leader.main import (
@@ -40,6 +43,7 @@ from platoon.leader.main import (
     leader_message,
 )
 from platoon.leader.main import main as leader_main
+from platoon.model.faults import Faults
 from platoon.model.operator import operator_from_config
 from platoon.model.scenario import Scenario, load_scenario
 from platoon.model.tick import initial_state, make_context, step
@@ -48,6 +52,7 @@ from platoon.world.__main__ import cli as world_cli
 from platoon.world.core import CommandHold, assemble_commands, zero_hold
 from platoon.world.main import WorldConfig
 from platoon.world.main import main as world_main
+from platoon.world.main import open_ports as world_open_ports
 from waiting import wait_until
 
 RUN = "roles"
@@ -1134,3 +1139,41 @@ def test_every_wait_of_an_agent_ends_with_both_its_links_taken():
 def ports_empty(loop: AgentLoop) -> bool:
     """Both of the agent's subscriptions are empty (what they delivered has been taken)."""
     return all(inlet.sub.try_recv() is None for inlet in (loop.ports.pred, loop.ports.states))
+
+
+def test_one_receive_takes_at_most_take_limit_samples_and_leaves_the_rest_queued():
+    """A flood that arrives as fast as it is refused cannot keep a role in one receive: the
+    agent's pump, the world's command intake and a faulty link's release each take at most
+    TAKE_LIMIT samples and come back; what is left stays queued for the next call, and
+    nothing is lost."""
+    sc = scenario(n=3)
+    hub = InMemoryHub()
+    config = AgentConfig(scenario=sc, run=RUN, j=3)
+    params = live_params(agent_core.agent_params(sc, 3))
+    ports = open_ports(config, params, hub.bus("agent/3"), threading.Event())
+    junk = hub.bus("agent/2").publisher(keys.vnf(RUN, 2))
+    for _ in range(TAKE_LIMIT + 10):
+        junk.put(b"junk")
+    assert ports.pred.pump(0, 0.0) == [] and ports.refusals.total == TAKE_LIMIT
+    assert ports.pred.pump(0, 0.0) == [] and ports.refusals.total == TAKE_LIMIT + 10
+
+    world_bus = hub.bus("world")
+    commands = world_open_ports(WorldConfig(scenario=sc, run=RUN), world_bus).commands
+    cmd = hub.bus("agent/1").publisher(keys.uav_cmd(RUN, 1))
+    for _ in range(TAKE_LIMIT + 10):
+        cmd.put(b"junk")
+    received: dict = {}
+    commands.take(0, received, 0.0)
+    assert commands.refusals.total == TAKE_LIMIT
+    commands.take(0, received, 0.0)
+    assert commands.refusals.total == TAKE_LIMIT + 10 and received == {}
+    # a faulty link's physical intake too, at its release
+    refusals = Refusals(source="agent/3", log=logging.getLogger("test"))
+    links = FaultyBus(hub.bus("faulty"), faults=Faults(), run=RUN, dt=sc.dt, refusals=refusals)
+    link = links.subscribe(keys.vnf(RUN, 2), fifo=True)
+    for _ in range(TAKE_LIMIT + 10):
+        junk.put(b"junk")
+    link.release(0)
+    assert refusals.total == TAKE_LIMIT
+    link.release(1)
+    assert refusals.total == TAKE_LIMIT + 10

@@ -70,14 +70,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from platoon.common import keys
-from platoon.common.bus import DELETE, Bus, BusError, Publisher, Subscription
+from platoon.common.bus import DELETE, TAKE_LIMIT, Bus, BusError, Publisher, Subscription
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
 from platoon.common.roles import (
     END_REQUEST,
     POLL_S,
-    TAKE_LIMIT,
     world_end_key,
     world_ended_key,
     world_tick_key,
