@@ -149,7 +149,7 @@ from platoon.agent.core import (
     warm_up,
 )
 from platoon.common import keys
-from platoon.common.bus import TAKE_LIMIT, Bus, BusError, Publisher
+from platoon.common.bus import Bus, BusError, Publisher, incoming
 from platoon.common.cpu_budget import CpuBudget
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
@@ -324,9 +324,7 @@ class Inlet:
         """The accepted messages of what is delivered (waiting up to timeout for the first).
         ``now``: the receiver's tick (None before it knows one: any tick is accepted)."""
         out: list[Any] = []
-        sample = self.sub.recv(timeout=timeout)
-        taken = 0
-        while sample is not None:
+        for sample in incoming(self.sub, timeout):
             self.budget.add("receive")
             try:
                 msgs = decode_many(sample.payload, self.cls)
@@ -341,8 +339,6 @@ class Inlet:
                     at = "" if now is None else f" at tick {now}"
                     self.refuse(reason, f"j={getattr(msg, 'j', '-')} tick {msg.tick}{at}", now)
             self.budget.add("decode")
-            taken += 1
-            sample = self.sub.try_recv() if taken < TAKE_LIMIT else None
         self.budget.add("receive")
         return out
 

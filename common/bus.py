@@ -45,7 +45,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Protocol, Self, runtime_checkable
 
@@ -59,8 +59,9 @@ OVER_BUDGET = "over-budget"  # the refusal reason of a sample beyond its queue's
 # (75 messages a tick of 0.2-2 kB, about 50 ticks/s), so this is 20 s and more of lag behind the
 # run, which no role of a legitimate run comes near; a flood beyond it is refused.
 SUBSCRIPTION_BUDGET = 32 << 20
-# samples one receive loop takes at most before its caller looks at its stop flag and its other
-# links again (a flood that arrives as fast as it is refused would otherwise keep it in one loop)
+# samples one receive (:func:`incoming`) takes at most before its caller looks at its stop flag
+# and its other links again (a flood that arrives as fast as it is refused would otherwise keep
+# it in one loop); 53 ticks of a 25-UAV run's traffic
 TAKE_LIMIT = 4096
 SAMPLE_OVERHEAD = 200  # [bytes] a Sample and its bytes and str objects, besides their contents
 LOG_FIRST = 5  # refusals of one key logged in full before rate limiting
@@ -211,6 +212,19 @@ class Bus(Protocol):
     def __enter__(self) -> Self: ...
 
     def __exit__(self, *exc: object) -> None: ...
+
+
+def incoming(sub: Subscription, timeout: float | None) -> Iterator[Sample]:
+    """What ``sub`` delivers, oldest first: the first sample waited for up to ``timeout`` (0:
+    none), then what is queued, TAKE_LIMIT samples at most (the rest stays for the next call)."""
+    sample = sub.recv(timeout=timeout)
+    taken = 0
+    while sample is not None:
+        yield sample
+        taken += 1
+        if taken == TAKE_LIMIT:
+            return
+        sample = sub.try_recv()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -34,7 +34,6 @@ from typing import Any, Protocol, Self, runtime_checkable
 import numpy as np
 from platoon.common import keys
 from platoon.common.bus import (
-    TAKE_LIMIT,
     Bus,
     Publisher,
     Queryable,
@@ -42,6 +41,7 @@ from platoon.common.bus import (
     Sample,
     Subscription,
     Token,
+    incoming,
 )
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import Refusals
@@ -199,17 +199,16 @@ class FaultySubscription:
         """The next delivered sample; if there is none, take in what physically arrives within
         timeout (a sample a release may then deliver) and look again."""
         if not self._out:
-            sample = self._sub.recv(timeout=timeout)
-            if sample is not None:
+            for sample in incoming(self._sub, timeout):
                 self._arrive(sample)
-                self._take_in(TAKE_LIMIT - 1)
         return self._out.popleft() if self._out else None
 
     def try_recv(self) -> Sample | None:
         return self.recv(timeout=0.0)
 
     def drain(self) -> list[Sample]:
-        self._take_in(TAKE_LIMIT)
+        for sample in incoming(self._sub, 0.0):
+            self._arrive(sample)
         out = list(self._out)
         self._out.clear()
         return out
@@ -223,7 +222,8 @@ class FaultySubscription:
         """Take in what has arrived, then deliver what every link delivers by ``tick``."""
         self._now = tick
         self._released = True
-        self._take_in(TAKE_LIMIT)
+        for sample in incoming(self._sub, 0.0):
+            self._arrive(sample)
         for key, link in self._links.items():
             ticks, refused = link.release(tick)
             for source in ticks:
@@ -237,14 +237,6 @@ class FaultySubscription:
         return None if link is None else link.newest
 
     # -- physical arrivals
-
-    def _take_in(self, limit: int) -> None:
-        """What has physically arrived, at most ``limit`` samples (common.bus.TAKE_LIMIT)."""
-        for _ in range(limit):
-            sample = self._sub.try_recv()
-            if sample is None:
-                return
-            self._arrive(sample)
 
     def _arrive(self, sample: Sample) -> None:
         link = self._links.get(sample.key) or self._bus.link_for(sample.key)

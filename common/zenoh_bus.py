@@ -97,12 +97,12 @@ from platoon.common.bus import (
     check_bounds,
     check_key,
     check_key_expr,
+    incoming,
 )
 from platoon.common.credentials import Credentials, client_config
 from platoon.common.sizes import MAX_PAYLOAD
 
 DEFAULT_LEASE_MS = 1000
-DRAIN_LIMIT = 4096  # samples one drain() takes at most (53 ticks of a 25-UAV run's traffic)
 # Zenoh's defragmentation limit [bytes] (``transport/link/rx/max_message_size``, default 1 GiB):
 # a message larger than this is dropped by the first hop that receives it (the router), never
 # reassembled; twice the largest payload the wire accepts (common.sizes.MAX_PAYLOAD), so that
@@ -408,13 +408,10 @@ class ZenohSubscription:
                 self._alarms.cancel(alarm)
 
     def drain(self) -> list[Sample]:
-        """What is queued, oldest first, at most ``DRAIN_LIMIT`` samples (the rest stays for the
-        next call): a drain racing a flood would otherwise not return while it lasts, and the
-        caller would neither check its stop nor bound what it copies."""
-        out: list[Sample] = []
-        while len(out) < DRAIN_LIMIT and (sample := self.try_recv()) is not None:
-            out.append(sample)
-        return out
+        """What is queued, oldest first, at most ``common.bus.TAKE_LIMIT`` samples (the rest
+        stays for the next call): a drain racing a flood would otherwise not return while it
+        lasts, and the caller would neither check its stop nor bound what it copies."""
+        return list(incoming(self, 0.0))
 
     def close(self) -> None:
         """Stop receiving; samples already queued can still be pulled. Idempotent."""
@@ -560,8 +557,6 @@ class ZenohBus:
         refused, counted per key and logged."""
         check_key_expr(key_expr)
         check_bounds(capacity, budget, fifo)
-        if capacity is None and budget is None:
-            budget = SUBSCRIPTION_BUDGET
         with self._lock:
             self._check_open()
             handle: list[Any] = []
@@ -578,7 +573,7 @@ class ZenohBus:
                 sub = QueueSubscription(
                     key_expr,
                     capacity=capacity,
-                    budget=budget,
+                    budget=SUBSCRIPTION_BUDGET if capacity is None and budget is None else budget,
                     on_close=lambda _s: self._undeclare(handle),
                 )
                 handle.append(

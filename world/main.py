@@ -70,7 +70,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from platoon.common import keys
-from platoon.common.bus import DELETE, TAKE_LIMIT, Bus, BusError, Publisher, Subscription
+from platoon.common.bus import DELETE, Bus, BusError, Publisher, Subscription, incoming
 from platoon.common.faulty_bus import NO_AGE_LIMIT, FaultyBus, LinkSubscription
 from platoon.common.link_guard import LinkGuard
 from platoon.common.refusals import BAD_KEY, FUTURE, Refusals, publish_event
@@ -245,14 +245,10 @@ class CommandInlet:
 
     def take(self, k: int, received: dict[int, UavCmdMsg], timeout: float) -> None:
         """What is delivered (waiting up to timeout for the first) into ``received``."""
-        sample = self.sub.recv(timeout=timeout)
-        taken = 0
-        while sample is not None:
+        for sample in incoming(self.sub, timeout):
             msg = self.accept(sample.key, sample.payload, k)
             if msg is not None:
                 received[msg.j] = msg
-            taken += 1
-            sample = self.sub.try_recv() if taken < TAKE_LIMIT else None
 
     def accept(self, key: str, payload: bytes, k: int) -> UavCmdMsg | None:
         t = k * self.dt
