@@ -33,6 +33,7 @@ TOML has no null: an optional field (``= None`` below) is simply left out.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import functools
@@ -165,26 +166,9 @@ class Scenario:
 # ----------------------------------------------------------------------------------------------
 # Finding scenario files
 
-_TOP_KEYS = (
-    "name",
-    "description",
-    "n_uavs",
-    "dt",
-    "duration",
-    "seed",
-    "formation",
-    "vnf_gains",
-    "local_gains",
-    "airframe",
-    "aero",
-    "wind",
-    "initial",
-    "operator",
-    "information",
-    "output",
-    "envelope",
-    "limits",
-)
+_TOP_KEYS = ("name", "description", "n_uavs", "dt", "duration", "seed", "formation", "vnf_gains",
+             "local_gains", "airframe", "aero", "wind", "initial", "operator", "information",
+             "output", "envelope", "limits")  # fmt: skip
 _REQUIRED_TOP = ("name", "n_uavs", "dt", "duration", "seed")
 _PATH_KEYS = ("initial.file", "operator.file")
 
@@ -252,11 +236,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if "=" not in text:
         raise ScenarioError(f"--set {text!r}: expected KEY=VALUE")
     key, value_text = text.split("=", 1)
-    key = key.strip()
-    parts = key.split(".")
-    if not key or any(not p.strip() for p in parts):
+    parts = [p.strip() for p in key.split(".")]
+    if not all(parts):
         raise ScenarioError(f"--set {text!r}: empty key (expected KEY=VALUE, e.g. n_uavs=5)")
-    parts = [p.strip() for p in parts]
     value_text = value_text.strip()
     try:
         parsed = tomllib.loads(f"v = {value_text}")
@@ -274,7 +256,7 @@ def apply_overrides(raw: Mapping[str, Any], overrides: Sequence[str]) -> dict[st
 
     Setting ``formation.offset`` drops a file's ``formation.offsets`` and vice versa.
     """
-    out = _deep_copy(raw)
+    out = copy.deepcopy(dict(raw))
     for text in overrides:
         parts, value = parse_override(text)
         node = out
@@ -288,14 +270,6 @@ def apply_overrides(raw: Mapping[str, Any], overrides: Sequence[str]) -> dict[st
         if parts[:-1] == ["formation"] and parts[-1] in ("offset", "offsets"):
             node.pop("offsets" if parts[-1] == "offset" else "offset", None)
     return out
-
-
-def _deep_copy(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {k: _deep_copy(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_deep_copy(v) for v in x]
-    return x
 
 
 def scenario_from_dict(
@@ -547,9 +521,7 @@ def _check_keys(raw: Mapping[str, Any], allowed: Sequence[str], parent: str) -> 
             )
 
 
-@functools.cache
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
+_hints = functools.cache(typing.get_type_hints)
 
 
 def _build(cls: type, raw: Mapping[str, Any], path: str, defaults: Any = None) -> Any:
@@ -581,6 +553,9 @@ def _describe(value: Any) -> str:
     return f"{kind} {value!r}" if not isinstance(value, dict | list) else kind
 
 
+_EXPECTED = {int: "an integer", bool: "true or false", str: "a string"}
+
+
 def _convert(value: Any, typ: Any, path: str) -> Any:
     """Check one TOML value against a field type (float, int, bool, str, tuple, X | None)."""
     origin = typing.get_origin(typ)
@@ -594,17 +569,9 @@ def _convert(value: Any, typ: Any, path: str) -> Any:
         if not math.isfinite(x):
             raise ScenarioError(f"{path}: must be finite (got {x})")
         return x
-    if typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ScenarioError(f"{path}: expected an integer, got {_describe(value)}")
-        return value
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise ScenarioError(f"{path}: expected true or false, got {_describe(value)}")
-        return value
-    if typ is str:
-        if not isinstance(value, str):
-            raise ScenarioError(f"{path}: expected a string, got {_describe(value)}")
+    if typ in _EXPECTED:  # int, bool, str (a bool is not an integer here)
+        if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
+            raise ScenarioError(f"{path}: expected {_EXPECTED[typ]}, got {_describe(value)}")
         return value
     if origin is tuple:
         args = typing.get_args(typ)
@@ -696,27 +663,23 @@ def _is_table_array(v: Any) -> bool:
 
 
 def _write_table(table: Mapping[str, Any], path: list[str], lines: list[str]) -> None:
-    scalars = {
-        k: v for k, v in table.items() if not isinstance(v, Mapping) and not _is_table_array(v)
-    }
-    for k, v in scalars.items():
-        lines.append(f"{_key(k)} = {_toml_value(v)}")
+    def scalar(v: Any) -> bool:
+        return not isinstance(v, Mapping) and not _is_table_array(v)
+
+    for k, v in table.items():
+        if scalar(v):
+            lines.append(f"{_key(k)} = {_toml_value(v)}")
     for k, v in table.items():
         if isinstance(v, Mapping):
             sub = path + [k]
-            has_scalars = any(
-                not isinstance(x, Mapping) and not _is_table_array(x) for x in v.values()
-            )
-            if has_scalars or not v:
-                lines.append("")
-                lines.append(f"[{'.'.join(map(_key, sub))}]")
+            if not v or any(scalar(x) for x in v.values()):
+                lines += ["", f"[{'.'.join(map(_key, sub))}]"]
             _write_table(v, sub, lines)
     for k, v in table.items():
         if _is_table_array(v):
             sub = path + [k]
             for item in v:
-                lines.append("")
-                lines.append(f"[[{'.'.join(map(_key, sub))}]]")
+                lines += ["", f"[[{'.'.join(map(_key, sub))}]]"]
                 _write_table(item, sub, lines)
 
 
@@ -730,16 +693,12 @@ _ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\t": "\\t", "\r": "\\r"}
 
 
 def _toml_string(s: str) -> str:
-    out = ['"']
-    for c in s:
+    def escape(c: str) -> str:
         if c in _ESCAPES:
-            out.append(_ESCAPES[c])
-        elif ord(c) < 0x20 or ord(c) == 0x7F:
-            out.append(f"\\u{ord(c):04X}")
-        else:
-            out.append(c)
-    out.append('"')
-    return "".join(out)
+            return _ESCAPES[c]
+        return f"\\u{ord(c):04X}" if ord(c) < 0x20 or ord(c) == 0x7F else c
+
+    return '"' + "".join(map(escape, s)) + '"'
 
 
 def _toml_value(v: Any) -> str:
