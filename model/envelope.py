@@ -24,7 +24,7 @@ scales the body rate down to |omega_B| <= body_rate_max. Every function is pure.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from platoon.model.airframe import angle_of_attack, sideslip
@@ -147,10 +147,8 @@ def excess(name: str, value: np.ndarray, limits: EnvelopeLimits) -> np.ndarray:
         out = np.abs(value) - lim.beta_max_deg
     elif name == "thrust":
         out = np.maximum(value - lim.thrust_max, lim.thrust_min - value)
-    elif name == "body_rate":
+    else:  # body_rate
         out = value - lim.body_rate_max
-    else:
-        raise ValueError(f"unknown envelope check {name!r}; checks: {', '.join(CHECKS)}")
     return np.where(np.isnan(out), -np.inf, out)
 
 
@@ -183,16 +181,8 @@ def merge(a: CheckTally, b: CheckTally) -> CheckTally:
     if a.count == 0:
         return b
     w = b if b.worst_excess > a.worst_excess else a
-    return CheckTally(
-        count=a.count + b.count,
-        first_tick=a.first_tick,
-        first_uav=a.first_uav,
-        first_value=a.first_value,
-        worst_tick=w.worst_tick,
-        worst_uav=w.worst_uav,
-        worst_value=w.worst_value,
-        worst_excess=w.worst_excess,
-    )
+    first = {"first_tick": a.first_tick, "first_uav": a.first_uav, "first_value": a.first_value}
+    return replace(w, count=a.count + b.count, **first)
 
 
 def tally_update(
