@@ -15,7 +15,7 @@ import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import NamedTuple, Protocol
+from typing import Protocol
 
 import numpy as np
 from platoon.model import chunk, law
@@ -124,11 +124,7 @@ def run(
         for k in range(k_start, n_ticks + 1) if not over else ():
             ctx_k = ctx if hooks is None else hooks.before(k, state, ctx)
             try:
-                if k < n_ticks:
-                    nxt, out = step(state, ctx_k)
-                else:  # the last tick is measured, not stepped
-                    _, out = step(state, ctx_k)
-                    nxt = state
+                nxt, out = step(state, ctx_k)
             except np.linalg.LinAlgError:
                 # a state that has already blown up (|e| far past the divergence limit) can make the
                 # controller's linear algebra fail before it turns non-finite: that is divergence
@@ -146,7 +142,8 @@ def run(
                 break
             if stop is not None and stop():
                 break
-            state = nxt
+            if k < n_ticks:  # the last tick is measured, not stepped
+                state = nxt
     buffer.flush()
     if recorded is not None:
         recorded.flush()
@@ -367,16 +364,15 @@ class _FastRun:
         that were stepped did to the links and the fault counters."""
         ctx, k0, q = self.ctx, self.k, max(self.n - 1, 0)
         self._pending = []
+        held = np.empty((m, q), dtype=np.int64)
         if not self.vnf_links.faulty:  # ideal links: tick max(k - delay, 0), no refusal
             ticks = np.arange(k0, k0 + m)
-            held = np.empty((m, q), dtype=np.int64)
             held[:] = np.maximum(ticks - self.vnf_links.base_delay, 0)[:, None]
             for k in ticks.tolist():
                 age = min(k, ctx.lag) if q and ctx.lag > 0 and k > 0 else 0
                 safe = q if age > ctx.staleness_ticks else 0
                 self._pending.append((None, [], safe, age))
             return held
-        held = np.empty((m, q), dtype=np.int64)
         links = self.vnf_links
         for j in range(m):
             k = k0 + j
@@ -427,9 +423,12 @@ class _FastRun:
                 rows = [a[t % H].copy() for a in self.ring]
                 vnf = VnfState(**dict(zip(VnfState.__slots__, rows[:7], strict=True)))
                 history += (VnfMessage(tick=t, state=vnf, rates=rates_of(rows[7])),)
-        first = initial_state_links(ctx)
+        n, faults = self.n, ctx.faults
 
-        def at(links: Links) -> Links:  # an ideal link after tick k - 1
+        def at(*names: str) -> Links:
+            """A link of the run's start (model/tick.initial_state) as an ideal one after tick
+            k - 1: the fast path does not keep the leader's, state and command links."""
+            links = make_links(names, 0, faults)
             if k == 0:
                 return links
             return replace(links, latest=(max(k - 1 - links.base_delay, 0),) * len(links.names))
@@ -442,9 +441,9 @@ class _FastRun:
             wind=WindState(x=X, tick=k),
             history=history,
             vnf_links=self.vnf_links,
-            leader_link=at(first.leader_link),
-            state_links=at(first.state_links),
-            cmd_links=at(first.cmd_links),
+            leader_link=at("leader/cmd"),
+            state_links=at(*(f"uav/{j}/state" for j in range(1, n + 1))),
+            cmd_links=at(*(f"uav/{j}/cmd" for j in range(1, n + 1))),
             meas_history=(),
             cmd_history=(),
             counters=self.counters,
@@ -534,21 +533,3 @@ def _run_fast(
 _REC_FIELDS = ("tick", "vnf_p", "vnf_R", "vnf_s", "vnf_s_dot", "vnf_w", "vnf_u_LI", "vnf_theta",
                "uav_p", "uav_R", "uav_p_dot", "uav_f_t", "f_t_dot", "omega_B", "h", "e",
                "v_air", "v_body")  # fmt: skip
-
-
-class _StartLinks(NamedTuple):
-    leader_link: Links
-    state_links: Links
-    cmd_links: Links
-
-
-def initial_state_links(ctx: Context) -> _StartLinks:
-    """The leader's, state and command links of a run's start (model/tick.py's
-    initial_state): ideal on the fast path, which does not keep them, rebuilt for the state it
-    hands back."""
-    n, f = ctx.scenario.n_uavs, ctx.faults
-    return _StartLinks(
-        leader_link=make_links(("leader/cmd",), 0, f),
-        state_links=make_links(tuple(f"uav/{j}/state" for j in range(1, n + 1)), 0, f),
-        cmd_links=make_links(tuple(f"uav/{j}/cmd" for j in range(1, n + 1)), 0, f),
-    )

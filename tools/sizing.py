@@ -101,7 +101,7 @@ def _gb(b: float) -> str:
     return f"{b / GB:.1f} GB"
 
 
-def _fit_duration(per_s: float, fixed: float, limit: float, sc: Scenario) -> float:
+def _fit_duration(per_s: float, fixed: float, limit: float) -> float:
     """The longest duration [s] whose estimate ``fixed + per_s * duration`` fits the limit."""
     return max(0.0, (limit - fixed) / per_s) if per_s > 0 else math.inf
 
@@ -144,9 +144,8 @@ def check_run_size(
     problems = []
     if est["memory_b"] > limit:
         per_s = n * (est["record_b"] / max(1, n * ticks)) / sc.dt
-        longest = _fit_duration(per_s, n * AGENT_B + ROLES_B, limit, sc)
-        shorter = (f", or --set duration={math.floor(longest):g}" if longest >= 1
-                   else "")  # fmt: skip
+        longest = _fit_duration(per_s, n * AGENT_B + ROLES_B, limit)
+        shorter = f", or --set duration={math.floor(longest):g}" if longest >= 1 else ""
         if record and n * AGENT_B + ROLES_B <= limit:  # without the recorder it would fit
             shorter += ", or --no-record"
         problems.append(
@@ -197,7 +196,7 @@ def check_sim_size(sc: Scenario, *, record: bool = True, machine: Machine | None
         return est
     rows_per_s = sc.n_uavs * SIM_UAV_TICK_B / (sc.dt * sc.output.record_every) if record else 0
     per_s = rows_per_s + STATS_TICK_B / sc.dt
-    longest = _fit_duration(per_s, SIM_BASE_B, limit, sc)
+    longest = _fit_duration(per_s, SIM_BASE_B, limit)
     options = []
     if record:
         per_uav = SIM_UAV_TICK_B * ((sc.n_ticks // sc.output.record_every) + 1)
