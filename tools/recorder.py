@@ -104,11 +104,13 @@ from platoon.model.states import AirframeState, VnfRates, VnfState
 from platoon.model.vnf import step as vnf_step
 from platoon.tools.metrics import DIVERGENCE_LIMIT_M
 from platoon.tools.recording import RecordingBuilder, TickStatsBuilder
+from platoon.tools.replay import RECORDED_EVENT, read_replay
 from platoon.tools.runfolder import (
     FINISHED,
     MONITOR_FILES,
     SEGMENTS,
     mark_status,
+    write_run_folder,
     write_segment,
     write_with,
 )
@@ -121,7 +123,6 @@ LOG_FIRST = 5  # refusals of one reason logged in full before rate limiting
 BATCH_S = 0.005  # [s] the reading window: at most one wake-up per window while samples come
 SEGMENT_S = 2.0  # [s of simulated time] the ticks of one durable segment (module docstring)
 REPLAY_WAIT_S = 60.0  # [s] a resumed recorder waits this long for the supervisor's replay
-RECORDED_EVENT = "recorded"  # the recorder's EventMsg: ticks < tick+1 are durable
 PREPARED_LOG = "prepared the run folder's write"  # logged once prepare_write is done
 
 
@@ -142,11 +143,12 @@ VNF_FIELDS = {
 }
 UAV_FIELDS = {"p": (3,), "R": (3, 3), "p_dot": (3,), "f_t": (), "v_w": (3,)}
 CMD_FIELDS = {"f_t_dot": (), "omega_B": (3,)}
-_KIND_OF_TYPE = {
-    wire.VnfMsg: keys.VNF,
-    wire.UavStateMsg: keys.UAV_STATE,
-    wire.UavCmdMsg: keys.UAV_CMD,
+_TYPE_OF_KIND = {
+    keys.VNF: wire.VnfMsg,
+    keys.UAV_STATE: wire.UavStateMsg,
+    keys.UAV_CMD: wire.UavCmdMsg,
 }
+_KIND_OF_TYPE = {t: kind for kind, t in _TYPE_OF_KIND.items()}
 
 
 class TickAssembler:
@@ -316,19 +318,9 @@ class TickAssembler:
         return {
             "tick": np.arange(m, dtype=np.int64),
             "t": np.arange(m) * sc.dt,
-            "vnf_p": x["p"],
-            "vnf_R": x["R"],
-            "vnf_s": x["s"],
-            "vnf_s_dot": x["s_dot"],
-            "vnf_w": x["w"],
-            "vnf_u_LI": x["u_LI"],
-            "vnf_theta": x["theta"],
-            "uav_p": uav["p"],
-            "uav_R": uav["R"],
-            "uav_p_dot": uav["p_dot"],
-            "uav_f_t": uav["f_t"],
-            "f_t_dot": cmd["f_t_dot"],
-            "omega_B": cmd["omega_B"],
+            **{f"vnf_{f}": x[f] for f in VnfState.__slots__},
+            **{f"uav_{f}": uav[f] for f in AirframeState.__slots__},
+            **cmd,
             "v_air": v_air,
             "v_body": v_body,
             "h": h,
@@ -639,17 +631,22 @@ class Recorder:
             if not self._replaying:
                 self.max_stamp = max(self.max_stamp, t)
 
-    def _event(self, key: str, payload: bytes, stamp: float) -> None:
+    def _decode_event(self, key: str, payload: bytes) -> wire.EventMsg | None:
         try:
-            ev = wire.decode(payload, wire.EventMsg)
+            return wire.decode(payload, wire.EventMsg)
         except wire.DecodeError as exc:
             self.counters.refuse(exc.reason, f"{key}: {exc}")
+            return None
+
+    def _event(self, key: str, payload: bytes, stamp: float) -> None:
+        ev = self._decode_event(key, payload)
+        if ev is None:
             return
         c = self.counters
         if ev.kind == RECORDED_EVENT and ev.source == "recorder":
             return  # our own watermark (tools/replay.py trims by it)
         if ev.kind == END_EVENT:
-            self.counters.refuse(NOT_OWNER, f"{key}: end at tick {ev.tick} from {ev.source!r}: "
+            c.refuse(NOT_OWNER, f"{key}: end at tick {ev.tick} from {ev.source!r}: "
                                  f"the world's end comes on {self._ended_key} only")  # fmt: skip
             return
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
@@ -665,10 +662,8 @@ class Recorder:
         """The world's end (common.roles.world_ended_key, a key only the world may put): the
         first one taken, once; anything else on that key is refused and counted."""
         key = self._ended_key
-        try:
-            ev = wire.decode(payload, wire.EventMsg)
-        except wire.DecodeError as exc:
-            self.counters.refuse(exc.reason, f"{key}: {exc}")
+        ev = self._decode_event(key, payload)
+        if ev is None:
             return
         if ev.kind != END_EVENT or ev.source != "world":
             self.counters.refuse(NOT_OWNER, f"{key}: {ev.kind} from {ev.source!r}")
@@ -706,9 +701,7 @@ class Recorder:
         if k == keys.LEADER_CMD:
             self.counters.leader_cmds += 1
             return
-        expected = {keys.VNF: wire.VnfMsg, keys.UAV_STATE: wire.UavStateMsg}.get(k)
-        if k == keys.UAV_CMD:
-            expected = wire.UavCmdMsg
+        expected = _TYPE_OF_KIND.get(k)
         if expected is None:
             self.counters.other += 1
             return
@@ -849,8 +842,6 @@ class Recorder:
     def _take_replay(self, t0: float) -> None:
         """The supervisor's replay file for this process, once it is there: taken as samples
         (duplicates of what came live dropped)."""
-        from platoon.tools.replay import read_replay  # noqa: PLC0415
-
         path = self.segments.replay_path(os.getpid())
         if not path.exists():
             if time.monotonic() - t0 > REPLAY_WAIT_S:
@@ -878,8 +869,6 @@ class Recorder:
         """A restarted recorder can subscribe after the world's end went out: the supervisor
         then writes the world's end sample, as it came on the world's key, beside the replay
         (Segments.end_path), and this takes it as if it had come live."""
-        from platoon.tools.replay import read_replay  # noqa: PLC0415
-
         path = self.segments.end_path(os.getpid())
         if not path.exists():
             return
@@ -903,14 +892,12 @@ class Recorder:
 
     # --- the output
     def prepare_write(self) -> None:
-        """What the run folder's write needs besides the recording, done before it is needed:
-        the run folder's modules (matplotlib, pyarrow) and the scenario's initial state
-        (model.tick.initial_state: scipy, and the compiled trim's first call, which loads numba's
-        typing registry: about 1 s of CPU, 2.5 s and more under load). At a stop, under a flood
-        of junk that took the CPU, the write did this first and needed most of the stop's grace
-        for it; prepared, the write is the recording's own work (about 0.1 s for a short run)."""
+        """The scenario's initial state, which the run folder's write needs, made before it is
+        needed (model.tick.initial_state: scipy, and the compiled trim's first call, which loads
+        numba's typing registry: about 1 s of CPU, 2.5 s and more under load). Made at a stop,
+        under a flood of junk that took the CPU, it took most of the stop's grace; prepared, the
+        write is the recording's own work (about 0.1 s for a short run)."""
         t0 = time.monotonic()
-        import platoon.tools.runfolder  # noqa: F401, PLC0415
         from platoon.model.tick import initial_state  # noqa: PLC0415
 
         self._reference = initial_state(self.config.scenario)
@@ -923,14 +910,10 @@ class Recorder:
 
     def write(self, *, complete: bool = True) -> dict:
         """Write the run folder; returns its metrics."""
-        # the run folder's plots and the run model bring matplotlib and scipy, seconds of
-        # imports: loaded after READY (prepare_write_ahead), so that the recorder is READY at once
         if self._preparing is not None:
             self._preparing.join()
         if self._reference is None:
             self.prepare_write()
-        from platoon.tools.runfolder import write_run_folder  # noqa: PLC0415
-
         self.decode_some(None)
         cfg, sc = self.config, self.config.scenario
         a = self.assembler
@@ -1066,19 +1049,13 @@ def main(
     if rec.assembler.n_ticks_received() == 0:
         log.error("nothing recorded (no UAV state arrived)")
         return 1
-    ignore_stop_signals_if_main()  # a second signal must not cut the folder's write short
+    if threading.current_thread() is threading.main_thread():  # not in a thread of a test
+        ignore_stop_signals()  # a second signal must not cut the folder's write short
     rec.write(complete=ended)
     return 0 if ended else 1
 
 
-def ignore_stop_signals_if_main() -> None:
-    """common.stopping.ignore_stop_signals, where it can be (the main thread: not in tests that
-    run the recorder in a thread)."""
-    if threading.current_thread() is threading.main_thread():
-        ignore_stop_signals()
-
-
-def _announce_ready(ready_file: Path | None, rec: Recorder | None = None) -> None:
+def _announce_ready(ready_file: Path | None, rec: Recorder) -> None:
     """READY on stdout (what the supervisor waits for), and the ready file touched; then the
     writer's preparation (Recorder.prepare_write) on a thread of its own, while the roles
     start, so that a Ctrl-C's partial folder is written within the supervisor's stop bound."""
@@ -1086,8 +1063,7 @@ def _announce_ready(ready_file: Path | None, rec: Recorder | None = None) -> Non
         Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
         Path(ready_file).touch()
     print("READY", flush=True)
-    if rec is not None:
-        rec.prepare_write_ahead()
+    rec.prepare_write_ahead()
 
 
 def build_parser() -> argparse.ArgumentParser:

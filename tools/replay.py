@@ -29,7 +29,7 @@ from platoon.tools.runfolder import write_atomic
 
 log = logging.getLogger("platoon.supervisor")
 
-RECORDED_EVENT = "recorded"  # tools/recorder.py's watermark
+RECORDED_EVENT = "recorded"  # tools/recorder.py's watermark: ticks <= its tick are durable
 CAPACITY = 2_000_000  # samples held at most (overflow counted: the replay is then short)
 # [bytes] held at most (common.bus.sample_bytes), the subscription's queue and the buffer each:
 # two segments of a 25-agent run and what follows them are about 15 MB; beyond it a sample is

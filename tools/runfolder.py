@@ -320,6 +320,17 @@ def write_plots(out: Path, recording, stats) -> None:
     _fsync_dir(out)
 
 
+def write_inputs(out: Path, scenario: Scenario, initial, faults_path: Path | None) -> None:
+    """config.toml, faults.toml (``faults_path`` copied, if given) and initial_state.npz
+    (``initial``: model.tick.SimState), each atomically."""
+    from platoon.model.tick import save_initial_state  # noqa: PLC0415 (scipy)
+
+    write_atomic(out / "config.toml", scenario_to_toml(scenario))
+    if faults_path is not None:
+        write_atomic(out / "faults.toml", Path(faults_path).read_bytes())
+    write_with(out / "initial_state.npz", lambda tmp: save_initial_state(tmp, initial))
+
+
 def write_run_folder(
     out: Path,
     scenario: Scenario,
@@ -338,31 +349,25 @@ def write_run_folder(
     simulation's ``result.final.counters``): the ``faults`` section of metrics.json; ``extra``:
     more sections of metrics.json (the recorder's ``distributed``); ``leave``: files of the
     folder that the marker does not vouch for (:func:`mark_status`)."""
-    from platoon.model.tick import save_initial_state  # noqa: PLC0415 (scipy)
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    complete = outcome == FINISHED
     mark_status(out, complete=False, outcome="writing")
-    write_atomic(out / "config.toml", scenario_to_toml(scenario))
-    if faults_path is not None:
-        write_atomic(out / "faults.toml", Path(faults_path).read_bytes())
-    write_with(out / "initial_state.npz", lambda tmp: save_initial_state(tmp, result.initial))
+    write_inputs(out, scenario, result.initial, faults_path)
     if result.recording is not None:
         write_with(out / "timeseries.parquet", lambda tmp: write_timeseries(tmp, result.recording))
         if plots:
             write_plots(out, result.recording, result.stats)
     metrics = compute_metrics(result.stats, duration=scenario.duration, wall_s=result.wall_s)
     # the flight's outcome, checked at every tick (tools/metrics.judge); ``outcome`` is the folder's
-    verdict = judge(result.stats, getattr(result, "recording", None), n_ticks=scenario.n_ticks)
+    verdict = judge(result.stats, result.recording, n_ticks=scenario.n_ticks)
     metrics["outcome"] = verdict
     metrics["diverged"] = verdict["outcome"] in ("non-finite", "limit", "vnf-speed")
-    tally = getattr(result, "envelope", None)
-    if tally is not None:  # model/envelope.py: the flight-envelope violations
-        metrics["envelope"] = envelope_report(tally, scenario.envelope, scenario.dt)
+    if result.envelope is not None:  # model/envelope.py: the flight-envelope violations
+        metrics["envelope"] = envelope_report(result.envelope, scenario.envelope, scenario.dt)
     if fault_counters is not None:
         metrics["faults"] = fault_metrics(fault_counters)
     metrics.update(extra or {})
+    complete = outcome == FINISHED
     metrics["run_status"] = {"complete": complete, "outcome": outcome}
     write_json(out / "metrics.json", metrics)
     mark_status(out, complete=complete, outcome=outcome, leave=leave)

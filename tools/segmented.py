@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 from platoon.common.roles import OUTCOME_EXIT
-from platoon.model.scenario import Scenario, scenario_to_toml
+from platoon.model.envelope import report as envelope_report
+from platoon.model.scenario import Scenario
 from platoon.tools.metrics import (
     WINDOW_TOLERANCE_S,
     diverged_ticks,
@@ -40,8 +41,9 @@ from platoon.tools.runfolder import (
     FINISHED,
     SEGMENTS,
     atomic_path,
+    fault_metrics,
     mark_status,
-    write_atomic,
+    write_inputs,
     write_json,
     write_segment,
 )
@@ -252,7 +254,7 @@ class StreamedMetrics:
         }
         return out
 
-    def judge(self, n_ticks: int, dt: float) -> dict:
+    def judge(self, n_ticks: int) -> dict:
         """tools.metrics.judge of the whole run."""
         if self.verdict is not None:
             return self.verdict
@@ -269,24 +271,15 @@ class StreamedMetrics:
 def open_segmented_folder(out: Path, scenario: Scenario, initial, faults_path: Path | None):
     """Before the first tick: the marker says ``recording``; config.toml, faults.toml and
     initial_state.npz (``initial``: model.tick.SimState) in place."""
-    from platoon.model.tick import save_initial_state  # noqa: PLC0415 (scipy)
-
     out.mkdir(parents=True, exist_ok=True)
     mark_status(out, complete=False, outcome="recording")
-    write_atomic(out / "config.toml", scenario_to_toml(scenario))
-    if faults_path is not None:
-        write_atomic(out / "faults.toml", Path(faults_path).read_bytes())
-    with atomic_path(out / "initial_state.npz") as tmp:
-        save_initial_state(tmp, initial)
+    write_inputs(out, scenario, initial, faults_path)
 
 
 def write_segmented_folder(out: Path, scenario: Scenario, result, segments: SimSegments, *,
                            outcome: str = FINISHED, fault_counters=None) -> dict:  # fmt: skip
     """The run folder from the segments (module docstring), the marker last; returns the
     metrics. ``result``: tools.simulation.SimResult of the run (its wall time and envelope)."""
-    from platoon.model.envelope import report as envelope_report  # noqa: PLC0415
-    from platoon.tools.runfolder import fault_metrics  # noqa: PLC0415
-
     mark_status(out, complete=False, outcome="writing")
     streamed = StreamedMetrics(scenario.duration)
     if segments.record:
@@ -302,7 +295,7 @@ def write_segmented_folder(out: Path, scenario: Scenario, result, segments: SimS
         for k0, stats, rec in segments.chunks():
             streamed.add(k0, stats, rec)
     metrics = streamed.metrics(result.wall_s)
-    verdict = streamed.judge(scenario.n_ticks, scenario.dt)
+    verdict = streamed.judge(scenario.n_ticks)
     metrics["outcome"] = verdict
     metrics["diverged"] = verdict["outcome"] in ("non-finite", "limit", "vnf-speed")
     if result.envelope is not None:
