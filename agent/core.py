@@ -55,7 +55,7 @@ from platoon.common.wire import LeaderCmdMsg, UavCmdMsg, UavStateMsg, VnfMsg, de
 from platoon.model import law
 from platoon.model.faults import Faults
 from platoon.model.scenario import Scenario, load_scenario
-from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
+from platoon.model.states import VnfRates, VnfState
 from platoon.model.tick import SimState, initial_state, make_context, propagate
 from platoon.model.tick import warm_up as tick_warm_up
 from platoon.model.vnf import rates_of
@@ -155,14 +155,21 @@ def vnf_state_of(msg: VnfMsg) -> VnfState:
     """The (1)-row VnfState a VnfMsg carries, in arrays of its own (a decoded message's are
     read-only views; an agent state built from them, at a rejoin, would hand agent.kernel a
     read-only array type it has not compiled for, and compiling it then stalls the agent)."""
+    return _vnf_row(msg.p, msg.R, msg.s, msg.s_dot, msg.w, msg.u_LI, msg.theta)
+
+
+def _vnf_row(
+    p: np.ndarray, R: np.ndarray, s: float, s_dot: float, w: np.ndarray, u_LI: float, theta: float
+) -> VnfState:
+    """A (1)-row VnfState of one VNF's values, in new arrays."""
     return VnfState(
-        p=np.array(msg.p, dtype=float).reshape(1, 3),
-        R=np.array(msg.R, dtype=float).reshape(1, 3, 3),
-        s=np.array([msg.s]),
-        s_dot=np.array([msg.s_dot]),
-        w=np.array(msg.w, dtype=float).reshape(1, 3),
-        u_LI=np.array([msg.u_LI]),
-        theta=np.array([msg.theta]),
+        p=np.array(p, dtype=float).reshape(1, 3),
+        R=np.array(R, dtype=float).reshape(1, 3, 3),
+        s=np.array([s], dtype=float),
+        s_dot=np.array([s_dot], dtype=float),
+        w=np.array(w, dtype=float).reshape(1, 3),
+        u_LI=np.array([u_LI], dtype=float),
+        theta=np.array([theta], dtype=float),
     )
 
 
@@ -173,19 +180,6 @@ def vnf_rates_of(msg: VnfMsg) -> VnfRates:
         s_ddot=np.array([msg.s_ddot]),
         u_LI_dot=np.zeros(1),
         theta_dot=np.zeros(1),
-    )
-
-
-def measurement_of(msg: UavStateMsg) -> AirframeMeasurement:
-    """The (1)-row AirframeMeasurement a UavStateMsg carries."""
-    return AirframeMeasurement(
-        p=np.asarray(msg.p, dtype=float).reshape(1, 3),
-        R=np.asarray(msg.R, dtype=float).reshape(1, 3, 3),
-        p_dot=np.asarray(msg.p_dot, dtype=float).reshape(1, 3),
-        p_ddot=np.asarray(msg.p_ddot, dtype=float).reshape(1, 3),
-        f_t=np.array([msg.f_t]),
-        v_w=np.asarray(msg.v_w, dtype=float).reshape(1, 3),
-        v_w_dot=np.asarray(msg.v_w_dot, dtype=float).reshape(1, 3),
     )
 
 
@@ -350,10 +344,6 @@ def held_vnf_update(
         raise ValueError(f"agent {params.j} at tick {k} cannot use a predecessor tick {pred.tick}")
     if pred is None or safe:
         return _safe_update(state, params)
-    if params.is_head and not isinstance(pred, LeaderCmdMsg):
-        raise TypeError("agent 1 needs the leader's LeaderCmdMsg")
-    if not params.is_head and not isinstance(pred, VnfMsg):
-        raise TypeError(f"agent {params.j} needs its predecessor's VnfMsg")
     return _vnf_update(state, pred, params)
 
 
@@ -408,19 +398,10 @@ def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentS
 
 def _step(x: VnfState, rates: VnfRates, params: AgentParams) -> VnfState:
     """model.vnf.step of the one row (law.step)."""
-    p, R, s, s_dot, w, u_LI, theta = law.step(
+    return _vnf_row(*law.step(
         *_vnf_args(x), rates.w_dot[0], float(rates.s_ddot[0]), float(rates.u_LI_dot[0]),
         float(rates.theta_dot[0]), params.dt,
-    )  # fmt: skip
-    return VnfState(
-        p=p.reshape(1, 3),
-        R=R.reshape(1, 3, 3),
-        s=np.array([s]),
-        s_dot=np.array([s_dot]),
-        w=w.reshape(1, 3),
-        u_LI=np.array([u_LI]),
-        theta=np.array([theta]),
-    )
+    ))  # fmt: skip
 
 
 def agent_step(
@@ -545,15 +526,7 @@ def vnf_from_measurement(meas_msg: UavStateMsg) -> VnfState:
             n2 = float(np.linalg.norm(e2))
         e2 = e2 / n2
         R = np.stack((e1, e2, np.cross(e1, e2)), axis=1)
-    return VnfState(
-        p=np.asarray(meas_msg.p, dtype=float).reshape(1, 3).copy(),
-        R=R.reshape(1, 3, 3),
-        s=np.array([speed]),
-        s_dot=np.zeros(1),
-        w=np.zeros((1, 3)),
-        u_LI=np.zeros(1),
-        theta=np.zeros(1),
-    )
+    return _vnf_row(meas_msg.p, R, speed, 0.0, np.zeros(3), 0.0, 0.0)
 
 
 def rejoin_state(
