@@ -206,11 +206,6 @@ def lie_euler_into(R, omega, dt):
 
 
 @_jit
-def _v3(a):
-    return (a[0], a[1], a[2])
-
-
-@_jit
 def _add(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
 
@@ -450,13 +445,6 @@ def _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
     out[4] = u_LI_dot
     out[5] = theta_dot
     out[15] = 0.0
-
-
-@_jit
-def _pack(w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot):
-    out = np.empty(OUT_SIZE)
-    _pack_into(out, w_dot, s_ddot, u_LI_dot, theta_dot, R, s, s_dot, w, p_dddot)
-    return out
 
 
 @_jit
@@ -793,9 +781,13 @@ def _solve3_t(M, b):
 
 @_jit
 def _hierarchy_rows(g0, g1, g2, d1, d2, d3):
-    """``hierarchy`` on G1's rows as tuples. Returns u as a tuple of 4. n_i = (-1)^i det(G1
-    without column i) is the generalised cross product of G1's rows: G1 n = 0,
-    |n|^2 = det(G1 G1^T) (Cauchy-Binet)."""
+    """(27) on G1's rows as tuples. When rank(G1) = 3 (well conditioned, RANK3_MIN): P1 = n n^T
+    with n the unit null vector of G1, G2 P1 = a n^T (a = G2 n) has the pseudo-inverse
+    n a^T / |a|^2 (zero if |a| is below PINV_ATOL), so u = u1 + n a^T (d2 - G2 u1) / |a|^2 and
+    P2 = 0 unless a = 0, when the third level acts the same way with b = G3 n. Exactly (27)
+    without SVDs; else ``hierarchy_svd``. Returns u = (f_t_dot, omega_B) as a tuple of 4.
+    n_i = (-1)^i det(G1 without column i) is the generalised cross product of G1's rows:
+    G1 n = 0, |n|^2 = det(G1 G1^T) (Cauchy-Binet)."""
     nv0 = _det3(g0[1], g0[2], g0[3], g1[1], g1[2], g1[3], g2[1], g2[2], g2[3])
     nv1 = -_det3(g0[0], g0[2], g0[3], g1[0], g1[2], g1[3], g2[0], g2[2], g2[3])
     nv2 = _det3(g0[0], g0[1], g0[3], g1[0], g1[1], g1[3], g2[0], g2[1], g2[3])
@@ -833,21 +825,6 @@ def _hierarchy_rows(g0, g1, g2, d1, d2, d3):
     else:
         gain = 0.0
     return (u1[0] + n0 * gain, u1[1] + n1 * gain, u1[2] + n2 * gain, u1[3] + n3 * gain)  # (27)
-
-
-@_jit
-def hierarchy(G1, d1, d2, d3):
-    """(27). When rank(G1) = 3 (well conditioned, RANK3_MIN): P1 = n n^T with n the unit null
-    vector of G1, G2 P1 = a n^T (a = G2 n) has the pseudo-inverse n a^T / |a|^2 (zero if |a| is
-    below PINV_ATOL), so u = u1 + n a^T (d2 - G2 u1) / |a|^2 and P2 = 0 unless a = 0, when the
-    third level acts the same way with b = G3 n. Exactly (27) without SVDs; else
-    ``hierarchy_svd``. Returns u = (f_t_dot, omega_B)."""
-    u = _hierarchy_rows((G1[0, 0], G1[0, 1], G1[0, 2], G1[0, 3]),
-                        (G1[1, 0], G1[1, 1], G1[1, 2], G1[1, 3]),
-                        (G1[2, 0], G1[2, 1], G1[2, 2], G1[2, 3]), d1, d2, d3)  # fmt: skip
-    out = np.empty(4)
-    out[0], out[1], out[2], out[3] = u
-    return out
 
 
 @_jit
