@@ -9,7 +9,9 @@ import logging
 import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field, replace
 
 import msgpack
@@ -58,6 +60,7 @@ from waiting import wait_until
 RUN = "roles"
 TOL = 1e-9
 SEGMENT = "operator.segments=[{start=0.2, end=1.8, ramp=0.4, u=[0.3, 0.5, -0.3]}]"
+PT = "information.pattern=previous-tick"
 
 
 def scenario(*overrides: str, n: int = 5, duration: float = 2.0) -> Scenario:
@@ -99,31 +102,21 @@ def _dev(a, b) -> float:
 def deviation(msg, ref: Reference) -> float:
     """Largest |distributed - simulation| over every field of a VnfMsg, UavStateMsg, UavCmdMsg."""
     st, out = ref.states[msg.tick], ref.outputs[msg.tick]
-    i = msg.j - 1
-    if isinstance(msg, wire.VnfMsg):
-        x = st.vnf
-        return max(
-            _dev(msg.p, x.p[i]),
-            _dev(msg.R, x.R[i]),
-            _dev(msg.s, x.s[i]),
-            _dev(msg.s_dot, x.s_dot[i]),
-            _dev(msg.w, x.w[i]),
-            _dev(msg.u_LI, x.u_LI[i]),
-            _dev(msg.theta, x.theta[i]),
-            _dev(msg.w_dot, out.rates.w_dot[i]),
-            _dev(msg.s_ddot, out.rates.s_ddot[i]),
-        )
-    if isinstance(msg, wire.UavStateMsg):
-        u = st.uav
-        return max(
-            _dev(msg.p, u.p[i]),
-            _dev(msg.R, u.R[i]),
-            _dev(msg.p_dot, u.p_dot[i]),
-            _dev(msg.f_t, u.f_t[i]),
-        )
-    if isinstance(msg, wire.UavCmdMsg):
-        return max(_dev(msg.f_t_dot, out.f_t_dot[i]), _dev(msg.omega_B, out.omega_B[i]))
-    raise TypeError(type(msg))
+    sources = {
+        wire.VnfMsg: [
+            (st.vnf, ("p", "R", "s", "s_dot", "w", "u_LI", "theta")),
+            (out.rates, ("w_dot", "s_ddot")),
+        ],
+        wire.UavStateMsg: [(st.uav, ("p", "R", "p_dot", "f_t"))],
+        wire.UavCmdMsg: [(out, ("f_t_dot", "omega_B"))],
+    }
+    if type(msg) not in sources:
+        raise TypeError(type(msg))
+    return max(
+        _dev(getattr(msg, name), getattr(source, name)[msg.j - 1])
+        for source, names in sources[type(msg)]
+        for name in names
+    )
 
 
 CLASSES = {keys.VNF: wire.VnfMsg, keys.UAV_STATE: wire.UavStateMsg, keys.UAV_CMD: wire.UavCmdMsg}
@@ -205,6 +198,12 @@ class Platoon:
         for t in self.threads.values():
             t.join(2.0)
 
+    def __enter__(self) -> Platoon:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
 
 def start_platoon(
     sc: Scenario,
@@ -225,22 +224,19 @@ def start_platoon(
 
 
 def run_platoon(sc: Scenario, timeout: float = 30.0, **kw) -> Platoon:
-    p = start_platoon(sc, **kw)
-    try:
+    with start_platoon(sc, **kw) as p:
         p.join("world", timeout)
         for name in list(p.threads):
             p.join(name, 5.0)
-    finally:
-        p.stop_all()
     return p
 
 
 PATTERNS = {
     "chain": (),
-    "previous-tick": ("information.pattern=previous-tick",),
-    "previous-tick+predictor": ("information.pattern=previous-tick", "information.predictor=true"),
+    "previous-tick": (PT,),
+    "previous-tick+predictor": (PT, "information.predictor=true"),
     "previous-tick+predictor+delay2": (
-        "information.pattern=previous-tick",
+        PT,
         "information.predictor=true",
         "information.link_delay_ticks=2",
     ),
@@ -273,39 +269,29 @@ def test_the_platoon_reproduces_the_simulation(pattern):
 
 
 @pytest.mark.parametrize(
-    ("overrides", "pace", "ahead"),
+    ("rule", "overrides", "pace", "want"),
     [
-        ((), None, 64),  # more than the leader's lookahead at pace max (56)
-        ((), 1.0, 16),  # more than the paced one (12)
-        (("information.pattern=previous-tick",), None, 64),  # the leader's blocks: batches
-        (("information.pattern=previous-tick",), 1.0, 1),  # paced: no blocks, one tick
-        (("information.link_delay_ticks=2",), 2.0, 1),
+        (vnf_ahead_ticks, (), None, 64),  # more than the leader's lookahead at pace max (56)
+        (vnf_ahead_ticks, (), 1.0, 16),  # more than the paced one (12)
+        (vnf_ahead_ticks, (PT,), None, 64),  # the leader's blocks: batches
+        (vnf_ahead_ticks, (PT,), 1.0, 1),  # paced: no blocks, one tick
+        (vnf_ahead_ticks, ("information.link_delay_ticks=2",), 2.0, 1),
+        # the tx priority is lowered only at pace max with a stale pattern; in chain its command
+        # must not wait behind the VNF ticks it runs ahead
+        (lowers_tx_priority, (), None, False),
+        (lowers_tx_priority, (PT,), None, True),
+        (lowers_tx_priority, ("information.link_delay_ticks=2",), None, True),
+        (lowers_tx_priority, (PT,), 1.0, False),  # paced: latency counts
+        (lowers_tx_priority, (PT,), 0.5, False),
     ],
 )
-def test_how_far_an_agent_runs_its_vnf_ahead(overrides, pace, ahead):
-    sc = scenario(*overrides)
-    for j in (1, 2, sc.n_uavs):
-        params = agent_core.agent_params(sc, j)
-        assert vnf_ahead_ticks(params, pace) == ahead
-
-
-@pytest.mark.parametrize(
-    "overrides, pace, lowers",
-    [
-        ((), None, False),  # chain: its command must not wait behind the VNF ticks it runs ahead
-        (("information.pattern=previous-tick",), None, True),
-        (("information.link_delay_ticks=2",), None, True),
-        (("information.pattern=previous-tick",), 1.0, False),  # paced: latency counts
-        (("information.pattern=previous-tick",), 0.5, False),
-    ],
-)
-def test_an_agent_lowers_its_tx_priority_only_at_pace_max_with_a_stale_pattern(
-    overrides, pace, lowers
+def test_how_far_an_agent_runs_its_vnf_ahead_and_when_it_lowers_its_tx_priority(
+    rule, overrides, pace, want
 ):
     sc = scenario(*overrides)
     for j in (1, 2, sc.n_uavs):
-        params = agent_core.agent_params(sc, j)
-        assert lowers_tx_priority(params, pace) is lowers
+        got = rule(agent_core.agent_params(sc, j), pace)
+        assert got is want if isinstance(want, bool) else got == want
 
 
 @pytest.mark.parametrize("lookahead", [None, 100, 0])
@@ -318,11 +304,8 @@ def test_in_chain_the_vnf_layers_run_ahead_of_the_world(lookahead):
     frame. Either way the numbers are the simulation's
     (test_the_platoon_reproduces_the_simulation)."""
     sc = scenario()
-    p = start_platoon(sc, leader=LeaderConfig(scenario=sc, run=RUN, lookahead=lookahead))
-    try:
+    with start_platoon(sc, leader=LeaderConfig(scenario=sc, run=RUN, lookahead=lookahead)) as p:
         p.join("world", 30.0)
-    finally:
-        p.stop_all()
     world_tick, lead, sizes = -1, [], []
     for s in p.observed.drain():
         if s.key in (world_tick_key(RUN), world_ended_key(RUN)):
@@ -356,16 +339,11 @@ def test_the_comparison_sees_a_wrong_number():
         if s.key == keys.vnf(RUN, 3):
             msgs = wire.decode_many(s.payload, wire.VnfMsg)
             if any(m.tick == 2 for m in msgs):
-                msgs = [_replace_field(m, "s", m.s + 1e-8) if m.tick == 2 else m for m in msgs]
+                msgs = [replace(m, s=m.s + 1e-8) if m.tick == 2 else m for m in msgs]
                 s = Sample(s.key, wire.encode_batch(msgs))
         forged.append(s)
     with pytest.raises(AssertionError):
         assert_reproduces(sc, forged)
-
-
-def _replace_field(msg, name, value):
-    fields = {f: getattr(msg, f) for f in msg.__slots__}
-    return type(msg)(**(fields | {name: value}))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -390,16 +368,10 @@ def test_each_agent_declares_only_its_neighbours_keys():
 # Garbage on the links
 
 
-def _nan_vnf(msg: wire.VnfMsg) -> bytes:
-    d = msgpack.unpackb(wire.strip_checksum(wire.encode(msg)), raw=False)
-    d["s"] = float("nan")
-    return wire.add_checksum(msgpack.packb(d, use_bin_type=True))
-
-
-def _batch_with_a_nan(msgs: list[wire.VnfMsg]) -> bytes:
-    """A batch of msgs whose last message's s is NaN (the whole frame must be refused)."""
-    d = msgpack.unpackb(wire.strip_checksum(wire.encode_batch(msgs)), raw=False)
-    d["msgs"][-1]["s"] = float("nan")
+def _nan_s(payload: bytes) -> bytes:
+    """A VnfMsg or a batch of them with s of its (last) message NaN (refused whole: non-finite)."""
+    d = msgpack.unpackb(wire.strip_checksum(payload), raw=False)
+    (d["msgs"][-1] if "msgs" in d else d)["s"] = float("nan")
     return wire.add_checksum(msgpack.packb(d, use_bin_type=True))
 
 
@@ -417,12 +389,12 @@ class Injector:
         self.bus = hub.bus("injector")
         self.taps = [self.bus.subscribe(key) for key in self.KEYS]
         self.pubs = {key: self.bus.publisher(key) for key in self.KEYS}
-        self.injected: dict[tuple[str, bytes], int] = {}
+        self.injected: Counter[tuple[str, bytes]] = Counter()
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="injector", daemon=True)
 
     def _put(self, key: str, payload: bytes) -> None:
-        self.injected[(key, payload)] = self.injected.get((key, payload), 0) + 1
+        self.injected[(key, payload)] += 1
         self.pubs[key].put(payload)
 
     def _garbage(self, key: str, payload: bytes, older: bytes | None) -> None:
@@ -434,14 +406,14 @@ class Injector:
         msgs = wire.decode_many(payload)  # the VNF link carries batches
         msg = msgs[-1]
         if isinstance(msg, wire.VnfMsg):
-            self._put(key, _nan_vnf(msg))
-            self._put(key, wire.encode(_replace_field(msg, "j", 4)))
-            self._put(key, _batch_with_a_nan(msgs))
+            self._put(key, _nan_s(wire.encode(msg)))
+            self._put(key, wire.encode(replace(msg, j=4)))
+            self._put(key, _nan_s(wire.encode_batch(msgs)))
         elif isinstance(msg, wire.UavStateMsg):
-            self._put(key, wire.encode(_replace_field(msg, "j", 2)))
+            self._put(key, wire.encode(replace(msg, j=2)))
         elif isinstance(msg, wire.UavCmdMsg):
-            self._put(key, wire.encode(_replace_field(msg, "tick", msg.tick + 5)))
-            self._put(key, wire.encode(_replace_field(msg, "j", 2)))
+            self._put(key, wire.encode(replace(msg, tick=msg.tick + 5)))
+            self._put(key, wire.encode(replace(msg, j=2)))
 
     def _run(self) -> None:
         older: dict[str, bytes] = {}
@@ -462,12 +434,11 @@ class Injector:
 
     def real(self, samples: list[Sample]) -> list[Sample]:
         """samples without what the injector put (each of its puts removes one occurrence)."""
-        left = dict(self.injected)
+        left = self.injected.copy()
         out = []
         for s in samples:
-            n = left.get((s.key, s.payload), 0)
-            if n:
-                left[(s.key, s.payload)] = n - 1
+            if left[(s.key, s.payload)]:
+                left[(s.key, s.payload)] -= 1
             else:
                 out.append(s)
         return out
@@ -698,11 +669,8 @@ def test_a_command_that_comes_after_its_agents_token_is_taken():
 def test_the_world_gives_up_without_its_agents():
     sc = scenario(duration=0.1)
     world = WorldConfig(scenario=sc, run=RUN, start_timeout_s=0.3)
-    p = start_platoon(sc, agents=[1, 2], world=world)
-    try:
+    with start_platoon(sc, agents=[1, 2], world=world) as p:
         result = p.join("world", 5.0)
-    finally:
-        p.stop_all()
     assert not result.started and not result.completed and result.ticks == 0
 
 
@@ -722,8 +690,7 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
     # the machine (at pace max the world would race through it: agents 4 and 5 fly on the
     # VnfMsgs agent 3 ran ahead, agent/main.py "Run-ahead", and UAV 3 flies its held command)
     world = WorldConfig(scenario=sc, run=RUN, pace=0.25, deadline_s=0.1, start_timeout_s=10)
-    p = start_platoon(sc, world=world, hub=hub)
-    try:
+    with closing(cache), start_platoon(sc, world=world, hub=hub) as p:
         while True:  # crash agent 3 once the world is at tick 60
             s = watch.recv(timeout=10.0)
             assert s is not None
@@ -739,9 +706,6 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
         p.join("world", 30.0)
         for name in list(p.threads):
             p.join(name, 5.0)
-    finally:
-        p.stop_all()
-        cache.close()
     again = p.results["agent/3+"]
     assert again.completed and again.first_tick > crashed_at
     assert again.rejoined.startswith("continued from its VnfMsg of tick")
@@ -786,8 +750,8 @@ def test_every_role_stops_mid_flight_when_asked():
     the world says it did not complete. (How fast they stop is bench/ material; the join's
     bound is a bound on a hang.)"""
     sc = scenario(duration=60.0)
-    p = start_platoon(sc, world=WorldConfig(scenario=sc, run=RUN, pace=1.0, start_timeout_s=10))
-    try:
+    world = WorldConfig(scenario=sc, run=RUN, pace=1.0, start_timeout_s=10)
+    with start_platoon(sc, world=world) as p:
         wait_until(
             lambda: any(s.key.endswith("/vnf/5") for s in p.observed.drain()),
             10.0,
@@ -798,8 +762,6 @@ def test_every_role_stops_mid_flight_when_asked():
         for name in p.threads:
             p.join(name, 10.0)
         assert not p.results["world"].completed
-    finally:
-        p.stop_all()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -824,7 +786,7 @@ def _vnf_msg(j: int, tick: int) -> wire.VnfMsg:
 
 
 def test_the_inbox_serves_the_tick_the_pattern_needs():
-    sc = scenario("information.pattern=previous-tick", "information.link_delay_ticks=1")
+    sc = scenario(PT, "information.link_delay_ticks=1")
     params = agent_core.agent_params(sc, 3)
     assert params.lag == 2 and params.l.shape == (1, 3)
     assert [agent_core.needed_tick(params, k) for k in range(5)] == [0, 0, 0, 1, 2]
@@ -975,26 +937,30 @@ def test_cli_specific_bad_arguments(capsys):
     capsys.readouterr()
 
 
-def _start_leader(cfg: LeaderConfig, hub: InMemoryHub, stop: threading.Event) -> threading.Thread:
-    """The leader in a thread on the hub, once it is ready."""
-    ready = threading.Event()
+@contextmanager
+def _leader(cfg: LeaderConfig):
+    """The leader in a thread on a hub, once it is ready: yields the subscription to its
+    commands and the world's tick publisher; stopped on exit."""
+    hub = InMemoryHub()
+    cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
+    ticks = hub.bus("world").publisher(world_tick_key(RUN))
+    stop, ready = threading.Event(), threading.Event()
     t = threading.Thread(target=leader_main, args=(cfg, hub.bus("leader")),
                          kwargs={"ready": ready.set, "stop": stop})  # fmt: skip
     t.start()
     assert ready.wait(5.0)
-    return t
+    try:
+        yield cmds, ticks
+    finally:
+        stop.set()
+        t.join(5.0)
 
 
 def test_a_scripted_leader_publishes_its_lookahead_once():
     """On TickMsg(k) every command up to k + lookahead that is not out yet, each once, each
     the operator's command of its tick; a negative lookahead is refused."""
     sc = scenario()
-    hub = InMemoryHub()
-    cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
-    ticks = hub.bus("world").publisher(world_tick_key(RUN))
-    stop = threading.Event()
-    t = _start_leader(LeaderConfig(scenario=sc, run=RUN, lookahead=7, block=1), hub, stop)
-    try:
+    with _leader(LeaderConfig(scenario=sc, run=RUN, lookahead=7, block=1)) as (cmds, ticks):
         for k in (0, 1, 2, 5):
             ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
         seen = []
@@ -1003,9 +969,6 @@ def test_a_scripted_leader_publishes_its_lookahead_once():
             s = cmds.recv(timeout=0.1)
             if s is not None:
                 seen.append(wire.decode(s.payload, wire.LeaderCmdMsg))
-    finally:
-        stop.set()
-        t.join(5.0)
     assert [m.tick for m in seen] == list(range(13))  # 0..7, then 8, 9, then 10..12
     op = operator_from_config(sc.operator)
     for m in seen:
@@ -1021,18 +984,13 @@ def test_a_scripted_leader_publishes_in_blocks():
     tick 16: every command once, in order; the block must be 1 to lookahead + 1. The default
     lookahead is 56 ticks at pace max, 12 at a paced run."""
     sc = scenario()
-    hub = InMemoryHub()
-    cmds = hub.bus("agent").subscribe(keys.leader_cmd(RUN))
-    ticks = hub.bus("world").publisher(world_tick_key(RUN))
-    stop = threading.Event()
     default = LeaderConfig(scenario=sc, run=RUN)
     assert (default.lookahead_ticks, default.block_ticks) == (DEFAULT_LOOKAHEAD_TICKS, 8) == (56, 8)
     paced = LeaderConfig(scenario=sc, run=RUN, pace=1.0)
     assert (paced.lookahead_ticks, paced.block_ticks) == (PACED_LOOKAHEAD_TICKS, 1) == (12, 1)
     cfg = LeaderConfig(scenario=sc, run=RUN, lookahead=12)
     assert (cfg.lookahead_ticks, cfg.block_ticks) == (12, 8)
-    t = _start_leader(cfg, hub, stop)
-    try:
+    with _leader(cfg) as (cmds, ticks):
         after = {}  # announced tick -> the newest command out once the leader has read it
         for k in range(21):
             ticks.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
@@ -1043,9 +1001,6 @@ def test_a_scripted_leader_publishes_in_blocks():
                     break
             if seen:
                 after[k] = seen
-    finally:
-        stop.set()
-        t.join(5.0)
     assert after == {0: list(range(13)), 8: list(range(13, 21)), 16: list(range(21, 29))}
     assert LeaderConfig(scenario=sc, run=RUN, lookahead=0).block_ticks == 1
     assert LeaderConfig(scenario=sc, run=RUN, pace=1.0).block_ticks == 1  # paced: no blocks
