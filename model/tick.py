@@ -332,17 +332,16 @@ def vnf_layer(
     )  # fmt: skip
 
 
-Row = TypeVar("Row", AirframeMeasurement, AirframeCommand)
+Row = TypeVar("Row", AirframeMeasurement, AirframeCommand, VnfState, VnfRates)
 
 
 def _trim(history: tuple[tuple[int, Row], ...], oldest: int) -> tuple[tuple[int, Row], ...]:
     return tuple(item for item in history if item[0] >= oldest)
 
 
-def _rows(history: tuple[tuple[int, Row], ...], latest: tuple[int, ...], cls: type[Row]) -> Row:
+def _rows(by_tick: dict[int, Row], latest: tuple[int, ...], cls: type[Row]) -> Row:
     """A ``cls`` whose row i comes from the stored item of tick latest[i]."""
-    by_tick = dict(history)
-    if len(set(latest)) == 1:
+    if len(set(latest)) == 1:  # the usual case: every link delivered the same tick
         return by_tick[latest[0]]
     src = np.asarray(latest)
     fields = {}
@@ -359,24 +358,13 @@ def _gather(
     history: tuple[VnfMessage, ...], latest: tuple[int, ...], n: int
 ) -> tuple[VnfState, VnfRates]:
     """Row i of the message of tick latest[i] (sender i), for each follower i < n."""
-    by_tick = {m.tick: m for m in history}
     ticks = set(latest)
-    if len(ticks) == 1:  # the usual case: every link delivered the same tick
-        m = by_tick[latest[0]]
-        head = VnfRates(**{f: getattr(m.rates, f)[:n] for f in VnfRates.__slots__})
-        return m.state.take(slice(0, n)), head
-    rows = np.arange(n)
-    src = np.asarray(latest)
-    state = {f: np.empty_like(getattr(history[0].state, f)[:n]) for f in VnfState.__slots__}
-    rates = {f: np.empty_like(getattr(history[0].rates, f)[:n]) for f in VnfRates.__slots__}
-    for t in ticks:
-        sel = rows[src == t]
-        m = by_tick[t]
-        for f in state:
-            state[f][sel] = getattr(m.state, f)[sel]
-        for f in rates:
-            rates[f][sel] = getattr(m.rates, f)[sel]
-    return VnfState(**state), VnfRates(**rates)
+    held = [m for m in history if m.tick in ticks]
+    states = {m.tick: m.state.take(slice(0, n)) for m in held}
+    rates = {
+        m.tick: VnfRates(**{f: getattr(m.rates, f)[:n] for f in VnfRates.__slots__}) for m in held
+    }
+    return _rows(states, latest, VnfState), _rows(rates, latest, VnfRates)
 
 
 def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
@@ -400,7 +388,7 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     seen = meas
     if state_links.faulty:  # each agent controls with the newest measurement it received
         meas_history = _trim(meas_history + ((k, meas),), min(state_links.latest))
-        seen = _rows(meas_history, state_links.latest, AirframeMeasurement)
+        seen = _rows(dict(meas_history), state_links.latest, AirframeMeasurement)
     m = [np.ascontiguousarray(getattr(seen, f)) for f in ("p", "R", "p_dot", "p_ddot", "v_w",
                                                           "v_w_dot")]  # fmt: skip
     u_B = law.local_layers(x.p, x.R, x.w, layer, *m, ctx.local_law)  # (21)-(27)
@@ -409,7 +397,7 @@ def step(state: SimState, ctx: Context) -> tuple[SimState, TickOutput]:
     applied = cmd
     if cmd_links.faulty:  # the world applies the newest command it received from each agent
         cmd_history = _trim(cmd_history + ((k, cmd),), min(cmd_links.latest))
-        applied = _rows(cmd_history, cmd_links.latest, AirframeCommand)
+        applied = _rows(dict(cmd_history), cmd_links.latest, AirframeCommand)
 
     history: tuple[VnfMessage, ...] = ()
     if ctx.lag > 0:
