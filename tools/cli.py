@@ -256,20 +256,14 @@ def write_outputs(
         )
     if segments is not None:
         print(f"segments: {segments.written} of {segments.size} ticks each, merged into the folder")
-    verdict = metrics["outcome"]  # tools/metrics.judge
-    if signum is not None and verdict["outcome"] == "stopped":  # Ctrl-C or SIGTERM
-        verdict = verdict | {"outcome": "user", "exit_status": 128 + signum}
-        verdict["reason"] = outcome_reason(verdict)
-        metrics["outcome"] = verdict
-        update_json(out, "metrics.json", lambda doc: doc.update(outcome=verdict))
-    outcome = verdict
-    if live is not None and outcome["outcome"] == "stopped" and live.get("ended") in LIVE_ENDS:
-        # a live run cut short on purpose: the operator's q, or Ctrl-C (nothing diverged)
-        outcome = outcome | {"outcome": LIVE_ENDS[live["ended"]]}
-        outcome |= {
-            "reason": outcome_reason(outcome),
-            "exit_status": OUTCOME_EXIT[outcome["outcome"]],
-        }
+    outcome = metrics["outcome"]  # tools/metrics.judge
+    ended = None if live is None else live.get("ended")
+    # stopped short without diverging: by Ctrl-C or SIGTERM, or a live run by the operator's q
+    if outcome["outcome"] == "stopped" and (signum is not None or ended in LIVE_ENDS):
+        kind = "user" if signum is not None else LIVE_ENDS[ended]
+        status = 128 + signum if signum is not None else OUTCOME_EXIT[kind]
+        outcome = outcome | {"outcome": kind, "exit_status": status}
+        outcome["reason"] = outcome_reason(outcome)
         metrics["outcome"] = outcome
         update_json(out, "metrics.json", lambda doc: doc.update(outcome=outcome))
     print(f"outcome: {outcome['reason']}")
@@ -404,7 +398,7 @@ def _operator_arg(text: str):
 
 
 def _add_run(sub) -> None:
-    from platoon.tools.run_cli import add_run_arguments  # noqa: PLC0415 (light: its checks only)
+    from platoon.tools.run_cli import add_run_arguments, cmd_run  # noqa: PLC0415 (light)
 
     r = sub.add_parser(
         "run",
@@ -416,13 +410,7 @@ def _add_run(sub) -> None:
         epilog=EXIT_STATUS_HELP,
     )
     add_run_arguments(r)
-    r.set_defaults(func=_cmd_run)
-
-
-def _cmd_run(args: argparse.Namespace) -> int:
-    from platoon.tools.run_cli import cmd_run  # noqa: PLC0415
-
-    return cmd_run(args)
+    r.set_defaults(func=cmd_run)
 
 
 def _add_agents(sub) -> None:

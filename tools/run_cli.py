@@ -32,30 +32,26 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
     if outcome.get("outcome") == "user":
         return [f"run folder: {sup.out}  (run {sup.run_id}): {OUTCOME_TEXT['user']}"]
     lines = [f"run folder: {sup.out}  (run {sup.run_id}): {sup.status}"]
+    world = d.get("world") or sup.world_end or {}
+    lag = world.get("lag_s") or {}
+    rtf = f"real-time factor {fmt(world.get('real_time_factor'))}x"
+    rtf += f" (lag p99 {fmt(lag.get('p99'))} s)" if lag else ""
+    restarts = f"restarts {sum(len(p.restarts) for p in sup.group.procs)}"
     if m.get("recorded") is False or not sup.config.record:  # --no-record
-        world = d.get("world") or sup.world_end or {}
-        lag = world.get("lag_s") or {}
-        behind = f" (lag p99 {fmt(lag.get('p99'))} s)" if lag else ""
         lines.append(
             "nothing recorded (--no-record): no time series, plots or h and e; the outcome is "
             "the world's end and what the supervisor saw"
         )
         lines.append(
-            f"world ticks {world.get('ticks', 'n/a')}  real-time factor "
-            f"{fmt(world.get('real_time_factor'))}x{behind}  deadline misses "
-            f"{sup.deadline_misses}  restarts {sum(len(p.restarts) for p in sup.group.procs)}"
+            f"world ticks {world.get('ticks', 'n/a')}  {rtf}  deadline misses "
+            f"{sup.deadline_misses}  {restarts}"
         )
     elif m:
         man, fin = m.get("manoeuvres") or {}, m.get("final") or {}
-        world = d.get("world") or sup.world_end or {}
-        lag = world.get("lag_s") or {}
-        behind = f" (lag p99 {fmt(lag.get('p99'))} s)" if lag else ""
         lines.append(
-            f"diverged={m.get('diverged')}  real-time factor "
-            f"{fmt(world.get('real_time_factor'))}x{behind}  "
+            f"diverged={m.get('diverged')}  {rtf}  "
             f"tick latency p50 {fmt(lat.get('p50'))} ms p99 {fmt(lat.get('p99'))} ms  "
-            f"deadline misses {d.get('deadline_misses')}  "
-            f"restarts {sum(len(p.restarts) for p in sup.group.procs)}"
+            f"deadline misses {d.get('deadline_misses')}  {restarts}"
         )
         lines.append(
             f"manoeuvres h_max={fmt(man.get('h_max'))} e_max={fmt(man.get('e_max'))}  "
