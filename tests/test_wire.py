@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -94,10 +95,20 @@ def pack(d) -> bytes:
     return wire.add_checksum(msgpack.packb(d, use_bin_type=True))
 
 
-def reason_of(data, expected=None) -> str:
+def reason_of(data, expected=None, decoder=decode) -> str:
     with pytest.raises(DecodeError) as info:
-        decode(data, expected)
+        decoder(data, expected)
     assert info.value.reason in REASONS
+    return info.value.reason
+
+
+def batch_reason(data, expected=None) -> str:
+    return reason_of(data, expected, wire.decode_many)
+
+
+def encode_reason(encoder, value) -> str:
+    with pytest.raises(EncodeError) as info:
+        encoder(value)
     return info.value.reason
 
 
@@ -375,7 +386,6 @@ def test_every_reason_is_reachable():
 
 def test_encode_refusals():
     good = sample_messages()[0]
-    fields = {name: getattr(good, name) for name in good.__slots__}
     cases = [
         ({"p": np.array([1.0, math.nan, 0.0])}, "non-finite"),
         ({"s": math.inf}, "non-finite"),
@@ -391,16 +401,13 @@ def test_encode_refusals():
         ({"p": ["a", "b", "c"]}, "bad-type"),
     ]
     for change, reason in cases:
-        with pytest.raises(EncodeError) as info:
-            encode(VnfMsg(**(fields | change)))
-        assert info.value.reason == reason, change
-    with pytest.raises(EncodeError) as info:
-        encode(EventMsg(tick=0, t=0.0, source="x" * 300, kind="k", detail=""))
-    assert info.value.reason == "too-large"
+        assert encode_reason(encode, replace(good, **change)) == reason, change
+    long_source = EventMsg(tick=0, t=0.0, source="x" * 300, kind="k", detail="")
+    assert encode_reason(encode, long_source) == "too-large"
     with pytest.raises(TypeError):
         encode({"j": 1})
     # numpy scalars are fine
-    msg = VnfMsg(**(fields | {"j": np.int64(4), "s": np.float32(0.5)}))
+    msg = replace(good, j=np.int64(4), s=np.float32(0.5))
     assert decode(encode(msg)).j == 4
 
 
@@ -607,9 +614,7 @@ def test_fast_path_encodes_exactly_as_the_checking_path(which, data):
 
 
 def vnf_from(j: int, tick: int) -> VnfMsg:
-    base = sample_messages()[0]
-    fields = {name: getattr(base, name) for name in base.__slots__}
-    return VnfMsg(**(fields | {"j": j, "tick": tick}))
+    return replace(sample_messages()[0], j=j, tick=tick)
 
 
 def test_link_guard_accepts_in_order():
@@ -656,15 +661,7 @@ def test_link_guard_without_sender():
 
 def vnf_run(n: int, first: int = 100) -> list[VnfMsg]:
     base = sample_messages()[0]
-    fields = {name: getattr(base, name) for name in base.__slots__}
-    return [VnfMsg(**(fields | {"tick": first + i, "s": 15.0 + i / 3})) for i in range(n)]
-
-
-def batch_reason(data, expected=None) -> str:
-    with pytest.raises(DecodeError) as info:
-        wire.decode_many(data, expected)
-    assert info.value.reason in REASONS
-    return info.value.reason
+    return [replace(base, tick=first + i, s=15.0 + i / 3) for i in range(n)]
 
 
 @pytest.mark.parametrize("n", [1, 2, 8, wire.MAX_BATCH])
@@ -694,11 +691,18 @@ def test_a_batch_of_another_type_or_a_bad_frame_is_refused():
     assert [m.tick for m in wire.decode_many(wire.encode_batch(cmds), LeaderCmdMsg)] == [0, 1, 2]
 
 
-def test_a_batch_is_refused_whole_with_the_reason_of_its_worst_part():
+def batch_frame() -> dict:
+    """A batch of vnf_run(3) as its frame map, built by hand (each message without the frame's
+    schema and type)."""
     bodies = [as_wire_dict(m) for m in vnf_run(3)]
     for b in bodies:
         del b["schema"], b["type"]
-    frame = {"schema": wire.SCHEMA_VERSION, "type": wire.BATCH_TAG, "of": "vnf", "msgs": bodies}
+    return {"schema": wire.SCHEMA_VERSION, "type": wire.BATCH_TAG, "of": "vnf", "msgs": bodies}
+
+
+def test_a_batch_is_refused_whole_with_the_reason_of_its_worst_part():
+    frame = batch_frame()
+    bodies = frame["msgs"]
     assert len(wire.decode_many(pack(frame), VnfMsg)) == 3  # the hand-built frame is valid
     nan = [bodies[0], bodies[1] | {"s": math.nan}, bodies[2]]
     cases = [
@@ -726,23 +730,15 @@ def test_a_batch_is_refused_whole_with_the_reason_of_its_worst_part():
 def test_encode_batch_refuses_what_decode_many_would():
     msgs = vnf_run(3)
     for bad, reason in (([], "bad-shape"), (vnf_run(wire.MAX_BATCH + 1), "too-large")):
-        with pytest.raises(EncodeError) as info:
-            wire.encode_batch(bad)
-        assert info.value.reason == reason
-    mixed = [msgs[0], sample_messages()[2]]
-    with pytest.raises(EncodeError) as info:
-        wire.encode_batch(mixed)
-    assert info.value.reason == "bad-type"
-    fields = {name: getattr(msgs[1], name) for name in msgs[1].__slots__}
-    with pytest.raises(EncodeError) as info:
-        wire.encode_batch([msgs[0], VnfMsg(**(fields | {"s": math.inf}))])
-    assert info.value.reason == "non-finite"
+        assert encode_reason(wire.encode_batch, bad) == reason
+    assert encode_reason(wire.encode_batch, [msgs[0], sample_messages()[2]]) == "bad-type"
+    non_finite = [msgs[0], replace(msgs[1], s=math.inf)]
+    assert encode_reason(wire.encode_batch, non_finite) == "non-finite"
     with pytest.raises(TypeError):
         wire.encode_batch([{"j": 1}])
     long = EventMsg(tick=0, t=0.0, source="s", kind="k", detail="\u20ac" * wire.MAX_LONG_TEXT)
-    with pytest.raises(EncodeError) as info:  # each message fits, the frame does not
-        wire.encode_batch([long] * 8)
-    assert info.value.reason == "too-large"
+    # each message fits, the frame does not
+    assert encode_reason(wire.encode_batch, [long] * 8) == "too-large"
     assert len(wire.encode_batch([long] * 4)) <= MAX_PAYLOAD
 
 
@@ -753,11 +749,8 @@ def test_encode_batch_refuses_what_decode_many_would():
 def test_fuzz_mutated_batches(which, data):
     """Whatever is done to a valid batch's frame map, decode_many raises DecodeError or gives
     messages of the expected type."""
-    bodies = [as_wire_dict(m) for m in vnf_run(3)]
-    for b in bodies:
-        del b["schema"], b["type"]
-    d = {"schema": wire.SCHEMA_VERSION, "type": wire.BATCH_TAG, "of": "vnf", "msgs": bodies}
-    target = d if which == 0 else bodies[which]
+    d = batch_frame()
+    target = d if which == 0 else d["msgs"][which]
     key = data.draw(st.sampled_from(sorted(target)))
     if data.draw(st.booleans()):
         target[key] = data.draw(msgpack_value)
@@ -776,18 +769,12 @@ def test_fuzz_mutated_batches(which, data):
 
 
 def test_tick_beyond_max_tick_is_refused_both_ways():
-    too_far = TickMsg(tick=wire.MAX_TICK + 1, t=0.0)
-    with pytest.raises(EncodeError) as info:
-        encode(too_far)
-    assert info.value.reason == "out-of-range"
+    assert encode_reason(encode, TickMsg(tick=wire.MAX_TICK + 1, t=0.0)) == "out-of-range"
     body = msgpack.packb({"schema": wire.SCHEMA_VERSION, "type": "tick", "tick": 10**9, "t": 0.0})
-    with pytest.raises(DecodeError) as dinfo:
-        decode(wire.add_checksum(body))
-    assert dinfo.value.reason == "out-of-range"
+    assert reason_of(wire.add_checksum(body)) == "out-of-range"
     vnf = msgpack.unpackb(wire.strip_checksum(encode(vnf_from(2, 5))))
-    with pytest.raises(DecodeError) as vinfo:
-        wire.decode_many(wire.add_checksum(msgpack.packb(vnf | {"tick": 10**9})), VnfMsg)
-    assert vinfo.value.reason == "out-of-range"
+    far = wire.add_checksum(msgpack.packb(vnf | {"tick": 10**9}))
+    assert batch_reason(far, VnfMsg) == "out-of-range"
 
 
 def test_link_guard_refuses_a_jump_ahead_without_moving():
@@ -812,10 +799,9 @@ def test_link_guard_refuses_values_no_airframe_could_produce():
     state = sample_messages()[1]
     assert isinstance(state, UavStateMsg)
     assert wire.implausible(state) == "p_ddot: |1e+308| > 10000"
-    fields = {name: getattr(state, name) for name in state.__slots__}
-    sane = UavStateMsg(**(fields | {"p_ddot": np.array([0.0, 0.1, -9.81])}))
+    sane = replace(state, p_ddot=np.array([0.0, 0.1, -9.81]))
     assert wire.implausible(sane) is None
-    fast = UavStateMsg(**(fields | {"p_ddot": sane.p_ddot, "p_dot": np.array([1e4, 0.0, 0.0])}))
+    fast = replace(sane, p_dot=np.array([1e4, 0.0, 0.0]))
     assert wire.implausible(fast) == "p_dot: |10000| > 1000"
     spin = UavCmdMsg(j=1, tick=1, f_t_dot=0.0, omega_B=np.array([0.0, 150.0, 0.0]))
     assert wire.implausible(spin) == "omega_B: |150| > 100"
