@@ -110,13 +110,8 @@ class WindModel:
         import scipy.linalg  # noqa: PLC0415 (only a turbulent wind needs it; not every role's start)
 
         E = scipy.linalg.expm(M * self.dt)
-        for name, val in (
-            ("A", A),
-            ("B", B),
-            ("C", C),
-            ("Ad", E[:N_STATES, :N_STATES].copy()),
-            ("Bd", E[:N_STATES, N_STATES:].copy()),
-        ):
+        Ad, Bd = E[:N_STATES, :N_STATES].copy(), E[:N_STATES, N_STATES:].copy()
+        for name, val in (("A", A), ("B", B), ("C", C), ("Ad", Ad), ("Bd", Bd)):
             val.flags.writeable = False
             sa(self, name, val)
         sa(self, "noise_std", float(np.sqrt(np.pi / self.dt)))
@@ -143,6 +138,21 @@ def tick_noise(model: WindModel, n: int, tick: int) -> np.ndarray:
 
 
 @law._jit
+def _affine(
+    X: np.ndarray, i: int, noise: np.ndarray, M: np.ndarray, N: np.ndarray, z: np.ndarray
+) -> None:
+    """z = M x + N n for UAV i's filters x = X[i] and held noise n = noise[i] (in this order)."""
+    for s in range(N_STATES):
+        acc = 0.0
+        for r in range(N_STATES):
+            acc += X[i, r] * M[s, r]
+        acc2 = 0.0
+        for b in range(3):
+            acc2 += noise[i, b] * N[s, b]
+        z[s] = acc + acc2
+
+
+@law._jit
 def wind_rows(
     X: np.ndarray,
     noise: np.ndarray,
@@ -157,14 +167,7 @@ def wind_rows(
     with the held noise n (n, 3), into V_w and V_w_dot (n, 3) (``wind_output``)."""
     z = np.empty(N_STATES)
     for i in range(len(X)):
-        for s in range(N_STATES):
-            acc = 0.0
-            for r in range(N_STATES):
-                acc += X[i, r] * A[s, r]
-            acc2 = 0.0
-            for b in range(3):
-                acc2 += noise[i, b] * B[s, b]
-            z[s] = acc + acc2
+        _affine(X, i, noise, A, B, z)
         for a in range(3):
             acc = 0.0
             acc_dot = 0.0
@@ -180,14 +183,7 @@ def wind_next(X: np.ndarray, noise: np.ndarray, Ad: np.ndarray, Bd: np.ndarray) 
     """x <- Ad x + Bd n of every UAV's filters, in place (``wind_step``)."""
     z = np.empty(N_STATES)
     for i in range(len(X)):
-        for s in range(N_STATES):
-            acc = 0.0
-            for r in range(N_STATES):
-                acc += X[i, r] * Ad[s, r]
-            acc2 = 0.0
-            for b in range(3):
-                acc2 += noise[i, b] * Bd[s, b]
-            z[s] = acc + acc2
+        _affine(X, i, noise, Ad, Bd, z)
         for s in range(N_STATES):
             X[i, s] = z[s]
 
