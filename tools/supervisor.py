@@ -299,15 +299,14 @@ class Supervisor:
                 "--pace", self.config.pace, *self._operator_args(), *self._level())  # fmt: skip
         return ProcessSpec(role="leader", argv=argv, restart=True)
 
-    def _elastic(self) -> bool:
-        return not self.config.hard_deadline and self.config.deadline_ms is None
-
     def _agent_spec(self, j: int) -> ProcessSpec:
+        cfg = self.config
         wait: tuple[str, ...] = ()
-        if self._elastic() and self.config.pace != "max":  # as long as the world waits for it
-            wait = ("--input-deadline-ms", f"{self.config.stall_ms or 1e3 * DEFAULT_STALL_S:g}")
+        elastic = not cfg.hard_deadline and cfg.deadline_ms is None
+        if elastic and cfg.pace != "max":  # as long as the world waits for it
+            wait = ("--input-deadline-ms", f"{cfg.stall_ms or 1e3 * DEFAULT_STALL_S:g}")
         argv = ("platoon.agent", *self._common(), *self._cred(f"agent/{j}"), "--id", str(j),
-                "--pace", self.config.pace,
+                "--pace", cfg.pace,
                 *wait, *self._faults_args(), *self._level())  # fmt: skip
         return ProcessSpec(
             role=f"agent/{j}", argv=argv, restart=True, rejoin_argv=("--rejoin",), from_spare=True
@@ -539,7 +538,12 @@ class Supervisor:
             return None
         if rc is not None:
             if self.world_done_at is None and rc == 0:
-                why = self._world_after_recorder(bar, restarter)
+                # the recorder finishes on the world's end, which the world puts END_LINGER_S
+                # (world/main.py) before it closes its session, so it can be out first: the
+                # world gets WORLD_CLOSE_S to exit, and is then judged as always
+                assert self.world is not None
+                self.world.wait(WORLD_CLOSE_S)
+                why = self._watch_world(bar, restarter)
                 if why is not None:
                     return why
             if self.world_done_at is None:
@@ -554,15 +558,6 @@ class Supervisor:
             return f"the recorder did not finish in {self.config.end_timeout_s:g} s"
         self._resend_end()
         return None
-
-    def _world_after_recorder(self, bar, restarter: Restarter) -> str | None:
-        """The recorder exited 0 while the world still ran: it finishes on the world's end,
-        which the world puts END_LINGER_S (world/main.py) before it closes its session, and with
-        the run folder's write prepared the recorder can be out first. The world gets
-        WORLD_CLOSE_S to exit, and is then judged as always (its exit status, its end event)."""
-        assert self.world is not None
-        self.world.wait(WORLD_CLOSE_S)
-        return self._watch_world(bar, restarter)
 
     def _resend_end(self) -> None:
         """A restarted recorder can miss the world's end (at pace max the world may end within
@@ -657,8 +652,8 @@ class Supervisor:
             self.diverged = self.diverged or f"agent {j}, {why}"
             detail = f"agent {j} diverged: {why}"
         else:
-            self.lost = self.lost or f"agent {j} lost at tick {k}: the platoon split"
             detail = f"agent {j} lost at tick {k}: the platoon split"
+            self.lost = self.lost or detail
         log.error("%s", detail)
         self._publish_event("lost" if not diverged else "diverged", detail)
         if diverged or self.config.on_lost == "stop":
@@ -666,15 +661,7 @@ class Supervisor:
 
     def _request_end(self, detail: str) -> None:
         """Ask the world to end the run at its current tick (common.roles.world_end_key)."""
-        if self._end_pub is None:
-            return
-        k = max(self.last_tick, 0)
-        ev = wire.EventMsg(tick=k, t=k * self.scenario.dt, source="supervisor",
-                           kind=END_REQUEST, detail=detail)  # fmt: skip
-        try:
-            self._end_pub.put(wire.encode(ev))
-        except Exception as exc:
-            log.warning("cannot ask the world to end the run: %s", exc)
+        self._put_event(self._end_pub, END_REQUEST, detail, "ask the world to end the run")
 
     def _finish(self) -> int:
         """After the run: the monitor finishes its file; the leader and agents leave on the end
@@ -854,14 +841,11 @@ class Supervisor:
                         NOT_OWNER, self.refused_ends, what, key,
                         world_ended_key(self.run_id))  # fmt: skip
 
-    def _drain_ticks(self) -> None:
+    def _take_end(self) -> None:
+        """The world has exited: its end is the one that came on its key."""
         if self._tick_sub is not None:
             for sample in self._tick_sub.drain():
                 self._take_tick(sample, None)
-
-    def _take_end(self) -> None:
-        """The world has exited: its end is the one that came on its key."""
-        self._drain_ticks()
         ev = self._end_candidate
         if ev is None:
             return
@@ -888,17 +872,21 @@ class Supervisor:
         self._publish_event("restart", detail)
 
     def _publish_event(self, kind: str, detail: str) -> None:
-        """An EventMsg of the supervisor at the world's last tick; informative, so a failure to
-        put it (the bus may be closing) is logged and never fails the run."""
-        if self._events_pub is None:
+        """An EventMsg of the supervisor on the run's events (informative)."""
+        self._put_event(self._events_pub, kind, detail, f"publish the {kind} event")
+
+    def _put_event(self, pub, kind: str, detail: str, what: str) -> None:
+        """An EventMsg of the supervisor at the world's last tick on ``pub``; a failure to put
+        it (the bus may be closing) is logged and never fails the run."""
+        if pub is None:
             return
         tick = max(self.last_tick, 0)
         ev = wire.EventMsg(tick=tick, t=tick * self.scenario.dt, source="supervisor",
                            kind=kind, detail=detail)  # fmt: skip
         try:
-            self._events_pub.put(wire.encode(ev))
+            pub.put(wire.encode(ev))
         except Exception as exc:
-            log.warning("cannot publish the %s event: %s", kind, exc)
+            log.warning("cannot %s: %s", what, exc)
 
     def _open_bus(self) -> None:
         cred = None if self.keys is None else load_credentials(self.keys / role_file("supervisor"))
