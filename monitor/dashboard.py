@@ -341,20 +341,18 @@ def _time_axis(duration: float | None):
 
 
 def _series_view(name: str, entity: str, n: int, duration: float | None):
-    return rrb.TimeSeriesView(
-        name=name,
-        origin="/",
-        contents=[f"+ {plot_path(entity)}"],
-        plot_legend=rrb.PlotLegend(visible=n <= 8),
-        axis_x=_time_axis(duration),
-    )
+    return _view(name, [f"+ {plot_path(entity)}"], n, duration)
 
 
 def _health_view(name: str, entity: str, n: int, duration: float | None, first: int = 1):
+    return _view(name, [f"+ {health_path(j, entity)}" for j in range(first, n + 1)], n, duration)
+
+
+def _view(name: str, contents: list[str], n: int, duration: float | None):
     return rrb.TimeSeriesView(
         name=name,
         origin="/",
-        contents=[f"+ {health_path(j, entity)}" for j in range(first, n + 1)],
+        contents=contents,
         plot_legend=rrb.PlotLegend(visible=n <= 8),
         axis_x=_time_axis(duration),
     )
@@ -748,7 +746,6 @@ class Dashboard:
             ).partition([n - 1] * T)
             for col in poses:
                 b.column(FOLLOWERS, col)
-        if n >= 2:
             segs = np.stack((vnf_p[:, :-1], vnf_p[:, 1:]), axis=2).reshape(-1, 2, 3)
             colors = link_colors(p.h_norm, self.h_scale).reshape(-1, 3)
             for col in rr.LineStrips3D.columns(strips=list(segs), colors=colors).partition(
@@ -840,10 +837,8 @@ class Dashboard:
             return
         self._closed = True
         self.flush_plots()
-        if self._viewer is not None:
-            self._viewer.flush()
+        self.flush()
         for rec in self.streams:
-            rec.flush()
             rec.disconnect()
 
     def __enter__(self) -> Dashboard:

@@ -178,14 +178,9 @@ class MonitorSummary:
 
 def _percentiles(values: list[float]) -> dict[str, float | None]:
     if not values:
-        return {"p50": None, "p95": None, "p99": None, "max": None}
+        return dict.fromkeys(("p50", "p95", "p99", "max"))
     a = np.asarray(values)
-    return {
-        "p50": float(np.percentile(a, 50)),
-        "p95": float(np.percentile(a, 95)),
-        "p99": float(np.percentile(a, 99)),
-        "max": float(a.max()),
-    }
+    return {f"p{q}": float(np.percentile(a, q)) for q in (50, 95, 99)} | {"max": float(a.max())}
 
 
 def agent_of(event: wire.EventMsg) -> int | None:
@@ -525,23 +520,15 @@ class Monitor:
         """The counters the events changed since the last flush, at the events' ticks."""
         for name, rows in self._counter_rows.items():
             if rows:
-                self.dash.log_counters(
-                    np.array([r[0] for r in rows]),
-                    np.array([r[1] for r in rows]),
-                    name,
-                    np.stack([r[2] for r in rows]),
-                    1,
-                )
+                tick, t, values = _columns(rows)
+                self.dash.log_counters(tick, t, name, values, 1)
                 rows.clear()
 
     def _flush_leader(self) -> None:
         if self.leader_rows:
-            rows, self.leader_rows = self.leader_rows, []
-            self.dash.log_scalars(
-                np.array([r[0] for r in rows]),
-                np.array([r[1] for r in rows]),
-                {"leader/u": np.stack([r[2] for r in rows])},
-            )
+            tick, t, u = _columns(self.leader_rows)
+            self.leader_rows = []
+            self.dash.log_scalars(tick, t, {"leader/u": u})
 
     def _zero_counters(self, k0: np.ndarray, t0: np.ndarray) -> None:
         """The health counters start at 0, at the first tick (unless one has counted already)."""
@@ -561,20 +548,20 @@ class Monitor:
         vnf_R = np.stack([f.vnf_R for f in frames])
         uav_p = np.stack([f.uav_p for f in frames])
         uav_R = np.stack([f.uav_R for f in frames])
+        uav_p_dot = np.stack([f.uav_p_dot for f in frames])
+        v_w = np.stack([f.v_w for f in frames])
         figures = tick_figures(
             vnf_p=vnf_p,
             vnf_R=vnf_R,
             uav_p=uav_p,
             uav_R=uav_R,
-            uav_p_dot=np.stack([f.uav_p_dot for f in frames]),
-            v_w=np.stack([f.v_w for f in frames]),
+            uav_p_dot=uav_p_dot,
+            v_w=v_w,
             offsets=self.offsets,
         )
         thrust = np.stack([f.f_t for f in frames])
         omega_B = np.stack([f.omega_B for f in frames])
-        v_w = np.stack([f.v_w for f in frames])
-        self._check_envelope(tick, in_body(uav_R, np.stack([f.uav_p_dot for f in frames]) - v_w),
-                             thrust, omega_B)  # fmt: skip
+        self._check_envelope(tick, in_body(uav_R, uav_p_dot - v_w), thrust, omega_B)
         link_age = self._link_ages(frames)
         now = self.clock()
         lag = np.array([now - f.first_arrival for f in frames])
@@ -732,6 +719,14 @@ def _open_dashboard(config: MonitorConfig):
             log.warning("could not read the earlier recording %s; kept it", previous)
     dash.setup()
     return dash, carried
+
+
+def _columns(
+    rows: list[tuple[int, float, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(tick, t, value) rows as the columns tick (T,), t (T,) and the values stacked (T, ...)."""
+    tick, t, values = zip(*rows, strict=True)
+    return np.array(tick), np.array(t), np.stack(values)
 
 
 def _rows(p: Poses, rows: list[int]) -> Poses:

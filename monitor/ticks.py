@@ -225,24 +225,21 @@ class TickAssembler:
                     break
             if not complete and self.newest - k < self.max_wait_ticks:
                 break
-            del self._open[k]
-            self.next_tick = k + 1
-            if self.n > 1:
-                self.drops += ~b.have[VNF, :-1]
-            out.append(b.frame(self.dt))
+            out.append(self._hand_on(self._open.pop(k)))
         return out
+
+    def _hand_on(self, b: _Building) -> TickFrame:
+        """Tick b.tick goes out: its missing VnfMsgs are drops of their links."""
+        self.next_tick = b.tick + 1
+        self.drops += ~b.have[VNF, :-1]
+        return b.frame(self.dt)
 
     def flush_all(self) -> list[TickFrame]:
         """Hand on every open tick now (end of the run), in order, complete or not."""
         out: list[TickFrame] = []
         for k in sorted(self._open):
-            if self.next_tick is not None and k < self.next_tick:
-                continue
-            b = self._open.pop(k)
-            if self.n > 1:
-                self.drops += ~b.have[VNF, :-1]
-            self.next_tick = k + 1
-            out.append(b.frame(self.dt))
+            if self.next_tick is None or k >= self.next_tick:
+                out.append(self._hand_on(self._open.pop(k)))
         self._open.clear()
         return out
 
