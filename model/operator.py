@@ -136,16 +136,14 @@ def command(op: ScriptedOperator | TraceOperator, t: float) -> tuple[np.ndarray,
                 u += p * a
                 u_dot += dp * a
         return u, u_dot
-    if isinstance(op, TraceOperator):
-        i = int(np.searchsorted(op.t, t))
-        if op.u_dot is not None and i < len(op.t) and op.t[i] == t:
-            return op.u[i].copy(), op.u_dot[i].copy()  # a recorded sample: exactly what was flown
-        if t <= op.t[0]:
-            return op.u[0].copy(), np.zeros(3)
-        if t >= op.t[-1]:
-            return op.u[-1].copy(), np.zeros(3)
-        return np.asarray(op.spline(t), dtype=float), np.asarray(op.spline(t, 1), dtype=float)
-    raise TypeError(f"command: not an operator: {type(op).__name__}")
+    i = int(np.searchsorted(op.t, t))
+    if op.u_dot is not None and i < len(op.t) and op.t[i] == t:
+        return op.u[i].copy(), op.u_dot[i].copy()  # a recorded sample: exactly what was flown
+    if t <= op.t[0]:
+        return op.u[0].copy(), np.zeros(3)
+    if t >= op.t[-1]:
+        return op.u[-1].copy(), np.zeros(3)
+    return np.asarray(op.spline(t), dtype=float), np.asarray(op.spline(t, 1), dtype=float)
 
 
 def load_trace(path: str | os.PathLike[str]) -> TraceOperator:
@@ -244,7 +242,7 @@ def save_trace(path: str | os.PathLike[str], t: np.ndarray, u: np.ndarray) -> No
 class TraceWriter:
     """Writes a trace CSV row by row as a flight goes (the format of save_trace, so load_trace
     reads it back bit for bit); line-buffered, so a killed writer leaves whole rows. Times must
-    strictly increase. Use as a context manager."""
+    strictly increase."""
 
     def __init__(self, path: str | os.PathLike[str], *, rates: bool = False) -> None:
         self.path = os.fspath(path)
@@ -269,11 +267,4 @@ class TraceWriter:
         self.last_t = values[0]
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
-
-    def __enter__(self) -> TraceWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        self._fh.close()
