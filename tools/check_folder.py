@@ -118,9 +118,7 @@ def cmd_check(args) -> int:
             problems += [p for p in found if "incomplete run" not in p and "no status" not in p]
         else:
             problems += check_path(path)
-    for p in problems:
-        print(f"platoon check: {p}", flush=True)
-    for p in stopped:
+    for p in problems + stopped:
         print(f"platoon check: {p}", flush=True)
     if not problems and not stopped:
         print(f"platoon check: {len(args.paths)} whole", flush=True)

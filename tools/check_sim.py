@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 from platoon.model.faults import NO_FAULTS
+from platoon.model.states import AirframeState, VnfState
 from platoon.tools.runfolder import require_complete, update_json, write_json
 from platoon.tools.simulation import run as simulate
 from platoon.tools.timeseries import read_timeseries
@@ -20,18 +21,9 @@ from platoon.tools.timeseries import read_timeseries
 log = logging.getLogger("platoon.check_sim")
 
 CHECK_TOLERANCE = 1e-9
-STATE_FIELDS = (
-    "vnf_p",
-    "vnf_R",
-    "vnf_s",
-    "vnf_s_dot",
-    "vnf_w",
-    "vnf_u_LI",
-    "vnf_theta",
-    "uav_p",
-    "uav_R",
-    "uav_p_dot",
-    "uav_f_t",
+# the VNF and airframe states as tools.recording.Recording names them: vnf_p .., uav_f_t
+STATE_FIELDS = tuple(f"vnf_{f}" for f in VnfState.__slots__) + tuple(
+    f"uav_{f}" for f in AirframeState.__slots__
 )
 OTHER_FIELDS = (
     "f_t_dot", "omega_B", "v_air", "v_body", "h", "e", "v_side", "alpha", "beta", "airspeed",
@@ -90,11 +82,11 @@ def check_against_sim(out: Path, scenario, faults=None) -> dict[str, Any]:
     ).recording
     result = compare_recordings(dist, ref)
     result["simulation_wall_s"] = round(time.perf_counter() - t0, 3)
+    safe = _json_safe(result)
     if (out / "metrics.json").exists():
-        safe = _json_safe(result)
         update_json(out, "metrics.json", lambda m: m.update(check_against_sim=safe))
     else:
-        write_json(out / "metrics.json", {"check_against_sim": _json_safe(result)})
+        write_json(out / "metrics.json", {"check_against_sim": safe})
     return result
 
 

@@ -18,6 +18,7 @@ import json
 import math
 import os
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 from platoon.common.roles import OUTCOME_EXIT, OUTCOME_TEXT
@@ -216,6 +217,4 @@ def metrics_text(metrics: dict) -> str:
 
 def write_metrics(path: str | os.PathLike, metrics: dict) -> None:
     """Write ``metrics`` as pretty JSON; raises ValueError if a NaN or infinity slipped in."""
-    text = metrics_text(metrics)
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(text)
+    Path(path).write_text(metrics_text(metrics), encoding="utf-8")

@@ -54,7 +54,7 @@ def _positive(y: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(y) & (y > 0), y, np.nan)
 
 
-def _log_norm_plot(fig, ax, t, norms, t_full, worst, *, label: str, what: str) -> None:
+def _log_norm_plot(ax, t, norms, t_full, worst, *, label: str, what: str) -> None:
     _lines(ax, t, _positive(norms))
     ax.plot(t_full, _positive(worst), color="k", lw=1.0, label=f"worst {what}")
     ax.set_yscale("log")
@@ -70,7 +70,7 @@ def plot_h(rec: Recording, stats: TickStats, path: Path) -> Path:
     fig = _figure()
     ax = fig.add_subplot()
     h_norm = np.linalg.norm(rec.h, axis=-1)  # (T', N-1)
-    _log_norm_plot(fig, ax, rec.t, h_norm, stats.t, stats.h_max, label="|h_j,j+1| [m]", what="link")
+    _log_norm_plot(ax, rec.t, h_norm, stats.t, stats.h_max, label="|h_j,j+1| [m]", what="link")
     ax.set_title(f"Formation error per link ({rec.n_uavs - 1} links)")
     if rec.n_uavs == 1:
         ax.text(0.5, 0.5, "single UAV: no links", transform=ax.transAxes, ha="center")
@@ -84,7 +84,7 @@ def plot_e(rec: Recording, stats: TickStats, path: Path) -> Path:
     fig = _figure()
     ax = fig.add_subplot()
     e_norm = np.linalg.norm(rec.e, axis=-1)  # (T', N)
-    _log_norm_plot(fig, ax, rec.t, e_norm, stats.t, stats.e_max, label="|e_j| [m]", what="UAV")
+    _log_norm_plot(ax, rec.t, e_norm, stats.t, stats.e_max, label="|e_j| [m]", what="UAV")
     ax.set_title(f"Tracking error UAV - VNF per UAV ({rec.n_uavs} UAVs)")
     _colourbar(fig, ax, rec.n_uavs, "UAV j")
     fig.savefig(path, dpi=DPI)

@@ -3,15 +3,14 @@ that ``platoon sim`` writes (docs/DISTRIBUTED.md).
 
     python -m platoon.tools.recorder --scenario paper --run RUN --connect ENDPOINT --out DIR
 
-It subscribes to ``platoon/<run>/**`` (common/keys.py), within common.bus.SUBSCRIPTION_BUDGET
-bytes (beyond it a sample is refused, counted per key in metrics.json's
-``distributed.over_budget`` and logged), and prints ``READY`` once subscribed. It
-reads the bus in windows: woken by a sample, it takes what has queued, decodes it with common.wire,
-and sleeps ``BATCH_S`` before it takes the next, so it wakes a few times per tick instead of once
-per sample (75 samples per tick at 25 UAVs; per sample, the wake-up cost more than the decoding).
-Each sample is stamped with its ``Sample.timestamp``, the time the router received it (a Zenoh
-router stamps every sample it routes), else its arrival here (to within BATCH_S). It assembles per
-tick, as tools.simulation._record_tick does in process:
+It subscribes to ``platoon/<run>/**`` (common/keys.py) within common.bus.SUBSCRIPTION_BUDGET
+bytes (a sample beyond it is refused, logged and counted per key in metrics.json's
+``distributed.over_budget``) and prints ``READY`` once subscribed. It reads the bus in windows:
+woken by a sample, it takes what has queued, decodes it (common.wire) and sleeps ``BATCH_S``, so
+it wakes a few times per tick, not once per sample (75 samples per tick at 25 UAVs; per sample,
+the wake-up cost more than the decoding). A sample is stamped with its ``Sample.timestamp``, when
+the router received it (a Zenoh router stamps every sample it routes), else its arrival here
+(to within BATCH_S). It assembles per tick, as tools.simulation._record_tick does in process:
 
     VNF state   p_N, R_N, s, s_dot, w, u_LI, theta     from VnfMsg j at tick k
     UAV state   p_B, R_B, p_B_dot, f_t, v_w             from UavStateMsg j at tick k
@@ -20,14 +19,13 @@ tick, as tools.simulation._record_tick does in process:
     v_B = R_B^T p_B_dot, v_air = R_B^T (p_B_dot - v_w) (v_side = its e2 component) -> alpha, beta,
     airspeed
 
-When the world's EventMsg ``end`` arrives on ``world/ended`` (common.roles.world_ended_key, a
-key only the world may put; an ``end`` on the events key, which every role may put, is refused
+When the world's EventMsg ``end`` has arrived on ``world/ended`` (common.roles.world_ended_key,
+a key only the world may put; an ``end`` on the events key, which every role may put, is refused
 and counted) and the last tick's messages are in, or ``end_grace_s`` has passed, it writes the
-run folder (tools/runfolder.py) and exits 0. Its
-metrics.json gains a ``distributed`` section: the real-time factor (simulated time over the wall
-time from the first tick-0 state to the last command), the tick latency (from a tick's first
-UavStateMsg to its last UavCmdMsg, by their stamps: as the router received them) p50/p99,
-deadline misses and every other event kind counted, and the refused messages counted by reason.
+run folder (tools/runfolder.py) and exits 0. Its metrics.json gains a ``distributed`` section:
+the real-time factor (simulated time over the wall time from the first tick-0 state to the last
+command), the tick latency p50/p99 (a tick's first UavStateMsg to its last UavCmdMsg, by their
+router stamps), deadline misses and every other event kind counted, the refusals by reason.
 
 A message the wire refuses, one on a key that does not match its type or sender, a duplicate of
 a (kind, UAV, tick) already held and a tick beyond the scenario's end are counted by reason and
@@ -36,31 +34,29 @@ agent that died and rejoined) is filled and counted in ``distributed.filled``: a
 across the gap from its last message with that message's rates (as its follower and the rejoining
 agent carry it), a UAV state or command is held (the command is what the world applied).
 
-Durable recording: as the run goes, every ``--segment-s`` of simulated time (SEGMENT_S = 2 s,
-200 ticks at 100 Hz) the recorder writes the ticks of one segment, once all their messages are in
-(or a segment's worth of ticks later), to ``<out>/segments/seg-<k0>.npz`` (the raw arrays, the
-received masks, the stamps and its counters; written to a temporary name, fsynced, renamed) and
-puts an EventMsg ``recorded`` (its watermark) on the events key. A recorder killed outright
-loses at most what came after its last segment, and the supervisor restarts it with
-``--resume``: it loads its segments, subscribes, and takes the supervisor's replay of
-everything since (tools/replay.py), so the final folder has every tick, and the world's end
-even if it came while no recorder was up (Recorder.take); one that subscribed after the world's
-end went out takes the supervisor's copy of it, ``<out>/segments/end-<pid>.bin``. A recorder
-that stops without the world's end (the world or the router died, a signal) writes the folder
-from what it has, with the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and
-in the folder's marker status.json (tools/runfolder.py); the segments are removed once the
-folder is written.
+Durable recording: every ``--segment-s`` of simulated time (SEGMENT_S = 2 s, 200 ticks at
+100 Hz), once all of a segment's messages are in (or a segment's worth of ticks later), the
+recorder writes its ticks to ``<out>/segments/seg-<k0>.npz`` (raw arrays, received masks, stamps
+and counters; tools/runfolder.write_segment) and puts an EventMsg ``recorded`` (its watermark) on
+the events key. A recorder killed outright loses at most what came after its last segment; the
+supervisor restarts it with ``--resume``: it loads its segments, subscribes and takes the
+supervisor's replay of everything since (tools/replay.py), so the final folder has every tick,
+and the world's end even if it came while no recorder was up (Recorder.take); one that subscribed
+after the world's end went out takes the supervisor's copy, ``<out>/segments/end-<pid>.bin``. A
+recorder that stops without the world's end (the world or the router died, a signal) writes the
+folder from what it has, the outcome ``"aborted at tick k"`` in metrics.json (``run_status``) and
+the marker status.json; the segments are removed once the folder is written.
 
-Judged at the tick: as each tick's VNFs and UAV states are in, the recorder computes its |h|
-(5), |e| and VNF speeds s (LimitWatch); the first tick beyond tools/metrics.DIVERGENCE_LIMIT_M
-it puts as an EventMsg ``limit``, the first with a VNF speed s <= 0 as one ``vnf-speed`` (detail
-JSON: tick, uav, quantity, value) on ``recorder/verdict``
-(common/roles.recorder_verdict_key, only the recorder may put it), and the supervisor ends the
-run there; the folder's judgement (tools/metrics.judge) names it as ``platoon sim`` does.
+Judged at the tick: as each tick's VNFs and UAV states are in, the recorder computes its |h| (5),
+|e| and VNF speeds s (LimitWatch), and puts the first tick beyond
+tools/metrics.DIVERGENCE_LIMIT_M as an EventMsg ``limit``, the first with a VNF speed s <= 0 as
+one ``vnf-speed`` (detail JSON: tick, uav, quantity, value), on ``recorder/verdict``
+(common/roles.recorder_verdict_key, only the recorder may put it); the supervisor ends the run
+there, and the folder's judgement (tools/metrics.judge) names it as ``platoon sim`` does.
 
-With ``--serve-cache`` the recorder also serves the run's last-value cache (every key's latest
-samples, common.bus.REJOIN_HISTORY of them, answered to a one-shot get: what a restarted agent
-rejoins from).
+With ``--serve-cache`` it also serves the run's last-value cache (every key's latest
+common.bus.REJOIN_HISTORY samples, answered to a one-shot get: what a restarted agent rejoins
+from).
 """
 
 from __future__ import annotations
@@ -423,25 +419,19 @@ class Segments:
         that one sample, tools/replay.py)."""
         return self.folder / f"end-{pid}.bin"
 
-    def _ready(self, a: TickAssembler, k1: int, final: bool) -> bool:
-        if final:
-            return self.next_tick < a.n_ticks_received()
+    def _ready(self, a: TickAssembler, k1: int) -> bool:
         if k1 > a.n_ticks_received():
             return False
         done = all(h[self.next_tick : k1].all() for h in a.have.values())
         return done or a.last_state_tick >= k1 - 1 + self.size  # late ones: written anyway
 
-    def write_ready(self, a: TickAssembler, counters: Counters, max_stamp: float, *,
-                    final: bool = False) -> int:  # fmt: skip
-        """Write the segments that are ready (``final``: also the last, partial one); returns
-        how many were written."""
+    def write_ready(self, a: TickAssembler, counters: Counters, max_stamp: float) -> int:
+        """Write the segments that are ready; returns how many were written."""
         n = 0
         while self.next_tick < self.capacity:
             k0 = self.next_tick
             k1 = min(k0 + self.size, self.capacity)
-            if final:
-                k1 = min(k1, a.n_ticks_received())
-            if k1 <= k0 or not self._ready(a, k1, final):
+            if not self._ready(a, k1):
                 break
             self._write(a, k0, k1, counters, max_stamp)
             self.next_tick = k1
@@ -491,8 +481,7 @@ class Segments:
             have_states = np.flatnonzero(a.have[keys.UAV_STATE][k0:k1].any(axis=1))
             if have_states.size:
                 a.last_state_tick = max(a.last_state_tick, k0 + int(have_states[-1]))
-            c = meta["counters"]
-            counters = Counters(**c)
+            counters = Counters(**meta["counters"])
             stamp = meta["max_stamp"] if meta["max_stamp"] is not None else -math.inf
             self.next_tick = k1
             n += 1
@@ -688,10 +677,6 @@ class Recorder:
             self.backlog.clear()
             self._pos = 0
 
-    @property
-    def pending(self) -> int:
-        return len(self.backlog) - self._pos
-
     def _file(self, stamp: float, key: str, payload: bytes) -> None:
         kind = self._kind(key)
         if kind is None:
@@ -812,15 +797,14 @@ class Recorder:
                 log.warning("cannot put the verdict: %s", exc)
 
     # --- durability (module docstring, "Durable recording")
-    def _write_segments(self, *, final: bool = False) -> None:
+    def _write_segments(self) -> None:
         """Write every segment that is ready (all its ticks in, or a segment's worth of ticks
         after it arrived) and announce the watermark."""
-        a = self.assembler
-        wrote = self.segments.write_ready(a, self.counters, self.max_stamp, final=final)
+        wrote = self.segments.write_ready(self.assembler, self.counters, self.max_stamp)
         if wrote and self._watermark_pub is not None:
             k = self.segments.next_tick - 1
-            sc = self.config.scenario
-            ev = wire.EventMsg(tick=k, t=k * sc.dt, source="recorder", kind=RECORDED_EVENT,
+            t = k * self.config.scenario.dt
+            ev = wire.EventMsg(tick=k, t=t, source="recorder", kind=RECORDED_EVENT,
                                detail=f"ticks 0..{k} durable")  # fmt: skip
             with contextlib.suppress(Exception):
                 self._watermark_pub.put(wire.encode(ev))
@@ -919,9 +903,8 @@ class Recorder:
         a = self.assembler
         stats, rec, arrays = a.assemble(sc)
         m = a.n_ticks_received()
-        started = a.first_state[0] if np.isfinite(a.first_state[0]) else math.nan
-        ended = np.max(a.last_cmd[:m]) if np.isfinite(a.last_cmd[:m]).any() else math.nan
-        wall = float(ended - started) if math.isfinite(started) and math.isfinite(ended) else 0.0
+        started, ended = a.first_state[0], np.max(a.last_cmd[:m])  # +-inf: none arrived
+        wall = float(ended - started) if np.isfinite(started) and np.isfinite(ended) else 0.0
         uav, cmd = arrays[keys.UAV_STATE], arrays[keys.UAV_CMD]
         envelope = envelope_of_run(  # model/envelope.py, from every tick's state and command
             rotate_T(uav["R"], uav["p_dot"] - uav["v_w"]),
@@ -1130,9 +1113,6 @@ class LastValues:
                 if includes(query_key_expr, k)
                 for v in held
             ]
-
-    def close(self) -> None:
-        self._queryable.undeclare()
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -22,10 +22,12 @@ Symbols (model/states.py; NED inertial frame {O}, e1 north, e2 east, e3 down):
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Generic, TypeVar
 
 import numpy as np
 
 _F = np.float64
+T = TypeVar("T")  # the frozen result: TickStats or Recording
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -199,7 +201,7 @@ def _validate(obj, specs: dict[str, tuple[tuple[int, ...], np.dtype]], what: str
             raise ValueError(f"{what}.{name} must have shape {(n_rows, *trailing)}, got {a.shape}")
 
 
-class _Builder:
+class _Builder(Generic[T]):
     """Preallocated arrays of a known capacity filled one row at a time.
 
     ``set(i, **arrays)`` writes row i of the named fields (any subset per call; each value must
@@ -209,21 +211,25 @@ class _Builder:
     handed over read-only, and the builder cannot be used afterwards.
     """
 
-    def __init__(self, cls, capacity: int, specs) -> None:
+    def __init__(self, cls: type[T], capacity: int, specs) -> None:
         if capacity < 0:
             raise ValueError(f"capacity must be >= 0, got {capacity}")
         self._cls = cls
         self._capacity = capacity
         self._specs = specs
-        self._arrays = {}
-        for name, (trailing, dtype) in specs.items():
-            if dtype.kind == "f":
-                self._arrays[name] = np.full((capacity, *trailing), np.nan, dtype=dtype)
-            else:
-                self._arrays[name] = np.zeros((capacity, *trailing), dtype=dtype)
+        self._arrays = {
+            name: np.full((capacity, *trailing), np.nan if dtype.kind == "f" else 0, dtype=dtype)
+            for name, (trailing, dtype) in specs.items()
+        }
         self._filled = {name: np.zeros(capacity, dtype=bool) for name in specs}
         self._n_set = 0
         self._built = False
+
+    def _trailing(self, name: str) -> tuple[int, ...]:
+        spec = self._specs.get(name)
+        if spec is None:
+            raise KeyError(f"unknown field {name!r} of {self._cls.__name__}")
+        return spec[0]
 
     def set(self, i: int, **arrays) -> None:
         if self._built:
@@ -231,12 +237,10 @@ class _Builder:
         if not 0 <= i < self._capacity:
             raise IndexError(f"row {i} out of range 0..{self._capacity - 1}")
         for name, value in arrays.items():
-            spec = self._specs.get(name)
-            if spec is None:
-                raise KeyError(f"unknown field {name!r} of {self._cls.__name__}")
-            if np.shape(value) != spec[0]:
+            trailing = self._trailing(name)
+            if np.shape(value) != trailing:
                 raise ValueError(
-                    f"{self._cls.__name__}.{name}: row must have shape {spec[0]}, "
+                    f"{self._cls.__name__}.{name}: row must have shape {trailing}, "
                     f"got {np.shape(value)}"
                 )
             self._arrays[name][i] = value
@@ -248,21 +252,19 @@ class _Builder:
         if self._built:
             raise RuntimeError("set_rows() after build()")
         for name, value in arrays.items():
-            spec = self._specs.get(name)
-            if spec is None:
-                raise KeyError(f"unknown field {name!r} of {self._cls.__name__}")
+            trailing = self._trailing(name)
             value = np.asarray(value)
             m = len(value)
-            if value.shape[1:] != spec[0] or not 0 <= start <= start + m <= self._capacity:
+            if value.shape[1:] != trailing or not 0 <= start <= start + m <= self._capacity:
                 raise ValueError(
                     f"{self._cls.__name__}.{name}: rows {start}..{start + m - 1} of shape "
-                    f"{spec[0]} do not fit (got {value.shape})"
+                    f"{trailing} do not fit (got {value.shape})"
                 )
             self._arrays[name][start : start + m] = value
             self._filled[name][start : start + m] = True
             self._n_set = max(self._n_set, start + m)
 
-    def build(self):
+    def build(self) -> T:
         if self._built:
             raise RuntimeError("build() called twice")
         n = self._n_set
@@ -271,30 +273,22 @@ class _Builder:
             raise ValueError(
                 f"{self._cls.__name__}: rows < {n} not set for fields {', '.join(missing)}"
             )
-        out = {}
-        for name, a in self._arrays.items():
-            view = a[:n]
+        out = {name: a[:n] for name, a in self._arrays.items()}
+        for view in out.values():
             view.flags.writeable = False
-            out[name] = view
         self._built = True
         return self._cls(**out)
 
 
-class TickStatsBuilder(_Builder):
+class TickStatsBuilder(_Builder[TickStats]):
     """Fills a ``TickStats`` of at most ``n_ticks`` entries (see ``_Builder``)."""
 
     def __init__(self, n_ticks: int) -> None:
         super().__init__(TickStats, n_ticks, TickStats.field_specs())
 
-    def build(self) -> TickStats:
-        return super().build()
 
-
-class RecordingBuilder(_Builder):
+class RecordingBuilder(_Builder[Recording]):
     """Fills a ``Recording`` of at most ``n_rows`` rows for ``n_uavs`` UAVs (see ``_Builder``)."""
 
     def __init__(self, n_rows: int, n_uavs: int) -> None:
         super().__init__(Recording, n_rows, Recording.field_specs(n_uavs))
-
-    def build(self) -> Recording:
-        return super().build()
