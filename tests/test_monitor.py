@@ -14,16 +14,21 @@ import sys
 import threading
 import time
 import warnings
-from dataclasses import dataclass, field
+from collections import Counter
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import rerun as rr
+from platoon.agent.main import AgentConfig
+from platoon.agent.main import main as agent_main
 from platoon.common import keys, wire
 from platoon.common.bus import InMemoryHub
 from platoon.common.router import free_port
+from platoon.leader.main import LeaderConfig
+from platoon.leader.main import main as leader_main
 from platoon.model.envelope import report as envelope_report
 from platoon.model.envelope import summary_line as envelope_summary_line
 from platoon.model.scenario import load_scenario
@@ -35,6 +40,9 @@ from platoon.monitor.ticks import TickAssembler
 from platoon.monitor.viewer import WebViewer
 from platoon.tools.rrd_export import write_rrd
 from platoon.tools.simulation import run as sim_run
+from platoon.world.main import WorldConfig
+from platoon.world.main import main as world_main
+from test_roles import Platoon
 from waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +97,7 @@ def read_rrd(path: Path) -> Rrd:
             for n in names:
                 if ":" in n:
                     out.static.setdefault(ent, {})[n] = rb.column(n).to_pylist()[-1]
-        if ticks is not None:
+        else:
             for n in names:
                 if ":" not in n or n.startswith("TextLog"):
                     continue
@@ -414,45 +422,16 @@ def test_link_colour_follows_h():
 
 
 def test_the_roles_in_threads_match_the_simulation(tmp_path):
-    agent_main = pytest.importorskip("platoon.agent.main")
-    leader_main = pytest.importorskip("platoon.leader.main")
-    world_main = pytest.importorskip("platoon.world.main")
     sc = scenario(n=3, duration=1.0)
     hub = InMemoryHub()
     mon = Runner(hub, monitor_config(sc, tmp_path))
-    threads, stops, errors = [], [], []
-
-    def start(name, fn, config):
-        bus, stop = hub.bus(name), threading.Event()
-
-        def body():
-            try:
-                with bus:
-                    fn(config, bus, stop=stop)
-            except BaseException as exc:
-                errors.append((name, exc))
-
-        th = threading.Thread(target=body, name=name, daemon=True)
-        th.start()
-        threads.append(th)
-        stops.append(stop)
-
-    try:
+    with Platoon(hub=hub, observed=None) as p:
         for j in range(1, sc.n_uavs + 1):
-            start(f"agent/{j}", agent_main.main, agent_main.AgentConfig(scenario=sc, run=RUN, j=j))
-        start("leader", leader_main.main, leader_main.LeaderConfig(scenario=sc, run=RUN))
-        start(
-            "world",
-            world_main.main,
-            world_main.WorldConfig(scenario=sc, run=RUN, start_timeout_s=10),
-        )
+            p.start(f"agent/{j}", agent_main, AgentConfig(scenario=sc, run=RUN, j=j))
+        p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
+        p.start("world", world_main, WorldConfig(scenario=sc, run=RUN, start_timeout_s=10))
         summary = mon.result(60)
-    finally:
-        for s in stops:
-            s.set()
-        for th in threads:
-            th.join(5)
-    assert not errors, errors
+    assert not p.errors, p.errors
     assert summary.ticks_logged == sc.n_ticks + 1 and summary.refused == {}
     assert_matches_recording(
         read_rrd(tmp_path / "monitor.rrd"), sim_run(sc).recording, range(sc.n_ticks + 1)
@@ -463,16 +442,11 @@ def test_the_roles_in_threads_match_the_simulation(tmp_path):
 # Garbage, late starts, restarts, dead agents, events
 
 
-_strip = getattr(wire, "strip_checksum", lambda b: b)  # the wire may frame with a CRC32
-_frame = getattr(wire, "add_checksum", lambda b: b)
-
-
 def _payload_of(sc, key: str, **change) -> bytes:
     """Tick 0's message on key, with fields changed (no validation: it may be garbage)."""
     base = [m for k, m in next(iter(sim_messages(sc, RUN))).messages if k == key][0]
-    d = msgpack.unpackb(_strip(base))
-    d.update(change)
-    return _frame(msgpack.packb(d))
+    d = msgpack.unpackb(wire.strip_checksum(base))
+    return wire.add_checksum(msgpack.packb(d | change))
 
 
 def _codec_reason(payload: bytes, cls) -> str:
@@ -512,10 +486,8 @@ def test_malformed_messages_are_counted_logged_and_the_monitor_goes_on(tmp_path)
     publish(hub, sim_messages(sc, run), extra=garbage)
     summary = mon.result()
     n_bursts = len([k for k in range(sc.n_ticks + 1) if k % 10 == 5])
-    want: dict[str, int] = {}
-    for _, _, reason in cases:
-        want[reason] = want.get(reason, 0) + n_bursts
-    assert summary.refused == want
+    reasons = Counter(reason for _, _, reason in cases)
+    assert summary.refused == {reason: n * n_bursts for reason, n in reasons.items()}
     assert summary.ticks_logged == sc.n_ticks + 1  # it went on
     rrd = read_rrd(tmp_path / "monitor.rrd")
     assert_matches_recording(rrd, sim_run(sc).recording, range(sc.n_ticks + 1))
@@ -531,17 +503,11 @@ def test_a_late_monitor_picks_up_the_running_platoon(tmp_path):
     ticks = list(sim_messages(sc, RUN))
     start = 40  # the first 40 ticks fly before the monitor exists, the 41st half
     publish(hub, ticks[:start])
-    half = ticks[start].messages[: len(ticks[start].messages) // 2]
-    publish(hub, [type(ticks[start])(tick=start, t=ticks[start].t, messages=half)])
+    messages = ticks[start].messages
+    half = len(messages) // 2
+    publish(hub, [replace(ticks[start], messages=messages[:half])])
     mon = Runner(hub, monitor_config(sc, tmp_path))
-    publish(
-        hub,
-        [
-            type(ticks[start])(
-                tick=start, t=ticks[start].t, messages=ticks[start].messages[len(half) :]
-            )
-        ],
-    )
+    publish(hub, [replace(ticks[start], messages=messages[half:])])
     publish(hub, ticks[start + 1 :])
     summary = mon.result()
     assert summary.first_tick == start + 1  # the partial tick 40 is discarded, not a drop
@@ -606,29 +572,16 @@ def test_events_are_counted_per_agent_and_logged_at_their_time(tmp_path):
     hub = InMemoryHub()
     mon = Runner(hub, monitor_config(sc, tmp_path))
 
-    def ev(tick, **kw):
-        return keys.events(RUN), wire.encode(wire.EventMsg(tick=tick, t=tick * sc.dt, **kw))
+    def ev(tick, source, kind, detail):
+        msg = wire.EventMsg(tick=tick, t=tick * sc.dt, source=source, kind=kind, detail=detail)
+        return keys.events(RUN), wire.encode(msg)
 
-    def extra(tick):
-        if tick == 10:
-            return [
-                ev(10, source="world", kind="deadline-miss", detail="uav 3: no command for tick 10")
-            ]
-        if tick == 20:
-            return [
-                ev(
-                    20, source="world", kind="deadline-miss", detail="uav 3: no command for tick 20"
-                ),
-                ev(
-                    20,
-                    source="supervisor",
-                    kind="restart",
-                    detail="agent/2 exited -9; restart 1 of at most 3",
-                ),
-            ]
-        return []
+    def miss(tick):
+        return ev(tick, "world", "deadline-miss", f"uav 3: no command for tick {tick}")
 
-    publish(hub, sim_messages(sc, RUN), extra=extra)
+    restart = ev(20, "supervisor", "restart", "agent/2 exited -9; restart 1 of at most 3")
+    extras = {10: [miss(10)], 20: [miss(20), restart]}
+    publish(hub, sim_messages(sc, RUN), extra=lambda tick: extras.get(tick, []))
     summary = mon.result()
     assert summary.deadline_misses == 2 and summary.restarts == 1
     rrd = read_rrd(tmp_path / "monitor.rrd")
@@ -822,7 +775,6 @@ def distributed_run(
     """A router, the monitor (with --web or not) and ``platoon run`` joining that router; returns
     (run folder, the monitor's folder, monitor Proc still running if web, web url or None). The
     monitor writes beside the run folder: ``platoon run`` refuses a non-empty --out."""
-    pytest.importorskip("platoon.tools.supervisor")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = f"mon-{os.getpid()}-{int(time.time() * 1e3) % 100000}"
     out, mon_out = tmp_path / "run", tmp_path / "monitor"
@@ -977,10 +929,9 @@ def test_the_monitors_wait_survives_signals():
     """The main loop's wait for batches, pestered with signals at random 1-9 ms intervals for
     3 s, still stops on SIGTERM (a SimpleQueue.get(timeout) interrupted by a signal can wait
     forever, which this pestering brings about within seconds)."""
-    root = Path(__file__).resolve().parents[1]
-    env = os.environ | {"PYTHONPATH": str(root)}
+    env = os.environ | {"PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-c", _PESTERED], cwd=root, env=env, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", _PESTERED], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True
     )
     try:
         assert proc.stdout.readline().strip() == "READY"
