@@ -35,9 +35,10 @@ from __future__ import annotations
 import math
 import tomllib
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from platoon.model.keyexpr import includes
@@ -98,6 +99,7 @@ class Faults:
 
 
 NO_FAULTS = Faults()
+T = TypeVar("T")
 
 _PROBABILITIES = ("loss", "ge_good_to_bad", "ge_bad_to_good", "ge_loss_bad", "reorder",
                   "duplicate", "corrupt")  # fmt: skip
@@ -109,13 +111,8 @@ def faults_from_dict(raw: dict[str, Any]) -> Faults:
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(f"seed: expected an integer >= 0, got {seed!r}")
-    links = tuple(
-        _link_fault(item, f"link[{i}]") for i, item in enumerate(_array_of_tables(raw, "link"))
-    )
-    processes = tuple(
-        _process_fault(item, f"process[{i}]")
-        for i, item in enumerate(_array_of_tables(raw, "process"))
-    )
+    links = _array_of_tables(raw, "link", _link_fault)
+    processes = _array_of_tables(raw, "process", _process_fault)
     receiver = _receiver_policy(raw["receiver"]) if "receiver" in raw else None
     return Faults(seed=seed, links=links, processes=processes, receiver=receiver)
 
@@ -144,7 +141,8 @@ def _process_fault(item: dict[str, Any], path: str) -> ProcessFault:
     p = _build(ProcessFault, item, path)
     if p.kind not in ("kill", "freeze", "slow"):
         raise ScenarioError(f"{path}.kind: one of kill, freeze, slow (got {p.kind!r})")
-    if not (p.target == "leader" or _agent_id(p.target) is not None):
+    head, _, tail = p.target.partition("/")
+    if not (p.target == "leader" or (head == "agent" and tail.isdigit() and int(tail) >= 1)):
         raise ScenarioError(f"{path}.target: 'leader' or 'agent/<j>' (got {p.target!r})")
     if p.at < 0 or p.duration < 0 or p.slow_ms < 0:
         raise ScenarioError(f"{path}: at, duration and slow_ms must be >= 0")
@@ -178,18 +176,14 @@ def load_faults(path: str | Path) -> Faults:
         raise ScenarioError(f"faults file {path}: {err}") from err
 
 
-def _array_of_tables(raw: dict[str, Any], key: str) -> list[dict[str, Any]]:
+def _array_of_tables(
+    raw: dict[str, Any], key: str, parse: Callable[[dict[str, Any], str], T]
+) -> tuple[T, ...]:
+    """Each table of the array ``key`` ([[key]]) parsed, its path ``key[i]``."""
     items = raw.get(key, [])
     if not isinstance(items, list) or not all(isinstance(x, dict) for x in items):
         raise ScenarioError(f"{key}: expected an array of tables ([[{key}]])")
-    return items
-
-
-def _agent_id(target: str) -> int | None:
-    head, _, tail = target.partition("/")
-    if head == "agent" and tail.isdigit() and int(tail) >= 1:
-        return int(tail)
-    return None
+    return tuple(parse(item, f"{key}[{i}]") for i, item in enumerate(items))
 
 
 # ----------------------------------------------------------------------------------------------
