@@ -4,24 +4,13 @@
                   [--grid policy=hold,propagate] --seeds 3 [--mode sim|run] [--jobs N]
                   [--faults BASE.toml] [--set KEY=VALUE ...] [--out DIR] [-q]
 
-Every combination of the grid axes is run once per seed (seed s is the faults seed; the scenario
-seed stays the file's unless ``seed`` is itself a grid axis). Grid axes (``AXES``):
-
-    delay    extra ticks of delay on every VNF link     LinkFault(links="vnf/*", delay_ticks=d)
-    loss     Bernoulli loss probability on every VNF link          LinkFault(..., loss=p)
-    ge       Gilbert-Elliott P(good -> bad) on every VNF link   LinkFault(..., ge_good_to_bad=g)
-    policy   the receiver policy, hold | propagate                 ReceiverPolicy(policy=...)
-    any scenario key (``vnf_gains.k_h``, ``n_uavs``, ``seed``, ...): each value becomes a
-             ``--set KEY=VALUE`` override (values are TOML, split on commas outside brackets)
-
-Composition with ``--faults BASE.toml``: the base file's rules all apply; the link axes replace
-their fields in the base file's first ``links = "vnf/*"`` rule (so it can give, say,
-``ge_bad_to_good`` for the bursts), or in a new such rule; ``policy`` replaces the policy of its
-``[receiver]`` (keeping its ``staleness_ticks``). Without a ``policy`` axis or a base receiver the
-scenario's ``information.predictor`` decides, with no staleness limit (tools/simulation.py).
-
-A lost or late message needs a stale-tolerant information pattern, so the sweep sets
-``information.pattern=previous-tick`` unless ``--set`` or ``--grid`` gives the pattern.
+Every combination of the grid axes (``AXES``, or any scenario key: each value a ``--set``
+override, TOML, split on commas outside brackets) is run once per seed. EPILOG (``platoon sweep
+--help``) says what each axis sets and how the seeds, the information pattern and ``--faults
+BASE.toml`` compose with the grid. A ``policy`` axis keeps the base ``[receiver]``'s
+``staleness_ticks``; without one or a base receiver the scenario's ``information.predictor``
+decides, with no staleness limit (tools/simulation.py). A lost or late message needs a
+stale-tolerant pattern, hence the sweep's ``information.pattern=previous-tick``.
 
 Outputs in ``--out`` (default ``runs/sweep-<scenario>-<timestamp>``):
 
@@ -183,7 +172,7 @@ def parse_axis(spec: str) -> Axis:
             try:
                 p = float(t)
             except ValueError:
-                raise GridError(f"{where}: {name} is a probability in [0, 1] (got {t!r})") from None
+                p = math.nan
             if not 0.0 <= p <= 1.0:
                 raise GridError(f"{where}: {name} is a probability in [0, 1] (got {t!r})")
             values.append(p)
@@ -224,9 +213,9 @@ def parse_grid(specs: Sequence[str]) -> tuple[Axis, ...]:
     if not axes:
         raise GridError("--grid: give at least one axis, e.g. --grid delay=0,1,2")
     names = [a.name for a in axes]
-    for n in names:
-        if names.count(n) > 1:
-            raise GridError(f"--grid {n}: given twice (one --grid per axis)")
+    twice = [n for n in names if names.count(n) > 1]
+    if twice:
+        raise GridError(f"--grid {twice[0]}: given twice (one --grid per axis)")
     return axes
 
 
@@ -262,7 +251,7 @@ class Job:
 
 def job_faults(base: Faults, setting: dict[str, Any], seed: int) -> Faults:
     """The faults of one combination: ``base`` with the link and policy axes set, seed ``seed``
-    (see the module docstring, "Composition")."""
+    (EPILOG)."""
     links = base.links
     fields = {LINK_AXES[k]: v for k, v in setting.items() if k in LINK_AXES}
     if fields:
@@ -314,7 +303,7 @@ def build_jobs(
 def run_job(job: Job) -> dict[str, Any]:
     """Run one job (in a worker process) and return its row; never raises."""
     t0 = time.perf_counter()
-    row: dict[str, Any] = {"run": job.index, **dict(job.params), "seed": job.seed}
+    row = _row_head(job)
     reached = [None]  # --mode sim: the simulated time [s] of the last tick run
     try:
         metrics = _run_sim(job, reached) if job.mode == "sim" else _run_distributed(job)
@@ -325,6 +314,11 @@ def run_job(job: Job) -> dict[str, Any]:
         row["error_at_s"] = reached[0]
     row["run_wall_s"] = time.perf_counter() - t0
     return row
+
+
+def _row_head(job: Job) -> dict[str, Any]:
+    """The first columns of a job's row: its index, grid parameters and seed."""
+    return {"run": job.index, **dict(job.params), "seed": job.seed}
 
 
 def _run_sim(job: Job, reached: list) -> dict:
@@ -421,12 +415,7 @@ def execute(jobs: Sequence[Job], n_jobs: int, quiet: bool) -> list[dict[str, Any
                 try:
                     rows[job.index] = fut.result()
                 except Exception as err:  # e.g. a worker killed by the OS
-                    rows[job.index] = {
-                        "run": job.index,
-                        **dict(job.params),
-                        "seed": job.seed,
-                        "error": f"{type(err).__name__}: {err}",
-                    }
+                    rows[job.index] = _row_head(job) | {"error": f"{type(err).__name__}: {err}"}
                 n_bad = sum(bool(r.get("error")) or bool(r.get("diverged")) for r in rows.values())
                 bar.set_postfix_str(f"diverged/failed {n_bad}", refresh=False)
                 bar.update(1)
@@ -565,12 +554,8 @@ def heatmap_cells(
                     value = float(n_div) if len(rs) > n_err else None
                 else:
                     value = _median(r.get(metric) for r in rs)
-                cells.append(
-                    (
-                        (p, v1, v2),
-                        {"value": value, "runs": len(rs), "diverged": n_div, "failed": n_err},
-                    )
-                )
+                cell = {"value": value, "runs": len(rs), "diverged": n_div, "failed": n_err}
+                cells.append(((p, v1, v2), cell))
     return panels, cells
 
 
