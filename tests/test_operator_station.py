@@ -141,16 +141,15 @@ def test_stick_filter_solves_its_ode_and_u_dot_is_the_derivative_of_u():
     h = 1e-5
     for _ in range(20):
         x, r = random_state(rng), rng.normal(size=3)
-        fwd, back = stick_step(x, r, h, filt), None
+        fwd = stick_step(x, r, h, filt)
         # the flow backwards in time is the same closed form with -h
         a = filt.omega
         e0, c = x.u - r, x.u_dot + a * x.u - a * r
         back_u = r + (e0 - c * h) * math.exp(a * h)
-        back_v = (x.u_dot + a * h * c) * math.exp(a * h)
-        back = StickState(u=back_u, u_dot=back_v)
-        np.testing.assert_allclose((fwd.u - back.u) / (2 * h), x.u_dot, rtol=0, atol=1e-8)
+        back_u_dot = (x.u_dot + a * h * c) * math.exp(a * h)
+        np.testing.assert_allclose((fwd.u - back_u) / (2 * h), x.u_dot, rtol=0, atol=1e-8)
         u_ddot = a * a * (r - x.u) - 2 * a * x.u_dot
-        np.testing.assert_allclose((fwd.u_dot - back.u_dot) / (2 * h), u_ddot, rtol=0, atol=1e-7)
+        np.testing.assert_allclose((fwd.u_dot - back_u_dot) / (2 * h), u_ddot, rtol=0, atol=1e-7)
 
 
 def key_session_targets(n: int, dt: float, rng) -> np.ndarray:
@@ -434,11 +433,8 @@ def test_assist_settings_file_and_command_line():
     with pytest.raises(ValueError, match="expected true or false"):
         assists_from_dict({"level": {"enabled": 1}})
     b = with_overrides(Assists(), floor=12.0, min_speed=8.0, disabled=(LEVEL,))
-    assert (b.ground_floor.floor, b.speed_floor.min_speed, b.enabled) == (
-        12.0,
-        8.0,
-        (GROUND_FLOOR, SPEED_FLOOR),
-    )
+    assert (b.ground_floor.floor, b.speed_floor.min_speed) == (12.0, 8.0)
+    assert b.enabled == (GROUND_FLOOR, SPEED_FLOOR)
     assert NO_ASSISTS.enabled == () and Assists().enabled == ASSIST_NAMES
     args = build_parser().parse_args(
         ["--scenario", "paper", "--run", "r", "--connect", "tcp/x:1", "--operator", "trace:a.csv"]
@@ -553,13 +549,10 @@ def test_the_status_line_shows_the_worlds_pace_not_the_stations():
     config = LeaderConfig(scenario=sc, run=RUN, operator=KEYBOARD, status_period_s=0.0)
     with hub.bus("leader") as bus, hub.bus("world") as world:
         line = _StatusLine(bus, config, source)
-        state = station_tick(
-            LiveState(), 0, np.zeros(3), StationParams(dt=sc.dt, scale=sc.operator.scale)
-        )
+        params = StationParams(dt=sc.dt, scale=sc.operator.scale)
+        state = station_tick(LiveState(), 0, np.zeros(3), params)
         for k in range(1, 101):  # the station answers 100 ticks at once: its own rate is high
-            state = station_tick(
-                state, k, np.zeros(3), StationParams(dt=sc.dt, scale=sc.operator.scale)
-            )
+            state = station_tick(state, k, np.zeros(3), params)
         line.show(state, 0)
         assert "-x" in source.lines[-1], source.lines[-1]  # no report yet: not known
         world.publisher(keys.events(RUN)).put(wire.encode(pace(100, 0.84, 1.5)))
@@ -624,6 +617,21 @@ def station_scenario(duration: float, *extra: str):
     )
 
 
+def leader_start(sc) -> tuple[VnfState, np.ndarray]:
+    """The scenario's initial leader VNF and s_ref."""
+    st0 = initial_state(sc, make_context(sc))
+    return st0.vnf.take(slice(0, 1)), st0.s_ref
+
+
+def leader_tick(sc, x: VnfState, s_ref: np.ndarray, u: np.ndarray, u_dot: np.ndarray):
+    """One tick of agent 1's VNF layer (leader_update + vnf.step) on the command (u, u_dot):
+    the rates of tick k, and the VNF and s_ref of tick k + 1."""
+    rates, s_ref_dot = leader_update(
+        x, s_ref, u, u_dot, sc.operator.scale, sc.vnf_gains, sc.airframe.g
+    )
+    return rates, vnf_step(x, rates, sc.dt), s_ref + sc.dt * s_ref_dot
+
+
 def run_station_with_fake_agent(sc, presses, assists, record: Path):
     """The station role (leader.main.main, keyboard kind, scripted keys) against a fake world
     (TickMsg k) and a fake agent 1 (the forefront law on the LeaderCmdMsg of tick k, then its
@@ -654,8 +662,7 @@ def run_station_with_fake_agent(sc, presses, assists, record: Path):
     thread.start()
     try:
         assert alive.recv(timeout=10.0) is not None, "the station did not come up"
-        st0 = initial_state(sc, make_context(sc))
-        x, s_ref = st0.vnf.take(slice(0, 1)), st0.s_ref
+        x, s_ref = leader_start(sc)
         states, got = [], []
         for k in range(sc.n_ticks + 1):
             tick_pub.put(wire.encode(wire.TickMsg(tick=k, t=k * sc.dt)))
@@ -664,12 +671,10 @@ def run_station_with_fake_agent(sc, presses, assists, record: Path):
             cmd = wire.decode(sample.payload, wire.LeaderCmdMsg)
             assert cmd.tick == k
             got.append(cmd)
-            rates, s_ref_dot = leader_update(
-                x, s_ref, cmd.u, cmd.u_dot, sc.operator.scale, sc.vnf_gains, sc.airframe.g
-            )
             states.append(x)
+            rates, nxt, s_ref = leader_tick(sc, x, s_ref, cmd.u, cmd.u_dot)
             vnf_pub.put(wire.encode(vnf_message(1, k, sc.dt, x, rates)))  # as agent 1 does
-            x, s_ref = vnf_step(x, rates, sc.dt), s_ref + sc.dt * s_ref_dot
+            x = nxt
         thread.join(10.0)
         assert not thread.is_alive(), "the station did not finish after the last tick"
     finally:
@@ -743,12 +748,10 @@ def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simul
     np.testing.assert_array_equal(np.array([c[0] for c in replayed]), u)
     np.testing.assert_array_equal(np.array([c[1] for c in replayed]), u_dot)
     # the replay is exactly the reference loop (the fake agent 1) fed with the spline's command
-    st0 = initial_state(sc, make_context(sc))
-    x, s_ref = st0.vnf.take(slice(0, 1)), st0.s_ref
+    x, s_ref = leader_start(sc)
     for k, (u_k, u_dot_k) in enumerate(replayed):
         np.testing.assert_array_equal(rec.vnf_p[k, 0], x.p[0])
-        rates, s_ref_dot = leader_update(x, s_ref, u_k, u_dot_k, SCALE, GAINS, G)
-        x, s_ref = vnf_step(x, rates, dt), s_ref + dt * s_ref_dot
+        _, x, s_ref = leader_tick(sc, x, s_ref, u_k, u_dot_k)
     # the tolerance discriminates: the same trace one tick late is far off
     late = tmp_path / "late.csv"
     shifted = load_trace(record)
@@ -766,15 +769,12 @@ def test_the_reference_leader_loop_is_the_simulations():
     seg = "operator.segments=[{start=0.5, end=3.5, ramp=0.8, u=[0.4, 0.3, -0.1]}]"
     sc = load_scenario("paper", ["n_uavs=3", "duration=4.0", seg])
     op = ScriptedOperator(segments=sc.operator.segments)
-    st0 = initial_state(sc, make_context(sc))
-    x, s_ref = st0.vnf.take(slice(0, 1)), st0.s_ref
+    x, s_ref = leader_start(sc)
     rec = simulate(sc, record=True).recording
     worst = 0.0
     for k in range(sc.n_ticks + 1):
         worst = max(worst, np.abs(rec.vnf_p[k, 0] - x.p[0]).max())
-        u, u_dot = command(op, k * sc.dt)
-        rates, s_ref_dot = leader_update(x, s_ref, u, u_dot, SCALE, sc.vnf_gains, sc.airframe.g)
-        x, s_ref = vnf_step(x, rates, sc.dt), s_ref + sc.dt * s_ref_dot
+        _, x, s_ref = leader_tick(sc, x, s_ref, *command(op, k * sc.dt))
     assert worst <= 1e-9
 
 
