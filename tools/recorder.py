@@ -37,7 +37,7 @@ agent carry it), a UAV state or command is held (the command is what the world a
 Durable recording: every ``--segment-s`` of simulated time (SEGMENT_S = 2 s, 200 ticks at
 100 Hz), once all of a segment's messages are in (or a segment's worth of ticks later), the
 recorder writes its ticks to ``<out>/segments/seg-<k0>.npz`` (raw arrays, received masks, stamps
-and counters; tools/runfolder.write_segment) and puts an EventMsg ``recorded`` (its watermark) on
+and counters; tools/runfolder.SegmentFiles) and puts an EventMsg ``recorded`` (its watermark) on
 the events key. A recorder killed outright loses at most what came after its last segment; the
 supervisor restarts it with ``--resume``: it loads its segments, subscribes and takes the
 supervisor's replay of everything since (tools/replay.py), so the final folder has every tick,
@@ -69,7 +69,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import sys
 import threading
 import time
@@ -104,10 +103,9 @@ from platoon.tools.replay import RECORDED_EVENT, read_replay
 from platoon.tools.runfolder import (
     FINISHED,
     MONITOR_FILES,
-    SEGMENTS,
+    SegmentFiles,
     mark_status,
     write_run_folder,
-    write_segment,
     write_with,
 )
 
@@ -397,19 +395,14 @@ def percentile_ms(values_s: np.ndarray) -> dict[str, float | None]:
     }
 
 
-class Segments:
+class Segments(SegmentFiles):
     """The durable segments of a recording: ticks [k0, k0 + size) of every array of a
-    TickAssembler (values, received masks, stamps) in ``<out>/segments/seg-<k0>.npz``, each
-    written atomically (tools/runfolder.write_with) once ready, with the counters of the
-    recorder as of then. ``load`` fills an assembler from them (a restarted recorder)."""
+    TickAssembler (values, received masks, stamps), each written once ready, with the counters
+    of the recorder as of then. ``load`` fills an assembler from them (a restarted recorder)."""
 
     def __init__(self, out: Path, capacity: int, dt: float, segment_s: float) -> None:
-        self.folder = Path(out) / SEGMENTS
+        super().__init__(out, max(1, round(segment_s / dt)))  # ticks per segment (segment_s > 0)
         self.capacity = capacity
-        self.size = max(1, round(segment_s / dt))  # ticks per segment (segment_s > 0)
-        self.next_tick = 0  # ticks < next_tick are durable
-        self.written = 0
-        self.bytes = 0
 
     def replay_path(self, pid: int) -> Path:
         return self.folder / f"replay-{pid}.bin"
@@ -434,7 +427,6 @@ class Segments:
             if not self._ready(a, k1):
                 break
             self._write(a, k0, k1, counters, max_stamp)
-            self.next_tick = k1
             n += 1
         return n
 
@@ -443,16 +435,12 @@ class Segments:
                   for name, v in row.items()}  # fmt: skip
         arrays |= {f"have.{kind}": h[k0:k1] for kind, h in a.have.items()}
         meta = {
-            "k0": k0,
-            "k1": k1,
             "n_uavs": a.n,
             "counters": dataclasses.asdict(counters),
             "max_stamp": stamp if math.isfinite(stamp) else None,
         }
         arrays |= {"first_state": a.first_state[k0:k1], "last_cmd": a.last_cmd[k0:k1]}
-        path = write_segment(self.folder, k0, arrays, meta)
-        self.written += 1
-        self.bytes += path.stat().st_size
+        self.write(k0, k1, arrays, meta)
 
     def load(self, a: TickAssembler) -> tuple[int, int, Counters, float] | None:
         """Fill ``a`` from the folder's segments (contiguous from tick 0); returns (segments,
@@ -497,17 +485,6 @@ class Segments:
         n = int(path.read_text()) + 1 if path.exists() else 1
         write_with(path, lambda tmp: tmp.write_text(str(n)))
         return n
-
-    def summary(self) -> dict:
-        return {
-            "ticks_per_segment": self.size,
-            "written": self.written,
-            "bytes_per_segment": round(self.bytes / self.written) if self.written else None,
-        }
-
-    def remove(self) -> None:
-        """Once the run folder's files are in place: the segments are superseded."""
-        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -60,10 +60,7 @@ class ReplayBuffer:
         return int(over) + self._refused
 
     def pump(self) -> None:
-        batch = self._sub.drain()
-        if not batch:
-            return
-        for s in batch:
+        for s in self._sub.drain():
             size = sample_bytes(s)
             if self._held_bytes + size > BUDGET:
                 self._refused += 1

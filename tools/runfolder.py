@@ -121,16 +121,40 @@ def write_with(path: str | os.PathLike, writer: Callable[[Path], object]) -> Non
         writer(tmp)
 
 
-def write_segment(folder: Path, k0: int, arrays: dict, meta: dict) -> Path:
-    """One durable segment of a run being recorded, ``<folder>/seg-<k0>.npz``: the ``arrays``
-    and ``meta`` (JSON, under ``meta``; it names ``k0`` and ``k1``, the segment's ticks
-    [k0, k1)), written atomically. The recorder's (tools/recorder.py) and the simulation's
-    (tools/segmented.py) writer."""
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"seg-{k0:09d}.npz"
-    doc = {**arrays, "meta": np.array(json.dumps(meta))}
-    write_with(path, lambda tmp: np.savez(tmp, **doc))
-    return path
+class SegmentFiles:
+    """The durable segments of a run being recorded, ``<out>/segments/seg-<k0>.npz`` of ``size``
+    ticks each (ticks < ``next_tick`` written): the recorder's (tools/recorder.py) and the
+    simulation's (tools/segmented.py)."""
+
+    def __init__(self, out: str | os.PathLike, size: int) -> None:
+        self.folder = Path(out) / SEGMENTS
+        self.size = size
+        self.next_tick = 0
+        self.written = 0
+        self.bytes = 0
+
+    def write(self, k0: int, k1: int, arrays: dict, meta: dict) -> Path:
+        """The segment of ticks [k0, k1): the ``arrays`` and ``meta`` (JSON, under ``meta``, with
+        ``k0`` and ``k1``), written atomically."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / f"seg-{k0:09d}.npz"
+        doc = {**arrays, "meta": np.array(json.dumps({"k0": k0, "k1": k1, **meta}))}
+        write_with(path, lambda tmp: np.savez(tmp, **doc))
+        self.next_tick = k1
+        self.written += 1
+        self.bytes += path.stat().st_size
+        return path
+
+    def summary(self) -> dict:
+        return {
+            "ticks_per_segment": self.size,
+            "written": self.written,
+            "bytes_per_segment": round(self.bytes / self.written) if self.written else None,
+        }
+
+    def remove(self) -> None:
+        """Once the run folder's files are in place: the segments are superseded."""
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def segment_problems(out: str | os.PathLike) -> tuple[int, list[str]]:

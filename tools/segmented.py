@@ -1,6 +1,6 @@
 """``platoon sim`` written durably as it goes: the run in segments of SEGMENT_S of simulated time
 (tools/recorder.SEGMENT_S, 200 ticks at 100 Hz), each in ``<out>/segments/seg-<k0>.npz``
-through the writer the recorder uses (tools/runfolder.write_segment: a temporary name,
+through the writer the recorder uses (tools/runfolder.SegmentFiles: a temporary name,
 fsynced, renamed), and the run folder made from them at the end with bounded memory.
 
 A segment holds the per-tick statistics of its ticks [k0, k1) (``stats.<field>``,
@@ -19,10 +19,11 @@ segment up to its last one, which ``platoon check`` reads as a run aborted at th
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-import shutil
 from collections.abc import Iterator
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -39,13 +40,12 @@ from platoon.tools.metrics import (
 from platoon.tools.recording import Recording, TickStats
 from platoon.tools.runfolder import (
     FINISHED,
-    SEGMENTS,
+    SegmentFiles,
     atomic_path,
     fault_metrics,
     mark_status,
     write_inputs,
     write_json,
-    write_segment,
 )
 from platoon.tools.timeseries import TimeseriesWriter
 
@@ -98,21 +98,17 @@ class _Sink:
         return self._owner
 
 
-class SimSegments:
+class SimSegments(SegmentFiles):
     """The segments of one in-process run (module docstring): ``sinks`` go to
     tools.simulation.run; ``written``, ``bytes`` and ``next_tick`` say what is durable."""
 
     def __init__(self, out: Path, scenario: Scenario, *, record: bool,
                  segment_s: float = SEGMENT_S) -> None:  # fmt: skip
-        self.folder = Path(out) / SEGMENTS
+        super().__init__(out, max(1, round(segment_s / scenario.dt)))  # ticks per segment
         self.n = scenario.n_uavs
         self.every = scenario.output.record_every
-        self.size = max(1, round(segment_s / scenario.dt))  # ticks per segment
         self.record = record
         self.stats, self.rec = _Stream(), _Stream()
-        self.next_tick = 0  # ticks < next_tick are in segments
-        self.written = 0
-        self.bytes = 0
         self.paths: list[Path] = []
 
     @property
@@ -140,19 +136,7 @@ class SimSegments:
         arrays = {f"stats.{k}": v for k, v in self.stats.cut(k1).items()}
         if self.record:
             arrays |= {f"rec.{k}": v for k, v in self.rec.cut(self._rows_before(k1)).items()}
-        meta = {"kind": SIM_SEGMENT, "k0": k0, "k1": k1, "n_uavs": self.n}
-        path = write_segment(self.folder, k0, arrays, meta)
-        self.paths.append(path)
-        self.next_tick = k1
-        self.written += 1
-        self.bytes += path.stat().st_size
-
-    def summary(self) -> dict:
-        return {
-            "ticks_per_segment": self.size,
-            "written": self.written,
-            "bytes_per_segment": round(self.bytes / self.written) if self.written else None,
-        }
+        self.paths.append(self.write(k0, k1, arrays, {"kind": SIM_SEGMENT, "n_uavs": self.n}))
 
     def chunks(self) -> Iterator[tuple[int, TickStats, Recording | None]]:
         """(k0, statistics, recording) of every segment, one at a time, in tick order."""
@@ -166,9 +150,6 @@ class SimSegments:
                 if self.record:
                     rec = Recording(**{k: z[f"rec.{k}"] for k in rec_names})
             yield int(meta["k0"]), stats, rec
-
-    def remove(self) -> None:
-        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 class StreamedMetrics:
@@ -282,18 +263,15 @@ def write_segmented_folder(out: Path, scenario: Scenario, result, segments: SimS
     metrics. ``result``: tools.simulation.SimResult of the run (its wall time and envelope)."""
     mark_status(out, complete=False, outcome="writing")
     streamed = StreamedMetrics(scenario.duration)
-    if segments.record:
-        with atomic_path(out / "timeseries.parquet") as tmp:
-            writer = TimeseriesWriter(tmp, scenario.n_uavs)
-            try:
-                for k0, stats, rec in segments.chunks():
-                    streamed.add(k0, stats, rec)
-                    writer.write(rec)  # type: ignore[arg-type]
-            finally:
-                writer.close()
-    else:
+    with contextlib.ExitStack() as files:
+        writer = None
+        if segments.record:
+            tmp = files.enter_context(atomic_path(out / "timeseries.parquet"))
+            writer = files.enter_context(closing(TimeseriesWriter(tmp, scenario.n_uavs)))
         for k0, stats, rec in segments.chunks():
             streamed.add(k0, stats, rec)
+            if writer is not None:
+                writer.write(rec)  # type: ignore[arg-type]
     metrics = streamed.metrics(result.wall_s)
     verdict = streamed.judge(scenario.n_ticks)
     metrics["outcome"] = verdict
