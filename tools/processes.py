@@ -76,18 +76,14 @@ class ProcessSpec:
     from_spare: bool = False  # a restart becomes a warm spare of an agent (tools/spare.py)
 
 
-def log_name(role: str) -> str:
-    """``agent/3`` -> ``agent-3.log``."""
-    return role.replace("/", "-") + ".log"
-
-
 class ManagedProcess:
     """One role's OS process (and its restarts): its own session / process group, stdout read
     for ``READY`` (and copied to the log), stderr to the log file (or inherited)."""
 
     def __init__(self, spec: ProcessSpec, log_dir: Path | None, env: dict[str, str]) -> None:
         self.spec = spec
-        self.log_path = None if log_dir is None else Path(log_dir) / log_name(spec.role)
+        log_name = spec.role.replace("/", "-") + ".log"  # agent/3 -> agent-3.log
+        self.log_path = None if log_dir is None else Path(log_dir) / log_name
         self.env = env
         self.popen: subprocess.Popen | None = None
         self.pids: list[int] = []

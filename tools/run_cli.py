@@ -232,17 +232,11 @@ def cmd_run(args) -> int:
     from platoon.tools.sizing import check_inputs, check_run_size  # noqa: PLC0415
 
     if args.agents is not None and args.agents < 1:
-        print("platoon run: --agents must be >= 1", file=sys.stderr)
-        return 2
+        return _refuse("--agents must be >= 1")
     if args.no_record and args.check_against_sim:
-        print("platoon run: --check-against-sim compares the recording: not with --no-record",
-              file=sys.stderr)  # fmt: skip
-        return 2
+        return _refuse("--check-against-sim compares the recording: not with --no-record")
     if args.pace is not None and not _valid_pace(args.pace):
-        print(
-            f"platoon run: --pace must be max, realtime or Nx, got {args.pace!r}", file=sys.stderr
-        )
-        return 2
+        return _refuse(f"--pace must be max, realtime or Nx, got {args.pace!r}")
     for flag, value, least in (
         ("--deadline-ms", args.deadline_ms, None),
         ("--stall-ms", args.stall_ms, None),
@@ -253,8 +247,7 @@ def cmd_run(args) -> int:
             continue
         if not math.isfinite(value) or (value <= 0 if least is None else value < least):
             need = "> 0" if least is None else f">= {least}"
-            print(f"platoon run: {flag} must be {need}, got {value:g}", file=sys.stderr)
-            return 2
+            return _refuse(f"{flag} must be {need}, got {value:g}")
     try:
         if args.run_id:
             check_run(args.run_id)
@@ -277,11 +270,16 @@ def cmd_run(args) -> int:
 
         code, sup = run_supervised(config)
     except (ScenarioError, ValueError, argparse.ArgumentTypeError) as err:
-        print(f"platoon run: {err}", file=sys.stderr)
-        return 2
+        return _refuse(str(err))
     for line in summary_lines(code, sup):
         print(line)
     return code
+
+
+def _refuse(why: str) -> int:
+    """A refusal of ``platoon run``'s arguments: said on stderr, exit status 2."""
+    print(f"platoon run: {why}", file=sys.stderr)
+    return 2
 
 
 def _valid_pace(pace: str) -> bool:
