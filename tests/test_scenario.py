@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from pathlib import Path
 
@@ -22,13 +23,7 @@ from platoon.model.scenario import (
     shipped_scenarios,
 )
 
-BASE = {
-    "name": '"t"',
-    "n_uavs": "3",
-    "dt": "0.01",
-    "duration": "1.0",
-    "seed": "0",
-}
+BASE = {"name": '"t"', "n_uavs": "3", "dt": "0.01", "duration": "1.0", "seed": "0"}
 
 
 def write(tmp_path: Path, extra: str = "", **top: str) -> Path:
@@ -38,6 +33,20 @@ def write(tmp_path: Path, extra: str = "", **top: str) -> Path:
     path = tmp_path / "s.toml"
     path.write_text(text + "\n" + extra, encoding="utf-8")
     return path
+
+
+def reloaded(s: Scenario, path: Path) -> Scenario:
+    """s written to path as its resolved TOML, and loaded again."""
+    path.write_text(scenario_to_toml(s), encoding="utf-8")
+    return load_scenario(path)
+
+
+def segment(
+    start: str = "0.0", ramp: str = "0.5", u: str | None = "[0.0, 0.0, 0.0]", more: str = ""
+) -> str:
+    """One [[operator.segments]] table (TOML literals; u None leaves it out)."""
+    text = f"[[operator.segments]]\nstart = {start}\nend = 2.0\nramp = {ramp}\n"
+    return text + (f"u = {u}\n" if u is not None else "") + more
 
 
 # ---------------------------------------------------------------------------------------------
@@ -53,13 +62,10 @@ def test_shipped_scenario_loads_and_round_trips(name, tmp_path):
     s = load_scenario(name)
     assert s.name == name
     assert len(s.offsets) == s.n_uavs - 1
-    text = scenario_to_toml(s)
-    path = tmp_path / "resolved.toml"
-    path.write_text(text, encoding="utf-8")
-    again = load_scenario(path)
+    again = reloaded(s, tmp_path / "resolved.toml")
     assert again == s
     # Writing the reloaded one gives the same text (the writer is deterministic).
-    assert scenario_to_toml(again) == text
+    assert scenario_to_toml(again) == scenario_to_toml(s)
 
 
 @pytest.mark.parametrize("name", ["paper", "v", "echelon", "east"])
@@ -159,9 +165,7 @@ def test_int_accepted_for_float(tmp_path):
 def test_single_uav(tmp_path):
     s = load_scenario(write(tmp_path, n_uavs="1"))
     assert s.offsets == ()
-    path = tmp_path / "r.toml"
-    path.write_text(scenario_to_toml(s), encoding="utf-8")
-    assert load_scenario(path) == s
+    assert reloaded(s, tmp_path / "r.toml") == s
 
 
 def test_files_resolved_against_scenario_folder(tmp_path):
@@ -176,8 +180,7 @@ def test_files_resolved_against_scenario_folder(tmp_path):
     # The resolved config, written elsewhere, still points at the same files.
     other = tmp_path / "elsewhere"
     other.mkdir()
-    (other / "r.toml").write_text(scenario_to_toml(s), encoding="utf-8")
-    assert load_scenario(other / "r.toml") == s
+    assert reloaded(s, other / "r.toml") == s
 
 
 def test_round_trip_of_every_field(tmp_path):
@@ -212,9 +215,7 @@ u = [0.1, 0.2, 0.3]
     assert s.description == 'quote " and\nnewline \u00e9'
     assert s.true_aero == dataclasses.replace(TRUE_AERO, C0_Z=0.2)
     assert s.wind_seed == 7
-    path = tmp_path / "r.toml"
-    path.write_text(scenario_to_toml(s), encoding="utf-8")
-    assert load_scenario(path) == s
+    assert reloaded(s, tmp_path / "r.toml") == s
 
 
 def test_dumps_toml_parses_back():
@@ -242,11 +243,7 @@ REFUSALS = [
     ({}, "[aero.true]\nC0_z = 0.1\n", "aero.true.C0_z: unknown key (did you mean 'C0_Z'?)"),
     ({}, "[aero.truth]\nC0_Z = 0.1\n", "aero.truth: unknown key"),
     ({}, "[operator.scale]\neta4 = 1.0\n", "operator.scale.eta4: unknown key"),
-    (
-        {},
-        "[[operator.segments]]\nstart = 0.0\nend = 2.0\nramp = 0.5\nu = [0.0, 0.0, 0.0]\nup = 1\n",
-        "operator.segments[0].up: unknown key",
-    ),
+    ({}, segment(more="up = 1\n"), "operator.segments[0].up: unknown key"),
     ({}, "[initial]\nsped = 15.0\n", "initial.sped: unknown key (did you mean 'speed'?)"),
     ({"name": None}, "", "name: missing"),
     ({"seed": None}, "", "seed: missing"),
@@ -312,47 +309,23 @@ REFUSALS = [
     ({}, "[operator]\nsegments = 3\n", "operator.segments: expected an array of tables"),
     ({}, "[operator]\nsegments = [1]\n", "operator.segments[0]: expected a table"),
     ({"vnf_gains": "1"}, "", "vnf_gains: expected a table"),
-    (
-        {},
-        "[[operator.segments]]\nstart = 2.0\nend = 2.0\nramp = 0.5\nu = [0.0, 0.0, 0.0]\n",
-        "operator.segments[0].end: must be > start",
-    ),
-    (
-        {},
-        "[[operator.segments]]\nstart = 0.0\nend = 2.0\nramp = 0.0\nu = [0.0, 0.0, 0.0]\n",
-        "operator.segments[0].ramp: must be > 0",
-    ),
-    (
-        {},
-        "[[operator.segments]]\nstart = 0.0\nend = 2.0\nramp = 1.5\nu = [0.0, 0.0, 0.0]\n",
-        "operator.segments[0].ramp: 2 * ramp must be <= end - start",
-    ),
-    (
-        {},
-        "[[operator.segments]]\nstart = 0.0\nend = 2.0\nramp = 0.5\n",
-        "operator.segments[0].u: missing",
-    ),
-    (
-        {},
-        "[[operator.segments]]\nstart = 0.0\nend = 2.0\nramp = 0.5\nu = [0.0, nan, 0.0]\n",
-        "operator.segments[0].u[1]: must be finite",
-    ),
+    ({}, segment(start="2.0"), "operator.segments[0].end: must be > start"),
+    ({}, segment(ramp="0.0"), "operator.segments[0].ramp: must be > 0"),
+    ({}, segment(ramp="1.5"), "operator.segments[0].ramp: 2 * ramp must be <= end - start"),
+    ({}, segment(u=None), "operator.segments[0].u: missing"),
+    ({}, segment(u="[0.0, nan, 0.0]"), "operator.segments[0].u[1]: must be finite"),
 ]
 
 
 @pytest.mark.parametrize(("top", "extra", "message"), REFUSALS)
 def test_refusal_names_key(tmp_path, top, extra, message):
-    with pytest.raises(ScenarioError) as info:
+    with pytest.raises(ScenarioError, match=re.escape(message)):
         load_scenario(write(tmp_path, extra, **top))
-    assert message in str(info.value)
 
 
 def test_trace_with_segments_refused(tmp_path):
     (tmp_path / "p.csv").write_text("t,u1,u2,u3\n0,0,0,0\n1,0,0,0\n")
-    extra = (
-        '[operator]\nkind = "trace"\nfile = "p.csv"\n'
-        "[[operator.segments]]\nstart = 0.0\nend = 2.0\nramp = 0.5\nu = [0.0, 0.0, 0.0]\n"
-    )
+    extra = '[operator]\nkind = "trace"\nfile = "p.csv"\n' + segment()
     with pytest.raises(ScenarioError, match=r"operator\.segments: only used with"):
         load_scenario(write(tmp_path, extra))
 
@@ -434,9 +407,8 @@ def test_override_offset_broadcasts_and_offsets_must_fit():
     ],
 )
 def test_override_refusals(override, message):
-    with pytest.raises(ScenarioError) as info:
+    with pytest.raises(ScenarioError, match=re.escape(message)):
         load_scenario("paper", [override])
-    assert message in str(info.value)
 
 
 def test_override_path_relative_to_cwd(tmp_path, monkeypatch):
