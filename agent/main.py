@@ -19,102 +19,94 @@ message of tick max(k - lag, 0); agent 1: the leader's of tick k), compute the V
 publish VnfMsg(k) at once (its follower waits for it; the VNF layer needs no measurement); then
 wait for UavStateMsg(k), run the local layer and publish UavCmdMsg(k).
 
-Run-ahead. The VNF layer of tick k + 1 needs only the VNF's own state after tick k and the
-predecessor's input, never an airframe state, so the agent runs its VNF side ahead of its local
-side: whenever it wakes it first runs the local layer of the oldest tick whose airframe state is
-in (the world waits for it), then the VNF layer (and the VNF step) of every tick whose
-predecessor input is in, up to :func:`vnf_ahead_ticks` ahead of the oldest tick still waiting
-for its airframe state (64 at pace max; at a paced run 16 in chain, 1 with a stale pattern), and
-publishes the VnfMsgs of that wake at once, as one batch if there are several (below). It waits
-on its predecessor only when the oldest waiting tick has no VNF yet, otherwise on its airframe.
-The numbers are those of the tick-by-tick order (each tick's VNF layer sees exactly the same
-inputs); only the time they go out changes. With a leader that publishes its commands ahead (a
-scripted or recorded operator: leader/main.py, ``--lookahead``), VnfMsgs run down the chain
-while the world is still stepping: in ``chain`` a tick then waits for one hop per agent no
-longer, only for the local layers.
+Run-ahead. The VNF layer of tick k + 1 needs only the VNF's state after tick k and the
+predecessor's input, never an airframe state, so the VNF side runs ahead of the local side:
+each wake runs the local layer of the oldest tick whose airframe state is in (the world waits
+for it), then the VNF layer and step of every tick whose predecessor input is in, up to
+:func:`vnf_ahead_ticks` ahead of the oldest tick still waiting for its airframe state, and
+publishes that wake's VnfMsgs at once. It waits on its predecessor only when the oldest waiting
+tick has no VNF yet, otherwise on its airframe. Each tick's VNF layer sees the inputs of the
+tick-by-tick order, so the numbers are the same; only when they go out changes. With a leader
+that publishes ahead (a scripted or recorded operator: leader/main.py, ``--lookahead``),
+VnfMsgs run down the chain while the world is still stepping: in ``chain`` a tick no longer
+waits for one hop per agent, only for the local layers.
 
 Batches. The VnfMsgs of one wake go out as one frame (common.wire.encode_batch, up to
-MAX_BATCH), and the predecessor's frames are read with common.wire.decode_many, each message
-through the link's guard in order. A scripted leader publishes its commands in blocks at pace
-max (leader/main.py, ``--block``, 8 ticks), so agent 1 runs 8 VNF ticks in one wake and puts one
-frame, and so does every agent down the chain: per tick an agent then handles one airframe
+MAX_BATCH; a single one as a plain VnfMsg), and the predecessor's frames are read with
+common.wire.decode_many, each message through the link's guard in order. At pace max a
+scripted leader publishes in blocks of 8 ticks (leader/main.py, ``--block``), so every agent
+down the chain runs 8 VNF ticks a wake and puts one frame: per tick it handles one airframe
 state, one command and an eighth of a predecessor frame and of its own, instead of four
-messages, and so do the router and the observers. A live operator (lookahead 0) and a paced run
-(block 1) give frames of one message, which go out as a plain VnfMsg.
+messages, and so do the router and the observers. A live operator (lookahead 0) and a paced
+run (block 1) give frames of one message.
 
-Every input is decoded and checked
-(common.wire.decode_many, then a LinkGuard per link: sender, tick order, not older than needed);
-malformed, wrong-sender, duplicate, out-of-order and stale messages are refused with a counted,
-logged reason and never change the control. Predecessor messages that come early are buffered
-until needed. It exits with status 0 after publishing tick n_ticks, and logs what a tick cost
-its main thread, by phase (``cpu per tick: receive .. us, decode .., vnf .., ...``: thread CPU
-time, common/cpu_budget.py; bench/distributed.py reads it back).
+Every input is decoded and checked (common.wire.decode_many, then a LinkGuard per link: sender,
+tick order, not older than needed); malformed, wrong-sender, duplicate, out-of-order and stale
+messages are refused with a counted, logged reason and never change the control; early ones
+wait in the inbox. It exits with status 0 after publishing tick n_ticks, and logs its main
+thread's CPU per tick by phase (``cpu per tick: receive .. us, decode .., vnf .., ...``:
+common/cpu_budget.py; bench/distributed.py reads it back).
 
-Gaps. A link delivers in order, so if the oldest input held is already newer than the tick the
-agent is at (its state or its predecessor skipped ticks: a rejoined predecessor, a lost
-message), the inputs in between can no longer come: the agent jumps to that tick, carrying its
-VNF forward (agent/core.jump, agent/core.coast: its last rates for up to 10 ticks, then its
-twist). A follower does not stall on a silent predecessor: it flies under the default receiver
-policy (below, "Dead neighbours"; :func:`live_params`) and resumes when the predecessor comes back.
-An agent whose closed loop is no longer finite (a VnfMsg or UavCmdMsg cannot be encoded) gives
-up with exit status common.roles.DIVERGED_EXIT, which the supervisor does not restart.
+Gaps. A link delivers in order, so if the oldest input held is newer than the agent's tick (its
+state or its predecessor skipped ticks: a rejoined predecessor, a lost message), the inputs in
+between can no longer come: the agent jumps to that tick, carrying its VNF forward
+(agent/core.jump, agent/core.coast). A follower does not stall on a silent predecessor: it
+flies under the default receiver policy (below, "Dead neighbours"; :func:`live_params`) and
+resumes when the predecessor comes back. An agent whose closed loop is no longer finite (a
+VnfMsg or UavCmdMsg cannot be encoded) gives up with exit status common.roles.DIVERGED_EXIT,
+which the supervisor does not restart.
 
-Rejoin (``--rejoin``), the choice made. A restarted agent must not upset the platoon, and what
-its followers see is its VNF, not its UAV, so the VNF is continued rather than restarted:
+Rejoin (``--rejoin``). What a restarted agent's followers see is its VNF, not its UAV, so to
+leave the platoon undisturbed the VNF is continued rather than restarted:
     1. after READY, a ``get`` on its own key ``platoon/<run>/vnf/<j>`` and one on its
-       predecessor's key ask the run's last-value cache (the recorder's; common.bus.
-       REJOIN_HISTORY payloads per key) for the VnfMsgs it published last and for its
-       predecessor's recent messages;
-    2. the newest UavStateMsg it has then received fixes the current tick k0 (older ones, queued
-       while it started, are of ticks already past and are dropped);
-    3. if its newest own VnfMsg not after k0 (with the VNF run ahead, usually the one of k0
-       itself) is at most ``--rejoin-max-age`` simulated seconds old (default 5 s), the
-       VNF continues from it, carried to k0 by agent/core.coast: Euler steps with its own rates
-       held for up to 10 ticks (model.tick.propagate, the short-delay predictor; its first
-       step is exactly the one the agent would have taken), then with its twist held instead.
-       Holding the rates over a long outage lets the body rate drift by w_dot per second; the
-       followers that waited meanwhile carry their VNFs the same way when they jump (see Gaps),
-       so the stalled string stays together. With no cached message, or an older one, the VNF
-       is placed on its UAV (position, speed along the measured velocity, e2 the right wing:
-       zero tracking error, zero rates). Agent 1's s_ref restarts at its VNF's speed (s_ref is
-       not on the wire).
-It then runs as usual from k0, with its inbox filled from the predecessor's cached messages of
-ticks >= max(k0 - lag, 0) and those its link received meanwhile (one per tick, in order); its
-own VnfMsgs that went out before it died are not published again. For a gap of a few ticks holding
-the rates is far closer to the undisturbed run than coasting at once, hence the 10 ticks.
+       predecessor's ask the run's last-value cache (the recorder's; common.bus.
+       REJOIN_HISTORY payloads per key) for its last VnfMsgs and its predecessor's recent ones;
+    2. the newest UavStateMsg it has then received fixes the current tick k0 (older ones,
+       queued while it started, are past and dropped);
+    3. if its newest own VnfMsg not after k0 (with the VNF run ahead, usually that of k0) is at
+       most ``--rejoin-max-age`` simulated seconds old (default 5 s), the VNF continues from
+       it, carried to k0 by agent/core.coast (its own rates held for up to 10 ticks, the
+       first step exactly the one it would have taken, then its twist held: over a long
+       outage held rates let the body rate drift by w_dot per second, and the followers that
+       waited coast the same way when they jump, so the stalled string stays together; over a
+       gap of a few ticks held rates are far closer to the undisturbed run, hence the 10).
+       Otherwise the VNF is placed on its UAV (agent/core.vnf_from_measurement: zero tracking
+       error, zero rates). Agent 1's s_ref restarts at its VNF's speed (it is not on the wire).
+It then runs from k0, its inbox filled with the predecessor's cached messages of ticks
+>= max(k0 - lag, 0) and those its link received meanwhile (one per tick, in order); its own
+VnfMsgs that went out before it died are not published again.
 
 Faults (``--faults``, model/faults.py). The agent subscribes through a
 common.faulty_bus.FaultyBus, which runs each of its two links, ``vnf/<j-1>`` (base delay = the
 pattern's lag; agent 1: ``leader/cmd``, base 0) and ``uav/<j>/state`` (base 0), through its
 seeded transform exactly as model/links.py does in the simulation, so a faulty run reproduces
-``platoon sim --faults`` (tests/test_runtime_faults.py). The loop is the one above: each side
-releases its link at its own tick once the sender's physical messages up to that tick (less the
-base delay) are in, and takes what it delivers. With a faults file the receiver policy is the
-simulation's (agent/core.py, ``holds``): the message the link holds is used at its age, ``hold``
-as is, ``propagate`` carried forward by its age with the predecessor's own rates (the faults
-file's ``[receiver]``, else ``information.predictor``); past ``staleness_ticks`` the follower
-flies safe flight (model/safe_flight.py: level, constant speed) until fresh data returns; the
-local layer uses the airframe state the link holds (the world is the clock: no deadline). Every
-refusal (corrupt, duplicate, out-of-order, and garbage on the wire) is counted, logged and
-published as an EventMsg(kind="refused"); so are safe-flight entry and exit (kinds
-``safe-flight``, ``safe-flight-exit``).
+``platoon sim --faults`` (tests/test_runtime_faults.py). Each side releases its link at its own
+tick once the sender's physical messages up to that tick (less the base delay) are in, and
+takes what it delivers. The receiver policy is the simulation's (agent/core.py, ``holds``): the
+message the link holds is used at its age, ``hold`` as is, ``propagate`` carried forward by its
+age with the predecessor's own rates (the faults file's ``[receiver]``, else
+``information.predictor``); past ``staleness_ticks`` the follower flies safe flight
+(model/safe_flight.py: level, constant speed) until fresh data returns; the local layer uses
+the airframe state the link holds (the world is the clock: no deadline). Every refusal
+(corrupt, duplicate, out-of-order, garbage on the wire) is counted, logged and published as an
+EventMsg(kind="refused"); so are safe-flight entry and exit (``safe-flight``,
+``safe-flight-exit``). Process faults in the file (kill, freeze, slow) are the supervisor's.
+
 Dead neighbours (every distributed run: without a faults file the agent flies under the default
-receiver policy, :func:`live_params`). A follower never stalls on a dead predecessor: once its
-link has delivered anything (before, the predecessor is still starting: the platoon's start,
-whose first batches run down the chain at once) and the world's tick k has started (its
-UavStateMsg(k) is in) it waits at most ``--input-deadline-ms`` (default 2 dt / factor at a paced
-run, ``--pace``, and platoon run passes the world's stall bound in an elastic run; 1000 ms at
-pace max, half the world's default 2 s, so it still answers the world in time), and not at all
-if the world is already past tick k. Then it proceeds
-with what the link holds (EventMsg ``input-timeout``) and waits no more on that link until
-something arrives on it again (``input-resumed``): one deadline per outage, so it keeps the
-world's pace. Past the staleness limit it flies safe flight. Agent 1 holds the leader's last
-command as the simulation does (u_user of that tick); when its newest delivered command is
-older than the staleness limit (the leader process is gone; ``staleness_ticks`` of
-the faults file, else 100 ticks) it flies the forefront VNF in safe flight, holding s_ref, and
-resumes the forefront law when commands return. In a complete run every message arrives, so
-deadlines and this leader check never fire and the run stays the simulation's. Process faults
-in the file (kill, freeze, slow) are the supervisor's to apply; the agent ignores them.
+receiver policy, :func:`live_params`). Once the predecessor's link has delivered anything
+(before, the predecessor is still starting, and the first batches run down the chain at once)
+and the world's tick k has started (UavStateMsg(k) is in), a follower waits at most
+``--input-deadline-ms`` (default 2 dt / factor at a paced run, ``--pace``, and platoon run
+passes the world's stall bound in an elastic run; 1000 ms at pace max, half the world's default
+2 s, so it still answers the world in time), and not at all if the world is already past tick
+k. Then it proceeds with what the link holds (EventMsg ``input-timeout``) and waits no more on
+that link until something arrives on it (``input-resumed``): one deadline per outage, so it
+keeps the world's pace. Past the staleness limit it flies safe flight. Agent 1 holds the
+leader's last command as the simulation does (u_user of that tick); once its newest command is
+older than the staleness limit (the leader is gone; ``staleness_ticks`` of the faults file,
+else 100 ticks) it flies the forefront VNF in safe flight, holding s_ref, until commands
+return. In a complete run every message arrives, so these never fire and the run is the
+simulation's.
 """
 
 from __future__ import annotations
@@ -780,30 +772,17 @@ def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threadi
         bus, faults=config.faults, run=run, dt=params.dt, refusals=refusals, vnf_delay=params.lag
     )
     budget = CpuBudget(CPU_PHASES)
-    pred_key, state_key = predecessor_key(run, j), keys.uav_state(run, j)
-    pred_age = 0 if params.is_head else params.lag
-    pred = Inlet(
-        links.subscribe(pred_key, fifo=True),
-        pred_key,
-        LeaderCmdMsg if params.is_head else VnfMsg,
-        LinkGuard(
-            sender=None if params.is_head else j - 1,
-            max_age_ticks=NO_AGE_LIMIT if params.holds else pred_age,  # a policy holds any age
-        ),
-        refusals,
-        budget,
-        params.dt,
-    )
-    state_guard = LinkGuard(sender=j, max_age_ticks=NO_AGE_LIMIT if params.holds else 0)
-    states = Inlet(
-        links.subscribe(state_key, fifo=True),
-        state_key,
-        UavStateMsg,
-        state_guard,
-        refusals,
-        budget,
-        params.dt,
-    )
+
+    def inlet(key: str, cls: type, sender: int | None, max_age: int) -> Inlet:
+        # a receiver policy holds inputs of any age
+        guard = LinkGuard(sender=sender, max_age_ticks=NO_AGE_LIMIT if params.holds else max_age)
+        return Inlet(links.subscribe(key, fifo=True), key, cls, guard, refusals, budget, params.dt)
+
+    if params.is_head:
+        pred = inlet(predecessor_key(run, j), LeaderCmdMsg, None, 0)
+    else:
+        pred = inlet(predecessor_key(run, j), VnfMsg, j - 1, params.lag)
+    states = inlet(keys.uav_state(run, j), UavStateMsg, j, 0)
     return Ports(
         pred=pred,
         states=states,

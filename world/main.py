@@ -361,7 +361,6 @@ class StallWatch:
     (``CommandInlet.seen``) is more recent than ``bound`` s, and waited for again as soon as
     something arrives from it (an agent back from a freeze catches up)."""
 
-    bound: float = math.inf  # [s]; inf: never stalled (a hard deadline decides instead)
     owed_since: dict[int, float] = field(default_factory=dict)
     stalled: set[int] = field(default_factory=set)
 
@@ -539,7 +538,7 @@ class PaceKeeper:
     rtf: float | None = None  # achieved over the last report interval
 
     def start(self, now: float) -> None:
-        self.t0 = self.next_at = self.report_wall = now
+        self.t0 = self.report_wall = now
         self.next_at = now + self.period
         self.report_at = now + PACE_REPORT_S
 
