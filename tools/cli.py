@@ -35,12 +35,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from platoon.model.delay_compensation import information_warning  # noqa: PLC0415
     from platoon.model.scenario import ScenarioError, load_scenario  # noqa: PLC0415
     from platoon.tools.runfolder import RunFolderError, prepare_out, require_complete  # noqa: PLC0415
-    from platoon.tools.sizing import (  # noqa: PLC0415
-        SizeError,
-        check_inputs,
-        check_segmented_size,
-        check_sim_size,
-    )
+    from platoon.tools.sizing import SizeError, check_inputs, check_segmented_size, check_sim_size  # noqa: PLC0415
     from platoon.tools.supervisor import default_out  # noqa: PLC0415
 
     kind, trace = args.operator

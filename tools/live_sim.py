@@ -50,13 +50,7 @@ from typing import Protocol
 
 import numpy as np
 from platoon.leader.assists import Assists, assist_changes, leader_view
-from platoon.leader.station import (
-    LiveState,
-    StationParams,
-    Status,
-    format_status,
-    station_tick,
-)
+from platoon.leader.station import LiveState, StationParams, Status, format_status, station_tick
 from platoon.leader.stick import StickFilter
 from platoon.model.airframe import angle_of_attack, sideslip
 from platoon.model.faults import NO_FAULTS, Faults

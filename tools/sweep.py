@@ -69,14 +69,7 @@ from matplotlib.figure import Figure
 from platoon.common.command_line import resolve_faults_path
 from platoon.model.envelope import CHECKS
 from platoon.model.envelope import report as envelope_report
-from platoon.model.faults import (
-    NO_FAULTS,
-    REFUSALS,
-    Faults,
-    LinkFault,
-    ReceiverPolicy,
-    load_faults,
-)
+from platoon.model.faults import NO_FAULTS, REFUSALS, Faults, LinkFault, ReceiverPolicy, load_faults
 from platoon.model.scenario import (
     ScenarioError,
     dumps_toml,
