@@ -236,10 +236,8 @@ def test_a_byte_budget_refuses_beyond_it_counts_per_key_and_logs(caplog):
         q.push(Sample("b", b"y" * 100))
     assert q.received == 3 and q.held_bytes == 3 * size and q.refused == {"a": 2, "b": 1}
     assert q.refused_total == 3 and q.peak_bytes == 3 * size
-    assert (
-        "refused (over-budget, #2): a" in caplog.text
-        and "refused (over-budget, #1): b" in caplog.text
-    )
+    assert "refused (over-budget, #2): a" in caplog.text
+    assert "refused (over-budget, #1): b" in caplog.text
     assert q.try_recv().payload == b"\x00" * 100 and q.held_bytes == 2 * size
     q.push(Sample("b", b"z" * 100))  # room again
     assert [s.payload[:1] for s in q.drain()] == [b"\x01", b"\x02", b"z"] and q.held_bytes == 0
@@ -521,17 +519,9 @@ def test_a_corrupt_delivery_is_refused_by_the_checksum_and_never_delivered():
     key = keys.uav_state(RUN, 2)
     sub = bus.subscribe(keys.everything(RUN))
     hub.bus("tx").publisher(keys.events(RUN)).put(b"not a link: passes as it came")
+    z = np.zeros(3)
     state = wire.UavStateMsg(
-        j=2,
-        tick=0,
-        t=0.0,
-        p=np.zeros(3),
-        R=np.eye(3),
-        p_dot=np.zeros(3),
-        p_ddot=np.zeros(3),
-        f_t=1.0,
-        v_w=np.zeros(3),
-        v_w_dot=np.zeros(3),
+        j=2, tick=0, t=0.0, p=z, R=np.eye(3), p_dot=z, p_ddot=z, f_t=1.0, v_w=z, v_w_dot=z
     )
     hub.bus("tx").publisher(key).put(wire.encode(state))
     sub.release(0)
