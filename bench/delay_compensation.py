@@ -74,9 +74,7 @@ def _max_after(stats) -> float | None:
 
 
 def _fmt(x) -> str:
-    if x is None:
-        return "n/a"
-    return f"{x:.3g}"
+    return "n/a" if x is None else f"{x:.3g}"
 
 
 def text(out: dict) -> str:

@@ -59,6 +59,7 @@ CASES = {
     "chain-realtime": ("chain", "realtime"),
     "previous-tick-realtime": ("previous-tick", "realtime"),
 }
+ROLES = ("world", "leader", "recorder", "router", "monitor", "supervisor")  # one process each
 
 
 class CpuSampler(threading.Thread):
@@ -238,12 +239,7 @@ def run_case(
         if budgets
         else {},
         "cpu_share": {
-            "world": shares.get("world"),
-            "leader": shares.get("leader"),
-            "recorder": shares.get("recorder"),
-            "router": shares.get("router"),
-            "monitor": shares.get("monitor"),
-            "supervisor": shares.get("supervisor"),
+            **{role: shares.get(role) for role in ROLES},
             "agent_mean": statistics.fmean(agents) if agents else None,
             "agent_max": max(agents) if agents else None,
             "agents_total": sum(agents) if agents else None,

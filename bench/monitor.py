@@ -105,11 +105,8 @@ def publisher(pickle_path: str, endpoint: str, dt: float) -> None:
     with open(pickle_path, "rb") as f:
         ticks = pickle.load(f)
     with ZenohBus(endpoint) as bus:
-        pubs = {}
-        for _, msgs in ticks:
-            for key, _ in msgs:
-                if key not in pubs:
-                    pubs[key] = bus.publisher(key)
+        keys = dict.fromkeys(key for _, msgs in ticks for key, _ in msgs)  # in order, once each
+        pubs = {key: bus.publisher(key) for key in keys}
         time.sleep(1.0)  # declarations settle
         print("READY", flush=True)
         t0 = time.perf_counter() + 0.2

@@ -50,17 +50,15 @@ def run_all(out: Path) -> None:
 
 def _leaves(doc: object, prefix: str = "") -> dict[str, object]:
     if isinstance(doc, dict):
-        out: dict[str, object] = {}
-        for k, v in doc.items():
-            if k not in SKIP_KEYS:
-                out |= _leaves(v, f"{prefix}{k}.")
-        return out
-    if isinstance(doc, list):
-        out = {}
-        for i, v in enumerate(doc):
-            out |= _leaves(v, f"{prefix}{i}.")
-        return out
-    return {prefix.rstrip("."): doc}
+        items = [(k, v) for k, v in doc.items() if k not in SKIP_KEYS]
+    elif isinstance(doc, list):
+        items = list(enumerate(doc))
+    else:
+        return {prefix.rstrip("."): doc}
+    out: dict[str, object] = {}
+    for k, v in items:
+        out |= _leaves(v, f"{prefix}{k}.")
+    return out
 
 
 def _diff(a: object, b: object) -> float:
