@@ -656,17 +656,14 @@ class Recorder:
 
     def _file(self, stamp: float, key: str, payload: bytes) -> None:
         kind = self._kind(key)
-        if kind is None:
-            self.counters.other += 1
-            return
-        k, j = kind
-        if k == keys.LEADER_CMD:
+        if kind is not None and kind[0] == keys.LEADER_CMD:
             self.counters.leader_cmds += 1
             return
-        expected = _TYPE_OF_KIND.get(k)
-        if expected is None:
+        expected = None if kind is None else _TYPE_OF_KIND.get(kind[0])
+        if kind is None or expected is None:
             self.counters.other += 1
             return
+        j = kind[1]
         try:
             msgs = wire.decode_many(payload, expected)  # a VNF key carries batches
         except wire.DecodeError as exc:
@@ -767,11 +764,10 @@ class Recorder:
                       j)  # fmt: skip
         ev = wire.EventMsg(tick=k, t=k * self.config.scenario.dt, source="recorder",
                            kind=kind, detail=json.dumps(detail))  # fmt: skip
-        if self._verdict_pub is not None:
-            try:
-                self._verdict_pub.put(wire.encode(ev))
-            except Exception as exc:  # noqa: BLE001 (the folder still judges it after the run)
-                log.warning("cannot put the verdict: %s", exc)
+        try:
+            self._verdict_pub.put(wire.encode(ev))
+        except Exception as exc:  # noqa: BLE001 (the folder still judges it after the run)
+            log.warning("cannot put the verdict: %s", exc)
 
     # --- durability (module docstring, "Durable recording")
     def _write_segments(self) -> None:
@@ -804,27 +800,23 @@ class Recorder:
         """The supervisor's replay file for this process, once it is there: taken as samples
         (duplicates of what came live dropped)."""
         path = self.segments.replay_path(os.getpid())
-        if not path.exists():
-            if time.monotonic() - t0 > REPLAY_WAIT_S:
-                log.error(
-                    "no replay after %.0f s: the ticks of the outage are filled", REPLAY_WAIT_S
-                )
-                self.replay_pending = False
-                self.live_events.clear()
-            return
-        self.decode_some(None)
-        samples = read_replay(path)
-        self._replaying = True
-        try:
-            self.take(samples, time.time())
+        if path.exists():
             self.decode_some(None)
-        finally:
-            self._replaying = False
+            samples = read_replay(path)
+            self._replaying = True
+            try:
+                self.take(samples, time.time())
+                self.decode_some(None)
+            finally:
+                self._replaying = False
+            n = self.recovery["replayed"]
+            log.info("replay: %d samples, %d entries recovered", len(samples), n)
+        elif time.monotonic() - t0 > REPLAY_WAIT_S:
+            log.error("no replay after %.0f s: the ticks of the outage are filled", REPLAY_WAIT_S)
+        else:
+            return
         self.replay_pending = False
         self.live_events.clear()
-        log.info(
-            "replay: %d samples, %d entries recovered", len(samples), self.recovery["replayed"]
-        )
 
     def _take_end_copy(self) -> None:
         """A restarted recorder can subscribe after the world's end went out: the supervisor

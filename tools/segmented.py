@@ -130,13 +130,10 @@ class SimSegments(SegmentFiles):
                 return
             if self.record and self.rec.end < self._rows_before(k1) and not final:
                 return
-            self._write(k0, k1)
-
-    def _write(self, k0: int, k1: int) -> None:
-        arrays = {f"stats.{k}": v for k, v in self.stats.cut(k1).items()}
-        if self.record:
-            arrays |= {f"rec.{k}": v for k, v in self.rec.cut(self._rows_before(k1)).items()}
-        self.paths.append(self.write(k0, k1, arrays, {"kind": SIM_SEGMENT, "n_uavs": self.n}))
+            arrays = {f"stats.{k}": v for k, v in self.stats.cut(k1).items()}
+            if self.record:
+                arrays |= {f"rec.{k}": v for k, v in self.rec.cut(self._rows_before(k1)).items()}
+            self.paths.append(self.write(k0, k1, arrays, {"kind": SIM_SEGMENT, "n_uavs": self.n}))
 
     def chunks(self) -> Iterator[tuple[int, TickStats, Recording | None]]:
         """(k0, statistics, recording) of every segment, one at a time, in tick order."""
