@@ -288,15 +288,11 @@ def with_overrides(
     unknown = [d for d in disabled if d not in ASSIST_NAMES]
     if unknown:
         raise ValueError(f"--no-assist: unknown {unknown}; known: {', '.join(ASSIST_NAMES)}")
-    gf, sf, lv = a.ground_floor, a.speed_floor, a.level
+    gf = replace(a.ground_floor, enabled=a.ground_floor.enabled and GROUND_FLOOR not in disabled)
+    sf = replace(a.speed_floor, enabled=a.speed_floor.enabled and SPEED_FLOOR not in disabled)
     if floor is not None:
         gf = replace(gf, floor=float(floor))
     if min_speed is not None:
         sf = replace(sf, min_speed=float(min_speed))
-    if GROUND_FLOOR in disabled:
-        gf = replace(gf, enabled=False)
-    if SPEED_FLOOR in disabled:
-        sf = replace(sf, enabled=False)
-    if LEVEL in disabled:
-        lv = replace(lv, enabled=False)
+    lv = replace(a.level, enabled=a.level.enabled and LEVEL not in disabled)
     return replace(a, ground_floor=gf, speed_floor=sf, level=lv)

@@ -44,16 +44,8 @@ FASTER, SLOWER, LEVEL, QUIT = "faster", "slower", "level", "quit"
 KEYS = (UP, DOWN, LEFT, RIGHT, FASTER, SLOWER, LEVEL, QUIT)
 
 # Escape sequences of the arrow keys: normal (CSI) and application (SS3) cursor mode
-_ESCAPES = {
-    "\x1b[A": UP,
-    "\x1b[B": DOWN,
-    "\x1b[C": RIGHT,
-    "\x1b[D": LEFT,
-    "\x1bOA": UP,
-    "\x1bOB": DOWN,
-    "\x1bOC": RIGHT,
-    "\x1bOD": LEFT,
-}
+_ARROWS = dict(zip("ABCD", (UP, DOWN, RIGHT, LEFT), strict=True))  # the sequences' last byte
+_ESCAPES = {f"\x1b{mode}{c}": key for mode in "[O" for c, key in _ARROWS.items()}
 _CHARS = {
     "w": UP,
     "s": DOWN,

@@ -409,9 +409,7 @@ class _StatusLine:
         self.agent_keys = {keys.alive(run, keys.agent_role(j)) for j in range(1, n + 1)}
         self.world_key = keys.alive(run, "world")
         self.alive: set[str] = set()
-        self.events_sub = bus.subscribe(
-            keys.events(run), budget=SUBSCRIPTION_BUDGET
-        )  # every role's
+        self.events_sub = bus.subscribe(keys.events(run), budget=SUBSCRIPTION_BUDGET)  # all roles'
         self.pace: WorldPace | None = None  # the world's latest pace report
         self.next_at = 0.0
 

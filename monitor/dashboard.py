@@ -60,6 +60,7 @@ arrow and strip batches) at a lower rate (``pose_every``).
 from __future__ import annotations
 
 import colorsys
+import functools
 import time
 import uuid
 import warnings
@@ -535,59 +536,34 @@ class Dashboard:
     def _log_scene(self, rec, ground_extent: float, ground_spacing: float) -> None:
         """The 3D scene's static parts: coordinates, ground, meshes, arrows, trails, labels."""
         n = self.n
-        rr.log(ROOT, rr.ViewCoordinates.FRD, static=True, recording=rec)  # NED: down is down
-        rr.log(CHASE, rr.ViewCoordinates.FRD, static=True, recording=rec)
+        static = functools.partial(rr.log, static=True, recording=rec)
+        static(ROOT, rr.ViewCoordinates.FRD)  # NED: down is down
+        static(CHASE, rr.ViewCoordinates.FRD)
         a = ground_extent
         ticks = np.arange(-a, a + ground_spacing / 2, ground_spacing)
         strips = [[[x, -a, 0.0], [x, a, 0.0]] for x in ticks]
         strips += [[[-a, y, 0.0], [a, y, 0.0]] for y in ticks]
-        rr.log(
-            GROUND,
-            rr.LineStrips3D(strips, colors=[(150, 150, 150)], radii=[0.2]),
-            static=True,
-            recording=rec,
-        )
-        v, tri = airframe_mesh(self.body_scale * 1.6)
-        rr.log(
-            uav_path(1, "body/shape"),
-            rr.Mesh3D(vertex_positions=v, triangle_indices=tri, albedo_factor=(*LEADER_COLOR, 255)),
-            static=True,
-            recording=rec,
-        )
+        static(GROUND, rr.LineStrips3D(strips, colors=[(150, 150, 150)], radii=[0.2]))
+
+        def mesh(scale: float, color: tuple[int, int, int]) -> rr.Mesh3D:
+            v, tri = airframe_mesh(scale)
+            return rr.Mesh3D(vertex_positions=v, triangle_indices=tri, albedo_factor=(*color, 255))
+
+        static(uav_path(1, "body/shape"), mesh(self.body_scale * 1.6, LEADER_COLOR))
         if n >= 2:
-            v, tri = airframe_mesh(self.body_scale)
-            rr.log(
-                FOLLOWERS,
-                rr.Mesh3D(
-                    vertex_positions=v, triangle_indices=tri, albedo_factor=(*FOLLOWER_COLOR, 255)
-                ),
-                static=True,
-                recording=rec,
-            )
+            static(FOLLOWERS, mesh(self.body_scale, FOLLOWER_COLOR))
         colors = [uav_color(j, n) for j in range(1, n + 1)]
         axes = [(230, 60, 60), (60, 180, 60), (60, 90, 230)] * n  # e1 red, e2 green, e3 blue
-        rr.log(VNFS, rr.Arrows3D.from_fields(colors=axes, radii=0.03), static=True, recording=rec)
-        rr.log(
-            TRAILS,
-            rr.LineStrips3D.from_fields(colors=colors, radii=0.05),
-            static=True,
-            recording=rec,
-        )
-        rr.log(
-            LABELS,
-            rr.Points3D.from_fields(
-                colors=colors,
-                radii=0.12,
-                labels=["leader" if j == 1 else str(j) for j in range(1, n + 1)],
-            ),
-            static=True,
-            recording=rec,
-        )
-        rr.log(LINKS, rr.LineStrips3D.from_fields(radii=0.08), static=True, recording=rec)
+        static(VNFS, rr.Arrows3D.from_fields(colors=axes, radii=0.03))
+        static(TRAILS, rr.LineStrips3D.from_fields(colors=colors, radii=0.05))
+        labels = ["leader" if j == 1 else str(j) for j in range(1, n + 1)]
+        static(LABELS, rr.Points3D.from_fields(colors=colors, radii=0.12, labels=labels))
+        static(LINKS, rr.LineStrips3D.from_fields(radii=0.08))
 
     def _log_styles(self, rec) -> None:
         """The series' names, colours and widths: per UAV, the worst cases, the health."""
         n = self.n
+        static = functools.partial(rr.log, static=True, recording=rec)
         colors = [uav_color(j, n) for j in range(1, n + 1)]
         labels = ["leader" if j == 1 else f"UAV {j}" for j in range(1, n + 1)]
         for name in PLOT_NAMES:
@@ -598,33 +574,18 @@ class Dashboard:
                 lab = [f"{x} {axis}" for x in lab for axis in "pqr"]
             widths = [1.0] * len(c)
             if name in FULL_NAMES:
-                rr.log(full_path(name), rr.SeriesLines(colors=c, names=lab), static=True,
-                       recording=rec)  # fmt: skip
+                static(full_path(name), rr.SeriesLines(colors=c, names=lab))
             if name in WORST_NAMES:
                 c, lab, widths = [*c, WORST_COLOR], [*lab, "worst"], [*widths, 2.5]
-            rr.log(
-                plot_path(name),
-                rr.SeriesLines(colors=c, names=lab, widths=widths),
-                static=True,
-                recording=rec,
-            )
+            static(plot_path(name), rr.SeriesLines(colors=c, names=lab, widths=widths))
         for j in range(1, n + 1):
             for name in HEALTH_NAMES:
-                if name.startswith("link") and j == 1:
-                    continue
-                rr.log(
-                    health_path(j, name),
-                    rr.SeriesLines(colors=[colors[j - 1]], names=[labels[j - 1]]),
-                    static=True,
-                    recording=rec,
-                )
+                if not (name.startswith("link") and j == 1):
+                    style = rr.SeriesLines(colors=[colors[j - 1]], names=[labels[j - 1]])
+                    static(health_path(j, name), style)
         for name in WORST_NAMES:
-            rr.log(
-                worst_path(name),
-                rr.SeriesLines(colors=[WORST_COLOR], names=["worst"], widths=[2.5]),
-                static=True,
-                recording=rec,
-            )
+            worst = rr.SeriesLines(colors=[WORST_COLOR], names=["worst"], widths=[2.5])
+            static(worst_path(name), worst)
         for path, label in (
             (f"{ROOT}/world/rtf", "world real-time factor"),
             (f"{ROOT}/world/lag", "world lag behind the wall clock [s]"),
@@ -632,13 +593,8 @@ class Dashboard:
             (f"{ROOT}/monitor/lag", "monitor lag [s]"),
             (plot_path("lag"), "monitor lag [s]"),
         ):
-            rr.log(path, rr.SeriesLines(names=[label], widths=[1.5]), static=True, recording=rec)
-        rr.log(
-            f"{ROOT}/leader/u",
-            rr.SeriesLines(names=["u1 (forward)", "u2 (yaw)", "u3 (pitch)"]),
-            static=True,
-            recording=rec,
-        )
+            static(path, rr.SeriesLines(names=[label], widths=[1.5]))
+        static(f"{ROOT}/leader/u", rr.SeriesLines(names=["u1 (forward)", "u2 (yaw)", "u3 (pitch)"]))
 
     # --- per tick
     def log_series(self, s: TickSeries, *, worst: bool = True, final: bool = False) -> None:
