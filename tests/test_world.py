@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from platoon.model import so3
@@ -26,6 +28,8 @@ from platoon.model.wind import (
     wind_tick,
     wind_velocity,
 )
+from platoon.tools.cli import main as cli_main
+from platoon.world.main import PaceKeeper, StallWatch
 from scipy.optimize import brentq
 
 AF = Airframe()
@@ -144,16 +148,14 @@ def test_aero_jacobian_matches_central_differences():
         [1.0, -14.0, 0.5],
     ]  # level, alpha ~ 86, beta ~ -86 deg
     J = aero_jacobian(v, TRUE_AERO, AF)
+    h = 1e-6 * np.linalg.norm(v, axis=1, keepdims=True)
+    J_fd = np.empty_like(J)
+    for j in range(3):
+        dv = h * np.eye(3)[j]
+        fp, fm = aero_force(v + dv, TRUE_AERO, AF), aero_force(v - dv, TRUE_AERO, AF)
+        J_fd[:, :, j] = (fp - fm) / (2.0 * h)
     for i in range(v.shape[0]):
-        h = 1e-6 * np.linalg.norm(v[i])
-        J_fd = np.empty((3, 3))
-        for j in range(3):
-            dv = np.zeros(3)
-            dv[j] = h
-            fp = aero_force((v[i] + dv)[None], TRUE_AERO, AF)[0]
-            fm = aero_force((v[i] - dv)[None], TRUE_AERO, AF)[0]
-            J_fd[:, j] = (fp - fm) / (2.0 * h)
-        np.testing.assert_allclose(J[i], J_fd, rtol=1e-6, atol=1e-6 * np.abs(J_fd).max())
+        np.testing.assert_allclose(J[i], J_fd[i], rtol=1e-6, atol=1e-6 * np.abs(J_fd[i]).max())
 
 
 def test_measure_reports_the_true_acceleration():
@@ -164,10 +166,8 @@ def test_measure_reports_the_true_acceleration():
     v_w_dot = rng.normal(size=(n, 3))
     m = measure(state, v_w, v_w_dot, AF, TRUE_AERO)
     np.testing.assert_array_equal(m.p_ddot, acceleration(state, v_w, AF, TRUE_AERO))
-    np.testing.assert_array_equal(m.p, state.p)
-    np.testing.assert_array_equal(m.R, state.R)
-    np.testing.assert_array_equal(m.p_dot, state.p_dot)
-    np.testing.assert_array_equal(m.f_t, state.f_t)
+    for name in ("p", "R", "p_dot", "f_t"):
+        np.testing.assert_array_equal(getattr(m, name), getattr(state, name))
     np.testing.assert_array_equal(m.v_w, v_w)
     np.testing.assert_array_equal(m.v_w_dot, v_w_dot)
     # A single (3,) wind is broadcast to every UAV.
@@ -282,8 +282,6 @@ def test_wind_model_rejects_bad_parameters():
 
 
 def test_an_elastic_pace_never_bursts_to_catch_up_and_measures_its_lag():
-    from platoon.world.main import PaceKeeper  # noqa: PLC0415
-
     clock = PaceKeeper(period=0.01, dt=0.01, elastic=True)
     clock.start(100.0)
     assert clock.wait_s(1, 100.0) == pytest.approx(0.01)
@@ -297,8 +295,6 @@ def test_an_elastic_pace_never_bursts_to_catch_up_and_measures_its_lag():
 
 
 def test_a_stalled_agent_is_waited_for_again_once_anything_arrives():
-    from platoon.world.main import StallWatch  # noqa: PLC0415
-
     w = StallWatch()
     w.owes(2, 10.0)
     assert not w.is_stalled(2, 10.9, seen=9.0, bound=1.0)
@@ -310,14 +306,10 @@ def test_a_stalled_agent_is_waited_for_again_once_anything_arrives():
 
 
 def test_an_operator_command_of_1e308_is_judged_not_finite(tmp_path, capsys):
-    from platoon.tools.cli import main as cli_main  # noqa: PLC0415
-
     seg = "operator.segments=[{start=0.2, end=30.0, ramp=0.1, u=[1e308, 0.0, 0.0]}]"
     out = tmp_path / "run"
     code = cli_main(["sim", "paper", "--set", "n_uavs=2", "--set", "duration=3", "--set", seg,
                      "--no-plots", "-q", "--out", str(out)])  # fmt: skip
-    import json  # noqa: PLC0415
-
     outcome = json.loads((out / "metrics.json").read_text())["outcome"]
     assert code == 3 == outcome["exit_status"] and outcome["outcome"] == "non-finite"
     assert outcome["tick"] is not None and outcome["uav"] == 1
