@@ -23,10 +23,8 @@ Failures: an agent (or the leader, or the monitor) that exits non-zero (or by a 
 the world runs is restarted, an agent with ``--rejoin`` (policy on-failure: at most
 ``RestartPolicy.max_restarts`` restarts, exponential backoff), each restart an EventMsg
 ``restart`` on ``platoon/<run>/events`` and an entry in ``processes.json``. A restarted agent
-is a warm spare (tools/spare.py, kept from the start of the run on), so that its outage is the
-rejoin rather than a cold start, which on a busy machine takes seconds, and at pace max as many
-ticks as the world runs meanwhile. A crash of the router, world or recorder ends the run with
-status 1.
+becomes the warm spare kept from the start of the run on (tools/spare.py): its outage is the
+rejoin, not a cold start. A crash of the router, world or recorder ends the run with status 1.
 
 Judged at the tick: the recorder's verdict on ``recorder/verdict`` (a tick's |h| or |e| beyond
 the limit, or a VNF speed at or below zero, tools/recorder.LimitWatch) ends the run there
@@ -736,10 +734,7 @@ class Supervisor:
         world's warning that live agents cannot keep the pace: shown, and kept for the summary)."""
         self._take_verdict()
         self._take_world_end()
-        sub = self._events_sub
-        if sub is None:
-            return
-        for sample in sub.drain():
+        for sample in _drain(self._events_sub):
             try:
                 ev = wire.decode(sample.payload, wire.EventMsg)
             except wire.DecodeError:
@@ -766,10 +761,9 @@ class Supervisor:
         |h| or |e| beyond the limit, or a VNF speed at or below zero, ends the run at once; its
         outcome is the recording's judgement (tools/metrics.judge: ``limit`` or ``vnf-speed``,
         the tick, the UAV, the quantity)."""
-        sub = self._verdict_sub
-        if sub is None or self.beyond is not None:
+        if self.beyond is not None:
             return
-        for sample in sub.drain():
+        for sample in _drain(self._verdict_sub):
             try:
                 ev = wire.decode(sample.payload, wire.EventMsg)
                 doc = json.loads(ev.detail)
@@ -789,10 +783,7 @@ class Supervisor:
             return
 
     def _progress(self, bar) -> None:
-        sub = self._tick_sub
-        if sub is None:
-            return
-        for sample in sub.drain():
+        for sample in _drain(self._tick_sub):
             self._take_tick(sample, bar)
         pace = self.pace
         if pace is not None and pace.get("rtf") is not None:
@@ -815,10 +806,7 @@ class Supervisor:
     def _take_world_end(self) -> None:
         """The world's end, from its own key (common.roles.world_ended_key: only the world may
         put it); the first one is taken, anything else on it refused and counted."""
-        sub = self._ended_sub
-        if sub is None:
-            return
-        for sample in sub.drain():
+        for sample in _drain(self._ended_sub):
             try:
                 ev = wire.decode(sample.payload, wire.EventMsg)
             except wire.DecodeError:
@@ -843,9 +831,8 @@ class Supervisor:
 
     def _take_end(self) -> None:
         """The world has exited: its end is the one that came on its key."""
-        if self._tick_sub is not None:
-            for sample in self._tick_sub.drain():
-                self._take_tick(sample, None)
+        for sample in _drain(self._tick_sub):
+            self._take_tick(sample, None)
         ev = self._end_candidate
         if ev is None:
             return
@@ -967,6 +954,11 @@ class Supervisor:
             "processes": [p.summary() for p in self.group.procs],
         }
         write_json(self.out / "processes.json", doc)
+
+
+def _drain(sub) -> list[Sample]:
+    """What subscription ``sub`` holds; nothing while the bus is not open."""
+    return [] if sub is None else sub.drain()
 
 
 def _diverged_line(path: Path | None) -> str | None:
