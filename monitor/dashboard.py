@@ -278,6 +278,11 @@ class _Batch:
             path, _SCALAR_META, _SCALAR_TYPE, pa.ListArray.from_arrays(offsets, pa.array(v.ravel()))
         )
 
+    def columns(self, path: str, columns) -> None:
+        """Every column of ``columns`` (rerun ComponentColumns) on one entity."""
+        for column in columns:
+            self.column(path, column)
+
     def column(self, path: str, column, start: int = 0) -> None:
         """A rerun ComponentColumn (``rr.X.columns(...)``), rows start .. start+T."""
         meta, typ = _descriptor_meta(column)
@@ -692,24 +697,20 @@ class Dashboard:
         vnf_p = self._hold("vnf_p", p.vnf_p)
         vnf_R = self._hold("vnf_R", p.vnf_R)
         b = _Batch(p.tick, p.t)
-        for col in rr.Transform3D.columns(translation=uav_p[:, 0], mat3x3=uav_R[:, 0]):
-            b.column(uav_path(1, "body"), col)
-        for col in rr.Transform3D.columns(translation=uav_p[:, 0]):  # the chase frame
-            b.column(CHASE, col)
+        b.columns(
+            uav_path(1, "body"), rr.Transform3D.columns(translation=uav_p[:, 0], mat3x3=uav_R[:, 0])
+        )
+        b.columns(CHASE, rr.Transform3D.columns(translation=uav_p[:, 0]))  # the chase frame
         if n >= 2:
             poses = rr.InstancePoses3D.columns(
                 translations=uav_p[:, 1:].reshape(-1, 3), mat3x3=uav_R[:, 1:].reshape(-1, 3, 3)
             ).partition([n - 1] * T)
-            for col in poses:
-                b.column(FOLLOWERS, col)
+            b.columns(FOLLOWERS, poses)
             segs = np.stack((vnf_p[:, :-1], vnf_p[:, 1:]), axis=2).reshape(-1, 2, 3)
             colors = link_colors(p.h_norm, self.h_scale).reshape(-1, 3)
-            for col in rr.LineStrips3D.columns(strips=list(segs), colors=colors).partition(
-                [n - 1] * T
-            ):
-                b.column(LINKS, col)
-        for col in rr.Points3D.columns(positions=uav_p.reshape(-1, 3)).partition([n] * T):
-            b.column(LABELS, col)
+            strips = rr.LineStrips3D.columns(strips=list(segs), colors=colors)
+            b.columns(LINKS, strips.partition([n - 1] * T))
+        b.columns(LABELS, rr.Points3D.columns(positions=uav_p.reshape(-1, 3)).partition([n] * T))
         b.send(*self._out)
         rows = np.flatnonzero(np.asarray(p.tick) % self.detail_every == 0)
         if len(rows):
@@ -723,16 +724,13 @@ class Dashboard:
         # VNF axes: 3 arrows per frame, R_N e_i scaled, from p_N (the columns of R_N)
         vectors = self.vnf_axis * vnf_R.transpose(0, 1, 3, 2)  # (T', N, axis i, R e_i)
         origins = np.broadcast_to(vnf_p[:, :, None, :], vectors.shape)
-        for col in rr.Arrows3D.columns(
-            origins=origins.reshape(-1, 3), vectors=vectors.reshape(-1, 3)
-        ).partition([3 * n] * T):
-            b.column(VNFS, col)
+        arrows = rr.Arrows3D.columns(origins=origins.reshape(-1, 3), vectors=vectors.reshape(-1, 3))
+        b.columns(VNFS, arrows.partition([3 * n] * T))
         trails = []
         for r in range(T):
             self._trail.append(uav_p[r])
             trails.extend(np.stack(self._trail, axis=1))  # N strips of the last K positions
-        for col in rr.LineStrips3D.columns(strips=trails).partition([n] * T):
-            b.column(TRAILS, col)
+        b.columns(TRAILS, rr.LineStrips3D.columns(strips=trails).partition([n] * T))
         b.send(*self._out)
 
     def _hold(self, name: str, a: np.ndarray) -> np.ndarray:
