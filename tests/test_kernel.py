@@ -24,13 +24,26 @@ from platoon.agent.core import (
 )
 from platoon.common.wire import LeaderCmdMsg, UavStateMsg, decode, encode
 from platoon.model import law
-from platoon.model.airframe import ESTIMATED_AERO, AeroCoefficients, Airframe
+from platoon.model.airframe import ESTIMATED_AERO, TRUE_AERO, AeroCoefficients, Airframe, aero_force
 from platoon.model.delay_compensation import fed_forward_rates
+from platoon.model.dynamics import acceleration
+from platoon.model.dynamics import step as airframe_step
+from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, tally_update
+from platoon.model.faults import NO_FAULTS, faults_from_dict, load_faults
 from platoon.model.gains import LocalGains, OperatorScale, VnfGains
 from platoon.model.scenario import load_scenario
 from platoon.model.so3 import exp
-from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
+from platoon.model.states import (
+    AirframeCommand,
+    AirframeMeasurement,
+    AirframeState,
+    VnfRates,
+    VnfState,
+)
 from platoon.model.tick import initial_state, make_context
+from platoon.model.tick_stats import STATS, bounds, env_array, env_tally, stats_rows
+from platoon.model.wind import WindModel, WindState, tick_noise, wind_output, wind_step
+from platoon.tools import simulation
 
 RTOL = 1e-10  # round-off of a few hundred operations, libm's and LAPACK's last bits
 HYPOTHESIS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -233,7 +246,7 @@ def assert_agrees(got, want, rtol=RTOL):
     assert got.shape == want.shape
     if got.size == 0:
         return
-    err = np.abs(got - want).max() / max(1.0, float(np.abs(want).max()))
+    err = error((got, want))
     assert err <= rtol, (err, got, want)
 
 
@@ -564,19 +577,17 @@ staleness_ticks = 3
 def _same_run(a, b) -> None:
     """Every statistic, recorded field, envelope tally, final state and fault counter of two
     runs agree (1e-9, round-off of the summation orders)."""
-    for name in a.stats.__slots__:
-        np.testing.assert_allclose(getattr(b.stats, name), getattr(a.stats, name), rtol=0,
-                                   atol=1e-9, err_msg=f"stats.{name}")  # fmt: skip
-    for name in a.recording.__slots__:
-        np.testing.assert_allclose(getattr(b.recording, name), getattr(a.recording, name),
-                                   rtol=0, atol=1e-9, err_msg=f"recording.{name}")  # fmt: skip
+    parts = {"stats": (a.stats, b.stats), "recording": (a.recording, b.recording)}
+    parts |= {
+        f"final.{p}": (getattr(a.final, p), getattr(b.final, p)) for p in ("vnf", "uav", "wind")
+    }
+    for part, (x, y) in parts.items():
+        for name in x.__slots__:
+            np.testing.assert_allclose(getattr(y, name), getattr(x, name), rtol=0, atol=1e-9,
+                                       err_msg=f"{part}.{name}")  # fmt: skip
     assert b.envelope == a.envelope
     assert b.final.tick == a.final.tick
     assert b.final.counters == a.final.counters
-    for part in ("vnf", "uav", "wind"):
-        x, y = getattr(a.final, part), getattr(b.final, part)
-        for name in x.__slots__:
-            np.testing.assert_allclose(getattr(y, name), getattr(x, name), rtol=0, atol=1e-9)
     assert [m.tick for m in b.final.history] == [m.tick for m in a.final.history]
     assert b.final.vnf_links.latest == a.final.vnf_links.latest
 
@@ -613,8 +624,6 @@ def test_the_compiled_chunks_are_the_per_tick_path(overrides, policy, tmp_path):
     tick by tick, at distinct gains: array by array to 1e-9, with the recorded rows every 3rd
     tick, chunks of 64 ticks (the schedule of the faulty links crosses them), safe flight
     (staleness 3 ticks under 30 % loss with jitter) and turbulence."""
-    from platoon.model.faults import NO_FAULTS, load_faults  # noqa: PLC0415
-    from platoon.tools import simulation  # noqa: PLC0415
 
     sc = load_scenario("paper", [*DISTINCT_GAINS, "duration=1.5", "output.record_every=3",
                                  *overrides])  # fmt: skip
@@ -639,15 +648,13 @@ def test_the_compiled_chunks_are_the_per_tick_path(overrides, policy, tmp_path):
 
 def test_the_per_tick_path_takes_what_the_chunks_do_not():
     """Saturated commands and faults on the state or command links are the per-tick path's."""
-    from platoon.model.faults import faults_from_dict  # noqa: PLC0415
-    from platoon.tools.simulation import fast_path_applies  # noqa: PLC0415
 
     sc = load_scenario("paper", ["n_uavs=3"])
-    assert fast_path_applies(make_context(sc))
+    assert simulation.fast_path_applies(make_context(sc))
     saturated = load_scenario("paper", ["n_uavs=3", "limits.thrust=true"])
-    assert not fast_path_applies(make_context(saturated))
+    assert not simulation.fast_path_applies(make_context(saturated))
     lossy_cmd = faults_from_dict({"link": [{"links": "uav/2/cmd", "loss": 0.1}]})
-    assert not fast_path_applies(make_context(sc, lossy_cmd))
+    assert not simulation.fast_path_applies(make_context(sc, lossy_cmd))
 
 
 @HYPOTHESIS
@@ -656,10 +663,6 @@ def test_the_compiled_wind_and_physics_are_their_formulas(seed, turbulent):
     """model/wind.py's filters and model/dynamics.py's (19)-(20), compiled, against their numpy
     formulas: v_w = C x + constant, v_w_dot = C (A x + B n), x' = Ad x + Bd n; p_B_ddot =
     (R_B (f_t e1 + f_v(v)) + m g e3) / m with model/airframe.py's aero_force; the Euler step."""
-    from platoon.model.airframe import TRUE_AERO, aero_force  # noqa: PLC0415
-    from platoon.model.dynamics import acceleration, step  # noqa: PLC0415
-    from platoon.model.states import AirframeCommand, AirframeState  # noqa: PLC0415
-    from platoon.model.wind import WindModel, WindState, wind_output, wind_step  # noqa: PLC0415
 
     rng = np.random.default_rng(seed)
     n = 4
@@ -670,8 +673,6 @@ def test_the_compiled_wind_and_physics_are_their_formulas(seed, turbulent):
     assert_agrees(v_w, x @ model.C.T + model.v_const)
     assert_agrees(v_w_dot, (x @ model.A.T + noise @ model.B.T) @ model.C.T)
     if turbulent:
-        from platoon.model.wind import tick_noise  # noqa: PLC0415
-
         nxt = wind_step(model, WindState(x=x, tick=7))
         assert_agrees(nxt.x, x @ model.Ad.T + tick_noise(model, n, 7) @ model.Bd.T)
     af = Airframe(mass=1.5 + rng.uniform(), wing_area=0.2 + 0.1 * rng.uniform())
@@ -685,7 +686,7 @@ def test_the_compiled_wind_and_physics_are_their_formulas(seed, turbulent):
     a = acceleration(state, v_w, af, TRUE_AERO)
     assert_agrees(a, np.einsum("nij,nj->ni", R, f) / af.mass + np.array([0.0, 0.0, af.g]))
     cmd = AirframeCommand(f_t_dot=rng.normal(size=n), omega_B=rng.normal(size=(n, 3)))
-    nxt_uav = step(state, cmd, v_w, 0.01, af, TRUE_AERO)
+    nxt_uav = airframe_step(state, cmd, v_w, 0.01, af, TRUE_AERO)
     assert_agrees(nxt_uav.p, state.p + 0.01 * state.p_dot)
     assert_agrees(nxt_uav.p_dot, state.p_dot + 0.01 * a)
     assert_agrees(nxt_uav.f_t, state.f_t + 0.01 * cmd.f_t_dot)
@@ -701,8 +702,6 @@ def test_the_compiled_tick_statistics_are_their_numpy_forms(seed, n, blown):
     model/envelope.py's tally_update, on ticks with violations of every check, ties of the
     worst value, and (``blown``) NaN and inf entries as a diverging run has: the same bits
     (the distributed recorder computes them in numpy, tools/recorder.py)."""
-    from platoon.model.envelope import EnvelopeLimits, EnvelopeTally, tally_update  # noqa: PLC0415
-    from platoon.model.tick_stats import STATS, bounds, env_array, env_tally, stats_rows  # noqa: PLC0415
 
     rng = np.random.default_rng(seed)
     m, limits = 7, EnvelopeLimits()
