@@ -170,17 +170,10 @@ class LinkHealth:
 
     @property
     def ok(self) -> bool:
-        return (
-            self.ticks_skipped == 0
-            and self.vnf1_age is not None
-            and self.vnf1_age <= 2
-            and self.agents_alive == self.n_agents
-            and self.world_alive
-            and self.refused == 0
-        )
+        return self.agents_alive == self.n_agents and not self._problems()
 
-    def text(self) -> str:
-        parts = [f"{self.agents_alive}/{self.n_agents} agents"]
+    def _problems(self) -> list[str]:
+        parts = []
         if not self.world_alive:
             parts.append("no world")
         if self.vnf1_age is None:
@@ -191,6 +184,10 @@ class LinkHealth:
             parts.append(f"{self.ticks_skipped} ticks skipped")
         if self.refused:
             parts.append(f"{self.refused} refused")
+        return parts
+
+    def text(self) -> str:
+        parts = [f"{self.agents_alive}/{self.n_agents} agents", *self._problems()]
         return ("ok " if self.ok else "BAD ") + ", ".join(parts)
 
 

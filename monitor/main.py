@@ -126,10 +126,9 @@ class MonitorConfig:
             raise ValueError(f"need {self.n_uavs - 1} offsets l_j, got {len(self.offsets)}")
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0, got {self.dt}")
-        if self.pose_every < 1:
-            raise ValueError(f"pose_every must be >= 1, got {self.pose_every}")
-        if self.plot_every < 1:
-            raise ValueError(f"plot_every must be >= 1, got {self.plot_every}")
+        for name in ("pose_every", "plot_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 def config_from_scenario(scenario, *, run: str, out: str | Path, **options) -> MonitorConfig:
@@ -259,10 +258,7 @@ class _Receiver:
     def next(self, timeout: float = 0.0) -> tuple[float, list] | None:
         """The next (stamp, samples) batch, waiting up to ``timeout`` [s] (0: not at all)."""
         try:
-            if timeout > 0:
-                stamp, samples, size = self.batches.get(timeout=timeout)
-            else:
-                stamp, samples, size = self.batches.get_nowait()
+            stamp, samples, size = self.batches.get(block=timeout > 0, timeout=timeout)
         except queue.Empty:
             return None
         with self._lock:

@@ -117,7 +117,6 @@ class _Child:
     def __init__(
         self, argv: list[str], log_path: Path | None, ports: list[int], timeout: float
     ) -> None:
-        self.argv = argv
         self._log = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(
             argv,
