@@ -27,6 +27,7 @@ Information patterns (``scenario.information``; docs/CONVENTIONS.md, "Informatio
 from __future__ import annotations
 
 import zipfile
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import BinaryIO, TypeVar
@@ -121,9 +122,7 @@ class FaultCounters:
     max_age_ticks: int = 0  # oldest predecessor data any follower used
 
     def add(self, refusals: list[tuple[str, str, int]], safe: int, age: int) -> FaultCounters:
-        counts = dict(self.refused)
-        for _, reason, _ in refusals:
-            counts[reason] = counts.get(reason, 0) + 1
+        counts = Counter(dict(self.refused)) + Counter(reason for _, reason, _ in refusals)
         return FaultCounters(
             refused=tuple(sorted(counts.items())),
             safe_flight_ticks=self.safe_flight_ticks + safe,
