@@ -14,32 +14,30 @@ Tick k (the semantics of model.tick.step, world/core.py):
        default): every live agent is waited for, so a platoon slower than the pace makes the
        simulated clock fall behind the wall clock (the lag) instead of opening its loops; an
        agent from which nothing came for ``--stall-ms`` while the world waited (1000 ms at a
-       paced run, 2000 at pace max; StallWatch) is stalled: its commands are held, and it is
-       waited for again as soon as anything arrives from it. ``--hard-deadline`` (or a
-       ``--deadline-ms``) keeps a deadline per tick instead (2000 ms at pace max, dt / factor
-       otherwise): every late command is held. Tick 0, the platoon's start, at least 2000 ms
-       at every pace, and a paced world's clock starts when its wait ends
-       (WorldConfig.start_deadline, start_stall). An agent whose liveliness token is gone is
-       not waited for (one that leaves during the tick, for LEFT_GRACE_S more: its last
-       command can come after its token's withdrawal). A held command is the last one
-       received from that UAV (zero before the first), counted and published as an
-       EventMsg(kind="deadline-miss") on ``platoon/<run>/events``: the world never stalls on
-       a dead agent. A paced world publishes the achieved real-time factor and the lag every
+       paced run, 2000 at pace max; StallWatch) is stalled: its commands are held until
+       anything arrives from it. ``--hard-deadline`` (or a ``--deadline-ms``) keeps a deadline
+       per tick instead (2000 ms at pace max, dt / factor otherwise): every late command is
+       held. Tick 0, the platoon's start, gets at least 2000 ms at every pace, and a paced
+       world's clock starts when its wait ends (WorldConfig.start_deadline, start_stall). An
+       agent whose liveliness token is gone is not waited for (one that leaves during the tick,
+       for LEFT_GRACE_S more: its last command can come after its token's withdrawal). A held
+       command is the UAV's last one received (zero before the first), counted and published
+       as an EventMsg(kind="deadline-miss") on ``platoon/<run>/events``: the world never stalls
+       on a dead agent. A paced world publishes the achieved real-time factor and the lag every
        PACE_REPORT_S (EventMsg kind ``pace``) and warns once (kind ``overload``) when it is
        BEHIND_WARN_S behind; with a hard deadline, when more than 10 % of the live agents'
        commands miss it over 100 ticks (world/core.LateWindow). An end request on
        ``platoon/<run>/world/end`` (the operator's ``q``, the supervisor's end of a run that
-       lost an agent) ends the run at the current tick, with the end event, also one that comes
-       while the world waits in step 3 (an operator who quits after answering tick k - 1
-       leaves agent 1 without a command of tick k: nobody has missed it);
+       lost an agent) ends the run at the current tick, also while the world waits here (an
+       operator who quits after answering tick k - 1 leaves agent 1 without a command of tick
+       k: nobody has missed it);
     4. the Euler step of every airframe and of the wind (not after the last tick, n_ticks, which
        is only measured, as in the simulation).
 Then it publishes EventMsg(kind="end") on ``platoon/<run>/world/ended`` (common.roles.
 world_ended_key: only the world may put it, so the world's end is taken from there alone) with a
 JSON summary (ticks, wall time, achieved real-time factor, lag p50/p99/max, stalls and misses
-per UAV, who ended it), lingers
-END_LINGER_S for it to leave (a Zenoh session closed at once can drop its last puts), and exits
-with status 0.
+per UAV, who ended it), lingers END_LINGER_S for it to leave (a Zenoh session closed at once can
+drop its last puts), and exits with status 0.
 
 Commands are decoded and checked (common.wire.decode, LinkGuard per UAV: sender = the key's j,
 in tick order, not stale); a malformed, wrong-sender, duplicate, stale or future command is
@@ -47,12 +45,11 @@ refused with a counted, logged reason and never changes the control.
 
 Faults (``--faults``, model/faults.py). The world subscribes through a common.faulty_bus.
 FaultyBus, which runs each command link ``uav/<j>/cmd`` (base delay 0) through its seeded
-transform exactly as model/links.py does in the simulation. The loop is the one above: step 3
-waits until UAV j's link has its UavCmdMsg(k) (delivered, or physically in), then the world
-releases tick k and applies, for each UAV, the newest command the link delivered (else the one
-it holds from before). Deadline misses stay physical (no UavCmdMsg(k) by the deadline). Corrupt
-deliveries are really corrupted and refused by decode; every refusal is logged and published as
-an EventMsg(kind="refused").
+transform exactly as model/links.py does in the simulation: step 3 waits until UAV j's link has
+its UavCmdMsg(k) (delivered, or physically in), then releases tick k and applies, for each UAV,
+the newest command the link delivered (else the one it holds from before). Deadline misses stay
+physical (no UavCmdMsg(k) by the deadline). Corrupt deliveries are really corrupted and refused
+by decode; every refusal is logged and published as an EventMsg(kind="refused").
 
 Before tick 0 the world prints ``READY`` (bus open, subscriptions and token
 ``platoon/<run>/alive/world`` declared) and waits up to ``--start-timeout`` s for the liveliness
