@@ -71,25 +71,21 @@ def cmd_live(
     out.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as stack:
         source = None
-        if operator == KEYBOARD:
-            try:
+        try:
+            if operator == KEYBOARD:
                 term = stack.enter_context(TerminalKeys(args.tty))
-            except TerminalError as exc:
-                print(f"platoon sim: {exc}", file=sys.stderr)
-                return EXIT_USAGE
-            term.write(HELP + "\r\n")
-            source = KeyboardInput(term)
-        elif operator == GAMEPAD:
-            try:
+                term.write(HELP + "\r\n")
+                source = KeyboardInput(term)
+            elif operator == GAMEPAD:
                 pad = stack.enter_context(open_gamepad(0))
-            except GamepadUnavailable as exc:
-                print(f"platoon sim: {exc}", file=sys.stderr)
-                return EXIT_USAGE
-            term = None
-            with contextlib.suppress(TerminalError):
-                term = stack.enter_context(TerminalKeys(args.tty))
-                term.write(f"gamepad {pad.name}: sticks fly, A levels, Start or q quits\r\n")
-            source = GamepadInput(pad, term=term)
+                term = None
+                with contextlib.suppress(TerminalError):  # the gamepad flies without one
+                    term = stack.enter_context(TerminalKeys(args.tty))
+                    term.write(f"gamepad {pad.name}: sticks fly, A levels, Start or q quits\r\n")
+                source = GamepadInput(pad, term=term)
+        except (TerminalError, GamepadUnavailable) as exc:  # no terminal, or no gamepad
+            print(f"platoon sim: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         viewer, grpc_url = _start_viewer(args, out)
         if viewer is not None:
             stack.callback(viewer.close)

@@ -271,25 +271,21 @@ def build_jobs(
     """Every combination x seed, the first axis varying slowest and the seed fastest."""
     jobs = []
     combos = itertools.product(*(range(len(a.values)) for a in axes))
-    for combo, seed in itertools.product(list(combos), seeds):
-        setting = {a.name: a.values[i] for a, i in zip(axes, combo, strict=True)}
-        overrides = (
-            *base_overrides,
-            *(f"{a.name}={a.texts[i]}" for a, i in zip(axes, combo, strict=True) if a.scenario_key),
+    for index, (combo, seed) in enumerate(itertools.product(list(combos), seeds)):
+        picked = list(zip(axes, combo, strict=True))
+        sets = tuple(f"{a.name}={a.texts[i]}" for a, i in picked if a.scenario_key)
+        setting = {a.name: a.values[i] for a, i in picked}
+        job = Job(
+            index=index,
+            params=tuple((a.column, a.values[i]) for a, i in picked),
+            seed=seed,
+            scenario=scenario,
+            overrides=(*base_overrides, *sets),
+            faults=job_faults(base_faults, setting, seed),
+            mode=mode,
+            run_dir=str(out / "runs" / f"{index:04d}") if mode == "run" else None,
         )
-        index = len(jobs)
-        jobs.append(
-            Job(
-                index=index,
-                params=tuple((a.column, a.values[i]) for a, i in zip(axes, combo, strict=True)),
-                seed=seed,
-                scenario=scenario,
-                overrides=overrides,
-                faults=job_faults(base_faults, setting, seed),
-                mode=mode,
-                run_dir=str(out / "runs" / f"{index:04d}") if mode == "run" else None,
-            )
-        )
+        jobs.append(job)
     return jobs
 
 
