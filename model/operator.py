@@ -168,15 +168,14 @@ def _read_trace(name: str, fh: TextIO) -> TraceOperator:
     """load_trace's reading of the open file ``fh``."""
     ts: list[float] = []
     us: list[list[float]] = []
-    header: tuple[str, ...] = TRACE_HEADER
+    header: tuple[str, ...] | None = None
     rows = csv.reader(fh)
-    header_seen = False
     for row in rows:
         line = rows.line_num
-        if not row or all(not c.strip() for c in row):
-            continue  # blank line
         cells = [c.strip() for c in row]
-        if not header_seen:
+        if not any(cells):
+            continue  # blank line
+        if header is None:
             if tuple(cells) not in (TRACE_HEADER, TRACE_HEADER_WITH_RATES):
                 want = min(  # the header it is nearest to
                     (TRACE_HEADER, TRACE_HEADER_WITH_RATES),
@@ -195,7 +194,6 @@ def _read_trace(name: str, fh: TextIO) -> TraceOperator:
                     f"got {','.join(cells)!r}"
                 )
             header = tuple(cells)
-            header_seen = True
             continue
         if len(cells) != len(header):
             raise ValueError(
@@ -220,7 +218,7 @@ def _read_trace(name: str, fh: TextIO) -> TraceOperator:
         ts.append(values[0])
         us.append(values[1:])
     last_line = rows.line_num
-    if not header_seen:
+    if header is None:
         raise ValueError(f"{name}:1: empty file, expected the header {','.join(TRACE_HEADER)!r}")
     if len(ts) < 2:
         raise ValueError(f"{name}:{last_line}: need at least 2 samples, got {len(ts)}")
