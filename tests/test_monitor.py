@@ -517,28 +517,37 @@ def test_a_late_monitor_picks_up_the_running_platoon(tmp_path):
     assert not rrd.series(dashboard.full_path("e")).keys() & set(range(start + 1))
 
 
-def test_a_restarted_monitor_keeps_the_earlier_recording(tmp_path):
-    sc = scenario(n=3, duration=1.0)
+CUT = 50  # the first monitor's ticks in the restart tests
+
+
+def restarted(sc, first_out: Path, copy: Path, second_out: Path, **first_kw):
+    """A monitor on first_out fed ticks 0..CUT-1, stopped once ``copy`` (its recording copied
+    as a kill -9 would leave it) holds |e| of every one of them (the dashboard's other entities
+    may still be on their way); then a second on second_out fed the rest. Both summaries."""
     ticks = list(sim_messages(sc, RUN))
     hub = InMemoryHub()
-    cut = 50
-    first = Runner(hub, monitor_config(sc, tmp_path))
-    publish(hub, ticks[:cut])
-    last = dashboard.full_path("e")
+    first = Runner(hub, monitor_config(sc, first_out, **first_kw))
+    publish(hub, ticks[:CUT])
+    e = dashboard.full_path("e")
     wait_until(
-        lambda: holds_ticks(tmp_path / "monitor.rrd", tmp_path / "probe.rrd", last, range(cut)),
+        lambda: holds_ticks(first_out / "monitor.rrd", copy, e, range(CUT)),
         30.0,
-        f"the first monitor to record ticks 0..{cut - 1}",
+        f"the first monitor to write |e| of ticks 0..{CUT - 1}",
         step=0.1,
     )
-    (tmp_path / "probe.rrd").unlink()
     first.stop.set()
     s1 = first.result()
-    assert s1.last_tick == cut - 1 and not s1.ended
-    second = Runner(hub, monitor_config(sc, tmp_path))
-    publish(hub, ticks[cut:])
-    s2 = second.result()
-    assert s2.carried_over and s2.first_tick == cut
+    second = Runner(hub, monitor_config(sc, second_out))
+    publish(hub, ticks[CUT:])
+    return s1, second.result()
+
+
+def test_a_restarted_monitor_keeps_the_earlier_recording(tmp_path):
+    sc = scenario(n=3, duration=1.0)
+    (tmp_path / "probe").mkdir()
+    s1, s2 = restarted(sc, tmp_path, tmp_path / "probe" / "monitor.rrd", tmp_path)
+    assert s1.last_tick == CUT - 1 and not s1.ended
+    assert s2.carried_over and s2.first_tick == CUT
     assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["monitor.rrd"]
     rrd = read_rrd(tmp_path / "monitor.rrd")
     assert_matches_recording(rrd, sim_run(sc).recording, range(sc.n_ticks + 1))
@@ -866,36 +875,18 @@ def test_a_monitor_restarted_after_a_kill_keeps_what_the_dead_one_wrote(tmp_path
     """A killed monitor leaves a monitor.rrd without its footer; the next one carries over what
     can be read of it (and the ticks after) into one complete file."""
     sc = scenario(n=3, duration=1.0)
-    ticks = list(sim_messages(sc, RUN))
-    hub = InMemoryHub()
-    cut = 50
-    first = Runner(hub, monitor_config(sc, tmp_path / "first", optimize=False))
-    publish(hub, ticks[:cut])
-    (tmp_path / "run").mkdir()
-    e2 = dashboard.full_path("e")
-    # the run folder gets the recording as a kill -9 would leave it, once it holds every |e|
-    # of the ticks published (the dashboard's other entities may still be on their way)
-    wait_until(
-        lambda: holds_ticks(
-            tmp_path / "first" / "monitor.rrd", tmp_path / "run" / "monitor.rrd", e2, range(cut)
-        ),
-        30.0,
-        f"the first monitor to write |e| of ticks 0..{cut - 1}",
-        step=0.1,
-    )
-    first.stop.set()
-    first.result()
-    second = Runner(hub, monitor_config(sc, tmp_path / "run"))
-    publish(hub, ticks[cut:])
-    s2 = second.result()
+    run = tmp_path / "run"
+    run.mkdir()
+    # the run folder gets the first one's recording as a kill -9 would leave it
+    _, s2 = restarted(sc, tmp_path / "first", run / "monitor.rrd", run, optimize=False)
     assert s2.carried_over
-    rrd = read_rrd(tmp_path / "run" / "monitor.rrd")
-    e = rrd.series(e2)
+    rrd = read_rrd(run / "monitor.rrd")
+    e = rrd.series(dashboard.full_path("e"))
     assert set(range(sc.n_ticks + 1)) <= set(e)  # what the dead one wrote, and the rest
     rec = sim_run(sc).recording
-    early = list(range(cut))
+    early = list(range(CUT))
     np.testing.assert_allclose([e[k][1] for k in early], norms(rec.e[early, 1]), atol=TOL)
-    assert_matches_recording(rrd, rec, range(cut, sc.n_ticks + 1))
+    assert_matches_recording(rrd, rec, range(CUT, sc.n_ticks + 1))
 
 
 _PESTERED = """
