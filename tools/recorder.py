@@ -613,7 +613,7 @@ class Recorder:
             return  # our own watermark (tools/replay.py trims by it)
         if ev.kind == END_EVENT:
             c.refuse(NOT_OWNER, f"{key}: end at tick {ev.tick} from {ev.source!r}: "
-                                 f"the world's end comes on {self._ended_key} only")  # fmt: skip
+                     f"the world's end comes on {self._ended_key} only")  # fmt: skip
             return
         c.events[ev.kind] = c.events.get(ev.kind, 0) + 1
         if ev.kind in DEADLINE_MISS_EVENTS:

@@ -23,7 +23,6 @@ import contextlib
 import json
 import math
 from collections.abc import Iterator
-from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -264,7 +263,7 @@ def write_segmented_folder(out: Path, scenario: Scenario, result, segments: SimS
         writer = None
         if segments.record:
             tmp = files.enter_context(atomic_path(out / "timeseries.parquet"))
-            writer = files.enter_context(closing(TimeseriesWriter(tmp, scenario.n_uavs)))
+            writer = files.enter_context(contextlib.closing(TimeseriesWriter(tmp, scenario.n_uavs)))
         for k0, stats, rec in segments.chunks():
             streamed.add(k0, stats, rec)
             if writer is not None:
