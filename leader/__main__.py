@@ -193,13 +193,12 @@ def cli(argv: Sequence[str] | None = None) -> int:
         return _keyboard(config, args)
     if config.operator == GAMEPAD:
         return _gamepad(config, args)
-    return run_role(
-        "leader",
-        args.log_level,
-        args.connect,
-        functools.partial(_serve, config, None),
-        credentials=args.credentials,
-    )
+    return _run(config, args, None)
+
+
+def _run(config: LeaderConfig, args: argparse.Namespace, source: InputSource | None) -> int:
+    body = functools.partial(_serve, config, source)
+    return run_role("leader", args.log_level, args.connect, body, credentials=args.credentials)
 
 
 def _serve(
@@ -230,9 +229,7 @@ def _keyboard(config: LeaderConfig, args: argparse.Namespace) -> int:
             print(f"python -m platoon.leader: {exc}", file=sys.stderr)
             return 2
         term.write(HELP + "\r\n")
-        source = KeyboardInput(term, keymap)
-        body = functools.partial(_serve, config, source)
-        return run_role("leader", args.log_level, args.connect, body, credentials=args.credentials)
+        return _run(config, args, KeyboardInput(term, keymap))
 
 
 def _gamepad(config: LeaderConfig, args: argparse.Namespace) -> int:
@@ -247,9 +244,7 @@ def _gamepad(config: LeaderConfig, args: argparse.Namespace) -> int:
             term.write(f"gamepad {pad.name}: sticks fly, A levels, Start or q quits\r\n")
         except TerminalError:
             term = None  # no terminal: no status line, the pad alone
-        source = GamepadInput(pad, term=term)
-        body = functools.partial(_serve, config, source)
-        return run_role("leader", args.log_level, args.connect, body, credentials=args.credentials)
+        return _run(config, args, GamepadInput(pad, term=term))
 
 
 if __name__ == "__main__":
