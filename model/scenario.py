@@ -342,17 +342,9 @@ def scenario_from_dict(
     operator = _operator(_table(raw, "operator", ""), base)
 
     information = _build(InformationConfig, _table(raw, "information", ""), "information")
-    if information.pattern not in PATTERNS:
-        raise ScenarioError(
-            f"information.pattern: must be one of {', '.join(map(repr, PATTERNS))} "
-            f"(got {information.pattern!r})"
-        )
+    _one_of(information.pattern, PATTERNS, "information.pattern")
     _at_least(information.link_delay_ticks, 0, "information.link_delay_ticks")
-    if information.compensation not in COMPENSATIONS:
-        raise ScenarioError(
-            f"information.compensation: must be one of {', '.join(map(repr, COMPENSATIONS))} "
-            f"(got {information.compensation!r})"
-        )
+    _one_of(information.compensation, COMPENSATIONS, "information.compensation")
 
     output = _build(OutputConfig, _table(raw, "output", ""), "output")
     _at_least(output.record_every, 1, "output.record_every")
@@ -434,10 +426,7 @@ def _formation(raw: Mapping[str, Any], n_uavs: int) -> tuple[tuple[float, float,
 def _operator(raw: Mapping[str, Any], base: Path) -> OperatorConfig:
     _check_keys(raw, ("kind", "segments", "file", "scale"), "operator")
     kind = _convert(raw.get("kind", "script"), str, "operator.kind")
-    if kind not in OPERATOR_KINDS:
-        raise ScenarioError(
-            f"operator.kind: must be one of {', '.join(map(repr, OPERATOR_KINDS))} (got {kind!r})"
-        )
+    _one_of(kind, OPERATOR_KINDS, "operator.kind")
     scale = _build(OperatorScale, _table(raw, "scale", "operator"), "operator.scale")
     _all_positive(scale, "operator.scale")  # Sec. IV: eta1, eta2, eta3 > 0
 
@@ -592,6 +581,12 @@ def _positive(x: float, path: str) -> None:
 def _at_least(x: float, lo: float, path: str) -> None:
     if not x >= lo:
         raise ScenarioError(f"{path}: must be >= {lo} (got {x})")
+
+
+def _one_of(value: str, choices: Sequence[str], path: str) -> None:
+    if value not in choices:
+        names = ", ".join(map(repr, choices))
+        raise ScenarioError(f"{path}: must be one of {names} (got {value!r})")
 
 
 def _all_positive(obj: Any, path: str) -> None:
