@@ -23,7 +23,7 @@ from platoon.common import keys, wire
 from platoon.common.command_line import faults_for
 from platoon.common.credentials import load_credentials, role_file
 from platoon.common.zenoh_bus import ZenohBus
-from platoon.model.scenario import ScenarioError, load_scenario
+from platoon.model.scenario import load_scenario
 from platoon.tools.processes import (
     ManagedProcess,
     ProcessGroup,
@@ -88,14 +88,11 @@ def cmd_agents(args) -> int:
         ids = parse_ids(args.ids)
         keys.check_run(args.run)
         scenario = load_scenario(args.scenario, args.set)
-    except (ValueError, ScenarioError) as err:
+        if ids[-1] > scenario.n_uavs:
+            raise ValueError(f"--ids {args.ids} goes beyond n_uavs = {scenario.n_uavs}")
+        faults_path = faults_for(scenario, args.faults)[1] if args.faults else None
+    except ValueError as err:  # model.scenario.ScenarioError among them
         print(f"platoon agents: {err}", file=sys.stderr)
-        return 2
-    if ids[-1] > scenario.n_uavs:
-        print(
-            f"platoon agents: --ids {args.ids} goes beyond n_uavs = {scenario.n_uavs}",
-            file=sys.stderr,
-        )
         return 2
     common = ["--scenario", args.scenario]
     for s in args.set:
@@ -103,13 +100,8 @@ def cmd_agents(args) -> int:
     common += ["--run", args.run, "--connect", args.connect, "--log-level", args.log_level]
     if args.pace:
         common += ["--pace", args.pace]
-    if args.faults:
-        try:
-            _, path = faults_for(scenario, args.faults)
-        except ScenarioError as err:
-            print(f"platoon agents: {err}", file=sys.stderr)
-            return 2
-        common += ["--faults", str(path)]
+    if faults_path is not None:
+        common += ["--faults", str(faults_path)]
     return supervise_agents(
         ids,
         common,
