@@ -30,6 +30,8 @@ SCHEMA_VERSION = 2  # 2: v_air, v_body; v_side air-relative
 _META_VERSION = b"platoon.schema_version"
 _META_N_UAVS = b"platoon.n_uavs"
 _INDEX_FIELDS = ("tick", "t")
+# plain encoding for the float state: it does not dictionary-encode, and trying costs time
+_WRITE_OPTIONS = {"use_dictionary": ["tick", "uav"], "compression": "snappy"}
 
 
 def _suffixes(component_shape: tuple[int, ...]) -> list[str]:
@@ -63,8 +65,7 @@ def column_names(n_uavs: int) -> list[str]:
 
 def write_timeseries(path: str | os.PathLike, rec: Recording) -> None:
     """Write ``rec`` to a Parquet file at ``path``, one row per (tick, UAV), T' * N rows."""
-    # Plain encoding: float state does not dictionary-encode, and trying costs time.
-    pq.write_table(_table(rec), path, use_dictionary=["tick", "uav"], compression="snappy")
+    pq.write_table(_table(rec), path, **_WRITE_OPTIONS)
     # (a run folder writes it through tools/runfolder.write_with: a temporary name, renamed)
 
 
@@ -82,9 +83,7 @@ class TimeseriesWriter:
             raise ValueError(f"{self.path}: a recording of {rec.n_uavs} UAVs, not {self.n}")
         table = _table(rec)
         if self._writer is None:
-            self._writer = pq.ParquetWriter(
-                self.path, table.schema, use_dictionary=["tick", "uav"], compression="snappy"
-            )
+            self._writer = pq.ParquetWriter(self.path, table.schema, **_WRITE_OPTIONS)
         self._writer.write_table(table)
 
     def close(self) -> None:
