@@ -66,11 +66,8 @@ def bounds(limits: EnvelopeLimits) -> Bounds:
 
 def env_array(tally: EnvelopeTally) -> np.ndarray:
     """The tally as the compiled functions hold it (module docstring)."""
-    env = np.empty((2, len(CHECKS), len(ENV_FIELDS)))
-    for part, checks in enumerate((tally.run, tally.after)):
-        for c, t in enumerate(checks):
-            env[part, c] = [getattr(t, f) for f in ENV_FIELDS]
-    return env
+    parts = (tally.run, tally.after)
+    return np.array([[[getattr(t, f) for f in ENV_FIELDS] for t in p] for p in parts], dtype=float)
 
 
 def env_tally(env: np.ndarray, from_tick: int) -> EnvelopeTally:
