@@ -228,11 +228,8 @@ def _recorded(samples: deque, dt: float) -> TraceOperator:
     if len(items) == 1:
         t, u, du = items[0]
         items.append((t + dt, u, du))
-    return TraceOperator(
-        t=np.array([s[0] for s in items]),
-        u=np.stack([s[1] for s in items]),
-        u_dot=np.stack([s[2] for s in items]),
-    )
+    t, u, u_dot = zip(*items, strict=True)
+    return TraceOperator(t=np.array(t), u=np.stack(u), u_dot=np.stack(u_dot))
 
 
 # ---------------------------------------------------------------------------------------------
