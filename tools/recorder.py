@@ -64,7 +64,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import functools
 import json
 import logging
 import math
@@ -856,6 +855,17 @@ class Recorder:
         self._reference = initial_state(self.config.scenario)
         log.info("%s in %.1f s", PREPARED_LOG, time.monotonic() - t0)
 
+    def announce_ready(self) -> None:
+        """READY on stdout (what the supervisor waits for), and the ready file touched; then the
+        writer's preparation (prepare_write) on a thread of its own, while the roles start, so
+        that a Ctrl-C's partial folder is written within the supervisor's stop bound."""
+        ready_file = self.config.ready_file
+        if ready_file is not None:
+            Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
+            Path(ready_file).touch()
+        print("READY", flush=True)
+        self.prepare_write_ahead()
+
     def prepare_write_ahead(self) -> None:
         """prepare_write on a daemon thread (write waits for it if it has not finished)."""
         self._preparing = threading.Thread(target=self.prepare_write, name="prepare", daemon=True)
@@ -997,7 +1007,7 @@ def main(
     if serve_cache:
         rec.cache = LastValues(bus, config.run)
 
-    ended = rec.run(bus, stop, on_ready=functools.partial(_announce_ready, config.ready_file, rec))
+    ended = rec.run(bus, stop, on_ready=rec.announce_ready)
     if rec.assembler.n_ticks_received() == 0:
         log.error("nothing recorded (no UAV state arrived)")
         return 1
@@ -1005,17 +1015,6 @@ def main(
         ignore_stop_signals()  # a second signal must not cut the folder's write short
     rec.write(complete=ended)
     return 0 if ended else 1
-
-
-def _announce_ready(ready_file: Path | None, rec: Recorder) -> None:
-    """READY on stdout (what the supervisor waits for), and the ready file touched; then the
-    writer's preparation (Recorder.prepare_write) on a thread of its own, while the roles
-    start, so that a Ctrl-C's partial folder is written within the supervisor's stop bound."""
-    if ready_file is not None:
-        Path(ready_file).parent.mkdir(parents=True, exist_ok=True)
-        Path(ready_file).touch()
-    print("READY", flush=True)
-    rec.prepare_write_ahead()
 
 
 def build_parser() -> argparse.ArgumentParser:
