@@ -26,20 +26,17 @@ class Links:
 
 
 def make_links(names: tuple[str, ...], base_delay: int, faults: Faults) -> Links:
-    receivers = []
-    for name in names:
-        rules = faults.for_link(name)
-        receivers.append(
-            LinkReceiver(link=name, rules=rules, seed=faults.seed, base_delay=base_delay)
-            if rules
-            else None
-        )
+    rules = [faults.for_link(name) for name in names]
+    receivers = tuple(
+        LinkReceiver(link=name, rules=r, seed=faults.seed, base_delay=base_delay) if r else None
+        for name, r in zip(names, rules, strict=True)
+    )
     return Links(
         names=names,
         base_delay=base_delay,
-        receivers=tuple(receivers),
+        receivers=receivers,
         latest=(0,) * len(names),
-        faulty=any(r is not None for r in receivers),
+        faulty=any(rules),
     )
 
 
