@@ -483,20 +483,25 @@ def test_garbage_is_refused_counted_and_changes_nothing(pattern):
 # A silent or dead agent
 
 
-def _zombie(hub: InMemoryHub, j: int, answer_until: int, leave_at: int | None, cmd):
-    """Holds agent j's token and answers its UAV's states with ``cmd`` for ticks < answer_until,
-    then stays silent; with leave_at it closes its bus (withdrawing the token) at that tick.
-    Returns (thread, bus); closing the bus ends the thread."""
+NO_COMMAND = (0.0, np.zeros(3))  # (f_t_dot, omega_B)
+
+
+def _stand_in(hub: InMemoryHub, j: int, answer: Callable, leave_at: int | None = None):
+    """A thread in agent j's place, holding its token: on its UAV's state of tick k it sends the
+    command ``answer(k, token)`` (f_t_dot, omega_B), or none if None; with leave_at it closes
+    its bus (withdrawing the token) at that tick. Returns (thread, bus); closing the bus ends
+    the thread."""
     bus = hub.bus(f"zombie/{j}")
     sub = bus.subscribe(keys.uav_state(RUN, j))
     pub = bus.publisher(keys.uav_cmd(RUN, j))
-    bus.liveliness_token(keys.alive(RUN, keys.agent_role(j)))
+    token = bus.liveliness_token(keys.alive(RUN, keys.agent_role(j)))
 
     def body() -> None:
         with bus:
             while (s := sub.recv(timeout=10.0)) is not None:
                 k = wire.decode(s.payload, wire.UavStateMsg).tick
-                if k < answer_until:
+                cmd = answer(k, token)
+                if cmd is not None:
                     msg = wire.UavCmdMsg(j=j, tick=k, f_t_dot=cmd[0], omega_B=cmd[1])
                     pub.put(wire.encode(msg))
                 if leave_at is not None and k >= leave_at:
@@ -505,6 +510,11 @@ def _zombie(hub: InMemoryHub, j: int, answer_until: int, leave_at: int | None, c
     thread = threading.Thread(target=body, daemon=True)
     thread.start()
     return thread, bus
+
+
+def _zombie(hub: InMemoryHub, j: int, answer_until: int, leave_at: int | None, cmd):
+    """In agent j's place: answers with ``cmd`` for ticks < answer_until, then stays silent."""
+    return _stand_in(hub, j, lambda k, _token: cmd if k < answer_until else None, leave_at)
 
 
 def _run_with_a_silent_agent(sc: Scenario, answer_until: int, deadline_s: float, cmd):
@@ -557,7 +567,7 @@ def test_a_live_agent_that_keeps_missing_is_reported_as_overload():
     makes 1 in 5 commands late: past 10 % over 100 ticks the world warns, once, with the way
     out. A platoon that keeps up never warns (test_the_platoon_reproduces_the_simulation)."""
     sc = scenario(duration=1.2)
-    p, events = _run_with_a_silent_agent(sc, 0, 0.01, (0.0, np.zeros(3)))
+    p, events = _run_with_a_silent_agent(sc, 0, 0.01, NO_COMMAND)
     result = p.results["world"]
     assert result.completed and result.overloaded and result.misses[sc.n_uavs] == sc.n_ticks + 1
     overload = [m for m in events if m.kind == "overload"]
@@ -586,25 +596,15 @@ def test_a_paced_world_gives_the_start_its_time():
     flew zero commands."""
     sc = scenario(n=1, duration=0.1)
     hub = InMemoryHub()
-    bus = hub.bus("slow-starter")
-    sub = bus.subscribe(keys.uav_state(RUN, 1))
-    pub = bus.publisher(keys.uav_cmd(RUN, 1))
-    bus.liveliness_token(keys.alive(RUN, keys.agent_role(1)))
     arrived: list[float] = []
 
-    def body() -> None:
-        with bus:
-            while (s := sub.recv(timeout=5.0)) is not None:
-                k = wire.decode(s.payload, wire.UavStateMsg).tick
-                arrived.append(time.monotonic())
-                if k == 0:
-                    time.sleep(0.3)  # the scenario: a slow start, late with its first command
-                pub.put(wire.encode(wire.UavCmdMsg(j=1, tick=k, f_t_dot=0.0, omega_B=np.zeros(3))))
-                if k == sc.n_ticks:
-                    return
+    def answer(k: int, _token) -> tuple:
+        arrived.append(time.monotonic())
+        if k == 0:
+            time.sleep(0.3)  # the scenario: a slow start, late with its first command
+        return NO_COMMAND
 
-    thread = threading.Thread(target=body, daemon=True)
-    thread.start()
+    thread, _ = _stand_in(hub, 1, answer, leave_at=sc.n_ticks)
     world = WorldConfig(scenario=sc, run=RUN, pace=0.5, start_timeout_s=10, hard_deadline=True)
     assert world.deadline == pytest.approx(0.02) and world.start_deadline == 2.0
     elastic = WorldConfig(scenario=sc, run=RUN, pace=0.5)
@@ -625,7 +625,7 @@ def test_a_dead_agent_is_not_waited_for():
     sc = scenario(duration=0.3)
     n = sc.n_uavs
     hub = InMemoryHub()
-    zombie, _ = _zombie(hub, n, answer_until=5, leave_at=5, cmd=(0.0, np.zeros(3)))
+    zombie, _ = _zombie(hub, n, answer_until=5, leave_at=5, cmd=NO_COMMAND)
     world = WorldConfig(scenario=sc, run=RUN, deadline_s=3600.0, start_timeout_s=10)
     p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
     result = p.results["world"]
@@ -641,25 +641,14 @@ def test_a_command_that_comes_after_its_agents_token_is_taken():
     sc = scenario(duration=0.1)
     n, last = sc.n_uavs, sc.n_ticks
     hub = InMemoryHub()
-    bus = hub.bus(f"zombie/{n}")
-    sub = bus.subscribe(keys.uav_state(RUN, n))
-    pub = bus.publisher(keys.uav_cmd(RUN, n))
-    token = bus.liveliness_token(keys.alive(RUN, keys.agent_role(n)))
 
-    def body() -> None:
-        with bus:
-            while (s := sub.recv(timeout=10.0)) is not None:
-                k = wire.decode(s.payload, wire.UavStateMsg).tick
-                msg = wire.UavCmdMsg(j=n, tick=k, f_t_dot=0.0, omega_B=np.zeros(3))
-                if k == last:
-                    token.undeclare()  # gone first ...
-                    time.sleep(0.01)  # (the scenario: the withdrawal overtakes the command)
-                pub.put(wire.encode(msg))  # ... its last command after
-                if k == last:
-                    return
+    def answer(k: int, token) -> tuple:
+        if k == last:
+            token.undeclare()  # gone first ...
+            time.sleep(0.01)  # (the scenario: the withdrawal overtakes the command)
+        return NO_COMMAND  # ... its last command after
 
-    zombie = threading.Thread(target=body, daemon=True)
-    zombie.start()
+    zombie, _ = _stand_in(hub, n, answer, leave_at=last)
     world = WorldConfig(scenario=sc, run=RUN, deadline_s=5.0, start_timeout_s=10)
     p = run_platoon(sc, hub=hub, agents=list(range(1, n)), world=world)
     zombie.join(2.0)
@@ -824,18 +813,9 @@ def test_the_inbox_is_bounded():
 def test_a_vnf_placed_on_its_uav_has_no_tracking_error():
     c, s = np.cos(0.4), np.sin(0.4)
     R_B = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # pitched up
-    v = np.array([14.0, 2.0, -1.0])
+    p_B, v, z = np.array([1.0, 2.0, -50.0]), np.array([14.0, 2.0, -1.0]), np.zeros(3)
     meas = wire.UavStateMsg(
-        j=2,
-        tick=9,
-        t=0.09,
-        p=np.array([1.0, 2.0, -50.0]),
-        R=R_B,
-        p_dot=v,
-        p_ddot=np.zeros(3),
-        f_t=2.0,
-        v_w=np.zeros(3),
-        v_w_dot=np.zeros(3),
+        j=2, tick=9, t=0.09, p=p_B, R=R_B, p_dot=v, p_ddot=z, f_t=2.0, v_w=z, v_w_dot=z
     )
     x = agent_core.vnf_from_measurement(meas)
     R = x.R[0]
@@ -1034,7 +1014,7 @@ def test_an_end_request_while_the_world_waits_ends_the_run_with_no_miss():
     sc = scenario(duration=1.0)
     n = sc.n_uavs
     hub = InMemoryHub()
-    zombie, zombie_bus = _zombie(hub, n, answer_until=20, leave_at=None, cmd=(0.0, np.zeros(3)))
+    zombie, zombie_bus = _zombie(hub, n, answer_until=20, leave_at=None, cmd=NO_COMMAND)
     ender = hub.bus("leader-ends")
     states = ender.subscribe(keys.uav_state(RUN, n))
     end = ender.publisher(world_end_key(RUN))
@@ -1107,16 +1087,18 @@ def test_one_receive_takes_at_most_take_limit_samples_and_leaves_the_rest_queued
     params = live_params(agent_core.agent_params(sc, 3))
     ports = open_ports(config, params, hub.bus("agent/3"), threading.Event())
     junk = hub.bus("agent/2").publisher(keys.vnf(RUN, 2))
-    for _ in range(TAKE_LIMIT + 10):
-        junk.put(b"junk")
+
+    def flood(pub) -> None:
+        for _ in range(TAKE_LIMIT + 10):
+            pub.put(b"junk")
+
+    flood(junk)
     assert ports.pred.pump(0, 0.0) == [] and ports.refusals.total == TAKE_LIMIT
     assert ports.pred.pump(0, 0.0) == [] and ports.refusals.total == TAKE_LIMIT + 10
 
     world_bus = hub.bus("world")
     commands = world_open_ports(WorldConfig(scenario=sc, run=RUN), world_bus).commands
-    cmd = hub.bus("agent/1").publisher(keys.uav_cmd(RUN, 1))
-    for _ in range(TAKE_LIMIT + 10):
-        cmd.put(b"junk")
+    flood(hub.bus("agent/1").publisher(keys.uav_cmd(RUN, 1)))
     received: dict = {}
     commands.take(0, received, 0.0)
     assert commands.refusals.total == TAKE_LIMIT
@@ -1126,8 +1108,7 @@ def test_one_receive_takes_at_most_take_limit_samples_and_leaves_the_rest_queued
     refusals = Refusals(source="agent/3", log=logging.getLogger("test"))
     links = FaultyBus(hub.bus("faulty"), faults=Faults(), run=RUN, dt=sc.dt, refusals=refusals)
     link = links.subscribe(keys.vnf(RUN, 2), fifo=True)
-    for _ in range(TAKE_LIMIT + 10):
-        junk.put(b"junk")
+    flood(junk)
     link.release(0)
     assert refusals.total == TAKE_LIMIT
     link.release(1)
