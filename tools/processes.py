@@ -346,19 +346,14 @@ def wait_ready(
     return [p for p in pending if not p.ready.is_set()]
 
 
+@dataclass(frozen=True, slots=True)
 class Restarter:
     """Applies a RestartPolicy to the processes of one group (``platoon run``, ``platoon
     agents``): ``exited(proc)`` schedules a restart or gives up; ``due()`` starts the due ones."""
 
-    def __init__(
-        self,
-        policy: RestartPolicy,
-        on_restart: Callable[[ManagedProcess, dict[str, Any]], None],
-        spares: Spares,
-    ) -> None:
-        self.policy = policy
-        self.on_restart = on_restart
-        self.spares = spares
+    policy: RestartPolicy
+    on_restart: Callable[[ManagedProcess, dict[str, Any]], None]
+    spares: Spares
 
     def exited(self, proc: ManagedProcess, code: int) -> bool:
         """True if a restart was scheduled for proc (which exited with code)."""
