@@ -181,8 +181,13 @@ def merge(a: CheckTally, b: CheckTally) -> CheckTally:
     if a.count == 0:
         return b
     w = b if b.worst_excess > a.worst_excess else a
-    first = {"first_tick": a.first_tick, "first_uav": a.first_uav, "first_value": a.first_value}
-    return replace(w, count=a.count + b.count, **first)
+    return replace(
+        w,
+        count=a.count + b.count,
+        first_tick=a.first_tick,
+        first_uav=a.first_uav,
+        first_value=a.first_value,
+    )
 
 
 def tally_update(
