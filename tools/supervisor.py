@@ -213,11 +213,10 @@ class Supervisor:
         self.bus: ZenohBus | None = None
         self.keys: Path | None = config.credentials  # the folder of every role's credentials
         self._keys_made: Path | None = None  # made for this run's router: removed at the end
-        self._events_pub = None
-        self._tick_sub = None
-        self._events_sub = None
-        self._verdict_sub = None
-        self._ended_sub = None  # the world's end (common.roles.world_ended_key)
+        # the bus's ends (_open_bus): the world's ticks, the events, the recorder's verdict and
+        # the world's end (common.roles.world_ended_key); the events and the end request
+        self._tick_sub = self._events_sub = self._verdict_sub = self._ended_sub = None
+        self._events_pub = self._end_pub = None
         self.beyond: str | None = None  # the recorder's verdict: a tick beyond the limit
         self.end_seen = False
         self._end_copied_to: int | None = None  # the restarted recorder given the world's end
@@ -233,7 +232,6 @@ class Supervisor:
         self.lost: str | None = None  # "agent j lost at tick k: the platoon split"
         self.diverged: str | None = None  # an agent whose closed loop diverged
         self.outcome: dict[str, Any] | None = None  # the run's verdict (run())
-        self._end_pub = None
         self.status = "starting"
         self.result: dict[str, Any] = {}
         self._cpus = sorted(os.sched_getaffinity(0)) if config.pin else []
