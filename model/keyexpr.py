@@ -7,8 +7,6 @@ chunk, ``**`` zero or more, and no chunk is empty.
 
 from __future__ import annotations
 
-import functools
-
 
 def check_key_expr(expr: str) -> str:
     """expr itself if it is a canonical Zenoh key expression we support, else ValueError."""
@@ -40,15 +38,31 @@ def includes(expr: str, key: str) -> bool:
 
     ``*`` matches exactly one chunk, ``**`` zero or more chunks.
     """
-    pat, chunks = expr.split("/"), key.split("/")
+    return _match(expr.split("/"), key.split("/"))
 
-    @functools.cache  # each (i, j) once: linear in len(pat) * len(chunks) whatever the '**'s
-    def match(i: int, j: int) -> bool:
-        """pat[i:] matches chunks[j:]."""
-        if i == len(pat):
-            return j == len(chunks)
-        if pat[i] == "**":
-            return match(i + 1, j) or (j < len(chunks) and match(i, j + 1))
-        return j < len(chunks) and pat[i] in ("*", chunks[j]) and match(i + 1, j + 1)
 
-    return match(0, 0)
+def _match(pat: list[str], key: list[str]) -> bool:
+    n = len(pat)
+
+    def closure(states: set[int]) -> set[int]:
+        out = set(states)
+        for s in states:
+            while s < n and pat[s] == "**":
+                s += 1
+                out.add(s)
+        return out
+
+    states = closure({0})
+    for chunk in key:
+        nxt: set[int] = set()
+        for s in states:
+            if s < n:
+                p = pat[s]
+                if p == "**":
+                    nxt.add(s)
+                elif p == "*" or p == chunk:
+                    nxt.add(s + 1)
+        if not nxt:
+            return False
+        states = closure(nxt)
+    return n in states
