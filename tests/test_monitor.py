@@ -170,11 +170,9 @@ def assert_matches_recording(rrd: Rrd, rec, ticks: range, every: int = 10) -> No
         np.testing.assert_allclose(
             np.stack([got[k] for k in idx]), ref[idx], rtol=0, atol=TOL, err_msg=name
         )
-    worst = rrd.series(dashboard.worst_path("e"))
-    np.testing.assert_allclose([worst[k][0] for k in idx], e[idx].max(axis=1), atol=TOL)
-    if n > 1:
-        worst = rrd.series(dashboard.worst_path("h"))
-        np.testing.assert_allclose([worst[k][0] for k in idx], h[idx].max(axis=1), atol=TOL)
+    for name, ref in [("e", e)] + ([("h", h)] if n > 1 else []):
+        worst = rrd.series(dashboard.worst_path(name))
+        np.testing.assert_allclose([worst[k][0] for k in idx], ref[idx].max(axis=1), atol=TOL)
     side_worst = v_side[idx, np.abs(v_side[idx]).argmax(axis=1)]
     deg = 180 / np.pi
     plots = {
