@@ -287,8 +287,7 @@ def scenario_from_dict(
         raise ScenarioError("name: must not be empty")
     description = _convert(raw.get("description", ""), str, "description")
     n_uavs = _convert(raw["n_uavs"], int, "n_uavs")
-    if n_uavs < 1:
-        raise ScenarioError(f"n_uavs: must be >= 1 (got {n_uavs})")
+    _at_least(n_uavs, 1, "n_uavs")
     dt = _convert(raw["dt"], float, "dt")
     if not 0.0 < dt <= MAX_DT:
         raise ScenarioError(
@@ -302,8 +301,7 @@ def scenario_from_dict(
     if round(duration / dt) < 1:
         raise ScenarioError(f"duration: shorter than one tick (dt = {dt} s, got {duration})")
     seed = _convert(raw["seed"], int, "seed")
-    if seed < 0:
-        raise ScenarioError(f"seed: must be >= 0 (got {seed})")
+    _at_least(seed, 0, "seed")
 
     offsets = _formation(_table(raw, "formation", ""), n_uavs)
 
