@@ -182,18 +182,8 @@ def follower_case(
 def expected(x: VnfState, rates: VnfRates, p_dddot: np.ndarray, s_ref_dot: float = 0.0):
     """The layer output (model/law.py, OUT_SIZE) the reference computes."""
     p_dot, p_ddot = ref.velocity_and_acceleration(x)
-    return np.concatenate(
-        (
-            rates.w_dot[0],
-            rates.s_ddot,
-            rates.u_LI_dot,
-            rates.theta_dot,
-            p_dot[0],
-            p_ddot[0],
-            p_dddot[0],
-            [s_ref_dot],
-        )  # fmt: skip
-    )
+    rows = (rates.w_dot[0], rates.s_ddot, rates.u_LI_dot, rates.theta_dot, p_dot[0], p_ddot[0])
+    return np.concatenate((*rows, p_dddot[0], [s_ref_dot]))
 
 
 def head_case(rng, G_kernel: law.VnfLaw, G: law.VnfLaw, chain_form: bool):
@@ -515,12 +505,9 @@ def test_the_records_carry_the_scenarios_values():
 
 def random_state_msg(rng, x: VnfState, tick: int, j: int) -> UavStateMsg:
     m = random_measurement(rng, x, None, _PAPER_LOCAL)
-    return decode(
-        encode(
-            UavStateMsg(j=j, tick=tick, t=0.0, p=m.p[0], R=m.R[0], p_dot=m.p_dot[0],
-                        p_ddot=m.p_ddot[0], f_t=2.6, v_w=m.v_w[0], v_w_dot=m.v_w_dot[0])
-        )
-    )  # fmt: skip
+    msg = UavStateMsg(j=j, tick=tick, t=0.0, p=m.p[0], R=m.R[0], p_dot=m.p_dot[0],
+                      p_ddot=m.p_ddot[0], f_t=2.6, v_w=m.v_w[0], v_w_dot=m.v_w_dot[0])  # fmt: skip
+    return decode(encode(msg))
 
 
 def test_a_rejoined_agent_needs_no_new_compilation():
@@ -619,7 +606,7 @@ def _same_run(a, b) -> None:
         "faults-propagate",
     ],  # fmt: skip
 )
-def test_the_compiled_chunks_are_the_per_tick_path(overrides, policy, tmp_path):
+def test_the_compiled_chunks_are_the_per_tick_path(overrides, policy, tmp_path, monkeypatch):
     """tools.simulation.run on model/chunk.py (compiled chunks of ticks) against model/tick.step
     tick by tick, at distinct gains: array by array to 1e-9, with the recorded rows every 3rd
     tick, chunks of 64 ticks (the schedule of the faulty links crosses them), safe flight
@@ -634,12 +621,8 @@ def test_the_compiled_chunks_are_the_per_tick_path(overrides, policy, tmp_path):
     slow = simulation.run(sc, faults=faults, fast=False)
     ctx = make_context(sc, faults)
     assert simulation.fast_path_applies(ctx)
-    old = simulation.FAST_CHUNK_TICKS
-    simulation.FAST_CHUNK_TICKS = 64
-    try:
-        quick = simulation.run(sc, faults=faults)
-    finally:
-        simulation.FAST_CHUNK_TICKS = old
+    monkeypatch.setattr(simulation, "FAST_CHUNK_TICKS", 64)
+    quick = simulation.run(sc, faults=faults)
     _same_run(slow, quick)
     if policy is not None:
         c = quick.final.counters
