@@ -136,10 +136,9 @@ def _fly(args, scenario, faults, faults_path, out: Path, *, durable: bool) -> in
     from tqdm import tqdm  # noqa: PLC0415
 
     record = not args.no_record
-    segments, sinks = None, None
+    segments = None
     if durable:
         segments = SimSegments(out, scenario, record=record)
-        sinks = segments.sinks
         initial = initial_state(scenario, make_context(scenario, faults or NO_FAULTS))
         open_segmented_folder(out, scenario, initial, faults_path)
     stopper = _StopOnSignal()
@@ -162,7 +161,7 @@ def _fly(args, scenario, faults, faults_path, out: Path, *, durable: bool) -> in
             faults=faults or NO_FAULTS,
             record=record,
             stop=stopper.stopped,
-            sinks=sinks,
+            sinks=segments.sinks if segments is not None else None,
             # in segments: the engine's passes are the segments' (a kill loses at most one)
             **({"chunk_ticks": segments.size} if segments is not None else {}),
         )
@@ -203,16 +202,12 @@ def write_outputs(
     from platoon.tools.run_cli import fmt  # noqa: PLC0415
     from platoon.tools.runfolder import refresh_marker, update_json, write_run_folder  # noqa: PLC0415
 
+    counters = result.final.counters if faulty else None
     if segments is not None:
         from platoon.tools.segmented import write_segmented_folder  # noqa: PLC0415
 
         metrics = write_segmented_folder(
-            out,
-            scenario,
-            result,
-            segments,
-            outcome=folder_outcome,
-            fault_counters=result.final.counters if faulty else None,
+            out, scenario, result, segments, outcome=folder_outcome, fault_counters=counters
         )
     else:
         metrics = write_run_folder(
@@ -221,7 +216,7 @@ def write_outputs(
             result,
             plots=not args.no_plots and folder_outcome == "finished",
             faults_path=faults_path,
-            fault_counters=result.final.counters if faulty else None,
+            fault_counters=counters,
             outcome=folder_outcome,
         )
     if live is not None:
