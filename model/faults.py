@@ -42,7 +42,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 from platoon.model.keyexpr import includes
-from platoon.model.scenario import ScenarioError, _build, _check_keys
+from platoon.model.scenario import ScenarioError, _at_least, _build, _check_keys
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -124,8 +124,7 @@ def _link_fault(item: dict[str, Any], path: str) -> LinkFault:
         if not 0.0 <= p <= 1.0:
             raise ScenarioError(f"{path}.{name}: a probability in [0, 1] (got {p})")
     for name in ("delay_ticks", "jitter_ticks"):
-        if getattr(f, name) < 0:
-            raise ScenarioError(f"{path}.{name}: must be >= 0 (got {getattr(f, name)})")
+        _at_least(getattr(f, name), 0, f"{path}.{name}")
     if not f.end > f.start:
         raise ScenarioError(f"{path}.end: must be after start ({f.end} <= {f.start})")
     if f.freeze_until < f.freeze_from:
