@@ -61,7 +61,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     if Path(args.scenario).name == "config.toml":  # a run folder's config: is that run whole?
-        require_complete(Path(args.scenario).parent, what="platoon sim", warn=_warn)
+        warn = lambda text: print(text, file=sys.stderr)  # noqa: E731
+        require_complete(Path(args.scenario).parent, what="platoon sim", warn=warn)
     out = Path(args.out) if args.out else default_out(scenario.name)
     live, record = _is_live(args), not args.no_record
     if args.durable and live:
@@ -263,10 +264,6 @@ def write_outputs(
 LIVE_ENDS = {"quit": "operator", "stopped": "user"}
 """The outcome of a live flight that ended before its last tick (tools/live_sim.fly's
 ``ended``) without diverging: the operator's q, or Ctrl-C."""
-
-
-def _warn(text: str) -> None:
-    print(text, file=sys.stderr)
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:

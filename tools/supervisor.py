@@ -683,12 +683,11 @@ class Supervisor:
             log.info("stopping %d processes still running: %s", len(lingering),
                      role_names(lingering))  # fmt: skip
             self.group.stop(lingering)
-        no_restart = self.process_faults.no_restart
-        failed = [p for p in others if p.gave_up and p.role not in no_restart]
         if self.lost is not None or self.diverged is not None:
             return 0  # named by the verdict (run())
         self._write_fault_log()
-        return 1 if failed else 0
+        no_restart = self.process_faults.no_restart
+        return 1 if any(p.gave_up and p.role not in no_restart for p in others) else 0
 
     # --- process faults, executed at the world's tick
     def _process_faults(self) -> None:
