@@ -47,14 +47,13 @@ wait in the inbox. It exits with status 0 after publishing tick n_ticks, and log
 thread's CPU per tick by phase (``cpu per tick: receive .. us, decode .., vnf .., ...``:
 common/cpu_budget.py; bench/distributed.py reads it back).
 
-Gaps. A link delivers in order, so if the oldest input held is newer than the agent's tick (its
-state or its predecessor skipped ticks: a rejoined predecessor, a lost message), the inputs in
-between can no longer come: the agent jumps to that tick, carrying its VNF forward
-(agent/core.jump, agent/core.coast). A follower does not stall on a silent predecessor: it
-flies under the default receiver policy (below, "Dead neighbours"; :func:`live_params`) and
-resumes when the predecessor comes back. An agent whose closed loop is no longer finite (a
-VnfMsg or UavCmdMsg cannot be encoded) gives up with exit status common.roles.DIVERGED_EXIT,
-which the supervisor does not restart.
+Gaps. Every agent flies under a receiver policy (below, "Faults" and "Dead neighbours";
+:func:`live_params`): a link's tick is settled once the link has delivered or physically
+received that tick or a later one, and the agent then uses what the link holds, of any age. So
+a follower does not stall on a silent predecessor and resumes when it comes back, and a tick
+for which the state link holds no airframe state at all is counted but sends no command. An
+agent whose closed loop is no longer finite (a VnfMsg or UavCmdMsg cannot be encoded) gives up
+with exit status common.roles.DIVERGED_EXIT, which the supervisor does not restart.
 
 Rejoin (``--rejoin``). What a restarted agent's followers see is its VNF, not its UAV, so to
 leave the platoon undisturbed the VNF is continued rather than restarted:
@@ -67,9 +66,8 @@ leave the platoon undisturbed the VNF is continued rather than restarted:
        most ``--rejoin-max-age`` simulated seconds old (default 5 s), the VNF continues from
        it, carried to k0 by agent/core.coast (its own rates held for up to 10 ticks, the
        first step exactly the one it would have taken, then its twist held: over a long
-       outage held rates let the body rate drift by w_dot per second, and the followers that
-       waited coast the same way when they jump, so the stalled string stays together; over a
-       gap of a few ticks held rates are far closer to the undisturbed run, hence the 10).
+       outage held rates let the body rate drift by w_dot per second; over a gap of a few
+       ticks they are far closer to the undisturbed run, hence the 10).
        Otherwise the VNF is placed on its UAV (agent/core.vnf_from_measurement: zero tracking
        error, zero rates). Agent 1's s_ref restarts at its VNF's speed (it is not on the wire).
 It then runs from k0, its inbox filled with the predecessor's cached messages of ticks
@@ -131,13 +129,9 @@ from platoon.agent.core import (
     held_input,
     held_vnf_update,
     initial_agent_state_of,
-    input_lost,
-    jump,
     local_command,
     needed_tick,
     rejoin_state,
-    select_input,
-    vnf_update,
     warm_up,
 )
 from platoon.common import keys
@@ -165,7 +159,7 @@ log = logging.getLogger("platoon.agent")
 
 RECOVER_TIMEOUT_S = 1.0  # bound of the rejoin's get [s]
 MAX_PACE_INPUT_DEADLINE_S = 1.0  # default input deadline at pace max [s]
-DEADLINE_POLLS = 4  # the input deadline's clock starts within 1/4 of it (faults only)
+DEADLINE_POLLS = 4  # the input deadline's clock starts within 1/4 of it
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -196,12 +190,12 @@ class AgentResult:
     completed: bool = False  # published tick n_ticks
     first_tick: int | None = None
     ticks: int = 0  # ticks computed and published
-    jumps: list[tuple[int, int, str]] = field(default_factory=list)  # (from, to, why)
+    jumps: list[tuple[int, int, str]] = field(default_factory=list)  # none: the policy holds
     rejoined: str | None = None  # how a rejoin initialised the VNF
     refused: dict[str, int] = field(default_factory=dict)
-    safe_flight_ticks: int = 0  # ticks flown in safe flight (faults only)
-    max_age_ticks: int = 0  # oldest predecessor data used, in ticks (faults only)
-    input_timeouts: int = 0  # input deadlines that expired (faults only)
+    safe_flight_ticks: int = 0  # ticks flown in safe flight
+    max_age_ticks: int = 0  # oldest predecessor data used, in ticks
+    input_timeouts: int = 0  # input deadlines that expired
     cpu_us: dict[str, float] = field(default_factory=dict)  # CPU per tick by phase
     diverged: str | None = None  # the tick and quantity that was no longer finite
 
@@ -250,11 +244,9 @@ def live_params(params: AgentParams) -> AgentParams:
     stalled predecessor is waited for at most the input deadline and then flown past (module
     docstring, "Dead neighbours"). In a complete run every input arrives and the numbers are
     those of the simulation."""
-    unbounded = params.staleness_ticks >= NEVER_STALE_TICKS
-    if params.holds and not unbounded:
-        return params
     # no faults file, or one without a [receiver] (whose simulation never flies safe flight:
-    # its links lose no predecessor for good); a predecessor gone for good is flown past
+    # its links lose no predecessor for good): a predecessor gone for good is flown past
+    unbounded = params.staleness_ticks >= NEVER_STALE_TICKS
     staleness = ReceiverPolicy().staleness_ticks if unbounded else params.staleness_ticks
     return replace(params, holds=True, staleness_ticks=staleness)
 
@@ -445,9 +437,7 @@ class AgentLoop:
         self.state: AgentState | None = None
         self.republished_upto = -1  # a rejoin: the newest tick of its own cached VnfMsgs
         self.wait = InputWait(deadline_s=config.input_deadline)
-        self.poll_s = (
-            min(POLL_S, config.input_deadline / DEADLINE_POLLS) if params.holds else POLL_S
-        )
+        self.poll_s = min(POLL_S, config.input_deadline / DEADLINE_POLLS)
         self.safe = False
         # agent 1 under a receiver policy: safe flight once its newest leader command is this
         # old (the leader is gone); the simulation's agent 1 only ever holds
@@ -474,12 +464,6 @@ class AgentLoop:
     def event(self, k: int, kind: str, detail: str) -> None:
         log.warning("%s tick %d: %s: %s", self.name, k, kind, detail)
         publish_event(self.ports.events, k, k * self.params.dt, self.name, kind, detail)
-
-    def jump_to(self, tick: int, why: str) -> None:
-        assert self.state is not None
-        self.result.jumps.append((self.state.tick, tick, why))
-        log.warning("%s jumps from tick %d to %d: %s", self.name, self.state.tick, tick, why)
-        self.state = jump(self.state, tick, self.params)
 
     # -- inputs
 
@@ -566,7 +550,7 @@ class AgentLoop:
         if meas is None:  # no airframe state for tick k: the world is ahead, or none held
             return True
         self.ports.budget.add("other")
-        command = local_command(before, update, meas, self.params, held=self.params.holds)
+        command = local_command(before, update, meas, self.params, held=True)
         self.ports.budget.add("local")
         if not self.ports.outbox.put(self.ports.cmd_pub, command):
             return None
@@ -578,30 +562,17 @@ class AgentLoop:
 
     def measurement(self, k: int) -> UavStateMsg | None | bool:
         """The airframe state the local layer of tick k uses; False: not in yet; None: there
-        is none to use (the tick is skipped)."""
-        if self.params.holds:  # what the link holds once tick k is complete
+        is none to use (the tick is skipped). It is what the link holds once tick k is
+        complete."""
+        if not self.ports.states.reached(k):
+            self.take_states(k, 0.0)
             if not self.ports.states.reached(k):
-                self.take_states(k, 0.0)
-                if not self.ports.states.reached(k):
-                    return False
-            self.ports.states.sub.release(k)
-            self.take_states(k, 0.0)
-            while len(self.states) > 1 and self.states[1].tick <= k:
-                self.states.popleft()
-            return self.states[0] if self.states and self.states[0].tick <= k else None
-        while self.states and self.states[0].tick < k:  # of ticks skipped by a jump
+                return False
+        self.ports.states.sub.release(k)
+        self.take_states(k, 0.0)
+        while len(self.states) > 1 and self.states[1].tick <= k:
             self.states.popleft()
-        if not self.states:
-            self.take_states(k, 0.0)
-        if not self.states:
-            return False
-        meas = self.states[0]
-        if meas.tick > k:  # state k will not come: the world is ahead
-            if len(self.pending) == 1 and meas.tick > self.current.tick:
-                self.jump_to(meas.tick, f"no airframe state for tick {k}")
-            return None
-        self.states.popleft()
-        return meas
+        return self.states[0] if self.states and self.states[0].tick <= k else None
 
     # -- the VNF side: every tick whose predecessor input is in, as far ahead as allowed
 
@@ -642,28 +613,9 @@ class AgentLoop:
         return ok
 
     def vnf_update(self) -> VnfUpdate | None:
-        """The VNF layer of tick ``state.tick``, or None if its input is not in yet."""
-        if self.params.holds:
-            return self.held_update()
-        pred = select_input(self.current, self.params)
-        while pred is None:  # not in the inbox: what the link delivered by now, then again
-            self.take_predecessor(0.0)
-            pred = select_input(self.current, self.params)
-            if pred is not None:
-                break
-            lost = input_lost(self.current, self.params)
-            if lost is None:
-                return None
-            self.jump_to(lost, f"predecessor skipped to tick {lost}")
-            pred = select_input(self.current, self.params)
-        self.ports.budget.add("other")
-        update = vnf_update(self.current, pred, self.params)
-        self.ports.budget.add("vnf")
-        return update
-
-    def held_update(self) -> VnfUpdate | None:
-        """Under a receiver policy: once the predecessor's link is complete for tick k (or its
-        deadline expired, or the world is past tick k), release it and use what it holds."""
+        """The VNF layer of tick k under the receiver policy, or None if its input is not
+        settled yet: once the predecessor's link is complete for tick k (or its deadline
+        expired, or the world is past tick k), release it and use what it holds."""
         k = self.current.tick
         if not self.input_ready(k):
             return None
@@ -729,7 +681,7 @@ class AgentLoop:
         delivered meanwhile: a full channel holds back every link of the agent's session
         (common/zenoh_bus.py, ``FIFO_CAPACITY``), so no wait leaves one undrained."""
         if not self.pending:
-            if self.params.holds and self.wait.silent:  # flown past: the world is the clock
+            if self.wait.silent:  # flown past: the world is the clock
                 self.take_states(self.current.tick, self.poll_s)
                 self.take_predecessor(0.0)
             else:
@@ -737,7 +689,7 @@ class AgentLoop:
                 self.take_states(self.current.tick, 0.0)
             return
         k = self.pending[0][0].tick
-        if not (self.ports.states.reached(k) if self.params.holds else self.states):
+        if not self.ports.states.reached(k):
             self.take_states(k, POLL_S)
             self.take_predecessor(0.0)
 
@@ -773,16 +725,15 @@ def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threadi
     )
     budget = CpuBudget(CPU_PHASES)
 
-    def inlet(key: str, cls: type, sender: int | None, max_age: int) -> Inlet:
-        # a receiver policy holds inputs of any age
-        guard = LinkGuard(sender=sender, max_age_ticks=NO_AGE_LIMIT if params.holds else max_age)
+    def inlet(key: str, cls: type, sender: int | None) -> Inlet:
+        guard = LinkGuard(sender=sender, max_age_ticks=NO_AGE_LIMIT)  # the policy holds any age
         return Inlet(links.subscribe(key, fifo=True), key, cls, guard, refusals, budget, params.dt)
 
     if params.is_head:
-        pred = inlet(predecessor_key(run, j), LeaderCmdMsg, None, 0)
+        pred = inlet(predecessor_key(run, j), LeaderCmdMsg, None)
     else:
-        pred = inlet(predecessor_key(run, j), VnfMsg, j - 1, params.lag)
-    states = inlet(keys.uav_state(run, j), UavStateMsg, j, 0)
+        pred = inlet(predecessor_key(run, j), VnfMsg, j - 1)
+    states = inlet(keys.uav_state(run, j), UavStateMsg, j)
     return Ports(
         pred=pred,
         states=states,
