@@ -132,7 +132,9 @@ class TickAssembler:
         self.drops = np.zeros(max(n_uavs - 1, 0), dtype=np.int64)
 
     # --- input
-    def _slot(self, tick: int, stamp: float) -> _Building | None:
+    def _slot(self, kind: int, j: int, tick: int, stamp: float) -> _Building | None:
+        """The tick being assembled, with UAV j's message of ``kind`` marked as in; None for a
+        late message (its tick was already handed on)."""
         if self.next_tick is not None and tick < self.next_tick:
             self.late += 1
             return None
@@ -142,25 +144,21 @@ class TickAssembler:
             if self._first_seen is None:
                 self._first_seen = tick
                 self._last_seen[:] = tick  # every UAV is expected from the start
+        b.have[kind, j - 1] = True
+        self._last_seen[kind, j - 1] = max(self._last_seen[kind, j - 1], tick)
         return b
 
-    def _seen(self, kind: int, i: int, tick: int) -> None:
-        self._last_seen[kind, i] = max(self._last_seen[kind, i], tick)
-
     def add_vnf(self, j: int, tick: int, t: float, p, R, stamp: float) -> bool:
-        b = self._slot(tick, stamp)
+        b = self._slot(VNF, j, tick, stamp)
         if b is None:
             return False
-        i = j - 1
-        b.vnf_p[i] = p
-        b.vnf_R[i] = R
-        b.have[VNF, i] = True
+        b.vnf_p[j - 1] = p
+        b.vnf_R[j - 1] = R
         b.t = t
-        self._seen(VNF, i, tick)
         return True
 
     def add_state(self, j: int, tick: int, t: float, p, R, p_dot, v_w, f_t, stamp: float) -> bool:
-        b = self._slot(tick, stamp)
+        b = self._slot(STATE, j, tick, stamp)
         if b is None:
             return False
         i = j - 1
@@ -169,22 +167,17 @@ class TickAssembler:
         b.uav_p_dot[i] = p_dot
         b.v_w[i] = v_w
         b.f_t[i] = f_t
-        b.have[STATE, i] = True
         b.t = t
         if b.state_arrival is None:
             b.state_arrival = stamp
         self.newest = max(self.newest, tick)
-        self._seen(STATE, i, tick)
         return True
 
     def add_cmd(self, j: int, tick: int, omega_B, stamp: float) -> bool:
-        b = self._slot(tick, stamp)
+        b = self._slot(CMD, j, tick, stamp)
         if b is None:
             return False
-        i = j - 1
-        b.omega_B[i] = omega_B
-        b.have[CMD, i] = True
-        self._seen(CMD, i, tick)
+        b.omega_B[j - 1] = omega_B
         return True
 
     # --- output
