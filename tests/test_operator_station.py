@@ -745,8 +745,7 @@ def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simul
     print(f"\nreplay: max |dp| {dev_p:.2e} m, |dR| {dev_R:.2e}, |ds| {dev_s:.2e} m/s")
     assert dev_p <= 1e-9 and dev_R <= 1e-9 and dev_s <= 1e-9
     # at the samples the replayed command is the published one, u and u_dot, bit for bit
-    op = load_trace(record)
-    replayed = [command(op, k * dt) for k in range(sc.n_ticks + 1)]
+    replayed = [command(trace, k * dt) for k in range(sc.n_ticks + 1)]
     np.testing.assert_array_equal(np.array([c[0] for c in replayed]), u)
     np.testing.assert_array_equal(np.array([c[1] for c in replayed]), u_dot)
     # the replay is exactly the reference loop (the fake agent 1) fed with the spline's command
@@ -756,10 +755,9 @@ def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simul
         _, x, s_ref = leader_tick(sc, x, s_ref, u_k, u_dot_k)
     # the tolerance discriminates: the same trace one tick late is far off
     late = tmp_path / "late.csv"
-    shifted = load_trace(record)
     with late.open("w") as fh:
         fh.write("t,u1,u2,u3\n0.0,0.0,0.0,0.0\n")
-        for t, row in zip(shifted.t, shifted.u, strict=True):
+        for t, row in zip(trace.t, trace.u, strict=True):
             fh.write(",".join(repr(float(x)) for x in (t + dt, *row)) + "\n")
     rec_late = simulate(station_scenario(15.0, *trace_overrides(str(late))), record=True).recording
     assert np.abs(rec_late.vnf_p[:, 0] - p).max() > 1e-3
