@@ -250,11 +250,6 @@ class _Feed:
     def add(self, k: int, state: SimState, out: TickOutput) -> None:
         self.rows.append((k, state, out))
 
-    def flush(self, *, final: bool = False) -> None:
-        """Send the series and the 3D poses of the ticks so far."""
-        self.flush_series(final=final)
-        self.flush_poses()
-
     def flush_poses(self) -> None:
         """Send the 3D poses that flush_series left (a batch of its own: a live run sends the
         two on different ticks, each in a slot's slack)."""
@@ -527,7 +522,8 @@ def fly(
         ended = "completed"
     pacing = hooks.pacer.figures(scenario.dt)
     if feed is not None:
-        feed.flush(final=True)
+        feed.flush_series(final=True)
+        feed.flush_poses()
         hooks._log_pacing(max(k, 0))
         hooks._event(max(k, 0), "error" if ended == "diverged" else "info", _end_text(ended, k,
                      scenario.dt, pacing))  # fmt: skip
