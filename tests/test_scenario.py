@@ -58,7 +58,9 @@ def test_shipped_names():
 
 
 @pytest.mark.parametrize("name", ["paper", "v", "echelon", "east"])
-def test_shipped_scenario_loads_and_round_trips(name, tmp_path):
+def test_shipped_scenario_loads_round_trips_and_has_a_comment_header(name, tmp_path):
+    first = resolve_scenario_path(name).read_text(encoding="utf-8").splitlines()[0]
+    assert first.startswith(f"# {name}.toml:")
     s = load_scenario(name)
     assert s.name == name
     assert len(s.offsets) == s.n_uavs - 1
@@ -66,12 +68,6 @@ def test_shipped_scenario_loads_and_round_trips(name, tmp_path):
     assert again == s
     # Writing the reloaded one gives the same text (the writer is deterministic).
     assert scenario_to_toml(again) == scenario_to_toml(s)
-
-
-@pytest.mark.parametrize("name", ["paper", "v", "echelon", "east"])
-def test_shipped_files_have_a_comment_header(name):
-    first = resolve_scenario_path(name).read_text(encoding="utf-8").splitlines()[0]
-    assert first.startswith(f"# {name}.toml:")
 
 
 def test_paper_scenario_is_sec_iv():
