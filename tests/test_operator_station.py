@@ -554,8 +554,8 @@ def test_the_status_line_shows_the_worlds_pace_not_the_stations():
     with hub.bus("leader") as bus, hub.bus("world") as world:
         line = _StatusLine(bus, config, source)
         params = StationParams(dt=sc.dt, scale=sc.operator.scale)
-        state = station_tick(LiveState(), 0, np.zeros(3), params)
-        for k in range(1, 101):  # the station answers 100 ticks at once: its own rate is high
+        state = LiveState()
+        for k in range(101):  # the station answers 100 ticks at once: its own rate is high
             state = station_tick(state, k, np.zeros(3), params)
         line.show(state, 0)
         assert "-x" in source.lines[-1], source.lines[-1]  # no report yet: not known
