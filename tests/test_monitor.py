@@ -458,22 +458,21 @@ def test_malformed_messages_are_counted_logged_and_the_monitor_goes_on(tmp_path)
     sc = scenario(n=3, duration=0.5)
     hub = InMemoryHub()
     mon = Runner(hub, monitor_config(sc, tmp_path))
-    run = RUN
     cmd9 = wire.UavCmdMsg(j=9, tick=0, f_t_dot=0.0, omega_B=np.zeros(3))
     not_msgpack = b"\xc1 not msgpack"
-    a_cmd = _payload_of(sc, keys.uav_cmd(run, 1), tick=5)
-    nan_vnf = _payload_of(sc, keys.vnf(run, 1), tick=5, s=float("nan"))
+    a_cmd = _payload_of(sc, keys.uav_cmd(RUN, 1), tick=5)
+    nan_vnf = _payload_of(sc, keys.vnf(RUN, 1), tick=5, s=float("nan"))
     too_large = b"x" * (wire.MAX_PAYLOAD + 1)
     # (key, payload, the reason the monitor must give)
     cases = [
-        (keys.vnf(run, 2), not_msgpack, _codec_reason(not_msgpack, wire.VnfMsg)),
-        (keys.uav_state(run, 1), a_cmd, "unexpected-type"),  # a command on a state key
-        (keys.vnf(run, 1), nan_vnf, "non-finite"),
-        (keys.uav_state(run, 3), _payload_of(sc, keys.uav_state(run, 1)), "wrong-sender"),
-        (f"{keys.run_prefix(run)}/nonsense", b"\x80", "bad-key"),  # outside the scheme
-        (keys.events(run), too_large, "too-large"),
-        (keys.uav_cmd(run, 9), wire.encode(cmd9), "out-of-range"),  # no UAV 9 of 3
-        (keys.vnf(run, 3), _payload_of(sc, keys.vnf(run, 3), tick=10**6), "beyond-end"),
+        (keys.vnf(RUN, 2), not_msgpack, _codec_reason(not_msgpack, wire.VnfMsg)),
+        (keys.uav_state(RUN, 1), a_cmd, "unexpected-type"),  # a command on a state key
+        (keys.vnf(RUN, 1), nan_vnf, "non-finite"),
+        (keys.uav_state(RUN, 3), _payload_of(sc, keys.uav_state(RUN, 1)), "wrong-sender"),
+        (f"{keys.run_prefix(RUN)}/nonsense", b"\x80", "bad-key"),  # outside the scheme
+        (keys.events(RUN), too_large, "too-large"),
+        (keys.uav_cmd(RUN, 9), wire.encode(cmd9), "out-of-range"),  # no UAV 9 of 3
+        (keys.vnf(RUN, 3), _payload_of(sc, keys.vnf(RUN, 3), tick=10**6), "beyond-end"),
     ]
     assert _codec_reason(a_cmd, wire.UavStateMsg) == "unexpected-type"
     assert _codec_reason(nan_vnf, wire.VnfMsg) == "non-finite"
@@ -481,7 +480,7 @@ def test_malformed_messages_are_counted_logged_and_the_monitor_goes_on(tmp_path)
     def garbage(tick):
         return [(k, p) for k, p, _ in cases] if tick % 10 == 5 else []
 
-    publish(hub, sim_messages(sc, run), extra=garbage)
+    publish(hub, sim_messages(sc, RUN), extra=garbage)
     summary = mon.result()
     n_bursts = len([k for k in range(sc.n_ticks + 1) if k % 10 == 5])
     reasons = Counter(reason for _, _, reason in cases)
