@@ -38,25 +38,21 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
     rtf += f" (lag p99 {fmt(lag.get('p99'))} s)" if lag else ""
     restarts = f"restarts {sum(len(p.restarts) for p in sup.group.procs)}"
     if m.get("recorded") is False or not sup.config.record:  # --no-record
-        lines.append(
+        lines += [
             "nothing recorded (--no-record): no time series, plots or h and e; the outcome is "
-            "the world's end and what the supervisor saw"
-        )
-        lines.append(
+            "the world's end and what the supervisor saw",
             f"world ticks {world.get('ticks', 'n/a')}  {rtf}  deadline misses "
-            f"{sup.deadline_misses}  {restarts}"
-        )
+            f"{sup.deadline_misses}  {restarts}",
+        ]
     elif m:
         man, fin = m.get("manoeuvres") or {}, m.get("final") or {}
-        lines.append(
+        lines += [
             f"diverged={m.get('diverged')}  {rtf}  "
             f"tick latency p50 {fmt(lat.get('p50'))} ms p99 {fmt(lat.get('p99'))} ms  "
-            f"deadline misses {d.get('deadline_misses')}  {restarts}"
-        )
-        lines.append(
+            f"deadline misses {d.get('deadline_misses')}  {restarts}",
             f"manoeuvres h_max={fmt(man.get('h_max'))} e_max={fmt(man.get('e_max'))}  "
-            f"final h_max={fmt(fin.get('h_max'))} e_max={fmt(fin.get('e_max'))} m"
-        )
+            f"final h_max={fmt(fin.get('h_max'))} e_max={fmt(fin.get('e_max'))} m",
+        ]
         if m.get("envelope"):
             lines.append(envelope_summary_line(m["envelope"]))
     if sup.overload is not None:
