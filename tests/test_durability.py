@@ -38,7 +38,7 @@ from tests.test_supervisor import (
     finish,
     kill_leftovers,
     platoon,
-    wait_world_running,
+    wait_world,
     wait_world_tick,
 )
 from tests.waiting import wait_until
@@ -47,6 +47,15 @@ ROOT = Path(__file__).resolve().parents[1]
 DURATION = 6.0
 SEGMENT_TICKS = 200  # tools/recorder.SEGMENT_S / dt
 RUN_ARGS = ("--agents", "3", "--set", f"duration={DURATION:g}", "-q", "--no-plots", "--no-monitor")
+
+
+TINY = ("--set", "duration=0.05", "--set", "n_uavs=2", "-q", "--no-plots")
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """``python -m platoon.tools *args``, its output captured."""
+    return subprocess.run([sys.executable, "-m", "platoon.tools", *args], capture_output=True,
+                          text=True, cwd=ROOT, timeout=120)  # fmt: skip
 
 
 def _small():
@@ -63,7 +72,7 @@ def test_a_killed_recorder_is_restarted_and_loses_no_tick(tmp_path):
     proc = platoon("run", "paper", *RUN_ARGS, "--out", str(out), "--run-id", run_id,
                    "--check-against-sim")  # fmt: skip
     try:
-        wait_world_running(proc, out)
+        wait_world(proc, out)
         wait_world_tick(proc, run_id, int(0.4 * DURATION * 100))
         recorder = _pid_of(run_id, "tools.recorder")
         os.kill(recorder, signal.SIGKILL)
@@ -125,7 +134,7 @@ def test_a_killed_world_leaves_every_tick_so_far_marked_aborted(tmp_path):
     proc = platoon("run", "paper", *RUN_ARGS, "--out", str(out), "--run-id", run_id)
     k_kill = int(0.5 * DURATION * 100)
     try:
-        wait_world_running(proc, out)
+        wait_world(proc, out)
         wait_world_tick(proc, run_id, k_kill)
         os.kill(_pid_of(run_id, "world"), signal.SIGKILL)
         code, stdout, stderr = finish(proc, 120)
@@ -174,27 +183,7 @@ def test_the_cli_refuses_a_non_empty_out_with_exit_2(command, tmp_path):
     out = tmp_path / "run"
     out.mkdir()
     (out / "metrics.json").write_text('{"old": true}')
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "platoon.tools",
-            command,
-            "paper",
-            "--set",
-            "duration=0.05",
-            "--set",
-            "n_uavs=2",
-            "--out",
-            str(out),
-            "-q",
-            "--no-plots",
-        ],  # fmt: skip
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
+    p = _cli(command, "paper", *TINY, "--out", str(out))
     assert p.returncode == 2, p.stderr
     assert "not empty" in p.stderr and "--overwrite" in p.stderr
     assert "Traceback" not in p.stderr
@@ -205,28 +194,7 @@ def test_sim_overwrite_clears_and_writes_a_marked_folder(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
     (out / "stale.txt").write_text("a previous run's")
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "platoon.tools",
-            "sim",
-            "paper",
-            "--set",
-            "duration=0.05",
-            "--set",
-            "n_uavs=2",
-            "--out",
-            str(out),
-            "-q",
-            "--no-plots",
-            "--overwrite",
-        ],  # fmt: skip
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
+    p = _cli("sim", "paper", *TINY, "--out", str(out), "--overwrite")
     assert p.returncode == 0, p.stderr
     assert not (out / "stale.txt").exists()
     assert folder_problems(out) == []
@@ -358,9 +326,8 @@ def test_sim_of_an_incomplete_folders_config_warns(tmp_path, capsys):
     from platoon.tools import cli  # noqa: PLC0415
     from platoon.tools.runfolder import mark_status  # noqa: PLC0415
 
-    tiny = ["--set", "n_uavs=2", "--set", "duration=0.05", "-q", "--no-plots"]
     first = tmp_path / "first"
-    assert cli.main(["sim", "paper", *tiny, "--out", str(first)]) == 0
+    assert cli.main(["sim", "paper", *TINY, "--out", str(first)]) == 0
     again = ["sim", str(first / "config.toml"), "-q", "--no-plots"]
     assert cli.main([*again, "--out", str(tmp_path / "second")]) == 0
     assert "warning" not in capsys.readouterr().err
@@ -396,8 +363,7 @@ def _sims_in_segments(*outs: Path) -> list[subprocess.Popen]:
 
 
 def _check(out: Path) -> tuple[int, str]:
-    c = subprocess.run([sys.executable, "-m", "platoon.tools", "check", str(out)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    c = _cli("check", str(out))
     return c.returncode, c.stdout
 
 

@@ -13,6 +13,7 @@ restarted with --rejoin, the run completes and does not diverge.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -63,8 +64,7 @@ def simulated_messages(scenario):
     """Every VnfMsg, UavStateMsg and UavCmdMsg the distributed roles would publish for the
     scenario, computed with tools.simulation (tick by tick), as (key, payload) in tick order."""
     ctx = make_context(scenario)
-    result_state = run(scenario, record=False).initial
-    state = result_state
+    state = run(scenario, record=False).initial
     out = []
     for k in range(scenario.n_ticks + 1):
         nxt, o = step(state, ctx)
@@ -313,19 +313,21 @@ def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
     return proc.returncode, out, err
 
 
-def wait_world_ready(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> None:
-    """Wait until the run's world has printed READY (processes.json is written only at the end,
-    so this reads its log); fails if the supervisor exits first."""
-    _wait_world_log(proc, out, "stdout: READY", timeout)
+def run_paper(out: Path, agents: int, duration: float, *args: str) -> subprocess.Popen:
+    """``platoon run paper`` of ``agents`` flying ``duration`` [s] into ``out``, quiet."""
+    return platoon(
+        "run", "paper", "--agents", str(agents), "--set", f"duration={duration:g}", *args,
+        "--out", str(out), "-q",
+    )  # fmt: skip
 
 
-def wait_world_running(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> None:
-    """Wait until the run's world has started tick 0 (every agent and the leader up: agents
-    load their compiled kernel first, so that can be a few seconds after the world's READY)."""
-    _wait_world_log(proc, out, "are up: running", timeout)
-
-
-def _wait_world_log(proc: subprocess.Popen, out: Path, marker: str, timeout: float) -> None:
+def wait_world(
+    proc: subprocess.Popen, out: Path, marker: str = "are up: running", timeout: float = 60.0
+) -> None:
+    """Wait until the world's log shows ``marker``: by default that it has started tick 0 (every
+    agent and the leader up: agents load their compiled kernel first, so that can be a few
+    seconds after the world's READY). processes.json is written only at the end, so this reads
+    the log; fails if the supervisor exits first."""
     world_log = out / "logs" / "world.log"
 
     def shown() -> bool:
@@ -344,24 +346,14 @@ def router_args(proc: subprocess.Popen) -> list[str]:
     raise AssertionError("the supervisor has no router among its children")
 
 
-def router_endpoint(proc: subprocess.Popen) -> str:
-    """The endpoint the run's embedded router listens on, from its command line."""
-    args = router_args(proc)
-    return args[args.index("--listen") + 1]
-
-
-def run_credentials(proc: subprocess.Popen, role: str):
-    """A role's credentials of the run (its router's --security file sits among them)."""
-    args = router_args(proc)
-    folder = Path(args[args.index("--security") + 1]).parent
-    return load_credentials(folder / role_file(role))
-
-
 def wait_world_tick(proc: subprocess.Popen, run_id: str, tick: int, timeout: float = 60.0) -> None:
     """Wait until the run's world has started ``tick`` (its TickMsg, over the run's router, as
-    the supervisor's user: the router refuses a client without credentials)."""
-    cred = run_credentials(proc, "supervisor")
-    with ZenohBus(router_endpoint(proc), open_timeout=10.0, credentials=cred) as bus:
+    the supervisor's user: the router refuses a client without credentials). The router's
+    command line gives its endpoint, and its --security file sits among the run's credentials."""
+    args = router_args(proc)
+    folder = Path(args[args.index("--security") + 1]).parent
+    cred = load_credentials(folder / role_file("supervisor"))
+    with ZenohBus(args[args.index("--listen") + 1], open_timeout=10.0, credentials=cred) as bus:
         sub = bus.subscribe(world_tick_key(run_id))
 
         def reached() -> bool:
@@ -371,11 +363,6 @@ def wait_world_tick(proc: subprocess.Popen, run_id: str, tick: int, timeout: flo
             return any(wire.decode(s.payload).tick >= tick for s in samples)
 
         wait_until(reached, timeout, f"the world's tick {tick}")
-
-
-def child_pids(folder: Path) -> list[int]:
-    doc = json.loads((folder / "processes.json").read_text())
-    return [pid for p in doc["processes"] for pid in p["pids"]]
 
 
 def pid_alive(pid: int) -> bool:
@@ -393,15 +380,13 @@ def pid_alive(pid: int) -> bool:
 
 def kill_leftovers(folder: Path) -> list[int]:
     """SIGKILL (and report) any process of the run still alive."""
-    alive = []
-    if (folder / "processes.json").exists():
-        for pid in child_pids(folder):
-            if pid_alive(pid):
-                alive.append(pid)
-                try:
-                    os.killpg(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
+    if not (folder / "processes.json").exists():
+        return []
+    doc = json.loads((folder / "processes.json").read_text())
+    alive = [pid for p in doc["processes"] for pid in p["pids"] if pid_alive(pid)]
+    for pid in alive:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(pid, signal.SIGKILL)
     return alive
 
 
@@ -436,20 +421,9 @@ def test_a_kill_with_a_duration_holds_its_role_down_for_that_long_in_simulated_t
 @pytest.mark.parametrize("pattern", ["chain", "previous-tick"])
 def test_run_matches_the_simulation(pattern, tmp_path):
     out = tmp_path / "run"
-    proc = platoon(
-        "run",
-        "paper",
-        "--agents",
-        "4",
-        "--set",
-        "duration=2",
-        "--set",
-        f"information.pattern={pattern}",
-        "--check-against-sim",
-        "--out",
-        str(out),
-        "-q",
-        *(("--no-plots",) if pattern != "chain" else ()),
+    plots = () if pattern == "chain" else ("--no-plots",)
+    proc = run_paper(
+        out, 4, 2, "--set", f"information.pattern={pattern}", "--check-against-sim", *plots
     )
     try:
         code, stdout, stderr = finish(proc, 90)
@@ -487,24 +461,9 @@ def test_sigterm_stops_every_process_by_sigint(tmp_path):
     and summary are written."""
     out = tmp_path / "run"
     run_id = f"term-{os.getpid()}"
-    proc = platoon(
-        "run",
-        "paper",
-        "--agents",
-        "4",
-        "--set",
-        "duration=30",
-        "--pace",
-        "realtime",
-        "--out",
-        str(out),
-        "--run-id",
-        run_id,
-        "-q",
-        "--no-plots",
-    )
+    proc = run_paper(out, 4, 30, "--pace", "realtime", "--run-id", run_id, "--no-plots")
     try:
-        wait_world_running(proc, out)
+        wait_world(proc, out)
         wait_world_tick(proc, run_id, 50)
         proc.send_signal(signal.SIGTERM)
         code, stdout, stderr = finish(proc, 30)
@@ -544,13 +503,10 @@ def test_a_killed_supervisor_leaves_no_process_behind(tmp_path):
     """SIGKILL of the supervisor itself (nothing of it runs to clean up): every process it
     started gets SIGTERM from the kernel (common/lifeline.py) and is gone."""
     out = tmp_path / "run"
-    proc = platoon(
-        "run", "paper", "--agents", "3", "--set", "duration=60", "--pace", "realtime",
-        "--out", str(out), "-q", "--no-plots",
-    )  # fmt: skip
+    proc = run_paper(out, 3, 60, "--pace", "realtime", "--no-plots")
     children: list[int] = []
     try:
-        wait_world_ready(proc, out)
+        wait_world(proc, out, "stdout: READY")
         children = _children_of(proc.pid)
         # router, recorder, monitor, world, leader, 3 agents and the agents' spare
         assert len(children) == 9, children
@@ -582,24 +538,9 @@ def test_killed_agent_is_restarted_and_the_run_completes(tmp_path):
     takes about 1.2 s, a margin of 3x)."""
     out = tmp_path / "run"
     run_id = f"kill-{os.getpid()}"
-    proc = platoon(
-        "run",
-        "paper",
-        "--agents",
-        "4",
-        "--set",
-        "duration=10",
-        "--pace",
-        "realtime",
-        "--out",
-        str(out),
-        "--run-id",
-        run_id,
-        "-q",
-        "--no-plots",
-    )
+    proc = run_paper(out, 4, 10, "--pace", "realtime", "--run-id", run_id, "--no-plots")
     try:
-        wait_world_running(proc, out)
+        wait_world(proc, out)
         wait_world_tick(proc, run_id, 100)  # 1 s into the run
         pid = _pid_of(run_id, "agent/2")
         os.kill(pid, signal.SIGKILL)
@@ -756,11 +697,8 @@ def test_six_agents_do_not_stay_behind_at_real_time_pace(tmp_path):
     from the start on). How many ticks a loaded machine makes late is a figure, not a test
     (bench/live_pace.py --agents 6 --patterns previous-tick --duration 3 --hard-deadline)."""
     out = tmp_path / "run"
-    proc = platoon(
-        "run", "paper", "--agents", "6", "--set", "information.pattern=previous-tick",
-        "--set", "duration=3", "--pace", "realtime", "--hard-deadline", "--out", str(out), "-q",
-        "--no-plots",
-    )  # fmt: skip
+    proc = run_paper(out, 6, 3, "--set", "information.pattern=previous-tick", "--pace",
+                     "realtime", "--hard-deadline", "--no-plots")  # fmt: skip
     _, err = proc.communicate(timeout=180)
     assert proc.returncode == 0, err[-3000:]
     d = json.loads((out / "metrics.json").read_text())["distributed"]
