@@ -164,14 +164,6 @@ def key_session_targets(n: int, dt: float, rng) -> np.ndarray:
     return out
 
 
-def assert_integrates(u: np.ndarray, u_dot: np.ndarray, dt: float, u_ddot_max) -> None:
-    """Rows of ticks: u_dot changes by at most u_ddot_max dt a tick (it is continuous), and its
-    trapezoid rule over a tick is the change of u within u_ddot_max dt^2 / 4."""
-    assert np.all(np.abs(np.diff(u_dot, axis=0)) <= u_ddot_max * dt)
-    trapezoid = 0.5 * (u_dot[1:] + u_dot[:-1])
-    assert np.all(np.abs(np.diff(u, axis=0) / dt - trapezoid) <= u_ddot_max * dt / 4)
-
-
 def test_stick_output_is_smooth_bounded_and_consistent_under_key_steps():
     """From rest under step targets |r| <= A: |u| <= A, |u_dot| <= 2 omega A (continuous: its
     change per tick is at most 4 omega^2 A dt), and the published u_dot integrates to u: the
@@ -191,7 +183,9 @@ def test_stick_output_is_smooth_bounded_and_consistent_under_key_steps():
     u, v = np.array(us), np.array(vs)
     assert np.all(np.abs(u) <= A * (1 + 1e-12))
     assert np.all(np.abs(v) <= v_max * A)
-    assert_integrates(u, v, dt, a_max * A)
+    assert np.all(np.abs(np.diff(v, axis=0)) <= a_max * A * dt)
+    trapezoid = 0.5 * (v[1:] + v[:-1])
+    assert np.all(np.abs(np.diff(u, axis=0) / dt - trapezoid) <= a_max * A * dt / 4)
     # the session did move the stick: the bounds are not vacuous
     assert np.all(np.abs(v).max(axis=0) > 0.3 * v_max * A)
 
@@ -715,7 +709,9 @@ def test_the_station_flies_the_leader_records_and_the_trace_replays_in_the_simul
     assert np.abs(u[:, 1]).max() > 0.25 and np.abs(u[:, 2]).max() > 0.1
     filt = StickFilter()
     v_max, a_max = stick_bounds(float(np.max(SESSION_ASSISTS.limits.max_pitch_rate)), filt)
-    assert_integrates(u, u_dot, dt, a_max * 2.0)
+    assert np.all(np.abs(np.diff(u_dot, axis=0)) <= a_max * 2.0 * dt)
+    trapezoid = 0.5 * (u_dot[1:] + u_dot[:-1])
+    assert np.all(np.abs(np.diff(u, axis=0) / dt - trapezoid) <= a_max * 2.0 * dt / 4)
     # every assist acted, and each activation was published as an event
     kinds = [(e.source, e.kind) for e in events]
     assert ("leader", "assist") in kinds
