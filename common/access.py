@@ -34,6 +34,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from platoon.common import keys
+from platoon.common.roles import recorder_verdict_key as verdict_key
+from platoon.common.roles import world_end_key as end_key
+from platoon.common.roles import world_ended_key as ended_key
+from platoon.common.roles import world_tick_key as tick_key
 
 ROLES = ("world", "leader", "recorder", "monitor", "supervisor")  # besides agent/<j>
 
@@ -62,30 +66,6 @@ def predecessor_key(run: str, j: int) -> str:
     return keys.leader_cmd(run) if keys.check_j(j) == 1 else keys.vnf(run, j - 1)
 
 
-def tick_key(run: str) -> str:
-    """``platoon/<run>/world/tick`` (common.roles.world_tick_key; restated: common.roles sits
-    beside this module, both below the roles)."""
-    return f"{keys.run_prefix(run)}/world/tick"
-
-
-def end_key(run: str) -> str:
-    """``platoon/<run>/world/end`` (common.roles.world_end_key, restated): an end request,
-    leader or supervisor -> world."""
-    return f"{keys.run_prefix(run)}/world/end"
-
-
-def ended_key(run: str) -> str:
-    """``platoon/<run>/world/ended`` (common.roles.world_ended_key, restated): the world's own
-    end, world -> observers; only the world may put it."""
-    return f"{keys.run_prefix(run)}/world/ended"
-
-
-def verdict_key(run: str) -> str:
-    """``platoon/<run>/recorder/verdict`` (common.roles.recorder_verdict_key, restated): the
-    recorder's judgement of a tick beyond the limit, recorder -> supervisor."""
-    return f"{keys.run_prefix(run)}/recorder/verdict"
-
-
 def agent_grant(run: str, j: int) -> Grant:
     pred = predecessor_key(run, j)
     return Grant(
@@ -100,57 +80,34 @@ def agent_grant(run: str, j: int) -> Grant:
 
 def role_grant(run: str, role: str) -> Grant:
     """The grant of a role other than an agent (``ROLES``)."""
-    user, ev, alive = role_user(run, role), keys.events(run), keys.alive(run, role)
-    watch = (keys.all_alive(run),)
-    if role == "world":
-        return Grant(
-            user=user,
-            run_keys=keys.everything(run),
-            puts=(keys.all_uav_states(run), tick_key(run), ended_key(run), ev),
-            subscribes=(keys.all_uav_cmds(run), end_key(run)),
-            tokens=(alive,),
-            watches=watch,
-        )
-    if role == "leader":
-        return Grant(
-            user=user,
-            run_keys=keys.everything(run),
-            puts=(keys.leader_cmd(run), ev, end_key(run)),
-            # events: the world's pace reports, for the operator station's status line
-            subscribes=(tick_key(run), keys.all_vnfs(run), keys.all_uav_states(run), ev),
-            tokens=(alive,),
-            watches=watch,
-        )
-    if role == "recorder":
-        return Grant(
-            user=user,
-            run_keys=keys.everything(run),
-            puts=(ev, verdict_key(run)),
-            subscribes=(keys.everything(run),),
-            tokens=(alive,),
-            watches=watch,
-            queryables=(keys.everything(run),),
-        )
-    if role == "monitor":
-        return Grant(
-            user=user,
-            run_keys=keys.everything(run),
-            puts=(ev,),
-            subscribes=(keys.everything(run),),
-            tokens=(alive,),
-            watches=watch,
-        )
-    if role == "supervisor":
-        return Grant(
-            user=user,
-            run_keys=keys.everything(run),
-            puts=(ev, end_key(run)),
-            # the whole run: the replay it keeps for a restarted recorder (tools/replay.py)
-            subscribes=(keys.everything(run),),
-            tokens=(alive,),
-            watches=watch,
-        )
-    raise ValueError(f"no grant for role {role!r} (one of {', '.join(ROLES)} or agent/<j>)")
+    ev, run_keys = keys.events(run), keys.everything(run)
+    puts_and_subscribes = {
+        "world": (
+            (keys.all_uav_states(run), tick_key(run), ended_key(run), ev),
+            (keys.all_uav_cmds(run), end_key(run)),
+        ),
+        # events: the world's pace reports, for the operator station's status line
+        "leader": (
+            (keys.leader_cmd(run), ev, end_key(run)),
+            (tick_key(run), keys.all_vnfs(run), keys.all_uav_states(run), ev),
+        ),
+        "recorder": ((ev, verdict_key(run)), (run_keys,)),
+        "monitor": ((ev,), (run_keys,)),
+        # the whole run: the replay it keeps for a restarted recorder (tools/replay.py)
+        "supervisor": ((ev, end_key(run)), (run_keys,)),
+    }
+    if role not in puts_and_subscribes:
+        raise ValueError(f"no grant for role {role!r} (one of {', '.join(ROLES)} or agent/<j>)")
+    puts, subscribes = puts_and_subscribes[role]
+    return Grant(
+        user=role_user(run, role),
+        run_keys=run_keys,
+        puts=puts,
+        subscribes=subscribes,
+        tokens=(keys.alive(run, role),),
+        watches=(keys.all_alive(run),),
+        queryables=(run_keys,) if role == "recorder" else (),
+    )
 
 
 def run_roles(n_agents: int) -> list[str]:

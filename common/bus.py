@@ -307,16 +307,7 @@ class QueueSubscription:
 
     def recv(self, timeout: float | None = None) -> Sample | None:
         with self._cond:
-            if timeout is None:
-                while not self._items and not self._closed:
-                    self._cond.wait()
-            else:
-                deadline = time.monotonic() + timeout
-                while not self._items and not self._closed:
-                    left = deadline - time.monotonic()
-                    if left <= 0.0:
-                        break
-                    self._cond.wait(left)
+            self._cond.wait_for(lambda: self._items or self._closed, timeout)
             return self._pop() if self._items else None
 
     def try_recv(self) -> Sample | None:
@@ -515,12 +506,6 @@ class InMemoryToken:
             if self._alive:
                 self._alive = False
                 self._bus.hub._remove_token(self.key)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.undeclare()
 
 
 class InMemoryBus:

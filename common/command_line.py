@@ -195,12 +195,6 @@ def setup_logging(level: str, role: str) -> None:
     )
 
 
-def install_stop_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (main thread only), by a handler that cannot deadlock
-    (common/stopping.py)."""
-    return stop_event_on_signals(logging.getLogger("platoon.roles"))
-
-
 def exit_process(code: int | None) -> NoReturn:
     """Leave a role's process with ``code`` once its bus is closed (``run_role`` has returned):
     logs and stdio flushed, then ``os._exit``, without the interpreter's finalisation. Torn down
@@ -231,7 +225,7 @@ def run_role(
     also after a signal); 1 on a bus failure, 2 for a bad ``credentials`` file."""
     setup_logging(log_level, role)
     log = logging.getLogger(f"platoon.{role.split('/')[0]}")
-    stop = install_stop_signals()
+    stop = stop_event_on_signals(logging.getLogger("platoon.roles"))  # common/stopping.py
     tie_to_supervisor()
     from platoon.common.zenoh_bus import (  # noqa: PLC0415 (zenoh loads only in a process)
         ZenohBus,

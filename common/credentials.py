@@ -108,15 +108,20 @@ def check_private(path: Path) -> None:
         )
 
 
+def _read_private_json(p: Path, what: str) -> Any:
+    """The JSON of a file only its owner may read (:func:`check_private`); CredentialsError."""
+    check_private(p)
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise CredentialsError(f"{what} {p}: not JSON ({exc})") from None
+
+
 def load_credentials(path: str | os.PathLike[str]) -> Credentials:
     """The credentials of a file written by :func:`save_credentials` (or by hand); TLS paths
     relative to the file's folder are made absolute. CredentialsError with the reason."""
     p = Path(path)
-    check_private(p)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise CredentialsError(f"credentials file {p}: not JSON ({exc})") from None
+    data = _read_private_json(p, "credentials file")
     if not isinstance(data, dict) or not {"user", "password"} <= set(data):
         raise CredentialsError(f'credentials file {p}: needs "user" and "password"')
     user, password, tls = data["user"], data["password"], data.get("tls")
@@ -154,14 +159,7 @@ def client_config(cred: Credentials) -> dict[str, Any]:
         "transport/auth/usrpwd/user": cred.user,
         "transport/auth/usrpwd/password": cred.password,
     }
-    if cred.tls is not None:
-        conf |= {
-            "transport/link/tls/root_ca_certificate": cred.tls.root_ca,
-            "transport/link/tls/connect_certificate": cred.tls.cert,
-            "transport/link/tls/connect_private_key": cred.tls.key,
-            "transport/link/tls/enable_mtls": True,
-        }
-    return conf
+    return conf if cred.tls is None else conf | _tls_config(cred.tls, "connect")
 
 
 def router_security(
@@ -173,24 +171,24 @@ def router_security(
         "transport/auth/usrpwd/dictionary_file": dictionary_file,
         "access_control": acl,
     }
-    if tls is not None:
-        conf |= {
-            "transport/link/tls/root_ca_certificate": tls.root_ca,
-            "transport/link/tls/listen_certificate": tls.cert,
-            "transport/link/tls/listen_private_key": tls.key,
-            "transport/link/tls/enable_mtls": True,
-        }
-    return conf
+    return conf if tls is None else conf | _tls_config(tls, "listen")
+
+
+def _tls_config(tls: Tls, side: str) -> dict[str, Any]:
+    """Zenoh config paths -> values of mutual TLS with this identity; ``side``: ``connect``
+    (a client's certificate) or ``listen`` (a router's)."""
+    return {
+        "transport/link/tls/root_ca_certificate": tls.root_ca,
+        f"transport/link/tls/{side}_certificate": tls.cert,
+        f"transport/link/tls/{side}_private_key": tls.key,
+        "transport/link/tls/enable_mtls": True,
+    }
 
 
 def load_router_security(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The config map of a router security file (0600, a JSON object); CredentialsError."""
     p = Path(path)
-    check_private(p)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise CredentialsError(f"router security file {p}: not JSON ({exc})") from None
+    data = _read_private_json(p, "router security file")
     if not isinstance(data, dict) or "access_control" not in data:
         raise CredentialsError(f"router security file {p}: needs an access_control section")
     return data

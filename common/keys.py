@@ -53,11 +53,7 @@ def check_j(j: int) -> int:
 
 def check_role(role: str) -> str:
     """A role is one or more ``/``-separated chunks of ``[A-Za-z0-9_-]+`` (``agent/7``)."""
-    if (
-        not isinstance(role, str)
-        or not role
-        or not all(_CHUNK.fullmatch(c) for c in role.split("/"))
-    ):
+    if not isinstance(role, str) or not all(_CHUNK.fullmatch(c) for c in role.split("/")):
         raise ValueError(f"role must be chunks of [A-Za-z0-9_-]+ joined by '/', got {role!r}")
     return role
 

@@ -3,6 +3,7 @@ logs them without flooding, and can publish them as EventMsgs on ``platoon/<run>
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass, field
 
@@ -58,11 +59,9 @@ def publish_event(
     """Put an EventMsg (detail cut to the wire's limit); never raises on a closed bus."""
     if pub is None:
         return
-    try:
+    with contextlib.suppress(BusError, EncodeError):
         pub.put(
             encode(
                 EventMsg(tick=tick, t=t, source=source, kind=kind, detail=detail[:MAX_LONG_TEXT])
             )
         )
-    except (BusError, EncodeError):
-        pass

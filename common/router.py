@@ -151,8 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with router:
         log.info("router %s listening on %s (lease %d ms)", router.zid, listen, args.lease_ms)
         print("READY " + " ".join(listen), flush=True)
-        while not stop.wait(0.1):
-            pass
+        stop.wait()
         ignore_stop_signals()
     log.info("router stopped")
     return 0

@@ -133,28 +133,9 @@ _ROT = "rot"  # (3, 3) finite float64 rotation matrix
 _TEXT = "text"  # str, bounded length (metadata "max_len")
 
 
-def _index() -> Any:
-    return field(metadata={"wire": _INDEX})
-
-
-def _tick() -> Any:
-    return field(metadata={"wire": _TICK})
-
-
-def _float() -> Any:
-    return field(metadata={"wire": _FLOAT})
-
-
-def _vec3() -> Any:
-    return field(metadata={"wire": _VEC3})
-
-
-def _rot() -> Any:
-    return field(metadata={"wire": _ROT})
-
-
-def _text(max_len: int) -> Any:
-    return field(metadata={"wire": _TEXT, "max_len": max_len})
+def _wire(kind: str, max_len: int = 0) -> Any:
+    """A message field of this kind (``max_len``: a text's characters at most)."""
+    return field(metadata={"wire": kind, "max_len": max_len})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -169,18 +150,18 @@ class VnfMsg:
     """
 
     TAG: ClassVar[str] = "vnf"
-    j: int = _index()  # sender: VNF / agent index, 1 = head
-    tick: int = _tick()
-    t: float = _float()  # simulation time [s]
-    p: np.ndarray = _vec3()  # p_N, VNF position in {O} [m]
-    R: np.ndarray = _rot()  # R_N, VNF attitude (body -> {O})
-    s: float = _float()  # forward speed [m/s], v_N = s e1
-    s_dot: float = _float()  # [m/s^2]
-    w: np.ndarray = _vec3()  # omega_N, VNF body rate [rad/s]
-    w_dot: np.ndarray = _vec3()  # its rate this tick [rad/s^2]
-    s_ddot: float = _float()  # forward jerk this tick [m/s^3]
-    u_LI: float = _float()  # roll-law state u_LI^ref of (11) [rad/s]
-    theta: float = _float()  # filtered bank-angle error of (12) [rad]
+    j: int = _wire(_INDEX)  # sender: VNF / agent index, 1 = head
+    tick: int = _wire(_TICK)
+    t: float = _wire(_FLOAT)  # simulation time [s]
+    p: np.ndarray = _wire(_VEC3)  # p_N, VNF position in {O} [m]
+    R: np.ndarray = _wire(_ROT)  # R_N, VNF attitude (body -> {O})
+    s: float = _wire(_FLOAT)  # forward speed [m/s], v_N = s e1
+    s_dot: float = _wire(_FLOAT)  # [m/s^2]
+    w: np.ndarray = _wire(_VEC3)  # omega_N, VNF body rate [rad/s]
+    w_dot: np.ndarray = _wire(_VEC3)  # its rate this tick [rad/s^2]
+    s_ddot: float = _wire(_FLOAT)  # forward jerk this tick [m/s^3]
+    u_LI: float = _wire(_FLOAT)  # roll-law state u_LI^ref of (11) [rad/s]
+    theta: float = _wire(_FLOAT)  # filtered bank-angle error of (12) [rad]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -188,16 +169,16 @@ class UavStateMsg:
     """World -> agent j: the measured state of UAV j at a tick (Sec. IV assumes all measured)."""
 
     TAG: ClassVar[str] = "uav_state"
-    j: int = _index()  # UAV index
-    tick: int = _tick()
-    t: float = _float()  # simulation time [s]
-    p: np.ndarray = _vec3()  # p_B, UAV position in {O} [m]
-    R: np.ndarray = _rot()  # R_B, UAV attitude (body -> {O})
-    p_dot: np.ndarray = _vec3()  # inertial velocity [m/s]
-    p_ddot: np.ndarray = _vec3()  # inertial acceleration (accelerometer) [m/s^2]
-    f_t: float = _float()  # thrust along body e1 [N]
-    v_w: np.ndarray = _vec3()  # wind velocity in {O} [m/s]
-    v_w_dot: np.ndarray = _vec3()  # its rate [m/s^2]
+    j: int = _wire(_INDEX)  # UAV index
+    tick: int = _wire(_TICK)
+    t: float = _wire(_FLOAT)  # simulation time [s]
+    p: np.ndarray = _wire(_VEC3)  # p_B, UAV position in {O} [m]
+    R: np.ndarray = _wire(_ROT)  # R_B, UAV attitude (body -> {O})
+    p_dot: np.ndarray = _wire(_VEC3)  # inertial velocity [m/s]
+    p_ddot: np.ndarray = _wire(_VEC3)  # inertial acceleration (accelerometer) [m/s^2]
+    f_t: float = _wire(_FLOAT)  # thrust along body e1 [N]
+    v_w: np.ndarray = _wire(_VEC3)  # wind velocity in {O} [m/s]
+    v_w_dot: np.ndarray = _wire(_VEC3)  # its rate [m/s^2]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -205,10 +186,10 @@ class UavCmdMsg:
     """Agent j -> world: the control inputs of UAV j for a tick."""
 
     TAG: ClassVar[str] = "uav_cmd"
-    j: int = _index()  # UAV index (sender agent)
-    tick: int = _tick()
-    f_t_dot: float = _float()  # thrust rate [N/s]
-    omega_B: np.ndarray = _vec3()  # body rate command [rad/s]
+    j: int = _wire(_INDEX)  # UAV index (sender agent)
+    tick: int = _wire(_TICK)
+    f_t_dot: float = _wire(_FLOAT)  # thrust rate [N/s]
+    omega_B: np.ndarray = _wire(_VEC3)  # body rate command [rad/s]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -216,10 +197,10 @@ class LeaderCmdMsg:
     """Leader -> agent 1: the 3-DOF operator input u_user and its time derivative."""
 
     TAG: ClassVar[str] = "leader_cmd"
-    tick: int = _tick()
-    t: float = _float()  # simulation time [s]
-    u: np.ndarray = _vec3()  # u_user = (u1, u2, u3)
-    u_dot: np.ndarray = _vec3()  # its rate [1/s]
+    tick: int = _wire(_TICK)
+    t: float = _wire(_FLOAT)  # simulation time [s]
+    u: np.ndarray = _wire(_VEC3)  # u_user = (u1, u2, u3)
+    u_dot: np.ndarray = _wire(_VEC3)  # its rate [1/s]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -227,11 +208,11 @@ class EventMsg:
     """Something the monitor should know: a fault, a deadline miss, a restart, a refusal."""
 
     TAG: ClassVar[str] = "event"
-    tick: int = _tick()
-    t: float = _float()  # simulation time [s]
-    source: str = _text(MAX_SHORT_TEXT)  # role that saw it, e.g. "agent/7"
-    kind: str = _text(MAX_SHORT_TEXT)  # e.g. "deadline-miss", "refused", "restart"
-    detail: str = _text(MAX_LONG_TEXT)  # free text
+    tick: int = _wire(_TICK)
+    t: float = _wire(_FLOAT)  # simulation time [s]
+    source: str = _wire(_TEXT, MAX_SHORT_TEXT)  # role that saw it, e.g. "agent/7"
+    kind: str = _wire(_TEXT, MAX_SHORT_TEXT)  # e.g. "deadline-miss", "refused", "restart"
+    detail: str = _wire(_TEXT, MAX_LONG_TEXT)  # free text
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -240,8 +221,8 @@ class TickMsg:
     are published alongside). Key: ``platoon/<run>/world/tick`` (common.roles.world_tick_key)."""
 
     TAG: ClassVar[str] = "tick"
-    tick: int = _tick()
-    t: float = _float()  # simulation time k dt [s]
+    tick: int = _wire(_TICK)
+    t: float = _wire(_FLOAT)  # simulation time k dt [s]
 
 
 Message = VnfMsg | UavStateMsg | UavCmdMsg | LeaderCmdMsg | EventMsg | TickMsg
@@ -256,7 +237,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 
 # per class: tuple of (name, kind, max_len); per tag: the class
 _SCHEMAS: dict[type[Message], tuple[tuple[str, str, int], ...]] = {
-    cls: tuple((f.name, f.metadata["wire"], f.metadata.get("max_len", 0)) for f in fields(cls))
+    cls: tuple((f.name, f.metadata["wire"], f.metadata["max_len"]) for f in fields(cls))
     for cls in MESSAGE_TYPES
 }
 _BY_TAG: dict[str, type[Message]] = {cls.TAG: cls for cls in MESSAGE_TYPES}
@@ -327,16 +308,9 @@ def _is_rotation(r: list[float]) -> bool:
 
 def _rotation_fault(r: list[float]) -> str:
     """What is wrong with R (row-major, 9 floats), which :func:`_is_rotation` refused."""
-    a, b, c, d, e, f, g, h, i = r
-    dev = max(
-        abs(a * a + d * d + g * g - 1.0),
-        abs(b * b + e * e + h * h - 1.0),
-        abs(c * c + f * f + i * i - 1.0),
-        abs(a * b + d * e + g * h),
-        abs(a * c + d * f + g * i),
-        abs(b * c + e * f + h * i),
-    )
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    R = np.array(r).reshape(3, 3)
+    dev = np.abs(R.T @ R - np.eye(3)).max()
+    det = np.linalg.det(R)
     return (
         f"max|R^T R - I| = {dev:.3g} (wanted <= {ROTATION_TOL:g}), det R = {det:.6g} (wanted >= 0)"
     )
@@ -824,14 +798,9 @@ def _leader_cmd_plain(m: LeaderCmdMsg) -> dict[str, Any] | None:
 
 def _leader_cmd_message(d: dict) -> LeaderCmdMsg | None:
     tick, t, u, u_dot = d["tick"], d["t"], d["u"], d["u_dot"]
-    if (
-        type(tick) is not int
-        or not 0 <= tick <= MAX_TICK
-        or type(u) is not list
-        or type(u_dot) is not list
-    ):
+    if type(tick) is not int or not 0 <= tick <= MAX_TICK:
         return None
-    if len(u) != 3 or len(u_dot) != 3:
+    if type(u) is not list or type(u_dot) is not list or len(u) != 3 or len(u_dot) != 3:
         return None
     values = [t] + u + u_dot
     if set(map(type, values)) != _FLOAT_ONLY or not math.isfinite(sum(values)):
@@ -842,24 +811,18 @@ def _leader_cmd_message(d: dict) -> LeaderCmdMsg | None:
 
 def _tick_plain(m: TickMsg) -> dict[str, Any] | None:
     tick, t = m.tick, m.t
-    if (
-        type(tick) is not int
-        or not 0 <= tick <= MAX_TICK
-        or type(t) is not float
-        or not math.isfinite(t)
-    ):
+    if type(tick) is not int or not 0 <= tick <= MAX_TICK:
+        return None
+    if type(t) is not float or not math.isfinite(t):
         return None
     return {"schema": SCHEMA_VERSION, "type": TickMsg.TAG, "tick": tick, "t": t}
 
 
 def _tick_message(d: dict) -> TickMsg | None:
     tick, t = d["tick"], d["t"]
-    if (
-        type(tick) is not int
-        or not 0 <= tick <= MAX_TICK
-        or type(t) is not float
-        or not math.isfinite(t)
-    ):
+    if type(tick) is not int or not 0 <= tick <= MAX_TICK:
+        return None
+    if type(t) is not float or not math.isfinite(t):
         return None
     return TickMsg(tick=tick, t=t)
 

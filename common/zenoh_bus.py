@@ -14,27 +14,23 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
   silent. A reader that falls behind (an observer, the recorder, the monitor, the supervisor)
   costs only its own memory, within the budget.
 * A role's own links (``fifo=True``: the agents', the world's commands, the station's) are
-  read straight from a Zenoh FIFO channel (:class:`ZenohSubscription`) by the role's own
-  thread: no Python callback and no Python thread per sample (a callback subscriber runs each
-  sample on a Python thread of its own, which then hands it over: one more thread wake-up and
-  GIL transfer per sample, 25-35 us of CPU). The channel holds at most ``FIFO_CAPACITY``
-  samples (allocated as it fills), each at most ``RX_MAX_MESSAGE`` bytes, so what it buffers
-  is at most ``common.bus.SUBSCRIPTION_BUDGET`` bytes. A full channel makes Zenoh wait
-  (backpressure, as BLOCK does), it never drops: the session's receiving thread waits, and
-  every other subscription of the session with it, until the role takes a sample, and the
-  router holds back the senders. So such a role never waits on one subscription without
-  bound: every wait ends within ``common.roles.POLL_S``, and the role then takes what its
-  other subscriptions hold (the agents' ``AgentLoop.idle``, the world's wait for commands,
-  the station between ticks). A channel left full for longer than the link lease closes the
-  session's link (its receiving thread reads no keep-alive meanwhile), and what was in flight
-  on it is lost. A legitimate run never fills a channel (a predecessor runs at most 65 ticks
-  ahead, the world's commands are one a UAV a tick); a flood by a key's owner is slowed to
-  the pace the receiver refuses it at. The keys of these links only their owner may put
-  (``common/access.py``). A ``recv`` with a timeout that expires is woken by a doorbell: a
-  session-local put (``Locality.SESSION_LOCAL``: it never leaves the process, and a full
-  channel of another subscription does not hold it) on a key of the subscription, marked by
-  the bus's random attachment token and never handed to the role; one alarm thread per bus
-  rings it (:class:`_Alarms`).
+  read by the role's own thread straight from a Zenoh FIFO channel (:class:`ZenohSubscription`):
+  no Python callback, whose thread of its own and hand-over cost 25-35 us of CPU a sample. The
+  channel holds at most ``FIFO_CAPACITY`` samples (allocated as it fills) of at most
+  ``RX_MAX_MESSAGE`` bytes, ``common.bus.SUBSCRIPTION_BUDGET`` in all, and never drops: a full
+  one makes the session's receiving thread wait, and every other subscription of the session
+  with it, and the router holds back the senders. So such a role never waits on one
+  subscription without bound: every wait ends within ``common.roles.POLL_S``, and the role
+  then takes what its other subscriptions hold (``AgentLoop.idle``, the world's wait for
+  commands, the station between ticks). A channel full for longer than the link lease closes
+  the session's link (no keep-alive is read meanwhile), and what was in flight on it is lost.
+  A legitimate run never fills one (a predecessor runs at most 65 ticks ahead, the world's
+  commands are one a UAV a tick); a flood by a key's owner, the only one who may put it
+  (``common/access.py``), is slowed to the pace the receiver refuses it at. A ``recv`` whose
+  timeout expires is woken by a doorbell that one alarm thread a bus rings (:class:`_Alarms`):
+  a session-local put (``Locality.SESSION_LOCAL``: it never leaves the process, and no full
+  channel holds it) on a key of the subscription, marked by the bus's random attachment token
+  and never handed to the role.
 * Liveliness changes take the byte budget too.
 * Receive limits: every session and router drops a message above ``RX_MAX_MESSAGE`` (Zenoh's
   ``transport/link/rx/max_message_size``), and shared memory is off (it would carry a large
@@ -65,14 +61,14 @@ deployment across hosts says otherwise (docs/DISTRIBUTED.md, "Security").
   throughput, so only the world and the agents in stale patterns do it, and only at pace max
   (``run_role(lower_tx=...)``): an agent in ``chain`` would make its command wait behind the VNF
   ticks it runs ahead, and a paced run would have more late commands (docs/PERFORMANCE.md).
-* Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset): handing its runtimes over
-  to fewer threads was no faster with the processes pinned, and handing tx over as well stalled a
-  router under a burst of BLOCK puts (docs/PERFORMANCE.md, "Not kept").
+* Zenoh's runtime keeps its default threads (``ZENOH_RUNTIME`` unset; docs/PERFORMANCE.md,
+  "Not kept").
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import heapq
 import itertools
 import json
@@ -193,16 +189,8 @@ class ZenohToken:
             return
         self._bus._forget(self)
         if not self._bus.closed:
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 token.undeclare()
-            except zenoh.ZError:
-                pass
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.undeclare()
 
 
 class ZenohQueryable:
@@ -217,10 +205,8 @@ class ZenohQueryable:
         """Stop answering. Idempotent; a no-op once the bus is closed."""
         handle, self._handle = self._handle, None
         if handle is not None and not self._bus.closed:
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 handle.undeclare()
-            except zenoh.ZError:
-                pass
 
 
 def _query_callback(handler: QueryHandler):
@@ -232,11 +218,9 @@ def _query_callback(handler: QueryHandler):
             logging.getLogger("platoon.zenoh_bus").exception("queryable handler failed")
             return
         for key, payload in replies:
-            try:
+            with contextlib.suppress(zenoh.ZError, ValueError, TypeError):
                 if query_ke.intersects(zenoh.KeyExpr(key)):
                     query.reply(key, bytes(payload))
-            except (zenoh.ZError, ValueError, TypeError):
-                continue
 
     return on_query
 
@@ -314,10 +298,9 @@ class _Alarms:
                     continue
                 entry = heapq.heappop(heap)
                 cond.release()
-                try:
-                    self._ring(entry[2])
-                except Exception:  # a closing session; a waiter is woken by its close
-                    pass
+                try:  # an exception: a closing session, whose close wakes every waiter
+                    with contextlib.suppress(Exception):
+                        self._ring(entry[2])
                 finally:
                     cond.acquire()
 
@@ -373,13 +356,11 @@ class ZenohSubscription:
 
     def try_recv(self) -> Sample | None:
         try_recv = self._handler.try_recv
-        try:
+        with contextlib.suppress(zenoh.ZError):  # undeclared (closed) and empty
             while (s := try_recv()) is not None:
                 sample = self._sample(s)
                 if sample is not None:
                     return sample
-        except zenoh.ZError:  # undeclared (closed) and empty
-            pass
         return None
 
     def recv(self, timeout: float | None = None) -> Sample | None:
@@ -599,10 +580,8 @@ class ZenohBus:
 
     def _undeclare(self, handle: list[Any]) -> None:
         if handle and not self._closed:
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 handle.pop().undeclare()
-            except zenoh.ZError:
-                pass
 
     def liveliness_token(self, key: str) -> ZenohToken:
         check_key(key)
@@ -625,11 +604,7 @@ class ZenohBus:
         replies = self._liveliness.get(
             key_expr, timeout=self.alive_timeout if timeout is None else timeout
         )
-        out: set[str] = set()
-        for reply in replies:
-            if reply.ok is not None:
-                out.add(str(reply.ok.key_expr))
-        return out
+        return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> ZenohQueryable:
         """Answer queries intersecting key_expr with handler(query_key_expr)."""
@@ -652,13 +627,13 @@ class ZenohBus:
             replies = self._session.get(
                 key_expr, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
             )
-            out = []
-            for reply in replies:
-                if reply.ok is not None:
-                    out.append(Sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+            return [
+                Sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                for reply in replies
+                if reply.ok is not None
+            ]
         except zenoh.ZError as exc:
             raise BusError(f"get on {key_expr} failed: {exc}") from None
-        return out
 
     def close(self) -> None:
         """Close the session (withdraws tokens, undeclares everything). Idempotent."""
@@ -703,28 +678,21 @@ def _renice_tx_threads(nice: int) -> int:
         return 0
     changed = 0
     for tid in tids:
-        try:
+        with contextlib.suppress(OSError, ValueError):
             with open(f"/proc/self/task/{tid}/comm", encoding="utf-8") as f:
                 name = f.read().strip()
             if name.startswith("tx-"):
                 os.setpriority(os.PRIO_PROCESS, int(tid), nice)
                 changed += 1
-        except (OSError, ValueError):
-            continue
     return changed
 
 
 def at_thread_exit(fn: Callable[[], Any]) -> None:
     """Call fn at interpreter exit before non-daemon threads are joined (what
     concurrent.futures does); falls back to atexit where that hook does not exist."""
-    register = getattr(threading, "_register_atexit", None)
-    try:
-        if register is not None:
-            register(fn)
-        else:
-            atexit.register(fn)
-    except RuntimeError:  # interpreter already shutting down
-        pass
+    register = getattr(threading, "_register_atexit", atexit.register)
+    with contextlib.suppress(RuntimeError):  # the interpreter is already shutting down
+        register(fn)
 
 
 def _ringer(session: zenoh.Session, bell: bytes) -> Callable[[str], None]:
@@ -739,7 +707,5 @@ def _ringer(session: zenoh.Session, bell: bytes) -> Callable[[str], None]:
 
 def _close_session(session: zenoh.Session, alarms: _Alarms) -> None:
     alarms.close()  # first: a doorbell ring is a put on the session
-    try:
+    with contextlib.suppress(zenoh.ZError):
         session.close()
-    except zenoh.ZError:
-        pass
