@@ -271,11 +271,8 @@ def test_version_and_type():
     for bad in ("nope", 3, None, b"vnf"):
         assert reason_of(pack(d | {"type": bad})) == "unknown-type", bad
     assert reason_of(pack(d), UavCmdMsg) == "unexpected-type"
-    del d["schema"]
-    assert reason_of(pack(d)) == "missing-field"
-    d = as_wire_dict(sample_messages()[0])
-    del d["type"]
-    assert reason_of(pack(d)) == "missing-field"
+    for gone in ("schema", "type"):
+        assert reason_of(pack({k: v for k, v in d.items() if k != gone})) == "missing-field"
 
 
 def test_bad_expected_argument_is_a_programming_error():
@@ -330,9 +327,7 @@ def test_non_finite(bad):
             if type(v) is float:
                 assert reason_of(pack(d | {name: bad})) == "non-finite", name
             elif type(v) is list:
-                v2 = list(v)
-                v2[-1] = bad
-                assert reason_of(pack(d | {name: v2})) == "non-finite", name
+                assert reason_of(pack(d | {name: [*v[:-1], bad]})) == "non-finite", name
 
 
 def test_out_of_range():
