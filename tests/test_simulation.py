@@ -92,9 +92,10 @@ def test_link_delay_ticks_scale_the_bias():
 
 
 def test_same_seed_same_run_other_seed_other_run():
-    a = run(load_scenario("paper", ["duration=1", "n_uavs=4"]), record=False).stats
-    b = run(load_scenario("paper", ["duration=1", "n_uavs=4"]), record=False).stats
-    c = run(load_scenario("paper", ["duration=1", "n_uavs=4", "seed=2"]), record=False).stats
+    a, b, c = (
+        run(load_scenario("paper", ["duration=1", "n_uavs=4", *seed]), record=False).stats
+        for seed in ([], [], ["seed=2"])
+    )
     np.testing.assert_array_equal(a.h_max, b.h_max)
     assert not np.array_equal(a.h_max, c.h_max)
 
@@ -121,29 +122,14 @@ def test_cli_sim_writes_the_run_folder(tmp_path):
         ["sim", "paper", "--out", str(out), "-q", "--set", "n_uavs=3", "--set", "duration=6"]
     )
     assert code == 0
-    for name in [
-        "config.toml",
-        "initial_state.npz",
-        "timeseries.parquet",
-        "metrics.json",
-        "h.png",
-        "e.png",
-        "v_side.png",
-    ]:
+    written = ["config.toml", "initial_state.npz", "timeseries.parquet", "metrics.json"]
+    for name in [*written, "h.png", "e.png", "v_side.png"]:
         assert (out / name).stat().st_size > 0, name
     m = json.loads((out / "metrics.json").read_text())
     for window in ["transient", "manoeuvres", "final"]:
         assert set(m[window]) >= {"h_max", "h_rms", "e_max", "e_rms", "v_side_max"}
-    assert {
-        "diverged",
-        "thrust_min",
-        "thrust_max",
-        "alpha_max_deg",
-        "body_rate_max",
-        "wall_s",
-        "sim_s",
-        "real_time_factor",
-    } <= set(m)
+    flight = {"diverged", "thrust_min", "thrust_max", "alpha_max_deg", "body_rate_max"}
+    assert flight | {"wall_s", "sim_s", "real_time_factor"} <= set(m)
     # the resolved config reproduces the run
     again = tmp_path / "again"
     assert cli_main(["sim", str(out / "config.toml"), "--out", str(again), "-q", "--no-plots"]) == 0
