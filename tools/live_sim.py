@@ -357,7 +357,6 @@ class _Hooks:
         feed: _Feed | None,
         show: Callable[[str], None] | None,
         stop: threading.Event,
-        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.sc = scenario
         self.options = options
@@ -365,9 +364,8 @@ class _Hooks:
         self.feed = feed
         self.show = show
         self.stop = stop
-        self.clock = clock
-        dt = scenario.dt
-        self.pacer = Pacer(None if options.pace is None else dt / options.pace, clock=clock)
+        self.clock = time.perf_counter  # the Pacer's
+        self.pacer = Pacer(None if options.pace is None else scenario.dt / options.pace)
         self.next_flush = self.next_status = 0.0
         self.flush_cost = 0.0  # [s] the last batch to the dashboard took
         self.last_k = -1
