@@ -165,19 +165,7 @@ def test_check_refuses_a_corrupted_parquet_and_rrd(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("argv", "named"),
     [
-        (
-            [
-                "sim",
-                "paper",
-                "--set",
-                "operator.kind=trace",
-                "--set",
-                "operator.file=NOFILE",
-                "--set",
-                "operator.segments=[]",
-            ],
-            "NOFILE",
-        ),  # fmt: skip
+        (["sim", "paper", *trace_args(Path("NOFILE"))], "NOFILE"),
         (["sim", "paper", "--set", "duration=1e9"], "does not fit"),
         (["run", "paper", "--agents", "200"], "does not fit"),
     ],
@@ -185,13 +173,8 @@ def test_check_refuses_a_corrupted_parquet_and_rrd(tmp_path, capsys):
 @pytest.mark.slow  # the command line's imports: seconds per case on a busy machine
 def test_the_command_line_exits_2_in_one_line(argv, named, tmp_path):
     t0 = time.monotonic()
-    p = subprocess.run(
-        [sys.executable, "-m", "platoon.tools", *argv, "--out", str(tmp_path / "o"), "-q"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
+    cmd = [sys.executable, "-m", "platoon.tools", *argv, "--out", str(tmp_path / "o"), "-q"]
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
     wall = time.monotonic() - t0
     assert p.returncode == 2, p.stderr[-2000:]
     line = one_line(p.stderr)
@@ -243,8 +226,6 @@ def test_a_huge_sim_is_refused_with_options_that_fit():
 def test_200_agents_are_refused_fast(tmp_path):
     """The refusal comes before anything starts: in under 2 s of the command's own work (its
     imports excluded: the check runs in this process, where they are done)."""
-    import time  # noqa: PLC0415
-
     t0 = time.perf_counter()
     code = cli.main(["run", "paper", "--agents", "200", "--out", str(tmp_path / "o"), "-q"])
     took = time.perf_counter() - t0
