@@ -30,15 +30,15 @@ message with ``needed <= tick <= k`` (exactly the ``needed`` one whenever it was
 a link delivers in order); if the oldest buffered message is already newer than k, the needed
 ones can no longer arrive and the agent jumps ahead (:func:`jump`).
 
-Receiver policy (a faults file, agent/main.py "Faults"). The input of tick k is then whatever
-the link's seeded transform holds at k (common/faulty_bus.py; :func:`held_input`), of any
-tick <= k: its age k - tick enters exactly as above (age 0: the chain form; else
-follower_update, propagated by its
-age if the policy is ``propagate``: model.tick.make_context sets ``predictor``), and past
-``staleness_ticks`` the follower flies safe flight (model/safe_flight.py) as the simulation's
-``vnf_rates`` does: :func:`held_vnf_update`. Agent 1 then uses the held leader command of its
-tick (u_user of that time, as the simulation's agent 1 holds it), or safe flight if the leader is
-gone (agent/main.py decides, from the physical age of its newest command).
+Receiver policy (``holds``: every distributed agent, agent/main.py "Gaps" and "Faults"). The
+input of tick k is then whatever the link holds at k (with a faults file, its seeded transform:
+common/faulty_bus.py; :func:`held_input`), of any tick <= k: its age k - tick enters exactly as
+above (age 0: the chain form; else follower_update, propagated by its age if the policy is
+``propagate``: model.tick.make_context sets ``predictor``), and past ``staleness_ticks`` the
+follower flies safe flight (model/safe_flight.py) as the simulation's ``vnf_rates`` does:
+:func:`held_vnf_update`. Agent 1 then uses the held leader command of its tick (u_user of that
+time, as the simulation's agent 1 holds it), or safe flight if the leader is gone (agent/main.py
+decides, from the physical age of its newest command).
 
 A VnfMsg carries the sender's w_dot and s_ddot but not u_LI_dot, theta_dot: the follower never
 needs the predecessor's roll-law states (only p, R, s, s_dot, w and their rates), so they are
@@ -81,7 +81,7 @@ class AgentParams:
     G: law.VnfLaw  # the VNF layer's gains, g, the operator scales
     L: law.LocalLaw  # the local layer's gains, the airframe, the estimated coefficients
     staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (faults only)
-    holds: bool = False  # a faults file's receiver: inputs of any age are held (hold_input)
+    holds: bool = False  # a receiver policy: inputs of any age are held (held_input)
 
     @property
     def is_head(self) -> bool:
@@ -342,8 +342,9 @@ def held_vnf_update(
     k = state.tick
     if pred is not None and not pred.tick <= k:
         raise ValueError(f"agent {params.j} at tick {k} cannot use a predecessor tick {pred.tick}")
-    if pred is None or safe:
-        return _safe_update(state, params)
+    if pred is None or safe:  # law.safe_layer: the simulation's fallback rows
+        out = law.safe_layer(*_vnf_args(state.vnf)[1:], params.G)
+        return _update(params, k, state.vnf, out, state.s_ref)
     return _vnf_update(state, pred, params)
 
 
@@ -351,13 +352,6 @@ def follower_safe(params: AgentParams, k: int, pred: PredecessorMsg | None) -> b
     """A follower flies safe flight at tick k if its held predecessor data is older than the
     staleness limit (or it has none), as model.tick.vnf_rates decides."""
     return pred is None or k - pred.tick > params.staleness_ticks
-
-
-def _safe_update(state: AgentState, params: AgentParams) -> VnfUpdate:
-    """Safe flight of N_j for one tick (law.safe_layer: level, constant speed; the simulation's
-    fallback rows), s_ref held (agent 1)."""
-    out = law.safe_layer(*_vnf_args(state.vnf)[1:], params.G)
-    return _update(params, state.tick, state.vnf, out, state.s_ref)
 
 
 def local_command(

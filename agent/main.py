@@ -276,13 +276,6 @@ def recover_history(bus: Bus, key: str, cls: type, sender: int | None, timeout: 
     return [by_tick[k] for k in sorted(by_tick)]
 
 
-def own_vnf_at(history: list[VnfMsg], k: int) -> VnfMsg | None:
-    """The newest of an agent's own cached VnfMsgs that is not newer than tick k (with the VNF
-    run ahead, the newest one may be ahead of the world), or None."""
-    older = [m for m in history if m.tick <= k]
-    return older[-1] if older else None
-
-
 # ---------------------------------------------------------------------------------------------
 # The shell's pieces
 
@@ -497,7 +490,8 @@ class AgentLoop:
             self.states.popleft()
         k0 = self.states[0].tick
         max_age = int(round(self.config.rejoin_max_age_s / self.params.dt))
-        own = own_vnf_at(recovered.own, k0)
+        older = [m for m in recovered.own if m.tick <= k0]  # the VNF may have run ahead of k0
+        own = older[-1] if older else None
         self.state, how = rejoin_state(self.params, self.states[0], own, max_age)
         self.result.rejoined = how
         self.prefill(recovered.pred)

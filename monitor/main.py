@@ -316,8 +316,7 @@ class Monitor:
         self._last_flush = clock()
         # counter values at the events that changed them, sent at the next flush
         self._counter_rows: dict[str, list[tuple[int, float, np.ndarray]]] = {
-            "deadline_misses": [],
-            "restarts": [],
+            name: [] for name in ("deadline_misses", "restarts")
         }
         self.summary = MonitorSummary(run=config.run, rrd=RRD_NAME)
         self.envelope = EnvelopeTally(from_tick=after_tick(config.dt))  # of the ticks shown
