@@ -390,20 +390,17 @@ class InMemoryHub:
     # --- liveliness
     def _add_token(self, key: str) -> None:
         with self._lock:
-            n = self._tokens.get(key, 0)
-            self._tokens[key] = n + 1
-            if n == 0:
+            self._tokens[key] = self._tokens.get(key, 0) + 1
+            if self._tokens[key] == 1:
                 self._live_event(key, PUT)
 
     def _remove_token(self, key: str) -> None:
+        """Called once per token added (InMemoryToken.undeclare)."""
         with self._lock:
-            n = self._tokens.get(key, 0)
-            if n <= 1:
-                self._tokens.pop(key, None)
-                if n == 1:
-                    self._live_event(key, DELETE)
-            else:
-                self._tokens[key] = n - 1
+            self._tokens[key] -= 1
+            if self._tokens[key] == 0:
+                del self._tokens[key]
+                self._live_event(key, DELETE)
 
     def _live_event(self, key: str, kind: str) -> None:
         sample = Sample(key, b"", kind)

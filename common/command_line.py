@@ -125,12 +125,10 @@ def parse_pace(text: str) -> float | None:
     if t in ("realtime", "real-time", "1x"):
         return 1.0
     if t.endswith("x"):
-        try:
+        with contextlib.suppress(ValueError):
             factor = float(t[:-1])
-        except ValueError:
-            factor = float("nan")
-        if factor > 0 and factor < float("inf"):
-            return factor
+            if 0 < factor < float("inf"):
+                return factor
     raise ValueError(f"pace must be max, realtime or a positive factor like 2x, got {text!r}")
 
 
@@ -196,13 +194,11 @@ def setup_logging(level: str, role: str) -> None:
 
 
 def exit_process(code: int | None) -> NoReturn:
-    """Leave a role's process with ``code`` once its bus is closed (``run_role`` has returned):
-    logs and stdio flushed, then ``os._exit``, without the interpreter's finalisation. Torn down
-    by finalisation, the Zenoh runtime of a closed session could hang the process for seconds
-    when every role of a run stopped at once (Ctrl-C at 25 agents: SIGKILLed after the
-    supervisor's grace, with no Python frame left to run); nothing of a role's is left to do
-    there. Only the ``__main__`` of a role process calls it, never code run in-process. ``None``
-    (a main that returns nothing) is 0, as for ``sys.exit``."""
+    """Leave a role's process with ``code`` (None: 0, as for ``sys.exit``) once its bus is closed
+    (``run_role`` has returned): logs and stdio flushed, then ``os._exit``, without the
+    interpreter's finalisation, in which the Zenoh runtime of a closed session can hang the
+    process for seconds when every role of a run stops at once. Only the ``__main__`` of a role
+    process calls it, never code run in-process."""
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):

@@ -67,7 +67,7 @@ import operator
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, get_args
 
 import msgpack
 import numpy as np
@@ -226,14 +226,7 @@ class TickMsg:
 
 
 Message = VnfMsg | UavStateMsg | UavCmdMsg | LeaderCmdMsg | EventMsg | TickMsg
-MESSAGE_TYPES: tuple[type[Message], ...] = (
-    VnfMsg,
-    UavStateMsg,
-    UavCmdMsg,
-    LeaderCmdMsg,
-    EventMsg,
-    TickMsg,
-)
+MESSAGE_TYPES: tuple[type[Message], ...] = get_args(Message)
 
 # per class: tuple of (name, kind, max_len); per tag: the class
 _SCHEMAS: dict[type[Message], tuple[tuple[str, str, int], ...]] = {

@@ -308,7 +308,7 @@ class _Alarms:
         """Stop ringing, and wait (bounded) for a ring in progress: the session must outlive
         it. A daemon thread still inside a Zenoh call when Python finalises is torn down with
         a forced unwind that pyo3 catches, and the process aborts ("FATAL: exception not
-        rethrown", SIGABRT at exit; about 1 stop in 15 of tests/test_distributed.py did)."""
+        rethrown", SIGABRT at exit)."""
         with self._cond:
             self._closed = True
             self._heap.clear()
@@ -619,8 +619,7 @@ class ZenohBus:
     def get(self, key_expr: str, timeout: float = 1.0) -> list[Sample]:
         """A one-shot Zenoh get: every ok reply (key, payload), in the order they came, waiting at
         most timeout s. Without consolidation: Zenoh's default (AUTO, that is LATEST here) keeps
-        only the newest reply per key, and a last-value cache answers with several payloads of
-        one key (a rejoining agent got its predecessor's newest frame only)."""
+        only the newest reply per key, and a last-value cache answers with several of a key."""
         check_key_expr(key_expr)
         self._check_open()
         try:
@@ -656,11 +655,10 @@ class ZenohBus:
 
 def lower_tx_priority(nice: int = TX_NICE, wait_s: float = 1.0) -> int:
     """Set the niceness of this process's Zenoh tx threads (named ``tx-<n>``) to ``nice``
-    (module docstring); the other threads keep theirs. Zenoh starts its tx thread lazily, at
-    times just after a session has opened: this waits up to ``wait_s`` for one to exist (at an
-    agent's start it is sometimes not there yet). Returns how many were changed: 0 where
-    there is no /proc (not Linux) or none started within ``wait_s``. Raising niceness needs no
-    privilege; a thread that is gone or refuses is skipped."""
+    (module docstring); the other threads keep theirs. Zenoh may start its tx thread just after
+    a session has opened: this waits up to ``wait_s`` for one. Returns how many were changed: 0
+    where there is no /proc (not Linux) or none started within ``wait_s``. Raising niceness
+    needs no privilege; a thread that is gone or refuses is skipped."""
     if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
         raise ValueError(f"nice must be an int in 0..19, got {nice!r}")
     deadline = time.monotonic() + wait_s
