@@ -1,10 +1,7 @@
-"""The ``platoon`` command line: ``platoon sim SCENARIO`` runs a scenario in one process and
-writes a run folder (with ``--pace``, ``--operator keyboard|gamepad``, ``--web`` or ``--viewer``
-it flies live, tools/live_sim.py); ``platoon run SCENARIO`` runs it distributed, one OS process
-per UAV over Zenoh (tools/run_cli.py, tools/supervisor.py), and writes the same run folder;
-``platoon agents --ids 1-12`` runs a range of agents on this host for a multi-host deployment
-(tools/agents.py); ``platoon sweep`` runs a grid of fault experiments (tools/sweep.py);
-``platoon scenarios`` lists the shipped scenarios. See ``platoon --help``."""
+"""The ``platoon`` command line (``platoon --help``, the commands' lines in HELP): ``sim`` here
+(flown live with ``--pace``, a live operator, ``--web`` or ``--viewer``: tools/live_sim.py),
+``run`` (tools/run_cli.py, tools/supervisor.py), ``agents`` (tools/agents.py), ``sweep``
+(tools/sweep.py), ``check`` (tools/check_folder.py) and ``scenarios``."""
 
 from __future__ import annotations
 
