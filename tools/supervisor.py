@@ -819,9 +819,7 @@ class Supervisor:
         something other than the world's end on that key: refused, counted and logged."""
         self.refused_ends += 1
         if self.refused_ends <= 5 or self.refused_ends % 1000 == 0:
-            what = "undecodable"
-            if ev is not None:
-                what = f"{ev.kind} at tick {ev.tick} from {ev.source!r}"
+            what = f"{ev.kind} at tick {ev.tick} from {ev.source!r}" if ev else "undecodable"
             log.warning("refused (%s, #%d): %s on %s: the world's end comes on %s only",
                         NOT_OWNER, self.refused_ends, what, key,
                         world_ended_key(self.run_id))  # fmt: skip
