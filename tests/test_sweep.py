@@ -60,16 +60,8 @@ def test_table_has_one_row_per_combination_and_seed(two_seeds):
     got = sorted((r["delay"], r["loss"], r["seed"]) for r in rows)
     assert got == sorted(itertools.product(DELAYS, LOSSES, SEEDS))
     assert all(r["error"] == "" and r["diverged"] is False for r in rows)
-    for col in (
-        "final.h_max",
-        "manoeuvres.e_max",
-        "transient.h_rms",
-        "diverged",
-        "wall_s",
-        "faults.refused_total",
-        "faults.refused.corrupt",
-        "faults.max_age_ticks",
-    ):
+    metrics = ("final.h_max", "manoeuvres.e_max", "transient.h_rms", "diverged", "wall_s")
+    for col in (*metrics, "faults.refused_total", "faults.refused.corrupt", "faults.max_age_ticks"):
         assert col in rows[0], col
     # the parameters reached the runs: the oldest data is the pattern's 1 tick plus the delay
     # (loss 0), older still with loss
@@ -120,10 +112,8 @@ def test_same_seed_gives_the_same_row(two_seeds, tmp_path):
     for d in DELAYS:
         lossy = [by_seed[(d, 0.2, s)] for s in SEEDS]
         assert lossy[0]["final.h_rms"] != lossy[1]["final.h_rms"]  # the faults seed matters
-        clean = [by_seed[(d, 0.0, s)] for s in SEEDS]
-        assert {k: v for k, v in clean[0].items() if k != "seed"} == {
-            k: v for k, v in clean[1].items() if k != "seed"
-        }  # no loss: nothing random, the seed changes nothing
+        clean = [{k: v for k, v in by_seed[(d, 0.0, s)].items() if k != "seed"} for s in SEEDS]
+        assert clean[0] == clean[1]  # no loss: nothing random, the seed changes nothing
 
 
 @pytest.mark.slow
@@ -134,12 +124,8 @@ def test_scenario_key_and_gilbert_elliott_axes(tmp_path):
     )
     assert code == 0
     rows = rows_of(out)
-    assert sorted((r["vnf_gains.k_h"], r["ge"]) for r in rows) == [
-        (0.5, 0.0),
-        (0.5, 0.3),
-        (1.0, 0.0),
-        (1.0, 0.3),
-    ]
+    got = sorted((r["vnf_gains.k_h"], r["ge"]) for r in rows)
+    assert got == [(0.5, 0.0), (0.5, 0.3), (1.0, 0.0), (1.0, 0.3)]
     h = {(r["vnf_gains.k_h"], r["ge"]): r["final.h_rms"] for r in rows}
     assert h[(1.0, 0.0)] < h[(0.5, 0.0)]  # a stiffer formation gain decays h faster
     age = {(r["vnf_gains.k_h"], r["ge"]): r["faults.max_age_ticks"] for r in rows}
@@ -187,24 +173,11 @@ def test_other_bad_arguments_exit_2(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_a_failing_run_is_a_row_with_its_error(tmp_path):
-    good = Job(
-        index=0,
-        params=(("delay", 0),),
-        seed=0,
-        scenario="paper",
-        overrides=("information.pattern=previous-tick", "duration=0.5", "n_uavs=3"),
-        faults=Faults(),
-        mode="sim",
-    )
-    bad = Job(
-        index=1,
-        params=(("delay", 1),),
-        seed=0,
-        scenario=str(tmp_path / "missing.toml"),
-        overrides=(),
-        faults=Faults(),
-        mode="sim",
-    )
+    short = ("information.pattern=previous-tick", "duration=0.5", "n_uavs=3")
+    good = Job(index=0, params=(("delay", 0),), seed=0, scenario="paper", overrides=short,
+               faults=Faults(), mode="sim")  # fmt: skip
+    bad = Job(index=1, params=(("delay", 1),), seed=0, scenario=str(tmp_path / "missing.toml"),
+              overrides=(), faults=Faults(), mode="sim")  # fmt: skip
     rows = execute([good, bad], n_jobs=2, quiet=True)
     assert [r["run"] for r in rows] == [0, 1]
     assert rows[0]["error"] == "" and rows[0]["diverged"] is False
