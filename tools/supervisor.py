@@ -389,8 +389,7 @@ class Supervisor:
         self.status = reason or kind
         self.outcome = {**judged, "outcome": kind, "reason": self.status, "exit_status": status}
         if metrics is not None:
-            outcome = self.outcome
-            update_json(self.out, "metrics.json", lambda doc: doc.__setitem__("outcome", outcome))
+            update_json(self.out, "metrics.json", lambda doc: doc.update(outcome=self.outcome))
         if kind != "done":
             log.warning("outcome: %s (exit status %d)", self.status, status)
         return status
@@ -603,8 +602,7 @@ class Supervisor:
         it is subscribed hand it the replay of what it missed (tools/replay.py). False if the
         restart limit is reached or it does not come up."""
         rec, replay = self.recorder, self.replay
-        limit = self.config.restart.max_restarts
-        if rec is None or replay is None or len(rec.restarts) >= limit:
+        if rec is None or replay is None or len(rec.restarts) >= self.config.restart.max_restarts:
             return False
         log.warning("the recorder exited %d: restart %d (--resume)", code, len(rec.restarts) + 1)
         rec.restarts.append({"after_exit": code, "delay_s": 0.0, "pid": None})
@@ -624,7 +622,7 @@ class Supervisor:
         for p in restartable:
             if p.role in self.process_faults.no_restart:
                 continue
-            if p.restart_due is None and p.popen is not None and p.running:
+            if p.restart_due is None and p.running:
                 code = p.poll()
                 if code is None:
                     continue
