@@ -31,8 +31,8 @@ may put) and of every Zenoh subscription that names no other bound.
 One-shot queries: :meth:`Bus.queryable` answers :meth:`Bus.get` with the replies of a handler
 (``handler(query_key_expr) -> [(key, payload), ...]``; a reply must match both the query and
 the queryable's key expression, else it is dropped). :class:`LastValueCache` is such a queryable
-holding the latest payload of every key under a key expression (the supervisor runs one, so an
-agent that rejoins can fetch its own last message).
+holding the latest payloads of every key under a key expression (as the recorder's
+tools/recorder.LastValues does for a run, so that an agent that rejoins can fetch its own).
 
 Every bus records, in declaration order, ``declared_publications``, ``declared_subscriptions``
 and ``declared_tokens`` (key strings), so a test can show a role declares exactly the keys it

@@ -163,8 +163,7 @@ def faults_from_args(
     try:
         return faults_for(scenario, args.faults)[0]
     except ScenarioError as exc:
-        parser.error(str(exc))
-        raise  # unreachable: parser.error exits
+        parser.error(str(exc))  # exits with status 2
 
 
 def _run_id(text: str) -> str:
@@ -179,8 +178,7 @@ def scenario_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace
     try:
         return load_scenario(args.scenario, args.set)
     except ScenarioError as exc:
-        parser.error(str(exc))
-        raise  # unreachable: parser.error exits
+        parser.error(str(exc))  # exits with status 2
 
 
 def setup_logging(level: str, role: str) -> None:

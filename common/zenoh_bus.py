@@ -530,12 +530,10 @@ class ZenohBus:
         budget: int | None = None,
         fifo: bool = False,
     ) -> ZenohSubscription | QueueSubscription:
-        """A subscription on key_expr. ``fifo``: read from a Zenoh FIFO channel of FIFO_CAPACITY
-        samples (nothing dropped: a full one makes Zenoh wait; the caller reads it at least
-        every common.roles.POLL_S). Otherwise a common.bus.QueueSubscription fed by a callback
-        that never waits: with a ``capacity`` a drop-oldest queue (overflow counted), with a
-        ``budget`` [bytes], by default common.bus.SUBSCRIPTION_BUDGET, a sample beyond it is
-        refused, counted per key and logged."""
+        """A subscription on key_expr (module docstring): with ``fifo`` read from a Zenoh FIFO
+        channel of FIFO_CAPACITY samples, else a common.bus.QueueSubscription fed by a callback
+        that never waits, bounded by the ``capacity`` or ``budget`` given, by default the budget
+        common.bus.SUBSCRIPTION_BUDGET."""
         check_key_expr(key_expr)
         check_bounds(capacity, budget, fifo)
         with self._lock:
