@@ -91,9 +91,7 @@ def this_machine() -> Machine:
     soft, _ = resource.getrlimit(resource.RLIMIT_NPROC)
     procs = 1 << 30 if soft == resource.RLIM_INFINITY else max(0, soft - _user_processes())
     return Machine(
-        memory_b=min(mem) if mem else 1 << 62,
-        processes=procs,
-        cpus=len(os.sched_getaffinity(0)),
+        memory_b=min(mem) if mem else 1 << 62, processes=procs, cpus=len(os.sched_getaffinity(0))
     )
 
 
