@@ -12,7 +12,6 @@ import math
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -97,6 +96,7 @@ from platoon.model.states import VnfState
 from platoon.model.tick import initial_state, make_context
 from platoon.model.vnf import step as vnf_step
 from platoon.tools.simulation import run as simulate
+from test_monitor import Proc
 from waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -821,44 +821,6 @@ def test_a_live_station_needs_an_input_source():
 # The keyboard station in a terminal (tmux), against the real roles over real Zenoh
 
 
-class Proc:
-    """A ``python -m`` role in its own process group, output to a log file; killed in finally."""
-
-    def __init__(self, log: Path, *args: str) -> None:
-        self.args, self.log = args, log
-        env = os.environ | {"PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-        with log.open("w") as fh:
-            self.popen = subprocess.Popen(
-                [sys.executable, "-m", *args],
-                cwd=ROOT,
-                env=env,
-                stdin=subprocess.DEVNULL,
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-
-    def wait_for(self, text: str, timeout: float) -> None:
-        wait_until(
-            lambda: text in self.output() or self.popen.poll() is not None,
-            timeout,
-            f"{text!r} from {self.args[0]}",
-        )
-        assert text in self.output(), f"{self.args[0]}: no {text!r}:\n{self.output()}"
-
-    def output(self) -> str:
-        return self.log.read_text()
-
-    def stop(self) -> None:
-        if self.popen.poll() is None:
-            os.killpg(self.popen.pid, signal.SIGINT)
-            try:
-                self.popen.wait(3)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.popen.pid, signal.SIGKILL)
-                self.popen.wait(3)
-
-
 class Tmux:
     """A private tmux server (its own socket) running one session; killed in finally."""
 
@@ -912,18 +874,16 @@ def test_keyboard_station_under_tmux_flies_the_real_platoon(tmp_path):
     procs: list[Proc] = []
     tmux = Tmux(f"platoon-station-{os.getpid()}")
     try:
-        router = Proc(tmp_path / "router.log", "platoon.common.router", "--listen", endpoint)
+        router = Proc(sys.executable, "-m", "platoon.common.router", "--listen", endpoint)
         procs.append(router)
         router.wait_for("READY", 15)
         with ZenohBus(endpoint) as observer:
             cmd_sub = observer.subscribe(keys.leader_cmd(run))
             vnf_sub = observer.subscribe(keys.all_vnfs(run))
-            for j in range(1, n + 1):
-                procs.append(
-                    Proc(tmp_path / f"agent{j}.log", "platoon.agent", *common, "--id", str(j))
-                )
-            world = "--pace realtime --deadline-ms 500 --start-timeout 40".split()
-            procs.append(Proc(tmp_path / "world.log", "platoon.world", *common, *world))
+            agent = [sys.executable, "-m", "platoon.agent", *common, "--id"]
+            procs += [Proc(*agent, str(j)) for j in range(1, n + 1)]
+            world = "-m platoon.world --pace realtime --deadline-ms 500 --start-timeout 40".split()
+            procs.append(Proc(sys.executable, *world, *common))
             station = f"cd {ROOT} && env PYTHONPATH={ROOT} PYTHONUNBUFFERED=1 {sys.executable}"
             station += f" -m platoon.leader {' '.join(common)} --operator keyboard --record"
             station += f" {record} --log-level WARNING; echo STATION-EXIT=$?; sleep 60"
