@@ -250,24 +250,14 @@ class _Batch:
     """One Arrow record batch of many entities sharing the index (tick, sim_time)."""
 
     def __init__(self, tick: np.ndarray, t: np.ndarray) -> None:
-        n = len(tick)
-        self.n = n
+        self.n = len(tick)
+        index = {b"rerun:kind": b"index"}
         self.fields = [
-            pa.field(
-                TICK, pa.int64(), metadata={b"rerun:kind": b"index", b"rerun:index_name": b"tick"}
-            ),
-            pa.field(
-                SIM_TIME,
-                pa.duration("ns"),
-                metadata={b"rerun:kind": b"index", b"rerun:index_name": b"sim_time"},
-            ),
+            pa.field(name, typ, metadata={**index, b"rerun:index_name": name.encode()})
+            for name, typ in ((TICK, pa.int64()), (SIM_TIME, pa.duration("ns")))
         ]
-        self.arrays = [
-            pa.array(np.asarray(tick, dtype=np.int64)),
-            pa.array(
-                np.round(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64), pa.duration("ns")
-            ),
-        ]
+        ns = np.round(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
+        self.arrays = [pa.array(np.asarray(tick, dtype=np.int64)), pa.array(ns, pa.duration("ns"))]
 
     def scalars(self, path: str, values: np.ndarray) -> None:
         """values (T,) or (T, k): k scalars per tick on one entity."""
