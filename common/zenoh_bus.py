@@ -180,17 +180,12 @@ class ZenohToken:
     def __init__(self, bus: ZenohBus, key: str, token: Any) -> None:
         self.key = key
         self._bus = bus
-        self._token: Any = token
+        self._handle = [token]
 
     def undeclare(self) -> None:
         """Withdraw the token. Idempotent; a no-op once the bus is closed."""
-        token, self._token = self._token, None
-        if token is None:
-            return
         self._bus._forget(self)
-        if not self._bus.closed:
-            with contextlib.suppress(zenoh.ZError):
-                token.undeclare()
+        self._bus._undeclare(self._handle)
 
 
 class ZenohQueryable:
@@ -199,14 +194,11 @@ class ZenohQueryable:
     def __init__(self, bus: ZenohBus, key_expr: str, handle: Any) -> None:
         self.key_expr = key_expr
         self._bus = bus
-        self._handle: Any = handle
+        self._handle = [handle]
 
     def undeclare(self) -> None:
         """Stop answering. Idempotent; a no-op once the bus is closed."""
-        handle, self._handle = self._handle, None
-        if handle is not None and not self._bus.closed:
-            with contextlib.suppress(zenoh.ZError):
-                handle.undeclare()
+        self._bus._undeclare(self._handle)
 
 
 def _query_callback(handler: QueryHandler):
@@ -577,6 +569,7 @@ class ZenohBus:
             return sub
 
     def _undeclare(self, handle: list[Any]) -> None:
+        """Undeclare what ``handle`` holds, if anything, unless the bus is closed."""
         if handle and not self._closed:
             with contextlib.suppress(zenoh.ZError):
                 handle.pop().undeclare()
