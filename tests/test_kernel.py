@@ -512,8 +512,8 @@ def random_state_msg(rng, x: VnfState, tick: int, j: int) -> UavStateMsg:
 
 def test_a_rejoined_agent_needs_no_new_compilation():
     """The warm-up compiles every argument type a run passes, the rejoin's too: a state built
-    from a decoded (read-only) VnfMsg once made numba compile a new specialisation mid-run,
-    which stalled the rejoining agent for seconds in a fresh clone."""
+    from a decoded (read-only) VnfMsg is another specialisation, which compiled mid-run would
+    stall the rejoining agent for seconds in a fresh clone."""
     if law.jit_disabled():
         pytest.skip("the law runs uncompiled")
     sc = load_scenario("paper")

@@ -592,8 +592,7 @@ def test_a_paced_world_gives_the_start_its_time():
     """Tick 0 is the platoon's start (WorldConfig.start_deadline): at a paced run an agent that
     answers it 300 ms late, far past the paced deadline, costs no miss, and the world's clock
     starts from there (tick 1 comes after that answer, the later ticks at the pace, not in a
-    burst to catch up). Before, every agent missed the first ticks of a real-time run and tick 0
-    flew zero commands."""
+    burst to catch up)."""
     sc = scenario(n=1, duration=0.1)
     hub = InMemoryHub()
     arrived: list[float] = []
