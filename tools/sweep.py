@@ -527,24 +527,22 @@ def heatmap_cells(
     a3 = axes[2] if len(axes) > 2 else None
     panels = list(a3.values) if a3 else [None]
     cells = []
-    for p in panels:
-        for v1 in a1.values:
-            for v2 in a2.values if a2 else [None]:
-                rs = [
-                    r
-                    for r in rows
-                    if r[a1.column] == v1
-                    and (a2 is None or r[a2.column] == v2)
-                    and (a3 is None or r[a3.column] == p)
-                ]
-                n_div = sum(bool(r.get("diverged")) for r in rs)
-                n_err = sum(bool(r.get("error")) for r in rs)
-                if metric == "diverged":
-                    value = float(n_div) if len(rs) > n_err else None
-                else:
-                    value = _median(r.get(metric) for r in rs)
-                cell = {"value": value, "runs": len(rs), "diverged": n_div, "failed": n_err}
-                cells.append(((p, v1, v2), cell))
+    for p, v1, v2 in itertools.product(panels, a1.values, a2.values if a2 else [None]):
+        rs = [
+            r
+            for r in rows
+            if r[a1.column] == v1
+            and (a2 is None or r[a2.column] == v2)
+            and (a3 is None or r[a3.column] == p)
+        ]
+        n_div = sum(bool(r.get("diverged")) for r in rs)
+        n_err = sum(bool(r.get("error")) for r in rs)
+        if metric == "diverged":
+            value = float(n_div) if len(rs) > n_err else None
+        else:
+            value = _median(r.get(metric) for r in rs)
+        cell = {"value": value, "runs": len(rs), "diverged": n_div, "failed": n_err}
+        cells.append(((p, v1, v2), cell))
     return panels, cells
 
 
