@@ -11,7 +11,7 @@ VnfMsg j (state at tick k and its rates) and every UavCmdMsg j; after the last t
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,11 +54,10 @@ def sim_messages(
             tick=k, t=t, u=np.asarray(u, float), u_dot=np.asarray(u_dot, float)
         )
         msgs: Payloads = [(world_tick_key(run), wire.encode(wire.TickMsg(tick=k, t=t)))]
-        states = state_messages(Measured(meas=meas, v_w=v_w), k, sc.dt)
-        msgs += [(keys.uav_state(run, m.j), wire.encode(m)) for m in states]
+        msgs += _keyed(keys.uav_state, run, state_messages(Measured(meas=meas, v_w=v_w), k, sc.dt))
         msgs.append((keys.leader_cmd(run), wire.encode(leader)))
-        msgs += _vnfs(run, k, t, state.vnf, out.rates)
-        msgs += _commands(run, k, out)
+        msgs += _keyed(keys.vnf, run, _vnfs(k, t, state.vnf, out.rates))
+        msgs += _keyed(keys.uav_cmd, run, _commands(k, out))
         yield TickMessages(tick=k, t=t, messages=msgs)
         state = nxt
     end = wire.EventMsg(
@@ -69,42 +68,35 @@ def sim_messages(
     )
 
 
-def _vnfs(run: str, k: int, t: float, x: VnfState, r: VnfRates) -> Payloads:
+def _keyed(key: Callable[[str, int], str], run: str, msgs: list) -> Payloads:
+    """(the key of each message's UAV j, the encoded message)."""
+    return [(key(run, m.j), wire.encode(m)) for m in msgs]
+
+
+def _vnfs(k: int, t: float, x: VnfState, r: VnfRates) -> list[wire.VnfMsg]:
     """Agent j's VnfMsg of tick k: the VNF's state at k and its rates."""
     return [
-        (
-            keys.vnf(run, i + 1),
-            wire.encode(
-                wire.VnfMsg(
-                    j=i + 1,
-                    tick=k,
-                    t=t,
-                    p=x.p[i],
-                    R=x.R[i],
-                    s=float(x.s[i]),
-                    s_dot=float(x.s_dot[i]),
-                    w=x.w[i],
-                    w_dot=r.w_dot[i],
-                    s_ddot=float(r.s_ddot[i]),
-                    u_LI=float(x.u_LI[i]),
-                    theta=float(x.theta[i]),
-                )
-            ),
+        wire.VnfMsg(
+            j=i + 1,
+            tick=k,
+            t=t,
+            p=x.p[i],
+            R=x.R[i],
+            s=float(x.s[i]),
+            s_dot=float(x.s_dot[i]),
+            w=x.w[i],
+            w_dot=r.w_dot[i],
+            s_ddot=float(r.s_ddot[i]),
+            u_LI=float(x.u_LI[i]),
+            theta=float(x.theta[i]),
         )
         for i in range(len(x.p))
     ]
 
 
-def _commands(run: str, k: int, out: TickOutput) -> Payloads:
+def _commands(k: int, out: TickOutput) -> list[wire.UavCmdMsg]:
     """Agent j's UavCmdMsg of tick k."""
     return [
-        (
-            keys.uav_cmd(run, i + 1),
-            wire.encode(
-                wire.UavCmdMsg(
-                    j=i + 1, tick=k, f_t_dot=float(out.f_t_dot[i]), omega_B=out.omega_B[i]
-                )
-            ),
-        )
+        wire.UavCmdMsg(j=i + 1, tick=k, f_t_dot=float(out.f_t_dot[i]), omega_B=out.omega_B[i])
         for i in range(len(out.omega_B))
     ]
