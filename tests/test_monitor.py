@@ -103,13 +103,11 @@ def read_rrd(path: Path) -> Rrd:
                     continue
                 vals = rb.column(n).to_pylist()
                 if n == "Scalars:scalars":
-                    d = out.scalars.setdefault(ent, {})
-                    for k, v in zip(ticks, vals, strict=True):
-                        d[k] = np.array(v, dtype=float)
+                    vals = [np.array(v, dtype=float) for v in vals]
+                    by_tick = out.scalars.setdefault(ent, {})
                 else:
-                    d = out.temporal.setdefault(ent, {}).setdefault(n, {})
-                    for k, v in zip(ticks, vals, strict=True):
-                        d[k] = v
+                    by_tick = out.temporal.setdefault(ent, {}).setdefault(n, {})
+                by_tick.update(zip(ticks, vals, strict=True))
         if "TextLog:text" in names:
             levels = rb.column("TextLog:level").to_pylist() if "TextLog:level" in names else None
             for r, text in enumerate(rb.column("TextLog:text").to_pylist()):
