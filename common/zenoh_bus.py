@@ -160,9 +160,7 @@ class ZenohPublisher:
 
     def has_subscribers(self) -> bool:
         """True if Zenoh reports a matching subscriber (for a client: known via the router)."""
-        if self._bus.closed:
-            return False
-        return bool(self._pub.matching_status.matching)
+        return not self._bus.closed and bool(self._pub.matching_status.matching)
 
     def wait_matched(self, timeout: float) -> bool:
         """Wait up to timeout seconds for a matching subscriber; True if there is one."""
@@ -262,8 +260,9 @@ class _Alarms:
                 return entry
             heapq.heappush(self._heap, entry)
             if self._thread is None:
-                self._thread = threading.Thread(target=self._run, name="zenoh-bus-alarms")
-                self._thread.daemon = True
+                self._thread = threading.Thread(
+                    target=self._run, name="zenoh-bus-alarms", daemon=True
+                )
                 self._thread.start()
             elif deadline < self._target:
                 self._cond.notify()
@@ -425,18 +424,17 @@ def _open(
     router listens), and no longer once ``stop`` is set (a role told to stop while its router is
     gone, with the supervisor that started both, must not keep trying)."""
     deadline = time.monotonic() + open_timeout
+    if stop is None:
+        stop = threading.Event()  # never set: retried until the deadline
     while True:
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
-            if stop is not None and stop.is_set():
+            if stop.is_set():
                 raise BusError(f"stopped while opening a Zenoh session: {exc}") from None
             if time.monotonic() >= deadline:
                 raise BusError(f"cannot open a Zenoh session to {list(endpoints)}: {exc}") from None
-        if stop is not None:
-            stop.wait(0.05)
-        else:
-            time.sleep(0.05)
+        stop.wait(0.05)
 
 
 class ZenohBus:
