@@ -124,19 +124,37 @@ def assert_reproduces_faulty(sc: Scenario, faults: Faults, samples, ref: Referen
     return worst
 
 
-def run_faulty(sc: Scenario, faults: Faults, *, hub: InMemoryHub | None = None, **agent_kw):
+def start_roles(
+    p: Platoon, sc: Scenario, faults: Faults, input_deadline_s: float, deadline_s: float | None
+) -> None:
+    """The agents, the leader and the world as threads of p, with the faults and deadlines."""
+    for j in range(1, sc.n_uavs + 1):
+        cfg = AgentConfig(
+            scenario=sc, run=RUN, j=j, faults=faults, input_deadline_s=input_deadline_s
+        )
+        p.start(f"agent/{j}", agent_main, cfg)
+    p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
+    world = WorldConfig(
+        scenario=sc, run=RUN, start_timeout_s=10, faults=faults, deadline_s=deadline_s
+    )
+    p.start("world", world_main, world)
+
+
+def wait_for_vnf_tick(watch, tick: int) -> None:
+    """Until the VnfMsgs on the subscription ``watch`` (batches) reach ``tick``."""
+    while True:
+        s = watch.recv(timeout=10.0)
+        assert s is not None
+        if wire.decode_many(s.payload, wire.VnfMsg)[-1].tick >= tick:
+            return
+
+
+def run_faulty(sc: Scenario, faults: Faults, *, hub: InMemoryHub | None = None):
     """Every role as a thread on one in-memory hub, with the faults; returns the platoon."""
     hub = hub or InMemoryHub()
     observer = hub.bus("observer")
     p = Platoon(hub=hub, observed=observer.subscribe(keys.everything(RUN)))
-    kw = {"input_deadline_s": NO_DEADLINE_S} | agent_kw
-    for j in range(1, sc.n_uavs + 1):
-        p.start(
-            f"agent/{j}", agent_main, AgentConfig(scenario=sc, run=RUN, j=j, faults=faults, **kw)
-        )
-    p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
-    world = WorldConfig(scenario=sc, run=RUN, start_timeout_s=10, faults=faults)
-    p.start("world", world_main, world)
+    start_roles(p, sc, faults, NO_DEADLINE_S, None)
     try:
         p.join("world", 60.0)
         for name in list(p.threads):
@@ -268,20 +286,9 @@ def test_an_ideal_link_holds_what_the_transform_without_an_active_rule_holds():
 
 
 def _vnf(j: int, tick: int) -> wire.VnfMsg:
-    return wire.VnfMsg(
-        j=j,
-        tick=tick,
-        t=0.01 * tick,
-        p=np.zeros(3),
-        R=np.eye(3),
-        s=15.0,
-        s_dot=0.0,
-        w=np.zeros(3),
-        w_dot=np.zeros(3),
-        s_ddot=0.0,
-        u_LI=0.0,
-        theta=0.0,
-    )
+    return wire.VnfMsg(j=j, tick=tick, t=0.01 * tick, p=np.zeros(3), R=np.eye(3), s=15.0,
+                       s_dot=0.0, w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0,
+                       theta=0.0)  # fmt: skip
 
 
 def test_corrupted_messages_are_refused_counted_published_and_nothing_crashes():
@@ -331,18 +338,9 @@ def test_a_dead_predecessor_and_a_dead_leader_never_stall_the_platoon():
     watch = hub.bus("watch").subscribe(keys.vnf(RUN, 3))
     observer = hub.bus("observer")
     p = Platoon(hub=hub, observed=observer.subscribe(keys.everything(RUN)))
-    for j in range(1, sc.n_uavs + 1):
-        cfg = AgentConfig(scenario=sc, run=RUN, j=j, faults=faults, input_deadline_s=0.2)
-        p.start(f"agent/{j}", agent_main, cfg)
-    p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
-    world = WorldConfig(scenario=sc, run=RUN, start_timeout_s=10, faults=faults, deadline_s=0.5)
-    p.start("world", world_main, world)
+    start_roles(p, sc, faults, 0.2, 0.5)
     try:
-        while True:
-            s = watch.recv(timeout=10.0)
-            assert s is not None
-            if wire.decode_many(s.payload, wire.VnfMsg)[-1].tick >= 100:  # a batch
-                break
+        wait_for_vnf_tick(watch, 100)
         p.stops["agent/3"].set()
         p.stops["leader"].set()
         p.join("world", 60.0)
@@ -397,18 +395,9 @@ def test_a_crashed_agent_rejoins_a_faulty_platoon():
     cache = LastValueCache(hub.bus("cache"), keys.everything(RUN))
     watch = hub.bus("watch").subscribe(keys.vnf(RUN, 3))
     p = Platoon(hub=hub, observed=hub.bus("observer").subscribe(keys.everything(RUN)))
-    for j in range(1, sc.n_uavs + 1):
-        cfg = AgentConfig(scenario=sc, run=RUN, j=j, faults=faults, input_deadline_s=0.1)
-        p.start(f"agent/{j}", agent_main, cfg)
-    p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
-    world = WorldConfig(scenario=sc, run=RUN, start_timeout_s=10, faults=faults, deadline_s=0.1)
-    p.start("world", world_main, world)
+    start_roles(p, sc, faults, 0.1, 0.1)
     try:
-        while True:
-            s = watch.recv(timeout=10.0)
-            assert s is not None
-            if wire.decode_many(s.payload, wire.VnfMsg)[-1].tick >= 60:  # a batch
-                break
+        wait_for_vnf_tick(watch, 60)
         p.stops["agent/3"].set()
         p.join("agent/3", 2.0)
         time.sleep(0.1)  # the outage: agent 3 is down a moment before its restart
@@ -501,9 +490,8 @@ def test_platoon_sim_with_faults_writes_them_into_the_run_folder(tmp_path, capsy
     assert "faults:" in capsys.readouterr().out
     # a shipped name; without --faults there is no faults section and no faults.toml
     out2 = tmp_path / "run2"
-    assert (
-        cli_main([*argv, "--faults", "delay2-loss20", "--out", str(out2), "-q", "--no-plots"]) == 0
-    )
+    code = cli_main([*argv, "--faults", "delay2-loss20", "--out", str(out2), "-q", "--no-plots"])
+    assert code == 0
     assert "max_age_ticks" in json.loads((out2 / "metrics.json").read_text())["faults"]
     out3 = tmp_path / "run3"
     assert cli_main([*argv, "--out", str(out3), "-q", "--no-plots"]) == 0
