@@ -20,6 +20,7 @@ with the reason when the kernel refuses ``ip netns add`` (no root, no namespaces
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -64,12 +65,7 @@ def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 
 
 def sysctl(ns: str, key: str) -> None:
-    subprocess.run(
-        ["ip", "netns", "exec", ns, "sysctl", "-qw", f"{key}=1"],
-        check=True,
-        capture_output=True,
-        timeout=10,
-    )
+    ip("netns", "exec", ns, "sysctl", "-qw", f"{key}=1")
 
 
 class Hosts:
@@ -98,20 +94,7 @@ class Hosts:
         ip("-n", self.r, "link", "set", "br0", "up")
         sysctl(self.r, "net.ipv4.conf.br0.route_localnet")
         for ns, end, addr in ((self.a, "va", "127.1.0.2"), (self.b, "vb", "127.1.0.3")):
-            ip(
-                "link",
-                "add",
-                end,
-                "netns",
-                self.r,
-                "type",
-                "veth",
-                "peer",
-                "name",
-                "eth0",
-                "netns",
-                ns,
-            )
+            ip(*f"link add {end} netns {self.r} type veth peer name eth0 netns {ns}".split())
             ip("-n", self.r, "link", "set", end, "master", "br0")
             ip("-n", self.r, "link", "set", end, "up")
             ip("-n", ns, "addr", "add", f"{addr}/24", "dev", "eth0")
@@ -122,10 +105,8 @@ class Hosts:
         for ns in self.names:
             pids = ip("netns", "pids", ns, check=False).stdout.split()
             for pid in pids:
-                try:
+                with contextlib.suppress(ProcessLookupError, ValueError):
                     os.kill(int(pid), signal.SIGKILL)
-                except (ProcessLookupError, ValueError):
-                    pass
         for ns in self.names:
             ip("netns", "del", ns, check=False)
         self.names = []
@@ -174,10 +155,8 @@ class Proc:
 
     def kill(self) -> None:
         if self.popen.poll() is None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.popen.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
         try:
             self.popen.wait(5)
         finally:
@@ -197,8 +176,8 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
     logs.mkdir()
     run_id = f"mh-{os.getpid()}"
 
-    def start(ns: str, name: str, *args: str) -> Proc:
-        proc = Proc(ns, logs / f"{name}.log", *args)
+    def start(ns: str, name: str, module: str, *args: str) -> Proc:
+        proc = Proc(ns, logs / f"{name}.log", "-m", module, *args)
         procs.append(proc)
         return proc
 
@@ -217,10 +196,8 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
     try:
         hosts.create()
         security = str(secrets / "router-security.json")
-        start(
-            hosts.r, "router", "-m", "platoon.common.router", "--listen", ENDPOINT,
-            "--security", security,
-        ).wait_ready(20)  # fmt: skip
+        start(hosts.r, "router", "platoon.common.router", "--listen", ENDPOINT,
+              "--security", security).wait_ready(20)  # fmt: skip
         for tls in (
             [str(rogue / "ca.pem"), str(rogue / "world.pem"), str(rogue / "world.key")],
             [str(secrets / "ca.pem"), str(rogue / "world.pem"), str(rogue / "world.key")],
@@ -230,40 +207,18 @@ def test_agents_on_two_other_hosts_reproduce_the_simulation(tmp_path):
                            str(secrets / "world.json"), *tls)  # fmt: skip
             procs.append(refused)
             assert refused.wait(30) == 0, f"a client with {tls} was let in"
-        recorder = start(
-            hosts.r,
-            "recorder",
-            "-m",
-            "platoon.tools.recorder",
-            *common,
-            *cred("recorder"),
-            "--out",
-            str(out),
-            "--no-plots",
-            "--serve-cache",
-            "--timeout",
-            "90",
-        )
+        recorder = start(hosts.r, "recorder", "platoon.tools.recorder", *common, *cred("recorder"),
+                         "--out", str(out), "--no-plots", "--serve-cache",
+                         "--timeout", "90")  # fmt: skip
         recorder.wait_ready(30)
-        agents_a = start(
-            hosts.a, "agents-a", "-m", "platoon.tools", "agents", "--ids", "1-2", *common,
-            "--credentials", str(secrets),
+        agents_a, agents_b = (
+            start(ns, f"agents-{h}", "platoon.tools", "agents", "--ids", ids, *common,
+                  "--credentials", str(secrets))
+            for ns, h, ids in ((hosts.a, "a", "1-2"), (hosts.b, "b", "3-4"))
         )  # fmt: skip
-        agents_b = start(
-            hosts.b, "agents-b", "-m", "platoon.tools", "agents", "--ids", "3-4", *common,
-            "--credentials", str(secrets),
-        )  # fmt: skip
-        start(hosts.r, "leader", "-m", "platoon.leader", *common, *cred("leader"))
-        world = start(
-            hosts.r,
-            "world",
-            "-m",
-            "platoon.world",
-            *common,
-            *cred("world"),
-            "--start-timeout",
-            "60",
-        )
+        start(hosts.r, "leader", "platoon.leader", *common, *cred("leader"))
+        world = start(hosts.r, "world", "platoon.world", *common, *cred("world"),
+                      "--start-timeout", "60")  # fmt: skip
         assert world.wait(90) == 0, (logs / "world.log").read_text()[-3000:]
         assert recorder.wait(60) == 0, (logs / "recorder.log").read_text()[-3000:]
         assert agents_a.wait(20) == 0, (logs / "agents-a.log").read_text()[-3000:]

@@ -113,14 +113,8 @@ except ImportError:  # pragma: no cover - imported as a package
 
 N_UAVS = 4
 DURATION = 3.0  # simulated seconds, at pace realtime
-SETS = [
-    "--set",
-    f"n_uavs={N_UAVS}",
-    "--set",
-    "operator.segments=[]",
-    "--set",
-    "information.pattern=previous-tick",
-]
+SETS = ["--set", f"n_uavs={N_UAVS}", "--set", "operator.segments=[]",
+        "--set", "information.pattern=previous-tick"]  # fmt: skip
 ENDPOINT = f"tcp/{ROUTER_IP}:7447"
 PROXY_PORT = 7448
 LOSS_PERCENT = 5
@@ -141,13 +135,8 @@ staleness_ticks = 50
 
 
 def nft(ns: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        ["ip", "netns", "exec", ns, "nft", *args],
-        capture_output=True,
-        text=True,
-        timeout=10,
-        check=check,
-    )
+    argv = ["ip", "netns", "exec", ns, "nft", *args]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=10, check=check)
 
 
 def add_loss(ns: str, percent: int) -> None:
@@ -155,24 +144,8 @@ def add_loss(ns: str, percent: int) -> None:
     nft(ns, "add", "table", "inet", TABLE)
     for chain, hook, match in (("out", "output", "oifname"), ("in", "input", "iifname")):
         nft(ns, "add", "chain", "inet", TABLE, chain, f"{{ type filter hook {hook} priority 0; }}")
-        nft(
-            ns,
-            "add",
-            "rule",
-            "inet",
-            TABLE,
-            chain,
-            match,
-            "eth0",
-            "numgen",
-            "random",
-            "mod",
-            "100",
-            "<",
-            str(percent),
-            "counter",
-            "drop",
-        )
+        rule = f"{match} eth0 numgen random mod 100 < {percent} counter drop"
+        nft(ns, "add", "rule", "inet", TABLE, chain, *rule.split())
 
 
 def dropped(ns: str) -> int:
@@ -312,8 +285,8 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
     nft_hosts: list[str] = []
     sets = [*SETS, "--set", f"duration={case.duration}"]
 
-    def start(ns: str, name: str, *args: str) -> Proc:
-        proc = Proc(ns, run.logs / f"{name}.log", *args)
+    def start(ns: str, name: str, module: str, *args: str) -> Proc:
+        proc = Proc(ns, run.logs / f"{name}.log", "-m", module, *args)
         procs.append(proc)
         return proc
 
@@ -333,7 +306,7 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
         probe = nft(hosts.a, "list", "tables", check=False)
         if probe.returncode != 0:
             pytest.skip(f"nft refused inside a namespace: {probe.stderr.strip()}")
-        start(hosts.r, "router", "-m", "platoon.common.router", "--listen", ENDPOINT).wait_ready(20)
+        start(hosts.r, "router", "platoon.common.router", "--listen", ENDPOINT).wait_ready(20)
         endpoint_b = ENDPOINT
         if case.loss_percent:
             for ns in (hosts.a, hosts.b):
@@ -344,66 +317,29 @@ def run_case(tmp_path: Path, case: Case, *, strict: bool = True) -> Run:
                 ip("-n", ns, "route", "replace", "127.1.0.0/24", "dev", dev, "proto", "kernel",
                    "scope", "link", "src", src, "rto_min", f"{RTO_MIN_MS}ms")  # fmt: skip
         if case.delay_ms is not None:
-            proxy = start(
-                hosts.r,
-                "delay-proxy",
-                "-m",
-                "platoon.tools.delay_proxy",
-                "--listen",
-                f"{ROUTER_IP}:{PROXY_PORT}",
-                "--to",
-                f"{ROUTER_IP}:7447",
-                "--delay-ms",
-                f"{case.delay_ms:g}",
-            )
+            proxy = start(hosts.r, "delay-proxy", "platoon.tools.delay_proxy",
+                          "--listen", f"{ROUTER_IP}:{PROXY_PORT}", "--to", f"{ROUTER_IP}:7447",
+                          "--delay-ms", f"{case.delay_ms:g}")  # fmt: skip
             proxy.wait_ready(15)
             endpoint_b = f"tcp/{ROUTER_IP}:{PROXY_PORT}"
-        recorder = start(
-            hosts.r,
-            "recorder",
-            "-m",
-            "platoon.tools.recorder",
-            *common(),
-            "--out",
-            str(run.out),
-            "--no-plots",
-            "--serve-cache",
-            "--timeout",
-            "90",
-        )
-        monitor = start(
-            hosts.r,
-            "monitor",
-            "-m",
-            "platoon.monitor",
-            *common(),
-            "--out",
-            str(run.out),
-            "--max-wait-ticks",
-            str(MONITOR_WAIT_TICKS),
-        )
+        recorder = start(hosts.r, "recorder", "platoon.tools.recorder", *common(),
+                         "--out", str(run.out), "--no-plots", "--serve-cache",
+                         "--timeout", "90")  # fmt: skip
+        monitor = start(hosts.r, "monitor", "platoon.monitor", *common(), "--out", str(run.out),
+                        "--max-wait-ticks", str(MONITOR_WAIT_TICKS))  # fmt: skip
         recorder.wait_ready(30)
         monitor.wait_ready(60)
         agents = []
         for j in range(1, N_UAVS + 1):
             ns, ep = (hosts.a, ENDPOINT) if j <= 2 else (hosts.b, endpoint_b)
             agents.append(
-                start(ns, f"agent-{j}", "-m", "platoon.agent", "--id", str(j), *common(ep), *role)
+                start(ns, f"agent-{j}", "platoon.agent", "--id", str(j), *common(ep), *role)
             )
         for a in agents:
             a.wait_ready(30)
-        start(hosts.r, "leader", "-m", "platoon.leader", *common())
-        world = start(
-            hosts.r,
-            "world",
-            "-m",
-            "platoon.world",
-            *common(),
-            *role,
-            *world_extra,
-            "--start-timeout",
-            "60",
-        )
+        start(hosts.r, "leader", "platoon.leader", *common())
+        world = start(hosts.r, "world", "platoon.world", *common(), *role, *world_extra,
+                      "--start-timeout", "60")  # fmt: skip
         finish("world", world, case.duration * 10 + 60)
         if not strict and run.returncodes["world"] != 0:
             _interrupt(recorder)
