@@ -134,7 +134,7 @@ PUBLISHER = textwrap.dedent(
     import sys, time
     import numpy as np
     from platoon.common import keys, wire
-    from platoon.common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
+    from platoon.common.zenoh_bus import ZenohBus
     endpoint, run, n, size = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     with ZenohBus(endpoint) as bus:
         pub = bus.publisher(keys.uav_cmd(run, 1) if size == "small" else keys.events(run))
@@ -159,7 +159,7 @@ TOKEN_HOLDER = textwrap.dedent(
     """
     import sys, time
     from platoon.common import keys
-    from platoon.common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
+    from platoon.common.zenoh_bus import ZenohBus
     endpoint, run, role = sys.argv[1], sys.argv[2], sys.argv[3]
     with ZenohBus(endpoint) as bus:
         bus.liveliness_token(keys.alive(run, role))
@@ -302,7 +302,7 @@ def test_router_process_stops_on_signal(sig):
 FORGETFUL = textwrap.dedent(
     """
     from platoon.common.router import free_port, start_router
-    from platoon.common.zenoh_bus import ZenohBus, ZenohSubscription, bell_key
+    from platoon.common.zenoh_bus import ZenohBus
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(endpoint)
     bus = ZenohBus(endpoint)
@@ -381,12 +381,8 @@ def test_lower_tx_priority_refuses_a_bad_niceness(bad):
 
 @pytest.mark.integration
 def test_router_help_exits_zero():
-    out = subprocess.run(
-        [sys.executable, "-m", "platoon.common.router", "--help"],
-        capture_output=True,
-        text=True,
-        timeout=20.0,
-    )
+    argv = [sys.executable, "-m", "platoon.common.router", "--help"]
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=20.0)
     assert out.returncode == 0 and "--listen" in out.stdout
 
 
