@@ -581,26 +581,16 @@ class ScriptedKeys:
         self.lines.append(line)
 
 
-def held(key: str, start: float, end: float, dt: float, every: float = 0.05) -> dict[int, list]:
-    """A key held from start to end [s]: pressed every ``every`` s (a terminal's auto-repeat)."""
-    ticks = np.arange(round(start / dt), round(end / dt), max(1, round(every / dt)))
-    return {int(k): [key] for k in ticks}
-
-
 def session_presses(dt: float) -> dict[int, list[str]]:
     """15 s of flying: a left turn, a dive onto the floor, a climb released (level), a
-    deceleration onto the speed floor, a right turn, accelerate, and quiet flight at the end."""
+    deceleration onto the speed floor, a right turn, accelerate, and quiet flight at the end.
+    Each key is held from start to end [s]: pressed every 0.05 s (a terminal's auto-repeat)."""
+    holds = [(LEFT, 0.5, 3.0), (DOWN, 3.0, 7.0), (UP, 7.5, 8.5), (SLOWER, 8.0, 11.0)]
+    holds += [(RIGHT, 9.0, 10.5), (FASTER, 11.5, 12.0)]
     presses: dict[int, list[str]] = {}
-    for part in (
-        held(LEFT, 0.5, 3.0, dt),
-        held(DOWN, 3.0, 7.0, dt),
-        held(UP, 7.5, 8.5, dt),
-        held(SLOWER, 8.0, 11.0, dt),
-        held(RIGHT, 9.0, 10.5, dt),
-        held(FASTER, 11.5, 12.0, dt),
-    ):
-        for k, ks in part.items():
-            presses.setdefault(k, []).extend(ks)
+    for key, start, end in holds:
+        for k in np.arange(round(start / dt), round(end / dt), max(1, round(0.05 / dt))):
+            presses.setdefault(int(k), []).append(key)
     return presses
 
 
