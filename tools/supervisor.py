@@ -239,14 +239,16 @@ class Supervisor:
         self._spawned = 0
 
     # --- the processes
-    def _common(self) -> list[str]:
-        args = ["--scenario", self.config.scenario]
+    def _argv(self, module: str, role: str, *args: str) -> tuple[str, ...]:
+        """``python -m <module>`` of ``role``: the scenario and its overrides, the run, the router,
+        the role's credentials (its file's path only), ``args``, the log level."""
+        argv = [module, "--scenario", self.config.scenario]
         for s in self.sets:
-            args += ["--set", s]
-        return args + ["--run", self.run_id, "--connect", self.endpoint or ""]
-
-    def _level(self) -> tuple[str, ...]:
-        return ("--log-level", self.config.role_log_level)
+            argv += ["--set", s]
+        argv += ["--run", self.run_id, "--connect", self.endpoint or ""]
+        if self.keys is not None:
+            argv += ["--credentials", str(self.keys / role_file(role))]
+        return (*argv, *args, "--log-level", self.config.role_log_level)
 
     def _faults_args(self) -> list[str]:
         return ["--faults", str(self.faults_path)] if self.faults_path else []
@@ -259,10 +261,6 @@ class Supervisor:
             raise ValueError(f"--operator {op} needs a terminal")
         return ["--operator", op, "--record", str(self.out / "operator_trace.csv"),
                 "--tty", os.ttyname(sys.stdin.fileno())]  # fmt: skip
-
-    def _cred(self, role: str) -> tuple[str, ...]:
-        """``--credentials <file>`` of a role (its path only), none without credentials."""
-        return () if self.keys is None else ("--credentials", str(self.keys / role_file(role)))
 
     def _make_credentials(self) -> None:
         """Fresh users and passwords for every role of this run, in a private temporary folder
@@ -279,20 +277,18 @@ class Supervisor:
     def _recorder_spec(self) -> ProcessSpec:
         plots = () if self.config.plots else ("--no-plots",)
         durable = () if self.config.durable else ("--segment-s", "0")
-        argv = ("platoon.tools.recorder", *self._common(), *self._cred("recorder"),
-                "--out", str(self.out), "--serve-cache", *plots, *durable,
-                *self._level())  # fmt: skip
+        argv = self._argv("platoon.tools.recorder", "recorder", "--out", str(self.out),
+                          "--serve-cache", *plots, *durable)  # fmt: skip
         return ProcessSpec(role="recorder", argv=argv, rejoin_argv=("--resume",))
 
     def _monitor_spec(self) -> ProcessSpec:
         web = ("--web",) if self.config.web else ()
-        argv = ("platoon.monitor", *self._common(), *self._cred("monitor"), "--out", str(self.out),
-                *web, *self._level())  # fmt: skip
+        argv = self._argv("platoon.monitor", "monitor", "--out", str(self.out), *web)
         return ProcessSpec(role="monitor", argv=argv, restart=True)
 
     def _leader_spec(self) -> ProcessSpec:
-        argv = ("platoon.leader", *self._common(), *self._cred("leader"),
-                "--pace", self.config.pace, *self._operator_args(), *self._level())  # fmt: skip
+        argv = self._argv("platoon.leader", "leader", "--pace", self.config.pace,
+                          *self._operator_args())  # fmt: skip
         return ProcessSpec(role="leader", argv=argv, restart=True)
 
     def _agent_spec(self, j: int) -> ProcessSpec:
@@ -301,17 +297,15 @@ class Supervisor:
         elastic = not cfg.hard_deadline and cfg.deadline_ms is None
         if elastic and cfg.pace != "max":  # as long as the world waits for it
             wait = ("--input-deadline-ms", f"{cfg.stall_ms or 1e3 * DEFAULT_STALL_S:g}")
-        argv = ("platoon.agent", *self._common(), *self._cred(f"agent/{j}"), "--id", str(j),
-                "--pace", cfg.pace,
-                *wait, *self._faults_args(), *self._level())  # fmt: skip
+        argv = self._argv("platoon.agent", f"agent/{j}", "--id", str(j), "--pace", cfg.pace,
+                          *wait, *self._faults_args())  # fmt: skip
         return ProcessSpec(
             role=f"agent/{j}", argv=argv, restart=True, rejoin_argv=("--rejoin",), from_spare=True
         )
 
     def _world_spec(self) -> ProcessSpec:
         cfg = self.config
-        args = [*self._common(), *self._cred("world"), "--pace", cfg.pace,
-                "--start-timeout", f"{cfg.start_timeout_s:g}"]  # fmt: skip
+        args = ["--pace", cfg.pace, "--start-timeout", f"{cfg.start_timeout_s:g}"]
         if cfg.deadline_ms is not None:
             args += ["--deadline-ms", f"{cfg.deadline_ms:g}"]
         if cfg.hard_deadline:
@@ -319,7 +313,7 @@ class Supervisor:
         if cfg.stall_ms is not None:
             args += ["--stall-ms", f"{cfg.stall_ms:g}"]
         args += self._faults_args()
-        return ProcessSpec(role="world", argv=("platoon.world", *args, *self._level()))
+        return ProcessSpec(role="world", argv=self._argv("platoon.world", "world", *args))
 
     def _spawn(self, spec: ProcessSpec) -> ManagedProcess:
         proc = self.group.add(ManagedProcess(spec, self.log_dir, self.env))
