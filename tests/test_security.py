@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import msgpack
@@ -41,7 +42,7 @@ from platoon.common.credentials import (
 )
 from platoon.common.router import free_port, start_router
 from platoon.common.zenoh_bus import FIFO_CAPACITY, RX_MAX_MESSAGE, ZenohBus
-from platoon.model.scenario import load_scenario
+from platoon.model.scenario import Scenario, load_scenario
 from platoon.tools.processes import STOP_BOUND_S
 from platoon.tools.recorder import PREPARED_LOG
 from waiting import wait_until
@@ -60,6 +61,13 @@ def forged(msg: wire.Message, **fields) -> bytes:
     """A checksummed frame of msg with fields replaced, bypassing encode's checks."""
     body = msgpack.unpackb(wire.strip_checksum(wire.encode(msg)))
     return wire.add_checksum(msgpack.packb(body | fields))
+
+
+def world_end(sc: Scenario, detail: str) -> bytes:
+    """The world's end event at the scenario's last tick."""
+    end = wire.EventMsg(tick=sc.n_ticks, t=sc.n_ticks * sc.dt, source="world", kind="end",
+                        detail=detail)  # fmt: skip
+    return wire.encode(end)
 
 
 def _user(folder: Path, name: str, grant: Grant) -> tuple[Path, str, Grant]:
@@ -157,6 +165,7 @@ def attacked(secured):
             "--credentials", str(secured["run"].folder), "--run-id", RUN, "--out", str(out),
             "--no-monitor", "--no-plots", "-q", "--check-against-sim"]  # fmt: skip
     sc = load_scenario("paper", [f"n_uavs={N}", f"duration={DURATION}"])
+    last_tick = wire.TickMsg(tick=sc.n_ticks, t=sc.n_ticks * sc.dt)
     t0 = time.monotonic()
     sent: dict[str, int] = {}
     denied_markers: dict[str, bytes] = {}
@@ -195,9 +204,7 @@ def attacked(secured):
             # world/end, but only the world may put world/ended): the router drops it
             marker = b"forbidden:supervisor world/ended"
             denied_markers["supervisor -> world/ended"] = marker
-            end_forged = wire.EventMsg(tick=sc.n_ticks, t=sc.n_ticks * sc.dt, source="world",
-                                       kind="end", detail=marker.decode())  # fmt: skip
-            as_supervisor.publisher(ended_key(RUN)).put(wire.encode(end_forged))
+            as_supervisor.publisher(ended_key(RUN)).put(world_end(sc, marker.decode()))
             sent["supervisor -> world/ended"] = 1
             # 2. the forger's messages, each on a key it may put: the receivers refuse them
             vnf2 = wire.VnfMsg(j=2, tick=k, t=k * sc.dt, p=np.zeros(3), R=np.eye(3), s=15.0,
@@ -210,60 +217,27 @@ def attacked(secured):
                 for key, p in list(observer.samples)
                 if key == keys.uav_state(RUN, 2)
             )
+            huge_u = wire.LeaderCmdMsg(tick=k + 150, t=cmd.t, u=np.array([0.0, 1e300, 0.0]),
+                                       u_dot=np.zeros(3))  # fmt: skip
+            as_vnf1 = replace(vnf2, j=1, tick=k + 190)
             attacks = [
                 ("tick 1e9 on vnf/2", keys.vnf(RUN, 2), forged(vnf2, tick=10**9)),
                 ("tick 1e9 on leader/cmd", keys.leader_cmd(RUN), forged(cmd, tick=10**9)),
                 ("tick 1e9 on uav/2/state", keys.uav_state(RUN, 2), forged(state2, tick=10**9)),
-                (
-                    "u2 = 1e300 on leader/cmd",
-                    keys.leader_cmd(RUN),
-                    wire.encode(
-                        wire.LeaderCmdMsg(
-                            tick=k + 150, t=cmd.t, u=np.array([0.0, 1e300, 0.0]), u_dot=np.zeros(3)
-                        )  # fmt: skip
-                    ),
-                ),
+                ("u2 = 1e300 on leader/cmd", keys.leader_cmd(RUN), wire.encode(huge_u)),
                 ("NaN on leader/cmd", keys.leader_cmd(RUN), forged(cmd, u=[0.0, math.nan, 0.0])),
                 ("wrong version on uav/2/state", keys.uav_state(RUN, 2), forged(state2, schema=2)),
-                (
-                    "wrong sender on vnf/2",
-                    keys.vnf(RUN, 2),
-                    wire.encode(
-                        wire.VnfMsg(
-                            **{n: getattr(vnf2, n) for n in vnf2.__slots__}
-                            | {"j": 1, "tick": k + 190}
-                        )
-                    ),
-                ),  # fmt: skip
+                ("wrong sender on vnf/2", keys.vnf(RUN, 2), wire.encode(as_vnf1)),
                 ("replay on uav/2/state", keys.uav_state(RUN, 2), wire.encode(state2)),
                 # above the wire's limit, below Zenoh's receive limit: the receiver refuses it
                 ("huge payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(100_000)),
                 # above Zenoh's receive limit: the router drops it, no receiver sees it
                 ("1 MiB payload on vnf/2", keys.vnf(RUN, 2), b"\x8f" + os.urandom(1 << 20)),
-                (
-                    "body rate 500 rad/s on vnf/2",
-                    keys.vnf(RUN, 2),
-                    forged(vnf2, tick=k + 200, w=[0.0, 0.0, 500.0]),
-                ),
-                (
-                    "forged last world tick",
-                    tick_key(RUN),
-                    wire.encode(wire.TickMsg(tick=sc.n_ticks, t=sc.n_ticks * sc.dt)),
-                ),
-                (
-                    "forged end",
-                    keys.events(RUN),
-                    wire.encode(
-                        wire.EventMsg(
-                            tick=sc.n_ticks,
-                            t=sc.n_ticks * sc.dt,
-                            source="world",
-                            kind="end",
-                            detail="forged",
-                        )
-                    ),
-                ),  # fmt: skip
-            ]
+                ("body rate 500 rad/s on vnf/2", keys.vnf(RUN, 2),
+                 forged(vnf2, tick=k + 200, w=[0.0, 0.0, 500.0])),
+                ("forged last world tick", tick_key(RUN), wire.encode(last_tick)),
+                ("forged end", keys.events(RUN), world_end(sc, "forged")),
+            ]  # fmt: skip
             for name, key, payload in attacks:
                 forger.publisher(key).put(payload)
                 sent[f"forger: {name}"] = 1
@@ -273,11 +247,8 @@ def attacked(secured):
             # announcement of that tick within the bound a receiver of world/tick allows, 20
             # ticks before the world gets there (so that both land before the world's own end)
             wait_until(lambda: observer.world_tick >= sc.n_ticks - 20, 240, "world tick n - 20")
-            n = sc.n_ticks
-            forger.publisher(tick_key(RUN)).put(wire.encode(wire.TickMsg(tick=n, t=n * sc.dt)))
-            last_end = wire.EventMsg(tick=n, t=n * sc.dt, source="world", kind="end",
-                                     detail=json.dumps(FORGED_SUMMARY))  # fmt: skip
-            forger.publisher(keys.events(RUN)).put(wire.encode(last_end))
+            forger.publisher(tick_key(RUN)).put(wire.encode(last_tick))
+            forger.publisher(keys.events(RUN)).put(world_end(sc, json.dumps(FORGED_SUMMARY)))
             sent["forger: last tick announced 20 ticks early"] = 1
             sent["forger: end at the world's last tick on events"] = 1
             try:
@@ -543,20 +514,12 @@ def rss(pid: int, field: str = "VmRSS") -> int:
 def role_pids(root: int) -> dict[str, int]:
     """The pids of the recorder, the monitor, the world and the agents (``agent/<j>``) below
     the supervisor ``root``."""
-    ps = subprocess.run(["ps", "-eo", "pid,ppid,args", "-ww"], capture_output=True, text=True)
-    rows = [ln.split(None, 2) for ln in ps.stdout.splitlines()[1:]]
-    children: dict[int, list[int]] = {}
-    for pid, ppid, *_ in rows:
-        children.setdefault(int(ppid), []).append(int(pid))
-    below, todo = set(), [root]
-    while todo:
-        pid = todo.pop()
-        if pid not in below:
-            below.add(pid)
-            todo += children.get(pid, [])
+    ps = subprocess.run(["ps", "-efww"], capture_output=True, text=True).stdout
+    below = descendants(root, ps)
     out = {}
-    for pid, _, *args in rows:
-        argv = (args[0] + " ") if args and int(pid) in below else ""
+    for line in ps.splitlines()[1:]:
+        _, pid, *_, args = line.split(None, 7)  # UID PID PPID C STIME TTY TIME CMD
+        argv = (args + " ") if int(pid) in below else ""
         for role, module in (
             ("recorder", "platoon.tools.recorder"),
             ("monitor", "platoon.monitor"),
