@@ -6,6 +6,7 @@ a measurement) and every process is killed in a ``finally``."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import re
@@ -75,10 +76,8 @@ class Proc:
         """Kill it if it still runs, reap it, close its pipe."""
         if self.popen.poll() is None:
             self.popen.kill()
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             self.popen.wait(5)
-        except subprocess.TimeoutExpired:
-            pass
         self._reader.join(2.0)
         if self.popen.stdout is not None:
             self.popen.stdout.close()
@@ -104,10 +103,8 @@ def router():
     finally:
         if proc.popen.poll() is None:
             proc.popen.send_signal(signal.SIGINT)
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.popen.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
         proc.kill()
 
 
