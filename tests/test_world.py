@@ -82,12 +82,8 @@ def test_acceleration_is_zero_at_level_trim():
     # The x-balance thrust cancels f_v,X only; it is level trim only up to m g sin(alpha).
     x_bal = trim_thrust_x_balance(v_body(alpha)[0], AF, TRUE_AERO)
     assert x_bal == pytest.approx(f_t - m_g * np.sin(alpha), abs=1e-12)
-    f = body_force(
-        AirframeState(p=state.p, R=np.eye(3)[None], p_dot=v_body(alpha), f_t=np.array([x_bal])),
-        np.zeros(3),
-        AF,
-        TRUE_AERO,
-    )
+    level = AirframeState(p=state.p, R=np.eye(3)[None], p_dot=v_body(alpha), f_t=np.array([x_bal]))
+    f = body_force(level, np.zeros(3), AF, TRUE_AERO)
     assert abs(f[0, 0]) < 1e-12
 
 
