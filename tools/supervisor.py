@@ -713,9 +713,7 @@ class Supervisor:
                 break
             self._take_tick(sample, bar)
             self._process_faults()
-        left = end - time.monotonic()
-        if left > 0:
-            time.sleep(left)
+        time.sleep(max(end - time.monotonic(), 0.0))
 
     # --- what the run says on the bus
     def _events(self) -> None:
