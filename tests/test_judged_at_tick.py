@@ -23,7 +23,7 @@ from platoon.tools.metrics import DIVERGENCE_LIMIT_M, judge
 from platoon.tools.recorder import LimitWatch, TickAssembler
 from platoon.tools.simulation import run as simulate
 
-from tests.test_supervisor import finish, kill_leftovers, platoon
+from tests.test_supervisor import finish, kill_leftovers, platoon, run_paper
 
 LIMIT_SETS = (
     "duration=20",
@@ -35,6 +35,7 @@ SPEED_SETS = (
     "duration=10",
     "operator.segments=[{start=0.5, end=1.0, ramp=0.1, u=[-50.0, 0.0, 0.0]}]",
 )
+OFFSETS = np.array([[-5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]])  # l_1, l_2 [m] of the 3 UAVs below
 
 
 def test_the_limit_watch_finds_the_first_tick_beyond_the_limit_once():
@@ -42,7 +43,6 @@ def test_the_limit_watch_finds_the_first_tick_beyond_the_limit_once():
     in; the first tick beyond the limit with its UAV and quantity; a tick missing entries
     waits for them (or LATE_TICKS newer ticks); a judged tick is not judged again."""
     n, ticks = 3, 600
-    offsets = np.array([[-5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]])
     a = TickAssembler(n, ticks)
     p = np.zeros((ticks + 1, n, 3))
     p[:, 1, 0], p[:, 2, 0] = 5.0, 10.0  # h = p_j - p_j+1 - l_j = 0 (R = I)
@@ -52,7 +52,7 @@ def test_the_limit_watch_finds_the_first_tick_beyond_the_limit_once():
     vnf = a.arrays[keys.VNF]
     vnf["p"][:], vnf["R"][:], vnf["s"][:] = p, np.eye(3), 15.0
     a.arrays[keys.UAV_STATE]["p"][:] = uav_p
-    watch = LimitWatch(offsets, DIVERGENCE_LIMIT_M)
+    watch = LimitWatch(OFFSETS, DIVERGENCE_LIMIT_M)
     a.have[keys.VNF][:40] = a.have[keys.UAV_STATE][:40] = True
     a.last_state_tick = 39
     assert watch.scan(a) is None and watch.next_tick == 40
@@ -77,7 +77,6 @@ def test_the_limit_watch_finds_the_first_vnf_speed_at_or_below_zero():
     (0 itself counts), the first such VNF of that tick (as tools/metrics.judge names it), a
     missing entry (NaN in the arrays) not judged; at one tick a limit comes first."""
     n, ticks = 3, 400
-    offsets = np.array([[-5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]])
     a = TickAssembler(n, ticks)
     vnf = a.arrays[keys.VNF]
     vnf["p"][:] = 0.0
@@ -90,7 +89,7 @@ def test_the_limit_watch_finds_the_first_vnf_speed_at_or_below_zero():
     a.have[keys.VNF][100, 1] = False
     vnf["s"][120, 2], vnf["s"][120, 1] = -3.0, 0.0  # VNF 2 is the first of tick 120 at <= 0
     a.last_state_tick = ticks
-    watch = LimitWatch(offsets, DIVERGENCE_LIMIT_M)
+    watch = LimitWatch(OFFSETS, DIVERGENCE_LIMIT_M)
     assert watch.scan(a) == (120, 2, "s", 0.0)
     b = TickAssembler(n, ticks)  # the same tick with e beyond the limit: the limit first
     for kind in (keys.VNF, keys.UAV_STATE):
@@ -99,7 +98,7 @@ def test_the_limit_watch_finds_the_first_vnf_speed_at_or_below_zero():
         b.have[kind][:] = a.have[kind]
     b.arrays[keys.UAV_STATE]["p"][120, 0, 2] += 150.0
     b.last_state_tick = ticks
-    assert LimitWatch(offsets, DIVERGENCE_LIMIT_M).scan(b) == (120, 1, "e", pytest.approx(150.0))
+    assert LimitWatch(OFFSETS, DIVERGENCE_LIMIT_M).scan(b) == (120, 1, "e", pytest.approx(150.0))
 
 
 def _run(tmp_path, agents: int, settings: list[str]):
@@ -144,8 +143,7 @@ def test_run_no_record_starts_no_recorder_and_says_so(tmp_path):
     """--no-record: no recorder process; the outcome is the world's end (done, exit 0), in
     metrics.json with ``recorded`` false and in the summary, which says nothing was recorded."""
     out = tmp_path / "run"
-    proc = platoon("run", "paper", "--agents", "2", "--set", "duration=1", "-q", "--no-plots",
-                   "--no-record", "--out", str(out))  # fmt: skip
+    proc = run_paper(out, 2, 1, "--no-plots", "--no-record")
     try:
         code, stdout, err = finish(proc, 180)
     finally:
