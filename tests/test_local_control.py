@@ -59,6 +59,14 @@ def random_vnf(rng, n):
     return x, r
 
 
+def random_states(seed: int, n: int):
+    """n random VNF states, their rates and the measurements of n random UAVs (no wind)."""
+    rng = np.random.default_rng(seed)
+    uav = random_uav(rng, n)
+    x, r = random_vnf(rng, n)
+    return x, r, measure(uav, np.zeros(3), np.zeros(3), AIRFRAME, TRUE_AERO)
+
+
 def test_jerk_law_24_is_met_by_the_true_physics_with_exact_aerodynamics():
     """d/dt p_B_ddot of the world's (19)-(20) under the command equals a_des_dot - u_nua: the
     Jacobian (E4) and every sign of (24) checked against the physics by finite differences."""
@@ -105,11 +113,7 @@ def test_pinv_absolute_cutoff_ignores_round_off():
 def test_hierarchy_priorities():
     """G1 u = d1 exactly when G1 has full rank; the lower objectives never disturb the higher:
     G1 u = G1 u1 and G2 u = G2 u2; the projectors are idempotent null-space projectors."""
-    rng = np.random.default_rng(5)
-    n = 50
-    uav = random_uav(rng, n)
-    x, r = random_vnf(rng, n)
-    meas = measure(uav, np.zeros(3), np.zeros(3), AIRFRAME, TRUE_AERO)
+    x, r, meas = random_states(5, 50)
     o = objectives(kinematics(x, r), x.R, x.w, meas, GAINS, AIRFRAME, ESTIMATED_AERO)
     u, u1, u2 = solve_hierarchy(o.G1, o.d1, o.G2, o.d2, o.G3, o.d3)
     mv = lambda G, v: (G @ v[..., None])[..., 0]  # noqa: E731
@@ -203,10 +207,7 @@ def test_prop2_paper_uncertainty_stays_bounded():
 
 @pytest.mark.parametrize("n", [1, 7])
 def test_local_control_shapes(n):
-    rng = np.random.default_rng(n)
-    uav = random_uav(rng, n)
-    x, r = random_vnf(rng, n)
-    meas = measure(uav, np.zeros(3), np.zeros(3), AIRFRAME, TRUE_AERO)
+    x, r, meas = random_states(n, n)
     cmd = local_control(kinematics(x, r), x.R, x.w, meas, GAINS, AIRFRAME, ESTIMATED_AERO)
     assert isinstance(cmd, AirframeCommand)
     assert cmd.f_t_dot.shape == (n,) and cmd.omega_B.shape == (n, 3)
@@ -215,11 +216,7 @@ def test_local_control_shapes(n):
 def test_rank3_form_of_27_equals_the_literal_svd_form():
     """The fast path is exactly (27): compare with the literal SVD form on random states and on
     hand-made cases where the second objective is inactive."""
-    rng = np.random.default_rng(9)
-    n = 200
-    uav = random_uav(rng, n)
-    x, r = random_vnf(rng, n)
-    meas = measure(uav, np.zeros(3), np.zeros(3), AIRFRAME, TRUE_AERO)
+    x, r, meas = random_states(9, 200)
     o = objectives(kinematics(x, r), x.R, x.w, meas, GAINS, AIRFRAME, ESTIMATED_AERO)
     args = (o.G1, o.d1, o.G2, o.d2, o.G3, o.d3)
     for fast, slow in zip(_hierarchy_rank3(*args), _hierarchy_svd(*args), strict=True):
