@@ -4,6 +4,8 @@ of h, and the affine chain dependence."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from platoon.model.gains import VnfGains
@@ -204,9 +206,7 @@ def test_lyapunov_identity_fails_with_the_printed_sign_of_18(pair):
     y = rotate_T(x.R, a.h)
     y_dot = -np.cross(x.w, y) + rotate_T(x.R, a.h_dot)
     printed = rates.s_ddot - 2 * gains.gamma1 * (y_dot[:, 0] + gains.k2 * y[:, 0])
-    wrong = VnfRates(
-        w_dot=rates.w_dot, s_ddot=printed, u_LI_dot=rates.u_LI_dot, theta_dot=rates.theta_dot
-    )
+    wrong = replace(rates, s_ddot=printed)
     _, identity = lyapunov_terms(pred, x, l, gains)
     fd = central(lambda d: lyapunov_terms(pred_flow(pred, d), flow(x, wrong, d), l, gains)[0])
     assert np.abs(fd - identity).max() > 1e-3 * np.abs(identity).max()
@@ -246,18 +246,10 @@ def simulate_pair_on_reference(gains: VnfGains, seconds: float, dt: float = 1e-3
     pk = kinematics(pred, pred_rates)
     a = twist_rate(pk.p, pk.p_dot, pk.p_ddot, x, l, gains, G)
     # s_ref and w_ref depend on the pose only; s_ref_dot also on s and w: set those first
-    x = VnfState(p=x.p, R=x.R, s=a.s_ref, s_dot=x.s_dot, w=a.w_ref, u_LI=x.u_LI, theta=x.theta)
+    x = replace(x, s=a.s_ref, w=a.w_ref)
     a = twist_rate(pk.p, pk.p_dot, pk.p_ddot, x, l, gains, G)
     y = rotate_T(x.R, a.h)
-    x = VnfState(
-        p=x.p,
-        R=x.R,
-        s=x.s,
-        s_dot=a.s_ref_dot + gains.gamma1 * y[:, 0],
-        w=x.w,
-        u_LI=x.u_LI,
-        theta=x.theta,
-    )
+    x = replace(x, s_dot=a.s_ref_dot + gains.gamma1 * y[:, 0])
     h_norm, V3 = [], []
     for _ in range(int(round(seconds / dt)) + 1):
         pk = kinematics(pred, pred_rates)
