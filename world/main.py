@@ -139,17 +139,15 @@ class WorldConfig:
 
     @property
     def stall(self) -> float:
-        """Elastic runs: how long a live agent may go without any command arriving from it
-        while the world waits for one before it counts as stalled [s]: stall_s, else
-        DEFAULT_STALL_S at a paced run and MAX_PACE_DEADLINE_S at pace max."""
+        """Elastic runs: how long a live agent may send nothing while the world waits for its
+        command before it counts as stalled [s]."""
         if self.stall_s is not None:
             return self.stall_s
         return MAX_PACE_DEADLINE_S if self.pace is None else DEFAULT_STALL_S
 
     @property
     def deadline(self) -> float:
-        """The command deadline of a tick [s]: deadline_s, else 2 s at pace max and one paced
-        tick (dt / factor) otherwise (a hard deadline); elastic: no per-tick deadline."""
+        """The command deadline of a tick [s] (elastic: none)."""
         if self.deadline_s is not None:
             return self.deadline_s
         if self.elastic:
@@ -167,8 +165,7 @@ class WorldConfig:
 
     @property
     def start_stall(self) -> float:
-        """Tick 0's stall bound (elastic runs) [s]: at least MAX_PACE_DEADLINE_S, as
-        start_deadline."""
+        """Tick 0's stall bound [s]: at least MAX_PACE_DEADLINE_S, as start_deadline."""
         return max(self.stall, MAX_PACE_DEADLINE_S)
 
 
