@@ -533,12 +533,9 @@ def rejoin_state(
 
     ``last``: the agent's own last VnfMsg before it went down (from the last-value cache), if
     any. If it is older than the current tick by at most ``max_age_ticks``, the VNF continues
-    from it, carried to the current tick by its age (:func:`coast`: its own rates for up to
-    HOLD_TICKS ticks, the first exactly the step it would have taken, then its twist held), so
-    the followers see a continuous predecessor. Otherwise the VNF starts on the UAV
-    (:func:`vnf_from_measurement`).
-    Agent 1's s_ref starts at the VNF's speed (s_ref is not on the wire). Returns (state, how).
-    """
+    from it, carried to the current tick by :func:`coast`, so the followers see a continuous
+    predecessor; otherwise it starts on the UAV (:func:`vnf_from_measurement`). Agent 1's s_ref
+    starts at the VNF's speed (s_ref is not on the wire). Returns (state, how)."""
     k = meas_msg.tick
     if last is not None and last.j == params.j and 0 <= k - last.tick <= max_age_ticks:
         rates = vnf_rates_of(last)
