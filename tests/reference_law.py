@@ -356,7 +356,6 @@ def safe_flight_update(
 PINV_RTOL = 1e-9
 PINV_ATOL = 1e-9
 
-E1 = np.array([1.0, 0.0, 0.0])
 E2 = np.array([0.0, 1.0, 0.0])
 E3 = np.array([0.0, 0.0, 1.0])
 _G2 = np.zeros((3, 4))
