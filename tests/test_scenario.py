@@ -377,10 +377,8 @@ def test_override_offset_broadcasts_and_offsets_must_fit():
     with pytest.raises(ScenarioError, match="formation.offsets: need exactly n_uavs - 1 = 4"):
         load_scenario("v", ["n_uavs=5"])
     # Replacing `offsets` by `offset` drops the file's list.
-    assert (
-        load_scenario("v", ["n_uavs=5", "formation.offset=[3,0,0]"]).offsets
-        == ((3.0, 0.0, 0.0),) * 4
-    )
+    broadcast = load_scenario("v", ["n_uavs=5", "formation.offset=[3,0,0]"])
+    assert broadcast.offsets == ((3.0, 0.0, 0.0),) * 4
 
 
 @pytest.mark.parametrize(
