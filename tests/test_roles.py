@@ -875,6 +875,9 @@ def test_last_value_cache_answers_gets():
 # Command lines
 
 
+CLI_BASE = ["--scenario", "paper", "--run", "r", "--connect", "tcp/127.0.0.1:1"]
+
+
 @pytest.mark.parametrize("cli", [world_cli, leader_cli, agent_cli])
 def test_help_and_bad_arguments(cli, capsys):
     with pytest.raises(SystemExit) as info:
@@ -882,9 +885,7 @@ def test_help_and_bad_arguments(cli, capsys):
     assert info.value.code == 0
     out = capsys.readouterr().out
     assert "--scenario" in out and "--connect" in out and "--run" in out
-    base = ["--scenario", "paper", "--run", "r", "--connect", "tcp/127.0.0.1:1"]
-    if cli is agent_cli:
-        base += ["--id", "2"]
+    base = CLI_BASE + (["--id", "2"] if cli is agent_cli else [])
     for bad in (
         [],  # required arguments missing
         [*base, "--set", "n_uavs=0"],  # a bad scenario
@@ -898,7 +899,6 @@ def test_help_and_bad_arguments(cli, capsys):
 
 
 def test_cli_specific_bad_arguments(capsys):
-    base = ["--scenario", "paper", "--run", "r", "--connect", "tcp/127.0.0.1:1"]
     for cli, extra in (
         (agent_cli, ["--id", "26"]),
         (agent_cli, ["--id", "0"]),
@@ -911,7 +911,7 @@ def test_cli_specific_bad_arguments(capsys):
         (leader_cli, ["--lookahead", "4", "--block", "6"]),
     ):
         with pytest.raises(SystemExit) as info:
-            cli([*base, *extra])
+            cli([*CLI_BASE, *extra])
         assert info.value.code == 2, extra
     capsys.readouterr()
 
