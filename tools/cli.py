@@ -45,9 +45,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     except ScenarioError as err:
         print(f"platoon sim: {err}", file=sys.stderr)
         return 2
-    delay_warning = information_warning(scenario.information)  # model/delay_compensation.py
-    if delay_warning:
-        print(f"platoon sim: {delay_warning}", file=sys.stderr)
+    if warning := information_warning(scenario.information):  # model/delay_compensation.py
+        print(f"platoon sim: {warning}", file=sys.stderr)
     if args.web and args.viewer:
         print("platoon sim: --web or --viewer, not both", file=sys.stderr)
         return 2

@@ -259,9 +259,8 @@ def cmd_run(args) -> int:
         config = config_from_args(args)
         scenario = load_scenario(config.scenario, [*config.overrides, *agents])
         check_inputs(scenario)  # a bad trace or initial state: refused before anything starts
-        delay_warning = information_warning(scenario.information)  # model/delay_compensation.py
-        if delay_warning:
-            print(f"platoon run: {delay_warning}", file=sys.stderr)
+        if warning := information_warning(scenario.information):  # model/delay_compensation.py
+            print(f"platoon run: {warning}", file=sys.stderr)
         from platoon.tools.supervisor import run_supervised  # noqa: PLC0415 (zenoh, numba)
 
         code, sup = run_supervised(config)
