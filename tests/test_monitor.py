@@ -15,6 +15,7 @@ import threading
 import time
 import warnings
 from collections import Counter
+from contextlib import suppress
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -763,10 +764,8 @@ class Proc:
                 os.killpg(self.popen.pid, signal.SIGINT)
                 self.popen.wait(timeout)
             except (ProcessLookupError, subprocess.TimeoutExpired):
-                try:
+                with suppress(ProcessLookupError):
                     os.killpg(self.popen.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
                 self.popen.wait(5)
         self._t.join(5)
         self.popen.stdout.close()
