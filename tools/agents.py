@@ -182,8 +182,7 @@ def _watch(
     while not stop.event.is_set():
         for p in procs:
             if p.restart_due is None and p.running:
-                rc = p.poll()
-                if rc is not None:
+                if (rc := p.poll()) is not None:
                     restarter.exited(p, rc)
         restarter.due(procs)
         spares.refill(procs)

@@ -57,8 +57,7 @@ def summary_lines(code: int, sup: Supervisor) -> list[str]:
             lines.append(envelope_summary_line(m["envelope"]))
     if sup.overload is not None:
         lines.append(f"overload at {sup.overload}")
-    chk = sup.result.get("check_against_sim")
-    if chk is not None:
+    if (chk := sup.result.get("check_against_sim")) is not None:
         lines.append(
             f"check against sim: max |diff| {chk['max_abs_diff']:.3g} over "
             f"{chk['ticks_compared']} ticks ({chk['worst_field']}) -> "

@@ -514,8 +514,7 @@ class Supervisor:
     def _round(self, bar, restarter: Restarter) -> str | None:
         """One round: the router, the recorder and the world checked, failed roles restarted;
         returns why the run failed, if it did (``status`` "done" once the recorder is)."""
-        rc = self.router.poll() if self.router else None
-        if rc is not None:
+        if self.router is not None and (rc := self.router.poll()) is not None:
             return f"the router exited {rc}"
         if self.recorder is None:  # --no-record: the run is done once the world has ended
             if self.world_done_at is None:
@@ -532,8 +531,7 @@ class Supervisor:
                 # world gets WORLD_CLOSE_S to exit, and is then judged as always
                 assert self.world is not None
                 self.world.wait(WORLD_CLOSE_S)
-                why = self._watch_world(bar, restarter)
-                if why is not None:
+                if (why := self._watch_world(bar, restarter)) is not None:
                     return why
             if self.world_done_at is None:
                 return f"the recorder exited {rc} before the world ended"
@@ -951,8 +949,7 @@ def _diverged_line(path: Path | None) -> str | None:
     if path is None or not path.exists():
         return None
     for line in reversed(path.read_text(errors="replace").splitlines()):
-        m = re.search(r"(tick \d+) cannot be sent \((.*)\): diverged", line)
-        if m:
+        if m := re.search(r"(tick \d+) cannot be sent \((.*)\): diverged", line):
             return f"{m.group(1)}: {m.group(2)}"
     return None
 

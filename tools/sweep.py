@@ -341,8 +341,7 @@ def _run_distributed(job: Job) -> dict:
     path = out / "metrics.json"
     if not path.exists():
         raise RuntimeError(f"the distributed run exited with status {code} and no metrics.json")
-    problems = folder_problems(out)  # tools/runfolder.py: marked complete, files intact
-    if problems:
+    if problems := folder_problems(out):  # tools/runfolder.py: marked complete, files intact
         raise RuntimeError(f"the distributed run exited with status {code}: {problems[0]}")
     metrics = json.loads(path.read_text())
     if code not in (0, 1) or (code == 1 and not metrics.get("diverged")):
@@ -771,8 +770,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     seeds = list(range(args.seeds))
     out = Path(args.out) if args.out else default_out(f"sweep-{scenario.name}")
     jobs = build_jobs(args.scenario, axes, seeds, base, base_faults, args.mode, out)
-    invalid = invalid_combination(jobs)
-    if invalid is not None:
+    if (invalid := invalid_combination(jobs)) is not None:
         return _fail(invalid)
     n_jobs = min(args.jobs or ((os.cpu_count() or 1) if args.mode == "sim" else 1), len(jobs))
     out.mkdir(parents=True, exist_ok=True)
