@@ -47,13 +47,12 @@ wait in the inbox. It exits with status 0 after publishing tick n_ticks, and log
 thread's CPU per tick by phase (``cpu per tick: receive .. us, decode .., vnf .., ...``:
 common/cpu_budget.py; bench/distributed.py reads it back).
 
-Gaps. Every agent flies under a receiver policy (below, "Faults" and "Dead neighbours";
-:func:`live_params`): a link's tick is settled once the link has delivered or physically
-received that tick or a later one, and the agent then uses what the link holds, of any age. So
-a follower does not stall on a silent predecessor and resumes when it comes back, and a tick
-for which the state link holds no airframe state at all is counted but sends no command. An
-agent whose closed loop is no longer finite (a VnfMsg or UavCmdMsg cannot be encoded) gives up
-with exit status common.roles.DIVERGED_EXIT, which the supervisor does not restart.
+Gaps. Every agent flies under a receiver policy (:func:`live_params`; below, "Faults" and "Dead
+neighbours"): once a link has delivered or physically received a tick or a later one, the agent
+uses what it holds, of any age; a tick whose state link holds no airframe state at all is
+counted but sends no command. An agent whose closed loop is no longer finite (a VnfMsg or
+UavCmdMsg cannot be encoded) gives up with exit status common.roles.DIVERGED_EXIT, which the
+supervisor does not restart.
 
 Rejoin (``--rejoin``). What a restarted agent's followers see is its VNF, not its UAV, so to
 leave the platoon undisturbed the VNF is continued rather than restarted:
@@ -90,21 +89,20 @@ the airframe state the link holds (the world is the clock: no deadline). Every r
 EventMsg(kind="refused"); so are safe-flight entry and exit (``safe-flight``,
 ``safe-flight-exit``). Process faults in the file (kill, freeze, slow) are the supervisor's.
 
-Dead neighbours (every distributed run: without a faults file the agent flies under the default
-receiver policy, :func:`live_params`). Once the predecessor's link has delivered anything
-(before, the predecessor is still starting, and the first batches run down the chain at once)
-and the world's tick k has started (UavStateMsg(k) is in), a follower waits at most
-``--input-deadline-ms`` (default 2 dt / factor at a paced run, ``--pace``, and platoon run
-passes the world's stall bound in an elastic run; 1000 ms at pace max, half the world's default
-2 s, so it still answers the world in time), and not at all if the world is already past tick
-k. Then it proceeds with what the link holds (EventMsg ``input-timeout``) and waits no more on
-that link until something arrives on it (``input-resumed``): one deadline per outage, so it
-keeps the world's pace. Past the staleness limit it flies safe flight. Agent 1 holds the
-leader's last command as the simulation does (u_user of that tick); once its newest command is
-older than the staleness limit (the leader is gone; ``staleness_ticks`` of the faults file,
-else 100 ticks) it flies the forefront VNF in safe flight, holding s_ref, until commands
-return. In a complete run every message arrives, so these never fire and the run is the
-simulation's.
+Dead neighbours (without a faults file, the default receiver policy). Once the predecessor's
+link has delivered anything (before, the predecessor is still starting, and the first batches
+run down the chain at once) and the world's tick k has started (UavStateMsg(k) is in), a
+follower waits at most ``--input-deadline-ms`` (default 2 dt / factor at a paced run,
+``--pace``, and platoon run passes the world's stall bound in an elastic run; 1000 ms at pace
+max, half the world's default 2 s, so it still answers the world in time), and not at all if
+the world is already past tick k. Then it proceeds with what the link holds (EventMsg
+``input-timeout``) and waits no more on that link until something arrives on it
+(``input-resumed``): one deadline per outage, so it keeps the world's pace. Past the staleness
+limit it flies safe flight. Agent 1 holds the leader's last command as the simulation does
+(u_user of that tick); once its newest command is older than the staleness limit (the leader is
+gone; ``staleness_ticks`` of the faults file, else 100 ticks) it flies the forefront VNF in safe
+flight, holding s_ref, until commands return. In a complete run every message arrives, so these
+never fire and the run is the simulation's.
 """
 
 from __future__ import annotations
@@ -280,22 +278,18 @@ def recover_history(bus: Bus, key: str, cls: type, sender: int | None, timeout: 
 # The shell's pieces
 
 
+@dataclass(slots=True)
 class Inlet:
     """One receiving link: what its subscription delivers, decoded (common.wire.decode_many) and
     checked by a LinkGuard (sender, tick order, age), refusals counted."""
 
-    def __init__(
-        self,
-        sub: LinkSubscription,
-        key: str,
-        cls: type,
-        guard: LinkGuard,
-        refusals: Refusals,
-        budget: CpuBudget,
-        dt: float,
-    ) -> None:
-        self.sub, self.key, self.cls, self.guard = sub, key, cls, guard
-        self.refusals, self.budget, self.dt = refusals, budget, dt
+    sub: LinkSubscription
+    key: str
+    cls: type
+    guard: LinkGuard
+    refusals: Refusals
+    budget: CpuBudget
+    dt: float
 
     def pump(self, now: int | None, timeout: float) -> list[Any]:
         """The accepted messages of what is delivered (waiting up to timeout for the first).
@@ -330,12 +324,14 @@ class Inlet:
         self.refusals.refuse(self.key, reason, detail, k, k * self.dt)
 
 
+@dataclass(slots=True)
 class Outbox:
     """Puts a message, or a list of them as one batch (common.wire.encode_batch)."""
 
-    def __init__(self, name: str, budget: CpuBudget, stop: threading.Event) -> None:
-        self.name, self.budget, self.stop = name, budget, stop
-        self.diverged: str | None = None  # what could not be sent: the closed loop diverged
+    name: str
+    budget: CpuBudget
+    stop: threading.Event
+    diverged: str | None = None  # what could not be sent: the closed loop diverged
 
     def put(self, pub: Publisher, msg: Any) -> bool:
         """False if the agent must stop (diverged, or the bus closed on stop)."""
