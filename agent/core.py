@@ -80,7 +80,7 @@ class AgentParams:
     l: np.ndarray  # (1, 3) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
     G: law.VnfLaw  # the VNF layer's gains, g, the operator scales
     L: law.LocalLaw  # the local layer's gains, the airframe, the estimated coefficients
-    staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (faults only)
+    staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (holds only)
     holds: bool = False  # a receiver policy: inputs of any age are held (held_input)
 
     @property
