@@ -301,9 +301,16 @@ def _is_rotation(r: list[float]) -> bool:
 
 def _rotation_fault(r: list[float]) -> str:
     """What is wrong with R (row-major, 9 floats), which :func:`_is_rotation` refused."""
-    R = np.array(r).reshape(3, 3)
-    dev = np.abs(R.T @ R - np.eye(3)).max()
-    det = np.linalg.det(R)
+    a, b, c, d, e, f, g, h, i = r  # floats, not numpy: a hostile 1e308 gives inf, no warning
+    dev = max(
+        abs(a * a + d * d + g * g - 1.0),
+        abs(b * b + e * e + h * h - 1.0),
+        abs(c * c + f * f + i * i - 1.0),
+        abs(a * b + d * e + g * h),
+        abs(a * c + d * f + g * i),
+        abs(b * c + e * f + h * i),
+    )
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     return (
         f"max|R^T R - I| = {dev:.3g} (wanted <= {ROTATION_TOL:g}), det R = {det:.6g} (wanted >= 0)"
     )
