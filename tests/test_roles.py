@@ -614,8 +614,10 @@ def test_a_paced_world_gives_the_start_its_time():
     assert result.completed and result.misses == {}, result.misses
     assert len(arrived) == sc.n_ticks + 1
     assert arrived[1] - arrived[0] >= 0.3
-    # ticks 1..n at the pace (20 ms apart), not all at once after the slow start
-    assert arrived[-1] - arrived[1] >= 0.9 * (sc.n_ticks - 1) * sc.dt / 0.5
+    # ticks 1..n at the pace (20 ms apart) from the slow answer, not all at once after it: the
+    # last is released no sooner than n periods after that answer, so a late delivery of tick 1
+    # (a loaded machine) cannot make it look early
+    assert arrived[-1] - (arrived[0] + 0.3) >= 0.9 * sc.n_ticks * sc.dt / 0.5
 
 
 def test_a_dead_agent_is_not_waited_for():
