@@ -32,14 +32,15 @@ N = 4
 
 
 class Proc:
-    """A ``python -m`` subprocess; a reader thread collects its merged stdout/stderr lines."""
+    """A ``python ARGS`` subprocess (its stdin a pipe if ``stdin``); a reader thread collects its
+    merged stdout/stderr lines."""
 
-    def __init__(self, *args: str) -> None:
+    def __init__(self, *args: str, stdin: bool = False) -> None:
         self.args = args
         self.popen = subprocess.Popen(
-            [sys.executable, "-m", *args],
+            [sys.executable, *args],
             env=os.environ | {"PYTHONUNBUFFERED": "1"},
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
@@ -56,6 +57,7 @@ class Proc:
             self._q.put(line.rstrip("\n"))
 
     def wait_for(self, prefix: str, deadline: float) -> str:
+        """The first new output line starting with prefix; fails at the deadline (monotonic)."""
         while time.monotonic() < deadline:
             try:
                 line = self._q.get(timeout=0.05)
@@ -67,17 +69,19 @@ class Proc:
                 continue
             if line.startswith(prefix):
                 return line
-        pytest.fail(f"{self.args[0]}: no {prefix!r} line; output:\n" + "\n".join(self.lines))
+        pytest.fail(f"{self.args[:2]}: no {prefix!r} line; output:\n" + "\n".join(self.lines))
 
     def output(self) -> str:
         return "\n".join(self.lines)
 
     def kill(self) -> None:
-        """Kill it if it still runs, reap it, close its pipe."""
+        """Kill it if it still runs, reap it, close its pipes. Safe to call twice."""
         if self.popen.poll() is None:
             self.popen.kill()
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.popen.wait(5)
+        if self.popen.stdin is not None:
+            self.popen.stdin.close()
         self._reader.join(2.0)
         if self.popen.stdout is not None:
             self.popen.stdout.close()
@@ -96,7 +100,7 @@ def tx_nices(pid: int) -> set[int]:
 @pytest.fixture(scope="module")
 def router():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = Proc("platoon.common.router", "--listen", endpoint)
+    proc = Proc("-m", "platoon.common.router", "--listen", endpoint)
     try:
         proc.wait_for("READY", time.monotonic() + 15)
         yield endpoint
@@ -123,10 +127,12 @@ def start_roles(
     common = ["--scenario", "paper", "--run", run, "--connect", endpoint, "--log-level", "INFO"]
     for o in overrides:
         common += ["--set", o]
-    procs = [Proc("platoon.agent", *common, "--id", str(j)) for j in range(1, N + 1)]
+    procs = [Proc("-m", "platoon.agent", *common, "--id", str(j)) for j in range(1, N + 1)]
     if leader:
-        procs.append(Proc("platoon.leader", *common, "--pace", pace, *leader_args))
-    procs.append(Proc("platoon.world", *common, "--pace", pace, "--start-timeout", "30", *world))
+        procs.append(Proc("-m", "platoon.leader", *common, "--pace", pace, *leader_args))
+    procs.append(
+        Proc("-m", "platoon.world", *common, "--pace", pace, "--start-timeout", "30", *world)
+    )
     return procs
 
 
@@ -233,8 +239,7 @@ def test_a_killed_agent_rejoins_over_zenoh(router):
                     break
             procs[1].popen.kill()  # agent 2
             procs[1].popen.wait(5)
-            common = procs[1].args[1:]
-            procs.append(Proc("platoon.agent", *common, "--rejoin"))
+            procs.append(Proc(*procs[1].args, "--rejoin"))
             procs[-1].wait_for("READY", deadline)
             for p in procs[:1] + procs[2:]:
                 assert p.popen.wait(max(deadline - time.monotonic(), 0.1)) == 0, p.output()
@@ -288,7 +293,7 @@ def test_sigint_and_sigterm_stop_every_role_cleanly(router):
                 try:
                     codes.append(p.popen.wait(30.0))
                 except subprocess.TimeoutExpired:
-                    pytest.fail(f"{p.args[0]} still running after SIGINT:\n{p.output()}")
+                    pytest.fail(f"{p.args[1]} still running after SIGINT:\n{p.output()}")
             assert codes == [0] * len(procs), [p.output() for p in procs]
         finally:
             for p in procs:
@@ -309,7 +314,7 @@ def test_at_pace_max_the_world_and_stale_pattern_agents_lower_their_tx_priority(
         for p in procs:
             p.wait_for("READY", deadline)
         for p in procs:
-            lowered = p.args[0] == "platoon.world" or pattern != "chain"
+            lowered = p.args[1] == "platoon.world" or pattern != "chain"
             assert tx_nices(p.popen.pid) == {TX_NICE if lowered else 0}, p.args
         for p in procs:
             p.popen.send_signal(signal.SIGINT)

@@ -524,7 +524,7 @@ def test_real_processes_with_loss_and_corruption_reproduce_the_simulation(tmp_pa
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs: list[Proc] = []
     try:
-        procs.append(Proc("platoon.common.router", "--listen", endpoint))
+        procs.append(Proc("-m", "platoon.common.router", "--listen", endpoint))
         procs[0].wait_for("READY", time.monotonic() + 15)
         with ZenohBus(endpoint) as observer:
             sub = observer.subscribe(keys.everything(run))
@@ -533,13 +533,12 @@ def test_real_processes_with_loss_and_corruption_reproduce_the_simulation(tmp_pa
                 common += ["--set", o]
             common += ["--faults", str(path)]
             roles = [
-                Proc("platoon.agent", *common, "--id", str(j), "--input-deadline-ms", "20000")
+                Proc("-m", "platoon.agent", *common, "--id", str(j), "--input-deadline-ms", "20000")
                 for j in range(1, N + 1)
             ]
-            roles.append(Proc("platoon.leader", *common[:-2]))
-            roles.append(
-                Proc("platoon.world", *common, "--start-timeout", "30", "--deadline-ms", "20000")
-            )
+            roles.append(Proc("-m", "platoon.leader", *common[:-2]))
+            world_args = ("--start-timeout", "30", "--deadline-ms", "20000")
+            roles.append(Proc("-m", "platoon.world", *common, *world_args))
             procs += roles
             deadline = time.monotonic() + 90
             for p in roles:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
 import socket
 import subprocess
@@ -50,6 +49,7 @@ from platoon.common.zenoh_bus import (
     bell_key,
     lower_tx_priority,
 )
+from test_distributed import Proc
 from waiting import wait_until
 
 RUN = "zt"
@@ -58,71 +58,12 @@ RUN = "zt"
 # Subprocess helpers
 
 
-class Proc:
-    """A Python subprocess whose merged stdout/stderr lines are collected by a reader thread."""
-
-    def __init__(self, *args: str, stdin: bool = False) -> None:
-        self.popen = subprocess.Popen(
-            [sys.executable, *args],
-            env=os.environ | {"PYTHONUNBUFFERED": "1"},
-            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self._q: queue.Queue[str] = queue.Queue()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.popen.stdout is not None
-        for line in self.popen.stdout:
-            self.lines.append(line.rstrip("\n"))
-            self._q.put(line.rstrip("\n"))
-
-    def wait_for(self, prefix: str, timeout: float) -> str:
-        """The first new output line starting with prefix; fails after timeout seconds."""
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            try:
-                line = self._q.get(timeout=min(left, 0.1))
-            except queue.Empty:
-                if self.popen.poll() is not None and self._q.empty():
-                    self._reader.join(1.0)
-                    if self._q.empty():
-                        break
-                continue
-            if line.startswith(prefix):
-                return line
-        pytest.fail(f"no {prefix!r} line within {timeout} s; output:\n" + "\n".join(self.lines))
-
-    def close_stdin(self) -> None:
-        if self.popen.stdin is not None and not self.popen.stdin.closed:
-            self.popen.stdin.close()
-
-    def kill(self) -> None:
-        """SIGKILL if still running, reap, close pipes. Safe to call twice."""
-        if self.popen.poll() is None:
-            self.popen.kill()
-        try:
-            self.popen.wait(5.0)
-        finally:
-            self.close_stdin()
-            self._reader.join(2.0)
-            if self.popen.stdout is not None:
-                self.popen.stdout.close()
-
-
 def start_router_proc(endpoint: str, *options: str) -> Proc:
     proc = Proc(
         "-m", "platoon.common.router", "--listen", endpoint, "--log-level", "INFO", *options
     )
     try:
-        proc.wait_for("READY", timeout=15.0)
+        proc.wait_for("READY", time.monotonic() + 15.0)
     except BaseException:
         proc.kill()
         raise
@@ -231,7 +172,7 @@ def test_5000_messages_back_to_back_arrive_in_order(router_endpoint, size):
                     continue
                 assert s.key == key
                 ticks.append(wire.decode(s.payload, cls).tick)
-            sent = pub.wait_for("SENT", timeout=5.0)
+            sent = pub.wait_for("SENT", time.monotonic() + 5.0)
             assert len(ticks) == n, f"got {len(ticks)} of {n}; publisher: {pub.lines}"
             assert ticks == list(range(n))
             assert sub.overflowed == 0
@@ -249,7 +190,7 @@ def test_liveliness_token_appears_and_goes_on_kill_9(router_endpoint):
         watch = bus.subscribe_alive(keys.all_alive(RUN))
         holder = Proc("-c", TOKEN_HOLDER, router_endpoint, RUN, role)
         try:
-            holder.wait_for("TOKEN", timeout=15.0)
+            holder.wait_for("TOKEN", time.monotonic() + 15.0)
             wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0, "the token")
             # alive() is a liveliness query with a bounded wait: under load one query can come
             # back before the router's reply, so ask until it answers (the set must be exact)
@@ -272,7 +213,7 @@ def test_frozen_process_token_goes_after_the_lease(router_endpoint):
     with ZenohBus(router_endpoint) as bus:
         holder = Proc("-c", TOKEN_HOLDER, router_endpoint, RUN, role)
         try:
-            holder.wait_for("TOKEN", timeout=15.0)
+            holder.wait_for("TOKEN", time.monotonic() + 15.0)
             wait_until(lambda: key in bus.alive(keys.all_alive(RUN)), 5.0, "the token")
             watch = bus.subscribe_alive(key, history=False)
             holder.popen.send_signal(signal.SIGSTOP)
@@ -320,7 +261,7 @@ def test_forgotten_close_does_not_hang_at_exit():
     bus and router close themselves before threading joins its threads."""
     proc = Proc("-c", FORGETFUL)
     try:
-        proc.wait_for("LEAVING", timeout=15.0)
+        proc.wait_for("LEAVING", time.monotonic() + 15.0)
         assert proc.popen.wait(timeout=5.0) == 0, proc.lines
     finally:
         proc.kill()
@@ -354,7 +295,7 @@ def test_lower_tx_priority_renices_the_zenoh_tx_threads_only(router_endpoint):
     call every ``tx-<n>`` thread runs at TX_NICE, and every other thread as before."""
     proc = Proc("-c", NICENESS, router_endpoint)
     try:
-        line = proc.wait_for("NICES", timeout=15.0)
+        line = proc.wait_for("NICES", time.monotonic() + 15.0)
         assert proc.popen.wait(timeout=5.0) == 0, proc.lines
     finally:
         proc.kill()
@@ -558,7 +499,7 @@ def test_a_full_fifo_channel_bounds_memory_holds_back_the_sender_and_loses_nothi
             base = peak = own_rss()
             proc = Proc("-c", FLOODER, endpoint, key, str(n), str(size), str(lease), stdin=True)
             try:
-                proc.wait_for("MATCHED", timeout=30.0)
+                proc.wait_for("MATCHED", time.monotonic() + 30.0)
                 until = time.monotonic() + HOLD_S  # the channel unread, its memory watched
                 while time.monotonic() < until:
                     peak = max(peak, own_rss())
@@ -577,7 +518,7 @@ def test_a_full_fifo_channel_bounds_memory_holds_back_the_sender_and_loses_nothi
                 assert got == list(range(n))
                 sample = beside.recv(timeout=10.0)
                 assert sample is not None and sample.payload == b"beside"
-                proc.wait_for("SENT", timeout=30.0)
+                proc.wait_for("SENT", time.monotonic() + 30.0)
             finally:
                 proc.kill()
     finally:
