@@ -249,9 +249,12 @@ def live_params(params: AgentParams) -> AgentParams:
     return replace(params, holds=True, staleness_ticks=staleness)
 
 
-def predecessor_key(run: str, j: int) -> str:
-    """The one key agent j reads its predecessor from."""
-    return keys.leader_cmd(run) if j == 1 else keys.vnf(run, j - 1)
+def predecessor(run: str, j: int) -> tuple[str, type, int | None]:
+    """The one key agent j reads its predecessor from, the message type on it and its sender
+    (None: the leader, whose commands carry no j)."""
+    if j == 1:
+        return keys.leader_cmd(run), LeaderCmdMsg, None
+    return keys.vnf(run, j - 1), VnfMsg, j - 1
 
 
 def recover_history(bus: Bus, key: str, cls: type, sender: int | None, timeout: float) -> list:
@@ -385,15 +388,13 @@ class Recovered:
     pred: list[Any]
 
 
-def recover(bus: Bus, config: AgentConfig, params: AgentParams) -> Recovered:
+def recover(bus: Bus, config: AgentConfig) -> Recovered:
     """The cached messages a rejoin starts from (none without ``--rejoin``)."""
     if not config.rejoin:
         return Recovered(own=[], pred=[])
     run, j = config.run, config.j
     own = recover_history(bus, keys.vnf(run, j), VnfMsg, j, RECOVER_TIMEOUT_S)
-    cls = LeaderCmdMsg if params.is_head else VnfMsg
-    sender = None if params.is_head else j - 1
-    pred = recover_history(bus, predecessor_key(run, j), cls, sender, RECOVER_TIMEOUT_S)
+    pred = recover_history(bus, *predecessor(run, j), RECOVER_TIMEOUT_S)
     return Recovered(own=own, pred=pred)
 
 
@@ -719,10 +720,7 @@ def open_ports(config: AgentConfig, params: AgentParams, bus: Bus, stop: threadi
         guard = LinkGuard(sender=sender, max_age_ticks=NO_AGE_LIMIT)  # the policy holds any age
         return Inlet(links.subscribe(key, fifo=True), key, cls, guard, refusals, budget, params.dt)
 
-    if params.is_head:
-        pred = inlet(predecessor_key(run, j), LeaderCmdMsg, None)
-    else:
-        pred = inlet(predecessor_key(run, j), VnfMsg, j - 1)
+    pred = inlet(*predecessor(run, j))
     states = inlet(keys.uav_state(run, j), UavStateMsg, j)
     return Ports(
         pred=pred,
@@ -752,7 +750,7 @@ def main(
     bus.liveliness_token(keys.alive(config.run, keys.agent_role(config.j)))
     if ready is not None:
         ready()
-    recovered = recover(bus, config, params)
+    recovered = recover(bus, config)
     result = AgentResult()
     loop = AgentLoop(config, params, ports, result, stop)
     loop.run(None if config.rejoin else initial, recovered)
