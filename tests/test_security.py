@@ -70,7 +70,9 @@ def world_end(sc: Scenario, detail: str) -> bytes:
     return wire.encode(end)
 
 
-def _user(folder: Path, name: str, grant: Grant) -> tuple[Path, str, Grant]:
+def _user(folder: Path, grant: Grant) -> tuple[Path, str, Grant]:
+    """The grant's user: its credentials file, its line of the users file, the grant."""
+    name = grant.user
     cred = Credentials(name, secrets.token_urlsafe(24))
     return save_credentials(folder / f"{name}.json", cred), f"{name}:{cred.password}\n", grant
 
@@ -81,31 +83,12 @@ def secured(tmp_path_factory):
     base = tmp_path_factory.mktemp("security")
     run = make_run_credentials(base / "run", RUN, N)
     other = make_run_credentials(base / "other", OTHER, N)
-    forger = _user(
-        base,
-        "forger",
-        Grant(
-            user="forger",
-            run_keys=keys.everything(RUN),
-            puts=(
-                keys.vnf(RUN, 2),
-                keys.leader_cmd(RUN),
-                keys.uav_state(RUN, 2),
-                tick_key(RUN),
-                keys.events(RUN),
-            ),
-            tokens=(keys.alive(RUN, "agent/3"),),
-        ),
-    )
-    observer = _user(
-        base,
-        "observer",
-        Grant(
-            user="observer",
-            run_keys=keys.everything(RUN),
-            subscribes=(keys.everything(RUN), keys.everything(OTHER)),
-        ),
-    )
+    puts = (keys.vnf(RUN, 2), keys.leader_cmd(RUN), keys.uav_state(RUN, 2), tick_key(RUN),
+            keys.events(RUN))  # fmt: skip
+    forger = _user(base, Grant(user="forger", run_keys=keys.everything(RUN), puts=puts,
+                               tokens=(keys.alive(RUN, "agent/3"),)))  # fmt: skip
+    both = (keys.everything(RUN), keys.everything(OTHER))
+    observer = _user(base, Grant(user="observer", run_keys=keys.everything(RUN), subscribes=both))
     users = run.users.read_text() + other.users.read_text() + forger[1] + observer[1]
     dictionary = write_private(base / "users.txt", users)
     acl = access_control([*grants(RUN, N), *grants(OTHER, N), forger[2], observer[2]])
@@ -465,7 +448,7 @@ def flood_router(tmp_path_factory):
     their keys (a compromised peer: what reaches the receivers)."""
     base = tmp_path_factory.mktemp("flood")
     runs = {r: make_run_credentials(base / r, r, N_FLOOD) for r in (FLOODED, STOPPED)}
-    flooders = {r: _user(base, f"flooder@{r}", flood_grant(r)) for r in runs}
+    flooders = {r: _user(base, flood_grant(r)) for r in runs}
     users = "".join(c.users.read_text() for c in runs.values())
     users += "".join(f[1] for f in flooders.values())
     dictionary = write_private(base / "users.txt", users)
@@ -540,6 +523,7 @@ def junk_frames(run: str, k: int, dt: float) -> list[tuple[str, bytes]]:
     vnf2 = wire.VnfMsg(j=2, tick=k, t=k * dt, p=np.zeros(3), R=np.eye(3), s=15.0, s_dot=0.0,
                        w=np.zeros(3), w_dot=np.zeros(3), s_ddot=0.0, u_LI=0.0,
                        theta=0.0)  # fmt: skip
+    cmd = wire.LeaderCmdMsg(tick=k, t=k * dt, u=np.zeros(3), u_dot=np.zeros(3))
     big = os.urandom(wire.MAX_PAYLOAD - 64)
     return [
         (keys.vnf(run, 2), big),
@@ -547,12 +531,7 @@ def junk_frames(run: str, k: int, dt: float) -> list[tuple[str, bytes]]:
         (keys.uav_state(run, 2), big),
         (keys.vnf(run, 2), os.urandom(1 << 20)),
         (keys.vnf(run, 2), forged(vnf2, tick=k + 10**6)),
-        (
-            keys.leader_cmd(run),
-            forged(
-                wire.LeaderCmdMsg(tick=k, t=k * dt, u=np.zeros(3), u_dot=np.zeros(3)), tick=k + 5000
-            ),
-        ),  # fmt: skip
+        (keys.leader_cmd(run), forged(cmd, tick=k + 5000)),
     ]
 
 
