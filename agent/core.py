@@ -24,21 +24,16 @@ k follower j uses its predecessor's VnfMsg of tick ``needed = max(k - lag, 0)``:
 Agent 1 uses the leader's LeaderCmdMsg of the same tick (the operator command is never stale);
 its own jerk takes the chain form when the simulation's does (lag 0 or tick 0, n_uavs > 1).
 
-Predecessor messages that arrive before they are needed wait in ``AgentState.inbox`` (ascending
-tick, nothing older than the current ``needed`` tick). The input of tick k is the oldest inbox
-message with ``needed <= tick <= k`` (exactly the ``needed`` one whenever it was delivered, since
-a link delivers in order); if the oldest buffered message is already newer than k, the needed
-ones can no longer arrive and the agent jumps ahead (:func:`jump`).
-
-Receiver policy (``holds``: every distributed agent, agent/main.py "Gaps" and "Faults"). The
-input of tick k is then whatever the link holds at k (with a faults file, its seeded transform:
-common/faulty_bus.py; :func:`held_input`), of any tick <= k: its age k - tick enters exactly as
-above (age 0: the chain form; else follower_update, propagated by its age if the policy is
-``propagate``: model.tick.make_context sets ``predictor``), and past ``staleness_ticks`` the
-follower flies safe flight (model/safe_flight.py) as the simulation's ``vnf_rates`` does:
-:func:`held_vnf_update`. Agent 1 then uses the held leader command of its tick (u_user of that
-time, as the simulation's agent 1 holds it), or safe flight if the leader is gone (agent/main.py
-decides, from the physical age of its newest command).
+Predecessor messages wait in ``AgentState.inbox`` (ascending tick; of those older than the
+current ``needed`` tick only the newest stays). Receiver policy (agent/main.py "Gaps" and
+"Faults"): the input of tick k is whatever the link holds at k (with a faults file, its seeded
+transform: common/faulty_bus.py; :func:`held_input`), of any tick <= k: its age k - tick enters
+exactly as above (age 0: the chain form; else follower_update, propagated by its age if the
+policy is ``propagate``: model.tick.make_context sets ``predictor``), and past
+``staleness_ticks`` the follower flies safe flight (model/safe_flight.py) as the simulation's
+``vnf_rates`` does: :func:`held_vnf_update`. Agent 1 then uses the held leader command of its
+tick (u_user of that time, as the simulation's agent 1 holds it), or safe flight if the leader
+is gone (agent/main.py decides, from the physical age of its newest command).
 
 A VnfMsg carries the sender's w_dot and s_ddot but not u_LI_dot, theta_dot: the follower never
 needs the predecessor's roll-law states (only p, R, s, s_dot, w and their rates), so they are
@@ -80,8 +75,7 @@ class AgentParams:
     l: np.ndarray  # (1, 3) l_j-1, the predecessor's place seen from N_j in {N_j} [m] (followers)
     G: law.VnfLaw  # the VNF layer's gains, g, the operator scales
     L: law.LocalLaw  # the local layer's gains, the airframe, the estimated coefficients
-    staleness_ticks: int = 10**9  # older predecessor data than this: safe flight (holds only)
-    holds: bool = False  # a receiver policy: inputs of any age are held (held_input)
+    staleness_ticks: int = 10**9  # older predecessor data than this: safe flight
 
     @property
     def is_head(self) -> bool:
@@ -110,7 +104,6 @@ def agent_params(scenario: Scenario, j: int, faults: Faults | None = None) -> Ag
         predictor=predictor,
         compensation=info.compensation,
         staleness_ticks=staleness,
-        holds=faults is not None,
         l=offsets[j - 2 : j - 1].copy() if j >= 2 else np.zeros((1, 3)),
         G=law.vnf_law(scenario.vnf_gains, scenario.airframe.g, scenario.operator.scale),
         L=law.local_law(scenario.local_gains, scenario.airframe, scenario.estimated_aero),
@@ -219,29 +212,9 @@ def buffer_input(state: AgentState, msg: PredecessorMsg) -> tuple[AgentState, in
     return replace(state, inbox=inbox[dropped:]), dropped
 
 
-def select_input(state: AgentState, params: AgentParams) -> PredecessorMsg | None:
-    """The predecessor message tick ``state.tick`` uses: the oldest inbox message with
-    needed <= tick <= state.tick, or None if it has not arrived yet."""
-    lo, k = needed_tick(params, state.tick), state.tick
-    for msg in state.inbox:
-        if lo <= msg.tick <= k:
-            return msg
-        if msg.tick > k:
-            break
-    return None
-
-
-def input_lost(state: AgentState, params: AgentParams) -> int | None:
-    """If the inbox holds only messages newer than the current tick, the ones this tick needs
-    can no longer arrive (a link delivers in order): the tick to jump to, else None."""
-    if select_input(state, params) is None and state.inbox and state.inbox[0].tick > state.tick:
-        return state.inbox[0].tick
-    return None
-
-
 def held_input(state: AgentState, params: AgentParams) -> PredecessorMsg | None:
-    """Under a receiver policy (``params.holds``): the message the link holds at tick
-    ``state.tick``, the newest delivered one not after the tick the pattern needs, or None."""
+    """The message the link holds at tick ``state.tick``: the newest delivered one not after
+    the tick the pattern needs, or None."""
     held, lo = None, needed_tick(params, state.tick)
     for msg in state.inbox:
         if msg.tick > lo:
@@ -250,14 +223,10 @@ def held_input(state: AgentState, params: AgentParams) -> PredecessorMsg | None:
     return held
 
 
-def _prune(
-    inbox: tuple[PredecessorMsg, ...], keep_from: int, params: AgentParams
-) -> tuple[PredecessorMsg, ...]:
-    """The inbox without the messages older than ``keep_from``; under a receiver policy the
-    newest of them stays (it is what the link holds until a newer one is delivered)."""
+def _prune(inbox: tuple[PredecessorMsg, ...], keep_from: int) -> tuple[PredecessorMsg, ...]:
+    """The inbox without the messages older than ``keep_from`` but the newest of them (it is
+    what the link holds until a newer one is delivered)."""
     newer = tuple(m for m in inbox if m.tick >= keep_from)
-    if not params.holds:
-        return newer
     older = [m for m in inbox if m.tick < keep_from]
     return tuple(older[-1:]) + newer
 
@@ -280,7 +249,7 @@ class VnfUpdate:
 
 def vnf_update(state: AgentState, pred: PredecessorMsg, params: AgentParams) -> VnfUpdate:
     """The VNF layer of tick ``state.tick``: the rates of N_j (Sec. II; agent 1: Sec. IV) from
-    the predecessor input :func:`select_input` chose (agent 1: the leader's command of this
+    the predecessor input of the tick the pattern needs (agent 1: the leader's command of this
     tick), and its kinematics. Needs no measurement, so an agent publishes its VnfMsg (what its
     follower waits for) before it runs the local layer."""
     k = state.tick
@@ -385,7 +354,7 @@ def advance(state: AgentState, update: VnfUpdate, params: AgentParams) -> AgentS
         tick=k + 1,
         vnf=_step(state.vnf, update.rates, params),
         s_ref=update.s_ref_next,
-        inbox=_prune(state.inbox, needed_tick(params, k + 1), params),
+        inbox=_prune(state.inbox, needed_tick(params, k + 1)),
         rates=update.rates,
     )
 
@@ -484,22 +453,6 @@ def coast(x: VnfState, rates: VnfRates | None, ticks: int, dt: float) -> VnfStat
     if held > 0:
         x = propagate(x, rates, held, dt)
     return propagate(x, _zero_rates(), max(ticks - held, 0), dt)
-
-
-def jump(state: AgentState, tick: int, params: AgentParams) -> AgentState:
-    """Skip ahead to ``tick`` (> state.tick) when the inputs of the ticks in between can no longer
-    arrive (the agent's own airframe state or its predecessor's messages skipped them): the VNF
-    is carried forward by :func:`coast` with the last rates it computed (none: coasting), s_ref
-    is held, and inbox messages too old for ``tick`` are dropped."""
-    if tick <= state.tick:
-        raise ValueError(f"jump to {tick} from tick {state.tick}: not ahead")
-    return AgentState(
-        tick=tick,
-        vnf=coast(state.vnf, state.rates, tick - state.tick, params.dt),
-        s_ref=state.s_ref,
-        inbox=_prune(state.inbox, needed_tick(params, tick), params),
-        rates=state.rates,
-    )
 
 
 def vnf_from_measurement(meas_msg: UavStateMsg) -> VnfState:

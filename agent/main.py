@@ -188,7 +188,6 @@ class AgentResult:
     completed: bool = False  # published tick n_ticks
     first_tick: int | None = None
     ticks: int = 0  # ticks computed and published
-    jumps: list[tuple[int, int, str]] = field(default_factory=list)  # none: the policy holds
     rejoined: str | None = None  # how a rejoin initialised the VNF
     refused: dict[str, int] = field(default_factory=dict)
     safe_flight_ticks: int = 0  # ticks flown in safe flight
@@ -236,8 +235,8 @@ NEVER_STALE_TICKS = 10**9  # agent/core.py and model/tick.py: the staleness of n
 
 
 def live_params(params: AgentParams) -> AgentParams:
-    """Agent j's constants as it flies in a distributed run: always under a receiver policy
-    (``holds``); without a faults file, or with one without ``[receiver]``, the default
+    """Agent j's constants as it flies in a distributed run (always under the receiver policy,
+    agent/core.py): without a faults file, or with one without ``[receiver]``, the default
     staleness (model.faults.ReceiverPolicy: safe flight past 100 ticks), so that a gone or
     stalled predecessor is waited for at most the input deadline and then flown past (module
     docstring, "Dead neighbours"). In a complete run every input arrives and the numbers are
@@ -246,7 +245,7 @@ def live_params(params: AgentParams) -> AgentParams:
     # its links lose no predecessor for good): a predecessor gone for good is flown past
     unbounded = params.staleness_ticks >= NEVER_STALE_TICKS
     staleness = ReceiverPolicy().staleness_ticks if unbounded else params.staleness_ticks
-    return replace(params, holds=True, staleness_ticks=staleness)
+    return replace(params, staleness_ticks=staleness)
 
 
 def predecessor(run: str, j: int) -> tuple[str, type, int | None]:
@@ -766,12 +765,11 @@ def finish(name: str, result: AgentResult, ports: Ports, *, faulty: bool) -> Age
         result.cpu_us = budget.per_tick_us()
         log.info("%s %s", name, budget.summary())
     log.info(
-        "%s %s after %d ticks (first %s); jumps %s; refused %s",
+        "%s %s after %d ticks (first %s); refused %s",
         name,
         "finished" if result.completed else "stopped",
         result.ticks,
         result.first_tick,
-        [(a, b) for a, b, _ in result.jumps],
         result.refused,
     )
     if faulty:

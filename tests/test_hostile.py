@@ -106,7 +106,7 @@ def test_a_follower_refusing_every_predecessor_message_flies_safe_flight():
     assert not p.errors
     assert p.results["world"].completed
     a4 = p.results["agent/4"]
-    assert a4.completed and a4.jumps == [] and p.results["agent/5"].completed
+    assert a4.completed and p.results["agent/5"].completed
     # every forgery refused, for its own reason, and none moved the link on: safe flight from
     # the first tick the last genuine message is older than the limit, to the end (as silence)
     assert sum(sent.values()) > 5 * (sc.n_ticks - last) // 2, sent

@@ -260,7 +260,7 @@ def test_the_platoon_reproduces_the_simulation(pattern):
     assert world.misses == {} and world.refused == {} and not world.overloaded
     for j in range(1, sc.n_uavs + 1):
         r = p.results[f"agent/{j}"]
-        assert r.completed and r.ticks == sc.n_ticks + 1 and r.jumps == [] and r.refused == {}
+        assert r.completed and r.ticks == sc.n_ticks + 1 and r.refused == {}
         # its CPU budget covers every phase, and the control law's phases cost something
         assert set(r.cpu_us) == set(CPU_PHASES)
         assert r.cpu_us["vnf"] > 0 and r.cpu_us["local"] > 0 and r.cpu_us["encode"] > 0
@@ -475,8 +475,9 @@ def test_garbage_is_refused_counted_and_changes_nothing(pattern):
     for reason in ("duplicate", "malformed", "future", "wrong-sender"):
         assert w.get(reason, 0) > 0, (reason, w)
     assert p.results["world"].misses == {}
-    for j in range(1, sc.n_uavs + 1):
-        assert p.results[f"agent/{j}"].jumps == []
+    lag = agent_core.agent_params(sc, 2).lag
+    for j in range(2, sc.n_uavs + 1):  # no follower flew on older data than its pattern's
+        assert p.results[f"agent/{j}"].max_age_ticks == lag, j
 
 
 # ---------------------------------------------------------------------------------------------
@@ -719,9 +720,12 @@ def test_a_crashed_agent_rejoins_without_upsetting_the_platoon(pattern):
         assert again.rejoined.endswith("(0 ticks old)"), again.rejoined
     else:  # it had not: it continued from its newest one
         assert again.rejoined.endswith(f"({gap} ticks old)"), (again.rejoined, published)
-    # its followers waited for the ticks it never published, and jumped them
+    # its follower flew the ticks it never published on the newest VnfMsg it held, older than
+    # the pattern's lag; nobody refused a message
+    lag = agent_core.agent_params(sc, 4).lag
+    ages = {j: p.results[f"agent/{j}"].max_age_ticks for j in (4, 5)}
+    assert (ages[4] > lag) == (gap > 1), (ages, gap)
     for j in (4, 5):
-        assert bool(p.results[f"agent/{j}"].jumps) == (gap > 1), (j, gap)
         assert p.results[f"agent/{j}"].refused == {}
 
 
@@ -784,20 +788,16 @@ def test_the_inbox_serves_the_tick_the_pattern_needs():
     assert agent_core.needed_tick(head, 7) == 7
     st = agent_core.initial_agent_state_of(sc, 3)
     st = agent_core.AgentState(tick=5, vnf=st.vnf, s_ref=None, inbox=(), rates=None)
-    assert agent_core.select_input(st, params) is None and agent_core.input_lost(st, params) is None
-    for k in (3, 4, 5):
+    assert agent_core.held_input(st, params) is None
+    for k in (1, 3, 4, 5):
         st, dropped = agent_core.buffer_input(st, _vnf_msg(2, k))
         assert dropped == 0
-    assert agent_core.select_input(st, params).tick == 3  # exactly k - lag
-    gap = agent_core.AgentState(tick=5, vnf=st.vnf, s_ref=None, inbox=(_vnf_msg(2, 8),), rates=None)
-    assert agent_core.input_lost(gap, params) == 8
-    jumped = agent_core.jump(gap, 8, params)
-    assert jumped.tick == 8 and agent_core.select_input(jumped, params).tick == 8
-    np.testing.assert_allclose(
-        jumped.vnf.p[0], st.vnf.p[0] + 3 * sc.dt * st.vnf.s[0] * st.vnf.R[0][:, 0]
-    )
-    with pytest.raises(ValueError):
-        agent_core.jump(gap, 5, params)
+    assert agent_core.held_input(st, params).tick == 3  # exactly k - lag
+    gap = replace(st, inbox=(_vnf_msg(2, 1), _vnf_msg(2, 8)))  # ticks 2..7 never delivered
+    assert agent_core.held_input(gap, params).tick == 1  # what the link holds, of any age
+    later = agent_core.advance(gap, agent_core.held_vnf_update(gap, _vnf_msg(2, 1), params,
+                                                             safe=False), params)  # fmt: skip
+    assert [m.tick for m in later.inbox] == [1, 8]  # the held one stays until a newer is used
     with pytest.raises(ValueError):
         agent_core.agent_params(sc, sc.n_uavs + 1)
 

@@ -196,7 +196,7 @@ def test_a_faulty_platoon_reproduces_the_faulty_simulation(policy):
     assert world.completed and world.misses == {}
     for j in range(1, sc.n_uavs + 1):
         r = p.results[f"agent/{j}"]
-        assert r.completed and r.jumps == [] and r.input_timeouts == 0, (j, r)
+        assert r.completed and r.input_timeouts == 0, (j, r)
     samples = p.observed.drain()
     assert_reproduces_faulty(sc, faults, samples, ref)
     refused, safe, age = runtime_counters(p, sc.n_uavs)
