@@ -125,9 +125,15 @@ def assert_reproduces_faulty(sc: Scenario, faults: Faults, samples, ref: Referen
 
 
 def start_roles(
-    p: Platoon, sc: Scenario, faults: Faults, input_deadline_s: float, deadline_s: float | None
+    p: Platoon,
+    sc: Scenario,
+    faults: Faults,
+    input_deadline_s: float,
+    deadline_s: float | None,
+    stall_s: float | None = None,
 ) -> None:
-    """The agents, the leader and the world as threads of p, with the faults and deadlines."""
+    """The agents, the leader and the world as threads of p, with the faults and deadlines
+    (``stall_s``: the elastic world's bound on a silent agent, WorldConfig.stall_s)."""
     for j in range(1, sc.n_uavs + 1):
         cfg = AgentConfig(
             scenario=sc, run=RUN, j=j, faults=faults, input_deadline_s=input_deadline_s
@@ -135,7 +141,12 @@ def start_roles(
         p.start(f"agent/{j}", agent_main, cfg)
     p.start("leader", leader_main, LeaderConfig(scenario=sc, run=RUN))
     world = WorldConfig(
-        scenario=sc, run=RUN, start_timeout_s=10, faults=faults, deadline_s=deadline_s
+        scenario=sc,
+        run=RUN,
+        start_timeout_s=10,
+        faults=faults,
+        deadline_s=deadline_s,
+        stall_s=stall_s,
     )
     p.start("world", world_main, world)
 
@@ -154,7 +165,9 @@ def run_faulty(sc: Scenario, faults: Faults, *, hub: InMemoryHub | None = None):
     hub = hub or InMemoryHub()
     observer = hub.bus("observer")
     p = Platoon(hub=hub, observed=observer.subscribe(keys.everything(RUN)))
-    start_roles(p, sc, faults, NO_DEADLINE_S, None)
+    # no bound a loaded host can reach: the world waits for every command (an agent thread
+    # starved past the default 2 s stall would have its tick-0 command held)
+    start_roles(p, sc, faults, NO_DEADLINE_S, None, stall_s=NO_DEADLINE_S)
     try:
         p.join("world", 60.0)
         for name in list(p.threads):
