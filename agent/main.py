@@ -79,7 +79,7 @@ pattern's lag; agent 1: ``leader/cmd``, base 0) and ``uav/<j>/state`` (base 0), 
 seeded transform exactly as model/links.py does in the simulation, so a faulty run reproduces
 ``platoon sim --faults`` (tests/test_runtime_faults.py). Each side releases its link at its own
 tick once the sender's physical messages up to that tick (less the base delay) are in, and
-takes what it delivers. The receiver policy is the simulation's (agent/core.py, ``holds``): the
+takes what it delivers. The receiver policy is the simulation's (agent/core.py): the
 message the link holds is used at its age, ``hold`` as is, ``propagate`` carried forward by its
 age with the predecessor's own rates (the faults file's ``[receiver]``, else
 ``information.predictor``); past ``staleness_ticks`` the follower flies safe flight

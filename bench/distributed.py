@@ -51,7 +51,7 @@ from platoon.leader.main import leader_message
 from platoon.model.operator import operator_from_config
 from platoon.model.scenario import load_scenario
 from platoon.tools.supervisor import RunConfig, Supervisor
-from platoon.world.core import initial_world_state_of, state_messages, world_measure, world_params
+from platoon.world.core import initial_world_state_of, world_measure, world_params
 
 CASES = {
     "chain-max": ("chain", "max"),
@@ -381,7 +381,7 @@ def breakdown(n: int = 25) -> dict:
     """One follower's tick in process: compute and serialisation [us]."""
     sc = load_scenario("paper", [f"n_uavs={n}"])
     w, wp = initial_world_state_of(sc), world_params(sc)
-    states = state_messages(world_measure(w, wp), 0, sc.dt)
+    states = wire.state_messages(world_measure(w, wp).meas, 0, 0.0)
     lead = leader_message(operator_from_config(sc.operator), 0, sc.dt)
     p1, p2 = agent_params(sc, 1), agent_params(sc, 2)
     vnf1, _, _ = agent_step(initial_agent_state_of(sc, 1), states[0], lead, p1)
@@ -404,7 +404,7 @@ def breakdown(n: int = 25) -> dict:
         "encode_vnf_and_cmd_us": best(lambda: (wire.encode(vnf2), wire.encode(cmd2))),
         "world_measure_us": best(lambda: world_measure(w, wp)),
         "world_encode_states_us": best(
-            lambda: [wire.encode(m) for m in state_messages(world_measure(w, wp), 0, sc.dt)]
+            lambda: [wire.encode(m) for m in wire.state_messages(world_measure(w, wp).meas, 0, 0.0)]
         ),
     }
 

@@ -67,11 +67,14 @@ import operator
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, get_args
+from typing import TYPE_CHECKING, Any, ClassVar, get_args
 
 import msgpack
 import numpy as np
 from platoon.common.sizes import MAX_PAYLOAD
+
+if TYPE_CHECKING:
+    from platoon.model.states import AirframeMeasurement
 
 SCHEMA_VERSION = 1
 CHECKSUM_BYTES = 4  # the CRC32 trailer
@@ -179,6 +182,25 @@ class UavStateMsg:
     f_t: float = _wire(_FLOAT)  # thrust along body e1 [N]
     v_w: np.ndarray = _wire(_VEC3)  # wind velocity in {O} [m/s]
     v_w_dot: np.ndarray = _wire(_VEC3)  # its rate [m/s^2]
+
+
+def state_messages(meas: AirframeMeasurement, tick: int, t: float) -> list[UavStateMsg]:
+    """The world's UavStateMsg j = 1..N of a tick: the measurement of every airframe."""
+    return [
+        UavStateMsg(
+            j=i + 1,
+            tick=tick,
+            t=t,
+            p=meas.p[i],
+            R=meas.R[i],
+            p_dot=meas.p_dot[i],
+            p_ddot=meas.p_ddot[i],
+            f_t=float(meas.f_t[i]),
+            v_w=meas.v_w[i],
+            v_w_dot=meas.v_w_dot[i],
+        )
+        for i in range(len(meas.p))
+    ]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)

@@ -19,7 +19,7 @@ from platoon.common.roles import world_ended_key, world_tick_key
 from platoon.model.dynamics import measure
 from platoon.model.operator import command as operator_command
 from platoon.model.scenario import Scenario
-from platoon.model.states import AirframeMeasurement, VnfRates, VnfState
+from platoon.model.states import VnfRates, VnfState
 from platoon.model.tick import SimState, TickOutput, initial_state, make_context, step
 from platoon.model.wind import wind_velocity
 
@@ -52,7 +52,7 @@ def sim_messages(
             tick=k, t=t, u=np.asarray(u, float), u_dot=np.asarray(u_dot, float)
         )
         msgs: Payloads = [(world_tick_key(run), wire.encode(wire.TickMsg(tick=k, t=t)))]
-        msgs += _keyed(keys.uav_state, run, _states(k, t, meas))
+        msgs += _keyed(keys.uav_state, run, wire.state_messages(meas, k, t))
         msgs.append((keys.leader_cmd(run), wire.encode(leader)))
         msgs += _keyed(keys.vnf, run, _vnfs(k, t, state.vnf, out.rates))
         msgs += _keyed(keys.uav_cmd, run, _commands(k, out))
@@ -69,25 +69,6 @@ def sim_messages(
 def _keyed(key: Callable[[str, int], str], run: str, msgs: list) -> Payloads:
     """(the key of each message's UAV j, the encoded message)."""
     return [(key(run, m.j), wire.encode(m)) for m in msgs]
-
-
-def _states(k: int, t: float, meas: AirframeMeasurement) -> list[wire.UavStateMsg]:
-    """The world's UavStateMsg j of tick k: the measurement of every airframe."""
-    return [
-        wire.UavStateMsg(
-            j=i + 1,
-            tick=k,
-            t=t,
-            p=meas.p[i],
-            R=meas.R[i],
-            p_dot=meas.p_dot[i],
-            p_ddot=meas.p_ddot[i],
-            f_t=float(meas.f_t[i]),
-            v_w=meas.v_w[i],
-            v_w_dot=meas.v_w_dot[i],
-        )
-        for i in range(len(meas.p))
-    ]
 
 
 def _vnfs(k: int, t: float, x: VnfState, r: VnfRates) -> list[wire.VnfMsg]:

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from platoon.common.wire import UavCmdMsg, UavStateMsg
+from platoon.common.wire import UavCmdMsg
 from platoon.model.airframe import AeroCoefficients, Airframe
 from platoon.model.dynamics import measure
 from platoon.model.dynamics import step as airframe_step
@@ -82,27 +82,6 @@ def world_measure(state: WorldState, params: WorldParams) -> Measured:
     v_w, v_w_dot = wind_velocity(params.wind, state.wind)
     meas = measure(state.uav, v_w, v_w_dot, params.airframe, params.true_aero)
     return Measured(meas=meas, v_w=v_w)
-
-
-def state_messages(measured: Measured, tick: int, dt: float) -> list[UavStateMsg]:
-    """UavStateMsg of every UAV j = 1..N at a tick."""
-    m = measured.meas
-    t = tick * dt
-    return [
-        UavStateMsg(
-            j=i + 1,
-            tick=tick,
-            t=t,
-            p=m.p[i],
-            R=m.R[i],
-            p_dot=m.p_dot[i],
-            p_ddot=m.p_ddot[i],
-            f_t=float(m.f_t[i]),
-            v_w=m.v_w[i],
-            v_w_dot=m.v_w_dot[i],
-        )
-        for i in range(m.p.shape[0])
-    ]
 
 
 def world_step(

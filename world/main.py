@@ -86,6 +86,7 @@ from platoon.common.wire import (
     UavCmdMsg,
     decode,
     encode,
+    state_messages,
 )
 from platoon.model.faults import Faults
 from platoon.model.scenario import Scenario
@@ -97,7 +98,6 @@ from platoon.world.core import (
     WorldState,
     assemble_commands,
     initial_world_state_of,
-    state_messages,
     world_measure,
     world_params,
     world_step,
@@ -334,7 +334,7 @@ def publish_tick(
     t = k * params.dt
     measured = world_measure(state, params)
     try:
-        payloads = [encode(msg) for msg in state_messages(measured, k, params.dt)]
+        payloads = [encode(msg) for msg in state_messages(measured.meas, k, t)]
     except EncodeError as exc:  # an airframe's state is no longer finite
         log.error("tick %d: the airframes diverged (%s); stopping", k, exc)
         publish_event(ports.events, k, t, "world", "diverged", str(exc))
@@ -643,7 +643,7 @@ def main(
     result = WorldResult()
     ports = open_ports(config, bus)
     state = initial_world_state_of(config.scenario)
-    for msg in state_messages(world_measure(state, params), 0, params.dt):  # first-call costs
+    for msg in state_messages(world_measure(state, params).meas, 0, 0.0):  # first-call costs
         encode(msg)
     bus.liveliness_token(keys.alive(config.run, "world"))
     if ready is not None:
